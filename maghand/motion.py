@@ -1,0 +1,168 @@
+"""Motion protocols: seeded, smooth pose sequences (N, 32) within joint limits.
+
+``paper``: the paper's training motion. The hand has entered over the array
+from the -y edge (fingers toward +y) and holds still with a few mm and degrees
+of natural drift, while the fingers open and close at natural, varying
+speeds. The back of the hand is 120 mm above the array, not the digest's
+"about 100 mm": a half-closed middle finger points straight down and reaches
+about 90 mm below the back of the hand, so at 100 mm it would touch the array.
+
+Both protocols keep every joint and marker at least ``FLOOR_M`` above the
+array plane (the cover over the coils), lifting the palm smoothly where the
+fingers would go lower.
+
+``free``: independent finger motion and palm translation and rotation through
+the working volume, for harder evaluations.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.ndimage import gaussian_filter1d, maximum_filter1d
+from scipy.spatial.transform import Rotation
+
+from maghand.hand import FINGER_SLICE, PALM_POSITION_SLICE, PALM_QUATERNION_SLICE, POSE_SIZE, HandModel, canonical_quaternions
+
+PROTOCOLS = ("paper", "free")
+#: Lowest height (m) a joint or marker may reach: the cover plate over the coils.
+FLOOR_M = 0.015
+
+
+def smooth_noise(rng: np.random.Generator, n_frames: int, n_channels: int, timescale_frames: float) -> np.ndarray:
+    """Gaussian-filtered white noise (n_frames, n_channels), rescaled to unit standard deviation.
+
+    Filtering white noise with a Gaussian of ``timescale_frames`` (frames)
+    gives a smooth, stationary random process; scipy does the filtering.
+    """
+    pad = int(4 * timescale_frames) + 1
+    white = rng.standard_normal((n_frames + 2 * pad, n_channels))
+    smooth = gaussian_filter1d(white, timescale_frames, axis=0, mode="wrap")[pad:-pad]
+    return smooth / smooth.std(axis=0, keepdims=True).clip(1e-12)
+
+
+@dataclass(frozen=True)
+class PaperMotion:
+    """Parameters of the ``paper`` protocol (SI units; angles in degrees).
+
+    Attributes:
+        palm_position: mean palm position in the array frame, m.
+        position_drift: standard deviation of palm drift per axis, m.
+        rotation_drift_deg: standard deviation of palm rotation drift per axis, degrees.
+        drift_timescale_s: correlation time of the drift, s.
+        period_range_s: range of one open-close cycle, s.
+        finger_noise_deg: individual finger variation around the shared grip, degrees.
+    """
+
+    palm_position: tuple[float, float, float] = (0.0, -0.030, 0.120)
+    position_drift: float = 0.003
+    rotation_drift_deg: float = 2.0
+    drift_timescale_s: float = 1.5
+    period_range_s: tuple[float, float] = (1.2, 4.0)
+    finger_noise_deg: float = 4.0
+
+
+# Finger angles (degrees, the 25 of the pose vector) of the open and the
+# closed hand of the paper's grasping motion.
+OPEN_HAND_DEG = np.array(
+    [[0, 10, 0, 5, 5], [5, 3, 0, 5, 3], [5, 0, 0, 5, 3], [5, -3, 0, 5, 3], [5, -6, 0, 5, 3]], dtype=float
+).ravel()
+CLOSED_HAND_DEG = np.array(
+    [[25, 20, 5, 35, 35], [75, 0, 0, 90, 55], [80, 0, 0, 95, 55], [80, 0, 0, 95, 55], [80, 0, 0, 90, 50]],
+    dtype=float,
+).ravel()
+
+
+def _palm_drift(rng, n, rate, base_position, position_std, rotation_std_deg, timescale_s):
+    position = np.asarray(base_position) + position_std * smooth_noise(rng, n, 3, timescale_s * rate)
+    rotvec = np.radians(rotation_std_deg) * smooth_noise(rng, n, 3, timescale_s * rate)
+    return position, Rotation.from_rotvec(rotvec)
+
+
+def paper_motion(n_frames: int, rng: np.random.Generator, hand: HandModel, rate_hz: float = 30.0,
+                 params: PaperMotion = PaperMotion()) -> np.ndarray:
+    """Pose vectors (n_frames, 32) of the paper's open-and-close motion at ``rate_hz``."""
+    pose = np.zeros((n_frames, POSE_SIZE))
+    position, rotation = _palm_drift(rng, n_frames, rate_hz, params.palm_position, params.position_drift,
+                                     params.rotation_drift_deg, params.drift_timescale_s)
+    pose[:, PALM_POSITION_SLICE] = position
+    pose[:, PALM_QUATERNION_SLICE] = canonical_quaternions(rotation.as_quat())
+
+    # Cycle period wanders smoothly and log-uniformly through its range.
+    lo, hi = np.log(params.period_range_s)
+    wander = 0.5 * (1 + np.tanh(smooth_noise(rng, n_frames, 1, 2.0 * rate_hz)[:, 0]))
+    period = np.exp(lo + (hi - lo) * wander)
+    phase = rng.uniform(0, 2 * np.pi) + np.cumsum(2 * np.pi / (period * rate_hz))
+    depth = 0.7 + 0.3 * 0.5 * (1 + np.tanh(smooth_noise(rng, n_frames, 1, 3.0 * rate_hz)[:, 0]))
+    # Grip 0 (open) ... depth (closed); each finger lags or leads the shared grip a little and varies on its own.
+    lag = rng.uniform(-0.15, 0.15, size=5)
+    finger_grip = np.clip(
+        np.stack([depth * 0.5 * (1 - np.cos(phase - l)) for l in lag], axis=1), 0.0, 1.0
+    ).repeat(5, axis=1)
+    angles = OPEN_HAND_DEG + finger_grip * (CLOSED_HAND_DEG - OPEN_HAND_DEG)
+    angles += params.finger_noise_deg * smooth_noise(rng, n_frames, 25, 0.5 * rate_hz)
+    pose[:, FINGER_SLICE] = hand.clip_to_limits(angles)
+    return pose
+
+
+@dataclass(frozen=True)
+class FreeMotion:
+    """Parameters of the ``free`` protocol (SI units; angles in degrees).
+
+    Attributes:
+        center: centre of the working volume, m.
+        half_extent: half size of the volume the palm moves through, m.
+        rotation_deg: standard deviation of roll, pitch, yaw of the palm, degrees.
+        palm_timescale_s, finger_timescale_s: correlation times, s.
+    """
+
+    center: tuple[float, float, float] = (0.0, -0.020, 0.140)
+    half_extent: tuple[float, float, float] = (0.050, 0.040, 0.030)
+    rotation_deg: tuple[float, float, float] = (15.0, 15.0, 25.0)
+    palm_timescale_s: float = 1.0
+    finger_timescale_s: float = 0.5
+
+
+def free_motion(n_frames: int, rng: np.random.Generator, hand: HandModel, rate_hz: float = 30.0,
+                params: FreeMotion = FreeMotion()) -> np.ndarray:
+    """Pose vectors (n_frames, 32): free palm and independent finger motion."""
+    pose = np.zeros((n_frames, POSE_SIZE))
+    unit = np.tanh(0.8 * smooth_noise(rng, n_frames, 3, params.palm_timescale_s * rate_hz))
+    pose[:, PALM_POSITION_SLICE] = np.asarray(params.center) + unit * np.asarray(params.half_extent)
+    euler = np.asarray(params.rotation_deg) * smooth_noise(rng, n_frames, 3, params.palm_timescale_s * rate_hz)
+    rotation = Rotation.from_euler("xyz", euler, degrees=True)
+    pose[:, PALM_QUATERNION_SLICE] = canonical_quaternions(rotation.as_quat())
+    lo, hi = hand.joint_limits_deg[:, 0], hand.joint_limits_deg[:, 1]
+    unit = 0.5 * (1 + np.tanh(smooth_noise(rng, n_frames, 25, params.finger_timescale_s * rate_hz)))
+    pose[:, FINGER_SLICE] = lo + unit * (hi - lo)
+    return pose
+
+
+def keep_above_floor(pose: np.ndarray, hand: HandModel, rate_hz: float, floor: float = FLOOR_M) -> np.ndarray:
+    """Lift the palm (z) smoothly wherever a joint or marker would sink below ``floor`` (m).
+
+    The needed lift per frame is spread over about half a second with a
+    running maximum and a Gaussian filter, so motion stays smooth; a few
+    passes settle the small residuals that the smoothing leaves.
+    """
+    pose = pose.copy()
+    width = max(int(0.5 * rate_hz), 1)
+    for _ in range(4):
+        kin = hand.forward(pose)
+        lowest = np.minimum(kin["joints"][..., 2].min(axis=(1, 2)), kin["marker_positions"][..., 2].min(axis=1))
+        deficit = np.clip(floor - lowest, 0.0, None)
+        if not deficit.any():
+            break
+        lift = gaussian_filter1d(maximum_filter1d(deficit + 0.002 * (deficit > 0), 2 * width + 1), width / 2)
+        pose[:, 2] += np.maximum(lift, deficit)
+    return pose
+
+
+def generate(protocol: str, n_frames: int, rng: np.random.Generator, hand: HandModel, rate_hz: float = 30.0) -> np.ndarray:
+    """Pose vectors (n_frames, 32) of the named protocol."""
+    if protocol == "paper":
+        return keep_above_floor(paper_motion(n_frames, rng, hand, rate_hz), hand, rate_hz)
+    if protocol == "free":
+        return keep_above_floor(free_motion(n_frames, rng, hand, rate_hz), hand, rate_hz)
+    raise ValueError(f"unknown motion protocol {protocol!r}; expected one of {PROTOCOLS}")

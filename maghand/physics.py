@@ -1,0 +1,164 @@
+"""Physics of an IM3D-style tracker: excitation field, LC-marker response, pickup.
+
+Chain for marker i at position p (m) with unit axis n:
+
+1. The excitation coil(s) drive a field B_ex(p) (T, amplitude at the marker's
+   resonant frequency f_i).
+2. The resonant LC marker develops a moment along its own axis,
+   m_i = g(f_i) (B_ex(p) . n) n  (A m^2), with g in A m^2 / T. Only the field
+   component along n couples, so a marker perpendicular to B_ex is dark (the
+   dead angle) and n -> -n changes nothing.
+3. By reciprocity of mutual inductance, the flux of the marker's dipole
+   through pickup coil j equals m_i . b_j(p), with b_j the field of coil j per
+   unit current (T/A). Its EMF amplitude is V_ij = 2 pi f_i m_i . b_j(p) (V),
+   reported as a signed in-phase amplitude after demodulation.
+
+All loop fields come from magpylib's vectorised functional interface
+(:func:`magpylib.func.circle_field`), so no elliptic integral is written here.
+Mutual coupling between markers and eddy currents are neglected.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from magpylib.func import circle_field
+
+from maghand.layout import CoilArray
+
+#: Frames per call of the field kernel; bounds the temporary arrays (about 100 MB).
+CHUNK_FRAMES = 20_000
+
+
+@dataclass(frozen=True)
+class ExcitationCoil:
+    """Circular excitation loop(s) in planes parallel to the array.
+
+    The default is one loop of radius 160 mm in the array plane, centred on
+    it, enclosing all 32 pickup coils; above the array its field is mostly
+    vertical (+z), which is why markers lying flat are nearly invisible.
+
+    Attributes:
+        radii: loop radii in m.
+        heights: loop heights z in m (array frame, loops centred on the z axis).
+        ampere_turns: current amplitude times turns of each loop, in A.
+    """
+
+    radii: tuple[float, ...] = (0.160,)
+    heights: tuple[float, ...] = (0.0,)
+    ampere_turns: tuple[float, ...] = (10.0,)
+
+    def field(self, points: np.ndarray) -> np.ndarray:
+        """Excitation field amplitude B_ex (T) at ``points`` (..., 3) m."""
+        points = np.asarray(points, dtype=float)
+        flat = points.reshape(-1, 3)
+        total = np.zeros_like(flat)
+        for radius, height, current in zip(self.radii, self.heights, self.ampere_turns):
+            total += circle_field("B", flat - (0.0, 0.0, height), 2 * radius, current)
+        return total.reshape(points.shape)
+
+
+@dataclass(frozen=True)
+class MarkerSet:
+    """Passive LC resonant coil markers, one resonant frequency each.
+
+    The marker is a ferrite-cored coil of ``turns`` turns and cross-section
+    area ``area`` (m^2) with effective permeability ``mu_eff``. At resonance
+    its impedance is its AC resistance R(f) = r_ac * sqrt(f / 100 kHz) (ohm,
+    skin effect), so the moment per unit field is
+    g(f) = 2 pi f (N mu_eff A)^2 / R(f)  (A m^2 / T), rising as sqrt(f):
+    markers differ in amplitude at the same pose, as the paper observed.
+
+    Attributes:
+        frequencies_hz: resonant frequency of each marker, Hz.
+        turns, area, mu_eff, r_ac: coil parameters (-, m^2, -, ohm).
+    """
+
+    frequencies_hz: tuple[float, ...] = (100e3, 115e3, 130e3, 145e3, 160e3, 175e3, 190e3)
+    turns: int = 300
+    area: float = float(np.pi * 0.002**2)
+    mu_eff: float = 8.0
+    r_ac: float = 10.0
+
+    @property
+    def n_markers(self) -> int:
+        return len(self.frequencies_hz)
+
+    @property
+    def omega(self) -> np.ndarray:
+        """Angular resonant frequencies (M,), rad/s."""
+        return 2 * np.pi * np.asarray(self.frequencies_hz, dtype=float)
+
+    @property
+    def gain(self) -> np.ndarray:
+        """Moment per unit axial field g(f) (M,), A m^2 / T."""
+        f = np.asarray(self.frequencies_hz, dtype=float)
+        resistance = self.r_ac * np.sqrt(f / 100e3)
+        return self.omega * (self.turns * self.mu_eff * self.area) ** 2 / resistance
+
+
+@dataclass(frozen=True)
+class Tracker:
+    """The physical tracker: pickup array, excitation coil(s) and markers."""
+
+    coils: CoilArray = field(default_factory=CoilArray)
+    excitation: ExcitationCoil = field(default_factory=ExcitationCoil)
+    markers: MarkerSet = field(default_factory=MarkerSet)
+
+    def moments(self, positions: np.ndarray, axes: np.ndarray) -> np.ndarray:
+        """Induced marker moments m (..., M, 3) A m^2 at positions (..., M, 3) m, unit axes (..., M, 3)."""
+        b_ex = self.excitation.field(positions)
+        along = np.sum(b_ex * axes, axis=-1, keepdims=True)
+        return self.markers.gain[:, None] * along * axes
+
+    def coil_field_per_ampere(self, points: np.ndarray) -> np.ndarray:
+        """Field b_j per unit coil current (T/A) of every pickup coil at points.
+
+        Args:
+            points: (K, 3) observer positions in m, array frame.
+        Returns:
+            (K, 32, 3): field of coil j (all its turns) for 1 A.
+        """
+        rel = (points[:, None, :] - self.coils.centers[None, :, :]).reshape(-1, 3)
+        radii, turns = self.coils.loop_radii()
+        total = np.zeros_like(rel)
+        for radius, n_turns in zip(radii, turns):
+            total += circle_field("B", rel, 2 * radius, n_turns)
+        return total.reshape(points.shape[0], self.coils.n_coils, 3)
+
+    def voltages(self, positions: np.ndarray, axes: np.ndarray) -> np.ndarray:
+        """Noise-free demodulated coil voltages V (N, M, 32) in V.
+
+        Args:
+            positions: marker positions (N, M, 3), m, array frame.
+            axes: marker unit axes (N, M, 3).
+        """
+        positions = np.asarray(positions, dtype=float)
+        axes = np.asarray(axes, dtype=float)
+        if positions.shape != axes.shape or positions.ndim != 3 or positions.shape[-1] != 3:
+            raise ValueError(f"positions and axes must both be (N, M, 3); got {positions.shape} and {axes.shape}")
+        n, m = positions.shape[:2]
+        if m != self.markers.n_markers:
+            raise ValueError(f"{m} markers given, the tracker has {self.markers.n_markers} frequencies")
+        out = np.empty((n, m, self.coils.n_coils))
+        scale = self.markers.omega[:, None]
+        for start in range(0, n, CHUNK_FRAMES):
+            sl = slice(start, start + CHUNK_FRAMES)
+            mom = self.moments(positions[sl], axes[sl])
+            b = self.coil_field_per_ampere(positions[sl].reshape(-1, 3))
+            flux = np.einsum("kjc,kc->kj", b, mom.reshape(-1, 3))
+            out[sl] = flux.reshape(-1, m, self.coils.n_coils) * scale
+        return out
+
+    def feedthrough_voltages(self) -> np.ndarray:
+        """Direct excitation-to-pickup EMF (M, 32) in V, before any background subtraction.
+
+        The flux of the excitation field through pickup coil j is taken as
+        B_ex,z at the coil centre times the coil area: the pickup coils are
+        small against the excitation loop, so B_ex is nearly uniform over them.
+        """
+        bz = self.excitation.field(self.coils.centers)[:, 2]
+        radii, turns = self.coils.loop_radii()
+        area_turns = float(np.sum(np.pi * radii**2 * turns))
+        return self.markers.omega[:, None] * area_turns * bz[None, :]

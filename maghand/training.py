@@ -1,0 +1,226 @@
+"""Fitting the palm and fingers models, resumable checkpoints, histories, and the export of a run.
+
+Test set: the paper holds out 10% of the training session as the test set it
+plots. We hold out the *last* 10% of the session's valid frames in time
+(``test_split: tail``). That is what Keras's own ``validation_split=0.1``
+does (the paper used Keras), and unlike a random 10% of a smooth 30 Hz
+sequence it leaves no test frame with a near-identical neighbour in training.
+Frames whose ground truth is invalid are never targets, but their voltages
+still serve as history for the frames after them.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import keras
+import numpy as np
+import pandas as pd
+
+from maghand import __version__
+from maghand.dataset import Recording, history_windows
+from maghand.hand import FINGER_SLICE, PALM_SLICE, POSE_NAMES
+from maghand.layout import COIL_CELLS
+from maghand.model import build_network, flops_per_window, with_denormalization
+from maghand.preprocess import OutputScaler, Standardizer
+
+PARTS = {"palm": PALM_SLICE, "fingers": FINGER_SLICE}
+
+
+class TrainingError(ValueError):
+    """The data or configuration cannot be trained on; the message says why."""
+
+
+@dataclass
+class Split:
+    """Training and test windows of one session."""
+
+    x_train: np.ndarray
+    y_train: np.ndarray
+    x_test: np.ndarray
+    y_test: np.ndarray
+    train_frames: np.ndarray
+    test_frames: np.ndarray
+
+
+def split_session(rec: Recording, config: dict) -> Split:
+    """History windows (N, 6, M, 32) of the valid frames, split into training and test sets."""
+    pre, train_cfg = config["preprocess"], config["training"]
+    windows = history_windows(rec.voltages, pre["history"], pre["history_padding"])
+    frames = np.flatnonzero(rec.valid)
+    n_test = int(round(train_cfg["test_fraction"] * len(frames)))
+    if len(frames) - n_test < 2:
+        raise TrainingError(f"only {len(frames)} valid frames: too few to train on")
+    if train_cfg.get("test_split", "tail") == "tail":
+        train_frames, test_frames = frames[: len(frames) - n_test], frames[len(frames) - n_test:]
+    elif train_cfg["test_split"] == "random":
+        shuffled = np.random.default_rng(train_cfg["seed"]).permutation(frames)
+        test_frames, train_frames = np.sort(shuffled[:n_test]), np.sort(shuffled[n_test:])
+    else:
+        raise TrainingError(f"unknown test_split {train_cfg['test_split']!r}; expected 'tail' or 'random'")
+    return Split(windows[train_frames], rec.pose[train_frames], windows[test_frames], rec.pose[test_frames],
+                 train_frames, test_frames)
+
+
+def check_recording(rec: Recording, config: dict, source: str) -> None:
+    """Refuse recordings that do not fit the configured model (marker count)."""
+    expected = config["model"].get("n_markers")
+    if expected is not None and rec.n_markers != expected:
+        raise TrainingError(f"{source}: {rec.n_markers} marker channels, but the configuration expects {expected} "
+                            f"(model.n_markers)")
+
+
+def _history_path(results_dir: Path, part: str) -> Path:
+    return results_dir / f"history_{part}.csv"
+
+
+def read_history(results_dir: Path, part: str) -> pd.DataFrame | None:
+    """Per-epoch history of one model (last row per epoch, in case a resumed run repeated one)."""
+    path = _history_path(results_dir, part)
+    if not path.exists():
+        return None
+    frame = pd.read_csv(path)
+    return frame.drop_duplicates("epoch", keep="last").reset_index(drop=True)
+
+
+def train_part(part: str, split: Split, config: dict, model_dir: Path, results_dir: Path,
+               verbose: int | str = "auto") -> keras.Model:
+    """Train one model (palm or fingers); returns it with de-normalization, in physical units.
+
+    Resumable: Keras BackupAndRestore keeps the state of the last finished
+    epoch under ``model_dir/backup/<part>``; a part whose saved model and full
+    history exist is loaded instead of retrained.
+    """
+    train_cfg, model_cfg = config["training"], config["model"]
+    out_slice = PARTS[part]
+    final_path = model_dir / f"{part}.keras"
+    history = read_history(results_dir, part)
+    backup = model_dir / "backup" / part
+    if final_path.exists() and history is not None and len(history) >= train_cfg["epochs"]:
+        print(f"[{part}] already trained ({len(history)} epochs): loading {final_path}")
+        return keras.saving.load_model(final_path)
+    if not backup.exists() and _history_path(results_dir, part).exists():
+        _history_path(results_dir, part).unlink()  # a fresh start: drop the old history
+
+    keras.utils.set_random_seed(train_cfg["seed"])
+    scaler = OutputScaler.fit(split.y_train[:, out_slice])
+    standardizer = Standardizer.fit(split.x_train[:, -1])
+    network = build_network(model_cfg, out_slice.stop - out_slice.start, split.x_train.shape[2],
+                            config["preprocess"]["history"], part)
+    network.get_layer("standardize").set_statistics(standardizer.mean, standardizer.std)
+    network.compile(optimizer=keras.optimizers.Adam(train_cfg["learning_rate"]), loss=train_cfg["loss"],
+                    jit_compile=bool(train_cfg.get("jit_compile", False)))
+    results_dir.mkdir(parents=True, exist_ok=True)
+    callbacks = [
+        keras.callbacks.BackupAndRestore(str(backup)),
+        keras.callbacks.CSVLogger(str(_history_path(results_dir, part)), append=True),
+    ]
+    print(f"[{part}] training on {len(split.x_train)} windows, testing on {len(split.x_test)}; "
+          f"{flops_per_window(network) / 1e6:.1f} MFLOP per window", flush=True)
+    network.fit(split.x_train, scaler.transform(split.y_train[:, out_slice]),
+                validation_data=(split.x_test, scaler.transform(split.y_test[:, out_slice])),
+                epochs=train_cfg["epochs"], batch_size=train_cfg["batch_size"], shuffle=True,
+                callbacks=callbacks, verbose=verbose)
+    model = with_denormalization(network, scaler.low, scaler.high)
+    model_dir.mkdir(parents=True, exist_ok=True)
+    model.save(final_path)
+    shutil.rmtree(model_dir / "backup" / part, ignore_errors=True)
+    return model
+
+
+def write_history(results_dir: Path) -> Path:
+    """One CSV of both models' per-epoch train and test loss (the data of the paper's Fig. 4)."""
+    columns = {}
+    for part in PARTS:
+        frame = read_history(results_dir, part)
+        if frame is not None:
+            columns[f"{part}_train_loss"] = frame.set_index("epoch")["loss"]
+            columns[f"{part}_test_loss"] = frame.set_index("epoch")["val_loss"]
+    table = pd.DataFrame(columns)
+    table.index = table.index + 1
+    table.index.name = "epoch"
+    path = results_dir / "history.csv"
+    table.to_csv(path)
+    return path
+
+
+def export_savedmodel(palm: keras.Model, fingers: keras.Model, path: Path) -> Path:
+    """One TF SavedModel with both networks and all pre- and post-processing.
+
+    Endpoint ``serve``: input ``voltages`` float32 (batch, 6, M, 32) raw volts,
+    oldest frame first; outputs ``palm_position`` (batch, 3) m,
+    ``palm_quaternion`` (batch, 4) unit-norm xyzw with w >= 0, and
+    ``finger_angles`` (batch, 25) degrees.
+    """
+    import tensorflow as tf
+
+    archive = keras.export.ExportArchive()
+    archive.track(palm)
+    archive.track(fingers)
+
+    def serve(voltages):
+        palm_out = palm(voltages, training=False)
+        quaternion = palm_out[:, 3:7] / tf.norm(palm_out[:, 3:7], axis=1, keepdims=True)
+        quaternion = tf.where(quaternion[:, 3:4] < 0, -quaternion, quaternion)
+        return {"palm_position": palm_out[:, 0:3], "palm_quaternion": quaternion,
+                "finger_angles": fingers(voltages, training=False)}
+
+    spec = tf.TensorSpec(shape=(None, *palm.input.shape[1:]), dtype=tf.float32, name="voltages")
+    archive.add_endpoint("serve", serve, input_signature=[spec])
+    if path.exists():
+        shutil.rmtree(path)
+    archive.write_out(str(path), verbose=False)
+    return path
+
+
+def package_versions() -> dict:
+    import h5py
+    import magpylib
+    import scipy
+    import tensorflow as tf
+
+    return {"maghand": __version__, "python": platform.python_version(), "tensorflow": tf.__version__,
+            "keras": keras.__version__, "numpy": np.__version__, "scipy": scipy.__version__,
+            "magpylib": magpylib.__version__, "h5py": h5py.__version__}
+
+
+def write_metadata(model_dir: Path, rec: Recording, split: Split, config: dict, data_path: str) -> Path:
+    """metadata.json: what a downstream tool needs to feed the model and trust its output."""
+    history = config["preprocess"]["history"]
+    metadata = {
+        "format": "maghand-run/1",
+        "input_shape": [history + 1, rec.n_markers, 32],
+        "input": "raw demodulated coil voltages in V, frames oldest first (t-5 ... t)",
+        "history_padding": config["preprocess"]["history_padding"],
+        "marker_frequencies_hz": rec.attrs.get("marker_frequencies_hz"),
+        "coil_layout": {"pitch_m": rec.attrs.get("coil_pitch_m"), "radius_m": rec.attrs.get("coil_radius_m"),
+                        "coil_cells_row_col": COIL_CELLS.tolist(),
+                        "order": "row by row along +y, columns along +x, corners skipped"},
+        "hand": rec.attrs.get("hand"),
+        "pose_names": list(POSE_NAMES),
+        "outputs": {"palm_position": "m, array frame", "palm_quaternion": "xyzw, w >= 0",
+                    "finger_angles": "degrees, pose_names[7:]"},
+        "training_data": {"path": data_path, "fingerprint_sha256": rec.fingerprint(), "frames": rec.n_frames,
+                          "train_windows": int(len(split.train_frames)), "test_windows": int(len(split.test_frames)),
+                          "source": rec.attrs.get("source"), "seed": rec.attrs.get("seed")},
+        "config": config,
+        "versions": package_versions(),
+    }
+    path = model_dir / "metadata.json"
+    path.write_text(json.dumps(metadata, indent=2, default=_json_default))
+    return path
+
+
+def _json_default(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, os.PathLike):
+        return str(value)
+    raise TypeError(f"cannot serialize {type(value)}")

@@ -1,0 +1,81 @@
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from maghand.hand import FINGER_NAMES, POSE_NAMES, HandModel, canonical_quaternions
+
+
+def random_poses(rng, hand, n=20):
+    pose = np.zeros((n, 32))
+    pose[:, :3] = rng.uniform(-0.05, 0.05, (n, 3)) + (0, 0, 0.12)
+    pose[:, 3:7] = canonical_quaternions(Rotation.random(n, random_state=rng.integers(1 << 31)).as_quat())
+    lo, hi = hand.joint_limits_deg.T
+    pose[:, 7:] = rng.uniform(lo, hi, (n, 25))
+    return pose
+
+
+def test_pose_names():
+    assert len(POSE_NAMES) == 32 and len(set(POSE_NAMES)) == 32
+    assert POSE_NAMES[7] == "thumb_proximal_flexion" and POSE_NAMES[31] == "little_distal_flexion"
+    assert len(FINGER_NAMES) == 25
+
+
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_bone_lengths_preserved_and_axes_unit(side):
+    hand = HandModel(side=side)
+    kin = hand.forward(random_poses(np.random.default_rng(0), hand))
+    lengths = np.linalg.norm(np.diff(kin["joints"], axis=2), axis=-1)
+    np.testing.assert_allclose(lengths, np.broadcast_to(hand.bone_lengths, lengths.shape), rtol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(kin["marker_axes"], axis=-1), 1.0, rtol=1e-12)
+
+
+def test_palm_pose_moves_hand_rigidly():
+    hand = HandModel()
+    rng = np.random.default_rng(1)
+    pose = random_poses(rng, hand, 1)
+    base = pose.copy()
+    base[:, :3], base[:, 3:7] = 0.0, (0, 0, 0, 1)
+    local = hand.forward(base)["joints"][0].reshape(-1, 3)
+    world = hand.forward(pose)["joints"][0].reshape(-1, 3)
+    expected = Rotation.from_quat(pose[0, 3:7]).apply(local) + pose[0, :3]
+    np.testing.assert_allclose(world, expected, atol=1e-12)
+
+
+def test_flexion_curls_toward_palm_and_open_hand_points_plus_y():
+    hand = HandModel()
+    pose = np.zeros((2, 32))
+    pose[:, 6] = 1.0
+    pose[1, 7 + 5 * 2] = 60.0  # middle proximal flexion
+    joints = hand.forward(pose)["joints"]
+    tip_open, tip_flexed = joints[0, 2, 3], joints[1, 2, 3]
+    base = joints[0, 2, 0]
+    assert tip_open[1] - base[1] == pytest.approx(hand.bone_lengths[2].sum(), rel=1e-9)
+    assert tip_flexed[2] < base[2] - 0.05  # palm-ward is -z for a palm-down right hand
+
+
+def test_thumb_on_minus_x_for_right_and_plus_x_for_left():
+    pose = np.zeros((1, 32))
+    pose[:, 6] = 1.0
+    right = HandModel("right").forward(pose)["joints"][0]
+    left = HandModel("left").forward(pose)["joints"][0]
+    assert right[0, 3, 0] < right[4, 3, 0]
+    np.testing.assert_allclose(left * [-1, 1, 1], right, atol=1e-15)
+
+
+def test_left_hand_with_same_angles_is_the_mirror_image():
+    rng = np.random.default_rng(2)
+    right, left = HandModel("right"), HandModel("left")
+    pose = random_poses(rng, right, 5)
+    pose[:, :3], pose[:, 3:7] = 0.0, (0, 0, 0, 1)
+    r = right.forward(pose)
+    lf = left.forward(pose)
+    np.testing.assert_allclose(lf["joints"] * [-1, 1, 1], r["joints"], atol=1e-12)
+    np.testing.assert_allclose(lf["marker_axes"] * [-1, 1, 1], r["marker_axes"], atol=1e-12)
+
+
+def test_seven_markers_default_and_bad_mounting():
+    assert HandModel().n_markers == 7
+    with pytest.raises(ValueError, match="mounting"):
+        HandModel(fingertip_mounting="glued").marker_sites
+    with pytest.raises(ValueError, match="side"):
+        HandModel(side="middle")

@@ -1,0 +1,40 @@
+import numpy as np
+import pytest
+
+from maghand.hand import HandModel
+from maghand.motion import FLOOR_M, generate
+
+
+@pytest.mark.parametrize("protocol", ["paper", "free"])
+def test_motion_smooth_within_limits_above_floor_and_seeded(protocol):
+    hand = HandModel()
+    pose = generate(protocol, 1500, np.random.default_rng(7), hand)
+    assert pose.shape == (1500, 32)
+    lo, hi = hand.joint_limits_deg.T
+    assert np.all(pose[:, 7:] >= lo - 1e-9) and np.all(pose[:, 7:] <= hi + 1e-9)
+    np.testing.assert_allclose(np.linalg.norm(pose[:, 3:7], axis=1), 1.0)
+    assert np.all(pose[:, 6] >= 0)
+    # 30 Hz: no joint moves more than 25 degrees, the palm no more than 10 mm, per frame
+    assert np.abs(np.diff(pose[:, 7:], axis=0)).max() < 25.0
+    assert np.linalg.norm(np.diff(pose[:, :3], axis=0), axis=1).max() < 0.010
+    kin = hand.forward(pose)
+    assert kin["joints"][..., 2].min() >= FLOOR_M - 1e-3
+    np.testing.assert_array_equal(pose, generate(protocol, 1500, np.random.default_rng(7), hand))
+    assert not np.allclose(pose, generate(protocol, 1500, np.random.default_rng(8), hand))
+
+
+def test_paper_motion_palm_still_fingers_open_and_close():
+    pose = generate("paper", 3000, np.random.default_rng(0), HandModel())
+    assert pose[:, :3].std(axis=0).max() < 0.006
+    assert np.all(pose[:, 1] < 0)  # the hand comes in from the -y edge
+    middle_mcp = pose[:, 7 + 10]
+    assert middle_mcp.max() - middle_mcp.min() > 50
+    crossings = np.sum(np.diff(np.sign(middle_mcp - middle_mcp.mean())) != 0)
+    assert 20 < crossings < 200  # 100 s of cycles of 1.2-4 s
+
+
+def test_free_motion_covers_volume():
+    pose = generate("free", 4000, np.random.default_rng(0), HandModel())
+    assert np.ptp(pose[:, 0]) > 0.06 and np.ptp(pose[:, 2]) > 0.03
+    with pytest.raises(ValueError, match="protocol"):
+        generate("dance", 10, np.random.default_rng(0), HandModel())

@@ -1,0 +1,155 @@
+"""Physics against independent computations: quadrature of the dipole flux, closed forms, symmetries."""
+
+import magpylib as magpy
+import numpy as np
+import pytest
+from magpylib.func import dipole_field
+from scipy.spatial.transform import Rotation
+
+from maghand.layout import CoilArray, grid_permutation
+from maghand.physics import ExcitationCoil, Tracker
+from maghand.simulate import REFERENCE_POSITION_M, Simulator, SimulatorConfig
+
+MU0 = 4e-7 * np.pi  # magpylib uses CODATA 2022 (1.25663706127e-6), 1e-10 apart
+
+
+def dipole_flux_through_disk(moment, position, center, radius, n_r=64, n_phi=128):
+    """Flux (Wb) of a point dipole through a horizontal disk, by Gauss-Legendre x uniform quadrature."""
+    x, w = np.polynomial.legendre.leggauss(n_r)
+    r = 0.5 * radius * (x + 1)
+    wr = 0.5 * radius * w
+    phi = np.arange(n_phi) * 2 * np.pi / n_phi
+    rr, pp = np.meshgrid(r, phi, indexing="ij")
+    pts = np.stack([center[0] + rr * np.cos(pp), center[1] + rr * np.sin(pp), np.full_like(rr, center[2])], -1)
+    b = dipole_field("B", pts.reshape(-1, 3), moment, position).reshape(n_r, n_phi, 3)
+    return np.sum(b[..., 2] * rr * wr[:, None]) * (2 * np.pi / n_phi)
+
+
+def single_turn_tracker():
+    return Tracker(coils=CoilArray(turns=1))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_reciprocity_matches_direct_flux_integration(seed):
+    rng = np.random.default_rng(seed)
+    tracker = single_turn_tracker()
+    radius = tracker.coils.radius
+    position = np.array([rng.uniform(-0.08, 0.08), rng.uniform(-0.08, 0.08), rng.uniform(0.04, 0.15)])
+    moment = rng.normal(size=3)
+    b = tracker.coil_field_per_ampere(position[None])[0]
+    flux_reciprocity = b @ moment
+    scale = np.abs(flux_reciprocity).max()  # floor for coils whose flux happens to cross zero
+    for j, center in enumerate(tracker.coils.centers):
+        if np.linalg.norm(position - center) <= 2 * radius:
+            continue
+        flux_direct = dipole_flux_through_disk(moment, position, center, radius)
+        assert abs(flux_reciprocity[j] - flux_direct) <= 1e-3 * abs(flux_direct) + 1e-6 * scale
+
+
+def test_far_field_is_a_dipole():
+    tracker = single_turn_tracker()
+    radius = tracker.coils.radius
+    center = tracker.coils.centers[10]
+    direction = np.array([0.3, -0.4, 0.866])
+    for distance in (20 * radius, 40 * radius):
+        point = center + distance * direction / np.linalg.norm(direction)
+        b = tracker.coil_field_per_ampere(point[None])[0, 10]
+        expected = dipole_field("B", point, (0, 0, np.pi * radius**2), center)
+        rel = np.linalg.norm(b - expected) / np.linalg.norm(expected)
+        assert rel < 2 * (radius / distance) ** 2
+
+
+def test_excitation_on_axis_closed_form():
+    coil = ExcitationCoil(radii=(0.16,), heights=(0.0,), ampere_turns=(10.0,))
+    z = np.array([0.05, 0.1, 0.2])
+    b = coil.field(np.stack([0 * z, 0 * z, z], 1))
+    np.testing.assert_allclose(b[:, 2], MU0 * 10 * 0.16**2 / (2 * (0.16**2 + z**2) ** 1.5), rtol=1e-8)
+    np.testing.assert_allclose(b[:, :2], 0, atol=1e-15)
+
+
+def test_finite_winding_equals_its_loops_by_object_api():
+    coils = CoilArray(turns=40, winding_width=0.006, winding_layers=4)
+    tracker = Tracker(coils=coils)
+    point = np.array([[0.013, -0.021, 0.07]])
+    radii, turns = coils.loop_radii()
+    for j in (0, 17):
+        loops = [magpy.current.Circle(current=t, diameter=2 * r, position=coils.centers[j]) for r, t in zip(radii, turns)]
+        expected = magpy.Collection(*loops).getB(point[0])
+        np.testing.assert_allclose(tracker.coil_field_per_ampere(point)[0, j], expected, rtol=1e-10)
+    assert np.isclose(turns.sum(), 40)
+
+
+def random_marker_config(rng, n=5, m=7):
+    positions = np.stack([rng.uniform(-0.1, 0.1, (n, m)), rng.uniform(-0.1, 0.1, (n, m)), rng.uniform(0.03, 0.16, (n, m))], -1)
+    axes = rng.normal(size=(n, m, 3))
+    return positions, axes / np.linalg.norm(axes, axis=-1, keepdims=True)
+
+
+@pytest.mark.parametrize("quarters", range(4))
+@pytest.mark.parametrize("mirror", [False, True])
+def test_grid_symmetries_permute_voltages(quarters, mirror):
+    """Rotating/mirroring the whole marker configuration permutes the coils, with no sign change.
+
+    The coil and excitation fields are axisymmetric, so b(Sp) = S b(p) for every
+    symmetry S of the square grid (reflections included), and the induced moment
+    transforms as m -> S m; the flux S m . S b = m . b is unchanged.
+    """
+    sim = Simulator()
+    positions, axes = random_marker_config(np.random.default_rng(quarters + 10 * mirror))
+    mat = Rotation.from_euler("z", quarters * 90, degrees=True).as_matrix()
+    if mirror:
+        mat = mat @ np.diag([-1.0, 1.0, 1.0])
+    v = sim.marker_voltages(positions, axes)
+    v_moved = sim.marker_voltages(positions @ mat.T, axes @ mat.T)
+    perm = grid_permutation(quarters, mirror)
+    np.testing.assert_allclose(v_moved[..., perm], v, rtol=1e-9, atol=1e-12 * np.abs(v).max())
+
+
+def test_dead_angle_and_axis_sign_invariance():
+    sim = Simulator()
+    rng = np.random.default_rng(3)
+    positions, axes = random_marker_config(rng)
+    b_ex = sim.tracker.excitation.field(positions)
+    perpendicular = np.cross(b_ex, rng.normal(size=b_ex.shape))
+    perpendicular /= np.linalg.norm(perpendicular, axis=-1, keepdims=True)
+    dark = sim.marker_voltages(positions, perpendicular)
+    lit = sim.marker_voltages(positions, axes)
+    assert np.abs(dark).max() < 1e-9 * np.abs(lit).max()
+    np.testing.assert_array_equal(sim.marker_voltages(positions, -axes), lit)
+
+
+def test_marker_amplitudes_differ_by_frequency():
+    sim = Simulator()
+    positions = np.broadcast_to(REFERENCE_POSITION_M, (1, 7, 3))
+    axes = np.broadcast_to((0.0, 0.0, 1.0), (1, 7, 3))
+    peak = np.abs(sim.marker_voltages(positions, axes)[0]).max(axis=1)
+    assert np.all(np.diff(peak) > 0)  # frequencies rise with the marker index by default
+    assert peak[-1] / peak[0] > 1.5
+
+
+def test_noise_calibrated_to_40_db_and_seeded():
+    sim = Simulator()
+    positions = np.broadcast_to(REFERENCE_POSITION_M, (1, 7, 3))
+    axes = np.broadcast_to((0.0, 0.0, 1.0), (1, 7, 3))
+    peak = np.abs(sim.marker_voltages(positions, axes)[0, 3]).max()  # marker of median frequency
+    assert np.isclose(20 * np.log10(peak / sim.noise_std[3, 0]), 40.0)
+    assert sim.noise_std.shape == (7, 32)
+    pose = np.zeros((2000, 32))
+    pose[:, 6], pose[:, 2] = 1.0, 0.12
+    clean = sim.voltages(pose, noise=False)
+    noisy = sim.voltages(pose, rng=np.random.default_rng(5))
+    assert np.isclose((noisy - clean).std() / sim.noise_std[0, 0], 1.0, atol=0.01)
+    np.testing.assert_array_equal(noisy, sim.voltages(pose, rng=np.random.default_rng(5)))
+
+
+def test_gain_error_and_feedthrough_are_device_properties():
+    config = SimulatorConfig(gain_error_std=0.02, feedthrough=1e-3, device_seed=4)
+    a, b = Simulator(config), Simulator(config)
+    np.testing.assert_array_equal(a.coil_gains, b.coil_gains)
+    assert 0.005 < a.coil_gains.std() < 0.05
+    pose = np.zeros((3, 32))
+    pose[:, 6], pose[:, 2] = 1.0, 0.12
+    ideal = Simulator().voltages(pose, noise=False)
+    real = a.voltages(pose, noise=False)
+    offset = real - ideal * a.coil_gains
+    np.testing.assert_allclose(offset, np.broadcast_to(1e-3 * a.tracker.feedthrough_voltages(), offset.shape), rtol=1e-6)
