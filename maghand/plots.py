@@ -80,3 +80,77 @@ def plot_marker_heatmaps(voltages: np.ndarray, path: Path, title: str) -> Path:
     return _save(fig, path)
 
 
+
+
+def plot_loss_history(history, path: Path) -> Path:
+    """Fig. 4: train and test loss (MAE, normalized units) per epoch of the palm and fingers models.
+
+    ``history`` is a DataFrame indexed by epoch with columns
+    ``<part>_train_loss`` and ``<part>_test_loss``.
+    """
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), sharey=True)
+    for ax, part in zip(axes, ("palm", "fingers")):
+        for kind, style in (("train", "-"), ("test", "--")):
+            column = f"{part}_{kind}_loss"
+            if column in history:
+                ax.plot(history.index, history[column], style, label=f"{kind} loss")
+        ax.set(title=f"{part} model", xlabel="epoch", yscale="log")
+        ax.grid(alpha=0.3)
+        ax.legend()
+    axes[0].set_ylabel("MAE (normalized outputs)")
+    fig.suptitle("Fig. 4 (reproduced): training and test loss")
+    return _save(fig, path)
+
+
+def _cdf(ax, values, label):
+    v = np.sort(np.asarray(values).ravel())
+    ax.plot(v, np.arange(1, v.size + 1) / v.size, label=label)
+
+
+def plot_error_figure(frames: np.ndarray, errors: dict, path: Path, full_history_from: int = 5) -> Path:
+    """Fig. 5: CDFs of (a) palm position, (b) palm rotation, (c) finger angle errors, and each against frame index.
+
+    ``errors`` is :func:`maghand.metrics.per_frame_errors` output for the scored frames ``frames``.
+    """
+    panels = [
+        ("(a) palm position", errors["palm_position_m"] * 1e3, "error (mm)"),
+        ("(b) palm rotation", errors["palm_rotation_quat"], "quaternion distance |q - p|"),
+        ("(c) finger angles", errors["finger_angle_deg"], "error (degrees)"),
+    ]
+    fig, axes = plt.subplots(3, 2, figsize=(11, 10))
+    for row, (title, values, unit) in enumerate(panels):
+        _cdf(axes[row, 0], values, "all frames")
+        late = frames >= full_history_from
+        _cdf(axes[row, 0], values[late], f"frames >= {full_history_from} (full history)")
+        median = np.median(values)
+        axes[row, 0].axvline(median, color="k", lw=0.8, ls=":")
+        axes[row, 0].set(title=f"{title}: CDF (median {median:.4g})", xlabel=unit, ylabel="fraction of frames")
+        axes[row, 0].legend(fontsize=8)
+        per_frame = values.mean(axis=1) if values.ndim == 2 else values
+        axes[row, 1].plot(frames, per_frame, lw=0.8)
+        axes[row, 1].axvspan(0, full_history_from - 0.5, color="tab:red", alpha=0.15, label="history incomplete")
+        axes[row, 1].set(title=f"{title} against frame index", xlabel="frame",
+                         ylabel=unit + (" (mean of 25)" if values.ndim == 2 else ""), yscale="log")
+        axes[row, 1].legend(fontsize=8)
+        for ax in axes[row]:
+            ax.grid(alpha=0.3)
+    fig.suptitle("Fig. 5 (reproduced): estimation errors on the evaluation session")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_estimated_skeletons(layout: CoilArray, kin_true: dict, kin_est: dict, frames, path: Path) -> Path:
+    """Estimated (orange) and true (blue) hand skeletons over the coil array for a few frames."""
+    frames = list(frames)
+    fig = plt.figure(figsize=(5 * len(frames), 5))
+    for k, frame in enumerate(frames):
+        ax = fig.add_subplot(1, len(frames), k + 1, projection="3d")
+        draw_coil_array_3d(ax, layout)
+        draw_skeleton_3d(ax, kin_true, frame, color="tab:blue", label="truth", markers=False)
+        draw_skeleton_3d(ax, kin_est, frame, color="tab:orange", label="estimate", markers=False, alpha=0.9)
+        ax.set(xlabel="x (mm)", ylabel="y (mm)", zlabel="z (mm)", xlim=(-130, 130), ylim=(-130, 130), zlim=(0, 200),
+               title=f"frame {frame}")
+        ax.view_init(elev=25, azim=-60)
+        ax.legend(fontsize=8)
+    fig.suptitle("Estimated and true hand skeletons (evaluation session)")
+    return _save(fig, path)

@@ -129,7 +129,9 @@ def train_part(part: str, split: Split, config: dict, model_dir: Path, results_d
     model = with_denormalization(network, scaler.low, scaler.high)
     model_dir.mkdir(parents=True, exist_ok=True)
     model.save(final_path)
-    shutil.rmtree(model_dir / "backup" / part, ignore_errors=True)
+    shutil.rmtree(backup, ignore_errors=True)
+    if (model_dir / "backup").exists() and not any((model_dir / "backup").iterdir()):
+        (model_dir / "backup").rmdir()
     return model
 
 
@@ -156,26 +158,42 @@ def export_savedmodel(palm: keras.Model, fingers: keras.Model, path: Path) -> Pa
     oldest frame first; outputs ``palm_position`` (batch, 3) m,
     ``palm_quaternion`` (batch, 4) unit-norm xyzw with w >= 0, and
     ``finger_angles`` (batch, 25) degrees.
+
+    Written with ``tf.saved_model.save`` on a small ``tf.Module`` rather than
+    ``keras.export.ExportArchive``: the latter stores every weight twice on
+    the TensorFlow backend (keras-team/keras#23553), doubling the artifact.
     """
     import tensorflow as tf
 
-    archive = keras.export.ExportArchive()
-    archive.track(palm)
-    archive.track(fingers)
+    window = tf.TensorSpec(shape=(None, *palm.input.shape[1:]), dtype=tf.float32, name="voltages")
 
-    def serve(voltages):
-        palm_out = palm(voltages, training=False)
-        quaternion = palm_out[:, 3:7] / tf.norm(palm_out[:, 3:7], axis=1, keepdims=True)
-        quaternion = tf.where(quaternion[:, 3:4] < 0, -quaternion, quaternion)
-        return {"palm_position": palm_out[:, 0:3], "palm_quaternion": quaternion,
-                "finger_angles": fingers(voltages, training=False)}
+    class HandPoseModule(tf.Module):
+        def __init__(self):
+            super().__init__(name="maghand")
+            self.palm, self.fingers = palm, fingers
 
-    spec = tf.TensorSpec(shape=(None, *palm.input.shape[1:]), dtype=tf.float32, name="voltages")
-    archive.add_endpoint("serve", serve, input_signature=[spec])
+        @tf.function(input_signature=[window])
+        def serve(self, voltages):
+            palm_out = self.palm(voltages, training=False)
+            quaternion = palm_out[:, 3:7] / tf.norm(palm_out[:, 3:7], axis=1, keepdims=True)
+            quaternion = tf.where(quaternion[:, 3:4] < 0, -quaternion, quaternion)
+            return {"palm_position": palm_out[:, 0:3], "palm_quaternion": quaternion,
+                    "finger_angles": self.fingers(voltages, training=False)}
+
+    module = HandPoseModule()
     if path.exists():
         shutil.rmtree(path)
-    archive.write_out(str(path), verbose=False)
+    tf.saved_model.save(module, str(path), signatures={"serving_default": module.serve})
     return path
+
+
+def export_run(model_dir: Path) -> Path:
+    """Re-export ``model_dir/savedmodel`` from the run's ``palm.keras`` and ``fingers.keras``."""
+    import maghand.layers  # noqa: F401  (registers the custom layers)
+
+    palm = keras.saving.load_model(model_dir / "palm.keras")
+    fingers = keras.saving.load_model(model_dir / "fingers.keras")
+    return export_savedmodel(palm, fingers, model_dir / "savedmodel")
 
 
 def package_versions() -> dict:

@@ -27,15 +27,15 @@ from maghand.config import ConfigError, load_config  # noqa: E402
 from maghand.dataset import RecordingError  # noqa: E402
 from maghand.synthesis import ensure_paper_data  # noqa: E402
 
-QUICK = {"data": {"dir": "data/quick", "train_frames": 600, "eval_frames": 150},
-         "training": {"epochs": 4, "jit_compile": False}}
+QUICK = {"data": {"train_frames": 600, "eval_frames": 150}, "training": {"epochs": 4, "jit_compile": False}}
 
 
 def quick_config(config: dict) -> dict:
-    """The --quick variant: small sessions, few epochs, no XLA compile."""
+    """The --quick variant: small sessions (in a 'quick' folder beside data.dir), few epochs, no XLA compile."""
     config = copy.deepcopy(config)
     for section, values in QUICK.items():
         config[section].update(values)
+    config["data"]["dir"] = str(Path(config["data"]["dir"]).parent / "quick")
     return config
 
 

@@ -5,3 +5,30 @@ from pathlib import Path
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def quick_run(tmp_path_factory):
+    """One `reproduce/train.py --quick` run, shared by the model and evaluation tests."""
+    import subprocess
+
+    from maghand import dataset
+
+    base = tmp_path_factory.mktemp("quick")
+    config = base / "quick.yaml"
+    config.write_text(f"data:\n  dir: {base / 'data' / 'paper'}\n")
+    cmd = [sys.executable, "reproduce/train.py", "--quick", "--config", str(config), "--run", "quick",
+           "--models-dir", str(base / "models"), "--results-dir", str(base / "results"), "--verbose", "0"]
+    subprocess.run(cmd, cwd=ROOT, check=True, capture_output=True, text=True)
+    import pandas as pd
+
+    return {
+        "base": base, "config": config,
+        "model_dir": base / "models" / "quick",
+        "results_dir": base / "results" / "quick",
+        "history": pd.read_csv(base / "results" / "quick" / "history.csv"),
+        "eval": dataset.load(base / "data" / "quick" / "eval.h5"),
+    }

@@ -1,0 +1,50 @@
+"""Evaluate a trained run on the evaluation session: the paper's Fig. 4, Fig. 5 and its three medians.
+
+    python reproduce/evaluate.py                 # the paper run: models/paper, data/paper/eval.h5
+    python reproduce/evaluate.py --run quick     # after reproduce/train.py --quick
+
+Runs the exported SavedModel (the path a downstream user takes) and writes
+results/<run>/: metrics.json, errors.csv, README.md, fig4_loss.png,
+fig5_errors.png, skeletons.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from maghand.dataset import RecordingError  # noqa: E402
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--run", default="paper")
+    parser.add_argument("--data", type=Path, default=None,
+                        help="evaluation recording (default: <data.dir of the run's config>/eval.h5, simulated if missing)")
+    parser.add_argument("--truth", choices=("recorded", "exact"), default="recorded",
+                        help="score against the recorded ground truth (as the paper did) or the simulator's exact pose")
+    parser.add_argument("--models-dir", type=Path, default=Path("models"))
+    parser.add_argument("--results-dir", type=Path, default=Path("results"))
+    args = parser.parse_args(argv)
+    try:
+        from maghand.evaluation import evaluate_run
+
+        out = evaluate_run(args.models_dir / args.run, args.results_dir / args.run, args.data, args.truth)
+    except (RecordingError, FileNotFoundError, ValueError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    summary = json.loads((out / "metrics.json").read_text())
+    print(f"results in {out}/")
+    for key in ("palm_position_m", "palm_rotation_quat", "palm_rotation_deg", "finger_angle_deg"):
+        print(f"  {key:20s} median {summary[key]['median']:.4g}  p90 {summary[key]['p90']:.4g}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,130 @@
+"""The model's architecture against the paper, its in-graph preprocessing, and its export."""
+
+import json
+import os
+import subprocess
+import sys
+
+import keras
+import numpy as np
+import pytest
+
+from maghand.config import load_config
+from maghand.dataset import history_windows
+from maghand.layers import CoilGrid, Standardize
+from maghand.layout import to_grid
+from maghand.model import build_network, flops_per_window
+
+
+@pytest.fixture(scope="module")
+def config():
+    return load_config()
+
+
+def cnn_layers(model):
+    cnn = next(layer for layer in model.layers if isinstance(layer, keras.Model))
+    return [layer for layer in cnn.layers if not isinstance(layer, keras.layers.InputLayer)]
+
+
+@pytest.mark.parametrize("n_outputs", [7, 25])
+def test_architecture_matches_paper(config, n_outputs):
+    model = build_network(config["model"], n_outputs, 7, 5, "net")
+    layers = cnn_layers(model)
+    kinds = [type(layer).__name__ for layer in layers]
+    assert kinds == ["Conv2D", "AveragePooling2D", "Conv2D", "MaxPooling2D", "Conv2D", "Conv2D", "Flatten"]
+    convs = [layer for layer in layers if isinstance(layer, keras.layers.Conv2D)]
+    assert [c.filters for c in convs] == [224, 448, 896, 448]
+    assert all(c.kernel_size == (2, 2) and c.padding == "same" for c in convs)
+    assert all(c.activation.__name__ == "relu" for c in convs)
+    dense = [layer for layer in model.layers if isinstance(layer, keras.layers.Dense)]
+    assert len(dense) == 3 and dense[-1].units == n_outputs
+    assert model.input.shape[1:] == (6, 7, 32) and model.output.shape[1:] == (n_outputs,)
+    # CNN features of the current frame + the 5 previous frames' 7 x 32 values
+    concat = model.get_layer("features_and_history")
+    assert concat.output.shape[-1] == 2 * 2 * 448 + 5 * 7 * 32
+    assert 30e6 < flops_per_window(model) < 45e6
+
+
+def test_shared_cnn_alternative_builds(config):
+    model = build_network({**config["model"], "temporal": "shared_cnn"}, 7, 7, 5, "net")
+    assert model.get_layer("shared_cnn").output.shape[1] == 6
+    with pytest.raises(ValueError, match="temporal"):
+        build_network({**config["model"], "temporal": "lstm"}, 7, 7, 5, "net")
+
+
+def test_coil_grid_layer_equals_numpy_grid():
+    v = np.random.default_rng(0).normal(size=(3, 7, 32)).astype("float32")
+    grid = np.asarray(CoilGrid()(v))
+    np.testing.assert_array_equal(grid, np.moveaxis(to_grid(v), 1, -1))
+
+
+def test_standardize_layer_equals_numpy():
+    rng = np.random.default_rng(1)
+    mean, std = rng.normal(size=(7, 32)) * 1e-3, rng.uniform(1e-5, 1e-3, (7, 32))
+    layer = Standardize(7)
+    x = rng.normal(size=(4, 6, 7, 32)).astype("float32") * 1e-3
+    layer.build(x.shape)
+    layer.set_statistics(mean, std)
+    np.testing.assert_allclose(np.asarray(layer(x)), (x - mean) / std, rtol=1e-4, atol=1e-4)
+
+
+# ---- the exported run (one --quick training shared by these tests) ----------------
+
+
+def test_quick_training_lowers_both_losses(quick_run):
+    history = quick_run["history"]
+    for part in ("palm", "fingers"):
+        train = history[f"{part}_train_loss"].to_numpy()
+        assert train[-1] < 0.75 * train[0], part
+        assert np.isfinite(history[f"{part}_test_loss"]).all()
+
+
+def test_keras_files_load_in_safe_mode_and_match_savedmodel(quick_run):
+    import tensorflow as tf
+
+    run = quick_run["model_dir"]
+    palm = keras.saving.load_model(run / "palm.keras", safe_mode=True)
+    fingers = keras.saving.load_model(run / "fingers.keras", safe_mode=True)
+    windows = history_windows(quick_run["eval"].voltages)[:64]
+    loaded = tf.saved_model.load(str(run / "savedmodel"))  # keep a reference: its variables die with it
+    saved = loaded.serve(windows)
+    np.testing.assert_allclose(saved["finger_angles"].numpy(), fingers.predict(windows, verbose=0), atol=1e-5)
+    palm_out = palm.predict(windows, verbose=0)
+    np.testing.assert_allclose(saved["palm_position"].numpy(), palm_out[:, :3], atol=1e-5)
+    q = palm_out[:, 3:7] / np.linalg.norm(palm_out[:, 3:7], axis=1, keepdims=True)
+    q = np.where(q[:, 3:4] < 0, -q, q)
+    np.testing.assert_allclose(saved["palm_quaternion"].numpy(), q, atol=1e-5)
+
+
+def test_savedmodel_runs_without_maghand(quick_run, tmp_path):
+    script = tmp_path / "consumer.py"
+    script.write_text(
+        "import json, sys\n"
+        "import numpy as np, tensorflow as tf\n"
+        "m = tf.saved_model.load(sys.argv[1])\n"
+        "out = m.serve(tf.constant(np.zeros((2, 6, 7, 32), np.float32)))\n"
+        "assert 'maghand' not in sys.modules\n"
+        "print(json.dumps({k: list(v.shape) for k, v in out.items()}))\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    result = subprocess.run([sys.executable, str(script), str(quick_run["model_dir"] / "savedmodel")],
+                            cwd=tmp_path, env=env, capture_output=True, text=True, check=True)
+    shapes = json.loads(result.stdout.strip().splitlines()[-1])
+    assert shapes == {"palm_position": [2, 3], "palm_quaternion": [2, 4], "finger_angles": [2, 25]}
+
+
+def test_pose_estimator_api_and_metadata(quick_run):
+    from maghand.model import load
+
+    est = load(quick_run["model_dir"])
+    windows = history_windows(quick_run["eval"].voltages)[:10]
+    pose = est.predict(windows)
+    assert pose.shape == (10, 32)
+    np.testing.assert_allclose(np.linalg.norm(pose[:, 3:7], axis=1), 1, atol=1e-5)
+    meta = est.metadata
+    assert meta["input_shape"] == [6, 7, 32] and len(meta["pose_names"]) == 32
+    assert len(meta["marker_frequencies_hz"]) == 7 and meta["training_data"]["fingerprint_sha256"]
+    with pytest.raises(ValueError, match="NaN"):
+        est.predict(np.full((1, 6, 7, 32), np.nan))
+    with pytest.raises(ValueError, match="voltage windows must be"):
+        est.predict(np.zeros((1, 6, 6, 32)))

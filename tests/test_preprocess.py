@@ -1,0 +1,41 @@
+import numpy as np
+
+from maghand.angles import to_leap_degrees
+from maghand.preprocess import OutputScaler, Standardizer, unwrap_leap_angles
+
+
+def test_standardizer_fits_per_channel_and_round_trips():
+    rng = np.random.default_rng(0)
+    scale = rng.uniform(1e-6, 1e-2, size=(7, 32))
+    v = rng.normal(size=(500, 7, 32)) * scale + 3 * scale
+    st = Standardizer.fit(v)
+    z = st.transform(v)
+    np.testing.assert_allclose(z.mean(axis=0), 0, atol=1e-5)
+    np.testing.assert_allclose(z.std(axis=0), 1, atol=1e-4)
+    np.testing.assert_allclose(st.inverse(z), v, rtol=1e-4, atol=1e-12)  # float32 output
+
+
+def test_dead_channel_is_centred_not_amplified():
+    v = np.ones((10, 7, 32))
+    z = Standardizer.fit(v).transform(v)
+    assert np.all(z == 0)
+
+
+def test_output_scaling_eq2_corrected_maps_to_unit_interval():
+    rng = np.random.default_rng(1)
+    y = rng.uniform(-50, 120, size=(300, 25))
+    sc = OutputScaler.fit(y)
+    z = sc.transform(y)
+    np.testing.assert_allclose(z.min(axis=0), -1, atol=1e-6)
+    np.testing.assert_allclose(z.max(axis=0), 1, atol=1e-6)
+    np.testing.assert_allclose(sc.inverse(z), y, rtol=1e-6, atol=1e-4)
+    # unclamped: a value beyond the training range maps beyond 1 and back to itself
+    beyond = y.max(axis=0) + 10
+    assert np.all(sc.transform(beyond[None]) > 1)
+    np.testing.assert_allclose(sc.inverse(sc.transform(beyond[None]))[0], beyond, rtol=1e-6)
+
+
+def test_leap_unwrap_restores_signed_angles():
+    angles = np.linspace(-179, 180, 400)
+    np.testing.assert_allclose(unwrap_leap_angles(to_leap_degrees(angles)), angles, atol=1e-9)
+    assert unwrap_leap_angles(np.array([359.0]))[0] == -1.0

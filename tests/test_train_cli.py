@@ -1,0 +1,44 @@
+"""reproduce/train.py refuses bad input with a clear message and a non-zero exit, no traceback."""
+
+import subprocess
+import sys
+
+import h5py
+import numpy as np
+
+from maghand import dataset
+from maghand.simulate import Simulator
+from tests.conftest import ROOT
+
+
+def run_train(*args):
+    return subprocess.run([sys.executable, "reproduce/train.py", "--epochs", "1", *args], cwd=ROOT,
+                          capture_output=True, text=True)
+
+
+def test_missing_data_file(tmp_path):
+    result = run_train("--data", str(tmp_path / "none.h5"), "--models-dir", str(tmp_path))
+    assert result.returncode == 2
+    assert "none.h5: no such recording file" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_nan_voltages_named(tmp_path):
+    path = dataset.save(Simulator().session("paper", 50, seed=0), tmp_path / "nan.h5")
+    with h5py.File(path, "a") as f:
+        v = f["voltages"][()]
+        v[3, 0, 0] = np.nan
+        f["voltages"][...] = v
+    result = run_train("--data", str(path), "--models-dir", str(tmp_path))
+    assert result.returncode == 2
+    assert "nan.h5" in result.stderr and "'voltages'" in result.stderr and "frame 3" in result.stderr
+    assert "Traceback" not in result.stderr
+
+
+def test_wrong_marker_count(tmp_path):
+    rec = Simulator().session("paper", 50, seed=0)
+    rec.voltages = rec.voltages[:, :5]
+    rec.attrs["marker_frequencies_hz"] = rec.attrs["marker_frequencies_hz"][:5]
+    path = dataset.save(rec, tmp_path / "five.h5")
+    result = run_train("--data", str(path), "--models-dir", str(tmp_path), "--results-dir", str(tmp_path))
+    assert result.returncode == 2
+    assert "five.h5: 5 marker channels" in result.stderr and "expects 7" in result.stderr
