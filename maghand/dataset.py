@@ -132,7 +132,10 @@ def load(path: str | Path) -> Recording:
     try:
         f = h5py.File(path, "r")
     except OSError as err:
-        raise RecordingError(f"{path}: not a readable HDF5 file ({err})") from None
+        try:  # a streaming (SWMR) file whose writer died open: readable in SWMR mode
+            f = h5py.File(path, "r", libver="latest", swmr=True)
+        except OSError:
+            raise RecordingError(f"{path}: not a readable HDF5 file ({err})") from None
     with f:
         for name in ("time", "voltages", "pose", "valid"):
             if name not in f:

@@ -1,0 +1,300 @@
+"""Real-time hand pose from an IM3D-style tracker on a serial port.
+
+    python -m maghand.live.adapter --port /dev/ttyUSB0 --model models/paper
+    python -m maghand.live.adapter --port socket://127.0.0.1:7777 --model models/paper --udp 9870 --record live.h5
+
+Reads frames with pyserial (a device path or any pyserial URL), decodes them
+(maghand.live.protocol), demodulates raw ADC blocks by FFT, keeps the 6-frame
+window (maghand.live.window), runs the exported SavedModel and emits each
+pose as a JSON line (stdout or ``--out``) and optionally as a UDP datagram to
+a localhost port. It never stops on bad bytes: corrupt frames are counted and
+skipped, lost frames counted from sequence gaps, non-finite or saturated
+frames rejected with a warning, and a vanished device is reopened when it
+comes back. Counters go to stderr on exit (and every ``--status`` seconds).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import socket
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+
+from maghand.live import protocol  # noqa: E402
+from maghand.live.demodulate import demodulate_block, is_saturated  # noqa: E402
+from maghand.live.window import FrameWindow  # noqa: E402
+
+
+@dataclass
+class LiveCounters:
+    """Everything the adapter counts; ``as_dict`` merges the decoder's counters."""
+
+    frames_in: int = 0
+    poses_out: int = 0
+    lost_frames: int = 0
+    rejected_nonfinite: int = 0
+    rejected_saturated: int = 0
+    rejected_shape: int = 0
+    reconnects: int = 0
+    decoder: protocol.DecoderCounters = field(default_factory=protocol.DecoderCounters)
+
+    def as_dict(self) -> dict:
+        out = {k: v for k, v in self.__dict__.items() if k != "decoder"}
+        out.update({f"decoder_{k}": v for k, v in self.decoder.as_dict().items()})
+        return out
+
+
+class PoseSinks:
+    """Where poses go: JSON lines to a stream, and UDP datagrams to a (localhost) port."""
+
+    def __init__(self, stream, udp: tuple[str, int] | None = None):
+        self.stream = stream
+        self.udp = udp
+        self._socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM) if udp else None
+
+    def emit(self, record: dict) -> None:
+        line = json.dumps(record, separators=(",", ":"))
+        if self.stream is not None:
+            self.stream.write(line + "\n")
+            self.stream.flush()
+        if self._socket is not None:
+            self._socket.sendto(line.encode(), self.udp)
+
+    def close(self) -> None:
+        if self._socket is not None:
+            self._socket.close()
+
+
+class LiveEstimator:
+    """Frames in, pose records out: validation, demodulation, window, model."""
+
+    def __init__(self, run_dir: str | Path, saturation_v: float | None = None, max_fill: int = 5):
+        from maghand.model import load
+
+        self.estimator = load(run_dir)
+        meta = self.estimator.metadata
+        self.frequencies = meta["marker_frequencies_hz"]
+        self.n_markers = meta["input_shape"][1]
+        self.hand = meta.get("hand", "right")
+        self.window = FrameWindow(meta["input_shape"][0] - 1, max_fill)
+        self.saturation_v = saturation_v
+        self.counters = LiveCounters()
+        self._rejected_since_accepted = 0
+        self._serve = self.estimator._model.serve
+        self.estimator.predict(np.zeros((1, *self.estimator.window_shape)))  # trace the graph before frames arrive
+
+    def voltages_of(self, frame: protocol.Frame) -> np.ndarray | None:
+        """Demodulated (M, 32) V of a frame, or None if it must be rejected (with a warning)."""
+        if frame.n_markers != self.n_markers:
+            self.counters.rejected_shape += 1
+            warn(f"frame {frame.sequence}: {frame.n_markers} markers, the model expects {self.n_markers}")
+            return None
+        if frame.frame_type == protocol.FRAME_RAW:
+            if is_saturated(frame.samples):
+                self.counters.rejected_saturated += 1
+                warn(f"frame {frame.sequence}: ADC saturated, frame rejected")
+                return None
+            return demodulate_block(frame.samples, self.frequencies, frame.sample_rate_hz, frame.volts_per_lsb)
+        v = frame.voltages
+        if not np.all(np.isfinite(v)):
+            self.counters.rejected_nonfinite += 1
+            warn(f"frame {frame.sequence}: NaN or infinite voltages, frame rejected")
+            return None
+        if self.saturation_v is not None and np.any(np.abs(v) >= self.saturation_v):
+            self.counters.rejected_saturated += 1
+            warn(f"frame {frame.sequence}: voltage at the saturation level, frame rejected")
+            return None
+        return v
+
+    def process(self, frame: protocol.Frame, arrival_s: float) -> tuple[dict, np.ndarray, np.ndarray] | None:
+        """One pose record (and the frame's voltages and estimated pose vector), or None if rejected."""
+        import tensorflow as tf
+
+        self.counters.frames_in += 1
+        volts = self.voltages_of(frame)
+        if volts is None:
+            self._rejected_since_accepted += 1
+            return None
+        window, gap = self.window.push(frame.sequence, volts)
+        lost = max(gap - self._rejected_since_accepted, 0)  # rejected frames arrived: not lost on the link
+        self._rejected_since_accepted = 0
+        self.counters.lost_frames += lost
+        out = self._serve(tf.constant(window[None].astype(np.float32)))
+        position = out["palm_position"].numpy()[0].astype(np.float64)
+        quaternion = out["palm_quaternion"].numpy()[0].astype(np.float64)
+        fingers = out["finger_angles"].numpy()[0].astype(np.float64)
+        now = time.monotonic()
+        self.counters.poses_out += 1
+        record = {
+            "seq": frame.sequence, "device_time_us": frame.device_time_us, "hand": self.hand,
+            "latency_ms": round((now - arrival_s) * 1e3, 3), "emitted_monotonic_us": time.monotonic_ns() // 1000,
+            "full_history": self.window.full_history, "gap_before": gap,
+            "palm_position": position.round(6).tolist(), "palm_quaternion": quaternion.round(6).tolist(),
+            "finger_angles": fingers.round(3).tolist(),
+        }
+        return record, volts, np.concatenate([position, quaternion, fingers])
+
+
+def warn(message: str) -> None:
+    print(f"adapter: warning: {message}", file=sys.stderr, flush=True)
+
+
+class SerialLink:
+    """A pyserial port that reopens itself when the device vanishes and returns."""
+
+    def __init__(self, url: str, baudrate: int = 3_000_000, retry_s: float = 0.5):
+        self.url, self.baudrate, self.retry_s = url, baudrate, retry_s
+        self.port = None
+
+    def open(self, stop) -> bool:
+        import serial
+
+        while not stop():
+            try:
+                self.port = serial.serial_for_url(self.url, baudrate=self.baudrate, timeout=0.05)
+                return True
+            except (serial.SerialException, OSError, ValueError):
+                time.sleep(self.retry_s)
+        return False
+
+    def read(self) -> bytes:
+        """Block for the first byte (up to the timeout), then drain what is waiting."""
+        first = self.port.read(1)
+        if not first:
+            return b""
+        waiting = self.port.in_waiting
+        return first + (self.port.read(waiting) if waiting else b"")
+
+    def close(self) -> None:
+        if self.port is not None:
+            try:
+                self.port.close()
+            except Exception:  # noqa: BLE001 - a vanished device may fail to close; nothing to keep
+                pass
+            self.port = None
+
+
+def run(args, on_pose=None, stop_event=None) -> int:
+    """The adapter loop. ``on_pose(record)`` is called for each pose (the viewer uses it);
+    ``stop_event`` (a threading.Event) stops the loop from another thread."""
+    import threading
+
+    import serial
+
+    live = LiveEstimator(args.model, saturation_v=args.saturation_v, max_fill=args.max_fill)
+    decoder = protocol.CobsFrameDecoder(counters=live.counters.decoder)
+    stream = open(args.out, "w") if args.out else sys.stdout
+    sinks = PoseSinks(stream, (args.udp_host, args.udp) if args.udp else None)
+    recorder = None
+    if args.record:
+        from maghand.streaming import StreamingRecordingWriter
+
+        attrs = {"marker_frequencies_hz": list(live.frequencies), "source": "maghand.live.adapter",
+                 "hand": live.hand, "coil_pitch_m": live.estimator.metadata["coil_layout"]["pitch_m"],
+                 "coil_radius_m": live.estimator.metadata["coil_layout"]["radius_m"], "port": args.port}
+        recorder = StreamingRecordingWriter(args.record, live.n_markers, attrs,
+                                            extra={"estimate": 32, "device_time_s": 0, "sequence": 0})
+    stopping = {"now": False}
+
+    def stop(*_):
+        stopping["now"] = True
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, stop)
+        signal.signal(signal.SIGTERM, stop)
+    link = SerialLink(args.port)
+    deadline = time.monotonic() + args.duration if args.duration else None
+    session_start = time.monotonic()
+    last_status = time.monotonic()
+    last_time = -1.0
+
+    def done():
+        return stopping["now"] or (stop_event is not None and stop_event.is_set()) or (deadline is not None and time.monotonic() > deadline) or (
+            args.max_poses is not None and live.counters.poses_out >= args.max_poses)
+
+    print(f"adapter: opening {args.port}", file=sys.stderr, flush=True)
+    if not link.open(done):
+        return finish(live, sinks, recorder, stream, args)
+    print(f"adapter: reading {args.port}", file=sys.stderr, flush=True)
+    while not done():
+        try:
+            chunk = link.read()
+        except (serial.SerialException, OSError) as err:
+            print(f"adapter: device vanished ({err}); waiting for it to come back", file=sys.stderr, flush=True)
+            link.close()
+            live.window.reset()
+            if not link.open(done):
+                break
+            live.counters.reconnects += 1
+            print(f"adapter: {args.port} is back", file=sys.stderr, flush=True)
+            continue
+        if not chunk:
+            continue
+        arrival = time.monotonic()
+        for frame in decoder.feed(chunk):
+            result = live.process(frame, arrival)
+            if result is None:
+                continue
+            record, volts, estimate = result
+            sinks.emit(record)
+            if on_pose is not None:
+                on_pose(record)
+            if recorder is not None:
+                t = max(arrival - session_start, last_time + 1e-6)  # strictly increasing within a burst
+                last_time = t
+                recorder.append(time=t, voltages=volts, pose=np.full(32, np.nan), valid=False, estimate=estimate,
+                                device_time_s=frame.device_time_us * 1e-6, sequence=frame.sequence)
+        if args.status and time.monotonic() - last_status > args.status:
+            print(f"adapter: {json.dumps(live.counters.as_dict())}", file=sys.stderr, flush=True)
+            last_status = time.monotonic()
+    link.close()
+    return finish(live, sinks, recorder, stream, args)
+
+
+def finish(live, sinks, recorder, stream, args) -> int:
+    if recorder is not None:
+        recorder.close()
+    sinks.close()
+    if args.out:
+        stream.close()
+    print(f"adapter: counters {json.dumps(live.counters.as_dict())}", file=sys.stderr, flush=True)
+    return 0
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--port", required=True, help="serial device path or pyserial URL (socket://, loop://)")
+    parser.add_argument("--model", required=True, type=Path, help="an exported run, e.g. models/paper")
+    parser.add_argument("--out", type=Path, default=None, help="JSON lines file (default stdout)")
+    parser.add_argument("--udp", type=int, default=None, help="also send each pose as a UDP datagram to this port")
+    parser.add_argument("--udp-host", default="127.0.0.1", help="UDP destination (default localhost)")
+    parser.add_argument("--record", type=Path, default=None, help="record what arrives to this .h5")
+    parser.add_argument("--view", action="store_true", help="live 3D view of the estimated hand")
+    parser.add_argument("--max-fill", type=int, default=5, help="longest gap (frames) bridged by holding the last frame")
+    parser.add_argument("--saturation-v", type=float, default=None, help="reject demodulated values at or above (V)")
+    parser.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    parser.add_argument("--max-poses", type=int, default=None, help="stop after this many poses")
+    parser.add_argument("--status", type=float, default=0.0, help="print counters every N seconds")
+    args = parser.parse_args(argv)
+    if not (args.model / "savedmodel").exists():
+        print(f"error: {args.model}/savedmodel not found: train a run first (python reproduce/train.py)",
+              file=sys.stderr)
+        return 2
+    if args.view:
+        from maghand.live.view import run_with_view
+
+        return run_with_view(args, run)
+    return run(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

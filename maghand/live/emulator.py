@@ -1,0 +1,237 @@
+"""A simulated IM3D device on a serial port: plays a session in real time, with seeded fault injection.
+
+    python -m maghand.live.emulator --pty                          # a pseudo-terminal; prints its path
+    python -m maghand.live.emulator --socket 7777 --rate 120 --frame-type raw
+    python -m maghand.live.emulator --pty --session data/paper/eval.h5 --bit-flip 1e-5 --lose 0.01
+
+The session is a simulated one (``--session paper`` or ``free``) or a
+recorded HDF5 file. Device timestamps are this host's monotonic clock in
+microseconds at the moment each frame is written, so a reader on the same
+machine can measure end-to-end latency. ``--socket`` serves pyserial's
+``socket://127.0.0.1:PORT`` (localhost only unless ``--host`` says otherwise).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import select
+import socket
+import sys
+import time
+import tty
+from dataclasses import dataclass
+
+import numpy as np
+
+from maghand.live import protocol
+from maghand.live.demodulate import synthesize_block
+
+
+@dataclass
+class Faults:
+    """Fault-injection rates (per frame unless said otherwise), all drawn from one seeded generator."""
+
+    bit_flip: float = 0.0      # per byte
+    drop_byte: float = 0.0     # per byte
+    garbage: float = 0.0       # random bytes inserted before a frame
+    truncate: float = 0.0      # frame cut short
+    lose: float = 0.0          # frame not sent (sequence number still advances)
+    stall: float = 0.0         # pause before a frame
+    stall_s: float = 0.3
+    close_after: int = 0       # close the port after this many frames (0 = never)
+    reopen_after_s: float = 1.0
+
+    def corrupt(self, packet: bytes, rng: np.random.Generator) -> bytes | None:
+        """The bytes actually sent for one frame's packet (None: the frame is lost)."""
+        if self.lose and rng.random() < self.lose:
+            return None
+        data = np.frombuffer(packet, dtype=np.uint8).copy()
+        if self.bit_flip:
+            flips = np.flatnonzero(rng.random(data.size) < self.bit_flip)
+            data[flips] ^= (1 << rng.integers(0, 8, flips.size)).astype(np.uint8)
+        if self.drop_byte:
+            data = data[rng.random(data.size) >= self.drop_byte]
+        if self.truncate and rng.random() < self.truncate:
+            data = data[: rng.integers(1, max(data.size, 2))]
+        out = data.tobytes()
+        if self.garbage and rng.random() < self.garbage:
+            out = rng.integers(0, 256, rng.integers(1, 64), dtype=np.uint8).tobytes() + out
+        return out
+
+
+class PtyPort:
+    """The master side of a pseudo-terminal in raw mode; ``path`` is the serial port to open."""
+
+    def __init__(self):
+        self.master, self._slave = os.openpty()
+        tty.setraw(self._slave)
+        self.path = os.ttyname(self._slave)
+
+    @property
+    def url(self) -> str:
+        return self.path
+
+    def write(self, data: bytes) -> None:
+        view = memoryview(data)
+        while view:
+            view = view[os.write(self.master, view):]
+
+    def close(self) -> None:
+        for fd in (self.master, self._slave):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+
+    def reopen(self) -> None:
+        raise RuntimeError("a pseudo-terminal cannot come back under the same path; use --socket to test reconnects")
+
+
+class SocketPort:
+    """A TCP server for pyserial's ``socket://`` URL; one client at a time, accepted lazily."""
+
+    def __init__(self, port: int, host: str = "127.0.0.1"):
+        self.host = host
+        self._server = socket.create_server((host, port))
+        self.port = self._server.getsockname()[1]
+        self._client: socket.socket | None = None
+
+    @property
+    def url(self) -> str:
+        return f"socket://{self.host}:{self.port}"
+
+    def _ensure_client(self) -> bool:
+        if self._client is None:
+            ready, _, _ = select.select([self._server], [], [], 0)
+            if not ready:
+                return False
+            self._client, _ = self._server.accept()
+            self._client.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        return True
+
+    def write(self, data: bytes) -> None:
+        if not self._ensure_client():
+            return  # no reader yet: the frame goes nowhere, as on an unplugged cable
+        try:
+            self._client.sendall(data)
+        except OSError:
+            self._client.close()
+            self._client = None
+
+    def close(self) -> None:
+        if self._client is not None:
+            self._client.close()
+            self._client = None
+
+    def reopen(self) -> None:
+        """After close(): the next client that connects is served again."""
+
+    def shutdown(self) -> None:
+        self.close()
+        self._server.close()
+
+
+def load_session(spec: str, frames: int, seed: int) -> tuple[np.ndarray, list[float]]:
+    """Voltages (N, M, 32) V and marker frequencies (Hz) of a simulated protocol or an HDF5 recording."""
+    if spec in ("paper", "free"):
+        from maghand.simulate import Simulator
+
+        sim = Simulator()
+        rec = sim.session(spec, frames, seed)
+    else:
+        from maghand import dataset
+
+        rec = dataset.load(spec)
+    return rec.voltages, list(rec.attrs["marker_frequencies_hz"])
+
+
+def packets(voltages: np.ndarray, frequencies, frame_type: int, sequence: int, time_us: int) -> bytes:
+    """The wire bytes of one frame of either type."""
+    if frame_type == protocol.FRAME_DEMODULATED:
+        return protocol.encode_demodulated(sequence, time_us, voltages)
+    samples, _ = synthesize_block(voltages, frequencies, protocol.RAW_SAMPLE_RATE_HZ, protocol.RAW_BLOCK_SAMPLES,
+                                  protocol.RAW_VOLTS_PER_LSB)
+    return protocol.encode_raw(sequence, time_us, samples, len(frequencies))
+
+
+def play(port, voltages: np.ndarray, frequencies, rate_hz: float, frame_type: int, faults: Faults,
+         seed: int = 0, loop: bool = False, max_frames: int | None = None, log=sys.stderr) -> int:
+    """Stream frames in real time (absolute schedule, no drift); returns frames played."""
+    rng = np.random.default_rng(seed)
+    period = 1.0 / rate_hz
+    start = time.monotonic()
+    sequence = 0
+    while True:
+        for frame in voltages:
+            if max_frames is not None and sequence >= max_frames:
+                return sequence
+            if faults.stall and rng.random() < faults.stall:
+                time.sleep(faults.stall_s)
+                start += faults.stall_s
+            delay = start + sequence * period - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            packet = packets(frame, frequencies, frame_type, sequence, time.monotonic_ns() // 1000)
+            sent = faults.corrupt(packet, rng)
+            if sent is not None:
+                port.write(sent)
+            sequence += 1
+            if faults.close_after and sequence % faults.close_after == 0:
+                print(f"emulator: closing the port after frame {sequence}", file=log, flush=True)
+                port.close()
+                time.sleep(faults.reopen_after_s)
+                start += faults.reopen_after_s
+                port.reopen()
+        if not loop:
+            return sequence
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    where = parser.add_mutually_exclusive_group(required=True)
+    where.add_argument("--pty", action="store_true", help="serve on a new pseudo-terminal")
+    where.add_argument("--socket", type=int, metavar="PORT", help="serve socket://HOST:PORT (0: any free port)")
+    parser.add_argument("--host", default="127.0.0.1", help="interface for --socket (default localhost only)")
+    parser.add_argument("--session", default="paper", help="'paper', 'free' or a recording .h5")
+    parser.add_argument("--frames", type=int, default=498)
+    parser.add_argument("--seed", type=int, default=2)
+    parser.add_argument("--rate", type=float, default=30.0, help="frames/s (30 to 120)")
+    parser.add_argument("--frame-type", choices=("demodulated", "raw"), default="demodulated")
+    parser.add_argument("--loop", action="store_true", help="replay the session forever")
+    parser.add_argument("--max-frames", type=int, default=None)
+    parser.add_argument("--start-delay", type=float, default=0.5, help="seconds before the first frame")
+    parser.add_argument("--wait-stdin", action="store_true", help="start streaming when a line arrives on stdin")
+    parser.add_argument("--fault-seed", type=int, default=0)
+    for name in ("bit-flip", "drop-byte", "garbage", "truncate", "lose", "stall"):
+        parser.add_argument(f"--{name}", type=float, default=0.0, help=f"{name} rate")
+    parser.add_argument("--stall-s", type=float, default=0.3)
+    parser.add_argument("--close-after", type=int, default=0, help="close the port every N frames (socket only)")
+    parser.add_argument("--reopen-after", type=float, default=1.0, help="seconds the port stays closed")
+    args = parser.parse_args(argv)
+    if not 1 <= args.rate <= 1000:
+        parser.error("--rate must be between 1 and 1000 frames/s")
+    voltages, frequencies = load_session(args.session, args.frames, args.seed)
+    faults = Faults(args.bit_flip, args.drop_byte, args.garbage, args.truncate, args.lose, args.stall, args.stall_s,
+                    args.close_after, args.reopen_after)
+    if args.close_after and args.pty:
+        parser.error("--close-after needs --socket: a pseudo-terminal cannot come back under the same path")
+    port = PtyPort() if args.pty else SocketPort(args.socket, args.host)
+    print(f"port: {port.url}", flush=True)
+    kind = protocol.FRAME_RAW if args.frame_type == "raw" else protocol.FRAME_DEMODULATED
+    if args.wait_stdin:
+        sys.stdin.readline()
+    time.sleep(args.start_delay)
+    try:
+        n = play(port, voltages, frequencies, args.rate, kind, faults, args.fault_seed, args.loop, args.max_frames)
+        print(f"emulator: sent {n} frames", file=sys.stderr, flush=True)
+        time.sleep(0.5)  # let the reader drain before the port disappears
+    except KeyboardInterrupt:
+        pass
+    finally:
+        (port.shutdown if isinstance(port, SocketPort) else port.close)()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

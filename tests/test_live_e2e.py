@@ -1,0 +1,110 @@
+"""Emulator -> real pseudo-terminal (or localhost socket) -> adapter -> poses, as separate processes."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+from maghand import dataset
+from tests.conftest import ROOT
+
+
+def start_emulator(*args):
+    proc = subprocess.Popen([sys.executable, "-m", "maghand.live.emulator", "--wait-stdin", "--start-delay", "0.2",
+                             *args], cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    port = proc.stdout.readline().split("port: ")[1].strip()
+    return proc, port
+
+
+def start_adapter(port, model_dir, out, *args):
+    proc = subprocess.Popen([sys.executable, "-m", "maghand.live.adapter", "--port", port, "--model", str(model_dir),
+                             "--out", str(out), *args], cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    for line in proc.stderr:  # wait until it has the model loaded and the port open
+        if "adapter: reading" in line:
+            return proc
+    raise AssertionError("adapter never opened the port")
+
+
+def counters_of(stderr_text):
+    line = [ln for ln in stderr_text.splitlines() if "adapter: counters" in ln][-1]
+    return json.loads(line.split("counters ", 1)[1])
+
+
+def run_link(model_dir, tmp_path, emulator_args, adapter_args=(), frames=90):
+    emulator, port = start_emulator("--frames", str(frames), "--rate", "60", *emulator_args)
+    out = tmp_path / "poses.jsonl"
+    adapter = start_adapter(port, model_dir, out, "--duration", "20", *adapter_args)
+    emulator.stdin.write("go\n")
+    emulator.stdin.flush()
+    emulator.wait(timeout=30)
+    time.sleep(0.5)
+    adapter.send_signal(signal.SIGINT)
+    _, err = adapter.communicate(timeout=20)
+    poses = [json.loads(line) for line in out.read_text().splitlines()]
+    return poses, counters_of(err), err
+
+
+def test_clean_pty_link_frames_in_equal_poses_out(quick_run, tmp_path):
+    poses, counters, _ = run_link(quick_run["model_dir"], tmp_path, ["--pty"], frames=90)
+    assert [p["seq"] for p in poses] == list(range(90))
+    assert counters["poses_out"] == 90 and counters["lost_frames"] == 0
+    assert counters["decoder_crc_errors"] == 0 and counters["decoder_cobs_errors"] == 0
+    assert all(len(p["finger_angles"]) == 25 and p["hand"] == "right" for p in poses)
+    assert not poses[0]["full_history"] and poses[-1]["full_history"]
+
+
+def test_raw_frames_over_pty(quick_run, tmp_path):
+    poses, counters, _ = run_link(quick_run["model_dir"], tmp_path, ["--pty", "--frame-type", "raw"], frames=40)
+    assert counters["poses_out"] == 40 and counters["lost_frames"] == 0, str(counters)
+
+
+def test_faults_are_counted_and_the_stream_goes_on(quick_run, tmp_path):
+    poses, counters, err = run_link(quick_run["model_dir"], tmp_path, [
+        "--pty", "--fault-seed", "3", "--lose", "0.05", "--garbage", "0.05", "--bit-flip", "2e-5",
+        "--truncate", "0.03", "--drop-byte", "1e-5", "--stall", "0.02", "--stall-s", "0.1"], frames=200)
+    seqs = [p["seq"] for p in poses]
+    assert seqs == sorted(seqs) and len(poses) > 150
+    rejected = counters["decoder_cobs_errors"] + counters["decoder_crc_errors"] + counters["decoder_bad_headers"]
+    assert rejected > 0 and counters["lost_frames"] > 0
+    assert counters["poses_out"] + counters["lost_frames"] == seqs[-1] - seqs[0] + 1
+    assert "Traceback" not in err
+
+
+def test_vanished_socket_device_reconnects(quick_run, tmp_path):
+    poses, counters, err = run_link(quick_run["model_dir"], tmp_path, [
+        "--socket", "0", "--close-after", "40", "--reopen-after", "1.0"], frames=100)
+    assert counters["reconnects"] >= 1 and "device vanished" in err and "is back" in err
+    assert max(p["seq"] for p in poses) > 60  # poses resumed after the reconnect
+
+
+def test_sigkill_recording_keeps_all_but_the_last_second(quick_run, tmp_path):
+    emulator, port = start_emulator("--frames", "2000", "--rate", "60", "--pty")
+    out, record = tmp_path / "poses.jsonl", tmp_path / "live.h5"
+    adapter = start_adapter(port, quick_run["model_dir"], out, "--record", str(record))
+    emulator.stdin.write("go\n")
+    emulator.stdin.flush()
+    time.sleep(4.0)
+    killed_at_us = time.monotonic_ns() // 1000
+    os.kill(adapter.pid, signal.SIGKILL)
+    adapter.wait()
+    emulator.kill()
+    emulator.wait()
+    poses = [json.loads(line) for line in out.read_text().splitlines() if line.endswith("}")]
+    old = {p["seq"] for p in poses if p["emitted_monotonic_us"] < killed_at_us - 1_000_000}
+    rec = dataset.load(record)
+    assert len(old) > 100
+    stored = set(dataset_sequences(record))
+    assert old <= stored
+    assert rec.voltages.shape[1:] == (7, 32) and np.all(np.isfinite(rec.voltages))
+
+
+def dataset_sequences(path):
+    import h5py
+
+    with h5py.File(path, "r", libver="latest", swmr=True) as f:
+        return f["sequence"][()].astype(int).tolist()
