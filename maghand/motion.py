@@ -31,15 +31,21 @@ FLOOR_M = 0.015
 
 
 def smooth_noise(rng: np.random.Generator, n_frames: int, n_channels: int, timescale_frames: float) -> np.ndarray:
-    """Gaussian-filtered white noise (n_frames, n_channels), rescaled to unit standard deviation.
+    """Gaussian-filtered white noise (n_frames, n_channels) with unit standard deviation in expectation.
 
     Filtering white noise with a Gaussian of ``timescale_frames`` (frames)
-    gives a smooth, stationary random process; scipy does the filtering.
+    gives a smooth, stationary random process (scipy does the filtering). It
+    is scaled by the filter's own gain, sqrt(sum of squared kernel weights),
+    not by the sample's standard deviation, so a short session is a short
+    stretch of the same process rather than one blown up to unit variance.
     """
     pad = int(4 * timescale_frames) + 1
     white = rng.standard_normal((n_frames + 2 * pad, n_channels))
     smooth = gaussian_filter1d(white, timescale_frames, axis=0, mode="wrap")[pad:-pad]
-    return smooth / smooth.std(axis=0, keepdims=True).clip(1e-12)
+    impulse = np.zeros(2 * pad + 1)
+    impulse[pad] = 1.0
+    gain = np.sqrt(np.sum(gaussian_filter1d(impulse, timescale_frames, mode="constant") ** 2))
+    return smooth / gain
 
 
 @dataclass(frozen=True)

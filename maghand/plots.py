@@ -154,3 +154,43 @@ def plot_estimated_skeletons(layout: CoilArray, kin_true: dict, kin_est: dict, f
         ax.legend(fontsize=8)
     fig.suptitle("Estimated and true hand skeletons (evaluation session)")
     return _save(fig, path)
+
+
+def plot_comparison_cdfs(curves: dict, measures: dict, scale: dict, path: Path) -> Path:
+    """Error CDFs of several estimators per session and measure, with the median CRLB marked."""
+    sessions = list(curves)
+    fig, axes = plt.subplots(len(sessions), len(measures), figsize=(5 * len(measures), 4 * len(sessions)),
+                             squeeze=False)
+    for r, session in enumerate(sessions):
+        for c, (key, label) in enumerate(measures.items()):
+            ax = axes[r, c]
+            for name, errors in curves[session].items():
+                if name == "bound":
+                    continue
+                _cdf(ax, errors[key] * scale[key], name)
+            bound = np.asarray(curves[session]["bound"][key], dtype=float).ravel() * scale[key]
+            median = np.median(bound)
+            if np.isfinite(median):
+                ax.axvline(median, color="k", ls="--", lw=1, label=f"CRLB median {median:.3g}")
+            ax.set(xscale="log", title=f"{session}: {label}", xlabel=label, ylabel="fraction")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_bound_map(x: np.ndarray, z: np.ndarray, bound_m: np.ndarray, path: Path) -> Path:
+    """Per-marker position CRLB (mm, log colour) over lateral position x and height z (mm)."""
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    from matplotlib.colors import LogNorm
+
+    data = np.ma.masked_invalid(bound_m * 1e3)
+    im = ax.pcolormesh(x * 1e3, z * 1e3, data, norm=LogNorm(vmin=max(data.min(), 1e-3), vmax=min(data.max(), 1e3)),
+                       shading="auto", cmap="viridis")
+    levels = [0.1, 0.3, 1, 3, 10]
+    cs = ax.contour(x * 1e3, z * 1e3, data.filled(np.nan), levels=levels, colors="w", linewidths=0.8)
+    ax.clabel(cs, fmt="%g mm", fontsize=7)
+    fig.colorbar(im, ax=ax, label="position bound (mm)")
+    ax.set(xlabel="x (mm), y = 0", ylabel="height z (mm)",
+           title="CRLB of one marker's position (axis +z, median-frequency marker, 40 dB reference SNR)")
+    return _save(fig, path)

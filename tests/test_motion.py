@@ -38,3 +38,15 @@ def test_free_motion_covers_volume():
     assert np.ptp(pose[:, 0]) > 0.06 and np.ptp(pose[:, 2]) > 0.03
     with pytest.raises(ValueError, match="protocol"):
         generate("dance", 10, np.random.default_rng(0), HandModel())
+
+
+def test_smooth_noise_has_unit_variance_and_short_sessions_are_not_blown_up():
+    from maghand.motion import smooth_noise
+
+    long = smooth_noise(np.random.default_rng(0), 200_000, 2, 20.0)
+    assert abs(long.std() - 1) < 0.05
+    short = np.concatenate([smooth_noise(np.random.default_rng(k), 10, 1, 45.0) for k in range(400)])
+    assert 0.7 < short.std() < 1.3  # each 10-frame stretch varies little, but the level is the process's
+    hand = HandModel()
+    pose = generate("paper", 20, np.random.default_rng(8), hand)
+    assert np.abs(pose[:, 0]).max() < 0.02 and np.abs(pose[:, 2] - 0.12).max() < 0.03
