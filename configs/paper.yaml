@@ -36,4 +36,5 @@ training:
   jit_compile: true       # XLA: about 1.8x faster than without on this machine
   test_fraction: 0.1      # paper: 10% held out as the test set
   test_split: tail        # the last 10% of the session in time (see maghand.training)
+  augment: none           # grid symmetries added to the training windows: none, rotations, mirror, d4
   seed: 0

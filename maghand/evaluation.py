@@ -31,14 +31,20 @@ def _eval_recording(run_dir: Path, data: Path | None):
     return meta, Path(data), dataset.load(data)
 
 
+def predict_recording(estimator, rec) -> np.ndarray:
+    """Pose vectors (N, 32) of a recording through an exported run, with the run's own history padding."""
+    meta = estimator.metadata
+    windows = history_windows(rec.voltages, meta["input_shape"][0] - 1, meta["history_padding"])
+    return estimator.predict(windows)
+
+
 def evaluate_run(run_dir: Path, results_dir: Path, data: Path | None = None, truth: str = "recorded") -> Path:
     """Predict the evaluation session with the exported model, score it, write metrics, tables and figures."""
     from maghand import plots
 
     meta, data, rec = _eval_recording(Path(run_dir), data)
     estimator = load(run_dir)
-    windows = history_windows(rec.voltages, meta["input_shape"][0] - 1, meta["history_padding"])
-    estimate = estimator.predict(windows)
+    estimate = predict_recording(estimator, rec)
     if truth == "exact":
         if rec.pose_true is None:
             raise ValueError(f"{data}: has no pose_true (not simulated); use --truth recorded")
@@ -114,3 +120,32 @@ def results_readme(report: dict, meta: dict, run: str) -> str:
         f"{finger} {v['median']:.3g}" for finger, v in report["finger_angle_deg_per_finger"].items()), ""]
     lines += ["![Fig. 4](fig4_loss.png)", "", "![Fig. 5](fig5_errors.png)", "", "![skeletons](skeletons.png)", ""]
     return "\n".join(lines)
+
+
+def evaluate_conditions(run_dir: Path, results_dir: Path, sessions_dir: Path = Path("data/conditions")) -> Path:
+    """Score a run on the 8 symmetry conditions (each hand from each edge) -> results_dir/conditions.json.
+
+    Sessions are simulated into ``sessions_dir`` where missing (498 frames each, seeds eval_seed + 100 + k,
+    independent of every training session). Errors against the recorded ground truth of valid frames;
+    rotation as the geodesic angle and the sign-blind quaternion distance, since at 180 degrees of yaw the
+    w >= 0 convention puts near-identical rotations in opposite hemispheres.
+    """
+    from maghand.synthesis import CONDITIONS, condition_sessions
+
+    estimator = load(run_dir)
+    config = estimator.metadata["config"]
+    paths = condition_sessions(config, sessions_dir, config["data"]["eval_frames"],
+                               config["data"]["eval_seed"] + 100, "session")
+    table = {}
+    for (hand, edge), path in zip(CONDITIONS, paths):
+        rec = dataset.load(path)
+        estimate = predict_recording(estimator, rec)
+        ok = rec.valid
+        errors = per_frame_errors(estimate[ok], rec.pose[ok])
+        table[f"{hand} {edge}"] = {k: float(np.median(v)) for k, v in errors.items()}
+    results_dir = Path(results_dir)
+    results_dir.mkdir(parents=True, exist_ok=True)
+    out = results_dir / "conditions.json"
+    out.write_text(json.dumps({"run": Path(run_dir).name, "medians": table,
+                               "sessions": [str(p) for p in paths]}, indent=2))
+    return out

@@ -125,14 +125,23 @@ class Simulator:
         return v
 
     def session(self, protocol: str, n_frames: int, seed: int, chunk_frames: int | None = None,
-                on_chunk=None) -> Recording:
+                on_chunk=None, edge: str = "-y") -> Recording:
         """Simulate one recording session of ``protocol`` (motion, noise and ground truth from ``seed``).
 
+        The motion is generated for a right hand entering from the -y edge and
+        carried to this simulator's hand and the given entry ``edge`` by the
+        grid symmetry (maghand.augment); the physics is then simulated anew.
         ``chunk_frames`` splits the physics into chunks, calling
         ``on_chunk(frames_done_in_chunk)`` after each (for progress bars).
         """
+        from maghand.augment import condition, transform_pose
+
         rng = np.random.default_rng(seed)
-        pose_true = generate(protocol, n_frames, rng, self.hand, self.config.rate_hz)
+        right = self.hand if self.hand.side == "right" else HandModel("right", fingertip_mounting=self.hand.fingertip_mounting)
+        pose_true = generate(protocol, n_frames, rng, right, self.config.rate_hz)
+        g = condition(self.hand.side, edge)
+        if g.quarters or g.mirror:  # the identity is skipped so the paper's sessions stay bit-for-bit the same
+            pose_true = transform_pose(pose_true, g)
         step = chunk_frames or max(n_frames, 1)
         volts = np.empty((n_frames, self.n_markers, self.layout.n_coils), dtype=np.float32)
         for start in range(0, n_frames, step):
@@ -148,6 +157,7 @@ class Simulator:
             "hand": self.hand.side,
             "seed": seed,
             "protocol": protocol,
+            "entry_edge": edge,
             "rate_hz": self.config.rate_hz,
             "simulator_config": self.config.to_dict(),
         }

@@ -48,6 +48,20 @@ class Split:
     test_frames: np.ndarray
 
 
+def split_sessions(recs: list[Recording], config: dict) -> Split:
+    """Each recording split as :func:`split_session`, concatenated; then the training part augmented
+    by ``training.augment`` (none, rotations, mirror, d4: see maghand.augment). The test part is not
+    augmented: it stays the held-out tail of the recorded sessions."""
+    from maghand.augment import augment_windows
+
+    parts = [split_session(rec, config) for rec in recs]
+    split = Split(*(np.concatenate([getattr(p, f) for p in parts]) for f in Split.__dataclass_fields__))
+    group = config["training"].get("augment", "none")
+    if group != "none":
+        split.x_train, split.y_train = augment_windows(split.x_train, split.y_train, group)
+    return split
+
+
 def split_session(rec: Recording, config: dict) -> Split:
     """History windows (N, 6, M, 32) of the valid frames, split into training and test sets."""
     pre, train_cfg = config["preprocess"], config["training"]
@@ -108,7 +122,13 @@ def train_part(part: str, split: Split, config: dict, model_dir: Path, results_d
         _history_path(results_dir, part).unlink()  # a fresh start: drop the old history
 
     keras.utils.set_random_seed(train_cfg["seed"])
-    scaler = OutputScaler.fit(split.y_train[:, out_slice])
+    targets_train, targets_test = split.y_train[:, out_slice], split.y_test[:, out_slice]
+    if part == "palm":  # one continuous hemisphere for the quaternion targets (matters under augmentation)
+        from maghand.augment import align_hemisphere
+
+        targets_train = np.concatenate([targets_train[:, :3], align_hemisphere(targets_train[:, 3:7])], axis=1)
+        targets_test = np.concatenate([targets_test[:, :3], align_hemisphere(targets_test[:, 3:7])], axis=1)
+    scaler = OutputScaler.fit(targets_train)
     standardizer = Standardizer.fit(split.x_train[:, -1])
     network = build_network(model_cfg, out_slice.stop - out_slice.start, split.x_train.shape[2],
                             config["preprocess"]["history"], part)
@@ -122,8 +142,8 @@ def train_part(part: str, split: Split, config: dict, model_dir: Path, results_d
     ]
     print(f"[{part}] training on {len(split.x_train)} windows, testing on {len(split.x_test)}; "
           f"{flops_per_window(network) / 1e6:.1f} MFLOP per window", flush=True)
-    network.fit(split.x_train, scaler.transform(split.y_train[:, out_slice]),
-                validation_data=(split.x_test, scaler.transform(split.y_test[:, out_slice])),
+    network.fit(split.x_train, scaler.transform(targets_train),
+                validation_data=(split.x_test, scaler.transform(targets_test)),
                 epochs=train_cfg["epochs"], batch_size=train_cfg["batch_size"], shuffle=True,
                 callbacks=callbacks, verbose=verbose)
     model = with_denormalization(network, scaler.low, scaler.high)
@@ -207,25 +227,39 @@ def package_versions() -> dict:
             "magpylib": magpylib.__version__, "h5py": h5py.__version__}
 
 
-def write_metadata(model_dir: Path, rec: Recording, split: Split, config: dict, data_path: str) -> Path:
+def write_metadata(model_dir: Path, recs: list[Recording], split: Split, config: dict, data_paths: list[str]) -> Path:
     """metadata.json: what a downstream tool needs to feed the model and trust its output."""
+    import hashlib
+
     history = config["preprocess"]["history"]
+    first = recs[0]
+    fingerprints = [rec.fingerprint() for rec in recs]
+    hands = sorted({rec.attrs.get("hand", "right") for rec in recs})
+    augment = config["training"].get("augment", "none")
     metadata = {
         "format": "maghand-run/1",
-        "input_shape": [history + 1, rec.n_markers, 32],
+        "input_shape": [history + 1, first.n_markers, 32],
         "input": "raw demodulated coil voltages in V, frames oldest first (t-5 ... t)",
         "history_padding": config["preprocess"]["history_padding"],
-        "marker_frequencies_hz": rec.attrs.get("marker_frequencies_hz"),
-        "coil_layout": {"pitch_m": rec.attrs.get("coil_pitch_m"), "radius_m": rec.attrs.get("coil_radius_m"),
+        "marker_frequencies_hz": first.attrs.get("marker_frequencies_hz"),
+        "coil_layout": {"pitch_m": first.attrs.get("coil_pitch_m"), "radius_m": first.attrs.get("coil_radius_m"),
                         "coil_cells_row_col": COIL_CELLS.tolist(),
                         "order": "row by row along +y, columns along +x, corners skipped"},
-        "hand": rec.attrs.get("hand"),
+        "hand": hands[0] if len(hands) == 1 and augment in ("none", "rotations") else "both",
         "pose_names": list(POSE_NAMES),
         "outputs": {"palm_position": "m, array frame", "palm_quaternion": "xyzw, w >= 0",
                     "finger_angles": "degrees, pose_names[7:]"},
-        "training_data": {"path": data_path, "fingerprint_sha256": rec.fingerprint(), "frames": rec.n_frames,
-                          "train_windows": int(len(split.train_frames)), "test_windows": int(len(split.test_frames)),
-                          "source": rec.attrs.get("source"), "seed": rec.attrs.get("seed")},
+        "training_data": {
+            "path": data_paths[0] if len(data_paths) == 1 else data_paths,
+            "fingerprint_sha256": fingerprints[0] if len(recs) == 1
+            else hashlib.sha256("".join(fingerprints).encode()).hexdigest(),
+            "recordings": [{"path": p, "fingerprint_sha256": f, "frames": r.n_frames, "hand": r.attrs.get("hand"),
+                            "entry_edge": r.attrs.get("entry_edge", "-y"), "seed": r.attrs.get("seed")}
+                           for p, f, r in zip(data_paths, fingerprints, recs)],
+            "augmentation": augment,
+            "train_windows": int(len(split.x_train)), "test_windows": int(len(split.x_test)),
+            "source": first.attrs.get("source"),
+        },
         "config": config,
         "versions": package_versions(),
     }

@@ -45,7 +45,10 @@ def main(argv=None) -> int:
     parser.add_argument("--run", default=None, help="run name (default 'paper', or 'quick' with --quick)")
     parser.add_argument("--epochs", type=int, default=None)
     parser.add_argument("--quick", action="store_true", help="small data, few epochs, under a minute")
-    parser.add_argument("--data", type=Path, default=None, help="training recording (default <data.dir>/train.h5)")
+    parser.add_argument("--data", type=Path, nargs="+", default=None,
+                        help="training recording(s) (default <data.dir>/train.h5); each is split 90/10 in time")
+    parser.add_argument("--augment", choices=("none", "rotations", "mirror", "d4"), default=None,
+                        help="expand the training windows by grid symmetries (maghand.augment)")
     parser.add_argument("--models-dir", type=Path, default=Path("models"))
     parser.add_argument("--results-dir", type=Path, default=Path("results"))
     parser.add_argument("--verbose", type=int, choices=(0, 1, 2), default=None,
@@ -64,17 +67,17 @@ def run(args) -> int:
         config = quick_config(config)
     if args.epochs is not None:
         config["training"]["epochs"] = args.epochs
+    if args.augment is not None:
+        config["training"]["augment"] = args.augment
     run_name = args.run or ("quick" if args.quick else "paper")
-    if args.data is None:
-        data_path, _ = ensure_paper_data(config)
-    else:
-        data_path = args.data
-    rec = dataset.load(data_path)
+    data_paths = [ensure_paper_data(config)[0]] if args.data is None else list(args.data)
+    recs = [dataset.load(path) for path in data_paths]
 
     from maghand import training  # imports TensorFlow: after the cheap checks
 
-    training.check_recording(rec, config, str(data_path))
-    split = training.split_session(rec, config)
+    for rec, path in zip(recs, data_paths):
+        training.check_recording(rec, config, str(path))
+    split = training.split_sessions(recs, config)
     model_dir, results_dir = args.models_dir / run_name, args.results_dir / run_name
     results_dir.mkdir(parents=True, exist_ok=True)
     (results_dir / "config.yaml").write_text(yaml.safe_dump(config, sort_keys=False))
@@ -82,8 +85,9 @@ def run(args) -> int:
                                                 verbose="auto" if args.verbose is None else args.verbose) for part in training.PARTS}
     history = training.write_history(results_dir)
     saved = training.export_savedmodel(models["palm"], models["fingers"], model_dir / "savedmodel")
-    meta = training.write_metadata(model_dir, rec, split, config, str(data_path))
-    (results_dir / "data_fingerprint.txt").write_text(f"{data_path}\t{rec.fingerprint()}\n")
+    meta = training.write_metadata(model_dir, recs, split, config, [str(p) for p in data_paths])
+    (results_dir / "data_fingerprint.txt").write_text(
+        "".join(f"{path}\t{rec.fingerprint()}\n" for path, rec in zip(data_paths, recs)))
     print(f"history: {history}\nSavedModel: {saved}\nmetadata: {meta}")
     return 0
 

@@ -1,0 +1,79 @@
+"""The symmetry study: one-condition training, augmented training and the all-conditions reference, on all 8 conditions.
+
+    python reproduce/simulate.py --conditions --frames 5120 --seed 1000 --out data/all8   # reference training data
+    python reproduce/train.py --run paper_d4 --augment d4 --epochs E
+    python reproduce/train.py --run all8 --data data/all8/*.h5 --epochs E
+    python reproduce/evaluate.py --conditions --run paper   (and paper_d4, all8)
+    python reproduce/symmetry.py                             # -> results/symmetry/
+
+Reads results/<run>/conditions.json of each run and writes results/symmetry/README.md and symmetry.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+
+MEASURES = {"palm_position_m": ("palm position (mm)", 1e3), "palm_rotation_deg": ("palm rotation (deg)", 1.0),
+            "finger_angle_deg": ("finger angles (deg)", 1.0)}
+LABELS = {"paper": "paper run (right hand, -y edge)", "paper_d4": "same, trained with d4 augmentation",
+          "all8": "reference: trained on all 8 conditions"}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--runs", nargs="+", default=["paper", "paper_d4", "all8"])
+    parser.add_argument("--results-dir", type=Path, default=Path("results"))
+    parser.add_argument("--out", type=Path, default=Path("results/symmetry"))
+    args = parser.parse_args(argv)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tables = {}
+    for run in args.runs:
+        path = args.results_dir / run / "conditions.json"
+        if path.exists():
+            tables[run] = json.loads(path.read_text())["medians"]
+        else:
+            print(f"skipping {run}: {path} missing (python reproduce/evaluate.py --conditions --run {run})")
+    if not tables:
+        return 2
+    conditions = list(next(iter(tables.values())))
+    args.out.mkdir(parents=True, exist_ok=True)
+    lines = ["# Both hands, every entry edge", "", "Written by `reproduce/symmetry.py`: median errors on 8 simulated "
+             "evaluation sessions (498 frames each, against the recorded ground truth), one per hand and entry edge.",
+             ""]
+    for key, (label, scale) in MEASURES.items():
+        lines += [f"## {label}", "", "| condition | " + " | ".join(LABELS.get(r, r) for r in tables) + " |",
+                  "|---|" + "---|" * len(tables)]
+        for cond in conditions:
+            lines.append(f"| {cond} | " + " | ".join(f"{tables[r][cond][key] * scale:.3g}" for r in tables) + " |")
+        lines.append("")
+    fig, axes = plt.subplots(1, len(MEASURES), figsize=(6 * len(MEASURES), 4.5))
+    width = 0.8 / len(tables)
+    for ax, (key, (label, scale)) in zip(axes, MEASURES.items()):
+        for i, run in enumerate(tables):
+            values = [tables[run][c][key] * scale for c in conditions]
+            ax.bar(np.arange(len(conditions)) + i * width, values, width, label=LABELS.get(run, run))
+        ax.set_xticks(np.arange(len(conditions)) + width * (len(tables) - 1) / 2, conditions, rotation=45)
+        ax.set(yscale="log", ylabel=f"median {label}", title=label)
+        ax.grid(alpha=0.3, axis="y")
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(args.out / "symmetry.png", dpi=120)
+    lines += ["![symmetry](symmetry.png)", ""]
+    (args.out / "README.md").write_text("\n".join(lines))
+    print(f"wrote {args.out}/README.md")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,112 @@
+"""The symmetry group: its laws, and its exactness against the simulator for all 8 elements."""
+
+import numpy as np
+import pytest
+
+from maghand.augment import GROUPS, Symmetry, augment_windows, condition, transform_pose, transform_recording, \
+    transform_voltages
+from maghand.hand import canonical_quaternions
+from maghand.simulate import Simulator, SimulatorConfig
+
+ELEMENTS = GROUPS["d4"]
+
+
+def random_poses(n=6, seed=0):
+    sim = Simulator()
+    return sim.session("free", n, seed).pose_true
+
+
+def same_pose(a, b):
+    np.testing.assert_allclose(a[:, :3], b[:, :3], atol=1e-12)
+    np.testing.assert_allclose(canonical_quaternions(a[:, 3:7]), canonical_quaternions(b[:, 3:7]), atol=1e-9)
+    np.testing.assert_allclose(a[:, 7:], b[:, 7:], atol=1e-12)
+
+
+def test_group_laws_on_permutations_and_poses():
+    pose = random_poses()
+    v = np.random.default_rng(0).normal(size=(3, 7, 32))
+    identity = Symmetry()
+    for a in ELEMENTS:
+        same_pose(transform_pose(transform_pose(pose, a), a.inverse()), pose)
+        assert a.compose(a.inverse()) == identity and a.inverse().compose(a) == identity
+        np.testing.assert_array_equal(transform_voltages(transform_voltages(v, a), a.inverse()), v)
+        for b in ELEMENTS:
+            ab = a.compose(b)
+            np.testing.assert_allclose(ab.matrix, a.matrix @ b.matrix, atol=1e-12)
+            np.testing.assert_array_equal(ab.permutation, a.permutation[b.permutation])
+            same_pose(transform_pose(transform_pose(pose, b), a), transform_pose(pose, ab))
+    same_pose(transform_pose(pose, identity), pose)
+
+
+@pytest.mark.parametrize("g", ELEMENTS, ids=lambda g: g.name)
+def test_simulating_the_transformed_pose_gives_the_transformed_voltages(g):
+    """The reason the augmentation can be trusted on real recordings: it commutes with the physics."""
+    pose = random_poses(8, seed=3)
+    right = Simulator()
+    other = Simulator(SimulatorConfig(hand_side="left" if g.mirror else "right"))
+    expected = transform_voltages(right.voltages(pose, noise=False), g)
+    simulated = other.voltages(transform_pose(pose, g), noise=False)
+    np.testing.assert_allclose(simulated, expected, rtol=1e-8, atol=1e-12 * np.abs(expected).max())
+
+
+def test_left_hand_pose_mirrors_back_to_right():
+    pose = random_poses()
+    left = Simulator(SimulatorConfig(hand_side="left"))
+    g = Symmetry(1, True)
+    back = Simulator().voltages(transform_pose(transform_pose(pose, g), g), noise=False)
+    np.testing.assert_allclose(back, Simulator().voltages(pose, noise=False), rtol=1e-9)
+    assert left.hand.side == "left"
+
+
+def test_transform_recording_keeps_length_dtypes_flags_and_flips_hand():
+    rec = Simulator().session("paper", 120, seed=4)
+    for g in ELEMENTS:
+        out = transform_recording(rec, g)
+        assert out.n_frames == rec.n_frames and out.voltages.dtype == np.float32
+        np.testing.assert_array_equal(out.valid, rec.valid)
+        assert np.all(np.isnan(out.pose[~rec.valid]))
+        assert out.attrs["hand"] == ("left" if g.mirror else "right")
+        assert out.attrs["augmentation"] == g.name
+
+
+def test_augment_windows_and_conditions():
+    rec = Simulator().session("paper", 30, seed=5)
+    windows = np.repeat(rec.voltages[:, None], 6, axis=1)
+    x, y = augment_windows(windows, rec.pose_true, "d4")
+    assert x.shape == (8 * 30, 6, 7, 32) and y.shape == (8 * 30, 32)
+    assert augment_windows(windows, rec.pose_true, "rotations")[0].shape[0] == 4 * 30
+    assert condition("left", "+x") == Symmetry(1, True)
+    with pytest.raises(ValueError, match="edge"):
+        condition("right", "top")
+    with pytest.raises(ValueError, match="augmentation"):
+        augment_windows(windows, rec.pose_true, "all")
+
+
+def test_split_sessions_augments_training_windows_only():
+    from maghand.config import load_config
+    from maghand.training import split_sessions
+
+    config = load_config()
+    recs = [Simulator().session("paper", 100, seed=6), Simulator().session("paper", 80, seed=7)]
+    plain = split_sessions(recs, config)
+    config["training"]["augment"] = "d4"
+    augmented = split_sessions(recs, config)
+    assert len(augmented.x_train) == 8 * len(plain.x_train) and len(augmented.x_test) == len(plain.x_test)
+    np.testing.assert_array_equal(augmented.x_train[: len(plain.x_train)], plain.x_train)
+    assert len(plain.x_test) == round(0.1 * recs[0].valid.sum()) + round(0.1 * recs[1].valid.sum())
+
+
+def test_condition_sessions_are_independent_simulations(tmp_path):
+    from maghand.config import load_config
+    from maghand.synthesis import condition_sessions
+
+    config = load_config()
+    paths = condition_sessions(config, tmp_path, 40, 500, "session")
+    assert len(paths) == 8
+    from maghand import dataset
+
+    recs = [dataset.load(p) for p in paths]
+    assert [r.attrs["hand"] for r in recs] == ["right"] * 4 + ["left"] * 4
+    assert recs[5].attrs["entry_edge"] == "+x"
+    # left, +x: fingers point along -x, palm on the +x side of the array
+    assert np.median(recs[5].pose_true[:, 0]) > 0.01
