@@ -4,6 +4,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pandas as pd
 from PIL import Image
 
@@ -29,7 +30,7 @@ def test_evaluate_quick_run_writes_metrics_tables_and_figures(quick_run):
     assert "2.0654" in readme and f"{metrics['finger_angle_deg']['median']:.4g}" in readme
     for name in ("fig4_loss.png", "fig5_errors.png", "skeletons.png"):
         image = Image.open(out / name)
-        assert image.size[0] > 300 and len(set(image.convert("L").getdata())) > 10, name
+        assert image.size[0] > 300 and len(np.unique(np.asarray(image.convert("L")))) > 10, name
 
 
 def test_evaluate_missing_run_is_a_clear_error(tmp_path):

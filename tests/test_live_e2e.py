@@ -21,8 +21,9 @@ def start_emulator(*args):
     return proc, port
 
 
-def start_adapter(port, model_dir, out, *args):
-    proc = subprocess.Popen([sys.executable, "-m", "maghand.live.adapter", "--port", port, "--model", str(model_dir),
+def start_adapter(port, model_dir, out, *args, models=None):
+    models = list(models) if models else ["--model", str(model_dir)]
+    proc = subprocess.Popen([sys.executable, "-m", "maghand.live.adapter", "--port", port, *models,
                              "--out", str(out), *args], cwd=ROOT, stderr=subprocess.PIPE, text=True)
     for line in proc.stderr:  # wait until it has the model loaded and the port open
         if "adapter: reading" in line:
@@ -35,10 +36,10 @@ def counters_of(stderr_text):
     return json.loads(line.split("counters ", 1)[1])
 
 
-def run_link(model_dir, tmp_path, emulator_args, adapter_args=(), frames=90):
+def run_link(model_dir, tmp_path, emulator_args, adapter_args=(), frames=90, adapter_models=None):
     emulator, port = start_emulator("--frames", str(frames), "--rate", "60", *emulator_args)
     out = tmp_path / "poses.jsonl"
-    adapter = start_adapter(port, model_dir, out, "--duration", "20", *adapter_args)
+    adapter = start_adapter(port, model_dir, out, "--duration", "20", *adapter_args, models=adapter_models)
     emulator.stdin.write("go\n")
     emulator.stdin.flush()
     emulator.wait(timeout=30)
@@ -108,3 +109,12 @@ def dataset_sequences(path):
 
     with h5py.File(path, "r", libver="latest", swmr=True) as f:
         return f["sequence"][()].astype(int).tolist()
+
+
+def test_two_hands_one_model_per_hand(quick_run, tmp_path):
+    model = str(quick_run["model_dir"])
+    poses, counters, _ = run_link(quick_run["model_dir"], tmp_path, ["--pty", "--session", "two-hands"],
+                                  adapter_args=(), frames=30, adapter_models=("--model-right", model,
+                                                                             "--model-left", model))
+    assert counters["poses_out"] == 30
+    assert [p["hand"] for p in poses[:4]] == ["right", "left", "right", "left"]

@@ -74,29 +74,63 @@ class PoseSinks:
             self._socket.close()
 
 
-class LiveEstimator:
-    """Frames in, pose records out: validation, demodulation, window, model."""
+class HandEstimator:
+    """One hand's model on its own marker channels, with its own 6-frame window."""
 
-    def __init__(self, run_dir: str | Path, saturation_v: float | None = None, max_fill: int = 5):
+    def __init__(self, run_dir: str | Path, channels: slice, hand: str | None = None, max_fill: int = 5):
         from maghand.model import load
 
         self.estimator = load(run_dir)
         meta = self.estimator.metadata
-        self.frequencies = meta["marker_frequencies_hz"]
+        self.channels = channels
         self.n_markers = meta["input_shape"][1]
-        self.hand = meta.get("hand", "right")
+        self.frequencies = meta["marker_frequencies_hz"]
+        self.hand = hand or meta.get("hand", "right")
         self.window = FrameWindow(meta["input_shape"][0] - 1, max_fill)
+        self._serve = self.estimator._model.serve
+        self.estimator.predict(np.zeros((1, *self.estimator.window_shape)))  # trace the graph before frames arrive
+
+    def estimate(self, sequence: int, volts: np.ndarray) -> tuple[np.ndarray, int]:
+        """Pose vector (32,) for the newest frame, and the sequence gap before it."""
+        import tensorflow as tf
+
+        window, gap = self.window.push(sequence, volts[self.channels])
+        out = self._serve(tf.constant(window[None].astype(np.float32)))
+        return np.concatenate([out["palm_position"].numpy()[0], out["palm_quaternion"].numpy()[0],
+                               out["finger_angles"].numpy()[0]]).astype(np.float64), gap
+
+
+class LiveEstimator:
+    """Frames in, pose records out: validation, demodulation, then each hand's window and model.
+
+    With one run, the model reads channels 0..M-1. With two (``runs`` maps
+    hand -> run), the right hand reads channels 0..6 and the left 7..13
+    (maghand.twohands), and every record names its hand.
+    """
+
+    def __init__(self, runs: dict[str, str | Path], saturation_v: float | None = None, max_fill: int = 5):
+        self.hands = []
+        offset = 0
+        for hand in sorted(runs, key=lambda h: h != "right"):  # right first: channels 0-6
+            probe = HandEstimator(runs[hand], slice(0, 0), None if hand == "auto" else hand, max_fill)
+            probe.channels = slice(offset, offset + probe.n_markers)
+            offset += probe.n_markers
+            self.hands.append(probe)
+        self.n_markers = offset
+        self.frequencies = [f for h in self.hands for f in h.frequencies]
         self.saturation_v = saturation_v
         self.counters = LiveCounters()
         self._rejected_since_accepted = 0
-        self._serve = self.estimator._model.serve
-        self.estimator.predict(np.zeros((1, *self.estimator.window_shape)))  # trace the graph before frames arrive
+
+    @property
+    def metadata(self) -> dict:
+        return self.hands[0].estimator.metadata
 
     def voltages_of(self, frame: protocol.Frame) -> np.ndarray | None:
         """Demodulated (M, 32) V of a frame, or None if it must be rejected (with a warning)."""
         if frame.n_markers != self.n_markers:
             self.counters.rejected_shape += 1
-            warn(f"frame {frame.sequence}: {frame.n_markers} markers, the model expects {self.n_markers}")
+            warn(f"frame {frame.sequence}: {frame.n_markers} markers, the model(s) expect {self.n_markers}")
             return None
         if frame.frame_type == protocol.FRAME_RAW:
             if is_saturated(frame.samples):
@@ -115,33 +149,30 @@ class LiveEstimator:
             return None
         return v
 
-    def process(self, frame: protocol.Frame, arrival_s: float) -> tuple[dict, np.ndarray, np.ndarray] | None:
-        """One pose record (and the frame's voltages and estimated pose vector), or None if rejected."""
-        import tensorflow as tf
-
+    def process(self, frame: protocol.Frame, arrival_s: float) -> tuple[list[dict], np.ndarray, np.ndarray] | None:
+        """Pose records (one per hand), the frame's voltages and the estimates (hands x 32); None if rejected."""
         self.counters.frames_in += 1
         volts = self.voltages_of(frame)
         if volts is None:
             self._rejected_since_accepted += 1
             return None
-        window, gap = self.window.push(frame.sequence, volts)
+        records, estimates = [], []
+        for hand in self.hands:
+            pose, gap = hand.estimate(frame.sequence, volts)
+            estimates.append(pose)
+            records.append({
+                "seq": frame.sequence, "device_time_us": frame.device_time_us, "hand": hand.hand,
+                "latency_ms": round((time.monotonic() - arrival_s) * 1e3, 3),
+                "emitted_monotonic_us": time.monotonic_ns() // 1000,
+                "full_history": hand.window.full_history, "gap_before": gap,
+                "palm_position": pose[:3].round(6).tolist(), "palm_quaternion": pose[3:7].round(6).tolist(),
+                "finger_angles": pose[7:].round(3).tolist(),
+            })
         lost = max(gap - self._rejected_since_accepted, 0)  # rejected frames arrived: not lost on the link
         self._rejected_since_accepted = 0
         self.counters.lost_frames += lost
-        out = self._serve(tf.constant(window[None].astype(np.float32)))
-        position = out["palm_position"].numpy()[0].astype(np.float64)
-        quaternion = out["palm_quaternion"].numpy()[0].astype(np.float64)
-        fingers = out["finger_angles"].numpy()[0].astype(np.float64)
-        now = time.monotonic()
         self.counters.poses_out += 1
-        record = {
-            "seq": frame.sequence, "device_time_us": frame.device_time_us, "hand": self.hand,
-            "latency_ms": round((now - arrival_s) * 1e3, 3), "emitted_monotonic_us": time.monotonic_ns() // 1000,
-            "full_history": self.window.full_history, "gap_before": gap,
-            "palm_position": position.round(6).tolist(), "palm_quaternion": quaternion.round(6).tolist(),
-            "finger_angles": fingers.round(3).tolist(),
-        }
-        return record, volts, np.concatenate([position, quaternion, fingers])
+        return records, volts, np.concatenate(estimates)
 
 
 def warn(message: str) -> None:
@@ -190,7 +221,9 @@ def run(args, on_pose=None, stop_event=None) -> int:
 
     import serial
 
-    live = LiveEstimator(args.model, saturation_v=args.saturation_v, max_fill=args.max_fill)
+    runs = {"auto": args.model} if args.model else {}
+    runs.update({hand: path for hand, path in (("right", args.model_right), ("left", args.model_left)) if path})
+    live = LiveEstimator(runs, saturation_v=args.saturation_v, max_fill=args.max_fill)
     decoder = protocol.CobsFrameDecoder(counters=live.counters.decoder)
     stream = open(args.out, "w") if args.out else sys.stdout
     sinks = PoseSinks(stream, (args.udp_host, args.udp) if args.udp else None)
@@ -199,10 +232,10 @@ def run(args, on_pose=None, stop_event=None) -> int:
         from maghand.streaming import StreamingRecordingWriter
 
         attrs = {"marker_frequencies_hz": list(live.frequencies), "source": "maghand.live.adapter",
-                 "hand": live.hand, "coil_pitch_m": live.estimator.metadata["coil_layout"]["pitch_m"],
-                 "coil_radius_m": live.estimator.metadata["coil_layout"]["radius_m"], "port": args.port}
+                 "hand": "+".join(h.hand for h in live.hands), "coil_pitch_m": live.metadata["coil_layout"]["pitch_m"],
+                 "coil_radius_m": live.metadata["coil_layout"]["radius_m"], "port": args.port}
         recorder = StreamingRecordingWriter(args.record, live.n_markers, attrs,
-                                            extra={"estimate": 32, "device_time_s": 0, "sequence": 0})
+                                            extra={"estimate": 32 * len(live.hands), "device_time_s": 0, "sequence": 0})
     stopping = {"now": False}
 
     def stop(*_):
@@ -231,7 +264,8 @@ def run(args, on_pose=None, stop_event=None) -> int:
         except (serial.SerialException, OSError) as err:
             print(f"adapter: device vanished ({err}); waiting for it to come back", file=sys.stderr, flush=True)
             link.close()
-            live.window.reset()
+            for hand in live.hands:
+                hand.window.reset()
             if not link.open(done):
                 break
             live.counters.reconnects += 1
@@ -244,10 +278,11 @@ def run(args, on_pose=None, stop_event=None) -> int:
             result = live.process(frame, arrival)
             if result is None:
                 continue
-            record, volts, estimate = result
-            sinks.emit(record)
-            if on_pose is not None:
-                on_pose(record)
+            records, volts, estimate = result
+            for record in records:
+                sinks.emit(record)
+                if on_pose is not None:
+                    on_pose(record)
             if recorder is not None:
                 t = max(arrival - session_start, last_time + 1e-6)  # strictly increasing within a burst
                 last_time = t
@@ -273,7 +308,9 @@ def finish(live, sinks, recorder, stream, args) -> int:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--port", required=True, help="serial device path or pyserial URL (socket://, loop://)")
-    parser.add_argument("--model", required=True, type=Path, help="an exported run, e.g. models/paper")
+    parser.add_argument("--model", type=Path, default=None, help="an exported run, e.g. models/paper")
+    parser.add_argument("--model-right", type=Path, default=None, help="two hands: the right hand's run (channels 0-6)")
+    parser.add_argument("--model-left", type=Path, default=None, help="two hands: the left hand's run (channels 7-13)")
     parser.add_argument("--out", type=Path, default=None, help="JSON lines file (default stdout)")
     parser.add_argument("--udp", type=int, default=None, help="also send each pose as a UDP datagram to this port")
     parser.add_argument("--udp-host", default="127.0.0.1", help="UDP destination (default localhost)")
@@ -285,10 +322,14 @@ def main(argv=None) -> int:
     parser.add_argument("--max-poses", type=int, default=None, help="stop after this many poses")
     parser.add_argument("--status", type=float, default=0.0, help="print counters every N seconds")
     args = parser.parse_args(argv)
-    if not (args.model / "savedmodel").exists():
-        print(f"error: {args.model}/savedmodel not found: train a run first (python reproduce/train.py)",
-              file=sys.stderr)
-        return 2
+    models = [m for m in (args.model, args.model_right, args.model_left) if m is not None]
+    if not models or (args.model is not None and len(models) > 1):
+        parser.error("give --model, or --model-right and/or --model-left")
+    for model in models:
+        if not (model / "savedmodel").exists():
+            print(f"error: {model}/savedmodel not found: train a run first (python reproduce/train.py)",
+                  file=sys.stderr)
+            return 2
     if args.view:
         from maghand.live.view import run_with_view
 

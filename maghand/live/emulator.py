@@ -134,6 +134,11 @@ class SocketPort:
 
 def load_session(spec: str, frames: int, seed: int) -> tuple[np.ndarray, list[float]]:
     """Voltages (N, M, 32) V and marker frequencies (Hz) of a simulated protocol or an HDF5 recording."""
+    if spec == "two-hands":
+        from maghand.twohands import simulate_two_hands
+
+        voltages, recs = simulate_two_hands(frames, seed)
+        return voltages, recs["right"].attrs["marker_frequencies_hz"] + recs["left"].attrs["marker_frequencies_hz"]
     if spec in ("paper", "free"):
         from maghand.simulate import Simulator
 
@@ -193,7 +198,8 @@ def main(argv=None) -> int:
     where.add_argument("--pty", action="store_true", help="serve on a new pseudo-terminal")
     where.add_argument("--socket", type=int, metavar="PORT", help="serve socket://HOST:PORT (0: any free port)")
     parser.add_argument("--host", default="127.0.0.1", help="interface for --socket (default localhost only)")
-    parser.add_argument("--session", default="paper", help="'paper', 'free' or a recording .h5")
+    parser.add_argument("--session", default="paper",
+                        help="'paper', 'free', 'two-hands' (14 markers) or a recording .h5")
     parser.add_argument("--frames", type=int, default=498)
     parser.add_argument("--seed", type=int, default=2)
     parser.add_argument("--rate", type=float, default=30.0, help="frames/s (30 to 120)")

@@ -1,0 +1,32 @@
+import numpy as np
+
+from maghand.physics import MarkerSet, Tracker
+from maghand.twohands import MIN_SEPARATION_M, hand_simulators, min_hand_distance, simulate_two_hands, two_hand_poses
+
+
+def test_two_hands_never_interpenetrate():
+    poses = two_hand_poses(3000, seed=1)
+    assert min_hand_distance(poses).min() >= MIN_SEPARATION_M
+    assert np.median(poses["right"][:, 0]) > 0.05 and np.median(poses["left"][:, 0]) < -0.05
+
+
+def test_each_hands_channels_equal_that_hand_simulated_alone():
+    poses = two_hand_poses(20, seed=2)
+    sims = hand_simulators()
+    alone = {side: sims[side].voltages(poses[side], noise=False) for side in sims}
+    # one tracker with all 14 markers at once, independently of the per-hand simulators
+    freqs = sims["right"].tracker.markers.frequencies_hz + sims["left"].tracker.markers.frequencies_hz
+    tracker = Tracker(sims["right"].tracker.coils, sims["right"].tracker.excitation, MarkerSet(frequencies_hz=freqs))
+    positions = np.concatenate([sims[s].marker_poses(poses[s])[0] for s in ("right", "left")], axis=1)
+    axes = np.concatenate([sims[s].marker_poses(poses[s])[1] for s in ("right", "left")], axis=1)
+    together = tracker.voltages(positions, axes)
+    np.testing.assert_allclose(together[:, :7], alone["right"], rtol=1e-12)
+    np.testing.assert_allclose(together[:, 7:], alone["left"], rtol=1e-12)
+
+
+def test_two_hand_session_scored_per_hand():
+    combined, recs = simulate_two_hands(60, seed=3)
+    assert combined.shape == (60, 14, 32)
+    assert recs["left"].attrs["hand"] == "left" and recs["right"].n_markers == 7
+    np.testing.assert_array_equal(combined[:, 7:], recs["left"].voltages)
+    assert len(set(recs["right"].attrs["marker_frequencies_hz"]) & set(recs["left"].attrs["marker_frequencies_hz"])) == 0
