@@ -65,7 +65,11 @@ def evaluate_run(run_dir: Path, results_dir: Path, data: Path | None = None, tru
     results_dir.mkdir(parents=True, exist_ok=True)
     (results_dir / "metrics.json").write_text(json.dumps(report, indent=2))
     _errors_table(scored, rec, errors).to_csv(results_dir / "errors.csv", index=False, float_format="%.6g")
-    (results_dir / "README.md").write_text(results_readme(report, meta, Path(run_dir).name))
+    readme = results_readme(report, meta, Path(run_dir).name)
+    discussion = results_dir / "discussion.md"  # hand-written reading of the numbers, kept across re-runs
+    if discussion.exists():
+        readme += "\n" + discussion.read_text()
+    (results_dir / "README.md").write_text(readme)
 
     if (results_dir / "history.csv").exists():
         plots.plot_loss_history(pd.read_csv(results_dir / "history.csv", index_col="epoch"),

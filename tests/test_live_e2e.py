@@ -118,3 +118,21 @@ def test_two_hands_one_model_per_hand(quick_run, tmp_path):
                                                                              "--model-left", model))
     assert counters["poses_out"] == 30
     assert [p["hand"] for p in poses[:4]] == ["right", "left", "right", "left"]
+
+
+def test_view_mode_runs_headless(quick_run, tmp_path):
+    env = {**os.environ, "MPLBACKEND": "Agg"}
+    emulator, port = start_emulator("--frames", "40", "--rate", "60", "--pty")
+    out = tmp_path / "poses.jsonl"
+    adapter = subprocess.Popen([sys.executable, "-m", "maghand.live.adapter", "--port", port, "--model",
+                                str(quick_run["model_dir"]), "--out", str(out), "--view", "--max-poses", "40",
+                                "--duration", "20"], cwd=ROOT, stderr=subprocess.PIPE, text=True, env=env)
+    for line in adapter.stderr:
+        if "adapter: reading" in line:
+            break
+    emulator.stdin.write("go\n")
+    emulator.stdin.flush()
+    _, err = adapter.communicate(timeout=40)
+    emulator.wait(timeout=10)
+    assert adapter.returncode == 0, err[-2000:]
+    assert counters_of(err)["poses_out"] == 40
