@@ -8,27 +8,18 @@ Prints medians over repeats (this is a shared machine: single timings mislead).
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from _common import median_time  # noqa: E402
 
 from maghand.config import load_config  # noqa: E402
 from maghand.simulate import Simulator  # noqa: E402
 from maghand.synthesis import simulate_paper_sessions  # noqa: E402
-
-
-def timed(fn, repeats):
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times), times
 
 
 def main(argv=None) -> int:
@@ -39,14 +30,14 @@ def main(argv=None) -> int:
     sim = Simulator()
     pose = sim.session("free", args.frames, seed=0).pose_true
     positions, axes = sim.marker_poses(pose)
-    median, _ = timed(lambda: sim.marker_voltages(positions, axes), args.repeats)
+    median, _ = median_time(lambda: sim.marker_voltages(positions, axes), args.repeats)
     print(f"physics only (marker_voltages), {args.frames} frames: median {median * 1e3:.0f} ms "
           f"= {args.frames / median:,.0f} frames/s")
-    median, _ = timed(lambda: sim.voltages(pose, noise=False), args.repeats)
+    median, _ = median_time(lambda: sim.voltages(pose, noise=False), args.repeats)
     print(f"pose -> voltages (kinematics + physics): {args.frames / median:,.0f} frames/s")
     config = load_config()
     with tempfile.TemporaryDirectory() as tmp:
-        median, times = timed(lambda: simulate_paper_sessions(config, Path(tmp)), args.repeats)
+        median, times = median_time(lambda: simulate_paper_sessions(config, Path(tmp)), args.repeats)
     print(f"both paper sessions (5120 + 498 frames, motion + physics + noise + HDF5): median {median:.2f} s "
           f"(runs: {', '.join(f'{t:.2f}' for t in times)})")
     return 0

@@ -80,7 +80,7 @@ def evaluate_run(run_dir: Path, results_dir: Path, data: Path | None = None, tru
     layout = CoilArray(pitch=rec.attrs["coil_pitch_m"], radius=rec.attrs["coil_radius_m"])
     truth_pose = rec.pose_true if rec.pose_true is not None else rec.pose
     plots.plot_estimated_skeletons(layout, hand.forward(truth_pose[picks]), hand.forward(estimate[picks]),
-                                   range(len(picks)), results_dir / "skeletons.png")
+                                   range(len(picks)), results_dir / "skeletons.png", labels=picks)
     return results_dir
 
 

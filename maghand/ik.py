@@ -97,23 +97,60 @@ class HandIK(_WarmStartedFit):
 
 
 class DirectFit(_WarmStartedFit):
-    """Fit hand poses straight to the raw voltages (N, M, 32) through kinematics and physics."""
+    """Fit hand poses straight to the raw voltages (N, M, 32) through kinematics and physics.
 
-    def __init__(self, sim: Simulator | None = None, prior_deg: float = 30.0, start: np.ndarray | None = None):
+    A local fit needs a start in the right basin: the first frame, and any
+    frame whose fit is poor (reduced chi-square above ``chi2_limit``), is
+    started from the two-step route (whose marker inverse searches globally).
+    """
+
+    def __init__(self, sim: Simulator | None = None, prior_deg: float = 30.0, start: np.ndarray | None = None,
+                 chi2_limit: float = 4.0):
         self.sim = sim or Simulator()
         super().__init__(self.sim.hand, prior_deg, start)
         self.sigma = self.sim.noise_std.ravel()
+        self.chi2_limit = chi2_limit
+        self.restarts = 0
+        self._two_step = None
 
-    def fit(self, voltages: np.ndarray) -> np.ndarray:
-        """Pose vector (32,) from one frame of voltages (M, 32) V."""
+    def _residuals(self, voltages):
         target = np.asarray(voltages, dtype=float).ravel()
 
         def residuals(poses):
             model = self.sim.voltages(poses, noise=False).reshape(len(poses), -1)
             return (model - target) / self.sigma
 
-        return self._solve(residuals)
+        return residuals
+
+    def _chi2(self, pose, residuals) -> float:
+        return float(np.sum(residuals(pose[None]) ** 2) / (len(self.sigma) - 31))
+
+    def fit(self, voltages: np.ndarray, restart: bool = False) -> np.ndarray:
+        """Pose vector (32,) from one frame of voltages (M, 32) V."""
+        residuals = self._residuals(voltages)
+        if restart:
+            self._restart_from_two_step(voltages)
+        pose = self._solve(residuals)
+        if not restart and self._chi2(pose, residuals) > self.chi2_limit:
+            self._restart_from_two_step(voltages)
+            retry = self._solve(residuals)
+            pose = retry if self._chi2(retry, residuals) < self._chi2(pose, residuals) else pose
+            self.previous = pose
+        return pose
+
+    def _restart_from_two_step(self, voltages) -> None:
+        from maghand.inverse import MarkerInverse
+
+        if self._two_step is None:
+            self._two_step = (MarkerInverse(self.sim), HandIK(self.hand, self.prior_deg))
+        inverse, ik = self._two_step
+        inverse.reset()
+        ik.reset(self.previous)
+        self.previous = ik.fit(inverse.fit(voltages))
+        self.restarts += 1
 
     def fit_session(self, voltages: np.ndarray, start: np.ndarray | None = None) -> np.ndarray:
+        """Fit every frame in order; without ``start`` the first frame starts from the two-step route."""
         self.reset(start)
-        return np.array([self.fit(v) for v in voltages])
+        self.restarts = 0
+        return np.array([self.fit(v, restart=(k == 0 and start is None)) for k, v in enumerate(voltages)])

@@ -139,9 +139,14 @@ def plot_error_figure(frames: np.ndarray, errors: dict, path: Path, full_history
     return _save(fig, path)
 
 
-def plot_estimated_skeletons(layout: CoilArray, kin_true: dict, kin_est: dict, frames, path: Path) -> Path:
-    """Estimated (orange) and true (blue) hand skeletons over the coil array for a few frames."""
+def plot_estimated_skeletons(layout: CoilArray, kin_true: dict, kin_est: dict, frames, path: Path,
+                             labels=None) -> Path:
+    """Estimated (orange) and true (blue) hand skeletons over the coil array for a few frames.
+
+    ``frames`` index the kinematics arrays; ``labels`` (default: the same) title each panel.
+    """
     frames = list(frames)
+    labels = frames if labels is None else list(labels)
     fig = plt.figure(figsize=(5 * len(frames), 5))
     for k, frame in enumerate(frames):
         ax = fig.add_subplot(1, len(frames), k + 1, projection="3d")
@@ -149,7 +154,7 @@ def plot_estimated_skeletons(layout: CoilArray, kin_true: dict, kin_est: dict, f
         draw_skeleton_3d(ax, kin_true, frame, color="tab:blue", label="truth", markers=False)
         draw_skeleton_3d(ax, kin_est, frame, color="tab:orange", label="estimate", markers=False, alpha=0.9)
         ax.set(xlabel="x (mm)", ylabel="y (mm)", zlabel="z (mm)", xlim=(-130, 130), ylim=(-130, 130), zlim=(0, 200),
-               title=f"frame {frame}")
+               title=f"frame {labels[k]}")
         ax.view_init(elev=25, azim=-60)
         ax.legend(fontsize=8)
     fig.suptitle("Estimated and true hand skeletons (evaluation session)")

@@ -193,6 +193,7 @@ def export_savedmodel(palm: keras.Model, fingers: keras.Model, path: Path) -> Pa
             self.palm, self.fingers = palm, fingers
 
         @tf.function(input_signature=[window])
+        @tf.autograph.experimental.do_not_convert  # plain tensor ops; no Python control flow to convert
         def serve(self, voltages):
             palm_out = self.palm(voltages, training=False)
             quaternion = palm_out[:, 3:7] / tf.norm(palm_out[:, 3:7], axis=1, keepdims=True)
