@@ -30,6 +30,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--runs", nargs="+", default=["paper", "paper_d4", "all8"])
     parser.add_argument("--results-dir", type=Path, default=Path("results"))
+    parser.add_argument("--models-dir", type=Path, default=Path("models"))
     parser.add_argument("--out", type=Path, default=Path("results/symmetry"))
     args = parser.parse_args(argv)
     import matplotlib
@@ -51,6 +52,15 @@ def main(argv=None) -> int:
     lines = ["# Both hands, every entry edge", "", "Written by `reproduce/symmetry.py`: median errors on 8 simulated "
              "evaluation sessions (498 frames each, against the recorded ground truth), one per hand and entry edge.",
              ""]
+    for run in tables:
+        meta_path = args.models_dir / run / "metadata.json"
+        if meta_path.exists():
+            meta = json.loads(meta_path.read_text())
+            data = meta["training_data"]
+            lines.append(f"- `{run}`: {meta['config']['training']['epochs']} epochs, {data['train_windows']} training "
+                         f"windows (augmentation: {data.get('augmentation', 'none')}), "
+                         f"batch {meta['config']['training']['batch_size']}.")
+    lines.append("")
     for key, (label, scale) in MEASURES.items():
         lines += [f"## {label}", "", "| condition | " + " | ".join(LABELS.get(r, r) for r in tables) + " |",
                   "|---|" + "---|" * len(tables)]
