@@ -179,6 +179,8 @@ def export_savedmodel(palm: keras.Model, fingers: keras.Model, path: Path) -> Pa
     ``palm_quaternion`` (batch, 4) unit-norm xyzw with w >= 0, and
     ``finger_angles`` (batch, 25) degrees.
 
+    The endpoint is XLA-compiled (``jit_compile=True``); the loading TensorFlow
+    needs XLA, which the standard CPU and GPU wheels include.
     Written with ``tf.saved_model.save`` on a small ``tf.Module`` rather than
     ``keras.export.ExportArchive``: the latter stores every weight twice on
     the TensorFlow backend (keras-team/keras#23553), doubling the artifact.
@@ -192,7 +194,9 @@ def export_savedmodel(palm: keras.Model, fingers: keras.Model, path: Path) -> Pa
             super().__init__(name="maghand")
             self.palm, self.fingers = palm, fingers
 
-        @tf.function(input_signature=[window])
+        # XLA: 1.9 ms instead of 2.4 ms per window, 3,700 instead of 1,600 windows/s batched
+        # (benchmarks/bench_infer.py); each new batch size compiles once.
+        @tf.function(input_signature=[window], jit_compile=True)
         @tf.autograph.experimental.do_not_convert  # plain tensor ops; no Python control flow to convert
         def serve(self, voltages):
             palm_out = self.palm(voltages, training=False)
