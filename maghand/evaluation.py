@@ -23,9 +23,9 @@ MEASURE_LABELS = {"palm_position_m": "palm position (m)", "palm_rotation_quat": 
 
 
 def _eval_recording(run_dir: Path, data: Path | None):
-    meta = json.loads((run_dir / "metadata.json").read_text()) if (run_dir / "metadata.json").exists() else None
-    if meta is None:
+    if not (run_dir / "metadata.json").exists():
         raise FileNotFoundError(f"{run_dir}/metadata.json: no trained run here; run reproduce/train.py first")
+    meta = json.loads((run_dir / "metadata.json").read_text())
     if data is None:
         _, data = ensure_paper_data(meta["config"])
     return meta, Path(data), dataset.load(data)

@@ -109,6 +109,11 @@ class PoseEstimator:
         self._model = tf.saved_model.load(str(saved))
         self.window_shape = tuple(self.metadata["input_shape"])
 
+    @property
+    def serve(self):
+        """The SavedModel's ``serve`` function: float32 tensor (batch, 6, M, 32) -> dict of tensors."""
+        return self._model.serve
+
     def predict_parts(self, voltage_windows: np.ndarray, batch_size: int = 1024) -> dict[str, np.ndarray]:
         """The SavedModel's named outputs for windows (N, 6, M, 32) V."""
         x = np.asarray(voltage_windows, dtype=np.float32)

@@ -77,17 +77,17 @@ class PoseSinks:
 class HandEstimator:
     """One hand's model on its own marker channels, with its own 6-frame window."""
 
-    def __init__(self, run_dir: str | Path, channels: slice, hand: str | None = None, max_fill: int = 5):
+    def __init__(self, run_dir: str | Path, first_channel: int = 0, hand: str | None = None, max_fill: int = 5):
         from maghand.model import load
 
         self.estimator = load(run_dir)
         meta = self.estimator.metadata
-        self.channels = channels
         self.n_markers = meta["input_shape"][1]
+        self.channels = slice(first_channel, first_channel + self.n_markers)
         self.frequencies = meta["marker_frequencies_hz"]
         self.hand = hand or meta.get("hand", "right")
         self.window = FrameWindow(meta["input_shape"][0] - 1, max_fill)
-        self._serve = self.estimator._model.serve
+        self._serve = self.estimator.serve
         self.estimator.predict(np.zeros((1, *self.estimator.window_shape)))  # trace the graph before frames arrive
 
     def estimate(self, sequence: int, volts: np.ndarray) -> tuple[np.ndarray, int]:
@@ -110,13 +110,10 @@ class LiveEstimator:
 
     def __init__(self, runs: dict[str, str | Path], saturation_v: float | None = None, max_fill: int = 5):
         self.hands = []
-        offset = 0
         for hand in sorted(runs, key=lambda h: h != "right"):  # right first: channels 0-6
-            probe = HandEstimator(runs[hand], slice(0, 0), None if hand == "auto" else hand, max_fill)
-            probe.channels = slice(offset, offset + probe.n_markers)
-            offset += probe.n_markers
-            self.hands.append(probe)
-        self.n_markers = offset
+            first = self.hands[-1].channels.stop if self.hands else 0
+            self.hands.append(HandEstimator(runs[hand], first, None if hand == "auto" else hand, max_fill))
+        self.n_markers = self.hands[-1].channels.stop
         self.frequencies = [f for h in self.hands for f in h.frequencies]
         self.saturation_v = saturation_v
         self.counters = LiveCounters()
