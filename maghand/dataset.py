@@ -6,6 +6,11 @@
 | pose        | (N, 32) float64      | recorded ground truth (NaN where invalid) |
 | valid       | (N,) bool            | ground truth usable                       |
 | pose_true   | (N, 32) float64      | simulated recordings only: exact pose     |
+
+Optional per-frame extras (``Recording.extras``) are stored as further datasets under
+``extras/``: simulated sessions carry ``finger_angles_leap_raw_deg`` (N, 25), the finger
+angles as a Leap/Unity pipeline delivers them (0..360 degrees), so that the paper's unwrap
+step has real input.
 """
 
 from __future__ import annotations
@@ -40,6 +45,7 @@ class Recording:
     valid: np.ndarray
     pose_true: np.ndarray | None = None
     attrs: dict = field(default_factory=dict)
+    extras: dict = field(default_factory=dict)
 
     def __post_init__(self):
         self.time = np.asarray(self.time, dtype=np.float64)
@@ -68,7 +74,8 @@ class Recording:
     def subset(self, frames: np.ndarray | slice) -> "Recording":
         """A recording of the selected frames (same attributes)."""
         return Recording(self.time[frames], self.voltages[frames], self.pose[frames], self.valid[frames],
-                         None if self.pose_true is None else self.pose_true[frames], dict(self.attrs))
+                         None if self.pose_true is None else self.pose_true[frames], dict(self.attrs),
+                         {k: np.asarray(v)[frames] for k, v in self.extras.items()})
 
 
 def _fail(source, name, message):
@@ -101,6 +108,9 @@ def validate(rec: Recording, source: str) -> None:
         _fail(source, "pose", "finger angles (columns 7-31) must lie in (-180, 180] degrees")
     if rec.pose_true is not None and rec.pose_true.shape != (n, POSE_SIZE):
         _fail(source, "pose_true", f"expected shape ({n}, {POSE_SIZE}), got {rec.pose_true.shape}")
+    for name, values in rec.extras.items():
+        if np.shape(values)[:1] != (n,):
+            _fail(source, f"extras/{name}", f"expected {n} frames, got shape {np.shape(values)}")
     freqs = rec.attrs.get("marker_frequencies_hz")
     if freqs is not None and len(np.atleast_1d(freqs)) != rec.voltages.shape[1]:
         _fail(source, "marker_frequencies_hz",
@@ -118,6 +128,8 @@ def save(rec: Recording, path: str | Path) -> Path:
         f.create_dataset("valid", data=rec.valid)
         if rec.pose_true is not None:
             f.create_dataset("pose_true", data=rec.pose_true, compression="gzip", compression_opts=4)
+        for name, values in rec.extras.items():
+            f.create_dataset(f"extras/{name}", data=values, compression="gzip", compression_opts=4)
         attrs = {"format_version": FORMAT_VERSION, **rec.attrs}
         for key, value in attrs.items():
             f.attrs[key] = json.dumps(value) if isinstance(value, dict) else value
@@ -160,8 +172,9 @@ def load(path: str | Path) -> Recording:
             _fail(path, "format_version", f"expected {FORMAT_VERSION}, got {attrs['format_version']}")
         arrays = {name: f[name][()] for name in ("time", "voltages", "pose", "valid")}
         pose_true = f["pose_true"][()] if "pose_true" in f else None
+        extras = {name: f["extras"][name][()] for name in f["extras"]} if "extras" in f else {}
     try:
-        return Recording(**arrays, pose_true=pose_true, attrs=attrs)
+        return Recording(**arrays, pose_true=pose_true, attrs=attrs, extras=extras)
     except RecordingError as err:
         raise RecordingError(str(err).replace("<in memory>", str(path))) from None
 

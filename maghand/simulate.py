@@ -11,9 +11,10 @@ from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
+from maghand.angles import to_leap_degrees
 from maghand.dataset import Recording
 from maghand.groundtruth import GroundTruthModel
-from maghand.hand import HandModel
+from maghand.hand import FINGER_SLICE, HandModel
 from maghand.layout import CoilArray
 from maghand.motion import generate
 from maghand.physics import ExcitationCoil, MarkerSet, Tracker
@@ -162,7 +163,9 @@ class Simulator:
             "simulator_config": self.config.to_dict(),
         }
         time = np.arange(n_frames) / self.config.rate_hz
-        return Recording(time, volts, pose, valid, pose_true=pose_true, attrs=attrs)
+        leap_raw = to_leap_degrees(pose[:, FINGER_SLICE])  # NaN stays NaN where the frame is invalid
+        return Recording(time, volts, pose, valid, pose_true=pose_true, attrs=attrs,
+                         extras={"finger_angles_leap_raw_deg": leap_raw})
 
     def with_changes(self, **changes) -> "Simulator":
         """A simulator with some configuration fields replaced."""

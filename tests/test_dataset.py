@@ -89,3 +89,14 @@ def test_ground_truth_noise_and_dropouts():
     assert np.isclose(pos_err.std(), gt.position_std_m, rtol=0.1)
     finger_err = angle_difference_deg(rec.pose[ok, 7:], rec.pose_true[ok, 7:])
     assert 0.5 * gt.finger_std_deg < np.sqrt((finger_err**2).mean()) < 1.5 * gt.finger_std_deg
+
+
+def test_leap_raw_export_unwraps_to_the_recorded_angles(tmp_path, recording):
+    from maghand.preprocess import unwrap_leap_angles
+
+    raw = recording.extras["finger_angles_leap_raw_deg"]
+    ok = recording.valid
+    assert np.all((raw[ok] >= 0) & (raw[ok] < 360)) and (raw[ok] > 180).any()  # negative angles really wrap
+    np.testing.assert_allclose(unwrap_leap_angles(raw[ok]), recording.pose[ok, 7:], atol=1e-9)
+    back = dataset.load(dataset.save(recording, tmp_path / "x.h5"))
+    np.testing.assert_array_equal(back.extras["finger_angles_leap_raw_deg"], raw)
