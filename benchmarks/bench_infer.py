@@ -38,7 +38,19 @@ def main(argv=None) -> int:
     if not (run / "savedmodel").exists():
         print(f"{run}/savedmodel not found: train it first (python reproduce/train.py [--quick])")
         return 2
-    flops = sum(flops_per_window(keras.saving.load_model(run / f"{p}.keras")) for p in ("palm", "fingers"))
+    keras_files = [run / f"{p}.keras" for p in ("palm", "fingers")]
+    if all(f.exists() for f in keras_files):
+        flops = sum(flops_per_window(keras.saving.load_model(f)) for f in keras_files)
+    else:  # a clone holds only the SavedModel: rebuild the architecture from the run's configuration
+        import json
+
+        from maghand.model import build_network
+
+        meta = json.loads((run / "metadata.json").read_text())
+        _, markers, _ = meta["input_shape"]
+        flops = sum(flops_per_window(build_network(meta["config"]["model"], n, markers,
+                                                   meta["config"]["preprocess"]["history"], "net"))
+                    for n in (7, 25))
     model = tf.saved_model.load(str(run / "savedmodel"))
     rng = np.random.default_rng(0)
     one = tf.constant(rng.normal(size=(1, 6, 7, 32)).astype("float32") * 1e-3)
