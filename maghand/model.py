@@ -92,6 +92,12 @@ def _all_layers(model):
             yield layer
 
 
+def pose_vector(parts: dict) -> np.ndarray:
+    """Pose vectors (..., 32) float64 from the SavedModel's named outputs (arrays, tensors or lists)."""
+    return np.concatenate([np.asarray(parts[k], dtype=np.float64)
+                           for k in ("palm_position", "palm_quaternion", "finger_angles")], axis=-1)
+
+
 class PoseEstimator:
     """A trained run for downstream code: raw voltage windows in, pose vectors out.
 
@@ -126,8 +132,7 @@ class PoseEstimator:
 
     def predict(self, voltage_windows: np.ndarray) -> np.ndarray:
         """Pose vectors (N, 32): palm position m, quaternion xyzw, 25 finger angles in degrees."""
-        p = self.predict_parts(voltage_windows)
-        return np.concatenate([p["palm_position"], p["palm_quaternion"], p["finger_angles"]], axis=1).astype(np.float64)
+        return pose_vector(self.predict_parts(voltage_windows))
 
 
 def load(run_dir: str | Path) -> PoseEstimator:

@@ -44,8 +44,6 @@ class Split:
     y_train: np.ndarray
     x_test: np.ndarray
     y_test: np.ndarray
-    train_frames: np.ndarray
-    test_frames: np.ndarray
 
 
 def split_sessions(recs: list[Recording], config: dict) -> Split:
@@ -77,8 +75,7 @@ def split_session(rec: Recording, config: dict) -> Split:
         test_frames, train_frames = np.sort(shuffled[:n_test]), np.sort(shuffled[n_test:])
     else:
         raise TrainingError(f"unknown test_split {train_cfg['test_split']!r}; expected 'tail' or 'random'")
-    return Split(windows[train_frames], rec.pose[train_frames], windows[test_frames], rec.pose[test_frames],
-                 train_frames, test_frames)
+    return Split(windows[train_frames], rec.pose[train_frames], windows[test_frames], rec.pose[test_frames])
 
 
 def check_recording(rec: Recording, config: dict, source: str) -> None:

@@ -27,7 +27,7 @@ import numpy as np  # noqa: E402
 from maghand import dataset  # noqa: E402
 from maghand.config import load_config  # noqa: E402
 from maghand.crlb import hand_bound, marker_bound_map  # noqa: E402
-from maghand.dataset import history_windows  # noqa: E402
+from maghand.evaluation import predict_recording  # noqa: E402
 from maghand.ik import DirectFit, HandIK  # noqa: E402
 from maghand.inverse import MarkerInverse  # noqa: E402
 from maghand.metrics import per_frame_errors  # noqa: E402
@@ -49,10 +49,8 @@ def estimate_all(rec, run_dir: Path, sim) -> dict:
     from maghand.model import load
 
     cnn = load(run_dir)
-    meta = cnn.metadata
-    windows = history_windows(rec.voltages, meta["input_shape"][0] - 1, meta["history_padding"])
     out = {}
-    pose, seconds = timed(lambda: cnn.predict(windows))
+    pose, seconds = timed(lambda: predict_recording(cnn, rec))
     out["CNN"] = (pose, len(rec.voltages) / seconds)
     inverse, ik = MarkerInverse(sim), HandIK(sim.hand)
     fits, t1 = timed(lambda: inverse.fit_session(rec.voltages))

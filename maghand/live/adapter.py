@@ -32,6 +32,7 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 from maghand.live import protocol  # noqa: E402
 from maghand.live.demodulate import demodulate_block, is_saturated  # noqa: E402
 from maghand.live.window import FrameWindow  # noqa: E402
+from maghand.model import pose_vector  # noqa: E402
 
 
 @dataclass
@@ -96,8 +97,7 @@ class HandEstimator:
 
         window, gap = self.window.push(sequence, volts[self.channels])
         out = self._serve(tf.constant(window[None].astype(np.float32)))
-        return np.concatenate([out["palm_position"].numpy()[0], out["palm_quaternion"].numpy()[0],
-                               out["finger_angles"].numpy()[0]]).astype(np.float64), gap
+        return pose_vector({k: v.numpy()[0] for k, v in out.items()}), gap
 
 
 class LiveEstimator:

@@ -5,8 +5,6 @@ from __future__ import annotations
 import queue
 import threading
 
-import numpy as np
-
 
 def run_with_view(args, run) -> int:
     """Run the adapter loop in a worker thread and draw its latest pose in the main thread."""
@@ -14,6 +12,7 @@ def run_with_view(args, run) -> int:
 
     from maghand.hand import HandModel
     from maghand.layout import CoilArray
+    from maghand.model import pose_vector
     from maghand.plots import draw_coil_array_3d, draw_skeleton_3d
 
     latest: queue.Queue = queue.Queue(maxsize=1)
@@ -41,7 +40,7 @@ def run_with_view(args, run) -> int:
             except queue.Empty:
                 plt.pause(0.01)
                 continue
-            pose = np.concatenate([record["palm_position"], record["palm_quaternion"], record["finger_angles"]])
+            pose = pose_vector(record)
             hand = HandModel(side=record.get("hand", "right"))
             ax.cla()
             draw_coil_array_3d(ax, layout)
