@@ -200,3 +200,11 @@ def history_windows(voltages: np.ndarray, history: int = HISTORY, padding: str =
     elif padding != "edge":
         raise ValueError(f"unknown history padding {padding!r}; expected 'edge' or 'zeros'")
     return windows
+
+
+def import_session(im3d_log, motive_csv, leap_log, **options) -> Recording:
+    """A Recording merged from logs recorded elsewhere: an IM3D frame log, a Motive rigid-body CSV and a
+    Leap CSV/JSON log, aligned to the IM3D frames (options and formats: :mod:`maghand.importers`)."""
+    from maghand.importers import import_session as merge_logs
+
+    return merge_logs(im3d_log, motive_csv, leap_log, **options)

@@ -22,11 +22,15 @@ from maghand.hand import POSE_SIZE
 from maghand.layout import N_COILS
 
 
+STANDARD = ("time", "voltages", "pose", "valid")
+
+
 class StreamingRecordingWriter:
     """Append frames to an HDF5 recording of DESIGN's format, crash-safe.
 
     Besides the standard fields it can carry extra per-frame columns
-    (``extra={"estimate": 32, "device_time_s": 0}``: width, 0 for a scalar).
+    (``extra={"estimate": 32, "device_time_s": 0}``: width, 0 for a scalar),
+    stored under ``extras/`` where :func:`maghand.dataset.load` finds them.
     """
 
     def __init__(self, path: str | Path, n_markers: int, attrs: dict, extra: dict[str, int] | None = None,
@@ -40,8 +44,8 @@ class StreamingRecordingWriter:
         for name, width in (extra or {}).items():
             shapes[name], dtypes[name] = ((width,) if width else ()), "f8"
         self._datasets = {
-            name: self._file.create_dataset(name, shape=(0, *shape), maxshape=(None, *shape), dtype=dtypes[name],
-                                            chunks=(256, *shape))
+            name: self._file.create_dataset(name if name in STANDARD else f"extras/{name}", shape=(0, *shape),
+                                            maxshape=(None, *shape), dtype=dtypes[name], chunks=(256, *shape))
             for name, shape in shapes.items()
         }
         for key, value in {"format_version": FORMAT_VERSION, **attrs}.items():
@@ -55,6 +59,10 @@ class StreamingRecordingWriter:
         """Queue one frame: every dataset's value by name (time s, voltages V, pose, valid, extras)."""
         for name, rows in self._pending.items():
             rows.append(columns[name])
+        self.flush_if_due()
+
+    def flush_if_due(self) -> None:
+        """Flush if ``flush_interval_s`` has passed since the last flush (call it also while no frames arrive)."""
         if time.monotonic() - self._last_flush >= self.flush_interval_s:
             self.flush()
 

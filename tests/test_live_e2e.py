@@ -108,7 +108,7 @@ def dataset_sequences(path):
     import h5py
 
     with h5py.File(path, "r", libver="latest", swmr=True) as f:
-        return f["sequence"][()].astype(int).tolist()
+        return f["extras/sequence"][()].astype(int).tolist()
 
 
 def test_two_hands_one_model_per_hand(quick_run, tmp_path):

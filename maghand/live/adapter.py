@@ -32,7 +32,6 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 from maghand.live import protocol  # noqa: E402
 from maghand.live.demodulate import demodulate_block, is_saturated  # noqa: E402
 from maghand.live.window import FrameWindow  # noqa: E402
-from maghand.model import pose_vector  # noqa: E402
 
 
 @dataclass
@@ -95,6 +94,8 @@ class HandEstimator:
         """Pose vector (32,) for the newest frame, and the sequence gap before it."""
         import tensorflow as tf
 
+        from maghand.model import pose_vector
+
         window, gap = self.window.push(sequence, volts[self.channels])
         out = self._serve(tf.constant(window[None].astype(np.float32)))
         return pose_vector({k: v.numpy()[0] for k, v in out.items()}), gap
@@ -125,26 +126,7 @@ class LiveEstimator:
 
     def voltages_of(self, frame: protocol.Frame) -> np.ndarray | None:
         """Demodulated (M, 32) V of a frame, or None if it must be rejected (with a warning)."""
-        if frame.n_markers != self.n_markers:
-            self.counters.rejected_shape += 1
-            warn(f"frame {frame.sequence}: {frame.n_markers} markers, the model(s) expect {self.n_markers}")
-            return None
-        if frame.frame_type == protocol.FRAME_RAW:
-            if is_saturated(frame.samples):
-                self.counters.rejected_saturated += 1
-                warn(f"frame {frame.sequence}: ADC saturated, frame rejected")
-                return None
-            return demodulate_block(frame.samples, self.frequencies, frame.sample_rate_hz, frame.volts_per_lsb)
-        v = frame.voltages
-        if not np.all(np.isfinite(v)):
-            self.counters.rejected_nonfinite += 1
-            warn(f"frame {frame.sequence}: NaN or infinite voltages, frame rejected")
-            return None
-        if self.saturation_v is not None and np.any(np.abs(v) >= self.saturation_v):
-            self.counters.rejected_saturated += 1
-            warn(f"frame {frame.sequence}: voltage at the saturation level, frame rejected")
-            return None
-        return v
+        return frame_voltages(frame, self.n_markers, self.frequencies, self.counters, self.saturation_v)
 
     def process(self, frame: protocol.Frame, arrival_s: float) -> tuple[list[dict], np.ndarray, np.ndarray] | None:
         """Pose records (one per hand), the frame's voltages and the estimates (hands x 32); None if rejected."""
@@ -172,8 +154,34 @@ class LiveEstimator:
         return records, volts, np.concatenate(estimates)
 
 
-def warn(message: str) -> None:
-    print(f"adapter: warning: {message}", file=sys.stderr, flush=True)
+def frame_voltages(frame: protocol.Frame, n_markers: int, frequencies, counters: LiveCounters,
+                   saturation_v: float | None = None, who: str = "adapter") -> np.ndarray | None:
+    """Demodulated (M, 32) V of a decoded frame, or None (counted, with a warning) if it must be rejected:
+    wrong marker count, saturated ADC block, NaN/inf values or values at the saturation level."""
+    if frame.n_markers != n_markers:
+        counters.rejected_shape += 1
+        warn(f"frame {frame.sequence}: {frame.n_markers} markers, expected {n_markers}", who)
+        return None
+    if frame.frame_type == protocol.FRAME_RAW:
+        if is_saturated(frame.samples):
+            counters.rejected_saturated += 1
+            warn(f"frame {frame.sequence}: ADC saturated, frame rejected", who)
+            return None
+        return demodulate_block(frame.samples, frequencies, frame.sample_rate_hz, frame.volts_per_lsb)
+    v = frame.voltages
+    if not np.all(np.isfinite(v)):
+        counters.rejected_nonfinite += 1
+        warn(f"frame {frame.sequence}: NaN or infinite voltages, frame rejected", who)
+        return None
+    if saturation_v is not None and np.any(np.abs(v) >= saturation_v):
+        counters.rejected_saturated += 1
+        warn(f"frame {frame.sequence}: voltage at the saturation level, frame rejected", who)
+        return None
+    return v
+
+
+def warn(message: str, who: str = "adapter") -> None:
+    print(f"{who}: warning: {message}", file=sys.stderr, flush=True)
 
 
 class SerialLink:
@@ -199,6 +207,15 @@ class SerialLink:
         first = self.port.read(1)
         if not first:
             return b""
+        if "://" in self.url:
+            # pyserial's URL handlers (socket://, rfc2217://) report in_waiting as 0 or 1, not a byte count,
+            # so draining by in_waiting would read one byte per call (~2.5 ms per 1 kB frame, measured);
+            # a zero-timeout read returns everything already received instead.
+            self.port.timeout = 0
+            try:
+                return first + self.port.read(1 << 16)
+            finally:
+                self.port.timeout = 0.05
         waiting = self.port.in_waiting
         return first + (self.port.read(waiting) if waiting else b"")
 

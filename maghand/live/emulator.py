@@ -161,11 +161,17 @@ def packets(voltages: np.ndarray, frequencies, frame_type: int, sequence: int, t
 
 
 def play(port, voltages: np.ndarray, frequencies, rate_hz: float, frame_type: int, faults: Faults,
-         seed: int = 0, loop: bool = False, max_frames: int | None = None, log=sys.stderr) -> int:
-    """Stream frames in real time (absolute schedule, no drift); returns frames played."""
+         seed: int = 0, loop: bool = False, max_frames: int | None = None, log=sys.stderr,
+         start: float | None = None, stamp_us=None) -> int:
+    """Stream frames in real time (absolute schedule, no drift); returns frames played.
+
+    ``start`` is the monotonic time (s) of frame 0 (default: now). Each frame
+    carries ``stamp_us(scheduled_monotonic_s)`` as its device time (default:
+    the monotonic clock in microseconds when it is written).
+    """
     rng = np.random.default_rng(seed)
     period = 1.0 / rate_hz
-    start = time.monotonic()
+    start = time.monotonic() if start is None else start
     sequence = 0
     while True:
         for frame in voltages:
@@ -177,7 +183,8 @@ def play(port, voltages: np.ndarray, frequencies, rate_hz: float, frame_type: in
             delay = start + sequence * period - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
-            packet = packets(frame, frequencies, frame_type, sequence, time.monotonic_ns() // 1000)
+            stamp = time.monotonic_ns() // 1000 if stamp_us is None else stamp_us(start + sequence * period)
+            packet = packets(frame, frequencies, frame_type, sequence, stamp)
             sent = faults.corrupt(packet, rng)
             if sent is not None:
                 port.write(sent)

@@ -1,0 +1,109 @@
+"""The two-PC recorder of the paper: ``python -m maghand.record server|client|import``.
+
+    # PC 1 (IM3D on a serial port, Motive streaming NatNet):
+    python -m maghand.record server --im3d /dev/ttyUSB0 --optitrack 127.0.0.1:1510 --bind 192.168.1.10 --token-file t
+    # PC 2 (Leap Motion attached):
+    python -m maghand.record client --server 192.168.1.10:9876 --token-file t --leap ultraleap --out data/rec/s1.h5
+    # sessions recorded elsewhere:
+    python -m maghand.record import --im3d frames.bin --motive take.csv --leap leap.csv --out data/rec/s2.h5
+
+See docs/recorder.md; emulators for all three devices: python -m maghand.record.emulators.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from maghand.physics import MarkerSet
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from maghand.layout import CoilArray
+
+    parser = argparse.ArgumentParser(prog="python -m maghand.record", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    def token_options(p):
+        p.add_argument("--token", default=None, help="shared token (or --token-file, or $MAGHAND_RECORD_TOKEN)")
+        p.add_argument("--token-file", default=None)
+        p.add_argument("--status", type=float, default=1.0, help="status line every N s (0: off)")
+        p.add_argument("--duration", type=float, default=None, help="stop after N s")
+        p.add_argument("--clock-offset", type=float, default=0.0,
+                       help="add N s to this host's clock (testing: two processes on one PC act as two PCs)")
+
+    server = sub.add_parser("server", help="read IM3D and OptiTrack, stream them to the client")
+    server.add_argument("--im3d", required=True, help="serial port or pyserial URL of the IM3D tracker")
+    server.add_argument("--optitrack", default="127.0.0.1:1510", help="Motive's NatNet HOST:COMMAND_PORT")
+    server.add_argument("--rigid-body", type=int, default=1, help="Motive rigid-body id of the palm")
+    server.add_argument("--motive-up", choices=("y", "z"), default="y", help="Motive's up axis")
+    server.add_argument("--frequencies", type=float, nargs="+", default=list(MarkerSet().frequencies_hz),
+                        help="marker resonant frequencies, Hz (for raw ADC frames and the recording)")
+    server.add_argument("--coil-pitch", type=float, default=CoilArray().pitch, help="pickup-coil pitch, m")
+    server.add_argument("--coil-radius", type=float, default=CoilArray().radius, help="pickup-coil radius, m")
+    server.add_argument("--bind", default="127.0.0.1",
+                        help="interface to listen on (default localhost only; the client PC's network needs "
+                             "an explicit address, e.g. 0.0.0.0)")
+    server.add_argument("--port", type=int, default=9876, help="TCP port (0: any free)")
+    server.add_argument("--backlog", type=float, default=60.0, help="seconds of samples kept while no client is there")
+    token_options(server)
+
+    client = sub.add_parser("client", help="receive the stream, read Leap Motion, align and record")
+    client.add_argument("--server", default="127.0.0.1:9876", help="HOST:PORT of the record server")
+    client.add_argument("--leap", default="ultraleap", help="'ultraleap' (the Python bindings) or 'emulated:UDP_PORT'")
+    client.add_argument("--out", required=True, help="the recording to write (.h5)")
+    client.add_argument("--hand", choices=("right", "left"), default="right")
+    client.add_argument("--optitrack-gap", type=float, default=0.030,
+                        help="widest OptiTrack bracket interpolated across, s (default 30 ms: 2 lost frames at 120 Hz)")
+    client.add_argument("--leap-gap", type=float, default=0.030, help="widest Leap bracket interpolated across, s")
+    client.add_argument("--stale", type=float, default=0.25, help="a source silent this long (s) is missing")
+    token_options(client)
+
+    imp = sub.add_parser("import", help="merge logs recorded elsewhere into one recording")
+    imp.add_argument("--im3d", required=True, help="IM3D frame log: the raw serial byte stream (.bin)")
+    imp.add_argument("--motive", required=True, help="Motive rigid-body CSV export")
+    imp.add_argument("--leap", required=True, help="Leap bone-rotation log (.csv or .json/.jsonl)")
+    imp.add_argument("--out", required=True)
+    imp.add_argument("--rigid-body", default=None, help="rigid-body name in the Motive CSV (default: the only one)")
+    imp.add_argument("--motive-up", choices=("y", "z"), default="y")
+    imp.add_argument("--hand", choices=("right", "left"), default="right")
+    imp.add_argument("--motive-offset", type=float, default=0.0,
+                     help="s to add to Motive times to put them on the IM3D clock")
+    imp.add_argument("--leap-offset", type=float, default=0.0, help="s to add to Leap times (IM3D clock)")
+    imp.add_argument("--frequencies", type=float, nargs="+", default=list(MarkerSet().frequencies_hz))
+    imp.add_argument("--optitrack-gap", type=float, default=0.030)
+    imp.add_argument("--leap-gap", type=float, default=0.030)
+    return parser
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.command == "server":
+        from maghand.record.server import main as server_main
+
+        return server_main(args)
+    if args.command == "client":
+        from maghand.record.client import main as client_main
+
+        return client_main(args)
+    from maghand.dataset import RecordingError
+    from maghand.importers import import_session
+
+    try:
+        rec = import_session(args.im3d, args.motive, args.leap, hand=args.hand, frequencies_hz=args.frequencies,
+                             rigid_body=args.rigid_body, motive_up=args.motive_up, motive_offset_s=args.motive_offset,
+                             leap_offset_s=args.leap_offset, optitrack_gap_s=args.optitrack_gap,
+                             leap_gap_s=args.leap_gap)
+    except (RecordingError, ValueError, FileNotFoundError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    from maghand import dataset
+
+    dataset.save(rec, args.out)
+    print(f"{args.out}: {rec.n_frames} frames, {int(rec.valid.sum())} valid")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,282 @@
+"""The recorder's second PC: receives IM3D + OptiTrack, reads Leap Motion, aligns and writes the session.
+
+    python -m maghand.record client --server 192.168.1.10:9876 --token-file token.txt --leap ultraleap --out s.h5
+
+Clock offset: every 0.25 s the client pings the server with its own time
+t0; the server answers with its time ts; the answer arrives at t1. The
+offset ``ts - (t0 + t1) / 2`` of the exchange with the smallest round trip
+among the last 32 is used (error at most half that round trip). Leap frames
+are stamped with the Leap's own clock, mapped onto this host's clock
+(running minimum of arrival minus device time) and then onto the server's.
+
+Alignment: each IM3D frame time (server clock) takes the OptiTrack palm and
+the Leap fingers interpolated between the samples that bracket it
+(maghand.record.align), if both are valid and at most ``--optitrack-gap`` /
+``--leap-gap`` apart; otherwise the frame is invalid for that source. A
+frame is aligned once both sources have a sample after it, or, for a
+source gone quiet, ``--stale`` seconds after it (then it is invalid).
+
+Writing: maghand.streaming.StreamingRecordingWriter (HDF5 SWMR, flushed every
+0.5 s), so after a SIGKILL of either process the file is readable and holds
+every frame received more than a second earlier.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import socket
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from maghand.hand import HandModel
+from maghand.record import wire
+from maghand.record.align import merge_pose
+from maghand.record.clock import DeviceClock, HostClock, RoundTripOffset
+
+#: Per-frame extras of a recorded session (name: width, 0 for a scalar).
+EXTRAS = {"sequence": 0, "device_time_s": 0, "server_time_s": 0, "optitrack_valid": 0, "leap_valid": 0,
+          "optitrack_gap_s": 0, "leap_gap_s": 0}
+
+
+class SampleBuffer:
+    """Recent samples of one source: times (s), values (S, D), valid (S,); appended by one thread, read by another."""
+
+    def __init__(self, width: int):
+        self.width = width
+        self._times: list[float] = []
+        self._values: list[np.ndarray] = []
+        self._valid: list[bool] = []
+        self._lock = threading.Lock()
+        self.received = 0
+        self.invalid = 0
+
+    def append(self, t: float, values, valid: bool) -> None:
+        with self._lock:
+            if self._times and t <= self._times[-1]:
+                t = self._times[-1] + 1e-6
+            self._times.append(t)
+            self._values.append(np.asarray(values, dtype=float))
+            self._valid.append(bool(valid))
+            self.received += 1
+            self.invalid += not valid
+
+    def snapshot(self, shift_s: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        with self._lock:
+            times = np.asarray(self._times) + shift_s
+            values = np.asarray(self._values).reshape(len(self._times), self.width)
+            return times, values, np.asarray(self._valid, dtype=bool)
+
+    def latest(self) -> float:
+        with self._lock:
+            return self._times[-1] if self._times else -np.inf
+
+    def trim_before(self, t: float) -> None:
+        """Forget samples older than the last one before ``t`` (it is still needed as a bracket)."""
+        with self._lock:
+            k = max(int(np.searchsorted(self._times, t)) - 1, 0)
+            del self._times[:k], self._values[:k], self._valid[:k]
+
+
+@dataclass
+class ClientState:
+    frames: list = field(default_factory=list)  # (server time, sequence, device time, voltages), arrival order
+    frames_lock: threading.Lock = field(default_factory=threading.Lock)
+    received_frames: int = 0
+    ended: bool = False
+    end_reason: str = ""
+
+
+class RecordClient:
+    def __init__(self, args):
+        self.args = args
+        self.clock = HostClock(args.clock_offset)
+        self.hand = HandModel(args.hand)
+        self.offset = RoundTripOffset()
+        self.state = ClientState()
+        self.optitrack = SampleBuffer(7)
+        self.leap = SampleBuffer(25)  # times on this host's clock; shifted to the server's when aligned
+        self.leap_clock = DeviceClock()
+        self.stop = threading.Event()
+        self.writer = None
+        self.first_time: float | None = None
+        self.last_written = -np.inf
+        self.written = 0
+        self.gaps = {"optitrack": [], "leap": []}
+
+    # -- network ------------------------------------------------------------------------------------------------
+    def connect(self) -> dict:
+        host, _, port = self.args.server.rpartition(":")
+        sock = socket.create_connection((host or "127.0.0.1", int(port)), timeout=10.0)
+        sock.settimeout(None)
+        self.conn = wire.Connection(sock)
+        self.conn.send({"type": "hello", "version": wire.VERSION, "token": self.args.token})
+        reply = self.conn.receive()
+        if reply is None or reply.get("type") == "refused":
+            reason = "connection closed" if reply is None else reply.get("reason", "?")
+            raise PermissionError(f"the record server refused the connection: {reason}")
+        if reply.get("type") != "welcome":
+            raise wire.WireError(f"expected 'welcome' from the server, got {reply.get('type')!r}")
+        return reply["session"]
+
+    def receive_loop(self, n_markers: int) -> None:
+        try:
+            while not self.stop.is_set():
+                message = self.conn.receive()
+                if message is None:
+                    self.state.end_reason = "server closed the connection"
+                    break
+                kind = message["type"]
+                if kind == "im3d":
+                    volts = wire.unpack_voltages(message["v"], n_markers)
+                    with self.state.frames_lock:
+                        self.state.frames.append((message["t"], message["seq"], message["device_t"], volts))
+                        self.state.received_frames += 1
+                elif kind == "optitrack":
+                    self.optitrack.append(message["t"], message["p"] + message["q"], message["valid"])
+                elif kind == "pong":
+                    self.offset.add(message["t0"], message["ts"], self.clock.now())
+                elif kind == "end":
+                    self.state.end_reason = "server finished"
+                    break
+        except (OSError, wire.WireError) as err:
+            self.state.end_reason = f"connection lost ({err})"
+        self.state.ended = True
+
+    def ping_loop(self) -> None:
+        k = 0
+        while not self.stop.is_set() and not self.state.ended:
+            try:
+                self.conn.send({"type": "ping", "t0": self.clock.now()})
+            except OSError:
+                return
+            k += 1
+            self.stop.wait(0.02 if k < 20 else 0.25)  # a quick first estimate, then a steady trickle
+
+    def leap_loop(self, source) -> None:
+        while not self.stop.is_set():
+            for frame in source.read(0.05):
+                local = self.leap_clock.map(frame.device_time_s, self.clock.now())
+                values = frame.finger_angles_deg if frame.tracked else np.full(25, np.nan)
+                self.leap.append(local, values, frame.tracked)
+
+    # -- alignment and writing ------------------------------------------------------------------------------------
+    def ready_frames(self, final: bool) -> list:
+        """IM3D frames every source has moved past (or that have gone stale); all of them when ``final``."""
+        if not self.offset.ready:
+            return []
+        now = self.clock.now() + self.offset.offset_s
+        horizon = min(self.optitrack.latest(), self.leap.latest() + self.offset.offset_s)
+        with self.state.frames_lock:
+            frames = self.state.frames
+            k = 0
+            while k < len(frames) and (final or frames[k][0] < horizon or frames[k][0] < now - self.args.stale):
+                k += 1
+            ready, self.state.frames = frames[:k], frames[k:]
+        return ready
+
+    def write(self, frames: list) -> None:
+        if not frames:
+            return
+        times = np.array([f[0] for f in frames])
+        pose, valid, opti, leap = merge_pose(times, self.optitrack.snapshot(), self.leap.snapshot(self.offset.offset_s),
+                                             self.args.optitrack_gap, self.args.leap_gap)
+        if self.first_time is None:
+            self.first_time = times[0]
+        for k, (t, seq, device_t, volts) in enumerate(frames):
+            session_t = max(t - self.first_time, self.last_written + 1e-6)
+            self.last_written = session_t
+            self.writer.append(time=session_t, voltages=volts, pose=pose[k], valid=bool(valid[k]), sequence=seq,
+                               device_time_s=device_t, server_time_s=t, optitrack_valid=float(opti.valid[k]),
+                               leap_valid=float(leap.valid[k]), optitrack_gap_s=opti.gap_s[k], leap_gap_s=leap.gap_s[k])
+        self.written += len(frames)
+        for name, a in (("optitrack", opti), ("leap", leap)):
+            self.gaps[name] = (self.gaps[name] + a.gap_s[np.isfinite(a.gap_s)].tolist())[-500:]
+        keep_from = times[-1] - 1.0
+        self.optitrack.trim_before(keep_from)
+        self.leap.trim_before(keep_from - self.offset.offset_s)
+
+    def status(self, rates) -> str:
+        def median_ms(values):
+            return f"{1e3 * np.median(values):.1f}" if values else "-"
+
+        offset = (f"{self.offset.offset_s:+.4f} s +- {1e3 * self.offset.uncertainty_s:.2f} ms"
+                  if self.offset.ready else "?")
+        return (f"im3d {rates['im3d']:5.1f}/s received {self.state.received_frames} | optitrack {rates['optitrack']:5.1f}/s invalid {self.optitrack.invalid} | "
+                f"leap {rates['leap']:5.1f}/s lost-hand {self.leap.invalid} | align {median_ms(self.gaps['optitrack'])}"
+                f"/{median_ms(self.gaps['leap'])} ms | offset {offset} | written {self.written}")
+
+    def run(self, leap_source) -> int:
+        from maghand.streaming import StreamingRecordingWriter
+
+        try:
+            session = self.connect()
+        except PermissionError as err:
+            print(f"record client: {err}", file=sys.stderr, flush=True)
+            return 3
+        freqs = session["marker_frequencies_hz"]
+        attrs = {"marker_frequencies_hz": freqs, "coil_pitch_m": session["coil_pitch_m"],
+                 "coil_radius_m": session["coil_radius_m"], "source": "maghand.record", "hand": self.args.hand,
+                 "recorder": {"server": session, "leap": self.args.leap, "optitrack_gap_s": self.args.optitrack_gap,
+                              "leap_gap_s": self.args.leap_gap}}
+        self.writer = StreamingRecordingWriter(self.args.out, len(freqs), attrs, extra=EXTRAS)
+        threads = [threading.Thread(target=self.receive_loop, args=(len(freqs),), daemon=True),
+                   threading.Thread(target=self.ping_loop, daemon=True),
+                   threading.Thread(target=self.leap_loop, args=(leap_source,), daemon=True)]
+        for t in threads:
+            t.start()
+        print(f"record client: recording to {self.args.out}", file=sys.stderr, flush=True)
+        deadline = time.monotonic() + self.args.duration if self.args.duration else None
+        counts = {"im3d": 0, "optitrack": 0, "leap": 0}
+        last_status = time.monotonic()
+        while not self.stop.is_set() and not self.state.ended:
+            self.write(self.ready_frames(final=False))
+            self.writer.flush_if_due()
+            if self.args.status and time.monotonic() - last_status >= self.args.status:
+                now = time.monotonic()
+                totals = {"im3d": self.state.received_frames, "optitrack": self.optitrack.received,
+                          "leap": self.leap.received}
+                rates = {k: (totals[k] - counts[k]) / (now - last_status) for k in totals}
+                counts, last_status = totals, now
+                end = "\n" if not sys.stderr.isatty() else "\r"
+                print(f"record client: {self.status(rates)}", file=sys.stderr, end=end, flush=True)
+            if deadline is not None and time.monotonic() > deadline:
+                break
+            time.sleep(0.02)
+        time.sleep(2 * self.args.stale if self.state.ended else 0.0)  # the last samples of Leap
+        self.stop.set()
+        self.write(self.ready_frames(final=True))
+        self.writer.close()
+        summary = {"frames": self.written, "valid": int(self._count_valid()), "end": self.state.end_reason or "stopped",
+                   "clock_offset_s": self.offset.offset_s if self.offset.ready else None,
+                   "optitrack_samples": self.optitrack.received, "leap_samples": self.leap.received}
+        print(f"\nrecord client: done {json.dumps(summary)}", file=sys.stderr, flush=True)
+        leap_source.close()
+        return 0
+
+    def _count_valid(self) -> int:
+        import h5py
+
+        with h5py.File(self.args.out, "r") as f:
+            return int(f["valid"][()].sum())
+
+
+def main(args) -> int:
+    import os
+
+    from maghand.record.leap import open_leap
+    from maghand.record.server import resolve_token
+
+    args.token, generated = resolve_token(args.token, args.token_file, os.environ)
+    if generated:
+        print("record client: no token given (--token, --token-file or $MAGHAND_RECORD_TOKEN)", file=sys.stderr)
+        return 2
+    client = RecordClient(args)
+    leap_source = open_leap(args.leap, client.hand)
+    signal.signal(signal.SIGTERM, lambda *_: client.stop.set())
+    signal.signal(signal.SIGINT, lambda *_: client.stop.set())
+    return client.run(leap_source)

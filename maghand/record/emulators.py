@@ -1,0 +1,248 @@
+"""Stand-ins for the recorder's three devices, all observing one simulated hand (maghand.record.world).
+
+    python -m maghand.record.emulators im3d --socket 7777 --rate 60 --start-at T
+    python -m maghand.record.emulators optitrack --port 1510 --start-at T --loss 0.01 --dropout 0.03
+    python -m maghand.record.emulators leap --to 6438 --start-at T --format unity
+
+``--start-at`` is the session's time zero on this host's monotonic clock
+(``python -c "import time; print(time.monotonic() + 3)"``), so that separate
+processes watch the same motion (give all three the same ``--session``,
+``--duration`` and ``--seed``); by default it is 1 s after start-up. Each
+device has its own clock (``--clock-offset`` s and ``--drift-ppm``) and rate;
+the optical ones add latency jitter (``--jitter-ms``: mean of an exponential
+extra delay, which also makes frames arrive in bursts), packet loss
+(``--loss``) and bursty dropouts while markers are occluded (``--dropout``,
+``--dropout-frames``). ``--log FILE.npz`` writes, per sample, its session
+time, device time, valid flag and whether it was sent: the truth a test
+checks the merged recording against. Everything binds to localhost.
+
+- ``im3d``: the live adapter's serial protocol on a pty or ``socket://``
+  (maghand.live.emulator), voltages from the simulator at each frame's time.
+- ``optitrack``: a NatNet 4.1 server (unicast) streaming rigid body 1 in
+  Motive's Y-up frame; tracking-valid drops during occlusion.
+- ``leap``: JSON frames over UDP to a localhost port, ``--format unity``
+  (the paper's 0-360 degree Euler angles) or ``leapc`` (bone quaternions);
+  a lost hand is a frame with no hands.
+"""
+
+from __future__ import annotations
+
+import argparse
+import select
+import socket
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from maghand.groundtruth import GroundTruthModel
+from maghand.hand import FINGER_SLICE, PALM_POSITION_SLICE, PALM_QUATERNION_SLICE
+from maghand.record.world import World
+
+
+@dataclass(frozen=True)
+class DeviceClockModel:
+    """A device's clock: ``device = offset_s + (1 + drift_ppm * 1e-6) * session_time``, s."""
+
+    offset_s: float = 0.0
+    drift_ppm: float = 0.0
+
+    def device_time(self, session_t: np.ndarray) -> np.ndarray:
+        return self.offset_s + (1.0 + self.drift_ppm * 1e-6) * np.asarray(session_t, dtype=float)
+
+    def session_time(self, device_t: np.ndarray) -> np.ndarray:
+        return (np.asarray(device_t, dtype=float) - self.offset_s) / (1.0 + self.drift_ppm * 1e-6)
+
+
+@dataclass
+class Schedule:
+    """When each sample of a stream is measured (session time, s) and written (host monotonic, s)."""
+
+    session_t: np.ndarray
+    device_t: np.ndarray
+    send_at: np.ndarray
+
+    @classmethod
+    def make(cls, rate_hz: float, duration_s: float, clock: DeviceClockModel, start_at: float, jitter_ms: float,
+             rng: np.random.Generator, latency_ms: float = 0.5) -> "Schedule":
+        """Samples evenly spaced on the device's own clock; sent in order after a latency plus jitter."""
+        device_t = clock.device_time(0.0) + np.arange(0.0, duration_s, 1.0 / rate_hz)
+        session_t = clock.session_time(device_t)
+        delay = latency_ms * 1e-3 + (rng.exponential(jitter_ms * 1e-3, session_t.size) if jitter_ms > 0 else 0.0)
+        send_at = np.maximum.accumulate(start_at + session_t + delay)  # a link delivers in order
+        return cls(session_t, device_t, send_at)
+
+
+def wait_until(t_monotonic: float) -> None:
+    delay = t_monotonic - time.monotonic()
+    if delay > 0:
+        time.sleep(delay)
+
+
+def write_log(path, schedule: Schedule, valid: np.ndarray, sent: np.ndarray, **extra) -> None:
+    if path:
+        np.savez(path, session_t=schedule.session_t, device_t=schedule.device_t, valid=valid, sent=sent, **extra)
+
+
+def run_im3d(args, world: World, rng: np.random.Generator) -> int:
+    from maghand.live import emulator, protocol
+    from maghand.simulate import Simulator
+
+    sim = Simulator()
+    clock = DeviceClockModel(args.clock_offset, args.drift_ppm)
+    n = int(args.duration * args.rate)
+    session_t = np.arange(n) / args.rate
+    voltages = sim.voltages(world.pose(session_t), rng=rng)
+    port = emulator.PtyPort() if args.pty else emulator.SocketPort(args.socket, args.host)
+    print(f"port: {port.url}", flush=True)
+    kind = protocol.FRAME_RAW if args.frame_type == "raw" else protocol.FRAME_DEMODULATED
+    faults = emulator.Faults()  # the serial faults are maghand.live.emulator's business; here the link is clean
+
+    def stamp_us(scheduled_monotonic_s: float) -> int:
+        return int(round(float(clock.device_time(scheduled_monotonic_s - args.start_at)) * 1e6))
+
+    write_log(args.log, Schedule(session_t, clock.device_time(session_t), args.start_at + session_t),
+              np.ones(n, bool), np.ones(n, bool))
+    try:
+        sent = emulator.play(port, voltages, list(sim.tracker.markers.frequencies_hz), args.rate, kind, faults,
+                             args.fault_seed, start=args.start_at, stamp_us=stamp_us)
+        print(f"im3d: sent {sent} frames", file=sys.stderr, flush=True)
+        time.sleep(0.5)
+    finally:
+        (port.shutdown if isinstance(port, emulator.SocketPort) else port.close)()
+    return 0
+
+
+def _optical_truth(args, world: World, schedule: Schedule, rng: np.random.Generator):
+    """Observed pose (noise, dropouts) at the schedule's instants, and the valid flags."""
+    model = GroundTruthModel(position_std_m=args.position_noise, rotation_std_deg=args.rotation_noise,
+                             finger_std_deg=args.finger_noise, dropout_fraction=args.dropout,
+                             dropout_mean_frames=args.dropout_frames)
+    truth = world.pose(schedule.session_t)
+    observed, valid = model.observe(truth, rng)
+    return truth, observed, valid
+
+
+def run_optitrack(args, world: World, rng: np.random.Generator) -> int:
+    from maghand.record import optitrack
+
+    clock = DeviceClockModel(args.clock_offset, args.drift_ppm)
+    schedule = Schedule.make(args.rate, args.duration, clock, args.start_at, args.jitter_ms, rng)
+    truth, observed, valid = _optical_truth(args, world, schedule, rng)
+    frame = optitrack.MotiveFrame(up=args.up)
+    pos_m, quat_m = frame.from_array(np.nan_to_num(observed[:, PALM_POSITION_SLICE]),
+                                     np.where(valid[:, None], observed[:, PALM_QUATERNION_SLICE], [0, 0, 0, 1]))
+    pos_m[~valid] = 0.0  # Motive streams zeros for an untracked rigid body
+    lost = rng.random(valid.size) < args.loss
+    sent = np.zeros(valid.size, bool)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind((args.host, args.port))
+    print(f"port: {sock.getsockname()[1]}", flush=True)
+    client = None
+    try:
+        for j in range(valid.size):
+            while True:  # answer requests until this frame is due
+                timeout = max(schedule.send_at[j] - time.monotonic(), 0.0)
+                ready, _, _ = select.select([sock], [], [], timeout)
+                if not ready:
+                    break
+                data, addr = sock.recvfrom(65536)
+                if optitrack.parse_request(data) == optitrack.NAT_CONNECT:
+                    client = addr
+                    sock.sendto(optitrack.pack_server_info(data_port=args.port), addr)
+            if client is None or lost[j]:
+                continue
+            packet = optitrack.pack_frame(j, float(schedule.device_t[j]), 1, pos_m[j], quat_m[j], bool(valid[j]),
+                                          clock_ticks=int(schedule.device_t[j] * 1e7))
+            sock.sendto(packet, client)
+            sent[j] = True
+    except KeyboardInterrupt:
+        pass
+    finally:
+        sock.close()
+        write_log(args.log, schedule, valid, sent, pose_true=truth[:, :7])
+    print(f"optitrack: sent {sent.sum()} of {sent.size} frames", file=sys.stderr, flush=True)
+    return 0
+
+
+def run_leap(args, world: World, rng: np.random.Generator) -> int:
+    from maghand.record import leap
+
+    clock = DeviceClockModel(args.clock_offset, args.drift_ppm)
+    schedule = Schedule.make(args.rate, args.duration, clock, args.start_at, args.jitter_ms, rng)
+    truth, observed, valid = _optical_truth(args, world, schedule, rng)
+    noisy = truth.copy()
+    noisy[:, FINGER_SLICE] = np.where(valid[:, None], observed[:, FINGER_SLICE], truth[:, FINGER_SLICE])
+    palm, bones = leap.bones_from_pose(noisy, world.hand) if args.format == "leapc" else (None, None)
+    lost = rng.random(valid.size) < args.loss
+    sent = np.zeros(valid.size, bool)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    target = (args.host, args.to)
+    try:
+        for j in range(valid.size):
+            wait_until(schedule.send_at[j])
+            if lost[j]:
+                continue
+            packet = leap.encode_frame(j, int(round(schedule.device_t[j] * 1e6)), world.side, bool(valid[j]),
+                                       args.format, angles_deg=noisy[j, FINGER_SLICE],
+                                       palm=None if palm is None else palm[j], bones=None if bones is None else bones[j])
+            sock.sendto(packet, target)
+            sent[j] = True
+    except KeyboardInterrupt:
+        pass
+    finally:
+        sock.close()
+        write_log(args.log, schedule, valid, sent, finger_true=truth[:, FINGER_SLICE])
+    print(f"leap: sent {sent.sum()} of {sent.size} frames", file=sys.stderr, flush=True)
+    return 0
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="device", required=True)
+    rates = {"im3d": 60.0, "optitrack": 120.0, "leap": 110.0}
+    for name in ("im3d", "optitrack", "leap"):
+        p = sub.add_parser(name)
+        p.add_argument("--session", choices=("paper", "free"), default="paper", help="simulated motion protocol")
+        p.add_argument("--duration", type=float, default=20.0, help="session length, s")
+        p.add_argument("--seed", type=int, default=0, help="motion seed (the same for all three emulators)")
+        p.add_argument("--hand", choices=("right", "left"), default="right")
+        p.add_argument("--start-at", type=float, default=None, help="session start, host monotonic s")
+        p.add_argument("--rate", type=float, default=rates[name], help="samples/s")
+        p.add_argument("--clock-offset", type=float, default=0.0, help="device clock offset, s")
+        p.add_argument("--drift-ppm", type=float, default=0.0, help="device clock rate error, ppm")
+        p.add_argument("--fault-seed", type=int, default=1, help="seed of noise, jitter, loss and dropouts")
+        p.add_argument("--host", default="127.0.0.1", help="interface / destination (default localhost)")
+        p.add_argument("--log", default=None, help="write the per-sample truth of what was sent (.npz)")
+        if name == "im3d":
+            where = p.add_mutually_exclusive_group(required=True)
+            where.add_argument("--pty", action="store_true")
+            where.add_argument("--socket", type=int, metavar="PORT", help="serve socket://HOST:PORT (0: any free)")
+            p.add_argument("--frame-type", choices=("demodulated", "raw"), default="demodulated")
+            continue
+        p.add_argument("--loss", type=float, default=0.0, help="fraction of frames lost on the link")
+        p.add_argument("--jitter-ms", type=float, default=2.0, help="mean extra latency, ms (exponential)")
+        p.add_argument("--dropout", type=float, default=0.03, help="fraction of frames lost to occlusion")
+        p.add_argument("--dropout-frames", type=float, default=6.0, help="mean occlusion burst, frames")
+        p.add_argument("--position-noise", type=float, default=0.0002 if name == "optitrack" else 0.0, help="m")
+        p.add_argument("--rotation-noise", type=float, default=0.1 if name == "optitrack" else 0.0, help="degrees")
+        p.add_argument("--finger-noise", type=float, default=2.0 if name == "leap" else 0.0, help="degrees")
+        if name == "optitrack":
+            p.add_argument("--port", type=int, default=1510, help="NatNet command port (0: any free)")
+            p.add_argument("--up", choices=("y", "z"), default="y", help="Motive's up axis")
+        else:
+            p.add_argument("--to", type=int, required=True, help="UDP port of the recorder client's Leap source")
+            p.add_argument("--format", choices=("unity", "leapc"), default="unity")
+    args = parser.parse_args(argv)
+    if args.clock_offset < 0:
+        parser.error("--clock-offset must be >= 0 s: device clocks count up from a non-negative value")
+    if args.start_at is None:
+        args.start_at = time.monotonic() + 1.0
+    world = World(args.session, args.duration, args.seed, args.hand)
+    rng = np.random.default_rng(args.fault_seed)
+    return {"im3d": run_im3d, "optitrack": run_optitrack, "leap": run_leap}[args.device](args, world, rng)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,72 @@
+"""The IM3D tracker as a recorder source: the live adapter's serial link, decoder and frame checks.
+
+Nothing here parses bytes: :class:`maghand.live.adapter.SerialLink` reads
+the port (reopening a vanished device), :class:`maghand.live.protocol.CobsFrameDecoder`
+decodes frames and :func:`maghand.live.adapter.frame_voltages` demodulates raw
+blocks and rejects bad frames, all with the adapter's counters.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from maghand.live import protocol
+from maghand.live.adapter import LiveCounters, SerialLink, frame_voltages
+
+
+@dataclass
+class IM3DSample:
+    """One accepted IM3D frame: device time (s), sequence number and voltages (M, 32) V."""
+
+    device_time_s: float
+    sequence: int
+    voltages: np.ndarray
+
+
+class IM3DSource:
+    """Frames from a serial port or pyserial URL; ``read()`` blocks up to the port timeout (50 ms)."""
+
+    def __init__(self, url: str, frequencies_hz, saturation_v: float | None = None):
+        self.url = url
+        self.frequencies = list(frequencies_hz)
+        self.saturation_v = saturation_v
+        self.counters = LiveCounters()
+        self._decoder = protocol.CobsFrameDecoder(counters=self.counters.decoder)
+        self._link = SerialLink(url)
+        self._last_sequence: int | None = None
+        self._rejected = 0
+
+    def open(self, stop) -> bool:
+        """Open the port, retrying until it exists or ``stop()`` is true."""
+        return self._link.open(stop)
+
+    def read(self, stop) -> list[IM3DSample]:
+        """Frames that arrived; on a vanished device, waits (until ``stop()``) for it to come back."""
+        import serial
+
+        try:
+            chunk = self._link.read()
+        except (serial.SerialException, OSError):
+            self._link.close()
+            if self._link.open(stop):
+                self.counters.reconnects += 1
+            return []
+        out = []
+        for frame in self._decoder.feed(chunk):
+            self.counters.frames_in += 1
+            volts = frame_voltages(frame, len(self.frequencies), self.frequencies, self.counters, self.saturation_v,
+                                   who="record server")
+            if volts is None:
+                self._rejected += 1
+                continue
+            if self._last_sequence is not None:  # a sequence gap not explained by rejected frames: lost on the link
+                gap = (frame.sequence - self._last_sequence - 1) % 2**32
+                self.counters.lost_frames += max(gap - self._rejected, 0)
+            self._last_sequence, self._rejected = frame.sequence, 0
+            out.append(IM3DSample(frame.device_time_us * 1e-6, frame.sequence, volts.astype(np.float32)))
+        return out
+
+    def close(self) -> None:
+        self._link.close()

@@ -1,0 +1,277 @@
+"""Leap Motion finger posture: per-bone orientations in, the pose vector's 25 finger angles out.
+
+Two representations arrive, both as a Leap/Unity pipeline delivers them:
+
+- ``"leapc"``: per-bone rotations as LeapC reports them, quaternions xyzw of
+  the palm and of the 4 bones of each digit (metacarpal, proximal,
+  intermediate, distal; the thumb's metacarpal has zero length and is
+  ignored). A LeapC basis has +x toward the little finger (right hand), +y
+  out of the back of the hand and +z toward the wrist (along the bone, toward
+  its base). Our segment frames (maghand.hand) have +y along the bone toward
+  the tip and +z dorsal, so ``R_ours = R_leap * LEAP_TO_SEGMENT``.
+- ``"unity"``: the paper's pipeline, Unity's ``localEulerAngles`` of the 3
+  parts of each finger, degrees in [0, 360): the 25 values in
+  :data:`maghand.hand.FINGER_NAMES` order, wrapped (a Unity-side logger maps
+  its axes onto our joint axes; docs/recorder.md).
+
+:func:`finger_angles_from_bones` inverts the kinematics of
+:meth:`maghand.hand.HandModel.segment_frames_local`; both routes end in
+(-180, 180] degrees via :func:`maghand.angles.wrap_degrees`.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from maghand.angles import to_leap_degrees, wrap_degrees
+from maghand.hand import FINGER_SLICE, FINGERS, N_FINGER_ANGLES, PALM_QUATERNION_SLICE, HandModel
+
+BONES = ("metacarpal", "proximal", "intermediate", "distal")
+#: Columns of our segment axes (x, y, z) in LeapC bone axes: x -> x, y (along, to the tip) -> -z, z (dorsal) -> +y.
+LEAP_TO_SEGMENT = Rotation.from_matrix([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+_MIRROR = np.diag([-1.0, 1.0, 1.0])
+
+
+def _segment_bones(finger: int) -> tuple[int, int, int]:
+    """LeapC bone indices of our 3 segments: the thumb's metacarpal is our first thumb segment."""
+    return (0, 1, 3) if finger == 0 else (1, 2, 3)
+
+
+def _unmirror(rot: Rotation, side: str) -> Rotation:
+    """A left hand's rotations as the right-hand geometry they mirror (M R M), identity for the right."""
+    if side == "right":
+        return rot
+    return Rotation.from_matrix(_MIRROR @ rot.as_matrix() @ _MIRROR)
+
+
+def bones_from_pose(pose: np.ndarray, hand: HandModel) -> tuple[np.ndarray, np.ndarray]:
+    """LeapC-style palm (N, 4) and bone (N, 5, 4, 4) quaternions xyzw of pose vectors (N, 32).
+
+    Rotations are in the array frame (a real Leap reports its own device
+    frame; the finger angles depend only on rotations relative to the palm).
+    Bones our hand model does not have (the 4-bone fingers' metacarpals) are
+    given the palm's orientation.
+    """
+    pose = np.atleast_2d(pose)
+    n = pose.shape[0]
+    palm = Rotation.from_quat(pose[:, PALM_QUATERNION_SLICE])
+    _, local = hand.segment_frames_local(pose[:, FINGER_SLICE])
+    local = local.as_matrix().reshape(n, 5, 3, 3, 3)
+    if hand.side == "left":
+        local = _MIRROR @ local @ _MIRROR
+    palm_m = palm.as_matrix()[:, None, None]
+    seg_to_leap = LEAP_TO_SEGMENT.inv().as_matrix()
+    bones = np.empty((n, 5, 4, 4))
+    palm_leap = Rotation.from_matrix(palm.as_matrix() @ seg_to_leap).as_quat()
+    bones[:, :, :] = palm_leap[:, None, None, :]
+    world = palm_m @ local @ seg_to_leap  # (n, 5, 3, 3, 3)
+    quats = Rotation.from_matrix(world.reshape(-1, 3, 3)).as_quat().reshape(n, 5, 3, 4)
+    for f in range(5):
+        for s, b in enumerate(_segment_bones(f)):
+            bones[:, f, b] = quats[:, f, s]
+    return palm_leap, bones
+
+
+def finger_angles_from_bones(palm: np.ndarray, bones: np.ndarray, hand: HandModel) -> np.ndarray:
+    """The 25 finger angles (N, 25) degrees in (-180, 180] from LeapC palm (N, 4) and bone (N, 5, 4, 4) quaternions.
+
+    The proximal joint's 3 angles are the Z-X-Y Euler angles of the
+    proximal segment relative to its rest orientation in the palm; each hinge
+    angle is the rotation of the child bone's long axis about the parent's
+    x axis (the flexion a noisy, not exactly hinged, measurement implies).
+    """
+    palm = np.atleast_2d(palm)
+    bones = np.asarray(bones).reshape(palm.shape[0], 5, 4, 4)
+    n = palm.shape[0]
+    to_seg = LEAP_TO_SEGMENT
+    palm_seg = _unmirror(Rotation.from_quat(palm) * to_seg, hand.side)
+    rest = Rotation.from_euler("ZXY", np.radians(hand.rest_zxy_deg))
+    out = np.empty((n, 5, 5))
+    for f in range(5):  # five fingers, vectorised over frames
+        seg = [_unmirror(Rotation.from_quat(bones[:, f, b]) * to_seg, hand.side) for b in _segment_bones(f)]
+        abd, neg_flex, twist = np.degrees((rest[f].inv() * palm_seg.inv() * seg[0]).as_euler("ZXY")).T
+        out[:, f, 0], out[:, f, 1], out[:, f, 2] = -neg_flex, abd, twist
+        for k, (parent, child) in enumerate(((seg[0], seg[1]), (seg[1], seg[2]))):
+            rel = (parent.inv() * child).as_matrix()
+            out[:, f, 3 + k] = -np.degrees(np.arctan2(rel[:, 2, 1], rel[:, 1, 1]))
+    return wrap_degrees(out.reshape(n, N_FINGER_ANGLES))
+
+
+def finger_angles_from_unity(euler_deg: np.ndarray) -> np.ndarray:
+    """The paper's unwrap: Unity ``localEulerAngles`` (N, 25) in [0, 360) to (-180, 180] degrees."""
+    euler_deg = np.asarray(euler_deg, dtype=float)
+    if euler_deg.shape[-1] != N_FINGER_ANGLES:
+        raise ValueError(f"expected {N_FINGER_ANGLES} Unity angles per frame, got shape {euler_deg.shape}")
+    return wrap_degrees(euler_deg)
+
+
+@dataclass
+class LeapFrame:
+    """One Leap frame: device time (s), whether the hand was tracked, and its 25 finger angles (degrees)."""
+
+    device_time_s: float
+    tracked: bool
+    finger_angles_deg: np.ndarray | None
+
+
+def encode_frame(frame_id: int, timestamp_us: int, hand_side: str, tracked: bool, fmt: str,
+                 angles_deg: np.ndarray | None = None, palm: np.ndarray | None = None,
+                 bones: np.ndarray | None = None) -> bytes:
+    """A JSON datagram as the emulated Leap service sends it (``hands`` is empty while the hand is lost)."""
+    hands = []
+    if tracked:
+        if fmt == "unity":
+            hands.append({"type": hand_side, "local_euler_deg": np.round(to_leap_degrees(angles_deg), 4).tolist()})
+        else:
+            hands.append({"type": hand_side, "palm": {"orientation": np.round(palm, 7).tolist()},
+                          "digits": [{"bones": [{"rotation": np.round(q, 7).tolist()} for q in digit]}
+                                     for digit in bones]})
+    return json.dumps({"id": frame_id, "timestamp": timestamp_us, "format": fmt, "hands": hands},
+                      separators=(",", ":")).encode()
+
+
+def decode_frame(data: bytes | dict, hand: HandModel) -> LeapFrame:
+    """Parse one JSON frame (datagram bytes or a parsed log entry); raises ValueError naming what is wrong."""
+    msg = json.loads(data) if isinstance(data, (bytes, str)) else data
+    if "timestamp" not in msg or "hands" not in msg:
+        raise ValueError("Leap frame without 'timestamp' or 'hands'")
+    t = float(msg["timestamp"]) * 1e-6
+    mine = [h for h in msg["hands"] if h.get("type") == hand.side]
+    if not mine:
+        return LeapFrame(t, False, None)
+    h = mine[0]
+    if "local_euler_deg" in h:
+        angles = finger_angles_from_unity(np.asarray(h["local_euler_deg"], dtype=float)[None])[0]
+    elif "digits" in h:
+        bones = np.array([[b["rotation"] for b in d["bones"]] for d in h["digits"]], dtype=float)
+        if bones.shape != (5, 4, 4):
+            raise ValueError(f"Leap frame: expected 5 digits x 4 bones x 4 quaternion values, got {bones.shape}")
+        palm = np.asarray(h["palm"]["orientation"], dtype=float)
+        angles = finger_angles_from_bones(palm[None], bones[None], hand)[0]
+    else:
+        raise ValueError("Leap hand without 'local_euler_deg' or 'digits'")
+    if not np.all(np.isfinite(angles)):
+        return LeapFrame(t, False, None)
+    return LeapFrame(t, True, angles)
+
+
+class LeapSource:
+    """Interface of a Leap Motion source: ``read(timeout_s)`` returns the frames that arrived."""
+
+    counters: dict
+
+    def read(self, timeout_s: float) -> list[LeapFrame]:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        pass
+
+
+class EmulatedLeapSource(LeapSource):
+    """Frames of :mod:`maghand.record.emulators` ``leap``: JSON datagrams on a localhost UDP port."""
+
+    def __init__(self, port: int, hand: HandModel, host: str = "127.0.0.1"):
+        self.hand = hand
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        self.sock.bind((host, port))
+        self.port = self.sock.getsockname()[1]
+        self.counters = {"frames": 0, "malformed": 0}
+
+    def read(self, timeout_s: float) -> list[LeapFrame]:
+        self.sock.settimeout(timeout_s)
+        frames = []
+        try:
+            while True:
+                data = self.sock.recv(65536)
+                try:
+                    frames.append(decode_frame(data, self.hand))
+                    self.counters["frames"] += 1
+                except (ValueError, KeyError, TypeError):
+                    self.counters["malformed"] += 1
+                self.sock.settimeout(0.0)
+        except (BlockingIOError, socket.timeout):
+            pass
+        return frames
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+class UltraleapSource(LeapSource):
+    """A real Leap Motion controller through the Ultraleap Python bindings (``import leap``), if installed.
+
+    The bindings (github.com/ultraleap/leapc-python-bindings) ship builds for
+    particular Python versions only, so they are optional: this class raises
+    a clear error where they are missing. Tracking events arrive on the
+    bindings' thread and are queued here.
+    """
+
+    def __init__(self, hand: HandModel):
+        try:
+            import leap  # noqa: F401 - optional dependency
+        except ImportError as err:
+            raise RuntimeError("the Ultraleap Python bindings ('leap') are not installed; use --leap emulated:PORT "
+                               "or install leapc-python-bindings") from err
+        import queue
+
+        self.hand = hand
+        self.counters = {"frames": 0, "malformed": 0}
+        self._queue: queue.Queue = queue.Queue()
+        source = self
+
+        class Listener(leap.Listener):
+            def on_tracking_event(self, event):
+                source._queue.put(source._convert(event))
+
+        self._connection = leap.Connection()
+        self._connection.add_listener(Listener())
+        self._context = self._connection.open()
+        self._context.__enter__()
+
+    def _convert(self, event) -> LeapFrame:
+        t = event.timestamp * 1e-6
+        for h in event.hands:
+            side = "left" if str(h.type).lower().endswith("left") else "right"
+            if side != self.hand.side:
+                continue
+            palm = np.array([[h.palm.orientation.x, h.palm.orientation.y, h.palm.orientation.z, h.palm.orientation.w]])
+            bones = np.array([[[b.rotation.x, b.rotation.y, b.rotation.z, b.rotation.w] for b in d.bones]
+                              for d in h.digits])[None]
+            return LeapFrame(t, True, finger_angles_from_bones(palm, bones, self.hand)[0])
+        return LeapFrame(t, False, None)
+
+    def read(self, timeout_s: float) -> list[LeapFrame]:
+        import queue
+
+        frames = []
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                frames.append(self._queue.get(timeout=max(deadline - time.monotonic(), 0) if not frames else 0))
+                self.counters["frames"] += 1
+            except queue.Empty:
+                return frames
+
+    def close(self) -> None:
+        self._context.__exit__(None, None, None)
+
+
+def open_leap(spec: str, hand: HandModel) -> LeapSource:
+    """``emulated:PORT`` (the emulator's datagrams) or ``ultraleap`` (the real device)."""
+    if spec == "ultraleap":
+        return UltraleapSource(hand)
+    kind, _, port = spec.partition(":")
+    if kind != "emulated" or not port.isdigit():
+        raise ValueError(f"--leap must be 'ultraleap' or 'emulated:PORT', got {spec!r}")
+    return EmulatedLeapSource(int(port), hand)
+
+
+__all__ = ["BONES", "FINGERS", "LeapFrame", "LeapSource", "EmulatedLeapSource", "UltraleapSource", "open_leap",
+           "bones_from_pose", "finger_angles_from_bones", "finger_angles_from_unity", "encode_frame", "decode_frame"]

@@ -1,0 +1,280 @@
+"""The recorder's first PC: reads IM3D and OptiTrack, timestamps every sample, streams them over TCP.
+
+    python -m maghand.record server --im3d /dev/ttyUSB0 --optitrack 127.0.0.1:1510 --token-file token.txt
+
+Every sample is stamped on arrival with this host's monotonic clock; its
+device timestamp is then mapped onto that clock (maghand.record.clock), so
+bursts and late packets keep their true spacing. Samples queue until a
+client has presented the shared token, and queue again while it is away
+(up to ``--backlog`` seconds). The server listens on localhost only unless
+``--bind`` names another interface (the paper's second PC).
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import secrets
+import socket
+import sys
+import threading
+import time
+
+import numpy as np
+
+from maghand.record import wire
+from maghand.record.clock import DeviceClock, HostClock
+
+
+class Outbox:
+    """Messages waiting for a client, oldest first; bounded (the oldest go first when full, counted)."""
+
+    def __init__(self, max_messages: int):
+        self._queue: collections.deque = collections.deque()
+        self._max = max_messages
+        self._cond = threading.Condition()
+        self.dropped = 0
+
+    def put(self, message: dict) -> None:
+        with self._cond:
+            if len(self._queue) >= self._max:
+                self._queue.popleft()
+                self.dropped += 1
+            self._queue.append(message)
+            self._cond.notify()
+
+    def take(self, timeout_s: float) -> dict | None:
+        with self._cond:
+            if not self._queue:
+                self._cond.wait(timeout_s)
+            return self._queue.popleft() if self._queue else None
+
+    def put_back(self, message: dict) -> None:
+        with self._cond:
+            self._queue.appendleft(message)
+
+    def __len__(self) -> int:
+        return len(self._queue)
+
+
+class RateMeter:
+    """Samples per second over the last status interval."""
+
+    def __init__(self):
+        self.count = 0
+        self._last_count, self._last_t = 0, time.monotonic()
+
+    def rate(self) -> float:
+        now = time.monotonic()
+        rate = (self.count - self._last_count) / max(now - self._last_t, 1e-9)
+        self._last_count, self._last_t = self.count, now
+        return rate
+
+
+class StrictlyIncreasing:
+    """Host times of one stream, nudged by 1 us where the clock mapping would repeat or reverse a time."""
+
+    def __init__(self):
+        self.last = -np.inf
+
+    def __call__(self, t: float) -> float:
+        self.last = max(t, self.last + 1e-6)
+        return self.last
+
+
+class RecordServer:
+    """Source threads feed the outbox; one authenticated client at a time drains it."""
+
+    def __init__(self, args):
+        self.args = args
+        self.clock = HostClock(args.clock_offset)
+        self.stop = threading.Event()
+        self.outbox = Outbox(int(args.backlog * 400))  # ~60 IM3D + 120 OptiTrack messages/s, with margin
+        self.meters = {"im3d": RateMeter(), "optitrack": RateMeter()}
+        self.counters = {"refused": 0, "clients": 0, "optitrack_invalid": 0}
+        self.client: wire.Connection | None = None
+        self.im3d = None
+        self.optitrack = None
+        self.session = {"server_version": wire.VERSION, "im3d": args.im3d, "optitrack": args.optitrack,
+                        "marker_frequencies_hz": list(args.frequencies), "coil_pitch_m": args.coil_pitch,
+                        "coil_radius_m": args.coil_radius}
+
+    # -- sources ---------------------------------------------------------------------------------------------
+    def read_im3d(self) -> None:
+        from maghand.record.im3d import IM3DSource
+
+        self.im3d = IM3DSource(self.args.im3d, self.args.frequencies)
+        mapper, increasing = DeviceClock(), StrictlyIncreasing()
+        if not self.im3d.open(self.stop.is_set):
+            return
+        while not self.stop.is_set():
+            for sample in self.im3d.read(self.stop.is_set):
+                arrival = self.clock.now()
+                t = increasing(mapper.map(sample.device_time_s, arrival))
+                self.meters["im3d"].count += 1
+                self.outbox.put({"type": "im3d", "t": t, "arrival": arrival, "device_t": sample.device_time_s,
+                                 "seq": sample.sequence, "v": wire.pack_voltages(sample.voltages)})
+        self.im3d.close()
+
+    def read_optitrack(self) -> None:
+        from maghand.record.optitrack import MotiveFrame, NatNetSource
+
+        host, _, port = self.args.optitrack.rpartition(":")
+        while not self.stop.is_set():
+            try:
+                self.optitrack = NatNetSource(host or "127.0.0.1", self.args.rigid_body, MotiveFrame(self.args.motive_up),
+                                              command_port=int(port), timeout_s=1.0)
+                break
+            except ConnectionError as err:
+                print(f"record server: OptiTrack not answering ({err}); retrying", file=sys.stderr, flush=True)
+        else:
+            return
+        self.session["natnet"] = self.optitrack.server_info
+        mapper, increasing = DeviceClock(), StrictlyIncreasing()
+        while not self.stop.is_set():
+            samples = self.optitrack.read(0.1)
+            arrival = self.clock.now()
+            for s in samples:
+                t = increasing(mapper.map(s.device_time_s, arrival))
+                self.meters["optitrack"].count += 1
+                self.counters["optitrack_invalid"] += not s.valid
+                self.outbox.put({"type": "optitrack", "t": t, "arrival": arrival, "device_t": s.device_time_s,
+                                 "frame": s.frame_number, "valid": s.valid,
+                                 "p": np.nan_to_num(s.position_m).tolist(), "q": np.nan_to_num(s.quat_xyzw).tolist()})
+        self.optitrack.close()
+
+    # -- the client --------------------------------------------------------------------------------------------
+    def serve_client(self, sock: socket.socket, peer) -> None:
+        conn = wire.Connection(sock)
+        sock.settimeout(5.0)
+        try:
+            hello = conn.receive()
+        except (OSError, wire.WireError) as err:
+            print(f"record server: {peer}: no valid hello ({err})", file=sys.stderr, flush=True)
+            conn.close()
+            return
+        if hello is None or hello.get("type") != "hello" or not wire.token_matches(hello.get("token"), self.args.token):
+            self.counters["refused"] += 1
+            print(f"record server: refused {peer[0]}:{peer[1]}: bad token", file=sys.stderr, flush=True)
+            self._refuse(conn, "bad token")
+            return
+        if self.client is not None:
+            self._refuse(conn, "another client is connected")
+            return
+        sock.settimeout(None)
+        conn.send({"type": "welcome", "session": self.session})
+        self.client = conn
+        self.counters["clients"] += 1
+        print(f"record server: client {peer[0]}:{peer[1]} connected", file=sys.stderr, flush=True)
+        try:
+            while True:  # until the client leaves, or run() closes the connection after its "end"
+                message = conn.receive()
+                if message is None:
+                    break
+                if message["type"] == "ping":
+                    conn.send({"type": "pong", "t0": message.get("t0"), "ts": self.clock.now()})
+        except (OSError, wire.WireError):
+            pass
+        if self.client is conn:
+            self.client = None
+        conn.close()
+        print(f"record server: client {peer[0]}:{peer[1]} left", file=sys.stderr, flush=True)
+
+    @staticmethod
+    def _refuse(conn: wire.Connection, reason: str) -> None:
+        try:
+            conn.send({"type": "refused", "reason": reason})
+        except OSError:
+            pass
+        conn.close()
+
+    def send_loop(self) -> None:
+        """Drain the outbox into the connected client; keep messages while none is connected."""
+        while not (self.stop.is_set() and not len(self.outbox)):
+            conn = self.client
+            if conn is None:
+                if self.stop.is_set():
+                    return
+                time.sleep(0.01)
+                continue
+            message = self.outbox.take(0.05)
+            if message is None:
+                continue
+            try:
+                conn.send(message)
+            except OSError:
+                self.outbox.put_back(message)
+                if self.client is conn:
+                    self.client = None
+
+    def status(self) -> str:
+        im3d = self.im3d.counters.as_dict() if self.im3d else {}
+        opti = self.optitrack.counters if self.optitrack else {}
+        return (f"im3d {self.meters['im3d'].rate():5.1f}/s lost {im3d.get('lost_frames', 0)} "
+                f"bad {im3d.get('decoder_crc_errors', 0) + im3d.get('decoder_cobs_errors', 0)} | "
+                f"optitrack {self.meters['optitrack'].rate():5.1f}/s invalid {self.counters['optitrack_invalid']} "
+                f"malformed {opti.get('malformed', 0)} | queued {len(self.outbox)} dropped {self.outbox.dropped} | "
+                f"client {'yes' if self.client else 'no'} refused {self.counters['refused']}")
+
+    def run(self) -> int:
+        listener = socket.create_server((self.args.bind, self.args.port))
+        listener.settimeout(0.2)
+        print(f"record server: listening on {self.args.bind}:{listener.getsockname()[1]}", file=sys.stderr, flush=True)
+        print(f"port: {listener.getsockname()[1]}", flush=True)
+        threads = [threading.Thread(target=f, daemon=True, name=f.__name__)
+                   for f in (self.read_im3d, self.read_optitrack, self.send_loop)]
+        for t in threads:
+            t.start()
+        deadline = time.monotonic() + self.args.duration if self.args.duration else None
+        last_status = time.monotonic()
+        try:
+            while not self.stop.is_set():
+                try:
+                    sock, peer = listener.accept()
+                    threading.Thread(target=self.serve_client, args=(sock, peer), daemon=True).start()
+                except socket.timeout:
+                    pass
+                if self.args.status and time.monotonic() - last_status >= self.args.status:
+                    print(f"record server: {self.status()}", file=sys.stderr, flush=True)
+                    last_status = time.monotonic()
+                if deadline is not None and time.monotonic() > deadline:
+                    break
+        except KeyboardInterrupt:
+            pass
+        self.stop.set()
+        for t in threads[:2]:
+            t.join(timeout=2.0)
+        threads[2].join(timeout=5.0)  # the backlog goes out before the end message
+        client = self.client
+        if client is not None:
+            try:
+                client.send({"type": "end"})
+            except OSError:
+                pass
+            client.close()
+        listener.close()
+        print(f"record server: done {json.dumps(self.counters)}", file=sys.stderr, flush=True)
+        return 0
+
+
+def resolve_token(token: str | None, token_file: str | None, env: dict) -> tuple[str, bool]:
+    """The shared token from --token, --token-file or $MAGHAND_RECORD_TOKEN; a fresh one if none (True)."""
+    if token:
+        return token, False
+    if token_file:
+        return open(token_file).read().strip(), False
+    if env.get("MAGHAND_RECORD_TOKEN"):
+        return env["MAGHAND_RECORD_TOKEN"], False
+    return secrets.token_urlsafe(16), True
+
+
+def main(args) -> int:
+    import os
+    import signal
+
+    args.token, generated = resolve_token(args.token, args.token_file, os.environ)
+    if generated:
+        print(f"record server: token {args.token} (give it to the client with --token)", file=sys.stderr, flush=True)
+    server = RecordServer(args)
+    signal.signal(signal.SIGTERM, lambda *_: server.stop.set())
+    return server.run()

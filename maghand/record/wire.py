@@ -1,0 +1,107 @@
+"""The recorder's TCP stream between server and client: length-prefixed JSON messages.
+
+Each message is a 4-byte little-endian length and that many bytes of UTF-8
+JSON with a ``type``. Voltages travel as base64 of little-endian float32
+(7 x 32 values: 1.2 kB per frame, 0.6 Mbit/s at 60 frames/s). The client
+opens with ``hello`` carrying the shared token; the server answers
+``welcome`` (with the session's attributes) or ``refused`` and closes.
+
+client -> server: ``hello`` {token, version}, ``ping`` {t0}
+server -> client: ``welcome`` {session}, ``refused`` {reason}, ``pong`` {t0, ts},
+``im3d`` {t, device_t, seq, v}, ``optitrack`` {t, device_t, frame, valid, p, q}, ``end``
+"""
+
+from __future__ import annotations
+
+import base64
+import hmac
+import json
+import socket
+import struct
+import threading
+
+import numpy as np
+
+VERSION = 1
+MAX_MESSAGE = 1 << 20
+_LENGTH = struct.Struct("<I")
+
+
+class WireError(ConnectionError):
+    """The peer sent something that is not a recorder message (wrong length, not JSON, no type)."""
+
+
+def encode(message: dict) -> bytes:
+    body = json.dumps(message, separators=(",", ":")).encode()
+    return _LENGTH.pack(len(body)) + body
+
+
+def _read_exact(stream, n: int) -> bytes | None:
+    data = stream.read(n)
+    if not data:
+        return None
+    if len(data) < n:
+        raise WireError(f"connection closed inside a message ({len(data)} of {n} bytes)")
+    return data
+
+
+def read_message(stream) -> dict | None:
+    """The next message from a buffered socket file, or None at a clean end of stream."""
+    head = _read_exact(stream, _LENGTH.size)
+    if head is None:
+        return None
+    (length,) = _LENGTH.unpack(head)
+    if length > MAX_MESSAGE:
+        raise WireError(f"message of {length} bytes announced (limit {MAX_MESSAGE}): not a maghand recorder stream")
+    body = _read_exact(stream, length)
+    if body is None:
+        raise WireError("connection closed after a message header")
+    try:
+        message = json.loads(body)
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise WireError(f"message is not JSON ({err})") from None
+    if not isinstance(message, dict) or "type" not in message:
+        raise WireError("message without a 'type'")
+    return message
+
+
+def pack_voltages(volts: np.ndarray) -> str:
+    return base64.b64encode(np.ascontiguousarray(volts, dtype="<f4").tobytes()).decode()
+
+
+def unpack_voltages(text: str, n_markers: int, n_coils: int = 32) -> np.ndarray:
+    raw = base64.b64decode(text)
+    if len(raw) != n_markers * n_coils * 4:
+        raise WireError(f"voltages of {len(raw)} bytes, expected {n_markers} x {n_coils} float32")
+    return np.frombuffer(raw, dtype="<f4").reshape(n_markers, n_coils)
+
+
+def token_matches(given, expected: str) -> bool:
+    """Constant-time comparison of the presented token (any type) with the shared one."""
+    return isinstance(given, str) and hmac.compare_digest(given.encode(), expected.encode())
+
+
+class Connection:
+    """A socket with a send lock (several threads send) and a buffered reader."""
+
+    def __init__(self, sock: socket.socket):
+        self.sock = sock
+        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.reader = sock.makefile("rb")
+        self._lock = threading.Lock()
+
+    def send(self, message: dict) -> None:
+        data = encode(message)
+        with self._lock:
+            self.sock.sendall(data)
+
+    def receive(self) -> dict | None:
+        return read_message(self.reader)
+
+    def close(self) -> None:
+        """Shut the socket down first: that wakes a thread blocked in receive(), which holds the reader's lock."""
+        for step in (lambda: self.sock.shutdown(socket.SHUT_RDWR), self.sock.close, self.reader.close):
+            try:
+                step()
+            except OSError:
+                pass

@@ -1,0 +1,173 @@
+"""The two-PC recorder end to end on loopback: three emulators, server and client as separate processes."""
+
+import re
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from maghand import dataset
+from maghand.record import wire
+from maghand.record.world import World
+from tests.recorder_rig import ROOT, TOKEN, Rig, read_port, start
+
+GAP_S = 0.030  # the client's default --optitrack-gap and --leap-gap
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    rig = Rig(tmp_path_factory.mktemp("recorded"), duration=10.0)
+    try:
+        rig.launch()
+        rig.stop_server_when_done()
+    finally:
+        rig.kill_all()
+    assert rig.procs["client"].returncode == 0, (rig.tmp / "client.err").read_text()[-2000:]
+    rec = dataset.load(rig.out)
+    im3d = np.load(rig.log("im3d"))
+    seq = rec.extras["sequence"].astype(int)
+    session_t = im3d["session_t"][seq]
+    world = World(rig.session, rig.duration, rig.seed)
+    return {"rig": rig, "rec": rec, "session_t": session_t, "truth": world.pose(session_t),
+            "optitrack": np.load(rig.log("optitrack")), "leap": np.load(rig.log("leap"))}
+
+
+def test_every_im3d_frame_is_recorded_once_in_order(recorded):
+    rec = recorded["rec"]
+    np.testing.assert_array_equal(rec.extras["sequence"], np.arange(600))
+    assert rec.attrs["source"] == "maghand.record" and rec.attrs["hand"] == "right"
+    # Session time follows the IM3D device clock (40 ppm fast, offset 7 s) to within the clock mapping's jitter,
+    # once the running-minimum offset has seen a few frames (the first ones carry their own excess latency).
+    assert np.max(np.abs(np.diff(rec.time[30:]) - 1 / 60)) < 0.001
+
+
+def test_merged_truth_matches_the_simulation_despite_offsets_jitter_and_drops(recorded):
+    """Clock offsets of 7, 123.4 and 55.5 s between devices and 37.25 s between the two hosts, drifts of
+    40-80 ppm, exponential latency jitter, 3 % packet loss and occlusion dropouts: the merged pose (noise off
+    in the emulators) matches the world's pose within what linear interpolation between samples leaves."""
+    rec, truth = recorded["rec"], recorded["truth"]
+    v = rec.valid
+    assert v.sum() > 500
+    position_mm = 1e3 * np.linalg.norm(rec.pose[v, :3] - truth[v, :3], axis=1)
+    rotation_deg = np.degrees((Rotation.from_quat(rec.pose[v, 3:7]).inv() * Rotation.from_quat(truth[v, 3:7])).magnitude())
+    finger_deg = np.abs(rec.pose[v, 7:] - truth[v, 7:])
+    assert np.max(position_mm) < 0.1 and np.max(rotation_deg) < 0.05 and np.max(finger_deg) < 1.0
+    assert np.median(finger_deg) < 0.2
+
+
+def expected_valid(log, session_t, gap_s):
+    """A frame is valid where the sent samples either side of it are both valid and at most gap_s apart."""
+    t, ok = log["session_t"][log["sent"]], log["valid"][log["sent"]]
+    before = np.searchsorted(t, session_t, side="right") - 1
+    inside = (before >= 0) & (before + 1 < t.size)
+    b = np.clip(before, 0, t.size - 2)
+    nearest = np.minimum(np.abs(session_t - t[b]), np.abs(t[b + 1] - session_t))
+    return inside & ok[b] & ok[b + 1] & (t[b + 1] - t[b] <= gap_s), nearest
+
+
+@pytest.mark.parametrize("source", ["optitrack", "leap"])
+def test_invalid_flags_exactly_where_a_source_was_missing(recorded, source):
+    log = recorded[source]
+    assert (~log["valid"]).sum() > 5 and (~log["sent"]).sum() > 5  # the emulator did drop and lose samples
+    expected, nearest = expected_valid(log, recorded["session_t"], GAP_S)
+    flagged = recorded["rec"].extras[f"{source}_valid"].astype(bool)
+    assert (~expected).sum() > 3
+    mismatch = flagged != expected
+    # Only where a sample lies within the clock mapping's error (< 1 ms) of the frame can the bracket differ.
+    assert np.all(nearest[mismatch] < 1e-3), (np.flatnonzero(mismatch), nearest[mismatch])
+    assert mismatch.sum() <= 3
+    np.testing.assert_array_equal(recorded["rec"].valid, recorded["rec"].extras["optitrack_valid"].astype(bool)
+                                  & recorded["rec"].extras["leap_valid"].astype(bool))
+
+
+def test_a_recorded_session_is_a_drop_in_training_set(recorded, tmp_path):
+    cmd = [sys.executable, "reproduce/train.py", "--quick", "--data", str(recorded["rig"].out), "--run", "recorded",
+           "--models-dir", str(tmp_path / "models"), "--results-dir", str(tmp_path / "results"), "--verbose", "0"]
+    result = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert (tmp_path / "models" / "recorded" / "savedmodel").is_dir()
+    import json
+
+    meta = json.loads((tmp_path / "models" / "recorded" / "metadata.json").read_text())
+    assert meta["marker_frequencies_hz"] == recorded["rec"].attrs["marker_frequencies_hz"]
+
+
+def test_the_server_refuses_a_wrong_token(tmp_path):
+    server = start(["-m", "maghand.record", "server", "--im3d", "socket://127.0.0.1:9", "--optitrack", "127.0.0.1:9",
+                    "--port", "0", "--token", TOKEN, "--status", "0"], stderr=subprocess.PIPE)
+    try:
+        port = int(read_port(server))
+        with socket.create_connection(("127.0.0.1", port), timeout=5) as sock:
+            conn = wire.Connection(sock)
+            conn.send({"type": "hello", "version": wire.VERSION, "token": "not-the-token"})
+            assert conn.receive() == {"type": "refused", "reason": "bad token"}
+            assert conn.receive() is None  # and closed, with no data sent
+            conn.close()
+        client = subprocess.run([sys.executable, "-m", "maghand.record", "client", "--server", f"127.0.0.1:{port}",
+                                 "--token", "wrong", "--leap", "emulated:0", "--out", str(tmp_path / "x.h5")],
+                                cwd=ROOT, capture_output=True, text=True, timeout=60)
+        assert client.returncode == 3 and "refused the connection: bad token" in client.stderr
+        with socket.create_connection(("127.0.0.1", port), timeout=5) as sock:  # the right token is welcome
+            conn = wire.Connection(sock)
+            conn.send({"type": "hello", "version": wire.VERSION, "token": TOKEN})
+            assert conn.receive()["type"] == "welcome"
+            conn.close()
+    finally:
+        server.send_signal(signal.SIGTERM)
+        _, err = server.communicate(timeout=20)
+    assert err.count("bad token") == 2 and '"refused": 2' in err
+
+
+def received_history(err_path):
+    """(time seen, frames received) from the client's status lines, as they appear."""
+    text = err_path.read_text() if err_path.exists() else ""
+    found = re.findall(r"received (\d+)", text)
+    return int(found[-1]) if found else 0
+
+
+def record_then_kill(tmp_path, victim: str):
+    rig = Rig(tmp_path, duration=8.0)
+    history = []
+    try:
+        rig.launch()
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            history.append((time.monotonic(), received_history(rig.tmp / "client.err")))
+            if history[-1][1] > 150:
+                break
+            time.sleep(0.05)
+        t_end = time.monotonic() + 1.5
+        while time.monotonic() < t_end:
+            history.append((time.monotonic(), received_history(rig.tmp / "client.err")))
+            time.sleep(0.05)
+        killed_at = time.monotonic()
+        rig.procs[victim].send_signal(signal.SIGKILL)
+        if victim == "server":
+            rig.procs["client"].wait(timeout=20)
+    finally:
+        rig.kill_all()
+    earlier = max(n for t, n in history if t <= killed_at - 1.0)
+    return rig, earlier
+
+
+def test_sigkill_of_the_client_loses_at_most_the_last_second(tmp_path):
+    rig, received_a_second_before = record_then_kill(tmp_path, "client")
+    rec = dataset.load(rig.out)  # readable although its writer died without closing it
+    assert received_a_second_before > 100
+    assert rec.n_frames >= received_a_second_before
+    np.testing.assert_array_equal(rec.extras["sequence"], np.arange(rec.n_frames))
+
+
+def test_sigkill_of_the_server_leaves_a_complete_closed_recording(tmp_path):
+    rig, received_a_second_before = record_then_kill(tmp_path, "server")
+    assert rig.procs["client"].returncode == 0
+    err = (rig.tmp / "client.err").read_text()
+    assert "connection" in err.split("done", 1)[1]  # it noticed the server vanish and closed the file
+    rec = dataset.load(rig.out)
+    total = int(re.search(r'"frames": (\d+)', err.split("done", 1)[1]).group(1))
+    assert rec.n_frames == total >= received_a_second_before > 100

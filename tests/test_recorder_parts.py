@@ -1,0 +1,264 @@
+"""The recorder's parts: alignment, clocks, Leap bones, NatNet packets, Motive frames, log importers."""
+
+import json
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from maghand import dataset
+from maghand.dataset import RecordingError
+from maghand.hand import FINGER_NAMES, FINGER_SLICE, FINGERS, HandModel
+from maghand.live import protocol
+from maghand.record import leap, optitrack
+from maghand.record.align import PALM_COLUMNS, Columns, align
+from maghand.record.clock import DeviceClock, RoundTripOffset
+from maghand.record.world import World
+
+# -- alignment -----------------------------------------------------------------------------------------------
+
+
+def test_align_is_exact_for_linear_motion_and_uniform_rotation():
+    """Linear interpolation of a straight-line motion and Slerp of a constant-rate rotation are exact."""
+    rng = np.random.default_rng(0)
+    t = np.sort(rng.uniform(0, 1, 200))
+    velocity, start = np.array([0.1, -0.2, 0.05]), np.array([0.0, 0.01, 0.1])
+    axis = np.array([1.0, 2.0, 2.0]) / 3.0
+    omega = 2.0  # rad/s
+
+    def truth(times):
+        return np.hstack([start + np.outer(times, velocity), Rotation.from_rotvec(np.outer(omega * times, axis)).as_quat()])
+
+    frames = np.linspace(0.05, 0.95, 77)
+    out = align(frames, t, truth(t), np.ones(t.size, bool), PALM_COLUMNS, max_gap_s=1.0)
+    assert out.valid.all()
+    np.testing.assert_allclose(out.values[:, :3], truth(frames)[:, :3], atol=1e-12)
+    dq = Rotation.from_quat(out.values[:, 3:]).inv() * Rotation.from_quat(truth(frames)[:, 3:])
+    assert np.max(dq.magnitude()) < 1e-9
+
+
+def test_align_interpolates_angles_across_the_wrap():
+    out = align(np.array([0.5]), np.array([0.0, 1.0]), np.array([[179.0], [-179.0]]), np.ones(2, bool),
+                Columns(angles_deg=(0,)), max_gap_s=2.0)
+    assert out.values[0, 0] == pytest.approx(180.0)
+    out = align(np.array([0.25]), np.array([0.0, 1.0]), np.array([[170.0], [-170.0]]), np.ones(2, bool),
+                Columns(angles_deg=(0,)), max_gap_s=2.0)
+    assert out.values[0, 0] == pytest.approx(175.0)
+
+
+def test_align_marks_missing_stale_and_invalid_frames():
+    times = np.array([0.00, 0.01, 0.02, 0.06, 0.07, 0.08, 0.09])
+    valid = np.array([True, True, True, True, False, True, True])
+    values = np.arange(7.0)[:, None]
+    frames = np.array([-0.005, 0.005, 0.02, 0.04, 0.065, 0.075, 0.085, 0.095])
+    out = align(frames, times, values, valid, Columns(linear=(0,)), max_gap_s=0.025)
+    #  before start | inside | exact | 40 ms gap | next to invalid (x2) | inside | after the end
+    np.testing.assert_array_equal(out.valid, [False, True, True, False, False, False, True, False])
+    assert out.values[1, 0] == pytest.approx(0.5) and out.values[2, 0] == 2.0 and out.values[6, 0] == pytest.approx(5.5)
+    assert np.isnan(out.values[3, 0])
+    np.testing.assert_allclose(out.gap_s[[1, 2, 3]], [0.005, 0.0, 0.02])
+
+
+# -- clocks ------------------------------------------------------------------------------------------------------
+
+
+def test_device_clock_recovers_the_offset_from_late_bursty_arrivals():
+    rng = np.random.default_rng(1)
+    device = np.arange(0, 10, 1 / 120)
+    offset, min_delay = 1234.5, 0.0004
+    delay = min_delay + rng.exponential(0.003, device.size)
+    arrival = np.maximum.accumulate(device + offset + delay)  # in-order delivery makes bursts
+    clock = DeviceClock(window_s=2.0)
+    mapped = np.array([clock.map(d, a) for d, a in zip(device, arrival)])
+    error = mapped[240:] - (device[240:] + offset)
+    assert np.all(error >= min_delay - 1e-12) and np.max(error) < min_delay + 0.002
+
+
+def test_round_trip_offset_uses_the_fastest_exchange():
+    est = RoundTripOffset()
+    offset = 37.25
+    for t0, up, down in [(0.0, 0.004, 0.001), (1.0, 0.0002, 0.0002), (2.0, 0.01, 0.0)]:
+        est.add(t0, t0 + up + offset, t0 + up + down)
+    assert est.offset_s == pytest.approx(offset, abs=1e-12)
+    assert est.uncertainty_s == pytest.approx(0.0002)
+
+
+# -- Leap bones --------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_leap_bones_round_trip_to_the_finger_angles(side):
+    hand = HandModel(side)
+    pose = World("free", 3.0, seed=4, hand=side).pose(np.linspace(0, 3, 90))
+    palm, bones = leap.bones_from_pose(pose, hand)
+    np.testing.assert_allclose(leap.finger_angles_from_bones(palm, bones, hand), pose[:, FINGER_SLICE], atol=1e-8)
+
+
+def test_leap_bone_axes_follow_the_skeleton():
+    """Independent of the angle inversion: each bone's LeapC -z axis points from its joint to the next one."""
+    hand = HandModel("right")
+    pose = World("free", 2.0, seed=5).pose(np.linspace(0, 2, 40))
+    _, bones = leap.bones_from_pose(pose, hand)
+    joints = hand.forward(pose)["joints"]  # (N, 5, 4, 3)
+    for f in range(5):
+        for s, b in enumerate((0, 1, 3) if f == 0 else (1, 2, 3)):
+            direction = joints[:, f, s + 1] - joints[:, f, s]
+            direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+            np.testing.assert_allclose(Rotation.from_quat(bones[:, f, b]).apply([0, 0, -1]), direction, atol=1e-9)
+
+
+def test_leap_frames_decode_both_formats_and_the_unity_wrap():
+    hand = HandModel("right")
+    pose = World("paper", 1.0, seed=6).pose([0.3])
+    palm, bones = leap.bones_from_pose(pose, hand)
+    unity = json.loads(leap.encode_frame(3, 12_000_000, "right", True, "unity", angles_deg=pose[0, FINGER_SLICE]))
+    raw = np.array(unity["hands"][0]["local_euler_deg"])
+    assert raw.min() >= 0 and raw.max() < 360 and np.any(pose[0, FINGER_SLICE] < 0)  # negative angles arrive wrapped
+    for fmt in ("unity", "leapc"):
+        frame = leap.decode_frame(leap.encode_frame(3, 12_000_000, "right", True, fmt, angles_deg=pose[0, FINGER_SLICE],
+                                                    palm=palm[0], bones=bones[0]), hand)
+        assert frame.tracked and frame.device_time_s == 12.0
+        np.testing.assert_allclose(frame.finger_angles_deg, pose[0, FINGER_SLICE], atol=1e-3)
+    lost = leap.decode_frame(leap.encode_frame(4, 1, "right", False, "unity"), hand)
+    assert not lost.tracked
+    with pytest.raises(ValueError, match="timestamp"):
+        leap.decode_frame(b'{"hands": []}', hand)
+
+
+# -- OptiTrack / NatNet -----------------------------------------------------------------------------------------
+
+
+def test_natnet_frames_parse_with_the_natnet_client_library():
+    from natnet import DataFrame, PacketBuffer, ServerInfo, Version
+
+    buffer = PacketBuffer(optitrack.pack_server_info(data_port=1511))
+    assert buffer.read_uint16() == optitrack.NAT_SERVERINFO
+    buffer.read_uint16()
+    info = ServerInfo.read_from_buffer(buffer, None)
+    assert info.nat_net_protocol_version == Version(4, 1, 0, 0)
+    for valid in (True, False):
+        packet = optitrack.pack_frame(42, 12.345678, 1, [0.1, 0.2, 0.3], [0.0, 0.0, 0.6, 0.8], valid)
+        buffer = PacketBuffer(packet)
+        assert buffer.read_uint16() == optitrack.NAT_FRAMEOFDATA and buffer.read_uint16() == len(packet) - 4
+        frame = DataFrame.read_from_buffer(buffer, info.nat_net_protocol_version)
+        body = frame.rigid_bodies[0]
+        assert frame.prefix.frame_number == 42 and frame.suffix.timestamp == 12.345678
+        assert body.id_num == 1 and body.tracking_valid is valid
+        np.testing.assert_allclose(body.pos, [0.1, 0.2, 0.3], rtol=1e-6)
+        np.testing.assert_allclose(body.rot, [0.0, 0.0, 0.6, 0.8], rtol=1e-6)
+
+
+def test_motive_y_up_frame():
+    frame = optitrack.MotiveFrame("y", origin_m=(0.5, 0.0, -0.2))
+    pos, quat = frame.to_array(np.array([[0.5, 0.3, -0.2]]), np.array([[0, 0, 0, 1.0]]))
+    np.testing.assert_allclose(pos, [[0, 0, 0.3]], atol=1e-15)  # Motive's up (Y) is the array's z
+    yaw_motive = Rotation.from_euler("y", 30, degrees=True).as_quat()  # turning about Motive's up axis
+    _, quat = frame.to_array(np.zeros(3), yaw_motive)
+    np.testing.assert_allclose(Rotation.from_quat(quat).as_rotvec(), [[0, 0, np.radians(30)]], atol=1e-12)
+    rng = np.random.default_rng(2)
+    p, q = rng.normal(size=(5, 3)), Rotation.random(5, random_state=3).as_quat()
+    p2, q2 = frame.to_array(*frame.from_array(p, q))
+    np.testing.assert_allclose(p2, p, atol=1e-12)
+    assert np.max((Rotation.from_quat(q2).inv() * Rotation.from_quat(q)).magnitude()) < 1e-9
+
+
+# -- importers ---------------------------------------------------------------------------------------------------
+
+
+def write_motive_csv(path, times, pos_m, quat, valid, units="Meters", rotation="Quaternion"):
+    lines = [f"Format Version,1.23,Take Name,fixture,Capture Frame Rate,120.000000,Rotation Type,{rotation},"
+             f"Length Units,{units},Coordinate Space,Global", "",
+             ",Type," + ",".join(["Rigid Body"] * 8 + ["Rigid Body Marker"] * 3),
+             ",Name," + ",".join(["palm"] * 8 + ["palm:Marker1"] * 3),
+             ",ID," + ",".join(["1"] * 8 + ["2"] * 3),
+             ",," + ",".join(["Rotation"] * 4 + ["Position"] * 3 + ["Mean Marker Error"] + ["Position"] * 3),
+             "Frame,Time (Seconds),X,Y,Z,W,X,Y,Z,,X,Y,Z"]
+    scale = 1000.0 if units == "Millimeters" else 1.0
+    for k, t in enumerate(times):
+        if valid[k]:
+            cells = [*quat[k], *(pos_m[k] * scale), 0.0001, 0.0, 0.0, 0.0]
+            lines.append(f"{k},{t:.6f}," + ",".join(f"{c:.9f}" for c in cells))
+        else:
+            lines.append(f"{k},{t:.6f}," + "," * 10)
+    path.write_text("\n".join(lines) + "\n")
+
+
+@pytest.fixture(scope="module")
+def logs(tmp_path_factory):
+    """IM3D byte log at 60 Hz, Motive CSV at 120 Hz (mm, offset clock, occlusions), Leap logs at 110 Hz."""
+    from maghand.simulate import Simulator
+
+    tmp = tmp_path_factory.mktemp("logs")
+    world, rng = World("free", 4.0, seed=7), np.random.default_rng(8)
+    frame_t = np.arange(0, 4.0, 1 / 60)
+    volts = Simulator().voltages(world.pose(frame_t), rng=rng)
+    start_us = 5_000_000
+    (tmp / "frames.bin").write_bytes(b"".join(protocol.encode_demodulated(k, start_us + int(round(t * 1e6)), v)
+                                              for k, (t, v) in enumerate(zip(frame_t, volts))))
+    opti_t = 0.003 + np.arange(480) / 120  # samples fall between the frames, 3 ms after a frame time at most
+    palm = world.pose(opti_t)[:, :7]
+    occluded = (opti_t > 1.0) & (opti_t < 1.2)
+    pos_m, quat_m = optitrack.MotiveFrame("y").from_array(palm[:, :3], palm[:, 3:7])
+    write_motive_csv(tmp / "take.csv", opti_t + 100.0, pos_m, quat_m, ~occluded, units="Millimeters")
+    leap_t = 0.002 + np.arange(440) / 110
+    pose = world.pose(leap_t)
+    lost = (leap_t > 2.0) & (leap_t < 2.1)
+    table = {"timestamp_us": ((leap_t + 9.0) * 1e6).round(), "tracked": (~lost).astype(int)}
+    table.update({name: np.mod(pose[:, 7 + k], 360.0) for k, name in enumerate(FINGER_NAMES)})
+    import pandas as pd
+
+    pd.DataFrame(table).to_csv(tmp / "leap_unity.csv", index=False)
+    palm_leap, bones = leap.bones_from_pose(pose, HandModel("right"))
+    quats = {f"palm_q{c}": palm_leap[:, i] for i, c in enumerate("xyzw")}
+    for f, finger in enumerate(FINGERS):
+        for b, bone in enumerate(leap.BONES):
+            quats.update({f"{finger}_{bone}_q{c}": bones[:, f, b, i] for i, c in enumerate("xyzw")})
+    bone_table = pd.DataFrame({"timestamp_us": table["timestamp_us"], **quats})
+    bone_table.loc[lost, list(quats)] = np.nan  # a lost hand leaves empty cells
+    bone_table.to_csv(tmp / "leap_bones.csv", index=False)
+    entries = [json.loads(leap.encode_frame(k, int(table["timestamp_us"][k]), "right", not lost[k], "leapc",
+                                            palm=palm_leap[k], bones=bones[k])) for k in range(len(leap_t))]
+    (tmp / "leap.json").write_text(json.dumps(entries))
+    truth = world.pose(frame_t)
+
+    def bracket_valid(sample_t, sample_ok):  # the samples either side of each frame, by index arithmetic
+        j = np.floor((frame_t - sample_t[0]) / (sample_t[1] - sample_t[0])).astype(int)
+        inside = (j >= 0) & (j + 1 < sample_t.size)
+        j = np.clip(j, 0, sample_t.size - 2)
+        return inside & sample_ok[j] & sample_ok[j + 1]
+
+    expect = bracket_valid(opti_t, ~occluded) & bracket_valid(leap_t, ~lost)
+    return {"dir": tmp, "truth": truth, "frame_t": frame_t, "expect_valid": expect}
+
+
+@pytest.mark.parametrize("leap_log", ["leap_unity.csv", "leap_bones.csv", "leap.json"])
+def test_import_merges_the_logs_onto_the_im3d_frames(logs, leap_log):
+    d = logs["dir"]
+    rec = dataset.import_session(d / "frames.bin", d / "take.csv", d / leap_log,
+                                 motive_offset_s=5.0 - 100.0, leap_offset_s=5.0 - 9.0)
+    assert rec.n_frames == len(logs["frame_t"]) and rec.voltages.shape[1:] == (7, 32)
+    np.testing.assert_allclose(rec.time, logs["frame_t"], atol=1e-6)
+    np.testing.assert_array_equal(rec.valid, logs["expect_valid"])
+    assert 0 < np.sum(~rec.valid) < 40
+    v, truth = rec.valid, logs["truth"]
+    assert np.max(np.linalg.norm(rec.pose[v, :3] - truth[v, :3], axis=1)) < 2e-4  # m: linear between 120 Hz samples
+    assert np.max(np.abs(rec.pose[v, 7:] - truth[v, 7:])) < 1.0  # degrees: linear between 110 Hz samples
+    path = dataset.save(rec, d / f"imported_{leap_log}.h5")
+    assert dataset.load(path).extras["sequence"][-1] == len(logs["frame_t"]) - 1
+
+
+def test_import_errors_name_the_file_and_field(logs, tmp_path):
+    d = logs["dir"]
+    opti_t = np.arange(0, 1, 1 / 120)
+    write_motive_csv(tmp_path / "euler.csv", opti_t, np.zeros((120, 3)), np.zeros((120, 4)), np.ones(120, bool),
+                     rotation="XYZ")
+    with pytest.raises(RecordingError, match="euler.csv: field 'Rotation Type'"):
+        dataset.import_session(d / "frames.bin", tmp_path / "euler.csv", d / "leap_unity.csv")
+    with pytest.raises(RecordingError, match="no rigid body 'wrist'"):
+        dataset.import_session(d / "frames.bin", d / "take.csv", d / "leap_unity.csv", rigid_body="wrist")
+    (tmp_path / "noise.bin").write_bytes(np.random.default_rng(0).integers(1, 256, 5000, dtype=np.uint8).tobytes())
+    with pytest.raises(RecordingError, match="noise.bin: field 'frames': no valid IM3D frame"):
+        dataset.import_session(tmp_path / "noise.bin", d / "take.csv", d / "leap_unity.csv")
+    (tmp_path / "leap.csv").write_text("frame,thumb_proximal_flexion\n1,3.0\n")
+    with pytest.raises(RecordingError, match="leap.csv: field 'timestamp_us'"):
+        dataset.import_session(d / "frames.bin", d / "take.csv", tmp_path / "leap.csv")
