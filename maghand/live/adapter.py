@@ -262,7 +262,9 @@ def run(args, on_pose=None, stop_event=None) -> int:
     deadline = time.monotonic() + args.duration if args.duration else None
     session_start = time.monotonic()
     last_status = time.monotonic()
-    last_time = -1.0
+    from maghand.record.clock import StrictlyIncreasing
+
+    increasing = StrictlyIncreasing()  # arrival times within a burst may repeat
 
     def done():
         return stopping["now"] or (stop_event is not None and stop_event.is_set()) or (deadline is not None and time.monotonic() > deadline) or (
@@ -298,9 +300,7 @@ def run(args, on_pose=None, stop_event=None) -> int:
                 if on_pose is not None:
                     on_pose(record)
             if recorder is not None:
-                t = max(arrival - session_start, last_time + 1e-6)  # strictly increasing within a burst
-                last_time = t
-                recorder.append(time=t, voltages=volts, pose=np.full(32, np.nan), valid=False, estimate=estimate,
+                recorder.append(time=increasing(arrival - session_start), voltages=volts, pose=np.full(32, np.nan), valid=False, estimate=estimate,
                                 device_time_s=frame.device_time_us * 1e-6, sequence=frame.sequence)
         if args.status and time.monotonic() - last_status > args.status:
             print(f"adapter: {json.dumps(live.counters.as_dict())}", file=sys.stderr, flush=True)

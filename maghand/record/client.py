@@ -36,7 +36,7 @@ import numpy as np
 from maghand.hand import HandModel
 from maghand.record import wire
 from maghand.record.align import merge_pose
-from maghand.record.clock import DeviceClock, HostClock, RoundTripOffset
+from maghand.record.clock import DeviceClock, HostClock, RoundTripOffset, StrictlyIncreasing
 
 #: Per-frame extras of a recorded session (name: width, 0 for a scalar).
 EXTRAS = {"sequence": 0, "device_time_s": 0, "server_time_s": 0, "optitrack_valid": 0, "leap_valid": 0,
@@ -44,7 +44,8 @@ EXTRAS = {"sequence": 0, "device_time_s": 0, "server_time_s": 0, "optitrack_vali
 
 
 class SampleBuffer:
-    """Recent samples of one source: times (s), values (S, D), valid (S,); appended by one thread, read by another."""
+    """Recent samples of one source: times (s, strictly increasing), values (S, D), valid (S,);
+    appended by one thread, read by another."""
 
     def __init__(self, width: int):
         self.width = width
@@ -57,8 +58,6 @@ class SampleBuffer:
 
     def append(self, t: float, values, valid: bool) -> None:
         with self._lock:
-            if self._times and t <= self._times[-1]:
-                t = self._times[-1] + 1e-6
             self._times.append(t)
             self._values.append(np.asarray(values, dtype=float))
             self._valid.append(bool(valid))
@@ -101,11 +100,13 @@ class RecordClient:
         self.optitrack = SampleBuffer(7)
         self.leap = SampleBuffer(25)  # times on this host's clock; shifted to the server's when aligned
         self.leap_clock = DeviceClock()
+        self.leap_times = StrictlyIncreasing()
+        self.session_times = StrictlyIncreasing()
         self.stop = threading.Event()
         self.writer = None
         self.first_time: float | None = None
-        self.last_written = -np.inf
         self.written = 0
+        self.valid_written = 0
         self.gaps = {"optitrack": [], "leap": []}
 
     # -- network ------------------------------------------------------------------------------------------------
@@ -160,7 +161,7 @@ class RecordClient:
     def leap_loop(self, source) -> None:
         while not self.stop.is_set():
             for frame in source.read(0.05):
-                local = self.leap_clock.map(frame.device_time_s, self.clock.now())
+                local = self.leap_times(self.leap_clock.map(frame.device_time_s, self.clock.now()))
                 values = frame.finger_angles_deg if frame.tracked else np.full(25, np.nan)
                 self.leap.append(local, values, frame.tracked)
 
@@ -188,12 +189,11 @@ class RecordClient:
         if self.first_time is None:
             self.first_time = times[0]
         for k, (t, seq, device_t, volts) in enumerate(frames):
-            session_t = max(t - self.first_time, self.last_written + 1e-6)
-            self.last_written = session_t
-            self.writer.append(time=session_t, voltages=volts, pose=pose[k], valid=bool(valid[k]), sequence=seq,
+            self.writer.append(time=self.session_times(t - self.first_time), voltages=volts, pose=pose[k], valid=bool(valid[k]), sequence=seq,
                                device_time_s=device_t, server_time_s=t, optitrack_valid=float(opti.valid[k]),
                                leap_valid=float(leap.valid[k]), optitrack_gap_s=opti.gap_s[k], leap_gap_s=leap.gap_s[k])
         self.written += len(frames)
+        self.valid_written += int(valid.sum())
         for name, a in (("optitrack", opti), ("leap", leap)):
             self.gaps[name] = (self.gaps[name] + a.gap_s[np.isfinite(a.gap_s)].tolist())[-500:]
         keep_from = times[-1] - 1.0
@@ -251,19 +251,12 @@ class RecordClient:
         self.stop.set()
         self.write(self.ready_frames(final=True))
         self.writer.close()
-        summary = {"frames": self.written, "valid": int(self._count_valid()), "end": self.state.end_reason or "stopped",
+        summary = {"frames": self.written, "valid": self.valid_written, "end": self.state.end_reason or "stopped",
                    "clock_offset_s": self.offset.offset_s if self.offset.ready else None,
                    "optitrack_samples": self.optitrack.received, "leap_samples": self.leap.received}
         print(f"\nrecord client: done {json.dumps(summary)}", file=sys.stderr, flush=True)
         leap_source.close()
         return 0
-
-    def _count_valid(self) -> int:
-        import h5py
-
-        with h5py.File(self.args.out, "r") as f:
-            return int(f["valid"][()].sum())
-
 
 def main(args) -> int:
     import os

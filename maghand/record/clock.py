@@ -52,6 +52,18 @@ class DeviceClock:
         return device_time_s + self.offset_s
 
 
+class StrictlyIncreasing:
+    """Times of one stream (s), nudged by 1 us where a clock mapping would repeat or reverse a time
+    (recordings and the interpolators need strictly increasing times)."""
+
+    def __init__(self):
+        self.last = float("-inf")
+
+    def __call__(self, t: float) -> float:
+        self.last = max(t, self.last + 1e-6)
+        return self.last
+
+
 class RoundTripOffset:
     """Offset (s) of a remote clock from the local one, from ping/pong exchanges."""
 

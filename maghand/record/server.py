@@ -23,7 +23,7 @@ import time
 import numpy as np
 
 from maghand.record import wire
-from maghand.record.clock import DeviceClock, HostClock
+from maghand.record.clock import DeviceClock, HostClock, StrictlyIncreasing
 
 
 class Outbox:
@@ -69,17 +69,6 @@ class RateMeter:
         rate = (self.count - self._last_count) / max(now - self._last_t, 1e-9)
         self._last_count, self._last_t = self.count, now
         return rate
-
-
-class StrictlyIncreasing:
-    """Host times of one stream, nudged by 1 us where the clock mapping would repeat or reverse a time."""
-
-    def __init__(self):
-        self.last = -np.inf
-
-    def __call__(self, t: float) -> float:
-        self.last = max(t, self.last + 1e-6)
-        return self.last
 
 
 class RecordServer:
