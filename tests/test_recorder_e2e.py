@@ -9,12 +9,11 @@ import time
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 
 from maghand import dataset
 from maghand.record import wire
-from maghand.record.world import World
-from tests.recorder_rig import ROOT, TOKEN, Rig, read_port, start
+from maghand.record.rig import TOKEN, Rig, read_port, score, start
+from tests.conftest import ROOT
 
 GAP_S = 0.030  # the client's default --optitrack-gap and --leap-gap
 
@@ -27,14 +26,8 @@ def recorded(tmp_path_factory):
         rig.stop_server_when_done()
     finally:
         rig.kill_all()
-    assert rig.procs["client"].returncode == 0, (rig.tmp / "client.err").read_text()[-2000:]
-    rec = dataset.load(rig.out)
-    im3d = np.load(rig.log("im3d"))
-    seq = rec.extras["sequence"].astype(int)
-    session_t = im3d["session_t"][seq]
-    world = World(rig.session, rig.duration, rig.seed)
-    return {"rig": rig, "rec": rec, "session_t": session_t, "truth": world.pose(session_t),
-            "optitrack": np.load(rig.log("optitrack")), "leap": np.load(rig.log("leap"))}
+    assert rig.procs["client"].returncode == 0, rig.stderr_of("client").read_text()[-2000:]
+    return {"rig": rig, **score(rig, GAP_S)}
 
 
 def test_every_im3d_frame_is_recorded_once_in_order(recorded):
@@ -49,40 +42,33 @@ def test_every_im3d_frame_is_recorded_once_in_order(recorded):
 def test_merged_truth_matches_the_simulation_despite_offsets_jitter_and_drops(recorded):
     """Clock offsets of 7, 123.4 and 55.5 s between devices and 37.25 s between the two hosts, drifts of
     40-80 ppm, exponential latency jitter, 3 % packet loss and occlusion dropouts: the merged pose (noise off
-    in the emulators) matches the world's pose within what linear interpolation between samples leaves."""
-    rec, truth = recorded["rec"], recorded["truth"]
-    v = rec.valid
-    assert v.sum() > 500
-    position_mm = 1e3 * np.linalg.norm(rec.pose[v, :3] - truth[v, :3], axis=1)
-    rotation_deg = np.degrees((Rotation.from_quat(rec.pose[v, 3:7]).inv() * Rotation.from_quat(truth[v, 3:7])).magnitude())
-    finger_deg = np.abs(rec.pose[v, 7:] - truth[v, 7:])
+    in the emulators) matches the world's pose within what linear interpolation between samples leaves.
+    The Leap emulator sends LeapC bone quaternions here, so the bone-to-angle conversion runs end to end."""
+    assert recorded["rec"].valid.sum() > 500
+    position_mm = 1e3 * recorded["position_error_m"]
+    rotation_deg, finger_deg = recorded["rotation_error_deg"], recorded["finger_error_deg"]
     assert np.max(position_mm) < 0.1 and np.max(rotation_deg) < 0.05 and np.max(finger_deg) < 1.0
     assert np.median(finger_deg) < 0.2
-
-
-def expected_valid(log, session_t, gap_s):
-    """A frame is valid where the sent samples either side of it are both valid and at most gap_s apart."""
-    t, ok = log["session_t"][log["sent"]], log["valid"][log["sent"]]
-    before = np.searchsorted(t, session_t, side="right") - 1
-    inside = (before >= 0) & (before + 1 < t.size)
-    b = np.clip(before, 0, t.size - 2)
-    nearest = np.minimum(np.abs(session_t - t[b]), np.abs(t[b + 1] - session_t))
-    return inside & ok[b] & ok[b + 1] & (t[b + 1] - t[b] <= gap_s), nearest
+    # The clock chain itself: recorded minus true distance from each frame to its nearer sample. The devices'
+    # 0.5 ms minimum transport delay is invisible to the running-minimum mapping, so about that much remains.
+    for source in ("optitrack", "leap"):
+        assert abs(np.median(recorded[source]["time_bias_s"])) < 1e-3
 
 
 @pytest.mark.parametrize("source", ["optitrack", "leap"])
 def test_invalid_flags_exactly_where_a_source_was_missing(recorded, source):
-    log = recorded[source]
+    """Against the emulator's own log of what it sent and flagged, in true session time."""
+    scored = recorded[source]
+    log = scored["log"]
     assert (~log["valid"]).sum() > 5 and (~log["sent"]).sum() > 5  # the emulator did drop and lose samples
-    expected, nearest = expected_valid(log, recorded["session_t"], GAP_S)
-    flagged = recorded["rec"].extras[f"{source}_valid"].astype(bool)
-    assert (~expected).sum() > 3
-    mismatch = flagged != expected
+    assert (~scored["expected"]).sum() > 3
+    mismatch, nearest = scored["mismatch"], scored["nearest_s"]
     # Only where a sample lies within the clock mapping's error (< 1 ms) of the frame can the bracket differ.
     assert np.all(nearest[mismatch] < 1e-3), (np.flatnonzero(mismatch), nearest[mismatch])
     assert mismatch.sum() <= 3
-    np.testing.assert_array_equal(recorded["rec"].valid, recorded["rec"].extras["optitrack_valid"].astype(bool)
-                                  & recorded["rec"].extras["leap_valid"].astype(bool))
+    rec = recorded["rec"]
+    np.testing.assert_array_equal(rec.valid, rec.extras["optitrack_valid"].astype(bool)
+                                  & rec.extras["leap_valid"].astype(bool))
 
 
 def test_a_recorded_session_is_a_drop_in_training_set(recorded, tmp_path):
@@ -123,27 +109,27 @@ def test_the_server_refuses_a_wrong_token(tmp_path):
     assert err.count("bad token") == 2 and '"refused": 2' in err
 
 
-def received_history(err_path):
-    """(time seen, frames received) from the client's status lines, as they appear."""
+def received_so_far(err_path):
+    """Frames the client has received, from its latest status line (0 before the first)."""
     text = err_path.read_text() if err_path.exists() else ""
     found = re.findall(r"received (\d+)", text)
     return int(found[-1]) if found else 0
 
 
-def record_then_kill(tmp_path, victim: str):
-    rig = Rig(tmp_path, duration=8.0)
+def record_then_kill(tmp_path, victim: str, **rig_options):
+    rig = Rig(tmp_path, duration=8.0, **rig_options)
     history = []
     try:
         rig.launch()
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline:
-            history.append((time.monotonic(), received_history(rig.tmp / "client.err")))
+            history.append((time.monotonic(), received_so_far(rig.stderr_of("client"))))
             if history[-1][1] > 150:
                 break
             time.sleep(0.05)
         t_end = time.monotonic() + 1.5
         while time.monotonic() < t_end:
-            history.append((time.monotonic(), received_history(rig.tmp / "client.err")))
+            history.append((time.monotonic(), received_so_far(rig.stderr_of("client"))))
             time.sleep(0.05)
         killed_at = time.monotonic()
         rig.procs[victim].send_signal(signal.SIGKILL)
@@ -156,7 +142,8 @@ def record_then_kill(tmp_path, victim: str):
 
 
 def test_sigkill_of_the_client_loses_at_most_the_last_second(tmp_path):
-    rig, received_a_second_before = record_then_kill(tmp_path, "client")
+    # Raw ADC blocks (demodulated by the server) and the Unity angle format, for variety.
+    rig, received_a_second_before = record_then_kill(tmp_path, "client", im3d_frame_type="raw", leap_format="unity")
     rec = dataset.load(rig.out)  # readable although its writer died without closing it
     assert received_a_second_before > 100
     assert rec.n_frames >= received_a_second_before
@@ -166,7 +153,7 @@ def test_sigkill_of_the_client_loses_at_most_the_last_second(tmp_path):
 def test_sigkill_of_the_server_leaves_a_complete_closed_recording(tmp_path):
     rig, received_a_second_before = record_then_kill(tmp_path, "server")
     assert rig.procs["client"].returncode == 0
-    err = (rig.tmp / "client.err").read_text()
+    err = rig.stderr_of("client").read_text()
     assert "connection" in err.split("done", 1)[1]  # it noticed the server vanish and closed the file
     rec = dataset.load(rig.out)
     total = int(re.search(r'"frames": (\d+)', err.split("done", 1)[1]).group(1))

@@ -37,6 +37,9 @@ def build_parser() -> argparse.ArgumentParser:
     server.add_argument("--im3d", required=True, help="serial port or pyserial URL of the IM3D tracker")
     server.add_argument("--optitrack", default="127.0.0.1:1510", help="Motive's NatNet HOST:COMMAND_PORT")
     server.add_argument("--rigid-body", type=int, default=1, help="Motive rigid-body id of the palm")
+    server.add_argument("--natnet-local", default="127.0.0.1", help="this PC's address on Motive's network")
+    server.add_argument("--natnet-multicast", default=None, metavar="GROUP",
+                        help="join Motive's multicast stream (e.g. 239.255.42.99) instead of unicast")
     server.add_argument("--motive-up", choices=("y", "z"), default="y", help="Motive's up axis")
     server.add_argument("--frequencies", type=float, nargs="+", default=list(MarkerSet().frequencies_hz),
                         help="marker resonant frequencies, Hz (for raw ADC frames and the recording)")

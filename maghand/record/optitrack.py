@@ -120,7 +120,10 @@ class RigidBodySample:
 
 
 class NatNetSource:
-    """The palm rigid body from Motive (or the emulator) through the ``natnet`` client, unicast.
+    """The palm rigid body from Motive (or the emulator) through the ``natnet`` client.
+
+    Unicast by default (the emulator speaks only unicast); ``multicast`` (Motive's default group
+    is 239.255.42.99, data port 1511) joins Motive's multicast stream on the interface ``local``.
 
     ``read(timeout_s)`` returns the samples that arrived. A frame without our
     rigid body counts as invalid; a packet the client cannot parse is
@@ -128,14 +131,16 @@ class NatNetSource:
     """
 
     def __init__(self, server: str = "127.0.0.1", rigid_body_id: int = 1, frame: MotiveFrame = MotiveFrame(),
-                 command_port: int = 1510, local: str = "127.0.0.1", timeout_s: float = 5.0):
+                 command_port: int = 1510, local: str = "127.0.0.1", timeout_s: float = 5.0,
+                 multicast: str | None = None, data_port: int = 1511):
         from natnet import NatNetClient, Version
 
         self.rigid_body_id, self.frame = rigid_body_id, frame
         self.counters = {"frames": 0, "malformed": 0, "missing_body": 0}
         self._queue: queue.Queue[RigidBodySample] = queue.Queue()
-        self._client = NatNetClient(server_ip_address=server, local_ip_address=local, use_multicast=False,
-                                    command_port=command_port)
+        options = {"multicast_address": multicast, "data_port": data_port} if multicast else {}
+        self._client = NatNetClient(server_ip_address=server, local_ip_address=local, use_multicast=bool(multicast),
+                                    command_port=command_port, **options)
         self._client.on_data_frame_received_event.handlers.append(self._on_frame)
         try:
             self._client.connect(timeout=timeout_s)

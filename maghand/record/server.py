@@ -112,7 +112,8 @@ class RecordServer:
         while not self.stop.is_set():
             try:
                 self.optitrack = NatNetSource(host or "127.0.0.1", self.args.rigid_body, MotiveFrame(self.args.motive_up),
-                                              command_port=int(port), timeout_s=1.0)
+                                              command_port=int(port), local=self.args.natnet_local, timeout_s=1.0,
+                                              multicast=self.args.natnet_multicast)
                 break
             except ConnectionError as err:
                 print(f"record server: OptiTrack not answering ({err}); retrying", file=sys.stderr, flush=True)

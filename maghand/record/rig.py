@@ -1,0 +1,196 @@
+"""The whole recorder on this machine: three device emulators, server and client as separate processes.
+
+    python -m maghand.record.rig --duration 20 --out data/recorded/sim.h5
+
+A try-out without hardware, the tests' end-to-end rig and the recorder
+benchmark's. Every device gets its own clock offset and drift, the optical
+ones latency jitter, 3 % packet loss and occlusion dropouts (noise is off,
+so the merged ground truth can be compared with the simulated hand), and
+the client's clock is shifted by 37.25 s as if it ran on a second PC. The
+emulators' per-sample logs (``*.npz``) land beside the recording.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+TOKEN = "rig-token"
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def start(args, **kw) -> subprocess.Popen:
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    return subprocess.Popen([sys.executable, *args], stdout=subprocess.PIPE, stderr=kw.pop("stderr", None),
+                            text=True, env=env, **kw)
+
+
+def read_port(proc: subprocess.Popen) -> str:
+    line = proc.stdout.readline()
+    assert line.startswith("port: "), f"expected a port line, got {line!r}"
+    return line.split(": ", 1)[1].strip()
+
+
+@dataclass
+class Rig:
+    """Processes and files of one loopback recording."""
+
+    tmp: Path
+    duration: float = 6.0
+    seed: int = 3
+    session: str = "paper"
+    im3d_rate: float = 60.0
+    optitrack: tuple = ("--clock-offset", "123.4", "--drift-ppm", "80", "--jitter-ms", "2", "--loss", "0.03",
+                        "--dropout", "0.05", "--dropout-frames", "8", "--position-noise", "0", "--rotation-noise", "0")
+    leap: tuple = ("--clock-offset", "55.5", "--drift-ppm", "-60", "--jitter-ms", "3", "--loss", "0.03",
+                   "--dropout", "0.05", "--dropout-frames", "8", "--finger-noise", "0")
+    leap_format: str = "leapc"
+    im3d_frame_type: str = "demodulated"
+    client_clock_offset: float = 37.25
+    lead_s: float = 4.0
+    procs: dict = field(default_factory=dict)
+
+    out_name: str = "session.h5"
+
+    @property
+    def out(self) -> Path:
+        return self.tmp / self.out_name
+
+    def log(self, name: str) -> Path:
+        """The per-sample truth an emulator wrote (name: im3d, optitrack, leap)."""
+        return self.tmp / f"{Path(self.out_name).stem}.{name}.npz"
+
+    def stderr_of(self, name: str) -> Path:
+        """What the server or client printed (name: server, client)."""
+        return self.tmp / f"{Path(self.out_name).stem}.{name}.log"
+
+    def launch(self) -> None:
+        start_at = time.monotonic() + self.lead_s
+        common = ["--session", self.session, "--duration", str(self.duration), "--seed", str(self.seed),
+                  "--start-at", f"{start_at:.6f}"]
+        em = ["-m", "maghand.record.emulators"]
+        self.procs["im3d"] = start([*em, "im3d", "--socket", "0", "--rate", str(self.im3d_rate), "--clock-offset",
+                                    "7.0", "--drift-ppm", "40", "--frame-type", self.im3d_frame_type,
+                                    "--log", str(self.log("im3d")), *common],
+                                   stderr=subprocess.DEVNULL)
+        im3d_url = read_port(self.procs["im3d"])
+        self.procs["optitrack"] = start([*em, "optitrack", "--port", "0", "--log", str(self.log("optitrack")),
+                                         *self.optitrack, *common], stderr=subprocess.DEVNULL)
+        natnet_port = read_port(self.procs["optitrack"])
+        self.server_err = open(self.stderr_of("server"), "w")
+        self.procs["server"] = start(["-m", "maghand.record", "server", "--im3d", im3d_url, "--optitrack",
+                                      f"127.0.0.1:{natnet_port}", "--port", "0", "--token", TOKEN, "--status", "0.5"],
+                                     stderr=self.server_err)
+        server_port = read_port(self.procs["server"])
+        leap_port = free_udp_port()
+        self.client_err = open(self.stderr_of("client"), "w")
+        self.procs["client"] = start(["-m", "maghand.record", "client", "--server", f"127.0.0.1:{server_port}",
+                                      "--token", TOKEN, "--leap", f"emulated:{leap_port}",
+                                      "--out", str(self.out), "--status", "0.2",
+                                      "--clock-offset", str(self.client_clock_offset)], stderr=self.client_err)
+        self.procs["leap"] = start([*em, "leap", "--to", str(leap_port), "--log", str(self.log("leap")),
+                                    "--format", self.leap_format,
+                                    *self.leap, *common], stderr=subprocess.DEVNULL)
+        self.start_at = start_at
+
+    def stop_server_when_done(self, timeout: float = 60.0) -> None:
+        """Wait for the emulators to finish, then stop the server cleanly (SIGTERM); the client follows."""
+        for name in ("im3d", "optitrack", "leap"):
+            self.procs[name].wait(timeout=timeout)
+        self.procs["server"].terminate()
+        self.procs["server"].wait(timeout=20)
+        self.procs["client"].wait(timeout=20)
+
+    def kill_all(self) -> None:
+        for proc in self.procs.values():
+            if proc.poll() is None:
+                proc.kill()
+            proc.wait()
+            if proc.stdout:
+                proc.stdout.close()
+        for f in (getattr(self, "server_err", None), getattr(self, "client_err", None)):
+            if f:
+                f.close()
+
+
+def expected_valid(log, session_t: np.ndarray, gap_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """From an emulator's own log, in true session time: where a frame should be valid for that source
+    (the sent samples either side both valid and at most ``gap_s`` apart), and the distance (s) from
+    each frame to the nearer of them."""
+    t, ok = log["session_t"][log["sent"]], log["valid"][log["sent"]]
+    before = np.searchsorted(t, session_t, side="right") - 1
+    inside = (before >= 0) & (before + 1 < t.size)
+    b = np.clip(before, 0, t.size - 2)
+    nearest = np.minimum(np.abs(session_t - t[b]), np.abs(t[b + 1] - session_t))
+    return inside & ok[b] & ok[b + 1] & (t[b + 1] - t[b] <= gap_s), nearest
+
+
+def score(rig: Rig, gap_s: float = 0.030) -> dict:
+    """A rig's recording against the simulated world and the emulators' logs.
+
+    Returns the recording, the true session time and pose of each frame, the
+    errors of the merged ground truth on valid frames, and per optical source:
+    the validity it should have had, where the recorded flag differs, and the
+    time-alignment bias (recorded minus true distance to the nearer sample, s).
+    """
+    from scipy.spatial.transform import Rotation
+
+    from maghand import dataset
+    from maghand.record.world import World
+
+    rec = dataset.load(rig.out)
+    session_t = np.load(rig.log("im3d"))["session_t"][rec.extras["sequence"].astype(int)]
+    truth = World(rig.session, rig.duration, rig.seed).pose(session_t)
+    v = rec.valid
+    out = {"rec": rec, "session_t": session_t, "truth": truth,
+           "position_error_m": np.linalg.norm(rec.pose[v, :3] - truth[v, :3], axis=1),
+           "rotation_error_deg": np.degrees((Rotation.from_quat(rec.pose[v, 3:7]).inv()
+                                             * Rotation.from_quat(truth[v, 3:7])).magnitude()),
+           "finger_error_deg": np.abs(rec.pose[v, 7:] - truth[v, 7:])}
+    for source in ("optitrack", "leap"):
+        log = np.load(rig.log(source))
+        expected, nearest = expected_valid(log, session_t, gap_s)
+        recorded_gap = rec.extras[f"{source}_gap_s"]
+        finite = np.isfinite(recorded_gap)
+        out[source] = {"log": log, "expected": expected, "nearest_s": nearest,
+                       "mismatch": rec.extras[f"{source}_valid"].astype(bool) != expected,
+                       "time_bias_s": recorded_gap[finite] - nearest[finite]}
+    return out
+
+
+def main(argv=None) -> int:
+    import argparse
+
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", type=Path, default=Path("data/recorded/sim.h5"))
+    parser.add_argument("--duration", type=float, default=20.0, help="session length, s")
+    parser.add_argument("--session", choices=("paper", "free"), default="paper")
+    parser.add_argument("--seed", type=int, default=3)
+    parser.add_argument("--rate", type=float, default=60.0, help="IM3D frames/s")
+    args = parser.parse_args(argv)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    rig = Rig(args.out.parent, duration=args.duration, seed=args.seed, session=args.session, im3d_rate=args.rate,
+              out_name=args.out.name)
+    try:
+        rig.launch()
+        rig.stop_server_when_done(timeout=args.duration + 60)
+    finally:
+        rig.kill_all()
+    print(rig.stderr_of("client").read_text().rstrip().splitlines()[-1].strip())
+    return rig.procs["client"].returncode
+
+
+if __name__ == "__main__":
+    sys.exit(main())
