@@ -7,7 +7,8 @@ Each run starts the three emulators, the server and the client
 occlusion dropouts, the client's clock 37.25 s off), records, and scores the
 merged ground truth against the simulated hand. Prints per run and the
 medians over runs: palm position / rotation / finger errors on valid frames,
-the time-alignment bias per source, the clock-offset error, validity flags
+each source's time error (the shift that best explains the recorded values as the truth a little
+later or earlier), the clock-offset error, validity flags
 that differ from the emulators' logs, and CPU seconds per recorded second of
 the server and the client.
 """
@@ -48,8 +49,11 @@ def one_run(seconds: float, session: str, seed: int) -> dict:
             client_cpu = cpu_seconds(rig.procs["client"])
         finally:
             rig.kill_all()
+        log = rig.stderr_of("client").read_text()
+        if "done" not in log:
+            raise RuntimeError(f"the client did not finish (exit {rig.procs['client'].returncode}):\n{log[-2000:]}")
         s = score(rig)
-        summary = rig.stderr_of("client").read_text().split("done", 1)[1]
+        summary = log.split("done", 1)[1]
         offset = float(summary.split('"clock_offset_s": ', 1)[1].split(",", 1)[0])
         return {
             "frames": s["rec"].n_frames, "valid": int(s["rec"].valid.sum()),
@@ -57,8 +61,8 @@ def one_run(seconds: float, session: str, seed: int) -> dict:
             "rot_deg_max": float(np.max(s["rotation_error_deg"])),
             "finger_deg_median": float(np.median(s["finger_error_deg"])),
             "finger_deg_max": float(np.max(s["finger_error_deg"])),
-            "optitrack_bias_ms": 1e3 * np.median(s["optitrack"]["time_bias_s"]),
-            "leap_bias_ms": 1e3 * np.median(s["leap"]["time_bias_s"]),
+            "optitrack_dt_ms": 1e3 * s["optitrack"]["time_error_s"],
+            "leap_dt_ms": 1e3 * s["leap"]["time_error_s"],
             "offset_error_us": 1e6 * (offset + rig.client_clock_offset),
             "flag_mismatches": int(s["optitrack"]["mismatch"].sum() + s["leap"]["mismatch"].sum()),
             "server_cpu_per_s": server_cpu / seconds, "client_cpu_per_s": client_cpu / seconds,

@@ -35,8 +35,8 @@ def test_every_im3d_frame_is_recorded_once_in_order(recorded):
     np.testing.assert_array_equal(rec.extras["sequence"], np.arange(600))
     assert rec.attrs["source"] == "maghand.record" and rec.attrs["hand"] == "right"
     # Session time follows the IM3D device clock (40 ppm fast, offset 7 s) to within the clock mapping's jitter,
-    # once the running-minimum offset has seen a few frames (the first ones carry their own excess latency).
-    assert np.max(np.abs(np.diff(rec.time[30:]) - 1 / 60)) < 0.001
+    # from the first frame on (the first 0.15 s are mapped in hindsight).
+    assert np.max(np.abs(np.diff(rec.time) - 1 / 60)) < 0.001
 
 
 def test_merged_truth_matches_the_simulation_despite_offsets_jitter_and_drops(recorded):
@@ -49,10 +49,10 @@ def test_merged_truth_matches_the_simulation_despite_offsets_jitter_and_drops(re
     rotation_deg, finger_deg = recorded["rotation_error_deg"], recorded["finger_error_deg"]
     assert np.max(position_mm) < 0.1 and np.max(rotation_deg) < 0.05 and np.max(finger_deg) < 1.0
     assert np.median(finger_deg) < 0.2
-    # The clock chain itself: recorded minus true distance from each frame to its nearer sample. The devices'
+    # The clock chain itself: the time shift that best explains each source's recorded values. The devices'
     # 0.5 ms minimum transport delay is invisible to the running-minimum mapping, so about that much remains.
     for source in ("optitrack", "leap"):
-        assert abs(np.median(recorded[source]["time_bias_s"])) < 1e-3
+        assert abs(recorded[source]["time_error_s"]) < 1e-3
 
 
 @pytest.mark.parametrize("source", ["optitrack", "leap"])

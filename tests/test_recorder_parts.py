@@ -12,7 +12,7 @@ from maghand.hand import FINGER_NAMES, FINGER_SLICE, FINGERS, HandModel
 from maghand.live import protocol
 from maghand.record import leap, optitrack
 from maghand.record.align import PALM_COLUMNS, Columns, align
-from maghand.record.clock import DeviceClock, RoundTripOffset
+from maghand.record.clock import DeviceClock, RoundTripOffset, StreamClock
 from maghand.record.world import World
 
 # -- alignment -----------------------------------------------------------------------------------------------
@@ -59,6 +59,11 @@ def test_align_marks_missing_stale_and_invalid_frames():
     np.testing.assert_allclose(out.gap_s[[1, 2, 3]], [0.005, 0.0, 0.02])
 
 
+def test_align_without_samples_marks_every_frame_missing():
+    out = align(np.array([0.1, 0.2]), np.zeros(0), np.zeros((0, 25)), np.zeros(0, bool), Columns(angles_deg=(0,)), 0.03)
+    assert out.values.shape == (2, 25) and not out.valid.any() and np.all(np.isinf(out.gap_s))
+
+
 # -- clocks ------------------------------------------------------------------------------------------------------
 
 
@@ -72,6 +77,18 @@ def test_device_clock_recovers_the_offset_from_late_bursty_arrivals():
     mapped = np.array([clock.map(d, a) for d, a in zip(device, arrival)])
     error = mapped[240:] - (device[240:] + offset)
     assert np.all(error >= min_delay - 1e-12) and np.max(error) < min_delay + 0.002
+
+
+def test_stream_clock_maps_the_first_samples_in_hindsight():
+    device = np.arange(0, 3, 1 / 60)
+    delay = np.full(device.size, 0.0003)
+    delay[:3] = [0.004, 0.003, 0.002]  # the first frames arrive late (start-up)
+    clock, out = StreamClock(hold_s=0.5), []
+    for k, (d, a) in enumerate(zip(device, device + 50.0 + delay)):
+        out += clock.push(d, a, k)
+    times, payloads = np.array([t for t, _ in out]), [p for _, p in out]
+    assert payloads == list(range(device.size))  # every sample, in order, none lost in the hold
+    np.testing.assert_allclose(times - (device + 50.0), 0.0003, atol=1e-9)  # the first ones too
 
 
 def test_round_trip_offset_uses_the_fastest_exchange():

@@ -73,7 +73,8 @@ def align(frame_times: np.ndarray, sample_times: np.ndarray, values: np.ndarray,
     """
     frame_times = np.asarray(frame_times, dtype=float)
     sample_times = np.asarray(sample_times, dtype=float)
-    values = np.asarray(values, dtype=float).reshape(len(sample_times), -1)
+    values = np.asarray(values, dtype=float)
+    values = values[:, None] if values.ndim == 1 else values
     sample_valid = np.asarray(sample_valid, dtype=bool)
     n, width = frame_times.shape[0], values.shape[1]
     out = np.full((n, width), np.nan)

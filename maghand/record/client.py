@@ -7,7 +7,8 @@ t0; the server answers with its time ts; the answer arrives at t1. The
 offset ``ts - (t0 + t1) / 2`` of the exchange with the smallest round trip
 among the last 32 is used (error at most half that round trip). Leap frames
 are stamped with the Leap's own clock, mapped onto this host's clock
-(running minimum of arrival minus device time) and then onto the server's.
+(running minimum of arrival minus device time, the first 0.15 s in
+hindsight) and then onto the server's.
 
 Alignment: each IM3D frame time (server clock) takes the OptiTrack palm and
 the Leap fingers interpolated between the samples that bracket it
@@ -36,7 +37,7 @@ import numpy as np
 from maghand.hand import HandModel
 from maghand.record import wire
 from maghand.record.align import merge_pose
-from maghand.record.clock import DeviceClock, HostClock, RoundTripOffset, StrictlyIncreasing
+from maghand.record.clock import HostClock, RoundTripOffset, StreamClock, StrictlyIncreasing
 
 #: Per-frame extras of a recorded session (name: width, 0 for a scalar).
 EXTRAS = {"sequence": 0, "device_time_s": 0, "server_time_s": 0, "optitrack_valid": 0, "leap_valid": 0,
@@ -99,8 +100,7 @@ class RecordClient:
         self.state = ClientState()
         self.optitrack = SampleBuffer(7)
         self.leap = SampleBuffer(25)  # times on this host's clock; shifted to the server's when aligned
-        self.leap_clock = DeviceClock()
-        self.leap_times = StrictlyIncreasing()
+        self.leap_clock = StreamClock()
         self.session_times = StrictlyIncreasing()
         self.stop = threading.Event()
         self.writer = None
@@ -161,9 +161,9 @@ class RecordClient:
     def leap_loop(self, source) -> None:
         while not self.stop.is_set():
             for frame in source.read(0.05):
-                local = self.leap_times(self.leap_clock.map(frame.device_time_s, self.clock.now()))
-                values = frame.finger_angles_deg if frame.tracked else np.full(25, np.nan)
-                self.leap.append(local, values, frame.tracked)
+                for local, ready in self.leap_clock.push(frame.device_time_s, frame.arrival_s, frame):
+                    values = ready.finger_angles_deg if ready.tracked else np.full(25, np.nan)
+                    self.leap.append(local, values, ready.tracked)
 
     # -- alignment and writing ------------------------------------------------------------------------------------
     def ready_frames(self, final: bool) -> list:
@@ -269,7 +269,7 @@ def main(args) -> int:
         print("record client: no token given (--token, --token-file or $MAGHAND_RECORD_TOKEN)", file=sys.stderr)
         return 2
     client = RecordClient(args)
-    leap_source = open_leap(args.leap, client.hand)
+    leap_source = open_leap(args.leap, client.hand, clock=client.clock.now)
     signal.signal(signal.SIGTERM, lambda *_: client.stop.set())
     signal.signal(signal.SIGINT, lambda *_: client.stop.set())
     return client.run(leap_source)

@@ -64,6 +64,43 @@ class StrictlyIncreasing:
         return self.last
 
 
+class StreamClock:
+    """One stream's device times onto the host clock: :class:`DeviceClock`, strictly increasing, and a
+    hindsight start.
+
+    A running minimum knows nothing at the first sample, so the first ones
+    would carry their own excess latency (3.6 ms on the first IM3D frame of
+    one loopback run). The first ``hold_s`` of samples are therefore held
+    back and mapped with the offset learned over that time; from then on each
+    sample is mapped as it arrives. ``hold_s`` stays below the client's
+    staleness limit (0.25 s), so held samples still reach their frames.
+    ``push`` returns the (host time, payload) pairs now ready.
+    """
+
+    def __init__(self, hold_s: float = 0.15, window_s: float = 2.0):
+        self.hold_s = hold_s
+        self.mapper = DeviceClock(window_s)
+        self.increasing = StrictlyIncreasing()
+        self._held: list[tuple[float, object]] | None = []
+        self._first_arrival: float | None = None
+
+    def push(self, device_time_s: float, arrival_s: float, payload) -> list[tuple[float, object]]:
+        t = self.mapper.map(device_time_s, arrival_s)
+        if self._held is None:
+            return [(self.increasing(t), payload)]
+        if self._first_arrival is None:
+            self._first_arrival = arrival_s
+        self._held.append((device_time_s, payload))
+        if arrival_s - self._first_arrival < self.hold_s:
+            return []
+        return self.release()
+
+    def release(self) -> list[tuple[float, object]]:
+        """End the hold now (also when a stream stops inside it): the held samples, mapped."""
+        held, self._held = self._held or [], None
+        return [(self.increasing(d + self.mapper.offset_s), p) for d, p in held]
+
+
 class RoundTripOffset:
     """Offset (s) of a remote clock from the local one, from ping/pong exchanges."""
 

@@ -8,6 +8,7 @@ blocks and rejects bad frames, all with the adapter's counters.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,18 +19,20 @@ from maghand.live.adapter import LiveCounters, SerialLink, frame_voltages
 
 @dataclass
 class IM3DSample:
-    """One accepted IM3D frame: device time (s), sequence number and voltages (M, 32) V."""
+    """One accepted IM3D frame: device time (s), sequence number, voltages (M, 32) V and arrival (host clock, s)."""
 
     device_time_s: float
     sequence: int
     voltages: np.ndarray
+    arrival_s: float
 
 
 class IM3DSource:
     """Frames from a serial port or pyserial URL; ``read()`` blocks up to the port timeout (50 ms)."""
 
-    def __init__(self, url: str, frequencies_hz, saturation_v: float | None = None):
+    def __init__(self, url: str, frequencies_hz, saturation_v: float | None = None, clock=time.monotonic):
         self.url = url
+        self.clock = clock  # stamps arrival as the bytes come in, before decoding and demodulation
         self.frequencies = list(frequencies_hz)
         self.saturation_v = saturation_v
         self.counters = LiveCounters()
@@ -53,6 +56,7 @@ class IM3DSource:
             if self._link.open(stop):
                 self.counters.reconnects += 1
             return []
+        arrival = self.clock()
         out = []
         for frame in self._decoder.feed(chunk):
             self.counters.frames_in += 1
@@ -65,7 +69,7 @@ class IM3DSource:
                 gap = (frame.sequence - self._last_sequence - 1) % 2**32
                 self.counters.lost_frames += max(gap - self._rejected, 0)
             self._last_sequence, self._rejected = frame.sequence, 0
-            out.append(IM3DSample(frame.device_time_us * 1e-6, frame.sequence, volts.astype(np.float32)))
+            out.append(IM3DSample(frame.device_time_us * 1e-6, frame.sequence, volts.astype(np.float32), arrival))
         return out
 
     def close(self) -> None:

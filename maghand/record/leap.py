@@ -113,11 +113,13 @@ def finger_angles_from_unity(euler_deg: np.ndarray) -> np.ndarray:
 
 @dataclass
 class LeapFrame:
-    """One Leap frame: device time (s), whether the hand was tracked, and its 25 finger angles (degrees)."""
+    """One Leap frame: device time (s), whether the hand was tracked, its 25 finger angles (degrees),
+    and when it arrived (host clock, s; NaN until a source stamps it)."""
 
     device_time_s: float
     tracked: bool
     finger_angles_deg: np.ndarray | None
+    arrival_s: float = float("nan")
 
 
 def encode_frame(frame_id: int, timestamp_us: int, hand_side: str, tracked: bool, fmt: str,
@@ -176,8 +178,8 @@ class LeapSource:
 class EmulatedLeapSource(LeapSource):
     """Frames of :mod:`maghand.record.emulators` ``leap``: JSON datagrams on a localhost UDP port."""
 
-    def __init__(self, port: int, hand: HandModel, host: str = "127.0.0.1"):
-        self.hand = hand
+    def __init__(self, port: int, hand: HandModel, host: str = "127.0.0.1", clock=time.monotonic):
+        self.hand, self.clock = hand, clock
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
         self.sock.bind((host, port))
@@ -190,8 +192,10 @@ class EmulatedLeapSource(LeapSource):
         try:
             while True:
                 data = self.sock.recv(65536)
+                arrival = self.clock()
                 try:
                     frames.append(decode_frame(data, self.hand))
+                    frames[-1].arrival_s = arrival
                     self.counters["frames"] += 1
                 except (ValueError, KeyError, TypeError):
                     self.counters["malformed"] += 1
@@ -213,7 +217,7 @@ class UltraleapSource(LeapSource):
     bindings' thread and are queued here.
     """
 
-    def __init__(self, hand: HandModel):
+    def __init__(self, hand: HandModel, clock=time.monotonic):
         try:
             import leap  # noqa: F401 - optional dependency
         except ImportError as err:
@@ -221,14 +225,16 @@ class UltraleapSource(LeapSource):
                                "or install leapc-python-bindings") from err
         import queue
 
-        self.hand = hand
+        self.hand, self.clock = hand, clock
         self.counters = {"frames": 0, "malformed": 0}
         self._queue: queue.Queue = queue.Queue()
         source = self
 
         class Listener(leap.Listener):
             def on_tracking_event(self, event):
-                source._queue.put(source._convert(event))
+                frame = source._convert(event)
+                frame.arrival_s = source.clock()
+                source._queue.put(frame)
 
         self._connection = leap.Connection()
         self._connection.add_listener(Listener())
@@ -263,14 +269,14 @@ class UltraleapSource(LeapSource):
         self._context.__exit__(None, None, None)
 
 
-def open_leap(spec: str, hand: HandModel) -> LeapSource:
-    """``emulated:PORT`` (the emulator's datagrams) or ``ultraleap`` (the real device)."""
+def open_leap(spec: str, hand: HandModel, clock=time.monotonic) -> LeapSource:
+    """``emulated:PORT`` (the emulator's datagrams) or ``ultraleap`` (the real device); ``clock`` stamps arrivals."""
     if spec == "ultraleap":
-        return UltraleapSource(hand)
+        return UltraleapSource(hand, clock)
     kind, _, port = spec.partition(":")
     if kind != "emulated" or not port.isdigit():
         raise ValueError(f"--leap must be 'ultraleap' or 'emulated:PORT', got {spec!r}")
-    return EmulatedLeapSource(int(port), hand)
+    return EmulatedLeapSource(int(port), hand, clock=clock)
 
 
 __all__ = ["BONES", "FINGERS", "LeapFrame", "LeapSource", "EmulatedLeapSource", "UltraleapSource", "open_leap",

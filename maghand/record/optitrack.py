@@ -24,6 +24,7 @@ from __future__ import annotations
 import queue
 import struct
 import threading
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -110,13 +111,14 @@ def parse_request(data: bytes) -> int | None:
 
 @dataclass
 class RigidBodySample:
-    """One Motive frame of the palm rigid body, already in the array frame."""
+    """One Motive frame of the palm rigid body, already in the array frame; arrival on the host clock, s."""
 
     device_time_s: float
     frame_number: int
     valid: bool
     position_m: np.ndarray
     quat_xyzw: np.ndarray
+    arrival_s: float
 
 
 class NatNetSource:
@@ -132,10 +134,11 @@ class NatNetSource:
 
     def __init__(self, server: str = "127.0.0.1", rigid_body_id: int = 1, frame: MotiveFrame = MotiveFrame(),
                  command_port: int = 1510, local: str = "127.0.0.1", timeout_s: float = 5.0,
-                 multicast: str | None = None, data_port: int = 1511):
+                 multicast: str | None = None, data_port: int = 1511, clock=time.monotonic):
         from natnet import NatNetClient, Version
 
-        self.rigid_body_id, self.frame = rigid_body_id, frame
+        self.rigid_body_id, self.frame, self.clock = rigid_body_id, frame, clock
+        self._arrival = 0.0
         self.counters = {"frames": 0, "malformed": 0, "missing_body": 0}
         self._queue: queue.Queue[RigidBodySample] = queue.Queue()
         options = {"multicast_address": multicast, "data_port": data_port} if multicast else {}
@@ -166,6 +169,7 @@ class NatNetSource:
             ready, _, _ = select.select(self._sockets, [], [], 0.1)
             if not ready:
                 continue
+            self._arrival = self.clock()  # stamped when the packets are there, before parsing
             try:
                 self._client.update_sync()
             except (struct.error, ValueError, UnicodeDecodeError, TypeError, IndexError):
@@ -178,12 +182,13 @@ class NatNetSource:
         t = float(frame.suffix.timestamp)
         if not bodies:
             self.counters["missing_body"] += 1
-            self._queue.put(RigidBodySample(t, frame.prefix.frame_number, False, np.full(3, np.nan), np.full(4, np.nan)))
+            self._queue.put(RigidBodySample(t, frame.prefix.frame_number, False, np.full(3, np.nan), np.full(4, np.nan),
+                                            self._arrival))
             return
         rb = bodies[0]
         pos, quat = self.frame.to_array(np.array(rb.pos), np.array(rb.rot))
         valid = bool(rb.tracking_valid and np.all(np.isfinite(pos)) and np.all(np.isfinite(quat)))
-        self._queue.put(RigidBodySample(t, frame.prefix.frame_number, valid, pos[0], quat[0]))
+        self._queue.put(RigidBodySample(t, frame.prefix.frame_number, valid, pos[0], quat[0], self._arrival))
 
     def read(self, timeout_s: float) -> list[RigidBodySample]:
         out = []

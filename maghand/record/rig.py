@@ -142,8 +142,9 @@ def score(rig: Rig, gap_s: float = 0.030) -> dict:
 
     Returns the recording, the true session time and pose of each frame, the
     errors of the merged ground truth on valid frames, and per optical source:
-    the validity it should have had, where the recorded flag differs, and the
-    time-alignment bias (recorded minus true distance to the nearer sample, s).
+    the validity it should have had, where the recorded flag differs, and its
+    time error: the shift dt (s) that best explains the recorded values as the
+    truth at t + dt (least squares on e = recorded - true ~ velocity * dt).
     """
     from scipy.spatial.transform import Rotation
 
@@ -152,21 +153,22 @@ def score(rig: Rig, gap_s: float = 0.030) -> dict:
 
     rec = dataset.load(rig.out)
     session_t = np.load(rig.log("im3d"))["session_t"][rec.extras["sequence"].astype(int)]
-    truth = World(rig.session, rig.duration, rig.seed).pose(session_t)
+    world = World(rig.session, rig.duration, rig.seed)
+    truth, h = world.pose(session_t), 1e-3
+    velocity = (world.pose(session_t + h) - world.pose(session_t - h)) / (2 * h)
     v = rec.valid
     out = {"rec": rec, "session_t": session_t, "truth": truth,
            "position_error_m": np.linalg.norm(rec.pose[v, :3] - truth[v, :3], axis=1),
            "rotation_error_deg": np.degrees((Rotation.from_quat(rec.pose[v, 3:7]).inv()
                                              * Rotation.from_quat(truth[v, 3:7])).magnitude()),
            "finger_error_deg": np.abs(rec.pose[v, 7:] - truth[v, 7:])}
-    for source in ("optitrack", "leap"):
+    for source, columns in (("optitrack", slice(0, 3)), ("leap", slice(7, 32))):
         log = np.load(rig.log(source))
         expected, nearest = expected_valid(log, session_t, gap_s)
-        recorded_gap = rec.extras[f"{source}_gap_s"]
-        finite = np.isfinite(recorded_gap)
+        error, speed = (rec.pose[v, columns] - truth[v, columns]).ravel(), velocity[v, columns].ravel()
         out[source] = {"log": log, "expected": expected, "nearest_s": nearest,
                        "mismatch": rec.extras[f"{source}_valid"].astype(bool) != expected,
-                       "time_bias_s": recorded_gap[finite] - nearest[finite]}
+                       "time_error_s": float(error @ speed / (speed @ speed))}
     return out
 
 

@@ -4,7 +4,8 @@
 
 Every sample is stamped on arrival with this host's monotonic clock; its
 device timestamp is then mapped onto that clock (maghand.record.clock), so
-bursts and late packets keep their true spacing. Samples queue until a
+bursts and late packets keep their true spacing (the first 0.15 s of each
+source are held back and mapped in hindsight). Samples queue until a
 client has presented the shared token, and queue again while it is away
 (up to ``--backlog`` seconds). The server listens on localhost only unless
 ``--bind`` names another interface (the paper's second PC).
@@ -23,7 +24,7 @@ import time
 import numpy as np
 
 from maghand.record import wire
-from maghand.record.clock import DeviceClock, HostClock, StrictlyIncreasing
+from maghand.record.clock import HostClock, StreamClock
 
 
 class Outbox:
@@ -92,17 +93,19 @@ class RecordServer:
     def read_im3d(self) -> None:
         from maghand.record.im3d import IM3DSource
 
-        self.im3d = IM3DSource(self.args.im3d, self.args.frequencies)
-        mapper, increasing = DeviceClock(), StrictlyIncreasing()
+        self.im3d = IM3DSource(self.args.im3d, self.args.frequencies, clock=self.clock.now)
+        stream = StreamClock()
         if not self.im3d.open(self.stop.is_set):
             return
         while not self.stop.is_set():
             for sample in self.im3d.read(self.stop.is_set):
-                arrival = self.clock.now()
-                t = increasing(mapper.map(sample.device_time_s, arrival))
                 self.meters["im3d"].count += 1
-                self.outbox.put({"type": "im3d", "t": t, "arrival": arrival, "device_t": sample.device_time_s,
-                                 "seq": sample.sequence, "v": wire.pack_voltages(sample.voltages)})
+                message = {"type": "im3d", "arrival": sample.arrival_s, "device_t": sample.device_time_s,
+                           "seq": sample.sequence, "v": wire.pack_voltages(sample.voltages)}
+                for t, ready in stream.push(sample.device_time_s, sample.arrival_s, message):
+                    self.outbox.put({**ready, "t": t})
+        for t, ready in stream.release():
+            self.outbox.put({**ready, "t": t})
         self.im3d.close()
 
     def read_optitrack(self) -> None:
@@ -113,24 +116,25 @@ class RecordServer:
             try:
                 self.optitrack = NatNetSource(host or "127.0.0.1", self.args.rigid_body, MotiveFrame(self.args.motive_up),
                                               command_port=int(port), local=self.args.natnet_local, timeout_s=1.0,
-                                              multicast=self.args.natnet_multicast)
+                                              multicast=self.args.natnet_multicast, clock=self.clock.now)
                 break
             except ConnectionError as err:
                 print(f"record server: OptiTrack not answering ({err}); retrying", file=sys.stderr, flush=True)
         else:
             return
         self.session["natnet"] = self.optitrack.server_info
-        mapper, increasing = DeviceClock(), StrictlyIncreasing()
+        stream = StreamClock()
         while not self.stop.is_set():
-            samples = self.optitrack.read(0.1)
-            arrival = self.clock.now()
-            for s in samples:
-                t = increasing(mapper.map(s.device_time_s, arrival))
+            for s in self.optitrack.read(0.1):
                 self.meters["optitrack"].count += 1
                 self.counters["optitrack_invalid"] += not s.valid
-                self.outbox.put({"type": "optitrack", "t": t, "arrival": arrival, "device_t": s.device_time_s,
-                                 "frame": s.frame_number, "valid": s.valid,
-                                 "p": np.nan_to_num(s.position_m).tolist(), "q": np.nan_to_num(s.quat_xyzw).tolist()})
+                message = {"type": "optitrack", "arrival": s.arrival_s, "device_t": s.device_time_s,
+                           "frame": s.frame_number, "valid": s.valid,
+                           "p": np.nan_to_num(s.position_m).tolist(), "q": np.nan_to_num(s.quat_xyzw).tolist()}
+                for t, ready in stream.push(s.device_time_s, s.arrival_s, message):
+                    self.outbox.put({**ready, "t": t})
+        for t, ready in stream.release():
+            self.outbox.put({**ready, "t": t})
         self.optitrack.close()
 
     # -- the client --------------------------------------------------------------------------------------------
