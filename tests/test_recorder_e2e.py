@@ -1,5 +1,6 @@
 """The two-PC recorder end to end on loopback: three emulators, server and client as separate processes."""
 
+import json
 import re
 import signal
 import socket
@@ -37,6 +38,18 @@ def test_every_im3d_frame_is_recorded_once_in_order(recorded):
     # Session time follows the IM3D device clock (40 ppm fast, offset 7 s) to within the clock mapping's jitter,
     # from the first frame on (the first 0.15 s are mapped in hindsight).
     assert np.max(np.abs(np.diff(rec.time) - 1 / 60)) < 0.001
+
+
+def test_the_status_counts_every_sample_lost_on_the_links(recorded):
+    summary = json.loads(recorded["rig"].stderr_of("client").read_text().split("done ", 1)[1])
+    assert summary["im3d_lost"] == 0
+    for source in ("optitrack", "leap"):
+        sent = recorded[source]["log"]["sent"]
+        first, last = np.flatnonzero(sent)[[0, -1]]
+        assert summary[f"{source}_lost"] == (~sent[first:last + 1]).sum() > 5
+        assert summary[f"{source}_samples"] == sent.sum()
+    opti = recorded["optitrack"]["log"]
+    assert summary["optitrack_invalid"] == (~opti["valid"][opti["sent"]]).sum()
 
 
 def test_merged_truth_matches_the_simulation_despite_offsets_jitter_and_drops(recorded):
@@ -77,8 +90,6 @@ def test_a_recorded_session_is_a_drop_in_training_set(recorded, tmp_path):
     result = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-2000:]
     assert (tmp_path / "models" / "recorded" / "savedmodel").is_dir()
-    import json
-
     meta = json.loads((tmp_path / "models" / "recorded" / "metadata.json").read_text())
     assert meta["marker_frequencies_hz"] == recorded["rec"].attrs["marker_frequencies_hz"]
 
@@ -107,6 +118,7 @@ def test_the_server_refuses_a_wrong_token(tmp_path):
         server.send_signal(signal.SIGTERM)
         _, err = server.communicate(timeout=20)
     assert err.count("bad token") == 2 and '"refused": 2' in err
+    assert "listening on 127.0.0.1:" in err  # localhost unless --bind says otherwise
 
 
 def received_so_far(err_path):

@@ -264,6 +264,23 @@ def test_import_merges_the_logs_onto_the_im3d_frames(logs, leap_log):
     assert dataset.load(path).extras["sequence"][-1] == len(logs["frame_t"]) - 1
 
 
+def test_import_command_writes_a_loadable_recording(logs, tmp_path):
+    import subprocess
+    import sys
+
+    d, out = logs["dir"], tmp_path / "imported.h5"
+    cmd = [sys.executable, "-m", "maghand.record", "import", "--im3d", str(d / "frames.bin"), "--motive",
+           str(d / "take.csv"), "--leap", str(d / "leap.json"), "--motive-offset", "-95", "--leap-offset", "-4",
+           "--out", str(out)]
+    result = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    rec = dataset.load(out)
+    np.testing.assert_array_equal(rec.valid, logs["expect_valid"])
+    bad = subprocess.run([*cmd[:7], str(d / "missing.csv"), *cmd[8:]],
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "missing.csv: no such Motive CSV" in bad.stderr
+
+
 def test_import_errors_name_the_file_and_field(logs, tmp_path):
     d = logs["dir"]
     opti_t = np.arange(0, 1, 1 / 120)

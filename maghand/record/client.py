@@ -44,6 +44,18 @@ EXTRAS = {"sequence": 0, "device_time_s": 0, "server_time_s": 0, "optitrack_vali
           "optitrack_gap_s": 0, "leap_gap_s": 0}
 
 
+class GapCounter:
+    """Samples lost on a link, from gaps in the sender's frame numbers (reordering is not expected)."""
+
+    def __init__(self, modulo: int = 2**32):
+        self.modulo, self.last, self.lost = modulo, None, 0
+
+    def __call__(self, number: int) -> None:
+        if self.last is not None:
+            self.lost += (number - self.last - 1) % self.modulo
+        self.last = number
+
+
 class SampleBuffer:
     """Recent samples of one source: times (s, strictly increasing), values (S, D), valid (S,);
     appended by one thread, read by another."""
@@ -56,8 +68,12 @@ class SampleBuffer:
         self._lock = threading.Lock()
         self.received = 0
         self.invalid = 0
+        self.gaps = GapCounter()
 
-    def append(self, t: float, values, valid: bool) -> None:
+    def append(self, t: float, values, valid: bool, number: int | None = None) -> None:
+        """One sample at time ``t`` (s); ``number``, the sender's frame number, counts lost samples."""
+        if number is not None:
+            self.gaps(number)
         with self._lock:
             self._times.append(t)
             self._values.append(np.asarray(values, dtype=float))
@@ -87,6 +103,7 @@ class ClientState:
     frames: list = field(default_factory=list)  # (server time, sequence, device time, voltages), arrival order
     frames_lock: threading.Lock = field(default_factory=threading.Lock)
     received_frames: int = 0
+    im3d_gaps: GapCounter = field(default_factory=GapCounter)
     ended: bool = False
     end_reason: str = ""
 
@@ -137,8 +154,9 @@ class RecordClient:
                     with self.state.frames_lock:
                         self.state.frames.append((message["t"], message["seq"], message["device_t"], volts))
                         self.state.received_frames += 1
+                    self.state.im3d_gaps(message["seq"])
                 elif kind == "optitrack":
-                    self.optitrack.append(message["t"], message["p"] + message["q"], message["valid"])
+                    self.optitrack.append(message["t"], message["p"] + message["q"], message["valid"], message["frame"])
                 elif kind == "pong":
                     self.offset.add(message["t0"], message["ts"], self.clock.now())
                 elif kind == "end":
@@ -163,7 +181,7 @@ class RecordClient:
             for frame in source.read(0.05):
                 for local, ready in self.leap_clock.push(frame.device_time_s, frame.arrival_s, frame):
                     values = ready.finger_angles_deg if ready.tracked else np.full(25, np.nan)
-                    self.leap.append(local, values, ready.tracked)
+                    self.leap.append(local, values, ready.tracked, ready.frame_id)
 
     # -- alignment and writing ------------------------------------------------------------------------------------
     def ready_frames(self, final: bool) -> list:
@@ -206,9 +224,11 @@ class RecordClient:
 
         offset = (f"{self.offset.offset_s:+.4f} s +- {1e3 * self.offset.uncertainty_s:.2f} ms"
                   if self.offset.ready else "?")
-        return (f"im3d {rates['im3d']:5.1f}/s received {self.state.received_frames} | optitrack {rates['optitrack']:5.1f}/s invalid {self.optitrack.invalid} | "
-                f"leap {rates['leap']:5.1f}/s lost-hand {self.leap.invalid} | align {median_ms(self.gaps['optitrack'])}"
-                f"/{median_ms(self.gaps['leap'])} ms | offset {offset} | written {self.written}")
+        return (f"im3d {rates['im3d']:5.1f}/s received {self.state.received_frames} lost {self.state.im3d_gaps.lost} | "
+                f"optitrack {rates['optitrack']:5.1f}/s lost {self.optitrack.gaps.lost} invalid {self.optitrack.invalid} | "
+                f"leap {rates['leap']:5.1f}/s lost {self.leap.gaps.lost} no-hand {self.leap.invalid} | "
+                f"align {median_ms(self.gaps['optitrack'])}/{median_ms(self.gaps['leap'])} ms | offset {offset} | "
+                f"written {self.written}")
 
     def run(self, leap_source) -> int:
         from maghand.streaming import StreamingRecordingWriter
@@ -253,7 +273,10 @@ class RecordClient:
         self.writer.close()
         summary = {"frames": self.written, "valid": self.valid_written, "end": self.state.end_reason or "stopped",
                    "clock_offset_s": self.offset.offset_s if self.offset.ready else None,
-                   "optitrack_samples": self.optitrack.received, "leap_samples": self.leap.received}
+                   "im3d_lost": self.state.im3d_gaps.lost,
+                   "optitrack_samples": self.optitrack.received, "optitrack_lost": self.optitrack.gaps.lost,
+                   "optitrack_invalid": self.optitrack.invalid,
+                   "leap_samples": self.leap.received, "leap_lost": self.leap.gaps.lost, "leap_no_hand": self.leap.invalid}
         print(f"\nrecord client: done {json.dumps(summary)}", file=sys.stderr, flush=True)
         leap_source.close()
         return 0

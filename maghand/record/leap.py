@@ -120,6 +120,7 @@ class LeapFrame:
     tracked: bool
     finger_angles_deg: np.ndarray | None
     arrival_s: float = float("nan")
+    frame_id: int | None = None
 
 
 def encode_frame(frame_id: int, timestamp_us: int, hand_side: str, tracked: bool, fmt: str,
@@ -144,9 +145,10 @@ def decode_frame(data: bytes | dict, hand: HandModel) -> LeapFrame:
     if "timestamp" not in msg or "hands" not in msg:
         raise ValueError("Leap frame without 'timestamp' or 'hands'")
     t = float(msg["timestamp"]) * 1e-6
+    frame_id = int(msg["id"]) if "id" in msg else None
     mine = [h for h in msg["hands"] if h.get("type") == hand.side]
     if not mine:
-        return LeapFrame(t, False, None)
+        return LeapFrame(t, False, None, frame_id=frame_id)
     h = mine[0]
     if "local_euler_deg" in h:
         angles = finger_angles_from_unity(np.asarray(h["local_euler_deg"], dtype=float)[None])[0]
@@ -159,8 +161,8 @@ def decode_frame(data: bytes | dict, hand: HandModel) -> LeapFrame:
     else:
         raise ValueError("Leap hand without 'local_euler_deg' or 'digits'")
     if not np.all(np.isfinite(angles)):
-        return LeapFrame(t, False, None)
-    return LeapFrame(t, True, angles)
+        return LeapFrame(t, False, None, frame_id=frame_id)
+    return LeapFrame(t, True, angles, frame_id=frame_id)
 
 
 class LeapSource:
@@ -243,6 +245,7 @@ class UltraleapSource(LeapSource):
 
     def _convert(self, event) -> LeapFrame:
         t = event.timestamp * 1e-6
+        frame_id = getattr(event, "tracking_frame_id", None)
         for h in event.hands:
             side = "left" if str(h.type).lower().endswith("left") else "right"
             if side != self.hand.side:
@@ -250,8 +253,8 @@ class UltraleapSource(LeapSource):
             palm = np.array([[h.palm.orientation.x, h.palm.orientation.y, h.palm.orientation.z, h.palm.orientation.w]])
             bones = np.array([[[b.rotation.x, b.rotation.y, b.rotation.z, b.rotation.w] for b in d.bones]
                               for d in h.digits])[None]
-            return LeapFrame(t, True, finger_angles_from_bones(palm, bones, self.hand)[0])
-        return LeapFrame(t, False, None)
+            return LeapFrame(t, True, finger_angles_from_bones(palm, bones, self.hand)[0], frame_id=frame_id)
+        return LeapFrame(t, False, None, frame_id=frame_id)
 
     def read(self, timeout_s: float) -> list[LeapFrame]:
         import queue
