@@ -296,3 +296,28 @@ def test_import_errors_name_the_file_and_field(logs, tmp_path):
     (tmp_path / "leap.csv").write_text("frame,thumb_proximal_flexion\n1,3.0\n")
     with pytest.raises(RecordingError, match="leap.csv: field 'timestamp_us'"):
         dataset.import_session(d / "frames.bin", d / "take.csv", tmp_path / "leap.csv")
+
+
+# -- the client's stream handling ------------------------------------------------------------------------------
+
+
+def test_client_skips_malformed_messages_and_keeps_the_stream():
+    import argparse
+    import socket
+
+    from maghand.record import wire
+    from maghand.record.client import RecordClient
+
+    args = argparse.Namespace(clock_offset=0.0, hand="right")
+    client = RecordClient(args)
+    ours, theirs = socket.socketpair()
+    client.conn, server = wire.Connection(ours), wire.Connection(theirs)
+    good = {"type": "im3d", "t": 1.0, "device_t": 5.0, "seq": 7, "v": wire.pack_voltages(np.ones((7, 32)))}
+    for message in ({"type": "im3d", "t": 0.5}, {**good, "v": "AAAA"}, good, {"type": "optitrack", "t": "x"},
+                    {**good, "seq": 9, "t": 1.1}, {"type": "end"}):
+        server.send(message)
+    client.receive_loop(n_markers=7)
+    assert client.state.malformed == 3 and client.state.end_reason == "server finished"
+    assert [f[1] for f in client.state.frames] == [7, 9] and client.state.im3d_gaps.lost == 1
+    server.close()
+    client.conn.close()

@@ -104,6 +104,7 @@ class ClientState:
     frames_lock: threading.Lock = field(default_factory=threading.Lock)
     received_frames: int = 0
     im3d_gaps: GapCounter = field(default_factory=GapCounter)
+    malformed: int = 0
     ended: bool = False
     end_reason: str = ""
 
@@ -148,23 +149,34 @@ class RecordClient:
                 if message is None:
                     self.state.end_reason = "server closed the connection"
                     break
-                kind = message["type"]
-                if kind == "im3d":
-                    volts = wire.unpack_voltages(message["v"], n_markers)
-                    with self.state.frames_lock:
-                        self.state.frames.append((message["t"], message["seq"], message["device_t"], volts))
-                        self.state.received_frames += 1
-                    self.state.im3d_gaps(message["seq"])
-                elif kind == "optitrack":
-                    self.optitrack.append(message["t"], message["p"] + message["q"], message["valid"], message["frame"])
-                elif kind == "pong":
-                    self.offset.add(message["t0"], message["ts"], self.clock.now())
-                elif kind == "end":
+                if message["type"] == "end":
                     self.state.end_reason = "server finished"
                     break
+                try:
+                    self.take(message, n_markers)
+                except (KeyError, TypeError, ValueError, wire.WireError) as err:
+                    self.state.malformed += 1  # one bad message is skipped; the stream goes on
+                    if self.state.malformed <= 3:
+                        print(f"record client: warning: malformed {message.get('type')!r} message ({err!r})",
+                              file=sys.stderr, flush=True)
         except (OSError, wire.WireError) as err:
             self.state.end_reason = f"connection lost ({err})"
         self.state.ended = True
+
+    def take(self, message: dict, n_markers: int) -> None:
+        """File one message of the server's stream."""
+        kind = message["type"]
+        if kind == "im3d":
+            volts = wire.unpack_voltages(message["v"], n_markers)
+            with self.state.frames_lock:
+                self.state.frames.append((float(message["t"]), int(message["seq"]), float(message["device_t"]), volts))
+                self.state.received_frames += 1
+            self.state.im3d_gaps(int(message["seq"]))
+        elif kind == "optitrack":
+            self.optitrack.append(float(message["t"]), list(message["p"]) + list(message["q"]), bool(message["valid"]),
+                                  int(message["frame"]))
+        elif kind == "pong":
+            self.offset.add(float(message["t0"]), float(message["ts"]), self.clock.now())
 
     def ping_loop(self) -> None:
         k = 0
@@ -273,7 +285,7 @@ class RecordClient:
         self.writer.close()
         summary = {"frames": self.written, "valid": self.valid_written, "end": self.state.end_reason or "stopped",
                    "clock_offset_s": self.offset.offset_s if self.offset.ready else None,
-                   "im3d_lost": self.state.im3d_gaps.lost,
+                   "im3d_lost": self.state.im3d_gaps.lost, "malformed_messages": self.state.malformed,
                    "optitrack_samples": self.optitrack.received, "optitrack_lost": self.optitrack.gaps.lost,
                    "optitrack_invalid": self.optitrack.invalid,
                    "leap_samples": self.leap.received, "leap_lost": self.leap.gaps.lost, "leap_no_hand": self.leap.invalid}

@@ -86,7 +86,8 @@ class Connection:
 
     def __init__(self, sock: socket.socket):
         self.sock = sock
-        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        if sock.family in (socket.AF_INET, socket.AF_INET6):
+            self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)  # small messages go out at once
         self.reader = sock.makefile("rb")
         self._lock = threading.Lock()
 
