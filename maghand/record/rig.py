@@ -53,9 +53,11 @@ class Rig:
     session: str = "paper"
     im3d_rate: float = 60.0
     optitrack: tuple = ("--clock-offset", "123.4", "--drift-ppm", "80", "--jitter-ms", "2", "--loss", "0.03",
-                        "--dropout", "0.05", "--dropout-frames", "8", "--position-noise", "0", "--rotation-noise", "0")
+                        "--dropout", "0.05", "--dropout-frames", "8")
     leap: tuple = ("--clock-offset", "55.5", "--drift-ppm", "-60", "--jitter-ms", "3", "--loss", "0.03",
-                   "--dropout", "0.05", "--dropout-frames", "8", "--finger-noise", "0")
+                   "--dropout", "0.05", "--dropout-frames", "8")
+    #: the optical systems' own noise, off so that the merged truth can be compared with the simulated hand
+    optical_noise: tuple = ("--position-noise", "0", "--rotation-noise", "0", "--finger-noise", "0")
     leap_format: str = "leapc"
     im3d_frame_type: str = "demodulated"
     client_clock_offset: float = 37.25
@@ -77,7 +79,7 @@ class Rig:
         return self.tmp / f"{Path(self.out_name).stem}.{name}.log"
 
     def launch(self) -> None:
-        start_at = time.monotonic() + self.lead_s
+        start_at = time.monotonic() + self.lead_s + self.duration / 40  # long sessions take longer to set up
         common = ["--session", self.session, "--duration", str(self.duration), "--seed", str(self.seed),
                   "--start-at", f"{start_at:.6f}"]
         em = ["-m", "maghand.record.emulators"]
@@ -87,7 +89,7 @@ class Rig:
                                    stderr=subprocess.DEVNULL)
         im3d_url = read_port(self.procs["im3d"])
         self.procs["optitrack"] = start([*em, "optitrack", "--port", "0", "--log", str(self.log("optitrack")),
-                                         *self.optitrack, *common], stderr=subprocess.DEVNULL)
+                                         *self.optitrack, *self.optical_noise, *common], stderr=subprocess.DEVNULL)
         natnet_port = read_port(self.procs["optitrack"])
         self.server_err = open(self.stderr_of("server"), "w")
         self.procs["server"] = start(["-m", "maghand.record", "server", "--im3d", im3d_url, "--optitrack",
@@ -101,7 +103,7 @@ class Rig:
                                       "--out", str(self.out), "--status", "0.2",
                                       "--clock-offset", str(self.client_clock_offset)], stderr=self.client_err)
         self.procs["leap"] = start([*em, "leap", "--to", str(leap_port), "--log", str(self.log("leap")),
-                                    "--format", self.leap_format,
+                                    "--format", self.leap_format, *self.optical_noise,
                                     *self.leap, *common], stderr=subprocess.DEVNULL)
         self.start_at = start_at
 
@@ -181,10 +183,14 @@ def main(argv=None) -> int:
     parser.add_argument("--session", choices=("paper", "free"), default="paper")
     parser.add_argument("--seed", type=int, default=3)
     parser.add_argument("--rate", type=float, default=60.0, help="IM3D frames/s")
+    parser.add_argument("--noise", action="store_true",
+                        help="the optical systems' own noise (OptiTrack 0.2 mm / 0.1 deg, Leap 2 deg) as in a lab")
     args = parser.parse_args(argv)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     rig = Rig(args.out.parent, duration=args.duration, seed=args.seed, session=args.session, im3d_rate=args.rate,
               out_name=args.out.name)
+    if args.noise:
+        rig.optical_noise = ()  # the emulators' defaults: a lab's noise
     try:
         rig.launch()
         rig.stop_server_when_done(timeout=args.duration + 60)
