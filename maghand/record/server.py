@@ -256,7 +256,13 @@ def resolve_token(token: str | None, token_file: str | None, env: dict) -> tuple
     if token:
         return token, False
     if token_file:
-        return open(token_file).read().strip(), False
+        try:
+            token = open(token_file).read().strip()
+        except OSError as err:
+            raise SystemExit(f"error: cannot read the token file {token_file}: {err.strerror}") from None
+        if not token:
+            raise SystemExit(f"error: the token file {token_file} is empty")
+        return token, False
     if env.get("MAGHAND_RECORD_TOKEN"):
         return env["MAGHAND_RECORD_TOKEN"], False
     return secrets.token_urlsafe(16), True
