@@ -179,6 +179,7 @@ def run_leap(args, world: World, rng: np.random.Generator) -> int:
     sent = np.zeros(valid.size, bool)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     target = (args.host, args.to)
+    print("ready", flush=True)  # everything is computed: the session can start
     try:
         for j in range(valid.size):
             wait_until(schedule.send_at[j])

@@ -61,7 +61,7 @@ class Rig:
     leap_format: str = "leapc"
     im3d_frame_type: str = "demodulated"
     client_clock_offset: float = 37.25
-    lead_s: float = 4.0
+    lead_s: float = 6.0
     procs: dict = field(default_factory=dict)
 
     out_name: str = "session.h5"
@@ -79,32 +79,39 @@ class Rig:
         return self.tmp / f"{Path(self.out_name).stem}.{name}.log"
 
     def launch(self) -> None:
-        start_at = time.monotonic() + self.lead_s + self.duration / 40  # long sessions take longer to set up
+        """Start everything; the emulators first and together, so that no set-up work overlaps the session."""
+        start_at = time.monotonic() + self.lead_s + self.duration / 20  # long sessions take longer to set up
         common = ["--session", self.session, "--duration", str(self.duration), "--seed", str(self.seed),
                   "--start-at", f"{start_at:.6f}"]
         em = ["-m", "maghand.record.emulators"]
+        leap_port = free_udp_port()
         self.procs["im3d"] = start([*em, "im3d", "--socket", "0", "--rate", str(self.im3d_rate), "--clock-offset",
                                     "7.0", "--drift-ppm", "40", "--frame-type", self.im3d_frame_type,
                                     "--log", str(self.log("im3d")), *common],
                                    stderr=subprocess.DEVNULL)
-        im3d_url = read_port(self.procs["im3d"])
         self.procs["optitrack"] = start([*em, "optitrack", "--port", "0", "--log", str(self.log("optitrack")),
                                          *self.optitrack, *self.optical_noise, *common], stderr=subprocess.DEVNULL)
+        self.procs["leap"] = start([*em, "leap", "--to", str(leap_port), "--log", str(self.log("leap")),
+                                    "--format", self.leap_format, *self.optical_noise,
+                                    *self.leap, *common], stderr=subprocess.DEVNULL)
+        im3d_url = read_port(self.procs["im3d"])
         natnet_port = read_port(self.procs["optitrack"])
+        assert self.procs["leap"].stdout.readline().strip() == "ready", "the Leap emulator did not start"
         self.server_err = open(self.stderr_of("server"), "w")
         self.procs["server"] = start(["-m", "maghand.record", "server", "--im3d", im3d_url, "--optitrack",
                                       f"127.0.0.1:{natnet_port}", "--port", "0", "--token", TOKEN, "--status", "0.5"],
                                      stderr=self.server_err)
         server_port = read_port(self.procs["server"])
-        leap_port = free_udp_port()
         self.client_err = open(self.stderr_of("client"), "w")
         self.procs["client"] = start(["-m", "maghand.record", "client", "--server", f"127.0.0.1:{server_port}",
                                       "--token", TOKEN, "--leap", f"emulated:{leap_port}",
                                       "--out", str(self.out), "--status", "0.2",
                                       "--clock-offset", str(self.client_clock_offset)], stderr=self.client_err)
-        self.procs["leap"] = start([*em, "leap", "--to", str(leap_port), "--log", str(self.log("leap")),
-                                    "--format", self.leap_format, *self.optical_noise,
-                                    *self.leap, *common], stderr=subprocess.DEVNULL)
+        while "recording to" not in self.stderr_of("client").read_text():
+            if self.procs["client"].poll() is not None or time.monotonic() > start_at:
+                raise RuntimeError(f"the rig's set-up outlasted its {start_at - time.monotonic():.1f} s lead, or the "
+                                   f"client failed:\n{self.stderr_of('client').read_text()[-1000:]}")
+            time.sleep(0.05)
         self.start_at = start_at
 
     def stop_server_when_done(self, timeout: float = 60.0) -> None:
