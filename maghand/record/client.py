@@ -68,12 +68,12 @@ class SampleBuffer:
         self._lock = threading.Lock()
         self.received = 0
         self.invalid = 0
-        self.gaps = GapCounter()
+        self.frame_gaps = GapCounter()
 
     def append(self, t: float, values, valid: bool, number: int | None = None) -> None:
         """One sample at time ``t`` (s); ``number``, the sender's frame number, counts lost samples."""
         if number is not None:
-            self.gaps(number)
+            self.frame_gaps(number)
         with self._lock:
             self._times.append(t)
             self._values.append(np.asarray(values, dtype=float))
@@ -125,7 +125,7 @@ class RecordClient:
         self.first_time: float | None = None
         self.written = 0
         self.valid_written = 0
-        self.gaps = {"optitrack": [], "leap": []}
+        self.alignment_gaps = {"optitrack": [], "leap": []}  # recent frame-to-nearest-sample distances, s
 
     # -- network ------------------------------------------------------------------------------------------------
     def connect(self) -> dict:
@@ -225,7 +225,8 @@ class RecordClient:
         self.written += len(frames)
         self.valid_written += int(valid.sum())
         for name, a in (("optitrack", opti), ("leap", leap)):
-            self.gaps[name] = (self.gaps[name] + a.gap_s[np.isfinite(a.gap_s)].tolist())[-500:]
+            recent = self.alignment_gaps[name] + a.gap_s[np.isfinite(a.gap_s)].tolist()
+            self.alignment_gaps[name] = recent[-500:]
         keep_from = times[-1] - 1.0
         self.optitrack.trim_before(keep_from)
         self.leap.trim_before(keep_from - self.offset.offset_s)
@@ -237,9 +238,9 @@ class RecordClient:
         offset = (f"{self.offset.offset_s:+.4f} s +- {1e3 * self.offset.uncertainty_s:.2f} ms"
                   if self.offset.ready else "?")
         return (f"im3d {rates['im3d']:5.1f}/s received {self.state.received_frames} lost {self.state.im3d_gaps.lost} | "
-                f"optitrack {rates['optitrack']:5.1f}/s lost {self.optitrack.gaps.lost} invalid {self.optitrack.invalid} | "
-                f"leap {rates['leap']:5.1f}/s lost {self.leap.gaps.lost} no-hand {self.leap.invalid} | "
-                f"align {median_ms(self.gaps['optitrack'])}/{median_ms(self.gaps['leap'])} ms | offset {offset} | "
+                f"optitrack {rates['optitrack']:5.1f}/s lost {self.optitrack.frame_gaps.lost} invalid {self.optitrack.invalid} | "
+                f"leap {rates['leap']:5.1f}/s lost {self.leap.frame_gaps.lost} no-hand {self.leap.invalid} | "
+                f"align {median_ms(self.alignment_gaps['optitrack'])}/{median_ms(self.alignment_gaps['leap'])} ms | offset {offset} | "
                 f"written {self.written}")
 
     def run(self, leap_source) -> int:
@@ -286,9 +287,9 @@ class RecordClient:
         summary = {"frames": self.written, "valid": self.valid_written, "end": self.state.end_reason or "stopped",
                    "clock_offset_s": self.offset.offset_s if self.offset.ready else None,
                    "im3d_lost": self.state.im3d_gaps.lost, "malformed_messages": self.state.malformed,
-                   "optitrack_samples": self.optitrack.received, "optitrack_lost": self.optitrack.gaps.lost,
+                   "optitrack_samples": self.optitrack.received, "optitrack_lost": self.optitrack.frame_gaps.lost,
                    "optitrack_invalid": self.optitrack.invalid,
-                   "leap_samples": self.leap.received, "leap_lost": self.leap.gaps.lost, "leap_no_hand": self.leap.invalid}
+                   "leap_samples": self.leap.received, "leap_lost": self.leap.frame_gaps.lost, "leap_no_hand": self.leap.invalid}
         print(f"\nrecord client: done {json.dumps(summary)}", file=sys.stderr, flush=True)
         leap_source.close()
         return 0

@@ -30,7 +30,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from maghand.angles import to_leap_degrees, wrap_degrees
-from maghand.hand import FINGER_SLICE, FINGERS, N_FINGER_ANGLES, PALM_QUATERNION_SLICE, HandModel
+from maghand.hand import FINGER_SLICE, N_FINGER_ANGLES, PALM_QUATERNION_SLICE, HandModel
 
 BONES = ("metacarpal", "proximal", "intermediate", "distal")
 #: Columns of our segment axes (x, y, z) in LeapC bone axes: x -> x, y (along, to the tip) -> -z, z (dorsal) -> +y.
@@ -282,5 +282,5 @@ def open_leap(spec: str, hand: HandModel, clock=time.monotonic) -> LeapSource:
     return EmulatedLeapSource(int(port), hand, clock=clock)
 
 
-__all__ = ["BONES", "FINGERS", "LeapFrame", "LeapSource", "EmulatedLeapSource", "UltraleapSource", "open_leap",
+__all__ = ["BONES", "LeapFrame", "LeapSource", "EmulatedLeapSource", "UltraleapSource", "open_leap",
            "bones_from_pose", "finger_angles_from_bones", "finger_angles_from_unity", "encode_frame", "decode_frame"]
