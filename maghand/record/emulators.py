@@ -114,27 +114,27 @@ def run_im3d(args, world: World, rng: np.random.Generator) -> int:
     return 0
 
 
-def _optical_truth(args, world: World, schedule: Schedule, rng: np.random.Generator):
-    """Observed pose (noise, dropouts) at the schedule's instants, and the valid flags."""
+def optical_stream(args, world: World, rng: np.random.Generator):
+    """What an optical emulator will send: its schedule on its own clock, the true and observed poses (N, 32)
+    (noise, occlusion dropouts), the valid flags (N,) and the packets lost on the link (N,)."""
+    clock = DeviceClockModel(args.clock_offset, args.drift_ppm)
+    schedule = Schedule.make(args.rate, args.duration, clock, args.start_at, args.jitter_ms, rng)
     model = GroundTruthModel(position_std_m=args.position_noise, rotation_std_deg=args.rotation_noise,
                              finger_std_deg=args.finger_noise, dropout_fraction=args.dropout,
                              dropout_mean_frames=args.dropout_frames)
     truth = world.pose(schedule.session_t)
     observed, valid = model.observe(truth, rng)
-    return truth, observed, valid
+    return schedule, truth, observed, valid, rng.random(valid.size) < args.loss
 
 
 def run_optitrack(args, world: World, rng: np.random.Generator) -> int:
     from maghand.record import optitrack
 
-    clock = DeviceClockModel(args.clock_offset, args.drift_ppm)
-    schedule = Schedule.make(args.rate, args.duration, clock, args.start_at, args.jitter_ms, rng)
-    truth, observed, valid = _optical_truth(args, world, schedule, rng)
+    schedule, truth, observed, valid, lost = optical_stream(args, world, rng)
     frame = optitrack.MotiveFrame(up=args.up)
     pos_m, quat_m = frame.from_array(np.nan_to_num(observed[:, PALM_POSITION_SLICE]),
                                      np.where(valid[:, None], observed[:, PALM_QUATERNION_SLICE], [0, 0, 0, 1]))
     pos_m[~valid] = 0.0  # Motive streams zeros for an untracked rigid body
-    lost = rng.random(valid.size) < args.loss
     sent = np.zeros(valid.size, bool)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind((args.host, args.port))
@@ -169,13 +169,10 @@ def run_optitrack(args, world: World, rng: np.random.Generator) -> int:
 def run_leap(args, world: World, rng: np.random.Generator) -> int:
     from maghand.record import leap
 
-    clock = DeviceClockModel(args.clock_offset, args.drift_ppm)
-    schedule = Schedule.make(args.rate, args.duration, clock, args.start_at, args.jitter_ms, rng)
-    truth, observed, valid = _optical_truth(args, world, schedule, rng)
+    schedule, truth, observed, valid, lost = optical_stream(args, world, rng)
     noisy = truth.copy()
     noisy[:, FINGER_SLICE] = np.where(valid[:, None], observed[:, FINGER_SLICE], truth[:, FINGER_SLICE])
     palm, bones = leap.bones_from_pose(noisy, world.hand) if args.format == "leapc" else (None, None)
-    lost = rng.random(valid.size) < args.loss
     sent = np.zeros(valid.size, bool)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     target = (args.host, args.to)
