@@ -14,9 +14,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _common import median_time  # noqa: E402
 
-from maghand.ik import DirectFit, HandIK  # noqa: E402
-from maghand.inverse import MarkerInverse  # noqa: E402
-from maghand.simulate import Simulator  # noqa: E402
+from maghand.classical.ik import DirectFit, HandIK  # noqa: E402
+from maghand.classical.inverse import MarkerInverse  # noqa: E402
+from maghand.sim.simulator import Simulator  # noqa: E402
 
 
 def main(argv=None) -> int:

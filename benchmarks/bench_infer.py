@@ -31,8 +31,8 @@ def main(argv=None) -> int:
     import keras
     import tensorflow as tf
 
-    import maghand.layers  # noqa: F401
-    from maghand.model import flops_per_window
+    import maghand.net.layers  # noqa: F401
+    from maghand.net.model import flops_per_window
 
     run = args.models_dir / args.run
     if not (run / "savedmodel").exists():
@@ -44,7 +44,7 @@ def main(argv=None) -> int:
     else:  # a clone holds only the SavedModel: rebuild the architecture from the run's configuration
         import json
 
-        from maghand.model import build_network
+        from maghand.net.model import build_network
 
         meta = json.loads((run / "metadata.json").read_text())
         _, markers, _ = meta["input_shape"]

@@ -18,8 +18,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import median_time  # noqa: E402
 
 from maghand.config import load_config  # noqa: E402
-from maghand.simulate import Simulator  # noqa: E402
-from maghand.synthesis import simulate_paper_sessions  # noqa: E402
+from maghand.sim.sessions import simulate_paper_sessions  # noqa: E402
+from maghand.sim.simulator import Simulator  # noqa: E402
 
 
 def main(argv=None) -> int:

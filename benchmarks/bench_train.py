@@ -29,7 +29,7 @@ TRAIN_WINDOWS, TEST_WINDOWS = 4608, 512  # the paper protocol's split of 5120 fr
 def measure(part_outputs: int, model_cfg: dict, batch: int, jit: bool, epochs: int):
     import keras
 
-    from maghand.model import build_network, flops_per_window
+    from maghand.net.model import build_network, flops_per_window
 
     keras.utils.set_random_seed(0)
     net = build_network(model_cfg, part_outputs, 7, 5, "bench")

@@ -2,7 +2,7 @@
 
 A hand carries passive LC-coil markers; a flat array of pickup coils measures
 their fields; a CNN maps the raw marker-by-coil voltages to the hand pose.
-The physics simulator (:mod:`maghand.simulate`) stands in for the hardware.
+The physics simulator (:mod:`maghand.sim.simulator`) stands in for the hardware.
 """
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"

@@ -10,7 +10,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from maghand.angles import angle_difference_deg
-from maghand.hand import FINGER_NAMES, FINGER_SLICE, FINGERS, PALM_POSITION_SLICE, PALM_QUATERNION_SLICE
+from maghand.pose import FINGER_NAMES, FINGER_SLICE, FINGERS, PALM_POSITION_SLICE, PALM_QUATERNION_SLICE
 
 SUMMARY_PERCENTILES = {"median": 50, "p90": 90, "p99": 99}
 

@@ -10,8 +10,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from maghand.hand import FINGERS  # noqa: E402
 from maghand.layout import CoilArray, to_grid  # noqa: E402
+from maghand.pose import FINGERS  # noqa: E402
 
 MARKER_LABELS = ("thumb", "index", "middle", "ring", "little", "back 1", "back 2")
 

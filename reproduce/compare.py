@@ -24,14 +24,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
-from maghand import dataset  # noqa: E402
+from maghand import logs  # noqa: E402
+from maghand.classical.crlb import hand_bound, marker_bound_map  # noqa: E402
+from maghand.classical.ik import DirectFit, HandIK  # noqa: E402
+from maghand.classical.inverse import MarkerInverse  # noqa: E402
 from maghand.config import load_config  # noqa: E402
-from maghand.crlb import hand_bound, marker_bound_map  # noqa: E402
-from maghand.evaluation import predict_recording  # noqa: E402
-from maghand.ik import DirectFit, HandIK  # noqa: E402
-from maghand.inverse import MarkerInverse  # noqa: E402
+from maghand.io import recording  # noqa: E402
 from maghand.metrics import per_frame_errors  # noqa: E402
-from maghand.synthesis import ensure_paper_data, simulator_from_config  # noqa: E402
+from maghand.net.evaluation import predict_recording  # noqa: E402
+from maghand.sim.sessions import ensure_paper_data, simulator_from_config  # noqa: E402
 
 MEASURES = {"palm_position_m": "palm position (mm)", "palm_rotation_deg": "palm rotation (deg)",
             "finger_angle_deg": "finger angles (deg)"}
@@ -46,7 +47,7 @@ def timed(fn):
 
 def estimate_all(rec, run_dir: Path, sim) -> dict:
     """Estimates (N, 32) and frames/s of each estimator on one recording."""
-    from maghand.model import load
+    from maghand.net.estimator import load
 
     cnn = load(run_dir)
     out = {}
@@ -84,13 +85,15 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=Path, default=Path("results/compare"))
     parser.add_argument("--frames", type=int, default=None, help="score only the first N frames of each session")
     parser.add_argument("--free-seed", type=int, default=3)
+    logs.add_arguments(parser)
     args = parser.parse_args(argv)
+    logs.configure(args.verbose, args.quiet, None)
     from maghand import plots
 
     config = load_config()
     sim = simulator_from_config(config)
     _, eval_path = ensure_paper_data(config)
-    sessions = {"paper evaluation": dataset.load(eval_path),
+    sessions = {"paper evaluation": recording.load(eval_path),
                 "free": sim.session("free", config["data"]["eval_frames"], args.free_seed)}
     report = {"scored_against": "exact simulated pose", "sessions": {}}
     curves = {}

@@ -19,7 +19,8 @@ from pathlib import Path
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from maghand.dataset import RecordingError  # noqa: E402
+from maghand import logs  # noqa: E402
+from maghand.io.recording import RecordingError  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -33,9 +34,11 @@ def main(argv=None) -> int:
                         help="instead: score the run on all 8 conditions (each hand from each edge)")
     parser.add_argument("--models-dir", type=Path, default=Path("models"))
     parser.add_argument("--results-dir", type=Path, default=Path("results"))
+    logs.add_arguments(parser)
     args = parser.parse_args(argv)
+    logs.configure(args.verbose, args.quiet, None)
     try:
-        from maghand.evaluation import evaluate_conditions, evaluate_run
+        from maghand.net.evaluation import evaluate_conditions, evaluate_run
 
         if args.conditions:
             path = evaluate_conditions(args.models_dir / args.run, args.results_dir / args.run)

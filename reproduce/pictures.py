@@ -13,9 +13,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
+from maghand import logs  # noqa: E402
 from maghand.config import load_config  # noqa: E402
 from maghand.plots import plot_hand_over_array, plot_marker_heatmaps  # noqa: E402
-from maghand.synthesis import simulator_from_config  # noqa: E402
+from maghand.sim.sessions import simulator_from_config  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -23,7 +24,9 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=Path, default=Path("results/simulator"))
     parser.add_argument("--config", type=Path, default=Path("configs/paper.yaml"))
     parser.add_argument("--seed", type=int, default=1)
+    logs.add_arguments(parser)
     args = parser.parse_args(argv)
+    logs.configure(args.verbose, args.quiet, None)
     sim = simulator_from_config(load_config(args.config))
     rec = sim.session("paper", 300, args.seed)
     grip = np.abs(rec.pose_true[:, 7:]).mean(axis=1)

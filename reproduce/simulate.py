@@ -13,8 +13,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from maghand import logs  # noqa: E402
 from maghand.config import load_config  # noqa: E402
-from maghand.synthesis import condition_sessions, simulate_paper_sessions, simulate_to_file  # noqa: E402
+from maghand.sim.sessions import condition_sessions, simulate_paper_sessions, simulate_to_file  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -30,7 +31,9 @@ def main(argv=None) -> int:
                         help="the array edge the hand enters from (default -y, the paper's)")
     parser.add_argument("--conditions", action="store_true",
                         help="write one session per hand and edge (8) into --out, of --frames frames each")
+    logs.add_arguments(parser)
     args = parser.parse_args(argv)
+    logs.configure(args.verbose, args.quiet, None)
     config = load_config(args.config)
     out = args.out or Path("data") / args.protocol
     start = time.perf_counter()

@@ -20,6 +20,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
+from maghand import logs  # noqa: E402
+
 MEASURES = {"palm_position_m": ("palm position (mm)", 1e3), "palm_rotation_deg": ("palm rotation (deg)", 1.0),
             "finger_angle_deg": ("finger angles (deg)", 1.0)}
 LABELS = {"paper": "paper run (right hand, -y edge)", "paper_d4": "same, trained with d4 augmentation",
@@ -32,7 +34,9 @@ def main(argv=None) -> int:
     parser.add_argument("--results-dir", type=Path, default=Path("results"))
     parser.add_argument("--models-dir", type=Path, default=Path("models"))
     parser.add_argument("--out", type=Path, default=Path("results/symmetry"))
+    logs.add_arguments(parser)
     args = parser.parse_args(argv)
+    logs.configure(args.verbose, args.quiet, None)
     import matplotlib
 
     matplotlib.use("Agg")

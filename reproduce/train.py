@@ -1,17 +1,21 @@
-"""Train the paper's palm and fingers models and export the run.
+"""Train the palm and fingers models and export the run.
 
     python reproduce/train.py                  # the paper protocol, 400 epochs (simulates data/paper/ if missing)
     python reproduce/train.py --quick          # small data, few epochs: a smoke run of under a minute
     python reproduce/train.py --epochs 50 --run short
+    python reproduce/train.py --config configs/general.yaml --run general   # the generalist, on simulated streams
 
 Writes models/<run>/ (palm.keras, fingers.keras, savedmodel/, metadata.json)
 and results/<run>/ (history CSVs, the configuration used). An interrupted run
-resumes where it stopped when started again with the same --run.
+resumes where it stopped when started again with the same --run. A finished
+run (one with metadata.json, such as the committed models/paper) is never
+changed: the command says so and stops, unless --overwrite asks to retrain it.
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
 import copy
 import os
 import sys
@@ -22,10 +26,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import yaml  # noqa: E402
 
-from maghand import dataset  # noqa: E402
+from maghand import logs  # noqa: E402
 from maghand.config import ConfigError, load_config  # noqa: E402
-from maghand.dataset import RecordingError  # noqa: E402
-from maghand.synthesis import ensure_paper_data  # noqa: E402
+from maghand.io import recording  # noqa: E402
+from maghand.io.recording import RecordingError  # noqa: E402
+from maghand.sim.sessions import ensure_paper_data  # noqa: E402
+
+log = logging.getLogger("maghand.train")
 
 QUICK = {"data": {"train_frames": 600, "eval_frames": 150}, "training": {"epochs": 4, "jit_compile": False}}
 
@@ -48,12 +55,18 @@ def main(argv=None) -> int:
     parser.add_argument("--data", type=Path, nargs="+", default=None,
                         help="training recording(s) (default <data.dir>/train.h5); each is split 90/10 in time")
     parser.add_argument("--augment", choices=("none", "rotations", "mirror", "d4"), default=None,
-                        help="expand the training windows by grid symmetries (maghand.augment)")
+                        help="expand the training windows by grid symmetries (maghand.sim.symmetry)")
     parser.add_argument("--models-dir", type=Path, default=Path("models"))
     parser.add_argument("--results-dir", type=Path, default=Path("results"))
-    parser.add_argument("--verbose", type=int, choices=(0, 1, 2), default=None,
+    parser.add_argument("--progress", type=int, choices=(0, 1, 2), default=None,
                         help="Keras progress: 1 bars, 2 one line per epoch (default: bars on a terminal)")
+    parser.add_argument("--overwrite", action="store_true", help="retrain a finished run in place")
+    parser.add_argument("--strategy", choices=("default", "mirrored", "multiworker"), default="default",
+                        help="tf.distribute strategy of the generalist (mirrored: this machine's GPUs; "
+                             "multiworker: machines named by TF_CONFIG)")
+    logs.add_arguments(parser)
     args = parser.parse_args(argv)
+    logs.configure(args.verbose, args.quiet)
     try:
         return run(args)
     except (RecordingError, ConfigError, ValueError, FileNotFoundError) as err:
@@ -61,8 +74,31 @@ def main(argv=None) -> int:
         return 2
 
 
+def finished(model_dir: Path) -> bool:
+    return (model_dir / "metadata.json").exists() and (model_dir / "savedmodel").exists()
+
+
+def prepare_run_dirs(args, run_name: str) -> tuple[Path, Path] | None:
+    """models/<run> and results/<run>; None (with a message) if the run is finished and --overwrite is not given."""
+    model_dir, results_dir = args.models_dir / run_name, args.results_dir / run_name
+    if finished(model_dir) and not args.overwrite:
+        log.info(f"{model_dir} already holds a finished run; nothing to train "
+                 f"(--run NAME trains a new run, --overwrite retrains this one)")
+        return None
+    if finished(model_dir) and args.overwrite:
+        import shutil
+
+        for name in ("palm.keras", "fingers.keras", "metadata.json"):
+            (model_dir / name).unlink(missing_ok=True)
+        shutil.rmtree(model_dir / "savedmodel", ignore_errors=True)
+    results_dir.mkdir(parents=True, exist_ok=True)
+    return model_dir, results_dir
+
+
 def run(args) -> int:
     config = load_config(args.config)
+    if "stream" in config:
+        return run_general(args, config)
     if args.quick:
         config = quick_config(config)
     if args.epochs is not None:
@@ -70,25 +106,68 @@ def run(args) -> int:
     if args.augment is not None:
         config["training"]["augment"] = args.augment
     run_name = args.run or ("quick" if args.quick else "paper")
+    dirs = prepare_run_dirs(args, run_name)
+    if dirs is None:
+        return 0
+    model_dir, results_dir = dirs
     data_paths = [ensure_paper_data(config)[0]] if args.data is None else list(args.data)
-    recs = [dataset.load(path) for path in data_paths]
+    recs = [recording.load(path) for path in data_paths]
 
-    from maghand import training  # imports TensorFlow: after the cheap checks
+    from maghand.net import export, training  # imports TensorFlow: after the cheap checks
 
     for rec, path in zip(recs, data_paths):
         training.check_recording(rec, config, str(path))
     split = training.split_sessions(recs, config)
-    model_dir, results_dir = args.models_dir / run_name, args.results_dir / run_name
-    results_dir.mkdir(parents=True, exist_ok=True)
     (results_dir / "config.yaml").write_text(yaml.safe_dump(config, sort_keys=False))
     models = {part: training.train_part(part, split, config, model_dir, results_dir,
-                                                verbose="auto" if args.verbose is None else args.verbose) for part in training.PARTS}
+                                                verbose=progress(args)) for part in training.PARTS}
     history = training.write_history(results_dir)
-    saved = training.export_savedmodel(models["palm"], models["fingers"], model_dir / "savedmodel")
-    meta = training.write_metadata(model_dir, recs, split, config, [str(p) for p in data_paths])
+    saved = export.export_savedmodel(models["palm"], models["fingers"], model_dir / "savedmodel")
+    hands = sorted({rec.attrs.get("hand", "right") for rec in recs})
+    augment = config["training"].get("augment", "none")
+    first = recs[0]
+    meta = export.write_metadata(
+        model_dir, config, n_markers=first.n_markers, marker_frequencies_hz=first.attrs["marker_frequencies_hz"],
+        coil_pitch_m=first.attrs["coil_pitch_m"], coil_radius_m=first.attrs["coil_radius_m"],
+        hand=hands[0] if len(hands) == 1 and augment in ("none", "rotations") else "both",
+        training_data=export.recordings_summary(recs, split, config, [str(p) for p in data_paths]))
     (results_dir / "data_fingerprint.txt").write_text(
         "".join(f"{path}\t{rec.fingerprint()}\n" for path, rec in zip(data_paths, recs)))
-    print(f"history: {history}\nSavedModel: {saved}\nmetadata: {meta}")
+    log.info(f"history: {history}\nSavedModel: {saved}\nmetadata: {meta}")
+    return 0
+
+
+def progress(args):
+    return "auto" if args.progress is None else args.progress
+
+
+def run_general(args, config: dict) -> int:
+    """The generalist: trained on simulated streams (configs/general.yaml), exported like the paper run."""
+    if args.data is not None or args.augment is not None:
+        raise ConfigError(f"{args.config}: the generalist trains on simulated streams; --data and --augment do not apply")
+    if args.quick:
+        config["training"].update(epochs=2, jit_compile=False, warmup_batches=5)
+        config["stream"].update(batches_per_epoch=8, validation_clips=4, windows_per_clip=16)
+    if args.epochs is not None:
+        config["training"]["epochs"] = args.epochs
+    run_name = args.run or ("quick_general" if args.quick else "general")
+    dirs = prepare_run_dirs(args, run_name)
+    if dirs is None:
+        return 0
+    model_dir, results_dir = dirs
+    (results_dir / "config.yaml").write_text(yaml.safe_dump(config, sort_keys=False))
+    from maghand.net import export, generalist
+
+    palm, fingers, summary = generalist.train_general(config, model_dir, results_dir, args.strategy, progress(args))
+    saved = export.export_savedmodel(palm, fingers, model_dir / "savedmodel")
+    source = generalist.clip_simulator(config)
+    sim = source.simulator
+    meta = export.write_metadata(
+        model_dir, config, n_markers=sim.n_markers, marker_frequencies_hz=sim.tracker.markers.frequencies_hz,
+        coil_pitch_m=sim.layout.pitch, coil_radius_m=sim.layout.radius, hand="both",
+        training_data={"source": "simulator stream", "protocol": "general", "seed": config["training"]["seed"],
+                       "variation": config["variation"], **summary})
+    log.info(f"history: {results_dir / 'history_general.csv'}\nSavedModel: {saved}\nmetadata: {meta}")
     return 0
 
 

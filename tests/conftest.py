@@ -15,13 +15,13 @@ def quick_run(tmp_path_factory):
     """One `reproduce/train.py --quick` run, shared by the model and evaluation tests."""
     import subprocess
 
-    from maghand import dataset
+    from maghand.io import recording
 
     base = tmp_path_factory.mktemp("quick")
     config = base / "quick.yaml"
-    config.write_text(f"data:\n  dir: {base / 'data' / 'paper'}\n")
+    config.write_text(f"base: paper\ndata:\n  dir: {base / 'data' / 'paper'}\n")
     cmd = [sys.executable, "reproduce/train.py", "--quick", "--config", str(config), "--run", "quick",
-           "--models-dir", str(base / "models"), "--results-dir", str(base / "results"), "--verbose", "0"]
+           "--models-dir", str(base / "models"), "--results-dir", str(base / "results"), "--progress", "0"]
     subprocess.run(cmd, cwd=ROOT, check=True, capture_output=True, text=True)
     import pandas as pd
 
@@ -30,5 +30,5 @@ def quick_run(tmp_path_factory):
         "model_dir": base / "models" / "quick",
         "results_dir": base / "results" / "quick",
         "history": pd.read_csv(base / "results" / "quick" / "history.csv"),
-        "eval": dataset.load(base / "data" / "quick" / "eval.h5"),
+        "eval": recording.load(base / "data" / "quick" / "eval.h5"),
     }

@@ -3,10 +3,17 @@
 import numpy as np
 import pytest
 
-from maghand.augment import GROUPS, Symmetry, augment_windows, condition, transform_pose, transform_recording, \
-    transform_voltages
-from maghand.hand import canonical_quaternions
-from maghand.simulate import Simulator, SimulatorConfig
+from maghand.pose import canonical_quaternions
+from maghand.sim.simulator import Simulator, SimulatorConfig
+from maghand.sim.symmetry import (
+    GROUPS,
+    Symmetry,
+    augment_windows,
+    condition,
+    transform_pose,
+    transform_recording,
+    transform_voltages,
+)
 
 ELEMENTS = GROUPS["d4"]
 
@@ -84,7 +91,7 @@ def test_augment_windows_and_conditions():
 
 def test_split_sessions_augments_training_windows_only():
     from maghand.config import load_config
-    from maghand.training import split_sessions
+    from maghand.net.training import split_sessions
 
     config = load_config()
     recs = [Simulator().session("paper", 100, seed=6), Simulator().session("paper", 80, seed=7)]
@@ -98,14 +105,14 @@ def test_split_sessions_augments_training_windows_only():
 
 def test_condition_sessions_are_independent_simulations(tmp_path):
     from maghand.config import load_config
-    from maghand.synthesis import condition_sessions
+    from maghand.sim.sessions import condition_sessions
 
     config = load_config()
     paths = condition_sessions(config, tmp_path, 40, 500, "session")
     assert len(paths) == 8
-    from maghand import dataset
+    from maghand.io import recording
 
-    recs = [dataset.load(p) for p in paths]
+    recs = [recording.load(p) for p in paths]
     assert [r.attrs["hand"] for r in recs] == ["right"] * 4 + ["left"] * 4
     assert recs[5].attrs["entry_edge"] == "+x"
     # left, +x: fingers point along -x, palm on the +x side of the array

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from maghand.crlb import bounded_covariance, hand_bound, marker_bound, marker_fisher
-from maghand.ik import HandIK
-from maghand.inverse import MarkerFit, MarkerInverse, MarkerModel, tangent_basis
-from maghand.simulate import Simulator, SimulatorConfig
+from maghand.classical.crlb import bounded_covariance, hand_bound, marker_bound, marker_fisher
+from maghand.classical.ik import HandIK
+from maghand.classical.inverse import MarkerFit, MarkerInverse, MarkerModel, tangent_basis
+from maghand.sim.simulator import Simulator, SimulatorConfig
 
 
 @pytest.fixture(scope="module")

@@ -2,16 +2,14 @@ import h5py
 import numpy as np
 import pytest
 
-from maghand import dataset
 from maghand.angles import angle_difference_deg, to_leap_degrees, wrap_degrees
-from maghand.dataset import RecordingError, history_windows
-from maghand.simulate import Simulator
+from maghand.io.recording import RecordingError, history_windows, load, save
+from maghand.sim.simulator import Simulator
 
 
 @pytest.fixture(scope="module")
 def recording():
     return Simulator().session("paper", 400, seed=3)
-
 
 def test_session_fields(recording):
     assert recording.voltages.shape == (400, 7, 32) and recording.voltages.dtype == np.float32
@@ -20,10 +18,9 @@ def test_session_fields(recording):
     assert np.all(np.isfinite(recording.pose[recording.valid]))
     assert recording.attrs["source"] == "simulator" and recording.attrs["hand"] == "right"
 
-
 def test_round_trip(tmp_path, recording):
-    path = dataset.save(recording, tmp_path / "s.h5")
-    back = dataset.load(path)
+    path = save(recording, tmp_path / "s.h5")
+    back = load(path)
     np.testing.assert_array_equal(back.voltages, recording.voltages)
     np.testing.assert_array_equal(back.pose, recording.pose)
     np.testing.assert_array_equal(back.valid, recording.valid)
@@ -31,32 +28,30 @@ def test_round_trip(tmp_path, recording):
     assert back.attrs["marker_frequencies_hz"] == recording.attrs["marker_frequencies_hz"]
     assert back.fingerprint() == recording.fingerprint()
 
-
 def test_errors_name_file_and_field(tmp_path, recording):
-    path = dataset.save(recording, tmp_path / "bad.h5")
+    path = save(recording, tmp_path / "bad.h5")
     with h5py.File(path, "a") as f:
         v = f["voltages"][()]
         v[5, 2, 3] = np.nan
         del f["voltages"]
         f["voltages"] = v
     with pytest.raises(RecordingError, match=r"bad\.h5.*'voltages'.*frame 5, marker 2, coil 3"):
-        dataset.load(path)
+        load(path)
     with h5py.File(path, "a") as f:
         del f["voltages"]
         f["voltages"] = np.zeros((400, 7, 31), np.float32)
     with pytest.raises(RecordingError, match=r"bad\.h5.*'voltages'.*\(400, M, 32\)"):
-        dataset.load(path)
+        load(path)
     with h5py.File(path, "a") as f:
         del f["pose"]
     with pytest.raises(RecordingError, match=r"'pose': missing dataset"):
-        dataset.load(path)
+        load(path)
     junk = tmp_path / "junk.h5"
     junk.write_text("not hdf5")
     with pytest.raises(RecordingError, match="junk.h5: not a readable HDF5"):
-        dataset.load(junk)
+        load(junk)
     with pytest.raises(RecordingError, match="no such recording"):
-        dataset.load(tmp_path / "missing.h5")
-
+        load(tmp_path / "missing.h5")
 
 def test_history_windows_oldest_first_with_padding():
     v = np.arange(8, dtype=float)[:, None] * np.ones((1, 3))
@@ -67,7 +62,6 @@ def test_history_windows_oldest_first_with_padding():
     z = history_windows(v + 1, 5, "zeros")
     np.testing.assert_array_equal(z[1, :, 0], [0, 0, 0, 0, 1, 2])
 
-
 def test_leap_wrap_and_unwrap():
     angles = np.array([-179.5, -90.0, -0.1, 0.0, 45.0, 180.0])
     leap = to_leap_degrees(angles)
@@ -75,7 +69,6 @@ def test_leap_wrap_and_unwrap():
     assert leap[2] == pytest.approx(359.9)
     np.testing.assert_allclose(wrap_degrees(leap), angles)
     assert angle_difference_deg(179.0, -179.0) == pytest.approx(2.0)
-
 
 def test_ground_truth_noise_and_dropouts():
     sim = Simulator()
@@ -90,13 +83,12 @@ def test_ground_truth_noise_and_dropouts():
     finger_err = angle_difference_deg(rec.pose[ok, 7:], rec.pose_true[ok, 7:])
     assert 0.5 * gt.finger_std_deg < np.sqrt((finger_err**2).mean()) < 1.5 * gt.finger_std_deg
 
-
 def test_leap_raw_export_unwraps_to_the_recorded_angles(tmp_path, recording):
-    from maghand.preprocess import unwrap_leap_angles
+    from maghand.net.preprocess import unwrap_leap_angles
 
     raw = recording.extras["finger_angles_leap_raw_deg"]
     ok = recording.valid
     assert np.all((raw[ok] >= 0) & (raw[ok] < 360)) and (raw[ok] > 180).any()  # negative angles really wrap
     np.testing.assert_allclose(unwrap_leap_angles(raw[ok]), recording.pose[ok, 7:], atol=1e-9)
-    back = dataset.load(dataset.save(recording, tmp_path / "x.h5"))
+    back = load(save(recording, tmp_path / "x.h5"))
     np.testing.assert_array_equal(back.extras["finger_angles_leap_raw_deg"], raw)

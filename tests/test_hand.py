@@ -2,7 +2,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from maghand.hand import FINGER_NAMES, POSE_NAMES, HandModel, canonical_quaternions
+from maghand.pose import FINGER_NAMES, POSE_NAMES, canonical_quaternions
+from maghand.sim.hand import HandModel
 
 
 def random_poses(rng, hand, n=20):

@@ -9,7 +9,7 @@ import time
 
 import numpy as np
 
-from maghand import dataset
+from maghand.io import recording
 from tests.conftest import ROOT
 
 
@@ -97,7 +97,7 @@ def test_sigkill_recording_keeps_all_but_the_last_second(quick_run, tmp_path):
     emulator.wait()
     poses = [json.loads(line) for line in out.read_text().splitlines() if line.endswith("}")]
     old = {p["seq"] for p in poses if p["emitted_monotonic_us"] < killed_at_us - 1_000_000}
-    rec = dataset.load(record)
+    rec = recording.load(record)
     assert len(old) > 100
     stored = set(dataset_sequences(record))
     assert old <= stored

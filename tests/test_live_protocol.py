@@ -5,10 +5,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from maghand.live import protocol
-from maghand.live.demodulate import demodulate_block, synthesize_block
+from maghand.io import protocol
+from maghand.io.demodulate import demodulate_block, synthesize_block
 from maghand.live.window import FrameWindow
-from maghand.simulate import Simulator
+from maghand.sim.simulator import Simulator
 
 FREQS = Simulator().tracker.markers.frequencies_hz
 
@@ -133,7 +133,7 @@ def test_clipping_is_detected():
     v[0, 0] = 2.0  # volts: beyond the +-1.31 V full scale
     samples, clipped = synthesize_block(v, FREQS, protocol.RAW_SAMPLE_RATE_HZ, protocol.RAW_BLOCK_SAMPLES,
                                         protocol.RAW_VOLTS_PER_LSB)
-    from maghand.live.demodulate import is_saturated
+    from maghand.io.demodulate import is_saturated
 
     assert clipped and is_saturated(samples)
     assert not is_saturated(synthesize_block(v * 0.1, FREQS, protocol.RAW_SAMPLE_RATE_HZ,

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 from maghand.config import load_config
-from maghand.dataset import history_windows
-from maghand.layers import CoilGrid, Standardize
+from maghand.io.recording import history_windows
 from maghand.layout import to_grid
-from maghand.model import build_network, flops_per_window
+from maghand.net.layers import CoilGrid, Standardize
+from maghand.net.model import build_network, flops_per_window
 
 
 @pytest.fixture(scope="module")
@@ -125,7 +125,7 @@ def test_savedmodel_runs_without_maghand(quick_run, tmp_path):
 
 
 def test_pose_estimator_api_and_metadata(quick_run):
-    from maghand.model import load
+    from maghand.net.estimator import load
 
     est = load(quick_run["model_dir"])
     windows = history_windows(quick_run["eval"].voltages)[:10]

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from maghand.hand import HandModel
-from maghand.motion import FLOOR_M, generate
+from maghand.sim.hand import HandModel
+from maghand.sim.motion import FLOOR_M, generate
 
 
 @pytest.mark.parametrize("protocol", ["paper", "free"])
@@ -41,7 +41,7 @@ def test_free_motion_covers_volume():
 
 
 def test_smooth_noise_has_unit_variance_and_short_sessions_are_not_blown_up():
-    from maghand.motion import smooth_noise
+    from maghand.sim.motion import smooth_noise
 
     long = smooth_noise(np.random.default_rng(0), 200_000, 2, 20.0)
     assert abs(long.std() - 1) < 0.05

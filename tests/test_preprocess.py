@@ -1,7 +1,7 @@
 import numpy as np
 
 from maghand.angles import to_leap_degrees
-from maghand.preprocess import OutputScaler, Standardizer, unwrap_leap_angles
+from maghand.net.preprocess import OutputScaler, Standardizer, unwrap_leap_angles
 
 
 def test_standardizer_fits_per_channel_and_round_trips():

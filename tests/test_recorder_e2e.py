@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from maghand import dataset
+from maghand.io import recording
 from maghand.record import wire
 from maghand.record.rig import TOKEN, Rig, read_port, score, start
 from tests.conftest import ROOT
@@ -86,7 +86,7 @@ def test_invalid_flags_exactly_where_a_source_was_missing(recorded, source):
 
 def test_a_recorded_session_is_a_drop_in_training_set(recorded, tmp_path):
     cmd = [sys.executable, "reproduce/train.py", "--quick", "--data", str(recorded["rig"].out), "--run", "recorded",
-           "--models-dir", str(tmp_path / "models"), "--results-dir", str(tmp_path / "results"), "--verbose", "0"]
+           "--models-dir", str(tmp_path / "models"), "--results-dir", str(tmp_path / "results"), "--progress", "0"]
     result = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-2000:]
     assert (tmp_path / "models" / "recorded" / "savedmodel").is_dir()
@@ -156,7 +156,7 @@ def record_then_kill(tmp_path, victim: str, **rig_options):
 def test_sigkill_of_the_client_loses_at_most_the_last_second(tmp_path):
     # Raw ADC blocks (demodulated by the server) and the Unity angle format, for variety.
     rig, received_a_second_before = record_then_kill(tmp_path, "client", im3d_frame_type="raw", leap_format="unity")
-    rec = dataset.load(rig.out)  # readable although its writer died without closing it
+    rec = recording.load(rig.out)  # readable although its writer died without closing it
     assert received_a_second_before > 100
     assert rec.n_frames >= received_a_second_before
     np.testing.assert_array_equal(rec.extras["sequence"], np.arange(rec.n_frames))
@@ -167,6 +167,6 @@ def test_sigkill_of_the_server_leaves_a_complete_closed_recording(tmp_path):
     assert rig.procs["client"].returncode == 0
     err = rig.stderr_of("client").read_text()
     assert "connection" in err.split("done", 1)[1]  # it noticed the server vanish and closed the file
-    rec = dataset.load(rig.out)
+    rec = recording.load(rig.out)
     total = int(re.search(r'"frames": (\d+)', err.split("done", 1)[1]).group(1))
     assert rec.n_frames == total >= received_a_second_before > 100

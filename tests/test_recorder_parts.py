@@ -6,14 +6,14 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from maghand import dataset
-from maghand.dataset import RecordingError
-from maghand.hand import FINGER_NAMES, FINGER_SLICE, FINGERS, HandModel
-from maghand.live import protocol
-from maghand.record import leap, optitrack
+from maghand.io import protocol, recording
+from maghand.io.recording import RecordingError
+from maghand.pose import FINGER_NAMES, FINGER_SLICE, FINGERS
+from maghand.record import importers, leap, optitrack
 from maghand.record.align import PALM_COLUMNS, Columns, align
 from maghand.record.clock import DeviceClock, RoundTripOffset, StreamClock
 from maghand.record.world import World
+from maghand.sim.hand import HandModel
 
 # -- alignment -----------------------------------------------------------------------------------------------
 
@@ -203,7 +203,7 @@ def write_motive_csv(path, times, pos_m, quat, valid, units="Meters", rotation="
 @pytest.fixture(scope="module")
 def logs(tmp_path_factory):
     """IM3D byte log at 60 Hz, Motive CSV at 120 Hz (mm, offset clock, occlusions), Leap logs at 110 Hz."""
-    from maghand.simulate import Simulator
+    from maghand.sim.simulator import Simulator
 
     tmp = tmp_path_factory.mktemp("logs")
     world, rng = World("free", 4.0, seed=7), np.random.default_rng(8)
@@ -251,7 +251,7 @@ def logs(tmp_path_factory):
 @pytest.mark.parametrize("leap_log", ["leap_unity.csv", "leap_bones.csv", "leap.json"])
 def test_import_merges_the_logs_onto_the_im3d_frames(logs, leap_log):
     d = logs["dir"]
-    rec = dataset.import_session(d / "frames.bin", d / "take.csv", d / leap_log,
+    rec = importers.import_session(d / "frames.bin", d / "take.csv", d / leap_log,
                                  motive_offset_s=5.0 - 100.0, leap_offset_s=5.0 - 9.0)
     assert rec.n_frames == len(logs["frame_t"]) and rec.voltages.shape[1:] == (7, 32)
     np.testing.assert_allclose(rec.time, logs["frame_t"], atol=1e-6)
@@ -260,8 +260,8 @@ def test_import_merges_the_logs_onto_the_im3d_frames(logs, leap_log):
     v, truth = rec.valid, logs["truth"]
     assert np.max(np.linalg.norm(rec.pose[v, :3] - truth[v, :3], axis=1)) < 2e-4  # m: linear between 120 Hz samples
     assert np.max(np.abs(rec.pose[v, 7:] - truth[v, 7:])) < 1.0  # degrees: linear between 110 Hz samples
-    path = dataset.save(rec, d / f"imported_{leap_log}.h5")
-    assert dataset.load(path).extras["sequence"][-1] == len(logs["frame_t"]) - 1
+    path = recording.save(rec, d / f"imported_{leap_log}.h5")
+    assert recording.load(path).extras["sequence"][-1] == len(logs["frame_t"]) - 1
 
 
 def test_import_command_writes_a_loadable_recording(logs, tmp_path):
@@ -274,7 +274,7 @@ def test_import_command_writes_a_loadable_recording(logs, tmp_path):
            "--out", str(out)]
     result = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
-    rec = dataset.load(out)
+    rec = recording.load(out)
     np.testing.assert_array_equal(rec.valid, logs["expect_valid"])
     bad = subprocess.run([*cmd[:7], str(d / "missing.csv"), *cmd[8:]],
                          capture_output=True, text=True, timeout=120)
@@ -287,15 +287,15 @@ def test_import_errors_name_the_file_and_field(logs, tmp_path):
     write_motive_csv(tmp_path / "euler.csv", opti_t, np.zeros((120, 3)), np.zeros((120, 4)), np.ones(120, bool),
                      rotation="XYZ")
     with pytest.raises(RecordingError, match="euler.csv: field 'Rotation Type'"):
-        dataset.import_session(d / "frames.bin", tmp_path / "euler.csv", d / "leap_unity.csv")
+        importers.import_session(d / "frames.bin", tmp_path / "euler.csv", d / "leap_unity.csv")
     with pytest.raises(RecordingError, match="no rigid body 'wrist'"):
-        dataset.import_session(d / "frames.bin", d / "take.csv", d / "leap_unity.csv", rigid_body="wrist")
+        importers.import_session(d / "frames.bin", d / "take.csv", d / "leap_unity.csv", rigid_body="wrist")
     (tmp_path / "noise.bin").write_bytes(np.random.default_rng(0).integers(1, 256, 5000, dtype=np.uint8).tobytes())
     with pytest.raises(RecordingError, match="noise.bin: field 'frames': no valid IM3D frame"):
-        dataset.import_session(tmp_path / "noise.bin", d / "take.csv", d / "leap_unity.csv")
+        importers.import_session(tmp_path / "noise.bin", d / "take.csv", d / "leap_unity.csv")
     (tmp_path / "leap.csv").write_text("frame,thumb_proximal_flexion\n1,3.0\n")
     with pytest.raises(RecordingError, match="leap.csv: field 'timestamp_us'"):
-        dataset.import_session(d / "frames.bin", d / "take.csv", tmp_path / "leap.csv")
+        importers.import_session(d / "frames.bin", d / "take.csv", tmp_path / "leap.csv")
 
 
 # -- the client's stream handling ------------------------------------------------------------------------------

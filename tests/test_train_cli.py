@@ -6,8 +6,8 @@ import sys
 import h5py
 import numpy as np
 
-from maghand import dataset
-from maghand.simulate import Simulator
+from maghand.io import recording
+from maghand.sim.simulator import Simulator
 from tests.conftest import ROOT
 
 
@@ -23,7 +23,7 @@ def test_missing_data_file(tmp_path):
 
 
 def test_nan_voltages_named(tmp_path):
-    path = dataset.save(Simulator().session("paper", 50, seed=0), tmp_path / "nan.h5")
+    path = recording.save(Simulator().session("paper", 50, seed=0), tmp_path / "nan.h5")
     with h5py.File(path, "a") as f:
         v = f["voltages"][()]
         v[3, 0, 0] = np.nan
@@ -38,7 +38,7 @@ def test_wrong_marker_count(tmp_path):
     rec = Simulator().session("paper", 50, seed=0)
     rec.voltages = rec.voltages[:, :5]
     rec.attrs["marker_frequencies_hz"] = rec.attrs["marker_frequencies_hz"][:5]
-    path = dataset.save(rec, tmp_path / "five.h5")
+    path = recording.save(rec, tmp_path / "five.h5")
     result = run_train("--data", str(path), "--models-dir", str(tmp_path), "--results-dir", str(tmp_path))
     assert result.returncode == 2
     assert "five.h5: 5 marker channels" in result.stderr and "expects 7" in result.stderr

@@ -1,7 +1,13 @@
 import numpy as np
 
-from maghand.physics import MarkerSet, Tracker
-from maghand.twohands import MIN_SEPARATION_M, hand_simulators, min_hand_distance, simulate_two_hands, two_hand_poses
+from maghand.sim.physics import MarkerSet, Tracker
+from maghand.sim.twohands import (
+    MIN_SEPARATION_M,
+    hand_simulators,
+    min_hand_distance,
+    simulate_two_hands,
+    two_hand_poses,
+)
 
 
 def test_two_hands_never_interpenetrate():

@@ -4,7 +4,7 @@
     python -m maghand.live.adapter --port socket://127.0.0.1:7777 --model models/paper --udp 9870 --record live.h5
 
 Reads frames with pyserial (a device path or any pyserial URL), decodes them
-(maghand.live.protocol), demodulates raw ADC blocks by FFT, keeps the 6-frame
+(maghand.io.protocol), demodulates raw ADC blocks by FFT, keeps the 6-frame
 window (maghand.live.window), runs the exported SavedModel and emits each
 pose as a JSON line (stdout or ``--out``) and optionally as a UDP datagram to
 a localhost port. It never stops on bad bytes: corrupt frames are counted and
@@ -17,40 +17,26 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import signal
 import socket
 import sys
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 
-from maghand.live import protocol  # noqa: E402
-from maghand.live.demodulate import demodulate_block, is_saturated  # noqa: E402
+from maghand import logs  # noqa: E402
+from maghand.io import protocol  # noqa: E402
+from maghand.io.frames import LiveCounters, frame_voltages  # noqa: E402
+from maghand.io.serial_link import SerialLink  # noqa: E402
+from maghand.live.plausibility import INVALIDATING, MIN_SIGNAL_V, finite_list, input_warnings, output_warnings  # noqa: E402
 from maghand.live.window import FrameWindow  # noqa: E402
 
-
-@dataclass
-class LiveCounters:
-    """Everything the adapter counts; ``as_dict`` merges the decoder's counters."""
-
-    frames_in: int = 0
-    poses_out: int = 0
-    lost_frames: int = 0
-    rejected_nonfinite: int = 0
-    rejected_saturated: int = 0
-    rejected_shape: int = 0
-    reconnects: int = 0
-    decoder: protocol.DecoderCounters = field(default_factory=protocol.DecoderCounters)
-
-    def as_dict(self) -> dict:
-        out = {k: v for k, v in self.__dict__.items() if k != "decoder"}
-        out.update({f"decoder_{k}": v for k, v in self.decoder.as_dict().items()})
-        return out
+log = logging.getLogger(__name__)
 
 
 class PoseSinks:
@@ -62,7 +48,7 @@ class PoseSinks:
         self._socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM) if udp else None
 
     def emit(self, record: dict) -> None:
-        line = json.dumps(record, separators=(",", ":"))
+        line = json.dumps(record, separators=(",", ":"), allow_nan=False)  # strict JSON: never NaN or Infinity
         if self.stream is not None:
             self.stream.write(line + "\n")
             self.stream.flush()
@@ -78,7 +64,7 @@ class HandEstimator:
     """One hand's model on its own marker channels, with its own 6-frame window."""
 
     def __init__(self, run_dir: str | Path, first_channel: int = 0, hand: str | None = None, max_fill: int = 5):
-        from maghand.model import load
+        from maghand.net.estimator import load
 
         self.estimator = load(run_dir)
         meta = self.estimator.metadata
@@ -94,7 +80,7 @@ class HandEstimator:
         """Pose vector (32,) for the newest frame, and the sequence gap before it."""
         import tensorflow as tf
 
-        from maghand.model import pose_vector
+        from maghand.net.estimator import pose_vector
 
         window, gap = self.window.push(sequence, volts[self.channels])
         out = self._serve(tf.constant(window[None].astype(np.float32)))
@@ -106,10 +92,11 @@ class LiveEstimator:
 
     With one run, the model reads channels 0..M-1. With two (``runs`` maps
     hand -> run), the right hand reads channels 0..6 and the left 7..13
-    (maghand.twohands), and every record names its hand.
+    (maghand.sim.twohands), and every record names its hand.
     """
 
-    def __init__(self, runs: dict[str, str | Path], saturation_v: float | None = None, max_fill: int = 5):
+    def __init__(self, runs: dict[str, str | Path], saturation_v: float | None = None, max_fill: int = 5,
+                 min_signal_v: float = MIN_SIGNAL_V):
         self.hands = []
         for hand in sorted(runs, key=lambda h: h != "right"):  # right first: channels 0-6
             first = self.hands[-1].channels.stop if self.hands else 0
@@ -117,6 +104,7 @@ class LiveEstimator:
         self.n_markers = self.hands[-1].channels.stop
         self.frequencies = [f for h in self.hands for f in h.frequencies]
         self.saturation_v = saturation_v
+        self.min_signal_v = min_signal_v
         self.counters = LiveCounters()
         self._rejected_since_accepted = 0
 
@@ -139,93 +127,23 @@ class LiveEstimator:
         for hand in self.hands:
             pose, gap = hand.estimate(frame.sequence, volts)
             estimates.append(pose)
+            warnings = input_warnings(volts[hand.channels], self.min_signal_v) + output_warnings(pose)
+            if 0 < gap <= hand.window.max_fill:
+                warnings.append("gap bridged")
             records.append({
                 "seq": frame.sequence, "device_time_us": frame.device_time_us, "hand": hand.hand,
                 "latency_ms": round((time.monotonic() - arrival_s) * 1e3, 3),
                 "emitted_monotonic_us": time.monotonic_ns() // 1000,
                 "full_history": hand.window.full_history, "gap_before": gap,
-                "palm_position": pose[:3].round(6).tolist(), "palm_quaternion": pose[3:7].round(6).tolist(),
-                "finger_angles": pose[7:].round(3).tolist(),
+                "valid": not INVALIDATING.intersection(warnings), "warnings": warnings,
+                "palm_position": finite_list(pose[:3], 6), "palm_quaternion": finite_list(pose[3:7], 6),
+                "finger_angles": finite_list(pose[7:], 3),
             })
         lost = max(gap - self._rejected_since_accepted, 0)  # rejected frames arrived: not lost on the link
         self._rejected_since_accepted = 0
         self.counters.lost_frames += lost
         self.counters.poses_out += 1
         return records, volts, np.concatenate(estimates)
-
-
-def frame_voltages(frame: protocol.Frame, n_markers: int, frequencies, counters: LiveCounters,
-                   saturation_v: float | None = None, who: str = "adapter") -> np.ndarray | None:
-    """Demodulated (M, 32) V of a decoded frame, or None (counted, with a warning) if it must be rejected:
-    wrong marker count, saturated ADC block, NaN/inf values or values at the saturation level."""
-    if frame.n_markers != n_markers:
-        counters.rejected_shape += 1
-        warn(f"frame {frame.sequence}: {frame.n_markers} markers, expected {n_markers}", who)
-        return None
-    if frame.frame_type == protocol.FRAME_RAW:
-        if is_saturated(frame.samples):
-            counters.rejected_saturated += 1
-            warn(f"frame {frame.sequence}: ADC saturated, frame rejected", who)
-            return None
-        return demodulate_block(frame.samples, frequencies, frame.sample_rate_hz, frame.volts_per_lsb)
-    v = frame.voltages
-    if not np.all(np.isfinite(v)):
-        counters.rejected_nonfinite += 1
-        warn(f"frame {frame.sequence}: NaN or infinite voltages, frame rejected", who)
-        return None
-    if saturation_v is not None and np.any(np.abs(v) >= saturation_v):
-        counters.rejected_saturated += 1
-        warn(f"frame {frame.sequence}: voltage at the saturation level, frame rejected", who)
-        return None
-    return v
-
-
-def warn(message: str, who: str = "adapter") -> None:
-    print(f"{who}: warning: {message}", file=sys.stderr, flush=True)
-
-
-class SerialLink:
-    """A pyserial port that reopens itself when the device vanishes and returns."""
-
-    def __init__(self, url: str, baudrate: int = 3_000_000, retry_s: float = 0.5):
-        self.url, self.baudrate, self.retry_s = url, baudrate, retry_s
-        self.port = None
-
-    def open(self, stop) -> bool:
-        import serial
-
-        while not stop():
-            try:
-                self.port = serial.serial_for_url(self.url, baudrate=self.baudrate, timeout=0.05)
-                return True
-            except (serial.SerialException, OSError, ValueError):
-                time.sleep(self.retry_s)
-        return False
-
-    def read(self) -> bytes:
-        """Block for the first byte (up to the timeout), then drain what is waiting."""
-        first = self.port.read(1)
-        if not first:
-            return b""
-        if "://" in self.url:
-            # pyserial's URL handlers (socket://, rfc2217://) report in_waiting as 0 or 1, not a byte count,
-            # so draining by in_waiting would read one byte per call (~2.5 ms per 1 kB frame, measured);
-            # a zero-timeout read returns everything already received instead.
-            self.port.timeout = 0
-            try:
-                return first + self.port.read(1 << 16)
-            finally:
-                self.port.timeout = 0.05
-        waiting = self.port.in_waiting
-        return first + (self.port.read(waiting) if waiting else b"")
-
-    def close(self) -> None:
-        if self.port is not None:
-            try:
-                self.port.close()
-            except Exception:  # noqa: BLE001 - a vanished device may fail to close; nothing to keep
-                pass
-            self.port = None
 
 
 def run(args, on_pose=None, stop_event=None) -> int:
@@ -237,13 +155,13 @@ def run(args, on_pose=None, stop_event=None) -> int:
 
     runs = {"auto": args.model} if args.model else {}
     runs.update({hand: path for hand, path in (("right", args.model_right), ("left", args.model_left)) if path})
-    live = LiveEstimator(runs, saturation_v=args.saturation_v, max_fill=args.max_fill)
+    live = LiveEstimator(runs, saturation_v=args.saturation_v, max_fill=args.max_fill, min_signal_v=args.min_signal_v)
     decoder = protocol.CobsFrameDecoder(counters=live.counters.decoder)
     stream = open(args.out, "w") if args.out else sys.stdout
     sinks = PoseSinks(stream, (args.udp_host, args.udp) if args.udp else None)
     recorder = None
     if args.record:
-        from maghand.streaming import StreamingRecordingWriter
+        from maghand.io.streaming import StreamingRecordingWriter
 
         attrs = {"marker_frequencies_hz": list(live.frequencies), "source": "maghand.live.adapter",
                  "hand": "+".join(h.hand for h in live.hands), "coil_pitch_m": live.metadata["coil_layout"]["pitch_m"],
@@ -262,7 +180,7 @@ def run(args, on_pose=None, stop_event=None) -> int:
     deadline = time.monotonic() + args.duration if args.duration else None
     session_start = time.monotonic()
     last_status = time.monotonic()
-    from maghand.record.clock import StrictlyIncreasing
+    from maghand.io.streaming import StrictlyIncreasing
 
     increasing = StrictlyIncreasing()  # arrival times within a burst may repeat
 
@@ -270,22 +188,22 @@ def run(args, on_pose=None, stop_event=None) -> int:
         return stopping["now"] or (stop_event is not None and stop_event.is_set()) or (deadline is not None and time.monotonic() > deadline) or (
             args.max_poses is not None and live.counters.poses_out >= args.max_poses)
 
-    print(f"adapter: opening {args.port}", file=sys.stderr, flush=True)
+    log.info(f"opening {args.port}")
     if not link.open(done):
         return finish(live, sinks, recorder, stream, args)
-    print(f"adapter: reading {args.port}", file=sys.stderr, flush=True)
+    log.info(f"reading {args.port}")
     while not done():
         try:
             chunk = link.read()
         except (serial.SerialException, OSError) as err:
-            print(f"adapter: device vanished ({err}); waiting for it to come back", file=sys.stderr, flush=True)
+            log.info(f"device vanished ({err}); waiting for it to come back")
             link.close()
             for hand in live.hands:
                 hand.window.reset()
             if not link.open(done):
                 break
             live.counters.reconnects += 1
-            print(f"adapter: {args.port} is back", file=sys.stderr, flush=True)
+            log.info(f"{args.port} is back")
             continue
         if not chunk:
             continue
@@ -303,7 +221,7 @@ def run(args, on_pose=None, stop_event=None) -> int:
                 recorder.append(time=increasing(arrival - session_start), voltages=volts, pose=np.full(32, np.nan), valid=False, estimate=estimate,
                                 device_time_s=frame.device_time_us * 1e-6, sequence=frame.sequence)
         if args.status and time.monotonic() - last_status > args.status:
-            print(f"adapter: {json.dumps(live.counters.as_dict())}", file=sys.stderr, flush=True)
+            log.info(f"{json.dumps(live.counters.as_dict())}")
             last_status = time.monotonic()
     link.close()
     return finish(live, sinks, recorder, stream, args)
@@ -315,7 +233,7 @@ def finish(live, sinks, recorder, stream, args) -> int:
     sinks.close()
     if args.out:
         stream.close()
-    print(f"adapter: counters {json.dumps(live.counters.as_dict())}", file=sys.stderr, flush=True)
+    log.info(f"counters {json.dumps(live.counters.as_dict())}")
     return 0
 
 
@@ -331,11 +249,15 @@ def main(argv=None) -> int:
     parser.add_argument("--record", type=Path, default=None, help="record what arrives to this .h5")
     parser.add_argument("--view", action="store_true", help="live 3D view of the estimated hand")
     parser.add_argument("--max-fill", type=int, default=5, help="longest gap (frames) bridged by holding the last frame")
+    parser.add_argument("--min-signal-v", type=float, default=MIN_SIGNAL_V,
+                        help="a frame whose largest |V| is below this (V) has no hand over the array: valid false")
     parser.add_argument("--saturation-v", type=float, default=None, help="reject demodulated values at or above (V)")
     parser.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     parser.add_argument("--max-poses", type=int, default=None, help="stop after this many poses")
     parser.add_argument("--status", type=float, default=0.0, help="print counters every N seconds")
+    logs.add_arguments(parser)
     args = parser.parse_args(argv)
+    logs.configure(args.verbose, args.quiet, 'adapter')
     models = [m for m in (args.model, args.model_right, args.model_left) if m is not None]
     if not models or (args.model is not None and len(models) > 1):
         parser.error("give --model, or --model-right and/or --model-left")

@@ -14,6 +14,7 @@ machine can measure end-to-end latency. ``--socket`` serves pyserial's
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import select
 import socket
@@ -24,8 +25,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from maghand.live import protocol
-from maghand.live.demodulate import synthesize_block
+from maghand import logs
+from maghand.io import protocol
+from maghand.io.demodulate import synthesize_block
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -135,19 +139,19 @@ class SocketPort:
 def load_session(spec: str, frames: int, seed: int) -> tuple[np.ndarray, list[float]]:
     """Voltages (N, M, 32) V and marker frequencies (Hz) of a simulated protocol or an HDF5 recording."""
     if spec == "two-hands":
-        from maghand.twohands import simulate_two_hands
+        from maghand.sim.twohands import simulate_two_hands
 
         voltages, recs = simulate_two_hands(frames, seed)
         return voltages, recs["right"].attrs["marker_frequencies_hz"] + recs["left"].attrs["marker_frequencies_hz"]
     if spec in ("paper", "free"):
-        from maghand.simulate import Simulator
+        from maghand.sim.simulator import Simulator
 
         sim = Simulator()
         rec = sim.session(spec, frames, seed)
     else:
-        from maghand import dataset
+        from maghand.io import recording
 
-        rec = dataset.load(spec)
+        rec = recording.load(spec)
     return rec.voltages, list(rec.attrs["marker_frequencies_hz"])
 
 
@@ -161,7 +165,7 @@ def packets(voltages: np.ndarray, frequencies, frame_type: int, sequence: int, t
 
 
 def play(port, voltages: np.ndarray, frequencies, rate_hz: float, frame_type: int, faults: Faults,
-         seed: int = 0, loop: bool = False, max_frames: int | None = None, log=sys.stderr,
+         seed: int = 0, loop: bool = False, max_frames: int | None = None,
          start: float | None = None, stamp_us=None) -> int:
     """Stream frames in real time (absolute schedule, no drift); returns frames played.
 
@@ -190,7 +194,7 @@ def play(port, voltages: np.ndarray, frequencies, rate_hz: float, frame_type: in
                 port.write(sent)
             sequence += 1
             if faults.close_after and sequence % faults.close_after == 0:
-                print(f"emulator: closing the port after frame {sequence}", file=log, flush=True)
+                log.info(f"closing the port after frame {sequence}")
                 port.close()
                 time.sleep(faults.reopen_after_s)
                 start += faults.reopen_after_s
@@ -221,7 +225,9 @@ def main(argv=None) -> int:
     parser.add_argument("--stall-s", type=float, default=0.3)
     parser.add_argument("--close-after", type=int, default=0, help="close the port every N frames (socket only)")
     parser.add_argument("--reopen-after", type=float, default=1.0, help="seconds the port stays closed")
+    logs.add_arguments(parser)
     args = parser.parse_args(argv)
+    logs.configure(args.verbose, args.quiet, 'emulator')
     if not 1 <= args.rate <= 1000:
         parser.error("--rate must be between 1 and 1000 frames/s")
     voltages, frequencies = load_session(args.session, args.frames, args.seed)
@@ -237,7 +243,7 @@ def main(argv=None) -> int:
     time.sleep(args.start_delay)
     try:
         n = play(port, voltages, frequencies, args.rate, kind, faults, args.fault_seed, args.loop, args.max_frames)
-        print(f"emulator: sent {n} frames", file=sys.stderr, flush=True)
+        log.info(f"sent {n} frames")
         time.sleep(0.5)  # let the reader drain before the port disappears
     except KeyboardInterrupt:
         pass

@@ -10,10 +10,10 @@ def run_with_view(args, run) -> int:
     """Run the adapter loop in a worker thread and draw its latest pose in the main thread."""
     import matplotlib.pyplot as plt
 
-    from maghand.hand import HandModel
     from maghand.layout import CoilArray
-    from maghand.model import pose_vector
+    from maghand.net.estimator import pose_vector
     from maghand.plots import draw_coil_array_3d, draw_skeleton_3d
+    from maghand.sim.hand import HandModel
 
     latest: queue.Queue = queue.Queue(maxsize=1)
 

@@ -15,7 +15,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from maghand.physics import MarkerSet
+from maghand import logs
+from maghand.sim.physics import MarkerSet
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -23,6 +24,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     parser = argparse.ArgumentParser(prog="python -m maghand.record", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
+    logs.add_arguments(parser)
     sub = parser.add_subparsers(dest="command", required=True)
 
     def token_options(p):
@@ -82,6 +84,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    logs.configure(args.verbose, args.quiet, {"server": "record server", "client": "record client"}.get(args.command))
     if args.command == "server":
         from maghand.record.server import main as server_main
 
@@ -90,8 +93,8 @@ def main(argv=None) -> int:
         from maghand.record.client import main as client_main
 
         return client_main(args)
-    from maghand.dataset import RecordingError
-    from maghand.importers import import_session
+    from maghand.io.recording import RecordingError
+    from maghand.record.importers import import_session
 
     try:
         rec = import_session(args.im3d, args.motive, args.leap, hand=args.hand, frequencies_hz=args.frequencies,
@@ -101,9 +104,9 @@ def main(argv=None) -> int:
     except (RecordingError, ValueError, FileNotFoundError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    from maghand import dataset
+    from maghand.io import recording
 
-    dataset.save(rec, args.out)
+    recording.save(rec, args.out)
     print(f"{args.out}: {rec.n_frames} frames, {int(rec.valid.sum())} valid")
     return 0
 

@@ -20,7 +20,7 @@ A sample exactly at t is used as is. ``gap_s`` reports the distance from t
 to the nearer bracketing sample (the status line's "alignment error").
 
 The same code aligns live streams (:mod:`maghand.record.client`) and
-imported logs (:mod:`maghand.importers`).
+imported logs (:mod:`maghand.record.importers`).
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from maghand.angles import wrap_degrees
-from maghand.hand import FINGER_SLICE, PALM_QUATERNION_SLICE, PALM_SLICE, POSE_SIZE, canonical_quaternions
+from maghand.pose import FINGER_SLICE, PALM_QUATERNION_SLICE, PALM_SLICE, POSE_SIZE, canonical_quaternions
 
 
 @dataclass(frozen=True)

@@ -17,7 +17,7 @@ the Leap fingers interpolated between the samples that bracket it
 frame is aligned once both sources have a sample after it, or, for a
 source gone quiet, ``--stale`` seconds after it (then it is invalid).
 
-Writing: maghand.streaming.StreamingRecordingWriter (HDF5 SWMR, flushed every
+Writing: maghand.io.streaming.StreamingRecordingWriter (HDF5 SWMR, flushed every
 0.5 s), so after a SIGKILL of either process the file is readable and holds
 every frame received more than a second earlier.
 """
@@ -25,6 +25,7 @@ every frame received more than a second earlier.
 from __future__ import annotations
 
 import json
+import logging
 import signal
 import socket
 import sys
@@ -34,10 +35,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from maghand.hand import HandModel
+from maghand.io.streaming import StrictlyIncreasing
 from maghand.record import wire
 from maghand.record.align import merge_pose
-from maghand.record.clock import HostClock, RoundTripOffset, StreamClock, StrictlyIncreasing
+from maghand.record.clock import HostClock, RoundTripOffset, StreamClock
+from maghand.sim.hand import HandModel
+
+log = logging.getLogger(__name__)
 
 #: Per-frame extras of a recorded session (name: width, 0 for a scalar).
 EXTRAS = {"sequence": 0, "device_time_s": 0, "server_time_s": 0, "optitrack_valid": 0, "leap_valid": 0,
@@ -157,8 +161,7 @@ class RecordClient:
                 except (KeyError, TypeError, ValueError, wire.WireError) as err:
                     self.state.malformed += 1  # one bad message is skipped; the stream goes on
                     if self.state.malformed <= 3:
-                        print(f"record client: warning: malformed {message.get('type')!r} message ({err!r})",
-                              file=sys.stderr, flush=True)
+                        log.warning(f"malformed {message.get('type')!r} message ({err!r})")
         except (OSError, wire.WireError) as err:
             self.state.end_reason = f"connection lost ({err})"
         self.state.ended = True
@@ -244,12 +247,12 @@ class RecordClient:
                 f"written {self.written}")
 
     def run(self, leap_source) -> int:
-        from maghand.streaming import StreamingRecordingWriter
+        from maghand.io.streaming import StreamingRecordingWriter
 
         try:
             session = self.connect()
         except PermissionError as err:
-            print(f"record client: {err}", file=sys.stderr, flush=True)
+            log.error(f"{err}")
             return 3
         freqs = session["marker_frequencies_hz"]
         attrs = {"marker_frequencies_hz": freqs, "coil_pitch_m": session["coil_pitch_m"],
@@ -262,7 +265,7 @@ class RecordClient:
                    threading.Thread(target=self.leap_loop, args=(leap_source,), daemon=True)]
         for t in threads:
             t.start()
-        print(f"record client: recording to {self.args.out}", file=sys.stderr, flush=True)
+        log.info(f"recording to {self.args.out}")
         deadline = time.monotonic() + self.args.duration if self.args.duration else None
         counts = {"im3d": 0, "optitrack": 0, "leap": 0}
         last_status = time.monotonic()
@@ -275,8 +278,7 @@ class RecordClient:
                           "leap": self.leap.received}
                 rates = {k: (totals[k] - counts[k]) / (now - last_status) for k in totals}
                 counts, last_status = totals, now
-                end = "\n" if not sys.stderr.isatty() else "\r"
-                print(f"record client: {self.status(rates)}", file=sys.stderr, end=end, flush=True)
+                log.info(self.status(rates))
             if deadline is not None and time.monotonic() > deadline:
                 break
             time.sleep(0.02)
@@ -290,7 +292,7 @@ class RecordClient:
                    "optitrack_samples": self.optitrack.received, "optitrack_lost": self.optitrack.frame_gaps.lost,
                    "optitrack_invalid": self.optitrack.invalid,
                    "leap_samples": self.leap.received, "leap_lost": self.leap.frame_gaps.lost, "leap_no_hand": self.leap.invalid}
-        print(f"\nrecord client: done {json.dumps(summary)}", file=sys.stderr, flush=True)
+        log.info(f"done {json.dumps(summary)}")
         leap_source.close()
         return 0
 

@@ -21,6 +21,8 @@ from __future__ import annotations
 import time
 from collections import deque
 
+from maghand.io.streaming import StrictlyIncreasing
+
 
 class HostClock:
     """This host's monotonic clock in seconds, shifted by ``offset_s`` (0 in use; tests emulate a second PC)."""
@@ -50,18 +52,6 @@ class DeviceClock:
             self._history.popleft()
         self.offset_s = self._history[0][1]
         return device_time_s + self.offset_s
-
-
-class StrictlyIncreasing:
-    """Times of one stream (s), nudged by 1 us where a clock mapping would repeat or reverse a time
-    (recordings and the interpolators need strictly increasing times)."""
-
-    def __init__(self):
-        self.last = float("-inf")
-
-    def __call__(self, t: float) -> float:
-        self.last = max(t, self.last + 1e-6)
-        return self.last
 
 
 class StreamClock:

@@ -36,9 +36,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from maghand.groundtruth import GroundTruthModel
-from maghand.hand import FINGER_SLICE, PALM_POSITION_SLICE, PALM_QUATERNION_SLICE
+from maghand import logs
+from maghand.pose import FINGER_SLICE, PALM_POSITION_SLICE, PALM_QUATERNION_SLICE
 from maghand.record.world import World
+from maghand.sim.groundtruth import GroundTruthModel
 
 
 @dataclass(frozen=True)
@@ -86,8 +87,9 @@ def write_log(path, schedule: Schedule, valid: np.ndarray, sent: np.ndarray, **e
 
 
 def run_im3d(args, world: World, rng: np.random.Generator) -> int:
-    from maghand.live import emulator, protocol
-    from maghand.simulate import Simulator
+    from maghand.io import protocol
+    from maghand.live import emulator
+    from maghand.sim.simulator import Simulator
 
     sim = Simulator()
     clock = DeviceClockModel(args.clock_offset, args.drift_ppm)
@@ -232,7 +234,9 @@ def main(argv=None) -> int:
         else:
             p.add_argument("--to", type=int, required=True, help="UDP port of the recorder client's Leap source")
             p.add_argument("--format", choices=("unity", "leapc"), default="unity")
+    logs.add_arguments(parser)
     args = parser.parse_args(argv)
+    logs.configure(args.verbose, args.quiet, None)
     if args.clock_offset < 0:
         parser.error("--clock-offset must be >= 0 s: device clocks count up from a non-negative value")
     if args.start_at is None:

@@ -1,7 +1,7 @@
 """The IM3D tracker as a recorder source: the live adapter's serial link, decoder and frame checks.
 
 Nothing here parses bytes: :class:`maghand.live.adapter.SerialLink` reads
-the port (reopening a vanished device), :class:`maghand.live.protocol.CobsFrameDecoder`
+the port (reopening a vanished device), :class:`maghand.io.protocol.CobsFrameDecoder`
 decodes frames and :func:`maghand.live.adapter.frame_voltages` demodulates raw
 blocks and rejects bad frames, all with the adapter's counters.
 """
@@ -13,8 +13,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from maghand.live import protocol
-from maghand.live.adapter import LiveCounters, SerialLink, frame_voltages
+from maghand.io import protocol
+from maghand.io.frames import LiveCounters, frame_voltages
+from maghand.io.serial_link import SerialLink
 
 
 @dataclass
@@ -60,8 +61,7 @@ class IM3DSource:
         out = []
         for frame in self._decoder.feed(chunk):
             self.counters.frames_in += 1
-            volts = frame_voltages(frame, len(self.frequencies), self.frequencies, self.counters, self.saturation_v,
-                                   who="record server")
+            volts = frame_voltages(frame, len(self.frequencies), self.frequencies, self.counters, self.saturation_v)
             if volts is None:
                 self._rejected += 1
                 continue

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from maghand.hand import canonical_quaternions
+from maghand.pose import canonical_quaternions
 
 NAT_CONNECT, NAT_SERVERINFO, NAT_FRAMEOFDATA, NAT_KEEPALIVE = 0, 1, 7, 10
 NATNET_VERSION = (4, 1, 0, 0)

@@ -157,10 +157,10 @@ def score(rig: Rig, gap_s: float = 0.030) -> dict:
     """
     from scipy.spatial.transform import Rotation
 
-    from maghand import dataset
+    from maghand.io import recording
     from maghand.record.world import World
 
-    rec = dataset.load(rig.out)
+    rec = recording.load(rig.out)
     session_t = np.load(rig.log("im3d"))["session_t"][rec.extras["sequence"].astype(int)]
     world = World(rig.session, rig.duration, rig.seed)
     truth, h = world.pose(session_t), 1e-3

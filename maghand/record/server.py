@@ -15,9 +15,9 @@ from __future__ import annotations
 
 import collections
 import json
+import logging
 import secrets
 import socket
-import sys
 import threading
 import time
 
@@ -25,6 +25,8 @@ import numpy as np
 
 from maghand.record import wire
 from maghand.record.clock import HostClock, StreamClock
+
+log = logging.getLogger(__name__)
 
 
 class Outbox:
@@ -119,7 +121,7 @@ class RecordServer:
                                               multicast=self.args.natnet_multicast, clock=self.clock.now)
                 break
             except ConnectionError as err:
-                print(f"record server: OptiTrack not answering ({err}); retrying", file=sys.stderr, flush=True)
+                log.info(f"OptiTrack not answering ({err}); retrying")
         else:
             return
         self.session["natnet"] = self.optitrack.server_info
@@ -144,12 +146,12 @@ class RecordServer:
         try:
             hello = conn.receive()
         except (OSError, wire.WireError) as err:
-            print(f"record server: {peer}: no valid hello ({err})", file=sys.stderr, flush=True)
+            log.info(f"{peer}: no valid hello ({err})")
             conn.close()
             return
         if hello is None or hello.get("type") != "hello" or not wire.token_matches(hello.get("token"), self.args.token):
             self.counters["refused"] += 1
-            print(f"record server: refused {peer[0]}:{peer[1]}: bad token", file=sys.stderr, flush=True)
+            log.info(f"refused {peer[0]}:{peer[1]}: bad token")
             self._refuse(conn, "bad token")
             return
         if self.client is not None:
@@ -159,7 +161,7 @@ class RecordServer:
         conn.send({"type": "welcome", "session": self.session})
         self.client = conn
         self.counters["clients"] += 1
-        print(f"record server: client {peer[0]}:{peer[1]} connected", file=sys.stderr, flush=True)
+        log.info(f"client {peer[0]}:{peer[1]} connected")
         try:
             while True:  # until the client leaves, or run() closes the connection after its "end"
                 message = conn.receive()
@@ -172,7 +174,7 @@ class RecordServer:
         if self.client is conn:
             self.client = None
         conn.close()
-        print(f"record server: client {peer[0]}:{peer[1]} left", file=sys.stderr, flush=True)
+        log.info(f"client {peer[0]}:{peer[1]} left")
 
     @staticmethod
     def _refuse(conn: wire.Connection, reason: str) -> None:
@@ -213,7 +215,7 @@ class RecordServer:
     def run(self) -> int:
         listener = socket.create_server((self.args.bind, self.args.port))
         listener.settimeout(0.2)
-        print(f"record server: listening on {self.args.bind}:{listener.getsockname()[1]}", file=sys.stderr, flush=True)
+        log.info(f"listening on {self.args.bind}:{listener.getsockname()[1]}")
         print(f"port: {listener.getsockname()[1]}", flush=True)
         threads = [threading.Thread(target=f, daemon=True, name=f.__name__)
                    for f in (self.read_im3d, self.read_optitrack, self.send_loop)]
@@ -229,7 +231,7 @@ class RecordServer:
                 except socket.timeout:
                     pass
                 if self.args.status and time.monotonic() - last_status >= self.args.status:
-                    print(f"record server: {self.status()}", file=sys.stderr, flush=True)
+                    log.info(f"{self.status()}")
                     last_status = time.monotonic()
                 if deadline is not None and time.monotonic() > deadline:
                     break
@@ -247,7 +249,7 @@ class RecordServer:
                 pass
             client.close()
         listener.close()
-        print(f"record server: done {json.dumps(self.counters)}", file=sys.stderr, flush=True)
+        log.info(f"done {json.dumps(self.counters)}")
         return 0
 
 
@@ -274,7 +276,7 @@ def main(args) -> int:
 
     args.token, generated = resolve_token(args.token, args.token_file, os.environ)
     if generated:
-        print(f"record server: token {args.token} (give it to the client with --token)", file=sys.stderr, flush=True)
+        log.info(f"token {args.token} (give it to the client with --token)")
     server = RecordServer(args)
     signal.signal(signal.SIGTERM, lambda *_: server.stop.set())
     return server.run()

@@ -16,8 +16,9 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 from scipy.spatial.transform import Rotation, Slerp
 
-from maghand.hand import FINGER_SLICE, PALM_POSITION_SLICE, PALM_QUATERNION_SLICE, POSE_SIZE, HandModel, canonical_quaternions
-from maghand.motion import generate
+from maghand.pose import FINGER_SLICE, PALM_POSITION_SLICE, PALM_QUATERNION_SLICE, POSE_SIZE, canonical_quaternions
+from maghand.sim.hand import HandModel
+from maghand.sim.motion import generate
 
 MOTION_RATE_HZ = 240.0
 
@@ -26,14 +27,14 @@ class World:
     """True hand pose at any time of a simulated session (right or left hand, paper or free motion).
 
     Args:
-        protocol: "paper" or "free" (maghand.motion).
+        protocol: "paper" or "free" (maghand.sim.motion).
         duration_s: session length, s (poses after it hold the last one).
         seed: motion seed.
         hand: "right" or "left" (the left hand is the mirror image of the right one's motion).
     """
 
     def __init__(self, protocol: str = "paper", duration_s: float = 20.0, seed: int = 0, hand: str = "right"):
-        from maghand.augment import condition, transform_pose
+        from maghand.sim.symmetry import condition, transform_pose
 
         self.protocol, self.duration_s, self.seed, self.side = protocol, duration_s, seed, hand
         n = int(np.ceil(duration_s * MOTION_RATE_HZ)) + 2

@@ -1,0 +1,56 @@
+# The generalist: any hand motion over the whole working volume, any hand and device within
+# the ranges of maghand.sim.variation.Variation, trained on windows simulated on the fly.
+# Every value here is this project's choice (the paper has no such model).
+
+simulator:                # the nominal tracker the variation is drawn around (maghand.sim.simulator.SimulatorConfig)
+  snr_db: 40.0            # reference only: the stream draws the SNR from variation.snr_db
+  hand_side: right
+  fingertip_mounting: nail
+
+variation:                # per-clip randomisation (maghand.sim.variation.Variation; documented there)
+  left_fraction: 0.5
+  hand_scale: [0.88, 1.12]
+  mount_offset_m: 0.0015
+  mount_tilt_deg: 5.0
+  coil_gain: 0.03
+  marker_gain: 0.10
+  snr_db: [32.0, 52.0]
+  background_sigmas: 2.0
+  drift_sigmas: 1.0
+  excitation_jitter: 0.002
+  crosstalk: 0.01
+  rate_hz: [30.0, 120.0]
+
+stream:
+  clips_per_batch: 4        # clips simulated per batch, each with its own hand and device
+  windows_per_clip: 64      # consecutive windows of one clip in a batch
+  batches_per_epoch: 200    # an epoch is 51,200 new windows
+  validation_clips: 96      # fixed validation set: 6,144 windows from its own seed
+  parallel_calls: 2         # batches simulated in parallel (tf.data map)
+  prefetch: 4
+
+preprocess:
+  history: 5
+  history_padding: edge
+
+model:
+  architecture: scale_free              # paper | scale_free (chosen by reproduce/architectures.py)
+  conv_filters: [224, 448, 896, 448]
+  kernel_size: 2
+  pooling: [average, max, null, null]
+  padding: same
+  marker_filters: [32, 64, 128, 128]   # per_marker: the CNN shared by the markers (3x3 kernels)
+  marker_units: 256
+  dense_units: [512]
+  head_units: 256
+  n_markers: 7
+
+training:
+  loss: mae
+  optimizer: adam
+  learning_rate: 0.001
+  warmup_batches: 200
+  final_learning_rate_fraction: 0.02
+  epochs: 60
+  jit_compile: true
+  seed: 0

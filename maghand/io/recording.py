@@ -1,0 +1,202 @@
+"""Recordings: the HDF5 session format of DESIGN, validated I/O, history windows.
+
+| dataset     | shape, dtype         | meaning                                   |
+| time        | (N,) float64         | seconds from session start                |
+| voltages    | (N, M, 32) float32   | demodulated coil voltages, V              |
+| pose        | (N, 32) float64      | recorded ground truth (NaN where invalid) |
+| valid       | (N,) bool            | ground truth usable                       |
+| pose_true   | (N, 32) float64      | simulated recordings only: exact pose     |
+
+Optional per-frame extras (``Recording.extras``) are stored as further datasets under
+``extras/``: simulated sessions carry ``finger_angles_leap_raw_deg`` (N, 25), the finger
+angles as a Leap/Unity pipeline delivers them (0..360 degrees), so that the paper's unwrap
+step has real input.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from maghand.layout import N_COILS
+from maghand.pose import PALM_QUATERNION_SLICE, POSE_SIZE
+
+FORMAT_VERSION = 1
+HISTORY = 5  # previous frames the model sees besides the current one
+REQUIRED_ATTRS = ("format_version", "marker_frequencies_hz", "coil_pitch_m", "coil_radius_m", "source", "hand")
+
+
+class RecordingError(ValueError):
+    """A recording file or array is malformed; the message names the file and field."""
+
+
+@dataclass
+class Recording:
+    """One session: voltages and ground truth per frame, plus descriptive attributes."""
+
+    time: np.ndarray
+    voltages: np.ndarray
+    pose: np.ndarray
+    valid: np.ndarray
+    pose_true: np.ndarray | None = None
+    attrs: dict = field(default_factory=dict)
+    extras: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        self.time = np.asarray(self.time, dtype=np.float64)
+        self.voltages = np.asarray(self.voltages, dtype=np.float32)
+        self.pose = np.asarray(self.pose, dtype=np.float64)
+        self.valid = np.asarray(self.valid, dtype=bool)
+        if self.pose_true is not None:
+            self.pose_true = np.asarray(self.pose_true, dtype=np.float64)
+        validate(self, source="<in memory>")
+
+    @property
+    def n_frames(self) -> int:
+        return self.time.shape[0]
+
+    @property
+    def n_markers(self) -> int:
+        return self.voltages.shape[1]
+
+    def fingerprint(self) -> str:
+        """SHA-256 of the voltages and recorded pose: identifies the training data of a model."""
+        digest = hashlib.sha256()
+        for array in (self.voltages, np.nan_to_num(self.pose, nan=-9999.0), self.valid):
+            digest.update(np.ascontiguousarray(array).tobytes())
+        return digest.hexdigest()
+
+    def subset(self, frames: np.ndarray | slice) -> "Recording":
+        """A recording of the selected frames (same attributes)."""
+        return Recording(self.time[frames], self.voltages[frames], self.pose[frames], self.valid[frames],
+                         None if self.pose_true is None else self.pose_true[frames], dict(self.attrs),
+                         {k: np.asarray(v)[frames] for k, v in self.extras.items()})
+
+
+def _fail(source, name, message):
+    raise RecordingError(f"{source}: field '{name}': {message}")
+
+
+def validate(rec: Recording, source: str) -> None:
+    """Check shapes, dtypes and value ranges; raise RecordingError naming source and field."""
+    if rec.time.ndim != 1:
+        _fail(source, "time", f"expected shape (N,), got {rec.time.shape}")
+    n = rec.time.shape[0]
+    if rec.voltages.ndim != 3 or rec.voltages.shape[0] != n or rec.voltages.shape[2] != N_COILS:
+        _fail(source, "voltages", f"expected shape ({n}, M, {N_COILS}), got {rec.voltages.shape}")
+    if not np.all(np.isfinite(rec.voltages)):
+        bad = np.argwhere(~np.isfinite(rec.voltages))[0]
+        _fail(source, "voltages", f"non-finite value at frame {bad[0]}, marker {bad[1]}, coil {bad[2]}")
+    if rec.pose.shape != (n, POSE_SIZE):
+        _fail(source, "pose", f"expected shape ({n}, {POSE_SIZE}), got {rec.pose.shape}")
+    if rec.valid.shape != (n,):
+        _fail(source, "valid", f"expected shape ({n},), got {rec.valid.shape}")
+    if n and np.any(np.diff(rec.time) <= 0):
+        _fail(source, "time", "timestamps must increase strictly")
+    good = rec.pose[rec.valid]
+    if not np.all(np.isfinite(good)):
+        _fail(source, "pose", "non-finite value in a frame flagged valid")
+    norms = np.linalg.norm(good[:, PALM_QUATERNION_SLICE], axis=1)
+    if good.size and np.max(np.abs(norms - 1)) > 1e-3:
+        _fail(source, "pose", "palm quaternions (columns 3-6) must have unit norm")
+    if good.size and (np.any(good[:, 7:] <= -180.0 - 1e-9) or np.any(good[:, 7:] > 180.0 + 1e-9)):
+        _fail(source, "pose", "finger angles (columns 7-31) must lie in (-180, 180] degrees")
+    if rec.pose_true is not None and rec.pose_true.shape != (n, POSE_SIZE):
+        _fail(source, "pose_true", f"expected shape ({n}, {POSE_SIZE}), got {rec.pose_true.shape}")
+    for name, values in rec.extras.items():
+        if np.shape(values)[:1] != (n,):
+            _fail(source, f"extras/{name}", f"expected {n} frames, got shape {np.shape(values)}")
+    freqs = rec.attrs.get("marker_frequencies_hz")
+    if freqs is not None and len(np.atleast_1d(freqs)) != rec.voltages.shape[1]:
+        _fail(source, "marker_frequencies_hz",
+              f"{len(np.atleast_1d(freqs))} frequencies for {rec.voltages.shape[1]} marker channels")
+
+
+def save(rec: Recording, path: str | Path) -> Path:
+    """Write a recording to HDF5 (compressed); attribute values that are dicts are stored as JSON."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with h5py.File(path, "w") as f:
+        f.create_dataset("time", data=rec.time)
+        f.create_dataset("voltages", data=rec.voltages, compression="gzip", compression_opts=4)
+        f.create_dataset("pose", data=rec.pose, compression="gzip", compression_opts=4)
+        f.create_dataset("valid", data=rec.valid)
+        if rec.pose_true is not None:
+            f.create_dataset("pose_true", data=rec.pose_true, compression="gzip", compression_opts=4)
+        for name, values in rec.extras.items():
+            f.create_dataset(f"extras/{name}", data=values, compression="gzip", compression_opts=4)
+        attrs = {"format_version": FORMAT_VERSION, **rec.attrs}
+        for key, value in attrs.items():
+            f.attrs[key] = json.dumps(value) if isinstance(value, dict) else value
+    return path
+
+
+def load(path: str | Path) -> Recording:
+    """Read and validate an HDF5 recording; errors name the file and the field."""
+    path = Path(path)
+    if not path.exists():
+        raise RecordingError(f"{path}: no such recording file")
+    try:
+        f = h5py.File(path, "r")
+    except OSError as err:
+        try:  # a streaming (SWMR) file whose writer died open: readable in SWMR mode
+            f = h5py.File(path, "r", libver="latest", swmr=True)
+        except OSError:
+            raise RecordingError(f"{path}: not a readable HDF5 file ({err})") from None
+    with f:
+        for name in ("time", "voltages", "pose", "valid"):
+            if name not in f:
+                _fail(path, name, "missing dataset")
+        expected = {"time": np.floating, "voltages": np.floating, "pose": np.floating, "valid": np.bool_}
+        for name, kind in expected.items():
+            if not np.issubdtype(f[name].dtype, kind):
+                _fail(path, name, f"expected a {kind.__name__} dataset, got dtype {f[name].dtype}")
+        attrs = {}
+        for key, value in f.attrs.items():
+            if isinstance(value, str) and value.startswith("{"):
+                value = json.loads(value)
+            elif isinstance(value, np.ndarray):
+                value = value.tolist()
+            elif isinstance(value, np.generic):
+                value = value.item()
+            attrs[key] = value
+        for key in REQUIRED_ATTRS:
+            if key not in attrs:
+                _fail(path, key, "missing attribute")
+        if attrs["format_version"] != FORMAT_VERSION:
+            _fail(path, "format_version", f"expected {FORMAT_VERSION}, got {attrs['format_version']}")
+        arrays = {name: f[name][()] for name in ("time", "voltages", "pose", "valid")}
+        pose_true = f["pose_true"][()] if "pose_true" in f else None
+        extras = {name: f["extras"][name][()] for name in f["extras"]} if "extras" in f else {}
+    try:
+        return Recording(**arrays, pose_true=pose_true, attrs=attrs, extras=extras)
+    except RecordingError as err:
+        raise RecordingError(str(err).replace("<in memory>", str(path))) from None
+
+
+def history_windows(voltages: np.ndarray, history: int = HISTORY, padding: str = "edge") -> np.ndarray:
+    """Windows of the current and ``history`` previous frames, oldest first.
+
+    Args:
+        voltages: (N, ...) per-frame values (raw or preprocessed).
+        history: number of previous frames.
+        padding: how frames before the session start are filled: ``"edge"``
+            repeats the first frame (a hand held still before recording);
+            ``"zeros"`` fills zeros (for standardized inputs: the training mean).
+    Returns:
+        (N, history + 1, ...), window[t] = frames t - history ... t.
+    """
+    voltages = np.asarray(voltages)
+    n = voltages.shape[0]
+    index = np.arange(n)[:, None] + np.arange(-history, 1)[None, :]
+    windows = voltages[np.clip(index, 0, None)]
+    if padding == "zeros":
+        windows[index < 0] = 0
+    elif padding != "edge":
+        raise ValueError(f"unknown history padding {padding!r}; expected 'edge' or 'zeros'")
+    return windows

@@ -1,0 +1,49 @@
+"""Is a live pose believable? Checks of the frame that went in and of the pose that came out.
+
+A network returns a pose for any input: an all-zero frame (no hand over the
+array) or a frame from a misconfigured device still produces plausible-looking
+numbers. Every emitted record therefore carries ``valid`` and the reasons in
+``warnings``; a consumer that ignores them gets what the network said, one that
+reads them can hold the last good pose.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: Default smallest peak voltage (V) over all markers and coils that counts as a hand being present:
+#: a hand anywhere in the working volume gives at least 0.5 mV at the strongest coil (simulated
+#: generalist distribution, 1st percentile 0.6 mV); noise alone at 40 dB peaks near 0.3 mV.
+MIN_SIGNAL_V = 2e-4
+#: The working volume the models know (array frame, m): beyond it a pose is an extrapolation.
+WORKING_VOLUME_M = ((-0.25, 0.25), (-0.25, 0.25), (0.0, 0.35))
+#: Largest deviation of the emitted quaternion's norm from 1.
+QUATERNION_NORM_TOLERANCE = 1e-3
+#: Warnings that make a record invalid (the others are information).
+INVALIDATING = {"no signal", "outside working volume", "non-unit quaternion", "non-finite output"}
+
+
+def input_warnings(volts: np.ndarray, min_signal_v: float = MIN_SIGNAL_V) -> list[str]:
+    """Warnings about one frame's voltages (M, 32) V."""
+    if float(np.max(np.abs(volts))) < min_signal_v:
+        return ["no signal"]
+    return []
+
+
+def output_warnings(pose: np.ndarray) -> list[str]:
+    """Warnings about one pose vector (32,): non-finite values, a palm outside the working volume, a bad quaternion."""
+    if not np.all(np.isfinite(pose)):
+        return ["non-finite output"]
+    out = []
+    position = pose[:3]
+    if any(not lo <= p <= hi for p, (lo, hi) in zip(position, WORKING_VOLUME_M)):
+        out.append("outside working volume")
+    if abs(float(np.linalg.norm(pose[3:7])) - 1.0) > QUATERNION_NORM_TOLERANCE:
+        out.append("non-unit quaternion")
+    return out
+
+
+def finite_list(values: np.ndarray, decimals: int) -> list:
+    """Values rounded for JSON, with None where a value is not finite (strict JSON has no NaN)."""
+    rounded = np.round(np.asarray(values, dtype=float), decimals)
+    return [float(v) if np.isfinite(v) else None for v in rounded]

@@ -1,0 +1,44 @@
+"""Logging set-up for maghand's commands: one line per message on stderr, TensorFlow's start-up noise kept out.
+
+Library modules log through ``logging.getLogger(__name__)`` and never print;
+each command calls :func:`configure` once with its ``--verbose``/``--quiet``
+choice and the prefix its lines carry (``adapter: ...``).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+
+
+def quiet_tensorflow() -> None:
+    """Keep TensorFlow's C++ and absl start-up lines out of the output (set before TensorFlow is imported)."""
+    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+    logging.getLogger("absl").setLevel(logging.ERROR)
+    logging.getLogger("tensorflow").setLevel(logging.ERROR)
+
+
+def configure(verbose: bool = False, quiet: bool = False, prefix: str | None = None) -> None:
+    """Send maghand's log records to stderr: INFO by default, DEBUG with ``verbose``, WARNING only with ``quiet``.
+
+    ``verbose`` also lets TensorFlow's own start-up lines through.
+    """
+    level = logging.DEBUG if verbose else logging.WARNING if quiet else logging.INFO
+    if not verbose:
+        quiet_tensorflow()
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter(f"{prefix}: %(message)s" if prefix else "%(message)s"))
+    # "__main__": a module run with ``python -m`` logs under that name, not its package path.
+    for name in ("maghand", "__main__"):
+        logger = logging.getLogger(name)
+        logger.handlers[:] = [handler]
+        logger.setLevel(level)
+        logger.propagate = False
+
+
+def add_arguments(parser) -> None:
+    """The ``--verbose`` and ``--quiet`` flags of every command."""
+    group = parser.add_mutually_exclusive_group()
+    group.add_argument("--verbose", action="store_true", help="debug messages and TensorFlow's own log lines")
+    group.add_argument("--quiet", action="store_true", help="warnings and errors only")

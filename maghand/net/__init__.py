@@ -1,0 +1,1 @@
+"""The networks: preprocessing, Keras layers and models, training (paper protocol and generalist), export, loading, evaluation."""

@@ -1,0 +1,156 @@
+"""Scoring a trained run on an evaluation session and writing its results folder."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from maghand.io import recording
+from maghand.io.recording import history_windows
+from maghand.layout import CoilArray
+from maghand.metrics import per_frame_errors, summary_report
+from maghand.net.estimator import load
+from maghand.pose import FINGER_NAMES
+from maghand.sim.hand import HandModel
+from maghand.sim.sessions import ensure_paper_data
+
+#: The paper's medians on its 498 evaluation frames (Sugawara et al., Fig. 5), for side-by-side tables only.
+PAPER_MEDIANS = {"palm_position_m": 0.0004, "palm_rotation_quat": 0.0049, "finger_angle_deg": 2.0654}
+MEASURE_LABELS = {"palm_position_m": "palm position (m)", "palm_rotation_quat": "palm rotation (quaternion distance)",
+                  "palm_rotation_deg": "palm rotation (degrees, geodesic)", "finger_angle_deg": "finger angles (degrees)"}
+
+
+def _eval_recording(run_dir: Path, data: Path | None):
+    if not (run_dir / "metadata.json").exists():
+        raise FileNotFoundError(f"{run_dir}/metadata.json: no trained run here; run reproduce/train.py first")
+    meta = json.loads((run_dir / "metadata.json").read_text())
+    if data is None:
+        _, data = ensure_paper_data(meta["config"])
+    return meta, Path(data), recording.load(data)
+
+
+def predict_recording(estimator, rec) -> np.ndarray:
+    """Pose vectors (N, 32) of a recording through an exported run, with the run's own history padding."""
+    meta = estimator.metadata
+    windows = history_windows(rec.voltages, meta["input_shape"][0] - 1, meta["history_padding"])
+    return estimator.predict(windows)
+
+
+def evaluate_run(run_dir: Path, results_dir: Path, data: Path | None = None, truth: str = "recorded") -> Path:
+    """Predict the evaluation session with the exported model, score it, write metrics, tables and figures."""
+    from maghand import plots
+
+    meta, data, rec = _eval_recording(Path(run_dir), data)
+    estimator = load(run_dir)
+    estimate = predict_recording(estimator, rec)
+    if truth == "exact":
+        if rec.pose_true is None:
+            raise ValueError(f"{data}: has no pose_true (not simulated); use --truth recorded")
+        scored, reference = np.arange(rec.n_frames), rec.pose_true
+    else:
+        scored, reference = np.flatnonzero(rec.valid), rec.pose
+    history = meta["input_shape"][0] - 1
+    errors = per_frame_errors(estimate[scored], reference[scored])
+    report = summary_report(errors, scored >= history)
+    report["scored_against"] = truth
+    report["evaluation_data"] = {"path": str(data), "frames": rec.n_frames, "scored_frames": int(len(scored)),
+                                 "fingerprint_sha256": rec.fingerprint()}
+    if rec.pose_true is not None and truth == "recorded":
+        exact = per_frame_errors(estimate, rec.pose_true)
+        report["against_exact_pose"] = {k: summary_report(exact, np.arange(rec.n_frames) >= history)[k]
+                                        for k in exact}
+    results_dir = Path(results_dir)
+    results_dir.mkdir(parents=True, exist_ok=True)
+    (results_dir / "metrics.json").write_text(json.dumps(report, indent=2))
+    _errors_table(scored, rec, errors).to_csv(results_dir / "errors.csv", index=False, float_format="%.6g")
+    readme = results_readme(report, meta, Path(run_dir).name)
+    discussion = results_dir / "discussion.md"  # hand-written reading of the numbers, kept across re-runs
+    if discussion.exists():
+        readme += "\n" + discussion.read_text()
+    (results_dir / "README.md").write_text(readme)
+
+    if (results_dir / "history.csv").exists():
+        plots.plot_loss_history(pd.read_csv(results_dir / "history.csv", index_col="epoch"),
+                                results_dir / "fig4_loss.png")
+    plots.plot_error_figure(scored, errors, results_dir / "fig5_errors.png", full_history_from=history)
+    hand = HandModel(side=rec.attrs.get("hand", "right"))
+    picks = scored[np.linspace(history, len(scored) - 1, 3).astype(int)]
+    layout = CoilArray(pitch=rec.attrs["coil_pitch_m"], radius=rec.attrs["coil_radius_m"])
+    truth_pose = rec.pose_true if rec.pose_true is not None else rec.pose
+    plots.plot_estimated_skeletons(layout, hand.forward(truth_pose[picks]), hand.forward(estimate[picks]),
+                                   range(len(picks)), results_dir / "skeletons.png", labels=picks)
+    return results_dir
+
+
+def _errors_table(frames: np.ndarray, rec, errors: dict) -> pd.DataFrame:
+    table = {"frame": frames, "time_s": rec.time[frames]}
+    for name, values in errors.items():
+        if values.ndim == 1:
+            table[name] = values
+    for k, name in enumerate(FINGER_NAMES):
+        table[f"{name}_deg"] = errors["finger_angle_deg"][:, k]
+    table["finger_angle_deg_mean"] = errors["finger_angle_deg"].mean(axis=1)
+    return pd.DataFrame(table)
+
+
+def results_readme(report: dict, meta: dict, run: str) -> str:
+    """results/<run>/README.md: our medians beside the paper's, written from the measured values."""
+    epochs = meta["config"]["training"]["epochs"]
+    lines = [
+        f"# Results of run `{run}`",
+        "",
+        f"Evaluation session: `{report['evaluation_data']['path']}` ({report['evaluation_data']['scored_frames']} "
+        f"scored frames of {report['evaluation_data']['frames']}), scored against the "
+        f"{'recorded (optical) ground truth' if report['scored_against'] == 'recorded' else 'exact simulated pose'}; "
+        f"models trained {epochs} epochs. Written by `reproduce/evaluate.py`.",
+        "",
+        "| measure | ours: median | ours: p90 | ours: median, full history | paper: median |",
+        "|---|---|---|---|---|",
+    ]
+    for key, label in MEASURE_LABELS.items():
+        paper = PAPER_MEDIANS.get(key)
+        lines.append(f"| {label} | {report[key]['median']:.4g} | {report[key]['p90']:.4g} | "
+                     f"{report['full_history'][key]['median']:.4g} | {'' if paper is None else f'{paper:g}'} |")
+    if "against_exact_pose" in report:
+        exact = report["against_exact_pose"]
+        lines += ["", "Against the simulator's exact pose (all frames; the recorded truth itself carries optical "
+                  "noise): " + ", ".join(f"{MEASURE_LABELS[k]} median {exact[k]['median']:.4g}" for k in MEASURE_LABELS)]
+    ratios = {k: report[k]["median"] / v for k, v in PAPER_MEDIANS.items()}
+    lines += ["", "Ratio of our median to the paper's: " + ", ".join(f"{MEASURE_LABELS[k]} {r:.2f}x"
+                                                                     for k, r in ratios.items()), ""]
+    lines += ["Per finger (median degrees): " + ", ".join(
+        f"{finger} {v['median']:.3g}" for finger, v in report["finger_angle_deg_per_finger"].items()), ""]
+    lines += ["![Fig. 4](fig4_loss.png)", "", "![Fig. 5](fig5_errors.png)", "", "![skeletons](skeletons.png)", ""]
+    return "\n".join(lines)
+
+
+def evaluate_conditions(run_dir: Path, results_dir: Path, sessions_dir: Path = Path("data/conditions")) -> Path:
+    """Score a run on the 8 symmetry conditions (each hand from each edge) -> results_dir/conditions.json.
+
+    Sessions are simulated into ``sessions_dir`` where missing (498 frames each, seeds eval_seed + 100 + k,
+    independent of every training session). Errors against the recorded ground truth of valid frames;
+    rotation as the geodesic angle and the sign-blind quaternion distance, since at 180 degrees of yaw the
+    w >= 0 convention puts near-identical rotations in opposite hemispheres.
+    """
+    from maghand.sim.sessions import CONDITIONS, condition_sessions
+
+    estimator = load(run_dir)
+    config = estimator.metadata["config"]
+    paths = condition_sessions(config, sessions_dir, config["data"]["eval_frames"],
+                               config["data"]["eval_seed"] + 100, "session")
+    table = {}
+    for (hand, edge), path in zip(CONDITIONS, paths):
+        rec = recording.load(path)
+        estimate = predict_recording(estimator, rec)
+        ok = rec.valid
+        errors = per_frame_errors(estimate[ok], rec.pose[ok])
+        table[f"{hand} {edge}"] = {k: float(np.median(v)) for k, v in errors.items()}
+    results_dir = Path(results_dir)
+    results_dir.mkdir(parents=True, exist_ok=True)
+    out = results_dir / "conditions.json"
+    out.write_text(json.dumps({"run": Path(run_dir).name, "medians": table,
+                               "sessions": [str(p) for p in paths]}, indent=2))
+    return out

@@ -1,0 +1,166 @@
+"""Exporting a run: the SavedModel with all pre- and post-processing inside, and metadata.json."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import shutil
+from pathlib import Path
+
+import keras
+import numpy as np
+
+from maghand import __version__
+from maghand.io.recording import Recording
+from maghand.layout import COIL_CELLS
+from maghand.pose import POSE_NAMES
+
+
+def export_savedmodel(palm: keras.Model, fingers: keras.Model, path: Path) -> Path:
+    """One TF SavedModel with both networks and all pre- and post-processing.
+
+    Endpoint ``serve``: input ``voltages`` float32 (batch, 6, M, 32) raw volts,
+    oldest frame first; outputs ``palm_position`` (batch, 3) m,
+    ``palm_quaternion`` (batch, 4) unit-norm xyzw with w >= 0, and
+    ``finger_angles`` (batch, 25) degrees.
+
+    The endpoint is XLA-compiled (``jit_compile=True``); the loading TensorFlow
+    needs XLA, which the standard CPU and GPU wheels include.
+    Written with ``tf.saved_model.save`` on a small ``tf.Module`` rather than
+    ``keras.export.ExportArchive``: the latter stores every weight twice on
+    the TensorFlow backend (keras-team/keras#23553), doubling the artifact.
+    """
+    import tensorflow as tf
+
+    window = tf.TensorSpec(shape=(None, *palm.input.shape[1:]), dtype=tf.float32, name="voltages")
+
+    class HandPoseModule(tf.Module):
+        def __init__(self):
+            super().__init__(name="maghand")
+            self.palm, self.fingers = palm, fingers
+
+        # XLA: 1.9 ms instead of 2.4 ms per window, 3,700 instead of 1,600 windows/s batched
+        # (benchmarks/bench_infer.py); each new batch size compiles once.
+        @tf.function(input_signature=[window], jit_compile=True)
+        @tf.autograph.experimental.do_not_convert  # plain tensor ops; no Python control flow to convert
+        def serve(self, voltages):
+            palm_out = self.palm(voltages, training=False)
+            quaternion = palm_out[:, 3:7] / tf.norm(palm_out[:, 3:7], axis=1, keepdims=True)
+            quaternion = tf.where(quaternion[:, 3:4] < 0, -quaternion, quaternion)
+            return {"palm_position": palm_out[:, 0:3], "palm_quaternion": quaternion,
+                    "finger_angles": self.fingers(voltages, training=False)}
+
+    module = HandPoseModule()
+    if path.exists():
+        shutil.rmtree(path)
+    tf.saved_model.save(module, str(path), signatures={"serving_default": module.serve})
+    return path
+
+
+def export_run(model_dir: Path) -> Path:
+    """Re-export ``model_dir/savedmodel`` from the run's ``palm.keras`` and ``fingers.keras``."""
+    import maghand.net.layers  # noqa: F401  (registers the custom layers)
+
+    palm = keras.saving.load_model(model_dir / "palm.keras")
+    fingers = keras.saving.load_model(model_dir / "fingers.keras")
+    return export_savedmodel(palm, fingers, model_dir / "savedmodel")
+
+
+def package_versions() -> dict:
+    import h5py
+    import magpylib
+    import scipy
+    import tensorflow as tf
+
+    return {"maghand": __version__, "python": platform.python_version(), "tensorflow": tf.__version__,
+            "keras": keras.__version__, "numpy": np.__version__, "scipy": scipy.__version__,
+            "magpylib": magpylib.__version__, "h5py": h5py.__version__}
+
+
+def git_revision() -> str | None:
+    """The repository's commit (with ``-dirty`` if it has uncommitted changes), or None outside a git checkout."""
+    import subprocess
+
+    here = Path(__file__).resolve().parent
+    try:
+        rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=10)
+        if rev.returncode != 0:
+            return None
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+        return rev.stdout.strip() + ("-dirty" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def file_hashes(model_dir: Path) -> dict[str, str]:
+    """SHA-256 of every file of a run (relative paths; metadata.json itself and backups excluded)."""
+    import hashlib
+
+    out = {}
+    for path in sorted(model_dir.rglob("*")):
+        rel = path.relative_to(model_dir).as_posix()
+        if path.is_file() and rel != "metadata.json" and not rel.startswith("backup/"):
+            out[rel] = hashlib.sha256(path.read_bytes()).hexdigest()
+    return out
+
+
+def recordings_summary(recs: list[Recording], split, config: dict, data_paths: list[str]) -> dict:
+    """The ``training_data`` entry of a run trained on recordings."""
+    import hashlib
+
+    fingerprints = [rec.fingerprint() for rec in recs]
+    return {
+        "path": data_paths[0] if len(data_paths) == 1 else data_paths,
+        "fingerprint_sha256": fingerprints[0] if len(recs) == 1
+        else hashlib.sha256("".join(fingerprints).encode()).hexdigest(),
+        "recordings": [{"path": p, "fingerprint_sha256": f, "frames": r.n_frames, "hand": r.attrs.get("hand"),
+                        "entry_edge": r.attrs.get("entry_edge", "-y"), "seed": r.attrs.get("seed")}
+                       for p, f, r in zip(data_paths, fingerprints, recs)],
+        "augmentation": config["training"].get("augment", "none"),
+        "train_windows": int(len(split.x_train)), "test_windows": int(len(split.x_test)),
+        "source": recs[0].attrs.get("source"),
+    }
+
+
+def write_metadata(model_dir: Path, config: dict, *, n_markers: int, marker_frequencies_hz, coil_pitch_m: float,
+                   coil_radius_m: float, hand: str, training_data: dict) -> Path:
+    """metadata.json: what a downstream tool needs to feed the model and trust its output.
+
+    Written last: it lists every other file of the run with its SHA-256, so
+    a loader can check that nothing was changed or swapped.
+    """
+    history = config["preprocess"]["history"]
+    metadata = {
+        "format": "maghand-run/1",
+        "input_shape": [history + 1, n_markers, 32],
+        "input": "raw demodulated coil voltages in V, frames oldest first (t-5 ... t)",
+        "history_padding": config["preprocess"]["history_padding"],
+        "marker_frequencies_hz": [float(f) for f in marker_frequencies_hz],
+        "coil_layout": {"pitch_m": coil_pitch_m, "radius_m": coil_radius_m,
+                        "coil_cells_row_col": COIL_CELLS.tolist(),
+                        "order": "row by row along +y, columns along +x, corners skipped"},
+        "hand": hand,
+        "pose_names": list(POSE_NAMES),
+        "outputs": {"palm_position": "m, array frame", "palm_quaternion": "xyzw, w >= 0",
+                    "finger_angles": "degrees, pose_names[7:]"},
+        "training_data": training_data,
+        "config": config,
+        "versions": package_versions(),
+        "git_revision": git_revision(),
+        "files_sha256": file_hashes(model_dir),
+    }
+    path = model_dir / "metadata.json"
+    path.write_text(json.dumps(metadata, indent=2, default=_json_default))
+    return path
+
+
+def _json_default(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, os.PathLike):
+        return str(value)
+    raise TypeError(f"cannot serialize {type(value)}")

@@ -1,0 +1,38 @@
+"""The pose vector: its 32 names, the slices of its parts, and the quaternion convention.
+
+One place for the contract every part shares (recordings, models, the live
+output): palm position x, y, z in m (array frame), palm quaternion x, y, z, w
+(scalar last, w >= 0), then 25 finger angles in degrees, 5 per finger.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+FINGERS = ("thumb", "index", "middle", "ring", "little")
+FINGER_JOINTS = (
+    "proximal_flexion",
+    "proximal_abduction",
+    "proximal_twist",
+    "intermediate_flexion",
+    "distal_flexion",
+)
+PALM_NAMES = ("palm_x", "palm_y", "palm_z", "palm_qx", "palm_qy", "palm_qz", "palm_qw")
+FINGER_NAMES = tuple(f"{finger}_{joint}" for finger in FINGERS for joint in FINGER_JOINTS)
+#: The 32 names of the pose vector, in order (DESIGN: palm 0-6, fingers 7-31).
+POSE_NAMES = PALM_NAMES + FINGER_NAMES
+POSE_SIZE = len(POSE_NAMES)
+PALM_SLICE = slice(0, 7)
+PALM_POSITION_SLICE = slice(0, 3)
+PALM_QUATERNION_SLICE = slice(3, 7)
+FINGER_SLICE = slice(7, 32)
+N_FINGER_ANGLES = len(FINGER_NAMES)
+
+# Bone lengths (m) per finger: proximal, intermediate, distal segment.
+
+
+def canonical_quaternions(quats: np.ndarray) -> np.ndarray:
+    """Normalise quaternions (..., 4) xyzw and put them in the hemisphere w >= 0."""
+    q = np.asarray(quats, dtype=float)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return np.where(q[..., 3:4] < 0, -q, q)

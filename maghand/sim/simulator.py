@@ -1,0 +1,173 @@
+"""The Simulator: hand pose -> marker poses -> coil voltages, and whole recordings.
+
+>>> from maghand.sim.simulator import Simulator
+>>> sim = Simulator()                       # paper defaults
+>>> v = sim.voltages(pose, rng=np.random.default_rng(0))   # (N, 7, 32) V
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, replace
+
+import numpy as np
+
+from maghand.angles import to_leap_degrees
+from maghand.io.recording import Recording
+from maghand.layout import CoilArray
+from maghand.pose import FINGER_SLICE
+from maghand.sim.groundtruth import GroundTruthModel
+from maghand.sim.hand import HandModel
+from maghand.sim.motion import generate
+from maghand.sim.physics import ExcitationCoil, MarkerSet, Tracker
+
+#: Reference pose of the noise calibration: 100 mm above the array centre, axis +z.
+REFERENCE_POSITION_M = (0.0, 0.0, 0.100)
+
+
+@dataclass(frozen=True)
+class SimulatorConfig:
+    """Every setting of the simulated tracker (SI units).
+
+    Attributes:
+        coils, excitation, markers: the physical tracker (see maghand.sim.physics).
+        hand_side: "right" or "left".
+        fingertip_mounting: "nail" (default) or "along" (see maghand.sim.hand).
+        snr_db: peak-coil SNR, 20 log10(max_j |V_j| / sigma), of the reference
+            marker (the one of median resonant frequency) at REFERENCE_POSITION_M
+            with axis +z; sets the white Gaussian noise sigma of every channel
+            (amplifier noise is flat across the markers' frequency bins).
+        gain_error_std: relative per-coil gain error (fixed per device), 0 = ideal.
+        feedthrough: fraction of the direct excitation EMF left after
+            background subtraction, 0 = perfect subtraction.
+        device_seed: seed of the device's fixed imperfections (gain errors).
+        rate_hz: frame rate, Hz.
+        ground_truth: noise and dropout of the optical ground truth.
+    """
+
+    coils: CoilArray = field(default_factory=CoilArray)
+    excitation: ExcitationCoil = field(default_factory=ExcitationCoil)
+    markers: MarkerSet = field(default_factory=MarkerSet)
+    hand_side: str = "right"
+    fingertip_mounting: str = "nail"
+    snr_db: float = 40.0
+    gain_error_std: float = 0.0
+    feedthrough: float = 0.0
+    device_seed: int = 0
+    rate_hz: float = 30.0
+    ground_truth: GroundTruthModel = field(default_factory=GroundTruthModel)
+
+    def to_dict(self) -> dict:
+        out = asdict(self)
+        out["coils"].pop("centers", None)
+        return out
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "SimulatorConfig":
+        d = dict(d)
+        nested = {"coils": CoilArray, "excitation": ExcitationCoil, "markers": MarkerSet, "ground_truth": GroundTruthModel}
+        for key, kind in nested.items():
+            if key in d:
+                value = {k: tuple(v) if isinstance(v, list) else v for k, v in d[key].items() if k != "centers"}
+                d[key] = kind(**value)
+        return cls(**d)
+
+
+class Simulator:
+    """A simulated IM3D tracker carried by a kinematic hand."""
+
+    def __init__(self, config: SimulatorConfig | None = None, hand: HandModel | None = None):
+        self.config = config or SimulatorConfig()
+        self.tracker = Tracker(self.config.coils, self.config.excitation, self.config.markers)
+        self.hand = hand or HandModel(side=self.config.hand_side, fingertip_mounting=self.config.fingertip_mounting)
+        if self.hand.n_markers != self.tracker.markers.n_markers:
+            raise ValueError(f"the hand has {self.hand.n_markers} marker sites but the tracker "
+                             f"{self.tracker.markers.n_markers} marker frequencies")
+        device_rng = np.random.default_rng(self.config.device_seed)
+        self.coil_gains = 1.0 + self.config.gain_error_std * device_rng.standard_normal(self.layout.n_coils)
+        self.noise_std = np.full((self.n_markers, self.layout.n_coils), self._calibrated_sigma())
+
+    @property
+    def layout(self) -> CoilArray:
+        return self.tracker.coils
+
+    @property
+    def n_markers(self) -> int:
+        return self.tracker.markers.n_markers
+
+    def _calibrated_sigma(self) -> float:
+        """Noise sigma (V) giving the configured SNR for the reference marker and pose."""
+        m = self.n_markers
+        pos = np.broadcast_to(REFERENCE_POSITION_M, (1, m, 3))
+        axes = np.broadcast_to((0.0, 0.0, 1.0), (1, m, 3))
+        peak = np.abs(self.tracker.voltages(pos, axes)[0]).max(axis=1)
+        reference = np.argsort(self.tracker.markers.frequencies_hz)[m // 2]
+        return float(peak[reference] / 10 ** (self.config.snr_db / 20))
+
+    def marker_voltages(self, positions: np.ndarray, axes: np.ndarray) -> np.ndarray:
+        """Noise-free voltages (N, M, 32) V from marker positions (N, M, 3) m and unit axes (N, M, 3)."""
+        return self.tracker.voltages(positions, axes)
+
+    def marker_poses(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Marker positions (N, M, 3) m and unit axes (N, M, 3) from pose vectors (N, 32)."""
+        return self.hand.marker_poses(pose)
+
+    def voltages(self, pose: np.ndarray, rng: np.random.Generator | None = None, noise: bool = True) -> np.ndarray:
+        """Measured voltages (N, M, 32) V for pose vectors (N, 32).
+
+        Includes the device's per-coil gain errors and excitation feed-through
+        where configured, and, if ``noise``, white Gaussian noise of
+        ``noise_std`` drawn from ``rng`` (a fresh default_rng(0) if None).
+        """
+        v = self.marker_voltages(*self.marker_poses(pose)) * self.coil_gains
+        if self.config.feedthrough:
+            v = v + self.config.feedthrough * self.tracker.feedthrough_voltages()
+        if noise:
+            rng = rng if rng is not None else np.random.default_rng(0)
+            v = v + self.noise_std * rng.standard_normal(v.shape)
+        return v
+
+    def session(self, protocol: str, n_frames: int, seed: int, chunk_frames: int | None = None,
+                on_chunk=None, edge: str = "-y") -> Recording:
+        """Simulate one recording session of ``protocol`` (motion, noise and ground truth from ``seed``).
+
+        The motion is generated for a right hand entering from the -y edge and
+        carried to this simulator's hand and the given entry ``edge`` by the
+        grid symmetry (maghand.sim.symmetry); the physics is then simulated anew.
+        ``chunk_frames`` splits the physics into chunks, calling
+        ``on_chunk(frames_done_in_chunk)`` after each (for progress bars).
+        """
+        from maghand.sim.symmetry import condition, transform_pose
+
+        rng = np.random.default_rng(seed)
+        right = self.hand if self.hand.side == "right" else HandModel("right", fingertip_mounting=self.hand.fingertip_mounting)
+        pose_true = generate(protocol, n_frames, rng, right, self.config.rate_hz)
+        g = condition(self.hand.side, edge)
+        if g.quarters or g.mirror:  # the identity is skipped so the paper's sessions stay bit-for-bit the same
+            pose_true = transform_pose(pose_true, g)
+        step = chunk_frames or max(n_frames, 1)
+        volts = np.empty((n_frames, self.n_markers, self.layout.n_coils), dtype=np.float32)
+        for start in range(0, n_frames, step):
+            volts[start:start + step] = self.voltages(pose_true[start:start + step], rng=rng)
+            if on_chunk is not None:
+                on_chunk(min(step, n_frames - start))
+        pose, valid = self.config.ground_truth.observe(pose_true, rng)
+        attrs = {
+            "marker_frequencies_hz": list(self.tracker.markers.frequencies_hz),
+            "coil_pitch_m": self.layout.pitch,
+            "coil_radius_m": self.layout.radius,
+            "source": "simulator",
+            "hand": self.hand.side,
+            "seed": seed,
+            "protocol": protocol,
+            "entry_edge": edge,
+            "rate_hz": self.config.rate_hz,
+            "simulator_config": self.config.to_dict(),
+        }
+        time = np.arange(n_frames) / self.config.rate_hz
+        leap_raw = to_leap_degrees(pose[:, FINGER_SLICE])  # NaN stays NaN where the frame is invalid
+        return Recording(time, volts, pose, valid, pose_true=pose_true, attrs=attrs,
+                         extras={"finger_angles_leap_raw_deg": leap_raw})
+
+    def with_changes(self, **changes) -> "Simulator":
+        """A simulator with some configuration fields replaced."""
+        return Simulator(replace(self.config, **changes))
