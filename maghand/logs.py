@@ -14,19 +14,50 @@ import sys
 
 def quiet_tensorflow() -> None:
     """Keep TensorFlow's C++ and absl start-up lines out of the output (set before TensorFlow is imported)."""
-    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+    os.environ["TF_CPP_MIN_LOG_LEVEL"] = "3"
     logging.getLogger("absl").setLevel(logging.ERROR)
     logging.getLogger("tensorflow").setLevel(logging.ERROR)
 
 
-def configure(verbose: bool = False, quiet: bool = False, prefix: str | None = None) -> None:
+def import_tensorflow_quietly() -> None:
+    """Import TensorFlow with the process's stderr (fd 2) pointed at /dev/null for the duration.
+
+    TensorFlow's C++ core writes its start-up notices (oneDNN, absl's "before
+    InitializeLog") straight to file descriptor 2 during import, before any
+    Python or environment setting can filter them; redirecting the descriptor
+    is the only way to keep them out. An import error still raises here, with
+    stderr restored, so nothing that matters is hidden.
+    """
+    import sys
+
+    if "tensorflow" in sys.modules:
+        return
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 2)
+            try:
+                import tensorflow  # noqa: F401
+            finally:
+                os.dup2(saved, 2)
+    finally:
+        os.close(saved)
+
+
+def configure(verbose: bool = False, quiet: bool = False, prefix: str | None = None,
+              tensorflow: bool = False) -> None:
     """Send maghand's log records to stderr: INFO by default, DEBUG with ``verbose``, WARNING only with ``quiet``.
 
-    ``verbose`` also lets TensorFlow's own start-up lines through.
+    ``verbose`` also lets TensorFlow's own start-up lines through; a command
+    that will use TensorFlow passes ``tensorflow=True`` so that it is imported
+    here, quietly.
     """
     level = logging.DEBUG if verbose else logging.WARNING if quiet else logging.INFO
     if not verbose:
         quiet_tensorflow()
+        if tensorflow:
+            import_tensorflow_quietly()
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(logging.Formatter(f"{prefix}: %(message)s" if prefix else "%(message)s"))
     # "__main__": a module run with ``python -m`` logs under that name, not its package path.

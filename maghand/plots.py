@@ -173,13 +173,28 @@ def plot_comparison_cdfs(curves: dict, measures: dict, scale: dict, path: Path) 
                 if name == "bound":
                     continue
                 _cdf(ax, errors[key] * scale[key], name)
-            bound = np.asarray(curves[session]["bound"][key], dtype=float).ravel() * scale[key]
+            bound = np.asarray(curves[session].get("bound", {}).get(key, [np.nan]), dtype=float).ravel() * scale[key]
             median = np.median(bound)
             if np.isfinite(median):
                 ax.axvline(median, color="k", ls="--", lw=1, label=f"CRLB median {median:.3g}")
             ax.set(xscale="log", title=f"{session}: {label}", xlabel=label, ylabel="fraction")
             ax.grid(alpha=0.3)
             ax.legend(fontsize=7)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_learning_curve(history, path: Path) -> Path:
+    """Validation medians (palm mm, rotation and finger degrees) against simulated windows seen in training."""
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    seen = np.asarray(history["windows_seen"], dtype=float)
+    for key, label in (("palm_mm", "palm position (mm)"), ("rotation_deg", "palm rotation (deg)"),
+                       ("finger_deg", "finger angles (deg)")):
+        ax.plot(seen, history[key], label=label)
+    ax.set(xscale="log", yscale="log", xlabel="simulated windows seen", ylabel="validation median",
+           title="generalist: validation error during training")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend()
     fig.tight_layout()
     return _save(fig, path)
 

@@ -31,6 +31,7 @@ CANDIDATES = {
     "scale_free": {"architecture": "scale_free"},
     "scale_free_narrow": {"architecture": "scale_free", "conv_filters": [128, 256, 256, 256]},
     "per_marker": {"architecture": "per_marker"},
+    "per_marker_narrow": {"architecture": "per_marker", "marker_filters": [16, 32, 64, 64], "marker_units": 128},
 }
 
 
@@ -42,7 +43,7 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=Path, default=Path("results/general"))
     logs.add_arguments(parser)
     args = parser.parse_args(argv)
-    logs.configure(args.verbose, args.quiet, None)
+    logs.configure(args.verbose, args.quiet, None, tensorflow=True)
     from maghand.net import generalist
 
     base = load_config(args.config)

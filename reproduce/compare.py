@@ -1,13 +1,16 @@
-"""The CNN against the classical IM3D route, the direct model fit, and the Cramer-Rao bound.
+"""The CNNs against the classical IM3D route, the direct model fit, and the Cramer-Rao bound, on the evaluation suite.
 
-    python reproduce/compare.py [--run paper] [--frames N]
+    python reproduce/compare.py                               # models/paper and models/general on the whole suite
+    python reproduce/compare.py --runs paper --groups paper free --classical-frames 100
 
-On the paper's evaluation session and on a 'free' session, scores against
-the simulator's exact pose (the bound is a statement about the physics, not
-about the optical ground truth): the exported CNN, the two-step classical
-route (marker inverse + hand IK), the direct fit of the hand to the raw
-voltages, and the CRLB at every true pose. Writes results/compare/:
-metrics.json, README.md, cdf.png, crlb_map.png.
+Scores against the simulator's exact pose (the bound is a statement about the
+physics, not about the optical ground truth), on the sessions of
+maghand.net.suite: the paper evaluation session, the free session, the 8 hand
+and edge conditions, a hand-size sweep and an SNR sweep. Every run in --runs is
+scored on every frame; the two-step classical route (marker inverse + hand IK),
+the direct fit of the hand to the raw voltages and the CRLB (at the true pose)
+on the first --classical-frames frames of each session (they run at 5-15
+frames/s). Writes results/compare/: metrics.json, README.md, cdf.png, crlb_map.png.
 """
 
 from __future__ import annotations
@@ -22,6 +25,8 @@ from pathlib import Path
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+import logging  # noqa: E402
+
 import numpy as np  # noqa: E402
 
 from maghand import logs  # noqa: E402
@@ -29,10 +34,11 @@ from maghand.classical.crlb import hand_bound, marker_bound_map  # noqa: E402
 from maghand.classical.ik import DirectFit, HandIK  # noqa: E402
 from maghand.classical.inverse import MarkerInverse  # noqa: E402
 from maghand.config import load_config  # noqa: E402
-from maghand.io import recording  # noqa: E402
 from maghand.metrics import per_frame_errors  # noqa: E402
 from maghand.net.evaluation import predict_recording  # noqa: E402
-from maghand.sim.sessions import ensure_paper_data, simulator_from_config  # noqa: E402
+from maghand.sim.sessions import simulator_from_config  # noqa: E402
+
+log = logging.getLogger("maghand.compare")
 
 MEASURES = {"palm_position_m": "palm position (mm)", "palm_rotation_deg": "palm rotation (deg)",
             "finger_angle_deg": "finger angles (deg)"}
@@ -45,22 +51,27 @@ def timed(fn):
     return out, time.perf_counter() - start
 
 
-def estimate_all(rec, run_dir: Path, sim) -> dict:
-    """Estimates (N, 32) and frames/s of each estimator on one recording."""
+def estimate_all(rec, run_dirs: dict[str, Path], sim, classical_frames: int | None) -> dict:
+    """Estimates (N, 32) or None, the frames they cover, and frames/s of each estimator on one recording."""
     from maghand.net.estimator import load
 
-    cnn = load(run_dir)
     out = {}
-    pose, seconds = timed(lambda: predict_recording(cnn, rec))
-    out["CNN"] = (pose, len(rec.voltages) / seconds)
+    for name, run_dir in run_dirs.items():
+        cnn = load(run_dir)
+        pose, seconds = timed(lambda: predict_recording(cnn, rec))
+        out[f"CNN {name}"] = (pose, slice(None), len(rec.voltages) / seconds)
+    if classical_frames == 0:
+        return out
+    part = slice(0, classical_frames)
+    volts = rec.voltages[part]
     inverse, ik = MarkerInverse(sim), HandIK(sim.hand)
-    fits, t1 = timed(lambda: inverse.fit_session(rec.voltages))
+    fits, t1 = timed(lambda: inverse.fit_session(volts))
     pose, t2 = timed(lambda: ik.fit_session(fits))
-    out["two-step (marker inverse + IK)"] = (pose, len(rec.voltages) / (t1 + t2))
-    out["marker inverse alone"] = (None, len(rec.voltages) / t1)
+    out["two-step (marker inverse + IK)"] = (pose, part, len(volts) / (t1 + t2))
+    out["marker inverse alone"] = (None, part, len(volts) / t1)
     direct = DirectFit(sim)
-    pose, seconds = timed(lambda: direct.fit_session(rec.voltages))
-    out["direct fit to voltages"] = (pose, len(rec.voltages) / seconds)
+    pose, seconds = timed(lambda: direct.fit_session(volts))
+    out["direct fit to voltages"] = (pose, part, len(volts) / seconds)
     return out
 
 
@@ -80,50 +91,60 @@ def summarize(values) -> dict:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--run", default="paper")
+    parser.add_argument("--runs", nargs="+", default=["paper", "general"], help="exported runs to score")
+    parser.add_argument("--groups", nargs="+", default=["paper", "free", "conditions", "hand_size", "snr"],
+                        choices=["paper", "free", "conditions", "hand_size", "snr"])
     parser.add_argument("--models-dir", type=Path, default=Path("models"))
     parser.add_argument("--out", type=Path, default=Path("results/compare"))
-    parser.add_argument("--frames", type=int, default=None, help="score only the first N frames of each session")
-    parser.add_argument("--free-seed", type=int, default=3)
+    parser.add_argument("--classical-frames", type=int, default=120,
+                        help="frames of each session (from its start) for the classical fits and the bound; 0: none")
     logs.add_arguments(parser)
     args = parser.parse_args(argv)
-    logs.configure(args.verbose, args.quiet, None)
+    logs.configure(args.verbose, args.quiet, None, tensorflow=True)
     from maghand import plots
+    from maghand.net.suite import suite_sessions
 
     config = load_config()
-    sim = simulator_from_config(config)
-    _, eval_path = ensure_paper_data(config)
-    sessions = {"paper evaluation": recording.load(eval_path),
-                "free": sim.session("free", config["data"]["eval_frames"], args.free_seed)}
-    report = {"scored_against": "exact simulated pose", "sessions": {}}
+    runs = {name: args.models_dir / name for name in args.runs if (args.models_dir / name / "metadata.json").exists()}
+    for missing in sorted(set(args.runs) - set(runs)):
+        log.warning(f"{args.models_dir / missing}: no exported run; left out")
+    sessions = suite_sessions(config, args.groups)
+    report = {"scored_against": "exact simulated pose", "classical_frames": args.classical_frames, "sessions": {}}
     curves = {}
     for name, rec in sessions.items():
-        if args.frames:
-            rec = rec.subset(slice(0, args.frames))
-        print(f"[{name}] {rec.n_frames} frames", flush=True)
-        estimates = estimate_all(rec, args.models_dir / args.run, sim)
+        sim = simulator_from_config(config) if not name.startswith("snr") else \
+            simulator_from_config({"simulator": {**config["simulator"], "snr_db": float(name.split()[1])}})
+        log.info(f"[{name}] {rec.n_frames} frames")
+        estimates = estimate_all(rec, runs, sim, args.classical_frames)
         entry = {"frames": rec.n_frames, "estimators": {}, "frames_per_second": {}}
         curves[name] = {}
-        for est_name, (pose, fps) in estimates.items():
+        for est_name, (pose, part, fps) in estimates.items():
             entry["frames_per_second"][est_name] = fps
             if pose is None:
                 continue
-            errors = per_frame_errors(pose, rec.pose_true)
+            truth = rec.pose_true[part]
+            errors = per_frame_errors(pose, truth)
             entry["estimators"][est_name] = {k: summarize(errors[k]) for k in MEASURES}
+            entry["estimators"][est_name]["frames"] = int(len(truth))
             curves[name][est_name] = {k: errors[k] for k in MEASURES}
-            print(f"  {est_name}: " + ", ".join(f"{k} {entry['estimators'][est_name][k]['median']:.4g}"
-                                                 for k in MEASURES) + f"; {fps:.1f} frames/s", flush=True)
-        bound = bounds(rec, sim)
-        entry["bound"] = {k: summarize(bound[k]) for k in MEASURES}
-        curves[name]["bound"] = bound
+            log.info(f"  {est_name}: " + ", ".join(f"{k} {entry['estimators'][est_name][k]['median']:.4g}"
+                                                    for k in MEASURES) + f"; {fps:.1f} frames/s")
+        if args.classical_frames:
+            bound = bounds(rec.subset(slice(0, args.classical_frames)), sim)
+            entry["bound"] = {k: summarize(bound[k]) for k in MEASURES}
+            curves[name]["bound"] = bound
         report["sessions"][name] = entry
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "metrics.json").write_text(json.dumps(report, indent=2))
-    plots.plot_comparison_cdfs(curves, MEASURES, SCALE, args.out / "cdf.png")
-    x, z = np.linspace(-0.15, 0.15, 61), np.linspace(0.02, 0.25, 47)
-    plots.plot_bound_map(x, z, marker_bound_map(x, z, marker=3, sim=sim), args.out / "crlb_map.png")
+    main_curves = {k: v for k, v in curves.items() if k in ("paper evaluation", "free")}
+    if main_curves:
+        plots.plot_comparison_cdfs(main_curves, MEASURES, SCALE, args.out / "cdf.png")
+    if args.classical_frames:
+        x, z = np.linspace(-0.15, 0.15, 61), np.linspace(0.02, 0.25, 47)
+        plots.plot_bound_map(x, z, marker_bound_map(x, z, marker=3, sim=simulator_from_config(config)),
+                             args.out / "crlb_map.png")
     (args.out / "README.md").write_text(readme(report))
-    print(f"wrote {args.out}/")
+    log.info(f"wrote {args.out}/")
     return 0
 
 
@@ -133,20 +154,22 @@ def readme(report: dict) -> str:
              "CRLB of an unbiased estimator at each true pose from the simulator's noise level (an estimator "
              "with a prior, like a CNN trained on one motion, can go below it on that motion).", ""]
     for name, entry in report["sessions"].items():
-        lines += [f"## {name} session ({entry['frames']} frames)", "",
+        lines += [f"## {name} ({entry['frames']} frames; classical fits and bound on the first "
+                  f"{report['classical_frames']})", "",
                   "| estimator | " + " | ".join(f"{label} median / p90" for label in MEASURES.values()) + " | frames/s |",
                   "|---|" + "---|" * (len(MEASURES) + 1)]
         for est, values in entry["estimators"].items():
             cells = [f"{values[k]['median'] * SCALE[k]:.3g} / {values[k]['p90'] * SCALE[k]:.3g}" for k in MEASURES]
             lines.append(f"| {est} | " + " | ".join(cells) + f" | {entry['frames_per_second'][est]:.1f} |")
-        b = entry["bound"]
-        cells = [f"{b[k]['median'] * SCALE[k]:.3g} / {b[k]['p90'] * SCALE[k]:.3g}" for k in MEASURES]
-        lines.append("| Cramér–Rao bound | " + " | ".join(cells) + " | |")
+        if "bound" in entry:
+            b = entry["bound"]
+            cells = [f"{b[k]['median'] * SCALE[k]:.3g} / {b[k]['p90'] * SCALE[k]:.3g}" for k in MEASURES]
+            lines.append("| Cramér–Rao bound | " + " | ".join(cells) + " | |")
         inverse_fps = entry["frames_per_second"].get("marker inverse alone")
         if inverse_fps:
             lines += ["", f"Marker inverse alone (7 markers, 5 DOF each): {inverse_fps:.1f} frames/s."]
         lines.append("")
-    lines += ["![CDFs](cdf.png)", "", "![Per-marker position bound](crlb_map.png)", ""]
+    lines += ["![CDFs of the paper and free sessions](cdf.png)", "", "![Per-marker position bound](crlb_map.png)", ""]
     return "\n".join(lines)
 
 

@@ -36,7 +36,7 @@ def main(argv=None) -> int:
     parser.add_argument("--results-dir", type=Path, default=Path("results"))
     logs.add_arguments(parser)
     args = parser.parse_args(argv)
-    logs.configure(args.verbose, args.quiet, None)
+    logs.configure(args.verbose, args.quiet, None, tensorflow=True)
     try:
         from maghand.net.evaluation import evaluate_conditions, evaluate_run
 

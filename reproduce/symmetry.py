@@ -36,7 +36,7 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=Path, default=Path("results/symmetry"))
     logs.add_arguments(parser)
     args = parser.parse_args(argv)
-    logs.configure(args.verbose, args.quiet, None)
+    logs.configure(args.verbose, args.quiet, None, tensorflow=True)
     import matplotlib
 
     matplotlib.use("Agg")

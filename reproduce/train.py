@@ -60,13 +60,15 @@ def main(argv=None) -> int:
     parser.add_argument("--results-dir", type=Path, default=Path("results"))
     parser.add_argument("--progress", type=int, choices=(0, 1, 2), default=None,
                         help="Keras progress: 1 bars, 2 one line per epoch (default: bars on a terminal)")
+    parser.add_argument("--cpu-devices", type=int, default=1,
+                        help="with --strategy mirrored and no GPU: replicate on this many logical CPU devices (tests)")
     parser.add_argument("--overwrite", action="store_true", help="retrain a finished run in place")
     parser.add_argument("--strategy", choices=("default", "mirrored", "multiworker"), default="default",
                         help="tf.distribute strategy of the generalist (mirrored: this machine's GPUs; "
                              "multiworker: machines named by TF_CONFIG)")
     logs.add_arguments(parser)
     args = parser.parse_args(argv)
-    logs.configure(args.verbose, args.quiet)
+    logs.configure(args.verbose, args.quiet, None, tensorflow=True)
     try:
         return run(args)
     except (RecordingError, ConfigError, ValueError, FileNotFoundError) as err:
@@ -158,7 +160,8 @@ def run_general(args, config: dict) -> int:
     (results_dir / "config.yaml").write_text(yaml.safe_dump(config, sort_keys=False))
     from maghand.net import export, generalist
 
-    palm, fingers, summary = generalist.train_general(config, model_dir, results_dir, args.strategy, progress(args))
+    palm, fingers, summary = generalist.train_general(config, model_dir, results_dir, args.strategy, progress(args),
+                                                         args.cpu_devices)
     saved = export.export_savedmodel(palm, fingers, model_dir / "savedmodel")
     source = generalist.clip_simulator(config)
     sim = source.simulator

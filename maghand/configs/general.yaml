@@ -24,7 +24,7 @@ variation:                # per-clip randomisation (maghand.sim.variation.Variat
 stream:
   clips_per_batch: 4        # clips simulated per batch, each with its own hand and device
   windows_per_clip: 64      # consecutive windows of one clip in a batch
-  batches_per_epoch: 200    # an epoch is 51,200 new windows
+  batches_per_epoch: 400    # an epoch is 102,400 new windows
   validation_clips: 96      # fixed validation set: 6,144 windows from its own seed
   parallel_calls: 2         # batches simulated in parallel (tf.data map)
   prefetch: 4
@@ -34,8 +34,8 @@ preprocess:
   history_padding: edge
 
 model:
-  architecture: scale_free              # paper | scale_free (chosen by reproduce/architectures.py)
-  conv_filters: [224, 448, 896, 448]
+  architecture: scale_free              # paper | scale_free | per_marker (results/general/architectures.md)
+  conv_filters: [128, 256, 256, 256]   # narrower than the paper's: as accurate per window, 2-3x faster
   kernel_size: 2
   pooling: [average, max, null, null]
   padding: same
@@ -51,6 +51,6 @@ training:
   learning_rate: 0.001
   warmup_batches: 200
   final_learning_rate_fraction: 0.02
-  epochs: 60
+  epochs: 110             # 11.3 M simulated windows, about 60-80 minutes on 2 CPU cores
   jit_compile: true
   seed: 0

@@ -257,7 +257,7 @@ def main(argv=None) -> int:
     parser.add_argument("--status", type=float, default=0.0, help="print counters every N seconds")
     logs.add_arguments(parser)
     args = parser.parse_args(argv)
-    logs.configure(args.verbose, args.quiet, 'adapter')
+    logs.configure(args.verbose, args.quiet, 'adapter', tensorflow=True)
     models = [m for m in (args.model, args.model_right, args.model_left) if m is not None]
     if not models or (args.model is not None and len(models) > 1):
         parser.error("give --model, or --model-right and/or --model-left")

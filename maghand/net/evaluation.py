@@ -28,8 +28,16 @@ def _eval_recording(run_dir: Path, data: Path | None):
         raise FileNotFoundError(f"{run_dir}/metadata.json: no trained run here; run reproduce/train.py first")
     meta = json.loads((run_dir / "metadata.json").read_text())
     if data is None:
-        _, data = ensure_paper_data(meta["config"])
+        _, data = ensure_paper_data(session_config(meta))
     return meta, Path(data), recording.load(data)
+
+
+def session_config(meta: dict) -> dict:
+    """The configuration whose ``data`` section names the evaluation sessions: the run's own (paper protocol)
+    or, for a run trained on simulated streams (the generalist), the shipped paper configuration."""
+    from maghand.config import load_config
+
+    return meta["config"] if "data" in meta["config"] else load_config()
 
 
 def predict_recording(estimator, rec) -> np.ndarray:
@@ -75,6 +83,9 @@ def evaluate_run(run_dir: Path, results_dir: Path, data: Path | None = None, tru
     if (results_dir / "history.csv").exists():
         plots.plot_loss_history(pd.read_csv(results_dir / "history.csv", index_col="epoch"),
                                 results_dir / "fig4_loss.png")
+    if (results_dir / "history_general.csv").exists():
+        history_general = pd.read_csv(results_dir / "history_general.csv").drop_duplicates("epoch", keep="last")
+        plots.plot_learning_curve(history_general, results_dir / "learning_curve.png")
     plots.plot_error_figure(scored, errors, results_dir / "fig5_errors.png", full_history_from=history)
     hand = HandModel(side=rec.attrs.get("hand", "right"))
     picks = scored[np.linspace(history, len(scored) - 1, 3).astype(int)]
@@ -123,7 +134,10 @@ def results_readme(report: dict, meta: dict, run: str) -> str:
                                                                      for k, r in ratios.items()), ""]
     lines += ["Per finger (median degrees): " + ", ".join(
         f"{finger} {v['median']:.3g}" for finger, v in report["finger_angle_deg_per_finger"].items()), ""]
-    lines += ["![Fig. 4](fig4_loss.png)", "", "![Fig. 5](fig5_errors.png)", "", "![skeletons](skeletons.png)", ""]
+    figures = [("fig4_loss.png", "Fig. 4") if "epochs" in meta["config"]["training"] and "data" in meta["config"]
+               else ("learning_curve.png", "learning curve")]
+    lines += [f"![{label}]({name})" for name, label in figures]
+    lines += ["", "![Fig. 5](fig5_errors.png)", "", "![skeletons](skeletons.png)", ""]
     return "\n".join(lines)
 
 
@@ -138,7 +152,7 @@ def evaluate_conditions(run_dir: Path, results_dir: Path, sessions_dir: Path = P
     from maghand.sim.sessions import CONDITIONS, condition_sessions
 
     estimator = load(run_dir)
-    config = estimator.metadata["config"]
+    config = session_config(estimator.metadata)
     paths = condition_sessions(config, sessions_dir, config["data"]["eval_frames"],
                                config["data"]["eval_seed"] + 100, "session")
     table = {}

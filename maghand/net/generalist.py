@@ -248,13 +248,23 @@ def restored_epoch(backup_dir: Path) -> int:
     return int(json.loads(meta.read_text()).get("epoch", -1)) + 1
 
 
-def strategy_for(name: str):
-    """The tf.distribute strategy named by the ``--strategy`` flag."""
+def strategy_for(name: str, cpu_devices: int = 1):
+    """The tf.distribute strategy named by the ``--strategy`` flag.
+
+    ``mirrored`` replicates the model on this machine's GPUs, or, with
+    ``cpu_devices`` > 1 and no GPU, on that many logical CPU devices (to test
+    the distributed path on a laptop or in CI; it must run before TensorFlow
+    has executed any op). ``multiworker`` spans the machines named by TF_CONFIG.
+    """
     import tensorflow as tf
 
     if name == "default":
         return tf.distribute.get_strategy()
     if name == "mirrored":
+        if cpu_devices > 1 and not tf.config.list_physical_devices("GPU"):
+            cpu = tf.config.list_physical_devices("CPU")[0]
+            tf.config.set_logical_device_configuration(cpu, [tf.config.LogicalDeviceConfiguration()] * cpu_devices)
+            return tf.distribute.MirroredStrategy([f"/cpu:{k}" for k in range(cpu_devices)])
         return tf.distribute.MirroredStrategy()
     if name == "multiworker":
         return tf.distribute.MultiWorkerMirroredStrategy()
@@ -268,7 +278,7 @@ def worker_shard(strategy) -> int:
 
 
 def train_general(config: dict, model_dir: Path, results_dir: Path, strategy_name: str = "default",
-                  verbose: int | str = "auto") -> tuple[keras.Model, keras.Model, dict]:
+                  verbose: int | str = "auto", cpu_devices: int = 1) -> tuple[keras.Model, keras.Model, dict]:
     """Train the generalist on the stream; returns the palm and fingers models (physical units) and a summary.
 
     Resumable: BackupAndRestore keeps the last finished epoch under
@@ -287,8 +297,8 @@ def train_general(config: dict, model_dir: Path, results_dir: Path, strategy_nam
             log.info("general: already trained (%d epochs): loading %s", done, model_dir)
             return keras.saving.load_model(palm_path), keras.saving.load_model(fingers_path), {"epochs": done}
 
+    strategy = strategy_for(strategy_name, cpu_devices)
     keras.utils.set_random_seed(int(train_cfg["seed"]))
-    strategy = strategy_for(strategy_name)
     source = clip_simulator(config)
     scaling = TargetScaling.for_motion(source.motion, source.simulator.hand)
     x_val, pose_val = validation_set(source, config)

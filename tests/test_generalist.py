@@ -1,0 +1,138 @@
+"""The generalist: its motion, its variation, its streamed data, its rotation output and its distributed training."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from scipy.spatial.transform import Rotation
+
+from maghand.pose import PALM_QUATERNION_SLICE
+from maghand.sim.hand import HandModel
+from maghand.sim.motion import GeneralMotion, generate
+from maghand.sim.variation import ClipSimulator, Variation, apply_device, random_device, random_hand, scaled_hand
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_general_motion_covers_the_volume_within_limits_and_speed():
+    hand = HandModel()
+    pose = generate("general", 6000, np.random.default_rng(0), hand, 30.0)
+    params = GeneralMotion()
+    kin = hand.forward(pose)
+    assert kin["joints"][..., 2].min() >= params.floor_m - 1e-4, "every joint stays above the floor"
+    assert pose[:, 0].min() < -0.07 and pose[:, 0].max() > 0.07 and pose[:, 1].min() < -0.07
+    speed = np.linalg.norm(np.diff(pose[:, :3], axis=0), axis=1) * 30.0
+    assert speed.max() <= params.max_palm_speed + 1e-6
+    lo, hi = hand.joint_limits_deg[:, 0], hand.joint_limits_deg[:, 1]
+    assert np.all(pose[:, 7:] >= lo - 1e-9) and np.all(pose[:, 7:] <= hi + 1e-9)
+    tilt = Rotation.from_quat(pose[:, PALM_QUATERNION_SLICE]).as_euler("ZXY", degrees=True)[:, 1:]
+    assert np.abs(tilt).max() <= params.tilt_deg + 1e-6
+    np.testing.assert_array_equal(pose, generate("general", 6000, np.random.default_rng(0), hand, 30.0))
+
+
+def test_many_short_clips_cover_every_yaw():
+    hand = HandModel()
+    yaws = [Rotation.from_quat(generate("general", 8, np.random.default_rng(s), hand, 30.0)[0, 3:7])
+            .as_euler("ZXY", degrees=True)[0] for s in range(400)]
+    counts, _ = np.histogram(np.mod(yaws, 360), bins=8, range=(0, 360))
+    assert counts.min() > 20, counts
+
+
+def test_scaled_hand_scales_every_length():
+    big, nominal = scaled_hand("right", 1.12), HandModel()
+    np.testing.assert_allclose(big.bone_lengths, 1.12 * nominal.bone_lengths)
+    np.testing.assert_allclose(big.finger_bases, 1.12 * nominal.finger_bases)
+    zero = np.zeros((1, 32))
+    zero[0, 6] = 1.0
+    tips_big = big.forward(zero)["joints"][0, :, -1]
+    tips = nominal.forward(zero)["joints"][0, :, -1]
+    np.testing.assert_allclose(tips_big, 1.12 * tips, atol=1e-12)
+
+
+def test_random_hand_moves_markers_by_about_the_stated_offset():
+    v = Variation(mount_offset_m=0.002, mount_tilt_deg=5.0, hand_scale=(1.0, 1.0), left_fraction=0.0)
+    moved = [random_hand(np.random.default_rng(s), v) for s in range(50)]
+    nominal = HandModel().marker_sites
+    shifts = np.array([[np.subtract(a.offset, b.offset) for a, b in zip(h.marker_sites, nominal)] for h in moved])
+    assert 0.0015 < shifts.std() < 0.0025
+    axes = np.array([[np.dot(a.axis, b.axis) / np.linalg.norm(b.axis) for a, b in zip(h.marker_sites, nominal)]
+                     for h in moved])
+    assert np.degrees(np.arccos(np.clip(axes, -1, 1))).mean() == pytest.approx(5.0 * np.sqrt(np.pi / 2) * 1.0, rel=0.3)
+
+
+def test_device_imperfections_match_their_definitions():
+    """Gains multiply, background adds, noise has the drawn sigma: checked on a constant clean signal."""
+    rng = np.random.default_rng(1)
+    v = Variation(crosstalk=0.0, excitation_jitter=0.0, drift_sigmas=0.0)
+    device = random_device(rng, v, 1e-4, 7)
+    assert np.all(np.abs(device.coil_gains - 1) <= 0.03) and np.all(np.abs(device.marker_gains - 1) <= 0.10)
+    clean = np.ones((4000, 7, 32))
+    measured = apply_device(clean, device, np.random.default_rng(2))
+    expected = device.marker_gains[:, None] * device.coil_gains[None, :] + device.background
+    np.testing.assert_allclose(measured.mean(axis=0), expected, atol=5 * device.noise_std / np.sqrt(4000))
+    assert measured.std(axis=0).mean() == pytest.approx(device.noise_std, rel=0.02)
+
+
+def test_crosstalk_leaks_only_between_frequency_neighbours():
+    device = random_device(np.random.default_rng(3), Variation(crosstalk=0.02), 1e-4, 7)
+    leak = device.crosstalk - np.eye(7)
+    assert np.all(leak[np.abs(np.subtract.outer(range(7), range(7))) > 1] == 0)
+    assert 0 < leak.max() <= 0.02
+
+
+def test_clips_are_reproducible_and_new_per_seed():
+    source = ClipSimulator()
+    a = source.clips(np.random.default_rng(5), 2, 8)
+    b = source.clips(np.random.default_rng(5), 2, 8)
+    c = source.clips(np.random.default_rng(6), 2, 8)
+    np.testing.assert_array_equal(a[0], b[0])
+    assert a[0].shape == (16, 6, 7, 32) and a[1].shape == (16, 32)
+    assert not np.allclose(a[0], c[0])
+    # window k of a clip ends at frame history + k: consecutive windows overlap by 5 frames
+    np.testing.assert_array_equal(a[0][1, :-1], a[0][0, 1:])
+
+
+def test_sixd_output_is_continuous_over_every_yaw_and_returns_unit_quaternions():
+    import os
+
+    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+    from maghand.net.generalist import TargetScaling
+    from maghand.net.layers import sixd_to_quaternion
+
+    rot = Rotation.from_euler("z", np.linspace(0, 360, 721)[:, None], degrees=True) * Rotation.random(random_state=0)
+    pose = np.zeros((721, 32))
+    pose[:, 2] = 0.1
+    pose[:, 3:7] = rot.as_quat()
+    target = TargetScaling.for_motion().encode(pose)["palm"][:, 3:]
+    # A yaw sweep in 0.5-degree steps: the 6-D target moves in small steps all the way round, while a
+    # quaternion kept in the w >= 0 hemisphere jumps somewhere on the way.
+    assert np.abs(np.diff(target, axis=0)).max() < 0.02
+    hemisphere = np.where(pose[:, 6:7] < 0, -pose[:, 3:7], pose[:, 3:7])
+    assert np.abs(np.diff(hemisphere, axis=0)).max() > 0.5
+    quat = np.asarray(sixd_to_quaternion(target.astype(np.float32)))
+    np.testing.assert_allclose(np.linalg.norm(quat, axis=1), 1.0, atol=1e-6)
+    angle = (Rotation.from_quat(quat) * rot.inv()).magnitude()
+    assert np.degrees(angle).max() < 1e-3
+    assert quat[:, 3].min() >= 0
+
+
+def test_distributed_training_learns_like_one_device(tmp_path):
+    """Two replicas on two logical CPUs see the same global batches: the losses match the single-device run."""
+    def run(name, *extra):
+        cmd = [sys.executable, "reproduce/train.py", "--config", "configs/general.yaml", "--quick", "--run", name,
+               "--models-dir", str(tmp_path / "m"), "--results-dir", str(tmp_path / "r"), "--progress", "0", *extra]
+        done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+        assert done.returncode == 0, done.stderr[-3000:]
+        meta = json.loads((tmp_path / "m" / name / "metadata.json").read_text())
+        return pd.read_csv(tmp_path / "r" / name / "history_general.csv"), meta
+
+    single, meta1 = run("one")
+    mirrored, meta2 = run("two", "--strategy", "mirrored", "--cpu-devices", "2")
+    assert meta2["training_data"]["replicas"] == 2 and meta1["training_data"]["replicas"] == 1
+    assert single["loss"].iloc[-1] < single["loss"].iloc[0] * 1.05 or single["val_loss"].iloc[-1] < single["val_loss"].iloc[0]
+    np.testing.assert_allclose(mirrored["loss"], single["loss"], rtol=0.02)
+    np.testing.assert_allclose(mirrored["val_loss"], single["val_loss"], rtol=0.02)
