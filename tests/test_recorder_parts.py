@@ -1,6 +1,7 @@
 """The recorder's parts: alignment, clocks, Leap bones, NatNet packets, Motive frames, log importers."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,6 +11,7 @@ from maghand.io import protocol, recording
 from maghand.io.recording import RecordingError
 from maghand.pose import FINGER_NAMES, FINGER_SLICE, FINGERS
 from maghand.record import importers, leap, optitrack
+from maghand.record.samples import write_motive_csv, write_samples
 from maghand.record.align import PALM_COLUMNS, Columns, align
 from maghand.record.clock import DeviceClock, RoundTripOffset, StreamClock
 from maghand.record.world import World
@@ -182,24 +184,6 @@ def test_motive_y_up_frame():
 # -- importers ---------------------------------------------------------------------------------------------------
 
 
-def write_motive_csv(path, times, pos_m, quat, valid, units="Meters", rotation="Quaternion"):
-    lines = [f"Format Version,1.23,Take Name,fixture,Capture Frame Rate,120.000000,Rotation Type,{rotation},"
-             f"Length Units,{units},Coordinate Space,Global", "",
-             ",Type," + ",".join(["Rigid Body"] * 8 + ["Rigid Body Marker"] * 3),
-             ",Name," + ",".join(["palm"] * 8 + ["palm:Marker1"] * 3),
-             ",ID," + ",".join(["1"] * 8 + ["2"] * 3),
-             ",," + ",".join(["Rotation"] * 4 + ["Position"] * 3 + ["Mean Marker Error"] + ["Position"] * 3),
-             "Frame,Time (Seconds),X,Y,Z,W,X,Y,Z,,X,Y,Z"]
-    scale = 1000.0 if units == "Millimeters" else 1.0
-    for k, t in enumerate(times):
-        if valid[k]:
-            cells = [*quat[k], *(pos_m[k] * scale), 0.0001, 0.0, 0.0, 0.0]
-            lines.append(f"{k},{t:.6f}," + ",".join(f"{c:.9f}" for c in cells))
-        else:
-            lines.append(f"{k},{t:.6f}," + "," * 10)
-    path.write_text("\n".join(lines) + "\n")
-
-
 @pytest.fixture(scope="module")
 def logs(tmp_path_factory):
     """IM3D byte log at 60 Hz, Motive CSV at 120 Hz (mm, offset clock, occlusions), Leap logs at 110 Hz."""
@@ -279,6 +263,33 @@ def test_import_command_writes_a_loadable_recording(logs, tmp_path):
     bad = subprocess.run([*cmd[:7], str(d / "missing.csv"), *cmd[8:]],
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "missing.csv: no such Motive CSV" in bad.stderr
+
+
+SAMPLES = Path(__file__).resolve().parent / "data"
+
+
+def test_committed_sample_logs_import_onto_the_truth_they_were_made_from(tmp_path):
+    """tests/data/ (written by `python -m maghand.record.samples`) imports with the README's command."""
+    import subprocess
+    import sys
+
+    info = json.loads((SAMPLES / "samples.json").read_text())
+    out = tmp_path / "samples.h5"
+    for leap_log in ("leap_unity.csv", "leap_unity.json"):
+        cmd = [sys.executable, "-m", "maghand.record", "import", "--im3d", str(SAMPLES / "im3d_frames.bin"),
+               "--motive", str(SAMPLES / "motive_take.csv"), "--leap", str(SAMPLES / leap_log),
+               "--motive-offset", str(info["motive_offset_s"]), "--leap-offset", str(info["leap_offset_s"]),
+               "--out", str(out)]
+        done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+        assert done.returncode == 0, done.stderr
+        rec = recording.load(out)
+        truth = write_samples(tmp_path / "again", info["seconds"])  # the same world, made again
+        assert rec.n_frames == len(truth["frame_t"])
+        np.testing.assert_allclose(rec.voltages, recording.load(out).voltages)
+        v = rec.valid
+        assert 0.6 < v.mean() < 1.0, "the occlusion and the lost hand leave some frames invalid"
+        assert np.max(np.linalg.norm(rec.pose[v, :3] - truth["truth"][v, :3], axis=1)) < 2e-4
+        assert np.max(np.abs(rec.pose[v, 7:] - truth["truth"][v, 7:])) < 1.0
 
 
 def test_import_errors_name_the_file_and_field(logs, tmp_path):

@@ -28,6 +28,14 @@ from maghand.record.clock import HostClock, StreamClock
 
 log = logging.getLogger(__name__)
 
+#: Longest time a connection may take to present its hello (all bytes of it), s.
+HELLO_DEADLINE_S = 5.0
+#: Connections waiting to authenticate at once; a newer one evicts the oldest (a flood of idle connections
+#: cannot exhaust the server's descriptors, and an honest client, whose hello takes milliseconds, still gets in).
+MAX_PENDING = 32
+#: A client that has not taken a message for this long is disconnected, s (a stalled reader must not hold the seat).
+SEND_TIMEOUT_S = 10.0
+
 
 class Outbox:
     """Messages waiting for a client, oldest first; bounded (the oldest go first when full, counted)."""
@@ -83,8 +91,12 @@ class RecordServer:
         self.stop = threading.Event()
         self.outbox = Outbox(int(args.backlog * 400))  # ~60 IM3D + 120 OptiTrack messages/s, with margin
         self.meters = {"im3d": RateMeter(), "optitrack": RateMeter()}
-        self.counters = {"refused": 0, "clients": 0, "optitrack_invalid": 0}
+        self.counters = {"refused": 0, "clients": 0, "optitrack_invalid": 0, "refused_busy": 0, "accept_errors": 0,
+                         "hello_failures": 0, "im3d_errors": 0}
         self.client: wire.Connection | None = None
+        self._client_lock = threading.Lock()
+        self._pending: collections.OrderedDict = collections.OrderedDict()  # socket -> None, oldest first
+        self._pending_lock = threading.Lock()
         self.im3d = None
         self.optitrack = None
         self.session = {"server_version": wire.VERSION, "im3d": args.im3d, "optitrack": args.optitrack,
@@ -100,7 +112,14 @@ class RecordServer:
         if not self.im3d.open(self.stop.is_set):
             return
         while not self.stop.is_set():
-            for sample in self.im3d.read(self.stop.is_set):
+            try:
+                samples = self.im3d.read(self.stop.is_set)
+            except Exception as err:  # noqa: BLE001 - one bad frame or read must not end the IM3D stream
+                self.counters["im3d_errors"] += 1
+                log.warning(f"IM3D read failed ({err!r}); going on")
+                time.sleep(0.01)
+                continue
+            for sample in samples:
                 self.meters["im3d"].count += 1
                 message = {"type": "im3d", "arrival": sample.arrival_s, "device_t": sample.device_time_s,
                            "seq": sample.sequence, "v": wire.pack_voltages(sample.voltages)}
@@ -141,25 +160,39 @@ class RecordServer:
 
     # -- the client --------------------------------------------------------------------------------------------
     def serve_client(self, sock: socket.socket, peer) -> None:
+        """One connection: its hello within HELLO_DEADLINE_S, then (if it is the client) its pings until it leaves.
+
+        Holds one of MAX_PENDING slots until authenticated; anything it sends
+        that is not a valid hello, or any error, closes it without harming the server.
+        """
         conn = wire.Connection(sock)
-        sock.settimeout(5.0)
         try:
-            hello = conn.receive()
-        except (OSError, wire.WireError) as err:
-            log.info(f"{peer}: no valid hello ({err})")
-            conn.close()
+            hello = self._receive_hello(sock, conn, peer)
+        finally:
+            with self._pending_lock:
+                self._pending.pop(sock, None)
+        if hello is None:
             return
-        if hello is None or hello.get("type") != "hello" or not wire.token_matches(hello.get("token"), self.args.token):
+        if hello.get("type") != "hello" or not wire.token_matches(hello.get("token"), self.args.token):
             self.counters["refused"] += 1
             log.info(f"refused {peer[0]}:{peer[1]}: bad token")
             self._refuse(conn, "bad token")
             return
-        if self.client is not None:
+        with self._client_lock:  # check and take the seat at once: two clients must never both be welcomed
+            if self.client is not None:
+                busy = True
+            else:
+                busy = False
+                self.client = conn
+        if busy:
             self._refuse(conn, "another client is connected")
             return
-        sock.settimeout(None)
-        conn.send({"type": "welcome", "session": self.session})
-        self.client = conn
+        sock.settimeout(SEND_TIMEOUT_S)
+        try:
+            conn.send({"type": "welcome", "session": self.session})
+        except OSError:
+            self._leave(conn, peer)
+            return
         self.counters["clients"] += 1
         log.info(f"client {peer[0]}:{peer[1]} connected")
         try:
@@ -171,8 +204,33 @@ class RecordServer:
                     conn.send({"type": "pong", "t0": message.get("t0"), "ts": self.clock.now()})
         except (OSError, wire.WireError):
             pass
-        if self.client is conn:
-            self.client = None
+        self._leave(conn, peer)
+
+    def _receive_hello(self, sock: socket.socket, conn: wire.Connection, peer) -> dict | None:
+        """The hello, or None (connection closed, counted) if none arrives whole within the deadline."""
+        sock.settimeout(HELLO_DEADLINE_S)
+        # The deadline covers the whole hello, not each read: a client trickling one byte every few seconds
+        # is cut off when the timer shuts the socket down.
+        timer = threading.Timer(HELLO_DEADLINE_S, lambda: _shutdown(sock))
+        timer.daemon = True
+        timer.start()
+        try:
+            hello = conn.receive(limit=wire.MAX_HELLO)
+            if hello is None:
+                raise wire.WireError("closed before a hello")
+            return hello
+        except Exception as err:  # noqa: BLE001 - whatever a stranger sends ends only its own connection
+            self.counters["hello_failures"] += 1
+            log.debug(f"{peer}: no valid hello ({err!r})")
+            conn.close()
+            return None
+        finally:
+            timer.cancel()
+
+    def _leave(self, conn: wire.Connection, peer) -> None:
+        with self._client_lock:
+            if self.client is conn:
+                self.client = None
         conn.close()
         log.info(f"client {peer[0]}:{peer[1]} left")
 
@@ -198,10 +256,12 @@ class RecordServer:
                 continue
             try:
                 conn.send(message)
-            except OSError:
+            except OSError:  # gone, or stalled past SEND_TIMEOUT_S: the seat is freed, the message kept
                 self.outbox.put_back(message)
-                if self.client is conn:
-                    self.client = None
+                with self._client_lock:
+                    if self.client is conn:
+                        self.client = None
+                conn.close()
 
     def status(self) -> str:
         im3d = self.im3d.counters.as_dict() if self.im3d else {}
@@ -227,9 +287,22 @@ class RecordServer:
             while not self.stop.is_set():
                 try:
                     sock, peer = listener.accept()
-                    threading.Thread(target=self.serve_client, args=(sock, peer), daemon=True).start()
                 except socket.timeout:
-                    pass
+                    sock = None
+                except OSError as err:  # out of file descriptors, or the like: wait a moment and go on
+                    self.counters["accept_errors"] += 1
+                    if self.counters["accept_errors"] in (1, 10, 100, 1000):
+                        log.warning(f"accept failed ({err}); {self.counters['accept_errors']} times so far")
+                    time.sleep(0.05)
+                    sock = None
+                if sock is not None:
+                    with self._pending_lock:
+                        if len(self._pending) >= MAX_PENDING:
+                            oldest, _ = self._pending.popitem(last=False)
+                            self.counters["refused_busy"] += 1
+                            _shutdown(oldest)  # its thread sees the connection end and closes it
+                        self._pending[sock] = None
+                    threading.Thread(target=self.serve_client, args=(sock, peer), daemon=True).start()
                 if self.args.status and time.monotonic() - last_status >= self.args.status:
                     log.info(f"{self.status()}")
                     last_status = time.monotonic()
@@ -251,6 +324,13 @@ class RecordServer:
         listener.close()
         log.info(f"done {json.dumps(self.counters)}")
         return 0
+
+
+def _shutdown(sock: socket.socket) -> None:
+    try:
+        sock.shutdown(socket.SHUT_RDWR)
+    except OSError:
+        pass
 
 
 def resolve_token(token: str | None, token_file: str | None, env: dict) -> tuple[str, bool]:

@@ -45,14 +45,18 @@ def _read_exact(stream, n: int) -> bytes | None:
     return data
 
 
-def read_message(stream) -> dict | None:
-    """The next message from a buffered socket file, or None at a clean end of stream."""
+#: Largest hello a client may send before it has authenticated, bytes.
+MAX_HELLO = 4096
+
+
+def read_message(stream, limit: int = MAX_MESSAGE) -> dict | None:
+    """The next message from a buffered socket file, or None at a clean end of stream (at most ``limit`` bytes)."""
     head = _read_exact(stream, _LENGTH.size)
     if head is None:
         return None
     (length,) = _LENGTH.unpack(head)
-    if length > MAX_MESSAGE:
-        raise WireError(f"message of {length} bytes announced (limit {MAX_MESSAGE}): not a maghand recorder stream")
+    if length > limit:
+        raise WireError(f"message of {length} bytes announced (limit {limit}): not a maghand recorder stream")
     body = _read_exact(stream, length)
     if body is None:
         raise WireError("connection closed after a message header")
@@ -60,6 +64,8 @@ def read_message(stream) -> dict | None:
         message = json.loads(body)
     except (UnicodeDecodeError, json.JSONDecodeError) as err:
         raise WireError(f"message is not JSON ({err})") from None
+    except RecursionError:
+        raise WireError("message nested too deeply") from None
     if not isinstance(message, dict) or "type" not in message:
         raise WireError("message without a 'type'")
     return message
@@ -96,8 +102,8 @@ class Connection:
         with self._lock:
             self.sock.sendall(data)
 
-    def receive(self) -> dict | None:
-        return read_message(self.reader)
+    def receive(self, limit: int = MAX_MESSAGE) -> dict | None:
+        return read_message(self.reader, limit)
 
     def close(self) -> None:
         """Shut the socket down first: that wakes a thread blocked in receive(), which holds the reader's lock."""

@@ -1,0 +1,110 @@
+"""The record server under hostile and clumsy clients: floods, trickles, deep JSON, simultaneous clients."""
+
+import resource
+import socket
+import struct
+import threading
+import time
+
+import pytest
+
+from maghand.record import wire
+from maghand.record.rig import TOKEN, read_port, start
+
+
+def lower_file_limit():
+    resource.setrlimit(resource.RLIMIT_NOFILE, (256, 256))
+
+
+@pytest.fixture()
+def server():
+    proc = start(["-m", "maghand.record", "server", "--im3d", "socket://127.0.0.1:9", "--optitrack", "127.0.0.1:9",
+                  "--port", "0", "--token", TOKEN, "--status", "0"], stderr=open("/dev/null", "w"),
+                 preexec_fn=lower_file_limit)
+    port = int(read_port(proc))
+    yield proc, port
+    proc.terminate()
+    proc.wait(timeout=10)
+
+
+def hello(port, token=TOKEN, timeout=10):
+    sock = socket.create_connection(("127.0.0.1", port), timeout=timeout)
+    conn = wire.Connection(sock)
+    conn.send({"type": "hello", "version": wire.VERSION, "token": token})
+    return conn, conn.receive()
+
+
+def test_300_idle_connections_do_not_stop_an_honest_client(server):
+    """With 256 file descriptors, 300 connections that never say hello made the server exit (EMFILE in accept)."""
+    proc, port = server
+    idle = []
+    for _ in range(300):
+        try:
+            idle.append(socket.create_connection(("127.0.0.1", port), timeout=5))
+        except OSError:
+            break
+    conn, answer = hello(port)
+    assert answer["type"] == "welcome"
+    conn.send({"type": "ping", "t0": 1.0})
+    assert conn.receive()["type"] == "pong"
+    assert proc.poll() is None, "the server is still running"
+    conn.close()
+    for s in idle:
+        s.close()
+
+
+def test_a_trickling_hello_is_cut_off_at_the_deadline(server):
+    _, port = server
+    sock = socket.create_connection(("127.0.0.1", port), timeout=15)
+    started = time.monotonic()
+    closed_after = None
+    for _ in range(12):  # one byte per second: every read succeeds, the whole hello never arrives
+        try:
+            sock.sendall(b"\x00")
+            if sock.recv(1, socket.MSG_DONTWAIT) == b"":
+                closed_after = time.monotonic() - started
+                break
+        except BlockingIOError:
+            pass
+        except OSError:
+            closed_after = time.monotonic() - started
+            break
+        time.sleep(1.0)
+    sock.close()
+    assert closed_after is not None and closed_after < 8.0
+
+
+def test_deeply_nested_json_hello_closes_that_connection_only(server):
+    proc, port = server
+    body = ("[" * 2000 + "]" * 2000).encode()  # valid JSON, nested past the parser's recursion limit
+    with socket.create_connection(("127.0.0.1", port), timeout=10) as sock:
+        sock.sendall(struct.pack("<I", len(body)) + body)
+        assert sock.recv(100) == b""  # closed, nothing said
+    conn, answer = hello(port)
+    assert answer["type"] == "welcome" and proc.poll() is None
+    conn.close()
+
+
+def test_two_clients_at_the_same_moment_one_is_welcomed(server):
+    _, port = server
+    for _ in range(10):
+        answers, conns = [], []
+        barrier = threading.Barrier(2)
+
+        def knock():
+            sock = socket.create_connection(("127.0.0.1", port), timeout=10)
+            conn = wire.Connection(sock)
+            barrier.wait()
+            conn.send({"type": "hello", "version": wire.VERSION, "token": TOKEN})
+            answers.append(conn.receive()["type"])
+            conns.append(conn)
+
+        threads = [threading.Thread(target=knock) for _ in range(2)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        assert sorted(answers) == ["refused", "welcome"]
+        for c in conns:
+            c.close()
+        time.sleep(0.1)  # the seat is free again before the next trial
