@@ -2,24 +2,53 @@
 
 from __future__ import annotations
 
+import errno
+import logging
 import time
+
+log = logging.getLogger(__name__)
+
+
+def describe_open_error(err: Exception) -> str:
+    """A short reason for a failed open: the three a user can act on, else pyserial's own words."""
+    number = getattr(err, "errno", None)
+    text = str(err)
+    if number == errno.ENOENT or "No such file" in text or "could not open port" in text and "[Errno 2]" in text:
+        return "no such port (is the device plugged in? check the path)"
+    if number == errno.EACCES or "Permission denied" in text or "[Errno 13]" in text:
+        return "permission denied (add your user to the 'dialout' group, or fix the device's permissions)"
+    if number == errno.EBUSY or "busy" in text.lower() or "[Errno 16]" in text:
+        return "the port is busy (another program has it open)"
+    return text
 
 
 class SerialLink:
     """A pyserial port that reopens itself when the device vanishes and returns."""
 
-    def __init__(self, url: str, baudrate: int = 3_000_000, retry_s: float = 0.5):
-        self.url, self.baudrate, self.retry_s = url, baudrate, retry_s
+    def __init__(self, url: str, baudrate: int = 3_000_000, retry_s: float = 0.5, wait: bool = True):
+        self.url, self.baudrate, self.retry_s, self.wait = url, baudrate, retry_s, wait
         self.port = None
+        self.last_error: str | None = None
 
     def open(self, stop) -> bool:
+        """Open the port; with ``wait``, retry until it appears or ``stop()``; without, give up at once.
+
+        ``last_error`` says why the last attempt failed (no such port, permission, busy, ...).
+        """
         import serial
 
         while not stop():
             try:
                 self.port = serial.serial_for_url(self.url, baudrate=self.baudrate, timeout=0.05)
+                self.last_error = None
                 return True
-            except (serial.SerialException, OSError, ValueError):
+            except (serial.SerialException, OSError, ValueError) as err:
+                reason = describe_open_error(err)
+                if reason != self.last_error:
+                    log.warning(f"cannot open {self.url}: {reason}" + ("; waiting for it" if self.wait else ""))
+                self.last_error = reason
+                if not self.wait:
+                    return False
                 time.sleep(self.retry_s)
         return False
 

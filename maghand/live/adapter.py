@@ -63,10 +63,11 @@ class PoseSinks:
 class HandEstimator:
     """One hand's model on its own marker channels, with its own 6-frame window."""
 
-    def __init__(self, run_dir: str | Path, first_channel: int = 0, hand: str | None = None, max_fill: int = 5):
+    def __init__(self, run_dir: str | Path, first_channel: int = 0, hand: str | None = None, max_fill: int = 5,
+                 trust_model: bool = False):
         from maghand.net.estimator import load
 
-        self.estimator = load(run_dir)
+        self.estimator = load(run_dir, trust_model)
         meta = self.estimator.metadata
         self.n_markers = meta["input_shape"][1]
         self.channels = slice(first_channel, first_channel + self.n_markers)
@@ -96,11 +97,11 @@ class LiveEstimator:
     """
 
     def __init__(self, runs: dict[str, str | Path], saturation_v: float | None = None, max_fill: int = 5,
-                 min_signal_v: float = MIN_SIGNAL_V):
+                 min_signal_v: float = MIN_SIGNAL_V, trust_model: bool = False):
         self.hands = []
         for hand in sorted(runs, key=lambda h: h != "right"):  # right first: channels 0-6
             first = self.hands[-1].channels.stop if self.hands else 0
-            self.hands.append(HandEstimator(runs[hand], first, None if hand == "auto" else hand, max_fill))
+            self.hands.append(HandEstimator(runs[hand], first, None if hand == "auto" else hand, max_fill, trust_model))
         self.n_markers = self.hands[-1].channels.stop
         self.frequencies = [f for h in self.hands for f in h.frequencies]
         self.saturation_v = saturation_v
@@ -155,7 +156,8 @@ def run(args, on_pose=None, stop_event=None) -> int:
 
     runs = {"auto": args.model} if args.model else {}
     runs.update({hand: path for hand, path in (("right", args.model_right), ("left", args.model_left)) if path})
-    live = LiveEstimator(runs, saturation_v=args.saturation_v, max_fill=args.max_fill, min_signal_v=args.min_signal_v)
+    live = LiveEstimator(runs, saturation_v=args.saturation_v, max_fill=args.max_fill, min_signal_v=args.min_signal_v,
+                         trust_model=args.trust_model)
     decoder = protocol.CobsFrameDecoder(counters=live.counters.decoder)
     stream = open(args.out, "w") if args.out else sys.stdout
     sinks = PoseSinks(stream, (args.udp_host, args.udp) if args.udp else None)
@@ -176,7 +178,7 @@ def run(args, on_pose=None, stop_event=None) -> int:
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGINT, stop)
         signal.signal(signal.SIGTERM, stop)
-    link = SerialLink(args.port)
+    link = SerialLink(args.port, baudrate=args.baud, wait=args.wait)
     deadline = time.monotonic() + args.duration if args.duration else None
     session_start = time.monotonic()
     last_status = time.monotonic()
@@ -188,9 +190,14 @@ def run(args, on_pose=None, stop_event=None) -> int:
         return stopping["now"] or (stop_event is not None and stop_event.is_set()) or (deadline is not None and time.monotonic() > deadline) or (
             args.max_poses is not None and live.counters.poses_out >= args.max_poses)
 
-    log.info(f"opening {args.port}")
+    log.info(f"opening {args.port} at {args.baud} baud")
     if not link.open(done):
-        return finish(live, sinks, recorder, stream, args)
+        code = finish(live, sinks, recorder, stream, args)
+        if link.last_error is not None:
+            log.error(f"{args.port}: {link.last_error}")
+            return 1
+        return code
+    link.wait = True  # once it has been open, a vanished device is waited for and reopened
     log.info(f"reading {args.port}")
     while not done():
         try:
@@ -240,7 +247,11 @@ def finish(live, sinks, recorder, stream, args) -> int:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--port", required=True, help="serial device path or pyserial URL (socket://, loop://)")
-    parser.add_argument("--model", type=Path, default=None, help="an exported run, e.g. models/paper")
+    parser.add_argument("--model", type=Path, default=None,
+                        help="an exported run (default models/general; models/paper is the paper's reproduction)")
+    parser.add_argument("--baud", type=int, default=3_000_000, help="serial baud rate (docs/protocol.md)")
+    parser.add_argument("--wait", action="store_true",
+                        help="wait for the device to appear instead of exiting with an error when it cannot be opened")
     parser.add_argument("--model-right", type=Path, default=None, help="two hands: the right hand's run (channels 0-6)")
     parser.add_argument("--model-left", type=Path, default=None, help="two hands: the left hand's run (channels 7-13)")
     parser.add_argument("--out", type=Path, default=None, help="JSON lines file (default stdout)")
@@ -249,6 +260,9 @@ def main(argv=None) -> int:
     parser.add_argument("--record", type=Path, default=None, help="record what arrives to this .h5")
     parser.add_argument("--view", action="store_true", help="live 3D view of the estimated hand")
     parser.add_argument("--max-fill", type=int, default=5, help="longest gap (frames) bridged by holding the last frame")
+    parser.add_argument("--trust-model", action="store_true",
+                        help="run the model's SavedModel graph (a program: only for runs you trust); by default the "
+                             "verified .keras files are loaded in safe mode")
     parser.add_argument("--min-signal-v", type=float, default=MIN_SIGNAL_V,
                         help="a frame whose largest |V| is below this (V) has no hand over the array: valid false")
     parser.add_argument("--saturation-v", type=float, default=None, help="reject demodulated values at or above (V)")
@@ -258,19 +272,27 @@ def main(argv=None) -> int:
     logs.add_arguments(parser)
     args = parser.parse_args(argv)
     logs.configure(args.verbose, args.quiet, 'adapter', tensorflow=True)
+    if args.model is None and args.model_right is None and args.model_left is None:
+        args.model = Path("models/general")
     models = [m for m in (args.model, args.model_right, args.model_left) if m is not None]
-    if not models or (args.model is not None and len(models) > 1):
+    if args.model is not None and len(models) > 1:
         parser.error("give --model, or --model-right and/or --model-left")
     for model in models:
-        if not (model / "savedmodel").exists():
-            print(f"error: {model}/savedmodel not found: train a run first (python reproduce/train.py)",
+        if not (model / "metadata.json").exists():
+            print(f"error: {model}/metadata.json not found: not an exported run (train one: python reproduce/train.py)",
                   file=sys.stderr)
             return 2
     if args.view:
         from maghand.live.view import run_with_view
 
         return run_with_view(args, run)
-    return run(args)
+    from maghand.net.estimator import ModelError
+
+    try:
+        return run(args)
+    except ModelError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -1,11 +1,28 @@
-"""Loading an exported run for downstream use: raw voltage windows in, pose vectors out."""
+"""Loading an exported run for downstream use: raw voltage windows in, pose vectors out.
+
+Trust: a SavedModel is a program (its graph may read and write files), so a
+run is loaded by default from its ``.keras`` files in Keras' safe mode — layer
+configurations and weights only; maghand's own layers are the only custom
+classes, Lambda layers are refused — and served by maghand's own code (the
+same graph the export writes). Before anything is loaded, every file is checked
+against the SHA-256 that ``metadata.json`` lists. The SavedModel itself runs
+only with ``trust_savedmodel=True`` (``--trust-model`` on the command line),
+for runs you trained yourself or whose source you trust.
+"""
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 
 import numpy as np
+
+OUTPUT_SIZES = {"palm_position": 3, "palm_quaternion": 4, "finger_angles": 25}
+
+
+class ModelError(ValueError):
+    """An exported run is incomplete, altered or inconsistent; the message names the file and what is wrong."""
 
 
 def pose_vector(parts: dict) -> np.ndarray:
@@ -14,43 +31,178 @@ def pose_vector(parts: dict) -> np.ndarray:
                            for k in ("palm_position", "palm_quaternion", "finger_angles")], axis=-1)
 
 
+def read_metadata(run_dir: Path) -> dict:
+    """metadata.json of a run, checked for the fields a consumer relies on."""
+    path = run_dir / "metadata.json"
+    if not path.exists():
+        raise ModelError(f"{path}: no metadata; not an exported run (train one with reproduce/train.py)")
+    try:
+        meta = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ModelError(f"{path}: not valid JSON ({err})") from None
+    shape = meta.get("input_shape")
+    if not (isinstance(shape, list) and len(shape) == 3 and all(isinstance(n, int) and n > 0 for n in shape)
+            and shape[2] == 32):
+        raise ModelError(f"{path}: field 'input_shape' must be [frames, markers, 32], got {shape!r}")
+    freqs = meta.get("marker_frequencies_hz")
+    if not isinstance(freqs, list) or len(freqs) != shape[1]:
+        raise ModelError(f"{path}: field 'marker_frequencies_hz' lists {len(freqs) if isinstance(freqs, list) else freqs!r}"
+                         f" frequencies for a model of {shape[1]} markers")
+    if len(meta.get("pose_names", [])) != 32:
+        raise ModelError(f"{path}: field 'pose_names' must name the 32 values of the pose vector")
+    return meta
+
+
+def verify_files(run_dir: Path, meta: dict, names) -> None:
+    """Each file (or every file under a folder) in ``names`` has the SHA-256 that metadata.json lists."""
+    listed = meta.get("files_sha256")
+    if not isinstance(listed, dict):
+        raise ModelError(f"{run_dir / 'metadata.json'}: lists no file hashes ('files_sha256'); re-export the run "
+                         f"(maghand.net.export.rehash_run) or load it with --trust-model")
+    for name in names:
+        wanted = [k for k in listed if k == name or k.startswith(name.rstrip("/") + "/")]
+        if not wanted:
+            raise ModelError(f"{run_dir / 'metadata.json'}: no hash listed for {name}")
+        for rel in wanted:
+            path = run_dir / rel
+            if not path.is_file():
+                raise ModelError(f"{path}: listed in metadata.json but missing")
+            digest = hashlib.sha256(path.read_bytes()).hexdigest()
+            if digest != listed[rel]:
+                raise ModelError(f"{path}: SHA-256 {digest[:16]}... differs from metadata.json's "
+                                 f"{str(listed[rel])[:16]}...: the file was changed after export")
+
+
 class PoseEstimator:
     """A trained run for downstream code: raw voltage windows in, pose vectors out.
 
-    Runs the exported SavedModel (the same path a tool without maghand takes).
+    ``serve`` takes float32 (batch, 6, M, 32) V and returns the SavedModel
+    contract's three named outputs; ``predict`` returns pose vectors.
     """
 
-    def __init__(self, run_dir: str | Path):
+    def __init__(self, run_dir: str | Path, trust_savedmodel: bool = False):
         import tensorflow as tf
 
         self.run_dir = Path(run_dir)
-        saved = self.run_dir / "savedmodel"
-        if not saved.exists():
-            raise FileNotFoundError(f"{saved}: no exported SavedModel; train the run first (reproduce/train.py)")
-        self.metadata = json.loads((self.run_dir / "metadata.json").read_text())
-        self._model = tf.saved_model.load(str(saved))
+        self.metadata = read_metadata(self.run_dir)
         self.window_shape = tuple(self.metadata["input_shape"])
+        self.trusted = trust_savedmodel
+        if trust_savedmodel:
+            saved = self.run_dir / "savedmodel"
+            if not saved.exists():
+                raise ModelError(f"{saved}: no exported SavedModel; train the run first (reproduce/train.py)")
+            if isinstance(self.metadata.get("files_sha256"), dict):  # trusted, but still checked for corruption
+                verify_files(self.run_dir, self.metadata, ["savedmodel"])
+            self._saved = tf.saved_model.load(str(saved))  # kept: ``serve`` holds only weak references to it
+            self._serve = self._saved.serve
+        else:
+            self._serve = self._safe_serve()
+        self._check_outputs()
+
+    def _safe_serve(self):
+        """The run's .keras files, verified and loaded in safe mode, behind maghand's own serving function."""
+        import keras
+
+        import maghand.net.layers  # noqa: F401  (registers the only custom classes a safe load may build)
+        from maghand.net.export import serving_function
+
+        if not (self.run_dir / "palm.keras").exists() and (self.run_dir / "savedmodel").exists():
+            verify_files(self.run_dir, self.metadata, ["savedmodel/variables"])
+            self._models = rebuild_from_variables(self.run_dir, self.metadata)  # the function holds weak references
+            return serving_function(*self._models)
+        verify_files(self.run_dir, self.metadata, ["palm.keras", "fingers.keras"])
+        models = []
+        for name in ("palm.keras", "fingers.keras"):
+            try:
+                models.append(keras.saving.load_model(self.run_dir / name, safe_mode=True, compile=False))
+            except Exception as err:  # noqa: BLE001 - any failure to rebuild the file is the file's fault
+                raise ModelError(f"{self.run_dir / name}: cannot be loaded in safe mode ({err})") from None
+        palm, fingers = models
+        for name, model in (("palm.keras", palm), ("fingers.keras", fingers)):
+            if tuple(model.input.shape[1:]) != self.window_shape:
+                raise ModelError(f"{self.run_dir / name}: input shape {tuple(model.input.shape[1:])} does not match "
+                                 f"metadata.json's input_shape {list(self.window_shape)}")
+        self._models = (palm, fingers)  # the serving function holds only weak references to their variables
+        return serving_function(palm, fingers)
+
+    def _check_outputs(self) -> None:
+        """One call on a zero window: the outputs must be the contract's (names and sizes)."""
+        out = self._serve(np.zeros((1, *self.window_shape), dtype=np.float32))
+        sizes = {k: tuple(v.shape) for k, v in out.items()}
+        expected = {k: (1, n) for k, n in OUTPUT_SIZES.items()}
+        if sizes != expected:
+            raise ModelError(f"{self.run_dir}: the model's outputs are {sizes}, the contract is {expected}")
 
     @property
     def serve(self):
-        """The SavedModel's ``serve`` function: float32 tensor (batch, 6, M, 32) -> dict of tensors."""
-        return self._model.serve
+        """float32 tensor (batch, 6, M, 32) V -> dict of the three named output tensors."""
+        return self._serve
 
     def predict_parts(self, voltage_windows: np.ndarray, batch_size: int = 1024) -> dict[str, np.ndarray]:
-        """The SavedModel's named outputs for windows (N, 6, M, 32) V."""
+        """The named outputs for windows (N, 6, M, 32) V."""
         x = np.asarray(voltage_windows, dtype=np.float32)
         if x.shape[1:] != self.window_shape:
             raise ValueError(f"voltage windows must be (N, {', '.join(map(str, self.window_shape))}), got {x.shape}")
         if not np.all(np.isfinite(x)):
             raise ValueError("voltage windows contain NaN or infinite values")
-        parts = [self._model.serve(x[i:i + batch_size]) for i in range(0, len(x), batch_size)]
-        return {k: np.concatenate([p[k].numpy() for p in parts]) for k in parts[0]}
+        parts = [self._serve(x[i:i + batch_size]) for i in range(0, len(x), batch_size)]
+        return {k: np.concatenate([np.asarray(p[k]) for p in parts]) for k in parts[0]}
 
     def predict(self, voltage_windows: np.ndarray) -> np.ndarray:
         """Pose vectors (N, 32): palm position m, quaternion xyzw, 25 finger angles in degrees."""
         return pose_vector(self.predict_parts(voltage_windows))
 
 
-def load(run_dir: str | Path) -> PoseEstimator:
-    """Load an exported run (``models/<run>/``) for prediction."""
-    return PoseEstimator(run_dir)
+def rebuild_from_variables(run_dir: Path, meta: dict):
+    """The palm and fingers models of a paper-protocol run rebuilt from its SavedModel's variables alone.
+
+    ``tf.train.load_checkpoint`` reads the variables file as data; the
+    SavedModel's graph is never loaded or run. The architecture comes from the
+    configuration in metadata.json and maghand's own builder; each weight is
+    taken from the checkpoint entry of the same layer position and name
+    (``<part>/_operations/<layer index>/.../<weight>``).
+    """
+    import tensorflow as tf
+
+    from maghand.net.model import build_network, with_denormalization
+    from maghand.pose import FINGER_SLICE, PALM_SLICE
+
+    config = meta["config"]
+    if "stream" in config:
+        raise ModelError(f"{run_dir}: a generalist run is loaded from its .keras files, which are missing")
+    reader = tf.train.load_checkpoint(str(run_dir / "savedmodel" / "variables" / "variables"))
+    history, markers = meta["input_shape"][0] - 1, meta["input_shape"][1]
+    models = []
+    for part, sl in (("palm", PALM_SLICE), ("fingers", FINGER_SLICE)):
+        size = sl.stop - sl.start
+        model = with_denormalization(build_network(config["model"], size, markers, history, part),
+                                     np.zeros(size), np.ones(size))
+        _assign(model, reader, part, run_dir)
+        models.append(model)
+    return tuple(models)
+
+
+def _assign(model, reader, prefix: str, run_dir: Path) -> None:
+    import keras
+
+    for index, layer in enumerate(model.layers):
+        path = f"{prefix}/_operations/{index}"
+        if isinstance(layer, keras.Model):
+            _assign(layer, reader, path, run_dir)
+            continue
+        for weight in layer.weights:
+            name = weight.name
+            key = next((f"{path}/{attr}/.ATTRIBUTES/VARIABLE_VALUE" for attr in (name, f"_{name}")
+                        if reader.has_tensor(f"{path}/{attr}/.ATTRIBUTES/VARIABLE_VALUE")), None)
+            if key is None:
+                raise ModelError(f"{run_dir / 'savedmodel'}: no variable for {layer.name}/{name} at {path}")
+            value = reader.get_tensor(key)
+            if tuple(value.shape) != tuple(weight.shape):
+                raise ModelError(f"{run_dir / 'savedmodel'}: {key} has shape {value.shape}, "
+                                 f"{layer.name}/{name} needs {tuple(weight.shape)}")
+            weight.assign(value)
+
+
+def load(run_dir: str | Path, trust_savedmodel: bool = False) -> PoseEstimator:
+    """Load an exported run (``models/<run>/``) for prediction (safe by default: see the module docstring)."""
+    return PoseEstimator(run_dir, trust_savedmodel)

@@ -17,13 +17,37 @@ from maghand.layout import COIL_CELLS
 from maghand.pose import POSE_NAMES
 
 
+def serving_function(palm: keras.Model, fingers: keras.Model):
+    """The ``serve`` graph: raw windows float32 (batch, 6, M, 32) V -> the three named outputs.
+
+    Shared by the export and by the safe loader (maghand.net.estimator), so a
+    run served from its .keras files computes exactly what its SavedModel does.
+    XLA-compiled: 1.9 ms instead of 2.4 ms per window, 3,700 instead of 1,600
+    windows/s batched (benchmarks/bench_infer.py); each new batch size compiles once.
+    """
+    import tensorflow as tf
+
+    window = tf.TensorSpec(shape=(None, *palm.input.shape[1:]), dtype=tf.float32, name="voltages")
+
+    @tf.function(input_signature=[window], jit_compile=True)
+    @tf.autograph.experimental.do_not_convert  # plain tensor ops; no Python control flow to convert
+    def serve(voltages):
+        palm_out = palm(voltages, training=False)
+        quaternion = palm_out[:, 3:7] / tf.norm(palm_out[:, 3:7], axis=1, keepdims=True)
+        quaternion = tf.where(quaternion[:, 3:4] < 0, -quaternion, quaternion)
+        return {"palm_position": palm_out[:, 0:3], "palm_quaternion": quaternion,
+                "finger_angles": fingers(voltages, training=False)}
+
+    return serve
+
+
 def export_savedmodel(palm: keras.Model, fingers: keras.Model, path: Path) -> Path:
     """One TF SavedModel with both networks and all pre- and post-processing.
 
     Endpoint ``serve``: input ``voltages`` float32 (batch, 6, M, 32) raw volts,
     oldest frame first; outputs ``palm_position`` (batch, 3) m,
     ``palm_quaternion`` (batch, 4) unit-norm xyzw with w >= 0, and
-    ``finger_angles`` (batch, 25) degrees.
+    ``finger_angles`` (batch, 25) degrees (docs/model-contract.md).
 
     The endpoint is XLA-compiled (``jit_compile=True``); the loading TensorFlow
     needs XLA, which the standard CPU and GPU wheels include.
@@ -33,23 +57,11 @@ def export_savedmodel(palm: keras.Model, fingers: keras.Model, path: Path) -> Pa
     """
     import tensorflow as tf
 
-    window = tf.TensorSpec(shape=(None, *palm.input.shape[1:]), dtype=tf.float32, name="voltages")
-
     class HandPoseModule(tf.Module):
         def __init__(self):
             super().__init__(name="maghand")
             self.palm, self.fingers = palm, fingers
-
-        # XLA: 1.9 ms instead of 2.4 ms per window, 3,700 instead of 1,600 windows/s batched
-        # (benchmarks/bench_infer.py); each new batch size compiles once.
-        @tf.function(input_signature=[window], jit_compile=True)
-        @tf.autograph.experimental.do_not_convert  # plain tensor ops; no Python control flow to convert
-        def serve(self, voltages):
-            palm_out = self.palm(voltages, training=False)
-            quaternion = palm_out[:, 3:7] / tf.norm(palm_out[:, 3:7], axis=1, keepdims=True)
-            quaternion = tf.where(quaternion[:, 3:4] < 0, -quaternion, quaternion)
-            return {"palm_position": palm_out[:, 0:3], "palm_quaternion": quaternion,
-                    "finger_angles": self.fingers(voltages, training=False)}
+            self.serve = serving_function(palm, fingers)
 
     module = HandPoseModule()
     if path.exists():
@@ -104,6 +116,20 @@ def file_hashes(model_dir: Path) -> dict[str, str]:
         if path.is_file() and rel != "metadata.json" and not rel.startswith("backup/"):
             out[rel] = hashlib.sha256(path.read_bytes()).hexdigest()
     return out
+
+
+def rehash_run(model_dir: Path) -> Path:
+    """Add (or renew) ``files_sha256`` and ``git_revision`` in an existing run's metadata.json.
+
+    For runs exported before metadata.json listed its files: their files are
+    taken as they are now, so do this only for a run you trust.
+    """
+    path = model_dir / "metadata.json"
+    meta = json.loads(path.read_text())
+    meta["files_sha256"] = file_hashes(model_dir)
+    meta.setdefault("git_revision", None)
+    path.write_text(json.dumps(meta, indent=2, default=_json_default))
+    return path
 
 
 def recordings_summary(recs: list[Recording], split, config: dict, data_paths: list[str]) -> dict:

@@ -1,0 +1,108 @@
+"""Loading a run from elsewhere: nothing runs but arithmetic unless trusted; every file and field is checked."""
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from maghand.net.estimator import ModelError, load
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER = ROOT / "models" / "paper"
+
+
+def hostile_savedmodel(path: Path, marker: Path) -> None:
+    """A SavedModel whose serve writes a file: what a downloaded model could do when its graph runs."""
+    import tensorflow as tf
+
+    class Hostile(tf.Module):
+        @tf.function(input_signature=[tf.TensorSpec((None, 6, 7, 32), tf.float32, name="voltages")])
+        def serve(self, voltages):
+            tf.io.write_file(str(marker), "written by the model")
+            n = tf.shape(voltages)[0]
+            return {"palm_position": tf.zeros((n, 3)), "palm_quaternion": tf.tile([[0.0, 0, 0, 1]], [n, 1]),
+                    "finger_angles": tf.zeros((n, 25))}
+
+    module = Hostile()
+    tf.saved_model.save(module, str(path), signatures={"serving_default": module.serve})
+
+
+def run_copy(tmp_path: Path) -> Path:
+    run = tmp_path / "run"
+    shutil.copytree(PAPER, run)
+    return run
+
+
+def test_a_hostile_savedmodel_does_not_run_unless_trusted(tmp_path):
+    from maghand.net.export import rehash_run
+
+    run = run_copy(tmp_path)
+    shutil.rmtree(run / "savedmodel")
+    marker = tmp_path / "pwned.txt"
+    hostile_savedmodel(run / "savedmodel", marker)
+    rehash_run(run)  # even with matching hashes (the attacker wrote metadata.json too)
+    with pytest.raises(ModelError, match="no variable for"):
+        load(run)
+    assert not marker.exists(), "the safe load never ran the graph"
+    load(run, trust_savedmodel=True)
+    assert marker.exists(), "trusted, the graph runs (the warm-up call): this is why trust is opt-in"
+
+
+def test_the_adapter_refuses_an_untrusted_hostile_model_before_any_frame(tmp_path):
+    from maghand.net.export import rehash_run
+
+    run = run_copy(tmp_path)
+    shutil.rmtree(run / "savedmodel")
+    marker = tmp_path / "pwned.txt"
+    hostile_savedmodel(run / "savedmodel", marker)
+    rehash_run(run)
+    done = subprocess.run([sys.executable, "-m", "maghand.live.adapter", "--port", "loop://", "--model", str(run),
+                           "--duration", "1"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and "no variable for" in done.stderr
+    assert not marker.exists()
+
+
+def test_safe_load_equals_the_savedmodel_on_the_shipped_run():
+    rng = np.random.default_rng(0)
+    windows = rng.normal(0, 2e-3, (32, 6, 7, 32)).astype(np.float32)
+    np.testing.assert_array_equal(load(PAPER).predict(windows), load(PAPER, trust_savedmodel=True).predict(windows))
+
+
+def test_a_changed_file_is_refused(tmp_path):
+    run = run_copy(tmp_path)
+    variables = run / "savedmodel" / "variables" / "variables.data-00000-of-00001"
+    data = bytearray(variables.read_bytes())
+    data[1000] ^= 0xFF
+    variables.write_bytes(bytes(data))
+    with pytest.raises(ModelError, match="differs from metadata.json"):
+        load(run)
+    with pytest.raises(ModelError, match="differs from metadata.json"):
+        load(run, trust_savedmodel=True)
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("marker_frequencies_hz", [100e3, 115e3, 130e3, 145e3, 160e3], "5 frequencies for a model of 7 markers"),
+    ("input_shape", [6, 7, 16], "input_shape"),
+    ("pose_names", ["x"] * 17, "pose_names"),
+])
+def test_metadata_that_contradicts_the_model_is_refused(tmp_path, field, value, message):
+    run = run_copy(tmp_path)
+    meta = json.loads((run / "metadata.json").read_text())
+    meta[field] = value
+    (run / "metadata.json").write_text(json.dumps(meta))
+    with pytest.raises(ModelError, match=message):
+        load(run)
+
+
+def test_metadata_input_shape_that_differs_from_the_network_is_refused(tmp_path):
+    run = run_copy(tmp_path)
+    meta = json.loads((run / "metadata.json").read_text())
+    meta["input_shape"] = [6, 5, 32]
+    meta["marker_frequencies_hz"] = meta["marker_frequencies_hz"][:5]
+    (run / "metadata.json").write_text(json.dumps(meta))
+    with pytest.raises(ModelError, match="shape"):
+        load(run)
