@@ -136,3 +136,34 @@ def test_view_mode_runs_headless(quick_run, tmp_path):
     emulator.wait(timeout=10)
     assert adapter.returncode == 0, err[-2000:]
     assert counters_of(err)["poses_out"] == 40
+
+
+def test_sigkill_after_an_idle_spell_loses_no_recorded_frame(quick_run, tmp_path):
+    """Frames that arrived before 3 s without frames are on disk when the adapter is killed (it used to flush
+    only when a frame arrived)."""
+    emulator, port = start_emulator("--frames", "60", "--rate", "60", "--pty")
+    rec_path = tmp_path / "live.h5"
+    adapter = start_adapter(port, quick_run["model_dir"], tmp_path / "poses.jsonl", "--record", str(rec_path))
+    emulator.stdin.write("go\n")
+    emulator.stdin.flush()
+    emulator.wait(timeout=30)
+    time.sleep(3.0)  # idle: no frames arrive
+    adapter.send_signal(signal.SIGKILL)
+    adapter.wait(timeout=10)
+    rec = recording.load(rec_path)
+    assert rec.n_frames == 60
+    np.testing.assert_array_equal(rec.extras["sequence"], np.arange(60))
+
+
+def test_records_are_strict_json_with_validity(quick_run, tmp_path):
+    poses, _, _ = run_link(quick_run["model_dir"], tmp_path, ["--pty"], frames=30)
+    assert all(isinstance(p["valid"], bool) and isinstance(p["warnings"], list) for p in poses)
+    raw = (tmp_path / "poses.jsonl").read_text()
+    assert "NaN" not in raw and "Infinity" not in raw
+
+
+def test_a_missing_port_is_an_error_not_a_silent_exit(quick_run):
+    done = subprocess.run([sys.executable, "-m", "maghand.live.adapter", "--port", "/dev/ttyNOPE9", "--model",
+                           str(quick_run["model_dir"]), "--duration", "3"], cwd=ROOT, capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 1 and "no such port" in done.stderr

@@ -31,6 +31,7 @@ class LiveCounters:
     rejected_shape: int = 0
     rejected_header: int = 0
     rejected_range: int = 0
+    clock_jumps: int = 0
     reconnects: int = 0
     decoder: protocol.DecoderCounters = field(default_factory=protocol.DecoderCounters)
 

@@ -108,6 +108,23 @@ class LiveEstimator:
         self.min_signal_v = min_signal_v
         self.counters = LiveCounters()
         self._rejected_since_accepted = 0
+        self._last_device: tuple[float, float] | None = None
+
+    #: A device clock that moves by more than this beyond the host's clock between two frames has jumped, s.
+    CLOCK_JUMP_S = 1.0
+
+    def _check_device_clock(self, frame: protocol.Frame, arrival_s: float) -> None:
+        """Count and warn when the device clock runs backwards or jumps (a reset, a glitch): the records keep the
+        device's values, so a consumer that orders by ``device_time_us`` must know."""
+        last = self._last_device
+        self._last_device = (frame.device_time_us * 1e-6, arrival_s)
+        if last is None:
+            return
+        device_step, host_step = frame.device_time_us * 1e-6 - last[0], arrival_s - last[1]
+        if device_step < 0 or abs(device_step - host_step) > self.CLOCK_JUMP_S:
+            self.counters.clock_jumps += 1
+            log.warning(f"frame {frame.sequence}: device clock moved {device_step:+.3f} s while {host_step:.3f} s "
+                        f"passed here ({'backwards' if device_step < 0 else 'a jump'}); re-anchored")
 
     @property
     def metadata(self) -> dict:
@@ -120,6 +137,7 @@ class LiveEstimator:
     def process(self, frame: protocol.Frame, arrival_s: float) -> tuple[list[dict], np.ndarray, np.ndarray] | None:
         """Pose records (one per hand), the frame's voltages and the estimates (hands x 32); None if rejected."""
         self.counters.frames_in += 1
+        self._check_device_clock(frame, arrival_s)
         volts = self.voltages_of(frame)
         if volts is None:
             self._rejected_since_accepted += 1
@@ -212,6 +230,8 @@ def run(args, on_pose=None, stop_event=None) -> int:
             live.counters.reconnects += 1
             log.info(f"{args.port} is back")
             continue
+        if recorder is not None:
+            recorder.flush_if_due()  # also while no frames arrive: a kill after an idle spell loses nothing
         if not chunk:
             continue
         arrival = time.monotonic()
