@@ -112,3 +112,120 @@ def test_strict_json_records():
 
     record = {"palm_position": finite_list(np.array([np.nan, 1.0, np.inf]), 6)}
     assert json.loads(json.dumps(record, allow_nan=False)) == {"palm_position": [None, 1.0, None]}
+
+
+# -- damaged and mismatched recordings ----------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def small_session(tmp_path_factory):
+    from maghand.io.recording import save
+    from maghand.sim.simulator import Simulator
+
+    path = tmp_path_factory.mktemp("rec") / "small.h5"
+    save(Simulator().session("paper", 60, seed=11), path)
+    return path
+
+
+def damaged_copy(small_session, tmp_path, change):
+    import shutil
+
+    import h5py
+
+    path = tmp_path / "damaged.h5"
+    shutil.copy(small_session, path)
+    with h5py.File(path, "a") as f:
+        change(f)
+    return path
+
+
+def _voltages_as_group(f):
+    del f["voltages"]
+    f.create_group("voltages")
+
+
+def _extras_as_dataset(f):
+    del f["extras"]
+    f["extras"] = np.zeros(60)
+
+
+def _huge(f):
+    del f["voltages"]
+    f.create_dataset("voltages", shape=(10**12, 7, 32), dtype="f4", chunks=(1, 7, 32))
+
+
+def _bad_json(f):
+    f.attrs["simulator_config"] = "{not json"
+
+
+@pytest.mark.parametrize("change, field, words", [
+    (_voltages_as_group, "voltages", "expected a dataset"),
+    (_extras_as_dataset, "extras", "expected a group"),
+    (_huge, "voltages", "GiB"),
+    (_bad_json, "simulator_config", "not valid JSON"),
+    (lambda f: f.attrs.__setitem__("coil_pitch_m", "40 mm"), "coil_pitch_m", "positive length"),
+])
+def test_damaged_recordings_name_file_and_field(small_session, tmp_path, change, field, words):
+    from maghand.io.recording import RecordingError, load
+
+    path = damaged_copy(small_session, tmp_path, change)
+    with pytest.raises(RecordingError, match=f"damaged.h5: field '{field}'.*{words}"):
+        load(path)
+
+
+def test_a_corrupt_chunk_names_the_field(small_session, tmp_path):
+    import shutil
+
+    import h5py
+
+    from maghand.io.recording import RecordingError, load
+
+    path = tmp_path / "corrupt.h5"
+    shutil.copy(small_session, path)
+    with h5py.File(path, "r") as f:
+        offset = f["voltages"].id.get_chunk_info(0).byte_offset
+    data = bytearray(path.read_bytes())
+    data[offset:offset + 64] = bytes(64)  # zero the start of the first gzip chunk
+    path.write_bytes(bytes(data))
+    with pytest.raises(RecordingError, match="corrupt.h5: field 'voltages'.*damaged"):
+        load(path)
+
+
+def evaluate(run, data, tmp_path):
+    return subprocess.run([sys.executable, "reproduce/evaluate.py", "--run", run.name, "--models-dir", str(run.parent),
+                           "--results-dir", str(tmp_path / "results"), "--data", str(data)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=300)
+
+
+def modified_session(small_session, tmp_path, **changes):
+    from maghand.io.recording import Recording, load, save
+
+    rec = load(small_session)
+    fields = {"time": rec.time, "voltages": rec.voltages, "pose": rec.pose, "valid": rec.valid,
+              "pose_true": rec.pose_true, "attrs": dict(rec.attrs), "extras": {}}
+    attrs = changes.pop("attrs", {})
+    fields["attrs"].update(attrs)
+    fields.update(changes)
+    return save(Recording(**fields), tmp_path / "modified.h5")
+
+
+@pytest.mark.parametrize("kind, words", [
+    ("all_invalid", "no frame has valid ground truth"),
+    ("pitch", "coil_pitch_m': 0.08 m, the model was trained for 0.04"),
+    ("five_markers", "5 marker channels, the model expects 7"),
+])
+def test_evaluate_refuses_what_it_cannot_score_before_writing(small_session, tmp_path, kind, words):
+    from maghand.io.recording import load
+
+    rec = load(small_session)
+    if kind == "all_invalid":
+        pose = np.full_like(rec.pose, np.nan)
+        data = modified_session(small_session, tmp_path, valid=np.zeros(rec.n_frames, bool), pose=pose)
+    elif kind == "pitch":
+        data = modified_session(small_session, tmp_path, attrs={"coil_pitch_m": 0.08})
+    else:
+        data = modified_session(small_session, tmp_path, voltages=rec.voltages[:, :5],
+                                attrs={"marker_frequencies_hz": rec.attrs["marker_frequencies_hz"][:5]})
+    done = evaluate(ROOT / "models" / "paper", data, tmp_path)
+    assert done.returncode == 2 and words in done.stderr and "modified.h5" in done.stderr, done.stderr[-1500:]
+    assert "Traceback" not in done.stderr
+    assert not (tmp_path / "results" / "paper" / "metrics.json").exists()

@@ -27,6 +27,9 @@ from maghand.layout import N_COILS
 from maghand.pose import PALM_QUATERNION_SLICE, POSE_SIZE
 
 FORMAT_VERSION = 1
+#: Largest recording (all datasets, uncompressed) a load will allocate, bytes: a file that declares more is
+#: refused before any read (a 200 kB file may declare 10^12 frames).
+MAX_LOAD_BYTES = 8 << 30
 HISTORY = 5  # previous frames the model sees besides the current one
 REQUIRED_ATTRS = ("format_version", "marker_frequencies_hz", "coil_pitch_m", "coil_radius_m", "source", "hand")
 
@@ -111,7 +114,14 @@ def validate(rec: Recording, source: str) -> None:
     for name, values in rec.extras.items():
         if np.shape(values)[:1] != (n,):
             _fail(source, f"extras/{name}", f"expected {n} frames, got shape {np.shape(values)}")
+    for key in ("coil_pitch_m", "coil_radius_m"):
+        value = rec.attrs.get(key)
+        if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0):
+            _fail(source, key, f"expected a positive length in m, got {value!r}")
     freqs = rec.attrs.get("marker_frequencies_hz")
+    if freqs is not None and (not all(isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0
+                                      for v in np.atleast_1d(freqs).tolist())):
+        _fail(source, "marker_frequencies_hz", f"expected positive frequencies in Hz, got {freqs!r}")
     if freqs is not None and len(np.atleast_1d(freqs)) != rec.voltages.shape[1]:
         _fail(source, "marker_frequencies_hz",
               f"{len(np.atleast_1d(freqs))} frequencies for {rec.voltages.shape[1]} marker channels")
@@ -136,6 +146,22 @@ def save(rec: Recording, path: str | Path) -> Path:
     return path
 
 
+def _datasets(group):
+    for member in group.values():
+        if isinstance(member, h5py.Dataset):
+            yield member
+        elif isinstance(member, h5py.Group):
+            yield from _datasets(member)
+
+
+def _read(group, name: str, path: Path, field_name: str | None = None) -> np.ndarray:
+    """One dataset's values; a damaged chunk (a failing filter, a truncated file) names the file and field."""
+    try:
+        return group[name][()]
+    except (OSError, ValueError, KeyError) as err:
+        _fail(path, field_name or name, f"cannot be read: the file is damaged ({err})")
+
+
 def load(path: str | Path) -> Recording:
     """Read and validate an HDF5 recording; errors name the file and the field."""
     path = Path(path)
@@ -152,14 +178,31 @@ def load(path: str | Path) -> Recording:
         for name in ("time", "voltages", "pose", "valid"):
             if name not in f:
                 _fail(path, name, "missing dataset")
+            if not isinstance(f[name], h5py.Dataset):
+                _fail(path, name, f"expected a dataset, found a {type(f[name]).__name__}")
+        if "pose_true" in f and not isinstance(f["pose_true"], h5py.Dataset):
+            _fail(path, "pose_true", f"expected a dataset, found a {type(f['pose_true']).__name__}")
+        if "extras" in f:
+            if not isinstance(f["extras"], h5py.Group):
+                _fail(path, "extras", f"expected a group of datasets, found a {type(f['extras']).__name__}")
+            for name, member in f["extras"].items():
+                if not isinstance(member, h5py.Dataset):
+                    _fail(path, f"extras/{name}", f"expected a dataset, found a {type(member).__name__}")
         expected = {"time": np.floating, "voltages": np.floating, "pose": np.floating, "valid": np.bool_}
         for name, kind in expected.items():
             if not np.issubdtype(f[name].dtype, kind):
                 _fail(path, name, f"expected a {kind.__name__} dataset, got dtype {f[name].dtype}")
+        declared = sum(ds.size * ds.dtype.itemsize for ds in _datasets(f))
+        if declared > MAX_LOAD_BYTES:
+            _fail(path, "voltages", f"the datasets declare {declared / 2**30:.3g} GiB (shape {f['voltages'].shape}); "
+                                    f"refusing to load more than {MAX_LOAD_BYTES / 2**30:.0f} GiB")
         attrs = {}
         for key, value in f.attrs.items():
             if isinstance(value, str) and value.startswith("{"):
-                value = json.loads(value)
+                try:
+                    value = json.loads(value)
+                except json.JSONDecodeError as err:
+                    _fail(path, key, f"attribute is not valid JSON ({err})")
             elif isinstance(value, np.ndarray):
                 value = value.tolist()
             elif isinstance(value, np.generic):
@@ -170,9 +213,9 @@ def load(path: str | Path) -> Recording:
                 _fail(path, key, "missing attribute")
         if attrs["format_version"] != FORMAT_VERSION:
             _fail(path, "format_version", f"expected {FORMAT_VERSION}, got {attrs['format_version']}")
-        arrays = {name: f[name][()] for name in ("time", "voltages", "pose", "valid")}
-        pose_true = f["pose_true"][()] if "pose_true" in f else None
-        extras = {name: f["extras"][name][()] for name in f["extras"]} if "extras" in f else {}
+        arrays = {name: _read(f, name, path) for name in ("time", "voltages", "pose", "valid")}
+        pose_true = _read(f, "pose_true", path) if "pose_true" in f else None
+        extras = {name: _read(f["extras"], name, path, f"extras/{name}") for name in f["extras"]} if "extras" in f else {}
     try:
         return Recording(**arrays, pose_true=pose_true, attrs=attrs, extras=extras)
     except RecordingError as err:

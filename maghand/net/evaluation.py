@@ -40,9 +40,26 @@ def session_config(meta: dict) -> dict:
     return meta["config"] if "data" in meta["config"] else load_config()
 
 
-def predict_recording(estimator, rec) -> np.ndarray:
+def check_compatible(rec, meta: dict, source) -> None:
+    """A recording is scored by a run only if it comes from the device the run expects (markers, frequencies,
+    coil pitch); otherwise a RecordingError names the file and the field, before anything is written."""
+    from maghand.io.recording import RecordingError
+
+    markers = meta["input_shape"][1]
+    if rec.n_markers != markers:
+        raise RecordingError(f"{source}: field 'voltages': {rec.n_markers} marker channels, the model expects {markers}")
+    pitch, model_pitch = rec.attrs.get("coil_pitch_m"), meta.get("coil_layout", {}).get("pitch_m")
+    if pitch is not None and model_pitch is not None and abs(float(pitch) - float(model_pitch)) > 1e-6:
+        raise RecordingError(f"{source}: field 'coil_pitch_m': {pitch} m, the model was trained for {model_pitch} m")
+    freqs, model_freqs = rec.attrs.get("marker_frequencies_hz"), meta.get("marker_frequencies_hz")
+    if freqs is not None and model_freqs is not None and not np.allclose(freqs, model_freqs, rtol=1e-6):
+        raise RecordingError(f"{source}: field 'marker_frequencies_hz': {freqs}, the model expects {model_freqs}")
+
+
+def predict_recording(estimator, rec, source="<recording>") -> np.ndarray:
     """Pose vectors (N, 32) of a recording through an exported run, with the run's own history padding."""
     meta = estimator.metadata
+    check_compatible(rec, meta, source)
     windows = history_windows(rec.voltages, meta["input_shape"][0] - 1, meta["history_padding"])
     return estimator.predict(windows)
 
@@ -51,9 +68,13 @@ def evaluate_run(run_dir: Path, results_dir: Path, data: Path | None = None, tru
     """Predict the evaluation session with the exported model, score it, write metrics, tables and figures."""
     from maghand import plots
 
+    from maghand.io.recording import RecordingError
+
     meta, data, rec = _eval_recording(Path(run_dir), data)
     estimator = load(run_dir)
-    estimate = predict_recording(estimator, rec)
+    estimate = predict_recording(estimator, rec, data)
+    if truth == "recorded" and not rec.valid.any():
+        raise RecordingError(f"{data}: field 'valid': no frame has valid ground truth to score against")
     if truth == "exact":
         if rec.pose_true is None:
             raise ValueError(f"{data}: has no pose_true (not simulated); use --truth recorded")
@@ -158,7 +179,7 @@ def evaluate_conditions(run_dir: Path, results_dir: Path, sessions_dir: Path = P
     table = {}
     for (hand, edge), path in zip(CONDITIONS, paths):
         rec = recording.load(path)
-        estimate = predict_recording(estimator, rec)
+        estimate = predict_recording(estimator, rec, path)
         ok = rec.valid
         errors = per_frame_errors(estimate[ok], rec.pose[ok])
         table[f"{hand} {edge}"] = {k: float(np.median(v)) for k, v in errors.items()}
