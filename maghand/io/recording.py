@@ -1,4 +1,4 @@
-"""Recordings: the HDF5 session format of DESIGN, validated I/O, history windows.
+"""Recordings: the HDF5 session format (docs/recording-format.md), validated I/O, history windows.
 
 | dataset     | shape, dtype         | meaning                                   |
 | time        | (N,) float64         | seconds from session start                |

@@ -25,7 +25,7 @@ STANDARD = ("time", "voltages", "pose", "valid")
 
 
 class StreamingRecordingWriter:
-    """Append frames to an HDF5 recording of DESIGN's format, crash-safe.
+    """Append frames to an HDF5 recording of the recording format (docs/recording-format.md), crash-safe.
 
     Besides the standard fields it can carry extra per-frame columns
     (``extra={"estimate": 32, "device_time_s": 0}``: width, 0 for a scalar),

@@ -96,6 +96,9 @@ def evaluate_run(run_dir: Path, results_dir: Path, data: Path | None = None, tru
     (results_dir / "metrics.json").write_text(json.dumps(report, indent=2))
     _errors_table(scored, rec, errors).to_csv(results_dir / "errors.csv", index=False, float_format="%.6g")
     readme = results_readme(report, meta, Path(run_dir).name)
+    suite = Path("results/compare/metrics.json")
+    if suite.exists() and f"CNN {Path(run_dir).name}" in suite.read_text():
+        readme += "\n" + suite_table(json.loads(suite.read_text()))
     discussion = results_dir / "discussion.md"  # hand-written reading of the numbers, kept across re-runs
     if discussion.exists():
         readme += "\n" + discussion.read_text()
@@ -115,6 +118,31 @@ def evaluate_run(run_dir: Path, results_dir: Path, data: Path | None = None, tru
     plots.plot_estimated_skeletons(layout, hand.forward(truth_pose[picks]), hand.forward(estimate[picks]),
                                    range(len(picks)), results_dir / "skeletons.png", labels=picks)
     return results_dir
+
+
+def suite_table(compare: dict) -> str:
+    """Markdown: medians (p90) of every estimator on every session of reproduce/compare.py's metrics.json."""
+    keys = (("palm_position_m", 1e3, "mm"), ("palm_rotation_deg", 1.0, "°"), ("finger_angle_deg", 1.0, "°"))
+    estimators = []
+    for entry in compare["sessions"].values():
+        estimators += [e for e in entry["estimators"] if e not in estimators]
+    lines = ["## On the evaluation suite (reproduce/compare.py, against the exact pose)", "",
+             "Medians of palm position (mm) / palm rotation (°) / finger angles (°); p90 in the second line of "
+             f"each cell. Classical fits and the bound on the first {compare['classical_frames']} frames of each "
+             "session, the CNNs on every frame.", "",
+             "| session | " + " | ".join(estimators + ["bound"]) + " |", "|---|" + "---|" * (len(estimators) + 1)]
+    for name, entry in compare["sessions"].items():
+        cells = []
+        for est in estimators + ["bound"]:
+            values = entry["estimators"].get(est) if est != "bound" else entry.get("bound")
+            if values is None:
+                cells.append("")
+                continue
+            med = " / ".join(f"{values[k]['median'] * f:.3g}" for k, f, _ in keys)
+            p90 = " / ".join(f"{values[k]['p90'] * f:.3g}" for k, f, _ in keys)
+            cells.append(f"{med}<br>({p90})")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def _errors_table(frames: np.ndarray, rec, errors: dict) -> pd.DataFrame:

@@ -300,6 +300,9 @@ def train_general(config: dict, model_dir: Path, results_dir: Path, strategy_nam
     strategy = strategy_for(strategy_name, cpu_devices)
     keras.utils.set_random_seed(int(train_cfg["seed"]))
     source = clip_simulator(config)
+    if int(config["model"]["n_markers"]) != source.simulator.n_markers:
+        raise ValueError(f"model.n_markers is {config['model']['n_markers']}, but the simulated tracker has "
+                         f"{source.simulator.n_markers} markers")
     scaling = TargetScaling.for_motion(source.motion, source.simulator.hand)
     x_val, pose_val = validation_set(source, config)
     y_val = scaling.encode(pose_val)
