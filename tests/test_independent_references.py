@@ -1,0 +1,72 @@
+"""Physics and metrics against computations that share no code with maghand's: closed forms written out here."""
+
+import numpy as np
+from scipy.special import ellipe, ellipk
+from scipy.spatial.transform import Rotation
+
+from maghand.metrics import palm_rotation_error_deg
+from maghand.sim.simulator import Simulator
+
+MU0 = 4e-7 * np.pi
+
+
+def loop_bz(radius, current, rho, z):
+    """B_z (T) of a circular loop (radius m, current A) at cylindrical (rho, z) m: the elliptic-integral closed form
+    (Jackson, Classical Electrodynamics, 3rd ed., sec. 5.5; Simpson et al., NASA TM-2013)."""
+    k2 = 4 * radius * rho / ((radius + rho) ** 2 + z**2)
+    pre = MU0 * current / (2 * np.pi * np.sqrt((radius + rho) ** 2 + z**2))
+    return pre * (ellipk(k2) + (radius**2 - rho**2 - z**2) / ((radius - rho) ** 2 + z**2) * ellipe(k2))
+
+
+def test_one_marker_voltage_above_a_coil_by_hand():
+    """Marker with axis +z straight above the centre of coil j: V_j = omega * g * B_ex,z * b_j,z, every factor
+    from its documented formula (moment g (B.n) n, reciprocity V = omega m . b_j, on-axis coil field)."""
+    sim = Simulator()
+    coils, markers, excitation = sim.tracker.coils, sim.tracker.markers, sim.tracker.excitation
+    j, height = 14, 0.08
+    center = coils.centers[j]
+    position = np.array([center[0], center[1], height])
+    # excitation: loops centred on the z axis, evaluated off axis
+    rho = np.hypot(position[0], position[1])
+    b_ex_z = sum(loop_bz(r, i, rho, position[2] - h) for r, h, i in
+                 zip(excitation.radii, excitation.heights, excitation.ampere_turns))
+    # marker: g(f) = 2 pi f (N mu A)^2 / R(f), R = r_ac sqrt(f / 100 kHz)
+    f = np.asarray(markers.frequencies_hz)
+    g = 2 * np.pi * f * (markers.turns * markers.mu_eff * markers.area) ** 2 / (markers.r_ac * np.sqrt(f / 100e3))
+    # pickup coil j per ampere on its own axis: sum over turns of mu0 R^2 / (2 (R^2 + z^2)^1.5)
+    radii, turns = coils.loop_radii()
+    b_j = sum(n * MU0 * r**2 / (2 * (r**2 + height**2) ** 1.5) for r, n in zip(radii, turns))
+    expected = 2 * np.pi * f * g * b_ex_z * b_j
+    positions = np.broadcast_to(position, (1, 7, 3))
+    axes = np.broadcast_to([0.0, 0.0, 1.0], (1, 7, 3))
+    got = sim.marker_voltages(positions, axes)[0, :, j]
+    np.testing.assert_allclose(got, expected, rtol=1e-6)
+
+
+def test_marker_voltage_ratio_follows_f_to_the_three_halves():
+    """Same pose, different markers: V ∝ omega * g(f) ∝ f * sqrt(f) (skin-effect resistance ∝ sqrt f)."""
+    sim = Simulator()
+    f = np.asarray(sim.tracker.markers.frequencies_hz)
+    positions = np.broadcast_to([0.01, -0.02, 0.1], (1, 7, 3))
+    axes = np.broadcast_to([0.0, 0.3, 0.954], (1, 7, 3))
+    v = sim.marker_voltages(positions, axes / np.linalg.norm(axes[0, 0]))[0]
+    ratio = v[-1] / v[0]
+    np.testing.assert_allclose(ratio, (f[-1] / f[0]) ** 1.5, rtol=1e-9)
+    assert abs((f[-1] / f[0]) ** 1.5 - 2.62) < 0.01
+
+
+def test_rotation_error_of_known_turns_from_either_side():
+    rng = np.random.default_rng(4)
+    truth_rot = Rotation.random(200, random_state=5)
+    axis = rng.normal(size=(200, 3))
+    turn = Rotation.from_rotvec(np.radians(10.0) * axis / np.linalg.norm(axis, axis=1, keepdims=True))
+    pose = np.zeros((200, 32))
+    truth, left, right = pose.copy(), pose.copy(), pose.copy()
+    truth[:, 3:7] = truth_rot.as_quat()
+    left[:, 3:7] = (turn * truth_rot).as_quat()
+    right[:, 3:7] = (truth_rot * turn).as_quat()
+    np.testing.assert_allclose(palm_rotation_error_deg(left, truth), 10.0, atol=1e-9)
+    np.testing.assert_allclose(palm_rotation_error_deg(right, truth), 10.0, atol=1e-9)
+    flipped = right.copy()
+    flipped[:, 3:7] *= -1  # q and -q are the same rotation
+    np.testing.assert_allclose(palm_rotation_error_deg(flipped, truth), 10.0, atol=1e-9)
