@@ -15,12 +15,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from maghand import logs  # noqa: E402
 from maghand.config import load_config  # noqa: E402
+from maghand.sim.motion import PROTOCOLS  # noqa: E402
 from maghand.sim.sessions import condition_sessions, simulate_paper_sessions, simulate_to_file  # noqa: E402
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--protocol", choices=("paper", "free"), default="paper")
+    parser.add_argument("--protocol", choices=PROTOCOLS, default="paper")
     parser.add_argument("--out", type=Path, default=None, help="output folder (default data/<protocol>)")
     parser.add_argument("--frames", type=int, default=None,
                         help="frames of one session; without it, 'paper' writes train.h5 and eval.h5 at the paper's sizes")

@@ -332,3 +332,18 @@ def test_client_skips_malformed_messages_and_keeps_the_stream():
     assert [f[1] for f in client.state.frames] == [7, 9] and client.state.im3d_gaps.lost == 1
     server.close()
     client.conn.close()
+
+
+def test_device_clock_reset_and_jump_are_re_anchored_at_once():
+    """A device clock reset to 0 (or a +1000 s glitch) used to leave ~2 s of samples mapped with the old offset."""
+    clock = DeviceClock(window_s=2.0)
+    rng = np.random.default_rng(0)
+    host = 50.0 + np.arange(0, 10, 1 / 60)
+    device = host - 40.0  # device clock 40 s behind the host
+    device[host >= 55.0] -= device[host >= 55.0][0]  # reset to 0 at host 55 s
+    device[host >= 58.0] += 1000.0  # and a glitch forward at host 58 s
+    arrival = host + rng.exponential(0.002, host.size)
+    mapped = np.array([clock.map(d, a) for d, a in zip(device, arrival)])
+    assert clock.jumps == 2
+    after = (host > 55.05) & ((host < 58.0) | (host > 58.05))
+    assert np.max(np.abs(mapped[after] - host[after])) < 0.01

@@ -18,10 +18,13 @@
 
 from __future__ import annotations
 
+import logging
 import time
 from collections import deque
 
 from maghand.io.streaming import StrictlyIncreasing
+
+log = logging.getLogger(__name__)
 
 
 class HostClock:
@@ -35,16 +38,30 @@ class HostClock:
 
 
 class DeviceClock:
-    """Device timestamps (s) to host time (s) by the running minimum of arrival minus device time."""
+    """Device timestamps (s) to host time (s) by the running minimum of arrival minus device time.
 
-    def __init__(self, window_s: float = 2.0):
+    A device clock that jumps (reset to zero, a glitch of +1000 s) changes
+    ``arrival - device_time`` by far more than any latency: a change beyond
+    ``jump_s`` re-anchors the mapping at once (the history is dropped), is
+    counted in ``jumps`` and logged, instead of mapping the next ``window_s``
+    of samples with the old offset.
+    """
+
+    def __init__(self, window_s: float = 2.0, jump_s: float = 1.0, name: str = "device"):
         self.window_s = window_s
+        self.jump_s = jump_s
+        self.name = name
         self._history: deque[tuple[float, float]] = deque()  # (arrival, arrival - device), minimum kept in front
         self.offset_s: float | None = None
+        self.jumps = 0
 
     def map(self, device_time_s: float, arrival_s: float) -> float:
         """Host time of a sample stamped ``device_time_s`` that arrived at host time ``arrival_s``."""
         lag = arrival_s - device_time_s
+        if self.offset_s is not None and abs(lag - self.offset_s) > self.jump_s:
+            self.jumps += 1
+            log.warning(f"{self.name} clock jumped by {self.offset_s - lag:+.3f} s; mapping re-anchored")
+            self._history.clear()
         while self._history and self._history[-1][1] >= lag:  # monotone deque: running minimum in O(1)
             self._history.pop()
         self._history.append((arrival_s, lag))
