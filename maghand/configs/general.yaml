@@ -51,6 +51,6 @@ training:
   learning_rate: 0.001
   warmup_batches: 200
   final_learning_rate_fraction: 0.02
-  epochs: 110             # 11.3 M simulated windows, about 60-80 minutes on 2 CPU cores
+  epochs: 110             # 11.3 M simulated windows, about 70 minutes on 2 CPU cores
   jit_compile: true
   seed: 0
