@@ -93,27 +93,21 @@ def _matches(value, reference) -> bool:
     return isinstance(value, type(reference))
 
 
-def check_against(config: dict, reference: dict, source: Path | str) -> None:
-    """Every section and key of ``reference`` present in ``config`` with a value of the same type, and no other."""
-    for section in config:
-        if section not in reference:
-            raise ConfigError(f"{source}: unknown section '{section}' (expected {', '.join(reference)})")
-    for section, keys in reference.items():
-        if section not in config:
-            raise ConfigError(f"{source}: missing section '{section}'")
-        values = config[section]
-        if not isinstance(keys, dict):
-            if not _matches(values, keys):
-                raise ConfigError(f"{source}: '{section}' must be {_type_name(keys)}, got {values!r}")
-            continue
-        if not isinstance(values, dict):
-            raise ConfigError(f"{source}: section '{section}' must be a mapping, got {values!r}")
-        for key in values:
-            if key not in keys:
-                raise ConfigError(f"{source}: unknown key '{section}.{key}' (expected one of {', '.join(keys)})")
-        for key, ref in keys.items():
-            if key not in values:
-                raise ConfigError(f"{source}: missing key '{section}.{key}'")
-            if not _matches(values[key], ref):
-                raise ConfigError(f"{source}: '{section}.{key}' must be {_type_name(ref)} like {ref!r}, "
-                                  f"got {values[key]!r}")
+def check_against(config: dict, reference: dict, source: Path | str, prefix: str = "") -> None:
+    """Every section and key of ``reference`` present in ``config`` with a value of the same type, and no other
+    (mappings are checked the same way one level down; ``prefix`` names where in the file that is)."""
+    word = "key" if prefix else "section"
+    for name in config:
+        if name not in reference:
+            raise ConfigError(f"{source}: unknown {word} '{prefix}{name}' (expected one of {', '.join(reference)})")
+    for name, ref in reference.items():
+        where = f"{prefix}{name}"
+        if name not in config:
+            raise ConfigError(f"{source}: missing {word} '{where}'")
+        value = config[name]
+        if isinstance(ref, dict):
+            if not isinstance(value, dict):
+                raise ConfigError(f"{source}: {word} '{where}' must be a mapping, got {value!r}")
+            check_against(value, ref, source, f"{where}.")
+        elif not _matches(value, ref):
+            raise ConfigError(f"{source}: '{where}' must be {_type_name(ref)} like {ref!r}, got {value!r}")

@@ -19,8 +19,15 @@ def quiet_tensorflow() -> None:
     logging.getLogger("tensorflow").setLevel(logging.ERROR)
 
 
+#: Whether the command asked for TensorFlow's own start-up lines (``--verbose``); set by :func:`configure`.
+_show_tensorflow = False
+
+
 def import_tensorflow_quietly() -> None:
     """Import TensorFlow with the process's stderr (fd 2) pointed at /dev/null for the duration.
+
+    A command calls it just before its first TensorFlow work (not at start-up, so
+    that cheap checks stay fast); after ``configure(verbose=True)`` it imports nothing.
 
     TensorFlow's C++ core writes its start-up notices (oneDNN, absl's "before
     InitializeLog") straight to file descriptor 2 during import, before any
@@ -30,7 +37,7 @@ def import_tensorflow_quietly() -> None:
     """
     import sys
 
-    if "tensorflow" in sys.modules:
+    if _show_tensorflow or "tensorflow" in sys.modules:
         return
     sys.stderr.flush()
     saved = os.dup(2)
@@ -53,6 +60,8 @@ def configure(verbose: bool = False, quiet: bool = False, prefix: str | None = N
     that will use TensorFlow passes ``tensorflow=True`` so that it is imported
     here, quietly.
     """
+    global _show_tensorflow
+    _show_tensorflow = verbose
     level = logging.DEBUG if verbose else logging.WARNING if quiet else logging.INFO
     if not verbose:
         quiet_tensorflow()

@@ -112,8 +112,10 @@ def main(argv=None) -> int:
     report = {"scored_against": "exact simulated pose", "classical_frames": args.classical_frames, "sessions": {}}
     curves = {}
     for name, rec in sessions.items():
-        sim = simulator_from_config(config) if not name.startswith("snr") else \
-            simulator_from_config({"simulator": {**config["simulator"], "snr_db": float(name.split()[1])}})
+        # The classical fits and the bound assume the nominal tracker and a right hand, at the noise level the
+        # session was simulated with (the SNR sweep's sessions carry theirs).
+        snr_db = rec.attrs["simulator_config"]["snr_db"]
+        sim = simulator_from_config({"simulator": {**config["simulator"], "snr_db": snr_db}})
         log.info(f"[{name}] {rec.n_frames} frames")
         estimates = estimate_all(rec, runs, sim, args.classical_frames)
         entry = {"frames": rec.n_frames, "estimators": {}, "frames_per_second": {}}

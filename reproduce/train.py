@@ -15,8 +15,8 @@ changed: the command says so and stops, unless --overwrite asks to retrain it.
 from __future__ import annotations
 
 import argparse
-import logging
 import copy
+import logging
 import os
 import sys
 from pathlib import Path
@@ -68,7 +68,7 @@ def main(argv=None) -> int:
                              "multiworker: machines named by TF_CONFIG)")
     logs.add_arguments(parser)
     args = parser.parse_args(argv)
-    logs.configure(args.verbose, args.quiet, None, tensorflow=True)
+    logs.configure(args.verbose, args.quiet)
     try:
         return run(args)
     except (RecordingError, ConfigError, ValueError, FileNotFoundError) as err:
@@ -83,11 +83,11 @@ def finished(model_dir: Path) -> bool:
 def prepare_run_dirs(args, run_name: str) -> tuple[Path, Path] | None:
     """models/<run> and results/<run>; None (with a message) if the run is finished and --overwrite is not given."""
     model_dir, results_dir = args.models_dir / run_name, args.results_dir / run_name
-    if finished(model_dir) and not args.overwrite:
-        log.info(f"{model_dir} already holds a finished run; nothing to train "
-                 f"(--run NAME trains a new run, --overwrite retrains this one)")
-        return None
-    if finished(model_dir) and args.overwrite:
+    if finished(model_dir):
+        if not args.overwrite:
+            log.info(f"{model_dir} already holds a finished run; nothing to train "
+                     f"(--run NAME trains a new run, --overwrite retrains this one)")
+            return None
         import shutil
 
         for name in ("palm.keras", "fingers.keras", "metadata.json"):
@@ -115,7 +115,8 @@ def run(args) -> int:
     data_paths = [ensure_paper_data(config)[0]] if args.data is None else list(args.data)
     recs = [recording.load(path) for path in data_paths]
 
-    from maghand.net import export, training  # imports TensorFlow: after the cheap checks
+    logs.import_tensorflow_quietly()  # after the cheap checks
+    from maghand.net import export, training
 
     for rec, path in zip(recs, data_paths):
         training.check_recording(rec, config, str(path))
@@ -158,6 +159,7 @@ def run_general(args, config: dict) -> int:
         return 0
     model_dir, results_dir = dirs
     (results_dir / "config.yaml").write_text(yaml.safe_dump(config, sort_keys=False))
+    logs.import_tensorflow_quietly()
     from maghand.net import export, generalist
 
     palm, fingers, summary = generalist.train_general(config, model_dir, results_dir, args.strategy, progress(args),

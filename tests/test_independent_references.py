@@ -1,8 +1,8 @@
 """Physics and metrics against computations that share no code with maghand's: closed forms written out here."""
 
 import numpy as np
-from scipy.special import ellipe, ellipk
 from scipy.spatial.transform import Rotation
+from scipy.special import ellipe, ellipk
 
 from maghand.metrics import palm_rotation_error_deg
 from maghand.sim.simulator import Simulator

@@ -11,9 +11,9 @@ from maghand.io import protocol, recording
 from maghand.io.recording import RecordingError
 from maghand.pose import FINGER_NAMES, FINGER_SLICE, FINGERS
 from maghand.record import importers, leap, optitrack
-from maghand.record.samples import write_motive_csv, write_samples
 from maghand.record.align import PALM_COLUMNS, Columns, align
 from maghand.record.clock import DeviceClock, RoundTripOffset, StreamClock
+from maghand.record.samples import write_motive_csv, write_samples
 from maghand.record.world import World
 from maghand.sim.hand import HandModel
 

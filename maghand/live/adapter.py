@@ -74,8 +74,7 @@ class HandEstimator:
         self.frequencies = meta["marker_frequencies_hz"]
         self.hand = hand or meta.get("hand", "right")
         self.window = FrameWindow(meta["input_shape"][0] - 1, max_fill)
-        self._serve = self.estimator.serve
-        self.estimator.predict(np.zeros((1, *self.estimator.window_shape)))  # trace the graph before frames arrive
+        self._serve = self.estimator.serve  # already traced: load() checks the outputs with one call
 
     def estimate(self, sequence: int, volts: np.ndarray) -> tuple[np.ndarray, int]:
         """Pose vector (32,) for the newest frame, and the sequence gap before it."""
@@ -297,20 +296,15 @@ def main(argv=None) -> int:
     models = [m for m in (args.model, args.model_right, args.model_left) if m is not None]
     if args.model is not None and len(models) > 1:
         parser.error("give --model, or --model-right and/or --model-left")
-    for model in models:
-        if not (model / "metadata.json").exists():
-            print(f"error: {model}/metadata.json not found: not an exported run (train one: python reproduce/train.py)",
-                  file=sys.stderr)
-            return 2
-    if args.view:
-        from maghand.live.view import run_with_view
-
-        return run_with_view(args, run)
     from maghand.net.estimator import ModelError
 
     try:
+        if args.view:
+            from maghand.live.view import run_with_view
+
+            return run_with_view(args, run)
         return run(args)
-    except ModelError as err:
+    except ModelError as err:  # a missing, altered or inconsistent run: named before any frame is read
         print(f"error: {err}", file=sys.stderr)
         return 2
 

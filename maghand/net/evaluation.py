@@ -67,7 +67,6 @@ def predict_recording(estimator, rec, source="<recording>") -> np.ndarray:
 def evaluate_run(run_dir: Path, results_dir: Path, data: Path | None = None, truth: str = "recorded") -> Path:
     """Predict the evaluation session with the exported model, score it, write metrics, tables and figures."""
     from maghand import plots
-
     from maghand.io.recording import RecordingError
 
     meta, data, rec = _eval_recording(Path(run_dir), data)

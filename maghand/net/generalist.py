@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import json
 import logging
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,14 +38,21 @@ from scipy.spatial.transform import Rotation
 
 from maghand import metrics
 from maghand.layout import N_COILS
-from maghand.net.layers import (CoilGrid, Denormalize, MarkerGrids, MarkerNormalize, PalmOutput, SplitHistory,
-                                Standardize)
+from maghand.net.layers import (
+    CoilGrid,
+    Denormalize,
+    MarkerGrids,
+    MarkerNormalize,
+    PalmOutput,
+    SplitHistory,
+    Standardize,
+)
 from maghand.net.model import _cnn
 from maghand.net.training import make_optimizer
 from maghand.pose import FINGER_SLICE, PALM_POSITION_SLICE, PALM_QUATERNION_SLICE
 from maghand.sim.hand import HandModel
 from maghand.sim.motion import GeneralMotion
-from maghand.sim.simulator import Simulator, SimulatorConfig
+from maghand.sim.sessions import simulator_from_config
 from maghand.sim.variation import ClipSimulator, Variation
 
 log = logging.getLogger(__name__)
@@ -96,8 +104,7 @@ class TargetScaling:
 
 def clip_simulator(config: dict) -> ClipSimulator:
     """The configured stream source: nominal simulator, variation ranges, history."""
-    sim = Simulator(SimulatorConfig(**{k: v for k, v in config.get("simulator", {}).items()}))
-    return ClipSimulator(sim, Variation.from_dict(config["variation"]), config["preprocess"]["history"])
+    return ClipSimulator(simulator_from_config(config), Variation.from_dict(config["variation"]), config["preprocess"]["history"])
 
 
 def validation_set(source: ClipSimulator, config: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -334,8 +341,6 @@ def train_general(config: dict, model_dir: Path, results_dir: Path, strategy_nam
     model_dir.mkdir(parents=True, exist_ok=True)
     palm.save(palm_path)
     fingers.save(fingers_path)
-    import shutil
-
     shutil.rmtree(backup, ignore_errors=True)
     if (model_dir / "backup").exists() and not any((model_dir / "backup").iterdir()):
         (model_dir / "backup").rmdir()

@@ -95,7 +95,8 @@ class RecordServer:
                          "hello_failures": 0, "im3d_errors": 0}
         self.client: wire.Connection | None = None
         self._client_lock = threading.Lock()
-        self._pending: collections.OrderedDict = collections.OrderedDict()  # socket -> None, oldest first
+        # Connections still owing their hello: socket -> hello deadline (monotonic s), oldest first.
+        self._pending: collections.OrderedDict = collections.OrderedDict()
         self._pending_lock = threading.Lock()
         self.im3d = None
         self.optitrack = None
@@ -208,12 +209,9 @@ class RecordServer:
 
     def _receive_hello(self, sock: socket.socket, conn: wire.Connection, peer) -> dict | None:
         """The hello, or None (connection closed, counted) if none arrives whole within the deadline."""
+        # The socket timeout bounds each read; the whole hello's deadline is kept by the accept loop
+        # (_admit), which shuts down a connection still pending after HELLO_DEADLINE_S.
         sock.settimeout(HELLO_DEADLINE_S)
-        # The deadline covers the whole hello, not each read: a client trickling one byte every few seconds
-        # is cut off when the timer shuts the socket down.
-        timer = threading.Timer(HELLO_DEADLINE_S, lambda: _shutdown(sock))
-        timer.daemon = True
-        timer.start()
         try:
             hello = conn.receive(limit=wire.MAX_HELLO)
             if hello is None:
@@ -224,8 +222,23 @@ class RecordServer:
             log.debug(f"{peer}: no valid hello ({err!r})")
             conn.close()
             return None
-        finally:
-            timer.cancel()
+
+    def _admit(self, sock: socket.socket | None) -> None:
+        """Register a new connection (``None``: none arrived) and cut off the pending ones that are due.
+
+        A connection past its hello deadline, or the oldest one when MAX_PENDING
+        are waiting, is shut down; its own thread then sees the end and closes it.
+        """
+        now = time.monotonic()
+        with self._pending_lock:
+            while self._pending and next(iter(self._pending.values())) < now:  # deadlines grow in arrival order
+                _shutdown(self._pending.popitem(last=False)[0])
+            if sock is None:
+                return
+            if len(self._pending) >= MAX_PENDING:
+                self.counters["refused_busy"] += 1
+                _shutdown(self._pending.popitem(last=False)[0])
+            self._pending[sock] = now + HELLO_DEADLINE_S
 
     def _leave(self, conn: wire.Connection, peer) -> None:
         with self._client_lock:
@@ -295,13 +308,8 @@ class RecordServer:
                         log.warning(f"accept failed ({err}); {self.counters['accept_errors']} times so far")
                     time.sleep(0.05)
                     sock = None
+                self._admit(sock)
                 if sock is not None:
-                    with self._pending_lock:
-                        if len(self._pending) >= MAX_PENDING:
-                            oldest, _ = self._pending.popitem(last=False)
-                            self.counters["refused_busy"] += 1
-                            _shutdown(oldest)  # its thread sees the connection end and closes it
-                        self._pending[sock] = None
                     threading.Thread(target=self.serve_client, args=(sock, peer), daemon=True).start()
                 if self.args.status and time.monotonic() - last_status >= self.args.status:
                     log.info(f"{self.status()}")
