@@ -8,6 +8,8 @@ import time
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 
+from maghand.logs import cpu_model  # noqa: E402,F401  (re-exported for the benchmarks)
+
 
 def median_time(fn, repeats: int, warmup: int = 1) -> tuple[float, list[float]]:
     """Median wall time (s) of ``fn()`` over ``repeats`` runs after ``warmup`` runs."""
@@ -30,14 +32,6 @@ def matmul_peak_gflops(n: int = 2048, repeats: int = 7) -> float:
     matmul = tf.function(lambda: tf.reduce_sum(tf.matmul(a, b)))
     seconds, _ = median_time(lambda: matmul().numpy(), repeats, warmup=2)
     return 2 * n**3 / seconds / 1e9
-
-
-def cpu_model() -> str:
-    """This machine's CPU model name (Linux /proc/cpuinfo), for the benchmarks' headers."""
-    from pathlib import Path
-
-    return next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                 if line.startswith("model name")), "unknown CPU")
 
 
 def process_cpu_s(pid: int) -> float:

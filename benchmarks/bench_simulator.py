@@ -15,10 +15,11 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _common import median_time  # noqa: E402
+from _common import cpu_model, median_time  # noqa: E402
 
 from maghand.config import load_config  # noqa: E402
 from maghand.sim.sessions import simulate_paper_sessions  # noqa: E402
+from maghand.sim import physics  # noqa: E402
 from maghand.sim.simulator import Simulator  # noqa: E402
 
 
@@ -30,9 +31,24 @@ def main(argv=None) -> int:
     sim = Simulator()
     pose = sim.session("free", args.frames, seed=0).pose_true
     positions, axes = sim.marker_poses(pose)
-    median, _ = median_time(lambda: sim.marker_voltages(positions, axes), args.repeats)
-    print(f"physics only (marker_voltages), {args.frames} frames: median {median * 1e3:.0f} ms "
-          f"= {args.frames / median:,.0f} frames/s")
+    print(f"{cpu_model()}; {args.frames} frames, noise-free, medians of {args.repeats}")
+    # Side by side in one run: magpylib as the physics computed it before (20,000-frame pieces), magpylib in
+    # today's pieces, and the closed-form kernel (the default).
+    rates = {}
+    for label, kernel, chunk in (("magpylib, 20,000-frame pieces (before)", "magpylib", 20_000),
+                                 (f"magpylib, {physics.CHUNK_FRAMES:,}-frame pieces", "magpylib", physics.CHUNK_FRAMES),
+                                 (f"closed form, {physics.CHUNK_FRAMES:,}-frame pieces (default)", "closed_form",
+                                  physics.CHUNK_FRAMES)):
+        tracker = physics.Tracker(sim.tracker.coils, sim.tracker.excitation, sim.tracker.markers, kernel)
+        default_chunk, physics.CHUNK_FRAMES = physics.CHUNK_FRAMES, chunk
+        try:
+            median, _ = median_time(lambda: tracker.voltages(positions, axes), args.repeats)
+        finally:
+            physics.CHUNK_FRAMES = default_chunk
+        rates[label] = args.frames / median
+        print(f"physics only, {label}: median {median * 1e3:.0f} ms = {rates[label]:,.0f} frames/s")
+    first, last = list(rates.values())[0], list(rates.values())[-1]
+    print(f"closed form / magpylib before: {last / first:.2f}x")
     median, _ = median_time(lambda: sim.voltages(pose, noise=False), args.repeats)
     print(f"pose -> voltages (kinematics + physics): {args.frames / median:,.0f} frames/s")
     config = load_config()

@@ -82,3 +82,11 @@ def add_arguments(parser) -> None:
     group = parser.add_mutually_exclusive_group()
     group.add_argument("--verbose", action="store_true", help="debug messages and TensorFlow's own log lines")
     group.add_argument("--quiet", action="store_true", help="warnings and errors only")
+
+
+def cpu_model() -> str:
+    """This machine's CPU model name (Linux /proc/cpuinfo), for the headers of benchmarks and timed results."""
+    from pathlib import Path
+
+    return next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                 if line.startswith("model name")), "unknown CPU")

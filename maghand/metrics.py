@@ -80,3 +80,17 @@ def summary_report(errors: dict[str, np.ndarray], full_history: np.ndarray) -> d
     report["finger_angle_deg_per_dof"] = {name: summarize(fingers[:, k]) for k, name in enumerate(FINGER_NAMES)}
     report["full_history"] = {name: summarize(values[full_history]) for name, values in errors.items()}
     return report
+
+
+def roc_curve(positive_scores: np.ndarray, negative_scores: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """False-alarm and detection rates of "score > t" for every threshold t (descending), and the area under the
+    curve: the fraction of (positive, negative) pairs the score orders correctly (ties count half)."""
+    pos, neg = np.asarray(positive_scores, float).ravel(), np.asarray(negative_scores, float).ravel()
+    if not (pos.size and neg.size):
+        return np.array([0.0, 1.0]), np.array([0.0, 1.0]), float("nan")
+    thresholds = np.unique(np.concatenate([pos, neg]))[::-1]
+    pos_sorted, neg_sorted = np.sort(pos), np.sort(neg)
+    tpr = 1 - np.searchsorted(pos_sorted, thresholds, side="right") / pos.size
+    fpr = 1 - np.searchsorted(neg_sorted, thresholds, side="right") / neg.size
+    fpr, tpr = np.r_[0.0, fpr, 1.0], np.r_[0.0, tpr, 1.0]
+    return fpr, tpr, float(np.sum(np.diff(fpr) * (tpr[1:] + tpr[:-1]) / 2))

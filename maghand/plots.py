@@ -255,3 +255,63 @@ def plot_sweep_histories(histories: dict, path: Path) -> Path:
     axes[0].legend(fontsize=7)
     fig.tight_layout()
     return _save(fig, path)
+
+
+def plot_distortion_errors(report: dict, path: Path) -> Path:
+    """Median palm error of every estimator against each object's size or distance, one panel per group."""
+    groups = [g for g in dict.fromkeys(c["group"] for c in report["conditions"]) if g != "none"]
+    clean = next(c for c in report["conditions"] if c["group"] == "none")
+    names = list(clean["estimators"])
+    cols = 4
+    rows = -(-len(groups) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.0 * cols, 3.3 * rows), squeeze=False)
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for ax, group in zip(axes.ravel(), groups):
+        rows_ = [c for c in report["conditions"] if c["group"] == group]
+        x = [c["value"] for c in rows_]
+        for k, name in enumerate(names):
+            ax.plot(x, [c["estimators"][name]["palm_mm"] for c in rows_], "o-", color=colors[k % 10], label=name, ms=4)
+            ax.axhline(clean["estimators"][name]["palm_mm"], color=colors[k % 10], lw=0.8, ls=":")
+        ax.set(title=group, xlabel=rows_[0]["unit"], ylabel="median palm error (mm)", yscale="log")
+        ax.grid(alpha=0.3, which="both")
+    for ax in axes.ravel()[len(groups):]:
+        ax.axis("off")
+    axes[0, 0].legend(fontsize=6)
+    fig.suptitle("paper motion with objects: median palm error (dotted: the same motion without the object)")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_optical_losses(report: dict, path: Path) -> Path:
+    """Fraction of frames Leap Motion and OptiTrack would lose in each condition, beside the magnetic estimators'
+    failed fraction."""
+    conds = report["conditions"]
+    names = list(conds[0]["estimators"])
+    y = np.arange(len(conds))
+    fig, ax = plt.subplots(figsize=(9, 0.32 * len(conds) + 1.5))
+    series = {"Leap Motion (a fingertip hidden)": [c["optical"]["leap_lost_fraction"] for c in conds],
+              "OptiTrack (rigid body hidden)": [c["optical"]["optitrack_lost_fraction"] for c in conds]}
+    series.update({f"{n}: palm error > 5 mm": [c["estimators"][n]["failed_fraction"] for c in conds] for n in names})
+    height = 0.8 / len(series)
+    for k, (label, values) in enumerate(series.items()):
+        ax.barh(y + k * height, values, height, label=label)
+    ax.set(yticks=y + 0.4, yticklabels=[c["name"] for c in conds], xlabel="fraction of frames", xlim=(0, 1))
+    ax.invert_yaxis()
+    ax.legend(fontsize=7, loc="lower right")
+    ax.grid(alpha=0.3, axis="x")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_roc(curves: dict, threshold: float, path: Path) -> Path:
+    """ROC curves (false alarms on clean sessions, detection of bad frames) of the field-consistency score."""
+    fig, ax = plt.subplots(figsize=(5.5, 4.5))
+    for label, (fpr, tpr) in curves.items():
+        ax.plot(fpr, tpr, label=label, lw=1.2, ls="-" if label.endswith("shifted") else "--")
+    ax.axvline(0.02, color="gray", lw=0.8, ls=":", label="2 % false alarms")
+    ax.set(xscale="log", xlim=(1e-4, 1), ylim=(0, 1), xlabel="false alarms (clean sessions)",
+           ylabel="detection", title=f"field-consistency score (threshold {threshold})")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=6)
+    fig.tight_layout()
+    return _save(fig, path)

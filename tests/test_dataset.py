@@ -92,3 +92,65 @@ def test_leap_raw_export_unwraps_to_the_recorded_angles(tmp_path, recording):
     np.testing.assert_allclose(unwrap_leap_angles(raw[ok]), recording.pose[ok, 7:], atol=1e-9)
     back = load(save(recording, tmp_path / "x.h5"))
     np.testing.assert_array_equal(back.extras["finger_angles_leap_raw_deg"], raw)
+
+
+def _break(rec, field, value):
+    import copy
+
+    bad = copy.deepcopy(rec)
+    if field.startswith("attrs."):
+        bad.attrs[field[6:]] = value
+    else:
+        setattr(bad, field, value(getattr(bad, field)) if callable(value) else value)
+    return bad
+
+
+def _set(index, value):
+    def change(array):
+        array = np.array(array, copy=True)
+        array[index] = value
+        return array
+    return change
+
+
+@pytest.mark.parametrize("field, change, words", [
+    ("time", lambda t: t[:, None], "shape \\(N,\\)"),
+    ("time", _set(10, 0.0), "increase strictly"),                                  # time going back
+    ("time", lambda t: np.r_[t[:10], t[9], t[11:]], "increase strictly"),         # a repeated time
+    ("voltages", lambda v: v[:, :, :31], "\\(\\d+, M, 32\\)"),
+    ("voltages", _set((3, 1, 2), np.inf), "non-finite value at frame 3, marker 1, coil 2"),
+    ("pose", lambda p: p[:, :31], "\\(\\d+, 32\\)"),
+    ("valid", lambda v: v[:-1], "shape"),
+    ("pose", _set((0, 20), np.nan), "non-finite value in a frame flagged valid"),
+    ("pose", _set((0, 6), 0.995), "unit norm"),                                    # |q| off by a few 1e-3
+    ("pose", _set((0, 20), 180.5), "\\(-180, 180\\]"),
+    ("pose", _set((0, 20), -180.0), "\\(-180, 180\\]"),
+    ("pose_true", lambda p: p[:-1], "expected shape"),
+    ("extras", {"finger_angles_leap_raw_deg": np.zeros((3, 25))}, "frames"),
+    ("attrs.coil_pitch_m", -0.04, "positive length"),
+    ("attrs.coil_radius_m", True, "positive length"),
+    ("attrs.marker_frequencies_hz", [100e3] * 6 + [-1.0], "positive frequencies"),
+    ("attrs.marker_frequencies_hz", [100e3] * 6, "6 frequencies for 7 marker channels"),
+])
+def test_every_rule_of_the_recording_format_is_enforced(recording, field, change, words):
+    """One broken rule at a time (docs/recording-format.md), in memory: the error names the source and field."""
+    from maghand.io.recording import validate
+
+    bad = _break(recording, field, change)
+    name = field[6:] if field.startswith("attrs.") else field
+    with pytest.raises(RecordingError, match=f"src: field '{name}.*{words}"):
+        validate(bad, "src")
+    validate(recording, "src")  # the unbroken one passes
+
+
+def test_dropouts_have_the_stated_long_run_fraction_and_burst_length():
+    """The two-state chain's stationary loss fraction is p_lose / (p_lose + p_recover) and its mean burst length
+    1 / p_recover: both must come out as configured over a long run."""
+    from maghand.sim.groundtruth import GroundTruthModel
+
+    model = GroundTruthModel(dropout_fraction=0.1, dropout_mean_frames=5.0)
+    valid = model.dropouts(300_000, np.random.default_rng(2))
+    lost = ~valid
+    starts = np.flatnonzero(lost[1:] & ~lost[:-1])
+    assert abs(lost.mean() - 0.1) < 0.005
+    assert abs(lost.sum() / max(len(starts), 1) - 5.0) < 0.25

@@ -2,6 +2,7 @@
 a default command that overwrote the shipped run."""
 
 import hashlib
+import io
 import json
 import subprocess
 import sys
@@ -250,3 +251,51 @@ def test_evaluate_refuses_what_it_cannot_score_before_writing(small_session, tmp
     assert done.returncode == 2 and words in done.stderr and "modified.h5" in done.stderr, done.stderr[-1500:]
     assert "Traceback" not in done.stderr
     assert not (tmp_path / "results" / "paper" / "metrics.json").exists()
+
+
+def test_the_adapter_rejects_nan_and_saturated_frames_and_goes_on():
+    from maghand.live.adapter import LiveEstimator
+    from maghand.sim.simulator import Simulator
+
+    live = LiveEstimator({"auto": ROOT / "models" / "paper"}, saturation_v=0.5, runtime="litert")
+    volts = Simulator().session("paper", 4, seed=5).voltages
+    nan_frame, hot_frame = volts[1].copy(), volts[2].copy()
+    nan_frame[3, 7] = np.nan
+    hot_frame[0, 0] = 0.6
+    frames = [volts[0], nan_frame, hot_frame, volts[3]]
+    results = [live.process(protocol.Frame(k, k * 33_333, protocol.FRAME_DEMODULATED, 7, voltages=v), k / 30)
+               for k, v in enumerate(frames)]
+    assert results[1] is None and results[2] is None
+    assert live.counters.rejected_nonfinite == 1 and live.counters.rejected_saturated == 1
+    assert live.counters.poses_out == 2 and live.counters.lost_frames == 0  # rejected frames arrived: not lost
+    assert results[3][0][0]["gap_before"] == 2 and "gap bridged" in results[3][0][0]["warnings"]
+
+
+def test_udp_output_is_the_same_record_as_the_line():
+    import socket
+
+    from maghand.live.adapter import PoseSinks
+
+    receiver = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    receiver.bind(("127.0.0.1", 0))
+    receiver.settimeout(5)
+    stream = io.StringIO()
+    sinks = PoseSinks(stream, ("127.0.0.1", receiver.getsockname()[1]))
+    record = {"seq": 7, "valid": True, "palm_position": [0.1, -0.2, 0.15]}
+    sinks.emit(record)
+    sinks.close()
+    datagram, _ = receiver.recvfrom(65536)
+    receiver.close()
+    assert json.loads(datagram) == json.loads(stream.getvalue()) == record
+
+
+@pytest.mark.parametrize("argv, code, words", [
+    (["--port", "loop://", "--model", "no/such/run"], 2, "error:"),
+    (["--port", "loop://", "--model", str(ROOT / "models" / "paper"), "--device", "no/such/device.json"], 2,
+     "error:"),
+    (["--port", "/dev/no-such-tty", "--model", str(ROOT / "models" / "paper")], 1, "no such port"),
+])
+def test_adapter_exit_codes(argv, code, words):
+    done = subprocess.run([sys.executable, "-m", "maghand.live.adapter", *argv], capture_output=True, text=True,
+                          timeout=120, cwd=ROOT)
+    assert done.returncode == code and words in done.stderr.lower(), done.stderr[-1500:]

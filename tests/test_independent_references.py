@@ -70,3 +70,67 @@ def test_rotation_error_of_known_turns_from_either_side():
     flipped = right.copy()
     flipped[:, 3:7] *= -1  # q and -q are the same rotation
     np.testing.assert_allclose(palm_rotation_error_deg(flipped, truth), 10.0, atol=1e-9)
+
+
+def test_noise_sigma_at_40_db_by_hand():
+    """The 40 dB reference: the median-frequency marker 100 mm above the array centre, axis +z; its largest coil
+    voltage over sigma is 10^(40/20). Every factor from its documented formula: V_j = omega g B_ex,z b_j,z."""
+    sim = Simulator()
+    coils, markers, excitation = sim.tracker.coils, sim.tracker.markers, sim.tracker.excitation
+    f = sorted(markers.frequencies_hz)[len(markers.frequencies_hz) // 2]
+    g = 2 * np.pi * f * (markers.turns * markers.mu_eff * markers.area) ** 2 / (markers.r_ac * np.sqrt(f / 100e3))
+    b_ex_z = sum(loop_bz(r, i, 0.0, 0.1 - h) for r, h, i in zip(excitation.radii, excitation.heights,
+                                                                excitation.ampere_turns))
+    radii, turns = coils.loop_radii()
+    rho = np.hypot(coils.centers[:, 0], coils.centers[:, 1])
+    b_j = sum(n * loop_bz(r, 1.0, rho, 0.1) for r, n in zip(radii, turns))
+    peak = np.max(np.abs(2 * np.pi * f * g * b_ex_z * b_j))
+    np.testing.assert_allclose(sim.noise_std, peak / 100.0, rtol=1e-9)
+
+
+def test_exported_outputs_are_eq2_inverted_outside_the_graph():
+    """The network's normalised outputs y' in [-1, 1] through Eq. 2's inverse y = (y' + 1) / 2 (high - low) + low,
+    written here, with the training statistics (the generalist's: the general motion's palm box and the joint
+    limits), equal what the exported models return."""
+    from pathlib import Path
+
+    import keras
+
+    from maghand.net import layers  # noqa: F401  (registers the custom layers)
+    from maghand.net.generalist import TargetScaling
+
+    run = Path(__file__).resolve().parents[1] / "models" / "general"
+    fingers = keras.saving.load_model(run / "fingers.keras")
+    palm = keras.saving.load_model(run / "palm.keras")
+    sim = Simulator()
+    rec = sim.session("free", 40, seed=9)
+    from maghand.io.recording import history_windows
+
+    x = history_windows(rec.voltages, 5)
+    stats = TargetScaling.for_motion()
+    normalised = keras.Model(fingers.input, fingers.get_layer("denormalize").input)(x)
+    expected = (np.asarray(normalised) + 1) / 2 * (stats.finger_high - stats.finger_low) + stats.finger_low
+    np.testing.assert_allclose(fingers(x), expected, rtol=1e-5, atol=1e-4)
+    raw_palm = np.asarray(keras.Model(palm.input, palm.get_layer("palm_output").input)(x))
+    position = (raw_palm[:, :3] + 1) / 2 * (stats.position_high - stats.position_low) + stats.position_low
+    np.testing.assert_allclose(np.asarray(palm(x))[:, :3], position, rtol=1e-5, atol=1e-7)
+
+
+def test_demodulation_of_independently_generated_tones():
+    """numpy cosines of known amplitude and phase (not the project's synthesiser), on and between FFT bins and
+    near Nyquist: the demodulated value is the in-phase part A cos(phi) where the tone is on a bin."""
+    from maghand.io.demodulate import demodulate_block
+
+    fs, n, lsb = 1_000_000, 1000, 1e-6                   # 1 kHz bins
+    freqs = np.array([100e3, 150e3, 490e3])              # the last 10 kHz below Nyquist
+    rng = np.random.default_rng(3)
+    amp = rng.uniform(0.5e-3, 5e-3, (3, 32))              # V
+    phase = rng.uniform(-np.pi, np.pi, (3, 32))
+    t = np.arange(n) / fs
+    volts = np.einsum("mj,mjt->jt", amp, np.cos(2 * np.pi * freqs[:, None, None] * t + phase[..., None]))
+    samples = np.rint(volts / lsb).astype(np.int16)
+    got = demodulate_block(samples, freqs, fs, lsb)
+    np.testing.assert_allclose(got, amp * np.cos(phase), atol=3 * lsb)
+    # A tone between two bins leaks: it is not read as a marker on the neighbouring bin.
+    between = np.rint(np.outer(np.full(32, 2e-3), np.cos(2 * np.pi * 125.5e3 * t)) / lsb).astype(np.int16)
+    assert np.all(np.abs(demodulate_block(between, freqs, fs, lsb)) < 2e-3 * 0.05)

@@ -42,7 +42,11 @@ def test_architecture_matches_paper(config, n_outputs):
     # CNN features of the current frame + the 5 previous frames' 7 x 32 values
     concat = model.get_layer("features_and_history")
     assert concat.output.shape[-1] == 2 * 2 * 448 + 5 * 7 * 32
-    assert 30e6 < flops_per_window(model) < 45e6
+    # FLOPs by hand (2 per multiply-add): 2x2 'same' convolutions on the 6 x 6 coil grid with 7 marker channels,
+    # average pooling to 3 x 3, max pooling ('same') to 2 x 2, then the dense layers on 2*2*448 + 5*7*32 inputs.
+    macs = (36 * 4 * 7 * 224 + 9 * 4 * 224 * 448 + 4 * 4 * 448 * 896 + 4 * 4 * 896 * 448
+            + (2 * 2 * 448 + 5 * 7 * 32) * 512 + 512 * 256 + 256 * n_outputs)
+    assert flops_per_window(model) == 2 * macs
 
 
 def test_shared_cnn_alternative_builds(config):
@@ -139,3 +143,33 @@ def test_pose_estimator_api_and_metadata(quick_run):
         est.predict(np.full((1, 6, 7, 32), np.nan))
     with pytest.raises(ValueError, match="voltage windows must be"):
         est.predict(np.zeros((1, 6, 6, 32)))
+
+
+@pytest.mark.parametrize("kernel", [2, 3])
+def test_matmul_convolution_equals_keras_conv2d(kernel):
+    """PatchConv2D (the bfloat16 training path) against Keras' own Conv2D with the same weights, 'same' padding."""
+    from maghand.net.layers import PatchConv2D
+
+    x = np.random.default_rng(0).normal(size=(5, 6, 6, 7)).astype("float32")
+    reference = keras.layers.Conv2D(11, kernel, padding="same", activation="relu")
+    patch = PatchConv2D(11, kernel, activation="relu")
+    reference(x), patch(x)
+    patch.set_weights(reference.get_weights())
+    np.testing.assert_allclose(patch(x), reference(x), rtol=1e-5, atol=1e-5)
+
+
+def test_a_bf16_matmul_network_is_saved_as_its_float32_conv2d_twin(config):
+    from maghand.net.model import float32_twin
+
+    cfg = {**config["model"], "conv": "matmul", "conv_filters": [8, 16, 16, 8], "dense_units": [16, 8]}
+    keras.mixed_precision.set_global_policy("mixed_bfloat16")
+    try:
+        trained = build_network(cfg, 7, 7, 5, "net")
+    finally:
+        keras.mixed_precision.set_global_policy("float32")
+    twin = float32_twin(trained, cfg, 7, 7, 5, "net")
+    assert all(layer.dtype_policy.name == "float32" for layer in twin.layers)
+    assert not any(type(layer).__name__ == "PatchConv2D" for layer in twin.get_layer("net_cnn").layers)
+    x = np.random.default_rng(1).normal(size=(4, 6, 7, 32)).astype("float32")
+    # bfloat16 keeps 8 bits of mantissa: the twin computes the same function, in float32.
+    np.testing.assert_allclose(twin(x), trained(x), rtol=0.05, atol=0.05)

@@ -76,7 +76,7 @@ def test_finite_winding_equals_its_loops_by_object_api():
     for j in (0, 17):
         loops = [magpy.current.Circle(current=t, diameter=2 * r, position=coils.centers[j]) for r, t in zip(radii, turns)]
         expected = magpy.Collection(*loops).getB(point[0])
-        np.testing.assert_allclose(tracker.coil_field_per_ampere(point)[0, j], expected, rtol=1e-10)
+        np.testing.assert_allclose(tracker.coil_field_per_ampere(point)[0, j], expected, rtol=1e-9)  # two kernels
     assert np.isclose(turns.sum(), 40)
 
 

@@ -36,3 +36,30 @@ def test_two_hand_session_scored_per_hand():
     assert recs["left"].attrs["hand"] == "left" and recs["right"].n_markers == 7
     np.testing.assert_array_equal(combined[:, 7:], recs["left"].voltages)
     assert len(set(recs["right"].attrs["marker_frequencies_hz"]) & set(recs["left"].attrs["marker_frequencies_hz"])) == 0
+
+
+def test_the_adapter_gives_each_hand_the_pose_from_its_own_channels():
+    """Two different motions on channels 0-6 and 7-13, two different runs: each hand's records equal its own run
+    on its own channels offline (a swap or a shared channel block would give the other motion's poses)."""
+    from pathlib import Path
+
+    from maghand.io import protocol
+    from maghand.io.recording import history_windows
+    from maghand.live.adapter import LiveEstimator
+    from maghand.net.runtimes import open_runtime
+    from maghand.sim.simulator import Simulator
+
+    root = Path(__file__).resolve().parents[1] / "models"
+    sim = Simulator()
+    right, left = sim.session("paper", 12, seed=31), sim.session("free", 12, seed=32)
+    both = np.concatenate([right.voltages, left.voltages], axis=1)                      # (N, 14, 32)
+    live = LiveEstimator({"right": root / "paper", "left": root / "general"}, runtime="litert")
+    got = {"right": [], "left": []}
+    for k, v in enumerate(both):
+        records, _, _ = live.process(protocol.Frame(k, k * 33_333, protocol.FRAME_DEMODULATED, 14, voltages=v), k / 30)
+        for r in records:
+            got[r["hand"]].append(r["palm_position"] + r["finger_angles"])
+    for hand, run, rec in (("right", "paper", right), ("left", "general", left)):
+        offline = open_runtime(root / run, "litert").serve(history_windows(rec.voltages, 5))
+        expected = np.concatenate([offline["palm_position"], offline["finger_angles"]], axis=1)
+        np.testing.assert_allclose(np.array(got[hand]), expected, atol=2e-3)

@@ -42,12 +42,19 @@ def _fibonacci_hemisphere(n: int) -> np.ndarray:
 SEARCH_AXES = _fibonacci_hemisphere(24)
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b over the last axis, written out: numpy.cross costs 15 us on a handful of vectors (the live check
+    calls this every Gauss-Newton step)."""
+    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1], a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
+
+
 def tangent_basis(axes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Two unit vectors (..., 3) orthogonal to each axis and to each other."""
     helper = np.where(np.abs(axes[..., 2:3]) < 0.9, [0.0, 0.0, 1.0], [1.0, 0.0, 0.0])
-    u = np.cross(axes, helper)
+    u = _cross(axes, helper)
     u /= np.linalg.norm(u, axis=-1, keepdims=True)
-    return u, np.cross(axes, u)
+    return u, _cross(axes, u)
 
 
 def upper_hemisphere(axes: np.ndarray) -> np.ndarray:
@@ -67,7 +74,7 @@ class MarkerModel:
 
     def fields(self, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """B_ex (K, 3) T and per-ampere coil fields b (K, 32, 3) T/A at positions (K, 3) m."""
-        return self.tracker.excitation.field(positions), self.tracker.coil_field_per_ampere(positions)
+        return self.tracker.fields(positions)
 
     def voltages(self, markers: np.ndarray, positions: np.ndarray, axes: np.ndarray) -> np.ndarray:
         """Noise-free voltages (K, 32) V of marker indices (K,) at positions (K, 3) with axes (K, 3)."""
@@ -75,25 +82,33 @@ class MarkerModel:
         along = np.sum(b_ex * axes, axis=1)
         return (self.omega_gain[markers] * along)[:, None] * np.einsum("kjc,kc->kj", b, axes) * self.coil_gains
 
-    def gradients(self, markers, positions, axes) -> tuple[np.ndarray, np.ndarray]:
-        """dV/dp (K, 32, 3) V/m by central differences, and dV/dn (K, 32, 3) analytically.
+    def gradients(self, markers, positions, axes, central: bool = True, with_voltages: bool = False):
+        """dV/dp (K, 32, 3) V/m by central (or forward) differences, and dV/dn (K, 32, 3) analytically;
+        with ``with_voltages`` also V (K, 32) V at the given poses (computed on the way).
 
         V = c (B_ex . n)(b_j . n) is quadratic in n, so
-        dV/dn = c [(b_j . n) B_ex + (B_ex . n) b_j], with n treated as a free vector.
+        dV/dn = c [(b_j . n) B_ex + (B_ex . n) b_j], with n treated as a free vector. Forward differences
+        need 4 field evaluations per marker instead of 7 (the live field check's budget).
         """
         k = len(markers)
         steps = POSITION_STEP_M * np.eye(3)
-        shifted = np.concatenate([positions[None] + steps[:, None], positions[None] - steps[:, None]])  # (6, K, 3)
-        pts = np.concatenate([positions[None], shifted]).reshape(-1, 3)
+        shifted = [positions[None] + steps[:, None]] + ([positions[None] - steps[:, None]] if central else [])
+        pts = np.concatenate([positions[None], *shifted]).reshape(-1, 3)
         b_ex, b = self.fields(pts)
-        b_ex, b = b_ex.reshape(7, k, 3), b.reshape(7, k, 32, 3)
+        s = 7 if central else 4
+        b_ex, b = b_ex.reshape(s, k, 3), b.reshape(s, k, 32, 3)
         c = self.omega_gain[markers]
-        v = (c * np.sum(b_ex * axes, -1))[..., None] * np.einsum("skjc,kc->skj", b, axes)  # (7, K, 32)
-        d_pos = np.moveaxis((v[1:4] - v[4:7]) / (2 * POSITION_STEP_M), 0, -1)  # (K, 32, 3)
+        v = (c * np.sum(b_ex * axes, -1))[..., None] * np.einsum("skjc,kc->skj", b, axes)  # (s, K, 32)
+        if central:
+            d_pos = ((v[1:4] - v[4:7]) / (2 * POSITION_STEP_M)).transpose(1, 2, 0)  # (K, 32, 3)
+        else:
+            d_pos = ((v[1:4] - v[0]) / POSITION_STEP_M).transpose(1, 2, 0)
         along_ex = np.sum(b_ex[0] * axes, -1)  # (K,)
         along_pick = np.einsum("kjc,kc->kj", b[0], axes)  # (K, 32)
         d_axis = c[:, None, None] * (along_pick[..., None] * b_ex[0][:, None, :] + along_ex[:, None, None] * b[0])
         gains = self.coil_gains[None, :, None]
+        if with_voltages:
+            return d_pos * gains, d_axis * gains, v[0] * self.coil_gains
         return d_pos * gains, d_axis * gains
 
     def jacobian(self, markers, positions, axes) -> np.ndarray:

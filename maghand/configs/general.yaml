@@ -20,6 +20,7 @@ variation:                # per-clip randomisation (maghand.sim.variation.Variat
   excitation_jitter: 0.002
   crosstalk: 0.01
   rate_hz: [30.0, 120.0]
+  object_fraction: 0.0     # clips with a random object near the hand (general_objects.yaml)
 
 stream:
   clips_per_batch: 4        # clips simulated per batch, each with its own hand and device
@@ -54,3 +55,4 @@ training:
   epochs: 110             # 11.3 M simulated windows, about 70 minutes on 2 CPU cores
   jit_compile: true
   seed: 0
+  initial_run: null       # a finished run to start from (fine-tuning), or null

@@ -29,6 +29,7 @@ model:
   dense_units: [512, 256]               # not given by the paper; the output layer follows
   n_markers: 7                          # input marker channels (recordings with another count are refused)
   temporal: raw_history                 # paper reading; alternative: shared_cnn
+  conv: conv2d                          # conv2d, or matmul: the same convolutions as matrix products (bf16 path)
 
 training:
   loss: mae               # paper
@@ -37,6 +38,7 @@ training:
   epochs: 400             # paper
   batch_size: 128         # not given by the paper; measured fastest per epoch on 2 CPU cores (benchmarks/bench_train.py)
   jit_compile: true       # XLA: about 1.8x faster than without on this machine
+  precision: float32      # or mixed_bfloat16 (with model.conv matmul and no XLA: configs/paper_bf16.yaml)
   test_fraction: 0.1      # paper: 10% held out as the test set
   test_split: tail        # the last 10% of the session in time (see maghand.net.training)
   augment: none           # grid symmetries added to the training windows: none, rotations, mirror, d4

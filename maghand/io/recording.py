@@ -107,7 +107,7 @@ def validate(rec: Recording, source: str) -> None:
     norms = np.linalg.norm(good[:, PALM_QUATERNION_SLICE], axis=1)
     if good.size and np.max(np.abs(norms - 1)) > 1e-3:
         _fail(source, "pose", "palm quaternions (columns 3-6) must have unit norm")
-    if good.size and (np.any(good[:, 7:] <= -180.0 - 1e-9) or np.any(good[:, 7:] > 180.0 + 1e-9)):
+    if good.size and (np.any(good[:, 7:] <= -180.0) or np.any(good[:, 7:] > 180.0 + 1e-9)):
         _fail(source, "pose", "finger angles (columns 7-31) must lie in (-180, 180] degrees")
     if rec.pose_true is not None and rec.pose_true.shape != (n, POSE_SIZE):
         _fail(source, "pose_true", f"expected shape ({n}, {POSE_SIZE}), got {rec.pose_true.shape}")

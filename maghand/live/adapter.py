@@ -24,6 +24,7 @@ import signal
 import socket
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -34,6 +35,7 @@ from maghand import logs  # noqa: E402
 from maghand.io import protocol  # noqa: E402
 from maghand.io.frames import LiveCounters, frame_voltages  # noqa: E402
 from maghand.io.serial_link import SerialLink  # noqa: E402
+from maghand.live.consistency import DISTORTION_THRESHOLD, UNCALIBRATED_THRESHOLD  # noqa: E402
 from maghand.live.plausibility import INVALIDATING, MIN_SIGNAL_V, finite_list, input_warnings, output_warnings  # noqa: E402
 from maghand.live.window import FrameWindow  # noqa: E402
 
@@ -61,11 +63,32 @@ class PoseSinks:
             self._socket.close()
 
 
+@dataclass(frozen=True)
+class FieldCheck:
+    """Settings of the per-frame field-consistency check (maghand.live.consistency).
+
+    Attributes:
+        enabled: run it (it costs well under a millisecond a frame).
+        noise_v: the unit's noise sigma per channel, V (None: the nominal 40 dB tracker's).
+        threshold: reduced chi-square above which a record reads "field distortion" and is invalid (None:
+            DISTORTION_THRESHOLD with a device profile, UNCALIBRATED_THRESHOLD without).
+    """
+
+    enabled: bool = True
+    noise_v: float | None = None
+    threshold: float | None = None
+
+    def resolved(self, calibrated: bool) -> "FieldCheck":
+        if self.threshold is not None:
+            return self
+        return FieldCheck(self.enabled, self.noise_v, DISTORTION_THRESHOLD if calibrated else UNCALIBRATED_THRESHOLD)
+
+
 class HandEstimator:
-    """One hand's model on its own marker channels, with its own 6-frame window."""
+    """One hand's model on its own marker channels, with its own 6-frame window and field check."""
 
     def __init__(self, run_dir: str | Path, first_channel: int = 0, hand: str | None = None, max_fill: int = 5,
-                 trust_model: bool = False, runtime: str = "auto"):
+                 trust_model: bool = False, runtime: str = "auto", field_check: FieldCheck = FieldCheck()):
         from maghand.net.runtimes import open_runtime
 
         self.runtime = open_runtime(run_dir, runtime, trust_model)
@@ -75,11 +98,44 @@ class HandEstimator:
         self.frequencies = meta["marker_frequencies_hz"]
         self.hand = hand or meta.get("hand", "right")
         self.window = FrameWindow(meta["input_shape"][0] - 1, max_fill)
+        self.consistency = consistency_for(meta, self.hand, field_check) if field_check.enabled else None
 
     def estimate(self, sequence: int, volts: np.ndarray) -> tuple[np.ndarray, int]:
         """Pose vector (32,) for the newest frame (a buffer the next call reuses), and the sequence gap before it."""
         window, gap = self.window.push(sequence, volts[self.channels])
+        if gap > self.window.max_fill and self.consistency is not None:
+            self.consistency.reset()  # the window restarted: the tracked marker poses are stale too
         return self.runtime.pose(window), gap
+
+    def field_residual(self, volts: np.ndarray, pose: np.ndarray) -> float | None:
+        """The frame's field-consistency score (reduced chi-square, noise units), or None without the check."""
+        if self.consistency is None:
+            return None
+        score = self.consistency.check(volts[self.channels], pose).score
+        if not np.isfinite(score):  # a degenerate fit: start afresh from the network's pose next time
+            self.consistency.reset()
+            return None
+        return score
+
+    def reset(self) -> None:
+        self.window.reset()
+        if self.consistency is not None:
+            self.consistency.reset()
+
+
+def consistency_for(meta: dict, hand: str, check: FieldCheck):
+    """The field check of a run: the nominal tracker with the run's marker frequencies and coil layout."""
+    from maghand.layout import CoilArray
+    from maghand.live.consistency import FieldConsistency
+    from maghand.sim.physics import MarkerSet
+    from maghand.sim.simulator import Simulator, SimulatorConfig
+
+    layout = meta.get("coil_layout", {})
+    config = SimulatorConfig(markers=MarkerSet(frequencies_hz=tuple(float(f) for f in meta["marker_frequencies_hz"])),
+                             coils=CoilArray(pitch=layout.get("pitch_m", CoilArray.pitch),
+                                             radius=layout.get("radius_m", CoilArray.radius)),
+                             hand_side=hand if hand in ("right", "left") else "right")
+    return FieldConsistency(Simulator(config), noise_v=check.noise_v, threshold=check.resolved(False).threshold)
 
 
 class LiveEstimator:
@@ -92,12 +148,13 @@ class LiveEstimator:
 
     def __init__(self, runs: dict[str, str | Path], saturation_v: float | None = None, max_fill: int = 5,
                  min_signal_v: float = MIN_SIGNAL_V, trust_model: bool = False, device: str | Path | None = None,
-                 runtime: str = "auto"):
+                 runtime: str = "auto", field_check: FieldCheck = FieldCheck()):
         self.hands = []
+        field_check = field_check.resolved(calibrated=device is not None)
         for hand in sorted(runs, key=lambda h: h != "right"):  # right first: channels 0-6
             first = self.hands[-1].channels.stop if self.hands else 0
             self.hands.append(HandEstimator(runs[hand], first, None if hand == "auto" else hand, max_fill, trust_model,
-                                            runtime))
+                                            runtime, field_check))
         self.n_markers = self.hands[-1].channels.stop
         self.frequencies = [f for h in self.hands for f in h.frequencies]
         self.saturation_v = saturation_v
@@ -149,6 +206,9 @@ class LiveEstimator:
             pose, gap = hand.estimate(frame.sequence, model_input)
             estimates.append(pose)
             warnings = input_warnings(volts[hand.channels], self.min_signal_v) + output_warnings(pose)
+            residual = None if warnings else hand.field_residual(model_input, pose)  # no field to check without them
+            if residual is not None and residual > hand.consistency.threshold:
+                warnings.append("field distortion")
             if 0 < gap <= hand.window.max_fill:
                 warnings.append("gap bridged")
             records.append({
@@ -156,6 +216,7 @@ class LiveEstimator:
                 "latency_ms": round((time.monotonic() - arrival_s) * 1e3, 3),
                 "emitted_monotonic_us": time.monotonic_ns() // 1000,
                 "full_history": hand.window.full_history, "gap_before": gap,
+                "field_residual": None if residual is None else round(residual, 3),
                 "valid": not INVALIDATING.intersection(warnings), "warnings": warnings,
                 "palm_position": finite_list(pose[:3], 6), "palm_quaternion": finite_list(pose[3:7], 6),
                 "finger_angles": finite_list(pose[7:], 3),
@@ -177,7 +238,8 @@ def run(args, on_pose=None, stop_event=None) -> int:
     runs = {"auto": args.model} if args.model else {}
     runs.update({hand: path for hand, path in (("right", args.model_right), ("left", args.model_left)) if path})
     live = LiveEstimator(runs, saturation_v=args.saturation_v, max_fill=args.max_fill, min_signal_v=args.min_signal_v,
-                         trust_model=args.trust_model, device=args.device, runtime=args.runtime)
+                         trust_model=args.trust_model, device=args.device, runtime=args.runtime,
+                         field_check=FieldCheck(not args.no_field_check, args.noise_v, args.distortion_threshold))
     decoder = protocol.CobsFrameDecoder(counters=live.counters.decoder)
     stream = open(args.out, "w") if args.out else sys.stdout
     sinks = PoseSinks(stream, (args.udp_host, args.udp) if args.udp else None)
@@ -228,7 +290,7 @@ def run(args, on_pose=None, stop_event=None) -> int:
             log.info(f"device vanished ({err}); waiting for it to come back")
             link.close()
             for hand in live.hands:
-                hand.window.reset()
+                hand.reset()
             if not link.open(done):
                 break
             live.counters.reconnects += 1
@@ -294,6 +356,15 @@ def main(argv=None) -> int:
                              "timed at start-up; tf: the SavedModel / .keras route)")
     parser.add_argument("--device", type=Path, default=None,
                         help="device profile (reproduce/calibrate.py): correct every frame before the model")
+    parser.add_argument("--no-field-check", action="store_true",
+                        help="skip the per-frame field-consistency check (no field_residual, no 'field distortion')")
+    parser.add_argument("--noise-v", type=float, default=None,
+                        help="the unit's noise sigma per channel (V) that field_residual is stated in "
+                             "(default: the nominal 40 dB tracker's, 82 uV)")
+    parser.add_argument("--distortion-threshold", type=float, default=None,
+                        help="field_residual above which a record reads 'field distortion' and is invalid (default "
+                             f"{DISTORTION_THRESHOLD} with --device, {UNCALIBRATED_THRESHOLD} without: an "
+                             "uncalibrated unit's gain spread alone raises the residual: calibrate for the tighter one)")
     parser.add_argument("--saturation-v", type=float, default=None, help="reject demodulated values at or above (V)")
     parser.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     parser.add_argument("--max-poses", type=int, default=None, help="stop after this many poses")

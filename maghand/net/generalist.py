@@ -209,6 +209,27 @@ def set_input_statistics(network: keras.Model, windows: np.ndarray) -> None:
         layer.set_statistics(log_rms.mean(axis=0), np.maximum(log_rms.std(axis=0), 1e-3))
 
 
+def load_run_weights(network: keras.Model, run_dir: Path) -> None:
+    """Copy a finished run's weights (its palm.keras and fingers.keras share the trunk) into ``network``, layer by
+    layer by name, input statistics included; a layer the run lacks or shapes that differ are an error."""
+    from maghand.net import layers  # noqa: F401  (registers the custom layers for loading)
+
+    trained = {}
+    for name in ("palm.keras", "fingers.keras"):
+        for layer in keras.saving.load_model(run_dir / name).layers:
+            trained.setdefault(layer.name, layer)
+    for layer in network.layers:
+        if not layer.weights:
+            continue
+        if layer.name not in trained:
+            raise ValueError(f"{run_dir}: the run has no layer {layer.name!r} (another architecture?)")
+        weights = trained[layer.name].get_weights()
+        if [w.shape for w in weights] != [tuple(w.shape) for w in layer.weights]:
+            raise ValueError(f"{run_dir}: layer {layer.name!r} has weights of other shapes")
+        layer.set_weights(weights)
+    log.info("general: starting from the weights of %s", run_dir)
+
+
 def physical_models(network: keras.Model, scaling: TargetScaling) -> tuple[keras.Model, keras.Model]:
     """palm (B, 7: m, xyzw) and fingers (B, 25: degrees) models sharing the network's weights."""
     palm_out = PalmOutput(name="palm_output")
@@ -248,11 +269,16 @@ class ValidationScores(keras.callbacks.Callback):
 
 
 def restored_epoch(backup_dir: Path) -> int:
-    """The epoch a BackupAndRestore directory resumes at (0 if none)."""
+    """The (0-based) epoch a BackupAndRestore directory resumes at (0 if none).
+
+    Keras 3 saves the index of the next epoch (``_current_epoch = epoch + 1`` at an epoch's end) and resumes
+    there; adding one more skipped an epoch of the stream and left the resumed run a batch epoch short
+    (tests/test_resume.py).
+    """
     meta = backup_dir / "training_metadata.json"
     if not meta.exists():
         return 0
-    return int(json.loads(meta.read_text()).get("epoch", -1)) + 1
+    return int(json.loads(meta.read_text()).get("epoch", 0))
 
 
 def strategy_for(name: str, cpu_devices: int = 1):
@@ -323,6 +349,8 @@ def train_general(config: dict, model_dir: Path, results_dir: Path, strategy_nam
     with strategy.scope():
         network = build_general_network(config["model"], source.simulator.n_markers, config["preprocess"]["history"])
         set_input_statistics(network, x_val)
+        if train_cfg.get("initial_run") and start_epoch == 0:  # fine-tuning: start from a finished run's weights
+            load_run_weights(network, Path(train_cfg["initial_run"]))
         schedule = keras.optimizers.schedules.CosineDecay(
             0.0, decay_steps=max(epochs * steps - int(train_cfg["warmup_batches"]), 1),
             alpha=float(train_cfg["final_learning_rate_fraction"]), warmup_target=float(train_cfg["learning_rate"]),

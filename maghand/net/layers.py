@@ -185,3 +185,41 @@ def sixd_to_quaternion(sixd):
         best = ops.maximum(best, key)
     q = q / ops.sqrt(ops.sum(ops.square(q), axis=-1, keepdims=True))
     return ops.where(q[:, 3:4] < 0, -q, q)
+
+
+@keras.saving.register_keras_serializable(package=PACKAGE)
+class PatchConv2D(keras.layers.Layer):
+    """A stride-1, 'same'-padded 2-D convolution written as one matrix product over its patches (im2col).
+
+    The same weights as ``keras.layers.Conv2D`` (kernel (kh, kw, C_in, C_out), bias) and the same values; written
+    out because oneDNN runs bfloat16 matrix products on this CPU's AMX units (4-5x float32) but not these small
+    convolutions, so under ``mixed_bfloat16`` the paper network trains several times faster this way
+    (benchmarks/bench_train.py --bf16). The padding follows TensorFlow's 'same': the extra row and column of an
+    even kernel go after.
+    """
+
+    def __init__(self, filters: int, kernel_size: int, activation=None, **kwargs):
+        super().__init__(**kwargs)
+        self.filters = int(filters)
+        self.kernel_size = int(kernel_size)
+        self.activation = keras.activations.get(activation)
+
+    def build(self, input_shape):
+        k = self.kernel_size
+        self.kernel = self.add_weight(shape=(k, k, int(input_shape[-1]), self.filters),
+                                      initializer="glorot_uniform", name="kernel")
+        self.bias = self.add_weight(shape=(self.filters,), initializer="zeros", name="bias")
+
+    def call(self, x):
+        k = self.kernel_size
+        before = (k - 1) // 2
+        height, width, channels = x.shape[1], x.shape[2], x.shape[3]
+        padded = ops.pad(x, [[0, 0], [before, k - 1 - before], [before, k - 1 - before], [0, 0]])
+        patches = ops.concatenate([padded[:, i:i + height, j:j + width, :] for i in range(k) for j in range(k)],
+                                  axis=-1)                                    # (B, H, W, k*k*C): kernel order
+        y = ops.matmul(ops.reshape(patches, (-1, k * k * channels)), ops.reshape(self.kernel, (-1, self.filters)))
+        return self.activation(ops.reshape(y, (-1, height, width, self.filters)) + self.bias)
+
+    def get_config(self):
+        return {**super().get_config(), "filters": self.filters, "kernel_size": self.kernel_size,
+                "activation": keras.activations.serialize(self.activation)}

@@ -21,7 +21,7 @@ import numpy as np
 import pandas as pd
 
 from maghand.io.recording import Recording, history_windows
-from maghand.net.model import build_network, flops_per_window, with_denormalization
+from maghand.net.model import build_network, float32_twin, flops_per_window, with_denormalization
 from maghand.net.preprocess import OutputScaler, Standardizer
 from maghand.pose import FINGER_SLICE, PALM_SLICE
 
@@ -125,8 +125,15 @@ def train_part(part: str, split: Split, config: dict, model_dir: Path, results_d
         targets_test = np.concatenate([targets_test[:, :3], align_hemisphere(targets_test[:, 3:7])], axis=1)
     scaler = OutputScaler.fit(targets_train)
     standardizer = Standardizer.fit(split.x_train[:, -1])
-    network = build_network(model_cfg, out_slice.stop - out_slice.start, split.x_train.shape[2],
-                            config["preprocess"]["history"], part)
+    precision = train_cfg.get("precision", "float32")
+    if precision not in ("float32", "mixed_bfloat16"):
+        raise ValueError(f"training.precision is {precision!r}; expected 'float32' or 'mixed_bfloat16'")
+    shape = (out_slice.stop - out_slice.start, split.x_train.shape[2], config["preprocess"]["history"], part)
+    keras.mixed_precision.set_global_policy(precision)  # the layers built next compute in this precision
+    try:
+        network = build_network(model_cfg, *shape)
+    finally:
+        keras.mixed_precision.set_global_policy("float32")
     network.get_layer("standardize").set_statistics(standardizer.mean, standardizer.std)
     network.compile(optimizer=make_optimizer(train_cfg["optimizer"], train_cfg["learning_rate"]), loss=train_cfg["loss"],
                     jit_compile=bool(train_cfg.get("jit_compile", False)))
@@ -141,6 +148,8 @@ def train_part(part: str, split: Split, config: dict, model_dir: Path, results_d
                 validation_data=(split.x_test, scaler.transform(targets_test)),
                 epochs=train_cfg["epochs"], batch_size=train_cfg["batch_size"], shuffle=True,
                 callbacks=callbacks, verbose=verbose)
+    if precision != "float32" or model_cfg.get("conv", "conv2d") != "conv2d":
+        network = float32_twin(network, model_cfg, *shape)  # saved and exported in float32 with Conv2D layers
     model = with_denormalization(network, scaler.low, scaler.high)
     model_dir.mkdir(parents=True, exist_ok=True)
     model.save(final_path)

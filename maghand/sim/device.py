@@ -152,7 +152,7 @@ class DeviceProfile:
         markers = tracker.markers
         b_coil = tracker.coil_field_per_ampere(positions.reshape(-1, 3)).reshape(n, m, -1, 3)
         pickup = np.einsum("nmjc,nmc->nmj", b_coil, axes)                 # n_i . b_j(p_i), T/A
-        drive = np.sum(tracker.excitation.field(positions) * axes, axis=-1)  # B_ex(p_i) . n_i, T
+        drive = np.sum(tracker.excitation.field(positions, tracker.kernel) * axes, axis=-1)  # B_ex(p_i) . n_i, T
         moment = markers.gain * self.marker_gains * drive                  # (N, M) A m^2 along n_i, own frequency
         primary = markers.omega[:, None] * moment[..., None] * pickup      # (N, M, 32) V at own frequency
         if not self.quality_factor:
@@ -182,12 +182,17 @@ class DeviceProfile:
         return markers.omega[None, :, None] * np.einsum("nki,nij->nkj", secondary, pickup)
 
     def measure(self, tracker: Tracker, positions: np.ndarray, axes: np.ndarray, time_s: np.ndarray | None,
-                rng: np.random.Generator, drift_rng: np.random.Generator | None = None) -> np.ndarray:
+                rng: np.random.Generator, drift_rng: np.random.Generator | None = None,
+                extra: np.ndarray | None = None) -> np.ndarray:
         """In-phase readings (N, M, 32) V (no white noise) of markers at ``positions``/``axes`` at ``time_s`` (s).
 
-        ``rng`` draws the excitation jitter per frame; ``drift_rng`` (default: ``rng``) the session's drift.
+        ``rng`` draws the excitation jitter per frame; ``drift_rng`` (default: ``rng``) the session's drift;
+        ``extra`` (N, M, 32) V, complex, is added to the ideal signals before this unit's gains (objects near
+        the tracker, maghand.sim.objects).
         """
         signal = self.signals(tracker, positions, axes)
+        if extra is not None:
+            signal = signal + extra * self.marker_gains[:, None] * self.coil_gains
         if self.feedthrough:
             signal = signal + 1j * self.feedthrough * tracker.feedthrough_voltages() * self.coil_gains
         n = signal.shape[0]

@@ -13,9 +13,12 @@ Chain for marker i at position p (m) with unit axis n:
    unit current (T/A). Its EMF amplitude is V_ij = 2 pi f_i m_i . b_j(p) (V),
    reported as a signed in-phase amplitude after demodulation.
 
-All loop fields come from magpylib's vectorised functional interface
-(:func:`magpylib.func.circle_field`), so no elliptic integral is written here.
-Mutual coupling between markers and eddy currents are neglected.
+Loop fields: :func:`loop_field`, the closed form of a circular loop with
+scipy's complete elliptic integrals (``kernel="closed_form"``, the default),
+or magpylib's functional interface (``kernel="magpylib"``, the reference the
+closed form is tested against to 1e-10). Mutual coupling between markers
+(maghand.sim.device) and objects near the tracker (maghand.sim.objects) are
+modelled elsewhere.
 """
 
 from __future__ import annotations
@@ -24,11 +27,71 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from magpylib.func import circle_field
+from scipy.special import ellipe, ellipk
 
 from maghand.layout import CoilArray
 
-#: Frames per call of the field kernel; bounds the temporary arrays (about 100 MB).
-CHUNK_FRAMES = 20_000
+MU0 = 4e-7 * np.pi  # T m / A (magpylib's value to 1e-10)
+KERNELS = ("closed_form", "magpylib")
+#: Rows per piece of the closed-form kernel (its temporaries stay in cache: 3x faster than one big array here).
+LOOP_CHUNK = 16_384
+
+
+def loop_field(observers: np.ndarray, radii, currents) -> np.ndarray:
+    """Field B (K, 3) T of circular loops (radius m, current A) in the plane z = 0, centred on the origin.
+
+    Written out rather than taken from magpylib (which stays the reference, ``kernel="magpylib"``): for one
+    frame's markers magpylib's per-call overhead (0.15 ms) is most of the live field check's 1 ms budget, and
+    for the simulator's bulk evaluation scipy's elliptic integrals are several times faster than magpylib's
+    iterative ``cel``. The closed form (Simpson et al., NASA TM 2001; Smythe, Static and Dynamic
+    Electricity): with rho the distance from the axis, r^2 = rho^2 + z^2, alpha^2 = a^2 + r^2 - 2 a rho,
+    beta^2 = a^2 + r^2 + 2 a rho, m = 1 - alpha^2 / beta^2, C = mu0 I / pi,
+    B_z = C [(a^2 - r^2) E(m) + alpha^2 K(m)] / (2 alpha^2 beta),
+    B_rho = C z [(a^2 + r^2) E(m) - alpha^2 K(m)] / (2 alpha^2 beta rho).
+    Near the axis B_rho / rho is taken from its on-axis limit 3 mu0 I a^2 z / (4 (a^2 + z^2)^(5/2)).
+
+    Args:
+        observers: (K, 3) m, each relative to its loop's centre.
+        radii, currents: loop radius (m) and current (A), scalars or (K,).
+    """
+    observers = np.asarray(observers, dtype=float)
+    a = np.broadcast_to(np.asarray(radii, dtype=float), observers.shape[:1])
+    current = np.broadcast_to(np.asarray(currents, dtype=float), observers.shape[:1])
+    if observers.shape[0] > LOOP_CHUNK:  # cache-sized pieces: on big arrays the temporaries cost more than the maths
+        return np.concatenate([_loop_field(observers[s:s + LOOP_CHUNK], a[s:s + LOOP_CHUNK], current[s:s + LOOP_CHUNK])
+                               for s in range(0, observers.shape[0], LOOP_CHUNK)])
+    return _loop_field(observers, a, current)
+
+
+def _loop_field(observers: np.ndarray, a: np.ndarray, current: np.ndarray) -> np.ndarray:
+    x, y, z = observers[:, 0], observers[:, 1], observers[:, 2]
+    rho2 = x * x + y * y
+    r2 = rho2 + z * z
+    rho = np.sqrt(rho2)
+    alpha2 = a * a + r2 - 2 * a * rho
+    beta2 = a * a + r2 + 2 * a * rho
+    beta = np.sqrt(beta2)
+    m = 1.0 - alpha2 / beta2
+    k, e = ellipk(m), ellipe(m)
+    c = MU0 * current / np.pi
+    bz = c * ((a * a - r2) * e + alpha2 * k) / (2 * alpha2 * beta)
+    near_axis = rho < 1e-4 * a
+    safe_rho2 = np.where(near_axis, 1.0, rho2)
+    over_rho = np.where(near_axis, 3 * MU0 * current * a * a * z / (4 * (a * a + z * z) ** 2.5),
+                        c * z * ((a * a + r2) * e - alpha2 * k) / (2 * alpha2 * beta * safe_rho2))  # B_rho / rho
+    return np.stack([over_rho * x, over_rho * y, bz], axis=-1)
+
+
+def circle_b(observers: np.ndarray, radii, currents, kernel: str = "closed_form") -> np.ndarray:
+    """B (K, 3) T of loops (radius m, current A) at observers (K, 3) m relative to each loop's centre."""
+    if kernel == "closed_form":
+        return loop_field(observers, radii, currents)
+    if kernel == "magpylib":
+        return circle_field("B", observers, 2 * np.asarray(radii, dtype=float), currents)
+    raise ValueError(f"unknown field kernel {kernel!r}; expected one of {KERNELS}")
+
+#: Frames per call of the field kernel: bounds the temporary arrays (5 MB; smaller pieces stay in cache).
+CHUNK_FRAMES = 1_000
 
 
 @dataclass(frozen=True)
@@ -49,13 +112,13 @@ class ExcitationCoil:
     heights: tuple[float, ...] = (0.0,)
     ampere_turns: tuple[float, ...] = (10.0,)
 
-    def field(self, points: np.ndarray) -> np.ndarray:
+    def field(self, points: np.ndarray, kernel: str = "closed_form") -> np.ndarray:
         """Excitation field amplitude B_ex (T) at ``points`` (..., 3) m."""
         points = np.asarray(points, dtype=float)
         flat = points.reshape(-1, 3)
         total = np.zeros_like(flat)
         for radius, height, current in zip(self.radii, self.heights, self.ampere_turns):
-            total += circle_field("B", flat - (0.0, 0.0, height), 2 * radius, current)
+            total += circle_b(flat - (0.0, 0.0, height), radius, current, kernel)
         return total.reshape(points.shape)
 
 
@@ -105,10 +168,11 @@ class Tracker:
     coils: CoilArray = field(default_factory=CoilArray)
     excitation: ExcitationCoil = field(default_factory=ExcitationCoil)
     markers: MarkerSet = field(default_factory=MarkerSet)
+    kernel: str = "closed_form"
 
     def moments(self, positions: np.ndarray, axes: np.ndarray) -> np.ndarray:
         """Induced marker moments m (..., M, 3) A m^2 at positions (..., M, 3) m, unit axes (..., M, 3)."""
-        b_ex = self.excitation.field(positions)
+        b_ex = self.excitation.field(positions, self.kernel)
         along = np.sum(b_ex * axes, axis=-1, keepdims=True)
         return self.markers.gain[:, None] * along * axes
 
@@ -124,8 +188,40 @@ class Tracker:
         radii, turns = self.coils.loop_radii()
         total = np.zeros_like(rel)
         for radius, n_turns in zip(radii, turns):
-            total += circle_field("B", rel, 2 * radius, n_turns)
+            total += circle_b(rel, radius, n_turns, self.kernel)
         return total.reshape(points.shape[0], self.coils.n_coils, 3)
+
+    def fields(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Excitation field B_ex (K, 3) T and per-ampere coil fields b (K, 32, 3) T/A at points (K, 3) m.
+
+        The same values as :meth:`ExcitationCoil.field` and :meth:`coil_field_per_ampere`, from one call of
+        the field kernel over every (point, loop) pair: for a handful of points (one frame's markers) the
+        per-call overhead, not the arithmetic, dominates, so the live path's checks use this.
+        """
+        points = np.asarray(points, dtype=float).reshape(-1, 3)
+        k = points.shape[0]
+        centres, loop_radii, currents = self._loop_rows(k)
+        b = circle_b((points[:, None, :] - centres[None]).reshape(-1, 3), loop_radii, currents,
+                     self.kernel).reshape(k, centres.shape[0], 3)
+        n_ex = len(self.excitation.radii)
+        n_radii = len(self.coils.loop_radii()[0])
+        return b[:, :n_ex].sum(axis=1), b[:, n_ex:].reshape(k, self.coils.n_coils, n_radii, 3).sum(axis=2)
+
+    def _loop_rows(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Centres (L, 3) m of every loop (excitation first, then each coil's), and their radii and currents tiled
+        for k points (k * L,); cached per k (the live check asks for the same few sizes every frame)."""
+        cache = self.__dict__.setdefault("_rows_cache", {})  # a frozen dataclass: the cache sits beside its fields
+        if k not in cache:
+            radii, turns = self.coils.loop_radii()
+            ex = self.excitation
+            centres = np.concatenate([np.column_stack([np.zeros((len(ex.radii), 2)), ex.heights]),
+                                      np.repeat(self.coils.centers, len(radii), axis=0)])
+            loop_radii = np.concatenate([np.asarray(ex.radii, float), np.tile(radii, self.coils.n_coils)])
+            currents = np.concatenate([np.asarray(ex.ampere_turns, float), np.tile(turns, self.coils.n_coils)])
+            if len(cache) > 64:
+                cache.clear()
+            cache[k] = (centres, np.tile(loop_radii, k), np.tile(currents, k))
+        return cache[k]
 
     def voltages(self, positions: np.ndarray, axes: np.ndarray) -> np.ndarray:
         """Noise-free demodulated coil voltages V (N, M, 32) in V.
@@ -168,6 +264,6 @@ class Tracker:
             disc = np.stack([np.outer(r, np.cos(phi)), np.outer(r, np.sin(phi)), np.zeros((n_rings, n_sectors))], -1)
             area = np.broadcast_to((r * (radius / n_rings) * (2 * np.pi / n_sectors))[:, None], disc.shape[:2])
             points = disc.reshape(1, -1, 3) + self.coils.centers[:, None, :]
-            bz = self.excitation.field(points.reshape(-1, 3))[:, 2].reshape(self.coils.n_coils, -1)
+            bz = self.excitation.field(points.reshape(-1, 3), self.kernel)[:, 2].reshape(self.coils.n_coils, -1)
             emf += n_turns * bz @ area.ravel()
         return self.markers.omega[:, None] * emf[None, :]

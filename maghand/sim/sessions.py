@@ -8,6 +8,7 @@ from pathlib import Path
 
 from maghand.io import recording
 from maghand.sim.device import spread_from_dict
+from maghand.sim.objects import object_from_dict
 from maghand.sim.simulator import Simulator, SimulatorConfig
 
 log = logging.getLogger(__name__)
@@ -20,6 +21,7 @@ def simulator_from_config(config: dict, hand: str | None = None) -> Simulator:
     """The Simulator described by a configuration's ``simulator`` section (``hand`` overrides its hand side)."""
     overrides = dict(config.get("simulator") or {})
     overrides["device"] = spread_from_dict(overrides.get("device"))
+    overrides["objects"] = tuple(object_from_dict(o) for o in overrides.get("objects") or ())
     if hand is not None:
         overrides["hand_side"] = hand
     return Simulator(replace(SimulatorConfig(), **overrides))

@@ -19,6 +19,7 @@ from maghand.sim.device import DeviceProfile, DeviceSpread, spread_from_dict
 from maghand.sim.groundtruth import GroundTruthModel
 from maghand.sim.hand import HandModel
 from maghand.sim.motion import generate
+from maghand.sim.objects import Plate, Ring, Sphere, object_from_dict, object_signals
 from maghand.sim.physics import ExcitationCoil, MarkerSet, Tracker
 
 #: Reference pose of the noise calibration: 100 mm above the array centre, axis +z.
@@ -47,7 +48,9 @@ class SimulatorConfig:
             instead of drawing one from ``device``.
         device_seed: seed of the unit's fixed imperfections drawn from ``device``.
         rate_hz: frame rate, Hz.
-        ground_truth: noise and dropout of the optical ground truth.
+        ground_truth: noise, dropout and occlusion of the optical ground truth.
+        objects: conductive or magnetic objects near the tracker (maghand.sim.objects: spheres, rings,
+            plates; none by default).
     """
 
     coils: CoilArray = field(default_factory=CoilArray)
@@ -62,6 +65,7 @@ class SimulatorConfig:
     device_seed: int = 0
     rate_hz: float = 30.0
     ground_truth: GroundTruthModel = field(default_factory=GroundTruthModel)
+    objects: tuple[Sphere | Ring | Plate, ...] = ()
 
     def to_dict(self) -> dict:
         out = asdict(self)
@@ -80,6 +84,8 @@ class SimulatorConfig:
             d["device"] = device
         if "device" in d:
             d["device"] = spread_from_dict(d["device"])
+        if "objects" in d:
+            d["objects"] = tuple(object_from_dict(o) for o in d["objects"] or ())
         nested = {"coils": CoilArray, "excitation": ExcitationCoil, "markers": MarkerSet, "ground_truth": GroundTruthModel}
         for key, kind in nested.items():
             if key in d:
@@ -163,10 +169,15 @@ class Simulator:
         """
         rng = rng if rng is not None else np.random.default_rng(0)
         positions, axes = self.marker_poses(pose)
+        extra = None
+        if self.config.objects:
+            extra = object_signals(self.config.objects, self.tracker, self.hand, np.atleast_2d(pose), positions, axes)
         if self.device.ideal:  # the plain physics: the paper's sessions stay bit for bit the same
             v = self.marker_voltages(positions, axes)
+            if extra is not None:
+                v = v + extra.real
         else:
-            v = self.device.measure(self.tracker, positions, axes, time_s, rng, drift_rng)
+            v = self.device.measure(self.tracker, positions, axes, time_s, rng, drift_rng, extra=extra)
         if noise:
             v = v + self.noise_std * rng.standard_normal(v.shape)
         return v
@@ -199,6 +210,13 @@ class Simulator:
             if on_chunk is not None:
                 on_chunk(min(step, n_frames - start))
         pose, valid = self.config.ground_truth.observe(pose_true, rng)
+        extras = {}
+        if self.config.ground_truth.occlusion:
+            leap_hidden, optitrack_lost = self.config.ground_truth.occlusion_losses(self.hand, pose_true,
+                                                                                   self.config.objects)
+            valid &= ~(leap_hidden.any(axis=1) | optitrack_lost)
+            pose[~valid] = np.nan
+            extras = {"leap_fingers_hidden": leap_hidden, "optitrack_lost": optitrack_lost}
         attrs = {
             "marker_frequencies_hz": list(self.tracker.markers.frequencies_hz),
             "coil_pitch_m": self.layout.pitch,
@@ -213,7 +231,7 @@ class Simulator:
         }
         leap_raw = to_leap_degrees(pose[:, FINGER_SLICE])  # NaN stays NaN where the frame is invalid
         return Recording(time, volts, pose, valid, pose_true=pose_true, attrs=attrs,
-                         extras={"finger_angles_leap_raw_deg": leap_raw})
+                         extras={"finger_angles_leap_raw_deg": leap_raw, **extras})
 
     def with_changes(self, **changes) -> "Simulator":
         """A simulator with some configuration fields replaced."""

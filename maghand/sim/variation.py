@@ -16,6 +16,10 @@ ranges; each clip draws one hand and one device from them:
   channel picks up a fraction of its frequency neighbours' signals.
 - **frame rate**: drawn in ``rate_hz`` (the window's 6 frames span 50 to
   200 ms of motion).
+- **objects** (``object_fraction`` of the clips; none by default): one
+  conductive or magnetic object near the hand (maghand.sim.objects): a held
+  sphere, a ring, a plate under the array or a sphere lying near the hand,
+  of a random size and metal.
 
 All draws come from one ``numpy.random.Generator``: a clip is reproducible
 from its seed.
@@ -31,6 +35,7 @@ from scipy.spatial.transform import Rotation
 from maghand.io.recording import history_windows
 from maghand.sim.hand import HandModel, MarkerSite
 from maghand.sim.motion import GeneralMotion, general_motion, keep_above_floor
+from maghand.sim.objects import Plate, Ring, Sphere, clearance, object_signals
 from maghand.sim.simulator import Simulator
 
 
@@ -50,6 +55,7 @@ class Variation:
         excitation_jitter: largest relative standard deviation of the excitation current per frame.
         crosstalk: largest fraction of a frequency neighbour's signal picked up by a marker channel.
         rate_hz: range of the frame rate, Hz (log-uniform).
+        object_fraction: probability that a clip has an object near the hand (random_objects).
     """
 
     left_fraction: float = 0.5
@@ -64,6 +70,7 @@ class Variation:
     excitation_jitter: float = 0.002
     crosstalk: float = 0.01
     rate_hz: tuple[float, float] = (30.0, 120.0)
+    object_fraction: float = 0.0
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -99,6 +106,42 @@ def random_hand(rng: np.random.Generator, variation: Variation, fingertip_mounti
     moved = [MarkerSite(s.finger, s.segment, tuple(np.asarray(s.offset) + d), tuple(t.apply(np.asarray(s.axis, float))))
              for s, d, t in zip(sites, offsets, tilts)]
     return replace(hand, fingertip_sites=tuple(moved[:5]), palm_sites=tuple(moved[5:]))
+
+
+#: Metals of the random objects: a held cup or can, a tool, a ring, a table.
+HELD_METALS = ("aluminium", "copper", "stainless", "steel")
+RING_METALS = ("gold", "copper", "stainless")
+PLATE_METALS = ("aluminium", "steel")
+#: Closest a drawn object may come to a marker, m (a marker cannot be inside metal).
+OBJECT_CLEARANCE_M = 0.004
+
+
+def random_objects(rng: np.random.Generator, hand: HandModel, pose: np.ndarray) -> tuple:
+    """One object near the hand of a clip with poses ``pose`` (N, 32), or () if the draw would touch a marker.
+
+    Kinds, equally likely: a sphere held under the palm (radius 15-40 mm), a ring on a finger, a plate 20-300 mm
+    under the array (its direct term in the background or not), a sphere lying 40-150 mm from where the hand starts.
+    """
+    kind = rng.integers(4)
+    if kind == 0:
+        radius = rng.uniform(0.015, 0.040)
+        obj = Sphere(radius, str(rng.choice(HELD_METALS)),
+                     (rng.uniform(-0.01, 0.01), rng.uniform(0.03, 0.06), -(radius + rng.uniform(0.010, 0.025))), "palm")
+    elif kind == 1:
+        obj = Ring(rng.uniform(0.008, 0.011), rng.uniform(0.0007, 0.0015), str(rng.choice(RING_METALS)),
+                   int(rng.integers(1, 5)), rng.uniform(0.2, 0.5))
+    elif kind == 2:
+        obj = Plate(float(np.exp(rng.uniform(np.log(0.02), np.log(0.3)))), str(rng.choice(PLATE_METALS)),
+                    bool(rng.uniform() < 0.5))
+    else:
+        radius = rng.uniform(0.010, 0.030)
+        direction = rng.standard_normal(3)
+        direction /= np.linalg.norm(direction)
+        centre = pose[0, :3] + direction * rng.uniform(0.04, 0.15)
+        centre[2] = max(centre[2], radius + 0.005)  # lying on or above the array
+        obj = Sphere(radius, str(rng.choice(HELD_METALS)), tuple(centre))
+    positions, _ = hand.marker_poses(pose)
+    return (obj,) if clearance((obj,), hand, pose, positions).min() >= OBJECT_CLEARANCE_M else ()
 
 
 @dataclass(frozen=True)
@@ -179,7 +222,7 @@ class ClipSimulator:
         clips (vectorised); the loop over clips only draws hands, motion and devices.
         """
         frames = self.history + windows_per_clip
-        positions, axes, poses, devices = [], [], [], []
+        positions, axes, poses, devices, scenes = [], [], [], [], []
         for _ in range(n_clips):
             hand = random_hand(rng, self.variation, self.simulator.hand.fingertip_mounting)
             rate = float(np.exp(rng.uniform(*np.log(self.variation.rate_hz))))
@@ -190,10 +233,18 @@ class ClipSimulator:
             axes.append(ax)
             poses.append(pose)
             devices.append(random_device(rng, self.variation, self.sigma_at_40db, self.simulator.n_markers))
+            # No draw at all without objects: the stream of a configuration without them stays as it was.
+            with_object = self.variation.object_fraction > 0 and rng.uniform() < self.variation.object_fraction
+            scenes.append((hand, random_objects(rng, hand, pose) if with_object else ()))
         clean = self.simulator.marker_voltages(np.concatenate(positions), np.concatenate(axes))
         windows, targets = [], []
         for k, device in enumerate(devices):
-            volts = apply_device(clean[k * frames:(k + 1) * frames], device, rng).astype(np.float32)
+            part = clean[k * frames:(k + 1) * frames]
+            hand, objects = scenes[k]
+            if objects:  # the in-phase change the object makes (this device model has no phase error)
+                part = part + object_signals(objects, self.simulator.tracker, hand, poses[k], positions[k],
+                                             axes[k]).real
+            volts = apply_device(part, device, rng).astype(np.float32)
             windows.append(history_windows(volts, self.history)[self.history:])
             targets.append(poses[k][self.history:])
         return np.concatenate(windows), np.concatenate(targets)

@@ -1,0 +1,180 @@
+"""Mutation check: realistic one-line bugs, each put into a copy of the tree, and the tests that should catch it.
+
+    python benchmarks/mutants.py                  # every mutant (10-20 minutes on 2 cores)
+    python benchmarks/mutants.py --only 3 7       # some of them
+
+The tree (code, tests, the committed runs) is copied once to a temporary folder; each mutant replaces one
+exact piece of one file there, runs its tests with that copy first on the path (``pytest -x -q``), and puts the
+file back. A mutant is *killed* when a test fails, *survived* when all pass. One line per mutant, then
+``killed K of N mutants``. A benchmark, not part of CI: the suite itself is what it checks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@dataclass(frozen=True)
+class Mutant:
+    """A bug: in ``path``, ``old`` (which must occur exactly once) becomes ``new``; ``tests`` should catch it."""
+
+    name: str
+    path: str
+    old: str
+    new: str
+    tests: tuple[str, ...]
+
+
+MUTANTS = (
+    # physics
+    Mutant("skin effect: marker resistance as f instead of sqrt(f)", "maghand/sim/physics.py",
+           "resistance = self.r_ac * np.sqrt(f / 100e3)", "resistance = self.r_ac * (f / 100e3)",
+           ("tests/test_independent_references.py", "tests/test_physics.py")),
+    Mutant("feed-through from the wrong field component", "maghand/sim/physics.py",
+           "self.excitation.field(points.reshape(-1, 3), self.kernel)[:, 2]",
+           "self.excitation.field(points.reshape(-1, 3), self.kernel)[:, 0]", ("tests/test_device.py",)),
+    Mutant("every voltage's sign flipped", "maghand/sim/physics.py",
+           "out[sl] = flux.reshape(-1, m, self.coils.n_coils) * scale",
+           "out[sl] = -flux.reshape(-1, m, self.coils.n_coils) * scale",
+           ("tests/test_physics.py", "tests/test_independent_references.py")),
+    Mutant("loop field: a^2 - r^2 written a^2 + r^2", "maghand/sim/physics.py",
+           "bz = c * ((a * a - r2) * e + alpha2 * k)", "bz = c * ((a * a + r2) * e + alpha2 * k)",
+           ("tests/test_objects.py", "tests/test_physics.py")),
+    Mutant("noise referred to the lowest-frequency marker, not the median one", "maghand/sim/simulator.py",
+           "np.argsort(self.tracker.markers.frequencies_hz)[m // 2]", "np.argsort(self.tracker.markers.frequencies_hz)[0]",
+           ("tests/test_physics.py", "tests/test_independent_references.py")),
+    # objects near the tracker
+    Mutant("sphere response: 2 mu_r + 1 written 2 mu_r - 1", "maghand/sim/objects.py",
+           "return ((2 * mu_r + 1) * p - 1) / ((mu_r - 1) * p + 1)", "return ((2 * mu_r - 1) * p - 1) / ((mu_r - 1) * p + 1)",
+           ("tests/test_objects.py",)),
+    Mutant("plate: the coils' image at d below the array instead of 2d", "maghand/sim/objects.py",
+           "rel = rel - (0.0, 0.0, 2 * z_plate)", "rel = rel - (0.0, 0.0, z_plate)", ("tests/test_objects.py",)),
+    Mutant("an object's direct term put in phase", "maghand/sim/objects.py",
+           "direct = direct + 1j * (markers.omega * factor)[:, None] * flux[:, None, :]",
+           "direct = direct + (markers.omega * factor)[:, None] * flux[:, None, :]", ("tests/test_objects.py",)),
+    # a real unit
+    Mutant("device correction adds the background instead of removing it", "maghand/sim/device.py",
+           "return (np.asarray(volts, dtype=float) - offset) / gains", "return (np.asarray(volts, dtype=float) + offset) / gains",
+           ("tests/test_device.py", "tests/test_calibration.py")),
+    # kinematics and ground truth
+    Mutant("the left hand mirrored in y instead of x", "maghand/sim/hand.py",
+           "mirror = np.array([-1.0, 1.0, 1.0])", "mirror = np.array([1.0, -1.0, 1.0])",
+           ("tests/test_hand.py", "tests/test_augment.py")),
+    Mutant("optical dropouts: the loss probability without its 1 / (1 - f)", "maghand/sim/groundtruth.py",
+           "p_lose = p_recover * self.dropout_fraction / (1 - self.dropout_fraction)",
+           "p_lose = p_recover * self.dropout_fraction", ("tests/test_dataset.py",)),
+    # preprocessing and export
+    Mutant("history windows padded with zeros where the contract says edge", "maghand/io/recording.py",
+           'if padding == "zeros":\n        windows[index < 0] = 0', 'if padding != "zeros":\n        windows[index < 0] = 0',
+           ("tests/test_dataset.py", "tests/test_preprocess.py")),
+    Mutant("the in-graph inverse of Eq. 2 loses its factor 1/2", "maghand/net/layers.py",
+           "return (x + 1.0) * 0.5 * self.span + self.low", "return (x + 1.0) * self.span + self.low",
+           ("tests/test_independent_references.py", "tests/test_model.py")),
+    # metrics
+    Mutant("rotation error without the inverse", "maghand/metrics.py",
+           "Rotation.from_quat(estimate[:, PALM_QUATERNION_SLICE]).inv() * Rotation.from_quat(",
+           "Rotation.from_quat(estimate[:, PALM_QUATERNION_SLICE]) * Rotation.from_quat(",
+           ("tests/test_metrics.py", "tests/test_independent_references.py")),
+    Mutant("angles wrapped into [-180, 180) without the 180 fix", "maghand/angles.py",
+           "return np.where(wrapped == -180.0, 180.0, wrapped)", "return wrapped", ("tests/test_metrics.py",
+                                                                                   "tests/test_dataset.py")),
+    # the live path
+    Mutant("the live window fed newest-first", "maghand/live/window.py",
+           "        return buf, lost", "        return buf[::-1], lost",
+           ("tests/test_live_protocol.py", "tests/test_runtimes.py")),
+    Mutant("the left hand reads the right hand's channels", "maghand/live/adapter.py",
+           "first = self.hands[-1].channels.stop if self.hands else 0", "first = 0",
+           ("tests/test_twohands.py", "tests/test_independent_references.py")),
+    Mutant("rejected frames counted as lost on the link", "maghand/live/adapter.py",
+           "lost = max(gap - self._rejected_since_accepted, 0)", "lost = gap",
+           ("tests/test_hardening.py", "tests/test_live_e2e.py")),
+    Mutant("CRC check skipped", "maghand/io/protocol.py",
+           "if zlib.crc32(content) != crc:", "if False:", ("tests/test_live_protocol.py",)),
+    Mutant("FFT demodulation amplitude 1/n instead of 2/n", "maghand/io/demodulate.py",
+           "return (2.0 / n) * spectrum[:, bins].real.T * volts_per_lsb",
+           "return (1.0 / n) * spectrum[:, bins].real.T * volts_per_lsb",
+           ("tests/test_live_protocol.py", "tests/test_independent_references.py")),
+    Mutant("field check: chi-square per 32 channels, not per 27 degrees of freedom", "maghand/live/consistency.py",
+           "chi2 = np.sum(after**2, axis=1) / (volts.shape[1] - 5)", "chi2 = np.sum(after**2, axis=1) / volts.shape[1]",
+           ("tests/test_consistency.py",)),
+    # the recorder and the file format
+    Mutant("recordings with non-increasing time accepted", "maghand/io/recording.py",
+           "np.any(np.diff(rec.time) <= 0)", "np.any(np.diff(rec.time) < 0)", ("tests/test_dataset.py",)),
+    Mutant("recordings with non-unit quaternions accepted (tolerance 1e-1)", "maghand/io/recording.py",
+           "np.max(np.abs(norms - 1)) > 1e-3", "np.max(np.abs(norms - 1)) > 1e-1", ("tests/test_dataset.py",)),
+    Mutant("the recorder interpolates finger angles without unwrapping", "maghand/record/align.py",
+           "unwrapped = np.unwrap(values[:, idx], period=360.0, axis=0)", "unwrapped = values[:, idx]",
+           ("tests/test_recorder_parts.py",)),
+)
+
+
+def copy_tree(dest: Path) -> None:
+    """The code, tests, committed runs and configuration the tests need (no data, no results)."""
+    for name in ("maghand", "tests", "reproduce", "benchmarks", "configs", "docs", "models/paper", "models/general",
+                 "pyproject.toml", "README.md"):
+        src = ROOT / name
+        if src.is_dir():
+            shutil.copytree(src, dest / name, symlinks=True, ignore=shutil.ignore_patterns("__pycache__", "snr"))
+        elif src.exists():
+            (dest / name).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src, dest / name)
+
+
+def run_mutant(tree: Path, mutant: Mutant, timeout_s: float) -> tuple[str, float]:
+    target = tree / mutant.path
+    original = target.read_text()
+    count = original.count(mutant.old)
+    if count != 1:
+        return f"not applied (the original text occurs {count} times)", 0.0
+    target.write_text(original.replace(mutant.old, mutant.new))
+    started = time.monotonic()
+    try:
+        env = {**os.environ, "PYTHONPATH": str(tree), "PYTHONDONTWRITEBYTECODE": "1"}
+        done = subprocess.run([sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", *mutant.tests],
+                              cwd=tree, env=env, capture_output=True, text=True, timeout=timeout_s)
+        verdict = "survived" if done.returncode == 0 else ("killed" if done.returncode == 1 else
+                                                          f"error (pytest exit {done.returncode})")
+    except subprocess.TimeoutExpired:
+        verdict = "killed (timeout)"
+    finally:
+        target.write_text(original)
+    return verdict, time.monotonic() - started
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--only", type=int, nargs="+", default=None, help="mutant numbers (1-based) to run")
+    parser.add_argument("--timeout", type=float, default=600.0, help="seconds per mutant")
+    args = parser.parse_args(argv)
+    chosen = [(k, m) for k, m in enumerate(MUTANTS, 1) if args.only is None or k in args.only]
+    killed = 0
+    with tempfile.TemporaryDirectory(prefix="maghand-mutants-") as tmp:
+        tree = Path(tmp)
+        copy_tree(tree)
+        tests = sorted({t for _, m in chosen for t in m.tests})
+        baseline = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *tests], cwd=tree,
+                                  env={**os.environ, "PYTHONPATH": str(tree)}, capture_output=True, text=True)
+        if baseline.returncode != 0:  # a mutant is only killed by a test that passes without it
+            print(f"the unmutated tree fails its tests:\n{baseline.stdout[-3000:]}")
+            return 1
+        print(f"baseline: {len(tests)} test files pass on the unmutated copy", flush=True)
+        for k, mutant in chosen:
+            verdict, seconds = run_mutant(tree, mutant, args.timeout)
+            killed += verdict.startswith("killed")
+            print(f"{k:2d}. {verdict:9s} {seconds:5.0f} s  {mutant.name}  [{mutant.path}]", flush=True)
+    print(f"killed {killed} of {len(chosen)} mutants")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,202 @@
+"""Field consistency: does the tracker's own physics explain this frame's voltages?
+
+A network returns a pose for any input, including a frame that metal near
+the hand has bent out of shape (maghand.sim.objects). The check fits every
+marker's 5-DOF pose (position, axis) to its 32 voltages with the nominal
+forward model (maghand.classical.inverse.MarkerModel), warm-started from the
+previous frames' fits carried on at constant velocity (or, after a reset,
+from the markers of the network's pose), and scores the frame by the fit's
+reduced chi-square in units of the noise: about 1 when the physics explains
+the frame, far above where an object adds a field that no marker pose can
+produce. A few Gauss-Newton steps per frame (the markers move little between
+frames; the chi-square of the last, linearised step) keep it within the
+adapter's budget; a marker that still scores high is refitted from the
+network's pose before the frame is called distorted.
+
+This is the per-frame distortion report of the trackers users trust (NDI
+Aurora, Polhemus), computed from the same voltages the network reads.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from maghand.classical.inverse import SEARCH_AXES, SEARCH_X, SEARCH_Z, MarkerModel, tangent_basis
+from maghand.sim.hand import HandModel
+from maghand.sim.simulator import Simulator
+
+#: Default threshold on the frame's reduced chi-square (noise units) above which a frame reads "field
+#: distortion", for a calibrated unit (its profile corrects the frames) or the nominal simulated one: clean
+#: simulated sessions score 1.0 (median) and 1.6 at the 99th percentile (results/distortion/).
+DISTORTION_THRESHOLD = 3.0
+#: The default without a device profile: an uncalibrated unit's gain spread (+-3 % coils, +-10 % markers) alone
+#: scores about 6 (median) with a long tail (99th percentile 30-1000: the fits lose track more often), so only
+#: gross distortion (a plate close under the array, steel in the hand) is called distortion.
+UNCALIBRATED_THRESHOLD = 50.0
+#: Largest position step of one Gauss-Newton update, m (a bad start must not throw a marker across the array).
+MAX_STEP_M = 0.02
+#: A marker whose next step would remove less chi-square than this (sum over its 32 channels) has converged: the
+#: criterion scales with the marker's signal, so a strong marker close to the array is fitted as tightly as it must.
+CONVERGED_CHI2 = 0.5
+#: Most Gauss-Newton steps per start (a clean frame tracked at 30-120 Hz needs one or two), and from the grid.
+MAX_ITERATIONS = 4
+GLOBAL_ITERATIONS = 8
+#: During a run of distorted frames, the fallbacks are tried on every this many frames (and on the first).
+FALLBACK_INTERVAL = 10
+
+
+def grid_patterns(model: MarkerModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Candidate positions (P, 3) m, axes (A, 3), and unit-gain coil patterns (A, P, 32) of the search grid."""
+    gx, gy, gz = np.meshgrid(SEARCH_X, SEARCH_X, SEARCH_Z, indexing="ij")
+    positions = np.stack([gx.ravel(), gy.ravel(), gz.ravel()], 1)
+    b_ex, b = model.fields(positions)
+    along = SEARCH_AXES @ b_ex.T                                                        # (A, P)
+    shapes = along[..., None] * np.einsum("pjc,ac->apj", b, SEARCH_AXES) * model.coil_gains
+    return positions, SEARCH_AXES, shapes
+
+
+@dataclass
+class ConsistencyResult:
+    """One frame's check: the reduced chi-square of the whole frame and of each marker (M,), noise units."""
+
+    score: float
+    per_marker: np.ndarray
+
+
+class FieldConsistency:
+    """The field-consistency score of live frames, one hand's markers.
+
+    Args:
+        simulator: the nominal tracker (physics, noise sigma; default: the paper's tracker at 40 dB).
+        noise_v: noise sigma per channel, V (default the simulator's).
+        hand: the hand model whose markers start a fit from a pose (default: the simulator's).
+        threshold: reduced chi-square above which a frame is distorted.
+    """
+
+    def __init__(self, simulator: Simulator | None = None, noise_v: float | None = None,
+                 hand: HandModel | None = None, threshold: float = DISTORTION_THRESHOLD):
+        self.sim = simulator or Simulator()
+        self.model = MarkerModel(self.sim)
+        self.hand = hand or self.sim.hand
+        self.sigma = float(noise_v) if noise_v is not None else float(self.sim.noise_std[0, 0])
+        if not (np.isfinite(self.sigma) and self.sigma > 0):
+            raise ValueError(f"noise sigma must be a positive voltage, got {noise_v!r} V")
+        self.threshold = threshold
+        self.markers = np.arange(self.sim.n_markers)
+        self._state: tuple[np.ndarray, np.ndarray] | None = None
+        self._previous: np.ndarray | None = None
+        self._streak = 0  # frames in a row scored above the threshold
+        self._grid = None
+
+    def reset(self) -> None:
+        """Forget the tracked marker poses (after a gap or a reconnection)."""
+        self._state = None
+        self._previous = None
+        self._streak = 0
+
+    def _step(self, volts: np.ndarray, positions: np.ndarray, axes: np.ndarray, markers: np.ndarray):
+        """One damped Gauss-Newton step for the given markers: the linearised chi-square after it (K,), the new
+        positions (K, 3) and axes (K, 3), and the chi-square the step is expected to remove (K,)."""
+        d_pos, d_axis, model = self.model.gradients(markers, positions, axes, central=False, with_voltages=True)
+        u, w = tangent_basis(axes)
+        jac = np.concatenate([d_pos, np.einsum("kjc,kc->kj", d_axis, u)[..., None],
+                              np.einsum("kjc,kc->kj", d_axis, w)[..., None]], axis=-1) / self.sigma  # (K, 32, 5)
+        resid = (volts[markers] - model) / self.sigma                                                   # (K, 32)
+        normal = np.einsum("kja,kjb->kab", jac, jac)
+        damping = 1e-6 * np.trace(normal, axis1=1, axis2=2)[:, None, None] * np.eye(5) + 1e-12 * np.eye(5)
+        delta = np.linalg.solve(normal + damping, np.einsum("kja,kj->ka", jac, resid)[..., None])[..., 0]
+        predicted = np.einsum("kja,ka->kj", jac, delta)
+        after = resid - predicted
+        gain = np.sum(predicted**2, axis=1)  # the chi-square the step is expected to remove
+        step = np.linalg.norm(delta[:, :3], axis=1)
+        delta = delta * np.minimum(1.0, MAX_STEP_M / np.maximum(step, 1e-12))[:, None]
+        new_axes = axes + delta[:, 3:4] * u + delta[:, 4:5] * w
+        new_axes /= np.linalg.norm(new_axes, axis=1, keepdims=True)
+        chi2 = np.sum(after**2, axis=1) / (volts.shape[1] - 5)
+        return chi2, positions + delta[:, :3], new_axes, gain
+
+    def _global_start(self, volts: np.ndarray, markers: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The best candidate of maghand.classical.inverse's search grid for each given marker; the grid's coil
+        patterns are computed once (about 3 MB)."""
+        if self._grid is None:
+            positions, axes, shapes = grid_patterns(self.model)
+            flat = shapes.reshape(-1, shapes.shape[-1])                                 # (A * P, 32)
+            self._grid = (positions, axes, shapes.shape[:2], flat, np.einsum("cj,cj->c", flat, flat)[:, None])
+        positions, axes, shape, flat, norms = self._grid
+        # The best amplitude per candidate is free (a least-squares scale), so the least residual is the largest
+        # projection: robust to a marker's gain being off, and one matrix product for all candidates.
+        dots = flat @ volts[markers].T                                                  # (A * P, K)
+        best = np.argmax(np.where(dots > 0, dots**2 / norms, 0.0), axis=0)
+        a, p = np.unravel_index(best, shape)
+        return positions[p], axes[a]
+
+    def _fit(self, volts: np.ndarray, positions: np.ndarray, axes: np.ndarray, markers: np.ndarray,
+             iterations: int | None = None):
+        """Gauss-Newton from the given start until no marker's step is expected to remove more than CONVERGED_CHI2
+        (at most MAX_ITERATIONS steps); chi-square (K,), positions and axes. A marker still moving at the end
+        keeps the linearised chi-square of its last step."""
+        positions, axes = positions.copy(), axes.copy()
+        chi2 = np.empty(len(markers))
+        active = np.arange(len(markers))
+        for _ in range(iterations or MAX_ITERATIONS):
+            c, p, n, gain = self._step(volts, positions[active], axes[active], markers[active])
+            positions[active], axes[active], chi2[active] = p, n, c
+            active = active[gain > CONVERGED_CHI2]
+            if not active.size:
+                break
+        return chi2, positions, axes
+
+    def _predicted(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The tracked marker poses carried one frame on at constant velocity (the last two fits)."""
+        if self._state is None:
+            return None
+        positions, axes = self._state
+        if self._previous is not None:
+            positions = positions + np.clip(positions - self._previous, -MAX_STEP_M, MAX_STEP_M)
+        return positions.copy(), axes.copy()
+
+    def check(self, volts: np.ndarray, pose: np.ndarray | None = None) -> ConsistencyResult:
+        """Score one frame of voltages (M, 32) V (corrected for the unit, if a profile is known).
+
+        ``pose`` (32,) is the network's estimate: it starts the fit after a reset, and refits the markers that
+        the tracked start leaves above the threshold.
+        """
+        volts = np.asarray(volts, dtype=float)
+        usable = pose is not None and np.all(np.isfinite(pose))
+        start = self._predicted()
+        if start is None:
+            if not usable:
+                raise ValueError("the first frame after a reset needs a pose to start the fit from")
+            start, usable = self._from_pose(pose), False  # already the pose's start: no second try
+        chi2, positions, axes = self._fit(volts, *start, self.markers)
+        # The fallbacks below rescue a lost track; while a run of frames stays distorted they are tried only every
+        # FALLBACK_INTERVAL frames (a distorted frame is what they cannot fix, and they cost ten times the track).
+        self._streak = self._streak + 1 if self._streak or chi2.mean() > self.threshold else 0
+        retry = self._streak <= 1 or self._streak % FALLBACK_INTERVAL == 0
+        bad = np.flatnonzero(chi2 > self.threshold) if retry else np.array([], dtype=int)
+        if usable and bad.size:
+            p0, n0 = self._from_pose(pose)
+            c2, p2, n2 = self._fit(volts, p0[bad], n0[bad], bad)
+            better = c2 < chi2[bad]
+            chi2[bad[better]], positions[bad[better]], axes[bad[better]] = c2[better], p2[better], n2[better]
+        bad = np.flatnonzero(chi2 > self.threshold) if retry else bad
+        if bad.size:  # lost (a weak marker, a fast move): the coarse global search, then Gauss-Newton again
+            p0, n0 = self._global_start(volts, bad)
+            c2, p2, n2 = self._fit(volts, p0, n0, bad, GLOBAL_ITERATIONS)
+            better = c2 < chi2[bad]
+            chi2[bad[better]], positions[bad[better]], axes[bad[better]] = c2[better], p2[better], n2[better]
+        self._previous = None if self._state is None else self._state[0]
+        self._state = (positions, axes)
+        score = float(chi2.mean())
+        if score <= self.threshold:
+            self._streak = 0
+        return ConsistencyResult(score, chi2)
+
+    def _from_pose(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        positions, axes = self.hand.marker_poses(np.asarray(pose, dtype=float)[None])
+        return positions[0], axes[0]
+
+    def distorted(self, result: ConsistencyResult) -> bool:
+        return result.score > self.threshold

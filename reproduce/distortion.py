@@ -1,0 +1,333 @@
+"""The paper's headline claim, measured: held objects, occlusion and metal near the hand, and the distortion flag.
+
+    python reproduce/distortion.py                       # every condition; about 15 minutes on 2 cores
+    python reproduce/distortion.py --frames 300 --classical-frames 60      # a quicker pass
+
+Every condition is the paper's grasping motion (the motion the paper run was
+trained on) with the same seed, so motion and noise are identical and only the
+object differs; clean sessions of the paper, free and general motions are the
+negatives of the flag. Scored against the exact simulated pose: the generalist
+(models/general), the paper run (models/paper), any further run in --runs
+(the objects-trained variant and its control, when they exist), and the
+two-step classical route on the first --classical-frames frames. The optical
+ground truth traces lines of sight (maghand.sim.groundtruth) to count what
+Leap Motion and OptiTrack would lose. The field-consistency score
+(maghand.live.consistency, started from the generalist's pose as in the
+adapter) is computed for every frame; its threshold comes from separate clean
+calibration sessions. Writes results/distortion/: metrics.json, README.md,
+errors.png, optical.png, roc.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+
+from maghand import logs  # noqa: E402
+from maghand.metrics import per_frame_errors, quaternion_distance_paper, roc_curve  # noqa: E402
+from maghand.sim.groundtruth import GroundTruthModel  # noqa: E402
+from maghand.sim.objects import Plate, Ring, Sphere, clearance, object_to_dict  # noqa: E402
+from maghand.sim.simulator import Simulator, SimulatorConfig  # noqa: E402
+
+log = logging.getLogger("maghand.distortion")
+
+#: Seeds: every object condition shares the first (same motion and noise); the others are clean negatives.
+OBJECT_SEED = 301
+CLEAN_TEST = (("paper", 302), ("paper", 303), ("free", 304), ("general", 305))
+CLEAN_CALIBRATION = (("paper", 311), ("free", 312), ("general", 313))
+#: Random units (maghand.sim.device profiles) whose clean sessions test the flag on imperfect hardware.
+UNITS, UNIT_SEED = 3, 321
+#: A palm error this large is a failed frame (the issue's definition), m.
+FAILED_PALM_M = 0.005
+#: Where a held object sits in the palm frame: under the palm, towards the fingers, clear of the palm's skin.
+HELD_Y_M, HELD_GAP_M = 0.05, 0.015
+#: The paper motion's mean palm position (maghand.sim.motion.PaperMotion), m: a tool lies beside it, on the +x side.
+PALM_M = np.array([0.0, -0.030, 0.120])
+
+
+def held(radius: float, metal: str) -> Sphere:
+    return Sphere(radius, metal, (0.0, HELD_Y_M, -(radius + HELD_GAP_M)), "palm")
+
+
+def conditions() -> list[dict]:
+    """Every object condition: name, group (a line of the plots), the varied value and its unit, the objects."""
+    out = [{"name": "no object", "group": "none", "value": 0, "unit": "", "objects": ()}]
+    out += [{"name": f"plastic cup r={r * 1e3:.0f} mm", "group": "held plastic cup", "value": r * 1e3,
+             "unit": "radius mm", "objects": (held(r, "plastic"),)} for r in (0.015, 0.025, 0.032)]
+    out += [{"name": f"aluminium cup r={r * 1e3:.0f} mm", "group": "held aluminium cup", "value": r * 1e3,
+             "unit": "radius mm", "objects": (held(r, "aluminium"),)} for r in (0.015, 0.025, 0.032)]
+    out += [{"name": f"steel mug r={r * 1e3:.0f} mm", "group": "held steel mug", "value": r * 1e3,
+             "unit": "radius mm", "objects": (held(r, "steel"),)} for r in (0.015, 0.025)]
+    out += [{"name": f"gold ring on the {finger}", "group": "ring", "value": k, "unit": "finger",
+             "objects": (Ring(finger=k),)} for k, finger in ((1, "index finger"), (3, "ring finger"))]
+    out += [{"name": f"aluminium plate {d * 1e3:.0f} mm under the array", "group": "aluminium plate (in background)",
+             "value": d * 1e3, "unit": "distance mm", "objects": (Plate(d, "aluminium"),)}
+            for d in (0.02, 0.05, 0.1, 0.2)]
+    out += [{"name": f"steel plate {d * 1e3:.0f} mm under the array", "group": "steel plate (in background)",
+             "value": d * 1e3, "unit": "distance mm", "objects": (Plate(d, "steel"),)} for d in (0.05, 0.1, 0.2)]
+    out += [{"name": f"steel plate {d * 1e3:.0f} mm, brought in after the background", "group":
+             "steel plate (not in background)", "value": d * 1e3, "unit": "distance mm",
+             "objects": (Plate(d, "steel", in_background=False),)} for d in (0.1, 0.2)]
+    out += [{"name": f"steel tool {d * 1e3:.0f} mm from the palm", "group": "steel tool (r=15 mm)", "value": d * 1e3,
+             "unit": "distance mm", "objects": (Sphere(0.015, "steel", tuple(PALM_M + (d, 0.0, 0.0))),)}
+            for d in (0.08, 0.11, 0.15)]
+    return out
+
+
+def session(protocol: str, seed: int, frames: int, objects=()):
+    sim = Simulator(SimulatorConfig(objects=tuple(objects), ground_truth=GroundTruthModel(occlusion=True)))
+    return sim, sim.session(protocol, frames, seed)
+
+
+def flag_scores(rec, start_poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Field-consistency scores (N,) of a session, started from ``start_poses`` as the adapter does, and the time
+    each frame's check took (N,) s."""
+    from maghand.live.consistency import FieldConsistency
+
+    check = FieldConsistency()
+    scores, seconds = np.empty(rec.n_frames), np.empty(rec.n_frames)
+    for k, (volts, pose) in enumerate(zip(rec.voltages, start_poses)):
+        started = time.perf_counter()
+        scores[k] = check.check(volts, pose).score
+        seconds[k] = time.perf_counter() - started
+    return scores, seconds
+
+
+def unit_clean_scores(k: int, frames: int, generalist) -> dict[str, np.ndarray]:
+    """Scores of a clean free-motion session on random unit ``k`` (the calibration study's spread), as measured and
+    corrected by the unit's own profile."""
+    import tempfile
+
+    from calibration_study import random_unit
+    from maghand.net.evaluation import predict_recording
+
+    unit = random_unit(np.random.default_rng([UNIT_SEED, k]), float(Simulator().noise_std[0, 0]), 2.0)
+    with tempfile.TemporaryDirectory() as tmp:
+        profile = unit.save(Path(tmp) / "unit.json")
+        rec = Simulator(SimulatorConfig(device_profile=str(profile))).session("free", frames, UNIT_SEED + k)
+    out = {"uncalibrated": flag_scores(rec, predict_recording(generalist, rec))[0]}
+    rec.voltages = unit.correct(rec.voltages).astype(np.float32)
+    out["corrected"] = flag_scores(rec, predict_recording(generalist, rec))[0]
+    return out
+
+
+def two_step(rec, frames: int) -> np.ndarray:
+    from maghand.classical.ik import HandIK
+    from maghand.classical.inverse import MarkerInverse
+
+    sim = Simulator()
+    return HandIK(sim.hand).fit_session(MarkerInverse(sim).fit_session(rec.voltages[:frames]))
+
+
+def medians(estimate: np.ndarray, truth: np.ndarray) -> dict:
+    errors = per_frame_errors(estimate, truth)
+    palm = errors["palm_position_m"]
+    return {"palm_mm": float(np.median(palm) * 1e3),
+            "rotation_quat": float(np.median(quaternion_distance_paper(estimate, truth))),
+            "fingers_deg": float(np.median(errors["finger_angle_deg"])),
+            "failed_fraction": float(np.mean(palm > FAILED_PALM_M)), "frames": int(len(truth))}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--runs", nargs="+", default=["general", "paper", "general_objects", "general_finetune"],
+                        help="exported runs to score (missing ones are left out)")
+    parser.add_argument("--models-dir", type=Path, default=Path("models"))
+    parser.add_argument("--frames", type=int, default=600, help="frames of each session (30 Hz)")
+    parser.add_argument("--classical-frames", type=int, default=120, help="frames of the two-step route; 0: none")
+    parser.add_argument("--out", type=Path, default=Path("results/distortion"))
+    logs.add_arguments(parser)
+    args = parser.parse_args(argv)
+    logs.configure(args.verbose, args.quiet, None, tensorflow=True)
+    from maghand import plots
+    from maghand.live.consistency import DISTORTION_THRESHOLD, UNCALIBRATED_THRESHOLD
+    from maghand.net.estimator import load
+    from maghand.net.evaluation import predict_recording
+
+    runs = {name: load(args.models_dir / name) for name in args.runs
+            if (args.models_dir / name / "metadata.json").exists()}
+    if "general" not in runs:
+        raise SystemExit(f"error: {args.models_dir / 'general'}: the generalist is needed (the flag starts from it)")
+    report = {"scored_against": "exact simulated pose", "protocol": "paper", "frames": args.frames,
+              "classical_frames": args.classical_frames, "failed_palm_m": FAILED_PALM_M, "conditions": [],
+              "clean_sessions": []}
+    estimates, truth = {}, None
+    flag = {"positive": {}, "shift": [], "cost_s": []}
+    for cond in conditions():
+        sim, rec = session("paper", OBJECT_SEED, args.frames, cond["objects"])
+        positions, _ = sim.marker_poses(rec.pose_true)
+        entry = {k: cond[k] for k in ("name", "group", "value", "unit")}
+        entry["objects"] = [object_to_dict(o) for o in cond["objects"]]
+        entry["clearance_min_mm"] = float(clearance(cond["objects"], sim.hand, rec.pose_true, positions).min() * 1e3)
+        hidden, lost = rec.extras["leap_fingers_hidden"], rec.extras["optitrack_lost"]
+        entry["optical"] = {"leap_lost_fraction": float(hidden.any(axis=1).mean()),
+                            "leap_finger_hidden_fraction": hidden.mean(axis=0).round(4).tolist(),
+                            "optitrack_lost_fraction": float(lost.mean()),
+                            "either_lost_fraction": float(1 - rec.valid.mean())}
+        entry["estimators"] = {}
+        poses = {f"CNN {name}": predict_recording(est, rec) for name, est in runs.items()}
+        if args.classical_frames:
+            poses["two-step (marker inverse + IK)"] = two_step(rec, args.classical_frames)
+        for name, pose in poses.items():
+            entry["estimators"][name] = medians(pose, rec.pose_true[:len(pose)])
+        if truth is None:
+            truth, estimates = rec.pose_true, poses  # the clean pair: same motion and noise
+        scores, seconds = flag_scores(rec, poses["CNN general"])
+        flag["cost_s"].append(seconds)
+        entry["field_residual_median"] = float(np.median(scores))
+        entry["flagged_fraction"] = float(np.mean(scores > DISTORTION_THRESHOLD))
+        if cond["objects"]:
+            for name, pose in poses.items():
+                n = len(pose)
+                failed = np.linalg.norm(pose[:, :3] - rec.pose_true[:n, :3], axis=1) > FAILED_PALM_M
+                shifted = np.linalg.norm(pose[:, :3] - estimates[name][:n, :3], axis=1) > FAILED_PALM_M
+                bucket = flag["positive"].setdefault(name, {"failed": [], "shifted": []})
+                bucket["failed"].append(scores[:n][failed])
+                bucket["shifted"].append(scores[:n][shifted])
+        report["conditions"].append(entry)
+        log.info(f"[{cond['name']}] clearance {entry['clearance_min_mm']:.1f} mm; optical lost "
+                 f"{entry['optical']['either_lost_fraction']:.2f}; " + "; ".join(
+                     f"{k} {v['palm_mm']:.2f} mm" for k, v in entry["estimators"].items())
+                 + f"; flagged {entry['flagged_fraction']:.2f}")
+    negatives, calibration = [], []
+    for kind, sessions in (("test", CLEAN_TEST), ("calibration", CLEAN_CALIBRATION)):
+        for protocol, seed in sessions:
+            _, rec = session(protocol, seed, args.frames)
+            poses = {f"CNN {name}": predict_recording(est, rec) for name, est in runs.items()}
+            scores, seconds = flag_scores(rec, poses["CNN general"])
+            (negatives if kind == "test" else calibration).append(scores)
+            flag["cost_s"].append(seconds)
+            report["clean_sessions"].append({"protocol": protocol, "seed": seed, "use": kind,
+                                             "field_residual_median": float(np.median(scores)),
+                                             "flagged_fraction": float(np.mean(scores > DISTORTION_THRESHOLD)),
+                                             "estimators": {n: medians(p, rec.pose_true) for n, p in poses.items()}})
+    units = []
+    for k in range(UNITS):  # real units: the flag on an uncalibrated unit, and on one corrected by its profile
+        unit_scores = unit_clean_scores(k, args.frames, runs["general"])
+        units.append({"unit": k, **{f"{kind}_field_residual_median": float(np.median(v))
+                                    for kind, v in unit_scores.items()},
+                      "uncalibrated_flagged_at_uncalibrated_threshold":
+                          float(np.mean(unit_scores["uncalibrated"] > UNCALIBRATED_THRESHOLD)),
+                      "uncalibrated_flagged_at_calibrated_threshold":
+                          float(np.mean(unit_scores["uncalibrated"] > DISTORTION_THRESHOLD)),
+                      "corrected_flagged_at_calibrated_threshold":
+                          float(np.mean(unit_scores["corrected"] > DISTORTION_THRESHOLD))})
+    report["units"] = units
+    negatives, calibration = np.concatenate(negatives), np.concatenate(calibration)
+    cost = np.concatenate(flag["cost_s"]) * 1e3
+    report["flag"] = {
+        "threshold": DISTORTION_THRESHOLD, "uncalibrated_threshold": UNCALIBRATED_THRESHOLD,
+        "calibration_percentiles": {f"p{p}": float(np.percentile(calibration, p)) for p in (50, 98, 99, 99.5)},
+        "false_alarm_rate": float(np.mean(negatives > DISTORTION_THRESHOLD)),
+        "false_alarm_rate_at_uncalibrated_threshold": float(np.mean(negatives > UNCALIBRATED_THRESHOLD)),
+        "clean_frames": int(negatives.size),
+        "cost_ms": {"median": float(np.median(cost)), "p99": float(np.percentile(cost, 99)),
+                    "mean": float(np.mean(cost))},
+        "detection": {}}
+    curves = {}
+    for name, bucket in flag["positive"].items():
+        report["flag"]["detection"][name] = {}
+        for kind in ("failed", "shifted"):
+            positives = np.concatenate(bucket[kind])
+            fpr, tpr, auc = roc_curve(positives, negatives)
+            at_two_percent = float(tpr[np.searchsorted(fpr, 0.02, side="right") - 1]) if positives.size else None
+            report["flag"]["detection"][name][kind] = {
+                "frames": int(positives.size),
+                "detected_at_threshold": float(np.mean(positives > DISTORTION_THRESHOLD)) if positives.size else None,
+                "detected_at_uncalibrated_threshold":
+                    float(np.mean(positives > UNCALIBRATED_THRESHOLD)) if positives.size else None,
+                "detected_at_2pct_false_alarms": at_two_percent, "auc": auc}
+            curves[f"{name}: {kind}"] = (fpr, tpr)
+    report["cpu"] = logs.cpu_model()
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "metrics.json").write_text(json.dumps(report, indent=2))
+    plots.plot_distortion_errors(report, args.out / "errors.png")
+    plots.plot_optical_losses(report, args.out / "optical.png")
+    plots.plot_roc(curves, DISTORTION_THRESHOLD, args.out / "roc.png")
+    (args.out / "README.md").write_text(readme(report))
+    log.info(f"wrote {args.out}/")
+    return 0
+
+
+def readme(report: dict) -> str:
+    names = list(report["conditions"][0]["estimators"])
+    lines = ["# Held objects, occlusion and metal near the hand", "",
+             "Written by `reproduce/distortion.py` (the physics: `docs/simulator.md`, sections 5 and 6). The paper's "
+             f"grasping motion, {report['frames']} frames at 30 Hz, the same motion and noise in every row; errors "
+             "against the exact simulated pose, medians (the two-step route on the first "
+             f"{report['classical_frames']} frames). 'failed' is the fraction of frames with a palm error above "
+             f"{report['failed_palm_m'] * 1e3:.0f} mm. 'optical lost' is the fraction of frames Leap Motion (a "
+             "fingertip hidden) or OptiTrack (the rigid body hidden) would lose, from traced lines of sight. "
+             "`discussion.md` says what it means.", "",
+             "## Palm position (median mm / failed fraction)", "",
+             "| condition | marker clearance (mm) | optical lost | " + " | ".join(names) + " | field residual (median) | flagged |",
+             "|---|---|---|" + "---|" * len(names) + "---|---|"]
+    for c in report["conditions"]:
+        cells = [f"{c['estimators'][n]['palm_mm']:.2f} / {c['estimators'][n]['failed_fraction']:.2f}" for n in names]
+        clear = "—" if not np.isfinite(c["clearance_min_mm"]) else f"{c['clearance_min_mm']:.0f}"
+        lines.append(f"| {c['name']} | {clear} | {c['optical']['either_lost_fraction']:.2f} | " + " | ".join(cells)
+                     + f" | {c['field_residual_median']:.1f} | {c['flagged_fraction']:.2f} |")
+    lines += ["", "## Palm rotation (quaternion distance) and finger angles (°), medians", "",
+              "| condition | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for c in report["conditions"]:
+        lines.append(f"| {c['name']} | " + " | ".join(
+            f"{c['estimators'][n]['rotation_quat']:.4f} / {c['estimators'][n]['fingers_deg']:.2f}" for n in names)
+            + " |")
+    f = report["flag"]
+    lines += ["", "## The distortion flag", "",
+              f"Threshold {f['threshold']} (reduced χ² in noise units; calibration clean sessions: 98th percentile "
+              f"{f['calibration_percentiles']['p98']:.2f}, 99th {f['calibration_percentiles']['p99']:.2f}). "
+              f"False alarms on {f['clean_frames']} frames of clean test sessions (paper, free and general motion): "
+              f"**{f['false_alarm_rate']:.3f}**. Cost per frame: median {f['cost_ms']['median']:.2f} ms, p99 "
+              f"{f['cost_ms']['p99']:.2f} ms ({report['cpu']}).", "",
+              "Detection among the object sessions' frames: *failed* — the estimator's palm error above 5 mm (the "
+              "issue's definition; it counts frames the estimator gets wrong without any object too); *shifted* — the "
+              "object moved the estimator's palm estimate by more than 5 mm against the same frame without it.", "",
+              "| estimator | frames failed | detected at threshold | detected at 2 % false alarms | AUC | frames shifted "
+              "| detected at threshold | at 2 % false alarms | AUC |", "|---|---|---|---|---|---|---|---|---|"]
+
+    def cell(d):
+        if not d["frames"]:
+            return "0 | — | — | —"
+        return (f"{d['frames']} | {d['detected_at_threshold']:.3f} | {d['detected_at_2pct_false_alarms']:.3f} | "
+                f"{d['auc']:.3f}")
+
+    for name, d in f["detection"].items():
+        lines.append(f"| {name} | {cell(d['failed'])} | {cell(d['shifted'])} |")
+    lines += ["", f"Without a device profile the adapter's default threshold is {f['uncalibrated_threshold']}: "
+              "clean frames of the nominal unit above it "
+              f"{f['false_alarm_rate_at_uncalibrated_threshold']:.3f}; detected at it: " + ", ".join(
+                  f"{name} {d['shifted']['detected_at_uncalibrated_threshold']:.3f} of the shifted frames"
+                  for name, d in f["detection"].items() if d["shifted"]["frames"]) + ".", "",
+              "Clean free motion on random units (coil gains ±3 %, marker gains ±10 %, background 2 σ in phase and "
+              "20 σ in quadrature), as measured and corrected by the unit's own profile:", "",
+              "| unit | residual uncalibrated | flagged at the uncalibrated threshold | flagged at the calibrated "
+              "threshold | residual corrected | corrected: flagged at the calibrated threshold |",
+              "|---|---|---|---|---|---|"]
+    lines += [f"| {u['unit']} | {u['uncalibrated_field_residual_median']:.2f} | "
+              f"{u['uncalibrated_flagged_at_uncalibrated_threshold']:.3f} | "
+              f"{u['uncalibrated_flagged_at_calibrated_threshold']:.3f} | {u['corrected_field_residual_median']:.2f} | "
+              f"{u['corrected_flagged_at_calibrated_threshold']:.3f} |" for u in report["units"]]
+    names_clean = list(report["clean_sessions"][0]["estimators"])
+    lines += ["", "Clean sessions (no object; palm median mm / failed fraction of each CNN):", "",
+              "| protocol | seed | use | field residual (median) | flagged | " + " | ".join(names_clean) + " |",
+              "|---|---|---|---|---|" + "---|" * len(names_clean)]
+    lines += [f"| {s['protocol']} | {s['seed']} | {s['use']} | {s['field_residual_median']:.2f} | "
+              f"{s['flagged_fraction']:.3f} | " + " | ".join(
+                  f"{s['estimators'][n]['palm_mm']:.2f} / {s['estimators'][n]['failed_fraction']:.2f}"
+                  for n in names_clean) + " |" for s in report["clean_sessions"]]
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,51 @@
+"""Resumable training: a killed generalist run resumes where it stopped and ends as an uninterrupted one."""
+
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+
+ROOT = Path(__file__).resolve().parents[1]
+EPOCHS = 30  # quick epochs take a fraction of a second: enough of them that the kill lands mid-run
+
+
+def train_command(tmp: Path, run: str) -> list[str]:
+    return [sys.executable, str(ROOT / "reproduce" / "train.py"), "--config", str(ROOT / "configs" / "general.yaml"),
+            "--quick", "--epochs", str(EPOCHS), "--run", run, "--models-dir", str(tmp / "models"),
+            "--results-dir", str(tmp / "results"), "--progress", "0"]
+
+
+def history(tmp: Path, run: str) -> pd.DataFrame:
+    return pd.read_csv(tmp / "results" / run / "history_general.csv")
+
+
+def test_a_killed_run_resumes_and_ends_like_an_uninterrupted_one(tmp_path):
+    whole = subprocess.run(train_command(tmp_path, "whole"), capture_output=True, text=True, timeout=600)
+    assert whole.returncode == 0, whole.stderr[-2000:]
+    # The same run, killed (SIGKILL: no clean-up) once its second epoch is on disk.
+    proc = subprocess.Popen(train_command(tmp_path, "killed"), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    csv = tmp_path / "results" / "killed" / "history_general.csv"
+    deadline = time.monotonic() + 600
+    while time.monotonic() < deadline and proc.poll() is None:
+        if csv.exists() and len(pd.read_csv(csv)) >= 2:
+            proc.kill()
+            break
+        time.sleep(0.05)
+    proc.wait()
+    assert proc.returncode != 0, "the run finished before it could be killed"
+    assert not (tmp_path / "models" / "killed" / "metadata.json").exists()
+    resumed = subprocess.run(train_command(tmp_path, "killed"), capture_output=True, text=True, timeout=600)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    started = int(re.search(r"from epoch (\d+)", resumed.stderr).group(1))
+    assert 3 <= started <= EPOCHS  # where it stopped, not from the start
+    a, b = history(tmp_path, "whole"), history(tmp_path, "killed")
+    assert a["epoch"].nunique() == b["epoch"].nunique() == EPOCHS
+    last_a, last_b = a.groupby("epoch").last().iloc[-1], b.groupby("epoch").last().iloc[-1]
+    for column in [c for c in a.columns if c.startswith("val_")]:
+        assert abs(last_a[column] - last_b[column]) <= 1e-3 * abs(last_a[column]) + 1e-6, column
+    # Finished: asking again loads, it does not train.
+    again = subprocess.run(train_command(tmp_path, "killed"), capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0 and "already holds a finished run" in again.stderr
