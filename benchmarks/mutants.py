@@ -119,8 +119,9 @@ MUTANTS = (
 
 
 def copy_tree(dest: Path) -> None:
-    """The code, tests, committed runs and configuration the tests need (no data, no results)."""
+    """The code, tests, committed runs, their results and the configuration the tests need (no data)."""
     for name in ("maghand", "tests", "reproduce", "benchmarks", "configs", "docs", "models/paper", "models/general",
+                 "results/paper", "results/general",
                  "pyproject.toml", "README.md"):
         src = ROOT / name
         if src.is_dir():
