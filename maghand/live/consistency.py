@@ -11,7 +11,7 @@ the frame, far above where an object adds a field that no marker pose can
 produce. A few Gauss-Newton steps per frame (the markers move little between
 frames; the chi-square of the last, linearised step) keep it within the
 adapter's budget; a marker that still scores high is refitted from the
-network's pose before the frame is called distorted.
+network's pose and from a coarse grid before the frame is called distorted.
 
 This is the per-frame distortion report of the trackers users trust (NDI
 Aurora, Polhemus), computed from the same voltages the network reads.
@@ -29,7 +29,7 @@ from maghand.sim.simulator import Simulator
 
 #: Default threshold on the frame's reduced chi-square (noise units) above which a frame reads "field
 #: distortion", for a calibrated unit (its profile corrects the frames) or the nominal simulated one: clean
-#: simulated sessions score 1.0 (median) and 1.6 at the 99th percentile (results/distortion/).
+#: simulated sessions score 1.0 (median) and 1.4 at the 99th percentile (results/distortion/).
 DISTORTION_THRESHOLD = 3.0
 #: The default without a device profile: an uncalibrated unit's gain spread (+-3 % coils, +-10 % markers) alone
 #: scores about 6 (median) with a long tail (99th percentile 30-1000: the fits lose track more often), so only
