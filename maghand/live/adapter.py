@@ -371,7 +371,7 @@ def main(argv=None) -> int:
     parser.add_argument("--status", type=float, default=0.0, help="print counters every N seconds")
     logs.add_arguments(parser)
     args = parser.parse_args(argv)
-    logs.configure(args.verbose, args.quiet, 'adapter', tensorflow=True)
+    logs.configure(args.verbose, args.quiet, 'adapter')  # TensorFlow only if the tf runtime is opened
     if args.model is None and args.model_right is None and args.model_left is None:
         args.model = Path("models/general")
     models = [m for m in (args.model, args.model_right, args.model_left) if m is not None]

@@ -114,6 +114,9 @@ class TensorFlowRuntime(_Runtime):
 
     def __init__(self, run_dir: Path, meta: dict, trust_model: bool = False):
         super().__init__(run_dir, meta)
+        from maghand import logs
+
+        logs.import_tensorflow_quietly()  # only this runtime needs TensorFlow: the others start without it
         from maghand.net.estimator import PoseEstimator
 
         self.estimator = PoseEstimator(run_dir, trust_model)
