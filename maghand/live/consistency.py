@@ -10,8 +10,9 @@ reduced chi-square in units of the noise: about 1 when the physics explains
 the frame, far above where an object adds a field that no marker pose can
 produce. A few Gauss-Newton steps per frame (the markers move little between
 frames; the chi-square of the last, linearised step) keep it within the
-adapter's budget; a marker that still scores high is refitted from the
-network's pose and from a coarse grid before the frame is called distorted.
+adapter's budget; a marker that still scores high gets more steps, then a
+refit from the network's pose and from a coarse grid, before the frame is
+called distorted.
 
 This is the per-frame distortion report of the trackers users trust (NDI
 Aurora, Polhemus), computed from the same voltages the network reads.
@@ -29,7 +30,7 @@ from maghand.sim.simulator import Simulator
 
 #: Default threshold on the frame's reduced chi-square (noise units) above which a frame reads "field
 #: distortion", for a calibrated unit (its profile corrects the frames) or the nominal simulated one: clean
-#: simulated sessions score 1.0 (median) and 1.4 at the 99th percentile (results/distortion/).
+#: simulated sessions score 1.0 (median) and 1.5 at the 99th percentile (results/distortion/).
 DISTORTION_THRESHOLD = 3.0
 #: The default without a device profile: an uncalibrated unit's gain spread (+-3 % coils, +-10 % markers) alone
 #: scores about 6 (median) with a long tail (99th percentile 30-1000: the fits lose track more often), so only
@@ -40,8 +41,9 @@ MAX_STEP_M = 0.02
 #: A marker whose next step would remove less chi-square than this (sum over its 32 channels) has converged: the
 #: criterion scales with the marker's signal, so a strong marker close to the array is fitted as tightly as it must.
 CONVERGED_CHI2 = 0.5
-#: Most Gauss-Newton steps per start (a clean frame tracked at 30-120 Hz needs one or two), and from the grid.
-MAX_ITERATIONS = 4
+#: Most Gauss-Newton steps per start (a clean frame tracked at 30-120 Hz needs one to three; more cost more than
+#: the false alarms they save), and from the grid.
+MAX_ITERATIONS = 3
 GLOBAL_ITERATIONS = 8
 #: During a run of distorted frames, the fallbacks are tried on every this many frames (and on the first).
 FALLBACK_INTERVAL = 10
@@ -176,6 +178,11 @@ class FieldConsistency:
         self._streak = self._streak + 1 if self._streak or chi2.mean() > self.threshold else 0
         retry = self._streak <= 1 or self._streak % FALLBACK_INTERVAL == 0
         bad = np.flatnonzero(chi2 > self.threshold) if retry else np.array([], dtype=int)
+        if bad.size:  # first more steps from where the track ended: a strong marker close to the array needs them
+            c2, p2, n2 = self._fit(volts, positions[bad], axes[bad], bad)
+            better = c2 < chi2[bad]
+            chi2[bad[better]], positions[bad[better]], axes[bad[better]] = c2[better], p2[better], n2[better]
+            bad = bad[chi2[bad] > self.threshold]
         if usable and bad.size:
             p0, n0 = self._from_pose(pose)
             c2, p2, n2 = self._fit(volts, p0[bad], n0[bad], bad)
