@@ -42,6 +42,17 @@ def _fibonacci_hemisphere(n: int) -> np.ndarray:
 SEARCH_AXES = _fibonacci_hemisphere(24)
 
 
+def grid_patterns(model: "MarkerModel") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Search-grid candidate positions (P, 3) m, axes (A, 3), and their coil patterns (A, P, 32) per unit
+    omega * gain (V / (rad/s * A m^2/T)): the voltages every candidate would give, shared by all markers."""
+    gx, gy, gz = np.meshgrid(SEARCH_X, SEARCH_X, SEARCH_Z, indexing="ij")
+    positions = np.stack([gx.ravel(), gy.ravel(), gz.ravel()], 1)
+    b_ex, b = model.fields(positions)
+    along = SEARCH_AXES @ b_ex.T                                                        # (A, P)
+    shapes = along[..., None] * np.einsum("pjc,ac->apj", b, SEARCH_AXES) * model.coil_gains
+    return positions, SEARCH_AXES, shapes
+
+
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """a x b over the last axis, written out: numpy.cross costs 15 us on a handful of vectors (the live check
     calls this every Gauss-Newton step)."""
@@ -148,17 +159,12 @@ class MarkerInverse:
     def global_candidates(self, voltages: np.ndarray, top: int = 3) -> tuple[np.ndarray, np.ndarray]:
         """The ``top`` best grid candidates (M, top, 3) positions and axes per marker, by weighted residual."""
         m = voltages.shape[0]
-        gx, gy, gz = np.meshgrid(SEARCH_X, SEARCH_X, SEARCH_Z, indexing="ij")
-        cand_p = np.stack([gx.ravel(), gy.ravel(), gz.ravel()], 1)
-        b_ex, b = self.model.fields(cand_p)  # shared by all markers and axes
-        along = SEARCH_AXES @ b_ex.T  # (A, P)
-        pick = np.einsum("pjc,ac->apj", b, SEARCH_AXES)  # (A, P, 32)
-        shape = along[..., None] * pick * self.model.coil_gains  # voltages per unit omega * gain
+        cand_p, cand_n, shape = grid_patterns(self.model)
         positions, axes = np.empty((m, top, 3)), np.empty((m, top, 3))
         for i in range(m):  # 7 markers; each scan is vectorised over all candidates
             cost = np.sum(((self.model.omega_gain[i] * shape - voltages[i]) / self.sigma[i]) ** 2, axis=-1)
             a, p = np.unravel_index(np.argsort(cost, axis=None)[:top], cost.shape)
-            positions[i], axes[i] = cand_p[p], SEARCH_AXES[a]
+            positions[i], axes[i] = cand_p[p], cand_n[a]
         return positions, axes
 
     def global_fit(self, voltages: np.ndarray, markers: np.ndarray):

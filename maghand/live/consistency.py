@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from maghand.classical.inverse import SEARCH_AXES, SEARCH_X, SEARCH_Z, MarkerModel, tangent_basis
+from maghand.classical.inverse import MarkerModel, grid_patterns, tangent_basis
 from maghand.sim.hand import HandModel
 from maghand.sim.simulator import Simulator
 
@@ -47,16 +47,6 @@ MAX_ITERATIONS = 3
 GLOBAL_ITERATIONS = 8
 #: During a run of distorted frames, the fallbacks are tried on every this many frames (and on the first).
 FALLBACK_INTERVAL = 10
-
-
-def grid_patterns(model: MarkerModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Candidate positions (P, 3) m, axes (A, 3), and unit-gain coil patterns (A, P, 32) of the search grid."""
-    gx, gy, gz = np.meshgrid(SEARCH_X, SEARCH_X, SEARCH_Z, indexing="ij")
-    positions = np.stack([gx.ravel(), gy.ravel(), gz.ravel()], 1)
-    b_ex, b = model.fields(positions)
-    along = SEARCH_AXES @ b_ex.T                                                        # (A, P)
-    shapes = along[..., None] * np.einsum("pjc,ac->apj", b, SEARCH_AXES) * model.coil_gains
-    return positions, SEARCH_AXES, shapes
 
 
 @dataclass

@@ -47,7 +47,7 @@ from magpylib.func import dipole_field
 from scipy.spatial.transform import Rotation
 
 from maghand.pose import PALM_POSITION_SLICE, PALM_QUATERNION_SLICE
-from maghand.sim.physics import MU0, ExcitationCoil, Tracker, circle_b
+from maghand.sim.physics import MU0, ExcitationCoil, Tracker
 
 
 @dataclass(frozen=True)
@@ -219,8 +219,7 @@ def _dipole_terms(obj, tracker: Tracker, hand, pose, positions, axes):
     response, and its response per marker frequency (M,) complex, A m^2 / T."""
     n, m = positions.shape[:2]
     centre, ring_axis = _placement(obj, hand, pose)
-    b_ex = tracker.excitation.field(centre, tracker.kernel)      # (N, 3) T
-    b_coil = tracker.coil_field_per_ampere(centre)              # (N, 32, 3) T/A
+    b_ex, b_coil = tracker.fields(centre)                        # (N, 3) T, (N, 32, 3) T/A
     if ring_axis is not None:  # only the field along the ring's axis drives it; its moment lies along the axis
         b_ex = np.sum(b_ex * ring_axis, -1, keepdims=True) * ring_axis
         b_coil = np.einsum("njc,nc->nj", b_coil, ring_axis)[..., None] * ring_axis[:, None, :]
@@ -249,13 +248,9 @@ def _plate_terms(obj: Plate, tracker: Tracker, positions, axes):
     ex = tracker.excitation
     image = ExcitationCoil(ex.radii, tuple(2 * z_plate - h for h in ex.heights), ex.ampere_turns)
     drive = np.sum(image.field(positions, tracker.kernel) * axes, -1)
-    radii, turns = tracker.coils.loop_radii()
-    rel = (positions.reshape(-1, 1, 3) - tracker.coils.centers[None, :, :]).reshape(-1, 3)
-    rel = rel - (0.0, 0.0, 2 * z_plate)  # the image of a coil in the array plane lies 2 d below it
-    b = np.zeros_like(rel)
-    for radius, n_turns in zip(radii, turns):
-        b += circle_b(rel, radius, n_turns, tracker.kernel)
-    pickup = np.einsum("nmjc,nmc->nmj", b.reshape(n, m, 32, 3), axes)
+    # A coil's image lies 2 d below it with the same orientation: its field at p is the coil's own at p + 2d z.
+    image_field = tracker.coil_field_per_ampere(positions.reshape(-1, 3) - (0.0, 0.0, 2 * z_plate))
+    pickup = np.einsum("nmjc,nmc->nmj", image_field.reshape(n, m, 32, 3), axes)
     direct = Tracker(tracker.coils, image, tracker.markers, tracker.kernel).feedthrough_voltages()[0] / tracker.markers.omega[0]
     reflection = plate_reflection(obj.distance_m, material(obj.material), tracker.markers.frequencies_hz)
     return drive, pickup, np.broadcast_to(direct, (n, 32)), reflection
@@ -287,9 +282,9 @@ def object_signals(objects, tracker: Tracker, hand, pose: np.ndarray, positions:
     positions, axes = np.asarray(positions, dtype=float), np.asarray(axes, dtype=float)
     n, m = positions.shape[:2]
     markers = tracker.markers
-    drive0 = np.sum(tracker.excitation.field(positions, tracker.kernel) * axes, -1)                       # (N, M) T
-    pickup0 = np.einsum("nmjc,nmc->nmj", tracker.coil_field_per_ampere(positions.reshape(-1, 3)).reshape(n, m, 32, 3),
-                        axes)                                                             # (N, M, 32) T/A
+    b_ex, b_coil = tracker.fields(positions.reshape(-1, 3))
+    drive0 = np.sum(b_ex.reshape(n, m, 3) * axes, -1)                                    # (N, M) T
+    pickup0 = np.einsum("nmjc,nmc->nmj", b_coil.reshape(n, m, 32, 3), axes)              # (N, M, 32) T/A
     drive, pickup = drive0.astype(complex), pickup0.astype(complex)
     direct = np.zeros((n, m, 32), dtype=complex)
     for obj in map(object_from_dict, objects):

@@ -24,6 +24,7 @@ modelled elsewhere.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 from magpylib.func import circle_field
@@ -200,28 +201,24 @@ class Tracker:
         """
         points = np.asarray(points, dtype=float).reshape(-1, 3)
         k = points.shape[0]
-        centres, loop_radii, currents = self._loop_rows(k)
-        b = circle_b((points[:, None, :] - centres[None]).reshape(-1, 3), loop_radii, currents,
-                     self.kernel).reshape(k, centres.shape[0], 3)
+        centres, loop_radii, currents = self._loop_rows
+        b = circle_b((points[:, None, :] - centres[None]).reshape(-1, 3), np.tile(loop_radii, k),
+                     np.tile(currents, k), self.kernel).reshape(k, centres.shape[0], 3)
         n_ex = len(self.excitation.radii)
         n_radii = len(self.coils.loop_radii()[0])
         return b[:, :n_ex].sum(axis=1), b[:, n_ex:].reshape(k, self.coils.n_coils, n_radii, 3).sum(axis=2)
 
-    def _loop_rows(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Centres (L, 3) m of every loop (excitation first, then each coil's), and their radii and currents tiled
-        for k points (k * L,); cached per k (the live check asks for the same few sizes every frame)."""
-        cache = self.__dict__.setdefault("_rows_cache", {})  # a frozen dataclass: the cache sits beside its fields
-        if k not in cache:
-            radii, turns = self.coils.loop_radii()
-            ex = self.excitation
-            centres = np.concatenate([np.column_stack([np.zeros((len(ex.radii), 2)), ex.heights]),
-                                      np.repeat(self.coils.centers, len(radii), axis=0)])
-            loop_radii = np.concatenate([np.asarray(ex.radii, float), np.tile(radii, self.coils.n_coils)])
-            currents = np.concatenate([np.asarray(ex.ampere_turns, float), np.tile(turns, self.coils.n_coils)])
-            if len(cache) > 64:
-                cache.clear()
-            cache[k] = (centres, np.tile(loop_radii, k), np.tile(currents, k))
-        return cache[k]
+    @cached_property
+    def _loop_rows(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Centres (L, 3) m of every loop (excitation first, then each coil's), their radii (L,) m and currents
+        (L,) A: fixed for a tracker, so computed once (the live check asks for fields every frame)."""
+        radii, turns = self.coils.loop_radii()
+        ex = self.excitation
+        centres = np.concatenate([np.column_stack([np.zeros((len(ex.radii), 2)), ex.heights]),
+                                  np.repeat(self.coils.centers, len(radii), axis=0)])
+        loop_radii = np.concatenate([np.asarray(ex.radii, float), np.tile(radii, self.coils.n_coils)])
+        currents = np.concatenate([np.asarray(ex.ampere_turns, float), np.tile(turns, self.coils.n_coils)])
+        return centres, loop_radii, currents
 
     def voltages(self, positions: np.ndarray, axes: np.ndarray) -> np.ndarray:
         """Noise-free demodulated coil voltages V (N, M, 32) in V.
