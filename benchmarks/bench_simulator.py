@@ -19,7 +19,7 @@ from _common import cpu_model, median_time  # noqa: E402
 
 from maghand.config import load_config  # noqa: E402
 from maghand.sim.sessions import simulate_paper_sessions  # noqa: E402
-from maghand.sim import physics  # noqa: E402
+from maghand.forward import physics  # noqa: E402
 from maghand.sim.simulator import Simulator  # noqa: E402
 
 

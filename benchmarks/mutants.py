@@ -37,17 +37,17 @@ class Mutant:
 
 MUTANTS = (
     # physics
-    Mutant("skin effect: marker resistance as f instead of sqrt(f)", "maghand/sim/physics.py",
+    Mutant("skin effect: marker resistance as f instead of sqrt(f)", "maghand/forward/physics.py",
            "resistance = self.r_ac * np.sqrt(f / 100e3)", "resistance = self.r_ac * (f / 100e3)",
            ("tests/test_independent_references.py", "tests/test_physics.py")),
-    Mutant("feed-through from the wrong field component", "maghand/sim/physics.py",
+    Mutant("feed-through from the wrong field component", "maghand/forward/physics.py",
            "self.excitation.field(points.reshape(-1, 3), self.kernel)[:, 2]",
            "self.excitation.field(points.reshape(-1, 3), self.kernel)[:, 0]", ("tests/test_device.py",)),
-    Mutant("every voltage's sign flipped", "maghand/sim/physics.py",
+    Mutant("every voltage's sign flipped", "maghand/forward/physics.py",
            "out[sl] = flux.reshape(-1, m, self.coils.n_coils) * scale",
            "out[sl] = -flux.reshape(-1, m, self.coils.n_coils) * scale",
            ("tests/test_physics.py", "tests/test_independent_references.py")),
-    Mutant("loop field: a^2 - r^2 written a^2 + r^2", "maghand/sim/physics.py",
+    Mutant("loop field: a^2 - r^2 written a^2 + r^2", "maghand/forward/physics.py",
            "bz = c * ((a * a - r2) * e + alpha2 * k)", "bz = c * ((a * a + r2) * e + alpha2 * k)",
            ("tests/test_objects.py", "tests/test_physics.py")),
     Mutant("noise referred to the lowest-frequency marker, not the median one", "maghand/sim/simulator.py",
@@ -63,11 +63,11 @@ MUTANTS = (
            "direct = direct + 1j * (markers.omega * factor)[:, None] * flux[:, None, :]",
            "direct = direct + (markers.omega * factor)[:, None] * flux[:, None, :]", ("tests/test_objects.py",)),
     # a real unit
-    Mutant("device correction adds the background instead of removing it", "maghand/sim/device.py",
+    Mutant("device correction adds the background instead of removing it", "maghand/forward/device.py",
            "return (np.asarray(volts, dtype=float) - offset) / gains", "return (np.asarray(volts, dtype=float) + offset) / gains",
            ("tests/test_device.py", "tests/test_calibration.py")),
     # kinematics and ground truth
-    Mutant("the left hand mirrored in y instead of x", "maghand/sim/hand.py",
+    Mutant("the left hand mirrored in y instead of x", "maghand/forward/hand.py",
            "mirror = np.array([-1.0, 1.0, 1.0])", "mirror = np.array([1.0, -1.0, 1.0])",
            ("tests/test_hand.py", "tests/test_augment.py")),
     Mutant("optical dropouts: the loss probability without its 1 / (1 - f)", "maghand/sim/groundtruth.py",

@@ -28,7 +28,7 @@ from maghand.classical.calibrate import CalibrationError, apply_profile, calibra
 from maghand.config import ConfigError, load_config  # noqa: E402
 from maghand.io import recording  # noqa: E402
 from maghand.io.recording import RecordingError  # noqa: E402
-from maghand.sim.device import DeviceProfile, DeviceProfileError  # noqa: E402
+from maghand.forward.device import DeviceProfile, DeviceProfileError  # noqa: E402
 from maghand.sim.sessions import simulator_from_config  # noqa: E402
 
 log = logging.getLogger("maghand.calibrate")

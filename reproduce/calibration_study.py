@@ -39,7 +39,7 @@ CONDITIONS = ("nominal device", "unit, raw", "unit, calibrated")
 
 
 def random_unit(rng: np.random.Generator, sigma_v: float, background_sigmas: float, n_markers: int = 7):
-    from maghand.sim.device import DeviceProfile
+    from maghand.forward.device import DeviceProfile
 
     return DeviceProfile(coil_gains=1 + rng.uniform(-0.03, 0.03, 32), marker_gains=1 + rng.uniform(-0.1, 0.1, n_markers),
                          background_v=background_sigmas * sigma_v * rng.standard_normal((n_markers, 32)),

@@ -45,7 +45,7 @@ log = logging.getLogger("maghand.distortion")
 OBJECT_SEED = 301
 CLEAN_TEST = (("paper", 302), ("paper", 303), ("free", 304), ("general", 305))
 CLEAN_CALIBRATION = (("paper", 311), ("free", 312), ("general", 313))
-#: Random units (maghand.sim.device profiles) whose clean sessions test the flag on imperfect hardware.
+#: Random units (maghand.forward.device profiles) whose clean sessions test the flag on imperfect hardware.
 UNITS, UNIT_SEED = 3, 321
 #: A palm error this large is a failed frame (the issue's definition), m.
 FAILED_PALM_M = 0.005

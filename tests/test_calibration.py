@@ -10,7 +10,7 @@ import pytest
 
 from maghand.classical.calibrate import CalibrationError, apply_profile, calibrate
 from maghand.io import recording
-from maghand.sim.device import DeviceProfile, DeviceProfileError
+from maghand.forward.device import DeviceProfile, DeviceProfileError
 from maghand.sim.simulator import Simulator, SimulatorConfig
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -3,6 +3,7 @@
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from maghand.io import protocol
 from maghand.live.consistency import DISTORTION_THRESHOLD, UNCALIBRATED_THRESHOLD, FieldConsistency
@@ -40,14 +41,16 @@ def test_a_steel_mug_in_the_hand_is_inconsistent_with_any_marker_pose():
     assert np.mean(scores(clean, clean.pose_true) > DISTORTION_THRESHOLD) < 0.05
 
 
-def test_the_adapter_flags_distorted_frames_and_can_be_told_not_to_check():
+@pytest.mark.parametrize("estimator", ["refined", "net"])
+def test_the_adapter_flags_distorted_frames_and_can_be_told_not_to_check(estimator):
+    """Both estimators report one residual: the refined fit's chi-square, or the network's field check's."""
     from maghand.live.adapter import FieldCheck, LiveEstimator
 
     held = Simulator(SimulatorConfig(objects=(MUG,))).session("paper", 30, seed=23)
     clean = Simulator().session("paper", 30, seed=23)
 
     def records(rec, **kwargs):
-        live = LiveEstimator({"auto": ROOT / "models" / "paper"}, runtime="litert", **kwargs)
+        live = LiveEstimator({"auto": ROOT / "models" / "paper"}, runtime="litert", estimator=estimator, **kwargs)
         out = []
         for k, v in enumerate(rec.voltages):
             frame = protocol.Frame(k, k * 33_333, protocol.FRAME_DEMODULATED, 7, voltages=v)
@@ -58,12 +61,15 @@ def test_the_adapter_flags_distorted_frames_and_can_be_told_not_to_check():
     distorted = records(held, field_check=calibrated)
     flagged = [r for r in distorted if "field distortion" in r["warnings"]]
     assert len(flagged) > 0.8 * len(distorted)
-    assert all(not r["valid"] and r["field_residual"] > DISTORTION_THRESHOLD for r in flagged)
+    assert all(not r["valid"] and r["residual"] > DISTORTION_THRESHOLD for r in flagged)
     fine = records(clean, field_check=calibrated)
-    assert all(r["field_residual"] is not None for r in fine)
+    assert all(r["residual"] is not None for r in fine)
     assert sum("field distortion" in r["warnings"] for r in fine) <= 1
+    if estimator == "refined":
+        assert all(r["position_std_m"] > 0 for r in fine)
+        return
     unchecked = records(held, field_check=FieldCheck(enabled=False))
-    assert all(r["field_residual"] is None and "field distortion" not in r["warnings"] for r in unchecked)
+    assert all(r["residual"] is None and "field distortion" not in r["warnings"] for r in unchecked)
     # Without a device profile the default threshold is the uncalibrated one; with one, the calibrated one.
     assert FieldCheck().resolved(calibrated=False).threshold == UNCALIBRATED_THRESHOLD
     assert FieldCheck().resolved(calibrated=True).threshold == DISTORTION_THRESHOLD

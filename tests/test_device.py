@@ -1,4 +1,4 @@
-"""The device imperfections (maghand.sim.device) against independent computations and their own contracts."""
+"""The device imperfections (maghand.forward.device) against independent computations and their own contracts."""
 
 import json
 
@@ -7,8 +7,8 @@ import pytest
 from magpylib.func import circle_field
 
 from maghand.config import load_config
-from maghand.sim.device import DeviceProfile, DeviceProfileError, DeviceSpread, moment_response
-from maghand.sim.physics import MarkerSet, Tracker
+from maghand.forward.device import DeviceProfile, DeviceProfileError, DeviceSpread, moment_response
+from maghand.forward.physics import MarkerSet, Tracker
 from maghand.sim.sessions import simulator_from_config
 from maghand.sim.simulator import Simulator, SimulatorConfig
 

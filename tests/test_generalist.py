@@ -11,7 +11,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from maghand.pose import PALM_QUATERNION_SLICE
-from maghand.sim.hand import HandModel
+from maghand.forward.hand import HandModel
 from maghand.sim.motion import GeneralMotion, generate
 from maghand.sim.variation import ClipSimulator, Variation, apply_device, random_device, random_hand, scaled_hand
 

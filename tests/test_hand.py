@@ -3,7 +3,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from maghand.pose import FINGER_NAMES, POSE_NAMES, canonical_quaternions
-from maghand.sim.hand import HandModel
+from maghand.forward.hand import HandModel
 
 
 def random_poses(rng, hand, n=20):

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from maghand.sim.hand import HandModel
+from maghand.forward.hand import HandModel
 from maghand.sim.motion import FLOOR_M, generate
 
 

@@ -23,7 +23,7 @@ from maghand.sim.objects import (
     skin_depth,
     sphere_chi,
 )
-from maghand.sim.physics import Tracker, loop_field
+from maghand.forward.physics import Tracker, loop_field
 from maghand.sim.simulator import Simulator, SimulatorConfig
 
 FREQS = np.array([100e3, 145e3, 190e3])

@@ -15,7 +15,7 @@ from maghand.record.align import PALM_COLUMNS, Columns, align
 from maghand.record.clock import DeviceClock, RoundTripOffset, StreamClock
 from maghand.record.samples import write_motive_csv, write_samples
 from maghand.record.world import World
-from maghand.sim.hand import HandModel
+from maghand.forward.hand import HandModel
 
 # -- alignment -----------------------------------------------------------------------------------------------
 

@@ -1,6 +1,6 @@
 import numpy as np
 
-from maghand.sim.physics import MarkerSet, Tracker
+from maghand.forward.physics import MarkerSet, Tracker
 from maghand.sim.twohands import (
     MIN_SEPARATION_M,
     hand_simulators,

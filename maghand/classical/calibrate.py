@@ -22,7 +22,7 @@ import logging
 import numpy as np
 
 from maghand.io.recording import Recording
-from maghand.sim.device import DeviceProfile
+from maghand.forward.device import DeviceProfile
 from maghand.sim.simulator import Simulator
 
 log = logging.getLogger(__name__)

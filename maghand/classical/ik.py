@@ -23,7 +23,7 @@ from scipy.optimize import least_squares
 
 from maghand.classical.inverse import MarkerFit
 from maghand.classical.posefit import central_jacobian, params_to_pose, pose_to_params
-from maghand.sim.hand import HandModel
+from maghand.forward.hand import HandModel
 from maghand.sim.simulator import Simulator
 
 

@@ -12,7 +12,7 @@ data:
 simulator:                # overrides of maghand.sim.simulator.SimulatorConfig
   snr_db: 40.0            # reference SNR: sigma = 82 uV per channel (docs/simulator.md: what it means)
   noise_v: null           # or the noise sigma per channel in volts (overrides snr_db)
-  device: null            # spread of the unit's imperfections (maghand.sim.device.DeviceSpread); null: ideal
+  device: null            # spread of the unit's imperfections (maghand.forward.device.DeviceSpread); null: ideal
   device_profile: null    # a device.json (reproduce/calibrate.py) to simulate, e.g. to train for one unit
   hand_side: right
   fingertip_mounting: nail

@@ -84,13 +84,21 @@ class FieldCheck:
         return FieldCheck(self.enabled, self.noise_v, DISTORTION_THRESHOLD if calibrated else UNCALIBRATED_THRESHOLD)
 
 
+ESTIMATORS = ("refined", "net")
+
+
 class HandEstimator:
-    """One hand's model on its own marker channels, with its own 6-frame window and field check."""
+    """One hand's model on its own marker channels, with its own 6-frame window, and either the refined fit
+    (``estimator="refined"``: the network's pose finished by the physics, maghand.classical.refined) or the
+    network alone with the per-marker field check (``"net"``)."""
 
     def __init__(self, run_dir: str | Path, first_channel: int = 0, hand: str | None = None, max_fill: int = 5,
-                 trust_model: bool = False, runtime: str = "auto", field_check: FieldCheck = FieldCheck()):
+                 trust_model: bool = False, runtime: str = "auto", field_check: FieldCheck = FieldCheck(),
+                 estimator: str = "refined", free_gains: bool = False):
         from maghand.net.runtimes import open_runtime
 
+        if estimator not in ESTIMATORS:
+            raise ValueError(f"unknown estimator {estimator!r}; expected one of {ESTIMATORS}")
         self.runtime = open_runtime(run_dir, runtime, trust_model)
         meta = self.runtime.metadata
         self.n_markers = meta["input_shape"][1]
@@ -98,14 +106,38 @@ class HandEstimator:
         self.frequencies = meta["marker_frequencies_hz"]
         self.hand = hand or meta.get("hand", "right")
         self.window = FrameWindow(meta["input_shape"][0] - 1, max_fill)
-        self.consistency = consistency_for(meta, self.hand, field_check) if field_check.enabled else None
+        self.threshold = field_check.resolved(False).threshold
+        self.refined = refined_for(meta, self.hand, field_check.noise_v, free_gains) if estimator == "refined" else None
+        self.consistency = None
+        if estimator == "net" and field_check.enabled:
+            self.consistency = consistency_for(meta, self.hand, field_check)
+
+    @property
+    def side(self) -> str:
+        """The hand this estimator reports: the run's or the option's, or the side the refined fit chose."""
+        if self.refined is not None and hasattr(self.refined, "current_side"):
+            return self.refined.current_side()
+        return self.hand
 
     def estimate(self, sequence: int, volts: np.ndarray) -> tuple[np.ndarray, int]:
-        """Pose vector (32,) for the newest frame (a buffer the next call reuses), and the sequence gap before it."""
+        """The network's pose vector (32,) for the newest frame (a buffer the next call reuses), and the sequence
+        gap before it."""
         window, gap = self.window.push(sequence, volts[self.channels])
-        if gap > self.window.max_fill and self.consistency is not None:
-            self.consistency.reset()  # the window restarted: the tracked marker poses are stale too
+        if gap > self.window.max_fill:  # the window restarted: the tracked poses are stale too
+            self.reset_tracking()
         return self.runtime.pose(window), gap
+
+    def refine(self, volts: np.ndarray, pose: np.ndarray) -> tuple[np.ndarray, float | None, float | None]:
+        """The pose (32,) to emit, its residual (reduced chi-square, noise units) and palm position standard
+        deviation (m; None with the network alone): the refined fit from the network's pose, or the network's
+        pose and the field check's score."""
+        if self.refined is None:
+            return pose.copy(), self.field_residual(volts, pose), None
+        frame = self.refined.step(volts[self.channels], pose)
+        if not (np.isfinite(frame.residual) and np.all(np.isfinite(frame.pose))):
+            self.refined.reset()  # a degenerate fit: the network's pose now, a fresh start next frame
+            return pose.copy(), None, None
+        return frame.pose, frame.residual, frame.position_std_m
 
     def field_residual(self, volts: np.ndarray, pose: np.ndarray) -> float | None:
         """The frame's field-consistency score (reduced chi-square, noise units), or None without the check."""
@@ -117,17 +149,39 @@ class HandEstimator:
             return None
         return score
 
+    def reset_tracking(self) -> None:
+        for tracker in (self.refined, self.consistency):
+            if tracker is not None:
+                tracker.reset()
+
     def reset(self) -> None:
         self.window.reset()
-        if self.consistency is not None:
-            self.consistency.reset()
+        self.reset_tracking()
+
+
+def forward_for(meta: dict, side: str = "right", noise_v: float | None = None):
+    """The nominal forward model of a run: its marker frequencies and coil layout, one hand side."""
+    from maghand.forward.model import ForwardModel
+    from maghand.layout import CoilArray
+
+    layout = meta.get("coil_layout", {})
+    return ForwardModel.for_layout(meta["marker_frequencies_hz"], layout.get("pitch_m", CoilArray.pitch),
+                                   layout.get("radius_m", CoilArray.radius), side, noise_v)
+
+
+def refined_for(meta: dict, hand: str, noise_v: float | None, free_gains: bool):
+    """The refined estimator of a run: one side where the run or the option names it, else both tried."""
+    from maghand.classical.refined import refined_estimator
+
+    return refined_estimator(forward_for(meta, "right", noise_v), hand if hand in ("right", "left") else None,
+                             free_gains=free_gains)
 
 
 def consistency_for(meta: dict, hand: str, check: FieldCheck):
     """The field check of a run: the nominal tracker with the run's marker frequencies and coil layout."""
     from maghand.layout import CoilArray
     from maghand.live.consistency import FieldConsistency
-    from maghand.sim.physics import MarkerSet
+    from maghand.forward.physics import MarkerSet
     from maghand.sim.simulator import Simulator, SimulatorConfig
 
     layout = meta.get("coil_layout", {})
@@ -148,13 +202,14 @@ class LiveEstimator:
 
     def __init__(self, runs: dict[str, str | Path], saturation_v: float | None = None, max_fill: int = 5,
                  min_signal_v: float = MIN_SIGNAL_V, trust_model: bool = False, device: str | Path | None = None,
-                 runtime: str = "auto", field_check: FieldCheck = FieldCheck()):
+                 runtime: str = "auto", field_check: FieldCheck = FieldCheck(), estimator: str = "refined",
+                 free_gains: bool = False):
         self.hands = []
         field_check = field_check.resolved(calibrated=device is not None)
         for hand in sorted(runs, key=lambda h: h != "right"):  # right first: channels 0-6
             first = self.hands[-1].channels.stop if self.hands else 0
             self.hands.append(HandEstimator(runs[hand], first, None if hand == "auto" else hand, max_fill, trust_model,
-                                            runtime, field_check))
+                                            runtime, field_check, estimator, free_gains))
         self.n_markers = self.hands[-1].channels.stop
         self.frequencies = [f for h in self.hands for f in h.frequencies]
         self.saturation_v = saturation_v
@@ -162,7 +217,7 @@ class LiveEstimator:
         self.counters = LiveCounters()
         self.device = None
         if device is not None:  # a calibrated unit: every accepted frame is corrected before the models
-            from maghand.sim.device import DeviceProfile
+            from maghand.forward.device import DeviceProfile
 
             self.device = DeviceProfile.load(device, n_markers=self.n_markers)
         self._rejected_since_accepted = 0
@@ -192,6 +247,41 @@ class LiveEstimator:
         """Demodulated (M, 32) V of a frame, or None if it must be rejected (with a warning)."""
         return frame_voltages(frame, self.n_markers, self.frequencies, self.counters, self.saturation_v)
 
+    def estimate_frame(self, sequence: int, device_time_us: int, volts: np.ndarray, arrival_s: float
+                       ) -> tuple[list[dict], np.ndarray, int]:
+        """Pose records (one per hand), the estimates (hands x 32) and the sequence gap of one accepted frame of
+        voltages (M, 32) V as measured: the device correction, each hand's window, network and refined fit.
+        ``reproduce/estimate.py`` runs recorded frames through this, so offline and live poses are the same."""
+        records, estimates = [], []
+        model_input = volts if self.device is None else self.device.correct(volts)
+        for hand in self.hands:
+            net_pose, gap = hand.estimate(sequence, model_input)
+            # the signal as the model sees it: a profile whose gains shrink every frame leaves no signal
+            warnings = input_warnings(model_input[hand.channels], self.min_signal_v) + output_warnings(net_pose)
+            residual = position_std = None
+            pose = net_pose.copy()
+            if not warnings:  # no field to fit or check without a signal and a believable start
+                pose, residual, position_std = hand.refine(model_input, net_pose)
+                warnings = output_warnings(pose)
+            estimates.append(pose)
+            if residual is not None and residual > hand.threshold:
+                warnings.append("field distortion")
+            if 0 < gap <= hand.window.max_fill:
+                warnings.append("gap bridged")
+            records.append({
+                "seq": sequence, "device_time_us": device_time_us, "hand": hand.side,
+                "latency_ms": round((time.monotonic() - arrival_s) * 1e3, 3),
+                "emitted_monotonic_us": time.monotonic_ns() // 1000,
+                "full_history": hand.window.full_history, "gap_before": gap,
+                "residual": None if residual is None else round(residual, 3),
+                "position_std_m": None if position_std is None or not np.isfinite(position_std)
+                else round(position_std, 7),
+                "valid": not INVALIDATING.intersection(warnings), "warnings": warnings,
+                "palm_position": finite_list(pose[:3], 6), "palm_quaternion": finite_list(pose[3:7], 6),
+                "finger_angles": finite_list(pose[7:], 3),
+            })
+        return records, np.concatenate(estimates), gap
+
     def process(self, frame: protocol.Frame, arrival_s: float) -> tuple[list[dict], np.ndarray, np.ndarray] | None:
         """Pose records (one per hand), the frame's voltages and the estimates (hands x 32); None if rejected."""
         self.counters.frames_in += 1
@@ -200,32 +290,12 @@ class LiveEstimator:
         if volts is None:
             self._rejected_since_accepted += 1
             return None
-        records, estimates = [], []
-        model_input = volts if self.device is None else self.device.correct(volts)
-        for hand in self.hands:
-            pose, gap = hand.estimate(frame.sequence, model_input)
-            estimates.append(pose)
-            warnings = input_warnings(volts[hand.channels], self.min_signal_v) + output_warnings(pose)
-            residual = None if warnings else hand.field_residual(model_input, pose)  # no field to check without them
-            if residual is not None and residual > hand.consistency.threshold:
-                warnings.append("field distortion")
-            if 0 < gap <= hand.window.max_fill:
-                warnings.append("gap bridged")
-            records.append({
-                "seq": frame.sequence, "device_time_us": frame.device_time_us, "hand": hand.hand,
-                "latency_ms": round((time.monotonic() - arrival_s) * 1e3, 3),
-                "emitted_monotonic_us": time.monotonic_ns() // 1000,
-                "full_history": hand.window.full_history, "gap_before": gap,
-                "field_residual": None if residual is None else round(residual, 3),
-                "valid": not INVALIDATING.intersection(warnings), "warnings": warnings,
-                "palm_position": finite_list(pose[:3], 6), "palm_quaternion": finite_list(pose[3:7], 6),
-                "finger_angles": finite_list(pose[7:], 3),
-            })
+        records, estimates, gap = self.estimate_frame(frame.sequence, frame.device_time_us, volts, arrival_s)
         lost = max(gap - self._rejected_since_accepted, 0)  # rejected frames arrived: not lost on the link
         self._rejected_since_accepted = 0
         self.counters.lost_frames += lost
         self.counters.poses_out += 1
-        return records, volts, np.concatenate(estimates)
+        return records, volts, estimates
 
 
 def run(args, on_pose=None, stop_event=None) -> int:
@@ -239,7 +309,8 @@ def run(args, on_pose=None, stop_event=None) -> int:
     runs.update({hand: path for hand, path in (("right", args.model_right), ("left", args.model_left)) if path})
     live = LiveEstimator(runs, saturation_v=args.saturation_v, max_fill=args.max_fill, min_signal_v=args.min_signal_v,
                          trust_model=args.trust_model, device=args.device, runtime=args.runtime,
-                         field_check=FieldCheck(not args.no_field_check, args.noise_v, args.distortion_threshold))
+                         field_check=FieldCheck(not args.no_field_check, args.noise_v, args.residual_threshold),
+                         estimator=args.estimator, free_gains=args.free_gains)
     decoder = protocol.CobsFrameDecoder(counters=live.counters.decoder)
     stream = open(args.out, "w") if args.out else sys.stdout
     sinks = PoseSinks(stream, (args.udp_host, args.udp) if args.udp else None)
@@ -356,13 +427,18 @@ def main(argv=None) -> int:
                              "timed at start-up; tf: the SavedModel / .keras route)")
     parser.add_argument("--device", type=Path, default=None,
                         help="device profile (reproduce/calibrate.py): correct every frame before the model")
+    parser.add_argument("--estimator", choices=ESTIMATORS, default="refined",
+                        help="refined (default): the network's pose fitted to the frame's voltages by the physics "
+                             "(residual and position_std_m per record); net: the network alone")
+    parser.add_argument("--free-gains", action="store_true",
+                        help="refined: fit the 7 marker gains with the pose (an uncalibrated unit's marker spread)")
     parser.add_argument("--no-field-check", action="store_true",
-                        help="skip the per-frame field-consistency check (no field_residual, no 'field distortion')")
+                        help="net: skip the per-frame field-consistency check (no residual, no 'field distortion')")
     parser.add_argument("--noise-v", type=float, default=None,
-                        help="the unit's noise sigma per channel (V) that field_residual is stated in "
+                        help="the unit's noise sigma per channel (V) that the residual is stated in "
                              "(default: the nominal 40 dB tracker's, 82 uV)")
-    parser.add_argument("--distortion-threshold", type=float, default=None,
-                        help="field_residual above which a record reads 'field distortion' and is invalid (default "
+    parser.add_argument("--residual-threshold", "--distortion-threshold", type=float, default=None,
+                        help="residual above which a record reads 'field distortion' and is invalid (default "
                              f"{DISTORTION_THRESHOLD} with --device, {UNCALIBRATED_THRESHOLD} without: an "
                              "uncalibrated unit's gain spread alone raises the residual: calibrate for the tighter one)")
     parser.add_argument("--saturation-v", type=float, default=None, help="reject demodulated values at or above (V)")
@@ -378,7 +454,7 @@ def main(argv=None) -> int:
     if args.model is not None and len(models) > 1:
         parser.error("give --model, or --model-right and/or --model-left")
     from maghand.net.estimator import ModelError
-    from maghand.sim.device import DeviceProfileError
+    from maghand.forward.device import DeviceProfileError
 
     try:
         if args.view:

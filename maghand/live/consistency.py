@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from maghand.classical.inverse import MarkerModel, grid_patterns, tangent_basis
-from maghand.sim.hand import HandModel
+from maghand.forward.hand import HandModel
 from maghand.sim.simulator import Simulator
 
 #: Default threshold on the frame's reduced chi-square (noise units) above which a frame reads "field

@@ -13,7 +13,7 @@ def run_with_view(args, run) -> int:
     from maghand.layout import CoilArray
     from maghand.net.estimator import pose_vector
     from maghand.plots import draw_coil_array_3d, draw_skeleton_3d
-    from maghand.sim.hand import HandModel
+    from maghand.forward.hand import HandModel
 
     latest: queue.Queue = queue.Queue(maxsize=1)
 

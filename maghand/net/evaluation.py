@@ -14,7 +14,7 @@ from maghand.layout import CoilArray
 from maghand.metrics import PAPER_MEDIANS, per_frame_errors, summary_report
 from maghand.net.estimator import load
 from maghand.pose import FINGER_NAMES
-from maghand.sim.hand import HandModel
+from maghand.forward.hand import HandModel
 from maghand.sim.sessions import ensure_paper_data
 
 #: The paper's medians on its 498 evaluation frames (Sugawara et al., Fig. 5), for side-by-side tables only.

@@ -50,7 +50,7 @@ from maghand.net.layers import (
 from maghand.net.model import _cnn
 from maghand.net.training import make_optimizer
 from maghand.pose import FINGER_SLICE, PALM_POSITION_SLICE, PALM_QUATERNION_SLICE
-from maghand.sim.hand import HandModel
+from maghand.forward.hand import HandModel
 from maghand.sim.motion import GeneralMotion
 from maghand.sim.sessions import simulator_from_config
 from maghand.sim.variation import ClipSimulator, Variation

@@ -17,7 +17,7 @@ import sys
 
 from maghand import logs
 from maghand.record.server import SEND_TIMEOUT_S
-from maghand.sim.physics import MarkerSet
+from maghand.forward.physics import MarkerSet
 
 
 def build_parser() -> argparse.ArgumentParser:

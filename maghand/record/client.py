@@ -39,7 +39,7 @@ from maghand.io.streaming import StrictlyIncreasing
 from maghand.record import wire
 from maghand.record.align import merge_pose
 from maghand.record.clock import HostClock, RoundTripOffset, StreamClock
-from maghand.sim.hand import HandModel
+from maghand.forward.hand import HandModel
 
 log = logging.getLogger(__name__)
 

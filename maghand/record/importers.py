@@ -30,7 +30,7 @@ import pandas as pd
 from maghand.io.recording import Recording, RecordingError
 from maghand.layout import CoilArray
 from maghand.pose import FINGER_NAMES, FINGERS
-from maghand.sim.hand import HandModel
+from maghand.forward.hand import HandModel
 
 
 def read_im3d_log(path: str | Path, frequencies_hz) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -162,7 +162,7 @@ def import_session(im3d_log, motive_csv, leap_log, hand: str = "right", frequenc
                    leap_offset_s: float = 0.0, optitrack_gap_s: float = 0.030, leap_gap_s: float = 0.030) -> Recording:
     """Merge an IM3D frame log, a Motive CSV and a Leap log into a Recording aligned to the IM3D frames."""
     from maghand.record.align import merge_pose
-    from maghand.sim.physics import MarkerSet
+    from maghand.forward.physics import MarkerSet
 
     frequencies_hz = list(frequencies_hz if frequencies_hz is not None else MarkerSet().frequencies_hz)
     model = HandModel(hand)

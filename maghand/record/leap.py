@@ -7,7 +7,7 @@ Two representations arrive, both as a Leap/Unity pipeline delivers them:
   intermediate, distal; the thumb's metacarpal has zero length and is
   ignored). A LeapC basis has +x toward the little finger (right hand), +y
   out of the back of the hand and +z toward the wrist (along the bone, toward
-  its base). Our segment frames (maghand.sim.hand) have +y along the bone toward
+  its base). Our segment frames (maghand.forward.hand) have +y along the bone toward
   the tip and +z dorsal, so ``R_ours = R_leap * LEAP_TO_SEGMENT``.
 - ``"unity"``: the paper's pipeline, Unity's ``localEulerAngles`` of the 3
   parts of each finger, degrees in [0, 360): the 25 values in
@@ -15,7 +15,7 @@ Two representations arrive, both as a Leap/Unity pipeline delivers them:
   its axes onto our joint axes; docs/recorder.md).
 
 :func:`finger_angles_from_bones` inverts the kinematics of
-:meth:`maghand.sim.hand.HandModel.segment_frames_local`; both routes end in
+:meth:`maghand.forward.hand.HandModel.segment_frames_local`; both routes end in
 (-180, 180] degrees via :func:`maghand.angles.wrap_degrees`.
 """
 
@@ -31,7 +31,7 @@ from scipy.spatial.transform import Rotation
 
 from maghand.angles import to_leap_degrees, wrap_degrees
 from maghand.pose import FINGER_SLICE, N_FINGER_ANGLES, PALM_QUATERNION_SLICE
-from maghand.sim.hand import HandModel
+from maghand.forward.hand import HandModel
 
 BONES = ("metacarpal", "proximal", "intermediate", "distal")
 #: Columns of our segment axes (x, y, z) in LeapC bone axes: x -> x, y (along, to the tip) -> -z, z (dorsal) -> +y.

@@ -17,7 +17,7 @@ from scipy.interpolate import CubicSpline
 from scipy.spatial.transform import Rotation, Slerp
 
 from maghand.pose import FINGER_SLICE, PALM_POSITION_SLICE, PALM_QUATERNION_SLICE, POSE_SIZE, canonical_quaternions
-from maghand.sim.hand import HandModel
+from maghand.forward.hand import HandModel
 from maghand.sim.motion import generate
 
 MOTION_RATE_HZ = 240.0

@@ -31,7 +31,7 @@ from scipy.spatial.transform import Rotation
 from scipy.special import ndtr
 
 from maghand.pose import FINGER_SLICE, PALM_POSITION_SLICE, PALM_QUATERNION_SLICE, POSE_SIZE, canonical_quaternions
-from maghand.sim.hand import HandModel
+from maghand.forward.hand import HandModel
 
 PROTOCOLS = ("paper", "free", "general")
 #: Lowest height (m) a joint or marker may reach: the cover plate over the coils.

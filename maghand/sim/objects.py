@@ -31,7 +31,7 @@ excitation's field on the object, seen by the coil). The last is the largest
 and sits in the demodulator's quadrature except for the object's losses; an
 object that was there when the background was measured (``in_background``,
 say a steel table) has it subtracted. Phases are stated in the frame of
-maghand.sim.device: the ideal marker signal is real, a flux Phi through a
+maghand.forward.device: the ideal marker signal is real, a flux Phi through a
 coil driven directly by the excitation reads j omega Phi.
 
 Objects move with the palm (``anchor="palm"``: position in the palm frame),
@@ -47,7 +47,7 @@ from magpylib.func import dipole_field
 from scipy.spatial.transform import Rotation
 
 from maghand.pose import PALM_POSITION_SLICE, PALM_QUATERNION_SLICE
-from maghand.sim.physics import MU0, ExcitationCoil, Tracker
+from maghand.forward.physics import MU0, ExcitationCoil, Tracker
 
 
 @dataclass(frozen=True)

@@ -7,7 +7,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from maghand.io import recording
-from maghand.sim.device import spread_from_dict
+from maghand.forward.device import spread_from_dict
 from maghand.sim.objects import object_from_dict
 from maghand.sim.simulator import Simulator, SimulatorConfig
 

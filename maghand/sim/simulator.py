@@ -15,12 +15,12 @@ from maghand.angles import to_leap_degrees
 from maghand.io.recording import Recording
 from maghand.layout import CoilArray
 from maghand.pose import FINGER_SLICE
-from maghand.sim.device import DeviceProfile, DeviceSpread, spread_from_dict
+from maghand.forward.device import DeviceProfile, DeviceSpread, spread_from_dict
 from maghand.sim.groundtruth import GroundTruthModel
-from maghand.sim.hand import HandModel
+from maghand.forward.hand import HandModel
 from maghand.sim.motion import generate
 from maghand.sim.objects import Plate, Ring, Sphere, object_from_dict, object_signals
-from maghand.sim.physics import ExcitationCoil, MarkerSet, Tracker
+from maghand.forward.physics import ExcitationCoil, MarkerSet, Tracker
 
 #: Reference pose of the noise calibration: 100 mm above the array centre, axis +z.
 REFERENCE_POSITION_M = (0.0, 0.0, 0.100)
@@ -31,9 +31,9 @@ class SimulatorConfig:
     """Every setting of the simulated tracker (SI units).
 
     Attributes:
-        coils, excitation, markers: the physical tracker (see maghand.sim.physics).
+        coils, excitation, markers: the physical tracker (see maghand.forward.physics).
         hand_side: "right" or "left".
-        fingertip_mounting: "nail" (default) or "along" (see maghand.sim.hand).
+        fingertip_mounting: "nail" (default) or "along" (see maghand.forward.hand).
         snr_db: peak-coil SNR, 20 log10(max_j |V_j| / sigma), of the reference
             marker (the one of median resonant frequency) at REFERENCE_POSITION_M
             with axis +z; sets the white Gaussian noise sigma of every channel
@@ -42,7 +42,7 @@ class SimulatorConfig:
             gives the repeatability it means).
         noise_v: the same noise stated directly: sigma per channel, V (the
             in-phase amplitude's noise after demodulation); overrides snr_db.
-        device: spread of the unit's imperfections (maghand.sim.device.DeviceSpread;
+        device: spread of the unit's imperfections (maghand.forward.device.DeviceSpread;
             all zero by default: the ideal, calibrated device).
         device_profile: path of a device profile (device.json) to simulate
             instead of drawing one from ``device``.
@@ -162,7 +162,7 @@ class Simulator:
                  time_s: np.ndarray | None = None, drift_rng: np.random.Generator | None = None) -> np.ndarray:
         """Measured voltages (N, M, 32) V for pose vectors (N, 32) at times ``time_s`` (s; for the drift).
 
-        Includes the unit's imperfections (maghand.sim.device; none on the
+        Includes the unit's imperfections (maghand.forward.device; none on the
         ideal device) and, if ``noise``, white Gaussian noise of ``noise_std``
         drawn from ``rng`` (a fresh default_rng(0) if None), which also draws
         the excitation jitter; ``drift_rng`` draws the session's drift rates.

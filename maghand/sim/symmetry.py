@@ -12,7 +12,7 @@ about +z. Its action on a recording:
 - **palm orientation**: a rotation keeps the hand: R -> S R. A mirror turns a
   right hand into a left hand (and back): R -> S R P, with P = diag(-1, 1, 1)
   the mirror of the palm frame, because the left hand is defined as the
-  right hand's mirror image in its own palm frame (maghand.sim.hand). S R P is a
+  right hand's mirror image in its own palm frame (maghand.forward.hand). S R P is a
   proper rotation.
 - **finger angles**: unchanged. With maghand's definition of the left hand
   (anatomical angles: the same 25 values give the exact mirror image), the

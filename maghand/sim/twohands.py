@@ -22,7 +22,7 @@ from dataclasses import replace
 import numpy as np
 
 from maghand.io.recording import Recording
-from maghand.sim.hand import HandModel
+from maghand.forward.hand import HandModel
 from maghand.sim.motion import generate
 from maghand.sim.simulator import Simulator, SimulatorConfig
 from maghand.sim.symmetry import Symmetry, transform_pose

@@ -33,7 +33,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from maghand.io.recording import history_windows
-from maghand.sim.hand import HandModel, MarkerSite
+from maghand.forward.hand import HandModel, MarkerSite
 from maghand.sim.motion import GeneralMotion, general_motion, keep_above_floor
 from maghand.sim.objects import Plate, Ring, Sphere, clearance, object_signals
 from maghand.sim.simulator import Simulator

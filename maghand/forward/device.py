@@ -4,7 +4,7 @@ The demodulator measures, in every channel (marker frequency f_k, coil j),
 a complex amplitude S = I + jQ against a reference phase locked to the
 excitation current; the recording holds the in-phase part
 ``Re(S exp(-j phi))`` with ``phi`` the reference's phase error. The ideal
-marker signal is real in that frame (maghand.sim.physics); the terms below
+marker signal is real in that frame (maghand.forward.physics); the terms below
 are stated as complex amplitudes so that each lands where the physics puts
 it:
 
@@ -46,7 +46,7 @@ from pathlib import Path
 import numpy as np
 from magpylib.func import dipole_field
 
-from maghand.sim.physics import Tracker
+from maghand.forward.physics import Tracker
 
 #: Version of the device profile file (device.json).
 PROFILE_FORMAT = 1
@@ -285,7 +285,7 @@ def moment_response(frequencies_hz, quality_factor: float) -> np.ndarray:
     A series RLC (Q = w_i L / R(w_i) at resonance) driven by the EMF -j w N A B
     carries the current -j w N A B / (R(w) + j w L + 1 / (j w C))
     = -j w N A B / (R(w) + j Q R(w_i) (w/w_i - w_i/w)); with the skin-effect
-    resistance R ~ sqrt(f) (maghand.sim.physics.MarkerSet) the ratio to
+    resistance R ~ sqrt(f) (maghand.forward.physics.MarkerSet) the ratio to
     resonance is (w/w_i) / (sqrt(w/w_i) + j Q (w/w_i - w_i/w)).
     """
     f = np.asarray(frequencies_hz, dtype=float)

@@ -17,7 +17,7 @@ Loop fields: :func:`loop_field`, the closed form of a circular loop with
 scipy's complete elliptic integrals (``kernel="closed_form"``, the default),
 or magpylib's functional interface (``kernel="magpylib"``, the reference the
 closed form is tested against to 1e-10). Mutual coupling between markers
-(maghand.sim.device) and objects near the tracker (maghand.sim.objects) are
+(maghand.forward.device) and objects near the tracker (maghand.sim.objects) are
 modelled elsewhere.
 """
 

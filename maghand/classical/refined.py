@@ -1,0 +1,445 @@
+"""The refined estimator: the network's pose finished by the physics, frame by frame.
+
+Per frame, a damped Gauss-Newton (Levenberg-Marquardt) fit of the 31 pose parameters to the frame's 7 x 32
+voltages in noise units, on the forward model (maghand.forward.ForwardModel: analytic Jacobian, compiled),
+within the joint limits, from two starts: the network's pose for the frame and the previous refined poses
+carried on at constant velocity. The fit with the lower cost is kept. The network puts the pose in the right
+basin; the fit takes it to the noise floor (learned initialisation + model fitting, as Sharp et al. CHI 2015
+and Taylor et al. SIGGRAPH 2016).
+
+- Temporal prior: the finger angles are pulled weakly (``prior_deg``) toward the constant-velocity prediction
+  (or the network's angles when there is none): it holds finger directions that no marker sees (a twist near
+  full flexion) and is weak enough that observable angles follow the voltages.
+- ``free_gains``: the 7 marker gains eliminated by variable projection (the voltages are linear in them; the
+  Jacobian is Kaufman's), each gain regularised toward 1 by ``gain_prior`` (relative sigma): an uncalibrated
+  unit's marker gain spread is then absorbed instead of bending the pose.
+- ``lag`` (offline): each parameter's trajectory is smoothed by a local quadratic (Savitzky-Golay) over the
+  2 lag + 1 frames centred on the frame: a fixed-lag smoother of the per-frame fits under a smooth-motion model.
+- Every frame carries its reduced chi-square (``residual``: about 1 when the physics explains the frame, far
+  above when metal bends the field or the fit is lost) and the palm position's standard deviation (m, the
+  square root of the trace of its 3 x 3 covariance from the fit's Gauss-Newton Hessian).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from maghand.forward.model import N_PARAMS, ForwardModel
+from maghand.pose import POSE_SIZE
+
+#: Bounds of the palm position, m (above the array, within the tracker's reach).
+PALM_LOWER_M = np.array([-0.5, -0.5, 0.0])
+PALM_UPPER_M = np.array([0.5, 0.5, 0.5])
+#: Largest palm displacement (m) and finger-angle change (degrees) of one step: a bad linearisation far from the
+#: optimum must not throw the hand into another basin.
+MAX_STEP_M = 0.005
+MAX_STEP_DEG = 10.0
+#: Starting Marquardt damping of a fit from a rough start (relative to the Hessian's diagonal): the finger chains'
+#: curved valleys send undamped Gauss-Newton steps into other basins; a warm start begins at WARM_DAMPING.
+INITIAL_DAMPING = 1.0
+WARM_DAMPING = 1e-2
+#: Forward-model calls of each stage of a settling (palm, then fingers).
+SETTLE_CALLS = 8
+
+
+def quaternion_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product a * b of quaternions (4,) x, y, z, w (written out: scipy's Rotation costs 20 us a call,
+    and the fit composes a rotation every step)."""
+    ax, ay, az, aw = a
+    bx, by, bz, bw = b
+    return np.array([aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz])
+
+
+def rotvec_quaternion(v: np.ndarray) -> np.ndarray:
+    """Quaternion (4,) x, y, z, w of a rotation vector (3,) rad."""
+    angle = float(np.sqrt(v @ v))
+    if angle < 1e-12:
+        return np.array([0.5 * v[0], 0.5 * v[1], 0.5 * v[2], 1.0]) / np.sqrt(1 + 0.25 * angle * angle)
+    s = np.sin(0.5 * angle) / angle
+    return np.array([s * v[0], s * v[1], s * v[2], np.cos(0.5 * angle)])
+
+
+def apply_step(pose: np.ndarray, step: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    """The pose (32,) moved by a parameter step (31,): position + step, rotation vector on the left of the
+    orientation, angles + step; clipped to the bounds (palm position, joint limits)."""
+    out = np.empty(POSE_SIZE)
+    out[:3] = np.clip(pose[:3] + step[:3], lower[:3], upper[:3])
+    q = quaternion_multiply(rotvec_quaternion(step[3:6]), pose[3:7])
+    q /= np.sqrt(q @ q)
+    out[3:7] = -q if q[3] < 0 else q
+    out[7:] = np.clip(pose[7:] + step[6:], lower[6:], upper[6:])
+    return out
+
+
+def relative_rotvec(q_from: np.ndarray, q_to: np.ndarray) -> np.ndarray:
+    """Rotation vector (3,) rad of the left rotation that takes orientation q_from to q_to."""
+    inv = np.array([-q_from[0], -q_from[1], -q_from[2], q_from[3]])
+    d = quaternion_multiply(q_to, inv)
+    if d[3] < 0:
+        d = -d
+    s = np.sqrt(d[:3] @ d[:3])
+    if s < 1e-12:
+        return 2 * d[:3]
+    return 2 * np.arctan2(s, d[3]) * d[:3] / s
+
+
+def extrapolate(previous: np.ndarray, before: np.ndarray | None) -> np.ndarray:
+    """Constant-velocity prediction (32,) of the next pose from the last two (``before`` None: the last)."""
+    if before is None:
+        return previous.copy()
+    step = np.empty(N_PARAMS)
+    step[:3] = previous[:3] - before[:3]
+    step[3:6] = relative_rotvec(before[3:7], previous[3:7])
+    step[6:] = previous[7:] - before[7:]
+    lower = np.r_[np.full(3, -np.inf), np.full(3, -np.inf), np.full(25, -np.inf)]
+    return apply_step(previous, step, lower, -lower)
+
+
+@dataclass
+class RefinedFrame:
+    """One frame's refined estimate.
+
+    Attributes:
+        pose: (32,) pose vector (m, quaternion, degrees).
+        residual: reduced chi-square of the fit in noise units (about 1 where the physics explains the frame).
+        position_std_m: palm position standard deviation, m (sqrt of the trace of its covariance).
+        marker_gains: (M,) fitted relative marker gains (ones unless ``free_gains``).
+        start: which start won: "network" or "previous".
+        iterations: Levenberg-Marquardt iterations spent (both starts).
+    """
+
+    pose: np.ndarray
+    residual: float
+    position_std_m: float
+    marker_gains: np.ndarray
+    start: str
+    iterations: int
+
+
+class RefinedEstimator:
+    """Per-frame Levenberg-Marquardt refinement of network poses on the forward model.
+
+    Args:
+        model: the forward model (tracker, hand side and size, unit's gains, noise sigma).
+        free_gains: eliminate the 7 marker gains by variable projection.
+        prior_deg: sigma of the finger angles' pull toward the constant-velocity prediction, degrees.
+        gain_prior: relative sigma of the free marker gains around 1.
+        max_iterations: most calls of the forward model per start (one per trial step, accepted or not).
+        tolerance: decrease of the cost (chi-square, noise units) below which a start has converged.
+        settle_above: reduced chi-square of the best joint fit above which both starts are settled through the
+            problem's structure (:meth:`_settle`) and fitted again.
+    """
+
+    def __init__(self, model: ForwardModel, free_gains: bool = False, prior_deg: float = 30.0,
+                 gain_prior: float = 0.3, max_iterations: int = 20, tolerance: float = 0.2,
+                 settle_above: float = 2.0):
+        self.model = model
+        self.free_gains = free_gains
+        self.prior_deg = float(prior_deg)
+        self.gain_prior = float(gain_prior)
+        self.max_iterations = int(max_iterations)
+        self.tolerance = float(tolerance)
+        self.settle_above = float(settle_above)
+        lo, hi = model.hand.joint_limits_deg.T
+        self.lower = np.r_[PALM_LOWER_M, np.full(3, -np.inf), lo]
+        self.upper = np.r_[PALM_UPPER_M, np.full(3, np.inf), hi]
+        self.sigma = float(model.noise_v)
+        self.dof = model.n_markers * model.n_coils - N_PARAMS - (model.n_markers if free_gains else 0)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the previous frames (a new session, or a gap in the stream)."""
+        self._history: list[np.ndarray] = []
+
+    # -- one start --------------------------------------------------------------------------------------------
+
+    def _gains(self, unit: np.ndarray, data: np.ndarray) -> np.ndarray:
+        """Marker gains (M,) that best scale the unit-gain model voltages (M, 32) to the data, with the prior
+        (g - 1) / gain_prior: g = (U . y + w) / (U . U + w), w = (sigma / gain_prior)^2; ones unless free."""
+        if not self.free_gains:
+            return np.ones(unit.shape[0])
+        w = (self.sigma / self.gain_prior) ** 2
+        return np.clip((np.sum(unit * data, axis=1) + w) / (np.sum(unit * unit, axis=1) + w), 0.2, 5.0)
+
+    def _linearise(self, pose, data, prior_centre) -> tuple[np.ndarray, np.ndarray]:
+        """Residuals (R,) and their Jacobian (R, 31), all in noise units: the 224 data rows, the 25 finger-prior
+        rows and, with free gains, the 7 gain-prior rows (the gains' dependence on the pose included:
+        dg/dq = (y . dU - 2 g U . dU) / (U . U + w), variable projection)."""
+        unit, jac = self.model.jacobian(pose)
+        g = self._gains(unit, data)
+        rows = [(g[:, None] * unit - data).ravel() / self.sigma]
+        d_data = jac * g[:, None, None]
+        prior_jac = np.zeros((25, N_PARAMS))
+        prior_jac[:, 6:] = np.eye(25) / self.prior_deg
+        if self.free_gains:
+            w = (self.sigma / self.gain_prior) ** 2
+            d_gain = (np.einsum("mj,mjq->mq", data, jac) - 2 * g[:, None] * np.einsum("mj,mjq->mq", unit, jac)) \
+                / (np.sum(unit * unit, axis=1) + w)[:, None]
+            d_data = d_data + unit[:, :, None] * d_gain[:, None, :]
+        jacobians = [d_data.reshape(-1, N_PARAMS) / self.sigma, prior_jac]
+        rows.append((pose[7:] - prior_centre) / self.prior_deg)
+        if self.free_gains:
+            rows.append((g - 1) / self.gain_prior)
+            jacobians.append(d_gain / self.gain_prior)
+        return np.concatenate(rows), np.concatenate(jacobians)
+
+    def _fit(self, start: np.ndarray, data: np.ndarray, prior_centre: np.ndarray, damping: float = WARM_DAMPING):
+        """Levenberg-Marquardt (Marquardt's diagonal scaling) from one start: each trial step costs one call of
+        the forward model, which gives the candidate's cost and, if it is accepted, its Jacobian."""
+        pose = start.copy()
+        pose[7:] = np.clip(pose[7:], self.lower[6:], self.upper[6:])
+        pose[:3] = np.clip(pose[:3], self.lower[:3], self.upper[:3])
+        resid, jac = self._linearise(pose, data, prior_centre)
+        cost = float(resid @ resid)
+        calls = 1
+        while calls < self.max_iterations:
+            hessian = jac.T @ jac
+            gradient = jac.T @ resid
+            diag = np.diag(hessian).copy()
+            diag[diag <= 0] = 1.0
+            try:
+                step = -np.linalg.solve(hessian + damping * np.diag(diag), gradient)
+            except np.linalg.LinAlgError:
+                damping *= 10
+                continue
+            step *= min(1.0, MAX_STEP_M / max(float(np.sqrt(step[:3] @ step[:3])), 1e-12),
+                        MAX_STEP_DEG / max(float(np.max(np.abs(step[6:]))), 1e-12))
+            candidate = apply_step(pose, step, self.lower, self.upper)
+            new_resid, new_jac = self._linearise(candidate, data, prior_centre)
+            calls += 1
+            new_cost = float(new_resid @ new_resid)
+            if new_cost < cost:
+                decrease = cost - new_cost
+                pose, resid, jac, cost = candidate, new_resid, new_jac, new_cost
+                damping = max(damping / 3, 1e-7)
+                if decrease < self.tolerance:
+                    break
+            else:
+                damping *= 4
+                if damping > 1e8:
+                    break
+        chi2 = float(resid[:self.model.n_markers * self.model.n_coils] @ resid[:self.model.n_markers * self.model.n_coils])
+        return pose, cost, chi2, jac.T @ jac, calls
+
+    # -- a start far from the optimum: the structure first ----------------------------------------------------
+
+    def _marker_residuals(self, pose, data):
+        """Per-marker noise-unit residuals (M, 32) and Jacobians (M, 32, 31) (gains as in :meth:`_linearise`)."""
+        unit, jac = self.model.jacobian(pose)
+        g = self._gains(unit, data)
+        return (g[:, None] * unit - data) / self.sigma, jac * (g[:, None, None] / self.sigma)
+
+    def _settle(self, start: np.ndarray, data: np.ndarray, prior_centre: np.ndarray, calls: int = 6) -> np.ndarray:
+        """Bring a rough start near the optimum through the problem's structure: the palm's 6 parameters to the
+        palm markers alone, then each finger's 5 angles to its own marker with the palm held (given the palm, the
+        fingers are independent: one forward call serves all five, and each finger accepts or rejects its own
+        step with its own damping). A joint fit from a start whose fingers are off by 10-20 degrees otherwise
+        lets the worst finger drag the palm into another basin."""
+        fingers = self.model._hand_arrays[4]
+        palm_markers = np.flatnonzero(fingers < 0)
+        finger_markers = np.flatnonzero(fingers >= 0)
+        pose = start.copy()
+        pose[7:] = np.clip(pose[7:], self.lower[6:], self.upper[6:])
+        pose[:3] = np.clip(pose[:3], self.lower[:3], self.upper[:3])
+        # The palm, on the palm markers.
+        resid, jac = self._marker_residuals(pose, data)
+        r, j = resid[palm_markers].ravel(), jac[palm_markers][..., :6].reshape(-1, 6)
+        cost, damping = float(r @ r), INITIAL_DAMPING
+        for _ in range(calls):
+            h = j.T @ j
+            step = np.zeros(N_PARAMS)
+            step[:6] = -np.linalg.solve(h + damping * np.diag(np.diag(h) + 1e-30), j.T @ r)
+            step[:3] *= min(1.0, MAX_STEP_M / max(float(np.sqrt(step[:3] @ step[:3])), 1e-12))
+            candidate = apply_step(pose, step, self.lower, self.upper)
+            new_resid, new_jac = self._marker_residuals(candidate, data)
+            nr, nj = new_resid[palm_markers].ravel(), new_jac[palm_markers][..., :6].reshape(-1, 6)
+            if float(nr @ nr) < cost:
+                pose, resid, jac, r, j, cost = candidate, new_resid, new_jac, nr, nj, float(nr @ nr)
+                damping = max(damping / 3, 1e-7)
+            else:
+                damping *= 4
+        # The fingers, each on its own marker, with the palm held.
+        columns = 6 + 5 * fingers[finger_markers][:, None] + np.arange(5)  # (F, 5) parameter indices
+        angle_index = columns - 6
+        eye = np.eye(5) / self.prior_deg ** 2
+        damping = np.full(len(finger_markers), INITIAL_DAMPING)
+
+        def finger_costs(res, p):
+            prior = (p[7:][angle_index] - prior_centre[angle_index]) / self.prior_deg
+            return np.sum(res[finger_markers] ** 2, axis=1) + np.sum(prior ** 2, axis=1)
+
+        costs = finger_costs(resid, pose)
+        for _ in range(calls):
+            jf = np.take_along_axis(jac[finger_markers], columns[:, None, :], axis=2)  # (F, 32, 5)
+            h = np.einsum("fjq,fjr->fqr", jf, jf) + eye
+            grad = np.einsum("fjq,fj->fq", jf, resid[finger_markers]) \
+                + (pose[7:][angle_index] - prior_centre[angle_index]) / self.prior_deg ** 2
+            diag = np.einsum("fqq->fq", h)
+            steps = -np.linalg.solve(h + damping[:, None, None] * (diag[:, :, None] * np.eye(5)), grad[..., None])[..., 0]
+            steps *= np.minimum(1.0, MAX_STEP_DEG / np.maximum(np.abs(steps).max(axis=1), 1e-12))[:, None]
+            step = np.zeros(N_PARAMS)
+            step[columns.ravel()] = steps.ravel()
+            candidate = apply_step(pose, step, self.lower, self.upper)
+            new_resid, new_jac = self._marker_residuals(candidate, data)
+            new_costs = finger_costs(new_resid, candidate)
+            better = new_costs < costs
+            keep = columns[better].ravel() + 1  # pose index = parameter index + 1 past the rotation vector
+            pose[keep] = candidate[keep]
+            resid[finger_markers[better]] = new_resid[finger_markers[better]]
+            jac[finger_markers[better]] = new_jac[finger_markers[better]]
+            costs = np.where(better, new_costs, costs)
+            damping = np.where(better, np.maximum(damping / 3, 1e-7), damping * 4)
+        return pose
+
+    # -- frames -----------------------------------------------------------------------------------------------
+
+    def step(self, volts: np.ndarray, network_pose: np.ndarray | None) -> RefinedFrame:
+        """Refine one frame: voltages (M, 32) V (corrected for the unit where a profile is known) and the
+        network's pose (32,) for the frame (None: only the previous frames' prediction)."""
+        data = np.asarray(volts, dtype=float).reshape(self.model.n_markers, self.model.n_coils)
+        starts = []
+        if self._history:
+            starts.append(("previous", extrapolate(self._history[-1],
+                                                    self._history[-2] if len(self._history) > 1 else None)))
+        if network_pose is not None and np.all(np.isfinite(network_pose)):
+            starts.append(("network", np.asarray(network_pose, dtype=float)))
+        if not starts:
+            raise ValueError("no start: the first frame of a session needs the network's pose")
+        # The finger prior's centre: the network's angles where there are any (unbiased frame by frame, where a
+        # chain of previous fits can drift along a finger's near-null directions), else the prediction.
+        prior_centre = starts[-1][1][7:].copy()
+        best = None
+        total_iterations = 0
+        for name, start in starts:  # the prediction is close: nearly Gauss-Newton; the network's pose is rough
+            damping = WARM_DAMPING if name == "previous" else INITIAL_DAMPING
+            pose, cost, chi2, hessian, iterations = self._fit(start, data, prior_centre, damping)
+            total_iterations += iterations
+            if best is None or cost < best[2]:
+                best = (name, pose, cost, chi2, hessian)
+        if best[3] / self.dof > self.settle_above:  # no start reached the noise floor: the structure first
+            for name, start in starts:
+                settled = self._settle(start, data, prior_centre, SETTLE_CALLS)
+                pose, cost, chi2, hessian, iterations = self._fit(settled, data, prior_centre)
+                total_iterations += iterations + 2 * SETTLE_CALLS
+                if cost < best[2]:
+                    best = (name, pose, cost, chi2, hessian)
+        name, pose, cost, chi2, hessian = best
+        self._history = (self._history + [pose])[-2:]
+        unit = self.model.voltages(pose)[0]
+        gains = self._gains(unit, data)
+        return RefinedFrame(pose=pose, residual=chi2 / self.dof, position_std_m=self._position_std(hessian),
+                            marker_gains=gains, start=name, iterations=total_iterations)
+
+    @staticmethod
+    def _position_std(hessian: np.ndarray | None) -> float:
+        if hessian is None:
+            return float("nan")
+        try:
+            cov = np.linalg.inv(hessian)
+        except np.linalg.LinAlgError:
+            return float("inf")
+        return float(np.sqrt(max(np.trace(cov[:3, :3]), 0.0)))
+
+    def fit_session(self, volts: np.ndarray, network_poses: np.ndarray, lag: int = 0) -> dict[str, np.ndarray]:
+        """Refine every frame of a session in order (:func:`refine_session`)."""
+        return refine_session(self, volts, network_poses, lag)
+
+
+def refine_session(estimator, volts: np.ndarray, network_poses: np.ndarray, lag: int = 0) -> dict[str, np.ndarray]:
+    """Refine every frame in order: voltages (N, M, 32) V, network poses (N, 32).
+
+    Returns ``pose`` (N, 32), ``residual`` (N,), ``position_std_m`` (N,) m, ``marker_gains`` (N, M) and
+    ``network_start`` (N,) bool (the network's start won); with ``lag`` > 0 the poses are the fixed-lag smoothed
+    ones (module docstring).
+    """
+    estimator.reset()
+    frames = [estimator.step(v, p) for v, p in zip(volts, network_poses)]
+    out = {"pose": np.array([f.pose for f in frames]).reshape(-1, POSE_SIZE),
+           "residual": np.array([f.residual for f in frames]),
+           "position_std_m": np.array([f.position_std_m for f in frames]),
+           "marker_gains": np.array([f.marker_gains for f in frames]).reshape(len(frames), -1),
+           "network_start": np.array([f.start == "network" for f in frames], dtype=bool)}
+    if lag > 0:
+        out["pose"] = smooth_poses(out["pose"], lag)
+    return out
+
+
+def smooth_poses(poses: np.ndarray, lag: int) -> np.ndarray:
+    """Fixed-lag smoothing of a pose trajectory (N, 32): a local quadratic over 2 lag + 1 frames centred on each
+    frame (scipy's Savitzky-Golay filter) on positions, angles and quaternion components (renormalised, after
+    putting consecutive quaternions in one hemisphere)."""
+    from scipy.signal import savgol_filter
+
+    window = 2 * int(lag) + 1
+    if len(poses) < window or window < 5:
+        window = min(len(poses) // 2 * 2 - 1, max(window, 3))
+        if window < 3:
+            return poses.copy()
+    out = poses.copy()
+    quats = poses[:, 3:7].copy()
+    flips = np.cumprod(np.where(np.sum(quats[1:] * quats[:-1], axis=1) < 0, -1.0, 1.0))
+    quats[1:] *= flips[:, None]
+    order = 2 if window >= 5 else 1
+    smoothed = savgol_filter(np.column_stack([poses[:, :3], quats, poses[:, 7:]]), window, order, axis=0,
+                             mode="interp")
+    out[:, :3] = smoothed[:, :3]
+    q = smoothed[:, 3:7] / np.linalg.norm(smoothed[:, 3:7], axis=1, keepdims=True)
+    out[:, 3:7] = np.where(q[:, 3:4] < 0, -q, q)
+    out[:, 7:] = smoothed[:, 7:]
+    return out
+
+
+#: Frames over which an unknown hand side is decided (both sides fitted; the lower summed chi-square wins).
+SIDE_FRAMES = 12
+
+
+class EitherSideEstimator:
+    """A refined estimator for a hand whose side is unknown (a model trained on both hands): the first
+    SIDE_FRAMES frames are fitted as a right and as a left hand, then the side with the lower summed
+    chi-square is kept for the rest of the session (``side`` says which; None while undecided)."""
+
+    def __init__(self, model: ForwardModel, **settings):
+        self.candidates = {side: RefinedEstimator(model.with_side(side), **settings) for side in ("right", "left")}
+        self.reset()
+
+    @property
+    def model(self) -> ForwardModel:
+        return self.candidates[self.side or "right"].model
+
+    def reset(self) -> None:
+        """A new session or a restarted window: the side is decided again."""
+        for estimator in self.candidates.values():
+            estimator.reset()
+        self.side: str | None = None
+        self._chi2 = {side: 0.0 for side in self.candidates}
+        self._frames = 0
+
+    def current_side(self) -> str:
+        if self.side is not None:
+            return self.side
+        return min(self._chi2, key=self._chi2.get)
+
+    def step(self, volts: np.ndarray, network_pose: np.ndarray | None) -> RefinedFrame:
+        if self.side is not None:
+            return self.candidates[self.side].step(volts, network_pose)
+        frames = {side: est.step(volts, network_pose) for side, est in self.candidates.items()}
+        for side, frame in frames.items():
+            self._chi2[side] += min(frame.residual, 1e6)  # one wild frame must not decide alone
+        self._frames += 1
+        best = self.current_side()
+        if self._frames >= SIDE_FRAMES:
+            self.side = best
+        return frames[best]
+
+    def fit_session(self, volts: np.ndarray, network_poses: np.ndarray, lag: int = 0) -> dict[str, np.ndarray]:
+        return refine_session(self, volts, network_poses, lag)
+
+
+def refined_estimator(model: ForwardModel, side: str | None, **settings):
+    """A RefinedEstimator for a known side ("right"/"left"), else an EitherSideEstimator."""
+    if side in ("right", "left"):
+        return RefinedEstimator(model.with_side(side), **settings)
+    return EitherSideEstimator(model, **settings)

@@ -1,0 +1,312 @@
+"""Compiled kernels of the forward model: loop fields with their gradients, hand kinematics with its Jacobian.
+
+Written by hand and compiled with numba because the refined estimator needs voltages *and* their Jacobian
+(7 x 32 x 31) for one frame several times per frame at 120-240 frames/s: the numpy route (maghand.forward.physics
+and maghand.forward.hand, kept as the tested reference) costs 0.1-0.3 ms of Python overhead per call before any
+arithmetic, and central differences of the whole chain need 63 of them. Everything here is analytic:
+
+- Loop field B and its gradient dB_i/dx_j of a circular loop, from the closed form in
+  :func:`maghand.forward.physics.loop_field` and its derivatives in rho and z (dK/dm = (E - (1-m) K) / (2m(1-m)),
+  dE/dm = (E - K) / (2m)); dB_rho/dz and dB_rho/drho follow from curl B = 0 and div B = 0. The complete elliptic
+  integrals by the arithmetic-geometric mean (full double precision in 4-6 steps; numba cannot call scipy.special).
+- Marker positions and axes of the kinematic hand (maghand.forward.hand.HandModel) with rotation matrices, and
+  their derivatives: a joint of unit axis w at centre c moves a point p by w x (p - c) and turns an axis n by
+  w x n per radian.
+
+Units: m, T, A, V, rad; finger angles in degrees (the pose vector's unit), so their derivatives are per degree.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+MU0 = 4e-7 * np.pi  # T m / A
+#: Fit parameters of a hand pose: palm position (3, m), a rotation vector applied on the left of the pose's own
+#: palm orientation (3, rad; the Jacobian is taken at zero), 25 finger angles (degrees).
+N_PARAMS = 31
+DEG = math.pi / 180.0
+
+
+@njit(cache=True)
+def ellip_ke(m: float) -> tuple[float, float]:
+    """Complete elliptic integrals K(m), E(m) (parameter m = k^2, 0 <= m < 1) by the AGM."""
+    a = 1.0
+    b = math.sqrt(1.0 - m)
+    total = 0.5 * m  # sum of 2^(n-1) c_n^2, from c_0^2 = m
+    weight = 1.0
+    for _ in range(40):
+        c = 0.5 * (a - b)
+        a, b = 0.5 * (a + b), math.sqrt(a * b)
+        total += weight * c * c
+        weight *= 2.0
+        if abs(c) < 1e-9 * a:  # quadratic convergence: the next difference is below 1e-18 a
+            break
+    k = math.pi / (2.0 * a)
+    return k, k * (1.0 - total)
+
+
+@njit(cache=True)
+def _add_loop(x, y, z, a, current, b, g):
+    """Add to b (3,) T and g (3, 3) T/m the field and gradient g[i, j] = dB_i/dx_j of one loop (radius a m,
+    current A, in the plane z = 0 about the origin) at the point (x, y, z) m relative to its centre."""
+    rho2 = x * x + y * y
+    rho = math.sqrt(rho2)
+    if rho < 1e-4 * a:  # on the axis: B_rho / rho and dB_z/dz from the axial closed form
+        d2 = a * a + z * z
+        bz = MU0 * current * a * a / (2.0 * d2 ** 1.5)
+        dbz_dz = -3.0 * MU0 * current * a * a * z / (2.0 * d2 ** 2.5)
+        u = -0.5 * dbz_dz
+        b[0] += u * x
+        b[1] += u * y
+        b[2] += bz
+        g[0, 0] += u
+        g[1, 1] += u
+        g[2, 2] += dbz_dz
+        return
+    r2 = rho2 + z * z
+    alpha2 = a * a + r2 - 2.0 * a * rho
+    beta2 = a * a + r2 + 2.0 * a * rho
+    beta = math.sqrt(beta2)
+    m = 1.0 - alpha2 / beta2
+    k, e = ellip_ke(m)
+    dk = (e - (1.0 - m) * k) / (2.0 * m * (1.0 - m))
+    de = (e - k) / (2.0 * m)
+    c = MU0 * current / math.pi
+    num = (a * a - r2) * e + alpha2 * k
+    den = 2.0 * alpha2 * beta
+    bz = c * num / den
+    u = c * z * ((a * a + r2) * e - alpha2 * k) / (den * rho2)  # B_rho / rho
+    dbz = np.empty(2)
+    for v in range(2):  # v = 0: d/drho, 1: d/dz
+        dr2 = 2.0 * rho if v == 0 else 2.0 * z
+        dalpha2 = dr2 - 2.0 * a if v == 0 else dr2
+        dbeta2 = dr2 + 2.0 * a if v == 0 else dr2
+        dm = -(dalpha2 * beta2 - alpha2 * dbeta2) / (beta2 * beta2)
+        dnum = -dr2 * e + (a * a - r2) * de * dm + dalpha2 * k + alpha2 * dk * dm
+        dden = 2.0 * dalpha2 * beta + alpha2 * dbeta2 / beta
+        dbz[v] = c * (dnum * den - num * dden) / (den * den)
+    dbrho_drho = -dbz[1] - u  # div B = 0
+    w = (dbrho_drho - u) / rho2
+    b[0] += u * x
+    b[1] += u * y
+    b[2] += bz
+    g[0, 0] += u + x * x * w
+    g[1, 1] += u + y * y * w
+    g[0, 1] += x * y * w
+    g[1, 0] += x * y * w
+    gxz = x / rho * dbz[0]  # dB_rho/dz = dB_z/drho (curl B = 0)
+    gyz = y / rho * dbz[0]
+    g[0, 2] += gxz
+    g[2, 0] += gxz
+    g[1, 2] += gyz
+    g[2, 1] += gyz
+    g[2, 2] += dbz[1]
+
+
+@njit(cache=True)
+def channel_fields(points, centres, radii, currents, channel, n_channels):
+    """Fields B (K, C, 3) T and gradients G (K, C, 3, 3) T/m at points (K, 3) m of loops (L) summed per channel.
+
+    Args:
+        centres: (L, 3) loop centres, m (loops lie in planes z = const with axis +z).
+        radii, currents: (L,) m and A (ampere-turns; 1 A per turn for a pickup coil: fields per ampere).
+        channel: (L,) int, the channel each loop adds to (0: excitation, 1..32: the pickup coils).
+    """
+    k_points = points.shape[0]
+    b = np.zeros((k_points, n_channels, 3))
+    g = np.zeros((k_points, n_channels, 3, 3))
+    for p in range(k_points):
+        for l in range(centres.shape[0]):
+            _add_loop(points[p, 0] - centres[l, 0], points[p, 1] - centres[l, 1], points[p, 2] - centres[l, 2],
+                      radii[l], currents[l], b[p, channel[l]], g[p, channel[l]])
+    return b, g
+
+
+@njit(cache=True)
+def _rot_x(t):
+    c, s = math.cos(t), math.sin(t)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+@njit(cache=True)
+def _rot_y(t):
+    c, s = math.cos(t), math.sin(t)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+@njit(cache=True)
+def _rot_z(t):
+    c, s = math.cos(t), math.sin(t)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+@njit(cache=True)
+def _mm(a, b):
+    """3 x 3 matrix product, written out (numba's @ calls BLAS, whose overhead dwarfs 27 multiplications)."""
+    out = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = a[i, 0] * b[0, j] + a[i, 1] * b[1, j] + a[i, 2] * b[2, j]
+    return out
+
+
+@njit(cache=True)
+def _mv(a, v):
+    """3 x 3 matrix times a 3-vector, written out."""
+    return np.array([a[0, 0] * v[0] + a[0, 1] * v[1] + a[0, 2] * v[2], a[1, 0] * v[0] + a[1, 1] * v[1] + a[1, 2] * v[2],
+                     a[2, 0] * v[0] + a[2, 1] * v[1] + a[2, 2] * v[2]])
+
+
+@njit(cache=True)
+def _cross(a, b):
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+@njit(cache=True)
+def quaternion_matrix(q):
+    """Rotation matrix (3, 3) of a quaternion x, y, z, w (normalised here)."""
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    x, y, z, w = q[0] / n, q[1] / n, q[2] / n, q[3] / n
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+@njit(cache=True)
+def hand_markers(pose, rest, bases, bones, mirror_x, site_finger, site_segment, site_offset, site_axis):
+    """Marker positions (M, 3) m and unit axes (M, 3) of one pose (32,), with their derivatives (M, 3, 31) in the
+    fit parameters (palm position m, left rotation vector rad at zero, finger angles degrees).
+
+    Args:
+        rest: (5, 3, 3) rest orientation of each proximal segment (palm frame, right-hand geometry).
+        bases: (5, 3) proximal joint centres, m; bones: (5, 3) segment lengths, m.
+        mirror_x: 1.0 for a right hand, -1.0 for a left (x -> -x in the palm frame).
+        site_finger: (M,) finger of each marker, -1 for the palm; site_segment: (M,) 0-2.
+        site_offset: (M, 3) m and site_axis: (M, 3) unit, in the segment (or palm) frame.
+    """
+    n_markers = site_finger.shape[0]
+    palm = quaternion_matrix(pose[3:7])
+    t = pose[0:3]
+    # Per finger: segment rotations (3 of 3x3), joint centres (3), joint axes (5) in the palm frame.
+    seg_rot = np.empty((5, 3, 3, 3))
+    seg_origin = np.empty((5, 3, 3))
+    axes_w = np.empty((5, 5, 3))
+    centre_of = np.empty((5, 5, 3))
+    for f in range(5):
+        flex = pose[7 + 5 * f] * DEG
+        abd = pose[8 + 5 * f] * DEG
+        twist = pose[9 + 5 * f] * DEG
+        flex2 = pose[10 + 5 * f] * DEG
+        flex3 = pose[11 + 5 * f] * DEG
+        r_abd = _mm(rest[f], _rot_z(abd))
+        r_flex = _mm(r_abd, _rot_x(-flex))
+        prox = _mm(r_flex, _rot_y(twist))
+        inter = _mm(prox, _rot_x(-flex2))
+        dist = _mm(inter, _rot_x(-flex3))
+        seg_rot[f, 0], seg_rot[f, 1], seg_rot[f, 2] = prox, inter, dist
+        seg_origin[f, 0] = bases[f]
+        seg_origin[f, 1] = bases[f] + bones[f, 0] * prox[:, 1]
+        seg_origin[f, 2] = seg_origin[f, 1] + bones[f, 1] * inter[:, 1]
+        axes_w[f, 0] = -r_abd[:, 0]  # flexion turns about -x of the frame after abduction
+        axes_w[f, 1] = rest[f][:, 2]  # abduction about the rest frame's +z
+        axes_w[f, 2] = prox[:, 1]  # twist about the bone
+        axes_w[f, 3] = -prox[:, 0]
+        axes_w[f, 4] = -inter[:, 0]
+        for j in range(3):
+            centre_of[f, j] = bases[f]
+        centre_of[f, 3] = seg_origin[f, 1]
+        centre_of[f, 4] = seg_origin[f, 2]
+    pos = np.empty((n_markers, 3))
+    axis = np.empty((n_markers, 3))
+    d_pos = np.zeros((n_markers, 3, N_PARAMS))
+    d_axis = np.zeros((n_markers, 3, N_PARAMS))
+    mirror = np.array([mirror_x, 1.0, 1.0])
+    for i in range(n_markers):
+        f = site_finger[i]
+        local_d_pos = np.zeros((3, 25))
+        local_d_axis = np.zeros((3, 25))
+        if f < 0:
+            p_local = site_offset[i].copy()
+            n_local = site_axis[i].copy()
+        else:
+            s = site_segment[i]
+            p_local = seg_origin[f, s] + _mv(seg_rot[f, s], site_offset[i])
+            n_local = _mv(seg_rot[f, s], site_axis[i])
+            for j in range(5):
+                if j >= 3 and s < j - 2:  # a distal joint moves only the segments beyond it
+                    continue
+                w = axes_w[f, j]
+                local_d_pos[:, 5 * f + j] = _cross(w, p_local - centre_of[f, j]) * DEG
+                local_d_axis[:, 5 * f + j] = _cross(w, n_local) * DEG
+        p_arr = _mv(palm, p_local * mirror)
+        n_arr = _mv(palm, n_local * mirror)
+        pos[i] = t + p_arr
+        axis[i] = n_arr
+        for c in range(3):
+            d_pos[i, c, c] = 1.0
+            e = np.zeros(3)
+            e[c] = 1.0
+            d_pos[i, :, 3 + c] = _cross(e, p_arr)
+            d_axis[i, :, 3 + c] = _cross(e, n_arr)
+        for j in range(25):
+            d_pos[i, :, 6 + j] = _mv(palm, local_d_pos[:, j] * mirror)
+            d_axis[i, :, 6 + j] = _mv(palm, local_d_axis[:, j] * mirror)
+    return pos, axis, d_pos, d_axis
+
+
+@njit(cache=True)
+def _along_derivative(grad, field, n, d_pos, d_axis, work, out):
+    """out (31,) = d(B . n)/dparams = (grad^T n) . d_pos + B . d_axis, with grad (3, 3), B (3,), n (3,),
+    d_pos and d_axis (3, 31); written out (no temporaries: this runs 231 times per frame)."""
+    for k in range(3):
+        work[k] = grad[0, k] * n[0] + grad[1, k] * n[1] + grad[2, k] * n[2]
+    for q in range(out.shape[0]):
+        out[q] = (work[0] * d_pos[0, q] + work[1] * d_pos[1, q] + work[2] * d_pos[2, q]
+                  + field[0] * d_axis[0, q] + field[1] * d_axis[1, q] + field[2] * d_axis[2, q])
+
+
+@njit(cache=True)
+def frame_voltages(pose, rest, bases, bones, mirror_x, site_finger, site_segment, site_offset, site_axis,
+                   centres, radii, currents, channel, omega_gain, coil_gains, with_jacobian):
+    """Noise-free voltages V (M, 32) V of one pose (32,) and, if ``with_jacobian``, dV/dparams (M, 32, 31).
+
+    V_ij = omega_gain_i (B_ex . n_i)(b_j . n_i) coil_gain_j: the marker's moment along its axis times the
+    flux of its dipole through coil j by reciprocity (maghand.forward.physics).
+    """
+    pos, axis, d_pos, d_axis = hand_markers(pose, rest, bases, bones, mirror_x, site_finger, site_segment,
+                                            site_offset, site_axis)
+    n_markers = pos.shape[0]
+    n_coils = coil_gains.shape[0]
+    b, g = channel_fields(pos, centres, radii, currents, channel, n_coils + 1)
+    volts = np.empty((n_markers, n_coils))
+    jac = np.zeros((n_markers, n_coils, N_PARAMS)) if with_jacobian else np.zeros((0, 0, 0))
+    d_along_ex = np.empty(N_PARAMS)
+    grad_n = np.empty(3)
+    for i in range(n_markers):
+        n = axis[i]
+        along_ex = b[i, 0, 0] * n[0] + b[i, 0, 1] * n[1] + b[i, 0, 2] * n[2]
+        if with_jacobian:  # d(B_ex . n)/dparams = (grad B_ex^T n) . dp/dparams + B_ex . dn/dparams
+            _along_derivative(g[i, 0], b[i, 0], n, d_pos[i], d_axis[i], grad_n, d_along_ex)
+        for j in range(n_coils):
+            along_pick = b[i, 1 + j, 0] * n[0] + b[i, 1 + j, 1] * n[1] + b[i, 1 + j, 2] * n[2]
+            scale = omega_gain[i] * coil_gains[j]
+            volts[i, j] = scale * along_ex * along_pick
+            if with_jacobian:
+                _along_derivative(g[i, 1 + j], b[i, 1 + j], n, d_pos[i], d_axis[i], grad_n, jac[i, j])
+                for q in range(N_PARAMS):
+                    jac[i, j, q] = scale * (d_along_ex[q] * along_pick + along_ex * jac[i, j, q])
+    return volts, jac
+
+
+@njit(cache=True)
+def batch_voltages(poses, rest, bases, bones, mirror_x, site_finger, site_segment, site_offset, site_axis,
+                   centres, radii, currents, channel, omega_gain, coil_gains):
+    """Noise-free voltages (N, M, 32) V of poses (N, 32), frame by frame in compiled code."""
+    out = np.empty((poses.shape[0], site_finger.shape[0], coil_gains.shape[0]))
+    for k in range(poses.shape[0]):
+        out[k] = frame_voltages(poses[k], rest, bases, bones, mirror_x, site_finger, site_segment, site_offset,
+                                site_axis, centres, radii, currents, channel, omega_gain, coil_gains, False)[0]
+    return out

@@ -1,0 +1,168 @@
+"""The forward model: a hand pose -> the 7 x 32 coil voltages of one tracker and unit, and their Jacobian.
+
+One object holds everything the physics of a frame depends on: the tracker (coil array, excitation,
+markers), the hand with an explicit side and size, the unit's gains (maghand.forward.device.DeviceProfile),
+and the noise sigma per channel. The simulator, the classical fits, the refined estimator and the live
+adapter all take their physics from here.
+
+>>> model = ForwardModel()                           # the paper's tracker, nominal unit, right hand, 40 dB
+>>> volts = model.voltages(pose)                     # (N, 7, 32) V, noise-free
+>>> volts, jac = model.jacobian(pose[0])             # (7, 32) V and (7, 32, 31) V per fit parameter
+
+The fit parameters are the palm position (3, m), a rotation vector applied on the left of the pose's own palm
+orientation (3, rad, at zero) and the 25 finger angles (degrees): maghand.classical.posefit's parameters.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from functools import cached_property
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from maghand.forward import kernels
+from maghand.forward.device import DeviceProfile
+from maghand.forward.hand import HandModel
+from maghand.forward.physics import MarkerSet, Tracker
+from maghand.layout import CoilArray
+
+#: Reference pose of the noise calibration: 100 mm above the array centre, axis +z.
+REFERENCE_POSITION_M = (0.0, 0.0, 0.100)
+N_PARAMS = kernels.N_PARAMS
+
+
+def reference_peak_v(tracker: Tracker) -> float:
+    """Peak-coil amplitude (V) of the reference marker (median resonant frequency) at REFERENCE_POSITION_M, axis
+    +z: the signal that an SNR in dB is stated against."""
+    m = tracker.markers.n_markers
+    pos = np.broadcast_to(REFERENCE_POSITION_M, (1, m, 3))
+    axes = np.broadcast_to((0.0, 0.0, 1.0), (1, m, 3))
+    peak = np.abs(tracker.voltages(pos, axes)[0]).max(axis=1)
+    return float(peak[np.argsort(tracker.markers.frequencies_hz)[m // 2]])
+
+
+def noise_sigma_v(tracker: Tracker, snr_db: float) -> float:
+    """Noise sigma per channel (V) that gives the reference marker ``snr_db`` dB at the reference pose."""
+    return reference_peak_v(tracker) / 10 ** (snr_db / 20)
+
+
+@dataclass(frozen=True)
+class ForwardModel:
+    """Physics of one tracker, unit and hand.
+
+    Attributes:
+        tracker: coil array, excitation and markers (maghand.forward.physics.Tracker).
+        hand: the kinematic hand, its side and size explicit (maghand.forward.hand.HandModel).
+        device: the unit's coil and marker gains (nominal: all 1); its background is removed from frames by
+            :meth:`DeviceProfile.correct`, not modelled here.
+        noise_v: noise sigma per channel, V (None: 40 dB at the reference pose).
+    """
+
+    tracker: Tracker = field(default_factory=Tracker)
+    hand: HandModel = field(default_factory=HandModel)
+    device: DeviceProfile | None = None
+    noise_v: float | None = None
+
+    def __post_init__(self):
+        if self.hand.n_markers != self.tracker.markers.n_markers:
+            raise ValueError(f"the hand has {self.hand.n_markers} marker sites but the tracker "
+                             f"{self.tracker.markers.n_markers} marker frequencies")
+        if self.device is None:
+            object.__setattr__(self, "device", DeviceProfile.nominal(self.n_markers, self.n_coils))
+        if self.noise_v is None:
+            object.__setattr__(self, "noise_v", noise_sigma_v(self.tracker, 40.0))
+        if not (np.isfinite(self.noise_v) and self.noise_v > 0):
+            raise ValueError(f"noise sigma must be a positive, finite voltage, got {self.noise_v!r} V")
+
+    @property
+    def n_markers(self) -> int:
+        return self.tracker.markers.n_markers
+
+    @property
+    def n_coils(self) -> int:
+        return self.tracker.coils.n_coils
+
+    @property
+    def side(self) -> str:
+        return self.hand.side
+
+    @cached_property
+    def omega_gain(self) -> np.ndarray:
+        """(M,) 2 pi f_i g(f_i) times the unit's marker gains: V per (T . T/A) of (B_ex . n)(b_j . n)."""
+        return self.tracker.markers.omega * self.tracker.markers.gain * np.asarray(self.device.marker_gains, float)
+
+    @classmethod
+    def for_layout(cls, frequencies_hz, pitch_m: float, radius_m: float, side: str = "right",
+                   noise_v: float | None = None, device: DeviceProfile | None = None) -> "ForwardModel":
+        """The nominal tracker with these marker frequencies (Hz) and coil pitch and radius (m): what a
+        recording's or an exported run's attributes state."""
+        tracker = Tracker(coils=CoilArray(pitch=float(pitch_m), radius=float(radius_m)),
+                          markers=MarkerSet(frequencies_hz=tuple(float(f) for f in frequencies_hz)))
+        return cls(tracker, HandModel(side=side), device, noise_v)
+
+    def with_hand(self, hand: HandModel) -> "ForwardModel":
+        return replace(self, hand=hand)
+
+    def with_side(self, side: str) -> "ForwardModel":
+        return replace(self, hand=replace(self.hand, side=side))
+
+    def with_device(self, device: DeviceProfile | None) -> "ForwardModel":
+        return replace(self, device=device)
+
+    @cached_property
+    def _hand_arrays(self) -> tuple:
+        hand = self.hand
+        sites = hand.marker_sites
+        finger = np.array([-1 if s.finger is None else s.finger for s in sites], dtype=np.int64)
+        segment = np.array([s.segment for s in sites], dtype=np.int64)
+        offset = np.array([s.offset for s in sites], dtype=float)
+        axis = np.array([s.axis for s in sites], dtype=float)
+        axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+        rest = Rotation.from_euler("ZXY", np.radians(hand.rest_zxy_deg)).as_matrix()
+        return (np.ascontiguousarray(rest), np.asarray(hand.finger_bases, float), np.asarray(hand.bone_lengths, float),
+                1.0 if hand.side == "right" else -1.0, finger, segment, offset, axis)
+
+    @cached_property
+    def _loop_arrays(self) -> tuple:
+        centres, radii, currents = self.tracker._loop_rows
+        n_ex = len(self.tracker.excitation.radii)
+        per_coil = (len(radii) - n_ex) // self.n_coils
+        channel = np.r_[np.zeros(n_ex, dtype=np.int64), 1 + np.repeat(np.arange(self.n_coils), per_coil)]
+        return (np.ascontiguousarray(centres, float), np.asarray(radii, float), np.asarray(currents, float),
+                channel.astype(np.int64))
+
+    @cached_property
+    def _gains(self) -> tuple[np.ndarray, np.ndarray]:
+        return np.ascontiguousarray(self.omega_gain), np.ascontiguousarray(self.device.coil_gains, dtype=float)
+
+    def voltages(self, pose: np.ndarray) -> np.ndarray:
+        """Noise-free voltages (N, M, 32) V of pose vectors (N, 32) (compiled)."""
+        pose = np.ascontiguousarray(np.atleast_2d(np.asarray(pose, dtype=float)))
+        if pose.shape[-1] != 32:
+            raise ValueError(f"pose vectors must have 32 values, got shape {pose.shape}")
+        return kernels.batch_voltages(pose, *self._hand_arrays, *self._loop_arrays, *self._gains)
+
+    def jacobian(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Voltages (M, 32) V of one pose (32,) and their derivatives (M, 32, 31) in the fit parameters
+        (V/m, V/rad, V/degree), from the markers' 5-DOF Jacobian times the hand's kinematic Jacobian."""
+        pose = np.ascontiguousarray(np.asarray(pose, dtype=float))
+        return kernels.frame_voltages(pose, *self._hand_arrays, *self._loop_arrays, *self._gains, True)
+
+    def reference_voltages(self, pose: np.ndarray) -> np.ndarray:
+        """The same voltages (N, M, 32) V by the numpy route (HandModel.forward and Tracker.fields): the tested
+        reference of the compiled path."""
+        positions, axes = self.hand.marker_poses(pose)
+        n, m = positions.shape[:2]
+        b_ex, b = self.tracker.fields(positions.reshape(-1, 3))
+        along_ex = np.sum(b_ex * axes.reshape(-1, 3), axis=1)
+        along_pick = np.einsum("kjc,kc->kj", b, axes.reshape(-1, 3))
+        volts = (along_ex[:, None] * along_pick).reshape(n, m, -1)
+        return volts * self.omega_gain[None, :, None] * np.asarray(self.device.coil_gains)[None, None, :]
+
+    def marker_fields(self, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """B_ex (K, 3) T, coil fields per ampere b (K, 32, 3) T/A and their gradients (K, 3, 3) T/m and
+        (K, 32, 3, 3) T/(A m), gradient [..., i, j] = dB_i/dx_j, at points (K, 3) m (compiled, analytic)."""
+        positions = np.ascontiguousarray(np.asarray(positions, dtype=float).reshape(-1, 3))
+        b, g = kernels.channel_fields(positions, *self._loop_arrays, self.n_coils + 1)
+        return b[:, 0], b[:, 1:], g[:, 0], g[:, 1:]
