@@ -131,11 +131,14 @@ class RefinedEstimator:
         tolerance: decrease of the cost (chi-square, noise units) below which a start has converged.
         settle_above: reduced chi-square of the best joint fit above which both starts are settled through the
             problem's structure (:meth:`_settle`) and fitted again.
+        converged_below, network_every: while the fit from the previous frames ends below ``converged_below``
+            (reduced chi-square: at the noise floor), the network's start is fitted only on every
+            ``network_every``-th frame; whenever tracking is worse, on every frame.
     """
 
     def __init__(self, model: ForwardModel, free_gains: bool = False, prior_deg: float = 30.0,
                  gain_prior: float = 0.3, max_iterations: int = 20, tolerance: float = 0.2,
-                 settle_above: float = 2.0):
+                 settle_above: float = 1.5, converged_below: float = 1.3, network_every: int = 8):
         self.model = model
         self.free_gains = free_gains
         self.prior_deg = float(prior_deg)
@@ -143,6 +146,8 @@ class RefinedEstimator:
         self.max_iterations = int(max_iterations)
         self.tolerance = float(tolerance)
         self.settle_above = float(settle_above)
+        self.converged_below = float(converged_below)
+        self.network_every = max(int(network_every), 1)
         lo, hi = model.hand.joint_limits_deg.T
         self.lower = np.r_[PALM_LOWER_M, np.full(3, -np.inf), lo]
         self.upper = np.r_[PALM_UPPER_M, np.full(3, np.inf), hi]
@@ -153,6 +158,7 @@ class RefinedEstimator:
     def reset(self) -> None:
         """Forget the previous frames (a new session, or a gap in the stream)."""
         self._history: list[np.ndarray] = []
+        self._frames = 0
 
     # -- one start --------------------------------------------------------------------------------------------
 
@@ -186,6 +192,11 @@ class RefinedEstimator:
             jacobians.append(d_gain / self.gain_prior)
         return np.concatenate(rows), np.concatenate(jacobians)
 
+    def _at_bound(self, pose: np.ndarray, gradient: np.ndarray) -> np.ndarray:
+        """(31,) parameters at a bound (palm position, joint limits) whose descent direction points out of it."""
+        values = np.r_[pose[:3], np.zeros(3), pose[7:]]
+        return ((values <= self.lower + 1e-9) & (gradient > 0)) | ((values >= self.upper - 1e-9) & (gradient < 0))
+
     def _fit(self, start: np.ndarray, data: np.ndarray, prior_centre: np.ndarray, damping: float = WARM_DAMPING):
         """Levenberg-Marquardt (Marquardt's diagonal scaling) from one start: each trial step costs one call of
         the forward model, which gives the candidate's cost and, if it is accepted, its Jacobian."""
@@ -198,6 +209,13 @@ class RefinedEstimator:
         while calls < self.max_iterations:
             hessian = jac.T @ jac
             gradient = jac.T @ resid
+            frozen = self._at_bound(pose, gradient)
+            if frozen.any():  # projected Newton: a parameter at its bound that the step would push out stays put
+                hessian = hessian.copy()
+                hessian[frozen, :] = 0.0
+                hessian[:, frozen] = 0.0
+                hessian[frozen, frozen] = 1.0
+                gradient = np.where(frozen, 0.0, gradient)
             diag = np.diag(hessian).copy()
             diag[diag <= 0] = 1.0
             try:
@@ -205,6 +223,8 @@ class RefinedEstimator:
             except np.linalg.LinAlgError:
                 damping *= 10
                 continue
+            if -(gradient @ step) - 0.5 * step @ hessian @ step < self.tolerance:
+                break  # even the linear model promises no decrease worth a call: converged
             step *= min(1.0, MAX_STEP_M / max(float(np.sqrt(step[:3] @ step[:3])), 1e-12),
                         MAX_STEP_DEG / max(float(np.max(np.abs(step[6:]))), 1e-12))
             candidate = apply_step(pose, step, self.lower, self.upper)
@@ -277,6 +297,13 @@ class RefinedEstimator:
             h = np.einsum("fjq,fjr->fqr", jf, jf) + eye
             grad = np.einsum("fjq,fj->fq", jf, resid[finger_markers]) \
                 + (pose[7:][angle_index] - prior_centre[angle_index]) / self.prior_deg ** 2
+            angles = pose[7:][angle_index]
+            frozen = ((angles <= self.lower[6:][angle_index] + 1e-9) & (grad > 0)) | \
+                ((angles >= self.upper[6:][angle_index] - 1e-9) & (grad < 0))
+            if frozen.any():  # projected Newton, as in _fit
+                keep = ~frozen
+                h = h * keep[:, :, None] * keep[:, None, :] + frozen[:, :, None] * np.eye(5)
+                grad = np.where(frozen, 0.0, grad)
             diag = np.einsum("fqq->fq", h)
             steps = -np.linalg.solve(h + damping[:, None, None] * (diag[:, :, None] * np.eye(5)), grad[..., None])[..., 0]
             steps *= np.minimum(1.0, MAX_STEP_DEG / np.maximum(np.abs(steps).max(axis=1), 1e-12))[:, None]
@@ -313,7 +340,11 @@ class RefinedEstimator:
         prior_centre = starts[-1][1][7:].copy()
         best = None
         total_iterations = 0
+        self._frames += 1
         for name, start in starts:  # the prediction is close: nearly Gauss-Newton; the network's pose is rough
+            if name == "network" and best is not None and best[3] / self.dof < self.converged_below \
+                    and self._frames % self.network_every:
+                continue  # tracking holds at the noise floor: the network's start is tried every network_every frames
             damping = WARM_DAMPING if name == "previous" else INITIAL_DAMPING
             pose, cost, chi2, hessian, iterations = self._fit(start, data, prior_centre, damping)
             total_iterations += iterations

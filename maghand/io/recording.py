@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -128,21 +129,31 @@ def validate(rec: Recording, source: str) -> None:
 
 
 def save(rec: Recording, path: str | Path) -> Path:
-    """Write a recording to HDF5 (compressed); attribute values that are dicts are stored as JSON."""
+    """Write a recording to HDF5 (compressed); attribute values that are dicts are stored as JSON.
+
+    The file is written under a temporary name in the same folder and renamed into place when complete, so a
+    process killed mid-write leaves the previous file (if any) intact and never a half-written one.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with h5py.File(path, "w") as f:
-        f.create_dataset("time", data=rec.time)
-        f.create_dataset("voltages", data=rec.voltages, compression="gzip", compression_opts=4)
-        f.create_dataset("pose", data=rec.pose, compression="gzip", compression_opts=4)
-        f.create_dataset("valid", data=rec.valid)
-        if rec.pose_true is not None:
-            f.create_dataset("pose_true", data=rec.pose_true, compression="gzip", compression_opts=4)
-        for name, values in rec.extras.items():
-            f.create_dataset(f"extras/{name}", data=values, compression="gzip", compression_opts=4)
-        attrs = {"format_version": FORMAT_VERSION, **rec.attrs}
-        for key, value in attrs.items():
-            f.attrs[key] = json.dumps(value) if isinstance(value, dict) else value
+    partial = path.with_name(f".{path.name}.partial-{os.getpid()}")
+    try:
+        with h5py.File(partial, "w") as f:
+            f.create_dataset("time", data=rec.time)
+            f.create_dataset("voltages", data=rec.voltages, compression="gzip", compression_opts=4)
+            f.create_dataset("pose", data=rec.pose, compression="gzip", compression_opts=4)
+            f.create_dataset("valid", data=rec.valid)
+            if rec.pose_true is not None:
+                f.create_dataset("pose_true", data=rec.pose_true, compression="gzip", compression_opts=4)
+            for name, values in rec.extras.items():
+                f.create_dataset(f"extras/{name}", data=values, compression="gzip", compression_opts=4)
+            attrs = {"format_version": FORMAT_VERSION, **rec.attrs}
+            for key, value in attrs.items():
+                f.attrs[key] = json.dumps(value) if isinstance(value, dict) else value
+        os.replace(partial, path)
+    finally:
+        if partial.exists():
+            partial.unlink()
     return path
 
 
