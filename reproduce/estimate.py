@@ -78,6 +78,8 @@ def main(argv=None) -> int:
                         help="the hand's side (default: the recording's 'hand' attribute; auto: both tried)")
     parser.add_argument("--device", type=Path, default=None, help="device profile: correct every frame first")
     parser.add_argument("--free-gains", action="store_true", help="refined: fit the 7 marker gains with the pose")
+    parser.add_argument("--hand-scale", type=float, default=None,
+                        help="refined: hand size relative to the default hand (default: chosen over the first frames)")
     parser.add_argument("--lag", type=int, default=0, help="refined: fixed-lag smoothing over 2 lag + 1 frames")
     parser.add_argument("--noise-v", type=float, default=None, help="noise sigma per channel, V (default 40 dB's)")
     parser.add_argument("--residual-threshold", type=float, default=None,
@@ -104,7 +106,7 @@ def main(argv=None) -> int:
         side = args.hand or rec.attrs.get("hand")
         side = side if side in ("right", "left") else "auto"
         live = LiveEstimator({side: args.model}, device=args.device, runtime=args.runtime, estimator=args.estimator,
-                             free_gains=args.free_gains, field_check=FieldCheck(True, args.noise_v,
+                             free_gains=args.free_gains, hand_scale=args.hand_scale, field_check=FieldCheck(True, args.noise_v,
                                                                                 args.residual_threshold))
     except (RecordingError, ModelError, DeviceProfileError, OSError) as err:
         print(f"error: {err}", file=sys.stderr)

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from maghand.forward.hand import HandModel
 from maghand.forward.model import N_PARAMS, ForwardModel
 from maghand.pose import POSE_SIZE
 
@@ -40,6 +41,10 @@ MAX_STEP_DEG = 10.0
 #: curved valleys send undamped Gauss-Newton steps into other basins; a warm start begins at WARM_DAMPING.
 INITIAL_DAMPING = 1.0
 WARM_DAMPING = 1e-2
+#: Coarse search grid of one finger's 5 angles (flexion, abduction, twist, intermediate and distal flexion), as
+#: fractions of each joint's range: 4 x 3 x 1 x 3 x 3 = 108 configurations, all fingers evaluated together.
+FINGER_GRID = np.array([(a, b, 0.5, c, d) for a in (0.1, 0.35, 0.6, 0.85) for b in (0.25, 0.5, 0.75)
+                        for c in (0.1, 0.45, 0.8) for d in (0.1, 0.45, 0.8)])
 #: Forward-model calls of each stage of a settling (palm, then fingers).
 SETTLE_CALLS = 8
 
@@ -281,9 +286,12 @@ class RefinedEstimator:
                 damping = max(damping / 3, 1e-7)
             else:
                 damping *= 4
-        # The fingers, each on its own marker, with the palm held.
+        # The fingers, each on its own marker, with the palm held: first a coarse search over each finger's range
+        # (all fingers at once: one pose per grid point), where the start's angles do not explain the marker.
         columns = 6 + 5 * fingers[finger_markers][:, None] + np.arange(5)  # (F, 5) parameter indices
         angle_index = columns - 6
+        pose = self._search_fingers(pose, resid, data, finger_markers, angle_index)
+        resid, jac = self._marker_residuals(pose, data)
         eye = np.eye(5) / self.prior_deg ** 2
         damping = np.full(len(finger_markers), INITIAL_DAMPING)
 
@@ -320,6 +328,26 @@ class RefinedEstimator:
             costs = np.where(better, new_costs, costs)
             damping = np.where(better, np.maximum(damping / 3, 1e-7), damping * 4)
         return pose
+
+    def _search_fingers(self, pose, resid, data, finger_markers, angle_index) -> np.ndarray:
+        """Each finger's angles replaced by the best of FINGER_GRID (fractions of its joint ranges) where that
+        explains the finger's marker better than the current angles (the palm held)."""
+        lo, hi = self.lower[6:][angle_index], self.upper[6:][angle_index]  # (F, 5)
+        grid = lo[None] + FINGER_GRID[:, None, :] * (hi - lo)[None]  # (G, F, 5)
+        poses = np.repeat(pose[None], len(FINGER_GRID), axis=0)
+        poses[:, 7:][:, angle_index.ravel()] = grid.reshape(len(FINGER_GRID), -1)
+        unit = self.model.voltages(poses)[:, finger_markers]  # (G, F, 32)
+        if self.free_gains:
+            w = (self.sigma / self.gain_prior) ** 2
+            g = np.clip((np.sum(unit * data[finger_markers], -1) + w) / (np.sum(unit * unit, -1) + w), 0.2, 5.0)
+            unit = unit * g[..., None]
+        chi2 = np.sum((unit - data[finger_markers]) ** 2, axis=-1) / self.sigma ** 2  # (G, F)
+        best = np.argmin(chi2, axis=0)
+        current = np.sum(resid[finger_markers] ** 2, axis=1)
+        out = pose.copy()
+        for f in np.flatnonzero(chi2[best, np.arange(len(best))] < current):
+            out[7:][angle_index[f]] = grid[best[f], f]
+        return out
 
     # -- frames -----------------------------------------------------------------------------------------------
 
@@ -423,54 +451,119 @@ def smooth_poses(poses: np.ndarray, lag: int) -> np.ndarray:
     return out
 
 
-#: Frames over which an unknown hand side is decided (both sides fitted; the lower summed chi-square wins).
+#: Frames over which an unknown hand side is decided, then an unknown hand size; the first SELECT_SKIP of each
+#: phase are not scored (fits from the network's start are still converging there).
 SIDE_FRAMES = 12
+SCALE_FRAMES = 30
+SELECT_SKIP = 5
+#: Hand sizes tried when the user's is unknown (the documented range, 0.88-1.12 of the default hand): the score
+#: of each is interpolated by a parabola through the best and its neighbours.
+SCALE_GRID = (0.88, 1.0, 1.12)
 
 
-class EitherSideEstimator:
-    """A refined estimator for a hand whose side is unknown (a model trained on both hands): the first
-    SIDE_FRAMES frames are fitted as a right and as a left hand, then the side with the lower summed
-    chi-square is kept for the rest of the session (``side`` says which; None while undecided)."""
+def trimmed_mean(values: np.ndarray, keep: float = 0.8) -> float:
+    """Mean of the lowest ``keep`` fraction of values: a hypothesis's score, robust to a few lost fits."""
+    values = np.sort(np.asarray(values, dtype=float))
+    return float(np.mean(values[:max(1, int(round(keep * len(values))))]))
 
-    def __init__(self, model: ForwardModel, **settings):
-        self.candidates = {side: RefinedEstimator(model.with_side(side), **settings) for side in ("right", "left")}
+
+class HandSelectingEstimator:
+    """A refined estimator for a hand whose side and/or size are unknown.
+
+    Hypotheses are fitted side by side, frame by frame, and scored by the trimmed mean of their reduced
+    chi-square: first the two sides at the default size (SIDE_FRAMES frames; a mirrored hand cannot explain
+    the voltages, so this is quick), then that side at each size of ``scales`` (SCALE_FRAMES frames), the size
+    taken at the vertex of a parabola through the best score and its neighbours. Until a choice is made each
+    frame reports the best hypothesis so far. ``side`` and ``scale`` say what was chosen (None while undecided);
+    a reset (a new session, a restarted window) decides again.
+    """
+
+    def __init__(self, model: ForwardModel, sides=("right", "left"), scales=SCALE_GRID, **settings):
+        self.base = model
+        self.sides = tuple(sides)
+        self.scales = tuple(sorted(scales))
+        self.settings = settings
         self.reset()
+
+    def _estimator(self, side: str, scale: float) -> RefinedEstimator:
+        hand = HandModel(side, fingertip_mounting=self.base.hand.fingertip_mounting).scaled(scale)
+        return RefinedEstimator(self.base.with_hand(hand), **self.settings)
 
     @property
     def model(self) -> ForwardModel:
-        return self.candidates[self.side or "right"].model
+        return self._current().model
 
     def reset(self) -> None:
-        """A new session or a restarted window: the side is decided again."""
-        for estimator in self.candidates.values():
-            estimator.reset()
-        self.side: str | None = None
-        self._chi2 = {side: 0.0 for side in self.candidates}
+        self.side = self.sides[0] if len(self.sides) == 1 else None
+        self.scale = self.scales[0] if len(self.scales) == 1 else None
+        self._start_phase()
+
+    def _start_phase(self) -> None:
+        if self.side is None:
+            default = min(self.scales, key=lambda v: abs(v - 1.0))
+            keys = [(side, default) for side in self.sides]
+        elif self.scale is None:
+            keys = [(self.side, scale) for scale in self.scales]
+        else:
+            keys = [(self.side, self.scale)]
+        self.hypotheses = {key: self._estimator(*key) for key in keys}
+        self._residuals = {key: [] for key in keys}
         self._frames = 0
 
+    def _scores(self) -> dict:
+        return {key: trimmed_mean(r[SELECT_SKIP:] if len(r) > SELECT_SKIP else r) if r else np.inf
+                for key, r in self._residuals.items()}
+
+    def _current(self) -> RefinedEstimator:
+        if len(self.hypotheses) == 1:
+            return next(iter(self.hypotheses.values()))
+        scores = self._scores()
+        return self.hypotheses[min(scores, key=scores.get)]
+
     def current_side(self) -> str:
-        if self.side is not None:
-            return self.side
-        return min(self._chi2, key=self._chi2.get)
+        return self.side or self._current().model.side
 
     def step(self, volts: np.ndarray, network_pose: np.ndarray | None) -> RefinedFrame:
-        if self.side is not None:
-            return self.candidates[self.side].step(volts, network_pose)
-        frames = {side: est.step(volts, network_pose) for side, est in self.candidates.items()}
-        for side, frame in frames.items():
-            self._chi2[side] += min(frame.residual, 1e6)  # one wild frame must not decide alone
+        if len(self.hypotheses) == 1:
+            return self._current().step(volts, network_pose)
+        frames = {key: est.step(volts, network_pose) for key, est in self.hypotheses.items()}
+        for key, frame in frames.items():
+            self._residuals[key].append(frame.residual)
         self._frames += 1
-        best = self.current_side()
-        if self._frames >= SIDE_FRAMES:
-            self.side = best
+        scores = self._scores()
+        best = min(scores, key=scores.get)
+        if self._frames >= (SIDE_FRAMES if self.side is None else SCALE_FRAMES):
+            self._decide(best, scores)
         return frames[best]
+
+    def _decide(self, best: tuple[str, float], scores: dict) -> None:
+        carried = self.hypotheses[best]
+        if self.side is None:
+            self.side = best[0]
+        else:
+            scale = best[1]
+            k = self.scales.index(scale)
+            if 0 < k < len(self.scales) - 1:  # the vertex of the parabola through three sizes
+                x = np.array(self.scales[k - 1:k + 2])
+                a, b, _ = np.polyfit(x, [scores[(self.side, v)] for v in x], 2)
+                if a > 0:
+                    scale = float(np.clip(-b / (2 * a), x[0], x[2]))
+            self.scale = scale
+        self._start_phase()
+        for estimator in self.hypotheses.values():  # the new phase starts from the best hypothesis's track
+            estimator._history = list(carried._history)
+            estimator._frames = carried._frames
 
     def fit_session(self, volts: np.ndarray, network_poses: np.ndarray, lag: int = 0) -> dict[str, np.ndarray]:
         return refine_session(self, volts, network_poses, lag)
 
 
-def refined_estimator(model: ForwardModel, side: str | None, **settings):
-    """A RefinedEstimator for a known side ("right"/"left"), else an EitherSideEstimator."""
-    if side in ("right", "left"):
-        return RefinedEstimator(model.with_side(side), **settings)
-    return EitherSideEstimator(model, **settings)
+def refined_estimator(model: ForwardModel, side: str | None, hand_scale: float | None = None, **settings):
+    """The refined estimator for a hand: a plain RefinedEstimator when its side ("right"/"left") and size
+    (``hand_scale``, relative to the default hand) are known, else a HandSelectingEstimator over the unknowns."""
+    if side in ("right", "left") and hand_scale is not None:
+        return RefinedEstimator(model.with_hand(HandModel(
+            side, fingertip_mounting=model.hand.fingertip_mounting).scaled(hand_scale)), **settings)
+    sides = (side,) if side in ("right", "left") else ("right", "left")
+    scales = SCALE_GRID if hand_scale is None else (float(hand_scale),)
+    return HandSelectingEstimator(model, sides, scales, **settings)

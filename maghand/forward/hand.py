@@ -22,7 +22,7 @@ curls the finger toward the palm.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -248,6 +248,15 @@ class HandModel:
             "marker_positions": to_array(pos),
             "marker_axes": to_array(ax, translate=False),
         }
+
+    def scaled(self, scale: float) -> "HandModel":
+        """This hand ``scale`` times the default size: bones, joint centres and palm marker offsets (the fingertip
+        sites follow the bone lengths); side and mounting kept."""
+        base = HandModel(side=self.side, fingertip_mounting=self.fingertip_mounting)
+        return HandModel(side=self.side, bone_lengths=base.bone_lengths * scale,
+                         finger_bases=base.finger_bases * scale, fingertip_mounting=self.fingertip_mounting,
+                         palm_sites=tuple(replace(s, offset=tuple(np.asarray(s.offset) * scale))
+                                          for s in base.palm_sites))
 
     def marker_poses(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Marker positions (N, M, 3) m and unit axes (N, M, 3) for pose vectors (N, 32)."""

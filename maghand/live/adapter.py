@@ -94,7 +94,7 @@ class HandEstimator:
 
     def __init__(self, run_dir: str | Path, first_channel: int = 0, hand: str | None = None, max_fill: int = 5,
                  trust_model: bool = False, runtime: str = "auto", field_check: FieldCheck = FieldCheck(),
-                 estimator: str = "refined", free_gains: bool = False):
+                 estimator: str = "refined", free_gains: bool = False, hand_scale: float | None = None):
         from maghand.net.runtimes import open_runtime
 
         if estimator not in ESTIMATORS:
@@ -107,7 +107,8 @@ class HandEstimator:
         self.hand = hand or meta.get("hand", "right")
         self.window = FrameWindow(meta["input_shape"][0] - 1, max_fill)
         self.threshold = field_check.resolved(False).threshold
-        self.refined = refined_for(meta, self.hand, field_check.noise_v, free_gains) if estimator == "refined" else None
+        self.refined = refined_for(meta, self.hand, field_check.noise_v, free_gains, hand_scale) \
+            if estimator == "refined" else None
         self.consistency = None
         if estimator == "net" and field_check.enabled:
             self.consistency = consistency_for(meta, self.hand, field_check)
@@ -169,12 +170,13 @@ def forward_for(meta: dict, side: str = "right", noise_v: float | None = None):
                                    layout.get("radius_m", CoilArray.radius), side, noise_v)
 
 
-def refined_for(meta: dict, hand: str, noise_v: float | None, free_gains: bool):
-    """The refined estimator of a run: one side where the run or the option names it, else both tried."""
+def refined_for(meta: dict, hand: str, noise_v: float | None, free_gains: bool, hand_scale: float | None = None):
+    """The refined estimator of a run: one side where the run or the option names it, else both tried; the hand
+    size given, or chosen over the first frames (maghand.classical.refined.HandSelectingEstimator)."""
     from maghand.classical.refined import refined_estimator
 
     return refined_estimator(forward_for(meta, "right", noise_v), hand if hand in ("right", "left") else None,
-                             free_gains=free_gains)
+                             hand_scale, free_gains=free_gains)
 
 
 def consistency_for(meta: dict, hand: str, check: FieldCheck):
@@ -203,13 +205,13 @@ class LiveEstimator:
     def __init__(self, runs: dict[str, str | Path], saturation_v: float | None = None, max_fill: int = 5,
                  min_signal_v: float = MIN_SIGNAL_V, trust_model: bool = False, device: str | Path | None = None,
                  runtime: str = "auto", field_check: FieldCheck = FieldCheck(), estimator: str = "refined",
-                 free_gains: bool = False):
+                 free_gains: bool = False, hand_scale: float | None = None):
         self.hands = []
         field_check = field_check.resolved(calibrated=device is not None)
         for hand in sorted(runs, key=lambda h: h != "right"):  # right first: channels 0-6
             first = self.hands[-1].channels.stop if self.hands else 0
             self.hands.append(HandEstimator(runs[hand], first, None if hand == "auto" else hand, max_fill, trust_model,
-                                            runtime, field_check, estimator, free_gains))
+                                            runtime, field_check, estimator, free_gains, hand_scale))
         self.n_markers = self.hands[-1].channels.stop
         self.frequencies = [f for h in self.hands for f in h.frequencies]
         self.saturation_v = saturation_v
@@ -310,7 +312,7 @@ def run(args, on_pose=None, stop_event=None) -> int:
     live = LiveEstimator(runs, saturation_v=args.saturation_v, max_fill=args.max_fill, min_signal_v=args.min_signal_v,
                          trust_model=args.trust_model, device=args.device, runtime=args.runtime,
                          field_check=FieldCheck(not args.no_field_check, args.noise_v, args.residual_threshold),
-                         estimator=args.estimator, free_gains=args.free_gains)
+                         estimator=args.estimator, free_gains=args.free_gains, hand_scale=args.hand_scale)
     decoder = protocol.CobsFrameDecoder(counters=live.counters.decoder)
     stream = open(args.out, "w") if args.out else sys.stdout
     sinks = PoseSinks(stream, (args.udp_host, args.udp) if args.udp else None)
@@ -432,6 +434,9 @@ def main(argv=None) -> int:
                              "(residual and position_std_m per record); net: the network alone")
     parser.add_argument("--free-gains", action="store_true",
                         help="refined: fit the 7 marker gains with the pose (an uncalibrated unit's marker spread)")
+    parser.add_argument("--hand-scale", type=float, default=None,
+                        help="refined: the user's hand size relative to the default hand (default: chosen from "
+                             "0.88-1.12 over the first 12 frames)")
     parser.add_argument("--no-field-check", action="store_true",
                         help="net: skip the per-frame field-consistency check (no residual, no 'field distortion')")
     parser.add_argument("--noise-v", type=float, default=None,

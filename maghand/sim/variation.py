@@ -89,11 +89,7 @@ class Variation:
 
 def scaled_hand(side: str, scale: float, fingertip_mounting: str = "nail") -> HandModel:
     """A hand ``scale`` times the default size (bones, joint centres and marker offsets)."""
-    base = HandModel(side=side, fingertip_mounting=fingertip_mounting)
-    big = HandModel(side=side, bone_lengths=base.bone_lengths * scale, finger_bases=base.finger_bases * scale,
-                    fingertip_mounting=fingertip_mounting,
-                    palm_sites=tuple(replace(s, offset=tuple(np.asarray(s.offset) * scale)) for s in base.palm_sites))
-    return big
+    return HandModel(side=side, fingertip_mounting=fingertip_mounting).scaled(scale)
 
 
 def random_hand(rng: np.random.Generator, variation: Variation, fingertip_mounting: str = "nail") -> HandModel:
