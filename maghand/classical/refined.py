@@ -247,7 +247,13 @@ class RefinedEstimator:
                 if damping > 1e8:
                     break
         chi2 = float(resid[:self.model.n_markers * self.model.n_coils] @ resid[:self.model.n_markers * self.model.n_coils])
-        return pose, cost, chi2, jac.T @ jac, calls
+        hessian = jac.T @ jac
+        frozen = self._at_bound(pose, jac.T @ resid)
+        if frozen.any():  # a parameter held at its limit does not vary: the covariance is the free ones'
+            hessian[frozen, :] = 0.0
+            hessian[:, frozen] = 0.0
+            hessian[frozen, frozen] = 1e30
+        return pose, cost, chi2, hessian, calls
 
     # -- a start far from the optimum: the structure first ----------------------------------------------------
 

@@ -59,12 +59,17 @@ def _add_loop(x, y, z, a, current, b, g):
         bz = MU0 * current * a * a / (2.0 * d2 ** 1.5)
         dbz_dz = -3.0 * MU0 * current * a * a * z / (2.0 * d2 ** 2.5)
         u = -0.5 * dbz_dz
+        du_dz = 3.0 * MU0 * current * a * a * (d2 - 5.0 * z * z) / (4.0 * d2 ** 3.5)  # -d2Bz/dz2 / 2
         b[0] += u * x
         b[1] += u * y
         b[2] += bz
         g[0, 0] += u
         g[1, 1] += u
         g[2, 2] += dbz_dz
+        g[0, 2] += x * du_dz
+        g[2, 0] += x * du_dz
+        g[1, 2] += y * du_dz
+        g[2, 1] += y * du_dz
         return
     r2 = rho2 + z * z
     alpha2 = a * a + r2 - 2.0 * a * rho

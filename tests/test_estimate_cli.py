@@ -1,0 +1,110 @@
+"""reproduce/estimate.py: offline poses by the adapter's own code, a safe output, and the same poses as live."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from maghand.io import recording
+from maghand.metrics import per_frame_errors
+from maghand.sim.simulator import Simulator
+from tests.conftest import ROOT
+
+GENERAL = ROOT / "models" / "general"
+
+
+def estimate(*args):
+    return subprocess.run([sys.executable, "reproduce/estimate.py", *map(str, args)], cwd=ROOT, capture_output=True,
+                          text=True, timeout=300)
+
+
+@pytest.fixture(scope="module")
+def session_file(tmp_path_factory):
+    path = tmp_path_factory.mktemp("estimate") / "free.h5"
+    recording.save(Simulator().session("free", 60, seed=31), path)
+    return path
+
+
+def test_the_estimate_is_a_recording_with_residuals_and_better_than_the_network(session_file, tmp_path):
+    refined, net = tmp_path / "refined.h5", tmp_path / "net.h5"
+    assert estimate("--recording", session_file, "--out", refined, "--model", GENERAL).returncode == 0
+    assert estimate("--recording", session_file, "--out", net, "--model", GENERAL, "--estimator", "net").returncode == 0
+    out, plain, source = recording.load(refined), recording.load(net), recording.load(session_file)
+    np.testing.assert_array_equal(out.voltages, source.voltages)  # the voltages as measured, the truth kept
+    np.testing.assert_array_equal(out.extras["input_pose"], source.pose)
+    assert out.attrs["estimator"] == "refined" and plain.attrs["estimator"] == "net"
+    assert np.isfinite(out.extras["residual"]).all() and np.all(out.extras["position_std_m"] > 0)
+    np.testing.assert_array_equal(out.pose[out.valid], out.extras["estimate"][out.valid])
+    assert np.all(np.isnan(out.pose[~out.valid]))
+    refined_mm = per_frame_errors(out.extras["estimate"], source.pose_true)["palm_position_m"][20:] * 1e3
+    net_mm = per_frame_errors(plain.extras["estimate"], source.pose_true)["palm_position_m"][20:] * 1e3
+    assert np.median(refined_mm) < 0.6 * np.median(net_mm)
+
+
+def test_the_input_is_never_written_over(session_file, tmp_path):
+    before = session_file.read_bytes()
+    result = estimate("--recording", session_file, "--out", session_file, "--model", GENERAL)
+    assert result.returncode == 2 and "input" in result.stderr
+    link = tmp_path / "link.h5"
+    os.link(session_file, link)
+    result = estimate("--recording", session_file, "--out", link, "--model", GENERAL, "--overwrite")
+    assert result.returncode == 2 and "input" in result.stderr
+    assert session_file.read_bytes() == before
+
+
+def test_an_existing_output_needs_overwrite(session_file, tmp_path):
+    out = tmp_path / "taken.h5"
+    out.write_text("keep me")
+    result = estimate("--recording", session_file, "--out", out, "--model", GENERAL)
+    assert result.returncode == 2 and "--overwrite" in result.stderr
+    assert out.read_text() == "keep me"
+
+
+def test_bad_input_is_named_with_exit_2(tmp_path):
+    bad = tmp_path / "bad.h5"
+    bad.write_bytes(b"not hdf5")
+    result = estimate("--recording", bad, "--out", tmp_path / "o.h5", "--model", GENERAL)
+    assert result.returncode == 2 and "bad.h5" in result.stderr and "Traceback" not in result.stderr
+    result = estimate("--recording", tmp_path / "missing.h5", "--out", tmp_path / "o.h5")
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+
+
+def test_the_adapter_and_estimate_give_the_same_poses_frame_by_frame(tmp_path):
+    """Emulator -> pty -> adapter (refined, --record) and estimate.py on that record: one pose per frame."""
+    emulator = subprocess.Popen([sys.executable, "-m", "maghand.live.emulator", "--pty", "--wait-stdin",
+                                 "--start-delay", "0.2", "--session", "paper", "--frames", "60", "--rate", "30"],
+                                cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True)
+    port = emulator.stdout.readline().split("port: ")[1].strip()
+    lines, record = tmp_path / "poses.jsonl", tmp_path / "live.h5"
+    adapter = subprocess.Popen([sys.executable, "-m", "maghand.live.adapter", "--port", port, "--model", str(GENERAL),
+                                "--runtime", "litert", "--out", str(lines), "--record", str(record),
+                                "--duration", "30", "--max-poses", "60"], cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    for line in adapter.stderr:
+        if "adapter: reading" in line:
+            break
+    emulator.stdin.write("go\n")
+    emulator.stdin.flush()
+    emulator.wait(timeout=60)
+    try:
+        adapter.wait(timeout=60)
+    except subprocess.TimeoutExpired:
+        adapter.send_signal(signal.SIGINT)
+        adapter.wait(timeout=20)
+    time.sleep(0.1)
+    live = [json.loads(line) for line in lines.read_text().splitlines()]
+    assert len(live) == 60
+    offline = tmp_path / "offline.h5"
+    result = estimate("--recording", record, "--out", offline, "--model", GENERAL, "--runtime", "litert")
+    assert result.returncode == 0, result.stderr
+    out = recording.load(offline)
+    poses = np.array([r["palm_position"] + r["palm_quaternion"] + r["finger_angles"] for r in live])
+    np.testing.assert_allclose(out.extras["estimate"][:, :7], poses[:, :7], atol=2e-6)  # the JSON's rounding
+    np.testing.assert_allclose(out.extras["estimate"][:, 7:], poses[:, 7:], atol=2e-3)
+    np.testing.assert_allclose(out.extras["residual"], [r["residual"] for r in live], atol=2e-3)
+    assert [bool(v) for v in out.valid] == [r["valid"] for r in live]

@@ -1,0 +1,191 @@
+"""The refined estimator (maghand.classical.refined): rough starts finished by the physics, on simulated frames
+whose exact pose is known, and its small helpers against scipy."""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from maghand.classical.refined import (SCALE_FRAMES, SIDE_FRAMES, HandSelectingEstimator, RefinedEstimator,
+                                       apply_step, extrapolate, quaternion_multiply, refined_estimator,
+                                       relative_rotvec, rotvec_quaternion, smooth_poses, trimmed_mean)
+from maghand.forward import ForwardModel, HandModel
+from maghand.forward.device import DeviceProfile
+from maghand.metrics import per_frame_errors
+from maghand.forward.device import DeviceSpread
+from maghand.sim.simulator import Simulator, SimulatorConfig
+
+
+def rough(truth, rng, position_m=0.008, rotation_deg=5.0, angles_deg=10.0):
+    """A network-like start: the exact poses with errors of a coarse estimator."""
+    out = truth.copy()
+    out[:, :3] += rng.normal(0, position_m, (len(out), 3))
+    turn = Rotation.from_rotvec(np.radians(rotation_deg) * rng.normal(size=(len(out), 3)))
+    out[:, 3:7] = (turn * Rotation.from_quat(truth[:, 3:7])).as_quat()
+    out[:, 7:] += rng.normal(0, angles_deg, (len(out), 25))
+    return out
+
+
+def session(hand=None, frames=40, seed=11, protocol="free", **config):
+    sim = Simulator(SimulatorConfig(**config), hand=hand)
+    return sim, sim.session(protocol, frames, seed=seed)
+
+
+def palm_mm(pose, truth):
+    return per_frame_errors(pose, truth)["palm_position_m"] * 1e3
+
+
+def test_rough_starts_reach_the_noise_floor():
+    sim, rec = session()
+    start = rough(rec.pose_true, np.random.default_rng(0))
+    est = RefinedEstimator(ForwardModel(hand=sim.hand, noise_v=float(sim.noise_std[0, 0])))
+    out = est.fit_session(rec.voltages, start)
+    assert 0.8 < np.median(out["residual"]) < 1.3  # chi-square per degree of freedom of a converged fit
+    assert np.median(palm_mm(out["pose"], rec.pose_true)) < 0.5 * np.median(palm_mm(start, rec.pose_true))
+    fingers = per_frame_errors(out["pose"], rec.pose_true)["finger_angle_deg"]
+    assert np.median(fingers) < np.median(per_frame_errors(start, rec.pose_true)["finger_angle_deg"])
+    lo, hi = sim.hand.joint_limits_deg.T
+    assert np.all(out["pose"][:, 7:] >= lo - 1e-9) and np.all(out["pose"][:, 7:] <= hi + 1e-9)
+    np.testing.assert_allclose(np.linalg.norm(out["pose"][:, 3:7], axis=1), 1, atol=1e-12)
+    assert np.all(out["pose"][:, 6] >= 0)  # w >= 0, the pose contract
+
+
+def test_distorted_frames_have_a_high_residual():
+    """The residual is the distortion score: frames with a steel mug in the hand are not explained."""
+    from maghand.sim.objects import Sphere
+
+    mug = Sphere(0.025, "steel", (0.0, 0.05, -0.04), "palm")
+    sim, rec = session(objects=(mug,), frames=20, protocol="paper")
+    est = RefinedEstimator(ForwardModel(hand=sim.hand, noise_v=float(sim.noise_std[0, 0])))
+    out = est.fit_session(rec.voltages, rough(rec.pose_true, np.random.default_rng(1), 0.002, 1.0, 3.0))
+    assert np.median(out["residual"]) > 3.0
+
+
+def test_position_std_is_the_linear_theorys_spread_and_bounds_the_fits():
+    """The palm's standard deviation from the fit's Hessian against the spread of the linearised least-squares
+    estimate over noise draws, with a Jacobian by central differences of the numpy route (independent of the
+    compiled one); the estimator's own fits from the exact pose spread no more than that."""
+    from maghand.classical.posefit import params_to_pose, pose_to_params
+
+    sim, rec = session(frames=1, protocol="paper", seed=3)
+    truth = rec.pose_true[0]
+    model = ForwardModel(hand=sim.hand, noise_v=float(sim.noise_std[0, 0]))
+    clean = model.voltages(truth)[0]
+    params, reference = pose_to_params(truth)
+    steps = np.r_[np.full(6, 1e-6), np.full(25, 1e-4)]
+    jac = np.empty((224, 31))
+    for q in range(31):
+        shift = np.zeros(31)
+        shift[q] = steps[q]
+        jac[:, q] = (model.reference_voltages(params_to_pose(params + shift, reference))
+                     - model.reference_voltages(params_to_pose(params - shift, reference))).ravel() / (2 * steps[q])
+    jac /= model.noise_v
+    prior = np.zeros((25, 31))
+    prior[:, 6:] = np.eye(25) / 30.0  # the estimator's default finger prior, 30 degrees
+    design = np.vstack([jac, prior])
+    rng = np.random.default_rng(5)
+    noise = rng.standard_normal((400, 224))
+    linear = np.linalg.lstsq(design, np.hstack([noise, np.zeros((400, 25))]).T, rcond=None)[0][:3].T
+    theory = np.sqrt(np.trace(np.cov(linear.T)))
+    positions, stds = [], []
+    for k in range(30):
+        frame = RefinedEstimator(model).step(clean + model.noise_v * noise[k].reshape(7, 32), truth)
+        positions.append(frame.pose[:3])
+        stds.append(frame.position_std_m)
+    assert np.median(stds) == pytest.approx(theory, rel=0.1)
+    assert np.sqrt(np.trace(np.cov(np.array(positions).T))) < 1.1 * theory
+
+
+def test_free_gains_absorb_a_units_marker_gain_spread():
+    sim, rec = session(device=DeviceSpread(marker_gain_std=0.10), device_seed=4, frames=30)
+    truth_gains = sim.device.marker_gains
+    start = rough(rec.pose_true, np.random.default_rng(2), 0.003, 2.0, 5.0)
+    nominal = ForwardModel(hand=sim.hand, noise_v=float(sim.noise_std[0, 0]))
+    fixed = RefinedEstimator(nominal).fit_session(rec.voltages, start)
+    free = RefinedEstimator(nominal, free_gains=True).fit_session(rec.voltages, start)
+    assert np.median(fixed["residual"]) > 3 * np.median(free["residual"])
+    assert np.median(free["residual"]) < 1.5
+    np.testing.assert_allclose(np.median(free["marker_gains"][10:], axis=0), truth_gains, rtol=0.03)
+    assert np.median(palm_mm(free["pose"], rec.pose_true)) < np.median(palm_mm(fixed["pose"], rec.pose_true))
+
+
+def test_an_unknown_side_and_size_are_chosen_from_the_voltages():
+    hand = HandModel("left").scaled(1.10)
+    sim, rec = session(hand=hand, frames=SIDE_FRAMES + SCALE_FRAMES + 5, seed=12)
+    est = refined_estimator(ForwardModel(noise_v=float(sim.noise_std[0, 0])), side=None)
+    assert isinstance(est, HandSelectingEstimator)
+    out = est.fit_session(rec.voltages, rough(rec.pose_true, np.random.default_rng(3)))
+    assert est.side == "left"
+    assert est.scale == pytest.approx(1.10, abs=0.04)
+    assert np.median(palm_mm(out["pose"][-5:], rec.pose_true[-5:])) < 4.0
+
+
+def test_a_known_side_and_size_make_a_plain_estimator():
+    est = refined_estimator(ForwardModel(), side="left", hand_scale=0.9)
+    assert isinstance(est, RefinedEstimator) and est.model.side == "left"
+    assert est.model.hand.bone_lengths[1, 0] == pytest.approx(0.9 * HandModel().bone_lengths[1, 0])
+
+
+def test_quaternion_helpers_agree_with_scipy():
+    rng = np.random.default_rng(6)
+    for _ in range(20):
+        a, b = Rotation.random(2, random_state=rng.integers(1 << 30)).as_quat()
+        expected = (Rotation.from_quat(a) * Rotation.from_quat(b)).as_quat()
+        got = quaternion_multiply(a, b)
+        assert np.allclose(got, expected) or np.allclose(got, -expected)
+        v = rng.normal(size=3)
+        q = rotvec_quaternion(v)
+        assert np.allclose(Rotation.from_quat(q).as_matrix(), Rotation.from_rotvec(v).as_matrix())
+        turn = relative_rotvec(a, b)  # the left rotation taking a to b
+        assert np.allclose((Rotation.from_rotvec(turn) * Rotation.from_quat(a)).as_matrix(),
+                           Rotation.from_quat(b).as_matrix())
+    assert np.allclose(rotvec_quaternion(np.zeros(3)), [0, 0, 0, 1])
+
+
+def test_a_step_is_clipped_at_the_joint_limits_and_extrapolation_is_linear():
+    hand = HandModel()
+    lo, hi = hand.joint_limits_deg.T
+    lower = np.r_[-0.5, -0.5, 0.0, -np.inf, -np.inf, -np.inf, lo]
+    upper = np.r_[0.5, 0.5, 0.5, np.inf, np.inf, np.inf, hi]
+    pose = np.r_[0.0, 0.0, 0.1, 0.0, 0.0, 0.0, 1.0, (lo + hi) / 2]
+    step = np.r_[0.01, 0.0, -0.2, 0.0, 0.0, 0.1, np.full(25, 500.0)]
+    moved = apply_step(pose, step, lower, upper)
+    assert moved[2] == 0.0 and moved[0] == pytest.approx(0.01)
+    np.testing.assert_array_equal(moved[7:], hi)
+    assert np.allclose(Rotation.from_quat(moved[3:7]).as_rotvec(), [0, 0, 0.1])
+    before, after = pose.copy(), apply_step(pose, np.r_[0.002, 0.001, 0.0, 0.0, 0.05, 0.0, np.ones(25)],
+                                            lower, upper)
+    ahead = extrapolate(after, before)
+    np.testing.assert_allclose(ahead[:3], 2 * after[:3] - before[:3])
+    np.testing.assert_allclose(ahead[7:], 2 * after[7:] - before[7:])
+    assert np.allclose(Rotation.from_quat(ahead[3:7]).as_rotvec(), [0, 0.1, 0])
+
+
+def test_smoothing_keeps_a_quadratic_and_reduces_noise():
+    n = 60
+    t = np.arange(n)
+    poses = np.zeros((n, 32))
+    poses[:, 0] = 1e-3 * (t - 20) ** 2 * 0.01 + 0.002 * t
+    poses[:, 6] = 1.0
+    poses[:, 7:] = (0.5 * t)[:, None] + np.arange(25)[None, :]
+    np.testing.assert_allclose(smooth_poses(poses, 3), poses, atol=1e-12)
+    noisy = poses.copy()
+    noisy[:, :3] += np.random.default_rng(7).normal(0, 1e-3, (n, 3))
+    before = np.std(noisy[5:-5, :3] - poses[5:-5, :3])
+    after = np.std(smooth_poses(noisy, 3)[5:-5, :3] - poses[5:-5, :3])
+    assert after < 0.7 * before
+
+
+def test_trimmed_mean_drops_the_worst_values():
+    assert trimmed_mean([1.0, 2.0, 3.0, 4.0, 1000.0]) == pytest.approx(2.5)
+    assert trimmed_mean([5.0]) == 5.0
+
+
+def test_a_calibrated_profile_corrects_frames_for_the_nominal_model():
+    """The adapter's route for a known unit: DeviceProfile.correct, then the nominal forward model."""
+    sim, rec = session(device=DeviceSpread(coil_gain_std=0.03, marker_gain_std=0.1), device_seed=9, frames=15)
+    profile = sim.device
+    corrected = profile.correct(rec.voltages)
+    est = RefinedEstimator(ForwardModel(hand=sim.hand, noise_v=float(sim.noise_std[0, 0])))
+    out = est.fit_session(corrected, rough(rec.pose_true, np.random.default_rng(8), 0.003, 2.0, 5.0))
+    assert np.median(out["residual"]) < 1.6
+    assert isinstance(profile, DeviceProfile)
