@@ -7,7 +7,8 @@ Scores against the simulator's exact pose (the bound is a statement about the
 physics, not about the optical ground truth), on the sessions of
 maghand.net.suite: the paper evaluation session, the free session, the 8 hand
 and edge conditions, a hand-size sweep and an SNR sweep. Every run in --runs is
-scored on every frame; the two-step classical route (marker inverse + hand IK),
+scored on every frame, and the refined estimator (the generalist's pose fitted to the voltages,
+maghand.classical.refined: live, with a fixed lag, with free marker gains) on every frame; the two-step classical route (marker inverse + hand IK),
 the direct fit of the hand to the raw voltages and the CRLB (at the true pose)
 on the first --classical-frames frames of each session (they run at 5-15
 frames/s). Writes results/compare/: metrics.json, README.md, cdf.png, crlb_map.png.
@@ -37,6 +38,7 @@ from maghand.classical.inverse import MarkerInverse  # noqa: E402
 from maghand.config import load_config  # noqa: E402
 from maghand.metrics import per_frame_errors  # noqa: E402
 from maghand.net.evaluation import predict_recording  # noqa: E402
+from maghand.net.suite import GROUPS  # noqa: E402
 from maghand.sim.sessions import simulator_from_config  # noqa: E402
 
 log = logging.getLogger("maghand.compare")
@@ -52,6 +54,29 @@ def timed(fn):
     return out, time.perf_counter() - start
 
 
+#: Lag (frames) of the offline refined column: the trajectory smoothed over 2 lag + 1 frames.
+OFFLINE_LAG = 3
+
+
+def refined_all(rec, start: np.ndarray, sim) -> dict:
+    """The refined estimator from the generalist's poses on every frame: live (lag 0; the side from the recording,
+    the hand size chosen over the first frames, the nominal unit), offline with OFFLINE_LAG, and with free marker
+    gains."""
+    from maghand.classical.refined import refined_estimator, smooth_poses
+
+    model = sim.forward_model(nominal_device=True)
+    side = rec.attrs.get("hand")
+    out = {}
+    for name, settings in (("refined", {}), ("refined, free gains", {"free_gains": True})):
+        estimator = refined_estimator(model, side if side in ("right", "left") else None, **settings)
+        fit, seconds = timed(lambda: estimator.fit_session(rec.voltages, start))
+        out[name] = (fit["pose"], slice(None), len(rec.voltages) / seconds)
+        if name == "refined":
+            smoothed, extra = timed(lambda: smooth_poses(fit["pose"], OFFLINE_LAG))
+            out[f"refined, lag {OFFLINE_LAG}"] = (smoothed, slice(None), len(rec.voltages) / (seconds + extra))
+    return out
+
+
 def estimate_all(rec, run_dirs: dict[str, Path], sim, classical_frames: int | None) -> dict:
     """Estimates (N, 32) or None, the frames they cover, and frames/s of each estimator on one recording."""
     from maghand.net.estimator import load
@@ -61,6 +86,8 @@ def estimate_all(rec, run_dirs: dict[str, Path], sim, classical_frames: int | No
         cnn = load(run_dir)
         pose, seconds = timed(lambda: predict_recording(cnn, rec))
         out[f"CNN {name}"] = (pose, slice(None), len(rec.voltages) / seconds)
+    if "CNN general" in out:
+        out.update(refined_all(rec, out["CNN general"][0], sim))
     if classical_frames == 0:
         return out
     part = slice(0, classical_frames)
@@ -97,8 +124,7 @@ def summarize(values) -> dict:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--runs", nargs="+", default=["paper", "general"], help="exported runs to score")
-    parser.add_argument("--groups", nargs="+", default=["paper", "free", "conditions", "hand_size", "snr"],
-                        choices=["paper", "free", "conditions", "hand_size", "snr"])
+    parser.add_argument("--groups", nargs="+", default=list(GROUPS), choices=list(GROUPS))
     parser.add_argument("--models-dir", type=Path, default=Path("models"))
     parser.add_argument("--out", type=Path, default=Path("results/compare"))
     parser.add_argument("--classical-frames", type=int, default=120,

@@ -36,6 +36,19 @@ def counters_of(stderr_text):
     return json.loads(line.split("counters ", 1)[1])
 
 
+def wait_until_quiet(out, quiet_s=1.0, limit_s=60.0):
+    """Wait until the adapter has written everything it will (its output stopped growing for ``quiet_s``):
+    whatever the machine's load, the test then sees every pose the adapter made, not those it had time for."""
+    last, last_change, start = -1, time.monotonic(), time.monotonic()
+    while time.monotonic() - start < limit_s:
+        size = out.stat().st_size if out.exists() else 0
+        if size != last:
+            last, last_change = size, time.monotonic()
+        elif time.monotonic() - last_change > quiet_s:
+            return
+        time.sleep(0.1)
+
+
 def run_link(model_dir, tmp_path, emulator_args, adapter_args=(), frames=90, adapter_models=None):
     emulator, port = start_emulator("--frames", str(frames), "--rate", "60", *emulator_args)
     out = tmp_path / "poses.jsonl"
@@ -43,7 +56,7 @@ def run_link(model_dir, tmp_path, emulator_args, adapter_args=(), frames=90, ada
     emulator.stdin.write("go\n")
     emulator.stdin.flush()
     emulator.wait(timeout=30)
-    time.sleep(0.5)
+    wait_until_quiet(out)
     adapter.send_signal(signal.SIGINT)
     _, err = adapter.communicate(timeout=20)
     poses = [json.loads(line) for line in out.read_text().splitlines()]

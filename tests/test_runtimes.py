@@ -62,7 +62,7 @@ def test_the_live_path_gives_the_offline_model_s_poses_frame_by_frame():
     from maghand.sim.simulator import Simulator
 
     rec = Simulator().session("paper", 30, seed=4)
-    live = LiveEstimator({"auto": RUNS[0]})
+    live = LiveEstimator({"auto": RUNS[0]}, estimator="net")  # the network path itself
     sequences = [k for k in range(30) if k not in (12, 13)]          # two frames lost on the link
     volts = rec.voltages.copy()
     volts[12:14] = volts[11]                                         # what the window holds over the gap

@@ -53,7 +53,7 @@ def test_the_adapter_gives_each_hand_the_pose_from_its_own_channels():
     sim = Simulator()
     right, left = sim.session("paper", 12, seed=31), sim.session("free", 12, seed=32)
     both = np.concatenate([right.voltages, left.voltages], axis=1)                      # (N, 14, 32)
-    live = LiveEstimator({"right": root / "paper", "left": root / "general"}, runtime="litert")
+    live = LiveEstimator({"right": root / "paper", "left": root / "general"}, runtime="litert", estimator="net")
     got = {"right": [], "left": []}
     for k, v in enumerate(both):
         records, _, _ = live.process(protocol.Frame(k, k * 33_333, protocol.FRAME_DEMODULATED, 14, voltages=v), k / 30)

@@ -135,7 +135,8 @@ class RefinedEstimator:
         max_iterations: most calls of the forward model per start (one per trial step, accepted or not).
         tolerance: decrease of the cost (chi-square, noise units) below which a start has converged.
         settle_above: reduced chi-square of the best joint fit above which both starts are settled through the
-            problem's structure (:meth:`_settle`) and fitted again.
+            problem's structure (:meth:`_settle`) and fitted again; during a streak of such frames, on the first
+            and then every ``settle_every``-th.
         converged_below, network_every: while the fit from the previous frames ends below ``converged_below``
             (reduced chi-square: at the noise floor), the network's start is fitted only on every
             ``network_every``-th frame; whenever tracking is worse, on every frame.
@@ -143,7 +144,8 @@ class RefinedEstimator:
 
     def __init__(self, model: ForwardModel, free_gains: bool = False, prior_deg: float = 30.0,
                  gain_prior: float = 0.3, max_iterations: int = 20, tolerance: float = 0.2,
-                 settle_above: float = 1.5, converged_below: float = 1.3, network_every: int = 8):
+                 settle_above: float = 1.5, converged_below: float = 1.3, network_every: int = 8,
+                 settle_every: int = 4):
         self.model = model
         self.free_gains = free_gains
         self.prior_deg = float(prior_deg)
@@ -153,6 +155,7 @@ class RefinedEstimator:
         self.settle_above = float(settle_above)
         self.converged_below = float(converged_below)
         self.network_every = max(int(network_every), 1)
+        self.settle_every = max(int(settle_every), 1)
         lo, hi = model.hand.joint_limits_deg.T
         self.lower = np.r_[PALM_LOWER_M, np.full(3, -np.inf), lo]
         self.upper = np.r_[PALM_UPPER_M, np.full(3, np.inf), hi]
@@ -164,6 +167,7 @@ class RefinedEstimator:
         """Forget the previous frames (a new session, or a gap in the stream)."""
         self._history: list[np.ndarray] = []
         self._frames = 0
+        self._lost_streak = 0
 
     # -- one start --------------------------------------------------------------------------------------------
 
@@ -384,7 +388,12 @@ class RefinedEstimator:
             total_iterations += iterations
             if best is None or cost < best[2]:
                 best = (name, pose, cost, chi2, hessian)
-        if best[3] / self.dof > self.settle_above:  # no start reached the noise floor: the structure first
+        lost = best[3] / self.dof > self.settle_above
+        self._lost_streak = self._lost_streak + 1 if lost else 0
+        # No start reached the noise floor: the structure first; during a long streak of such frames (metal near
+        # the hand, a hand the model cannot explain) only on every settle_every-th, so that a frame's cost stays
+        # bounded.
+        if lost and (self._lost_streak - 1) % self.settle_every == 0:
             for name, start in starts:
                 settled = self._settle(start, data, prior_centre, SETTLE_CALLS)
                 pose, cost, chi2, hessian, iterations = self._fit(settled, data, prior_centre)

@@ -1,46 +1,41 @@
-"""A live 3D view of the estimated hand over the coil array (matplotlib, about 10 redraws/s)."""
+"""A live 3D view of the estimated hand over the coil array (matplotlib, about 10 redraws/s).
+
+The view draws in a process of its own: a 3D redraw holds the interpreter for tens of milliseconds, and in a
+thread of the adapter's process it would take the interpreter lock from the tracking loop (which then fell
+behind the device). The adapter hands it the newest record through a one-slot queue and never waits for it.
+"""
 
 from __future__ import annotations
 
+import multiprocessing as mp
 import queue
 import threading
 
 
-def run_with_view(args, run) -> int:
-    """Run the adapter loop in a worker thread and draw its latest pose in the main thread."""
+def _view_loop(records, done) -> None:
+    """The viewer process: draw the newest record until the window closes or ``done`` is set."""
     import matplotlib.pyplot as plt
+    import numpy as np
 
+    from maghand.forward.hand import HandModel
     from maghand.layout import CoilArray
     from maghand.net.estimator import pose_vector
     from maghand.plots import draw_coil_array_3d, draw_skeleton_3d
-    from maghand.forward.hand import HandModel
 
-    latest: queue.Queue = queue.Queue(maxsize=1)
-
-    def on_pose(record):
-        if latest.full():
-            try:
-                latest.get_nowait()
-            except queue.Empty:
-                pass
-        latest.put_nowait(record)
-
-    stop = threading.Event()
-    result = {}
-    worker = threading.Thread(target=lambda: result.setdefault("rc", run(args, on_pose, stop)), daemon=True)
-    worker.start()
     fig = plt.figure(figsize=(6, 6))
     ax = fig.add_subplot(projection="3d")
     plt.show(block=False)
-    hand, layout = HandModel(), CoilArray()
+    layout = CoilArray()
     try:
-        while worker.is_alive() and plt.fignum_exists(fig.number):
+        while not done.is_set() and plt.fignum_exists(fig.number):
             try:
-                record = latest.get(timeout=0.1)
+                record = records.get(timeout=0.1)
             except queue.Empty:
                 plt.pause(0.01)
                 continue
             pose = pose_vector(record)
+            if not np.all(np.isfinite(pose)):
+                continue
             hand = HandModel(side=record.get("hand", "right"))
             ax.cla()
             draw_coil_array_3d(ax, layout)
@@ -50,6 +45,34 @@ def run_with_view(args, run) -> int:
             plt.pause(0.1)
     except KeyboardInterrupt:
         pass
-    stop.set()
-    worker.join(timeout=5)
-    return result.get("rc", 0)
+
+
+def run_with_view(args, run) -> int:
+    """Run the adapter loop here and draw its latest pose in a viewer process; closing the window stops both."""
+    context = mp.get_context("spawn")
+    records = context.Queue(maxsize=1)
+    done = context.Event()
+    viewer = context.Process(target=_view_loop, args=(records, done), daemon=True)
+    viewer.start()
+    stop = threading.Event()
+
+    def on_pose(record):
+        if not viewer.is_alive():  # the window was closed
+            stop.set()
+            return
+        try:
+            records.get_nowait()  # keep only the newest
+        except queue.Empty:
+            pass
+        try:
+            records.put_nowait(record)
+        except queue.Full:
+            pass
+
+    try:
+        return run(args, on_pose, stop)
+    finally:
+        done.set()
+        viewer.join(timeout=5)
+        if viewer.is_alive():
+            viewer.terminate()

@@ -233,6 +233,14 @@ class Simulator:
         return Recording(time, volts, pose, valid, pose_true=pose_true, attrs=attrs,
                          extras={"finger_angles_leap_raw_deg": leap_raw, **extras})
 
+    def forward_model(self, nominal_device: bool = False):
+        """The forward model (maghand.forward.ForwardModel) of this simulator's tracker, hand, unit and noise;
+        with ``nominal_device`` the nominal unit (what an estimator that knows no calibration assumes)."""
+        from maghand.forward.model import ForwardModel
+
+        return ForwardModel(self.tracker, self.hand, None if nominal_device else self.device,
+                            float(self.noise_std[0, 0]))
+
     def with_changes(self, **changes) -> "Simulator":
         """A simulator with some configuration fields replaced."""
         return Simulator(replace(self.config, **changes))
