@@ -1,8 +1,9 @@
 """End-to-end latency of the live path: emulator write -> adapter pose, on a real pseudo-terminal.
 
-    python benchmarks/bench_live.py [--model models/paper] [--seconds 8]
+    python benchmarks/bench_live.py [--model models/general] [--seconds 8] [--estimators refined net]
 
-For each adapter runtime (LiteRT, ONNX Runtime, TensorFlow), 30, 120 and
+For each estimator (refined: the network's pose fitted by the physics; net: the network with the field
+check), adapter runtime (LiteRT, ONNX Runtime, TensorFlow), 30, 120 and
 240 frames/s and both frame types, runs the emulator and the adapter as
 separate processes and prints p50 and p99 of (pose emission time - frame
 write time) from the emulator's host-monotonic device timestamps, the frames
@@ -13,6 +14,7 @@ frame. Each pose goes through both models (one call).
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import signal
 import sys
@@ -28,13 +30,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import cpu_model, process_cpu_s, start_emulator_and_adapter  # noqa: E402
 
 
-def one_run(model: Path, rate: int, frame_type: str, seconds: float, runtime: str) -> dict:
+def one_run(model: Path, rate: int, frame_type: str, seconds: float, runtime: str, estimator: str = "refined") -> dict:
     frames = int(rate * seconds)
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "poses.jsonl"
         emulator, adapter = start_emulator_and_adapter(
             ROOT, ["--session", "free", "--frames", str(frames), "--rate", str(rate), "--frame-type", frame_type],
-            model, out, ["--runtime", runtime])
+            model, out, ["--runtime", runtime, "--estimator", estimator])
         cpu_at_start = process_cpu_s(adapter.pid)
         emulator.stdin.write("go\n")
         emulator.stdin.flush()
@@ -52,24 +54,25 @@ def one_run(model: Path, rate: int, frame_type: str, seconds: float, runtime: st
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--model", type=Path, default=ROOT / "models" / "paper")
+    parser.add_argument("--model", type=Path, default=ROOT / "models" / "general")
     parser.add_argument("--seconds", type=float, default=8.0)
     parser.add_argument("--rates", type=int, nargs="+", default=[30, 120, 240], help="frames/s")
     parser.add_argument("--runtimes", nargs="+", default=["litert", "onnx", "tf"], help="adapter --runtime values")
+    parser.add_argument("--estimators", nargs="+", default=["refined", "net"], help="adapter --estimator values")
+    parser.add_argument("--frame-types", nargs="+", default=["demodulated", "raw"], choices=["demodulated", "raw"])
     args = parser.parse_args(argv)
     if not (args.model / "metadata.json").exists():
         print(f"{args.model}/metadata.json not found: train a run first")
         return 2
     cpu = cpu_model()
     print(f"model {args.model}; {args.seconds:.0f} s per setting; latency = pose emitted - frame written; {cpu}")
-    print(f"{'runtime':>8s} {'rate':>5s} {'type':>12s} {'sent':>6s} {'lost':>5s} {'p50 ms':>7s} {'p99 ms':>7s} "
-          f"{'CPU ms/frame':>12s}")
-    for runtime in args.runtimes:
-        for rate in args.rates:
-            for frame_type in ("demodulated", "raw"):
-                r = one_run(args.model, rate, frame_type, args.seconds, runtime)
-                print(f"{runtime:>8s} {rate:5d} {frame_type:>12s} {r['sent']:6d} {r['sent'] - r['poses']:5d} "
-                      f"{r['p50_ms']:7.2f} {r['p99_ms']:7.2f} {r['cpu_ms_per_frame']:12.2f}", flush=True)
+    print(f"{'estimator':>9s} {'runtime':>8s} {'rate':>5s} {'type':>12s} {'sent':>6s} {'lost':>5s} {'p50 ms':>7s} "
+          f"{'p99 ms':>7s} {'CPU ms/frame':>12s}")
+    for estimator, runtime, rate, frame_type in itertools.product(args.estimators, args.runtimes, args.rates,
+                                                                  args.frame_types):
+        r = one_run(args.model, rate, frame_type, args.seconds, runtime, estimator)
+        print(f"{estimator:>9s} {runtime:>8s} {rate:5d} {frame_type:>12s} {r['sent']:6d} {r['sent'] - r['poses']:5d} "
+              f"{r['p50_ms']:7.2f} {r['p99_ms']:7.2f} {r['cpu_ms_per_frame']:12.2f}", flush=True)
     return 0
 
 

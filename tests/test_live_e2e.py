@@ -49,6 +49,15 @@ def wait_until_quiet(out, quiet_s=1.0, limit_s=60.0):
         time.sleep(0.1)
 
 
+def wait_for_lines(path, count, limit_s=60.0):
+    """Wait until ``path`` holds ``count`` lines (or ``limit_s`` passes)."""
+    start = time.monotonic()
+    while time.monotonic() - start < limit_s:
+        if path.exists() and path.read_text().count("\n") >= count:
+            return
+        time.sleep(0.1)
+
+
 def run_link(model_dir, tmp_path, emulator_args, adapter_args=(), frames=90, adapter_models=None):
     emulator, port = start_emulator("--frames", str(frames), "--rate", "60", *emulator_args)
     out = tmp_path / "poses.jsonl"
@@ -160,6 +169,7 @@ def test_sigkill_after_an_idle_spell_loses_no_recorded_frame(quick_run, tmp_path
     emulator.stdin.write("go\n")
     emulator.stdin.flush()
     emulator.wait(timeout=30)
+    wait_for_lines(tmp_path / "poses.jsonl", 60)  # every frame estimated, however busy the machine is
     time.sleep(3.0)  # idle: no frames arrive
     adapter.send_signal(signal.SIGKILL)
     adapter.wait(timeout=10)

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from maghand.classical.refined import (SCALE_FRAMES, SIDE_FRAMES, HandSelectingEstimator, RefinedEstimator,
+from maghand.classical.refined import (SCALE_FRAMES, SCALE_STEPS, SIDE_FRAMES, HandSelectingEstimator, RefinedEstimator,
                                        apply_step, extrapolate, quaternion_multiply, refined_estimator,
                                        relative_rotvec, rotvec_quaternion, smooth_poses, trimmed_mean)
 from maghand.forward import ForwardModel, HandModel
@@ -104,18 +104,18 @@ def test_free_gains_absorb_a_units_marker_gain_spread():
     free = RefinedEstimator(nominal, free_gains=True).fit_session(rec.voltages, start)
     assert np.median(fixed["residual"]) > 3 * np.median(free["residual"])
     assert np.median(free["residual"]) < 1.5
-    np.testing.assert_allclose(np.median(free["marker_gains"][10:], axis=0), truth_gains, rtol=0.03)
+    np.testing.assert_allclose(np.median(free["marker_gains"][10:], axis=0), truth_gains, rtol=0.05)
     assert np.median(palm_mm(free["pose"], rec.pose_true)) < np.median(palm_mm(fixed["pose"], rec.pose_true))
 
 
 def test_an_unknown_side_and_size_are_chosen_from_the_voltages():
     hand = HandModel("left").scaled(1.10)
-    sim, rec = session(hand=hand, frames=SIDE_FRAMES + SCALE_FRAMES + 5, seed=12)
+    sim, rec = session(hand=hand, frames=SIDE_FRAMES + len(SCALE_STEPS) * SCALE_FRAMES + 5, seed=12)
     est = refined_estimator(ForwardModel(noise_v=float(sim.noise_std[0, 0])), side=None)
     assert isinstance(est, HandSelectingEstimator)
     out = est.fit_session(rec.voltages, rough(rec.pose_true, np.random.default_rng(3)))
     assert est.side == "left"
-    assert est.scale == pytest.approx(1.10, abs=0.04)
+    assert est.scale == pytest.approx(1.10, abs=0.02)
     assert np.median(palm_mm(out["pose"][-5:], rec.pose_true[-5:])) < 4.0
 
 

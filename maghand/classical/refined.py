@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from maghand.classical.lm import fit_pose
 from maghand.forward.hand import HandModel
 from maghand.forward.model import N_PARAMS, ForwardModel
 from maghand.pose import POSE_SIZE
@@ -179,90 +180,19 @@ class RefinedEstimator:
         w = (self.sigma / self.gain_prior) ** 2
         return np.clip((np.sum(unit * data, axis=1) + w) / (np.sum(unit * unit, axis=1) + w), 0.2, 5.0)
 
-    def _linearise(self, pose, data, prior_centre) -> tuple[np.ndarray, np.ndarray]:
-        """Residuals (R,) and their Jacobian (R, 31), all in noise units: the 224 data rows, the 25 finger-prior
-        rows and, with free gains, the 7 gain-prior rows (the gains' dependence on the pose included:
-        dg/dq = (y . dU - 2 g U . dU) / (U . U + w), variable projection)."""
-        unit, jac = self.model.jacobian(pose)
-        g = self._gains(unit, data)
-        rows = [(g[:, None] * unit - data).ravel() / self.sigma]
-        d_data = jac * g[:, None, None]
-        prior_jac = np.zeros((25, N_PARAMS))
-        prior_jac[:, 6:] = np.eye(25) / self.prior_deg
-        if self.free_gains:
-            w = (self.sigma / self.gain_prior) ** 2
-            d_gain = (np.einsum("mj,mjq->mq", data, jac) - 2 * g[:, None] * np.einsum("mj,mjq->mq", unit, jac)) \
-                / (np.sum(unit * unit, axis=1) + w)[:, None]
-            d_data = d_data + unit[:, :, None] * d_gain[:, None, :]
-        jacobians = [d_data.reshape(-1, N_PARAMS) / self.sigma, prior_jac]
-        rows.append((pose[7:] - prior_centre) / self.prior_deg)
-        if self.free_gains:
-            rows.append((g - 1) / self.gain_prior)
-            jacobians.append(d_gain / self.gain_prior)
-        return np.concatenate(rows), np.concatenate(jacobians)
-
-    def _at_bound(self, pose: np.ndarray, gradient: np.ndarray) -> np.ndarray:
-        """(31,) parameters at a bound (palm position, joint limits) whose descent direction points out of it."""
-        values = np.r_[pose[:3], np.zeros(3), pose[7:]]
-        return ((values <= self.lower + 1e-9) & (gradient > 0)) | ((values >= self.upper - 1e-9) & (gradient < 0))
-
     def _fit(self, start: np.ndarray, data: np.ndarray, prior_centre: np.ndarray, damping: float = WARM_DAMPING):
-        """Levenberg-Marquardt (Marquardt's diagonal scaling) from one start: each trial step costs one call of
-        the forward model, which gives the candidate's cost and, if it is accepted, its Jacobian."""
-        pose = start.copy()
-        pose[7:] = np.clip(pose[7:], self.lower[6:], self.upper[6:])
-        pose[:3] = np.clip(pose[:3], self.lower[:3], self.upper[:3])
-        resid, jac = self._linearise(pose, data, prior_centre)
-        cost = float(resid @ resid)
-        calls = 1
-        while calls < self.max_iterations:
-            hessian = jac.T @ jac
-            gradient = jac.T @ resid
-            frozen = self._at_bound(pose, gradient)
-            if frozen.any():  # projected Newton: a parameter at its bound that the step would push out stays put
-                hessian = hessian.copy()
-                hessian[frozen, :] = 0.0
-                hessian[:, frozen] = 0.0
-                hessian[frozen, frozen] = 1.0
-                gradient = np.where(frozen, 0.0, gradient)
-            diag = np.diag(hessian).copy()
-            diag[diag <= 0] = 1.0
-            try:
-                step = -np.linalg.solve(hessian + damping * np.diag(diag), gradient)
-            except np.linalg.LinAlgError:
-                damping *= 10
-                continue
-            if -(gradient @ step) - 0.5 * step @ hessian @ step < self.tolerance:
-                break  # even the linear model promises no decrease worth a call: converged
-            step *= min(1.0, MAX_STEP_M / max(float(np.sqrt(step[:3] @ step[:3])), 1e-12),
-                        MAX_STEP_DEG / max(float(np.max(np.abs(step[6:]))), 1e-12))
-            candidate = apply_step(pose, step, self.lower, self.upper)
-            new_resid, new_jac = self._linearise(candidate, data, prior_centre)
-            calls += 1
-            new_cost = float(new_resid @ new_resid)
-            if new_cost < cost:
-                decrease = cost - new_cost
-                pose, resid, jac, cost = candidate, new_resid, new_jac, new_cost
-                damping = max(damping / 3, 1e-7)
-                if decrease < self.tolerance:
-                    break
-            else:
-                damping *= 4
-                if damping > 1e8:
-                    break
-        chi2 = float(resid[:self.model.n_markers * self.model.n_coils] @ resid[:self.model.n_markers * self.model.n_coils])
-        hessian = jac.T @ jac
-        frozen = self._at_bound(pose, jac.T @ resid)
-        if frozen.any():  # a parameter held at its limit does not vary: the covariance is the free ones'
-            hessian[frozen, :] = 0.0
-            hessian[:, frozen] = 0.0
-            hessian[frozen, frozen] = 1e30
-        return pose, cost, chi2, hessian, calls
+        """Levenberg-Marquardt from one start (maghand.classical.lm.fit_pose, compiled): the pose, its cost, data
+        chi-square, Gauss-Newton Hessian and the forward-model calls spent."""
+        model = self.model
+        return fit_pose(np.ascontiguousarray(start, dtype=float), data, np.ascontiguousarray(prior_centre, dtype=float),
+                        self.lower, self.upper, self.sigma, self.prior_deg, self.free_gains, self.gain_prior,
+                        float(damping), self.max_iterations, self.tolerance, MAX_STEP_M, MAX_STEP_DEG,
+                        model._hand_arrays, model._loop_arrays, *model._gains)
 
     # -- a start far from the optimum: the structure first ----------------------------------------------------
 
     def _marker_residuals(self, pose, data):
-        """Per-marker noise-unit residuals (M, 32) and Jacobians (M, 32, 31) (gains as in :meth:`_linearise`)."""
+        """Per-marker noise-unit residuals (M, 32) and Jacobians (M, 32, 31) (gains as in maghand.classical.lm)."""
         unit, jac = self.model.jacobian(pose)
         g = self._gains(unit, data)
         return (g[:, None] * unit - data) / self.sigma, jac * (g[:, None, None] / self.sigma)
@@ -364,7 +294,7 @@ class RefinedEstimator:
     def step(self, volts: np.ndarray, network_pose: np.ndarray | None) -> RefinedFrame:
         """Refine one frame: voltages (M, 32) V (corrected for the unit where a profile is known) and the
         network's pose (32,) for the frame (None: only the previous frames' prediction)."""
-        data = np.asarray(volts, dtype=float).reshape(self.model.n_markers, self.model.n_coils)
+        data = np.ascontiguousarray(volts, dtype=float).reshape(self.model.n_markers, self.model.n_coils)
         starts = []
         if self._history:
             starts.append(("previous", extrapolate(self._history[-1],
@@ -466,14 +396,15 @@ def smooth_poses(poses: np.ndarray, lag: int) -> np.ndarray:
     return out
 
 
-#: Frames over which an unknown hand side is decided, then an unknown hand size; the first SELECT_SKIP of each
-#: phase are not scored (fits from the network's start are still converging there).
+#: Frames over which an unknown hand side is decided, then each stage of an unknown hand size; the first
+#: SELECT_SKIP of each phase are not scored (fits from the network's start are still converging there).
 SIDE_FRAMES = 12
 SCALE_FRAMES = 30
 SELECT_SKIP = 5
-#: Hand sizes tried when the user's is unknown (the documented range, 0.88-1.12 of the default hand): the score
-#: of each is interpolated by a parabola through the best and its neighbours.
-SCALE_GRID = (0.88, 1.0, 1.12)
+#: An unknown hand size (relative to the default hand; the documented range is 0.88-1.12) is found in stages:
+#: each fits the current estimate and the sizes one step either side, and moves the estimate to the vertex of
+#: the parabola through their scores; a 3 % size error costs as much as the noise, hence the fine stage.
+SCALE_STEPS = (0.12, 0.03)
 
 
 def trimmed_mean(values: np.ndarray, keep: float = 0.8) -> float:
@@ -482,21 +413,31 @@ def trimmed_mean(values: np.ndarray, keep: float = 0.8) -> float:
     return float(np.mean(values[:max(1, int(round(keep * len(values))))]))
 
 
+def parabola_vertex(x: np.ndarray, y: np.ndarray) -> float:
+    """The abscissa of the minimum of the parabola through three points, kept within them; the best point when
+    the three do not curve upward."""
+    a, b, _ = np.polyfit(x, y, 2)
+    if a <= 0:
+        return float(x[int(np.argmin(y))])
+    return float(np.clip(-b / (2 * a), x[0], x[-1]))
+
+
 class HandSelectingEstimator:
     """A refined estimator for a hand whose side and/or size are unknown.
 
     Hypotheses are fitted side by side, frame by frame, and scored by the trimmed mean of their reduced
     chi-square: first the two sides at the default size (SIDE_FRAMES frames; a mirrored hand cannot explain
-    the voltages, so this is quick), then that side at each size of ``scales`` (SCALE_FRAMES frames), the size
-    taken at the vertex of a parabola through the best score and its neighbours. Until a choice is made each
-    frame reports the best hypothesis so far. ``side`` and ``scale`` say what was chosen (None while undecided);
-    a reset (a new session, a restarted window) decides again.
+    the voltages, so this is quick), then, for each step of SCALE_STEPS, the size estimate and one step either
+    side (SCALE_FRAMES frames each), the estimate moved to the vertex of the parabola through their scores.
+    Until a choice is made each frame reports the best hypothesis so far. ``side`` and ``scale`` say what was
+    chosen (None while undecided); a reset (a new session, a restarted window) decides again.
     """
 
-    def __init__(self, model: ForwardModel, sides=("right", "left"), scales=SCALE_GRID, **settings):
+    def __init__(self, model: ForwardModel, sides=("right", "left"), hand_scale: float | None = None,
+                 **settings):
         self.base = model
         self.sides = tuple(sides)
-        self.scales = tuple(sorted(scales))
+        self.fixed_scale = hand_scale
         self.settings = settings
         self.reset()
 
@@ -510,15 +451,17 @@ class HandSelectingEstimator:
 
     def reset(self) -> None:
         self.side = self.sides[0] if len(self.sides) == 1 else None
-        self.scale = self.scales[0] if len(self.scales) == 1 else None
+        self.scale = self.fixed_scale
+        self._estimate = 1.0 if self.fixed_scale is None else self.fixed_scale
+        self._stage = 0
         self._start_phase()
 
     def _start_phase(self) -> None:
         if self.side is None:
-            default = min(self.scales, key=lambda v: abs(v - 1.0))
-            keys = [(side, default) for side in self.sides]
+            keys = [(side, self._estimate) for side in self.sides]
         elif self.scale is None:
-            keys = [(self.side, scale) for scale in self.scales]
+            step = SCALE_STEPS[self._stage]
+            keys = [(self.side, self._estimate + d) for d in (-step, 0.0, step)]
         else:
             keys = [(self.side, self.scale)]
         self.hypotheses = {key: self._estimator(*key) for key in keys}
@@ -556,14 +499,11 @@ class HandSelectingEstimator:
         if self.side is None:
             self.side = best[0]
         else:
-            scale = best[1]
-            k = self.scales.index(scale)
-            if 0 < k < len(self.scales) - 1:  # the vertex of the parabola through three sizes
-                x = np.array(self.scales[k - 1:k + 2])
-                a, b, _ = np.polyfit(x, [scores[(self.side, v)] for v in x], 2)
-                if a > 0:
-                    scale = float(np.clip(-b / (2 * a), x[0], x[2]))
-            self.scale = scale
+            sizes = np.array(sorted(scale for _, scale in scores))
+            self._estimate = parabola_vertex(sizes, np.array([scores[(self.side, v)] for v in sizes]))
+            self._stage += 1
+            if self._stage == len(SCALE_STEPS):
+                self.scale = self._estimate
         self._start_phase()
         for estimator in self.hypotheses.values():  # the new phase starts from the best hypothesis's track
             estimator._history = list(carried._history)
@@ -580,5 +520,4 @@ def refined_estimator(model: ForwardModel, side: str | None, hand_scale: float |
         return RefinedEstimator(model.with_hand(HandModel(
             side, fingertip_mounting=model.hand.fingertip_mounting).scaled(hand_scale)), **settings)
     sides = (side,) if side in ("right", "left") else ("right", "left")
-    scales = SCALE_GRID if hand_scale is None else (float(hand_scale),)
-    return HandSelectingEstimator(model, sides, scales, **settings)
+    return HandSelectingEstimator(model, sides, hand_scale, **settings)

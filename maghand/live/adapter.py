@@ -362,6 +362,8 @@ def run(args, on_pose=None, stop_event=None) -> int:
         except (serial.SerialException, OSError) as err:
             log.info(f"device vanished ({err}); waiting for it to come back")
             link.close()
+            if recorder is not None:
+                recorder.flush()  # everything that arrived is on disk before an indefinite wait
             for hand in live.hands:
                 hand.reset()
             if not link.open(done):
@@ -386,6 +388,7 @@ def run(args, on_pose=None, stop_event=None) -> int:
             if recorder is not None:
                 recorder.append(time=increasing(arrival - session_start), voltages=volts, pose=np.full(32, np.nan), valid=False, estimate=estimate,
                                 device_time_s=frame.device_time_us * 1e-6, sequence=frame.sequence)
+                recorder.flush_if_due()  # a long chunk of frames is flushed as it goes, not only after it
         if args.status and time.monotonic() - last_status > args.status:
             log.info(f"{json.dumps(live.counters.as_dict())}")
             last_status = time.monotonic()
