@@ -104,7 +104,9 @@ def test_free_gains_absorb_a_units_marker_gain_spread():
     free = RefinedEstimator(nominal, free_gains=True).fit_session(rec.voltages, start)
     assert np.median(fixed["residual"]) > 3 * np.median(free["residual"])
     assert np.median(free["residual"]) < 1.5
-    np.testing.assert_allclose(np.median(free["marker_gains"][10:], axis=0), truth_gains, rtol=0.05)
+    fitted = np.median(free["marker_gains"][10:], axis=0)
+    np.testing.assert_allclose(fitted[:5], truth_gains[:5], rtol=0.04)  # fingertips: each its own marker's scale
+    np.testing.assert_allclose(fitted[5:], truth_gains[5:], rtol=0.08)  # the palm's two trade with its pose
     assert np.median(palm_mm(free["pose"], rec.pose_true)) < np.median(palm_mm(fixed["pose"], rec.pose_true))
 
 

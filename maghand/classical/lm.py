@@ -57,23 +57,35 @@ def _apply_step(pose, step, lower, upper):
 
 
 @njit(cache=True)
-def _linearise(pose, data, prior_centre, sigma, prior_deg, free_gains, gain_prior, hand, loops, omega_gain,
-               coil_gains):
-    """Residuals (R,) and Jacobian (R, 31) in noise units, and the data chi-square, at one pose."""
+def _normal_equations(pose, data, prior_centre, sigma, prior_deg, free_gains, gain_prior, hand, loops, omega_gain,
+                      coil_gains):
+    """At one pose: the cost (sum of squared noise-unit residuals), the data chi-square, and the Gauss-Newton
+    Hessian (31, 31) and gradient (31,) of half the cost. Built from the Jacobian's structure: a marker's rows
+    depend only on the palm's 6 parameters and its own finger's 5 (11 columns instead of 31)."""
     rest, bases, bones, mirror, finger, segment, offset, axis = hand
     centres, radii, currents, channel = loops
     unit, jac = frame_voltages(pose, rest, bases, bones, mirror, finger, segment, offset, axis, centres, radii,
                                currents, channel, omega_gain, coil_gains, True)
     n_markers, n_coils = unit.shape
-    n_data = n_markers * n_coils
-    n_rows = n_data + 25 + (n_markers if free_gains else 0)
-    resid = np.zeros(n_rows)
-    rows = np.zeros((n_rows, N_PARAMS))
+    hessian = np.zeros((N_PARAMS, N_PARAMS))
+    gradient = np.zeros(N_PARAMS)
     w = (sigma / gain_prior) ** 2
     chi2 = 0.0
+    cost = 0.0
+    columns = np.empty(11, dtype=np.int64)
+    row = np.empty(11)
+    d_gain = np.empty(11)
     for i in range(n_markers):
+        n_cols = 6
+        for c in range(6):
+            columns[c] = c
+        if finger[i] >= 0:
+            for c in range(5):
+                columns[6 + c] = 6 + 5 * finger[i] + c
+            n_cols = 11
         g = 1.0
-        d_gain = np.zeros(N_PARAMS)
+        for c in range(n_cols):
+            d_gain[c] = 0.0
         if free_gains:
             uy, uu = 0.0, 0.0
             for j in range(n_coils):
@@ -81,25 +93,36 @@ def _linearise(pose, data, prior_centre, sigma, prior_deg, free_gains, gain_prio
                 uu += unit[i, j] * unit[i, j]
             g = (uy + w) / (uu + w)
             if GAIN_LIMITS[0] < g < GAIN_LIMITS[1]:  # the clipped gain does not move with the pose
-                for q in range(N_PARAMS):
+                for c in range(n_cols):
                     acc = 0.0
                     for j in range(n_coils):
-                        acc += (data[i, j] - 2.0 * g * unit[i, j]) * jac[i, j, q]
-                    d_gain[q] = acc / (uu + w)
+                        acc += (data[i, j] - 2.0 * g * unit[i, j]) * jac[i, j, columns[c]]
+                    d_gain[c] = acc / (uu + w)
             g = min(max(g, GAIN_LIMITS[0]), GAIN_LIMITS[1])
-            resid[n_data + 25 + i] = (g - 1.0) / gain_prior
-            for q in range(N_PARAMS):
-                rows[n_data + 25 + i, q] = d_gain[q] / gain_prior
+            r = (g - 1.0) / gain_prior  # the gain's prior row
+            cost += r * r
+            for a in range(n_cols):
+                gradient[columns[a]] += r * d_gain[a] / gain_prior
+                for b in range(n_cols):
+                    hessian[columns[a], columns[b]] += d_gain[a] * d_gain[b] / (gain_prior * gain_prior)
         for j in range(n_coils):
             r = (g * unit[i, j] - data[i, j]) / sigma
-            resid[i * n_coils + j] = r
             chi2 += r * r
-            for q in range(N_PARAMS):
-                rows[i * n_coils + j, q] = (g * jac[i, j, q] + unit[i, j] * d_gain[q]) / sigma
+            for c in range(n_cols):
+                row[c] = (g * jac[i, j, columns[c]] + unit[i, j] * d_gain[c]) / sigma
+            for a in range(n_cols):
+                gradient[columns[a]] += r * row[a]
+                for b in range(a, n_cols):
+                    hessian[columns[a], columns[b]] += row[a] * row[b]
+    for a in range(N_PARAMS):  # the data part was accumulated in the upper triangle
+        for b in range(a + 1, N_PARAMS):
+            hessian[b, a] = hessian[a, b]
     for k in range(25):
-        resid[n_data + k] = (pose[7 + k] - prior_centre[k]) / prior_deg
-        rows[n_data + k, 6 + k] = 1.0 / prior_deg
-    return resid, rows, chi2
+        r = (pose[7 + k] - prior_centre[k]) / prior_deg
+        cost += r * r
+        gradient[6 + k] += r / prior_deg
+        hessian[6 + k, 6 + k] += 1.0 / (prior_deg * prior_deg)
+    return cost + chi2, chi2, hessian, gradient
 
 
 @njit(cache=True)
@@ -126,25 +149,25 @@ def fit_pose(start, data, prior_centre, lower, upper, sigma, prior_deg, free_gai
         pose[i] = min(max(pose[i], lower[i]), upper[i])
     for i in range(25):
         pose[7 + i] = min(max(pose[7 + i], lower[6 + i]), upper[6 + i])
-    resid, jac, chi2 = _linearise(pose, data, prior_centre, sigma, prior_deg, free_gains, gain_prior, hand, loops,
-                                  omega_gain, coil_gains)
-    cost = np.dot(resid, resid)
+    cost, chi2, hessian, gradient = _normal_equations(pose, data, prior_centre, sigma, prior_deg, free_gains,
+                                                      gain_prior, hand, loops, omega_gain, coil_gains)
     calls = 1
     while calls < max_calls:
-        hessian = jac.T @ jac
-        gradient = jac.T @ resid
         frozen = _frozen(pose, gradient, lower, upper)
+        held = hessian.copy()
+        step_gradient = gradient.copy()
         for q in range(N_PARAMS):
             if frozen[q]:  # projected Newton: held for this step
-                hessian[q, :] = 0.0
-                hessian[:, q] = 0.0
-                hessian[q, q] = 1.0
-                gradient[q] = 0.0
-        damped = hessian.copy()
+                held[q, :] = 0.0
+                held[:, q] = 0.0
+                held[q, q] = 1.0
+                step_gradient[q] = 0.0
+        damped = held.copy()
         for q in range(N_PARAMS):
-            damped[q, q] += damping * (hessian[q, q] if hessian[q, q] > 0 else 1.0)
-        step = -np.linalg.solve(damped, gradient)
-        if -np.dot(gradient, step) - 0.5 * np.dot(step, hessian @ step) < tolerance:
+            damped[q, q] += damping * (held[q, q] if held[q, q] > 0 else 1.0)
+        step = -np.linalg.solve(damped, step_gradient)
+        # the linear model's decrease of the cost: -2 g.s - s.H.s (cost = |r|^2, g and H of half of it)
+        if -2.0 * np.dot(step_gradient, step) - np.dot(step, held @ step) < tolerance:
             break  # even the linear model promises no decrease worth a call: converged
         palm = math.sqrt(step[0] * step[0] + step[1] * step[1] + step[2] * step[2])
         largest = 0.0
@@ -152,13 +175,13 @@ def fit_pose(start, data, prior_centre, lower, upper, sigma, prior_deg, free_gai
             largest = max(largest, abs(step[q]))
         scale = min(1.0, max_step_m / max(palm, 1e-12), max_step_deg / max(largest, 1e-12))
         candidate = _apply_step(pose, step * scale, lower, upper)
-        new_resid, new_jac, new_chi2 = _linearise(candidate, data, prior_centre, sigma, prior_deg, free_gains,
-                                                  gain_prior, hand, loops, omega_gain, coil_gains)
+        new_cost, new_chi2, new_hessian, new_gradient = _normal_equations(
+            candidate, data, prior_centre, sigma, prior_deg, free_gains, gain_prior, hand, loops, omega_gain,
+            coil_gains)
         calls += 1
-        new_cost = np.dot(new_resid, new_resid)
         if new_cost < cost:
             decrease = cost - new_cost
-            pose, resid, jac, cost, chi2 = candidate, new_resid, new_jac, new_cost, new_chi2
+            pose, cost, chi2, hessian, gradient = candidate, new_cost, new_chi2, new_hessian, new_gradient
             damping = max(damping / 3.0, 1e-7)
             if decrease < tolerance:
                 break
@@ -166,8 +189,8 @@ def fit_pose(start, data, prior_centre, lower, upper, sigma, prior_deg, free_gai
             damping *= 4.0
             if damping > 1e8:
                 break
-    hessian = jac.T @ jac
-    frozen = _frozen(pose, jac.T @ resid, lower, upper)
+    frozen = _frozen(pose, gradient, lower, upper)
+    hessian = hessian.copy()
     for q in range(N_PARAMS):
         if frozen[q]:  # held at its limit: it does not vary, the covariance is the free parameters'
             hessian[q, :] = 0.0

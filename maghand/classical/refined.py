@@ -144,7 +144,7 @@ class RefinedEstimator:
     """
 
     def __init__(self, model: ForwardModel, free_gains: bool = False, prior_deg: float = 30.0,
-                 gain_prior: float = 0.3, max_iterations: int = 20, tolerance: float = 0.2,
+                 gain_prior: float = 0.3, max_iterations: int = 20, tolerance: float = 0.5,
                  settle_above: float = 1.5, converged_below: float = 1.3, network_every: int = 8,
                  settle_every: int = 4):
         self.model = model
@@ -291,9 +291,11 @@ class RefinedEstimator:
 
     # -- frames -----------------------------------------------------------------------------------------------
 
-    def step(self, volts: np.ndarray, network_pose: np.ndarray | None) -> RefinedFrame:
+    def step(self, volts: np.ndarray, network_pose: np.ndarray | None, time_s: float | None = None
+             ) -> RefinedFrame:
         """Refine one frame: voltages (M, 32) V (corrected for the unit where a profile is known) and the
-        network's pose (32,) for the frame (None: only the previous frames' prediction)."""
+        network's pose (32,) for the frame (None: only the previous frames' prediction); ``time_s`` (the
+        device clock, s) is not needed by a single hypothesis."""
         data = np.ascontiguousarray(volts, dtype=float).reshape(self.model.n_markers, self.model.n_coils)
         starts = []
         if self._history:
@@ -324,7 +326,7 @@ class RefinedEstimator:
         # the hand, a hand the model cannot explain) only on every settle_every-th, so that a frame's cost stays
         # bounded.
         if lost and (self._lost_streak - 1) % self.settle_every == 0:
-            for name, start in starts:
+            for name, start in starts[-1:]:  # from the network's pose where there is one: the track is lost
                 settled = self._settle(start, data, prior_centre, SETTLE_CALLS)
                 pose, cost, chi2, hessian, iterations = self._fit(settled, data, prior_centre)
                 total_iterations += iterations + 2 * SETTLE_CALLS
@@ -332,8 +334,7 @@ class RefinedEstimator:
                     best = (name, pose, cost, chi2, hessian)
         name, pose, cost, chi2, hessian = best
         self._history = (self._history + [pose])[-2:]
-        unit = self.model.voltages(pose)[0]
-        gains = self._gains(unit, data)
+        gains = self._gains(self.model.voltages(pose)[0], data) if self.free_gains else np.ones(self.model.n_markers)
         return RefinedFrame(pose=pose, residual=chi2 / self.dof, position_std_m=self._position_std(hessian),
                             marker_gains=gains, start=name, iterations=total_iterations)
 
@@ -405,6 +406,8 @@ SELECT_SKIP = 5
 #: each fits the current estimate and the sizes one step either side, and moves the estimate to the vertex of
 #: the parabola through their scores; a 3 % size error costs as much as the noise, hence the fine stage.
 SCALE_STEPS = (0.12, 0.03)
+#: Device-clock interval (s) between the frames on which every hypothesis is fitted (30 frames/s).
+SELECT_INTERVAL_S = 1 / 30 - 1e-3
 
 
 def trimmed_mean(values: np.ndarray, keep: float = 0.8) -> float:
@@ -467,6 +470,7 @@ class HandSelectingEstimator:
         self.hypotheses = {key: self._estimator(*key) for key in keys}
         self._residuals = {key: [] for key in keys}
         self._frames = 0
+        self._last_full: float | None = None
 
     def _scores(self) -> dict:
         return {key: trimmed_mean(r[SELECT_SKIP:] if len(r) > SELECT_SKIP else r) if r else np.inf
@@ -481,9 +485,17 @@ class HandSelectingEstimator:
     def current_side(self) -> str:
         return self.side or self._current().model.side
 
-    def step(self, volts: np.ndarray, network_pose: np.ndarray | None) -> RefinedFrame:
+    def step(self, volts: np.ndarray, network_pose: np.ndarray | None, time_s: float | None = None
+             ) -> RefinedFrame:
+        """One frame; ``time_s`` (the device's clock, s) rations the comparison at high frame rates: all
+        hypotheses are fitted on frames at least SELECT_INTERVAL_S apart, only the best one in between (so a
+        240 frames/s stream costs no more per second than a 30 frames/s one). Without it, every frame."""
         if len(self.hypotheses) == 1:
             return self._current().step(volts, network_pose)
+        if time_s is not None and self._last_full is not None and time_s - self._last_full < SELECT_INTERVAL_S \
+                and time_s >= self._last_full:
+            return self._current().step(volts, network_pose)
+        self._last_full = time_s
         frames = {key: est.step(volts, network_pose) for key, est in self.hypotheses.items()}
         for key, frame in frames.items():
             self._residuals[key].append(frame.residual)

@@ -228,37 +228,62 @@ def hand_markers(pose, rest, bases, bones, mirror_x, site_finger, site_segment, 
     axis = np.empty((n_markers, 3))
     d_pos = np.zeros((n_markers, 3, N_PARAMS))
     d_axis = np.zeros((n_markers, 3, N_PARAMS))
-    mirror = np.array([mirror_x, 1.0, 1.0])
-    for i in range(n_markers):
+    p_local = np.empty(3)
+    n_local = np.empty(3)
+    for i in range(n_markers):  # written out with scalars: the temporaries of small-array code cost more here
         f = site_finger[i]
-        local_d_pos = np.zeros((3, 25))
-        local_d_axis = np.zeros((3, 25))
         if f < 0:
-            p_local = site_offset[i].copy()
-            n_local = site_axis[i].copy()
+            for c in range(3):
+                p_local[c] = site_offset[i, c]
+                n_local[c] = site_axis[i, c]
         else:
             s = site_segment[i]
-            p_local = seg_origin[f, s] + _mv(seg_rot[f, s], site_offset[i])
-            n_local = _mv(seg_rot[f, s], site_axis[i])
-            for j in range(5):
-                if j >= 3 and s < j - 2:  # a distal joint moves only the segments beyond it
-                    continue
-                w = axes_w[f, j]
-                local_d_pos[:, 5 * f + j] = _cross(w, p_local - centre_of[f, j]) * DEG
-                local_d_axis[:, 5 * f + j] = _cross(w, n_local) * DEG
-        p_arr = _mv(palm, p_local * mirror)
-        n_arr = _mv(palm, n_local * mirror)
-        pos[i] = t + p_arr
-        axis[i] = n_arr
+            rot = seg_rot[f, s]
+            for c in range(3):
+                p_local[c] = seg_origin[f, s, c] + rot[c, 0] * site_offset[i, 0] + rot[c, 1] * site_offset[i, 1] \
+                    + rot[c, 2] * site_offset[i, 2]
+                n_local[c] = rot[c, 0] * site_axis[i, 0] + rot[c, 1] * site_axis[i, 1] + rot[c, 2] * site_axis[i, 2]
+        # mirrored into the palm frame, then turned into the array frame
+        mx, my, mz = mirror_x * p_local[0], p_local[1], p_local[2]
+        ax_, ay_, az_ = mirror_x * n_local[0], n_local[1], n_local[2]
+        px = palm[0, 0] * mx + palm[0, 1] * my + palm[0, 2] * mz
+        py = palm[1, 0] * mx + palm[1, 1] * my + palm[1, 2] * mz
+        pz = palm[2, 0] * mx + palm[2, 1] * my + palm[2, 2] * mz
+        nx = palm[0, 0] * ax_ + palm[0, 1] * ay_ + palm[0, 2] * az_
+        ny = palm[1, 0] * ax_ + palm[1, 1] * ay_ + palm[1, 2] * az_
+        nz = palm[2, 0] * ax_ + palm[2, 1] * ay_ + palm[2, 2] * az_
+        pos[i, 0], pos[i, 1], pos[i, 2] = t[0] + px, t[1] + py, t[2] + pz
+        axis[i, 0], axis[i, 1], axis[i, 2] = nx, ny, nz
         for c in range(3):
             d_pos[i, c, c] = 1.0
-            e = np.zeros(3)
-            e[c] = 1.0
-            d_pos[i, :, 3 + c] = _cross(e, p_arr)
-            d_axis[i, :, 3 + c] = _cross(e, n_arr)
-        for j in range(25):
-            d_pos[i, :, 6 + j] = _mv(palm, local_d_pos[:, j] * mirror)
-            d_axis[i, :, 6 + j] = _mv(palm, local_d_axis[:, j] * mirror)
+        # a left rotation vector e_k turns a point p about the palm position: e_k x p
+        d_pos[i, 1, 3], d_pos[i, 2, 3] = -pz, py
+        d_pos[i, 0, 4], d_pos[i, 2, 4] = pz, -px
+        d_pos[i, 0, 5], d_pos[i, 1, 5] = -py, px
+        d_axis[i, 1, 3], d_axis[i, 2, 3] = -nz, ny
+        d_axis[i, 0, 4], d_axis[i, 2, 4] = nz, -nx
+        d_axis[i, 0, 5], d_axis[i, 1, 5] = -ny, nx
+        if f < 0:
+            continue
+        s = site_segment[i]
+        for j in range(5):
+            if j >= 3 and s < j - 2:  # a distal joint moves only the segments beyond it
+                continue
+            w = axes_w[f, j]
+            rx = p_local[0] - centre_of[f, j, 0]
+            ry = p_local[1] - centre_of[f, j, 1]
+            rz = p_local[2] - centre_of[f, j, 2]
+            # w x r and w x n in the (right-hand) palm frame, per degree, then mirrored and turned
+            lx = (w[1] * rz - w[2] * ry) * DEG * mirror_x
+            ly = (w[2] * rx - w[0] * rz) * DEG
+            lz = (w[0] * ry - w[1] * rx) * DEG
+            kx = (w[1] * n_local[2] - w[2] * n_local[1]) * DEG * mirror_x
+            ky = (w[2] * n_local[0] - w[0] * n_local[2]) * DEG
+            kz = (w[0] * n_local[1] - w[1] * n_local[0]) * DEG
+            q = 6 + 5 * f + j
+            for c in range(3):
+                d_pos[i, c, q] = palm[c, 0] * lx + palm[c, 1] * ly + palm[c, 2] * lz
+                d_axis[i, c, q] = palm[c, 0] * kx + palm[c, 1] * ky + palm[c, 2] * kz
     return pos, axis, d_pos, d_axis
 
 

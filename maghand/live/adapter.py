@@ -128,13 +128,14 @@ class HandEstimator:
             self.reset_tracking()
         return self.runtime.pose(window), gap
 
-    def refine(self, volts: np.ndarray, pose: np.ndarray) -> tuple[np.ndarray, float | None, float | None]:
+    def refine(self, volts: np.ndarray, pose: np.ndarray, device_time_s: float | None = None
+               ) -> tuple[np.ndarray, float | None, float | None]:
         """The pose (32,) to emit, its residual (reduced chi-square, noise units) and palm position standard
         deviation (m; None with the network alone): the refined fit from the network's pose, or the network's
         pose and the field check's score."""
         if self.refined is None:
             return pose.copy(), self.field_residual(volts, pose), None
-        frame = self.refined.step(volts[self.channels], pose)
+        frame = self.refined.step(volts[self.channels], pose, device_time_s)
         if not (np.isfinite(frame.residual) and np.all(np.isfinite(frame.pose))):
             self.refined.reset()  # a degenerate fit: the network's pose now, a fresh start next frame
             return pose.copy(), None, None
@@ -263,7 +264,7 @@ class LiveEstimator:
             residual = position_std = None
             pose = net_pose.copy()
             if not warnings:  # no field to fit or check without a signal and a believable start
-                pose, residual, position_std = hand.refine(model_input, net_pose)
+                pose, residual, position_std = hand.refine(model_input, net_pose, device_time_us * 1e-6)
                 warnings = output_warnings(pose)
             estimates.append(pose)
             if residual is not None and residual > hand.threshold:
