@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import sys
 
-import numpy as np
 from _common import cpu_model, median_time
 
 from maghand.classical.posefit import central_jacobian, params_to_pose, pose_to_params

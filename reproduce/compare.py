@@ -174,7 +174,7 @@ def main(argv=None) -> int:
         plots.plot_comparison_cdfs(main_curves, MEASURES, SCALE, args.out / "cdf.png")
     if args.classical_frames:
         x, z = np.linspace(-0.15, 0.15, 61), np.linspace(0.02, 0.25, 47)
-        plots.plot_bound_map(x, z, marker_bound_map(x, z, marker=3, sim=simulator_from_config(config)),
+        plots.plot_bound_map(x, z, marker_bound_map(x, z, marker=3, model=simulator_from_config(config)),
                              args.out / "crlb_map.png")
     (args.out / "README.md").write_text(readme(report))
     log.info(f"wrote {args.out}/")

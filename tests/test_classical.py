@@ -77,7 +77,7 @@ def test_bound_scales_with_noise_and_grows_with_height(sim):
     far, _ = marker_bound((0, 0, 0.15), (0, 0, 1))
     assert far > 10 * near
     noisier = Simulator(SimulatorConfig(snr_db=34.0))  # noise x 2
-    doubled, axis_doubled = marker_bound((0, 0, 0.1), (0, 0, 1), sim=noisier)
+    doubled, axis_doubled = marker_bound((0, 0, 0.1), (0, 0, 1), model=noisier)
     base, axis_base = marker_bound((0, 0, 0.1), (0, 0, 1))
     assert doubled / base == pytest.approx(10 ** (6 / 20), rel=1e-6)
     assert axis_doubled / axis_base == pytest.approx(10 ** (6 / 20), rel=1e-6)

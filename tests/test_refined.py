@@ -101,7 +101,7 @@ def test_free_gains_absorb_a_units_marker_gain_spread():
     start = rough(rec.pose_true, np.random.default_rng(2), 0.003, 2.0, 5.0)
     nominal = ForwardModel(hand=sim.hand, noise_v=float(sim.noise_std[0, 0]))
     fixed = RefinedEstimator(nominal).fit_session(rec.voltages, start)
-    free = RefinedEstimator(nominal, free_gains=True).fit_session(rec.voltages, start)
+    free = RefinedEstimator(nominal, free_gains=True, gain_prior=0.3).fit_session(rec.voltages, start)  # a loose prior
     assert np.median(fixed["residual"]) > 3 * np.median(free["residual"])
     assert np.median(free["residual"]) < 1.5
     fitted = np.median(free["marker_gains"][10:], axis=0)
@@ -191,3 +191,47 @@ def test_a_calibrated_profile_corrects_frames_for_the_nominal_model():
     out = est.fit_session(corrected, rough(rec.pose_true, np.random.default_rng(8), 0.003, 2.0, 5.0))
     assert np.median(out["residual"]) < 1.6
     assert isinstance(profile, DeviceProfile)
+
+
+@pytest.mark.parametrize("free_gains", [False, True])
+def test_the_compiled_normal_equations_are_the_costs_derivatives(free_gains):
+    """cost, chi-square, gradient and Gauss-Newton Hessian of maghand.classical.lm against a numpy computation of
+    the cost (variable-projection gains included) and its central differences in the fit parameters."""
+    from maghand.classical.lm import _normal_equations
+    from maghand.classical.posefit import params_to_pose, pose_to_params
+
+    sim, rec = session(device=DeviceSpread(marker_gain_std=0.1), device_seed=2, frames=2)
+    model = ForwardModel(hand=sim.hand, noise_v=float(sim.noise_std[0, 0]))
+    pose = rec.pose_true[1].copy()
+    pose[0] += 0.0005  # near the optimum: every marker's best gain within the compiled code's clip (0.2-5)
+    pose[7:] += np.linspace(-1, 1, 25)
+    data = np.ascontiguousarray(rec.voltages[1], dtype=float)
+    centre = pose[7:] + np.linspace(3, -3, 25)
+    sigma, prior_deg, gain_prior = model.noise_v, 30.0, 0.3
+
+    def numpy_cost(p):
+        unit = model.reference_voltages(p)[0]
+        if free_gains:
+            w = (sigma / gain_prior) ** 2
+            g = (np.sum(unit * data, 1) + w) / (np.sum(unit * unit, 1) + w)
+        else:
+            g = np.ones(7)
+        chi2 = np.sum((g[:, None] * unit - data) ** 2) / sigma ** 2
+        prior = np.sum(((p[7:] - centre) / prior_deg) ** 2) + (np.sum(((g - 1) / gain_prior) ** 2) if free_gains else 0)
+        return chi2 + prior, chi2
+
+    cost, chi2, hessian, gradient = _normal_equations(pose, data, centre, sigma, prior_deg, free_gains, gain_prior,
+                                                      model._hand_arrays, model._loop_arrays, *model._gains)
+    expected_cost, expected_chi2 = numpy_cost(pose)
+    assert cost == pytest.approx(expected_cost, rel=1e-9) and chi2 == pytest.approx(expected_chi2, rel=1e-9)
+    params, reference = pose_to_params(pose)
+    steps = np.r_[np.full(6, 1e-7), np.full(25, 1e-4)]
+    numeric = np.empty(31)
+    for q in range(31):
+        shift = np.zeros(31)
+        shift[q] = steps[q]
+        numeric[q] = (numpy_cost(params_to_pose(params + shift, reference)[0])[0]
+                      - numpy_cost(params_to_pose(params - shift, reference)[0])[0]) / (4 * steps[q])
+    np.testing.assert_allclose(gradient, numeric, rtol=1e-4, atol=1e-6 * np.abs(numeric).max())
+    assert np.allclose(hessian, hessian.T) and np.all(np.linalg.eigvalsh(hessian) > 0)
+

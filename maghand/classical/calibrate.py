@@ -23,7 +23,7 @@ import numpy as np
 
 from maghand.io.recording import Recording
 from maghand.forward.device import DeviceProfile
-from maghand.sim.simulator import Simulator
+from maghand.forward.model import forward_of
 
 log = logging.getLogger(__name__)
 
@@ -83,15 +83,16 @@ def factor_gains(slope: np.ndarray, slope_se: np.ndarray) -> tuple[np.ndarray, n
     return marker, coil, marker * se[:m], coil * se[m:]
 
 
-def calibrate(rec: Recording, sim: Simulator | None = None, source: str = "<recording>") -> tuple[DeviceProfile, dict]:
+def calibrate(rec: Recording, model=None, source: str = "<recording>") -> tuple[DeviceProfile, dict]:
     """Fit a device profile to a recording with ground truth; returns it and a fit report (JSON-ready).
 
     Raises CalibrationError for a recording that cannot do it: too few valid
-    frames, or a hand that hardly moved (see MIN_FRAMES, MIN_SIGNAL_SPREAD_SIGMAS).
+    frames, or a hand that hardly moved (see MIN_FRAMES, MIN_SIGNAL_SPREAD_SIGMAS). ``model``: the nominal
+    forward model (a ForwardModel, or a Simulator's; default the paper's tracker, right hand, 40 dB).
     """
-    sim = sim or Simulator()
-    if rec.n_markers != sim.n_markers:
-        raise CalibrationError(f"{source}: {rec.n_markers} markers, the nominal tracker has {sim.n_markers}")
+    model = forward_of(model)
+    if rec.n_markers != model.n_markers:
+        raise CalibrationError(f"{source}: {rec.n_markers} markers, the nominal tracker has {model.n_markers}")
     valid = rec.valid & np.all(np.isfinite(rec.pose), axis=1)
     n_valid = int(valid.sum())
     if n_valid == 0:
@@ -100,8 +101,8 @@ def calibrate(rec: Recording, sim: Simulator | None = None, source: str = "<reco
         raise CalibrationError(f"{source}: {n_valid} frames with valid ground truth; calibration needs at least "
                                f"{MIN_FRAMES} (10 s at 30 Hz; 60 s of varied motion is recommended)")
     measured = rec.voltages[valid].astype(float)
-    predicted = sim.voltages(rec.pose[valid], noise=False)
-    noise = float(sim.noise_std[0, 0])
+    predicted = model.voltages(rec.pose[valid])
+    noise = float(model.noise_v)
     spread = predicted.std(axis=0)
     weak = spread < MIN_SIGNAL_SPREAD_SIGMAS * noise
     if weak.mean() > 0.5:

@@ -21,28 +21,19 @@ from __future__ import annotations
 import numpy as np
 
 from maghand.classical.inverse import MarkerModel
-from maghand.classical.posefit import central_jacobian, params_to_pose, pose_to_params
-from maghand.sim.simulator import Simulator
-
-_DEFAULT: dict = {}
+from maghand.forward.model import forward_of
 
 
-def _simulator(sim: Simulator | None) -> Simulator:
-    if sim is not None:
-        return sim
-    if "sim" not in _DEFAULT:
-        _DEFAULT["sim"] = Simulator()
-    return _DEFAULT["sim"]
+def marker_fisher(positions: np.ndarray, axes: np.ndarray, marker: int = 0, model=None) -> np.ndarray:
+    """Fisher information (K, 5, 5) of (x, y, z in m, alpha, beta in rad) for one marker at K poses.
 
-
-def marker_fisher(positions: np.ndarray, axes: np.ndarray, marker: int = 0, sim: Simulator | None = None) -> np.ndarray:
-    """Fisher information (K, 5, 5) of (x, y, z in m, alpha, beta in rad) for one marker at K poses."""
-    sim = _simulator(sim)
+    ``model``: a ForwardModel or a Simulator (its forward model; default the nominal tracker at 40 dB)."""
+    model = forward_of(model)
     positions = np.atleast_2d(np.asarray(positions, dtype=float))
     axes = np.atleast_2d(np.asarray(axes, dtype=float))
     axes = axes / np.linalg.norm(axes, axis=1, keepdims=True)
     markers = np.full(len(positions), marker)
-    jac = MarkerModel(sim).jacobian(markers, positions, axes) / sim.noise_std[marker][None, :, None]
+    jac = MarkerModel(model).jacobian(markers, positions, axes) / model.noise_v
     return np.einsum("kja,kjb->kab", jac, jac)
 
 
@@ -53,38 +44,33 @@ def _bounds_from_fisher(fisher: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return pos, axis
 
 
-def marker_bound(position, axis, marker: int = 0, sim: Simulator | None = None) -> tuple[float, float]:
+def marker_bound(position, axis, marker: int = 0, model=None) -> tuple[float, float]:
     """CRLB of one marker alone: (position bound in m, axis bound in degrees).
 
     Position: sqrt of the trace of the position block of the inverse Fisher
     information; axis: sqrt of the summed variances of two tangent-plane
-    angles. Uses the simulator's default noise level unless ``sim`` is given.
+    angles. Uses the nominal noise level unless ``model`` is given.
     """
-    pos, ax = _bounds_from_fisher(marker_fisher(position, axis, marker, sim))
+    pos, ax = _bounds_from_fisher(marker_fisher(position, axis, marker, model))
     return float(pos[0]), float(ax[0])
 
 
 def marker_bound_map(x: np.ndarray, z: np.ndarray, marker: int = 0, axis=(0.0, 0.0, 1.0),
-                     y: float = 0.0, sim: Simulator | None = None) -> np.ndarray:
+                     y: float = 0.0, model=None) -> np.ndarray:
     """Position bound (len(z), len(x)) in m over a vertical plane at ``y`` (m), for a fixed axis."""
     gx, gz = np.meshgrid(x, z)
     points = np.stack([gx.ravel(), np.full(gx.size, y), gz.ravel()], axis=1)
-    fisher = marker_fisher(points, np.broadcast_to(axis, points.shape), marker, sim)
+    fisher = marker_fisher(points, np.broadcast_to(axis, points.shape), marker, model)
     with np.errstate(invalid="ignore"):
         pos, _ = _bounds_from_fisher(fisher)
     return pos.reshape(gz.shape)
 
 
-def hand_fisher(pose: np.ndarray, sim: Simulator | None = None) -> np.ndarray:
-    """Fisher information (31, 31) of the hand's parameters (maghand.classical.posefit) at one pose (32,)."""
-    sim = _simulator(sim)
-    params, reference = pose_to_params(np.asarray(pose, dtype=float))
-    sigma = sim.noise_std.ravel()
-
-    def voltages(rows):
-        return (sim.voltages(params_to_pose(rows, reference), noise=False).reshape(len(rows), -1) / sigma)
-
-    jac = central_jacobian(voltages, params)
+def hand_fisher(pose: np.ndarray, model=None) -> np.ndarray:
+    """Fisher information (31, 31) of the hand's parameters (maghand.classical.posefit) at one pose (32,), from
+    the forward model's analytic Jacobian in noise units (``model``: a ForwardModel or a Simulator)."""
+    model = forward_of(model)
+    jac = model.jacobian(np.asarray(pose, dtype=float))[1].reshape(-1, 31) / model.noise_v
     return jac.T @ jac
 
 
@@ -106,9 +92,9 @@ def bounded_covariance(fisher: np.ndarray, rtol: float = 1e-10) -> np.ndarray:
     return cov
 
 
-def hand_bound(pose: np.ndarray, sim: Simulator | None = None) -> dict:
+def hand_bound(pose: np.ndarray, model=None) -> dict:
     """CRLB at one hand pose: palm position (m), palm rotation (degrees, geodesic), finger angles (25,) degrees."""
-    bounds = trace_bounds(bounded_covariance(hand_fisher(pose, sim))[None])
+    bounds = trace_bounds(bounded_covariance(hand_fisher(pose, model))[None])
     return {"palm_position_m": float(bounds["palm_position_m"][0]),
             "palm_rotation_deg": float(bounds["palm_rotation_deg"][0]), "finger_angle_deg": bounds["finger_angle_deg"][0]}
 
@@ -128,9 +114,10 @@ def trace_bounds(covariances: np.ndarray) -> dict:
 MEDIAN_DRAWS = 2000
 
 
-def hand_fishers(poses: np.ndarray, sim: Simulator | None = None) -> np.ndarray:
+def hand_fishers(poses: np.ndarray, model=None) -> np.ndarray:
     """Fisher information (K, 31, 31) at each of K poses (K, 32)."""
-    return np.stack([hand_fisher(p, sim) for p in np.asarray(poses, dtype=float)])
+    model = forward_of(model)
+    return np.stack([hand_fisher(p, model) for p in np.asarray(poses, dtype=float)])
 
 
 def window_covariances(fishers: np.ndarray, window: int = 6, motion: str = "constant_velocity") -> np.ndarray:

@@ -24,7 +24,7 @@ from scipy.optimize import least_squares
 from maghand.classical.inverse import MarkerFit
 from maghand.classical.posefit import central_jacobian, params_to_pose, pose_to_params
 from maghand.forward.hand import HandModel
-from maghand.sim.simulator import Simulator
+from maghand.forward.model import forward_of
 
 
 #: Starting pose when nothing better is known: the paper's open hand, 120 mm above the array.
@@ -105,11 +105,12 @@ class DirectFit(_WarmStartedFit):
     started from the two-step route (whose marker inverse searches globally).
     """
 
-    def __init__(self, sim: Simulator | None = None, prior_deg: float = 30.0, start: np.ndarray | None = None,
+    def __init__(self, model=None, prior_deg: float = 30.0, start: np.ndarray | None = None,
                  chi2_limit: float = 4.0):
-        self.sim = sim or Simulator()
-        super().__init__(self.sim.hand, prior_deg, start)
-        self.sigma = self.sim.noise_std.ravel()
+        """``model``: a ForwardModel, or a Simulator whose forward model is used (default: the nominal one)."""
+        self.forward = forward_of(model)
+        super().__init__(self.forward.hand, prior_deg, start)
+        self.sigma = np.full(self.forward.n_markers * self.forward.n_coils, self.forward.noise_v)
         self.chi2_limit = chi2_limit
         self.restarts = 0
         self._two_step = None
@@ -118,7 +119,7 @@ class DirectFit(_WarmStartedFit):
         target = np.asarray(voltages, dtype=float).ravel()
 
         def residuals(poses):
-            model = self.sim.voltages(poses, noise=False).reshape(len(poses), -1)
+            model = self.forward.voltages(poses).reshape(len(poses), -1)
             return (model - target) / self.sigma
 
         return residuals
@@ -143,7 +144,7 @@ class DirectFit(_WarmStartedFit):
         from maghand.classical.inverse import MarkerInverse
 
         if self._two_step is None:
-            self._two_step = (MarkerInverse(self.sim), HandIK(self.hand, self.prior_deg))
+            self._two_step = (MarkerInverse(self.forward), HandIK(self.hand, self.prior_deg))
         inverse, ik = self._two_step
         inverse.reset()
         ik.reset(self.previous)

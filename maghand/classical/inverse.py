@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import least_squares
 
-from maghand.sim.simulator import Simulator
+from maghand.forward.model import ForwardModel, forward_of
 
 POSITION_STEP_M = 1e-6
 # Coarse global search: candidate positions (m) and axes for the first frame and after a failure.
@@ -76,12 +76,14 @@ def upper_hemisphere(axes: np.ndarray) -> np.ndarray:
 class MarkerModel:
     """Forward model of single markers and its Jacobian, vectorised over (marker, candidate) pairs."""
 
-    def __init__(self, sim: Simulator):
-        self.sim = sim
-        self.tracker = sim.tracker
-        # The simulated unit's gains where it has any (a calibrated unit's profile), else the nominal ones.
-        self.omega_gain = sim.tracker.markers.omega * sim.tracker.markers.gain * sim.device.marker_gains  # (M,)
-        self.coil_gains = sim.coil_gains
+    def __init__(self, model: ForwardModel):
+        """``model``: a ForwardModel, or a Simulator whose forward model is used."""
+        model = forward_of(model)
+        self.forward = model
+        self.tracker = model.tracker
+        # The unit's gains where it has any (a calibrated unit's profile), else the nominal ones.
+        self.omega_gain = model.omega_gain  # (M,)
+        self.coil_gains = np.asarray(model.device.coil_gains, dtype=float)
 
     def fields(self, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """B_ex (K, 3) T and per-ampere coil fields b (K, 32, 3) T/A at positions (K, 3) m."""
@@ -145,10 +147,11 @@ class MarkerFit:
 class MarkerInverse:
     """Marker-by-marker 5-DOF inverse of coil voltages, warm-started from the previous frame."""
 
-    def __init__(self, sim: Simulator | None = None, chi2_limit: float = 4.0, min_snr: float = 5.0):
-        self.sim = sim or Simulator()
-        self.model = MarkerModel(self.sim)
-        self.sigma = self.sim.noise_std  # (M, 32) V
+    def __init__(self, model=None, chi2_limit: float = 4.0, min_snr: float = 5.0):
+        """``model``: a ForwardModel, or a Simulator whose forward model is used (default: the nominal one)."""
+        self.forward = forward_of(model)
+        self.model = MarkerModel(self.forward)
+        self.sigma = np.full((self.forward.n_markers, self.forward.n_coils), self.forward.noise_v)  # (M, 32) V
         self.chi2_limit = chi2_limit
         self.min_snr = min_snr
         self._previous: tuple[np.ndarray, np.ndarray] | None = None

@@ -42,6 +42,9 @@ MAX_STEP_DEG = 10.0
 #: curved valleys send undamped Gauss-Newton steps into other basins; a warm start begins at WARM_DAMPING.
 INITIAL_DAMPING = 1.0
 WARM_DAMPING = 1e-2
+#: Free gains: frames below this reduced chi-square teach the coil gains, each with this weight.
+COIL_LEARNING_BELOW = 5.0
+COIL_LEARNING_RATE = 0.02
 #: Coarse search grid of one finger's 5 angles (flexion, abduction, twist, intermediate and distal flexion), as
 #: fractions of each joint's range: 4 x 3 x 1 x 3 x 3 = 108 configurations, all fingers evaluated together.
 FINGER_GRID = np.array([(a, b, 0.5, c, d) for a in (0.1, 0.35, 0.6, 0.85) for b in (0.25, 0.5, 0.75)
@@ -132,7 +135,7 @@ class RefinedEstimator:
         model: the forward model (tracker, hand side and size, unit's gains, noise sigma).
         free_gains: eliminate the 7 marker gains by variable projection.
         prior_deg: sigma of the finger angles' pull toward the constant-velocity prediction, degrees.
-        gain_prior: relative sigma of the free marker gains around 1.
+        gain_prior: relative sigma of the free marker gains around 1 (a unit's documented spread, 10 %).
         max_iterations: most calls of the forward model per start (one per trial step, accepted or not).
         tolerance: decrease of the cost (chi-square, noise units) below which a start has converged.
         settle_above: reduced chi-square of the best joint fit above which both starts are settled through the
@@ -144,7 +147,7 @@ class RefinedEstimator:
     """
 
     def __init__(self, model: ForwardModel, free_gains: bool = False, prior_deg: float = 30.0,
-                 gain_prior: float = 0.3, max_iterations: int = 20, tolerance: float = 0.5,
+                 gain_prior: float = 0.1, max_iterations: int = 20, tolerance: float = 0.5,
                  settle_above: float = 1.5, converged_below: float = 1.3, network_every: int = 8,
                  settle_every: int = 4):
         self.model = model
@@ -162,6 +165,7 @@ class RefinedEstimator:
         self.upper = np.r_[PALM_UPPER_M, np.full(3, np.inf), hi]
         self.sigma = float(model.noise_v)
         self.dof = model.n_markers * model.n_coils - N_PARAMS - (model.n_markers if free_gains else 0)
+        self.coil_gains = np.ones(model.n_coils)  # learned with free gains; a property of the unit: kept by reset
         self.reset()
 
     def reset(self) -> None:
@@ -296,7 +300,9 @@ class RefinedEstimator:
         """Refine one frame: voltages (M, 32) V (corrected for the unit where a profile is known) and the
         network's pose (32,) for the frame (None: only the previous frames' prediction); ``time_s`` (the
         device clock, s) is not needed by a single hypothesis."""
-        data = np.ascontiguousarray(volts, dtype=float).reshape(self.model.n_markers, self.model.n_coils)
+        measured = np.ascontiguousarray(volts, dtype=float).reshape(self.model.n_markers, self.model.n_coils)
+        # With free gains, the frame is divided by the coil gains learned so far (a unit's coil spread).
+        data = np.ascontiguousarray(measured / self.coil_gains) if self.free_gains else measured
         starts = []
         if self._history:
             starts.append(("previous", extrapolate(self._history[-1],
@@ -334,9 +340,28 @@ class RefinedEstimator:
                     best = (name, pose, cost, chi2, hessian)
         name, pose, cost, chi2, hessian = best
         self._history = (self._history + [pose])[-2:]
-        gains = self._gains(self.model.voltages(pose)[0], data) if self.free_gains else np.ones(self.model.n_markers)
+        gains = np.ones(self.model.n_markers)
+        if self.free_gains:
+            unit = self.model.voltages(pose)[0]
+            gains = self._gains(unit, data)
+            if chi2 / self.dof < COIL_LEARNING_BELOW:
+                self._learn_coil_gains(gains[:, None] * unit, measured)
         return RefinedFrame(pose=pose, residual=chi2 / self.dof, position_std_m=self._position_std(hessian),
                             marker_gains=gains, start=name, iterations=total_iterations)
+
+    def _learn_coil_gains(self, model_volts: np.ndarray, measured: np.ndarray) -> None:
+        """Move the coil gains toward this frame's least-squares ratio of measured to modelled voltages per coil,
+        in the log domain with weight COIL_LEARNING_RATE (a time constant of 1/rate frames) and in proportion to
+        how well the frame determines each ratio; the gauge fixed by a geometric mean of 1 (the marker gains take
+        the overall scale)."""
+        power = np.sum(model_volts ** 2, axis=0)  # (32,) V^2
+        ratio = np.sum(measured * model_volts, axis=0) / np.maximum(power, 1e-300)
+        determined = power / (power + 100 * self.sigma ** 2)  # ratio's precision against 10 noise sigmas
+        ok = ratio > 0
+        step = np.zeros_like(ratio)
+        step[ok] = COIL_LEARNING_RATE * determined[ok] * (np.log(ratio[ok]) - np.log(self.coil_gains[ok]))
+        log_gains = np.log(self.coil_gains) + step
+        self.coil_gains = np.exp(log_gains - log_gains.mean())
 
     @staticmethod
     def _position_std(hessian: np.ndarray | None) -> float:
@@ -520,6 +545,7 @@ class HandSelectingEstimator:
         for estimator in self.hypotheses.values():  # the new phase starts from the best hypothesis's track
             estimator._history = list(carried._history)
             estimator._frames = carried._frames
+            estimator.coil_gains = carried.coil_gains.copy()
 
     def fit_session(self, volts: np.ndarray, network_poses: np.ndarray, lag: int = 0) -> dict[str, np.ndarray]:
         return refine_session(self, volts, network_poses, lag)

@@ -7,8 +7,8 @@
 
 from maghand.forward.device import DeviceProfile, DeviceProfileError, DeviceSpread
 from maghand.forward.hand import HandModel
-from maghand.forward.model import N_PARAMS, ForwardModel, noise_sigma_v
+from maghand.forward.model import N_PARAMS, ForwardModel, forward_of, noise_sigma_v
 from maghand.forward.physics import Tracker
 
 __all__ = ["DeviceProfile", "DeviceProfileError", "DeviceSpread", "ForwardModel", "HandModel", "N_PARAMS",
-           "Tracker", "noise_sigma_v"]
+           "Tracker", "forward_of", "noise_sigma_v"]

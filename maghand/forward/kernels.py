@@ -124,9 +124,10 @@ def channel_fields(points, centres, radii, currents, channel, n_channels):
     b = np.zeros((k_points, n_channels, 3))
     g = np.zeros((k_points, n_channels, 3, 3))
     for p in range(k_points):
-        for l in range(centres.shape[0]):
-            _add_loop(points[p, 0] - centres[l, 0], points[p, 1] - centres[l, 1], points[p, 2] - centres[l, 2],
-                      radii[l], currents[l], b[p, channel[l]], g[p, channel[l]])
+        for loop in range(centres.shape[0]):
+            _add_loop(points[p, 0] - centres[loop, 0], points[p, 1] - centres[loop, 1],
+                      points[p, 2] - centres[loop, 2], radii[loop], currents[loop], b[p, channel[loop]],
+                      g[p, channel[loop]])
     return b, g
 
 

@@ -166,3 +166,13 @@ class ForwardModel:
         positions = np.ascontiguousarray(np.asarray(positions, dtype=float).reshape(-1, 3))
         b, g = kernels.channel_fields(positions, *self._loop_arrays, self.n_coils + 1)
         return b[:, 0], b[:, 1:], g[:, 0], g[:, 1:]
+
+
+def forward_of(source=None) -> ForwardModel:
+    """The forward model of ``source``: a ForwardModel itself, anything with a ``forward_model()`` (a
+    maghand.sim.Simulator: its tracker, hand, unit and noise), or None for the nominal tracker and right hand."""
+    if source is None:
+        return ForwardModel()
+    if isinstance(source, ForwardModel):
+        return source
+    return source.forward_model()

@@ -36,6 +36,7 @@ from maghand.io import protocol  # noqa: E402
 from maghand.io.frames import LiveCounters, frame_voltages  # noqa: E402
 from maghand.io.serial_link import SerialLink  # noqa: E402
 from maghand.live.consistency import DISTORTION_THRESHOLD, UNCALIBRATED_THRESHOLD  # noqa: E402
+from maghand.live.lag import FixedLag  # noqa: E402
 from maghand.live.plausibility import INVALIDATING, MIN_SIGNAL_V, finite_list, input_warnings, output_warnings  # noqa: E402
 from maghand.live.window import FrameWindow  # noqa: E402
 
@@ -181,18 +182,12 @@ def refined_for(meta: dict, hand: str, noise_v: float | None, free_gains: bool, 
 
 
 def consistency_for(meta: dict, hand: str, check: FieldCheck):
-    """The field check of a run: the nominal tracker with the run's marker frequencies and coil layout."""
-    from maghand.layout import CoilArray
+    """The field check of a run: the nominal forward model with the run's marker frequencies, coil layout and
+    side (a both-hands run's check starts its marker fits from right-hand kinematics)."""
     from maghand.live.consistency import FieldConsistency
-    from maghand.forward.physics import MarkerSet
-    from maghand.sim.simulator import Simulator, SimulatorConfig
 
-    layout = meta.get("coil_layout", {})
-    config = SimulatorConfig(markers=MarkerSet(frequencies_hz=tuple(float(f) for f in meta["marker_frequencies_hz"])),
-                             coils=CoilArray(pitch=layout.get("pitch_m", CoilArray.pitch),
-                                             radius=layout.get("radius_m", CoilArray.radius)),
-                             hand_side=hand if hand in ("right", "left") else "right")
-    return FieldConsistency(Simulator(config), noise_v=check.noise_v, threshold=check.resolved(False).threshold)
+    return FieldConsistency(forward_for(meta, hand if hand in ("right", "left") else "right"), noise_v=check.noise_v,
+                            threshold=check.resolved(False).threshold)
 
 
 class LiveEstimator:
@@ -315,6 +310,7 @@ def run(args, on_pose=None, stop_event=None) -> int:
                          field_check=FieldCheck(not args.no_field_check, args.noise_v, args.residual_threshold),
                          estimator=args.estimator, free_gains=args.free_gains, hand_scale=args.hand_scale)
     decoder = protocol.CobsFrameDecoder(counters=live.counters.decoder)
+    lagger = FixedLag(args.lag, args.max_fill)
     stream = open(args.out, "w") if args.out else sys.stdout
     sinks = PoseSinks(stream, (args.udp_host, args.udp) if args.udp else None)
     recorder = None
@@ -350,7 +346,7 @@ def run(args, on_pose=None, stop_event=None) -> int:
 
     log.info(f"opening {args.port} at {args.baud} baud")
     if not link.open(done):
-        code = finish(live, sinks, recorder, stream, args)
+        code = finish(live, sinks, recorder, stream, args, lagger)
         if link.last_error is not None:
             log.error(f"{args.port}: {link.last_error}")
             return 1
@@ -382,7 +378,7 @@ def run(args, on_pose=None, stop_event=None) -> int:
             if result is None:
                 continue
             records, volts, estimate = result
-            for record in records:
+            for record in lagger.push(records):
                 sinks.emit(record)
                 if on_pose is not None:
                     on_pose(record)
@@ -394,10 +390,12 @@ def run(args, on_pose=None, stop_event=None) -> int:
             log.info(f"{json.dumps(live.counters.as_dict())}")
             last_status = time.monotonic()
     link.close()
-    return finish(live, sinks, recorder, stream, args)
+    return finish(live, sinks, recorder, stream, args, lagger)
 
 
-def finish(live, sinks, recorder, stream, args) -> int:
+def finish(live, sinks, recorder, stream, args, lagger=None) -> int:
+    for record in lagger.flush() if lagger is not None else ():  # the last frames of a lagged stream
+        sinks.emit(record)
     if recorder is not None:
         recorder.close()
     sinks.close()
@@ -438,6 +436,9 @@ def main(argv=None) -> int:
                              "(residual and position_std_m per record); net: the network alone")
     parser.add_argument("--free-gains", action="store_true",
                         help="refined: fit the 7 marker gains with the pose (an uncalibrated unit's marker spread)")
+    parser.add_argument("--lag", type=int, default=0,
+                        help="emit each pose this many frames late, smoothed over the 2 lag + 1 frames around it "
+                             "(default 0: at once)")
     parser.add_argument("--hand-scale", type=float, default=None,
                         help="refined: the user's hand size relative to the default hand (default: chosen from "
                              "0.88-1.12 over the first 12 frames)")
@@ -457,6 +458,8 @@ def main(argv=None) -> int:
     logs.add_arguments(parser)
     args = parser.parse_args(argv)
     logs.configure(args.verbose, args.quiet, 'adapter')  # TensorFlow only if the tf runtime is opened
+    if args.lag < 0:
+        parser.error(f"--lag must be 0 or more frames, got {args.lag}")
     if args.model is None and args.model_right is None and args.model_left is None:
         args.model = Path("models/general")
     models = [m for m in (args.model, args.model_right, args.model_left) if m is not None]

@@ -26,7 +26,7 @@ import numpy as np
 
 from maghand.classical.inverse import MarkerModel, grid_patterns, tangent_basis
 from maghand.forward.hand import HandModel
-from maghand.sim.simulator import Simulator
+from maghand.forward.model import forward_of
 
 #: Default threshold on the frame's reduced chi-square (noise units) above which a frame reads "field
 #: distortion", for a calibrated unit (its profile corrects the frames) or the nominal simulated one: clean
@@ -61,22 +61,23 @@ class FieldConsistency:
     """The field-consistency score of live frames, one hand's markers.
 
     Args:
-        simulator: the nominal tracker (physics, noise sigma; default: the paper's tracker at 40 dB).
-        noise_v: noise sigma per channel, V (default the simulator's).
-        hand: the hand model whose markers start a fit from a pose (default: the simulator's).
+        model: the nominal forward model (maghand.forward.ForwardModel, or a Simulator's: tracker, unit gains,
+            hand, noise sigma; default: the paper's tracker, right hand, 40 dB).
+        noise_v: noise sigma per channel, V (default the model's).
+        hand: the hand model whose markers start a fit from a pose (default: the model's).
         threshold: reduced chi-square above which a frame is distorted.
     """
 
-    def __init__(self, simulator: Simulator | None = None, noise_v: float | None = None,
-                 hand: HandModel | None = None, threshold: float = DISTORTION_THRESHOLD):
-        self.sim = simulator or Simulator()
-        self.model = MarkerModel(self.sim)
-        self.hand = hand or self.sim.hand
-        self.sigma = float(noise_v) if noise_v is not None else float(self.sim.noise_std[0, 0])
+    def __init__(self, model=None, noise_v: float | None = None, hand: HandModel | None = None,
+                 threshold: float = DISTORTION_THRESHOLD):
+        self.forward = forward_of(model)
+        self.model = MarkerModel(self.forward)
+        self.hand = hand or self.forward.hand
+        self.sigma = float(noise_v) if noise_v is not None else float(self.forward.noise_v)
         if not (np.isfinite(self.sigma) and self.sigma > 0):
             raise ValueError(f"noise sigma must be a positive voltage, got {noise_v!r} V")
         self.threshold = threshold
-        self.markers = np.arange(self.sim.n_markers)
+        self.markers = np.arange(self.forward.n_markers)
         self._state: tuple[np.ndarray, np.ndarray] | None = None
         self._previous: np.ndarray | None = None
         self._streak = 0  # frames in a row scored above the threshold
