@@ -159,6 +159,9 @@ def main(argv=None) -> int:
             errors = per_frame_errors(pose, truth)
             entry["estimators"][est_name] = {k: summarize(errors[k]) for k in MEASURES}
             entry["estimators"][est_name]["frames"] = int(len(truth))
+            if part == slice(None) and args.classical_frames:  # also on the classical fits' frames, side by side
+                same = per_frame_errors(pose[:args.classical_frames], rec.pose_true[:args.classical_frames])
+                entry.setdefault("on_classical_frames", {})[est_name] = {k: summarize(same[k]) for k in MEASURES}
             curves[name][est_name] = {k: errors[k] for k in MEASURES}
             log.info(f"  {est_name}: " + ", ".join(f"{k} {entry['estimators'][est_name][k]['median']:.4g}"
                                                     for k in MEASURES) + f"; {fps:.1f} frames/s")
@@ -177,8 +180,46 @@ def main(argv=None) -> int:
         plots.plot_bound_map(x, z, marker_bound_map(x, z, marker=3, model=simulator_from_config(config)),
                              args.out / "crlb_map.png")
     (args.out / "README.md").write_text(readme(report))
+    (args.out / "summary.md").write_text(summary(report))
     log.info(f"wrote {args.out}/")
     return 0
+
+
+#: The summary's columns: estimator names of metrics.json (those a session lacks are left empty).
+SUMMARY_COLUMNS = ("CNN general", "refined", f"refined, lag {OFFLINE_LAG}", "refined, free gains",
+                   "direct fit to voltages")
+
+
+def summary(report: dict) -> str:
+    """Markdown: one row per session, medians palm mm / rotation deg / fingers deg of the main estimators, the
+    palm p90 of the refined one, and the palm bound in the paper's metric (one frame / the 6-frame window)."""
+    head = ["session", *SUMMARY_COLUMNS, "refined palm p90 mm", "palm bound, frame / window (mm)"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name, entry in report["sessions"].items():
+        cells = [name]
+        for est in SUMMARY_COLUMNS:
+            values = entry["estimators"].get(est)
+            cells.append("" if values is None else " / ".join(
+                f"{values[k]['median'] * SCALE[k]:.3g}" for k in MEASURES))
+        refined = entry["estimators"].get("refined")
+        cells.append("" if refined is None else f"{refined['palm_position_m']['p90'] * 1e3:.3g}")
+        pm = entry.get("bound_paper_metric")
+        cells.append("" if pm is None else
+                     f"{pm['frame']['palm_position_m'] * 1e3:.3g} / {pm['window']['palm_position_m'] * 1e3:.3g}")
+        lines.append("| " + " | ".join(cells) + " |")
+    same_head = ["session (first {} frames)".format(report["classical_frames"]), "refined",
+                 f"refined, lag {OFFLINE_LAG}", "direct fit to voltages", "two-step (marker inverse + IK)"]
+    lines += ["", "On the same frames (the classical fits' first frames of each session):", "",
+              "| " + " | ".join(same_head) + " |", "|" + "---|" * len(same_head)]
+    for name, entry in report["sessions"].items():
+        same = entry.get("on_classical_frames", {})
+        cells = [name]
+        for est in same_head[1:]:
+            values = same.get(est) or (entry["estimators"].get(est) if "refined" not in est else None)
+            cells.append("" if values is None else " / ".join(
+                f"{values[k]['median'] * SCALE[k]:.3g}" for k in MEASURES))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def readme(report: dict) -> str:
