@@ -431,7 +431,7 @@ SELECT_SKIP = 5
 #: each fits the current estimate and the sizes one step either side, and moves the estimate to the vertex of
 #: the parabola through their scores; a 3 % size error costs as much as the noise, hence the fine stage.
 SCALE_STEPS = (0.12, 0.03)
-#: Device-clock interval (s) between the frames on which every hypothesis is fitted (30 frames/s).
+#: Device-clock interval (s) after which a hypothesis other than the best is fitted again (30 frames/s).
 SELECT_INTERVAL_S = 1 / 30 - 1e-3
 
 
@@ -495,7 +495,7 @@ class HandSelectingEstimator:
         self.hypotheses = {key: self._estimator(*key) for key in keys}
         self._residuals = {key: [] for key in keys}
         self._frames = 0
-        self._last_full: float | None = None
+        self._last: dict = {}  # device time of each hypothesis's last fit
 
     def _scores(self) -> dict:
         return {key: trimmed_mean(r[SELECT_SKIP:] if len(r) > SELECT_SKIP else r) if r else np.inf
@@ -512,23 +512,30 @@ class HandSelectingEstimator:
 
     def step(self, volts: np.ndarray, network_pose: np.ndarray | None, time_s: float | None = None
              ) -> RefinedFrame:
-        """One frame; ``time_s`` (the device's clock, s) rations the comparison at high frame rates: all
-        hypotheses are fitted on frames at least SELECT_INTERVAL_S apart, only the best one in between (so a
-        240 frames/s stream costs no more per second than a 30 frames/s one). Without it, every frame."""
+        """One frame. Without ``time_s`` every hypothesis is fitted to every frame. With it (the device's clock,
+        s), the best hypothesis so far is fitted to every frame and, of the others, the one waiting longest once
+        it has waited SELECT_INTERVAL_S: at most two fits a frame, and every hypothesis sampled at about 30
+        frames/s of device time whatever the frame rate."""
         if len(self.hypotheses) == 1:
             return self._current().step(volts, network_pose)
-        if time_s is not None and self._last_full is not None and time_s - self._last_full < SELECT_INTERVAL_S \
-                and time_s >= self._last_full:
-            return self._current().step(volts, network_pose)
-        self._last_full = time_s
-        frames = {key: est.step(volts, network_pose) for key, est in self.hypotheses.items()}
-        for key, frame in frames.items():
-            self._residuals[key].append(frame.residual)
-        self._frames += 1
         scores = self._scores()
         best = min(scores, key=scores.get)
-        if self._frames >= (SIDE_FRAMES if self.side is None else SCALE_FRAMES):
-            self._decide(best, scores)
+        if time_s is None:
+            chosen = list(self.hypotheses)
+        else:
+            others = [k for k in self.hypotheses if k != best]
+            due = [k for k in others if self._last.get(k) is None or not 0 <= time_s - self._last[k] < SELECT_INTERVAL_S]
+            chosen = [best] + ([min(due, key=lambda k: self._last.get(k) or -np.inf)] if due else [])
+        frames = {}
+        for key in chosen:
+            frames[key] = self.hypotheses[key].step(volts, network_pose)
+            self._residuals[key].append(frames[key].residual)
+            self._last[key] = time_s
+        self._frames += 1
+        needed = SIDE_FRAMES if self.side is None else SCALE_FRAMES
+        if min(len(r) for r in self._residuals.values()) >= needed:
+            scores = self._scores()
+            self._decide(min(scores, key=scores.get), scores)
         return frames[best]
 
     def _decide(self, best: tuple[str, float], scores: dict) -> None:
