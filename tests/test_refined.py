@@ -86,13 +86,16 @@ def test_position_std_is_the_linear_theorys_spread_and_bounds_the_fits():
     noise = rng.standard_normal((400, 224))
     linear = np.linalg.lstsq(design, np.hstack([noise, np.zeros((400, 25))]).T, rcond=None)[0][:3].T
     theory = np.sqrt(np.trace(np.cov(linear.T)))
-    positions, stds = [], []
+    positions, stds, residuals = [], [], []
     for k in range(30):
         frame = RefinedEstimator(model).step(clean + model.noise_v * noise[k].reshape(7, 32), truth)
         positions.append(frame.pose[:3])
         stds.append(frame.position_std_m)
+        residuals.append(frame.residual)
     assert np.median(stds) == pytest.approx(theory, rel=0.1)
     assert np.sqrt(np.trace(np.cov(np.array(positions).T))) < 1.1 * theory
+    # The residual is chi-square per degree of freedom (224 - 31): about 1 at the optimum of a noisy frame.
+    assert 0.95 < np.mean(residuals) < 1.08
 
 
 def test_free_gains_absorb_a_units_marker_gain_spread():
@@ -235,3 +238,21 @@ def test_the_compiled_normal_equations_are_the_costs_derivatives(free_gains):
     np.testing.assert_allclose(gradient, numeric, rtol=1e-4, atol=1e-6 * np.abs(numeric).max())
     assert np.allclose(hessian, hessian.T) and np.all(np.linalg.eigvalsh(hessian) > 0)
 
+
+def test_the_finger_prior_alone_pulls_each_angle_by_its_offset_over_sigma_squared():
+    """On noise-free voltages of the pose itself the data add nothing to the gradient: what is left is the
+    prior's, (angle - centre) / sigma^2 per finger angle, and its curvature 1 / sigma^2 on the diagonal."""
+    from maghand.classical.lm import _normal_equations
+
+    sim, rec = session(frames=1, seed=4)
+    model = ForwardModel(hand=sim.hand, noise_v=float(sim.noise_std[0, 0]))
+    pose = rec.pose_true[0]
+    data = np.ascontiguousarray(model.voltages(pose)[0])
+    centre = pose[7:] + np.linspace(-6, 6, 25)
+    prior_deg = 12.0
+    cost, chi2, hessian, gradient = _normal_equations(pose, data, centre, model.noise_v, prior_deg, False, 0.1,
+                                                      model._hand_arrays, model._loop_arrays, *model._gains)
+    assert chi2 == pytest.approx(0.0, abs=1e-9)
+    np.testing.assert_allclose(gradient[6:], (pose[7:] - centre) / prior_deg ** 2, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(gradient[:6], 0.0, atol=1e-9)
+    assert cost == pytest.approx(np.sum(((pose[7:] - centre) / prior_deg) ** 2))
