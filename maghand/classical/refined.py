@@ -51,6 +51,8 @@ FINGER_GRID = np.array([(a, b, 0.5, c, d) for a in (0.1, 0.35, 0.6, 0.85) for b 
                         for c in (0.1, 0.45, 0.8) for d in (0.1, 0.45, 0.8)])
 #: Forward-model calls of each stage of a settling (palm, then fingers).
 SETTLE_CALLS = 8
+#: With the device clock known (live), a lost track is settled at most this often, s.
+SETTLE_INTERVAL_S = 0.1
 
 
 def quaternion_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -173,6 +175,7 @@ class RefinedEstimator:
         self._history: list[np.ndarray] = []
         self._frames = 0
         self._lost_streak = 0
+        self._last_settle: float | None = None
 
     # -- one start --------------------------------------------------------------------------------------------
 
@@ -299,7 +302,7 @@ class RefinedEstimator:
              ) -> RefinedFrame:
         """Refine one frame: voltages (M, 32) V (corrected for the unit where a profile is known) and the
         network's pose (32,) for the frame (None: only the previous frames' prediction); ``time_s`` (the
-        device clock, s) is not needed by a single hypothesis."""
+        device clock, s) rations the lost-track settling by time instead of by frames."""
         measured = np.ascontiguousarray(volts, dtype=float).reshape(self.model.n_markers, self.model.n_coils)
         # With free gains, the frame is divided by the coil gains learned so far (a unit's coil spread).
         data = np.ascontiguousarray(measured / self.coil_gains) if self.free_gains else measured
@@ -331,7 +334,12 @@ class RefinedEstimator:
         # No start reached the noise floor: the structure first; during a long streak of such frames (metal near
         # the hand, a hand the model cannot explain) only on every settle_every-th, so that a frame's cost stays
         # bounded.
-        if lost and (self._lost_streak - 1) % self.settle_every == 0:
+        if time_s is None:  # frame by frame: on the first lost frame and every settle_every-th of a streak
+            settle = lost and (self._lost_streak - 1) % self.settle_every == 0
+        else:  # on the device clock: at most every SETTLE_INTERVAL_S, whatever the frame rate
+            settle = lost and (self._last_settle is None or not 0 <= time_s - self._last_settle < SETTLE_INTERVAL_S)
+        if settle:
+            self._last_settle = time_s
             for name, start in starts[-1:]:  # from the network's pose where there is one: the track is lost
                 settled = self._settle(start, data, prior_centre, SETTLE_CALLS)
                 pose, cost, chi2, hessian, iterations = self._fit(settled, data, prior_centre)
@@ -431,7 +439,7 @@ SELECT_SKIP = 5
 #: each fits the current estimate and the sizes one step either side, and moves the estimate to the vertex of
 #: the parabola through their scores; a 3 % size error costs as much as the noise, hence the fine stage.
 SCALE_STEPS = (0.12, 0.03)
-#: Device-clock interval (s) after which a hypothesis other than the best is fitted again (30 frames/s).
+#: Device-clock interval (s) between fits of hypotheses other than the best (30 a second, in turn).
 SELECT_INTERVAL_S = 1 / 30 - 1e-3
 
 
@@ -496,6 +504,7 @@ class HandSelectingEstimator:
         self._residuals = {key: [] for key in keys}
         self._frames = 0
         self._last: dict = {}  # device time of each hypothesis's last fit
+        self._last_other: float | None = None  # and of the last fit of a hypothesis other than the best
 
     def _scores(self) -> dict:
         return {key: trimmed_mean(r[SELECT_SKIP:] if len(r) > SELECT_SKIP else r) if r else np.inf
@@ -513,22 +522,25 @@ class HandSelectingEstimator:
     def step(self, volts: np.ndarray, network_pose: np.ndarray | None, time_s: float | None = None
              ) -> RefinedFrame:
         """One frame. Without ``time_s`` every hypothesis is fitted to every frame. With it (the device's clock,
-        s), the best hypothesis so far is fitted to every frame and, of the others, the one waiting longest once
-        it has waited SELECT_INTERVAL_S: at most two fits a frame, and every hypothesis sampled at about 30
-        frames/s of device time whatever the frame rate."""
+        s), the best hypothesis so far is fitted to every frame and, every SELECT_INTERVAL_S of device time, the
+        other one that has waited longest: at most two fits a frame, and the comparison's cost per second the
+        same at any frame rate."""
         if len(self.hypotheses) == 1:
-            return self._current().step(volts, network_pose)
+            return self._current().step(volts, network_pose, time_s)
         scores = self._scores()
         best = min(scores, key=scores.get)
         if time_s is None:
             chosen = list(self.hypotheses)
         else:
             others = [k for k in self.hypotheses if k != best]
-            due = [k for k in others if self._last.get(k) is None or not 0 <= time_s - self._last[k] < SELECT_INTERVAL_S]
-            chosen = [best] + ([min(due, key=lambda k: self._last.get(k) or -np.inf)] if due else [])
+            due = self._last_other is None or not 0 <= time_s - self._last_other < SELECT_INTERVAL_S
+            chosen = [best]
+            if due and others:  # the other hypothesis waiting longest
+                chosen.append(min(others, key=lambda k: -np.inf if self._last.get(k) is None else self._last[k]))
+                self._last_other = time_s
         frames = {}
         for key in chosen:
-            frames[key] = self.hypotheses[key].step(volts, network_pose)
+            frames[key] = self.hypotheses[key].step(volts, network_pose, time_s)
             self._residuals[key].append(frames[key].residual)
             self._last[key] = time_s
         self._frames += 1

@@ -86,6 +86,8 @@ class FieldCheck:
 
 
 ESTIMATORS = ("refined", "net")
+#: Threads of the network's runtime in the live path.
+LIVE_RUNTIME_THREADS = 1
 
 
 class HandEstimator:
@@ -100,7 +102,9 @@ class HandEstimator:
 
         if estimator not in ESTIMATORS:
             raise ValueError(f"unknown estimator {estimator!r}; expected one of {ESTIMATORS}")
-        self.runtime = open_runtime(run_dir, runtime, trust_model)
+        # One inference thread: the refined fit runs beside it, and a second thread that waits for a busy core
+        # costs more than it saves (LiteRT, models/general: 0.42 ms on one thread, 1.0 ms on two under load).
+        self.runtime = open_runtime(run_dir, runtime, trust_model, threads=LIVE_RUNTIME_THREADS)
         meta = self.runtime.metadata
         self.n_markers = meta["input_shape"][1]
         self.channels = slice(first_channel, first_channel + self.n_markers)
