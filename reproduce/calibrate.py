@@ -27,6 +27,7 @@ from maghand import logs  # noqa: E402
 from maghand.classical.calibrate import CalibrationError, apply_profile, calibrate  # noqa: E402
 from maghand.config import ConfigError, load_config  # noqa: E402
 from maghand.io import recording  # noqa: E402
+from maghand.io.outputs import OutputError, check_output  # noqa: E402
 from maghand.io.recording import RecordingError  # noqa: E402
 from maghand.forward.device import DeviceProfile, DeviceProfileError  # noqa: E402
 from maghand.sim.sessions import simulator_from_config  # noqa: E402
@@ -40,17 +41,17 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=Path, required=True, help="device profile (.json), or with --apply a .h5")
     parser.add_argument("--apply", type=Path, default=None, metavar="DEVICE_JSON",
                         help="correct --recording with this profile and write --out")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing --out (never an input)")
     parser.add_argument("--config", default="paper",
                         help="configuration whose simulator section is the nominal tracker (default: paper)")
     logs.add_arguments(parser)
     args = parser.parse_args(argv)
     logs.configure(args.verbose, args.quiet)
     try:
+        check_output(args.out, (args.recording, args.apply), args.overwrite)
         rec = recording.load(args.recording)
         if args.apply is not None:
             profile = DeviceProfile.load(args.apply, n_markers=rec.n_markers)
-            if args.out.resolve() == args.recording.resolve():
-                raise ValueError(f"{args.out}: --out must differ from --recording (nothing recorded is overwritten)")
             recording.save(apply_profile(rec, profile), args.out)
             log.info(f"wrote {args.out} ({rec.n_frames} frames corrected by {args.apply})")
             return 0
@@ -60,7 +61,7 @@ def main(argv=None) -> int:
         log.info(json.dumps(report, indent=1))
         log.info(f"wrote {args.out}")
         return 0
-    except (RecordingError, CalibrationError, DeviceProfileError, ConfigError, ValueError) as err:
+    except (RecordingError, CalibrationError, DeviceProfileError, ConfigError, OutputError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
 

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
 import sys
 import time
 from pathlib import Path
@@ -28,18 +27,11 @@ import numpy as np
 
 from maghand import logs
 from maghand.classical.refined import smooth_poses
+from maghand.io.outputs import OutputError, check_output
 from maghand.io.recording import Recording, RecordingError, load, save
 from maghand.live.adapter import ESTIMATORS, FieldCheck, LiveEstimator
 
 log = logging.getLogger("maghand.estimate")
-
-
-def same_file(a: Path, b: Path) -> bool:
-    """Whether two paths name one file (links included); False if ``b`` does not exist."""
-    try:
-        return os.path.samefile(a, b)
-    except FileNotFoundError:
-        return False
 
 
 def estimate_recording(rec: Recording, live: LiveEstimator, lag: int = 0) -> dict[str, np.ndarray]:
@@ -92,11 +84,10 @@ def main(argv=None) -> int:
     logs.configure(args.verbose, args.quiet, None)
     if args.lag < 0:
         parser.error(f"--lag must be 0 or more, got {args.lag}")
-    if same_file(args.recording, args.out) or args.recording.resolve() == args.out.resolve():
-        print(f"error: --out {args.out} is the input recording; give another file", file=sys.stderr)
-        return 2
-    if args.out.exists() and not args.overwrite:
-        print(f"error: {args.out} exists; give --overwrite to replace it", file=sys.stderr)
+    try:
+        check_output(args.out, (args.recording, args.device, args.model / "metadata.json"), args.overwrite)
+    except OutputError as err:
+        print(f"error: {err}", file=sys.stderr)
         return 2
     from maghand.forward.device import DeviceProfileError
     from maghand.net.estimator import ModelError

@@ -18,7 +18,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "maghand"
 #: Stage of each subpackage; a module may import its own stage or a lower one.
 STAGES = {"": 0, "io": 1, "forward": 1, "sim": 2, "net": 2, "classical": 2, "live": 3, "record": 3}
 #: Imports between stages of the same level that are allowed, as (importer, imported).
-SIDEWAYS = {("net", "sim"), ("classical", "sim"), ("record", "live")}
+SIDEWAYS = {("net", "sim"), ("classical", "sim"), ("record", "live"), ("forward", "io")}
 
 
 def module_name(path: Path) -> str:

@@ -46,6 +46,8 @@ from pathlib import Path
 import numpy as np
 from magpylib.func import dipole_field
 
+from maghand.io.outputs import write_text_atomically
+
 from maghand.forward.physics import Tracker
 
 #: Version of the device profile file (device.json).
@@ -232,8 +234,7 @@ class DeviceProfile:
         data = self.to_dict()
         if report is not None:
             data["fit_report"] = report
-        path.write_text(json.dumps(data, indent=1))
-        return path
+        return write_text_atomically(path, json.dumps(data, indent=1))
 
     @classmethod
     def from_dict(cls, data: dict, source: str = "<profile>", n_markers: int | None = None,

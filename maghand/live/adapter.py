@@ -423,6 +423,7 @@ def main(argv=None) -> int:
     parser.add_argument("--udp", type=int, default=None, help="also send each pose as a UDP datagram to this port")
     parser.add_argument("--udp-host", default="127.0.0.1", help="UDP destination (default localhost)")
     parser.add_argument("--record", type=Path, default=None, help="record what arrives to this .h5")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing --out or --record file")
     parser.add_argument("--view", action="store_true", help="live 3D view of the estimated hand")
     parser.add_argument("--max-fill", type=int, default=5, help="longest gap (frames) bridged by holding the last frame")
     parser.add_argument("--trust-model", action="store_true",
@@ -464,6 +465,15 @@ def main(argv=None) -> int:
     logs.configure(args.verbose, args.quiet, 'adapter')  # TensorFlow only if the tf runtime is opened
     if args.lag < 0:
         parser.error(f"--lag must be 0 or more frames, got {args.lag}")
+    from maghand.io.outputs import OutputError, check_output
+
+    try:  # before the port opens: a mistyped --port must not have emptied last session's files
+        for path, option in ((args.out, "--out"), (args.record, "--record")):
+            if path is not None:
+                check_output(path, (args.device, args.model), args.overwrite, option)
+    except OutputError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     if args.model is None and args.model_right is None and args.model_left is None:
         args.model = Path("models/general")
     models = [m for m in (args.model, args.model_right, args.model_left) if m is not None]

@@ -1,0 +1,47 @@
+"""Where a command may write: never over one of its inputs, never over an existing file it was not told to replace,
+and always under a temporary name renamed into place (a process killed mid-write leaves the old file intact)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+
+class OutputError(ValueError):
+    """An output path a command must not write; the message names the path and why."""
+
+
+def _same(a: Path, b: Path) -> bool:
+    try:
+        return os.path.samefile(a, b)  # links count: the same file under another name
+    except OSError:
+        return a.resolve() == b.resolve()
+
+
+def check_output(path: str | Path, inputs=(), overwrite: bool = False, option: str = "--out") -> Path:
+    """``path`` if a command may write it: not one of ``inputs`` (compared as files, so a hard or symbolic link to
+    an input counts), and not an existing file unless ``overwrite``; else OutputError naming it."""
+    path = Path(path)
+    for source in inputs:
+        if source is not None and _same(path, Path(source)):
+            raise OutputError(f"{path}: {option} is the input {source}; give another file (nothing read is "
+                              "written over)")
+    if path.exists() and not overwrite:
+        raise OutputError(f"{path}: {option} exists; give --overwrite to replace it")
+    if path.is_dir():
+        raise OutputError(f"{path}: {option} is a directory")
+    return path
+
+
+def write_text_atomically(path: str | Path, text: str) -> Path:
+    """Write ``text`` to a temporary file beside ``path`` and rename it into place."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    partial = path.with_name(f".{path.name}.partial-{os.getpid()}")
+    try:
+        partial.write_text(text)
+        os.replace(partial, path)
+    finally:
+        if partial.exists():
+            partial.unlink()
+    return path
