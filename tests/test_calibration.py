@@ -125,3 +125,18 @@ def test_the_adapter_corrects_each_frame_before_the_model(session):
         b = plain.process(protocol.Frame(k, k * 33_333, protocol.FRAME_DEMODULATED, 7, voltages=fixed), k / 30)
         np.testing.assert_allclose(a[0][0]["palm_position"], b[0][0]["palm_position"], atol=1e-6)
         np.testing.assert_array_equal(a[1], raw)   # what is recorded is the measurement, uncorrected
+
+
+def test_a_profile_that_shrinks_every_frame_reads_no_signal(tmp_path):
+    """The no-signal check looks at what the model sees (after the correction): coil gains of 1000 leave nothing
+    to estimate, and no record is valid."""
+    from maghand.live.adapter import LiveEstimator
+
+    nominal = DeviceProfile.nominal(7)
+    DeviceProfile(np.full(32, 1000.0), nominal.marker_gains, nominal.background_v,
+                  nominal.background_quadrature_v).save(tmp_path / "huge.json")
+    live = LiveEstimator({"auto": ROOT / "models" / "general"}, runtime="litert", device=tmp_path / "huge.json")
+    rec = Simulator().session("paper", 3, seed=1)
+    for k, volts in enumerate(rec.voltages):
+        records, _, _ = live.estimate_frame(k, k * 33_333, volts.astype(float), 0.0)
+        assert not records[0]["valid"] and "no signal" in records[0]["warnings"]
