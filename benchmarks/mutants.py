@@ -50,8 +50,8 @@ MUTANTS = (
     Mutant("loop field: a^2 - r^2 written a^2 + r^2", "maghand/forward/physics.py",
            "bz = c * ((a * a - r2) * e + alpha2 * k)", "bz = c * ((a * a + r2) * e + alpha2 * k)",
            ("tests/test_objects.py", "tests/test_physics.py")),
-    Mutant("noise referred to the lowest-frequency marker, not the median one", "maghand/sim/simulator.py",
-           "np.argsort(self.tracker.markers.frequencies_hz)[m // 2]", "np.argsort(self.tracker.markers.frequencies_hz)[0]",
+    Mutant("noise referred to the lowest-frequency marker, not the median one", "maghand/forward/model.py",
+           "np.argsort(tracker.markers.frequencies_hz)[m // 2]", "np.argsort(tracker.markers.frequencies_hz)[0]",
            ("tests/test_physics.py", "tests/test_independent_references.py")),
     # objects near the tracker
     Mutant("sphere response: 2 mu_r + 1 written 2 mu_r - 1", "maghand/sim/objects.py",

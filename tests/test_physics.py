@@ -9,7 +9,8 @@ from scipy.spatial.transform import Rotation
 from maghand.layout import CoilArray, grid_permutation
 from maghand.forward.device import DeviceSpread
 from maghand.forward.physics import ExcitationCoil, Tracker
-from maghand.sim.simulator import REFERENCE_POSITION_M, Simulator, SimulatorConfig
+from maghand.forward.model import REFERENCE_POSITION_M
+from maghand.sim.simulator import Simulator, SimulatorConfig
 
 MU0 = 4e-7 * np.pi  # magpylib uses CODATA 2022 (1.25663706127e-6), 1e-10 apart
 

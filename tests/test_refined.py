@@ -6,8 +6,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from maghand.classical.refined import (SCALE_FRAMES, SCALE_STEPS, SIDE_FRAMES, HandSelectingEstimator, RefinedEstimator,
-                                       apply_step, extrapolate, quaternion_multiply, refined_estimator,
-                                       relative_rotvec, rotvec_quaternion, smooth_poses, trimmed_mean)
+                                       UNBOUNDED, apply_step, extrapolate, quaternion_multiply,
+                                       refined_estimator, relative_rotvec, smooth_poses, trimmed_mean)
 from maghand.forward import ForwardModel, HandModel
 from maghand.forward.device import DeviceProfile
 from maghand.metrics import per_frame_errors
@@ -137,13 +137,15 @@ def test_quaternion_helpers_agree_with_scipy():
         expected = (Rotation.from_quat(a) * Rotation.from_quat(b)).as_quat()
         got = quaternion_multiply(a, b)
         assert np.allclose(got, expected) or np.allclose(got, -expected)
-        v = rng.normal(size=3)
-        q = rotvec_quaternion(v)
-        assert np.allclose(Rotation.from_quat(q).as_matrix(), Rotation.from_rotvec(v).as_matrix())
+        v = rng.normal(size=3)  # a step's rotation vector turns the orientation on the left
+        q = apply_step(np.r_[np.zeros(3), a, np.zeros(25)], np.r_[np.zeros(3), v, np.zeros(25)], -UNBOUNDED,
+                       UNBOUNDED)[3:7]
+        assert np.allclose(Rotation.from_quat(q).as_matrix(), (Rotation.from_rotvec(v) * Rotation.from_quat(a)).as_matrix())
         turn = relative_rotvec(a, b)  # the left rotation taking a to b
         assert np.allclose((Rotation.from_rotvec(turn) * Rotation.from_quat(a)).as_matrix(),
                            Rotation.from_quat(b).as_matrix())
-    assert np.allclose(rotvec_quaternion(np.zeros(3)), [0, 0, 0, 1])
+    identity = np.r_[np.zeros(3), 0.0, 0.0, 0.0, 1.0, np.zeros(25)]
+    assert np.allclose(apply_step(identity, np.zeros(31), -UNBOUNDED, UNBOUNDED)[3:7], [0, 0, 0, 1])
 
 
 def test_a_step_is_clipped_at_the_joint_limits_and_extrapolation_is_linear():

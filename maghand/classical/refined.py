@@ -7,12 +7,13 @@ carried on at constant velocity. The fit with the lower cost is kept. The networ
 basin; the fit takes it to the noise floor (learned initialisation + model fitting, as Sharp et al. CHI 2015
 and Taylor et al. SIGGRAPH 2016).
 
-- Temporal prior: the finger angles are pulled weakly (``prior_deg``) toward the constant-velocity prediction
-  (or the network's angles when there is none): it holds finger directions that no marker sees (a twist near
-  full flexion) and is weak enough that observable angles follow the voltages.
+- Finger prior: the finger angles are pulled weakly (``prior_deg``) toward the network's angles for the frame
+  (or the constant-velocity prediction when there are none): it holds finger directions that no marker sees (a
+  twist near full flexion) and is weak enough that observable angles follow the voltages.
 - ``free_gains``: the 7 marker gains eliminated by variable projection (the voltages are linear in them; the
-  Jacobian is Kaufman's), each gain regularised toward 1 by ``gain_prior`` (relative sigma): an uncalibrated
-  unit's marker gain spread is then absorbed instead of bending the pose.
+  exact derivative of the projected gains is used), each regularised toward 1 by ``gain_prior`` (relative
+  sigma), and the 32 coil gains learned over the session: an uncalibrated unit's gain spread is then absorbed
+  instead of bending the pose.
 - ``lag`` (offline): each parameter's trajectory is smoothed by a local quadratic (Savitzky-Golay) over the
   2 lag + 1 frames centred on the frame: a fixed-lag smoother of the per-frame fits under a smooth-motion model.
 - Every frame carries its reduced chi-square (``residual``: about 1 when the physics explains the frame, far
@@ -26,11 +27,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from maghand.classical.lm import fit_pose
+from maghand.classical.lm import GAIN_LIMITS, fit_pose
+from maghand.classical.lm import _apply_step as lm_apply_step
 from maghand.forward.hand import HandModel
 from maghand.forward.model import N_PARAMS, ForwardModel
 from maghand.pose import POSE_SIZE
 
+#: No bound on any of the 31 fit parameters (a prediction is not clipped).
+UNBOUNDED = np.full(N_PARAMS, np.inf)
 #: Bounds of the palm position, m (above the array, within the tracker's reach).
 PALM_LOWER_M = np.array([-0.5, -0.5, 0.0])
 PALM_UPPER_M = np.array([0.5, 0.5, 0.5])
@@ -64,25 +68,11 @@ def quaternion_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
                      aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz])
 
 
-def rotvec_quaternion(v: np.ndarray) -> np.ndarray:
-    """Quaternion (4,) x, y, z, w of a rotation vector (3,) rad."""
-    angle = float(np.sqrt(v @ v))
-    if angle < 1e-12:
-        return np.array([0.5 * v[0], 0.5 * v[1], 0.5 * v[2], 1.0]) / np.sqrt(1 + 0.25 * angle * angle)
-    s = np.sin(0.5 * angle) / angle
-    return np.array([s * v[0], s * v[1], s * v[2], np.cos(0.5 * angle)])
-
-
 def apply_step(pose: np.ndarray, step: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
     """The pose (32,) moved by a parameter step (31,): position + step, rotation vector on the left of the
-    orientation, angles + step; clipped to the bounds (palm position, joint limits)."""
-    out = np.empty(POSE_SIZE)
-    out[:3] = np.clip(pose[:3] + step[:3], lower[:3], upper[:3])
-    q = quaternion_multiply(rotvec_quaternion(step[3:6]), pose[3:7])
-    q /= np.sqrt(q @ q)
-    out[3:7] = -q if q[3] < 0 else q
-    out[7:] = np.clip(pose[7:] + step[6:], lower[6:], upper[6:])
-    return out
+    orientation, angles + step; clipped to the bounds (31,) (palm position, joint limits). The fit's own
+    compiled step (maghand.classical.lm)."""
+    return lm_apply_step(np.asarray(pose, dtype=float), np.asarray(step, dtype=float), lower, upper)
 
 
 def relative_rotvec(q_from: np.ndarray, q_to: np.ndarray) -> np.ndarray:
@@ -105,8 +95,7 @@ def extrapolate(previous: np.ndarray, before: np.ndarray | None) -> np.ndarray:
     step[:3] = previous[:3] - before[:3]
     step[3:6] = relative_rotvec(before[3:7], previous[3:7])
     step[6:] = previous[7:] - before[7:]
-    lower = np.r_[np.full(3, -np.inf), np.full(3, -np.inf), np.full(25, -np.inf)]
-    return apply_step(previous, step, lower, -lower)
+    return apply_step(previous, step, -UNBOUNDED, UNBOUNDED)
 
 
 @dataclass
@@ -135,14 +124,15 @@ class RefinedEstimator:
 
     Args:
         model: the forward model (tracker, hand side and size, unit's gains, noise sigma).
-        free_gains: eliminate the 7 marker gains by variable projection.
-        prior_deg: sigma of the finger angles' pull toward the constant-velocity prediction, degrees.
+        free_gains: eliminate the 7 marker gains by variable projection and learn the coil gains.
+        prior_deg: sigma of the finger angles' pull toward the network's angles, degrees.
         gain_prior: relative sigma of the free marker gains around 1 (a unit's documented spread, 10 %).
         max_iterations: most calls of the forward model per start (one per trial step, accepted or not).
         tolerance: decrease of the cost (chi-square, noise units) below which a start has converged.
-        settle_above: reduced chi-square of the best joint fit above which both starts are settled through the
-            problem's structure (:meth:`_settle`) and fitted again; during a streak of such frames, on the first
-            and then every ``settle_every``-th.
+        settle_above: reduced chi-square of the best joint fit above which the network's start (the
+            prediction without one) is settled through the problem's structure (:meth:`_settle`) and fitted
+            again; during a streak of such frames, on the first and then every ``settle_every``-th (every
+            SETTLE_INTERVAL_S of device time when the step is given the clock).
         converged_below, network_every: while the fit from the previous frames ends below ``converged_below``
             (reduced chi-square: at the noise floor), the network's start is fitted only on every
             ``network_every``-th frame; whenever tracking is worse, on every frame.
@@ -170,6 +160,10 @@ class RefinedEstimator:
         self.coil_gains = np.ones(model.n_coils)  # learned with free gains; a property of the unit: kept by reset
         self.reset()
 
+    def current_side(self) -> str:
+        """The hand side this estimator fits (fixed: its model's)."""
+        return self.model.side
+
     def reset(self) -> None:
         """Forget the previous frames (a new session, or a gap in the stream)."""
         self._history: list[np.ndarray] = []
@@ -180,12 +174,13 @@ class RefinedEstimator:
     # -- one start --------------------------------------------------------------------------------------------
 
     def _gains(self, unit: np.ndarray, data: np.ndarray) -> np.ndarray:
-        """Marker gains (M,) that best scale the unit-gain model voltages (M, 32) to the data, with the prior
-        (g - 1) / gain_prior: g = (U . y + w) / (U . U + w), w = (sigma / gain_prior)^2; ones unless free."""
+        """Marker gains (..., M) that best scale the unit-gain model voltages (..., M, 32) to the data (M, 32),
+        with the prior (g - 1) / gain_prior: g = (U . y + w) / (U . U + w), w = (sigma / gain_prior)^2, clipped
+        as in maghand.classical.lm; ones unless free."""
         if not self.free_gains:
-            return np.ones(unit.shape[0])
+            return np.ones(unit.shape[:-1])
         w = (self.sigma / self.gain_prior) ** 2
-        return np.clip((np.sum(unit * data, axis=1) + w) / (np.sum(unit * unit, axis=1) + w), 0.2, 5.0)
+        return np.clip((np.sum(unit * data, axis=-1) + w) / (np.sum(unit * unit, axis=-1) + w), *GAIN_LIMITS)
 
     def _fit(self, start: np.ndarray, data: np.ndarray, prior_centre: np.ndarray, damping: float = WARM_DAMPING):
         """Levenberg-Marquardt from one start (maghand.classical.lm.fit_pose, compiled): the pose, its cost, data
@@ -284,10 +279,7 @@ class RefinedEstimator:
         poses = np.repeat(pose[None], len(FINGER_GRID), axis=0)
         poses[:, 7:][:, angle_index.ravel()] = grid.reshape(len(FINGER_GRID), -1)
         unit = self.model.voltages(poses)[:, finger_markers]  # (G, F, 32)
-        if self.free_gains:
-            w = (self.sigma / self.gain_prior) ** 2
-            g = np.clip((np.sum(unit * data[finger_markers], -1) + w) / (np.sum(unit * unit, -1) + w), 0.2, 5.0)
-            unit = unit * g[..., None]
+        unit = unit * self._gains(unit, data[finger_markers])[..., None]
         chi2 = np.sum((unit - data[finger_markers]) ** 2, axis=-1) / self.sigma ** 2  # (G, F)
         best = np.argmin(chi2, axis=0)
         current = np.sum(resid[finger_markers] ** 2, axis=1)

@@ -160,18 +160,6 @@ def _mm(a, b):
 
 
 @njit(cache=True)
-def _mv(a, v):
-    """3 x 3 matrix times a 3-vector, written out."""
-    return np.array([a[0, 0] * v[0] + a[0, 1] * v[1] + a[0, 2] * v[2], a[1, 0] * v[0] + a[1, 1] * v[1] + a[1, 2] * v[2],
-                     a[2, 0] * v[0] + a[2, 1] * v[1] + a[2, 2] * v[2]])
-
-
-@njit(cache=True)
-def _cross(a, b):
-    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
-
-
-@njit(cache=True)
 def quaternion_matrix(q):
     """Rotation matrix (3, 3) of a quaternion x, y, z, w (normalised here)."""
     n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])

@@ -104,12 +104,6 @@ class ForwardModel:
     def with_hand(self, hand: HandModel) -> "ForwardModel":
         return replace(self, hand=hand)
 
-    def with_side(self, side: str) -> "ForwardModel":
-        return replace(self, hand=replace(self.hand, side=side))
-
-    def with_device(self, device: DeviceProfile | None) -> "ForwardModel":
-        return replace(self, device=device)
-
     @cached_property
     def _hand_arrays(self) -> tuple:
         hand = self.hand
@@ -159,13 +153,6 @@ class ForwardModel:
         along_pick = np.einsum("kjc,kc->kj", b, axes.reshape(-1, 3))
         volts = (along_ex[:, None] * along_pick).reshape(n, m, -1)
         return volts * self.omega_gain[None, :, None] * np.asarray(self.device.coil_gains)[None, None, :]
-
-    def marker_fields(self, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """B_ex (K, 3) T, coil fields per ampere b (K, 32, 3) T/A and their gradients (K, 3, 3) T/m and
-        (K, 32, 3, 3) T/(A m), gradient [..., i, j] = dB_i/dx_j, at points (K, 3) m (compiled, analytic)."""
-        positions = np.ascontiguousarray(np.asarray(positions, dtype=float).reshape(-1, 3))
-        b, g = kernels.channel_fields(positions, *self._loop_arrays, self.n_coils + 1)
-        return b[:, 0], b[:, 1:], g[:, 0], g[:, 1:]
 
 
 def forward_of(source=None) -> ForwardModel:

@@ -4,6 +4,7 @@ and always under a temporary name renamed into place (a process killed mid-write
 from __future__ import annotations
 
 import os
+from contextlib import contextmanager
 from pathlib import Path
 
 
@@ -33,15 +34,23 @@ def check_output(path: str | Path, inputs=(), overwrite: bool = False, option: s
     return path
 
 
-def write_text_atomically(path: str | Path, text: str) -> Path:
-    """Write ``text`` to a temporary file beside ``path`` and rename it into place."""
+@contextmanager
+def replaced_atomically(path: str | Path):
+    """A temporary path beside ``path`` to write to: renamed onto ``path`` when the block ends, removed if it
+    raises (the file at ``path`` is then the old one, whole)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     partial = path.with_name(f".{path.name}.partial-{os.getpid()}")
     try:
-        partial.write_text(text)
+        yield partial
         os.replace(partial, path)
     finally:
         if partial.exists():
             partial.unlink()
-    return path
+
+
+def write_text_atomically(path: str | Path, text: str) -> Path:
+    """Write ``text`` to a temporary file beside ``path`` and rename it into place."""
+    with replaced_atomically(path) as partial:
+        partial.write_text(text)
+    return Path(path)

@@ -17,13 +17,13 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import h5py
 import numpy as np
 
+from maghand.io.outputs import replaced_atomically
 from maghand.layout import N_COILS
 from maghand.pose import PALM_QUATERNION_SLICE, POSE_SIZE
 
@@ -135,25 +135,18 @@ def save(rec: Recording, path: str | Path) -> Path:
     process killed mid-write leaves the previous file (if any) intact and never a half-written one.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    partial = path.with_name(f".{path.name}.partial-{os.getpid()}")
-    try:
-        with h5py.File(partial, "w") as f:
-            f.create_dataset("time", data=rec.time)
-            f.create_dataset("voltages", data=rec.voltages, compression="gzip", compression_opts=4)
-            f.create_dataset("pose", data=rec.pose, compression="gzip", compression_opts=4)
-            f.create_dataset("valid", data=rec.valid)
-            if rec.pose_true is not None:
-                f.create_dataset("pose_true", data=rec.pose_true, compression="gzip", compression_opts=4)
-            for name, values in rec.extras.items():
-                f.create_dataset(f"extras/{name}", data=values, compression="gzip", compression_opts=4)
-            attrs = {"format_version": FORMAT_VERSION, **rec.attrs}
-            for key, value in attrs.items():
-                f.attrs[key] = json.dumps(value) if isinstance(value, dict) else value
-        os.replace(partial, path)
-    finally:
-        if partial.exists():
-            partial.unlink()
+    with replaced_atomically(path) as partial, h5py.File(partial, "w") as f:
+        f.create_dataset("time", data=rec.time)
+        f.create_dataset("voltages", data=rec.voltages, compression="gzip", compression_opts=4)
+        f.create_dataset("pose", data=rec.pose, compression="gzip", compression_opts=4)
+        f.create_dataset("valid", data=rec.valid)
+        if rec.pose_true is not None:
+            f.create_dataset("pose_true", data=rec.pose_true, compression="gzip", compression_opts=4)
+        for name, values in rec.extras.items():
+            f.create_dataset(f"extras/{name}", data=values, compression="gzip", compression_opts=4)
+        attrs = {"format_version": FORMAT_VERSION, **rec.attrs}
+        for key, value in attrs.items():
+            f.attrs[key] = json.dumps(value) if isinstance(value, dict) else value
     return path
 
 

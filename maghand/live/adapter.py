@@ -121,9 +121,7 @@ class HandEstimator:
     @property
     def side(self) -> str:
         """The hand this estimator reports: the run's or the option's, or the side the refined fit chose."""
-        if self.refined is not None and hasattr(self.refined, "current_side"):
-            return self.refined.current_side()
-        return self.hand
+        return self.hand if self.refined is None else self.refined.current_side()
 
     def estimate(self, sequence: int, volts: np.ndarray) -> tuple[np.ndarray, int]:
         """The network's pose vector (32,) for the newest frame (a buffer the next call reuses), and the sequence

@@ -18,12 +18,11 @@ from maghand.pose import FINGER_SLICE
 from maghand.forward.device import DeviceProfile, DeviceSpread, spread_from_dict
 from maghand.sim.groundtruth import GroundTruthModel
 from maghand.forward.hand import HandModel
+from maghand.forward.model import noise_sigma_v, reference_peak_v
 from maghand.sim.motion import generate
 from maghand.sim.objects import Plate, Ring, Sphere, object_from_dict, object_signals
 from maghand.forward.physics import ExcitationCoil, MarkerSet, Tracker
 
-#: Reference pose of the noise calibration: 100 mm above the array centre, axis +z.
-REFERENCE_POSITION_M = (0.0, 0.0, 0.100)
 
 
 @dataclass(frozen=True)
@@ -35,7 +34,7 @@ class SimulatorConfig:
         hand_side: "right" or "left".
         fingertip_mounting: "nail" (default) or "along" (see maghand.forward.hand).
         snr_db: peak-coil SNR, 20 log10(max_j |V_j| / sigma), of the reference
-            marker (the one of median resonant frequency) at REFERENCE_POSITION_M
+            marker (the one of median resonant frequency) at maghand.forward.model.REFERENCE_POSITION_M
             with axis +z; sets the white Gaussian noise sigma of every channel
             (amplifier noise is flat across the markers' frequency bins).
             40 dB is sigma = 82 uV with the default tracker (docs/simulator.md
@@ -105,7 +104,7 @@ class Simulator:
             raise ValueError(f"the hand has {self.hand.n_markers} marker sites but the tracker "
                              f"{self.tracker.markers.n_markers} marker frequencies")
         self.device = self._device_profile()
-        sigma = self.config.noise_v if self.config.noise_v is not None else self._calibrated_sigma()
+        sigma = self.config.noise_v if self.config.noise_v is not None else noise_sigma_v(self.tracker, self.config.snr_db)
         if not (np.isfinite(sigma) and sigma >= 0):
             raise ValueError(f"noise sigma must be a finite, non-negative voltage, got {sigma!r} V")
         self.noise_std = np.full((self.n_markers, self.layout.n_coils), float(sigma))
@@ -126,7 +125,7 @@ class Simulator:
     @property
     def reference_snr_db(self) -> float:
         """The noise as the reference SNR (dB), whichever way the configuration stated it."""
-        return float(20 * np.log10(self._reference_peak() / self.noise_std[0, 0]))
+        return float(20 * np.log10(reference_peak_v(self.tracker) / self.noise_std[0, 0]))
 
     def _device_profile(self) -> DeviceProfile:
         config = self.config
@@ -137,18 +136,6 @@ class Simulator:
             return DeviceProfile.nominal(self.n_markers, self.layout.n_coils)
         return DeviceProfile.draw(spread, np.random.default_rng(config.device_seed), self.n_markers,
                                   self.layout.n_coils)
-
-    def _reference_peak(self) -> float:
-        """Peak-coil amplitude (V) of the reference marker at the reference pose."""
-        m = self.n_markers
-        pos = np.broadcast_to(REFERENCE_POSITION_M, (1, m, 3))
-        axes = np.broadcast_to((0.0, 0.0, 1.0), (1, m, 3))
-        peak = np.abs(self.tracker.voltages(pos, axes)[0]).max(axis=1)
-        return float(peak[np.argsort(self.tracker.markers.frequencies_hz)[m // 2]])
-
-    def _calibrated_sigma(self) -> float:
-        """Noise sigma (V) giving the configured SNR for the reference marker and pose."""
-        return self._reference_peak() / 10 ** (self.config.snr_db / 20)
 
     def marker_voltages(self, positions: np.ndarray, axes: np.ndarray) -> np.ndarray:
         """Noise-free voltages (N, M, 32) V from marker positions (N, M, 3) m and unit axes (N, M, 3)."""
