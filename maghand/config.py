@@ -8,15 +8,16 @@ overrides section by section. Either way the result is checked against the
 shipped configuration of its kind (``paper`` for the paper protocol,
 ``general`` for the generalist, recognised by its ``stream`` section): an
 unknown key, a missing key (other than one the shipped file leaves null) or
-a value of the wrong type is a
-:class:`ConfigError` that names the key and the file.
+a value of the wrong type or out of its range (:data:`RANGES`) is a
+:class:`ConfigError` that names the key and the file. Files are read by
+:mod:`maghand.io.safe` (size, depth and alias expansion bounded).
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-import yaml
+from maghand.io.safe import UnsafeInputError, quote, read_yaml
 
 SHIPPED_DIR = Path(__file__).resolve().parent / "configs"
 DEFAULT_CONFIG = SHIPPED_DIR / "paper.yaml"
@@ -40,35 +41,104 @@ def resolve(path: str | Path | None) -> Path:
     raise ConfigError(f"{path}: no such configuration file")
 
 
+#: How many configurations a chain of ``base`` names may hold.
+MAX_BASES = 8
+
+#: The range of every numeric configuration value, by "section.key" (a list's elements each): (low, high,
+#: low_inclusive). A value outside, NaN included, is a ConfigError naming the key.
+RANGES = {
+    "data.train_frames": (1, 10**8, True), "data.eval_frames": (1, 10**8, True),
+    "data.train_seed": (0, 2**32 - 1, True), "data.eval_seed": (0, 2**32 - 1, True),
+    "simulator.snr_db": (-20.0, 120.0, True), "simulator.noise_v": (0.0, 1.0, False),
+    "preprocess.history": (0, 100, True),
+    "model.conv_filters": (1, 8192, True), "model.kernel_size": (1, 6, True), "model.dense_units": (1, 65536, True),
+    "model.marker_filters": (1, 8192, True), "model.marker_units": (1, 65536, True),
+    "model.head_units": (1, 65536, True), "model.n_markers": (1, 64, True),
+    "training.learning_rate": (0.0, 1.0, False), "training.epochs": (1, 100_000, True),
+    "training.batch_size": (1, 1 << 20, True), "training.test_fraction": (0.0, 0.9, False),
+    "training.seed": (0, 2**32 - 1, True), "training.warmup_batches": (0, 10**7, True),
+    "training.final_learning_rate_fraction": (0.0, 1.0, True),
+    "variation.left_fraction": (0.0, 1.0, True), "variation.hand_scale": (0.5, 2.0, True),
+    "variation.mount_offset_m": (0.0, 0.02, True), "variation.mount_tilt_deg": (0.0, 45.0, True),
+    "variation.coil_gain": (0.0, 0.5, True), "variation.marker_gain": (0.0, 0.5, True),
+    "variation.snr_db": (-20.0, 120.0, True), "variation.background_sigmas": (0.0, 100.0, True),
+    "variation.drift_sigmas": (0.0, 100.0, True), "variation.excitation_jitter": (0.0, 0.5, True),
+    "variation.crosstalk": (0.0, 0.5, True), "variation.rate_hz": (1.0, 10_000.0, True),
+    "variation.object_fraction": (0.0, 1.0, True),
+    "stream.clips_per_batch": (1, 4096, True), "stream.windows_per_clip": (1, 1 << 16, True),
+    "stream.batches_per_epoch": (1, 10**7, True), "stream.validation_clips": (1, 1 << 16, True),
+    "stream.parallel_calls": (1, 256, True), "stream.prefetch": (0, 1024, True),
+}
+#: Keys whose value is a [low, high] interval (low <= high).
+INTERVALS = ("variation.hand_scale", "variation.snr_db", "variation.rate_hz")
+
+
 def _read(path: Path) -> dict:
     try:
-        config = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as err:
-        raise ConfigError(f"{path}: not valid YAML ({err})") from None
+        config = read_yaml(path) or {}
+    except UnsafeInputError as err:
+        raise ConfigError(str(err)) from None
     if not isinstance(config, dict):
-        raise ConfigError(f"{path}: expected a mapping of sections at the top level")
+        raise ConfigError(f"{path}: expected a mapping of sections at the top level, got {quote(config)}")
     return config
 
 
 def load_config(path: str | Path | None = None) -> dict:
     """Read, merge with its ``base`` if it names one, and validate a configuration."""
     path = resolve(path)
-    config = _read(path)
-    base_name = config.pop("base", None)
-    if base_name is not None:
-        if not isinstance(base_name, str):
-            raise ConfigError(f"{path}: 'base' must name a configuration, got {base_name!r}")
-        base = load_config(resolve(base_name) if not Path(base_name).is_absolute() else base_name)
-        for section, values in config.items():
-            if isinstance(values, dict) and isinstance(base.get(section), dict):
-                base[section] = {**base[section], **values}
-            else:
-                base[section] = values
-        config = base
+    config = _merged(path, ())
     kind = "general" if "stream" in config else "paper"
     reference = _read(SHIPPED_DIR / f"{kind}.yaml")
     check_against(config, reference, path)
+    check_ranges(config, path)
     return config
+
+
+def _merged(path: Path, chain: tuple) -> dict:
+    """The configuration at ``path`` over its chain of bases (``chain``: the files that named this one)."""
+    here = path.resolve()
+    if here in chain:
+        names = " -> ".join(str(p) for p in (*chain, here))
+        raise ConfigError(f"{path}: 'base' names a configuration that is already in its chain ({names})")
+    if len(chain) >= MAX_BASES:
+        raise ConfigError(f"{path}: more than {MAX_BASES} configurations in a chain of bases")
+    config = _read(path)
+    base_name = config.pop("base", None)
+    if base_name is None:
+        return config
+    if not isinstance(base_name, str):
+        raise ConfigError(f"{path}: 'base' must name a configuration, got {quote(base_name)}")
+    base = _merged(resolve(base_name) if not Path(base_name).is_absolute() else Path(base_name), (*chain, here))
+    for section, values in config.items():
+        if isinstance(values, dict) and isinstance(base.get(section), dict):
+            base[section] = {**base[section], **values}
+        else:
+            base[section] = values
+    return base
+
+
+def _in_range(value, low, high, low_inclusive: bool) -> bool:
+    above = value >= low if low_inclusive else value > low
+    return bool(above and value <= high)  # False for NaN
+
+
+def check_ranges(config: dict, source: Path | str) -> None:
+    """Every numeric value of ``config`` that :data:`RANGES` names within its range (each element of a list),
+    and every :data:`INTERVALS` value ordered; else ConfigError naming the key."""
+    for key, (low, high, low_inclusive) in RANGES.items():
+        section, name = key.split(".")
+        value = (config.get(section) or {}).get(name)
+        if value is None:
+            continue
+        values = value if isinstance(value, list) else [value]
+        for item in values:
+            if item is None or isinstance(item, (str, bool)):
+                continue
+            if not _in_range(item, low, high, low_inclusive):
+                bracket = "[" if low_inclusive else "("
+                raise ConfigError(f"{source}: '{key}' must lie in {bracket}{low}, {high}], got {quote(item)}")
+        if key in INTERVALS and isinstance(value, list) and len(value) == 2 and value[0] > value[1]:
+            raise ConfigError(f"{source}: '{key}' is an interval [low, high], got {quote(value)}")
 
 
 def _type_name(value) -> str:
@@ -110,7 +180,7 @@ def check_against(config: dict, reference: dict, source: Path | str, prefix: str
         value = config[name]
         if isinstance(ref, dict):
             if not isinstance(value, dict):
-                raise ConfigError(f"{source}: {word} '{where}' must be a mapping, got {value!r}")
+                raise ConfigError(f"{source}: {word} '{where}' must be a mapping, got {quote(value)}")
             check_against(value, ref, source, f"{where}.")
         elif not _matches(value, ref):
-            raise ConfigError(f"{source}: '{where}' must be {_type_name(ref)} like {ref!r}, got {value!r}")
+            raise ConfigError(f"{source}: '{where}' must be {_type_name(ref)} like {quote(ref)}, got {quote(value)}")

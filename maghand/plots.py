@@ -12,6 +12,7 @@ import numpy as np  # noqa: E402
 
 from maghand.layout import CoilArray, to_grid  # noqa: E402
 from maghand.pose import FINGERS  # noqa: E402
+from maghand.io.outputs import replaced_atomically
 
 MARKER_LABELS = ("thumb", "index", "middle", "ring", "little", "back 1", "back 2")
 
@@ -19,7 +20,8 @@ MARKER_LABELS = ("thumb", "index", "middle", "ring", "little", "back 1", "back 2
 def _save(fig, path: Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120, bbox_inches="tight")
+    with replaced_atomically(path) as partial:  # the format from the final name's suffix
+        fig.savefig(partial, dpi=120, bbox_inches="tight", format=path.suffix.lstrip(".") or "png")
     plt.close(fig)
     return path
 

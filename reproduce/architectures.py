@@ -25,6 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from maghand import logs  # noqa: E402
 from maghand.config import load_config  # noqa: E402
+from maghand.io.outputs import write_text_atomically  # noqa: E402
 
 CANDIDATES = {
     "paper": {"architecture": "paper"},
@@ -71,11 +72,11 @@ def main(argv=None) -> int:
         print(f"{name}: {rows[name]['palm_mm']} mm, {rows[name]['rotation_deg']} deg, {rows[name]['finger_deg']} deg "
               f"in {seconds:.0f} s ({rows[name]['windows_per_s']} windows/s)", flush=True)
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "architectures.json").write_text(json.dumps(rows, indent=2))
+    write_text_atomically((args.out / "architectures.json"), json.dumps(rows, indent=2))
     lines = ["| candidate | palm (mm) | rotation (deg) | fingers (deg) | windows/s |", "|---|---|---|---|---|"]
     lines += [f"| {k} | {r['palm_mm']} | {r['rotation_deg']} | {r['finger_deg']} | {r['windows_per_s']} |"
               for k, r in rows.items()]
-    (args.out / "architectures.md").write_text("\n".join(lines) + "\n")
+    write_text_atomically((args.out / "architectures.md"), "\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0
 

@@ -30,6 +30,7 @@ from maghand.io import recording  # noqa: E402
 from maghand.io.outputs import OutputError, check_output  # noqa: E402
 from maghand.io.recording import RecordingError  # noqa: E402
 from maghand.forward.device import DeviceProfile, DeviceProfileError  # noqa: E402
+from maghand.forward.model import ForwardModel, reference_peak_v  # noqa: E402
 from maghand.sim.sessions import simulator_from_config  # noqa: E402
 
 log = logging.getLogger("maghand.calibrate")
@@ -52,6 +53,9 @@ def main(argv=None) -> int:
         rec = recording.load(args.recording)
         if args.apply is not None:
             profile = DeviceProfile.load(args.apply, n_markers=rec.n_markers)
+            profile.check_plausible(reference_peak_v(ForwardModel.for_layout(
+                rec.attrs["marker_frequencies_hz"], rec.attrs["coil_pitch_m"], rec.attrs["coil_radius_m"]).tracker),
+                str(args.apply))
             recording.save(apply_profile(rec, profile), args.out)
             log.info(f"wrote {args.out} ({rec.n_frames} frames corrected by {args.apply})")
             return 0

@@ -30,6 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 
 from maghand import logs  # noqa: E402
+from maghand.io.outputs import write_text_atomically  # noqa: E402
 
 log = logging.getLogger("maghand.calibration_study")
 
@@ -108,8 +109,8 @@ def main(argv=None) -> int:
         report["units"].append(entry)
     report["summary"] = summary(report)
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "metrics.json").write_text(json.dumps(report, indent=2))
-    (args.out / "README.md").write_text(readme(report))
+    write_text_atomically((args.out / "metrics.json"), json.dumps(report, indent=2))
+    write_text_atomically((args.out / "README.md"), readme(report))
     log.info(f"wrote {args.out}/")
     return 0
 

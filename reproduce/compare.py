@@ -40,6 +40,7 @@ from maghand.metrics import per_frame_errors  # noqa: E402
 from maghand.net.evaluation import predict_recording  # noqa: E402
 from maghand.net.suite import GROUPS  # noqa: E402
 from maghand.sim.sessions import simulator_from_config  # noqa: E402
+from maghand.io.outputs import write_text_atomically  # noqa: E402
 
 log = logging.getLogger("maghand.compare")
 
@@ -171,7 +172,7 @@ def main(argv=None) -> int:
             curves[name]["bound"] = bound
         report["sessions"][name] = entry
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "metrics.json").write_text(json.dumps(report, indent=2))
+    write_text_atomically((args.out / "metrics.json"), json.dumps(report, indent=2))
     main_curves = {k: v for k, v in curves.items() if k in ("paper evaluation", "free")}
     if main_curves:
         plots.plot_comparison_cdfs(main_curves, MEASURES, SCALE, args.out / "cdf.png")
@@ -179,8 +180,8 @@ def main(argv=None) -> int:
         x, z = np.linspace(-0.15, 0.15, 61), np.linspace(0.02, 0.25, 47)
         plots.plot_bound_map(x, z, marker_bound_map(x, z, marker=3, model=simulator_from_config(config)),
                              args.out / "crlb_map.png")
-    (args.out / "README.md").write_text(readme(report))
-    (args.out / "summary.md").write_text(summary(report))
+    write_text_atomically((args.out / "README.md"), readme(report))
+    write_text_atomically((args.out / "summary.md"), summary(report))
     log.info(f"wrote {args.out}/")
     return 0
 

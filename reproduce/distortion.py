@@ -38,6 +38,7 @@ from maghand.metrics import per_frame_errors, quaternion_distance_paper, roc_cur
 from maghand.sim.groundtruth import GroundTruthModel  # noqa: E402
 from maghand.sim.objects import Plate, Ring, Sphere, clearance, object_to_dict  # noqa: E402
 from maghand.sim.simulator import Simulator, SimulatorConfig  # noqa: E402
+from maghand.io.outputs import write_text_atomically  # noqa: E402
 
 log = logging.getLogger("maghand.distortion")
 
@@ -250,11 +251,11 @@ def main(argv=None) -> int:
             curves[f"{name}: {kind}"] = (fpr, tpr)
     report["cpu"] = logs.cpu_model()
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "metrics.json").write_text(json.dumps(report, indent=2))
+    write_text_atomically((args.out / "metrics.json"), json.dumps(report, indent=2))
     plots.plot_distortion_errors(report, args.out / "errors.png")
     plots.plot_optical_losses(report, args.out / "optical.png")
     plots.plot_roc(curves, DISTORTION_THRESHOLD, args.out / "roc.png")
-    (args.out / "README.md").write_text(readme(report))
+    write_text_atomically((args.out / "README.md"), readme(report))
     log.info(f"wrote {args.out}/")
     return 0
 

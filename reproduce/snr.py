@@ -36,6 +36,7 @@ import yaml  # noqa: E402
 
 from maghand import logs  # noqa: E402
 from maghand.metrics import PAPER_MEDIANS  # noqa: E402
+from maghand.io.outputs import write_text_atomically  # noqa: E402
 
 log = logging.getLogger("maghand.snr")
 
@@ -58,7 +59,7 @@ def train_levels(levels, epochs: int, out: Path, models_dir: Path, data_root: Pa
     configs.mkdir(parents=True, exist_ok=True)
     for snr_db in levels:
         path = configs / f"{run_name(snr_db)}.yaml"
-        path.write_text(yaml.safe_dump(level_config(snr_db, epochs, data_root), sort_keys=False))
+        write_text_atomically(path, yaml.safe_dump(level_config(snr_db, epochs, data_root), sort_keys=False))
         log.info(f"[{snr_db:g} dB] training {models_dir / run_name(snr_db)}")
         command = [sys.executable, str(ROOT / "reproduce" / "train.py"), "--config", str(path),
                    "--run", run_name(snr_db), "--models-dir", str(models_dir),
@@ -90,13 +91,13 @@ def main(argv=None) -> int:
     report = score_levels(args.levels, args.epochs, args.models_dir, args.classical_frames,
                           reference_run=args.reference_run)
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "metrics.json").write_text(json.dumps(report, indent=2))
+    write_text_atomically((args.out / "metrics.json"), json.dumps(report, indent=2))
     from maghand import plots
 
     plots.plot_error_against_snr(report, PAPER_MEDIANS, MEASURES, args.out / "error_vs_snr.png")
     histories = {level: read_histories(args.out / "training" / run_name(level)) for level in args.levels}
     plots.plot_sweep_histories(histories, args.out / "training_curves.png")
-    (args.out / "README.md").write_text(readme(report))
+    write_text_atomically((args.out / "README.md"), readme(report))
     log.info(f"wrote {args.out}/")
     return 0
 

@@ -21,6 +21,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 
 from maghand import logs  # noqa: E402
+from maghand.io.outputs import replaced_atomically, write_text_atomically  # noqa: E402
 
 MEASURES = {"palm_position_m": ("palm position (mm)", 1e3), "palm_rotation_deg": ("palm rotation (deg)", 1.0),
             "finger_angle_deg": ("finger angles (deg)", 1.0)}
@@ -82,9 +83,10 @@ def main(argv=None) -> int:
         ax.grid(alpha=0.3, axis="y")
     axes[0].legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(args.out / "symmetry.png", dpi=120)
+    with replaced_atomically(args.out / "symmetry.png") as partial:
+        fig.savefig(partial, dpi=120, format="png")
     lines += ["![symmetry](symmetry.png)", ""]
-    (args.out / "README.md").write_text("\n".join(lines))
+    write_text_atomically((args.out / "README.md"), "\n".join(lines))
     print(f"wrote {args.out}/README.md")
     return 0
 

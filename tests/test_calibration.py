@@ -1,8 +1,10 @@
 """Calibration to one device: the fit recovers a known simulated unit; bad recordings are refused by name."""
 
 import json
+import re
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -10,6 +12,7 @@ import pytest
 
 from maghand.classical.calibrate import CalibrationError, apply_profile, calibrate
 from maghand.io import recording
+from maghand.io.recording import Recording
 from maghand.forward.device import DeviceProfile, DeviceProfileError
 from maghand.sim.simulator import Simulator, SimulatorConfig
 
@@ -128,15 +131,77 @@ def test_the_adapter_corrects_each_frame_before_the_model(session):
 
 
 def test_a_profile_that_shrinks_every_frame_reads_no_signal(tmp_path):
-    """The no-signal check looks at what the model sees (after the correction): coil gains of 1000 leave nothing
-    to estimate, and no record is valid."""
+    """The no-signal check looks at what the model sees (after the correction): gains of 3 x 3 (the largest a
+    profile may hold) divide a weak frame below the threshold, and no record is valid."""
     from maghand.live.adapter import LiveEstimator
+    from maghand.live.plausibility import MIN_SIGNAL_V
 
     nominal = DeviceProfile.nominal(7)
-    DeviceProfile(np.full(32, 1000.0), nominal.marker_gains, nominal.background_v,
-                  nominal.background_quadrature_v).save(tmp_path / "huge.json")
-    live = LiveEstimator({"auto": ROOT / "models" / "general"}, runtime="litert", device=tmp_path / "huge.json")
+    DeviceProfile(np.full(32, 3.0), np.full(7, 3.0), nominal.background_v,
+                  nominal.background_quadrature_v).save(tmp_path / "strong.json")
+    live = LiveEstimator({"auto": ROOT / "models" / "general"}, runtime="litert", device=tmp_path / "strong.json")
     rec = Simulator().session("paper", 3, seed=1)
     for k, volts in enumerate(rec.voltages):
-        records, _, _ = live.estimate_frame(k, k * 33_333, volts.astype(float), 0.0)
+        weak = volts * (4 * MIN_SIGNAL_V / np.abs(volts).max())   # 4x the threshold as measured, 4/9 after it
+        records, _, _ = live.estimate_frame(k, k * 33_333, weak.astype(float), 0.0)
         assert not records[0]["valid"] and "no signal" in records[0]["warnings"]
+
+
+@pytest.mark.parametrize("change, words", [
+    (lambda d: d.update(coil_gains=[1000.0] * 32), "coil_gains'[0] is 1000.0"),
+    (lambda d: d.update(coil_gains=[1e300] * 32), "coil_gains'[0] is 1e+300"),
+    (lambda d: d.update(marker_gains=[1.0] * 6 + [0.2]), "marker_gains'[6] is 0.2"),
+    (lambda d: d.update(marker_gains=[3.0] * 7, coil_gains=[3.0] * 31 + [3.01]), "coil_gains'[31] is 3.01"),
+    (lambda d: d.update(drift_v_per_s=-1e-6), "'drift_v_per_s' must be a finite number >= 0"),
+    (lambda d: d.update(mutual_coupling="yes"), "'mutual_coupling' must be true or false"),
+])
+def test_a_profile_outside_the_physical_range_is_refused_by_the_adapter(tmp_path, change, words):
+    """Gains beyond GAIN_RANGE of nominal would make poses up from any input: refused, naming key and value."""
+    from maghand.live.adapter import LiveEstimator
+
+    data = DeviceProfile.nominal(7).to_dict()
+    change(data)
+    (tmp_path / "p.json").write_text(json.dumps(data))
+    with pytest.raises(DeviceProfileError, match=re.escape(words)):
+        LiveEstimator({"auto": ROOT / "models" / "general"}, runtime="litert", device=tmp_path / "p.json")
+
+
+def test_gains_at_the_edge_of_the_range_are_accepted_and_a_background_as_large_as_the_signal_is_not(tmp_path):
+    """GAIN_RANGE is inclusive; the background limit is MAX_BACKGROUND_FRACTION of the reference peak."""
+    from maghand.forward.device import GAIN_RANGE, MAX_BACKGROUND_FRACTION
+    from maghand.forward.model import reference_peak_v
+
+    low, high = GAIN_RANGE
+    edge = DeviceProfile(np.r_[low, np.full(31, high)], np.full(7, high), np.zeros((7, 32)), np.zeros((7, 32)))
+    peak = reference_peak_v(Simulator().tracker)
+    edge.check_plausible(peak)
+    limit = MAX_BACKGROUND_FRACTION * peak
+    background = np.zeros((7, 32))
+    background[3, 17] = 0.999 * limit
+    replace(edge, background_v=background).check_plausible(peak)
+    background[3, 17] = 1.001 * limit
+    with pytest.raises(DeviceProfileError, match="not far below the signal"):
+        replace(edge, background_v=background).check_plausible(peak)
+    quadrature = np.zeros((7, 32))
+    quadrature[0, 0] = -1.001 * limit
+    with pytest.raises(DeviceProfileError, match="not far below the signal"):
+        replace(edge, background_quadrature_v=quadrature).check_plausible(peak)
+
+
+@pytest.mark.parametrize("make, words", [
+    (lambda v: np.zeros_like(v), "every voltage is zero"),
+    (lambda v: np.full_like(v, 1e-3), "constant voltages carry no motion"),
+    (lambda v: v * 1e30, "not a plausible unit"),
+    (lambda v: v * 0.1, "not a plausible unit"),
+])
+def test_calibration_refuses_voltages_that_carry_nothing(session, tmp_path, make, words):
+    """All-zero, constant, x1e30 or x1e-3 voltages gave exit 0 and a meaningless profile; now exit 2, no file."""
+    _, rec, _ = session
+    bad = Recording(rec.time, make(rec.voltages).astype(np.float32), rec.pose, rec.valid, attrs=rec.attrs)
+    path = tmp_path / "bad.h5"
+    recording.save(bad, path)
+    out = tmp_path / "device.json"
+    result = subprocess.run([sys.executable, "reproduce/calibrate.py", "--recording", str(path), "--out", str(out)],
+                            cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2 and words in result.stderr, result.stderr[-500:]
+    assert not out.exists()

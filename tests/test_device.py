@@ -160,7 +160,7 @@ def test_profile_file_round_trip_and_bad_files(tmp_path):
         with pytest.raises(DeviceProfileError, match=message):
             DeviceProfile.load(tmp_path / "bad.json", n_markers=7)
     (tmp_path / "junk.json").write_text("{not json")
-    with pytest.raises(ValueError, match="not a JSON device profile"):
+    with pytest.raises(ValueError, match="junk.json: not valid JSON"):
         DeviceProfile.load(tmp_path / "junk.json")
     with pytest.raises(ValueError, match="shape"):
         DeviceProfile.load(path, n_markers=5)

@@ -10,7 +10,9 @@ import time
 import numpy as np
 
 from maghand.io import recording
+from maghand.io.outputs import growing_path
 from tests.conftest import ROOT
+from tests.load import busy_processes
 
 
 def start_emulator(*args):
@@ -41,7 +43,8 @@ def wait_until_quiet(out, quiet_s=1.0, limit_s=60.0):
     whatever the machine's load, the test then sees every pose the adapter made, not those it had time for."""
     last, last_change, start = -1, time.monotonic(), time.monotonic()
     while time.monotonic() - start < limit_s:
-        size = out.stat().st_size if out.exists() else 0
+        growing = growing_path(out)  # NAME.partial-PID.jsonl while the adapter runs
+        size = growing.stat().st_size if growing.exists() else 0
         if size != last:
             last, last_change = size, time.monotonic()
         elif time.monotonic() - last_change > quiet_s:
@@ -53,7 +56,8 @@ def wait_for_lines(path, count, limit_s=60.0):
     """Wait until ``path`` holds ``count`` lines (or ``limit_s`` passes)."""
     start = time.monotonic()
     while time.monotonic() - start < limit_s:
-        if path.exists() and path.read_text().count("\n") >= count:
+        growing = growing_path(path)
+        if growing.exists() and growing.read_text().count("\n") >= count:
             return
         time.sleep(0.1)
 
@@ -94,7 +98,8 @@ def test_faults_are_counted_and_the_stream_goes_on(quick_run, tmp_path):
     assert seqs == sorted(seqs) and len(poses) > 150
     rejected = counters["decoder_cobs_errors"] + counters["decoder_crc_errors"] + counters["decoder_bad_headers"]
     assert rejected > 0 and counters["lost_frames"] > 0
-    assert counters["poses_out"] + counters["lost_frames"] == seqs[-1] - seqs[0] + 1
+    # each sequence number counted once: a pose, lost, or arrived with a valid CRC but unusable
+    assert counters["poses_out"] + counters["lost_frames"] + counters["decoder_bad_headers"] == seqs[-1] - seqs[0] + 1
     assert "Traceback" not in err
 
 
@@ -143,21 +148,26 @@ def test_two_hands_one_model_per_hand(quick_run, tmp_path):
 
 
 def test_view_mode_runs_headless(quick_run, tmp_path):
+    """Every frame becomes a pose with the view open, on a machine this test keeps busy (it used to stop at its
+    20 s deadline with 26-36 of 40 poses when the cores were busy): the session ends on --max-poses, and the
+    deadline is only a guard."""
     env = {**os.environ, "MPLBACKEND": "Agg"}
-    emulator, port = start_emulator("--frames", "40", "--rate", "60", "--pty")
-    out = tmp_path / "poses.jsonl"
-    adapter = subprocess.Popen([sys.executable, "-m", "maghand.live.adapter", "--port", port, "--model",
-                                str(quick_run["model_dir"]), "--out", str(out), "--view", "--max-poses", "40",
-                                "--duration", "20"], cwd=ROOT, stderr=subprocess.PIPE, text=True, env=env)
-    for line in adapter.stderr:
-        if "adapter: reading" in line:
-            break
-    emulator.stdin.write("go\n")
-    emulator.stdin.flush()
-    _, err = adapter.communicate(timeout=40)
-    emulator.wait(timeout=10)
+    with busy_processes(2):
+        emulator, port = start_emulator("--frames", "40", "--rate", "60", "--pty")
+        out = tmp_path / "poses.jsonl"
+        adapter = subprocess.Popen([sys.executable, "-m", "maghand.live.adapter", "--port", port, "--model",
+                                    str(quick_run["model_dir"]), "--out", str(out), "--view", "--max-poses", "40",
+                                    "--duration", "150"], cwd=ROOT, stderr=subprocess.PIPE, text=True, env=env)
+        for line in adapter.stderr:
+            if "adapter: reading" in line:
+                break
+        emulator.stdin.write("go\n")
+        emulator.stdin.flush()
+        _, err = adapter.communicate(timeout=180)
+        emulator.wait(timeout=30)
     assert adapter.returncode == 0, err[-2000:]
     assert counters_of(err)["poses_out"] == 40
+    assert [json.loads(line)["seq"] for line in out.read_text().splitlines()] == list(range(40))
 
 
 def test_sigkill_after_an_idle_spell_loses_no_recorded_frame(quick_run, tmp_path):
@@ -173,7 +183,8 @@ def test_sigkill_after_an_idle_spell_loses_no_recorded_frame(quick_run, tmp_path
     time.sleep(3.0)  # idle: no frames arrive
     adapter.send_signal(signal.SIGKILL)
     adapter.wait(timeout=10)
-    rec = recording.load(rec_path)
+    assert not rec_path.exists()  # killed: never renamed into place; the frames are in its temporary file
+    rec = recording.load(growing_path(rec_path))
     assert rec.n_frames == 60
     np.testing.assert_array_equal(rec.extras["sequence"], np.arange(60))
 

@@ -149,3 +149,99 @@ def test_clipping_is_detected():
     assert clipped and is_saturated(samples)
     assert not is_saturated(synthesize_block(v * 0.1, FREQS, protocol.RAW_SAMPLE_RATE_HZ,
                                              protocol.RAW_BLOCK_SAMPLES, protocol.RAW_VOLTS_PER_LSB)[0])
+
+
+# -- counting each frame once (maghand.io.frames.FrameAccounting) ---------------------------------------------
+
+
+def _accounted(packets, arrival_step_s=1 / 60, rejected_seqs=()):
+    """Feed packets through a decoder and FrameAccounting as the adapter does; returns counters and the
+    accepted sequence numbers."""
+    from maghand.io.frames import FrameAccounting, LiveCounters
+
+    counters = LiveCounters()
+    decoder = protocol.CobsFrameDecoder(counters=counters.decoder)
+    accounting = FrameAccounting(counters)
+    accepted = []
+    for k, packet in enumerate(packets):
+        for frame in decoder.feed(packet):
+            if not accounting.arrived(frame, k * arrival_step_s):
+                continue
+            if frame.sequence in rejected_seqs:
+                accounting.rejected()
+                continue
+            accounting.accepted(frame)
+            accepted.append(frame.sequence)
+    return counters, accepted
+
+
+def _frame(seq, t_us=None):
+    return protocol.encode_demodulated(seq, seq * 16_667 if t_us is None else t_us, np.full((7, 32), 1e-3))
+
+
+def _valid_crc_bad_header(seq):
+    """A packet the device sent (its CRC holds) whose header the decoder cannot use (another version)."""
+    header = protocol.HEADER.pack(protocol.VERSION + 1, protocol.FRAME_DEMODULATED, seq, seq * 16_667, 7, 32, 0, 0, 0)
+    return protocol._packet(header, np.zeros((7, 32), "<f4").tobytes())
+
+
+def test_a_valid_crc_frame_with_a_bad_header_arrived_and_is_not_also_lost():
+    counters, accepted = _accounted([_frame(0), _frame(1), _valid_crc_bad_header(2), _frame(3), _frame(4)])
+    assert accepted == [0, 1, 3, 4]
+    assert counters.decoder.bad_headers == 1 and counters.lost_frames == 0
+
+
+def test_a_frame_rejected_after_decoding_is_not_lost_but_a_missing_one_is():
+    counters, accepted = _accounted([_frame(k) for k in (0, 1, 2, 3, 6, 7)], rejected_seqs={2})
+    assert accepted == [0, 1, 3, 6, 7]
+    assert counters.lost_frames == 2 and counters.frames_in == 6   # 4 and 5 never came
+
+
+def test_a_damaged_packet_cannot_be_told_from_noise_and_counts_as_lost_and_as_a_crc_error():
+    damaged = bytearray(_frame(2))
+    damaged[20] = damaged[20] ^ 0x01 or 0x02  # never a zero: that would split the packet in two
+    counters, accepted = _accounted([_frame(0), _frame(1), bytes(damaged), _frame(3)])
+    assert accepted == [0, 1, 3] and counters.decoder.crc_errors == 1 and counters.lost_frames == 1
+
+
+def test_a_repeated_sequence_number_is_a_counted_duplicate_not_a_restart(caplog):
+    counters, accepted = _accounted([_frame(0), _frame(1), _frame(1), _frame(2)])
+    assert accepted == [0, 1, 2]
+    assert counters.duplicate_frames == 1 and counters.sequence_restarts == 0 and counters.lost_frames == 0
+    assert "duplicate skipped" in caplog.text
+
+
+def test_a_sequence_that_runs_back_is_a_counted_restart(caplog):
+    counters, accepted = _accounted([_frame(k) for k in (10, 11, 12, 0, 1)])
+    assert accepted == [10, 11, 12, 0, 1]
+    assert counters.sequence_restarts == 1 and counters.lost_frames == 0 and "device restarted" in caplog.text
+
+
+def test_sequence_wrap_at_two_to_the_32_is_neither_a_restart_nor_a_loss():
+    top = 2**32 - 2
+    counters, accepted = _accounted([_frame(top), _frame(top + 1), _frame(0), _frame(1)])
+    assert accepted == [top, top + 1, 0, 1]
+    assert counters.sequence_restarts == 0 and counters.lost_frames == 0 and counters.duplicate_frames == 0
+
+
+def test_a_device_clock_stuck_near_two_to_the_64_counts_as_stalls_with_one_warning(caplog):
+    """Near 2^64 us a float64 cannot tell consecutive 16.7 ms stamps apart (its spacing there is 4 ms... 2 s in
+    seconds): the stall is found by comparing the integers."""
+    stuck = 2**64 - 1000
+    packets = [_frame(0, stuck - 16_667), _frame(1, stuck)] + [_frame(k, stuck) for k in range(2, 8)]
+    counters, accepted = _accounted(packets)
+    assert accepted == list(range(8))
+    assert counters.clock_stalls == 6 and counters.clock_jumps == 0
+    assert caplog.text.count("device clock stuck") == 1
+
+
+def test_a_clock_that_moves_one_microsecond_is_not_stalled_and_a_jump_just_over_the_limit_counts():
+    from maghand.io.frames import FrameAccounting
+
+    limit_us = int(FrameAccounting.CLOCK_JUMP_S * 1e6)
+    counters, _ = _accounted([_frame(0, 10**12), _frame(1, 10**12 + 1)], arrival_step_s=0.0)
+    assert counters.clock_stalls == 0 and counters.clock_jumps == 0
+    counters, _ = _accounted([_frame(0, 10**12), _frame(1, 10**12 + limit_us - 10)], arrival_step_s=0.0)
+    assert counters.clock_jumps == 0
+    counters, _ = _accounted([_frame(0, 10**12), _frame(1, 10**12 + limit_us + 10)], arrival_step_s=0.0)
+    assert counters.clock_jumps == 1

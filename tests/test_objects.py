@@ -12,7 +12,6 @@ from maghand.sim.objects import (
     MU0,
     Material,
     Plate,
-    Ring,
     Sphere,
     _dipole_terms,
     _plate_terms,

@@ -29,7 +29,7 @@ def test_check_output_refuses_inputs_links_and_existing_files(tmp_path):
     assert check_output(link, (), overwrite=True) == link
     assert check_output(tmp_path / "new.h5", (source,)) == tmp_path / "new.h5"
     write_text_atomically(tmp_path / "p.json", "{}")
-    assert (tmp_path / "p.json").read_text() == "{}" and not list(tmp_path.glob(".p.json.partial*"))
+    assert (tmp_path / "p.json").read_text() == "{}" and not list(tmp_path.glob(".p.partial*.json"))
 
 
 @pytest.fixture(scope="module")

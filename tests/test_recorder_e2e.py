@@ -12,21 +12,26 @@ import numpy as np
 import pytest
 
 from maghand.io import recording
+from maghand.io.outputs import growing_path
 from maghand.record import wire
 from maghand.record.rig import TOKEN, Rig, read_port, score, start
 from tests.conftest import ROOT
+from tests.load import busy_processes
 
 GAP_S = 0.030  # the client's default --optitrack-gap and --leap-gap
 
 
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
+    """One session recorded while two busy processes compete for the cores (a recording PC is rarely idle):
+    the assertions below on alignment must hold whatever else the machine does."""
     rig = Rig(tmp_path_factory.mktemp("recorded"), duration=10.0)
-    try:
-        rig.launch()
-        rig.stop_server_when_done()
-    finally:
-        rig.kill_all()
+    with busy_processes(2):
+        try:
+            rig.launch()
+            rig.stop_server_when_done()
+        finally:
+            rig.kill_all()
     assert rig.procs["client"].returncode == 0, rig.stderr_of("client").read_text()[-2000:]
     return {"rig": rig, **score(rig, GAP_S)}
 
@@ -66,6 +71,12 @@ def test_merged_truth_matches_the_simulation_despite_offsets_jitter_and_drops(re
     # 0.5 ms minimum transport delay is invisible to the running-minimum mapping, so about that much remains.
     for source in ("optitrack", "leap"):
         assert abs(recorded[source]["time_error_s"]) < 1e-3
+    # The recording states how far each mapping may be off at the end of the session (the envelope's own
+    # estimate; start-up is larger), and it is below what the recording's alignment needs.
+    uncertainty = recorded["rec"].attrs["clock_uncertainty_s"]
+    assert set(uncertainty) == {"im3d", "optitrack", "leap", "host_offset"}
+    assert all(0 <= u["last"] <= u["max"] for u in uncertainty.values())
+    assert all(u["last"] < 1e-3 for u in uncertainty.values())
 
 
 @pytest.mark.parametrize("source", ["optitrack", "leap"])
@@ -156,7 +167,10 @@ def record_then_kill(tmp_path, victim: str, **rig_options):
 def test_sigkill_of_the_client_loses_at_most_the_last_second(tmp_path):
     # Raw ADC blocks (demodulated by the server) and the Unity angle format, for variety.
     rig, received_a_second_before = record_then_kill(tmp_path, "client", im3d_frame_type="raw", leap_format="unity")
-    rec = recording.load(rig.out)  # readable although its writer died without closing it
+    assert not rig.out.exists()  # killed before its end: the recording was never renamed into place
+    partial = growing_path(rig.out)
+    assert partial.name.startswith(f"{rig.out.stem}.partial-")
+    rec = recording.load(partial)  # readable although its writer died without closing it
     assert received_a_second_before > 100
     assert rec.n_frames >= received_a_second_before
     np.testing.assert_array_equal(rec.extras["sequence"], np.arange(rec.n_frames))

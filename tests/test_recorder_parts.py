@@ -75,10 +75,47 @@ def test_device_clock_recovers_the_offset_from_late_bursty_arrivals():
     offset, min_delay = 1234.5, 0.0004
     delay = min_delay + rng.exponential(0.003, device.size)
     arrival = np.maximum.accumulate(device + offset + delay)  # in-order delivery makes bursts
-    clock = DeviceClock(window_s=2.0)
+    clock = DeviceClock()
     mapped = np.array([clock.map(d, a) for d, a in zip(device, arrival)])
     error = mapped[240:] - (device[240:] + offset)
-    assert np.all(error >= min_delay - 1e-12) and np.max(error) < min_delay + 0.002
+    assert np.all(error >= min_delay - 1e-4) and np.max(error) < min_delay + 3e-4
+
+
+@pytest.mark.parametrize("quiet_s, limit_s", [(3.0, 1e-5), (0.4, 1e-4), (0.05, 1e-3)])
+def test_device_clock_holds_on_a_busy_machine_and_follows_drift(quiet_s, limit_s):
+    """A receiver that waits 10-40 ms for a CPU except ``quiet_s`` of every 3 s, a device clock 60 ppm fast:
+    the lower envelope over 20 s maps every sample within ``limit_s`` of its true time (plus the smallest
+    delay); a running minimum over 2 s was 10 ms off here. Its uncertainty stays below its own bound."""
+    rng = np.random.default_rng(2)
+    device = np.arange(0, 60, 1 / 120)
+    true_host = 777.0 + device * (1 + 60e-6)
+    min_delay = 0.0004
+    busy = (device % 3.0) > quiet_s
+    delay = min_delay + np.where(busy, 0.010 + rng.exponential(0.01, device.size),
+                                 rng.exponential(0.0005, device.size))
+    arrival = np.maximum.accumulate(true_host + delay)
+    clock = DeviceClock()
+    mapped = np.array([clock.map(d, a) for d, a in zip(device, arrival)])
+    error = mapped - true_host - min_delay
+    settled = device > 20.0  # one window of history
+    assert np.max(np.abs(error[settled])) < limit_s
+    assert clock.jumps == 0 and clock.uncertainty_s < limit_s
+
+
+def test_device_clock_envelope_is_exact_on_a_line_and_below_every_sample():
+    """Independent check of the hull: samples on a line plus positive delays give back the line itself, and the
+    fitted line never lies above a kept bucket minimum."""
+    rng = np.random.default_rng(3)
+    device = np.sort(rng.uniform(0, 20, 3000))
+    line = 5.0 - 40e-6 * device
+    lag = line + np.where(rng.random(device.size) < 0.2, 0.0, rng.exponential(0.002, device.size))
+    clock = DeviceClock(bucket_s=0.5)
+    for d, y in zip(device, lag):
+        clock.map(d, d + y)
+    for _, d, y in clock._buckets:
+        assert clock.offset_at(d) <= y + 1e-12
+    np.testing.assert_allclose([clock.offset_at(d) for d in (0.0, 10.0, 20.0)], 5.0 - 40e-6 * np.array([0, 10, 20.0]),
+                               atol=1e-9)
 
 
 def test_stream_clock_maps_the_first_samples_in_hindsight():
@@ -274,8 +311,8 @@ def test_committed_sample_logs_import_onto_the_truth_they_were_made_from(tmp_pat
     import sys
 
     info = json.loads((SAMPLES / "samples.json").read_text())
-    out = tmp_path / "samples.h5"
     for leap_log in ("leap_unity.csv", "leap_unity.json"):
+        out = tmp_path / f"samples_{Path(leap_log).suffix[1:]}.h5"
         cmd = [sys.executable, "-m", "maghand.record", "import", "--im3d", str(SAMPLES / "im3d_frames.bin"),
                "--motive", str(SAMPLES / "motive_take.csv"), "--leap", str(SAMPLES / leap_log),
                "--motive-offset", str(info["motive_offset_s"]), "--leap-offset", str(info["leap_offset_s"]),

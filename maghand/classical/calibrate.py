@@ -22,8 +22,8 @@ import logging
 import numpy as np
 
 from maghand.io.recording import Recording
-from maghand.forward.device import DeviceProfile
-from maghand.forward.model import forward_of
+from maghand.forward.device import DeviceProfile, DeviceProfileError
+from maghand.forward.model import forward_of, reference_peak_v
 
 log = logging.getLogger(__name__)
 
@@ -101,6 +101,7 @@ def calibrate(rec: Recording, model=None, source: str = "<recording>") -> tuple[
         raise CalibrationError(f"{source}: {n_valid} frames with valid ground truth; calibration needs at least "
                                f"{MIN_FRAMES} (10 s at 30 Hz; 60 s of varied motion is recommended)")
     measured = rec.voltages[valid].astype(float)
+    check_signal(measured, float(model.noise_v), source)
     predicted = model.voltages(rec.pose[valid])
     noise = float(model.noise_v)
     spread = predicted.std(axis=0)
@@ -121,6 +122,12 @@ def calibrate(rec: Recording, model=None, source: str = "<recording>") -> tuple[
         background_quadrature_v=np.zeros_like(background),
         uncertainty={"coil_gains": _finite_or_none(coil_se), "marker_gains": _finite_or_none(marker_se),
                      "background_v": (residual_sigma / np.sqrt(n_valid)).tolist()})
+    try:
+        profile.check_plausible(reference_peak_v(model.tracker), source)
+    except DeviceProfileError as err:
+        raise CalibrationError(f"the fit is not a plausible unit, so no profile is written: {err} (scale of the "
+                               f"voltages against the nominal tracker: {float(np.median(slope)):.3g}; wrong units "
+                               "or another tracker?)") from None
     report = {
         "source": source,
         "frames": int(rec.n_frames), "frames_used": n_valid,
@@ -141,6 +148,21 @@ def calibrate(rec: Recording, model=None, source: str = "<recording>") -> tuple[
                 "nominal tracker)",
     }
     return profile, report
+
+
+def check_signal(measured: np.ndarray, noise_v: float, source: str) -> None:
+    """CalibrationError unless the frames (N, M, 32) V carry a signal to fit: finite, not all zero, changing over
+    the recording by more than the noise (``noise_v``, V) in most channels."""
+    if not np.all(np.isfinite(measured)):
+        bad = int(np.sum(~np.all(np.isfinite(measured), axis=(1, 2))))
+        raise CalibrationError(f"{source}: {bad} frames hold non-finite voltages; calibration needs clean frames")
+    if not np.any(measured):
+        raise CalibrationError(f"{source}: every voltage is zero: the recording carries no signal")
+    changing = measured.std(axis=0) > noise_v
+    if changing.mean() < 0.5:
+        raise CalibrationError(f"{source}: {int(np.sum(~changing))} of {changing.size} channels do not change over "
+                               f"the recording by more than the noise ({noise_v * 1e6:.3g} uV): constant voltages "
+                               "carry no motion to calibrate from")
 
 
 def _finite_or_none(values: np.ndarray) -> list:

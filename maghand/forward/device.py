@@ -47,11 +47,21 @@ import numpy as np
 from magpylib.func import dipole_field
 
 from maghand.io.outputs import write_text_atomically
+from maghand.io.safe import UnsafeInputError, quote, read_json
 
 from maghand.forward.physics import Tracker
 
 #: Version of the device profile file (device.json).
 PROFILE_FORMAT = 1
+#: The range a unit's coil and marker gains must lie in (relative to nominal). Real units differ by a few
+#: percent (the generalist is trained for 3 % coil and 10 % marker spread); a gain outside a factor of 3 means
+#: a profile for another tracker or a failed fit, and correcting with it would make poses up.
+GAIN_RANGE = (1.0 / 3.0, 3.0)
+#: A background left by subtraction is below the signal: at most this fraction of the reference marker's peak
+#: amplitude (maghand.forward.model.reference_peak_v, 8.2 mV on the paper's tracker). Simulated units have a few
+#: noise sigmas (about 2 % of it); a calibration's fitted background reaches 20-25 % in channels whose signal
+#: is 100 times larger (hundreds of mV near the array), where the optical ground truth's error lands.
+MAX_BACKGROUND_FRACTION = 1.0
 
 
 class DeviceProfileError(ValueError):
@@ -243,7 +253,8 @@ class DeviceProfile:
         if not isinstance(data, dict):
             raise DeviceProfileError(f"{source}: a device profile is a JSON object, got {type(data).__name__}")
         if data.get("format") != PROFILE_FORMAT:
-            raise DeviceProfileError(f"{source}: device profile format {data.get('format')!r}, expected {PROFILE_FORMAT}")
+            raise DeviceProfileError(f"{source}: device profile format {quote(data.get('format'))}, expected "
+                                     f"{PROFILE_FORMAT}")
         names = {f.name for f in fields(cls)}
         values = {k: v for k, v in data.items() if k in names}
         m = n_markers if n_markers is not None else len(values.get("marker_gains") or [])
@@ -254,29 +265,55 @@ class DeviceProfile:
                 raise DeviceProfileError(f"{source}: device profile has no '{key}'")
             try:
                 array = np.asarray(values[key], dtype=float)
-            except (TypeError, ValueError):
+            except (TypeError, ValueError, OverflowError):
                 raise DeviceProfileError(f"{source}: '{key}' is not an array of numbers") from None
             if array.shape != shape:
                 raise DeviceProfileError(f"{source}: '{key}' has shape {array.shape}, expected {shape}")
             if not np.all(np.isfinite(array)):
                 raise DeviceProfileError(f"{source}: '{key}' holds non-finite values")
             values[key] = array
-        if np.any(values["coil_gains"] <= 0) or np.any(values["marker_gains"] <= 0):
-            raise DeviceProfileError(f"{source}: gains must be positive")
+        low, high = GAIN_RANGE
+        for key in ("coil_gains", "marker_gains"):
+            outside = np.nonzero((values[key] < low) | (values[key] > high))[0]
+            if outside.size:
+                k = int(outside[0])
+                raise DeviceProfileError(
+                    f"{source}: '{key}'[{k}] is {quote(float(values[key][k]))}; a unit's gains lie within "
+                    f"[{low:.3g}, {high:.3g}] of nominal ({outside.size} outside): a profile of another tracker or a "
+                    "failed calibration")
         for key in ("drift_v_per_s", "excitation_jitter", "quality_factor", "feedthrough", "phase_error_rad"):
-            if key in values and not (isinstance(values[key], (int, float)) and np.isfinite(values[key])):
-                raise DeviceProfileError(f"{source}: '{key}' must be a finite number, got {values[key]!r}")
+            if key in values and not (isinstance(values[key], (int, float)) and not isinstance(values[key], bool)
+                                      and np.isfinite(values[key]) and values[key] >= (-np.pi if key ==
+                                                                                     "phase_error_rad" else 0)):
+                raise DeviceProfileError(f"{source}: '{key}' must be a finite number"
+                                         f"{'' if key == 'phase_error_rad' else ' >= 0'}, got {quote(values[key])}")
+        if "mutual_coupling" in values and not isinstance(values["mutual_coupling"], bool):
+            raise DeviceProfileError(f"{source}: 'mutual_coupling' must be true or false, got "
+                                     f"{quote(values['mutual_coupling'])}")
+        if "uncertainty" in values and not isinstance(values["uncertainty"], dict):
+            raise DeviceProfileError(f"{source}: 'uncertainty' must be a mapping, got {quote(values['uncertainty'])}")
         return cls(**values)
+
+    def check_plausible(self, reference_peak_v: float, source: str = "<profile>") -> None:
+        """DeviceProfileError unless the profile is physically plausible for a tracker whose reference marker
+        peaks at ``reference_peak_v`` (V): every check of :meth:`from_dict` (gains within GAIN_RANGE, finite
+        arrays), and a background far below the signal (at most MAX_BACKGROUND_FRACTION of it, V)."""
+        type(self).from_dict(self.to_dict(), source, len(self.marker_gains), len(self.coil_gains))
+        largest = float(max(np.abs(self.background_v).max(), np.abs(self.background_quadrature_v).max()))
+        if largest > MAX_BACKGROUND_FRACTION * reference_peak_v:
+            raise DeviceProfileError(
+                f"{source}: a background of {largest * 1e3:.3g} mV is not far below the signal (the reference "
+                f"marker peaks at {reference_peak_v * 1e3:.3g} mV; at most {MAX_BACKGROUND_FRACTION:g} of it): "
+                "a profile of another tracker or a failed calibration")
 
     @classmethod
     def load(cls, path: Path, n_markers: int | None = None, n_coils: int = 32) -> "DeviceProfile":
+        """A profile file (read by maghand.io.safe: size and depth bounded), checked as :meth:`from_dict`."""
         path = Path(path)
         try:
-            data = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise DeviceProfileError(f"{path}: no such device profile") from None
-        except (json.JSONDecodeError, UnicodeDecodeError) as err:
-            raise DeviceProfileError(f"{path}: not a JSON device profile ({err})") from None
+            data = read_json(path, "device profile")
+        except UnsafeInputError as err:
+            raise DeviceProfileError(str(err)) from None
         return cls.from_dict(data, str(path), n_markers, n_coils)
 
 

@@ -32,6 +32,9 @@ class LiveCounters:
     rejected_header: int = 0
     rejected_range: int = 0
     clock_jumps: int = 0
+    clock_stalls: int = 0
+    duplicate_frames: int = 0
+    sequence_restarts: int = 0
     reconnects: int = 0
     decoder: protocol.DecoderCounters = field(default_factory=protocol.DecoderCounters)
 
@@ -39,6 +42,90 @@ class LiveCounters:
         out = {k: v for k, v in self.__dict__.items() if k != "decoder"}
         out.update({f"decoder_{k}": v for k, v in self.decoder.as_dict().items()})
         return out
+
+
+SEQUENCE_MODULUS = 2**32  # the frame header's sequence number is a uint32 (docs/protocol.md)
+
+
+class FrameAccounting:
+    """Counts every frame once, for the adapter and the recorder alike: arrived (``frames_in``), rejected
+    (arrived but unreadable: a ``rejected_*`` counter, or the decoder's ``bad_headers``: a valid CRC with a
+    header that cannot be used), duplicate (the same sequence number again: skipped), lost (a sequence number
+    that never arrived readable: a packet damaged on the line, a COBS or CRC error, cannot be told from line
+    noise and is lost as well as counted by the decoder), and the device clock's jumps, reversals and stalls
+    (each also a warning).
+
+    Call :meth:`arrived` for each decoded frame (False: skip it), :meth:`rejected` when its voltages are
+    refused, :meth:`accepted` when it is used.
+    """
+
+    #: A device clock that moves by more than this beyond the host's clock between two frames has jumped, s.
+    CLOCK_JUMP_S = 1.0
+
+    def __init__(self, counters: LiveCounters, source: str | None = None):
+        self.counters = counters
+        self.source = source
+        self._last_sequence: int | None = None
+        self._last_clock: tuple[int, float] | None = None
+        self._unread = 0
+        self._packets_at_last_accepted = 0
+        self._clock_moving = True
+
+    def _packets_rejected(self) -> int:
+        """Packets that were frames of the device but could not be read: a valid CRC with a bad header (a COBS or
+        CRC error may be line noise, so those frames stay counted as lost)."""
+        return self.counters.decoder.bad_headers
+
+    def arrived(self, frame: protocol.Frame, arrival_s: float) -> bool:
+        """Count a decoded frame; False for a duplicate of the last accepted one (warned, to be skipped)."""
+        self.counters.frames_in += 1
+        last = self._last_sequence
+        if last is not None:
+            step = (frame.sequence - last) % SEQUENCE_MODULUS
+            if step == 0:
+                self.counters.duplicate_frames += 1
+                warn(f"frame {frame.sequence}: the same sequence number again; duplicate skipped", self.source)
+                return False
+            if step >= SEQUENCE_MODULUS // 2:
+                self.counters.sequence_restarts += 1
+                warn(f"frame {frame.sequence}: sequence ran back from {last}: the device restarted", self.source)
+        self._check_clock(frame, arrival_s)
+        return True
+
+    def _check_clock(self, frame: protocol.Frame, arrival_s: float) -> None:
+        """Jumps, reversals and stalls of the device clock against this host's (``arrival_s``, s). Time stamps
+        are compared as integers: near 2^64 us a float cannot tell consecutive frames apart."""
+        last, self._last_clock = self._last_clock, (frame.device_time_us, arrival_s)
+        if last is None:
+            return
+        if frame.device_time_us == last[0]:
+            self.counters.clock_stalls += 1
+            if self._clock_moving:  # once per stall, not per frame
+                warn(f"frame {frame.sequence}: device clock stuck at {frame.device_time_us} us", self.source)
+            self._clock_moving = False
+            return
+        self._clock_moving = True
+        device_step, host_step = (frame.device_time_us - last[0]) * 1e-6, arrival_s - last[1]
+        if device_step < 0 or abs(device_step - host_step) > self.CLOCK_JUMP_S:
+            self.counters.clock_jumps += 1
+            warn(f"frame {frame.sequence}: device clock moved {device_step:+.3f} s while {host_step:.3f} s passed "
+                 f"here ({'backwards' if device_step < 0 else 'a jump'}); re-anchored", self.source)
+
+    def rejected(self) -> None:
+        """The frame that arrived last was refused (already counted in its ``rejected_*`` counter)."""
+        self._unread += 1
+
+    def accepted(self, frame: protocol.Frame) -> int:
+        """Count the frames lost before an accepted frame (its sequence gap less what arrived unreadable)."""
+        lost = 0
+        packets = self._packets_rejected()
+        if self._last_sequence is not None:
+            gap = (frame.sequence - self._last_sequence - 1) % SEQUENCE_MODULUS
+            if gap < SEQUENCE_MODULUS // 2:
+                lost = max(gap - self._unread - (packets - self._packets_at_last_accepted), 0)
+        self.counters.lost_frames += lost
+        self._last_sequence, self._unread, self._packets_at_last_accepted = frame.sequence, 0, packets
+        return lost
 
 
 #: Largest plausible demodulated amplitude, V: far above anything a marker induces (a fingertip on the

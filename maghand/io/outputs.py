@@ -40,7 +40,7 @@ def replaced_atomically(path: str | Path):
     raises (the file at ``path`` is then the old one, whole)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    partial = path.with_name(f".{path.name}.partial-{os.getpid()}")
+    partial = path.with_name(f".{path.stem}.partial-{os.getpid()}{path.suffix}")  # the suffix kept: writers read it
     try:
         yield partial
         os.replace(partial, path)
@@ -54,3 +54,33 @@ def write_text_atomically(path: str | Path, text: str) -> Path:
     with replaced_atomically(path) as partial:
         partial.write_text(text)
     return Path(path)
+
+
+class GrowingFile:
+    """A file written over a session (a streaming recording, JSON lines) under a visible temporary name beside
+    its final path (``NAME.partial-PID.EXT``), renamed into place by :meth:`finish` when the session ends, cleanly
+    or by an error alike: what was recorded is kept. A process killed outright leaves the temporary file (a
+    streaming recording stays loadable) and the old file at ``path``, if any, untouched."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.partial = self.path.with_name(f"{self.path.stem}.partial-{os.getpid()}{self.path.suffix}")
+
+    def finish(self) -> Path:
+        """Rename the temporary file onto ``path`` (once; later calls do nothing)."""
+        if self.partial.exists():
+            os.replace(self.partial, self.path)
+        return self.path
+
+    def discard(self) -> None:
+        """Remove the temporary file (a session that recorded nothing); ``path`` stays as it was."""
+        self.partial.unlink(missing_ok=True)
+
+
+def growing_path(path: str | Path) -> Path:
+    """Where a session's output to ``path`` is while the session runs: its temporary file, or ``path`` itself once
+    renamed (for tools and tests that watch a file grow)."""
+    path = Path(path)
+    partials = sorted(path.parent.glob(f"{path.stem}.partial-*{path.suffix}"))
+    return partials[-1] if partials and not path.exists() else path

@@ -87,7 +87,9 @@ def encode_raw(sequence: int, device_time_us: int, samples: np.ndarray, n_marker
 
 @dataclass
 class DecoderCounters:
-    """What a decoder has seen: good frames and each kind of rejected packet."""
+    """What a decoder has seen: good frames and each kind of rejected packet. ``bad_headers`` are packets with a
+    valid CRC (so frames the device sent) whose header or length cannot be used; a COBS or CRC error cannot be
+    told from line noise."""
 
     frames: int = 0
     cobs_errors: int = 0
@@ -148,8 +150,8 @@ class CobsFrameDecoder:
         except cobs.DecodeError:
             self.counters.cobs_errors += 1
             return None
-        if len(body) < HEADER.size + CRC.size:
-            self.counters.bad_headers += 1
+        if len(body) < HEADER.size + CRC.size:  # too short to hold a CRC: counted as failing it, like line noise
+            self.counters.crc_errors += 1
             return None
         content, (crc,) = body[:-CRC.size], CRC.unpack(body[-CRC.size:])
         if zlib.crc32(content) != crc:

@@ -24,6 +24,7 @@ import h5py
 import numpy as np
 
 from maghand.io.outputs import replaced_atomically
+from maghand.io.safe import UnsafeInputError, parse_json, quote
 from maghand.layout import N_COILS
 from maghand.pose import PALM_QUATERNION_SLICE, POSE_SIZE
 
@@ -31,6 +32,10 @@ FORMAT_VERSION = 1
 #: Largest recording (all datasets, uncompressed) a load will allocate, bytes: a file that declares more is
 #: refused before any read (a 200 kB file may declare 10^12 frames).
 MAX_LOAD_BYTES = 8 << 30
+#: A file may declare at most this many times the bytes it stores (plus 64 MiB): gzip makes recordings about 1.2x
+#: smaller (noise does not compress), so a 7 kB file declaring gigabytes of never-written chunks is refused before
+#: a read would allocate them.
+MAX_DECLARED_PER_STORED = 64
 HISTORY = 5  # previous frames the model sees besides the current one
 REQUIRED_ATTRS = ("format_version", "marker_frequencies_hz", "coil_pitch_m", "coil_radius_m", "source", "hand")
 
@@ -117,12 +122,14 @@ def validate(rec: Recording, source: str) -> None:
             _fail(source, f"extras/{name}", f"expected {n} frames, got shape {np.shape(values)}")
     for key in ("coil_pitch_m", "coil_radius_m"):
         value = rec.attrs.get(key)
-        if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0):
-            _fail(source, key, f"expected a positive length in m, got {value!r}")
+        if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))
+                                  or not 0 < value < 10):
+            _fail(source, key, f"expected a positive length in m, got {quote(value)}")
     freqs = rec.attrs.get("marker_frequencies_hz")
-    if freqs is not None and (not all(isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0
-                                      for v in np.atleast_1d(freqs).tolist())):
-        _fail(source, "marker_frequencies_hz", f"expected positive frequencies in Hz, got {freqs!r}")
+    if freqs is not None and (np.ndim(freqs) > 1 or not all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and 0 < v < 1e9
+            for v in np.atleast_1d(freqs).tolist())):
+        _fail(source, "marker_frequencies_hz", f"expected positive frequencies in Hz, got {quote(freqs)}")
     if freqs is not None and len(np.atleast_1d(freqs)) != rec.voltages.shape[1]:
         _fail(source, "marker_frequencies_hz",
               f"{len(np.atleast_1d(freqs))} frequencies for {rec.voltages.shape[1]} marker channels")
@@ -173,10 +180,10 @@ def load(path: str | Path) -> Recording:
         raise RecordingError(f"{path}: no such recording file")
     try:
         f = h5py.File(path, "r")
-    except OSError as err:
+    except (OSError, RuntimeError) as err:
         try:  # a streaming (SWMR) file whose writer died open: readable in SWMR mode
             f = h5py.File(path, "r", libver="latest", swmr=True)
-        except OSError:
+        except (OSError, RuntimeError, ValueError):  # h5py raises RuntimeError for some damaged files
             raise RecordingError(f"{path}: not a readable HDF5 file ({err})") from None
     with f:
         for name in ("time", "voltages", "pose", "valid"):
@@ -200,13 +207,18 @@ def load(path: str | Path) -> Recording:
         if declared > MAX_LOAD_BYTES:
             _fail(path, "voltages", f"the datasets declare {declared / 2**30:.3g} GiB (shape {f['voltages'].shape}); "
                                     f"refusing to load more than {MAX_LOAD_BYTES / 2**30:.0f} GiB")
+        stored = sum(ds.id.get_storage_size() for ds in _datasets(f))
+        if declared > MAX_DECLARED_PER_STORED * stored + (64 << 20):
+            _fail(path, "voltages", f"the datasets declare {declared / 2**20:.3g} MiB (shape {f['voltages'].shape}) "
+                                    f"but the file stores {stored / 2**10:.3g} kiB of them: a damaged or forged "
+                                    "header; refusing to allocate it")
         attrs = {}
         for key, value in f.attrs.items():
             if isinstance(value, str) and value.startswith("{"):
                 try:
-                    value = json.loads(value)
-                except json.JSONDecodeError as err:
-                    _fail(path, key, f"attribute is not valid JSON ({err})")
+                    value = parse_json(value, f"{path}: field '{key}': attribute")
+                except UnsafeInputError as err:
+                    raise RecordingError(str(err)) from None
             elif isinstance(value, np.ndarray):
                 value = value.tolist()
             elif isinstance(value, np.generic):

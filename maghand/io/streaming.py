@@ -6,6 +6,9 @@ valid, even when the writer dies without closing it (h5py docs, "SWMR").
 Frames are buffered and flushed every ``flush_interval_s`` (0.5 s by
 default), so after a SIGKILL every frame received more than about one second
 earlier is on disk. :func:`maghand.io.recording.load` reads such files.
+The session is written to ``NAME.partial-PID.h5`` beside the path it was
+given and renamed into place when it closes (maghand.io.outputs.GrowingFile):
+an existing file of that name stays whole until then.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from maghand.io.outputs import GrowingFile
 from maghand.io.recording import FORMAT_VERSION
 from maghand.layout import N_COILS
 from maghand.pose import POSE_SIZE
@@ -35,9 +39,9 @@ class StreamingRecordingWriter:
     def __init__(self, path: str | Path, n_markers: int, attrs: dict, extra: dict[str, int] | None = None,
                  flush_interval_s: float = 0.5):
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._growing = GrowingFile(self.path)
         self.flush_interval_s = flush_interval_s
-        self._file = h5py.File(self.path, "w", libver="latest")
+        self._file = h5py.File(self._growing.partial, "w", libver="latest")
         shapes = {"time": (), "voltages": (n_markers, N_COILS), "pose": (POSE_SIZE,), "valid": ()}
         dtypes = {"time": "f8", "voltages": "f4", "pose": "f8", "valid": "?"}
         for name, width in (extra or {}).items():
@@ -80,10 +84,35 @@ class StreamingRecordingWriter:
         self._file.flush()
         self._last_flush = time.monotonic()
 
-    def close(self) -> None:
-        if self._file.id.valid:
-            self.flush()
-            self._file.close()
+    @property
+    def partial_path(self) -> Path:
+        """Where the frames are until :meth:`close` renames the file onto ``path``."""
+        return self._growing.partial
+
+    @property
+    def frames_pending(self) -> int:
+        """Frames queued but not yet flushed."""
+        return len(self._pending["time"])
+
+    def close(self, keep: bool = True, attrs: dict | None = None) -> None:
+        """Flush, close and rename the file onto ``path`` (the frames are kept even if the flush fails); with
+        ``keep=False`` and no frame written, remove it instead (``path`` stays as it was). ``attrs`` are added
+        to the file's attributes first (what is known only at the end; SWMR mode cannot add attributes, so the
+        closed file is reopened for them)."""
+        try:
+            if self._file.id.valid:
+                self.flush()
+        finally:
+            if self._file.id.valid:
+                self._file.close()
+            if attrs:
+                with h5py.File(self._growing.partial, "a") as f:
+                    for key, value in attrs.items():
+                        f.attrs[key] = json.dumps(value) if isinstance(value, dict) else value
+            if keep or self.frames_written:
+                self._growing.finish()
+            else:
+                self._growing.discard()
 
     def __enter__(self):
         return self

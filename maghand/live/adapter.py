@@ -33,7 +33,8 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 
 from maghand import logs  # noqa: E402
 from maghand.io import protocol  # noqa: E402
-from maghand.io.frames import LiveCounters, frame_voltages  # noqa: E402
+from maghand.io.frames import FrameAccounting, LiveCounters, frame_voltages  # noqa: E402
+from maghand.io.outputs import GrowingFile  # noqa: E402
 from maghand.io.serial_link import SerialLink  # noqa: E402
 from maghand.live.consistency import DISTORTION_THRESHOLD, UNCALIBRATED_THRESHOLD  # noqa: E402
 from maghand.live.lag import FixedLag  # noqa: E402
@@ -219,25 +220,14 @@ class LiveEstimator:
         if device is not None:  # a calibrated unit: every accepted frame is corrected before the models
             from maghand.forward.device import DeviceProfile
 
+            from maghand.forward.model import reference_peak_v
+
             self.device = DeviceProfile.load(device, n_markers=self.n_markers)
-        self._rejected_since_accepted = 0
-        self._last_device: tuple[float, float] | None = None
+            self.device.check_plausible(reference_peak_v(forward_for(self.metadata).tracker), str(device))
+        self.accounting = FrameAccounting(self.counters)
 
-    #: A device clock that moves by more than this beyond the host's clock between two frames has jumped, s.
-    CLOCK_JUMP_S = 1.0
-
-    def _check_device_clock(self, frame: protocol.Frame, arrival_s: float) -> None:
-        """Count and warn when the device clock runs backwards or jumps (a reset, a glitch): the records keep the
-        device's values, so a consumer that orders by ``device_time_us`` must know."""
-        last = self._last_device
-        self._last_device = (frame.device_time_us * 1e-6, arrival_s)
-        if last is None:
-            return
-        device_step, host_step = frame.device_time_us * 1e-6 - last[0], arrival_s - last[1]
-        if device_step < 0 or abs(device_step - host_step) > self.CLOCK_JUMP_S:
-            self.counters.clock_jumps += 1
-            log.warning(f"frame {frame.sequence}: device clock moved {device_step:+.3f} s while {host_step:.3f} s "
-                        f"passed here ({'backwards' if device_step < 0 else 'a jump'}); re-anchored")
+    #: kept for callers that read it here (maghand.io.frames.FrameAccounting holds the check)
+    CLOCK_JUMP_S = FrameAccounting.CLOCK_JUMP_S
 
     @property
     def metadata(self) -> dict:
@@ -284,16 +274,14 @@ class LiveEstimator:
 
     def process(self, frame: protocol.Frame, arrival_s: float) -> tuple[list[dict], np.ndarray, np.ndarray] | None:
         """Pose records (one per hand), the frame's voltages and the estimates (hands x 32); None if rejected."""
-        self.counters.frames_in += 1
-        self._check_device_clock(frame, arrival_s)
+        if not self.accounting.arrived(frame, arrival_s):
+            return None
         volts = self.voltages_of(frame)
         if volts is None:
-            self._rejected_since_accepted += 1
+            self.accounting.rejected()
             return None
-        records, estimates, gap = self.estimate_frame(frame.sequence, frame.device_time_us, volts, arrival_s)
-        lost = max(gap - self._rejected_since_accepted, 0)  # rejected frames arrived: not lost on the link
-        self._rejected_since_accepted = 0
-        self.counters.lost_frames += lost
+        records, estimates, _ = self.estimate_frame(frame.sequence, frame.device_time_us, volts, arrival_s)
+        self.accounting.accepted(frame)  # counted once: what arrived unreadable is not lost
         self.counters.poses_out += 1
         return records, volts, estimates
 
@@ -303,8 +291,6 @@ def run(args, on_pose=None, stop_event=None) -> int:
     ``stop_event`` (a threading.Event) stops the loop from another thread."""
     import threading
 
-    import serial
-
     runs = {"auto": args.model} if args.model else {}
     runs.update({hand: path for hand, path in (("right", args.model_right), ("left", args.model_left)) if path})
     live = LiveEstimator(runs, saturation_v=args.saturation_v, max_fill=args.max_fill, min_signal_v=args.min_signal_v,
@@ -313,7 +299,8 @@ def run(args, on_pose=None, stop_event=None) -> int:
                          estimator=args.estimator, free_gains=args.free_gains, hand_scale=args.hand_scale)
     decoder = protocol.CobsFrameDecoder(counters=live.counters.decoder)
     lagger = FixedLag(args.lag, args.max_fill)
-    stream = open(args.out, "w") if args.out else sys.stdout
+    out_file = GrowingFile(args.out) if args.out else None  # NAME.partial-PID.jsonl until the session ends
+    stream = open(out_file.partial, "w") if out_file else sys.stdout
     sinks = PoseSinks(stream, (args.udp_host, args.udp) if args.udp else None)
     recorder = None
     if args.record:
@@ -336,23 +323,36 @@ def run(args, on_pose=None, stop_event=None) -> int:
         signal.signal(signal.SIGTERM, stop)
     link = SerialLink(args.port, baudrate=args.baud, wait=args.wait)
     deadline = time.monotonic() + args.duration if args.duration else None
-    session_start = time.monotonic()
-    last_status = time.monotonic()
-    from maghand.io.streaming import StrictlyIncreasing
-
-    increasing = StrictlyIncreasing()  # arrival times within a burst may repeat
 
     def done():
         return stopping["now"] or (stop_event is not None and stop_event.is_set()) or (deadline is not None and time.monotonic() > deadline) or (
             args.max_poses is not None and live.counters.poses_out >= args.max_poses)
 
+    code = 1
+    try:
+        code = serve(link, decoder, live, lagger, sinks, recorder, args, done, on_pose)
+        return code
+    finally:  # whatever ends the session, what was recorded is flushed, closed and renamed into place
+        link.close()
+        # a session that failed before any frame (a wrong --port) leaves the files it was given as they were
+        finish(live, sinks, recorder, stream, args, lagger, out_file,
+               keep=code == 0 or live.counters.poses_out > 0 or (recorder is not None and recorder.frames_pending))
+
+
+def serve(link, decoder, live, lagger, sinks, recorder, args, done, on_pose) -> int:
+    """Read, estimate and emit until ``done()``; the exit code (1: the port could not be opened)."""
+    import serial
+
+    from maghand.io.streaming import StrictlyIncreasing
+
+    increasing = StrictlyIncreasing()  # arrival times within a burst may repeat
+    session_start = last_status = time.monotonic()
     log.info(f"opening {args.port} at {args.baud} baud")
     if not link.open(done):
-        code = finish(live, sinks, recorder, stream, args, lagger)
         if link.last_error is not None:
             log.error(f"{args.port}: {link.last_error}")
             return 1
-        return code
+        return 0
     link.wait = True  # once it has been open, a vanished device is waited for and reopened
     log.info(f"reading {args.port}")
     while not done():
@@ -391,20 +391,23 @@ def run(args, on_pose=None, stop_event=None) -> int:
         if args.status and time.monotonic() - last_status > args.status:
             log.info(f"{json.dumps(live.counters.as_dict())}")
             last_status = time.monotonic()
-    link.close()
-    return finish(live, sinks, recorder, stream, args, lagger)
-
-
-def finish(live, sinks, recorder, stream, args, lagger=None) -> int:
-    for record in lagger.flush() if lagger is not None else ():  # the last frames of a lagged stream
-        sinks.emit(record)
-    if recorder is not None:
-        recorder.close()
-    sinks.close()
-    if args.out:
-        stream.close()
-    log.info(f"counters {json.dumps(live.counters.as_dict())}")
     return 0
+
+
+def finish(live, sinks, recorder, stream, args, lagger=None, out_file=None, keep: bool = True) -> None:
+    """Emit the lagged tail, close the recording and the outputs, rename them into place (``keep``) or remove
+    them (a session that produced nothing), log the counters."""
+    try:
+        for record in lagger.flush() if lagger is not None else ():  # the last frames of a lagged stream
+            sinks.emit(record)
+    finally:
+        if recorder is not None:
+            recorder.close(keep=keep)
+        sinks.close()
+        if out_file is not None:
+            stream.close()
+            out_file.finish() if keep else out_file.discard()
+        log.info(f"counters {json.dumps(live.counters.as_dict())}")
 
 
 def main(argv=None) -> int:

@@ -30,6 +30,7 @@ import numpy as np
 from maghand import logs
 from maghand.io import protocol
 from maghand.io.demodulate import synthesize_block
+from maghand.io.outputs import write_text_atomically
 
 log = logging.getLogger(__name__)
 
@@ -272,7 +273,7 @@ def main(argv=None) -> int:
             log.info(f"sent {n} frames")
         finally:
             if record is not None:
-                args.log.write_text(json.dumps(record))
+                write_text_atomically(args.log, json.dumps(record))
         time.sleep(0.5)  # let the reader drain before the port disappears
     except KeyboardInterrupt:
         pass

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-SEQUENCE_MODULUS = 2**32
+from maghand.io.frames import SEQUENCE_MODULUS  # (one definition: the protocol's uint32)
 
 
 class FrameWindow:

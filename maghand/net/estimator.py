@@ -13,10 +13,12 @@ for runs you trained yourself or whose source you trust.
 from __future__ import annotations
 
 import hashlib
-import json
+import math
 from pathlib import Path
 
 import numpy as np
+
+from maghand.io.safe import UnsafeInputError, quote, read_json
 
 OUTPUT_SIZES = {"palm_position": 3, "palm_quaternion": 4, "finger_angles": 25}
 
@@ -39,44 +41,78 @@ def pose_vector(parts: dict) -> np.ndarray:
 
 
 def read_metadata(run_dir: Path) -> dict:
-    """metadata.json of a run, checked for the fields a consumer relies on."""
-    path = run_dir / "metadata.json"
+    """metadata.json of a run (read by maghand.io.safe), checked for the fields a consumer relies on."""
+    path = Path(run_dir) / "metadata.json"
     if not path.exists():
         raise ModelError(f"{path}: no metadata; not an exported run (train one with reproduce/train.py)")
     try:
-        meta = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise ModelError(f"{path}: not valid JSON ({err})") from None
+        meta = read_json(path, "model metadata file")
+    except UnsafeInputError as err:
+        raise ModelError(str(err)) from None
+    if not isinstance(meta, dict):
+        raise ModelError(f"{path}: expected a JSON object of fields, got {quote(meta)}")
     shape = meta.get("input_shape")
-    if not (isinstance(shape, list) and len(shape) == 3 and all(isinstance(n, int) and n > 0 for n in shape)
+    if not (isinstance(shape, list) and len(shape) == 3 and all(_is_int(n) and 0 < n <= 4096 for n in shape)
             and shape[2] == 32):
-        raise ModelError(f"{path}: field 'input_shape' must be [frames, markers, 32], got {shape!r}")
+        raise ModelError(f"{path}: field 'input_shape' must be [frames, markers, 32], got {quote(shape)}")
     freqs = meta.get("marker_frequencies_hz")
     if not isinstance(freqs, list) or len(freqs) != shape[1]:
-        raise ModelError(f"{path}: field 'marker_frequencies_hz' lists {len(freqs) if isinstance(freqs, list) else freqs!r}"
+        raise ModelError(f"{path}: field 'marker_frequencies_hz' lists {len(freqs) if isinstance(freqs, list) else quote(freqs)}"
                          f" frequencies for a model of {shape[1]} markers")
-    if len(meta.get("pose_names", [])) != 32:
-        raise ModelError(f"{path}: field 'pose_names' must name the 32 values of the pose vector")
+    if not all(_is_number(f) and 0 < f < 1e9 for f in freqs):
+        raise ModelError(f"{path}: field 'marker_frequencies_hz' must hold positive frequencies in Hz, got "
+                         f"{quote(freqs)}")
+    names = meta.get("pose_names")
+    if not (isinstance(names, list) and len(names) == 32 and all(isinstance(n, str) for n in names)):
+        raise ModelError(f"{path}: field 'pose_names' must name the 32 values of the pose vector, got {quote(names)}")
+    layout = meta.get("coil_layout", {})
+    lengths = [layout.get(k) for k in ("pitch_m", "radius_m") if k in layout] if isinstance(layout, dict) else [None]
+    if not all(_is_number(v) and 0 < v < 10 for v in lengths):
+        raise ModelError(f"{path}: field 'coil_layout' must give pitch_m and radius_m as positive lengths in m, got "
+                         f"{quote(layout)}")
     return meta
 
 
+def _is_int(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def listed_path(run_dir: Path, rel) -> Path:
+    """The file a hash list's key names, which must lie inside ``run_dir`` (checked before anything is read:
+    a key such as ``savedmodel/../../etc/passwd`` or an absolute path is a ModelError)."""
+    root = Path(run_dir).resolve()
+    if not isinstance(rel, str) or not rel or Path(rel).is_absolute() or ".." in Path(rel).parts:
+        raise ModelError(f"{run_dir / 'metadata.json'}: hash list names {quote(rel)}, not a path inside the run")
+    path = (root / rel).resolve()
+    if not path.is_relative_to(root):
+        raise ModelError(f"{run_dir / 'metadata.json'}: hash list names {quote(rel)}, which leads out of the run "
+                         "(a link)")
+    return path
+
+
 def verify_files(run_dir: Path, meta: dict, names) -> None:
-    """Each file (or every file under a folder) in ``names`` has the SHA-256 that metadata.json lists."""
+    """Each file (or every file under a folder) in ``names`` has the SHA-256 that metadata.json lists; every
+    listed path is checked to lie inside the run before any file is read."""
     listed = meta.get("files_sha256")
     if not isinstance(listed, dict):
         raise ModelError(f"{run_dir / 'metadata.json'}: lists no file hashes ('files_sha256'); re-export the run "
                          f"(maghand.net.export.rehash_run) or load it with --trust-model")
+    paths = {rel: listed_path(run_dir, rel) for rel in listed}
     for name in names:
         wanted = [k for k in listed if k == name or k.startswith(name.rstrip("/") + "/")]
         if not wanted:
             raise ModelError(f"{run_dir / 'metadata.json'}: no hash listed for {name}")
         for rel in wanted:
-            path = run_dir / rel
+            path = paths[rel]
             if not path.is_file():
-                raise ModelError(f"{path}: listed in metadata.json but missing")
+                raise ModelError(f"{run_dir / rel}: listed in metadata.json but missing")
             digest = hashlib.sha256(path.read_bytes()).hexdigest()
             if digest != listed[rel]:
-                raise ModelError(f"{path}: SHA-256 {digest[:16]}... differs from metadata.json's "
+                raise ModelError(f"{run_dir / rel}: SHA-256 {digest[:16]}... differs from metadata.json's "
                                  f"{str(listed[rel])[:16]}...: the file was changed after export")
 
 

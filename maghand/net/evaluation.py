@@ -16,6 +16,7 @@ from maghand.net.estimator import load
 from maghand.pose import FINGER_NAMES
 from maghand.forward.hand import HandModel
 from maghand.sim.sessions import ensure_paper_data
+from maghand.io.outputs import replaced_atomically, write_text_atomically
 
 #: The paper's medians on its 498 evaluation frames (Sugawara et al., Fig. 5), for side-by-side tables only.
 MEASURE_LABELS = {"palm_position_m": "palm position (m)", "palm_rotation_quat": "palm rotation (quaternion distance)",
@@ -91,8 +92,9 @@ def evaluate_run(run_dir: Path, results_dir: Path, data: Path | None = None, tru
                                         for k in exact}
     results_dir = Path(results_dir)
     results_dir.mkdir(parents=True, exist_ok=True)
-    (results_dir / "metrics.json").write_text(json.dumps(report, indent=2))
-    _errors_table(scored, rec, errors).to_csv(results_dir / "errors.csv", index=False, float_format="%.6g")
+    write_text_atomically((results_dir / "metrics.json"), json.dumps(report, indent=2))
+    with replaced_atomically(results_dir / "errors.csv") as partial:
+        _errors_table(scored, rec, errors).to_csv(partial, index=False, float_format="%.6g")
     readme = results_readme(report, meta, Path(run_dir).name)
     suite = Path("results/compare/metrics.json")
     if suite.exists() and f"CNN {Path(run_dir).name}" in suite.read_text():
@@ -100,7 +102,7 @@ def evaluate_run(run_dir: Path, results_dir: Path, data: Path | None = None, tru
     discussion = results_dir / "discussion.md"  # hand-written reading of the numbers, kept across re-runs
     if discussion.exists():
         readme += "\n" + discussion.read_text()
-    (results_dir / "README.md").write_text(readme)
+    write_text_atomically((results_dir / "README.md"), readme)
 
     if (results_dir / "history.csv").exists():
         plots.plot_loss_history(pd.read_csv(results_dir / "history.csv", index_col="epoch"),
@@ -212,6 +214,6 @@ def evaluate_conditions(run_dir: Path, results_dir: Path, sessions_dir: Path = P
     results_dir = Path(results_dir)
     results_dir.mkdir(parents=True, exist_ok=True)
     out = results_dir / "conditions.json"
-    out.write_text(json.dumps({"run": Path(run_dir).name, "medians": table,
+    write_text_atomically(out, json.dumps({"run": Path(run_dir).name, "medians": table,
                                "sessions": [str(p) for p in paths]}, indent=2))
     return out

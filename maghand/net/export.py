@@ -15,6 +15,7 @@ from maghand import __version__
 from maghand.io.recording import Recording
 from maghand.layout import COIL_CELLS
 from maghand.pose import POSE_NAMES
+from maghand.io.outputs import write_text_atomically
 
 
 def serving_function(palm: keras.Model, fingers: keras.Model, jit_compile: bool = True):
@@ -161,7 +162,7 @@ def rehash_run(model_dir: Path) -> Path:
     meta = json.loads(path.read_text())
     meta["files_sha256"] = file_hashes(model_dir)
     meta.setdefault("git_revision", None)
-    path.write_text(json.dumps(meta, indent=2, default=_json_default))
+    write_text_atomically(path, json.dumps(meta, indent=2, default=_json_default))
     return path
 
 
@@ -211,7 +212,7 @@ def write_metadata(model_dir: Path, config: dict, *, n_markers: int, marker_freq
         "files_sha256": file_hashes(model_dir),
     }
     path = model_dir / "metadata.json"
-    path.write_text(json.dumps(metadata, indent=2, default=_json_default))
+    write_text_atomically(path, json.dumps(metadata, indent=2, default=_json_default))
     return path
 
 

@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 from maghand import logs
+from maghand.io.outputs import write_text_atomically
 
 
 def add_portable_exports(model_dir: Path) -> list[Path]:
@@ -28,7 +29,7 @@ def add_portable_exports(model_dir: Path) -> list[Path]:
     path = model_dir / "metadata.json"
     meta = json.loads(path.read_text())
     meta.setdefault("files_sha256", {}).update({p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in paths})
-    path.write_text(json.dumps(meta, indent=2))
+    write_text_atomically(path, json.dumps(meta, indent=2))
     return paths
 
 

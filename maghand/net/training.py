@@ -24,6 +24,7 @@ from maghand.io.recording import Recording, history_windows
 from maghand.net.model import build_network, float32_twin, flops_per_window, with_denormalization
 from maghand.net.preprocess import OutputScaler, Standardizer
 from maghand.pose import FINGER_SLICE, PALM_SLICE
+from maghand.io.outputs import replaced_atomically
 
 log = logging.getLogger(__name__)
 
@@ -171,7 +172,8 @@ def write_history(results_dir: Path) -> Path:
     table.index = table.index + 1
     table.index.name = "epoch"
     path = results_dir / "history.csv"
-    table.to_csv(path)
+    with replaced_atomically(path) as partial:
+        table.to_csv(partial)
     return path
 
 

@@ -61,6 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
     client.add_argument("--server", default="127.0.0.1:9876", help="HOST:PORT of the record server")
     client.add_argument("--leap", default="ultraleap", help="'ultraleap' (the Python bindings) or 'emulated:UDP_PORT'")
     client.add_argument("--out", required=True, help="the recording to write (.h5)")
+    client.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     client.add_argument("--hand", choices=("right", "left"), default="right")
     client.add_argument("--optitrack-gap", type=float, default=0.030,
                         help="widest OptiTrack bracket interpolated across, s (default 30 ms: 2 lost frames at 120 Hz)")
@@ -73,6 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
     imp.add_argument("--motive", required=True, help="Motive rigid-body CSV export")
     imp.add_argument("--leap", required=True, help="Leap bone-rotation log (.csv or .json/.jsonl)")
     imp.add_argument("--out", required=True)
+    imp.add_argument("--overwrite", action="store_true", help="replace an existing --out (never an input)")
     imp.add_argument("--rigid-body", default=None, help="rigid-body name in the Motive CSV (default: the only one)")
     imp.add_argument("--motive-up", choices=("y", "z"), default="y")
     imp.add_argument("--hand", choices=("right", "left"), default="right")
@@ -92,7 +94,14 @@ def main(argv=None) -> int:
         from maghand.record.server import main as server_main
 
         return server_main(args)
+    from maghand.io.outputs import OutputError, check_output
+
     if args.command == "client":
+        try:  # before the server is reached: nothing is written over an earlier session
+            check_output(args.out, (), args.overwrite)
+        except OutputError as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 2
         from maghand.record.client import main as client_main
 
         return client_main(args)
@@ -104,7 +113,8 @@ def main(argv=None) -> int:
                              rigid_body=args.rigid_body, motive_up=args.motive_up, motive_offset_s=args.motive_offset,
                              leap_offset_s=args.leap_offset, optitrack_gap_s=args.optitrack_gap,
                              leap_gap_s=args.leap_gap)
-    except (RecordingError, ValueError, FileNotFoundError) as err:
+        check_output(args.out, (args.im3d, args.motive, args.leap), args.overwrite)
+    except (RecordingError, ValueError, FileNotFoundError) as err:  # OutputError is a ValueError
         print(f"error: {err}", file=sys.stderr)
         return 2
     from maghand.io import recording

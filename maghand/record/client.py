@@ -102,6 +102,24 @@ class SampleBuffer:
             del self._times[:k], self._values[:k], self._valid[:k]
 
 
+class ClockUncertainty:
+    """The largest and the last estimated uncertainty (s) of each clock mapping of a session: each stream's
+    device clock onto its host (maghand.record.clock.DeviceClock.uncertainty_s) and the server's clock onto
+    this host's (half the fastest round trip); written to the recording's ``clock_uncertainty_s`` attribute."""
+
+    def __init__(self):
+        self._values: dict[str, dict] = {}
+
+    def add(self, stream: str, value) -> None:
+        if value is None or not np.isfinite(value):
+            return
+        entry = self._values.setdefault(stream, {"max": 0.0, "last": 0.0})
+        entry["max"], entry["last"] = max(entry["max"], float(value)), float(value)
+
+    def as_dict(self) -> dict:
+        return {stream: dict(entry) for stream, entry in self._values.items()}
+
+
 @dataclass
 class ClientState:
     frames: list = field(default_factory=list)  # (server time, sequence, device time, voltages), arrival order
@@ -130,6 +148,7 @@ class RecordClient:
         self.written = 0
         self.valid_written = 0
         self.alignment_gaps = {"optitrack": [], "leap": []}  # recent frame-to-nearest-sample distances, s
+        self.clock_uncertainty = ClockUncertainty()
 
     # -- network ------------------------------------------------------------------------------------------------
     def connect(self) -> dict:
@@ -169,6 +188,8 @@ class RecordClient:
     def take(self, message: dict, n_markers: int) -> None:
         """File one message of the server's stream."""
         kind = message["type"]
+        if kind in ("im3d", "optitrack"):
+            self.clock_uncertainty.add(kind, message.get("tu"))
         if kind == "im3d":
             volts = wire.unpack_voltages(message["v"], n_markers)
             with self.state.frames_lock:
@@ -194,6 +215,7 @@ class RecordClient:
     def leap_loop(self, source) -> None:
         while not self.stop.is_set():
             for frame in source.read(0.05):
+                self.clock_uncertainty.add("leap", self.leap_clock.mapper.uncertainty_s)
                 for local, ready in self.leap_clock.push(frame.device_time_s, frame.arrival_s, frame):
                     values = ready.finger_angles_deg if ready.tracked else np.full(25, np.nan)
                     self.leap.append(local, values, ready.tracked, ready.frame_id)
@@ -254,6 +276,10 @@ class RecordClient:
         except PermissionError as err:
             log.error(f"{err}")
             return 3
+        except OSError as err:  # refused, unreachable, timed out: a message, not a traceback
+            log.error(f"cannot reach the record server at {self.args.server}: {err.strerror or err}")
+            leap_source.close()
+            return 2
         freqs = session["marker_frequencies_hz"]
         attrs = {"marker_frequencies_hz": freqs, "coil_pitch_m": session["coil_pitch_m"],
                  "coil_radius_m": session["coil_radius_m"], "source": "maghand.record", "hand": self.args.hand,
@@ -285,7 +311,8 @@ class RecordClient:
         time.sleep(2 * self.args.stale if self.state.ended else 0.0)  # the last samples of Leap
         self.stop.set()
         self.write(self.ready_frames(final=True))
-        self.writer.close()
+        self.clock_uncertainty.add("host_offset", self.offset.uncertainty_s if self.offset.ready else None)
+        self.writer.close(attrs={"clock_uncertainty_s": self.clock_uncertainty.as_dict()})
         summary = {"frames": self.written, "valid": self.valid_written, "end": self.state.end_reason or "stopped",
                    "clock_offset_s": self.offset.offset_s if self.offset.ready else None,
                    "im3d_lost": self.state.im3d_gaps.lost, "malformed_messages": self.state.malformed,

@@ -5,9 +5,9 @@
 - :class:`DeviceClock`: maps a device's own timestamps (IM3D frame time,
   Motive's frame timestamp, Leap's microseconds) onto the host clock. Frames
   arrive in bursts and late, never early, so ``arrival - device_time`` is
-  the offset plus a delay >= the smallest delay; the running minimum over
-  the last ``window_s`` of arrivals estimates the offset (plus the minimum
-  transport delay) and follows slow drift.
+  the offset plus a delay >= the smallest delay; the lower envelope of the
+  last ``window_s`` of arrivals estimates the offset (plus the minimum
+  transport delay) and its drift.
 - :class:`RoundTripOffset`: the offset of a remote (server) clock from the
   local one by the round-trip method: the client sends its time t0, the
   server answers with its time ts, the reply arrives at t1; then
@@ -19,6 +19,9 @@
 from __future__ import annotations
 
 import logging
+import socket
+import struct
+import sys
 import time
 from collections import deque
 
@@ -38,37 +41,105 @@ class HostClock:
 
 
 class DeviceClock:
-    """Device timestamps (s) to host time (s) by the running minimum of arrival minus device time.
+    """Device timestamps (s) to host time (s) by the lower envelope of arrival minus device time.
 
-    A device clock that jumps (reset to zero, a glitch of +1000 s) changes
-    ``arrival - device_time`` by far more than any latency: a change beyond
-    ``jump_s`` re-anchors the mapping at once (the history is dropped), is
-    counted in ``jumps`` and logged, instead of mapping the next ``window_s``
-    of samples with the old offset.
+    A sample stamped ``d`` by the device arrives at ``offset + drift * d + d + delay``, the delay never below
+    the smallest transport delay and often far above it when the receiving process waits for a CPU. The
+    fastest samples therefore lie on a line in (device time, arrival - device time); everything else lies
+    above it. Kept: the fastest sample of each ``bucket_s`` of device time over the last ``window_s`` (20 s:
+    long enough that a few fast arrivals are found however busy the machine is). The mapping is the line that
+    lies below all of them and is closest to them on average: the edge of their lower convex hull under their
+    mean time (Moon, Skelly and Towsley, "Estimation and removal of clock skew from network delay
+    measurements", INFOCOM 1999). Unlike a running minimum over a short window, it follows the devices'
+    40-80 ppm drift without needing a fast sample in every short window. Until ``min_buckets`` buckets exist
+    it is the minimum so far (no drift).
+
+    A device clock that jumps (reset to zero, a glitch of +1000 s) changes ``arrival - device_time`` by far
+    more than any latency: a change beyond ``jump_s`` re-anchors the mapping at once (the history is
+    dropped), is counted in ``jumps`` and logged. ``uncertainty_s`` is how far the mapping of the newest
+    sample would move without the two fastest samples the envelope rests on (s): large when the window held
+    only those two fast arrivals. A constant smallest transport delay is not observable and is not in it.
     """
 
-    def __init__(self, window_s: float = 2.0, jump_s: float = 1.0, name: str = "device"):
+    def __init__(self, window_s: float = 20.0, jump_s: float = 1.0, name: str = "device", bucket_s: float = 0.5,
+                 min_buckets: int = 4):
         self.window_s = window_s
         self.jump_s = jump_s
         self.name = name
-        self._history: deque[tuple[float, float]] = deque()  # (arrival, arrival - device), minimum kept in front
+        self.bucket_s = bucket_s
+        self.min_buckets = min_buckets
+        self._buckets: deque[list[float]] = deque()  # [bucket index, device time, lag] of each bucket's fastest
+        self._line = (0.0, 0.0, 0.0)  # (x0, lag at x0, slope): the envelope, kept as a point and a slope
         self.offset_s: float | None = None
+        self.uncertainty_s: float | None = None
         self.jumps = 0
+
+    def offset_at(self, device_time_s: float) -> float:
+        """arrival - device time (s) of the fastest possible sample stamped ``device_time_s``: the envelope."""
+        x0, y0, slope = self._line
+        return y0 + slope * (device_time_s - x0)
 
     def map(self, device_time_s: float, arrival_s: float) -> float:
         """Host time of a sample stamped ``device_time_s`` that arrived at host time ``arrival_s``."""
         lag = arrival_s - device_time_s
-        if self.offset_s is not None and abs(lag - self.offset_s) > self.jump_s:
+        if self.offset_s is not None and abs(lag - self.offset_at(device_time_s)) > self.jump_s:
             self.jumps += 1
-            log.warning(f"{self.name} clock jumped by {self.offset_s - lag:+.3f} s; mapping re-anchored")
-            self._history.clear()
-        while self._history and self._history[-1][1] >= lag:  # monotone deque: running minimum in O(1)
-            self._history.pop()
-        self._history.append((arrival_s, lag))
-        while self._history[0][0] < arrival_s - self.window_s:
-            self._history.popleft()
-        self.offset_s = self._history[0][1]
+            log.warning(f"{self.name} clock jumped by {self.offset_at(device_time_s) - lag:+.3f} s; mapping "
+                        "re-anchored")
+            self._buckets.clear()
+        index = int(device_time_s // self.bucket_s)
+        buckets = self._buckets
+        if buckets and buckets[-1][0] == index:
+            if lag < buckets[-1][2]:
+                buckets[-1][1:] = [device_time_s, lag]
+                self._fit()
+        else:
+            buckets.append([index, device_time_s, lag])
+            while buckets[0][1] < device_time_s - self.window_s:
+                buckets.popleft()
+            self._fit()
+        self.offset_s = self.offset_at(device_time_s)
         return device_time_s + self.offset_s
+
+    def _fit(self) -> None:
+        """The envelope of the buckets' fastest samples, and its uncertainty: how far the envelope at the newest
+        sample moves when the two samples it rests on are left out (a few dozen points: the hull in plain Python
+        is cheaper than building arrays for it)."""
+        points = [(b[1], b[2]) for b in self._buckets]
+        if len(points) < self.min_buckets:
+            x, y = min(points, key=lambda p: p[1])
+            self._line, self.uncertainty_s = (x, y, 0.0), None
+            return
+        self._line, support = _envelope(points)
+        others = [p for p in points if p not in support]
+        newest = points[-1][0]
+        line, _ = _envelope(others)
+        self.uncertainty_s = abs(_at(line, newest) - _at(self._line, newest))
+
+
+def _at(line: tuple, x: float) -> float:
+    x0, y0, slope = line
+    return y0 + slope * (x - x0)
+
+
+def _envelope(points: list) -> tuple[tuple, tuple]:
+    """The line (x0, y0, slope) below all ``points`` (sorted by x) closest to them on average (the lower hull's
+    edge under their mean x), and the two points it rests on."""
+    hull: list[tuple[float, float]] = []  # lower hull, Andrew's monotone chain
+    for p in points:
+        while len(hull) >= 2 and _cross(hull[-2], hull[-1], p) <= 0:
+            hull.pop()
+        hull.append(p)
+    if len(hull) == 1:
+        return (*hull[0], 0.0), (hull[0],)
+    mean_x = sum(p[0] for p in points) / len(points)
+    a, b = next(((a, b) for a, b in zip(hull, hull[1:]) if a[0] <= mean_x <= b[0]), (hull[0], hull[1]))
+    return (a[0], a[1], (b[1] - a[1]) / (b[0] - a[0])), (a, b)
+
+
+def _cross(o, a, b) -> float:
+    """z of (a - o) x (b - o): positive when o, a, b turn counter-clockwise."""
+    return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
 
 
 class StreamClock:
@@ -84,7 +155,7 @@ class StreamClock:
     ``push`` returns the (host time, payload) pairs now ready.
     """
 
-    def __init__(self, hold_s: float = 0.15, window_s: float = 2.0):
+    def __init__(self, hold_s: float = 0.15, window_s: float = 20.0):
         self.hold_s = hold_s
         self.mapper = DeviceClock(window_s)
         self.increasing = StrictlyIncreasing()
@@ -105,7 +176,7 @@ class StreamClock:
     def release(self) -> list[tuple[float, object]]:
         """End the hold now (also when a stream stops inside it): the held samples, mapped."""
         held, self._held = self._held or [], None
-        return [(self.increasing(d + self.mapper.offset_s), p) for d, p in held]
+        return [(self.increasing(d + self.mapper.offset_at(d)), p) for d, p in held]
 
 
 class RoundTripOffset:
@@ -130,3 +201,56 @@ class RoundTripOffset:
     def uncertainty_s(self) -> float:
         """Half the smallest round trip: a bound on the offset's error for symmetric paths."""
         return 0.5 * min(self._samples)[0]
+
+
+#: Linux's SO_TIMESTAMPNS (= SCM_TIMESTAMPNS; Python's socket module does not export it): the kernel stamps
+#: each datagram with CLOCK_REALTIME when it arrives, before any process is scheduled to read it.
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
+
+
+def enable_kernel_timestamps(sock: socket.socket) -> bool:
+    """Ask the kernel to stamp each datagram on arrival (Linux); False where it cannot (then arrivals are stamped
+    when read, and a busy machine's scheduling delay lands in them)."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+        return True
+    except OSError:
+        return False
+
+
+def recv_with_age(sock: socket.socket, bufsize: int = 65536) -> tuple[bytes, object, float]:
+    """One datagram, its sender and how long it waited in the kernel (s, 0 without a kernel time stamp): the
+    arrival on any host clock is then ``clock() - age`` (the age is measured on CLOCK_REALTIME at both ends, so
+    the offset between the real-time and monotonic clocks cancels)."""
+    data, ancillary, _, addr = sock.recvmsg(bufsize, 64)
+    now = time.time()
+    for level, kind, payload in ancillary:
+        if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(payload) >= 16:
+            seconds, nanoseconds = struct.unpack("qq", payload[:16])
+            return data, addr, max(now - (seconds + nanoseconds * 1e-9), 0.0)
+    return data, addr, 0.0
+
+
+class KernelStampedSocket:
+    """A UDP socket whose ``recvfrom`` records each datagram's arrival on ``clock`` from the kernel's time stamp
+    (``last_arrival``, s), for a library that reads the socket itself (natnet); everything else is the socket's."""
+
+    def __init__(self, sock: socket.socket, clock=time.monotonic):
+        self._sock, self._clock = sock, clock
+        self.stamped = enable_kernel_timestamps(sock)
+        self.last_arrival = float("nan")
+        self.read_count = 0  # a global order of reads over all wrapped sockets: which one read last
+
+    _reads = 0
+
+    def recvfrom(self, bufsize: int, *flags):
+        data, addr, age = recv_with_age(self._sock, bufsize)
+        self.last_arrival = self._clock() - age
+        KernelStampedSocket._reads += 1
+        self.read_count = KernelStampedSocket._reads
+        return data, addr
+
+    def __getattr__(self, name):
+        return getattr(self._sock, name)

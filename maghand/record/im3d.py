@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from maghand.io import protocol
-from maghand.io.frames import LiveCounters, frame_voltages
+from maghand.io.frames import FrameAccounting, LiveCounters, frame_voltages
 from maghand.io.serial_link import SerialLink
 
 
@@ -39,8 +39,7 @@ class IM3DSource:
         self.counters = LiveCounters()
         self._decoder = protocol.CobsFrameDecoder(counters=self.counters.decoder)
         self._link = SerialLink(url)
-        self._last_sequence: int | None = None
-        self._rejected = 0
+        self.accounting = FrameAccounting(self.counters, source=url)
 
     def open(self, stop) -> bool:
         """Open the port, retrying until it exists or ``stop()`` is true."""
@@ -60,15 +59,13 @@ class IM3DSource:
         arrival = self.clock()
         out = []
         for frame in self._decoder.feed(chunk):
-            self.counters.frames_in += 1
+            if not self.accounting.arrived(frame, arrival):
+                continue
             volts = frame_voltages(frame, len(self.frequencies), self.frequencies, self.counters, self.saturation_v)
             if volts is None:
-                self._rejected += 1
+                self.accounting.rejected()
                 continue
-            if self._last_sequence is not None:  # a sequence gap not explained by rejected frames: lost on the link
-                gap = (frame.sequence - self._last_sequence - 1) % 2**32
-                self.counters.lost_frames += max(gap - self._rejected, 0)
-            self._last_sequence, self._rejected = frame.sequence, 0
+            self.accounting.accepted(frame)
             out.append(IM3DSample(frame.device_time_us * 1e-6, frame.sequence, volts.astype(np.float32), arrival))
         return out
 

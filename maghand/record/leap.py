@@ -32,6 +32,7 @@ from scipy.spatial.transform import Rotation
 from maghand.angles import to_leap_degrees, wrap_degrees
 from maghand.pose import FINGER_SLICE, N_FINGER_ANGLES, PALM_QUATERNION_SLICE
 from maghand.forward.hand import HandModel
+from maghand.record.clock import enable_kernel_timestamps, recv_with_age
 
 BONES = ("metacarpal", "proximal", "intermediate", "distal")
 #: Columns of our segment axes (x, y, z) in LeapC bone axes: x -> x, y (along, to the tip) -> -z, z (dorsal) -> +y.
@@ -186,6 +187,7 @@ class EmulatedLeapSource(LeapSource):
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
         self.sock.bind((host, port))
+        enable_kernel_timestamps(self.sock)  # arrivals from the kernel's stamps: a busy machine wakes us late
         self.port = self.sock.getsockname()[1]
         self.counters = {"frames": 0, "malformed": 0}
 
@@ -194,8 +196,8 @@ class EmulatedLeapSource(LeapSource):
         frames = []
         try:
             while True:
-                data = self.sock.recv(65536)
-                arrival = self.clock()
+                data, _, age = recv_with_age(self.sock)
+                arrival = self.clock() - age
                 try:
                     frames.append(decode_frame(data, self.hand))
                     frames[-1].arrival_s = arrival

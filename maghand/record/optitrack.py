@@ -31,6 +31,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from maghand.pose import canonical_quaternions
+from maghand.record.clock import KernelStampedSocket
 
 NAT_CONNECT, NAT_SERVERINFO, NAT_FRAMEOFDATA, NAT_KEEPALIVE = 0, 1, 7, 10
 NATNET_VERSION = (4, 1, 0, 0)
@@ -157,7 +158,13 @@ class NatNetSource:
         # Our own receiver thread (not the client's run_async) so that a packet the client cannot parse is
         # counted and skipped instead of ending the client's thread; select() on its sockets (private names
         # of natnet 0.3) keeps it from polling, which in unicast mode would send a keep-alive per poll.
-        self._sockets = [self._client._NatNetClient__command_socket, self._client._NatNetClient__data_socket]
+        # Both sockets are wrapped so that each frame's arrival is the kernel's time stamp of its datagram (in
+        # unicast mode frames come on the command socket): on a busy machine this thread may wake milliseconds
+        # after the packet came (maghand.record.clock).
+        self._stamped = [KernelStampedSocket(self._client._NatNetClient__command_socket, clock),
+                         KernelStampedSocket(self._client._NatNetClient__data_socket, clock)]
+        self._client._NatNetClient__command_socket, self._client._NatNetClient__data_socket = self._stamped
+        self._sockets = list(self._stamped)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._receive, daemon=True, name="natnet")
         self._thread.start()
@@ -169,7 +176,7 @@ class NatNetSource:
             ready, _, _ = select.select(self._sockets, [], [], 0.1)
             if not ready:
                 continue
-            self._arrival = self.clock()  # stamped when the packets are there, before parsing
+            self._arrival = self.clock()  # read-time stamp: kept where a datagram has no kernel time stamp
             try:
                 self._client.update_sync()
             except (struct.error, ValueError, UnicodeDecodeError, TypeError, IndexError):
@@ -178,17 +185,20 @@ class NatNetSource:
                 return
 
     def _on_frame(self, frame) -> None:
+        # the socket that read last delivered this frame (natnet parses each datagram as it reads it)
+        latest = max(self._stamped, key=lambda sock: sock.read_count)
+        arrival = latest.last_arrival if latest.stamped else self._arrival
         bodies = [rb for rb in frame.rigid_bodies if rb.id_num == self.rigid_body_id]
         t = float(frame.suffix.timestamp)
         if not bodies:
             self.counters["missing_body"] += 1
             self._queue.put(RigidBodySample(t, frame.prefix.frame_number, False, np.full(3, np.nan), np.full(4, np.nan),
-                                            self._arrival))
+                                            arrival))
             return
         rb = bodies[0]
         pos, quat = self.frame.to_array(np.array(rb.pos), np.array(rb.rot))
         valid = bool(rb.tracking_valid and np.all(np.isfinite(pos)) and np.all(np.isfinite(quat)))
-        self._queue.put(RigidBodySample(t, frame.prefix.frame_number, valid, pos[0], quat[0], self._arrival))
+        self._queue.put(RigidBodySample(t, frame.prefix.frame_number, valid, pos[0], quat[0], arrival))
 
     def read(self, timeout_s: float) -> list[RigidBodySample]:
         out = []

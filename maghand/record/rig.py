@@ -65,6 +65,7 @@ class Rig:
     procs: dict = field(default_factory=dict)
 
     out_name: str = "session.h5"
+    overwrite: bool = False  # replace an existing recording of that name
 
     @property
     def out(self) -> Path:
@@ -107,7 +108,8 @@ class Rig:
         self.procs["client"] = start(["-m", "maghand.record", "client", "--server", f"127.0.0.1:{server_port}",
                                       "--token", TOKEN, "--leap", f"emulated:{leap_port}",
                                       "--out", str(self.out), "--status", "0.2",
-                                      "--clock-offset", str(self.client_clock_offset)], stderr=self.client_err)
+                                      "--clock-offset", str(self.client_clock_offset),
+                                      *(["--overwrite"] if self.overwrite else [])], stderr=self.client_err)
         while "recording to" not in self.stderr_of("client").read_text():
             if self.procs["client"].poll() is not None or time.monotonic() > start_at:
                 raise RuntimeError(f"the rig's set-up outlasted its {start_at - time.monotonic():.1f} s lead, or the "
@@ -187,6 +189,7 @@ def main(argv=None) -> int:
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, default=Path("data/recorded/sim.h5"))
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     parser.add_argument("--duration", type=float, default=20.0, help="session length, s")
     parser.add_argument("--session", choices=("paper", "free"), default="paper")
     parser.add_argument("--seed", type=int, default=3)
@@ -196,7 +199,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     rig = Rig(args.out.parent, duration=args.duration, seed=args.seed, session=args.session, im3d_rate=args.rate,
-              out_name=args.out.name)
+              out_name=args.out.name, overwrite=args.overwrite)
     if args.noise:
         rig.optical_noise = ()  # the emulators' defaults: a lab's noise
     try:

@@ -20,6 +20,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from maghand.io.outputs import write_text_atomically
 
 WORLD_SEED = 7
 IM3D_START_S, MOTIVE_AHEAD_S, LEAP_AHEAD_S = 5.0, 100.0, 9.0
@@ -41,7 +42,7 @@ def write_motive_csv(path: Path, times, pos_m, quat, valid, units: str = "Meters
             lines.append(f"{k},{t:.6f}," + ",".join(f"{c:.9f}" for c in cells))
         else:
             lines.append(f"{k},{t:.6f}," + "," * 10)
-    path.write_text("\n".join(lines) + "\n")
+    write_text_atomically(path, "\n".join(lines) + "\n")
 
 
 def write_samples(out: Path, seconds: float = 1.5) -> dict:
@@ -74,10 +75,10 @@ def write_samples(out: Path, seconds: float = 1.5) -> dict:
     pd.DataFrame(table).to_csv(out / "leap_unity.csv", index=False)
     entries = [json.loads(leap.encode_frame(k, int(table["timestamp_us"][k]), "right", not lost[k], "unity",
                                             angles_deg=pose[k, 7:])) for k in range(len(leap_t))]
-    (out / "leap_unity.json").write_text(json.dumps(entries, separators=(",", ":")))
+    write_text_atomically((out / "leap_unity.json"), json.dumps(entries, separators=(",", ":")))
     info = {"world": "free", "seconds": seconds, "world_seed": WORLD_SEED,
             "motive_offset_s": IM3D_START_S - MOTIVE_AHEAD_S, "leap_offset_s": IM3D_START_S - LEAP_AHEAD_S}
-    (out / "samples.json").write_text(json.dumps(info, indent=2) + "\n")
+    write_text_atomically((out / "samples.json"), json.dumps(info, indent=2) + "\n")
     return {**info, "frame_t": frame_t, "truth": world.pose(frame_t)}
 
 

@@ -125,9 +125,9 @@ class RecordServer:
                 message = {"type": "im3d", "arrival": sample.arrival_s, "device_t": sample.device_time_s,
                            "seq": sample.sequence, "v": wire.pack_voltages(sample.voltages)}
                 for t, ready in stream.push(sample.device_time_s, sample.arrival_s, message):
-                    self.outbox.put({**ready, "t": t})
+                    self.outbox.put({**ready, "t": t, "tu": stream.mapper.uncertainty_s})
         for t, ready in stream.release():
-            self.outbox.put({**ready, "t": t})
+            self.outbox.put({**ready, "t": t, "tu": stream.mapper.uncertainty_s})
         self.im3d.close()
 
     def read_optitrack(self) -> None:
@@ -154,9 +154,9 @@ class RecordServer:
                            "frame": s.frame_number, "valid": s.valid,
                            "p": np.nan_to_num(s.position_m).tolist(), "q": np.nan_to_num(s.quat_xyzw).tolist()}
                 for t, ready in stream.push(s.device_time_s, s.arrival_s, message):
-                    self.outbox.put({**ready, "t": t})
+                    self.outbox.put({**ready, "t": t, "tu": stream.mapper.uncertainty_s})
         for t, ready in stream.release():
-            self.outbox.put({**ready, "t": t})
+            self.outbox.put({**ready, "t": t, "tu": stream.mapper.uncertainty_s})
         self.optitrack.close()
 
     # -- the client --------------------------------------------------------------------------------------------

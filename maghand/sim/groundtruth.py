@@ -76,7 +76,6 @@ class GroundTruthModel:
         from maghand.sim.objects import Sphere, object_from_dict
 
         pose_true = np.atleast_2d(pose_true)
-        n = pose_true.shape[0]
         rot = Rotation.from_quat(pose_true[:, PALM_QUATERNION_SLICE]).as_matrix()
         palm = pose_true[:, PALM_POSITION_SLICE]
         spheres = [o for o in map(object_from_dict, objects) if isinstance(o, Sphere) and o.anchor == "palm"]

@@ -112,7 +112,7 @@ def paper_motion(n_frames: int, rng: np.random.Generator, hand: HandModel, rate_
     # Grip 0 (open) ... depth (closed); each finger lags or leads the shared grip a little and varies on its own.
     lag = rng.uniform(-0.15, 0.15, size=5)
     finger_grip = np.clip(
-        np.stack([depth * 0.5 * (1 - np.cos(phase - l)) for l in lag], axis=1), 0.0, 1.0
+        np.stack([depth * 0.5 * (1 - np.cos(phase - lag_k)) for lag_k in lag], axis=1), 0.0, 1.0
     ).repeat(5, axis=1)
     angles = OPEN_HAND_DEG + finger_grip * (CLOSED_HAND_DEG - OPEN_HAND_DEG)
     angles += params.finger_noise_deg * smooth_noise(rng, n_frames, 25, 0.5 * rate_hz)

@@ -130,7 +130,9 @@ class Simulator:
     def _device_profile(self) -> DeviceProfile:
         config = self.config
         if config.device_profile is not None:
-            return DeviceProfile.load(config.device_profile, self.n_markers, self.layout.n_coils)
+            profile = DeviceProfile.load(config.device_profile, self.n_markers, self.layout.n_coils)
+            profile.check_plausible(reference_peak_v(self.tracker), str(config.device_profile))
+            return profile
         spread = spread_from_dict(config.device)  # a mapping from a configuration file, or already a DeviceSpread
         if spread.ideal:
             return DeviceProfile.nominal(self.n_markers, self.layout.n_coils)
