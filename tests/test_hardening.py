@@ -175,6 +175,17 @@ def _huge(f):
     f.create_dataset("voltages", shape=(10**12, 7, 32), dtype="f4", chunks=(1, 7, 32))
 
 
+def _forged(f):
+    """A header that asks for 5.8 GiB of chunks the file never stored (a 7 kB file)."""
+    for name in ("voltages", "pose", "time", "valid"):
+        del f[name]
+    n = 6_000_000
+    f.create_dataset("time", shape=(n,), dtype="f8", chunks=(4096,))
+    f.create_dataset("voltages", shape=(n, 7, 32), dtype="f4", chunks=(64, 7, 32))
+    f.create_dataset("pose", shape=(n, 32), dtype="f8", chunks=(1024, 32))
+    f.create_dataset("valid", shape=(n,), dtype="?", chunks=(4096,))
+
+
 def _bad_json(f):
     f.attrs["simulator_config"] = "{not json"
 
@@ -185,6 +196,13 @@ def _bad_json(f):
     (_huge, "voltages", "GiB"),
     (_bad_json, "simulator_config", "not valid JSON"),
     (lambda f: f.attrs.__setitem__("coil_pitch_m", "40 mm"), "coil_pitch_m", "positive length"),
+    (_forged, "voltages", "declare .* MiB .* but the file stores"),
+    (lambda f: f.attrs.__setitem__("simulator_config", '{"a": ' + "[" * 50_000 + "]" * 50_000 + "}"),
+     "simulator_config", "nested deeper than"),
+    (lambda f: f.attrs.__setitem__("marker_frequencies_hz", -np.arange(1.0, 8.0)), "marker_frequencies_hz",
+     "positive frequencies"),
+    (lambda f: f.attrs.__setitem__("marker_frequencies_hz", np.full(7, np.inf)), "marker_frequencies_hz",
+     "positive frequencies"),
 ])
 def test_damaged_recordings_name_file_and_field(small_session, tmp_path, change, field, words):
     from maghand.io.recording import RecordingError, load
@@ -209,6 +227,18 @@ def test_a_corrupt_chunk_names_the_field(small_session, tmp_path):
     data[offset:offset + 64] = bytes(64)  # zero the start of the first gzip chunk
     path.write_bytes(bytes(data))
     with pytest.raises(RecordingError, match="corrupt.h5: field 'voltages'.*damaged"):
+        load(path)
+
+
+@pytest.mark.parametrize("keep_fraction", [0.0, 0.1, 0.5, 0.9])
+def test_a_truncated_recording_is_a_recording_error_not_a_traceback(small_session, tmp_path, keep_fraction):
+    """What a write killed in place used to leave: the loader's SWMR retry raised RuntimeError uncaught."""
+    from maghand.io.recording import RecordingError, load
+
+    data = small_session.read_bytes()
+    path = tmp_path / "cut.h5"
+    path.write_bytes(data[: int(len(data) * keep_fraction)])
+    with pytest.raises(RecordingError, match="cut.h5"):
         load(path)
 
 

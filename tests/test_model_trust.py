@@ -110,3 +110,86 @@ def test_metadata_input_shape_that_differs_from_the_network_is_refused(tmp_path)
     (run / "metadata.json").write_text(json.dumps(meta))
     with pytest.raises(ModelError, match="shape"):
         load(run)
+
+
+def _metadata_only(tmp_path: Path, change) -> Path:
+    """A folder holding only the shipped run's metadata.json, changed: read_metadata needs nothing else."""
+    run = tmp_path / "meta_run"
+    run.mkdir()
+    meta = json.loads((PAPER / "metadata.json").read_text())
+    meta = change(meta)
+    (run / "metadata.json").write_text(json.dumps(meta))
+    return run
+
+
+@pytest.mark.parametrize("change, words", [
+    (lambda m: [m], "expected a JSON object of fields, got <a list of 1 item>"),
+    (lambda m: {**m, "pose_names": 32}, "'pose_names' must name the 32 values"),
+    (lambda m: {**m, "pose_names": list(range(32))}, "'pose_names' must name the 32 values"),
+    (lambda m: {**m, "marker_frequencies_hz": ["100k"] * 7}, "must hold positive frequencies"),
+    (lambda m: {**m, "marker_frequencies_hz": [-100e3] * 7}, "must hold positive frequencies"),
+    (lambda m: {**m, "marker_frequencies_hz": [0.0] * 7}, "must hold positive frequencies"),
+    (lambda m: {**m, "input_shape": [6, True, 32]}, "'input_shape' must be [frames, markers, 32]"),
+    (lambda m: {**m, "input_shape": [6, 7, 32, 1]}, "'input_shape' must be [frames, markers, 32]"),
+    (lambda m: {**m, "input_shape": [6, 7, 32.0]}, "'input_shape' must be [frames, markers, 32]"),
+    (lambda m: {**m, "coil_layout": {"pitch_m": -0.04, "radius_m": 0.015}}, "'coil_layout' must give pitch_m"),
+    (lambda m: {**m, "coil_layout": "40 mm"}, "'coil_layout' must give pitch_m"),
+])
+def test_malformed_metadata_is_a_model_error_naming_the_field(tmp_path, change, words):
+    """Each of these ended in an AttributeError, TypeError or a noise sigma of nan V."""
+    from maghand.net.estimator import read_metadata
+
+    run = _metadata_only(tmp_path, change)
+    with pytest.raises(ModelError) as err:
+        read_metadata(run)
+    assert words in str(err.value) and "metadata.json" in str(err.value)
+
+
+def test_metadata_nested_too_deep_or_with_huge_integers_is_refused(tmp_path):
+    from maghand.net.estimator import read_metadata
+
+    run = tmp_path / "r"
+    run.mkdir()
+    (run / "metadata.json").write_text('{"x": ' + "[" * 100_000 + "]" * 100_000 + "}")
+    with pytest.raises(ModelError, match="nested deeper than"):
+        read_metadata(run)
+    (run / "metadata.json").write_text('{"epoch": 1' + "0" * 400 + "}")
+    with pytest.raises(ModelError, match="an integer of 401 digits"):
+        read_metadata(run)
+
+
+@pytest.mark.parametrize("key", ["savedmodel/../../outside.txt", "../outside.txt", "/etc/hostname", "",
+                                 "savedmodel/../../../../etc/passwd"])
+def test_a_hash_list_that_points_out_of_the_run_is_refused_before_any_file_is_read(tmp_path, monkeypatch, key):
+    """The outside file's hash is listed correctly, so a check that read it would pass: the refusal must come
+    from the path alone, and nothing may be read (every read_bytes is watched)."""
+    import hashlib
+
+    from maghand.net.estimator import verify_files
+
+    run = tmp_path / "run"
+    (run / "savedmodel").mkdir(parents=True)
+    outside = tmp_path / "outside.txt"
+    outside.write_text("not the model's")
+    (run / "savedmodel" / "saved_model.pb").write_text("pb")
+    listed = {"savedmodel/saved_model.pb": hashlib.sha256(b"pb").hexdigest(),
+              key: hashlib.sha256(outside.read_bytes()).hexdigest()}
+    reads = []
+    monkeypatch.setattr(Path, "read_bytes", lambda self: reads.append(self) or b"")
+    with pytest.raises(ModelError, match="not a path inside the run|leads out of the run"):
+        verify_files(run, {"files_sha256": listed}, ["savedmodel"])
+    assert reads == []
+
+
+def test_a_listed_link_that_leads_out_of_the_run_is_refused(tmp_path):
+    import hashlib
+
+    from maghand.net.estimator import verify_files
+
+    run = tmp_path / "run"
+    run.mkdir()
+    outside = tmp_path / "secret.txt"
+    outside.write_text("secret")
+    (run / "palm.keras").symlink_to(outside)
+    with pytest.raises(ModelError, match="leads out of the run"):
+        verify_files(run, {"files_sha256": {"palm.keras": hashlib.sha256(b"secret").hexdigest()}}, ["palm.keras"])

@@ -63,3 +63,65 @@ def test_a_mistyped_port_leaves_the_previous_recording_alone(session_file, tmp_p
     result = run("-m", "maghand.live.adapter", "--port", "/dev/ttyNOPE9", "--record", keep, "--out", tmp_path / "o.jsonl")
     assert result.returncode == 2 and "--overwrite" in result.stderr and "Traceback" not in result.stderr
     assert recording.load(keep).n_frames == 300
+
+
+def test_with_overwrite_a_mistyped_port_still_leaves_the_previous_files_alone(session_file, tmp_path):
+    """--overwrite allows replacing them, but a session that never opened its port has nothing to replace them
+    with: the recording and the JSON lines stay as they were, and no temporary file is left."""
+    keep, lines = tmp_path / "keep.h5", tmp_path / "keep.jsonl"
+    keep.write_bytes(session_file.read_bytes())
+    lines.write_text('{"seq": 0}\n')
+    result = run("-m", "maghand.live.adapter", "--port", "/dev/ttyNOPE9", "--record", keep, "--out", lines,
+                 "--overwrite", "--model", ROOT / "models" / "general")
+    assert result.returncode == 1 and "no such port" in result.stderr and "Traceback" not in result.stderr
+    assert recording.load(keep).n_frames == 300 and lines.read_text() == '{"seq": 0}\n'
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["keep.h5", "keep.jsonl"]
+
+
+WRITER = """
+import sys
+import numpy as np
+from maghand.io import recording
+from maghand.io.outputs import write_text_atomically
+from maghand.forward.device import DeviceProfile
+versions = [recording.load(p) for p in sys.argv[1:3]]
+target, profile, text = sys.argv[3], sys.argv[4], sys.argv[5]
+k = 0
+print("writing", flush=True)
+while True:
+    recording.save(versions[k % 2], target)
+    DeviceProfile(np.full(32, 1.0 + 0.01 * (k % 2)), np.ones(7), np.zeros((7, 32)), np.zeros((7, 32))).save(profile)
+    write_text_atomically(text, ("a" if k % 2 else "b") * 200_000)
+    k += 1
+"""
+
+
+def test_sigkill_at_random_moments_of_any_write_leaves_the_previous_file_whole(session_file, tmp_path):
+    """A writer replaces a recording, a profile and a text file in a loop and is killed at 12 random moments:
+    each file then is one of its complete versions, never a mixture, never unreadable."""
+    import signal
+    import time
+
+    import numpy as np
+
+    from maghand.forward.device import DeviceProfile
+
+    other = tmp_path / "other.h5"
+    recording.save(Simulator().session("free", 500, seed=9), other)
+    versions = [recording.load(session_file), recording.load(other)]
+    target, profile, text = tmp_path / "target.h5", tmp_path / "device.json", tmp_path / "out.txt"
+    recording.save(versions[0], target)
+    rng = np.random.default_rng(27)
+    for delay in rng.uniform(0.0, 1.5, 12):
+        proc = subprocess.Popen([sys.executable, "-c", WRITER, str(session_file), str(other), str(target),
+                                 str(profile), str(text)], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+        assert proc.stdout.readline().strip() == "writing"
+        time.sleep(delay)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+        loaded = recording.load(target)
+        assert any(loaded.n_frames == v.n_frames and np.array_equal(loaded.voltages, v.voltages) for v in versions)
+        if profile.exists():
+            assert DeviceProfile.load(profile).coil_gains[0] in (1.0, 1.01)
+        if text.exists():
+            assert text.read_text() in ("a" * 200_000, "b" * 200_000)

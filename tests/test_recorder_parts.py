@@ -9,6 +9,7 @@ from scipy.spatial.transform import Rotation
 
 from maghand.io import protocol, recording
 from maghand.io.recording import RecordingError
+from maghand.forward.physics import MarkerSet
 from maghand.pose import FINGER_NAMES, FINGER_SLICE, FINGERS
 from maghand.record import importers, leap, optitrack
 from maghand.record.align import PALM_COLUMNS, Columns, align
@@ -384,3 +385,49 @@ def test_device_clock_reset_and_jump_are_re_anchored_at_once():
     assert clock.jumps == 2
     after = (host > 55.05) & ((host < 58.0) | (host > 58.05))
     assert np.max(np.abs(mapped[after] - host[after])) < 0.01
+
+
+def test_record_client_against_a_closed_port_says_so_and_exits_2(tmp_path):
+    import socket
+    import subprocess
+    import sys
+
+    with socket.socket() as probe:  # a port that was free a moment ago: nothing listens there
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    done = subprocess.run([sys.executable, "-m", "maghand.record", "client", "--server", f"127.0.0.1:{port}",
+                           "--token", "t", "--leap", "emulated:0", "--out", str(tmp_path / "x.h5")],
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and "cannot reach the record server" in done.stderr
+    assert "Traceback" not in done.stderr and not list(tmp_path.iterdir())
+
+
+def test_a_streaming_recording_grows_under_a_temporary_name_and_is_renamed_at_close(tmp_path):
+    """An existing file of the name stays whole until the session closes; the attributes known only at the end
+    are in the renamed file."""
+    from maghand.io.outputs import growing_path
+    from maghand.io.streaming import StreamingRecordingWriter
+
+    path = tmp_path / "s.h5"
+    path.write_bytes(b"the previous session")
+    attrs = {"marker_frequencies_hz": list(MarkerSet().frequencies_hz), "coil_pitch_m": 0.04,
+             "coil_radius_m": 0.015, "source": "test", "hand": "right"}
+    writer = StreamingRecordingWriter(path, 7, attrs, flush_interval_s=0.0)
+    for k in range(5):
+        writer.append(time=k / 60, voltages=np.full((7, 32), 1e-3), pose=np.full(32, np.nan), valid=False)
+    assert path.read_bytes() == b"the previous session"
+    assert growing_path(path) == writer.partial_path and recording.load(writer.partial_path).n_frames == 5
+    writer.close(attrs={"clock_uncertainty_s": {"im3d": {"max": 1e-4, "last": 1e-5}}})
+    rec = recording.load(path)
+    assert rec.n_frames == 5 and rec.attrs["clock_uncertainty_s"]["im3d"]["last"] == 1e-5
+    assert not writer.partial_path.exists()
+
+
+def test_a_streaming_recording_that_wrote_nothing_can_be_discarded(tmp_path):
+    from maghand.io.streaming import StreamingRecordingWriter
+
+    path = tmp_path / "s.h5"
+    path.write_bytes(b"keep")
+    writer = StreamingRecordingWriter(path, 7, {"source": "test"})
+    writer.close(keep=False)
+    assert path.read_bytes() == b"keep" and list(tmp_path.iterdir()) == [path]

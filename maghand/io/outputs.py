@@ -79,8 +79,14 @@ class GrowingFile:
 
 
 def growing_path(path: str | Path) -> Path:
-    """Where a session's output to ``path`` is while the session runs: its temporary file, or ``path`` itself once
-    renamed (for tools and tests that watch a file grow)."""
+    """Where a session's output to ``path`` is while the session runs: its temporary file (the newest, if a killed
+    session left another), or ``path`` itself once renamed (for tools and tests that watch a file grow)."""
     path = Path(path)
-    partials = sorted(path.parent.glob(f"{path.stem}.partial-*{path.suffix}"))
-    return partials[-1] if partials and not path.exists() else path
+    def modified(p: Path) -> int:
+        try:
+            return p.stat().st_mtime_ns
+        except FileNotFoundError:  # renamed into place between the listing and now
+            return -1
+
+    newest = max(path.parent.glob(f"{path.stem}.partial-*{path.suffix}"), key=modified, default=None)
+    return newest if newest is not None and newest.exists() else path
