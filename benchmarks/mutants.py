@@ -6,7 +6,10 @@
 The tree (code, tests, the committed runs) is copied once to a temporary folder; each mutant replaces one
 exact piece of one file there, runs its tests with that copy first on the path (``pytest -x -q``), and puts the
 file back. A mutant is *killed* when a test fails, *survived* when all pass. One line per mutant, then
-``killed K of N mutants``. A benchmark, not part of CI: the suite itself is what it checks.
+``killed K of N mutants``. A kill counts only when the test that failed passes again at once on the unmutated
+copy (a test that fails for another reason, such as a busy machine, catches nothing). Each mutant lists the
+test modules of its own part, so every kill comes from the part the bug is in. A benchmark, not part of CI:
+the suite itself is what it checks.
 """
 
 from __future__ import annotations
@@ -96,9 +99,9 @@ MUTANTS = (
     Mutant("the left hand reads the right hand's channels", "maghand/live/adapter.py",
            "first = self.hands[-1].channels.stop if self.hands else 0", "first = 0",
            ("tests/test_twohands.py", "tests/test_independent_references.py")),
-    Mutant("rejected frames counted as lost on the link", "maghand/live/adapter.py",
-           "lost = max(gap - self._rejected_since_accepted, 0)", "lost = gap",
-           ("tests/test_hardening.py", "tests/test_live_e2e.py")),
+    Mutant("rejected frames counted as lost on the link", "maghand/io/frames.py",
+           "lost = max(gap - self._unread - (packets - self._packets_at_last_accepted), 0)",
+           "lost = max(gap - (packets - self._packets_at_last_accepted), 0)", ("tests/test_live_protocol.py",)),
     Mutant("CRC check skipped", "maghand/io/protocol.py",
            "if zlib.crc32(content) != crc:", "if False:", ("tests/test_live_protocol.py",)),
     Mutant("FFT demodulation amplitude 1/n instead of 2/n", "maghand/io/demodulate.py",
@@ -141,6 +144,56 @@ MUTANTS = (
     Mutant("the recorder interpolates finger angles without unwrapping", "maghand/record/align.py",
            "unwrapped = np.unwrap(values[:, idx], period=360.0, axis=0)", "unwrapped = values[:, idx]",
            ("tests/test_recorder_parts.py",)),
+    Mutant("clock envelope: the upper hull instead of the lower", "maghand/record/clock.py",
+           "while len(hull) >= 2 and _cross(hull[-2], hull[-1], p) <= 0:",
+           "while len(hull) >= 2 and _cross(hull[-2], hull[-1], p) >= 0:", ("tests/test_recorder_parts.py",)),
+    Mutant("clock envelope over 2 s instead of the configured window", "maghand/record/clock.py",
+           "            while buckets[0][1] < device_time_s - self.window_s:",
+           "            while buckets[0][1] < device_time_s - 2.0:", ("tests/test_recorder_parts.py",)),
+    Mutant("kernel time stamp: nanoseconds read as microseconds", "maghand/record/clock.py",
+           "return data, addr, max(now - (seconds + nanoseconds * 1e-9), 0.0)",
+           "return data, addr, max(now - (seconds + nanoseconds * 1e-6), 0.0)", ("tests/test_recorder_parts.py",)),
+    Mutant("a streaming recording written in place, not under its temporary name", "maghand/io/streaming.py",
+           'self._file = h5py.File(self._growing.partial, "w", libver="latest")',
+           'self._file = h5py.File(self.path, "w", libver="latest")', ("tests/test_recorder_parts.py",)),
+    # files, configurations and what is read from elsewhere
+    Mutant("config ranges: the upper bound exclusive", "maghand/config.py",
+           "return bool(above and value <= high)", "return bool(above and value < high)", ("tests/test_config.py",)),
+    Mutant("config ranges: the lower bound always inclusive", "maghand/config.py",
+           "above = value >= low if low_inclusive else value > low", "above = value >= low",
+           ("tests/test_config.py",)),
+    Mutant("config: a base cycle not detected", "maghand/config.py", "if here in chain:", "if False:",
+           ("tests/test_config.py",)),
+    Mutant("safe reader: one level deeper than the bound accepted", "maghand/io/safe.py",
+           "            if depth > max_depth:", "            if depth > max_depth + 1:", ("tests/test_io_safe.py",)),
+    Mutant("safe reader: aliases counted once, not per use", "maghand/io/safe.py",
+           "sizes[key] = 1 + sum(sizes[id(child)] for child in children)", "sizes[key] = 1 + len(children)",
+           ("tests/test_io_safe.py",)),
+    Mutant("outputs: an existing file replaced without --overwrite", "maghand/io/outputs.py",
+           "if path.exists() and not overwrite:", "if path.exists() and overwrite:", ("tests/test_outputs.py",)),
+    Mutant("model hash list: a key that leads out of the run through a link accepted", "maghand/net/estimator.py",
+           "    if not path.is_relative_to(root):", "    if False:", ("tests/test_model_trust.py",)),
+    Mutant("metadata: negative marker frequencies accepted", "maghand/net/estimator.py",
+           "if not all(_is_number(f) and 0 < f < 1e9 for f in freqs):", "if not all(_is_number(f) and f < 1e9 for f in freqs):",
+           ("tests/test_model_trust.py",)),
+    Mutant("profile gains: outside the range only if below and above at once", "maghand/forward/device.py",
+           "outside = np.nonzero((values[key] < low) | (values[key] > high))[0]",
+           "outside = np.nonzero((values[key] < low) & (values[key] > high))[0]", ("tests/test_calibration.py",)),
+    Mutant("calibration: constant voltages not refused", "maghand/classical/calibrate.py",
+           "    if changing.mean() < 0.5:", "    if changing.mean() < 0.0:", ("tests/test_calibration.py",)),
+    # the live path's checks and counters
+    Mutant("no-signal check at or below the threshold instead of below", "maghand/live/plausibility.py",
+           "    if float(np.max(np.abs(volts))) < min_signal_v:", "    if float(np.max(np.abs(volts))) <= min_signal_v:",
+           ("tests/test_hardening.py",)),
+    Mutant("a stalled device clock warned on every frame", "maghand/io/frames.py",
+           "            if self._clock_moving:  # once per stall", "            if True:  # once per stall",
+           ("tests/test_live_protocol.py",)),
+    Mutant("fixed lag smooths across a gap", "maghand/live/lag.py",
+           'usable = all(r["valid"] for r in buffer) and all(r["gap_before"] == 0 for r in list(buffer)[1:])',
+           'usable = all(r["valid"] for r in buffer)', ("tests/test_live_lag.py",)),
+    Mutant("central differences divided by one step instead of two", "maghand/classical/posefit.py",
+           "return ((out[:p] - out[p:]) / (2 * steps[:, None])).T", "return ((out[:p] - out[p:]) / steps[:, None]).T",
+           ("tests/test_classical.py",)),
 )
 
 
@@ -157,25 +210,40 @@ def copy_tree(dest: Path) -> None:
             shutil.copy2(src, dest / name)
 
 
-def run_mutant(tree: Path, mutant: Mutant, timeout_s: float) -> tuple[str, float]:
+def run_mutant(tree: Path, mutant: Mutant, timeout_s: float) -> tuple[str, float, str]:
+    """The verdict, seconds, and the test that killed the mutant.
+
+    A kill counts only if the killing test passes again on the unmutated tree, rerun at once: a test that
+    fails for another reason (a busy machine, a flaky wait) must not report a bug as caught.
+    """
     target = tree / mutant.path
     original = target.read_text()
     count = original.count(mutant.old)
     if count != 1:
-        return f"not applied (the original text occurs {count} times)", 0.0
+        return f"not applied (the original text occurs {count} times)", 0.0, ""
     target.write_text(original.replace(mutant.old, mutant.new))
     started = time.monotonic()
+    env = {**os.environ, "PYTHONPATH": str(tree), "PYTHONDONTWRITEBYTECODE": "1"}
+    killer = ""
     try:
-        env = {**os.environ, "PYTHONPATH": str(tree), "PYTHONDONTWRITEBYTECODE": "1"}
-        done = subprocess.run([sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", *mutant.tests],
-                              cwd=tree, env=env, capture_output=True, text=True, timeout=timeout_s)
+        done = subprocess.run([sys.executable, "-m", "pytest", "-x", "-q", "-rf", "-p", "no:cacheprovider",
+                               *mutant.tests], cwd=tree, env=env, capture_output=True, text=True, timeout=timeout_s)
         verdict = "survived" if done.returncode == 0 else ("killed" if done.returncode == 1 else
                                                           f"error (pytest exit {done.returncode})")
+        failed = [line.split()[1] for line in done.stdout.splitlines() if line.startswith("FAILED ")]
+        killer = failed[0].split(" - ")[0] if failed else ""
     except subprocess.TimeoutExpired:
         verdict = "killed (timeout)"
     finally:
         target.write_text(original)
-    return verdict, time.monotonic() - started
+    if verdict == "killed" and killer:
+        again = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", killer], cwd=tree,
+                               env=env, capture_output=True, text=True, timeout=timeout_s)
+        if again.returncode != 0:
+            verdict = "not counted (its test fails without the mutant too)"
+        elif killer.split("::")[0] not in mutant.tests:
+            verdict = "killed (outside its part)"
+    return verdict, time.monotonic() - started, killer
 
 
 def main(argv=None) -> int:
@@ -196,9 +264,10 @@ def main(argv=None) -> int:
             return 1
         print(f"baseline: {len(tests)} test files pass on the unmutated copy", flush=True)
         for k, mutant in chosen:
-            verdict, seconds = run_mutant(tree, mutant, args.timeout)
+            verdict, seconds, killer = run_mutant(tree, mutant, args.timeout)
             killed += verdict.startswith("killed")
-            print(f"{k:2d}. {verdict:9s} {seconds:5.0f} s  {mutant.name}  [{mutant.path}]", flush=True)
+            by = f"  by {killer}" if killer else ""
+            print(f"{k:2d}. {verdict:9s} {seconds:5.0f} s  {mutant.name}  [{mutant.path}]{by}", flush=True)
     print(f"killed {killed} of {len(chosen)} mutants")
     return 0
 

@@ -27,6 +27,7 @@ import numpy as np
 
 from maghand import logs
 from maghand.classical.refined import smooth_poses
+from maghand.net.estimator import default_run  # noqa: E402
 from maghand.io.outputs import OutputError, check_output
 from maghand.io.recording import Recording, RecordingError, load, save
 from maghand.live.adapter import ESTIMATORS, FieldCheck, LiveEstimator
@@ -64,7 +65,8 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--recording", type=Path, required=True, help="input recording (.h5)")
     parser.add_argument("--out", type=Path, required=True, help="output recording (.h5); never the input")
-    parser.add_argument("--model", type=Path, default=Path("models/general"), help="exported run (default models/general)")
+    parser.add_argument("--model", type=Path, default=default_run("general"),
+                        help="exported run (default models/general)")
     parser.add_argument("--estimator", choices=ESTIMATORS, default="refined")
     parser.add_argument("--hand", choices=("right", "left", "auto"), default=None,
                         help="the hand's side (default: the recording's 'hand' attribute; auto: both tried)")

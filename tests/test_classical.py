@@ -113,3 +113,20 @@ def test_ik_recovers_a_known_pose_from_exact_marker_poses(sim, session):
     assert np.linalg.norm(estimate[:3] - truth[:3]) < 2e-5
     flexions = [k for k in range(25) if k % 5 in (0, 3, 4)]
     assert np.abs(estimate[7:][flexions] - truth[7:][flexions]).max() < 0.1
+
+
+def test_central_jacobian_alone_is_exact_for_a_linear_map_and_a_quadratic():
+    """The helper by itself, on maps whose derivative is known in closed form (central differences are exact for
+    polynomials up to degree 2), with steps that differ per parameter and outputs that all differ."""
+    from maghand.classical.posefit import central_jacobian
+
+    rng = np.random.default_rng(4)
+    a = rng.normal(size=(5, 3))
+    b = rng.normal(size=5)
+    x = np.array([0.3, -1.2, 2.0])
+    steps = np.array([1e-3, 5e-2, 0.3])
+    np.testing.assert_allclose(central_jacobian(lambda p: p @ a.T + b, x, steps), a, rtol=1e-10)
+    q = rng.normal(size=(3, 3))
+    quadratic = lambda p: np.stack([np.einsum("ki,ij,kj->k", p, q, p), p[:, 0] * p[:, 2]], axis=1)  # noqa: E731
+    expected = np.stack([(q + q.T) @ x, [x[2], 0.0, x[0]]])
+    np.testing.assert_allclose(central_jacobian(quadratic, x, steps), expected, rtol=1e-9, atol=1e-12)

@@ -51,6 +51,19 @@ def test_all_coils_at_50_volts_is_out_of_range():
     assert frame_voltages(frame, 7, FREQS, counters) is None and counters.rejected_range == 1
 
 
+def test_the_no_signal_threshold_is_strict_at_its_boundary():
+    """A frame whose peak equals MIN_SIGNAL_V carries a signal (the check is <, documented as the smallest peak
+    that counts); one a hair below does not; the sign of the peak does not matter."""
+    from maghand.live.plausibility import MIN_SIGNAL_V
+
+    volts = np.zeros((7, 32))
+    volts[3, 17] = -MIN_SIGNAL_V
+    assert input_warnings(volts) == []
+    volts[3, 17] = -MIN_SIGNAL_V * (1 - 1e-9)
+    assert input_warnings(volts) == ["no signal"]
+    assert input_warnings(volts, min_signal_v=MIN_SIGNAL_V / 2) == []
+
+
 def test_no_signal_and_implausible_poses_are_flagged():
     assert input_warnings(np.zeros((7, 32))) == ["no signal"]
     assert input_warnings(np.full((7, 32), 1e-2)) == []

@@ -116,16 +116,19 @@ def test_sigkill_recording_keeps_all_but_the_last_second(quick_run, tmp_path):
     adapter = start_adapter(port, quick_run["model_dir"], out, "--record", str(record))
     emulator.stdin.write("go\n")
     emulator.stdin.flush()
-    time.sleep(4.0)
+    wait_for_lines(out, 150)  # however long a busy machine takes to get there
+    time.sleep(1.2)
     killed_at_us = time.monotonic_ns() // 1000
     os.kill(adapter.pid, signal.SIGKILL)
     adapter.wait()
     emulator.kill()
     emulator.wait()
+    assert not out.exists() and not record.exists()  # killed: never renamed; the files keep their temporary names
+    out, record = growing_path(out), growing_path(record)
     poses = [json.loads(line) for line in out.read_text().splitlines() if line.endswith("}")]
     old = {p["seq"] for p in poses if p["emitted_monotonic_us"] < killed_at_us - 1_000_000}
     rec = recording.load(record)
-    assert len(old) > 100
+    assert len(old) >= 150
     stored = set(dataset_sequences(record))
     assert old <= stored
     assert rec.voltages.shape[1:] == (7, 32) and np.all(np.isfinite(rec.voltages))

@@ -431,3 +431,23 @@ def test_a_streaming_recording_that_wrote_nothing_can_be_discarded(tmp_path):
     writer = StreamingRecordingWriter(path, 7, {"source": "test"})
     writer.close(keep=False)
     assert path.read_bytes() == b"keep" and list(tmp_path.iterdir()) == [path]
+
+
+def test_kernel_time_stamps_give_a_datagrams_age_however_late_it_is_read():
+    """A datagram read 0.3 s after it came is 0.3 s old whatever the machine did meanwhile (its arrival is the
+    kernel's stamp, not the moment this process got to read it)."""
+    import socket
+    import time
+
+    from maghand.record.clock import enable_kernel_timestamps, recv_with_age
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as rx, socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+        rx.bind(("127.0.0.1", 0))
+        assert enable_kernel_timestamps(rx)
+        tx.sendto(b"frame", rx.getsockname())
+        sent = time.monotonic()
+        time.sleep(0.3)
+        data, _, age = recv_with_age(rx)
+        read = time.monotonic()
+    assert data == b"frame"
+    assert 0.3 - 0.01 <= age <= read - sent + 0.01

@@ -342,4 +342,17 @@ def spread_from_dict(data: dict | None) -> DeviceSpread:
     unknown = sorted(set(data) - known)
     if unknown:
         raise ValueError(f"unknown device spread key(s) {unknown}; expected some of {sorted(known)}")
+    for key, value in data.items():
+        if key == "mutual_coupling":
+            if not isinstance(value, bool):
+                raise ValueError(f"device spread 'mutual_coupling' must be true or false, got {quote(value)}")
+        elif isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value <= SPREAD_LIMITS[key]:
+            raise ValueError(f"device spread '{key}' must lie in [0, {SPREAD_LIMITS[key]:g}], got {quote(value)}")
     return DeviceSpread(**data)
+
+
+#: The largest value of each spread a configuration may ask for (relative, V, V/s, degrees): far beyond any
+#: real unit, so that only a typo or a wrong unit is refused.
+SPREAD_LIMITS = {"coil_gain_std": 0.5, "marker_gain_std": 0.5, "background_v": 0.1, "background_quadrature_v": 0.1,
+                 "drift_v_per_s": 0.01, "excitation_jitter": 0.5, "quality_factor": 1000.0, "feedthrough": 1.0,
+                 "phase_error_deg": 90.0}

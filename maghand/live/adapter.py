@@ -468,6 +468,10 @@ def main(argv=None) -> int:
         parser.error(f"--lag must be 0 or more frames, got {args.lag}")
     from maghand.io.outputs import OutputError, check_output
 
+    if args.model is None and args.model_right is None and args.model_left is None:
+        from maghand.net.estimator import default_run
+
+        args.model = default_run("general")
     try:  # before the port opens: a mistyped --port must not have emptied last session's files
         for path, option in ((args.out, "--out"), (args.record, "--record")):
             if path is not None:
@@ -475,8 +479,6 @@ def main(argv=None) -> int:
     except OutputError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    if args.model is None and args.model_right is None and args.model_left is None:
-        args.model = Path("models/general")
     models = [m for m in (args.model, args.model_right, args.model_left) if m is not None]
     if args.model is not None and len(models) > 1:
         parser.error("give --model, or --model-right and/or --model-left")

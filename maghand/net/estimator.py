@@ -40,6 +40,16 @@ def pose_vector(parts: dict) -> np.ndarray:
     return np.concatenate([np.asarray(parts[k], dtype=np.float64) for k in OUTPUT_SIZES], axis=-1)
 
 
+def default_run(name: str = "general") -> Path:
+    """The shipped run ``models/NAME``: under the working directory if it is there, else in the checkout the
+    package was installed from (``pip install -e .``), so that the commands find it from any directory."""
+    here = Path("models") / name
+    if (here / "metadata.json").exists():
+        return here
+    checkout = Path(__file__).resolve().parents[2] / "models" / name
+    return checkout if (checkout / "metadata.json").exists() else here
+
+
 def read_metadata(run_dir: Path) -> dict:
     """metadata.json of a run (read by maghand.io.safe), checked for the fields a consumer relies on."""
     path = Path(run_dir) / "metadata.json"
