@@ -117,3 +117,33 @@ def test_condition_sessions_are_independent_simulations(tmp_path):
     assert recs[5].attrs["entry_edge"] == "+x"
     # left, +x: fingers point along -x, palm on the +x side of the array
     assert np.median(recs[5].pose_true[:, 0]) > 0.01
+
+
+def test_symmetries_normalise_quarters_invert_and_flip_either_hand():
+    from maghand.sim.symmetry import Symmetry, condition, flip_hand
+
+    assert Symmetry(5).quarters == 1 and Symmetry(-1).quarters == 3 and Symmetry(4, True).quarters == 0
+    for k in range(4):
+        g = Symmetry(k)
+        assert g.compose(g.inverse()) == Symmetry() and g.inverse().mirror is False
+    assert flip_hand("left", Symmetry(0, True)) == "right" and flip_hand("right", Symmetry(2, True)) == "left"
+    assert flip_hand("left", Symmetry(3)) == "left"
+    with pytest.raises(ValueError, match="hand must be 'right' or 'left', got 'both'"):
+        condition("both", "-y")
+    with pytest.raises(ValueError, match="unknown entry edge '\\+z'"):
+        condition("right", "+z")
+
+
+def test_transforming_a_pose_leaves_its_input_alone_and_an_unnamed_hand_is_right():
+    from maghand.sim.symmetry import Symmetry, transform_pose, transform_recording
+
+    rec = Simulator().session("paper", 20, seed=4)
+    before = rec.pose.copy()
+    transform_pose(rec.pose, Symmetry(1, True))
+    np.testing.assert_array_equal(rec.pose, before)
+    attrs = {k: v for k, v in rec.attrs.items() if k != "hand"}
+    from maghand.io.recording import Recording
+
+    unnamed = Recording(rec.time, rec.voltages, rec.pose, rec.valid, attrs=attrs)
+    assert transform_recording(unnamed, Symmetry(0, True)).attrs["hand"] == "left"
+    assert transform_recording(unnamed, Symmetry(2)).attrs["hand"] == "right"

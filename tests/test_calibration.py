@@ -205,3 +205,91 @@ def test_calibration_refuses_voltages_that_carry_nothing(session, tmp_path, make
                             cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert result.returncode == 2 and words in result.stderr, result.stderr[-500:]
     assert not out.exists()
+
+
+def test_fit_slopes_alone_is_exact_for_noise_free_lines_with_distinct_slopes_and_offsets():
+    from maghand.classical.calibrate import fit_slopes
+
+    rng = np.random.default_rng(8)
+    predicted = rng.normal(size=(400, 3, 4))
+    slope = rng.uniform(0.5, 2.0, size=(3, 4))
+    offset = rng.normal(size=(3, 4))
+    fitted, se = fit_slopes(slope * predicted + offset, predicted)
+    np.testing.assert_allclose(fitted, slope, rtol=1e-10)
+    assert np.all(se < 1e-8)
+    # with noise on the measurement only, the standard error is what least squares says it is
+    noisy = slope * predicted + offset + 0.01 * rng.normal(size=predicted.shape)
+    fitted, se = fit_slopes(noisy, predicted)
+    z = (fitted - slope) / se
+    assert np.all(np.abs(z) < 5) and 0.3 < np.std(z) < 3
+
+
+def test_factor_gains_alone_recovers_each_factor_in_its_documented_gauge():
+    """Slopes that are exactly b_i a_j: the coil gains come back divided by their geometric mean (the gauge:
+    geometric mean 1), the marker gains carry the common scale; each factor checked, not their product."""
+    from maghand.classical.calibrate import factor_gains
+
+    rng = np.random.default_rng(9)
+    marker, coil = rng.uniform(0.8, 1.3, 7), rng.uniform(0.9, 1.2, 32)
+    slopes = marker[:, None] * coil[None, :]
+    se = np.full_like(slopes, 1e-3) * rng.uniform(0.5, 2.0, slopes.shape)
+    m, c, m_se, c_se = factor_gains(slopes, se)
+    geometric_mean = np.exp(np.mean(np.log(coil)))
+    np.testing.assert_allclose(c, coil / geometric_mean, rtol=1e-6)
+    np.testing.assert_allclose(m, marker * geometric_mean, rtol=1e-6)
+    assert abs(np.mean(np.log(c))) < 1e-9
+    assert np.all(m_se > 0) and np.all(c_se > 0) and np.all(np.isfinite(m_se)) and np.all(np.isfinite(c_se))
+    # a marker whose channels carried nothing: gain 1, infinite uncertainty; the others unchanged
+    se[2] = np.inf
+    m2, c2, m2_se, _ = factor_gains(slopes, se)
+    assert m2[2] == 1.0 and np.isinf(m2_se[2])
+    np.testing.assert_allclose(np.delete(m2, 2), np.delete(m, 2), rtol=1e-6)
+
+
+def test_the_calibrated_factors_follow_the_gauge_on_a_simulated_unit(session):
+    """The fitted coil gains are the unit's divided by their geometric mean, the marker gains the unit's times it."""
+    true, rec, _ = session
+    fitted, _ = calibrate(rec, Simulator())
+    geometric_mean = np.exp(np.mean(np.log(true.coil_gains)))
+    assert abs(np.mean(np.log(fitted.coil_gains))) < 1e-6
+    assert np.median(np.abs(fitted.coil_gains / (true.coil_gains / geometric_mean) - 1)) < 0.01
+    assert np.median(np.abs(fitted.marker_gains / (true.marker_gains * geometric_mean) - 1)) < 0.03
+
+
+def test_factor_gains_uncertainties_match_their_monte_carlo_spread():
+    """The standard errors factor_gains returns are the spread of its estimates over repeated noisy slopes
+    (an independent check of the weights, the covariance and the chain rule to the gains)."""
+    from maghand.classical.calibrate import factor_gains
+
+    rng = np.random.default_rng(10)
+    marker, coil = rng.uniform(0.8, 1.3, 7), rng.uniform(0.9, 1.2, 32)
+    truth = marker[:, None] * coil[None, :]
+    relative = rng.uniform(0.005, 0.03, truth.shape)          # each slope's own relative error
+    se = relative * truth
+    draws = [factor_gains(truth * np.exp(relative * rng.standard_normal(truth.shape)), se) for _ in range(300)]
+    m_hat, c_hat = np.array([d[0] for d in draws]), np.array([d[1] for d in draws])
+    m_se, c_se = factor_gains(truth, se)[2:]
+    np.testing.assert_allclose(m_hat.std(axis=0) / m_se, 1.0, atol=0.2)
+    np.testing.assert_allclose(c_hat.std(axis=0) / c_se, 1.0, atol=0.25)
+
+
+def test_calibration_uses_exactly_the_valid_frames_and_reports_them(session):
+    """300 valid frames (the least accepted) are used, the others (their poses finite but flagged invalid) are
+    not; 299 are refused; the report's counts and span are those frames'."""
+    from maghand.classical.calibrate import MIN_FRAMES
+
+    _, rec, _ = session
+    usable = np.flatnonzero(rec.valid & np.all(np.isfinite(rec.pose), axis=1))
+    chosen = usable[:: max(len(usable) // MIN_FRAMES, 1)][:MIN_FRAMES]
+    valid = np.zeros(rec.n_frames, bool)
+    valid[chosen] = True
+    pose = np.where(np.isfinite(rec.pose), rec.pose, rec.pose_true)   # every pose finite, most of them flagged
+    flagged = recording.Recording(rec.time, rec.voltages, pose, valid, pose_true=rec.pose_true, attrs=rec.attrs)
+    _, report = calibrate(flagged, Simulator())
+    assert report["frames_used"] == MIN_FRAMES and report["frames"] == rec.n_frames
+    assert report["duration_s"] == pytest.approx(rec.time[chosen[-1]] - rec.time[chosen[0]])
+    assert report["residual_over_noise_median"] == pytest.approx(
+        report["residual_sigma_v_median"] / report["nominal_noise_sigma_v"])
+    valid[chosen[-1]] = False
+    with pytest.raises(CalibrationError, match=f"{MIN_FRAMES - 1} frames with valid ground truth"):
+        calibrate(recording.Recording(rec.time, rec.voltages, pose, valid, attrs=rec.attrs), Simulator())

@@ -64,6 +64,30 @@ def test_the_no_signal_threshold_is_strict_at_its_boundary():
     assert input_warnings(volts, min_signal_v=MIN_SIGNAL_V / 2) == []
 
 
+@pytest.mark.parametrize("axis", [0, 1, 2])
+@pytest.mark.parametrize("end", [0, 1])
+def test_the_working_volume_is_inclusive_at_each_of_its_six_faces(axis, end):
+    from maghand.live.plausibility import WORKING_VOLUME_M
+
+    pose = np.r_[0.0, 0.0, 0.12, 0, 0, 0, 1, np.zeros(25)]
+    bound = WORKING_VOLUME_M[axis][end]
+    pose[axis] = bound
+    assert output_warnings(pose) == []
+    pose[axis] = bound + (1e-9 if end else -1e-9)
+    assert output_warnings(pose) == ["outside working volume"]
+
+
+def test_the_quaternion_norm_tolerance_at_its_boundary():
+    from maghand.live.plausibility import QUATERNION_NORM_TOLERANCE
+
+    pose = np.r_[0.0, 0.0, 0.12, 0, 0, 0, 1, np.zeros(25)]
+    for factor, warned in ((1 + 0.99 * QUATERNION_NORM_TOLERANCE, False), (1 - 0.99 * QUATERNION_NORM_TOLERANCE, False),
+                           (1 + 1.01 * QUATERNION_NORM_TOLERANCE, True), (1 - 1.01 * QUATERNION_NORM_TOLERANCE, True)):
+        scaled = pose.copy()
+        scaled[3:7] *= factor
+        assert ("non-unit quaternion" in output_warnings(scaled)) is warned
+
+
 def test_no_signal_and_implausible_poses_are_flagged():
     assert input_warnings(np.zeros((7, 32))) == ["no signal"]
     assert input_warnings(np.full((7, 32), 1e-2)) == []

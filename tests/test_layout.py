@@ -43,3 +43,61 @@ def test_grid_permutation_matches_rotated_centres():
             moved = pts @ rot.T
             np.testing.assert_allclose(layout.centers[perm], moved, atol=1e-12)
             assert sorted(perm) == list(range(32))
+
+
+def test_the_pitch_must_exceed_the_coils_outer_diameter_strictly():
+    from maghand.layout import CoilArray
+
+    outer = 2 * (0.015 + 0.004 / 2)
+    with pytest.raises(ValueError, match="coil pitch .* is too small for coils of radius 0.015 m"):
+        CoilArray(pitch=outer, radius=0.015, winding_width=0.004)
+    CoilArray(pitch=outer * (1 + 1e-9), radius=0.015, winding_width=0.004)
+    with pytest.raises(ValueError):  # the winding's width counts: thin coils of that radius would fit
+        CoilArray(pitch=0.033, radius=0.015, winding_width=0.004)
+    CoilArray(pitch=0.033, radius=0.015, winding_width=0.0)
+
+
+def test_a_wide_winding_is_loops_spread_evenly_over_its_width_sharing_the_turns():
+    from maghand.layout import CoilArray
+
+    radii, turns = CoilArray(radius=0.015, turns=60, winding_width=0.004, winding_layers=3).loop_radii()
+    np.testing.assert_allclose(radii, [0.013, 0.015, 0.017], rtol=1e-12)
+    np.testing.assert_allclose(turns, [20.0, 20.0, 20.0])
+    radii, turns = CoilArray(radius=0.015, turns=50, winding_width=0.0).loop_radii()
+    assert radii.tolist() == [0.015] and turns.tolist() == [50.0]
+
+
+def test_grid_keeps_the_dtype_and_refuses_other_shapes():
+    from maghand.layout import from_grid, to_grid
+
+    values = np.arange(32, dtype=np.float32) + 0.5
+    grid = to_grid(values)
+    assert grid.dtype == np.float32 and from_grid(grid).dtype == np.float32
+    with pytest.raises(ValueError, match="to_grid expects a last axis of 32 coils"):
+        to_grid(np.zeros(31))
+    with pytest.raises(ValueError, match=r"from_grid expects \(\.\.\., 6, 6\), got shape \(6, 5\)"):
+        from_grid(np.zeros((6, 5)))
+    with pytest.raises(ValueError, match="from_grid expects"):
+        from_grid(np.zeros((5, 6)))
+
+
+def test_grid_rotations_are_taken_modulo_four_quarters():
+    from maghand.layout import grid_permutation
+
+    for quarters in range(4):
+        np.testing.assert_array_equal(grid_permutation(quarters + 4), grid_permutation(quarters))
+        np.testing.assert_array_equal(grid_permutation(quarters - 4, True), grid_permutation(quarters, True))
+    assert not np.array_equal(grid_permutation(1), grid_permutation(0))
+
+
+def test_canonical_quaternions_normalise_and_put_w_non_negative_per_row():
+    from maghand.pose import canonical_quaternions
+
+    q = np.array([[0.0, 0.0, 0.6, -0.8], [0.0, 0.0, 1.2, 1.6], [0.1, 0.2, 0.3, 0.4]])
+    out = canonical_quaternions(q)
+    np.testing.assert_allclose(out[0], [0.0, 0.0, -0.6, 0.8])
+    np.testing.assert_allclose(out[1], [0.0, 0.0, 0.6, 0.8])          # normalised, w already positive: kept
+    np.testing.assert_allclose(out[2], q[2] / np.linalg.norm(q[2]))
+    np.testing.assert_allclose(np.linalg.norm(out, axis=1), 1.0)
+    batch = canonical_quaternions(q.reshape(3, 1, 4)).reshape(3, 4)  # any leading shape, the last axis normalised
+    np.testing.assert_allclose(batch, out)

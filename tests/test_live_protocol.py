@@ -245,3 +245,200 @@ def test_a_clock_that_moves_one_microsecond_is_not_stalled_and_a_jump_just_over_
     assert counters.clock_jumps == 0
     counters, _ = _accounted([_frame(0, 10**12), _frame(1, 10**12 + limit_us + 10)], arrival_step_s=0.0)
     assert counters.clock_jumps == 1
+
+
+# -- frame checks at their documented limits, each counted per frame and named with its source ---------------
+
+
+def _raw(n, rate, lsb=4e-5, seq=1, samples=None):
+    samples = np.zeros((32, n), dtype=np.int16) if samples is None else samples
+    return protocol.Frame(seq, 0, protocol.FRAME_RAW, 2, samples=samples, sample_rate_hz=rate, volts_per_lsb=lsb)
+
+
+TWO_FREQS = [100e3, 150e3]   # bins 2 and 3 of a 16-sample block at 800 kHz
+
+
+@pytest.mark.parametrize("n, rate, lsb, freqs, problem", [
+    (16, 800_000, 4e-5, TWO_FREQS, None),                      # the fewest samples accepted
+    (15, 750_000, 4e-5, TWO_FREQS, "raw block of 15 samples"),
+    (16, 800_000, 1e-12, TWO_FREQS, None), (16, 800_000, 1.0, TWO_FREQS, None),   # the ADC scale's ends
+    (16, 800_000, 0.99e-12, TWO_FREQS, "implausible ADC scale"), (16, 800_000, 1.01, TWO_FREQS, "implausible ADC"),
+    (16, 300_000, 4e-5, [150e3], "at or above Nyquist"),       # exactly twice the marker frequency
+    (16, 320_000, 4e-5, [20e3], None),                         # bin 1 is a bin
+    (16, 320_000, 4e-5, [30e3], "do not fall on FFT bins"),
+])
+def test_raw_block_header_limits(n, rate, lsb, freqs, problem):
+    from maghand.io.frames import raw_block_problem
+
+    found = raw_block_problem(_raw(n, rate, lsb), freqs)
+    assert (found is None) if problem is None else (problem in found), found
+
+
+@pytest.mark.parametrize("volts, saturation_v, counter", [
+    (np.full((2, 32), 10.0), None, None),                       # MAX_PLAUSIBLE_V itself is plausible
+    (np.full((2, 32), 10.0 + 1e-9), None, "rejected_range"),
+    (np.full((2, 32), -2.0), 2.0, "rejected_saturated"),       # at the saturation level, either sign
+    (np.full((2, 32), 1.999), 2.0, None),
+    (np.full((2, 32), np.nan), None, "rejected_nonfinite"),
+])
+def test_demodulated_value_limits_count_every_frame_and_name_the_source(volts, saturation_v, counter, caplog):
+    from maghand.io.frames import LiveCounters, frame_voltages
+
+    counters = LiveCounters()
+    frames = [protocol.Frame(k, 0, protocol.FRAME_DEMODULATED, 2, voltages=volts) for k in (7, 8)]
+    out = [frame_voltages(f, 2, TWO_FREQS, counters, saturation_v, source="dev0") for f in frames]
+    if counter is None:
+        assert all(o is not None for o in out) and caplog.text == ""
+        return
+    assert out == [None, None] and getattr(counters, counter) == 2
+    assert "dev0: frame 7:" in caplog.text and "dev0: frame 8:" in caplog.text
+
+
+def test_every_rejection_of_a_raw_or_misshaped_frame_counts_each_frame(caplog):
+    from maghand.io.frames import LiveCounters, frame_voltages
+
+    counters = LiveCounters()
+    full_scale = np.full((32, 16), 32767, dtype=np.int16)
+    for k in range(3):
+        assert frame_voltages(_raw(16, 800_000, samples=full_scale, seq=k), 2, TWO_FREQS, counters, source="s") is None
+        assert frame_voltages(_raw(15, 750_000, seq=10 + k), 2, TWO_FREQS, counters, source="s") is None
+        wrong = protocol.Frame(20 + k, 0, protocol.FRAME_DEMODULATED, 3, voltages=np.zeros((3, 32)))
+        assert frame_voltages(wrong, 2, TWO_FREQS, counters, source="s") is None
+    assert (counters.rejected_saturated, counters.rejected_header, counters.rejected_shape) == (3, 3, 3)
+    assert "s: frame 0: ADC saturated" in caplog.text and "s: frame 12: raw block of 15 samples" in caplog.text
+    assert "s: frame 22: 3 markers, expected 2" in caplog.text
+    sensible = frame_voltages(_raw(16, 800_000, samples=np.full((32, 16), 100, np.int16)), 2, TWO_FREQS, counters)
+    assert sensible.shape == (2, 32)
+
+
+def test_accounting_counts_every_duplicate_and_restart_and_names_its_source(caplog):
+    from maghand.io.frames import FrameAccounting, LiveCounters
+
+    counters = LiveCounters()
+    decoder = protocol.CobsFrameDecoder(counters=counters.decoder)
+    accounting = FrameAccounting(counters, source="im3d0")
+    sequence = [0, 1, 1, 1, 2, 0, 1, 1, 0]
+    arrived = [accounting.arrived(f, k / 60) and (accounting.accepted(f), True)[1]
+               for k, s in enumerate(sequence) for f in decoder.feed(_frame(s))]
+    assert arrived == [True, True, False, False, True, True, True, False, True]
+    assert (counters.duplicate_frames, counters.sequence_restarts, counters.lost_frames) == (3, 2, 0)
+    assert "im3d0: frame 1: the same sequence number again" in caplog.text
+    assert "im3d0: frame 0: sequence ran back from 2" in caplog.text
+
+
+def test_clock_jumps_compare_the_device_step_with_the_hosts_own_step(caplog):
+    """A device clock that keeps pace with a host whose frames arrive 0.5 s apart has not jumped; one that
+    moves 0.5 s while the host moved 2 s has (by 1.5 s); one that moves 1 s further than the host, exactly the
+    limit, has not; one tick backwards has."""
+    from maghand.io.frames import FrameAccounting, LiveCounters
+
+    counters = LiveCounters()
+    accounting = FrameAccounting(counters, source="dev")
+    steps = [(0, 0.0), (500_000, 0.5), (1_000_000, 2.5), (3_000_000, 3.5), (2_999_999, 3.6)]
+    for k, (device_us, host_s) in enumerate(steps):
+        accounting.arrived(protocol.Frame(k, 10**9 + device_us, protocol.FRAME_DEMODULATED, 7,
+                                          voltages=np.zeros((7, 32))), 100.0 + host_s)
+    assert counters.clock_jumps == 2
+    assert "dev: frame 2: device clock moved +0.500 s while 2.000 s passed here (a jump)" in caplog.text
+    assert "dev: frame 4: device clock moved -0.000 s" in caplog.text and "(backwards)" in caplog.text
+
+
+# -- the decoder's limits and counters -------------------------------------------------------------------------
+
+
+def _packet_with(header_fields, payload: bytes) -> bytes:
+    return protocol._packet(protocol.HEADER.pack(*header_fields), payload)
+
+
+@pytest.mark.parametrize("fields, payload_len", [
+    ((protocol.VERSION, protocol.FRAME_DEMODULATED, 1, 0, 0, 32, 0, 0, 0.0), 0),          # no markers
+    ((protocol.VERSION, protocol.FRAME_DEMODULATED, 1, 0, 7, 31, 0, 0, 0.0), 7 * 31 * 4),  # 31 coils
+    ((protocol.VERSION, protocol.FRAME_DEMODULATED, 1, 0, 7, 32, 0, 0, 0.0), 7 * 32 * 4 - 4),  # short payload
+    ((protocol.VERSION, protocol.FRAME_RAW, 1, 0, 7, 32, 512_000, 16, 0.0), 32 * 16 * 2),  # no ADC scale
+    ((protocol.VERSION, protocol.FRAME_RAW, 1, 0, 7, 32, 0, 16, 4e-5), 32 * 16 * 2),       # no sample rate
+    ((protocol.VERSION, protocol.FRAME_RAW, 1, 0, 7, 32, 512_000, 0, 4e-5), 0),            # no samples
+    ((protocol.VERSION, protocol.FRAME_RAW, 1, 0, 7, 32, 512_000, 16, 4e-5), 32 * 16 * 2 + 2),
+    ((protocol.VERSION, 9, 1, 0, 7, 32, 0, 0, 0.0), 7 * 32 * 4),                           # unknown kind
+])
+def test_a_valid_crc_with_an_unusable_header_is_a_bad_header_each_time(fields, payload_len):
+    decoder = protocol.CobsFrameDecoder()
+    packet = _packet_with(fields, bytes(range(1, 256)) * (payload_len // 255) + bytes(range(1, payload_len % 255 + 1)))
+    assert decoder.feed(packet * 3) == []
+    c = decoder.counters
+    assert (c.bad_headers, c.crc_errors, c.cobs_errors, c.frames) == (3, 0, 0, 0)
+
+
+def test_decoded_fields_types_and_the_demodulated_headers_zero_raw_fields():
+    v = np.arange(7 * 32, dtype=float).reshape(7, 32) * 1e-4
+    packet = protocol.encode_demodulated(2**32 + 5, 99, v)
+    (frame,) = protocol.CobsFrameDecoder().feed(packet)
+    assert frame.sequence == 5 and frame.frame_type == protocol.FRAME_DEMODULATED and frame.voltages.dtype == np.float64
+    from cobs import cobs
+
+    body = cobs.decode(packet[:-1])
+    fields = protocol.HEADER.unpack(body[:protocol.HEADER.size])
+    assert fields[6:] == (0, 0, 0.0)       # rate, samples and scale are zero in a demodulated frame
+    wide = np.arange(32 * 16, dtype=np.int64).reshape(32, 16) - 200     # any integer dtype is sent as int16
+    (raw,) = protocol.CobsFrameDecoder().feed(protocol.encode_raw(2**32 + 7, 1, wide, 7, 800_000, 1e-4))
+    assert raw.sequence == 7 and raw.frame_type == protocol.FRAME_RAW
+    np.testing.assert_array_equal(raw.samples, wide)
+
+
+def test_decoder_counters_accumulate_over_packets_and_feeds():
+    decoder = protocol.CobsFrameDecoder()
+    good = protocol.encode_demodulated(1, 0, np.zeros((7, 32)))
+    short = protocol._packet(b"\x01\x02", b"")[:-1] + b"\x00"   # a body too short for a header: a CRC error
+    chunks = [good[:10], good[10:] + short + short, b"\x05\x00" * 3]
+    for chunk in chunks:
+        decoder.feed(chunk)
+    c = decoder.counters
+    assert c.bytes_in == sum(len(x) for x in chunks)
+    assert (c.frames, c.crc_errors, c.cobs_errors) == (1, 2, 3)   # two short bodies; three bytes COBS cannot decode
+
+
+def test_the_largest_raw_frame_is_decoded_and_a_longer_run_is_oversized_each_time():
+    rng = np.random.default_rng(5)
+    samples = rng.integers(1, 32000, size=(32, 4096)).astype(np.int16)   # no zero bytes: the longest encoding
+    samples[samples % 256 == 0] = 7
+    biggest = protocol.encode_raw(1, 0, samples, 7)
+    decoder = protocol.CobsFrameDecoder()
+    (frame,) = decoder.feed(biggest)
+    np.testing.assert_array_equal(frame.samples, samples)
+    assert decoder.counters.oversized == 0
+    junk = b"\x01" * (protocol.MAX_PACKET + protocol.MAX_PACKET // 254 + 3) + b"\x00"
+    decoder.feed(junk * 2)
+    assert decoder.counters.oversized == 2 and decoder.counters.frames == 1
+
+
+def test_demodulation_accepts_bin_one_and_refuses_dc_and_nyquist():
+    n, rate = 32, 32_000          # bins 1 kHz apart; Nyquist at bin 16
+    samples, _ = synthesize_block(np.full((1, 32), 1e-3), [1000.0], rate, n, 1e-6)
+    np.testing.assert_allclose(demodulate_block(samples, [1000.0], rate, 1e-6), 1e-3, rtol=1e-3)
+    for f in (0.0, 16_000.0, 17_000.0):
+        with pytest.raises(ValueError, match="not below Nyquist"):
+            demodulate_block(samples, [1000.0, f], rate, 1e-6)
+
+
+def test_synthesis_clips_both_signs_and_flags_only_beyond_full_scale():
+    n, rate, lsb = 32, 32_000, 1e-6
+    at_full_scale = np.zeros((1, 32))
+    at_full_scale[0, 0] = 32767 * lsb      # cos(0) = 1: the first sample reaches full scale exactly
+    samples, clipped = synthesize_block(at_full_scale, [1000.0], rate, n, lsb)
+    assert not clipped and samples[0].max() == 32767
+    over = at_full_scale * 2
+    over[0, 1] = -2 * 32767 * lsb
+    samples, clipped = synthesize_block(over, [1000.0], rate, n, lsb)
+    assert clipped and samples[0].max() == 32767 and samples[1].min() == -32767
+
+
+def test_saturation_sees_the_most_negative_sample():
+    from maghand.io.demodulate import is_saturated
+
+    samples = np.zeros((32, 16), np.int16)
+    assert not is_saturated(samples)
+    samples[5, 3] = -32768                 # abs() of it overflows in int16
+    assert is_saturated(samples)
+    samples[5, 3] = -32766
+    assert not is_saturated(samples)
+    samples[5, 3] = 32767
+    assert is_saturated(samples)

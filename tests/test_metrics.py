@@ -55,3 +55,45 @@ def test_summary_and_report_keys():
         assert set(report[key]) >= {"median", "mean", "p90", "p99"}
     assert report["finger_angle_deg_per_finger"]["thumb"]["median"] == pytest.approx(1.0)
     assert report["full_history"]["finger_angle_deg"]["n"] == 5 * 25
+
+
+def test_per_finger_per_dof_and_full_history_summaries_pick_the_right_columns_and_frames():
+    """Every joint and every frame with its own error (equal errors would hide a summary that drops or shifts a
+    joint): dof k of frame n is off by k + 1 + 0.01 n degrees."""
+    n = 10
+    a, b = poses(n), poses(n)
+    offsets = (np.arange(25)[None, :] + 1.0) + 0.01 * np.arange(n)[:, None]
+    b[:, 7:] = a[:, 7:] + offsets
+    full = np.arange(n) >= 4
+    report = metrics.summary_report(metrics.per_frame_errors(a, b), full)
+    for i, finger in enumerate(metrics.FINGERS):
+        np.testing.assert_allclose(report["finger_angle_deg_per_finger"][finger]["median"],
+                                   np.median(offsets[:, 5 * i:5 * i + 5]), atol=1e-9)
+    for k, name in enumerate(metrics.FINGER_NAMES):
+        np.testing.assert_allclose(report["finger_angle_deg_per_dof"][name]["median"], np.median(offsets[:, k]),
+                                   atol=1e-9)
+    np.testing.assert_allclose(report["full_history"]["finger_angle_deg"]["median"], np.median(offsets[full]),
+                               atol=1e-9)
+    np.testing.assert_allclose(report["finger_angle_deg"]["mean"], offsets.mean(), atol=1e-9)
+    s = metrics.summarize(np.array([5.0, 1.0, 3.0, 2.0, 4.0]))
+    assert (s["median"], s["mean"], s["n"]) == (3.0, 3.0, 5)
+    assert s["p90"] == pytest.approx(np.percentile([1, 2, 3, 4, 5], 90))
+
+
+def test_position_and_rotation_errors_per_frame_with_a_palm_away_from_the_origin():
+    """Estimates and truths with non-zero palms and distinct per-frame errors (a sum instead of a difference, or
+    a norm over the whole batch, cannot pass)."""
+    truth = poses(3)
+    truth[:, :3] = [[0.10, -0.05, 0.12], [0.02, 0.03, 0.20], [-0.1, 0.1, 0.05]]
+    estimate = truth.copy()
+    estimate[:, :3] += [[0.003, 0.004, 0.0], [0.0, 0.0, 0.01], [0.0, 0.0, 0.0]]
+    np.testing.assert_allclose(metrics.palm_position_error_m(estimate, truth), [0.005, 0.01, 0.0], atol=1e-12)
+    angles = np.array([10.0, 30.0, 0.0])
+    estimate[:, 3:7] = Rotation.from_euler("x", angles[:, None], degrees=True).as_quat()
+    truth[:, 3:7] = [0, 0, 0, 1]
+    np.testing.assert_allclose(metrics.palm_rotation_error_deg(estimate, truth), angles, atol=1e-9)
+    half = np.radians(angles) / 2   # |q - p| for p = identity: sqrt((1 - cos)^2 + sin^2) of the half angle
+    expected = np.sqrt((1 - np.cos(half)) ** 2 + np.sin(half) ** 2)
+    np.testing.assert_allclose(metrics.quaternion_distance_signless(estimate, truth), expected, atol=1e-12)
+    estimate[:, 3:7] *= -1      # the same rotations: the signless distance does not change, per frame
+    np.testing.assert_allclose(metrics.quaternion_distance_signless(estimate, truth), expected, atol=1e-12)
