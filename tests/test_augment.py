@@ -147,3 +147,17 @@ def test_transforming_a_pose_leaves_its_input_alone_and_an_unnamed_hand_is_right
     unnamed = Recording(rec.time, rec.voltages, rec.pose, rec.valid, attrs=attrs)
     assert transform_recording(unnamed, Symmetry(0, True)).attrs["hand"] == "left"
     assert transform_recording(unnamed, Symmetry(2)).attrs["hand"] == "right"
+
+
+def test_transforming_a_left_hand_recording_mirrors_it_to_a_right_one_with_its_truth_and_extras():
+    from maghand.io.recording import Recording
+    from maghand.sim.symmetry import Symmetry, transform_pose, transform_recording
+
+    rec = Simulator().session("paper", 10, seed=5)
+    left = Recording(rec.time, rec.voltages, rec.pose, rec.valid, pose_true=rec.pose_true,
+                     attrs={**rec.attrs, "hand": "left"}, extras=dict(rec.extras))
+    g = Symmetry(1, True)
+    out = transform_recording(left, g)
+    assert out.attrs["hand"] == "right" and out.attrs["augmentation"] == g.name
+    np.testing.assert_allclose(out.pose_true, transform_pose(rec.pose_true, g))
+    assert set(out.extras) == set(rec.extras) and out.extras

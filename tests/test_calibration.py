@@ -217,11 +217,10 @@ def test_fit_slopes_alone_is_exact_for_noise_free_lines_with_distinct_slopes_and
     fitted, se = fit_slopes(slope * predicted + offset, predicted)
     np.testing.assert_allclose(fitted, slope, rtol=1e-10)
     assert np.all(se < 1e-8)
-    # with noise on the measurement only, the standard error is what least squares says it is
-    noisy = slope * predicted + offset + 0.01 * rng.normal(size=predicted.shape)
-    fitted, se = fit_slopes(noisy, predicted)
-    z = (fitted - slope) / se
-    assert np.all(np.abs(z) < 5) and 0.3 < np.std(z) < 3
+    # with noise on the measurement only, the standard error is the spread of the fitted slope over repeats
+    draws = np.array([fit_slopes(slope * predicted + offset + 0.05 * rng.normal(size=predicted.shape), predicted)
+                      for _ in range(200)])
+    np.testing.assert_allclose(draws[:, 0].std(axis=0) / draws[:, 1].mean(axis=0), 1.0, atol=0.2)
 
 
 def test_factor_gains_alone_recovers_each_factor_in_its_documented_gauge():
@@ -293,3 +292,61 @@ def test_calibration_uses_exactly_the_valid_frames_and_reports_them(session):
     valid[chosen[-1]] = False
     with pytest.raises(CalibrationError, match=f"{MIN_FRAMES - 1} frames with valid ground truth"):
         calibrate(recording.Recording(rec.time, rec.voltages, pose, valid, attrs=rec.attrs), Simulator())
+
+
+def test_the_report_states_what_the_fit_used_and_found(session):
+    """Each field of the fit report against an independent computation from the recording and the profile."""
+    true, rec, _ = session
+    fitted, report = calibrate(rec, Simulator(), source="unit-7")
+    used = rec.valid & np.all(np.isfinite(rec.pose), axis=1)
+    noise = Simulator().noise_std[0, 0]
+    assert report["source"] == "unit-7" and report["frames"] == rec.n_frames
+    assert report["frames_used"] == used.sum()
+    assert report["duration_s"] == pytest.approx(rec.time[used][-1] - rec.time[used][0])
+    assert report["nominal_noise_sigma_v"] == pytest.approx(noise)
+    deviation = rec.voltages[used] - fitted.marker_gains[:, None] * fitted.coil_gains * \
+        Simulator().forward_model().voltages(rec.pose[used])
+    sigma = deviation.std(axis=0)
+    assert report["residual_sigma_v_median"] == pytest.approx(np.median(sigma), rel=1e-4)
+    assert report["residual_over_noise_median"] == pytest.approx(np.median(sigma) / noise, rel=1e-4)
+    assert report["residual_over_noise_p95"] == pytest.approx(np.percentile(sigma / noise, 95), rel=1e-4)
+    assert report["marker_gain_range"] == pytest.approx([fitted.marker_gains.min(), fitted.marker_gains.max()])
+    assert report["coil_gain_range"] == pytest.approx([fitted.coil_gains.min(), fitted.coil_gains.max()])
+    assert report["coil_gain_se_median"] == pytest.approx(np.median(fitted.uncertainty["coil_gains"]))
+    assert report["marker_gain_se_median"] == pytest.approx(np.median(fitted.uncertainty["marker_gains"]))
+    assert report["uncalibrated_markers"] == [] and report["uncalibrated_coils"] == []
+    assert 0 <= report["weak_channels"] < 224 and "residual" in report["note"]
+    np.testing.assert_allclose(fitted.uncertainty["background_v"], sigma / np.sqrt(used.sum()), rtol=1e-4)
+    assert len(fitted.uncertainty["marker_gains"]) == 7 and len(fitted.uncertainty["coil_gains"]) == 32
+
+
+def test_applying_a_profile_keeps_everything_but_the_voltages_and_says_so(session):
+    true, rec, _ = session
+    corrected = apply_profile(rec, true)
+    assert corrected.voltages.dtype == np.float32 and corrected.attrs["device_corrected"] is True
+    assert {k: v for k, v in corrected.attrs.items() if k != "device_corrected"} == rec.attrs
+    np.testing.assert_array_equal(corrected.pose_true, rec.pose_true)
+    assert set(corrected.extras) == set(rec.extras)
+    np.testing.assert_allclose(corrected.voltages, true.correct(rec.voltages), rtol=1e-6, atol=1e-9)
+
+
+def test_refusals_name_the_source_and_count_what_is_wrong(session):
+    from maghand.classical.calibrate import check_signal
+
+    _, rec, _ = session
+    volts = rec.voltages[:50].astype(float)
+    volts[[3, 7, 9]] = np.nan
+    with pytest.raises(CalibrationError, match=r"^rec-9: 3 frames hold non-finite voltages"):
+        check_signal(volts, 1e-4, "rec-9")
+    flat = np.full((50, 7, 32), 1e-3)
+    flat[:, 0, :10] += np.linspace(0, 1, 50)[:, None]      # 10 channels move, 214 do not
+    with pytest.raises(CalibrationError, match=r"^rec-9: 214 of 224 channels do not change .* \(100 uV\)"):
+        check_signal(flat, 1e-4, "rec-9")
+    moving = np.repeat(np.linspace(0, 1, 50)[:, None, None], 224, axis=1).reshape(50, 7, 32) * 1e-3
+    check_signal(moving, 1e-4, "rec-9")   # every channel changes by more than the noise: accepted
+    with pytest.raises(CalibrationError, match=r"^rec-9: every voltage is zero"):
+        check_signal(np.zeros((50, 7, 32)), 1e-4, "rec-9")
+    five = Recording(rec.time, rec.voltages[:, :5], rec.pose, rec.valid, attrs={**rec.attrs,
+                     "marker_frequencies_hz": rec.attrs["marker_frequencies_hz"][:5]})
+    with pytest.raises(CalibrationError, match=r"^cal: 5 markers, the nominal tracker has 7"):
+        calibrate(five, Simulator(), source="cal")

@@ -442,3 +442,50 @@ def test_saturation_sees_the_most_negative_sample():
     assert not is_saturated(samples)
     samples[5, 3] = 32767
     assert is_saturated(samples)
+
+
+def test_long_runs_without_a_delimiter_are_dropped_each_time_and_the_stream_resyncs():
+    limit = 2 * protocol.MAX_PACKET
+    good = [protocol.encode_demodulated(k, k, np.full((7, 32), 1e-3)) for k in range(3)]
+    decoder = protocol.CobsFrameDecoder()
+    assert decoder.feed(b"\x01" * limit) == [] and decoder.counters.oversized == 0   # at the limit: kept
+    assert decoder.feed(b"\x01") == [] and decoder.counters.oversized == 1           # one beyond: dropped
+    # a run that ends a chunk holding a delimiter (the split path), twice
+    frames = decoder.feed(good[0] + b"\x01" * (limit + 1))
+    frames += decoder.feed(good[1] + b"\x01" * (limit + 1))
+    frames += decoder.feed(good[2])
+    assert [f.sequence for f in frames] == [0, 1, 2]
+    assert decoder.counters.oversized == 3 and decoder.counters.frames == 3
+
+
+def test_frames_and_crc_errors_are_counted_per_packet():
+    decoder = protocol.CobsFrameDecoder()
+    frames = [protocol.encode_demodulated(k, 1000 + k, np.full((7, 32), 1e-3)) for k in range(3)]
+    damaged = bytearray(frames[1])
+    damaged[30] = damaged[30] ^ 0x04 or 0x08
+    raw = protocol.encode_raw(9, 123_456, np.ones((32, 16), np.int16), 7, 800_000, 1e-4)
+    out = decoder.feed(frames[0] + bytes(damaged) + bytes(damaged) + frames[2] + frames[1] + raw)
+    assert [f.sequence for f in out] == [0, 2, 1, 9] and out[-1].device_time_us == 123_456
+    assert decoder.counters.frames == 4 and decoder.counters.crc_errors == 2
+
+
+def test_link_bandwidth_is_what_the_encoder_sends_per_frame():
+    """Against the encoder itself, for a body whose COBS encoding is the longest (no zero bytes)."""
+    from cobs import cobs
+
+    packet = protocol.encode_demodulated(1, 1, np.random.default_rng(11).uniform(0.001, 0.002, size=(7, 32)))
+
+    body = len(cobs.decode(packet[:-1]))
+    assert body == protocol.HEADER.size + 7 * 32 * 4 + protocol.CRC.size
+    worst = body + -(-body // 254) + 1             # COBS: one code byte per 254 bytes; the delimiter
+    bandwidth = protocol.link_bandwidth_bytes_per_s(protocol.FRAME_DEMODULATED, 120.0)
+    assert len(packet) <= worst <= bandwidth / 120.0 <= worst + 1
+    raw_body = protocol.HEADER.size + 32 * 512 * 2 + protocol.CRC.size
+    raw_worst = raw_body + -(-raw_body // 254) + 1
+    assert raw_worst <= protocol.link_bandwidth_bytes_per_s(protocol.FRAME_RAW, 60.0, block_samples=512) / 60.0 \
+        <= raw_worst + 1
+
+
+def test_a_clock_that_stalls_from_its_first_frames_is_warned_once(caplog):
+    counters, _ = _accounted([_frame(k, 5_000_000) for k in range(4)])
+    assert counters.clock_stalls == 3 and caplog.text.count("device clock stuck") == 1

@@ -97,3 +97,30 @@ def test_position_and_rotation_errors_per_frame_with_a_palm_away_from_the_origin
     np.testing.assert_allclose(metrics.quaternion_distance_signless(estimate, truth), expected, atol=1e-12)
     estimate[:, 3:7] *= -1      # the same rotations: the signless distance does not change, per frame
     np.testing.assert_allclose(metrics.quaternion_distance_signless(estimate, truth), expected, atol=1e-12)
+
+
+def test_roc_curve_rates_and_area_against_pairwise_counting():
+    """The area equals the fraction of (positive, negative) pairs ordered correctly, ties half (Mann-Whitney),
+    counted pair by pair; the rates are those of "score > t" at each threshold."""
+    rng = np.random.default_rng(6)
+    pos = np.r_[rng.normal(1.0, 1.0, 40), [0.5, 0.5]]
+    neg = np.r_[rng.normal(0.0, 1.0, 60), [0.5]]
+    fpr, tpr, auc = metrics.roc_curve(pos, neg)
+    pairs = (pos[:, None] > neg[None, :]).mean() + 0.5 * (pos[:, None] == neg[None, :]).mean()
+    assert auc == pytest.approx(pairs, abs=1e-12)
+    assert fpr[0] == tpr[0] == 0.0 and fpr[-1] == tpr[-1] == 1.0
+    assert np.all(np.diff(fpr) >= 0) and np.all(np.diff(tpr) >= 0)
+    t = np.unique(np.r_[pos, neg])[::-1][10]
+    k = 1 + 10
+    assert tpr[k] == pytest.approx((pos > t).mean()) and fpr[k] == pytest.approx((neg > t).mean())
+    fpr, tpr, auc = metrics.roc_curve([], [1.0])
+    assert np.isnan(auc)
+    assert metrics.roc_curve([2.0, 3.0], [0.0, 1.0])[2] == 1.0 and metrics.roc_curve([0.0], [1.0])[2] == 0.0
+
+
+def test_per_frame_errors_names_every_measure():
+    p = np.zeros((2, 32))
+    p[:, 6] = 1.0
+    assert set(metrics.per_frame_errors(p, p)) == {"palm_position_m", "palm_rotation_quat",
+                                                    "palm_rotation_quat_signless", "palm_rotation_deg",
+                                                    "finger_angle_deg"}

@@ -59,3 +59,9 @@ def test_constant_outputs_get_a_unit_range_and_every_transform_returns_float32()
     v = np.random.default_rng(3).normal(size=(40, 7, 32)) * 1e-3
     st = Standardizer.fit(v)
     assert st.transform(v).dtype == np.float32 and st.inverse(st.transform(v)).dtype == np.float64
+
+
+def test_output_flatness_threshold_is_strict():
+    y = np.array([[0.0], [1e-12]])                  # a span of exactly the threshold is a real range
+    assert OutputScaler.fit(y).span[0] == 1e-12
+

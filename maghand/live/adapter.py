@@ -219,15 +219,11 @@ class LiveEstimator:
         self.device = None
         if device is not None:  # a calibrated unit: every accepted frame is corrected before the models
             from maghand.forward.device import DeviceProfile
-
             from maghand.forward.model import reference_peak_v
 
             self.device = DeviceProfile.load(device, n_markers=self.n_markers)
             self.device.check_plausible(reference_peak_v(forward_for(self.metadata).tracker), str(device))
-        self.accounting = FrameAccounting(self.counters)
-
-    #: kept for callers that read it here (maghand.io.frames.FrameAccounting holds the check)
-    CLOCK_JUMP_S = FrameAccounting.CLOCK_JUMP_S
+        self.accounting = FrameAccounting(self.counters)  # counts each frame once; the clock checks
 
     @property
     def metadata(self) -> dict:
