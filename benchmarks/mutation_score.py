@@ -81,6 +81,39 @@ def results(tree: Path) -> dict[str, str]:
     return verdicts
 
 
+#: Kinds of survivor recognised from the diff alone, with the reason each is not a bug the suite should catch.
+KINDS = (
+    ("dtype", "equivalent: the dtype argument dropped or None where the values are float64 already or the "
+              "arithmetic that follows makes them so (numbers in, the same numbers out)"),
+    ("message", "message wording only: what is refused or counted is tested; the words are tested where a user "
+                "relies on them (the file, key and value named)"),
+)
+
+
+def diff_of(tree: Path, name: str) -> tuple[str, str]:
+    """The removed and the added line of a mutant (the first of each)."""
+    out = subprocess.run([sys.executable, "-m", "mutmut", "show", name], cwd=tree, capture_output=True,
+                         text=True).stdout.splitlines()
+    old = next((line[1:].strip() for line in out if line.startswith("-") and not line.startswith("---")), "")
+    new = next((line[1:].strip() for line in out if line.startswith("+") and not line.startswith("+++")), "")
+    return old, new
+
+
+def kind_of(old: str, new: str) -> str | None:
+    """``dtype``, ``message`` or None (to be triaged by hand) for one mutant's diff."""
+    if re.search(r"dtype=None|astype\(None\)", new) or (("dtype=" in old) and ("dtype=" not in new)):
+        return "dtype"
+    strip = lambda text: re.sub(r"(f?)(\"[^\"]*\"|'[^']*')", "S", text)  # noqa: E731 - string literals away
+    if strip(old) == strip(new) and old != new:
+        return "message"
+    if re.match(r"(raise \w+\(|warn\(|log\.\w+\()", new) and ("None" in new or new.endswith(", )")):
+        return "message"
+    if re.match(r"warn\(", old) and re.sub(r",\s*(source|self\.source|None)?\s*\)$", ")", old) == \
+            re.sub(r",\s*(source|self\.source|None)?\s*\)$", ")", new):
+        return "message"
+    return None
+
+
 def module_of(mutant: str, modules: list[str]) -> str:
     dotted = {m.removesuffix(".py").replace("/", "."): m for m in modules}
     for prefix in sorted(dotted, key=len, reverse=True):
@@ -89,11 +122,26 @@ def module_of(mutant: str, modules: list[str]) -> str:
     return "?"
 
 
+def write_triage(path: Path, tree: Path, survivors: list[str]) -> None:
+    """Each survivor with its diff, under its kind; the unrecognised ones last, for a reason by hand."""
+    groups: dict[str, list[str]] = defaultdict(list)
+    for name in survivors:
+        old, new = diff_of(tree, name)
+        groups[kind_of(old, new) or "other"].append(f"- `{name}`: `{old}` → `{new}`")
+    lines = []
+    for kind, reason in (*KINDS, ("other", "triaged one by one below")):
+        if groups.get(kind):
+            lines += [f"### {kind} ({len(groups[kind])}): {reason}", "", *groups[kind], ""]
+    path.write_text("\n".join(lines))
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--modules", nargs="+", default=list(MODULES), choices=list(MODULES))
     parser.add_argument("--survivors", action="store_true", help="print each surviving mutant's diff")
     parser.add_argument("--keep", type=Path, default=None, help="keep the working copy here (must not exist)")
+    parser.add_argument("--triage", type=Path, default=None,
+                        help="write the survivors, sorted into kinds, to this Markdown file")
     args = parser.parse_args(argv)
     if shutil.which("mutmut") is None and subprocess.run([sys.executable, "-m", "mutmut", "--help"],
                                                          capture_output=True).returncode != 0:
@@ -123,6 +171,8 @@ def main(argv=None) -> int:
             score = f"{100 * killed / scored:6.1f}%" if scored else "    -"
             print(f"{module:34s} {sum(c.values()):8d} {killed:7d} {c['survived']:9d} {c['no tests']:9d} {score:>7s}")
         survivors = sorted(n for n, v in verdicts.items() if v == "survived")
+        if args.triage is not None:
+            write_triage(args.triage, tree, survivors)
         print(f"\n{len(survivors)} survivors:" if survivors else "\nno survivors")
         for name in survivors:
             print(f"  {name}")

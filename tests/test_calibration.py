@@ -297,6 +297,7 @@ def test_calibration_uses_exactly_the_valid_frames_and_reports_them(session):
 def test_the_report_states_what_the_fit_used_and_found(session):
     """Each field of the fit report against an independent computation from the recording and the profile."""
     true, rec, _ = session
+    rec = rec.subset(slice(150, None))            # a recording that does not start at t = 0
     fitted, report = calibrate(rec, Simulator(), source="unit-7")
     used = rec.valid & np.all(np.isfinite(rec.pose), axis=1)
     noise = Simulator().noise_std[0, 0]
@@ -350,3 +351,28 @@ def test_refusals_name_the_source_and_count_what_is_wrong(session):
                      "marker_frequencies_hz": rec.attrs["marker_frequencies_hz"][:5]})
     with pytest.raises(CalibrationError, match=r"^cal: 5 markers, the nominal tracker has 7"):
         calibrate(five, Simulator(), source="cal")
+
+
+def test_a_non_positive_slope_is_left_out_of_the_gain_fit_and_uncertainties_are_strict_json():
+    from maghand.classical.calibrate import _finite_or_none, factor_gains
+
+    rng = np.random.default_rng(12)
+    marker, coil = rng.uniform(0.8, 1.3, 7), rng.uniform(0.9, 1.2, 32)
+    slopes = marker[:, None] * coil[None, :] * np.exp(0.01 * rng.standard_normal((7, 32)))
+    se = 0.01 * slopes
+    reference = factor_gains(np.where(np.arange(224).reshape(7, 32) == 40, 1.0, slopes),
+                             np.where(np.arange(224).reshape(7, 32) == 40, np.inf, se))
+    bad = slopes.copy()
+    bad[1, 8] = -0.5                     # channel 40: a slope of the wrong sign carries no gain
+    result = factor_gains(bad, se)
+    for a, b in zip(result[:2], reference[:2]):
+        np.testing.assert_allclose(a, b, rtol=1e-9)
+    assert _finite_or_none(np.array([1.5, np.inf, np.nan, -2.0])) == [1.5, None, None, -2.0]
+
+
+def test_calibration_uses_the_nominal_model_it_is_given(session):
+    true, rec, _ = session
+    quieter = Simulator(SimulatorConfig(snr_db=46.0))
+    _, report = calibrate(rec, quieter)
+    assert report["nominal_noise_sigma_v"] == pytest.approx(quieter.noise_std[0, 0])
+    assert report["nominal_noise_sigma_v"] < Simulator().noise_std[0, 0]

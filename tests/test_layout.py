@@ -101,3 +101,7 @@ def test_canonical_quaternions_normalise_and_put_w_non_negative_per_row():
     np.testing.assert_allclose(np.linalg.norm(out, axis=1), 1.0)
     batch = canonical_quaternions(q.reshape(3, 1, 4)).reshape(3, 4)  # any leading shape, the last axis normalised
     np.testing.assert_allclose(batch, out)
+
+
+def test_the_default_grid_permutation_is_the_identity():
+    np.testing.assert_array_equal(grid_permutation(), np.arange(32))

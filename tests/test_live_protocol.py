@@ -398,8 +398,8 @@ def test_decoder_counters_accumulate_over_packets_and_feeds():
 
 def test_the_largest_raw_frame_is_decoded_and_a_longer_run_is_oversized_each_time():
     rng = np.random.default_rng(5)
-    samples = rng.integers(1, 32000, size=(32, 4096)).astype(np.int16)   # no zero bytes: the longest encoding
-    samples[samples % 256 == 0] = 7
+    samples = rng.integers(257, 32000, size=(32, 4096)).astype(np.int16)  # no zero byte: the longest encoding
+    samples[samples % 256 == 0] += 1
     biggest = protocol.encode_raw(1, 0, samples, 7)
     decoder = protocol.CobsFrameDecoder()
     (frame,) = decoder.feed(biggest)
@@ -479,13 +479,45 @@ def test_link_bandwidth_is_what_the_encoder_sends_per_frame():
     assert body == protocol.HEADER.size + 7 * 32 * 4 + protocol.CRC.size
     worst = body + -(-body // 254) + 1             # COBS: one code byte per 254 bytes; the delimiter
     bandwidth = protocol.link_bandwidth_bytes_per_s(protocol.FRAME_DEMODULATED, 120.0)
-    assert len(packet) <= worst <= bandwidth / 120.0 <= worst + 1
+    assert body % 254 and len(packet) <= worst == bandwidth / 120.0
     raw_body = protocol.HEADER.size + 32 * 512 * 2 + protocol.CRC.size
     raw_worst = raw_body + -(-raw_body // 254) + 1
-    assert raw_worst <= protocol.link_bandwidth_bytes_per_s(protocol.FRAME_RAW, 60.0, block_samples=512) / 60.0 \
-        <= raw_worst + 1
+    assert raw_body % 254 and protocol.link_bandwidth_bytes_per_s(protocol.FRAME_RAW, 60.0, block_samples=512) \
+        == 60.0 * raw_worst
 
 
 def test_a_clock_that_stalls_from_its_first_frames_is_warned_once(caplog):
     counters, _ = _accounted([_frame(k, 5_000_000) for k in range(4)])
     assert counters.clock_stalls == 3 and caplog.text.count("device clock stuck") == 1
+
+
+def test_what_arrived_unreadable_is_taken_off_each_gap_by_itself():
+    """Two gaps, each with one frame that arrived unreadable and one that never came: one lost per gap, and a
+    bad header counted in an earlier gap is not taken off a later one."""
+    counters, accepted = _accounted([_frame(0), _valid_crc_bad_header(1), _frame(3), _valid_crc_bad_header(4),
+                                     _frame(6)])
+    assert accepted == [0, 3, 6] and counters.lost_frames == 2 and counters.decoder.bad_headers == 2
+    counters, accepted = _accounted([_frame(k) for k in (0, 1, 4, 5)], rejected_seqs={1, 5})
+    assert accepted == [0, 4] and counters.lost_frames == 2        # 2 and 3 never came; 1 arrived
+    counters, accepted = _accounted([_frame(k) for k in (0, 1, 3)], rejected_seqs={1})
+    assert accepted == [0, 3] and counters.lost_frames == 1
+
+
+def test_a_marker_at_dc_is_not_on_a_usable_bin_and_warnings_without_a_source_have_no_prefix(caplog):
+    from maghand.io.frames import LiveCounters, frame_voltages, raw_block_problem
+
+    assert "do not fall on FFT bins" in raw_block_problem(_raw(16, 800_000), [0.0, 100e3])
+    frame_voltages(protocol.Frame(3, 0, protocol.FRAME_DEMODULATED, 2, voltages=np.full((2, 32), np.nan)), 2,
+                   TWO_FREQS, LiveCounters())
+    assert "frame 3: NaN or infinite voltages" in caplog.text and "None:" not in caplog.text
+
+
+def test_every_overflow_without_a_delimiter_is_counted_and_a_run_at_the_limit_is_kept():
+    limit = 2 * protocol.MAX_PACKET
+    decoder = protocol.CobsFrameDecoder()
+    for _ in range(2):
+        decoder.feed(b"\x01" * (limit + 1))
+    assert decoder.counters.oversized == 2
+    decoder = protocol.CobsFrameDecoder()
+    decoder.feed(protocol.encode_demodulated(0, 0, np.full((7, 32), 1e-3)) + b"\x01" * limit)
+    assert decoder.counters.oversized == 0 and len(decoder._buffer) == limit

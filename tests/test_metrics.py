@@ -124,3 +124,9 @@ def test_per_frame_errors_names_every_measure():
     assert set(metrics.per_frame_errors(p, p)) == {"palm_position_m", "palm_rotation_quat",
                                                     "palm_rotation_quat_signless", "palm_rotation_deg",
                                                     "finger_angle_deg"}
+
+
+def test_roc_curve_of_an_empty_side_is_the_diagonal_without_an_area():
+    for pos, neg in (([], [1.0]), ([1.0], []), ([], [])):
+        fpr, tpr, auc = metrics.roc_curve(pos, neg)
+        assert fpr.tolist() == [0.0, 1.0] and tpr.tolist() == [0.0, 1.0] and np.isnan(auc)
