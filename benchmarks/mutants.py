@@ -230,8 +230,9 @@ def run_mutant(tree: Path, mutant: Mutant, timeout_s: float) -> tuple[str, float
                                *mutant.tests], cwd=tree, env=env, capture_output=True, text=True, timeout=timeout_s)
         verdict = "survived" if done.returncode == 0 else ("killed" if done.returncode == 1 else
                                                           f"error (pytest exit {done.returncode})")
-        failed = [line.split()[1] for line in done.stdout.splitlines() if line.startswith("FAILED ")]
-        killer = failed[0].split(" - ")[0] if failed else ""
+        failed = [line.removeprefix("FAILED ").split(" - ")[0] for line in done.stdout.splitlines()
+                  if line.startswith("FAILED ")]   # a parametrised id may hold spaces
+        killer = failed[0] if failed else ""
     except subprocess.TimeoutExpired:
         verdict = "killed (timeout)"
     finally:
@@ -239,6 +240,10 @@ def run_mutant(tree: Path, mutant: Mutant, timeout_s: float) -> tuple[str, float
     if verdict == "killed" and killer:
         again = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", killer], cwd=tree,
                                env=env, capture_output=True, text=True, timeout=timeout_s)
+        if again.returncode in (4, 5):  # an id pytest prints escaped (a newline in a parameter): rerun its module
+            again = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
+                                    killer.split("::")[0]], cwd=tree, env=env, capture_output=True, text=True,
+                                   timeout=timeout_s)
         if again.returncode != 0:
             verdict = "not counted (its test fails without the mutant too)"
         elif killer.split("::")[0] not in mutant.tests:

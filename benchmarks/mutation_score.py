@@ -90,6 +90,77 @@ KINDS = (
 )
 
 
+#: Survivors triaged by hand: (where: a prefix of the mutant's name, what: a text in the mutated line, why it is
+#: equivalent or not worth a test). Checked against each run's survivors; an unmatched survivor is listed apart.
+HAND = (
+    ("maghand.angles.x_wrap_degrees", "- 180.0, 360.0", "equivalent: (a - 180) mod 360 = (a + 180) mod 360"),
+    ("maghand.pose.x_canonical_quaternions", "3:5]", "equivalent: q[..., 3:5] of a 4-vector is q[..., 3:4]"),
+    ("maghand.pose.x_canonical_quaternions", "<= 0", "equivalent: at w = 0, q and -q are the same rotation and "
+                                                     "both satisfy the contract w >= 0"),
+    ("maghand.sim.symmetry.xǁSymmetryǁinverse", "Symmetry(-self.quarters, )", "equivalent: mirror defaults to False"),
+    ("maghand.sim.symmetry.x_transform_pose", "dtype=float, )", "equivalent: np.array copies by default"),
+    ("maghand.io.demodulate.x_demodulate_block", "shape[+1]", "equivalent: a raw block is (32, n), axis 1 is -1"),
+    ("maghand.io.demodulate.x_demodulate_block", "axis=+1", "equivalent: a raw block is (32, n), axis 1 is -1"),
+    ("maghand.io.demodulate.x_demodulate_block", "np.float64), )", "equivalent: rfft's default axis is -1"),
+    ("maghand.io.demodulate.x_demodulate_block", "n / 2", "equivalent: raw blocks have an even number of samples "
+                                                         "(a power of two, docs/protocol.md)"),
+    ("maghand.io.frames.x_raw_block_problem", "shape[+1]", "equivalent: a raw block is (32, n), axis 1 is -1"),
+    ("maghand.io.frames.x_raw_block_problem", ">= 1e-6", "equivalent in practice: an off-bin distance of exactly "
+                                                        "1e-6 bins is not reachable from integer rates and lengths"),
+    ("maghand.io.frames.xǁFrameAccountingǁ__init__", "= 1", "equivalent: overwritten by the first accepted frame "
+                                                           "before any gap is computed"),
+    ("maghand.io.frames.xǁFrameAccountingǁ__init__", "_packets_at_last_accepted = None",
+     "equivalent: set by the first accepted frame before it is read"),
+    ("maghand.io.frames.xǁFrameAccountingǁ_check_clock", "_clock_moving = None", "equivalent: None is falsy"),
+    ("maghand.io.frames.xǁFrameAccountingǁ_check_clock", "device_step <= 0",
+     "equivalent: a zero step returns earlier, as a stall"),
+    ("maghand.io.frames.xǁFrameAccountingǁaccepted", "SEQUENCE_MODULUS", "equivalent in practice: the threshold "
+     "between a gap and a restart moves within [2^32 / 3, 2^31] frames (4 to 7 months at 120 Hz)"),
+    ("maghand.io.frames.xǁFrameAccountingǁarrived", "SEQUENCE_MODULUS", "equivalent in practice: the threshold "
+     "between a gap and a restart moves within [2^32 / 3, 2^31] frames (4 to 7 months at 120 Hz)"),
+    ("maghand.io.protocol.xǁCobsFrameDecoderǁ_decode", ">= MAX_PACKET", "equivalent: the longest valid encoding "
+     "is a byte below the limit (tested), so no valid packet has exactly its length"),
+    ("maghand.io.protocol.xǁCobsFrameDecoderǁ_decode", "/ 254 + 2", "equivalent: an integer length compared with "
+     "the limit plus a fraction below 1 gives the same answer"),
+    ("maghand.io.protocol.xǁCobsFrameDecoderǁ_decode", "HEADER.size - CRC.size", "equivalent: a body between the "
+     "two lengths fails the CRC check that follows and is counted the same"),
+    ("maghand.classical.calibrate.x_fit_slopes", "(n + 2)", "equivalent within resolution: n +- 2 degrees of "
+     "freedom change the standard error by < 1 % at the 300+ frames a calibration needs"),
+    ("maghand.classical.calibrate.x_fit_slopes", "(n - 3)", "equivalent within resolution (as n + 2)"),
+    ("maghand.classical.calibrate.x_factor_gains", "slope >= 0", "equivalent: a slope is 1 / a finite reverse "
+     "slope, never exactly 0"),
+    ("maghand.classical.calibrate.x_factor_gains", "if usable.all()", "message only: whether a warning is logged"),
+    ("maghand.classical.calibrate.x_factor_gains", "slope_se, 2.0", "equivalent: the placeholder is masked by the "
+     "outer np.where"),
+    ("maghand.classical.calibrate.x_factor_gains", "design[-1, m:] = 2.0", "equivalent: 2 sum(log a) = 0 is the "
+     "same gauge"),
+    ("maghand.classical.calibrate.x_factor_gains", "1001.0", "equivalent: only the gauge row's stiffness"),
+    ("maghand.classical.calibrate.x_factor_gains", "sqrt_w[:, 0], )", "equivalent: rcond=None is numpy's default"),
+    ("maghand.classical.calibrate.x_factor_gains", "np.clip(np.diag(covariance), None, None)",
+     "equivalent: the diagonal of a pseudo-inverse Gram matrix is never negative"),
+    ("maghand.classical.calibrate.x_factor_gains", "> 1", "equivalent in practice: a channel that passed the "
+     "spread check has a weight (s / se)^2 of 10^4 or more"),
+    ("maghand.classical.calibrate.x_calibrate", "spread <= MIN", "equivalent in practice: a spread exactly 5 noise "
+     "sigmas is not reachable from simulated or recorded voltages"),
+    ("maghand.classical.calibrate.x_calibrate", "weak.mean() >= 0.5", "boundary at exactly half the 224 channels "
+     "weak: not tested (112 weak channels of a real motion is chance)"),
+    ("maghand.classical.calibrate.x_calibrate", "np.where(None, 1.0, slope)", "equivalent: weak channels also get "
+     "an infinite standard error, so their slope carries no weight"),
+    ("maghand.classical.calibrate.x_calibrate", "np.where(weak, 2.0, slope)", "equivalent: as above, no weight"),
+    ("maghand.classical.calibrate.x_check_signal", ">= noise_v", "equivalent in practice: a channel's spread "
+     "exactly the noise sigma"),
+    ("maghand.classical.calibrate.x_check_signal", "<= 0.5", "boundary at exactly 112 of 224 channels changing: "
+     "not tested"),
+)
+
+
+def hand_reason(name: str, new: str) -> str | None:
+    for where, what, why in HAND:
+        if name.startswith(where) and what in new:
+            return why
+    return None
+
+
 def diff_of(tree: Path, name: str) -> tuple[str, str]:
     """The removed and the added line of a mutant (the first of each)."""
     out = subprocess.run([sys.executable, "-m", "mutmut", "show", name], cwd=tree, capture_output=True,
@@ -102,6 +173,9 @@ def diff_of(tree: Path, name: str) -> tuple[str, str]:
 def kind_of(old: str, new: str) -> str | None:
     """``dtype``, ``message`` or None (to be triaged by hand) for one mutant's diff."""
     if re.search(r"dtype=None|astype\(None\)", new) or (("dtype=" in old) and ("dtype=" not in new)):
+        return "dtype"
+    positional = lambda text: re.sub(r",\s*(float|None)?\s*\)", ")", text)  # noqa: E731 - np.asarray(x, float)
+    if old != new and positional(old) == positional(new):
         return "dtype"
     strip = lambda text: re.sub(r"(f?)(\"[^\"]*\"|'[^']*')", "S", text)  # noqa: E731 - string literals away
     if strip(old) == strip(new) and old != new:
@@ -127,9 +201,13 @@ def write_triage(path: Path, tree: Path, survivors: list[str]) -> None:
     groups: dict[str, list[str]] = defaultdict(list)
     for name in survivors:
         old, new = diff_of(tree, name)
-        groups[kind_of(old, new) or "other"].append(f"- `{name}`: `{old}` → `{new}`")
+        kind = kind_of(old, new)
+        why = hand_reason(name, new) if kind is None else None
+        entry = f"- `{name}`: `{old}` → `{new}`" + (f" — {why}" if why else "")
+        groups[kind or ("hand" if why else "open")].append(entry)
     lines = []
-    for kind, reason in (*KINDS, ("other", "triaged one by one below")):
+    for kind, reason in (*KINDS, ("hand", "triaged by hand, each with its reason"),
+                         ("open", "not triaged yet: a missing test or a reason to add to HAND")):
         if groups.get(kind):
             lines += [f"### {kind} ({len(groups[kind])}): {reason}", "", *groups[kind], ""]
     path.write_text("\n".join(lines))

@@ -203,7 +203,7 @@ def test_calibration_refuses_voltages_that_carry_nothing(session, tmp_path, make
     out = tmp_path / "device.json"
     result = subprocess.run([sys.executable, "reproduce/calibrate.py", "--recording", str(path), "--out", str(out)],
                             cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert result.returncode == 2 and words in result.stderr, result.stderr[-500:]
+    assert result.returncode == 2 and words in result.stderr and "bad.h5" in result.stderr, result.stderr[-500:]
     assert not out.exists()
 
 
@@ -376,3 +376,15 @@ def test_calibration_uses_the_nominal_model_it_is_given(session):
     _, report = calibrate(rec, quieter)
     assert report["nominal_noise_sigma_v"] == pytest.approx(quieter.noise_std[0, 0])
     assert report["nominal_noise_sigma_v"] < Simulator().noise_std[0, 0]
+
+
+def test_markers_the_motion_never_excited_are_named_and_keep_gain_one():
+    """In the paper's motion the two back-of-hand markers hardly move (docs/simulator.md): they are listed as
+    uncalibrated, their gains stay 1 with no uncertainty, the others are fitted."""
+    rec = Simulator().session("paper", 900, seed=2)
+    profile, report = calibrate(rec, Simulator())
+    assert report["uncalibrated_markers"] == [5, 6] and report["uncalibrated_coils"] == []
+    assert all(isinstance(i, int) for i in report["uncalibrated_markers"])
+    assert profile.marker_gains[5] == profile.marker_gains[6] == 1.0
+    assert profile.uncertainty["marker_gains"][5] is None and profile.uncertainty["marker_gains"][6] is None
+    assert all(u is not None for u in profile.uncertainty["marker_gains"][:5])

@@ -521,3 +521,8 @@ def test_every_overflow_without_a_delimiter_is_counted_and_a_run_at_the_limit_is
     decoder = protocol.CobsFrameDecoder()
     decoder.feed(protocol.encode_demodulated(0, 0, np.full((7, 32), 1e-3)) + b"\x01" * limit)
     assert decoder.counters.oversized == 0 and len(decoder._buffer) == limit
+
+
+def test_a_rejected_first_frame_neither_breaks_the_count_nor_is_lost():
+    counters, accepted = _accounted([_frame(k) for k in range(4)], rejected_seqs={0})
+    assert accepted == [1, 2, 3] and counters.lost_frames == 0 and counters.frames_in == 4
