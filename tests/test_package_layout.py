@@ -19,6 +19,9 @@ PACKAGE = Path(__file__).resolve().parents[1] / "maghand"
 STAGES = {"": 0, "io": 1, "forward": 1, "sim": 2, "net": 2, "classical": 2, "live": 3, "record": 3}
 #: Imports between stages of the same level that are allowed, as (importer, imported).
 SIDEWAYS = {("net", "sim"), ("classical", "sim"), ("record", "live"), ("forward", "io")}
+#: Modules of a higher stage that import nothing of maghand (the bounded file reader, the temp-and-rename
+#: writer): any stage may use them, since a module without maghand imports cannot close a circle.
+LEAVES = {"maghand.io.safe", "maghand.io.outputs"}
 
 
 def module_name(path: Path) -> str:
@@ -76,10 +79,14 @@ def test_imports_flow_downward(edges):
     upward = []
     for source, target in sorted(edges):
         s, t = stage(source), stage(target)
-        if s == t or STAGES[t] < STAGES[s] or (s, t) in SIDEWAYS:
+        if s == t or STAGES[t] < STAGES[s] or (s, t) in SIDEWAYS or target in LEAVES:
             continue
         upward.append(f"{source} -> {target}")
     assert not upward, "imports against the stage order: " + ", ".join(sorted(upward))
+
+
+def test_the_leaves_import_nothing_of_maghand(edges):
+    assert not [f"{a} -> {b}" for a, b in edges if a in LEAVES], "a leaf module imports maghand"
 
 
 def test_few_modules_at_the_top():
