@@ -151,6 +151,8 @@ HAND = (
      "exactly the noise sigma"),
     ("maghand.classical.calibrate.x_check_signal", "<= 0.5", "boundary at exactly 112 of 224 channels changing: "
      "not tested"),
+    ("maghand.classical.calibrate.x_calibrate", "[int(None) for j", "not exercised: no test recording leaves a whole "
+     "coil unexcited (markers left unexcited by the paper motion are tested)"),
 )
 
 
@@ -172,7 +174,7 @@ def diff_of(tree: Path, name: str) -> tuple[str, str]:
 
 def kind_of(old: str, new: str) -> str | None:
     """``dtype``, ``message`` or None (to be triaged by hand) for one mutant's diff."""
-    if re.search(r"dtype=None|astype\(None\)", new) or (("dtype=" in old) and ("dtype=" not in new)):
+    if re.search(r"dtype=None|astype\(None\)", new) or new.count("dtype=") < old.count("dtype="):
         return "dtype"
     positional = lambda text: re.sub(r",\s*(float|None)?\s*\)", ")", text)  # noqa: E731 - np.asarray(x, float)
     if old != new and positional(old) == positional(new):

@@ -388,3 +388,26 @@ def test_markers_the_motion_never_excited_are_named_and_keep_gain_one():
     assert profile.marker_gains[5] == profile.marker_gains[6] == 1.0
     assert profile.uncertainty["marker_gains"][5] is None and profile.uncertainty["marker_gains"][6] is None
     assert all(u is not None for u in profile.uncertainty["marker_gains"][:5])
+
+
+def test_in_process_refusals_name_the_source(session):
+    """The same refusals as the command line's, called directly (so that a mutation tool tracing this process
+    sees which test covers them): the source named first."""
+    _, rec, _ = session
+    zero = Recording(rec.time, np.zeros_like(rec.voltages), rec.pose, rec.valid, attrs=rec.attrs)
+    with pytest.raises(CalibrationError, match=r"^lab-3: every voltage is zero"):
+        calibrate(zero, Simulator(), source="lab-3")
+    huge = Recording(rec.time, (rec.voltages * 1e30).astype(np.float32), rec.pose, rec.valid, attrs=rec.attrs)
+    with pytest.raises(CalibrationError, match=r"not a plausible unit, so no profile is written: lab-3: "):
+        calibrate(huge, Simulator(), source="lab-3")
+
+
+def test_a_marker_whose_every_slope_is_non_positive_is_not_calibrated():
+    from maghand.classical.calibrate import factor_gains
+
+    rng = np.random.default_rng(13)
+    slopes = rng.uniform(0.9, 1.1, (7, 32))
+    slopes[4] = -rng.uniform(0.5, 1.0, 32)
+    marker, coil, marker_se, coil_se = factor_gains(slopes, 0.01 * np.abs(slopes))
+    assert marker[4] == 1.0 and np.isinf(marker_se[4])
+    assert np.all(np.isfinite(np.delete(marker_se, 4))) and np.all(np.isfinite(coil_se))

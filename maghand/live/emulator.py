@@ -14,12 +14,15 @@ machine can measure end-to-end latency. ``--socket`` serves pyserial's
 from __future__ import annotations
 
 import argparse
+import fcntl
 import json
 import logging
 import os
 import select
 import socket
+import struct
 import sys
+import termios
 import time
 import tty
 from dataclasses import dataclass
@@ -83,6 +86,25 @@ class PtyPort:
         view = memoryview(data)
         while view:
             view = view[os.write(self.master, view):]
+
+    def drain(self, timeout_s: float = 120.0) -> bool:
+        """Wait until the reader has taken every byte written (closing a pseudo-terminal discards what is unread:
+        on a busy machine the last frames were lost); True if it did within ``timeout_s``."""
+        def pending(fd: int, request: int) -> int:
+            return struct.unpack("i", fcntl.ioctl(fd, request, b"\0" * 4))[0]
+
+        # Bytes wait in the slave's read buffer (FIONREAD) and, for a long frame, in the master's queue behind it
+        # (TIOCOUTQ): the reader has everything once both stay empty for a while.
+        deadline, quiet_since = time.monotonic() + timeout_s, None
+        while time.monotonic() < deadline:
+            if pending(self._slave, termios.FIONREAD) or pending(self.master, termios.TIOCOUTQ):
+                quiet_since = None
+            elif quiet_since is None:
+                quiet_since = time.monotonic()
+            elif time.monotonic() - quiet_since > 0.5:
+                return True
+            time.sleep(0.01)
+        return False
 
     def close(self) -> None:
         for fd in (self.master, self._slave):
@@ -274,7 +296,10 @@ def main(argv=None) -> int:
         finally:
             if record is not None:
                 write_text_atomically(args.log, json.dumps(record))
-        time.sleep(0.5)  # let the reader drain before the port disappears
+        if isinstance(port, PtyPort):
+            port.drain()  # the reader has every byte before the pseudo-terminal disappears
+        else:
+            time.sleep(0.5)  # a socket's shutdown delivers what was sent; a moment for the reader to see it
     except KeyboardInterrupt:
         pass
     finally:

@@ -61,7 +61,7 @@ class Rig:
     leap_format: str = "leapc"
     im3d_frame_type: str = "demodulated"
     client_clock_offset: float = 37.25
-    lead_s: float = 6.0
+    lead_s: float = 15.0  # set-up time before the emulators start: imports take long on a busy machine
     procs: dict = field(default_factory=dict)
 
     out_name: str = "session.h5"
