@@ -156,6 +156,11 @@ class SocketPort:
     def reopen(self) -> None:
         """After close(): the next client that connects is served again."""
 
+    def drain(self) -> bool:
+        """A socket's shutdown delivers what was sent; a moment for the reader to see it before the end."""
+        time.sleep(0.5)
+        return True
+
     def shutdown(self) -> None:
         self.close()
         self._server.close()
@@ -296,10 +301,7 @@ def main(argv=None) -> int:
         finally:
             if record is not None:
                 write_text_atomically(args.log, json.dumps(record))
-        if isinstance(port, PtyPort):
-            port.drain()  # the reader has every byte before the pseudo-terminal disappears
-        else:
-            time.sleep(0.5)  # a socket's shutdown delivers what was sent; a moment for the reader to see it
+        port.drain()  # the reader has every byte before the port disappears
     except KeyboardInterrupt:
         pass
     finally:

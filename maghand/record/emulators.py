@@ -110,10 +110,7 @@ def run_im3d(args, world: World, rng: np.random.Generator) -> int:
         sent = emulator.play(port, voltages, list(sim.tracker.markers.frequencies_hz), args.rate, kind, faults,
                              args.fault_seed, start=args.start_at, stamp_us=stamp_us)
         print(f"im3d: sent {sent} frames", file=sys.stderr, flush=True)
-        if isinstance(port, emulator.PtyPort):
-            port.drain()  # every byte read before the pseudo-terminal disappears, however busy the machine is
-        else:
-            time.sleep(0.5)
+        port.drain()  # every byte read before the port disappears, however busy the machine is
     finally:
         (port.shutdown if isinstance(port, emulator.SocketPort) else port.close)()
     return 0
