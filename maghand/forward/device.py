@@ -62,6 +62,9 @@ GAIN_RANGE = (1.0 / 3.0, 3.0)
 #: noise sigmas (about 2 % of it); a calibration's fitted background reaches 20-25 % in channels whose signal
 #: is 100 times larger (hundreds of mV near the array), where the optical ground truth's error lands.
 MAX_BACKGROUND_FRACTION = 1.0
+#: The smallest value of each scalar of a profile (V/s, relative, rad): spreads and Q are not negative.
+SCALAR_LOWER_BOUNDS = {"drift_v_per_s": 0.0, "excitation_jitter": 0.0, "quality_factor": 0.0, "feedthrough": 0.0,
+                       "phase_error_rad": -np.pi}
 
 
 class DeviceProfileError(ValueError):
@@ -281,12 +284,12 @@ class DeviceProfile:
                     f"{source}: '{key}'[{k}] is {quote(float(values[key][k]))}; a unit's gains lie within "
                     f"[{low:.3g}, {high:.3g}] of nominal ({outside.size} outside): a profile of another tracker or a "
                     "failed calibration")
-        for key in ("drift_v_per_s", "excitation_jitter", "quality_factor", "feedthrough", "phase_error_rad"):
-            if key in values and not (isinstance(values[key], (int, float)) and not isinstance(values[key], bool)
-                                      and np.isfinite(values[key]) and values[key] >= (-np.pi if key ==
-                                                                                     "phase_error_rad" else 0)):
-                raise DeviceProfileError(f"{source}: '{key}' must be a finite number"
-                                         f"{'' if key == 'phase_error_rad' else ' >= 0'}, got {quote(values[key])}")
+        for key, lowest in SCALAR_LOWER_BOUNDS.items():
+            value = values.get(key, lowest)
+            if not (isinstance(value, (int, float)) and not isinstance(value, bool) and np.isfinite(value)
+                    and value >= lowest):
+                bound = "" if key == "phase_error_rad" else " >= 0"
+                raise DeviceProfileError(f"{source}: '{key}' must be a finite number{bound}, got {quote(value)}")
         if "mutual_coupling" in values and not isinstance(values["mutual_coupling"], bool):
             raise DeviceProfileError(f"{source}: 'mutual_coupling' must be true or false, got "
                                      f"{quote(values['mutual_coupling'])}")

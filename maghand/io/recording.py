@@ -203,11 +203,12 @@ def load(path: str | Path) -> Recording:
         for name, kind in expected.items():
             if not np.issubdtype(f[name].dtype, kind):
                 _fail(path, name, f"expected a {kind.__name__} dataset, got dtype {f[name].dtype}")
-        declared = sum(ds.size * ds.dtype.itemsize for ds in _datasets(f))
+        datasets = list(_datasets(f))
+        declared = sum(ds.size * ds.dtype.itemsize for ds in datasets)
         if declared > MAX_LOAD_BYTES:
             _fail(path, "voltages", f"the datasets declare {declared / 2**30:.3g} GiB (shape {f['voltages'].shape}); "
                                     f"refusing to load more than {MAX_LOAD_BYTES / 2**30:.0f} GiB")
-        stored = sum(ds.id.get_storage_size() for ds in _datasets(f))
+        stored = sum(ds.id.get_storage_size() for ds in datasets)
         if declared > MAX_DECLARED_PER_STORED * stored + (64 << 20):
             _fail(path, "voltages", f"the datasets declare {declared / 2**20:.3g} MiB (shape {f['voltages'].shape}) "
                                     f"but the file stores {stored / 2**10:.3g} kiB of them: a damaged or forged "
