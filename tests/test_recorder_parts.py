@@ -444,8 +444,8 @@ def test_kernel_time_stamps_give_a_datagrams_age_however_late_it_is_read():
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as rx, socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
         rx.bind(("127.0.0.1", 0))
         assert enable_kernel_timestamps(rx)
+        sent = time.monotonic()  # before the send: the kernel's stamp cannot precede it, however late we run
         tx.sendto(b"frame", rx.getsockname())
-        sent = time.monotonic()
         time.sleep(0.3)
         data, _, age = recv_with_age(rx)
         read = time.monotonic()
