@@ -184,3 +184,17 @@ def check_against(config: dict, reference: dict, source: Path | str, prefix: str
             check_against(value, ref, source, f"{where}.")
         elif not _matches(value, ref):
             raise ConfigError(f"{source}: '{where}' must be {_type_name(ref)} like {quote(ref)}, got {quote(value)}")
+
+
+def settings_from(cls, options):
+    """A settings dataclass (``cls``) filled from parsed command-line options of the same names.
+
+    The commands parse with argparse; the library takes typed, frozen dataclasses, so that a caller in Python
+    sees every setting, its type and its default, and a mistyped name fails at once instead of deep in a loop.
+    Options the dataclass does not name (``verbose``, ``quiet``) are left out; a field missing from ``options``
+    keeps its default.
+    """
+    import dataclasses
+
+    names = {f.name for f in dataclasses.fields(cls)}
+    return cls(**{name: value for name, value in vars(options).items() if name in names})

@@ -28,7 +28,12 @@ PALM_QUATERNION_SLICE = slice(3, 7)
 FINGER_SLICE = slice(7, 32)
 N_FINGER_ANGLES = len(FINGER_NAMES)
 
-# Bone lengths (m) per finger: proximal, intermediate, distal segment.
+#: The joint centres of each finger that forward kinematics gives (maghand.forward.hand.HandModel.forward's
+#: ``joints``, (N, 5, 4, 3)): the proximal joint (MCP; the thumb's CMC), the two distal joints, the fingertip.
+FINGER_POINTS = ("proximal_joint", "intermediate_joint", "distal_joint", "tip")
+JOINT_POINT_NAMES = tuple(f"{finger}_{point}" for finger in FINGERS for point in FINGER_POINTS)
+#: The 7 markers in channel order: one on each fingertip's nail, two on the back of the hand.
+MARKER_NAMES = tuple(f"{finger}_marker" for finger in FINGERS) + ("palm_marker_a", "palm_marker_b")
 
 
 def canonical_quaternions(quats: np.ndarray) -> np.ndarray:

@@ -1,74 +1,8 @@
-"""Calibrate to one tracker unit, or correct a recording with a calibration.
+"""Kept for old command lines: ``maghand calibrate`` is the command (maghand.cli.calibrate)."""
 
-    python reproduce/calibrate.py --recording REC.h5 --out device.json       # fit a device profile
-    python reproduce/calibrate.py --apply device.json --recording IN.h5 --out OUT.h5
-
-Fitting needs a recording with ground truth (what the recorder writes), of
-the hand moving freely over the whole array: 60 s is enough, 10 s (300
-valid frames) is the least accepted. The profile holds per-coil gains,
-per-marker gains and the in-phase background per channel, with one-sigma
-uncertainties and a fit report (maghand.classical.calibrate). Use it with
-``--apply`` (a corrected copy of a recording), the live adapter's
-``--device device.json`` (every frame corrected before the model), or as
-``simulator.device_profile`` of a training configuration (train for the unit).
-"""
-
-from __future__ import annotations
-
-import argparse
-import json
-import logging
 import sys
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from maghand import logs  # noqa: E402
-from maghand.classical.calibrate import CalibrationError, apply_profile, calibrate  # noqa: E402
-from maghand.config import ConfigError, load_config  # noqa: E402
-from maghand.io import recording  # noqa: E402
-from maghand.io.outputs import OutputError, check_output  # noqa: E402
-from maghand.io.recording import RecordingError  # noqa: E402
-from maghand.forward.device import DeviceProfile, DeviceProfileError  # noqa: E402
-from maghand.forward.model import ForwardModel, reference_peak_v  # noqa: E402
-from maghand.sim.sessions import simulator_from_config  # noqa: E402
-
-log = logging.getLogger("maghand.calibrate")
-
-
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--recording", type=Path, required=True, help="recording (.h5) with ground truth")
-    parser.add_argument("--out", type=Path, required=True, help="device profile (.json), or with --apply a .h5")
-    parser.add_argument("--apply", type=Path, default=None, metavar="DEVICE_JSON",
-                        help="correct --recording with this profile and write --out")
-    parser.add_argument("--overwrite", action="store_true", help="replace an existing --out (never an input)")
-    parser.add_argument("--config", default="paper",
-                        help="configuration whose simulator section is the nominal tracker (default: paper)")
-    logs.add_arguments(parser)
-    args = parser.parse_args(argv)
-    logs.configure(args.verbose, args.quiet)
-    try:
-        check_output(args.out, (args.recording, args.apply), args.overwrite)
-        rec = recording.load(args.recording)
-        if args.apply is not None:
-            profile = DeviceProfile.load(args.apply, n_markers=rec.n_markers)
-            profile.check_plausible(reference_peak_v(ForwardModel.for_layout(
-                rec.attrs["marker_frequencies_hz"], rec.attrs["coil_pitch_m"], rec.attrs["coil_radius_m"]).tracker),
-                str(args.apply))
-            recording.save(apply_profile(rec, profile), args.out)
-            log.info(f"wrote {args.out} ({rec.n_frames} frames corrected by {args.apply})")
-            return 0
-        sim = simulator_from_config(load_config(args.config))
-        profile, report = calibrate(rec, sim, source=str(args.recording))
-        profile.save(args.out, report)
-        log.info(json.dumps(report, indent=1))
-        log.info(f"wrote {args.out}")
-        return 0
-    except (RecordingError, CalibrationError, DeviceProfileError, ConfigError, OutputError, ValueError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-
+from maghand.cli.calibrate import main
 
 if __name__ == "__main__":
     sys.exit(main())

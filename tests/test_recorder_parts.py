@@ -351,14 +351,12 @@ def test_import_errors_name_the_file_and_field(logs, tmp_path):
 
 
 def test_client_skips_malformed_messages_and_keeps_the_stream():
-    import argparse
     import socket
 
     from maghand.record import wire
-    from maghand.record.client import RecordClient
+    from maghand.record.client import ClientSettings, RecordClient
 
-    args = argparse.Namespace(clock_offset=0.0, hand="right")
-    client = RecordClient(args)
+    client = RecordClient(ClientSettings(out="unused.h5"))
     ours, theirs = socket.socketpair()
     client.conn, server = wire.Connection(ours), wire.Connection(theirs)
     good = {"type": "im3d", "t": 1.0, "device_t": 5.0, "seq": 7, "v": wire.pack_voltages(np.ones((7, 32)))}

@@ -12,6 +12,11 @@ class OutputError(ValueError):
     """An output path a command must not write; the message names the path and why."""
 
 
+class OutputUnavailable(RuntimeError):
+    """A stream output asked for (a Lab Streaming Layer outlet, the web view's port) cannot be opened: its library
+    is missing or its port is taken; the message names which and why."""
+
+
 def _same(a: Path, b: Path) -> bool:
     try:
         return os.path.samefile(a, b)  # links count: the same file under another name

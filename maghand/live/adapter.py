@@ -1,17 +1,19 @@
-"""Real-time hand pose from an IM3D-style tracker on a serial port.
+"""Real-time hand pose from an IM3D-style tracker on a serial port: ``maghand live``.
 
-    python -m maghand.live.adapter --port /dev/ttyUSB0 --model models/paper
-    python -m maghand.live.adapter --port socket://127.0.0.1:7777 --model models/paper --udp 9870 --record live.h5
+    maghand live --port /dev/ttyUSB0                                   # models/general, refined, JSON lines
+    maghand live --port socket://127.0.0.1:7777 --udp 9870 --record live.h5
+    maghand live --port /dev/ttyUSB0 --lsl maghand --web 8765          # Lab Streaming Layer and the browser view
 
 Reads frames with pyserial (a device path or any pyserial URL), decodes them
 (maghand.io.protocol), demodulates raw ADC blocks by FFT, keeps the 6-frame
 window (maghand.live.window), runs the run's model (LiteRT, ONNX Runtime or TensorFlow:
-``--runtime``, maghand.net.runtimes) and emits each
-pose as a JSON line (stdout or ``--out``) and optionally as a UDP datagram to
-a localhost port. It never stops on bad bytes: corrupt frames are counted and
+``--runtime``, maghand.net.runtimes), finishes its pose by the physics (``--estimator refined``) and emits each
+pose as a JSON line (stdout or ``--out``), optionally as a UDP datagram to a localhost port, as a sample of a
+Lab Streaming Layer outlet (``--lsl``, maghand.live.lsl) and to the browser view (``--web``,
+maghand.live.webview). It never stops on bad bytes: corrupt frames are counted and
 skipped, lost frames counted from sequence gaps, non-finite or saturated
 frames rejected with a warning, and a vanished device is reopened when it
-comes back. Counters go to stderr on exit (and every ``--status`` seconds).
+comes back. Counters go to stderr on exit (and every ``--status`` seconds). docs/live-output.md.
 """
 
 from __future__ import annotations
@@ -19,7 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
 import signal
 import socket
 import sys
@@ -29,17 +30,15 @@ from pathlib import Path
 
 import numpy as np
 
-os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
-
-from maghand import logs  # noqa: E402
-from maghand.io import protocol  # noqa: E402
-from maghand.io.frames import FrameAccounting, LiveCounters, frame_voltages  # noqa: E402
-from maghand.io.outputs import GrowingFile  # noqa: E402
-from maghand.io.serial_link import SerialLink  # noqa: E402
-from maghand.live.consistency import DISTORTION_THRESHOLD, UNCALIBRATED_THRESHOLD  # noqa: E402
-from maghand.live.lag import FixedLag  # noqa: E402
-from maghand.live.plausibility import INVALIDATING, MIN_SIGNAL_V, finite_list, input_warnings, output_warnings  # noqa: E402
-from maghand.live.window import FrameWindow  # noqa: E402
+from maghand import logs
+from maghand.io import protocol
+from maghand.io.frames import FrameAccounting, LiveCounters, frame_voltages
+from maghand.io.outputs import GrowingFile, OutputUnavailable
+from maghand.io.serial_link import SerialLink
+from maghand.live.plausibility import DISTORTION_THRESHOLD, UNCALIBRATED_THRESHOLD
+from maghand.live.lag import FixedLag
+from maghand.live.plausibility import INVALIDATING, MIN_SIGNAL_V, finite_list, input_warnings, output_warnings
+from maghand.live.window import FrameWindow
 
 log = logging.getLogger(__name__)
 
@@ -84,6 +83,80 @@ class FieldCheck:
         if self.threshold is not None:
             return self
         return FieldCheck(self.enabled, self.noise_v, DISTORTION_THRESHOLD if calibrated else UNCALIBRATED_THRESHOLD)
+
+
+@dataclass(frozen=True)
+class AdapterSettings:
+    """What one adapter session reads, how it estimates and where its poses go (``maghand live``'s options).
+
+    Attributes:
+        port: serial device path or pyserial URL (``socket://``, ``loop://``).
+        model: an exported run for one hand (None with ``model_right`` / ``model_left``).
+        model_right, model_left: two hands: each hand's run (channels 0-6 and 7-13).
+        baud: serial baud rate, bit/s.
+        wait: wait for the device to appear instead of failing when it cannot be opened.
+        out: JSON lines file (None: stdout).
+        udp: also send each record as a UDP datagram to this port of ``udp_host``.
+        record: record what arrives to this .h5.
+        overwrite: replace an existing ``out`` or ``record``.
+        view: the matplotlib 3D view (maghand.live.view).
+        web: serve the browser view on this TCP port of ``web_host`` (maghand.live.webview).
+        lsl: open a Lab Streaming Layer outlet of this name (maghand.live.lsl).
+        max_fill: longest gap, frames, bridged by holding the last frame.
+        trust_model: run the model's SavedModel graph (only for runs you trust).
+        min_signal_v: below this largest |V| a frame has no hand over the array, V.
+        runtime: the network's runtime (auto, litert, onnx, tf).
+        device: device profile correcting every frame before the model.
+        estimator: ``refined`` (network then physics) or ``net``.
+        free_gains: refined: fit the marker gains with the pose.
+        lag: emit each pose this many frames late, smoothed.
+        hand_scale: refined: the hand's size relative to the default hand (None: chosen).
+        field_check: net: run the per-frame field check.
+        noise_v: the unit's noise sigma per channel, V (None: the nominal tracker's).
+        residual_threshold: residual above which a record reads "field distortion" (None: the default).
+        saturation_v: reject demodulated values at or above this, V.
+        duration: stop after this many seconds (None: run until stopped).
+        max_poses: stop after this many poses.
+        status: log the counters every this many seconds (0: at exit only).
+    """
+
+    port: str
+    model: Path | None = None
+    model_right: Path | None = None
+    model_left: Path | None = None
+    baud: int = 3_000_000
+    wait: bool = False
+    out: Path | None = None
+    udp: int | None = None
+    udp_host: str = "127.0.0.1"
+    record: Path | None = None
+    overwrite: bool = False
+    view: bool = False
+    web: int | None = None
+    web_host: str = "127.0.0.1"
+    lsl: str | None = None
+    max_fill: int = 5
+    trust_model: bool = False
+    min_signal_v: float = MIN_SIGNAL_V
+    runtime: str = "auto"
+    device: Path | None = None
+    estimator: str = "refined"
+    free_gains: bool = False
+    lag: int = 0
+    hand_scale: float | None = None
+    field_check: bool = True
+    noise_v: float | None = None
+    residual_threshold: float | None = None
+    saturation_v: float | None = None
+    duration: float | None = None
+    max_poses: int | None = None
+    status: float = 0.0
+
+    def runs(self) -> dict[str, Path]:
+        """Hand -> run: ``{"auto": model}`` for one run, or the right and/or left hand's."""
+        runs = {"auto": self.model} if self.model else {}
+        runs.update({hand: path for hand, path in (("right", self.model_right), ("left", self.model_left)) if path})
+        return runs
 
 
 ESTIMATORS = ("refined", "net")
@@ -282,33 +355,23 @@ class LiveEstimator:
         return records, volts, estimates
 
 
-def run(args, on_pose=None, stop_event=None) -> int:
+def run(settings: AdapterSettings, on_pose=None, stop_event=None) -> int:
     """The adapter loop. ``on_pose(record)`` is called for each pose (the viewer uses it);
     ``stop_event`` (a threading.Event) stops the loop from another thread."""
     import threading
 
-    runs = {"auto": args.model} if args.model else {}
-    runs.update({hand: path for hand, path in (("right", args.model_right), ("left", args.model_left)) if path})
-    live = LiveEstimator(runs, saturation_v=args.saturation_v, max_fill=args.max_fill, min_signal_v=args.min_signal_v,
-                         trust_model=args.trust_model, device=args.device, runtime=args.runtime,
-                         field_check=FieldCheck(not args.no_field_check, args.noise_v, args.residual_threshold),
-                         estimator=args.estimator, free_gains=args.free_gains, hand_scale=args.hand_scale)
+    live = LiveEstimator(settings.runs(), saturation_v=settings.saturation_v, max_fill=settings.max_fill,
+                         min_signal_v=settings.min_signal_v, trust_model=settings.trust_model, device=settings.device,
+                         runtime=settings.runtime,
+                         field_check=FieldCheck(settings.field_check, settings.noise_v, settings.residual_threshold),
+                         estimator=settings.estimator, free_gains=settings.free_gains, hand_scale=settings.hand_scale)
     decoder = protocol.CobsFrameDecoder(counters=live.counters.decoder)
-    lagger = FixedLag(args.lag, args.max_fill)
-    out_file = GrowingFile(args.out) if args.out else None  # NAME.partial-PID.jsonl until the session ends
+    lagger = FixedLag(settings.lag, settings.max_fill)
+    outputs = FrameOutputs.open(settings, live)  # first: an outlet or port that cannot be opened leaves no file
+    out_file = GrowingFile(settings.out) if settings.out else None  # NAME.partial-PID.jsonl until the session ends
     stream = open(out_file.partial, "w") if out_file else sys.stdout
-    sinks = PoseSinks(stream, (args.udp_host, args.udp) if args.udp else None)
-    recorder = None
-    if args.record:
-        from maghand.io.streaming import StreamingRecordingWriter
-
-        attrs = {"marker_frequencies_hz": list(live.frequencies), "source": "maghand.live.adapter",
-                 "hand": "+".join(h.hand for h in live.hands), "coil_pitch_m": live.metadata["coil_layout"]["pitch_m"],
-                 "coil_radius_m": live.metadata["coil_layout"]["radius_m"], "port": args.port}
-        if args.device:
-            attrs["device_profile"] = str(args.device)  # the voltages are recorded as measured, uncorrected
-        recorder = StreamingRecordingWriter(args.record, live.n_markers, attrs,
-                                            extra={"estimate": 32 * len(live.hands), "device_time_s": 0, "sequence": 0})
+    sinks = PoseSinks(stream, (settings.udp_host, settings.udp) if settings.udp else None)
+    recorder = open_recorder(settings, live) if settings.record else None
     stopping = {"now": False}
 
     def stop(*_):
@@ -317,40 +380,89 @@ def run(args, on_pose=None, stop_event=None) -> int:
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGINT, stop)
         signal.signal(signal.SIGTERM, stop)
-    link = SerialLink(args.port, baudrate=args.baud, wait=args.wait)
-    deadline = time.monotonic() + args.duration if args.duration else None
+    link = SerialLink(settings.port, baudrate=settings.baud, wait=settings.wait)
+    deadline = time.monotonic() + settings.duration if settings.duration else None
 
     def done():
-        return stopping["now"] or (stop_event is not None and stop_event.is_set()) or (deadline is not None and time.monotonic() > deadline) or (
-            args.max_poses is not None and live.counters.poses_out >= args.max_poses)
+        return stopping["now"] or (stop_event is not None and stop_event.is_set()) or (
+            deadline is not None and time.monotonic() > deadline) or (
+            settings.max_poses is not None and live.counters.poses_out >= settings.max_poses)
 
     code = 1
     try:
-        code = serve(link, decoder, live, lagger, sinks, recorder, args, done, on_pose)
+        code = serve(link, decoder, live, lagger, sinks, recorder, settings, done, on_pose, outputs)
         return code
     finally:  # whatever ends the session, what was recorded is flushed, closed and renamed into place
         link.close()
         # a session that failed before any frame (a wrong --port) leaves the files it was given as they were
-        finish(live, sinks, recorder, stream, args, lagger, out_file,
-               keep=code == 0 or live.counters.poses_out > 0 or (recorder is not None and recorder.frames_pending))
+        finish(live, sinks, recorder, stream, lagger, out_file,
+               keep=code == 0 or live.counters.poses_out > 0 or (recorder is not None and recorder.frames_pending),
+               outputs=outputs)
 
 
-def serve(link, decoder, live, lagger, sinks, recorder, args, done, on_pose) -> int:
+def open_recorder(settings: AdapterSettings, live: LiveEstimator):
+    """The recording of what arrives (``--record``): voltages as measured, and each frame's estimates."""
+    from maghand.io.streaming import StreamingRecordingWriter
+
+    attrs = {"marker_frequencies_hz": list(live.frequencies), "source": "maghand.live.adapter",
+             "hand": "+".join(h.hand for h in live.hands), "coil_pitch_m": live.metadata["coil_layout"]["pitch_m"],
+             "coil_radius_m": live.metadata["coil_layout"]["radius_m"], "port": settings.port}
+    if settings.device:
+        attrs["device_profile"] = str(settings.device)  # the voltages are recorded as measured, uncorrected
+    return StreamingRecordingWriter(settings.record, live.n_markers, attrs,
+                                    extra={"estimate": 32 * len(live.hands), "device_time_s": 0, "sequence": 0})
+
+
+class FrameOutputs:
+    """The outputs that take a frame's records with its voltages: the Lab Streaming Layer outlet (``--lsl``)
+    and the browser view (``--web``). Each is opened only when asked for, so that neither library is imported
+    otherwise."""
+
+    def __init__(self, outputs: list):
+        self.outputs = outputs
+
+    @classmethod
+    def open(cls, settings: AdapterSettings, live: LiveEstimator) -> "FrameOutputs":
+        outputs = []
+        if settings.lsl:
+            from maghand.live.lsl import PoseOutlet
+
+            outputs.append(PoseOutlet(settings.lsl, [h.side for h in live.hands], source_id=settings.port))
+        if settings.web is not None:
+            from maghand.live.webview import LiveWebView
+
+            outputs.append(LiveWebView(settings.web, settings.web_host, live.n_markers))
+        return cls(outputs)
+
+    def emit(self, records: list[dict], volts: np.ndarray | None, arrival_s: float) -> None:
+        """One frame's records (after the lag) and the newest frame's voltages (M, 32) V, arrived at ``arrival_s``
+        (time.monotonic, s)."""
+        for output in self.outputs:
+            output.emit(records, volts, arrival_s)
+
+    def close(self) -> None:
+        for output in self.outputs:
+            output.close()
+
+
+def serve(link, decoder, live, lagger, sinks, recorder, settings: AdapterSettings, done, on_pose,
+          outputs: FrameOutputs | None = None) -> int:
     """Read, estimate and emit until ``done()``; the exit code (1: the port could not be opened)."""
     import serial
 
     from maghand.io.streaming import StrictlyIncreasing
 
+    outputs = outputs or FrameOutputs([])
     increasing = StrictlyIncreasing()  # arrival times within a burst may repeat
     session_start = last_status = time.monotonic()
-    log.info(f"opening {args.port} at {args.baud} baud")
+    log.info(f"opening {settings.port} at {settings.baud} baud")
     if not link.open(done):
         if link.last_error is not None:
-            log.error(f"{args.port}: {link.last_error}")
+            log.error(f"{settings.port}: {link.last_error}")
             return 1
         return 0
     link.wait = True  # once it has been open, a vanished device is waited for and reopened
-    log.info(f"reading {args.port}")
+    log.info(f"reading {settings.port}")
     while not done():
         try:
             chunk = link.read()
@@ -364,7 +476,7 @@ def serve(link, decoder, live, lagger, sinks, recorder, args, done, on_pose) -> 
             if not link.open(done):
                 break
             live.counters.reconnects += 1
-            log.info(f"{args.port} is back")
+            log.info(f"{settings.port} is back")
             continue
         if recorder is not None:
             recorder.flush_if_due()  # also while no frames arrive: a kill after an idle spell loses nothing
@@ -376,38 +488,58 @@ def serve(link, decoder, live, lagger, sinks, recorder, args, done, on_pose) -> 
             if result is None:
                 continue
             records, volts, estimate = result
-            for record in lagger.push(records):
+            emitted = lagger.push(records)
+            for record in emitted:
                 sinks.emit(record)
                 if on_pose is not None:
                     on_pose(record)
+            if emitted:
+                outputs.emit(emitted, volts, arrival)
             if recorder is not None:
-                recorder.append(time=increasing(arrival - session_start), voltages=volts, pose=np.full(32, np.nan), valid=False, estimate=estimate,
-                                device_time_s=frame.device_time_us * 1e-6, sequence=frame.sequence)
+                recorder.append(time=increasing(arrival - session_start), voltages=volts, pose=np.full(32, np.nan),
+                                valid=False, estimate=estimate, device_time_s=frame.device_time_us * 1e-6,
+                                sequence=frame.sequence)
                 recorder.flush_if_due()  # a long chunk of frames is flushed as it goes, not only after it
-        if args.status and time.monotonic() - last_status > args.status:
+        if settings.status and time.monotonic() - last_status > settings.status:
             log.info(f"{json.dumps(live.counters.as_dict())}")
             last_status = time.monotonic()
     return 0
 
 
-def finish(live, sinks, recorder, stream, args, lagger=None, out_file=None, keep: bool = True) -> None:
+def finish(live, sinks, recorder, stream, lagger=None, out_file=None, keep: bool = True,
+           outputs: FrameOutputs | None = None) -> None:
     """Emit the lagged tail, close the recording and the outputs, rename them into place (``keep``) or remove
     them (a session that produced nothing), log the counters."""
     try:
-        for record in lagger.flush() if lagger is not None else ():  # the last frames of a lagged stream
+        tail = lagger.flush() if lagger is not None else []
+        for record in tail:  # the last frames of a lagged stream
             sinks.emit(record)
+        if outputs is not None and tail:
+            outputs.emit(tail, None, time.monotonic())
     finally:
         if recorder is not None:
             recorder.close(keep=keep)
         sinks.close()
+        if outputs is not None:
+            outputs.close()
         if out_file is not None:
             stream.close()
             out_file.finish() if keep else out_file.discard()
         log.info(f"counters {json.dumps(live.counters.as_dict())}")
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+EXAMPLES = """examples:
+  maghand live --port /dev/ttyUSB0                                  # models/general, refined fit, JSON lines on stdout
+  maghand live --port /dev/ttyUSB0 --out poses.jsonl --record session.h5
+  maghand live --port socket://127.0.0.1:7777 --lsl maghand --web 8765   # LSL outlet, and the view at
+                                                                         # http://127.0.0.1:8765/
+  maghand emulate --socket 7777 &                                   # a simulated tracker to try it on
+"""
+
+
+def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0], epilog=EXAMPLES,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--port", required=True, help="serial device path or pyserial URL (socket://, loop://)")
     parser.add_argument("--model", type=Path, default=None,
                         help="an exported run (default models/general; models/paper is the paper's reproduction)")
@@ -416,13 +548,22 @@ def main(argv=None) -> int:
                         help="wait for the device to appear instead of exiting with an error when it cannot be opened")
     parser.add_argument("--model-right", type=Path, default=None, help="two hands: the right hand's run (channels 0-6)")
     parser.add_argument("--model-left", type=Path, default=None, help="two hands: the left hand's run (channels 7-13)")
-    parser.add_argument("--out", type=Path, default=None, help="JSON lines file (default stdout)")
-    parser.add_argument("--udp", type=int, default=None, help="also send each pose as a UDP datagram to this port")
-    parser.add_argument("--udp-host", default="127.0.0.1", help="UDP destination (default localhost)")
-    parser.add_argument("--record", type=Path, default=None, help="record what arrives to this .h5")
-    parser.add_argument("--overwrite", action="store_true", help="replace an existing --out or --record file")
-    parser.add_argument("--view", action="store_true", help="live 3D view of the estimated hand")
-    parser.add_argument("--max-fill", type=int, default=5, help="longest gap (frames) bridged by holding the last frame")
+    output = parser.add_argument_group("outputs")
+    output.add_argument("--out", type=Path, default=None, help="JSON lines file (default stdout)")
+    output.add_argument("--udp", type=int, default=None, help="also send each pose as a UDP datagram to this port")
+    output.add_argument("--udp-host", default="127.0.0.1", help="UDP destination (default localhost)")
+    output.add_argument("--lsl", default=None, metavar="NAME",
+                        help="also stream the poses as a Lab Streaming Layer outlet of this name (type MoCap; "
+                             "docs/lsl.md)")
+    output.add_argument("--web", type=int, default=None, metavar="PORT",
+                        help="serve the live 3D view in the browser on this port (docs/web-view.md)")
+    output.add_argument("--web-host", default="127.0.0.1",
+                        help="interface the view listens on (default localhost only; 0.0.0.0 shares it on the network)")
+    output.add_argument("--record", type=Path, default=None, help="record what arrives to this .h5")
+    output.add_argument("--overwrite", action="store_true", help="replace an existing --out or --record file")
+    output.add_argument("--view", action="store_true", help="live 3D view of the estimated hand (a matplotlib window)")
+    parser.add_argument("--max-fill", type=int, default=5,
+                        help="longest gap (frames) bridged by holding the last frame")
     parser.add_argument("--trust-model", action="store_true",
                         help="run the model's SavedModel graph (a program: only for runs you trust); by default the "
                              "verified .keras files are loaded in safe mode")
@@ -432,7 +573,7 @@ def main(argv=None) -> int:
                         help="inference runtime (auto: the fastest of LiteRT and ONNX Runtime the run has files for, "
                              "timed at start-up; tf: the SavedModel / .keras route)")
     parser.add_argument("--device", type=Path, default=None,
-                        help="device profile (reproduce/calibrate.py): correct every frame before the model")
+                        help="device profile (maghand calibrate): correct every frame before the model")
     parser.add_argument("--estimator", choices=ESTIMATORS, default="refined",
                         help="refined (default): the network's pose fitted to the frame's voltages by the physics "
                              "(residual and position_std_m per record); net: the network alone")
@@ -444,7 +585,7 @@ def main(argv=None) -> int:
     parser.add_argument("--hand-scale", type=float, default=None,
                         help="refined: the user's hand size relative to the default hand (default: chosen from "
                              "0.88-1.12 over the first 12 frames)")
-    parser.add_argument("--no-field-check", action="store_true",
+    parser.add_argument("--no-field-check", dest="field_check", action="store_false",
                         help="net: skip the per-frame field-consistency check (no residual, no 'field distortion')")
     parser.add_argument("--noise-v", type=float, default=None,
                         help="the unit's noise sigma per channel (V) that the residual is stated in "
@@ -458,10 +599,20 @@ def main(argv=None) -> int:
     parser.add_argument("--max-poses", type=int, default=None, help="stop after this many poses")
     parser.add_argument("--status", type=float, default=0.0, help="print counters every N seconds")
     logs.add_arguments(parser)
+    return parser
+
+
+def main(argv=None, prog: str | None = None) -> int:
+    from maghand.config import settings_from
+
+    parser = build_parser(prog)
     args = parser.parse_args(argv)
     logs.configure(args.verbose, args.quiet, 'adapter')  # TensorFlow only if the tf runtime is opened
     if args.lag < 0:
         parser.error(f"--lag must be 0 or more frames, got {args.lag}")
+    for option, port in (("--web", args.web), ("--udp", args.udp)):
+        if port is not None and not 0 <= port <= 65535:
+            parser.error(f"{option} must be a TCP/UDP port 0-65535, got {port}")
     from maghand.io.outputs import OutputError, check_output
 
     if args.model is None and args.model_right is None and args.model_left is None:
@@ -478,16 +629,20 @@ def main(argv=None) -> int:
     models = [m for m in (args.model, args.model_right, args.model_left) if m is not None]
     if args.model is not None and len(models) > 1:
         parser.error("give --model, or --model-right and/or --model-left")
+    settings = settings_from(AdapterSettings, args)
     from maghand.net.estimator import ModelError
     from maghand.forward.device import DeviceProfileError
 
     try:
-        if args.view:
+        if settings.view:
             from maghand.live.view import run_with_view
 
-            return run_with_view(args, run)
-        return run(args)
+            return run_with_view(settings, run)
+        return run(settings)
     except (ModelError, DeviceProfileError) as err:  # a bad run or profile: named before any frame is read
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    except OutputUnavailable as err:  # an LSL outlet or a web port that cannot be opened
         print(f"error: {err}", file=sys.stderr)
         return 2
 

@@ -27,15 +27,8 @@ import numpy as np
 from maghand.classical.inverse import MarkerModel, grid_patterns, tangent_basis
 from maghand.forward.hand import HandModel
 from maghand.forward.model import forward_of
+from maghand.live.plausibility import DISTORTION_THRESHOLD, UNCALIBRATED_THRESHOLD  # noqa: F401 (defined with the checks)
 
-#: Default threshold on the frame's reduced chi-square (noise units) above which a frame reads "field
-#: distortion", for a calibrated unit (its profile corrects the frames) or the nominal simulated one: clean
-#: simulated sessions score 1.0 (median) and 1.5 at the 99th percentile (results/distortion/).
-DISTORTION_THRESHOLD = 3.0
-#: The default without a device profile: an uncalibrated unit's gain spread (+-3 % coils, +-10 % markers) alone
-#: scores about 6 (median) with a long tail (99th percentile 30-1000: the fits lose track more often), so only
-#: gross distortion (a plate close under the array, steel in the hand) is called distortion.
-UNCALIBRATED_THRESHOLD = 50.0
 #: Largest position step of one Gauss-Newton update, m (a bad start must not throw a marker across the array).
 MAX_STEP_M = 0.02
 #: A marker whose next step would remove less chi-square than this (sum over its 32 channels) has converged: the

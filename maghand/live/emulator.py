@@ -1,8 +1,8 @@
 """A simulated IM3D device on a serial port: plays a session in real time, with seeded fault injection.
 
-    python -m maghand.live.emulator --pty                          # a pseudo-terminal; prints its path
-    python -m maghand.live.emulator --socket 7777 --rate 120 --frame-type raw
-    python -m maghand.live.emulator --pty --session data/paper/eval.h5 --bit-flip 1e-5 --lose 0.01
+    maghand emulate --pty                          # a pseudo-terminal; prints its path
+    maghand emulate --socket 7777 --rate 120 --frame-type raw
+    maghand emulate --pty --session data/paper/eval.h5 --bit-flip 1e-5 --lose 0.01
 
 The session is a simulated one (``--session paper`` or ``free``) or a
 recorded HDF5 file. Device timestamps are this host's monotonic clock in
@@ -252,8 +252,11 @@ def play(port, voltages: np.ndarray, frequencies, rate_hz: float, frame_type: in
             return sequence
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def main(argv=None, prog: str | None = None) -> int:
+    parts = __doc__.split("\n\n")
+    parser = argparse.ArgumentParser(prog=prog, description=parts[0],
+                                     epilog="examples:\n" + parts[1] + "\n\n" + "\n\n".join(parts[2:]),
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     where = parser.add_mutually_exclusive_group(required=True)
     where.add_argument("--pty", action="store_true", help="serve on a new pseudo-terminal")
     where.add_argument("--socket", type=int, metavar="PORT", help="serve socket://HOST:PORT (0: any free port)")

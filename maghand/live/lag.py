@@ -13,7 +13,6 @@ from collections import deque
 
 import numpy as np
 
-from maghand.classical.refined import smooth_poses
 
 
 def _pose(record: dict) -> np.ndarray:
@@ -63,6 +62,8 @@ class FixedLag:
         if not usable:
             return {**centre, "lag_frames": 0}
         poses = np.array([_pose(r) for r in buffer])
+        from maghand.classical.refined import smooth_poses  # imported when smoothing: the adapter starts light
+
         smoothed = smooth_poses(poses, self.lag)[self.lag]
         return {**centre, "lag_frames": self.lag,
                 "palm_position": [round(float(v), 6) for v in smoothed[:3]],

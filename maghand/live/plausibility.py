@@ -47,3 +47,13 @@ def finite_list(values: np.ndarray, decimals: int) -> list:
     """Values rounded for JSON, with None where a value is not finite (strict JSON has no NaN)."""
     rounded = np.round(np.asarray(values, dtype=float), decimals)
     return [float(v) if np.isfinite(v) else None for v in rounded]
+
+
+#: Default threshold on the frame's reduced chi-square (noise units) above which a frame reads "field
+#: distortion", for a calibrated unit (its profile corrects the frames) or the nominal simulated one: clean
+#: simulated sessions score 1.0 (median) and 1.5 at the 99th percentile (results/distortion/).
+DISTORTION_THRESHOLD = 3.0
+#: The default without a device profile: an uncalibrated unit's gain spread (+-3 % coils, +-10 % markers) alone
+#: scores about 6 (median) with a long tail (99th percentile 30-1000: the fits lose track more often), so only
+#: gross distortion (a plate close under the array, steel in the hand) is called distortion.
+UNCALIBRATED_THRESHOLD = 50.0

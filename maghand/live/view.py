@@ -47,7 +47,7 @@ def _view_loop(records, done) -> None:
         pass
 
 
-def run_with_view(args, run) -> int:
+def run_with_view(settings, run) -> int:
     """Run the adapter loop here and draw its latest pose in a viewer process; closing the window stops both."""
     context = mp.get_context("spawn")
     records = context.Queue(maxsize=1)
@@ -70,7 +70,7 @@ def run_with_view(args, run) -> int:
             pass
 
     try:
-        return run(args, on_pose, stop)
+        return run(settings, on_pose, stop)
     finally:
         done.set()
         viewer.join(timeout=5)

@@ -1,11 +1,11 @@
-"""The two-PC recorder of the paper: ``python -m maghand.record server|client|import``.
+"""The two-PC recorder of the paper: ``maghand record server|client|import``.
 
     # PC 1 (IM3D on a serial port, Motive streaming NatNet):
-    python -m maghand.record server --im3d /dev/ttyUSB0 --optitrack 127.0.0.1:1510 --bind 192.168.1.10 --token-file t
-    # PC 2 (Leap Motion attached):
-    python -m maghand.record client --server 192.168.1.10:9876 --token-file t --leap ultraleap --out data/rec/s1.h5
+    maghand record server --im3d /dev/ttyUSB0 --optitrack 127.0.0.1:1510 --bind 192.168.1.10 --token-file t
+    # PC 2 (Leap Motion attached; optionally any Lab Streaming Layer stream beside it):
+    maghand record client --server 192.168.1.10:9876 --token-file t --leap ultraleap --out data/rec/s1.h5 --lsl EMG
     # sessions recorded elsewhere:
-    python -m maghand.record import --im3d frames.bin --motive take.csv --leap leap.csv --out data/rec/s2.h5
+    maghand record import --im3d frames.bin --motive take.csv --leap leap.csv --out data/rec/s2.h5
 
 See docs/recorder.md; emulators for all three devices: python -m maghand.record.emulators.
 """
@@ -16,14 +16,13 @@ import argparse
 import sys
 
 from maghand import logs
-from maghand.record.server import SEND_TIMEOUT_S
-from maghand.forward.physics import MarkerSet
+from maghand.record.wire import SEND_TIMEOUT_S
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     from maghand.layout import CoilArray
 
-    parser = argparse.ArgumentParser(prog="python -m maghand.record", description=__doc__,
+    parser = argparse.ArgumentParser(prog=prog or "maghand record", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     logs.add_arguments(parser)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -44,8 +43,9 @@ def build_parser() -> argparse.ArgumentParser:
     server.add_argument("--natnet-multicast", default=None, metavar="GROUP",
                         help="join Motive's multicast stream (e.g. 239.255.42.99) instead of unicast")
     server.add_argument("--motive-up", choices=("y", "z"), default="y", help="Motive's up axis")
-    server.add_argument("--frequencies", type=float, nargs="+", default=list(MarkerSet().frequencies_hz),
-                        help="marker resonant frequencies, Hz (for raw ADC frames and the recording)")
+    server.add_argument("--frequencies", type=float, nargs="+", default=None,
+                        help="marker resonant frequencies, Hz (for raw ADC frames and the recording; default the "
+                             "paper's markers, maghand.forward.physics.MarkerSet)")
     server.add_argument("--coil-pitch", type=float, default=CoilArray().pitch, help="pickup-coil pitch, m")
     server.add_argument("--coil-radius", type=float, default=CoilArray().radius, help="pickup-coil radius, m")
     server.add_argument("--bind", default="127.0.0.1",
@@ -66,6 +66,11 @@ def build_parser() -> argparse.ArgumentParser:
     client.add_argument("--optitrack-gap", type=float, default=0.030,
                         help="widest OptiTrack bracket interpolated across, s (default 30 ms: 2 lost frames at 120 Hz)")
     client.add_argument("--leap-gap", type=float, default=0.030, help="widest Leap bracket interpolated across, s")
+    client.add_argument("--lsl", default=None, metavar="NAME",
+                        help="also record this Lab Streaming Layer stream (any numeric stream: another tracker, EMG, "
+                             "a glove), interpolated at the frames' times (extras lsl, lsl_valid, lsl_gap_s)")
+    client.add_argument("--lsl-gap", type=float, default=0.100,
+                        help="widest bracket of the LSL stream interpolated across, s (default 100 ms)")
     client.add_argument("--stale", type=float, default=0.25, help="a source silent this long (s) is missing")
     token_options(client)
 
@@ -81,19 +86,26 @@ def build_parser() -> argparse.ArgumentParser:
     imp.add_argument("--motive-offset", type=float, default=0.0,
                      help="s to add to Motive times to put them on the IM3D clock")
     imp.add_argument("--leap-offset", type=float, default=0.0, help="s to add to Leap times (IM3D clock)")
-    imp.add_argument("--frequencies", type=float, nargs="+", default=list(MarkerSet().frequencies_hz))
+    imp.add_argument("--frequencies", type=float, nargs="+", default=None,
+                     help="marker resonant frequencies, Hz (default the paper's markers)")
     imp.add_argument("--optitrack-gap", type=float, default=0.030)
     imp.add_argument("--leap-gap", type=float, default=0.030)
     return parser
 
 
-def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
-    logs.configure(args.verbose, args.quiet, {"server": "record server", "client": "record client"}.get(args.command))
-    if args.command == "server":
-        from maghand.record.server import main as server_main
+def main(argv=None, prog: str | None = None) -> int:
+    from maghand.config import settings_from
 
-        return server_main(args)
+    args = build_parser(prog).parse_args(argv)
+    logs.configure(args.verbose, args.quiet, {"server": "record server", "client": "record client"}.get(args.command))
+    if getattr(args, "frequencies", "") is None:  # the default, read from the physics only when a command runs
+        from maghand.forward.physics import MarkerSet
+
+        args.frequencies = list(MarkerSet().frequencies_hz)
+    if args.command == "server":
+        from maghand.record.server import ServerSettings, main as server_main
+
+        return server_main(settings_from(ServerSettings, args))
     from maghand.io.outputs import OutputError, check_output
 
     if args.command == "client":
@@ -102,9 +114,9 @@ def main(argv=None) -> int:
         except OutputError as err:
             print(f"error: {err}", file=sys.stderr)
             return 2
-        from maghand.record.client import main as client_main
+        from maghand.record.client import ClientSettings, main as client_main
 
-        return client_main(args)
+        return client_main(settings_from(ClientSettings, args))
     from maghand.io.recording import RecordingError
     from maghand.record.importers import import_session
 

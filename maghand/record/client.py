@@ -131,11 +131,49 @@ class ClientState:
     end_reason: str = ""
 
 
+@dataclass(frozen=True)
+class ClientSettings:
+    """Where the record client connects, what it reads beside the stream and where it writes
+    (``maghand record client``'s options).
+
+    Attributes:
+        out: the recording to write (.h5).
+        server: ``HOST:PORT`` of the record server.
+        leap: ``ultraleap`` (the Python bindings) or ``emulated:UDP_PORT``.
+        lsl: also record this Lab Streaming Layer stream (its name), aligned to the frames (None: none).
+        hand: ``right`` or ``left``.
+        optitrack_gap: widest OptiTrack bracket interpolated across, s.
+        leap_gap: widest Leap bracket interpolated across, s.
+        lsl_gap: widest bracket of the LSL stream interpolated across, s.
+        stale: a source silent this long is missing, s.
+        token: the server's shared secret.
+        token_file: where the token was read from.
+        status: a status line every this many seconds (0: off).
+        duration: stop after this many seconds (None: until the server ends).
+        clock_offset: added to this host's clock, s (testing two PCs on one).
+    """
+
+    out: str
+    server: str = "127.0.0.1:9876"
+    leap: str = "ultraleap"
+    lsl: str | None = None
+    hand: str = "right"
+    optitrack_gap: float = 0.030
+    leap_gap: float = 0.030
+    lsl_gap: float = 0.100
+    stale: float = 0.25
+    token: str | None = None
+    token_file: str | None = None
+    status: float = 1.0
+    duration: float | None = None
+    clock_offset: float = 0.0
+
+
 class RecordClient:
-    def __init__(self, args):
-        self.args = args
-        self.clock = HostClock(args.clock_offset)
-        self.hand = HandModel(args.hand)
+    def __init__(self, settings: ClientSettings):
+        self.settings = settings
+        self.clock = HostClock(settings.clock_offset)
+        self.hand = HandModel(settings.hand)
         self.offset = RoundTripOffset()
         self.state = ClientState()
         self.optitrack = SampleBuffer(7)
@@ -152,11 +190,11 @@ class RecordClient:
 
     # -- network ------------------------------------------------------------------------------------------------
     def connect(self) -> dict:
-        host, _, port = self.args.server.rpartition(":")
+        host, _, port = self.settings.server.rpartition(":")
         sock = socket.create_connection((host or "127.0.0.1", int(port)), timeout=10.0)
         sock.settimeout(None)
         self.conn = wire.Connection(sock)
-        self.conn.send({"type": "hello", "version": wire.VERSION, "token": self.args.token})
+        self.conn.send({"type": "hello", "version": wire.VERSION, "token": self.settings.token})
         reply = self.conn.receive()
         if reply is None or reply.get("type") == "refused":
             reason = "connection closed" if reply is None else reply.get("reason", "?")
@@ -230,7 +268,7 @@ class RecordClient:
         with self.state.frames_lock:
             frames = self.state.frames
             k = 0
-            while k < len(frames) and (final or frames[k][0] < horizon or frames[k][0] < now - self.args.stale):
+            while k < len(frames) and (final or frames[k][0] < horizon or frames[k][0] < now - self.settings.stale):
                 k += 1
             ready, self.state.frames = frames[:k], frames[k:]
         return ready
@@ -240,7 +278,7 @@ class RecordClient:
             return
         times = np.array([f[0] for f in frames])
         pose, valid, opti, leap = merge_pose(times, self.optitrack.snapshot(), self.leap.snapshot(self.offset.offset_s),
-                                             self.args.optitrack_gap, self.args.leap_gap)
+                                             self.settings.optitrack_gap, self.settings.leap_gap)
         if self.first_time is None:
             self.first_time = times[0]
         for k, (t, seq, device_t, volts) in enumerate(frames):
@@ -277,28 +315,28 @@ class RecordClient:
             log.error(f"{err}")
             return 3
         except OSError as err:  # refused, unreachable, timed out: a message, not a traceback
-            log.error(f"cannot reach the record server at {self.args.server}: {err.strerror or err}")
+            log.error(f"cannot reach the record server at {self.settings.server}: {err.strerror or err}")
             leap_source.close()
             return 2
         freqs = session["marker_frequencies_hz"]
         attrs = {"marker_frequencies_hz": freqs, "coil_pitch_m": session["coil_pitch_m"],
-                 "coil_radius_m": session["coil_radius_m"], "source": "maghand.record", "hand": self.args.hand,
-                 "recorder": {"server": session, "leap": self.args.leap, "optitrack_gap_s": self.args.optitrack_gap,
-                              "leap_gap_s": self.args.leap_gap}}
-        self.writer = StreamingRecordingWriter(self.args.out, len(freqs), attrs, extra=EXTRAS)
+                 "coil_radius_m": session["coil_radius_m"], "source": "maghand.record", "hand": self.settings.hand,
+                 "recorder": {"server": session, "leap": self.settings.leap, "optitrack_gap_s": self.settings.optitrack_gap,
+                              "leap_gap_s": self.settings.leap_gap}}
+        self.writer = StreamingRecordingWriter(self.settings.out, len(freqs), attrs, extra=EXTRAS)
         threads = [threading.Thread(target=self.receive_loop, args=(len(freqs),), daemon=True),
                    threading.Thread(target=self.ping_loop, daemon=True),
                    threading.Thread(target=self.leap_loop, args=(leap_source,), daemon=True)]
         for t in threads:
             t.start()
-        log.info(f"recording to {self.args.out}")
-        deadline = time.monotonic() + self.args.duration if self.args.duration else None
+        log.info(f"recording to {self.settings.out}")
+        deadline = time.monotonic() + self.settings.duration if self.settings.duration else None
         counts = {"im3d": 0, "optitrack": 0, "leap": 0}
         last_status = time.monotonic()
         while not self.stop.is_set() and not self.state.ended:
             self.write(self.ready_frames(final=False))
             self.writer.flush_if_due()
-            if self.args.status and time.monotonic() - last_status >= self.args.status:
+            if self.settings.status and time.monotonic() - last_status >= self.settings.status:
                 now = time.monotonic()
                 totals = {"im3d": self.state.received_frames, "optitrack": self.optitrack.received,
                           "leap": self.leap.received}
@@ -308,7 +346,7 @@ class RecordClient:
             if deadline is not None and time.monotonic() > deadline:
                 break
             time.sleep(0.02)
-        time.sleep(2 * self.args.stale if self.state.ended else 0.0)  # the last samples of Leap
+        time.sleep(2 * self.settings.stale if self.state.ended else 0.0)  # the last samples of Leap
         self.stop.set()
         self.write(self.ready_frames(final=True))
         self.clock_uncertainty.add("host_offset", self.offset.uncertainty_s if self.offset.ready else None)
@@ -323,18 +361,19 @@ class RecordClient:
         leap_source.close()
         return 0
 
-def main(args) -> int:
+def main(settings: ClientSettings) -> int:
     import os
+    from dataclasses import replace
 
     from maghand.record.leap import open_leap
     from maghand.record.server import resolve_token
 
-    args.token, generated = resolve_token(args.token, args.token_file, os.environ)
+    token, generated = resolve_token(settings.token, settings.token_file, os.environ)
     if generated:
         print("record client: no token given (--token, --token-file or $MAGHAND_RECORD_TOKEN)", file=sys.stderr)
         return 2
-    client = RecordClient(args)
-    leap_source = open_leap(args.leap, client.hand, clock=client.clock.now)
+    client = RecordClient(replace(settings, token=token))
+    leap_source = open_leap(settings.leap, client.hand, clock=client.clock.now)
     signal.signal(signal.SIGTERM, lambda *_: client.stop.set())
     signal.signal(signal.SIGINT, lambda *_: client.stop.set())
     return client.run(leap_source)

@@ -32,7 +32,7 @@ import select
 import socket
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -86,7 +86,68 @@ def write_log(path, schedule: Schedule, valid: np.ndarray, sent: np.ndarray, **e
         np.savez(path, session_t=schedule.session_t, device_t=schedule.device_t, valid=valid, sent=sent, **extra)
 
 
-def run_im3d(args, world: World, rng: np.random.Generator) -> int:
+@dataclass(frozen=True)
+class EmulatorSettings:
+    """One emulated device of the recorder's rig (``python -m maghand.record.emulators DEVICE``'s options).
+
+    Attributes:
+        device: ``im3d``, ``optitrack`` or ``leap``.
+        session: simulated motion protocol, ``paper`` or ``free``.
+        duration: session length, s.
+        seed: motion seed (the same for all three emulators of one rig).
+        hand: ``right`` or ``left``.
+        start_at: session start on this host's monotonic clock, s (None: one second from now).
+        rate: samples per second, 1/s.
+        clock_offset: the device clock's offset, s.
+        drift_ppm: the device clock's rate error, parts per million.
+        fault_seed: seed of noise, jitter, loss and dropouts.
+        host: interface (im3d) or destination (leap), localhost by default.
+        log: write the per-sample truth of what was sent to this .npz (None: no log).
+        pty: im3d: serve a pseudo-terminal.
+        socket: im3d: serve ``socket://HOST:PORT`` (0: any free port).
+        frame_type: im3d: ``demodulated`` or ``raw``.
+        loss: fraction of frames lost on the link.
+        jitter_ms: mean extra latency, ms (exponential).
+        dropout: fraction of frames lost to occlusion.
+        dropout_frames: mean occlusion burst, frames.
+        position_noise: palm position noise, m.
+        rotation_noise: palm rotation noise, degrees.
+        finger_noise: finger angle noise, degrees.
+        port: optitrack: NatNet command port (0: any free).
+        up: optitrack: Motive's up axis.
+        to: leap: UDP port of the recorder client's Leap source.
+        format: leap: ``unity`` or ``leapc`` packets.
+    """
+
+    device: str
+    session: str = "paper"
+    duration: float = 20.0
+    seed: int = 0
+    hand: str = "right"
+    start_at: float | None = None
+    rate: float = 60.0
+    clock_offset: float = 0.0
+    drift_ppm: float = 0.0
+    fault_seed: int = 1
+    host: str = "127.0.0.1"
+    log: str | None = None
+    pty: bool = False
+    socket: int | None = None
+    frame_type: str = "demodulated"
+    loss: float = 0.0
+    jitter_ms: float = 2.0
+    dropout: float = 0.03
+    dropout_frames: float = 6.0
+    position_noise: float = 0.0
+    rotation_noise: float = 0.0
+    finger_noise: float = 0.0
+    port: int = 1510
+    up: str = "y"
+    to: int | None = None
+    format: str = "unity"
+
+
+def run_im3d(args: EmulatorSettings, world: World, rng: np.random.Generator) -> int:
     from maghand.io import protocol
     from maghand.live import emulator
     from maghand.sim.simulator import Simulator
@@ -129,7 +190,7 @@ def optical_stream(args, world: World, rng: np.random.Generator):
     return schedule, truth, observed, valid, rng.random(valid.size) < args.loss
 
 
-def run_optitrack(args, world: World, rng: np.random.Generator) -> int:
+def run_optitrack(args: EmulatorSettings, world: World, rng: np.random.Generator) -> int:
     from maghand.record import optitrack
 
     schedule, truth, observed, valid, lost = optical_stream(args, world, rng)
@@ -168,7 +229,7 @@ def run_optitrack(args, world: World, rng: np.random.Generator) -> int:
     return 0
 
 
-def run_leap(args, world: World, rng: np.random.Generator) -> int:
+def run_leap(args: EmulatorSettings, world: World, rng: np.random.Generator) -> int:
     from maghand.record import leap
 
     schedule, truth, observed, valid, lost = optical_stream(args, world, rng)
@@ -239,11 +300,14 @@ def main(argv=None) -> int:
     logs.configure(args.verbose, args.quiet, None)
     if args.clock_offset < 0:
         parser.error("--clock-offset must be >= 0 s: device clocks count up from a non-negative value")
-    if args.start_at is None:
-        args.start_at = time.monotonic() + 1.0
-    world = World(args.session, args.duration, args.seed, args.hand)
+    from maghand.config import settings_from
+
+    settings = settings_from(EmulatorSettings, args)
+    if settings.start_at is None:
+        settings = replace(settings, start_at=time.monotonic() + 1.0)
+    world = World(settings.session, settings.duration, settings.seed, settings.hand)
     rng = np.random.default_rng(args.fault_seed)
-    return {"im3d": run_im3d, "optitrack": run_optitrack, "leap": run_leap}[args.device](args, world, rng)
+    return {"im3d": run_im3d, "optitrack": run_optitrack, "leap": run_leap}[settings.device](settings, world, rng)
 
 
 if __name__ == "__main__":

@@ -20,10 +20,14 @@ import secrets
 import socket
 import threading
 import time
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from maghand.forward.physics import MarkerSet
+from maghand.layout import CoilArray
 from maghand.record import wire
+from maghand.record.wire import SEND_TIMEOUT_S
 from maghand.record.clock import HostClock, StreamClock
 
 log = logging.getLogger(__name__)
@@ -33,8 +37,6 @@ HELLO_DEADLINE_S = 5.0
 #: Connections waiting to authenticate at once; a newer one evicts the oldest (a flood of idle connections
 #: cannot exhaust the server's descriptors, and an honest client, whose hello takes milliseconds, still gets in).
 MAX_PENDING = 32
-#: A client that has not taken a message for this long is disconnected, s (a stalled reader must not hold the seat).
-SEND_TIMEOUT_S = 10.0
 
 
 class Outbox:
@@ -82,14 +84,59 @@ class RateMeter:
         return rate
 
 
+@dataclass(frozen=True)
+class ServerSettings:
+    """What the record server reads and where it listens (``maghand record server``'s options).
+
+    Attributes:
+        im3d: serial port or pyserial URL of the IM3D tracker.
+        optitrack: Motive's NatNet ``HOST:COMMAND_PORT``.
+        rigid_body: Motive rigid-body id of the palm.
+        natnet_local: this PC's address on Motive's network.
+        natnet_multicast: Motive's multicast group to join (None: unicast).
+        motive_up: Motive's up axis, ``y`` or ``z``.
+        frequencies: marker resonant frequencies, Hz.
+        coil_pitch: pickup-coil pitch, m.
+        coil_radius: pickup-coil radius, m.
+        bind: interface to listen on (localhost by default).
+        port: TCP port (0: any free).
+        backlog: seconds of samples kept while no client is connected, s.
+        send_timeout: a client taking no data this long is dropped, s.
+        token: the shared secret a client must present.
+        token_file: where the token was read from (None: given or generated).
+        status: a status line every this many seconds (0: off).
+        duration: stop after this many seconds (None: until stopped).
+        clock_offset: added to this host's clock, s (testing two PCs on one).
+    """
+
+    im3d: str
+    optitrack: str = "127.0.0.1:1510"
+    rigid_body: int = 1
+    natnet_local: str = "127.0.0.1"
+    natnet_multicast: str | None = None
+    motive_up: str = "y"
+    frequencies: tuple[float, ...] = field(default_factory=lambda: tuple(MarkerSet().frequencies_hz))
+    coil_pitch: float = field(default_factory=lambda: CoilArray().pitch)
+    coil_radius: float = field(default_factory=lambda: CoilArray().radius)
+    bind: str = "127.0.0.1"
+    port: int = 9876
+    backlog: float = 60.0
+    send_timeout: float = SEND_TIMEOUT_S
+    token: str | None = None
+    token_file: str | None = None
+    status: float = 1.0
+    duration: float | None = None
+    clock_offset: float = 0.0
+
+
 class RecordServer:
     """Source threads feed the outbox; one authenticated client at a time drains it."""
 
-    def __init__(self, args):
-        self.args = args
-        self.clock = HostClock(args.clock_offset)
+    def __init__(self, settings: "ServerSettings"):
+        self.settings = settings
+        self.clock = HostClock(settings.clock_offset)
         self.stop = threading.Event()
-        self.outbox = Outbox(int(args.backlog * 400))  # ~60 IM3D + 120 OptiTrack messages/s, with margin
+        self.outbox = Outbox(int(settings.backlog * 400))  # ~60 IM3D + 120 OptiTrack messages/s, with margin
         self.meters = {"im3d": RateMeter(), "optitrack": RateMeter()}
         self.counters = {"refused": 0, "clients": 0, "optitrack_invalid": 0, "refused_busy": 0, "accept_errors": 0,
                          "hello_failures": 0, "im3d_errors": 0}
@@ -100,15 +147,15 @@ class RecordServer:
         self._pending_lock = threading.Lock()
         self.im3d = None
         self.optitrack = None
-        self.session = {"server_version": wire.VERSION, "im3d": args.im3d, "optitrack": args.optitrack,
-                        "marker_frequencies_hz": list(args.frequencies), "coil_pitch_m": args.coil_pitch,
-                        "coil_radius_m": args.coil_radius}
+        self.session = {"server_version": wire.VERSION, "im3d": settings.im3d, "optitrack": settings.optitrack,
+                        "marker_frequencies_hz": list(settings.frequencies), "coil_pitch_m": settings.coil_pitch,
+                        "coil_radius_m": settings.coil_radius}
 
     # -- sources ---------------------------------------------------------------------------------------------
     def read_im3d(self) -> None:
         from maghand.record.im3d import IM3DSource
 
-        self.im3d = IM3DSource(self.args.im3d, self.args.frequencies, clock=self.clock.now)
+        self.im3d = IM3DSource(self.settings.im3d, self.settings.frequencies, clock=self.clock.now)
         stream = StreamClock()
         if not self.im3d.open(self.stop.is_set):
             return
@@ -133,12 +180,12 @@ class RecordServer:
     def read_optitrack(self) -> None:
         from maghand.record.optitrack import MotiveFrame, NatNetSource
 
-        host, _, port = self.args.optitrack.rpartition(":")
+        host, _, port = self.settings.optitrack.rpartition(":")
         while not self.stop.is_set():
             try:
-                self.optitrack = NatNetSource(host or "127.0.0.1", self.args.rigid_body, MotiveFrame(self.args.motive_up),
-                                              command_port=int(port), local=self.args.natnet_local, timeout_s=1.0,
-                                              multicast=self.args.natnet_multicast, clock=self.clock.now)
+                self.optitrack = NatNetSource(host or "127.0.0.1", self.settings.rigid_body, MotiveFrame(self.settings.motive_up),
+                                              command_port=int(port), local=self.settings.natnet_local, timeout_s=1.0,
+                                              multicast=self.settings.natnet_multicast, clock=self.clock.now)
                 break
             except ConnectionError as err:
                 log.info(f"OptiTrack not answering ({err}); retrying")
@@ -174,7 +221,7 @@ class RecordServer:
                 self._pending.pop(sock, None)
         if hello is None:
             return
-        if hello.get("type") != "hello" or not wire.token_matches(hello.get("token"), self.args.token):
+        if hello.get("type") != "hello" or not wire.token_matches(hello.get("token"), self.settings.token):
             self.counters["refused"] += 1
             log.info(f"refused {peer[0]}:{peer[1]}: bad token")
             self._refuse(conn, "bad token")
@@ -188,7 +235,7 @@ class RecordServer:
         if busy:
             self._refuse(conn, "another client is connected")
             return
-        sock.settimeout(self.args.send_timeout)
+        sock.settimeout(self.settings.send_timeout)
         try:
             conn.send({"type": "welcome", "session": self.session})
         except OSError:
@@ -286,15 +333,15 @@ class RecordServer:
                 f"client {'yes' if self.client else 'no'} refused {self.counters['refused']}")
 
     def run(self) -> int:
-        listener = socket.create_server((self.args.bind, self.args.port))
+        listener = socket.create_server((self.settings.bind, self.settings.port))
         listener.settimeout(0.2)
-        log.info(f"listening on {self.args.bind}:{listener.getsockname()[1]}")
+        log.info(f"listening on {self.settings.bind}:{listener.getsockname()[1]}")
         print(f"port: {listener.getsockname()[1]}", flush=True)
         threads = [threading.Thread(target=f, daemon=True, name=f.__name__)
                    for f in (self.read_im3d, self.read_optitrack, self.send_loop)]
         for t in threads:
             t.start()
-        deadline = time.monotonic() + self.args.duration if self.args.duration else None
+        deadline = time.monotonic() + self.settings.duration if self.settings.duration else None
         last_status = time.monotonic()
         try:
             while not self.stop.is_set():
@@ -311,7 +358,7 @@ class RecordServer:
                 self._admit(sock)
                 if sock is not None:
                     threading.Thread(target=self.serve_client, args=(sock, peer), daemon=True).start()
-                if self.args.status and time.monotonic() - last_status >= self.args.status:
+                if self.settings.status and time.monotonic() - last_status >= self.settings.status:
                     log.info(f"{self.status()}")
                     last_status = time.monotonic()
                 if deadline is not None and time.monotonic() > deadline:
@@ -358,13 +405,14 @@ def resolve_token(token: str | None, token_file: str | None, env: dict) -> tuple
     return secrets.token_urlsafe(16), True
 
 
-def main(args) -> int:
+def main(settings: ServerSettings) -> int:
     import os
     import signal
 
-    args.token, generated = resolve_token(args.token, args.token_file, os.environ)
+    token, generated = resolve_token(settings.token, settings.token_file, os.environ)
+    settings = replace(settings, token=token)
     if generated:
-        log.info(f"token {args.token} (give it to the client with --token)")
-    server = RecordServer(args)
+        log.info(f"token {token} (give it to the client with --token)")
+    server = RecordServer(settings)
     signal.signal(signal.SIGTERM, lambda *_: server.stop.set())
     return server.run()

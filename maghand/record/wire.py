@@ -22,6 +22,9 @@ import threading
 
 import numpy as np
 
+#: A client that has not taken a message for this long is disconnected, s (a stalled reader must not hold the seat).
+SEND_TIMEOUT_S = 10.0
+
 VERSION = 1
 MAX_MESSAGE = 1 << 20
 _LENGTH = struct.Struct("<I")

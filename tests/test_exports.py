@@ -1,0 +1,189 @@
+"""maghand export: BVH, CSV and C3D read back by readers not written here and checked against HandModel.forward.
+
+The BVH goes through the ``bvh`` package's parser and a forward kinematics written in this test from the BVH
+definition (world = parent · T(OFFSET) · Rz · Rx · Ry, elementary matrices by hand); the C3D through ezc3d; the
+CSV through pandas. Joint positions must equal the hand model's to 0.01 mm.
+"""
+
+import subprocess
+import sys
+
+import numpy as np
+import pandas as pd
+import pytest
+from scipy.spatial.transform import Rotation
+
+from maghand.forward.hand import HandModel
+from maghand.io.recording import Recording, save
+from maghand.pose import FINGERS, JOINT_POINT_NAMES, MARKER_NAMES
+from tests.conftest import ROOT
+
+TOLERANCE_MM = 0.01
+
+
+def random_poses(n: int, hand: HandModel, seed: int) -> np.ndarray:
+    """Poses over the whole joint range and any palm orientation, 5-25 cm above the array."""
+    rng = np.random.default_rng(seed)
+    limits = hand.joint_limits_deg
+    poses = np.empty((n, 32))
+    poses[:, :3] = rng.uniform([-0.15, -0.15, 0.05], [0.15, 0.15, 0.25], (n, 3))
+    poses[:, 3:7] = Rotation.random(n, random_state=seed).as_quat()
+    poses[:, 7:] = rng.uniform(limits[:, 0], limits[:, 1], (n, 25))
+    return poses
+
+
+def write_recording(path, poses, valid, side="right", rate_hz=120.0, extras=None):
+    n = len(poses)
+    rec = Recording(np.arange(n) / rate_hz, np.zeros((n, 7, 32), np.float32), np.where(valid[:, None], poses, np.nan),
+                    valid, attrs={"hand": side, "marker_frequencies_hz": [1.0] * 7, "coil_pitch_m": 0.04, "coil_radius_m": 0.015,
+                           "source": "tests"}, extras=extras or {})
+    save(rec, path)
+    return path
+
+
+def export(*args):
+    return subprocess.run([sys.executable, "-m", "maghand.cli", "export", *map(str, args)], cwd=ROOT,
+                          capture_output=True, text=True, timeout=120)
+
+
+def elementary(axis: str, degrees: np.ndarray) -> np.ndarray:
+    """Rotation matrices (N, 3, 3) about one axis, written out (not scipy's Euler code)."""
+    a = np.radians(degrees)
+    c, s, one, zero = np.cos(a), np.sin(a), np.ones_like(a), np.zeros_like(a)
+    rows = {"x": [[one, zero, zero], [zero, c, -s], [zero, s, c]],
+            "y": [[c, zero, s], [zero, one, zero], [-s, zero, c]],
+            "z": [[c, -s, zero], [s, c, zero], [zero, zero, one]]}[axis]
+    return np.moveaxis(np.array(rows), (0, 1), (-2, -1))
+
+
+def bvh_joint_positions_cm(path) -> dict[str, np.ndarray]:
+    """World positions (N, 3) cm of every joint and end site of a BVH file: the bvh package parses, this test
+    does the kinematics."""
+    from bvh import Bvh
+
+    mocap = Bvh(path.read_text())
+    n = mocap.nframes
+    world = {}
+
+    def local_rotation(name):
+        channels = mocap.joint_channels(name)
+        out = np.broadcast_to(np.eye(3), (n, 3, 3))
+        values = np.array(mocap.frames_joint_channels(name, channels), dtype=float)
+        for k, channel in enumerate(channels):
+            if channel.endswith("rotation"):
+                out = out @ elementary(channel[0].lower(), values[:, k])
+        position = np.zeros((n, 3))
+        for k, channel in enumerate(channels):
+            if channel.endswith("position"):
+                position[:, "XYZ".index(channel[0])] = values[:, k]
+        return out, position
+
+    for name in mocap.get_joints_names():
+        joint = mocap.get_joint(name)
+        offset = np.array(mocap.joint_offset(name), dtype=float)
+        rotation, position = local_rotation(name)
+        parent = mocap.joint_parent(name)
+        if parent is None:
+            world[name] = (rotation, position + offset)
+        else:
+            parent_rotation, parent_position = world[parent.name]
+            world[name] = (parent_rotation @ rotation, parent_position + parent_rotation @ offset)
+        for child in joint.filter("End"):  # the End Site: a fixed offset in this joint's frame
+            end_offset = np.array([float(v) for v in child["OFFSET"]])
+            world[name + "_end"] = (world[name][0], world[name][1] + world[name][0] @ end_offset)
+    return {name: position for name, (_, position) in world.items()}
+
+
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_bvh_joints_through_an_independent_parser_equal_the_hand_model(tmp_path, side):
+    hand = HandModel(side)
+    poses = random_poses(40, hand, seed=3 if side == "right" else 4)
+    valid = np.ones(40, bool)
+    valid[[7, 8]] = False  # BVH has no gap: these frames hold frame 6's pose
+    source = write_recording(tmp_path / "in.h5", poses, valid, side)
+    result = export(source, "--bvh", tmp_path / "hand.bvh")
+    assert result.returncode == 0, result.stderr
+    joints = bvh_joint_positions_cm(tmp_path / "hand.bvh")
+    expected = hand.forward(np.where(valid[:, None], poses, poses[6]))["joints"] * 1e3  # (N, 5, 4, 3) mm
+    np.testing.assert_allclose(joints["palm"] * 10, np.where(valid[:, None], poses, poses[6])[:, :3] * 1e3,
+                               atol=TOLERANCE_MM)
+    for f, finger in enumerate(FINGERS):
+        for k, name in enumerate((f"{finger}_proximal", f"{finger}_intermediate", f"{finger}_distal",
+                                  f"{finger}_distal_end")):
+            np.testing.assert_allclose(joints[name] * 10, expected[:, f, k], atol=TOLERANCE_MM, err_msg=name)
+
+
+def test_bvh_frame_time_is_the_recordings(tmp_path):
+    from bvh import Bvh
+
+    hand = HandModel("right")
+    source = write_recording(tmp_path / "in.h5", random_poses(10, hand, 1), np.ones(10, bool), rate_hz=240.0)
+    assert export(source, "--bvh", tmp_path / "h.bvh").returncode == 0
+    mocap = Bvh((tmp_path / "h.bvh").read_text())
+    assert mocap.nframes == 10 and abs(mocap.frame_time - 1 / 240) < 1e-8
+
+
+def test_c3d_points_read_by_ezc3d_equal_the_hand_model_and_mark_gaps(tmp_path):
+    import ezc3d
+
+    hand = HandModel("left")
+    poses = random_poses(30, hand, seed=5)
+    valid = np.ones(30, bool)
+    valid[12] = False
+    source = write_recording(tmp_path / "in.h5", poses, valid, "left", rate_hz=120.0)
+    assert export(source, "--c3d", tmp_path / "hand.c3d").returncode == 0
+    c3d = ezc3d.c3d(str(tmp_path / "hand.c3d"))
+    labels = c3d["parameters"]["POINT"]["LABELS"]["value"]
+    assert labels == list(MARKER_NAMES) + ["palm"] + list(JOINT_POINT_NAMES)
+    assert c3d["parameters"]["POINT"]["UNITS"]["value"] == ["mm"]
+    assert c3d["parameters"]["POINT"]["RATE"]["value"][0] == pytest.approx(120.0)
+    assert c3d["parameters"]["MAGHAND"]["HAND"]["value"] == ["left"]
+    points = np.transpose(c3d["data"]["points"][:3], (2, 1, 0))  # (N, P, 3) mm
+    out = hand.forward(poses)
+    ok = np.flatnonzero(valid)
+    np.testing.assert_allclose(points[ok, :7], out["marker_positions"][ok] * 1e3, atol=TOLERANCE_MM)
+    np.testing.assert_allclose(points[ok, 7], poses[ok, :3] * 1e3, atol=TOLERANCE_MM)
+    np.testing.assert_allclose(points[ok, 8:], out["joints"][ok].reshape(len(ok), 20, 3) * 1e3, atol=TOLERANCE_MM)
+    assert np.all(np.isnan(points[12]))  # an invalid frame is a gap, not a made-up hand
+
+
+def test_csv_columns_carry_units_and_gaps_stay_empty(tmp_path):
+    hand = HandModel("right")
+    poses = random_poses(20, hand, seed=6)
+    valid = np.ones(20, bool)
+    valid[3] = False
+    source = write_recording(tmp_path / "in.h5", poses, valid)
+    assert export(source, "--csv", tmp_path / "hand.csv").returncode == 0
+    table = pd.read_csv(tmp_path / "hand.csv")
+    assert list(table.columns[:5]) == ["time_s", "valid", "palm_x_m", "palm_y_m", "palm_z_m"]
+    assert table.columns[9] == "thumb_proximal_flexion_deg" and len(table.columns) == 34
+    np.testing.assert_allclose(table.iloc[[0, 1, 2, 4], 2:].to_numpy(), poses[[0, 1, 2, 4]], rtol=1e-8, atol=1e-12)
+    assert table["valid"].tolist()[2:5] == [1, 0, 1] and table.iloc[3, 2:].isna().all()
+
+
+def test_estimate_source_exports_the_adapters_estimate(tmp_path):
+    hand = HandModel("right")
+    poses = random_poses(10, hand, seed=7)
+    estimate = poses + 0.001
+    source = write_recording(tmp_path / "in.h5", poses, np.ones(10, bool), extras={"estimate": estimate})
+    assert export(source, "--source", "estimate", "--csv", tmp_path / "e.csv").returncode == 0
+    np.testing.assert_allclose(pd.read_csv(tmp_path / "e.csv").iloc[:, 2:].to_numpy(), estimate, atol=1e-9)
+    plain = write_recording(tmp_path / "plain.h5", poses, np.ones(10, bool))
+    result = export(plain, "--source", "estimate", "--csv", tmp_path / "x.csv")
+    assert result.returncode == 2 and "extras/estimate" in result.stderr and not (tmp_path / "x.csv").exists()
+
+
+def test_export_writes_over_nothing_it_was_not_told_to(tmp_path):
+    hand = HandModel("right")
+    source = write_recording(tmp_path / "in.h5", random_poses(5, hand, 8), np.ones(5, bool))
+    before = source.read_bytes()
+    result = export(source, "--bvh", source)
+    assert result.returncode == 2 and "is the input" in result.stderr and source.read_bytes() == before
+    existing = tmp_path / "old.csv"
+    existing.write_text("keep me")
+    result = export(source, "--csv", existing)
+    assert result.returncode == 2 and "--overwrite" in result.stderr and existing.read_text() == "keep me"
+    assert export(source, "--csv", existing, "--overwrite").returncode == 0 and existing.read_text() != "keep me"
+    result = export(tmp_path / "missing.h5", "--csv", tmp_path / "m.csv")
+    assert result.returncode == 2 and "missing.h5" in result.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["in.h5", "old.csv"]  # no temporary file left
