@@ -7,16 +7,13 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _common import median_time  # noqa: E402
+from _common import median_time
 
-from maghand.classical.ik import DirectFit, HandIK  # noqa: E402
-from maghand.classical.inverse import MarkerInverse  # noqa: E402
-from maghand.sim.simulator import Simulator  # noqa: E402
+from maghand.classical.ik import DirectFit, HandIK
+from maghand.classical.inverse import MarkerInverse
+from maghand.sim.simulator import Simulator
 
 
 def main(argv=None) -> int:

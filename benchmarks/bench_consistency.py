@@ -13,16 +13,14 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from maghand.live.consistency import DISTORTION_THRESHOLD, FieldConsistency  # noqa: E402
-from maghand.logs import cpu_model  # noqa: E402
-from maghand.sim.objects import Plate, Sphere  # noqa: E402
-from maghand.sim.simulator import Simulator, SimulatorConfig  # noqa: E402
+from maghand.live.consistency import DISTORTION_THRESHOLD, FieldConsistency
+from maghand.logs import cpu_model
+from maghand.sim.objects import Plate, Sphere
+from maghand.sim.simulator import Simulator, SimulatorConfig
 
 CASES = {
     "clean, paper motion": ("paper", ()),

@@ -18,11 +18,9 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import numpy as np  # noqa: E402
-from _common import matmul_peak_gflops, median_time  # noqa: E402
+import numpy as np
+from _common import matmul_peak_gflops, median_time
 
 
 def meta_shape(run: Path) -> tuple:

@@ -24,10 +24,9 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import cpu_model, process_cpu_s, start_emulator_and_adapter  # benchmarks/ is the script's folder
 
-from _common import cpu_model, process_cpu_s, start_emulator_and_adapter  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def one_run(model: Path, rate: int, frame_type: str, seconds: float, runtime: str, estimator: str = "refined") -> dict:

@@ -25,9 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from maghand.record.rig import Rig, score  # noqa: E402
+from maghand.record.rig import Rig, score
 
 
 def cpu_seconds(proc) -> float:

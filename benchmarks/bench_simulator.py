@@ -12,15 +12,13 @@ import sys
 import tempfile
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _common import cpu_model, median_time  # noqa: E402
+from _common import cpu_model, median_time
 
-from maghand.config import load_config  # noqa: E402
-from maghand.sim.sessions import simulate_paper_sessions  # noqa: E402
-from maghand.forward import physics  # noqa: E402
-from maghand.sim.simulator import Simulator  # noqa: E402
+from maghand.config import load_config
+from maghand.sim.sessions import simulate_paper_sessions
+from maghand.forward import physics
+from maghand.sim.simulator import Simulator
 
 
 def main(argv=None) -> int:

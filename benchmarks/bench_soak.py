@@ -33,11 +33,9 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import cpu_model, process_cpu_s, start_emulator_and_adapter  # benchmarks/ is the script's folder
 
-from _common import cpu_model, process_cpu_s, start_emulator_and_adapter  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 FAULTS = ["--bit-flip", "2e-6", "--drop-byte", "2e-6", "--garbage", "0.002", "--truncate", "0.002", "--lose", "0.002",
           "--stall", "0.0005", "--stall-s", "0.2"]

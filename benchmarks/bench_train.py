@@ -15,15 +15,12 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import numpy as np  # noqa: E402
-from _common import matmul_peak_gflops, median_time  # noqa: E402
+import numpy as np
+from _common import matmul_peak_gflops, median_time
 
-from maghand.config import load_config  # noqa: E402
+from maghand.config import load_config
 
 TRAIN_WINDOWS, TEST_WINDOWS = 4608, 512  # the paper protocol's split of 5120 frames
 

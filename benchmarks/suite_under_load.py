@@ -1,8 +1,10 @@
 """The whole test suite with busy processes beside it: a good change must not be rejected by a busy machine.
 
-    python benchmarks/suite_under_load.py                 # three runs beside two busy processes
-    python benchmarks/suite_under_load.py --runs 1 --busy 3 -- -x tests/test_live_e2e.py
+    python -m benchmarks.suite_under_load                 # three runs beside two busy processes
+    python -m benchmarks.suite_under_load --runs 1 --busy 3 -- -x tests/test_live_e2e.py
 
+Run it with ``-m`` from the repository root: its busy processes are the tests' own (tests/load.py), which the
+installed package does not hold.
 Each run starts ``--busy`` processes that spin on the CPU for the whole run (tests/load.py), runs
 ``python -m pytest -q`` (plus anything after ``--``) and prints its exit status, the pass/fail line and its wall
 time. A benchmark, not part of CI; the timing is reported, never judged.
@@ -16,10 +18,9 @@ import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))  # tests.load is not part of the installed package
+from tests.load import busy_processes
 
-from tests.load import busy_processes  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def main(argv=None) -> int:

@@ -21,11 +21,10 @@ import time
 from pathlib import Path
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from maghand import logs  # noqa: E402
-from maghand.config import load_config  # noqa: E402
-from maghand.io.outputs import write_text_atomically  # noqa: E402
+from maghand import logs
+from maghand.config import load_config
+from maghand.io.outputs import write_text_atomically
 
 CANDIDATES = {
     "paper": {"architecture": "paper"},

@@ -25,12 +25,11 @@ import sys
 from pathlib import Path
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from maghand import logs  # noqa: E402
-from maghand.io.outputs import write_text_atomically  # noqa: E402
+from maghand import logs
+from maghand.io.outputs import write_text_atomically
 
 log = logging.getLogger("maghand.calibration_study")
 

@@ -24,23 +24,22 @@ import time
 from pathlib import Path
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import logging  # noqa: E402
+import logging
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from maghand import logs  # noqa: E402
-from maghand.classical.crlb import (bounded_covariance, hand_fishers, marker_bound_map,  # noqa: E402
+from maghand import logs
+from maghand.classical.crlb import (bounded_covariance, hand_fishers, marker_bound_map,
                                    paper_metric_bounds, trace_bounds, window_covariances)
-from maghand.classical.ik import DirectFit, HandIK  # noqa: E402
-from maghand.classical.inverse import MarkerInverse  # noqa: E402
-from maghand.config import load_config  # noqa: E402
-from maghand.metrics import per_frame_errors  # noqa: E402
-from maghand.net.evaluation import predict_recording  # noqa: E402
-from maghand.net.suite import GROUPS  # noqa: E402
-from maghand.sim.sessions import simulator_from_config  # noqa: E402
-from maghand.io.outputs import write_text_atomically  # noqa: E402
+from maghand.classical.ik import DirectFit, HandIK
+from maghand.classical.inverse import MarkerInverse
+from maghand.config import load_config
+from maghand.metrics import per_frame_errors
+from maghand.net.evaluation import predict_recording
+from maghand.net.suite import GROUPS
+from maghand.sim.sessions import simulator_from_config
+from maghand.io.outputs import write_text_atomically
 
 log = logging.getLogger("maghand.compare")
 

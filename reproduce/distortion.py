@@ -29,16 +29,15 @@ import time
 from pathlib import Path
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from maghand import logs  # noqa: E402
-from maghand.metrics import per_frame_errors, quaternion_distance_paper, roc_curve  # noqa: E402
-from maghand.sim.groundtruth import GroundTruthModel  # noqa: E402
-from maghand.sim.objects import Plate, Ring, Sphere, clearance, object_to_dict  # noqa: E402
-from maghand.sim.simulator import Simulator, SimulatorConfig  # noqa: E402
-from maghand.io.outputs import write_text_atomically  # noqa: E402
+from maghand import logs
+from maghand.metrics import per_frame_errors, quaternion_distance_paper, roc_curve
+from maghand.sim.groundtruth import GroundTruthModel
+from maghand.sim.objects import Plate, Ring, Sphere, clearance, object_to_dict
+from maghand.sim.simulator import Simulator, SimulatorConfig
+from maghand.io.outputs import write_text_atomically
 
 log = logging.getLogger("maghand.distortion")
 

@@ -17,10 +17,9 @@ import sys
 from pathlib import Path
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from maghand import logs  # noqa: E402
-from maghand.io.recording import RecordingError  # noqa: E402
+from maghand import logs
+from maghand.io.recording import RecordingError
 
 
 def main(argv=None) -> int:

@@ -9,14 +9,13 @@ import argparse
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from maghand import logs  # noqa: E402
-from maghand.config import load_config  # noqa: E402
-from maghand.plots import plot_hand_over_array, plot_marker_heatmaps  # noqa: E402
-from maghand.sim.sessions import simulator_from_config  # noqa: E402
+from maghand import logs
+from maghand.config import load_config
+from maghand.plots import plot_hand_over_array, plot_marker_heatmaps
+from maghand.sim.sessions import simulator_from_config
 
 
 def main(argv=None) -> int:

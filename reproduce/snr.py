@@ -22,21 +22,18 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
 import subprocess
 import sys
 from pathlib import Path
 
-os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+import numpy as np
+import yaml
+
+from maghand import logs
+from maghand.io.outputs import write_text_atomically
+from maghand.metrics import PAPER_MEDIANS
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-import numpy as np  # noqa: E402
-import yaml  # noqa: E402
-
-from maghand import logs  # noqa: E402
-from maghand.metrics import PAPER_MEDIANS  # noqa: E402
-from maghand.io.outputs import write_text_atomically  # noqa: E402
 
 log = logging.getLogger("maghand.snr")
 

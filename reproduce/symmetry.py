@@ -1,6 +1,6 @@
 """The symmetry study: one-condition training, augmented training and the all-conditions reference, on all 8 conditions.
 
-    python reproduce/simulate.py --conditions --frames 5120 --seed 1000 --out data/all8   # reference training data
+    maghand simulate --conditions --frames 5120 --seed 1000 --out data/all8   # reference training data
     python reproduce/train.py --run paper_d4 --augment d4 --epochs E
     python reproduce/train.py --run all8 --data data/all8/*.h5 --epochs E
     python reproduce/evaluate.py --conditions --run paper   (and paper_d4, all8)
@@ -16,12 +16,11 @@ import json
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from maghand import logs  # noqa: E402
-from maghand.io.outputs import replaced_atomically, write_text_atomically  # noqa: E402
+from maghand import logs
+from maghand.io.outputs import replaced_atomically, write_text_atomically
 
 MEASURES = {"palm_position_m": ("palm position (mm)", 1e3), "palm_rotation_deg": ("palm rotation (deg)", 1.0),
             "finger_angle_deg": ("finger angles (deg)", 1.0)}

@@ -22,15 +22,14 @@ import sys
 from pathlib import Path
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import yaml  # noqa: E402
+import yaml
 
-from maghand import logs  # noqa: E402
-from maghand.config import ConfigError, load_config  # noqa: E402
-from maghand.io import recording  # noqa: E402
-from maghand.io.recording import RecordingError  # noqa: E402
-from maghand.sim.sessions import ensure_paper_data  # noqa: E402
+from maghand import logs
+from maghand.config import ConfigError, load_config
+from maghand.io import recording
+from maghand.io.recording import RecordingError
+from maghand.sim.sessions import ensure_paper_data
 
 log = logging.getLogger("maghand.train")
 

@@ -1,6 +1,6 @@
 """The recorder's second PC: receives IM3D + OptiTrack, reads Leap Motion, aligns and writes the session.
 
-    python -m maghand.record client --server 192.168.1.10:9876 --token-file token.txt --leap ultraleap --out s.h5
+    maghand record client --server 192.168.1.10:9876 --token-file token.txt --leap ultraleap --out s.h5
 
 Clock offset: every 0.25 s the client pings the server with its own time
 t0; the server answers with its time ts; the answer arrives at t1. The

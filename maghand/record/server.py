@@ -1,6 +1,6 @@
 """The recorder's first PC: reads IM3D and OptiTrack, timestamps every sample, streams them over TCP.
 
-    python -m maghand.record server --im3d /dev/ttyUSB0 --optitrack 127.0.0.1:1510 --token-file token.txt
+    maghand record server --im3d /dev/ttyUSB0 --optitrack 127.0.0.1:1510 --token-file token.txt
 
 Every sample is stamped on arrival with this host's monotonic clock; its
 device timestamp is then mapped onto that clock (maghand.record.clock), so
