@@ -13,7 +13,7 @@ from maghand.forward.physics import MarkerSet
 from maghand.pose import FINGER_NAMES, FINGER_SLICE, FINGERS
 from maghand.record import importers, leap, optitrack
 from maghand.record.align import PALM_COLUMNS, Columns, align
-from maghand.record.clock import DeviceClock, RoundTripOffset, StreamClock
+from maghand.io.clock import DeviceClock, RoundTripOffset, StreamClock
 from maghand.record.samples import write_motive_csv, write_samples
 from maghand.record.world import World
 from maghand.forward.hand import HandModel
@@ -437,7 +437,7 @@ def test_kernel_time_stamps_give_a_datagrams_age_however_late_it_is_read():
     import socket
     import time
 
-    from maghand.record.clock import enable_kernel_timestamps, recv_with_age
+    from maghand.io.clock import enable_kernel_timestamps, recv_with_age
 
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as rx, socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
         rx.bind(("127.0.0.1", 0))

@@ -102,6 +102,7 @@ class AdapterSettings:
         view: the matplotlib 3D view (maghand.live.view).
         web: serve the browser view on this TCP port of ``web_host`` (maghand.live.webview).
         lsl: open a Lab Streaming Layer outlet of this name (maghand.live.lsl).
+        lsl_scope: how far the outlet can be discovered (liblsl's ResolveScope; ``machine`` by default).
         max_fill: longest gap, frames, bridged by holding the last frame.
         trust_model: run the model's SavedModel graph (only for runs you trust).
         min_signal_v: below this largest |V| a frame has no hand over the array, V.
@@ -135,6 +136,7 @@ class AdapterSettings:
     web: int | None = None
     web_host: str = "127.0.0.1"
     lsl: str | None = None
+    lsl_scope: str = "machine"
     max_fill: int = 5
     trust_model: bool = False
     min_signal_v: float = MIN_SIGNAL_V
@@ -427,18 +429,20 @@ class FrameOutputs:
         if settings.lsl:
             from maghand.live.lsl import PoseOutlet
 
-            outputs.append(PoseOutlet(settings.lsl, [h.side for h in live.hands], source_id=settings.port))
+            outputs.append(PoseOutlet(settings.lsl, [h.side for h in live.hands], source_id=settings.port,
+                                      scope=settings.lsl_scope))
         if settings.web is not None:
             from maghand.live.webview import LiveWebView
 
             outputs.append(LiveWebView(settings.web, settings.web_host, live.n_markers))
         return cls(outputs)
 
-    def emit(self, records: list[dict], volts: np.ndarray | None, arrival_s: float) -> None:
-        """One frame's records (after the lag) and the newest frame's voltages (M, 32) V, arrived at ``arrival_s``
-        (time.monotonic, s)."""
+    def emit(self, records: list[dict], volts: np.ndarray | None, arrival_s: float,
+             device_time_us: int | None = None) -> None:
+        """One frame's records (after the lag) and the newest frame's voltages (M, 32) V, its device time (µs) and
+        arrival (time.monotonic, s); None for the lagged tail emitted at the end."""
         for output in self.outputs:
-            output.emit(records, volts, arrival_s)
+            output.emit(records, volts, arrival_s, device_time_us)
 
     def close(self) -> None:
         for output in self.outputs:
@@ -494,7 +498,7 @@ def serve(link, decoder, live, lagger, sinks, recorder, settings: AdapterSetting
                 if on_pose is not None:
                     on_pose(record)
             if emitted:
-                outputs.emit(emitted, volts, arrival)
+                outputs.emit(emitted, volts, arrival, frame.device_time_us)
             if recorder is not None:
                 recorder.append(time=increasing(arrival - session_start), voltages=volts, pose=np.full(32, np.nan),
                                 valid=False, estimate=estimate, device_time_s=frame.device_time_us * 1e-6,
@@ -515,7 +519,8 @@ def finish(live, sinks, recorder, stream, lagger=None, out_file=None, keep: bool
         for record in tail:  # the last frames of a lagged stream
             sinks.emit(record)
         if outputs is not None and tail:
-            outputs.emit(tail, None, time.monotonic())
+            for k in range(0, len(tail), len(live.hands)):  # one frame's records at a time
+                outputs.emit(tail[k:k + len(live.hands)], None, time.monotonic())
     finally:
         if recorder is not None:
             recorder.close(keep=keep)
@@ -555,6 +560,9 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     output.add_argument("--lsl", default=None, metavar="NAME",
                         help="also stream the poses as a Lab Streaming Layer outlet of this name (type MoCap; "
                              "docs/lsl.md)")
+    output.add_argument("--lsl-scope", default="machine", choices=("machine", "link", "site", "organization", "global"),
+                        help="how far the LSL outlet can be discovered (default machine: this PC only; site: the "
+                             "local network, for LabRecorder on another PC)")
     output.add_argument("--web", type=int, default=None, metavar="PORT",
                         help="serve the live 3D view in the browser on this port (docs/web-view.md)")
     output.add_argument("--web-host", default="127.0.0.1",

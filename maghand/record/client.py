@@ -38,7 +38,7 @@ import numpy as np
 from maghand.io.streaming import StrictlyIncreasing
 from maghand.record import wire
 from maghand.record.align import merge_pose
-from maghand.record.clock import HostClock, RoundTripOffset, StreamClock
+from maghand.io.clock import HostClock, RoundTripOffset, StreamClock
 from maghand.forward.hand import HandModel
 
 log = logging.getLogger(__name__)
@@ -104,7 +104,7 @@ class SampleBuffer:
 
 class ClockUncertainty:
     """The largest and the last estimated uncertainty (s) of each clock mapping of a session: each stream's
-    device clock onto its host (maghand.record.clock.DeviceClock.uncertainty_s) and the server's clock onto
+    device clock onto its host (maghand.io.clock.DeviceClock.uncertainty_s) and the server's clock onto
     this host's (half the fastest round trip); written to the recording's ``clock_uncertainty_s`` attribute."""
 
     def __init__(self):
@@ -187,6 +187,8 @@ class RecordClient:
         self.valid_written = 0
         self.alignment_gaps = {"optitrack": [], "leap": []}  # recent frame-to-nearest-sample distances, s
         self.clock_uncertainty = ClockUncertainty()
+        self.lsl = None  # the LslSource, when --lsl names a stream
+        self.lsl_buffer: SampleBuffer | None = None
 
     # -- network ------------------------------------------------------------------------------------------------
     def connect(self) -> dict:
@@ -258,6 +260,11 @@ class RecordClient:
                     values = ready.finger_angles_deg if ready.tracked else np.full(25, np.nan)
                     self.leap.append(local, values, ready.tracked, ready.frame_id)
 
+    def lsl_loop(self) -> None:
+        while not self.stop.is_set():
+            for t, values, valid in self.lsl.read(self.clock.now):
+                self.lsl_buffer.append(t, values, valid)
+
     # -- alignment and writing ------------------------------------------------------------------------------------
     def ready_frames(self, final: bool) -> list:
         """IM3D frames every source has moved past (or that have gone stale); all of them when ``final``."""
@@ -265,6 +272,8 @@ class RecordClient:
             return []
         now = self.clock.now() + self.offset.offset_s
         horizon = min(self.optitrack.latest(), self.leap.latest() + self.offset.offset_s)
+        if self.lsl_buffer is not None:
+            horizon = min(horizon, self.lsl_buffer.latest() + self.offset.offset_s)
         with self.state.frames_lock:
             frames = self.state.frames
             k = 0
@@ -281,10 +290,19 @@ class RecordClient:
                                              self.settings.optitrack_gap, self.settings.leap_gap)
         if self.first_time is None:
             self.first_time = times[0]
+        side = {}
+        if self.lsl is not None:  # the LSL stream's samples on the server's clock, interpolated at each frame
+            from maghand.record.align import Columns, align
+
+            lsl_times, lsl_values, lsl_valid = self.lsl_buffer.snapshot(self.offset.offset_s)
+            aligned = align(times, lsl_times, lsl_values, lsl_valid,
+                            Columns(linear=tuple(range(self.lsl_buffer.width))), self.settings.lsl_gap)
+            side = {"lsl": aligned.values, "lsl_valid": aligned.valid.astype(float), "lsl_gap_s": aligned.gap_s}
         for k, (t, seq, device_t, volts) in enumerate(frames):
             self.writer.append(time=self.session_times(t - self.first_time), voltages=volts, pose=pose[k], valid=bool(valid[k]), sequence=seq,
                                device_time_s=device_t, server_time_s=t, optitrack_valid=float(opti.valid[k]),
-                               leap_valid=float(leap.valid[k]), optitrack_gap_s=opti.gap_s[k], leap_gap_s=leap.gap_s[k])
+                               leap_valid=float(leap.valid[k]), optitrack_gap_s=opti.gap_s[k], leap_gap_s=leap.gap_s[k],
+                               **{name: column[k] for name, column in side.items()})
         self.written += len(frames)
         self.valid_written += int(valid.sum())
         for name, a in (("optitrack", opti), ("leap", leap)):
@@ -293,6 +311,8 @@ class RecordClient:
         keep_from = times[-1] - 1.0
         self.optitrack.trim_before(keep_from)
         self.leap.trim_before(keep_from - self.offset.offset_s)
+        if self.lsl is not None:
+            self.lsl_buffer.trim_before(keep_from - self.offset.offset_s)
 
     def status(self, rates) -> str:
         def median_ms(values):
@@ -323,10 +343,17 @@ class RecordClient:
                  "coil_radius_m": session["coil_radius_m"], "source": "maghand.record", "hand": self.settings.hand,
                  "recorder": {"server": session, "leap": self.settings.leap, "optitrack_gap_s": self.settings.optitrack_gap,
                               "leap_gap_s": self.settings.leap_gap}}
-        self.writer = StreamingRecordingWriter(self.settings.out, len(freqs), attrs, extra=EXTRAS)
+        extras = dict(EXTRAS)
+        if self.lsl is not None:
+            attrs["recorder"]["lsl"] = self.lsl.description
+            attrs["recorder"]["lsl_gap_s"] = self.settings.lsl_gap
+            extras.update({"lsl": self.lsl_buffer.width, "lsl_valid": 0, "lsl_gap_s": 0})
+        self.writer = StreamingRecordingWriter(self.settings.out, len(freqs), attrs, extra=extras)
         threads = [threading.Thread(target=self.receive_loop, args=(len(freqs),), daemon=True),
                    threading.Thread(target=self.ping_loop, daemon=True),
                    threading.Thread(target=self.leap_loop, args=(leap_source,), daemon=True)]
+        if self.lsl is not None:
+            threads.append(threading.Thread(target=self.lsl_loop, daemon=True))
         for t in threads:
             t.start()
         log.info(f"recording to {self.settings.out}")
@@ -373,6 +400,15 @@ def main(settings: ClientSettings) -> int:
         print("record client: no token given (--token, --token-file or $MAGHAND_RECORD_TOKEN)", file=sys.stderr)
         return 2
     client = RecordClient(replace(settings, token=token))
+    if settings.lsl:
+        from maghand.record.lsl_source import LslSource, LslSourceError
+
+        try:
+            client.lsl = LslSource(settings.lsl)
+            client.lsl_buffer = SampleBuffer(client.lsl.width)
+        except LslSourceError as err:
+            print(f"record client: {err}", file=sys.stderr)
+            return 2
     leap_source = open_leap(settings.leap, client.hand, clock=client.clock.now)
     signal.signal(signal.SIGTERM, lambda *_: client.stop.set())
     signal.signal(signal.SIGINT, lambda *_: client.stop.set())

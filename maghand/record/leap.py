@@ -32,7 +32,7 @@ from scipy.spatial.transform import Rotation
 from maghand.angles import to_leap_degrees, wrap_degrees
 from maghand.pose import FINGER_SLICE, N_FINGER_ANGLES, PALM_QUATERNION_SLICE
 from maghand.forward.hand import HandModel
-from maghand.record.clock import enable_kernel_timestamps, recv_with_age
+from maghand.io.clock import enable_kernel_timestamps, recv_with_age
 
 BONES = ("metacarpal", "proximal", "intermediate", "distal")
 #: Columns of our segment axes (x, y, z) in LeapC bone axes: x -> x, y (along, to the tip) -> -z, z (dorsal) -> +y.

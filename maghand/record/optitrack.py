@@ -31,7 +31,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from maghand.pose import canonical_quaternions
-from maghand.record.clock import KernelStampedSocket
+from maghand.io.clock import KernelStampedSocket
 
 NAT_CONNECT, NAT_SERVERINFO, NAT_FRAMEOFDATA, NAT_KEEPALIVE = 0, 1, 7, 10
 NATNET_VERSION = (4, 1, 0, 0)
@@ -160,7 +160,7 @@ class NatNetSource:
         # of natnet 0.3) keeps it from polling, which in unicast mode would send a keep-alive per poll.
         # Both sockets are wrapped so that each frame's arrival is the kernel's time stamp of its datagram (in
         # unicast mode frames come on the command socket): on a busy machine this thread may wake milliseconds
-        # after the packet came (maghand.record.clock).
+        # after the packet came (maghand.io.clock).
         self._stamped = [KernelStampedSocket(self._client._NatNetClient__command_socket, clock),
                          KernelStampedSocket(self._client._NatNetClient__data_socket, clock)]
         self._client._NatNetClient__command_socket, self._client._NatNetClient__data_socket = self._stamped

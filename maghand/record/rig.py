@@ -64,6 +64,7 @@ class Rig:
     lead_s: float = 15.0  # set-up time before the emulators start: imports take long on a busy machine
     procs: dict = field(default_factory=dict)
 
+    client_args: tuple = ()  # more options of the record client (e.g. --lsl NAME)
     out_name: str = "session.h5"
     overwrite: bool = False  # replace an existing recording of that name
 
@@ -109,7 +110,8 @@ class Rig:
                                       "--token", TOKEN, "--leap", f"emulated:{leap_port}",
                                       "--out", str(self.out), "--status", "0.2",
                                       "--clock-offset", str(self.client_clock_offset),
-                                      *(["--overwrite"] if self.overwrite else [])], stderr=self.client_err)
+                                      *(["--overwrite"] if self.overwrite else []), *self.client_args],
+                                     stderr=self.client_err)
         while "recording to" not in self.stderr_of("client").read_text():
             if self.procs["client"].poll() is not None or time.monotonic() > start_at:
                 raise RuntimeError(f"the rig's set-up outlasted its {start_at - time.monotonic():.1f} s lead, or the "

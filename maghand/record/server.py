@@ -3,7 +3,7 @@
     maghand record server --im3d /dev/ttyUSB0 --optitrack 127.0.0.1:1510 --token-file token.txt
 
 Every sample is stamped on arrival with this host's monotonic clock; its
-device timestamp is then mapped onto that clock (maghand.record.clock), so
+device timestamp is then mapped onto that clock (maghand.io.clock), so
 bursts and late packets keep their true spacing (the first 0.15 s of each
 source are held back and mapped in hindsight). Samples queue until a
 client has presented the shared token, and queue again while it is away
@@ -28,7 +28,7 @@ from maghand.forward.physics import MarkerSet
 from maghand.layout import CoilArray
 from maghand.record import wire
 from maghand.record.wire import SEND_TIMEOUT_S
-from maghand.record.clock import HostClock, StreamClock
+from maghand.io.clock import HostClock, StreamClock
 
 log = logging.getLogger(__name__)
 

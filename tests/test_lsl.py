@@ -1,0 +1,90 @@
+"""maghand live --lsl: a pylsl inlet receives the adapter's poses from the emulator, equal to its JSON lines, with
+time stamps that are the frames' device times; the stream description follows the XDF MoCap conventions."""
+
+import json
+import signal
+import time
+
+import numpy as np
+import pytest
+
+from maghand.pose import POSE_NAMES
+from tests.conftest import ROOT
+from tests.test_live_e2e import counters_of, start_adapter, start_emulator, wait_until_quiet
+
+pylsl = pytest.importorskip("pylsl")
+
+GENERAL = ROOT / "models" / "general"
+
+
+def channel_metadata(info) -> list[dict]:
+    channels, out = info.desc().child("channels").child("channel"), []
+    while not channels.empty():
+        out.append({key: channels.child_value(key) for key in ("label", "marker", "type", "unit")})
+        channels = channels.next_sibling()
+    return out
+
+
+def test_lsl_stream_equals_the_json_lines_and_carries_device_times(tmp_path):
+    name = f"maghand-test-{time.monotonic_ns()}"
+    rate, frames = 240, 1200
+    emulator, port = start_emulator("--frames", str(frames), "--rate", str(rate), "--pty", "--session", "free")
+    out = tmp_path / "poses.jsonl"
+    adapter = start_adapter(port, GENERAL, out, "--estimator", "net", "--runtime", "litert", "--lsl", name,
+                            "--duration", "60")
+    try:
+        emulator.stdin.write("go\n")
+        emulator.stdin.flush()
+        streams = pylsl.resolve_byprop("name", name, timeout=20)
+        assert streams, "the adapter's LSL outlet was not found"
+        inlet = pylsl.StreamInlet(streams[0], max_buflen=360, processing_flags=0)
+        info = inlet.info(timeout=10)
+        samples, stamps = [], []
+        while emulator.poll() is None or len(samples) < 10:
+            chunk, times = inlet.pull_chunk(timeout=0.5, max_samples=1024)
+            samples += chunk
+            stamps += times
+            if emulator.poll() is not None and not chunk and len(samples) >= 10:
+                break
+        emulator.wait(timeout=30)
+        wait_until_quiet(out)
+        for _ in range(6):  # what is still in flight
+            chunk, times = inlet.pull_chunk(timeout=0.5, max_samples=4096)
+            samples += chunk
+            stamps += times
+    finally:
+        adapter.send_signal(signal.SIGINT)
+        _, err = adapter.communicate(timeout=30)
+        emulator.kill()
+    records = [json.loads(line) for line in out.read_text().splitlines()]
+    assert counters_of(err)["poses_out"] == len(records) > frames * 0.9
+
+    assert info.type() == "MoCap" and info.channel_count() == 34 and info.nominal_srate() == pytest.approx(rate, rel=1e-3)
+    meta = channel_metadata(info)
+    assert [m["label"] for m in meta] == list(POSE_NAMES) + ["valid", "residual"]
+    assert [m["type"] for m in meta[:7]] == ["PositionX", "PositionY", "PositionZ", "OrientationA", "OrientationB",
+                                             "OrientationC", "OrientationD"]
+    assert meta[0]["unit"] == "meters" and meta[7]["unit"] == "degrees"
+
+    device_s = np.array([r["device_time_us"] for r in records]) * 1e-6
+    expected = np.array([r["palm_position"] + r["palm_quaternion"] + r["finger_angles"] +
+                         [1.0 if r["valid"] else 0.0, np.nan if r["residual"] is None else r["residual"]]
+                         for r in records], dtype=float).astype(np.float32)
+    samples, stamps = np.array(samples, dtype=np.float32), np.array(stamps)
+    # each sample is the record with the same 32 pose values (float32), the nearest in time if several are equal:
+    # device times alone cannot tell frames apart that a busy emulator wrote back to back
+    by_pose: dict[bytes, list[int]] = {}
+    for j, row in enumerate(expected):
+        by_pose.setdefault(row[:32].tobytes(), []).append(j)
+    nearest = np.array([min(by_pose.get(row[:32].tobytes(), [-1]), key=lambda j: abs(stamps[k] - device_s[j]))
+                        for k, row in enumerate(samples)])
+    assert np.all(nearest >= 0), "a sample whose pose no JSON line has"
+    np.testing.assert_allclose(samples, expected[nearest], rtol=1e-6, atol=1e-6)  # valid and residual too
+    lag = stamps - device_s[nearest]
+    # the mapped stamps are the device times plus the link's constant smallest delay: within 1 ms
+    assert np.all(np.abs(lag - np.median(lag)) <= 1e-3), (lag.min(), lag.max())
+    assert abs(np.median(lag)) < 0.01
+    assert len(set(nearest.tolist())) == len(nearest) and np.all(np.diff(nearest) > 0)  # each frame once, in order
+    # every pose after the inlet connected arrived: >= 99.9 %
+    span = nearest.max() - nearest.min() + 1
+    assert len(nearest) / span >= 0.999 and span > frames * 0.8, (len(nearest), span)
