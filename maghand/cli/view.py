@@ -1,0 +1,126 @@
+"""Replay a recording in the browser view, with a time slider: the hand, the coil intensities, valid and warnings.
+
+    maghand view poses.h5                          # open http://127.0.0.1:8765/ in a browser
+    maghand view live.h5 --source estimate --port 9000
+    maghand view session.h5 --speed 0.25           # a quarter of real time
+
+The page is the live view's (maghand.live.webview; ``maghand live --web PORT`` shows a tracker live in it). It
+plays the recording at its own frame rate times ``--speed``, looping; the slider seeks, the button pauses.
+Served on localhost only unless ``--host`` says otherwise. Stop with Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+from maghand import logs
+
+
+def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
+    parts = __doc__.split("\n\n")
+    parser = argparse.ArgumentParser(prog=prog, description=parts[0],
+                                     epilog="examples:\n" + parts[1] + "\n\n" + "\n\n".join(parts[2:]),
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("recording", type=Path, help="the recording (.h5, docs/recording-format.md)")
+    parser.add_argument("--port", type=int, default=8765, help="TCP port of the page (default 8765; 0: any free)")
+    parser.add_argument("--host", default="127.0.0.1", help="interface to serve on (default localhost only)")
+    parser.add_argument("--source", choices=("pose", "estimate"), default="pose",
+                        help="which poses: the recording's pose (default) or the adapter's extras/estimate")
+    parser.add_argument("--speed", type=float, default=1.0, help="playback speed relative to real time")
+    parser.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    logs.add_arguments(parser)
+    return parser
+
+
+class Replay:
+    """A recording's frames as the page's messages, with the page's play/pause and seek."""
+
+    def __init__(self, rec, poses, valid, speed: float):
+        from maghand.exports import frame_rate_hz
+
+        self.rec, self.poses, self.valid = rec, poses, valid
+        self.rate_hz = frame_rate_hz(rec.time) * speed
+        self.index = 0
+        self.playing = True
+        self.lock = threading.Lock()
+
+    def control(self, message: dict) -> None:
+        """A page's message: ``{"seek": frame}`` or ``{"play": bool}``."""
+        with self.lock:
+            if "seek" in message:
+                self.index = int(min(max(int(message["seek"]), 0), self.rec.n_frames - 1))
+            if "play" in message:
+                self.playing = bool(message["play"])
+
+    def record(self, k: int) -> dict:
+        pose = self.poses[k]
+        good = bool(self.valid[k])
+        return {"seq": int(self.rec.extras.get("sequence", range(self.rec.n_frames))[k]),
+                "device_time_us": int(round(float(self.rec.extras.get("device_time_s", self.rec.time)[k]) * 1e6)),
+                "hand": self.rec.attrs.get("hand", "right"), "valid": good, "warnings": [] if good else ["not valid"],
+                "residual": _finite_or_none(self.rec.extras.get("residual"), k), "latency_ms": None,
+                "palm_position": pose[:3].tolist() if good else None, "palm_quaternion": pose[3:7].tolist() if good else None,
+                "finger_angles": pose[7:].tolist() if good else None}
+
+
+def _finite_or_none(column, k: int):
+    import math
+
+    if column is None:
+        return None
+    value = float(column[k])
+    return value if math.isfinite(value) else None
+
+
+def main(argv=None, prog: str | None = None) -> int:
+    parser = build_parser(prog)
+    args = parser.parse_args(argv)
+    logs.configure(args.verbose, args.quiet, "view")
+    if not args.speed > 0:
+        parser.error(f"--speed must be above 0, got {args.speed}")
+    from maghand.exports import ExportError, poses_of
+    from maghand.io.outputs import OutputUnavailable
+    from maghand.io.recording import RecordingError, load
+    from maghand.live.webview import Kinematics, ViewServer, frame_message
+
+    try:
+        rec = load(args.recording)
+        poses, valid = poses_of(rec, args.source, str(args.recording))
+        replay = Replay(rec, poses, valid, args.speed)
+        server = ViewServer(args.port, args.host, "replay", on_message=replay.control)
+    except (RecordingError, ExportError, OutputUnavailable) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    server.info.update({"name": args.recording.name, "frames": rec.n_frames, "rate_hz": replay.rate_hz})
+    print(f"view: http://{args.host}:{server.port}/  ({rec.n_frames} frames at {replay.rate_hz:.1f} frames/s)",
+          flush=True)
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    kinematics = Kinematics()
+    channels = slice(0, 7)
+    deadline = time.monotonic() + args.duration if args.duration else None
+    shown = None
+    try:
+        while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
+            with replay.lock:
+                k = replay.index
+                if replay.playing:
+                    replay.index = (replay.index + 1) % rec.n_frames
+            if k != shown:
+                message = frame_message(replay.record(k), rec.voltages[k], channels, kinematics)
+                server.publish({**message, "index": k})
+                shown = k
+            stop.wait(1.0 / replay.rate_hz)
+    finally:
+        server.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

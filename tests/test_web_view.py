@@ -1,0 +1,123 @@
+"""The browser view in a real headless Chromium (Debian's chromium, driven by playwright): the page connects to an
+adapter on the emulator, draws the frames, and the palm it drew is the stream's; the replay's slider seeks.
+
+Chromium comes from the system (``.ci/run`` installs Debian's package when it is missing); without it the tests
+skip, unless MAGHAND_REQUIRE_BROWSER=1 (set by CI) makes that a failure.
+"""
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from tests.conftest import ROOT
+from tests.test_live_e2e import start_adapter, start_emulator, wait_until_quiet
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+if CHROMIUM is None and os.environ.get("MAGHAND_REQUIRE_BROWSER") != "1":
+    pytest.skip("no chromium on this machine (apt-get install chromium)", allow_module_level=True)
+sync_api = pytest.importorskip("playwright.sync_api")
+
+GENERAL = ROOT / "models" / "general"
+#: What the environment probe found Chromium needs here: no sandbox as root, no GPU, no background connections.
+FLAGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
+         "--disable-component-update", "--disable-sync"]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def browser():
+    assert CHROMIUM is not None, "MAGHAND_REQUIRE_BROWSER=1 but no chromium is installed"
+    with sync_api.sync_playwright() as playwright:
+        browser = playwright.chromium.launch(executable_path=CHROMIUM, args=FLAGS, headless=True)
+        yield browser
+        browser.close()
+
+
+def open_page(browser, url: str, limit_s: float = 60.0):
+    page = browser.new_page(viewport={"width": 1100, "height": 700})
+    deadline = time.monotonic() + limit_s
+    while True:  # the server may still be starting
+        try:
+            page.goto(url, timeout=10_000)
+            return page
+        except sync_api.Error:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.5)
+
+
+def test_the_page_draws_the_live_stream_and_its_palm_is_the_streams(browser, tmp_path):
+    port = free_port()
+    emulator, tty = start_emulator("--frames", "1800", "--rate", "120", "--pty", "--session", "free")
+    out = tmp_path / "poses.jsonl"
+    adapter = start_adapter(tty, GENERAL, out, "--estimator", "net", "--runtime", "litert", "--web", str(port),
+                            "--duration", "90")
+    try:
+        page = open_page(browser, f"http://127.0.0.1:{port}/")
+        page.wait_for_function("() => document.getElementById('connection').textContent === 'connected'", timeout=30_000)
+        emulator.stdin.write("go\n")
+        emulator.stdin.flush()
+        page.wait_for_function("() => window.maghandView.drawn >= 20", timeout=60_000)
+        start, drawn_before = time.monotonic(), page.evaluate("window.maghandView.drawn")
+        page.wait_for_function("() => window.maghandView.drawn >= 100", timeout=60_000)
+        rate = (page.evaluate("window.maghandView.drawn") - drawn_before) / (time.monotonic() - start)
+        print(f"page drew {rate:.0f} frames/s of a 120 frames/s stream")  # a figure, not a verdict (-s shows it)
+        recent = page.evaluate("window.maghandView.recent")
+        assert page.locator("#seq").inner_text() != "–"
+        if os.environ.get("MAGHAND_SCREENSHOT"):  # the README's picture: MAGHAND_SCREENSHOT=docs/images/web-view.png
+            page.screenshot(path=os.environ["MAGHAND_SCREENSHOT"])
+        emulator.wait(timeout=60)
+        wait_until_quiet(out)
+    finally:
+        adapter.send_signal(signal.SIGINT)
+        adapter.communicate(timeout=30)
+        emulator.kill()
+    records = {r["seq"]: r for r in map(json.loads, out.read_text().splitlines())}
+    assert len(recent) >= 100 and len({d["seq"] for d in recent}) == len(recent)  # frames drawn once each, in order
+    assert [d["seq"] for d in recent] == sorted(d["seq"] for d in recent)
+    for drawn in recent:
+        assert drawn["palm"] == records[drawn["seq"]]["palm_position"]  # the drawn palm is the stream's
+
+
+def test_the_replay_page_seeks_with_its_slider(browser, tmp_path):
+    from maghand.io.recording import load
+
+    port = free_port()
+    sim = subprocess.run([sys.executable, "-m", "maghand.cli", "simulate", "--protocol", "free", "--frames", "120",
+                          "--seed", "4", "--out", str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert sim.returncode == 0, sim.stderr
+    path = tmp_path / "free_4.h5"
+    viewer = subprocess.Popen([sys.executable, "-m", "maghand.cli", "view", str(path), "--port", str(port),
+                               "--duration", "120"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert "view: http://" in viewer.stdout.readline()
+        page = open_page(browser, f"http://127.0.0.1:{port}/")
+        page.wait_for_function("() => window.maghandView.drawn >= 5", timeout=60_000)
+        assert page.locator("#controls").is_visible()
+        page.locator("#play").click()  # pause, then seek to frame 77
+        page.locator("#slider").evaluate("(s) => { s.value = 77; s.dispatchEvent(new Event('input')); }")
+        page.wait_for_function("() => window.maghandView.recent.at(-1).index === 77", timeout=30_000)
+        drawn = page.evaluate("window.maghandView.recent.at(-1)")
+    finally:
+        viewer.send_signal(signal.SIGINT)
+        viewer.communicate(timeout=30)
+    rec = load(path)
+    expected = rec.pose[77, :3] if rec.valid[77] else None
+    if expected is None:
+        assert drawn["palm"] is None
+    else:
+        np.testing.assert_allclose(drawn["palm"], expected, atol=1e-12)
+    assert page.locator("#position").inner_text() == f"78 / {rec.n_frames}"
