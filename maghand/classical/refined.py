@@ -191,6 +191,15 @@ class RefinedEstimator:
                         float(damping), self.max_iterations, self.tolerance, MAX_STEP_M, MAX_STEP_DEG,
                         model._hand_arrays, model._loop_arrays, *model._gains)
 
+    def fit_frame(self, start: np.ndarray, data: np.ndarray, prior_centre: np.ndarray | None = None,
+                  damping: float = INITIAL_DAMPING) -> tuple[np.ndarray, float]:
+        """One frame's pose (32,) fitted from ``start`` to its voltages (M, 32) V, with the finger prior around
+        ``prior_centre`` (default the start), and its data chi-square: the fit of :meth:`step` without the
+        tracking (maghand.classical.selfcal fits a recording's frames one by one with it)."""
+        centre = start if prior_centre is None else prior_centre
+        pose, _, chi2, _, _ = self._fit(start, np.ascontiguousarray(data, dtype=float), centre, damping)
+        return pose, float(chi2)
+
     # -- a start far from the optimum: the structure first ----------------------------------------------------
 
     def _marker_residuals(self, pose, data):

@@ -1,13 +1,17 @@
 """Calibrate to one tracker unit, or correct a recording with a calibration.
 
     maghand calibrate --recording REC.h5 --out device.json                # fit a device profile
+    maghand calibrate --recording live.h5 --out device.json --no-truth    # no optical rig: no ground truth
     maghand calibrate --apply device.json --recording IN.h5 --out OUT.h5  # a corrected copy of a recording
 
-Fitting needs a recording with ground truth (what the recorder writes), of
-the hand moving freely over the whole array: 60 s is enough, 10 s (300
-valid frames) is the least accepted. The profile holds per-coil gains,
+With ground truth (what the recorder writes) the gains and background are fitted on the optical poses
+(maghand.classical.calibrate). Without it (a recording with no valid pose, e.g. ``maghand live --record``, or
+``--no-truth``) the network's poses refined by the physics with free marker gains start a joint fit of the
+poses of --frames frames and the unit's parameters (maghand.classical.selfcal; docs/calibration.md says how
+long and varied the motion must be). Either way the hand moves freely over the whole array, up and down:
+60 s is enough, 10 s (300 frames) is the least accepted. The profile holds per-coil gains,
 per-marker gains and the in-phase background per channel, with one-sigma
-uncertainties and a fit report (maghand.classical.calibrate). Use it with
+uncertainties and a fit report. Use it with
 ``--apply`` (a corrected copy of a recording), the live adapter's
 ``--device device.json`` (every frame corrected before the model), or as
 ``simulator.device_profile`` of a training configuration (train for the unit).
@@ -31,20 +35,61 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog=prog, description=parts[0],
                                      epilog="examples:\n" + parts[1] + "\n\n" + "\n\n".join(parts[2:]),
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--recording", type=Path, required=True, help="recording (.h5) with ground truth")
+    parser.add_argument("--recording", type=Path, required=True, help="recording (.h5), with or without ground truth")
     parser.add_argument("--out", type=Path, required=True, help="device profile (.json), or with --apply a .h5")
     parser.add_argument("--apply", type=Path, default=None, metavar="DEVICE_JSON",
                         help="correct --recording with this profile and write --out")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing --out (never an input)")
     parser.add_argument("--config", default="paper",
                         help="configuration whose simulator section is the nominal tracker (default: paper)")
+    parser.add_argument("--no-truth", action="store_true",
+                        help="ignore the recording's pose: calibrate from the voltages alone (automatic when the "
+                             "recording has no valid pose)")
+    parser.add_argument("--model", type=Path, default=None,
+                        help="without truth: the run whose poses start the fit (default models/general)")
+    parser.add_argument("--frames", type=int, default=None,
+                        help="without truth: frames fitted jointly with the unit (default 240)")
     logs.add_arguments(parser)
     return parser
+
+
+def calibrate_without_truth(rec, sim, args, source: str):
+    """The profile and report of a recording with no ground truth: start poses by the live estimator (network,
+    refined fit with free marker gains), then the joint fit (maghand.classical.selfcal)."""
+    import time
+
+    import numpy as np
+
+    from maghand.classical.selfcal import DEFAULT_FRAMES, self_calibrate
+    from maghand.cli.estimate import estimate_recording
+    from maghand.forward.model import forward_of
+    from maghand.live.adapter import LiveEstimator
+    from maghand.net.estimator import default_run
+
+    side = rec.attrs.get("hand")
+    side = side if side in ("right", "left") else "auto"
+    start = time.perf_counter()
+    live = LiveEstimator({side: args.model or default_run("general")}, runtime="litert", free_gains=True)
+    if live.n_markers != rec.n_markers:
+        raise ValueError(f"{source}: {rec.n_markers} marker channels, the run reads {live.n_markers}")
+    starts = estimate_recording(rec, live)
+    estimated = time.perf_counter() - start
+    side = starts["hand"] if starts["hand"] in ("right", "left") else "right"
+    model = forward_of(sim)
+    model = model.with_hand(type(model.hand)(side))
+    poses = np.where(starts["valid"][:, None], starts["pose"], np.nan)
+    result = self_calibrate(rec.voltages, poses, model, frames=args.frames or DEFAULT_FRAMES, source=source)
+    result.report.update({"hand": side, "start_poses_s": round(estimated, 2),
+                          "joint_fit_s": round(time.perf_counter() - start - estimated, 2),
+                          "start_poses_valid": int(starts["valid"].sum()), "frames": int(rec.n_frames)})
+    return result.profile, result.report
 
 
 def main(argv=None, prog: str | None = None) -> int:
     args = build_parser(prog).parse_args(argv)
     logs.configure(args.verbose, args.quiet)
+    import numpy as np
+
     from maghand.classical.calibrate import CalibrationError, apply_profile, calibrate
     from maghand.config import ConfigError, load_config
     from maghand.forward.device import DeviceProfile, DeviceProfileError
@@ -52,8 +97,12 @@ def main(argv=None, prog: str | None = None) -> int:
     from maghand.io import recording
     from maghand.io.outputs import OutputError, check_output
     from maghand.io.recording import RecordingError
+    from maghand.net.estimator import ModelError
     from maghand.sim.sessions import simulator_from_config
 
+    if args.frames is not None and args.frames < 50:
+        print(f"error: --frames must be at least 50, got {args.frames}", file=sys.stderr)
+        return 2
     try:
         check_output(args.out, (args.recording, args.apply), args.overwrite)
         rec = recording.load(args.recording)
@@ -66,12 +115,21 @@ def main(argv=None, prog: str | None = None) -> int:
             log.info(f"wrote {args.out} ({rec.n_frames} frames corrected by {args.apply})")
             return 0
         sim = simulator_from_config(load_config(args.config))
-        profile, report = calibrate(rec, sim, source=str(args.recording))
+        truth = bool(np.any(rec.valid & np.all(np.isfinite(rec.pose), axis=1)))
+        if args.no_truth or not truth:
+            if not np.all(np.isfinite(rec.voltages)):
+                bad = int(np.sum(~np.all(np.isfinite(rec.voltages), axis=(1, 2))))
+                raise CalibrationError(f"{args.recording}: {bad} frames hold non-finite voltages; calibration needs "
+                                       "clean frames")
+            profile, report = calibrate_without_truth(rec, sim, args, str(args.recording))
+        else:
+            profile, report = calibrate(rec, sim, source=str(args.recording))
         profile.save(args.out, report)
         log.info(json.dumps(report, indent=1))
         log.info(f"wrote {args.out}")
         return 0
-    except (RecordingError, CalibrationError, DeviceProfileError, ConfigError, OutputError, ValueError) as err:
+    except (RecordingError, CalibrationError, DeviceProfileError, ConfigError, OutputError, ModelError,
+            ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
 

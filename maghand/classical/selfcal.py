@@ -1,0 +1,342 @@
+"""Calibration without ground truth: a unit's gains and background fitted jointly with the poses of its frames.
+
+Model of every channel (marker i, coil j) of frame n, as in maghand.classical.calibrate:
+
+    V[n, i, j] = b_i a_j P(pose_n)[i, j] + o_ij + noise,
+
+but the poses are unknown too. A bundle adjustment over K frames picked across the recording estimates the K
+poses (31 parameters each), log a (32), log b (7) and o (7 x 32) together by Levenberg-Marquardt, the normal
+equations reduced to the 263 unit parameters by the Schur complement of the block-diagonal pose part (the
+structure of bundle adjustment, Triggs et al., "Bundle adjustment - a modern synthesis", 1999). Written here
+because scipy's least-squares solvers do not exploit that structure: with K = 240 the dense system has 7700
+unknowns, the reduced one 263. Fitting the poses first and the gains on them afterwards does not work: the poses
+absorb the gain errors (measured: shared/NOTES.md).
+
+The gauge: scaling every coil gain by s and every marker gain by 1/s changes nothing, so the geometric mean of
+the coil gains is held at 1 (a penalty row), as in the calibration with truth. A weak prior keeps the finger angles
+near their starts (30 degrees, as the refined estimator's) and the gains near 1 (30 %); the data decide where they
+can. The uncertainties are the diagonal of the inverse reduced Hessian at the solution (noise units, scaled by the
+reduced chi-square where it exceeds 1).
+
+Whether a recording determines the unit: enough frames (``MIN_FRAMES``), a hand that moved (palm over at least
+``MIN_PALM_SPREAD_M`` across the array) at more than one height (``MIN_HEIGHT_SPREAD_M``); every channel's signal
+must exceed ``EXCITED_SIGMAS`` noise sigmas in some selected frame, else it is named as not excited and its gains
+reported undetermined (kept at 1).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from maghand.classical.calibrate import CalibrationError, check_signal
+from maghand.classical.refined import (MAX_STEP_DEG, MAX_STEP_M, PALM_LOWER_M, PALM_UPPER_M, RefinedEstimator,
+                                       apply_step)
+from maghand.forward.device import DeviceProfile, DeviceProfileError
+from maghand.forward.model import N_PARAMS, ForwardModel, reference_peak_v
+
+log = logging.getLogger(__name__)
+
+#: Fewest usable frames (with a believable start pose) a recording must hold (10 s at 30 frames/s).
+MIN_FRAMES = 300
+#: The palm must range over at least this (m, the larger of the x and y spans between the 5th and 95th percentiles).
+MIN_PALM_SPREAD_M = 0.04
+#: ... and over at least this many metres of height (z): one height cannot separate a marker gain from distance.
+MIN_HEIGHT_SPREAD_M = 0.02
+#: A channel counts as excited where its signal exceeds this many noise sigmas in some fitted frame.
+EXCITED_SIGMAS = 10.0
+#: Frames fitted jointly (spread over the recording).
+DEFAULT_FRAMES = 240
+#: Prior widths: finger angles (degrees) around their starts, log gains around 0, background (noise sigmas).
+PRIOR_FINGER_DEG = 30.0
+PRIOR_LOG_GAIN = 0.3
+PRIOR_BACKGROUND_SIGMAS = 100.0
+#: Weight of the gauge row (sum of log coil gains = 0), relative to the data.
+GAUGE_WEIGHT = 1e6
+#: A frame whose reduced chi-square exceeds this many times the median (and OUTLIER_FLOOR) is left out of the
+#: unit's estimate until it fits again: a start in another basin (a finger flipped) must not pull the gains.
+OUTLIER_FACTOR = 4.0
+OUTLIER_FLOOR = 3.0
+#: Largest rotation of the palm in one step, rad.
+MAX_STEP_RAD = 0.1
+
+
+@dataclass
+class SelfCalibration:
+    """The result: the fitted profile, the poses of the fitted frames, and the report (JSON-ready)."""
+
+    profile: DeviceProfile
+    frames: np.ndarray
+    poses: np.ndarray
+    report: dict
+
+
+def select_frames(usable: np.ndarray, count: int) -> np.ndarray:
+    """Indices of ``count`` usable frames spread evenly over the recording (all of them if fewer)."""
+    index = np.flatnonzero(usable)
+    if index.size <= count:
+        return index
+    return index[np.round(np.linspace(0, index.size - 1, count)).astype(int)]
+
+
+def check_motion(poses: np.ndarray, source: str) -> dict:
+    """CalibrationError unless the start poses (N, 32) cover enough of the array at more than one height; the
+    spans (m) for the report."""
+    low, high = np.percentile(poses[:, :3], [5, 95], axis=0)
+    span = high - low
+    if max(span[0], span[1]) < MIN_PALM_SPREAD_M:
+        raise CalibrationError(f"{source}: the hand hardly moved (palm spans {span[0] * 1e3:.0f} x {span[1] * 1e3:.0f} "
+                               f"mm across the array; at least {MIN_PALM_SPREAD_M * 1e3:.0f} mm are needed): move the "
+                               "hand over the whole array")
+    if span[2] < MIN_HEIGHT_SPREAD_M:
+        raise CalibrationError(f"{source}: the hand stayed at one height (palm height spans {span[2] * 1e3:.0f} mm; at "
+                               f"least {MIN_HEIGHT_SPREAD_M * 1e3:.0f} mm are needed to tell a marker's gain from its "
+                               "distance): raise and lower the hand as it moves")
+    return {"palm_span_m": [float(s) for s in span]}
+
+
+class _Problem:
+    """The joint least-squares problem of K frames: residuals, the reduced normal equations, a step."""
+
+    def __init__(self, model: ForwardModel, measured: np.ndarray, starts: np.ndarray):
+        self.model = model
+        self.sigma = float(model.noise_v)
+        self.measured = measured  # (K, M, 32) V
+        self.starts = starts  # (K, 32): the finger prior's centre
+        self.k, self.m, self.c = measured.shape
+        lo, hi = model.hand.joint_limits_deg.T
+        self.lower = np.r_[PALM_LOWER_M, np.full(3, -np.inf), lo]
+        self.upper = np.r_[PALM_UPPER_M, np.full(3, np.inf), hi]
+
+    def n_unit(self) -> int:
+        return self.c + self.m + self.m * self.c
+
+    def linearise(self, poses: np.ndarray, unit: np.ndarray):
+        """Residuals (noise units) and their derivatives at ``poses`` (K, 32) and unit parameters (263,)."""
+        m, c = self.m, self.c
+        log_a, log_b, background = unit[:c], unit[c:c + m], unit[c + m:].reshape(m, c)
+        gain = np.exp(log_b)[:, None] * np.exp(log_a)[None, :]
+        volts = np.empty((self.k, m, c))
+        jac = np.empty((self.k, m, c, N_PARAMS))
+        for n, pose in enumerate(poses):  # one compiled call per frame (the model's Jacobian is per pose)
+            volts[n], jac[n] = self.model.jacobian(pose)
+        signal = gain * volts / self.sigma                          # d residual / d log gain, (K, M, 32)
+        residual = (self.measured - gain * volts - background) / self.sigma
+        jac_pose = jac * (gain / self.sigma)[None, :, :, None]      # (K, M, 32, 31)
+        return residual, signal, jac_pose
+
+    def cost(self, residual: np.ndarray, poses: np.ndarray, unit: np.ndarray, weights: np.ndarray) -> float:
+        """The objective: weighted data chi-square of the frames and the priors."""
+        data = np.sum(weights * np.sum(residual**2, axis=(1, 2)))
+        return float(data + np.sum(self._prior_pose(poses) ** 2) + np.sum(self._prior_unit(unit) ** 2))
+
+    @staticmethod
+    def frame_weights(residual: np.ndarray) -> np.ndarray:
+        """1 for the frames that fit, 0 for the outliers (reduced chi-square above OUTLIER_FACTOR x the median and
+        OUTLIER_FLOOR)."""
+        chi2 = np.mean(residual**2, axis=(1, 2))
+        return (chi2 <= max(OUTLIER_FACTOR * np.median(chi2), OUTLIER_FLOOR)).astype(float)
+
+    def _prior_pose(self, poses: np.ndarray) -> np.ndarray:
+        return (poses[:, 7:] - self.starts[:, 7:]) / PRIOR_FINGER_DEG
+
+    def _prior_unit(self, unit: np.ndarray) -> np.ndarray:
+        """The unit's prior residuals: log gains over their width, background over its width, the gauge row."""
+        c, m = self.c, self.m
+        return np.r_[unit[:c + m] / PRIOR_LOG_GAIN, unit[c + m:] / (PRIOR_BACKGROUND_SIGMAS * self.sigma),
+                     np.sqrt(GAUGE_WEIGHT) * np.sum(unit[:c])]
+
+    def normal_equations(self, residual, signal, jac_pose, poses, unit, weights):
+        """The blocks of J^T J and J^T r: per-frame pose blocks (K, 31, 31), (K, 31), the pose-unit coupling
+        (K, 31, U) and the unit block (U, U), (U,) (gradients of the cost / 2, descent direction positive); each
+        frame's rows scaled by the square root of its weight (K,)."""
+        k, m, c = self.k, self.m, self.c
+        root = np.sqrt(weights)
+        residual, signal = residual * root[:, None, None], signal * root[:, None, None]
+        jac_pose = jac_pose * root[:, None, None, None]
+        n_unit = self.n_unit()
+        jp = jac_pose.reshape(k, m * c, N_PARAMS)
+        r = residual.reshape(k, m * c)
+        h_pp = np.einsum("kri,krj->kij", jp, jp)
+        b_p = np.einsum("kri,kr->ki", jp, r)
+        prior = self._prior_pose(poses)
+        finger = np.arange(6, N_PARAMS)
+        h_pp[:, finger, finger] += 1.0 / PRIOR_FINGER_DEG**2
+        b_p[:, 6:] -= prior / PRIOR_FINGER_DEG
+        # the unit's columns per frame: d r / d log a_j = d r / d log b_i = signal; d r / d o_ij = 1 / sigma
+        h_pu = np.zeros((k, N_PARAMS, n_unit))
+        h_pu[:, :, :c] = np.einsum("kmci,kmc->kic", jac_pose, signal)
+        h_pu[:, :, c:c + m] = np.einsum("kmci,kmc->kim", jac_pose, signal)
+        h_pu[:, :, c + m:] = jp.transpose(0, 2, 1) / self.sigma
+        h_uu = np.zeros((n_unit, n_unit))
+        s2 = np.sum(signal**2, axis=0)                              # (M, 32)
+        h_uu[:c, :c] = np.diag(s2.sum(axis=0))
+        h_uu[c:c + m, c:c + m] = np.diag(s2.sum(axis=1))
+        h_uu[:c, c:c + m] = s2.T
+        h_uu[c:c + m, :c] = s2
+        s1 = np.sum(signal, axis=0) / self.sigma                     # (M, 32): log gains x background
+        channels = np.arange(m * c)
+        h_uu[c + m + channels, np.tile(np.arange(c), m)] = s1.ravel()
+        h_uu[np.tile(np.arange(c), m), c + m + channels] = s1.ravel()
+        h_uu[c + m + channels, c + np.repeat(np.arange(m), c)] = s1.ravel()
+        h_uu[c + np.repeat(np.arange(m), c), c + m + channels] = s1.ravel()
+        h_uu[c + m + channels, c + m + channels] = weights.sum() / self.sigma**2
+        b_u = np.r_[np.einsum("kmc,kmc->c", signal, residual), np.einsum("kmc,kmc->m", signal, residual),
+                    residual.sum(axis=0).ravel() / self.sigma]
+        # priors on the unit: gains toward 1, background toward 0, and the gauge
+        idx = np.arange(c + m)
+        h_uu[idx, idx] += 1.0 / PRIOR_LOG_GAIN**2
+        b_u[idx] -= unit[idx] / PRIOR_LOG_GAIN**2
+        bg = c + m + channels
+        w_bg = 1.0 / (PRIOR_BACKGROUND_SIGMAS * self.sigma) ** 2
+        h_uu[bg, bg] += w_bg
+        b_u[bg] -= unit[bg] * w_bg
+        h_uu[:c, :c] += GAUGE_WEIGHT
+        b_u[:c] -= GAUGE_WEIGHT * np.sum(unit[:c])
+        return h_pp, b_p, h_pu, h_uu, b_u
+
+    def solve(self, h_pp, b_p, h_pu, h_uu, b_u, damping: float):
+        """The damped Gauss-Newton step (poses (K, 31), unit (U,)) by the Schur complement of the pose blocks, and
+        the reduced (undamped) unit Hessian for the uncertainties. Each pose block is solved in Jacobi-scaled
+        parameters (metres, radians and degrees differ by orders of magnitude) with Marquardt damping; a
+        frame left out (weight 0) keeps its pose."""
+        diag = np.einsum("kii->ki", h_pp)
+        scale = 1.0 / np.sqrt(np.maximum(diag, 1e-30))               # (K, 31)
+        scaled = h_pp * scale[:, :, None] * scale[:, None, :]
+        eye = np.eye(N_PARAMS)
+        inv_scaled = np.linalg.inv(scaled + (damping + 1e-9) * eye)
+        inv_pp = inv_scaled * scale[:, :, None] * scale[:, None, :]  # (K, 31, 31): small blocks
+        coupling = np.einsum("kij,kju->kiu", inv_pp, h_pu)           # H_pp^-1 H_pu
+        reduced = h_uu - np.einsum("kiu,kiv->uv", h_pu, coupling)
+        reduced_rhs = b_u - np.einsum("kiu,ki->u", coupling, b_p)
+        reduced_d = reduced + damping * np.diag(np.diag(reduced))
+        step_u = np.linalg.solve(reduced_d, reduced_rhs)
+        step_p = np.einsum("kij,kj->ki", inv_pp, b_p - np.einsum("kiu,u->ki", h_pu, step_u))
+        return step_p, step_u, reduced
+
+    def refit(self, poses: np.ndarray, unit: np.ndarray, frames: np.ndarray, free_gains: bool) -> np.ndarray:
+        """The poses with the ``frames`` refitted one by one (the refined estimator's compiled fit) to their voltages
+        corrected by the unit so far: the first pass from the starts (marker gains free), then each outlier again."""
+        m, c = self.m, self.c
+        gain = np.exp(unit[c:c + m])[:, None] * np.exp(unit[:c])[None, :]
+        corrected = (self.measured - unit[c + m:].reshape(m, c)) / (gain if not free_gains else np.exp(unit[:c]))
+        fitter = RefinedEstimator(self.model, free_gains=free_gains)
+        poses = poses.copy()
+        for n in frames:
+            poses[n], _ = fitter.fit_frame(poses[n], corrected[n], self.starts[n])
+        return poses
+
+    def moved(self, poses: np.ndarray, step_p: np.ndarray) -> np.ndarray:
+        """The poses moved by their steps, each step first shortened to the refined estimator's caps (a bad
+        linearisation far from the optimum must not throw a frame into another basin)."""
+        position = np.linalg.norm(step_p[:, :3], axis=1) / MAX_STEP_M
+        rotation = np.linalg.norm(step_p[:, 3:6], axis=1) / MAX_STEP_RAD
+        angles = np.max(np.abs(step_p[:, 6:]), axis=1) / MAX_STEP_DEG
+        shrink = 1.0 / np.maximum(1.0, np.maximum(position, np.maximum(rotation, angles)))
+        return np.array([apply_step(p, s * f, self.lower, self.upper) for p, s, f in zip(poses, step_p, shrink)])
+
+
+def self_calibrate(volts: np.ndarray, start_poses: np.ndarray, model: ForwardModel, frames: int = DEFAULT_FRAMES,
+                   iterations: int = 40, source: str = "<recording>") -> SelfCalibration:
+    """Fit a device profile to frames (N, M, 32) V with no ground truth, from start poses (N, 32) (NaN where a frame
+    has none: the refined estimator's with free gains, ``maghand calibrate --no-truth`` makes them).
+
+    Raises CalibrationError where the recording cannot determine the unit (too few frames with a start, a hand that
+    did not move or stayed at one height, no signal) or the fit is not a plausible unit.
+    """
+    volts = np.asarray(volts, dtype=float)
+    start_poses = np.asarray(start_poses, dtype=float)
+    if volts.shape[1] != model.n_markers:
+        raise CalibrationError(f"{source}: {volts.shape[1]} markers, the nominal tracker has {model.n_markers}")
+    usable = np.all(np.isfinite(start_poses), axis=1) & np.all(np.isfinite(volts), axis=(1, 2))
+    if int(usable.sum()) < MIN_FRAMES:
+        raise CalibrationError(f"{source}: {int(usable.sum())} frames with a start pose; calibration without truth "
+                               f"needs at least {MIN_FRAMES} (10 s at 30 frames/s; 60 s of varied motion is "
+                               "recommended)")
+    check_signal(volts[usable], float(model.noise_v), source)
+    spans = check_motion(start_poses[usable], source)
+    chosen = select_frames(usable, frames)
+    problem = _Problem(model, volts[chosen], start_poses[chosen])
+    unit = np.zeros(problem.n_unit())
+    poses = problem.refit(start_poses[chosen], unit, np.arange(problem.k), free_gains=True)
+    residual, signal, jac_pose = problem.linearise(poses, unit)
+    first_chi2 = float(np.mean(residual**2))
+    damping, accepted = 1e-2, 0
+    for iteration in range(iterations):
+        weights = problem.frame_weights(residual)  # held for the iteration: trial and current compared alike
+        if iteration % 5 == 4 and not weights.all():  # the outliers fitted again with the unit as it is now
+            poses = problem.refit(poses, unit, np.flatnonzero(weights == 0), free_gains=False)
+            residual, signal, jac_pose = problem.linearise(poses, unit)
+            weights = problem.frame_weights(residual)
+        cost = problem.cost(residual, poses, unit, weights)
+        blocks = problem.normal_equations(residual, signal, jac_pose, poses, unit, weights)
+        step_p, step_u, _ = problem.solve(*blocks, damping)
+        trial_poses, trial_unit = problem.moved(poses, step_p), unit + step_u
+        trial = problem.linearise(trial_poses, trial_unit)
+        trial_cost = problem.cost(trial[0], trial_poses, trial_unit, weights)
+        if trial_cost < cost:
+            converged = cost - trial_cost < 1e-4 * cost
+            poses, unit, (residual, signal, jac_pose) = trial_poses, trial_unit, trial
+            damping = max(damping / 3, 1e-6)
+            accepted += 1
+            if converged:
+                break
+        else:
+            damping *= 4
+            if damping > 1e6:
+                break
+    weights = problem.frame_weights(residual)
+    *_, reduced = problem.solve(*problem.normal_equations(residual, signal, jac_pose, poses, unit, weights), 0.0)
+    return _result(problem, chosen, poses, unit, residual, signal, reduced, spans, first_chi2, accepted, source,
+                   weights)
+
+
+def _result(problem, chosen, poses, unit, residual, signal, reduced, spans, first_chi2, accepted, source, weights):
+    """The profile and the report of a finished fit."""
+    m, c = problem.m, problem.c
+    kept = weights > 0
+    dof = residual[kept].size - int(kept.sum()) * N_PARAMS - (problem.n_unit() - 1)
+    chi2 = float(np.sum(residual[kept] ** 2) / max(dof, 1))
+    covariance = np.linalg.inv(reduced) * max(chi2, 1.0)
+    se = np.sqrt(np.clip(np.diag(covariance), 0.0, None))
+    coil, marker = np.exp(unit[:c]), np.exp(unit[c:c + m])
+    excited = np.max(np.abs(signal[kept]), axis=0) > EXCITED_SIGMAS  # (M, 32): gain x signal over sigma
+    coil_seen, marker_seen = excited.any(axis=0), excited.any(axis=1)
+    coil = np.where(coil_seen, coil, 1.0)
+    marker = np.where(marker_seen, marker, 1.0)
+    coil_se = np.where(coil_seen, coil * se[:c], np.inf)
+    marker_se = np.where(marker_seen, marker * se[c:c + m], np.inf)
+    background = np.where(excited, unit[c + m:].reshape(m, c), 0.0)
+    profile = DeviceProfile(coil_gains=coil, marker_gains=marker, background_v=background,
+                            background_quadrature_v=np.zeros_like(background),
+                            uncertainty={"coil_gains": _finite_or_none(coil_se),
+                                         "marker_gains": _finite_or_none(marker_se),
+                                         "background_v": se[c + m:].tolist()})
+    try:
+        profile.check_plausible(reference_peak_v(problem.model.tracker), source)
+    except DeviceProfileError as err:
+        raise CalibrationError(f"the fit is not a plausible unit, so no profile is written: {err}") from None
+    report = {
+        "source": source, "method": "joint fit of poses and unit parameters, no ground truth",
+        "frames_fitted": int(problem.k), "frames_left_out": int((~kept).sum()),
+        "frame_indices_first_last": [int(chosen[0]), int(chosen[-1])],
+        **spans,
+        "reduced_chi2_start": first_chi2, "reduced_chi2": chi2, "iterations_accepted": int(accepted),
+        "nominal_noise_sigma_v": problem.sigma,
+        "marker_gain_range": [float(marker.min()), float(marker.max())],
+        "coil_gain_range": [float(coil.min()), float(coil.max())],
+        "coil_gain_se_median": float(np.median(coil_se[coil_seen])) if coil_seen.any() else None,
+        "marker_gain_se_median": float(np.median(marker_se[marker_seen])) if marker_seen.any() else None,
+        "unexcited_coils": [int(j) for j in np.flatnonzero(~coil_seen)],
+        "unexcited_markers": [int(i) for i in np.flatnonzero(~marker_seen)],
+        "unexcited_channels": int(np.sum(~excited)),
+        "note": "gains are determined up to the gauge (geometric mean of the coil gains 1); unexcited coils, markers "
+                "and channels keep gain 1 and no background, and are named here",
+    }
+    return SelfCalibration(profile, chosen, poses, report)
+
+
+def _finite_or_none(values: np.ndarray) -> list:
+    return [float(v) if np.isfinite(v) else None for v in values]

@@ -1,0 +1,120 @@
+"""Calibration without ground truth (maghand.classical.selfcal): a planted unit is recovered from its voltages
+alone, and recordings that cannot determine a unit are refused with the reason."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from maghand.classical.calibrate import CalibrationError
+from maghand.classical.selfcal import self_calibrate
+from maghand.forward.device import DeviceProfile
+from maghand.forward.model import ForwardModel
+from maghand.io.recording import Recording, save
+from maghand.sim.motion import free_motion
+from tests.conftest import ROOT
+
+
+def planted_unit(seed: int, sigma: float) -> DeviceProfile:
+    """A unit of the documented spread: coils +-3 %, markers +-10 %, background of 2 noise sigmas."""
+    rng = np.random.default_rng(seed)
+    return DeviceProfile(coil_gains=1 + rng.uniform(-0.03, 0.03, 32), marker_gains=1 + rng.uniform(-0.1, 0.1, 7),
+                         background_v=2 * sigma * rng.standard_normal((7, 32)),
+                         background_quadrature_v=np.zeros((7, 32)))
+
+
+def unit_frames(model: ForwardModel, unit: DeviceProfile, poses: np.ndarray, seed: int) -> np.ndarray:
+    """The unit's measured voltages: b_i a_j P + o_ij + white noise (the model the fit assumes, built here)."""
+    rng = np.random.default_rng(seed)
+    clean = model.voltages(poses)
+    gains = unit.marker_gains[:, None] * unit.coil_gains[None, :]
+    return clean * gains + unit.background_v + model.noise_v * rng.standard_normal(clean.shape)
+
+
+def rough_starts(poses: np.ndarray, seed: int) -> np.ndarray:
+    """What a network and a nominal fit give: the poses a few mm and degrees off."""
+    rng = np.random.default_rng(seed)
+    starts = poses.copy()
+    starts[:, :3] += rng.normal(0, 0.003, (len(poses), 3))
+    starts[:, 7:] += rng.normal(0, 3.0, (len(poses), 25))
+    return starts
+
+
+@pytest.fixture(scope="module")
+def session():
+    model = ForwardModel()
+    poses = free_motion(400, np.random.default_rng(5), model.hand, rate_hz=30.0)
+    return model, poses
+
+
+def gain_products(profile: DeviceProfile) -> np.ndarray:
+    return profile.marker_gains[:, None] * profile.coil_gains[None, :]
+
+
+def test_a_planted_unit_is_recovered_without_truth(session):
+    model, poses = session
+    unit = planted_unit(1, model.noise_v)
+    volts = unit_frames(model, unit, poses, seed=2)
+    result = self_calibrate(volts, rough_starts(poses, 3), model, frames=90)
+    truth = gain_products(unit)
+    error = np.abs(gain_products(result.profile) / truth - 1)
+    assert np.median(error) < 0.25 * np.median(np.abs(truth - 1)), np.median(error)  # 4x better than uncalibrated
+    geo = np.exp(np.mean(np.log(unit.coil_gains)))  # the gauge: the coil gains' geometric mean is 1
+    np.testing.assert_allclose(np.exp(np.mean(np.log(result.profile.coil_gains))), 1.0, atol=1e-6)
+    assert np.median(np.abs(result.profile.coil_gains / (unit.coil_gains / geo) - 1)) < 0.01
+    background_error = np.abs(result.profile.background_v - unit.background_v) / model.noise_v
+    assert np.median(background_error) < 0.7  # the planted background is 2 sigma: recovered to a fraction
+    assert result.report["reduced_chi2"] < 1.5 and result.report["unexcited_coils"] == []
+    se = np.array(result.profile.uncertainty["marker_gains"], dtype=float)
+    z = (result.profile.marker_gains - unit.marker_gains * geo) / se
+    assert np.all(np.isfinite(se)) and np.max(np.abs(z)) < 5  # stated uncertainties cover the actual errors
+    palm = np.linalg.norm(result.poses[:, :3] - poses[result.frames, :3], axis=1)
+    start = np.linalg.norm(rough_starts(poses, 3)[result.frames, :3] - poses[result.frames, :3], axis=1)
+    assert np.median(palm) < 0.5 * np.median(start)  # the poses were fitted too
+
+
+def test_a_still_hand_or_one_height_is_refused_with_the_reason(session):
+    model, poses = session
+    unit = planted_unit(4, model.noise_v)
+    still = np.repeat(poses[:1], 400, axis=0)
+    with pytest.raises(CalibrationError, match="hardly moved|carry no motion"):
+        self_calibrate(unit_frames(model, unit, still, 5), still, model, frames=60)
+    flat = poses.copy()
+    flat[:, 2] = 0.12
+    with pytest.raises(CalibrationError, match="one height"):
+        self_calibrate(unit_frames(model, unit, flat, 6), flat, model, frames=60)
+    few = poses.copy()
+    few[100:] = np.nan  # the estimator had a pose for 100 frames only
+    with pytest.raises(CalibrationError, match="100 frames with a start pose"):
+        self_calibrate(unit_frames(model, unit, poses, 7), few, model, frames=60)
+    with pytest.raises(CalibrationError, match="every voltage is zero"):
+        self_calibrate(np.zeros((400, 7, 32)), poses, model, frames=60)
+
+
+def test_calibrate_command_without_truth_writes_a_profile(tmp_path):
+    from maghand.config import load_config
+    from maghand.sim.sessions import simulator_from_config
+
+    sim = simulator_from_config(load_config())
+    unit = planted_unit(8, float(sim.noise_std[0, 0]))
+    sim.device = unit
+    rec = sim.session("free", 450, seed=9)
+    bare = tmp_path / "unit.h5"
+    save(Recording(rec.time, rec.voltages, np.full_like(rec.pose, np.nan), np.zeros(rec.n_frames, bool),
+                   attrs=rec.attrs), bare)
+    before = bare.read_bytes()
+    out = tmp_path / "device.json"
+    result = subprocess.run([sys.executable, "-m", "maghand.cli", "calibrate", "--recording", str(bare), "--out",
+                             str(out), "--frames", "80"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
+    profile = DeviceProfile.load(out, n_markers=7)
+    report = json.loads(out.read_text())["fit_report"]
+    assert "no ground truth" in report["method"] and report["frames_fitted"] == 80
+    error = np.median(np.abs(gain_products(profile) / gain_products(unit) - 1))
+    assert error < 0.5 * np.median(np.abs(gain_products(unit) - 1)), error
+    assert bare.read_bytes() == before  # the input is never written over
+    again = subprocess.run([sys.executable, "-m", "maghand.cli", "calibrate", "--recording", str(bare), "--out",
+                            str(out)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert again.returncode == 2 and "--overwrite" in again.stderr
