@@ -29,6 +29,9 @@ from maghand import logs
 
 log = logging.getLogger("maghand.calibrate")
 
+#: Without truth, the rate (frames/s) at which a recording's start poses are estimated.
+START_RATE_HZ = 30.0
+
 
 def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     parts = __doc__.split("\n\n")
@@ -53,9 +56,10 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
-def calibrate_without_truth(rec, sim, args, source: str):
-    """The profile and report of a recording with no ground truth: start poses by the live estimator (network,
-    refined fit with free marker gains), then the joint fit (maghand.classical.selfcal)."""
+def calibrate_without_truth(rec, sim, source: str, run=None, frames: int | None = None):
+    """The profile and report of a recording with no ground truth: start poses by the live estimator (``run``'s
+    network, default models/general, refined with free marker gains), then the joint fit of ``frames`` frames
+    (maghand.classical.selfcal). ``sim``: the nominal tracker (a Simulator or ForwardModel)."""
     import time
 
     import numpy as np
@@ -63,25 +67,36 @@ def calibrate_without_truth(rec, sim, args, source: str):
     from maghand.classical.selfcal import DEFAULT_FRAMES, self_calibrate
     from maghand.cli.estimate import estimate_recording
     from maghand.forward.model import forward_of
+    from maghand.io.recording import Recording
     from maghand.live.adapter import LiveEstimator
     from maghand.net.estimator import default_run
 
     side = rec.attrs.get("hand")
     side = side if side in ("right", "left") else "auto"
     start = time.perf_counter()
-    live = LiveEstimator({side: args.model or default_run("general")}, runtime="litert", free_gains=True)
+    live = LiveEstimator({side: run or default_run("general")}, runtime="litert", free_gains=True)
     if live.n_markers != rec.n_markers:
         raise ValueError(f"{source}: {rec.n_markers} marker channels, the run reads {live.n_markers}")
-    starts = estimate_recording(rec, live)
+    # The start poses of a fast recording are estimated at about START_RATE_HZ: the joint fit uses a few hundred
+    # frames, and every fourth frame of a 120 frames/s stream is as good a start as each one, at a quarter the cost.
+    steps = np.diff(rec.time)
+    every = max(1, int(round(1.0 / (np.median(steps[steps > 0]) * START_RATE_HZ)))) if rec.n_frames > 1 else 1
+    picked = np.arange(0, rec.n_frames, every)
+    thinned = Recording(rec.time[picked], rec.voltages[picked], rec.pose[picked], rec.valid[picked], attrs=rec.attrs,
+                        extras={"sequence": np.arange(picked.size),
+                                "device_time_s": np.asarray(rec.extras.get("device_time_s", rec.time))[picked]})
+    starts = estimate_recording(thinned, live)
     estimated = time.perf_counter() - start
     side = starts["hand"] if starts["hand"] in ("right", "left") else "right"
     model = forward_of(sim)
     model = model.with_hand(type(model.hand)(side))
-    poses = np.where(starts["valid"][:, None], starts["pose"], np.nan)
-    result = self_calibrate(rec.voltages, poses, model, frames=args.frames or DEFAULT_FRAMES, source=source)
+    poses = np.full((rec.n_frames, 32), np.nan)
+    poses[picked] = np.where(starts["valid"][:, None], starts["pose"], np.nan)
+    result = self_calibrate(rec.voltages, poses, model, frames=frames or DEFAULT_FRAMES, source=source)
     result.report.update({"hand": side, "start_poses_s": round(estimated, 2),
                           "joint_fit_s": round(time.perf_counter() - start - estimated, 2),
-                          "start_poses_valid": int(starts["valid"].sum()), "frames": int(rec.n_frames)})
+                          "start_poses_valid": int(starts["valid"].sum()), "start_poses_every": int(every),
+                          "frames": int(rec.n_frames)})
     return result.profile, result.report
 
 
@@ -121,7 +136,7 @@ def main(argv=None, prog: str | None = None) -> int:
                 bad = int(np.sum(~np.all(np.isfinite(rec.voltages), axis=(1, 2))))
                 raise CalibrationError(f"{args.recording}: {bad} frames hold non-finite voltages; calibration needs "
                                        "clean frames")
-            profile, report = calibrate_without_truth(rec, sim, args, str(args.recording))
+            profile, report = calibrate_without_truth(rec, sim, str(args.recording), args.model, args.frames)
         else:
             profile, report = calibrate(rec, sim, source=str(args.recording))
         profile.save(args.out, report)

@@ -119,6 +119,11 @@ class AdapterSettings:
         duration: stop after this many seconds (None: run until stopped).
         max_poses: stop after this many poses.
         status: log the counters every this many seconds (0: at exit only).
+        calibrate_out: refine the unit's profile from the session and write it here (maghand.live.autocal).
+        unit: the name of the unit the profile belongs to (None: the port).
+        calibrate_every: fit the profile again every this many seconds of device time, s.
+        adapt: apply the improving profile to the live frames.
+        adapt_time_constant: how fast the correction follows a new fit, s of device time.
     """
 
     port: str
@@ -153,6 +158,11 @@ class AdapterSettings:
     duration: float | None = None
     max_poses: int | None = None
     status: float = 0.0
+    calibrate_out: Path | None = None
+    unit: str | None = None
+    calibrate_every: float = 30.0
+    adapt: bool = False
+    adapt_time_constant: float = 30.0
 
     def runs(self) -> dict[str, Path]:
         """Hand -> run: ``{"auto": model}`` for one run, or the right and/or left hand's."""
@@ -374,6 +384,7 @@ def run(settings: AdapterSettings, on_pose=None, stop_event=None) -> int:
     stream = open(out_file.partial, "w") if out_file else sys.stdout
     sinks = PoseSinks(stream, (settings.udp_host, settings.udp) if settings.udp else None)
     recorder = open_recorder(settings, live) if settings.record else None
+    calibration = open_calibration(settings, live) if settings.calibrate_out else None
     stopping = {"now": False}
 
     def stop(*_):
@@ -392,7 +403,7 @@ def run(settings: AdapterSettings, on_pose=None, stop_event=None) -> int:
 
     code = 1
     try:
-        code = serve(link, decoder, live, lagger, sinks, recorder, settings, done, on_pose, outputs)
+        code = serve(link, decoder, live, lagger, sinks, recorder, settings, done, on_pose, outputs, calibration)
         return code
     finally:  # whatever ends the session, what was recorded is flushed, closed and renamed into place
         link.close()
@@ -400,6 +411,8 @@ def run(settings: AdapterSettings, on_pose=None, stop_event=None) -> int:
         finish(live, sinks, recorder, stream, lagger, out_file,
                keep=code == 0 or live.counters.poses_out > 0 or (recorder is not None and recorder.frames_pending),
                outputs=outputs)
+        if calibration is not None:
+            calibration.close()
 
 
 def open_recorder(settings: AdapterSettings, live: LiveEstimator):
@@ -413,6 +426,16 @@ def open_recorder(settings: AdapterSettings, live: LiveEstimator):
         attrs["device_profile"] = str(settings.device)  # the voltages are recorded as measured, uncorrected
     return StreamingRecordingWriter(settings.record, live.n_markers, attrs,
                                     extra={"estimate": 32 * len(live.hands), "device_time_s": 0, "sequence": 0})
+
+
+def open_calibration(settings: AdapterSettings, live: LiveEstimator):
+    """The online calibration of ``--calibrate-out`` (one hand, refined), starting from ``--device`` if given."""
+    from maghand.live.autocal import OnlineCalibration
+
+    hand = live.hands[0]  # a both-hands run's side is known after its first frames: read when a fit starts
+    return OnlineCalibration(settings.calibrate_out, lambda: forward_for(live.metadata, hand.side, settings.noise_v),
+                             settings.unit or settings.port, start=live.device, interval_s=settings.calibrate_every,
+                             adapt=settings.adapt, time_constant_s=settings.adapt_time_constant)
 
 
 class FrameOutputs:
@@ -450,7 +473,7 @@ class FrameOutputs:
 
 
 def serve(link, decoder, live, lagger, sinks, recorder, settings: AdapterSettings, done, on_pose,
-          outputs: FrameOutputs | None = None) -> int:
+          outputs: FrameOutputs | None = None, calibration=None) -> int:
     """Read, estimate and emit until ``done()``; the exit code (1: the port could not be opened)."""
     import serial
 
@@ -499,6 +522,12 @@ def serve(link, decoder, live, lagger, sinks, recorder, settings: AdapterSetting
                     on_pose(record)
             if emitted:
                 outputs.emit(emitted, volts, arrival, frame.device_time_us)
+            if calibration is not None:  # the frame as measured and its emitted pose teach the unit's profile
+                device_s = frame.device_time_us * 1e-6
+                calibration.offer(volts, estimate[:32], records[0]["residual"], records[0]["valid"], device_s)
+                correction = calibration.poll(device_s)
+                if correction is not None:
+                    live.device = correction
             if recorder is not None:
                 recorder.append(time=increasing(arrival - session_start), voltages=volts, pose=np.full(32, np.nan),
                                 valid=False, estimate=estimate, device_time_s=frame.device_time_us * 1e-6,
@@ -602,6 +631,16 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
                         help="residual above which a record reads 'field distortion' and is invalid (default "
                              f"{DISTORTION_THRESHOLD} with --device, {UNCALIBRATED_THRESHOLD} without: an "
                              "uncalibrated unit's gain spread alone raises the residual: calibrate for the tighter one)")
+    calibration = parser.add_argument_group("calibration while tracking (docs/calibration.md)")
+    calibration.add_argument("--calibrate-out", type=Path, default=None, metavar="DEVICE_JSON",
+                             help="refine the unit's profile from this session's frames (no ground truth) and write "
+                                  "it here every --calibrate-every s and at exit; never over another unit's file")
+    calibration.add_argument("--unit", default=None, help="the unit's name in the profile (default: the port)")
+    calibration.add_argument("--calibrate-every", type=float, default=30.0, help="s of device time between fits")
+    calibration.add_argument("--adapt", action="store_true",
+                             help="apply the improving profile to the live poses (with --calibrate-out)")
+    calibration.add_argument("--adapt-time-constant", type=float, default=30.0,
+                             help="s of device time in which the correction moves 63 %% of the way to a new fit")
     parser.add_argument("--saturation-v", type=float, default=None, help="reject demodulated values at or above (V)")
     parser.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     parser.add_argument("--max-poses", type=int, default=None, help="stop after this many poses")
@@ -627,10 +666,20 @@ def main(argv=None, prog: str | None = None) -> int:
         from maghand.net.estimator import default_run
 
         args.model = default_run("general")
+    if args.calibrate_out is not None and (args.estimator != "refined" or args.model_right or args.model_left):
+        parser.error("--calibrate-out needs one hand and --estimator refined (its residual picks the frames)")
+    if args.adapt and args.calibrate_out is None:
+        parser.error("--adapt needs --calibrate-out")
+    if not (args.calibrate_every > 0 and args.adapt_time_constant > 0):
+        parser.error("--calibrate-every and --adapt-time-constant must be above 0 s")
     try:  # before the port opens: a mistyped --port must not have emptied last session's files
         for path, option in ((args.out, "--out"), (args.record, "--record")):
             if path is not None:
-                check_output(path, (args.device, args.model), args.overwrite, option)
+                check_output(path, (args.device, args.model, args.calibrate_out), args.overwrite, option)
+        if args.calibrate_out is not None:
+            from maghand.live.autocal import check_calibration_output
+
+            check_calibration_output(args.calibrate_out, args.unit or args.port, (args.device,))
     except OutputError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -1,0 +1,226 @@
+"""Calibration without a rig: how well a unit is calibrated from unlabelled free motion, and what it buys.
+
+    python reproduce/selfcal.py                          # 3 units, 30 / 60 / 120 s; writes results/selfcal/
+    python reproduce/selfcal.py --units 1 --durations 60 --held-out-frames 300
+
+Each simulated unit is drawn from the documented spread (coil gains uniform +-3 %, marker gains +-10 %, an
+in-phase background of 2 noise sigmas per channel) with the effects no profile models switched on: the markers'
+resonance (Q = 100) with mutual coupling between them, and a per-session drift (1 noise sigma a minute RMS).
+The unit records free motion (30 frames/s) with no ground truth for each of --durations; ``maghand calibrate``'s
+route without truth fits a profile from it (maghand.classical.selfcal). For comparison the 60 s recording is also
+calibrated with its (noisy optical) ground truth (maghand.classical.calibrate). Then a held-out free-motion
+session of the same unit is estimated, frame by frame as the adapter does, by the refined estimator and by the
+generalist alone (models/general, --estimator net), under each condition: the nominal (ideal) unit, the unit
+uncalibrated, calibrated with truth, calibrated without truth from each duration; scored against the exact pose.
+The distortion flag's false alarms are the clean held-out frames whose refined residual exceeds the calibrated
+threshold (maghand.live.plausibility.DISTORTION_THRESHOLD). Writes results/selfcal/: metrics.json, README.md,
+selfcal.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from maghand import logs
+from maghand.io.outputs import replaced_atomically, write_text_atomically
+
+log = logging.getLogger("maghand.selfcal")
+
+MEASURES = {"palm_position_m": ("palm position (mm)", 1e3), "palm_rotation_deg": ("palm rotation (°)", 1.0),
+            "finger_angle_deg": ("finger angles (°)", 1.0)}
+ESTIMATORS = ("refined", "net")
+
+
+def draw_unit(rng: np.random.Generator, sigma_v: float, rate_hz: float):
+    """A unit of the documented spread, with coupling and drift (maghand.forward.device.DeviceProfile)."""
+    from maghand.forward.device import DeviceProfile
+
+    return DeviceProfile(coil_gains=1 + rng.uniform(-0.03, 0.03, 32), marker_gains=1 + rng.uniform(-0.1, 0.1, 7),
+                         background_v=2 * sigma_v * rng.standard_normal((7, 32)),
+                         background_quadrature_v=20 * sigma_v * rng.standard_normal((7, 32)),
+                         drift_v_per_s=sigma_v / 60.0, quality_factor=100.0, mutual_coupling=True)
+
+
+def estimate(rec, run: Path, estimator: str, profile_path: Path | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Poses (N, 32), validity and residuals of a recording, frame by frame through the live estimator."""
+    from maghand.cli.estimate import estimate_recording
+    from maghand.live.adapter import LiveEstimator
+
+    live = LiveEstimator({"right": run}, device=profile_path, runtime="litert", estimator=estimator)
+    out = estimate_recording(rec, live)
+    return out["pose"], out["valid"], out["residual"]
+
+
+def scores(pose: np.ndarray, truth: np.ndarray) -> dict:
+    """Median errors over the frames with a pose (an invalid frame is counted in ``valid_fraction`` instead)."""
+    from maghand.metrics import per_frame_errors
+
+    rows = np.all(np.isfinite(pose), axis=1) & np.all(np.isfinite(truth), axis=1)
+    errors = per_frame_errors(pose[rows], truth[rows])
+    return {key: float(np.median(errors[key])) for key in MEASURES}
+
+
+def one_unit(index: int, args, config, run: Path) -> dict:
+    from maghand.classical.calibrate import calibrate
+    from maghand.cli.calibrate import calibrate_without_truth
+    from maghand.live.plausibility import DISTORTION_THRESHOLD
+    from maghand.sim.sessions import simulator_from_config
+
+    nominal = simulator_from_config(config)
+    sigma = float(nominal.noise_std[0, 0])
+    unit = draw_unit(np.random.default_rng(args.seed + index), sigma, nominal.config.rate_hz)
+    unit_sim = simulator_from_config(config)
+    unit_sim.device = unit
+    rate = nominal.config.rate_hz
+    entry = {"unit": index, "calibrations": {}, "conditions": {}}
+    profiles = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for seconds in args.durations:
+            rec = unit_sim.session("free", int(seconds * rate), seed=10_000 + 100 * index + int(seconds))
+            profile, report = calibrate_without_truth(rec, nominal, f"unit {index}, {seconds:g} s", run)
+            path = Path(tmp) / f"selfcal_{seconds:g}.json"
+            profile.save(path, report)
+            profiles[f"without truth, {seconds:g} s"] = path
+            entry["calibrations"][f"without truth, {seconds:g} s"] = gain_errors(profile, unit) | {
+                "reduced_chi2": report["reduced_chi2"], "seconds_to_fit": report["start_poses_s"] + report["joint_fit_s"]}
+            if seconds == 60:
+                with_truth, _ = calibrate(rec, nominal, source=f"unit {index}, 60 s with truth")
+                path = Path(tmp) / "truth.json"
+                with_truth.save(path)
+                profiles["with truth, 60 s"] = path
+                entry["calibrations"]["with truth, 60 s"] = gain_errors(with_truth, unit)
+        held_seed = 20_000 + index
+        held_unit = unit_sim.session("free", args.held_out_frames, seed=held_seed)
+        held_nominal = nominal.session("free", args.held_out_frames, seed=held_seed)
+        conditions = {"nominal unit": (held_nominal, None), "uncalibrated": (held_unit, None),
+                      **{name: (held_unit, path) for name, path in profiles.items()}}
+        for name, (rec, path) in conditions.items():
+            entry["conditions"][name] = {}
+            for estimator in ESTIMATORS:
+                pose, valid, residual = estimate(rec, run, estimator, path)
+                result = scores(np.where(valid[:, None], pose, np.nan), rec.pose_true) | {
+                    "valid_fraction": float(valid.mean())}
+                if estimator == "refined":
+                    finite = np.isfinite(residual)
+                    result["false_alarms"] = float(np.mean(residual[finite] > DISTORTION_THRESHOLD))
+                entry["conditions"][name][estimator] = result
+            log.info(f"[unit {index}] {name}: refined {entry['conditions'][name]['refined']['palm_position_m'] * 1e3:.2f}"
+                     f" mm, net {entry['conditions'][name]['net']['palm_position_m'] * 1e3:.2f} mm, false alarms "
+                     f"{100 * entry['conditions'][name]['refined']['false_alarms']:.1f} %")
+    return entry
+
+
+def gain_errors(profile, unit) -> dict:
+    """Median relative error of the fitted gain products against the unit's, and of no calibration."""
+    fitted = profile.marker_gains[:, None] * profile.coil_gains[None, :]
+    truth = unit.marker_gains[:, None] * unit.coil_gains[None, :]
+    return {"gain_product_error": float(np.median(np.abs(fitted / truth - 1))),
+            "uncalibrated_gain_product_error": float(np.median(np.abs(1 / truth - 1)))}
+
+
+def summary(units: list[dict]) -> dict:
+    """Medians over units, per condition and estimator, and each condition's ratio to the nominal unit."""
+    out = {}
+    for name in units[0]["conditions"]:
+        out[name] = {}
+        for estimator in ESTIMATORS:
+            values = {key: float(np.median([u["conditions"][name][estimator][key] for u in units]))
+                      for key in units[0]["conditions"][name][estimator]}
+            nominal = {key: float(np.median([u["conditions"]["nominal unit"][estimator][key] for u in units]))
+                       for key in MEASURES}
+            values["over_nominal"] = {key: values[key] / nominal[key] for key in MEASURES}
+            out[name][estimator] = values
+    out["gains"] = {name: float(np.median([u["calibrations"][name]["gain_product_error"] for u in units]))
+                    for name in units[0]["calibrations"]}
+    out["gains"]["uncalibrated"] = float(np.median([next(iter(u["calibrations"].values()))
+                                                    ["uncalibrated_gain_product_error"] for u in units]))
+    return out
+
+
+def readme(report: dict) -> str:
+    s = report["summary"]
+    lines = ["# Calibration without a rig", "",
+             "Written by `reproduce/selfcal.py` from `metrics.json`. "
+             f"{len(report['units'])} simulated units (coils ±3 %, markers ±10 %, background 2 σ, Q = 100 with mutual "
+             "coupling, drift 1 σ a minute), each calibrated from unlabelled free motion (`maghand calibrate` without "
+             "truth) and, for comparison, from 60 s with ground truth; then a held-out free-motion session of "
+             f"{report['held_out_frames']} frames of the same unit estimated as the adapter does. Medians over units "
+             "of the per-session medians, against the exact pose; ×nominal = the condition over the nominal unit.", "",
+             "| condition | estimator | palm (mm) | rotation (°) | fingers (°) | palm ×nominal | rotation ×nominal | "
+             "fingers ×nominal | residual > 3 |", "|---|---|---|---|---|---|---|---|---|"]
+    for name, per in s.items():
+        if name == "gains":
+            continue
+        for estimator in ESTIMATORS:
+            v = per[estimator]
+            alarms = f"{100 * v['false_alarms']:.1f} %" if "false_alarms" in v else "—"
+            lines.append(f"| {name} | {estimator} | {v['palm_position_m'] * 1e3:.2f} | {v['palm_rotation_deg']:.2f} | "
+                         f"{v['finger_angle_deg']:.2f} | {v['over_nominal']['palm_position_m']:.2f} | "
+                         f"{v['over_nominal']['palm_rotation_deg']:.2f} | {v['over_nominal']['finger_angle_deg']:.2f} | "
+                         f"{alarms} |")
+    lines += ["", "| calibration | gain product error (median over channels and units) |", "|---|---|"]
+    lines += [f"| {name} | {100 * value:.2f} % |" for name, value in s["gains"].items()]
+    lines += ["", "![palm error against the calibration recording's length](selfcal.png)", ""]
+    return "\n".join(lines)
+
+
+def figure(report: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    s = report["summary"]
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    durations = report["durations_s"]
+    for estimator, color in zip(ESTIMATORS, ("tab:blue", "tab:orange")):
+        values = [s[f"without truth, {d:g} s"][estimator]["palm_position_m"] * 1e3 for d in durations]
+        ax.plot(durations, values, "o-", color=color, label=f"{estimator}: without truth")
+        for name, style in (("nominal unit", ":"), ("uncalibrated", "--"), ("with truth, 60 s", "-.")):
+            if name in s:
+                ax.axhline(s[name][estimator]["palm_position_m"] * 1e3, color=color, linestyle=style, linewidth=1,
+                           label=f"{estimator}: {name}")
+    ax.set(xlabel="unlabelled calibration recording (s)", ylabel="held-out palm error, median (mm)", xscale="log")
+    ax.set_xticks(durations, [f"{d:g}" for d in durations])
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    with replaced_atomically(path) as partial:
+        fig.savefig(partial, dpi=120)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--units", type=int, default=3)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--durations", type=float, nargs="+", default=[30.0, 60.0, 120.0], help="s")
+    parser.add_argument("--held-out-frames", type=int, default=600)
+    parser.add_argument("--run", type=Path, default=Path("models/general"))
+    parser.add_argument("--out", type=Path, default=Path("results/selfcal"))
+    logs.add_arguments(parser)
+    args = parser.parse_args(argv)
+    logs.configure(args.verbose, args.quiet, None)
+    from maghand.config import load_config
+
+    config = load_config()
+    units = [one_unit(k, args, config, args.run) for k in range(args.units)]
+    report = {"scored_against": "exact simulated pose", "durations_s": list(args.durations),
+              "held_out_frames": args.held_out_frames, "seed": args.seed, "run": str(args.run), "units": units}
+    report["summary"] = summary(units)
+    args.out.mkdir(parents=True, exist_ok=True)
+    write_text_atomically(args.out / "metrics.json", json.dumps(report, indent=2))
+    write_text_atomically(args.out / "README.md", readme(report))
+    figure(report, args.out / "selfcal.png")
+    log.info(f"wrote {args.out}/")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
