@@ -58,6 +58,8 @@ RANGES = {
     "training.batch_size": (1, 1 << 20, True), "training.test_fraction": (0.0, 0.9, False),
     "training.seed": (0, 2**32 - 1, True), "training.warmup_batches": (0, 10**7, True),
     "training.final_learning_rate_fraction": (0.0, 1.0, True),
+    "training.recorded_fraction": (0.0, 1.0, True), "training.label_max_residual": (0.0, 1e6, False),
+    "training.label_residual_quantile": (0.0, 1.0, False),
     "variation.left_fraction": (0.0, 1.0, True), "variation.hand_scale": (0.5, 2.0, True),
     "variation.mount_offset_m": (0.0, 0.02, True), "variation.mount_tilt_deg": (0.0, 45.0, True),
     "variation.coil_gain": (0.0, 0.5, True), "variation.marker_gain": (0.0, 0.5, True),

@@ -4,6 +4,7 @@
     python reproduce/train.py --quick          # small data, few epochs: a smoke run of under a minute
     python reproduce/train.py --epochs 50 --run short
     python reproduce/train.py --config configs/general.yaml --run general   # the generalist, on simulated streams
+    python reproduce/train.py --config configs/adapt.yaml --recording REC.h5 --run unit1   # adapt it to one unit
 
 Writes models/<run>/ (palm.keras, fingers.keras, savedmodel/, model.tflite, model.onnx, metadata.json)
 and results/<run>/ (history CSVs, the configuration used). An interrupted run
@@ -53,6 +54,11 @@ def main(argv=None) -> int:
     parser.add_argument("--quick", action="store_true", help="small data, few epochs, under a minute")
     parser.add_argument("--data", type=Path, nargs="+", default=None,
                         help="training recording(s) (default <data.dir>/train.h5); each is split 90/10 in time")
+    parser.add_argument("--recording", type=Path, nargs="+", default=None,
+                        help="generalist: a unit's own recordings (no ground truth needed), labelled by the refined fit "
+                             "and mixed into the stream (configs/adapt.yaml)")
+    parser.add_argument("--device", type=Path, default=None,
+                        help="with --recording: the unit's profile, applied to its frames before labelling and training")
     parser.add_argument("--augment", choices=("none", "rotations", "mirror", "d4"), default=None,
                         help="expand the training windows by grid symmetries (maghand.sim.symmetry)")
     parser.add_argument("--models-dir", type=Path, default=Path("models"))
@@ -140,6 +146,31 @@ def run(args) -> int:
     return 0
 
 
+def labelled_recordings(args, config: dict):
+    """The unit's recordings as labelled windows (maghand.live.labels), pooled, and what each gave (for the
+    metadata); a recording that gives none is an error naming it."""
+    import numpy as np
+
+    from maghand.live.labels import labelled_windows
+
+    windows, poses, adapted_on = [], [], []
+    for path in args.recording:
+        rec = recording.load(path)
+        x, y, info = labelled_windows(rec, config["training"]["initial_run"],
+                                      float(config["training"]["label_max_residual"]), config["preprocess"]["history"],
+                                      args.device, residual_quantile=config["training"].get("label_residual_quantile"))
+        if len(x) == 0:
+            raise ValueError(f"{path}: no frame the refined fit explains (residual at most "
+                             f"{config['training']['label_max_residual']}): nothing to adapt to")
+        log.info(f"{path}: {info['windows']} labelled windows of {info['frames']} frames (residual median "
+                 f"{info['residual_median']:.2f})")
+        windows.append(x)
+        poses.append(y)
+        adapted_on.append({"path": str(path), "fingerprint": rec.fingerprint(), **info,
+                           "device_profile": None if args.device is None else str(args.device)})
+    return (np.concatenate(windows), np.concatenate(poses)), adapted_on
+
+
 def progress(args):
     return "auto" if args.progress is None else args.progress
 
@@ -148,6 +179,11 @@ def run_general(args, config: dict) -> int:
     """The generalist: trained on simulated streams (configs/general.yaml), exported like the paper run."""
     if args.data is not None or args.augment is not None:
         raise ConfigError(f"{args.config}: the generalist trains on simulated streams; --data and --augment do not apply")
+    if args.recording and not (config["training"].get("recorded_fraction") and config["training"].get("initial_run")):
+        raise ConfigError(f"{args.config}: --recording needs training.recorded_fraction and training.initial_run "
+                          "(configs/adapt.yaml)")
+    if args.device is not None and not args.recording:
+        raise ConfigError("--device applies to --recording only")
     if args.quick:
         config["training"].update(epochs=2, jit_compile=False, warmup_batches=5)
         config["stream"].update(batches_per_epoch=8, validation_clips=4, windows_per_clip=16)
@@ -159,11 +195,14 @@ def run_general(args, config: dict) -> int:
         return 0
     model_dir, results_dir = dirs
     (results_dir / "config.yaml").write_text(yaml.safe_dump(config, sort_keys=False))
+    recorded, adapted_on = labelled_recordings(args, config) if args.recording else (None, None)
     logs.import_tensorflow_quietly()
     from maghand.net import export, generalist
 
     palm, fingers, summary = generalist.train_general(config, model_dir, results_dir, args.strategy, progress(args),
-                                                         args.cpu_devices)
+                                                         args.cpu_devices, recorded=recorded)
+    if adapted_on is not None:
+        summary["adapted_on"] = adapted_on
     saved = export.export_savedmodel(palm, fingers, model_dir / "savedmodel")
     export.export_portable(palm, fingers, model_dir)
     source = generalist.clip_simulator(config)

@@ -56,3 +56,11 @@ training:
   jit_compile: true
   seed: 0
   initial_run: null       # a finished run to start from (fine-tuning), or null
+  recorded_fraction: null # with train.py --recording: share of each batch drawn from the unit's labelled windows
+  label_max_residual: null  # ... whose refined residual (noise units) is at most this (configs/adapt.yaml),
+  label_residual_quantile: null  # ... or among this best-explained share of the recording's frames,
+  label_residual_quantile: null  # ... or among this best-explained share of the recording's frames
+  recorded_fraction: null # with train.py --recording: share of each batch drawn from the unit's labelled windows
+  label_max_residual: null  # ... whose refined residual (noise units) is at most this (configs/adapt.yaml),
+  label_residual_quantile: null  # ... or among this best-explained share of the recording's frames,
+  label_residual_quantile: null  # ... or among this best-explained share of the recording's frames

@@ -115,11 +115,14 @@ def validation_set(source: ClipSimulator, config: dict) -> tuple[np.ndarray, np.
 
 
 def window_dataset(source: ClipSimulator, scaling: TargetScaling, config: dict, start_batch: int, n_batches: int,
-                   shard: int = 0):
+                   shard: int = 0, recorded: tuple[np.ndarray, np.ndarray] | None = None):
     """tf.data stream of (windows, targets) batches ``start_batch`` ... ``start_batch + n_batches - 1``.
 
     Batch ``i`` is simulated from the seed ``[training.seed, shard, i]`` by
     ``stream.parallel_calls`` parallel calls; order is kept (deterministic).
+    With ``recorded`` (windows (K, history + 1, M, 32) V and their poses (K, 32), maghand.live.labels), the last
+    ``training.recorded_fraction`` of every batch are recorded windows drawn with the batch's own seed: the
+    mix is as reproducible and resumable as the stream.
     """
     import tensorflow as tf
 
@@ -129,8 +132,14 @@ def window_dataset(source: ClipSimulator, scaling: TargetScaling, config: dict, 
     m = source.simulator.n_markers
     frames = config["preprocess"]["history"] + 1
 
+    n_recorded = int(round(float(config["training"].get("recorded_fraction") or 0.0) * n)) if recorded else 0
+
     def make(index):
-        x, pose = source.clips(np.random.default_rng([seed, shard, int(index)]), clips, per_clip)
+        rng = np.random.default_rng([seed, shard, int(index)])
+        x, pose = source.clips(rng, clips, per_clip)
+        if n_recorded:  # the unit's own windows in place of the batch's last simulated ones
+            pick = rng.integers(0, len(recorded[0]), n_recorded)
+            x[n - n_recorded:], pose[n - n_recorded:] = recorded[0][pick], recorded[1][pick]
         y = scaling.encode(pose)
         return x, y["palm"], y["fingers"]
 
@@ -311,8 +320,10 @@ def worker_shard(strategy) -> int:
 
 
 def train_general(config: dict, model_dir: Path, results_dir: Path, strategy_name: str = "default",
-                  verbose: int | str = "auto", cpu_devices: int = 1) -> tuple[keras.Model, keras.Model, dict]:
+                  verbose: int | str = "auto", cpu_devices: int = 1,
+                  recorded: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[keras.Model, keras.Model, dict]:
     """Train the generalist on the stream; returns the palm and fingers models (physical units) and a summary.
+    ``recorded``: a unit's labelled windows and poses mixed into every batch (window_dataset).
 
     Resumable: BackupAndRestore keeps the last finished epoch under
     ``model_dir/backup/general``; the stream resumes at that epoch's batches.
@@ -345,7 +356,7 @@ def train_general(config: dict, model_dir: Path, results_dir: Path, strategy_nam
         history_path.unlink()  # a fresh start: drop an old history
     batch = stream_cfg["clips_per_batch"] * stream_cfg["windows_per_clip"]
     data = window_dataset(source, scaling, config, start_epoch * steps, (epochs - start_epoch) * steps,
-                          shard=worker_shard(strategy))
+                          shard=worker_shard(strategy), recorded=recorded)
     with strategy.scope():
         network = build_general_network(config["model"], source.simulator.n_markers, config["preprocess"]["history"])
         set_input_statistics(network, x_val)
