@@ -1,6 +1,7 @@
 """Calibration without a rig: how well a unit is calibrated from unlabelled free motion, and what it buys.
 
-    python reproduce/selfcal.py                          # 3 units, 30 / 60 / 120 s; writes results/selfcal/
+    python reproduce/selfcal.py                          # 3 units, 30 / 60 / 120 s, and the adaptation run
+    python reproduce/selfcal.py --parts adaptation       # only the adaptation (keeps the calibration results)
     python reproduce/selfcal.py --units 1 --durations 60 --held-out-frames 300
 
 Each simulated unit is drawn from the documented spread (coil gains uniform +-3 %, marker gains +-10 %, an
@@ -13,8 +14,14 @@ session of the same unit is estimated, frame by frame as the adapter does, by th
 generalist alone (models/general, --estimator net), under each condition: the nominal (ideal) unit, the unit
 uncalibrated, calibrated with truth, calibrated without truth from each duration; scored against the exact pose.
 The distortion flag's false alarms are the clean held-out frames whose refined residual exceeds the calibrated
-threshold (maghand.live.plausibility.DISTORTION_THRESHOLD). Writes results/selfcal/: metrics.json, README.md,
-selfcal.png.
+threshold (maghand.live.plausibility.DISTORTION_THRESHOLD).
+
+The adaptation run: a unit whose physics the training simulator does not model — its coil array
+``--pitch-error`` (1.5 %) larger than nominal while its recordings state the nominal layout — records
+``--adaptation-seconds`` of free motion without truth; ``reproduce/train.py --config configs/adapt.yaml
+--recording`` fine-tunes the generalist on it (refined-fit labels mixed into the stream). The generalist before
+and after is scored on a held-out session of that unit, and on every row of the evaluation suite
+(maghand.net.suite, the nominal unit). Writes results/selfcal/: metrics.json, README.md, selfcal.png.
 """
 
 from __future__ import annotations
@@ -125,6 +132,63 @@ def gain_errors(profile, unit) -> dict:
             "uncalibrated_gain_product_error": float(np.median(np.abs(1 / truth - 1)))}
 
 
+def adaptation(args, config) -> dict:
+    """The adaptation run on the mismatched unit: recorded, adapted, scored before and after."""
+    import subprocess
+    from dataclasses import replace as replaced
+
+    from maghand.config import load_config
+    from maghand.io.recording import Recording, save
+    from maghand.net.estimator import load
+    from maghand.net.evaluation import predict_recording
+    from maghand.net.suite import suite_sessions
+    from maghand.sim.sessions import simulator_from_config
+    from maghand.sim.simulator import Simulator
+
+    nominal = simulator_from_config(config)
+    layout = nominal.config.coils
+    larger = replaced(layout, pitch=layout.pitch * (1 + args.pitch_error))
+    unit = Simulator(replaced(nominal.config, coils=larger))
+    rate = nominal.config.rate_hz
+
+    def as_nominal(rec):  # what such a unit's recording says: the nominal layout
+        return Recording(rec.time, rec.voltages, rec.pose, rec.valid, rec.pose_true,
+                         {**rec.attrs, "coil_pitch_m": layout.pitch}, rec.extras)
+
+    out = {"unit": f"coil array {100 * args.pitch_error:g} % larger than nominal (pitch "
+                   f"{larger.pitch * 1e3:.2f} mm, stated {layout.pitch * 1e3:.2f} mm)",
+           "adaptation_seconds": args.adaptation_seconds}
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        rec = unit.session("free", int(args.adaptation_seconds * rate), seed=30_000)
+        save(Recording(rec.time, rec.voltages, np.full_like(rec.pose, np.nan), np.zeros(rec.n_frames, bool),
+                       attrs={**rec.attrs, "coil_pitch_m": layout.pitch}), tmp / "unit.h5")
+        command = [sys.executable, "reproduce/train.py", "--config", str(args.adapt_config), "--recording",
+                   str(tmp / "unit.h5"), "--run", "adapted", "--models-dir", str(tmp / "models"), "--results-dir",
+                   str(tmp / "results"), "--progress", "0", "--quiet"]
+        subprocess.run(command, check=True)
+        adapted_meta = json.loads((tmp / "models" / "adapted" / "metadata.json").read_text())
+        out["labels"] = adapted_meta["training_data"]["adapted_on"][0]
+        out["adapt_config"] = {"path": str(args.adapt_config), "training": load_config(args.adapt_config)["training"]}
+        before, after = load(args.run), load(tmp / "models" / "adapted")
+        held = as_nominal(unit.session("free", args.held_out_frames, seed=30_001))
+        out["held_out"] = {name: scores(predict_recording(net, held), held.pose_true)
+                           for name, net in (("before", before), ("after", after))}
+        rows = {}
+        for name, rec in suite_sessions(config).items():
+            truth = rec.pose_true if rec.pose_true is not None else rec.pose
+            rows[name] = {label: scores(predict_recording(net, rec), truth)
+                          for label, net in (("before", before), ("after", after))}
+        out["suite"] = rows
+    out["held_out_palm_change"] = out["held_out"]["after"]["palm_position_m"] / \
+        out["held_out"]["before"]["palm_position_m"] - 1
+    out["suite_worst_ratio"] = max(r["after"][k] / r["before"][k] for r in out["suite"].values() for k in MEASURES)
+    log.info(f"adaptation: held-out palm {out['held_out']['before']['palm_position_m'] * 1e3:.2f} -> "
+             f"{out['held_out']['after']['palm_position_m'] * 1e3:.2f} mm; worst suite ratio "
+             f"{out['suite_worst_ratio']:.2f}")
+    return out
+
+
 def summary(units: list[dict]) -> dict:
     """Medians over units, per condition and estimator, and each condition's ratio to the nominal unit."""
     out = {}
@@ -168,6 +232,27 @@ def readme(report: dict) -> str:
     lines += ["", "| calibration | gain product error (median over channels and units) |", "|---|---|"]
     lines += [f"| {name} | {100 * value:.2f} % |" for name, value in s["gains"].items()]
     lines += ["", "![palm error against the calibration recording's length](selfcal.png)", ""]
+    a = report.get("adaptation")
+    if a:
+        lines += ["## Adaptation to a unit the simulator does not model", "",
+                  f"Unit: {a['unit']}. {a['adaptation_seconds']:g} s of its free motion, unlabelled: "
+                  f"{a['labels']['windows']} windows labelled by the refined fit (residual limit "
+                  f"{a['labels']['residual_limit']:.2f}, the recording's median {a['labels']['residual_median']:.2f}); "
+                  f"`reproduce/train.py --config {a['adapt_config']['path']} --recording` from models/general "
+                  f"(learning rate {a['adapt_config']['training']['learning_rate']:g}, "
+                  f"{a['adapt_config']['training']['epochs']} epochs, recorded share "
+                  f"{a['adapt_config']['training']['recorded_fraction']:g} of every batch). The generalist "
+                  "alone (no refined fit) before and after:", "",
+                  "| session | palm before (mm) | after | rotation before (°) | after | fingers before (°) | after |",
+                  "|---|---|---|---|---|---|---|"]
+        rows = {"held-out, the unit": a["held_out"], **{f"suite: {k}": v for k, v in a["suite"].items()}}
+        for name, v in rows.items():
+            b, f = v["before"], v["after"]
+            lines.append(f"| {name} | {b['palm_position_m'] * 1e3:.2f} | {f['palm_position_m'] * 1e3:.2f} | "
+                         f"{b['palm_rotation_deg']:.2f} | {f['palm_rotation_deg']:.2f} | {b['finger_angle_deg']:.2f} | "
+                         f"{f['finger_angle_deg']:.2f} |")
+        lines += ["", f"Held-out palm error changed by {100 * a['held_out_palm_change']:+.1f} %; the worst suite row "
+                      f"after / before: {a['suite_worst_ratio']:.2f}.", ""]
     return "\n".join(lines)
 
 
@@ -204,16 +289,29 @@ def main(argv=None) -> int:
     parser.add_argument("--held-out-frames", type=int, default=600)
     parser.add_argument("--run", type=Path, default=Path("models/general"))
     parser.add_argument("--out", type=Path, default=Path("results/selfcal"))
+    parser.add_argument("--parts", nargs="+", choices=("calibration", "adaptation"),
+                        default=["calibration", "adaptation"], help="what to run (the other part is kept)")
+    parser.add_argument("--pitch-error", type=float, default=0.015, help="the mismatched unit's coil pitch error")
+    parser.add_argument("--adaptation-seconds", type=float, default=120.0)
+    parser.add_argument("--adapt-config", type=Path, default=Path("configs/adapt.yaml"),
+                        help="the adaptation's configuration (default the shipped one)")
     logs.add_arguments(parser)
     args = parser.parse_args(argv)
     logs.configure(args.verbose, args.quiet, None)
     from maghand.config import load_config
 
     config = load_config()
-    units = [one_unit(k, args, config, args.run) for k in range(args.units)]
-    report = {"scored_against": "exact simulated pose", "durations_s": list(args.durations),
-              "held_out_frames": args.held_out_frames, "seed": args.seed, "run": str(args.run), "units": units}
-    report["summary"] = summary(units)
+    previous = json.loads((args.out / "metrics.json").read_text()) if (args.out / "metrics.json").exists() else {}
+    report = {key: previous[key] for key in previous if key != "adaptation"} if "calibration" not in args.parts \
+        else {}
+    if "calibration" in args.parts:
+        units = [one_unit(k, args, config, args.run) for k in range(args.units)]
+        report.update({"scored_against": "exact simulated pose", "durations_s": list(args.durations),
+                       "held_out_frames": args.held_out_frames, "seed": args.seed, "run": str(args.run),
+                       "units": units, "summary": summary(units)})
+    if not report:
+        parser.error(f"{args.out}/metrics.json holds no calibration results: run --parts calibration first")
+    report["adaptation"] = adaptation(args, config) if "adaptation" in args.parts else previous.get("adaptation")
     args.out.mkdir(parents=True, exist_ok=True)
     write_text_atomically(args.out / "metrics.json", json.dumps(report, indent=2))
     write_text_atomically(args.out / "README.md", readme(report))

@@ -1,0 +1,90 @@
+"""Adaptation from a unit's own recordings: refined-fit labels (maghand.live.labels), the mix of recorded windows
+into the simulated stream, and ``train.py --config configs/adapt.yaml --recording`` end to end (quick)."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from maghand.config import load_config
+from maghand.io.recording import Recording, save
+from tests.conftest import ROOT
+
+GENERAL = ROOT / "models" / "general"
+
+
+@pytest.fixture(scope="module")
+def unit_recording(tmp_path_factory):
+    """A unit (coils +-3 %, markers +-10 %) recorded for 300 frames of free motion, its pose dropped, with a gap."""
+    from maghand.forward.device import DeviceProfile
+    from maghand.sim.sessions import simulator_from_config
+
+    sim = simulator_from_config(load_config())
+    rng = np.random.default_rng(11)
+    sim.device = DeviceProfile(coil_gains=1 + rng.uniform(-0.03, 0.03, 32), marker_gains=1 + rng.uniform(-0.1, 0.1, 7),
+                               background_v=np.zeros((7, 32)), background_quadrature_v=np.zeros((7, 32)))
+    rec = sim.session("free", 300, seed=12)
+    sequence = np.arange(rec.n_frames)
+    sequence[150:] += 3  # three frames lost on the link before frame 150
+    path = tmp_path_factory.mktemp("adapt") / "unit.h5"
+    save(Recording(rec.time, rec.voltages, np.full_like(rec.pose, np.nan), np.zeros(rec.n_frames, bool),
+                   rec.pose_true, rec.attrs, {"sequence": sequence}), path)
+    return path
+
+
+def test_labels_are_refined_poses_of_well_explained_frames_with_unbroken_history(unit_recording):
+    from maghand.io.recording import load
+    from maghand.live.labels import labelled_windows
+
+    rec = load(unit_recording)
+    windows, poses, info = labelled_windows(rec, GENERAL, max_residual=3.0, history=5, residual_quantile=0.7)
+    assert windows.shape[1:] == (6, 7, 32) and len(windows) == len(poses) == info["windows"] > 100
+    assert info["residual_limit"] >= 3.0
+    # each window is six consecutive recorded frames; none reaches back across the gap before frame 150
+    newest = np.array([np.flatnonzero(np.all(rec.voltages == w[-1], axis=(1, 2)))[0] for w in windows])
+    for w, k in zip(windows, newest):
+        np.testing.assert_array_equal(w, rec.voltages[k - 5:k + 1])
+    assert not np.any((newest >= 150) & (newest < 155)) and newest.min() >= 5
+    # the labels are close to the truth (what makes them worth learning from), not copies of it
+    palm = np.linalg.norm(poses[:, :3] - rec.pose_true[newest, :3], axis=1)
+    assert 0 < np.median(palm) < 0.01
+
+
+def test_the_stream_carries_the_recorded_share_of_every_batch_reproducibly():
+    pytest.importorskip("tensorflow")
+    from maghand.net.generalist import TargetScaling, clip_simulator, window_dataset
+
+    config = load_config(ROOT / "configs" / "adapt.yaml")
+    config["stream"].update(clips_per_batch=2, windows_per_clip=8, parallel_calls=1, prefetch=0)
+    source = clip_simulator(config)
+    scaling = TargetScaling.for_motion(source.motion, source.simulator.hand)
+    marked = np.full((10, 6, 7, 32), 0.123, dtype=np.float32)
+    poses = np.tile(np.r_[0.0, 0.0, 0.12, 0.0, 0.0, 0.0, 1.0, np.zeros(25)], (10, 1))
+
+    def first_batch():
+        data = window_dataset(source, scaling, config, 0, 1, recorded=(marked, poses))
+        x, _ = next(iter(data))
+        return x.numpy()
+
+    x = first_batch()
+    recorded = np.all(x == np.float32(0.123), axis=(1, 2, 3))
+    assert recorded.tolist() == [False] * 8 + [True] * 8  # training.recorded_fraction 0.5 of 16, at the end
+    np.testing.assert_array_equal(first_batch(), x)  # the batch's seed draws the same recorded windows
+
+
+def test_train_adapts_the_generalist_to_a_recording(unit_recording, tmp_path):
+    command = [sys.executable, "reproduce/train.py", "--quick", "--config", "configs/adapt.yaml", "--recording",
+               str(unit_recording), "--run", "adapted", "--models-dir", str(tmp_path / "m"), "--results-dir",
+               str(tmp_path / "r"), "--progress", "0"]
+    done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=400)
+    assert done.returncode == 0, done.stderr[-3000:]
+    meta = json.loads((tmp_path / "m" / "adapted" / "metadata.json").read_text())
+    adapted = meta["training_data"]["adapted_on"]
+    assert adapted[0]["path"] == str(unit_recording) and adapted[0]["windows"] > 100
+    assert len(adapted[0]["fingerprint"]) == 64
+    refused = subprocess.run([sys.executable, "reproduce/train.py", "--quick", "--config", "configs/general.yaml",
+                              "--recording", str(unit_recording), "--run", "x", "--models-dir", str(tmp_path / "m")],
+                             cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert refused.returncode == 2 and "recorded_fraction" in refused.stderr
