@@ -57,7 +57,7 @@ def draw_unit(rng: np.random.Generator, sigma_v: float, rate_hz: float):
 
 def estimate(rec, run: Path, estimator: str, profile_path: Path | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Poses (N, 32), validity and residuals of a recording, frame by frame through the live estimator."""
-    from maghand.cli.estimate import estimate_recording
+    from maghand.live.offline import estimate_recording
     from maghand.live.adapter import LiveEstimator
 
     live = LiveEstimator({"right": run}, device=profile_path, runtime="litert", estimator=estimator)

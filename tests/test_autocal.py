@@ -63,11 +63,12 @@ def test_the_adapter_calibrates_the_unit_it_tracks(tmp_path):
     sim = simulator_from_config(load_config())
     unit = planted(5, float(sim.noise_std[0, 0]))
     sim.device = unit
-    rec = sim.session("free", 1500, seed=6)
+    rec = sim.session("free", 2400, seed=6)
     session = tmp_path / "unit.h5"
     save(Recording(rec.time, rec.voltages, rec.pose, rec.valid, attrs=rec.attrs), session)
     profile_path = tmp_path / "device.json"
-    emulator, port = start_emulator("--session", str(session), "--frames", "1500", "--rate", "120", "--pty")
+    # 20 s of device time: 600 frames kept at 30 a second, of which a fit needs 300 with a low residual
+    emulator, port = start_emulator("--session", str(session), "--frames", "2400", "--rate", "120", "--pty")
     out = tmp_path / "poses.jsonl"
     adapter = start_adapter(port, GENERAL, out, "--calibrate-out", str(profile_path), "--unit", "bench-unit",
                             "--calibrate-every", "4", "--adapt", "--free-gains", "--duration", "120")

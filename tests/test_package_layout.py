@@ -19,7 +19,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "maghand"
 STAGES = {"": 0, "io": 1, "forward": 1, "sim": 2, "net": 2, "classical": 2, "live": 3, "record": 3, "exports": 3,
           "cli": 4}
 #: Imports between stages of the same level that are allowed, as (importer, imported).
-SIDEWAYS = {("net", "sim"), ("classical", "sim"), ("record", "live"), ("forward", "io"), ("live", "exports")}
+SIDEWAYS = {("net", "sim"), ("classical", "sim"), ("record", "live"), ("forward", "io")}
 #: Modules of a higher stage that import nothing of maghand (the bounded file reader, the temp-and-rename
 #: writer): any stage may use them, since a module without maghand imports cannot close a circle.
 LEAVES = {"maghand.io.safe", "maghand.io.outputs"}

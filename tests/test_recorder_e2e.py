@@ -24,16 +24,51 @@ GAP_S = 0.030  # the client's default --optitrack-gap and --leap-gap
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
     """One session recorded while two busy processes compete for the cores (a recording PC is rarely idle):
-    the assertions below on alignment must hold whatever else the machine does."""
-    rig = Rig(tmp_path_factory.mktemp("recorded"), duration=10.0)
+    the assertions below on alignment must hold whatever else the machine does. A Lab Streaming Layer stream is
+    recorded beside it (``--lsl``): its values are its own send times (``local_clock() - t0``, double precision),
+    so the value recorded at each frame is the time that frame was aligned to."""
+    import threading
+
+    pylsl = pytest.importorskip("pylsl")
+    name = f"maghand-emg-{time.monotonic_ns()}"
+    info = pylsl.StreamInfo(name, "EMG", 2, 500, pylsl.cf_double64, "test-emg")
+    channels = info.desc().append_child("channels")
+    for label in ("clock", "ramp"):
+        channels.append_child("channel").append_child_value("label", label)
+    outlet, t0, stop = pylsl.StreamOutlet(info), pylsl.local_clock(), threading.Event()
+
+    def send():
+        while not stop.is_set():
+            now = pylsl.local_clock()
+            outlet.push_sample([now - t0, 2.0 * (now - t0)], now)
+            time.sleep(0.002)
+
+    sender = threading.Thread(target=send, daemon=True)
+    sender.start()
+    rig = Rig(tmp_path_factory.mktemp("recorded"), duration=10.0, client_args=("--lsl", name))
     with busy_processes(2):
         try:
             rig.launch()
             rig.stop_server_when_done()
         finally:
             rig.kill_all()
+            stop.set()
     assert rig.procs["client"].returncode == 0, rig.stderr_of("client").read_text()[-2000:]
-    return {"rig": rig, **score(rig, GAP_S)}
+    return {"rig": rig, "lsl_t0": t0, **score(rig, GAP_S)}
+
+
+def test_an_lsl_stream_is_recorded_aligned_to_the_frames(recorded):
+    """maghand record client --lsl: the stream interpolated at every frame; the server's clock is this host's
+    monotonic clock, as local_clock() is, so the value at each frame is the frame's server time."""
+    rec = recording.load(recorded["rig"].out)
+    assert rec.attrs["recorder"]["lsl"]["channels"] == ["clock", "ramp"]
+    assert rec.attrs["recorder"]["lsl"]["type"] == "EMG"
+    values, valid = rec.extras["lsl"], rec.extras["lsl_valid"].astype(bool)
+    assert values.shape == (rec.n_frames, 2) and valid.mean() > 0.95
+    error = values[valid, 0] + recorded["lsl_t0"] - rec.extras["server_time_s"][valid]
+    assert np.all(np.abs(error - np.median(error)) < 2e-3) and abs(np.median(error)) < 2e-3, (error.min(), error.max())
+    np.testing.assert_allclose(values[valid, 1], 2 * values[valid, 0], rtol=1e-9, atol=1e-9)
+    assert np.all(np.isnan(values[~valid]))
 
 
 def test_every_im3d_frame_is_recorded_once_in_order(recorded):

@@ -9,7 +9,7 @@ from pathlib import Path
 import pandas as pd
 
 ROOT = Path(__file__).resolve().parents[1]
-EPOCHS = 30  # quick epochs take a fraction of a second: enough of them that the kill lands mid-run
+EPOCHS = 12  # quick epochs take about a second: enough of them that the kill lands mid-run
 
 
 def train_command(tmp: Path, run: str) -> list[str]:

@@ -79,7 +79,8 @@ def test_the_page_draws_the_live_stream_and_its_palm_is_the_streams(browser, tmp
         assert page.locator("#seq").inner_text() != "–"
         if os.environ.get("MAGHAND_SCREENSHOT"):  # the README's picture: MAGHAND_SCREENSHOT=docs/images/web-view.png
             page.screenshot(path=os.environ["MAGHAND_SCREENSHOT"])
-        emulator.wait(timeout=60)
+        emulator.kill()  # every drawn frame's line is written before the page gets it: enough frames were seen
+        emulator.wait(timeout=30)
         wait_until_quiet(out)
     finally:
         adapter.send_signal(signal.SIGINT)

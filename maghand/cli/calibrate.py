@@ -65,7 +65,7 @@ def calibrate_without_truth(rec, sim, source: str, run=None, frames: int | None 
     import numpy as np
 
     from maghand.classical.selfcal import DEFAULT_FRAMES, self_calibrate
-    from maghand.cli.estimate import estimate_recording
+    from maghand.live.offline import estimate_recording
     from maghand.forward.model import forward_of
     from maghand.io.recording import Recording
     from maghand.live.adapter import LiveEstimator

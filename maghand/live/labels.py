@@ -23,7 +23,7 @@ def labelled_windows(rec: Recording, run: str | Path, max_residual: float, histo
                      residual_quantile: float | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
     """Windows (K, history + 1, M, 32) float32 V (corrected by ``device`` if given), their labels (K, 32) and a
     summary: frames, frames with a fit, frames kept, the residual quantiles."""
-    from maghand.cli.estimate import estimate_recording
+    from maghand.live.offline import estimate_recording
     from maghand.live.adapter import LiveEstimator
 
     side = rec.attrs.get("hand")
