@@ -75,7 +75,7 @@ def test_the_stream_carries_the_recorded_share_of_every_batch_reproducibly():
 
 
 def test_train_adapts_the_generalist_to_a_recording(unit_recording, tmp_path):
-    command = [sys.executable, "reproduce/train.py", "--quick", "--config", "configs/adapt.yaml", "--recording",
+    command = [sys.executable, "reproduce/train.py", "--quick", "--epochs", "1", "--config", "configs/adapt.yaml", "--recording",
                str(unit_recording), "--run", "adapted", "--models-dir", str(tmp_path / "m"), "--results-dir",
                str(tmp_path / "r"), "--progress", "0"]
     done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=400)

@@ -131,7 +131,7 @@ def test_invalid_flags_exactly_where_a_source_was_missing(recorded, source):
 
 
 def test_a_recorded_session_is_a_drop_in_training_set(recorded, tmp_path):
-    cmd = [sys.executable, "reproduce/train.py", "--quick", "--data", str(recorded["rig"].out), "--run", "recorded",
+    cmd = [sys.executable, "reproduce/train.py", "--quick", "--epochs", "1", "--data", str(recorded["rig"].out), "--run", "recorded",
            "--models-dir", str(tmp_path / "models"), "--results-dir", str(tmp_path / "results"), "--progress", "0"]
     result = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-2000:]

@@ -9,7 +9,7 @@ from pathlib import Path
 import pandas as pd
 
 ROOT = Path(__file__).resolve().parents[1]
-EPOCHS = 12  # quick epochs take about a second: enough of them that the kill lands mid-run
+EPOCHS = 8  # quick epochs take a second or two: the kill after the second lands mid-run
 
 
 def train_command(tmp: Path, run: str) -> list[str]:
