@@ -200,3 +200,13 @@ def settings_from(cls, options):
 
     names = {f.name for f in dataclasses.fields(cls)}
     return cls(**{name: value for name, value in vars(options).items() if name in names})
+
+
+def command_parser(doc: str, prog: str | None = None):
+    """The argparse parser of a command whose module docstring is its help: the first paragraph is the
+    description, the second its examples, the rest notes after them (shown as written)."""
+    import argparse
+
+    parts = doc.split("\n\n")
+    return argparse.ArgumentParser(prog=prog, description=parts[0], epilog="examples:\n" + "\n\n".join(parts[1:]),
+                                   formatter_class=argparse.RawDescriptionHelpFormatter)

@@ -26,6 +26,7 @@ import sys
 from pathlib import Path
 
 from maghand import logs
+from maghand.config import command_parser
 
 log = logging.getLogger("maghand.calibrate")
 
@@ -34,10 +35,7 @@ START_RATE_HZ = 30.0
 
 
 def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
-    parts = __doc__.split("\n\n")
-    parser = argparse.ArgumentParser(prog=prog, description=parts[0],
-                                     epilog="examples:\n" + parts[1] + "\n\n" + "\n\n".join(parts[2:]),
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = command_parser(__doc__, prog)
     parser.add_argument("--recording", type=Path, required=True, help="recording (.h5), with or without ground truth")
     parser.add_argument("--out", type=Path, required=True, help="device profile (.json), or with --apply a .h5")
     parser.add_argument("--apply", type=Path, default=None, metavar="DEVICE_JSON",

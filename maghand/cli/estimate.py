@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from maghand import logs
+from maghand.config import command_parser
 from maghand.io.outputs import OutputError, check_output
 from maghand.io.recording import Recording, RecordingError, load, save
 from maghand.live.adapter import ESTIMATORS, FieldCheck, LiveEstimator
@@ -35,10 +36,7 @@ log = logging.getLogger("maghand.estimate")
 
 
 def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0],
-                                     epilog="examples:\n" + __doc__.split("\n\n")[1] + "\n\n" +
-                                     "\n\n".join(__doc__.split("\n\n")[2:]),
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = command_parser(__doc__, prog)
     parser.add_argument("--recording", type=Path, required=True, help="input recording (.h5)")
     parser.add_argument("--out", type=Path, required=True, help="output recording (.h5); never the input")
     parser.add_argument("--model", type=Path, default=None, help="exported run (default models/general)")

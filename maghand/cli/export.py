@@ -17,13 +17,11 @@ import sys
 from pathlib import Path
 
 from maghand import logs
+from maghand.config import command_parser
 
 
 def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
-    parts = __doc__.split("\n\n")
-    parser = argparse.ArgumentParser(prog=prog, description=parts[0],
-                                     epilog="examples:\n" + parts[1] + "\n\n" + "\n\n".join(parts[2:]),
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = command_parser(__doc__, prog)
     parser.add_argument("recording", type=Path, help="the recording (.h5, docs/recording-format.md)")
     parser.add_argument("--bvh", type=Path, default=None, help="write the skeleton and its motion as BVH")
     parser.add_argument("--csv", type=Path, default=None, help="write one column per pose value (with units)")

@@ -13,14 +13,12 @@ import time
 from pathlib import Path
 
 from maghand import logs
-from maghand.config import load_config
+from maghand.config import command_parser, load_config
 from maghand.sim.motion import PROTOCOLS
 
 
 def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
-    parts = __doc__.split("\n\n")
-    parser = argparse.ArgumentParser(prog=prog, description=parts[0], epilog="examples:\n" + parts[1],
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = command_parser(__doc__, prog)
     parser.add_argument("--protocol", choices=PROTOCOLS, default="paper")
     parser.add_argument("--out", type=Path, default=None, help="output folder (default data/<protocol>)")
     parser.add_argument("--frames", type=int, default=None,

@@ -19,13 +19,11 @@ import time
 from pathlib import Path
 
 from maghand import logs
+from maghand.config import command_parser
 
 
 def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
-    parts = __doc__.split("\n\n")
-    parser = argparse.ArgumentParser(prog=prog, description=parts[0],
-                                     epilog="examples:\n" + parts[1] + "\n\n" + "\n\n".join(parts[2:]),
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = command_parser(__doc__, prog)
     parser.add_argument("recording", type=Path, help="the recording (.h5, docs/recording-format.md)")
     parser.add_argument("--port", type=int, default=8765, help="TCP port of the page (default 8765; 0: any free)")
     parser.add_argument("--host", default="127.0.0.1", help="interface to serve on (default localhost only)")

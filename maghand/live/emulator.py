@@ -13,7 +13,6 @@ machine can measure end-to-end latency. ``--socket`` serves pyserial's
 
 from __future__ import annotations
 
-import argparse
 import fcntl
 import json
 import logging
@@ -31,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from maghand import logs
+from maghand.config import command_parser
 from maghand.io import protocol
 from maghand.io.demodulate import synthesize_block
 from maghand.io.outputs import write_text_atomically
@@ -253,10 +253,7 @@ def play(port, voltages: np.ndarray, frequencies, rate_hz: float, frame_type: in
 
 
 def main(argv=None, prog: str | None = None) -> int:
-    parts = __doc__.split("\n\n")
-    parser = argparse.ArgumentParser(prog=prog, description=parts[0],
-                                     epilog="examples:\n" + parts[1] + "\n\n" + "\n\n".join(parts[2:]),
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = command_parser(__doc__, prog)
     where = parser.add_mutually_exclusive_group(required=True)
     where.add_argument("--pty", action="store_true", help="serve on a new pseudo-terminal")
     where.add_argument("--socket", type=int, metavar="PORT", help="serve socket://HOST:PORT (0: any free port)")
