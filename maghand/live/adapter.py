@@ -679,7 +679,7 @@ def main(argv=None, prog: str | None = None) -> int:
         if args.calibrate_out is not None:
             from maghand.live.autocal import check_calibration_output
 
-            check_calibration_output(args.calibrate_out, args.unit or args.port, (args.device,))
+            check_calibration_output(args.calibrate_out, args.unit or args.port)
     except OutputError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -64,9 +64,9 @@ def unit_of(path: Path) -> str | None:
     return report.get("unit") if isinstance(report, dict) else None
 
 
-def check_calibration_output(path: Path, unit: str, inputs=()) -> None:
-    """OutputError unless ``path`` may receive this unit's profile: not an input other than the unit's own
-    profile, and not a file of another unit."""
+def check_calibration_output(path: Path, unit: str) -> None:
+    """OutputError unless ``path`` may receive this unit's profile: no directory, and no existing file but one this
+    adapter wrote for the same unit (its ``--device`` profile may be its ``--calibrate-out``: a restart)."""
     path = Path(path)
     if path.is_dir():
         raise OutputError(f"{path}: --calibrate-out is a directory")
@@ -78,10 +78,6 @@ def check_calibration_output(path: Path, unit: str, inputs=()) -> None:
         if owner != unit:
             raise OutputError(f"{path}: --calibrate-out holds the profile of unit {owner!r}, not {unit!r}; give "
                               "another file (or --unit if it is the same unit)")
-    for source in inputs:
-        if source is not None and Path(source).exists() and path.exists() and path.samefile(source) \
-                and unit_of(path) != unit:
-            raise OutputError(f"{path}: --calibrate-out is the input {source} of another unit")
 
 
 class OnlineCalibration:
@@ -159,6 +155,10 @@ class OnlineCalibration:
                 log.info(f"online calibration waits for more varied motion: {report}")
                 self._said = report
             return
+        self._accept(profile, report)
+
+    def _accept(self, profile, report: dict) -> None:
+        """A fitted profile becomes the target (and the correction's goal with --adapt) and is written."""
         self.fits += 1
         self.target, self.report = profile, {**report, "unit": self.unit, "online_fits": self.fits,
                                              "frames_kept": len(self.volts)}
@@ -180,13 +180,12 @@ class OnlineCalibration:
             except Exception as err:  # a fit that did not finish in time is dropped; the last one stays written
                 log.warning(f"online calibration: the last fit did not finish ({err!r})")
             self._pending = None
-        if self._pending is None and self.fits == 0:
+        if self.fits == 0:  # every accepted fit was written when it came; a session without one fits once now
             if len(self.volts) >= FIRST_FIT_FRAMES:
                 self._take_now()
             else:
                 log.info(f"online calibration: no profile written: {len(self.volts)} frames with a low residual were "
                          f"kept, a fit needs {FIRST_FIT_FRAMES} (10 s of tracking)")
-        self.write()
         if self._pool is not None:
             self._pool.shutdown(wait=False, cancel_futures=True)
 
@@ -196,9 +195,7 @@ class OnlineCalibration:
         if profile is None:
             log.info(f"online calibration: no profile written: {report}")
             return
-        self.fits += 1
-        self.target, self.report = profile, {**report, "unit": self.unit, "online_fits": self.fits,
-                                             "frames_kept": len(self.volts)}
+        self._accept(profile, report)
 
 
 def blend(current, target, fraction: float):

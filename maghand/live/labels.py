@@ -42,11 +42,9 @@ def labelled_windows(rec: Recording, run: str | Path, max_residual: float, histo
         limit = max(limit, float(np.quantile(finite, residual_quantile)))
     good = fit["valid"] & np.isfinite(residual) & (residual <= limit)
     # a window needs its history: the frames before it consecutive on the link (no gap, no restart)
-    steps = np.diff(sequence)
-    unbroken = np.r_[np.zeros(1, bool), steps == 1]
-    run_length = np.zeros(rec.n_frames, dtype=np.int64)
-    for k in range(1, rec.n_frames):  # length of the unbroken run ending at each frame (a scan: one pass)
-        run_length[k] = run_length[k - 1] + 1 if unbroken[k] else 0
+    frame = np.arange(rec.n_frames)
+    broken = np.r_[True, np.diff(sequence) != 1]  # a run starts at the first frame and after every gap or restart
+    run_length = frame - np.maximum.accumulate(np.where(broken, frame, 0))  # frames before it in its run
     kept = np.flatnonzero(good & (run_length >= history))
     index = kept[:, None] + np.arange(-history, 1)[None, :]
     windows = np.asarray(volts, dtype=np.float32)[index]
