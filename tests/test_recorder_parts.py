@@ -442,6 +442,13 @@ def test_kernel_time_stamps_give_a_datagrams_age_however_late_it_is_read():
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as rx, socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
         rx.bind(("127.0.0.1", 0))
         assert enable_kernel_timestamps(rx)
+        # Linux turns receive stamping on through deferred work (a static key): a datagram that arrives before it
+        # runs is stamped when read. Wait until a datagram left 50 ms in the queue shows its age, then measure.
+        for _ in range(100):
+            tx.sendto(b"warm-up", rx.getsockname())
+            time.sleep(0.05)
+            if recv_with_age(rx)[2] >= 0.04:
+                break
         sent = time.monotonic()  # before the send: the kernel's stamp cannot precede it, however late we run
         tx.sendto(b"frame", rx.getsockname())
         time.sleep(0.3)
