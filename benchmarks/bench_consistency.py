@@ -48,7 +48,7 @@ def main(argv=None) -> int:
             check = FieldConsistency()
             for volts, pose in zip(rec.voltages, start):
                 began = time.perf_counter()
-                flagged.append(check.distorted(check.check(volts, pose)))
+                flagged.append(check.check(volts, pose).score > check.threshold)
                 times.append(time.perf_counter() - began)
         ms = np.array(times) * 1e3
         print(f"{name:40s} median {np.median(ms):5.2f} ms  p99 {np.percentile(ms, 99):5.2f} ms  "

@@ -89,11 +89,32 @@ def load_config(path: str | Path | None = None) -> dict:
     """Read, merge with its ``base`` if it names one, and validate a configuration."""
     path = resolve(path)
     config = _merged(path, ())
-    kind = "general" if "stream" in config else "paper"
-    reference = _read(SHIPPED_DIR / f"{kind}.yaml")
+    reference = _read(SHIPPED_DIR / f"{run_kind(config, path)}.yaml")
     check_against(config, reference, path)
     check_ranges(config, path)
     return config
+
+
+#: The kinds of run: ``paper`` trains on recorded sessions (the paper's protocol, maghand.net.training);
+#: ``general`` on windows simulated on the fly (maghand.net.generalist). A configuration names its kind.
+KINDS = ("paper", "general")
+
+
+def run_kind(config: dict, source: Path | str = "<config>") -> str:
+    """The kind of run a configuration describes (:data:`KINDS`): its ``kind`` key.
+
+    The one place the kind is read. A run's metadata holds the configuration it was trained with; runs
+    exported before configurations named their kind carry no ``kind``, and theirs is the sections they
+    have: a ``stream`` section only a generalist has.
+    """
+    if "kind" not in config:
+        if "model" in config and "training" in config:  # a run's configuration from before the key existed
+            return "general" if "stream" in config else "paper"
+        raise ConfigError(f"{source}: missing key 'kind' (one of {', '.join(KINDS)})")
+    kind = config["kind"]
+    if kind not in KINDS:
+        raise ConfigError(f"{source}: 'kind' must be one of {', '.join(KINDS)}, got {quote(kind)}")
+    return kind
 
 
 def _merged(path: Path, chain: tuple) -> dict:

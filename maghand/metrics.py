@@ -11,11 +11,7 @@ from scipy.spatial.transform import Rotation
 
 from maghand.angles import angle_difference_deg
 from maghand.pose import FINGER_NAMES, FINGER_SLICE, FINGERS, PALM_POSITION_SLICE, PALM_QUATERNION_SLICE
-
-SUMMARY_PERCENTILES = {"median": 50, "p90": 90, "p99": 99}
-
-#: The paper's three medians on its evaluation session (Fig. 5): the reference lines our reports compare with.
-PAPER_MEDIANS = {"palm_position_m": 0.0004, "palm_rotation_quat": 0.0049, "finger_angle_deg": 2.0654}
+from maghand.report import summarize
 
 
 def palm_position_error_m(estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
@@ -44,15 +40,6 @@ def palm_rotation_error_deg(estimate: np.ndarray, truth: np.ndarray) -> np.ndarr
 def finger_angle_errors_deg(estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
     """Absolute wrapped difference of each finger angle (N, 25), degrees (179 vs -179 is 2)."""
     return angle_difference_deg(estimate[:, FINGER_SLICE], truth[:, FINGER_SLICE])
-
-
-def summarize(values: np.ndarray) -> dict:
-    """median, mean, p90 and p99 of a set of errors (flattened)."""
-    flat = np.asarray(values, dtype=float).ravel()
-    out = {"median": float(np.median(flat)), "mean": float(np.mean(flat))}
-    out.update({k: float(np.percentile(flat, q)) for k, q in SUMMARY_PERCENTILES.items() if k != "median"})
-    out["n"] = int(flat.size)
-    return out
 
 
 def per_frame_errors(estimate: np.ndarray, truth: np.ndarray) -> dict[str, np.ndarray]:

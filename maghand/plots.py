@@ -12,6 +12,7 @@ import numpy as np  # noqa: E402
 
 from maghand.layout import CoilArray, to_grid  # noqa: E402
 from maghand.pose import FINGERS  # noqa: E402
+from maghand.report import HEADLINE, MEASURES  # noqa: E402
 from maghand.io.outputs import replaced_atomically
 
 MARKER_LABELS = ("thumb", "index", "middle", "ring", "little", "back 1", "back 2")
@@ -163,13 +164,16 @@ def plot_estimated_skeletons(layout: CoilArray, kin_true: dict, kin_est: dict, f
     return _save(fig, path)
 
 
-def plot_comparison_cdfs(curves: dict, measures: dict, scale: dict, path: Path) -> Path:
-    """Error CDFs of several estimators per session and measure, with the median CRLB marked."""
+def plot_comparison_cdfs(curves: dict, path: Path, measures=HEADLINE) -> Path:
+    """Error CDFs of several estimators per session and measure (names of maghand.report.MEASURES), with the
+    median CRLB marked."""
     sessions = list(curves)
+    scale = {key: MEASURES[key].scale for key in measures}
     fig, axes = plt.subplots(len(sessions), len(measures), figsize=(5 * len(measures), 4 * len(sessions)),
                              squeeze=False)
     for r, session in enumerate(sessions):
-        for c, (key, label) in enumerate(measures.items()):
+        for c, key in enumerate(measures):
+            label = MEASURES[key].label
             ax = axes[r, c]
             for name, errors in curves[session].items():
                 if name == "bound":
@@ -190,9 +194,8 @@ def plot_learning_curve(history, path: Path) -> Path:
     """Validation medians (palm mm, rotation and finger degrees) against simulated windows seen in training."""
     fig, ax = plt.subplots(figsize=(7, 4.5))
     seen = np.asarray(history["windows_seen"], dtype=float)
-    for key, label in (("palm_mm", "palm position (mm)"), ("rotation_deg", "palm rotation (deg)"),
-                       ("finger_deg", "finger angles (deg)")):
-        ax.plot(seen, history[key], label=label)
+    for key in HEADLINE:
+        ax.plot(seen, np.asarray(history[key]) * MEASURES[key].scale, label=MEASURES[key].label)
     ax.set(xscale="log", yscale="log", xlabel="simulated windows seen", ylabel="validation median",
            title="generalist: validation error during training")
     ax.grid(alpha=0.3, which="both")
@@ -225,12 +228,10 @@ SNR_STYLES = {"cnn": ("tab:blue", "o-"), "cnn_400_epochs": ("tab:blue", "s"), "t
 
 def plot_error_against_snr(report: dict, paper_medians: dict, measures, path: Path) -> Path:
     """Median errors of every estimator against the reference SNR (dB), one panel per measure, paper as lines."""
-    labels = {"palm_position_m": ("palm position (mm)", 1e3), "palm_rotation_quat": ("palm rotation (quat. dist.)", 1),
-              "finger_angle_deg": ("finger angles (deg)", 1)}
     fig, axes = plt.subplots(1, len(measures), figsize=(4.2 * len(measures), 4))
     snr = [lv["snr_db"] for lv in report["levels"]]
     for ax, measure in zip(axes, measures):
-        label, k = labels[measure]
+        label, k = MEASURES[measure].label, MEASURES[measure].scale
         for name, (color, style) in SNR_STYLES.items():
             pts = [(lv["snr_db"], lv["estimators"][name][measure]["median"] * k) for lv in report["levels"]
                    if name in lv["estimators"]]
@@ -272,8 +273,9 @@ def plot_distortion_errors(report: dict, path: Path) -> Path:
         rows_ = [c for c in report["conditions"] if c["group"] == group]
         x = [c["value"] for c in rows_]
         for k, name in enumerate(names):
-            ax.plot(x, [c["estimators"][name]["palm_mm"] for c in rows_], "o-", color=colors[k % 10], label=name, ms=4)
-            ax.axhline(clean["estimators"][name]["palm_mm"], color=colors[k % 10], lw=0.8, ls=":")
+            ax.plot(x, [c["estimators"][name]["palm_position_m"] * 1e3 for c in rows_], "o-", color=colors[k % 10],
+                    label=name, ms=4)
+            ax.axhline(clean["estimators"][name]["palm_position_m"] * 1e3, color=colors[k % 10], lw=0.8, ls=":")
         ax.set(title=group, xlabel=rows_[0]["unit"], ylabel="median palm error (mm)", yscale="log")
         ax.grid(alpha=0.3, which="both")
     for ax in axes.ravel()[len(groups):]:

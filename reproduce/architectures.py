@@ -25,6 +25,7 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 from maghand import logs
 from maghand.config import load_config
 from maghand.io.outputs import write_text_atomically
+from maghand.report import HEADLINE, MEASURES, table
 
 CANDIDATES = {
     "paper": {"architecture": "paper"},
@@ -65,16 +66,15 @@ def main(argv=None) -> int:
         batch = config["stream"]["clips_per_batch"] * config["stream"]["windows_per_clip"]
         rows[name] = {"model": config["model"], "batches": args.batches, "windows": args.batches * batch,
                       "seconds": round(seconds, 1), "windows_per_s": round(args.batches * batch / seconds, 1),
-                      "palm_mm": round(float(last.palm_mm), 3), "rotation_deg": round(float(last.rotation_deg), 3),
-                      "finger_deg": round(float(last.finger_deg), 3),
-                      "curve": history[["windows_seen", "palm_mm", "rotation_deg", "finger_deg"]].round(3).to_dict("list")}
-        print(f"{name}: {rows[name]['palm_mm']} mm, {rows[name]['rotation_deg']} deg, {rows[name]['finger_deg']} deg "
-              f"in {seconds:.0f} s ({rows[name]['windows_per_s']} windows/s)", flush=True)
+                      **{k: float(last[k]) for k in HEADLINE},
+                      "curve": history[["windows_seen", *HEADLINE]].to_dict("list")}
+        shown = " / ".join(MEASURES[k].show(rows[name][k]) for k in HEADLINE)
+        print(f"{name}: {shown} (palm mm / rotation ° / fingers °) in {seconds:.0f} s "
+              f"({rows[name]['windows_per_s']} windows/s)", flush=True)
     args.out.mkdir(parents=True, exist_ok=True)
     write_text_atomically((args.out / "architectures.json"), json.dumps(rows, indent=2))
-    lines = ["| candidate | palm (mm) | rotation (deg) | fingers (deg) | windows/s |", "|---|---|---|---|---|"]
-    lines += [f"| {k} | {r['palm_mm']} | {r['rotation_deg']} | {r['finger_deg']} | {r['windows_per_s']} |"
-              for k, r in rows.items()]
+    lines = table(["candidate", *(MEASURES[k].label for k in HEADLINE), "windows/s"],
+                  [[k, *(MEASURES[m].show(r[m]) for m in HEADLINE), r["windows_per_s"]] for k, r in rows.items()])
     write_text_atomically((args.out / "architectures.md"), "\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0

@@ -18,7 +18,6 @@ metrics.json, README.md.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
 import sys
@@ -29,12 +28,10 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 import numpy as np
 
 from maghand import logs
-from maghand.io.outputs import write_text_atomically
+from maghand.report import HEADLINE, MEASURES, medians, table, write_report
 
 log = logging.getLogger("maghand.calibration_study")
 
-MEASURES = {"palm_position_m": ("palm position (mm)", 1e3), "palm_rotation_deg": ("palm rotation (°)", 1.0),
-            "finger_angle_deg": ("finger angles (°)", 1.0)}
 CONDITIONS = ("nominal device", "unit, raw", "unit, calibrated")
 
 
@@ -60,62 +57,61 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     logs.configure(args.verbose, args.quiet, None, tensorflow=True)
 
-    from maghand.classical.calibrate import apply_profile, calibrate
-    from maghand.classical.ik import HandIK
-    from maghand.classical.inverse import MarkerInverse
     from maghand.config import load_config
-    from maghand.metrics import per_frame_errors
     from maghand.net.estimator import load
-    from maghand.net.evaluation import predict_recording
     from maghand.sim.sessions import simulator_from_config
 
     config = load_config()
     nominal = simulator_from_config(config)
-    sigma = float(nominal.noise_std[0, 0])
     estimators = {name: load(args.models_dir / name) for name in args.runs}
-    data = config["data"]
-    clean_eval = nominal.session(data["protocol"], data["eval_frames"], data["eval_seed"])
     rng = np.random.default_rng(args.seed)
     report = {"scored_against": "exact simulated pose", "units": [], "calibration_seconds": args.calibration_seconds,
               "background_sigmas": args.background_sigmas, "classical_frames": args.classical_frames}
     for unit_index in range(args.units):
-        unit = random_unit(rng, sigma, args.background_sigmas)
-        unit_sim = simulator_from_config(config)
-        unit_sim.device = unit  # the unit's fixed imperfections, the nominal noise
-        n_cal = int(round(args.calibration_seconds * nominal.config.rate_hz))
-        cal_rec = unit_sim.session("free", n_cal, seed=1000 + unit_index)
-        fitted, fit_report = calibrate(cal_rec, nominal, source=f"unit {unit_index} calibration recording")
-        unit_eval = unit_sim.session(data["protocol"], data["eval_frames"], data["eval_seed"])
-        sessions = {"nominal device": clean_eval, "unit, raw": unit_eval, "unit, calibrated": apply_profile(unit_eval, fitted)}
-        entry = {"unit": unit_index, "fit_report": fit_report,
-                 "gain_product_error_median": float(np.median(np.abs(
-                     (fitted.marker_gains[:, None] * fitted.coil_gains) / (unit.marker_gains[:, None] * unit.coil_gains) - 1))),
-                 "gain_product_spread_median": float(np.median(np.abs(unit.marker_gains[:, None] * unit.coil_gains - 1))),
-                 "estimators": {}}
-        for name, estimator in estimators.items():
-            entry["estimators"][f"CNN {name}"] = {
-                cond: medians(per_frame_errors(predict_recording(estimator, rec), rec.pose_true))
-                for cond, rec in sessions.items()}
-        part = slice(0, args.classical_frames)
-        if args.classical_frames:
-            inverse, ik = MarkerInverse(nominal), HandIK(nominal.hand)
-            entry["estimators"]["two-step"] = {
-                cond: medians(per_frame_errors(ik.fit_session(inverse.fit_session(rec.voltages[part])),
-                                               rec.pose_true[part])) for cond, rec in sessions.items()}
-        for name, values in entry["estimators"].items():
-            log.info(f"[unit {unit_index}] {name}: " + "; ".join(
-                f"{cond} {values[cond]['palm_position_m'] * 1e3:.3g} mm" for cond in CONDITIONS))
-        report["units"].append(entry)
+        unit = random_unit(rng, float(nominal.noise_std[0, 0]), args.background_sigmas)
+        report["units"].append(study_unit(unit_index, unit, config, estimators, args))
     report["summary"] = summary(report)
-    args.out.mkdir(parents=True, exist_ok=True)
-    write_text_atomically((args.out / "metrics.json"), json.dumps(report, indent=2))
-    write_text_atomically((args.out / "README.md"), readme(report))
+    write_report(args.out, report, readme(report))
     log.info(f"wrote {args.out}/")
     return 0
 
 
-def medians(errors: dict) -> dict:
-    return {k: float(np.median(errors[k])) for k in MEASURES}
+def study_unit(index: int, unit, config: dict, estimators: dict, args) -> dict:
+    """One unit calibrated from a recording with ground truth, and every estimator's medians on the paper's
+    evaluation session on the nominal device, on the unit raw, and on the unit corrected by the fitted profile."""
+    from maghand.classical.calibrate import apply_profile, calibrate
+    from maghand.classical.ik import HandIK
+    from maghand.classical.inverse import MarkerInverse
+    from maghand.metrics import per_frame_errors
+    from maghand.net.evaluation import predict_recording
+    from maghand.sim.sessions import simulator_from_config
+
+    nominal, data = simulator_from_config(config), config["data"]
+    unit_sim = simulator_from_config(config)
+    unit_sim.device = unit  # the unit's fixed imperfections, the nominal noise
+    cal_rec = unit_sim.session("free", int(round(args.calibration_seconds * nominal.config.rate_hz)), seed=1000 + index)
+    fitted, fit_report = calibrate(cal_rec, nominal, source=f"unit {index} calibration recording")
+    unit_eval = unit_sim.session(data["protocol"], data["eval_frames"], data["eval_seed"])
+    sessions = {"nominal device": nominal.session(data["protocol"], data["eval_frames"], data["eval_seed"]),
+                "unit, raw": unit_eval, "unit, calibrated": apply_profile(unit_eval, fitted)}
+    gains, true_gains = fitted.marker_gains[:, None] * fitted.coil_gains, unit.marker_gains[:, None] * unit.coil_gains
+    entry = {"unit": index, "fit_report": fit_report,
+             "gain_product_error_median": float(np.median(np.abs(gains / true_gains - 1))),
+             "gain_product_spread_median": float(np.median(np.abs(true_gains - 1))), "estimators": {}}
+    for name, estimator in estimators.items():
+        entry["estimators"][f"CNN {name}"] = {
+            cond: medians(per_frame_errors(predict_recording(estimator, rec), rec.pose_true))
+            for cond, rec in sessions.items()}
+    part = slice(0, args.classical_frames)
+    if args.classical_frames:
+        inverse, ik = MarkerInverse(nominal), HandIK(nominal.hand)
+        entry["estimators"]["two-step"] = {
+            cond: medians(per_frame_errors(ik.fit_session(inverse.fit_session(rec.voltages[part])),
+                                           rec.pose_true[part])) for cond, rec in sessions.items()}
+    for name, values in entry["estimators"].items():
+        log.info(f"[unit {index}] {name}: " + "; ".join(
+            f"{cond} {values[cond]['palm_position_m'] * 1e3:.3g} mm" for cond in CONDITIONS))
+    return entry
 
 
 def summary(report: dict) -> dict:
@@ -123,7 +119,7 @@ def summary(report: dict) -> dict:
     out = {}
     for name in report["units"][0]["estimators"]:
         out[name] = {}
-        for measure in MEASURES:
+        for measure in HEADLINE:
             values = {cond: float(np.median([u["estimators"][name][cond][measure] for u in report["units"]]))
                       for cond in CONDITIONS}
             values["calibrated_over_nominal"] = values["unit, calibrated"] / values["nominal device"]
@@ -139,19 +135,14 @@ def readme(report: dict) -> str:
              f"calibrated from {report['calibration_seconds']:g} s of free motion with recorded (noisy optical) ground "
              "truth, then the paper's evaluation session scored on the nominal device, on the unit raw, and on the "
              "unit corrected by the fitted profile. Medians over the units of the per-session medians, against the "
-             f"exact pose; the two-step route on the first {report['classical_frames']} frames.", "",
-             "| estimator | measure | nominal device | unit, raw | unit, calibrated | calibrated / nominal |",
-             "|---|---|---|---|---|---|"]
-    for name, measures in report["summary"].items():
-        for measure, values in measures.items():
-            label, k = MEASURES[measure]
-            lines.append(f"| {name} | {label} | {values['nominal device'] * k:.3g} | {values['unit, raw'] * k:.3g} | "
-                         f"{values['unit, calibrated'] * k:.3g} | {values['calibrated_over_nominal']:.2f} |")
-    lines += ["", "| unit | gain product error after fit (median) | gain product spread before (median) | "
-                  "residual / noise (median) |", "|---|---|---|---|"]
-    for u in report["units"]:
-        lines.append(f"| {u['unit']} | {u['gain_product_error_median'] * 100:.2f} % | "
-                     f"{u['gain_product_spread_median'] * 100:.2f} % | {u['fit_report']['residual_over_noise_median']:.2f} |")
+             f"exact pose; the two-step route on the first {report['classical_frames']} frames.", ""]
+    rows = [[name, MEASURES[m].label, *(MEASURES[m].show(v[c]) for c in CONDITIONS), f"{v['calibrated_over_nominal']:.2f}"]
+            for name, measures in report["summary"].items() for m, v in measures.items()]
+    lines += table(["estimator", "measure", *CONDITIONS, "calibrated / nominal"], rows)
+    rows = [[u["unit"], f"{u['gain_product_error_median'] * 100:.2f} %", f"{u['gain_product_spread_median'] * 100:.2f} %",
+             f"{u['fit_report']['residual_over_noise_median']:.2f}"] for u in report["units"]]
+    lines += ["", *table(["unit", "gain product error after fit (median)", "gain product spread before (median)",
+                          "residual / noise (median)"], rows)]
     lines.append("")
     return "\n".join(lines)
 

@@ -17,7 +17,6 @@ frames/s). Writes results/compare/: metrics.json, README.md, cdf.png, crlb_map.p
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -40,12 +39,13 @@ from maghand.net.evaluation import predict_recording
 from maghand.net.suite import GROUPS
 from maghand.sim.sessions import simulator_from_config
 from maghand.io.outputs import write_text_atomically
+from maghand.report import HEADLINE, MEASURES, cells, table, write_report
+from maghand.report import summarize as report_summarize
 
 log = logging.getLogger("maghand.compare")
 
-MEASURES = {"palm_position_m": "palm position (mm)", "palm_rotation_deg": "palm rotation (deg)",
-            "finger_angle_deg": "finger angles (deg)"}
-SCALE = {"palm_position_m": 1e3, "palm_rotation_deg": 1.0, "finger_angle_deg": 1.0}
+#: What each estimator's summary of each measure holds (maghand.report.STATISTICS).
+STATISTICS = ("median", "p90", "finite_fraction")
 
 
 def timed(fn):
@@ -115,10 +115,7 @@ def bounds(rec, sim) -> tuple[dict, dict]:
 
 
 def summarize(values) -> dict:
-    v = np.asarray(values, dtype=float).ravel()
-    finite = v[np.isfinite(v)]
-    return {"median": float(np.median(v)), "p90": float(np.percentile(v, 90)),
-            "finite_fraction": float(finite.size / v.size)}
+    return report_summarize(values, STATISTICS)
 
 
 def main(argv=None) -> int:
@@ -157,29 +154,28 @@ def main(argv=None) -> int:
                 continue
             truth = rec.pose_true[part]
             errors = per_frame_errors(pose, truth)
-            entry["estimators"][est_name] = {k: summarize(errors[k]) for k in MEASURES}
+            entry["estimators"][est_name] = {k: summarize(errors[k]) for k in HEADLINE}
             entry["estimators"][est_name]["frames"] = int(len(truth))
             if part == slice(None) and args.classical_frames:  # also on the classical fits' frames, side by side
                 same = per_frame_errors(pose[:args.classical_frames], rec.pose_true[:args.classical_frames])
-                entry.setdefault("on_classical_frames", {})[est_name] = {k: summarize(same[k]) for k in MEASURES}
-            curves[name][est_name] = {k: errors[k] for k in MEASURES}
+                entry.setdefault("on_classical_frames", {})[est_name] = {k: summarize(same[k]) for k in HEADLINE}
+            curves[name][est_name] = {k: errors[k] for k in HEADLINE}
             log.info(f"  {est_name}: " + ", ".join(f"{k} {entry['estimators'][est_name][k]['median']:.4g}"
-                                                    for k in MEASURES) + f"; {fps:.1f} frames/s")
+                                                    for k in HEADLINE) + f"; {fps:.1f} frames/s")
         if args.classical_frames:
             bound, entry["bound_paper_metric"] = bounds(rec.subset(slice(0, args.classical_frames)), sim)
-            entry["bound"] = {k: summarize(bound[k]) for k in MEASURES}
+            entry["bound"] = {k: summarize(bound[k]) for k in HEADLINE}
             curves[name]["bound"] = bound
         report["sessions"][name] = entry
     args.out.mkdir(parents=True, exist_ok=True)
-    write_text_atomically((args.out / "metrics.json"), json.dumps(report, indent=2))
     main_curves = {k: v for k, v in curves.items() if k in ("paper evaluation", "free")}
     if main_curves:
-        plots.plot_comparison_cdfs(main_curves, MEASURES, SCALE, args.out / "cdf.png")
+        plots.plot_comparison_cdfs(main_curves, args.out / "cdf.png")
     if args.classical_frames:
         x, z = np.linspace(-0.15, 0.15, 61), np.linspace(0.02, 0.25, 47)
         plots.plot_bound_map(x, z, marker_bound_map(x, z, marker=3, model=simulator_from_config(config)),
                              args.out / "crlb_map.png")
-    write_text_atomically((args.out / "README.md"), readme(report))
+    write_report(args.out, report, readme(report))
     write_text_atomically((args.out / "summary.md"), summary(report))
     log.info(f"wrote {args.out}/")
     return 0
@@ -193,32 +189,24 @@ SUMMARY_COLUMNS = ("CNN general", "refined", f"refined, lag {OFFLINE_LAG}", "ref
 def summary(report: dict) -> str:
     """Markdown: one row per session, medians palm mm / rotation deg / fingers deg of the main estimators, the
     palm p90 of the refined one, and the palm bound in the paper's metric (one frame / the 6-frame window)."""
-    head = ["session", *SUMMARY_COLUMNS, "refined palm p90 mm", "palm bound, frame / window (mm)"]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    palm = MEASURES["palm_position_m"]
+    rows = []
     for name, entry in report["sessions"].items():
-        cells = [name]
-        for est in SUMMARY_COLUMNS:
-            values = entry["estimators"].get(est)
-            cells.append("" if values is None else " / ".join(
-                f"{values[k]['median'] * SCALE[k]:.3g}" for k in MEASURES))
-        refined = entry["estimators"].get("refined")
-        cells.append("" if refined is None else f"{refined['palm_position_m']['p90'] * 1e3:.3g}")
-        pm = entry.get("bound_paper_metric")
-        cells.append("" if pm is None else
-                     f"{pm['frame']['palm_position_m'] * 1e3:.3g} / {pm['window']['palm_position_m'] * 1e3:.3g}")
-        lines.append("| " + " | ".join(cells) + " |")
-    same_head = ["session (first {} frames)".format(report["classical_frames"]), "refined",
-                 f"refined, lag {OFFLINE_LAG}", "direct fit to voltages", "two-step (marker inverse + IK)"]
-    lines += ["", "On the same frames (the classical fits' first frames of each session):", "",
-              "| " + " | ".join(same_head) + " |", "|" + "---|" * len(same_head)]
+        estimators, refined, pm = entry["estimators"], entry["estimators"].get("refined"), entry.get("bound_paper_metric")
+        rows.append([name, *(cells(estimators[e]) if e in estimators else None for e in SUMMARY_COLUMNS),
+                     None if refined is None else palm.show(refined["palm_position_m"]["p90"]),
+                     None if pm is None else f"{palm.show(pm['frame']['palm_position_m'])} / "
+                                             f"{palm.show(pm['window']['palm_position_m'])}"])
+    lines = table(["session", *SUMMARY_COLUMNS, "refined palm p90 mm", "palm bound, frame / window (mm)"], rows)
+    same_columns = (f"refined, lag {OFFLINE_LAG}", "direct fit to voltages", "two-step (marker inverse + IK)")
+    rows = []
     for name, entry in report["sessions"].items():
         same = entry.get("on_classical_frames", {})
-        cells = [name]
-        for est in same_head[1:]:
-            values = same.get(est) or (entry["estimators"].get(est) if "refined" not in est else None)
-            cells.append("" if values is None else " / ".join(
-                f"{values[k]['median'] * SCALE[k]:.3g}" for k in MEASURES))
-        lines.append("| " + " | ".join(cells) + " |")
+        values = [same.get(e) or (entry["estimators"].get(e) if "refined" not in e else None)
+                  for e in ("refined", *same_columns)]
+        rows.append([name, *(None if v is None else cells(v) for v in values)])
+    lines += ["", "On the same frames (the classical fits' first frames of each session):", "",
+              *table([f"session (first {report['classical_frames']} frames)", "refined", *same_columns], rows)]
     return "\n".join(lines) + "\n"
 
 
@@ -228,22 +216,21 @@ def readme(report: dict) -> str:
              "CRLB of an unbiased estimator at each true pose from the simulator's noise level (an estimator "
              "with a prior, like a CNN trained on one motion, can go below it on that motion).", ""]
     for name, entry in report["sessions"].items():
-        lines += [f"## {name} ({entry['frames']} frames; classical fits and bound on the first "
-                  f"{report['classical_frames']})", "",
-                  "| estimator | " + " | ".join(f"{label} median / p90" for label in MEASURES.values()) + " | frames/s |",
-                  "|---|" + "---|" * (len(MEASURES) + 1)]
-        for est, values in entry["estimators"].items():
-            cells = [f"{values[k]['median'] * SCALE[k]:.3g} / {values[k]['p90'] * SCALE[k]:.3g}" for k in MEASURES]
-            lines.append(f"| {est} | " + " | ".join(cells) + f" | {entry['frames_per_second'][est]:.1f} |")
+        rows = [[est, *(f"{MEASURES[k].show(v[k]['median'])} / {MEASURES[k].show(v[k]['p90'])}" for k in HEADLINE),
+                 f"{entry['frames_per_second'][est]:.1f}"] for est, v in entry["estimators"].items()]
         if "bound" in entry:
             b = entry["bound"]
-            cells = [f"{b[k]['median'] * SCALE[k]:.3g} / {b[k]['p90'] * SCALE[k]:.3g}" for k in MEASURES]
-            lines.append("| Cramér–Rao bound (per frame √trace) | " + " | ".join(cells) + " | |")
+            rows.append(["Cramér–Rao bound (per frame √trace)",
+                         *(f"{MEASURES[k].show(b[k]['median'])} / {MEASURES[k].show(b[k]['p90'])}" for k in HEADLINE),
+                         None])
             for label, key in (("one frame", "frame"), ("6-frame window, constant velocity", "window")):
                 pm = entry["bound_paper_metric"][key]
-                lines.append(f"| bound in the paper's metric, {label} (expected median) | "
-                             f"{pm['palm_position_m'] * 1e3:.3g} | quat. dist. {pm['palm_rotation_quat']:.3g} | "
-                             f"{pm['finger_angle_deg']:.3g} | |")
+                rows.append([f"bound in the paper's metric, {label} (expected median)",
+                             MEASURES["palm_position_m"].show(pm["palm_position_m"]),
+                             f"quat. dist. {pm['palm_rotation_quat']:.3g}", f"{pm['finger_angle_deg']:.3g}", None])
+        lines += [f"## {name} ({entry['frames']} frames; classical fits and bound on the first "
+                  f"{report['classical_frames']})", "",
+                  *table(["estimator", *(f"{MEASURES[k].label} median / p90" for k in HEADLINE), "frames/s"], rows)]
         inverse_fps = entry["frames_per_second"].get("marker inverse alone")
         if inverse_fps:
             lines += ["", f"Marker inverse alone (7 markers, 5 DOF each): {inverse_fps:.1f} frames/s."]

@@ -21,7 +21,6 @@ errors.png, optical.png, roc.png.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
 import sys
@@ -33,11 +32,12 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 import numpy as np
 
 from maghand import logs
-from maghand.metrics import per_frame_errors, quaternion_distance_paper, roc_curve
+from maghand import report
+from maghand.metrics import per_frame_errors, roc_curve
+from maghand.report import table, write_report
 from maghand.sim.groundtruth import GroundTruthModel
 from maghand.sim.objects import Plate, Ring, Sphere, clearance, object_to_dict
 from maghand.sim.simulator import Simulator, SimulatorConfig
-from maghand.io.outputs import write_text_atomically
 
 log = logging.getLogger("maghand.distortion")
 
@@ -47,7 +47,7 @@ CLEAN_TEST = (("paper", 302), ("paper", 303), ("free", 304), ("general", 305))
 CLEAN_CALIBRATION = (("paper", 311), ("free", 312), ("general", 313))
 #: Random units (maghand.forward.device profiles) whose clean sessions test the flag on imperfect hardware.
 UNITS, UNIT_SEED = 3, 321
-#: A palm error this large is a failed frame (the issue's definition), m.
+#: A palm error this large is a failed frame, m.
 FAILED_PALM_M = 0.005
 #: Where a held object sits in the palm frame: under the palm, towards the fingers, clear of the palm's skin.
 HELD_Y_M, HELD_GAP_M = 0.05, 0.015
@@ -130,15 +130,13 @@ def two_step(rec, frames: int) -> np.ndarray:
 
 
 def medians(estimate: np.ndarray, truth: np.ndarray) -> dict:
+    """The paper's three medians (m, quaternion distance, degrees), the fraction of failed frames, the frames."""
     errors = per_frame_errors(estimate, truth)
-    palm = errors["palm_position_m"]
-    return {"palm_mm": float(np.median(palm) * 1e3),
-            "rotation_quat": float(np.median(quaternion_distance_paper(estimate, truth))),
-            "fingers_deg": float(np.median(errors["finger_angle_deg"])),
-            "failed_fraction": float(np.mean(palm > FAILED_PALM_M)), "frames": int(len(truth))}
+    return {**report.medians(errors, report.PAPER_MEASURES),
+            "failed_fraction": float(np.mean(errors["palm_position_m"] > FAILED_PALM_M)), "frames": int(len(truth))}
 
 
-def main(argv=None) -> int:
+def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--runs", nargs="+", default=["general", "paper", "general_objects", "general_finetune"],
                         help="exported runs to score (missing ones are left out)")
@@ -147,85 +145,120 @@ def main(argv=None) -> int:
     parser.add_argument("--classical-frames", type=int, default=120, help="frames of the two-step route; 0: none")
     parser.add_argument("--out", type=Path, default=Path("results/distortion"))
     logs.add_arguments(parser)
-    args = parser.parse_args(argv)
+    return parser.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
     logs.configure(args.verbose, args.quiet, None, tensorflow=True)
-    from maghand import plots
-    from maghand.live.consistency import DISTORTION_THRESHOLD, UNCALIBRATED_THRESHOLD
     from maghand.net.estimator import load
-    from maghand.net.evaluation import predict_recording
 
     runs = {name: load(args.models_dir / name) for name in args.runs
             if (args.models_dir / name / "metadata.json").exists()}
     if "general" not in runs:
         raise SystemExit(f"error: {args.models_dir / 'general'}: the generalist is needed (the flag starts from it)")
     report = {"scored_against": "exact simulated pose", "protocol": "paper", "frames": args.frames,
-              "classical_frames": args.classical_frames, "failed_palm_m": FAILED_PALM_M, "conditions": [],
-              "clean_sessions": []}
-    estimates, truth = {}, None
-    flag = {"positive": {}, "shift": [], "cost_s": []}
+              "classical_frames": args.classical_frames, "failed_palm_m": FAILED_PALM_M}
+    report["conditions"], positives, object_cost = score_conditions(runs, args.frames, args.classical_frames)
+    report["clean_sessions"], negatives, calibration, clean_cost = score_clean_sessions(runs, args.frames)
+    report["units"] = score_units(runs["general"], args.frames)
+    report["flag"], curves = flag_report(positives, negatives, calibration, np.concatenate(object_cost + clean_cost))
+    report["cpu"] = logs.cpu_model()
+    write_outputs(report, curves, args.out)
+    log.info(f"wrote {args.out}/")
+    return 0
+
+
+def score_conditions(runs: dict, frames: int, classical_frames: int) -> tuple[list, dict, list]:
+    """Every object condition scored: its entries, the flag's scores of the frames that failed or shifted per
+    estimator, and the flag's per-frame cost (s)."""
+    from maghand.live.consistency import DISTORTION_THRESHOLD
+    from maghand.net.evaluation import predict_recording
+
+    entries, positives, cost, clean = [], {}, [], None
     for cond in conditions():
-        sim, rec = session("paper", OBJECT_SEED, args.frames, cond["objects"])
+        sim, rec = session("paper", OBJECT_SEED, frames, cond["objects"])
         positions, _ = sim.marker_poses(rec.pose_true)
         entry = {k: cond[k] for k in ("name", "group", "value", "unit")}
         entry["objects"] = [object_to_dict(o) for o in cond["objects"]]
         entry["clearance_min_mm"] = float(clearance(cond["objects"], sim.hand, rec.pose_true, positions).min() * 1e3)
-        hidden, lost = rec.extras["leap_fingers_hidden"], rec.extras["optitrack_lost"]
-        entry["optical"] = {"leap_lost_fraction": float(hidden.any(axis=1).mean()),
-                            "leap_finger_hidden_fraction": hidden.mean(axis=0).round(4).tolist(),
-                            "optitrack_lost_fraction": float(lost.mean()),
-                            "either_lost_fraction": float(1 - rec.valid.mean())}
-        entry["estimators"] = {}
+        entry["optical"] = optical_losses(rec)
         poses = {f"CNN {name}": predict_recording(est, rec) for name, est in runs.items()}
-        if args.classical_frames:
-            poses["two-step (marker inverse + IK)"] = two_step(rec, args.classical_frames)
-        for name, pose in poses.items():
-            entry["estimators"][name] = medians(pose, rec.pose_true[:len(pose)])
-        if truth is None:
-            truth, estimates = rec.pose_true, poses  # the clean pair: same motion and noise
+        if classical_frames:
+            poses["two-step (marker inverse + IK)"] = two_step(rec, classical_frames)
+        entry["estimators"] = {name: medians(pose, rec.pose_true[:len(pose)]) for name, pose in poses.items()}
+        clean = clean or poses  # the first condition has no object: the same motion and noise without it
         scores, seconds = flag_scores(rec, poses["CNN general"])
-        flag["cost_s"].append(seconds)
+        cost.append(seconds)
         entry["field_residual_median"] = float(np.median(scores))
         entry["flagged_fraction"] = float(np.mean(scores > DISTORTION_THRESHOLD))
         if cond["objects"]:
             for name, pose in poses.items():
                 n = len(pose)
                 failed = np.linalg.norm(pose[:, :3] - rec.pose_true[:n, :3], axis=1) > FAILED_PALM_M
-                shifted = np.linalg.norm(pose[:, :3] - estimates[name][:n, :3], axis=1) > FAILED_PALM_M
-                bucket = flag["positive"].setdefault(name, {"failed": [], "shifted": []})
+                shifted = np.linalg.norm(pose[:, :3] - clean[name][:n, :3], axis=1) > FAILED_PALM_M
+                bucket = positives.setdefault(name, {"failed": [], "shifted": []})
                 bucket["failed"].append(scores[:n][failed])
                 bucket["shifted"].append(scores[:n][shifted])
-        report["conditions"].append(entry)
+        entries.append(entry)
         log.info(f"[{cond['name']}] clearance {entry['clearance_min_mm']:.1f} mm; optical lost "
                  f"{entry['optical']['either_lost_fraction']:.2f}; " + "; ".join(
-                     f"{k} {v['palm_mm']:.2f} mm" for k, v in entry["estimators"].items())
+                     f"{k} {v['palm_position_m'] * 1e3:.2f} mm" for k, v in entry["estimators"].items())
                  + f"; flagged {entry['flagged_fraction']:.2f}")
-    negatives, calibration = [], []
-    for kind, sessions in (("test", CLEAN_TEST), ("calibration", CLEAN_CALIBRATION)):
+    return entries, positives, cost
+
+
+def optical_losses(rec) -> dict:
+    """The fractions of frames Leap Motion (a fingertip hidden) and OptiTrack (the rigid body hidden) lose."""
+    hidden, lost = rec.extras["leap_fingers_hidden"], rec.extras["optitrack_lost"]
+    return {"leap_lost_fraction": float(hidden.any(axis=1).mean()),
+            "leap_finger_hidden_fraction": hidden.mean(axis=0).round(4).tolist(),
+            "optitrack_lost_fraction": float(lost.mean()), "either_lost_fraction": float(1 - rec.valid.mean())}
+
+
+def score_clean_sessions(runs: dict, frames: int) -> tuple[list, np.ndarray, np.ndarray, list]:
+    """The clean sessions' entries, the flag's scores on the test (negatives) and calibration sessions, its cost (s)."""
+    from maghand.live.consistency import DISTORTION_THRESHOLD
+    from maghand.net.evaluation import predict_recording
+
+    entries, scores_of, cost = [], {"test": [], "calibration": []}, []
+    for use, sessions in (("test", CLEAN_TEST), ("calibration", CLEAN_CALIBRATION)):
         for protocol, seed in sessions:
-            _, rec = session(protocol, seed, args.frames)
+            _, rec = session(protocol, seed, frames)
             poses = {f"CNN {name}": predict_recording(est, rec) for name, est in runs.items()}
             scores, seconds = flag_scores(rec, poses["CNN general"])
-            (negatives if kind == "test" else calibration).append(scores)
-            flag["cost_s"].append(seconds)
-            report["clean_sessions"].append({"protocol": protocol, "seed": seed, "use": kind,
-                                             "field_residual_median": float(np.median(scores)),
-                                             "flagged_fraction": float(np.mean(scores > DISTORTION_THRESHOLD)),
-                                             "estimators": {n: medians(p, rec.pose_true) for n, p in poses.items()}})
+            scores_of[use].append(scores)
+            cost.append(seconds)
+            entries.append({"protocol": protocol, "seed": seed, "use": use,
+                            "field_residual_median": float(np.median(scores)),
+                            "flagged_fraction": float(np.mean(scores > DISTORTION_THRESHOLD)),
+                            "estimators": {n: medians(p, rec.pose_true) for n, p in poses.items()}})
+    return entries, np.concatenate(scores_of["test"]), np.concatenate(scores_of["calibration"]), cost
+
+
+def score_units(generalist, frames: int) -> list[dict]:
+    """The flag on real units: clean free motion on each random unit, uncalibrated and corrected by its profile."""
+    from maghand.live.consistency import DISTORTION_THRESHOLD, UNCALIBRATED_THRESHOLD
+
     units = []
-    for k in range(UNITS):  # real units: the flag on an uncalibrated unit, and on one corrected by its profile
-        unit_scores = unit_clean_scores(k, args.frames, runs["general"])
-        units.append({"unit": k, **{f"{kind}_field_residual_median": float(np.median(v))
-                                    for kind, v in unit_scores.items()},
+    for k in range(UNITS):
+        scores = unit_clean_scores(k, frames, generalist)
+        units.append({"unit": k, **{f"{kind}_field_residual_median": float(np.median(v)) for kind, v in scores.items()},
                       "uncalibrated_flagged_at_uncalibrated_threshold":
-                          float(np.mean(unit_scores["uncalibrated"] > UNCALIBRATED_THRESHOLD)),
+                          float(np.mean(scores["uncalibrated"] > UNCALIBRATED_THRESHOLD)),
                       "uncalibrated_flagged_at_calibrated_threshold":
-                          float(np.mean(unit_scores["uncalibrated"] > DISTORTION_THRESHOLD)),
+                          float(np.mean(scores["uncalibrated"] > DISTORTION_THRESHOLD)),
                       "corrected_flagged_at_calibrated_threshold":
-                          float(np.mean(unit_scores["corrected"] > DISTORTION_THRESHOLD))})
-    report["units"] = units
-    negatives, calibration = np.concatenate(negatives), np.concatenate(calibration)
-    cost = np.concatenate(flag["cost_s"]) * 1e3
-    report["flag"] = {
+                          float(np.mean(scores["corrected"] > DISTORTION_THRESHOLD))})
+    return units
+
+
+def flag_report(positives: dict, negatives: np.ndarray, calibration: np.ndarray, cost_s: np.ndarray) -> tuple:
+    """The flag's thresholds, false alarms, cost (ms) and detection per estimator, and the ROC curves to plot."""
+    from maghand.live.consistency import DISTORTION_THRESHOLD, UNCALIBRATED_THRESHOLD
+
+    cost = cost_s * 1e3
+    flag = {
         "threshold": DISTORTION_THRESHOLD, "uncalibrated_threshold": UNCALIBRATED_THRESHOLD,
         "calibration_percentiles": {f"p{p}": float(np.percentile(calibration, p)) for p in (50, 98, 99, 99.5)},
         "false_alarm_rate": float(np.mean(negatives > DISTORTION_THRESHOLD)),
@@ -235,32 +268,42 @@ def main(argv=None) -> int:
                     "mean": float(np.mean(cost))},
         "detection": {}}
     curves = {}
-    for name, bucket in flag["positive"].items():
-        report["flag"]["detection"][name] = {}
+    for name, bucket in positives.items():
+        flag["detection"][name] = {}
         for kind in ("failed", "shifted"):
-            positives = np.concatenate(bucket[kind])
-            fpr, tpr, auc = roc_curve(positives, negatives)
-            at_two_percent = float(tpr[np.searchsorted(fpr, 0.02, side="right") - 1]) if positives.size else None
-            report["flag"]["detection"][name][kind] = {
-                "frames": int(positives.size),
-                "detected_at_threshold": float(np.mean(positives > DISTORTION_THRESHOLD)) if positives.size else None,
-                "detected_at_uncalibrated_threshold":
-                    float(np.mean(positives > UNCALIBRATED_THRESHOLD)) if positives.size else None,
-                "detected_at_2pct_false_alarms": at_two_percent, "auc": auc}
+            scores = np.concatenate(bucket[kind])
+            fpr, tpr, auc = roc_curve(scores, negatives)
+            flag["detection"][name][kind] = detection(scores, fpr, tpr, auc)
             curves[f"{name}: {kind}"] = (fpr, tpr)
-    report["cpu"] = logs.cpu_model()
-    args.out.mkdir(parents=True, exist_ok=True)
-    write_text_atomically((args.out / "metrics.json"), json.dumps(report, indent=2))
-    plots.plot_distortion_errors(report, args.out / "errors.png")
-    plots.plot_optical_losses(report, args.out / "optical.png")
-    plots.plot_roc(curves, DISTORTION_THRESHOLD, args.out / "roc.png")
-    write_text_atomically((args.out / "README.md"), readme(report))
-    log.info(f"wrote {args.out}/")
-    return 0
+    return flag, curves
+
+
+def detection(positives: np.ndarray, fpr: np.ndarray, tpr: np.ndarray, auc: float) -> dict:
+    """How many positive frames the flag catches at its thresholds and at 2 % false alarms (None: no positives)."""
+    from maghand.live.consistency import DISTORTION_THRESHOLD, UNCALIBRATED_THRESHOLD
+
+    if not positives.size:
+        return {"frames": 0, "detected_at_threshold": None, "detected_at_uncalibrated_threshold": None,
+                "detected_at_2pct_false_alarms": None, "auc": auc}
+    return {"frames": int(positives.size),
+            "detected_at_threshold": float(np.mean(positives > DISTORTION_THRESHOLD)),
+            "detected_at_uncalibrated_threshold": float(np.mean(positives > UNCALIBRATED_THRESHOLD)),
+            "detected_at_2pct_false_alarms": float(tpr[np.searchsorted(fpr, 0.02, side="right") - 1]), "auc": auc}
+
+
+def write_outputs(report: dict, curves: dict, out: Path) -> None:
+    from maghand import plots
+    from maghand.live.consistency import DISTORTION_THRESHOLD
+
+    out.mkdir(parents=True, exist_ok=True)
+    plots.plot_distortion_errors(report, out / "errors.png")
+    plots.plot_optical_losses(report, out / "optical.png")
+    plots.plot_roc(curves, DISTORTION_THRESHOLD, out / "roc.png")
+    write_report(out, report, readme(report))
 
 
 def readme(report: dict) -> str:
-    names = list(report["conditions"][0]["estimators"])
+    """results/distortion/README.md: one section per table of metrics.json."""
     lines = ["# Held objects, occlusion and metal near the hand", "",
              "Written by `reproduce/distortion.py` (the physics: `docs/simulator.md`, sections 5 and 6). The paper's "
              f"grasping motion, {report['frames']} frames at 30 Hz, the same motion and noise in every row; errors "
@@ -268,65 +311,77 @@ def readme(report: dict) -> str:
              f"{report['classical_frames']} frames). 'failed' is the fraction of frames with a palm error above "
              f"{report['failed_palm_m'] * 1e3:.0f} mm. 'optical lost' is the fraction of frames Leap Motion (a "
              "fingertip hidden) or OptiTrack (the rigid body hidden) would lose, from traced lines of sight. "
-             "`discussion.md` says what it means.", "",
-             "## Palm position (median mm / failed fraction)", "",
-             "| condition | marker clearance (mm) | optical lost | " + " | ".join(names) + " | field residual (median) | flagged |",
-             "|---|---|---|" + "---|" * len(names) + "---|---|"]
-    for c in report["conditions"]:
-        cells = [f"{c['estimators'][n]['palm_mm']:.2f} / {c['estimators'][n]['failed_fraction']:.2f}" for n in names]
-        clear = "—" if not np.isfinite(c["clearance_min_mm"]) else f"{c['clearance_min_mm']:.0f}"
-        lines.append(f"| {c['name']} | {clear} | {c['optical']['either_lost_fraction']:.2f} | " + " | ".join(cells)
-                     + f" | {c['field_residual_median']:.1f} | {c['flagged_fraction']:.2f} |")
-    lines += ["", "## Palm rotation (quaternion distance) and finger angles (°), medians", "",
-              "| condition | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
-    for c in report["conditions"]:
-        lines.append(f"| {c['name']} | " + " | ".join(
-            f"{c['estimators'][n]['rotation_quat']:.4f} / {c['estimators'][n]['fingers_deg']:.2f}" for n in names)
-            + " |")
-    f = report["flag"]
-    lines += ["", "## The distortion flag", "",
-              f"Threshold {f['threshold']} (reduced χ² in noise units; calibration clean sessions: 98th percentile "
-              f"{f['calibration_percentiles']['p98']:.2f}, 99th {f['calibration_percentiles']['p99']:.2f}). "
-              f"False alarms on {f['clean_frames']} frames of clean test sessions (paper, free and general motion): "
-              f"**{f['false_alarm_rate']:.3f}**. Cost per frame: median {f['cost_ms']['median']:.2f} ms, p99 "
-              f"{f['cost_ms']['p99']:.2f} ms ({report['cpu']}).", "",
-              "Detection among the object sessions' frames: *failed* — the estimator's palm error above 5 mm (the "
-              "issue's definition; it counts frames the estimator gets wrong without any object too); *shifted* — the "
-              "object moved the estimator's palm estimate by more than 5 mm against the same frame without it.", "",
-              "| estimator | frames failed | detected at threshold | detected at 2 % false alarms | AUC | frames shifted "
-              "| detected at threshold | at 2 % false alarms | AUC |", "|---|---|---|---|---|---|---|---|---|"]
-
-    def cell(d):
-        if not d["frames"]:
-            return "0 | — | — | —"
-        return (f"{d['frames']} | {d['detected_at_threshold']:.3f} | {d['detected_at_2pct_false_alarms']:.3f} | "
-                f"{d['auc']:.3f}")
-
-    for name, d in f["detection"].items():
-        lines.append(f"| {name} | {cell(d['failed'])} | {cell(d['shifted'])} |")
-    lines += ["", f"Without a device profile the adapter's default threshold is {f['uncalibrated_threshold']}: "
-              "clean frames of the nominal unit above it "
-              f"{f['false_alarm_rate_at_uncalibrated_threshold']:.3f}; detected at it: " + ", ".join(
-                  f"{name} {d['shifted']['detected_at_uncalibrated_threshold']:.3f} of the shifted frames"
-                  for name, d in f["detection"].items() if d["shifted"]["frames"]) + ".", "",
-              "Clean free motion on random units (coil gains ±3 %, marker gains ±10 %, background 2 σ in phase and "
-              "20 σ in quadrature), as measured and corrected by the unit's own profile:", "",
-              "| unit | residual uncalibrated | flagged at the uncalibrated threshold | flagged at the calibrated "
-              "threshold | residual corrected | corrected: flagged at the calibrated threshold |",
-              "|---|---|---|---|---|---|"]
-    lines += [f"| {u['unit']} | {u['uncalibrated_field_residual_median']:.2f} | "
-              f"{u['uncalibrated_flagged_at_uncalibrated_threshold']:.3f} | "
-              f"{u['uncalibrated_flagged_at_calibrated_threshold']:.3f} | {u['corrected_field_residual_median']:.2f} | "
-              f"{u['corrected_flagged_at_calibrated_threshold']:.3f} |" for u in report["units"]]
-    names_clean = list(report["clean_sessions"][0]["estimators"])
-    lines += ["", "Clean sessions (no object; palm median mm / failed fraction of each CNN):", "",
-              "| protocol | seed | use | field residual (median) | flagged | " + " | ".join(names_clean) + " |",
-              "|---|---|---|---|---|" + "---|" * len(names_clean)]
-    lines += [f"| {s['protocol']} | {s['seed']} | {s['use']} | {s['field_residual_median']:.2f} | "
-              f"{s['flagged_fraction']:.3f} | " + " | ".join(
-                  f"{s['estimators'][n]['palm_mm']:.2f} / {s['estimators'][n]['failed_fraction']:.2f}"
-                  for n in names_clean) + " |" for s in report["clean_sessions"]]
+             "`discussion.md` says what it means.", ""]
+    lines += condition_tables(report) + flag_section(report) + unit_table(report) + clean_table(report)
     return "\n".join(lines) + "\n"
+
+
+def palm_and_failed(stats: dict) -> str:
+    """"1.47 / 0.00": the median palm error (mm) and the fraction of failed frames."""
+    return f"{stats['palm_position_m'] * 1e3:.2f} / {stats['failed_fraction']:.2f}"
+
+
+def condition_tables(report: dict) -> list[str]:
+    names = list(report["conditions"][0]["estimators"])
+    rows = [[c["name"], "—" if not np.isfinite(c["clearance_min_mm"]) else f"{c['clearance_min_mm']:.0f}",
+             f"{c['optical']['either_lost_fraction']:.2f}", *(palm_and_failed(c["estimators"][n]) for n in names),
+             f"{c['field_residual_median']:.1f}", f"{c['flagged_fraction']:.2f}"] for c in report["conditions"]]
+    lines = ["## Palm position (median mm / failed fraction)", "",
+             *table(["condition", "marker clearance (mm)", "optical lost", *names, "field residual (median)",
+                     "flagged"], rows)]
+    rows = [[c["name"], *(f"{c['estimators'][n]['palm_rotation_quat']:.4f} / "
+                          f"{c['estimators'][n]['finger_angle_deg']:.2f}" for n in names)] for c in report["conditions"]]
+    return lines + ["", "## Palm rotation (quaternion distance) and finger angles (°), medians", "",
+                    *table(["condition", *names], rows)]
+
+
+def flag_section(report: dict) -> list[str]:
+    f = report["flag"]
+
+    def detected(d):
+        if not d["frames"]:
+            return ["0", "—", "—", "—"]
+        return [d["frames"], f"{d['detected_at_threshold']:.3f}", f"{d['detected_at_2pct_false_alarms']:.3f}",
+                f"{d['auc']:.3f}"]
+
+    lines = ["", "## The distortion flag", "",
+             f"Threshold {f['threshold']} (reduced χ² in noise units; calibration clean sessions: 98th percentile "
+             f"{f['calibration_percentiles']['p98']:.2f}, 99th {f['calibration_percentiles']['p99']:.2f}). "
+             f"False alarms on {f['clean_frames']} frames of clean test sessions (paper, free and general motion): "
+             f"**{f['false_alarm_rate']:.3f}**. Cost per frame: median {f['cost_ms']['median']:.2f} ms, p99 "
+             f"{f['cost_ms']['p99']:.2f} ms ({report['cpu']}).", "",
+             "Detection among the object sessions' frames: *failed* — the estimator's palm error above "
+             f"{report['failed_palm_m'] * 1e3:.0f} mm (it counts frames the estimator gets wrong without any object "
+             f"too); *shifted* — the object moved the estimator's palm estimate by more than "
+             f"{report['failed_palm_m'] * 1e3:.0f} mm against the same frame without it.", "",
+             *table(["estimator", "frames failed", "detected at threshold", "detected at 2 % false alarms", "AUC",
+                     "frames shifted", "detected at threshold", "at 2 % false alarms", "AUC"],
+                    [[name, *detected(d["failed"]), *detected(d["shifted"])] for name, d in f["detection"].items()])]
+    return lines + ["", f"Without a device profile the adapter's default threshold is {f['uncalibrated_threshold']}: "
+                    "clean frames of the nominal unit above it "
+                    f"{f['false_alarm_rate_at_uncalibrated_threshold']:.3f}; detected at it: " + ", ".join(
+                        f"{name} {d['shifted']['detected_at_uncalibrated_threshold']:.3f} of the shifted frames"
+                        for name, d in f["detection"].items() if d["shifted"]["frames"]) + "."]
+
+
+def unit_table(report: dict) -> list[str]:
+    rows = [[u["unit"], f"{u['uncalibrated_field_residual_median']:.2f}",
+             f"{u['uncalibrated_flagged_at_uncalibrated_threshold']:.3f}",
+             f"{u['uncalibrated_flagged_at_calibrated_threshold']:.3f}", f"{u['corrected_field_residual_median']:.2f}",
+             f"{u['corrected_flagged_at_calibrated_threshold']:.3f}"] for u in report["units"]]
+    return ["", "Clean free motion on random units (coil gains ±3 %, marker gains ±10 %, background 2 σ in phase and "
+            "20 σ in quadrature), as measured and corrected by the unit's own profile:", "",
+            *table(["unit", "residual uncalibrated", "flagged at the uncalibrated threshold",
+                    "flagged at the calibrated threshold", "residual corrected",
+                    "corrected: flagged at the calibrated threshold"], rows)]
+
+
+def clean_table(report: dict) -> list[str]:
+    names = list(report["clean_sessions"][0]["estimators"])
+    rows = [[s["protocol"], s["seed"], s["use"], f"{s['field_residual_median']:.2f}", f"{s['flagged_fraction']:.3f}",
+             *(palm_and_failed(s["estimators"][n]) for n in names)] for s in report["clean_sessions"]]
+    return ["", "Clean sessions (no object; palm median mm / failed fraction of each CNN):", "",
+            *table(["protocol", "seed", "use", "field residual (median)", "flagged", *names], rows)]
 
 
 if __name__ == "__main__":

@@ -36,12 +36,11 @@ from pathlib import Path
 import numpy as np
 
 from maghand import logs
-from maghand.io.outputs import replaced_atomically, write_text_atomically
+from maghand.io.outputs import replaced_atomically
+from maghand.report import HEADLINE, MEASURES, medians, table, write_report
 
 log = logging.getLogger("maghand.selfcal")
 
-MEASURES = {"palm_position_m": ("palm position (mm)", 1e3), "palm_rotation_deg": ("palm rotation (°)", 1.0),
-            "finger_angle_deg": ("finger angles (°)", 1.0)}
 ESTIMATORS = ("refined", "net")
 
 
@@ -52,7 +51,7 @@ def draw_unit(rng: np.random.Generator, sigma_v: float, rate_hz: float):
     return DeviceProfile(coil_gains=1 + rng.uniform(-0.03, 0.03, 32), marker_gains=1 + rng.uniform(-0.1, 0.1, 7),
                          background_v=2 * sigma_v * rng.standard_normal((7, 32)),
                          background_quadrature_v=20 * sigma_v * rng.standard_normal((7, 32)),
-                         drift_v_per_s=sigma_v / 60.0, quality_factor=100.0, mutual_coupling=True)
+                         drift_std_v_per_s=sigma_v / 60.0, quality_factor=100.0, mutual_coupling=True)
 
 
 def estimate(rec, run: Path, estimator: str, profile_path: Path | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -71,7 +70,7 @@ def scores(pose: np.ndarray, truth: np.ndarray) -> dict:
 
     rows = np.all(np.isfinite(pose), axis=1) & np.all(np.isfinite(truth), axis=1)
     errors = per_frame_errors(pose[rows], truth[rows])
-    return {key: float(np.median(errors[key])) for key in MEASURES}
+    return medians(errors, HEADLINE)
 
 
 def one_unit(index: int, args, config, run: Path) -> dict:
@@ -182,7 +181,7 @@ def adaptation(args, config) -> dict:
         out["suite"] = rows
     out["held_out_palm_change"] = out["held_out"]["after"]["palm_position_m"] / \
         out["held_out"]["before"]["palm_position_m"] - 1
-    out["suite_worst_ratio"] = max(r["after"][k] / r["before"][k] for r in out["suite"].values() for k in MEASURES)
+    out["suite_worst_ratio"] = max(r["after"][k] / r["before"][k] for r in out["suite"].values() for k in HEADLINE)
     log.info(f"adaptation: held-out palm {out['held_out']['before']['palm_position_m'] * 1e3:.2f} -> "
              f"{out['held_out']['after']['palm_position_m'] * 1e3:.2f} mm; worst suite ratio "
              f"{out['suite_worst_ratio']:.2f}")
@@ -198,8 +197,8 @@ def summary(units: list[dict]) -> dict:
             values = {key: float(np.median([u["conditions"][name][estimator][key] for u in units]))
                       for key in units[0]["conditions"][name][estimator]}
             nominal = {key: float(np.median([u["conditions"]["nominal unit"][estimator][key] for u in units]))
-                       for key in MEASURES}
-            values["over_nominal"] = {key: values[key] / nominal[key] for key in MEASURES}
+                       for key in HEADLINE}
+            values["over_nominal"] = {key: values[key] / nominal[key] for key in HEADLINE}
             out[name][estimator] = values
     out["gains"] = {name: float(np.median([u["calibrations"][name]["gain_product_error"] for u in units]))
                     for name in units[0]["calibrations"]}
@@ -216,21 +215,20 @@ def readme(report: dict) -> str:
              "coupling, drift 1 σ a minute), each calibrated from unlabelled free motion (`maghand calibrate` without "
              "truth) and, for comparison, from 60 s with ground truth; then a held-out free-motion session of "
              f"{report['held_out_frames']} frames of the same unit estimated as the adapter does. Medians over units "
-             "of the per-session medians, against the exact pose; ×nominal = the condition over the nominal unit.", "",
-             "| condition | estimator | palm (mm) | rotation (°) | fingers (°) | palm ×nominal | rotation ×nominal | "
-             "fingers ×nominal | residual > 3 |", "|---|---|---|---|---|---|---|---|---|"]
+             "of the per-session medians, against the exact pose; ×nominal = the condition over the nominal unit.", ""]
+    rows = []
     for name, per in s.items():
         if name == "gains":
             continue
         for estimator in ESTIMATORS:
             v = per[estimator]
-            alarms = f"{100 * v['false_alarms']:.1f} %" if "false_alarms" in v else "—"
-            lines.append(f"| {name} | {estimator} | {v['palm_position_m'] * 1e3:.2f} | {v['palm_rotation_deg']:.2f} | "
-                         f"{v['finger_angle_deg']:.2f} | {v['over_nominal']['palm_position_m']:.2f} | "
-                         f"{v['over_nominal']['palm_rotation_deg']:.2f} | {v['over_nominal']['finger_angle_deg']:.2f} | "
-                         f"{alarms} |")
-    lines += ["", "| calibration | gain product error (median over channels and units) |", "|---|---|"]
-    lines += [f"| {name} | {100 * value:.2f} % |" for name, value in s["gains"].items()]
+            rows.append([name, estimator, *(f"{v[k] * MEASURES[k].scale:.2f}" for k in HEADLINE),
+                         *(f"{v['over_nominal'][k]:.2f}" for k in HEADLINE),
+                         f"{100 * v['false_alarms']:.1f} %" if "false_alarms" in v else "—"])
+    lines += table(["condition", "estimator", *(MEASURES[k].label for k in HEADLINE),
+                    *(f"{MEASURES[k].name} ×nominal" for k in HEADLINE), "residual > 3"], rows)
+    lines += ["", *table(["calibration", "gain product error (median over channels and units)"],
+                         [[name, f"{100 * value:.2f} %"] for name, value in s["gains"].items()])]
     lines += ["", "![palm error against the calibration recording's length](selfcal.png)", ""]
     a = report.get("adaptation")
     if a:
@@ -242,15 +240,12 @@ def readme(report: dict) -> str:
                   f"(learning rate {a['adapt_config']['training']['learning_rate']:g}, "
                   f"{a['adapt_config']['training']['epochs']} epochs, recorded share "
                   f"{a['adapt_config']['training']['recorded_fraction']:g} of every batch). The generalist "
-                  "alone (no refined fit) before and after:", "",
-                  "| session | palm before (mm) | after | rotation before (°) | after | fingers before (°) | after |",
-                  "|---|---|---|---|---|---|---|"]
+                  "alone (no refined fit) before and after:", ""]
         rows = {"held-out, the unit": a["held_out"], **{f"suite: {k}": v for k, v in a["suite"].items()}}
-        for name, v in rows.items():
-            b, f = v["before"], v["after"]
-            lines.append(f"| {name} | {b['palm_position_m'] * 1e3:.2f} | {f['palm_position_m'] * 1e3:.2f} | "
-                         f"{b['palm_rotation_deg']:.2f} | {f['palm_rotation_deg']:.2f} | {b['finger_angle_deg']:.2f} | "
-                         f"{f['finger_angle_deg']:.2f} |")
+        lines += table(["session", *(f"{MEASURES[k].name} {when} ({MEASURES[k].unit})" for k in HEADLINE
+                                     for when in ("before", "after"))],
+                       [[name, *(f"{v[when][k] * MEASURES[k].scale:.2f}" for k in HEADLINE for when in ("before", "after"))]
+                        for name, v in rows.items()])
         lines += ["", f"Held-out palm error changed by {100 * a['held_out_palm_change']:+.1f} %; the worst suite row "
                       f"after / before: {a['suite_worst_ratio']:.2f}.", ""]
     return "\n".join(lines)
@@ -313,8 +308,7 @@ def main(argv=None) -> int:
         parser.error(f"{args.out}/metrics.json holds no calibration results: run --parts calibration first")
     report["adaptation"] = adaptation(args, config) if "adaptation" in args.parts else previous.get("adaptation")
     args.out.mkdir(parents=True, exist_ok=True)
-    write_text_atomically(args.out / "metrics.json", json.dumps(report, indent=2))
-    write_text_atomically(args.out / "README.md", readme(report))
+    write_report(args.out, report, readme(report))
     figure(report, args.out / "selfcal.png")
     log.info(f"wrote {args.out}/")
     return 0

@@ -20,7 +20,6 @@ training histories under results/snr/training/.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import subprocess
 import sys
@@ -31,7 +30,7 @@ import yaml
 
 from maghand import logs
 from maghand.io.outputs import write_text_atomically
-from maghand.metrics import PAPER_MEDIANS
+from maghand.report import MEASURES, PAPER_MEASURES, PAPER_MEDIANS, table, write_report
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -39,7 +38,6 @@ log = logging.getLogger("maghand.snr")
 
 DEFAULT_LEVELS_DB = (34.0, 40.0, 46.0, 52.0, 58.0)
 DEFAULT_EPOCHS = 60
-MEASURES = ("palm_position_m", "palm_rotation_quat", "finger_angle_deg")
 def run_name(snr_db: float) -> str:
     return f"snr_{snr_db:g}dB"
 
@@ -88,13 +86,12 @@ def main(argv=None) -> int:
     report = score_levels(args.levels, args.epochs, args.models_dir, args.classical_frames,
                           reference_run=args.reference_run)
     args.out.mkdir(parents=True, exist_ok=True)
-    write_text_atomically((args.out / "metrics.json"), json.dumps(report, indent=2))
     from maghand import plots
 
-    plots.plot_error_against_snr(report, PAPER_MEDIANS, MEASURES, args.out / "error_vs_snr.png")
+    plots.plot_error_against_snr(report, PAPER_MEDIANS, PAPER_MEASURES, args.out / "error_vs_snr.png")
     histories = {level: read_histories(args.out / "training" / run_name(level)) for level in args.levels}
     plots.plot_sweep_histories(histories, args.out / "training_curves.png")
-    write_text_atomically((args.out / "README.md"), readme(report))
+    write_report(args.out, report, readme(report))
     log.info(f"wrote {args.out}/")
     return 0
 
@@ -108,7 +105,7 @@ def read_histories(results_dir: Path) -> dict:
 
 def medians(errors: dict) -> dict:
     """The paper's three medians of per-frame errors, and the number of frames they are over."""
-    out = {k: {"median": float(np.median(errors[k]))} for k in MEASURES}
+    out = {k: {"median": float(np.median(errors[k]))} for k in PAPER_MEASURES}
     out["frames"] = int(len(errors["palm_position_m"]))
     return out
 
@@ -167,7 +164,7 @@ def score_levels(levels, epochs: int, models_dir: Path, classical_frames: int,
 
 
 def as_estimator(bound: dict, frames: int) -> dict:
-    out = {k: {"median": bound[k]} for k in MEASURES}
+    out = {k: {"median": bound[k]} for k in PAPER_MEASURES}
     out["palm_position_m"]["sqrt_trace_median"] = bound["palm_position_sqrt_trace_m"]
     out["frames"] = frames
     return out
@@ -208,8 +205,6 @@ LABELS = {"cnn": "paper-protocol CNN", "cnn_400_epochs": "CNN, full 400 epochs (
 
 
 def readme(report: dict) -> str:
-    scale = {"palm_position_m": ("palm position (mm)", 1e3), "palm_rotation_quat": ("palm rotation (quat. dist.)", 1),
-             "finger_angle_deg": ("finger angles (°)", 1)}
     lines = ["# Accuracy against SNR", "",
              "Written by `reproduce/snr.py`. The paper's evaluation session (same motion and noise seed at every "
              "level, only the noise sigma changes) scored against the exact simulated pose. The CNN is the paper "
@@ -219,24 +214,18 @@ def readme(report: dict) -> str:
              "reports them. The bound of a frame and of the CNN's 6-frame window (the pose at the window's end, "
              "the hand moving at constant velocity over it; and a still hand) are expected medians at the "
              "Cramér–Rao bound (maghand.classical.crlb.paper_metric_bounds).", ""]
-    for measure, (label, k) in scale.items():
-        lines += [f"## {label}", "", "| SNR (dB) | σ (µV) | " + " | ".join(LABELS[n] for n in LABELS
-                                                                       if n in report["levels"][0]["estimators"]
-                                                                       or n == "cnn_400_epochs") + " |",
-                  "|---|---|" + "---|" * len(LABELS)]
-        for lv in report["levels"]:
-            cells = []
-            for name in LABELS:
-                value = lv["estimators"].get(name, {}).get(measure, {}).get("median")
-                cells.append("" if value is None else f"{value * k:.3g}")
-            lines.append(f"| {lv['snr_db']:g} | {lv['noise_sigma_v'] * 1e6:.1f} | " + " | ".join(cells) + " |")
-        lines.append("")
+    names = [n for n in LABELS if n in report["levels"][0]["estimators"] or n == "cnn_400_epochs"]
+    for measure in PAPER_MEASURES:
+        rows = [[f"{lv['snr_db']:g}", f"{lv['noise_sigma_v'] * 1e6:.1f}",
+                 *(MEASURES[measure].show(lv["estimators"][n][measure]["median"]) if n in lv["estimators"] else None
+                   for n in names)] for lv in report["levels"]]
+        lines += [f"## {MEASURES[measure].label}", "", *table(["SNR (dB)", "σ (µV)", *(LABELS[n] for n in names)],
+                                                              rows), ""]
+    rows = [[LABELS.get(name, name), *("not in range" if values[m] is None else f"{values[m]:.1f} dB"
+                                       for m in PAPER_MEASURES)] for name, values in report["snr_reaching_paper"].items()]
     lines += ["## SNR at which each reaches the paper's medians", "",
-              "| estimator | palm position | palm rotation | finger angles |", "|---|---|---|---|"]
-    for name, values in report["snr_reaching_paper"].items():
-        cells = ["not in range" if values[m] is None else f"{values[m]:.1f} dB" for m in PAPER_MEDIANS]
-        lines.append(f"| {LABELS.get(name, name)} | " + " | ".join(cells) + " |")
-    lines += ["", "![error against SNR](error_vs_snr.png)", "", "![held-out loss per level](training_curves.png)", ""]
+              *table(["estimator", "palm position", "palm rotation", "finger angles"], rows),
+              "", "![error against SNR](error_vs_snr.png)", "", "![held-out loss per level](training_curves.png)", ""]
     return "\n".join(lines)
 
 

@@ -21,9 +21,8 @@ import numpy as np
 
 from maghand import logs
 from maghand.io.outputs import replaced_atomically, write_text_atomically
+from maghand.report import HEADLINE, MEASURES, table
 
-MEASURES = {"palm_position_m": ("palm position (mm)", 1e3), "palm_rotation_deg": ("palm rotation (deg)", 1.0),
-            "finger_angle_deg": ("finger angles (deg)", 1.0)}
 LABELS = {"paper": "paper run (right hand, -y edge)", "paper_d4": "same, trained with d4 augmentation",
           "all8": "reference: trained on all 8 conditions"}
 
@@ -65,17 +64,17 @@ def main(argv=None) -> int:
                          f"windows (augmentation: {data.get('augmentation', 'none')}), "
                          f"batch {meta['config']['training']['batch_size']}.")
     lines.append("")
-    for key, (label, scale) in MEASURES.items():
-        lines += [f"## {label}", "", "| condition | " + " | ".join(LABELS.get(r, r) for r in tables) + " |",
-                  "|---|" + "---|" * len(tables)]
-        for cond in conditions:
-            lines.append(f"| {cond} | " + " | ".join(f"{tables[r][cond][key] * scale:.3g}" for r in tables) + " |")
-        lines.append("")
-    fig, axes = plt.subplots(1, len(MEASURES), figsize=(6 * len(MEASURES), 4.5))
+    for key in HEADLINE:
+        lines += [f"## {MEASURES[key].label}", "",
+                  *table(["condition", *(LABELS.get(r, r) for r in tables)],
+                         [[cond, *(MEASURES[key].show(tables[r][cond][key]) for r in tables)] for cond in conditions]),
+                  ""]
+    fig, axes = plt.subplots(1, len(HEADLINE), figsize=(6 * len(HEADLINE), 4.5))
     width = 0.8 / len(tables)
-    for ax, (key, (label, scale)) in zip(axes, MEASURES.items()):
+    for ax, key in zip(axes, HEADLINE):
+        label = MEASURES[key].label
         for i, run in enumerate(tables):
-            values = [tables[run][c][key] * scale for c in conditions]
+            values = [tables[run][c][key] * MEASURES[key].scale for c in conditions]
             ax.bar(np.arange(len(conditions)) + i * width, values, width, label=LABELS.get(run, run))
         ax.set_xticks(np.arange(len(conditions)) + width * (len(tables) - 1) / 2, conditions, rotation=45)
         ax.set(yscale="log", ylabel=f"median {label}", title=label)

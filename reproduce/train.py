@@ -27,7 +27,7 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 import yaml
 
 from maghand import logs
-from maghand.config import ConfigError, load_config
+from maghand.config import ConfigError, load_config, run_kind
 from maghand.io import recording
 from maghand.io.recording import RecordingError
 from maghand.sim.sessions import ensure_paper_data
@@ -104,7 +104,7 @@ def prepare_run_dirs(args, run_name: str) -> tuple[Path, Path] | None:
 
 def run(args) -> int:
     config = load_config(args.config)
-    if "stream" in config:
+    if run_kind(config, args.config or "paper") == "general":
         return run_general(args, config)
     if args.quick:
         config = quick_config(config)

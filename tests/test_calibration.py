@@ -152,7 +152,7 @@ def test_a_profile_that_shrinks_every_frame_reads_no_signal(tmp_path):
     (lambda d: d.update(coil_gains=[1e300] * 32), "coil_gains'[0] is 1e+300"),
     (lambda d: d.update(marker_gains=[1.0] * 6 + [0.2]), "marker_gains'[6] is 0.2"),
     (lambda d: d.update(marker_gains=[3.0] * 7, coil_gains=[3.0] * 31 + [3.01]), "coil_gains'[31] is 3.01"),
-    (lambda d: d.update(drift_v_per_s=-1e-6), "'drift_v_per_s' must be a finite number >= 0"),
+    (lambda d: d.update(drift_std_v_per_s=-1e-6), "'drift_std_v_per_s' must be a finite number >= 0"),
     (lambda d: d.update(mutual_coupling="yes"), "'mutual_coupling' must be true or false"),
 ])
 def test_a_profile_outside_the_physical_range_is_refused_by_the_adapter(tmp_path, change, words):

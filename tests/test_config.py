@@ -5,6 +5,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import yaml
 
 from maghand.config import ConfigError, load_config, resolve
 
@@ -111,7 +112,10 @@ def test_every_numeric_value_of_the_shipped_configs_has_a_range():
 
     for name in ("paper", "general"):
         config = load_config(SHIPPED_DIR / f"{name}.yaml")
+        assert config["kind"] == name
         for section, values in config.items():
+            if not isinstance(values, dict):
+                continue
             for key, value in values.items():
                 items = value if isinstance(value, list) else [value]
                 if any(isinstance(v, (int, float)) and not isinstance(v, bool) for v in items):
@@ -147,3 +151,23 @@ def test_train_exits_2_and_leaves_nothing_behind_for_negative_epochs(tmp_path):
                             cwd=Path(__file__).resolve().parents[1], capture_output=True, text=True, timeout=120)
     assert result.returncode == 2 and "training.epochs" in result.stderr
     assert not (tmp_path / "models").exists() and not (tmp_path / "results").exists()
+
+
+def test_a_configuration_names_its_kind(tmp_path):
+    from maghand.config import run_kind
+
+    path = tmp_path / "c.yaml"
+    path.write_text("base: paper\nkind: general\n")
+    with pytest.raises(ConfigError, match="unknown section 'data'"):
+        load_config(path)  # a general run checked against the generalist's keys
+    path.write_text("base: paper\nkind: streamed\n")
+    with pytest.raises(ConfigError, match="'kind' must be one of paper, general, got 'streamed'"):
+        load_config(path)
+    full = {k: v for k, v in load_config("paper").items() if k != "kind"}
+    path.write_text(yaml.safe_dump(full))
+    with pytest.raises(ConfigError, match="missing section 'kind'"):
+        load_config(path)
+    # a run's configuration written before the key existed: its sections say
+    assert run_kind(full) == "paper" and run_kind({**full, "stream": {}}) == "general"
+    with pytest.raises(ConfigError, match="missing key 'kind'"):
+        run_kind({"data": {}})

@@ -66,7 +66,7 @@ def test_feedthrough_is_quadrature_and_matches_the_flux_of_the_excitation_loop()
     clean = sim.voltages(pose, noise=False)
     leak = Simulator(SimulatorConfig(device=DeviceSpread(feedthrough=1e-3))).voltages(pose, noise=False)
     np.testing.assert_allclose(leak, clean, rtol=1e-9, atol=1e-12)   # in quadrature: not in the in-phase reading
-    tilted = Simulator(SimulatorConfig(device=DeviceSpread(feedthrough=1e-3, phase_error_deg=2.0)))
+    tilted = Simulator(SimulatorConfig(device=DeviceSpread(feedthrough=1e-3, phase_error_rad=np.deg2rad(2.0))))
     expected = clean * np.cos(np.deg2rad(2.0)) + np.sin(np.deg2rad(2.0)) * 1e-3 * emf
     np.testing.assert_allclose(tilted.voltages(pose, noise=False), expected, rtol=2e-3, atol=1e-9)
 
@@ -107,7 +107,7 @@ def test_excitation_jitter_is_common_to_a_frame():
 
 def test_correct_inverts_gains_and_background():
     spread = DeviceSpread(coil_gain_std=0.03, marker_gain_std=0.1, background_v=2e-4, background_quadrature_v=1e-3,
-                          phase_error_deg=1.5)
+                          phase_error_rad=np.deg2rad(1.5))
     sim = Simulator(SimulatorConfig(device=spread, device_seed=7))
     assert not sim.device.ideal and 0.05 < sim.device.marker_gains.std() < 0.2
     pose = _flat_hand_pose(5)
@@ -118,7 +118,7 @@ def test_correct_inverts_gains_and_background():
 
 
 def test_drift_is_linear_in_time_and_the_same_through_a_chunked_session():
-    config = SimulatorConfig(device=DeviceSpread(drift_v_per_s=1e-5))
+    config = SimulatorConfig(device=DeviceSpread(drift_std_v_per_s=1e-5))
     sim = Simulator(config)
     whole = sim.session("paper", 120, seed=3)
     chunked = sim.session("paper", 120, seed=3, chunk_frames=50)
@@ -166,7 +166,21 @@ def test_profile_file_round_trip_and_bad_files(tmp_path):
         DeviceProfile.load(path, n_markers=5)
 
 
-def test_legacy_simulator_config_keys_map_to_the_device_spread():
-    config = SimulatorConfig.from_dict({"snr_db": 40.0, "gain_error_std": 0.02, "feedthrough": 1e-3})
+def test_a_simulator_config_round_trips_its_device_spread():
+    config = SimulatorConfig.from_dict({"snr_db": 40.0, "device": {"coil_gain_std": 0.02, "feedthrough": 1e-3}})
     assert config.device == DeviceSpread(coil_gain_std=0.02, feedthrough=1e-3)
     assert SimulatorConfig.from_dict(config.to_dict()).device == config.device
+    with pytest.raises(TypeError, match="gain_error_std"):
+        SimulatorConfig.from_dict({"gain_error_std": 0.02})
+
+
+def test_a_format_1_profile_reads_its_drift_under_the_new_name(tmp_path):
+    data = DeviceProfile.nominal(7).to_dict()
+    del data["drift_std_v_per_s"]
+    data.update(format=1, drift_v_per_s=2e-6)
+    (tmp_path / "old.json").write_text(json.dumps(data))
+    assert DeviceProfile.load(tmp_path / "old.json", n_markers=7).drift_std_v_per_s == 2e-6
+    data["format"] = 3
+    (tmp_path / "future.json").write_text(json.dumps(data))
+    with pytest.raises(DeviceProfileError, match="format 3, expected 1 or 2"):
+        DeviceProfile.load(tmp_path / "future.json", n_markers=7)

@@ -5,6 +5,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from maghand import metrics
+from maghand.report import summarize
 
 
 def poses(n=1):
@@ -46,7 +47,7 @@ def test_finger_angle_wrap():
 
 
 def test_summary_and_report_keys():
-    s = metrics.summarize(np.arange(101.0))
+    s = summarize(np.arange(101.0))
     assert s["median"] == 50 and s["mean"] == 50 and s["p90"] == pytest.approx(90) and s["p99"] == pytest.approx(99)
     a, b = poses(10), poses(10)
     b[:, 7:] = 1.0
@@ -75,7 +76,7 @@ def test_per_finger_per_dof_and_full_history_summaries_pick_the_right_columns_an
     np.testing.assert_allclose(report["full_history"]["finger_angle_deg"]["median"], np.median(offsets[full]),
                                atol=1e-9)
     np.testing.assert_allclose(report["finger_angle_deg"]["mean"], offsets.mean(), atol=1e-9)
-    s = metrics.summarize(np.array([5.0, 1.0, 3.0, 2.0, 4.0]))
+    s = summarize(np.array([5.0, 1.0, 3.0, 2.0, 4.0]))
     assert (s["median"], s["mean"], s["n"]) == (3.0, 3.0, 5)
     assert s["p90"] == pytest.approx(np.percentile([1, 2, 3, 4, 5], 90))
 

@@ -92,7 +92,7 @@ def test_the_leaves_import_nothing_of_maghand(edges):
 
 def test_few_modules_at_the_top():
     top = sorted(p.name for p in PACKAGE.glob("*.py"))
-    assert len(top) <= 8, top
+    assert len(top) <= 9, top  # the shared contracts and leaves (pose, layout, angles, metrics, report, ...)
     assert {p.name for p in PACKAGE.iterdir() if p.is_dir() and (p / "__init__.py").exists()} == set(STAGES) - {""}
 
 

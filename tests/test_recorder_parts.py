@@ -307,7 +307,7 @@ SAMPLES = Path(__file__).resolve().parent / "data"
 
 
 def test_committed_sample_logs_import_onto_the_truth_they_were_made_from(tmp_path):
-    """tests/data/ (written by `python -m maghand.record.samples`) imports with the README's command."""
+    """tests/data/ (written by `python -m maghand.record.samples`) imports with docs/recorder.md's command."""
     import subprocess
     import sys
 

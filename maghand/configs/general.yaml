@@ -2,6 +2,8 @@
 # the ranges of maghand.sim.variation.Variation, trained on windows simulated on the fly.
 # Every value here is this project's choice (the paper has no such model).
 
+kind: general   # paper: trained on recorded sessions, the paper's protocol; general: on a simulated stream
+
 simulator:                # the nominal tracker the variation is drawn around (maghand.sim.simulator.SimulatorConfig)
   snr_db: 40.0            # reference only: the stream draws the SNR from variation.snr_db
   hand_side: right

@@ -1,5 +1,7 @@
-# Control of general_objects.yaml (issue 17, item 5): the committed generalist continued on the same
+# Control of general_objects.yaml: the committed generalist continued on the same
 # schedule and stream seed without objects; what general_objects gains or costs is measured against this.
+
+kind: general   # paper: trained on recorded sessions, the paper's protocol; general: on a simulated stream
 
 simulator:                # the nominal tracker the variation is drawn around (maghand.sim.simulator.SimulatorConfig)
   snr_db: 40.0            # reference only: the stream draws the SNR from variation.snr_db

@@ -1,7 +1,9 @@
-# Fine-tuning of the generalist with objects near the hand (issue 17, item 5): the committed run
+# Fine-tuning of the generalist with objects near the hand: the committed run
 # models/general continued on a stream in which half the clips have one random conductive or magnetic object
 # (maghand.sim.variation.random_objects). Its control is general_finetune.yaml: the same schedule and seed,
 # no objects, so the difference between the two is the objects' alone.
+
+kind: general   # paper: trained on recorded sessions, the paper's protocol; general: on a simulated stream
 
 simulator:                # the nominal tracker the variation is drawn around (maghand.sim.simulator.SimulatorConfig)
   snr_db: 40.0            # reference only: the stream draws the SNR from variation.snr_db

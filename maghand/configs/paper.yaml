@@ -1,6 +1,8 @@
 # Every hyperparameter of the paper's protocol in one place (Sugawara et al.).
 # Values the paper states are marked "paper"; the others are this project's choices.
 
+kind: paper   # paper: trained on recorded sessions, the paper's protocol; general: on a simulated stream
+
 data:
   dir: data/paper
   protocol: paper

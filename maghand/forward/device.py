@@ -12,7 +12,7 @@ it:
   (tuning and Q tolerance, ``marker_gains``): multiplicative, fixed per unit.
 - **background**: what background subtraction leaves in each channel
   (``background_v``, in phase; ``background_quadrature_v``), fixed per unit,
-  and a slow drift per session (``drift_v_per_s``, a linear ramp; its draw
+  and a slow drift per session (``drift_std_v_per_s``, a linear ramp; its draw
   depends on the session seed, so a calibration cannot remove it).
 - **excitation jitter**: the excitation current's amplitude varies from
   frame to frame by a relative sigma (``excitation_jitter``), common to all
@@ -51,8 +51,10 @@ from maghand.io.safe import UnsafeInputError, quote, read_json
 
 from maghand.forward.physics import Tracker
 
-#: Version of the device profile file (device.json).
-PROFILE_FORMAT = 1
+#: Version of the device profile file (device.json). Format 2 names the drift's spread ``drift_std_v_per_s``;
+#: format 1 called it ``drift_v_per_s`` and is read with that one key renamed (RENAMED_IN_FORMAT_2).
+PROFILE_FORMAT = 2
+RENAMED_IN_FORMAT_2 = {"drift_v_per_s": "drift_std_v_per_s"}
 #: The range a unit's coil and marker gains must lie in (relative to nominal). Real units differ by a few
 #: percent (the generalist is trained for 3 % coil and 10 % marker spread); a gain outside a factor of 3 means
 #: a profile for another tracker or a failed fit, and correcting with it would make poses up.
@@ -63,7 +65,7 @@ GAIN_RANGE = (1.0 / 3.0, 3.0)
 #: is 100 times larger (hundreds of mV near the array), where the optical ground truth's error lands.
 MAX_BACKGROUND_FRACTION = 1.0
 #: The smallest value of each scalar of a profile (V/s, relative, rad): spreads and Q are not negative.
-SCALAR_LOWER_BOUNDS = {"drift_v_per_s": 0.0, "excitation_jitter": 0.0, "quality_factor": 0.0, "feedthrough": 0.0,
+SCALAR_LOWER_BOUNDS = {"drift_std_v_per_s": 0.0, "excitation_jitter": 0.0, "quality_factor": 0.0, "feedthrough": 0.0,
                        "phase_error_rad": -np.pi}
 
 
@@ -80,24 +82,24 @@ class DeviceSpread:
         marker_gain_std: relative sigma of the per-marker gains.
         background_v: sigma of the fixed in-phase background per channel, V.
         background_quadrature_v: sigma of the fixed quadrature background per channel, V.
-        drift_v_per_s: sigma of the per-session drift rate per channel (in phase), V/s.
+        drift_std_v_per_s: sigma of the per-session drift rate per channel (in phase), V/s.
         excitation_jitter: relative sigma of the excitation current per frame.
         quality_factor: Q of every marker's resonance (crosstalk and coupling); 0 = no crosstalk.
         mutual_coupling: first-order coupling between markers (needs quality_factor > 0).
         feedthrough: fraction of the direct excitation EMF left after subtraction (quadrature).
-        phase_error_deg: demodulator reference phase error, degrees.
+        phase_error_rad: demodulator reference phase error (a fixed value, not a spread), rad.
     """
 
     coil_gain_std: float = 0.0
     marker_gain_std: float = 0.0
     background_v: float = 0.0
     background_quadrature_v: float = 0.0
-    drift_v_per_s: float = 0.0
+    drift_std_v_per_s: float = 0.0
     excitation_jitter: float = 0.0
     quality_factor: float = 0.0
     mutual_coupling: bool = False
     feedthrough: float = 0.0
-    phase_error_deg: float = 0.0
+    phase_error_rad: float = 0.0
 
     @property
     def ideal(self) -> bool:
@@ -113,7 +115,7 @@ class DeviceProfile:
         marker_gains: (M,) relative gain of each marker's moment.
         background_v: (M, 32) in-phase background left by subtraction, V.
         background_quadrature_v: (M, 32) quadrature background, V.
-        drift_v_per_s: sigma of the per-session drift rate (V/s) the simulator draws per channel.
+        drift_std_v_per_s: sigma of the per-session drift rate (V/s) the simulator draws per channel.
         excitation_jitter, quality_factor, mutual_coupling, feedthrough: as in :class:`DeviceSpread`.
         phase_error_rad: demodulator reference phase error, rad.
         uncertainty: one-sigma uncertainties of the fitted arrays (same keys), where a calibration gave them.
@@ -123,7 +125,7 @@ class DeviceProfile:
     marker_gains: np.ndarray
     background_v: np.ndarray
     background_quadrature_v: np.ndarray
-    drift_v_per_s: float = 0.0
+    drift_std_v_per_s: float = 0.0
     excitation_jitter: float = 0.0
     quality_factor: float = 0.0
     mutual_coupling: bool = False
@@ -144,14 +146,14 @@ class DeviceProfile:
             marker_gains=1.0 + spread.marker_gain_std * rng.standard_normal(n_markers),
             background_v=spread.background_v * rng.standard_normal((n_markers, n_coils)),
             background_quadrature_v=spread.background_quadrature_v * rng.standard_normal((n_markers, n_coils)),
-            drift_v_per_s=spread.drift_v_per_s, excitation_jitter=spread.excitation_jitter,
+            drift_std_v_per_s=spread.drift_std_v_per_s, excitation_jitter=spread.excitation_jitter,
             quality_factor=spread.quality_factor, mutual_coupling=spread.mutual_coupling,
-            feedthrough=spread.feedthrough, phase_error_rad=float(np.deg2rad(spread.phase_error_deg)))
+            feedthrough=spread.feedthrough, phase_error_rad=float(spread.phase_error_rad))
 
     @property
     def ideal(self) -> bool:
         return (np.all(self.coil_gains == 1) and np.all(self.marker_gains == 1) and not np.any(self.background_v)
-                and not np.any(self.background_quadrature_v) and not (self.drift_v_per_s or self.excitation_jitter
+                and not np.any(self.background_quadrature_v) and not (self.drift_std_v_per_s or self.excitation_jitter
                 or self.quality_factor or self.feedthrough or self.phase_error_rad))
 
     # -- the forward model ------------------------------------------------------------------------------------
@@ -214,8 +216,8 @@ class DeviceProfile:
         if self.excitation_jitter:
             signal = signal * (1.0 + self.excitation_jitter * rng.standard_normal((n, 1, 1)))
         signal = signal + self.background_v + 1j * self.background_quadrature_v
-        if self.drift_v_per_s and time_s is not None:
-            rate = self.drift_v_per_s * (drift_rng or rng).standard_normal(signal.shape[1:])
+        if self.drift_std_v_per_s and time_s is not None:
+            rate = self.drift_std_v_per_s * (drift_rng or rng).standard_normal(signal.shape[1:])
             signal = signal + np.asarray(time_s, dtype=float)[:, None, None] * rate
         return np.real(signal * np.exp(-1j * self.phase_error_rad))
 
@@ -255,9 +257,11 @@ class DeviceProfile:
         """A profile from its JSON mapping; every array's shape and finiteness checked (ValueError names the key)."""
         if not isinstance(data, dict):
             raise DeviceProfileError(f"{source}: a device profile is a JSON object, got {type(data).__name__}")
-        if data.get("format") != PROFILE_FORMAT:
+        if data.get("format") == 1:
+            data = {RENAMED_IN_FORMAT_2.get(k, k): v for k, v in data.items()}
+        elif data.get("format") != PROFILE_FORMAT:
             raise DeviceProfileError(f"{source}: device profile format {quote(data.get('format'))}, expected "
-                                     f"{PROFILE_FORMAT}")
+                                     f"1 or {PROFILE_FORMAT}")
         names = {f.name for f in fields(cls)}
         values = {k: v for k, v in data.items() if k in names}
         m = n_markers if n_markers is not None else len(values.get("marker_gains") or [])
@@ -354,8 +358,8 @@ def spread_from_dict(data: dict | None) -> DeviceSpread:
     return DeviceSpread(**data)
 
 
-#: The largest value of each spread a configuration may ask for (relative, V, V/s, degrees): far beyond any
+#: The largest value of each spread a configuration may ask for (relative, V, V/s, rad): far beyond any
 #: real unit, so that only a typo or a wrong unit is refused.
 SPREAD_LIMITS = {"coil_gain_std": 0.5, "marker_gain_std": 0.5, "background_v": 0.1, "background_quadrature_v": 0.1,
-                 "drift_v_per_s": 0.01, "excitation_jitter": 0.5, "quality_factor": 1000.0, "feedthrough": 1.0,
-                 "phase_error_deg": 90.0}
+                 "drift_std_v_per_s": 0.01, "excitation_jitter": 0.5, "quality_factor": 1000.0, "feedthrough": 1.0,
+                 "phase_error_rad": np.pi / 2}

@@ -5,9 +5,15 @@ markers), the hand with an explicit side and size, the unit's gains (maghand.for
 and the noise sigma per channel. The simulator, the classical fits, the refined estimator and the live
 adapter all take their physics from here.
 
+>>> from maghand.forward.model import ForwardModel
+>>> from maghand.sim.simulator import Simulator
+>>> pose = Simulator().session("paper", 2, seed=0).pose_true   # (2, 32): two poses of the paper's motion
 >>> model = ForwardModel()                           # the paper's tracker, nominal unit, right hand, 40 dB
->>> volts = model.voltages(pose)                     # (N, 7, 32) V, noise-free
->>> volts, jac = model.jacobian(pose[0])             # (7, 32) V and (7, 32, 31) V per fit parameter
+>>> model.voltages(pose).shape                       # V, noise-free
+(2, 7, 32)
+>>> volts, jac = model.jacobian(pose[0])             # V, and V per fit parameter
+>>> volts.shape, jac.shape
+((7, 32), (7, 32, 31))
 
 The fit parameters are the palm position (3, m), a rotation vector applied on the left of the pose's own palm
 orientation (3, rad, at zero) and the 25 finger angles (degrees): maghand.classical.posefit's parameters.

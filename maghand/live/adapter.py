@@ -197,7 +197,7 @@ class HandEstimator:
         self.frequencies = meta["marker_frequencies_hz"]
         self.hand = hand or meta.get("hand", "right")
         self.window = FrameWindow(meta["input_shape"][0] - 1, max_fill)
-        self.threshold = field_check.resolved(False).threshold
+        self.threshold = field_check.threshold  # resolved by LiveEstimator for the unit it serves
         self.refined = refined_for(meta, self.hand, field_check.noise_v, free_gains, hand_scale) \
             if estimator == "refined" else None
         self.consistency = None
@@ -275,7 +275,7 @@ def consistency_for(meta: dict, hand: str, check: FieldCheck):
     from maghand.live.consistency import FieldConsistency
 
     return FieldConsistency(forward_for(meta, hand if hand in ("right", "left") else "right"), noise_v=check.noise_v,
-                            threshold=check.resolved(False).threshold)
+                            threshold=check.threshold)
 
 
 class LiveEstimator:

@@ -188,6 +188,3 @@ class FieldConsistency:
     def _from_pose(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         positions, axes = self.hand.marker_poses(np.asarray(pose, dtype=float)[None])
         return positions[0], axes[0]
-
-    def distorted(self, result: ConsistencyResult) -> bool:
-        return result.score > self.threshold

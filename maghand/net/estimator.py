@@ -220,11 +220,12 @@ def rebuild_from_variables(run_dir: Path, meta: dict):
     """
     import tensorflow as tf
 
+    from maghand.config import run_kind
     from maghand.net.model import build_network, with_denormalization
     from maghand.pose import FINGER_SLICE, PALM_SLICE
 
     config = meta["config"]
-    if "stream" in config:
+    if run_kind(config, run_dir / "metadata.json") == "general":
         raise ModelError(f"{run_dir}: a generalist run is loaded from its .keras files, which are missing")
     reader = tf.train.load_checkpoint(str(run_dir / "savedmodel" / "variables" / "variables"))
     history, markers = meta["input_shape"][0] - 1, meta["input_shape"][1]

@@ -11,16 +11,17 @@ import pandas as pd
 from maghand.io import recording
 from maghand.io.recording import history_windows
 from maghand.layout import CoilArray
-from maghand.metrics import PAPER_MEDIANS, per_frame_errors, summary_report
+from maghand.config import run_kind
+from maghand.metrics import per_frame_errors, summary_report
+from maghand.report import MEASURES, PAPER_MEDIANS, cells, table, write_report
 from maghand.net.estimator import load
 from maghand.pose import FINGER_NAMES
 from maghand.forward.hand import HandModel
 from maghand.sim.sessions import ensure_paper_data
 from maghand.io.outputs import replaced_atomically, write_text_atomically
 
-#: The paper's medians on its 498 evaluation frames (Sugawara et al., Fig. 5), for side-by-side tables only.
-MEASURE_LABELS = {"palm_position_m": "palm position (m)", "palm_rotation_quat": "palm rotation (quaternion distance)",
-                  "palm_rotation_deg": "palm rotation (degrees, geodesic)", "finger_angle_deg": "finger angles (degrees)"}
+#: The measures of a run's results table, in its order (maghand.report.MEASURES).
+RESULT_MEASURES = ("palm_position_m", "palm_rotation_quat", "palm_rotation_deg", "finger_angle_deg")
 
 
 def _eval_recording(run_dir: Path, data: Path | None):
@@ -37,7 +38,7 @@ def session_config(meta: dict) -> dict:
     or, for a run trained on simulated streams (the generalist), the shipped paper configuration."""
     from maghand.config import load_config
 
-    return meta["config"] if "data" in meta["config"] else load_config()
+    return meta["config"] if run_kind(meta["config"]) == "paper" else load_config()
 
 
 def check_compatible(rec, meta: dict, source) -> None:
@@ -91,18 +92,9 @@ def evaluate_run(run_dir: Path, results_dir: Path, data: Path | None = None, tru
         report["against_exact_pose"] = {k: summary_report(exact, np.arange(rec.n_frames) >= history)[k]
                                         for k in exact}
     results_dir = Path(results_dir)
-    results_dir.mkdir(parents=True, exist_ok=True)
-    write_text_atomically((results_dir / "metrics.json"), json.dumps(report, indent=2))
+    write_report(results_dir, report, run_readme(report, meta["config"], Path(run_dir).name, results_dir))
     with replaced_atomically(results_dir / "errors.csv") as partial:
         _errors_table(scored, rec, errors).to_csv(partial, index=False, float_format="%.6g")
-    readme = results_readme(report, meta, Path(run_dir).name)
-    suite = Path("results/compare/metrics.json")
-    if suite.exists() and f"CNN {Path(run_dir).name}" in suite.read_text():
-        readme += "\n" + suite_table(json.loads(suite.read_text()))
-    discussion = results_dir / "discussion.md"  # hand-written reading of the numbers, kept across re-runs
-    if discussion.exists():
-        readme += "\n" + discussion.read_text()
-    write_text_atomically((results_dir / "README.md"), readme)
 
     if (results_dir / "history.csv").exists():
         plots.plot_loss_history(pd.read_csv(results_dir / "history.csv", index_col="epoch"),
@@ -122,26 +114,15 @@ def evaluate_run(run_dir: Path, results_dir: Path, data: Path | None = None, tru
 
 def suite_table(compare: dict) -> str:
     """Markdown: medians (p90) of every estimator on every session of reproduce/compare.py's metrics.json."""
-    keys = (("palm_position_m", 1e3, "mm"), ("palm_rotation_deg", 1.0, "°"), ("finger_angle_deg", 1.0, "°"))
-    estimators = []
-    for entry in compare["sessions"].values():
-        estimators += [e for e in entry["estimators"] if e not in estimators]
+    estimators = list(dict.fromkeys(e for entry in compare["sessions"].values() for e in entry["estimators"]))
+    rows = []
+    for name, entry in compare["sessions"].items():
+        values = [entry["estimators"].get(e) for e in estimators] + [entry.get("bound")]
+        rows.append([name, *(None if v is None else f"{cells(v)}<br>({cells(v, statistic='p90')})" for v in values)])
     lines = ["## On the evaluation suite (reproduce/compare.py, against the exact pose)", "",
              "Medians of palm position (mm) / palm rotation (°) / finger angles (°); p90 in the second line of "
              f"each cell. Classical fits and the bound on the first {compare['classical_frames']} frames of each "
-             "session, the CNNs on every frame.", "",
-             "| session | " + " | ".join(estimators + ["bound"]) + " |", "|---|" + "---|" * (len(estimators) + 1)]
-    for name, entry in compare["sessions"].items():
-        cells = []
-        for est in estimators + ["bound"]:
-            values = entry["estimators"].get(est) if est != "bound" else entry.get("bound")
-            if values is None:
-                cells.append("")
-                continue
-            med = " / ".join(f"{values[k]['median'] * f:.3g}" for k, f, _ in keys)
-            p90 = " / ".join(f"{values[k]['p90'] * f:.3g}" for k, f, _ in keys)
-            cells.append(f"{med}<br>({p90})")
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+             "session, the CNNs on every frame.", "", *table(["session", *estimators, "bound"], rows)]
     return "\n".join(lines) + "\n"
 
 
@@ -156,35 +137,41 @@ def _errors_table(frames: np.ndarray, rec, errors: dict) -> pd.DataFrame:
     return pd.DataFrame(table)
 
 
-def results_readme(report: dict, meta: dict, run: str) -> str:
-    """results/<run>/README.md: our medians beside the paper's, written from the measured values."""
-    epochs = meta["config"]["training"]["epochs"]
-    lines = [
-        f"# Results of run `{run}`",
-        "",
-        f"Evaluation session: `{report['evaluation_data']['path']}` ({report['evaluation_data']['scored_frames']} "
-        f"scored frames of {report['evaluation_data']['frames']}), scored against the "
-        f"{'recorded (optical) ground truth' if report['scored_against'] == 'recorded' else 'exact simulated pose'}; "
-        f"models trained {epochs} epochs. Written by `reproduce/evaluate.py`.",
-        "",
-        "| measure | ours: median | ours: p90 | ours: median, full history | paper: median |",
-        "|---|---|---|---|---|",
-    ]
-    for key, label in MEASURE_LABELS.items():
-        paper = PAPER_MEDIANS.get(key)
-        lines.append(f"| {label} | {report[key]['median']:.4g} | {report[key]['p90']:.4g} | "
-                     f"{report['full_history'][key]['median']:.4g} | {'' if paper is None else f'{paper:g}'} |")
+def run_readme(report: dict, config: dict, run: str, results_dir: Path,
+               compare: Path = Path("results/compare/metrics.json")) -> str:
+    """results/<run>/README.md: the run's table (:func:`results_readme`), the suite's where reproduce/compare.py
+    scored the run, and the hand-written ``discussion.md`` kept across re-runs."""
+    readme = results_readme(report, config, run)
+    if compare.exists() and f"CNN {run}" in compare.read_text():
+        readme += "\n" + suite_table(json.loads(compare.read_text()))
+    discussion = Path(results_dir) / "discussion.md"
+    if discussion.exists():
+        readme += "\n" + discussion.read_text()
+    return readme
+
+
+def results_readme(report: dict, config: dict, run: str) -> str:
+    """Our medians beside the paper's, written from the measured values (``config``: the run's configuration)."""
+    epochs = config["training"]["epochs"]
+    data = report["evaluation_data"]
+    against = "recorded (optical) ground truth" if report["scored_against"] == "recorded" else "exact simulated pose"
+    rows = [[MEASURES[k].label, MEASURES[k].show(report[k]["median"], 4), MEASURES[k].show(report[k]["p90"], 4),
+             MEASURES[k].show(report["full_history"][k]["median"], 4),
+             MEASURES[k].show(PAPER_MEDIANS[k], 5) if k in PAPER_MEDIANS else None] for k in RESULT_MEASURES]
+    lines = [f"# Results of run `{run}`", "",
+             f"Evaluation session: `{data['path']}` ({data['scored_frames']} scored frames of {data['frames']}), "
+             f"scored against the {against}; models trained {epochs} epochs. Written by `reproduce/evaluate.py`.", "",
+             *table(["measure", "ours: median", "ours: p90", "ours: median, full history", "paper: median"], rows)]
     if "against_exact_pose" in report:
         exact = report["against_exact_pose"]
         lines += ["", "Against the simulator's exact pose (all frames; the recorded truth itself carries optical "
-                  "noise): " + ", ".join(f"{MEASURE_LABELS[k]} median {exact[k]['median']:.4g}" for k in MEASURE_LABELS)]
-    ratios = {k: report[k]["median"] / v for k, v in PAPER_MEDIANS.items()}
-    lines += ["", "Ratio of our median to the paper's: " + ", ".join(f"{MEASURE_LABELS[k]} {r:.2f}x"
-                                                                     for k, r in ratios.items()), ""]
+                  "noise): " + ", ".join(f"{MEASURES[k].label} median {MEASURES[k].show(exact[k]['median'], 4)}"
+                                         for k in RESULT_MEASURES)]
+    lines += ["", "Ratio of our median to the paper's: " + ", ".join(
+        f"{MEASURES[k].label} {report[k]['median'] / v:.2f}×" for k, v in PAPER_MEDIANS.items()), ""]
     lines += ["Per finger (median degrees): " + ", ".join(
         f"{finger} {v['median']:.3g}" for finger, v in report["finger_angle_deg_per_finger"].items()), ""]
-    figures = [("fig4_loss.png", "Fig. 4") if "epochs" in meta["config"]["training"] and "data" in meta["config"]
-               else ("learning_curve.png", "learning curve")]
+    figures = [("fig4_loss.png", "Fig. 4") if run_kind(config) == "paper" else ("learning_curve.png", "learning curve")]
     lines += [f"![{label}]({name})" for name, label in figures]
     lines += ["", "![Fig. 5](fig5_errors.png)", "", "![skeletons](skeletons.png)", ""]
     return "\n".join(lines)

@@ -36,7 +36,7 @@ import numpy as np
 import pandas as pd
 from scipy.spatial.transform import Rotation
 
-from maghand import metrics
+from maghand import metrics, report
 from maghand.layout import N_COILS
 from maghand.net.layers import (
     CoilGrid,
@@ -47,7 +47,7 @@ from maghand.net.layers import (
     SplitHistory,
     Standardize,
 )
-from maghand.net.model import _cnn
+from maghand.net.model import conv_features
 from maghand.net.training import make_optimizer
 from maghand.pose import FINGER_SLICE, PALM_POSITION_SLICE, PALM_QUATERNION_SLICE
 from maghand.forward.hand import HandModel
@@ -165,7 +165,7 @@ def build_general_network(model_cfg: dict, n_markers: int, history: int) -> kera
     if architecture == "paper":
         standardized = Standardize(n_markers, name="standardize")(window)
         current, past = SplitHistory(name="split_history")(standardized)
-        features = _cnn(model_cfg, n_markers, "general")(CoilGrid(name="coil_grid")(current))
+        features = conv_features(model_cfg, n_markers, "general")(CoilGrid(name="coil_grid")(current))
         x = keras.layers.Concatenate(name="features_and_history")([features, past])
     elif architecture == "per_marker":
         pattern, scale = MarkerNormalize(n_markers, name="marker_normalize")(window)
@@ -179,7 +179,7 @@ def build_general_network(model_cfg: dict, n_markers: int, history: int) -> kera
     elif architecture == "scale_free":
         pattern, scale = MarkerNormalize(n_markers, name="marker_normalize")(window)
         current, past = SplitHistory(name="split_history")(pattern)
-        features = _cnn(model_cfg, n_markers, "general")(CoilGrid(name="coil_grid")(current))
+        features = conv_features(model_cfg, n_markers, "general")(CoilGrid(name="coil_grid")(current))
         scales = keras.layers.Flatten(name="log_scales")(scale)
         x = keras.layers.Concatenate(name="features_and_history")([features, past, scales])
     else:
@@ -251,10 +251,8 @@ def physical_models(network: keras.Model, scaling: TargetScaling) -> tuple[keras
 
 
 def score(pose_estimate: np.ndarray, pose_true: np.ndarray) -> dict[str, float]:
-    """Median palm position error (mm), rotation error (degrees) and finger angle error (degrees)."""
-    return {"palm_mm": float(np.median(metrics.palm_position_error_m(pose_estimate, pose_true)) * 1e3),
-            "rotation_deg": float(np.median(metrics.palm_rotation_error_deg(pose_estimate, pose_true))),
-            "finger_deg": float(np.median(metrics.finger_angle_errors_deg(pose_estimate, pose_true)))}
+    """Median palm position error (m), palm rotation error (degrees) and finger angle error (degrees)."""
+    return report.medians(metrics.per_frame_errors(pose_estimate, pose_true), report.HEADLINE)
 
 
 class ValidationScores(keras.callbacks.Callback):
@@ -274,7 +272,9 @@ class ValidationScores(keras.callbacks.Callback):
                "seconds": time.monotonic() - self.started}
         frame = pd.DataFrame([row])
         frame.to_csv(self.path, mode="a", header=not self.path.exists(), index=False)
-        log.info("epoch %d: %.2f mm, %.2f deg, %.2f deg (validation medians)", epoch + 1, *scores.values())
+        log.info("epoch %d: %s (validation medians)", epoch + 1,
+                 ", ".join(f"{report.MEASURES[k].name} {report.MEASURES[k].show(v)} {report.MEASURES[k].unit}"
+                           for k, v in scores.items()))
 
 
 def restored_epoch(backup_dir: Path) -> int:

@@ -24,7 +24,10 @@ from maghand.net.layers import CoilGrid, Denormalize, PatchConv2D, SplitHistory,
 POOLS = {"average": keras.layers.AveragePooling2D, "max": keras.layers.MaxPooling2D}
 
 
-def _cnn(model_cfg: dict, n_markers: int, name: str) -> keras.Model:
+def conv_features(model_cfg: dict, n_markers: int, name: str) -> keras.Model:
+    """The paper's convolutional trunk: a (6, 6, M) coil grid -> flattened features (``model`` section keys
+    ``conv_filters``, ``kernel_size``, ``padding``, ``pooling``, ``conv``); shared by the paper CNN and the
+    generalist."""
     grid = keras.Input(shape=(6, 6, n_markers), name=f"{name}_grid")
     x = grid
     pools = list(model_cfg.get("pooling", [])) + [None] * len(model_cfg["conv_filters"])
@@ -53,11 +56,11 @@ def build_network(model_cfg: dict, n_outputs: int, n_markers: int, history: int,
     temporal = model_cfg.get("temporal", "raw_history")
     if temporal == "raw_history":
         current, past = SplitHistory(name="split_history")(standardized)
-        features = _cnn(model_cfg, n_markers, name)(CoilGrid(name="coil_grid")(current))
+        features = conv_features(model_cfg, n_markers, name)(CoilGrid(name="coil_grid")(current))
         x = keras.layers.Concatenate(name="features_and_history")([features, past])
     elif temporal == "shared_cnn":
         grids = CoilGrid(name="coil_grid")(standardized)  # (B, T, 6, 6, M)
-        per_frame = keras.layers.TimeDistributed(_cnn(model_cfg, n_markers, name), name="shared_cnn")(grids)
+        per_frame = keras.layers.TimeDistributed(conv_features(model_cfg, n_markers, name), name="shared_cnn")(grids)
         x = keras.layers.Flatten(name="features_all_frames")(per_frame)
     else:
         raise ValueError(f"unknown temporal mode {temporal!r}; expected 'raw_history' or 'shared_cnn'")

@@ -6,8 +6,11 @@ allocated once. The portable files (``model.tflite``, ``model.onnx``) are
 checked against metadata.json's SHA-256 before they are opened, and neither
 format can do anything but arithmetic, so they need no ``--trust-model``.
 
->>> runtime = open_runtime("models/general", "auto")
->>> pose = runtime.pose(window)            # (6, M, 32) float32 V -> (32,) pose vector
+>>> import numpy as np
+>>> runtime = open_runtime("models/general", "onnx")          # or "litert", "tf", "auto" (the faster)
+>>> window = np.full((6, 7, 32), 1e-3, dtype=np.float32)      # 6 frames, oldest first, V
+>>> runtime.pose(window).shape                                # position m, quaternion, 25 angles degrees
+(32,)
 """
 
 from __future__ import annotations

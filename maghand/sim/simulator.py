@@ -1,8 +1,11 @@
 """The Simulator: hand pose -> marker poses -> coil voltages, and whole recordings.
 
+>>> import numpy as np
 >>> from maghand.sim.simulator import Simulator
->>> sim = Simulator()                       # paper defaults
->>> v = sim.voltages(pose, rng=np.random.default_rng(0))   # (N, 7, 32) V
+>>> sim = Simulator()                                   # the paper's tracker and hand, 40 dB
+>>> rec = sim.session("paper", 3, seed=0)               # 3 frames of the paper's motion: a Recording
+>>> sim.voltages(rec.pose_true, rng=np.random.default_rng(0)).shape   # V, with the noise
+(3, 7, 32)
 """
 
 from __future__ import annotations
@@ -74,13 +77,6 @@ class SimulatorConfig:
     @classmethod
     def from_dict(cls, d: dict) -> "SimulatorConfig":
         d = dict(d)
-        legacy = {"gain_error_std": "coil_gain_std", "feedthrough": "feedthrough"}  # before the device module
-        if any(key in d for key in legacy):
-            device = dict(d.get("device") or {})
-            for old, new in legacy.items():
-                if old in d:
-                    device[new] = d.pop(old)
-            d["device"] = device
         if "device" in d:
             d["device"] = spread_from_dict(d["device"])
         if "objects" in d:

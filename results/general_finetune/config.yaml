@@ -1,3 +1,4 @@
+kind: general
 simulator:
   snr_db: 40.0
   hand_side: right

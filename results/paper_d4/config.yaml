@@ -1,3 +1,4 @@
+kind: paper
 data:
   dir: data/paper
   protocol: paper
