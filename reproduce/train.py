@@ -130,8 +130,7 @@ def run(args) -> int:
     models = {part: training.train_part(part, split, config, model_dir, results_dir,
                                                 verbose=progress(args)) for part in training.PARTS}
     history = training.write_history(results_dir)
-    saved = export.export_savedmodel(models["palm"], models["fingers"], model_dir / "savedmodel")
-    export.export_portable(models["palm"], models["fingers"], model_dir)
+    exported = export.export_run(models["palm"], models["fingers"], model_dir)
     hands = sorted({rec.attrs.get("hand", "right") for rec in recs})
     augment = config["training"].get("augment", "none")
     first = recs[0]
@@ -142,7 +141,7 @@ def run(args) -> int:
         training_data=export.recordings_summary(recs, split, config, [str(p) for p in data_paths]))
     (results_dir / "data_fingerprint.txt").write_text(
         "".join(f"{path}\t{rec.fingerprint()}\n" for path, rec in zip(data_paths, recs)))
-    log.info(f"history: {history}\nSavedModel: {saved}\nmetadata: {meta}")
+    log.info(f"history: {history}\nexported: {', '.join(p.name for p in exported)}\nmetadata: {meta}")
     return 0
 
 
@@ -203,8 +202,7 @@ def run_general(args, config: dict) -> int:
                                                          args.cpu_devices, recorded=recorded)
     if adapted_on is not None:
         summary["adapted_on"] = adapted_on
-    saved = export.export_savedmodel(palm, fingers, model_dir / "savedmodel")
-    export.export_portable(palm, fingers, model_dir)
+    exported = export.export_run(palm, fingers, model_dir)
     source = generalist.clip_simulator(config)
     sim = source.simulator
     meta = export.write_metadata(
@@ -212,7 +210,8 @@ def run_general(args, config: dict) -> int:
         coil_pitch_m=sim.layout.pitch, coil_radius_m=sim.layout.radius, hand="both",
         training_data={"source": "simulator stream", "protocol": "general", "seed": config["training"]["seed"],
                        "variation": config["variation"], **summary})
-    log.info(f"history: {results_dir / 'history_general.csv'}\nSavedModel: {saved}\nmetadata: {meta}")
+    log.info(f"history: {results_dir / 'history_general.csv'}\nexported: {', '.join(p.name for p in exported)}\n"
+             f"metadata: {meta}")
     return 0
 
 

@@ -32,3 +32,13 @@ def quick_run(tmp_path_factory):
         "history": pd.read_csv(base / "results" / "quick" / "history.csv"),
         "eval": recording.load(base / "data" / "quick" / "eval.h5"),
     }
+
+
+@pytest.fixture(scope="session", autouse=True)
+def derived_committed_runs():
+    """The committed runs' SavedModel, LiteRT and ONNX files, derived from their weights.h5 once before any test
+    (on a fresh clone: about 35 s), so that no test's adapter spends its start-up deadline deriving them."""
+    from maghand.net.derived import ensure
+
+    for run in ("general", "paper"):
+        ensure(ROOT / "models" / run)

@@ -96,12 +96,12 @@ def test_exported_outputs_are_eq2_inverted_outside_the_graph():
 
     import keras
 
-    from maghand.net import layers  # noqa: F401  (registers the custom layers)
+    from maghand.net.estimator import load
     from maghand.net.generalist import TargetScaling
+    from maghand.net.runtimes import open_runtime
 
     run = Path(__file__).resolve().parents[1] / "models" / "general"
-    fingers = keras.saving.load_model(run / "fingers.keras")
-    palm = keras.saving.load_model(run / "palm.keras")
+    palm, fingers = load(run).keras_models
     sim = Simulator()
     rec = sim.session("free", 40, seed=9)
     from maghand.io.recording import history_windows
@@ -111,6 +111,8 @@ def test_exported_outputs_are_eq2_inverted_outside_the_graph():
     normalised = keras.Model(fingers.input, fingers.get_layer("denormalize").input)(x)
     expected = (np.asarray(normalised) + 1) / 2 * (stats.finger_high - stats.finger_low) + stats.finger_low
     np.testing.assert_allclose(fingers(x), expected, rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(open_runtime(run, "onnx").serve(x.astype(np.float32))["finger_angles"], expected,
+                               rtol=1e-5, atol=1e-3)  # the exported ONNX file, another engine
     raw_palm = np.asarray(keras.Model(palm.input, palm.get_layer("palm_output").input)(x))
     position = (raw_palm[:, :3] + 1) / 2 * (stats.position_high - stats.position_low) + stats.position_low
     np.testing.assert_allclose(np.asarray(palm(x))[:, :3], position, rtol=1e-5, atol=1e-7)

@@ -37,15 +37,26 @@ def run_copy(tmp_path: Path) -> Path:
     return run
 
 
-def test_a_hostile_savedmodel_does_not_run_unless_trusted(tmp_path):
+def savedmodel_run(tmp_path: Path) -> Path:
+    """A run whose only weights are its SavedModel (as runs were before weights.h5), every file's hash listed."""
     from maghand.net.export import rehash_run
 
     run = run_copy(tmp_path)
+    (run / "weights.h5").unlink()
+    (run / "derived.json").unlink()
+    rehash_run(run)
+    return run
+
+
+def test_a_hostile_savedmodel_does_not_run_unless_trusted(tmp_path):
+    from maghand.net.export import rehash_run
+
+    run = savedmodel_run(tmp_path)
     shutil.rmtree(run / "savedmodel")
     marker = tmp_path / "pwned.txt"
     hostile_savedmodel(run / "savedmodel", marker)
     rehash_run(run)  # even with matching hashes (the attacker wrote metadata.json too)
-    with pytest.raises(ModelError, match="no variable for"):
+    with pytest.raises(ModelError, match="no weight for"):
         load(run)
     assert not marker.exists(), "the safe load never ran the graph"
     load(run, trust_savedmodel=True)
@@ -55,14 +66,14 @@ def test_a_hostile_savedmodel_does_not_run_unless_trusted(tmp_path):
 def test_the_adapter_refuses_an_untrusted_hostile_model_before_any_frame(tmp_path):
     from maghand.net.export import rehash_run
 
-    run = run_copy(tmp_path)
+    run = savedmodel_run(tmp_path)
     shutil.rmtree(run / "savedmodel")
     marker = tmp_path / "pwned.txt"
     hostile_savedmodel(run / "savedmodel", marker)
     rehash_run(run)
     command = [sys.executable, "-m", "maghand.live.adapter", "--port", "loop://", "--model", str(run), "--duration", "1"]
     done = subprocess.run(command + ["--runtime", "tf"], cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert done.returncode == 2 and "no variable for" in done.stderr
+    assert done.returncode == 2 and "no weight for" in done.stderr
     assert not marker.exists()
     # The portable files (LiteRT, ONNX; verified by hash) are served instead: the SavedModel graph never runs.
     done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=120)
@@ -76,8 +87,14 @@ def test_safe_load_equals_the_savedmodel_on_the_shipped_run():
     np.testing.assert_array_equal(load(PAPER).predict(windows), load(PAPER, trust_savedmodel=True).predict(windows))
 
 
-def test_a_changed_file_is_refused(tmp_path):
+def test_changed_weights_are_refused(tmp_path):
     run = run_copy(tmp_path)
+    data = bytearray((run / "weights.h5").read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    (run / "weights.h5").write_bytes(bytes(data))
+    with pytest.raises(ModelError, match="weights.h5: SHA-256 .* differs from metadata.json"):
+        load(run)
+    run = savedmodel_run(tmp_path / "exported")
     variables = run / "savedmodel" / "variables" / "variables.data-00000-of-00001"
     data = bytearray(variables.read_bytes())
     data[1000] ^= 0xFF

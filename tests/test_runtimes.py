@@ -36,20 +36,37 @@ def test_portable_files_compute_what_the_savedmodel_computes(run, kind, windows)
     np.testing.assert_allclose(single[7:], reference["finger_angles"][5], atol=1e-3)
 
 
-def test_auto_picks_a_portable_runtime_and_a_tampered_file_is_refused(tmp_path):
+def test_auto_picks_a_portable_runtime_and_an_exported_file_changed_is_refused(quick_run, tmp_path):
     assert open_runtime(RUNS[1], "auto").name in ("litert", "onnx")
     copy = tmp_path / "run"
-    shutil.copytree(RUNS[1], copy)
+    shutil.copytree(quick_run["model_dir"], copy)  # a run as training exported it: every file's hash listed
     data = bytearray((copy / "model.onnx").read_bytes())
     data[len(data) // 2] ^= 0xFF
     (copy / "model.onnx").write_bytes(bytes(data))
     with pytest.raises(ModelError, match="model.onnx"):
         open_runtime(copy, "onnx")
-    (copy / "model.tflite").unlink()
-    with pytest.raises(ModelError, match="model.tflite"):
-        open_runtime(copy, "litert")
     with pytest.raises(ModelError, match="unknown runtime"):
         open_runtime(copy, "tpu")
+
+
+def test_a_derived_file_changed_or_removed_is_derived_again_from_the_weights(tmp_path, caplog):
+    """A committed run keeps weights.h5 only; its portable files are derived here and verified by derived.json."""
+    import hashlib
+    import json
+
+    copy = tmp_path / "run"
+    shutil.copytree(RUNS[1], copy)
+    derived = json.loads((copy / "derived.json").read_text())
+    data = bytearray((copy / "model.tflite").read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    (copy / "model.tflite").write_bytes(bytes(data))
+    assert open_runtime(copy, "litert").pose(np.full((6, 7, 32), 1e-3, np.float32)).shape == (32,)
+    assert "model.tflite: not the file derived" in caplog.text
+    assert hashlib.sha256((copy / "model.tflite").read_bytes()).hexdigest() == derived["files"]["model.tflite"]
+    (copy / "model.onnx").unlink()
+    open_runtime(copy, "onnx")
+    assert (copy / "model.onnx").exists() and json.loads((copy / "derived.json").read_text())["files"].keys() == \
+        derived["files"].keys()
 
 
 def test_the_live_path_gives_the_offline_model_s_poses_frame_by_frame():

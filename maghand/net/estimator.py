@@ -1,10 +1,11 @@
 """Loading an exported run for downstream use: raw voltage windows in, pose vectors out.
 
 Trust: a SavedModel is a program (its graph may read and write files), so a
-run is loaded by default from its ``.keras`` files in Keras' safe mode — layer
+run is loaded by default from its weights alone — ``weights.h5`` read as data
+(maghand.net.weights), or its ``.keras`` files in Keras' safe mode (layer
 configurations and weights only; maghand's own layers are the only custom
-classes, Lambda layers are refused — and served by maghand's own code (the
-same graph the export writes). Before anything is loaded, every file is checked
+classes, Lambda layers are refused) — into maghand's own models and served by
+its own code (the same graph the export writes). Before anything is loaded, every file is checked
 against the SHA-256 that ``metadata.json`` lists. The SavedModel itself runs
 only with ``trust_savedmodel=True`` (``--trust-model`` on the command line),
 for runs you trained yourself or whose source you trust.
@@ -115,6 +116,10 @@ def verify_files(run_dir: Path, meta: dict, names) -> None:
     for name in names:
         wanted = [k for k in listed if k == name or k.startswith(name.rstrip("/") + "/")]
         if not wanted:
+            from maghand.net.derived import is_derived
+
+            if is_derived(run_dir, meta, name):  # derived here from the listed weights, checked by derived.json
+                continue
             raise ModelError(f"{run_dir / 'metadata.json'}: no hash listed for {name}")
         for rel in wanted:
             path = paths[rel]
@@ -141,6 +146,9 @@ class PoseEstimator:
         self.window_shape = tuple(self.metadata["input_shape"])
         self.trusted = trust_savedmodel
         if trust_savedmodel:
+            from maghand.net.derived import ensure
+
+            ensure(self.run_dir, ["savedmodel"])
             saved = self.run_dir / "savedmodel"
             if not saved.exists():
                 raise ModelError(f"{saved}: no exported SavedModel; train the run first (reproduce/train.py)")
@@ -153,30 +161,47 @@ class PoseEstimator:
         self._check_outputs()
 
     def _safe_serve(self):
-        """The run's .keras files, verified and loaded in safe mode, behind maghand's own serving function."""
+        """The run's weights, verified and read as data, in maghand's own models behind its own serving function:
+        from ``weights.h5`` (each array once; what a committed run keeps), else the ``.keras`` files in Keras'
+        safe mode, else the SavedModel's variables file (its graph is never loaded)."""
+        from maghand.net.export import serving_function
+        from maghand.net.weights import WEIGHTS_FILE, WeightsError, assign, build_models, checkpoint_lookup, weights_lookup
+
+        listed = self.metadata.get("files_sha256") or {}
+        try:
+            if WEIGHTS_FILE in listed or (self.run_dir / WEIGHTS_FILE).exists():
+                verify_files(self.run_dir, self.metadata, [WEIGHTS_FILE])
+                self._models = build_models(self.metadata)
+                assign(self._models, weights_lookup(self.run_dir / WEIGHTS_FILE), self.run_dir / WEIGHTS_FILE)
+            elif not (self.run_dir / "palm.keras").exists() and (self.run_dir / "savedmodel").exists():
+                verify_files(self.run_dir, self.metadata, ["savedmodel/variables"])
+                self._models = build_models(self.metadata)
+                assign(self._models, checkpoint_lookup(self.run_dir / "savedmodel" / "variables" / "variables"),
+                       self.run_dir / "savedmodel")
+            else:
+                self._models = self._keras_files()
+        except WeightsError as err:
+            raise ModelError(str(err)) from None
+        return serving_function(*self._models)  # the function holds only weak references to the models' variables
+
+    def _keras_files(self) -> tuple:
+        """(palm, fingers) from the run's .keras files, verified and loaded in Keras' safe mode."""
         import keras
 
         import maghand.net.layers  # noqa: F401  (registers the only custom classes a safe load may build)
-        from maghand.net.export import serving_function
 
-        if not (self.run_dir / "palm.keras").exists() and (self.run_dir / "savedmodel").exists():
-            verify_files(self.run_dir, self.metadata, ["savedmodel/variables"])
-            self._models = rebuild_from_variables(self.run_dir, self.metadata)  # the function holds weak references
-            return serving_function(*self._models)
         verify_files(self.run_dir, self.metadata, ["palm.keras", "fingers.keras"])
         models = []
         for name in ("palm.keras", "fingers.keras"):
             try:
-                models.append(keras.saving.load_model(self.run_dir / name, safe_mode=True, compile=False))
+                model = keras.saving.load_model(self.run_dir / name, safe_mode=True, compile=False)
             except Exception as err:  # noqa: BLE001 - any failure to rebuild the file is the file's fault
                 raise ModelError(f"{self.run_dir / name}: cannot be loaded in safe mode ({err})") from None
-        palm, fingers = models
-        for name, model in (("palm.keras", palm), ("fingers.keras", fingers)):
             if tuple(model.input.shape[1:]) != self.window_shape:
                 raise ModelError(f"{self.run_dir / name}: input shape {tuple(model.input.shape[1:])} does not match "
                                  f"metadata.json's input_shape {list(self.window_shape)}")
-        self._models = (palm, fingers)  # the serving function holds only weak references to their variables
-        return serving_function(palm, fingers)
+            models.append(model)
+        return tuple(models)
 
     @property
     def keras_models(self) -> tuple:
@@ -207,57 +232,6 @@ class PoseEstimator:
     def predict(self, voltage_windows: np.ndarray) -> np.ndarray:
         """Pose vectors (N, 32): palm position m, quaternion xyzw, 25 finger angles in degrees."""
         return pose_vector(self.predict_parts(voltage_windows))
-
-
-def rebuild_from_variables(run_dir: Path, meta: dict):
-    """The palm and fingers models of a paper-protocol run rebuilt from its SavedModel's variables alone.
-
-    ``tf.train.load_checkpoint`` reads the variables file as data; the
-    SavedModel's graph is never loaded or run. The architecture comes from the
-    configuration in metadata.json and maghand's own builder; each weight is
-    taken from the checkpoint entry of the same layer position and name
-    (``<part>/_operations/<layer index>/.../<weight>``).
-    """
-    import tensorflow as tf
-
-    from maghand.config import run_kind
-    from maghand.net.model import build_network, with_denormalization
-    from maghand.pose import FINGER_SLICE, PALM_SLICE
-
-    config = meta["config"]
-    if run_kind(config, run_dir / "metadata.json") == "general":
-        raise ModelError(f"{run_dir}: a generalist run is loaded from its .keras files, which are missing")
-    reader = tf.train.load_checkpoint(str(run_dir / "savedmodel" / "variables" / "variables"))
-    history, markers = meta["input_shape"][0] - 1, meta["input_shape"][1]
-    models = []
-    for part, sl in (("palm", PALM_SLICE), ("fingers", FINGER_SLICE)):
-        size = sl.stop - sl.start
-        model = with_denormalization(build_network(config["model"], size, markers, history, part),
-                                     np.zeros(size), np.ones(size))
-        _assign(model, reader, part, run_dir)
-        models.append(model)
-    return tuple(models)
-
-
-def _assign(model, reader, prefix: str, run_dir: Path) -> None:
-    import keras
-
-    for index, layer in enumerate(model.layers):
-        path = f"{prefix}/_operations/{index}"
-        if isinstance(layer, keras.Model):
-            _assign(layer, reader, path, run_dir)
-            continue
-        for weight in layer.weights:
-            name = weight.name
-            key = next((f"{path}/{attr}/.ATTRIBUTES/VARIABLE_VALUE" for attr in (name, f"_{name}")
-                        if reader.has_tensor(f"{path}/{attr}/.ATTRIBUTES/VARIABLE_VALUE")), None)
-            if key is None:
-                raise ModelError(f"{run_dir / 'savedmodel'}: no variable for {layer.name}/{name} at {path}")
-            value = reader.get_tensor(key)
-            if tuple(value.shape) != tuple(weight.shape):
-                raise ModelError(f"{run_dir / 'savedmodel'}: {key} has shape {value.shape}, "
-                                 f"{layer.name}/{name} needs {tuple(weight.shape)}")
-            weight.assign(value)
 
 
 def load(run_dir: str | Path, trust_savedmodel: bool = False) -> PoseEstimator:

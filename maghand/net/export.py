@@ -15,7 +15,7 @@ from maghand import __version__
 from maghand.io.recording import Recording
 from maghand.layout import COIL_CELLS
 from maghand.pose import POSE_NAMES
-from maghand.io.outputs import write_text_atomically
+from maghand.io.outputs import replaced_atomically, write_text_atomically
 
 
 def serving_function(palm: keras.Model, fingers: keras.Model, jit_compile: bool = True):
@@ -95,22 +95,22 @@ def export_portable(palm: keras.Model, fingers: keras.Model, model_dir: Path) ->
     converter = tf.lite.TFLiteConverter.from_concrete_functions([serve.get_concrete_function()], palm)
     converter.target_spec.supported_ops = [tf.lite.OpsSet.TFLITE_BUILTINS]
     tflite = model_dir / "model.tflite"
-    tflite.write_bytes(converter.convert())
+    with replaced_atomically(tflite) as partial:
+        partial.write_bytes(converter.convert())
     onnx = model_dir / "model.onnx"
-    tf2onnx.convert.from_function(serve, input_signature=serve.input_signature, opset=ONNX_OPSET,
-                                  output_path=str(onnx))
+    with replaced_atomically(onnx) as partial:
+        tf2onnx.convert.from_function(serve, input_signature=serve.input_signature, opset=ONNX_OPSET,
+                                      output_path=str(partial))
     return [tflite, onnx]
 
 
-def export_run(model_dir: Path) -> Path:
-    """Re-export ``model_dir/savedmodel``, ``model.tflite`` and ``model.onnx`` from the run's .keras files."""
-    import maghand.net.layers  # noqa: F401  (registers the custom layers)
+def export_run(palm: keras.Model, fingers: keras.Model, model_dir: Path) -> list[Path]:
+    """Every file a run serves from: ``weights.h5`` (each weight once: what a committed run keeps in git),
+    the SavedModel, ``model.tflite`` and ``model.onnx`` (derivable again from weights.h5: maghand.net.derived)."""
+    from maghand.net.weights import WEIGHTS_FILE, write_weights
 
-    palm = keras.saving.load_model(model_dir / "palm.keras")
-    fingers = keras.saving.load_model(model_dir / "fingers.keras")
-    path = export_savedmodel(palm, fingers, model_dir / "savedmodel")
-    export_portable(palm, fingers, model_dir)
-    return path
+    return [write_weights(palm, fingers, model_dir / WEIGHTS_FILE),
+            export_savedmodel(palm, fingers, model_dir / "savedmodel"), *export_portable(palm, fingers, model_dir)]
 
 
 def package_versions() -> dict:

@@ -219,13 +219,14 @@ def set_input_statistics(network: keras.Model, windows: np.ndarray) -> None:
 
 
 def load_run_weights(network: keras.Model, run_dir: Path) -> None:
-    """Copy a finished run's weights (its palm.keras and fingers.keras share the trunk) into ``network``, layer by
-    layer by name, input statistics included; a layer the run lacks or shapes that differ are an error."""
-    from maghand.net import layers  # noqa: F401  (registers the custom layers for loading)
+    """Copy a finished run's weights (its palm and fingers models share the trunk) into ``network``, layer by
+    layer by name, input statistics included; a layer the run lacks or shapes that differ are an error. The run
+    is loaded the safe way (maghand.net.estimator.load: its files verified against metadata.json)."""
+    from maghand.net.estimator import load
 
     trained = {}
-    for name in ("palm.keras", "fingers.keras"):
-        for layer in keras.saving.load_model(run_dir / name).layers:
+    for model in load(run_dir).keras_models:
+        for layer in model.layers:
             trained.setdefault(layer.name, layer)
     for layer in network.layers:
         if not layer.weights:

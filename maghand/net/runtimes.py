@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from maghand.net.derived import ensure
 from maghand.net.estimator import OUTPUT_SIZES, ModelError, check_outputs, read_metadata, verify_files
 from maghand.pose import POSE_SIZE
 
@@ -153,6 +154,8 @@ def open_runtime(run_dir: str | Path, kind: str = "auto", trust_model: bool = Fa
     meta = read_metadata(run_dir)
     if kind not in (*RUNTIMES, "auto"):
         raise ModelError(f"unknown runtime {kind!r}; expected auto, {', '.join(RUNTIMES)}")
+    if kind != "tf":  # a committed run's portable files are derived on first use (maghand.net.derived)
+        ensure(run_dir, [FILES[k] for k in FILES if kind in (k, "auto")])
     names = available(run_dir)
     if kind == "auto":
         portable = [n for n in names if n != "tf"]

@@ -1,0 +1,201 @@
+"""The files of a run derived from its weights on first use: the SavedModel, ``model.tflite`` and ``model.onnx``.
+
+A committed run keeps its weights once (``weights.h5``, maghand.net.weights) and ``metadata.json``; the
+other formats hold the same numbers again (three to four copies in all), so they are written on the machine
+that first needs them, from the weights verified against metadata.json, and kept beside them. Each derived
+file is checked before it is kept — its outputs against maghand's own models on fixed windows — and its
+SHA-256 is written to ``derived.json`` with the hash of the weights it came from; a later use verifies it by
+that hash (no TensorFlow needed), and a file whose hash differs, or whose weights changed, is derived again.
+
+    python -m maghand.net.derived models/general models/paper     # derive now (e.g. for another tool)
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from maghand.io.outputs import write_text_atomically
+
+log = logging.getLogger(__name__)
+
+DERIVED_FILE = "derived.json"
+#: What can be derived, each from the verified weights.
+DERIVABLE = ("savedmodel", "model.tflite", "model.onnx")
+#: Largest difference of a derived file's outputs from maghand's models on the check windows: palm position (m),
+#: quaternion (unitless), finger angles (degrees). A converter that changes the numbers beyond float32 rounding
+#: fails; the committed exports agree to 1e-6 m and 1e-4 degrees (tests/test_runtimes.py).
+TOLERANCE = {"palm_position": 1e-5, "palm_quaternion": 1e-4, "finger_angles": 1e-2}
+
+
+def _digest(path: Path) -> str:
+    """SHA-256 of a file, or of a folder's files (relative names and contents, in sorted order)."""
+    digest = hashlib.sha256()
+    if path.is_dir():
+        for file in sorted(p for p in path.rglob("*") if p.is_file()):
+            digest.update(file.relative_to(path).as_posix().encode() + b"\0" + file.read_bytes())
+    else:
+        digest.update(path.read_bytes())
+    return digest.hexdigest()
+
+
+def _record(run_dir: Path) -> dict:
+    path = run_dir / DERIVED_FILE
+    try:
+        record = json.loads(path.read_text()) if path.exists() else {}
+    except (OSError, ValueError):
+        return {}
+    return record if isinstance(record, dict) and isinstance(record.get("files"), dict) else {}
+
+
+def is_derived(run_dir: Path, meta: dict, name: str) -> bool:
+    """``name`` of the run exists and is the file derived from the weights metadata.json lists (by hash)."""
+    from maghand.net.weights import WEIGHTS_FILE
+
+    record, path = _record(run_dir), run_dir / name
+    weights = (meta.get("files_sha256") or {}).get(WEIGHTS_FILE)
+    return bool(weights and record.get("weights_sha256") == weights and path.exists()
+                and record["files"].get(name) == _digest(path))
+
+
+def missing(run_dir: Path, meta: dict, names=DERIVABLE) -> list[str]:
+    """The derivable files of ``names`` this run must derive: those neither exported with it (listed in
+    metadata.json and present) nor derived from its current weights."""
+    listed = meta.get("files_sha256") or {}
+    exported = {n for n in names if (run_dir / n).exists() and any(k == n or k.startswith(n + "/") for k in listed)}
+    return [n for n in names if n not in exported and not is_derived(run_dir, meta, n)]
+
+
+def ensure(run_dir: str | Path, names=DERIVABLE) -> list[str]:
+    """Derive what ``names`` lacks (:func:`missing`) from the verified weights; returns what was written.
+
+    Needs TensorFlow (and tf2onnx for ONNX) only when something is missing. Each file is written under a
+    temporary name, checked against maghand's models, and renamed into place; ``derived.json`` last.
+    """
+    from maghand.net.estimator import ModelError, read_metadata
+    from maghand.net.weights import WEIGHTS_FILE
+
+    run_dir = Path(run_dir)
+    meta = read_metadata(run_dir)
+    todo = missing(run_dir, meta, names)
+    if not todo:
+        return []
+    if WEIGHTS_FILE not in (meta.get("files_sha256") or {}):
+        raise ModelError(f"{run_dir}: {', '.join(todo)} missing, and the run lists no {WEIGHTS_FILE} to derive them "
+                         "from (re-export the run)")
+    for name in todo:
+        if (run_dir / name).exists():
+            log.warning(f"{run_dir / name}: not the file derived from the run's weights here (changed since, or "
+                        "from before weights.h5); deriving it again")
+    log.info(f"{run_dir}: deriving {', '.join(todo)} from {WEIGHTS_FILE} (first use)")
+    started = time.monotonic()
+    try:
+        written = _derive(run_dir, meta, todo)
+    except OSError as err:
+        raise ModelError(f"{run_dir}: cannot write the derived {', '.join(todo)} ({err})") from None
+    log.info(f"{run_dir}: derived {', '.join(written)} in {time.monotonic() - started:.1f} s")
+    return written
+
+
+def _derive(run_dir: Path, meta: dict, todo: list[str]) -> list[str]:
+    from maghand import logs
+
+    logs.import_tensorflow_quietly()
+    from maghand.net.estimator import ModelError, load
+    from maghand.net.export import export_portable, export_savedmodel
+    from maghand.net.weights import WEIGHTS_FILE
+
+    estimator = load(run_dir)  # the weights verified against metadata.json, in maghand's own models
+    windows = check_windows(estimator.window_shape)
+    reference = estimator.predict_parts(windows)
+    scratch = run_dir / f".derive-{os.getpid()}"
+    shutil.rmtree(scratch, ignore_errors=True)
+    scratch.mkdir()
+    try:
+        if "savedmodel" in todo:
+            export_savedmodel(*estimator.keras_models, scratch / "savedmodel")
+        if {"model.tflite", "model.onnx"} & set(todo):
+            export_portable(*estimator.keras_models, scratch)
+        record = _record(run_dir) if _record(run_dir).get("weights_sha256") == meta["files_sha256"][WEIGHTS_FILE] \
+            else {}
+        files = dict(record.get("files", {}))
+        for name in todo:
+            worst = _parity(scratch, name, meta, windows, reference)
+            if worst:
+                raise ModelError(f"{run_dir / name}: the derived file's {worst} differs from the weights' models")
+            files[name] = _digest(scratch / name)
+            target = run_dir / name
+            if target.is_dir():
+                shutil.rmtree(target)
+            os.replace(scratch / name, target)
+        write_text_atomically(run_dir / DERIVED_FILE, json.dumps({
+            "weights_sha256": meta["files_sha256"][WEIGHTS_FILE], "files": files,
+            "versions": _versions()}, indent=2))
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+    return todo
+
+
+def check_windows(window_shape) -> np.ndarray:
+    """Fixed, plausible input windows (V): a few millivolts with structure, the same on every machine."""
+    rng = np.random.default_rng(0)
+    return (2e-3 * np.exp(rng.normal(0.0, 1.0, (8, *window_shape)))).astype(np.float32)
+
+
+def _parity(folder: Path, name: str, meta: dict, windows: np.ndarray, reference: dict) -> str | None:
+    """The first output whose largest difference from ``reference`` exceeds TOLERANCE, or None."""
+    if name == "savedmodel":
+        import tensorflow as tf
+
+        loaded = tf.saved_model.load(str(folder / name))  # our own file, written a moment ago from verified weights
+        out = {k: v.numpy() for k, v in loaded.serve(windows).items()}
+    else:
+        from maghand.net.runtimes import LiteRTRuntime, OnnxRuntime
+
+        runtime = (LiteRTRuntime if name == "model.tflite" else OnnxRuntime)(folder, meta)
+        out = runtime.serve(windows)
+    for key, tol in TOLERANCE.items():
+        if not np.max(np.abs(np.asarray(out[key], dtype=np.float64) - reference[key])) <= tol:
+            return key
+    return None
+
+
+def _versions() -> dict:
+    import importlib.metadata
+
+    out = {}
+    for package in ("tensorflow", "tensorflow-cpu", "tf2onnx", "onnx"):
+        try:
+            out[package] = importlib.metadata.version(package)
+        except importlib.metadata.PackageNotFoundError:
+            pass
+    return out
+
+
+def main(argv=None) -> int:
+    """``python -m maghand.net.derived RUN_DIR ...``: derive every missing SavedModel, LiteRT and ONNX file now."""
+    import argparse
+
+    from maghand import logs
+
+    parser = argparse.ArgumentParser(description=main.__doc__)
+    parser.add_argument("runs", type=Path, nargs="+")
+    logs.add_arguments(parser)
+    args = parser.parse_args(argv)
+    logs.configure(args.verbose, args.quiet, None, tensorflow=True)
+    for run in args.runs:
+        written = ensure(run)
+        print(f"{run}: " + (f"derived {', '.join(written)}" if written else "nothing to derive"))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
