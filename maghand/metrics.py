@@ -60,7 +60,7 @@ def summary_report(errors: dict[str, np.ndarray], full_history: np.ndarray) -> d
         errors: output of :func:`per_frame_errors`.
         full_history: (N,) bool, frames whose 5 previous frames exist in the session.
     """
-    report = {name: summarize(values) for name, values in errors.items()}
+    report: dict[str, dict] = {name: summarize(values) for name, values in errors.items()}
     fingers = errors["finger_angle_deg"]
     report["finger_angle_deg_per_finger"] = {
         finger: summarize(fingers[:, 5 * i:5 * i + 5]) for i, finger in enumerate(FINGERS)}

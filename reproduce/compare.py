@@ -118,6 +118,52 @@ def summarize(values) -> dict:
     return report_summarize(values, STATISTICS)
 
 
+def score_session(name: str, rec, runs: dict, config: dict, classical_frames: int) -> tuple[dict, dict]:
+    """One suite session: every estimator's summaries (and on the classical fits' frames), its frames/s, the
+    bound; and the per-frame errors for the CDFs."""
+    # The classical fits and the bound assume the nominal tracker and a right hand, at the noise level the
+    # session was simulated with (the SNR sweep's sessions carry theirs).
+    snr_db = rec.attrs["simulator_config"]["snr_db"]
+    sim = simulator_from_config({"simulator": {**config["simulator"], "snr_db": snr_db}})
+    log.info(f"[{name}] {rec.n_frames} frames")
+    entry, curves = {"frames": rec.n_frames, "estimators": {}, "frames_per_second": {}}, {}
+    for est_name, (pose, part, fps) in estimate_all(rec, runs, sim, classical_frames).items():
+        entry["frames_per_second"][est_name] = fps
+        if pose is None:
+            continue
+        truth = rec.pose_true[part]
+        errors = per_frame_errors(pose, truth)
+        entry["estimators"][est_name] = {k: summarize(errors[k]) for k in HEADLINE}
+        entry["estimators"][est_name]["frames"] = int(len(truth))
+        if part == slice(None) and classical_frames:  # also on the classical fits' frames, side by side
+            same = per_frame_errors(pose[:classical_frames], rec.pose_true[:classical_frames])
+            entry.setdefault("on_classical_frames", {})[est_name] = {k: summarize(same[k]) for k in HEADLINE}
+        curves[est_name] = {k: errors[k] for k in HEADLINE}
+        log.info(f"  {est_name}: {cells(entry['estimators'][est_name])} (palm mm / rotation ° / fingers °); "
+                 f"{fps:.1f} frames/s")
+    if classical_frames:
+        bound, entry["bound_paper_metric"] = bounds(rec.subset(slice(0, classical_frames)), sim)
+        entry["bound"] = {k: summarize(bound[k]) for k in HEADLINE}
+        curves["bound"] = bound
+    return entry, curves
+
+
+def write_outputs(report: dict, curves: dict, config: dict, out: Path) -> None:
+    """results/compare/: the CDFs, the bound map, metrics.json, README.md and summary.md."""
+    from maghand import plots
+
+    out.mkdir(parents=True, exist_ok=True)
+    main_curves = {k: v for k, v in curves.items() if k in ("paper evaluation", "free")}
+    if main_curves:
+        plots.plot_comparison_cdfs(main_curves, out / "cdf.png")
+    if report["classical_frames"]:
+        x, z = np.linspace(-0.15, 0.15, 61), np.linspace(0.02, 0.25, 47)
+        plots.plot_bound_map(x, z, marker_bound_map(x, z, marker=3, model=simulator_from_config(config)),
+                             out / "crlb_map.png")
+    write_report(out, report, readme(report))
+    write_text_atomically(out / "summary.md", summary(report))
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--runs", nargs="+", default=["paper", "general"], help="exported runs to score")
@@ -129,54 +175,17 @@ def main(argv=None) -> int:
     logs.add_arguments(parser)
     args = parser.parse_args(argv)
     logs.configure(args.verbose, args.quiet, None, tensorflow=True)
-    from maghand import plots
     from maghand.net.suite import suite_sessions
 
     config = load_config()
     runs = {name: args.models_dir / name for name in args.runs if (args.models_dir / name / "metadata.json").exists()}
     for missing in sorted(set(args.runs) - set(runs)):
         log.warning(f"{args.models_dir / missing}: no exported run; left out")
-    sessions = suite_sessions(config, args.groups)
     report = {"scored_against": "exact simulated pose", "classical_frames": args.classical_frames, "sessions": {}}
     curves = {}
-    for name, rec in sessions.items():
-        # The classical fits and the bound assume the nominal tracker and a right hand, at the noise level the
-        # session was simulated with (the SNR sweep's sessions carry theirs).
-        snr_db = rec.attrs["simulator_config"]["snr_db"]
-        sim = simulator_from_config({"simulator": {**config["simulator"], "snr_db": snr_db}})
-        log.info(f"[{name}] {rec.n_frames} frames")
-        estimates = estimate_all(rec, runs, sim, args.classical_frames)
-        entry = {"frames": rec.n_frames, "estimators": {}, "frames_per_second": {}}
-        curves[name] = {}
-        for est_name, (pose, part, fps) in estimates.items():
-            entry["frames_per_second"][est_name] = fps
-            if pose is None:
-                continue
-            truth = rec.pose_true[part]
-            errors = per_frame_errors(pose, truth)
-            entry["estimators"][est_name] = {k: summarize(errors[k]) for k in HEADLINE}
-            entry["estimators"][est_name]["frames"] = int(len(truth))
-            if part == slice(None) and args.classical_frames:  # also on the classical fits' frames, side by side
-                same = per_frame_errors(pose[:args.classical_frames], rec.pose_true[:args.classical_frames])
-                entry.setdefault("on_classical_frames", {})[est_name] = {k: summarize(same[k]) for k in HEADLINE}
-            curves[name][est_name] = {k: errors[k] for k in HEADLINE}
-            log.info(f"  {est_name}: " + ", ".join(f"{k} {entry['estimators'][est_name][k]['median']:.4g}"
-                                                    for k in HEADLINE) + f"; {fps:.1f} frames/s")
-        if args.classical_frames:
-            bound, entry["bound_paper_metric"] = bounds(rec.subset(slice(0, args.classical_frames)), sim)
-            entry["bound"] = {k: summarize(bound[k]) for k in HEADLINE}
-            curves[name]["bound"] = bound
-        report["sessions"][name] = entry
-    args.out.mkdir(parents=True, exist_ok=True)
-    main_curves = {k: v for k, v in curves.items() if k in ("paper evaluation", "free")}
-    if main_curves:
-        plots.plot_comparison_cdfs(main_curves, args.out / "cdf.png")
-    if args.classical_frames:
-        x, z = np.linspace(-0.15, 0.15, 61), np.linspace(0.02, 0.25, 47)
-        plots.plot_bound_map(x, z, marker_bound_map(x, z, marker=3, model=simulator_from_config(config)),
-                             args.out / "crlb_map.png")
-    write_report(args.out, report, readme(report))
-    write_text_atomically((args.out / "summary.md"), summary(report))
+    for name, rec in suite_sessions(config, args.groups).items():
+        report["sessions"][name], curves[name] = score_session(name, rec, runs, config, args.classical_frames)
+    write_outputs(report, curves, config, args.out)
     log.info(f"wrote {args.out}/")
     return 0
 

@@ -36,11 +36,6 @@ def main(argv=None) -> int:
     logs.add_arguments(parser)
     args = parser.parse_args(argv)
     logs.configure(args.verbose, args.quiet, None, tensorflow=True)
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     tables = {}
     for run in args.runs:
         path = args.results_dir / run / "conditions.json"
@@ -50,13 +45,21 @@ def main(argv=None) -> int:
             print(f"skipping {run}: {path} missing (python reproduce/evaluate.py --conditions --run {run})")
     if not tables:
         return 2
-    conditions = list(next(iter(tables.values())))
     args.out.mkdir(parents=True, exist_ok=True)
+    figure(tables, args.out / "symmetry.png")
+    write_text_atomically(args.out / "README.md", readme(tables, args.models_dir))
+    print(f"wrote {args.out}/README.md")
+    return 0
+
+
+def readme(tables: dict, models_dir: Path) -> str:
+    """results/symmetry/README.md: each run's training, then one table per measure (condition x run)."""
+    conditions = list(next(iter(tables.values())))
     lines = ["# Both hands, every entry edge", "", "Written by `reproduce/symmetry.py`: median errors on 8 simulated "
              "evaluation sessions (498 frames each, against the recorded ground truth), one per hand and entry edge.",
              ""]
     for run in tables:
-        meta_path = args.models_dir / run / "metadata.json"
+        meta_path = models_dir / run / "metadata.json"
         if meta_path.exists():
             meta = json.loads(meta_path.read_text())
             data = meta["training_data"]
@@ -69,6 +72,17 @@ def main(argv=None) -> int:
                   *table(["condition", *(LABELS.get(r, r) for r in tables)],
                          [[cond, *(MEASURES[key].show(tables[r][cond][key]) for r in tables)] for cond in conditions]),
                   ""]
+    return "\n".join(lines + ["![symmetry](symmetry.png)", ""])
+
+
+def figure(tables: dict, path: Path) -> None:
+    """One log-scale bar panel per measure: each run's median on each condition."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    conditions = list(next(iter(tables.values())))
     fig, axes = plt.subplots(1, len(HEADLINE), figsize=(6 * len(HEADLINE), 4.5))
     width = 0.8 / len(tables)
     for ax, key in zip(axes, HEADLINE):
@@ -81,12 +95,8 @@ def main(argv=None) -> int:
         ax.grid(alpha=0.3, axis="y")
     axes[0].legend(fontsize=8)
     fig.tight_layout()
-    with replaced_atomically(args.out / "symmetry.png") as partial:
+    with replaced_atomically(path) as partial:
         fig.savefig(partial, dpi=120, format="png")
-    lines += ["![symmetry](symmetry.png)", ""]
-    write_text_atomically((args.out / "README.md"), "\n".join(lines))
-    print(f"wrote {args.out}/README.md")
-    return 0
 
 
 if __name__ == "__main__":

@@ -74,6 +74,7 @@ def test_the_stream_carries_the_recorded_share_of_every_batch_reproducibly():
     np.testing.assert_array_equal(first_batch(), x)  # the batch's seed draws the same recorded windows
 
 
+@pytest.mark.slow
 def test_train_adapts_the_generalist_to_a_recording(unit_recording, tmp_path):
     command = [sys.executable, "reproduce/train.py", "--quick", "--epochs", "1", "--config", "configs/adapt.yaml", "--recording",
                str(unit_recording), "--run", "adapted", "--models-dir", str(tmp_path / "m"), "--results-dir",

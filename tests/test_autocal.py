@@ -56,6 +56,7 @@ def test_another_units_profile_is_never_written_over(tmp_path):
         check_calibration_output(other, "unit-A")
 
 
+@pytest.mark.slow
 def test_the_adapter_calibrates_the_unit_it_tracks(tmp_path):
     from maghand.config import load_config
     from maghand.sim.sessions import simulator_from_config

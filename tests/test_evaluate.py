@@ -6,11 +6,13 @@ import sys
 
 import numpy as np
 import pandas as pd
+import pytest
 from PIL import Image
 
 from tests.conftest import ROOT
 
 
+@pytest.mark.slow
 def test_evaluate_quick_run_writes_metrics_tables_and_figures(quick_run):
     base = quick_run["base"]
     result = subprocess.run([sys.executable, "reproduce/evaluate.py", "--run", "quick", "--models-dir",

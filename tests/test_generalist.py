@@ -120,6 +120,7 @@ def test_sixd_output_is_continuous_over_every_yaw_and_returns_unit_quaternions()
     assert quat[:, 3].min() >= 0
 
 
+@pytest.mark.slow
 def test_distributed_training_learns_like_one_device(tmp_path):
     """Two replicas on two logical CPUs see the same global batches: the losses match the single-device run."""
     def run(name, *extra):

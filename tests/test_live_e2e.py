@@ -8,6 +8,7 @@ import sys
 import time
 
 import numpy as np
+import pytest
 
 from maghand.io import recording
 from maghand.io.outputs import growing_path
@@ -76,6 +77,7 @@ def run_link(model_dir, tmp_path, emulator_args, adapter_args=(), frames=90, ada
     return poses, counters_of(err), err
 
 
+@pytest.mark.slow
 def test_clean_pty_link_frames_in_equal_poses_out(quick_run, tmp_path):
     poses, counters, _ = run_link(quick_run["model_dir"], tmp_path, ["--pty"], frames=90)
     assert [p["seq"] for p in poses] == list(range(90))
@@ -85,11 +87,13 @@ def test_clean_pty_link_frames_in_equal_poses_out(quick_run, tmp_path):
     assert not poses[0]["full_history"] and poses[-1]["full_history"]
 
 
+@pytest.mark.slow
 def test_raw_frames_over_pty(quick_run, tmp_path):
     poses, counters, _ = run_link(quick_run["model_dir"], tmp_path, ["--pty", "--frame-type", "raw"], frames=40)
     assert counters["poses_out"] == 40 and counters["lost_frames"] == 0, str(counters)
 
 
+@pytest.mark.slow
 def test_faults_are_counted_and_the_stream_goes_on(quick_run, tmp_path):
     poses, counters, err = run_link(quick_run["model_dir"], tmp_path, [
         "--pty", "--fault-seed", "3", "--lose", "0.05", "--garbage", "0.05", "--bit-flip", "2e-5",
@@ -103,6 +107,7 @@ def test_faults_are_counted_and_the_stream_goes_on(quick_run, tmp_path):
     assert "Traceback" not in err
 
 
+@pytest.mark.slow
 def test_vanished_socket_device_reconnects(quick_run, tmp_path):
     poses, counters, err = run_link(quick_run["model_dir"], tmp_path, [
         "--socket", "0", "--close-after", "40", "--reopen-after", "1.0"], frames=100)
@@ -110,6 +115,7 @@ def test_vanished_socket_device_reconnects(quick_run, tmp_path):
     assert max(p["seq"] for p in poses) > 60  # poses resumed after the reconnect
 
 
+@pytest.mark.slow
 def test_sigkill_recording_keeps_all_but_the_last_second(quick_run, tmp_path):
     emulator, port = start_emulator("--frames", "2000", "--rate", "60", "--pty")
     out, record = tmp_path / "poses.jsonl", tmp_path / "live.h5"
@@ -141,6 +147,7 @@ def dataset_sequences(path):
         return f["extras/sequence"][()].astype(int).tolist()
 
 
+@pytest.mark.slow
 def test_two_hands_one_model_per_hand(quick_run, tmp_path):
     model = str(quick_run["model_dir"])
     poses, counters, _ = run_link(quick_run["model_dir"], tmp_path, ["--pty", "--session", "two-hands"],
@@ -150,6 +157,7 @@ def test_two_hands_one_model_per_hand(quick_run, tmp_path):
     assert [p["hand"] for p in poses[:4]] == ["right", "left", "right", "left"]
 
 
+@pytest.mark.slow
 def test_view_mode_runs_headless(quick_run, tmp_path):
     """Every frame becomes a pose with the view open, on a machine this test keeps busy (it used to stop at its
     20 s deadline with 26-36 of 40 poses when the cores were busy): the session ends on --max-poses, and the
@@ -173,6 +181,7 @@ def test_view_mode_runs_headless(quick_run, tmp_path):
     assert [json.loads(line)["seq"] for line in out.read_text().splitlines()] == list(range(40))
 
 
+@pytest.mark.slow
 def test_sigkill_after_an_idle_spell_loses_no_recorded_frame(quick_run, tmp_path):
     """Frames that arrived before 3 s without frames are on disk when the adapter is killed (it used to flush
     only when a frame arrived)."""
@@ -192,6 +201,7 @@ def test_sigkill_after_an_idle_spell_loses_no_recorded_frame(quick_run, tmp_path
     np.testing.assert_array_equal(rec.extras["sequence"], np.arange(60))
 
 
+@pytest.mark.slow
 def test_records_are_strict_json_with_validity(quick_run, tmp_path):
     poses, _, _ = run_link(quick_run["model_dir"], tmp_path, ["--pty"], frames=30)
     assert all(isinstance(p["valid"], bool) and isinstance(p["warnings"], list) for p in poses)
@@ -199,6 +209,7 @@ def test_records_are_strict_json_with_validity(quick_run, tmp_path):
     assert "NaN" not in raw and "Infinity" not in raw
 
 
+@pytest.mark.slow
 def test_a_missing_port_is_an_error_not_a_silent_exit(quick_run):
     done = subprocess.run([sys.executable, "-m", "maghand.live.adapter", "--port", "/dev/ttyNOPE9", "--model",
                            str(quick_run["model_dir"]), "--duration", "3"], cwd=ROOT, capture_output=True, text=True,

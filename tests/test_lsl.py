@@ -25,6 +25,7 @@ def channel_metadata(info) -> list[dict]:
     return out
 
 
+@pytest.mark.slow
 def test_lsl_stream_equals_the_json_lines_and_carries_device_times(tmp_path):
     name = f"maghand-test-{time.monotonic_ns()}"
     rate, frames = 240, 1200

@@ -75,6 +75,7 @@ def test_standardize_layer_equals_numpy():
 # ---- the exported run (one --quick training shared by these tests) ----------------
 
 
+@pytest.mark.slow
 def test_quick_training_lowers_both_losses(quick_run):
     history = quick_run["history"]
     for part in ("palm", "fingers"):
@@ -83,6 +84,7 @@ def test_quick_training_lowers_both_losses(quick_run):
         assert np.isfinite(history[f"{part}_test_loss"]).all()
 
 
+@pytest.mark.slow
 def test_keras_files_load_in_safe_mode_and_match_savedmodel(quick_run):
     """Same raw volts in, same poses out, within 1e-5 in the network's own units (Eq. 2, [-1, 1]).
 
@@ -111,6 +113,7 @@ def test_keras_files_load_in_safe_mode_and_match_savedmodel(quick_run):
     np.testing.assert_allclose(saved["palm_quaternion"].numpy(), q, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_savedmodel_runs_without_maghand(quick_run, tmp_path):
     script = tmp_path / "consumer.py"
     script.write_text(
@@ -128,6 +131,7 @@ def test_savedmodel_runs_without_maghand(quick_run, tmp_path):
     assert shapes == {"palm_position": [2, 3], "palm_quaternion": [2, 4], "finger_angles": [2, 25]}
 
 
+@pytest.mark.slow
 def test_pose_estimator_api_and_metadata(quick_run):
     from maghand.net.estimator import load
 

@@ -96,6 +96,7 @@ while True:
 """
 
 
+@pytest.mark.slow
 def test_sigkill_at_random_moments_of_any_write_leaves_the_previous_file_whole(session_file, tmp_path):
     """A writer replaces a recording, a profile and a text file in a loop and is killed at 12 random moments:
     each file then is one of its complete versions, never a mixture, never unreadable."""

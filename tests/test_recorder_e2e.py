@@ -18,6 +18,8 @@ from maghand.record.rig import TOKEN, Rig, read_port, score, start
 from tests.conftest import ROOT
 from tests.load import busy_processes
 
+pytestmark = pytest.mark.slow  # every test runs the recorder chain for seconds
+
 GAP_S = 0.030  # the client's default --optitrack-gap and --leap-gap
 
 

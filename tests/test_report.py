@@ -98,3 +98,13 @@ def test_a_block_naming_another_file_is_refused():
 def test_the_docs_tables_are_the_metrics_files(page):
     text = (ROOT / "docs" / page).read_text()
     assert report.update_generated(text, ROOT) == text, f"docs/{page} tables are stale: python -m maghand.report"
+
+
+def test_the_symmetry_tables_are_the_conditions_files():
+    """results/symmetry/README.md's tables from each run's conditions.json (the lines above them name the runs'
+    training, from models that are not committed)."""
+    module = script("symmetry")
+    tables = {run: json.loads((ROOT / "results" / run / "conditions.json").read_text())["medians"]
+              for run in ("paper", "paper_d4", "all8")}
+    text, expected = (ROOT / "results" / "symmetry" / "README.md").read_text(), module.readme(tables, ROOT / "models")
+    assert text[text.index("## "):] == expected[expected.index("## "):]

@@ -7,6 +7,7 @@ import time
 from pathlib import Path
 
 import pandas as pd
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 EPOCHS = 8  # quick epochs take a second or two: the kill after the second lands mid-run
@@ -22,6 +23,7 @@ def history(tmp: Path, run: str) -> pd.DataFrame:
     return pd.read_csv(tmp / "results" / run / "history_general.csv")
 
 
+@pytest.mark.slow
 def test_a_killed_run_resumes_and_ends_like_an_uninterrupted_one(tmp_path):
     whole = subprocess.run(train_command(tmp_path, "whole"), capture_output=True, text=True, timeout=600)
     assert whole.returncode == 0, whole.stderr[-2000:]

@@ -36,6 +36,7 @@ def test_portable_files_compute_what_the_savedmodel_computes(run, kind, windows)
     np.testing.assert_allclose(single[7:], reference["finger_angles"][5], atol=1e-3)
 
 
+@pytest.mark.slow
 def test_auto_picks_a_portable_runtime_and_an_exported_file_changed_is_refused(quick_run, tmp_path):
     assert open_runtime(RUNS[1], "auto").name in ("litert", "onnx")
     copy = tmp_path / "run"

@@ -93,6 +93,7 @@ def test_a_still_hand_or_one_height_is_refused_with_the_reason(session):
         self_calibrate(np.zeros((400, 7, 32)), poses, model, frames=60)
 
 
+@pytest.mark.slow
 def test_calibrate_command_without_truth_writes_a_profile(tmp_path):
     from maghand.config import load_config
     from maghand.sim.sessions import simulator_from_config

@@ -152,9 +152,10 @@ class DeviceProfile:
 
     @property
     def ideal(self) -> bool:
-        return (np.all(self.coil_gains == 1) and np.all(self.marker_gains == 1) and not np.any(self.background_v)
-                and not np.any(self.background_quadrature_v) and not (self.drift_std_v_per_s or self.excitation_jitter
-                or self.quality_factor or self.feedthrough or self.phase_error_rad))
+        return bool(np.all(self.coil_gains == 1) and np.all(self.marker_gains == 1) and not np.any(self.background_v)
+                    and not np.any(self.background_quadrature_v) and not (
+                        self.drift_std_v_per_s or self.excitation_jitter or self.quality_factor or self.feedthrough
+                        or self.phase_error_rad))
 
     # -- the forward model ------------------------------------------------------------------------------------
 

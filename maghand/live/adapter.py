@@ -574,79 +574,104 @@ EXAMPLES = """examples:
 def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0], epilog=EXAMPLES,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--port", required=True, help="serial device path or pyserial URL (socket://, loop://)")
-    parser.add_argument("--model", type=Path, default=None,
-                        help="an exported run (default models/general; models/paper is the paper's reproduction)")
-    parser.add_argument("--baud", type=int, default=3_000_000, help="serial baud rate (docs/protocol.md)")
-    parser.add_argument("--wait", action="store_true",
-                        help="wait for the device to appear instead of exiting with an error when it cannot be opened")
-    parser.add_argument("--model-right", type=Path, default=None, help="two hands: the right hand's run (channels 0-6)")
-    parser.add_argument("--model-left", type=Path, default=None, help="two hands: the left hand's run (channels 7-13)")
-    output = parser.add_argument_group("outputs")
-    output.add_argument("--out", type=Path, default=None, help="JSON lines file (default stdout)")
-    output.add_argument("--udp", type=int, default=None, help="also send each pose as a UDP datagram to this port")
-    output.add_argument("--udp-host", default="127.0.0.1", help="UDP destination (default localhost)")
-    output.add_argument("--lsl", default=None, metavar="NAME",
-                        help="also stream the poses as a Lab Streaming Layer outlet of this name (type MoCap; "
-                             "docs/lsl.md)")
-    output.add_argument("--lsl-scope", default="machine", choices=("machine", "link", "site", "organization", "global"),
-                        help="how far the LSL outlet can be discovered (default machine: this PC only; site: the "
-                             "local network, for LabRecorder on another PC)")
-    output.add_argument("--web", type=int, default=None, metavar="PORT",
-                        help="serve the live 3D view in the browser on this port (docs/web-view.md)")
-    output.add_argument("--web-host", default="127.0.0.1",
-                        help="interface the view listens on (default localhost only; 0.0.0.0 shares it on the network)")
-    output.add_argument("--record", type=Path, default=None, help="record what arrives to this .h5")
-    output.add_argument("--overwrite", action="store_true", help="replace an existing --out or --record file")
-    output.add_argument("--view", action="store_true", help="live 3D view of the estimated hand (a matplotlib window)")
-    parser.add_argument("--max-fill", type=int, default=5,
-                        help="longest gap (frames) bridged by holding the last frame")
-    parser.add_argument("--trust-model", action="store_true",
-                        help="run the model's SavedModel graph (a program: only for runs you trust); by default the "
-                             "verified .keras files are loaded in safe mode")
-    parser.add_argument("--min-signal-v", type=float, default=MIN_SIGNAL_V,
-                        help="a frame whose largest |V| is below this (V) has no hand over the array: valid false")
-    parser.add_argument("--runtime", choices=("auto", "litert", "onnx", "tf"), default="auto",
-                        help="inference runtime (auto: the fastest of LiteRT and ONNX Runtime the run has files for, "
-                             "timed at start-up; tf: the SavedModel / .keras route)")
-    parser.add_argument("--device", type=Path, default=None,
-                        help="device profile (maghand calibrate): correct every frame before the model")
-    parser.add_argument("--estimator", choices=ESTIMATORS, default="refined",
-                        help="refined (default): the network's pose fitted to the frame's voltages by the physics "
-                             "(residual and position_std_m per record); net: the network alone")
-    parser.add_argument("--free-gains", action="store_true",
-                        help="refined: fit the 7 marker gains with the pose (an uncalibrated unit's marker spread)")
-    parser.add_argument("--lag", type=int, default=0,
-                        help="emit each pose this many frames late, smoothed over the 2 lag + 1 frames around it "
-                             "(default 0: at once)")
-    parser.add_argument("--hand-scale", type=float, default=None,
-                        help="refined: the user's hand size relative to the default hand (default: chosen from "
-                             "0.88-1.12 over the first 12 frames)")
-    parser.add_argument("--no-field-check", dest="field_check", action="store_false",
-                        help="net: skip the per-frame field-consistency check (no residual, no 'field distortion')")
-    parser.add_argument("--noise-v", type=float, default=None,
-                        help="the unit's noise sigma per channel (V) that the residual is stated in "
-                             "(default: the nominal 40 dB tracker's, 82 uV)")
-    parser.add_argument("--residual-threshold", "--distortion-threshold", type=float, default=None,
-                        help="residual above which a record reads 'field distortion' and is invalid (default "
-                             f"{DISTORTION_THRESHOLD} with --device, {UNCALIBRATED_THRESHOLD} without: an "
-                             "uncalibrated unit's gain spread alone raises the residual: calibrate for the tighter one)")
-    calibration = parser.add_argument_group("calibration while tracking (docs/calibration.md)")
-    calibration.add_argument("--calibrate-out", type=Path, default=None, metavar="DEVICE_JSON",
-                             help="refine the unit's profile from this session's frames (no ground truth) and write "
-                                  "it here every --calibrate-every s and at exit; never over another unit's file")
-    calibration.add_argument("--unit", default=None, help="the unit's name in the profile (default: the port)")
-    calibration.add_argument("--calibrate-every", type=float, default=30.0, help="s of device time between fits")
-    calibration.add_argument("--adapt", action="store_true",
-                             help="apply the improving profile to the live poses (with --calibrate-out)")
-    calibration.add_argument("--adapt-time-constant", type=float, default=30.0,
-                             help="s of device time in which the correction moves 63 %% of the way to a new fit")
-    parser.add_argument("--saturation-v", type=float, default=None, help="reject demodulated values at or above (V)")
-    parser.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
-    parser.add_argument("--max-poses", type=int, default=None, help="stop after this many poses")
-    parser.add_argument("--status", type=float, default=0.0, help="print counters every N seconds")
+    for options in (device_options, model_options, estimator_options, output_options, calibration_options,
+                    session_options):
+        options(parser)
     logs.add_arguments(parser)
     return parser
+
+
+def device_options(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("the tracker and its frames")
+    group.add_argument("--port", required=True, help="serial device path or pyserial URL (socket://, loop://)")
+    group.add_argument("--baud", type=int, default=3_000_000, help="serial baud rate (docs/protocol.md)")
+    group.add_argument("--wait", action="store_true",
+                       help="wait for the device to appear instead of exiting with an error when it cannot be opened")
+    group.add_argument("--saturation-v", type=float, default=None, help="reject demodulated values at or above (V)")
+    group.add_argument("--min-signal-v", type=float, default=MIN_SIGNAL_V,
+                       help="a frame whose largest |V| is below this (V) has no hand over the array: valid false")
+    group.add_argument("--max-fill", type=int, default=5,
+                       help="longest gap (frames) bridged by holding the last frame")
+
+
+def model_options(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("the model")
+    group.add_argument("--model", type=Path, default=None,
+                       help="an exported run (default models/general; models/paper is the paper's reproduction)")
+    group.add_argument("--model-right", type=Path, default=None, help="two hands: the right hand's run (channels 0-6)")
+    group.add_argument("--model-left", type=Path, default=None, help="two hands: the left hand's run (channels 7-13)")
+    group.add_argument("--trust-model", action="store_true",
+                       help="run the model's SavedModel graph (a program: only for runs you trust); by default the "
+                       "verified weights are read as data")
+    group.add_argument("--runtime", choices=("auto", "litert", "onnx", "tf"), default="auto",
+                       help="inference runtime (auto: the fastest of LiteRT and ONNX Runtime the run has files for, "
+                       "timed at start-up; tf: the SavedModel / .keras route)")
+    group.add_argument("--device", type=Path, default=None,
+                       help="device profile (maghand calibrate): correct every frame before the model")
+
+
+def estimator_options(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("the estimator and its checks")
+    group.add_argument("--estimator", choices=ESTIMATORS, default="refined",
+                       help="refined (default): the network's pose fitted to the frame's voltages by the physics "
+                       "(residual and position_std_m per record); net: the network alone")
+    group.add_argument("--free-gains", action="store_true",
+                       help="refined: fit the 7 marker gains with the pose (an uncalibrated unit's marker spread)")
+    group.add_argument("--lag", type=int, default=0,
+                       help="emit each pose this many frames late, smoothed over the 2 lag + 1 frames around it "
+                       "(default 0: at once)")
+    group.add_argument("--hand-scale", type=float, default=None,
+                       help="refined: the user's hand size relative to the default hand (default: chosen from "
+                       "0.88-1.12 over the first 12 frames)")
+    group.add_argument("--no-field-check", dest="field_check", action="store_false",
+                       help="net: skip the per-frame field-consistency check (no residual, no 'field distortion')")
+    group.add_argument("--noise-v", type=float, default=None,
+                       help="the unit's noise sigma per channel (V) that the residual is stated in "
+                       "(default: the nominal 40 dB tracker's, 82 uV)")
+    group.add_argument("--residual-threshold", "--distortion-threshold", type=float, default=None,
+                       help="residual above which a record reads 'field distortion' and is invalid (default "
+                       f"{DISTORTION_THRESHOLD} with --device, {UNCALIBRATED_THRESHOLD} without: an "
+                       "uncalibrated unit's gain spread alone raises the residual: calibrate for the tighter one)")
+
+
+def output_options(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("outputs")
+    group.add_argument("--out", type=Path, default=None, help="JSON lines file (default stdout)")
+    group.add_argument("--udp", type=int, default=None, help="also send each pose as a UDP datagram to this port")
+    group.add_argument("--udp-host", default="127.0.0.1", help="UDP destination (default localhost)")
+    group.add_argument("--lsl", default=None, metavar="NAME",
+                       help="also stream the poses as a Lab Streaming Layer outlet of this name (type MoCap; "
+                       "docs/lsl.md)")
+    group.add_argument("--lsl-scope", default="machine", choices=("machine", "link", "site", "organization", "global"),
+                       help="how far the LSL outlet can be discovered (default machine: this PC only; site: the "
+                       "local network, for LabRecorder on another PC)")
+    group.add_argument("--web", type=int, default=None, metavar="PORT",
+                       help="serve the live 3D view in the browser on this port (docs/web-view.md)")
+    group.add_argument("--web-host", default="127.0.0.1",
+                       help="interface the view listens on (default localhost only; 0.0.0.0 shares it on the network)")
+    group.add_argument("--record", type=Path, default=None, help="record what arrives to this .h5")
+    group.add_argument("--overwrite", action="store_true", help="replace an existing --out or --record file")
+    group.add_argument("--view", action="store_true", help="live 3D view of the estimated hand (a matplotlib window)")
+
+
+def calibration_options(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("calibration while tracking (docs/calibration.md)")
+    group.add_argument("--calibrate-out", type=Path, default=None, metavar="DEVICE_JSON",
+                       help="refine the unit's profile from this session's frames (no ground truth) and write "
+                       "it here every --calibrate-every s and at exit; never over another unit's file")
+    group.add_argument("--unit", default=None, help="the unit's name in the profile (default: the port)")
+    group.add_argument("--calibrate-every", type=float, default=30.0, help="s of device time between fits")
+    group.add_argument("--adapt", action="store_true",
+                       help="apply the improving profile to the live poses (with --calibrate-out)")
+    group.add_argument("--adapt-time-constant", type=float, default=30.0,
+                       help="s of device time in which the correction moves 63 %% of the way to a new fit")
+
+
+def session_options(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("when the session ends")
+    group.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    group.add_argument("--max-poses", type=int, default=None, help="stop after this many poses")
+    group.add_argument("--status", type=float, default=0.0, help="print counters every N seconds")
 
 
 def main(argv=None, prog: str | None = None) -> int:

@@ -16,6 +16,7 @@ from __future__ import annotations
 import hashlib
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -77,7 +78,8 @@ def read_metadata(run_dir: Path) -> dict:
     if not (isinstance(names, list) and len(names) == 32 and all(isinstance(n, str) for n in names)):
         raise ModelError(f"{path}: field 'pose_names' must name the 32 values of the pose vector, got {quote(names)}")
     layout = meta.get("coil_layout", {})
-    lengths = [layout.get(k) for k in ("pitch_m", "radius_m") if k in layout] if isinstance(layout, dict) else [None]
+    lengths: list[Any] = [layout.get(k) for k in ("pitch_m", "radius_m") if k in layout] \
+        if isinstance(layout, dict) else [None]
     if not all(_is_number(v) and 0 < v < 10 for v in lengths):
         raise ModelError(f"{path}: field 'coil_layout' must give pitch_m and radius_m as positive lengths in m, got "
                          f"{quote(layout)}")
@@ -184,7 +186,7 @@ class PoseEstimator:
             raise ModelError(str(err)) from None
         return serving_function(*self._models)  # the function holds only weak references to the models' variables
 
-    def _keras_files(self) -> tuple:
+    def _keras_files(self) -> tuple[Any, Any]:
         """(palm, fingers) from the run's .keras files, verified and loaded in Keras' safe mode."""
         import keras
 
@@ -204,7 +206,7 @@ class PoseEstimator:
         return tuple(models)
 
     @property
-    def keras_models(self) -> tuple:
+    def keras_models(self) -> tuple[Any, Any]:
         """(palm, fingers) Keras models behind the serving function (the safe loading path only)."""
         if not hasattr(self, "_models"):
             raise ModelError(f"{self.run_dir}: served from its SavedModel graph (trusted); no Keras models to give")

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import json
 import logging
-import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -48,7 +47,7 @@ from maghand.net.layers import (
     Standardize,
 )
 from maghand.net.model import conv_features
-from maghand.net.training import make_optimizer
+from maghand.net.training import drop_backup, make_optimizer, save_keras
 from maghand.pose import FINGER_SLICE, PALM_POSITION_SLICE, PALM_QUATERNION_SLICE
 from maghand.forward.hand import HandModel
 from maghand.sim.motion import GeneralMotion
@@ -224,7 +223,7 @@ def load_run_weights(network: keras.Model, run_dir: Path) -> None:
     is loaded the safe way (maghand.net.estimator.load: its files verified against metadata.json)."""
     from maghand.net.estimator import load
 
-    trained = {}
+    trained: dict[str, keras.layers.Layer] = {}
     for model in load(run_dir).keras_models:
         for layer in model.layers:
             trained.setdefault(layer.name, layer)
@@ -333,15 +332,11 @@ def train_general(config: dict, model_dir: Path, results_dir: Path, strategy_nam
     import tensorflow as tf
 
     train_cfg, stream_cfg = config["training"], config["stream"]
-    palm_path, fingers_path = model_dir / "palm.keras", model_dir / "fingers.keras"
     history_path = results_dir / "history_general.csv"
     epochs, steps = int(train_cfg["epochs"]), int(stream_cfg["batches_per_epoch"])
-    if palm_path.exists() and fingers_path.exists() and history_path.exists():
-        done = pd.read_csv(history_path)["epoch"].nunique()
-        if done >= epochs:
-            log.info("general: already trained (%d epochs): loading %s", done, model_dir)
-            return keras.saving.load_model(palm_path), keras.saving.load_model(fingers_path), {"epochs": done}
-
+    finished = finished_models(model_dir, history_path, epochs)
+    if finished is not None:
+        return finished
     strategy = strategy_for(strategy_name, cpu_devices)
     keras.utils.set_random_seed(int(train_cfg["seed"]))
     source = clip_simulator(config)
@@ -350,7 +345,6 @@ def train_general(config: dict, model_dir: Path, results_dir: Path, strategy_nam
                          f"{source.simulator.n_markers} markers")
     scaling = TargetScaling.for_motion(source.motion, source.simulator.hand)
     x_val, pose_val = validation_set(source, config)
-    y_val = scaling.encode(pose_val)
     backup = model_dir / "backup" / "general"
     start_epoch = restored_epoch(backup)
     if start_epoch == 0 and history_path.exists():
@@ -359,31 +353,51 @@ def train_general(config: dict, model_dir: Path, results_dir: Path, strategy_nam
     data = window_dataset(source, scaling, config, start_epoch * steps, (epochs - start_epoch) * steps,
                           shard=worker_shard(strategy), recorded=recorded)
     with strategy.scope():
-        network = build_general_network(config["model"], source.simulator.n_markers, config["preprocess"]["history"])
-        set_input_statistics(network, x_val)
-        if train_cfg.get("initial_run") and start_epoch == 0:  # fine-tuning: start from a finished run's weights
-            load_run_weights(network, Path(train_cfg["initial_run"]))
-        schedule = keras.optimizers.schedules.CosineDecay(
-            0.0, decay_steps=max(epochs * steps - int(train_cfg["warmup_batches"]), 1),
-            alpha=float(train_cfg["final_learning_rate_fraction"]), warmup_target=float(train_cfg["learning_rate"]),
-            warmup_steps=int(train_cfg["warmup_batches"]))
-        network.compile(optimizer=make_optimizer(train_cfg["optimizer"], schedule), loss=train_cfg["loss"],
-                        jit_compile=bool(train_cfg["jit_compile"]))
+        network = compiled_network(config, source.simulator.n_markers, x_val, fine_tune=start_epoch == 0)
     results_dir.mkdir(parents=True, exist_ok=True)
     callbacks = [keras.callbacks.BackupAndRestore(str(backup)),
                  ValidationScores(x_val, pose_val, scaling, steps * batch, history_path)]
     log.info("general: %s network, %d epochs x %d batches of %d simulated windows, from epoch %d",
              config["model"]["architecture"], epochs, steps, batch, start_epoch + 1)
     started = time.monotonic()
-    network.fit(data, epochs=epochs, steps_per_epoch=steps, validation_data=(x_val, y_val), shuffle=False,
-                validation_batch_size=1024, callbacks=callbacks, verbose=verbose)
+    network.fit(data, epochs=epochs, steps_per_epoch=steps, validation_data=(x_val, scaling.encode(pose_val)),
+                shuffle=False, validation_batch_size=1024, callbacks=callbacks, verbose=verbose)
     palm, fingers = physical_models(network, scaling)
-    model_dir.mkdir(parents=True, exist_ok=True)
-    palm.save(palm_path)
-    fingers.save(fingers_path)
-    shutil.rmtree(backup, ignore_errors=True)
-    if (model_dir / "backup").exists() and not any((model_dir / "backup").iterdir()):
-        (model_dir / "backup").rmdir()
+    save_keras(palm, model_dir / "palm.keras")
+    save_keras(fingers, model_dir / "fingers.keras")
+    drop_backup(model_dir, backup)
     summary = {"epochs": epochs, "windows_per_epoch": steps * batch, "seconds_this_session": time.monotonic() - started,
                "replicas": strategy.num_replicas_in_sync, "tf": tf.__version__}
     return palm, fingers, summary
+
+
+def finished_models(model_dir: Path, history_path: Path, epochs: int) -> tuple | None:
+    """(palm, fingers, summary) of a run whose models and full history exist, else None."""
+    palm_path, fingers_path = model_dir / "palm.keras", model_dir / "fingers.keras"
+    if not (palm_path.exists() and fingers_path.exists() and history_path.exists()):
+        return None
+    done = pd.read_csv(history_path)["epoch"].nunique()
+    if done < epochs:
+        return None
+    log.info("general: already trained (%d epochs): loading %s", done, model_dir)
+    return keras.saving.load_model(palm_path), keras.saving.load_model(fingers_path), {"epochs": done}
+
+
+def compiled_network(config: dict, n_markers: int, x_val: np.ndarray, fine_tune: bool) -> keras.Model:
+    """The generalist network with its input statistics, compiled with the warm-up and cosine schedule; with
+    ``training.initial_run`` and ``fine_tune`` (a fresh start), it starts from that run's weights."""
+    train_cfg = config["training"]
+    total = int(train_cfg["epochs"]) * int(config["stream"]["batches_per_epoch"])
+    network = build_general_network(config["model"], n_markers, config["preprocess"]["history"])
+    set_input_statistics(network, x_val)
+    if train_cfg.get("initial_run") and fine_tune:
+        load_run_weights(network, Path(train_cfg["initial_run"]))
+    schedule = keras.optimizers.schedules.CosineDecay(
+        0.0, decay_steps=max(total - int(train_cfg["warmup_batches"]), 1),
+        alpha=float(train_cfg["final_learning_rate_fraction"]), warmup_target=float(train_cfg["learning_rate"]),
+        warmup_steps=int(train_cfg["warmup_batches"]))
+    network.compile(optimizer=make_optimizer(train_cfg["optimizer"], schedule), loss=train_cfg["loss"],
+                    jit_compile=bool(train_cfg["jit_compile"]))
+    return network
+
+

@@ -118,26 +118,10 @@ def train_part(part: str, split: Split, config: dict, model_dir: Path, results_d
         _history_path(results_dir, part).unlink()  # a fresh start: drop the old history
 
     keras.utils.set_random_seed(train_cfg["seed"])
-    targets_train, targets_test = split.y_train[:, out_slice], split.y_test[:, out_slice]
-    if part == "palm":  # one continuous hemisphere for the quaternion targets (matters under augmentation)
-        from maghand.sim.symmetry import align_hemisphere
-
-        targets_train = np.concatenate([targets_train[:, :3], align_hemisphere(targets_train[:, 3:7])], axis=1)
-        targets_test = np.concatenate([targets_test[:, :3], align_hemisphere(targets_test[:, 3:7])], axis=1)
+    targets_train, targets_test = part_targets(part, split)
     scaler = OutputScaler.fit(targets_train)
-    standardizer = Standardizer.fit(split.x_train[:, -1])
-    precision = train_cfg.get("precision", "float32")
-    if precision not in ("float32", "mixed_bfloat16"):
-        raise ValueError(f"training.precision is {precision!r}; expected 'float32' or 'mixed_bfloat16'")
     shape = (out_slice.stop - out_slice.start, split.x_train.shape[2], config["preprocess"]["history"], part)
-    keras.mixed_precision.set_global_policy(precision)  # the layers built next compute in this precision
-    try:
-        network = build_network(model_cfg, *shape)
-    finally:
-        keras.mixed_precision.set_global_policy("float32")
-    network.get_layer("standardize").set_statistics(standardizer.mean, standardizer.std)
-    network.compile(optimizer=make_optimizer(train_cfg["optimizer"], train_cfg["learning_rate"]), loss=train_cfg["loss"],
-                    jit_compile=bool(train_cfg.get("jit_compile", False)))
+    network = compiled_part_network(config, shape, Standardizer.fit(split.x_train[:, -1]))
     results_dir.mkdir(parents=True, exist_ok=True)
     callbacks = [
         keras.callbacks.BackupAndRestore(str(backup)),
@@ -149,15 +133,55 @@ def train_part(part: str, split: Split, config: dict, model_dir: Path, results_d
                 validation_data=(split.x_test, scaler.transform(targets_test)),
                 epochs=train_cfg["epochs"], batch_size=train_cfg["batch_size"], shuffle=True,
                 callbacks=callbacks, verbose=verbose)
-    if precision != "float32" or model_cfg.get("conv", "conv2d") != "conv2d":
+    if train_cfg.get("precision", "float32") != "float32" or model_cfg.get("conv", "conv2d") != "conv2d":
         network = float32_twin(network, model_cfg, *shape)  # saved and exported in float32 with Conv2D layers
     model = with_denormalization(network, scaler.low, scaler.high)
-    model_dir.mkdir(parents=True, exist_ok=True)
-    model.save(final_path)
+    save_keras(model, final_path)
+    drop_backup(model_dir, backup)
+    return model
+
+
+def part_targets(part: str, split: Split) -> tuple[np.ndarray, np.ndarray]:
+    """The training and test targets of one part; the palm's quaternions in one continuous hemisphere (it
+    matters under augmentation, whose rotations flip signs)."""
+    out_slice = PARTS[part]
+    targets = [split.y_train[:, out_slice], split.y_test[:, out_slice]]
+    if part == "palm":
+        from maghand.sim.symmetry import align_hemisphere
+
+        targets = [np.concatenate([t[:, :3], align_hemisphere(t[:, 3:7])], axis=1) for t in targets]
+    return targets[0], targets[1]
+
+
+def compiled_part_network(config: dict, shape: tuple, standardizer: Standardizer) -> keras.Model:
+    """One part's network (``shape``: outputs, markers, history, part name) in ``training.precision``, with the
+    input statistics, compiled."""
+    train_cfg = config["training"]
+    precision = train_cfg.get("precision", "float32")
+    if precision not in ("float32", "mixed_bfloat16"):
+        raise ValueError(f"training.precision is {precision!r}; expected 'float32' or 'mixed_bfloat16'")
+    keras.mixed_precision.set_global_policy(precision)  # the layers built next compute in this precision
+    try:
+        network = build_network(config["model"], *shape)
+    finally:
+        keras.mixed_precision.set_global_policy("float32")
+    network.get_layer("standardize").set_statistics(standardizer.mean, standardizer.std)
+    network.compile(optimizer=make_optimizer(train_cfg["optimizer"], train_cfg["learning_rate"]), loss=train_cfg["loss"],
+                    jit_compile=bool(train_cfg.get("jit_compile", False)))
+    return network
+
+
+def save_keras(model: keras.Model, path: Path) -> None:
+    """A Keras model written under a temporary name (``.keras`` suffix kept) and renamed into place."""
+    with replaced_atomically(path) as partial:
+        model.save(partial)
+
+
+def drop_backup(model_dir: Path, backup: Path) -> None:
+    """A finished run's BackupAndRestore folder removed (and ``backup/`` if nothing else is in it)."""
     shutil.rmtree(backup, ignore_errors=True)
     if (model_dir / "backup").exists() and not any((model_dir / "backup").iterdir()):
         (model_dir / "backup").rmdir()
-    return model
 
 
 def write_history(results_dir: Path) -> Path:

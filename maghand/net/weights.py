@@ -14,6 +14,7 @@ from __future__ import annotations
 import hashlib
 import json
 from collections.abc import Callable, Iterator
+from typing import Any
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +31,7 @@ class WeightsError(ValueError):
     """A weights file or checkpoint does not hold what the run's architecture needs (the message names it)."""
 
 
-def places(model, prefix: str) -> Iterator[tuple[str, object]]:
+def places(model, prefix: str) -> Iterator[tuple[str, Any]]:
     """(place, variable) of every weight of a Keras model, nested models walked by layer index."""
     import keras
 
@@ -47,7 +48,8 @@ def write_weights(palm, fingers, path: Path) -> Path:
     """Write both networks' weights to ``path`` (each distinct array once), renamed into place."""
     import h5py
 
-    index, arrays = {}, {}
+    index: dict[str, str] = {}
+    arrays: dict[str, np.ndarray] = {}
     for part, model in zip(PARTS, (palm, fingers)):
         for place, weight in places(model, part):
             value = np.ascontiguousarray(np.asarray(weight))

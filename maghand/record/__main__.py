@@ -20,22 +20,29 @@ from maghand.record.wire import SEND_TIMEOUT_S
 
 
 def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
-    from maghand.layout import CoilArray
-
     parser = argparse.ArgumentParser(prog=prog or "maghand record", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     logs.add_arguments(parser)
     sub = parser.add_subparsers(dest="command", required=True)
+    server_options(sub.add_parser("server", help="read IM3D and OptiTrack, stream them to the client"))
+    client_options(sub.add_parser("client", help="receive the stream, read Leap Motion, align and record"))
+    import_options(sub.add_parser("import", help="merge logs recorded elsewhere into one recording"))
+    return parser
 
-    def token_options(p):
-        p.add_argument("--token", default=None, help="shared token (or --token-file, or $MAGHAND_RECORD_TOKEN)")
-        p.add_argument("--token-file", default=None)
-        p.add_argument("--status", type=float, default=1.0, help="status line every N s (0: off)")
-        p.add_argument("--duration", type=float, default=None, help="stop after N s")
-        p.add_argument("--clock-offset", type=float, default=0.0,
-                       help="add N s to this host's clock (testing: two processes on one PC act as two PCs)")
 
-    server = sub.add_parser("server", help="read IM3D and OptiTrack, stream them to the client")
+def token_options(p: argparse.ArgumentParser) -> None:
+    """The options the server and the client share: the token, the status line, the duration, the clock."""
+    p.add_argument("--token", default=None, help="shared token (or --token-file, or $MAGHAND_RECORD_TOKEN)")
+    p.add_argument("--token-file", default=None)
+    p.add_argument("--status", type=float, default=1.0, help="status line every N s (0: off)")
+    p.add_argument("--duration", type=float, default=None, help="stop after N s")
+    p.add_argument("--clock-offset", type=float, default=0.0,
+                   help="add N s to this host's clock (testing: two processes on one PC act as two PCs)")
+
+
+def server_options(server: argparse.ArgumentParser) -> None:
+    from maghand.layout import CoilArray
+
     server.add_argument("--im3d", required=True, help="serial port or pyserial URL of the IM3D tracker")
     server.add_argument("--optitrack", default="127.0.0.1:1510", help="Motive's NatNet HOST:COMMAND_PORT")
     server.add_argument("--rigid-body", type=int, default=1, help="Motive rigid-body id of the palm")
@@ -57,7 +64,8 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
                         help="a client that takes no data for this many seconds is dropped (its seat freed)")
     token_options(server)
 
-    client = sub.add_parser("client", help="receive the stream, read Leap Motion, align and record")
+
+def client_options(client: argparse.ArgumentParser) -> None:
     client.add_argument("--server", default="127.0.0.1:9876", help="HOST:PORT of the record server")
     client.add_argument("--leap", default="ultraleap", help="'ultraleap' (the Python bindings) or 'emulated:UDP_PORT'")
     client.add_argument("--out", required=True, help="the recording to write (.h5)")
@@ -74,7 +82,8 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     client.add_argument("--stale", type=float, default=0.25, help="a source silent this long (s) is missing")
     token_options(client)
 
-    imp = sub.add_parser("import", help="merge logs recorded elsewhere into one recording")
+
+def import_options(imp: argparse.ArgumentParser) -> None:
     imp.add_argument("--im3d", required=True, help="IM3D frame log: the raw serial byte stream (.bin)")
     imp.add_argument("--motive", required=True, help="Motive rigid-body CSV export")
     imp.add_argument("--leap", required=True, help="Leap bone-rotation log (.csv or .json/.jsonl)")
@@ -90,7 +99,6 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
                      help="marker resonant frequencies, Hz (default the paper's markers)")
     imp.add_argument("--optitrack-gap", type=float, default=0.030)
     imp.add_argument("--leap-gap", type=float, default=0.030)
-    return parser
 
 
 def main(argv=None, prog: str | None = None) -> int:

@@ -145,8 +145,8 @@ class RecordServer:
         # Connections still owing their hello: socket -> hello deadline (monotonic s), oldest first.
         self._pending: collections.OrderedDict = collections.OrderedDict()
         self._pending_lock = threading.Lock()
-        self.im3d = None
-        self.optitrack = None
+        self.im3d: IM3DSource | None = None
+        self.optitrack: NatNetSource | None = None
         self.session = {"server_version": wire.VERSION, "im3d": settings.im3d, "optitrack": settings.optitrack,
                         "marker_frequencies_hz": list(settings.frequencies), "coil_pitch_m": settings.coil_pitch,
                         "coil_radius_m": settings.coil_radius}
@@ -155,13 +155,13 @@ class RecordServer:
     def read_im3d(self) -> None:
         from maghand.record.im3d import IM3DSource
 
-        self.im3d = IM3DSource(self.settings.im3d, self.settings.frequencies, clock=self.clock.now)
+        self.im3d = im3d = IM3DSource(self.settings.im3d, self.settings.frequencies, clock=self.clock.now)
         stream = StreamClock()
-        if not self.im3d.open(self.stop.is_set):
+        if not im3d.open(self.stop.is_set):
             return
         while not self.stop.is_set():
             try:
-                samples = self.im3d.read(self.stop.is_set)
+                samples = im3d.read(self.stop.is_set)
             except Exception as err:  # noqa: BLE001 - one bad frame or read must not end the IM3D stream
                 self.counters["im3d_errors"] += 1
                 log.warning(f"IM3D read failed ({err!r}); going on")
@@ -175,7 +175,7 @@ class RecordServer:
                     self.outbox.put({**ready, "t": t, "tu": stream.mapper.uncertainty_s})
         for t, ready in stream.release():
             self.outbox.put({**ready, "t": t, "tu": stream.mapper.uncertainty_s})
-        self.im3d.close()
+        im3d.close()
 
     def read_optitrack(self) -> None:
         from maghand.record.optitrack import MotiveFrame, NatNetSource
@@ -183,7 +183,7 @@ class RecordServer:
         host, _, port = self.settings.optitrack.rpartition(":")
         while not self.stop.is_set():
             try:
-                self.optitrack = NatNetSource(host or "127.0.0.1", self.settings.rigid_body, MotiveFrame(self.settings.motive_up),
+                self.optitrack = optitrack = NatNetSource(host or "127.0.0.1", self.settings.rigid_body, MotiveFrame(self.settings.motive_up),
                                               command_port=int(port), local=self.settings.natnet_local, timeout_s=1.0,
                                               multicast=self.settings.natnet_multicast, clock=self.clock.now)
                 break
@@ -191,10 +191,10 @@ class RecordServer:
                 log.info(f"OptiTrack not answering ({err}); retrying")
         else:
             return
-        self.session["natnet"] = self.optitrack.server_info
+        self.session["natnet"] = optitrack.server_info
         stream = StreamClock()
         while not self.stop.is_set():
-            for s in self.optitrack.read(0.1):
+            for s in optitrack.read(0.1):
                 self.meters["optitrack"].count += 1
                 self.counters["optitrack_invalid"] += not s.valid
                 message = {"type": "optitrack", "arrival": s.arrival_s, "device_t": s.device_time_s,
@@ -204,7 +204,7 @@ class RecordServer:
                     self.outbox.put({**ready, "t": t, "tu": stream.mapper.uncertainty_s})
         for t, ready in stream.release():
             self.outbox.put({**ready, "t": t, "tu": stream.mapper.uncertainty_s})
-        self.optitrack.close()
+        optitrack.close()
 
     # -- the client --------------------------------------------------------------------------------------------
     def serve_client(self, sock: socket.socket, peer) -> None:
