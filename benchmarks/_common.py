@@ -50,12 +50,32 @@ def start_emulator_and_adapter(root, emulator_args: list[str], model, out, adapt
     import subprocess
     import sys
 
-    emulator = subprocess.Popen([sys.executable, "-m", "maghand.live.emulator", "--pty", "--wait-stdin",
-                                 *emulator_args], cwd=root, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                stderr=subprocess.DEVNULL, text=True)
+    emulator = subprocess.Popen(
+        [sys.executable, "-m", "maghand.live.emulator", "--pty", "--wait-stdin", *emulator_args],
+        cwd=root,
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+    )
     port = emulator.stdout.readline().split("port: ")[1].strip()
-    adapter = subprocess.Popen([sys.executable, "-m", "maghand.live.adapter", "--port", port, "--model", str(model),
-                                "--out", str(out), *adapter_args], cwd=root, stderr=subprocess.PIPE, text=True)
+    adapter = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "maghand.live.adapter",
+            "--port",
+            port,
+            "--model",
+            str(model),
+            "--out",
+            str(out),
+            *adapter_args,
+        ],
+        cwd=root,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     for line in adapter.stderr:
         if "adapter: reading" in line:
             break

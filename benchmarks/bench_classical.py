@@ -1,6 +1,6 @@
 """Speed of the classical estimators: marker inverse, hand IK, direct fit (frames/s, median of repeats).
 
-    python benchmarks/bench_classical.py [--frames 150] [--repeats 3]
+python benchmarks/bench_classical.py [--frames 150] [--repeats 3]
 """
 
 from __future__ import annotations

@@ -51,8 +51,10 @@ def main(argv=None) -> int:
                 flagged.append(check.check(volts, pose).score > check.threshold)
                 times.append(time.perf_counter() - began)
         ms = np.array(times) * 1e3
-        print(f"{name:40s} median {np.median(ms):5.2f} ms  p99 {np.percentile(ms, 99):5.2f} ms  "
-              f"flagged {np.mean(flagged):.2f}")
+        print(
+            f"{name:40s} median {np.median(ms):5.2f} ms  p99 {np.percentile(ms, 99):5.2f} ms  "
+            f"flagged {np.mean(flagged):.2f}"
+        )
     return 0
 
 

@@ -45,13 +45,16 @@ def main(argv=None) -> int:
     def differences():
         for pose in few:
             params, reference = pose_to_params(pose)
-            central_jacobian(lambda rows: sim.voltages(params_to_pose(rows, reference), noise=False)
-                             .reshape(len(rows), -1), params)
+            central_jacobian(
+                lambda rows: sim.voltages(params_to_pose(rows, reference), noise=False).reshape(len(rows), -1), params
+            )
 
     rows = {}
-    for name, fn, n in (("compiled voltages + Jacobian", compiled, len(poses)),
-                        ("compiled voltages alone", compiled_voltages, len(poses)),
-                        ("central differences of the simulator (62 poses)", differences, len(few))):
+    for name, fn, n in (
+        ("compiled voltages + Jacobian", compiled, len(poses)),
+        ("compiled voltages alone", compiled_voltages, len(poses)),
+        ("central differences of the simulator (62 poses)", differences, len(few)),
+    ):
         seconds, _ = median_time(fn, args.repeats)
         rows[name] = seconds / n * 1e3
     print(f"forward model per frame; {cpu_model()}; median of {args.repeats} runs")

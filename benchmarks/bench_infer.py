@@ -56,9 +56,12 @@ def main(argv=None) -> int:
 
         meta = json.loads((run / "metadata.json").read_text())
         _, markers, _ = meta["input_shape"]
-        flops = sum(flops_per_window(build_network(meta["config"]["model"], n, markers,
-                                                   meta["config"]["preprocess"]["history"], "net"))
-                    for n in (7, 25))
+        flops = sum(
+            flops_per_window(
+                build_network(meta["config"]["model"], n, markers, meta["config"]["preprocess"]["history"], "net")
+            )
+            for n in (7, 25)
+        )
     from maghand.net.runtimes import available, open_runtime
 
     rng = np.random.default_rng(0)
@@ -91,14 +94,20 @@ def main(argv=None) -> int:
     peak = matmul_peak_gflops()
     print(f"run {run}: {flops / 1e6:.1f} MFLOP per window through both models")
     base = np.median(latencies["savedmodel"])
-    print(f"{'runtime':<11} {'single median':>14} {'p99':>9} {'x SavedModel':>13} {'batched/s':>11} {'x SavedModel':>13}")
+    print(
+        f"{'runtime':<11} {'single median':>14} {'p99':>9} {'x SavedModel':>13} {'batched/s':>11} {'x SavedModel':>13}"
+    )
     for name in single:
         lat = np.array(latencies[name]) * 1e3
-        print(f"{name:<11} {np.median(lat):11.3f} ms {np.percentile(lat, 99):6.2f} ms {base * 1e3 / np.median(lat):12.2f}x "
-              f"{rates[name]:11,.0f} {rates[name] / rates['savedmodel']:12.2f}x")
+        print(
+            f"{name:<11} {np.median(lat):11.3f} ms {np.percentile(lat, 99):6.2f} ms {base * 1e3 / np.median(lat):12.2f}x "
+            f"{rates[name]:11,.0f} {rates[name] / rates['savedmodel']:12.2f}x"
+        )
     best = max(rates.values())
-    print(f"TensorFlow float32 matmul rate {peak:.0f} GFLOP/s -> {peak * 1e9 / flops:,.0f} windows/s at that rate; the fastest batched "
-          f"runtime reaches {best * flops / 1e9 / peak:.0%} of it (another runtime's kernels can exceed it)")
+    print(
+        f"TensorFlow float32 matmul rate {peak:.0f} GFLOP/s -> {peak * 1e9 / flops:,.0f} windows/s at that rate; the fastest batched "
+        f"runtime reaches {best * flops / 1e9 / peak:.0%} of it (another runtime's kernels can exceed it)"
+    )
     return 0
 
 

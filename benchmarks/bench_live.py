@@ -34,8 +34,12 @@ def one_run(model: Path, rate: int, frame_type: str, seconds: float, runtime: st
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "poses.jsonl"
         emulator, adapter = start_emulator_and_adapter(
-            ROOT, ["--session", "free", "--frames", str(frames), "--rate", str(rate), "--frame-type", frame_type],
-            model, out, ["--runtime", runtime, "--estimator", estimator])
+            ROOT,
+            ["--session", "free", "--frames", str(frames), "--rate", str(rate), "--frame-type", frame_type],
+            model,
+            out,
+            ["--runtime", runtime, "--estimator", estimator],
+        )
         cpu_at_start = process_cpu_s(adapter.pid)
         emulator.stdin.write("go\n")
         emulator.stdin.flush()
@@ -47,8 +51,13 @@ def one_run(model: Path, rate: int, frame_type: str, seconds: float, runtime: st
         poses = [json.loads(line) for line in out.read_text().splitlines()]
     latency = np.array([p["emitted_monotonic_us"] - p["device_time_us"] for p in poses]) / 1e3
     steady = latency[rate:] if len(latency) > 2 * rate else latency  # skip the first second
-    return {"sent": frames, "poses": len(poses), "p50_ms": float(np.percentile(steady, 50)),
-            "p99_ms": float(np.percentile(steady, 99)), "cpu_ms_per_frame": 1e3 * cpu_s / max(len(poses), 1)}
+    return {
+        "sent": frames,
+        "poses": len(poses),
+        "p50_ms": float(np.percentile(steady, 50)),
+        "p99_ms": float(np.percentile(steady, 99)),
+        "cpu_ms_per_frame": 1e3 * cpu_s / max(len(poses), 1),
+    }
 
 
 def main(argv=None) -> int:
@@ -65,13 +74,19 @@ def main(argv=None) -> int:
         return 2
     cpu = cpu_model()
     print(f"model {args.model}; {args.seconds:.0f} s per setting; latency = pose emitted - frame written; {cpu}")
-    print(f"{'estimator':>9s} {'runtime':>8s} {'rate':>5s} {'type':>12s} {'sent':>6s} {'lost':>5s} {'p50 ms':>7s} "
-          f"{'p99 ms':>7s} {'CPU ms/frame':>12s}")
-    for estimator, runtime, rate, frame_type in itertools.product(args.estimators, args.runtimes, args.rates,
-                                                                  args.frame_types):
+    print(
+        f"{'estimator':>9s} {'runtime':>8s} {'rate':>5s} {'type':>12s} {'sent':>6s} {'lost':>5s} {'p50 ms':>7s} "
+        f"{'p99 ms':>7s} {'CPU ms/frame':>12s}"
+    )
+    for estimator, runtime, rate, frame_type in itertools.product(
+        args.estimators, args.runtimes, args.rates, args.frame_types
+    ):
         r = one_run(args.model, rate, frame_type, args.seconds, runtime, estimator)
-        print(f"{estimator:>9s} {runtime:>8s} {rate:5d} {frame_type:>12s} {r['sent']:6d} {r['sent'] - r['poses']:5d} "
-              f"{r['p50_ms']:7.2f} {r['p99_ms']:7.2f} {r['cpu_ms_per_frame']:12.2f}", flush=True)
+        print(
+            f"{estimator:>9s} {runtime:>8s} {rate:5d} {frame_type:>12s} {r['sent']:6d} {r['sent'] - r['poses']:5d} "
+            f"{r['p50_ms']:7.2f} {r['p99_ms']:7.2f} {r['cpu_ms_per_frame']:12.2f}",
+            flush=True,
+        )
     return 0
 
 

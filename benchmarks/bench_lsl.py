@@ -34,8 +34,12 @@ def one_run(model: Path, rate: int, seconds: float, estimator: str, seed: int) -
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "poses.jsonl"
         emulator, adapter = start_emulator_and_adapter(
-            ROOT, ["--session", "free", "--frames", str(int(rate * seconds)), "--rate", str(rate), "--seed", str(seed)],
-            model, out, ["--estimator", estimator, "--lsl", name])
+            ROOT,
+            ["--session", "free", "--frames", str(int(rate * seconds)), "--rate", str(rate), "--seed", str(seed)],
+            model,
+            out,
+            ["--estimator", estimator, "--lsl", name],
+        )
         emulator.stdin.write("go\n")
         emulator.stdin.flush()
         inlet = pylsl.StreamInlet(pylsl.resolve_byprop("name", name, timeout=30)[0], max_buflen=360)
@@ -61,19 +65,30 @@ def one_run(model: Path, rate: int, seconds: float, estimator: str, seed: int) -
         values = r["palm_position"] + r["palm_quaternion"] + r["finger_angles"]
         if None not in values:
             by_pose.setdefault(np.array(values, dtype=np.float32).tobytes(), []).append(j)
-    matched = [(k, min(by_pose[key], key=lambda j: abs(stamps[k] - device_s[j])))
-               for k, key in enumerate(np.array(samples, dtype=np.float32)[:, :32].tobytes()[i * 128:(i + 1) * 128]
-                                       for i in range(len(samples))) if key in by_pose]
+    matched = [
+        (k, min(by_pose[key], key=lambda j: abs(stamps[k] - device_s[j])))
+        for k, key in enumerate(
+            np.array(samples, dtype=np.float32)[:, :32].tobytes()[i * 128 : (i + 1) * 128] for i in range(len(samples))
+        )
+        if key in by_pose
+    ]
     kept, nearest = (np.array(v) for v in zip(*matched))
     stamps = stamps[kept]
     first = int(nearest.min())
     error_ms = (stamps - device_s[nearest]) * 1e3
     error_ms -= np.median(error_ms)
     settled = device_s[nearest] > device_s[0] + 2.0  # after the first 2 s: the clock mapping has 4 buckets
-    return {"p99_settled": float(np.percentile(np.abs(error_ms[settled]), 99)) if settled.any() else float("nan"),
-            "max_settled": float(np.abs(error_ms[settled]).max()) if settled.any() else float("nan"),"frames": int(rate * seconds), "poses": len(records), "after_connect": len(records) - first,
-            "received": len(stamps), "p50": float(np.percentile(np.abs(error_ms), 50)),
-            "p99": float(np.percentile(np.abs(error_ms), 99)), "max": float(np.abs(error_ms).max())}
+    return {
+        "p99_settled": float(np.percentile(np.abs(error_ms[settled]), 99)) if settled.any() else float("nan"),
+        "max_settled": float(np.abs(error_ms[settled]).max()) if settled.any() else float("nan"),
+        "frames": int(rate * seconds),
+        "poses": len(records),
+        "after_connect": len(records) - first,
+        "received": len(stamps),
+        "p50": float(np.percentile(np.abs(error_ms), 50)),
+        "p99": float(np.percentile(np.abs(error_ms), 99)),
+        "max": float(np.abs(error_ms).max()),
+    }
 
 
 def main(argv=None) -> int:
@@ -85,16 +100,21 @@ def main(argv=None) -> int:
     parser.add_argument("--estimators", nargs="+", default=["refined", "net"])
     args = parser.parse_args(argv)
     print(f"CPU: {cpu_model()}; {args.rate} frames/s, {args.seconds:.0f} s per run")
-    print(f"{'estimator':>9} {'frames':>7} {'poses':>6} {'after':>6} {'received':>8} {'share %':>8} "
-          f"{'|err| p50 ms':>12} {'p99 ms':>7} {'max ms':>7} {'after 2 s: p99':>14} {'max':>6}")
+    print(
+        f"{'estimator':>9} {'frames':>7} {'poses':>6} {'after':>6} {'received':>8} {'share %':>8} "
+        f"{'|err| p50 ms':>12} {'p99 ms':>7} {'max ms':>7} {'after 2 s: p99':>14} {'max':>6}"
+    )
     for estimator in args.estimators:
         shares = []
         for k in range(args.runs):
             r = one_run(args.model, args.rate, args.seconds, estimator, seed=k)
             shares.append(100 * r["received"] / max(r["after_connect"], 1))
-            print(f"{estimator:>9} {r['frames']:7d} {r['poses']:6d} {r['after_connect']:6d} {r['received']:8d} "
-                  f"{shares[-1]:8.2f} {r['p50']:12.3f} {r['p99']:7.3f} {r['max']:7.3f} {r['p99_settled']:14.3f} "
-                  f"{r['max_settled']:6.3f}", flush=True)
+            print(
+                f"{estimator:>9} {r['frames']:7d} {r['poses']:6d} {r['after_connect']:6d} {r['received']:8d} "
+                f"{shares[-1]:8.2f} {r['p50']:12.3f} {r['p99']:7.3f} {r['max']:7.3f} {r['p99_settled']:14.3f} "
+                f"{r['max_settled']:6.3f}",
+                flush=True,
+            )
         print(f"{estimator:>9} median share received {statistics.median(shares):.2f} %")
     return 0
 

@@ -55,8 +55,10 @@ def one_run(seconds: float, session: str, seed: int) -> dict:
         summary = log.split("done", 1)[1]
         offset = float(summary.split('"clock_offset_s": ', 1)[1].split(",", 1)[0])
         return {
-            "frames": s["rec"].n_frames, "valid": int(s["rec"].valid.sum()),
-            "palm_um_median": 1e6 * np.median(s["position_error_m"]), "palm_um_max": 1e6 * np.max(s["position_error_m"]),
+            "frames": s["rec"].n_frames,
+            "valid": int(s["rec"].valid.sum()),
+            "palm_um_median": 1e6 * np.median(s["position_error_m"]),
+            "palm_um_max": 1e6 * np.max(s["position_error_m"]),
             "rot_deg_max": float(np.max(s["rotation_error_deg"])),
             "finger_deg_median": float(np.median(s["finger_error_deg"])),
             "finger_deg_max": float(np.max(s["finger_error_deg"])),
@@ -64,7 +66,8 @@ def one_run(seconds: float, session: str, seed: int) -> dict:
             "leap_dt_ms": 1e3 * s["leap"]["time_error_s"],
             "offset_error_us": 1e6 * (offset + rig.client_clock_offset),
             "flag_mismatches": int(s["optitrack"]["mismatch"].sum() + s["leap"]["mismatch"].sum()),
-            "server_cpu_per_s": server_cpu / seconds, "client_cpu_per_s": client_cpu / seconds,
+            "server_cpu_per_s": server_cpu / seconds,
+            "client_cpu_per_s": client_cpu / seconds,
         }
 
 
@@ -79,8 +82,12 @@ def main() -> int:
         start = time.perf_counter()
         result = one_run(args.seconds, args.session, seed=10 + k)
         runs.append(result)
-        print(f"run {k + 1}: " + ", ".join(f"{key} {value:.4g}" for key, value in result.items())
-              + f" ({time.perf_counter() - start:.0f} s)", flush=True)
+        print(
+            f"run {k + 1}: "
+            + ", ".join(f"{key} {value:.4g}" for key, value in result.items())
+            + f" ({time.perf_counter() - start:.0f} s)",
+            flush=True,
+        )
     print(f"median of {args.runs} runs ({args.session} motion, {args.seconds:g} s each):")
     for key in runs[0]:
         print(f"  {key:20s} {statistics.median(r[key] for r in runs):.4g}")

@@ -37,13 +37,20 @@ def simulated_unit_recording(path: Path, seed: int, seconds: float, rate_hz: flo
     sim = simulator_from_config(config)
     sigma = float(sim.noise_std[0, 0])
     rng = np.random.default_rng(seed)
-    unit = DeviceProfile(coil_gains=1 + rng.uniform(-0.03, 0.03, 32), marker_gains=1 + rng.uniform(-0.1, 0.1, 7),
-                         background_v=2 * sigma * rng.standard_normal((7, 32)),
-                         background_quadrature_v=np.zeros((7, 32)))
+    unit = DeviceProfile(
+        coil_gains=1 + rng.uniform(-0.03, 0.03, 32),
+        marker_gains=1 + rng.uniform(-0.1, 0.1, 7),
+        background_v=2 * sigma * rng.standard_normal((7, 32)),
+        background_quadrature_v=np.zeros((7, 32)),
+    )
     sim.device = unit
     rec = sim.session("free", int(seconds * rate_hz), seed=1000 + seed)
-    save(Recording(rec.time, rec.voltages, np.full_like(rec.pose, np.nan), np.zeros(rec.n_frames, bool),
-                   attrs=rec.attrs), path)
+    save(
+        Recording(
+            rec.time, rec.voltages, np.full_like(rec.pose, np.nan), np.zeros(rec.n_frames, bool), attrs=rec.attrs
+        ),
+        path,
+    )
     return unit, sigma
 
 
@@ -54,25 +61,43 @@ def main(argv=None) -> int:
     parser.add_argument("--units", type=int, default=3)
     args = parser.parse_args(argv)
     print(f"CPU: {cpu_model()}; {args.seconds:.0f} s at {args.rate:.0f} frames/s per unit")
-    print(f"{'unit':>4} {'wall s':>7} {'starts s':>8} {'fit s':>6} {'gain err %':>10} {'uncal %':>8} "
-          f"{'bg err sigma':>12} {'chi2':>6}")
+    print(
+        f"{'unit':>4} {'wall s':>7} {'starts s':>8} {'fit s':>6} {'gain err %':>10} {'uncal %':>8} "
+        f"{'bg err sigma':>12} {'chi2':>6}"
+    )
     walls = []
     for k in range(args.units):
         with tempfile.TemporaryDirectory() as tmp:
             rec_path, out = Path(tmp) / "unit.h5", Path(tmp) / "device.json"
             unit, sigma = simulated_unit_recording(rec_path, k, args.seconds, args.rate)
             start = time.perf_counter()
-            subprocess.run([sys.executable, "-m", "maghand.cli", "calibrate", "--recording", str(rec_path),
-                            "--out", str(out), "--quiet"], check=True, cwd=ROOT)
+            subprocess.run(
+                [
+                    sys.executable,
+                    "-m",
+                    "maghand.cli",
+                    "calibrate",
+                    "--recording",
+                    str(rec_path),
+                    "--out",
+                    str(out),
+                    "--quiet",
+                ],
+                check=True,
+                cwd=ROOT,
+            )
             walls.append(time.perf_counter() - start)
             fitted = json.loads(out.read_text())
         product = np.array(fitted["marker_gains"])[:, None] * np.array(fitted["coil_gains"])[None, :]
         truth = unit.marker_gains[:, None] * unit.coil_gains[None, :]
         report = fitted["fit_report"]
-        print(f"{k:4d} {walls[-1]:7.1f} {report['start_poses_s']:8.1f} {report['joint_fit_s']:6.1f} "
-              f"{100 * np.median(np.abs(product / truth - 1)):10.2f} {100 * np.median(np.abs(truth - 1)):8.2f} "
-              f"{np.median(np.abs(np.array(fitted['background_v']) - unit.background_v)) / sigma:12.2f} "
-              f"{report['reduced_chi2']:6.2f}", flush=True)
+        print(
+            f"{k:4d} {walls[-1]:7.1f} {report['start_poses_s']:8.1f} {report['joint_fit_s']:6.1f} "
+            f"{100 * np.median(np.abs(product / truth - 1)):10.2f} {100 * np.median(np.abs(truth - 1)):8.2f} "
+            f"{np.median(np.abs(np.array(fitted['background_v']) - unit.background_v)) / sigma:12.2f} "
+            f"{report['reduced_chi2']:6.2f}",
+            flush=True,
+        )
     print(f"median wall time {np.median(walls):.1f} s")
     return 0
 

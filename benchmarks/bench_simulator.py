@@ -33,10 +33,11 @@ def main(argv=None) -> int:
     # Side by side in one run: magpylib as the physics computed it before (20,000-frame pieces), magpylib in
     # today's pieces, and the closed-form kernel (the default).
     rates = {}
-    for label, kernel, chunk in (("magpylib, 20,000-frame pieces (before)", "magpylib", 20_000),
-                                 (f"magpylib, {physics.CHUNK_FRAMES:,}-frame pieces", "magpylib", physics.CHUNK_FRAMES),
-                                 (f"closed form, {physics.CHUNK_FRAMES:,}-frame pieces (default)", "closed_form",
-                                  physics.CHUNK_FRAMES)):
+    for label, kernel, chunk in (
+        ("magpylib, 20,000-frame pieces (before)", "magpylib", 20_000),
+        (f"magpylib, {physics.CHUNK_FRAMES:,}-frame pieces", "magpylib", physics.CHUNK_FRAMES),
+        (f"closed form, {physics.CHUNK_FRAMES:,}-frame pieces (default)", "closed_form", physics.CHUNK_FRAMES),
+    ):
         tracker = physics.Tracker(sim.tracker.coils, sim.tracker.excitation, sim.tracker.markers, kernel)
         default_chunk, physics.CHUNK_FRAMES = physics.CHUNK_FRAMES, chunk
         try:
@@ -52,8 +53,10 @@ def main(argv=None) -> int:
     config = load_config()
     with tempfile.TemporaryDirectory() as tmp:
         median, times = median_time(lambda: simulate_paper_sessions(config, Path(tmp)), args.repeats)
-    print(f"both paper sessions (5120 + 498 frames, motion + physics + noise + HDF5): median {median:.2f} s "
-          f"(runs: {', '.join(f'{t:.2f}' for t in times)})")
+    print(
+        f"both paper sessions (5120 + 498 frames, motion + physics + noise + HDF5): median {median:.2f} s "
+        f"(runs: {', '.join(f'{t:.2f}' for t in times)})"
+    )
     return 0
 
 

@@ -37,8 +37,22 @@ from _common import cpu_model, process_cpu_s, start_emulator_and_adapter  # benc
 
 ROOT = Path(__file__).resolve().parents[1]
 
-FAULTS = ["--bit-flip", "2e-6", "--drop-byte", "2e-6", "--garbage", "0.002", "--truncate", "0.002", "--lose", "0.002",
-          "--stall", "0.0005", "--stall-s", "0.2"]
+FAULTS = [
+    "--bit-flip",
+    "2e-6",
+    "--drop-byte",
+    "2e-6",
+    "--garbage",
+    "0.002",
+    "--truncate",
+    "0.002",
+    "--lose",
+    "0.002",
+    "--stall",
+    "0.0005",
+    "--stall-s",
+    "0.2",
+]
 
 
 def rss_mb(pid: int) -> float:
@@ -53,8 +67,26 @@ def adapter_soak(minutes: float, rate: float, model: Path) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         out, log_path = Path(tmp) / "poses.jsonl", Path(tmp) / "emulator.json"
         emulator, adapter = start_emulator_and_adapter(
-            ROOT, ["--session", "free", "--frames", "3000", "--loop", "--max-frames", str(frames), "--rate", str(rate),
-                   "--log", str(log_path), "--fault-seed", "7", *FAULTS], model, out)
+            ROOT,
+            [
+                "--session",
+                "free",
+                "--frames",
+                "3000",
+                "--loop",
+                "--max-frames",
+                str(frames),
+                "--rate",
+                str(rate),
+                "--log",
+                str(log_path),
+                "--fault-seed",
+                "7",
+                *FAULTS,
+            ],
+            model,
+            out,
+        )
         started, cpu_at_start = time.monotonic(), process_cpu_s(adapter.pid)
         emulator.stdin.write("go\n")
         emulator.stdin.flush()
@@ -71,10 +103,19 @@ def adapter_soak(minutes: float, rate: float, model: Path) -> dict:
         log = json.loads(log_path.read_text())
     decodable = log.pop("decodable")
     after_warmup = [m for t, m in memory if t > 60] or [m for _, m in memory]
-    return {"minutes": minutes, "rate": rate, "emulator": log, "decodable": len(decodable), "poses": len(emitted),
-            "poses_match_decodable": sorted(emitted) == sorted(decodable), "adapter_counters": counters,
-            "rss_mb_first": after_warmup[0], "rss_mb_last": after_warmup[-1], "rss_mb_max": max(after_warmup),
-            "adapter_cpu_ms_per_frame": 1e3 * cpu_s / max(len(emitted), 1)}
+    return {
+        "minutes": minutes,
+        "rate": rate,
+        "emulator": log,
+        "decodable": len(decodable),
+        "poses": len(emitted),
+        "poses_match_decodable": sorted(emitted) == sorted(decodable),
+        "adapter_counters": counters,
+        "rss_mb_first": after_warmup[0],
+        "rss_mb_last": after_warmup[-1],
+        "rss_mb_max": max(after_warmup),
+        "adapter_cpu_ms_per_frame": 1e3 * cpu_s / max(len(emitted), 1),
+    }
 
 
 def recorder_under_flood(seconds: float, idle: int = 300) -> dict:
@@ -117,8 +158,13 @@ def recorder_under_flood(seconds: float, idle: int = 300) -> dict:
             rig.kill_all()
         rec = recording.load(rig.out)
         sent = len(np.load(rig.log("im3d"))["session_t"])
-        return {"seconds": seconds, "idle_connections_held": idle, "im3d_frames_sent": sent,
-                "frames_recorded": rec.n_frames, "server_summary": rig.stderr_of("server").read_text().splitlines()[-1]}
+        return {
+            "seconds": seconds,
+            "idle_connections_held": idle,
+            "im3d_frames_sent": sent,
+            "frames_recorded": rec.n_frames,
+            "server_summary": rig.stderr_of("server").read_text().splitlines()[-1],
+        }
 
 
 def main(argv=None) -> int:

@@ -25,8 +25,15 @@ from maghand.config import load_config
 TRAIN_WINDOWS, TEST_WINDOWS = 4608, 512  # the paper protocol's split of 5120 frames
 
 
-def measure(part_outputs: int, model_cfg: dict, batch: int, jit: bool, epochs: int, policy: str = "float32",
-            conv: str = "conv2d"):
+def measure(
+    part_outputs: int,
+    model_cfg: dict,
+    batch: int,
+    jit: bool,
+    epochs: int,
+    policy: str = "float32",
+    conv: str = "conv2d",
+):
     import keras
 
     from maghand.net.model import build_network, flops_per_window
@@ -48,8 +55,11 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--epochs", type=int, default=3, help="timed epochs per setting (median)")
     parser.add_argument("--sweep", action="store_true")
-    parser.add_argument("--bf16", action="store_true",
-                        help="also Keras' mixed_bfloat16 policy (bfloat16 compute, float32 weights), with its ratio")
+    parser.add_argument(
+        "--bf16",
+        action="store_true",
+        help="also Keras' mixed_bfloat16 policy (bfloat16 compute, float32 weights), with its ratio",
+    )
     args = parser.parse_args(argv)
     config = load_config()
     train_cfg = config["training"]
@@ -58,13 +68,18 @@ def main(argv=None) -> int:
         settings = [(b, j) for j in (False, True) for b in (32, 64, 128, 256)]
     peak = matmul_peak_gflops()
     print(f"float32 matmul peak (TensorFlow, 2048^3, median): {peak:.0f} GFLOP/s")
-    print(f"{'model':8s} {'batch':>5s} {'XLA':>5s} {'samples/s':>10s} {'MFLOP/sample':>13s} {'GFLOP/s':>8s} "
-          f"{'of peak':>8s} {'400-epoch h':>11s}")
+    print(
+        f"{'model':8s} {'batch':>5s} {'XLA':>5s} {'samples/s':>10s} {'MFLOP/sample':>13s} {'GFLOP/s':>8s} "
+        f"{'of peak':>8s} {'400-epoch h':>11s}"
+    )
     # (precision, convolutions, XLA or the setting's own): float32 as configured is the reference of every ratio.
     variants = [("float32", "conv2d", None)]
     if args.bf16:
-        variants += [("mixed_bfloat16", "conv2d", None), ("mixed_bfloat16", "matmul", False),
-                     ("float32", "matmul", False)]
+        variants += [
+            ("mixed_bfloat16", "conv2d", None),
+            ("mixed_bfloat16", "matmul", False),
+            ("float32", "matmul", False),
+        ]
     for batch, jit in settings:
         rates = {}
         for policy, conv, variant_jit in variants:
@@ -72,18 +87,26 @@ def main(argv=None) -> int:
             label = f"{policy}, {conv}, XLA {use_jit}"
             total_epoch = 0.0
             for part, outputs in (("palm", 7), ("fingers", 25)):
-                rate, flops, epoch_seconds = measure(outputs, config["model"], batch, use_jit, args.epochs, policy,
-                                                     conv)
+                rate, flops, epoch_seconds = measure(
+                    outputs, config["model"], batch, use_jit, args.epochs, policy, conv
+                )
                 total_epoch += epoch_seconds
                 rates[(part, label)] = rate
                 achieved = rate * flops / 1e9
-                print(f"{part:8s} {batch:5d} {str(use_jit):>5s} {rate:10.0f} {flops / 1e6:13.1f} {achieved:8.1f} "
-                      f"{achieved / peak:8.0%} {400 * epoch_seconds / 3600:11.2f}  {policy} {conv}", flush=True)
+                print(
+                    f"{part:8s} {batch:5d} {str(use_jit):>5s} {rate:10.0f} {flops / 1e6:13.1f} {achieved:8.1f} "
+                    f"{achieved / peak:8.0%} {400 * epoch_seconds / 3600:11.2f}  {policy} {conv}",
+                    flush=True,
+                )
             print(f"  -> paper protocol, both models, batch {batch}, {label}: {400 * total_epoch / 60:.0f} min")
             reference = f"float32, conv2d, XLA {jit}"
             if label != reference:
-                print(f"  -> {label} / {reference} samples/s (same run): " + ", ".join(
-                    f"{part} {rates[(part, label)] / rates[(part, reference)]:.2f}x" for part in ("palm", "fingers")))
+                print(
+                    f"  -> {label} / {reference} samples/s (same run): "
+                    + ", ".join(
+                        f"{part} {rates[(part, label)] / rates[(part, reference)]:.2f}x" for part in ("palm", "fingers")
+                    )
+                )
     return 0
 
 

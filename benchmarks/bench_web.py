@@ -25,8 +25,15 @@ import numpy as np
 from _common import cpu_model, start_emulator_and_adapter  # benchmarks/ is the script's folder
 
 ROOT = Path(__file__).resolve().parents[1]
-FLAGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
-         "--disable-component-update", "--disable-sync"]
+FLAGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
 
 
 def free_port() -> int:
@@ -47,8 +54,12 @@ def one_run(browser, model: Path, rate: int, seconds: float, estimator: str) -> 
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "poses.jsonl"
         emulator, adapter = start_emulator_and_adapter(
-            ROOT, ["--session", "free", "--frames", str(int(rate * (seconds + 3))), "--rate", str(rate)], model, out,
-            ["--estimator", estimator, "--web", str(port)])
+            ROOT,
+            ["--session", "free", "--frames", str(int(rate * (seconds + 3))), "--rate", str(rate)],
+            model,
+            out,
+            ["--estimator", estimator, "--web", str(port)],
+        )
         page = browser.new_page(viewport={"width": 1100, "height": 700})
         page.goto(f"http://127.0.0.1:{port}/")
         page.wait_for_function("() => document.getElementById('connection').textContent === 'connected'")

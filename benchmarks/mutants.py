@@ -40,168 +40,392 @@ class Mutant:
 
 MUTANTS = (
     # physics
-    Mutant("skin effect: marker resistance as f instead of sqrt(f)", "maghand/forward/physics.py",
-           "resistance = self.r_ac * np.sqrt(f / 100e3)", "resistance = self.r_ac * (f / 100e3)",
-           ("tests/test_independent_references.py", "tests/test_physics.py")),
-    Mutant("feed-through from the wrong field component", "maghand/forward/physics.py",
-           "self.excitation.field(points.reshape(-1, 3), self.kernel)[:, 2]",
-           "self.excitation.field(points.reshape(-1, 3), self.kernel)[:, 0]", ("tests/test_device.py",)),
-    Mutant("every voltage's sign flipped", "maghand/forward/physics.py",
-           "out[sl] = flux.reshape(-1, m, self.coils.n_coils) * scale",
-           "out[sl] = -flux.reshape(-1, m, self.coils.n_coils) * scale",
-           ("tests/test_physics.py", "tests/test_independent_references.py")),
-    Mutant("loop field: a^2 - r^2 written a^2 + r^2", "maghand/forward/physics.py",
-           "bz = c * ((a * a - r2) * e + alpha2 * k)", "bz = c * ((a * a + r2) * e + alpha2 * k)",
-           ("tests/test_objects.py", "tests/test_physics.py")),
-    Mutant("noise referred to the lowest-frequency marker, not the median one", "maghand/forward/model.py",
-           "np.argsort(tracker.markers.frequencies_hz)[m // 2]", "np.argsort(tracker.markers.frequencies_hz)[0]",
-           ("tests/test_physics.py", "tests/test_independent_references.py")),
+    Mutant(
+        "skin effect: marker resistance as f instead of sqrt(f)",
+        "maghand/forward/physics.py",
+        "resistance = self.r_ac * np.sqrt(f / 100e3)",
+        "resistance = self.r_ac * (f / 100e3)",
+        ("tests/test_independent_references.py", "tests/test_physics.py"),
+    ),
+    Mutant(
+        "feed-through from the wrong field component",
+        "maghand/forward/physics.py",
+        "self.excitation.field(points.reshape(-1, 3), self.kernel)[:, 2]",
+        "self.excitation.field(points.reshape(-1, 3), self.kernel)[:, 0]",
+        ("tests/test_device.py",),
+    ),
+    Mutant(
+        "every voltage's sign flipped",
+        "maghand/forward/physics.py",
+        "out[sl] = flux.reshape(-1, m, self.coils.n_coils) * scale",
+        "out[sl] = -flux.reshape(-1, m, self.coils.n_coils) * scale",
+        ("tests/test_physics.py", "tests/test_independent_references.py"),
+    ),
+    Mutant(
+        "loop field: a^2 - r^2 written a^2 + r^2",
+        "maghand/forward/physics.py",
+        "bz = c * ((a * a - r2) * e + alpha2 * k)",
+        "bz = c * ((a * a + r2) * e + alpha2 * k)",
+        ("tests/test_objects.py", "tests/test_physics.py"),
+    ),
+    Mutant(
+        "noise referred to the lowest-frequency marker, not the median one",
+        "maghand/forward/model.py",
+        "np.argsort(tracker.markers.frequencies_hz)[m // 2]",
+        "np.argsort(tracker.markers.frequencies_hz)[0]",
+        ("tests/test_physics.py", "tests/test_independent_references.py"),
+    ),
     # objects near the tracker
-    Mutant("sphere response: 2 mu_r + 1 written 2 mu_r - 1", "maghand/sim/objects.py",
-           "return ((2 * mu_r + 1) * p - 1) / ((mu_r - 1) * p + 1)", "return ((2 * mu_r - 1) * p - 1) / ((mu_r - 1) * p + 1)",
-           ("tests/test_objects.py",)),
-    Mutant("plate: the coils' image at d below the array instead of 2d", "maghand/sim/objects.py",
-           "positions.reshape(-1, 3) - (0.0, 0.0, 2 * z_plate))", "positions.reshape(-1, 3) - (0.0, 0.0, z_plate))",
-           ("tests/test_objects.py",)),
-    Mutant("an object's direct term put in phase", "maghand/sim/objects.py",
-           "direct = direct + 1j * (markers.omega * factor)[:, None] * flux[:, None, :]",
-           "direct = direct + (markers.omega * factor)[:, None] * flux[:, None, :]", ("tests/test_objects.py",)),
+    Mutant(
+        "sphere response: 2 mu_r + 1 written 2 mu_r - 1",
+        "maghand/sim/objects.py",
+        "return ((2 * mu_r + 1) * p - 1) / ((mu_r - 1) * p + 1)",
+        "return ((2 * mu_r - 1) * p - 1) / ((mu_r - 1) * p + 1)",
+        ("tests/test_objects.py",),
+    ),
+    Mutant(
+        "plate: the coils' image at d below the array instead of 2d",
+        "maghand/sim/objects.py",
+        "positions.reshape(-1, 3) - (0.0, 0.0, 2 * z_plate))",
+        "positions.reshape(-1, 3) - (0.0, 0.0, z_plate))",
+        ("tests/test_objects.py",),
+    ),
+    Mutant(
+        "an object's direct term put in phase",
+        "maghand/sim/objects.py",
+        "direct = direct + 1j * (markers.omega * factor)[:, None] * flux[:, None, :]",
+        "direct = direct + (markers.omega * factor)[:, None] * flux[:, None, :]",
+        ("tests/test_objects.py",),
+    ),
     # a real unit
-    Mutant("device correction adds the background instead of removing it", "maghand/forward/device.py",
-           "return (np.asarray(volts, dtype=float) - offset) / gains", "return (np.asarray(volts, dtype=float) + offset) / gains",
-           ("tests/test_device.py", "tests/test_calibration.py")),
+    Mutant(
+        "device correction adds the background instead of removing it",
+        "maghand/forward/device.py",
+        "return (np.asarray(volts, dtype=float) - offset) / gains",
+        "return (np.asarray(volts, dtype=float) + offset) / gains",
+        ("tests/test_device.py", "tests/test_calibration.py"),
+    ),
     # kinematics and ground truth
-    Mutant("the left hand mirrored in y instead of x", "maghand/forward/hand.py",
-           "mirror = np.array([-1.0, 1.0, 1.0])", "mirror = np.array([1.0, -1.0, 1.0])",
-           ("tests/test_hand.py", "tests/test_augment.py")),
-    Mutant("optical dropouts: the loss probability without its 1 / (1 - f)", "maghand/sim/groundtruth.py",
-           "p_lose = p_recover * self.dropout_fraction / (1 - self.dropout_fraction)",
-           "p_lose = p_recover * self.dropout_fraction", ("tests/test_dataset.py",)),
+    Mutant(
+        "the left hand mirrored in y instead of x",
+        "maghand/forward/hand.py",
+        "mirror = np.array([-1.0, 1.0, 1.0])",
+        "mirror = np.array([1.0, -1.0, 1.0])",
+        ("tests/test_hand.py", "tests/test_augment.py"),
+    ),
+    Mutant(
+        "optical dropouts: the loss probability without its 1 / (1 - f)",
+        "maghand/sim/groundtruth.py",
+        "p_lose = p_recover * self.dropout_fraction / (1 - self.dropout_fraction)",
+        "p_lose = p_recover * self.dropout_fraction",
+        ("tests/test_dataset.py",),
+    ),
     # preprocessing and export
-    Mutant("history windows padded with zeros where the contract says edge", "maghand/io/recording.py",
-           'if padding == "zeros":\n        windows[index < 0] = 0', 'if padding != "zeros":\n        windows[index < 0] = 0',
-           ("tests/test_dataset.py", "tests/test_preprocess.py")),
-    Mutant("the in-graph inverse of Eq. 2 loses its factor 1/2", "maghand/net/layers.py",
-           "return (x + 1.0) * 0.5 * self.span + self.low", "return (x + 1.0) * self.span + self.low",
-           ("tests/test_independent_references.py", "tests/test_model.py")),
+    Mutant(
+        "history windows padded with zeros where the contract says edge",
+        "maghand/io/recording.py",
+        'if padding == "zeros":\n        windows[index < 0] = 0',
+        'if padding != "zeros":\n        windows[index < 0] = 0',
+        ("tests/test_dataset.py", "tests/test_preprocess.py"),
+    ),
+    Mutant(
+        "the in-graph inverse of Eq. 2 loses its factor 1/2",
+        "maghand/net/layers.py",
+        "return (x + 1.0) * 0.5 * self.span + self.low",
+        "return (x + 1.0) * self.span + self.low",
+        ("tests/test_independent_references.py", "tests/test_model.py"),
+    ),
     # metrics
-    Mutant("rotation error without the inverse", "maghand/metrics.py",
-           "Rotation.from_quat(estimate[:, PALM_QUATERNION_SLICE]).inv() * Rotation.from_quat(",
-           "Rotation.from_quat(estimate[:, PALM_QUATERNION_SLICE]) * Rotation.from_quat(",
-           ("tests/test_metrics.py", "tests/test_independent_references.py")),
-    Mutant("angles wrapped into [-180, 180) without the 180 fix", "maghand/angles.py",
-           "return np.where(wrapped == -180.0, 180.0, wrapped)", "return wrapped", ("tests/test_metrics.py",
-                                                                                   "tests/test_dataset.py")),
+    Mutant(
+        "rotation error without the inverse",
+        "maghand/metrics.py",
+        "Rotation.from_quat(estimate[:, PALM_QUATERNION_SLICE]).inv() * Rotation.from_quat(",
+        "Rotation.from_quat(estimate[:, PALM_QUATERNION_SLICE]) * Rotation.from_quat(",
+        ("tests/test_metrics.py", "tests/test_independent_references.py"),
+    ),
+    Mutant(
+        "angles wrapped into [-180, 180) without the 180 fix",
+        "maghand/angles.py",
+        "return np.where(wrapped == -180.0, 180.0, wrapped)",
+        "return wrapped",
+        ("tests/test_metrics.py", "tests/test_dataset.py"),
+    ),
     # the live path
-    Mutant("the live window fed newest-first", "maghand/live/window.py",
-           "        return buf, lost", "        return buf[::-1], lost",
-           ("tests/test_live_protocol.py", "tests/test_runtimes.py")),
-    Mutant("the left hand reads the right hand's channels", "maghand/live/adapter.py",
-           "first = self.hands[-1].channels.stop if self.hands else 0", "first = 0",
-           ("tests/test_twohands.py", "tests/test_independent_references.py")),
-    Mutant("rejected frames counted as lost on the link", "maghand/io/frames.py",
-           "lost = max(gap - self._unread - (packets - self._packets_at_last_accepted), 0)",
-           "lost = max(gap - (packets - self._packets_at_last_accepted), 0)", ("tests/test_live_protocol.py",)),
-    Mutant("CRC check skipped", "maghand/io/protocol.py",
-           "if zlib.crc32(content) != crc:", "if False:", ("tests/test_live_protocol.py",)),
-    Mutant("FFT demodulation amplitude 1/n instead of 2/n", "maghand/io/demodulate.py",
-           "return (2.0 / n) * spectrum[:, bins].real.T * volts_per_lsb",
-           "return (1.0 / n) * spectrum[:, bins].real.T * volts_per_lsb",
-           ("tests/test_live_protocol.py", "tests/test_independent_references.py")),
-    Mutant("field check: chi-square per 32 channels, not per 27 degrees of freedom", "maghand/live/consistency.py",
-           "chi2 = np.sum(after**2, axis=1) / (volts.shape[1] - 5)", "chi2 = np.sum(after**2, axis=1) / volts.shape[1]",
-           ("tests/test_consistency.py",)),
+    Mutant(
+        "the live window fed newest-first",
+        "maghand/live/window.py",
+        "        return buf, lost",
+        "        return buf[::-1], lost",
+        ("tests/test_live_protocol.py", "tests/test_runtimes.py"),
+    ),
+    Mutant(
+        "the left hand reads the right hand's channels",
+        "maghand/live/adapter.py",
+        "first = self.hands[-1].channels.stop if self.hands else 0",
+        "first = 0",
+        ("tests/test_twohands.py", "tests/test_independent_references.py"),
+    ),
+    Mutant(
+        "rejected frames counted as lost on the link",
+        "maghand/io/frames.py",
+        "lost = max(gap - self._unread - (packets - self._packets_at_last_accepted), 0)",
+        "lost = max(gap - (packets - self._packets_at_last_accepted), 0)",
+        ("tests/test_live_protocol.py",),
+    ),
+    Mutant(
+        "CRC check skipped",
+        "maghand/io/protocol.py",
+        "if zlib.crc32(content) != crc:",
+        "if False:",
+        ("tests/test_live_protocol.py",),
+    ),
+    Mutant(
+        "FFT demodulation amplitude 1/n instead of 2/n",
+        "maghand/io/demodulate.py",
+        "return (2.0 / n) * spectrum[:, bins].real.T * volts_per_lsb",
+        "return (1.0 / n) * spectrum[:, bins].real.T * volts_per_lsb",
+        ("tests/test_live_protocol.py", "tests/test_independent_references.py"),
+    ),
+    Mutant(
+        "field check: chi-square per 32 channels, not per 27 degrees of freedom",
+        "maghand/live/consistency.py",
+        "chi2 = np.sum(after**2, axis=1) / (volts.shape[1] - 5)",
+        "chi2 = np.sum(after**2, axis=1) / volts.shape[1]",
+        ("tests/test_consistency.py",),
+    ),
     # the forward model and the refined estimator
-    Mutant("loop gradient: dK/dm with (E + (1 - m) K)", "maghand/forward/kernels.py",
-           "dk = (e - (1.0 - m) * k) / (2.0 * m * (1.0 - m))", "dk = (e + (1.0 - m) * k) / (2.0 * m * (1.0 - m))",
-           ("tests/test_forward.py",)),
-    Mutant("loop gradient on the axis: dB_x/dz at half its value", "maghand/forward/kernels.py",
-           "du_dz = 3.0 * MU0 * current", "du_dz = 1.5 * MU0 * current", ("tests/test_forward.py",)),
-    Mutant("kinematic Jacobian: intermediate flexion about the bone instead of -x", "maghand/forward/kernels.py",
-           "axes_w[f, 3] = -prox[:, 0]", "axes_w[f, 3] = -prox[:, 1]", ("tests/test_forward.py",)),
-    Mutant("kinematic Jacobian: the left hand's derivatives not mirrored", "maghand/forward/kernels.py",
-           "lx = (w[1] * rz - w[2] * ry) * DEG * mirror_x", "lx = (w[1] * rz - w[2] * ry) * DEG",
-           ("tests/test_forward.py",)),
-    Mutant("free gains: dg/dq without the factor 2", "maghand/classical/lm.py",
-           "acc += (data[i, j] - 2.0 * g * unit[i, j]) * jac[i, j, columns[c]]",
-           "acc += (data[i, j] - g * unit[i, j]) * jac[i, j, columns[c]]", ("tests/test_refined.py",)),
-    Mutant("finger prior: gradient without its 1/sigma", "maghand/classical/lm.py",
-           "gradient[6 + k] += r / prior_deg", "gradient[6 + k] += r", ("tests/test_refined.py",)),
-    Mutant("refined position std: the variance, not its square root", "maghand/classical/refined.py",
-           "return float(np.sqrt(max(np.trace(cov[:3, :3]), 0.0)))", "return float(max(np.trace(cov[:3, :3]), 0.0))",
-           ("tests/test_refined.py",)),
-    Mutant("refined residual: chi-square per 224 channels, not per degree of freedom", "maghand/classical/refined.py",
-           "self.dof = model.n_markers * model.n_coils - N_PARAMS - (model.n_markers if free_gains else 0)",
-           "self.dof = model.n_markers * model.n_coils", ("tests/test_refined.py",)),
-    Mutant("hand size: the parabola's vertex at +b/2a", "maghand/classical/refined.py",
-           "return float(np.clip(-b / (2 * a), x[0], x[-1]))", "return float(np.clip(b / (2 * a), x[0], x[-1]))",
-           ("tests/test_refined.py",)),
+    Mutant(
+        "loop gradient: dK/dm with (E + (1 - m) K)",
+        "maghand/forward/kernels.py",
+        "dk = (e - (1.0 - m) * k) / (2.0 * m * (1.0 - m))",
+        "dk = (e + (1.0 - m) * k) / (2.0 * m * (1.0 - m))",
+        ("tests/test_forward.py",),
+    ),
+    Mutant(
+        "loop gradient on the axis: dB_x/dz at half its value",
+        "maghand/forward/kernels.py",
+        "du_dz = 3.0 * MU0 * current",
+        "du_dz = 1.5 * MU0 * current",
+        ("tests/test_forward.py",),
+    ),
+    Mutant(
+        "kinematic Jacobian: intermediate flexion about the bone instead of -x",
+        "maghand/forward/kernels.py",
+        "axes_w[f, 3] = -prox[:, 0]",
+        "axes_w[f, 3] = -prox[:, 1]",
+        ("tests/test_forward.py",),
+    ),
+    Mutant(
+        "kinematic Jacobian: the left hand's derivatives not mirrored",
+        "maghand/forward/kernels.py",
+        "lx = (w[1] * rz - w[2] * ry) * DEG * mirror_x",
+        "lx = (w[1] * rz - w[2] * ry) * DEG",
+        ("tests/test_forward.py",),
+    ),
+    Mutant(
+        "free gains: dg/dq without the factor 2",
+        "maghand/classical/lm.py",
+        "acc += (data[i, j] - 2.0 * g * unit[i, j]) * jac[i, j, columns[c]]",
+        "acc += (data[i, j] - g * unit[i, j]) * jac[i, j, columns[c]]",
+        ("tests/test_refined.py",),
+    ),
+    Mutant(
+        "finger prior: gradient without its 1/sigma",
+        "maghand/classical/lm.py",
+        "gradient[6 + k] += r / prior_deg",
+        "gradient[6 + k] += r",
+        ("tests/test_refined.py",),
+    ),
+    Mutant(
+        "refined position std: the variance, not its square root",
+        "maghand/classical/refined.py",
+        "return float(np.sqrt(max(np.trace(cov[:3, :3]), 0.0)))",
+        "return float(max(np.trace(cov[:3, :3]), 0.0))",
+        ("tests/test_refined.py",),
+    ),
+    Mutant(
+        "refined residual: chi-square per 224 channels, not per degree of freedom",
+        "maghand/classical/refined.py",
+        "self.dof = model.n_markers * model.n_coils - N_PARAMS - (model.n_markers if free_gains else 0)",
+        "self.dof = model.n_markers * model.n_coils",
+        ("tests/test_refined.py",),
+    ),
+    Mutant(
+        "hand size: the parabola's vertex at +b/2a",
+        "maghand/classical/refined.py",
+        "return float(np.clip(-b / (2 * a), x[0], x[-1]))",
+        "return float(np.clip(b / (2 * a), x[0], x[-1]))",
+        ("tests/test_refined.py",),
+    ),
     # the recorder and the file format
-    Mutant("recordings with non-increasing time accepted", "maghand/io/recording.py",
-           "np.any(np.diff(rec.time) <= 0)", "np.any(np.diff(rec.time) < 0)", ("tests/test_dataset.py",)),
-    Mutant("recordings with non-unit quaternions accepted (tolerance 1e-1)", "maghand/io/recording.py",
-           "np.max(np.abs(norms - 1)) > 1e-3", "np.max(np.abs(norms - 1)) > 1e-1", ("tests/test_dataset.py",)),
-    Mutant("the recorder interpolates finger angles without unwrapping", "maghand/record/align.py",
-           "unwrapped = np.unwrap(values[:, idx], period=360.0, axis=0)", "unwrapped = values[:, idx]",
-           ("tests/test_recorder_parts.py",)),
-    Mutant("clock envelope: the upper hull instead of the lower", "maghand/io/clock.py",
-           "while len(hull) >= 2 and _cross(hull[-2], hull[-1], p) <= 0:",
-           "while len(hull) >= 2 and _cross(hull[-2], hull[-1], p) >= 0:", ("tests/test_recorder_parts.py",)),
-    Mutant("clock envelope over 2 s instead of the configured window", "maghand/io/clock.py",
-           "            while buckets[0][1] < device_time_s - self.window_s:",
-           "            while buckets[0][1] < device_time_s - 2.0:", ("tests/test_recorder_parts.py",)),
-    Mutant("kernel time stamp: nanoseconds read as microseconds", "maghand/io/clock.py",
-           "return data, addr, max(now - (seconds + nanoseconds * 1e-9), 0.0)",
-           "return data, addr, max(now - (seconds + nanoseconds * 1e-6), 0.0)", ("tests/test_recorder_parts.py",)),
-    Mutant("a streaming recording written in place, not under its temporary name", "maghand/io/streaming.py",
-           'self._file = h5py.File(self._growing.partial, "w", libver="latest")',
-           'self._file = h5py.File(self.path, "w", libver="latest")', ("tests/test_recorder_parts.py",)),
+    Mutant(
+        "recordings with non-increasing time accepted",
+        "maghand/io/recording.py",
+        "np.any(np.diff(rec.time) <= 0)",
+        "np.any(np.diff(rec.time) < 0)",
+        ("tests/test_dataset.py",),
+    ),
+    Mutant(
+        "recordings with non-unit quaternions accepted (tolerance 1e-1)",
+        "maghand/io/recording.py",
+        "np.max(np.abs(norms - 1)) > 1e-3",
+        "np.max(np.abs(norms - 1)) > 1e-1",
+        ("tests/test_dataset.py",),
+    ),
+    Mutant(
+        "the recorder interpolates finger angles without unwrapping",
+        "maghand/record/align.py",
+        "unwrapped = np.unwrap(values[:, idx], period=360.0, axis=0)",
+        "unwrapped = values[:, idx]",
+        ("tests/test_recorder_parts.py",),
+    ),
+    Mutant(
+        "clock envelope: the upper hull instead of the lower",
+        "maghand/io/clock.py",
+        "while len(hull) >= 2 and _cross(hull[-2], hull[-1], p) <= 0:",
+        "while len(hull) >= 2 and _cross(hull[-2], hull[-1], p) >= 0:",
+        ("tests/test_recorder_parts.py",),
+    ),
+    Mutant(
+        "clock envelope over 2 s instead of the configured window",
+        "maghand/io/clock.py",
+        "            while buckets[0][1] < device_time_s - self.window_s:",
+        "            while buckets[0][1] < device_time_s - 2.0:",
+        ("tests/test_recorder_parts.py",),
+    ),
+    Mutant(
+        "kernel time stamp: nanoseconds read as microseconds",
+        "maghand/io/clock.py",
+        "return data, addr, max(now - (seconds + nanoseconds * 1e-9), 0.0)",
+        "return data, addr, max(now - (seconds + nanoseconds * 1e-6), 0.0)",
+        ("tests/test_recorder_parts.py",),
+    ),
+    Mutant(
+        "a streaming recording written in place, not under its temporary name",
+        "maghand/io/streaming.py",
+        'self._file = h5py.File(self._growing.partial, "w", libver="latest")',
+        'self._file = h5py.File(self.path, "w", libver="latest")',
+        ("tests/test_recorder_parts.py",),
+    ),
     # files, configurations and what is read from elsewhere
-    Mutant("config ranges: the upper bound exclusive", "maghand/config.py",
-           "return bool(above and value <= high)", "return bool(above and value < high)", ("tests/test_config.py",)),
-    Mutant("config ranges: the lower bound always inclusive", "maghand/config.py",
-           "above = value >= low if low_inclusive else value > low", "above = value >= low",
-           ("tests/test_config.py",)),
-    Mutant("config: a base cycle not detected", "maghand/config.py", "if here in chain:", "if False:",
-           ("tests/test_config.py",)),
-    Mutant("safe reader: one level deeper than the bound accepted", "maghand/io/safe.py",
-           "            if depth > max_depth:", "            if depth > max_depth + 1:", ("tests/test_io_safe.py",)),
-    Mutant("safe reader: aliases counted once, not per use", "maghand/io/safe.py",
-           "sizes[key] = 1 + sum(sizes[id(child)] for child in children)", "sizes[key] = 1 + len(children)",
-           ("tests/test_io_safe.py",)),
-    Mutant("outputs: an existing file replaced without --overwrite", "maghand/io/outputs.py",
-           "if path.exists() and not overwrite:", "if path.exists() and overwrite:", ("tests/test_outputs.py",)),
-    Mutant("model hash list: a key that leads out of the run through a link accepted", "maghand/net/estimator.py",
-           "    if not path.is_relative_to(root):", "    if False:", ("tests/test_model_trust.py",)),
-    Mutant("metadata: negative marker frequencies accepted", "maghand/net/estimator.py",
-           "if not all(_is_number(f) and 0 < f < 1e9 for f in freqs):", "if not all(_is_number(f) and f < 1e9 for f in freqs):",
-           ("tests/test_model_trust.py",)),
-    Mutant("profile gains: outside the range only if below and above at once", "maghand/forward/device.py",
-           "outside = np.nonzero((values[key] < low) | (values[key] > high))[0]",
-           "outside = np.nonzero((values[key] < low) & (values[key] > high))[0]", ("tests/test_calibration.py",)),
-    Mutant("calibration: constant voltages not refused", "maghand/classical/calibrate.py",
-           "    if changing.mean() < 0.5:", "    if changing.mean() < 0.0:", ("tests/test_calibration.py",)),
+    Mutant(
+        "config ranges: the upper bound exclusive",
+        "maghand/config.py",
+        "return bool(above and value <= high)",
+        "return bool(above and value < high)",
+        ("tests/test_config.py",),
+    ),
+    Mutant(
+        "config ranges: the lower bound always inclusive",
+        "maghand/config.py",
+        "above = value >= low if low_inclusive else value > low",
+        "above = value >= low",
+        ("tests/test_config.py",),
+    ),
+    Mutant(
+        "config: a base cycle not detected",
+        "maghand/config.py",
+        "if here in chain:",
+        "if False:",
+        ("tests/test_config.py",),
+    ),
+    Mutant(
+        "safe reader: one level deeper than the bound accepted",
+        "maghand/io/safe.py",
+        "            if depth > max_depth:",
+        "            if depth > max_depth + 1:",
+        ("tests/test_io_safe.py",),
+    ),
+    Mutant(
+        "safe reader: aliases counted once, not per use",
+        "maghand/io/safe.py",
+        "sizes[key] = 1 + sum(sizes[id(child)] for child in children)",
+        "sizes[key] = 1 + len(children)",
+        ("tests/test_io_safe.py",),
+    ),
+    Mutant(
+        "outputs: an existing file replaced without --overwrite",
+        "maghand/io/outputs.py",
+        "if path.exists() and not overwrite:",
+        "if path.exists() and overwrite:",
+        ("tests/test_outputs.py",),
+    ),
+    Mutant(
+        "model hash list: a key that leads out of the run through a link accepted",
+        "maghand/net/estimator.py",
+        "    if not path.is_relative_to(root):",
+        "    if False:",
+        ("tests/test_model_trust.py",),
+    ),
+    Mutant(
+        "metadata: negative marker frequencies accepted",
+        "maghand/net/estimator.py",
+        "if not all(_is_number(f) and 0 < f < 1e9 for f in freqs):",
+        "if not all(_is_number(f) and f < 1e9 for f in freqs):",
+        ("tests/test_model_trust.py",),
+    ),
+    Mutant(
+        "profile gains: outside the range only if below and above at once",
+        "maghand/forward/device.py",
+        "outside = np.nonzero((values[key] < low) | (values[key] > high))[0]",
+        "outside = np.nonzero((values[key] < low) & (values[key] > high))[0]",
+        ("tests/test_calibration.py",),
+    ),
+    Mutant(
+        "calibration: constant voltages not refused",
+        "maghand/classical/calibrate.py",
+        "    if changing.mean() < 0.5:",
+        "    if changing.mean() < 0.0:",
+        ("tests/test_calibration.py",),
+    ),
     # the live path's checks and counters
-    Mutant("no-signal check at or below the threshold instead of below", "maghand/live/plausibility.py",
-           "    if float(np.max(np.abs(volts))) < min_signal_v:", "    if float(np.max(np.abs(volts))) <= min_signal_v:",
-           ("tests/test_hardening.py",)),
-    Mutant("a stalled device clock warned on every frame", "maghand/io/frames.py",
-           "            if self._clock_moving:  # once per stall", "            if True:  # once per stall",
-           ("tests/test_live_protocol.py",)),
-    Mutant("fixed lag smooths across a gap", "maghand/live/lag.py",
-           'usable = all(r["valid"] for r in buffer) and all(r["gap_before"] == 0 for r in list(buffer)[1:])',
-           'usable = all(r["valid"] for r in buffer)', ("tests/test_live_lag.py",)),
-    Mutant("central differences divided by one step instead of two", "maghand/classical/posefit.py",
-           "return ((out[:p] - out[p:]) / (2 * steps[:, None])).T", "return ((out[:p] - out[p:]) / steps[:, None]).T",
-           ("tests/test_classical.py",)),
+    Mutant(
+        "no-signal check at or below the threshold instead of below",
+        "maghand/live/plausibility.py",
+        "    if float(np.max(np.abs(volts))) < min_signal_v:",
+        "    if float(np.max(np.abs(volts))) <= min_signal_v:",
+        ("tests/test_plausibility.py",),
+    ),
+    Mutant(
+        "a stalled device clock warned on every frame",
+        "maghand/io/frames.py",
+        "            if self._clock_moving:  # once per stall",
+        "            if True:  # once per stall",
+        ("tests/test_live_protocol.py",),
+    ),
+    Mutant(
+        "fixed lag smooths across a gap",
+        "maghand/live/lag.py",
+        'usable = all(r["valid"] for r in buffer) and all(r["gap_before"] == 0 for r in list(buffer)[1:])',
+        'usable = all(r["valid"] for r in buffer)',
+        ("tests/test_live_lag.py",),
+    ),
+    Mutant(
+        "central differences divided by one step instead of two",
+        "maghand/classical/posefit.py",
+        "return ((out[:p] - out[p:]) / (2 * steps[:, None])).T",
+        "return ((out[:p] - out[p:]) / steps[:, None]).T",
+        ("tests/test_classical.py",),
+    ),
 )
 
 
 def copy_tree(dest: Path) -> None:
     """The code, tests, committed runs, their results and the configuration the tests need (no data)."""
-    for name in ("maghand", "tests", "reproduce", "benchmarks", "configs", "docs", "models/paper", "models/general",
-                 "results/paper", "results/general",
-                 "pyproject.toml", "README.md"):
+    for name in (
+        "maghand",
+        "tests",
+        "reproduce",
+        "benchmarks",
+        "configs",
+        "docs",
+        "models/paper",
+        "models/general",
+        "results/paper",
+        "results/general",
+        "pyproject.toml",
+        "README.md",
+    ):
         src = ROOT / name
         if src.is_dir():
             shutil.copytree(src, dest / name, symlinks=True, ignore=shutil.ignore_patterns("__pycache__", "snr"))
@@ -226,24 +450,47 @@ def run_mutant(tree: Path, mutant: Mutant, timeout_s: float) -> tuple[str, float
     env = {**os.environ, "PYTHONPATH": str(tree), "PYTHONDONTWRITEBYTECODE": "1"}
     killer = ""
     try:
-        done = subprocess.run([sys.executable, "-m", "pytest", "-x", "-q", "-rf", "-p", "no:cacheprovider",
-                               *mutant.tests], cwd=tree, env=env, capture_output=True, text=True, timeout=timeout_s)
-        verdict = "survived" if done.returncode == 0 else ("killed" if done.returncode == 1 else
-                                                          f"error (pytest exit {done.returncode})")
-        failed = [line.removeprefix("FAILED ").split(" - ")[0] for line in done.stdout.splitlines()
-                  if line.startswith("FAILED ")]   # a parametrised id may hold spaces
+        done = subprocess.run(
+            [sys.executable, "-m", "pytest", "-x", "-q", "-rf", "-p", "no:cacheprovider", *mutant.tests],
+            cwd=tree,
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=timeout_s,
+        )
+        verdict = (
+            "survived"
+            if done.returncode == 0
+            else ("killed" if done.returncode == 1 else f"error (pytest exit {done.returncode})")
+        )
+        failed = [
+            line.removeprefix("FAILED ").split(" - ")[0]
+            for line in done.stdout.splitlines()
+            if line.startswith("FAILED ")
+        ]  # a parametrised id may hold spaces
         killer = failed[0] if failed else ""
     except subprocess.TimeoutExpired:
         verdict = "killed (timeout)"
     finally:
         target.write_text(original)
     if verdict == "killed" and killer:
-        again = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", killer], cwd=tree,
-                               env=env, capture_output=True, text=True, timeout=timeout_s)
+        again = subprocess.run(
+            [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", killer],
+            cwd=tree,
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=timeout_s,
+        )
         if again.returncode in (4, 5):  # an id pytest prints escaped (a newline in a parameter): rerun its module
-            again = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
-                                    killer.split("::")[0]], cwd=tree, env=env, capture_output=True, text=True,
-                                   timeout=timeout_s)
+            again = subprocess.run(
+                [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", killer.split("::")[0]],
+                cwd=tree,
+                env=env,
+                capture_output=True,
+                text=True,
+                timeout=timeout_s,
+            )
         if again.returncode != 0:
             verdict = "not counted (its test fails without the mutant too)"
         elif killer.split("::")[0] not in mutant.tests:
@@ -262,8 +509,13 @@ def main(argv=None) -> int:
         tree = Path(tmp)
         copy_tree(tree)
         tests = sorted({t for _, m in chosen for t in m.tests})
-        baseline = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *tests], cwd=tree,
-                                  env={**os.environ, "PYTHONPATH": str(tree)}, capture_output=True, text=True)
+        baseline = subprocess.run(
+            [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *tests],
+            cwd=tree,
+            env={**os.environ, "PYTHONPATH": str(tree)},
+            capture_output=True,
+            text=True,
+        )
         if baseline.returncode != 0:  # a mutant is only killed by a test that passes without it
             print(f"the unmutated tree fails its tests:\n{baseline.stdout[-3000:]}")
             return 1

@@ -34,7 +34,7 @@ MODULES = {
     "maghand/pose.py": ("tests/test_layout.py", "tests/test_metrics.py"),
     "maghand/layout.py": ("tests/test_layout.py",),
     "maghand/io/protocol.py": ("tests/test_live_protocol.py",),
-    "maghand/io/frames.py": ("tests/test_live_protocol.py", "tests/test_hardening.py"),
+    "maghand/io/frames.py": ("tests/test_live_protocol.py", "tests/test_frame_faults.py", "tests/test_adapter.py"),
     "maghand/io/demodulate.py": ("tests/test_live_protocol.py",),
     "maghand/classical/posefit.py": ("tests/test_classical.py",),
     "maghand/classical/calibrate.py": ("tests/test_calibration.py",),
@@ -42,8 +42,7 @@ MODULES = {
     "maghand/net/preprocess.py": ("tests/test_preprocess.py",),
 }
 #: What the copied tests read besides the package and the tests.
-ALSO_COPY = ("configs", "models/general", "models/paper", "results/paper", "results/general", "reproduce",
-             "README.md")
+ALSO_COPY = ("configs", "models/general", "models/paper", "results/paper", "results/general", "reproduce", "README.md")
 
 
 def prepare(tree: Path, modules: list[str]) -> None:
@@ -56,23 +55,27 @@ def prepare(tree: Path, modules: list[str]) -> None:
             (tree / name).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(src, tree / name)
     tests = sorted({t for m in modules for t in MODULES[m]})
-    config = "\n".join([
-        "", "[tool.mutmut]",
-        'source_paths = ["maghand"]',
-        f"only_mutate = {json.dumps(modules)}",
-        f"pytest_add_cli_args_test_selection = {json.dumps(tests)}",
-        f"also_copy = {json.dumps(list(ALSO_COPY))}",
-        'pytest_add_cli_args = ["-p", "no:cacheprovider", "-q"]',
-        "",
-    ])
+    config = "\n".join(
+        [
+            "",
+            "[tool.mutmut]",
+            'source_paths = ["maghand"]',
+            f"only_mutate = {json.dumps(modules)}",
+            f"pytest_add_cli_args_test_selection = {json.dumps(tests)}",
+            f"also_copy = {json.dumps(list(ALSO_COPY))}",
+            'pytest_add_cli_args = ["-p", "no:cacheprovider", "-q"]',
+            "",
+        ]
+    )
     with open(tree / "pyproject.toml", "a") as f:
         f.write(config)
 
 
 def results(tree: Path) -> dict[str, str]:
     """mutmut's verdict of every mutant, by name (``maghand.metrics.x_palm_error__mutmut_3``)."""
-    out = subprocess.run([sys.executable, "-m", "mutmut", "results", "--all", "true"], cwd=tree,
-                         capture_output=True, text=True)
+    out = subprocess.run(
+        [sys.executable, "-m", "mutmut", "results", "--all", "true"], cwd=tree, capture_output=True, text=True
+    )
     verdicts = {}
     for line in out.stdout.splitlines():
         match = re.match(r"\s*([\w.]+__mutmut_\d+): (.+)$", line)
@@ -83,10 +86,16 @@ def results(tree: Path) -> dict[str, str]:
 
 #: Kinds of survivor recognised from the diff alone, with the reason each is not a bug the suite should catch.
 KINDS = (
-    ("dtype", "equivalent: the dtype argument dropped or None where the values are float64 already or the "
-              "arithmetic that follows makes them so (numbers in, the same numbers out)"),
-    ("message", "message wording only: what is refused or counted is tested; the words are tested where a user "
-                "relies on them (the file, key and value named)"),
+    (
+        "dtype",
+        "equivalent: the dtype argument dropped or None where the values are float64 already or the "
+        "arithmetic that follows makes them so (numbers in, the same numbers out)",
+    ),
+    (
+        "message",
+        "message wording only: what is refused or counted is tested; the words are tested where a user "
+        "relies on them (the file, key and value named)",
+    ),
 )
 
 
@@ -95,64 +104,139 @@ KINDS = (
 HAND = (
     ("maghand.angles.x_wrap_degrees", "- 180.0, 360.0", "equivalent: (a - 180) mod 360 = (a + 180) mod 360"),
     ("maghand.pose.x_canonical_quaternions", "3:5]", "equivalent: q[..., 3:5] of a 4-vector is q[..., 3:4]"),
-    ("maghand.pose.x_canonical_quaternions", "<= 0", "equivalent: at w = 0, q and -q are the same rotation and "
-                                                     "both satisfy the contract w >= 0"),
+    (
+        "maghand.pose.x_canonical_quaternions",
+        "<= 0",
+        "equivalent: at w = 0, q and -q are the same rotation and both satisfy the contract w >= 0",
+    ),
     ("maghand.sim.symmetry.xǁSymmetryǁinverse", "Symmetry(-self.quarters, )", "equivalent: mirror defaults to False"),
     ("maghand.sim.symmetry.x_transform_pose", "dtype=float, )", "equivalent: np.array copies by default"),
     ("maghand.io.demodulate.x_demodulate_block", "shape[+1]", "equivalent: a raw block is (32, n), axis 1 is -1"),
     ("maghand.io.demodulate.x_demodulate_block", "axis=+1", "equivalent: a raw block is (32, n), axis 1 is -1"),
     ("maghand.io.demodulate.x_demodulate_block", "np.float64), )", "equivalent: rfft's default axis is -1"),
-    ("maghand.io.demodulate.x_demodulate_block", "n / 2", "equivalent: raw blocks have an even number of samples "
-                                                         "(a power of two, docs/protocol.md)"),
+    (
+        "maghand.io.demodulate.x_demodulate_block",
+        "n / 2",
+        "equivalent: raw blocks have an even number of samples (a power of two, docs/protocol.md)",
+    ),
     ("maghand.io.frames.x_raw_block_problem", "shape[+1]", "equivalent: a raw block is (32, n), axis 1 is -1"),
-    ("maghand.io.frames.x_raw_block_problem", ">= 1e-6", "equivalent in practice: an off-bin distance of exactly "
-                                                        "1e-6 bins is not reachable from integer rates and lengths"),
-    ("maghand.io.frames.xǁFrameAccountingǁ__init__", "= 1", "equivalent: overwritten by the first accepted frame "
-                                                           "before any gap is computed"),
-    ("maghand.io.frames.xǁFrameAccountingǁ__init__", "_packets_at_last_accepted = None",
-     "equivalent: set by the first accepted frame before it is read"),
+    (
+        "maghand.io.frames.x_raw_block_problem",
+        ">= 1e-6",
+        "equivalent in practice: an off-bin distance of exactly "
+        "1e-6 bins is not reachable from integer rates and lengths",
+    ),
+    (
+        "maghand.io.frames.xǁFrameAccountingǁ__init__",
+        "= 1",
+        "equivalent: overwritten by the first accepted frame before any gap is computed",
+    ),
+    (
+        "maghand.io.frames.xǁFrameAccountingǁ__init__",
+        "_packets_at_last_accepted = None",
+        "equivalent: set by the first accepted frame before it is read",
+    ),
     ("maghand.io.frames.xǁFrameAccountingǁ_check_clock", "_clock_moving = None", "equivalent: None is falsy"),
-    ("maghand.io.frames.xǁFrameAccountingǁ_check_clock", "device_step <= 0",
-     "equivalent: a zero step returns earlier, as a stall"),
-    ("maghand.io.frames.xǁFrameAccountingǁaccepted", "SEQUENCE_MODULUS", "equivalent in practice: the threshold "
-     "between a gap and a restart moves within [2^32 / 3, 2^31] frames (4 to 7 months at 120 Hz)"),
-    ("maghand.io.frames.xǁFrameAccountingǁarrived", "SEQUENCE_MODULUS", "equivalent in practice: the threshold "
-     "between a gap and a restart moves within [2^32 / 3, 2^31] frames (4 to 7 months at 120 Hz)"),
-    ("maghand.io.protocol.xǁCobsFrameDecoderǁ_decode", ">= MAX_PACKET", "equivalent: the longest valid encoding "
-     "is a byte below the limit (tested), so no valid packet has exactly its length"),
-    ("maghand.io.protocol.xǁCobsFrameDecoderǁ_decode", "/ 254 + 2", "equivalent: an integer length compared with "
-     "the limit plus a fraction below 1 gives the same answer"),
-    ("maghand.io.protocol.xǁCobsFrameDecoderǁ_decode", "HEADER.size - CRC.size", "equivalent: a body between the "
-     "two lengths fails the CRC check that follows and is counted the same"),
-    ("maghand.classical.calibrate.x_fit_slopes", "(n + 2)", "equivalent within resolution: n +- 2 degrees of "
-     "freedom change the standard error by < 1 % at the 300+ frames a calibration needs"),
+    (
+        "maghand.io.frames.xǁFrameAccountingǁ_check_clock",
+        "device_step <= 0",
+        "equivalent: a zero step returns earlier, as a stall",
+    ),
+    (
+        "maghand.io.frames.xǁFrameAccountingǁaccepted",
+        "SEQUENCE_MODULUS",
+        "equivalent in practice: the threshold "
+        "between a gap and a restart moves within [2^32 / 3, 2^31] frames (4 to 7 months at 120 Hz)",
+    ),
+    (
+        "maghand.io.frames.xǁFrameAccountingǁarrived",
+        "SEQUENCE_MODULUS",
+        "equivalent in practice: the threshold "
+        "between a gap and a restart moves within [2^32 / 3, 2^31] frames (4 to 7 months at 120 Hz)",
+    ),
+    (
+        "maghand.io.protocol.xǁCobsFrameDecoderǁ_decode",
+        ">= MAX_PACKET",
+        "equivalent: the longest valid encoding "
+        "is a byte below the limit (tested), so no valid packet has exactly its length",
+    ),
+    (
+        "maghand.io.protocol.xǁCobsFrameDecoderǁ_decode",
+        "/ 254 + 2",
+        "equivalent: an integer length compared with the limit plus a fraction below 1 gives the same answer",
+    ),
+    (
+        "maghand.io.protocol.xǁCobsFrameDecoderǁ_decode",
+        "HEADER.size - CRC.size",
+        "equivalent: a body between the two lengths fails the CRC check that follows and is counted the same",
+    ),
+    (
+        "maghand.classical.calibrate.x_fit_slopes",
+        "(n + 2)",
+        "equivalent within resolution: n +- 2 degrees of "
+        "freedom change the standard error by < 1 % at the 300+ frames a calibration needs",
+    ),
     ("maghand.classical.calibrate.x_fit_slopes", "(n - 3)", "equivalent within resolution (as n + 2)"),
-    ("maghand.classical.calibrate.x_factor_gains", "slope >= 0", "equivalent: a slope is 1 / a finite reverse "
-     "slope, never exactly 0"),
+    (
+        "maghand.classical.calibrate.x_factor_gains",
+        "slope >= 0",
+        "equivalent: a slope is 1 / a finite reverse slope, never exactly 0",
+    ),
     ("maghand.classical.calibrate.x_factor_gains", "if usable.all()", "message only: whether a warning is logged"),
-    ("maghand.classical.calibrate.x_factor_gains", "slope_se, 2.0", "equivalent: the placeholder is masked by the "
-     "outer np.where"),
-    ("maghand.classical.calibrate.x_factor_gains", "design[-1, m:] = 2.0", "equivalent: 2 sum(log a) = 0 is the "
-     "same gauge"),
+    (
+        "maghand.classical.calibrate.x_factor_gains",
+        "slope_se, 2.0",
+        "equivalent: the placeholder is masked by the outer np.where",
+    ),
+    (
+        "maghand.classical.calibrate.x_factor_gains",
+        "design[-1, m:] = 2.0",
+        "equivalent: 2 sum(log a) = 0 is the same gauge",
+    ),
     ("maghand.classical.calibrate.x_factor_gains", "1001.0", "equivalent: only the gauge row's stiffness"),
     ("maghand.classical.calibrate.x_factor_gains", "sqrt_w[:, 0], )", "equivalent: rcond=None is numpy's default"),
-    ("maghand.classical.calibrate.x_factor_gains", "np.clip(np.diag(covariance), None, None)",
-     "equivalent: the diagonal of a pseudo-inverse Gram matrix is never negative"),
-    ("maghand.classical.calibrate.x_factor_gains", "> 1", "equivalent in practice: a channel that passed the "
-     "spread check has a weight (s / se)^2 of 10^4 or more"),
-    ("maghand.classical.calibrate.x_calibrate", "spread <= MIN", "equivalent in practice: a spread exactly 5 noise "
-     "sigmas is not reachable from simulated or recorded voltages"),
-    ("maghand.classical.calibrate.x_calibrate", "weak.mean() >= 0.5", "boundary at exactly half the 224 channels "
-     "weak: not tested (112 weak channels of a real motion is chance)"),
-    ("maghand.classical.calibrate.x_calibrate", "np.where(None, 1.0, slope)", "equivalent: weak channels also get "
-     "an infinite standard error, so their slope carries no weight"),
+    (
+        "maghand.classical.calibrate.x_factor_gains",
+        "np.clip(np.diag(covariance), None, None)",
+        "equivalent: the diagonal of a pseudo-inverse Gram matrix is never negative",
+    ),
+    (
+        "maghand.classical.calibrate.x_factor_gains",
+        "> 1",
+        "equivalent in practice: a channel that passed the spread check has a weight (s / se)^2 of 10^4 or more",
+    ),
+    (
+        "maghand.classical.calibrate.x_calibrate",
+        "spread <= MIN",
+        "equivalent in practice: a spread exactly 5 noise sigmas is not reachable from simulated or recorded voltages",
+    ),
+    (
+        "maghand.classical.calibrate.x_calibrate",
+        "weak.mean() >= 0.5",
+        "boundary at exactly half the 224 channels weak: not tested (112 weak channels of a real motion is chance)",
+    ),
+    (
+        "maghand.classical.calibrate.x_calibrate",
+        "np.where(None, 1.0, slope)",
+        "equivalent: weak channels also get an infinite standard error, so their slope carries no weight",
+    ),
     ("maghand.classical.calibrate.x_calibrate", "np.where(weak, 2.0, slope)", "equivalent: as above, no weight"),
-    ("maghand.classical.calibrate.x_check_signal", ">= noise_v", "equivalent in practice: a channel's spread "
-     "exactly the noise sigma"),
-    ("maghand.classical.calibrate.x_check_signal", "<= 0.5", "boundary at exactly 112 of 224 channels changing: "
-     "not tested"),
-    ("maghand.classical.calibrate.x_calibrate", "[int(None) for j", "not exercised: no test recording leaves a whole "
-     "coil unexcited (markers left unexcited by the paper motion are tested)"),
+    (
+        "maghand.classical.calibrate.x_check_signal",
+        ">= noise_v",
+        "equivalent in practice: a channel's spread exactly the noise sigma",
+    ),
+    (
+        "maghand.classical.calibrate.x_check_signal",
+        "<= 0.5",
+        "boundary at exactly 112 of 224 channels changing: not tested",
+    ),
+    (
+        "maghand.classical.calibrate.x_calibrate",
+        "[int(None) for j",
+        "not exercised: no test recording leaves a whole "
+        "coil unexcited (markers left unexcited by the paper motion are tested)",
+    ),
 )
 
 
@@ -165,8 +249,9 @@ def hand_reason(name: str, new: str) -> str | None:
 
 def diff_of(tree: Path, name: str) -> tuple[str, str]:
     """The removed and the added line of a mutant (the first of each)."""
-    out = subprocess.run([sys.executable, "-m", "mutmut", "show", name], cwd=tree, capture_output=True,
-                         text=True).stdout.splitlines()
+    out = subprocess.run(
+        [sys.executable, "-m", "mutmut", "show", name], cwd=tree, capture_output=True, text=True
+    ).stdout.splitlines()
     old = next((line[1:].strip() for line in out if line.startswith("-") and not line.startswith("---")), "")
     new = next((line[1:].strip() for line in out if line.startswith("+") and not line.startswith("+++")), "")
     return old, new
@@ -184,8 +269,9 @@ def kind_of(old: str, new: str) -> str | None:
         return "message"
     if re.match(r"(raise \w+\(|warn\(|log\.\w+\()", new) and ("None" in new or new.endswith(", )")):
         return "message"
-    if re.match(r"warn\(", old) and re.sub(r",\s*(source|self\.source|None)?\s*\)$", ")", old) == \
-            re.sub(r",\s*(source|self\.source|None)?\s*\)$", ")", new):
+    if re.match(r"warn\(", old) and re.sub(r",\s*(source|self\.source|None)?\s*\)$", ")", old) == re.sub(
+        r",\s*(source|self\.source|None)?\s*\)$", ")", new
+    ):
         return "message"
     return None
 
@@ -208,8 +294,11 @@ def write_triage(path: Path, tree: Path, survivors: list[str]) -> None:
         entry = f"- `{name}`: `{old}` → `{new}`" + (f" — {why}" if why else "")
         groups[kind or ("hand" if why else "open")].append(entry)
     lines = []
-    for kind, reason in (*KINDS, ("hand", "triaged by hand, each with its reason"),
-                         ("open", "not triaged yet: a missing test or a reason to add to HAND")):
+    for kind, reason in (
+        *KINDS,
+        ("hand", "triaged by hand, each with its reason"),
+        ("open", "not triaged yet: a missing test or a reason to add to HAND"),
+    ):
         if groups.get(kind):
             lines += [f"### {kind} ({len(groups[kind])}): {reason}", "", *groups[kind], ""]
     path.write_text("\n".join(lines))
@@ -220,11 +309,14 @@ def main(argv=None) -> int:
     parser.add_argument("--modules", nargs="+", default=list(MODULES), choices=list(MODULES))
     parser.add_argument("--survivors", action="store_true", help="print each surviving mutant's diff")
     parser.add_argument("--keep", type=Path, default=None, help="keep the working copy here (must not exist)")
-    parser.add_argument("--triage", type=Path, default=None,
-                        help="write the survivors, sorted into kinds, to this Markdown file")
+    parser.add_argument(
+        "--triage", type=Path, default=None, help="write the survivors, sorted into kinds, to this Markdown file"
+    )
     args = parser.parse_args(argv)
-    if shutil.which("mutmut") is None and subprocess.run([sys.executable, "-m", "mutmut", "--help"],
-                                                         capture_output=True).returncode != 0:
+    if (
+        shutil.which("mutmut") is None
+        and subprocess.run([sys.executable, "-m", "mutmut", "--help"], capture_output=True).returncode != 0
+    ):
         print("mutmut is not installed: pip install mutmut", file=sys.stderr)
         return 2
     tmp = tempfile.mkdtemp(prefix="maghand-mutmut-") if args.keep is None else str(args.keep)
@@ -257,8 +349,9 @@ def main(argv=None) -> int:
         for name in survivors:
             print(f"  {name}")
             if args.survivors:
-                diff = subprocess.run([sys.executable, "-m", "mutmut", "show", name], cwd=tree, capture_output=True,
-                                      text=True)
+                diff = subprocess.run(
+                    [sys.executable, "-m", "mutmut", "show", name], cwd=tree, capture_output=True, text=True
+                )
                 print("    " + "\n    ".join(diff.stdout.strip().splitlines()[-12:]))
         return 0
     finally:

@@ -33,14 +33,21 @@ def main(argv=None) -> int:
     for run in range(1, args.runs + 1):
         started = time.monotonic()
         with busy_processes(args.busy):
-            done = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *args.pytest_args],
-                                  cwd=ROOT, capture_output=True, text=True)
+            done = subprocess.run(
+                [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *args.pytest_args],
+                cwd=ROOT,
+                capture_output=True,
+                text=True,
+            )
         lines = [line for line in done.stdout.strip().splitlines() if line.strip()]
         summary = lines[-1] if lines else done.stderr.strip()[-200:]
         failures = [line for line in lines if line.startswith("FAILED")]
         failed += done.returncode != 0
-        print(f"run {run}: exit {done.returncode} in {(time.monotonic() - started) / 60:.1f} min with {args.busy} busy "
-              f"processes: {summary}", flush=True)
+        print(
+            f"run {run}: exit {done.returncode} in {(time.monotonic() - started) / 60:.1f} min with {args.busy} busy "
+            f"processes: {summary}",
+            flush=True,
+        )
         for line in failures:
             print(f"    {line}")
     print(f"{args.runs - failed} of {args.runs} runs passed")

@@ -47,29 +47,49 @@ MAX_BASES = 8
 #: The range of every numeric configuration value, by "section.key" (a list's elements each): (low, high,
 #: low_inclusive). A value outside, NaN included, is a ConfigError naming the key.
 RANGES = {
-    "data.train_frames": (1, 10**8, True), "data.eval_frames": (1, 10**8, True),
-    "data.train_seed": (0, 2**32 - 1, True), "data.eval_seed": (0, 2**32 - 1, True),
-    "simulator.snr_db": (-20.0, 120.0, True), "simulator.noise_v": (0.0, 1.0, False),
+    "data.train_frames": (1, 10**8, True),
+    "data.eval_frames": (1, 10**8, True),
+    "data.train_seed": (0, 2**32 - 1, True),
+    "data.eval_seed": (0, 2**32 - 1, True),
+    "simulator.snr_db": (-20.0, 120.0, True),
+    "simulator.noise_v": (0.0, 1.0, False),
     "preprocess.history": (0, 100, True),
-    "model.conv_filters": (1, 8192, True), "model.kernel_size": (1, 6, True), "model.dense_units": (1, 65536, True),
-    "model.marker_filters": (1, 8192, True), "model.marker_units": (1, 65536, True),
-    "model.head_units": (1, 65536, True), "model.n_markers": (1, 64, True),
-    "training.learning_rate": (0.0, 1.0, False), "training.epochs": (1, 100_000, True),
-    "training.batch_size": (1, 1 << 20, True), "training.test_fraction": (0.0, 0.9, False),
-    "training.seed": (0, 2**32 - 1, True), "training.warmup_batches": (0, 10**7, True),
+    "model.conv_filters": (1, 8192, True),
+    "model.kernel_size": (1, 6, True),
+    "model.dense_units": (1, 65536, True),
+    "model.marker_filters": (1, 8192, True),
+    "model.marker_units": (1, 65536, True),
+    "model.head_units": (1, 65536, True),
+    "model.n_markers": (1, 64, True),
+    "training.learning_rate": (0.0, 1.0, False),
+    "training.epochs": (1, 100_000, True),
+    "training.batch_size": (1, 1 << 20, True),
+    "training.test_fraction": (0.0, 0.9, False),
+    "training.seed": (0, 2**32 - 1, True),
+    "training.warmup_batches": (0, 10**7, True),
     "training.final_learning_rate_fraction": (0.0, 1.0, True),
-    "training.recorded_fraction": (0.0, 1.0, True), "training.label_max_residual": (0.0, 1e6, False),
+    "training.recorded_fraction": (0.0, 1.0, True),
+    "training.label_max_residual": (0.0, 1e6, False),
     "training.label_residual_quantile": (0.0, 1.0, False),
-    "variation.left_fraction": (0.0, 1.0, True), "variation.hand_scale": (0.5, 2.0, True),
-    "variation.mount_offset_m": (0.0, 0.02, True), "variation.mount_tilt_deg": (0.0, 45.0, True),
-    "variation.coil_gain": (0.0, 0.5, True), "variation.marker_gain": (0.0, 0.5, True),
-    "variation.snr_db": (-20.0, 120.0, True), "variation.background_sigmas": (0.0, 100.0, True),
-    "variation.drift_sigmas": (0.0, 100.0, True), "variation.excitation_jitter": (0.0, 0.5, True),
-    "variation.crosstalk": (0.0, 0.5, True), "variation.rate_hz": (1.0, 10_000.0, True),
+    "variation.left_fraction": (0.0, 1.0, True),
+    "variation.hand_scale": (0.5, 2.0, True),
+    "variation.mount_offset_m": (0.0, 0.02, True),
+    "variation.mount_tilt_deg": (0.0, 45.0, True),
+    "variation.coil_gain": (0.0, 0.5, True),
+    "variation.marker_gain": (0.0, 0.5, True),
+    "variation.snr_db": (-20.0, 120.0, True),
+    "variation.background_sigmas": (0.0, 100.0, True),
+    "variation.drift_sigmas": (0.0, 100.0, True),
+    "variation.excitation_jitter": (0.0, 0.5, True),
+    "variation.crosstalk": (0.0, 0.5, True),
+    "variation.rate_hz": (1.0, 10_000.0, True),
     "variation.object_fraction": (0.0, 1.0, True),
-    "stream.clips_per_batch": (1, 4096, True), "stream.windows_per_clip": (1, 1 << 16, True),
-    "stream.batches_per_epoch": (1, 10**7, True), "stream.validation_clips": (1, 1 << 16, True),
-    "stream.parallel_calls": (1, 256, True), "stream.prefetch": (0, 1024, True),
+    "stream.clips_per_batch": (1, 4096, True),
+    "stream.windows_per_clip": (1, 1 << 16, True),
+    "stream.batches_per_epoch": (1, 10**7, True),
+    "stream.validation_clips": (1, 1 << 16, True),
+    "stream.parallel_calls": (1, 256, True),
+    "stream.prefetch": (0, 1024, True),
 }
 #: Keys whose value is a [low, high] interval (low <= high).
 INTERVALS = ("variation.hand_scale", "variation.snr_db", "variation.rate_hz")
@@ -165,8 +185,15 @@ def check_ranges(config: dict, source: Path | str) -> None:
 
 
 def _type_name(value) -> str:
-    return {bool: "a boolean", int: "an integer", float: "a number", str: "a string", list: "a list",
-            dict: "a mapping", type(None): "null"}.get(type(value), type(value).__name__)
+    return {
+        bool: "a boolean",
+        int: "an integer",
+        float: "a number",
+        str: "a string",
+        list: "a list",
+        dict: "a mapping",
+        type(None): "null",
+    }.get(type(value), type(value).__name__)
 
 
 def _matches(value, reference) -> bool:
@@ -180,8 +207,9 @@ def _matches(value, reference) -> bool:
         if not isinstance(value, list):
             return False
         kinds = [r for r in reference if r is not None]
-        return all(v is None and None in reference or any(_matches(v, r) for r in kinds) for v in value) \
-            if kinds else True
+        return (
+            all(v is None and None in reference or any(_matches(v, r) for r in kinds) for v in value) if kinds else True
+        )
     if reference is None:
         return True
     return isinstance(value, type(reference))
@@ -229,5 +257,9 @@ def command_parser(doc: str, prog: str | None = None):
     import argparse
 
     parts = doc.split("\n\n")
-    return argparse.ArgumentParser(prog=prog, description=parts[0], epilog="examples:\n" + "\n\n".join(parts[1:]),
-                                   formatter_class=argparse.RawDescriptionHelpFormatter)
+    return argparse.ArgumentParser(
+        prog=prog,
+        description=parts[0],
+        epilog="examples:\n" + "\n\n".join(parts[1:]),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )

@@ -49,9 +49,7 @@ class CoilArray:
             raise ValueError(f"coil pitch {self.pitch} m is too small for coils of radius {self.radius} m")
         rows, cols = COIL_CELLS[:, 0], COIL_CELLS[:, 1]
         half = (GRID_SIZE - 1) / 2
-        centers = np.stack(
-            [(cols - half) * self.pitch, (rows - half) * self.pitch, np.zeros(N_COILS)], axis=1
-        )
+        centers = np.stack([(cols - half) * self.pitch, (rows - half) * self.pitch, np.zeros(N_COILS)], axis=1)
         object.__setattr__(self, "centers", centers)
 
     @property

@@ -52,8 +52,7 @@ def import_tensorflow_quietly() -> None:
         os.close(saved)
 
 
-def configure(verbose: bool = False, quiet: bool = False, prefix: str | None = None,
-              tensorflow: bool = False) -> None:
+def configure(verbose: bool = False, quiet: bool = False, prefix: str | None = None, tensorflow: bool = False) -> None:
     """Send maghand's log records to stderr: INFO by default, DEBUG with ``verbose``, WARNING only with ``quiet``.
 
     ``verbose`` also lets TensorFlow's own start-up lines through; a command
@@ -88,5 +87,11 @@ def cpu_model() -> str:
     """This machine's CPU model name (Linux /proc/cpuinfo), for the headers of benchmarks and timed results."""
     from pathlib import Path
 
-    return next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                 if line.startswith("model name")), "unknown CPU")
+    return next(
+        (
+            line.split(":", 1)[1].strip()
+            for line in Path("/proc/cpuinfo").read_text().splitlines()
+            if line.startswith("model name")
+        ),
+        "unknown CPU",
+    )

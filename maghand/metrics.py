@@ -33,7 +33,8 @@ def quaternion_distance_signless(estimate: np.ndarray, truth: np.ndarray) -> np.
 def palm_rotation_error_deg(estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
     """Geodesic angle of the rotation between estimate and truth (N,), degrees."""
     relative = Rotation.from_quat(estimate[:, PALM_QUATERNION_SLICE]).inv() * Rotation.from_quat(
-        truth[:, PALM_QUATERNION_SLICE])
+        truth[:, PALM_QUATERNION_SLICE]
+    )
     return np.degrees(relative.magnitude())
 
 
@@ -63,7 +64,8 @@ def summary_report(errors: dict[str, np.ndarray], full_history: np.ndarray) -> d
     report: dict[str, dict] = {name: summarize(values) for name, values in errors.items()}
     fingers = errors["finger_angle_deg"]
     report["finger_angle_deg_per_finger"] = {
-        finger: summarize(fingers[:, 5 * i:5 * i + 5]) for i, finger in enumerate(FINGERS)}
+        finger: summarize(fingers[:, 5 * i : 5 * i + 5]) for i, finger in enumerate(FINGERS)
+    }
     report["finger_angle_deg_per_dof"] = {name: summarize(fingers[:, k]) for k, name in enumerate(FINGER_NAMES)}
     report["full_history"] = {name: summarize(values[full_history]) for name, values in errors.items()}
     return report

@@ -33,13 +33,36 @@ def draw_skeleton_3d(ax, kin: dict, frame: int, color="tab:blue", label=None, ma
     palm = kin["palm"][frame] * 1e3
     for f in range(len(FINGERS)):
         chain = np.vstack([palm, joints[f]])
-        ax.plot(chain[:, 0], chain[:, 1], chain[:, 2], "-o", color=color, ms=2, lw=1.5, alpha=alpha,
-                label=label if f == 0 else None)
+        ax.plot(
+            chain[:, 0],
+            chain[:, 1],
+            chain[:, 2],
+            "-o",
+            color=color,
+            ms=2,
+            lw=1.5,
+            alpha=alpha,
+            label=label if f == 0 else None,
+        )
     if markers:
         pos = kin["marker_positions"][frame] * 1e3
         axes = kin["marker_axes"][frame]
         ax.scatter(pos[:, 0], pos[:, 1], pos[:, 2], color="tab:red", s=18, depthshade=False)
         ax.quiver(pos[:, 0], pos[:, 1], pos[:, 2], axes[:, 0], axes[:, 1], axes[:, 2], length=15, color="tab:red")
+
+
+def _array_view(ax, title: str) -> None:
+    """The 3D axes of the hand over the array: mm, the working volume, the same view in every figure."""
+    ax.set(
+        xlabel="x (mm)",
+        ylabel="y (mm)",
+        zlabel="z (mm)",
+        xlim=(-130, 130),
+        ylim=(-130, 130),
+        zlim=(0, 200),
+        title=title,
+    )
+    ax.view_init(elev=25, azim=-60)
 
 
 def draw_coil_array_3d(ax, layout: CoilArray):
@@ -58,9 +81,7 @@ def plot_hand_over_array(layout: CoilArray, kin: dict, frames, path: Path, title
         ax = fig.add_subplot(1, len(frames), k + 1, projection="3d")
         draw_coil_array_3d(ax, layout)
         draw_skeleton_3d(ax, kin, frame)
-        ax.set(xlabel="x (mm)", ylabel="y (mm)", zlabel="z (mm)", xlim=(-130, 130), ylim=(-130, 130), zlim=(0, 200),
-               title=f"frame {frame}")
-        ax.view_init(elev=25, azim=-60)
+        _array_view(ax, f"frame {frame}")
     fig.suptitle(title)
     return _save(fig, path)
 
@@ -81,8 +102,6 @@ def plot_marker_heatmaps(voltages: np.ndarray, path: Path, title: str) -> Path:
         fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04).ax.tick_params(labelsize=6)
     fig.suptitle(title + "  (mV; x right, y up)", fontsize=10)
     return _save(fig, path)
-
-
 
 
 def plot_loss_history(history, path: Path) -> Path:
@@ -132,8 +151,12 @@ def plot_error_figure(frames: np.ndarray, errors: dict, path: Path, full_history
         per_frame = values.mean(axis=1) if values.ndim == 2 else values
         axes[row, 1].plot(frames, per_frame, lw=0.8)
         axes[row, 1].axvspan(0, full_history_from - 0.5, color="tab:red", alpha=0.15, label="history incomplete")
-        axes[row, 1].set(title=f"{title} against frame index", xlabel="frame",
-                         ylabel=unit + (" (mean of 25)" if values.ndim == 2 else ""), yscale="log")
+        axes[row, 1].set(
+            title=f"{title} against frame index",
+            xlabel="frame",
+            ylabel=unit + (" (mean of 25)" if values.ndim == 2 else ""),
+            yscale="log",
+        )
         axes[row, 1].legend(fontsize=8)
         for ax in axes[row]:
             ax.grid(alpha=0.3)
@@ -142,8 +165,7 @@ def plot_error_figure(frames: np.ndarray, errors: dict, path: Path, full_history
     return _save(fig, path)
 
 
-def plot_estimated_skeletons(layout: CoilArray, kin_true: dict, kin_est: dict, frames, path: Path,
-                             labels=None) -> Path:
+def plot_estimated_skeletons(layout: CoilArray, kin_true: dict, kin_est: dict, frames, path: Path, labels=None) -> Path:
     """Estimated (orange) and true (blue) hand skeletons over the coil array for a few frames.
 
     ``frames`` index the kinematics arrays; ``labels`` (default: the same) title each panel.
@@ -156,9 +178,7 @@ def plot_estimated_skeletons(layout: CoilArray, kin_true: dict, kin_est: dict, f
         draw_coil_array_3d(ax, layout)
         draw_skeleton_3d(ax, kin_true, frame, color="tab:blue", label="truth", markers=False)
         draw_skeleton_3d(ax, kin_est, frame, color="tab:orange", label="estimate", markers=False, alpha=0.9)
-        ax.set(xlabel="x (mm)", ylabel="y (mm)", zlabel="z (mm)", xlim=(-130, 130), ylim=(-130, 130), zlim=(0, 200),
-               title=f"frame {labels[k]}")
-        ax.view_init(elev=25, azim=-60)
+        _array_view(ax, f"frame {labels[k]}")
         ax.legend(fontsize=8)
     fig.suptitle("Estimated and true hand skeletons (evaluation session)")
     return _save(fig, path)
@@ -169,8 +189,9 @@ def plot_comparison_cdfs(curves: dict, path: Path, measures=HEADLINE) -> Path:
     median CRLB marked."""
     sessions = list(curves)
     scale = {key: MEASURES[key].scale for key in measures}
-    fig, axes = plt.subplots(len(sessions), len(measures), figsize=(5 * len(measures), 4 * len(sessions)),
-                             squeeze=False)
+    fig, axes = plt.subplots(
+        len(sessions), len(measures), figsize=(5 * len(measures), 4 * len(sessions)), squeeze=False
+    )
     for r, session in enumerate(sessions):
         for c, key in enumerate(measures):
             label = MEASURES[key].label
@@ -196,8 +217,13 @@ def plot_learning_curve(history, path: Path) -> Path:
     seen = np.asarray(history["windows_seen"], dtype=float)
     for key in HEADLINE:
         ax.plot(seen, np.asarray(history[key]) * MEASURES[key].scale, label=MEASURES[key].label)
-    ax.set(xscale="log", yscale="log", xlabel="simulated windows seen", ylabel="validation median",
-           title="generalist: validation error during training")
+    ax.set(
+        xscale="log",
+        yscale="log",
+        xlabel="simulated windows seen",
+        ylabel="validation median",
+        title="generalist: validation error during training",
+    )
     ax.grid(alpha=0.3, which="both")
     ax.legend()
     fig.tight_layout()
@@ -210,20 +236,35 @@ def plot_bound_map(x: np.ndarray, z: np.ndarray, bound_m: np.ndarray, path: Path
     from matplotlib.colors import LogNorm
 
     data = np.ma.masked_invalid(bound_m * 1e3)
-    im = ax.pcolormesh(x * 1e3, z * 1e3, data, norm=LogNorm(vmin=max(data.min(), 1e-3), vmax=min(data.max(), 1e3)),
-                       shading="auto", cmap="viridis")
+    im = ax.pcolormesh(
+        x * 1e3,
+        z * 1e3,
+        data,
+        norm=LogNorm(vmin=max(data.min(), 1e-3), vmax=min(data.max(), 1e3)),
+        shading="auto",
+        cmap="viridis",
+    )
     levels = [0.1, 0.3, 1, 3, 10]
     cs = ax.contour(x * 1e3, z * 1e3, data.filled(np.nan), levels=levels, colors="w", linewidths=0.8)
     ax.clabel(cs, fmt="%g mm", fontsize=7)
     fig.colorbar(im, ax=ax, label="position bound (mm)")
-    ax.set(xlabel="x (mm), y = 0", ylabel="height z (mm)",
-           title="CRLB of one marker's position (axis +z, median-frequency marker, 40 dB reference SNR)")
+    ax.set(
+        xlabel="x (mm), y = 0",
+        ylabel="height z (mm)",
+        title="CRLB of one marker's position (axis +z, median-frequency marker, 40 dB reference SNR)",
+    )
     return _save(fig, path)
 
 
-SNR_STYLES = {"cnn": ("tab:blue", "o-"), "cnn_400_epochs": ("tab:blue", "s"), "two_step": ("tab:orange", "o-"),
-              "direct_fit": ("tab:green", "o-"), "bound_frame": ("k", "--"), "bound_window": ("k", "-"),
-              "bound_window_static": ("0.5", ":")}
+SNR_STYLES = {
+    "cnn": ("tab:blue", "o-"),
+    "cnn_400_epochs": ("tab:blue", "s"),
+    "two_step": ("tab:orange", "o-"),
+    "direct_fit": ("tab:green", "o-"),
+    "bound_frame": ("k", "--"),
+    "bound_window": ("k", "-"),
+    "bound_window_static": ("0.5", ":"),
+}
 
 
 def plot_error_against_snr(report: dict, paper_medians: dict, measures, path: Path) -> Path:
@@ -233,8 +274,11 @@ def plot_error_against_snr(report: dict, paper_medians: dict, measures, path: Pa
     for ax, measure in zip(axes, measures):
         label, k = MEASURES[measure].label, MEASURES[measure].scale
         for name, (color, style) in SNR_STYLES.items():
-            pts = [(lv["snr_db"], lv["estimators"][name][measure]["median"] * k) for lv in report["levels"]
-                   if name in lv["estimators"]]
+            pts = [
+                (lv["snr_db"], lv["estimators"][name][measure]["median"] * k)
+                for lv in report["levels"]
+                if name in lv["estimators"]
+            ]
             if pts:
                 ax.plot(*zip(*pts), style, color=color, label=name.replace("_", " "), ms=4)
         ax.axhline(paper_medians[measure] * k, color="tab:red", lw=1, label="paper's median")
@@ -273,12 +317,18 @@ def plot_distortion_errors(report: dict, path: Path) -> Path:
         rows_ = [c for c in report["conditions"] if c["group"] == group]
         x = [c["value"] for c in rows_]
         for k, name in enumerate(names):
-            ax.plot(x, [c["estimators"][name]["palm_position_m"] * 1e3 for c in rows_], "o-", color=colors[k % 10],
-                    label=name, ms=4)
+            ax.plot(
+                x,
+                [c["estimators"][name]["palm_position_m"] * 1e3 for c in rows_],
+                "o-",
+                color=colors[k % 10],
+                label=name,
+                ms=4,
+            )
             ax.axhline(clean["estimators"][name]["palm_position_m"] * 1e3, color=colors[k % 10], lw=0.8, ls=":")
         ax.set(title=group, xlabel=rows_[0]["unit"], ylabel="median palm error (mm)", yscale="log")
         ax.grid(alpha=0.3, which="both")
-    for ax in axes.ravel()[len(groups):]:
+    for ax in axes.ravel()[len(groups) :]:
         ax.axis("off")
     axes[0, 0].legend(fontsize=6)
     fig.suptitle("paper motion with objects: median palm error (dotted: the same motion without the object)")
@@ -293,8 +343,10 @@ def plot_optical_losses(report: dict, path: Path) -> Path:
     names = list(conds[0]["estimators"])
     y = np.arange(len(conds))
     fig, ax = plt.subplots(figsize=(9, 0.32 * len(conds) + 1.5))
-    series = {"Leap Motion (a fingertip hidden)": [c["optical"]["leap_lost_fraction"] for c in conds],
-              "OptiTrack (rigid body hidden)": [c["optical"]["optitrack_lost_fraction"] for c in conds]}
+    series = {
+        "Leap Motion (a fingertip hidden)": [c["optical"]["leap_lost_fraction"] for c in conds],
+        "OptiTrack (rigid body hidden)": [c["optical"]["optitrack_lost_fraction"] for c in conds],
+    }
     series.update({f"{n}: palm error > 5 mm": [c["estimators"][n]["failed_fraction"] for c in conds] for n in names})
     height = 0.8 / len(series)
     for k, (label, values) in enumerate(series.items()):
@@ -313,8 +365,14 @@ def plot_roc(curves: dict, threshold: float, path: Path) -> Path:
     for label, (fpr, tpr) in curves.items():
         ax.plot(fpr, tpr, label=label, lw=1.2, ls="-" if label.endswith("shifted") else "--")
     ax.axvline(0.02, color="gray", lw=0.8, ls=":", label="2 % false alarms")
-    ax.set(xscale="log", xlim=(1e-4, 1), ylim=(0, 1), xlabel="false alarms (clean sessions)",
-           ylabel="detection", title=f"field-consistency score (threshold {threshold})")
+    ax.set(
+        xscale="log",
+        xlim=(1e-4, 1),
+        ylim=(0, 1),
+        xlabel="false alarms (clean sessions)",
+        ylabel="detection",
+        title=f"field-consistency score (threshold {threshold})",
+    )
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=6)
     fig.tight_layout()

@@ -41,7 +41,7 @@ class Measure:
 
     @property
     def label(self) -> str:
-        """"palm position (mm)": the name with the unit a table shows it in."""
+        """ "palm position (mm)": the name with the unit a table shows it in."""
         return f"{self.name} ({self.unit})"
 
     def show(self, value: float, digits: int = 3) -> str:
@@ -86,8 +86,12 @@ def medians(errors: Mapping[str, np.ndarray], names: Sequence[str] = HEADLINE) -
     return {name: float(np.median(errors[name])) for name in names}
 
 
-def cells(stats: Mapping[str, Mapping[str, float]], names: Sequence[str] = HEADLINE, statistic: str = "median",
-          separator: str = " / ") -> str:
+def cells(
+    stats: Mapping[str, Mapping[str, float]],
+    names: Sequence[str] = HEADLINE,
+    statistic: str = "median",
+    separator: str = " / ",
+) -> str:
     """One table cell: a statistic of several metrics, each shown in its table unit ("1.44 / 2.01 / 3.26")."""
     return separator.join(MEASURES[name].show(stats[name][statistic]) for name in names)
 
@@ -109,12 +113,22 @@ def write_report(out_dir: Path, report: dict, readme: str) -> None:
 
 # The README's result tables -------------------------------------------------------------------------------------
 
+
 def paper_table(metrics: dict) -> list[str]:
     """Our medians on the paper's evaluation session beside the paper's (results/paper/metrics.json)."""
     ratio = {k: metrics[k]["median"] / PAPER_MEDIANS[k] for k in PAPER_MEASURES}
-    return table(["measure", "ours: median", "paper: median", "ours / paper"],
-                 [[MEASURES[k].label, MEASURES[k].show(metrics[k]["median"]), MEASURES[k].show(PAPER_MEDIANS[k]),
-                   f"{ratio[k]:.1f}×"] for k in PAPER_MEASURES])
+    return table(
+        ["measure", "ours: median", "paper: median", "ours / paper"],
+        [
+            [
+                MEASURES[k].label,
+                MEASURES[k].show(metrics[k]["median"]),
+                MEASURES[k].show(PAPER_MEDIANS[k]),
+                f"{ratio[k]:.1f}×",
+            ]
+            for k in PAPER_MEASURES
+        ],
+    )
 
 
 #: The estimators of the README's suite table (names of results/compare/metrics.json), in its column order.
@@ -135,8 +149,10 @@ def suite_table(compare: dict) -> list[str]:
 
 
 #: README blocks: name -> (the metrics file it is generated from, relative to the repository, the writer).
-GENERATORS = {"paper": ("results/paper/metrics.json", paper_table),
-              "suite": ("results/compare/metrics.json", suite_table)}
+GENERATORS = {
+    "paper": ("results/paper/metrics.json", paper_table),
+    "suite": ("results/compare/metrics.json", suite_table),
+}
 _BLOCK = re.compile(r"(<!-- generated: (?P<name>[\w-]+) from (?P<source>\S+) -->\n)(?P<body>.*?)(<!-- end -->)", re.S)
 
 
@@ -146,11 +162,14 @@ def update_generated(text: str, root: Path) -> str:
     A block is ``<!-- generated: NAME from PATH -->`` ... ``<!-- end -->``; NAME picks the writer
     (:data:`GENERATORS`) and must name its own metrics file. An unknown name or a wrong file is a ValueError.
     """
+
     def render(match: re.Match) -> str:
         name, source = match["name"], match["source"]
         if name not in GENERATORS or GENERATORS[name][0] != source:
-            raise ValueError(f"generated block {name!r} from {source!r}: known blocks are "
-                             + ", ".join(f"{n} from {s}" for n, (s, _) in GENERATORS.items()))
+            raise ValueError(
+                f"generated block {name!r} from {source!r}: known blocks are "
+                + ", ".join(f"{n} from {s}" for n, (s, _) in GENERATORS.items())
+            )
         writer = GENERATORS[name][1]
         body = "\n".join(writer(json.loads((root / source).read_text()))) + "\n"
         return match.group(1) + body + match.group(5)

@@ -64,17 +64,27 @@ def main(argv=None) -> int:
             history = pd.read_csv(Path(tmp) / "r" / "history_general.csv")
         last = history.iloc[-1]
         batch = config["stream"]["clips_per_batch"] * config["stream"]["windows_per_clip"]
-        rows[name] = {"model": config["model"], "batches": args.batches, "windows": args.batches * batch,
-                      "seconds": round(seconds, 1), "windows_per_s": round(args.batches * batch / seconds, 1),
-                      **{k: float(last[k]) for k in HEADLINE},
-                      "curve": history[["windows_seen", *HEADLINE]].to_dict("list")}
+        rows[name] = {
+            "model": config["model"],
+            "batches": args.batches,
+            "windows": args.batches * batch,
+            "seconds": round(seconds, 1),
+            "windows_per_s": round(args.batches * batch / seconds, 1),
+            **{k: float(last[k]) for k in HEADLINE},
+            "curve": history[["windows_seen", *HEADLINE]].to_dict("list"),
+        }
         shown = " / ".join(MEASURES[k].show(rows[name][k]) for k in HEADLINE)
-        print(f"{name}: {shown} (palm mm / rotation ° / fingers °) in {seconds:.0f} s "
-              f"({rows[name]['windows_per_s']} windows/s)", flush=True)
+        print(
+            f"{name}: {shown} (palm mm / rotation ° / fingers °) in {seconds:.0f} s "
+            f"({rows[name]['windows_per_s']} windows/s)",
+            flush=True,
+        )
     args.out.mkdir(parents=True, exist_ok=True)
     write_text_atomically((args.out / "architectures.json"), json.dumps(rows, indent=2))
-    lines = table(["candidate", *(MEASURES[k].label for k in HEADLINE), "windows/s"],
-                  [[k, *(MEASURES[m].show(r[m]) for m in HEADLINE), r["windows_per_s"]] for k, r in rows.items()])
+    lines = table(
+        ["candidate", *(MEASURES[k].label for k in HEADLINE), "windows/s"],
+        [[k, *(MEASURES[m].show(r[m]) for m in HEADLINE), r["windows_per_s"]] for k, r in rows.items()],
+    )
     write_text_atomically((args.out / "architectures.md"), "\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0

@@ -38,9 +38,12 @@ CONDITIONS = ("nominal device", "unit, raw", "unit, calibrated")
 def random_unit(rng: np.random.Generator, sigma_v: float, background_sigmas: float, n_markers: int = 7):
     from maghand.forward.device import DeviceProfile
 
-    return DeviceProfile(coil_gains=1 + rng.uniform(-0.03, 0.03, 32), marker_gains=1 + rng.uniform(-0.1, 0.1, n_markers),
-                         background_v=background_sigmas * sigma_v * rng.standard_normal((n_markers, 32)),
-                         background_quadrature_v=10 * background_sigmas * sigma_v * rng.standard_normal((n_markers, 32)))
+    return DeviceProfile(
+        coil_gains=1 + rng.uniform(-0.03, 0.03, 32),
+        marker_gains=1 + rng.uniform(-0.1, 0.1, n_markers),
+        background_v=background_sigmas * sigma_v * rng.standard_normal((n_markers, 32)),
+        background_quadrature_v=10 * background_sigmas * sigma_v * rng.standard_normal((n_markers, 32)),
+    )
 
 
 def main(argv=None) -> int:
@@ -65,8 +68,13 @@ def main(argv=None) -> int:
     nominal = simulator_from_config(config)
     estimators = {name: load(args.models_dir / name) for name in args.runs}
     rng = np.random.default_rng(args.seed)
-    report = {"scored_against": "exact simulated pose", "units": [], "calibration_seconds": args.calibration_seconds,
-              "background_sigmas": args.background_sigmas, "classical_frames": args.classical_frames}
+    report = {
+        "scored_against": "exact simulated pose",
+        "units": [],
+        "calibration_seconds": args.calibration_seconds,
+        "background_sigmas": args.background_sigmas,
+        "classical_frames": args.classical_frames,
+    }
     for unit_index in range(args.units):
         unit = random_unit(rng, float(nominal.noise_std[0, 0]), args.background_sigmas)
         report["units"].append(study_unit(unit_index, unit, config, estimators, args))
@@ -92,25 +100,38 @@ def study_unit(index: int, unit, config: dict, estimators: dict, args) -> dict:
     cal_rec = unit_sim.session("free", int(round(args.calibration_seconds * nominal.config.rate_hz)), seed=1000 + index)
     fitted, fit_report = calibrate(cal_rec, nominal, source=f"unit {index} calibration recording")
     unit_eval = unit_sim.session(data["protocol"], data["eval_frames"], data["eval_seed"])
-    sessions = {"nominal device": nominal.session(data["protocol"], data["eval_frames"], data["eval_seed"]),
-                "unit, raw": unit_eval, "unit, calibrated": apply_profile(unit_eval, fitted)}
+    sessions = {
+        "nominal device": nominal.session(data["protocol"], data["eval_frames"], data["eval_seed"]),
+        "unit, raw": unit_eval,
+        "unit, calibrated": apply_profile(unit_eval, fitted),
+    }
     gains, true_gains = fitted.marker_gains[:, None] * fitted.coil_gains, unit.marker_gains[:, None] * unit.coil_gains
-    entry = {"unit": index, "fit_report": fit_report,
-             "gain_product_error_median": float(np.median(np.abs(gains / true_gains - 1))),
-             "gain_product_spread_median": float(np.median(np.abs(true_gains - 1))), "estimators": {}}
+    entry = {
+        "unit": index,
+        "fit_report": fit_report,
+        "gain_product_error_median": float(np.median(np.abs(gains / true_gains - 1))),
+        "gain_product_spread_median": float(np.median(np.abs(true_gains - 1))),
+        "estimators": {},
+    }
     for name, estimator in estimators.items():
         entry["estimators"][f"CNN {name}"] = {
             cond: medians(per_frame_errors(predict_recording(estimator, rec), rec.pose_true))
-            for cond, rec in sessions.items()}
+            for cond, rec in sessions.items()
+        }
     part = slice(0, args.classical_frames)
     if args.classical_frames:
         inverse, ik = MarkerInverse(nominal), HandIK(nominal.hand)
         entry["estimators"]["two-step"] = {
-            cond: medians(per_frame_errors(ik.fit_session(inverse.fit_session(rec.voltages[part])),
-                                           rec.pose_true[part])) for cond, rec in sessions.items()}
+            cond: medians(
+                per_frame_errors(ik.fit_session(inverse.fit_session(rec.voltages[part])), rec.pose_true[part])
+            )
+            for cond, rec in sessions.items()
+        }
     for name, values in entry["estimators"].items():
-        log.info(f"[unit {index}] {name}: " + "; ".join(
-            f"{cond} {values[cond]['palm_position_m'] * 1e3:.3g} mm" for cond in CONDITIONS))
+        log.info(
+            f"[unit {index}] {name}: "
+            + "; ".join(f"{cond} {values[cond]['palm_position_m'] * 1e3:.3g} mm" for cond in CONDITIONS)
+        )
     return entry
 
 
@@ -120,8 +141,10 @@ def summary(report: dict) -> dict:
     for name in report["units"][0]["estimators"]:
         out[name] = {}
         for measure in HEADLINE:
-            values = {cond: float(np.median([u["estimators"][name][cond][measure] for u in report["units"]]))
-                      for cond in CONDITIONS}
+            values = {
+                cond: float(np.median([u["estimators"][name][cond][measure] for u in report["units"]]))
+                for cond in CONDITIONS
+            }
             values["calibrated_over_nominal"] = values["unit, calibrated"] / values["nominal device"]
             values["raw_over_nominal"] = values["unit, raw"] / values["nominal device"]
             out[name][measure] = values
@@ -129,20 +152,44 @@ def summary(report: dict) -> dict:
 
 
 def readme(report: dict) -> str:
-    lines = ["# Calibration to one unit", "",
-             "Written by `reproduce/calibration_study.py`. Simulated units with unknown gains (uniform ±3 % per coil, "
-             f"±10 % per marker) and a background of {report['background_sigmas']:g} noise sigmas per channel; each "
-             f"calibrated from {report['calibration_seconds']:g} s of free motion with recorded (noisy optical) ground "
-             "truth, then the paper's evaluation session scored on the nominal device, on the unit raw, and on the "
-             "unit corrected by the fitted profile. Medians over the units of the per-session medians, against the "
-             f"exact pose; the two-step route on the first {report['classical_frames']} frames.", ""]
-    rows = [[name, MEASURES[m].label, *(MEASURES[m].show(v[c]) for c in CONDITIONS), f"{v['calibrated_over_nominal']:.2f}"]
-            for name, measures in report["summary"].items() for m, v in measures.items()]
+    lines = [
+        "# Calibration to one unit",
+        "",
+        "Written by `reproduce/calibration_study.py`. Simulated units with unknown gains (uniform ±3 % per coil, "
+        f"±10 % per marker) and a background of {report['background_sigmas']:g} noise sigmas per channel; each "
+        f"calibrated from {report['calibration_seconds']:g} s of free motion with recorded (noisy optical) ground "
+        "truth, then the paper's evaluation session scored on the nominal device, on the unit raw, and on the "
+        "unit corrected by the fitted profile. Medians over the units of the per-session medians, against the "
+        f"exact pose; the two-step route on the first {report['classical_frames']} frames.",
+        "",
+    ]
+    rows = [
+        [name, MEASURES[m].label, *(MEASURES[m].show(v[c]) for c in CONDITIONS), f"{v['calibrated_over_nominal']:.2f}"]
+        for name, measures in report["summary"].items()
+        for m, v in measures.items()
+    ]
     lines += table(["estimator", "measure", *CONDITIONS, "calibrated / nominal"], rows)
-    rows = [[u["unit"], f"{u['gain_product_error_median'] * 100:.2f} %", f"{u['gain_product_spread_median'] * 100:.2f} %",
-             f"{u['fit_report']['residual_over_noise_median']:.2f}"] for u in report["units"]]
-    lines += ["", *table(["unit", "gain product error after fit (median)", "gain product spread before (median)",
-                          "residual / noise (median)"], rows)]
+    rows = [
+        [
+            u["unit"],
+            f"{u['gain_product_error_median'] * 100:.2f} %",
+            f"{u['gain_product_spread_median'] * 100:.2f} %",
+            f"{u['fit_report']['residual_over_noise_median']:.2f}",
+        ]
+        for u in report["units"]
+    ]
+    lines += [
+        "",
+        *table(
+            [
+                "unit",
+                "gain product error after fit (median)",
+                "gain product spread before (median)",
+                "residual / noise (median)",
+            ],
+            rows,
+        ),
+    ]
     lines.append("")
     return "\n".join(lines)
 

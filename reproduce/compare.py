@@ -29,8 +29,14 @@ import logging
 import numpy as np
 
 from maghand import logs
-from maghand.classical.crlb import (bounded_covariance, hand_fishers, marker_bound_map,
-                                   paper_metric_bounds, trace_bounds, window_covariances)
+from maghand.classical.crlb import (
+    bounded_covariance,
+    hand_fishers,
+    marker_bound_map,
+    paper_metric_bounds,
+    trace_bounds,
+    window_covariances,
+)
 from maghand.classical.ik import DirectFit, HandIK
 from maghand.classical.inverse import MarkerInverse
 from maghand.config import load_config
@@ -109,8 +115,10 @@ def bounds(rec, sim) -> tuple[dict, dict]:
     fishers = hand_fishers(rec.pose_true, sim)
     frame = np.stack([bounded_covariance(f) for f in fishers])
     per_frame = trace_bounds(frame)
-    paper_metric = {"frame": paper_metric_bounds(frame),
-                    "window": paper_metric_bounds(window_covariances(fishers, motion="constant_velocity"))}
+    paper_metric = {
+        "frame": paper_metric_bounds(frame),
+        "window": paper_metric_bounds(window_covariances(fishers, motion="constant_velocity")),
+    }
     return per_frame, paper_metric
 
 
@@ -139,8 +147,10 @@ def score_session(name: str, rec, runs: dict, config: dict, classical_frames: in
             same = per_frame_errors(pose[:classical_frames], rec.pose_true[:classical_frames])
             entry.setdefault("on_classical_frames", {})[est_name] = {k: summarize(same[k]) for k in HEADLINE}
         curves[est_name] = {k: errors[k] for k in HEADLINE}
-        log.info(f"  {est_name}: {cells(entry['estimators'][est_name])} (palm mm / rotation ° / fingers °); "
-                 f"{fps:.1f} frames/s")
+        log.info(
+            f"  {est_name}: {cells(entry['estimators'][est_name])} (palm mm / rotation ° / fingers °); "
+            f"{fps:.1f} frames/s"
+        )
     if classical_frames:
         bound, entry["bound_paper_metric"] = bounds(rec.subset(slice(0, classical_frames)), sim)
         entry["bound"] = {k: summarize(bound[k]) for k in HEADLINE}
@@ -158,8 +168,9 @@ def write_outputs(report: dict, curves: dict, config: dict, out: Path) -> None:
         plots.plot_comparison_cdfs(main_curves, out / "cdf.png")
     if report["classical_frames"]:
         x, z = np.linspace(-0.15, 0.15, 61), np.linspace(0.02, 0.25, 47)
-        plots.plot_bound_map(x, z, marker_bound_map(x, z, marker=3, model=simulator_from_config(config)),
-                             out / "crlb_map.png")
+        plots.plot_bound_map(
+            x, z, marker_bound_map(x, z, marker=3, model=simulator_from_config(config)), out / "crlb_map.png"
+        )
     write_report(out, report, readme(report))
     write_text_atomically(out / "summary.md", summary(report))
 
@@ -170,8 +181,12 @@ def main(argv=None) -> int:
     parser.add_argument("--groups", nargs="+", default=list(GROUPS), choices=list(GROUPS))
     parser.add_argument("--models-dir", type=Path, default=Path("models"))
     parser.add_argument("--out", type=Path, default=Path("results/compare"))
-    parser.add_argument("--classical-frames", type=int, default=120,
-                        help="frames of each session (from its start) for the classical fits and the bound; 0: none")
+    parser.add_argument(
+        "--classical-frames",
+        type=int,
+        default=120,
+        help="frames of each session (from its start) for the classical fits and the bound; 0: none",
+    )
     logs.add_arguments(parser)
     args = parser.parse_args(argv)
     logs.configure(args.verbose, args.quiet, None, tensorflow=True)
@@ -191,8 +206,13 @@ def main(argv=None) -> int:
 
 
 #: The summary's columns: estimator names of metrics.json (those a session lacks are left empty).
-SUMMARY_COLUMNS = ("CNN general", "refined", f"refined, lag {OFFLINE_LAG}", "refined, free gains",
-                   "direct fit to voltages")
+SUMMARY_COLUMNS = (
+    "CNN general",
+    "refined",
+    f"refined, lag {OFFLINE_LAG}",
+    "refined, free gains",
+    "direct fit to voltages",
+)
 
 
 def summary(report: dict) -> str:
@@ -201,45 +221,83 @@ def summary(report: dict) -> str:
     palm = MEASURES["palm_position_m"]
     rows = []
     for name, entry in report["sessions"].items():
-        estimators, refined, pm = entry["estimators"], entry["estimators"].get("refined"), entry.get("bound_paper_metric")
-        rows.append([name, *(cells(estimators[e]) if e in estimators else None for e in SUMMARY_COLUMNS),
-                     None if refined is None else palm.show(refined["palm_position_m"]["p90"]),
-                     None if pm is None else f"{palm.show(pm['frame']['palm_position_m'])} / "
-                                             f"{palm.show(pm['window']['palm_position_m'])}"])
+        estimators, refined, pm = (
+            entry["estimators"],
+            entry["estimators"].get("refined"),
+            entry.get("bound_paper_metric"),
+        )
+        rows.append(
+            [
+                name,
+                *(cells(estimators[e]) if e in estimators else None for e in SUMMARY_COLUMNS),
+                None if refined is None else palm.show(refined["palm_position_m"]["p90"]),
+                None
+                if pm is None
+                else f"{palm.show(pm['frame']['palm_position_m'])} / {palm.show(pm['window']['palm_position_m'])}",
+            ]
+        )
     lines = table(["session", *SUMMARY_COLUMNS, "refined palm p90 mm", "palm bound, frame / window (mm)"], rows)
     same_columns = (f"refined, lag {OFFLINE_LAG}", "direct fit to voltages", "two-step (marker inverse + IK)")
     rows = []
     for name, entry in report["sessions"].items():
         same = entry.get("on_classical_frames", {})
-        values = [same.get(e) or (entry["estimators"].get(e) if "refined" not in e else None)
-                  for e in ("refined", *same_columns)]
+        values = [
+            same.get(e) or (entry["estimators"].get(e) if "refined" not in e else None)
+            for e in ("refined", *same_columns)
+        ]
         rows.append([name, *(None if v is None else cells(v) for v in values)])
-    lines += ["", "On the same frames (the classical fits' first frames of each session):", "",
-              *table([f"session (first {report['classical_frames']} frames)", "refined", *same_columns], rows)]
+    lines += [
+        "",
+        "On the same frames (the classical fits' first frames of each session):",
+        "",
+        *table([f"session (first {report['classical_frames']} frames)", "refined", *same_columns], rows),
+    ]
     return "\n".join(lines) + "\n"
 
 
 def readme(report: dict) -> str:
-    lines = ["# CNN vs classical IM3D route vs Cramér–Rao bound", "",
-             "Written by `reproduce/compare.py`. All errors against the simulator's exact pose; the bound is the "
-             "CRLB of an unbiased estimator at each true pose from the simulator's noise level (an estimator "
-             "with a prior, like a CNN trained on one motion, can go below it on that motion).", ""]
+    lines = [
+        "# CNN vs classical IM3D route vs Cramér–Rao bound",
+        "",
+        "Written by `reproduce/compare.py`. All errors against the simulator's exact pose; the bound is the "
+        "CRLB of an unbiased estimator at each true pose from the simulator's noise level (an estimator "
+        "with a prior, like a CNN trained on one motion, can go below it on that motion).",
+        "",
+    ]
     for name, entry in report["sessions"].items():
-        rows = [[est, *(f"{MEASURES[k].show(v[k]['median'])} / {MEASURES[k].show(v[k]['p90'])}" for k in HEADLINE),
-                 f"{entry['frames_per_second'][est]:.1f}"] for est, v in entry["estimators"].items()]
+        rows = [
+            [
+                est,
+                *(f"{MEASURES[k].show(v[k]['median'])} / {MEASURES[k].show(v[k]['p90'])}" for k in HEADLINE),
+                f"{entry['frames_per_second'][est]:.1f}",
+            ]
+            for est, v in entry["estimators"].items()
+        ]
         if "bound" in entry:
             b = entry["bound"]
-            rows.append(["Cramér–Rao bound (per frame √trace)",
-                         *(f"{MEASURES[k].show(b[k]['median'])} / {MEASURES[k].show(b[k]['p90'])}" for k in HEADLINE),
-                         None])
+            rows.append(
+                [
+                    "Cramér–Rao bound (per frame √trace)",
+                    *(f"{MEASURES[k].show(b[k]['median'])} / {MEASURES[k].show(b[k]['p90'])}" for k in HEADLINE),
+                    None,
+                ]
+            )
             for label, key in (("one frame", "frame"), ("6-frame window, constant velocity", "window")):
                 pm = entry["bound_paper_metric"][key]
-                rows.append([f"bound in the paper's metric, {label} (expected median)",
-                             MEASURES["palm_position_m"].show(pm["palm_position_m"]),
-                             f"quat. dist. {pm['palm_rotation_quat']:.3g}", f"{pm['finger_angle_deg']:.3g}", None])
-        lines += [f"## {name} ({entry['frames']} frames; classical fits and bound on the first "
-                  f"{report['classical_frames']})", "",
-                  *table(["estimator", *(f"{MEASURES[k].label} median / p90" for k in HEADLINE), "frames/s"], rows)]
+                rows.append(
+                    [
+                        f"bound in the paper's metric, {label} (expected median)",
+                        MEASURES["palm_position_m"].show(pm["palm_position_m"]),
+                        f"quat. dist. {pm['palm_rotation_quat']:.3g}",
+                        f"{pm['finger_angle_deg']:.3g}",
+                        None,
+                    ]
+                )
+        lines += [
+            f"## {name} ({entry['frames']} frames; classical fits and bound on the first {report['classical_frames']})",
+            "",
+            *table(["estimator", *(f"{MEASURES[k].label} median / p90" for k in HEADLINE), "frames/s"], rows),
+        ]
         inverse_fps = entry["frames_per_second"].get("marker inverse alone")
         if inverse_fps:
             lines += ["", f"Marker inverse alone (7 markers, 5 DOF each): {inverse_fps:.1f} frames/s."]

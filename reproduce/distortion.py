@@ -62,25 +62,86 @@ def held(radius: float, metal: str) -> Sphere:
 def conditions() -> list[dict]:
     """Every object condition: name, group (a line of the plots), the varied value and its unit, the objects."""
     out = [{"name": "no object", "group": "none", "value": 0, "unit": "", "objects": ()}]
-    out += [{"name": f"plastic cup r={r * 1e3:.0f} mm", "group": "held plastic cup", "value": r * 1e3,
-             "unit": "radius mm", "objects": (held(r, "plastic"),)} for r in (0.015, 0.025, 0.032)]
-    out += [{"name": f"aluminium cup r={r * 1e3:.0f} mm", "group": "held aluminium cup", "value": r * 1e3,
-             "unit": "radius mm", "objects": (held(r, "aluminium"),)} for r in (0.015, 0.025, 0.032)]
-    out += [{"name": f"steel mug r={r * 1e3:.0f} mm", "group": "held steel mug", "value": r * 1e3,
-             "unit": "radius mm", "objects": (held(r, "steel"),)} for r in (0.015, 0.025)]
-    out += [{"name": f"gold ring on the {finger}", "group": "ring", "value": k, "unit": "finger",
-             "objects": (Ring(finger=k),)} for k, finger in ((1, "index finger"), (3, "ring finger"))]
-    out += [{"name": f"aluminium plate {d * 1e3:.0f} mm under the array", "group": "aluminium plate (in background)",
-             "value": d * 1e3, "unit": "distance mm", "objects": (Plate(d, "aluminium"),)}
-            for d in (0.02, 0.05, 0.1, 0.2)]
-    out += [{"name": f"steel plate {d * 1e3:.0f} mm under the array", "group": "steel plate (in background)",
-             "value": d * 1e3, "unit": "distance mm", "objects": (Plate(d, "steel"),)} for d in (0.05, 0.1, 0.2)]
-    out += [{"name": f"steel plate {d * 1e3:.0f} mm, brought in after the background", "group":
-             "steel plate (not in background)", "value": d * 1e3, "unit": "distance mm",
-             "objects": (Plate(d, "steel", in_background=False),)} for d in (0.1, 0.2)]
-    out += [{"name": f"steel tool {d * 1e3:.0f} mm from the palm", "group": "steel tool (r=15 mm)", "value": d * 1e3,
-             "unit": "distance mm", "objects": (Sphere(0.015, "steel", tuple(PALM_M + (d, 0.0, 0.0))),)}
-            for d in (0.08, 0.11, 0.15)]
+    out += [
+        {
+            "name": f"plastic cup r={r * 1e3:.0f} mm",
+            "group": "held plastic cup",
+            "value": r * 1e3,
+            "unit": "radius mm",
+            "objects": (held(r, "plastic"),),
+        }
+        for r in (0.015, 0.025, 0.032)
+    ]
+    out += [
+        {
+            "name": f"aluminium cup r={r * 1e3:.0f} mm",
+            "group": "held aluminium cup",
+            "value": r * 1e3,
+            "unit": "radius mm",
+            "objects": (held(r, "aluminium"),),
+        }
+        for r in (0.015, 0.025, 0.032)
+    ]
+    out += [
+        {
+            "name": f"steel mug r={r * 1e3:.0f} mm",
+            "group": "held steel mug",
+            "value": r * 1e3,
+            "unit": "radius mm",
+            "objects": (held(r, "steel"),),
+        }
+        for r in (0.015, 0.025)
+    ]
+    out += [
+        {
+            "name": f"gold ring on the {finger}",
+            "group": "ring",
+            "value": k,
+            "unit": "finger",
+            "objects": (Ring(finger=k),),
+        }
+        for k, finger in ((1, "index finger"), (3, "ring finger"))
+    ]
+    out += [
+        {
+            "name": f"aluminium plate {d * 1e3:.0f} mm under the array",
+            "group": "aluminium plate (in background)",
+            "value": d * 1e3,
+            "unit": "distance mm",
+            "objects": (Plate(d, "aluminium"),),
+        }
+        for d in (0.02, 0.05, 0.1, 0.2)
+    ]
+    out += [
+        {
+            "name": f"steel plate {d * 1e3:.0f} mm under the array",
+            "group": "steel plate (in background)",
+            "value": d * 1e3,
+            "unit": "distance mm",
+            "objects": (Plate(d, "steel"),),
+        }
+        for d in (0.05, 0.1, 0.2)
+    ]
+    out += [
+        {
+            "name": f"steel plate {d * 1e3:.0f} mm, brought in after the background",
+            "group": "steel plate (not in background)",
+            "value": d * 1e3,
+            "unit": "distance mm",
+            "objects": (Plate(d, "steel", in_background=False),),
+        }
+        for d in (0.1, 0.2)
+    ]
+    out += [
+        {
+            "name": f"steel tool {d * 1e3:.0f} mm from the palm",
+            "group": "steel tool (r=15 mm)",
+            "value": d * 1e3,
+            "unit": "distance mm",
+            "objects": (Sphere(0.015, "steel", tuple(PALM_M + (d, 0.0, 0.0))),),
+        }
+        for d in (0.08, 0.11, 0.15)
+    ]
     return out
 
 
@@ -132,14 +193,21 @@ def two_step(rec, frames: int) -> np.ndarray:
 def medians(estimate: np.ndarray, truth: np.ndarray) -> dict:
     """The paper's three medians (m, quaternion distance, degrees), the fraction of failed frames, the frames."""
     errors = per_frame_errors(estimate, truth)
-    return {**report.medians(errors, report.PAPER_MEASURES),
-            "failed_fraction": float(np.mean(errors["palm_position_m"] > FAILED_PALM_M)), "frames": int(len(truth))}
+    return {
+        **report.medians(errors, report.PAPER_MEASURES),
+        "failed_fraction": float(np.mean(errors["palm_position_m"] > FAILED_PALM_M)),
+        "frames": int(len(truth)),
+    }
 
 
 def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--runs", nargs="+", default=["general", "paper", "general_objects", "general_finetune"],
-                        help="exported runs to score (missing ones are left out)")
+    parser.add_argument(
+        "--runs",
+        nargs="+",
+        default=["general", "paper", "general_objects", "general_finetune"],
+        help="exported runs to score (missing ones are left out)",
+    )
     parser.add_argument("--models-dir", type=Path, default=Path("models"))
     parser.add_argument("--frames", type=int, default=600, help="frames of each session (30 Hz)")
     parser.add_argument("--classical-frames", type=int, default=120, help="frames of the two-step route; 0: none")
@@ -153,12 +221,18 @@ def main(argv=None) -> int:
     logs.configure(args.verbose, args.quiet, None, tensorflow=True)
     from maghand.net.estimator import load
 
-    runs = {name: load(args.models_dir / name) for name in args.runs
-            if (args.models_dir / name / "metadata.json").exists()}
+    runs = {
+        name: load(args.models_dir / name) for name in args.runs if (args.models_dir / name / "metadata.json").exists()
+    }
     if "general" not in runs:
         raise SystemExit(f"error: {args.models_dir / 'general'}: the generalist is needed (the flag starts from it)")
-    report = {"scored_against": "exact simulated pose", "protocol": "paper", "frames": args.frames,
-              "classical_frames": args.classical_frames, "failed_palm_m": FAILED_PALM_M}
+    report = {
+        "scored_against": "exact simulated pose",
+        "protocol": "paper",
+        "frames": args.frames,
+        "classical_frames": args.classical_frames,
+        "failed_palm_m": FAILED_PALM_M,
+    }
     report["conditions"], positives, object_cost = score_conditions(runs, args.frames, args.classical_frames)
     report["clean_sessions"], negatives, calibration, clean_cost = score_clean_sessions(runs, args.frames)
     report["units"] = score_units(runs["general"], args.frames)
@@ -186,7 +260,7 @@ def score_conditions(runs: dict, frames: int, classical_frames: int) -> tuple[li
         poses = {f"CNN {name}": predict_recording(est, rec) for name, est in runs.items()}
         if classical_frames:
             poses["two-step (marker inverse + IK)"] = two_step(rec, classical_frames)
-        entry["estimators"] = {name: medians(pose, rec.pose_true[:len(pose)]) for name, pose in poses.items()}
+        entry["estimators"] = {name: medians(pose, rec.pose_true[: len(pose)]) for name, pose in poses.items()}
         clean = clean or poses  # the first condition has no object: the same motion and noise without it
         scores, seconds = flag_scores(rec, poses["CNN general"])
         cost.append(seconds)
@@ -201,19 +275,24 @@ def score_conditions(runs: dict, frames: int, classical_frames: int) -> tuple[li
                 bucket["failed"].append(scores[:n][failed])
                 bucket["shifted"].append(scores[:n][shifted])
         entries.append(entry)
-        log.info(f"[{cond['name']}] clearance {entry['clearance_min_mm']:.1f} mm; optical lost "
-                 f"{entry['optical']['either_lost_fraction']:.2f}; " + "; ".join(
-                     f"{k} {v['palm_position_m'] * 1e3:.2f} mm" for k, v in entry["estimators"].items())
-                 + f"; flagged {entry['flagged_fraction']:.2f}")
+        log.info(
+            f"[{cond['name']}] clearance {entry['clearance_min_mm']:.1f} mm; optical lost "
+            f"{entry['optical']['either_lost_fraction']:.2f}; "
+            + "; ".join(f"{k} {v['palm_position_m'] * 1e3:.2f} mm" for k, v in entry["estimators"].items())
+            + f"; flagged {entry['flagged_fraction']:.2f}"
+        )
     return entries, positives, cost
 
 
 def optical_losses(rec) -> dict:
     """The fractions of frames Leap Motion (a fingertip hidden) and OptiTrack (the rigid body hidden) lose."""
     hidden, lost = rec.extras["leap_fingers_hidden"], rec.extras["optitrack_lost"]
-    return {"leap_lost_fraction": float(hidden.any(axis=1).mean()),
-            "leap_finger_hidden_fraction": hidden.mean(axis=0).round(4).tolist(),
-            "optitrack_lost_fraction": float(lost.mean()), "either_lost_fraction": float(1 - rec.valid.mean())}
+    return {
+        "leap_lost_fraction": float(hidden.any(axis=1).mean()),
+        "leap_finger_hidden_fraction": hidden.mean(axis=0).round(4).tolist(),
+        "optitrack_lost_fraction": float(lost.mean()),
+        "either_lost_fraction": float(1 - rec.valid.mean()),
+    }
 
 
 def score_clean_sessions(runs: dict, frames: int) -> tuple[list, np.ndarray, np.ndarray, list]:
@@ -229,10 +308,16 @@ def score_clean_sessions(runs: dict, frames: int) -> tuple[list, np.ndarray, np.
             scores, seconds = flag_scores(rec, poses["CNN general"])
             scores_of[use].append(scores)
             cost.append(seconds)
-            entries.append({"protocol": protocol, "seed": seed, "use": use,
-                            "field_residual_median": float(np.median(scores)),
-                            "flagged_fraction": float(np.mean(scores > DISTORTION_THRESHOLD)),
-                            "estimators": {n: medians(p, rec.pose_true) for n, p in poses.items()}})
+            entries.append(
+                {
+                    "protocol": protocol,
+                    "seed": seed,
+                    "use": use,
+                    "field_residual_median": float(np.median(scores)),
+                    "flagged_fraction": float(np.mean(scores > DISTORTION_THRESHOLD)),
+                    "estimators": {n: medians(p, rec.pose_true) for n, p in poses.items()},
+                }
+            )
     return entries, np.concatenate(scores_of["test"]), np.concatenate(scores_of["calibration"]), cost
 
 
@@ -243,13 +328,19 @@ def score_units(generalist, frames: int) -> list[dict]:
     units = []
     for k in range(UNITS):
         scores = unit_clean_scores(k, frames, generalist)
-        units.append({"unit": k, **{f"{kind}_field_residual_median": float(np.median(v)) for kind, v in scores.items()},
-                      "uncalibrated_flagged_at_uncalibrated_threshold":
-                          float(np.mean(scores["uncalibrated"] > UNCALIBRATED_THRESHOLD)),
-                      "uncalibrated_flagged_at_calibrated_threshold":
-                          float(np.mean(scores["uncalibrated"] > DISTORTION_THRESHOLD)),
-                      "corrected_flagged_at_calibrated_threshold":
-                          float(np.mean(scores["corrected"] > DISTORTION_THRESHOLD))})
+        units.append(
+            {
+                "unit": k,
+                **{f"{kind}_field_residual_median": float(np.median(v)) for kind, v in scores.items()},
+                "uncalibrated_flagged_at_uncalibrated_threshold": float(
+                    np.mean(scores["uncalibrated"] > UNCALIBRATED_THRESHOLD)
+                ),
+                "uncalibrated_flagged_at_calibrated_threshold": float(
+                    np.mean(scores["uncalibrated"] > DISTORTION_THRESHOLD)
+                ),
+                "corrected_flagged_at_calibrated_threshold": float(np.mean(scores["corrected"] > DISTORTION_THRESHOLD)),
+            }
+        )
     return units
 
 
@@ -259,14 +350,19 @@ def flag_report(positives: dict, negatives: np.ndarray, calibration: np.ndarray,
 
     cost = cost_s * 1e3
     flag = {
-        "threshold": DISTORTION_THRESHOLD, "uncalibrated_threshold": UNCALIBRATED_THRESHOLD,
+        "threshold": DISTORTION_THRESHOLD,
+        "uncalibrated_threshold": UNCALIBRATED_THRESHOLD,
         "calibration_percentiles": {f"p{p}": float(np.percentile(calibration, p)) for p in (50, 98, 99, 99.5)},
         "false_alarm_rate": float(np.mean(negatives > DISTORTION_THRESHOLD)),
         "false_alarm_rate_at_uncalibrated_threshold": float(np.mean(negatives > UNCALIBRATED_THRESHOLD)),
         "clean_frames": int(negatives.size),
-        "cost_ms": {"median": float(np.median(cost)), "p99": float(np.percentile(cost, 99)),
-                    "mean": float(np.mean(cost))},
-        "detection": {}}
+        "cost_ms": {
+            "median": float(np.median(cost)),
+            "p99": float(np.percentile(cost, 99)),
+            "mean": float(np.mean(cost)),
+        },
+        "detection": {},
+    }
     curves = {}
     for name, bucket in positives.items():
         flag["detection"][name] = {}
@@ -283,12 +379,20 @@ def detection(positives: np.ndarray, fpr: np.ndarray, tpr: np.ndarray, auc: floa
     from maghand.live.consistency import DISTORTION_THRESHOLD, UNCALIBRATED_THRESHOLD
 
     if not positives.size:
-        return {"frames": 0, "detected_at_threshold": None, "detected_at_uncalibrated_threshold": None,
-                "detected_at_2pct_false_alarms": None, "auc": auc}
-    return {"frames": int(positives.size),
-            "detected_at_threshold": float(np.mean(positives > DISTORTION_THRESHOLD)),
-            "detected_at_uncalibrated_threshold": float(np.mean(positives > UNCALIBRATED_THRESHOLD)),
-            "detected_at_2pct_false_alarms": float(tpr[np.searchsorted(fpr, 0.02, side="right") - 1]), "auc": auc}
+        return {
+            "frames": 0,
+            "detected_at_threshold": None,
+            "detected_at_uncalibrated_threshold": None,
+            "detected_at_2pct_false_alarms": None,
+            "auc": auc,
+        }
+    return {
+        "frames": int(positives.size),
+        "detected_at_threshold": float(np.mean(positives > DISTORTION_THRESHOLD)),
+        "detected_at_uncalibrated_threshold": float(np.mean(positives > UNCALIBRATED_THRESHOLD)),
+        "detected_at_2pct_false_alarms": float(tpr[np.searchsorted(fpr, 0.02, side="right") - 1]),
+        "auc": auc,
+    }
 
 
 def write_outputs(report: dict, curves: dict, out: Path) -> None:
@@ -304,35 +408,63 @@ def write_outputs(report: dict, curves: dict, out: Path) -> None:
 
 def readme(report: dict) -> str:
     """results/distortion/README.md: one section per table of metrics.json."""
-    lines = ["# Held objects, occlusion and metal near the hand", "",
-             "Written by `reproduce/distortion.py` (the physics: `docs/simulator.md`, sections 5 and 6). The paper's "
-             f"grasping motion, {report['frames']} frames at 30 Hz, the same motion and noise in every row; errors "
-             "against the exact simulated pose, medians (the two-step route on the first "
-             f"{report['classical_frames']} frames). 'failed' is the fraction of frames with a palm error above "
-             f"{report['failed_palm_m'] * 1e3:.0f} mm. 'optical lost' is the fraction of frames Leap Motion (a "
-             "fingertip hidden) or OptiTrack (the rigid body hidden) would lose, from traced lines of sight. "
-             "`discussion.md` says what it means.", ""]
+    lines = [
+        "# Held objects, occlusion and metal near the hand",
+        "",
+        "Written by `reproduce/distortion.py` (the physics: `docs/simulator.md`, sections 5 and 6). The paper's "
+        f"grasping motion, {report['frames']} frames at 30 Hz, the same motion and noise in every row; errors "
+        "against the exact simulated pose, medians (the two-step route on the first "
+        f"{report['classical_frames']} frames). 'failed' is the fraction of frames with a palm error above "
+        f"{report['failed_palm_m'] * 1e3:.0f} mm. 'optical lost' is the fraction of frames Leap Motion (a "
+        "fingertip hidden) or OptiTrack (the rigid body hidden) would lose, from traced lines of sight. "
+        "`discussion.md` says what it means.",
+        "",
+    ]
     lines += condition_tables(report) + flag_section(report) + unit_table(report) + clean_table(report)
     return "\n".join(lines) + "\n"
 
 
 def palm_and_failed(stats: dict) -> str:
-    """"1.47 / 0.00": the median palm error (mm) and the fraction of failed frames."""
+    """ "1.47 / 0.00": the median palm error (mm) and the fraction of failed frames."""
     return f"{stats['palm_position_m'] * 1e3:.2f} / {stats['failed_fraction']:.2f}"
 
 
 def condition_tables(report: dict) -> list[str]:
     names = list(report["conditions"][0]["estimators"])
-    rows = [[c["name"], "—" if not np.isfinite(c["clearance_min_mm"]) else f"{c['clearance_min_mm']:.0f}",
-             f"{c['optical']['either_lost_fraction']:.2f}", *(palm_and_failed(c["estimators"][n]) for n in names),
-             f"{c['field_residual_median']:.1f}", f"{c['flagged_fraction']:.2f}"] for c in report["conditions"]]
-    lines = ["## Palm position (median mm / failed fraction)", "",
-             *table(["condition", "marker clearance (mm)", "optical lost", *names, "field residual (median)",
-                     "flagged"], rows)]
-    rows = [[c["name"], *(f"{c['estimators'][n]['palm_rotation_quat']:.4f} / "
-                          f"{c['estimators'][n]['finger_angle_deg']:.2f}" for n in names)] for c in report["conditions"]]
-    return lines + ["", "## Palm rotation (quaternion distance) and finger angles (°), medians", "",
-                    *table(["condition", *names], rows)]
+    rows = [
+        [
+            c["name"],
+            "—" if not np.isfinite(c["clearance_min_mm"]) else f"{c['clearance_min_mm']:.0f}",
+            f"{c['optical']['either_lost_fraction']:.2f}",
+            *(palm_and_failed(c["estimators"][n]) for n in names),
+            f"{c['field_residual_median']:.1f}",
+            f"{c['flagged_fraction']:.2f}",
+        ]
+        for c in report["conditions"]
+    ]
+    lines = [
+        "## Palm position (median mm / failed fraction)",
+        "",
+        *table(
+            ["condition", "marker clearance (mm)", "optical lost", *names, "field residual (median)", "flagged"], rows
+        ),
+    ]
+    rows = [
+        [
+            c["name"],
+            *(
+                f"{c['estimators'][n]['palm_rotation_quat']:.4f} / {c['estimators'][n]['finger_angle_deg']:.2f}"
+                for n in names
+            ),
+        ]
+        for c in report["conditions"]
+    ]
+    return lines + [
+        "",
+        "## Palm rotation (quaternion distance) and finger angles (°), medians",
+        "",
+        *table(["condition", *names], rows),
+    ]
 
 
 def flag_section(report: dict) -> list[str]:
@@ -341,47 +473,107 @@ def flag_section(report: dict) -> list[str]:
     def detected(d):
         if not d["frames"]:
             return ["0", "—", "—", "—"]
-        return [d["frames"], f"{d['detected_at_threshold']:.3f}", f"{d['detected_at_2pct_false_alarms']:.3f}",
-                f"{d['auc']:.3f}"]
+        return [
+            d["frames"],
+            f"{d['detected_at_threshold']:.3f}",
+            f"{d['detected_at_2pct_false_alarms']:.3f}",
+            f"{d['auc']:.3f}",
+        ]
 
-    lines = ["", "## The distortion flag", "",
-             f"Threshold {f['threshold']} (reduced χ² in noise units; calibration clean sessions: 98th percentile "
-             f"{f['calibration_percentiles']['p98']:.2f}, 99th {f['calibration_percentiles']['p99']:.2f}). "
-             f"False alarms on {f['clean_frames']} frames of clean test sessions (paper, free and general motion): "
-             f"**{f['false_alarm_rate']:.3f}**. Cost per frame: median {f['cost_ms']['median']:.2f} ms, p99 "
-             f"{f['cost_ms']['p99']:.2f} ms ({report['cpu']}).", "",
-             "Detection among the object sessions' frames: *failed* — the estimator's palm error above "
-             f"{report['failed_palm_m'] * 1e3:.0f} mm (it counts frames the estimator gets wrong without any object "
-             f"too); *shifted* — the object moved the estimator's palm estimate by more than "
-             f"{report['failed_palm_m'] * 1e3:.0f} mm against the same frame without it.", "",
-             *table(["estimator", "frames failed", "detected at threshold", "detected at 2 % false alarms", "AUC",
-                     "frames shifted", "detected at threshold", "at 2 % false alarms", "AUC"],
-                    [[name, *detected(d["failed"]), *detected(d["shifted"])] for name, d in f["detection"].items()])]
-    return lines + ["", f"Without a device profile the adapter's default threshold is {f['uncalibrated_threshold']}: "
-                    "clean frames of the nominal unit above it "
-                    f"{f['false_alarm_rate_at_uncalibrated_threshold']:.3f}; detected at it: " + ", ".join(
-                        f"{name} {d['shifted']['detected_at_uncalibrated_threshold']:.3f} of the shifted frames"
-                        for name, d in f["detection"].items() if d["shifted"]["frames"]) + "."]
+    lines = [
+        "",
+        "## The distortion flag",
+        "",
+        f"Threshold {f['threshold']} (reduced χ² in noise units; calibration clean sessions: 98th percentile "
+        f"{f['calibration_percentiles']['p98']:.2f}, 99th {f['calibration_percentiles']['p99']:.2f}). "
+        f"False alarms on {f['clean_frames']} frames of clean test sessions (paper, free and general motion): "
+        f"**{f['false_alarm_rate']:.3f}**. Cost per frame: median {f['cost_ms']['median']:.2f} ms, p99 "
+        f"{f['cost_ms']['p99']:.2f} ms ({report['cpu']}).",
+        "",
+        "Detection among the object sessions' frames: *failed* — the estimator's palm error above "
+        f"{report['failed_palm_m'] * 1e3:.0f} mm (it counts frames the estimator gets wrong without any object "
+        f"too); *shifted* — the object moved the estimator's palm estimate by more than "
+        f"{report['failed_palm_m'] * 1e3:.0f} mm against the same frame without it.",
+        "",
+        *table(
+            [
+                "estimator",
+                "frames failed",
+                "detected at threshold",
+                "detected at 2 % false alarms",
+                "AUC",
+                "frames shifted",
+                "detected at threshold",
+                "at 2 % false alarms",
+                "AUC",
+            ],
+            [[name, *detected(d["failed"]), *detected(d["shifted"])] for name, d in f["detection"].items()],
+        ),
+    ]
+    return lines + [
+        "",
+        f"Without a device profile the adapter's default threshold is {f['uncalibrated_threshold']}: "
+        "clean frames of the nominal unit above it "
+        f"{f['false_alarm_rate_at_uncalibrated_threshold']:.3f}; detected at it: "
+        + ", ".join(
+            f"{name} {d['shifted']['detected_at_uncalibrated_threshold']:.3f} of the shifted frames"
+            for name, d in f["detection"].items()
+            if d["shifted"]["frames"]
+        )
+        + ".",
+    ]
 
 
 def unit_table(report: dict) -> list[str]:
-    rows = [[u["unit"], f"{u['uncalibrated_field_residual_median']:.2f}",
-             f"{u['uncalibrated_flagged_at_uncalibrated_threshold']:.3f}",
-             f"{u['uncalibrated_flagged_at_calibrated_threshold']:.3f}", f"{u['corrected_field_residual_median']:.2f}",
-             f"{u['corrected_flagged_at_calibrated_threshold']:.3f}"] for u in report["units"]]
-    return ["", "Clean free motion on random units (coil gains ±3 %, marker gains ±10 %, background 2 σ in phase and "
-            "20 σ in quadrature), as measured and corrected by the unit's own profile:", "",
-            *table(["unit", "residual uncalibrated", "flagged at the uncalibrated threshold",
-                    "flagged at the calibrated threshold", "residual corrected",
-                    "corrected: flagged at the calibrated threshold"], rows)]
+    rows = [
+        [
+            u["unit"],
+            f"{u['uncalibrated_field_residual_median']:.2f}",
+            f"{u['uncalibrated_flagged_at_uncalibrated_threshold']:.3f}",
+            f"{u['uncalibrated_flagged_at_calibrated_threshold']:.3f}",
+            f"{u['corrected_field_residual_median']:.2f}",
+            f"{u['corrected_flagged_at_calibrated_threshold']:.3f}",
+        ]
+        for u in report["units"]
+    ]
+    return [
+        "",
+        "Clean free motion on random units (coil gains ±3 %, marker gains ±10 %, background 2 σ in phase and "
+        "20 σ in quadrature), as measured and corrected by the unit's own profile:",
+        "",
+        *table(
+            [
+                "unit",
+                "residual uncalibrated",
+                "flagged at the uncalibrated threshold",
+                "flagged at the calibrated threshold",
+                "residual corrected",
+                "corrected: flagged at the calibrated threshold",
+            ],
+            rows,
+        ),
+    ]
 
 
 def clean_table(report: dict) -> list[str]:
     names = list(report["clean_sessions"][0]["estimators"])
-    rows = [[s["protocol"], s["seed"], s["use"], f"{s['field_residual_median']:.2f}", f"{s['flagged_fraction']:.3f}",
-             *(palm_and_failed(s["estimators"][n]) for n in names)] for s in report["clean_sessions"]]
-    return ["", "Clean sessions (no object; palm median mm / failed fraction of each CNN):", "",
-            *table(["protocol", "seed", "use", "field residual (median)", "flagged", *names], rows)]
+    rows = [
+        [
+            s["protocol"],
+            s["seed"],
+            s["use"],
+            f"{s['field_residual_median']:.2f}",
+            f"{s['flagged_fraction']:.3f}",
+            *(palm_and_failed(s["estimators"][n]) for n in names),
+        ]
+        for s in report["clean_sessions"]
+    ]
+    return [
+        "",
+        "Clean sessions (no object; palm median mm / failed fraction of each CNN):",
+        "",
+        *table(["protocol", "seed", "use", "field residual (median)", "flagged", *names], rows),
+    ]
 
 
 if __name__ == "__main__":

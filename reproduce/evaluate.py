@@ -25,12 +25,23 @@ from maghand.io.recording import RecordingError
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--run", default="paper")
-    parser.add_argument("--data", type=Path, default=None,
-                        help="evaluation recording (default: <data.dir of the run's config>/eval.h5, simulated if missing)")
-    parser.add_argument("--truth", choices=("recorded", "exact"), default="recorded",
-                        help="score against the recorded ground truth (as the paper did) or the simulator's exact pose")
-    parser.add_argument("--conditions", action="store_true",
-                        help="instead: score the run on all 8 conditions (each hand from each edge)")
+    parser.add_argument(
+        "--data",
+        type=Path,
+        default=None,
+        help="evaluation recording (default: <data.dir of the run's config>/eval.h5, simulated if missing)",
+    )
+    parser.add_argument(
+        "--truth",
+        choices=("recorded", "exact"),
+        default="recorded",
+        help="score against the recorded ground truth (as the paper did) or the simulator's exact pose",
+    )
+    parser.add_argument(
+        "--conditions",
+        action="store_true",
+        help="instead: score the run on all 8 conditions (each hand from each edge)",
+    )
     parser.add_argument("--models-dir", type=Path, default=Path("models"))
     parser.add_argument("--results-dir", type=Path, default=Path("results"))
     logs.add_arguments(parser)
@@ -44,8 +55,10 @@ def main(argv=None) -> int:
             table = json.loads(path.read_text())["medians"]
             print(f"wrote {path}")
             for name, row in table.items():
-                print(f"  {name:10s} palm {row['palm_position_m'] * 1e3:7.2f} mm  {row['palm_rotation_deg']:6.2f} deg  "
-                      f"fingers {row['finger_angle_deg']:6.2f} deg")
+                print(
+                    f"  {name:10s} palm {row['palm_position_m'] * 1e3:7.2f} mm  {row['palm_rotation_deg']:6.2f} deg  "
+                    f"fingers {row['finger_angle_deg']:6.2f} deg"
+                )
             return 0
         out = evaluate_run(args.models_dir / args.run, args.results_dir / args.run, args.data, args.truth)
     except (RecordingError, FileNotFoundError, ValueError) as err:

@@ -1,6 +1,6 @@
 """Pictures of the simulator: the hand over the coil array and one frame's marker heat maps.
 
-    python reproduce/pictures.py --out results/simulator
+python reproduce/pictures.py --out results/simulator
 """
 
 from __future__ import annotations
@@ -31,10 +31,22 @@ def main(argv=None) -> int:
     grip = np.abs(rec.pose_true[:, 7:]).mean(axis=1)
     frames = [int(np.argmin(grip)), int(np.argsort(grip)[len(grip) // 2]), int(np.argmax(grip))]
     kin = sim.hand.forward(rec.pose_true)
-    print(plot_hand_over_array(sim.layout, kin, frames, args.out / "hand_over_array.png",
-                               "Simulated right hand over the 32-coil array (open, half, closed)"))
-    print(plot_marker_heatmaps(rec.voltages[frames[0]], args.out / "marker_heatmaps.png",
-                               f"Coil voltages of the 7 markers, frame {frames[0]} (open hand)"))
+    print(
+        plot_hand_over_array(
+            sim.layout,
+            kin,
+            frames,
+            args.out / "hand_over_array.png",
+            "Simulated right hand over the 32-coil array (open, half, closed)",
+        )
+    )
+    print(
+        plot_marker_heatmaps(
+            rec.voltages[frames[0]],
+            args.out / "marker_heatmaps.png",
+            f"Coil voltages of the 7 markers, frame {frames[0]} (open hand)",
+        )
+    )
     return 0
 
 

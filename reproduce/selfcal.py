@@ -48,10 +48,15 @@ def draw_unit(rng: np.random.Generator, sigma_v: float, rate_hz: float):
     """A unit of the documented spread, with coupling and drift (maghand.forward.device.DeviceProfile)."""
     from maghand.forward.device import DeviceProfile
 
-    return DeviceProfile(coil_gains=1 + rng.uniform(-0.03, 0.03, 32), marker_gains=1 + rng.uniform(-0.1, 0.1, 7),
-                         background_v=2 * sigma_v * rng.standard_normal((7, 32)),
-                         background_quadrature_v=20 * sigma_v * rng.standard_normal((7, 32)),
-                         drift_std_v_per_s=sigma_v / 60.0, quality_factor=100.0, mutual_coupling=True)
+    return DeviceProfile(
+        coil_gains=1 + rng.uniform(-0.03, 0.03, 32),
+        marker_gains=1 + rng.uniform(-0.1, 0.1, 7),
+        background_v=2 * sigma_v * rng.standard_normal((7, 32)),
+        background_quadrature_v=20 * sigma_v * rng.standard_normal((7, 32)),
+        drift_std_v_per_s=sigma_v / 60.0,
+        quality_factor=100.0,
+        mutual_coupling=True,
+    )
 
 
 def estimate(rec, run: Path, estimator: str, profile_path: Path | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -95,7 +100,9 @@ def one_unit(index: int, args, config, run: Path) -> dict:
             profile.save(path, report)
             profiles[f"without truth, {seconds:g} s"] = path
             entry["calibrations"][f"without truth, {seconds:g} s"] = gain_errors(profile, unit) | {
-                "reduced_chi2": report["reduced_chi2"], "seconds_to_fit": report["start_poses_s"] + report["joint_fit_s"]}
+                "reduced_chi2": report["reduced_chi2"],
+                "seconds_to_fit": report["start_poses_s"] + report["joint_fit_s"],
+            }
             if seconds == 60:
                 with_truth, _ = calibrate(rec, nominal, source=f"unit {index}, 60 s with truth")
                 path = Path(tmp) / "truth.json"
@@ -105,21 +112,27 @@ def one_unit(index: int, args, config, run: Path) -> dict:
         held_seed = 20_000 + index
         held_unit = unit_sim.session("free", args.held_out_frames, seed=held_seed)
         held_nominal = nominal.session("free", args.held_out_frames, seed=held_seed)
-        conditions = {"nominal unit": (held_nominal, None), "uncalibrated": (held_unit, None),
-                      **{name: (held_unit, path) for name, path in profiles.items()}}
+        conditions = {
+            "nominal unit": (held_nominal, None),
+            "uncalibrated": (held_unit, None),
+            **{name: (held_unit, path) for name, path in profiles.items()},
+        }
         for name, (rec, path) in conditions.items():
             entry["conditions"][name] = {}
             for estimator in ESTIMATORS:
                 pose, valid, residual = estimate(rec, run, estimator, path)
                 result = scores(np.where(valid[:, None], pose, np.nan), rec.pose_true) | {
-                    "valid_fraction": float(valid.mean())}
+                    "valid_fraction": float(valid.mean())
+                }
                 if estimator == "refined":
                     finite = np.isfinite(residual)
                     result["false_alarms"] = float(np.mean(residual[finite] > DISTORTION_THRESHOLD))
                 entry["conditions"][name][estimator] = result
-            log.info(f"[unit {index}] {name}: refined {entry['conditions'][name]['refined']['palm_position_m'] * 1e3:.2f}"
-                     f" mm, net {entry['conditions'][name]['net']['palm_position_m'] * 1e3:.2f} mm, false alarms "
-                     f"{100 * entry['conditions'][name]['refined']['false_alarms']:.1f} %")
+            log.info(
+                f"[unit {index}] {name}: refined {entry['conditions'][name]['refined']['palm_position_m'] * 1e3:.2f}"
+                f" mm, net {entry['conditions'][name]['net']['palm_position_m'] * 1e3:.2f} mm, false alarms "
+                f"{100 * entry['conditions'][name]['refined']['false_alarms']:.1f} %"
+            )
     return entry
 
 
@@ -127,8 +140,10 @@ def gain_errors(profile, unit) -> dict:
     """Median relative error of the fitted gain products against the unit's, and of no calibration."""
     fitted = profile.marker_gains[:, None] * profile.coil_gains[None, :]
     truth = unit.marker_gains[:, None] * unit.coil_gains[None, :]
-    return {"gain_product_error": float(np.median(np.abs(fitted / truth - 1))),
-            "uncalibrated_gain_product_error": float(np.median(np.abs(1 / truth - 1)))}
+    return {
+        "gain_product_error": float(np.median(np.abs(fitted / truth - 1))),
+        "uncalibrated_gain_product_error": float(np.median(np.abs(1 / truth - 1))),
+    }
 
 
 def adaptation(args, config) -> dict:
@@ -151,40 +166,78 @@ def adaptation(args, config) -> dict:
     rate = nominal.config.rate_hz
 
     def as_nominal(rec):  # what such a unit's recording says: the nominal layout
-        return Recording(rec.time, rec.voltages, rec.pose, rec.valid, rec.pose_true,
-                         {**rec.attrs, "coil_pitch_m": layout.pitch}, rec.extras)
+        return Recording(
+            rec.time,
+            rec.voltages,
+            rec.pose,
+            rec.valid,
+            rec.pose_true,
+            {**rec.attrs, "coil_pitch_m": layout.pitch},
+            rec.extras,
+        )
 
-    out = {"unit": f"coil array {100 * args.pitch_error:g} % larger than nominal (pitch "
-                   f"{larger.pitch * 1e3:.2f} mm, stated {layout.pitch * 1e3:.2f} mm)",
-           "adaptation_seconds": args.adaptation_seconds}
+    out = {
+        "unit": f"coil array {100 * args.pitch_error:g} % larger than nominal (pitch "
+        f"{larger.pitch * 1e3:.2f} mm, stated {layout.pitch * 1e3:.2f} mm)",
+        "adaptation_seconds": args.adaptation_seconds,
+    }
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         rec = unit.session("free", int(args.adaptation_seconds * rate), seed=30_000)
-        save(Recording(rec.time, rec.voltages, np.full_like(rec.pose, np.nan), np.zeros(rec.n_frames, bool),
-                       attrs={**rec.attrs, "coil_pitch_m": layout.pitch}), tmp / "unit.h5")
-        command = [sys.executable, "reproduce/train.py", "--config", str(args.adapt_config), "--recording",
-                   str(tmp / "unit.h5"), "--run", "adapted", "--models-dir", str(tmp / "models"), "--results-dir",
-                   str(tmp / "results"), "--progress", "0", "--quiet"]
+        save(
+            Recording(
+                rec.time,
+                rec.voltages,
+                np.full_like(rec.pose, np.nan),
+                np.zeros(rec.n_frames, bool),
+                attrs={**rec.attrs, "coil_pitch_m": layout.pitch},
+            ),
+            tmp / "unit.h5",
+        )
+        command = [
+            sys.executable,
+            "reproduce/train.py",
+            "--config",
+            str(args.adapt_config),
+            "--recording",
+            str(tmp / "unit.h5"),
+            "--run",
+            "adapted",
+            "--models-dir",
+            str(tmp / "models"),
+            "--results-dir",
+            str(tmp / "results"),
+            "--progress",
+            "0",
+            "--quiet",
+        ]
         subprocess.run(command, check=True)
         adapted_meta = json.loads((tmp / "models" / "adapted" / "metadata.json").read_text())
         out["labels"] = adapted_meta["training_data"]["adapted_on"][0]
         out["adapt_config"] = {"path": str(args.adapt_config), "training": load_config(args.adapt_config)["training"]}
         before, after = load(args.run), load(tmp / "models" / "adapted")
         held = as_nominal(unit.session("free", args.held_out_frames, seed=30_001))
-        out["held_out"] = {name: scores(predict_recording(net, held), held.pose_true)
-                           for name, net in (("before", before), ("after", after))}
+        out["held_out"] = {
+            name: scores(predict_recording(net, held), held.pose_true)
+            for name, net in (("before", before), ("after", after))
+        }
         rows = {}
         for name, rec in suite_sessions(config).items():
             truth = rec.pose_true if rec.pose_true is not None else rec.pose
-            rows[name] = {label: scores(predict_recording(net, rec), truth)
-                          for label, net in (("before", before), ("after", after))}
+            rows[name] = {
+                label: scores(predict_recording(net, rec), truth)
+                for label, net in (("before", before), ("after", after))
+            }
         out["suite"] = rows
-    out["held_out_palm_change"] = out["held_out"]["after"]["palm_position_m"] / \
-        out["held_out"]["before"]["palm_position_m"] - 1
+    out["held_out_palm_change"] = (
+        out["held_out"]["after"]["palm_position_m"] / out["held_out"]["before"]["palm_position_m"] - 1
+    )
     out["suite_worst_ratio"] = max(r["after"][k] / r["before"][k] for r in out["suite"].values() for k in HEADLINE)
-    log.info(f"adaptation: held-out palm {out['held_out']['before']['palm_position_m'] * 1e3:.2f} -> "
-             f"{out['held_out']['after']['palm_position_m'] * 1e3:.2f} mm; worst suite ratio "
-             f"{out['suite_worst_ratio']:.2f}")
+    log.info(
+        f"adaptation: held-out palm {out['held_out']['before']['palm_position_m'] * 1e3:.2f} -> "
+        f"{out['held_out']['after']['palm_position_m'] * 1e3:.2f} mm; worst suite ratio "
+        f"{out['suite_worst_ratio']:.2f}"
+    )
     return out
 
 
@@ -194,60 +247,104 @@ def summary(units: list[dict]) -> dict:
     for name in units[0]["conditions"]:
         out[name] = {}
         for estimator in ESTIMATORS:
-            values = {key: float(np.median([u["conditions"][name][estimator][key] for u in units]))
-                      for key in units[0]["conditions"][name][estimator]}
-            nominal = {key: float(np.median([u["conditions"]["nominal unit"][estimator][key] for u in units]))
-                       for key in HEADLINE}
+            values = {
+                key: float(np.median([u["conditions"][name][estimator][key] for u in units]))
+                for key in units[0]["conditions"][name][estimator]
+            }
+            nominal = {
+                key: float(np.median([u["conditions"]["nominal unit"][estimator][key] for u in units]))
+                for key in HEADLINE
+            }
             values["over_nominal"] = {key: values[key] / nominal[key] for key in HEADLINE}
             out[name][estimator] = values
-    out["gains"] = {name: float(np.median([u["calibrations"][name]["gain_product_error"] for u in units]))
-                    for name in units[0]["calibrations"]}
-    out["gains"]["uncalibrated"] = float(np.median([next(iter(u["calibrations"].values()))
-                                                    ["uncalibrated_gain_product_error"] for u in units]))
+    out["gains"] = {
+        name: float(np.median([u["calibrations"][name]["gain_product_error"] for u in units]))
+        for name in units[0]["calibrations"]
+    }
+    out["gains"]["uncalibrated"] = float(
+        np.median([next(iter(u["calibrations"].values()))["uncalibrated_gain_product_error"] for u in units])
+    )
     return out
 
 
 def readme(report: dict) -> str:
     s = report["summary"]
-    lines = ["# Calibration without a rig", "",
-             "Written by `reproduce/selfcal.py` from `metrics.json`. "
-             f"{len(report['units'])} simulated units (coils ±3 %, markers ±10 %, background 2 σ, Q = 100 with mutual "
-             "coupling, drift 1 σ a minute), each calibrated from unlabelled free motion (`maghand calibrate` without "
-             "truth) and, for comparison, from 60 s with ground truth; then a held-out free-motion session of "
-             f"{report['held_out_frames']} frames of the same unit estimated as the adapter does. Medians over units "
-             "of the per-session medians, against the exact pose; ×nominal = the condition over the nominal unit.", ""]
+    lines = [
+        "# Calibration without a rig",
+        "",
+        "Written by `reproduce/selfcal.py` from `metrics.json`. "
+        f"{len(report['units'])} simulated units (coils ±3 %, markers ±10 %, background 2 σ, Q = 100 with mutual "
+        "coupling, drift 1 σ a minute), each calibrated from unlabelled free motion (`maghand calibrate` without "
+        "truth) and, for comparison, from 60 s with ground truth; then a held-out free-motion session of "
+        f"{report['held_out_frames']} frames of the same unit estimated as the adapter does. Medians over units "
+        "of the per-session medians, against the exact pose; ×nominal = the condition over the nominal unit.",
+        "",
+    ]
     rows = []
     for name, per in s.items():
         if name == "gains":
             continue
         for estimator in ESTIMATORS:
             v = per[estimator]
-            rows.append([name, estimator, *(f"{v[k] * MEASURES[k].scale:.2f}" for k in HEADLINE),
-                         *(f"{v['over_nominal'][k]:.2f}" for k in HEADLINE),
-                         f"{100 * v['false_alarms']:.1f} %" if "false_alarms" in v else "—"])
-    lines += table(["condition", "estimator", *(MEASURES[k].label for k in HEADLINE),
-                    *(f"{MEASURES[k].name} ×nominal" for k in HEADLINE), "residual > 3"], rows)
-    lines += ["", *table(["calibration", "gain product error (median over channels and units)"],
-                         [[name, f"{100 * value:.2f} %"] for name, value in s["gains"].items()])]
+            rows.append(
+                [
+                    name,
+                    estimator,
+                    *(f"{v[k] * MEASURES[k].scale:.2f}" for k in HEADLINE),
+                    *(f"{v['over_nominal'][k]:.2f}" for k in HEADLINE),
+                    f"{100 * v['false_alarms']:.1f} %" if "false_alarms" in v else "—",
+                ]
+            )
+    lines += table(
+        [
+            "condition",
+            "estimator",
+            *(MEASURES[k].label for k in HEADLINE),
+            *(f"{MEASURES[k].name} ×nominal" for k in HEADLINE),
+            "residual > 3",
+        ],
+        rows,
+    )
+    lines += [
+        "",
+        *table(
+            ["calibration", "gain product error (median over channels and units)"],
+            [[name, f"{100 * value:.2f} %"] for name, value in s["gains"].items()],
+        ),
+    ]
     lines += ["", "![palm error against the calibration recording's length](selfcal.png)", ""]
     a = report.get("adaptation")
     if a:
-        lines += ["## Adaptation to a unit the simulator does not model", "",
-                  f"Unit: {a['unit']}. {a['adaptation_seconds']:g} s of its free motion, unlabelled: "
-                  f"{a['labels']['windows']} windows labelled by the refined fit (residual limit "
-                  f"{a['labels']['residual_limit']:.2f}, the recording's median {a['labels']['residual_median']:.2f}); "
-                  f"`reproduce/train.py --config {a['adapt_config']['path']} --recording` from models/general "
-                  f"(learning rate {a['adapt_config']['training']['learning_rate']:g}, "
-                  f"{a['adapt_config']['training']['epochs']} epochs, recorded share "
-                  f"{a['adapt_config']['training']['recorded_fraction']:g} of every batch). The generalist "
-                  "alone (no refined fit) before and after:", ""]
+        lines += [
+            "## Adaptation to a unit the simulator does not model",
+            "",
+            f"Unit: {a['unit']}. {a['adaptation_seconds']:g} s of its free motion, unlabelled: "
+            f"{a['labels']['windows']} windows labelled by the refined fit (residual limit "
+            f"{a['labels']['residual_limit']:.2f}, the recording's median {a['labels']['residual_median']:.2f}); "
+            f"`reproduce/train.py --config {a['adapt_config']['path']} --recording` from models/general "
+            f"(learning rate {a['adapt_config']['training']['learning_rate']:g}, "
+            f"{a['adapt_config']['training']['epochs']} epochs, recorded share "
+            f"{a['adapt_config']['training']['recorded_fraction']:g} of every batch). The generalist "
+            "alone (no refined fit) before and after:",
+            "",
+        ]
         rows = {"held-out, the unit": a["held_out"], **{f"suite: {k}": v for k, v in a["suite"].items()}}
-        lines += table(["session", *(f"{MEASURES[k].name} {when} ({MEASURES[k].unit})" for k in HEADLINE
-                                     for when in ("before", "after"))],
-                       [[name, *(f"{v[when][k] * MEASURES[k].scale:.2f}" for k in HEADLINE for when in ("before", "after"))]
-                        for name, v in rows.items()])
-        lines += ["", f"Held-out palm error changed by {100 * a['held_out_palm_change']:+.1f} %; the worst suite row "
-                      f"after / before: {a['suite_worst_ratio']:.2f}.", ""]
+        lines += table(
+            [
+                "session",
+                *(f"{MEASURES[k].name} {when} ({MEASURES[k].unit})" for k in HEADLINE for when in ("before", "after")),
+            ],
+            [
+                [name, *(f"{v[when][k] * MEASURES[k].scale:.2f}" for k in HEADLINE for when in ("before", "after"))]
+                for name, v in rows.items()
+            ],
+        )
+        lines += [
+            "",
+            f"Held-out palm error changed by {100 * a['held_out_palm_change']:+.1f} %; the worst suite row "
+            f"after / before: {a['suite_worst_ratio']:.2f}.",
+            "",
+        ]
     return "\n".join(lines)
 
 
@@ -265,8 +362,13 @@ def figure(report: dict, path: Path) -> None:
         ax.plot(durations, values, "o-", color=color, label=f"{estimator}: without truth")
         for name, style in (("nominal unit", ":"), ("uncalibrated", "--"), ("with truth, 60 s", "-.")):
             if name in s:
-                ax.axhline(s[name][estimator]["palm_position_m"] * 1e3, color=color, linestyle=style, linewidth=1,
-                           label=f"{estimator}: {name}")
+                ax.axhline(
+                    s[name][estimator]["palm_position_m"] * 1e3,
+                    color=color,
+                    linestyle=style,
+                    linewidth=1,
+                    label=f"{estimator}: {name}",
+                )
     ax.set(xlabel="unlabelled calibration recording (s)", ylabel="held-out palm error, median (mm)", xscale="log")
     ax.set_xticks(durations, [f"{d:g}" for d in durations])
     ax.legend(fontsize=7, ncol=2)
@@ -284,12 +386,21 @@ def main(argv=None) -> int:
     parser.add_argument("--held-out-frames", type=int, default=600)
     parser.add_argument("--run", type=Path, default=Path("models/general"))
     parser.add_argument("--out", type=Path, default=Path("results/selfcal"))
-    parser.add_argument("--parts", nargs="+", choices=("calibration", "adaptation"),
-                        default=["calibration", "adaptation"], help="what to run (the other part is kept)")
+    parser.add_argument(
+        "--parts",
+        nargs="+",
+        choices=("calibration", "adaptation"),
+        default=["calibration", "adaptation"],
+        help="what to run (the other part is kept)",
+    )
     parser.add_argument("--pitch-error", type=float, default=0.015, help="the mismatched unit's coil pitch error")
     parser.add_argument("--adaptation-seconds", type=float, default=120.0)
-    parser.add_argument("--adapt-config", type=Path, default=Path("configs/adapt.yaml"),
-                        help="the adaptation's configuration (default the shipped one)")
+    parser.add_argument(
+        "--adapt-config",
+        type=Path,
+        default=Path("configs/adapt.yaml"),
+        help="the adaptation's configuration (default the shipped one)",
+    )
     logs.add_arguments(parser)
     args = parser.parse_args(argv)
     logs.configure(args.verbose, args.quiet, None)
@@ -297,13 +408,20 @@ def main(argv=None) -> int:
 
     config = load_config()
     previous = json.loads((args.out / "metrics.json").read_text()) if (args.out / "metrics.json").exists() else {}
-    report = {key: previous[key] for key in previous if key != "adaptation"} if "calibration" not in args.parts \
-        else {}
+    report = {key: previous[key] for key in previous if key != "adaptation"} if "calibration" not in args.parts else {}
     if "calibration" in args.parts:
         units = [one_unit(k, args, config, args.run) for k in range(args.units)]
-        report.update({"scored_against": "exact simulated pose", "durations_s": list(args.durations),
-                       "held_out_frames": args.held_out_frames, "seed": args.seed, "run": str(args.run),
-                       "units": units, "summary": summary(units)})
+        report.update(
+            {
+                "scored_against": "exact simulated pose",
+                "durations_s": list(args.durations),
+                "held_out_frames": args.held_out_frames,
+                "seed": args.seed,
+                "run": str(args.run),
+                "units": units,
+                "summary": summary(units),
+            }
+        )
     if not report:
         parser.error(f"{args.out}/metrics.json holds no calibration results: run --parts calibration first")
     report["adaptation"] = adaptation(args, config) if "adaptation" in args.parts else previous.get("adaptation")

@@ -38,14 +38,20 @@ log = logging.getLogger("maghand.snr")
 
 DEFAULT_LEVELS_DB = (34.0, 40.0, 46.0, 52.0, 58.0)
 DEFAULT_EPOCHS = 60
+
+
 def run_name(snr_db: float) -> str:
     return f"snr_{snr_db:g}dB"
 
 
 def level_config(snr_db: float, epochs: int, data_root: Path) -> dict:
     """The paper configuration at one SNR: its own data folder, the shortened schedule."""
-    return {"base": "paper", "data": {"dir": str(data_root / f"{snr_db:g}dB")},
-            "simulator": {"snr_db": float(snr_db)}, "training": {"epochs": int(epochs)}}
+    return {
+        "base": "paper",
+        "data": {"dir": str(data_root / f"{snr_db:g}dB")},
+        "simulator": {"snr_db": float(snr_db)},
+        "training": {"epochs": int(epochs)},
+    }
 
 
 def train_levels(levels, epochs: int, out: Path, models_dir: Path, data_root: Path, progress: int) -> None:
@@ -56,9 +62,20 @@ def train_levels(levels, epochs: int, out: Path, models_dir: Path, data_root: Pa
         path = configs / f"{run_name(snr_db)}.yaml"
         write_text_atomically(path, yaml.safe_dump(level_config(snr_db, epochs, data_root), sort_keys=False))
         log.info(f"[{snr_db:g} dB] training {models_dir / run_name(snr_db)}")
-        command = [sys.executable, str(ROOT / "reproduce" / "train.py"), "--config", str(path),
-                   "--run", run_name(snr_db), "--models-dir", str(models_dir),
-                   "--results-dir", str(out / "training"), "--progress", str(progress)]
+        command = [
+            sys.executable,
+            str(ROOT / "reproduce" / "train.py"),
+            "--config",
+            str(path),
+            "--run",
+            run_name(snr_db),
+            "--models-dir",
+            str(models_dir),
+            "--results-dir",
+            str(out / "training"),
+            "--progress",
+            str(progress),
+        ]
         subprocess.run(command, check=True)
 
 
@@ -66,14 +83,22 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--levels", type=float, nargs="+", default=list(DEFAULT_LEVELS_DB), help="reference SNRs, dB")
     parser.add_argument("--epochs", type=int, default=DEFAULT_EPOCHS, help="training epochs per level")
-    parser.add_argument("--classical-frames", type=int, default=100,
-                        help="frames of the evaluation session (from its start) for the fits and the bounds")
+    parser.add_argument(
+        "--classical-frames",
+        type=int,
+        default=100,
+        help="frames of the evaluation session (from its start) for the fits and the bounds",
+    )
     parser.add_argument("--out", type=Path, default=Path("results/snr"))
     parser.add_argument("--models-dir", type=Path, default=Path("models/snr"))
     parser.add_argument("--data-root", type=Path, default=Path("data/snr"))
     parser.add_argument("--train-only", action="store_true", help="train the levels' runs and stop")
-    parser.add_argument("--reference-run", type=Path, default=Path("models/paper"),
-                        help="a full-schedule run at 40 dB scored beside the shortened one (convergence check)")
+    parser.add_argument(
+        "--reference-run",
+        type=Path,
+        default=Path("models/paper"),
+        help="a full-schedule run at 40 dB scored beside the shortened one (convergence check)",
+    )
     parser.add_argument("--progress", type=int, choices=(0, 1, 2), default=2)
     logs.add_arguments(parser)
     args = parser.parse_args(argv)
@@ -83,8 +108,9 @@ def main(argv=None) -> int:
     train_levels(args.levels, args.epochs, args.out, args.models_dir, args.data_root, args.progress)
     if args.train_only:
         return 0
-    report = score_levels(args.levels, args.epochs, args.models_dir, args.classical_frames,
-                          reference_run=args.reference_run)
+    report = score_levels(
+        args.levels, args.epochs, args.models_dir, args.classical_frames, reference_run=args.reference_run
+    )
     args.out.mkdir(parents=True, exist_ok=True)
     from maghand import plots
 
@@ -99,8 +125,11 @@ def main(argv=None) -> int:
 def read_histories(results_dir: Path) -> dict:
     import pandas as pd
 
-    return {part: pd.read_csv(results_dir / f"history_{part}.csv") for part in ("palm", "fingers")
-            if (results_dir / f"history_{part}.csv").exists()}
+    return {
+        part: pd.read_csv(results_dir / f"history_{part}.csv")
+        for part in ("palm", "fingers")
+        if (results_dir / f"history_{part}.csv").exists()
+    }
 
 
 def medians(errors: dict) -> dict:
@@ -110,8 +139,7 @@ def medians(errors: dict) -> dict:
     return out
 
 
-def score_levels(levels, epochs: int, models_dir: Path, classical_frames: int,
-                 reference_run: Path | None) -> dict:
+def score_levels(levels, epochs: int, models_dir: Path, classical_frames: int, reference_run: Path | None) -> dict:
     """Every estimator's medians at every level, on the evaluation session against the exact pose."""
     from maghand.classical.crlb import bounded_covariance, hand_fishers, paper_metric_bounds, window_covariances
     from maghand.classical.ik import DirectFit, HandIK
@@ -123,9 +151,14 @@ def score_levels(levels, epochs: int, models_dir: Path, classical_frames: int,
     from maghand.sim.sessions import simulator_from_config
 
     part = slice(0, classical_frames)
-    report = {"scored_against": "exact simulated pose", "session": "paper evaluation session (eval_seed, 498 frames)",
-              "epochs": epochs, "classical_frames": classical_frames, "window_motion_model": "constant_velocity",
-              "levels": []}
+    report = {
+        "scored_against": "exact simulated pose",
+        "session": "paper evaluation session (eval_seed, 498 frames)",
+        "epochs": epochs,
+        "classical_frames": classical_frames,
+        "window_motion_model": "constant_velocity",
+        "levels": [],
+    }
     fishers_40 = None
     for snr_db in levels:
         cnn = load(models_dir / run_name(snr_db))
@@ -153,11 +186,18 @@ def score_levels(levels, epochs: int, models_dir: Path, classical_frames: int,
         frame_cov = np.stack([bounded_covariance(f) for f in fishers])
         entry["estimators"]["bound_frame"] = as_estimator(paper_metric_bounds(frame_cov), len(fishers))
         entry["estimators"]["bound_window"] = as_estimator(
-            paper_metric_bounds(window_covariances(fishers, motion="constant_velocity")), len(fishers))
+            paper_metric_bounds(window_covariances(fishers, motion="constant_velocity")), len(fishers)
+        )
         entry["estimators"]["bound_window_static"] = as_estimator(
-            paper_metric_bounds(window_covariances(fishers, motion="static")), len(fishers))
-        log.info(f"[{snr_db:g} dB] " + "; ".join(
-            f"{name} {values['palm_position_m']['median'] * 1e3:.3g} mm" for name, values in entry["estimators"].items()))
+            paper_metric_bounds(window_covariances(fishers, motion="static")), len(fishers)
+        )
+        log.info(
+            f"[{snr_db:g} dB] "
+            + "; ".join(
+                f"{name} {values['palm_position_m']['median'] * 1e3:.3g} mm"
+                for name, values in entry["estimators"].items()
+            )
+        )
         report["levels"].append(entry)
     report["snr_reaching_paper"] = crossings(report)
     return report
@@ -179,8 +219,9 @@ def crossings(report: dict) -> dict:
     for name in names:
         out[name] = {}
         for measure, target in PAPER_MEDIANS.items():
-            pts = [(lv["snr_db"], lv["estimators"][name][measure]["median"]) for lv in levels
-                   if name in lv["estimators"]]
+            pts = [
+                (lv["snr_db"], lv["estimators"][name][measure]["median"]) for lv in levels if name in lv["estimators"]
+            ]
             out[name][measure] = crossing_snr([p[0] for p in pts], [p[1] for p in pts], target)
     return out
 
@@ -198,34 +239,67 @@ def crossing_snr(snr_db, values, target: float) -> float | None:
     return None
 
 
-LABELS = {"cnn": "paper-protocol CNN", "cnn_400_epochs": "CNN, full 400 epochs (models/paper)",
-          "two_step": "two-step (marker inverse + IK)", "direct_fit": "direct fit to voltages",
-          "bound_frame": "Cramér–Rao bound, one frame", "bound_window": "bound, 6-frame window (constant velocity)",
-          "bound_window_static": "bound, 6-frame window (still hand)"}
+LABELS = {
+    "cnn": "paper-protocol CNN",
+    "cnn_400_epochs": "CNN, full 400 epochs (models/paper)",
+    "two_step": "two-step (marker inverse + IK)",
+    "direct_fit": "direct fit to voltages",
+    "bound_frame": "Cramér–Rao bound, one frame",
+    "bound_window": "bound, 6-frame window (constant velocity)",
+    "bound_window_static": "bound, 6-frame window (still hand)",
+}
 
 
 def readme(report: dict) -> str:
-    lines = ["# Accuracy against SNR", "",
-             "Written by `reproduce/snr.py`. The paper's evaluation session (same motion and noise seed at every "
-             "level, only the noise sigma changes) scored against the exact simulated pose. The CNN is the paper "
-             f"protocol trained on the paper's training session at each level for {report['epochs']} epochs "
-             "(the shortened schedule; `training_curves.png` shows the held-out losses); the two-step route, the "
-             f"direct fit and the bounds on the first {report['classical_frames']} frames. Medians, as the paper "
-             "reports them. The bound of a frame and of the CNN's 6-frame window (the pose at the window's end, "
-             "the hand moving at constant velocity over it; and a still hand) are expected medians at the "
-             "Cramér–Rao bound (maghand.classical.crlb.paper_metric_bounds).", ""]
+    lines = [
+        "# Accuracy against SNR",
+        "",
+        "Written by `reproduce/snr.py`. The paper's evaluation session (same motion and noise seed at every "
+        "level, only the noise sigma changes) scored against the exact simulated pose. The CNN is the paper "
+        f"protocol trained on the paper's training session at each level for {report['epochs']} epochs "
+        "(the shortened schedule; `training_curves.png` shows the held-out losses); the two-step route, the "
+        f"direct fit and the bounds on the first {report['classical_frames']} frames. Medians, as the paper "
+        "reports them. The bound of a frame and of the CNN's 6-frame window (the pose at the window's end, "
+        "the hand moving at constant velocity over it; and a still hand) are expected medians at the "
+        "Cramér–Rao bound (maghand.classical.crlb.paper_metric_bounds).",
+        "",
+    ]
     names = [n for n in LABELS if n in report["levels"][0]["estimators"] or n == "cnn_400_epochs"]
     for measure in PAPER_MEASURES:
-        rows = [[f"{lv['snr_db']:g}", f"{lv['noise_sigma_v'] * 1e6:.1f}",
-                 *(MEASURES[measure].show(lv["estimators"][n][measure]["median"]) if n in lv["estimators"] else None
-                   for n in names)] for lv in report["levels"]]
-        lines += [f"## {MEASURES[measure].label}", "", *table(["SNR (dB)", "σ (µV)", *(LABELS[n] for n in names)],
-                                                              rows), ""]
-    rows = [[LABELS.get(name, name), *("not in range" if values[m] is None else f"{values[m]:.1f} dB"
-                                       for m in PAPER_MEASURES)] for name, values in report["snr_reaching_paper"].items()]
-    lines += ["## SNR at which each reaches the paper's medians", "",
-              *table(["estimator", "palm position", "palm rotation", "finger angles"], rows),
-              "", "![error against SNR](error_vs_snr.png)", "", "![held-out loss per level](training_curves.png)", ""]
+        rows = [
+            [
+                f"{lv['snr_db']:g}",
+                f"{lv['noise_sigma_v'] * 1e6:.1f}",
+                *(
+                    MEASURES[measure].show(lv["estimators"][n][measure]["median"]) if n in lv["estimators"] else None
+                    for n in names
+                ),
+            ]
+            for lv in report["levels"]
+        ]
+        lines += [
+            f"## {MEASURES[measure].label}",
+            "",
+            *table(["SNR (dB)", "σ (µV)", *(LABELS[n] for n in names)], rows),
+            "",
+        ]
+    rows = [
+        [
+            LABELS.get(name, name),
+            *("not in range" if values[m] is None else f"{values[m]:.1f} dB" for m in PAPER_MEASURES),
+        ]
+        for name, values in report["snr_reaching_paper"].items()
+    ]
+    lines += [
+        "## SNR at which each reaches the paper's medians",
+        "",
+        *table(["estimator", "palm position", "palm rotation", "finger angles"], rows),
+        "",
+        "![error against SNR](error_vs_snr.png)",
+        "",
+        "![held-out loss per level](training_curves.png)",
+        "",
+    ]
     return "\n".join(lines)
 
 

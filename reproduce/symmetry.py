@@ -23,8 +23,11 @@ from maghand import logs
 from maghand.io.outputs import replaced_atomically, write_text_atomically
 from maghand.report import HEADLINE, MEASURES, table
 
-LABELS = {"paper": "paper run (right hand, -y edge)", "paper_d4": "same, trained with d4 augmentation",
-          "all8": "reference: trained on all 8 conditions"}
+LABELS = {
+    "paper": "paper run (right hand, -y edge)",
+    "paper_d4": "same, trained with d4 augmentation",
+    "all8": "reference: trained on all 8 conditions",
+}
 
 
 def main(argv=None) -> int:
@@ -55,23 +58,34 @@ def main(argv=None) -> int:
 def readme(tables: dict, models_dir: Path) -> str:
     """results/symmetry/README.md: each run's training, then one table per measure (condition x run)."""
     conditions = list(next(iter(tables.values())))
-    lines = ["# Both hands, every entry edge", "", "Written by `reproduce/symmetry.py`: median errors on 8 simulated "
-             "evaluation sessions (498 frames each, against the recorded ground truth), one per hand and entry edge.",
-             ""]
+    lines = [
+        "# Both hands, every entry edge",
+        "",
+        "Written by `reproduce/symmetry.py`: median errors on 8 simulated "
+        "evaluation sessions (498 frames each, against the recorded ground truth), one per hand and entry edge.",
+        "",
+    ]
     for run in tables:
         meta_path = models_dir / run / "metadata.json"
         if meta_path.exists():
             meta = json.loads(meta_path.read_text())
             data = meta["training_data"]
-            lines.append(f"- `{run}`: {meta['config']['training']['epochs']} epochs, {data['train_windows']} training "
-                         f"windows (augmentation: {data.get('augmentation', 'none')}), "
-                         f"batch {meta['config']['training']['batch_size']}.")
+            lines.append(
+                f"- `{run}`: {meta['config']['training']['epochs']} epochs, {data['train_windows']} training "
+                f"windows (augmentation: {data.get('augmentation', 'none')}), "
+                f"batch {meta['config']['training']['batch_size']}."
+            )
     lines.append("")
     for key in HEADLINE:
-        lines += [f"## {MEASURES[key].label}", "",
-                  *table(["condition", *(LABELS.get(r, r) for r in tables)],
-                         [[cond, *(MEASURES[key].show(tables[r][cond][key]) for r in tables)] for cond in conditions]),
-                  ""]
+        lines += [
+            f"## {MEASURES[key].label}",
+            "",
+            *table(
+                ["condition", *(LABELS.get(r, r) for r in tables)],
+                [[cond, *(MEASURES[key].show(tables[r][cond][key]) for r in tables)] for cond in conditions],
+            ),
+            "",
+        ]
     return "\n".join(lines + ["![symmetry](symmetry.png)", ""])
 
 

@@ -52,25 +52,56 @@ def main(argv=None) -> int:
     parser.add_argument("--run", default=None, help="run name (default 'paper', or 'quick' with --quick)")
     parser.add_argument("--epochs", type=int, default=None)
     parser.add_argument("--quick", action="store_true", help="small data, few epochs, under a minute")
-    parser.add_argument("--data", type=Path, nargs="+", default=None,
-                        help="training recording(s) (default <data.dir>/train.h5); each is split 90/10 in time")
-    parser.add_argument("--recording", type=Path, nargs="+", default=None,
-                        help="generalist: a unit's own recordings (no ground truth needed), labelled by the refined fit "
-                             "and mixed into the stream (configs/adapt.yaml)")
-    parser.add_argument("--device", type=Path, default=None,
-                        help="with --recording: the unit's profile, applied to its frames before labelling and training")
-    parser.add_argument("--augment", choices=("none", "rotations", "mirror", "d4"), default=None,
-                        help="expand the training windows by grid symmetries (maghand.sim.symmetry)")
+    parser.add_argument(
+        "--data",
+        type=Path,
+        nargs="+",
+        default=None,
+        help="training recording(s) (default <data.dir>/train.h5); each is split 90/10 in time",
+    )
+    parser.add_argument(
+        "--recording",
+        type=Path,
+        nargs="+",
+        default=None,
+        help="generalist: a unit's own recordings (no ground truth needed), labelled by the refined fit "
+        "and mixed into the stream (configs/adapt.yaml)",
+    )
+    parser.add_argument(
+        "--device",
+        type=Path,
+        default=None,
+        help="with --recording: the unit's profile, applied to its frames before labelling and training",
+    )
+    parser.add_argument(
+        "--augment",
+        choices=("none", "rotations", "mirror", "d4"),
+        default=None,
+        help="expand the training windows by grid symmetries (maghand.sim.symmetry)",
+    )
     parser.add_argument("--models-dir", type=Path, default=Path("models"))
     parser.add_argument("--results-dir", type=Path, default=Path("results"))
-    parser.add_argument("--progress", type=int, choices=(0, 1, 2), default=None,
-                        help="Keras progress: 1 bars, 2 one line per epoch (default: bars on a terminal)")
-    parser.add_argument("--cpu-devices", type=int, default=1,
-                        help="with --strategy mirrored and no GPU: replicate on this many logical CPU devices (tests)")
+    parser.add_argument(
+        "--progress",
+        type=int,
+        choices=(0, 1, 2),
+        default=None,
+        help="Keras progress: 1 bars, 2 one line per epoch (default: bars on a terminal)",
+    )
+    parser.add_argument(
+        "--cpu-devices",
+        type=int,
+        default=1,
+        help="with --strategy mirrored and no GPU: replicate on this many logical CPU devices (tests)",
+    )
     parser.add_argument("--overwrite", action="store_true", help="retrain a finished run in place")
-    parser.add_argument("--strategy", choices=("default", "mirrored", "multiworker"), default="default",
-                        help="tf.distribute strategy of the generalist (mirrored: this machine's GPUs; "
-                             "multiworker: machines named by TF_CONFIG)")
+    parser.add_argument(
+        "--strategy",
+        choices=("default", "mirrored", "multiworker"),
+        default="default",
+        help="tf.distribute strategy of the generalist (mirrored: this machine's GPUs; "
+        "multiworker: machines named by TF_CONFIG)",
+    )
     logs.add_arguments(parser)
     args = parser.parse_args(argv)
     logs.configure(args.verbose, args.quiet)
@@ -90,8 +121,10 @@ def prepare_run_dirs(args, run_name: str) -> tuple[Path, Path] | None:
     model_dir, results_dir = args.models_dir / run_name, args.results_dir / run_name
     if finished(model_dir):
         if not args.overwrite:
-            log.info(f"{model_dir} already holds a finished run; nothing to train "
-                     f"(--run NAME trains a new run, --overwrite retrains this one)")
+            log.info(
+                f"{model_dir} already holds a finished run; nothing to train "
+                f"(--run NAME trains a new run, --overwrite retrains this one)"
+            )
             return None
         import shutil
 
@@ -127,20 +160,28 @@ def run(args) -> int:
         training.check_recording(rec, config, str(path))
     split = training.split_sessions(recs, config)
     (results_dir / "config.yaml").write_text(yaml.safe_dump(config, sort_keys=False))
-    models = {part: training.train_part(part, split, config, model_dir, results_dir,
-                                                verbose=progress(args)) for part in training.PARTS}
+    models = {
+        part: training.train_part(part, split, config, model_dir, results_dir, verbose=progress(args))
+        for part in training.PARTS
+    }
     history = training.write_history(results_dir)
     exported = export.export_run(models["palm"], models["fingers"], model_dir)
     hands = sorted({rec.attrs.get("hand", "right") for rec in recs})
     augment = config["training"].get("augment", "none")
     first = recs[0]
     meta = export.write_metadata(
-        model_dir, config, n_markers=first.n_markers, marker_frequencies_hz=first.attrs["marker_frequencies_hz"],
-        coil_pitch_m=first.attrs["coil_pitch_m"], coil_radius_m=first.attrs["coil_radius_m"],
+        model_dir,
+        config,
+        n_markers=first.n_markers,
+        marker_frequencies_hz=first.attrs["marker_frequencies_hz"],
+        coil_pitch_m=first.attrs["coil_pitch_m"],
+        coil_radius_m=first.attrs["coil_radius_m"],
         hand=hands[0] if len(hands) == 1 and augment in ("none", "rotations") else "both",
-        training_data=export.recordings_summary(recs, split, config, [str(p) for p in data_paths]))
+        training_data=export.recordings_summary(recs, split, config, [str(p) for p in data_paths]),
+    )
     (results_dir / "data_fingerprint.txt").write_text(
-        "".join(f"{path}\t{rec.fingerprint()}\n" for path, rec in zip(data_paths, recs)))
+        "".join(f"{path}\t{rec.fingerprint()}\n" for path, rec in zip(data_paths, recs))
+    )
     log.info(f"history: {history}\nexported: {', '.join(p.name for p in exported)}\nmetadata: {meta}")
     return 0
 
@@ -155,18 +196,33 @@ def labelled_recordings(args, config: dict):
     windows, poses, adapted_on = [], [], []
     for path in args.recording:
         rec = recording.load(path)
-        x, y, info = labelled_windows(rec, config["training"]["initial_run"],
-                                      float(config["training"]["label_max_residual"]), config["preprocess"]["history"],
-                                      args.device, residual_quantile=config["training"].get("label_residual_quantile"))
+        x, y, info = labelled_windows(
+            rec,
+            config["training"]["initial_run"],
+            float(config["training"]["label_max_residual"]),
+            config["preprocess"]["history"],
+            args.device,
+            residual_quantile=config["training"].get("label_residual_quantile"),
+        )
         if len(x) == 0:
-            raise ValueError(f"{path}: no frame the refined fit explains (residual at most "
-                             f"{config['training']['label_max_residual']}): nothing to adapt to")
-        log.info(f"{path}: {info['windows']} labelled windows of {info['frames']} frames (residual median "
-                 f"{info['residual_median']:.2f})")
+            raise ValueError(
+                f"{path}: no frame the refined fit explains (residual at most "
+                f"{config['training']['label_max_residual']}): nothing to adapt to"
+            )
+        log.info(
+            f"{path}: {info['windows']} labelled windows of {info['frames']} frames (residual median "
+            f"{info['residual_median']:.2f})"
+        )
         windows.append(x)
         poses.append(y)
-        adapted_on.append({"path": str(path), "fingerprint": rec.fingerprint(), **info,
-                           "device_profile": None if args.device is None else str(args.device)})
+        adapted_on.append(
+            {
+                "path": str(path),
+                "fingerprint": rec.fingerprint(),
+                **info,
+                "device_profile": None if args.device is None else str(args.device),
+            }
+        )
     return (np.concatenate(windows), np.concatenate(poses)), adapted_on
 
 
@@ -177,10 +233,13 @@ def progress(args):
 def run_general(args, config: dict) -> int:
     """The generalist: trained on simulated streams (configs/general.yaml), exported like the paper run."""
     if args.data is not None or args.augment is not None:
-        raise ConfigError(f"{args.config}: the generalist trains on simulated streams; --data and --augment do not apply")
+        raise ConfigError(
+            f"{args.config}: the generalist trains on simulated streams; --data and --augment do not apply"
+        )
     if args.recording and not (config["training"].get("recorded_fraction") and config["training"].get("initial_run")):
-        raise ConfigError(f"{args.config}: --recording needs training.recorded_fraction and training.initial_run "
-                          "(configs/adapt.yaml)")
+        raise ConfigError(
+            f"{args.config}: --recording needs training.recorded_fraction and training.initial_run (configs/adapt.yaml)"
+        )
     if args.device is not None and not args.recording:
         raise ConfigError("--device applies to --recording only")
     if args.quick:
@@ -197,21 +256,45 @@ def run_general(args, config: dict) -> int:
     recorded, adapted_on = labelled_recordings(args, config) if args.recording else (None, None)
     logs.import_tensorflow_quietly()
     from maghand.net import export, generalist
+    from maghand.net.estimator import load
 
-    palm, fingers, summary = generalist.train_general(config, model_dir, results_dir, args.strategy, progress(args),
-                                                         args.cpu_devices, recorded=recorded)
+    initial = config["training"].get("initial_run")
+    initial_models = load(Path(initial)).keras_models if initial else None  # verified against its metadata.json
+    palm, fingers, summary = generalist.train_general(
+        config,
+        model_dir,
+        results_dir,
+        args.strategy,
+        progress(args),
+        args.cpu_devices,
+        recorded=recorded,
+        initial_models=initial_models,
+    )
     if adapted_on is not None:
         summary["adapted_on"] = adapted_on
     exported = export.export_run(palm, fingers, model_dir)
     source = generalist.clip_simulator(config)
     sim = source.simulator
     meta = export.write_metadata(
-        model_dir, config, n_markers=sim.n_markers, marker_frequencies_hz=sim.tracker.markers.frequencies_hz,
-        coil_pitch_m=sim.layout.pitch, coil_radius_m=sim.layout.radius, hand="both",
-        training_data={"source": "simulator stream", "protocol": "general", "seed": config["training"]["seed"],
-                       "variation": config["variation"], **summary})
-    log.info(f"history: {results_dir / 'history_general.csv'}\nexported: {', '.join(p.name for p in exported)}\n"
-             f"metadata: {meta}")
+        model_dir,
+        config,
+        n_markers=sim.n_markers,
+        marker_frequencies_hz=sim.tracker.markers.frequencies_hz,
+        coil_pitch_m=sim.layout.pitch,
+        coil_radius_m=sim.layout.radius,
+        hand="both",
+        training_data={
+            "source": "simulator stream",
+            "protocol": "general",
+            "seed": config["training"]["seed"],
+            "variation": config["variation"],
+            **summary,
+        },
+    )
+    log.info(
+        f"history: {results_dir / 'history_general.csv'}\nexported: {', '.join(p.name for p in exported)}\n"
+        f"metadata: {meta}"
+    )
     return 0
 
 

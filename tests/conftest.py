@@ -20,13 +20,27 @@ def quick_run(tmp_path_factory):
     base = tmp_path_factory.mktemp("quick")
     config = base / "quick.yaml"
     config.write_text(f"base: paper\ndata:\n  dir: {base / 'data' / 'paper'}\n")
-    cmd = [sys.executable, "reproduce/train.py", "--quick", "--config", str(config), "--run", "quick",
-           "--models-dir", str(base / "models"), "--results-dir", str(base / "results"), "--progress", "0"]
+    cmd = [
+        sys.executable,
+        "reproduce/train.py",
+        "--quick",
+        "--config",
+        str(config),
+        "--run",
+        "quick",
+        "--models-dir",
+        str(base / "models"),
+        "--results-dir",
+        str(base / "results"),
+        "--progress",
+        "0",
+    ]
     subprocess.run(cmd, cwd=ROOT, check=True, capture_output=True, text=True)
     import pandas as pd
 
     return {
-        "base": base, "config": config,
+        "base": base,
+        "config": config,
         "model_dir": base / "models" / "quick",
         "results_dir": base / "results" / "quick",
         "history": pd.read_csv(base / "results" / "quick" / "history.csv"),

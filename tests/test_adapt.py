@@ -23,14 +23,28 @@ def unit_recording(tmp_path_factory):
 
     sim = simulator_from_config(load_config())
     rng = np.random.default_rng(11)
-    sim.device = DeviceProfile(coil_gains=1 + rng.uniform(-0.03, 0.03, 32), marker_gains=1 + rng.uniform(-0.1, 0.1, 7),
-                               background_v=np.zeros((7, 32)), background_quadrature_v=np.zeros((7, 32)))
+    sim.device = DeviceProfile(
+        coil_gains=1 + rng.uniform(-0.03, 0.03, 32),
+        marker_gains=1 + rng.uniform(-0.1, 0.1, 7),
+        background_v=np.zeros((7, 32)),
+        background_quadrature_v=np.zeros((7, 32)),
+    )
     rec = sim.session("free", 300, seed=12)
     sequence = np.arange(rec.n_frames)
     sequence[150:] += 3  # three frames lost on the link before frame 150
     path = tmp_path_factory.mktemp("adapt") / "unit.h5"
-    save(Recording(rec.time, rec.voltages, np.full_like(rec.pose, np.nan), np.zeros(rec.n_frames, bool),
-                   rec.pose_true, rec.attrs, {"sequence": sequence}), path)
+    save(
+        Recording(
+            rec.time,
+            rec.voltages,
+            np.full_like(rec.pose, np.nan),
+            np.zeros(rec.n_frames, bool),
+            rec.pose_true,
+            rec.attrs,
+            {"sequence": sequence},
+        ),
+        path,
+    )
     return path
 
 
@@ -45,7 +59,7 @@ def test_labels_are_refined_poses_of_well_explained_frames_with_unbroken_history
     # each window is six consecutive recorded frames; none reaches back across the gap before frame 150
     newest = np.array([np.flatnonzero(np.all(rec.voltages == w[-1], axis=(1, 2)))[0] for w in windows])
     for w, k in zip(windows, newest):
-        np.testing.assert_array_equal(w, rec.voltages[k - 5:k + 1])
+        np.testing.assert_array_equal(w, rec.voltages[k - 5 : k + 1])
     assert not np.any((newest >= 150) & (newest < 155)) and newest.min() >= 5
     # the labels are close to the truth (what makes them worth learning from), not copies of it
     palm = np.linalg.norm(poses[:, :3] - rec.pose_true[newest, :3], axis=1)
@@ -76,16 +90,48 @@ def test_the_stream_carries_the_recorded_share_of_every_batch_reproducibly():
 
 @pytest.mark.slow
 def test_train_adapts_the_generalist_to_a_recording(unit_recording, tmp_path):
-    command = [sys.executable, "reproduce/train.py", "--quick", "--epochs", "1", "--config", "configs/adapt.yaml", "--recording",
-               str(unit_recording), "--run", "adapted", "--models-dir", str(tmp_path / "m"), "--results-dir",
-               str(tmp_path / "r"), "--progress", "0"]
+    command = [
+        sys.executable,
+        "reproduce/train.py",
+        "--quick",
+        "--epochs",
+        "1",
+        "--config",
+        "configs/adapt.yaml",
+        "--recording",
+        str(unit_recording),
+        "--run",
+        "adapted",
+        "--models-dir",
+        str(tmp_path / "m"),
+        "--results-dir",
+        str(tmp_path / "r"),
+        "--progress",
+        "0",
+    ]
     done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=400)
     assert done.returncode == 0, done.stderr[-3000:]
     meta = json.loads((tmp_path / "m" / "adapted" / "metadata.json").read_text())
     adapted = meta["training_data"]["adapted_on"]
     assert adapted[0]["path"] == str(unit_recording) and adapted[0]["windows"] > 100
     assert len(adapted[0]["fingerprint"]) == 64
-    refused = subprocess.run([sys.executable, "reproduce/train.py", "--quick", "--config", "configs/general.yaml",
-                              "--recording", str(unit_recording), "--run", "x", "--models-dir", str(tmp_path / "m")],
-                             cwd=ROOT, capture_output=True, text=True, timeout=120)
+    refused = subprocess.run(
+        [
+            sys.executable,
+            "reproduce/train.py",
+            "--quick",
+            "--config",
+            "configs/general.yaml",
+            "--recording",
+            str(unit_recording),
+            "--run",
+            "x",
+            "--models-dir",
+            str(tmp_path / "m"),
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert refused.returncode == 2 and "recorded_fraction" in refused.stderr

@@ -154,8 +154,15 @@ def test_transforming_a_left_hand_recording_mirrors_it_to_a_right_one_with_its_t
     from maghand.sim.symmetry import Symmetry, transform_pose, transform_recording
 
     rec = Simulator().session("paper", 10, seed=5)
-    left = Recording(rec.time, rec.voltages, rec.pose, rec.valid, pose_true=rec.pose_true,
-                     attrs={**rec.attrs, "hand": "left"}, extras=dict(rec.extras))
+    left = Recording(
+        rec.time,
+        rec.voltages,
+        rec.pose,
+        rec.valid,
+        pose_true=rec.pose_true,
+        attrs={**rec.attrs, "hand": "left"},
+        extras=dict(rec.extras),
+    )
     g = Symmetry(1, True)
     out = transform_recording(left, g)
     assert out.attrs["hand"] == "right" and out.attrs["augmentation"] == g.name

@@ -19,9 +19,12 @@ GENERAL = ROOT / "models" / "general"
 
 def planted(seed: int, sigma: float = 8.2e-5) -> DeviceProfile:
     rng = np.random.default_rng(seed)
-    return DeviceProfile(coil_gains=1 + rng.uniform(-0.03, 0.03, 32), marker_gains=1 + rng.uniform(-0.1, 0.1, 7),
-                         background_v=2 * sigma * rng.standard_normal((7, 32)),
-                         background_quadrature_v=np.zeros((7, 32)))
+    return DeviceProfile(
+        coil_gains=1 + rng.uniform(-0.03, 0.03, 32),
+        marker_gains=1 + rng.uniform(-0.1, 0.1, 7),
+        background_v=2 * sigma * rng.standard_normal((7, 32)),
+        background_quadrature_v=np.zeros((7, 32)),
+    )
 
 
 def test_blend_moves_log_gains_and_background_by_the_fraction():
@@ -34,8 +37,9 @@ def test_blend_moves_log_gains_and_background_by_the_fraction():
 
 
 def test_the_correction_follows_a_new_fit_with_its_time_constant():
-    calibration = OnlineCalibration("unused.json", lambda: None, "u", start=DeviceProfile.nominal(7), adapt=True,
-                                    time_constant_s=10.0)
+    calibration = OnlineCalibration(
+        "unused.json", lambda: None, "u", start=DeviceProfile.nominal(7), adapt=True, time_constant_s=10.0
+    )
     target = planted(3)
     calibration.target = target
     calibration.poll(0.0)
@@ -71,8 +75,21 @@ def test_the_adapter_calibrates_the_unit_it_tracks(tmp_path):
     # 20 s of device time: 600 frames kept at 30 a second, of which a fit needs 300 with a low residual
     emulator, port = start_emulator("--session", str(session), "--frames", "2400", "--rate", "120", "--pty")
     out = tmp_path / "poses.jsonl"
-    adapter = start_adapter(port, GENERAL, out, "--calibrate-out", str(profile_path), "--unit", "bench-unit",
-                            "--calibrate-every", "4", "--adapt", "--free-gains", "--duration", "120")
+    adapter = start_adapter(
+        port,
+        GENERAL,
+        out,
+        "--calibrate-out",
+        str(profile_path),
+        "--unit",
+        "bench-unit",
+        "--calibrate-every",
+        "4",
+        "--adapt",
+        "--free-gains",
+        "--duration",
+        "120",
+    )
     try:
         emulator.stdin.write("go\n")
         emulator.stdin.flush()
@@ -102,6 +119,25 @@ def start_adapter_expecting_exit(port, profile_path):
     import subprocess
     import sys
 
-    return subprocess.run([sys.executable, "-m", "maghand.cli", "live", "--port", port, "--model", str(GENERAL),
-                           "--calibrate-out", str(profile_path), "--unit", "another-unit", "--duration", "5"],
-                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    return subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "maghand.cli",
+            "live",
+            "--port",
+            port,
+            "--model",
+            str(GENERAL),
+            "--calibrate-out",
+            str(profile_path),
+            "--unit",
+            "another-unit",
+            "--duration",
+            "5",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )

@@ -13,7 +13,7 @@ def _spd(rng, n=31):
 
 
 def test_medians_match_closed_forms_for_isotropic_and_independent_errors():
-    sigma_p, sigma_r, sigma_f = 1e-3, 0.01, 2.0   # m, rad, degrees: the parameters' units
+    sigma_p, sigma_r, sigma_f = 1e-3, 0.01, 2.0  # m, rad, degrees: the parameters' units
     cov = np.diag([sigma_p**2] * 3 + [sigma_r**2] * 3 + [sigma_f**2] * 25)[None].repeat(4, axis=0)
     out = paper_metric_bounds(cov)
     assert out["palm_position_m"] == pytest.approx(sigma_p * stats.chi(3).median(), rel=0.03)
@@ -36,7 +36,7 @@ def test_window_models_match_least_squares_over_six_frames():
     single = np.linalg.inv(fisher)
     static = window_covariances(fishers, motion="static")
     moving = window_covariances(fishers, motion="constant_velocity")
-    np.testing.assert_allclose(static[0], single, rtol=1e-6)           # the first frame has no history
+    np.testing.assert_allclose(static[0], single, rtol=1e-6)  # the first frame has no history
     np.testing.assert_allclose(static[7], single / 6, rtol=1e-6)
     # Straight-line fit through 6 equally weighted frames, value at the last: var = 1/n + (t_end - mean)^2 / Sxx
     lags = np.arange(-5, 1.0)

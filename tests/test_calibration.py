@@ -23,8 +23,12 @@ def _unit(tmp_path, seed=5):
     """A unit with uniform +-3 % coil and +-10 % marker gains and a background of 2 noise sigmas."""
     rng = np.random.default_rng(seed)
     sigma = Simulator().noise_std[0, 0]
-    profile = DeviceProfile(1 + rng.uniform(-0.03, 0.03, 32), 1 + rng.uniform(-0.1, 0.1, 7),
-                            2 * sigma * rng.standard_normal((7, 32)), np.zeros((7, 32)))
+    profile = DeviceProfile(
+        1 + rng.uniform(-0.03, 0.03, 32),
+        1 + rng.uniform(-0.1, 0.1, 7),
+        2 * sigma * rng.standard_normal((7, 32)),
+        np.zeros((7, 32)),
+    )
     return profile, profile.save(tmp_path / "true_device.json")
 
 
@@ -33,7 +37,7 @@ def session(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("cal")
     true, path = _unit(tmp)
     unit = Simulator(SimulatorConfig(device_profile=str(path)))
-    return true, unit.session("free", 1800, seed=11), tmp   # 60 s at 30 Hz, recorded (noisy) ground truth
+    return true, unit.session("free", 1800, seed=11), tmp  # 60 s at 30 Hz, recorded (noisy) ground truth
 
 
 def test_the_fit_recovers_the_unit_from_its_recorded_ground_truth(session):
@@ -42,7 +46,7 @@ def test_the_fit_recovers_the_unit_from_its_recorded_ground_truth(session):
     product = fitted.marker_gains[:, None] * fitted.coil_gains
     true_product = true.marker_gains[:, None] * true.coil_gains
     error = np.abs(product / true_product - 1)
-    assert np.median(error) < 0.03 and np.median(np.abs(true_product - 1)) > 0.04   # better than not calibrating
+    assert np.median(error) < 0.03 and np.median(np.abs(true_product - 1)) > 0.04  # better than not calibrating
     sigma = Simulator().noise_std[0, 0]
     assert np.median(np.abs(fitted.background_v - true.background_v)) < sigma
     assert report["frames_used"] == int(rec.valid.sum()) and report["uncalibrated_markers"] == []
@@ -61,8 +65,9 @@ def test_bad_recordings_are_refused_with_the_reason(session):
     _, rec, _ = session
     with pytest.raises(CalibrationError, match="at least 300"):
         calibrate(rec.subset(slice(0, 200)), Simulator())
-    none_valid = recording.Recording(rec.time, rec.voltages, np.full_like(rec.pose, np.nan),
-                                     np.zeros(rec.n_frames, bool), attrs=rec.attrs)
+    none_valid = recording.Recording(
+        rec.time, rec.voltages, np.full_like(rec.pose, np.nan), np.zeros(rec.n_frames, bool), attrs=rec.attrs
+    )
     with pytest.raises(CalibrationError, match="no frame has valid ground truth"):
         calibrate(none_valid, Simulator())
     still = np.repeat(rec.pose_true[:1], 600, axis=0)
@@ -76,22 +81,37 @@ def test_cli_fits_and_applies_and_refuses_a_profile_for_another_tracker(session)
     _, rec, tmp = session
     source = recording.save(rec, tmp / "rec.h5")
     run = [sys.executable, str(ROOT / "reproduce" / "calibrate.py"), "--quiet"]
-    fit = subprocess.run(run + ["--recording", str(source), "--out", str(tmp / "device.json")],
-                         capture_output=True, text=True, timeout=120)
+    fit = subprocess.run(
+        run + ["--recording", str(source), "--out", str(tmp / "device.json")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert fit.returncode == 0, fit.stderr
     profile = json.loads((tmp / "device.json").read_text())
     assert profile["fit_report"]["frames_used"] > 300 and len(profile["coil_gains"]) == 32
-    applied = subprocess.run(run + ["--apply", str(tmp / "device.json"), "--recording", str(source),
-                                    "--out", str(tmp / "corrected.h5")], capture_output=True, text=True, timeout=120)
+    applied = subprocess.run(
+        run + ["--apply", str(tmp / "device.json"), "--recording", str(source), "--out", str(tmp / "corrected.h5")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert applied.returncode == 0, applied.stderr
     corrected = recording.load(tmp / "corrected.h5")
-    np.testing.assert_allclose(corrected.voltages,
-                               DeviceProfile.load(tmp / "device.json").correct(rec.voltages), rtol=1e-5, atol=1e-9)
+    np.testing.assert_allclose(
+        corrected.voltages, DeviceProfile.load(tmp / "device.json").correct(rec.voltages), rtol=1e-5, atol=1e-9
+    )
     assert corrected.attrs["device_corrected"] is True or corrected.attrs["device_corrected"] == 1
-    five = dict(profile, marker_gains=[1.0] * 5, background_v=[[0.0] * 32] * 5, background_quadrature_v=[[0.0] * 32] * 5)
+    five = dict(
+        profile, marker_gains=[1.0] * 5, background_v=[[0.0] * 32] * 5, background_quadrature_v=[[0.0] * 32] * 5
+    )
     (tmp / "five.json").write_text(json.dumps(five))
-    refused = subprocess.run(run + ["--apply", str(tmp / "five.json"), "--recording", str(source),
-                                    "--out", str(tmp / "x.h5")], capture_output=True, text=True, timeout=120)
+    refused = subprocess.run(
+        run + ["--apply", str(tmp / "five.json"), "--recording", str(source), "--out", str(tmp / "x.h5")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert refused.returncode == 2 and "marker_gains" in refused.stderr and not (tmp / "x.h5").exists()
 
 
@@ -127,7 +147,7 @@ def test_the_adapter_corrects_each_frame_before_the_model(session):
         fixed = true.correct(raw).astype(np.float32)
         b = plain.process(protocol.Frame(k, k * 33_333, protocol.FRAME_DEMODULATED, 7, voltages=fixed), k / 30)
         np.testing.assert_allclose(a[0][0]["palm_position"], b[0][0]["palm_position"], atol=1e-6)
-        np.testing.assert_array_equal(a[1], raw)   # what is recorded is the measurement, uncorrected
+        np.testing.assert_array_equal(a[1], raw)  # what is recorded is the measurement, uncorrected
 
 
 def test_a_profile_that_shrinks_every_frame_reads_no_signal(tmp_path):
@@ -137,24 +157,28 @@ def test_a_profile_that_shrinks_every_frame_reads_no_signal(tmp_path):
     from maghand.live.plausibility import MIN_SIGNAL_V
 
     nominal = DeviceProfile.nominal(7)
-    DeviceProfile(np.full(32, 3.0), np.full(7, 3.0), nominal.background_v,
-                  nominal.background_quadrature_v).save(tmp_path / "strong.json")
+    DeviceProfile(np.full(32, 3.0), np.full(7, 3.0), nominal.background_v, nominal.background_quadrature_v).save(
+        tmp_path / "strong.json"
+    )
     live = LiveEstimator({"auto": ROOT / "models" / "general"}, runtime="litert", device=tmp_path / "strong.json")
     rec = Simulator().session("paper", 3, seed=1)
     for k, volts in enumerate(rec.voltages):
-        weak = volts * (4 * MIN_SIGNAL_V / np.abs(volts).max())   # 4x the threshold as measured, 4/9 after it
+        weak = volts * (4 * MIN_SIGNAL_V / np.abs(volts).max())  # 4x the threshold as measured, 4/9 after it
         records, _, _ = live.estimate_frame(k, k * 33_333, weak.astype(float), 0.0)
         assert not records[0]["valid"] and "no signal" in records[0]["warnings"]
 
 
-@pytest.mark.parametrize("change, words", [
-    (lambda d: d.update(coil_gains=[1000.0] * 32), "coil_gains'[0] is 1000.0"),
-    (lambda d: d.update(coil_gains=[1e300] * 32), "coil_gains'[0] is 1e+300"),
-    (lambda d: d.update(marker_gains=[1.0] * 6 + [0.2]), "marker_gains'[6] is 0.2"),
-    (lambda d: d.update(marker_gains=[3.0] * 7, coil_gains=[3.0] * 31 + [3.01]), "coil_gains'[31] is 3.01"),
-    (lambda d: d.update(drift_std_v_per_s=-1e-6), "'drift_std_v_per_s' must be a finite number >= 0"),
-    (lambda d: d.update(mutual_coupling="yes"), "'mutual_coupling' must be true or false"),
-])
+@pytest.mark.parametrize(
+    "change, words",
+    [
+        (lambda d: d.update(coil_gains=[1000.0] * 32), "coil_gains'[0] is 1000.0"),
+        (lambda d: d.update(coil_gains=[1e300] * 32), "coil_gains'[0] is 1e+300"),
+        (lambda d: d.update(marker_gains=[1.0] * 6 + [0.2]), "marker_gains'[6] is 0.2"),
+        (lambda d: d.update(marker_gains=[3.0] * 7, coil_gains=[3.0] * 31 + [3.01]), "coil_gains'[31] is 3.01"),
+        (lambda d: d.update(drift_std_v_per_s=-1e-6), "'drift_std_v_per_s' must be a finite number >= 0"),
+        (lambda d: d.update(mutual_coupling="yes"), "'mutual_coupling' must be true or false"),
+    ],
+)
 def test_a_profile_outside_the_physical_range_is_refused_by_the_adapter(tmp_path, change, words):
     """Gains beyond GAIN_RANGE of nominal would make poses up from any input: refused, naming key and value."""
     from maghand.live.adapter import LiveEstimator
@@ -188,12 +212,15 @@ def test_gains_at_the_edge_of_the_range_are_accepted_and_a_background_as_large_a
         replace(edge, background_quadrature_v=quadrature).check_plausible(peak)
 
 
-@pytest.mark.parametrize("make, words", [
-    (lambda v: np.zeros_like(v), "every voltage is zero"),
-    (lambda v: np.full_like(v, 1e-3), "constant voltages carry no motion"),
-    (lambda v: v * 1e30, "not a plausible unit"),
-    (lambda v: v * 0.1, "not a plausible unit"),
-])
+@pytest.mark.parametrize(
+    "make, words",
+    [
+        (lambda v: np.zeros_like(v), "every voltage is zero"),
+        (lambda v: np.full_like(v, 1e-3), "constant voltages carry no motion"),
+        (lambda v: v * 1e30, "not a plausible unit"),
+        (lambda v: v * 0.1, "not a plausible unit"),
+    ],
+)
 def test_calibration_refuses_voltages_that_carry_nothing(session, tmp_path, make, words):
     """All-zero, constant, x1e30 or x1e-3 voltages gave exit 0 and a meaningless profile; now exit 2, no file."""
     _, rec, _ = session
@@ -201,8 +228,13 @@ def test_calibration_refuses_voltages_that_carry_nothing(session, tmp_path, make
     path = tmp_path / "bad.h5"
     recording.save(bad, path)
     out = tmp_path / "device.json"
-    result = subprocess.run([sys.executable, "reproduce/calibrate.py", "--recording", str(path), "--out", str(out)],
-                            cwd=ROOT, capture_output=True, text=True, timeout=120)
+    result = subprocess.run(
+        [sys.executable, "reproduce/calibrate.py", "--recording", str(path), "--out", str(out)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert result.returncode == 2 and words in result.stderr and "bad.h5" in result.stderr, result.stderr[-500:]
     assert not out.exists()
 
@@ -218,8 +250,12 @@ def test_fit_slopes_alone_is_exact_for_noise_free_lines_with_distinct_slopes_and
     np.testing.assert_allclose(fitted, slope, rtol=1e-10)
     assert np.all(se < 1e-8)
     # with noise on the measurement only, the standard error is the spread of the fitted slope over repeats
-    draws = np.array([fit_slopes(slope * predicted + offset + 0.05 * rng.normal(size=predicted.shape), predicted)
-                      for _ in range(200)])
+    draws = np.array(
+        [
+            fit_slopes(slope * predicted + offset + 0.05 * rng.normal(size=predicted.shape), predicted)
+            for _ in range(200)
+        ]
+    )
     np.testing.assert_allclose(draws[:, 0].std(axis=0) / draws[:, 1].mean(axis=0), 1.0, atol=0.2)
 
 
@@ -263,7 +299,7 @@ def test_factor_gains_uncertainties_match_their_monte_carlo_spread():
     rng = np.random.default_rng(10)
     marker, coil = rng.uniform(0.8, 1.3, 7), rng.uniform(0.9, 1.2, 32)
     truth = marker[:, None] * coil[None, :]
-    relative = rng.uniform(0.005, 0.03, truth.shape)          # each slope's own relative error
+    relative = rng.uniform(0.005, 0.03, truth.shape)  # each slope's own relative error
     se = relative * truth
     draws = [factor_gains(truth * np.exp(relative * rng.standard_normal(truth.shape)), se) for _ in range(300)]
     m_hat, c_hat = np.array([d[0] for d in draws]), np.array([d[1] for d in draws])
@@ -282,13 +318,14 @@ def test_calibration_uses_exactly_the_valid_frames_and_reports_them(session):
     chosen = usable[:: max(len(usable) // MIN_FRAMES, 1)][:MIN_FRAMES]
     valid = np.zeros(rec.n_frames, bool)
     valid[chosen] = True
-    pose = np.where(np.isfinite(rec.pose), rec.pose, rec.pose_true)   # every pose finite, most of them flagged
+    pose = np.where(np.isfinite(rec.pose), rec.pose, rec.pose_true)  # every pose finite, most of them flagged
     flagged = recording.Recording(rec.time, rec.voltages, pose, valid, pose_true=rec.pose_true, attrs=rec.attrs)
     _, report = calibrate(flagged, Simulator())
     assert report["frames_used"] == MIN_FRAMES and report["frames"] == rec.n_frames
     assert report["duration_s"] == pytest.approx(rec.time[chosen[-1]] - rec.time[chosen[0]])
     assert report["residual_over_noise_median"] == pytest.approx(
-        report["residual_sigma_v_median"] / report["nominal_noise_sigma_v"])
+        report["residual_sigma_v_median"] / report["nominal_noise_sigma_v"]
+    )
     valid[chosen[-1]] = False
     with pytest.raises(CalibrationError, match=f"{MIN_FRAMES - 1} frames with valid ground truth"):
         calibrate(recording.Recording(rec.time, rec.voltages, pose, valid, attrs=rec.attrs), Simulator())
@@ -297,7 +334,7 @@ def test_calibration_uses_exactly_the_valid_frames_and_reports_them(session):
 def test_the_report_states_what_the_fit_used_and_found(session):
     """Each field of the fit report against an independent computation from the recording and the profile."""
     true, rec, _ = session
-    rec = rec.subset(slice(150, None))            # a recording that does not start at t = 0
+    rec = rec.subset(slice(150, None))  # a recording that does not start at t = 0
     fitted, report = calibrate(rec, Simulator(), source="unit-7")
     used = rec.valid & np.all(np.isfinite(rec.pose), axis=1)
     noise = Simulator().noise_std[0, 0]
@@ -305,8 +342,9 @@ def test_the_report_states_what_the_fit_used_and_found(session):
     assert report["frames_used"] == used.sum()
     assert report["duration_s"] == pytest.approx(rec.time[used][-1] - rec.time[used][0])
     assert report["nominal_noise_sigma_v"] == pytest.approx(noise)
-    deviation = rec.voltages[used] - fitted.marker_gains[:, None] * fitted.coil_gains * \
-        Simulator().forward_model().voltages(rec.pose[used])
+    deviation = rec.voltages[used] - fitted.marker_gains[
+        :, None
+    ] * fitted.coil_gains * Simulator().forward_model().voltages(rec.pose[used])
     sigma = deviation.std(axis=0)
     assert report["residual_sigma_v_median"] == pytest.approx(np.median(sigma), rel=1e-4)
     assert report["residual_over_noise_median"] == pytest.approx(np.median(sigma) / noise, rel=1e-4)
@@ -340,15 +378,20 @@ def test_refusals_name_the_source_and_count_what_is_wrong(session):
     with pytest.raises(CalibrationError, match=r"^rec-9: 3 frames hold non-finite voltages"):
         check_signal(volts, 1e-4, "rec-9")
     flat = np.full((50, 7, 32), 1e-3)
-    flat[:, 0, :10] += np.linspace(0, 1, 50)[:, None]      # 10 channels move, 214 do not
+    flat[:, 0, :10] += np.linspace(0, 1, 50)[:, None]  # 10 channels move, 214 do not
     with pytest.raises(CalibrationError, match=r"^rec-9: 214 of 224 channels do not change .* \(100 uV\)"):
         check_signal(flat, 1e-4, "rec-9")
     moving = np.repeat(np.linspace(0, 1, 50)[:, None, None], 224, axis=1).reshape(50, 7, 32) * 1e-3
-    check_signal(moving, 1e-4, "rec-9")   # every channel changes by more than the noise: accepted
+    check_signal(moving, 1e-4, "rec-9")  # every channel changes by more than the noise: accepted
     with pytest.raises(CalibrationError, match=r"^rec-9: every voltage is zero"):
         check_signal(np.zeros((50, 7, 32)), 1e-4, "rec-9")
-    five = Recording(rec.time, rec.voltages[:, :5], rec.pose, rec.valid, attrs={**rec.attrs,
-                     "marker_frequencies_hz": rec.attrs["marker_frequencies_hz"][:5]})
+    five = Recording(
+        rec.time,
+        rec.voltages[:, :5],
+        rec.pose,
+        rec.valid,
+        attrs={**rec.attrs, "marker_frequencies_hz": rec.attrs["marker_frequencies_hz"][:5]},
+    )
     with pytest.raises(CalibrationError, match=r"^cal: 5 markers, the nominal tracker has 7"):
         calibrate(five, Simulator(), source="cal")
 
@@ -360,10 +403,12 @@ def test_a_non_positive_slope_is_left_out_of_the_gain_fit_and_uncertainties_are_
     marker, coil = rng.uniform(0.8, 1.3, 7), rng.uniform(0.9, 1.2, 32)
     slopes = marker[:, None] * coil[None, :] * np.exp(0.01 * rng.standard_normal((7, 32)))
     se = 0.01 * slopes
-    reference = factor_gains(np.where(np.arange(224).reshape(7, 32) == 40, 1.0, slopes),
-                             np.where(np.arange(224).reshape(7, 32) == 40, np.inf, se))
+    reference = factor_gains(
+        np.where(np.arange(224).reshape(7, 32) == 40, 1.0, slopes),
+        np.where(np.arange(224).reshape(7, 32) == 40, np.inf, se),
+    )
     bad = slopes.copy()
-    bad[1, 8] = -0.5                     # channel 40: a slope of the wrong sign carries no gain
+    bad[1, 8] = -0.5  # channel 40: a slope of the wrong sign carries no gain
     result = factor_gains(bad, se)
     for a, b in zip(result[:2], reference[:2]):
         np.testing.assert_allclose(a, b, rtol=1e-9)

@@ -9,8 +9,12 @@ from tests.conftest import ROOT
 
 def test_simulate_paper_writes_two_different_sessions(tmp_path):
     out = tmp_path / "paper"
-    subprocess.run([sys.executable, "reproduce/simulate.py", "--protocol", "paper", "--out", str(out)],
-                   cwd=ROOT, check=True, capture_output=True)
+    subprocess.run(
+        [sys.executable, "reproduce/simulate.py", "--protocol", "paper", "--out", str(out)],
+        cwd=ROOT,
+        check=True,
+        capture_output=True,
+    )
     train, evaluation = recording.load(out / "train.h5"), recording.load(out / "eval.h5")
     assert train.n_frames == 5120 and evaluation.n_frames == 498
     assert train.attrs["seed"] != evaluation.attrs["seed"]
@@ -18,8 +22,24 @@ def test_simulate_paper_writes_two_different_sessions(tmp_path):
 
 
 def test_simulate_free_with_frames(tmp_path):
-    result = subprocess.run([sys.executable, "reproduce/simulate.py", "--protocol", "free", "--frames", "300",
-                             "--seed", "9", "--out", str(tmp_path)], cwd=ROOT, check=True, capture_output=True, text=True)
+    result = subprocess.run(
+        [
+            sys.executable,
+            "reproduce/simulate.py",
+            "--protocol",
+            "free",
+            "--frames",
+            "300",
+            "--seed",
+            "9",
+            "--out",
+            str(tmp_path),
+        ],
+        cwd=ROOT,
+        check=True,
+        capture_output=True,
+        text=True,
+    )
     rec = recording.load(tmp_path / "free_9.h5")
     assert rec.n_frames == 300 and rec.attrs["protocol"] == "free"
     assert "wrote" in result.stdout

@@ -17,13 +17,16 @@ def test_shipped_configs_load():
     assert load_config("configs/general.yaml")["model"]["architecture"] in ("paper", "scale_free", "per_marker")
 
 
-@pytest.mark.parametrize("text, words", [
-    ("base: paper\ntraining:\n  optimzer: adam\n", "unknown key 'training.optimzer'"),
-    ("base: paper\ntraining:\n  epochs: many\n", "'training.epochs' must be an integer"),
-    ("base: paper\ntraning:\n  epochs: 3\n", "unknown section 'traning'"),
-    ("data:\n  dir: x\n", "missing"),
-    ("base: paper\nmodel:\n  conv_filters: [1, two]\n", "'model.conv_filters' must be a list"),
-])
+@pytest.mark.parametrize(
+    "text, words",
+    [
+        ("base: paper\ntraining:\n  optimzer: adam\n", "unknown key 'training.optimzer'"),
+        ("base: paper\ntraining:\n  epochs: many\n", "'training.epochs' must be an integer"),
+        ("base: paper\ntraning:\n  epochs: 3\n", "unknown section 'traning'"),
+        ("data:\n  dir: x\n", "missing"),
+        ("base: paper\nmodel:\n  conv_filters: [1, two]\n", "'model.conv_filters' must be a list"),
+    ],
+)
 def test_a_wrong_config_names_the_key_and_the_file(tmp_path, text, words):
     path = tmp_path / "mine.yaml"
     path.write_text(text)
@@ -35,9 +38,23 @@ def test_a_wrong_config_names_the_key_and_the_file(tmp_path, text, words):
 def test_train_exits_2_on_a_misspelt_key(tmp_path):
     path = tmp_path / "typo.yaml"
     path.write_text("base: paper\ntraining:\n  learning_rte: 0.01\n")
-    done = subprocess.run([sys.executable, "reproduce/train.py", "--config", str(path), "--quick",
-                           "--models-dir", str(tmp_path / "m"), "--results-dir", str(tmp_path / "r")],
-                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    done = subprocess.run(
+        [
+            sys.executable,
+            "reproduce/train.py",
+            "--config",
+            str(path),
+            "--quick",
+            "--models-dir",
+            str(tmp_path / "m"),
+            "--results-dir",
+            str(tmp_path / "r"),
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert done.returncode == 2
     assert "typo.yaml" in done.stderr and "training.learning_rte" in done.stderr
     assert not (tmp_path / "m").exists()
@@ -63,27 +80,32 @@ def test_shipped_configs_are_found_from_any_directory(tmp_path, monkeypatch):
 
 # -- hostile and out-of-range files (maghand.io.safe, maghand.config.RANGES) ---------------------------------
 
-ALIAS_BOMB = "".join(f"{chr(97 + k)}: &{chr(97 + k)} [" + ", ".join([f"*{chr(96 + k)}"] * 9 if k else ["x"] * 9) + "]\n"
-                     for k in range(9))
+ALIAS_BOMB = "".join(
+    f"{chr(97 + k)}: &{chr(97 + k)} [" + ", ".join([f"*{chr(96 + k)}"] * 9 if k else ["x"] * 9) + "]\n"
+    for k in range(9)
+)
 
 
-@pytest.mark.parametrize("text, words", [
-    (ALIAS_BOMB, "expands to more than"),
-    ("base: paper\ntraining: &a {seed: *a}\n", "alias refers to a value that contains it"),
-    ("base: paper\ndata: " + "[" * 5000 + "]" * 5000 + "\n", "nested deeper than"),
-    ("base: paper\ntraining:\n  seed: 1" + "0" * 400 + "\n", "an integer of 401 digits"),
-    ("base: paper\ntraining:\n  epochs: -5\n", "'training.epochs' must lie in [1, 100000], got -5"),
-    ("base: paper\ntraining:\n  batch_size: 0\n", "'training.batch_size' must lie in [1"),
-    ("base: paper\ntraining:\n  learning_rate: .nan\n", "'training.learning_rate' must lie in (0.0, 1.0], got nan"),
-    ("base: paper\ntraining:\n  learning_rate: 0.0\n", "'training.learning_rate' must lie in (0.0"),
-    ("base: paper\ntraining:\n  test_fraction: 2.0\n", "'training.test_fraction' must lie in (0.0, 0.9]"),
-    ("base: paper\ntraining:\n  test_fraction: 0\n", "'training.test_fraction' must lie in (0.0"),
-    ("base: paper\nmodel:\n  conv_filters: [224, 0, 896, 448]\n", "'model.conv_filters' must lie in [1"),
-    ("base: general\nvariation:\n  hand_scale: [1.12, 0.88]\n", "'variation.hand_scale' is an interval"),
-    ("base: general\nvariation:\n  rate_hz: [30.0, .inf]\n", "'variation.rate_hz' must lie in"),
-    ("base: general\nstream:\n  prefetch: -1\n", "'stream.prefetch' must lie in [0"),
-    ("base: paper\ndata:\n  train_frames: 'x" + "y" * 5000 + "'\n", "got 'xyyyy"),
-])
+@pytest.mark.parametrize(
+    "text, words",
+    [
+        (ALIAS_BOMB, "expands to more than"),
+        ("base: paper\ntraining: &a {seed: *a}\n", "alias refers to a value that contains it"),
+        ("base: paper\ndata: " + "[" * 5000 + "]" * 5000 + "\n", "nested deeper than"),
+        ("base: paper\ntraining:\n  seed: 1" + "0" * 400 + "\n", "an integer of 401 digits"),
+        ("base: paper\ntraining:\n  epochs: -5\n", "'training.epochs' must lie in [1, 100000], got -5"),
+        ("base: paper\ntraining:\n  batch_size: 0\n", "'training.batch_size' must lie in [1"),
+        ("base: paper\ntraining:\n  learning_rate: .nan\n", "'training.learning_rate' must lie in (0.0, 1.0], got nan"),
+        ("base: paper\ntraining:\n  learning_rate: 0.0\n", "'training.learning_rate' must lie in (0.0"),
+        ("base: paper\ntraining:\n  test_fraction: 2.0\n", "'training.test_fraction' must lie in (0.0, 0.9]"),
+        ("base: paper\ntraining:\n  test_fraction: 0\n", "'training.test_fraction' must lie in (0.0"),
+        ("base: paper\nmodel:\n  conv_filters: [224, 0, 896, 448]\n", "'model.conv_filters' must lie in [1"),
+        ("base: general\nvariation:\n  hand_scale: [1.12, 0.88]\n", "'variation.hand_scale' is an interval"),
+        ("base: general\nvariation:\n  rate_hz: [30.0, .inf]\n", "'variation.rate_hz' must lie in"),
+        ("base: general\nstream:\n  prefetch: -1\n", "'stream.prefetch' must lie in [0"),
+        ("base: paper\ndata:\n  train_frames: 'x" + "y" * 5000 + "'\n", "got 'xyyyy"),
+    ],
+)
 def test_a_hostile_or_out_of_range_config_is_refused_with_a_short_message(tmp_path, text, words):
     """Each ends in a ConfigError naming the file (exit 2 from the scripts); a message never quotes more than
     a few characters of a value (the alias bomb's expansion used to be printed whole, after minutes)."""
@@ -95,10 +117,17 @@ def test_a_hostile_or_out_of_range_config_is_refused_with_a_short_message(tmp_pa
     assert len(str(err.value)) < 400 + len(str(path))
 
 
-@pytest.mark.parametrize("section, key, value", [
-    ("training", "test_fraction", 0.9), ("training", "learning_rate", 1.0), ("training", "epochs", 1),
-    ("training", "batch_size", 1), ("stream", "prefetch", 0), ("variation", "hand_scale", [1.0, 1.0]),
-])
+@pytest.mark.parametrize(
+    "section, key, value",
+    [
+        ("training", "test_fraction", 0.9),
+        ("training", "learning_rate", 1.0),
+        ("training", "epochs", 1),
+        ("training", "batch_size", 1),
+        ("stream", "prefetch", 0),
+        ("variation", "hand_scale", [1.0, 1.0]),
+    ],
+)
 def test_values_at_the_edge_of_their_range_are_accepted(tmp_path, section, key, value):
     base = "general" if section in ("stream", "variation") else "paper"
     path = tmp_path / "c.yaml"
@@ -146,9 +175,24 @@ def test_base_cycles_directories_and_binary_files_are_refused(tmp_path):
 def test_train_exits_2_and_leaves_nothing_behind_for_negative_epochs(tmp_path):
     config = tmp_path / "bad.yaml"
     config.write_text("base: paper\ntraining:\n  epochs: -5\n")
-    result = subprocess.run([sys.executable, "reproduce/train.py", "--config", str(config), "--run", "neg",
-                             "--models-dir", str(tmp_path / "models"), "--results-dir", str(tmp_path / "results")],
-                            cwd=Path(__file__).resolve().parents[1], capture_output=True, text=True, timeout=120)
+    result = subprocess.run(
+        [
+            sys.executable,
+            "reproduce/train.py",
+            "--config",
+            str(config),
+            "--run",
+            "neg",
+            "--models-dir",
+            str(tmp_path / "models"),
+            "--results-dir",
+            str(tmp_path / "results"),
+        ],
+        cwd=Path(__file__).resolve().parents[1],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert result.returncode == 2 and "training.epochs" in result.stderr
     assert not (tmp_path / "models").exists() and not (tmp_path / "results").exists()
 

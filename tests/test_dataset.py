@@ -11,12 +11,14 @@ from maghand.sim.simulator import Simulator
 def recording():
     return Simulator().session("paper", 400, seed=3)
 
+
 def test_session_fields(recording):
     assert recording.voltages.shape == (400, 7, 32) and recording.voltages.dtype == np.float32
     assert recording.pose.shape == (400, 32) and recording.pose_true.shape == (400, 32)
     assert np.all(np.isnan(recording.pose[~recording.valid]))
     assert np.all(np.isfinite(recording.pose[recording.valid]))
     assert recording.attrs["source"] == "simulator" and recording.attrs["hand"] == "right"
+
 
 def test_round_trip(tmp_path, recording):
     path = save(recording, tmp_path / "s.h5")
@@ -27,6 +29,7 @@ def test_round_trip(tmp_path, recording):
     assert back.attrs["simulator_config"]["snr_db"] == 40.0
     assert back.attrs["marker_frequencies_hz"] == recording.attrs["marker_frequencies_hz"]
     assert back.fingerprint() == recording.fingerprint()
+
 
 def test_errors_name_file_and_field(tmp_path, recording):
     path = save(recording, tmp_path / "bad.h5")
@@ -53,6 +56,7 @@ def test_errors_name_file_and_field(tmp_path, recording):
     with pytest.raises(RecordingError, match="no such recording"):
         load(tmp_path / "missing.h5")
 
+
 def test_history_windows_oldest_first_with_padding():
     v = np.arange(8, dtype=float)[:, None] * np.ones((1, 3))
     w = history_windows(v, 5, "edge")
@@ -62,6 +66,7 @@ def test_history_windows_oldest_first_with_padding():
     z = history_windows(v + 1, 5, "zeros")
     np.testing.assert_array_equal(z[1, :, 0], [0, 0, 0, 0, 1, 2])
 
+
 def test_leap_wrap_and_unwrap():
     angles = np.array([-179.5, -90.0, -0.1, 0.0, 45.0, 180.0])
     leap = to_leap_degrees(angles)
@@ -69,6 +74,7 @@ def test_leap_wrap_and_unwrap():
     assert leap[2] == pytest.approx(359.9)
     np.testing.assert_allclose(wrap_degrees(leap), angles)
     assert angle_difference_deg(179.0, -179.0) == pytest.approx(2.0)
+
 
 def test_ground_truth_noise_and_dropouts():
     sim = Simulator()
@@ -82,6 +88,7 @@ def test_ground_truth_noise_and_dropouts():
     assert np.isclose(pos_err.std(), gt.position_std_m, rtol=0.1)
     finger_err = angle_difference_deg(rec.pose[ok, 7:], rec.pose_true[ok, 7:])
     assert 0.5 * gt.finger_std_deg < np.sqrt((finger_err**2).mean()) < 1.5 * gt.finger_std_deg
+
 
 def test_leap_raw_export_unwraps_to_the_recorded_angles(tmp_path, recording):
     from maghand.net.preprocess import unwrap_leap_angles
@@ -110,28 +117,32 @@ def _set(index, value):
         array = np.array(array, copy=True)
         array[index] = value
         return array
+
     return change
 
 
-@pytest.mark.parametrize("field, change, words", [
-    ("time", lambda t: t[:, None], "shape \\(N,\\)"),
-    ("time", _set(10, 0.0), "increase strictly"),                                  # time going back
-    ("time", lambda t: np.r_[t[:10], t[9], t[11:]], "increase strictly"),         # a repeated time
-    ("voltages", lambda v: v[:, :, :31], "\\(\\d+, M, 32\\)"),
-    ("voltages", _set((3, 1, 2), np.inf), "non-finite value at frame 3, marker 1, coil 2"),
-    ("pose", lambda p: p[:, :31], "\\(\\d+, 32\\)"),
-    ("valid", lambda v: v[:-1], "shape"),
-    ("pose", _set((0, 20), np.nan), "non-finite value in a frame flagged valid"),
-    ("pose", _set((0, 6), 0.995), "unit norm"),                                    # |q| off by a few 1e-3
-    ("pose", _set((0, 20), 180.5), "\\(-180, 180\\]"),
-    ("pose", _set((0, 20), -180.0), "\\(-180, 180\\]"),
-    ("pose_true", lambda p: p[:-1], "expected shape"),
-    ("extras", {"finger_angles_leap_raw_deg": np.zeros((3, 25))}, "frames"),
-    ("attrs.coil_pitch_m", -0.04, "positive length"),
-    ("attrs.coil_radius_m", True, "positive length"),
-    ("attrs.marker_frequencies_hz", [100e3] * 6 + [-1.0], "positive frequencies"),
-    ("attrs.marker_frequencies_hz", [100e3] * 6, "6 frequencies for 7 marker channels"),
-])
+@pytest.mark.parametrize(
+    "field, change, words",
+    [
+        ("time", lambda t: t[:, None], "shape \\(N,\\)"),
+        ("time", _set(10, 0.0), "increase strictly"),  # time going back
+        ("time", lambda t: np.r_[t[:10], t[9], t[11:]], "increase strictly"),  # a repeated time
+        ("voltages", lambda v: v[:, :, :31], "\\(\\d+, M, 32\\)"),
+        ("voltages", _set((3, 1, 2), np.inf), "non-finite value at frame 3, marker 1, coil 2"),
+        ("pose", lambda p: p[:, :31], "\\(\\d+, 32\\)"),
+        ("valid", lambda v: v[:-1], "shape"),
+        ("pose", _set((0, 20), np.nan), "non-finite value in a frame flagged valid"),
+        ("pose", _set((0, 6), 0.995), "unit norm"),  # |q| off by a few 1e-3
+        ("pose", _set((0, 20), 180.5), "\\(-180, 180\\]"),
+        ("pose", _set((0, 20), -180.0), "\\(-180, 180\\]"),
+        ("pose_true", lambda p: p[:-1], "expected shape"),
+        ("extras", {"finger_angles_leap_raw_deg": np.zeros((3, 25))}, "frames"),
+        ("attrs.coil_pitch_m", -0.04, "positive length"),
+        ("attrs.coil_radius_m", True, "positive length"),
+        ("attrs.marker_frequencies_hz", [100e3] * 6 + [-1.0], "positive frequencies"),
+        ("attrs.marker_frequencies_hz", [100e3] * 6, "6 frequencies for 7 marker channels"),
+    ],
+)
 def test_every_rule_of_the_recording_format_is_enforced(recording, field, change, words):
     """One broken rule at a time (docs/recording-format.md), in memory: the error names the source and field."""
     from maghand.io.recording import validate

@@ -65,7 +65,7 @@ def test_feedthrough_is_quadrature_and_matches_the_flux_of_the_excitation_loop()
     pose = _flat_hand_pose()
     clean = sim.voltages(pose, noise=False)
     leak = Simulator(SimulatorConfig(device=DeviceSpread(feedthrough=1e-3))).voltages(pose, noise=False)
-    np.testing.assert_allclose(leak, clean, rtol=1e-9, atol=1e-12)   # in quadrature: not in the in-phase reading
+    np.testing.assert_allclose(leak, clean, rtol=1e-9, atol=1e-12)  # in quadrature: not in the in-phase reading
     tilted = Simulator(SimulatorConfig(device=DeviceSpread(feedthrough=1e-3, phase_error_rad=np.deg2rad(2.0))))
     expected = clean * np.cos(np.deg2rad(2.0)) + np.sin(np.deg2rad(2.0)) * 1e-3 * emf
     np.testing.assert_allclose(tilted.voltages(pose, noise=False), expected, rtol=2e-3, atol=1e-9)
@@ -79,17 +79,24 @@ def test_mutual_coupling_of_two_coaxial_markers_matches_the_on_axis_dipole():
     axes = np.array([[[0.0, 0.0, 1.0], [0.0, 0.0, 1.0]]])
     q = 40.0
     plain = DeviceProfile.nominal(2)
-    base = DeviceProfile(plain.coil_gains, plain.marker_gains, plain.background_v, plain.background_quadrature_v,
-                         quality_factor=q)
-    coupled = DeviceProfile(plain.coil_gains, plain.marker_gains, plain.background_v, plain.background_quadrature_v,
-                            quality_factor=q, mutual_coupling=True)
+    base = DeviceProfile(
+        plain.coil_gains, plain.marker_gains, plain.background_v, plain.background_quadrature_v, quality_factor=q
+    )
+    coupled = DeviceProfile(
+        plain.coil_gains,
+        plain.marker_gains,
+        plain.background_v,
+        plain.background_quadrature_v,
+        quality_factor=q,
+        mutual_coupling=True,
+    )
     extra = coupled.signals(tracker, positions, axes) - base.signals(tracker, positions, axes)
     # By hand: moment of marker k (own frequency), its on-axis field mu0 m / (2 pi d^3) at the other marker,
     # that marker's secondary moment -j g_i response_i(f_k) B, picked up at f_k.
     b_ex = tracker.excitation.field(positions[0])[:, 2]
     m = markers.gain * b_ex
     response = moment_response(markers.frequencies_hz, q)
-    b_coils = tracker.coil_field_per_ampere(positions[0])[:, :, 2]      # (2 markers, 32) T/A along z
+    b_coils = tracker.coil_field_per_ampere(positions[0])[:, :, 2]  # (2 markers, 32) T/A along z
     for k, i in ((0, 1), (1, 0)):
         b_field = MU0 * m[k] / (2 * np.pi * d**3)
         secondary = -1j * markers.gain[i] * response[k, i] * b_field
@@ -106,8 +113,13 @@ def test_excitation_jitter_is_common_to_a_frame():
 
 
 def test_correct_inverts_gains_and_background():
-    spread = DeviceSpread(coil_gain_std=0.03, marker_gain_std=0.1, background_v=2e-4, background_quadrature_v=1e-3,
-                          phase_error_rad=np.deg2rad(1.5))
+    spread = DeviceSpread(
+        coil_gain_std=0.03,
+        marker_gain_std=0.1,
+        background_v=2e-4,
+        background_quadrature_v=1e-3,
+        phase_error_rad=np.deg2rad(1.5),
+    )
     sim = Simulator(SimulatorConfig(device=spread, device_seed=7))
     assert not sim.device.ideal and 0.05 < sim.device.marker_gains.std() < 0.2
     pose = _flat_hand_pose(5)
@@ -153,8 +165,12 @@ def test_profile_file_round_trip_and_bad_files(tmp_path):
     from_file = Simulator(SimulatorConfig(device_profile=str(path)))
     np.testing.assert_array_equal(from_file.device.marker_gains, sim.device.marker_gains)
     data = json.loads(path.read_text())
-    for key, value, message in (("coil_gains", [1.0] * 16, "shape"), ("marker_gains", [float("nan")] * 7, "non-finite"),
-                                ("background_v", "x", "not an array"), ("format", 99, "format")):
+    for key, value, message in (
+        ("coil_gains", [1.0] * 16, "shape"),
+        ("marker_gains", [float("nan")] * 7, "non-finite"),
+        ("background_v", "x", "not an array"),
+        ("format", 99, "format"),
+    ):
         bad = dict(data, **{key: value})
         (tmp_path / "bad.json").write_text(json.dumps(bad))
         with pytest.raises(DeviceProfileError, match=message):

@@ -19,8 +19,13 @@ GENERAL = ROOT / "models" / "general"
 
 
 def estimate(*args):
-    return subprocess.run([sys.executable, "reproduce/estimate.py", *map(str, args)], cwd=ROOT, capture_output=True,
-                          text=True, timeout=300)
+    return subprocess.run(
+        [sys.executable, "reproduce/estimate.py", *map(str, args)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -76,15 +81,54 @@ def test_bad_input_is_named_with_exit_2(tmp_path):
 
 def test_the_adapter_and_estimate_give_the_same_poses_frame_by_frame(tmp_path):
     """Emulator -> pty -> adapter (refined, --record) and estimate.py on that record: one pose per frame."""
-    emulator = subprocess.Popen([sys.executable, "-m", "maghand.live.emulator", "--pty", "--wait-stdin",
-                                 "--start-delay", "0.2", "--session", "paper", "--frames", "60", "--rate", "30"],
-                                cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                text=True)
+    emulator = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "maghand.live.emulator",
+            "--pty",
+            "--wait-stdin",
+            "--start-delay",
+            "0.2",
+            "--session",
+            "paper",
+            "--frames",
+            "60",
+            "--rate",
+            "30",
+        ],
+        cwd=ROOT,
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     port = emulator.stdout.readline().split("port: ")[1].strip()
     lines, record = tmp_path / "poses.jsonl", tmp_path / "live.h5"
-    adapter = subprocess.Popen([sys.executable, "-m", "maghand.live.adapter", "--port", port, "--model", str(GENERAL),
-                                "--runtime", "litert", "--out", str(lines), "--record", str(record),
-                                "--duration", "30", "--max-poses", "60"], cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    adapter = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "maghand.live.adapter",
+            "--port",
+            port,
+            "--model",
+            str(GENERAL),
+            "--runtime",
+            "litert",
+            "--out",
+            str(lines),
+            "--record",
+            str(record),
+            "--duration",
+            "30",
+            "--max-poses",
+            "60",
+        ],
+        cwd=ROOT,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     for line in adapter.stderr:
         if "adapter: reading" in line:
             break

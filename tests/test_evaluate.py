@@ -15,9 +15,21 @@ from tests.conftest import ROOT
 @pytest.mark.slow
 def test_evaluate_quick_run_writes_metrics_tables_and_figures(quick_run):
     base = quick_run["base"]
-    result = subprocess.run([sys.executable, "reproduce/evaluate.py", "--run", "quick", "--models-dir",
-                             str(base / "models"), "--results-dir", str(base / "results")],
-                            cwd=ROOT, capture_output=True, text=True)
+    result = subprocess.run(
+        [
+            sys.executable,
+            "reproduce/evaluate.py",
+            "--run",
+            "quick",
+            "--models-dir",
+            str(base / "models"),
+            "--results-dir",
+            str(base / "results"),
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+    )
     assert result.returncode == 0, result.stderr[-2000:]
     out = quick_run["results_dir"]
     metrics = json.loads((out / "metrics.json").read_text())
@@ -36,7 +48,11 @@ def test_evaluate_quick_run_writes_metrics_tables_and_figures(quick_run):
 
 
 def test_evaluate_missing_run_is_a_clear_error(tmp_path):
-    result = subprocess.run([sys.executable, "reproduce/evaluate.py", "--run", "nothing", "--models-dir",
-                             str(tmp_path)], cwd=ROOT, capture_output=True, text=True)
+    result = subprocess.run(
+        [sys.executable, "reproduce/evaluate.py", "--run", "nothing", "--models-dir", str(tmp_path)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+    )
     assert result.returncode == 2
     assert "no trained run" in result.stderr and "Traceback" not in result.stderr

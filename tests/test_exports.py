@@ -34,25 +34,43 @@ def random_poses(n: int, hand: HandModel, seed: int) -> np.ndarray:
 
 def write_recording(path, poses, valid, side="right", rate_hz=120.0, extras=None):
     n = len(poses)
-    rec = Recording(np.arange(n) / rate_hz, np.zeros((n, 7, 32), np.float32), np.where(valid[:, None], poses, np.nan),
-                    valid, attrs={"hand": side, "marker_frequencies_hz": [1.0] * 7, "coil_pitch_m": 0.04, "coil_radius_m": 0.015,
-                           "source": "tests"}, extras=extras or {})
+    rec = Recording(
+        np.arange(n) / rate_hz,
+        np.zeros((n, 7, 32), np.float32),
+        np.where(valid[:, None], poses, np.nan),
+        valid,
+        attrs={
+            "hand": side,
+            "marker_frequencies_hz": [1.0] * 7,
+            "coil_pitch_m": 0.04,
+            "coil_radius_m": 0.015,
+            "source": "tests",
+        },
+        extras=extras or {},
+    )
     save(rec, path)
     return path
 
 
 def export(*args):
-    return subprocess.run([sys.executable, "-m", "maghand.cli", "export", *map(str, args)], cwd=ROOT,
-                          capture_output=True, text=True, timeout=120)
+    return subprocess.run(
+        [sys.executable, "-m", "maghand.cli", "export", *map(str, args)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
 
 
 def elementary(axis: str, degrees: np.ndarray) -> np.ndarray:
     """Rotation matrices (N, 3, 3) about one axis, written out (not scipy's Euler code)."""
     a = np.radians(degrees)
     c, s, one, zero = np.cos(a), np.sin(a), np.ones_like(a), np.zeros_like(a)
-    rows = {"x": [[one, zero, zero], [zero, c, -s], [zero, s, c]],
-            "y": [[c, zero, s], [zero, one, zero], [-s, zero, c]],
-            "z": [[c, -s, zero], [s, c, zero], [zero, zero, one]]}[axis]
+    rows = {
+        "x": [[one, zero, zero], [zero, c, -s], [zero, s, c]],
+        "y": [[c, zero, s], [zero, one, zero], [-s, zero, c]],
+        "z": [[c, -s, zero], [s, c, zero], [zero, zero, one]],
+    }[axis]
     return np.moveaxis(np.array(rows), (0, 1), (-2, -1))
 
 
@@ -105,11 +123,13 @@ def test_bvh_joints_through_an_independent_parser_equal_the_hand_model(tmp_path,
     assert result.returncode == 0, result.stderr
     joints = bvh_joint_positions_cm(tmp_path / "hand.bvh")
     expected = hand.forward(np.where(valid[:, None], poses, poses[6]))["joints"] * 1e3  # (N, 5, 4, 3) mm
-    np.testing.assert_allclose(joints["palm"] * 10, np.where(valid[:, None], poses, poses[6])[:, :3] * 1e3,
-                               atol=TOLERANCE_MM)
+    np.testing.assert_allclose(
+        joints["palm"] * 10, np.where(valid[:, None], poses, poses[6])[:, :3] * 1e3, atol=TOLERANCE_MM
+    )
     for f, finger in enumerate(FINGERS):
-        for k, name in enumerate((f"{finger}_proximal", f"{finger}_intermediate", f"{finger}_distal",
-                                  f"{finger}_distal_end")):
+        for k, name in enumerate(
+            (f"{finger}_proximal", f"{finger}_intermediate", f"{finger}_distal", f"{finger}_distal_end")
+        ):
             np.testing.assert_allclose(joints[name] * 10, expected[:, f, k], atol=TOLERANCE_MM, err_msg=name)
 
 

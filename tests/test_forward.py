@@ -34,16 +34,21 @@ def test_loop_field_and_gradient_against_magpylib():
     rng = np.random.default_rng(0)
     points = _loop_points(rng)
     radius, current = 0.015, 2.5
-    b, g = kernels.channel_fields(points, np.zeros((1, 3)), np.array([radius]), np.array([current]),
-                                  np.zeros(1, dtype=np.int64), 1)
+    b, g = kernels.channel_fields(
+        points, np.zeros((1, 3)), np.array([radius]), np.array([current]), np.zeros(1, dtype=np.int64), 1
+    )
     reference = circle_field("B", points, 2 * radius, current)
-    np.testing.assert_allclose(b[:, 0], reference, rtol=1e-8, atol=1e-12 * np.abs(reference).max())  # 1e-8: the axis branch
+    np.testing.assert_allclose(
+        b[:, 0], reference, rtol=1e-8, atol=1e-12 * np.abs(reference).max()
+    )  # 1e-8: the axis branch
     step = 1e-6
     for j in range(3):  # dB_i/dx_j against central differences of magpylib's field
         shift = np.zeros(3)
         shift[j] = step
-        numeric = (circle_field("B", points + shift, 2 * radius, current)
-                   - circle_field("B", points - shift, 2 * radius, current)) / (2 * step)
+        numeric = (
+            circle_field("B", points + shift, 2 * radius, current)
+            - circle_field("B", points - shift, 2 * radius, current)
+        ) / (2 * step)
         np.testing.assert_allclose(g[:, 0, :, j], numeric, rtol=1e-5, atol=1e-6 * np.abs(numeric).max())
 
 
@@ -51,8 +56,9 @@ def test_field_gradient_is_symmetric_and_traceless():
     """curl B = 0 and div B = 0 outside the wire: the gradient matrix is symmetric with zero trace."""
     rng = np.random.default_rng(1)
     points = _loop_points(rng)
-    _, g = kernels.channel_fields(points, np.zeros((1, 3)), np.array([0.02]), np.array([1.0]),
-                                  np.zeros(1, dtype=np.int64), 1)
+    _, g = kernels.channel_fields(
+        points, np.zeros((1, 3)), np.array([0.02]), np.array([1.0]), np.zeros(1, dtype=np.int64), 1
+    )
     g = g[:, 0]
     scale = np.abs(g).max(axis=(1, 2))
     np.testing.assert_allclose(g - g.transpose(0, 2, 1), 0, atol=1e-9 * scale.max())
@@ -81,10 +87,13 @@ def test_marker_and_coil_gains_scale_rows_and_columns():
     device = DeviceProfile.nominal(7)
     marker_gains = rng.uniform(0.8, 1.2, 7)
     coil_gains = rng.uniform(0.9, 1.1, 32)
-    unit = ForwardModel(hand=hand, device=DeviceProfile(coil_gains, marker_gains, device.background_v,
-                                                        device.background_quadrature_v))
+    unit = ForwardModel(
+        hand=hand, device=DeviceProfile(coil_gains, marker_gains, device.background_v, device.background_quadrature_v)
+    )
     ratio = unit.voltages(poses) / nominal.voltages(poses)
-    np.testing.assert_allclose(ratio, np.broadcast_to(marker_gains[:, None] * coil_gains[None, :], ratio.shape), rtol=1e-12)
+    np.testing.assert_allclose(
+        ratio, np.broadcast_to(marker_gains[:, None] * coil_gains[None, :], ratio.shape), rtol=1e-12
+    )
 
 
 @pytest.mark.parametrize("side, scale", [("right", 1.0), ("left", 1.0), ("right", 1.12)])
@@ -92,8 +101,12 @@ def test_jacobian_equals_central_differences_of_the_numpy_route(side, scale):
     hand, poses = _poses(side, n=4, seed=3, scale=scale)
     rng = np.random.default_rng(4)
     device = DeviceProfile.nominal(7)
-    model = ForwardModel(hand=hand, device=DeviceProfile(rng.uniform(0.9, 1.1, 32), rng.uniform(0.8, 1.2, 7),
-                                                         device.background_v, device.background_quadrature_v))
+    model = ForwardModel(
+        hand=hand,
+        device=DeviceProfile(
+            rng.uniform(0.9, 1.1, 32), rng.uniform(0.8, 1.2, 7), device.background_v, device.background_quadrature_v
+        ),
+    )
     steps = np.r_[np.full(3, 1e-6), np.full(3, 1e-6), np.full(25, 1e-4)]
     for pose in poses:
         volts, jac = model.jacobian(pose)
@@ -102,8 +115,10 @@ def test_jacobian_equals_central_differences_of_the_numpy_route(side, scale):
         for q in range(31):  # every parameter, through the numpy kinematics (scipy rotations) and fields
             shift = np.zeros(31)
             shift[q] = steps[q]
-            numeric = (model.reference_voltages(params_to_pose(params + shift, reference))
-                       - model.reference_voltages(params_to_pose(params - shift, reference)))[0] / (2 * steps[q])
+            numeric = (
+                model.reference_voltages(params_to_pose(params + shift, reference))
+                - model.reference_voltages(params_to_pose(params - shift, reference))
+            )[0] / (2 * steps[q])
             scale_q = np.abs(numeric).max()
             np.testing.assert_allclose(jac[..., q], numeric, atol=1e-5 * scale_q, err_msg=f"parameter {q}")
 
@@ -116,7 +131,7 @@ def test_a_parameter_moves_only_the_markers_it_carries():
     for marker, finger in enumerate(fingers):
         columns = np.zeros(25, bool)
         if finger >= 0:
-            columns[5 * finger:5 * finger + 5] = True
+            columns[5 * finger : 5 * finger + 5] = True
         assert np.all(jac[marker][:, 6:][:, ~columns] == 0)
         assert np.all(np.abs(jac[marker][:, :6]).max(axis=0) > 0)
 

@@ -1,6 +1,5 @@
 """Frames a device may send that are valid on the wire but wrong in what they say, and the decoder on long junk."""
 
-
 import numpy as np
 import pytest
 
@@ -16,11 +15,19 @@ def decoded(packet: bytes) -> protocol.Frame:
     return frames[0]
 
 
-@pytest.mark.parametrize("rate, n, lsb, why", [
-    (256_000, 512, 4e-5, "Nyquist"), (1, 512, 4e-5, "Nyquist"), (2**32 - 1, 512, 4e-5, "FFT bins"),
-    (512_000, 1, 4e-5, "samples"), (512_000, 2, 4e-5, "samples"), (512_000, 512, float("inf"), "ADC scale"),
-    (512_000, 512, 1e6, "ADC scale"), (512_000, 500, 4e-5, "FFT bins"),
-])
+@pytest.mark.parametrize(
+    "rate, n, lsb, why",
+    [
+        (256_000, 512, 4e-5, "Nyquist"),
+        (1, 512, 4e-5, "Nyquist"),
+        (2**32 - 1, 512, 4e-5, "FFT bins"),
+        (512_000, 1, 4e-5, "samples"),
+        (512_000, 2, 4e-5, "samples"),
+        (512_000, 512, float("inf"), "ADC scale"),
+        (512_000, 512, 1e6, "ADC scale"),
+        (512_000, 500, 4e-5, "FFT bins"),
+    ],
+)
 def test_raw_frame_with_a_valid_crc_but_an_impossible_header_is_rejected_not_raised(rate, n, lsb, why, caplog):
     samples = np.zeros((32, n), dtype=np.int16)
     frame = decoded(protocol.encode_raw(7, 0, samples, 7, sample_rate_hz=rate, volts_per_lsb=lsb))
@@ -47,7 +54,7 @@ def test_decoder_appends_in_place_in_a_long_run_without_delimiter():
     decoder.feed(b"\x00")
     buffer = decoder._buffer
     for k in range(0, len(junk), 64):
-        decoder.feed(junk[k:k + 64])
+        decoder.feed(junk[k : k + 64])
         if len(decoder._buffer):
             assert decoder._buffer is buffer, f"buffer replaced at byte {k}"
     assert decoder.counters.oversized >= 1

@@ -36,8 +36,12 @@ def test_general_motion_covers_the_volume_within_limits_and_speed():
 
 def test_many_short_clips_cover_every_yaw():
     hand = HandModel()
-    yaws = [Rotation.from_quat(generate("general", 8, np.random.default_rng(s), hand, 30.0)[0, 3:7])
-            .as_euler("ZXY", degrees=True)[0] for s in range(400)]
+    yaws = [
+        Rotation.from_quat(generate("general", 8, np.random.default_rng(s), hand, 30.0)[0, 3:7]).as_euler(
+            "ZXY", degrees=True
+        )[0]
+        for s in range(400)
+    ]
     counts, _ = np.histogram(np.mod(yaws, 360), bins=8, range=(0, 360))
     assert counts.min() > 20, counts
 
@@ -59,8 +63,9 @@ def test_random_hand_moves_markers_by_about_the_stated_offset():
     nominal = HandModel().marker_sites
     shifts = np.array([[np.subtract(a.offset, b.offset) for a, b in zip(h.marker_sites, nominal)] for h in moved])
     assert 0.0015 < shifts.std() < 0.0025
-    axes = np.array([[np.dot(a.axis, b.axis) / np.linalg.norm(b.axis) for a, b in zip(h.marker_sites, nominal)]
-                     for h in moved])
+    axes = np.array(
+        [[np.dot(a.axis, b.axis) / np.linalg.norm(b.axis) for a, b in zip(h.marker_sites, nominal)] for h in moved]
+    )
     assert np.degrees(np.arccos(np.clip(axes, -1, 1))).mean() == pytest.approx(5.0 * np.sqrt(np.pi / 2) * 1.0, rel=0.3)
 
 
@@ -123,9 +128,24 @@ def test_sixd_output_is_continuous_over_every_yaw_and_returns_unit_quaternions()
 @pytest.mark.slow
 def test_distributed_training_learns_like_one_device(tmp_path):
     """Two replicas on two logical CPUs see the same global batches: the losses match the single-device run."""
+
     def run(name, *extra):
-        cmd = [sys.executable, "reproduce/train.py", "--config", "configs/general.yaml", "--quick", "--run", name,
-               "--models-dir", str(tmp_path / "m"), "--results-dir", str(tmp_path / "r"), "--progress", "0", *extra]
+        cmd = [
+            sys.executable,
+            "reproduce/train.py",
+            "--config",
+            "configs/general.yaml",
+            "--quick",
+            "--run",
+            name,
+            "--models-dir",
+            str(tmp_path / "m"),
+            "--results-dir",
+            str(tmp_path / "r"),
+            "--progress",
+            "0",
+            *extra,
+        ]
         done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
         assert done.returncode == 0, done.stderr[-3000:]
         meta = json.loads((tmp_path / "m" / name / "metadata.json").read_text())
@@ -134,6 +154,9 @@ def test_distributed_training_learns_like_one_device(tmp_path):
     single, meta1 = run("one")
     mirrored, meta2 = run("two", "--strategy", "mirrored", "--cpu-devices", "2")
     assert meta2["training_data"]["replicas"] == 2 and meta1["training_data"]["replicas"] == 1
-    assert single["loss"].iloc[-1] < single["loss"].iloc[0] * 1.05 or single["val_loss"].iloc[-1] < single["val_loss"].iloc[0]
+    assert (
+        single["loss"].iloc[-1] < single["loss"].iloc[0] * 1.05
+        or single["val_loss"].iloc[-1] < single["val_loss"].iloc[0]
+    )
     np.testing.assert_allclose(mirrored["loss"], single["loss"], rtol=0.02)
     np.testing.assert_allclose(mirrored["val_loss"], single["val_loss"], rtol=0.02)

@@ -28,8 +28,10 @@ def test_one_marker_voltage_above_a_coil_by_hand():
     position = np.array([center[0], center[1], height])
     # excitation: loops centred on the z axis, evaluated off axis
     rho = np.hypot(position[0], position[1])
-    b_ex_z = sum(loop_bz(r, i, rho, position[2] - h) for r, h, i in
-                 zip(excitation.radii, excitation.heights, excitation.ampere_turns))
+    b_ex_z = sum(
+        loop_bz(r, i, rho, position[2] - h)
+        for r, h, i in zip(excitation.radii, excitation.heights, excitation.ampere_turns)
+    )
     # marker: g(f) = 2 pi f (N mu A)^2 / R(f), R = r_ac sqrt(f / 100 kHz)
     f = np.asarray(markers.frequencies_hz)
     g = 2 * np.pi * f * (markers.turns * markers.mu_eff * markers.area) ** 2 / (markers.r_ac * np.sqrt(f / 100e3))
@@ -79,8 +81,9 @@ def test_noise_sigma_at_40_db_by_hand():
     coils, markers, excitation = sim.tracker.coils, sim.tracker.markers, sim.tracker.excitation
     f = sorted(markers.frequencies_hz)[len(markers.frequencies_hz) // 2]
     g = 2 * np.pi * f * (markers.turns * markers.mu_eff * markers.area) ** 2 / (markers.r_ac * np.sqrt(f / 100e3))
-    b_ex_z = sum(loop_bz(r, i, 0.0, 0.1 - h) for r, h, i in zip(excitation.radii, excitation.heights,
-                                                                excitation.ampere_turns))
+    b_ex_z = sum(
+        loop_bz(r, i, 0.0, 0.1 - h) for r, h, i in zip(excitation.radii, excitation.heights, excitation.ampere_turns)
+    )
     radii, turns = coils.loop_radii()
     rho = np.hypot(coils.centers[:, 0], coils.centers[:, 1])
     b_j = sum(n * loop_bz(r, 1.0, rho, 0.1) for r, n in zip(radii, turns))
@@ -111,8 +114,9 @@ def test_exported_outputs_are_eq2_inverted_outside_the_graph():
     normalised = keras.Model(fingers.input, fingers.get_layer("denormalize").input)(x)
     expected = (np.asarray(normalised) + 1) / 2 * (stats.finger_high - stats.finger_low) + stats.finger_low
     np.testing.assert_allclose(fingers(x), expected, rtol=1e-5, atol=1e-4)
-    np.testing.assert_allclose(open_runtime(run, "onnx").serve(x.astype(np.float32))["finger_angles"], expected,
-                               rtol=1e-5, atol=1e-3)  # the exported ONNX file, another engine
+    np.testing.assert_allclose(
+        open_runtime(run, "onnx").serve(x.astype(np.float32))["finger_angles"], expected, rtol=1e-5, atol=1e-3
+    )  # the exported ONNX file, another engine
     raw_palm = np.asarray(keras.Model(palm.input, palm.get_layer("palm_output").input)(x))
     position = (raw_palm[:, :3] + 1) / 2 * (stats.position_high - stats.position_low) + stats.position_low
     np.testing.assert_allclose(np.asarray(palm(x))[:, :3], position, rtol=1e-5, atol=1e-7)
@@ -123,10 +127,10 @@ def test_demodulation_of_independently_generated_tones():
     near Nyquist: the demodulated value is the in-phase part A cos(phi) where the tone is on a bin."""
     from maghand.io.demodulate import demodulate_block
 
-    fs, n, lsb = 1_000_000, 1000, 1e-6                   # 1 kHz bins
-    freqs = np.array([100e3, 150e3, 490e3])              # the last 10 kHz below Nyquist
+    fs, n, lsb = 1_000_000, 1000, 1e-6  # 1 kHz bins
+    freqs = np.array([100e3, 150e3, 490e3])  # the last 10 kHz below Nyquist
     rng = np.random.default_rng(3)
-    amp = rng.uniform(0.5e-3, 5e-3, (3, 32))              # V
+    amp = rng.uniform(0.5e-3, 5e-3, (3, 32))  # V
     phase = rng.uniform(-np.pi, np.pi, (3, 32))
     t = np.arange(n) / fs
     volts = np.einsum("mj,mjt->jt", amp, np.cos(2 * np.pi * freqs[:, None, None] * t + phase[..., None]))

@@ -96,7 +96,7 @@ def test_canonical_quaternions_normalise_and_put_w_non_negative_per_row():
     q = np.array([[0.0, 0.0, 0.6, -0.8], [0.0, 0.0, 1.2, 1.6], [0.1, 0.2, 0.3, 0.4]])
     out = canonical_quaternions(q)
     np.testing.assert_allclose(out[0], [0.0, 0.0, -0.6, 0.8])
-    np.testing.assert_allclose(out[1], [0.0, 0.0, 0.6, 0.8])          # normalised, w already positive: kept
+    np.testing.assert_allclose(out[1], [0.0, 0.0, 0.6, 0.8])  # normalised, w already positive: kept
     np.testing.assert_allclose(out[2], q[2] / np.linalg.norm(q[2]))
     np.testing.assert_allclose(np.linalg.norm(out, axis=1), 1.0)
     batch = canonical_quaternions(q.reshape(3, 1, 4)).reshape(3, 4)  # any leading shape, the last axis normalised

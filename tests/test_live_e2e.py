@@ -17,17 +17,26 @@ from tests.load import busy_processes
 
 
 def start_emulator(*args):
-    proc = subprocess.Popen([sys.executable, "-m", "maghand.live.emulator", "--wait-stdin", "--start-delay", "0.2",
-                             *args], cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "maghand.live.emulator", "--wait-stdin", "--start-delay", "0.2", *args],
+        cwd=ROOT,
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     port = proc.stdout.readline().split("port: ")[1].strip()
     return proc, port
 
 
 def start_adapter(port, model_dir, out, *args, models=None):
     models = list(models) if models else ["--model", str(model_dir)]
-    proc = subprocess.Popen([sys.executable, "-m", "maghand.live.adapter", "--port", port, *models,
-                             "--out", str(out), *args], cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "maghand.live.adapter", "--port", port, *models, "--out", str(out), *args],
+        cwd=ROOT,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     for line in proc.stderr:  # wait until it has the model loaded and the port open
         if "adapter: reading" in line:
             return proc
@@ -95,9 +104,30 @@ def test_raw_frames_over_pty(quick_run, tmp_path):
 
 @pytest.mark.slow
 def test_faults_are_counted_and_the_stream_goes_on(quick_run, tmp_path):
-    poses, counters, err = run_link(quick_run["model_dir"], tmp_path, [
-        "--pty", "--fault-seed", "3", "--lose", "0.05", "--garbage", "0.05", "--bit-flip", "2e-5",
-        "--truncate", "0.03", "--drop-byte", "1e-5", "--stall", "0.02", "--stall-s", "0.1"], frames=200)
+    poses, counters, err = run_link(
+        quick_run["model_dir"],
+        tmp_path,
+        [
+            "--pty",
+            "--fault-seed",
+            "3",
+            "--lose",
+            "0.05",
+            "--garbage",
+            "0.05",
+            "--bit-flip",
+            "2e-5",
+            "--truncate",
+            "0.03",
+            "--drop-byte",
+            "1e-5",
+            "--stall",
+            "0.02",
+            "--stall-s",
+            "0.1",
+        ],
+        frames=200,
+    )
     seqs = [p["seq"] for p in poses]
     assert seqs == sorted(seqs) and len(poses) > 150
     rejected = counters["decoder_cobs_errors"] + counters["decoder_crc_errors"] + counters["decoder_bad_headers"]
@@ -109,8 +139,9 @@ def test_faults_are_counted_and_the_stream_goes_on(quick_run, tmp_path):
 
 @pytest.mark.slow
 def test_vanished_socket_device_reconnects(quick_run, tmp_path):
-    poses, counters, err = run_link(quick_run["model_dir"], tmp_path, [
-        "--socket", "0", "--close-after", "40", "--reopen-after", "1.0"], frames=100)
+    poses, counters, err = run_link(
+        quick_run["model_dir"], tmp_path, ["--socket", "0", "--close-after", "40", "--reopen-after", "1.0"], frames=100
+    )
     assert counters["reconnects"] >= 1 and "device vanished" in err and "is back" in err
     assert max(p["seq"] for p in poses) > 60  # poses resumed after the reconnect
 
@@ -150,9 +181,14 @@ def dataset_sequences(path):
 @pytest.mark.slow
 def test_two_hands_one_model_per_hand(quick_run, tmp_path):
     model = str(quick_run["model_dir"])
-    poses, counters, _ = run_link(quick_run["model_dir"], tmp_path, ["--pty", "--session", "two-hands"],
-                                  adapter_args=(), frames=30, adapter_models=("--model-right", model,
-                                                                             "--model-left", model))
+    poses, counters, _ = run_link(
+        quick_run["model_dir"],
+        tmp_path,
+        ["--pty", "--session", "two-hands"],
+        adapter_args=(),
+        frames=30,
+        adapter_models=("--model-right", model, "--model-left", model),
+    )
     assert counters["poses_out"] == 30
     assert [p["hand"] for p in poses[:4]] == ["right", "left", "right", "left"]
 
@@ -166,9 +202,28 @@ def test_view_mode_runs_headless(quick_run, tmp_path):
     with busy_processes(2):
         emulator, port = start_emulator("--frames", "40", "--rate", "60", "--pty")
         out = tmp_path / "poses.jsonl"
-        adapter = subprocess.Popen([sys.executable, "-m", "maghand.live.adapter", "--port", port, "--model",
-                                    str(quick_run["model_dir"]), "--out", str(out), "--view", "--max-poses", "40",
-                                    "--duration", "150"], cwd=ROOT, stderr=subprocess.PIPE, text=True, env=env)
+        adapter = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "maghand.live.adapter",
+                "--port",
+                port,
+                "--model",
+                str(quick_run["model_dir"]),
+                "--out",
+                str(out),
+                "--view",
+                "--max-poses",
+                "40",
+                "--duration",
+                "150",
+            ],
+            cwd=ROOT,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env,
+        )
         for line in adapter.stderr:
             if "adapter: reading" in line:
                 break
@@ -211,7 +266,21 @@ def test_records_are_strict_json_with_validity(quick_run, tmp_path):
 
 @pytest.mark.slow
 def test_a_missing_port_is_an_error_not_a_silent_exit(quick_run):
-    done = subprocess.run([sys.executable, "-m", "maghand.live.adapter", "--port", "/dev/ttyNOPE9", "--model",
-                           str(quick_run["model_dir"]), "--duration", "3"], cwd=ROOT, capture_output=True, text=True,
-                          timeout=120)
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "maghand.live.adapter",
+            "--port",
+            "/dev/ttyNOPE9",
+            "--model",
+            str(quick_run["model_dir"]),
+            "--duration",
+            "3",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert done.returncode == 1 and "no such port" in done.stderr

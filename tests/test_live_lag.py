@@ -7,9 +7,15 @@ from maghand.live.lag import FixedLag
 
 def test_the_adapters_fixed_lag_delays_smooths_and_loses_nothing():
     def record(k, value, valid=True, gap=0):
-        return {"seq": k, "hand": "right", "valid": valid, "gap_before": gap,
-                "palm_position": [value, 0.0, 0.1], "palm_quaternion": [0.0, 0.0, 0.0, 1.0],
-                "finger_angles": [10.0 * value] * 25}
+        return {
+            "seq": k,
+            "hand": "right",
+            "valid": valid,
+            "gap_before": gap,
+            "palm_position": [value, 0.0, 0.1],
+            "palm_quaternion": [0.0, 0.0, 0.0, 1.0],
+            "finger_angles": [10.0 * value] * 25,
+        }
 
     rng = np.random.default_rng(9)
     truth = 0.001 * np.arange(40)
@@ -32,9 +38,17 @@ def test_the_adapters_fixed_lag_delays_smooths_and_loses_nothing():
 def test_a_bridged_gap_keeps_the_windows_across_it_unsmoothed():
     """A gap the window bridges (2 lost frames, below --max-fill) does not restart it, but no window that spans
     it is smoothed: the poses on either side are not consecutive frames."""
+
     def record(k, gap=0):
-        return {"seq": k, "hand": "right", "valid": True, "gap_before": gap, "palm_position": [0.001 * k, 0.0, 0.1],
-                "palm_quaternion": [0.0, 0.0, 0.0, 1.0], "finger_angles": [float(k)] * 25}
+        return {
+            "seq": k,
+            "hand": "right",
+            "valid": True,
+            "gap_before": gap,
+            "palm_position": [0.001 * k, 0.0, 0.1],
+            "palm_quaternion": [0.0, 0.0, 0.0, 1.0],
+            "finger_angles": [float(k)] * 25,
+        }
 
     lag = FixedLag(2, max_fill=5)
     out = []
@@ -43,5 +57,5 @@ def test_a_bridged_gap_keeps_the_windows_across_it_unsmoothed():
     out += lag.flush()
     assert [r["seq"] for r in out] == list(range(20))
     raw = {r["seq"] for r in out if r["lag_frames"] == 0}
-    assert {8, 9, 10, 11} <= raw                  # their windows hold frame 10, which follows the gap
-    assert {5, 6, 7, 12, 13, 14} & raw == set()   # windows on one side of it are smoothed
+    assert {8, 9, 10, 11} <= raw  # their windows hold frame 10, which follows the gap
+    assert {5, 6, 7, 12, 13, 14} & raw == set()  # windows on one side of it are smoothed

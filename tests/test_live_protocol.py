@@ -55,7 +55,7 @@ def test_resync_after_garbage_and_split_reads():
     decoder = protocol.CobsFrameDecoder()
     frames = []
     for i in range(0, len(stream), 7):  # arrives in small pieces
-        frames += decoder.feed(stream[i:i + 7])
+        frames += decoder.feed(stream[i : i + 7])
     assert [f.sequence for f in frames] == [1, 2, 1]
     assert decoder.counters.cobs_errors + decoder.counters.crc_errors + decoder.counters.bad_headers >= 3
 
@@ -84,8 +84,9 @@ def test_fft_demodulation_recovers_simulator_amplitudes():
     rec = sim.session("paper", 20, seed=4)
     sigma = sim.noise_std[0, 0]
     for v in rec.voltages[::5].astype(np.float64):
-        samples, clipped = synthesize_block(v, FREQS, protocol.RAW_SAMPLE_RATE_HZ, protocol.RAW_BLOCK_SAMPLES,
-                                            protocol.RAW_VOLTS_PER_LSB)
+        samples, clipped = synthesize_block(
+            v, FREQS, protocol.RAW_SAMPLE_RATE_HZ, protocol.RAW_BLOCK_SAMPLES, protocol.RAW_VOLTS_PER_LSB
+        )
         assert not clipped
         back = demodulate_block(samples, FREQS, protocol.RAW_SAMPLE_RATE_HZ, protocol.RAW_VOLTS_PER_LSB)
         assert np.abs(back - v).max() < 0.05 * sigma  # quantization error far below the noise
@@ -119,9 +120,9 @@ def test_a_gap_as_long_as_the_window_is_held_not_reset():
     w = FrameWindow(history=5, max_fill=5)
     for k in range(6):
         w.push(k, np.full((7, 32), float(k)))
-    window, lost = w.push(11, np.full((7, 32), 11.0))   # 5 lost: every old frame but the last is gone
+    window, lost = w.push(11, np.full((7, 32), 11.0))  # 5 lost: every old frame but the last is gone
     assert lost == 5 and list(window[:, 0, 0]) == [5, 5, 5, 5, 5, 11]
-    assert window.dtype == np.float32 and window is w.push(12, np.zeros((7, 32)))[0]   # one buffer, reused
+    assert window.dtype == np.float32 and window is w.push(12, np.zeros((7, 32)))[0]  # one buffer, reused
 
 
 def test_sequence_wraps():
@@ -142,13 +143,17 @@ def test_encoded_nonfinite_values_survive_the_wire(bad):
 def test_clipping_is_detected():
     v = np.zeros((7, 32))
     v[0, 0] = 2.0  # volts: beyond the +-1.31 V full scale
-    samples, clipped = synthesize_block(v, FREQS, protocol.RAW_SAMPLE_RATE_HZ, protocol.RAW_BLOCK_SAMPLES,
-                                        protocol.RAW_VOLTS_PER_LSB)
+    samples, clipped = synthesize_block(
+        v, FREQS, protocol.RAW_SAMPLE_RATE_HZ, protocol.RAW_BLOCK_SAMPLES, protocol.RAW_VOLTS_PER_LSB
+    )
     from maghand.io.demodulate import is_saturated
 
     assert clipped and is_saturated(samples)
-    assert not is_saturated(synthesize_block(v * 0.1, FREQS, protocol.RAW_SAMPLE_RATE_HZ,
-                                             protocol.RAW_BLOCK_SAMPLES, protocol.RAW_VOLTS_PER_LSB)[0])
+    assert not is_saturated(
+        synthesize_block(
+            v * 0.1, FREQS, protocol.RAW_SAMPLE_RATE_HZ, protocol.RAW_BLOCK_SAMPLES, protocol.RAW_VOLTS_PER_LSB
+        )[0]
+    )
 
 
 # -- counting each frame once (maghand.io.frames.FrameAccounting) ---------------------------------------------
@@ -194,7 +199,7 @@ def test_a_valid_crc_frame_with_a_bad_header_arrived_and_is_not_also_lost():
 def test_a_frame_rejected_after_decoding_is_not_lost_but_a_missing_one_is():
     counters, accepted = _accounted([_frame(k) for k in (0, 1, 2, 3, 6, 7)], rejected_seqs={2})
     assert accepted == [0, 1, 3, 6, 7]
-    assert counters.lost_frames == 2 and counters.frames_in == 6   # 4 and 5 never came
+    assert counters.lost_frames == 2 and counters.frames_in == 6  # 4 and 5 never came
 
 
 def test_a_damaged_packet_cannot_be_told_from_noise_and_counts_as_lost_and_as_a_crc_error():
@@ -255,18 +260,23 @@ def _raw(n, rate, lsb=4e-5, seq=1, samples=None):
     return protocol.Frame(seq, 0, protocol.FRAME_RAW, 2, samples=samples, sample_rate_hz=rate, volts_per_lsb=lsb)
 
 
-TWO_FREQS = [100e3, 150e3]   # bins 2 and 3 of a 16-sample block at 800 kHz
+TWO_FREQS = [100e3, 150e3]  # bins 2 and 3 of a 16-sample block at 800 kHz
 
 
-@pytest.mark.parametrize("n, rate, lsb, freqs, problem", [
-    (16, 800_000, 4e-5, TWO_FREQS, None),                      # the fewest samples accepted
-    (15, 750_000, 4e-5, TWO_FREQS, "raw block of 15 samples"),
-    (16, 800_000, 1e-12, TWO_FREQS, None), (16, 800_000, 1.0, TWO_FREQS, None),   # the ADC scale's ends
-    (16, 800_000, 0.99e-12, TWO_FREQS, "implausible ADC scale"), (16, 800_000, 1.01, TWO_FREQS, "implausible ADC"),
-    (16, 300_000, 4e-5, [150e3], "at or above Nyquist"),       # exactly twice the marker frequency
-    (16, 320_000, 4e-5, [20e3], None),                         # bin 1 is a bin
-    (16, 320_000, 4e-5, [30e3], "do not fall on FFT bins"),
-])
+@pytest.mark.parametrize(
+    "n, rate, lsb, freqs, problem",
+    [
+        (16, 800_000, 4e-5, TWO_FREQS, None),  # the fewest samples accepted
+        (15, 750_000, 4e-5, TWO_FREQS, "raw block of 15 samples"),
+        (16, 800_000, 1e-12, TWO_FREQS, None),
+        (16, 800_000, 1.0, TWO_FREQS, None),  # the ADC scale's ends
+        (16, 800_000, 0.99e-12, TWO_FREQS, "implausible ADC scale"),
+        (16, 800_000, 1.01, TWO_FREQS, "implausible ADC"),
+        (16, 300_000, 4e-5, [150e3], "at or above Nyquist"),  # exactly twice the marker frequency
+        (16, 320_000, 4e-5, [20e3], None),  # bin 1 is a bin
+        (16, 320_000, 4e-5, [30e3], "do not fall on FFT bins"),
+    ],
+)
 def test_raw_block_header_limits(n, rate, lsb, freqs, problem):
     from maghand.io.frames import raw_block_problem
 
@@ -274,13 +284,16 @@ def test_raw_block_header_limits(n, rate, lsb, freqs, problem):
     assert (found is None) if problem is None else (problem in found), found
 
 
-@pytest.mark.parametrize("volts, saturation_v, counter", [
-    (np.full((2, 32), 10.0), None, None),                       # MAX_PLAUSIBLE_V itself is plausible
-    (np.full((2, 32), 10.0 + 1e-9), None, "rejected_range"),
-    (np.full((2, 32), -2.0), 2.0, "rejected_saturated"),       # at the saturation level, either sign
-    (np.full((2, 32), 1.999), 2.0, None),
-    (np.full((2, 32), np.nan), None, "rejected_nonfinite"),
-])
+@pytest.mark.parametrize(
+    "volts, saturation_v, counter",
+    [
+        (np.full((2, 32), 10.0), None, None),  # MAX_PLAUSIBLE_V itself is plausible
+        (np.full((2, 32), 10.0 + 1e-9), None, "rejected_range"),
+        (np.full((2, 32), -2.0), 2.0, "rejected_saturated"),  # at the saturation level, either sign
+        (np.full((2, 32), 1.999), 2.0, None),
+        (np.full((2, 32), np.nan), None, "rejected_nonfinite"),
+    ],
+)
 def test_demodulated_value_limits_count_every_frame_and_name_the_source(volts, saturation_v, counter, caplog):
     from maghand.io.frames import LiveCounters, frame_voltages
 
@@ -318,8 +331,11 @@ def test_accounting_counts_every_duplicate_and_restart_and_names_its_source(capl
     decoder = protocol.CobsFrameDecoder(counters=counters.decoder)
     accounting = FrameAccounting(counters, source="im3d0")
     sequence = [0, 1, 1, 1, 2, 0, 1, 1, 0]
-    arrived = [accounting.arrived(f, k / 60) and (accounting.accepted(f), True)[1]
-               for k, s in enumerate(sequence) for f in decoder.feed(_frame(s))]
+    arrived = [
+        accounting.arrived(f, k / 60) and (accounting.accepted(f), True)[1]
+        for k, s in enumerate(sequence)
+        for f in decoder.feed(_frame(s))
+    ]
     assert arrived == [True, True, False, False, True, True, True, False, True]
     assert (counters.duplicate_frames, counters.sequence_restarts, counters.lost_frames) == (3, 2, 0)
     assert "im3d0: frame 1: the same sequence number again" in caplog.text
@@ -336,8 +352,10 @@ def test_clock_jumps_compare_the_device_step_with_the_hosts_own_step(caplog):
     accounting = FrameAccounting(counters, source="dev")
     steps = [(0, 0.0), (500_000, 0.5), (1_000_000, 2.5), (3_000_000, 3.5), (2_999_999, 3.6)]
     for k, (device_us, host_s) in enumerate(steps):
-        accounting.arrived(protocol.Frame(k, 10**9 + device_us, protocol.FRAME_DEMODULATED, 7,
-                                          voltages=np.zeros((7, 32))), 100.0 + host_s)
+        accounting.arrived(
+            protocol.Frame(k, 10**9 + device_us, protocol.FRAME_DEMODULATED, 7, voltages=np.zeros((7, 32))),
+            100.0 + host_s,
+        )
     assert counters.clock_jumps == 2
     assert "dev: frame 2: device clock moved +0.500 s while 2.000 s passed here (a jump)" in caplog.text
     assert "dev: frame 4: device clock moved -0.000 s" in caplog.text and "(backwards)" in caplog.text
@@ -350,16 +368,19 @@ def _packet_with(header_fields, payload: bytes) -> bytes:
     return protocol._packet(protocol.HEADER.pack(*header_fields), payload)
 
 
-@pytest.mark.parametrize("fields, payload_len", [
-    ((protocol.VERSION, protocol.FRAME_DEMODULATED, 1, 0, 0, 32, 0, 0, 0.0), 0),          # no markers
-    ((protocol.VERSION, protocol.FRAME_DEMODULATED, 1, 0, 7, 31, 0, 0, 0.0), 7 * 31 * 4),  # 31 coils
-    ((protocol.VERSION, protocol.FRAME_DEMODULATED, 1, 0, 7, 32, 0, 0, 0.0), 7 * 32 * 4 - 4),  # short payload
-    ((protocol.VERSION, protocol.FRAME_RAW, 1, 0, 7, 32, 512_000, 16, 0.0), 32 * 16 * 2),  # no ADC scale
-    ((protocol.VERSION, protocol.FRAME_RAW, 1, 0, 7, 32, 0, 16, 4e-5), 32 * 16 * 2),       # no sample rate
-    ((protocol.VERSION, protocol.FRAME_RAW, 1, 0, 7, 32, 512_000, 0, 4e-5), 0),            # no samples
-    ((protocol.VERSION, protocol.FRAME_RAW, 1, 0, 7, 32, 512_000, 16, 4e-5), 32 * 16 * 2 + 2),
-    ((protocol.VERSION, 9, 1, 0, 7, 32, 0, 0, 0.0), 7 * 32 * 4),                           # unknown kind
-])
+@pytest.mark.parametrize(
+    "fields, payload_len",
+    [
+        ((protocol.VERSION, protocol.FRAME_DEMODULATED, 1, 0, 0, 32, 0, 0, 0.0), 0),  # no markers
+        ((protocol.VERSION, protocol.FRAME_DEMODULATED, 1, 0, 7, 31, 0, 0, 0.0), 7 * 31 * 4),  # 31 coils
+        ((protocol.VERSION, protocol.FRAME_DEMODULATED, 1, 0, 7, 32, 0, 0, 0.0), 7 * 32 * 4 - 4),  # short payload
+        ((protocol.VERSION, protocol.FRAME_RAW, 1, 0, 7, 32, 512_000, 16, 0.0), 32 * 16 * 2),  # no ADC scale
+        ((protocol.VERSION, protocol.FRAME_RAW, 1, 0, 7, 32, 0, 16, 4e-5), 32 * 16 * 2),  # no sample rate
+        ((protocol.VERSION, protocol.FRAME_RAW, 1, 0, 7, 32, 512_000, 0, 4e-5), 0),  # no samples
+        ((protocol.VERSION, protocol.FRAME_RAW, 1, 0, 7, 32, 512_000, 16, 4e-5), 32 * 16 * 2 + 2),
+        ((protocol.VERSION, 9, 1, 0, 7, 32, 0, 0, 0.0), 7 * 32 * 4),  # unknown kind
+    ],
+)
 def test_a_valid_crc_with_an_unusable_header_is_a_bad_header_each_time(fields, payload_len):
     decoder = protocol.CobsFrameDecoder()
     packet = _packet_with(fields, bytes(range(1, 256)) * (payload_len // 255) + bytes(range(1, payload_len % 255 + 1)))
@@ -376,9 +397,9 @@ def test_decoded_fields_types_and_the_demodulated_headers_zero_raw_fields():
     from cobs import cobs
 
     body = cobs.decode(packet[:-1])
-    fields = protocol.HEADER.unpack(body[:protocol.HEADER.size])
-    assert fields[6:] == (0, 0, 0.0)       # rate, samples and scale are zero in a demodulated frame
-    wide = np.arange(32 * 16, dtype=np.int64).reshape(32, 16) - 200     # any integer dtype is sent as int16
+    fields = protocol.HEADER.unpack(body[: protocol.HEADER.size])
+    assert fields[6:] == (0, 0, 0.0)  # rate, samples and scale are zero in a demodulated frame
+    wide = np.arange(32 * 16, dtype=np.int64).reshape(32, 16) - 200  # any integer dtype is sent as int16
     (raw,) = protocol.CobsFrameDecoder().feed(protocol.encode_raw(2**32 + 7, 1, wide, 7, 800_000, 1e-4))
     assert raw.sequence == 7 and raw.frame_type == protocol.FRAME_RAW
     np.testing.assert_array_equal(raw.samples, wide)
@@ -387,13 +408,13 @@ def test_decoded_fields_types_and_the_demodulated_headers_zero_raw_fields():
 def test_decoder_counters_accumulate_over_packets_and_feeds():
     decoder = protocol.CobsFrameDecoder()
     good = protocol.encode_demodulated(1, 0, np.zeros((7, 32)))
-    short = protocol._packet(b"\x01\x02", b"")[:-1] + b"\x00"   # a body too short for a header: a CRC error
+    short = protocol._packet(b"\x01\x02", b"")[:-1] + b"\x00"  # a body too short for a header: a CRC error
     chunks = [good[:10], good[10:] + short + short, b"\x05\x00" * 3]
     for chunk in chunks:
         decoder.feed(chunk)
     c = decoder.counters
     assert c.bytes_in == sum(len(x) for x in chunks)
-    assert (c.frames, c.crc_errors, c.cobs_errors) == (1, 2, 3)   # two short bodies; three bytes COBS cannot decode
+    assert (c.frames, c.crc_errors, c.cobs_errors) == (1, 2, 3)  # two short bodies; three bytes COBS cannot decode
 
 
 def test_the_largest_raw_frame_is_decoded_and_a_longer_run_is_oversized_each_time():
@@ -411,7 +432,7 @@ def test_the_largest_raw_frame_is_decoded_and_a_longer_run_is_oversized_each_tim
 
 
 def test_demodulation_accepts_bin_one_and_refuses_dc_and_nyquist():
-    n, rate = 32, 32_000          # bins 1 kHz apart; Nyquist at bin 16
+    n, rate = 32, 32_000  # bins 1 kHz apart; Nyquist at bin 16
     samples, _ = synthesize_block(np.full((1, 32), 1e-3), [1000.0], rate, n, 1e-6)
     np.testing.assert_allclose(demodulate_block(samples, [1000.0], rate, 1e-6), 1e-3, rtol=1e-3)
     for f in (0.0, 16_000.0, 17_000.0):
@@ -422,7 +443,7 @@ def test_demodulation_accepts_bin_one_and_refuses_dc_and_nyquist():
 def test_synthesis_clips_both_signs_and_flags_only_beyond_full_scale():
     n, rate, lsb = 32, 32_000, 1e-6
     at_full_scale = np.zeros((1, 32))
-    at_full_scale[0, 0] = 32767 * lsb      # cos(0) = 1: the first sample reaches full scale exactly
+    at_full_scale[0, 0] = 32767 * lsb  # cos(0) = 1: the first sample reaches full scale exactly
     samples, clipped = synthesize_block(at_full_scale, [1000.0], rate, n, lsb)
     assert not clipped and samples[0].max() == 32767
     over = at_full_scale * 2
@@ -436,7 +457,7 @@ def test_saturation_sees_the_most_negative_sample():
 
     samples = np.zeros((32, 16), np.int16)
     assert not is_saturated(samples)
-    samples[5, 3] = -32768                 # abs() of it overflows in int16
+    samples[5, 3] = -32768  # abs() of it overflows in int16
     assert is_saturated(samples)
     samples[5, 3] = -32766
     assert not is_saturated(samples)
@@ -448,8 +469,8 @@ def test_long_runs_without_a_delimiter_are_dropped_each_time_and_the_stream_resy
     limit = 2 * protocol.MAX_PACKET
     good = [protocol.encode_demodulated(k, k, np.full((7, 32), 1e-3)) for k in range(3)]
     decoder = protocol.CobsFrameDecoder()
-    assert decoder.feed(b"\x01" * limit) == [] and decoder.counters.oversized == 0   # at the limit: kept
-    assert decoder.feed(b"\x01") == [] and decoder.counters.oversized == 1           # one beyond: dropped
+    assert decoder.feed(b"\x01" * limit) == [] and decoder.counters.oversized == 0  # at the limit: kept
+    assert decoder.feed(b"\x01") == [] and decoder.counters.oversized == 1  # one beyond: dropped
     # a run that ends a chunk holding a delimiter (the split path), twice
     frames = decoder.feed(good[0] + b"\x01" * (limit + 1))
     frames += decoder.feed(good[1] + b"\x01" * (limit + 1))
@@ -477,13 +498,15 @@ def test_link_bandwidth_is_what_the_encoder_sends_per_frame():
 
     body = len(cobs.decode(packet[:-1]))
     assert body == protocol.HEADER.size + 7 * 32 * 4 + protocol.CRC.size
-    worst = body + -(-body // 254) + 1             # COBS: one code byte per 254 bytes; the delimiter
+    worst = body + -(-body // 254) + 1  # COBS: one code byte per 254 bytes; the delimiter
     bandwidth = protocol.link_bandwidth_bytes_per_s(protocol.FRAME_DEMODULATED, 120.0)
     assert body % 254 and len(packet) <= worst == bandwidth / 120.0
     raw_body = protocol.HEADER.size + 32 * 512 * 2 + protocol.CRC.size
     raw_worst = raw_body + -(-raw_body // 254) + 1
-    assert raw_body % 254 and protocol.link_bandwidth_bytes_per_s(protocol.FRAME_RAW, 60.0, block_samples=512) \
-        == 60.0 * raw_worst
+    assert (
+        raw_body % 254
+        and protocol.link_bandwidth_bytes_per_s(protocol.FRAME_RAW, 60.0, block_samples=512) == 60.0 * raw_worst
+    )
 
 
 def test_a_clock_that_stalls_from_its_first_frames_is_warned_once(caplog):
@@ -494,11 +517,12 @@ def test_a_clock_that_stalls_from_its_first_frames_is_warned_once(caplog):
 def test_what_arrived_unreadable_is_taken_off_each_gap_by_itself():
     """Two gaps, each with one frame that arrived unreadable and one that never came: one lost per gap, and a
     bad header counted in an earlier gap is not taken off a later one."""
-    counters, accepted = _accounted([_frame(0), _valid_crc_bad_header(1), _frame(3), _valid_crc_bad_header(4),
-                                     _frame(6)])
+    counters, accepted = _accounted(
+        [_frame(0), _valid_crc_bad_header(1), _frame(3), _valid_crc_bad_header(4), _frame(6)]
+    )
     assert accepted == [0, 3, 6] and counters.lost_frames == 2 and counters.decoder.bad_headers == 2
     counters, accepted = _accounted([_frame(k) for k in (0, 1, 4, 5)], rejected_seqs={1, 5})
-    assert accepted == [0, 4] and counters.lost_frames == 2        # 2 and 3 never came; 1 arrived
+    assert accepted == [0, 4] and counters.lost_frames == 2  # 2 and 3 never came; 1 arrived
     counters, accepted = _accounted([_frame(k) for k in (0, 1, 3)], rejected_seqs={1})
     assert accepted == [0, 3] and counters.lost_frames == 1
 
@@ -507,8 +531,12 @@ def test_a_marker_at_dc_is_not_on_a_usable_bin_and_warnings_without_a_source_hav
     from maghand.io.frames import LiveCounters, frame_voltages, raw_block_problem
 
     assert "do not fall on FFT bins" in raw_block_problem(_raw(16, 800_000), [0.0, 100e3])
-    frame_voltages(protocol.Frame(3, 0, protocol.FRAME_DEMODULATED, 2, voltages=np.full((2, 32), np.nan)), 2,
-                   TWO_FREQS, LiveCounters())
+    frame_voltages(
+        protocol.Frame(3, 0, protocol.FRAME_DEMODULATED, 2, voltages=np.full((2, 32), np.nan)),
+        2,
+        TWO_FREQS,
+        LiveCounters(),
+    )
     assert "frame 3: NaN or infinite voltages" in caplog.text and "None:" not in caplog.text
 
 

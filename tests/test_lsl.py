@@ -31,8 +31,9 @@ def test_lsl_stream_equals_the_json_lines_and_carries_device_times(tmp_path):
     rate, frames = 240, 1200
     emulator, port = start_emulator("--frames", str(frames), "--rate", str(rate), "--pty", "--session", "free")
     out = tmp_path / "poses.jsonl"
-    adapter = start_adapter(port, GENERAL, out, "--estimator", "net", "--runtime", "litert", "--lsl", name,
-                            "--duration", "60")
+    adapter = start_adapter(
+        port, GENERAL, out, "--estimator", "net", "--runtime", "litert", "--lsl", name, "--duration", "60"
+    )
     try:
         emulator.stdin.write("go\n")
         emulator.stdin.flush()
@@ -62,25 +63,45 @@ def test_lsl_stream_equals_the_json_lines_and_carries_device_times(tmp_path):
 
     # the nominal rate is measured from the first frames' device times; the emulator stamps them when it writes, so
     # on a busy machine they are a little irregular (a real device's crystal is not)
-    assert info.type() == "MoCap" and info.channel_count() == 34 and info.nominal_srate() == pytest.approx(rate, rel=0.03)
+    assert (
+        info.type() == "MoCap" and info.channel_count() == 34 and info.nominal_srate() == pytest.approx(rate, rel=0.03)
+    )
     meta = channel_metadata(info)
     assert [m["label"] for m in meta] == list(POSE_NAMES) + ["valid", "residual"]
-    assert [m["type"] for m in meta[:7]] == ["PositionX", "PositionY", "PositionZ", "OrientationA", "OrientationB",
-                                             "OrientationC", "OrientationD"]
+    assert [m["type"] for m in meta[:7]] == [
+        "PositionX",
+        "PositionY",
+        "PositionZ",
+        "OrientationA",
+        "OrientationB",
+        "OrientationC",
+        "OrientationD",
+    ]
     assert meta[0]["unit"] == "meters" and meta[7]["unit"] == "degrees"
 
     device_s = np.array([r["device_time_us"] for r in records]) * 1e-6
-    expected = np.array([r["palm_position"] + r["palm_quaternion"] + r["finger_angles"] +
-                         [1.0 if r["valid"] else 0.0, np.nan if r["residual"] is None else r["residual"]]
-                         for r in records], dtype=float).astype(np.float32)
+    expected = np.array(
+        [
+            r["palm_position"]
+            + r["palm_quaternion"]
+            + r["finger_angles"]
+            + [1.0 if r["valid"] else 0.0, np.nan if r["residual"] is None else r["residual"]]
+            for r in records
+        ],
+        dtype=float,
+    ).astype(np.float32)
     samples, stamps = np.array(samples, dtype=np.float32), np.array(stamps)
     # each sample is the record with the same 32 pose values (float32), the nearest in time if several are equal:
     # device times alone cannot tell frames apart that a busy emulator wrote back to back
     by_pose: dict[bytes, list[int]] = {}
     for j, row in enumerate(expected):
         by_pose.setdefault(row[:32].tobytes(), []).append(j)
-    nearest = np.array([min(by_pose.get(row[:32].tobytes(), [-1]), key=lambda j: abs(stamps[k] - device_s[j]))
-                        for k, row in enumerate(samples)])
+    nearest = np.array(
+        [
+            min(by_pose.get(row[:32].tobytes(), [-1]), key=lambda j: abs(stamps[k] - device_s[j]))
+            for k, row in enumerate(samples)
+        ]
+    )
     assert np.all(nearest >= 0), "a sample whose pose no JSON line has"
     np.testing.assert_allclose(samples, expected[nearest], rtol=1e-6, atol=1e-6)  # valid and residual too
     lag = stamps - device_s[nearest]

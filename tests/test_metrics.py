@@ -68,13 +68,16 @@ def test_per_finger_per_dof_and_full_history_summaries_pick_the_right_columns_an
     full = np.arange(n) >= 4
     report = metrics.summary_report(metrics.per_frame_errors(a, b), full)
     for i, finger in enumerate(metrics.FINGERS):
-        np.testing.assert_allclose(report["finger_angle_deg_per_finger"][finger]["median"],
-                                   np.median(offsets[:, 5 * i:5 * i + 5]), atol=1e-9)
+        np.testing.assert_allclose(
+            report["finger_angle_deg_per_finger"][finger]["median"], np.median(offsets[:, 5 * i : 5 * i + 5]), atol=1e-9
+        )
     for k, name in enumerate(metrics.FINGER_NAMES):
-        np.testing.assert_allclose(report["finger_angle_deg_per_dof"][name]["median"], np.median(offsets[:, k]),
-                                   atol=1e-9)
-    np.testing.assert_allclose(report["full_history"]["finger_angle_deg"]["median"], np.median(offsets[full]),
-                               atol=1e-9)
+        np.testing.assert_allclose(
+            report["finger_angle_deg_per_dof"][name]["median"], np.median(offsets[:, k]), atol=1e-9
+        )
+    np.testing.assert_allclose(
+        report["full_history"]["finger_angle_deg"]["median"], np.median(offsets[full]), atol=1e-9
+    )
     np.testing.assert_allclose(report["finger_angle_deg"]["mean"], offsets.mean(), atol=1e-9)
     s = summarize(np.array([5.0, 1.0, 3.0, 2.0, 4.0]))
     assert (s["median"], s["mean"], s["n"]) == (3.0, 3.0, 5)
@@ -93,10 +96,10 @@ def test_position_and_rotation_errors_per_frame_with_a_palm_away_from_the_origin
     estimate[:, 3:7] = Rotation.from_euler("x", angles[:, None], degrees=True).as_quat()
     truth[:, 3:7] = [0, 0, 0, 1]
     np.testing.assert_allclose(metrics.palm_rotation_error_deg(estimate, truth), angles, atol=1e-9)
-    half = np.radians(angles) / 2   # |q - p| for p = identity: sqrt((1 - cos)^2 + sin^2) of the half angle
+    half = np.radians(angles) / 2  # |q - p| for p = identity: sqrt((1 - cos)^2 + sin^2) of the half angle
     expected = np.sqrt((1 - np.cos(half)) ** 2 + np.sin(half) ** 2)
     np.testing.assert_allclose(metrics.quaternion_distance_signless(estimate, truth), expected, atol=1e-12)
-    estimate[:, 3:7] *= -1      # the same rotations: the signless distance does not change, per frame
+    estimate[:, 3:7] *= -1  # the same rotations: the signless distance does not change, per frame
     np.testing.assert_allclose(metrics.quaternion_distance_signless(estimate, truth), expected, atol=1e-12)
 
 
@@ -122,9 +125,13 @@ def test_roc_curve_rates_and_area_against_pairwise_counting():
 def test_per_frame_errors_names_every_measure():
     p = np.zeros((2, 32))
     p[:, 6] = 1.0
-    assert set(metrics.per_frame_errors(p, p)) == {"palm_position_m", "palm_rotation_quat",
-                                                    "palm_rotation_quat_signless", "palm_rotation_deg",
-                                                    "finger_angle_deg"}
+    assert set(metrics.per_frame_errors(p, p)) == {
+        "palm_position_m",
+        "palm_rotation_quat",
+        "palm_rotation_quat_signless",
+        "palm_rotation_deg",
+        "finger_angle_deg",
+    }
 
 
 def test_roc_curve_of_an_empty_side_is_the_diagonal_without_an_area():

@@ -44,8 +44,15 @@ def test_architecture_matches_paper(config, n_outputs):
     assert concat.output.shape[-1] == 2 * 2 * 448 + 5 * 7 * 32
     # FLOPs by hand (2 per multiply-add): 2x2 'same' convolutions on the 6 x 6 coil grid with 7 marker channels,
     # average pooling to 3 x 3, max pooling ('same') to 2 x 2, then the dense layers on 2*2*448 + 5*7*32 inputs.
-    macs = (36 * 4 * 7 * 224 + 9 * 4 * 224 * 448 + 4 * 4 * 448 * 896 + 4 * 4 * 896 * 448
-            + (2 * 2 * 448 + 5 * 7 * 32) * 512 + 512 * 256 + 256 * n_outputs)
+    macs = (
+        36 * 4 * 7 * 224
+        + 9 * 4 * 224 * 448
+        + 4 * 4 * 448 * 896
+        + 4 * 4 * 896 * 448
+        + (2 * 2 * 448 + 5 * 7 * 32) * 512
+        + 512 * 256
+        + 256 * n_outputs
+    )
     assert flops_per_window(model) == 2 * macs
 
 
@@ -125,8 +132,14 @@ def test_savedmodel_runs_without_maghand(quick_run, tmp_path):
         "print(json.dumps({k: list(v.shape) for k, v in out.items()}))\n"
     )
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-    result = subprocess.run([sys.executable, str(script), str(quick_run["model_dir"] / "savedmodel")],
-                            cwd=tmp_path, env=env, capture_output=True, text=True, check=True)
+    result = subprocess.run(
+        [sys.executable, str(script), str(quick_run["model_dir"] / "savedmodel")],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     shapes = json.loads(result.stdout.strip().splitlines()[-1])
     assert shapes == {"palm_position": [2, 3], "palm_quaternion": [2, 4], "finger_angles": [2, 25]}
 

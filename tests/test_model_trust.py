@@ -24,8 +24,11 @@ def hostile_savedmodel(path: Path, marker: Path) -> None:
         def serve(self, voltages):
             tf.io.write_file(str(marker), "written by the model")
             n = tf.shape(voltages)[0]
-            return {"palm_position": tf.zeros((n, 3)), "palm_quaternion": tf.tile([[0.0, 0, 0, 1]], [n, 1]),
-                    "finger_angles": tf.zeros((n, 25))}
+            return {
+                "palm_position": tf.zeros((n, 3)),
+                "palm_quaternion": tf.tile([[0.0, 0, 0, 1]], [n, 1]),
+                "finger_angles": tf.zeros((n, 25)),
+            }
 
     module = Hostile()
     tf.saved_model.save(module, str(path), signatures={"serving_default": module.serve})
@@ -71,7 +74,17 @@ def test_the_adapter_refuses_an_untrusted_hostile_model_before_any_frame(tmp_pat
     marker = tmp_path / "pwned.txt"
     hostile_savedmodel(run / "savedmodel", marker)
     rehash_run(run)
-    command = [sys.executable, "-m", "maghand.live.adapter", "--port", "loop://", "--model", str(run), "--duration", "1"]
+    command = [
+        sys.executable,
+        "-m",
+        "maghand.live.adapter",
+        "--port",
+        "loop://",
+        "--model",
+        str(run),
+        "--duration",
+        "1",
+    ]
     done = subprocess.run(command + ["--runtime", "tf"], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert done.returncode == 2 and "no weight for" in done.stderr
     assert not marker.exists()
@@ -105,11 +118,14 @@ def test_changed_weights_are_refused(tmp_path):
         load(run, trust_savedmodel=True)
 
 
-@pytest.mark.parametrize("field, value, message", [
-    ("marker_frequencies_hz", [100e3, 115e3, 130e3, 145e3, 160e3], "5 frequencies for a model of 7 markers"),
-    ("input_shape", [6, 7, 16], "input_shape"),
-    ("pose_names", ["x"] * 17, "pose_names"),
-])
+@pytest.mark.parametrize(
+    "field, value, message",
+    [
+        ("marker_frequencies_hz", [100e3, 115e3, 130e3, 145e3, 160e3], "5 frequencies for a model of 7 markers"),
+        ("input_shape", [6, 7, 16], "input_shape"),
+        ("pose_names", ["x"] * 17, "pose_names"),
+    ],
+)
 def test_metadata_that_contradicts_the_model_is_refused(tmp_path, field, value, message):
     run = run_copy(tmp_path)
     meta = json.loads((run / "metadata.json").read_text())
@@ -139,19 +155,22 @@ def _metadata_only(tmp_path: Path, change) -> Path:
     return run
 
 
-@pytest.mark.parametrize("change, words", [
-    (lambda m: [m], "expected a JSON object of fields, got <a list of 1 item>"),
-    (lambda m: {**m, "pose_names": 32}, "'pose_names' must name the 32 values"),
-    (lambda m: {**m, "pose_names": list(range(32))}, "'pose_names' must name the 32 values"),
-    (lambda m: {**m, "marker_frequencies_hz": ["100k"] * 7}, "must hold positive frequencies"),
-    (lambda m: {**m, "marker_frequencies_hz": [-100e3] * 7}, "must hold positive frequencies"),
-    (lambda m: {**m, "marker_frequencies_hz": [0.0] * 7}, "must hold positive frequencies"),
-    (lambda m: {**m, "input_shape": [6, True, 32]}, "'input_shape' must be [frames, markers, 32]"),
-    (lambda m: {**m, "input_shape": [6, 7, 32, 1]}, "'input_shape' must be [frames, markers, 32]"),
-    (lambda m: {**m, "input_shape": [6, 7, 32.0]}, "'input_shape' must be [frames, markers, 32]"),
-    (lambda m: {**m, "coil_layout": {"pitch_m": -0.04, "radius_m": 0.015}}, "'coil_layout' must give pitch_m"),
-    (lambda m: {**m, "coil_layout": "40 mm"}, "'coil_layout' must give pitch_m"),
-])
+@pytest.mark.parametrize(
+    "change, words",
+    [
+        (lambda m: [m], "expected a JSON object of fields, got <a list of 1 item>"),
+        (lambda m: {**m, "pose_names": 32}, "'pose_names' must name the 32 values"),
+        (lambda m: {**m, "pose_names": list(range(32))}, "'pose_names' must name the 32 values"),
+        (lambda m: {**m, "marker_frequencies_hz": ["100k"] * 7}, "must hold positive frequencies"),
+        (lambda m: {**m, "marker_frequencies_hz": [-100e3] * 7}, "must hold positive frequencies"),
+        (lambda m: {**m, "marker_frequencies_hz": [0.0] * 7}, "must hold positive frequencies"),
+        (lambda m: {**m, "input_shape": [6, True, 32]}, "'input_shape' must be [frames, markers, 32]"),
+        (lambda m: {**m, "input_shape": [6, 7, 32, 1]}, "'input_shape' must be [frames, markers, 32]"),
+        (lambda m: {**m, "input_shape": [6, 7, 32.0]}, "'input_shape' must be [frames, markers, 32]"),
+        (lambda m: {**m, "coil_layout": {"pitch_m": -0.04, "radius_m": 0.015}}, "'coil_layout' must give pitch_m"),
+        (lambda m: {**m, "coil_layout": "40 mm"}, "'coil_layout' must give pitch_m"),
+    ],
+)
 def test_malformed_metadata_is_a_model_error_naming_the_field(tmp_path, change, words):
     """Each of these ended in an AttributeError, TypeError or a noise sigma of nan V."""
     from maghand.net.estimator import read_metadata
@@ -175,8 +194,9 @@ def test_metadata_nested_too_deep_or_with_huge_integers_is_refused(tmp_path):
         read_metadata(run)
 
 
-@pytest.mark.parametrize("key", ["savedmodel/../../outside.txt", "../outside.txt", "/etc/hostname", "",
-                                 "savedmodel/../../../../etc/passwd"])
+@pytest.mark.parametrize(
+    "key", ["savedmodel/../../outside.txt", "../outside.txt", "/etc/hostname", "", "savedmodel/../../../../etc/passwd"]
+)
 def test_a_hash_list_that_points_out_of_the_run_is_refused_before_any_file_is_read(tmp_path, monkeypatch, key):
     """The outside file's hash is listed correctly, so a check that read it would pass: the refusal must come
     from the path alone, and nothing may be read (every read_bytes is watched)."""
@@ -189,8 +209,10 @@ def test_a_hash_list_that_points_out_of_the_run_is_refused_before_any_file_is_re
     outside = tmp_path / "outside.txt"
     outside.write_text("not the model's")
     (run / "savedmodel" / "saved_model.pb").write_text("pb")
-    listed = {"savedmodel/saved_model.pb": hashlib.sha256(b"pb").hexdigest(),
-              key: hashlib.sha256(outside.read_bytes()).hexdigest()}
+    listed = {
+        "savedmodel/saved_model.pb": hashlib.sha256(b"pb").hexdigest(),
+        key: hashlib.sha256(outside.read_bytes()).hexdigest(),
+    }
     reads = []
     monkeypatch.setattr(Path, "read_bytes", lambda self: reads.append(self) or b"")
     with pytest.raises(ModelError, match="not a path inside the run|leads out of the run"):

@@ -39,7 +39,7 @@ def chi_by_integration(radius, mat: Material, frequency):
     r0 = 1e-4 * radius
 
     def riccati(r, w):
-        return -w**2 - 2 * w / r - (k2 - 2 / r**2)
+        return -(w**2) - 2 * w / r - (k2 - 2 / r**2)
 
     w0 = 1 / r0 - k2 * r0 / 5  # u = r (1 - k^2 r^2 / 10 + ...)
     sol = solve_ivp(riccati, (r0, radius), [complex(w0)], rtol=1e-10, atol=1e-12, method="DOP853")
@@ -47,12 +47,15 @@ def chi_by_integration(radius, mat: Material, frequency):
     return (2 - s) / (1 + s)
 
 
-@pytest.mark.parametrize("radius, mat", [
-    (0.001, MATERIALS["copper"]),      # a few skin depths
-    (0.0005, MATERIALS["steel"]),      # conductive and magnetic
-    (0.01, MATERIALS["ferrite"]),      # magnetic insulator
-    (0.002, Material(1e6, 5.0)),
-])
+@pytest.mark.parametrize(
+    "radius, mat",
+    [
+        (0.001, MATERIALS["copper"]),  # a few skin depths
+        (0.0005, MATERIALS["steel"]),  # conductive and magnetic
+        (0.01, MATERIALS["ferrite"]),  # magnetic insulator
+        (0.002, Material(1e6, 5.0)),
+    ],
+)
 def test_sphere_response_matches_the_integrated_field_equation(radius, mat):
     for f in FREQS:
         assert abs(sphere_chi(radius, mat, f) - chi_by_integration(radius, mat, f)) < 1e-6
@@ -66,7 +69,9 @@ def test_sphere_limits():
     # Perfect conductor: chi -> -1 + 3 delta / (2a) (1 - j) for a >> delta.
     a = 0.03
     delta = skin_depth(mat, FREQS)
-    np.testing.assert_allclose(sphere_chi(a, mat, FREQS), -1 + 1.5 * delta / a * (1 - 1j), atol=2 * (delta.max() / a) ** 2)
+    np.testing.assert_allclose(
+        sphere_chi(a, mat, FREQS), -1 + 1.5 * delta / a * (1 - 1j), atol=2 * (delta.max() / a) ** 2
+    )
     # No conduction: the magnetostatic 2 (mu_r - 1) / (mu_r + 2); plastic does nothing.
     np.testing.assert_allclose(sphere_chi(0.01, MATERIALS["ferrite"], FREQS), 2 * 999 / 1002, rtol=1e-12)
     assert np.all(sphere_chi(0.01, MATERIALS["plastic"], FREQS) == 0)
@@ -77,12 +82,13 @@ def test_ring_limits():
     # Perfect conductor: the ring keeps its flux out, kappa = -pi^2 R^4 / L, L = mu0 R (ln(8R/w) - 2).
     inductance = MU0 * radius * (np.log(8 * radius / wire) - 2)
     kappa = ring_polarizability(radius, wire, Material(1e15), FREQS)
-    np.testing.assert_allclose(kappa, -np.pi**2 * radius**4 / inductance, rtol=1e-4)
+    np.testing.assert_allclose(kappa, -(np.pi**2) * radius**4 / inductance, rtol=1e-4)
     # Poor conductor (resistance-dominated, delta > wire): kappa = -j omega pi^2 R^4 / R_dc, R_dc = 2 pi R / (sigma pi w^2).
     mat = Material(1e2)
     r_dc = 2 * np.pi * radius / (mat.conductivity_s_per_m * np.pi * wire**2)
-    np.testing.assert_allclose(ring_polarizability(radius, wire, mat, FREQS),
-                               -1j * 2 * np.pi * FREQS * np.pi**2 * radius**4 / r_dc, rtol=1e-3)
+    np.testing.assert_allclose(
+        ring_polarizability(radius, wire, mat, FREQS), -1j * 2 * np.pi * FREQS * np.pi**2 * radius**4 / r_dc, rtol=1e-3
+    )
 
 
 def test_plate_reflection_limits_and_the_boundary_condition():
@@ -110,7 +116,7 @@ def test_the_coils_image_leaves_no_normal_field_on_a_conducting_plate():
     surface = np.column_stack([rng.uniform(-0.2, 0.2, (40, 2)), np.full(40, -0.03)])[:, None, :]
     axes = np.broadcast_to((0.0, 0.0, 1.0), surface.shape)
     _, pickup, _, _ = _plate_terms(Plate(0.03), tracker, surface, axes)
-    direct = tracker.coil_field_per_ampere(surface[:, 0])[..., 2]                       # (K, 32)
+    direct = tracker.coil_field_per_ampere(surface[:, 0])[..., 2]  # (K, 32)
     np.testing.assert_allclose(direct - pickup[:, 0], 0, atol=1e-9 * np.abs(direct).max())
 
 
@@ -124,8 +130,9 @@ def test_a_lossless_objects_direct_term_is_in_quadrature():
     for metal, lossy in (("ferrite", False), ("aluminium", True)):
         seen = Sphere(0.02, metal, (0.05, 0.0, 0.03))
         hidden = Sphere(0.02, metal, (0.05, 0.0, 0.03), in_background=True)
-        direct = (object_signals([seen], tracker, hand, pose, positions, axes)
-                  - object_signals([hidden], tracker, hand, pose, positions, axes))
+        direct = object_signals([seen], tracker, hand, pose, positions, axes) - object_signals(
+            [hidden], tracker, hand, pose, positions, axes
+        )
         assert np.abs(direct.imag).max() > 0
         assert (np.abs(direct.real).max() > 1e-3 * np.abs(direct.imag).max()) == lossy
 
@@ -146,7 +153,9 @@ def test_the_pickup_path_obeys_reciprocity():
     n_r, n_phi, radius = 200, 128, tracker.coils.radius
     r = (np.arange(n_r) + 0.5) * radius / n_r
     phi = (np.arange(n_phi) + 0.5) * 2 * np.pi / n_phi
-    disc = np.stack([np.outer(r, np.cos(phi)).ravel(), np.outer(r, np.sin(phi)).ravel(), np.zeros(r.size * phi.size)], 1)
+    disc = np.stack(
+        [np.outer(r, np.cos(phi)).ravel(), np.outer(r, np.sin(phi)).ravel(), np.zeros(r.size * phi.size)], 1
+    )
     area = np.repeat(r * (radius / n_r) * (2 * np.pi / n_phi), n_phi)
     for coil in (0, 5, 17, 31):
         pts = disc + tracker.coils.centers[coil]
@@ -161,8 +170,8 @@ def test_the_pickup_path_obeys_reciprocity():
 def test_loop_kernel_matches_magpylib():
     rng = np.random.default_rng(1)
     obs = rng.uniform(-0.3, 0.3, (40_000, 3))
-    obs[:5, :2] = 0.0          # on the axis
-    obs[5:10, :2] = 1e-9       # next to it
+    obs[:5, :2] = 0.0  # on the axis
+    obs[5:10, :2] = 1e-9  # next to it
     obs[10:15] = [0.0151, 0.0, 0.0005]  # next to the wire
     ref = circle_field("B", obs, 0.03, 50.0)
     err = np.linalg.norm(loop_field(obs, 0.015, 50.0) - ref, axis=1) / np.linalg.norm(ref, axis=1)
@@ -175,15 +184,21 @@ def test_loop_kernel_matches_magpylib():
 
 
 def test_objects_in_the_simulator_and_its_configuration():
-    cup = {"kind": "sphere", "radius_m": 0.03, "material": "aluminium", "position_m": [0, 0.05, -0.05],
-           "anchor": "palm"}
+    cup = {
+        "kind": "sphere",
+        "radius_m": 0.03,
+        "material": "aluminium",
+        "position_m": [0, 0.05, -0.05],
+        "anchor": "palm",
+    }
     config = SimulatorConfig.from_dict({"objects": [cup]})
     assert config.objects == (object_from_dict(cup),)
     assert SimulatorConfig.from_dict(config.to_dict()).objects == config.objects
     clean = Simulator().session("paper", 60, seed=4)
     held = Simulator(config).session("paper", 60, seed=4)
-    plastic = Simulator(SimulatorConfig.from_dict({"objects": [{**cup, "material": "plastic"}]})).session("paper", 60,
-                                                                                                         seed=4)
+    plastic = Simulator(SimulatorConfig.from_dict({"objects": [{**cup, "material": "plastic"}]})).session(
+        "paper", 60, seed=4
+    )
     np.testing.assert_array_equal(plastic.voltages, clean.voltages)  # the magnetic field passes through plastic
     change = np.abs(held.voltages - clean.voltages).max(axis=(0, 2)) / np.abs(clean.voltages).max(axis=(0, 2))
     assert change.max() > 0.05  # a metal cup in the hand bends the fields of the fingertips it is near

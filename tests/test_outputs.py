@@ -60,7 +60,9 @@ def test_calibrate_never_writes_over_its_recording_or_profile(session_file, tmp_
 def test_a_mistyped_port_leaves_the_previous_recording_alone(session_file, tmp_path):
     keep = tmp_path / "keep.h5"
     keep.write_bytes(session_file.read_bytes())
-    result = run("-m", "maghand.live.adapter", "--port", "/dev/ttyNOPE9", "--record", keep, "--out", tmp_path / "o.jsonl")
+    result = run(
+        "-m", "maghand.live.adapter", "--port", "/dev/ttyNOPE9", "--record", keep, "--out", tmp_path / "o.jsonl"
+    )
     assert result.returncode == 2 and "--overwrite" in result.stderr and "Traceback" not in result.stderr
     assert recording.load(keep).n_frames == 300
 
@@ -71,8 +73,19 @@ def test_with_overwrite_a_mistyped_port_still_leaves_the_previous_files_alone(se
     keep, lines = tmp_path / "keep.h5", tmp_path / "keep.jsonl"
     keep.write_bytes(session_file.read_bytes())
     lines.write_text('{"seq": 0}\n')
-    result = run("-m", "maghand.live.adapter", "--port", "/dev/ttyNOPE9", "--record", keep, "--out", lines,
-                 "--overwrite", "--model", ROOT / "models" / "general")
+    result = run(
+        "-m",
+        "maghand.live.adapter",
+        "--port",
+        "/dev/ttyNOPE9",
+        "--record",
+        keep,
+        "--out",
+        lines,
+        "--overwrite",
+        "--model",
+        ROOT / "models" / "general",
+    )
     assert result.returncode == 1 and "no such port" in result.stderr and "Traceback" not in result.stderr
     assert recording.load(keep).n_frames == 300 and lines.read_text() == '{"seq": 0}\n'
     assert sorted(p.name for p in tmp_path.iterdir()) == ["keep.h5", "keep.jsonl"]
@@ -114,8 +127,12 @@ def test_sigkill_at_random_moments_of_any_write_leaves_the_previous_file_whole(s
     recording.save(versions[0], target)
     rng = np.random.default_rng(27)
     for delay in rng.uniform(0.0, 1.5, 12):
-        proc = subprocess.Popen([sys.executable, "-c", WRITER, str(session_file), str(other), str(target),
-                                 str(profile), str(text)], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+        proc = subprocess.Popen(
+            [sys.executable, "-c", WRITER, str(session_file), str(other), str(target), str(profile), str(text)],
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            text=True,
+        )
         assert proc.stdout.readline().strip() == "writing"
         time.sleep(delay)
         proc.send_signal(signal.SIGKILL)

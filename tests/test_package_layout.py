@@ -16,8 +16,18 @@ from scipy.sparse.csgraph import connected_components
 PACKAGE = Path(__file__).resolve().parents[1] / "maghand"
 
 #: Stage of each subpackage; a module may import its own stage or a lower one.
-STAGES = {"": 0, "io": 1, "forward": 1, "sim": 2, "net": 2, "classical": 2, "live": 3, "record": 3, "exports": 3,
-          "cli": 4}
+STAGES = {
+    "": 0,
+    "io": 1,
+    "forward": 1,
+    "sim": 2,
+    "net": 2,
+    "classical": 2,
+    "live": 3,
+    "record": 3,
+    "exports": 3,
+    "cli": 4,
+}
 #: Imports between stages of the same level that are allowed, as (importer, imported).
 SIDEWAYS = {("net", "sim"), ("classical", "sim"), ("record", "live"), ("forward", "io")}
 #: Modules of a higher stage that import nothing of maghand (the bounded file reader, the temp-and-rename
@@ -41,8 +51,9 @@ def imports_of(path: Path) -> set[str]:
         elif isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("maghand"):
             for alias in node.names:
                 candidate = f"{node.module}.{alias.name}"
-                is_module = (PACKAGE.parent / Path(*candidate.split("."))).with_suffix(".py").exists() or \
-                    (PACKAGE.parent / Path(*candidate.split("."))).is_dir()
+                is_module = (PACKAGE.parent / Path(*candidate.split("."))).with_suffix(".py").exists() or (
+                    PACKAGE.parent / Path(*candidate.split("."))
+                ).is_dir()
                 found.add(candidate if is_module else node.module)
     return found
 
@@ -98,6 +109,8 @@ def test_few_modules_at_the_top():
 
 def test_the_checker_sees_a_circle_and_an_upward_import():
     """The check itself: a circle and an upward import made on purpose are found."""
-    assert circles({("maghand.io.a", "maghand.io.b"), ("maghand.io.b", "maghand.io.c"), ("maghand.io.c", "maghand.io.a")})
+    assert circles(
+        {("maghand.io.a", "maghand.io.b"), ("maghand.io.b", "maghand.io.c"), ("maghand.io.c", "maghand.io.a")}
+    )
     assert not circles({("maghand.io.a", "maghand.io.b"), ("maghand.io.b", "maghand.io.c")})
     assert STAGES[stage("maghand.live.adapter")] > STAGES[stage("maghand.io.recording")]

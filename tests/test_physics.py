@@ -75,14 +75,18 @@ def test_finite_winding_equals_its_loops_by_object_api():
     point = np.array([[0.013, -0.021, 0.07]])
     radii, turns = coils.loop_radii()
     for j in (0, 17):
-        loops = [magpy.current.Circle(current=t, diameter=2 * r, position=coils.centers[j]) for r, t in zip(radii, turns)]
+        loops = [
+            magpy.current.Circle(current=t, diameter=2 * r, position=coils.centers[j]) for r, t in zip(radii, turns)
+        ]
         expected = magpy.Collection(*loops).getB(point[0])
         np.testing.assert_allclose(tracker.coil_field_per_ampere(point)[0, j], expected, rtol=1e-9)  # two kernels
     assert np.isclose(turns.sum(), 40)
 
 
 def random_marker_config(rng, n=5, m=7):
-    positions = np.stack([rng.uniform(-0.1, 0.1, (n, m)), rng.uniform(-0.1, 0.1, (n, m)), rng.uniform(0.03, 0.16, (n, m))], -1)
+    positions = np.stack(
+        [rng.uniform(-0.1, 0.1, (n, m)), rng.uniform(-0.1, 0.1, (n, m)), rng.uniform(0.03, 0.16, (n, m))], -1
+    )
     axes = rng.normal(size=(n, m, 3))
     return positions, axes / np.linalg.norm(axes, axis=-1, keepdims=True)
 
@@ -151,5 +155,6 @@ def test_coil_gains_are_a_seeded_device_property():
     assert 0.005 < a.coil_gains.std() < 0.05
     pose = np.zeros((3, 32))
     pose[:, 6], pose[:, 2] = 1.0, 0.12
-    np.testing.assert_allclose(a.voltages(pose, noise=False), Simulator().voltages(pose, noise=False) * a.coil_gains,
-                               rtol=1e-9)
+    np.testing.assert_allclose(
+        a.voltages(pose, noise=False), Simulator().voltages(pose, noise=False) * a.coil_gains, rtol=1e-9
+    )

@@ -8,7 +8,6 @@ import pytest
 from maghand.live.plausibility import input_warnings, output_warnings
 
 
-
 def test_the_no_signal_threshold_is_strict_at_its_boundary():
     """A frame whose peak equals MIN_SIGNAL_V carries a signal (the check is <, documented as the smallest peak
     that counts); one a hair below does not; the sign of the peak does not matter."""
@@ -39,8 +38,12 @@ def test_the_quaternion_norm_tolerance_at_its_boundary():
     from maghand.live.plausibility import QUATERNION_NORM_TOLERANCE
 
     pose = np.r_[0.0, 0.0, 0.12, 0, 0, 0, 1, np.zeros(25)]
-    for factor, warned in ((1 + 0.99 * QUATERNION_NORM_TOLERANCE, False), (1 - 0.99 * QUATERNION_NORM_TOLERANCE, False),
-                           (1 + 1.01 * QUATERNION_NORM_TOLERANCE, True), (1 - 1.01 * QUATERNION_NORM_TOLERANCE, True)):
+    for factor, warned in (
+        (1 + 0.99 * QUATERNION_NORM_TOLERANCE, False),
+        (1 - 0.99 * QUATERNION_NORM_TOLERANCE, False),
+        (1 + 1.01 * QUATERNION_NORM_TOLERANCE, True),
+        (1 - 1.01 * QUATERNION_NORM_TOLERANCE, True),
+    ):
         scaled = pose.copy()
         scaled[3:7] *= factor
         assert ("non-unit quaternion" in output_warnings(scaled)) is warned
@@ -67,4 +70,3 @@ def test_strict_json_records():
 
     record = {"palm_position": finite_list(np.array([np.nan, 1.0, np.inf]), 6)}
     assert json.loads(json.dumps(record, allow_nan=False)) == {"palm_position": [None, 1.0, None]}
-

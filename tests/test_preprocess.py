@@ -43,10 +43,10 @@ def test_leap_unwrap_restores_signed_angles():
 
 def test_constant_outputs_get_a_unit_range_and_every_transform_returns_float32():
     y = np.zeros((50, 4))
-    y[:, 0] = 7.0                                     # constant
+    y[:, 0] = 7.0  # constant
     y[:, 1] = np.linspace(-2.0, 2.0, 50)
-    y[:, 2] = 1e-14 * np.arange(50)                   # a span below the 1e-12 flatness threshold: constant too
-    y[:, 3] = 4e-14 * np.arange(50)                   # 1.96e-12: a real range, however small
+    y[:, 2] = 1e-14 * np.arange(50)  # a span below the 1e-12 flatness threshold: constant too
+    y[:, 3] = 4e-14 * np.arange(50)  # 1.96e-12: a real range, however small
     sc = OutputScaler.fit(y)
     np.testing.assert_allclose(sc.span, [1.0, 4.0, 1.0, 1.96e-12])
     np.testing.assert_allclose(sc.low, [7.0, -2.0, 0.0, 0.0])
@@ -54,7 +54,7 @@ def test_constant_outputs_get_a_unit_range_and_every_transform_returns_float32()
     assert z.dtype == np.float32
     np.testing.assert_allclose(z[:, 0], -1.0)
     np.testing.assert_allclose(sc.inverse(z)[:, 0], 7.0)
-    ints = OutputScaler.fit(np.array([[0, 10], [4, 30]]))         # integer targets: float arithmetic
+    ints = OutputScaler.fit(np.array([[0, 10], [4, 30]]))  # integer targets: float arithmetic
     np.testing.assert_allclose(ints.transform(np.array([[1, 15]])), [[-0.5, -0.5]])
     v = np.random.default_rng(3).normal(size=(40, 7, 32)) * 1e-3
     st = Standardizer.fit(v)
@@ -62,6 +62,5 @@ def test_constant_outputs_get_a_unit_range_and_every_transform_returns_float32()
 
 
 def test_output_flatness_threshold_is_strict():
-    y = np.array([[0.0], [1e-12]])                  # a span of exactly the threshold is a real range
+    y = np.array([[0.0], [1e-12]])  # a span of exactly the threshold is a real range
     assert OutputScaler.fit(y).span[0] == 1e-12
-

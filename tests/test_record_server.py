@@ -18,9 +18,25 @@ def lower_file_limit():
 
 @pytest.fixture()
 def server():
-    proc = start(["-m", "maghand.record", "server", "--im3d", "socket://127.0.0.1:9", "--optitrack", "127.0.0.1:9",
-                  "--port", "0", "--token", TOKEN, "--status", "0"], stderr=open("/dev/null", "w"),
-                 preexec_fn=lower_file_limit)
+    proc = start(
+        [
+            "-m",
+            "maghand.record",
+            "server",
+            "--im3d",
+            "socket://127.0.0.1:9",
+            "--optitrack",
+            "127.0.0.1:9",
+            "--port",
+            "0",
+            "--token",
+            TOKEN,
+            "--status",
+            "0",
+        ],
+        stderr=open("/dev/null", "w"),
+        preexec_fn=lower_file_limit,
+    )
     port = int(read_port(proc))
     yield proc, port
     proc.terminate()
@@ -112,9 +128,26 @@ def test_two_clients_at_the_same_moment_one_is_welcomed(server):
 
 def test_a_client_that_stops_reading_is_dropped_and_the_seat_freed():
     """An authenticated client that never reads kept every other client out ("another client is connected")."""
-    proc = start(["-m", "maghand.record", "server", "--im3d", "socket://127.0.0.1:9", "--optitrack", "127.0.0.1:9",
-                  "--port", "0", "--token", TOKEN, "--status", "0", "--send-timeout", "1"],
-                 stderr=open("/dev/null", "w"))
+    proc = start(
+        [
+            "-m",
+            "maghand.record",
+            "server",
+            "--im3d",
+            "socket://127.0.0.1:9",
+            "--optitrack",
+            "127.0.0.1:9",
+            "--port",
+            "0",
+            "--token",
+            TOKEN,
+            "--status",
+            "0",
+            "--send-timeout",
+            "1",
+        ],
+        stderr=open("/dev/null", "w"),
+    )
     try:
         port = int(read_port(proc))
         stalled = socket.socket()
@@ -125,7 +158,7 @@ def test_a_client_that_stops_reading_is_dropped_and_the_seat_freed():
         conn.send({"type": "hello", "version": wire.VERSION, "token": TOKEN})
         assert conn.receive()["type"] == "welcome"
         _, answer = hello(port)
-        assert answer["type"] == "refused"   # the seat is taken while the first client is healthy
+        assert answer["type"] == "refused"  # the seat is taken while the first client is healthy
         # Pings whose pongs are never read: the server's replies back up until its send times out.
         stalled.settimeout(0.5)
         started = time.monotonic()

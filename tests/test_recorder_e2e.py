@@ -88,7 +88,7 @@ def test_the_status_counts_every_sample_lost_on_the_links(recorded):
     for source in ("optitrack", "leap"):
         sent = recorded[source]["log"]["sent"]
         first, last = np.flatnonzero(sent)[[0, -1]]
-        assert summary[f"{source}_lost"] == (~sent[first:last + 1]).sum() > 5
+        assert summary[f"{source}_lost"] == (~sent[first : last + 1]).sum() > 5
         assert summary[f"{source}_samples"] == sent.sum()
     opti = recorded["optitrack"]["log"]
     assert summary["optitrack_invalid"] == (~opti["valid"][opti["sent"]]).sum()
@@ -128,13 +128,29 @@ def test_invalid_flags_exactly_where_a_source_was_missing(recorded, source):
     assert np.all(nearest[mismatch] < 1e-3), (np.flatnonzero(mismatch), nearest[mismatch])
     assert mismatch.sum() <= 3
     rec = recorded["rec"]
-    np.testing.assert_array_equal(rec.valid, rec.extras["optitrack_valid"].astype(bool)
-                                  & rec.extras["leap_valid"].astype(bool))
+    np.testing.assert_array_equal(
+        rec.valid, rec.extras["optitrack_valid"].astype(bool) & rec.extras["leap_valid"].astype(bool)
+    )
 
 
 def test_a_recorded_session_is_a_drop_in_training_set(recorded, tmp_path):
-    cmd = [sys.executable, "reproduce/train.py", "--quick", "--epochs", "1", "--data", str(recorded["rig"].out), "--run", "recorded",
-           "--models-dir", str(tmp_path / "models"), "--results-dir", str(tmp_path / "results"), "--progress", "0"]
+    cmd = [
+        sys.executable,
+        "reproduce/train.py",
+        "--quick",
+        "--epochs",
+        "1",
+        "--data",
+        str(recorded["rig"].out),
+        "--run",
+        "recorded",
+        "--models-dir",
+        str(tmp_path / "models"),
+        "--results-dir",
+        str(tmp_path / "results"),
+        "--progress",
+        "0",
+    ]
     result = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-2000:]
     assert (tmp_path / "models" / "recorded" / "savedmodel").is_dir()
@@ -143,8 +159,24 @@ def test_a_recorded_session_is_a_drop_in_training_set(recorded, tmp_path):
 
 
 def test_the_server_refuses_a_wrong_token(tmp_path):
-    server = start(["-m", "maghand.record", "server", "--im3d", "socket://127.0.0.1:9", "--optitrack", "127.0.0.1:9",
-                    "--port", "0", "--token", TOKEN, "--status", "0"], stderr=subprocess.PIPE)
+    server = start(
+        [
+            "-m",
+            "maghand.record",
+            "server",
+            "--im3d",
+            "socket://127.0.0.1:9",
+            "--optitrack",
+            "127.0.0.1:9",
+            "--port",
+            "0",
+            "--token",
+            TOKEN,
+            "--status",
+            "0",
+        ],
+        stderr=subprocess.PIPE,
+    )
     try:
         port = int(read_port(server))
         with socket.create_connection(("127.0.0.1", port), timeout=5) as sock:
@@ -153,9 +185,26 @@ def test_the_server_refuses_a_wrong_token(tmp_path):
             assert conn.receive() == {"type": "refused", "reason": "bad token"}
             assert conn.receive() is None  # and closed, with no data sent
             conn.close()
-        client = subprocess.run([sys.executable, "-m", "maghand.record", "client", "--server", f"127.0.0.1:{port}",
-                                 "--token", "wrong", "--leap", "emulated:0", "--out", str(tmp_path / "x.h5")],
-                                cwd=ROOT, capture_output=True, text=True, timeout=60)
+        client = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "maghand.record",
+                "client",
+                "--server",
+                f"127.0.0.1:{port}",
+                "--token",
+                "wrong",
+                "--leap",
+                "emulated:0",
+                "--out",
+                str(tmp_path / "x.h5"),
+            ],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
         assert client.returncode == 3 and "refused the connection: bad token" in client.stderr
         with socket.create_connection(("127.0.0.1", port), timeout=5) as sock:  # the right token is welcome
             conn = wire.Connection(sock)

@@ -30,7 +30,9 @@ def test_align_is_exact_for_linear_motion_and_uniform_rotation():
     omega = 2.0  # rad/s
 
     def truth(times):
-        return np.hstack([start + np.outer(times, velocity), Rotation.from_rotvec(np.outer(omega * times, axis)).as_quat()])
+        return np.hstack(
+            [start + np.outer(times, velocity), Rotation.from_rotvec(np.outer(omega * times, axis)).as_quat()]
+        )
 
     frames = np.linspace(0.05, 0.95, 77)
     out = align(frames, t, truth(t), np.ones(t.size, bool), PALM_COLUMNS, max_gap_s=1.0)
@@ -41,11 +43,23 @@ def test_align_is_exact_for_linear_motion_and_uniform_rotation():
 
 
 def test_align_interpolates_angles_across_the_wrap():
-    out = align(np.array([0.5]), np.array([0.0, 1.0]), np.array([[179.0], [-179.0]]), np.ones(2, bool),
-                Columns(angles_deg=(0,)), max_gap_s=2.0)
+    out = align(
+        np.array([0.5]),
+        np.array([0.0, 1.0]),
+        np.array([[179.0], [-179.0]]),
+        np.ones(2, bool),
+        Columns(angles_deg=(0,)),
+        max_gap_s=2.0,
+    )
     assert out.values[0, 0] == pytest.approx(180.0)
-    out = align(np.array([0.25]), np.array([0.0, 1.0]), np.array([[170.0], [-170.0]]), np.ones(2, bool),
-                Columns(angles_deg=(0,)), max_gap_s=2.0)
+    out = align(
+        np.array([0.25]),
+        np.array([0.0, 1.0]),
+        np.array([[170.0], [-170.0]]),
+        np.ones(2, bool),
+        Columns(angles_deg=(0,)),
+        max_gap_s=2.0,
+    )
     assert out.values[0, 0] == pytest.approx(175.0)
 
 
@@ -92,8 +106,7 @@ def test_device_clock_holds_on_a_busy_machine_and_follows_drift(quiet_s, limit_s
     true_host = 777.0 + device * (1 + 60e-6)
     min_delay = 0.0004
     busy = (device % 3.0) > quiet_s
-    delay = min_delay + np.where(busy, 0.010 + rng.exponential(0.01, device.size),
-                                 rng.exponential(0.0005, device.size))
+    delay = min_delay + np.where(busy, 0.010 + rng.exponential(0.01, device.size), rng.exponential(0.0005, device.size))
     arrival = np.maximum.accumulate(true_host + delay)
     clock = DeviceClock()
     mapped = np.array([clock.map(d, a) for d, a in zip(device, arrival)])
@@ -115,8 +128,9 @@ def test_device_clock_envelope_is_exact_on_a_line_and_below_every_sample():
         clock.map(d, d + y)
     for _, d, y in clock._buckets:
         assert clock.offset_at(d) <= y + 1e-12
-    np.testing.assert_allclose([clock.offset_at(d) for d in (0.0, 10.0, 20.0)], 5.0 - 40e-6 * np.array([0, 10, 20.0]),
-                               atol=1e-9)
+    np.testing.assert_allclose(
+        [clock.offset_at(d) for d in (0.0, 10.0, 20.0)], 5.0 - 40e-6 * np.array([0, 10, 20.0]), atol=1e-9
+    )
 
 
 def test_stream_clock_maps_the_first_samples_in_hindsight():
@@ -172,8 +186,12 @@ def test_leap_frames_decode_both_formats_and_the_unity_wrap():
     raw = np.array(unity["hands"][0]["local_euler_deg"])
     assert raw.min() >= 0 and raw.max() < 360 and np.any(pose[0, FINGER_SLICE] < 0)  # negative angles arrive wrapped
     for fmt in ("unity", "leapc"):
-        frame = leap.decode_frame(leap.encode_frame(3, 12_000_000, "right", True, fmt, angles_deg=pose[0, FINGER_SLICE],
-                                                    palm=palm[0], bones=bones[0]), hand)
+        frame = leap.decode_frame(
+            leap.encode_frame(
+                3, 12_000_000, "right", True, fmt, angles_deg=pose[0, FINGER_SLICE], palm=palm[0], bones=bones[0]
+            ),
+            hand,
+        )
         assert frame.tracked and frame.device_time_s == 12.0
         np.testing.assert_allclose(frame.finger_angles_deg, pose[0, FINGER_SLICE], atol=1e-3)
     lost = leap.decode_frame(leap.encode_frame(4, 1, "right", False, "unity"), hand)
@@ -232,8 +250,12 @@ def logs(tmp_path_factory):
     frame_t = np.arange(0, 4.0, 1 / 60)
     volts = Simulator().voltages(world.pose(frame_t), rng=rng)
     start_us = 5_000_000
-    (tmp / "frames.bin").write_bytes(b"".join(protocol.encode_demodulated(k, start_us + int(round(t * 1e6)), v)
-                                              for k, (t, v) in enumerate(zip(frame_t, volts))))
+    (tmp / "frames.bin").write_bytes(
+        b"".join(
+            protocol.encode_demodulated(k, start_us + int(round(t * 1e6)), v)
+            for k, (t, v) in enumerate(zip(frame_t, volts))
+        )
+    )
     opti_t = 0.003 + np.arange(480) / 120  # samples fall between the frames, 3 ms after a frame time at most
     palm = world.pose(opti_t)[:, :7]
     occluded = (opti_t > 1.0) & (opti_t < 1.2)
@@ -255,8 +277,14 @@ def logs(tmp_path_factory):
     bone_table = pd.DataFrame({"timestamp_us": table["timestamp_us"], **quats})
     bone_table.loc[lost, list(quats)] = np.nan  # a lost hand leaves empty cells
     bone_table.to_csv(tmp / "leap_bones.csv", index=False)
-    entries = [json.loads(leap.encode_frame(k, int(table["timestamp_us"][k]), "right", not lost[k], "leapc",
-                                            palm=palm_leap[k], bones=bones[k])) for k in range(len(leap_t))]
+    entries = [
+        json.loads(
+            leap.encode_frame(
+                k, int(table["timestamp_us"][k]), "right", not lost[k], "leapc", palm=palm_leap[k], bones=bones[k]
+            )
+        )
+        for k in range(len(leap_t))
+    ]
     (tmp / "leap.json").write_text(json.dumps(entries))
     truth = world.pose(frame_t)
 
@@ -273,8 +301,9 @@ def logs(tmp_path_factory):
 @pytest.mark.parametrize("leap_log", ["leap_unity.csv", "leap_bones.csv", "leap.json"])
 def test_import_merges_the_logs_onto_the_im3d_frames(logs, leap_log):
     d = logs["dir"]
-    rec = importers.import_session(d / "frames.bin", d / "take.csv", d / leap_log,
-                                 motive_offset_s=5.0 - 100.0, leap_offset_s=5.0 - 9.0)
+    rec = importers.import_session(
+        d / "frames.bin", d / "take.csv", d / leap_log, motive_offset_s=5.0 - 100.0, leap_offset_s=5.0 - 9.0
+    )
     assert rec.n_frames == len(logs["frame_t"]) and rec.voltages.shape[1:] == (7, 32)
     np.testing.assert_allclose(rec.time, logs["frame_t"], atol=1e-6)
     np.testing.assert_array_equal(rec.valid, logs["expect_valid"])
@@ -291,15 +320,29 @@ def test_import_command_writes_a_loadable_recording(logs, tmp_path):
     import sys
 
     d, out = logs["dir"], tmp_path / "imported.h5"
-    cmd = [sys.executable, "-m", "maghand.record", "import", "--im3d", str(d / "frames.bin"), "--motive",
-           str(d / "take.csv"), "--leap", str(d / "leap.json"), "--motive-offset", "-95", "--leap-offset", "-4",
-           "--out", str(out)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "maghand.record",
+        "import",
+        "--im3d",
+        str(d / "frames.bin"),
+        "--motive",
+        str(d / "take.csv"),
+        "--leap",
+        str(d / "leap.json"),
+        "--motive-offset",
+        "-95",
+        "--leap-offset",
+        "-4",
+        "--out",
+        str(out),
+    ]
     result = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
     rec = recording.load(out)
     np.testing.assert_array_equal(rec.valid, logs["expect_valid"])
-    bad = subprocess.run([*cmd[:7], str(d / "missing.csv"), *cmd[8:]],
-                         capture_output=True, text=True, timeout=120)
+    bad = subprocess.run([*cmd[:7], str(d / "missing.csv"), *cmd[8:]], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "missing.csv: no such Motive CSV" in bad.stderr
 
 
@@ -314,10 +357,24 @@ def test_committed_sample_logs_import_onto_the_truth_they_were_made_from(tmp_pat
     info = json.loads((SAMPLES / "samples.json").read_text())
     for leap_log in ("leap_unity.csv", "leap_unity.json"):
         out = tmp_path / f"samples_{Path(leap_log).suffix[1:]}.h5"
-        cmd = [sys.executable, "-m", "maghand.record", "import", "--im3d", str(SAMPLES / "im3d_frames.bin"),
-               "--motive", str(SAMPLES / "motive_take.csv"), "--leap", str(SAMPLES / leap_log),
-               "--motive-offset", str(info["motive_offset_s"]), "--leap-offset", str(info["leap_offset_s"]),
-               "--out", str(out)]
+        cmd = [
+            sys.executable,
+            "-m",
+            "maghand.record",
+            "import",
+            "--im3d",
+            str(SAMPLES / "im3d_frames.bin"),
+            "--motive",
+            str(SAMPLES / "motive_take.csv"),
+            "--leap",
+            str(SAMPLES / leap_log),
+            "--motive-offset",
+            str(info["motive_offset_s"]),
+            "--leap-offset",
+            str(info["leap_offset_s"]),
+            "--out",
+            str(out),
+        ]
         done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
         assert done.returncode == 0, done.stderr
         rec = recording.load(out)
@@ -333,8 +390,9 @@ def test_committed_sample_logs_import_onto_the_truth_they_were_made_from(tmp_pat
 def test_import_errors_name_the_file_and_field(logs, tmp_path):
     d = logs["dir"]
     opti_t = np.arange(0, 1, 1 / 120)
-    write_motive_csv(tmp_path / "euler.csv", opti_t, np.zeros((120, 3)), np.zeros((120, 4)), np.ones(120, bool),
-                     rotation="XYZ")
+    write_motive_csv(
+        tmp_path / "euler.csv", opti_t, np.zeros((120, 3)), np.zeros((120, 4)), np.ones(120, bool), rotation="XYZ"
+    )
     with pytest.raises(RecordingError, match="euler.csv: field 'Rotation Type'"):
         importers.import_session(d / "frames.bin", tmp_path / "euler.csv", d / "leap_unity.csv")
     with pytest.raises(RecordingError, match="no rigid body 'wrist'"):
@@ -360,8 +418,14 @@ def test_client_skips_malformed_messages_and_keeps_the_stream():
     ours, theirs = socket.socketpair()
     client.conn, server = wire.Connection(ours), wire.Connection(theirs)
     good = {"type": "im3d", "t": 1.0, "device_t": 5.0, "seq": 7, "v": wire.pack_voltages(np.ones((7, 32)))}
-    for message in ({"type": "im3d", "t": 0.5}, {**good, "v": "AAAA"}, good, {"type": "optitrack", "t": "x"},
-                    {**good, "seq": 9, "t": 1.1}, {"type": "end"}):
+    for message in (
+        {"type": "im3d", "t": 0.5},
+        {**good, "v": "AAAA"},
+        good,
+        {"type": "optitrack", "t": "x"},
+        {**good, "seq": 9, "t": 1.1},
+        {"type": "end"},
+    ):
         server.send(message)
     client.receive_loop(n_markers=7)
     assert client.state.malformed == 3 and client.state.end_reason == "server finished"
@@ -393,9 +457,25 @@ def test_record_client_against_a_closed_port_says_so_and_exits_2(tmp_path):
     with socket.socket() as probe:  # a port that was free a moment ago: nothing listens there
         probe.bind(("127.0.0.1", 0))
         port = probe.getsockname()[1]
-    done = subprocess.run([sys.executable, "-m", "maghand.record", "client", "--server", f"127.0.0.1:{port}",
-                           "--token", "t", "--leap", "emulated:0", "--out", str(tmp_path / "x.h5")],
-                          capture_output=True, text=True, timeout=60)
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "maghand.record",
+            "client",
+            "--server",
+            f"127.0.0.1:{port}",
+            "--token",
+            "t",
+            "--leap",
+            "emulated:0",
+            "--out",
+            str(tmp_path / "x.h5"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert done.returncode == 2 and "cannot reach the record server" in done.stderr
     assert "Traceback" not in done.stderr and not list(tmp_path.iterdir())
 
@@ -408,8 +488,13 @@ def test_a_streaming_recording_grows_under_a_temporary_name_and_is_renamed_at_cl
 
     path = tmp_path / "s.h5"
     path.write_bytes(b"the previous session")
-    attrs = {"marker_frequencies_hz": list(MarkerSet().frequencies_hz), "coil_pitch_m": 0.04,
-             "coil_radius_m": 0.015, "source": "test", "hand": "right"}
+    attrs = {
+        "marker_frequencies_hz": list(MarkerSet().frequencies_hz),
+        "coil_pitch_m": 0.04,
+        "coil_radius_m": 0.015,
+        "source": "test",
+        "hand": "right",
+    }
     writer = StreamingRecordingWriter(path, 7, attrs, flush_interval_s=0.0)
     for k in range(5):
         writer.append(time=k / 60, voltages=np.full((7, 32), 1e-3), pose=np.full(32, np.nan), valid=False)

@@ -63,20 +63,32 @@ def _bad_json(f):
     f.attrs["simulator_config"] = "{not json"
 
 
-@pytest.mark.parametrize("change, field, words", [
-    (_voltages_as_group, "voltages", "expected a dataset"),
-    (_extras_as_dataset, "extras", "expected a group"),
-    (_huge, "voltages", "GiB"),
-    (_bad_json, "simulator_config", "not valid JSON"),
-    (lambda f: f.attrs.__setitem__("coil_pitch_m", "40 mm"), "coil_pitch_m", "positive length"),
-    (_forged, "voltages", "declare .* MiB .* but the file stores"),
-    (lambda f: f.attrs.__setitem__("simulator_config", '{"a": ' + "[" * 50_000 + "]" * 50_000 + "}"),
-     "simulator_config", "nested deeper than"),
-    (lambda f: f.attrs.__setitem__("marker_frequencies_hz", -np.arange(1.0, 8.0)), "marker_frequencies_hz",
-     "positive frequencies"),
-    (lambda f: f.attrs.__setitem__("marker_frequencies_hz", np.full(7, np.inf)), "marker_frequencies_hz",
-     "positive frequencies"),
-])
+@pytest.mark.parametrize(
+    "change, field, words",
+    [
+        (_voltages_as_group, "voltages", "expected a dataset"),
+        (_extras_as_dataset, "extras", "expected a group"),
+        (_huge, "voltages", "GiB"),
+        (_bad_json, "simulator_config", "not valid JSON"),
+        (lambda f: f.attrs.__setitem__("coil_pitch_m", "40 mm"), "coil_pitch_m", "positive length"),
+        (_forged, "voltages", "declare .* MiB .* but the file stores"),
+        (
+            lambda f: f.attrs.__setitem__("simulator_config", '{"a": ' + "[" * 50_000 + "]" * 50_000 + "}"),
+            "simulator_config",
+            "nested deeper than",
+        ),
+        (
+            lambda f: f.attrs.__setitem__("marker_frequencies_hz", -np.arange(1.0, 8.0)),
+            "marker_frequencies_hz",
+            "positive frequencies",
+        ),
+        (
+            lambda f: f.attrs.__setitem__("marker_frequencies_hz", np.full(7, np.inf)),
+            "marker_frequencies_hz",
+            "positive frequencies",
+        ),
+    ],
+)
 def test_damaged_recordings_name_file_and_field(small_session, tmp_path, change, field, words):
     from maghand.io.recording import RecordingError, load
 
@@ -97,7 +109,7 @@ def test_a_corrupt_chunk_names_the_field(small_session, tmp_path):
     with h5py.File(path, "r") as f:
         offset = f["voltages"].id.get_chunk_info(0).byte_offset
     data = bytearray(path.read_bytes())
-    data[offset:offset + 64] = bytes(64)  # zero the start of the first gzip chunk
+    data[offset : offset + 64] = bytes(64)  # zero the start of the first gzip chunk
     path.write_bytes(bytes(data))
     with pytest.raises(RecordingError, match="corrupt.h5: field 'voltages'.*damaged"):
         load(path)
@@ -116,28 +128,53 @@ def test_a_truncated_recording_is_a_recording_error_not_a_traceback(small_sessio
 
 
 def evaluate(run, data, tmp_path):
-    return subprocess.run([sys.executable, "reproduce/evaluate.py", "--run", run.name, "--models-dir", str(run.parent),
-                           "--results-dir", str(tmp_path / "results"), "--data", str(data)],
-                          cwd=ROOT, capture_output=True, text=True, timeout=300)
+    return subprocess.run(
+        [
+            sys.executable,
+            "reproduce/evaluate.py",
+            "--run",
+            run.name,
+            "--models-dir",
+            str(run.parent),
+            "--results-dir",
+            str(tmp_path / "results"),
+            "--data",
+            str(data),
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
 
 
 def modified_session(small_session, tmp_path, **changes):
     from maghand.io.recording import Recording, load, save
 
     rec = load(small_session)
-    fields = {"time": rec.time, "voltages": rec.voltages, "pose": rec.pose, "valid": rec.valid,
-              "pose_true": rec.pose_true, "attrs": dict(rec.attrs), "extras": {}}
+    fields = {
+        "time": rec.time,
+        "voltages": rec.voltages,
+        "pose": rec.pose,
+        "valid": rec.valid,
+        "pose_true": rec.pose_true,
+        "attrs": dict(rec.attrs),
+        "extras": {},
+    }
     attrs = changes.pop("attrs", {})
     fields["attrs"].update(attrs)
     fields.update(changes)
     return save(Recording(**fields), tmp_path / "modified.h5")
 
 
-@pytest.mark.parametrize("kind, words", [
-    ("all_invalid", "no frame has valid ground truth"),
-    ("pitch", "coil_pitch_m': 0.08 m, the model was trained for 0.04"),
-    ("five_markers", "5 marker channels, the model expects 7"),
-])
+@pytest.mark.parametrize(
+    "kind, words",
+    [
+        ("all_invalid", "no frame has valid ground truth"),
+        ("pitch", "coil_pitch_m': 0.08 m, the model was trained for 0.04"),
+        ("five_markers", "5 marker channels, the model expects 7"),
+    ],
+)
 def test_evaluate_refuses_what_it_cannot_score_before_writing(small_session, tmp_path, kind, words):
     from maghand.io.recording import load
 
@@ -148,10 +185,13 @@ def test_evaluate_refuses_what_it_cannot_score_before_writing(small_session, tmp
     elif kind == "pitch":
         data = modified_session(small_session, tmp_path, attrs={"coil_pitch_m": 0.08})
     else:
-        data = modified_session(small_session, tmp_path, voltages=rec.voltages[:, :5],
-                                attrs={"marker_frequencies_hz": rec.attrs["marker_frequencies_hz"][:5]})
+        data = modified_session(
+            small_session,
+            tmp_path,
+            voltages=rec.voltages[:, :5],
+            attrs={"marker_frequencies_hz": rec.attrs["marker_frequencies_hz"][:5]},
+        )
     done = evaluate(ROOT / "models" / "paper", data, tmp_path)
     assert done.returncode == 2 and words in done.stderr and "modified.h5" in done.stderr, done.stderr[-1500:]
     assert "Traceback" not in done.stderr
     assert not (tmp_path / "results" / "paper" / "metrics.json").exists()
-

@@ -5,9 +5,21 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from maghand.classical.refined import (SCALE_FRAMES, SCALE_STEPS, SIDE_FRAMES, HandSelectingEstimator, RefinedEstimator,
-                                       UNBOUNDED, apply_step, extrapolate, quaternion_multiply,
-                                       refined_estimator, relative_rotvec, smooth_poses, trimmed_mean)
+from maghand.classical.refined import (
+    SCALE_FRAMES,
+    SCALE_STEPS,
+    SIDE_FRAMES,
+    HandSelectingEstimator,
+    RefinedEstimator,
+    UNBOUNDED,
+    apply_step,
+    extrapolate,
+    quaternion_multiply,
+    refined_estimator,
+    relative_rotvec,
+    smooth_poses,
+    trimmed_mean,
+)
 from maghand.forward import ForwardModel, HandModel
 from maghand.forward.device import DeviceProfile
 from maghand.metrics import per_frame_errors
@@ -76,8 +88,10 @@ def test_position_std_is_the_linear_theorys_spread_and_bounds_the_fits():
     for q in range(31):
         shift = np.zeros(31)
         shift[q] = steps[q]
-        jac[:, q] = (model.reference_voltages(params_to_pose(params + shift, reference))
-                     - model.reference_voltages(params_to_pose(params - shift, reference))).ravel() / (2 * steps[q])
+        jac[:, q] = (
+            model.reference_voltages(params_to_pose(params + shift, reference))
+            - model.reference_voltages(params_to_pose(params - shift, reference))
+        ).ravel() / (2 * steps[q])
     jac /= model.noise_v
     prior = np.zeros((25, 31))
     prior[:, 6:] = np.eye(25) / 30.0  # the estimator's default finger prior, 30 degrees
@@ -138,12 +152,16 @@ def test_quaternion_helpers_agree_with_scipy():
         got = quaternion_multiply(a, b)
         assert np.allclose(got, expected) or np.allclose(got, -expected)
         v = rng.normal(size=3)  # a step's rotation vector turns the orientation on the left
-        q = apply_step(np.r_[np.zeros(3), a, np.zeros(25)], np.r_[np.zeros(3), v, np.zeros(25)], -UNBOUNDED,
-                       UNBOUNDED)[3:7]
-        assert np.allclose(Rotation.from_quat(q).as_matrix(), (Rotation.from_rotvec(v) * Rotation.from_quat(a)).as_matrix())
+        q = apply_step(np.r_[np.zeros(3), a, np.zeros(25)], np.r_[np.zeros(3), v, np.zeros(25)], -UNBOUNDED, UNBOUNDED)[
+            3:7
+        ]
+        assert np.allclose(
+            Rotation.from_quat(q).as_matrix(), (Rotation.from_rotvec(v) * Rotation.from_quat(a)).as_matrix()
+        )
         turn = relative_rotvec(a, b)  # the left rotation taking a to b
-        assert np.allclose((Rotation.from_rotvec(turn) * Rotation.from_quat(a)).as_matrix(),
-                           Rotation.from_quat(b).as_matrix())
+        assert np.allclose(
+            (Rotation.from_rotvec(turn) * Rotation.from_quat(a)).as_matrix(), Rotation.from_quat(b).as_matrix()
+        )
     identity = np.r_[np.zeros(3), 0.0, 0.0, 0.0, 1.0, np.zeros(25)]
     assert np.allclose(apply_step(identity, np.zeros(31), -UNBOUNDED, UNBOUNDED)[3:7], [0, 0, 0, 1])
 
@@ -159,8 +177,7 @@ def test_a_step_is_clipped_at_the_joint_limits_and_extrapolation_is_linear():
     assert moved[2] == 0.0 and moved[0] == pytest.approx(0.01)
     np.testing.assert_array_equal(moved[7:], hi)
     assert np.allclose(Rotation.from_quat(moved[3:7]).as_rotvec(), [0, 0, 0.1])
-    before, after = pose.copy(), apply_step(pose, np.r_[0.002, 0.001, 0.0, 0.0, 0.05, 0.0, np.ones(25)],
-                                            lower, upper)
+    before, after = pose.copy(), apply_step(pose, np.r_[0.002, 0.001, 0.0, 0.0, 0.05, 0.0, np.ones(25)], lower, upper)
     ahead = extrapolate(after, before)
     np.testing.assert_allclose(ahead[:3], 2 * after[:3] - before[:3])
     np.testing.assert_allclose(ahead[7:], 2 * after[7:] - before[7:])
@@ -221,12 +238,22 @@ def test_the_compiled_normal_equations_are_the_costs_derivatives(free_gains):
             g = (np.sum(unit * data, 1) + w) / (np.sum(unit * unit, 1) + w)
         else:
             g = np.ones(7)
-        chi2 = np.sum((g[:, None] * unit - data) ** 2) / sigma ** 2
+        chi2 = np.sum((g[:, None] * unit - data) ** 2) / sigma**2
         prior = np.sum(((p[7:] - centre) / prior_deg) ** 2) + (np.sum(((g - 1) / gain_prior) ** 2) if free_gains else 0)
         return chi2 + prior, chi2
 
-    cost, chi2, hessian, gradient = _normal_equations(pose, data, centre, sigma, prior_deg, free_gains, gain_prior,
-                                                      model._hand_arrays, model._loop_arrays, *model._gains)
+    cost, chi2, hessian, gradient = _normal_equations(
+        pose,
+        data,
+        centre,
+        sigma,
+        prior_deg,
+        free_gains,
+        gain_prior,
+        model._hand_arrays,
+        model._loop_arrays,
+        *model._gains,
+    )
     expected_cost, expected_chi2 = numpy_cost(pose)
     assert cost == pytest.approx(expected_cost, rel=1e-9) and chi2 == pytest.approx(expected_chi2, rel=1e-9)
     params, reference = pose_to_params(pose)
@@ -235,8 +262,10 @@ def test_the_compiled_normal_equations_are_the_costs_derivatives(free_gains):
     for q in range(31):
         shift = np.zeros(31)
         shift[q] = steps[q]
-        numeric[q] = (numpy_cost(params_to_pose(params + shift, reference)[0])[0]
-                      - numpy_cost(params_to_pose(params - shift, reference)[0])[0]) / (4 * steps[q])
+        numeric[q] = (
+            numpy_cost(params_to_pose(params + shift, reference)[0])[0]
+            - numpy_cost(params_to_pose(params - shift, reference)[0])[0]
+        ) / (4 * steps[q])
     np.testing.assert_allclose(gradient, numeric, rtol=1e-4, atol=1e-6 * np.abs(numeric).max())
     assert np.allclose(hessian, hessian.T) and np.all(np.linalg.eigvalsh(hessian) > 0)
 
@@ -252,9 +281,10 @@ def test_the_finger_prior_alone_pulls_each_angle_by_its_offset_over_sigma_square
     data = np.ascontiguousarray(model.voltages(pose)[0])
     centre = pose[7:] + np.linspace(-6, 6, 25)
     prior_deg = 12.0
-    cost, chi2, hessian, gradient = _normal_equations(pose, data, centre, model.noise_v, prior_deg, False, 0.1,
-                                                      model._hand_arrays, model._loop_arrays, *model._gains)
+    cost, chi2, hessian, gradient = _normal_equations(
+        pose, data, centre, model.noise_v, prior_deg, False, 0.1, model._hand_arrays, model._loop_arrays, *model._gains
+    )
     assert chi2 == pytest.approx(0.0, abs=1e-9)
-    np.testing.assert_allclose(gradient[6:], (pose[7:] - centre) / prior_deg ** 2, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(gradient[6:], (pose[7:] - centre) / prior_deg**2, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(gradient[:6], 0.0, atol=1e-9)
     assert cost == pytest.approx(np.sum(((pose[7:] - centre) / prior_deg) ** 2))

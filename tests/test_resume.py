@@ -14,9 +14,23 @@ EPOCHS = 8  # quick epochs take a second or two: the kill after the second lands
 
 
 def train_command(tmp: Path, run: str) -> list[str]:
-    return [sys.executable, str(ROOT / "reproduce" / "train.py"), "--config", str(ROOT / "configs" / "general.yaml"),
-            "--quick", "--epochs", str(EPOCHS), "--run", run, "--models-dir", str(tmp / "models"),
-            "--results-dir", str(tmp / "results"), "--progress", "0"]
+    return [
+        sys.executable,
+        str(ROOT / "reproduce" / "train.py"),
+        "--config",
+        str(ROOT / "configs" / "general.yaml"),
+        "--quick",
+        "--epochs",
+        str(EPOCHS),
+        "--run",
+        run,
+        "--models-dir",
+        str(tmp / "models"),
+        "--results-dir",
+        str(tmp / "results"),
+        "--progress",
+        "0",
+    ]
 
 
 def history(tmp: Path, run: str) -> pd.DataFrame:

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from maghand.net.estimator import ModelError, PoseEstimator
-from maghand.net.runtimes import OUTPUTS, open_runtime
+from maghand.net.engines import OUTPUTS
+from maghand.net.runtimes import open_runtime
 
 ROOT = Path(__file__).resolve().parents[1]
 RUNS = [ROOT / "models" / "paper", ROOT / "models" / "general"]
@@ -29,7 +30,7 @@ def test_portable_files_compute_what_the_savedmodel_computes(run, kind, windows)
     runtime = open_runtime(run, kind)
     out = runtime.serve(windows)
     for name in OUTPUTS:
-        half_range = (reference[name].max() - reference[name].min()) / 2   # of the output as a whole
+        half_range = (reference[name].max() - reference[name].min()) / 2  # of the output as a whole
         assert np.abs(out[name] - reference[name]).max() <= 1e-4 * half_range, name
     single = runtime.pose(windows[5])
     np.testing.assert_allclose(single[:3], reference["palm_position"][5], atol=1e-6)
@@ -66,8 +67,9 @@ def test_a_derived_file_changed_or_removed_is_derived_again_from_the_weights(tmp
     assert hashlib.sha256((copy / "model.tflite").read_bytes()).hexdigest() == derived["files"]["model.tflite"]
     (copy / "model.onnx").unlink()
     open_runtime(copy, "onnx")
-    assert (copy / "model.onnx").exists() and json.loads((copy / "derived.json").read_text())["files"].keys() == \
-        derived["files"].keys()
+    assert (copy / "model.onnx").exists() and json.loads((copy / "derived.json").read_text())[
+        "files"
+    ].keys() == derived["files"].keys()
 
 
 def test_the_live_path_gives_the_offline_model_s_poses_frame_by_frame():
@@ -81,13 +83,14 @@ def test_the_live_path_gives_the_offline_model_s_poses_frame_by_frame():
 
     rec = Simulator().session("paper", 30, seed=4)
     live = LiveEstimator({"auto": RUNS[0]}, estimator="net")  # the network path itself
-    sequences = [k for k in range(30) if k not in (12, 13)]          # two frames lost on the link
+    sequences = [k for k in range(30) if k not in (12, 13)]  # two frames lost on the link
     volts = rec.voltages.copy()
-    volts[12:14] = volts[11]                                         # what the window holds over the gap
+    volts[12:14] = volts[11]  # what the window holds over the gap
     offline = load(RUNS[0]).predict(history_windows(volts, 5))
     for k in sequences:
-        records, _, pose = live.process(protocol.Frame(k, k * 33_333, protocol.FRAME_DEMODULATED, 7,
-                                                       voltages=rec.voltages[k]), k / 30)
+        records, _, pose = live.process(
+            protocol.Frame(k, k * 33_333, protocol.FRAME_DEMODULATED, 7, voltages=rec.voltages[k]), k / 30
+        )
         np.testing.assert_allclose(pose[:3], offline[k, :3], atol=2e-6)
         np.testing.assert_allclose(pose[7:], offline[k, 7:], atol=2e-3)
     assert live.counters.lost_frames == 2

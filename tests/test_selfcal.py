@@ -20,9 +20,12 @@ from tests.conftest import ROOT
 def planted_unit(seed: int, sigma: float) -> DeviceProfile:
     """A unit of the documented spread: coils +-3 %, markers +-10 %, background of 2 noise sigmas."""
     rng = np.random.default_rng(seed)
-    return DeviceProfile(coil_gains=1 + rng.uniform(-0.03, 0.03, 32), marker_gains=1 + rng.uniform(-0.1, 0.1, 7),
-                         background_v=2 * sigma * rng.standard_normal((7, 32)),
-                         background_quadrature_v=np.zeros((7, 32)))
+    return DeviceProfile(
+        coil_gains=1 + rng.uniform(-0.03, 0.03, 32),
+        marker_gains=1 + rng.uniform(-0.1, 0.1, 7),
+        background_v=2 * sigma * rng.standard_normal((7, 32)),
+        background_quadrature_v=np.zeros((7, 32)),
+    )
 
 
 def unit_frames(model: ForwardModel, unit: DeviceProfile, poses: np.ndarray, seed: int) -> np.ndarray:
@@ -103,12 +106,32 @@ def test_calibrate_command_without_truth_writes_a_profile(tmp_path):
     sim.device = unit
     rec = sim.session("free", 450, seed=9)
     bare = tmp_path / "unit.h5"
-    save(Recording(rec.time, rec.voltages, np.full_like(rec.pose, np.nan), np.zeros(rec.n_frames, bool),
-                   attrs=rec.attrs), bare)
+    save(
+        Recording(
+            rec.time, rec.voltages, np.full_like(rec.pose, np.nan), np.zeros(rec.n_frames, bool), attrs=rec.attrs
+        ),
+        bare,
+    )
     before = bare.read_bytes()
     out = tmp_path / "device.json"
-    result = subprocess.run([sys.executable, "-m", "maghand.cli", "calibrate", "--recording", str(bare), "--out",
-                             str(out), "--frames", "80"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "maghand.cli",
+            "calibrate",
+            "--recording",
+            str(bare),
+            "--out",
+            str(out),
+            "--frames",
+            "80",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert result.returncode == 0, result.stderr[-2000:]
     profile = DeviceProfile.load(out, n_markers=7)
     report = json.loads(out.read_text())["fit_report"]
@@ -116,6 +139,11 @@ def test_calibrate_command_without_truth_writes_a_profile(tmp_path):
     error = np.median(np.abs(gain_products(profile) / gain_products(unit) - 1))
     assert error < 0.5 * np.median(np.abs(gain_products(unit) - 1)), error
     assert bare.read_bytes() == before  # the input is never written over
-    again = subprocess.run([sys.executable, "-m", "maghand.cli", "calibrate", "--recording", str(bare), "--out",
-                            str(out)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    again = subprocess.run(
+        [sys.executable, "-m", "maghand.cli", "calibrate", "--recording", str(bare), "--out", str(out)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert again.returncode == 2 and "--overwrite" in again.stderr

@@ -14,8 +14,9 @@ from tests.conftest import ROOT
 
 
 def run_train(*args):
-    return subprocess.run([sys.executable, "reproduce/train.py", "--epochs", "1", *args], cwd=ROOT,
-                          capture_output=True, text=True)
+    return subprocess.run(
+        [sys.executable, "reproduce/train.py", "--epochs", "1", *args], cwd=ROOT, capture_output=True, text=True
+    )
 
 
 def test_missing_data_file(tmp_path):
@@ -61,9 +62,13 @@ def test_the_main_job_never_changes_a_finished_run(tmp_path):
     shutil.copytree(ROOT / "models" / "paper", models / "paper")
     shutil.copytree(ROOT / "results" / "paper", results / "paper")
     before = tree_digest(models), tree_digest(results)
-    done = subprocess.run([sys.executable, "reproduce/train.py", "--models-dir", str(models),
-                           "--results-dir", str(results)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    done = subprocess.run(
+        [sys.executable, "reproduce/train.py", "--models-dir", str(models), "--results-dir", str(results)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert done.returncode == 0, done.stderr[-2000:]
     assert "already holds a finished run" in done.stderr
     assert (tree_digest(models), tree_digest(results)) == before
-

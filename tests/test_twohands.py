@@ -35,7 +35,9 @@ def test_two_hand_session_scored_per_hand():
     assert combined.shape == (60, 14, 32)
     assert recs["left"].attrs["hand"] == "left" and recs["right"].n_markers == 7
     np.testing.assert_array_equal(combined[:, 7:], recs["left"].voltages)
-    assert len(set(recs["right"].attrs["marker_frequencies_hz"]) & set(recs["left"].attrs["marker_frequencies_hz"])) == 0
+    assert (
+        len(set(recs["right"].attrs["marker_frequencies_hz"]) & set(recs["left"].attrs["marker_frequencies_hz"])) == 0
+    )
 
 
 def test_the_adapter_gives_each_hand_the_pose_from_its_own_channels():
@@ -52,7 +54,7 @@ def test_the_adapter_gives_each_hand_the_pose_from_its_own_channels():
     root = Path(__file__).resolve().parents[1] / "models"
     sim = Simulator()
     right, left = sim.session("paper", 12, seed=31), sim.session("free", 12, seed=32)
-    both = np.concatenate([right.voltages, left.voltages], axis=1)                      # (N, 14, 32)
+    both = np.concatenate([right.voltages, left.voltages], axis=1)  # (N, 14, 32)
     live = LiveEstimator({"right": root / "paper", "left": root / "general"}, runtime="litert", estimator="net")
     got = {"right": [], "left": []}
     for k, v in enumerate(both):

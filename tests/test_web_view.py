@@ -27,8 +27,15 @@ sync_api = pytest.importorskip("playwright.sync_api")
 
 GENERAL = ROOT / "models" / "general"
 #: What the environment probe found Chromium needs here: no sandbox as root, no GPU, no background connections.
-FLAGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
-         "--disable-component-update", "--disable-sync"]
+FLAGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
 
 
 def free_port() -> int:
@@ -63,11 +70,14 @@ def test_the_page_draws_the_live_stream_and_its_palm_is_the_streams(browser, tmp
     port = free_port()
     emulator, tty = start_emulator("--frames", "1800", "--rate", "120", "--pty", "--session", "free")
     out = tmp_path / "poses.jsonl"
-    adapter = start_adapter(tty, GENERAL, out, "--estimator", "net", "--runtime", "litert", "--web", str(port),
-                            "--duration", "90")
+    adapter = start_adapter(
+        tty, GENERAL, out, "--estimator", "net", "--runtime", "litert", "--web", str(port), "--duration", "90"
+    )
     try:
         page = open_page(browser, f"http://127.0.0.1:{port}/")
-        page.wait_for_function("() => document.getElementById('connection').textContent === 'connected'", timeout=30_000)
+        page.wait_for_function(
+            "() => document.getElementById('connection').textContent === 'connected'", timeout=30_000
+        )
         emulator.stdin.write("go\n")
         emulator.stdin.flush()
         page.wait_for_function("() => window.maghandView.drawn >= 20", timeout=60_000)
@@ -97,12 +107,35 @@ def test_the_replay_page_seeks_with_its_slider(browser, tmp_path):
     from maghand.io.recording import load
 
     port = free_port()
-    sim = subprocess.run([sys.executable, "-m", "maghand.cli", "simulate", "--protocol", "free", "--frames", "120",
-                          "--seed", "4", "--out", str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    sim = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "maghand.cli",
+            "simulate",
+            "--protocol",
+            "free",
+            "--frames",
+            "120",
+            "--seed",
+            "4",
+            "--out",
+            str(tmp_path),
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert sim.returncode == 0, sim.stderr
     path = tmp_path / "free_4.h5"
-    viewer = subprocess.Popen([sys.executable, "-m", "maghand.cli", "view", str(path), "--port", str(port),
-                               "--duration", "120"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    viewer = subprocess.Popen(
+        [sys.executable, "-m", "maghand.cli", "view", str(path), "--port", str(port), "--duration", "120"],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         assert "view: http://" in viewer.stdout.readline()
         page = open_page(browser, f"http://127.0.0.1:{port}/")

@@ -53,10 +53,12 @@ def test_a_weights_file_that_lacks_a_place_or_is_not_one_is_named(tmp_path):
 
 def test_a_committed_run_serves_from_its_derived_files_without_tensorflow():
     """Once derived (tests/conftest.py does it first), the adapter's runtimes start with TensorFlow unimportable."""
-    code = ("import sys; sys.modules['tensorflow'] = None; sys.modules['keras'] = None\n"
-            "import numpy as np\nfrom maghand.net.runtimes import open_runtime\n"
-            "for run in ('models/general', 'models/paper'):\n"
-            "    r = open_runtime(run, 'auto'); print(r.name, r.pose(np.full((6, 7, 32), 1e-3, np.float32)).shape)\n")
+    code = (
+        "import sys; sys.modules['tensorflow'] = None; sys.modules['keras'] = None\n"
+        "import numpy as np\nfrom maghand.net.runtimes import open_runtime\n"
+        "for run in ('models/general', 'models/paper'):\n"
+        "    r = open_runtime(run, 'auto'); print(r.name, r.pose(np.full((6, 7, 32), 1e-3, np.float32)).shape)\n"
+    )
     done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr[-2000:]
     assert done.stdout.count("(32,)") == 2

@@ -52,7 +52,7 @@ def fit_slopes(measured: np.ndarray, predicted: np.ndarray) -> tuple[np.ndarray,
     x_mean, y_mean = predicted.mean(axis=0), measured.mean(axis=0)
     dx, dy = predicted - x_mean, measured - y_mean
     syy = np.sum(dy * dy, axis=0)
-    reverse = np.sum(dx * dy, axis=0) / syy                       # predicted per measured volt
+    reverse = np.sum(dx * dy, axis=0) / syy  # predicted per measured volt
     residual = dx - reverse * dy
     reverse_se = np.sqrt(np.sum(residual**2, axis=0) / (n - 2) / syy)
     return 1.0 / reverse, reverse_se / reverse**2
@@ -64,12 +64,12 @@ def factor_gains(slope: np.ndarray, slope_se: np.ndarray) -> tuple[np.ndarray, n
     usable = slope > 0
     if not usable.all():
         log.warning(f"{np.sum(~usable)} channels with a non-positive slope left out of the gain fit")
-    weight = np.where(usable, (slope / np.where(usable, slope_se, 1.0)) ** 2, 0.0)   # 1 / var(log s)
+    weight = np.where(usable, (slope / np.where(usable, slope_se, 1.0)) ** 2, 0.0)  # 1 / var(log s)
     rows, cols = np.nonzero(usable)
     design = np.zeros((len(rows) + 1, m + c))
     design[np.arange(len(rows)), rows] = 1.0
     design[np.arange(len(rows)), m + cols] = 1.0
-    design[-1, m:] = 1.0                       # gauge: sum of log coil gains = 0
+    design[-1, m:] = 1.0  # gauge: sum of log coil gains = 0
     target = np.append(np.log(slope[rows, cols]), 0.0)
     w = np.append(weight[rows, cols], weight.max() * 1e3)
     sqrt_w = np.sqrt(w)[:, None]
@@ -98,8 +98,10 @@ def calibrate(rec: Recording, model=None, source: str = "<recording>") -> tuple[
     if n_valid == 0:
         raise CalibrationError(f"{source}: no frame has valid ground truth; calibration needs the optical pose")
     if n_valid < MIN_FRAMES:
-        raise CalibrationError(f"{source}: {n_valid} frames with valid ground truth; calibration needs at least "
-                               f"{MIN_FRAMES} (10 s at 30 Hz; 60 s of varied motion is recommended)")
+        raise CalibrationError(
+            f"{source}: {n_valid} frames with valid ground truth; calibration needs at least "
+            f"{MIN_FRAMES} (10 s at 30 Hz; 60 s of varied motion is recommended)"
+        )
     measured = rec.voltages[valid].astype(float)
     check_signal(measured, float(model.noise_v), source)
     predicted = model.voltages(rec.pose[valid])
@@ -110,7 +112,8 @@ def calibrate(rec: Recording, model=None, source: str = "<recording>") -> tuple[
         raise CalibrationError(
             f"{source}: the hand hardly moved: {weak.sum()} of {weak.size} channels vary by less than "
             f"{MIN_SIGNAL_SPREAD_SIGMAS:g} noise sigmas over the recording, so gain and background cannot be told "
-            "apart; record the hand moving over the whole array")
+            "apart; record the hand moving over the whole array"
+        )
     slope, slope_se = fit_slopes(measured, predicted)
     marker, coil, marker_se, coil_se = factor_gains(np.where(weak, 1.0, slope), np.where(weak, np.inf, slope_se))
     # The background with the factored gains (each line's own offset belongs to its own slope).
@@ -118,19 +121,28 @@ def calibrate(rec: Recording, model=None, source: str = "<recording>") -> tuple[
     background = deviation.mean(axis=0)
     residual_sigma = deviation.std(axis=0)
     profile = DeviceProfile(
-        coil_gains=coil, marker_gains=marker, background_v=background,
+        coil_gains=coil,
+        marker_gains=marker,
+        background_v=background,
         background_quadrature_v=np.zeros_like(background),
-        uncertainty={"coil_gains": _finite_or_none(coil_se), "marker_gains": _finite_or_none(marker_se),
-                     "background_v": (residual_sigma / np.sqrt(n_valid)).tolist()})
+        uncertainty={
+            "coil_gains": _finite_or_none(coil_se),
+            "marker_gains": _finite_or_none(marker_se),
+            "background_v": (residual_sigma / np.sqrt(n_valid)).tolist(),
+        },
+    )
     try:
         profile.check_plausible(reference_peak_v(model.tracker), source)
     except DeviceProfileError as err:
-        raise CalibrationError(f"the fit is not a plausible unit, so no profile is written: {err} (scale of the "
-                               f"voltages against the nominal tracker: {float(np.median(slope)):.3g}; wrong units "
-                               "or another tracker?)") from None
+        raise CalibrationError(
+            f"the fit is not a plausible unit, so no profile is written: {err} (scale of the "
+            f"voltages against the nominal tracker: {float(np.median(slope)):.3g}; wrong units "
+            "or another tracker?)"
+        ) from None
     report = {
         "source": source,
-        "frames": int(rec.n_frames), "frames_used": n_valid,
+        "frames": int(rec.n_frames),
+        "frames_used": n_valid,
         "duration_s": float(rec.time[valid][-1] - rec.time[valid][0]),
         "nominal_noise_sigma_v": noise,
         "residual_sigma_v_median": float(np.median(residual_sigma)),
@@ -144,8 +156,8 @@ def calibrate(rec: Recording, model=None, source: str = "<recording>") -> tuple[
         "coil_gain_se_median": float(np.median(coil_se)),
         "marker_gain_se_median": float(np.median(marker_se)),
         "note": "the residual includes the ground truth's own error (optical noise through the forward model); "
-                "much above 1 means effects the profile does not model (drift, crosstalk, coupling, a wrong "
-                "nominal tracker)",
+        "much above 1 means effects the profile does not model (drift, crosstalk, coupling, a wrong "
+        "nominal tracker)",
     }
     return profile, report
 
@@ -160,9 +172,11 @@ def check_signal(measured: np.ndarray, noise_v: float, source: str) -> None:
         raise CalibrationError(f"{source}: every voltage is zero: the recording carries no signal")
     changing = measured.std(axis=0) > noise_v
     if changing.mean() < 0.5:
-        raise CalibrationError(f"{source}: {int(np.sum(~changing))} of {changing.size} channels do not change over "
-                               f"the recording by more than the noise ({noise_v * 1e6:.3g} uV): constant voltages "
-                               "carry no motion to calibrate from")
+        raise CalibrationError(
+            f"{source}: {int(np.sum(~changing))} of {changing.size} channels do not change over "
+            f"the recording by more than the noise ({noise_v * 1e6:.3g} uV): constant voltages "
+            "carry no motion to calibrate from"
+        )
 
 
 def _finite_or_none(values: np.ndarray) -> list:
@@ -174,5 +188,6 @@ def apply_profile(rec: Recording, profile: DeviceProfile) -> Recording:
     """The recording with every frame corrected by the profile (voltages only; attrs record that it was)."""
     corrected = profile.correct(rec.voltages).astype(np.float32)
     attrs = dict(rec.attrs, device_corrected=True)
-    return Recording(rec.time, corrected, rec.pose, rec.valid, pose_true=rec.pose_true, attrs=attrs,
-                     extras=dict(rec.extras))
+    return Recording(
+        rec.time, corrected, rec.pose, rec.valid, pose_true=rec.pose_true, attrs=attrs, extras=dict(rec.extras)
+    )

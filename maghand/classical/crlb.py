@@ -55,8 +55,9 @@ def marker_bound(position, axis, marker: int = 0, model=None) -> tuple[float, fl
     return float(pos[0]), float(ax[0])
 
 
-def marker_bound_map(x: np.ndarray, z: np.ndarray, marker: int = 0, axis=(0.0, 0.0, 1.0),
-                     y: float = 0.0, model=None) -> np.ndarray:
+def marker_bound_map(
+    x: np.ndarray, z: np.ndarray, marker: int = 0, axis=(0.0, 0.0, 1.0), y: float = 0.0, model=None
+) -> np.ndarray:
     """Position bound (len(z), len(x)) in m over a vertical plane at ``y`` (m), for a fixed axis."""
     gx, gz = np.meshgrid(x, z)
     points = np.stack([gx.ravel(), np.full(gx.size, y), gz.ravel()], axis=1)
@@ -95,17 +96,22 @@ def bounded_covariance(fisher: np.ndarray, rtol: float = 1e-10) -> np.ndarray:
 def hand_bound(pose: np.ndarray, model=None) -> dict:
     """CRLB at one hand pose: palm position (m), palm rotation (degrees, geodesic), finger angles (25,) degrees."""
     bounds = trace_bounds(bounded_covariance(hand_fisher(pose, model))[None])
-    return {"palm_position_m": float(bounds["palm_position_m"][0]),
-            "palm_rotation_deg": float(bounds["palm_rotation_deg"][0]), "finger_angle_deg": bounds["finger_angle_deg"][0]}
+    return {
+        "palm_position_m": float(bounds["palm_position_m"][0]),
+        "palm_rotation_deg": float(bounds["palm_rotation_deg"][0]),
+        "finger_angle_deg": bounds["finger_angle_deg"][0],
+    }
 
 
 def trace_bounds(covariances: np.ndarray) -> dict:
     """Per-frame sqrt-trace bounds from covariances (K, 31, 31): palm position (K,) m, palm rotation (K,)
     degrees, finger angles (K, 25) degrees."""
     variances = np.diagonal(covariances, axis1=1, axis2=2)
-    return {"palm_position_m": np.sqrt(variances[:, :3].sum(axis=1)),
-            "palm_rotation_deg": np.degrees(np.sqrt(variances[:, 3:6].sum(axis=1))),
-            "finger_angle_deg": np.sqrt(variances[:, 6:])}
+    return {
+        "palm_position_m": np.sqrt(variances[:, :3].sum(axis=1)),
+        "palm_rotation_deg": np.degrees(np.sqrt(variances[:, 3:6].sum(axis=1))),
+        "finger_angle_deg": np.sqrt(variances[:, 6:]),
+    }
 
 
 # -- bounds in the paper's metric: medians of the error distribution, per frame and over the CNN's window ---------
@@ -180,7 +186,7 @@ def paper_metric_bounds(covariances: np.ndarray, seed: int = 0) -> dict:
     cov = np.asarray(covariances, dtype=float)
     position = _norm_draws(cov, slice(0, 3), seed)
     rotation = _norm_draws(cov, slice(3, 6), seed + 1)
-    finger_sd = np.sqrt(np.diagonal(cov, axis1=1, axis2=2)[:, 6:])       # (K, 25) degrees (the parameters' unit)
+    finger_sd = np.sqrt(np.diagonal(cov, axis1=1, axis2=2)[:, 6:])  # (K, 25) degrees (the parameters' unit)
     half_normal = np.abs(np.random.default_rng(seed + 2).standard_normal(MEDIAN_DRAWS))
     fingers = finger_sd[:, :, None] * half_normal[None, None, :]
     return {

@@ -56,12 +56,20 @@ class _WarmStartedFit:
         prior_center = params0[6:].copy()
 
         def rows(params):
-            return np.concatenate([data_residuals(params_to_pose(params, reference)),
-                                   (params[:, 6:] - prior_center) / self.prior_deg], axis=1)
+            return np.concatenate(
+                [data_residuals(params_to_pose(params, reference)), (params[:, 6:] - prior_center) / self.prior_deg],
+                axis=1,
+            )
 
-        result = least_squares(lambda x: rows(x[None])[0], np.clip(params0, self.lower, self.upper),
-                               jac=lambda x: central_jacobian(rows, x), bounds=(self.lower, self.upper),
-                               method="trf", x_scale="jac", max_nfev=max_nfev)
+        result = least_squares(
+            lambda x: rows(x[None])[0],
+            np.clip(params0, self.lower, self.upper),
+            jac=lambda x: central_jacobian(rows, x),
+            bounds=(self.lower, self.upper),
+            method="trf",
+            x_scale="jac",
+            max_nfev=max_nfev,
+        )
         pose = params_to_pose(result.x, reference)[0]
         self.previous = pose
         return pose
@@ -70,8 +78,14 @@ class _WarmStartedFit:
 class HandIK(_WarmStartedFit):
     """Fit hand poses to fitted marker poses (maghand.classical.inverse.MarkerFit)."""
 
-    def __init__(self, hand: HandModel | None = None, prior_deg: float = 30.0, start: np.ndarray | None = None,
-                 floor_position_std_m: float = 1e-4, floor_axis_std_rad: float = 1e-3):
+    def __init__(
+        self,
+        hand: HandModel | None = None,
+        prior_deg: float = 30.0,
+        start: np.ndarray | None = None,
+        floor_position_std_m: float = 1e-4,
+        floor_axis_std_rad: float = 1e-3,
+    ):
         super().__init__(hand or HandModel(), prior_deg, start)
         self.floor_position_std_m = floor_position_std_m
         self.floor_axis_std_rad = floor_axis_std_rad
@@ -87,8 +101,9 @@ class HandIK(_WarmStartedFit):
             kin = self.hand.forward(poses)
             dp = (kin["marker_positions"] - markers.positions) / pos_std[:, None]
             dn = np.cross(kin["marker_axes"], markers.axes) / axis_std[:, None]  # blind to the n/-n sign
-            return np.concatenate([(dp * weight[:, None]).reshape(len(poses), -1),
-                                   (dn * weight[:, None]).reshape(len(poses), -1)], axis=1)
+            return np.concatenate(
+                [(dp * weight[:, None]).reshape(len(poses), -1), (dn * weight[:, None]).reshape(len(poses), -1)], axis=1
+            )
 
         return self._solve(residuals)
 
@@ -105,8 +120,7 @@ class DirectFit(_WarmStartedFit):
     started from the two-step route (whose marker inverse searches globally).
     """
 
-    def __init__(self, model=None, prior_deg: float = 30.0, start: np.ndarray | None = None,
-                 chi2_limit: float = 4.0):
+    def __init__(self, model=None, prior_deg: float = 30.0, start: np.ndarray | None = None, chi2_limit: float = 4.0):
         """``model``: a ForwardModel, or a Simulator whose forward model is used (default: the nominal one)."""
         self.forward = forward_of(model)
         super().__init__(self.forward.hand, prior_deg, start)

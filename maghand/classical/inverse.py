@@ -48,7 +48,7 @@ def grid_patterns(model: "MarkerModel") -> tuple[np.ndarray, np.ndarray, np.ndar
     gx, gy, gz = np.meshgrid(SEARCH_X, SEARCH_X, SEARCH_Z, indexing="ij")
     positions = np.stack([gx.ravel(), gy.ravel(), gz.ravel()], 1)
     b_ex, b = model.fields(positions)
-    along = SEARCH_AXES @ b_ex.T                                                        # (A, P)
+    along = SEARCH_AXES @ b_ex.T  # (A, P)
     shapes = along[..., None] * np.einsum("pjc,ac->apj", b, SEARCH_AXES) * model.coil_gains
     return positions, SEARCH_AXES, shapes
 
@@ -56,8 +56,14 @@ def grid_patterns(model: "MarkerModel") -> tuple[np.ndarray, np.ndarray, np.ndar
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """a x b over the last axis, written out: numpy.cross costs 15 us on a handful of vectors (the live check
     calls this every Gauss-Newton step)."""
-    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1], a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
-                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
+    return np.stack(
+        [
+            a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
+            a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+            a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0],
+        ],
+        axis=-1,
+    )
 
 
 def tangent_basis(axes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -128,8 +134,10 @@ class MarkerModel:
         """dV/d(x, y, z, alpha, beta) (K, 32, 5) for small rotations of n along its tangent basis."""
         d_pos, d_axis = self.gradients(markers, positions, axes)
         u, w = tangent_basis(axes)
-        return np.concatenate([d_pos, np.einsum("kjc,kc->kj", d_axis, u)[..., None],
-                               np.einsum("kjc,kc->kj", d_axis, w)[..., None]], axis=-1)
+        return np.concatenate(
+            [d_pos, np.einsum("kjc,kc->kj", d_axis, u)[..., None], np.einsum("kjc,kc->kj", d_axis, w)[..., None]],
+            axis=-1,
+        )
 
 
 @dataclass
@@ -207,19 +215,37 @@ class MarkerInverse:
             d_pos, d_axis = self.model.gradients(markers, p, n)
             project = (np.eye(3) - n[:, :, None] * n[:, None, :]) / norm[:, :, None]  # d normalize(raw) / d raw
             dn_da, dn_db = np.einsum("kab,kb->ka", project, u), np.einsum("kab,kb->ka", project, w)
-            jac = np.concatenate([d_pos, np.einsum("kjc,kc->kj", d_axis, dn_da)[..., None],
-                                  np.einsum("kjc,kc->kj", d_axis, dn_db)[..., None]], axis=-1) / sigma[..., None]
+            jac = (
+                np.concatenate(
+                    [
+                        d_pos,
+                        np.einsum("kjc,kc->kj", d_axis, dn_da)[..., None],
+                        np.einsum("kjc,kc->kj", d_axis, dn_db)[..., None],
+                    ],
+                    axis=-1,
+                )
+                / sigma[..., None]
+            )
             full = np.zeros((k * 32, k * 5))
             for j in range(k):
-                full[j * 32:(j + 1) * 32, j * 5:(j + 1) * 5] = jac[j]
+                full[j * 32 : (j + 1) * 32, j * 5 : (j + 1) * 5] = jac[j]
             return full
 
         theta0 = np.concatenate([positions, np.zeros((k, 2))], axis=1).ravel()
         lower = np.tile([-0.3, -0.3, 0.005, -1.5, -1.5], k)
         upper = np.tile([0.3, 0.3, 0.4, 1.5, 1.5], k)
-        result = least_squares(residuals, np.clip(theta0, lower + 1e-9, upper - 1e-9), jac=jacobian,
-                               bounds=(lower, upper), method="trf", x_scale="jac", xtol=1e-12, ftol=1e-12,
-                               gtol=1e-12, max_nfev=100)
+        result = least_squares(
+            residuals,
+            np.clip(theta0, lower + 1e-9, upper - 1e-9),
+            jac=jacobian,
+            bounds=(lower, upper),
+            method="trf",
+            x_scale="jac",
+            xtol=1e-12,
+            ftol=1e-12,
+            gtol=1e-12,
+            max_nfev=100,
+        )
         p, n = unpack(result.x)
         chi2 = np.sum(result.fun.reshape(k, 32) ** 2, axis=1) / (32 - 5)
         return p, n, chi2

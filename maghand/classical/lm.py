@@ -57,15 +57,32 @@ def _apply_step(pose, step, lower, upper):
 
 
 @njit(cache=True)
-def _normal_equations(pose, data, prior_centre, sigma, prior_deg, free_gains, gain_prior, hand, loops, omega_gain,
-                      coil_gains):
+def _normal_equations(
+    pose, data, prior_centre, sigma, prior_deg, free_gains, gain_prior, hand, loops, omega_gain, coil_gains
+):
     """At one pose: the cost (sum of squared noise-unit residuals), the data chi-square, and the Gauss-Newton
     Hessian (31, 31) and gradient (31,) of half the cost. Built from the Jacobian's structure: a marker's rows
     depend only on the palm's 6 parameters and its own finger's 5 (11 columns instead of 31)."""
     rest, bases, bones, mirror, finger, segment, offset, axis = hand
     centres, radii, currents, channel = loops
-    unit, jac = frame_voltages(pose, rest, bases, bones, mirror, finger, segment, offset, axis, centres, radii,
-                               currents, channel, omega_gain, coil_gains, True)
+    unit, jac = frame_voltages(
+        pose,
+        rest,
+        bases,
+        bones,
+        mirror,
+        finger,
+        segment,
+        offset,
+        axis,
+        centres,
+        radii,
+        currents,
+        channel,
+        omega_gain,
+        coil_gains,
+        True,
+    )
     n_markers, n_coils = unit.shape
     hessian = np.zeros((N_PARAMS, N_PARAMS))
     gradient = np.zeros(N_PARAMS)
@@ -136,8 +153,26 @@ def _frozen(pose, gradient, lower, upper):
 
 
 @njit(cache=True)
-def fit_pose(start, data, prior_centre, lower, upper, sigma, prior_deg, free_gains, gain_prior, damping, max_calls,
-             tolerance, max_step_m, max_step_deg, hand, loops, omega_gain, coil_gains):
+def fit_pose(
+    start,
+    data,
+    prior_centre,
+    lower,
+    upper,
+    sigma,
+    prior_deg,
+    free_gains,
+    gain_prior,
+    damping,
+    max_calls,
+    tolerance,
+    max_step_m,
+    max_step_deg,
+    hand,
+    loops,
+    omega_gain,
+    coil_gains,
+):
     """Levenberg-Marquardt from one start (32,) to one frame's voltages (M, 32) V.
 
     Returns the pose (32,), the total cost, the data chi-square, the Gauss-Newton Hessian (31, 31) at the pose
@@ -149,8 +184,9 @@ def fit_pose(start, data, prior_centre, lower, upper, sigma, prior_deg, free_gai
         pose[i] = min(max(pose[i], lower[i]), upper[i])
     for i in range(25):
         pose[7 + i] = min(max(pose[7 + i], lower[6 + i]), upper[6 + i])
-    cost, chi2, hessian, gradient = _normal_equations(pose, data, prior_centre, sigma, prior_deg, free_gains,
-                                                      gain_prior, hand, loops, omega_gain, coil_gains)
+    cost, chi2, hessian, gradient = _normal_equations(
+        pose, data, prior_centre, sigma, prior_deg, free_gains, gain_prior, hand, loops, omega_gain, coil_gains
+    )
     calls = 1
     while calls < max_calls:
         frozen = _frozen(pose, gradient, lower, upper)
@@ -176,8 +212,8 @@ def fit_pose(start, data, prior_centre, lower, upper, sigma, prior_deg, free_gai
         scale = min(1.0, max_step_m / max(palm, 1e-12), max_step_deg / max(largest, 1e-12))
         candidate = _apply_step(pose, step * scale, lower, upper)
         new_cost, new_chi2, new_hessian, new_gradient = _normal_equations(
-            candidate, data, prior_centre, sigma, prior_deg, free_gains, gain_prior, hand, loops, omega_gain,
-            coil_gains)
+            candidate, data, prior_centre, sigma, prior_deg, free_gains, gain_prior, hand, loops, omega_gain, coil_gains
+        )
         calls += 1
         if new_cost < cost:
             decrease = cost - new_cost

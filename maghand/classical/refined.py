@@ -51,8 +51,15 @@ COIL_LEARNING_BELOW = 5.0
 COIL_LEARNING_RATE = 0.02
 #: Coarse search grid of one finger's 5 angles (flexion, abduction, twist, intermediate and distal flexion), as
 #: fractions of each joint's range: 4 x 3 x 1 x 3 x 3 = 108 configurations, all fingers evaluated together.
-FINGER_GRID = np.array([(a, b, 0.5, c, d) for a in (0.1, 0.35, 0.6, 0.85) for b in (0.25, 0.5, 0.75)
-                        for c in (0.1, 0.45, 0.8) for d in (0.1, 0.45, 0.8)])
+FINGER_GRID = np.array(
+    [
+        (a, b, 0.5, c, d)
+        for a in (0.1, 0.35, 0.6, 0.85)
+        for b in (0.25, 0.5, 0.75)
+        for c in (0.1, 0.45, 0.8)
+        for d in (0.1, 0.45, 0.8)
+    ]
+)
 #: Forward-model calls of each stage of a settling (palm, then fingers).
 SETTLE_CALLS = 8
 #: With the device clock known (live), a lost track is settled at most this often, s.
@@ -64,8 +71,14 @@ def quaternion_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     and the fit composes a rotation every step)."""
     ax, ay, az, aw = a
     bx, by, bz, bw = b
-    return np.array([aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz])
+    return np.array(
+        [
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz,
+        ]
+    )
 
 
 def apply_step(pose: np.ndarray, step: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
@@ -138,10 +151,19 @@ class RefinedEstimator:
             ``network_every``-th frame; whenever tracking is worse, on every frame.
     """
 
-    def __init__(self, model: ForwardModel, free_gains: bool = False, prior_deg: float = 30.0,
-                 gain_prior: float = 0.1, max_iterations: int = 20, tolerance: float = 0.5,
-                 settle_above: float = 1.5, converged_below: float = 1.3, network_every: int = 8,
-                 settle_every: int = 4):
+    def __init__(
+        self,
+        model: ForwardModel,
+        free_gains: bool = False,
+        prior_deg: float = 30.0,
+        gain_prior: float = 0.1,
+        max_iterations: int = 20,
+        tolerance: float = 0.5,
+        settle_above: float = 1.5,
+        converged_below: float = 1.3,
+        network_every: int = 8,
+        settle_every: int = 4,
+    ):
         self.model = model
         self.free_gains = free_gains
         self.prior_deg = float(prior_deg)
@@ -186,13 +208,33 @@ class RefinedEstimator:
         """Levenberg-Marquardt from one start (maghand.classical.lm.fit_pose, compiled): the pose, its cost, data
         chi-square, Gauss-Newton Hessian and the forward-model calls spent."""
         model = self.model
-        return fit_pose(np.ascontiguousarray(start, dtype=float), data, np.ascontiguousarray(prior_centre, dtype=float),
-                        self.lower, self.upper, self.sigma, self.prior_deg, self.free_gains, self.gain_prior,
-                        float(damping), self.max_iterations, self.tolerance, MAX_STEP_M, MAX_STEP_DEG,
-                        model._hand_arrays, model._loop_arrays, *model._gains)
+        return fit_pose(
+            np.ascontiguousarray(start, dtype=float),
+            data,
+            np.ascontiguousarray(prior_centre, dtype=float),
+            self.lower,
+            self.upper,
+            self.sigma,
+            self.prior_deg,
+            self.free_gains,
+            self.gain_prior,
+            float(damping),
+            self.max_iterations,
+            self.tolerance,
+            MAX_STEP_M,
+            MAX_STEP_DEG,
+            model._hand_arrays,
+            model._loop_arrays,
+            *model._gains,
+        )
 
-    def fit_frame(self, start: np.ndarray, data: np.ndarray, prior_centre: np.ndarray | None = None,
-                  damping: float = INITIAL_DAMPING) -> tuple[np.ndarray, float]:
+    def fit_frame(
+        self,
+        start: np.ndarray,
+        data: np.ndarray,
+        prior_centre: np.ndarray | None = None,
+        damping: float = INITIAL_DAMPING,
+    ) -> tuple[np.ndarray, float]:
         """One frame's pose (32,) fitted from ``start`` to its voltages (M, 32) V, with the finger prior around
         ``prior_centre`` (default the start), and its data chi-square: the fit of :meth:`step` without the
         tracking (maghand.classical.selfcal fits a recording's frames one by one with it)."""
@@ -243,28 +285,33 @@ class RefinedEstimator:
         angle_index = columns - 6
         pose = self._search_fingers(pose, resid, data, finger_markers, angle_index)
         resid, jac = self._marker_residuals(pose, data)
-        eye = np.eye(5) / self.prior_deg ** 2
+        eye = np.eye(5) / self.prior_deg**2
         damping = np.full(len(finger_markers), INITIAL_DAMPING)
 
         def finger_costs(res, p):
             prior = (p[7:][angle_index] - prior_centre[angle_index]) / self.prior_deg
-            return np.sum(res[finger_markers] ** 2, axis=1) + np.sum(prior ** 2, axis=1)
+            return np.sum(res[finger_markers] ** 2, axis=1) + np.sum(prior**2, axis=1)
 
         costs = finger_costs(resid, pose)
         for _ in range(calls):
             jf = np.take_along_axis(jac[finger_markers], columns[:, None, :], axis=2)  # (F, 32, 5)
             h = np.einsum("fjq,fjr->fqr", jf, jf) + eye
-            grad = np.einsum("fjq,fj->fq", jf, resid[finger_markers]) \
-                + (pose[7:][angle_index] - prior_centre[angle_index]) / self.prior_deg ** 2
+            grad = (
+                np.einsum("fjq,fj->fq", jf, resid[finger_markers])
+                + (pose[7:][angle_index] - prior_centre[angle_index]) / self.prior_deg**2
+            )
             angles = pose[7:][angle_index]
-            frozen = ((angles <= self.lower[6:][angle_index] + 1e-9) & (grad > 0)) | \
-                ((angles >= self.upper[6:][angle_index] - 1e-9) & (grad < 0))
+            frozen = ((angles <= self.lower[6:][angle_index] + 1e-9) & (grad > 0)) | (
+                (angles >= self.upper[6:][angle_index] - 1e-9) & (grad < 0)
+            )
             if frozen.any():  # projected Newton, as in _fit
                 keep = ~frozen
                 h = h * keep[:, :, None] * keep[:, None, :] + frozen[:, :, None] * np.eye(5)
                 grad = np.where(frozen, 0.0, grad)
             diag = np.einsum("fqq->fq", h)
-            steps = -np.linalg.solve(h + damping[:, None, None] * (diag[:, :, None] * np.eye(5)), grad[..., None])[..., 0]
+            steps = -np.linalg.solve(h + damping[:, None, None] * (diag[:, :, None] * np.eye(5)), grad[..., None])[
+                ..., 0
+            ]
             steps *= np.minimum(1.0, MAX_STEP_DEG / np.maximum(np.abs(steps).max(axis=1), 1e-12))[:, None]
             step = np.zeros(N_PARAMS)
             step[columns.ravel()] = steps.ravel()
@@ -289,7 +336,7 @@ class RefinedEstimator:
         poses[:, 7:][:, angle_index.ravel()] = grid.reshape(len(FINGER_GRID), -1)
         unit = self.model.voltages(poses)[:, finger_markers]  # (G, F, 32)
         unit = unit * self._gains(unit, data[finger_markers])[..., None]
-        chi2 = np.sum((unit - data[finger_markers]) ** 2, axis=-1) / self.sigma ** 2  # (G, F)
+        chi2 = np.sum((unit - data[finger_markers]) ** 2, axis=-1) / self.sigma**2  # (G, F)
         best = np.argmin(chi2, axis=0)
         current = np.sum(resid[finger_markers] ** 2, axis=1)
         out = pose.copy()
@@ -299,8 +346,7 @@ class RefinedEstimator:
 
     # -- frames -----------------------------------------------------------------------------------------------
 
-    def step(self, volts: np.ndarray, network_pose: np.ndarray | None, time_s: float | None = None
-             ) -> RefinedFrame:
+    def step(self, volts: np.ndarray, network_pose: np.ndarray | None, time_s: float | None = None) -> RefinedFrame:
         """Refine one frame: voltages (M, 32) V (corrected for the unit where a profile is known) and the
         network's pose (32,) for the frame (None: only the previous frames' prediction); ``time_s`` (the
         device clock, s) rations the lost-track settling by time instead of by frames."""
@@ -309,8 +355,9 @@ class RefinedEstimator:
         data = np.ascontiguousarray(measured / self.coil_gains) if self.free_gains else measured
         starts = []
         if self._history:
-            starts.append(("previous", extrapolate(self._history[-1],
-                                                    self._history[-2] if len(self._history) > 1 else None)))
+            starts.append(
+                ("previous", extrapolate(self._history[-1], self._history[-2] if len(self._history) > 1 else None))
+            )
         if network_pose is not None and np.all(np.isfinite(network_pose)):
             starts.append(("network", np.asarray(network_pose, dtype=float)))
         if not starts:
@@ -322,8 +369,12 @@ class RefinedEstimator:
         total_iterations = 0
         self._frames += 1
         for name, start in starts:  # the prediction is close: nearly Gauss-Newton; the network's pose is rough
-            if name == "network" and best is not None and best[3] / self.dof < self.converged_below \
-                    and self._frames % self.network_every:
+            if (
+                name == "network"
+                and best is not None
+                and best[3] / self.dof < self.converged_below
+                and self._frames % self.network_every
+            ):
                 continue  # tracking holds at the noise floor: the network's start is tried every network_every frames
             damping = WARM_DAMPING if name == "previous" else INITIAL_DAMPING
             pose, cost, chi2, hessian, iterations = self._fit(start, data, prior_centre, damping)
@@ -355,17 +406,23 @@ class RefinedEstimator:
             gains = self._gains(unit, data)
             if chi2 / self.dof < COIL_LEARNING_BELOW:
                 self._learn_coil_gains(gains[:, None] * unit, measured)
-        return RefinedFrame(pose=pose, residual=chi2 / self.dof, position_std_m=self._position_std(hessian),
-                            marker_gains=gains, start=name, iterations=total_iterations)
+        return RefinedFrame(
+            pose=pose,
+            residual=chi2 / self.dof,
+            position_std_m=self._position_std(hessian),
+            marker_gains=gains,
+            start=name,
+            iterations=total_iterations,
+        )
 
     def _learn_coil_gains(self, model_volts: np.ndarray, measured: np.ndarray) -> None:
         """Move the coil gains toward this frame's least-squares ratio of measured to modelled voltages per coil,
         in the log domain with weight COIL_LEARNING_RATE (a time constant of 1/rate frames) and in proportion to
         how well the frame determines each ratio; the gauge fixed by a geometric mean of 1 (the marker gains take
         the overall scale)."""
-        power = np.sum(model_volts ** 2, axis=0)  # (32,) V^2
+        power = np.sum(model_volts**2, axis=0)  # (32,) V^2
         ratio = np.sum(measured * model_volts, axis=0) / np.maximum(power, 1e-300)
-        determined = power / (power + 100 * self.sigma ** 2)  # ratio's precision against 10 noise sigmas
+        determined = power / (power + 100 * self.sigma**2)  # ratio's precision against 10 noise sigmas
         ok = ratio > 0
         step = np.zeros_like(ratio)
         step[ok] = COIL_LEARNING_RATE * determined[ok] * (np.log(ratio[ok]) - np.log(self.coil_gains[ok]))
@@ -396,11 +453,13 @@ def refine_session(estimator, volts: np.ndarray, network_poses: np.ndarray, lag:
     """
     estimator.reset()
     frames = [estimator.step(v, p) for v, p in zip(volts, network_poses)]
-    out = {"pose": np.array([f.pose for f in frames]).reshape(-1, POSE_SIZE),
-           "residual": np.array([f.residual for f in frames]),
-           "position_std_m": np.array([f.position_std_m for f in frames]),
-           "marker_gains": np.array([f.marker_gains for f in frames]).reshape(len(frames), -1),
-           "network_start": np.array([f.start == "network" for f in frames], dtype=bool)}
+    out = {
+        "pose": np.array([f.pose for f in frames]).reshape(-1, POSE_SIZE),
+        "residual": np.array([f.residual for f in frames]),
+        "position_std_m": np.array([f.position_std_m for f in frames]),
+        "marker_gains": np.array([f.marker_gains for f in frames]).reshape(len(frames), -1),
+        "network_start": np.array([f.start == "network" for f in frames], dtype=bool),
+    }
     if lag > 0:
         out["pose"] = smooth_poses(out["pose"], lag)
     return out
@@ -422,8 +481,7 @@ def smooth_poses(poses: np.ndarray, lag: int) -> np.ndarray:
     flips = np.cumprod(np.where(np.sum(quats[1:] * quats[:-1], axis=1) < 0, -1.0, 1.0))
     quats[1:] *= flips[:, None]
     order = 2 if window >= 5 else 1
-    smoothed = savgol_filter(np.column_stack([poses[:, :3], quats, poses[:, 7:]]), window, order, axis=0,
-                             mode="interp")
+    smoothed = savgol_filter(np.column_stack([poses[:, :3], quats, poses[:, 7:]]), window, order, axis=0, mode="interp")
     out[:, :3] = smoothed[:, :3]
     q = smoothed[:, 3:7] / np.linalg.norm(smoothed[:, 3:7], axis=1, keepdims=True)
     out[:, 3:7] = np.where(q[:, 3:4] < 0, -q, q)
@@ -447,7 +505,7 @@ SELECT_INTERVAL_S = 1 / 30 - 1e-3
 def trimmed_mean(values: np.ndarray, keep: float = 0.8) -> float:
     """Mean of the lowest ``keep`` fraction of values: a hypothesis's score, robust to a few lost fits."""
     values = np.sort(np.asarray(values, dtype=float))
-    return float(np.mean(values[:max(1, int(round(keep * len(values))))]))
+    return float(np.mean(values[: max(1, int(round(keep * len(values))))]))
 
 
 def parabola_vertex(x: np.ndarray, y: np.ndarray) -> float:
@@ -470,8 +528,7 @@ class HandSelectingEstimator:
     chosen (None while undecided); a reset (a new session, a restarted window) decides again.
     """
 
-    def __init__(self, model: ForwardModel, sides=("right", "left"), hand_scale: float | None = None,
-                 **settings):
+    def __init__(self, model: ForwardModel, sides=("right", "left"), hand_scale: float | None = None, **settings):
         self.base = model
         self.sides = tuple(sides)
         self.fixed_scale = hand_scale
@@ -508,8 +565,10 @@ class HandSelectingEstimator:
         self._last_other: float | None = None  # and of the last fit of a hypothesis other than the best
 
     def _scores(self) -> dict:
-        return {key: trimmed_mean(r[SELECT_SKIP:] if len(r) > SELECT_SKIP else r) if r else np.inf
-                for key, r in self._residuals.items()}
+        return {
+            key: trimmed_mean(r[SELECT_SKIP:] if len(r) > SELECT_SKIP else r) if r else np.inf
+            for key, r in self._residuals.items()
+        }
 
     def _current(self) -> RefinedEstimator:
         if len(self.hypotheses) == 1:
@@ -520,8 +579,7 @@ class HandSelectingEstimator:
     def current_side(self) -> str:
         return self.side or self._current().model.side
 
-    def step(self, volts: np.ndarray, network_pose: np.ndarray | None, time_s: float | None = None
-             ) -> RefinedFrame:
+    def step(self, volts: np.ndarray, network_pose: np.ndarray | None, time_s: float | None = None) -> RefinedFrame:
         """One frame. Without ``time_s`` every hypothesis is fitted to every frame. With it (the device's clock,
         s), the best hypothesis so far is fitted to every frame and, every SELECT_INTERVAL_S of device time, the
         other one that has waited longest: at most two fits a frame, and the comparison's cost per second the
@@ -575,7 +633,9 @@ def refined_estimator(model: ForwardModel, side: str | None, hand_scale: float |
     """The refined estimator for a hand: a plain RefinedEstimator when its side ("right"/"left") and size
     (``hand_scale``, relative to the default hand) are known, else a HandSelectingEstimator over the unknowns."""
     if side in ("right", "left") and hand_scale is not None:
-        return RefinedEstimator(model.with_hand(HandModel(
-            side, fingertip_mounting=model.hand.fingertip_mounting).scaled(hand_scale)), **settings)
+        return RefinedEstimator(
+            model.with_hand(HandModel(side, fingertip_mounting=model.hand.fingertip_mounting).scaled(hand_scale)),
+            **settings,
+        )
     sides = (side,) if side in ("right", "left") else ("right", "left")
     return HandSelectingEstimator(model, sides, hand_scale, **settings)

@@ -32,8 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from maghand.classical.calibrate import CalibrationError, check_signal
-from maghand.classical.refined import (MAX_STEP_DEG, MAX_STEP_M, PALM_LOWER_M, PALM_UPPER_M, RefinedEstimator,
-                                       apply_step)
+from maghand.classical.refined import MAX_STEP_DEG, MAX_STEP_M, PALM_LOWER_M, PALM_UPPER_M, RefinedEstimator, apply_step
 from maghand.forward.device import DeviceProfile, DeviceProfileError
 from maghand.forward.model import N_PARAMS, ForwardModel, reference_peak_v
 
@@ -87,13 +86,17 @@ def check_motion(poses: np.ndarray, source: str) -> dict:
     low, high = np.percentile(poses[:, :3], [5, 95], axis=0)
     span = high - low
     if max(span[0], span[1]) < MIN_PALM_SPREAD_M:
-        raise CalibrationError(f"{source}: the hand hardly moved (palm spans {span[0] * 1e3:.0f} x {span[1] * 1e3:.0f} "
-                               f"mm across the array; at least {MIN_PALM_SPREAD_M * 1e3:.0f} mm are needed): move the "
-                               "hand over the whole array")
+        raise CalibrationError(
+            f"{source}: the hand hardly moved (palm spans {span[0] * 1e3:.0f} x {span[1] * 1e3:.0f} "
+            f"mm across the array; at least {MIN_PALM_SPREAD_M * 1e3:.0f} mm are needed): move the "
+            "hand over the whole array"
+        )
     if span[2] < MIN_HEIGHT_SPREAD_M:
-        raise CalibrationError(f"{source}: the hand stayed at one height (palm height spans {span[2] * 1e3:.0f} mm; at "
-                               f"least {MIN_HEIGHT_SPREAD_M * 1e3:.0f} mm are needed to tell a marker's gain from its "
-                               "distance): raise and lower the hand as it moves")
+        raise CalibrationError(
+            f"{source}: the hand stayed at one height (palm height spans {span[2] * 1e3:.0f} mm; at "
+            f"least {MIN_HEIGHT_SPREAD_M * 1e3:.0f} mm are needed to tell a marker's gain from its "
+            "distance): raise and lower the hand as it moves"
+        )
     return {"palm_span_m": [float(s) for s in span]}
 
 
@@ -116,15 +119,15 @@ class _Problem:
     def linearise(self, poses: np.ndarray, unit: np.ndarray):
         """Residuals (noise units) and their derivatives at ``poses`` (K, 32) and unit parameters (263,)."""
         m, c = self.m, self.c
-        log_a, log_b, background = unit[:c], unit[c:c + m], unit[c + m:].reshape(m, c)
+        log_a, log_b, background = unit[:c], unit[c : c + m], unit[c + m :].reshape(m, c)
         gain = np.exp(log_b)[:, None] * np.exp(log_a)[None, :]
         volts = np.empty((self.k, m, c))
         jac = np.empty((self.k, m, c, N_PARAMS))
         for n, pose in enumerate(poses):  # one compiled call per frame (the model's Jacobian is per pose)
             volts[n], jac[n] = self.model.jacobian(pose)
-        signal = gain * volts / self.sigma                          # d residual / d log gain, (K, M, 32)
+        signal = gain * volts / self.sigma  # d residual / d log gain, (K, M, 32)
         residual = (self.measured - gain * volts - background) / self.sigma
-        jac_pose = jac * (gain / self.sigma)[None, :, :, None]      # (K, M, 32, 31)
+        jac_pose = jac * (gain / self.sigma)[None, :, :, None]  # (K, M, 32, 31)
         return residual, signal, jac_pose
 
     def cost(self, residual: np.ndarray, poses: np.ndarray, unit: np.ndarray, weights: np.ndarray) -> float:
@@ -145,8 +148,11 @@ class _Problem:
     def _prior_unit(self, unit: np.ndarray) -> np.ndarray:
         """The unit's prior residuals: log gains over their width, background over its width, the gauge row."""
         c, m = self.c, self.m
-        return np.r_[unit[:c + m] / PRIOR_LOG_GAIN, unit[c + m:] / (PRIOR_BACKGROUND_SIGMAS * self.sigma),
-                     np.sqrt(GAUGE_WEIGHT) * np.sum(unit[:c])]
+        return np.r_[
+            unit[: c + m] / PRIOR_LOG_GAIN,
+            unit[c + m :] / (PRIOR_BACKGROUND_SIGMAS * self.sigma),
+            np.sqrt(GAUGE_WEIGHT) * np.sum(unit[:c]),
+        ]
 
     def normal_equations(self, residual, signal, jac_pose, poses, unit, weights):
         """The blocks of J^T J and J^T r: per-frame pose blocks (K, 31, 31), (K, 31), the pose-unit coupling
@@ -168,23 +174,26 @@ class _Problem:
         # the unit's columns per frame: d r / d log a_j = d r / d log b_i = signal; d r / d o_ij = 1 / sigma
         h_pu = np.zeros((k, N_PARAMS, n_unit))
         h_pu[:, :, :c] = np.einsum("kmci,kmc->kic", jac_pose, signal)
-        h_pu[:, :, c:c + m] = np.einsum("kmci,kmc->kim", jac_pose, signal)
-        h_pu[:, :, c + m:] = jp.transpose(0, 2, 1) / self.sigma
+        h_pu[:, :, c : c + m] = np.einsum("kmci,kmc->kim", jac_pose, signal)
+        h_pu[:, :, c + m :] = jp.transpose(0, 2, 1) / self.sigma
         h_uu = np.zeros((n_unit, n_unit))
-        s2 = np.sum(signal**2, axis=0)                              # (M, 32)
+        s2 = np.sum(signal**2, axis=0)  # (M, 32)
         h_uu[:c, :c] = np.diag(s2.sum(axis=0))
-        h_uu[c:c + m, c:c + m] = np.diag(s2.sum(axis=1))
-        h_uu[:c, c:c + m] = s2.T
-        h_uu[c:c + m, :c] = s2
-        s1 = np.sum(signal, axis=0) / self.sigma                     # (M, 32): log gains x background
+        h_uu[c : c + m, c : c + m] = np.diag(s2.sum(axis=1))
+        h_uu[:c, c : c + m] = s2.T
+        h_uu[c : c + m, :c] = s2
+        s1 = np.sum(signal, axis=0) / self.sigma  # (M, 32): log gains x background
         channels = np.arange(m * c)
         h_uu[c + m + channels, np.tile(np.arange(c), m)] = s1.ravel()
         h_uu[np.tile(np.arange(c), m), c + m + channels] = s1.ravel()
         h_uu[c + m + channels, c + np.repeat(np.arange(m), c)] = s1.ravel()
         h_uu[c + np.repeat(np.arange(m), c), c + m + channels] = s1.ravel()
         h_uu[c + m + channels, c + m + channels] = weights.sum() / self.sigma**2
-        b_u = np.r_[np.einsum("kmc,kmc->c", signal, residual), np.einsum("kmc,kmc->m", signal, residual),
-                    residual.sum(axis=0).ravel() / self.sigma]
+        b_u = np.r_[
+            np.einsum("kmc,kmc->c", signal, residual),
+            np.einsum("kmc,kmc->m", signal, residual),
+            residual.sum(axis=0).ravel() / self.sigma,
+        ]
         # priors on the unit: gains toward 1, background toward 0, and the gauge
         idx = np.arange(c + m)
         h_uu[idx, idx] += 1.0 / PRIOR_LOG_GAIN**2
@@ -203,12 +212,12 @@ class _Problem:
         parameters (metres, radians and degrees differ by orders of magnitude) with Marquardt damping; a
         frame left out (weight 0) keeps its pose."""
         diag = np.einsum("kii->ki", h_pp)
-        scale = 1.0 / np.sqrt(np.maximum(diag, 1e-30))               # (K, 31)
+        scale = 1.0 / np.sqrt(np.maximum(diag, 1e-30))  # (K, 31)
         scaled = h_pp * scale[:, :, None] * scale[:, None, :]
         eye = np.eye(N_PARAMS)
         inv_scaled = np.linalg.inv(scaled + (damping + 1e-9) * eye)
         inv_pp = inv_scaled * scale[:, :, None] * scale[:, None, :]  # (K, 31, 31): small blocks
-        coupling = np.einsum("kij,kju->kiu", inv_pp, h_pu)           # H_pp^-1 H_pu
+        coupling = np.einsum("kij,kju->kiu", inv_pp, h_pu)  # H_pp^-1 H_pu
         reduced = h_uu - np.einsum("kiu,kiv->uv", h_pu, coupling)
         reduced_rhs = b_u - np.einsum("kiu,ki->u", coupling, b_p)
         reduced_d = reduced + damping * np.diag(np.diag(reduced))
@@ -220,8 +229,8 @@ class _Problem:
         """The poses with the ``frames`` refitted one by one (the refined estimator's compiled fit) to their voltages
         corrected by the unit so far: the first pass from the starts (marker gains free), then each outlier again."""
         m, c = self.m, self.c
-        gain = np.exp(unit[c:c + m])[:, None] * np.exp(unit[:c])[None, :]
-        corrected = (self.measured - unit[c + m:].reshape(m, c)) / (gain if not free_gains else np.exp(unit[:c]))
+        gain = np.exp(unit[c : c + m])[:, None] * np.exp(unit[:c])[None, :]
+        corrected = (self.measured - unit[c + m :].reshape(m, c)) / (gain if not free_gains else np.exp(unit[:c]))
         fitter = RefinedEstimator(self.model, free_gains=free_gains)
         poses = poses.copy()
         for n in frames:
@@ -238,8 +247,14 @@ class _Problem:
         return np.array([apply_step(p, s * f, self.lower, self.upper) for p, s, f in zip(poses, step_p, shrink)])
 
 
-def self_calibrate(volts: np.ndarray, start_poses: np.ndarray, model: ForwardModel, frames: int = DEFAULT_FRAMES,
-                   iterations: int = 40, source: str = "<recording>") -> SelfCalibration:
+def self_calibrate(
+    volts: np.ndarray,
+    start_poses: np.ndarray,
+    model: ForwardModel,
+    frames: int = DEFAULT_FRAMES,
+    iterations: int = 40,
+    source: str = "<recording>",
+) -> SelfCalibration:
     """Fit a device profile to frames (N, M, 32) V with no ground truth, from start poses (N, 32) (NaN where a frame
     has none: the refined estimator's with free gains, ``maghand calibrate --no-truth`` makes them).
 
@@ -252,9 +267,11 @@ def self_calibrate(volts: np.ndarray, start_poses: np.ndarray, model: ForwardMod
         raise CalibrationError(f"{source}: {volts.shape[1]} markers, the nominal tracker has {model.n_markers}")
     usable = np.all(np.isfinite(start_poses), axis=1) & np.all(np.isfinite(volts), axis=(1, 2))
     if int(usable.sum()) < MIN_FRAMES:
-        raise CalibrationError(f"{source}: {int(usable.sum())} frames with a start pose; calibration without truth "
-                               f"needs at least {MIN_FRAMES} (10 s at 30 frames/s; 60 s of varied motion is "
-                               "recommended)")
+        raise CalibrationError(
+            f"{source}: {int(usable.sum())} frames with a start pose; calibration without truth "
+            f"needs at least {MIN_FRAMES} (10 s at 30 frames/s; 60 s of varied motion is "
+            "recommended)"
+        )
     check_signal(volts[usable], float(model.noise_v), source)
     spans = check_motion(start_poses[usable], source)
     chosen = select_frames(usable, frames)
@@ -289,8 +306,9 @@ def self_calibrate(volts: np.ndarray, start_poses: np.ndarray, model: ForwardMod
                 break
     weights = problem.frame_weights(residual)
     *_, reduced = problem.solve(*problem.normal_equations(residual, signal, jac_pose, poses, unit, weights), 0.0)
-    return _result(problem, chosen, poses, unit, residual, signal, reduced, spans, first_chi2, accepted, source,
-                   weights)
+    return _result(
+        problem, chosen, poses, unit, residual, signal, reduced, spans, first_chi2, accepted, source, weights
+    )
 
 
 def _result(problem, chosen, poses, unit, residual, signal, reduced, spans, first_chi2, accepted, source, weights):
@@ -301,29 +319,39 @@ def _result(problem, chosen, poses, unit, residual, signal, reduced, spans, firs
     chi2 = float(np.sum(residual[kept] ** 2) / max(dof, 1))
     covariance = np.linalg.inv(reduced) * max(chi2, 1.0)
     se = np.sqrt(np.clip(np.diag(covariance), 0.0, None))
-    coil, marker = np.exp(unit[:c]), np.exp(unit[c:c + m])
+    coil, marker = np.exp(unit[:c]), np.exp(unit[c : c + m])
     excited = np.max(np.abs(signal[kept]), axis=0) > EXCITED_SIGMAS  # (M, 32): gain x signal over sigma
     coil_seen, marker_seen = excited.any(axis=0), excited.any(axis=1)
     coil = np.where(coil_seen, coil, 1.0)
     marker = np.where(marker_seen, marker, 1.0)
     coil_se = np.where(coil_seen, coil * se[:c], np.inf)
-    marker_se = np.where(marker_seen, marker * se[c:c + m], np.inf)
-    background = np.where(excited, unit[c + m:].reshape(m, c), 0.0)
-    profile = DeviceProfile(coil_gains=coil, marker_gains=marker, background_v=background,
-                            background_quadrature_v=np.zeros_like(background),
-                            uncertainty={"coil_gains": _finite_or_none(coil_se),
-                                         "marker_gains": _finite_or_none(marker_se),
-                                         "background_v": se[c + m:].tolist()})
+    marker_se = np.where(marker_seen, marker * se[c : c + m], np.inf)
+    background = np.where(excited, unit[c + m :].reshape(m, c), 0.0)
+    profile = DeviceProfile(
+        coil_gains=coil,
+        marker_gains=marker,
+        background_v=background,
+        background_quadrature_v=np.zeros_like(background),
+        uncertainty={
+            "coil_gains": _finite_or_none(coil_se),
+            "marker_gains": _finite_or_none(marker_se),
+            "background_v": se[c + m :].tolist(),
+        },
+    )
     try:
         profile.check_plausible(reference_peak_v(problem.model.tracker), source)
     except DeviceProfileError as err:
         raise CalibrationError(f"the fit is not a plausible unit, so no profile is written: {err}") from None
     report = {
-        "source": source, "method": "joint fit of poses and unit parameters, no ground truth",
-        "frames_fitted": int(problem.k), "frames_left_out": int((~kept).sum()),
+        "source": source,
+        "method": "joint fit of poses and unit parameters, no ground truth",
+        "frames_fitted": int(problem.k),
+        "frames_left_out": int((~kept).sum()),
         "frame_indices_first_last": [int(chosen[0]), int(chosen[-1])],
         **spans,
-        "reduced_chi2_start": first_chi2, "reduced_chi2": chi2, "iterations_accepted": int(accepted),
+        "reduced_chi2_start": first_chi2,
+        "reduced_chi2": chi2,
+        "iterations_accepted": int(accepted),
         "nominal_noise_sigma_v": problem.sigma,
         "marker_gain_range": [float(marker.min()), float(marker.max())],
         "coil_gain_range": [float(coil.min()), float(coil.max())],
@@ -333,7 +361,7 @@ def _result(problem, chosen, poses, unit, residual, signal, reduced, spans, firs
         "unexcited_markers": [int(i) for i in np.flatnonzero(~marker_seen)],
         "unexcited_channels": int(np.sum(~excited)),
         "note": "gains are determined up to the gauge (geometric mean of the coil gains 1); unexcited coils, markers "
-                "and channels keep gain 1 and no background, and are named here",
+        "and channels keep gain 1 and no background, and are named here",
     }
     return SelfCalibration(profile, chosen, poses, report)
 

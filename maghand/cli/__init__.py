@@ -36,10 +36,14 @@ COMMANDS = {
 def build_parser() -> argparse.ArgumentParser:
     from maghand import __version__
 
-    parser = argparse.ArgumentParser(prog="maghand", description=__doc__.split("\n\n")[0],
-                                     epilog="examples:\n" + __doc__.split("\n\n")[1] +
-                                     "\n\n'maghand SUBCOMMAND --help' shows each one's options and examples.",
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="maghand",
+        description=__doc__.split("\n\n")[0],
+        epilog="examples:\n"
+        + __doc__.split("\n\n")[1]
+        + "\n\n'maghand SUBCOMMAND --help' shows each one's options and examples.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--version", action="version", version=f"maghand {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="SUBCOMMAND", required=True)
     for name, (_, summary) in COMMANDS.items():

@@ -38,18 +38,34 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     parser = command_parser(__doc__, prog)
     parser.add_argument("--recording", type=Path, required=True, help="recording (.h5), with or without ground truth")
     parser.add_argument("--out", type=Path, required=True, help="device profile (.json), or with --apply a .h5")
-    parser.add_argument("--apply", type=Path, default=None, metavar="DEVICE_JSON",
-                        help="correct --recording with this profile and write --out")
+    parser.add_argument(
+        "--apply",
+        type=Path,
+        default=None,
+        metavar="DEVICE_JSON",
+        help="correct --recording with this profile and write --out",
+    )
     parser.add_argument("--overwrite", action="store_true", help="replace an existing --out (never an input)")
-    parser.add_argument("--config", default="paper",
-                        help="configuration whose simulator section is the nominal tracker (default: paper)")
-    parser.add_argument("--no-truth", action="store_true",
-                        help="ignore the recording's pose: calibrate from the voltages alone (automatic when the "
-                             "recording has no valid pose)")
-    parser.add_argument("--model", type=Path, default=None,
-                        help="without truth: the run whose poses start the fit (default models/general)")
-    parser.add_argument("--frames", type=int, default=None,
-                        help="without truth: frames fitted jointly with the unit (default 240)")
+    parser.add_argument(
+        "--config",
+        default="paper",
+        help="configuration whose simulator section is the nominal tracker (default: paper)",
+    )
+    parser.add_argument(
+        "--no-truth",
+        action="store_true",
+        help="ignore the recording's pose: calibrate from the voltages alone (automatic when the "
+        "recording has no valid pose)",
+    )
+    parser.add_argument(
+        "--model",
+        type=Path,
+        default=None,
+        help="without truth: the run whose poses start the fit (default models/general)",
+    )
+    parser.add_argument(
+        "--frames", type=int, default=None, help="without truth: frames fitted jointly with the unit (default 240)"
+    )
     logs.add_arguments(parser)
     return parser
 
@@ -80,9 +96,17 @@ def calibrate_without_truth(rec, sim, source: str, run=None, frames: int | None 
     steps = np.diff(rec.time)
     every = max(1, int(round(1.0 / (np.median(steps[steps > 0]) * START_RATE_HZ)))) if rec.n_frames > 1 else 1
     picked = np.arange(0, rec.n_frames, every)
-    thinned = Recording(rec.time[picked], rec.voltages[picked], rec.pose[picked], rec.valid[picked], attrs=rec.attrs,
-                        extras={"sequence": np.arange(picked.size),
-                                "device_time_s": np.asarray(rec.extras.get("device_time_s", rec.time))[picked]})
+    thinned = Recording(
+        rec.time[picked],
+        rec.voltages[picked],
+        rec.pose[picked],
+        rec.valid[picked],
+        attrs=rec.attrs,
+        extras={
+            "sequence": np.arange(picked.size),
+            "device_time_s": np.asarray(rec.extras.get("device_time_s", rec.time))[picked],
+        },
+    )
     starts = estimate_recording(thinned, live)
     estimated = time.perf_counter() - start
     side = starts["hand"] if starts["hand"] in ("right", "left") else "right"
@@ -91,10 +115,16 @@ def calibrate_without_truth(rec, sim, source: str, run=None, frames: int | None 
     poses = np.full((rec.n_frames, 32), np.nan)
     poses[picked] = np.where(starts["valid"][:, None], starts["pose"], np.nan)
     result = self_calibrate(rec.voltages, poses, model, frames=frames or DEFAULT_FRAMES, source=source)
-    result.report.update({"hand": side, "start_poses_s": round(estimated, 2),
-                          "joint_fit_s": round(time.perf_counter() - start - estimated, 2),
-                          "start_poses_valid": int(starts["valid"].sum()), "start_poses_every": int(every),
-                          "frames": int(rec.n_frames)})
+    result.report.update(
+        {
+            "hand": side,
+            "start_poses_s": round(estimated, 2),
+            "joint_fit_s": round(time.perf_counter() - start - estimated, 2),
+            "start_poses_valid": int(starts["valid"].sum()),
+            "start_poses_every": int(every),
+            "frames": int(rec.n_frames),
+        }
+    )
     return result.profile, result.report
 
 
@@ -121,9 +151,14 @@ def main(argv=None, prog: str | None = None) -> int:
         rec = recording.load(args.recording)
         if args.apply is not None:
             profile = DeviceProfile.load(args.apply, n_markers=rec.n_markers)
-            profile.check_plausible(reference_peak_v(ForwardModel.for_layout(
-                rec.attrs["marker_frequencies_hz"], rec.attrs["coil_pitch_m"], rec.attrs["coil_radius_m"]).tracker),
-                str(args.apply))
+            profile.check_plausible(
+                reference_peak_v(
+                    ForwardModel.for_layout(
+                        rec.attrs["marker_frequencies_hz"], rec.attrs["coil_pitch_m"], rec.attrs["coil_radius_m"]
+                    ).tracker
+                ),
+                str(args.apply),
+            )
             recording.save(apply_profile(rec, profile), args.out)
             log.info(f"wrote {args.out} ({rec.n_frames} frames corrected by {args.apply})")
             return 0
@@ -132,8 +167,9 @@ def main(argv=None, prog: str | None = None) -> int:
         if args.no_truth or not truth:
             if not np.all(np.isfinite(rec.voltages)):
                 bad = int(np.sum(~np.all(np.isfinite(rec.voltages), axis=(1, 2))))
-                raise CalibrationError(f"{args.recording}: {bad} frames hold non-finite voltages; calibration needs "
-                                       "clean frames")
+                raise CalibrationError(
+                    f"{args.recording}: {bad} frames hold non-finite voltages; calibration needs clean frames"
+                )
             profile, report = calibrate_without_truth(rec, sim, str(args.recording), args.model, args.frames)
         else:
             profile, report = calibrate(rec, sim, source=str(args.recording))
@@ -141,8 +177,15 @@ def main(argv=None, prog: str | None = None) -> int:
         log.info(json.dumps(report, indent=1))
         log.info(f"wrote {args.out}")
         return 0
-    except (RecordingError, CalibrationError, DeviceProfileError, ConfigError, OutputError, ModelError,
-            ValueError) as err:
+    except (
+        RecordingError,
+        CalibrationError,
+        DeviceProfileError,
+        ConfigError,
+        OutputError,
+        ModelError,
+        ValueError,
+    ) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
 

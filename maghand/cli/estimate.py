@@ -41,18 +41,34 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     parser.add_argument("--out", type=Path, required=True, help="output recording (.h5); never the input")
     parser.add_argument("--model", type=Path, default=None, help="exported run (default models/general)")
     parser.add_argument("--estimator", choices=ESTIMATORS, default="refined")
-    parser.add_argument("--hand", choices=("right", "left", "auto"), default=None,
-                        help="the hand's side (default: the recording's 'hand' attribute; auto: both tried)")
+    parser.add_argument(
+        "--hand",
+        choices=("right", "left", "auto"),
+        default=None,
+        help="the hand's side (default: the recording's 'hand' attribute; auto: both tried)",
+    )
     parser.add_argument("--device", type=Path, default=None, help="device profile: correct every frame first")
     parser.add_argument("--free-gains", action="store_true", help="refined: fit the 7 marker gains with the pose")
-    parser.add_argument("--hand-scale", type=float, default=None,
-                        help="refined: hand size relative to the default hand (default: chosen over the first frames)")
+    parser.add_argument(
+        "--hand-scale",
+        type=float,
+        default=None,
+        help="refined: hand size relative to the default hand (default: chosen over the first frames)",
+    )
     parser.add_argument("--lag", type=int, default=0, help="refined: fixed-lag smoothing over 2 lag + 1 frames")
     parser.add_argument("--noise-v", type=float, default=None, help="noise sigma per channel, V (default 40 dB's)")
-    parser.add_argument("--residual-threshold", type=float, default=None,
-                        help="residual above which a frame is 'field distortion' and not valid (the adapter's default)")
-    parser.add_argument("--runtime", choices=("auto", "litert", "onnx", "tf"), default="litert",
-                        help="the network's runtime (default litert, the adapter's usual choice)")
+    parser.add_argument(
+        "--residual-threshold",
+        type=float,
+        default=None,
+        help="residual above which a frame is 'field distortion' and not valid (the adapter's default)",
+    )
+    parser.add_argument(
+        "--runtime",
+        choices=("auto", "litert", "onnx", "tf"),
+        default="litert",
+        help="the network's runtime (default litert, the adapter's usual choice)",
+    )
     parser.add_argument("--overwrite", action="store_true", help="replace an existing --out (never the input)")
     logs.add_arguments(parser)
     return parser
@@ -80,29 +96,51 @@ def main(argv=None, prog: str | None = None) -> int:
         rec = load(args.recording)
         side = args.hand or rec.attrs.get("hand")
         side = side if side in ("right", "left") else "auto"
-        live = LiveEstimator({side: args.model}, device=args.device, runtime=args.runtime, estimator=args.estimator,
-                             free_gains=args.free_gains, hand_scale=args.hand_scale, field_check=FieldCheck(True, args.noise_v,
-                                                                                args.residual_threshold))
+        live = LiveEstimator(
+            {side: args.model},
+            device=args.device,
+            runtime=args.runtime,
+            estimator=args.estimator,
+            free_gains=args.free_gains,
+            hand_scale=args.hand_scale,
+            field_check=FieldCheck(True, args.noise_v, args.residual_threshold),
+        )
     except (RecordingError, ModelError, DeviceProfileError, OSError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     if live.n_markers != rec.n_markers:
-        print(f"error: {args.recording}: {rec.n_markers} marker channels, the run {args.model} reads "
-              f"{live.n_markers}", file=sys.stderr)
+        print(
+            f"error: {args.recording}: {rec.n_markers} marker channels, the run {args.model} reads {live.n_markers}",
+            file=sys.stderr,
+        )
         return 2
     start = time.perf_counter()
     out = estimate_recording(rec, live, args.lag if args.estimator == "refined" else 0)
     seconds = time.perf_counter() - start
     pose = np.where(out["valid"][:, None], out["pose"], np.nan)
-    attrs = {**rec.attrs, "hand": out["hand"] or rec.attrs.get("hand", "right"), "estimator": args.estimator,
-             "estimated_from": str(args.recording), "model": str(args.model), "lag_frames": int(args.lag)}
+    attrs = {
+        **rec.attrs,
+        "hand": out["hand"] or rec.attrs.get("hand", "right"),
+        "estimator": args.estimator,
+        "estimated_from": str(args.recording),
+        "model": str(args.model),
+        "lag_frames": int(args.lag),
+    }
     if args.device:
         attrs["device_profile"] = str(args.device)
-    extras = {**rec.extras, "estimate": out["pose"], "residual": out["residual"],
-              "position_std_m": out["position_std_m"], "input_pose": rec.pose, "input_valid": rec.valid}
+    extras = {
+        **rec.extras,
+        "estimate": out["pose"],
+        "residual": out["residual"],
+        "position_std_m": out["position_std_m"],
+        "input_pose": rec.pose,
+        "input_valid": rec.valid,
+    }
     save(Recording(rec.time, rec.voltages, pose, out["valid"], rec.pose_true, attrs, extras), args.out)
-    log.info(f"{rec.n_frames} frames in {seconds:.1f} s ({rec.n_frames / max(seconds, 1e-9):.0f} frames/s), "
-             f"{int(out['valid'].sum())} valid; wrote {args.out}")
+    log.info(
+        f"{rec.n_frames} frames in {seconds:.1f} s ({rec.n_frames / max(seconds, 1e-9):.0f} frames/s), "
+        f"{int(out['valid'].sum())} valid; wrote {args.out}"
+    )
     return 0
 
 

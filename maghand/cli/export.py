@@ -26,12 +26,24 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     parser.add_argument("--bvh", type=Path, default=None, help="write the skeleton and its motion as BVH")
     parser.add_argument("--csv", type=Path, default=None, help="write one column per pose value (with units)")
     parser.add_argument("--c3d", type=Path, default=None, help="write the markers and joint centres as C3D points")
-    parser.add_argument("--source", choices=("pose", "estimate"), default="pose",
-                        help="which poses: the recording's pose (default) or the adapter's extras/estimate")
-    parser.add_argument("--hand", choices=("right", "left"), default=None,
-                        help="the hand's side (default: the recording's 'hand' attribute)")
-    parser.add_argument("--hand-scale", type=float, default=1.0,
-                        help="the hand's size relative to the default hand (bone lengths of the skeleton)")
+    parser.add_argument(
+        "--source",
+        choices=("pose", "estimate"),
+        default="pose",
+        help="which poses: the recording's pose (default) or the adapter's extras/estimate",
+    )
+    parser.add_argument(
+        "--hand",
+        choices=("right", "left"),
+        default=None,
+        help="the hand's side (default: the recording's 'hand' attribute)",
+    )
+    parser.add_argument(
+        "--hand-scale",
+        type=float,
+        default=1.0,
+        help="the hand's size relative to the default hand (bone lengths of the skeleton)",
+    )
     parser.add_argument("--overwrite", action="store_true", help="replace existing output files (never the input)")
     logs.add_arguments(parser)
     return parser
@@ -78,8 +90,10 @@ def main(argv=None, prog: str | None = None) -> int:
         from maghand.exports.c3d import write_c3d
 
         write_c3d(outputs["c3d"], poses, valid, hand, rate, args.source)
-    print(f"{args.recording}: {rec.n_frames} frames ({int(valid.sum())} valid, {rate:.1f} frames/s, {side} hand) -> "
-          + ", ".join(str(p) for p in outputs.values()))
+    print(
+        f"{args.recording}: {rec.n_frames} frames ({int(valid.sum())} valid, {rate:.1f} frames/s, {side} hand) -> "
+        + ", ".join(str(p) for p in outputs.values())
+    )
     return 0
 
 

@@ -27,8 +27,12 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     parser.add_argument("recording", type=Path, help="the recording (.h5, docs/recording-format.md)")
     parser.add_argument("--port", type=int, default=8765, help="TCP port of the page (default 8765; 0: any free)")
     parser.add_argument("--host", default="127.0.0.1", help="interface to serve on (default localhost only)")
-    parser.add_argument("--source", choices=("pose", "estimate"), default="pose",
-                        help="which poses: the recording's pose (default) or the adapter's extras/estimate")
+    parser.add_argument(
+        "--source",
+        choices=("pose", "estimate"),
+        default="pose",
+        help="which poses: the recording's pose (default) or the adapter's extras/estimate",
+    )
     parser.add_argument("--speed", type=float, default=1.0, help="playback speed relative to real time")
     parser.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     logs.add_arguments(parser)
@@ -58,12 +62,18 @@ class Replay:
     def record(self, k: int) -> dict:
         pose = self.poses[k]
         good = bool(self.valid[k])
-        return {"seq": int(self.rec.extras.get("sequence", range(self.rec.n_frames))[k]),
-                "device_time_us": int(round(float(self.rec.extras.get("device_time_s", self.rec.time)[k]) * 1e6)),
-                "hand": self.rec.attrs.get("hand", "right"), "valid": good, "warnings": [] if good else ["not valid"],
-                "residual": _finite_or_none(self.rec.extras.get("residual"), k), "latency_ms": None,
-                "palm_position": pose[:3].tolist() if good else None, "palm_quaternion": pose[3:7].tolist() if good else None,
-                "finger_angles": pose[7:].tolist() if good else None}
+        return {
+            "seq": int(self.rec.extras.get("sequence", range(self.rec.n_frames))[k]),
+            "device_time_us": int(round(float(self.rec.extras.get("device_time_s", self.rec.time)[k]) * 1e6)),
+            "hand": self.rec.attrs.get("hand", "right"),
+            "valid": good,
+            "warnings": [] if good else ["not valid"],
+            "residual": _finite_or_none(self.rec.extras.get("residual"), k),
+            "latency_ms": None,
+            "palm_position": pose[:3].tolist() if good else None,
+            "palm_quaternion": pose[3:7].tolist() if good else None,
+            "finger_angles": pose[7:].tolist() if good else None,
+        }
 
 
 def _finite_or_none(column, k: int):
@@ -95,8 +105,9 @@ def main(argv=None, prog: str | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     server.info.update({"name": args.recording.name, "frames": rec.n_frames, "rate_hz": replay.rate_hz})
-    print(f"view: http://{args.host}:{server.port}/  ({rec.n_frames} frames at {replay.rate_hz:.1f} frames/s)",
-          flush=True)
+    print(
+        f"view: http://{args.host}:{server.port}/  ({rec.n_frames} frames at {replay.rate_hz:.1f} frames/s)", flush=True
+    )
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())

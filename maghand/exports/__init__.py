@@ -27,8 +27,10 @@ def poses_of(rec: Recording, source: str = "pose", name: str = "recording") -> t
         poses, valid = rec.pose, rec.valid
     elif source == "estimate":
         if "estimate" not in rec.extras:
-            raise ExportError(f"{name}: no extras/estimate (a recording of maghand live --record or maghand "
-                              "estimate has one); use --source pose")
+            raise ExportError(
+                f"{name}: no extras/estimate (a recording of maghand live --record or maghand "
+                "estimate has one); use --source pose"
+            )
         poses = np.asarray(rec.extras["estimate"], dtype=float)[:, :32]
         valid = np.ones(rec.n_frames, bool)
     else:

@@ -53,7 +53,7 @@ def local_rotations(hand: HandModel, poses: np.ndarray) -> np.ndarray:
     local[:, 0] = Rotation.from_quat(poses[:, PALM_QUATERNION_SLICE]).as_matrix()
     parent = np.broadcast_to(np.eye(3), (n, 5, 3, 3))
     for s in range(3):  # relative to the segment before it (the palm for the proximal one)
-        local[:, 1 + s:16:3] = np.swapaxes(parent, -1, -2) @ segment[:, :, s]
+        local[:, 1 + s : 16 : 3] = np.swapaxes(parent, -1, -2) @ segment[:, :, s]
         parent = segment[:, :, s]
     return local
 
@@ -71,17 +71,29 @@ def hierarchy(hand: HandModel) -> str:
     """The HIERARCHY section of the hand's skeleton."""
     offsets = offsets_m(hand) * UNITS_PER_M
     rotation = "Zrotation Xrotation Yrotation"
-    lines = ["HIERARCHY", "ROOT palm", "{", "\tOFFSET 0.000000 0.000000 0.000000",
-             f"\tCHANNELS 6 Xposition Yposition Zposition {rotation}"]
+    lines = [
+        "HIERARCHY",
+        "ROOT palm",
+        "{",
+        "\tOFFSET 0.000000 0.000000 0.000000",
+        f"\tCHANNELS 6 Xposition Yposition Zposition {rotation}",
+    ]
     for f, finger in enumerate(FINGERS):
         for s, segment in enumerate(SEGMENTS):
             indent = "\t" * (s + 1)
-            lines += [f"{indent}JOINT {finger}_{segment}", f"{indent}{{",
-                      f"{indent}\tOFFSET " + " ".join(f"{v:.6f}" for v in offsets[f, s]),
-                      f"{indent}\tCHANNELS 3 {rotation}"]
+            lines += [
+                f"{indent}JOINT {finger}_{segment}",
+                f"{indent}{{",
+                f"{indent}\tOFFSET " + " ".join(f"{v:.6f}" for v in offsets[f, s]),
+                f"{indent}\tCHANNELS 3 {rotation}",
+            ]
         indent = "\t" * 4
-        lines += [f"{indent}End Site", f"{indent}{{", f"{indent}\tOFFSET " + " ".join(f"{v:.6f}" for v in offsets[f, 3]),
-                  f"{indent}}}"]
+        lines += [
+            f"{indent}End Site",
+            f"{indent}{{",
+            f"{indent}\tOFFSET " + " ".join(f"{v:.6f}" for v in offsets[f, 3]),
+            f"{indent}}}",
+        ]
         lines += ["\t" * s + "}" for s in range(3, 0, -1)]
     lines.append("}")
     return "\n".join(lines)

@@ -31,8 +31,9 @@ def hand_points_m(hand: HandModel, poses: np.ndarray) -> np.ndarray:
     return np.concatenate([out["marker_positions"], out["palm"][:, None], out["joints"].reshape(n, -1, 3)], axis=1)
 
 
-def write_c3d(path: str | Path, poses: np.ndarray, valid: np.ndarray, hand: HandModel, rate_hz: float,
-              source: str = "pose") -> Path:
+def write_c3d(
+    path: str | Path, poses: np.ndarray, valid: np.ndarray, hand: HandModel, rate_hz: float, source: str = "pose"
+) -> Path:
     """Write pose vectors (N, 32) of ``hand`` as a C3D file at ``rate_hz`` frames/s under a temporary name
     renamed into place; invalid frames (``valid`` false) are written as unseen points."""
     import ezc3d

@@ -11,8 +11,9 @@ from maghand.io.outputs import replaced_atomically
 from maghand.pose import FINGER_NAMES, PALM_NAMES
 
 #: Column names of the pose vector in the table, each with its unit.
-POSE_COLUMNS = tuple(f"{name}_m" for name in PALM_NAMES[:3]) + PALM_NAMES[3:] + \
-    tuple(f"{name}_deg" for name in FINGER_NAMES)
+POSE_COLUMNS = (
+    tuple(f"{name}_m" for name in PALM_NAMES[:3]) + PALM_NAMES[3:] + tuple(f"{name}_deg" for name in FINGER_NAMES)
+)
 
 
 def pose_table(time_s: np.ndarray, poses: np.ndarray, valid: np.ndarray) -> pd.DataFrame:

@@ -12,8 +12,14 @@ import importlib
 
 #: Public name -> the module that defines it.
 _HOMES = {
-    "DeviceProfile": "device", "DeviceProfileError": "device", "DeviceSpread": "device", "HandModel": "hand",
-    "N_PARAMS": "model", "ForwardModel": "model", "forward_of": "model", "noise_sigma_v": "model",
+    "DeviceProfile": "device",
+    "DeviceProfileError": "device",
+    "DeviceSpread": "device",
+    "HandModel": "hand",
+    "N_PARAMS": "model",
+    "ForwardModel": "model",
+    "forward_of": "model",
+    "noise_sigma_v": "model",
     "Tracker": "physics",
 }
 

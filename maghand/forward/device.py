@@ -65,8 +65,13 @@ GAIN_RANGE = (1.0 / 3.0, 3.0)
 #: is 100 times larger (hundreds of mV near the array), where the optical ground truth's error lands.
 MAX_BACKGROUND_FRACTION = 1.0
 #: The smallest value of each scalar of a profile (V/s, relative, rad): spreads and Q are not negative.
-SCALAR_LOWER_BOUNDS = {"drift_std_v_per_s": 0.0, "excitation_jitter": 0.0, "quality_factor": 0.0, "feedthrough": 0.0,
-                       "phase_error_rad": -np.pi}
+SCALAR_LOWER_BOUNDS = {
+    "drift_std_v_per_s": 0.0,
+    "excitation_jitter": 0.0,
+    "quality_factor": 0.0,
+    "feedthrough": 0.0,
+    "phase_error_rad": -np.pi,
+}
 
 
 class DeviceProfileError(ValueError):
@@ -135,8 +140,7 @@ class DeviceProfile:
 
     @classmethod
     def nominal(cls, n_markers: int, n_coils: int = 32) -> "DeviceProfile":
-        return cls(np.ones(n_coils), np.ones(n_markers), np.zeros((n_markers, n_coils)),
-                   np.zeros((n_markers, n_coils)))
+        return cls(np.ones(n_coils), np.ones(n_markers), np.zeros((n_markers, n_coils)), np.zeros((n_markers, n_coils)))
 
     @classmethod
     def draw(cls, spread: DeviceSpread, rng: np.random.Generator, n_markers: int, n_coils: int = 32) -> "DeviceProfile":
@@ -146,16 +150,29 @@ class DeviceProfile:
             marker_gains=1.0 + spread.marker_gain_std * rng.standard_normal(n_markers),
             background_v=spread.background_v * rng.standard_normal((n_markers, n_coils)),
             background_quadrature_v=spread.background_quadrature_v * rng.standard_normal((n_markers, n_coils)),
-            drift_std_v_per_s=spread.drift_std_v_per_s, excitation_jitter=spread.excitation_jitter,
-            quality_factor=spread.quality_factor, mutual_coupling=spread.mutual_coupling,
-            feedthrough=spread.feedthrough, phase_error_rad=float(spread.phase_error_rad))
+            drift_std_v_per_s=spread.drift_std_v_per_s,
+            excitation_jitter=spread.excitation_jitter,
+            quality_factor=spread.quality_factor,
+            mutual_coupling=spread.mutual_coupling,
+            feedthrough=spread.feedthrough,
+            phase_error_rad=float(spread.phase_error_rad),
+        )
 
     @property
     def ideal(self) -> bool:
-        return bool(np.all(self.coil_gains == 1) and np.all(self.marker_gains == 1) and not np.any(self.background_v)
-                    and not np.any(self.background_quadrature_v) and not (
-                        self.drift_std_v_per_s or self.excitation_jitter or self.quality_factor or self.feedthrough
-                        or self.phase_error_rad))
+        return bool(
+            np.all(self.coil_gains == 1)
+            and np.all(self.marker_gains == 1)
+            and not np.any(self.background_v)
+            and not np.any(self.background_quadrature_v)
+            and not (
+                self.drift_std_v_per_s
+                or self.excitation_jitter
+                or self.quality_factor
+                or self.feedthrough
+                or self.phase_error_rad
+            )
+        )
 
     # -- the forward model ------------------------------------------------------------------------------------
 
@@ -169,14 +186,14 @@ class DeviceProfile:
         n, m = positions.shape[:2]
         markers = tracker.markers
         b_coil = tracker.coil_field_per_ampere(positions.reshape(-1, 3)).reshape(n, m, -1, 3)
-        pickup = np.einsum("nmjc,nmc->nmj", b_coil, axes)                 # n_i . b_j(p_i), T/A
+        pickup = np.einsum("nmjc,nmc->nmj", b_coil, axes)  # n_i . b_j(p_i), T/A
         drive = np.sum(tracker.excitation.field(positions, tracker.kernel) * axes, axis=-1)  # B_ex(p_i) . n_i, T
-        moment = markers.gain * self.marker_gains * drive                  # (N, M) A m^2 along n_i, own frequency
-        primary = markers.omega[:, None] * moment[..., None] * pickup      # (N, M, 32) V at own frequency
+        moment = markers.gain * self.marker_gains * drive  # (N, M) A m^2 along n_i, own frequency
+        primary = markers.omega[:, None] * moment[..., None] * pickup  # (N, M, 32) V at own frequency
         if not self.quality_factor:
             return (primary * self.coil_gains).astype(complex)
-        response = moment_response(markers.frequencies_hz, self.quality_factor)   # (K, I): marker i at f_k
-        omega_ratio = markers.omega[:, None] / markers.omega[None, :]             # f_k / f_i
+        response = moment_response(markers.frequencies_hz, self.quality_factor)  # (K, I): marker i at f_k
+        omega_ratio = markers.omega[:, None] / markers.omega[None, :]  # f_k / f_i
         out = np.einsum("ki,nij->nkj", omega_ratio * response, primary.astype(complex))
         if self.mutual_coupling:
             out += self._coupling(tracker, positions, axes, moment, pickup, response)
@@ -186,22 +203,29 @@ class DeviceProfile:
         """Channel k's voltages from the secondary moments marker k's field induces in every other marker."""
         n, m = positions.shape[:2]
         markers = tracker.markers
-        source = (moment[..., None] * axes)                                   # (N, K, 3) A m^2, real
-        obs = np.broadcast_to(positions[:, None, :, :], (n, m, m, 3)).reshape(-1, 3)   # observer i of source k
+        source = moment[..., None] * axes  # (N, K, 3) A m^2, real
+        obs = np.broadcast_to(positions[:, None, :, :], (n, m, m, 3)).reshape(-1, 3)  # observer i of source k
         src_pos = np.broadcast_to(positions[:, :, None, :], (n, m, m, 3)).reshape(-1, 3)
         src_mom = np.broadcast_to(source[:, :, None, :], (n, m, m, 3)).reshape(-1, 3)
         same = np.broadcast_to(np.eye(m, dtype=bool), (n, m, m)).reshape(-1)
         b = np.zeros_like(obs)
         b[~same] = dipole_field("B", obs[~same], src_mom[~same], positions=src_pos[~same])
-        b = b.reshape(n, m, m, 3)                                             # field of k at i, T
-        along = np.einsum("nkic,nic->nki", b, axes)                           # (N, K, I)
+        b = b.reshape(n, m, m, 3)  # field of k at i, T
+        along = np.einsum("nkic,nic->nki", b, axes)  # (N, K, I)
         # Secondary moment of i at f_k: -j g_i(f_i) response_i(f_k) (B_k . n_i), relative to m_k's phase.
-        secondary = -1j * markers.gain * self.marker_gains * response * along   # (N, K, I)
+        secondary = -1j * markers.gain * self.marker_gains * response * along  # (N, K, I)
         return markers.omega[None, :, None] * np.einsum("nki,nij->nkj", secondary, pickup)
 
-    def measure(self, tracker: Tracker, positions: np.ndarray, axes: np.ndarray, time_s: np.ndarray | None,
-                rng: np.random.Generator, drift_rng: np.random.Generator | None = None,
-                extra: np.ndarray | None = None) -> np.ndarray:
+    def measure(
+        self,
+        tracker: Tracker,
+        positions: np.ndarray,
+        axes: np.ndarray,
+        time_s: np.ndarray | None,
+        rng: np.random.Generator,
+        drift_rng: np.random.Generator | None = None,
+        extra: np.ndarray | None = None,
+    ) -> np.ndarray:
         """In-phase readings (N, M, 32) V (no white noise) of markers at ``positions``/``axes`` at ``time_s`` (s).
 
         ``rng`` draws the excitation jitter per frame; ``drift_rng`` (default: ``rng``) the session's drift;
@@ -226,8 +250,9 @@ class DeviceProfile:
     def _correction(self) -> tuple[np.ndarray, np.ndarray]:
         """The in-phase background (M, 32) V and the gain products (M, 32), computed once (the adapter corrects
         every frame)."""
-        offset = (self.background_v * np.cos(self.phase_error_rad)
-                  + self.background_quadrature_v * np.sin(self.phase_error_rad))
+        offset = self.background_v * np.cos(self.phase_error_rad) + self.background_quadrature_v * np.sin(
+            self.phase_error_rad
+        )
         return offset, self.marker_gains[:, None] * self.coil_gains[None, :]
 
     def correct(self, volts: np.ndarray) -> np.ndarray:
@@ -253,21 +278,27 @@ class DeviceProfile:
         return write_text_atomically(path, json.dumps(data, indent=1))
 
     @classmethod
-    def from_dict(cls, data: dict, source: str = "<profile>", n_markers: int | None = None,
-                  n_coils: int = 32) -> "DeviceProfile":
+    def from_dict(
+        cls, data: dict, source: str = "<profile>", n_markers: int | None = None, n_coils: int = 32
+    ) -> "DeviceProfile":
         """A profile from its JSON mapping; every array's shape and finiteness checked (ValueError names the key)."""
         if not isinstance(data, dict):
             raise DeviceProfileError(f"{source}: a device profile is a JSON object, got {type(data).__name__}")
         if data.get("format") == 1:
             data = {RENAMED_IN_FORMAT_2.get(k, k): v for k, v in data.items()}
         elif data.get("format") != PROFILE_FORMAT:
-            raise DeviceProfileError(f"{source}: device profile format {quote(data.get('format'))}, expected "
-                                     f"1 or {PROFILE_FORMAT}")
+            raise DeviceProfileError(
+                f"{source}: device profile format {quote(data.get('format'))}, expected 1 or {PROFILE_FORMAT}"
+            )
         names = {f.name for f in fields(cls)}
         values = {k: v for k, v in data.items() if k in names}
         m = n_markers if n_markers is not None else len(values.get("marker_gains") or [])
-        shapes = {"coil_gains": (n_coils,), "marker_gains": (m,), "background_v": (m, n_coils),
-                  "background_quadrature_v": (m, n_coils)}
+        shapes = {
+            "coil_gains": (n_coils,),
+            "marker_gains": (m,),
+            "background_v": (m, n_coils),
+            "background_quadrature_v": (m, n_coils),
+        }
         for key, shape in shapes.items():
             if key not in values:
                 raise DeviceProfileError(f"{source}: device profile has no '{key}'")
@@ -288,16 +319,22 @@ class DeviceProfile:
                 raise DeviceProfileError(
                     f"{source}: '{key}'[{k}] is {quote(float(values[key][k]))}; a unit's gains lie within "
                     f"[{low:.3g}, {high:.3g}] of nominal ({outside.size} outside): a profile of another tracker or a "
-                    "failed calibration")
+                    "failed calibration"
+                )
         for key, lowest in SCALAR_LOWER_BOUNDS.items():
             value = values.get(key, lowest)
-            if not (isinstance(value, (int, float)) and not isinstance(value, bool) and np.isfinite(value)
-                    and value >= lowest):
+            if not (
+                isinstance(value, (int, float))
+                and not isinstance(value, bool)
+                and np.isfinite(value)
+                and value >= lowest
+            ):
                 bound = "" if key == "phase_error_rad" else " >= 0"
                 raise DeviceProfileError(f"{source}: '{key}' must be a finite number{bound}, got {quote(value)}")
         if "mutual_coupling" in values and not isinstance(values["mutual_coupling"], bool):
-            raise DeviceProfileError(f"{source}: 'mutual_coupling' must be true or false, got "
-                                     f"{quote(values['mutual_coupling'])}")
+            raise DeviceProfileError(
+                f"{source}: 'mutual_coupling' must be true or false, got {quote(values['mutual_coupling'])}"
+            )
         if "uncertainty" in values and not isinstance(values["uncertainty"], dict):
             raise DeviceProfileError(f"{source}: 'uncertainty' must be a mapping, got {quote(values['uncertainty'])}")
         return cls(**values)
@@ -312,7 +349,8 @@ class DeviceProfile:
             raise DeviceProfileError(
                 f"{source}: a background of {largest * 1e3:.3g} mV is not far below the signal (the reference "
                 f"marker peaks at {reference_peak_v * 1e3:.3g} mV; at most {MAX_BACKGROUND_FRACTION:g} of it): "
-                "a profile of another tracker or a failed calibration")
+                "a profile of another tracker or a failed calibration"
+            )
 
     @classmethod
     def load(cls, path: Path, n_markers: int | None = None, n_coils: int = 32) -> "DeviceProfile":
@@ -335,7 +373,7 @@ def moment_response(frequencies_hz, quality_factor: float) -> np.ndarray:
     resonance is (w/w_i) / (sqrt(w/w_i) + j Q (w/w_i - w_i/w)).
     """
     f = np.asarray(frequencies_hz, dtype=float)
-    ratio = f[:, None] / f[None, :]                      # w_k / w_i
+    ratio = f[:, None] / f[None, :]  # w_k / w_i
     detuning = ratio - 1.0 / ratio
     return ratio / (np.sqrt(ratio) + 1j * quality_factor * detuning)
 
@@ -361,6 +399,14 @@ def spread_from_dict(data: dict | None) -> DeviceSpread:
 
 #: The largest value of each spread a configuration may ask for (relative, V, V/s, rad): far beyond any
 #: real unit, so that only a typo or a wrong unit is refused.
-SPREAD_LIMITS = {"coil_gain_std": 0.5, "marker_gain_std": 0.5, "background_v": 0.1, "background_quadrature_v": 0.1,
-                 "drift_std_v_per_s": 0.01, "excitation_jitter": 0.5, "quality_factor": 1000.0, "feedthrough": 1.0,
-                 "phase_error_rad": np.pi / 2}
+SPREAD_LIMITS = {
+    "coil_gain_std": 0.5,
+    "marker_gain_std": 0.5,
+    "background_v": 0.1,
+    "background_quadrature_v": 0.1,
+    "drift_std_v_per_s": 0.01,
+    "excitation_jitter": 0.5,
+    "quality_factor": 1000.0,
+    "feedthrough": 1.0,
+    "phase_error_rad": np.pi / 2,
+}

@@ -253,10 +253,13 @@ class HandModel:
         """This hand ``scale`` times the default size: bones, joint centres and palm marker offsets (the fingertip
         sites follow the bone lengths); side and mounting kept."""
         base = HandModel(side=self.side, fingertip_mounting=self.fingertip_mounting)
-        return HandModel(side=self.side, bone_lengths=base.bone_lengths * scale,
-                         finger_bases=base.finger_bases * scale, fingertip_mounting=self.fingertip_mounting,
-                         palm_sites=tuple(replace(s, offset=tuple(np.asarray(s.offset) * scale))
-                                          for s in base.palm_sites))
+        return HandModel(
+            side=self.side,
+            bone_lengths=base.bone_lengths * scale,
+            finger_bases=base.finger_bases * scale,
+            fingertip_mounting=self.fingertip_mounting,
+            palm_sites=tuple(replace(s, offset=tuple(np.asarray(s.offset) * scale)) for s in base.palm_sites),
+        )
 
     def marker_poses(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Marker positions (N, M, 3) m and unit axes (N, M, 3) for pose vectors (N, 32)."""

@@ -56,10 +56,10 @@ def _add_loop(x, y, z, a, current, b, g):
     rho = math.sqrt(rho2)
     if rho < 1e-4 * a:  # on the axis: B_rho / rho and dB_z/dz from the axial closed form
         d2 = a * a + z * z
-        bz = MU0 * current * a * a / (2.0 * d2 ** 1.5)
-        dbz_dz = -3.0 * MU0 * current * a * a * z / (2.0 * d2 ** 2.5)
+        bz = MU0 * current * a * a / (2.0 * d2**1.5)
+        dbz_dz = -3.0 * MU0 * current * a * a * z / (2.0 * d2**2.5)
         u = -0.5 * dbz_dz
-        du_dz = 3.0 * MU0 * current * a * a * (d2 - 5.0 * z * z) / (4.0 * d2 ** 3.5)  # -d2Bz/dz2 / 2
+        du_dz = 3.0 * MU0 * current * a * a * (d2 - 5.0 * z * z) / (4.0 * d2**3.5)  # -d2Bz/dz2 / 2
         b[0] += u * x
         b[1] += u * y
         b[2] += bz
@@ -125,9 +125,15 @@ def channel_fields(points, centres, radii, currents, channel, n_channels):
     g = np.zeros((k_points, n_channels, 3, 3))
     for p in range(k_points):
         for loop in range(centres.shape[0]):
-            _add_loop(points[p, 0] - centres[loop, 0], points[p, 1] - centres[loop, 1],
-                      points[p, 2] - centres[loop, 2], radii[loop], currents[loop], b[p, channel[loop]],
-                      g[p, channel[loop]])
+            _add_loop(
+                points[p, 0] - centres[loop, 0],
+                points[p, 1] - centres[loop, 1],
+                points[p, 2] - centres[loop, 2],
+                radii[loop],
+                currents[loop],
+                b[p, channel[loop]],
+                g[p, channel[loop]],
+            )
     return b, g
 
 
@@ -164,9 +170,13 @@ def quaternion_matrix(q):
     """Rotation matrix (3, 3) of a quaternion x, y, z, w (normalised here)."""
     n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
     x, y, z, w = q[0] / n, q[1] / n, q[2] / n, q[3] / n
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 @njit(cache=True)
@@ -229,8 +239,12 @@ def hand_markers(pose, rest, bases, bones, mirror_x, site_finger, site_segment, 
             s = site_segment[i]
             rot = seg_rot[f, s]
             for c in range(3):
-                p_local[c] = seg_origin[f, s, c] + rot[c, 0] * site_offset[i, 0] + rot[c, 1] * site_offset[i, 1] \
+                p_local[c] = (
+                    seg_origin[f, s, c]
+                    + rot[c, 0] * site_offset[i, 0]
+                    + rot[c, 1] * site_offset[i, 1]
                     + rot[c, 2] * site_offset[i, 2]
+                )
                 n_local[c] = rot[c, 0] * site_axis[i, 0] + rot[c, 1] * site_axis[i, 1] + rot[c, 2] * site_axis[i, 2]
         # mirrored into the palm frame, then turned into the array frame
         mx, my, mz = mirror_x * p_local[0], p_local[1], p_local[2]
@@ -283,20 +297,43 @@ def _along_derivative(grad, field, n, d_pos, d_axis, work, out):
     for k in range(3):
         work[k] = grad[0, k] * n[0] + grad[1, k] * n[1] + grad[2, k] * n[2]
     for q in range(out.shape[0]):
-        out[q] = (work[0] * d_pos[0, q] + work[1] * d_pos[1, q] + work[2] * d_pos[2, q]
-                  + field[0] * d_axis[0, q] + field[1] * d_axis[1, q] + field[2] * d_axis[2, q])
+        out[q] = (
+            work[0] * d_pos[0, q]
+            + work[1] * d_pos[1, q]
+            + work[2] * d_pos[2, q]
+            + field[0] * d_axis[0, q]
+            + field[1] * d_axis[1, q]
+            + field[2] * d_axis[2, q]
+        )
 
 
 @njit(cache=True)
-def frame_voltages(pose, rest, bases, bones, mirror_x, site_finger, site_segment, site_offset, site_axis,
-                   centres, radii, currents, channel, omega_gain, coil_gains, with_jacobian):
+def frame_voltages(
+    pose,
+    rest,
+    bases,
+    bones,
+    mirror_x,
+    site_finger,
+    site_segment,
+    site_offset,
+    site_axis,
+    centres,
+    radii,
+    currents,
+    channel,
+    omega_gain,
+    coil_gains,
+    with_jacobian,
+):
     """Noise-free voltages V (M, 32) V of one pose (32,) and, if ``with_jacobian``, dV/dparams (M, 32, 31).
 
     V_ij = omega_gain_i (B_ex . n_i)(b_j . n_i) coil_gain_j: the marker's moment along its axis times the
     flux of its dipole through coil j by reciprocity (maghand.forward.physics).
     """
-    pos, axis, d_pos, d_axis = hand_markers(pose, rest, bases, bones, mirror_x, site_finger, site_segment,
-                                            site_offset, site_axis)
+    pos, axis, d_pos, d_axis = hand_markers(
+        pose, rest, bases, bones, mirror_x, site_finger, site_segment, site_offset, site_axis
+    )
     n_markers = pos.shape[0]
     n_coils = coil_gains.shape[0]
     b, g = channel_fields(pos, centres, radii, currents, channel, n_coils + 1)
@@ -321,11 +358,42 @@ def frame_voltages(pose, rest, bases, bones, mirror_x, site_finger, site_segment
 
 
 @njit(cache=True)
-def batch_voltages(poses, rest, bases, bones, mirror_x, site_finger, site_segment, site_offset, site_axis,
-                   centres, radii, currents, channel, omega_gain, coil_gains):
+def batch_voltages(
+    poses,
+    rest,
+    bases,
+    bones,
+    mirror_x,
+    site_finger,
+    site_segment,
+    site_offset,
+    site_axis,
+    centres,
+    radii,
+    currents,
+    channel,
+    omega_gain,
+    coil_gains,
+):
     """Noise-free voltages (N, M, 32) V of poses (N, 32), frame by frame in compiled code."""
     out = np.empty((poses.shape[0], site_finger.shape[0], coil_gains.shape[0]))
     for k in range(poses.shape[0]):
-        out[k] = frame_voltages(poses[k], rest, bases, bones, mirror_x, site_finger, site_segment, site_offset,
-                                site_axis, centres, radii, currents, channel, omega_gain, coil_gains, False)[0]
+        out[k] = frame_voltages(
+            poses[k],
+            rest,
+            bases,
+            bones,
+            mirror_x,
+            site_finger,
+            site_segment,
+            site_offset,
+            site_axis,
+            centres,
+            radii,
+            currents,
+            channel,
+            omega_gain,
+            coil_gains,
+            False,
+        )[0]
     return out

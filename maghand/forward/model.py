@@ -72,8 +72,10 @@ class ForwardModel:
 
     def __post_init__(self):
         if self.hand.n_markers != self.tracker.markers.n_markers:
-            raise ValueError(f"the hand has {self.hand.n_markers} marker sites but the tracker "
-                             f"{self.tracker.markers.n_markers} marker frequencies")
+            raise ValueError(
+                f"the hand has {self.hand.n_markers} marker sites but the tracker "
+                f"{self.tracker.markers.n_markers} marker frequencies"
+            )
         if self.device is None:
             object.__setattr__(self, "device", DeviceProfile.nominal(self.n_markers, self.n_coils))
         if self.noise_v is None:
@@ -99,12 +101,21 @@ class ForwardModel:
         return self.tracker.markers.omega * self.tracker.markers.gain * np.asarray(self.device.marker_gains, float)
 
     @classmethod
-    def for_layout(cls, frequencies_hz, pitch_m: float, radius_m: float, side: str = "right",
-                   noise_v: float | None = None, device: DeviceProfile | None = None) -> "ForwardModel":
+    def for_layout(
+        cls,
+        frequencies_hz,
+        pitch_m: float,
+        radius_m: float,
+        side: str = "right",
+        noise_v: float | None = None,
+        device: DeviceProfile | None = None,
+    ) -> "ForwardModel":
         """The nominal tracker with these marker frequencies (Hz) and coil pitch and radius (m): what a
         recording's or an exported run's attributes state."""
-        tracker = Tracker(coils=CoilArray(pitch=float(pitch_m), radius=float(radius_m)),
-                          markers=MarkerSet(frequencies_hz=tuple(float(f) for f in frequencies_hz)))
+        tracker = Tracker(
+            coils=CoilArray(pitch=float(pitch_m), radius=float(radius_m)),
+            markers=MarkerSet(frequencies_hz=tuple(float(f) for f in frequencies_hz)),
+        )
         return cls(tracker, HandModel(side=side), device, noise_v)
 
     def with_hand(self, hand: HandModel) -> "ForwardModel":
@@ -120,8 +131,16 @@ class ForwardModel:
         axis = np.array([s.axis for s in sites], dtype=float)
         axis /= np.linalg.norm(axis, axis=1, keepdims=True)
         rest = Rotation.from_euler("ZXY", np.radians(hand.rest_zxy_deg)).as_matrix()
-        return (np.ascontiguousarray(rest), np.asarray(hand.finger_bases, float), np.asarray(hand.bone_lengths, float),
-                1.0 if hand.side == "right" else -1.0, finger, segment, offset, axis)
+        return (
+            np.ascontiguousarray(rest),
+            np.asarray(hand.finger_bases, float),
+            np.asarray(hand.bone_lengths, float),
+            1.0 if hand.side == "right" else -1.0,
+            finger,
+            segment,
+            offset,
+            axis,
+        )
 
     @cached_property
     def _loop_arrays(self) -> tuple:
@@ -129,8 +148,12 @@ class ForwardModel:
         n_ex = len(self.tracker.excitation.radii)
         per_coil = (len(radii) - n_ex) // self.n_coils
         channel = np.r_[np.zeros(n_ex, dtype=np.int64), 1 + np.repeat(np.arange(self.n_coils), per_coil)]
-        return (np.ascontiguousarray(centres, float), np.asarray(radii, float), np.asarray(currents, float),
-                channel.astype(np.int64))
+        return (
+            np.ascontiguousarray(centres, float),
+            np.asarray(radii, float),
+            np.asarray(currents, float),
+            channel.astype(np.int64),
+        )
 
     @cached_property
     def _gains(self) -> tuple[np.ndarray, np.ndarray]:

@@ -59,8 +59,12 @@ def loop_field(observers: np.ndarray, radii, currents) -> np.ndarray:
     a = np.broadcast_to(np.asarray(radii, dtype=float), observers.shape[:1])
     current = np.broadcast_to(np.asarray(currents, dtype=float), observers.shape[:1])
     if observers.shape[0] > LOOP_CHUNK:  # cache-sized pieces: on big arrays the temporaries cost more than the maths
-        return np.concatenate([_loop_field(observers[s:s + LOOP_CHUNK], a[s:s + LOOP_CHUNK], current[s:s + LOOP_CHUNK])
-                               for s in range(0, observers.shape[0], LOOP_CHUNK)])
+        return np.concatenate(
+            [
+                _loop_field(observers[s : s + LOOP_CHUNK], a[s : s + LOOP_CHUNK], current[s : s + LOOP_CHUNK])
+                for s in range(0, observers.shape[0], LOOP_CHUNK)
+            ]
+        )
     return _loop_field(observers, a, current)
 
 
@@ -78,8 +82,11 @@ def _loop_field(observers: np.ndarray, a: np.ndarray, current: np.ndarray) -> np
     bz = c * ((a * a - r2) * e + alpha2 * k) / (2 * alpha2 * beta)
     near_axis = rho < 1e-4 * a
     safe_rho2 = np.where(near_axis, 1.0, rho2)
-    over_rho = np.where(near_axis, 3 * MU0 * current * a * a * z / (4 * (a * a + z * z) ** 2.5),
-                        c * z * ((a * a + r2) * e - alpha2 * k) / (2 * alpha2 * beta * safe_rho2))  # B_rho / rho
+    over_rho = np.where(
+        near_axis,
+        3 * MU0 * current * a * a * z / (4 * (a * a + z * z) ** 2.5),
+        c * z * ((a * a + r2) * e - alpha2 * k) / (2 * alpha2 * beta * safe_rho2),
+    )  # B_rho / rho
     return np.stack([over_rho * x, over_rho * y, bz], axis=-1)
 
 
@@ -90,6 +97,7 @@ def circle_b(observers: np.ndarray, radii, currents, kernel: str = "closed_form"
     if kernel == "magpylib":
         return circle_field("B", observers, 2 * np.asarray(radii, dtype=float), currents)
     raise ValueError(f"unknown field kernel {kernel!r}; expected one of {KERNELS}")
+
 
 #: Frames per call of the field kernel: bounds the temporary arrays (5 MB; smaller pieces stay in cache).
 CHUNK_FRAMES = 1_000
@@ -202,8 +210,12 @@ class Tracker:
         points = np.asarray(points, dtype=float).reshape(-1, 3)
         k = points.shape[0]
         centres, loop_radii, currents = self._loop_rows
-        b = circle_b((points[:, None, :] - centres[None]).reshape(-1, 3), np.tile(loop_radii, k),
-                     np.tile(currents, k), self.kernel).reshape(k, centres.shape[0], 3)
+        b = circle_b(
+            (points[:, None, :] - centres[None]).reshape(-1, 3),
+            np.tile(loop_radii, k),
+            np.tile(currents, k),
+            self.kernel,
+        ).reshape(k, centres.shape[0], 3)
         n_ex = len(self.excitation.radii)
         n_radii = len(self.coils.loop_radii()[0])
         return b[:, :n_ex].sum(axis=1), b[:, n_ex:].reshape(k, self.coils.n_coils, n_radii, 3).sum(axis=2)
@@ -214,8 +226,12 @@ class Tracker:
         (L,) A: fixed for a tracker, so computed once (the live check asks for fields every frame)."""
         radii, turns = self.coils.loop_radii()
         ex = self.excitation
-        centres = np.concatenate([np.column_stack([np.zeros((len(ex.radii), 2)), ex.heights]),
-                                  np.repeat(self.coils.centers, len(radii), axis=0)])
+        centres = np.concatenate(
+            [
+                np.column_stack([np.zeros((len(ex.radii), 2)), ex.heights]),
+                np.repeat(self.coils.centers, len(radii), axis=0),
+            ]
+        )
         loop_radii = np.concatenate([np.asarray(ex.radii, float), np.tile(radii, self.coils.n_coils)])
         currents = np.concatenate([np.asarray(ex.ampere_turns, float), np.tile(turns, self.coils.n_coils)])
         return centres, loop_radii, currents

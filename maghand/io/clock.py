@@ -61,8 +61,14 @@ class DeviceClock:
     only those two fast arrivals. A constant smallest transport delay is not observable and is not in it.
     """
 
-    def __init__(self, window_s: float = 20.0, jump_s: float = 1.0, name: str = "device", bucket_s: float = 0.5,
-                 min_buckets: int = 4):
+    def __init__(
+        self,
+        window_s: float = 20.0,
+        jump_s: float = 1.0,
+        name: str = "device",
+        bucket_s: float = 0.5,
+        min_buckets: int = 4,
+    ):
         self.window_s = window_s
         self.jump_s = jump_s
         self.name = name
@@ -84,8 +90,9 @@ class DeviceClock:
         lag = arrival_s - device_time_s
         if self.offset_s is not None and abs(lag - self.offset_at(device_time_s)) > self.jump_s:
             self.jumps += 1
-            log.warning(f"{self.name} clock jumped by {self.offset_at(device_time_s) - lag:+.3f} s; mapping "
-                        "re-anchored")
+            log.warning(
+                f"{self.name} clock jumped by {self.offset_at(device_time_s) - lag:+.3f} s; mapping re-anchored"
+            )
             self._buckets.clear()
         index = int(device_time_s // self.bucket_s)
         buckets = self._buckets

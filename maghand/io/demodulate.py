@@ -7,8 +7,9 @@ import numpy as np
 INT16_MAX = 32767
 
 
-def synthesize_block(voltages: np.ndarray, frequencies_hz, sample_rate_hz: int, n_samples: int,
-                     volts_per_lsb: float) -> tuple[np.ndarray, bool]:
+def synthesize_block(
+    voltages: np.ndarray, frequencies_hz, sample_rate_hz: int, n_samples: int, volts_per_lsb: float
+) -> tuple[np.ndarray, bool]:
     """ADC samples (32, n) int16 of the coil EMFs: sum over markers of V_ij cos(2 pi f_i t).
 
     Args:

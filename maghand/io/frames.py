@@ -108,8 +108,11 @@ class FrameAccounting:
         device_step, host_step = (frame.device_time_us - last[0]) * 1e-6, arrival_s - last[1]
         if device_step < 0 or abs(device_step - host_step) > self.CLOCK_JUMP_S:
             self.counters.clock_jumps += 1
-            warn(f"frame {frame.sequence}: device clock moved {device_step:+.3f} s while {host_step:.3f} s passed "
-                 f"here ({'backwards' if device_step < 0 else 'a jump'}); re-anchored", self.source)
+            warn(
+                f"frame {frame.sequence}: device clock moved {device_step:+.3f} s while {host_step:.3f} s passed "
+                f"here ({'backwards' if device_step < 0 else 'a jump'}); re-anchored",
+                self.source,
+            )
 
     def rejected(self) -> None:
         """The frame that arrived last was refused (already counted in its ``rejected_*`` counter)."""
@@ -158,8 +161,14 @@ def raw_block_problem(frame: protocol.Frame, frequencies) -> str | None:
     return None
 
 
-def frame_voltages(frame: protocol.Frame, n_markers: int, frequencies, counters: LiveCounters,
-                   saturation_v: float | None = None, source: str | None = None) -> np.ndarray | None:
+def frame_voltages(
+    frame: protocol.Frame,
+    n_markers: int,
+    frequencies,
+    counters: LiveCounters,
+    saturation_v: float | None = None,
+    source: str | None = None,
+) -> np.ndarray | None:
     """Demodulated (M, 32) V of a decoded frame, or None (counted, with a warning) if it must be rejected:
     wrong marker count, a raw header that cannot be demodulated, saturated ADC block, NaN/inf values,
     values at the saturation level or beyond any plausible amplitude (``MAX_PLAUSIBLE_V``)."""
@@ -190,8 +199,11 @@ def frame_voltages(frame: protocol.Frame, n_markers: int, frequencies, counters:
         return None
     if np.any(np.abs(v) > MAX_PLAUSIBLE_V):
         counters.rejected_range += 1
-        warn(f"frame {frame.sequence}: voltages up to {np.abs(v).max():.3g} V, beyond any marker signal "
-             f"({MAX_PLAUSIBLE_V} V), frame rejected", source)
+        warn(
+            f"frame {frame.sequence}: voltages up to {np.abs(v).max():.3g} V, beyond any marker signal "
+            f"({MAX_PLAUSIBLE_V} V), frame rejected",
+            source,
+        )
         return None
     return v
 
@@ -199,5 +211,3 @@ def frame_voltages(frame: protocol.Frame, n_markers: int, frequencies, counters:
 def warn(message: str, source: str | None = None) -> None:
     """A rejected frame is logged as a warning (``source``: which stream or file, when the program reads several)."""
     log.warning(f"{source}: {message}" if source else message)
-
-

@@ -30,8 +30,9 @@ def check_output(path: str | Path, inputs=(), overwrite: bool = False, option: s
     path = Path(path)
     for source in inputs:
         if source is not None and _same(path, Path(source)):
-            raise OutputError(f"{path}: {option} is the input {source}; give another file (nothing read is "
-                              "written over)")
+            raise OutputError(
+                f"{path}: {option} is the input {source}; give another file (nothing read is written over)"
+            )
     if path.exists() and not overwrite:
         raise OutputError(f"{path}: {option} exists; give --overwrite to replace it")
     if path.is_dir():
@@ -87,6 +88,7 @@ def growing_path(path: str | Path) -> Path:
     """Where a session's output to ``path`` is while the session runs: its temporary file (the newest, if a killed
     session left another), or ``path`` itself once renamed (for tools and tests that watch a file grow)."""
     path = Path(path)
+
     def modified(p: Path) -> int:
         try:
             return p.stat().st_mtime_ns

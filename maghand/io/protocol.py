@@ -35,7 +35,9 @@ MAX_PACKET = HEADER.size + 32 * 4096 * 2 + CRC.size
 #: and the default marker frequencies (100-190 kHz in 15 kHz steps) fall on bins.
 RAW_SAMPLE_RATE_HZ = 512_000
 RAW_BLOCK_SAMPLES = 512
-RAW_VOLTS_PER_LSB = 4e-5  # +-1.31 V full scale: paper-session coil sums reach about 0.6 V (fingertips 17 mm above a coil)
+RAW_VOLTS_PER_LSB = (
+    4e-5  # +-1.31 V full scale: paper-session coil sums reach about 0.6 V (fingertips 17 mm above a coil)
+)
 
 
 @dataclass
@@ -75,13 +77,20 @@ def encode_demodulated(sequence: int, device_time_us: int, voltages: np.ndarray)
     return _packet(header, v.tobytes())
 
 
-def encode_raw(sequence: int, device_time_us: int, samples: np.ndarray, n_markers: int,
-               sample_rate_hz: int = RAW_SAMPLE_RATE_HZ, volts_per_lsb: float = RAW_VOLTS_PER_LSB) -> bytes:
+def encode_raw(
+    sequence: int,
+    device_time_us: int,
+    samples: np.ndarray,
+    n_markers: int,
+    sample_rate_hz: int = RAW_SAMPLE_RATE_HZ,
+    volts_per_lsb: float = RAW_VOLTS_PER_LSB,
+) -> bytes:
     """Wire bytes of a raw ADC block; ``samples`` (32, n) int16."""
     s = np.ascontiguousarray(samples, dtype="<i2")
     coils, n = s.shape
-    header = HEADER.pack(VERSION, FRAME_RAW, sequence % 2**32, device_time_us, n_markers, coils, sample_rate_hz,
-                         n, volts_per_lsb)
+    header = HEADER.pack(
+        VERSION, FRAME_RAW, sequence % 2**32, device_time_us, n_markers, coils, sample_rate_hz, n, volts_per_lsb
+    )
     return _packet(header, s.tobytes())
 
 
@@ -107,8 +116,7 @@ class FrameDecoder(Protocol):
 
     counters: DecoderCounters
 
-    def feed(self, data: bytes) -> list[Frame]:
-        ...
+    def feed(self, data: bytes) -> list[Frame]: ...
 
 
 @dataclass
@@ -153,12 +161,12 @@ class CobsFrameDecoder:
         if len(body) < HEADER.size + CRC.size:  # too short to hold a CRC: counted as failing it, like line noise
             self.counters.crc_errors += 1
             return None
-        content, (crc,) = body[:-CRC.size], CRC.unpack(body[-CRC.size:])
+        content, (crc,) = body[: -CRC.size], CRC.unpack(body[-CRC.size :])
         if zlib.crc32(content) != crc:
             self.counters.crc_errors += 1
             return None
-        version, kind, seq, t_us, markers, coils, rate, n, lsb = HEADER.unpack(content[:HEADER.size])
-        payload = content[HEADER.size:]
+        version, kind, seq, t_us, markers, coils, rate, n, lsb = HEADER.unpack(content[: HEADER.size])
+        payload = content[HEADER.size :]
         if version != VERSION or coils != 32 or markers == 0:
             self.counters.bad_headers += 1
             return None
@@ -175,8 +183,9 @@ class CobsFrameDecoder:
         return frame
 
 
-def link_bandwidth_bytes_per_s(frame_type: int, rate_hz: float, n_markers: int = 7,
-                               block_samples: int = RAW_BLOCK_SAMPLES) -> float:
+def link_bandwidth_bytes_per_s(
+    frame_type: int, rate_hz: float, n_markers: int = 7, block_samples: int = RAW_BLOCK_SAMPLES
+) -> float:
     """Bytes per second a link must carry (header, payload, CRC, COBS overhead, delimiter)."""
     payload = n_markers * 32 * 4 if frame_type == FRAME_DEMODULATED else 32 * block_samples * 2
     body = HEADER.size + payload + CRC.size

@@ -82,9 +82,15 @@ class Recording:
 
     def subset(self, frames: np.ndarray | slice) -> "Recording":
         """A recording of the selected frames (same attributes)."""
-        return Recording(self.time[frames], self.voltages[frames], self.pose[frames], self.valid[frames],
-                         None if self.pose_true is None else self.pose_true[frames], dict(self.attrs),
-                         {k: np.asarray(v)[frames] for k, v in self.extras.items()})
+        return Recording(
+            self.time[frames],
+            self.voltages[frames],
+            self.pose[frames],
+            self.valid[frames],
+            None if self.pose_true is None else self.pose_true[frames],
+            dict(self.attrs),
+            {k: np.asarray(v)[frames] for k, v in self.extras.items()},
+        )
 
 
 def _fail(source, name, message):
@@ -122,17 +128,23 @@ def validate(rec: Recording, source: str) -> None:
             _fail(source, f"extras/{name}", f"expected {n} frames, got shape {np.shape(values)}")
     for key in ("coil_pitch_m", "coil_radius_m"):
         value = rec.attrs.get(key)
-        if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))
-                                  or not 0 < value < 10):
+        if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value < 10):
             _fail(source, key, f"expected a positive length in m, got {quote(value)}")
     freqs = rec.attrs.get("marker_frequencies_hz")
-    if freqs is not None and (np.ndim(freqs) > 1 or not all(
+    if freqs is not None and (
+        np.ndim(freqs) > 1
+        or not all(
             isinstance(v, (int, float)) and not isinstance(v, bool) and 0 < v < 1e9
-            for v in np.atleast_1d(freqs).tolist())):
+            for v in np.atleast_1d(freqs).tolist()
+        )
+    ):
         _fail(source, "marker_frequencies_hz", f"expected positive frequencies in Hz, got {quote(freqs)}")
     if freqs is not None and len(np.atleast_1d(freqs)) != rec.voltages.shape[1]:
-        _fail(source, "marker_frequencies_hz",
-              f"{len(np.atleast_1d(freqs))} frequencies for {rec.voltages.shape[1]} marker channels")
+        _fail(
+            source,
+            "marker_frequencies_hz",
+            f"{len(np.atleast_1d(freqs))} frequencies for {rec.voltages.shape[1]} marker channels",
+        )
 
 
 def save(rec: Recording, path: str | Path) -> Path:
@@ -206,13 +218,21 @@ def load(path: str | Path) -> Recording:
         datasets = list(_datasets(f))
         declared = sum(ds.size * ds.dtype.itemsize for ds in datasets)
         if declared > MAX_LOAD_BYTES:
-            _fail(path, "voltages", f"the datasets declare {declared / 2**30:.3g} GiB (shape {f['voltages'].shape}); "
-                                    f"refusing to load more than {MAX_LOAD_BYTES / 2**30:.0f} GiB")
+            _fail(
+                path,
+                "voltages",
+                f"the datasets declare {declared / 2**30:.3g} GiB (shape {f['voltages'].shape}); "
+                f"refusing to load more than {MAX_LOAD_BYTES / 2**30:.0f} GiB",
+            )
         stored = sum(ds.id.get_storage_size() for ds in datasets)
         if declared > MAX_DECLARED_PER_STORED * stored + (64 << 20):
-            _fail(path, "voltages", f"the datasets declare {declared / 2**20:.3g} MiB (shape {f['voltages'].shape}) "
-                                    f"but the file stores {stored / 2**10:.3g} kiB of them: a damaged or forged "
-                                    "header; refusing to allocate it")
+            _fail(
+                path,
+                "voltages",
+                f"the datasets declare {declared / 2**20:.3g} MiB (shape {f['voltages'].shape}) "
+                f"but the file stores {stored / 2**10:.3g} kiB of them: a damaged or forged "
+                "header; refusing to allocate it",
+            )
         attrs = {}
         for key, value in f.attrs.items():
             if isinstance(value, str) and value.startswith("{"):
@@ -232,7 +252,9 @@ def load(path: str | Path) -> Recording:
             _fail(path, "format_version", f"expected {FORMAT_VERSION}, got {attrs['format_version']}")
         arrays = {name: _read(f, name, path) for name in ("time", "voltages", "pose", "valid")}
         pose_true = _read(f, "pose_true", path) if "pose_true" in f else None
-        extras = {name: _read(f["extras"], name, path, f"extras/{name}") for name in f["extras"]} if "extras" in f else {}
+        extras = (
+            {name: _read(f["extras"], name, path, f"extras/{name}") for name in f["extras"]} if "extras" in f else {}
+        )
     try:
         return Recording(**arrays, pose_true=pose_true, attrs=attrs, extras=extras)
     except RecordingError as err:

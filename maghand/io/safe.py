@@ -98,8 +98,9 @@ def parse_json(text: str, source: str, max_depth: int = MAX_DEPTH):
     except RecursionError:
         raise UnsafeInputError(f"{source}: nested deeper than {max_depth} levels") from None
     except json.JSONDecodeError as err:
-        raise UnsafeInputError(f"{source}: not valid JSON ({err.msg} at line {err.lineno} column {err.colno})") \
-            from None
+        raise UnsafeInputError(
+            f"{source}: not valid JSON ({err.msg} at line {err.lineno} column {err.colno})"
+        ) from None
     except ValueError as err:
         raise UnsafeInputError(f"{source}: {err}") from None
     check_depth(value, source, max_depth)

@@ -36,8 +36,14 @@ class StreamingRecordingWriter:
     stored under ``extras/`` where :func:`maghand.io.recording.load` finds them.
     """
 
-    def __init__(self, path: str | Path, n_markers: int, attrs: dict, extra: dict[str, int] | None = None,
-                 flush_interval_s: float = 0.5):
+    def __init__(
+        self,
+        path: str | Path,
+        n_markers: int,
+        attrs: dict,
+        extra: dict[str, int] | None = None,
+        flush_interval_s: float = 0.5,
+    ):
         self.path = Path(path)
         self._growing = GrowingFile(self.path)
         self.flush_interval_s = flush_interval_s
@@ -47,8 +53,13 @@ class StreamingRecordingWriter:
         for name, width in (extra or {}).items():
             shapes[name], dtypes[name] = ((width,) if width else ()), "f8"
         self._datasets = {
-            name: self._file.create_dataset(name if name in STANDARD else f"extras/{name}", shape=(0, *shape),
-                                            maxshape=(None, *shape), dtype=dtypes[name], chunks=(256, *shape))
+            name: self._file.create_dataset(
+                name if name in STANDARD else f"extras/{name}",
+                shape=(0, *shape),
+                maxshape=(None, *shape),
+                dtype=dtypes[name],
+                chunks=(256, *shape),
+            )
             for name, shape in shapes.items()
         }
         for key, value in {"format_version": FORMAT_VERSION, **attrs}.items():

@@ -181,9 +181,19 @@ class HandEstimator:
     (``estimator="refined"``: the network's pose finished by the physics, maghand.classical.refined) or the
     network alone with the per-marker field check (``"net"``)."""
 
-    def __init__(self, run_dir: str | Path, first_channel: int = 0, hand: str | None = None, max_fill: int = 5,
-                 trust_model: bool = False, runtime: str = "auto", field_check: FieldCheck = FieldCheck(),
-                 estimator: str = "refined", free_gains: bool = False, hand_scale: float | None = None):
+    def __init__(
+        self,
+        run_dir: str | Path,
+        first_channel: int = 0,
+        hand: str | None = None,
+        max_fill: int = 5,
+        trust_model: bool = False,
+        runtime: str = "auto",
+        field_check: FieldCheck = FieldCheck(),
+        estimator: str = "refined",
+        free_gains: bool = False,
+        hand_scale: float | None = None,
+    ):
         from maghand.net.runtimes import open_runtime
 
         if estimator not in ESTIMATORS:
@@ -198,8 +208,11 @@ class HandEstimator:
         self.hand = hand or meta.get("hand", "right")
         self.window = FrameWindow(meta["input_shape"][0] - 1, max_fill)
         self.threshold = field_check.threshold  # resolved by LiveEstimator for the unit it serves
-        self.refined = refined_for(meta, self.hand, field_check.noise_v, free_gains, hand_scale) \
-            if estimator == "refined" else None
+        self.refined = (
+            refined_for(meta, self.hand, field_check.noise_v, free_gains, hand_scale)
+            if estimator == "refined"
+            else None
+        )
         self.consistency = None
         if estimator == "net" and field_check.enabled:
             self.consistency = consistency_for(meta, self.hand, field_check)
@@ -217,8 +230,9 @@ class HandEstimator:
             self.reset_tracking()
         return self.runtime.pose(window), gap
 
-    def refine(self, volts: np.ndarray, pose: np.ndarray, device_time_s: float | None = None
-               ) -> tuple[np.ndarray, float | None, float | None]:
+    def refine(
+        self, volts: np.ndarray, pose: np.ndarray, device_time_s: float | None = None
+    ) -> tuple[np.ndarray, float | None, float | None]:
         """The pose (32,) to emit, its residual (reduced chi-square, noise units) and palm position standard
         deviation (m; None with the network alone): the refined fit from the network's pose, or the network's
         pose and the field check's score."""
@@ -256,8 +270,13 @@ def forward_for(meta: dict, side: str = "right", noise_v: float | None = None):
     from maghand.layout import CoilArray
 
     layout = meta.get("coil_layout", {})
-    return ForwardModel.for_layout(meta["marker_frequencies_hz"], layout.get("pitch_m", CoilArray.pitch),
-                                   layout.get("radius_m", CoilArray.radius), side, noise_v)
+    return ForwardModel.for_layout(
+        meta["marker_frequencies_hz"],
+        layout.get("pitch_m", CoilArray.pitch),
+        layout.get("radius_m", CoilArray.radius),
+        side,
+        noise_v,
+    )
 
 
 def refined_for(meta: dict, hand: str, noise_v: float | None, free_gains: bool, hand_scale: float | None = None):
@@ -265,8 +284,12 @@ def refined_for(meta: dict, hand: str, noise_v: float | None, free_gains: bool, 
     size given, or chosen over the first frames (maghand.classical.refined.HandSelectingEstimator)."""
     from maghand.classical.refined import refined_estimator
 
-    return refined_estimator(forward_for(meta, "right", noise_v), hand if hand in ("right", "left") else None,
-                             hand_scale, free_gains=free_gains)
+    return refined_estimator(
+        forward_for(meta, "right", noise_v),
+        hand if hand in ("right", "left") else None,
+        hand_scale,
+        free_gains=free_gains,
+    )
 
 
 def consistency_for(meta: dict, hand: str, check: FieldCheck):
@@ -274,8 +297,11 @@ def consistency_for(meta: dict, hand: str, check: FieldCheck):
     side (a both-hands run's check starts its marker fits from right-hand kinematics)."""
     from maghand.live.consistency import FieldConsistency
 
-    return FieldConsistency(forward_for(meta, hand if hand in ("right", "left") else "right"), noise_v=check.noise_v,
-                            threshold=check.threshold)
+    return FieldConsistency(
+        forward_for(meta, hand if hand in ("right", "left") else "right"),
+        noise_v=check.noise_v,
+        threshold=check.threshold,
+    )
 
 
 class LiveEstimator:
@@ -286,16 +312,38 @@ class LiveEstimator:
     (maghand.sim.twohands), and every record names its hand.
     """
 
-    def __init__(self, runs: dict[str, str | Path], saturation_v: float | None = None, max_fill: int = 5,
-                 min_signal_v: float = MIN_SIGNAL_V, trust_model: bool = False, device: str | Path | None = None,
-                 runtime: str = "auto", field_check: FieldCheck = FieldCheck(), estimator: str = "refined",
-                 free_gains: bool = False, hand_scale: float | None = None):
+    def __init__(
+        self,
+        runs: dict[str, str | Path],
+        saturation_v: float | None = None,
+        max_fill: int = 5,
+        min_signal_v: float = MIN_SIGNAL_V,
+        trust_model: bool = False,
+        device: str | Path | None = None,
+        runtime: str = "auto",
+        field_check: FieldCheck = FieldCheck(),
+        estimator: str = "refined",
+        free_gains: bool = False,
+        hand_scale: float | None = None,
+    ):
         self.hands = []
         field_check = field_check.resolved(calibrated=device is not None)
         for hand in sorted(runs, key=lambda h: h != "right"):  # right first: channels 0-6
             first = self.hands[-1].channels.stop if self.hands else 0
-            self.hands.append(HandEstimator(runs[hand], first, None if hand == "auto" else hand, max_fill, trust_model,
-                                            runtime, field_check, estimator, free_gains, hand_scale))
+            self.hands.append(
+                HandEstimator(
+                    runs[hand],
+                    first,
+                    None if hand == "auto" else hand,
+                    max_fill,
+                    trust_model,
+                    runtime,
+                    field_check,
+                    estimator,
+                    free_gains,
+                    hand_scale,
+                )
+            )
         self.n_markers = self.hands[-1].channels.stop
         self.frequencies = [f for h in self.hands for f in h.frequencies]
         self.saturation_v = saturation_v
@@ -318,8 +366,9 @@ class LiveEstimator:
         """Demodulated (M, 32) V of a frame, or None if it must be rejected (with a warning)."""
         return frame_voltages(frame, self.n_markers, self.frequencies, self.counters, self.saturation_v)
 
-    def estimate_frame(self, sequence: int, device_time_us: int, volts: np.ndarray, arrival_s: float
-                       ) -> tuple[list[dict], np.ndarray, int]:
+    def estimate_frame(
+        self, sequence: int, device_time_us: int, volts: np.ndarray, arrival_s: float
+    ) -> tuple[list[dict], np.ndarray, int]:
         """Pose records (one per hand), the estimates (hands x 32) and the sequence gap of one accepted frame of
         voltages (M, 32) V as measured: the device correction, each hand's window, network and refined fit.
         ``reproduce/estimate.py`` runs recorded frames through this, so offline and live poses are the same."""
@@ -339,18 +388,26 @@ class LiveEstimator:
                 warnings.append("field distortion")
             if 0 < gap <= hand.window.max_fill:
                 warnings.append("gap bridged")
-            records.append({
-                "seq": sequence, "device_time_us": device_time_us, "hand": hand.side,
-                "latency_ms": round((time.monotonic() - arrival_s) * 1e3, 3),
-                "emitted_monotonic_us": time.monotonic_ns() // 1000,
-                "full_history": hand.window.full_history, "gap_before": gap,
-                "residual": None if residual is None else round(residual, 3),
-                "position_std_m": None if position_std is None or not np.isfinite(position_std)
-                else round(position_std, 7),
-                "valid": not INVALIDATING.intersection(warnings), "warnings": warnings,
-                "palm_position": finite_list(pose[:3], 6), "palm_quaternion": finite_list(pose[3:7], 6),
-                "finger_angles": finite_list(pose[7:], 3),
-            })
+            records.append(
+                {
+                    "seq": sequence,
+                    "device_time_us": device_time_us,
+                    "hand": hand.side,
+                    "latency_ms": round((time.monotonic() - arrival_s) * 1e3, 3),
+                    "emitted_monotonic_us": time.monotonic_ns() // 1000,
+                    "full_history": hand.window.full_history,
+                    "gap_before": gap,
+                    "residual": None if residual is None else round(residual, 3),
+                    "position_std_m": None
+                    if position_std is None or not np.isfinite(position_std)
+                    else round(position_std, 7),
+                    "valid": not INVALIDATING.intersection(warnings),
+                    "warnings": warnings,
+                    "palm_position": finite_list(pose[:3], 6),
+                    "palm_quaternion": finite_list(pose[3:7], 6),
+                    "finger_angles": finite_list(pose[7:], 3),
+                }
+            )
         return records, np.concatenate(estimates), gap
 
     def process(self, frame: protocol.Frame, arrival_s: float) -> tuple[list[dict], np.ndarray, np.ndarray] | None:
@@ -372,11 +429,19 @@ def run(settings: AdapterSettings, on_pose=None, stop_event=None) -> int:
     ``stop_event`` (a threading.Event) stops the loop from another thread."""
     import threading
 
-    live = LiveEstimator(settings.runs(), saturation_v=settings.saturation_v, max_fill=settings.max_fill,
-                         min_signal_v=settings.min_signal_v, trust_model=settings.trust_model, device=settings.device,
-                         runtime=settings.runtime,
-                         field_check=FieldCheck(settings.field_check, settings.noise_v, settings.residual_threshold),
-                         estimator=settings.estimator, free_gains=settings.free_gains, hand_scale=settings.hand_scale)
+    live = LiveEstimator(
+        settings.runs(),
+        saturation_v=settings.saturation_v,
+        max_fill=settings.max_fill,
+        min_signal_v=settings.min_signal_v,
+        trust_model=settings.trust_model,
+        device=settings.device,
+        runtime=settings.runtime,
+        field_check=FieldCheck(settings.field_check, settings.noise_v, settings.residual_threshold),
+        estimator=settings.estimator,
+        free_gains=settings.free_gains,
+        hand_scale=settings.hand_scale,
+    )
     decoder = protocol.CobsFrameDecoder(counters=live.counters.decoder)
     lagger = FixedLag(settings.lag, settings.max_fill)
     outputs = FrameOutputs.open(settings, live)  # first: an outlet or port that cannot be opened leaves no file
@@ -397,9 +462,12 @@ def run(settings: AdapterSettings, on_pose=None, stop_event=None) -> int:
     deadline = time.monotonic() + settings.duration if settings.duration else None
 
     def done():
-        return stopping["now"] or (stop_event is not None and stop_event.is_set()) or (
-            deadline is not None and time.monotonic() > deadline) or (
-            settings.max_poses is not None and live.counters.poses_out >= settings.max_poses)
+        return (
+            stopping["now"]
+            or (stop_event is not None and stop_event.is_set())
+            or (deadline is not None and time.monotonic() > deadline)
+            or (settings.max_poses is not None and live.counters.poses_out >= settings.max_poses)
+        )
 
     code = 1
     try:
@@ -408,9 +476,16 @@ def run(settings: AdapterSettings, on_pose=None, stop_event=None) -> int:
     finally:  # whatever ends the session, what was recorded is flushed, closed and renamed into place
         link.close()
         # a session that failed before any frame (a wrong --port) leaves the files it was given as they were
-        finish(live, sinks, recorder, stream, lagger, out_file,
-               keep=code == 0 or live.counters.poses_out > 0 or (recorder is not None and recorder.frames_pending),
-               outputs=outputs)
+        finish(
+            live,
+            sinks,
+            recorder,
+            stream,
+            lagger,
+            out_file,
+            keep=code == 0 or live.counters.poses_out > 0 or (recorder is not None and recorder.frames_pending),
+            outputs=outputs,
+        )
         if calibration is not None:
             calibration.close()
 
@@ -419,13 +494,22 @@ def open_recorder(settings: AdapterSettings, live: LiveEstimator):
     """The recording of what arrives (``--record``): voltages as measured, and each frame's estimates."""
     from maghand.io.streaming import StreamingRecordingWriter
 
-    attrs = {"marker_frequencies_hz": list(live.frequencies), "source": "maghand.live.adapter",
-             "hand": "+".join(h.hand for h in live.hands), "coil_pitch_m": live.metadata["coil_layout"]["pitch_m"],
-             "coil_radius_m": live.metadata["coil_layout"]["radius_m"], "port": settings.port}
+    attrs = {
+        "marker_frequencies_hz": list(live.frequencies),
+        "source": "maghand.live.adapter",
+        "hand": "+".join(h.hand for h in live.hands),
+        "coil_pitch_m": live.metadata["coil_layout"]["pitch_m"],
+        "coil_radius_m": live.metadata["coil_layout"]["radius_m"],
+        "port": settings.port,
+    }
     if settings.device:
         attrs["device_profile"] = str(settings.device)  # the voltages are recorded as measured, uncorrected
-    return StreamingRecordingWriter(settings.record, live.n_markers, attrs,
-                                    extra={"estimate": 32 * len(live.hands), "device_time_s": 0, "sequence": 0})
+    return StreamingRecordingWriter(
+        settings.record,
+        live.n_markers,
+        attrs,
+        extra={"estimate": 32 * len(live.hands), "device_time_s": 0, "sequence": 0},
+    )
 
 
 def open_calibration(settings: AdapterSettings, live: LiveEstimator):
@@ -433,9 +517,15 @@ def open_calibration(settings: AdapterSettings, live: LiveEstimator):
     from maghand.live.autocal import OnlineCalibration
 
     hand = live.hands[0]  # a both-hands run's side is known after its first frames: read when a fit starts
-    return OnlineCalibration(settings.calibrate_out, lambda: forward_for(live.metadata, hand.side, settings.noise_v),
-                             settings.unit or settings.port, start=live.device, interval_s=settings.calibrate_every,
-                             adapt=settings.adapt, time_constant_s=settings.adapt_time_constant)
+    return OnlineCalibration(
+        settings.calibrate_out,
+        lambda: forward_for(live.metadata, hand.side, settings.noise_v),
+        settings.unit or settings.port,
+        start=live.device,
+        interval_s=settings.calibrate_every,
+        adapt=settings.adapt,
+        time_constant_s=settings.adapt_time_constant,
+    )
 
 
 class FrameOutputs:
@@ -452,16 +542,20 @@ class FrameOutputs:
         if settings.lsl:
             from maghand.live.lsl import PoseOutlet
 
-            outputs.append(PoseOutlet(settings.lsl, [h.side for h in live.hands], source_id=settings.port,
-                                      scope=settings.lsl_scope))
+            outputs.append(
+                PoseOutlet(
+                    settings.lsl, [h.side for h in live.hands], source_id=settings.port, scope=settings.lsl_scope
+                )
+            )
         if settings.web is not None:
             from maghand.live.webview import LiveWebView
 
             outputs.append(LiveWebView(settings.web, settings.web_host, live.n_markers))
         return cls(outputs)
 
-    def emit(self, records: list[dict], volts: np.ndarray | None, arrival_s: float,
-             device_time_us: int | None = None) -> None:
+    def emit(
+        self, records: list[dict], volts: np.ndarray | None, arrival_s: float, device_time_us: int | None = None
+    ) -> None:
         """One frame's records (after the lag) and the newest frame's voltages (M, 32) V, its device time (µs) and
         arrival (time.monotonic, s); None for the lagged tail emitted at the end."""
         for output in self.outputs:
@@ -472,8 +566,19 @@ class FrameOutputs:
             output.close()
 
 
-def serve(link, decoder, live, lagger, sinks, recorder, settings: AdapterSettings, done, on_pose,
-          outputs: FrameOutputs | None = None, calibration=None) -> int:
+def serve(
+    link,
+    decoder,
+    live,
+    lagger,
+    sinks,
+    recorder,
+    settings: AdapterSettings,
+    done,
+    on_pose,
+    outputs: FrameOutputs | None = None,
+    calibration=None,
+) -> int:
     """Read, estimate and emit until ``done()``; the exit code (1: the port could not be opened)."""
     import serial
 
@@ -529,9 +634,15 @@ def serve(link, decoder, live, lagger, sinks, recorder, settings: AdapterSetting
                 if correction is not None:
                     live.device = correction
             if recorder is not None:
-                recorder.append(time=increasing(arrival - session_start), voltages=volts, pose=np.full(32, np.nan),
-                                valid=False, estimate=estimate, device_time_s=frame.device_time_us * 1e-6,
-                                sequence=frame.sequence)
+                recorder.append(
+                    time=increasing(arrival - session_start),
+                    voltages=volts,
+                    pose=np.full(32, np.nan),
+                    valid=False,
+                    estimate=estimate,
+                    device_time_s=frame.device_time_us * 1e-6,
+                    sequence=frame.sequence,
+                )
                 recorder.flush_if_due()  # a long chunk of frames is flushed as it goes, not only after it
         if settings.status and time.monotonic() - last_status > settings.status:
             log.info(f"{json.dumps(live.counters.as_dict())}")
@@ -539,8 +650,9 @@ def serve(link, decoder, live, lagger, sinks, recorder, settings: AdapterSetting
     return 0
 
 
-def finish(live, sinks, recorder, stream, lagger=None, out_file=None, keep: bool = True,
-           outputs: FrameOutputs | None = None) -> None:
+def finish(
+    live, sinks, recorder, stream, lagger=None, out_file=None, keep: bool = True, outputs: FrameOutputs | None = None
+) -> None:
     """Emit the lagged tail, close the recording and the outputs, rename them into place (``keep``) or remove
     them (a session that produced nothing), log the counters."""
     try:
@@ -549,7 +661,7 @@ def finish(live, sinks, recorder, stream, lagger=None, out_file=None, keep: bool
             sinks.emit(record)
         if outputs is not None and tail:
             for k in range(0, len(tail), len(live.hands)):  # one frame's records at a time
-                outputs.emit(tail[k:k + len(live.hands)], None, time.monotonic())
+                outputs.emit(tail[k : k + len(live.hands)], None, time.monotonic())
     finally:
         if recorder is not None:
             recorder.close(keep=keep)
@@ -572,10 +684,20 @@ EXAMPLES = """examples:
 
 
 def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0], epilog=EXAMPLES,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    for options in (device_options, model_options, estimator_options, output_options, calibration_options,
-                    session_options):
+    parser = argparse.ArgumentParser(
+        prog=prog,
+        description=__doc__.split("\n\n")[0],
+        epilog=EXAMPLES,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    for options in (
+        device_options,
+        model_options,
+        estimator_options,
+        output_options,
+        calibration_options,
+        session_options,
+    ):
         options(parser)
     logs.add_arguments(parser)
     return parser
@@ -585,53 +707,101 @@ def device_options(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("the tracker and its frames")
     group.add_argument("--port", required=True, help="serial device path or pyserial URL (socket://, loop://)")
     group.add_argument("--baud", type=int, default=3_000_000, help="serial baud rate (docs/protocol.md)")
-    group.add_argument("--wait", action="store_true",
-                       help="wait for the device to appear instead of exiting with an error when it cannot be opened")
+    group.add_argument(
+        "--wait",
+        action="store_true",
+        help="wait for the device to appear instead of exiting with an error when it cannot be opened",
+    )
     group.add_argument("--saturation-v", type=float, default=None, help="reject demodulated values at or above (V)")
-    group.add_argument("--min-signal-v", type=float, default=MIN_SIGNAL_V,
-                       help="a frame whose largest |V| is below this (V) has no hand over the array: valid false")
-    group.add_argument("--max-fill", type=int, default=5,
-                       help="longest gap (frames) bridged by holding the last frame")
+    group.add_argument(
+        "--min-signal-v",
+        type=float,
+        default=MIN_SIGNAL_V,
+        help="a frame whose largest |V| is below this (V) has no hand over the array: valid false",
+    )
+    group.add_argument("--max-fill", type=int, default=5, help="longest gap (frames) bridged by holding the last frame")
 
 
 def model_options(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("the model")
-    group.add_argument("--model", type=Path, default=None,
-                       help="an exported run (default models/general; models/paper is the paper's reproduction)")
+    group.add_argument(
+        "--model",
+        type=Path,
+        default=None,
+        help="an exported run (default models/general; models/paper is the paper's reproduction)",
+    )
     group.add_argument("--model-right", type=Path, default=None, help="two hands: the right hand's run (channels 0-6)")
     group.add_argument("--model-left", type=Path, default=None, help="two hands: the left hand's run (channels 7-13)")
-    group.add_argument("--trust-model", action="store_true",
-                       help="run the model's SavedModel graph (a program: only for runs you trust); by default the "
-                       "verified weights are read as data")
-    group.add_argument("--runtime", choices=("auto", "litert", "onnx", "tf"), default="auto",
-                       help="inference runtime (auto: the fastest of LiteRT and ONNX Runtime the run has files for, "
-                       "timed at start-up; tf: the SavedModel / .keras route)")
-    group.add_argument("--device", type=Path, default=None,
-                       help="device profile (maghand calibrate): correct every frame before the model")
+    group.add_argument(
+        "--trust-model",
+        action="store_true",
+        help="run the model's SavedModel graph (a program: only for runs you trust); by default the "
+        "verified weights are read as data",
+    )
+    group.add_argument(
+        "--runtime",
+        choices=("auto", "litert", "onnx", "tf"),
+        default="auto",
+        help="inference runtime (auto: the fastest of LiteRT and ONNX Runtime the run has files for, "
+        "timed at start-up; tf: the SavedModel / .keras route)",
+    )
+    group.add_argument(
+        "--device",
+        type=Path,
+        default=None,
+        help="device profile (maghand calibrate): correct every frame before the model",
+    )
 
 
 def estimator_options(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("the estimator and its checks")
-    group.add_argument("--estimator", choices=ESTIMATORS, default="refined",
-                       help="refined (default): the network's pose fitted to the frame's voltages by the physics "
-                       "(residual and position_std_m per record); net: the network alone")
-    group.add_argument("--free-gains", action="store_true",
-                       help="refined: fit the 7 marker gains with the pose (an uncalibrated unit's marker spread)")
-    group.add_argument("--lag", type=int, default=0,
-                       help="emit each pose this many frames late, smoothed over the 2 lag + 1 frames around it "
-                       "(default 0: at once)")
-    group.add_argument("--hand-scale", type=float, default=None,
-                       help="refined: the user's hand size relative to the default hand (default: chosen from "
-                       "0.88-1.12 over the first 12 frames)")
-    group.add_argument("--no-field-check", dest="field_check", action="store_false",
-                       help="net: skip the per-frame field-consistency check (no residual, no 'field distortion')")
-    group.add_argument("--noise-v", type=float, default=None,
-                       help="the unit's noise sigma per channel (V) that the residual is stated in "
-                       "(default: the nominal 40 dB tracker's, 82 uV)")
-    group.add_argument("--residual-threshold", "--distortion-threshold", type=float, default=None,
-                       help="residual above which a record reads 'field distortion' and is invalid (default "
-                       f"{DISTORTION_THRESHOLD} with --device, {UNCALIBRATED_THRESHOLD} without: an "
-                       "uncalibrated unit's gain spread alone raises the residual: calibrate for the tighter one)")
+    group.add_argument(
+        "--estimator",
+        choices=ESTIMATORS,
+        default="refined",
+        help="refined (default): the network's pose fitted to the frame's voltages by the physics "
+        "(residual and position_std_m per record); net: the network alone",
+    )
+    group.add_argument(
+        "--free-gains",
+        action="store_true",
+        help="refined: fit the 7 marker gains with the pose (an uncalibrated unit's marker spread)",
+    )
+    group.add_argument(
+        "--lag",
+        type=int,
+        default=0,
+        help="emit each pose this many frames late, smoothed over the 2 lag + 1 frames around it (default 0: at once)",
+    )
+    group.add_argument(
+        "--hand-scale",
+        type=float,
+        default=None,
+        help="refined: the user's hand size relative to the default hand (default: chosen from "
+        "0.88-1.12 over the first 12 frames)",
+    )
+    group.add_argument(
+        "--no-field-check",
+        dest="field_check",
+        action="store_false",
+        help="net: skip the per-frame field-consistency check (no residual, no 'field distortion')",
+    )
+    group.add_argument(
+        "--noise-v",
+        type=float,
+        default=None,
+        help="the unit's noise sigma per channel (V) that the residual is stated in "
+        "(default: the nominal 40 dB tracker's, 82 uV)",
+    )
+    group.add_argument(
+        "--residual-threshold",
+        "--distortion-threshold",
+        type=float,
+        default=None,
+        help="residual above which a record reads 'field distortion' and is invalid (default "
+        f"{DISTORTION_THRESHOLD} with --device, {UNCALIBRATED_THRESHOLD} without: an "
+        "uncalibrated unit's gain spread alone raises the residual: calibrate for the tighter one)",
+    )
 
 
 def output_options(parser: argparse.ArgumentParser) -> None:
@@ -639,16 +809,31 @@ def output_options(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--out", type=Path, default=None, help="JSON lines file (default stdout)")
     group.add_argument("--udp", type=int, default=None, help="also send each pose as a UDP datagram to this port")
     group.add_argument("--udp-host", default="127.0.0.1", help="UDP destination (default localhost)")
-    group.add_argument("--lsl", default=None, metavar="NAME",
-                       help="also stream the poses as a Lab Streaming Layer outlet of this name (type MoCap; "
-                       "docs/lsl.md)")
-    group.add_argument("--lsl-scope", default="machine", choices=("machine", "link", "site", "organization", "global"),
-                       help="how far the LSL outlet can be discovered (default machine: this PC only; site: the "
-                       "local network, for LabRecorder on another PC)")
-    group.add_argument("--web", type=int, default=None, metavar="PORT",
-                       help="serve the live 3D view in the browser on this port (docs/web-view.md)")
-    group.add_argument("--web-host", default="127.0.0.1",
-                       help="interface the view listens on (default localhost only; 0.0.0.0 shares it on the network)")
+    group.add_argument(
+        "--lsl",
+        default=None,
+        metavar="NAME",
+        help="also stream the poses as a Lab Streaming Layer outlet of this name (type MoCap; docs/lsl.md)",
+    )
+    group.add_argument(
+        "--lsl-scope",
+        default="machine",
+        choices=("machine", "link", "site", "organization", "global"),
+        help="how far the LSL outlet can be discovered (default machine: this PC only; site: the "
+        "local network, for LabRecorder on another PC)",
+    )
+    group.add_argument(
+        "--web",
+        type=int,
+        default=None,
+        metavar="PORT",
+        help="serve the live 3D view in the browser on this port (docs/web-view.md)",
+    )
+    group.add_argument(
+        "--web-host",
+        default="127.0.0.1",
+        help="interface the view listens on (default localhost only; 0.0.0.0 shares it on the network)",
+    )
     group.add_argument("--record", type=Path, default=None, help="record what arrives to this .h5")
     group.add_argument("--overwrite", action="store_true", help="replace an existing --out or --record file")
     group.add_argument("--view", action="store_true", help="live 3D view of the estimated hand (a matplotlib window)")
@@ -656,15 +841,25 @@ def output_options(parser: argparse.ArgumentParser) -> None:
 
 def calibration_options(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("calibration while tracking (docs/calibration.md)")
-    group.add_argument("--calibrate-out", type=Path, default=None, metavar="DEVICE_JSON",
-                       help="refine the unit's profile from this session's frames (no ground truth) and write "
-                       "it here every --calibrate-every s and at exit; never over another unit's file")
+    group.add_argument(
+        "--calibrate-out",
+        type=Path,
+        default=None,
+        metavar="DEVICE_JSON",
+        help="refine the unit's profile from this session's frames (no ground truth) and write "
+        "it here every --calibrate-every s and at exit; never over another unit's file",
+    )
     group.add_argument("--unit", default=None, help="the unit's name in the profile (default: the port)")
     group.add_argument("--calibrate-every", type=float, default=30.0, help="s of device time between fits")
-    group.add_argument("--adapt", action="store_true",
-                       help="apply the improving profile to the live poses (with --calibrate-out)")
-    group.add_argument("--adapt-time-constant", type=float, default=30.0,
-                       help="s of device time in which the correction moves 63 %% of the way to a new fit")
+    group.add_argument(
+        "--adapt", action="store_true", help="apply the improving profile to the live poses (with --calibrate-out)"
+    )
+    group.add_argument(
+        "--adapt-time-constant",
+        type=float,
+        default=30.0,
+        help="s of device time in which the correction moves 63 %% of the way to a new fit",
+    )
 
 
 def session_options(parser: argparse.ArgumentParser) -> None:
@@ -679,7 +874,7 @@ def main(argv=None, prog: str | None = None) -> int:
 
     parser = build_parser(prog)
     args = parser.parse_args(argv)
-    logs.configure(args.verbose, args.quiet, 'adapter')  # TensorFlow only if the tf runtime is opened
+    logs.configure(args.verbose, args.quiet, "adapter")  # TensorFlow only if the tf runtime is opened
     if args.lag < 0:
         parser.error(f"--lag must be 0 or more frames, got {args.lag}")
     for option, port in (("--web", args.web), ("--udp", args.udp)):

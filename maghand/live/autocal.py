@@ -73,18 +73,31 @@ def check_calibration_output(path: Path, unit: str) -> None:
     if path.exists():
         owner = unit_of(path)
         if owner is None:
-            raise OutputError(f"{path}: --calibrate-out exists and is not a profile of this adapter's making (no "
-                              "unit named in it); give another file")
+            raise OutputError(
+                f"{path}: --calibrate-out exists and is not a profile of this adapter's making (no "
+                "unit named in it); give another file"
+            )
         if owner != unit:
-            raise OutputError(f"{path}: --calibrate-out holds the profile of unit {owner!r}, not {unit!r}; give "
-                              "another file (or --unit if it is the same unit)")
+            raise OutputError(
+                f"{path}: --calibrate-out holds the profile of unit {owner!r}, not {unit!r}; give "
+                "another file (or --unit if it is the same unit)"
+            )
 
 
 class OnlineCalibration:
     """Frames in while tracking; a profile fitted in a worker every ``interval_s``; the correction to apply."""
 
-    def __init__(self, path: Path, model_of, unit: str, start=None, interval_s: float = 30.0, adapt: bool = False,
-                 time_constant_s: float = 30.0, frames: int = FIT_FRAMES):
+    def __init__(
+        self,
+        path: Path,
+        model_of,
+        unit: str,
+        start=None,
+        interval_s: float = 30.0,
+        adapt: bool = False,
+        time_constant_s: float = 30.0,
+        frames: int = FIT_FRAMES,
+    ):
         self.path = Path(path)
         self.model_of = model_of  # () -> the nominal ForwardModel of the hand being tracked
         self.unit = unit
@@ -105,8 +118,9 @@ class OnlineCalibration:
         self._said: str | None = None
         self._pool: ProcessPoolExecutor | None = None
 
-    def offer(self, volts: np.ndarray, pose: np.ndarray, residual: float | None, valid: bool,
-              device_time_s: float) -> None:
+    def offer(
+        self, volts: np.ndarray, pose: np.ndarray, residual: float | None, valid: bool, device_time_s: float
+    ) -> None:
         """One estimated frame: raw voltages (M, 32) V, the emitted pose (32,), its residual and validity."""
         if not valid or residual is None or not math.isfinite(residual) or residual > MAX_RESIDUAL:
             return
@@ -142,7 +156,9 @@ class OnlineCalibration:
             import multiprocessing
 
             self._pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
-        self._pending = self._pool.submit(_fit, np.array(self.volts), np.array(self.poses), self.model_of(), self.frames)
+        self._pending = self._pool.submit(
+            _fit, np.array(self.volts), np.array(self.poses), self.model_of(), self.frames
+        )
 
     def _take(self, future: Future) -> None:
         try:
@@ -160,12 +176,16 @@ class OnlineCalibration:
     def _accept(self, profile, report: dict) -> None:
         """A fitted profile becomes the target (and the correction's goal with --adapt) and is written."""
         self.fits += 1
-        self.target, self.report = profile, {**report, "unit": self.unit, "online_fits": self.fits,
-                                             "frames_kept": len(self.volts)}
+        self.target, self.report = (
+            profile,
+            {**report, "unit": self.unit, "online_fits": self.fits, "frames_kept": len(self.volts)},
+        )
         self.write()
-        log.info(f"online calibration {self.fits}: reduced chi-square {report['reduced_chi2']:.2f}, coil gains "
-                 f"{report['coil_gain_range'][0]:.3f}-{report['coil_gain_range'][1]:.3f}, marker gains "
-                 f"{report['marker_gain_range'][0]:.3f}-{report['marker_gain_range'][1]:.3f}; wrote {self.path}")
+        log.info(
+            f"online calibration {self.fits}: reduced chi-square {report['reduced_chi2']:.2f}, coil gains "
+            f"{report['coil_gain_range'][0]:.3f}-{report['coil_gain_range'][1]:.3f}, marker gains "
+            f"{report['marker_gain_range'][0]:.3f}-{report['marker_gain_range'][1]:.3f}; wrote {self.path}"
+        )
 
     def write(self) -> None:
         if self.target is not None and self.report is not None:
@@ -184,8 +204,10 @@ class OnlineCalibration:
             if len(self.volts) >= FIRST_FIT_FRAMES:
                 self._take_now()
             else:
-                log.info(f"online calibration: no profile written: {len(self.volts)} frames with a low residual were "
-                         f"kept, a fit needs {FIRST_FIT_FRAMES} (10 s of tracking)")
+                log.info(
+                    f"online calibration: no profile written: {len(self.volts)} frames with a low residual were "
+                    f"kept, a fit needs {FIRST_FIT_FRAMES} (10 s of tracking)"
+                )
         if self._pool is not None:
             self._pool.shutdown(wait=False, cancel_futures=True)
 
@@ -204,7 +226,10 @@ def blend(current, target, fraction: float):
 
     f = float(min(max(fraction, 0.0), 1.0))
     mix = lambda a, b: (1 - f) * np.asarray(a, float) + f * np.asarray(b, float)  # noqa: E731
-    return replace(target, coil_gains=np.exp(mix(np.log(current.coil_gains), np.log(target.coil_gains))),
-                   marker_gains=np.exp(mix(np.log(current.marker_gains), np.log(target.marker_gains))),
-                   background_v=mix(current.background_v, target.background_v),
-                   background_quadrature_v=mix(current.background_quadrature_v, target.background_quadrature_v))
+    return replace(
+        target,
+        coil_gains=np.exp(mix(np.log(current.coil_gains), np.log(target.coil_gains))),
+        marker_gains=np.exp(mix(np.log(current.marker_gains), np.log(target.marker_gains))),
+        background_v=mix(current.background_v, target.background_v),
+        background_quadrature_v=mix(current.background_quadrature_v, target.background_quadrature_v),
+    )

@@ -61,8 +61,13 @@ class FieldConsistency:
         threshold: reduced chi-square above which a frame is distorted.
     """
 
-    def __init__(self, model=None, noise_v: float | None = None, hand: HandModel | None = None,
-                 threshold: float = DISTORTION_THRESHOLD):
+    def __init__(
+        self,
+        model=None,
+        noise_v: float | None = None,
+        hand: HandModel | None = None,
+        threshold: float = DISTORTION_THRESHOLD,
+    ):
         self.forward = forward_of(model)
         self.model = MarkerModel(self.forward)
         self.hand = hand or self.forward.hand
@@ -87,9 +92,14 @@ class FieldConsistency:
         positions (K, 3) and axes (K, 3), and the chi-square the step is expected to remove (K,)."""
         d_pos, d_axis, model = self.model.gradients(markers, positions, axes, central=False, with_voltages=True)
         u, w = tangent_basis(axes)
-        jac = np.concatenate([d_pos, np.einsum("kjc,kc->kj", d_axis, u)[..., None],
-                              np.einsum("kjc,kc->kj", d_axis, w)[..., None]], axis=-1) / self.sigma  # (K, 32, 5)
-        resid = (volts[markers] - model) / self.sigma                                                   # (K, 32)
+        jac = (
+            np.concatenate(
+                [d_pos, np.einsum("kjc,kc->kj", d_axis, u)[..., None], np.einsum("kjc,kc->kj", d_axis, w)[..., None]],
+                axis=-1,
+            )
+            / self.sigma
+        )  # (K, 32, 5)
+        resid = (volts[markers] - model) / self.sigma  # (K, 32)
         normal = np.einsum("kja,kjb->kab", jac, jac)
         damping = 1e-6 * np.trace(normal, axis1=1, axis2=2)[:, None, None] * np.eye(5) + 1e-12 * np.eye(5)
         delta = np.linalg.solve(normal + damping, np.einsum("kja,kj->ka", jac, resid)[..., None])[..., 0]
@@ -108,18 +118,24 @@ class FieldConsistency:
         patterns are computed once (about 3 MB)."""
         if self._grid is None:
             positions, axes, shapes = grid_patterns(self.model)
-            flat = shapes.reshape(-1, shapes.shape[-1])                                 # (A * P, 32)
+            flat = shapes.reshape(-1, shapes.shape[-1])  # (A * P, 32)
             self._grid = (positions, axes, shapes.shape[:2], flat, np.einsum("cj,cj->c", flat, flat)[:, None])
         positions, axes, shape, flat, norms = self._grid
         # The best amplitude per candidate is free (a least-squares scale), so the least residual is the largest
         # projection: robust to a marker's gain being off, and one matrix product for all candidates.
-        dots = flat @ volts[markers].T                                                  # (A * P, K)
+        dots = flat @ volts[markers].T  # (A * P, K)
         best = np.argmax(np.where(dots > 0, dots**2 / norms, 0.0), axis=0)
         a, p = np.unravel_index(best, shape)
         return positions[p], axes[a]
 
-    def _fit(self, volts: np.ndarray, positions: np.ndarray, axes: np.ndarray, markers: np.ndarray,
-             iterations: int | None = None):
+    def _fit(
+        self,
+        volts: np.ndarray,
+        positions: np.ndarray,
+        axes: np.ndarray,
+        markers: np.ndarray,
+        iterations: int | None = None,
+    ):
         """Gauss-Newton from the given start until no marker's step is expected to remove more than CONVERGED_CHI2
         (at most MAX_ITERATIONS steps); chi-square (K,), positions and axes. A marker still moving at the end
         keeps the linearised chi-square of its last step."""

@@ -42,14 +42,14 @@ log = logging.getLogger(__name__)
 class Faults:
     """Fault-injection rates (per frame unless said otherwise), all drawn from one seeded generator."""
 
-    bit_flip: float = 0.0      # per byte
-    drop_byte: float = 0.0     # per byte
-    garbage: float = 0.0       # random bytes inserted before a frame
-    truncate: float = 0.0      # frame cut short
-    lose: float = 0.0          # frame not sent (sequence number still advances)
-    stall: float = 0.0         # pause before a frame
+    bit_flip: float = 0.0  # per byte
+    drop_byte: float = 0.0  # per byte
+    garbage: float = 0.0  # random bytes inserted before a frame
+    truncate: float = 0.0  # frame cut short
+    lose: float = 0.0  # frame not sent (sequence number still advances)
+    stall: float = 0.0  # pause before a frame
     stall_s: float = 0.3
-    close_after: int = 0       # close the port after this many frames (0 = never)
+    close_after: int = 0  # close the port after this many frames (0 = never)
     reopen_after_s: float = 1.0
 
     def corrupt(self, packet: bytes, rng: np.random.Generator) -> bytes | None:
@@ -85,11 +85,12 @@ class PtyPort:
     def write(self, data: bytes) -> None:
         view = memoryview(data)
         while view:
-            view = view[os.write(self.master, view):]
+            view = view[os.write(self.master, view) :]
 
     def drain(self, timeout_s: float = 120.0) -> bool:
         """Wait until the reader has taken every byte written (closing a pseudo-terminal discards what is unread:
         on a busy machine the last frames were lost); True if it did within ``timeout_s``."""
+
         def pending(fd: int, request: int) -> int:
             return struct.unpack("i", fcntl.ioctl(fd, request, b"\0" * 4))[0]
 
@@ -189,14 +190,26 @@ def packets(voltages: np.ndarray, frequencies, frame_type: int, sequence: int, t
     """The wire bytes of one frame of either type."""
     if frame_type == protocol.FRAME_DEMODULATED:
         return protocol.encode_demodulated(sequence, time_us, voltages)
-    samples, _ = synthesize_block(voltages, frequencies, protocol.RAW_SAMPLE_RATE_HZ, protocol.RAW_BLOCK_SAMPLES,
-                                  protocol.RAW_VOLTS_PER_LSB)
+    samples, _ = synthesize_block(
+        voltages, frequencies, protocol.RAW_SAMPLE_RATE_HZ, protocol.RAW_BLOCK_SAMPLES, protocol.RAW_VOLTS_PER_LSB
+    )
     return protocol.encode_raw(sequence, time_us, samples, len(frequencies))
 
 
-def play(port, voltages: np.ndarray, frequencies, rate_hz: float, frame_type: int, faults: Faults,
-         seed: int = 0, loop: bool = False, max_frames: int | None = None,
-         start: float | None = None, stamp_us=None, record: dict | None = None) -> int:
+def play(
+    port,
+    voltages: np.ndarray,
+    frequencies,
+    rate_hz: float,
+    frame_type: int,
+    faults: Faults,
+    seed: int = 0,
+    loop: bool = False,
+    max_frames: int | None = None,
+    start: float | None = None,
+    stamp_us=None,
+    record: dict | None = None,
+) -> int:
     """Stream frames in real time (absolute schedule, no drift); returns frames played.
 
     ``start`` is the monotonic time (s) of frame 0 (default: now). Each frame
@@ -258,8 +271,9 @@ def main(argv=None, prog: str | None = None) -> int:
     where.add_argument("--pty", action="store_true", help="serve on a new pseudo-terminal")
     where.add_argument("--socket", type=int, metavar="PORT", help="serve socket://HOST:PORT (0: any free port)")
     parser.add_argument("--host", default="127.0.0.1", help="interface for --socket (default localhost only)")
-    parser.add_argument("--session", default="paper",
-                        help="'paper', 'free', 'two-hands' (14 markers) or a recording .h5")
+    parser.add_argument(
+        "--session", default="paper", help="'paper', 'free', 'two-hands' (14 markers) or a recording .h5"
+    )
     parser.add_argument("--frames", type=int, default=498)
     parser.add_argument("--seed", type=int, default=2)
     parser.add_argument("--rate", type=float, default=30.0, help="frames/s (30 to 240 tested)")
@@ -274,16 +288,29 @@ def main(argv=None, prog: str | None = None) -> int:
     parser.add_argument("--stall-s", type=float, default=0.3)
     parser.add_argument("--close-after", type=int, default=0, help="close the port every N frames (socket only)")
     parser.add_argument("--reopen-after", type=float, default=1.0, help="seconds the port stays closed")
-    parser.add_argument("--log", type=Path, default=None,
-                        help="write the emulator's log (fault counts, decodable sequence numbers) as JSON here")
+    parser.add_argument(
+        "--log",
+        type=Path,
+        default=None,
+        help="write the emulator's log (fault counts, decodable sequence numbers) as JSON here",
+    )
     logs.add_arguments(parser)
     args = parser.parse_args(argv)
-    logs.configure(args.verbose, args.quiet, 'emulator')
+    logs.configure(args.verbose, args.quiet, "emulator")
     if not 1 <= args.rate <= 1000:
         parser.error("--rate must be between 1 and 1000 frames/s")
     voltages, frequencies = load_session(args.session, args.frames, args.seed)
-    faults = Faults(args.bit_flip, args.drop_byte, args.garbage, args.truncate, args.lose, args.stall, args.stall_s,
-                    args.close_after, args.reopen_after)
+    faults = Faults(
+        args.bit_flip,
+        args.drop_byte,
+        args.garbage,
+        args.truncate,
+        args.lose,
+        args.stall,
+        args.stall_s,
+        args.close_after,
+        args.reopen_after,
+    )
     if args.close_after and args.pty:
         parser.error("--close-after needs --socket: a pseudo-terminal cannot come back under the same path")
     port = PtyPort() if args.pty else SocketPort(args.socket, args.host)
@@ -295,8 +322,18 @@ def main(argv=None, prog: str | None = None) -> int:
     try:
         record = {} if args.log else None
         try:
-            n = play(port, voltages, frequencies, args.rate, kind, faults, args.fault_seed, args.loop, args.max_frames,
-                     record=record)
+            n = play(
+                port,
+                voltages,
+                frequencies,
+                args.rate,
+                kind,
+                faults,
+                args.fault_seed,
+                args.loop,
+                args.max_frames,
+                record=record,
+            )
             log.info(f"sent {n} frames")
         finally:
             if record is not None:

@@ -18,20 +18,28 @@ import numpy as np
 from maghand.io.recording import Recording
 
 
-def labelled_windows(rec: Recording, run: str | Path, max_residual: float, history: int,
-                     device: str | Path | None = None, free_gains: bool = True,
-                     residual_quantile: float | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
+def labelled_windows(
+    rec: Recording,
+    run: str | Path,
+    max_residual: float,
+    history: int,
+    device: str | Path | None = None,
+    free_gains: bool = True,
+    residual_quantile: float | None = None,
+) -> tuple[np.ndarray, np.ndarray, dict]:
     """Windows (K, history + 1, M, 32) float32 V (corrected by ``device`` if given), their labels (K, 32) and a
     summary: frames, frames with a fit, frames kept, the residual quantiles."""
     from maghand.live.offline import estimate_recording
     from maghand.live.adapter import LiveEstimator
 
     side = rec.attrs.get("hand")
-    live = LiveEstimator({side if side in ("right", "left") else "auto": run}, device=device, runtime="litert",
-                         free_gains=free_gains)
+    live = LiveEstimator(
+        {side if side in ("right", "left") else "auto": run}, device=device, runtime="litert", free_gains=free_gains
+    )
     if live.n_markers != rec.n_markers:
-        raise ValueError(f"{rec.attrs.get('source', 'recording')}: {rec.n_markers} marker channels, the run reads "
-                         f"{live.n_markers}")
+        raise ValueError(
+            f"{rec.attrs.get('source', 'recording')}: {rec.n_markers} marker channels, the run reads {live.n_markers}"
+        )
     fit = estimate_recording(rec, live)
     volts = rec.voltages if live.device is None else live.device.correct(rec.voltages)
     sequence = np.asarray(rec.extras.get("sequence", np.arange(rec.n_frames)), dtype=np.int64)
@@ -48,8 +56,13 @@ def labelled_windows(rec: Recording, run: str | Path, max_residual: float, histo
     kept = np.flatnonzero(good & (run_length >= history))
     index = kept[:, None] + np.arange(-history, 1)[None, :]
     windows = np.asarray(volts, dtype=np.float32)[index]
-    summary = {"frames": int(rec.n_frames), "frames_fitted": int(fit["valid"].sum()), "windows": int(kept.size),
-               "residual_limit": float(limit), "hand": fit["hand"],
-               "residual_median": float(np.median(finite)) if finite.size else None,
-               "residual_p90": float(np.percentile(finite, 90)) if finite.size else None}
+    summary = {
+        "frames": int(rec.n_frames),
+        "frames_fitted": int(fit["valid"].sum()),
+        "windows": int(kept.size),
+        "residual_limit": float(limit),
+        "hand": fit["hand"],
+        "residual_median": float(np.median(finite)) if finite.size else None,
+        "residual_p90": float(np.percentile(finite, 90)) if finite.size else None,
+    }
     return windows, fit["pose"][kept], summary

@@ -14,7 +14,6 @@ from collections import deque
 import numpy as np
 
 
-
 def _pose(record: dict) -> np.ndarray:
     values = record["palm_position"] + record["palm_quaternion"] + record["finger_angles"]
     return np.array([np.nan if v is None else v for v in values], dtype=float)
@@ -43,7 +42,7 @@ class FixedLag:
             buffer.append(record)
             if len(buffer) == 2 * self.lag + 1:
                 if self._sent.get(id(buffer), 0) == 0:  # the first window: its first frames leave as they are
-                    out += [{**r, "lag_frames": 0} for r in list(buffer)[:self.lag]]
+                    out += [{**r, "lag_frames": 0} for r in list(buffer)[: self.lag]]
                 out.append(self._centre(buffer))
                 self._sent[id(buffer)] = self.lag
                 buffer.popleft()
@@ -65,10 +64,13 @@ class FixedLag:
         from maghand.classical.refined import smooth_poses  # imported when smoothing: the adapter starts light
 
         smoothed = smooth_poses(poses, self.lag)[self.lag]
-        return {**centre, "lag_frames": self.lag,
-                "palm_position": [round(float(v), 6) for v in smoothed[:3]],
-                "palm_quaternion": [round(float(v), 6) for v in smoothed[3:7]],
-                "finger_angles": [round(float(v), 3) for v in smoothed[7:]]}
+        return {
+            **centre,
+            "lag_frames": self.lag,
+            "palm_position": [round(float(v), 6) for v in smoothed[:3]],
+            "palm_quaternion": [round(float(v), 6) for v in smoothed[3:7]],
+            "finger_angles": [round(float(v), 3) for v in smoothed[7:]],
+        }
 
     def flush(self) -> list[dict]:
         """The records still waiting (the stream ended), unsmoothed; the first ``lag`` of each hand have

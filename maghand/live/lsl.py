@@ -47,13 +47,24 @@ def channel_descriptions(sides: list[str]) -> list[dict]:
     out = []
     for side in sides:
         prefix = f"{side}_" if len(sides) > 1 else ""
-        kinds = [("PositionX", "meters"), ("PositionY", "meters"), ("PositionZ", "meters"),
-                 ("OrientationA", "normalized"), ("OrientationB", "normalized"), ("OrientationC", "normalized"),
-                 ("OrientationD", "normalized")] + [("JointAngle", "degrees")] * len(FINGER_NAMES) + \
-                [("Valid", "boolean"), ("Residual", "noise variances")]
+        kinds = (
+            [
+                ("PositionX", "meters"),
+                ("PositionY", "meters"),
+                ("PositionZ", "meters"),
+                ("OrientationA", "normalized"),
+                ("OrientationB", "normalized"),
+                ("OrientationC", "normalized"),
+                ("OrientationD", "normalized"),
+            ]
+            + [("JointAngle", "degrees")] * len(FINGER_NAMES)
+            + [("Valid", "boolean"), ("Residual", "noise variances")]
+        )
         names = PALM_NAMES + FINGER_NAMES + EXTRA_CHANNELS
-        out += [{"label": prefix + name, "marker": f"{side}_hand", "type": kind, "unit": unit}
-                for name, (kind, unit) in zip(names, kinds)]
+        out += [
+            {"label": prefix + name, "marker": f"{side}_hand", "type": kind, "unit": unit}
+            for name, (kind, unit) in zip(names, kinds)
+        ]
     return out
 
 

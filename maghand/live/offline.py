@@ -20,12 +20,17 @@ def estimate_recording(rec: Recording, live: LiveEstimator, lag: int = 0) -> dic
     n = rec.n_frames
     sequence = np.asarray(rec.extras.get("sequence", np.arange(n)), dtype=np.int64)
     device_us = np.round(np.asarray(rec.extras.get("device_time_s", rec.time)) * 1e6).astype(np.int64)
-    out = {"pose": np.full((n, 32), np.nan), "valid": np.zeros(n, bool), "residual": np.full(n, np.nan),
-           "position_std_m": np.full(n, np.nan)}
+    out = {
+        "pose": np.full((n, 32), np.nan),
+        "valid": np.zeros(n, bool),
+        "residual": np.full(n, np.nan),
+        "position_std_m": np.full(n, np.nan),
+    }
     sides = []
     for k in range(n):
-        records, estimate, _ = live.estimate_frame(int(sequence[k]), int(device_us[k]), rec.voltages[k].astype(float),
-                                                   time.monotonic())
+        records, estimate, _ = live.estimate_frame(
+            int(sequence[k]), int(device_us[k]), rec.voltages[k].astype(float), time.monotonic()
+        )
         record = records[0]
         out["pose"][k] = estimate[:32]
         out["valid"][k] = record["valid"]

@@ -40,8 +40,15 @@ def _view_loop(records, done) -> None:
             ax.cla()
             draw_coil_array_3d(ax, layout)
             draw_skeleton_3d(ax, hand.forward(pose[None]), 0, color="tab:orange", markers=False)
-            ax.set(xlim=(-130, 130), ylim=(-130, 130), zlim=(0, 200), xlabel="x (mm)", ylabel="y (mm)",
-                   zlabel="z (mm)", title=f"frame {record['seq']}  latency {record['latency_ms']:.1f} ms")
+            ax.set(
+                xlim=(-130, 130),
+                ylim=(-130, 130),
+                zlim=(0, 200),
+                xlabel="x (mm)",
+                ylabel="y (mm)",
+                zlabel="z (mm)",
+                title=f"frame {record['seq']}  latency {record['latency_ms']:.1f} ms",
+            )
             plt.pause(0.1)
     except KeyboardInterrupt:
         pass

@@ -31,14 +31,19 @@ log = logging.getLogger(__name__)
 
 #: Most messages per second to each page (a display's rate; the page draws the newest).
 SEND_HZ = 60.0
-STATIC_FILES = {"/": ("index.html", "text/html; charset=utf-8"), "/index.html": ("index.html", "text/html; charset=utf-8"),
-                "/view.js": ("view.js", "text/javascript; charset=utf-8"), "/view.css": ("view.css", "text/css; charset=utf-8")}
+STATIC_FILES = {
+    "/": ("index.html", "text/html; charset=utf-8"),
+    "/index.html": ("index.html", "text/html; charset=utf-8"),
+    "/view.js": ("view.js", "text/javascript; charset=utf-8"),
+    "/view.css": ("view.css", "text/css; charset=utf-8"),
+}
 
 
 def frame_message(record: dict, volts: np.ndarray | None, channels: slice, kinematics) -> dict:
     """The message of one record: its fields for the page, forward kinematics of its pose, the coil intensities."""
-    message = {key: record.get(key) for key in ("seq", "device_time_us", "hand", "valid", "warnings", "residual",
-                                                "latency_ms")}
+    message = {
+        key: record.get(key) for key in ("seq", "device_time_us", "hand", "valid", "warnings", "residual", "latency_ms")
+    }
     message["palm"] = record.get("palm_position")
     pose = _pose(record)
     if pose is not None:
@@ -132,9 +137,14 @@ class ViewServer:
             return connection.respond(HTTPStatus.NOT_FOUND, "not found\n")
         name, content_type = STATIC_FILES[path]
         body = resources.files("maghand.live").joinpath("static", name).read_bytes()
-        headers = Headers([("Content-Type", content_type), ("Content-Length", str(len(body))),
-                           ("Cache-Control", "no-store"), ("Content-Security-Policy",
-                                                           "default-src 'self'; connect-src 'self' ws: wss:")])
+        headers = Headers(
+            [
+                ("Content-Type", content_type),
+                ("Content-Length", str(len(body))),
+                ("Cache-Control", "no-store"),
+                ("Content-Security-Policy", "default-src 'self'; connect-src 'self' ws: wss:"),
+            ]
+        )
         return Response(HTTPStatus.OK, "OK", headers, body)
 
     async def _client(self, connection) -> None:

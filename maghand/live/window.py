@@ -50,10 +50,10 @@ class FrameWindow:
             n = len(buf)
             keep = max(n - 1 - lost, 0)  # frames of the old window that stay in the new one
             if keep:
-                buf[:keep] = buf[n - keep:]       # an overlapping copy: NumPy makes it as if buffered
-                buf[keep:n - 1] = buf[keep - 1]   # hold the last received frame over the gap
+                buf[:keep] = buf[n - keep :]  # an overlapping copy: NumPy makes it as if buffered
+                buf[keep : n - 1] = buf[keep - 1]  # hold the last received frame over the gap
             else:
-                buf[:n - 1] = buf[n - 1]
+                buf[: n - 1] = buf[n - 1]
             buf[-1] = voltages
             self.filled_since_reset += 1 + lost
         self._last_seq = sequence

@@ -12,7 +12,6 @@ that hash (no TensorFlow needed), and a file whose hash differs, or whose weight
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import os
@@ -24,46 +23,16 @@ from pathlib import Path
 import numpy as np
 
 from maghand.io.outputs import write_text_atomically
+from maghand.net.estimator import DERIVED_FILE, ModelError, derived_record, file_digest, is_derived, load, read_metadata
 
 log = logging.getLogger(__name__)
 
-DERIVED_FILE = "derived.json"
 #: What can be derived, each from the verified weights.
 DERIVABLE = ("savedmodel", "model.tflite", "model.onnx")
 #: Largest difference of a derived file's outputs from maghand's models on the check windows: palm position (m),
 #: quaternion (unitless), finger angles (degrees). A converter that changes the numbers beyond float32 rounding
 #: fails; the committed exports agree to 1e-6 m and 1e-4 degrees (tests/test_runtimes.py).
 TOLERANCE = {"palm_position": 1e-5, "palm_quaternion": 1e-4, "finger_angles": 1e-2}
-
-
-def _digest(path: Path) -> str:
-    """SHA-256 of a file, or of a folder's files (relative names and contents, in sorted order)."""
-    digest = hashlib.sha256()
-    if path.is_dir():
-        for file in sorted(p for p in path.rglob("*") if p.is_file()):
-            digest.update(file.relative_to(path).as_posix().encode() + b"\0" + file.read_bytes())
-    else:
-        digest.update(path.read_bytes())
-    return digest.hexdigest()
-
-
-def _record(run_dir: Path) -> dict:
-    path = run_dir / DERIVED_FILE
-    try:
-        record = json.loads(path.read_text()) if path.exists() else {}
-    except (OSError, ValueError):
-        return {}
-    return record if isinstance(record, dict) and isinstance(record.get("files"), dict) else {}
-
-
-def is_derived(run_dir: Path, meta: dict, name: str) -> bool:
-    """``name`` of the run exists and is the file derived from the weights metadata.json lists (by hash)."""
-    from maghand.net.weights import WEIGHTS_FILE
-
-    record, path = _record(run_dir), run_dir / name
-    weights = (meta.get("files_sha256") or {}).get(WEIGHTS_FILE)
-    return bool(weights and record.get("weights_sha256") == weights and path.exists()
-                and record["files"].get(name) == _digest(path))
 
 
 def missing(run_dir: Path, meta: dict, names=DERIVABLE) -> list[str]:
@@ -80,7 +49,6 @@ def ensure(run_dir: str | Path, names=DERIVABLE) -> list[str]:
     Needs TensorFlow (and tf2onnx for ONNX) only when something is missing. Each file is written under a
     temporary name, checked against maghand's models, and renamed into place; ``derived.json`` last.
     """
-    from maghand.net.estimator import ModelError, read_metadata
     from maghand.net.weights import WEIGHTS_FILE
 
     run_dir = Path(run_dir)
@@ -89,12 +57,16 @@ def ensure(run_dir: str | Path, names=DERIVABLE) -> list[str]:
     if not todo:
         return []
     if WEIGHTS_FILE not in (meta.get("files_sha256") or {}):
-        raise ModelError(f"{run_dir}: {', '.join(todo)} missing, and the run lists no {WEIGHTS_FILE} to derive them "
-                         "from (re-export the run)")
+        raise ModelError(
+            f"{run_dir}: {', '.join(todo)} missing, and the run lists no {WEIGHTS_FILE} to derive them "
+            "from (re-export the run)"
+        )
     for name in todo:
         if (run_dir / name).exists():
-            log.warning(f"{run_dir / name}: not the file derived from the run's weights here (changed since, or "
-                        "from before weights.h5); deriving it again")
+            log.warning(
+                f"{run_dir / name}: not the file derived from the run's weights here (changed since, or "
+                "from before weights.h5); deriving it again"
+            )
     log.info(f"{run_dir}: deriving {', '.join(todo)} from {WEIGHTS_FILE} (first use)")
     started = time.monotonic()
     try:
@@ -109,7 +81,6 @@ def _derive(run_dir: Path, meta: dict, todo: list[str]) -> list[str]:
     from maghand import logs
 
     logs.import_tensorflow_quietly()
-    from maghand.net.estimator import ModelError, load
     from maghand.net.export import export_portable, export_savedmodel
     from maghand.net.weights import WEIGHTS_FILE
 
@@ -124,21 +95,28 @@ def _derive(run_dir: Path, meta: dict, todo: list[str]) -> list[str]:
             export_savedmodel(*estimator.keras_models, scratch / "savedmodel")
         if {"model.tflite", "model.onnx"} & set(todo):
             export_portable(*estimator.keras_models, scratch)
-        record = _record(run_dir) if _record(run_dir).get("weights_sha256") == meta["files_sha256"][WEIGHTS_FILE] \
+        record = (
+            derived_record(run_dir)
+            if derived_record(run_dir).get("weights_sha256") == meta["files_sha256"][WEIGHTS_FILE]
             else {}
+        )
         files = dict(record.get("files", {}))
         for name in todo:
             worst = _parity(scratch, name, meta, windows, reference)
             if worst:
                 raise ModelError(f"{run_dir / name}: the derived file's {worst} differs from the weights' models")
-            files[name] = _digest(scratch / name)
+            files[name] = file_digest(scratch / name)
             target = run_dir / name
             if target.is_dir():
                 shutil.rmtree(target)
             os.replace(scratch / name, target)
-        write_text_atomically(run_dir / DERIVED_FILE, json.dumps({
-            "weights_sha256": meta["files_sha256"][WEIGHTS_FILE], "files": files,
-            "versions": _versions()}, indent=2))
+        write_text_atomically(
+            run_dir / DERIVED_FILE,
+            json.dumps(
+                {"weights_sha256": meta["files_sha256"][WEIGHTS_FILE], "files": files, "versions": _versions()},
+                indent=2,
+            ),
+        )
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
     return todo
@@ -158,7 +136,7 @@ def _parity(folder: Path, name: str, meta: dict, windows: np.ndarray, reference:
         loaded = tf.saved_model.load(str(folder / name))  # our own file, written a moment ago from verified weights
         out = {k: v.numpy() for k, v in loaded.serve(windows).items()}
     else:
-        from maghand.net.runtimes import LiteRTRuntime, OnnxRuntime
+        from maghand.net.engines import LiteRTRuntime, OnnxRuntime
 
         runtime = (LiteRTRuntime if name == "model.tflite" else OnnxRuntime)(folder, meta)
         out = runtime.serve(windows)

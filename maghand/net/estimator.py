@@ -14,6 +14,7 @@ for runs you trained yourself or whose source you trust.
 from __future__ import annotations
 
 import hashlib
+import json
 import math
 from pathlib import Path
 from typing import Any
@@ -64,25 +65,34 @@ def read_metadata(run_dir: Path) -> dict:
     if not isinstance(meta, dict):
         raise ModelError(f"{path}: expected a JSON object of fields, got {quote(meta)}")
     shape = meta.get("input_shape")
-    if not (isinstance(shape, list) and len(shape) == 3 and all(_is_int(n) and 0 < n <= 4096 for n in shape)
-            and shape[2] == 32):
+    if not (
+        isinstance(shape, list)
+        and len(shape) == 3
+        and all(_is_int(n) and 0 < n <= 4096 for n in shape)
+        and shape[2] == 32
+    ):
         raise ModelError(f"{path}: field 'input_shape' must be [frames, markers, 32], got {quote(shape)}")
     freqs = meta.get("marker_frequencies_hz")
     if not isinstance(freqs, list) or len(freqs) != shape[1]:
-        raise ModelError(f"{path}: field 'marker_frequencies_hz' lists {len(freqs) if isinstance(freqs, list) else quote(freqs)}"
-                         f" frequencies for a model of {shape[1]} markers")
+        raise ModelError(
+            f"{path}: field 'marker_frequencies_hz' lists {len(freqs) if isinstance(freqs, list) else quote(freqs)}"
+            f" frequencies for a model of {shape[1]} markers"
+        )
     if not all(_is_number(f) and 0 < f < 1e9 for f in freqs):
-        raise ModelError(f"{path}: field 'marker_frequencies_hz' must hold positive frequencies in Hz, got "
-                         f"{quote(freqs)}")
+        raise ModelError(
+            f"{path}: field 'marker_frequencies_hz' must hold positive frequencies in Hz, got {quote(freqs)}"
+        )
     names = meta.get("pose_names")
     if not (isinstance(names, list) and len(names) == 32 and all(isinstance(n, str) for n in names)):
         raise ModelError(f"{path}: field 'pose_names' must name the 32 values of the pose vector, got {quote(names)}")
     layout = meta.get("coil_layout", {})
-    lengths: list[Any] = [layout.get(k) for k in ("pitch_m", "radius_m") if k in layout] \
-        if isinstance(layout, dict) else [None]
+    lengths: list[Any] = (
+        [layout.get(k) for k in ("pitch_m", "radius_m") if k in layout] if isinstance(layout, dict) else [None]
+    )
     if not all(_is_number(v) and 0 < v < 10 for v in lengths):
-        raise ModelError(f"{path}: field 'coil_layout' must give pitch_m and radius_m as positive lengths in m, got "
-                         f"{quote(layout)}")
+        raise ModelError(
+            f"{path}: field 'coil_layout' must give pitch_m and radius_m as positive lengths in m, got {quote(layout)}"
+        )
     return meta
 
 
@@ -102,8 +112,9 @@ def listed_path(run_dir: Path, rel) -> Path:
         raise ModelError(f"{run_dir / 'metadata.json'}: hash list names {quote(rel)}, not a path inside the run")
     path = (root / rel).resolve()
     if not path.is_relative_to(root):
-        raise ModelError(f"{run_dir / 'metadata.json'}: hash list names {quote(rel)}, which leads out of the run "
-                         "(a link)")
+        raise ModelError(
+            f"{run_dir / 'metadata.json'}: hash list names {quote(rel)}, which leads out of the run (a link)"
+        )
     return path
 
 
@@ -112,14 +123,14 @@ def verify_files(run_dir: Path, meta: dict, names) -> None:
     listed path is checked to lie inside the run before any file is read."""
     listed = meta.get("files_sha256")
     if not isinstance(listed, dict):
-        raise ModelError(f"{run_dir / 'metadata.json'}: lists no file hashes ('files_sha256'); re-export the run "
-                         f"(maghand.net.export.rehash_run) or load it with --trust-model")
+        raise ModelError(
+            f"{run_dir / 'metadata.json'}: lists no file hashes ('files_sha256'); re-export the run "
+            f"(maghand.net.export.rehash_run) or load it with --trust-model"
+        )
     paths = {rel: listed_path(run_dir, rel) for rel in listed}
     for name in names:
         wanted = [k for k in listed if k == name or k.startswith(name.rstrip("/") + "/")]
         if not wanted:
-            from maghand.net.derived import is_derived
-
             if is_derived(run_dir, meta, name):  # derived here from the listed weights, checked by derived.json
                 continue
             raise ModelError(f"{run_dir / 'metadata.json'}: no hash listed for {name}")
@@ -129,8 +140,47 @@ def verify_files(run_dir: Path, meta: dict, names) -> None:
                 raise ModelError(f"{run_dir / rel}: listed in metadata.json but missing")
             digest = hashlib.sha256(path.read_bytes()).hexdigest()
             if digest != listed[rel]:
-                raise ModelError(f"{run_dir / rel}: SHA-256 {digest[:16]}... differs from metadata.json's "
-                                 f"{str(listed[rel])[:16]}...: the file was changed after export")
+                raise ModelError(
+                    f"{run_dir / rel}: SHA-256 {digest[:16]}... differs from metadata.json's "
+                    f"{str(listed[rel])[:16]}...: the file was changed after export"
+                )
+
+
+#: The record of the files derived from a run's weights (maghand.net.derived writes it).
+DERIVED_FILE = "derived.json"
+
+
+def file_digest(path: Path) -> str:
+    """SHA-256 of a file, or of a folder's files (relative names and contents, in sorted order)."""
+    digest = hashlib.sha256()
+    if path.is_dir():
+        for file in sorted(p for p in path.rglob("*") if p.is_file()):
+            digest.update(file.relative_to(path).as_posix().encode() + b"\0" + file.read_bytes())
+    else:
+        digest.update(path.read_bytes())
+    return digest.hexdigest()
+
+
+def derived_record(run_dir: Path) -> dict:
+    """derived.json of a run ({} when there is none or it is not one)."""
+    path = Path(run_dir) / DERIVED_FILE
+    try:
+        record = json.loads(path.read_text()) if path.exists() else {}
+    except (OSError, ValueError):
+        return {}
+    return record if isinstance(record, dict) and isinstance(record.get("files"), dict) else {}
+
+
+def is_derived(run_dir: Path, meta: dict, name: str) -> bool:
+    """``name`` of the run exists and is the file derived from the weights metadata.json lists (by hash)."""
+    record, path = derived_record(run_dir), Path(run_dir) / name
+    weights = (meta.get("files_sha256") or {}).get("weights.h5")
+    return bool(
+        weights
+        and record.get("weights_sha256") == weights
+        and path.exists()
+        and record["files"].get(name) == file_digest(path)
+    )
 
 
 class PoseEstimator:
@@ -148,12 +198,13 @@ class PoseEstimator:
         self.window_shape = tuple(self.metadata["input_shape"])
         self.trusted = trust_savedmodel
         if trust_savedmodel:
-            from maghand.net.derived import ensure
-
-            ensure(self.run_dir, ["savedmodel"])
             saved = self.run_dir / "savedmodel"
             if not saved.exists():
-                raise ModelError(f"{saved}: no exported SavedModel; train the run first (reproduce/train.py)")
+                raise ModelError(
+                    f"{saved}: no SavedModel; a committed run derives it on first use "
+                    f"(python -m maghand.net.derived {self.run_dir}), another is trained first "
+                    "(reproduce/train.py)"
+                )
             if isinstance(self.metadata.get("files_sha256"), dict):  # trusted, but still checked for corruption
                 verify_files(self.run_dir, self.metadata, ["savedmodel"])
             self._saved = tf.saved_model.load(str(saved))  # kept: ``serve`` holds only weak references to it
@@ -167,7 +218,14 @@ class PoseEstimator:
         from ``weights.h5`` (each array once; what a committed run keeps), else the ``.keras`` files in Keras'
         safe mode, else the SavedModel's variables file (its graph is never loaded)."""
         from maghand.net.export import serving_function
-        from maghand.net.weights import WEIGHTS_FILE, WeightsError, assign, build_models, checkpoint_lookup, weights_lookup
+        from maghand.net.weights import (
+            WEIGHTS_FILE,
+            WeightsError,
+            assign,
+            build_models,
+            checkpoint_lookup,
+            weights_lookup,
+        )
 
         listed = self.metadata.get("files_sha256") or {}
         try:
@@ -178,8 +236,11 @@ class PoseEstimator:
             elif not (self.run_dir / "palm.keras").exists() and (self.run_dir / "savedmodel").exists():
                 verify_files(self.run_dir, self.metadata, ["savedmodel/variables"])
                 self._models = build_models(self.metadata)
-                assign(self._models, checkpoint_lookup(self.run_dir / "savedmodel" / "variables" / "variables"),
-                       self.run_dir / "savedmodel")
+                assign(
+                    self._models,
+                    checkpoint_lookup(self.run_dir / "savedmodel" / "variables" / "variables"),
+                    self.run_dir / "savedmodel",
+                )
             else:
                 self._models = self._keras_files()
         except WeightsError as err:
@@ -200,8 +261,10 @@ class PoseEstimator:
             except Exception as err:  # noqa: BLE001 - any failure to rebuild the file is the file's fault
                 raise ModelError(f"{self.run_dir / name}: cannot be loaded in safe mode ({err})") from None
             if tuple(model.input.shape[1:]) != self.window_shape:
-                raise ModelError(f"{self.run_dir / name}: input shape {tuple(model.input.shape[1:])} does not match "
-                                 f"metadata.json's input_shape {list(self.window_shape)}")
+                raise ModelError(
+                    f"{self.run_dir / name}: input shape {tuple(model.input.shape[1:])} does not match "
+                    f"metadata.json's input_shape {list(self.window_shape)}"
+                )
             models.append(model)
         return tuple(models)
 
@@ -228,7 +291,7 @@ class PoseEstimator:
             raise ValueError(f"voltage windows must be (N, {', '.join(map(str, self.window_shape))}), got {x.shape}")
         if not np.all(np.isfinite(x)):
             raise ValueError("voltage windows contain NaN or infinite values")
-        parts = [self._serve(x[i:i + batch_size]) for i in range(0, len(x), batch_size)]
+        parts = [self._serve(x[i : i + batch_size]) for i in range(0, len(x), batch_size)]
         return {k: np.concatenate([np.asarray(p[k]) for p in parts]) for k in parts[0]}
 
     def predict(self, voltage_windows: np.ndarray) -> np.ndarray:

@@ -48,7 +48,9 @@ def check_compatible(rec, meta: dict, source) -> None:
 
     markers = meta["input_shape"][1]
     if rec.n_markers != markers:
-        raise RecordingError(f"{source}: field 'voltages': {rec.n_markers} marker channels, the model expects {markers}")
+        raise RecordingError(
+            f"{source}: field 'voltages': {rec.n_markers} marker channels, the model expects {markers}"
+        )
     pitch, model_pitch = rec.attrs.get("coil_pitch_m"), meta.get("coil_layout", {}).get("pitch_m")
     if pitch is not None and model_pitch is not None and abs(float(pitch) - float(model_pitch)) > 1e-6:
         raise RecordingError(f"{source}: field 'coil_pitch_m': {pitch} m, the model was trained for {model_pitch} m")
@@ -85,20 +87,24 @@ def evaluate_run(run_dir: Path, results_dir: Path, data: Path | None = None, tru
     errors = per_frame_errors(estimate[scored], reference[scored])
     report = summary_report(errors, scored >= history)
     report["scored_against"] = truth
-    report["evaluation_data"] = {"path": str(data), "frames": rec.n_frames, "scored_frames": int(len(scored)),
-                                 "fingerprint_sha256": rec.fingerprint()}
+    report["evaluation_data"] = {
+        "path": str(data),
+        "frames": rec.n_frames,
+        "scored_frames": int(len(scored)),
+        "fingerprint_sha256": rec.fingerprint(),
+    }
     if rec.pose_true is not None and truth == "recorded":
         exact = per_frame_errors(estimate, rec.pose_true)
-        report["against_exact_pose"] = {k: summary_report(exact, np.arange(rec.n_frames) >= history)[k]
-                                        for k in exact}
+        report["against_exact_pose"] = {k: summary_report(exact, np.arange(rec.n_frames) >= history)[k] for k in exact}
     results_dir = Path(results_dir)
     write_report(results_dir, report, run_readme(report, meta["config"], Path(run_dir).name, results_dir))
     with replaced_atomically(results_dir / "errors.csv") as partial:
         _errors_table(scored, rec, errors).to_csv(partial, index=False, float_format="%.6g")
 
     if (results_dir / "history.csv").exists():
-        plots.plot_loss_history(pd.read_csv(results_dir / "history.csv", index_col="epoch"),
-                                results_dir / "fig4_loss.png")
+        plots.plot_loss_history(
+            pd.read_csv(results_dir / "history.csv", index_col="epoch"), results_dir / "fig4_loss.png"
+        )
     if (results_dir / "history_general.csv").exists():
         history_general = pd.read_csv(results_dir / "history_general.csv").drop_duplicates("epoch", keep="last")
         plots.plot_learning_curve(history_general, results_dir / "learning_curve.png")
@@ -107,8 +113,14 @@ def evaluate_run(run_dir: Path, results_dir: Path, data: Path | None = None, tru
     picks = scored[np.linspace(history, len(scored) - 1, 3).astype(int)]
     layout = CoilArray(pitch=rec.attrs["coil_pitch_m"], radius=rec.attrs["coil_radius_m"])
     truth_pose = rec.pose_true if rec.pose_true is not None else rec.pose
-    plots.plot_estimated_skeletons(layout, hand.forward(truth_pose[picks]), hand.forward(estimate[picks]),
-                                   range(len(picks)), results_dir / "skeletons.png", labels=picks)
+    plots.plot_estimated_skeletons(
+        layout,
+        hand.forward(truth_pose[picks]),
+        hand.forward(estimate[picks]),
+        range(len(picks)),
+        results_dir / "skeletons.png",
+        labels=picks,
+    )
     return results_dir
 
 
@@ -119,10 +131,15 @@ def suite_table(compare: dict) -> str:
     for name, entry in compare["sessions"].items():
         values = [entry["estimators"].get(e) for e in estimators] + [entry.get("bound")]
         rows.append([name, *(None if v is None else f"{cells(v)}<br>({cells(v, statistic='p90')})" for v in values)])
-    lines = ["## On the evaluation suite (reproduce/compare.py, against the exact pose)", "",
-             "Medians of palm position (mm) / palm rotation (°) / finger angles (°); p90 in the second line of "
-             f"each cell. Classical fits and the bound on the first {compare['classical_frames']} frames of each "
-             "session, the CNNs on every frame.", "", *table(["session", *estimators, "bound"], rows)]
+    lines = [
+        "## On the evaluation suite (reproduce/compare.py, against the exact pose)",
+        "",
+        "Medians of palm position (mm) / palm rotation (°) / finger angles (°); p90 in the second line of "
+        f"each cell. Classical fits and the bound on the first {compare['classical_frames']} frames of each "
+        "session, the CNNs on every frame.",
+        "",
+        *table(["session", *estimators, "bound"], rows),
+    ]
     return "\n".join(lines) + "\n"
 
 
@@ -137,8 +154,9 @@ def _errors_table(frames: np.ndarray, rec, errors: dict) -> pd.DataFrame:
     return pd.DataFrame(table)
 
 
-def run_readme(report: dict, config: dict, run: str, results_dir: Path,
-               compare: Path = Path("results/compare/metrics.json")) -> str:
+def run_readme(
+    report: dict, config: dict, run: str, results_dir: Path, compare: Path = Path("results/compare/metrics.json")
+) -> str:
     """results/<run>/README.md: the run's table (:func:`results_readme`), the suite's where reproduce/compare.py
     scored the run, and the hand-written ``discussion.md`` kept across re-runs."""
     readme = results_readme(report, config, run)
@@ -155,22 +173,45 @@ def results_readme(report: dict, config: dict, run: str) -> str:
     epochs = config["training"]["epochs"]
     data = report["evaluation_data"]
     against = "recorded (optical) ground truth" if report["scored_against"] == "recorded" else "exact simulated pose"
-    rows = [[MEASURES[k].label, MEASURES[k].show(report[k]["median"], 4), MEASURES[k].show(report[k]["p90"], 4),
-             MEASURES[k].show(report["full_history"][k]["median"], 4),
-             MEASURES[k].show(PAPER_MEDIANS[k], 5) if k in PAPER_MEDIANS else None] for k in RESULT_MEASURES]
-    lines = [f"# Results of run `{run}`", "",
-             f"Evaluation session: `{data['path']}` ({data['scored_frames']} scored frames of {data['frames']}), "
-             f"scored against the {against}; models trained {epochs} epochs. Written by `reproduce/evaluate.py`.", "",
-             *table(["measure", "ours: median", "ours: p90", "ours: median, full history", "paper: median"], rows)]
+    rows = [
+        [
+            MEASURES[k].label,
+            MEASURES[k].show(report[k]["median"], 4),
+            MEASURES[k].show(report[k]["p90"], 4),
+            MEASURES[k].show(report["full_history"][k]["median"], 4),
+            MEASURES[k].show(PAPER_MEDIANS[k], 5) if k in PAPER_MEDIANS else None,
+        ]
+        for k in RESULT_MEASURES
+    ]
+    lines = [
+        f"# Results of run `{run}`",
+        "",
+        f"Evaluation session: `{data['path']}` ({data['scored_frames']} scored frames of {data['frames']}), "
+        f"scored against the {against}; models trained {epochs} epochs. Written by `reproduce/evaluate.py`.",
+        "",
+        *table(["measure", "ours: median", "ours: p90", "ours: median, full history", "paper: median"], rows),
+    ]
     if "against_exact_pose" in report:
         exact = report["against_exact_pose"]
-        lines += ["", "Against the simulator's exact pose (all frames; the recorded truth itself carries optical "
-                  "noise): " + ", ".join(f"{MEASURES[k].label} median {MEASURES[k].show(exact[k]['median'], 4)}"
-                                         for k in RESULT_MEASURES)]
-    lines += ["", "Ratio of our median to the paper's: " + ", ".join(
-        f"{MEASURES[k].label} {report[k]['median'] / v:.2f}×" for k, v in PAPER_MEDIANS.items()), ""]
-    lines += ["Per finger (median degrees): " + ", ".join(
-        f"{finger} {v['median']:.3g}" for finger, v in report["finger_angle_deg_per_finger"].items()), ""]
+        lines += [
+            "",
+            "Against the simulator's exact pose (all frames; the recorded truth itself carries optical "
+            "noise): "
+            + ", ".join(
+                f"{MEASURES[k].label} median {MEASURES[k].show(exact[k]['median'], 4)}" for k in RESULT_MEASURES
+            ),
+        ]
+    lines += [
+        "",
+        "Ratio of our median to the paper's: "
+        + ", ".join(f"{MEASURES[k].label} {report[k]['median'] / v:.2f}×" for k, v in PAPER_MEDIANS.items()),
+        "",
+    ]
+    lines += [
+        "Per finger (median degrees): "
+        + ", ".join(f"{finger} {v['median']:.3g}" for finger, v in report["finger_angle_deg_per_finger"].items()),
+        "",
+    ]
     figures = [("fig4_loss.png", "Fig. 4") if run_kind(config) == "paper" else ("learning_curve.png", "learning curve")]
     lines += [f"![{label}]({name})" for name, label in figures]
     lines += ["", "![Fig. 5](fig5_errors.png)", "", "![skeletons](skeletons.png)", ""]
@@ -189,8 +230,9 @@ def evaluate_conditions(run_dir: Path, results_dir: Path, sessions_dir: Path = P
 
     estimator = load(run_dir)
     config = session_config(estimator.metadata)
-    paths = condition_sessions(config, sessions_dir, config["data"]["eval_frames"],
-                               config["data"]["eval_seed"] + 100, "session")
+    paths = condition_sessions(
+        config, sessions_dir, config["data"]["eval_frames"], config["data"]["eval_seed"] + 100, "session"
+    )
     table = {}
     for (hand, edge), path in zip(CONDITIONS, paths):
         rec = recording.load(path)
@@ -201,6 +243,7 @@ def evaluate_conditions(run_dir: Path, results_dir: Path, sessions_dir: Path = P
     results_dir = Path(results_dir)
     results_dir.mkdir(parents=True, exist_ok=True)
     out = results_dir / "conditions.json"
-    write_text_atomically(out, json.dumps({"run": Path(run_dir).name, "medians": table,
-                               "sessions": [str(p) for p in paths]}, indent=2))
+    write_text_atomically(
+        out, json.dumps({"run": Path(run_dir).name, "medians": table, "sessions": [str(p) for p in paths]}, indent=2)
+    )
     return out

@@ -37,8 +37,11 @@ def serving_function(palm: keras.Model, fingers: keras.Model, jit_compile: bool 
         palm_out = palm(voltages, training=False)
         quaternion = palm_out[:, 3:7] / tf.norm(palm_out[:, 3:7], axis=1, keepdims=True)
         quaternion = tf.where(quaternion[:, 3:4] < 0, -quaternion, quaternion)
-        return {"palm_position": palm_out[:, 0:3], "palm_quaternion": quaternion,
-                "finger_angles": fingers(voltages, training=False)}
+        return {
+            "palm_position": palm_out[:, 0:3],
+            "palm_quaternion": quaternion,
+            "finger_angles": fingers(voltages, training=False),
+        }
 
     return serve
 
@@ -99,8 +102,9 @@ def export_portable(palm: keras.Model, fingers: keras.Model, model_dir: Path) ->
         partial.write_bytes(converter.convert())
     onnx = model_dir / "model.onnx"
     with replaced_atomically(onnx) as partial:
-        tf2onnx.convert.from_function(serve, input_signature=serve.input_signature, opset=ONNX_OPSET,
-                                      output_path=str(partial))
+        tf2onnx.convert.from_function(
+            serve, input_signature=serve.input_signature, opset=ONNX_OPSET, output_path=str(partial)
+        )
     return [tflite, onnx]
 
 
@@ -109,8 +113,11 @@ def export_run(palm: keras.Model, fingers: keras.Model, model_dir: Path) -> list
     the SavedModel, ``model.tflite`` and ``model.onnx`` (derivable again from weights.h5: maghand.net.derived)."""
     from maghand.net.weights import WEIGHTS_FILE, write_weights
 
-    return [write_weights(palm, fingers, model_dir / WEIGHTS_FILE),
-            export_savedmodel(palm, fingers, model_dir / "savedmodel"), *export_portable(palm, fingers, model_dir)]
+    return [
+        write_weights(palm, fingers, model_dir / WEIGHTS_FILE),
+        export_savedmodel(palm, fingers, model_dir / "savedmodel"),
+        *export_portable(palm, fingers, model_dir),
+    ]
 
 
 def package_versions() -> dict:
@@ -119,9 +126,16 @@ def package_versions() -> dict:
     import scipy
     import tensorflow as tf
 
-    return {"maghand": __version__, "python": platform.python_version(), "tensorflow": tf.__version__,
-            "keras": keras.__version__, "numpy": np.__version__, "scipy": scipy.__version__,
-            "magpylib": magpylib.__version__, "h5py": h5py.__version__}
+    return {
+        "maghand": __version__,
+        "python": platform.python_version(),
+        "tensorflow": tf.__version__,
+        "keras": keras.__version__,
+        "numpy": np.__version__,
+        "scipy": scipy.__version__,
+        "magpylib": magpylib.__version__,
+        "h5py": h5py.__version__,
+    }
 
 
 def git_revision() -> str | None:
@@ -133,8 +147,13 @@ def git_revision() -> str | None:
         rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=10)
         if rev.returncode != 0:
             return None
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
-                               capture_output=True, text=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=here,
+            capture_output=True,
+            text=True,
+            timeout=10,
+        ).stdout.strip()
         return rev.stdout.strip() + ("-dirty" if dirty else "")
     except (OSError, subprocess.SubprocessError):
         return None
@@ -173,19 +192,38 @@ def recordings_summary(recs: list[Recording], split, config: dict, data_paths: l
     fingerprints = [rec.fingerprint() for rec in recs]
     return {
         "path": data_paths[0] if len(data_paths) == 1 else data_paths,
-        "fingerprint_sha256": fingerprints[0] if len(recs) == 1
+        "fingerprint_sha256": fingerprints[0]
+        if len(recs) == 1
         else hashlib.sha256("".join(fingerprints).encode()).hexdigest(),
-        "recordings": [{"path": p, "fingerprint_sha256": f, "frames": r.n_frames, "hand": r.attrs.get("hand"),
-                        "entry_edge": r.attrs.get("entry_edge", "-y"), "seed": r.attrs.get("seed")}
-                       for p, f, r in zip(data_paths, fingerprints, recs)],
+        "recordings": [
+            {
+                "path": p,
+                "fingerprint_sha256": f,
+                "frames": r.n_frames,
+                "hand": r.attrs.get("hand"),
+                "entry_edge": r.attrs.get("entry_edge", "-y"),
+                "seed": r.attrs.get("seed"),
+            }
+            for p, f, r in zip(data_paths, fingerprints, recs)
+        ],
         "augmentation": config["training"].get("augment", "none"),
-        "train_windows": int(len(split.x_train)), "test_windows": int(len(split.x_test)),
+        "train_windows": int(len(split.x_train)),
+        "test_windows": int(len(split.x_test)),
         "source": recs[0].attrs.get("source"),
     }
 
 
-def write_metadata(model_dir: Path, config: dict, *, n_markers: int, marker_frequencies_hz, coil_pitch_m: float,
-                   coil_radius_m: float, hand: str, training_data: dict) -> Path:
+def write_metadata(
+    model_dir: Path,
+    config: dict,
+    *,
+    n_markers: int,
+    marker_frequencies_hz,
+    coil_pitch_m: float,
+    coil_radius_m: float,
+    hand: str,
+    training_data: dict,
+) -> Path:
     """metadata.json: what a downstream tool needs to feed the model and trust its output.
 
     Written last: it lists every other file of the run with its SHA-256, so
@@ -198,13 +236,19 @@ def write_metadata(model_dir: Path, config: dict, *, n_markers: int, marker_freq
         "input": "raw demodulated coil voltages in V, frames oldest first (t-5 ... t)",
         "history_padding": config["preprocess"]["history_padding"],
         "marker_frequencies_hz": [float(f) for f in marker_frequencies_hz],
-        "coil_layout": {"pitch_m": coil_pitch_m, "radius_m": coil_radius_m,
-                        "coil_cells_row_col": COIL_CELLS.tolist(),
-                        "order": "row by row along +y, columns along +x, corners skipped"},
+        "coil_layout": {
+            "pitch_m": coil_pitch_m,
+            "radius_m": coil_radius_m,
+            "coil_cells_row_col": COIL_CELLS.tolist(),
+            "order": "row by row along +y, columns along +x, corners skipped",
+        },
         "hand": hand,
         "pose_names": list(POSE_NAMES),
-        "outputs": {"palm_position": "m, array frame", "palm_quaternion": "xyzw, w >= 0",
-                    "finger_angles": "degrees, pose_names[7:]"},
+        "outputs": {
+            "palm_position": "m, array frame",
+            "palm_quaternion": "xyzw, w >= 0",
+            "finger_angles": "degrees, pose_names[7:]",
+        },
         "training_data": training_data,
         "config": config,
         "versions": package_versions(),

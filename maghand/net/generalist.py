@@ -85,8 +85,10 @@ class TargetScaling:
         matrix = Rotation.from_quat(pose[:, PALM_QUATERNION_SLICE]).as_matrix()
         sixd = np.concatenate([matrix[:, :, 0], matrix[:, :, 1]], axis=1)
         fingers = 2 * (pose[:, FINGER_SLICE] - self.finger_low) / (self.finger_high - self.finger_low) - 1
-        return {"palm": np.concatenate([position, sixd], axis=1).astype(np.float32),
-                "fingers": fingers.astype(np.float32)}
+        return {
+            "palm": np.concatenate([position, sixd], axis=1).astype(np.float32),
+            "fingers": fingers.astype(np.float32),
+        }
 
     def decode(self, palm: np.ndarray, fingers: np.ndarray) -> np.ndarray:
         """Network outputs {"palm": (N, 9), "fingers": (N, 25)} -> pose vectors (N, 32) (NumPy reference)."""
@@ -103,7 +105,9 @@ class TargetScaling:
 
 def clip_simulator(config: dict) -> ClipSimulator:
     """The configured stream source: nominal simulator, variation ranges, history."""
-    return ClipSimulator(simulator_from_config(config), Variation.from_dict(config["variation"]), config["preprocess"]["history"])
+    return ClipSimulator(
+        simulator_from_config(config), Variation.from_dict(config["variation"]), config["preprocess"]["history"]
+    )
 
 
 def validation_set(source: ClipSimulator, config: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -113,8 +117,15 @@ def validation_set(source: ClipSimulator, config: dict) -> tuple[np.ndarray, np.
     return source.clips(rng, stream["validation_clips"], stream["windows_per_clip"])
 
 
-def window_dataset(source: ClipSimulator, scaling: TargetScaling, config: dict, start_batch: int, n_batches: int,
-                   shard: int = 0, recorded: tuple[np.ndarray, np.ndarray] | None = None):
+def window_dataset(
+    source: ClipSimulator,
+    scaling: TargetScaling,
+    config: dict,
+    start_batch: int,
+    n_batches: int,
+    shard: int = 0,
+    recorded: tuple[np.ndarray, np.ndarray] | None = None,
+):
     """tf.data stream of (windows, targets) batches ``start_batch`` ... ``start_batch + n_batches - 1``.
 
     Batch ``i`` is simulated from the seed ``[training.seed, shard, i]`` by
@@ -138,7 +149,7 @@ def window_dataset(source: ClipSimulator, scaling: TargetScaling, config: dict, 
         x, pose = source.clips(rng, clips, per_clip)
         if n_recorded:  # the unit's own windows in place of the batch's last simulated ones
             pick = rng.integers(0, len(recorded[0]), n_recorded)
-            x[n - n_recorded:], pose[n - n_recorded:] = recorded[0][pick], recorded[1][pick]
+            x[n - n_recorded :], pose[n - n_recorded :] = recorded[0][pick], recorded[1][pick]
         y = scaling.encode(pose)
         return x, y["palm"], y["fingers"]
 
@@ -172,7 +183,8 @@ def build_general_network(model_cfg: dict, n_markers: int, history: int) -> kera
         grids = MarkerGrids(name="marker_grids")(current)  # (B, M, 6, 6, 1)
         encoder = _marker_encoder(model_cfg)
         features = keras.layers.Flatten(name="marker_features")(
-            keras.layers.TimeDistributed(encoder, name="per_marker_cnn")(grids))
+            keras.layers.TimeDistributed(encoder, name="per_marker_cnn")(grids)
+        )
         scales = keras.layers.Flatten(name="log_scales")(scale)
         x = keras.layers.Concatenate(name="features_and_history")([features, past, scales])
     elif architecture == "scale_free":
@@ -217,26 +229,24 @@ def set_input_statistics(network: keras.Model, windows: np.ndarray) -> None:
         layer.set_statistics(log_rms.mean(axis=0), np.maximum(log_rms.std(axis=0), 1e-3))
 
 
-def load_run_weights(network: keras.Model, run_dir: Path) -> None:
-    """Copy a finished run's weights (its palm and fingers models share the trunk) into ``network``, layer by
-    layer by name, input statistics included; a layer the run lacks or shapes that differ are an error. The run
-    is loaded the safe way (maghand.net.estimator.load: its files verified against metadata.json)."""
-    from maghand.net.estimator import load
-
+def load_run_weights(network: keras.Model, trained_models, source) -> None:
+    """Copy a finished run's weights (its palm and fingers models, which share the trunk: ``trained_models``, as
+    maghand.net.estimator.load gives them, verified) into ``network``, layer by layer by name, input statistics
+    included; a layer the run lacks or shapes that differ are an error naming ``source``."""
     trained: dict[str, keras.layers.Layer] = {}
-    for model in load(run_dir).keras_models:
+    for model in trained_models:
         for layer in model.layers:
             trained.setdefault(layer.name, layer)
     for layer in network.layers:
         if not layer.weights:
             continue
         if layer.name not in trained:
-            raise ValueError(f"{run_dir}: the run has no layer {layer.name!r} (another architecture?)")
+            raise ValueError(f"{source}: the run has no layer {layer.name!r} (another architecture?)")
         weights = trained[layer.name].get_weights()
         if [w.shape for w in weights] != [tuple(w.shape) for w in layer.weights]:
-            raise ValueError(f"{run_dir}: layer {layer.name!r} has weights of other shapes")
+            raise ValueError(f"{source}: layer {layer.name!r} has weights of other shapes")
         layer.set_weights(weights)
-    log.info("general: starting from the weights of %s", run_dir)
+    log.info("general: starting from the weights of %s", source)
 
 
 def physical_models(network: keras.Model, scaling: TargetScaling) -> tuple[keras.Model, keras.Model]:
@@ -267,14 +277,24 @@ class ValidationScores(keras.callbacks.Callback):
     def on_epoch_end(self, epoch, logs=None):
         out = self.model.predict(self.x_val, batch_size=1024, verbose=0)
         scores = score(self.scaling.decode(out["palm"], out["fingers"]), self.pose_val)
-        row = {"epoch": epoch, "windows_seen": (epoch + 1) * self.windows_per_epoch, **scores,
-               "loss": (logs or {}).get("loss"), "val_loss": (logs or {}).get("val_loss"),
-               "seconds": time.monotonic() - self.started}
+        row = {
+            "epoch": epoch,
+            "windows_seen": (epoch + 1) * self.windows_per_epoch,
+            **scores,
+            "loss": (logs or {}).get("loss"),
+            "val_loss": (logs or {}).get("val_loss"),
+            "seconds": time.monotonic() - self.started,
+        }
         frame = pd.DataFrame([row])
         frame.to_csv(self.path, mode="a", header=not self.path.exists(), index=False)
-        log.info("epoch %d: %s (validation medians)", epoch + 1,
-                 ", ".join(f"{report.MEASURES[k].name} {report.MEASURES[k].show(v)} {report.MEASURES[k].unit}"
-                           for k, v in scores.items()))
+        log.info(
+            "epoch %d: %s (validation medians)",
+            epoch + 1,
+            ", ".join(
+                f"{report.MEASURES[k].name} {report.MEASURES[k].show(v)} {report.MEASURES[k].unit}"
+                for k, v in scores.items()
+            ),
+        )
 
 
 def restored_epoch(backup_dir: Path) -> int:
@@ -319,11 +339,19 @@ def worker_shard(strategy) -> int:
     return int(resolver.task_id) if resolver is not None and resolver.task_id is not None else 0
 
 
-def train_general(config: dict, model_dir: Path, results_dir: Path, strategy_name: str = "default",
-                  verbose: int | str = "auto", cpu_devices: int = 1,
-                  recorded: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[keras.Model, keras.Model, dict]:
+def train_general(
+    config: dict,
+    model_dir: Path,
+    results_dir: Path,
+    strategy_name: str = "default",
+    verbose: int | str = "auto",
+    cpu_devices: int = 1,
+    recorded: tuple[np.ndarray, np.ndarray] | None = None,
+    initial_models: tuple | None = None,
+) -> tuple[keras.Model, keras.Model, dict]:
     """Train the generalist on the stream; returns the palm and fingers models (physical units) and a summary.
     ``recorded``: a unit's labelled windows and poses mixed into every batch (window_dataset).
+    ``initial_models``: the (palm, fingers) models of ``training.initial_run`` to start from (fine-tuning).
 
     Resumable: BackupAndRestore keeps the last finished epoch under
     ``model_dir/backup/general``; the stream resumes at that epoch's batches.
@@ -341,8 +369,10 @@ def train_general(config: dict, model_dir: Path, results_dir: Path, strategy_nam
     keras.utils.set_random_seed(int(train_cfg["seed"]))
     source = clip_simulator(config)
     if int(config["model"]["n_markers"]) != source.simulator.n_markers:
-        raise ValueError(f"model.n_markers is {config['model']['n_markers']}, but the simulated tracker has "
-                         f"{source.simulator.n_markers} markers")
+        raise ValueError(
+            f"model.n_markers is {config['model']['n_markers']}, but the simulated tracker has "
+            f"{source.simulator.n_markers} markers"
+        )
     scaling = TargetScaling.for_motion(source.motion, source.simulator.hand)
     x_val, pose_val = validation_set(source, config)
     backup = model_dir / "backup" / "general"
@@ -350,24 +380,54 @@ def train_general(config: dict, model_dir: Path, results_dir: Path, strategy_nam
     if start_epoch == 0 and history_path.exists():
         history_path.unlink()  # a fresh start: drop an old history
     batch = stream_cfg["clips_per_batch"] * stream_cfg["windows_per_clip"]
-    data = window_dataset(source, scaling, config, start_epoch * steps, (epochs - start_epoch) * steps,
-                          shard=worker_shard(strategy), recorded=recorded)
+    data = window_dataset(
+        source,
+        scaling,
+        config,
+        start_epoch * steps,
+        (epochs - start_epoch) * steps,
+        shard=worker_shard(strategy),
+        recorded=recorded,
+    )
     with strategy.scope():
-        network = compiled_network(config, source.simulator.n_markers, x_val, fine_tune=start_epoch == 0)
+        network = compiled_network(
+            config, source.simulator.n_markers, x_val, initial_models if start_epoch == 0 else None
+        )
     results_dir.mkdir(parents=True, exist_ok=True)
-    callbacks = [keras.callbacks.BackupAndRestore(str(backup)),
-                 ValidationScores(x_val, pose_val, scaling, steps * batch, history_path)]
-    log.info("general: %s network, %d epochs x %d batches of %d simulated windows, from epoch %d",
-             config["model"]["architecture"], epochs, steps, batch, start_epoch + 1)
+    callbacks = [
+        keras.callbacks.BackupAndRestore(str(backup)),
+        ValidationScores(x_val, pose_val, scaling, steps * batch, history_path),
+    ]
+    log.info(
+        "general: %s network, %d epochs x %d batches of %d simulated windows, from epoch %d",
+        config["model"]["architecture"],
+        epochs,
+        steps,
+        batch,
+        start_epoch + 1,
+    )
     started = time.monotonic()
-    network.fit(data, epochs=epochs, steps_per_epoch=steps, validation_data=(x_val, scaling.encode(pose_val)),
-                shuffle=False, validation_batch_size=1024, callbacks=callbacks, verbose=verbose)
+    network.fit(
+        data,
+        epochs=epochs,
+        steps_per_epoch=steps,
+        validation_data=(x_val, scaling.encode(pose_val)),
+        shuffle=False,
+        validation_batch_size=1024,
+        callbacks=callbacks,
+        verbose=verbose,
+    )
     palm, fingers = physical_models(network, scaling)
     save_keras(palm, model_dir / "palm.keras")
     save_keras(fingers, model_dir / "fingers.keras")
     drop_backup(model_dir, backup)
-    summary = {"epochs": epochs, "windows_per_epoch": steps * batch, "seconds_this_session": time.monotonic() - started,
-               "replicas": strategy.num_replicas_in_sync, "tf": tf.__version__}
+    summary = {
+        "epochs": epochs,
+        "windows_per_epoch": steps * batch,
+        "seconds_this_session": time.monotonic() - started,
+        "replicas": strategy.num_replicas_in_sync,
+        "tf": tf.__version__,
+    }
     return palm, fingers, summary
 
 
@@ -383,21 +443,25 @@ def finished_models(model_dir: Path, history_path: Path, epochs: int) -> tuple |
     return keras.saving.load_model(palm_path), keras.saving.load_model(fingers_path), {"epochs": done}
 
 
-def compiled_network(config: dict, n_markers: int, x_val: np.ndarray, fine_tune: bool) -> keras.Model:
-    """The generalist network with its input statistics, compiled with the warm-up and cosine schedule; with
-    ``training.initial_run`` and ``fine_tune`` (a fresh start), it starts from that run's weights."""
+def compiled_network(config: dict, n_markers: int, x_val: np.ndarray, initial_models: tuple | None) -> keras.Model:
+    """The generalist network with its input statistics, compiled with the warm-up and cosine schedule; it starts
+    from ``initial_models``' weights when given (fine-tuning from ``training.initial_run``)."""
     train_cfg = config["training"]
     total = int(train_cfg["epochs"]) * int(config["stream"]["batches_per_epoch"])
     network = build_general_network(config["model"], n_markers, config["preprocess"]["history"])
     set_input_statistics(network, x_val)
-    if train_cfg.get("initial_run") and fine_tune:
-        load_run_weights(network, Path(train_cfg["initial_run"]))
+    if initial_models is not None:
+        load_run_weights(network, initial_models, train_cfg.get("initial_run"))
     schedule = keras.optimizers.schedules.CosineDecay(
-        0.0, decay_steps=max(total - int(train_cfg["warmup_batches"]), 1),
-        alpha=float(train_cfg["final_learning_rate_fraction"]), warmup_target=float(train_cfg["learning_rate"]),
-        warmup_steps=int(train_cfg["warmup_batches"]))
-    network.compile(optimizer=make_optimizer(train_cfg["optimizer"], schedule), loss=train_cfg["loss"],
-                    jit_compile=bool(train_cfg["jit_compile"]))
+        0.0,
+        decay_steps=max(total - int(train_cfg["warmup_batches"]), 1),
+        alpha=float(train_cfg["final_learning_rate_fraction"]),
+        warmup_target=float(train_cfg["learning_rate"]),
+        warmup_steps=int(train_cfg["warmup_batches"]),
+    )
+    network.compile(
+        optimizer=make_optimizer(train_cfg["optimizer"], schedule),
+        loss=train_cfg["loss"],
+        jit_compile=bool(train_cfg["jit_compile"]),
+    )
     return network
-
-

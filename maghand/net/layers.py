@@ -165,8 +165,14 @@ def sixd_to_quaternion(sixd):
     y = b / ops.sqrt(ops.sum(ops.square(b), axis=-1, keepdims=True) + 1e-12)
     # Cross product and first-largest selection written out: ops.cross and ops.argmax lower to TensorFlow ops
     # (Cross, BitwiseAnd) that LiteRT's builtin set lacks; these are the same values.
-    z = ops.stack([x[:, 1] * y[:, 2] - x[:, 2] * y[:, 1], x[:, 2] * y[:, 0] - x[:, 0] * y[:, 2],
-                   x[:, 0] * y[:, 1] - x[:, 1] * y[:, 0]], axis=-1)
+    z = ops.stack(
+        [
+            x[:, 1] * y[:, 2] - x[:, 2] * y[:, 1],
+            x[:, 2] * y[:, 0] - x[:, 0] * y[:, 2],
+            x[:, 0] * y[:, 1] - x[:, 1] * y[:, 0],
+        ],
+        axis=-1,
+    )
     m00, m10, m20 = x[:, 0], x[:, 1], x[:, 2]
     m01, m11, m21 = y[:, 0], y[:, 1], y[:, 2]
     m02, m12, m22 = z[:, 0], z[:, 1], z[:, 2]
@@ -206,8 +212,9 @@ class PatchConv2D(keras.layers.Layer):
 
     def build(self, input_shape):
         k = self.kernel_size
-        self.kernel = self.add_weight(shape=(k, k, int(input_shape[-1]), self.filters),
-                                      initializer="glorot_uniform", name="kernel")
+        self.kernel = self.add_weight(
+            shape=(k, k, int(input_shape[-1]), self.filters), initializer="glorot_uniform", name="kernel"
+        )
         self.bias = self.add_weight(shape=(self.filters,), initializer="zeros", name="bias")
 
     def call(self, x):
@@ -215,11 +222,16 @@ class PatchConv2D(keras.layers.Layer):
         before = (k - 1) // 2
         height, width, channels = x.shape[1], x.shape[2], x.shape[3]
         padded = ops.pad(x, [[0, 0], [before, k - 1 - before], [before, k - 1 - before], [0, 0]])
-        patches = ops.concatenate([padded[:, i:i + height, j:j + width, :] for i in range(k) for j in range(k)],
-                                  axis=-1)                                    # (B, H, W, k*k*C): kernel order
+        patches = ops.concatenate(
+            [padded[:, i : i + height, j : j + width, :] for i in range(k) for j in range(k)], axis=-1
+        )  # (B, H, W, k*k*C): kernel order
         y = ops.matmul(ops.reshape(patches, (-1, k * k * channels)), ops.reshape(self.kernel, (-1, self.filters)))
         return self.activation(ops.reshape(y, (-1, height, width, self.filters)) + self.bias)
 
     def get_config(self):
-        return {**super().get_config(), "filters": self.filters, "kernel_size": self.kernel_size,
-                "activation": keras.activations.serialize(self.activation)}
+        return {
+            **super().get_config(),
+            "filters": self.filters,
+            "kernel_size": self.kernel_size,
+            "activation": keras.activations.serialize(self.activation),
+        }

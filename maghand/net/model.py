@@ -40,8 +40,9 @@ def conv_features(model_cfg: dict, n_markers: int, name: str) -> keras.Model:
         if conv == "matmul":
             x = PatchConv2D(filters, model_cfg["kernel_size"], activation="relu", name=f"conv{k + 1}")(x)
         else:
-            x = keras.layers.Conv2D(filters, model_cfg["kernel_size"], padding=model_cfg["padding"],
-                                    activation="relu", name=f"conv{k + 1}")(x)
+            x = keras.layers.Conv2D(
+                filters, model_cfg["kernel_size"], padding=model_cfg["padding"], activation="relu", name=f"conv{k + 1}"
+            )(x)
         if pools[k]:
             x = POOLS[pools[k]](pool_size=2, padding=model_cfg["padding"], name=f"{pools[k]}_pool{k + 1}")(x)
     return keras.Model(grid, keras.layers.Flatten(name="cnn_features")(x), name=f"{name}_cnn")
@@ -70,8 +71,9 @@ def build_network(model_cfg: dict, n_outputs: int, n_markers: int, history: int,
     return keras.Model(window, out, name=name)
 
 
-def float32_twin(network: keras.Model, model_cfg: dict, n_outputs: int, n_markers: int, history: int,
-                 name: str) -> keras.Model:
+def float32_twin(
+    network: keras.Model, model_cfg: dict, n_outputs: int, n_markers: int, history: int, name: str
+) -> keras.Model:
     """The same network built in float32 with keras Conv2D layers, holding ``network``'s weights (layer by layer,
     by name): what a run trained under mixed bfloat16 with matmul convolutions is saved and exported as, so every
     runtime computes it in float32 with standard operators."""

@@ -58,17 +58,22 @@ def suite_sessions(config: dict, groups=GROUPS, out: Path = SUITE_DIR) -> dict[s
         for scale in HAND_SCALES:
             hand = scaled_hand("right", scale, sim.hand.fingertip_mounting)
             sessions[f"hand x{scale:.2f}"] = _cached(
-                out / f"free_hand_{scale:.2f}.h5", lambda h=hand: Simulator(sim.config, hand=h).session(
-                    "free", frames, FREE_SEED))
+                out / f"free_hand_{scale:.2f}.h5",
+                lambda h=hand: Simulator(sim.config, hand=h).session("free", frames, FREE_SEED),
+            )
     if "snr" in groups:
         for snr in SNR_LEVELS_DB:
             noisy = Simulator(replace(sim.config, snr_db=snr))
             sessions[f"snr {snr:.0f} dB"] = _cached(
                 out / f"paper_eval_snr{snr:.0f}.h5",
-                lambda s=noisy: s.session(config["data"]["protocol"], frames, eval_seed))
+                lambda s=noisy: s.session(config["data"]["protocol"], frames, eval_seed),
+            )
     if "unit" in groups:
-        unit = Simulator(replace(sim.config, device=DeviceSpread(**UNIT_SPREAD), device_seed=UNIT_SEED),
-                         hand=scaled_hand("right", UNIT_HAND_SCALE, sim.hand.fingertip_mounting))
+        unit = Simulator(
+            replace(sim.config, device=DeviceSpread(**UNIT_SPREAD), device_seed=UNIT_SEED),
+            hand=scaled_hand("right", UNIT_HAND_SCALE, sim.hand.fingertip_mounting),
+        )
         sessions[f"unit ±3/10 %, hand x{UNIT_HAND_SCALE:.2f}"] = _cached(
-            out / "free_unit.h5", lambda: unit.session("free", frames, FREE_SEED))
+            out / "free_unit.h5", lambda: unit.session("free", frames, FREE_SEED)
+        )
     return sessions

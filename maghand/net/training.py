@@ -68,7 +68,7 @@ def split_session(rec: Recording, config: dict) -> Split:
     if len(frames) - n_test < 2:
         raise TrainingError(f"only {len(frames)} valid frames: too few to train on")
     if train_cfg.get("test_split", "tail") == "tail":
-        train_frames, test_frames = frames[: len(frames) - n_test], frames[len(frames) - n_test:]
+        train_frames, test_frames = frames[: len(frames) - n_test], frames[len(frames) - n_test :]
     elif train_cfg["test_split"] == "random":
         shuffled = np.random.default_rng(train_cfg["seed"]).permutation(frames)
         test_frames, train_frames = np.sort(shuffled[:n_test]), np.sort(shuffled[n_test:])
@@ -81,8 +81,9 @@ def check_recording(rec: Recording, config: dict, source: str) -> None:
     """Refuse recordings that do not fit the configured model (marker count)."""
     expected = config["model"].get("n_markers")
     if expected is not None and rec.n_markers != expected:
-        raise TrainingError(f"{source}: {rec.n_markers} marker channels, but the configuration expects {expected} "
-                            f"(model.n_markers)")
+        raise TrainingError(
+            f"{source}: {rec.n_markers} marker channels, but the configuration expects {expected} (model.n_markers)"
+        )
 
 
 def _history_path(results_dir: Path, part: str) -> Path:
@@ -98,8 +99,9 @@ def read_history(results_dir: Path, part: str) -> pd.DataFrame | None:
     return frame.drop_duplicates("epoch", keep="last").reset_index(drop=True)
 
 
-def train_part(part: str, split: Split, config: dict, model_dir: Path, results_dir: Path,
-               verbose: int | str = "auto") -> keras.Model:
+def train_part(
+    part: str, split: Split, config: dict, model_dir: Path, results_dir: Path, verbose: int | str = "auto"
+) -> keras.Model:
     """Train one model (palm or fingers); returns it with de-normalization, in physical units.
 
     Resumable: Keras BackupAndRestore keeps the state of the last finished
@@ -127,12 +129,20 @@ def train_part(part: str, split: Split, config: dict, model_dir: Path, results_d
         keras.callbacks.BackupAndRestore(str(backup)),
         keras.callbacks.CSVLogger(str(_history_path(results_dir, part)), append=True),
     ]
-    log.info(f"[{part}] training on {len(split.x_train)} windows, testing on {len(split.x_test)}; "
-             f"{flops_per_window(network) / 1e6:.1f} MFLOP per window")
-    network.fit(split.x_train, scaler.transform(targets_train),
-                validation_data=(split.x_test, scaler.transform(targets_test)),
-                epochs=train_cfg["epochs"], batch_size=train_cfg["batch_size"], shuffle=True,
-                callbacks=callbacks, verbose=verbose)
+    log.info(
+        f"[{part}] training on {len(split.x_train)} windows, testing on {len(split.x_test)}; "
+        f"{flops_per_window(network) / 1e6:.1f} MFLOP per window"
+    )
+    network.fit(
+        split.x_train,
+        scaler.transform(targets_train),
+        validation_data=(split.x_test, scaler.transform(targets_test)),
+        epochs=train_cfg["epochs"],
+        batch_size=train_cfg["batch_size"],
+        shuffle=True,
+        callbacks=callbacks,
+        verbose=verbose,
+    )
     if train_cfg.get("precision", "float32") != "float32" or model_cfg.get("conv", "conv2d") != "conv2d":
         network = float32_twin(network, model_cfg, *shape)  # saved and exported in float32 with Conv2D layers
     model = with_denormalization(network, scaler.low, scaler.high)
@@ -166,8 +176,11 @@ def compiled_part_network(config: dict, shape: tuple, standardizer: Standardizer
     finally:
         keras.mixed_precision.set_global_policy("float32")
     network.get_layer("standardize").set_statistics(standardizer.mean, standardizer.std)
-    network.compile(optimizer=make_optimizer(train_cfg["optimizer"], train_cfg["learning_rate"]), loss=train_cfg["loss"],
-                    jit_compile=bool(train_cfg.get("jit_compile", False)))
+    network.compile(
+        optimizer=make_optimizer(train_cfg["optimizer"], train_cfg["learning_rate"]),
+        loss=train_cfg["loss"],
+        jit_compile=bool(train_cfg.get("jit_compile", False)),
+    )
     return network
 
 

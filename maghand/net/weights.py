@@ -128,6 +128,9 @@ def build_models(meta: dict):
     models = []
     for part, sl in zip(PARTS, (PALM_SLICE, FINGER_SLICE)):
         size = sl.stop - sl.start
-        models.append(with_denormalization(build_network(config["model"], size, markers, frames - 1, part),
-                                           np.zeros(size), np.ones(size)))
+        models.append(
+            with_denormalization(
+                build_network(config["model"], size, markers, frames - 1, part), np.zeros(size), np.ones(size)
+            )
+        )
     return tuple(models)

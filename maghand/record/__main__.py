@@ -20,8 +20,9 @@ from maghand.record.wire import SEND_TIMEOUT_S
 
 
 def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog=prog or "maghand record", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog=prog or "maghand record", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     logs.add_arguments(parser)
     sub = parser.add_subparsers(dest="command", required=True)
     server_options(sub.add_parser("server", help="read IM3D and OptiTrack, stream them to the client"))
@@ -36,8 +37,12 @@ def token_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--token-file", default=None)
     p.add_argument("--status", type=float, default=1.0, help="status line every N s (0: off)")
     p.add_argument("--duration", type=float, default=None, help="stop after N s")
-    p.add_argument("--clock-offset", type=float, default=0.0,
-                   help="add N s to this host's clock (testing: two processes on one PC act as two PCs)")
+    p.add_argument(
+        "--clock-offset",
+        type=float,
+        default=0.0,
+        help="add N s to this host's clock (testing: two processes on one PC act as two PCs)",
+    )
 
 
 def server_options(server: argparse.ArgumentParser) -> None:
@@ -47,21 +52,37 @@ def server_options(server: argparse.ArgumentParser) -> None:
     server.add_argument("--optitrack", default="127.0.0.1:1510", help="Motive's NatNet HOST:COMMAND_PORT")
     server.add_argument("--rigid-body", type=int, default=1, help="Motive rigid-body id of the palm")
     server.add_argument("--natnet-local", default="127.0.0.1", help="this PC's address on Motive's network")
-    server.add_argument("--natnet-multicast", default=None, metavar="GROUP",
-                        help="join Motive's multicast stream (e.g. 239.255.42.99) instead of unicast")
+    server.add_argument(
+        "--natnet-multicast",
+        default=None,
+        metavar="GROUP",
+        help="join Motive's multicast stream (e.g. 239.255.42.99) instead of unicast",
+    )
     server.add_argument("--motive-up", choices=("y", "z"), default="y", help="Motive's up axis")
-    server.add_argument("--frequencies", type=float, nargs="+", default=None,
-                        help="marker resonant frequencies, Hz (for raw ADC frames and the recording; default the "
-                             "paper's markers, maghand.forward.physics.MarkerSet)")
+    server.add_argument(
+        "--frequencies",
+        type=float,
+        nargs="+",
+        default=None,
+        help="marker resonant frequencies, Hz (for raw ADC frames and the recording; default the "
+        "paper's markers, maghand.forward.physics.MarkerSet)",
+    )
     server.add_argument("--coil-pitch", type=float, default=CoilArray().pitch, help="pickup-coil pitch, m")
     server.add_argument("--coil-radius", type=float, default=CoilArray().radius, help="pickup-coil radius, m")
-    server.add_argument("--bind", default="127.0.0.1",
-                        help="interface to listen on (default localhost only; the client PC's network needs "
-                             "an explicit address, e.g. 0.0.0.0)")
+    server.add_argument(
+        "--bind",
+        default="127.0.0.1",
+        help="interface to listen on (default localhost only; the client PC's network needs "
+        "an explicit address, e.g. 0.0.0.0)",
+    )
     server.add_argument("--port", type=int, default=9876, help="TCP port (0: any free)")
     server.add_argument("--backlog", type=float, default=60.0, help="seconds of samples kept while no client is there")
-    server.add_argument("--send-timeout", type=float, default=SEND_TIMEOUT_S,
-                        help="a client that takes no data for this many seconds is dropped (its seat freed)")
+    server.add_argument(
+        "--send-timeout",
+        type=float,
+        default=SEND_TIMEOUT_S,
+        help="a client that takes no data for this many seconds is dropped (its seat freed)",
+    )
     token_options(server)
 
 
@@ -71,14 +92,26 @@ def client_options(client: argparse.ArgumentParser) -> None:
     client.add_argument("--out", required=True, help="the recording to write (.h5)")
     client.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     client.add_argument("--hand", choices=("right", "left"), default="right")
-    client.add_argument("--optitrack-gap", type=float, default=0.030,
-                        help="widest OptiTrack bracket interpolated across, s (default 30 ms: 2 lost frames at 120 Hz)")
+    client.add_argument(
+        "--optitrack-gap",
+        type=float,
+        default=0.030,
+        help="widest OptiTrack bracket interpolated across, s (default 30 ms: 2 lost frames at 120 Hz)",
+    )
     client.add_argument("--leap-gap", type=float, default=0.030, help="widest Leap bracket interpolated across, s")
-    client.add_argument("--lsl", default=None, metavar="NAME",
-                        help="also record this Lab Streaming Layer stream (any numeric stream: another tracker, EMG, "
-                             "a glove), interpolated at the frames' times (extras lsl, lsl_valid, lsl_gap_s)")
-    client.add_argument("--lsl-gap", type=float, default=0.100,
-                        help="widest bracket of the LSL stream interpolated across, s (default 100 ms)")
+    client.add_argument(
+        "--lsl",
+        default=None,
+        metavar="NAME",
+        help="also record this Lab Streaming Layer stream (any numeric stream: another tracker, EMG, "
+        "a glove), interpolated at the frames' times (extras lsl, lsl_valid, lsl_gap_s)",
+    )
+    client.add_argument(
+        "--lsl-gap",
+        type=float,
+        default=0.100,
+        help="widest bracket of the LSL stream interpolated across, s (default 100 ms)",
+    )
     client.add_argument("--stale", type=float, default=0.25, help="a source silent this long (s) is missing")
     token_options(client)
 
@@ -92,11 +125,17 @@ def import_options(imp: argparse.ArgumentParser) -> None:
     imp.add_argument("--rigid-body", default=None, help="rigid-body name in the Motive CSV (default: the only one)")
     imp.add_argument("--motive-up", choices=("y", "z"), default="y")
     imp.add_argument("--hand", choices=("right", "left"), default="right")
-    imp.add_argument("--motive-offset", type=float, default=0.0,
-                     help="s to add to Motive times to put them on the IM3D clock")
+    imp.add_argument(
+        "--motive-offset", type=float, default=0.0, help="s to add to Motive times to put them on the IM3D clock"
+    )
     imp.add_argument("--leap-offset", type=float, default=0.0, help="s to add to Leap times (IM3D clock)")
-    imp.add_argument("--frequencies", type=float, nargs="+", default=None,
-                     help="marker resonant frequencies, Hz (default the paper's markers)")
+    imp.add_argument(
+        "--frequencies",
+        type=float,
+        nargs="+",
+        default=None,
+        help="marker resonant frequencies, Hz (default the paper's markers)",
+    )
     imp.add_argument("--optitrack-gap", type=float, default=0.030)
     imp.add_argument("--leap-gap", type=float, default=0.030)
 
@@ -129,10 +168,19 @@ def main(argv=None, prog: str | None = None) -> int:
     from maghand.record.importers import import_session
 
     try:
-        rec = import_session(args.im3d, args.motive, args.leap, hand=args.hand, frequencies_hz=args.frequencies,
-                             rigid_body=args.rigid_body, motive_up=args.motive_up, motive_offset_s=args.motive_offset,
-                             leap_offset_s=args.leap_offset, optitrack_gap_s=args.optitrack_gap,
-                             leap_gap_s=args.leap_gap)
+        rec = import_session(
+            args.im3d,
+            args.motive,
+            args.leap,
+            hand=args.hand,
+            frequencies_hz=args.frequencies,
+            rigid_body=args.rigid_body,
+            motive_up=args.motive_up,
+            motive_offset_s=args.motive_offset,
+            leap_offset_s=args.leap_offset,
+            optitrack_gap_s=args.optitrack_gap,
+            leap_gap_s=args.leap_gap,
+        )
         check_output(args.out, (args.im3d, args.motive, args.leap), args.overwrite)
     except (RecordingError, ValueError, FileNotFoundError) as err:  # OutputError is a ValueError
         print(f"error: {err}", file=sys.stderr)

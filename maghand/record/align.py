@@ -64,8 +64,14 @@ class Aligned:
     gap_s: np.ndarray
 
 
-def align(frame_times: np.ndarray, sample_times: np.ndarray, values: np.ndarray, sample_valid: np.ndarray,
-          columns: Columns, max_gap_s: float) -> Aligned:
+def align(
+    frame_times: np.ndarray,
+    sample_times: np.ndarray,
+    values: np.ndarray,
+    sample_valid: np.ndarray,
+    columns: Columns,
+    max_gap_s: float,
+) -> Aligned:
     """Align samples (times s, values (S, D), valid (S,)) to ``frame_times`` (N,) s.
 
     Times must be on one clock and sorted ascending (samples may repeat a
@@ -82,7 +88,7 @@ def align(frame_times: np.ndarray, sample_times: np.ndarray, values: np.ndarray,
         return Aligned(out, np.zeros(n, bool), np.full(n, np.inf))
     if np.any(np.diff(sample_times) < 0):
         raise ValueError("sample times must be sorted ascending")
-    before = np.searchsorted(sample_times, frame_times, side="right") - 1   # last sample <= t
+    before = np.searchsorted(sample_times, frame_times, side="right") - 1  # last sample <= t
     after = np.minimum(before + 1, len(sample_times) - 1)
     exact = (before >= 0) & (sample_times[np.clip(before, 0, None)] == frame_times)
     after = np.where(exact, before, after)
@@ -91,8 +97,10 @@ def align(frame_times: np.ndarray, sample_times: np.ndarray, values: np.ndarray,
     b, a = np.clip(before, 0, None), after
     gap = np.where(has_before & has_after, sample_times[a] - sample_times[b], np.inf)
     valid = has_before & has_after & sample_valid[b] & sample_valid[a] & (gap <= max_gap_s)
-    nearest = np.minimum(np.where(has_before, frame_times - sample_times[b], np.inf),
-                         np.where(has_after, sample_times[a] - frame_times, np.inf))
+    nearest = np.minimum(
+        np.where(has_before, frame_times - sample_times[b], np.inf),
+        np.where(has_after, sample_times[a] - frame_times, np.inf),
+    )
     good = sample_valid & np.all(np.isfinite(values), axis=1)
     valid &= good[b] & good[a]
     if valid.any():
@@ -123,8 +131,9 @@ PALM_COLUMNS = Columns(linear=(0, 1, 2), quaternion=3)
 FINGER_COLUMNS = Columns(angles_deg=tuple(range(25)))
 
 
-def merge_pose(frame_times: np.ndarray, palm: tuple, fingers: tuple, palm_gap_s: float, finger_gap_s: float
-               ) -> tuple[np.ndarray, np.ndarray, Aligned, Aligned]:
+def merge_pose(
+    frame_times: np.ndarray, palm: tuple, fingers: tuple, palm_gap_s: float, finger_gap_s: float
+) -> tuple[np.ndarray, np.ndarray, Aligned, Aligned]:
     """Pose vectors (N, 32) and valid flags (N,) at ``frame_times`` from the two ground-truth sources.
 
     Args:

@@ -44,8 +44,15 @@ from maghand.forward.hand import HandModel
 log = logging.getLogger(__name__)
 
 #: Per-frame extras of a recorded session (name: width, 0 for a scalar).
-EXTRAS = {"sequence": 0, "device_time_s": 0, "server_time_s": 0, "optitrack_valid": 0, "leap_valid": 0,
-          "optitrack_gap_s": 0, "leap_gap_s": 0}
+EXTRAS = {
+    "sequence": 0,
+    "device_time_s": 0,
+    "server_time_s": 0,
+    "optitrack_valid": 0,
+    "leap_valid": 0,
+    "optitrack_gap_s": 0,
+    "leap_gap_s": 0,
+}
 
 
 class GapCounter:
@@ -237,8 +244,12 @@ class RecordClient:
                 self.state.received_frames += 1
             self.state.im3d_gaps(int(message["seq"]))
         elif kind == "optitrack":
-            self.optitrack.append(float(message["t"]), list(message["p"]) + list(message["q"]), bool(message["valid"]),
-                                  int(message["frame"]))
+            self.optitrack.append(
+                float(message["t"]),
+                list(message["p"]) + list(message["q"]),
+                bool(message["valid"]),
+                int(message["frame"]),
+            )
         elif kind == "pong":
             self.offset.add(float(message["t0"]), float(message["ts"]), self.clock.now())
 
@@ -286,8 +297,13 @@ class RecordClient:
         if not frames:
             return
         times = np.array([f[0] for f in frames])
-        pose, valid, opti, leap = merge_pose(times, self.optitrack.snapshot(), self.leap.snapshot(self.offset.offset_s),
-                                             self.settings.optitrack_gap, self.settings.leap_gap)
+        pose, valid, opti, leap = merge_pose(
+            times,
+            self.optitrack.snapshot(),
+            self.leap.snapshot(self.offset.offset_s),
+            self.settings.optitrack_gap,
+            self.settings.leap_gap,
+        )
         if self.first_time is None:
             self.first_time = times[0]
         side = {}
@@ -295,14 +311,30 @@ class RecordClient:
             from maghand.record.align import Columns, align
 
             lsl_times, lsl_values, lsl_valid = self.lsl_buffer.snapshot(self.offset.offset_s)
-            aligned = align(times, lsl_times, lsl_values, lsl_valid,
-                            Columns(linear=tuple(range(self.lsl_buffer.width))), self.settings.lsl_gap)
+            aligned = align(
+                times,
+                lsl_times,
+                lsl_values,
+                lsl_valid,
+                Columns(linear=tuple(range(self.lsl_buffer.width))),
+                self.settings.lsl_gap,
+            )
             side = {"lsl": aligned.values, "lsl_valid": aligned.valid.astype(float), "lsl_gap_s": aligned.gap_s}
         for k, (t, seq, device_t, volts) in enumerate(frames):
-            self.writer.append(time=self.session_times(t - self.first_time), voltages=volts, pose=pose[k], valid=bool(valid[k]), sequence=seq,
-                               device_time_s=device_t, server_time_s=t, optitrack_valid=float(opti.valid[k]),
-                               leap_valid=float(leap.valid[k]), optitrack_gap_s=opti.gap_s[k], leap_gap_s=leap.gap_s[k],
-                               **{name: column[k] for name, column in side.items()})
+            self.writer.append(
+                time=self.session_times(t - self.first_time),
+                voltages=volts,
+                pose=pose[k],
+                valid=bool(valid[k]),
+                sequence=seq,
+                device_time_s=device_t,
+                server_time_s=t,
+                optitrack_valid=float(opti.valid[k]),
+                leap_valid=float(leap.valid[k]),
+                optitrack_gap_s=opti.gap_s[k],
+                leap_gap_s=leap.gap_s[k],
+                **{name: column[k] for name, column in side.items()},
+            )
         self.written += len(frames)
         self.valid_written += int(valid.sum())
         for name, a in (("optitrack", opti), ("leap", leap)):
@@ -318,13 +350,16 @@ class RecordClient:
         def median_ms(values):
             return f"{1e3 * np.median(values):.1f}" if values else "-"
 
-        offset = (f"{self.offset.offset_s:+.4f} s +- {1e3 * self.offset.uncertainty_s:.2f} ms"
-                  if self.offset.ready else "?")
-        return (f"im3d {rates['im3d']:5.1f}/s received {self.state.received_frames} lost {self.state.im3d_gaps.lost} | "
-                f"optitrack {rates['optitrack']:5.1f}/s lost {self.optitrack.frame_gaps.lost} invalid {self.optitrack.invalid} | "
-                f"leap {rates['leap']:5.1f}/s lost {self.leap.frame_gaps.lost} no-hand {self.leap.invalid} | "
-                f"align {median_ms(self.alignment_gaps['optitrack'])}/{median_ms(self.alignment_gaps['leap'])} ms | offset {offset} | "
-                f"written {self.written}")
+        offset = (
+            f"{self.offset.offset_s:+.4f} s +- {1e3 * self.offset.uncertainty_s:.2f} ms" if self.offset.ready else "?"
+        )
+        return (
+            f"im3d {rates['im3d']:5.1f}/s received {self.state.received_frames} lost {self.state.im3d_gaps.lost} | "
+            f"optitrack {rates['optitrack']:5.1f}/s lost {self.optitrack.frame_gaps.lost} invalid {self.optitrack.invalid} | "
+            f"leap {rates['leap']:5.1f}/s lost {self.leap.frame_gaps.lost} no-hand {self.leap.invalid} | "
+            f"align {median_ms(self.alignment_gaps['optitrack'])}/{median_ms(self.alignment_gaps['leap'])} ms | offset {offset} | "
+            f"written {self.written}"
+        )
 
     def run(self, leap_source) -> int:
         from maghand.io.streaming import StreamingRecordingWriter
@@ -339,19 +374,30 @@ class RecordClient:
             leap_source.close()
             return 2
         freqs = session["marker_frequencies_hz"]
-        attrs = {"marker_frequencies_hz": freqs, "coil_pitch_m": session["coil_pitch_m"],
-                 "coil_radius_m": session["coil_radius_m"], "source": "maghand.record", "hand": self.settings.hand,
-                 "recorder": {"server": session, "leap": self.settings.leap, "optitrack_gap_s": self.settings.optitrack_gap,
-                              "leap_gap_s": self.settings.leap_gap}}
+        attrs = {
+            "marker_frequencies_hz": freqs,
+            "coil_pitch_m": session["coil_pitch_m"],
+            "coil_radius_m": session["coil_radius_m"],
+            "source": "maghand.record",
+            "hand": self.settings.hand,
+            "recorder": {
+                "server": session,
+                "leap": self.settings.leap,
+                "optitrack_gap_s": self.settings.optitrack_gap,
+                "leap_gap_s": self.settings.leap_gap,
+            },
+        }
         extras = dict(EXTRAS)
         if self.lsl is not None:
             attrs["recorder"]["lsl"] = self.lsl.description
             attrs["recorder"]["lsl_gap_s"] = self.settings.lsl_gap
             extras.update({"lsl": self.lsl_buffer.width, "lsl_valid": 0, "lsl_gap_s": 0})
         self.writer = StreamingRecordingWriter(self.settings.out, len(freqs), attrs, extra=extras)
-        threads = [threading.Thread(target=self.receive_loop, args=(len(freqs),), daemon=True),
-                   threading.Thread(target=self.ping_loop, daemon=True),
-                   threading.Thread(target=self.leap_loop, args=(leap_source,), daemon=True)]
+        threads = [
+            threading.Thread(target=self.receive_loop, args=(len(freqs),), daemon=True),
+            threading.Thread(target=self.ping_loop, daemon=True),
+            threading.Thread(target=self.leap_loop, args=(leap_source,), daemon=True),
+        ]
         if self.lsl is not None:
             threads.append(threading.Thread(target=self.lsl_loop, daemon=True))
         for t in threads:
@@ -365,8 +411,11 @@ class RecordClient:
             self.writer.flush_if_due()
             if self.settings.status and time.monotonic() - last_status >= self.settings.status:
                 now = time.monotonic()
-                totals = {"im3d": self.state.received_frames, "optitrack": self.optitrack.received,
-                          "leap": self.leap.received}
+                totals = {
+                    "im3d": self.state.received_frames,
+                    "optitrack": self.optitrack.received,
+                    "leap": self.leap.received,
+                }
                 rates = {k: (totals[k] - counts[k]) / (now - last_status) for k in totals}
                 counts, last_status = totals, now
                 log.info(self.status(rates))
@@ -378,15 +427,24 @@ class RecordClient:
         self.write(self.ready_frames(final=True))
         self.clock_uncertainty.add("host_offset", self.offset.uncertainty_s if self.offset.ready else None)
         self.writer.close(attrs={"clock_uncertainty_s": self.clock_uncertainty.as_dict()})
-        summary = {"frames": self.written, "valid": self.valid_written, "end": self.state.end_reason or "stopped",
-                   "clock_offset_s": self.offset.offset_s if self.offset.ready else None,
-                   "im3d_lost": self.state.im3d_gaps.lost, "malformed_messages": self.state.malformed,
-                   "optitrack_samples": self.optitrack.received, "optitrack_lost": self.optitrack.frame_gaps.lost,
-                   "optitrack_invalid": self.optitrack.invalid,
-                   "leap_samples": self.leap.received, "leap_lost": self.leap.frame_gaps.lost, "leap_no_hand": self.leap.invalid}
+        summary = {
+            "frames": self.written,
+            "valid": self.valid_written,
+            "end": self.state.end_reason or "stopped",
+            "clock_offset_s": self.offset.offset_s if self.offset.ready else None,
+            "im3d_lost": self.state.im3d_gaps.lost,
+            "malformed_messages": self.state.malformed,
+            "optitrack_samples": self.optitrack.received,
+            "optitrack_lost": self.optitrack.frame_gaps.lost,
+            "optitrack_invalid": self.optitrack.invalid,
+            "leap_samples": self.leap.received,
+            "leap_lost": self.leap.frame_gaps.lost,
+            "leap_no_hand": self.leap.invalid,
+        }
         log.info(f"done {json.dumps(summary)}")
         leap_source.close()
         return 0
+
 
 def main(settings: ClientSettings) -> int:
     import os

@@ -65,8 +65,16 @@ class Schedule:
     send_at: np.ndarray
 
     @classmethod
-    def make(cls, rate_hz: float, duration_s: float, clock: DeviceClockModel, start_at: float, jitter_ms: float,
-             rng: np.random.Generator, latency_ms: float = 0.5) -> "Schedule":
+    def make(
+        cls,
+        rate_hz: float,
+        duration_s: float,
+        clock: DeviceClockModel,
+        start_at: float,
+        jitter_ms: float,
+        rng: np.random.Generator,
+        latency_ms: float = 0.5,
+    ) -> "Schedule":
         """Samples evenly spaced on the device's own clock; sent in order after a latency plus jitter."""
         device_t = clock.device_time(0.0) + np.arange(0.0, duration_s, 1.0 / rate_hz)
         session_t = clock.session_time(device_t)
@@ -165,11 +173,24 @@ def run_im3d(args: EmulatorSettings, world: World, rng: np.random.Generator) -> 
     def stamp_us(scheduled_monotonic_s: float) -> int:
         return int(round(float(clock.device_time(scheduled_monotonic_s - args.start_at)) * 1e6))
 
-    write_log(args.log, Schedule(session_t, clock.device_time(session_t), args.start_at + session_t),
-              np.ones(n, bool), np.ones(n, bool))
+    write_log(
+        args.log,
+        Schedule(session_t, clock.device_time(session_t), args.start_at + session_t),
+        np.ones(n, bool),
+        np.ones(n, bool),
+    )
     try:
-        sent = emulator.play(port, voltages, list(sim.tracker.markers.frequencies_hz), args.rate, kind, faults,
-                             args.fault_seed, start=args.start_at, stamp_us=stamp_us)
+        sent = emulator.play(
+            port,
+            voltages,
+            list(sim.tracker.markers.frequencies_hz),
+            args.rate,
+            kind,
+            faults,
+            args.fault_seed,
+            start=args.start_at,
+            stamp_us=stamp_us,
+        )
         print(f"im3d: sent {sent} frames", file=sys.stderr, flush=True)
         port.drain()  # every byte read before the port disappears, however busy the machine is
     finally:
@@ -182,9 +203,13 @@ def optical_stream(args, world: World, rng: np.random.Generator):
     (noise, occlusion dropouts), the valid flags (N,) and the packets lost on the link (N,)."""
     clock = DeviceClockModel(args.clock_offset, args.drift_ppm)
     schedule = Schedule.make(args.rate, args.duration, clock, args.start_at, args.jitter_ms, rng)
-    model = GroundTruthModel(position_std_m=args.position_noise, rotation_std_deg=args.rotation_noise,
-                             finger_std_deg=args.finger_noise, dropout_fraction=args.dropout,
-                             dropout_mean_frames=args.dropout_frames)
+    model = GroundTruthModel(
+        position_std_m=args.position_noise,
+        rotation_std_deg=args.rotation_noise,
+        finger_std_deg=args.finger_noise,
+        dropout_fraction=args.dropout,
+        dropout_mean_frames=args.dropout_frames,
+    )
     truth = world.pose(schedule.session_t)
     observed, valid = model.observe(truth, rng)
     return schedule, truth, observed, valid, rng.random(valid.size) < args.loss
@@ -195,8 +220,10 @@ def run_optitrack(args: EmulatorSettings, world: World, rng: np.random.Generator
 
     schedule, truth, observed, valid, lost = optical_stream(args, world, rng)
     frame = optitrack.MotiveFrame(up=args.up)
-    pos_m, quat_m = frame.from_array(np.nan_to_num(observed[:, PALM_POSITION_SLICE]),
-                                     np.where(valid[:, None], observed[:, PALM_QUATERNION_SLICE], [0, 0, 0, 1]))
+    pos_m, quat_m = frame.from_array(
+        np.nan_to_num(observed[:, PALM_POSITION_SLICE]),
+        np.where(valid[:, None], observed[:, PALM_QUATERNION_SLICE], [0, 0, 0, 1]),
+    )
     pos_m[~valid] = 0.0  # Motive streams zeros for an untracked rigid body
     sent = np.zeros(valid.size, bool)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -216,8 +243,15 @@ def run_optitrack(args: EmulatorSettings, world: World, rng: np.random.Generator
                     sock.sendto(optitrack.pack_server_info(data_port=args.port), addr)
             if client is None or lost[j]:
                 continue
-            packet = optitrack.pack_frame(j, float(schedule.device_t[j]), 1, pos_m[j], quat_m[j], bool(valid[j]),
-                                          clock_ticks=int(schedule.device_t[j] * 1e7))
+            packet = optitrack.pack_frame(
+                j,
+                float(schedule.device_t[j]),
+                1,
+                pos_m[j],
+                quat_m[j],
+                bool(valid[j]),
+                clock_ticks=int(schedule.device_t[j] * 1e7),
+            )
             sock.sendto(packet, client)
             sent[j] = True
     except KeyboardInterrupt:
@@ -245,9 +279,16 @@ def run_leap(args: EmulatorSettings, world: World, rng: np.random.Generator) -> 
             wait_until(schedule.send_at[j])
             if lost[j]:
                 continue
-            packet = leap.encode_frame(j, int(round(schedule.device_t[j] * 1e6)), world.side, bool(valid[j]),
-                                       args.format, angles_deg=noisy[j, FINGER_SLICE],
-                                       palm=None if palm is None else palm[j], bones=None if bones is None else bones[j])
+            packet = leap.encode_frame(
+                j,
+                int(round(schedule.device_t[j] * 1e6)),
+                world.side,
+                bool(valid[j]),
+                args.format,
+                angles_deg=noisy[j, FINGER_SLICE],
+                palm=None if palm is None else palm[j],
+                bones=None if bones is None else bones[j],
+            )
             sock.sendto(packet, target)
             sent[j] = True
     except KeyboardInterrupt:

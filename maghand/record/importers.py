@@ -51,13 +51,16 @@ def read_im3d_log(path: str | Path, frequencies_hz) -> tuple[np.ndarray, np.ndar
             seqs.append(frame.sequence)
             volts.append(v)
     if not times:
-        raise RecordingError(f"{path}: field 'frames': no valid IM3D frame in {path.stat().st_size} bytes "
-                             f"(decoder: {counters.decoder.as_dict()})")
+        raise RecordingError(
+            f"{path}: field 'frames': no valid IM3D frame in {path.stat().st_size} bytes "
+            f"(decoder: {counters.decoder.as_dict()})"
+        )
     return np.array(times), np.array(seqs), np.array(volts, dtype=np.float32)
 
 
-def read_motive_csv(path: str | Path, rigid_body: str | None = None, up: str = "y"
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def read_motive_csv(
+    path: str | Path, rigid_body: str | None = None, up: str = "y"
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Times (S,) s, palm samples (S, 7) (position m, quaternion xyzw, array frame) and valid (S,) of a Motive CSV."""
     from maghand.record.optitrack import MotiveFrame
 
@@ -117,7 +120,11 @@ def read_leap_log(path: str | Path, hand: HandModel) -> tuple[np.ndarray, np.nda
     if path.suffix in (".json", ".jsonl"):
         text = path.read_text()
         try:
-            entries = json.loads(text) if text.lstrip().startswith("[") else [json.loads(x) for x in text.splitlines() if x.strip()]
+            entries = (
+                json.loads(text)
+                if text.lstrip().startswith("[")
+                else [json.loads(x) for x in text.splitlines() if x.strip()]
+            )
             frames = [leap.decode_frame(e, hand) for e in entries]
         except (ValueError, KeyError, TypeError) as err:
             raise RecordingError(f"{path}: field 'frames': {err}") from None
@@ -157,9 +164,19 @@ def _sorted(times, values, valid):
     return times[order], values[order], valid[order]
 
 
-def import_session(im3d_log, motive_csv, leap_log, hand: str = "right", frequencies_hz=None,
-                   rigid_body: str | None = None, motive_up: str = "y", motive_offset_s: float = 0.0,
-                   leap_offset_s: float = 0.0, optitrack_gap_s: float = 0.030, leap_gap_s: float = 0.030) -> Recording:
+def import_session(
+    im3d_log,
+    motive_csv,
+    leap_log,
+    hand: str = "right",
+    frequencies_hz=None,
+    rigid_body: str | None = None,
+    motive_up: str = "y",
+    motive_offset_s: float = 0.0,
+    leap_offset_s: float = 0.0,
+    optitrack_gap_s: float = 0.030,
+    leap_gap_s: float = 0.030,
+) -> Recording:
     """Merge an IM3D frame log, a Motive CSV and a Leap log into a Recording aligned to the IM3D frames."""
     from maghand.record.align import merge_pose
     from maghand.forward.physics import MarkerSet
@@ -177,10 +194,26 @@ def import_session(im3d_log, motive_csv, leap_log, hand: str = "right", frequenc
     frame_t, seq, volts = frame_t[keep], seq[keep], volts[keep]
     pose, valid, opti, leap = merge_pose(frame_t, palm, fingers, optitrack_gap_s, leap_gap_s)
     coils = CoilArray()
-    attrs = {"marker_frequencies_hz": frequencies_hz, "coil_pitch_m": coils.pitch, "coil_radius_m": coils.radius,
-             "source": "maghand.record.importers", "hand": hand,
-             "imported_from": {"im3d": str(im3d_log), "motive": str(motive_csv), "leap": str(leap_log),
-                               "motive_offset_s": motive_offset_s, "leap_offset_s": leap_offset_s}}
-    extras = {"sequence": seq.astype(float), "device_time_s": frame_t, "optitrack_valid": opti.valid.astype(float),
-              "leap_valid": leap.valid.astype(float), "optitrack_gap_s": opti.gap_s, "leap_gap_s": leap.gap_s}
+    attrs = {
+        "marker_frequencies_hz": frequencies_hz,
+        "coil_pitch_m": coils.pitch,
+        "coil_radius_m": coils.radius,
+        "source": "maghand.record.importers",
+        "hand": hand,
+        "imported_from": {
+            "im3d": str(im3d_log),
+            "motive": str(motive_csv),
+            "leap": str(leap_log),
+            "motive_offset_s": motive_offset_s,
+            "leap_offset_s": leap_offset_s,
+        },
+    }
+    extras = {
+        "sequence": seq.astype(float),
+        "device_time_s": frame_t,
+        "optitrack_valid": opti.valid.astype(float),
+        "leap_valid": leap.valid.astype(float),
+        "optitrack_gap_s": opti.gap_s,
+        "leap_gap_s": leap.gap_s,
+    }
     return Recording(frame_t - frame_t[0], volts, pose, valid, attrs=attrs, extras=extras)

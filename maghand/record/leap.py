@@ -125,20 +125,32 @@ class LeapFrame:
     frame_id: int | None = None
 
 
-def encode_frame(frame_id: int, timestamp_us: int, hand_side: str, tracked: bool, fmt: str,
-                 angles_deg: np.ndarray | None = None, palm: np.ndarray | None = None,
-                 bones: np.ndarray | None = None) -> bytes:
+def encode_frame(
+    frame_id: int,
+    timestamp_us: int,
+    hand_side: str,
+    tracked: bool,
+    fmt: str,
+    angles_deg: np.ndarray | None = None,
+    palm: np.ndarray | None = None,
+    bones: np.ndarray | None = None,
+) -> bytes:
     """A JSON datagram as the emulated Leap service sends it (``hands`` is empty while the hand is lost)."""
     hands = []
     if tracked:
         if fmt == "unity":
             hands.append({"type": hand_side, "local_euler_deg": np.round(to_leap_degrees(angles_deg), 4).tolist()})
         else:
-            hands.append({"type": hand_side, "palm": {"orientation": np.round(palm, 7).tolist()},
-                          "digits": [{"bones": [{"rotation": np.round(q, 7).tolist()} for q in digit]}
-                                     for digit in bones]})
-    return json.dumps({"id": frame_id, "timestamp": timestamp_us, "format": fmt, "hands": hands},
-                      separators=(",", ":")).encode()
+            hands.append(
+                {
+                    "type": hand_side,
+                    "palm": {"orientation": np.round(palm, 7).tolist()},
+                    "digits": [{"bones": [{"rotation": np.round(q, 7).tolist()} for q in digit]} for digit in bones],
+                }
+            )
+    return json.dumps(
+        {"id": frame_id, "timestamp": timestamp_us, "format": fmt, "hands": hands}, separators=(",", ":")
+    ).encode()
 
 
 def decode_frame(data: bytes | dict, hand: HandModel) -> LeapFrame:
@@ -226,8 +238,10 @@ class UltraleapSource(LeapSource):
         try:
             import leap  # noqa: F401 - optional dependency
         except ImportError as err:
-            raise RuntimeError("the Ultraleap Python bindings ('leap') are not installed; use --leap emulated:PORT "
-                               "or install leapc-python-bindings") from err
+            raise RuntimeError(
+                "the Ultraleap Python bindings ('leap') are not installed; use --leap emulated:PORT "
+                "or install leapc-python-bindings"
+            ) from err
         import queue
 
         self.hand, self.clock = hand, clock
@@ -254,8 +268,9 @@ class UltraleapSource(LeapSource):
             if side != self.hand.side:
                 continue
             palm = np.array([[h.palm.orientation.x, h.palm.orientation.y, h.palm.orientation.z, h.palm.orientation.w]])
-            bones = np.array([[[b.rotation.x, b.rotation.y, b.rotation.z, b.rotation.w] for b in d.bones]
-                              for d in h.digits])[None]
+            bones = np.array(
+                [[[b.rotation.x, b.rotation.y, b.rotation.z, b.rotation.w] for b in d.bones] for d in h.digits]
+            )[None]
             return LeapFrame(t, True, finger_angles_from_bones(palm, bones, self.hand)[0], frame_id=frame_id)
         return LeapFrame(t, False, None, frame_id=frame_id)
 
@@ -285,5 +300,16 @@ def open_leap(spec: str, hand: HandModel, clock=time.monotonic) -> LeapSource:
     return EmulatedLeapSource(int(port), hand, clock=clock)
 
 
-__all__ = ["BONES", "LeapFrame", "LeapSource", "EmulatedLeapSource", "UltraleapSource", "open_leap",
-           "bones_from_pose", "finger_angles_from_bones", "finger_angles_from_unity", "encode_frame", "decode_frame"]
+__all__ = [
+    "BONES",
+    "LeapFrame",
+    "LeapSource",
+    "EmulatedLeapSource",
+    "UltraleapSource",
+    "open_leap",
+    "bones_from_pose",
+    "finger_angles_from_bones",
+    "finger_angles_from_unity",
+    "encode_frame",
+    "decode_frame",
+]

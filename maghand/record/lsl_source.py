@@ -48,14 +48,20 @@ class LslSource:
             raise LslSourceError(f"LSL stream {name!r} has {info.channel_count()} channels (at most {MAX_CHANNELS})")
         self.inlet = pylsl.StreamInlet(info, max_buflen=60, processing_flags=0)
         full = self.inlet.info(timeout=timeout_s)
-        self.description = {"name": full.name(), "type": full.type(), "source_id": full.source_id(),
-                            "nominal_rate_hz": full.nominal_srate(), "channels": _labels(full)}
+        self.description = {
+            "name": full.name(),
+            "type": full.type(),
+            "source_id": full.source_id(),
+            "nominal_rate_hz": full.nominal_srate(),
+            "channels": _labels(full),
+        }
         self.width = full.channel_count()
         self.correction_s = self.inlet.time_correction(timeout=timeout_s)
         self.corrected_at = time.monotonic()
         self.host_minus_lsl_s: float | None = None
-        log.info(f"LSL stream {name!r}: {full.channel_count()} channels, {full.nominal_srate():g} Hz, "
-                 f"type {full.type()!r}")
+        log.info(
+            f"LSL stream {name!r}: {full.channel_count()} channels, {full.nominal_srate():g} Hz, type {full.type()!r}"
+        )
 
     def read(self, host_now, timeout_s: float = 0.05) -> list[tuple[float, np.ndarray, bool]]:
         """The samples that arrived: (time on the host clock (``host_now()``), s; values; all finite)."""
@@ -67,8 +73,10 @@ class LslSource:
             self.corrected_at = time.monotonic()
         samples, stamps = self.inlet.pull_chunk(timeout=timeout_s, max_samples=1024)
         shift = self.correction_s + self.host_minus_lsl_s
-        return [(stamp + shift, values, bool(np.all(np.isfinite(values))))
-                for stamp, values in zip(stamps, np.asarray(samples, dtype=float).reshape(-1, self.width))]
+        return [
+            (stamp + shift, values, bool(np.all(np.isfinite(values))))
+            for stamp, values in zip(stamps, np.asarray(samples, dtype=float).reshape(-1, self.width))
+        ]
 
 
 def _labels(info) -> list[str]:

@@ -79,26 +79,47 @@ def _message(message_id: int, payload: bytes) -> bytes:
     return _MESSAGE.pack(message_id, len(payload)) + payload
 
 
-def pack_server_info(app_name: str = "maghand Motive emulator", data_port: int = 1511,
-                     clock_frequency_hz: int = 10_000_000) -> bytes:
+def pack_server_info(
+    app_name: str = "maghand Motive emulator", data_port: int = 1511, clock_frequency_hz: int = 10_000_000
+) -> bytes:
     """NAT_SERVERINFO: app name, versions, high-resolution clock frequency, data port, multicast info."""
     name = app_name.encode()[:255].ljust(256, b"\0")
-    payload = (name + bytes(MOTIVE_VERSION) + bytes(NATNET_VERSION)
-               + struct.pack("<QHB4s", clock_frequency_hz, data_port, 0, bytes((239, 255, 42, 99))))
+    payload = (
+        name
+        + bytes(MOTIVE_VERSION)
+        + bytes(NATNET_VERSION)
+        + struct.pack("<QHB4s", clock_frequency_hz, data_port, 0, bytes((239, 255, 42, 99)))
+    )
     return _message(NAT_SERVERINFO, payload)
 
 
-def pack_frame(frame_number: int, timestamp_s: float, rigid_body_id: int, position_m, quat_xyzw,
-               tracking_valid: bool, clock_ticks: int = 0, marker_error_m: float = 0.0002) -> bytes:
+def pack_frame(
+    frame_number: int,
+    timestamp_s: float,
+    rigid_body_id: int,
+    position_m,
+    quat_xyzw,
+    tracking_valid: bool,
+    clock_ticks: int = 0,
+    marker_error_m: float = 0.0002,
+) -> bytes:
     """NAT_FRAMEOFDATA (NatNet 4.1) with one rigid body; ``timestamp_s`` is Motive's frame time, s."""
     empty = struct.pack("<II", 0, 0)  # count, data size (NatNet >= 4.1)
-    body = struct.pack("<I3f4ffH", rigid_body_id, *np.asarray(position_m, float), *np.asarray(quat_xyzw, float),
-                       marker_error_m, 0x01 if tracking_valid else 0x00)
+    body = struct.pack(
+        "<I3f4ffH",
+        rigid_body_id,
+        *np.asarray(position_m, float),
+        *np.asarray(quat_xyzw, float),
+        marker_error_m,
+        0x01 if tracking_valid else 0x00,
+    )
     rigid_bodies = struct.pack("<II", 1, len(body)) + body
-    suffix = struct.pack("<IIdQQQIIHi", 0, 0, timestamp_s, clock_ticks, clock_ticks, clock_ticks,
-                         int(timestamp_s), 0, 0, 0)
-    payload = (struct.pack("<I", frame_number) + empty + empty + rigid_bodies
-               + empty + empty + empty + empty + empty + suffix)  # skeletons, assets, labelled, plates, devices
+    suffix = struct.pack(
+        "<IIdQQQIIHi", 0, 0, timestamp_s, clock_ticks, clock_ticks, clock_ticks, int(timestamp_s), 0, 0, 0
+    )
+    payload = (
+        struct.pack("<I", frame_number) + empty + empty + rigid_bodies + empty + empty + empty + empty + empty + suffix
+    )  # skeletons, assets, labelled, plates, devices
     return _message(NAT_FRAMEOFDATA, payload)
 
 
@@ -133,9 +154,18 @@ class NatNetSource:
     counted (``malformed``) and skipped.
     """
 
-    def __init__(self, server: str = "127.0.0.1", rigid_body_id: int = 1, frame: MotiveFrame = MotiveFrame(),
-                 command_port: int = 1510, local: str = "127.0.0.1", timeout_s: float = 5.0,
-                 multicast: str | None = None, data_port: int = 1511, clock=time.monotonic):
+    def __init__(
+        self,
+        server: str = "127.0.0.1",
+        rigid_body_id: int = 1,
+        frame: MotiveFrame = MotiveFrame(),
+        command_port: int = 1510,
+        local: str = "127.0.0.1",
+        timeout_s: float = 5.0,
+        multicast: str | None = None,
+        data_port: int = 1511,
+        clock=time.monotonic,
+    ):
         from natnet import NatNetClient, Version
 
         self.rigid_body_id, self.frame, self.clock = rigid_body_id, frame, clock
@@ -143,13 +173,20 @@ class NatNetSource:
         self.counters = {"frames": 0, "malformed": 0, "missing_body": 0}
         self._queue: queue.Queue[RigidBodySample] = queue.Queue()
         options = {"multicast_address": multicast, "data_port": data_port} if multicast else {}
-        self._client = NatNetClient(server_ip_address=server, local_ip_address=local, use_multicast=bool(multicast),
-                                    command_port=command_port, **options)
+        self._client = NatNetClient(
+            server_ip_address=server,
+            local_ip_address=local,
+            use_multicast=bool(multicast),
+            command_port=command_port,
+            **options,
+        )
         self._client.on_data_frame_received_event.handlers.append(self._on_frame)
         try:
             self._client.connect(timeout=timeout_s)
         except TimeoutError:
-            raise ConnectionError(f"no NatNet server answered at {server}:{command_port} within {timeout_s} s") from None
+            raise ConnectionError(
+                f"no NatNet server answered at {server}:{command_port} within {timeout_s} s"
+            ) from None
         version = self._client.protocol_version
         if version < Version(2, 7):
             self._client.shutdown()
@@ -161,8 +198,10 @@ class NatNetSource:
         # Both sockets are wrapped so that each frame's arrival is the kernel's time stamp of its datagram (in
         # unicast mode frames come on the command socket): on a busy machine this thread may wake milliseconds
         # after the packet came (maghand.io.clock).
-        self._stamped = [KernelStampedSocket(self._client._NatNetClient__command_socket, clock),
-                         KernelStampedSocket(self._client._NatNetClient__data_socket, clock)]
+        self._stamped = [
+            KernelStampedSocket(self._client._NatNetClient__command_socket, clock),
+            KernelStampedSocket(self._client._NatNetClient__data_socket, clock),
+        ]
         self._client._NatNetClient__command_socket, self._client._NatNetClient__data_socket = self._stamped
         self._sockets = list(self._stamped)
         self._stop = threading.Event()
@@ -192,8 +231,9 @@ class NatNetSource:
         t = float(frame.suffix.timestamp)
         if not bodies:
             self.counters["missing_body"] += 1
-            self._queue.put(RigidBodySample(t, frame.prefix.frame_number, False, np.full(3, np.nan), np.full(4, np.nan),
-                                            arrival))
+            self._queue.put(
+                RigidBodySample(t, frame.prefix.frame_number, False, np.full(3, np.nan), np.full(4, np.nan), arrival)
+            )
             return
         rb = bodies[0]
         pos, quat = self.frame.to_array(np.array(rb.pos), np.array(rb.rot))

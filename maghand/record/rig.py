@@ -33,8 +33,9 @@ def free_udp_port() -> int:
 
 def start(args, **kw) -> subprocess.Popen:
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    return subprocess.Popen([sys.executable, *args], stdout=subprocess.PIPE, stderr=kw.pop("stderr", None),
-                            text=True, env=env, **kw)
+    return subprocess.Popen(
+        [sys.executable, *args], stdout=subprocess.PIPE, stderr=kw.pop("stderr", None), text=True, env=env, **kw
+    )
 
 
 def read_port(proc: subprocess.Popen) -> str:
@@ -52,10 +53,34 @@ class Rig:
     seed: int = 3
     session: str = "paper"
     im3d_rate: float = 60.0
-    optitrack: tuple = ("--clock-offset", "123.4", "--drift-ppm", "80", "--jitter-ms", "2", "--loss", "0.03",
-                        "--dropout", "0.05", "--dropout-frames", "8")
-    leap: tuple = ("--clock-offset", "55.5", "--drift-ppm", "-60", "--jitter-ms", "3", "--loss", "0.03",
-                   "--dropout", "0.05", "--dropout-frames", "8")
+    optitrack: tuple = (
+        "--clock-offset",
+        "123.4",
+        "--drift-ppm",
+        "80",
+        "--jitter-ms",
+        "2",
+        "--loss",
+        "0.03",
+        "--dropout",
+        "0.05",
+        "--dropout-frames",
+        "8",
+    )
+    leap: tuple = (
+        "--clock-offset",
+        "55.5",
+        "--drift-ppm",
+        "-60",
+        "--jitter-ms",
+        "3",
+        "--loss",
+        "0.03",
+        "--dropout",
+        "0.05",
+        "--dropout-frames",
+        "8",
+    )
     #: the optical systems' own noise, off so that the merged truth can be compared with the simulated hand
     optical_noise: tuple = ("--position-noise", "0", "--rotation-noise", "0", "--finger-noise", "0")
     leap_format: str = "leapc"
@@ -83,39 +108,121 @@ class Rig:
     def launch(self) -> None:
         """Start everything; the emulators first and together, so that no set-up work overlaps the session."""
         start_at = time.monotonic() + self.lead_s + self.duration / 20  # long sessions take longer to set up
-        common = ["--session", self.session, "--duration", str(self.duration), "--seed", str(self.seed),
-                  "--start-at", f"{start_at:.6f}"]
+        common = [
+            "--session",
+            self.session,
+            "--duration",
+            str(self.duration),
+            "--seed",
+            str(self.seed),
+            "--start-at",
+            f"{start_at:.6f}",
+        ]
         em = ["-m", "maghand.record.emulators"]
         leap_port = free_udp_port()
-        self.procs["im3d"] = start([*em, "im3d", "--socket", "0", "--rate", str(self.im3d_rate), "--clock-offset",
-                                    "7.0", "--drift-ppm", "40", "--frame-type", self.im3d_frame_type,
-                                    "--log", str(self.log("im3d")), *common],
-                                   stderr=subprocess.DEVNULL)
-        self.procs["optitrack"] = start([*em, "optitrack", "--port", "0", "--log", str(self.log("optitrack")),
-                                         *self.optitrack, *self.optical_noise, *common], stderr=subprocess.DEVNULL)
-        self.procs["leap"] = start([*em, "leap", "--to", str(leap_port), "--log", str(self.log("leap")),
-                                    "--format", self.leap_format, *self.optical_noise,
-                                    *self.leap, *common], stderr=subprocess.DEVNULL)
+        self.procs["im3d"] = start(
+            [
+                *em,
+                "im3d",
+                "--socket",
+                "0",
+                "--rate",
+                str(self.im3d_rate),
+                "--clock-offset",
+                "7.0",
+                "--drift-ppm",
+                "40",
+                "--frame-type",
+                self.im3d_frame_type,
+                "--log",
+                str(self.log("im3d")),
+                *common,
+            ],
+            stderr=subprocess.DEVNULL,
+        )
+        self.procs["optitrack"] = start(
+            [
+                *em,
+                "optitrack",
+                "--port",
+                "0",
+                "--log",
+                str(self.log("optitrack")),
+                *self.optitrack,
+                *self.optical_noise,
+                *common,
+            ],
+            stderr=subprocess.DEVNULL,
+        )
+        self.procs["leap"] = start(
+            [
+                *em,
+                "leap",
+                "--to",
+                str(leap_port),
+                "--log",
+                str(self.log("leap")),
+                "--format",
+                self.leap_format,
+                *self.optical_noise,
+                *self.leap,
+                *common,
+            ],
+            stderr=subprocess.DEVNULL,
+        )
         im3d_url = read_port(self.procs["im3d"])
         natnet_port = read_port(self.procs["optitrack"])
         assert self.procs["leap"].stdout.readline().strip() == "ready", "the Leap emulator did not start"
         self.server_err = open(self.stderr_of("server"), "w")
-        self.procs["server"] = start(["-m", "maghand.record", "server", "--im3d", im3d_url, "--optitrack",
-                                      f"127.0.0.1:{natnet_port}", "--port", "0", "--token", TOKEN, "--status", "0.5"],
-                                     stderr=self.server_err)
+        self.procs["server"] = start(
+            [
+                "-m",
+                "maghand.record",
+                "server",
+                "--im3d",
+                im3d_url,
+                "--optitrack",
+                f"127.0.0.1:{natnet_port}",
+                "--port",
+                "0",
+                "--token",
+                TOKEN,
+                "--status",
+                "0.5",
+            ],
+            stderr=self.server_err,
+        )
         server_port = read_port(self.procs["server"])
         self.server_port = int(server_port)
         self.client_err = open(self.stderr_of("client"), "w")
-        self.procs["client"] = start(["-m", "maghand.record", "client", "--server", f"127.0.0.1:{server_port}",
-                                      "--token", TOKEN, "--leap", f"emulated:{leap_port}",
-                                      "--out", str(self.out), "--status", "0.2",
-                                      "--clock-offset", str(self.client_clock_offset),
-                                      *(["--overwrite"] if self.overwrite else []), *self.client_args],
-                                     stderr=self.client_err)
+        self.procs["client"] = start(
+            [
+                "-m",
+                "maghand.record",
+                "client",
+                "--server",
+                f"127.0.0.1:{server_port}",
+                "--token",
+                TOKEN,
+                "--leap",
+                f"emulated:{leap_port}",
+                "--out",
+                str(self.out),
+                "--status",
+                "0.2",
+                "--clock-offset",
+                str(self.client_clock_offset),
+                *(["--overwrite"] if self.overwrite else []),
+                *self.client_args,
+            ],
+            stderr=self.client_err,
+        )
         while "recording to" not in self.stderr_of("client").read_text():
             if self.procs["client"].poll() is not None or time.monotonic() > start_at:
-                raise RuntimeError(f"the rig's set-up outlasted its {start_at - time.monotonic():.1f} s lead, or the "
-                                   f"client failed:\n{self.stderr_of('client').read_text()[-1000:]}")
+                raise RuntimeError(
+                    f"the rig's set-up outlasted its {start_at - time.monotonic():.1f} s lead, or the "
+                    f"client failed:\n{self.stderr_of('client').read_text()[-1000:]}"
+                )
             time.sleep(0.05)
         self.start_at = start_at
 
@@ -171,18 +278,27 @@ def score(rig: Rig, gap_s: float = 0.030) -> dict:
     truth, h = world.pose(session_t), 1e-3
     velocity = (world.pose(session_t + h) - world.pose(session_t - h)) / (2 * h)
     v = rec.valid
-    out = {"rec": rec, "session_t": session_t, "truth": truth,
-           "position_error_m": np.linalg.norm(rec.pose[v, :3] - truth[v, :3], axis=1),
-           "rotation_error_deg": np.degrees((Rotation.from_quat(rec.pose[v, 3:7]).inv()
-                                             * Rotation.from_quat(truth[v, 3:7])).magnitude()),
-           "finger_error_deg": np.abs(rec.pose[v, 7:] - truth[v, 7:])}
+    out = {
+        "rec": rec,
+        "session_t": session_t,
+        "truth": truth,
+        "position_error_m": np.linalg.norm(rec.pose[v, :3] - truth[v, :3], axis=1),
+        "rotation_error_deg": np.degrees(
+            (Rotation.from_quat(rec.pose[v, 3:7]).inv() * Rotation.from_quat(truth[v, 3:7])).magnitude()
+        ),
+        "finger_error_deg": np.abs(rec.pose[v, 7:] - truth[v, 7:]),
+    }
     for source, columns in (("optitrack", slice(0, 3)), ("leap", slice(7, 32))):
         log = np.load(rig.log(source))
         expected, nearest = expected_valid(log, session_t, gap_s)
         error, speed = (rec.pose[v, columns] - truth[v, columns]).ravel(), velocity[v, columns].ravel()
-        out[source] = {"log": log, "expected": expected, "nearest_s": nearest,
-                       "mismatch": rec.extras[f"{source}_valid"].astype(bool) != expected,
-                       "time_error_s": float(error @ speed / (speed @ speed))}
+        out[source] = {
+            "log": log,
+            "expected": expected,
+            "nearest_s": nearest,
+            "mismatch": rec.extras[f"{source}_valid"].astype(bool) != expected,
+            "time_error_s": float(error @ speed / (speed @ speed)),
+        }
     return out
 
 
@@ -196,12 +312,22 @@ def main(argv=None) -> int:
     parser.add_argument("--session", choices=("paper", "free"), default="paper")
     parser.add_argument("--seed", type=int, default=3)
     parser.add_argument("--rate", type=float, default=60.0, help="IM3D frames/s")
-    parser.add_argument("--noise", action="store_true",
-                        help="the optical systems' own noise (OptiTrack 0.2 mm / 0.1 deg, Leap 2 deg) as in a lab")
+    parser.add_argument(
+        "--noise",
+        action="store_true",
+        help="the optical systems' own noise (OptiTrack 0.2 mm / 0.1 deg, Leap 2 deg) as in a lab",
+    )
     args = parser.parse_args(argv)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    rig = Rig(args.out.parent, duration=args.duration, seed=args.seed, session=args.session, im3d_rate=args.rate,
-              out_name=args.out.name, overwrite=args.overwrite)
+    rig = Rig(
+        args.out.parent,
+        duration=args.duration,
+        seed=args.seed,
+        session=args.session,
+        im3d_rate=args.rate,
+        out_name=args.out.name,
+        overwrite=args.overwrite,
+    )
     if args.noise:
         rig.optical_noise = ()  # the emulators' defaults: a lab's noise
     try:

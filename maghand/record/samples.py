@@ -28,13 +28,16 @@ IM3D_START_S, MOTIVE_AHEAD_S, LEAP_AHEAD_S = 5.0, 100.0, 9.0
 
 def write_motive_csv(path: Path, times, pos_m, quat, valid, units: str = "Meters", rotation: str = "Quaternion"):
     """A Motive 'rigid body' CSV export (format 1.23): header rows, then one row per sample, empty cells when lost."""
-    lines = [f"Format Version,1.23,Take Name,fixture,Capture Frame Rate,120.000000,Rotation Type,{rotation},"
-             f"Length Units,{units},Coordinate Space,Global", "",
-             ",Type," + ",".join(["Rigid Body"] * 8 + ["Rigid Body Marker"] * 3),
-             ",Name," + ",".join(["palm"] * 8 + ["palm:Marker1"] * 3),
-             ",ID," + ",".join(["1"] * 8 + ["2"] * 3),
-             ",," + ",".join(["Rotation"] * 4 + ["Position"] * 3 + ["Mean Marker Error"] + ["Position"] * 3),
-             "Frame,Time (Seconds),X,Y,Z,W,X,Y,Z,,X,Y,Z"]
+    lines = [
+        f"Format Version,1.23,Take Name,fixture,Capture Frame Rate,120.000000,Rotation Type,{rotation},"
+        f"Length Units,{units},Coordinate Space,Global",
+        "",
+        ",Type," + ",".join(["Rigid Body"] * 8 + ["Rigid Body Marker"] * 3),
+        ",Name," + ",".join(["palm"] * 8 + ["palm:Marker1"] * 3),
+        ",ID," + ",".join(["1"] * 8 + ["2"] * 3),
+        ",," + ",".join(["Rotation"] * 4 + ["Position"] * 3 + ["Mean Marker Error"] + ["Position"] * 3),
+        "Frame,Time (Seconds),X,Y,Z,W,X,Y,Z,,X,Y,Z",
+    ]
     scale = 1000.0 if units == "Millimeters" else 1.0
     for k, t in enumerate(times):
         if valid[k]:
@@ -60,8 +63,12 @@ def write_samples(out: Path, seconds: float = 1.5) -> dict:
     frame_t = np.arange(0, seconds, 1 / 60)
     volts = Simulator().voltages(world.pose(frame_t), rng=rng)
     start_us = int(IM3D_START_S * 1e6)
-    (out / "im3d_frames.bin").write_bytes(b"".join(
-        protocol.encode_demodulated(k, start_us + int(round(t * 1e6)), v) for k, (t, v) in enumerate(zip(frame_t, volts))))
+    (out / "im3d_frames.bin").write_bytes(
+        b"".join(
+            protocol.encode_demodulated(k, start_us + int(round(t * 1e6)), v)
+            for k, (t, v) in enumerate(zip(frame_t, volts))
+        )
+    )
     opti_t = 0.003 + np.arange(int(seconds * 120)) / 120
     palm = world.pose(opti_t)[:, :7]
     occluded = (opti_t > 0.5) & (opti_t < 0.6)
@@ -73,11 +80,20 @@ def write_samples(out: Path, seconds: float = 1.5) -> dict:
     table = {"timestamp_us": ((leap_t + LEAP_AHEAD_S) * 1e6).round(), "tracked": (~lost).astype(int)}
     table.update({name: np.round(np.mod(pose[:, 7 + k], 360.0), 4) for k, name in enumerate(FINGER_NAMES)})
     pd.DataFrame(table).to_csv(out / "leap_unity.csv", index=False)
-    entries = [json.loads(leap.encode_frame(k, int(table["timestamp_us"][k]), "right", not lost[k], "unity",
-                                            angles_deg=pose[k, 7:])) for k in range(len(leap_t))]
+    entries = [
+        json.loads(
+            leap.encode_frame(k, int(table["timestamp_us"][k]), "right", not lost[k], "unity", angles_deg=pose[k, 7:])
+        )
+        for k in range(len(leap_t))
+    ]
     write_text_atomically((out / "leap_unity.json"), json.dumps(entries, separators=(",", ":")))
-    info = {"world": "free", "seconds": seconds, "world_seed": WORLD_SEED,
-            "motive_offset_s": IM3D_START_S - MOTIVE_AHEAD_S, "leap_offset_s": IM3D_START_S - LEAP_AHEAD_S}
+    info = {
+        "world": "free",
+        "seconds": seconds,
+        "world_seed": WORLD_SEED,
+        "motive_offset_s": IM3D_START_S - MOTIVE_AHEAD_S,
+        "leap_offset_s": IM3D_START_S - LEAP_AHEAD_S,
+    }
     write_text_atomically((out / "samples.json"), json.dumps(info, indent=2) + "\n")
     return {**info, "frame_t": frame_t, "truth": world.pose(frame_t)}
 

@@ -21,6 +21,7 @@ import socket
 import threading
 import time
 from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -29,6 +30,10 @@ from maghand.layout import CoilArray
 from maghand.record import wire
 from maghand.record.wire import SEND_TIMEOUT_S
 from maghand.io.clock import HostClock, StreamClock
+
+if TYPE_CHECKING:  # for annotations only: the sources import their device libraries
+    from maghand.record.im3d import IM3DSource
+    from maghand.record.optitrack import NatNetSource
 
 log = logging.getLogger(__name__)
 
@@ -138,8 +143,15 @@ class RecordServer:
         self.stop = threading.Event()
         self.outbox = Outbox(int(settings.backlog * 400))  # ~60 IM3D + 120 OptiTrack messages/s, with margin
         self.meters = {"im3d": RateMeter(), "optitrack": RateMeter()}
-        self.counters = {"refused": 0, "clients": 0, "optitrack_invalid": 0, "refused_busy": 0, "accept_errors": 0,
-                         "hello_failures": 0, "im3d_errors": 0}
+        self.counters = {
+            "refused": 0,
+            "clients": 0,
+            "optitrack_invalid": 0,
+            "refused_busy": 0,
+            "accept_errors": 0,
+            "hello_failures": 0,
+            "im3d_errors": 0,
+        }
         self.client: wire.Connection | None = None
         self._client_lock = threading.Lock()
         # Connections still owing their hello: socket -> hello deadline (monotonic s), oldest first.
@@ -147,9 +159,14 @@ class RecordServer:
         self._pending_lock = threading.Lock()
         self.im3d: IM3DSource | None = None
         self.optitrack: NatNetSource | None = None
-        self.session = {"server_version": wire.VERSION, "im3d": settings.im3d, "optitrack": settings.optitrack,
-                        "marker_frequencies_hz": list(settings.frequencies), "coil_pitch_m": settings.coil_pitch,
-                        "coil_radius_m": settings.coil_radius}
+        self.session = {
+            "server_version": wire.VERSION,
+            "im3d": settings.im3d,
+            "optitrack": settings.optitrack,
+            "marker_frequencies_hz": list(settings.frequencies),
+            "coil_pitch_m": settings.coil_pitch,
+            "coil_radius_m": settings.coil_radius,
+        }
 
     # -- sources ---------------------------------------------------------------------------------------------
     def read_im3d(self) -> None:
@@ -169,8 +186,13 @@ class RecordServer:
                 continue
             for sample in samples:
                 self.meters["im3d"].count += 1
-                message = {"type": "im3d", "arrival": sample.arrival_s, "device_t": sample.device_time_s,
-                           "seq": sample.sequence, "v": wire.pack_voltages(sample.voltages)}
+                message = {
+                    "type": "im3d",
+                    "arrival": sample.arrival_s,
+                    "device_t": sample.device_time_s,
+                    "seq": sample.sequence,
+                    "v": wire.pack_voltages(sample.voltages),
+                }
                 for t, ready in stream.push(sample.device_time_s, sample.arrival_s, message):
                     self.outbox.put({**ready, "t": t, "tu": stream.mapper.uncertainty_s})
         for t, ready in stream.release():
@@ -183,9 +205,16 @@ class RecordServer:
         host, _, port = self.settings.optitrack.rpartition(":")
         while not self.stop.is_set():
             try:
-                self.optitrack = optitrack = NatNetSource(host or "127.0.0.1", self.settings.rigid_body, MotiveFrame(self.settings.motive_up),
-                                              command_port=int(port), local=self.settings.natnet_local, timeout_s=1.0,
-                                              multicast=self.settings.natnet_multicast, clock=self.clock.now)
+                self.optitrack = optitrack = NatNetSource(
+                    host or "127.0.0.1",
+                    self.settings.rigid_body,
+                    MotiveFrame(self.settings.motive_up),
+                    command_port=int(port),
+                    local=self.settings.natnet_local,
+                    timeout_s=1.0,
+                    multicast=self.settings.natnet_multicast,
+                    clock=self.clock.now,
+                )
                 break
             except ConnectionError as err:
                 log.info(f"OptiTrack not answering ({err}); retrying")
@@ -197,9 +226,15 @@ class RecordServer:
             for s in optitrack.read(0.1):
                 self.meters["optitrack"].count += 1
                 self.counters["optitrack_invalid"] += not s.valid
-                message = {"type": "optitrack", "arrival": s.arrival_s, "device_t": s.device_time_s,
-                           "frame": s.frame_number, "valid": s.valid,
-                           "p": np.nan_to_num(s.position_m).tolist(), "q": np.nan_to_num(s.quat_xyzw).tolist()}
+                message = {
+                    "type": "optitrack",
+                    "arrival": s.arrival_s,
+                    "device_t": s.device_time_s,
+                    "frame": s.frame_number,
+                    "valid": s.valid,
+                    "p": np.nan_to_num(s.position_m).tolist(),
+                    "q": np.nan_to_num(s.quat_xyzw).tolist(),
+                }
                 for t, ready in stream.push(s.device_time_s, s.arrival_s, message):
                     self.outbox.put({**ready, "t": t, "tu": stream.mapper.uncertainty_s})
         for t, ready in stream.release():
@@ -326,19 +361,23 @@ class RecordServer:
     def status(self) -> str:
         im3d = self.im3d.counters.as_dict() if self.im3d else {}
         opti = self.optitrack.counters if self.optitrack else {}
-        return (f"im3d {self.meters['im3d'].rate():5.1f}/s lost {im3d.get('lost_frames', 0)} "
-                f"bad {im3d.get('decoder_crc_errors', 0) + im3d.get('decoder_cobs_errors', 0)} | "
-                f"optitrack {self.meters['optitrack'].rate():5.1f}/s invalid {self.counters['optitrack_invalid']} "
-                f"malformed {opti.get('malformed', 0)} | queued {len(self.outbox)} dropped {self.outbox.dropped} | "
-                f"client {'yes' if self.client else 'no'} refused {self.counters['refused']}")
+        return (
+            f"im3d {self.meters['im3d'].rate():5.1f}/s lost {im3d.get('lost_frames', 0)} "
+            f"bad {im3d.get('decoder_crc_errors', 0) + im3d.get('decoder_cobs_errors', 0)} | "
+            f"optitrack {self.meters['optitrack'].rate():5.1f}/s invalid {self.counters['optitrack_invalid']} "
+            f"malformed {opti.get('malformed', 0)} | queued {len(self.outbox)} dropped {self.outbox.dropped} | "
+            f"client {'yes' if self.client else 'no'} refused {self.counters['refused']}"
+        )
 
     def run(self) -> int:
         listener = socket.create_server((self.settings.bind, self.settings.port))
         listener.settimeout(0.2)
         log.info(f"listening on {self.settings.bind}:{listener.getsockname()[1]}")
         print(f"port: {listener.getsockname()[1]}", flush=True)
-        threads = [threading.Thread(target=f, daemon=True, name=f.__name__)
-                   for f in (self.read_im3d, self.read_optitrack, self.send_loop)]
+        threads = [
+            threading.Thread(target=f, daemon=True, name=f.__name__)
+            for f in (self.read_im3d, self.read_optitrack, self.send_loop)
+        ]
         for t in threads:
             t.start()
         deadline = time.monotonic() + self.settings.duration if self.settings.duration else None

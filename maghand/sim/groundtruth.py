@@ -35,8 +35,9 @@ from maghand.pose import (
 from maghand.sim.motion import smooth_noise
 
 #: The OptiTrack rigid body's markers on the back of the hand, palm frame, m (4 reflective balls on a plate).
-RIGID_BODY_MARKERS_M = np.array([[-0.030, -0.020, 0.025], [0.030, -0.020, 0.025], [-0.020, 0.030, 0.025],
-                                 [0.025, 0.025, 0.030]])
+RIGID_BODY_MARKERS_M = np.array(
+    [[-0.030, -0.020, 0.025], [0.030, -0.020, 0.025], [-0.020, 0.030, 0.025], [0.025, 0.025, 0.030]]
+)
 
 
 @dataclass(frozen=True)
@@ -65,7 +66,11 @@ class GroundTruthModel:
     occlusion: bool = False
     leap_position_m: tuple[float, float, float] = (0.0, -0.20, 0.50)
     optitrack_cameras_m: tuple[tuple[float, float, float], ...] = (
-        (1.2, 1.2, 1.8), (-1.2, 1.2, 1.8), (1.2, -1.2, 1.8), (-1.2, -1.2, 1.8))
+        (1.2, 1.2, 1.8),
+        (-1.2, 1.2, 1.8),
+        (1.2, -1.2, 1.8),
+        (-1.2, -1.2, 1.8),
+    )
     palm_disc_radius_m: float = 0.040
 
     def to_dict(self) -> dict:
@@ -84,23 +89,26 @@ class GroundTruthModel:
         def hidden(points: np.ndarray, camera) -> np.ndarray:
             """(N, K) points hidden from one camera (array frame, m) by a held sphere or the palm disc."""
             camera = np.asarray(camera, dtype=float)
-            seg = points - camera                                          # camera -> point
+            seg = points - camera  # camera -> point
             blocked = np.zeros(points.shape[:2], dtype=bool)
             for centre, obj in zip(centres, spheres):
-                t = np.clip(np.einsum("nkc,nkc->nk", centre[:, None] - camera, seg)
-                            / np.einsum("nkc,nkc->nk", seg, seg), 0.0, 1.0)
+                t = np.clip(
+                    np.einsum("nkc,nkc->nk", centre[:, None] - camera, seg) / np.einsum("nkc,nkc->nk", seg, seg),
+                    0.0,
+                    1.0,
+                )
                 closest = camera + t[..., None] * seg
                 blocked |= np.linalg.norm(closest - centre[:, None], axis=-1) < obj.radius_m
-            normal = rot[:, :, 2]                                          # palm-frame z: the back of the hand
+            normal = rot[:, :, 2]  # palm-frame z: the back of the hand
             height_cam = np.einsum("nc,nc->n", camera - palm, normal)[:, None]
             height_pt = np.einsum("nkc,nc->nk", points - palm[:, None], normal)
-            crosses = height_cam * height_pt < 0                           # the point is on the far side of the palm
+            crosses = height_cam * height_pt < 0  # the point is on the far side of the palm
             t = height_cam / np.where(crosses, height_cam - height_pt, 1.0)
             hit = camera + t[..., None] * seg
             blocked |= crosses & (np.linalg.norm(hit - palm[:, None], axis=-1) < self.palm_disc_radius_m)
             return blocked
 
-        tips = hand.forward(pose_true)["joints"][:, :, 3]                  # (N, 5, 3)
+        tips = hand.forward(pose_true)["joints"][:, :, 3]  # (N, 5, 3)
         leap_hidden = hidden(tips, self.leap_position_m)
         body = palm[:, None] + np.einsum("nij,kj->nki", rot, RIGID_BODY_MARKERS_M)
         seen_by = sum((~hidden(body, camera)).astype(int) for camera in self.optitrack_cameras_m)

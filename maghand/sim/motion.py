@@ -94,12 +94,20 @@ def _palm_drift(rng, n, rate, base_position, position_std, rotation_std_deg, tim
     return position, Rotation.from_rotvec(rotvec)
 
 
-def paper_motion(n_frames: int, rng: np.random.Generator, hand: HandModel, rate_hz: float = 30.0,
-                 params: PaperMotion = PaperMotion()) -> np.ndarray:
+def paper_motion(
+    n_frames: int, rng: np.random.Generator, hand: HandModel, rate_hz: float = 30.0, params: PaperMotion = PaperMotion()
+) -> np.ndarray:
     """Pose vectors (n_frames, 32) of the paper's open-and-close motion at ``rate_hz``."""
     pose = np.zeros((n_frames, POSE_SIZE))
-    position, rotation = _palm_drift(rng, n_frames, rate_hz, params.palm_position, params.position_drift,
-                                     params.rotation_drift_deg, params.drift_timescale_s)
+    position, rotation = _palm_drift(
+        rng,
+        n_frames,
+        rate_hz,
+        params.palm_position,
+        params.position_drift,
+        params.rotation_drift_deg,
+        params.drift_timescale_s,
+    )
     pose[:, PALM_POSITION_SLICE] = position
     pose[:, PALM_QUATERNION_SLICE] = canonical_quaternions(rotation.as_quat())
 
@@ -138,8 +146,9 @@ class FreeMotion:
     finger_timescale_s: float = 0.5
 
 
-def free_motion(n_frames: int, rng: np.random.Generator, hand: HandModel, rate_hz: float = 30.0,
-                params: FreeMotion = FreeMotion()) -> np.ndarray:
+def free_motion(
+    n_frames: int, rng: np.random.Generator, hand: HandModel, rate_hz: float = 30.0, params: FreeMotion = FreeMotion()
+) -> np.ndarray:
     """Pose vectors (n_frames, 32): free palm and independent finger motion."""
     pose = np.zeros((n_frames, POSE_SIZE))
     unit = np.tanh(0.8 * smooth_noise(rng, n_frames, 3, params.palm_timescale_s * rate_hz))
@@ -202,8 +211,13 @@ def _time_warp(rng, n, rate_hz, pause_fraction):
     return np.concatenate([[0.0], np.cumsum(speed[1:])])
 
 
-def general_motion(n_frames: int, rng: np.random.Generator, hand: HandModel, rate_hz: float = 30.0,
-                   params: GeneralMotion = GeneralMotion()) -> np.ndarray:
+def general_motion(
+    n_frames: int,
+    rng: np.random.Generator,
+    hand: HandModel,
+    rate_hz: float = 30.0,
+    params: GeneralMotion = GeneralMotion(),
+) -> np.ndarray:
     """Pose vectors (n_frames, 32) of the ``general`` protocol (before the floor lift)."""
     n = n_frames
     pose = np.zeros((n, POSE_SIZE))
@@ -266,7 +280,9 @@ def keep_above_floor(pose: np.ndarray, hand: HandModel, rate_hz: float, floor: f
     return pose
 
 
-def generate(protocol: str, n_frames: int, rng: np.random.Generator, hand: HandModel, rate_hz: float = 30.0) -> np.ndarray:
+def generate(
+    protocol: str, n_frames: int, rng: np.random.Generator, hand: HandModel, rate_hz: float = 30.0
+) -> np.ndarray:
     """Pose vectors (n_frames, 32) of the named protocol."""
     if protocol == "paper":
         return keep_above_floor(paper_motion(n_frames, rng, hand, rate_hz), hand, rate_hz)

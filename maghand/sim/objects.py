@@ -64,9 +64,9 @@ MATERIALS = {
     "aluminium": Material(3.5e7, 1.0),
     "copper": Material(5.8e7, 1.0),
     "gold": Material(4.1e7, 1.0),
-    "stainless": Material(1.4e6, 1.0),   # austenitic (304): conductive, not magnetic
-    "steel": Material(6.0e6, 100.0),     # mild steel: conductive and magnetic
-    "ferrite": Material(0.0, 1000.0),    # MnZn ferrite: magnetic, an insulator at these frequencies
+    "stainless": Material(1.4e6, 1.0),  # austenitic (304): conductive, not magnetic
+    "steel": Material(6.0e6, 100.0),  # mild steel: conductive and magnetic
+    "ferrite": Material(0.0, 1000.0),  # MnZn ferrite: magnetic, an insulator at these frequencies
 }
 
 
@@ -219,7 +219,7 @@ def _dipole_terms(obj, tracker: Tracker, hand, pose, positions, axes):
     response, and its response per marker frequency (M,) complex, A m^2 / T."""
     n, m = positions.shape[:2]
     centre, ring_axis = _placement(obj, hand, pose)
-    b_ex, b_coil = tracker.fields(centre)                        # (N, 3) T, (N, 32, 3) T/A
+    b_ex, b_coil = tracker.fields(centre)  # (N, 3) T, (N, 32, 3) T/A
     if ring_axis is not None:  # only the field along the ring's axis drives it; its moment lies along the axis
         b_ex = np.sum(b_ex * ring_axis, -1, keepdims=True) * ring_axis
         b_coil = np.einsum("njc,nc->nj", b_coil, ring_axis)[..., None] * ring_axis[:, None, :]
@@ -237,7 +237,7 @@ def _dipole_terms(obj, tracker: Tracker, hand, pose, positions, axes):
     src = np.broadcast_to(centre[:, None, None, :], (n, m, 32, 3)).reshape(-1, 3)
     pickup = dipole_field("B", obs, moments, positions=src).reshape(n, m, 32, 3)
     pickup = np.einsum("nmjc,nmc->nmj", pickup, axes)
-    direct = np.einsum("nc,njc->nj", b_ex, b_coil)               # flux of the unit moment through coil j
+    direct = np.einsum("nc,njc->nj", b_ex, b_coil)  # flux of the unit moment through coil j
     return drive, pickup, direct, response
 
 
@@ -251,7 +251,10 @@ def _plate_terms(obj: Plate, tracker: Tracker, positions, axes):
     # A coil's image lies 2 d below it with the same orientation: its field at p is the coil's own at p + 2d z.
     image_field = tracker.coil_field_per_ampere(positions.reshape(-1, 3) - (0.0, 0.0, 2 * z_plate))
     pickup = np.einsum("nmjc,nmc->nmj", image_field.reshape(n, m, 32, 3), axes)
-    direct = Tracker(tracker.coils, image, tracker.markers, tracker.kernel).feedthrough_voltages()[0] / tracker.markers.omega[0]
+    direct = (
+        Tracker(tracker.coils, image, tracker.markers, tracker.kernel).feedthrough_voltages()[0]
+        / tracker.markers.omega[0]
+    )
     reflection = plate_reflection(obj.distance_m, material(obj.material), tracker.markers.frequencies_hz)
     return drive, pickup, np.broadcast_to(direct, (n, 32)), reflection
 
@@ -270,8 +273,9 @@ def clearance(objects, hand, pose: np.ndarray, positions: np.ndarray) -> np.ndar
     return out
 
 
-def object_signals(objects, tracker: Tracker, hand, pose: np.ndarray, positions: np.ndarray,
-                   axes: np.ndarray) -> np.ndarray:
+def object_signals(
+    objects, tracker: Tracker, hand, pose: np.ndarray, positions: np.ndarray, axes: np.ndarray
+) -> np.ndarray:
     """The change (N, M, 32) V, complex, that ``objects`` make to every channel's signal (ideal device).
 
     Args:
@@ -283,8 +287,8 @@ def object_signals(objects, tracker: Tracker, hand, pose: np.ndarray, positions:
     n, m = positions.shape[:2]
     markers = tracker.markers
     b_ex, b_coil = tracker.fields(positions.reshape(-1, 3))
-    drive0 = np.sum(b_ex.reshape(n, m, 3) * axes, -1)                                    # (N, M) T
-    pickup0 = np.einsum("nmjc,nmc->nmj", b_coil.reshape(n, m, 32, 3), axes)              # (N, M, 32) T/A
+    drive0 = np.sum(b_ex.reshape(n, m, 3) * axes, -1)  # (N, M) T
+    pickup0 = np.einsum("nmjc,nmc->nmj", b_coil.reshape(n, m, 32, 3), axes)  # (N, M, 32) T/A
     drive, pickup = drive0.astype(complex), pickup0.astype(complex)
     direct = np.zeros((n, m, 32), dtype=complex)
     for obj in map(object_from_dict, objects):

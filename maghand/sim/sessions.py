@@ -27,8 +27,16 @@ def simulator_from_config(config: dict, hand: str | None = None) -> Simulator:
     return Simulator(replace(SimulatorConfig(), **overrides))
 
 
-def simulate_to_file(config: dict, protocol: str, n_frames: int, seed: int, path: Path,
-                     progress: bool = False, hand: str | None = None, edge: str = "-y") -> Path:
+def simulate_to_file(
+    config: dict,
+    protocol: str,
+    n_frames: int,
+    seed: int,
+    path: Path,
+    progress: bool = False,
+    hand: str | None = None,
+    edge: str = "-y",
+) -> Path:
     """Simulate one session and write it as HDF5.
 
     Motion is generated for the whole session at once (it is cheap and must
@@ -62,7 +70,6 @@ def ensure_paper_data(config: dict) -> tuple[Path, Path]:
         log.info(f"simulating the paper's sessions into {out}/ ...")
         simulate_paper_sessions(config, out)
     return train, evaluation
-
 
 
 #: The 8 conditions of the symmetry study: each hand entering from each edge.

@@ -27,7 +27,6 @@ from maghand.sim.objects import Plate, Ring, Sphere, object_from_dict, object_si
 from maghand.forward.physics import ExcitationCoil, MarkerSet, Tracker
 
 
-
 @dataclass(frozen=True)
 class SimulatorConfig:
     """Every setting of the simulated tracker (SI units).
@@ -81,7 +80,12 @@ class SimulatorConfig:
             d["device"] = spread_from_dict(d["device"])
         if "objects" in d:
             d["objects"] = tuple(object_from_dict(o) for o in d["objects"] or ())
-        nested = {"coils": CoilArray, "excitation": ExcitationCoil, "markers": MarkerSet, "ground_truth": GroundTruthModel}
+        nested = {
+            "coils": CoilArray,
+            "excitation": ExcitationCoil,
+            "markers": MarkerSet,
+            "ground_truth": GroundTruthModel,
+        }
         for key, kind in nested.items():
             if key in d:
                 value = {k: tuple(v) if isinstance(v, list) else v for k, v in d[key].items() if k != "centers"}
@@ -97,10 +101,14 @@ class Simulator:
         self.tracker = Tracker(self.config.coils, self.config.excitation, self.config.markers)
         self.hand = hand or HandModel(side=self.config.hand_side, fingertip_mounting=self.config.fingertip_mounting)
         if self.hand.n_markers != self.tracker.markers.n_markers:
-            raise ValueError(f"the hand has {self.hand.n_markers} marker sites but the tracker "
-                             f"{self.tracker.markers.n_markers} marker frequencies")
+            raise ValueError(
+                f"the hand has {self.hand.n_markers} marker sites but the tracker "
+                f"{self.tracker.markers.n_markers} marker frequencies"
+            )
         self.device = self._device_profile()
-        sigma = self.config.noise_v if self.config.noise_v is not None else noise_sigma_v(self.tracker, self.config.snr_db)
+        sigma = (
+            self.config.noise_v if self.config.noise_v is not None else noise_sigma_v(self.tracker, self.config.snr_db)
+        )
         if not (np.isfinite(sigma) and sigma >= 0):
             raise ValueError(f"noise sigma must be a finite, non-negative voltage, got {sigma!r} V")
         self.noise_std = np.full((self.n_markers, self.layout.n_coils), float(sigma))
@@ -132,8 +140,9 @@ class Simulator:
         spread = spread_from_dict(config.device)  # a mapping from a configuration file, or already a DeviceSpread
         if spread.ideal:
             return DeviceProfile.nominal(self.n_markers, self.layout.n_coils)
-        return DeviceProfile.draw(spread, np.random.default_rng(config.device_seed), self.n_markers,
-                                  self.layout.n_coils)
+        return DeviceProfile.draw(
+            spread, np.random.default_rng(config.device_seed), self.n_markers, self.layout.n_coils
+        )
 
     def marker_voltages(self, positions: np.ndarray, axes: np.ndarray) -> np.ndarray:
         """Noise-free voltages (N, M, 32) V from marker positions (N, M, 3) m and unit axes (N, M, 3)."""
@@ -143,8 +152,14 @@ class Simulator:
         """Marker positions (N, M, 3) m and unit axes (N, M, 3) from pose vectors (N, 32)."""
         return self.hand.marker_poses(pose)
 
-    def voltages(self, pose: np.ndarray, rng: np.random.Generator | None = None, noise: bool = True,
-                 time_s: np.ndarray | None = None, drift_rng: np.random.Generator | None = None) -> np.ndarray:
+    def voltages(
+        self,
+        pose: np.ndarray,
+        rng: np.random.Generator | None = None,
+        noise: bool = True,
+        time_s: np.ndarray | None = None,
+        drift_rng: np.random.Generator | None = None,
+    ) -> np.ndarray:
         """Measured voltages (N, M, 32) V for pose vectors (N, 32) at times ``time_s`` (s; for the drift).
 
         Includes the unit's imperfections (maghand.forward.device; none on the
@@ -167,8 +182,9 @@ class Simulator:
             v = v + self.noise_std * rng.standard_normal(v.shape)
         return v
 
-    def session(self, protocol: str, n_frames: int, seed: int, chunk_frames: int | None = None,
-                on_chunk=None, edge: str = "-y") -> Recording:
+    def session(
+        self, protocol: str, n_frames: int, seed: int, chunk_frames: int | None = None, on_chunk=None, edge: str = "-y"
+    ) -> Recording:
         """Simulate one recording session of ``protocol`` (motion, noise and ground truth from ``seed``).
 
         The motion is generated for a right hand entering from the -y edge and
@@ -180,7 +196,11 @@ class Simulator:
         from maghand.sim.symmetry import condition, transform_pose
 
         rng = np.random.default_rng(seed)
-        right = self.hand if self.hand.side == "right" else HandModel("right", fingertip_mounting=self.hand.fingertip_mounting)
+        right = (
+            self.hand
+            if self.hand.side == "right"
+            else HandModel("right", fingertip_mounting=self.hand.fingertip_mounting)
+        )
         pose_true = generate(protocol, n_frames, rng, right, self.config.rate_hz)
         g = condition(self.hand.side, edge)
         if g.quarters or g.mirror:  # the identity is skipped so the paper's sessions stay bit-for-bit the same
@@ -190,15 +210,17 @@ class Simulator:
         time = np.arange(n_frames) / self.config.rate_hz
         for start in range(0, n_frames, step):
             part = slice(start, start + step)
-            volts[part] = self.voltages(pose_true[part], rng=rng, time_s=time[part],
-                                        drift_rng=np.random.default_rng([seed, 1]))
+            volts[part] = self.voltages(
+                pose_true[part], rng=rng, time_s=time[part], drift_rng=np.random.default_rng([seed, 1])
+            )
             if on_chunk is not None:
                 on_chunk(min(step, n_frames - start))
         pose, valid = self.config.ground_truth.observe(pose_true, rng)
         extras = {}
         if self.config.ground_truth.occlusion:
-            leap_hidden, optitrack_lost = self.config.ground_truth.occlusion_losses(self.hand, pose_true,
-                                                                                   self.config.objects)
+            leap_hidden, optitrack_lost = self.config.ground_truth.occlusion_losses(
+                self.hand, pose_true, self.config.objects
+            )
             valid &= ~(leap_hidden.any(axis=1) | optitrack_lost)
             pose[~valid] = np.nan
             extras = {"leap_fingers_hidden": leap_hidden, "optitrack_lost": optitrack_lost}
@@ -215,16 +237,24 @@ class Simulator:
             "simulator_config": self.config.to_dict(),
         }
         leap_raw = to_leap_degrees(pose[:, FINGER_SLICE])  # NaN stays NaN where the frame is invalid
-        return Recording(time, volts, pose, valid, pose_true=pose_true, attrs=attrs,
-                         extras={"finger_angles_leap_raw_deg": leap_raw, **extras})
+        return Recording(
+            time,
+            volts,
+            pose,
+            valid,
+            pose_true=pose_true,
+            attrs=attrs,
+            extras={"finger_angles_leap_raw_deg": leap_raw, **extras},
+        )
 
     def forward_model(self, nominal_device: bool = False):
         """The forward model (maghand.forward.ForwardModel) of this simulator's tracker, hand, unit and noise;
         with ``nominal_device`` the nominal unit (what an estimator that knows no calibration assumes)."""
         from maghand.forward.model import ForwardModel
 
-        return ForwardModel(self.tracker, self.hand, None if nominal_device else self.device,
-                            float(self.noise_std[0, 0]))
+        return ForwardModel(
+            self.tracker, self.hand, None if nominal_device else self.device, float(self.noise_std[0, 0])
+        )
 
     def with_changes(self, **changes) -> "Simulator":
         """A simulator with some configuration fields replaced."""

@@ -118,9 +118,15 @@ def transform_recording(rec: Recording, g: Symmetry) -> Recording:
     attrs = dict(rec.attrs)
     attrs["hand"] = flip_hand(rec.attrs.get("hand", "right"), g)
     attrs["augmentation"] = g.name
-    return Recording(rec.time.copy(), transform_voltages(rec.voltages, g), transform_pose(rec.pose, g),
-                     rec.valid.copy(), None if rec.pose_true is None else transform_pose(rec.pose_true, g), attrs,
-                     dict(rec.extras))  # finger angles, and so their raw Leap form, are unchanged by g
+    return Recording(
+        rec.time.copy(),
+        transform_voltages(rec.voltages, g),
+        transform_pose(rec.pose, g),
+        rec.valid.copy(),
+        None if rec.pose_true is None else transform_pose(rec.pose_true, g),
+        attrs,
+        dict(rec.extras),
+    )  # finger angles, and so their raw Leap form, are unchanged by g
 
 
 def augment_windows(windows: np.ndarray, targets: np.ndarray, group: str) -> tuple[np.ndarray, np.ndarray]:

@@ -59,8 +59,9 @@ def min_hand_distance(poses: dict[str, np.ndarray]) -> np.ndarray:
     points = {}
     for side, pose in poses.items():
         kin = HandModel(side).forward(pose)
-        points[side] = np.concatenate([kin["joints"].reshape(len(pose), -1, 3), kin["marker_positions"],
-                                       kin["palm"][:, None]], axis=1)
+        points[side] = np.concatenate(
+            [kin["joints"].reshape(len(pose), -1, 3), kin["marker_positions"], kin["palm"][:, None]], axis=1
+        )
     diff = points["right"][:, :, None, :] - points["left"][:, None, :, :]
     return np.linalg.norm(diff, axis=-1).min(axis=(1, 2))
 
@@ -76,14 +77,28 @@ def simulate_two_hands(n_frames: int, seed: int, config: SimulatorConfig | None 
     for side, sim in sims.items():
         volts = sim.voltages(poses[side], rng=rng)
         pose, valid = sim.config.ground_truth.observe(poses[side], rng)
-        attrs = {"marker_frequencies_hz": list(sim.tracker.markers.frequencies_hz), "coil_pitch_m": sim.layout.pitch,
-                 "coil_radius_m": sim.layout.radius, "source": "simulator", "hand": side, "seed": seed,
-                 "protocol": "paper-two-hands", "rate_hz": sim.config.rate_hz}
-        recs[side] = Recording(np.arange(n_frames) / sim.config.rate_hz, volts, pose, valid, pose_true=poses[side],
-                               attrs=attrs)
+        attrs = {
+            "marker_frequencies_hz": list(sim.tracker.markers.frequencies_hz),
+            "coil_pitch_m": sim.layout.pitch,
+            "coil_radius_m": sim.layout.radius,
+            "source": "simulator",
+            "hand": side,
+            "seed": seed,
+            "protocol": "paper-two-hands",
+            "rate_hz": sim.config.rate_hz,
+        }
+        recs[side] = Recording(
+            np.arange(n_frames) / sim.config.rate_hz, volts, pose, valid, pose_true=poses[side], attrs=attrs
+        )
     combined = np.concatenate([recs["right"].voltages, recs["left"].voltages], axis=1)
     return combined, recs
 
 
-__all__ = ["RIGHT_CHANNELS", "LEFT_CHANNELS", "hand_simulators", "simulate_two_hands",
-           "two_hand_poses", "min_hand_distance"]
+__all__ = [
+    "RIGHT_CHANNELS",
+    "LEFT_CHANNELS",
+    "hand_simulators",
+    "simulate_two_hands",
+    "two_hand_poses",
+    "min_hand_distance",
+]

@@ -82,9 +82,20 @@ class Variation:
     @classmethod
     def none(cls) -> "Variation":
         """No variation: the nominal right hand on the nominal device at 40 dB and 30 Hz."""
-        return cls(left_fraction=0.0, hand_scale=(1.0, 1.0), mount_offset_m=0.0, mount_tilt_deg=0.0, coil_gain=0.0,
-                   marker_gain=0.0, snr_db=(40.0, 40.0), background_sigmas=0.0, drift_sigmas=0.0,
-                   excitation_jitter=0.0, crosstalk=0.0, rate_hz=(30.0, 30.0))
+        return cls(
+            left_fraction=0.0,
+            hand_scale=(1.0, 1.0),
+            mount_offset_m=0.0,
+            mount_tilt_deg=0.0,
+            coil_gain=0.0,
+            marker_gain=0.0,
+            snr_db=(40.0, 40.0),
+            background_sigmas=0.0,
+            drift_sigmas=0.0,
+            excitation_jitter=0.0,
+            crosstalk=0.0,
+            rate_hz=(30.0, 30.0),
+        )
 
 
 def scaled_hand(side: str, scale: float, fingertip_mounting: str = "nail") -> HandModel:
@@ -99,8 +110,10 @@ def random_hand(rng: np.random.Generator, variation: Variation, fingertip_mounti
     sites = hand.marker_sites
     offsets = rng.normal(0.0, variation.mount_offset_m, (len(sites), 3))
     tilts = Rotation.from_rotvec(np.radians(variation.mount_tilt_deg) * rng.standard_normal((len(sites), 3)))
-    moved = [MarkerSite(s.finger, s.segment, tuple(np.asarray(s.offset) + d), tuple(t.apply(np.asarray(s.axis, float))))
-             for s, d, t in zip(sites, offsets, tilts)]
+    moved = [
+        MarkerSite(s.finger, s.segment, tuple(np.asarray(s.offset) + d), tuple(t.apply(np.asarray(s.axis, float))))
+        for s, d, t in zip(sites, offsets, tilts)
+    ]
     return replace(hand, fingertip_sites=tuple(moved[:5]), palm_sites=tuple(moved[5:]))
 
 
@@ -121,14 +134,26 @@ def random_objects(rng: np.random.Generator, hand: HandModel, pose: np.ndarray) 
     kind = rng.integers(4)
     if kind == 0:
         radius = rng.uniform(0.015, 0.040)
-        obj = Sphere(radius, str(rng.choice(HELD_METALS)),
-                     (rng.uniform(-0.01, 0.01), rng.uniform(0.03, 0.06), -(radius + rng.uniform(0.010, 0.025))), "palm")
+        obj = Sphere(
+            radius,
+            str(rng.choice(HELD_METALS)),
+            (rng.uniform(-0.01, 0.01), rng.uniform(0.03, 0.06), -(radius + rng.uniform(0.010, 0.025))),
+            "palm",
+        )
     elif kind == 1:
-        obj = Ring(rng.uniform(0.008, 0.011), rng.uniform(0.0007, 0.0015), str(rng.choice(RING_METALS)),
-                   int(rng.integers(1, 5)), rng.uniform(0.2, 0.5))
+        obj = Ring(
+            rng.uniform(0.008, 0.011),
+            rng.uniform(0.0007, 0.0015),
+            str(rng.choice(RING_METALS)),
+            int(rng.integers(1, 5)),
+            rng.uniform(0.2, 0.5),
+        )
     elif kind == 2:
-        obj = Plate(float(np.exp(rng.uniform(np.log(0.02), np.log(0.3)))), str(rng.choice(PLATE_METALS)),
-                    bool(rng.uniform() < 0.5))
+        obj = Plate(
+            float(np.exp(rng.uniform(np.log(0.02), np.log(0.3)))),
+            str(rng.choice(PLATE_METALS)),
+            bool(rng.uniform() < 0.5),
+        )
     else:
         radius = rng.uniform(0.010, 0.030)
         direction = rng.standard_normal(3)
@@ -161,8 +186,9 @@ class DeviceDraw:
     crosstalk: np.ndarray
 
 
-def random_device(rng: np.random.Generator, variation: Variation, sigma_at_40db: float, n_markers: int,
-                  n_coils: int = 32) -> DeviceDraw:
+def random_device(
+    rng: np.random.Generator, variation: Variation, sigma_at_40db: float, n_markers: int, n_coils: int = 32
+) -> DeviceDraw:
     """One device drawn from the variation's ranges; ``sigma_at_40db`` (V) fixes the SNR reference."""
     sigma = sigma_at_40db * 10 ** ((40.0 - rng.uniform(*variation.snr_db)) / 20)
     leak = np.zeros((n_markers, n_markers))
@@ -202,8 +228,13 @@ class ClipSimulator:
         motion: parameters of the general protocol.
     """
 
-    def __init__(self, simulator: Simulator | None = None, variation: Variation = Variation(), history: int = 5,
-                 motion: GeneralMotion = GeneralMotion()):
+    def __init__(
+        self,
+        simulator: Simulator | None = None,
+        variation: Variation = Variation(),
+        history: int = 5,
+        motion: GeneralMotion = GeneralMotion(),
+    ):
         self.simulator = simulator or Simulator()
         self.variation = variation
         self.history = history
@@ -222,8 +253,9 @@ class ClipSimulator:
         for _ in range(n_clips):
             hand = random_hand(rng, self.variation, self.simulator.hand.fingertip_mounting)
             rate = float(np.exp(rng.uniform(*np.log(self.variation.rate_hz))))
-            pose = keep_above_floor(general_motion(frames, rng, hand, rate, self.motion), hand, rate,
-                                    self.motion.floor_m)
+            pose = keep_above_floor(
+                general_motion(frames, rng, hand, rate, self.motion), hand, rate, self.motion.floor_m
+            )
             pos, ax = hand.marker_poses(pose)
             positions.append(pos)
             axes.append(ax)
@@ -235,12 +267,13 @@ class ClipSimulator:
         clean = self.simulator.marker_voltages(np.concatenate(positions), np.concatenate(axes))
         windows, targets = [], []
         for k, device in enumerate(devices):
-            part = clean[k * frames:(k + 1) * frames]
+            part = clean[k * frames : (k + 1) * frames]
             hand, objects = scenes[k]
             if objects:  # the in-phase change the object makes (this device model has no phase error)
-                part = part + object_signals(objects, self.simulator.tracker, hand, poses[k], positions[k],
-                                             axes[k]).real
+                part = (
+                    part + object_signals(objects, self.simulator.tracker, hand, poses[k], positions[k], axes[k]).real
+                )
             volts = apply_device(part, device, rng).astype(np.float32)
-            windows.append(history_windows(volts, self.history)[self.history:])
-            targets.append(poses[k][self.history:])
+            windows.append(history_windows(volts, self.history)[self.history :])
+            targets.append(poses[k][self.history :])
         return np.concatenate(windows), np.concatenate(targets)

@@ -1,0 +1,99 @@
+"""The portable runtimes of an exported run: LiteRT and ONNX Runtime, one window at a time, buffers allocated once.
+
+Neither needs TensorFlow, and neither format can do anything but arithmetic. maghand.net.runtimes chooses
+between them (and TensorFlow) and verifies the files first; maghand.net.derived checks a derived file with them.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from maghand.net.estimator import OUTPUT_SIZES, ModelError
+from maghand.pose import POSE_SIZE
+
+FILES = {"litert": "model.tflite", "onnx": "model.onnx"}
+OUTPUTS = tuple(OUTPUT_SIZES)  # the pose vector's order: position, quaternion, finger angles
+#: Threads of the portable runtimes (this project's machines have 2 cores; the reader thread needs little).
+DEFAULT_THREADS = min(2, os.cpu_count() or 1)
+
+
+class _Runtime:
+    """Shared part: the run's metadata and the preallocated window and pose buffers."""
+
+    name = ""
+
+    def __init__(self, run_dir: Path, meta: dict):
+        self.run_dir, self.metadata = run_dir, meta
+        self.window_shape = tuple(meta["input_shape"])
+        self._window = np.zeros((1, *self.window_shape), dtype=np.float32)
+        self._pose = np.zeros(POSE_SIZE)
+
+    def serve(self, windows: np.ndarray) -> dict[str, np.ndarray]:
+        """The three named outputs for windows (B, 6, M, 32) float32 V."""
+        raise NotImplementedError
+
+    def pose(self, window: np.ndarray) -> np.ndarray:
+        """Pose vector (32,) of one window (6, M, 32) V; the returned array is reused by the next call."""
+        self._window[0] = window
+        out = self._serve_one()
+        return np.concatenate([out[k][0] for k in OUTPUTS], out=self._pose)
+
+    def _serve_one(self) -> dict[str, np.ndarray]:
+        return self.serve(self._window)
+
+
+class LiteRTRuntime(_Runtime):
+    name = "litert"
+
+    def __init__(self, run_dir: Path, meta: dict, threads: int = DEFAULT_THREADS):
+        super().__init__(run_dir, meta)
+        from ai_edge_litert.interpreter import Interpreter
+
+        self._it = Interpreter(model_path=str(run_dir / FILES["litert"]), num_threads=threads)
+        self._it.allocate_tensors()
+        self._input = self._it.get_input_details()[0]["index"]
+        by_size = {int(d["shape"][-1]): d["index"] for d in self._it.get_output_details()}
+        if sorted(by_size) != sorted(OUTPUT_SIZES.values()):
+            raise ModelError(
+                f"{run_dir / FILES['litert']}: output sizes {sorted(by_size)} are not the model "
+                f"contract's {sorted(OUTPUT_SIZES.values())}"
+            )
+        self._outputs = {name: by_size[n] for name, n in OUTPUT_SIZES.items()}
+        self._batch = 1
+
+    def serve(self, windows: np.ndarray) -> dict[str, np.ndarray]:
+        windows = np.ascontiguousarray(windows, dtype=np.float32)
+        if len(windows) != self._batch:
+            self._it.resize_tensor_input(self._input, list(windows.shape))
+            self._it.allocate_tensors()
+            self._batch = len(windows)
+        self._it.set_tensor(self._input, windows)
+        self._it.invoke()
+        return {name: self._it.get_tensor(index) for name, index in self._outputs.items()}
+
+
+class OnnxRuntime(_Runtime):
+    name = "onnx"
+
+    def __init__(self, run_dir: Path, meta: dict, threads: int = DEFAULT_THREADS):
+        super().__init__(run_dir, meta)
+        import onnxruntime as ort
+
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = threads
+        options.inter_op_num_threads = 1
+        # Idle pool threads would spin between frames (30 ms of CPU per frame at 30 frames/s, measured): sleep.
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        self._session = ort.InferenceSession(str(run_dir / FILES["onnx"]), options, providers=["CPUExecutionProvider"])
+        self._names = [o.name for o in self._session.get_outputs()]
+        self._feed = {"voltages": self._window}
+
+    def serve(self, windows: np.ndarray) -> dict[str, np.ndarray]:
+        out = self._session.run(self._names, {"voltages": np.ascontiguousarray(windows, dtype=np.float32)})
+        return dict(zip(self._names, out))
+
+    def _serve_one(self) -> dict[str, np.ndarray]:
+        return dict(zip(self._names, self._session.run(self._names, self._feed)))
