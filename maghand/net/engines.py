@@ -20,7 +20,7 @@ OUTPUTS = tuple(OUTPUT_SIZES)  # the pose vector's order: position, quaternion, 
 DEFAULT_THREADS = min(2, os.cpu_count() or 1)
 
 
-class _Runtime:
+class Runtime:
     """Shared part: the run's metadata and the preallocated window and pose buffers."""
 
     name = ""
@@ -45,7 +45,7 @@ class _Runtime:
         return self.serve(self._window)
 
 
-class LiteRTRuntime(_Runtime):
+class LiteRTRuntime(Runtime):
     name = "litert"
 
     def __init__(self, run_dir: Path, meta: dict, threads: int = DEFAULT_THREADS):
@@ -75,7 +75,7 @@ class LiteRTRuntime(_Runtime):
         return {name: self._it.get_tensor(index) for name, index in self._outputs.items()}
 
 
-class OnnxRuntime(_Runtime):
+class OnnxRuntime(Runtime):
     name = "onnx"
 
     def __init__(self, run_dir: Path, meta: dict, threads: int = DEFAULT_THREADS):

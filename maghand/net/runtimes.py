@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from maghand.net.derived import ensure
-from maghand.net.engines import DEFAULT_THREADS, FILES, LiteRTRuntime, OnnxRuntime, _Runtime
+from maghand.net.engines import DEFAULT_THREADS, FILES, LiteRTRuntime, OnnxRuntime, Runtime
 from maghand.net.estimator import ModelError, check_outputs, read_metadata, verify_files
 
 log = logging.getLogger(__name__)
@@ -30,7 +30,7 @@ log = logging.getLogger(__name__)
 RUNTIMES = ("litert", "onnx", "tf")
 
 
-class TensorFlowRuntime(_Runtime):
+class TensorFlowRuntime(Runtime):
     name = "tf"
 
     def __init__(self, run_dir: Path, meta: dict, trust_model: bool = False):
@@ -63,7 +63,7 @@ def available(run_dir: Path) -> list[str]:
 
 def open_runtime(
     run_dir: str | Path, kind: str = "auto", trust_model: bool = False, threads: int = DEFAULT_THREADS
-) -> _Runtime:
+) -> Runtime:
     """The run in runtime ``kind`` (litert, onnx, tf), or with ``auto`` the fastest portable one here.
 
     ``auto`` times 30 single-window calls of each available portable runtime
@@ -94,7 +94,7 @@ def open_runtime(
     return _open(run_dir, meta, kind, trust_model, threads)
 
 
-def _open(run_dir: Path, meta: dict, kind: str, trust_model: bool, threads: int) -> _Runtime:
+def _open(run_dir: Path, meta: dict, kind: str, trust_model: bool, threads: int) -> Runtime:
     if kind == "tf":
         return TensorFlowRuntime(run_dir, meta, trust_model)
     if isinstance(meta.get("files_sha256"), dict):
@@ -106,7 +106,7 @@ def _open(run_dir: Path, meta: dict, kind: str, trust_model: bool, threads: int)
     return runtime
 
 
-def _median_call_s(runtime: _Runtime, calls: int = 30) -> tuple[float, _Runtime]:
+def _median_call_s(runtime: Runtime, calls: int = 30) -> tuple[float, Runtime]:
     window = np.zeros(runtime.window_shape, dtype=np.float32)
     times = []
     for _ in range(calls):
