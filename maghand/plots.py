@@ -92,8 +92,9 @@ def plot_marker_heatmaps(voltages: np.ndarray, path: Path, title: str) -> Path:
     m = grid.shape[0]
     fig, axes = plt.subplots(1, m, figsize=(2.3 * m, 2.6))
     for i, ax in enumerate(np.atleast_1d(axes)):
-        image = np.ma.masked_array(grid[i], mask=np.zeros_like(grid[i], dtype=bool))
-        image.mask[[0, 0, -1, -1], [0, -1, 0, -1]] = True
+        mask = np.zeros_like(grid[i], dtype=bool)
+        mask[[0, 0, -1, -1], [0, -1, 0, -1]] = True  # the grid's four corners hold no coil
+        image = np.ma.masked_array(grid[i], mask=mask)
         limit = np.abs(grid[i]).max() or 1.0
         im = ax.imshow(image, origin="lower", cmap="RdBu_r", vmin=-limit, vmax=limit)
         ax.set_title(MARKER_LABELS[i] if i < len(MARKER_LABELS) else f"marker {i}", fontsize=9)

@@ -353,7 +353,7 @@ class DeviceProfile:
             )
 
     @classmethod
-    def load(cls, path: Path, n_markers: int | None = None, n_coils: int = 32) -> "DeviceProfile":
+    def load(cls, path: str | Path, n_markers: int | None = None, n_coils: int = 32) -> "DeviceProfile":
         """A profile file (read by maghand.io.safe: size and depth bounded), checked as :meth:`from_dict`."""
         path = Path(path)
         try:
@@ -378,7 +378,7 @@ def moment_response(frequencies_hz, quality_factor: float) -> np.ndarray:
     return ratio / (np.sqrt(ratio) + 1j * quality_factor * detuning)
 
 
-def spread_from_dict(data: dict | None) -> DeviceSpread:
+def spread_from_dict(data: dict | DeviceSpread | None) -> DeviceSpread:
     """A DeviceSpread from a config mapping (unknown keys are an error naming them)."""
     if data is None:
         return DeviceSpread()

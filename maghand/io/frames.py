@@ -147,6 +147,8 @@ def raw_block_problem(frame: protocol.Frame, frequencies) -> str | None:
     arrived as sent, not that the device sent a sensible sample rate, block
     length or scale.
     """
+    if frame.samples is None:
+        return "raw frame without samples"
     n, rate, lsb = frame.samples.shape[-1], frame.sample_rate_hz, frame.volts_per_lsb
     if n < MIN_RAW_SAMPLES:
         return f"raw block of {n} samples (at least {MIN_RAW_SAMPLES} needed)"
@@ -182,11 +184,16 @@ def frame_voltages(
             counters.rejected_header += 1
             warn(f"frame {frame.sequence}: {problem}, frame rejected", source)
             return None
+        assert frame.samples is not None  # raw_block_problem refuses a raw frame without samples
         if is_saturated(frame.samples):
             counters.rejected_saturated += 1
             warn(f"frame {frame.sequence}: ADC saturated, frame rejected", source)
             return None
         v = demodulate_block(frame.samples, frequencies, frame.sample_rate_hz, frame.volts_per_lsb)
+    elif frame.voltages is None:
+        counters.rejected_shape += 1
+        warn(f"frame {frame.sequence}: a demodulated frame without voltages, frame rejected", source)
+        return None
     else:
         v = frame.voltages
     if not np.all(np.isfinite(v)):

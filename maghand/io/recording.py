@@ -19,6 +19,7 @@ import hashlib
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NoReturn
 
 import h5py
 import numpy as np
@@ -93,7 +94,7 @@ class Recording:
         )
 
 
-def _fail(source, name, message):
+def _fail(source, name, message) -> NoReturn:
     raise RecordingError(f"{source}: field '{name}': {message}")
 
 

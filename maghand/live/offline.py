@@ -8,19 +8,21 @@ from __future__ import annotations
 
 import time
 
+from typing import Any
+
 import numpy as np
 
 from maghand.io.recording import Recording
 from maghand.live.adapter import LiveEstimator
 
 
-def estimate_recording(rec: Recording, live: LiveEstimator, lag: int = 0) -> dict[str, np.ndarray]:
+def estimate_recording(rec: Recording, live: LiveEstimator, lag: int = 0) -> dict[str, Any]:
     """Per-frame estimates (N, 32), validity (N,), residuals (N,) and position deviations (N,) m of a recording,
     frame by frame through the live estimator (one hand)."""
     n = rec.n_frames
     sequence = np.asarray(rec.extras.get("sequence", np.arange(n)), dtype=np.int64)
     device_us = np.round(np.asarray(rec.extras.get("device_time_s", rec.time)) * 1e6).astype(np.int64)
-    out = {
+    out: dict[str, Any] = {
         "pose": np.full((n, 32), np.nan),
         "valid": np.zeros(n, bool),
         "residual": np.full(n, np.nan),

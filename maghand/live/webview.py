@@ -56,10 +56,10 @@ def frame_message(record: dict, volts: np.ndarray | None, channels: slice, kinem
 
 
 def _pose(record: dict) -> np.ndarray | None:
-    parts = (record.get("palm_position"), record.get("palm_quaternion"), record.get("finger_angles"))
+    parts = [record.get("palm_position"), record.get("palm_quaternion"), record.get("finger_angles")]
     if any(p is None or any(v is None for v in p) for p in parts):
         return None
-    return np.array(parts[0] + parts[1] + parts[2], dtype=float)
+    return np.array([v for p in parts if p is not None for v in p], dtype=float)
 
 
 class Kinematics:
@@ -151,10 +151,12 @@ class ViewServer:
         """One page: the view's description, then the newest frame whenever there is a new one."""
         self.clients += 1
         sent_version = 0
+        stop = self._stop
+        assert stop is not None, "clients are served only while the server runs"
         receiver = asyncio.ensure_future(self._receive(connection))
         try:
             await connection.send(json.dumps({"type": "info", **self.info}))
-            while not self._stop.is_set() and not receiver.done():
+            while not stop.is_set() and not receiver.done():
                 latest = self._latest
                 if latest is not None and latest[0] != sent_version:
                     sent_version = latest[0]

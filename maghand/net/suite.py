@@ -28,7 +28,7 @@ FREE_SEED = 3
 HAND_SCALES = (0.88, 1.12)
 SNR_LEVELS_DB = (34.0, 40.0, 46.0, 52.0)
 #: The uncalibrated unit of the suite: gain spreads (relative sigma), its seed, and the user's hand size.
-UNIT_SPREAD = {"coil_gain_std": 0.03, "marker_gain_std": 0.10}
+UNIT_SPREAD = DeviceSpread(coil_gain_std=0.03, marker_gain_std=0.10)
 UNIT_SEED = 5
 UNIT_HAND_SCALE = 1.08
 GROUPS = ("paper", "free", "conditions", "hand_size", "snr", "unit")
@@ -52,8 +52,8 @@ def suite_sessions(config: dict, groups=GROUPS, out: Path = SUITE_DIR) -> dict[s
         sessions["free"] = _cached(out / "free.h5", lambda: sim.session("free", frames, FREE_SEED))
     if "conditions" in groups:
         paths = condition_sessions(config, out, frames, eval_seed + 100, "condition")
-        for (hand, edge), path in zip(CONDITIONS, paths):
-            sessions[f"{hand} {edge}"] = recording.load(path)
+        for (side, edge), path in zip(CONDITIONS, paths):
+            sessions[f"{side} {edge}"] = recording.load(path)
     if "hand_size" in groups:
         for scale in HAND_SCALES:
             hand = scaled_hand("right", scale, sim.hand.fingertip_mounting)
@@ -70,7 +70,7 @@ def suite_sessions(config: dict, groups=GROUPS, out: Path = SUITE_DIR) -> dict[s
             )
     if "unit" in groups:
         unit = Simulator(
-            replace(sim.config, device=DeviceSpread(**UNIT_SPREAD), device_seed=UNIT_SEED),
+            replace(sim.config, device=UNIT_SPREAD, device_seed=UNIT_SEED),
             hand=scaled_hand("right", UNIT_HAND_SCALE, sim.hand.fingertip_mounting),
         )
         sessions[f"unit ±3/10 %, hand x{UNIT_HAND_SCALE:.2f}"] = _cached(

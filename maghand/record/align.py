@@ -132,7 +132,11 @@ FINGER_COLUMNS = Columns(angles_deg=tuple(range(25)))
 
 
 def merge_pose(
-    frame_times: np.ndarray, palm: tuple, fingers: tuple, palm_gap_s: float, finger_gap_s: float
+    frame_times: np.ndarray,
+    palm: tuple[np.ndarray, np.ndarray, np.ndarray],
+    fingers: tuple[np.ndarray, np.ndarray, np.ndarray],
+    palm_gap_s: float,
+    finger_gap_s: float,
 ) -> tuple[np.ndarray, np.ndarray, Aligned, Aligned]:
     """Pose vectors (N, 32) and valid flags (N,) at ``frame_times`` from the two ground-truth sources.
 

@@ -39,6 +39,7 @@ def start(args, **kw) -> subprocess.Popen:
 
 
 def read_port(proc: subprocess.Popen) -> str:
+    assert proc.stdout is not None, "started with stdout=PIPE (start)"
     line = proc.stdout.readline()
     assert line.startswith("port: "), f"expected a port line, got {line!r}"
     return line.split(": ", 1)[1].strip()
