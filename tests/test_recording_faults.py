@@ -195,3 +195,29 @@ def test_evaluate_refuses_what_it_cannot_score_before_writing(small_session, tmp
     assert done.returncode == 2 and words in done.stderr and "modified.h5" in done.stderr, done.stderr[-1500:]
     assert "Traceback" not in done.stderr
     assert not (tmp_path / "results" / "paper" / "metrics.json").exists()
+
+
+def test_a_recording_whose_writer_died_during_a_flush_keeps_its_complete_frames(tmp_path, caplog):
+    """A flush writes one field after the other; killed between two, the file holds more frames in some fields.
+    The frames every field holds are read (a SIGKILL loses at most the last flush), the others named."""
+    script = f"""
+import os, sys
+import numpy as np
+from maghand.io.streaming import StreamingRecordingWriter
+w = StreamingRecordingWriter({str(tmp_path / "s.h5")!r}, 7, {{"marker_frequencies_hz": [1e5] * 7, "coil_pitch_m": 0.04,
+    "coil_radius_m": 0.015, "source": "test", "hand": "right"}})
+for k in range(300):
+    w.append(time=k / 30, voltages=np.full((7, 32), 1e-3), pose=np.r_[np.zeros(6), 1.0, np.zeros(25)], valid=True)
+w.flush()
+ds = w._datasets["time"]                       # the next flush reached the time stamps only
+ds.resize(330, axis=0); ds[300:] = np.arange(300, 330) / 30; ds.flush()
+print(w.partial_path, flush=True)
+os._exit(0)                                    # no close: as if killed
+"""
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert done.returncode == 0, done.stderr[-2000:]
+    from maghand.io import recording
+
+    rec = recording.load(Path(done.stdout.strip()))
+    assert rec.n_frames == 300 and rec.time[-1] == pytest.approx(299 / 30)
+    assert "30 frames that only some fields hold are left out (300 complete frames kept)" in caplog.text

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import NoReturn
@@ -28,6 +29,8 @@ from maghand.io.outputs import replaced_atomically
 from maghand.io.safe import UnsafeInputError, parse_json, quote
 from maghand.layout import N_COILS
 from maghand.pose import PALM_QUATERNION_SLICE, POSE_SIZE
+
+log = logging.getLogger(__name__)
 
 FORMAT_VERSION = 1
 #: Largest recording (all datasets, uncompressed) a load will allocate, bytes: a file that declares more is
@@ -191,11 +194,13 @@ def load(path: str | Path) -> Recording:
     path = Path(path)
     if not path.exists():
         raise RecordingError(f"{path}: no such recording file")
+    died_open = False
     try:
         f = h5py.File(path, "r")
     except (OSError, RuntimeError) as err:
         try:  # a streaming (SWMR) file whose writer died open: readable in SWMR mode
             f = h5py.File(path, "r", libver="latest", swmr=True)
+            died_open = True
         except (OSError, RuntimeError, ValueError):  # h5py raises RuntimeError for some damaged files
             raise RecordingError(f"{path}: not a readable HDF5 file ({err})") from None
     with f:
@@ -256,10 +261,29 @@ def load(path: str | Path) -> Recording:
         extras = (
             {name: _read(f["extras"], name, path, f"extras/{name}") for name in f["extras"]} if "extras" in f else {}
         )
+    if died_open:  # killed during a flush, which writes one field after the other: keep the frames all fields hold
+        arrays, pose_true, extras = _complete_frames(arrays, pose_true, extras, path)
     try:
         return Recording(**arrays, pose_true=pose_true, attrs=attrs, extras=extras)
     except RecordingError as err:
         raise RecordingError(str(err).replace("<in memory>", str(path))) from None
+
+
+def _complete_frames(arrays: dict, pose_true, extras: dict, path: Path) -> tuple[dict, np.ndarray | None, dict]:
+    """The frames every field of a recording whose writer died holds (the last flush may have reached only some
+    fields); the frames dropped are named in a warning."""
+    fields = [*arrays.values(), *extras.values(), *([pose_true] if pose_true is not None else [])]
+    lengths = [len(a) for a in fields if np.ndim(a) >= 1]
+    n = min(lengths)
+    if max(lengths) > n:
+        log.warning(
+            f"{path}: its writer died during a flush: {max(lengths) - n} frames that only some fields hold "
+            f"are left out ({n} complete frames kept)"
+        )
+        arrays = {k: v[:n] for k, v in arrays.items()}
+        extras = {k: v[:n] for k, v in extras.items()}
+        pose_true = None if pose_true is None else pose_true[:n]
+    return arrays, pose_true, extras
 
 
 def history_windows(voltages: np.ndarray, history: int = HISTORY, padding: str = "edge") -> np.ndarray:
