@@ -137,7 +137,7 @@ SUITE_ESTIMATORS = ("CNN paper", "CNN general", "refined", "refined, lag 3", "di
 SUITE_SESSIONS = ("paper evaluation", "free", "left +x", "hand x1.12", "snr 34 dB", "unit ±3/10 %, hand x1.08")
 
 
-def suite_table(compare: dict) -> list[str]:
+def suite_overview(compare: dict) -> list[str]:
     """Medians palm mm / rotation ° / fingers ° of the main estimators on a few suite sessions
     (results/compare/metrics.json; a session or estimator the file lacks is left out or empty)."""
     sessions = [s for s in SUITE_SESSIONS if s in compare["sessions"]]
@@ -151,7 +151,7 @@ def suite_table(compare: dict) -> list[str]:
 #: README blocks: name -> (the metrics file it is generated from, relative to the repository, the writer).
 GENERATORS = {
     "paper": ("results/paper/metrics.json", paper_table),
-    "suite": ("results/compare/metrics.json", suite_table),
+    "suite": ("results/compare/metrics.json", suite_overview),
 }
 _BLOCK = re.compile(r"(<!-- generated: (?P<name>[\w-]+) from (?P<source>\S+) -->\n)(?P<body>.*?)(<!-- end -->)", re.S)
 

@@ -33,6 +33,7 @@ import numpy as np
 
 from maghand import logs
 from maghand import report
+from maghand.live.plausibility import DISTORTION_THRESHOLD, UNCALIBRATED_THRESHOLD
 from maghand.metrics import per_frame_errors, roc_curve
 from maghand.report import table, write_report
 from maghand.sim.groundtruth import GroundTruthModel
@@ -246,7 +247,6 @@ def main(argv=None) -> int:
 def score_conditions(runs: dict, frames: int, classical_frames: int) -> tuple[list, dict, list]:
     """Every object condition scored: its entries, the flag's scores of the frames that failed or shifted per
     estimator, and the flag's per-frame cost (s)."""
-    from maghand.live.consistency import DISTORTION_THRESHOLD
     from maghand.net.evaluation import predict_recording
 
     entries, positives, cost, clean = [], {}, [], None
@@ -297,7 +297,6 @@ def optical_losses(rec) -> dict:
 
 def score_clean_sessions(runs: dict, frames: int) -> tuple[list, np.ndarray, np.ndarray, list]:
     """The clean sessions' entries, the flag's scores on the test (negatives) and calibration sessions, its cost (s)."""
-    from maghand.live.consistency import DISTORTION_THRESHOLD
     from maghand.net.evaluation import predict_recording
 
     entries, scores_of, cost = [], {"test": [], "calibration": []}, []
@@ -323,8 +322,6 @@ def score_clean_sessions(runs: dict, frames: int) -> tuple[list, np.ndarray, np.
 
 def score_units(generalist, frames: int) -> list[dict]:
     """The flag on real units: clean free motion on each random unit, uncalibrated and corrected by its profile."""
-    from maghand.live.consistency import DISTORTION_THRESHOLD, UNCALIBRATED_THRESHOLD
-
     units = []
     for k in range(UNITS):
         scores = unit_clean_scores(k, frames, generalist)
@@ -346,8 +343,6 @@ def score_units(generalist, frames: int) -> list[dict]:
 
 def flag_report(positives: dict, negatives: np.ndarray, calibration: np.ndarray, cost_s: np.ndarray) -> tuple:
     """The flag's thresholds, false alarms, cost (ms) and detection per estimator, and the ROC curves to plot."""
-    from maghand.live.consistency import DISTORTION_THRESHOLD, UNCALIBRATED_THRESHOLD
-
     cost = cost_s * 1e3
     flag = {
         "threshold": DISTORTION_THRESHOLD,
@@ -376,8 +371,6 @@ def flag_report(positives: dict, negatives: np.ndarray, calibration: np.ndarray,
 
 def detection(positives: np.ndarray, fpr: np.ndarray, tpr: np.ndarray, auc: float) -> dict:
     """How many positive frames the flag catches at its thresholds and at 2 % false alarms (None: no positives)."""
-    from maghand.live.consistency import DISTORTION_THRESHOLD, UNCALIBRATED_THRESHOLD
-
     if not positives.size:
         return {
             "frames": 0,
@@ -397,7 +390,6 @@ def detection(positives: np.ndarray, fpr: np.ndarray, tpr: np.ndarray, auc: floa
 
 def write_outputs(report: dict, curves: dict, out: Path) -> None:
     from maghand import plots
-    from maghand.live.consistency import DISTORTION_THRESHOLD
 
     out.mkdir(parents=True, exist_ok=True)
     plots.plot_distortion_errors(report, out / "errors.png")

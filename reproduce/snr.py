@@ -31,6 +31,7 @@ import yaml
 from maghand import logs
 from maghand.io.outputs import write_text_atomically
 from maghand.report import MEASURES, PAPER_MEASURES, PAPER_MEDIANS, table, write_report
+from maghand.report import medians as report_medians
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -134,7 +135,7 @@ def read_histories(results_dir: Path) -> dict:
 
 def medians(errors: dict) -> dict:
     """The paper's three medians of per-frame errors, and the number of frames they are over."""
-    out = {k: {"median": float(np.median(errors[k]))} for k in PAPER_MEASURES}
+    out = {k: {"median": value} for k, value in report_medians(errors, PAPER_MEASURES).items()}
     out["frames"] = int(len(errors["palm_position_m"]))
     return out
 

@@ -23,7 +23,16 @@ from pathlib import Path
 import numpy as np
 
 from maghand.io.outputs import write_text_atomically
-from maghand.net.estimator import DERIVED_FILE, ModelError, derived_record, file_digest, is_derived, load, read_metadata
+from maghand.net.estimator import (
+    DERIVED_FILE,
+    ModelError,
+    derived_record,
+    file_digest,
+    is_derived,
+    listed_under,
+    load,
+    read_metadata,
+)
 
 log = logging.getLogger(__name__)
 
@@ -39,7 +48,7 @@ def missing(run_dir: Path, meta: dict, names=DERIVABLE) -> list[str]:
     """The derivable files of ``names`` this run must derive: those neither exported with it (listed in
     metadata.json and present) nor derived from its current weights."""
     listed = meta.get("files_sha256") or {}
-    exported = {n for n in names if (run_dir / n).exists() and any(k == n or k.startswith(n + "/") for k in listed)}
+    exported = {n for n in names if (run_dir / n).exists() and listed_under(listed, n)}
     return [n for n in names if n not in exported and not is_derived(run_dir, meta, n)]
 
 
@@ -95,12 +104,9 @@ def _derive(run_dir: Path, meta: dict, todo: list[str]) -> list[str]:
             export_savedmodel(*estimator.keras_models, scratch / "savedmodel")
         if {"model.tflite", "model.onnx"} & set(todo):
             export_portable(*estimator.keras_models, scratch)
-        record = (
-            derived_record(run_dir)
-            if derived_record(run_dir).get("weights_sha256") == meta["files_sha256"][WEIGHTS_FILE]
-            else {}
-        )
-        files = dict(record.get("files", {}))
+        record = derived_record(run_dir)
+        same_weights = record.get("weights_sha256") == meta["files_sha256"][WEIGHTS_FILE]
+        files = dict(record["files"]) if same_weights else {}
         for name in todo:
             worst = _parity(scratch, name, meta, windows, reference)
             if worst:
@@ -136,9 +142,9 @@ def _parity(folder: Path, name: str, meta: dict, windows: np.ndarray, reference:
         loaded = tf.saved_model.load(str(folder / name))  # our own file, written a moment ago from verified weights
         out = {k: v.numpy() for k, v in loaded.serve(windows).items()}
     else:
-        from maghand.net.engines import LiteRTRuntime, OnnxRuntime
+        from maghand.net.engines import FILES, PORTABLE
 
-        runtime = (LiteRTRuntime if name == "model.tflite" else OnnxRuntime)(folder, meta)
+        runtime = PORTABLE[next(kind for kind, file in FILES.items() if file == name)](folder, meta)
         out = runtime.serve(windows)
     for key, tol in TOLERANCE.items():
         if not np.max(np.abs(np.asarray(out[key], dtype=np.float64) - reference[key])) <= tol:

@@ -97,3 +97,7 @@ class OnnxRuntime(Runtime):
 
     def _serve_one(self) -> dict[str, np.ndarray]:
         return dict(zip(self._names, self._session.run(self._names, self._feed)))
+
+
+#: The runtime of each portable file, by the runtime's name (the keys of FILES).
+PORTABLE = {"litert": LiteRTRuntime, "onnx": OnnxRuntime}

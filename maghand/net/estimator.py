@@ -118,6 +118,11 @@ def listed_path(run_dir: Path, rel) -> Path:
     return path
 
 
+def listed_under(listed: dict, name: str) -> list[str]:
+    """The keys of a hash list (``files_sha256``) for ``name``: the file itself, or every file under a folder."""
+    return [k for k in listed if k == name or k.startswith(name.rstrip("/") + "/")]
+
+
 def verify_files(run_dir: Path, meta: dict, names) -> None:
     """Each file (or every file under a folder) in ``names`` has the SHA-256 that metadata.json lists; every
     listed path is checked to lie inside the run before any file is read."""
@@ -129,7 +134,7 @@ def verify_files(run_dir: Path, meta: dict, names) -> None:
         )
     paths = {rel: listed_path(run_dir, rel) for rel in listed}
     for name in names:
-        wanted = [k for k in listed if k == name or k.startswith(name.rstrip("/") + "/")]
+        wanted = listed_under(listed, name)
         if not wanted:
             if is_derived(run_dir, meta, name):  # derived here from the listed weights, checked by derived.json
                 continue
@@ -138,7 +143,7 @@ def verify_files(run_dir: Path, meta: dict, names) -> None:
             path = paths[rel]
             if not path.is_file():
                 raise ModelError(f"{run_dir / rel}: listed in metadata.json but missing")
-            digest = hashlib.sha256(path.read_bytes()).hexdigest()
+            digest = file_digest(path)
             if digest != listed[rel]:
                 raise ModelError(
                     f"{run_dir / rel}: SHA-256 {digest[:16]}... differs from metadata.json's "
@@ -174,7 +179,9 @@ def derived_record(run_dir: Path) -> dict:
 def is_derived(run_dir: Path, meta: dict, name: str) -> bool:
     """``name`` of the run exists and is the file derived from the weights metadata.json lists (by hash)."""
     record, path = derived_record(run_dir), Path(run_dir) / name
-    weights = (meta.get("files_sha256") or {}).get("weights.h5")
+    from maghand.net.weights import WEIGHTS_FILE
+
+    weights = (meta.get("files_sha256") or {}).get(WEIGHTS_FILE)
     return bool(
         weights
         and record.get("weights_sha256") == weights

@@ -22,8 +22,8 @@ from pathlib import Path
 import numpy as np
 
 from maghand.net.derived import ensure
-from maghand.net.engines import DEFAULT_THREADS, FILES, LiteRTRuntime, OnnxRuntime, Runtime
-from maghand.net.estimator import ModelError, check_outputs, read_metadata, verify_files
+from maghand.net.engines import DEFAULT_THREADS, FILES, PORTABLE, Runtime
+from maghand.net.estimator import ModelError, check_outputs, listed_under, read_metadata, verify_files
 
 log = logging.getLogger(__name__)
 
@@ -97,11 +97,13 @@ def open_runtime(
 def _open(run_dir: Path, meta: dict, kind: str, trust_model: bool, threads: int) -> Runtime:
     if kind == "tf":
         return TensorFlowRuntime(run_dir, meta, trust_model)
-    if isinstance(meta.get("files_sha256"), dict):
-        verify_files(run_dir, meta, [FILES[kind]])
-    else:
+    listed = meta.get("files_sha256")
+    if not isinstance(listed, dict):
         raise ModelError(f"{run_dir}/metadata.json lists no file hashes; its {FILES[kind]} cannot be verified")
-    runtime = (LiteRTRuntime if kind == "litert" else OnnxRuntime)(run_dir, meta, threads)
+    if listed_under(listed, FILES[kind]):  # exported with the run: checked against metadata.json's hash
+        verify_files(run_dir, meta, [FILES[kind]])
+    # else derived from the run's weights: open_runtime's ensure() has just checked it against derived.json
+    runtime = PORTABLE[kind](run_dir, meta, threads)
     check_outputs(runtime.serve(np.zeros((1, *runtime.window_shape), dtype=np.float32)), run_dir / FILES[kind])
     return runtime
 
