@@ -15,6 +15,7 @@ a value of the wrong type or out of its range (:data:`RANGES`) is a
 
 from __future__ import annotations
 
+from maghand.errors import MaghandError
 from pathlib import Path
 
 from maghand.io.safe import UnsafeInputError, quote, read_yaml
@@ -23,7 +24,7 @@ SHIPPED_DIR = Path(__file__).resolve().parent / "configs"
 DEFAULT_CONFIG = SHIPPED_DIR / "paper.yaml"
 
 
-class ConfigError(ValueError):
+class ConfigError(MaghandError, ValueError):
     """A configuration file is missing, malformed or does not match its schema; the message names file and key."""
 
 

@@ -31,8 +31,8 @@ STAGES = {
 #: Imports between stages of the same level that are allowed, as (importer, imported).
 SIDEWAYS = {("net", "sim"), ("classical", "sim"), ("record", "live"), ("forward", "io")}
 #: Modules of a higher stage that import nothing of maghand (the bounded file reader, the temp-and-rename
-#: writer): any stage may use them, since a module without maghand imports cannot close a circle.
-LEAVES = {"maghand.io.safe", "maghand.io.outputs"}
+#: writer, the error base): any stage may use them, since modules that import only each other cannot close a circle.
+LEAVES = {"maghand.io.safe", "maghand.io.outputs", "maghand.errors"}
 
 
 def module_name(path: Path) -> str:
@@ -98,12 +98,13 @@ def test_imports_flow_downward(edges):
 
 
 def test_the_leaves_import_nothing_of_maghand(edges):
-    assert not [f"{a} -> {b}" for a, b in edges if a in LEAVES], "a leaf module imports maghand"
+    assert not [f"{a} -> {b}" for a, b in edges if a in LEAVES and b not in LEAVES], "a leaf module imports maghand"
+    assert not [b for a, b in edges if a == "maghand.errors"], "the error base imports maghand"
 
 
 def test_few_modules_at_the_top():
     top = sorted(p.name for p in PACKAGE.glob("*.py"))
-    assert len(top) <= 9, top  # the shared contracts and leaves (pose, layout, angles, metrics, report, ...)
+    assert len(top) <= 10, top  # the shared contracts and leaves (pose, layout, angles, metrics, report, errors, ...)
     assert {p.name for p in PACKAGE.iterdir() if p.is_dir() and (p / "__init__.py").exists()} == set(STAGES) - {""}
 
 

@@ -18,6 +18,7 @@ fitted: they show up in the report's residual, in units of the noise.
 
 from __future__ import annotations
 
+from maghand.errors import MaghandError
 import logging
 import numpy as np
 
@@ -33,7 +34,7 @@ MIN_FRAMES = 300
 MIN_SIGNAL_SPREAD_SIGMAS = 5.0
 
 
-class CalibrationError(ValueError):
+class CalibrationError(MaghandError, ValueError):
     """A recording cannot calibrate the device; the message says why."""
 
 

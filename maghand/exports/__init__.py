@@ -8,6 +8,7 @@ temporary name renamed into place. ``maghand export`` is the command (maghand.cl
 
 from __future__ import annotations
 
+from maghand.errors import MaghandError
 import numpy as np
 
 from maghand.io.recording import Recording
@@ -15,7 +16,7 @@ from maghand.io.recording import Recording
 SOURCES = ("pose", "estimate")
 
 
-class ExportError(ValueError):
+class ExportError(MaghandError, ValueError):
     """A recording that cannot be exported as asked; the message names the recording and why."""
 
 

@@ -38,6 +38,7 @@ without this module.
 
 from __future__ import annotations
 
+from maghand.errors import MaghandError
 import json
 from dataclasses import dataclass, field, fields
 from functools import cached_property
@@ -74,7 +75,7 @@ SCALAR_LOWER_BOUNDS = {
 }
 
 
-class DeviceProfileError(ValueError):
+class DeviceProfileError(MaghandError, ValueError):
     """A device profile file is missing, malformed or does not fit the tracker; the message names file and key."""
 
 

@@ -3,16 +3,17 @@ and always under a temporary name renamed into place (a process killed mid-write
 
 from __future__ import annotations
 
+from maghand.errors import MaghandError
 import os
 from contextlib import contextmanager
 from pathlib import Path
 
 
-class OutputError(ValueError):
+class OutputError(MaghandError, ValueError):
     """An output path a command must not write; the message names the path and why."""
 
 
-class OutputUnavailable(RuntimeError):
+class OutputUnavailable(MaghandError, RuntimeError):
     """A stream output asked for (a Lab Streaming Layer outlet, the web view's port) cannot be opened: its library
     is missing or its port is taken; the message names which and why."""
 

@@ -15,6 +15,7 @@ step has real input.
 
 from __future__ import annotations
 
+from maghand.errors import MaghandError
 import hashlib
 import json
 import logging
@@ -44,7 +45,7 @@ HISTORY = 5  # previous frames the model sees besides the current one
 REQUIRED_ATTRS = ("format_version", "marker_frequencies_hz", "coil_pitch_m", "coil_radius_m", "source", "hand")
 
 
-class RecordingError(ValueError):
+class RecordingError(MaghandError, ValueError):
     """A recording file or array is malformed; the message names the file and field."""
 
 

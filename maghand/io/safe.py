@@ -14,6 +14,7 @@ expands aliases without limit; both recurse without a depth bound of their own).
 
 from __future__ import annotations
 
+from maghand.errors import MaghandError
 import json
 import reprlib
 from pathlib import Path
@@ -30,7 +31,7 @@ MAX_YAML_VALUES = 100_000
 MAX_INT_DIGITS = 24
 
 
-class UnsafeInputError(ValueError):
+class UnsafeInputError(MaghandError, ValueError):
     """A file or attribute that cannot be read safely: too large, too deep, not UTF-8, malformed; the message names
     the source."""
 

@@ -13,6 +13,7 @@ for runs you trained yourself or whose source you trust.
 
 from __future__ import annotations
 
+from maghand.errors import MaghandError
 import hashlib
 import json
 import math
@@ -26,7 +27,7 @@ from maghand.io.safe import UnsafeInputError, quote, read_json
 OUTPUT_SIZES = {"palm_position": 3, "palm_quaternion": 4, "finger_angles": 25}
 
 
-class ModelError(ValueError):
+class ModelError(MaghandError, ValueError):
     """An exported run is incomplete, altered or inconsistent; the message names the file and what is wrong."""
 
 

@@ -11,6 +11,7 @@ still serve as history for the frames after them.
 
 from __future__ import annotations
 
+from maghand.errors import MaghandError
 import logging
 import shutil
 from dataclasses import dataclass
@@ -31,7 +32,7 @@ log = logging.getLogger(__name__)
 PARTS = {"palm": PALM_SLICE, "fingers": FINGER_SLICE}
 
 
-class TrainingError(ValueError):
+class TrainingError(MaghandError, ValueError):
     """The data or configuration cannot be trained on; the message says why."""
 
 

@@ -11,6 +11,7 @@ files (SavedModel, LiteRT, ONNX) are derived from it (maghand.net.derived).
 
 from __future__ import annotations
 
+from maghand.errors import MaghandError
 import hashlib
 import json
 from collections.abc import Callable, Iterator
@@ -27,7 +28,7 @@ WEIGHTS_FORMAT = 1
 PARTS = ("palm", "fingers")
 
 
-class WeightsError(ValueError):
+class WeightsError(MaghandError, ValueError):
     """A weights file or checkpoint does not hold what the run's architecture needs (the message names it)."""
 
 

@@ -12,6 +12,7 @@ stream's name, type, rate and channel labels are in the recording's ``recorder``
 
 from __future__ import annotations
 
+from maghand.errors import MaghandError
 import logging
 import time
 
@@ -25,7 +26,7 @@ RESOLVE_TIMEOUT_S = 10.0
 MAX_CHANNELS = 1024
 
 
-class LslSourceError(RuntimeError):
+class LslSourceError(MaghandError, RuntimeError):
     """The stream cannot be recorded: not found, not numeric, too wide, or pylsl missing; the message says which."""
 
 

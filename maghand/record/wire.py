@@ -13,6 +13,7 @@ server -> client: ``welcome`` {session}, ``refused`` {reason}, ``pong`` {t0, ts}
 
 from __future__ import annotations
 
+from maghand.errors import MaghandError
 import base64
 import hmac
 import json
@@ -30,7 +31,7 @@ MAX_MESSAGE = 1 << 20
 _LENGTH = struct.Struct("<I")
 
 
-class WireError(ConnectionError):
+class WireError(MaghandError, ConnectionError):
     """The peer sent something that is not a recorder message (wrong length, not JSON, no type)."""
 
 
