@@ -378,3 +378,85 @@ def plot_roc(curves: dict, threshold: float, path: Path) -> Path:
     ax.legend(fontsize=6)
     fig.tight_layout()
     return _save(fig, path)
+
+
+def plot_error_cdfs(errors: dict, path: Path, title: str) -> Path:
+    """Fig. 5-style CDFs of one recording's errors (maghand.metrics.per_frame_errors of its scored frames): palm
+    position, palm rotation (the paper's quaternion distance), finger angles, each with its median and the
+    paper's, and the finger angles of each finger."""
+    from maghand.report import PAPER_MEASURES, PAPER_MEDIANS
+
+    fig, axes = plt.subplots(1, 4, figsize=(18, 4))
+    for ax, key in zip(axes, PAPER_MEASURES):
+        measure = MEASURES[key]
+        values = np.asarray(errors[key]) * measure.scale
+        median = float(np.median(values))
+        _cdf(ax, values, "this recording")
+        ax.axvline(median, color="k", lw=0.8, ls=":", label=f"median {measure.show(median / measure.scale)}")
+        paper = PAPER_MEDIANS[key] * measure.scale
+        ax.axvline(paper, color="tab:red", lw=0.8, ls="--", label=f"paper's median {paper:.3g}")
+        ax.set(title=measure.name, xlabel=measure.label, ylabel="fraction of frames", ylim=(0, 1))
+    fingers = np.asarray(errors["finger_angle_deg"])
+    for i, finger in enumerate(FINGERS):
+        _cdf(
+            axes[3], fingers[:, 5 * i : 5 * i + 5], f"{finger} (median {np.median(fingers[:, 5 * i : 5 * i + 5]):.3g})"
+        )
+    axes[3].set(title="finger angles, per finger", xlabel=MEASURES["finger_angle_deg"].label, ylim=(0, 1))
+    for ax in axes:
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="lower right")
+    fig.suptitle(title)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_session(time_s: np.ndarray, pose: np.ndarray, valid: np.ndarray, path: Path, title: str, **series) -> Path:
+    """A session over time (s): palm position (mm) and the finger angles named in ``angles`` (degrees), with
+    invalid frames shaded; then valid, and each per-frame series given and present: ``truth`` (N, 32, drawn
+    dashed), ``residual`` (reduced chi-square), ``position_std_m`` (m, shown in mm), ``latency_ms`` (ms)."""
+    from maghand.pose import FINGER_NAMES
+
+    angles = series.pop("angles", ("index_proximal_flexion", "middle_proximal_flexion"))
+    truth = series.pop("truth", None)
+    t = np.asarray(time_s, dtype=float)
+    valid = np.asarray(valid, bool)
+    shown = {
+        "residual": ("residual (reduced χ²)", 1.0, "log"),
+        "position_std_m": ("palm position std (mm)", 1e3, "log"),
+        "latency_ms": ("latency (ms)", 1.0, "linear"),
+    }
+    extra = [k for k in shown if series.get(k) is not None and np.isfinite(np.asarray(series[k], float)).any()]
+    heights = [2.0, 2.0, 0.6] + [1.2] * len(extra)
+    fig, axes = plt.subplots(
+        len(heights), 1, figsize=(11, 1.6 * sum(heights) + 1), sharex=True, squeeze=False, height_ratios=heights
+    )
+    axes = axes[:, 0]
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for k, axis in enumerate("xyz"):
+        axes[0].plot(t, pose[:, k] * 1e3, color=colors[k], lw=0.9, label=f"palm {axis}")
+        if truth is not None:
+            axes[0].plot(t, truth[:, k] * 1e3, color=colors[k], lw=0.7, ls="--")
+    axes[0].set(ylabel="palm position (mm)")
+    for k, name in enumerate(angles):
+        column = 7 + FINGER_NAMES.index(name)
+        axes[1].plot(t, pose[:, column], color=colors[k % 10], lw=0.9, label=name.replace("_", " "))
+        if truth is not None:
+            axes[1].plot(t, truth[:, column], color=colors[k % 10], lw=0.7, ls="--")
+    axes[1].set(ylabel="finger angle (°)")
+    for ax in axes[:2]:
+        ax.fill_between(t, 0, 1, where=~valid, transform=ax.get_xaxis_transform(), color="tab:red", alpha=0.12, lw=0)
+        ax.legend(fontsize=7, loc="upper right", ncol=3)
+    axes[2].step(t, valid.astype(int), where="post", color="k", lw=0.9)
+    axes[2].set(ylabel="valid", yticks=[0, 1], yticklabels=["no", "yes"], ylim=(-0.2, 1.2))
+    for ax, key in zip(axes[3:], extra):
+        label, scale, yscale = shown[key]
+        ax.plot(t, np.asarray(series[key], float) * scale, color="0.2", lw=0.8)
+        ax.set(ylabel=label, yscale=yscale)
+    axes[-1].set(xlabel="time (s)")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    fig.suptitle(
+        title + ("  (dashed: ground truth; shaded: not valid)" if truth is not None else "  (shaded: not valid)")
+    )
+    fig.tight_layout()
+    return _save(fig, path)

@@ -3,6 +3,8 @@
     maghand live --port /dev/ttyUSB0 --lsl maghand --web 8765     # track a hand, stream it, watch it
     maghand record client --server 192.168.1.10:9876 --out s.h5   # record a session with ground truth
     maghand estimate --recording s.h5 --out poses.h5              # poses for a recording, offline
+    maghand score poses.h5 --plot cdf.png                         # how good the estimate is, against the truth
+    maghand plot poses.h5 --out session.png                       # the session over time, as a figure
     maghand calibrate --recording s.h5 --out device.json          # fit a unit's gains and background
     maghand simulate --protocol free --frames 2000 --out data/free
     maghand view poses.h5                                         # replay a recording in the browser
@@ -25,6 +27,8 @@ COMMANDS = {
     "live": ("maghand.live.adapter", "track a hand from a tracker on a serial port: JSON lines, UDP, LSL, web view"),
     "record": ("maghand.record.__main__", "the two-PC recorder: server, client (+ LSL streams), import"),
     "estimate": ("maghand.cli.estimate", "hand poses for a recording, offline, by the live adapter's code"),
+    "score": ("maghand.cli.score", "the paper's metrics of a recording's estimate against its ground truth"),
+    "plot": ("maghand.cli.plot", "a session over time as a figure: palm, finger angles, valid, residual"),
     "calibrate": ("maghand.cli.calibrate", "fit a unit's device profile from a recording, or apply one"),
     "simulate": ("maghand.cli.simulate", "simulate recording sessions (the paper's, free motion, general)"),
     "view": ("maghand.cli.view", "replay a recording in the browser view, with a time slider"),

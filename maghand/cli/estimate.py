@@ -13,6 +13,8 @@ chi-square, ``extras/position_std_m`` the palm position's standard deviation (m)
 ``extras/input_valid`` the input's own pose and flags; the voltages, ``pose_true`` and the attributes are kept.
 ``--lag N`` (refined, offline only) smooths the refined trajectory over 2 N + 1 frames centred on each frame.
 The output is written under a temporary name and renamed into place; the input is never written over.
+Where the input has ground truth (``pose_true``, or a valid ``pose``), the estimate's median errors are logged
+(``maghand score OUT.h5`` gives the table, per-finger errors and a CDF figure).
 """
 
 from __future__ import annotations
@@ -141,7 +143,20 @@ def main(argv=None, prog: str | None = None) -> int:
         f"{rec.n_frames} frames in {seconds:.1f} s ({rec.n_frames / max(seconds, 1e-9):.0f} frames/s), "
         f"{int(out['valid'].sum())} valid; wrote {args.out}"
     )
+    log_score(rec, out, args.out)
     return 0
+
+
+def log_score(rec: Recording, out: dict, path: Path) -> None:
+    """The estimate's median errors where the input has ground truth (maghand score tells more)."""
+    from maghand.live.scoring import ScoreError, medians_line, score, truth_of
+
+    try:
+        truth, truth_valid, kind = truth_of(rec)
+        report = score(out["pose"], out["valid"], truth, truth_valid)[0]
+    except ScoreError:  # no truth, or no frame with a valid estimate: nothing to score
+        return
+    log.info(f"against the {kind} truth, {medians_line(report)} (maghand score {path} for more)")
 
 
 if __name__ == "__main__":

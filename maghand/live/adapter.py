@@ -91,7 +91,7 @@ class AdapterSettings:
 
     Attributes:
         port: serial device path or pyserial URL (``socket://``, ``loop://``).
-        model: an exported run for one hand (None with ``model_right`` / ``model_left``).
+        model: an exported run for one hand (None: models/general, unless ``model_right`` / ``model_left`` are given).
         model_right, model_left: two hands: each hand's run (channels 0-6 and 7-13).
         baud: serial baud rate, bit/s.
         wait: wait for the device to appear instead of failing when it cannot be opened.
@@ -165,9 +165,14 @@ class AdapterSettings:
     adapt_time_constant: float = 30.0
 
     def runs(self) -> dict[str, Path]:
-        """Hand -> run: ``{"auto": model}`` for one run, or the right and/or left hand's."""
+        """Hand -> run: ``{"auto": model}`` for one run, or the right and/or left hand's; with none given, the
+        shipped ``models/general`` (as ``maghand live`` resolves it)."""
         runs = {"auto": self.model} if self.model else {}
         runs.update({hand: path for hand, path in (("right", self.model_right), ("left", self.model_left)) if path})
+        if not runs:
+            from maghand.net.estimator import default_run
+
+            runs = {"auto": default_run("general")}
         return runs
 
 

@@ -1,0 +1,140 @@
+"""The public Python API: :class:`Tracker` (frames in, poses out) and :func:`estimate` (a whole recording), with the
+commands' defaults: the shipped ``models/general`` resolved as ``maghand estimate`` resolves it, the refined
+estimator (the network's pose fitted to the voltages by the physics), the field check on.
+
+>>> import maghand
+>>> result = maghand.estimate("session.h5")              # or a maghand.io.recording.Recording
+>>> result.pose.shape, result.valid.shape                # (N, 32) recording-format poses, (N,) bool
+>>> result.extras["residual"], result.extras["position_std_m"]   # (N,) reduced chi-square, (N,) m
+>>> tracker = maghand.Tracker()                          # one frame at a time, as the live adapter
+>>> record = tracker.update(volts)                       # (7, 32) V -> a pose record (docs/live-output.md)
+
+Both run every frame through ``maghand.live.adapter.LiveEstimator.estimate_frame``: the poses are the adapter's
+and ``maghand estimate``'s for the same frames.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from maghand.io.recording import Recording, load
+from maghand.live.adapter import FieldCheck, LiveEstimator
+
+#: The runtime of the network offline (``maghand estimate``'s default).
+RUNTIME = "litert"
+
+
+@dataclass
+class Estimate:
+    """A recording's estimated poses: every frame's pose (N, 32) in the recording format (palm position m,
+    quaternion xyzw, 25 finger angles degrees), its validity (N,), per-frame extras (``residual``: the fit's
+    reduced chi-square; ``position_std_m``: the palm position's standard deviation, m; NaN where none), and the
+    hand side the estimator reported."""
+
+    pose: np.ndarray
+    valid: np.ndarray
+    extras: dict[str, np.ndarray] = field(default_factory=dict)
+    hand: str | None = None
+
+
+class Tracker:
+    """One hand's poses, frame by frame, as the live adapter computes them.
+
+    Args:
+        model: an exported run (default: the shipped models/general, found as the commands find it).
+        estimator: ``refined`` (network, then the physics fit; the default) or ``net`` (the network alone).
+        hand: ``right``, ``left`` or ``auto`` (both tried; default: the run's own side, else auto).
+        device: a device profile (``maghand calibrate``) correcting every frame first.
+        runtime: the network's runtime (``litert``, ``onnx``, ``tf`` or ``auto``).
+        free_gains: refined: fit the 7 marker gains with the pose.
+        hand_scale: refined: hand size relative to the default hand (None: chosen over the first frames).
+        noise_v: the unit's noise sigma per channel, V (None: the nominal tracker's).
+        residual_threshold: residual above which a frame is "field distortion" and not valid (None: the default).
+    """
+
+    def __init__(
+        self,
+        model: str | Path | None = None,
+        estimator: str = "refined",
+        hand: str | None = None,
+        device: str | Path | None = None,
+        runtime: str = RUNTIME,
+        free_gains: bool = False,
+        hand_scale: float | None = None,
+        noise_v: float | None = None,
+        residual_threshold: float | None = None,
+    ):
+        from maghand.net.estimator import default_run
+
+        self.model = Path(model) if model is not None else default_run("general")
+        side = hand if hand in ("right", "left") else "auto"
+        self.live = LiveEstimator(
+            {side: self.model},
+            device=device,
+            runtime=runtime,
+            estimator=estimator,
+            free_gains=free_gains,
+            hand_scale=hand_scale,
+            field_check=FieldCheck(True, noise_v, residual_threshold),
+        )
+        self.estimator = estimator
+        self._sequence = -1
+        self._start = time.monotonic()
+
+    @property
+    def n_markers(self) -> int:
+        """Marker channels a frame holds (the run's)."""
+        return self.live.n_markers
+
+    def update(self, volts: np.ndarray, time_s: float | None = None, sequence: int | None = None) -> dict:
+        """The pose record (docs/live-output.md) of one frame of demodulated voltages (M, 32) V.
+
+        ``time_s``: the frame's device time, s (default: seconds since the tracker was made); ``sequence``: its
+        sequence number (default: the previous one plus one; a jump is a gap the window bridges or restarts at).
+        """
+        volts = np.asarray(volts, dtype=float)
+        if volts.shape != (self.n_markers, 32):
+            raise ValueError(f"a frame of voltages has shape ({self.n_markers}, 32), got {volts.shape}")
+        self._sequence = self._sequence + 1 if sequence is None else int(sequence)
+        now = time.monotonic()
+        device_s = now - self._start if time_s is None else float(time_s)
+        records, _, _ = self.live.estimate_frame(self._sequence, int(round(device_s * 1e6)), volts, now)
+        return records[0]
+
+    def estimate(self, recording: Recording | str | Path, lag: int = 0) -> Estimate:
+        """Every frame of a recording (or its path), from a fresh window; ``lag``: refined, fixed-lag smoothing
+        over 2 lag + 1 frames."""
+        from maghand.live.offline import estimate_recording
+
+        if lag < 0:
+            raise ValueError(f"lag must be 0 or more frames, got {lag}")
+        rec = recording if isinstance(recording, Recording) else load(recording)
+        if rec.n_markers != self.n_markers:
+            raise ValueError(
+                f"the recording has {rec.n_markers} marker channels, the run {self.model} reads {self.n_markers}"
+            )
+        for hand in self.live.hands:
+            hand.reset()
+        out = estimate_recording(rec, self.live, lag if self.estimator == "refined" else 0)
+        extras = {"residual": out["residual"], "position_std_m": out["position_std_m"]}
+        return Estimate(out["pose"], out["valid"], extras, out["hand"])
+
+
+def estimate(
+    recording: Recording | str | Path,
+    model: str | Path | None = None,
+    estimator: str = "refined",
+    hand: str | None = None,
+    lag: int = 0,
+    **options,
+) -> Estimate:
+    """A recording's (or a recording file's) poses as ``maghand estimate`` computes them: ``model`` default
+    models/general, the refined estimator, the hand side from the recording's ``hand`` attribute unless given;
+    further ``options`` as :class:`Tracker` takes them (device, runtime, free_gains, hand_scale, noise_v,
+    residual_threshold)."""
+    rec = recording if isinstance(recording, Recording) else load(recording)
+    return Tracker(model, estimator, hand or rec.attrs.get("hand"), **options).estimate(rec, lag)
