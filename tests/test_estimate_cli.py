@@ -37,7 +37,8 @@ def session_file(tmp_path_factory):
 
 def test_the_estimate_is_a_recording_with_residuals_and_better_than_the_network(session_file, tmp_path):
     refined, net = tmp_path / "refined.h5", tmp_path / "net.h5"
-    assert estimate("--recording", session_file, "--out", refined, "--model", GENERAL).returncode == 0
+    result = estimate("--recording", session_file, "--out", refined, "--model", GENERAL)
+    assert result.returncode == 0
     assert estimate("--recording", session_file, "--out", net, "--model", GENERAL, "--estimator", "net").returncode == 0
     out, plain, source = recording.load(refined), recording.load(net), recording.load(session_file)
     np.testing.assert_array_equal(out.voltages, source.voltages)  # the voltages as measured, the truth kept
@@ -49,6 +50,25 @@ def test_the_estimate_is_a_recording_with_residuals_and_better_than_the_network(
     refined_mm = per_frame_errors(out.extras["estimate"], source.pose_true)["palm_position_m"][20:] * 1e3
     net_mm = per_frame_errors(plain.extras["estimate"], source.pose_true)["palm_position_m"][20:] * 1e3
     assert np.median(refined_mm) < 0.6 * np.median(net_mm)
+    # the input has truth: the medians are told, against the exact pose, over the valid frames
+    palm = per_frame_errors(out.extras["estimate"][out.valid], source.pose_true[out.valid])["palm_position_m"]
+    assert f"against the exact truth, median errors over {out.valid.sum()} frames: " in result.stderr
+    assert f"palm position {np.median(palm) * 1e3:.3g} mm" in result.stderr
+
+
+def test_no_medians_without_truth(session_file, tmp_path, capsys):
+    from maghand.cli.estimate import main
+
+    rec = recording.load(session_file)
+    blind = recording.Recording(
+        rec.time, rec.voltages, np.full_like(rec.pose, np.nan), np.zeros(60, bool), None, rec.attrs
+    )
+    recording.save(blind, tmp_path / "blind.h5")
+    assert (
+        main(["--recording", str(tmp_path / "blind.h5"), "--out", str(tmp_path / "o.h5"), "--model", str(GENERAL)]) == 0
+    )
+    err = capsys.readouterr().err
+    assert "60 frames" in err and "median errors" not in err
 
 
 def test_the_input_is_never_written_over(session_file, tmp_path):

@@ -8,7 +8,7 @@ The poses (``--source``, default auto) are the recording's estimate (``extras/es
 validity) where it has one, else its ``pose``. The ground truth, where the file has one (``pose_true``, else the
 recorded pose of maghand estimate's input), is drawn dashed; frames that are not valid are shaded. The residual
 (``extras/residual``), the palm position's standard deviation (``extras/position_std_m``) and the latency
-(``extras/latency_ms``) get a panel each where the recording holds them. Times are the device's
+(``extras/latency_ms`` or ``latency_s``) get a panel each where the recording holds them. Times are the device's
 (``extras/device_time_s``) where recorded, else the recording's ``time``, from the first frame. The figure is
 written under a temporary name and renamed into place.
 """
@@ -84,6 +84,8 @@ def main(argv=None, prog: str | None = None) -> int:
         return 2
     time_s = np.asarray(rec.extras.get("device_time_s", rec.time), dtype=float)
     series = {key: rec.extras.get(key) for key in ("residual", "position_std_m", "latency_ms")}
+    if series["latency_ms"] is None and "latency_s" in rec.extras:
+        series["latency_ms"] = np.asarray(rec.extras["latency_s"], dtype=float) * 1e3
     from maghand.plots import plot_session
 
     source = "extras/estimate" if held is not None else "pose"

@@ -15,6 +15,7 @@ and ``maghand estimate``'s for the same frames.
 
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,6 +24,8 @@ import numpy as np
 
 from maghand.io.recording import Recording, load
 from maghand.live.adapter import FieldCheck, LiveEstimator
+
+log = logging.getLogger(__name__)
 
 #: The runtime of the network offline (``maghand estimate``'s default).
 RUNTIME = "litert"
@@ -71,6 +74,7 @@ class Tracker:
         from maghand.net.estimator import default_run
 
         self.model = Path(model) if model is not None else default_run("general")
+        _announce_derivation(self.model, runtime)
         side = hand if hand in ("right", "left") else "auto"
         self.live = LiveEstimator(
             {side: self.model},
@@ -122,6 +126,19 @@ class Tracker:
         out = estimate_recording(rec, self.live, lag if self.estimator == "refined" else 0)
         extras = {"residual": out["residual"], "position_std_m": out["position_std_m"]}
         return Estimate(out["pose"], out["valid"], extras, out["hand"])
+
+
+def _announce_derivation(run: Path, runtime: str) -> None:
+    """A warning (shown without any logging set up) before a committed run's first use derives its files."""
+    from maghand.net.derived import missing
+    from maghand.net.engines import FILES
+    from maghand.net.estimator import read_metadata
+
+    if runtime == "tf":
+        return
+    todo = missing(run, read_metadata(run), [FILES[k] for k in FILES if runtime in (k, "auto")])
+    if todo:
+        log.warning(f"{run}: first use: deriving {', '.join(todo)} from its weights (about 20 s, once)")
 
 
 def estimate(
