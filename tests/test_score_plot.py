@@ -73,6 +73,8 @@ def test_a_recording_without_an_estimate_is_estimated_as_maghand_estimate_does(f
     assert made["palm_position_m"]["median"] == pytest.approx(held["palm_position_m"]["median"])
     code, _, err = scored(capsys, session, "--estimate-from", "recording")
     assert code == 2 and "no extras/estimate" in err and "--estimate-from estimator" in err
+    code, ignored, err = scored(capsys, poses, "--json", "--estimator", "net")  # the file's own estimate, said so
+    assert ignored == held and "--estimate-from estimator" in err
     net = scored(capsys, poses, "--json", "--estimate-from", "estimator", "--estimator", "net")[1]
     assert net["estimate"] == "estimated now (net)"
     assert net["palm_position_m"]["median"] != held["palm_position_m"]["median"]
@@ -119,8 +121,10 @@ def test_the_cdf_figure_is_written_and_never_over_a_file_without_overwrite(files
     monkeypatch.setattr("maghand.plots._save", lambda fig, path: drawn.append(fig) or path.write_bytes(b"drawn"))
     assert scored(capsys, files[1], "--plot", figure, "--overwrite")[0] == 0
     assert figure.read_bytes() == b"drawn" and len(drawn[0].axes) == 4  # three measures and the fingers
-    code, _, err = scored(capsys, files[1], "--plot", files[1], "--overwrite")
-    assert code == 2 and "input" in err
+    for wrong in (tmp_path / "cdf.txt", files[1]):  # not a figure; the recording itself
+        with pytest.raises(SystemExit) as stop:
+            score_main([str(files[1]), "--plot", str(wrong), "--overwrite"])
+        assert stop.value.code == 2 and wrong.name in capsys.readouterr().err
 
 
 @pytest.fixture

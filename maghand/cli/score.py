@@ -64,7 +64,7 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         action="store_true",
         help="also score frames whose estimate is not valid (default: only valid ones)",
     )
-    parser.add_argument("--plot", type=Path, default=None, help="write the error CDFs as a figure (.png)")
+    parser.add_argument("--plot", type=Path, default=None, help="write the error CDFs as a figure (.png, .pdf or .svg)")
     parser.add_argument("--json", action="store_true", help="print the score as JSON (SI units) instead of tables")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing --plot file")
     logs.add_arguments(parser)
@@ -72,8 +72,11 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
 
 
 def main(argv=None, prog: str | None = None) -> int:
-    args = build_parser(prog).parse_args(argv)
+    parser = build_parser(prog)
+    args = parser.parse_args(argv)
     logs.configure(args.verbose, args.quiet, None)
+    if args.plot is not None and args.plot.suffix.lower() not in (".png", ".pdf", ".svg"):
+        parser.error(f"--plot {args.plot}: give a .png, .pdf or .svg file")
     from maghand.errors import MaghandError
     from maghand.io.outputs import check_output
     from maghand.io.recording import load
@@ -97,6 +100,11 @@ def main(argv=None, prog: str | None = None) -> int:
             held, source = (made.pose, made.valid), f"estimated now ({args.estimator})"
         else:
             source = "extras/estimate"
+            if args.model is not None or args.estimator != "refined":
+                log.warning(
+                    f"{args.recording}: its own estimate is scored; --model and --estimator apply with "
+                    "--estimate-from estimator"
+                )
         report, frames, errors = score(*held, truth, truth_valid, args.include_invalid)
     except (MaghandError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
