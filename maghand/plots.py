@@ -21,8 +21,11 @@ MARKER_LABELS = ("thumb", "index", "middle", "ring", "little", "back 1", "back 2
 def _save(fig, path: Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    fmt = path.suffix.lstrip(".") or "png"
+    # no version or date in a PNG: the same figure is the same bytes on every machine and release
+    metadata = {"Software": None} if fmt == "png" else None
     with replaced_atomically(path) as partial:  # the format from the final name's suffix
-        fig.savefig(partial, dpi=120, bbox_inches="tight", format=path.suffix.lstrip(".") or "png")
+        fig.savefig(partial, dpi=120, bbox_inches="tight", format=fmt, metadata=metadata)
     plt.close(fig)
     return path
 
@@ -105,16 +108,26 @@ def plot_marker_heatmaps(voltages: np.ndarray, path: Path, title: str) -> Path:
     return _save(fig, path)
 
 
-def plot_loss_history(history, path: Path) -> Path:
+def plot_loss_history(history, path: Path, reference=None, reference_name: str = "paper") -> Path:
     """Fig. 4: train and test loss (MAE, normalized units) per epoch of the palm and fingers models.
 
     ``history`` is a DataFrame indexed by epoch with columns
-    ``<part>_train_loss`` and ``<part>_test_loss``.
+    ``<part>_train_loss`` and ``<part>_test_loss``; ``reference`` (the same, of the committed reference
+    run ``reference_name``) is drawn beside it in grey.
     """
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), sharey=True)
     for ax, part in zip(axes, ("palm", "fingers")):
         for kind, style in (("train", "-"), ("test", "--")):
             column = f"{part}_{kind}_loss"
+            if reference is not None and column in reference:
+                ax.plot(
+                    reference.index,
+                    reference[column],
+                    style,
+                    color="0.6",
+                    lw=1,
+                    label=f"run '{reference_name}': {kind}",
+                )
             if column in history:
                 ax.plot(history.index, history[column], style, label=f"{kind} loss")
         ax.set(title=f"{part} model", xlabel="epoch", yscale="log")
@@ -125,30 +138,62 @@ def plot_loss_history(history, path: Path) -> Path:
     return _save(fig, path)
 
 
-def _cdf(ax, values, label):
+def _cdf(ax, values, label, **style):
     v = np.sort(np.asarray(values).ravel())
-    ax.plot(v, np.arange(1, v.size + 1) / v.size, label=label)
+    ax.plot(v, np.arange(1, v.size + 1) / v.size, label=label, **style)
 
 
-def plot_error_figure(frames: np.ndarray, errors: dict, path: Path, full_history_from: int = 5) -> Path:
+#: Fig. 5's panels: (title, key of the errors, scale to the plotted unit, unit).
+FIG5_PANELS = (
+    ("(a) palm position", "palm_position_m", 1e3, "error (mm)"),
+    ("(b) palm rotation", "palm_rotation_quat", 1.0, "quaternion distance |q - p|"),
+    ("(c) finger angles", "finger_angle_deg", 1.0, "error (degrees)"),
+)
+
+
+def plot_error_figure(
+    frames: np.ndarray,
+    errors: dict,
+    path: Path,
+    full_history_from: int = 5,
+    paper: dict | None = None,
+    reference: dict | None = None,
+    reference_name: str = "paper",
+) -> Path:
     """Fig. 5: CDFs of (a) palm position, (b) palm rotation, (c) finger angle errors, and each against frame index.
 
-    ``errors`` is :func:`maghand.metrics.per_frame_errors` output for the scored frames ``frames``.
+    ``errors`` is :func:`maghand.metrics.per_frame_errors` output for the scored frames ``frames``;
+    ``paper``: the paper's published medians by the same keys (SI), drawn as reference lines labelled
+    "paper"; ``reference``: another run's errors by the same keys (the committed run ``reference_name``),
+    its CDF drawn beside this run's. The curves differ in colour, width and dash, so that each one the
+    legend names can be seen where they overlap (all frames and full history differ in a few frames only).
     """
-    panels = [
-        ("(a) palm position", errors["palm_position_m"] * 1e3, "error (mm)"),
-        ("(b) palm rotation", errors["palm_rotation_quat"], "quaternion distance |q - p|"),
-        ("(c) finger angles", errors["finger_angle_deg"], "error (degrees)"),
-    ]
+    paper = paper or {}
     fig, axes = plt.subplots(3, 2, figsize=(11, 10))
-    for row, (title, values, unit) in enumerate(panels):
-        _cdf(axes[row, 0], values, "all frames")
+    for row, (title, key, scale, unit) in enumerate(FIG5_PANELS):
+        values = errors[key] * scale
+        ax = axes[row, 0]
+        if reference is not None and key in reference:
+            _cdf(ax, reference[key] * scale, f"run '{reference_name}' (reference)", color="0.55", lw=3, zorder=1)
+        _cdf(ax, values, "all frames", color="tab:blue", lw=2.5, alpha=0.6, zorder=2)
         late = frames >= full_history_from
-        _cdf(axes[row, 0], values[late], f"frames >= {full_history_from} (full history)")
+        _cdf(
+            ax,
+            values[late],
+            f"frames >= {full_history_from} (full history)",
+            color="tab:orange",
+            ls="--",
+            lw=1.3,
+            zorder=3,
+        )
         median = np.median(values)
-        axes[row, 0].axvline(median, color="k", lw=0.8, ls=":")
-        axes[row, 0].set(title=f"{title}: CDF (median {median:.4g})", xlabel=unit, ylabel="fraction of frames")
-        axes[row, 0].legend(fontsize=8)
+        ax.axvline(median, color="k", lw=0.8, ls=":", label=f"median {median:.4g}")
+        if key in paper:
+            ax.axvline(
+                paper[key] * scale, color="tab:red", lw=1.2, ls="-.", label=f"paper: median {paper[key] * scale:.4g}"
+            )
+        ax.set(title=f"{title}: CDF (median {median:.4g})", xlabel=unit, ylabel="fraction of frames")
+        ax.legend(fontsize=8, loc="lower right")
         per_frame = values.mean(axis=1) if values.ndim == 2 else values
         axes[row, 1].plot(frames, per_frame, lw=0.8)
         axes[row, 1].axvspan(0, full_history_from - 0.5, color="tab:red", alpha=0.15, label="history incomplete")

@@ -103,6 +103,18 @@ def table(header: Sequence[str], rows: Iterable[Sequence[object]]) -> list[str]:
     return lines
 
 
+def rounded(value, digits: int = 6):
+    """``value`` (a report: dicts, lists, numbers) with every float rounded to ``digits`` significant digits, so
+    that float noise below them (another thread count, another CPU) does not change the file written."""
+    if isinstance(value, dict):
+        return {k: rounded(v, digits) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [rounded(v, digits) for v in value]
+    if isinstance(value, float) and np.isfinite(value) and value != 0:
+        return float(f"{value:.{digits}g}")
+    return value
+
+
 def write_report(out_dir: Path, report: dict, readme: str) -> None:
     """``out_dir``/metrics.json (the report, indented) and README.md (its tables), each renamed into place."""
     out_dir = Path(out_dir)

@@ -1,17 +1,21 @@
 """Evaluate a trained run on the evaluation session: the paper's Fig. 4, Fig. 5 and its three medians.
 
-    python reproduce/evaluate.py                 # the paper run: models/paper, data/paper/eval.h5
-    python reproduce/evaluate.py --run quick     # after reproduce/train.py --quick
+    python reproduce/evaluate.py                 # the newest finished run trained here (else the reference 'paper')
+    python reproduce/evaluate.py --run paper     # the committed reference: rewrites results/paper/ byte for byte
+    python reproduce/evaluate.py --run quick     # a run by name
 
-Runs the exported SavedModel (the path a downstream user takes) and writes
-results/<run>/: metrics.json, errors.csv, README.md, fig4_loss.png,
-fig5_errors.png, skeletons.png.
+Predicts with the run's verified weights (weights.h5; nothing is derived) and writes results/<run>/:
+metrics.json, errors.csv, README.md, fig4_loss.png, fig5_errors.png (the paper's medians marked, and the
+committed reference run's curves beside those of any other run), skeletons.png. Numbers are rounded to a
+fixed number of significant digits and PNGs carry no version or date, so that re-scoring a run on the same
+data writes the same bytes.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import sys
 from pathlib import Path
@@ -20,11 +24,30 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 
 from maghand import logs
 from maghand.io.recording import RecordingError
+from maghand.net import runs
+
+log = logging.getLogger("maghand.evaluate")
+#: The committed reference run drawn beside any other in Fig. 4 and 5.
+REFERENCE = "paper"
+
+
+def reference_results(args) -> Path | None:
+    """results/paper of --results-dir, else of this checkout; None when scoring the reference itself."""
+    if args.run == REFERENCE:
+        return None
+    for folder in (args.results_dir / REFERENCE, Path(__file__).resolve().parents[1] / "results" / REFERENCE):
+        if (folder / "errors.csv").exists():
+            return folder
+    return None
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--run", default="paper")
+    parser.add_argument(
+        "--run",
+        default=None,
+        help="run name (default: the finished run trained last in --models-dir, else 'paper', the reference)",
+    )
     parser.add_argument(
         "--data",
         type=Path,
@@ -47,6 +70,9 @@ def main(argv=None) -> int:
     logs.add_arguments(parser)
     args = parser.parse_args(argv)
     logs.configure(args.verbose, args.quiet, None, tensorflow=True)
+    if args.run is None:
+        args.run = runs.newest(args.models_dir)
+        log.info(f"scoring run '{args.run}' ({args.models_dir / args.run}; --run NAME scores another)")
     try:
         from maghand.net.evaluation import evaluate_conditions, evaluate_run
 
@@ -60,7 +86,9 @@ def main(argv=None) -> int:
                     f"fingers {row['finger_angle_deg']:6.2f} deg"
                 )
             return 0
-        out = evaluate_run(args.models_dir / args.run, args.results_dir / args.run, args.data, args.truth)
+        out = evaluate_run(
+            args.models_dir / args.run, args.results_dir / args.run, args.data, args.truth, reference_results(args)
+        )
     except (RecordingError, FileNotFoundError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -1,16 +1,19 @@
 """Train the palm and fingers models and export the run.
 
-    python reproduce/train.py                  # the paper protocol, 400 epochs (simulates data/paper/ if missing)
-    python reproduce/train.py --quick          # small data, few epochs: a smoke run of under a minute
+    python reproduce/train.py                  # the paper protocol, 400 epochs, into models/paper-local/
+    python reproduce/train.py --quick          # small data, few epochs: a smoke run of under a minute (run 'quick')
     python reproduce/train.py --epochs 50 --run short
-    python reproduce/train.py --config configs/general.yaml --run general   # the generalist, on simulated streams
+    python reproduce/train.py --config configs/general.yaml   # the generalist, on simulated streams (general-local)
     python reproduce/train.py --config configs/adapt.yaml --recording REC.h5 --run unit1   # adapt it to one unit
 
-Writes models/<run>/ (palm.keras, fingers.keras, savedmodel/, model.tflite, model.onnx, metadata.json)
-and results/<run>/ (history CSVs, the configuration used). An interrupted run
-resumes where it stopped when started again with the same --run. A finished
-run (one with metadata.json, such as the committed models/paper) is never
-changed: the command says so and stops, unless --overwrite asks to retrain it.
+Writes models/<run>/ (weights.h5, palm.keras, fingers.keras, savedmodel/, model.tflite, model.onnx,
+metadata.json) and results/<run>/ (history CSVs, the configuration used); simulated sessions go to data/.
+Without --run the paper protocol trains into 'paper-local' and the generalist into 'general-local': the
+committed reference runs models/paper and models/general (and results/paper, results/general) are never
+written. An interrupted run resumes where it stopped when started again with the same --run. A finished
+run (metadata.json and the weights.h5 whose hash it lists: the files a committed run keeps) is never
+changed: the command says so and stops, unless --overwrite asks to retrain it; a committed reference is
+retrained in place only with --overwrite --replace-reference.
 """
 
 from __future__ import annotations
@@ -30,6 +33,8 @@ from maghand import logs
 from maghand.config import ConfigError, load_config, run_kind
 from maghand.io import recording
 from maghand.io.recording import RecordingError
+from maghand.net import runs
+from maghand.net.estimator import ModelError
 from maghand.sim.sessions import ensure_paper_data
 
 log = logging.getLogger("maghand.train")
@@ -49,7 +54,12 @@ def quick_config(config: dict) -> dict:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", type=Path, default=Path("configs/paper.yaml"))
-    parser.add_argument("--run", default=None, help="run name (default 'paper', or 'quick' with --quick)")
+    parser.add_argument(
+        "--run",
+        default=None,
+        help="run name (default 'paper-local', 'general-local' for the generalist, 'quick' with --quick; "
+        "'paper' is the committed reference)",
+    )
     parser.add_argument("--epochs", type=int, default=None)
     parser.add_argument("--quick", action="store_true", help="small data, few epochs, under a minute")
     parser.add_argument(
@@ -86,7 +96,8 @@ def main(argv=None) -> int:
         type=int,
         choices=(0, 1, 2),
         default=None,
-        help="Keras progress: 1 bars, 2 one line per epoch (default: bars on a terminal)",
+        help="Keras progress: 0 none, 1 bars, 2 one line per epoch (default: one bar over the epochs with an "
+        "ETA on a terminal, a log line every tenth of the epochs in a pipe)",
     )
     parser.add_argument(
         "--cpu-devices",
@@ -95,6 +106,11 @@ def main(argv=None) -> int:
         help="with --strategy mirrored and no GPU: replicate on this many logical CPU devices (tests)",
     )
     parser.add_argument("--overwrite", action="store_true", help="retrain a finished run in place")
+    parser.add_argument(
+        "--replace-reference",
+        action="store_true",
+        help="with --overwrite: allow retraining a committed reference run (paper, general) in place",
+    )
     parser.add_argument(
         "--strategy",
         choices=("default", "mirrored", "multiworker"),
@@ -107,32 +123,52 @@ def main(argv=None) -> int:
     logs.configure(args.verbose, args.quiet)
     try:
         return run(args)
-    except (RecordingError, ConfigError, ValueError, FileNotFoundError) as err:
+    except (RecordingError, ConfigError, ModelError, ValueError, FileNotFoundError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
 
 
-def finished(model_dir: Path) -> bool:
-    return (model_dir / "metadata.json").exists() and (model_dir / "savedmodel").exists()
-
-
 def prepare_run_dirs(args, run_name: str) -> tuple[Path, Path] | None:
-    """models/<run> and results/<run>; None (with a message) if the run is finished and --overwrite is not given."""
+    """models/<run> and results/<run>; None (with a message) if the run is finished and --overwrite is not given.
+    A committed reference run is retrained only with --overwrite --replace-reference (ConfigError otherwise)."""
     model_dir, results_dir = args.models_dir / run_name, args.results_dir / run_name
-    if finished(model_dir):
+    if args.replace_reference and not args.overwrite:
+        raise ConfigError("--replace-reference applies with --overwrite only")
+    try:
+        done = runs.finished(model_dir)
+    except ModelError as err:
+        if not args.overwrite:
+            raise ModelError(f"{err} (an incomplete or altered run: --overwrite retrains it)") from None
+        done = True
+    if done:
         if not args.overwrite:
             log.info(
                 f"{model_dir} already holds a finished run; nothing to train "
                 f"(--run NAME trains a new run, --overwrite retrains this one)"
             )
             return None
+        if run_name in runs.REFERENCE_RUNS and not args.replace_reference:
+            raise ConfigError(
+                f"{model_dir} is the committed reference run '{run_name}'; --overwrite does not retrain it "
+                f"(--run NAME trains a run of your own; --overwrite --replace-reference retrains the reference)"
+            )
         import shutil
 
         for name in ("palm.keras", "fingers.keras", "metadata.json"):
             (model_dir / name).unlink(missing_ok=True)
         shutil.rmtree(model_dir / "savedmodel", ignore_errors=True)
     results_dir.mkdir(parents=True, exist_ok=True)
+    log.info(f"run '{run_name}': {model_dir}/ and {results_dir}/")
     return model_dir, results_dir
+
+
+def run_name_of(args, kind: str) -> str:
+    """--run, else 'quick' (quick_general) with --quick, else the protocol's local run (runs.LOCAL_RUNS)."""
+    if args.run:
+        return args.run
+    if args.quick:
+        return "quick" if kind == "paper" else "quick_general"
+    return runs.LOCAL_RUNS[kind]
 
 
 def run(args) -> int:
@@ -145,7 +181,7 @@ def run(args) -> int:
         config["training"]["epochs"] = args.epochs
     if args.augment is not None:
         config["training"]["augment"] = args.augment
-    run_name = args.run or ("quick" if args.quick else "paper")
+    run_name = run_name_of(args, "paper")
     dirs = prepare_run_dirs(args, run_name)
     if dirs is None:
         return 0
@@ -227,7 +263,8 @@ def labelled_recordings(args, config: dict):
 
 
 def progress(args):
-    return "auto" if args.progress is None else args.progress
+    """Keras' verbosity from --progress, or "epochs" (maghand.net.training.EpochProgress) by default."""
+    return "epochs" if args.progress is None else args.progress
 
 
 def run_general(args, config: dict) -> int:
@@ -247,7 +284,7 @@ def run_general(args, config: dict) -> int:
         config["stream"].update(batches_per_epoch=8, validation_clips=4, windows_per_clip=16)
     if args.epochs is not None:
         config["training"]["epochs"] = args.epochs
-    run_name = args.run or ("quick_general" if args.quick else "general")
+    run_name = run_name_of(args, "general")
     dirs = prepare_run_dirs(args, run_name)
     if dirs is None:
         return 0

@@ -54,21 +54,61 @@ def tree_digest(path: Path) -> str:
     return digest.hexdigest()
 
 
-def test_the_main_job_never_changes_a_finished_run(tmp_path):
-    """`train.py` on a finished run (such as the committed models/paper) says so and changes nothing."""
+def committed_run(root: Path) -> tuple[Path, Path]:
+    """models/paper as a fresh clone has it (metadata.json and weights.h5 only: nothing derived), hard-linked
+    into ``root``, and a copy of results/paper."""
+    import os
     import shutil
 
-    models, results = tmp_path / "models", tmp_path / "results"
-    shutil.copytree(ROOT / "models" / "paper", models / "paper")
+    models, results = root / "models", root / "results"
+    (models / "paper").mkdir(parents=True)
+    for name in ("metadata.json", "weights.h5"):
+        os.link(ROOT / "models" / "paper" / name, models / "paper" / name)
     shutil.copytree(ROOT / "results" / "paper", results / "paper")
-    before = tree_digest(models), tree_digest(results)
-    done = subprocess.run(
-        [sys.executable, "reproduce/train.py", "--models-dir", str(models), "--results-dir", str(results)],
+    return models, results
+
+
+def train_dirs(models: Path, results: Path, *args: str):
+    return subprocess.run(
+        [sys.executable, "reproduce/train.py", "--models-dir", str(models), "--results-dir", str(results), *args],
         cwd=ROOT,
         capture_output=True,
         text=True,
         timeout=120,
     )
+
+
+def test_the_main_job_never_changes_a_finished_run(tmp_path):
+    """`train.py --run paper` on the committed run as a fresh clone has it (no savedmodel/) says so and changes
+    nothing: a run is finished by its committed files alone."""
+    models, results = committed_run(tmp_path)
+    before = tree_digest(models), tree_digest(results)
+    done = train_dirs(models, results, "--run", "paper")
     assert done.returncode == 0, done.stderr[-2000:]
     assert "already holds a finished run" in done.stderr
     assert (tree_digest(models), tree_digest(results)) == before
+
+
+def test_overwrite_of_the_committed_reference_is_refused_without_replace_reference(tmp_path):
+    models, results = committed_run(tmp_path)
+    before = tree_digest(models), tree_digest(results)
+    done = train_dirs(models, results, "--run", "paper", "--overwrite")
+    assert done.returncode == 2 and "Traceback" not in done.stderr
+    assert "committed reference run 'paper'" in done.stderr and "--replace-reference" in done.stderr
+    alone = train_dirs(models, results, "--run", "paper", "--replace-reference")
+    assert alone.returncode == 2 and "--replace-reference applies with --overwrite only" in alone.stderr
+    assert (tree_digest(models), tree_digest(results)) == before
+
+
+def test_a_run_whose_weights_differ_from_its_metadata_is_named_not_trained_over(tmp_path):
+    import json
+
+    run = tmp_path / "models" / "mine"
+    run.mkdir(parents=True)
+    meta = json.loads((ROOT / "models" / "paper" / "metadata.json").read_text())
+    (run / "metadata.json").write_text(json.dumps(meta))
+    (run / "weights.h5").write_bytes(b"not the weights")
+    done = train_dirs(tmp_path / "models", tmp_path / "results", "--run", "mine")
+    assert done.returncode == 2 and "Traceback" not in done.stderr
+    assert "weights.h5" in done.stderr and "--overwrite retrains it" in done.stderr
+    assert (run / "weights.h5").read_bytes() == b"not the weights"

@@ -13,7 +13,7 @@ from maghand.io.recording import history_windows
 from maghand.layout import CoilArray
 from maghand.config import run_kind
 from maghand.metrics import per_frame_errors, summary_report
-from maghand.report import MEASURES, PAPER_MEDIANS, cells, table, write_report
+from maghand.report import MEASURES, PAPER_MEDIANS, cells, rounded, table, write_report
 from maghand.net.estimator import load
 from maghand.pose import FINGER_NAMES
 from maghand.forward.hand import HandModel
@@ -22,6 +22,9 @@ from maghand.io.outputs import replaced_atomically, write_text_atomically
 
 #: The measures of a run's results table, in its order (maghand.report.MEASURES).
 RESULT_MEASURES = ("palm_position_m", "palm_rotation_quat", "palm_rotation_deg", "finger_angle_deg")
+#: Significant digits of metrics.json and errors.csv: below them, float noise (threads, CPU) would change the
+#: bytes of a re-scored run; above them no error is known anyway.
+METRICS_DIGITS, ERRORS_DIGITS = 6, 5
 
 
 def _eval_recording(run_dir: Path, data: Path | None):
@@ -67,8 +70,13 @@ def predict_recording(estimator, rec, source="<recording>") -> np.ndarray:
     return estimator.predict(windows)
 
 
-def evaluate_run(run_dir: Path, results_dir: Path, data: Path | None = None, truth: str = "recorded") -> Path:
-    """Predict the evaluation session with the exported model, score it, write metrics, tables and figures."""
+def evaluate_run(
+    run_dir: Path, results_dir: Path, data: Path | None = None, truth: str = "recorded", reference: Path | None = None
+) -> Path:
+    """Predict the evaluation session with the run's verified weights, score it, write metrics, tables and figures.
+    ``reference``: the results folder of the committed reference run, drawn beside this run in Fig. 4 and 5.
+    Numbers are written to METRICS_DIGITS / ERRORS_DIGITS significant digits and PNGs without dates, so that
+    re-scoring a run on the same data writes the same bytes."""
     from maghand import plots
     from maghand.io.recording import RecordingError
 
@@ -80,11 +88,11 @@ def evaluate_run(run_dir: Path, results_dir: Path, data: Path | None = None, tru
     if truth == "exact":
         if rec.pose_true is None:
             raise ValueError(f"{data}: has no pose_true (not simulated); use --truth recorded")
-        scored, reference = np.arange(rec.n_frames), rec.pose_true
+        scored, reference_pose = np.arange(rec.n_frames), rec.pose_true
     else:
-        scored, reference = np.flatnonzero(rec.valid), rec.pose
+        scored, reference_pose = np.flatnonzero(rec.valid), rec.pose
     history = meta["input_shape"][0] - 1
-    errors = per_frame_errors(estimate[scored], reference[scored])
+    errors = per_frame_errors(estimate[scored], reference_pose[scored])
     report = summary_report(errors, scored >= history)
     report["scored_against"] = truth
     report["evaluation_data"] = {
@@ -96,19 +104,38 @@ def evaluate_run(run_dir: Path, results_dir: Path, data: Path | None = None, tru
     if rec.pose_true is not None and truth == "recorded":
         exact = per_frame_errors(estimate, rec.pose_true)
         report["against_exact_pose"] = {k: summary_report(exact, np.arange(rec.n_frames) >= history)[k] for k in exact}
+    report = rounded(report, METRICS_DIGITS)
     results_dir = Path(results_dir)
     write_report(results_dir, report, run_readme(report, meta["config"], Path(run_dir).name, results_dir))
     with replaced_atomically(results_dir / "errors.csv") as partial:
-        _errors_table(scored, rec, errors).to_csv(partial, index=False, float_format="%.6g")
+        _errors_table(scored, rec, errors).to_csv(partial, index=False, float_format=f"%.{ERRORS_DIGITS}g")
 
+    reference = None if reference is None or Path(reference).resolve() == results_dir.resolve() else Path(reference)
+    reference_name = "paper" if reference is None else reference.name
     if (results_dir / "history.csv").exists():
+        reference_history = (
+            pd.read_csv(reference / "history.csv", index_col="epoch")
+            if reference is not None and (reference / "history.csv").exists()
+            else None
+        )
         plots.plot_loss_history(
-            pd.read_csv(results_dir / "history.csv", index_col="epoch"), results_dir / "fig4_loss.png"
+            pd.read_csv(results_dir / "history.csv", index_col="epoch"),
+            results_dir / "fig4_loss.png",
+            reference_history,
+            reference_name,
         )
     if (results_dir / "history_general.csv").exists():
         history_general = pd.read_csv(results_dir / "history_general.csv").drop_duplicates("epoch", keep="last")
         plots.plot_learning_curve(history_general, results_dir / "learning_curve.png")
-    plots.plot_error_figure(scored, errors, results_dir / "fig5_errors.png", full_history_from=history)
+    plots.plot_error_figure(
+        scored,
+        errors,
+        results_dir / "fig5_errors.png",
+        full_history_from=history,
+        paper=PAPER_MEDIANS,
+        reference=reference_errors(reference) if reference is not None else None,
+        reference_name=reference_name,
+    )
     hand = HandModel(side=rec.attrs.get("hand", "right"))
     picks = scored[np.linspace(history, len(scored) - 1, 3).astype(int)]
     layout = CoilArray(pitch=rec.attrs["coil_pitch_m"], radius=rec.attrs["coil_radius_m"])
@@ -141,6 +168,20 @@ def suite_table(compare: dict) -> str:
         *table(["session", *estimators, "bound"], rows),
     ]
     return "\n".join(lines) + "\n"
+
+
+def reference_errors(results_dir: Path) -> dict | None:
+    """A scored run's per-frame errors from its errors.csv, by the keys of per_frame_errors (finger angles as
+    (N, 25)); None when it has none."""
+    path = Path(results_dir) / "errors.csv"
+    if not path.exists():
+        return None
+    table = pd.read_csv(path)
+    errors = {k: table[k].to_numpy() for k in ("palm_position_m", "palm_rotation_quat") if k in table}
+    fingers = [f"{name}_deg" for name in FINGER_NAMES]
+    if all(c in table for c in fingers):
+        errors["finger_angle_deg"] = table[fingers].to_numpy()
+    return errors
 
 
 def _errors_table(frames: np.ndarray, rec, errors: dict) -> pd.DataFrame:

@@ -47,7 +47,7 @@ from maghand.net.layers import (
     Standardize,
 )
 from maghand.net.model import conv_features
-from maghand.net.training import drop_backup, make_optimizer, save_keras
+from maghand.net.training import drop_backup, fit_verbosity, make_optimizer, save_keras
 from maghand.pose import FINGER_SLICE, PALM_POSITION_SLICE, PALM_QUATERNION_SLICE
 from maghand.forward.hand import HandModel
 from maghand.sim.motion import GeneralMotion
@@ -394,9 +394,11 @@ def train_general(
             config, source.simulator.n_markers, x_val, initial_models if start_epoch == 0 else None
         )
     results_dir.mkdir(parents=True, exist_ok=True)
+    verbose, shown = fit_verbosity("general", verbose)
     callbacks = [
         keras.callbacks.BackupAndRestore(str(backup)),
         ValidationScores(x_val, pose_val, scaling, steps * batch, history_path),
+        *shown,
     ]
     log.info(
         "general: %s network, %d epochs x %d batches of %d simulated windows, from epoch %d",

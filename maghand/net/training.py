@@ -36,6 +36,51 @@ class TrainingError(MaghandError, ValueError):
     """The data or configuration cannot be trained on; the message says why."""
 
 
+class EpochProgress(keras.callbacks.Callback):
+    """Progress over the epochs of one fit, with an ETA: a tqdm bar on a terminal (stderr), a log line every
+    tenth of the epochs elsewhere (a pipe, a log file). A resumed fit counts from the epoch it resumes at."""
+
+    def __init__(self, name: str):
+        super().__init__()
+        self.name, self.bar, self.started, self.first = name, None, 0.0, 0
+
+    def on_epoch_begin(self, epoch, logs=None):
+        import sys
+        import time
+
+        from tqdm import tqdm
+
+        if self.bar is None:
+            total = int(self.params.get("epochs") or 0)
+            self.first, self.started = epoch, time.monotonic()
+            self.bar = tqdm(total=total, initial=epoch, desc=self.name, unit="epoch", disable=not sys.stderr.isatty())
+
+    def on_epoch_end(self, epoch, logs=None):
+        import time
+
+        from tqdm import tqdm
+
+        logs = logs or {}
+        self.bar.set_postfix({k: f"{logs[k]:.4g}" for k in ("loss", "val_loss") if k in logs}, refresh=False)
+        self.bar.update(1)
+        total, done = self.bar.total, epoch + 1
+        if self.bar.disable and total and (done == total or done % max(1, total // 10) == 0):
+            elapsed = time.monotonic() - self.started
+            left = elapsed / (done - self.first) * (total - done)
+            losses = ", ".join(f"{k} {logs[k]:.4g}" for k in ("loss", "val_loss") if k in logs)
+            log.info(f"[{self.name}] epoch {done}/{total}: {losses}; ETA {tqdm.format_interval(left)}")
+
+    def on_train_end(self, logs=None):
+        if self.bar is not None:
+            self.bar.close()
+
+
+def fit_verbosity(name: str, verbose: int | str) -> tuple[int | str, list]:
+    """Keras' ``verbose`` and the callbacks for a progress setting: "epochs" is :class:`EpochProgress` (Keras
+    silent); 0, 1, 2 or "auto" are Keras' own."""
+    return (0, [EpochProgress(name)]) if verbose == "epochs" else (verbose, [])
+
+
 @dataclass
 class Split:
     """Training and test windows of one session."""
@@ -103,7 +148,8 @@ def read_history(results_dir: Path, part: str) -> pd.DataFrame | None:
 def train_part(
     part: str, split: Split, config: dict, model_dir: Path, results_dir: Path, verbose: int | str = "auto"
 ) -> keras.Model:
-    """Train one model (palm or fingers); returns it with de-normalization, in physical units.
+    """Train one model (palm or fingers); returns it with de-normalization, in physical units. ``verbose``:
+    Keras' (0, 1, 2, "auto") or "epochs" (:class:`EpochProgress`).
 
     Resumable: Keras BackupAndRestore keeps the state of the last finished
     epoch under ``model_dir/backup/<part>``; a part whose saved model and full
@@ -126,9 +172,11 @@ def train_part(
     shape = (out_slice.stop - out_slice.start, split.x_train.shape[2], config["preprocess"]["history"], part)
     network = compiled_part_network(config, shape, Standardizer.fit(split.x_train[:, -1]))
     results_dir.mkdir(parents=True, exist_ok=True)
+    verbose, shown = fit_verbosity(part, verbose)
     callbacks = [
         keras.callbacks.BackupAndRestore(str(backup)),
         keras.callbacks.CSVLogger(str(_history_path(results_dir, part)), append=True),
+        *shown,
     ]
     log.info(
         f"[{part}] training on {len(split.x_train)} windows, testing on {len(split.x_test)}; "
