@@ -1,0 +1,63 @@
+"""The main job on a clean clone of the committed HEAD, with no fixture that derives or trains first: the
+committed reference run is neither trained over nor rewritten, and re-scoring it writes the same bytes."""
+
+import hashlib
+import os
+import subprocess
+import sys
+
+import pytest
+
+from tests.conftest import ROOT
+
+REFERENCE = ("models/paper", "results/paper")
+
+
+def git(*args, cwd):
+    return subprocess.run(["git", *args], cwd=cwd, capture_output=True, text=True, check=True).stdout
+
+
+def digests(clone):
+    return {
+        str(p.relative_to(clone)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for folder in REFERENCE
+        for p in sorted((clone / folder).rglob("*"))
+        if p.is_file()
+    }
+
+
+def python(clone, *args):
+    env = {**os.environ, "PYTHONPATH": str(clone)}
+    return subprocess.run([sys.executable, *args], cwd=clone, env=env, capture_output=True, text=True, timeout=600)
+
+
+@pytest.mark.slow
+def test_the_main_job_on_a_clean_clone_leaves_the_reference_and_git_status_alone(tmp_path):
+    try:
+        head = git("rev-parse", "HEAD", cwd=ROOT).strip()
+    except (subprocess.CalledProcessError, FileNotFoundError):
+        pytest.skip("not a git checkout")
+    clone = tmp_path / "clone"
+    git("clone", "--quiet", "--no-checkout", str(ROOT), str(clone), cwd=tmp_path)
+    git("checkout", "--quiet", head, cwd=clone)
+    before = digests(clone)
+    assert "models/paper/weights.h5" in before and not (clone / "models" / "paper" / "savedmodel").exists()
+
+    # The default path (no --run) at the smallest size: the paper protocol on short sessions, one epoch.
+    config = tmp_path / "tiny.yaml"
+    config.write_text(
+        "base: paper\ndata:\n  dir: data/tiny\n  train_frames: 600\n  eval_frames: 150\ntraining:\n  jit_compile: false\n"
+    )
+    trained = python(clone, "reproduce/train.py", "--epochs", "1", "--config", str(config))
+    assert trained.returncode == 0, trained.stderr[-3000:]
+    assert "run 'paper-local'" in trained.stderr and "ETA" in trained.stderr  # progress as log lines in a pipe
+    assert (clone / "models" / "paper-local" / "metadata.json").exists()
+    assert (clone / "results" / "paper-local" / "history.csv").exists()
+    assert digests(clone) == before
+    assert git("status", "--porcelain", cwd=clone) == ""
+
+    scored = python(clone, "reproduce/evaluate.py", "--run", "paper")
+    assert scored.returncode == 0, scored.stderr[-3000:]
+    assert "results in results/paper/" in scored.stdout
+    assert git("status", "--porcelain", cwd=clone) == ""  # rewritten byte for byte
+    assert not (clone / "models" / "paper" / "savedmodel").exists()  # scored from weights.h5: nothing derived
