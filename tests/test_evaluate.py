@@ -18,9 +18,7 @@ def test_evaluate_quick_run_writes_metrics_tables_and_figures(quick_run):
     result = subprocess.run(
         [
             sys.executable,
-            "reproduce/evaluate.py",
-            "--run",
-            "quick",
+            "reproduce/evaluate.py",  # no --run: the run just trained (the newest finished one)
             "--models-dir",
             str(base / "models"),
             "--results-dir",
@@ -31,6 +29,7 @@ def test_evaluate_quick_run_writes_metrics_tables_and_figures(quick_run):
         text=True,
     )
     assert result.returncode == 0, result.stderr[-2000:]
+    assert "scoring run 'quick'" in result.stderr
     out = quick_run["results_dir"]
     metrics = json.loads((out / "metrics.json").read_text())
     for key in ("palm_position_m", "palm_rotation_quat", "palm_rotation_deg", "finger_angle_deg"):
@@ -56,3 +55,46 @@ def test_evaluate_missing_run_is_a_clear_error(tmp_path):
     )
     assert result.returncode == 2
     assert "no trained run" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_fig5_marks_the_papers_medians_and_the_reference_and_tells_overlapping_curves_apart(tmp_path, monkeypatch):
+    from matplotlib.lines import Line2D
+
+    from maghand import plots
+    from maghand.net.evaluation import reference_errors
+    from maghand.report import PAPER_MEDIANS
+
+    figures = []
+    monkeypatch.setattr(plots, "_save", lambda fig, path: figures.append(fig) or path)
+    reference = reference_errors(ROOT / "results" / "paper")
+    frames = np.arange(len(reference["palm_position_m"]))
+    plots.plot_error_figure(frames, reference, tmp_path / "f.png", 5, PAPER_MEDIANS, reference, "paper")
+    for ax, paper in zip(figures[0].axes[::2], ("0.4", "0.0049", "2.065")):
+        labels = [t.get_text() for t in ax.get_legend().get_texts()]
+        assert f"paper: median {paper}" in labels and "run 'paper' (reference)" in labels
+        curves = sorted(
+            (c for c in ax.get_lines() if not c.get_label().startswith(("median", "paper"))), key=Line2D.get_zorder
+        )
+        assert len(curves) == 3
+        for k, upper in enumerate(curves[1:]):  # a curve drawn over another leaves it visible: thinner or dashed
+            for lower in curves[: k + 1]:
+                assert upper.get_zorder() > lower.get_zorder()
+                assert upper.get_linewidth() < lower.get_linewidth() or upper.get_linestyle() != "-"
+    plots.plot_error_figure(frames, reference, tmp_path / "g.png", 5)
+    labels = [t.get_text() for t in figures[1].axes[0].get_legend().get_texts()]
+    assert not any("paper" in label for label in labels)
+
+
+def test_a_png_carries_no_version_and_reports_are_rounded(tmp_path):
+    import matplotlib.pyplot as plt
+
+    from maghand import plots
+    from maghand.report import rounded
+
+    fig, _ = plt.subplots()
+    path = plots._save(fig, tmp_path / "x.png")
+    assert b"Software" not in path.read_bytes() and b"atplotlib" not in path.read_bytes()
+    assert rounded({"a": [0.0014383046200456785, 3, 0.0], "b": {"c": 2.0210987495}}, 6) == {
+        "a": [0.00143830, 3, 0.0],
+        "b": {"c": 2.02110},
+    }

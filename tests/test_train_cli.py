@@ -112,3 +112,23 @@ def test_a_run_whose_weights_differ_from_its_metadata_is_named_not_trained_over(
     assert done.returncode == 2 and "Traceback" not in done.stderr
     assert "weights.h5" in done.stderr and "--overwrite retrains it" in done.stderr
     assert (run / "weights.h5").read_bytes() == b"not the weights"
+
+
+def test_epoch_progress_logs_an_eta_every_tenth_in_a_pipe_and_counts_from_a_resumed_epoch(caplog):
+    import logging
+
+    from maghand.net.training import EpochProgress, fit_verbosity
+
+    assert fit_verbosity("palm", 2) == (2, [])
+    verbose, (bar,) = fit_verbosity("palm", "epochs")
+    assert verbose == 0 and isinstance(bar, EpochProgress)
+    bar.set_params({"epochs": 20})
+    with caplog.at_level(logging.INFO, logger="maghand.net.training"):
+        for epoch in range(6, 20):  # resumed after epoch 6
+            bar.on_epoch_begin(epoch)
+            bar.on_epoch_end(epoch, {"loss": 0.5, "val_loss": 0.25})
+        bar.on_train_end()
+    lines = [r.getMessage() for r in caplog.records]
+    assert [line.split(":")[0] for line in lines] == [f"[palm] epoch {n}/20" for n in (8, 10, 12, 14, 16, 18, 20)]
+    assert "loss 0.5, val_loss 0.25; ETA" in lines[0] and lines[-1].endswith("ETA 00:00")
+    assert bar.bar.disable and bar.first == 6  # no bar outside a terminal; the ETA from the resumed epoch on
