@@ -98,3 +98,17 @@ def test_a_png_carries_no_version_and_reports_are_rounded(tmp_path):
         "a": [0.00143830, 3, 0.0],
         "b": {"c": 2.02110},
     }
+
+
+def test_the_reference_is_drawn_beside_a_run_scored_against_the_same_truth_only(tmp_path):
+    import json
+
+    from maghand.net.evaluation import comparable
+
+    ours, reference = tmp_path / "mine", tmp_path / "paper"
+    for folder, truth in ((ours, "exact"), (reference, "recorded")):
+        folder.mkdir()
+        (folder / "metrics.json").write_text(json.dumps({"scored_against": truth}))
+    assert comparable(reference, ours, "recorded") and not comparable(reference, ours, "exact")
+    assert not comparable(ours, ours, "exact")  # the reference itself
+    assert not comparable(tmp_path / "none", ours, "recorded")

@@ -110,7 +110,8 @@ def evaluate_run(
     with replaced_atomically(results_dir / "errors.csv") as partial:
         _errors_table(scored, rec, errors).to_csv(partial, index=False, float_format=f"%.{ERRORS_DIGITS}g")
 
-    reference = None if reference is None or Path(reference).resolve() == results_dir.resolve() else Path(reference)
+    if reference is not None and not comparable(Path(reference), results_dir, truth):
+        reference = None
     reference_name = "paper" if reference is None else reference.name
     if (results_dir / "history.csv").exists():
         reference_history = (
@@ -168,6 +169,14 @@ def suite_table(compare: dict) -> str:
         *table(["session", *estimators, "bound"], rows),
     ]
     return "\n".join(lines) + "\n"
+
+
+def comparable(reference: Path, results_dir: Path, truth: str) -> bool:
+    """Whether the reference's scores may be drawn beside this run's: another folder, scored against the same
+    truth (recorded or exact: its metrics.json says which)."""
+    if reference.resolve() == Path(results_dir).resolve() or not (reference / "metrics.json").exists():
+        return False
+    return json.loads((reference / "metrics.json").read_text()).get("scored_against") == truth
 
 
 def reference_errors(results_dir: Path) -> dict | None:
