@@ -158,7 +158,8 @@ def prepare_run_dirs(args, run_name: str) -> tuple[Path, Path] | None:
             (model_dir / name).unlink(missing_ok=True)
         shutil.rmtree(model_dir / "savedmodel", ignore_errors=True)
     results_dir.mkdir(parents=True, exist_ok=True)
-    log.info(f"run '{run_name}': {model_dir}/ and {results_dir}/")
+    own = "" if args.run else " (no --run given: a run of its own; --run paper names the committed reference)"
+    log.info(f"training run '{run_name}' into {model_dir}/ and {results_dir}/{own}")
     return model_dir, results_dir
 
 

@@ -89,6 +89,16 @@ def test_the_main_job_never_changes_a_finished_run(tmp_path):
     assert (tree_digest(models), tree_digest(results)) == before
 
 
+def test_without_run_the_paper_protocol_trains_a_run_of_its_own(tmp_path):
+    """No --run: 'paper-local' beside the committed run (stopped here at the missing data, before training)."""
+    models, results = committed_run(tmp_path)
+    before = tree_digest(models), tree_digest(results)
+    done = train_dirs(models, results, "--data", str(tmp_path / "none.h5"))
+    assert done.returncode == 2 and "none.h5: no such recording file" in done.stderr
+    assert "training run 'paper-local'" in done.stderr and "--run paper names the committed reference" in done.stderr
+    assert (tree_digest(models), tree_digest(results)) == before
+
+
 def test_overwrite_of_the_committed_reference_is_refused_without_replace_reference(tmp_path):
     models, results = committed_run(tmp_path)
     before = tree_digest(models), tree_digest(results)
