@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
 import matplotlib
@@ -13,7 +14,7 @@ import numpy as np  # noqa: E402
 from maghand.layout import CoilArray, to_grid  # noqa: E402
 from maghand.pose import FINGERS  # noqa: E402
 from maghand.report import HEADLINE, MEASURES  # noqa: E402
-from maghand.io.outputs import replaced_atomically
+from maghand.io.outputs import write_bytes_atomically
 
 MARKER_LABELS = ("thumb", "index", "middle", "ring", "little", "back 1", "back 2")
 
@@ -21,10 +22,12 @@ MARKER_LABELS = ("thumb", "index", "middle", "ring", "little", "back 1", "back 2
 def _save(fig, path: Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with replaced_atomically(path) as partial:  # the format from the final name's suffix
-        fig.savefig(partial, dpi=120, bbox_inches="tight", format=path.suffix.lstrip(".") or "png")
-    plt.close(fig)
-    return path
+    image = io.BytesIO()
+    try:  # the format from the final name's suffix
+        fig.savefig(image, dpi=120, bbox_inches="tight", format=path.suffix.lstrip(".") or "png")
+    finally:
+        plt.close(fig)
+    return write_bytes_atomically(path, image.getbuffer())
 
 
 def draw_skeleton_3d(ax, kin: dict, frame: int, color="tab:blue", label=None, markers=True, alpha=1.0):

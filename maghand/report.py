@@ -18,6 +18,8 @@ generated from the committed ``metrics.json`` files (:func:`update_generated`, `
 
 from __future__ import annotations
 
+from maghand.cli.boundary import error_boundary
+
 import argparse
 import json
 import re
@@ -177,6 +179,7 @@ def update_generated(text: str, root: Path) -> str:
     return _BLOCK.sub(render, text)
 
 
+@error_boundary("python -m maghand.report")
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m maghand.report [--check] FILE...``: regenerate (or check) the generated tables of Markdown files."""
     parser = argparse.ArgumentParser(prog="python -m maghand.report", description=main.__doc__)

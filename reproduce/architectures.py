@@ -11,6 +11,8 @@ finger angle error (degrees), with the training speed in windows/s.
 
 from __future__ import annotations
 
+from maghand.cli.boundary import error_boundary
+
 import argparse
 import copy
 import json
@@ -36,6 +38,7 @@ CANDIDATES = {
 }
 
 
+@error_boundary("architectures.py")
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", type=Path, default=Path("configs/general.yaml"))

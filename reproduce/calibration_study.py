@@ -17,6 +17,8 @@ metrics.json, README.md.
 
 from __future__ import annotations
 
+from maghand.cli.boundary import error_boundary
+
 import argparse
 import logging
 import os
@@ -46,6 +48,7 @@ def random_unit(rng: np.random.Generator, sigma_v: float, background_sigmas: flo
     )
 
 
+@error_boundary("calibration_study.py")
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--units", type=int, default=3)

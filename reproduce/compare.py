@@ -16,6 +16,8 @@ frames/s). Writes results/compare/: metrics.json, README.md, cdf.png, crlb_map.p
 
 from __future__ import annotations
 
+from maghand.cli.boundary import error_boundary
+
 import argparse
 import os
 import sys
@@ -175,6 +177,7 @@ def write_outputs(report: dict, curves: dict, config: dict, out: Path) -> None:
     write_text_atomically(out / "summary.md", summary(report))
 
 
+@error_boundary("compare.py")
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--runs", nargs="+", default=["paper", "general"], help="exported runs to score")

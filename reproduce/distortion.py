@@ -20,6 +20,8 @@ errors.png, optical.png, roc.png.
 
 from __future__ import annotations
 
+from maghand.cli.boundary import error_boundary
+
 import argparse
 import logging
 import os
@@ -217,6 +219,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     return parser.parse_args(argv)
 
 
+@error_boundary("distortion.py")
 def main(argv=None) -> int:
     args = parse_args(argv)
     logs.configure(args.verbose, args.quiet, None, tensorflow=True)

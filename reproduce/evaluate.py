@@ -10,6 +10,8 @@ fig5_errors.png, skeletons.png.
 
 from __future__ import annotations
 
+from maghand.cli.boundary import error_boundary
+
 import argparse
 import json
 import os
@@ -22,6 +24,7 @@ from maghand import logs
 from maghand.io.recording import RecordingError
 
 
+@error_boundary("evaluate.py")
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--run", default="paper")

@@ -5,6 +5,8 @@ python reproduce/pictures.py --out results/simulator
 
 from __future__ import annotations
 
+from maghand.cli.boundary import error_boundary
+
 import argparse
 import sys
 from pathlib import Path
@@ -18,6 +20,7 @@ from maghand.plots import plot_hand_over_array, plot_marker_heatmaps
 from maghand.sim.sessions import simulator_from_config
 
 
+@error_boundary("pictures.py")
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, default=Path("results/simulator"))

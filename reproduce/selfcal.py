@@ -26,6 +26,8 @@ and after is scored on a held-out session of that unit, and on every row of the 
 
 from __future__ import annotations
 
+from maghand.cli.boundary import error_boundary
+
 import argparse
 import json
 import logging
@@ -378,6 +380,7 @@ def figure(report: dict, path: Path) -> None:
     plt.close(fig)
 
 
+@error_boundary("selfcal.py")
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--units", type=int, default=3)

@@ -19,6 +19,8 @@ training histories under results/snr/training/.
 
 from __future__ import annotations
 
+from maghand.cli.boundary import error_boundary
+
 import argparse
 import logging
 import subprocess
@@ -80,6 +82,7 @@ def train_levels(levels, epochs: int, out: Path, models_dir: Path, data_root: Pa
         subprocess.run(command, check=True)
 
 
+@error_boundary("snr.py")
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--levels", type=float, nargs="+", default=list(DEFAULT_LEVELS_DB), help="reference SNRs, dB")

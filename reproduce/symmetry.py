@@ -11,6 +11,8 @@ Reads results/<run>/conditions.json of each run and writes results/symmetry/READ
 
 from __future__ import annotations
 
+from maghand.cli.boundary import error_boundary
+
 import argparse
 import json
 import sys
@@ -30,6 +32,7 @@ LABELS = {
 }
 
 
+@error_boundary("symmetry.py")
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--runs", nargs="+", default=["paper", "paper_d4", "all8"])

@@ -15,6 +15,8 @@ changed: the command says so and stops, unless --overwrite asks to retrain it.
 
 from __future__ import annotations
 
+from maghand.cli.boundary import error_boundary
+
 import argparse
 import copy
 import logging
@@ -27,9 +29,12 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 import yaml
 
 from maghand import logs
+from maghand.cli import boundary
+from maghand.cli.options import plain_name, positive_int
 from maghand.config import ConfigError, load_config, run_kind
+from maghand.errors import MaghandError
 from maghand.io import recording
-from maghand.io.recording import RecordingError
+from maghand.io.outputs import write_text_atomically
 from maghand.sim.sessions import ensure_paper_data
 
 log = logging.getLogger("maghand.train")
@@ -46,11 +51,17 @@ def quick_config(config: dict) -> dict:
     return config
 
 
+@error_boundary("train.py")
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", type=Path, default=Path("configs/paper.yaml"))
-    parser.add_argument("--run", default=None, help="run name (default 'paper', or 'quick' with --quick)")
-    parser.add_argument("--epochs", type=int, default=None)
+    parser.add_argument(
+        "--run",
+        type=plain_name,
+        default=None,
+        help="run name, a plain folder name inside --models-dir and --results-dir (default 'paper', or 'quick')",
+    )
+    parser.add_argument("--epochs", type=positive_int, default=None)
     parser.add_argument("--quick", action="store_true", help="small data, few epochs, under a minute")
     parser.add_argument(
         "--data",
@@ -90,7 +101,7 @@ def main(argv=None) -> int:
     )
     parser.add_argument(
         "--cpu-devices",
-        type=int,
+        type=positive_int,
         default=1,
         help="with --strategy mirrored and no GPU: replicate on this many logical CPU devices (tests)",
     )
@@ -107,9 +118,10 @@ def main(argv=None) -> int:
     logs.configure(args.verbose, args.quiet)
     try:
         return run(args)
-    except (RecordingError, ConfigError, ValueError, FileNotFoundError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    except ValueError as err:  # a data set that does not fit the configuration (MaghandErrors: the boundary's)
+        if isinstance(err, MaghandError):
+            raise
+        return boundary.report("train.py", err, argv)
 
 
 def finished(model_dir: Path) -> bool:
@@ -119,6 +131,9 @@ def finished(model_dir: Path) -> bool:
 def prepare_run_dirs(args, run_name: str) -> tuple[Path, Path] | None:
     """models/<run> and results/<run>; None (with a message) if the run is finished and --overwrite is not given."""
     model_dir, results_dir = args.models_dir / run_name, args.results_dir / run_name
+    for folder in (model_dir, results_dir):  # a plain name (argparse's check) that must not lead elsewhere either
+        if folder.is_symlink():
+            raise ConfigError(f"{folder}: --run names a symbolic link; give a run folder of its own")
     if finished(model_dir):
         if not args.overwrite:
             log.info(
@@ -159,7 +174,7 @@ def run(args) -> int:
     for rec, path in zip(recs, data_paths):
         training.check_recording(rec, config, str(path))
     split = training.split_sessions(recs, config)
-    (results_dir / "config.yaml").write_text(yaml.safe_dump(config, sort_keys=False))
+    write_text_atomically(results_dir / "config.yaml", yaml.safe_dump(config, sort_keys=False))
     models = {
         part: training.train_part(part, split, config, model_dir, results_dir, verbose=progress(args))
         for part in training.PARTS
@@ -179,8 +194,9 @@ def run(args) -> int:
         hand=hands[0] if len(hands) == 1 and augment in ("none", "rotations") else "both",
         training_data=export.recordings_summary(recs, split, config, [str(p) for p in data_paths]),
     )
-    (results_dir / "data_fingerprint.txt").write_text(
-        "".join(f"{path}\t{rec.fingerprint()}\n" for path, rec in zip(data_paths, recs))
+    write_text_atomically(
+        results_dir / "data_fingerprint.txt",
+        "".join(f"{path}\t{rec.fingerprint()}\n" for path, rec in zip(data_paths, recs)),
     )
     log.info(f"history: {history}\nexported: {', '.join(p.name for p in exported)}\nmetadata: {meta}")
     return 0
@@ -252,7 +268,7 @@ def run_general(args, config: dict) -> int:
     if dirs is None:
         return 0
     model_dir, results_dir = dirs
-    (results_dir / "config.yaml").write_text(yaml.safe_dump(config, sort_keys=False))
+    write_text_atomically(results_dir / "config.yaml", yaml.safe_dump(config, sort_keys=False))
     recorded, adapted_on = labelled_recordings(args, config) if args.recording else (None, None)
     logs.import_tensorflow_quietly()
     from maghand.net import export, generalist

@@ -342,7 +342,9 @@ def test_import_command_writes_a_loadable_recording(logs, tmp_path):
     assert result.returncode == 0, result.stderr
     rec = recording.load(out)
     np.testing.assert_array_equal(rec.valid, logs["expect_valid"])
-    bad = subprocess.run([*cmd[:7], str(d / "missing.csv"), *cmd[8:]], capture_output=True, text=True, timeout=120)
+    bad = subprocess.run(
+        [*cmd[:7], str(d / "missing.csv"), *cmd[8:], "--overwrite"], capture_output=True, text=True, timeout=120
+    )
     assert bad.returncode == 2 and "missing.csv: no such Motive CSV" in bad.stderr
 
 

@@ -16,6 +16,8 @@ puts them: ``python reproduce/train.py`` and ``python reproduce/evaluate.py``.
 
 from __future__ import annotations
 
+from maghand.cli.boundary import error_boundary
+
 import argparse
 import importlib
 import sys
@@ -53,6 +55,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+@error_boundary("maghand")
 def main(argv=None) -> int:
     """Run one subcommand; its exit code (2: bad options or input)."""
     argv = sys.argv[1:] if argv is None else list(argv)

@@ -19,6 +19,8 @@ uncertainties and a fit report. Use it with
 
 from __future__ import annotations
 
+from maghand.cli.boundary import error_boundary
+
 import argparse
 import json
 import logging
@@ -26,6 +28,7 @@ import sys
 from pathlib import Path
 
 from maghand import logs
+from maghand.cli.options import in_range
 from maghand.config import command_parser
 
 log = logging.getLogger("maghand.calibrate")
@@ -64,7 +67,10 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         help="without truth: the run whose poses start the fit (default models/general)",
     )
     parser.add_argument(
-        "--frames", type=int, default=None, help="without truth: frames fitted jointly with the unit (default 240)"
+        "--frames",
+        type=in_range(int, 50),
+        default=None,
+        help="without truth: frames fitted jointly with the unit (default 240)",
     )
     logs.add_arguments(parser)
     return parser
@@ -90,7 +96,9 @@ def calibrate_without_truth(rec, sim, source: str, run=None, frames: int | None 
     start = time.perf_counter()
     live = LiveEstimator({side: run or default_run("general")}, runtime="litert", free_gains=True)
     if live.n_markers != rec.n_markers:
-        raise ValueError(f"{source}: {rec.n_markers} marker channels, the run reads {live.n_markers}")
+        from maghand.classical.calibrate import CalibrationError
+
+        raise CalibrationError(f"{source}: {rec.n_markers} marker channels, the run reads {live.n_markers}")
     # The start poses of a fast recording are estimated at about START_RATE_HZ: the joint fit uses a few hundred
     # frames, and every fourth frame of a 120 frames/s stream is as good a start as each one, at a quarter the cost.
     steps = np.diff(rec.time)
@@ -128,66 +136,50 @@ def calibrate_without_truth(rec, sim, source: str, run=None, frames: int | None 
     return result.profile, result.report
 
 
+@error_boundary("maghand calibrate")
 def main(argv=None, prog: str | None = None) -> int:
     args = build_parser(prog).parse_args(argv)
     logs.configure(args.verbose, args.quiet)
     import numpy as np
 
     from maghand.classical.calibrate import CalibrationError, apply_profile, calibrate
-    from maghand.config import ConfigError, load_config
-    from maghand.forward.device import DeviceProfile, DeviceProfileError
+    from maghand.config import load_config
+    from maghand.forward.device import DeviceProfile
     from maghand.forward.model import ForwardModel, reference_peak_v
     from maghand.io import recording
-    from maghand.io.outputs import OutputError, check_output
-    from maghand.io.recording import RecordingError
-    from maghand.net.estimator import ModelError
+    from maghand.io.outputs import check_output
     from maghand.sim.sessions import simulator_from_config
 
-    if args.frames is not None and args.frames < 50:
-        print(f"error: --frames must be at least 50, got {args.frames}", file=sys.stderr)
-        return 2
-    try:
-        check_output(args.out, (args.recording, args.apply), args.overwrite)
-        rec = recording.load(args.recording)
-        if args.apply is not None:
-            profile = DeviceProfile.load(args.apply, n_markers=rec.n_markers)
-            profile.check_plausible(
-                reference_peak_v(
-                    ForwardModel.for_layout(
-                        rec.attrs["marker_frequencies_hz"], rec.attrs["coil_pitch_m"], rec.attrs["coil_radius_m"]
-                    ).tracker
-                ),
-                str(args.apply),
-            )
-            recording.save(apply_profile(rec, profile), args.out)
-            log.info(f"wrote {args.out} ({rec.n_frames} frames corrected by {args.apply})")
-            return 0
-        sim = simulator_from_config(load_config(args.config))
-        truth = bool(np.any(rec.valid & np.all(np.isfinite(rec.pose), axis=1)))
-        if args.no_truth or not truth:
-            if not np.all(np.isfinite(rec.voltages)):
-                bad = int(np.sum(~np.all(np.isfinite(rec.voltages), axis=(1, 2))))
-                raise CalibrationError(
-                    f"{args.recording}: {bad} frames hold non-finite voltages; calibration needs clean frames"
-                )
-            profile, report = calibrate_without_truth(rec, sim, str(args.recording), args.model, args.frames)
-        else:
-            profile, report = calibrate(rec, sim, source=str(args.recording))
-        profile.save(args.out, report)
-        log.info(json.dumps(report, indent=1))
-        log.info(f"wrote {args.out}")
+    check_output(args.out, (args.recording, args.apply), args.overwrite)
+    rec = recording.load(args.recording)
+    if args.apply is not None:
+        profile = DeviceProfile.load(args.apply, n_markers=rec.n_markers)
+        profile.check_plausible(
+            reference_peak_v(
+                ForwardModel.for_layout(
+                    rec.attrs["marker_frequencies_hz"], rec.attrs["coil_pitch_m"], rec.attrs["coil_radius_m"]
+                ).tracker
+            ),
+            str(args.apply),
+        )
+        recording.save(apply_profile(rec, profile), args.out)
+        log.info(f"wrote {args.out} ({rec.n_frames} frames corrected by {args.apply})")
         return 0
-    except (
-        RecordingError,
-        CalibrationError,
-        DeviceProfileError,
-        ConfigError,
-        OutputError,
-        ModelError,
-        ValueError,
-    ) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    sim = simulator_from_config(load_config(args.config))
+    truth = bool(np.any(rec.valid & np.all(np.isfinite(rec.pose), axis=1)))
+    if args.no_truth or not truth:
+        if not np.all(np.isfinite(rec.voltages)):
+            bad = int(np.sum(~np.all(np.isfinite(rec.voltages), axis=(1, 2))))
+            raise CalibrationError(
+                f"{args.recording}: {bad} frames hold non-finite voltages; calibration needs clean frames"
+            )
+        profile, report = calibrate_without_truth(rec, sim, str(args.recording), args.model, args.frames)
+    else:
+        profile, report = calibrate(rec, sim, source=str(args.recording))
+    profile.save(args.out, report)
+    log.info(json.dumps(report, indent=1))
+    log.info(f"wrote {args.out}")
+    return 0
 
 
 if __name__ == "__main__":

@@ -17,6 +17,8 @@ The output is written under a temporary name and renamed into place; the input i
 
 from __future__ import annotations
 
+from maghand.cli.boundary import error_boundary
+
 import argparse
 import logging
 import sys
@@ -27,8 +29,9 @@ import numpy as np
 
 from maghand import logs
 from maghand.config import command_parser
-from maghand.io.outputs import OutputError, check_output
-from maghand.io.recording import Recording, RecordingError, load, save
+from maghand.cli.options import non_negative_int, positive_float
+from maghand.io.outputs import check_output
+from maghand.io.recording import Recording, load, save
 from maghand.live.adapter import ESTIMATORS, FieldCheck, LiveEstimator
 from maghand.live.offline import estimate_recording
 
@@ -51,15 +54,19 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     parser.add_argument("--free-gains", action="store_true", help="refined: fit the 7 marker gains with the pose")
     parser.add_argument(
         "--hand-scale",
-        type=float,
+        type=positive_float,
         default=None,
         help="refined: hand size relative to the default hand (default: chosen over the first frames)",
     )
-    parser.add_argument("--lag", type=int, default=0, help="refined: fixed-lag smoothing over 2 lag + 1 frames")
-    parser.add_argument("--noise-v", type=float, default=None, help="noise sigma per channel, V (default 40 dB's)")
+    parser.add_argument(
+        "--lag", type=non_negative_int, default=0, help="refined: fixed-lag smoothing over 2 lag + 1 frames"
+    )
+    parser.add_argument(
+        "--noise-v", type=positive_float, default=None, help="noise sigma per channel, V (default 40 dB's)"
+    )
     parser.add_argument(
         "--residual-threshold",
-        type=float,
+        type=positive_float,
         default=None,
         help="residual above which a frame is 'field distortion' and not valid (the adapter's default)",
     )
@@ -74,6 +81,7 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+@error_boundary("maghand estimate")
 def main(argv=None, prog: str | None = None) -> int:
     parser = build_parser(prog)
     args = parser.parse_args(argv)
@@ -82,32 +90,19 @@ def main(argv=None, prog: str | None = None) -> int:
         from maghand.net.estimator import default_run
 
         args.model = default_run("general")
-    if args.lag < 0:
-        parser.error(f"--lag must be 0 or more, got {args.lag}")
-    try:
-        check_output(args.out, (args.recording, args.device, args.model / "metadata.json"), args.overwrite)
-    except OutputError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    from maghand.forward.device import DeviceProfileError
-    from maghand.net.estimator import ModelError
-
-    try:
-        rec = load(args.recording)
-        side = args.hand or rec.attrs.get("hand")
-        side = side if side in ("right", "left") else "auto"
-        live = LiveEstimator(
-            {side: args.model},
-            device=args.device,
-            runtime=args.runtime,
-            estimator=args.estimator,
-            free_gains=args.free_gains,
-            hand_scale=args.hand_scale,
-            field_check=FieldCheck(True, args.noise_v, args.residual_threshold),
-        )
-    except (RecordingError, ModelError, DeviceProfileError, OSError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    check_output(args.out, (args.recording, args.device, args.model / "metadata.json"), args.overwrite)
+    rec = load(args.recording)
+    side = args.hand or rec.attrs.get("hand")
+    side = side if side in ("right", "left") else "auto"
+    live = LiveEstimator(
+        {side: args.model},
+        device=args.device,
+        runtime=args.runtime,
+        estimator=args.estimator,
+        free_gains=args.free_gains,
+        hand_scale=args.hand_scale,
+        field_check=FieldCheck(True, args.noise_v, args.residual_threshold),
+    )
     if live.n_markers != rec.n_markers:
         print(
             f"error: {args.recording}: {rec.n_markers} marker channels, the run {args.model} reads {live.n_markers}",

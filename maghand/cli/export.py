@@ -12,11 +12,14 @@ and never the recording itself.
 
 from __future__ import annotations
 
+from maghand.cli.boundary import error_boundary
+
 import argparse
 import sys
 from pathlib import Path
 
 from maghand import logs
+from maghand.cli.options import in_range
 from maghand.config import command_parser
 
 
@@ -40,7 +43,7 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--hand-scale",
-        type=float,
+        type=in_range(float, 0.5, 2.0),
         default=1.0,
         help="the hand's size relative to the default hand (bone lengths of the skeleton)",
     )
@@ -49,34 +52,26 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+@error_boundary("maghand export")
 def main(argv=None, prog: str | None = None) -> int:
     parser = build_parser(prog)
     args = parser.parse_args(argv)
     logs.configure(args.verbose, args.quiet, None)
-    outputs = {name: path for name, path in (("bvh", args.bvh), ("csv", args.csv), ("c3d", args.c3d)) if path}
-    if not outputs:
+    if not (args.bvh or args.csv or args.c3d):
         parser.error("give at least one of --bvh, --csv, --c3d")
-    if len({p.resolve() for p in outputs.values()}) < len(outputs):
-        parser.error("--bvh, --csv and --c3d must name different files")
-    if not 0.5 <= args.hand_scale <= 2.0:
-        parser.error(f"--hand-scale must be within 0.5-2, got {args.hand_scale}")
     from maghand.exports import ExportError, frame_rate_hz, poses_of
     from maghand.forward.hand import HandModel
-    from maghand.io.outputs import OutputError, check_output
-    from maghand.io.recording import RecordingError, load
+    from maghand.io.outputs import check_outputs
+    from maghand.io.recording import load
 
-    try:
-        for name, path in outputs.items():
-            check_output(path, (args.recording,), args.overwrite, f"--{name}")
-        rec = load(args.recording)
-        side = args.hand or rec.attrs.get("hand", "right")
-        if side not in ("right", "left"):
-            raise ExportError(f"{args.recording}: hand {side!r} is not one hand; give --hand right or --hand left")
-        poses, valid = poses_of(rec, args.source, str(args.recording))
-        rate = frame_rate_hz(rec.time)
-    except (OutputError, RecordingError, ExportError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    given = check_outputs({"--bvh": args.bvh, "--csv": args.csv, "--c3d": args.c3d}, (args.recording,), args.overwrite)
+    outputs = {option.lstrip("-"): path for option, path in given.items()}
+    rec = load(args.recording)
+    side = args.hand or rec.attrs.get("hand", "right")
+    if side not in ("right", "left"):
+        raise ExportError(f"{args.recording}: hand {side!r} is not one hand; give --hand right or --hand left")
+    poses, valid = poses_of(rec, args.source, str(args.recording))
+    rate = frame_rate_hz(rec.time)
     hand = HandModel(side).scaled(args.hand_scale) if args.hand_scale != 1.0 else HandModel(side)
     if "bvh" in outputs:
         from maghand.exports.bvh import write_bvh

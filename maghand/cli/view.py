@@ -11,6 +11,8 @@ Served on localhost only unless ``--host`` says otherwise. Stop with Ctrl-C.
 
 from __future__ import annotations
 
+from maghand.cli.boundary import error_boundary
+
 import argparse
 import signal
 import sys
@@ -19,22 +21,23 @@ import time
 from pathlib import Path
 
 from maghand import logs
+from maghand.cli.options import host, port, positive_float
 from maghand.config import command_parser
 
 
 def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     parser = command_parser(__doc__, prog)
     parser.add_argument("recording", type=Path, help="the recording (.h5, docs/recording-format.md)")
-    parser.add_argument("--port", type=int, default=8765, help="TCP port of the page (default 8765; 0: any free)")
-    parser.add_argument("--host", default="127.0.0.1", help="interface to serve on (default localhost only)")
+    parser.add_argument("--port", type=port, default=8765, help="TCP port of the page (default 8765; 0: any free)")
+    parser.add_argument("--host", type=host, default="127.0.0.1", help="interface to serve on (default localhost only)")
     parser.add_argument(
         "--source",
         choices=("pose", "estimate"),
         default="pose",
         help="which poses: the recording's pose (default) or the adapter's extras/estimate",
     )
-    parser.add_argument("--speed", type=float, default=1.0, help="playback speed relative to real time")
-    parser.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    parser.add_argument("--speed", type=positive_float, default=1.0, help="playback speed relative to real time")
+    parser.add_argument("--duration", type=positive_float, default=None, help="stop after this many seconds")
     logs.add_arguments(parser)
     return parser
 
@@ -85,25 +88,19 @@ def _finite_or_none(column, k: int):
     return value if math.isfinite(value) else None
 
 
+@error_boundary("maghand view")
 def main(argv=None, prog: str | None = None) -> int:
     parser = build_parser(prog)
     args = parser.parse_args(argv)
     logs.configure(args.verbose, args.quiet, "view")
-    if not args.speed > 0:
-        parser.error(f"--speed must be above 0, got {args.speed}")
-    from maghand.exports import ExportError, poses_of
-    from maghand.io.outputs import OutputUnavailable
-    from maghand.io.recording import RecordingError, load
+    from maghand.exports import poses_of
+    from maghand.io.recording import load
     from maghand.live.webview import Kinematics, ViewServer, frame_message
 
-    try:
-        rec = load(args.recording)
-        poses, valid = poses_of(rec, args.source, str(args.recording))
-        replay = Replay(rec, poses, valid, args.speed)
-        server = ViewServer(args.port, args.host, "replay", on_message=replay.control)
-    except (RecordingError, ExportError, OutputUnavailable) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    rec = load(args.recording)
+    poses, valid = poses_of(rec, args.source, str(args.recording))
+    replay = Replay(rec, poses, valid, args.speed)
+    server = ViewServer(args.port, args.host, "replay", on_message=replay.control)
     server.info.update({"name": args.recording.name, "frames": rec.n_frames, "rate_hz": replay.rate_hz})
     print(
         f"view: http://{args.host}:{server.port}/  ({rec.n_frames} frames at {replay.rate_hz:.1f} frames/s)", flush=True

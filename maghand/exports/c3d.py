@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from maghand.forward.hand import HandModel
-from maghand.io.outputs import replaced_atomically
+from maghand.io.outputs import OutputWriteError, replaced_atomically
 from maghand.pose import JOINT_POINT_NAMES, MARKER_NAMES
 
 MM_PER_M = 1000.0
@@ -53,9 +53,26 @@ def write_c3d(
     c3d["data"]["meta_points"]["residuals"] = residuals
     c3d.add_parameter("MAGHAND", "HAND", hand.side)
     c3d.add_parameter("MAGHAND", "POSE_SOURCE", source)
-    with replaced_atomically(path) as partial:
-        c3d.write(str(partial))
+    with replaced_atomically(path, verify=lambda partial: check_c3d_size(partial, n, p)) as partial:
+        c3d.write(str(partial))  # ezc3d ignores write errors: the size is checked before the rename
     return Path(path)
+
+
+#: Bytes of a C3D block; the header's word 9 (bytes 16-17) is the 1-based block where the point data start.
+C3D_BLOCK = 512
+
+
+def check_c3d_size(path: Path, frames: int, points: int) -> None:
+    """Raise OutputWriteError unless the C3D file at ``path`` holds its header, parameters and all ``frames``
+    frames of ``points`` float points (x, y, z, residual: 16 bytes each): a full disk leaves it short, and a
+    short C3D file crashes readers."""
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        header = f.read(18)
+    data_start = int.from_bytes(header[16:18], "little") if len(header) == 18 else 0
+    expected = (data_start - 1) * C3D_BLOCK + frames * points * 16
+    if data_start < 2 or size < expected:
+        raise OutputWriteError(f"the C3D writer stopped short ({size} bytes of {expected}): is the disk full?")
 
 
 #: A finite pose (the hand flat 0.1 m above the array) computed for invalid frames, whose points are then marked

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from maghand.io.outputs import replaced_atomically
+from maghand.io.outputs import write_text_atomically
 from maghand.pose import FINGER_NAMES, PALM_NAMES
 
 #: Column names of the pose vector in the table, each with its unit.
@@ -27,6 +27,4 @@ def pose_table(time_s: np.ndarray, poses: np.ndarray, valid: np.ndarray) -> pd.D
 
 def write_csv(path: str | Path, time_s: np.ndarray, poses: np.ndarray, valid: np.ndarray) -> Path:
     """Write the pose table as CSV (full float precision, empty cells for NaN) under a temporary name."""
-    with replaced_atomically(path) as partial:
-        pose_table(time_s, poses, valid).to_csv(partial, index=False, float_format="%.9g")
-    return Path(path)
+    return write_text_atomically(path, pose_table(time_s, poses, valid).to_csv(index=False, float_format="%.9g"))

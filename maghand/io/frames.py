@@ -84,7 +84,12 @@ class FrameAccounting:
             step = (frame.sequence - last) % SEQUENCE_MODULUS
             if step == 0:
                 self.counters.duplicate_frames += 1
-                warn(f"frame {frame.sequence}: the same sequence number again; duplicate skipped", self.source)
+                if self.counters.duplicate_frames == 1:  # one line, not one per frame: the rest in summarize()
+                    warn(
+                        f"frame {frame.sequence}: the same sequence number again; duplicate skipped "
+                        "(later ones counted, one summary line at the end)",
+                        self.source,
+                    )
                 return False
             if step >= SEQUENCE_MODULUS // 2:
                 self.counters.sequence_restarts += 1
@@ -113,6 +118,11 @@ class FrameAccounting:
                 f"here ({'backwards' if device_step < 0 else 'a jump'}); re-anchored",
                 self.source,
             )
+
+    def summarize(self) -> None:
+        """At the end of a stream: one warning with the number of duplicates skipped, if more than the first."""
+        if self.counters.duplicate_frames > 1:
+            warn(f"{self.counters.duplicate_frames} duplicate frames skipped in all", self.source)
 
     def rejected(self) -> None:
         """The frame that arrived last was refused (already counted in its ``rejected_*`` counter)."""

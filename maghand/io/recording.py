@@ -26,7 +26,7 @@ from typing import NoReturn
 import h5py
 import numpy as np
 
-from maghand.io.outputs import replaced_atomically
+from maghand.io.outputs import hdf5_atomically
 from maghand.io.safe import UnsafeInputError, parse_json, quote
 from maghand.layout import N_COILS
 from maghand.pose import PALM_QUATERNION_SLICE, POSE_SIZE
@@ -159,7 +159,7 @@ def save(rec: Recording, path: str | Path) -> Path:
     process killed mid-write leaves the previous file (if any) intact and never a half-written one.
     """
     path = Path(path)
-    with replaced_atomically(path) as partial, h5py.File(partial, "w") as f:
+    with hdf5_atomically(path) as f:
         f.create_dataset("time", data=rec.time)
         f.create_dataset("voltages", data=rec.voltages, compression="gzip", compression_opts=4)
         f.create_dataset("pose", data=rec.pose, compression="gzip", compression_opts=4)

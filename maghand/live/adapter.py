@@ -18,6 +18,9 @@ comes back. Counters go to stderr on exit (and every ``--status`` seconds). docs
 
 from __future__ import annotations
 
+from maghand.cli.boundary import error_boundary
+from maghand.cli.options import host, non_negative_float, non_negative_int, port, positive_float, positive_int
+
 import argparse
 import json
 import logging
@@ -33,7 +36,7 @@ import numpy as np
 from maghand import logs
 from maghand.io import protocol
 from maghand.io.frames import FrameAccounting, LiveCounters, frame_voltages
-from maghand.io.outputs import GrowingFile, OutputUnavailable
+from maghand.io.outputs import GrowingFile
 from maghand.io.serial_link import SerialLink
 from maghand.live.plausibility import DISTORTION_THRESHOLD, UNCALIBRATED_THRESHOLD
 from maghand.live.lag import FixedLag
@@ -671,6 +674,7 @@ def finish(
         if out_file is not None:
             stream.close()
             out_file.finish() if keep else out_file.discard()
+        live.accounting.summarize()
         log.info(f"counters {json.dumps(live.counters.as_dict())}")
 
 
@@ -706,20 +710,24 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
 def device_options(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("the tracker and its frames")
     group.add_argument("--port", required=True, help="serial device path or pyserial URL (socket://, loop://)")
-    group.add_argument("--baud", type=int, default=3_000_000, help="serial baud rate (docs/protocol.md)")
+    group.add_argument("--baud", type=positive_int, default=3_000_000, help="serial baud rate (docs/protocol.md)")
     group.add_argument(
         "--wait",
         action="store_true",
         help="wait for the device to appear instead of exiting with an error when it cannot be opened",
     )
-    group.add_argument("--saturation-v", type=float, default=None, help="reject demodulated values at or above (V)")
+    group.add_argument(
+        "--saturation-v", type=positive_float, default=None, help="reject demodulated values at or above (V)"
+    )
     group.add_argument(
         "--min-signal-v",
-        type=float,
+        type=non_negative_float,
         default=MIN_SIGNAL_V,
         help="a frame whose largest |V| is below this (V) has no hand over the array: valid false",
     )
-    group.add_argument("--max-fill", type=int, default=5, help="longest gap (frames) bridged by holding the last frame")
+    group.add_argument(
+        "--max-fill", type=non_negative_int, default=5, help="longest gap (frames) bridged by holding the last frame"
+    )
 
 
 def model_options(parser: argparse.ArgumentParser) -> None:
@@ -769,13 +777,13 @@ def estimator_options(parser: argparse.ArgumentParser) -> None:
     )
     group.add_argument(
         "--lag",
-        type=int,
+        type=non_negative_int,
         default=0,
         help="emit each pose this many frames late, smoothed over the 2 lag + 1 frames around it (default 0: at once)",
     )
     group.add_argument(
         "--hand-scale",
-        type=float,
+        type=positive_float,
         default=None,
         help="refined: the user's hand size relative to the default hand (default: chosen from "
         "0.88-1.12 over the first 12 frames)",
@@ -788,7 +796,7 @@ def estimator_options(parser: argparse.ArgumentParser) -> None:
     )
     group.add_argument(
         "--noise-v",
-        type=float,
+        type=positive_float,
         default=None,
         help="the unit's noise sigma per channel (V) that the residual is stated in "
         "(default: the nominal 40 dB tracker's, 82 uV)",
@@ -796,7 +804,7 @@ def estimator_options(parser: argparse.ArgumentParser) -> None:
     group.add_argument(
         "--residual-threshold",
         "--distortion-threshold",
-        type=float,
+        type=positive_float,
         default=None,
         help="residual above which a record reads 'field distortion' and is invalid (default "
         f"{DISTORTION_THRESHOLD} with --device, {UNCALIBRATED_THRESHOLD} without: an "
@@ -807,8 +815,8 @@ def estimator_options(parser: argparse.ArgumentParser) -> None:
 def output_options(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("outputs")
     group.add_argument("--out", type=Path, default=None, help="JSON lines file (default stdout)")
-    group.add_argument("--udp", type=int, default=None, help="also send each pose as a UDP datagram to this port")
-    group.add_argument("--udp-host", default="127.0.0.1", help="UDP destination (default localhost)")
+    group.add_argument("--udp", type=port, default=None, help="also send each pose as a UDP datagram to this port")
+    group.add_argument("--udp-host", type=host, default="127.0.0.1", help="UDP destination (default localhost)")
     group.add_argument(
         "--lsl",
         default=None,
@@ -824,13 +832,14 @@ def output_options(parser: argparse.ArgumentParser) -> None:
     )
     group.add_argument(
         "--web",
-        type=int,
+        type=port,
         default=None,
         metavar="PORT",
         help="serve the live 3D view in the browser on this port (docs/web-view.md)",
     )
     group.add_argument(
         "--web-host",
+        type=host,
         default="127.0.0.1",
         help="interface the view listens on (default localhost only; 0.0.0.0 shares it on the network)",
     )
@@ -850,13 +859,13 @@ def calibration_options(parser: argparse.ArgumentParser) -> None:
         "it here every --calibrate-every s and at exit; never over another unit's file",
     )
     group.add_argument("--unit", default=None, help="the unit's name in the profile (default: the port)")
-    group.add_argument("--calibrate-every", type=float, default=30.0, help="s of device time between fits")
+    group.add_argument("--calibrate-every", type=positive_float, default=30.0, help="s of device time between fits")
     group.add_argument(
         "--adapt", action="store_true", help="apply the improving profile to the live poses (with --calibrate-out)"
     )
     group.add_argument(
         "--adapt-time-constant",
-        type=float,
+        type=positive_float,
         default=30.0,
         help="s of device time in which the correction moves 63 %% of the way to a new fit",
     )
@@ -864,23 +873,19 @@ def calibration_options(parser: argparse.ArgumentParser) -> None:
 
 def session_options(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("when the session ends")
-    group.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
-    group.add_argument("--max-poses", type=int, default=None, help="stop after this many poses")
-    group.add_argument("--status", type=float, default=0.0, help="print counters every N seconds")
+    group.add_argument("--duration", type=positive_float, default=None, help="stop after this many seconds")
+    group.add_argument("--max-poses", type=positive_int, default=None, help="stop after this many poses")
+    group.add_argument("--status", type=non_negative_float, default=0.0, help="print counters every N seconds")
 
 
+@error_boundary("maghand live")
 def main(argv=None, prog: str | None = None) -> int:
     from maghand.config import settings_from
 
     parser = build_parser(prog)
     args = parser.parse_args(argv)
     logs.configure(args.verbose, args.quiet, "adapter")  # TensorFlow only if the tf runtime is opened
-    if args.lag < 0:
-        parser.error(f"--lag must be 0 or more frames, got {args.lag}")
-    for option, port in (("--web", args.web), ("--udp", args.udp)):
-        if port is not None and not 0 <= port <= 65535:
-            parser.error(f"{option} must be a TCP/UDP port 0-65535, got {port}")
-    from maghand.io.outputs import OutputError, check_output
+    from maghand.io.outputs import check_outputs
 
     if args.model is None and args.model_right is None and args.model_left is None:
         from maghand.net.estimator import default_run
@@ -890,38 +895,22 @@ def main(argv=None, prog: str | None = None) -> int:
         parser.error("--calibrate-out needs one hand and --estimator refined (its residual picks the frames)")
     if args.adapt and args.calibrate_out is None:
         parser.error("--adapt needs --calibrate-out")
-    if not (args.calibrate_every > 0 and args.adapt_time_constant > 0):
-        parser.error("--calibrate-every and --adapt-time-constant must be above 0 s")
-    try:  # before the port opens: a mistyped --port must not have emptied last session's files
-        for path, option in ((args.out, "--out"), (args.record, "--record")):
-            if path is not None:
-                check_output(path, (args.device, args.model, args.calibrate_out), args.overwrite, option)
-        if args.calibrate_out is not None:
-            from maghand.live.autocal import check_calibration_output
+    # before the port opens: a mistyped --port must not have emptied last session's files
+    inputs = (args.device, args.model, args.model_right, args.model_left, args.calibrate_out)
+    check_outputs({"--out": args.out, "--record": args.record}, inputs, args.overwrite)
+    if args.calibrate_out is not None:
+        from maghand.live.autocal import check_calibration_output
 
-            check_calibration_output(args.calibrate_out, args.unit or args.port)
-    except OutputError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+        check_calibration_output(args.calibrate_out, args.unit or args.port)
     models = [m for m in (args.model, args.model_right, args.model_left) if m is not None]
     if args.model is not None and len(models) > 1:
         parser.error("give --model, or --model-right and/or --model-left")
     settings = settings_from(AdapterSettings, args)
-    from maghand.net.estimator import ModelError
-    from maghand.forward.device import DeviceProfileError
+    if settings.view:
+        from maghand.live.view import run_with_view
 
-    try:
-        if settings.view:
-            from maghand.live.view import run_with_view
-
-            return run_with_view(settings, run)
-        return run(settings)
-    except (ModelError, DeviceProfileError) as err:  # a bad run or profile: named before any frame is read
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    except OutputUnavailable as err:  # an LSL outlet or a web port that cannot be opened
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+        return run_with_view(settings, run)
+    return run(settings)  # a bad run or profile is named before any frame is read, by the error boundary
 
 
 if __name__ == "__main__":

@@ -13,6 +13,10 @@ machine can measure end-to-end latency. ``--socket`` serves pyserial's
 
 from __future__ import annotations
 
+from maghand.cli.boundary import error_boundary
+from maghand.cli.options import host, in_range, non_negative_float, non_negative_int, positive_int, probability, seed
+from maghand.cli.options import port as port_number
+
 import fcntl
 import json
 import logging
@@ -33,7 +37,7 @@ from maghand import logs
 from maghand.config import command_parser
 from maghand.io import protocol
 from maghand.io.demodulate import synthesize_block
-from maghand.io.outputs import write_text_atomically
+from maghand.io.outputs import OutputUnavailable, check_output, write_text_atomically
 
 log = logging.getLogger(__name__)
 
@@ -265,40 +269,46 @@ def play(
             return sequence
 
 
+@error_boundary("maghand emulate")
 def main(argv=None, prog: str | None = None) -> int:
     parser = command_parser(__doc__, prog)
     where = parser.add_mutually_exclusive_group(required=True)
     where.add_argument("--pty", action="store_true", help="serve on a new pseudo-terminal")
-    where.add_argument("--socket", type=int, metavar="PORT", help="serve socket://HOST:PORT (0: any free port)")
-    parser.add_argument("--host", default="127.0.0.1", help="interface for --socket (default localhost only)")
+    where.add_argument("--socket", type=port_number, metavar="PORT", help="serve socket://HOST:PORT (0: any free port)")
+    parser.add_argument(
+        "--host", type=host, default="127.0.0.1", help="interface for --socket (default localhost only)"
+    )
     parser.add_argument(
         "--session", default="paper", help="'paper', 'free', 'two-hands' (14 markers) or a recording .h5"
     )
-    parser.add_argument("--frames", type=int, default=498)
-    parser.add_argument("--seed", type=int, default=2)
-    parser.add_argument("--rate", type=float, default=30.0, help="frames/s (30 to 240 tested)")
+    parser.add_argument("--frames", type=positive_int, default=498)
+    parser.add_argument("--seed", type=seed, default=2)
+    parser.add_argument("--rate", type=in_range(float, 1, 1000), default=30.0, help="frames/s (30 to 240 tested)")
     parser.add_argument("--frame-type", choices=("demodulated", "raw"), default="demodulated")
     parser.add_argument("--loop", action="store_true", help="replay the session forever")
-    parser.add_argument("--max-frames", type=int, default=None)
-    parser.add_argument("--start-delay", type=float, default=0.5, help="seconds before the first frame")
+    parser.add_argument("--max-frames", type=positive_int, default=None)
+    parser.add_argument("--start-delay", type=non_negative_float, default=0.5, help="seconds before the first frame")
     parser.add_argument("--wait-stdin", action="store_true", help="start streaming when a line arrives on stdin")
-    parser.add_argument("--fault-seed", type=int, default=0)
+    parser.add_argument("--fault-seed", type=seed, default=0)
     for name in ("bit-flip", "drop-byte", "garbage", "truncate", "lose", "stall"):
-        parser.add_argument(f"--{name}", type=float, default=0.0, help=f"{name} rate")
-    parser.add_argument("--stall-s", type=float, default=0.3)
-    parser.add_argument("--close-after", type=int, default=0, help="close the port every N frames (socket only)")
-    parser.add_argument("--reopen-after", type=float, default=1.0, help="seconds the port stays closed")
+        parser.add_argument(f"--{name}", type=probability, default=0.0, help=f"{name} rate (0-1)")
+    parser.add_argument("--stall-s", type=non_negative_float, default=0.3)
+    parser.add_argument(
+        "--close-after", type=non_negative_int, default=0, help="close the port every N frames (socket only)"
+    )
+    parser.add_argument("--reopen-after", type=non_negative_float, default=1.0, help="seconds the port stays closed")
     parser.add_argument(
         "--log",
         type=Path,
         default=None,
         help="write the emulator's log (fault counts, decodable sequence numbers) as JSON here",
     )
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing --log")
     logs.add_arguments(parser)
     args = parser.parse_args(argv)
     logs.configure(args.verbose, args.quiet, "emulator")
-    if not 1 <= args.rate <= 1000:
-        parser.error("--rate must be between 1 and 1000 frames/s")
+    if args.log is not None:
+        check_output(args.log, (args.session,), args.overwrite, "--log")
     voltages, frequencies = load_session(args.session, args.frames, args.seed)
     faults = Faults(
         args.bit_flip,
@@ -313,7 +323,11 @@ def main(argv=None, prog: str | None = None) -> int:
     )
     if args.close_after and args.pty:
         parser.error("--close-after needs --socket: a pseudo-terminal cannot come back under the same path")
-    port = PtyPort() if args.pty else SocketPort(args.socket, args.host)
+    try:
+        port = PtyPort() if args.pty else SocketPort(args.socket, args.host)
+    except OSError as err:  # the port taken, or an address not of this machine
+        where = "a pseudo-terminal" if args.pty else f"--socket {args.host}:{args.socket}"
+        raise OutputUnavailable(f"{where} cannot be opened: {err.strerror or err}") from err
     print(f"port: {port.url}", flush=True)
     kind = protocol.FRAME_RAW if args.frame_type == "raw" else protocol.FRAME_DEMODULATED
     if args.wait_stdin:

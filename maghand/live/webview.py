@@ -130,6 +130,10 @@ class ViewServer:
         from websockets.datastructures import Headers
         from websockets.http11 import Response
 
+        if request.method not in ("GET", "HEAD"):  # a page and a handshake are only ever fetched
+            response = connection.respond(HTTPStatus.METHOD_NOT_ALLOWED, "method not allowed\n")
+            response.headers["Allow"] = "GET, HEAD"
+            return response
         path = request.path.split("?")[0]
         if path == "/ws":
             return None

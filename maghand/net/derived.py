@@ -12,6 +12,8 @@ that hash (no TensorFlow needed), and a file whose hash differs, or whose weight
 
 from __future__ import annotations
 
+from maghand.cli.boundary import error_boundary
+
 import json
 import logging
 import os
@@ -164,6 +166,7 @@ def _versions() -> dict:
     return out
 
 
+@error_boundary("python -m maghand.net.derived")
 def main(argv=None) -> int:
     """``python -m maghand.net.derived RUN_DIR ...``: derive every missing SavedModel, LiteRT and ONNX file now."""
     import argparse

@@ -12,11 +12,45 @@ See docs/recorder.md; emulators for all three devices: python -m maghand.record.
 
 from __future__ import annotations
 
+from maghand.cli.boundary import error_boundary
+
 import argparse
 import sys
 
 from maghand import logs
+from maghand.cli.options import (
+    finite_float,
+    host,
+    host_port,
+    in_range,
+    non_negative_float,
+    port,
+    positive_float,
+    positive_int,
+)
 from maghand.record.wire import SEND_TIMEOUT_S
+
+
+#: A marker's resonant frequency, Hz: above 0 and below the raw frames' Nyquist frequency (256 kHz).
+FREQUENCY = in_range(float, 0, 256_000, low_open=True, high_open=True)
+#: A coil's pitch or radius, m.
+LENGTH = in_range(float, 0.001, 1.0)
+
+
+def address(text: str) -> str:
+    """An argparse type: ``HOST:PORT`` (maghand.cli.options.host_port), kept as the text."""
+    host_port(text)
+    return text
+
+
+def leap_spec(text: str) -> str:
+    """An argparse type: ``ultraleap`` or ``emulated:PORT`` (PORT 0-65535; 0: any free)."""
+    kind, _, number = text.partition(":")
+    if text != "ultraleap" and not (kind == "emulated" and number.isdigit() and int(number) <= 65535):
+        raise argparse.ArgumentTypeError(
+            f"must be 'ultraleap' or 'emulated:PORT' (PORT 0-65535, 0: any free), got {text!r}"
+        )
+    return text
 
 
 def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
@@ -35,11 +69,11 @@ def token_options(p: argparse.ArgumentParser) -> None:
     """The options the server and the client share: the token, the status line, the duration, the clock."""
     p.add_argument("--token", default=None, help="shared token (or --token-file, or $MAGHAND_RECORD_TOKEN)")
     p.add_argument("--token-file", default=None)
-    p.add_argument("--status", type=float, default=1.0, help="status line every N s (0: off)")
-    p.add_argument("--duration", type=float, default=None, help="stop after N s")
+    p.add_argument("--status", type=non_negative_float, default=1.0, help="status line every N s (0: off)")
+    p.add_argument("--duration", type=positive_float, default=None, help="stop after N s")
     p.add_argument(
         "--clock-offset",
-        type=float,
+        type=finite_float,
         default=0.0,
         help="add N s to this host's clock (testing: two processes on one PC act as two PCs)",
     )
@@ -49,11 +83,12 @@ def server_options(server: argparse.ArgumentParser) -> None:
     from maghand.layout import CoilArray
 
     server.add_argument("--im3d", required=True, help="serial port or pyserial URL of the IM3D tracker")
-    server.add_argument("--optitrack", default="127.0.0.1:1510", help="Motive's NatNet HOST:COMMAND_PORT")
-    server.add_argument("--rigid-body", type=int, default=1, help="Motive rigid-body id of the palm")
-    server.add_argument("--natnet-local", default="127.0.0.1", help="this PC's address on Motive's network")
+    server.add_argument("--optitrack", type=address, default="127.0.0.1:1510", help="Motive's NatNet HOST:COMMAND_PORT")
+    server.add_argument("--rigid-body", type=positive_int, default=1, help="Motive rigid-body id of the palm")
+    server.add_argument("--natnet-local", type=host, default="127.0.0.1", help="this PC's address on Motive's network")
     server.add_argument(
         "--natnet-multicast",
+        type=host,
         default=None,
         metavar="GROUP",
         help="join Motive's multicast stream (e.g. 239.255.42.99) instead of unicast",
@@ -61,25 +96,31 @@ def server_options(server: argparse.ArgumentParser) -> None:
     server.add_argument("--motive-up", choices=("y", "z"), default="y", help="Motive's up axis")
     server.add_argument(
         "--frequencies",
-        type=float,
+        type=FREQUENCY,
         nargs="+",
         default=None,
         help="marker resonant frequencies, Hz (for raw ADC frames and the recording; default the "
         "paper's markers, maghand.forward.physics.MarkerSet)",
     )
-    server.add_argument("--coil-pitch", type=float, default=CoilArray().pitch, help="pickup-coil pitch, m")
-    server.add_argument("--coil-radius", type=float, default=CoilArray().radius, help="pickup-coil radius, m")
+    server.add_argument("--coil-pitch", type=LENGTH, default=CoilArray().pitch, help="pickup-coil pitch, m")
+    server.add_argument("--coil-radius", type=LENGTH, default=CoilArray().radius, help="pickup-coil radius, m")
     server.add_argument(
         "--bind",
+        type=host,
         default="127.0.0.1",
         help="interface to listen on (default localhost only; the client PC's network needs "
         "an explicit address, e.g. 0.0.0.0)",
     )
-    server.add_argument("--port", type=int, default=9876, help="TCP port (0: any free)")
-    server.add_argument("--backlog", type=float, default=60.0, help="seconds of samples kept while no client is there")
+    server.add_argument("--port", type=port, default=9876, help="TCP port (0: any free)")
+    server.add_argument(
+        "--backlog",
+        type=in_range(float, 1, 3600),
+        default=60.0,
+        help="seconds of samples kept while no client is there",
+    )
     server.add_argument(
         "--send-timeout",
-        type=float,
+        type=positive_float,
         default=SEND_TIMEOUT_S,
         help="a client that takes no data for this many seconds is dropped (its seat freed)",
     )
@@ -87,18 +128,22 @@ def server_options(server: argparse.ArgumentParser) -> None:
 
 
 def client_options(client: argparse.ArgumentParser) -> None:
-    client.add_argument("--server", default="127.0.0.1:9876", help="HOST:PORT of the record server")
-    client.add_argument("--leap", default="ultraleap", help="'ultraleap' (the Python bindings) or 'emulated:UDP_PORT'")
+    client.add_argument("--server", type=address, default="127.0.0.1:9876", help="HOST:PORT of the record server")
+    client.add_argument(
+        "--leap", type=leap_spec, default="ultraleap", help="'ultraleap' (the Python bindings) or 'emulated:UDP_PORT'"
+    )
     client.add_argument("--out", required=True, help="the recording to write (.h5)")
     client.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     client.add_argument("--hand", choices=("right", "left"), default="right")
     client.add_argument(
         "--optitrack-gap",
-        type=float,
+        type=positive_float,
         default=0.030,
         help="widest OptiTrack bracket interpolated across, s (default 30 ms: 2 lost frames at 120 Hz)",
     )
-    client.add_argument("--leap-gap", type=float, default=0.030, help="widest Leap bracket interpolated across, s")
+    client.add_argument(
+        "--leap-gap", type=positive_float, default=0.030, help="widest Leap bracket interpolated across, s"
+    )
     client.add_argument(
         "--lsl",
         default=None,
@@ -108,11 +153,11 @@ def client_options(client: argparse.ArgumentParser) -> None:
     )
     client.add_argument(
         "--lsl-gap",
-        type=float,
+        type=positive_float,
         default=0.100,
         help="widest bracket of the LSL stream interpolated across, s (default 100 ms)",
     )
-    client.add_argument("--stale", type=float, default=0.25, help="a source silent this long (s) is missing")
+    client.add_argument("--stale", type=positive_float, default=0.25, help="a source silent this long (s) is missing")
     token_options(client)
 
 
@@ -126,47 +171,56 @@ def import_options(imp: argparse.ArgumentParser) -> None:
     imp.add_argument("--motive-up", choices=("y", "z"), default="y")
     imp.add_argument("--hand", choices=("right", "left"), default="right")
     imp.add_argument(
-        "--motive-offset", type=float, default=0.0, help="s to add to Motive times to put them on the IM3D clock"
+        "--motive-offset", type=finite_float, default=0.0, help="s to add to Motive times to put them on the IM3D clock"
     )
-    imp.add_argument("--leap-offset", type=float, default=0.0, help="s to add to Leap times (IM3D clock)")
+    imp.add_argument("--leap-offset", type=finite_float, default=0.0, help="s to add to Leap times (IM3D clock)")
     imp.add_argument(
         "--frequencies",
-        type=float,
+        type=FREQUENCY,
         nargs="+",
         default=None,
         help="marker resonant frequencies, Hz (default the paper's markers)",
     )
-    imp.add_argument("--optitrack-gap", type=float, default=0.030)
-    imp.add_argument("--leap-gap", type=float, default=0.030)
+    imp.add_argument("--optitrack-gap", type=positive_float, default=0.030)
+    imp.add_argument("--leap-gap", type=positive_float, default=0.030)
 
 
+def check_frequencies(parser: argparse.ArgumentParser, frequencies) -> None:
+    """The markers' frequencies: one hand's 7 or two hands' 14, all different (else argparse's error, exit 2)."""
+    if len(frequencies) not in (7, 14) or len(set(frequencies)) != len(frequencies):
+        parser.error(f"--frequencies: give 7 (one hand) or 14 (two hands) different frequencies, got {frequencies}")
+
+
+@error_boundary("maghand record")
 def main(argv=None, prog: str | None = None) -> int:
     from maghand.config import settings_from
 
-    args = build_parser(prog).parse_args(argv)
+    parser = build_parser(prog)
+    args = parser.parse_args(argv)
     logs.configure(args.verbose, args.quiet, {"server": "record server", "client": "record client"}.get(args.command))
     if getattr(args, "frequencies", "") is None:  # the default, read from the physics only when a command runs
         from maghand.forward.physics import MarkerSet
 
         args.frequencies = list(MarkerSet().frequencies_hz)
+    if args.command in ("server", "import"):
+        check_frequencies(parser, args.frequencies)
+    if args.command == "server" and not args.coil_radius < args.coil_pitch / 2:
+        parser.error(f"--coil-radius {args.coil_radius} m must be below half --coil-pitch {args.coil_pitch} m")
     if args.command == "server":
         from maghand.record.server import ServerSettings, main as server_main
 
         return server_main(settings_from(ServerSettings, args))
-    from maghand.io.outputs import OutputError, check_output
+    from maghand.io.outputs import check_output
 
     if args.command == "client":
-        try:  # before the server is reached: nothing is written over an earlier session
-            check_output(args.out, (), args.overwrite)
-        except OutputError as err:
-            print(f"error: {err}", file=sys.stderr)
-            return 2
+        check_output(args.out, (), args.overwrite)  # before the server is reached: no earlier session written over
         from maghand.record.client import ClientSettings, main as client_main
 
         return client_main(settings_from(ClientSettings, args))
     from maghand.io.recording import RecordingError
     from maghand.record.importers import import_session
 
+    check_output(args.out, (args.im3d, args.motive, args.leap), args.overwrite)  # before the logs are read
     try:
         rec = import_session(
             args.im3d,
@@ -181,10 +235,8 @@ def main(argv=None, prog: str | None = None) -> int:
             optitrack_gap_s=args.optitrack_gap,
             leap_gap_s=args.leap_gap,
         )
-        check_output(args.out, (args.im3d, args.motive, args.leap), args.overwrite)
-    except (RecordingError, ValueError, FileNotFoundError) as err:  # OutputError is a ValueError
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    except (ValueError, RecursionError) as err:  # a malformed log, named by its parser
+        raise RecordingError(str(err) if isinstance(err, ValueError) else "a log is nested too deeply") from err
     from maghand.io import recording
 
     recording.save(rec, args.out)

@@ -27,6 +27,8 @@ checks the merged recording against. Everything binds to localhost.
 
 from __future__ import annotations
 
+from maghand.cli.boundary import error_boundary
+
 import argparse
 import select
 import socket
@@ -300,6 +302,7 @@ def run_leap(args: EmulatorSettings, world: World, rng: np.random.Generator) -> 
     return 0
 
 
+@error_boundary("python -m maghand.record.emulators")
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="device", required=True)

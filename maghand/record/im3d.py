@@ -70,4 +70,5 @@ class IM3DSource:
         return out
 
     def close(self) -> None:
+        self.accounting.summarize()
         self._link.close()

@@ -21,6 +21,8 @@ Two representations arrive, both as a Leap/Unity pipeline delivers them:
 
 from __future__ import annotations
 
+from maghand.errors import MaghandError
+
 import json
 import socket
 import time
@@ -225,6 +227,10 @@ class EmulatedLeapSource(LeapSource):
         self.sock.close()
 
 
+class LeapUnavailable(MaghandError, RuntimeError):
+    """The Leap source asked for cannot be opened: the Ultraleap bindings are missing, or the spec is not one."""
+
+
 class UltraleapSource(LeapSource):
     """A real Leap Motion controller through the Ultraleap Python bindings (``import leap``), if installed.
 
@@ -238,7 +244,7 @@ class UltraleapSource(LeapSource):
         try:
             import leap  # noqa: F401 - optional dependency
         except ImportError as err:
-            raise RuntimeError(
+            raise LeapUnavailable(
                 "the Ultraleap Python bindings ('leap') are not installed; use --leap emulated:PORT "
                 "or install leapc-python-bindings"
             ) from err
@@ -295,8 +301,8 @@ def open_leap(spec: str, hand: HandModel, clock=time.monotonic) -> LeapSource:
     if spec == "ultraleap":
         return UltraleapSource(hand, clock)
     kind, _, port = spec.partition(":")
-    if kind != "emulated" or not port.isdigit():
-        raise ValueError(f"--leap must be 'ultraleap' or 'emulated:PORT', got {spec!r}")
+    if kind != "emulated" or not port.isdigit() or int(port) > 65535:
+        raise LeapUnavailable(f"--leap must be 'ultraleap' or 'emulated:PORT' (PORT 0-65535), got {spec!r}")
     return EmulatedLeapSource(int(port), hand, clock=clock)
 
 

@@ -12,6 +12,8 @@ emulators' per-sample logs (``*.npz``) land beside the recording.
 
 from __future__ import annotations
 
+from maghand.cli.boundary import error_boundary
+
 import os
 import socket
 import subprocess
@@ -303,6 +305,7 @@ def score(rig: Rig, gap_s: float = 0.030) -> dict:
     return out
 
 
+@error_boundary("python -m maghand.record.rig")
 def main(argv=None) -> int:
     import argparse
 

@@ -14,6 +14,8 @@ and the tests).
 
 from __future__ import annotations
 
+from maghand.cli.boundary import error_boundary
+
 import argparse
 import json
 import sys
@@ -98,6 +100,7 @@ def write_samples(out: Path, seconds: float = 1.5) -> dict:
     return {**info, "frame_t": frame_t, "truth": world.pose(frame_t)}
 
 
+@error_boundary("python -m maghand.record.samples")
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, default=Path("tests/data"))

@@ -25,6 +25,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from maghand.cli import boundary
+from maghand.errors import EXIT_USER_ERROR
 from maghand.forward.physics import MarkerSet
 from maghand.layout import CoilArray
 from maghand.record import wire
@@ -151,6 +153,7 @@ class RecordServer:
             "accept_errors": 0,
             "hello_failures": 0,
             "im3d_errors": 0,
+            "thread_failures": 0,
         }
         self.client: wire.Connection | None = None
         self._client_lock = threading.Lock()
@@ -375,7 +378,7 @@ class RecordServer:
         log.info(f"listening on {self.settings.bind}:{listener.getsockname()[1]}")
         print(f"port: {listener.getsockname()[1]}", flush=True)
         threads = [
-            threading.Thread(target=f, daemon=True, name=f.__name__)
+            threading.Thread(target=self._guarded, args=(f,), daemon=True, name=f.__name__)
             for f in (self.read_im3d, self.read_optitrack, self.send_loop)
         ]
         for t in threads:
@@ -417,7 +420,17 @@ class RecordServer:
             client.close()
         listener.close()
         log.info(f"done {json.dumps(self.counters)}")
-        return 0
+        return EXIT_USER_ERROR if self.counters["thread_failures"] else 0
+
+    def _guarded(self, source) -> None:
+        """Run a source or sender thread; its failure is one counted line and stops the server (exit 2), never a
+        thread's traceback (with --verbose, the traceback too)."""
+        try:
+            source()
+        except Exception as err:  # noqa: BLE001 - reported through the command's error path, then the server stops
+            self.counters["thread_failures"] += 1
+            log.error(f"{source.__name__}: {boundary.message(err)}", exc_info=boundary.verbose(None))
+            self.stop.set()
 
 
 def _shutdown(sock: socket.socket) -> None:

@@ -1,0 +1,91 @@
+"""The ranges of every command's options, as argparse ``type=`` functions: a value out of range is refused where
+it enters, by argparse, with the option's name and exit 2, before any work starts.
+
+One table for every parser (maghand's subcommands, the recorder, ``reproduce/*.py``), as the configuration's
+ranges are one table (maghand.config): ``--frames 0``, ``--duration -1``, ``--port 70000`` or ``--bind
+300.1.1.1`` never reach the code that would misread them. Each function takes the option's text and returns its
+value or raises ``argparse.ArgumentTypeError`` naming the range.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ipaddress
+import math
+import re
+from collections.abc import Callable
+
+
+def _number(kind: type, text: str):
+    try:
+        value = kind(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not {'an integer' if kind is int else 'a number'}") from None
+    if kind is float and not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
+    return value
+
+
+def in_range(
+    kind: type, low: float | None = None, high: float | None = None, low_open: bool = False, high_open: bool = False
+) -> Callable[[str], int | float]:
+    """An argparse type: a finite ``kind`` (int or float) within ``low``-``high`` (None: unbounded; ``*_open``: the
+    bound itself excluded)."""
+    lo = "" if low is None else f"{'above' if low_open else 'at least'} {low:g}"
+    hi = "" if high is None else f"{'below' if high_open else 'at most'} {high:g}"
+    wanted = " and ".join(part for part in (lo, hi) if part)
+
+    def parse(text: str):
+        value = _number(kind, text)
+        if (low is not None and (value <= low if low_open else value < low)) or (
+            high is not None and (value >= high if high_open else value > high)
+        ):
+            raise argparse.ArgumentTypeError(f"must be {wanted}, got {text}")
+        return value
+
+    parse.__name__ = f"{kind.__name__} ({wanted or 'finite'})"  # argparse names the type in its messages
+    return parse
+
+
+#: The ranges, by meaning. Units are the options' own (s, V, m, frames...): each says which in its help.
+finite_float = in_range(float)
+positive_int = in_range(int, 1)
+non_negative_int = in_range(int, 0)
+positive_float = in_range(float, 0, low_open=True)
+non_negative_float = in_range(float, 0)
+probability = in_range(float, 0, 1)
+fraction_below_one = in_range(float, 0, 1, high_open=True)
+port = in_range(int, 0, 65535)
+seed = in_range(int, 0, 2**32 - 1)
+
+_HOSTNAME = re.compile(r"(?=.{1,253}$)(?!-)[A-Za-z0-9-]{1,63}(?<!-)(\.(?!-)[A-Za-z0-9-]{1,63}(?<!-))*\.?$")
+
+
+def host(text: str) -> str:
+    """An argparse type: an IPv4 or IPv6 address or a host name (``300.1.1.1`` or ``a b`` is neither)."""
+    try:
+        ipaddress.ip_address(text)
+        return text
+    except ValueError:
+        pass
+    if re.fullmatch(r"[0-9.]+", text) or not _HOSTNAME.match(text):
+        raise argparse.ArgumentTypeError(f"{text!r} is not an IP address or a host name")
+    return text
+
+
+def host_port(text: str) -> tuple[str, int]:
+    """An argparse type: ``HOST:PORT`` (HOST as :func:`host`, PORT 0-65535), as a tuple."""
+    name, sep, number = text.rpartition(":")
+    if not sep:
+        raise argparse.ArgumentTypeError(f"{text!r} is not HOST:PORT")
+    return host(name.strip("[]")), port(number)
+
+
+def plain_name(text: str) -> str:
+    """An argparse type: a plain file or folder name (a run's): no path separator, not ``.`` or ``..``, not
+    hidden, not empty, so that it names a folder inside the one it is joined to."""
+    if not re.fullmatch(r"[A-Za-z0-9_][A-Za-z0-9_.+-]*", text) or text in (".", ".."):
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not a plain name (letters, digits, '_', '-', '.', '+'; no '/', '..' or leading '.')"
+        )
+    return text
