@@ -143,3 +143,55 @@ def test_sigkill_at_random_moments_of_any_write_leaves_the_previous_file_whole(s
             assert DeviceProfile.load(profile).coil_gains[0] in (1.0, 1.01)
         if text.exists():
             assert text.read_text() in ("a" * 200_000, "b" * 200_000)
+
+
+def test_check_output_refuses_special_files_and_names_each(tmp_path):
+    import socket
+
+    from maghand.io.outputs import check_outputs
+
+    sock_path = tmp_path / "s.sock"
+    with socket.socket(socket.AF_UNIX) as server:
+        server.bind(str(sock_path))
+        with pytest.raises(OutputError, match="is a socket"):
+            check_output(sock_path, overwrite=True)
+    os.mkfifo(tmp_path / "f")
+    with pytest.raises(OutputError, match="is a FIFO"):
+        check_output(tmp_path / "f", overwrite=True)
+    with pytest.raises(OutputError, match="is a character device"):
+        check_output("/dev/null", overwrite=True)
+    os.symlink("/dev/null", tmp_path / "null.csv")  # a link counts as what it points to
+    with pytest.raises(OutputError, match="is a character device"):
+        check_output(tmp_path / "null.csv", overwrite=True)
+    with pytest.raises(OutputError, match="is a directory"):
+        check_output(tmp_path, overwrite=True)
+    assert check_output(tmp_path / "new" / "deeper" / "x.h5") == tmp_path / "new" / "deeper" / "x.h5"
+    given = check_outputs({"--a": tmp_path / "a", "--b": None, "--c": tmp_path / "c"})
+    assert list(given) == ["--a", "--c"]
+    with pytest.raises(OutputError, match="--c is also --a"):
+        check_outputs({"--a": tmp_path / "a", "--c": tmp_path / "." / "a"})
+
+
+def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path):
+    from maghand.io.outputs import OutputWriteError, check_size, replaced_atomically, write_bytes_atomically
+
+    target = tmp_path / "t.bin"
+    target.write_bytes(b"old")
+    with pytest.raises(RuntimeError, match="boom"):
+        with replaced_atomically(target) as partial:
+            partial.write_bytes(b"half")
+            raise RuntimeError("boom")
+    with pytest.raises(OutputWriteError, match="left an empty file"):
+        with replaced_atomically(target) as partial:
+            partial.write_bytes(b"")
+    with pytest.raises(OutputWriteError, match="stopped short"):
+        with replaced_atomically(target, verify=check_size(10)) as partial:
+            partial.write_bytes(b"12345")
+    with pytest.raises(OutputWriteError, match="left no file"):
+        with replaced_atomically(target):
+            pass
+    assert target.read_bytes() == b"old" and sorted(p.name for p in tmp_path.iterdir()) == ["t.bin"]
+    with replaced_atomically(target, verify=check_size(10)) as partial:
+        partial.write_bytes(b"0123456789")
+    assert write_bytes_atomically(tmp_path / "u.bin", b"new").read_bytes() == b"new"
+    assert target.read_bytes() == b"0123456789" and sorted(p.name for p in tmp_path.iterdir()) == ["t.bin", "u.bin"]

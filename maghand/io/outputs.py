@@ -87,7 +87,7 @@ def check_output(
             raise OutputError(f"{path}: {option} is also {other_option}; give each output its own file")
     try:
         mode = os.stat(path).st_mode  # a symbolic link: what it points to
-    except FileNotFoundError:
+    except (FileNotFoundError, NotADirectoryError):  # absent, or under a file: check_directory names which
         mode = None
     except OSError as err:
         raise OutputError(f"{path}: {option} cannot be checked: {err.strerror}") from err
