@@ -103,6 +103,7 @@ def test_an_unwritable_folder_is_refused_before_any_work(rec_path, tmp_path, cap
         "maghand simulate": ["simulate", "--protocol", "free", "--frames", "10", "--out", str(locked)],
         "maghand live": ["live", "--port", "/dev/ttyNOPE9", "--record", str(locked / "o.h5")],
         "maghand emulate": ["emulate", "--pty", "--log", str(locked / "o.json")],
+        "maghand calibrate": ["calibrate", "--recording", str(rec_path), "--out", str(locked / "device.json")],
     }
     with mock.patch("os.access", access):
         for prog, args in commands.items():
@@ -392,3 +393,23 @@ def test_duplicate_frames_are_one_warning_and_one_summary(caplog):
         accounting.summarize()
     lines = [r.getMessage() for r in caplog.records]
     assert len(lines) == 2 and "duplicate skipped" in lines[0] and "4999 duplicate frames skipped" in lines[1]
+
+
+def test_the_web_view_answers_only_get_and_head():
+    import http.client
+
+    from maghand.live.webview import ViewServer
+
+    server = ViewServer(0)
+    try:
+        for method, status in (("GET", 200), ("HEAD", 200), ("POST", 405), ("PUT", 405), ("DELETE", 405)):
+            conn = http.client.HTTPConnection("127.0.0.1", server.port, timeout=5)
+            conn.request(method, "/")
+            response = conn.getresponse()
+            response.read()  # read whole: the server's connection then closes at once
+            assert response.status == status, method
+            if status == 405:
+                assert response.getheader("Allow") == "GET, HEAD"
+            conn.close()
+    finally:
+        server.close()

@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from maghand.io.outputs import OutputWriteError
 from maghand.io.streaming import StrictlyIncreasing
 from maghand.record import wire
 from maghand.record.align import merge_pose
@@ -406,27 +407,39 @@ class RecordClient:
         deadline = time.monotonic() + self.settings.duration if self.settings.duration else None
         counts = {"im3d": 0, "optitrack": 0, "leap": 0}
         last_status = time.monotonic()
-        while not self.stop.is_set() and not self.state.ended:
-            self.write(self.ready_frames(final=False))
-            self.writer.flush_if_due()
-            if self.settings.status and time.monotonic() - last_status >= self.settings.status:
-                now = time.monotonic()
-                totals = {
-                    "im3d": self.state.received_frames,
-                    "optitrack": self.optitrack.received,
-                    "leap": self.leap.received,
-                }
-                rates = {k: (totals[k] - counts[k]) / (now - last_status) for k in totals}
-                counts, last_status = totals, now
-                log.info(self.status(rates))
-            if deadline is not None and time.monotonic() > deadline:
-                break
-            time.sleep(0.02)
-        time.sleep(2 * self.settings.stale if self.state.ended else 0.0)  # the last samples of Leap
-        self.stop.set()
-        self.write(self.ready_frames(final=True))
-        self.clock_uncertainty.add("host_offset", self.offset.uncertainty_s if self.offset.ready else None)
-        self.writer.close(attrs={"clock_uncertainty_s": self.clock_uncertainty.as_dict()})
+        try:
+            while not self.stop.is_set() and not self.state.ended:
+                self.write(self.ready_frames(final=False))
+                self.writer.flush_if_due()
+                if self.settings.status and time.monotonic() - last_status >= self.settings.status:
+                    now = time.monotonic()
+                    totals = {
+                        "im3d": self.state.received_frames,
+                        "optitrack": self.optitrack.received,
+                        "leap": self.leap.received,
+                    }
+                    rates = {k: (totals[k] - counts[k]) / (now - last_status) for k in totals}
+                    counts, last_status = totals, now
+                    log.info(self.status(rates))
+                if deadline is not None and time.monotonic() > deadline:
+                    break
+                time.sleep(0.02)
+            time.sleep(2 * self.settings.stale if self.state.ended else 0.0)  # the last samples of Leap
+            self.stop.set()
+            self.write(self.ready_frames(final=True))
+            self.clock_uncertainty.add("host_offset", self.offset.uncertainty_s if self.offset.ready else None)
+            self.writer.close(attrs={"clock_uncertainty_s": self.clock_uncertainty.as_dict()})
+        except OSError as err:  # a full disk or a lost folder: the frames flushed so far are kept, renamed into place
+            self.stop.set()
+            leap_source.close()
+            try:
+                self.writer.close()
+            except OSError:
+                pass
+            raise OutputWriteError(
+                f"{self.settings.out}: recording stopped after {self.written} frames: {err.strerror or err}",
+                err.errno,
+            ) from err
         summary = {
             "frames": self.written,
             "valid": self.valid_written,

@@ -92,8 +92,16 @@ def wait_until(t_monotonic: float) -> None:
 
 
 def write_log(path, schedule: Schedule, valid: np.ndarray, sent: np.ndarray, **extra) -> None:
+    """The per-sample truth of what was sent, as .npz at ``path`` (numpy's suffix added if missing), written
+    under a temporary name renamed into place."""
     if path:
-        np.savez(path, session_t=schedule.session_t, device_t=schedule.device_t, valid=valid, sent=sent, **extra)
+        import io
+
+        from maghand.io.outputs import write_bytes_atomically
+
+        data = io.BytesIO()
+        np.savez(data, session_t=schedule.session_t, device_t=schedule.device_t, valid=valid, sent=sent, **extra)
+        write_bytes_atomically(path if str(path).endswith(".npz") else f"{path}.npz", data.getbuffer())
 
 
 @dataclass(frozen=True)

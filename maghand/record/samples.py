@@ -22,7 +22,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from maghand.io.outputs import write_text_atomically
+from maghand.io.outputs import write_bytes_atomically, write_text_atomically
 
 WORLD_SEED = 7
 IM3D_START_S, MOTIVE_AHEAD_S, LEAP_AHEAD_S = 5.0, 100.0, 9.0
@@ -65,11 +65,12 @@ def write_samples(out: Path, seconds: float = 1.5) -> dict:
     frame_t = np.arange(0, seconds, 1 / 60)
     volts = Simulator().voltages(world.pose(frame_t), rng=rng)
     start_us = int(IM3D_START_S * 1e6)
-    (out / "im3d_frames.bin").write_bytes(
+    write_bytes_atomically(
+        out / "im3d_frames.bin",
         b"".join(
             protocol.encode_demodulated(k, start_us + int(round(t * 1e6)), v)
             for k, (t, v) in enumerate(zip(frame_t, volts))
-        )
+        ),
     )
     opti_t = 0.003 + np.arange(int(seconds * 120)) / 120
     palm = world.pose(opti_t)[:, :7]
@@ -81,7 +82,7 @@ def write_samples(out: Path, seconds: float = 1.5) -> dict:
     lost = (leap_t > 1.0) & (leap_t < 1.05)
     table = {"timestamp_us": ((leap_t + LEAP_AHEAD_S) * 1e6).round(), "tracked": (~lost).astype(int)}
     table.update({name: np.round(np.mod(pose[:, 7 + k], 360.0), 4) for k, name in enumerate(FINGER_NAMES)})
-    pd.DataFrame(table).to_csv(out / "leap_unity.csv", index=False)
+    write_text_atomically(out / "leap_unity.csv", pd.DataFrame(table).to_csv(index=False))
     entries = [
         json.loads(
             leap.encode_frame(k, int(table["timestamp_us"][k]), "right", not lost[k], "unity", angles_deg=pose[k, 7:])
