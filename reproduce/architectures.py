@@ -12,6 +12,7 @@ finger angle error (degrees), with the training speed in windows/s.
 from __future__ import annotations
 
 from maghand.cli.boundary import error_boundary
+from maghand.cli.options import positive_int
 
 import argparse
 import copy
@@ -42,7 +43,7 @@ CANDIDATES = {
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", type=Path, default=Path("configs/general.yaml"))
-    parser.add_argument("--batches", type=int, default=1000, help="training batches per candidate")
+    parser.add_argument("--batches", type=positive_int, default=1000, help="training batches per candidate")
     parser.add_argument("--candidates", nargs="+", default=list(CANDIDATES), choices=list(CANDIDATES))
     parser.add_argument("--out", type=Path, default=Path("results/general"))
     logs.add_arguments(parser)

@@ -18,6 +18,7 @@ metrics.json, README.md.
 from __future__ import annotations
 
 from maghand.cli.boundary import error_boundary
+from maghand.cli.options import non_negative_float, non_negative_int, positive_float, positive_int, seed
 
 import argparse
 import logging
@@ -51,11 +52,11 @@ def random_unit(rng: np.random.Generator, sigma_v: float, background_sigmas: flo
 @error_boundary("calibration_study.py")
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--units", type=int, default=3)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--background-sigmas", type=float, default=2.0)
-    parser.add_argument("--calibration-seconds", type=float, default=60.0)
-    parser.add_argument("--classical-frames", type=int, default=100)
+    parser.add_argument("--units", type=positive_int, default=3)
+    parser.add_argument("--seed", type=seed, default=0)
+    parser.add_argument("--background-sigmas", type=non_negative_float, default=2.0)
+    parser.add_argument("--calibration-seconds", type=positive_float, default=60.0)
+    parser.add_argument("--classical-frames", type=non_negative_int, default=100)
     parser.add_argument("--runs", nargs="+", default=["paper", "general"])
     parser.add_argument("--models-dir", type=Path, default=Path("models"))
     parser.add_argument("--out", type=Path, default=Path("results/calibration"))

@@ -17,6 +17,7 @@ frames/s). Writes results/compare/: metrics.json, README.md, cdf.png, crlb_map.p
 from __future__ import annotations
 
 from maghand.cli.boundary import error_boundary
+from maghand.cli.options import non_negative_int
 
 import argparse
 import os
@@ -186,7 +187,7 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=Path, default=Path("results/compare"))
     parser.add_argument(
         "--classical-frames",
-        type=int,
+        type=non_negative_int,
         default=120,
         help="frames of each session (from its start) for the classical fits and the bound; 0: none",
     )

@@ -21,6 +21,7 @@ errors.png, optical.png, roc.png.
 from __future__ import annotations
 
 from maghand.cli.boundary import error_boundary
+from maghand.cli.options import non_negative_int, positive_int
 
 import argparse
 import logging
@@ -212,8 +213,10 @@ def parse_args(argv=None) -> argparse.Namespace:
         help="exported runs to score (missing ones are left out)",
     )
     parser.add_argument("--models-dir", type=Path, default=Path("models"))
-    parser.add_argument("--frames", type=int, default=600, help="frames of each session (30 Hz)")
-    parser.add_argument("--classical-frames", type=int, default=120, help="frames of the two-step route; 0: none")
+    parser.add_argument("--frames", type=positive_int, default=600, help="frames of each session (30 Hz)")
+    parser.add_argument(
+        "--classical-frames", type=non_negative_int, default=120, help="frames of the two-step route; 0: none"
+    )
     parser.add_argument("--out", type=Path, default=Path("results/distortion"))
     logs.add_arguments(parser)
     return parser.parse_args(argv)

@@ -21,13 +21,15 @@ from pathlib import Path
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 
 from maghand import logs
-from maghand.io.recording import RecordingError
+from maghand.cli import boundary
+from maghand.cli.options import plain_name
+from maghand.errors import MaghandError
 
 
 @error_boundary("evaluate.py")
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--run", default="paper")
+    parser.add_argument("--run", type=plain_name, default="paper", help="run name, a folder of --models-dir")
     parser.add_argument(
         "--data",
         type=Path,
@@ -64,9 +66,10 @@ def main(argv=None) -> int:
                 )
             return 0
         out = evaluate_run(args.models_dir / args.run, args.results_dir / args.run, args.data, args.truth)
-    except (RecordingError, FileNotFoundError, ValueError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    except ValueError as err:  # data that do not fit the run (MaghandErrors and OSErrors: the boundary's)
+        if isinstance(err, MaghandError):
+            raise
+        return boundary.report("evaluate.py", err, argv)
     summary = json.loads((out / "metrics.json").read_text())
     print(f"results in {out}/")
     for key in ("palm_position_m", "palm_rotation_quat", "palm_rotation_deg", "finger_angle_deg"):

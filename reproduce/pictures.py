@@ -6,6 +6,7 @@ python reproduce/pictures.py --out results/simulator
 from __future__ import annotations
 
 from maghand.cli.boundary import error_boundary
+from maghand.cli.options import seed
 
 import argparse
 import sys
@@ -25,7 +26,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, default=Path("results/simulator"))
     parser.add_argument("--config", type=Path, default=Path("configs/paper.yaml"))
-    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--seed", type=seed, default=1)
     logs.add_arguments(parser)
     args = parser.parse_args(argv)
     logs.configure(args.verbose, args.quiet, None)

@@ -27,6 +27,7 @@ and after is scored on a held-out session of that unit, and on every row of the 
 from __future__ import annotations
 
 from maghand.cli.boundary import error_boundary
+from maghand.cli.options import in_range, positive_float, positive_int, seed
 
 import argparse
 import json
@@ -383,10 +384,10 @@ def figure(report: dict, path: Path) -> None:
 @error_boundary("selfcal.py")
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--units", type=int, default=3)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--durations", type=float, nargs="+", default=[30.0, 60.0, 120.0], help="s")
-    parser.add_argument("--held-out-frames", type=int, default=600)
+    parser.add_argument("--units", type=positive_int, default=3)
+    parser.add_argument("--seed", type=seed, default=0)
+    parser.add_argument("--durations", type=positive_float, nargs="+", default=[30.0, 60.0, 120.0], help="s")
+    parser.add_argument("--held-out-frames", type=positive_int, default=600)
     parser.add_argument("--run", type=Path, default=Path("models/general"))
     parser.add_argument("--out", type=Path, default=Path("results/selfcal"))
     parser.add_argument(
@@ -396,8 +397,10 @@ def main(argv=None) -> int:
         default=["calibration", "adaptation"],
         help="what to run (the other part is kept)",
     )
-    parser.add_argument("--pitch-error", type=float, default=0.015, help="the mismatched unit's coil pitch error")
-    parser.add_argument("--adaptation-seconds", type=float, default=120.0)
+    parser.add_argument(
+        "--pitch-error", type=in_range(float, -0.5, 0.5), default=0.015, help="the mismatched unit's coil pitch error"
+    )
+    parser.add_argument("--adaptation-seconds", type=positive_float, default=120.0)
     parser.add_argument(
         "--adapt-config",
         type=Path,

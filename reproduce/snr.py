@@ -20,6 +20,7 @@ training histories under results/snr/training/.
 from __future__ import annotations
 
 from maghand.cli.boundary import error_boundary
+from maghand.cli.options import finite_float, non_negative_int, positive_int
 
 import argparse
 import logging
@@ -85,11 +86,13 @@ def train_levels(levels, epochs: int, out: Path, models_dir: Path, data_root: Pa
 @error_boundary("snr.py")
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--levels", type=float, nargs="+", default=list(DEFAULT_LEVELS_DB), help="reference SNRs, dB")
-    parser.add_argument("--epochs", type=int, default=DEFAULT_EPOCHS, help="training epochs per level")
+    parser.add_argument(
+        "--levels", type=finite_float, nargs="+", default=list(DEFAULT_LEVELS_DB), help="reference SNRs, dB"
+    )
+    parser.add_argument("--epochs", type=positive_int, default=DEFAULT_EPOCHS, help="training epochs per level")
     parser.add_argument(
         "--classical-frames",
-        type=int,
+        type=non_negative_int,
         default=100,
         help="frames of the evaluation session (from its start) for the fits and the bounds",
     )

@@ -472,14 +472,10 @@ def main(settings: ClientSettings) -> int:
         return 2
     client = RecordClient(replace(settings, token=token))
     if settings.lsl:
-        from maghand.record.lsl_source import LslSource, LslSourceError
+        from maghand.record.lsl_source import LslSource
 
-        try:
-            client.lsl = LslSource(settings.lsl)
-            client.lsl_buffer = SampleBuffer(client.lsl.width)
-        except LslSourceError as err:
-            print(f"record client: {err}", file=sys.stderr)
-            return 2
+        client.lsl = LslSource(settings.lsl)  # a stream not found: LslSourceError, the command's one error line
+        client.lsl_buffer = SampleBuffer(client.lsl.width)
     leap_source = open_leap(settings.leap, client.hand, clock=client.clock.now)
     signal.signal(signal.SIGTERM, lambda *_: client.stop.set())
     signal.signal(signal.SIGINT, lambda *_: client.stop.set())

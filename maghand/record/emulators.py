@@ -28,6 +28,16 @@ checks the merged recording against. Everything binds to localhost.
 from __future__ import annotations
 
 from maghand.cli.boundary import error_boundary
+from maghand.cli.options import (
+    finite_float,
+    host,
+    in_range,
+    non_negative_float,
+    port,
+    positive_float,
+    probability,
+    seed,
+)
 
 import argparse
 import select
@@ -318,34 +328,45 @@ def main(argv=None) -> int:
     for name in ("im3d", "optitrack", "leap"):
         p = sub.add_parser(name)
         p.add_argument("--session", choices=("paper", "free"), default="paper", help="simulated motion protocol")
-        p.add_argument("--duration", type=float, default=20.0, help="session length, s")
-        p.add_argument("--seed", type=int, default=0, help="motion seed (the same for all three emulators)")
+        p.add_argument("--duration", type=positive_float, default=20.0, help="session length, s")
+        p.add_argument("--seed", type=seed, default=0, help="motion seed (the same for all three emulators)")
         p.add_argument("--hand", choices=("right", "left"), default="right")
-        p.add_argument("--start-at", type=float, default=None, help="session start, host monotonic s")
-        p.add_argument("--rate", type=float, default=rates[name], help="samples/s")
-        p.add_argument("--clock-offset", type=float, default=0.0, help="device clock offset, s")
-        p.add_argument("--drift-ppm", type=float, default=0.0, help="device clock rate error, ppm")
-        p.add_argument("--fault-seed", type=int, default=1, help="seed of noise, jitter, loss and dropouts")
-        p.add_argument("--host", default="127.0.0.1", help="interface / destination (default localhost)")
+        p.add_argument("--start-at", type=finite_float, default=None, help="session start, host monotonic s")
+        p.add_argument("--rate", type=in_range(float, 1, 10_000), default=rates[name], help="samples/s")
+        p.add_argument("--clock-offset", type=finite_float, default=0.0, help="device clock offset, s")
+        p.add_argument("--drift-ppm", type=in_range(float, -1e4, 1e4), default=0.0, help="device clock rate error, ppm")
+        p.add_argument("--fault-seed", type=seed, default=1, help="seed of noise, jitter, loss and dropouts")
+        p.add_argument("--host", type=host, default="127.0.0.1", help="interface / destination (default localhost)")
         p.add_argument("--log", default=None, help="write the per-sample truth of what was sent (.npz)")
         if name == "im3d":
             where = p.add_mutually_exclusive_group(required=True)
             where.add_argument("--pty", action="store_true")
-            where.add_argument("--socket", type=int, metavar="PORT", help="serve socket://HOST:PORT (0: any free)")
+            where.add_argument("--socket", type=port, metavar="PORT", help="serve socket://HOST:PORT (0: any free)")
             p.add_argument("--frame-type", choices=("demodulated", "raw"), default="demodulated")
             continue
-        p.add_argument("--loss", type=float, default=0.0, help="fraction of frames lost on the link")
-        p.add_argument("--jitter-ms", type=float, default=2.0, help="mean extra latency, ms (exponential)")
-        p.add_argument("--dropout", type=float, default=0.03, help="fraction of frames lost to occlusion")
-        p.add_argument("--dropout-frames", type=float, default=6.0, help="mean occlusion burst, frames")
-        p.add_argument("--position-noise", type=float, default=0.0002 if name == "optitrack" else 0.0, help="m")
-        p.add_argument("--rotation-noise", type=float, default=0.1 if name == "optitrack" else 0.0, help="degrees")
-        p.add_argument("--finger-noise", type=float, default=2.0 if name == "leap" else 0.0, help="degrees")
+        p.add_argument("--loss", type=probability, default=0.0, help="fraction of frames lost on the link")
+        p.add_argument("--jitter-ms", type=non_negative_float, default=2.0, help="mean extra latency, ms (exponential)")
+        p.add_argument("--dropout", type=probability, default=0.03, help="fraction of frames lost to occlusion")
+        p.add_argument("--dropout-frames", type=positive_float, default=6.0, help="mean occlusion burst, frames")
+        p.add_argument(
+            "--position-noise", type=non_negative_float, default=0.0002 if name == "optitrack" else 0.0, help="m"
+        )
+        p.add_argument(
+            "--rotation-noise", type=non_negative_float, default=0.1 if name == "optitrack" else 0.0, help="degrees"
+        )
+        p.add_argument(
+            "--finger-noise", type=non_negative_float, default=2.0 if name == "leap" else 0.0, help="degrees"
+        )
         if name == "optitrack":
-            p.add_argument("--port", type=int, default=1510, help="NatNet command port (0: any free)")
+            p.add_argument("--port", type=port, default=1510, help="NatNet command port (0: any free)")
             p.add_argument("--up", choices=("y", "z"), default="y", help="Motive's up axis")
         else:
-            p.add_argument("--to", type=int, required=True, help="UDP port of the recorder client's Leap source")
+            p.add_argument(
+                "--to",
+                type=in_range(int, 1, 65535),
+                required=True,
+                help="UDP port of the recorder client's Leap source",
+            )
             p.add_argument("--format", choices=("unity", "leapc"), default="unity")
     logs.add_arguments(parser)
     args = parser.parse_args(argv)

@@ -13,6 +13,7 @@ emulators' per-sample logs (``*.npz``) land beside the recording.
 from __future__ import annotations
 
 from maghand.cli.boundary import error_boundary
+from maghand.cli.options import in_range, positive_float, seed
 
 import os
 import socket
@@ -312,10 +313,10 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, default=Path("data/recorded/sim.h5"))
     parser.add_argument("--overwrite", action="store_true", help="replace an existing --out")
-    parser.add_argument("--duration", type=float, default=20.0, help="session length, s")
+    parser.add_argument("--duration", type=positive_float, default=20.0, help="session length, s")
     parser.add_argument("--session", choices=("paper", "free"), default="paper")
-    parser.add_argument("--seed", type=int, default=3)
-    parser.add_argument("--rate", type=float, default=60.0, help="IM3D frames/s")
+    parser.add_argument("--seed", type=seed, default=3)
+    parser.add_argument("--rate", type=in_range(float, 1, 1000), default=60.0, help="IM3D frames/s")
     parser.add_argument(
         "--noise",
         action="store_true",

@@ -15,6 +15,7 @@ and the tests).
 from __future__ import annotations
 
 from maghand.cli.boundary import error_boundary
+from maghand.cli.options import positive_float
 
 import argparse
 import json
@@ -105,7 +106,7 @@ def write_samples(out: Path, seconds: float = 1.5) -> dict:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, default=Path("tests/data"))
-    parser.add_argument("--seconds", type=float, default=1.5)
+    parser.add_argument("--seconds", type=positive_float, default=1.5)
     args = parser.parse_args(argv)
     write_samples(args.out, args.seconds)
     print(f"wrote {args.out}/: " + ", ".join(sorted(p.name for p in args.out.iterdir())))
