@@ -380,6 +380,21 @@ def test_a_failing_server_thread_is_one_counted_line_and_exit_2(caplog):
     assert "read_optitrack: " + os.strerror(errno.ENETUNREACH) in caplog.text and "Traceback" not in caplog.text
 
 
+def test_a_failing_client_loop_is_counted_and_ends_the_session(caplog):
+    from maghand.cli.boundary import guarded
+    from maghand.record.client import ClientSettings, RecordClient
+
+    client = RecordClient(ClientSettings(out="unused.h5", token="t"))
+
+    def leap_loop(source):
+        raise ValueError(f"{source}: a malformed frame")
+
+    with caplog.at_level("ERROR", logger="maghand.record.client"):
+        guarded(leap_loop, logging.getLogger("maghand.record.client"), client._thread_failed)("leap")
+    assert client.thread_failures == 1 and client.stop.is_set()
+    assert "leap_loop: leap: a malformed frame" in caplog.text and "Traceback" not in caplog.text
+
+
 def test_duplicate_frames_are_one_warning_and_one_summary(caplog):
     from maghand.io import protocol
     from maghand.io.frames import FrameAccounting, LiveCounters

@@ -95,8 +95,17 @@ def error_boundary(default_prog: str) -> Callable:
     return wrap
 
 
-def thread_failed(log: logging.Logger, what: str, err: BaseException) -> None:
-    """A server thread's expected failure as one warning line (the traceback only when verbose); a bug raises."""
-    if not is_expected(err) and not isinstance(err, (ValueError, ConnectionError)):
-        raise err
-    log.warning(f"{what}: {message(err)}", exc_info=verbose(sys.argv[1:]))
+def guarded(target: Callable[..., None], log: logging.Logger, failed: Callable[[], None]) -> Callable[..., None]:
+    """``target`` as a thread's function: whatever it raises is one error line on ``log`` naming it (the traceback
+    too when verbose), then ``failed()`` (the server counts it and stops, and exits 2), never a thread's
+    traceback on stderr and an exit 0."""
+
+    @functools.wraps(target)
+    def run(*args, **kwargs) -> None:
+        try:
+            target(*args, **kwargs)
+        except Exception as err:  # noqa: BLE001 - reported through the command's error path
+            log.error(f"{target.__name__}: {message(err)}", exc_info=verbose(None))
+            failed()
+
+    return run

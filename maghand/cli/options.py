@@ -78,7 +78,7 @@ def host_port(text: str) -> tuple[str, int]:
     name, sep, number = text.rpartition(":")
     if not sep:
         raise argparse.ArgumentTypeError(f"{text!r} is not HOST:PORT")
-    return host(name.strip("[]")), port(number)
+    return host(name.strip("[]")), int(port(number))
 
 
 def plain_name(text: str) -> str:

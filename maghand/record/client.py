@@ -35,6 +35,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from maghand.cli import boundary
+from maghand.errors import EXIT_USER_ERROR
 from maghand.io.outputs import OutputWriteError
 from maghand.io.streaming import StrictlyIncreasing
 from maghand.record import wire
@@ -189,6 +191,7 @@ class RecordClient:
         self.leap_clock = StreamClock()
         self.session_times = StrictlyIncreasing()
         self.stop = threading.Event()
+        self.thread_failures = 0  # loops that failed (each one error line): the session ends, exit 2
         self.writer = None
         self.first_time: float | None = None
         self.written = 0
@@ -394,13 +397,13 @@ class RecordClient:
             attrs["recorder"]["lsl_gap_s"] = self.settings.lsl_gap
             extras.update({"lsl": self.lsl_buffer.width, "lsl_valid": 0, "lsl_gap_s": 0})
         self.writer = StreamingRecordingWriter(self.settings.out, len(freqs), attrs, extra=extras)
-        threads = [
-            threading.Thread(target=self.receive_loop, args=(len(freqs),), daemon=True),
-            threading.Thread(target=self.ping_loop, daemon=True),
-            threading.Thread(target=self.leap_loop, args=(leap_source,), daemon=True),
-        ]
+        loops = [(self.receive_loop, (len(freqs),)), (self.ping_loop, ()), (self.leap_loop, (leap_source,))]
         if self.lsl is not None:
-            threads.append(threading.Thread(target=self.lsl_loop, daemon=True))
+            loops.append((self.lsl_loop, ()))
+        threads = [  # a loop that fails is one counted line and ends the session (exit 2), the frames kept
+            threading.Thread(target=boundary.guarded(loop, log, self._thread_failed), args=args, daemon=True)
+            for loop, args in loops
+        ]
         for t in threads:
             t.start()
         log.info(f"recording to {self.settings.out}")
@@ -456,7 +459,11 @@ class RecordClient:
         }
         log.info(f"done {json.dumps(summary)}")
         leap_source.close()
-        return 0
+        return EXIT_USER_ERROR if self.thread_failures else 0
+
+    def _thread_failed(self) -> None:
+        self.thread_failures += 1
+        self.stop.set()
 
 
 def main(settings: ClientSettings) -> int:

@@ -423,14 +423,12 @@ class RecordServer:
         return EXIT_USER_ERROR if self.counters["thread_failures"] else 0
 
     def _guarded(self, source) -> None:
-        """Run a source or sender thread; its failure is one counted line and stops the server (exit 2), never a
-        thread's traceback (with --verbose, the traceback too)."""
-        try:
-            source()
-        except Exception as err:  # noqa: BLE001 - reported through the command's error path, then the server stops
-            self.counters["thread_failures"] += 1
-            log.error(f"{source.__name__}: {boundary.message(err)}", exc_info=boundary.verbose(None))
-            self.stop.set()
+        """Run a source or sender thread; its failure is one counted line and stops the server (exit 2)."""
+        boundary.guarded(source, log, self._thread_failed)()
+
+    def _thread_failed(self) -> None:
+        self.counters["thread_failures"] += 1
+        self.stop.set()
 
 
 def _shutdown(sock: socket.socket) -> None:
