@@ -22,6 +22,7 @@ from maghand.cli.boundary import error_boundary
 from maghand.cli.options import host, non_negative_float, non_negative_int, port, positive_float, positive_int
 
 import argparse
+import contextlib
 import json
 import logging
 import signal
@@ -666,14 +667,15 @@ def finish(
             for k in range(0, len(tail), len(live.hands)):  # one frame's records at a time
                 outputs.emit(tail[k : k + len(live.hands)], None, time.monotonic())
     finally:
-        if recorder is not None:
-            recorder.close(keep=keep)
-        sinks.close()
-        if outputs is not None:
-            outputs.close()
-        if out_file is not None:
-            stream.close()
-            out_file.finish() if keep else out_file.discard()
+        with contextlib.ExitStack() as closing:  # each output closed even where another fails (a full disk)
+            if out_file is not None:
+                closing.callback(out_file.finish if keep else out_file.discard)
+                closing.callback(stream.close)
+            if outputs is not None:
+                closing.callback(outputs.close)
+            closing.callback(sinks.close)
+            if recorder is not None:
+                closing.callback(recorder.close, keep=keep)  # first: the callbacks run last-in, first-out
         live.accounting.summarize()
         log.info(f"counters {json.dumps(live.counters.as_dict())}")
 

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from maghand.io.outputs import OutputError
+from maghand.io.outputs import OutputError, check_output
 
 log = logging.getLogger(__name__)
 
@@ -67,9 +67,7 @@ def unit_of(path: Path) -> str | None:
 def check_calibration_output(path: Path, unit: str) -> None:
     """OutputError unless ``path`` may receive this unit's profile: no directory, and no existing file but one this
     adapter wrote for the same unit (its ``--device`` profile may be its ``--calibrate-out``: a restart)."""
-    path = Path(path)
-    if path.is_dir():
-        raise OutputError(f"{path}: --calibrate-out is a directory")
+    path = check_output(path, (), True, "--calibrate-out")  # a regular file in a writable folder (never a FIFO)
     if path.exists():
         owner = unit_of(path)
         if owner is None:

@@ -213,7 +213,7 @@ def main(argv=None, prog: str | None = None) -> int:
     from maghand.io.outputs import check_output
 
     if args.command == "client":
-        check_output(args.out, (), args.overwrite)  # before the server is reached: no earlier session written over
+        check_output(args.out, (args.token_file,), args.overwrite)  # before the server is reached: nothing written over
         from maghand.record.client import ClientSettings, main as client_main
 
         return client_main(settings_from(ClientSettings, args))
