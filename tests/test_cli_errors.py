@@ -89,7 +89,7 @@ def test_one_command_never_writes_two_outputs_to_one_file(rec_path, tmp_path, ca
     assert sorted(p.name for p in tmp_path.iterdir()) == ["y.csv"]
 
 
-def test_an_unwritable_folder_is_refused_before_any_work(rec_path, tmp_path, capsys):
+def test_an_unwritable_folder_is_refused_before_any_work(rec_path, profile_path, tmp_path, capsys):
     locked = tmp_path / "locked"
     locked.mkdir()
     real_access = os.access
@@ -97,18 +97,26 @@ def test_an_unwritable_folder_is_refused_before_any_work(rec_path, tmp_path, cap
     def access(path, mode, *args, **kwargs):  # root passes any chmod: the check itself is what is tested
         return False if os.fspath(path) == os.fspath(locked) else real_access(path, mode, *args, **kwargs)
 
-    commands = {
-        "maghand estimate": ["estimate", "--recording", str(rec_path), "--out", str(locked / "o.h5")],
-        "maghand export": ["export", str(rec_path), "--c3d", str(locked / "o.c3d")],
-        "maghand simulate": ["simulate", "--protocol", "free", "--frames", "10", "--out", str(locked)],
-        "maghand live": ["live", "--port", "/dev/ttyNOPE9", "--record", str(locked / "o.h5")],
-        "maghand emulate": ["emulate", "--pty", "--log", str(locked / "o.json")],
-        "maghand calibrate": ["calibrate", "--recording", str(rec_path), "--out", str(locked / "device.json")],
-    }
+    r, p = str(rec_path), str(profile_path)
+    commands = [
+        ("maghand estimate", ["estimate", "--recording", r, "--out", str(locked / "o.h5")]),
+        *(("maghand export", ["export", r, f"--{kind}", str(locked / f"o.{kind}")]) for kind in ("bvh", "csv", "c3d")),
+        ("maghand simulate", ["simulate", "--protocol", "free", "--frames", "10", "--out", str(locked)]),
+        ("maghand live", ["live", "--port", "/dev/ttyNOPE9", "--record", str(locked / "o.h5")]),
+        ("maghand live", ["live", "--port", "/dev/ttyNOPE9", "--out", str(locked / "o.jsonl")]),
+        ("maghand emulate", ["emulate", "--pty", "--log", str(locked / "o.json")]),
+        ("maghand calibrate", ["calibrate", "--recording", r, "--out", str(locked / "device.json")]),
+        ("maghand calibrate", ["calibrate", "--apply", p, "--recording", r, "--out", str(locked / "c.h5")]),
+        ("maghand record", ["record", "client", "--out", str(locked / "c.h5"), "--token", "t"]),
+        (
+            "maghand record",
+            ["record", "import", "--im3d", r, "--motive", r, "--leap", r, "--out", str(locked / "i.h5")],
+        ),
+    ]
     with mock.patch("os.access", access):
-        for prog, args in commands.items():
+        for prog, args in commands:
             assert main(args) == 2, prog
-            assert f"folder {locked} is not writable" in one_error_line(capsys, prog)
+            assert f"folder {locked} is not writable" in one_error_line(capsys, prog), args
     assert not list(locked.iterdir())
     (tmp_path / "file").write_text("x")
     assert main(["export", str(rec_path), "--csv", str(tmp_path / "file" / "a.csv")]) == 2
