@@ -31,8 +31,9 @@ STAGES = {
 #: Imports between stages of the same level that are allowed, as (importer, imported).
 SIDEWAYS = {("net", "sim"), ("classical", "sim"), ("record", "live"), ("forward", "io")}
 #: Modules of a higher stage that import nothing of maghand (the bounded file reader, the temp-and-rename
-#: writer, the error base): any stage may use them, since modules that import only each other cannot close a circle.
-LEAVES = {"maghand.io.safe", "maghand.io.outputs", "maghand.errors"}
+#: writer, the error base, the commands' error boundary and option ranges): any stage may use them, since modules
+#: that import only each other cannot close a circle.
+LEAVES = {"maghand.io.safe", "maghand.io.outputs", "maghand.errors", "maghand.cli.boundary", "maghand.cli.options"}
 
 
 def module_name(path: Path) -> str:
