@@ -56,3 +56,17 @@ def derived_committed_runs():
 
     for run in ("general", "paper"):
         ensure(ROOT / "models" / run)
+
+
+@pytest.fixture(autouse=True)
+def maghand_logging():
+    """A command run in-process (``maghand.cli.main([...])``) binds maghand's log to that test's stderr
+    (logs.configure): undone after each test, so that the next one's caplog and capsys see its own lines."""
+    import logging
+
+    yield
+    for name in ("maghand", "__main__"):
+        logger = logging.getLogger(name)
+        logger.handlers[:] = []
+        logger.propagate = True
+        logger.setLevel(logging.NOTSET)

@@ -17,17 +17,6 @@ from maghand.forward.device import DeviceProfile
 from maghand.io import recording
 
 
-@pytest.fixture(autouse=True)
-def maghand_logging():
-    """The commands' logs.configure binds maghand's log to this test's stderr: undone after it."""
-    yield
-    for name in ("maghand", "__main__"):
-        logger = logging.getLogger(name)
-        logger.handlers[:] = []
-        logger.propagate = True
-        logger.setLevel(logging.NOTSET)
-
-
 @pytest.fixture(scope="module")
 def rec_path(tmp_path_factory):
     """R: a 60-frame free-motion recording, made by the command itself."""

@@ -39,22 +39,29 @@ def session_file(tmp_path_factory):
     return path
 
 
-def test_calibrate_never_writes_over_its_recording_or_profile(session_file, tmp_path):
+def test_calibrate_never_writes_over_its_recording_or_profile(session_file, tmp_path, capsys):
+    """In-process (maghand.cli.calibrate.main, as reproduce/calibrate.py calls it); the script itself once."""
+    from maghand.cli.calibrate import main as calibrate
+
+    def run_calibrate(*args):
+        code = calibrate([str(a) for a in args])
+        return code, capsys.readouterr().err
+
     before = session_file.read_bytes()
     result = run("reproduce/calibrate.py", "--recording", session_file, "--out", session_file)
     assert result.returncode == 2 and "is the input" in result.stderr
     link = tmp_path / "link.h5"
     os.link(session_file, link)
-    result = run("reproduce/calibrate.py", "--recording", session_file, "--out", link, "--overwrite")
-    assert result.returncode == 2 and "is the input" in result.stderr
+    code, err = run_calibrate("--recording", session_file, "--out", link, "--overwrite")
+    assert code == 2 and "is the input" in err
     assert session_file.read_bytes() == before
     profile = tmp_path / "device.json"
-    assert run("reproduce/calibrate.py", "--recording", session_file, "--out", profile).returncode == 0
+    assert run_calibrate("--recording", session_file, "--out", profile)[0] == 0
     kept = profile.read_text()
-    result = run("reproduce/calibrate.py", "--apply", profile, "--recording", session_file, "--out", profile)
-    assert result.returncode == 2 and "is the input" in result.stderr and profile.read_text() == kept
-    result = run("reproduce/calibrate.py", "--recording", session_file, "--out", profile)
-    assert result.returncode == 2 and "--overwrite" in result.stderr and profile.read_text() == kept
+    code, err = run_calibrate("--apply", profile, "--recording", session_file, "--out", profile)
+    assert code == 2 and "is the input" in err and profile.read_text() == kept
+    code, err = run_calibrate("--recording", session_file, "--out", profile)
+    assert code == 2 and "--overwrite" in err and profile.read_text() == kept
 
 
 def test_a_mistyped_port_leaves_the_previous_recording_alone(session_file, tmp_path):
