@@ -330,6 +330,12 @@ def test_missing_inputs_libraries_and_taken_ports_are_one_line(rec_path, tmp_pat
     assert main(["record", "import", "--im3d", str(tmp_path), "--motive", "m.csv", "--leap", "l.csv", "--out",
                  str(tmp_path / "i.h5")]) == 2  # fmt: skip
     assert "Is a directory" in one_error_line(capsys, "maghand record")
+    (tmp_path / "empty.txt").write_text("")
+    assert main(["record", "server", "--im3d", "loop://", "--token-file", str(tmp_path / "none.txt")]) == 2
+    assert "cannot read the token file" in one_error_line(capsys, "maghand record")
+    args = ["record", "client", "--out", str(tmp_path / "c.h5"), "--leap", "emulated:0"]
+    assert main([*args, "--token-file", str(tmp_path / "empty.txt")]) == 2
+    assert "the token file is empty" in one_error_line(capsys, "maghand record")
     with socket.socket() as taken:
         taken.bind(("127.0.0.1", 0))
         taken.listen()

@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from maghand.cli import boundary
-from maghand.errors import EXIT_USER_ERROR
+from maghand.errors import EXIT_USER_ERROR, MaghandError
 from maghand.forward.physics import MarkerSet
 from maghand.layout import CoilArray
 from maghand.record import wire
@@ -438,6 +438,10 @@ def _shutdown(sock: socket.socket) -> None:
         pass
 
 
+class TokenError(MaghandError, ValueError):
+    """The shared token cannot be read (``--token-file`` missing, unreadable or empty)."""
+
+
 def resolve_token(token: str | None, token_file: str | None, env: dict) -> tuple[str, bool]:
     """The shared token from --token, --token-file or $MAGHAND_RECORD_TOKEN; a fresh one if none (True)."""
     if token:
@@ -446,9 +450,9 @@ def resolve_token(token: str | None, token_file: str | None, env: dict) -> tuple
         try:
             token = open(token_file).read().strip()
         except OSError as err:
-            raise SystemExit(f"error: cannot read the token file {token_file}: {err.strerror}") from None
+            raise TokenError(f"{token_file}: cannot read the token file: {err.strerror}") from None
         if not token:
-            raise SystemExit(f"error: the token file {token_file} is empty")
+            raise TokenError(f"{token_file}: the token file is empty")
         return token, False
     if env.get("MAGHAND_RECORD_TOKEN"):
         return env["MAGHAND_RECORD_TOKEN"], False
