@@ -202,3 +202,15 @@ def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path):
         partial.write_bytes(b"0123456789")
     assert write_bytes_atomically(tmp_path / "u.bin", b"new").read_bytes() == b"new"
     assert target.read_bytes() == b"0123456789" and sorted(p.name for p in tmp_path.iterdir()) == ["t.bin", "u.bin"]
+
+
+def test_a_link_or_fifo_at_the_temporary_name_is_never_written_through(tmp_path):
+    from maghand.io.outputs import write_text_atomically
+
+    target, victim = tmp_path / "t.json", tmp_path / "victim.txt"
+    victim.write_text("keep")
+    partial = tmp_path / f".t.partial-{os.getpid()}.json"
+    for planted in ("link", "fifo"):
+        os.symlink(victim, partial) if planted == "link" else os.mkfifo(partial)
+        write_text_atomically(target, planted)
+        assert target.read_text() == planted and victim.read_text() == "keep" and not os.path.lexists(partial)

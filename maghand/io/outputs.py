@@ -152,6 +152,10 @@ def replaced_atomically(path: str | Path, verify: Callable[[Path], None] | None 
     partial = _partial_of(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
+        if os.path.lexists(partial):  # a stale one, or a link or FIFO put there: never written through
+            if partial.is_dir() and not partial.is_symlink():
+                raise OutputWriteError(f"{path}: not written: its temporary name {partial} is a directory")
+            partial.unlink()
         yield partial
         _commit(partial, path, verify)
     except OutputWriteError:
@@ -169,7 +173,7 @@ def write_bytes_atomically(path: str | Path, data: bytes | memoryview) -> Path:
     """Write ``data`` to a temporary file beside ``path`` (every byte by ``os.write``, so a full disk is an
     error here and not a truncated file), sync it and rename it into place."""
     with replaced_atomically(path) as partial:
-        fd = os.open(partial, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o666)
+        fd = os.open(partial, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o666)  # a new file only
         try:
             view = memoryview(data).cast("B")
             while view:
