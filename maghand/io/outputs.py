@@ -222,6 +222,8 @@ class GrowingFile:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.partial = self.path.with_name(f"{self.path.stem}.partial-{os.getpid()}{self.path.suffix}")
+        if os.path.lexists(self.partial) and (self.partial.is_symlink() or not self.partial.is_dir()):
+            self.partial.unlink()  # a stale one, or a link or FIFO put there: never written through
 
     def finish(self) -> Path:
         """Rename the temporary file onto ``path`` (once; later calls do nothing)."""
