@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
 import matplotlib
@@ -13,7 +14,7 @@ import numpy as np  # noqa: E402
 from maghand.layout import CoilArray, to_grid  # noqa: E402
 from maghand.pose import FINGERS  # noqa: E402
 from maghand.report import HEADLINE, MEASURES  # noqa: E402
-from maghand.io.outputs import replaced_atomically
+from maghand.io.outputs import write_bytes_atomically
 
 MARKER_LABELS = ("thumb", "index", "middle", "ring", "little", "back 1", "back 2")
 
@@ -24,10 +25,12 @@ def _save(fig, path: Path) -> Path:
     fmt = path.suffix.lstrip(".") or "png"
     # no version or date in a PNG: the same figure is the same bytes on every machine and release
     metadata = {"Software": None} if fmt == "png" else None
-    with replaced_atomically(path) as partial:  # the format from the final name's suffix
-        fig.savefig(partial, dpi=120, bbox_inches="tight", format=fmt, metadata=metadata)
-    plt.close(fig)
-    return path
+    image = io.BytesIO()
+    try:  # the format from the final name's suffix
+        fig.savefig(image, dpi=120, bbox_inches="tight", format=fmt, metadata=metadata)
+    finally:
+        plt.close(fig)
+    return write_bytes_atomically(path, image.getbuffer())
 
 
 def draw_skeleton_3d(ax, kin: dict, frame: int, color="tab:blue", label=None, markers=True, alpha=1.0):

@@ -16,6 +16,9 @@ frames/s). Writes results/compare/: metrics.json, README.md, cdf.png, crlb_map.p
 
 from __future__ import annotations
 
+from maghand.cli.boundary import error_boundary
+from maghand.cli.options import non_negative_int
+
 import argparse
 import os
 import sys
@@ -175,6 +178,7 @@ def write_outputs(report: dict, curves: dict, config: dict, out: Path) -> None:
     write_text_atomically(out / "summary.md", summary(report))
 
 
+@error_boundary("compare.py")
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--runs", nargs="+", default=["paper", "general"], help="exported runs to score")
@@ -183,7 +187,7 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=Path, default=Path("results/compare"))
     parser.add_argument(
         "--classical-frames",
-        type=int,
+        type=non_negative_int,
         default=120,
         help="frames of each session (from its start) for the classical fits and the bound; 0: none",
     )

@@ -23,7 +23,10 @@ from pathlib import Path
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 
 from maghand import logs
-from maghand.io.recording import RecordingError
+from maghand.cli import boundary
+from maghand.cli.boundary import error_boundary
+from maghand.cli.options import plain_name
+from maghand.errors import MaghandError
 from maghand.net import runs
 
 log = logging.getLogger("maghand.evaluate")
@@ -41,10 +44,12 @@ def reference_results(args) -> Path | None:
     return None
 
 
+@error_boundary("evaluate.py")
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument(
         "--run",
+        type=plain_name,
         default=None,
         help="run name (default: the finished run trained last in --models-dir, else 'paper', the reference)",
     )
@@ -89,9 +94,10 @@ def main(argv=None) -> int:
         out = evaluate_run(
             args.models_dir / args.run, args.results_dir / args.run, args.data, args.truth, reference_results(args)
         )
-    except (RecordingError, FileNotFoundError, ValueError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    except ValueError as err:  # data that do not fit the run (MaghandErrors and OSErrors: the boundary's)
+        if isinstance(err, MaghandError):
+            raise
+        return boundary.report("evaluate.py", err, argv)
     summary = json.loads((out / "metrics.json").read_text())
     print(f"results in {out}/")
     for key in ("palm_position_m", "palm_rotation_quat", "palm_rotation_deg", "finger_angle_deg"):

@@ -39,22 +39,29 @@ def session_file(tmp_path_factory):
     return path
 
 
-def test_calibrate_never_writes_over_its_recording_or_profile(session_file, tmp_path):
+def test_calibrate_never_writes_over_its_recording_or_profile(session_file, tmp_path, capsys):
+    """In-process (maghand.cli.calibrate.main, as reproduce/calibrate.py calls it); the script itself once."""
+    from maghand.cli.calibrate import main as calibrate
+
+    def run_calibrate(*args):
+        code = calibrate([str(a) for a in args])
+        return code, capsys.readouterr().err
+
     before = session_file.read_bytes()
     result = run("reproduce/calibrate.py", "--recording", session_file, "--out", session_file)
     assert result.returncode == 2 and "is the input" in result.stderr
     link = tmp_path / "link.h5"
     os.link(session_file, link)
-    result = run("reproduce/calibrate.py", "--recording", session_file, "--out", link, "--overwrite")
-    assert result.returncode == 2 and "is the input" in result.stderr
+    code, err = run_calibrate("--recording", session_file, "--out", link, "--overwrite")
+    assert code == 2 and "is the input" in err
     assert session_file.read_bytes() == before
     profile = tmp_path / "device.json"
-    assert run("reproduce/calibrate.py", "--recording", session_file, "--out", profile).returncode == 0
+    assert run_calibrate("--recording", session_file, "--out", profile)[0] == 0
     kept = profile.read_text()
-    result = run("reproduce/calibrate.py", "--apply", profile, "--recording", session_file, "--out", profile)
-    assert result.returncode == 2 and "is the input" in result.stderr and profile.read_text() == kept
-    result = run("reproduce/calibrate.py", "--recording", session_file, "--out", profile)
-    assert result.returncode == 2 and "--overwrite" in result.stderr and profile.read_text() == kept
+    code, err = run_calibrate("--apply", profile, "--recording", session_file, "--out", profile)
+    assert code == 2 and "is the input" in err and profile.read_text() == kept
+    code, err = run_calibrate("--recording", session_file, "--out", profile)
+    assert code == 2 and "--overwrite" in err and profile.read_text() == kept
 
 
 def test_a_mistyped_port_leaves_the_previous_recording_alone(session_file, tmp_path):
@@ -143,3 +150,67 @@ def test_sigkill_at_random_moments_of_any_write_leaves_the_previous_file_whole(s
             assert DeviceProfile.load(profile).coil_gains[0] in (1.0, 1.01)
         if text.exists():
             assert text.read_text() in ("a" * 200_000, "b" * 200_000)
+
+
+def test_check_output_refuses_special_files_and_names_each(tmp_path):
+    import socket
+
+    from maghand.io.outputs import check_outputs
+
+    sock_path = tmp_path / "s.sock"
+    with socket.socket(socket.AF_UNIX) as server:
+        server.bind(str(sock_path))
+        with pytest.raises(OutputError, match="is a socket"):
+            check_output(sock_path, overwrite=True)
+    os.mkfifo(tmp_path / "f")
+    with pytest.raises(OutputError, match="is a FIFO"):
+        check_output(tmp_path / "f", overwrite=True)
+    with pytest.raises(OutputError, match="is a character device"):
+        check_output("/dev/null", overwrite=True)
+    os.symlink("/dev/null", tmp_path / "null.csv")  # a link counts as what it points to
+    with pytest.raises(OutputError, match="is a character device"):
+        check_output(tmp_path / "null.csv", overwrite=True)
+    with pytest.raises(OutputError, match="is a directory"):
+        check_output(tmp_path, overwrite=True)
+    assert check_output(tmp_path / "new" / "deeper" / "x.h5") == tmp_path / "new" / "deeper" / "x.h5"
+    given = check_outputs({"--a": tmp_path / "a", "--b": None, "--c": tmp_path / "c"})
+    assert list(given) == ["--a", "--c"]
+    with pytest.raises(OutputError, match="--c is also --a"):
+        check_outputs({"--a": tmp_path / "a", "--c": tmp_path / "." / "a"})
+
+
+def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path):
+    from maghand.io.outputs import OutputWriteError, check_size, replaced_atomically, write_bytes_atomically
+
+    target = tmp_path / "t.bin"
+    target.write_bytes(b"old")
+    with pytest.raises(RuntimeError, match="boom"):
+        with replaced_atomically(target) as partial:
+            partial.write_bytes(b"half")
+            raise RuntimeError("boom")
+    with pytest.raises(OutputWriteError, match="left an empty file"):
+        with replaced_atomically(target) as partial:
+            partial.write_bytes(b"")
+    with pytest.raises(OutputWriteError, match="stopped short"):
+        with replaced_atomically(target, verify=check_size(10)) as partial:
+            partial.write_bytes(b"12345")
+    with pytest.raises(OutputWriteError, match="left no file"):
+        with replaced_atomically(target):
+            pass
+    assert target.read_bytes() == b"old" and sorted(p.name for p in tmp_path.iterdir()) == ["t.bin"]
+    with replaced_atomically(target, verify=check_size(10)) as partial:
+        partial.write_bytes(b"0123456789")
+    assert write_bytes_atomically(tmp_path / "u.bin", b"new").read_bytes() == b"new"
+    assert target.read_bytes() == b"0123456789" and sorted(p.name for p in tmp_path.iterdir()) == ["t.bin", "u.bin"]
+
+
+def test_a_link_or_fifo_at_the_temporary_name_is_never_written_through(tmp_path):
+    from maghand.io.outputs import write_text_atomically
+
+    target, victim = tmp_path / "t.json", tmp_path / "victim.txt"
+    victim.write_text("keep")
+    partial = tmp_path / f".t.partial-{os.getpid()}.json"
+    for planted in ("link", "fifo"):
+        os.symlink(victim, partial) if planted == "link" else os.mkfifo(partial)
+        write_text_atomically(target, planted)
+        assert target.read_text() == planted and victim.read_text() == "keep" and not os.path.lexists(partial)

@@ -35,6 +35,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from maghand.cli import boundary
+from maghand.errors import EXIT_USER_ERROR
+from maghand.io.outputs import OutputWriteError
 from maghand.io.streaming import StrictlyIncreasing
 from maghand.record import wire
 from maghand.record.align import merge_pose
@@ -188,6 +191,7 @@ class RecordClient:
         self.leap_clock = StreamClock()
         self.session_times = StrictlyIncreasing()
         self.stop = threading.Event()
+        self.thread_failures = 0  # loops that failed (each one error line): the session ends, exit 2
         self.writer = None
         self.first_time: float | None = None
         self.written = 0
@@ -393,40 +397,52 @@ class RecordClient:
             attrs["recorder"]["lsl_gap_s"] = self.settings.lsl_gap
             extras.update({"lsl": self.lsl_buffer.width, "lsl_valid": 0, "lsl_gap_s": 0})
         self.writer = StreamingRecordingWriter(self.settings.out, len(freqs), attrs, extra=extras)
-        threads = [
-            threading.Thread(target=self.receive_loop, args=(len(freqs),), daemon=True),
-            threading.Thread(target=self.ping_loop, daemon=True),
-            threading.Thread(target=self.leap_loop, args=(leap_source,), daemon=True),
-        ]
+        loops = [(self.receive_loop, (len(freqs),)), (self.ping_loop, ()), (self.leap_loop, (leap_source,))]
         if self.lsl is not None:
-            threads.append(threading.Thread(target=self.lsl_loop, daemon=True))
+            loops.append((self.lsl_loop, ()))
+        threads = [  # a loop that fails is one counted line and ends the session (exit 2), the frames kept
+            threading.Thread(target=boundary.guarded(loop, log, self._thread_failed), args=args, daemon=True)
+            for loop, args in loops
+        ]
         for t in threads:
             t.start()
         log.info(f"recording to {self.settings.out}")
         deadline = time.monotonic() + self.settings.duration if self.settings.duration else None
         counts = {"im3d": 0, "optitrack": 0, "leap": 0}
         last_status = time.monotonic()
-        while not self.stop.is_set() and not self.state.ended:
-            self.write(self.ready_frames(final=False))
-            self.writer.flush_if_due()
-            if self.settings.status and time.monotonic() - last_status >= self.settings.status:
-                now = time.monotonic()
-                totals = {
-                    "im3d": self.state.received_frames,
-                    "optitrack": self.optitrack.received,
-                    "leap": self.leap.received,
-                }
-                rates = {k: (totals[k] - counts[k]) / (now - last_status) for k in totals}
-                counts, last_status = totals, now
-                log.info(self.status(rates))
-            if deadline is not None and time.monotonic() > deadline:
-                break
-            time.sleep(0.02)
-        time.sleep(2 * self.settings.stale if self.state.ended else 0.0)  # the last samples of Leap
-        self.stop.set()
-        self.write(self.ready_frames(final=True))
-        self.clock_uncertainty.add("host_offset", self.offset.uncertainty_s if self.offset.ready else None)
-        self.writer.close(attrs={"clock_uncertainty_s": self.clock_uncertainty.as_dict()})
+        try:
+            while not self.stop.is_set() and not self.state.ended:
+                self.write(self.ready_frames(final=False))
+                self.writer.flush_if_due()
+                if self.settings.status and time.monotonic() - last_status >= self.settings.status:
+                    now = time.monotonic()
+                    totals = {
+                        "im3d": self.state.received_frames,
+                        "optitrack": self.optitrack.received,
+                        "leap": self.leap.received,
+                    }
+                    rates = {k: (totals[k] - counts[k]) / (now - last_status) for k in totals}
+                    counts, last_status = totals, now
+                    log.info(self.status(rates))
+                if deadline is not None and time.monotonic() > deadline:
+                    break
+                time.sleep(0.02)
+            time.sleep(2 * self.settings.stale if self.state.ended else 0.0)  # the last samples of Leap
+            self.stop.set()
+            self.write(self.ready_frames(final=True))
+            self.clock_uncertainty.add("host_offset", self.offset.uncertainty_s if self.offset.ready else None)
+            self.writer.close(attrs={"clock_uncertainty_s": self.clock_uncertainty.as_dict()})
+        except OSError as err:  # a full disk or a lost folder: the frames flushed so far are kept, renamed into place
+            self.stop.set()
+            leap_source.close()
+            try:
+                self.writer.close()
+            except OSError:
+                pass
+            raise OutputWriteError(
+                f"{self.settings.out}: recording stopped after {self.written} frames: {err.strerror or err}",
+                err.errno,
+            ) from err
         summary = {
             "frames": self.written,
             "valid": self.valid_written,
@@ -443,7 +459,11 @@ class RecordClient:
         }
         log.info(f"done {json.dumps(summary)}")
         leap_source.close()
-        return 0
+        return EXIT_USER_ERROR if self.thread_failures else 0
+
+    def _thread_failed(self) -> None:
+        self.thread_failures += 1
+        self.stop.set()
 
 
 def main(settings: ClientSettings) -> int:
@@ -459,14 +479,10 @@ def main(settings: ClientSettings) -> int:
         return 2
     client = RecordClient(replace(settings, token=token))
     if settings.lsl:
-        from maghand.record.lsl_source import LslSource, LslSourceError
+        from maghand.record.lsl_source import LslSource
 
-        try:
-            client.lsl = LslSource(settings.lsl)
-            client.lsl_buffer = SampleBuffer(client.lsl.width)
-        except LslSourceError as err:
-            print(f"record client: {err}", file=sys.stderr)
-            return 2
+        client.lsl = LslSource(settings.lsl)  # a stream not found: LslSourceError, the command's one error line
+        client.lsl_buffer = SampleBuffer(client.lsl.width)
     leap_source = open_leap(settings.leap, client.hand, clock=client.clock.now)
     signal.signal(signal.SIGTERM, lambda *_: client.stop.set())
     signal.signal(signal.SIGINT, lambda *_: client.stop.set())

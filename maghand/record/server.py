@@ -25,6 +25,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from maghand.cli import boundary
+from maghand.errors import EXIT_USER_ERROR, MaghandError
 from maghand.forward.physics import MarkerSet
 from maghand.layout import CoilArray
 from maghand.record import wire
@@ -151,6 +153,7 @@ class RecordServer:
             "accept_errors": 0,
             "hello_failures": 0,
             "im3d_errors": 0,
+            "thread_failures": 0,
         }
         self.client: wire.Connection | None = None
         self._client_lock = threading.Lock()
@@ -375,7 +378,7 @@ class RecordServer:
         log.info(f"listening on {self.settings.bind}:{listener.getsockname()[1]}")
         print(f"port: {listener.getsockname()[1]}", flush=True)
         threads = [
-            threading.Thread(target=f, daemon=True, name=f.__name__)
+            threading.Thread(target=self._guarded, args=(f,), daemon=True, name=f.__name__)
             for f in (self.read_im3d, self.read_optitrack, self.send_loop)
         ]
         for t in threads:
@@ -417,7 +420,15 @@ class RecordServer:
             client.close()
         listener.close()
         log.info(f"done {json.dumps(self.counters)}")
-        return 0
+        return EXIT_USER_ERROR if self.counters["thread_failures"] else 0
+
+    def _guarded(self, source) -> None:
+        """Run a source or sender thread; its failure is one counted line and stops the server (exit 2)."""
+        boundary.guarded(source, log, self._thread_failed)()
+
+    def _thread_failed(self) -> None:
+        self.counters["thread_failures"] += 1
+        self.stop.set()
 
 
 def _shutdown(sock: socket.socket) -> None:
@@ -425,6 +436,10 @@ def _shutdown(sock: socket.socket) -> None:
         sock.shutdown(socket.SHUT_RDWR)
     except OSError:
         pass
+
+
+class TokenError(MaghandError, ValueError):
+    """The shared token cannot be read (``--token-file`` missing, unreadable or empty)."""
 
 
 def resolve_token(token: str | None, token_file: str | None, env: dict) -> tuple[str, bool]:
@@ -435,9 +450,9 @@ def resolve_token(token: str | None, token_file: str | None, env: dict) -> tuple
         try:
             token = open(token_file).read().strip()
         except OSError as err:
-            raise SystemExit(f"error: cannot read the token file {token_file}: {err.strerror}") from None
+            raise TokenError(f"{token_file}: cannot read the token file: {err.strerror}") from None
         if not token:
-            raise SystemExit(f"error: the token file {token_file} is empty")
+            raise TokenError(f"{token_file}: the token file is empty")
         return token, False
     if env.get("MAGHAND_RECORD_TOKEN"):
         return env["MAGHAND_RECORD_TOKEN"], False
