@@ -3,7 +3,7 @@
     maghand simulate --conditions --frames 5120 --seed 1000 --out data/all8   # reference training data
     python reproduce/train.py --run paper_d4 --augment d4 --epochs E
     python reproduce/train.py --run all8 --data data/all8/*.h5 --epochs E
-    python reproduce/evaluate.py --conditions --run paper   (and paper_d4, all8)
+    python reproduce/evaluate.py --conditions --run paper    # then --run paper_d4 and --run all8
     python reproduce/symmetry.py                             # -> results/symmetry/
 
 Reads results/<run>/conditions.json of each run and writes results/symmetry/README.md and symmetry.png.

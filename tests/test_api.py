@@ -2,7 +2,6 @@
 ``import maghand``, AdapterSettings without a model, and the documented Python snippets executed as written."""
 
 import logging
-import re
 import shutil
 import subprocess
 import sys
@@ -15,6 +14,7 @@ from maghand.io import recording
 from maghand.net.estimator import default_run
 from maghand.sim.simulator import Simulator
 from tests.conftest import ROOT
+from tests.docs_examples import snippets
 
 GENERAL = ROOT / "models" / "general"
 
@@ -108,17 +108,6 @@ def test_adapter_settings_without_a_model_serve_the_default_run(tmp_path):
 
 
 # The documented snippets, executed as written in a folder holding session.h5 and the committed runs -----------------
-
-SNIPPET = re.compile(r"```python\n(.*?)```", re.S)
-
-
-def snippets(page: str, *words: str) -> list[str]:
-    """The Python blocks of a page that hold every one of ``words``."""
-    blocks = SNIPPET.findall((ROOT / page).read_text())
-    found = [b for b in blocks if all(w in b for w in words)]
-    assert found, f"{page}: no Python block with {words}"
-    return found
-
 
 @pytest.fixture
 def folder(session, tmp_path, monkeypatch):
