@@ -25,7 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 #: Fenced blocks whose lines are shell commands (``console``: only the lines after a ``$`` prompt).
 SHELL = ("bash", "sh", "shell", "console")
 FENCE = re.compile(r"^```\s*(\S*)")
-SNIPPET = re.compile(r"```python\n(.*?)```", re.S)
+SNIPPET = re.compile(r"```(?:python|py)\n(.*?)```", re.S)
 #: Words that end a command: what follows is another command (run, or skipped, on its own).
 OPERATORS = {";", "&", "&&", "|", "||", "|&"}
 #: Redirections: the word after one is a file, not an option (``>``: the command's standard output).
@@ -218,15 +218,32 @@ class Parsed(Exception):
 
 @contextlib.contextmanager
 def intercepted(parse: bool = True):
-    """``ArgumentParser.parse_args`` raises Parsed: after parsing (``parse``) or at once, so that a ``main`` goes
-    no further than its options. A subcommand's parser (argparse subparsers) parses through
-    ``parse_known_args``, which is left alone."""
-    original = argparse.ArgumentParser.parse_args
+    """The first ``ArgumentParser.parse_args`` (or ``parse_known_args``) a ``main`` calls raises Parsed: after
+    parsing (``parse``) or at once, so that ``main`` goes no further than its options. The calls argparse makes
+    inside (a subcommand's parser, parse_args' own parse_known_args) parse as usual."""
+    parse_args, parse_known_args = argparse.ArgumentParser.parse_args, argparse.ArgumentParser.parse_known_args
+    depth = 0
 
-    def parse_args(self, args=None, namespace=None):
-        raise Parsed(self, original(self, args, namespace) if parse else None)
+    def outermost(method, parsed):
+        def call(self, args=None, namespace=None):
+            nonlocal depth
+            if depth or not parse:
+                if not parse and not depth:
+                    raise Parsed(self, None)
+                return method(self, args, namespace)
+            depth += 1
+            try:
+                result = method(self, args, namespace)
+            finally:
+                depth -= 1
+            raise Parsed(self, parsed(result))
 
-    with mock.patch.object(argparse.ArgumentParser, "parse_args", parse_args):
+        return call
+
+    with (
+        mock.patch.object(argparse.ArgumentParser, "parse_args", outermost(parse_args, lambda ns: ns)),
+        mock.patch.object(argparse.ArgumentParser, "parse_known_args", outermost(parse_known_args, lambda r: r[0])),
+    ):
         yield
 
 

@@ -132,6 +132,28 @@ def test_a_working_example_is_parsed_by_its_own_parser(text, command):
         assert namespace.frames == 24 and namespace.protocol == "free"
 
 
+def test_a_main_stops_at_its_options_whichever_way_it_parses():
+    import argparse
+
+    ran = []
+
+    def main(argv, known):
+        parser = argparse.ArgumentParser(prog="demo")
+        sub = parser.add_subparsers(dest="part", required=True)
+        sub.add_parser("one").add_argument("--x", type=int, required=True)
+        ran.append(parser.parse_known_args(argv)[0] if known else parser.parse_args(argv))
+
+    with docs.intercepted(), pytest.raises(docs.Parsed) as parsed:
+        main(["one", "--x", "3", "more"], known=True)
+    assert parsed.value.namespace.x == 3 and parsed.value.parser.prog == "demo"
+    with docs.intercepted(), pytest.raises(SystemExit), contextlib.redirect_stderr(io.StringIO()) as err:
+        main(["one", "--x", "3", "more"], known=False)
+    assert "unrecognized arguments: more" in err.getvalue()
+    with docs.intercepted(parse=False), pytest.raises(docs.Parsed) as parsed:
+        main([], known=False)
+    assert parsed.value.namespace is None and not ran
+
+
 def test_every_subcommand_and_page_is_found_and_each_subcommand_shows_an_example_of_itself():
     from maghand.cli import COMMANDS
 
@@ -262,14 +284,24 @@ def run_example(found: Example, folder: Path, written: list[Path], session: Path
     return f"exit 0, but no {', '.join(missing)}" if missing else None
 
 
+#: What an example run on its own gave (the same line in two --help texts runs once): argv, stdout -> error.
+ALONE: dict[tuple, str | None] = {}
+
+
 def check_runs(examples: list[Example], base: Path, session: Path, together: bool) -> int:
     """Run the RUN examples: those of one block in order in one folder (``together``), else each in its own."""
     failed, folders, ran = [], {}, 0
     for n, found in enumerate(e for e in examples if runs(e)):
         key = found.block if together else n
-        if key not in folders:
-            folders[key] = (checkout_like(base / f"run{len(folders)}"), [])
-        error = run_example(found, *folders[key], session)
+        alone = (tuple(small(found.argv)), found.stdout)
+        if not together and alone in ALONE:
+            error = ALONE[alone]
+        else:
+            if key not in folders:
+                folders[key] = (checkout_like(base / f"run{len(folders)}"), [])
+            error = run_example(found, *folders[key], session)
+            if not together:
+                ALONE[alone] = error
         ran += 1
         if error:
             failed.append(f"{found}\n    -> {error}")
