@@ -86,6 +86,31 @@ def test_a_shell_line_splits_into_its_commands():
     ]
 
 
+def test_the_blocks_of_a_page_are_found_with_their_lines(tmp_path):
+    page = tmp_path / "page.md"
+    page.write_text(
+        "# A page\n```bash\nmaghand view a.h5   # x\n```\ntext `maghand inline --not-checked`\n"
+        "```console\n$ maghand simulate --frames 5 \\\n    --out d\nwrote d/paper_1.h5\n```\n"
+        "```python\nprint(1)\n```\n```json\n{}\n```\n"
+    )
+    assert [(lang, first) for lang, first, _ in docs.blocks(page)] == [
+        ("bash", 3),
+        ("console", 7),
+        ("python", 12),
+        ("json", 15),
+    ]
+    found = [
+        e
+        for lang, first, lines in docs.blocks(page)
+        if lang in docs.SHELL
+        for e in docs.shell_examples("page.md", f"page.md:{first}", lines, first, lang == "console")
+    ]
+    assert [(e.where, e.argv) for e in found] == [
+        ("page.md:3", ("maghand", "view", "a.h5")),
+        ("page.md:7", ("maghand", "simulate", "--frames", "5", "--out", "d")),
+    ]
+
+
 @pytest.mark.parametrize(
     "text",
     ["pip install -e .", "git status", "python -m pytest -q", "python -c 'print(1)'", "cd docs", "ruff check ."],
@@ -203,7 +228,7 @@ def runs(found: Example) -> bool:
     )
 
 
-RUNNABLE = re.compile(r"maghand (%s) " % "|".join(RUN))
+RUNNABLE = re.compile(r"^\s*maghand (%s) " % "|".join(RUN), re.M)  # a line of a help text that runs
 RUN_PAGES = sorted({e.where.split(":")[0] for e in docs.page_examples() if runs(e)})
 RUN_HELPS = [h for h in HELPS if RUNNABLE.search(docs.source_file(h).read_text())]
 
@@ -243,7 +268,9 @@ def checkout_like(folder: Path) -> Path:
 
 
 def small(argv: tuple[str, ...]) -> list[str]:
-    return [SMALL.get(argv[i - 1], word) if i else word for i, word in enumerate(argv)]
+    """The words of a command with ``--option=value`` as two words, and the sizes of SMALL made small."""
+    words = [part for word in argv for part in (word.split("=", 1) if word.startswith("--") else [word])]
+    return [SMALL.get(words[i - 1], word) if i else word for i, word in enumerate(words)]
 
 
 def supply_inputs(argv: list[str], folder: Path, written: list[Path], session: Path) -> None:
@@ -267,8 +294,13 @@ def run_example(found: Example, folder: Path, written: list[Path], session: Path
 
     argv = small(found.argv)
     supply_inputs(argv, folder, written, session)
-    stdout = io.StringIO()
-    with kept_logging(), contextlib.chdir(folder), contextlib.redirect_stdout(stdout):
+    stdout, stderr = io.StringIO(), io.StringIO()
+    with (
+        kept_logging(),
+        contextlib.chdir(folder),
+        contextlib.redirect_stdout(stdout),
+        contextlib.redirect_stderr(stderr),
+    ):
         try:
             code = cli.main(argv[1:])
         except SystemExit as stop:
@@ -276,7 +308,7 @@ def run_example(found: Example, folder: Path, written: list[Path], session: Path
     if found.stdout:
         (folder / found.stdout).write_text(stdout.getvalue())
     if code != 0:
-        return f"exit {code}: {stdout.getvalue()[-300:]}"
+        return f"exit {code}: {(stdout.getvalue() + stderr.getvalue()).strip()[-400:]}"
     outs = [folder / argv[i + 1] for i, word in enumerate(argv[:-1]) if word == "--out"]
     written += outs
     named = [folder / w for w in argv if w.endswith(FILES)] + outs + ([folder / found.stdout] if found.stdout else [])
@@ -317,13 +349,17 @@ def test_the_cheap_examples_of_a_page_run(page, small_session, tmp_path):
 
 @pytest.mark.parametrize("command", RUN_HELPS)
 def test_the_cheap_examples_of_a_help_run(command, small_session, tmp_path):
-    assert check_runs(docs.help_examples(command), tmp_path, small_session, together=False) > 0
+    ran = check_runs(docs.help_examples(command), tmp_path, small_session, together=False)
+    assert ran > 0, f"{command} --help: no example of {RUN} found to run (a simulation needs --frames)"
 
 
 def test_a_failing_example_is_reported_with_its_place(small_session, tmp_path):
     broken = example("maghand estimate --recording data/free/free_9.h5 --out poses.h5")
     with_simulation = [example("maghand simulate --protocol free --frames 600 --out data/free"), broken]
-    with pytest.raises(AssertionError, match=r"test:1: maghand estimate --recording data/free/free_9.h5"):
+    with pytest.raises(
+        AssertionError,
+        match=r"test:1: maghand estimate --recording data/free/free_9.h5 --out poses.h5\s+-> exit 2: .*free_9.h5",
+    ):
         check_runs(with_simulation, tmp_path / "a", small_session, together=True)  # not supplied: under --out
     assert not (tmp_path / "a" / "run0" / "data" / "free" / "free_9.h5").exists()
     assert check_runs([broken], tmp_path / "b", small_session, together=True) == 1  # supplied: nothing wrote it
