@@ -198,7 +198,11 @@ def entry(argv: tuple[str, ...]) -> Entry | None:
         try:
             module = python_module(argv[2])
         except ModuleNotFoundError as err:
+            if not argv[2].startswith(str(err.name)):
+                raise
             raise LookupError(f"no module {argv[2]}") from err
+        if not hasattr(module, "main"):
+            raise LookupError(f"{argv[2]} has no main()")
         return Entry(f"python -m {argv[2]}", module.main, argv[3:])
     if argv[1].endswith(".py"):
         path = ROOT / argv[1]
@@ -208,8 +212,9 @@ def entry(argv: tuple[str, ...]) -> Entry | None:
     return None
 
 
-class Parsed(Exception):
-    """Raised by the intercepted ``parse_args``: the parser ``main`` built, and what it parsed (None: not asked)."""
+class Parsed(BaseException):
+    """Raised by the intercepted ``parse_args``: the parser ``main`` built, and what it parsed (None: not asked).
+    Not an Exception, so that a ``main``'s ``except Exception`` lets it through."""
 
     def __init__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace | None):
         super().__init__(parser.prog)
@@ -227,10 +232,10 @@ def intercepted(parse: bool = True):
     def outermost(method, parsed):
         def call(self, args=None, namespace=None):
             nonlocal depth
-            if depth or not parse:
-                if not parse and not depth:
-                    raise Parsed(self, None)
+            if depth:
                 return method(self, args, namespace)
+            if not parse:
+                raise Parsed(self, None)
             depth += 1
             try:
                 result = method(self, args, namespace)

@@ -130,6 +130,7 @@ def test_other_programs_are_skipped(text):
         ("maghand --no-such-flag", "required: SUBCOMMAND"),
         ("python reproduce/nosuch.py --x", "no script reproduce/nosuch.py"),
         ("python -m maghand.nosuch", "no module maghand.nosuch"),
+        ("python -m maghand.pose --x", "maghand.pose has no main()"),
         ("python reproduce/evaluate.py --run paper  (and all8)", "unrecognized arguments: ( and all8 )"),
         ("python -m maghand.record.emulators leap --start-at T", "required: --to"),
     ],
