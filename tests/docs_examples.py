@@ -143,6 +143,26 @@ def page_examples() -> list[Example]:
     return found
 
 
+#: A command named in a page's prose: `maghand ...` or `python ...` in backquotes.
+INLINE = re.compile(r"`((?:maghand|python3?) [^`]+)`")
+
+
+def inline_examples() -> list[Example]:
+    """Every command named in backquotes in the pages' prose (outside fenced blocks): often a fragment
+    (``maghand live --record``) or a synopsis (``[--lag N]``), so that only its program and options are checked."""
+    return [e for page in pages() for e in inline_examples_of(page.read_text(), str(page.relative_to(ROOT)))]
+
+
+def inline_examples_of(text: str, name: str = "text") -> list[Example]:
+    found, fenced = [], False
+    for number, line in enumerate(text.splitlines(), 1):
+        fenced ^= line.startswith("```")
+        for command in [] if fenced or line.startswith("```") else INLINE.findall(line):
+            words = tuple(command.replace("[", " ").replace("]", " ").split())
+            found.append(Example(f"{name}:{number}", command, words, None, f"{name}:{number}"))
+    return found
+
+
 # Entry points --------------------------------------------------------------------------------------------------------
 
 
@@ -342,3 +362,42 @@ def help_examples(command: str) -> list[Example]:
     text = parser_of(found).format_help()
     lines = [line if EXAMPLE_LINE.match(line) else "" for line in text.splitlines()]
     return shell_examples(f"{command} --help", f"{command} --help", lines, 0)
+
+
+def subparser(parser: argparse.ArgumentParser, words) -> argparse.ArgumentParser:
+    """The parser of the subcommand ``words`` name (``record client``), or ``parser`` itself."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            chosen = next((w for w in words if not w.startswith("-") and w in action.choices), None)
+            if chosen is not None:
+                return subparser(action.choices[chosen], words[words.index(chosen) + 1 :])
+    return parser
+
+
+def unknown_options(example: Example) -> list[str]:
+    """The options a command named in prose gives that its parser does not have (DocError: no such command;
+    an empty list for other programs). Without options, the command need only exist (nothing is imported)."""
+    from maghand.cli import COMMANDS
+
+    argv = example.argv
+    options = [w.split("=")[0] for w in argv if re.match(r"^--?[A-Za-z]", w) and w not in ("-m", "-c")]
+    if argv[0] == "maghand" and len(argv) > 1 and re.match(r"^[A-Z][A-Z_]*$", argv[1]):
+        return []  # maghand SUBCOMMAND --help: a placeholder for the subcommand
+    if not options:
+        if argv[0] == "maghand" and len(argv) > 1 and argv[1] not in COMMANDS:
+            raise DocError(f"no subcommand '{argv[1]}'")
+        if re.match(r"^python3?$", argv[0]) and len(argv) > 1 and argv[1].endswith(".py"):
+            if not (ROOT / argv[1]).is_file():
+                raise DocError(f"no script {argv[1]}")
+        if argv[:2] == ("python", "-m") and argv[2].split(".")[0] == "maghand":
+            if importlib.util.find_spec(argv[2]) is None:
+                raise DocError(f"no module {argv[2]}")
+        return []
+    try:
+        found = entry(argv)
+    except LookupError as err:
+        raise DocError(str(err)) from None
+    if found is None:
+        return []
+    parser = subparser(parser_of(found), list(found.args))
+    return [o for o in options if o not in parser._option_string_actions]

@@ -109,6 +109,7 @@ def test_adapter_settings_without_a_model_serve_the_default_run(tmp_path):
 
 # The documented snippets, executed as written in a folder holding session.h5 and the committed runs -----------------
 
+
 @pytest.fixture
 def folder(session, tmp_path, monkeypatch):
     shutil.copy(session, tmp_path / "session.h5")

@@ -12,6 +12,9 @@ The rules (tests/docs_examples.py finds the examples as the docs are when the te
 - Parsed: every maghand command, in-process, by the parser its own ``main`` builds (``main`` stops at
   ``parse_args``): an unknown option, a missing required argument or a bad choice fails, naming page, line and
   command; so does a path into the checkout's configs/, models/, tests/ or docs/ that does not exist.
+- Named in prose: a command in backquotes (`maghand ...`, `python ...`) is often a fragment or a synopsis
+  (``[--lag N]``): its program must exist, and each ``--option`` it shows must be one of its parser's (of the
+  subcommand it names: ``maghand record client --lsl``); ``maghand SUBCOMMAND`` in capitals is a placeholder.
 - Executed for real: the examples of RUN (``maghand simulate`` with ``--frames``, ``estimate``, ``score``,
   ``plot``, ``export``), in-process by ``maghand.cli.main`` in a folder laid out as the checkout (configs/ and
   models/ linked), ``--frames N`` made SMALL_FRAMES frames. The commands of a page's block run in order in one
@@ -158,6 +161,39 @@ def test_a_working_example_is_parsed_by_its_own_parser(text, command):
         assert namespace.frames == 24 and namespace.protocol == "free"
 
 
+@pytest.mark.parametrize(
+    "text, unknown",
+    [
+        ("maghand plot REC.h5 --out session.png [--source auto|pose|estimate] [--angles NAME,...]", []),
+        ("maghand record client ... --lsl NAME", []),
+        ("maghand record client --rigid-body 1", ["--rigid-body"]),  # a server option
+        ("maghand calibrate --apply", []),
+        ("maghand estimate --recording IN.h5 [--smooth N]", ["--smooth"]),
+        ("maghand SUBCOMMAND --help", []),
+        ("python reproduce/train.py --quick --fast", ["--fast"]),
+        ("python -m pytest -q --no-such", []),
+        ("python benchmarks/bench_simulator.py", []),
+    ],
+)
+def test_a_command_named_in_prose_is_checked_for_its_options(text, unknown):
+    (found,) = [e for e in docs.inline_examples_of(f"see `{text}` here") if e.text == text]
+    assert docs.unknown_options(found) == unknown
+
+
+@pytest.mark.parametrize(
+    "text, error",
+    [
+        ("maghand nosuch", "no subcommand 'nosuch'"),
+        ("python reproduce/nosuch.py", "no script"),
+        ("python -m maghand.nosuch", "no module"),
+    ],
+)
+def test_a_command_named_in_prose_must_exist(text, error):
+    (found,) = docs.inline_examples_of(f"`{text}`")
+    with pytest.raises(DocError, match=error):
+        docs.unknown_options(found)
+
+
 def test_a_main_stops_at_its_options_whichever_way_it_parses():
     import argparse
 
@@ -192,6 +228,11 @@ def test_every_subcommand_and_page_is_found_and_each_subcommand_shows_an_example
 # Every shell example parses ----------------------------------------------------------------------------------------
 
 
+def missing_paths(found: Example) -> list[str]:
+    """The paths into the checkout's CHECKOUT folders that a command names and that do not exist."""
+    return [w for w in found.argv if w.split("/")[0] in CHECKOUT and "/" in w and not (ROOT / w).exists()]
+
+
 def check_parses(examples: list[Example]) -> None:
     refused = []
     for found in examples:
@@ -201,14 +242,27 @@ def check_parses(examples: list[Example]) -> None:
             refused.append(f"{found}\n    -> {err}")
             continue
         if parsed is not None:
-            missing = [w for w in found.argv if w.split("/")[0] in CHECKOUT and "/" in w and not (ROOT / w).exists()]
-            refused += [f"{found}\n    -> no such path in the checkout: {w}" for w in missing]
+            refused += [f"{found}\n    -> no such path in the checkout: {w}" for w in missing_paths(found)]
     assert not refused, "documented commands that do not parse:\n" + "\n".join(refused)
 
 
 @pytest.mark.parametrize("page", PAGES)
 def test_the_shell_examples_of_a_page_parse(page):
     check_parses([e for e in docs.page_examples() if e.where.split(":")[0] == page])
+
+
+@pytest.mark.parametrize("page", PAGES)
+def test_the_commands_a_page_names_in_its_prose_exist_with_their_options(page):
+    wrong = []
+    for found in [e for e in docs.inline_examples() if e.where.split(":")[0] == page]:
+        try:
+            wrong += [
+                f"{found}\n    -> no option {o} in {' '.join(found.argv[:2])}" for o in docs.unknown_options(found)
+            ]
+            wrong += [f"{found}\n    -> no such path in the checkout: {w}" for w in missing_paths(found)]
+        except DocError as err:
+            wrong.append(f"{found}\n    -> {err}")
+    assert not wrong, "commands named in the prose that do not exist:\n" + "\n".join(wrong)
 
 
 @pytest.mark.parametrize("command", HELPS)
