@@ -287,15 +287,13 @@ def parse(example: Example) -> tuple[Entry, argparse.Namespace | None] | None:
     stderr = io.StringIO()
     with intercepted(), contextlib.redirect_stderr(stderr), contextlib.redirect_stdout(io.StringIO()):
         try:
-            result = found.call()
+            found.call()
         except Parsed as parsed:
             return found, parsed.namespace
         except SystemExit as stop:
             if stop.code in (0, None):  # --help, --version
                 return found, None
-            raise DocError(stderr.getvalue().strip().splitlines()[-1]) from None
-    if found.name == "maghand":
-        return found, result
+            raise DocError((stderr.getvalue().strip().splitlines() or [f"exit {stop.code}"])[-1]) from None
     raise DocError(f"{found.name}: main() returned without ArgumentParser.parse_args")
 
 
