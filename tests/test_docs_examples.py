@@ -16,12 +16,13 @@ The rules (tests/docs_examples.py finds the examples as the docs are when the te
   (``[--lag N]``): its program must exist, and each ``--option`` it shows must be one of its parser's (of the
   subcommand it names: ``maghand record client --lsl``); ``maghand SUBCOMMAND`` in capitals is a placeholder.
 - Executed for real: the examples of RUN (``maghand simulate`` with ``--frames``, ``estimate``, ``score``,
-  ``plot``, ``export``), in-process by ``maghand.cli.main`` in a folder laid out as the checkout (configs/ and
-  models/ linked), ``--frames N`` made SMALL_FRAMES frames. The commands of a page's block run in order in one
-  folder (a later one reads what an earlier one wrote); each line of a ``--help`` runs on its own. A ``.h5`` the
-  command reads that does not exist is supplied as a small estimated session, unless an earlier command of the
-  block writes into its folder (``--out``); a missing ``--device`` / ``--apply`` profile as a nominal one. Each
-  must exit 0 and leave every file it names.
+  ``plot``, ``export``, ``record import``), in-process by ``maghand.cli.main`` in a folder laid out as the
+  checkout (LINKED: configs/, models/, tests/), ``--frames N`` made small (SMALL). The commands of a page's block
+  run in order in one folder (a later one reads what an earlier one wrote); each line of a ``--help`` runs on its
+  own. A file the command reads that does not exist is supplied, unless an earlier command of the block wrote
+  into its folder (``--out``): a ``.h5`` as a small estimated session, an option's file of SAMPLES as the
+  committed sample (a device profile: the nominal one). Each must exit 0 and leave every file it names; one
+  whose ``--out`` points into a linked folder is refused.
 - Python blocks: each one executed here or in tests/test_api.py, or listed in ILLUSTRATIVE with the reason (its
   imports are executed all the same).
 """
@@ -44,7 +45,18 @@ from tests import docs_examples as docs
 from tests.docs_examples import ROOT, DocError, Example
 
 #: The subcommands whose examples are executed: cheap and self-contained on a small recording.
-RUN = ("simulate", "estimate", "score", "plot", "export")
+RUN = ("simulate", "estimate", "score", "plot", "export", "record import")
+#: Inputs the test supplies where an executed example's file does not exist: option -> committed sample (the
+#: one of the same suffix where there are several); a .h5 recording is the small estimated session.
+SAMPLES = {
+    "--device": "device profile",
+    "--apply": "device profile",
+    "--im3d": "tests/data/im3d_frames.bin",
+    "--motive": "tests/data/motive_take.csv",
+    "--leap": "tests/data/leap_unity",
+}
+#: What the example folder links from the checkout (for the commands' default and documented paths).
+LINKED = ("configs", "models", "tests")
 #: The options of a documented size, and what the executed example gets instead.
 SMALL = {"--frames": "24"}
 #: Checkout folders a documented path may point into: each such path must exist.
@@ -278,7 +290,7 @@ def runs(found: Example) -> bool:
     argv = found.argv
     return (
         argv[:1] == ("maghand",)
-        and argv[1:2] in [(name,) for name in RUN]
+        and any(argv[1 : 1 + len(name.split())] == tuple(name.split()) for name in RUN)
         and (argv[1] != "simulate" or any(option in argv for option in SMALL))
     )
 
@@ -315,9 +327,9 @@ def kept_logging():
 
 
 def checkout_like(folder: Path) -> Path:
-    """A folder laid out as the checkout for the commands' default paths (configs/, models/)."""
+    """A folder laid out as the checkout for the commands' default and documented paths (LINKED)."""
     folder.mkdir(parents=True, exist_ok=True)
-    for name in ("configs", "models"):
+    for name in LINKED:
         (folder / name).symlink_to(ROOT / name)
     return folder
 
@@ -336,11 +348,14 @@ def supply_inputs(argv: list[str], folder: Path, written: list[Path], session: P
         path = folder / word
         if path.exists() or before == "--out" or any(path.is_relative_to(w) for w in written):
             continue
-        if word.endswith(".h5"):
-            path.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy(session, path)
-        elif word.endswith(".json") and before in ("--device", "--apply"):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        if SAMPLES.get(before) == "device profile":
             DeviceProfile.nominal(recording.load(session).n_markers).save(path)
+        elif before in SAMPLES:
+            sample = ROOT / SAMPLES[before]
+            shutil.copy(sample if sample.suffix else sample.with_suffix(path.suffix), path)
+        elif word.endswith(".h5"):
+            shutil.copy(session, path)
 
 
 def run_example(found: Example, folder: Path, written: list[Path], session: Path) -> str | None:
@@ -348,6 +363,9 @@ def run_example(found: Example, folder: Path, written: list[Path], session: Path
     from maghand import cli
 
     argv = small(found.argv)
+    outs = [argv[i + 1] for i, word in enumerate(argv[:-1]) if word == "--out"]
+    if any(out.split("/")[0] in LINKED for out in outs):
+        return f"writes into the checkout ({', '.join(outs)}): not run"
     supply_inputs(argv, folder, written, session)
     stdout, stderr = io.StringIO(), io.StringIO()
     with (
@@ -364,9 +382,8 @@ def run_example(found: Example, folder: Path, written: list[Path], session: Path
         (folder / found.stdout).write_text(stdout.getvalue())
     if code != 0:
         return f"exit {code}: {(stdout.getvalue() + stderr.getvalue()).strip()[-400:]}"
-    outs = [folder / argv[i + 1] for i, word in enumerate(argv[:-1]) if word == "--out"]
-    written += outs
-    named = [folder / w for w in argv if w.endswith(FILES)] + outs + ([folder / found.stdout] if found.stdout else [])
+    written += [folder / out for out in outs]
+    named = [folder / w for w in [*argv, found.stdout] if w and (w.endswith(FILES) or w in outs or w == found.stdout)]
     missing = [str(p.relative_to(folder)) for p in named if not p.exists()]
     return f"exit 0, but no {', '.join(missing)}" if missing else None
 
@@ -418,6 +435,9 @@ def test_a_failing_example_is_reported_with_its_place(small_session, tmp_path):
         check_runs(with_simulation, tmp_path / "a", small_session, together=True)  # not supplied: under --out
     assert not (tmp_path / "a" / "run0" / "data" / "free" / "free_9.h5").exists()
     assert check_runs([broken], tmp_path / "b", small_session, together=True) == 1  # supplied: nothing wrote it
+    with pytest.raises(AssertionError, match=r"writes into the checkout \(tests/data/x\): not run"):
+        check_runs([example("maghand simulate --frames 5 --out tests/data/x")], tmp_path / "c", small_session, True)
+    assert not (ROOT / "tests" / "data" / "x").exists()
     assert len(list((tmp_path / "a" / "run0" / "data" / "free").glob("*.h5"))) == 1  # 24 frames, one session
     assert recording.load(next((tmp_path / "a" / "run0" / "data" / "free").glob("*.h5"))).n_frames == 24
 
