@@ -164,6 +164,8 @@ def test_the_onnx_snippet_runs_on_a_fresh_clone(session, tmp_path, monkeypatch, 
         shutil.copy(GENERAL / name, run / name)
     shutil.copy(session, tmp_path / "session.h5")
     monkeypatch.chdir(tmp_path)
+    # a command run earlier in this process (maghand.cli.estimate.main) stops maghand's records at its own handler
+    monkeypatch.setattr(logging.getLogger("maghand"), "propagate", True)
     (block,) = snippets("README.md", "onnxruntime", "history_windows")
     scope: dict = {}
     with caplog.at_level(logging.INFO, logger="maghand"):
