@@ -16,7 +16,7 @@ The rules (tests/docs_examples.py finds the examples as the docs are when the te
   (``[--lag N]``): its program must exist, and each ``--option`` it shows must be one of its parser's (of the
   subcommand it names: ``maghand record client --lsl``); ``maghand SUBCOMMAND`` in capitals is a placeholder.
 - Executed for real: the examples of RUN (``maghand simulate`` with ``--frames``, ``estimate``, ``score``,
-  ``plot``, ``export``, ``record import``), in-process by ``maghand.cli.main`` in a folder laid out as the
+  ``plot``, ``export``, ``calibrate --apply``, ``record import``), in-process by ``maghand.cli.main`` in a folder laid out as the
   checkout (LINKED: configs/, models/, tests/), ``--frames N`` made small (SMALL). The commands of a page's block
   run in order in one folder (a later one reads what an earlier one wrote); each line of a ``--help`` runs on its
   own. A file the command reads that does not exist is supplied, unless an earlier command of the block wrote
@@ -45,7 +45,17 @@ from tests import docs_examples as docs
 from tests.docs_examples import ROOT, DocError, Example
 
 #: The subcommands whose examples are executed: cheap and self-contained on a small recording.
-RUN = ("simulate", "estimate", "score", "plot", "export", "record import")
+#: The subcommands whose examples are executed, cheap and self-contained on a small recording: subcommand -> the
+#: option without which it is not (a simulation of the paper's sizes, a device profile's fit: minutes).
+RUN = {
+    "simulate": "--frames",
+    "estimate": None,
+    "score": None,
+    "plot": None,
+    "export": None,
+    "calibrate": "--apply",
+    "record import": None,
+}
 #: Inputs the test supplies where an executed example's file does not exist: option -> committed sample (the
 #: one of the same suffix where there are several); a .h5 recording is the small estimated session.
 SAMPLES = {
@@ -286,12 +296,11 @@ def test_the_examples_of_a_help_parse(command):
 
 
 def runs(found: Example) -> bool:
-    """Whether an example is one of RUN (a simulation only at a size SMALL makes small)."""
+    """Whether an example is one of RUN, with the option RUN asks for."""
     argv = found.argv
-    return (
-        argv[:1] == ("maghand",)
-        and any(argv[1 : 1 + len(name.split())] == tuple(name.split()) for name in RUN)
-        and (argv[1] != "simulate" or any(option in argv for option in SMALL))
+    return argv[:1] == ("maghand",) and any(
+        argv[1 : 1 + len(name.split())] == tuple(name.split()) and (option is None or option in argv)
+        for name, option in RUN.items()
     )
 
 
@@ -422,7 +431,7 @@ def test_the_cheap_examples_of_a_page_run(page, small_session, tmp_path):
 @pytest.mark.parametrize("command", RUN_HELPS)
 def test_the_cheap_examples_of_a_help_run(command, small_session, tmp_path):
     ran = check_runs(docs.help_examples(command), tmp_path, small_session, together=False)
-    assert ran > 0, f"{command} --help: no example of {RUN} found to run (a simulation needs --frames)"
+    assert ran > 0, f"{command} --help: no example of {RUN} found to run"
 
 
 def test_a_failing_example_is_reported_with_its_place(small_session, tmp_path):
