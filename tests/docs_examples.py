@@ -387,7 +387,7 @@ def unknown_options(example: Example) -> list[str]:
         if re.match(r"^python3?$", argv[0]) and len(argv) > 1 and argv[1].endswith(".py"):
             if not (ROOT / argv[1]).is_file():
                 raise DocError(f"no script {argv[1]}")
-        if argv[:2] == ("python", "-m") and argv[2].split(".")[0] == "maghand":
+        if argv[:2] == ("python", "-m") and len(argv) > 2 and argv[2].split(".")[0] == "maghand":
             if importlib.util.find_spec(argv[2]) is None:
                 raise DocError(f"no module {argv[2]}")
         return []

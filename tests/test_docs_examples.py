@@ -150,7 +150,7 @@ def test_other_programs_are_skipped(text):
         ("maghand simulate --no-such-option 1", "unrecognized arguments: --no-such-option"),
         ("maghand estimate --out x.h5", "the following arguments are required: --recording"),
         ("maghand simulate --protocol nope", "invalid choice: 'nope'"),
-        ("maghand simulate --frames many", "invalid int value: 'many'"),
+        ("maghand simulate --frames many", "'many' is not an integer"),
         ("maghand nosuch --x", "no subcommand 'nosuch'"),
         ("maghand --no-such-flag", "required: SUBCOMMAND"),
         ("python reproduce/nosuch.py --x", "no script reproduce/nosuch.py"),
