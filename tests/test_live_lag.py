@@ -1,61 +1,158 @@
-"""The adapter's fixed-lag smoother (maghand.live.lag)."""
+"""The fixed-lag smoother (maghand.live.lag): one implementation for the adapter and the offline estimate."""
 
 import numpy as np
+import pytest
 
-from maghand.live.lag import FixedLag
+from maghand.live.lag import FixedLag, record_pose, smooth_trajectory
 
 
-def test_the_adapters_fixed_lag_delays_smooths_and_loses_nothing():
-    def record(k, value, valid=True, gap=0):
-        return {
-            "seq": k,
-            "hand": "right",
-            "valid": valid,
-            "gap_before": gap,
-            "palm_position": [value, 0.0, 0.1],
-            "palm_quaternion": [0.0, 0.0, 0.0, 1.0],
-            "finger_angles": [10.0 * value] * 25,
-        }
+def record(k, value, valid=True, gap=0, hand="right"):
+    return {
+        "seq": k,
+        "hand": hand,
+        "valid": valid,
+        "gap_before": gap,
+        "palm_position": [value, 0.0, 0.1],
+        "palm_quaternion": [0.0, 0.0, 0.0, 1.0],
+        "finger_angles": [10.0 * value] * 25,
+    }
 
-    rng = np.random.default_rng(9)
-    truth = 0.001 * np.arange(40)
-    noisy = truth + rng.normal(0, 1e-4, 40)
-    lag = FixedLag(3)
+
+def stream(lag, records):
+    """What the adapter emits for one hand's records: every frame as it leaves, then the tail."""
+    smoother = FixedLag(lag)
+    frames = [f for r in records for f in smoother.push([r])] + smoother.flush()
+    assert all(len(f) == 1 for f in frames)
+    return [f[0] for f in frames]
+
+
+def independent(values, valid, gaps, lag):
+    """The smoothed palm x of every frame by numpy's polyfit over the frames of its run within ``lag`` of it (a
+    quadratic from 4 frames, a line through 3, the value itself below that); None where a frame is not valid."""
+    starts = [k == 0 or not valid[k - 1] or gaps[k] != 0 for k in range(len(values))]
     out = []
-    for k in range(40):
-        out += lag.push([record(k, float(noisy[k]), valid=k != 20, gap=6 if k == 30 else 0)])
-    out += lag.flush()
-    assert [r["seq"] for r in out] == list(range(40))  # every frame once, in order
-    smoothed = [r for r in out if r["lag_frames"] == 3]
-    assert smoothed and all(abs(r["seq"] - 20) > 3 for r in smoothed)  # the invalid frame's window stays raw
-    assert all(r["seq"] not in range(27, 30) for r in smoothed)  # the restart drains what waited
-    error_raw = np.abs(noisy[[r["seq"] for r in smoothed]] - truth[[r["seq"] for r in smoothed]]).mean()
-    error_smooth = np.mean([abs(r["palm_position"][0] - truth[r["seq"]]) for r in smoothed])
-    assert error_smooth < error_raw
-    assert [r["lag_frames"] for r in FixedLag(0).push([record(0, 0.0)])] == [0]
+    for k, v in enumerate(values):
+        if not valid[k]:
+            out.append(None)
+            continue
+        lo = k
+        while lo > k - lag and not starts[lo] and valid[lo - 1]:
+            lo -= 1
+        hi = k
+        while hi < k + lag and hi + 1 < len(values) and valid[hi + 1] and gaps[hi + 1] == 0:
+            hi += 1
+        x = np.arange(lo, hi + 1)
+        if len(x) < 3:
+            out.append(v)
+            continue
+        fit = np.polyfit(x, values[lo : hi + 1], 2 if len(x) >= 4 else 1)
+        out.append(float(np.polyval(fit, k)))
+    return out
 
 
-def test_a_bridged_gap_keeps_the_windows_across_it_unsmoothed():
-    """A gap the window bridges (2 lost frames, below --max-fill) does not restart it, but no window that spans
-    it is smoothed: the poses on either side are not consecutive frames."""
+@pytest.mark.parametrize("lag", [1, 2, 3])
+def test_streamed_poses_equal_an_independent_batch_fit_with_gaps_and_edges(lag):
+    rng = np.random.default_rng(lag)
+    n = 40
+    values = 0.001 * np.arange(n) + rng.normal(0, 1e-4, n)
+    valid = np.ones(n, bool)
+    valid[[12, 25, 26]] = False
+    gaps = np.zeros(n, int)
+    gaps[[18, 33]] = [2, 9]  # one gap the window bridges, one that restarts it
+    out = stream(lag, [record(k, float(values[k]), bool(valid[k]), int(gaps[k])) for k in range(n)])
+    assert [r["seq"] for r in out] == list(range(n))  # every frame once, in order
+    expected = independent(values, valid, gaps, lag)
+    for r, want in zip(out, expected):
+        if want is None:
+            assert r["lag_frames"] == 0 and r["palm_position"][0] == pytest.approx(values[r["seq"]])
+        else:
+            assert r["palm_position"][0] == pytest.approx(want, abs=2e-6), r["seq"]  # the records' 1 um rounding
+            assert r["finger_angles"][0] == pytest.approx(10 * want, abs=2e-3)
+    # the session's edges and the frames next to an invalid one or a gap are smoothed too (cut windows; at lag 1
+    # the frames at an edge have one neighbour only, and a line through two poses is the pose)
+    smoothed = {r["seq"] for r in out if r["lag_frames"] == lag}
+    assert ({0, 11, 13, 17, 18, n - 1} if lag > 1 else {1, 10, 14, 16, 19, n - 2}) <= smoothed
+    assert {12, 25, 26} & smoothed == set()
 
-    def record(k, gap=0):
-        return {
-            "seq": k,
-            "hand": "right",
-            "valid": True,
-            "gap_before": gap,
-            "palm_position": [0.001 * k, 0.0, 0.1],
-            "palm_quaternion": [0.0, 0.0, 0.0, 1.0],
-            "finger_angles": [float(k)] * 25,
-        }
 
-    lag = FixedLag(2, max_fill=5)
-    out = []
-    for k in range(20):
-        out += lag.push([record(k, gap=2 if k == 10 else 0)])
-    out += lag.flush()
-    assert [r["seq"] for r in out] == list(range(20))
-    raw = {r["seq"] for r in out if r["lag_frames"] == 0}
-    assert {8, 9, 10, 11} <= raw  # their windows hold frame 10, which follows the gap
-    assert {5, 6, 7, 12, 13, 14} & raw == set()  # windows on one side of it are smoothed
+def test_lag_1_smooths():
+    rng = np.random.default_rng(1)
+    truth = 0.001 * np.arange(60)
+    noisy = truth + rng.normal(0, 1e-4, 60)
+    out = stream(1, [record(k, float(noisy[k])) for k in range(60)])
+    assert [r["lag_frames"] for r in out] == [0] + [1] * 58 + [0]  # the ends have one neighbour
+    smooth = np.array([r["palm_position"][0] for r in out])
+    np.testing.assert_allclose(smooth[1:-1], (noisy[:-2] + noisy[1:-1] + noisy[2:]) / 3, atol=1e-6)
+    assert np.abs(smooth - truth).mean() < 0.75 * np.abs(noisy - truth).mean()
+
+
+def test_a_record_leaves_lag_frames_late_or_when_its_run_ends():
+    smoother = FixedLag(2)
+    assert smoother.push([record(0, 0.0)]) == []
+    assert smoother.push([record(1, 0.1)]) == []
+    assert [f[0]["seq"] for f in smoother.push([record(2, 0.2)])] == [0]
+    assert [f[0]["seq"] for f in smoother.push([record(3, 0.3)])] == [1]
+    left = smoother.push([record(4, 0.4, valid=False)])  # the run ends: what waited leaves, then the frame itself
+    assert [f[0]["seq"] for f in left] == [2, 3, 4]
+    assert smoother.flush() == []
+    assert [r["lag_frames"] for f in FixedLag(0).push([record(0, 0.0)]) for r in f] == [0]
+    with pytest.raises(ValueError, match="lag"):
+        FixedLag(-1)
+
+
+def test_two_hands_leave_as_whole_frames_even_when_one_hands_run_ends():
+    smoother = FixedLag(2)
+    frames = []
+    for k in range(12):
+        frames += smoother.push([record(k, 0.01 * k), record(k, 0.02 * k, valid=k != 5, hand="left")])
+    frames += smoother.flush()
+    assert [[r["seq"] for r in f] for f in frames] == [[k, k] for k in range(12)]
+    assert [[r["hand"] for r in f] for f in frames] == [["right", "left"]] * 12
+
+
+def test_quaternions_are_smoothed_on_one_hemisphere_and_stay_unit():
+    angles = np.linspace(0, 0.5, 9)
+    quats = np.column_stack([np.zeros(9), np.zeros(9), np.sin(angles / 2), np.cos(angles / 2)])
+    quats[1::2] *= -1  # the same rotations, every other one written as -q
+    poses = np.zeros((9, 32))
+    poses[:, 3:7] = quats
+    out = smooth_trajectory(poses, 3)
+    np.testing.assert_allclose(np.linalg.norm(out[:, 3:7], axis=1), 1.0)
+    np.testing.assert_allclose(np.abs(out[:, 3:7]), np.abs(quats), atol=2e-3)
+    assert np.all(out[:, 6] >= 0)
+
+
+def test_record_pose_reads_missing_values_as_nan():
+    r = {**record(0, 0.0), "palm_position": None}
+    assert np.isnan(record_pose(r)[:3]).all() and record_pose(r)[6] == 1.0
+
+
+def test_the_offline_estimate_gives_the_adapters_lagged_poses_with_gaps_and_invalid_frames():
+    """``maghand estimate --lag N`` (estimate_recording) and the adapter's loop (estimate_frame, then FixedLag) on
+    the same frames, a lost stretch and frames without a hand among them: the same poses, lags 1 to 3."""
+    from maghand.live.adapter import LiveEstimator
+    from maghand.live.offline import estimate_recording
+    from maghand.sim.simulator import Simulator
+    from tests.conftest import ROOT
+
+    n = 24
+    rec = Simulator().session("free", n, seed=4)
+    rec.voltages[[7, 8]] = 0.0  # no hand over the array: invalid records
+    sequence = np.arange(n) + np.where(np.arange(n) >= 15, 3, 0)  # 3 frames lost before frame 15
+    rec.extras["sequence"] = sequence
+    run = {"right": ROOT / "models" / "general"}
+    live = LiveEstimator(run, runtime="litert", hand_scale=1.0)
+    records = [
+        live.estimate_frame(int(sequence[k]), int(rec.time[k] * 1e6), rec.voltages[k].astype(float), 0.0)[0][0]
+        for k in range(n)
+    ]
+    assert not records[7]["valid"] and records[15]["gap_before"] == 3
+    for lag in (1, 2, 3):
+        streamed = stream(lag, records)
+        offline = estimate_recording(rec, LiveEstimator(run, runtime="litert", hand_scale=1.0), lag)
+        poses = np.array([record_pose(r) for r in streamed])
+        good = offline["valid"]
+        np.testing.assert_allclose(offline["pose"][good, :7], poses[good, :7], atol=2e-6)  # the records' rounding
+        np.testing.assert_allclose(offline["pose"][good, 7:], poses[good, 7:], atol=2e-3)
+        assert [r["valid"] for r in streamed] == list(good)
+        assert sum(r["lag_frames"] > 0 for r in streamed) >= n - 8

@@ -466,27 +466,11 @@ def refine_session(estimator, volts: np.ndarray, network_poses: np.ndarray, lag:
 
 
 def smooth_poses(poses: np.ndarray, lag: int) -> np.ndarray:
-    """Fixed-lag smoothing of a pose trajectory (N, 32): a local quadratic over 2 lag + 1 frames centred on each
-    frame (scipy's Savitzky-Golay filter) on positions, angles and quaternion components (renormalised, after
-    putting consecutive quaternions in one hemisphere)."""
-    from scipy.signal import savgol_filter
+    """Fixed-lag smoothing of a pose trajectory (N, 32) of consecutive frames: the local polynomial over the frames
+    within ``lag`` of each (maghand.live.lag, the one implementation the adapter and ``maghand estimate`` use)."""
+    from maghand.live.lag import smooth_trajectory
 
-    window = 2 * int(lag) + 1
-    if len(poses) < window or window < 5:
-        window = min(len(poses) // 2 * 2 - 1, max(window, 3))
-        if window < 3:
-            return poses.copy()
-    out = poses.copy()
-    quats = poses[:, 3:7].copy()
-    flips = np.cumprod(np.where(np.sum(quats[1:] * quats[:-1], axis=1) < 0, -1.0, 1.0))
-    quats[1:] *= flips[:, None]
-    order = 2 if window >= 5 else 1
-    smoothed = savgol_filter(np.column_stack([poses[:, :3], quats, poses[:, 7:]]), window, order, axis=0, mode="interp")
-    out[:, :3] = smoothed[:, :3]
-    q = smoothed[:, 3:7] / np.linalg.norm(smoothed[:, 3:7], axis=1, keepdims=True)
-    out[:, 3:7] = np.where(q[:, 3:4] < 0, -q, q)
-    out[:, 7:] = smoothed[:, 7:]
-    return out
+    return smooth_trajectory(poses, lag)
 
 
 #: Frames over which an unknown hand side is decided, then each stage of an unknown hand size; the first

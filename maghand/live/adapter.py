@@ -443,7 +443,7 @@ def run(settings: AdapterSettings, on_pose=None, stop_event=None) -> int:
         hand_scale=settings.hand_scale,
     )
     decoder = protocol.CobsFrameDecoder(counters=live.counters.decoder)
-    lagger = FixedLag(settings.lag, settings.max_fill)
+    lagger = FixedLag(settings.lag)
     outputs = FrameOutputs.open(settings, live)  # first: an outlet or port that cannot be opened leaves no file
     out_file = GrowingFile(settings.out) if settings.out else None  # NAME.partial-PID.jsonl until the session ends
     stream = open(out_file.partial, "w") if out_file else sys.stdout
@@ -620,13 +620,12 @@ def serve(
             if result is None:
                 continue
             records, volts, estimate = result
-            emitted = lagger.push(records)
-            for record in emitted:
-                sinks.emit(record)
-                if on_pose is not None:
-                    on_pose(record)
-            if emitted:
-                outputs.emit(emitted, volts, arrival, frame.device_time_us)
+            for k, emitted in enumerate(lagger.push(records)):  # whole frames, oldest first
+                for record in emitted:
+                    sinks.emit(record)
+                    if on_pose is not None:
+                        on_pose(record)
+                outputs.emit(emitted, volts, arrival, frame.device_time_us if k == 0 else None)
             if calibration is not None:  # the frame as measured and its emitted pose teach the unit's profile
                 device_s = frame.device_time_us * 1e-6
                 calibration.offer(volts, estimate[:32], records[0]["residual"], records[0]["valid"], device_s)
@@ -657,11 +656,11 @@ def finish(
     them (a session that produced nothing), log the counters."""
     try:
         tail = lagger.flush() if lagger is not None else []
-        for record in tail:  # the last frames of a lagged stream
-            sinks.emit(record)
-        if outputs is not None and tail:
-            for k in range(0, len(tail), len(live.hands)):  # one frame's records at a time
-                outputs.emit(tail[k : k + len(live.hands)], None, time.monotonic())
+        for emitted in tail:  # the last frames of a lagged stream
+            for record in emitted:
+                sinks.emit(record)
+            if outputs is not None:
+                outputs.emit(emitted, None, time.monotonic())
     finally:
         if recorder is not None:
             recorder.close(keep=keep)

@@ -1,81 +1,149 @@
-"""The adapter's fixed-lag smoother: each hand's records delayed by ``lag`` frames, their pose smoothed.
+"""Fixed-lag smoothing of pose trajectories: one implementation for the adapter (``maghand live --lag``) and the
+offline estimate (``maghand estimate --lag``), so that both give the same poses on the same frames.
 
-A record leaves ``lag`` frames after its frame arrived (the first ``lag`` of a stream with the first window), its pose replaced by the centre of a local quadratic
-(maghand.classical.refined.smooth_poses) through the 2 lag + 1 valid, consecutive poses around it: the
-trajectory's noise falls, the latency grows by lag frame periods. A record whose window holds an invalid pose
-or a gap keeps its own pose; at a window restart (a gap longer than the adapter's --max-fill) and at the end of
-the stream the waiting records leave unsmoothed. ``lag_frames`` in each record says which it was (0: its own).
+A frame's pose is replaced by the value at that frame of a local polynomial (scipy's Savitzky-Golay weights,
+least squares) through the poses of its *run* within ``lag`` frames of it: a run is a stretch of valid,
+consecutive frames of one hand (an invalid frame or a sequence gap, bridged or not, ends it). Inside a run the
+window is the 2 lag + 1 frames centred on the frame; near a run's start or end (the session's edges included)
+it is cut to the frames of the run, so a frame's pose never depends on more than ``lag`` frames after it and the
+adapter can emit it ``lag`` frames late (earlier when the run ends). The polynomial is quadratic over 4 frames or
+more, linear over 3 (lag 1: the mean of the three); a window of one or two frames leaves the pose as it is.
+Positions, finger angles and quaternion components (put in the frame's hemisphere first, renormalised after)
+are smoothed alike. ``lag_frames`` in each record: ``lag`` where its pose is smoothed, 0 where it is its own.
 """
 
 from __future__ import annotations
 
 from collections import deque
+from functools import lru_cache
 
 import numpy as np
 
+#: Width of a pose vector (maghand.pose), and where its quaternion is.
+POSE_WIDTH = 32
+QUATERNION = slice(3, 7)
 
-def _pose(record: dict) -> np.ndarray:
-    values = record["palm_position"] + record["palm_quaternion"] + record["finger_angles"]
+
+@lru_cache(maxsize=256)
+def _weights(size: int, position: int) -> np.ndarray:
+    """Weights (size,) that give a least-squares polynomial's value at ``position`` of ``size`` equally spaced
+    samples (quadratic from 4 samples, linear for 3)."""
+    from scipy.signal import savgol_coeffs
+
+    return savgol_coeffs(size, 2 if size >= 4 else 1, pos=position, use="dot")
+
+
+def smoothed_pose(window: np.ndarray, position: int) -> np.ndarray:
+    """The smoothed pose (32,) at row ``position`` of consecutive poses ``window`` (W, 32); the pose itself where
+    W < 3."""
+    window = np.asarray(window, dtype=float)
+    if len(window) < 3:
+        return window[position].copy()
+    values = window.copy()
+    signs = np.where(values[:, QUATERNION] @ values[position, QUATERNION] < 0, -1.0, 1.0)
+    values[:, QUATERNION] *= signs[:, None]  # one hemisphere: q and -q are the same rotation
+    out = _weights(len(window), position) @ values
+    q = out[QUATERNION] / np.linalg.norm(out[QUATERNION])
+    out[QUATERNION] = -q if q[3] < 0 else q
+    return out
+
+
+def smooth_trajectory(poses: np.ndarray, lag: int) -> np.ndarray:
+    """Every pose (N, 32) of one run smoothed over the frames within ``lag`` of it (the window cut at the ends)."""
+    poses = np.asarray(poses, dtype=float)
+    if lag <= 0:
+        return poses.copy()
+    n = len(poses)
+    return np.array(
+        [smoothed_pose(poses[max(0, k - lag) : k + lag + 1], k - max(0, k - lag)) for k in range(n)]
+    ).reshape(poses.shape)
+
+
+def record_pose(record: dict) -> np.ndarray:
+    """The pose vector (32,) of a record (docs/live-output.md), NaN where a value is None."""
+    values = record["palm_position"] or [None] * 3
+    values = values + (record["palm_quaternion"] or [None] * 4) + (record["finger_angles"] or [None] * 25)
     return np.array([np.nan if v is None else v for v in values], dtype=float)
 
 
-class FixedLag:
-    """Delays and smooths the records of each hand (records are dicts of docs/live-output.md)."""
+def _usable(record: dict, pose: np.ndarray) -> bool:
+    return bool(record["valid"]) and bool(np.all(np.isfinite(pose)))
 
-    def __init__(self, lag: int, max_fill: int = 5):
+
+class _Run:
+    """One hand's current run: its records (the decided ones kept as context for the next), and its poses."""
+
+    def __init__(self):
+        self.items: deque = deque()  # (record, pose, frame, slot)
+        self.undecided = 0
+
+
+class FixedLag:
+    """Delays and smooths the records of each hand (records are dicts of docs/live-output.md).
+
+    ``push`` takes one frame's records (one per hand, always in the same order) and returns the frames that are
+    complete: each is the list of one frame's records, in arrival order, every hand's record decided."""
+
+    def __init__(self, lag: int):
         if lag < 0:
             raise ValueError(f"lag must be 0 or more frames, got {lag}")
         self.lag = int(lag)
-        self.max_fill = max_fill
-        self._buffers: dict[str, deque] = {}
-        self._sent: dict[int, int] = {}  # per buffer: how many of its first records have already left
+        self._runs: dict[int, _Run] = {}  # by the record's place in its frame: a hand's side may change early on
+        self._frames: deque[list] = deque()
 
-    def push(self, records: list[dict]) -> list[dict]:
-        """The records ready to leave after this frame's (one per hand at most, in arrival order)."""
+    def push(self, records: list[dict]) -> list[list[dict]]:
+        """The frames ready to leave after this one arrived (oldest first; none, this one, or several)."""
         if self.lag == 0:
-            return [{**r, "lag_frames": 0} for r in records]
+            return [[{**r, "lag_frames": 0} for r in records]]
+        frame: list = [None] * len(records)
+        self._frames.append(frame)
+        for slot, record in enumerate(records):
+            run = self._runs.setdefault(slot, _Run())
+            pose = record_pose(record)
+            if not _usable(record, pose) or record["gap_before"] != 0:  # the run ends before this frame
+                self._end(run)
+            if _usable(record, pose):
+                run.items.append((record, pose, frame, slot))
+                run.undecided += 1
+                while run.undecided and len(run.items) - run.undecided + self.lag < len(run.items):
+                    self._decide(run, len(run.items) - run.undecided)
+                while len(run.items) - run.undecided > self.lag:  # context enough for the next window
+                    run.items.popleft()
+            else:
+                frame[slot] = {**record, "lag_frames": 0}
+        return self._complete()
+
+    def flush(self) -> list[list[dict]]:
+        """The frames still waiting (the stream ended): their runs end here."""
+        for run in self._runs.values():
+            self._end(run)
+        return self._complete()
+
+    def _complete(self) -> list[list[dict]]:
         out = []
-        for record in records:
-            buffer = self._buffers.setdefault(record["hand"], deque())
-            if record["gap_before"] > self.max_fill:  # the window restarted: what waits leaves as it is
-                out += self._drain(buffer)
-            buffer.append(record)
-            if len(buffer) == 2 * self.lag + 1:
-                if self._sent.get(id(buffer), 0) == 0:  # the first window: its first frames leave as they are
-                    out += [{**r, "lag_frames": 0} for r in list(buffer)[: self.lag]]
-                out.append(self._centre(buffer))
-                self._sent[id(buffer)] = self.lag
-                buffer.popleft()
+        while self._frames and all(r is not None for r in self._frames[0]):
+            out.append(self._frames.popleft())
         return out
 
-    def _drain(self, buffer: deque) -> list[dict]:
-        """The records of a buffer that have not left yet, unsmoothed; the buffer emptied."""
-        sent = self._sent.pop(id(buffer), 0)
-        out = [{**r, "lag_frames": 0} for r in list(buffer)[sent:]]
-        buffer.clear()
-        return out
+    def _end(self, run: _Run) -> None:
+        while run.undecided:
+            self._decide(run, len(run.items) - run.undecided)
+        run.items.clear()
 
-    def _centre(self, buffer: deque) -> dict:
-        centre = buffer[self.lag]
-        usable = all(r["valid"] for r in buffer) and all(r["gap_before"] == 0 for r in list(buffer)[1:])
-        if not usable:
-            return {**centre, "lag_frames": 0}
-        poses = np.array([_pose(r) for r in buffer])
-        from maghand.classical.refined import smooth_poses  # imported when smoothing: the adapter starts light
-
-        smoothed = smooth_poses(poses, self.lag)[self.lag]
-        return {
-            **centre,
+    def _decide(self, run: _Run, index: int) -> None:
+        """Fix the record at ``index`` of its run: smoothed over the run's frames within ``lag`` of it."""
+        start = max(0, index - self.lag)
+        window = np.array([item[1] for item in list(run.items)[start : index + self.lag + 1]])
+        record, _, frame, slot = run.items[index]
+        run.undecided -= 1
+        if len(window) < 3:
+            frame[slot] = {**record, "lag_frames": 0}
+            return
+        smoothed = smoothed_pose(window, index - start)
+        frame[slot] = {
+            **record,
             "lag_frames": self.lag,
             "palm_position": [round(float(v), 6) for v in smoothed[:3]],
             "palm_quaternion": [round(float(v), 6) for v in smoothed[3:7]],
             "finger_angles": [round(float(v), 3) for v in smoothed[7:]],
         }
-
-    def flush(self) -> list[dict]:
-        """The records still waiting (the stream ended), unsmoothed; the first ``lag`` of each hand have
-        already left."""
-        out = []
-        for buffer in self._buffers.values():
-            out += self._drain(buffer)
-        return out
