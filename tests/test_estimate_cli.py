@@ -152,3 +152,35 @@ def test_the_adapter_and_estimate_give_the_same_poses_frame_by_frame(tmp_path):
     np.testing.assert_allclose(out.extras["estimate"][:, 7:], poses[:, 7:], atol=2e-3)
     np.testing.assert_allclose(out.extras["residual"], [r["residual"] for r in live], atol=2e-3)
     assert [bool(v) for v in out.valid] == [r["valid"] for r in live]
+
+
+def test_the_estimator_options_are_the_adapters_own_with_one_default():
+    """``maghand estimate`` and ``maghand live`` declare the model's and the estimator's options once (the
+    adapter's model_options / estimator_options): same names, defaults, choices and help."""
+    from maghand.cli.estimate import build_parser as estimate_parser
+    from maghand.live.adapter import build_parser as live_parser
+
+    def options(parser):
+        return {
+            a.dest: (a.default, a.choices, a.help)
+            for g in parser._action_groups
+            if g.title in ("the model", "the estimator and its checks")
+            for a in g._group_actions
+        }
+
+    offline, live = options(estimate_parser()), options(live_parser())
+    assert {"runtime", "lag", "model", "device", "hand", "estimator", "hand_scale", "noise_v"} <= set(offline)
+    assert {k: v for k, v in live.items() if k not in ("model_right", "model_left")} == offline
+    assert offline["runtime"][0] == "auto"
+    args = estimate_parser().parse_args(["--recording", "a.h5", "--out", "b.h5", "--lag", "2", "--hand", "left"])
+    assert (args.lag, args.hand, args.field_check, args.trust_model) == (2, "left", True, False)
+
+
+def test_live_hand_names_the_side_of_model_and_refuses_two_models(tmp_path):
+    from maghand.live.adapter import AdapterSettings, main
+
+    assert AdapterSettings("loop://", model=tmp_path, hand="left").runs() == {"left": tmp_path}
+    assert AdapterSettings("loop://", model=tmp_path, hand="auto").runs() == {"auto": tmp_path}
+    with pytest.raises(SystemExit) as exit_:
+        main(["--port", "loop://", "--model-right", str(tmp_path), "--hand", "left"])
+    assert exit_.value.code == 2

@@ -11,7 +11,7 @@ poses equal what the adapter emitted for the same frames. Writes a recording in 
 estimate's validity; ``extras/estimate`` holds every frame's estimate, ``extras/residual`` the fit's reduced
 chi-square, ``extras/position_std_m`` the palm position's standard deviation (m), and ``extras/input_pose`` /
 ``extras/input_valid`` the input's own pose and flags; the voltages, ``pose_true`` and the attributes are kept.
-``--lag N`` (refined, offline only) smooths the refined trajectory over 2 N + 1 frames centred on each frame.
+``--lag N`` smooths the trajectory as the adapter's ``--lag N`` does (maghand.live.lag): the same poses.
 The output is written under a temporary name and renamed into place; the input is never written over.
 """
 
@@ -29,7 +29,7 @@ from maghand import logs
 from maghand.config import command_parser
 from maghand.io.outputs import OutputError, check_output
 from maghand.io.recording import Recording, RecordingError, load, save
-from maghand.live.adapter import ESTIMATORS, FieldCheck, LiveEstimator
+from maghand.live.adapter import FieldCheck, LiveEstimator, estimator_options, model_options
 from maghand.live.offline import estimate_recording
 
 log = logging.getLogger("maghand.estimate")
@@ -39,36 +39,8 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     parser = command_parser(__doc__, prog)
     parser.add_argument("--recording", type=Path, required=True, help="input recording (.h5)")
     parser.add_argument("--out", type=Path, required=True, help="output recording (.h5); never the input")
-    parser.add_argument("--model", type=Path, default=None, help="exported run (default models/general)")
-    parser.add_argument("--estimator", choices=ESTIMATORS, default="refined")
-    parser.add_argument(
-        "--hand",
-        choices=("right", "left", "auto"),
-        default=None,
-        help="the hand's side (default: the recording's 'hand' attribute; auto: both tried)",
-    )
-    parser.add_argument("--device", type=Path, default=None, help="device profile: correct every frame first")
-    parser.add_argument("--free-gains", action="store_true", help="refined: fit the 7 marker gains with the pose")
-    parser.add_argument(
-        "--hand-scale",
-        type=float,
-        default=None,
-        help="refined: hand size relative to the default hand (default: chosen over the first frames)",
-    )
-    parser.add_argument("--lag", type=int, default=0, help="refined: fixed-lag smoothing over 2 lag + 1 frames")
-    parser.add_argument("--noise-v", type=float, default=None, help="noise sigma per channel, V (default 40 dB's)")
-    parser.add_argument(
-        "--residual-threshold",
-        type=float,
-        default=None,
-        help="residual above which a frame is 'field distortion' and not valid (the adapter's default)",
-    )
-    parser.add_argument(
-        "--runtime",
-        choices=("auto", "litert", "onnx", "tf"),
-        default="litert",
-        help="the network's runtime (default litert, the adapter's usual choice)",
-    )
+    model_options(parser, two_hands=False)  # the adapter's own declarations: one default each
+    estimator_options(parser)
     parser.add_argument("--overwrite", action="store_true", help="replace an existing --out (never the input)")
     logs.add_arguments(parser)
     return parser
@@ -98,12 +70,13 @@ def main(argv=None, prog: str | None = None) -> int:
         side = side if side in ("right", "left") else "auto"
         live = LiveEstimator(
             {side: args.model},
+            trust_model=args.trust_model,
             device=args.device,
             runtime=args.runtime,
             estimator=args.estimator,
             free_gains=args.free_gains,
             hand_scale=args.hand_scale,
-            field_check=FieldCheck(True, args.noise_v, args.residual_threshold),
+            field_check=FieldCheck(args.field_check, args.noise_v, args.residual_threshold),
         )
     except (RecordingError, ModelError, DeviceProfileError, OSError) as err:
         print(f"error: {err}", file=sys.stderr)
@@ -115,7 +88,7 @@ def main(argv=None, prog: str | None = None) -> int:
         )
         return 2
     start = time.perf_counter()
-    out = estimate_recording(rec, live, args.lag if args.estimator == "refined" else 0)
+    out = estimate_recording(rec, live, args.lag)
     seconds = time.perf_counter() - start
     pose = np.where(out["valid"][:, None], out["pose"], np.nan)
     attrs = {

@@ -93,6 +93,7 @@ class AdapterSettings:
         port: serial device path or pyserial URL (``socket://``, ``loop://``).
         model: an exported run for one hand (None with ``model_right`` / ``model_left``).
         model_right, model_left: two hands: each hand's run (channels 0-6 and 7-13).
+        hand: ``model``'s side (``right``, ``left``; None or ``auto``: the run's, or chosen from the voltages).
         baud: serial baud rate, bit/s.
         wait: wait for the device to appear instead of failing when it cannot be opened.
         out: JSON lines file (None: stdout).
@@ -130,6 +131,7 @@ class AdapterSettings:
     model: Path | None = None
     model_right: Path | None = None
     model_left: Path | None = None
+    hand: str | None = None
     baud: int = 3_000_000
     wait: bool = False
     out: Path | None = None
@@ -166,7 +168,7 @@ class AdapterSettings:
 
     def runs(self) -> dict[str, Path]:
         """Hand -> run: ``{"auto": model}`` for one run, or the right and/or left hand's."""
-        runs = {"auto": self.model} if self.model else {}
+        runs = {self.hand if self.hand in ("right", "left") else "auto": self.model} if self.model else {}
         runs.update({hand: path for hand, path in (("right", self.model_right), ("left", self.model_left)) if path})
         return runs
 
@@ -721,7 +723,9 @@ def device_options(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--max-fill", type=int, default=5, help="longest gap (frames) bridged by holding the last frame")
 
 
-def model_options(parser: argparse.ArgumentParser) -> None:
+def model_options(parser: argparse.ArgumentParser, two_hands: bool = True) -> None:
+    """The model's options, declared here once for ``maghand live`` and ``maghand estimate`` (one hand: no
+    ``--model-right`` / ``--model-left``)."""
     group = parser.add_argument_group("the model")
     group.add_argument(
         "--model",
@@ -729,8 +733,20 @@ def model_options(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="an exported run (default models/general; models/paper is the paper's reproduction)",
     )
-    group.add_argument("--model-right", type=Path, default=None, help="two hands: the right hand's run (channels 0-6)")
-    group.add_argument("--model-left", type=Path, default=None, help="two hands: the left hand's run (channels 7-13)")
+    group.add_argument(
+        "--hand",
+        choices=("right", "left", "auto"),
+        default=None,
+        help="the hand's side (default: a recording's 'hand' attribute, else the run's; auto, or a both-hands "
+        "run: chosen from the voltages over the first frames)",
+    )
+    if two_hands:
+        group.add_argument(
+            "--model-right", type=Path, default=None, help="two hands: the right hand's run (channels 0-6)"
+        )
+        group.add_argument(
+            "--model-left", type=Path, default=None, help="two hands: the left hand's run (channels 7-13)"
+        )
     group.add_argument(
         "--trust-model",
         action="store_true",
@@ -753,6 +769,7 @@ def model_options(parser: argparse.ArgumentParser) -> None:
 
 
 def estimator_options(parser: argparse.ArgumentParser) -> None:
+    """The estimator's options, declared here once for ``maghand live`` and ``maghand estimate``."""
     group = parser.add_argument_group("the estimator and its checks")
     group.add_argument(
         "--estimator",
@@ -770,7 +787,8 @@ def estimator_options(parser: argparse.ArgumentParser) -> None:
         "--lag",
         type=int,
         default=0,
-        help="emit each pose this many frames late, smoothed over the 2 lag + 1 frames around it (default 0: at once)",
+        help="smooth each pose over the valid, consecutive frames within this many of it (live: each pose "
+        "leaves this many frames late; maghand.live.lag); default 0: none",
     )
     group.add_argument(
         "--hand-scale",
@@ -905,6 +923,8 @@ def main(argv=None, prog: str | None = None) -> int:
     models = [m for m in (args.model, args.model_right, args.model_left) if m is not None]
     if args.model is not None and len(models) > 1:
         parser.error("give --model, or --model-right and/or --model-left")
+    if args.hand is not None and args.model is None:
+        parser.error("--hand is the side of --model; --model-right and --model-left name their sides")
     settings = settings_from(AdapterSettings, args)
     from maghand.net.estimator import ModelError
     from maghand.forward.device import DeviceProfileError
