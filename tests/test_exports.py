@@ -207,3 +207,148 @@ def test_export_writes_over_nothing_it_was_not_told_to(tmp_path):
     result = export(tmp_path / "missing.h5", "--csv", tmp_path / "m.csv")
     assert result.returncode == 2 and "missing.h5" in result.stderr
     assert sorted(p.name for p in tmp_path.iterdir()) == ["in.h5", "old.csv"]  # no temporary file left
+
+
+def live_recording(path, n=240, rate_hz=120.0, lost=(), hand="right", pose_valid=False, seed=9):
+    """A recording as ``maghand live --record`` writes it: host arrival times in bursts (4 frames a chunk, and a
+    burst every 30 frames that arrives late), device times on the device's clock (whole microseconds), no valid
+    pose, the adapter's estimate and its validity; frames ``lost`` never arrived."""
+    keep = np.setdiff1d(np.arange(n + len(lost)), lost)
+    device = 1234.5 + np.round(keep / rate_hz * 1e6) * 1e-6
+    host = np.floor(keep / 4) * 4 / rate_hz * 1.02 + 0.01 + np.where(keep % 30 < 4, 0.02, 0.0)
+    host = np.maximum.accumulate(host) + np.arange(len(keep)) * 1e-6  # strictly increasing, as the adapter keeps them
+    poses = random_poses(len(keep), HandModel("left" if hand == "left" else "right"), seed)
+    valid = np.ones(len(keep), bool)
+    valid[5] = False
+    extras = {
+        "estimate": poses,
+        "estimate_valid": valid[:, None].astype(float),
+        "device_time_s": device,
+        "sequence": keep.astype(float),
+    }
+    rec = Recording(
+        host,
+        np.zeros((len(keep), 7, 32), np.float32),
+        poses if pose_valid else np.full((len(keep), 32), np.nan),
+        np.full(len(keep), pose_valid),
+        attrs={
+            "hand": hand,
+            "marker_frequencies_hz": [1.0] * 7,
+            "coil_pitch_m": 0.04,
+            "coil_radius_m": 0.015,
+            "source": "maghand.live.adapter",
+        },
+        extras=extras,
+    )
+    save(rec, path)
+    return path, poses, valid
+
+
+def export_here(*args):
+    from maghand.cli.export import main
+
+    return main([str(a) for a in args])
+
+
+def test_a_live_recording_exports_at_the_devices_rate_and_duration(tmp_path, capsys):
+    """Bursty host times would give 122 frames/s and a longer session; the device's clock gives its 120 Hz, and
+    frames x period equals its duration within one frame in BVH, C3D and CSV (no --source: the estimate)."""
+    import ezc3d
+    from bvh import Bvh
+
+    source, poses, valid = live_recording(tmp_path / "live.h5")
+    rec_time = __import__("maghand.io.recording", fromlist=["load"]).load(source).time
+    assert abs(1 / np.median(np.diff(rec_time)) - 120) > 2  # the host's own times are off
+    assert (
+        export_here(source, "--bvh", tmp_path / "a.bvh", "--c3d", tmp_path / "a.c3d", "--csv", tmp_path / "a.csv") == 0
+    )
+    assert "estimate" in capsys.readouterr().out
+    device_duration = 240 / 120.0
+    mocap = Bvh((tmp_path / "a.bvh").read_text())
+    assert mocap.nframes == 240 and mocap.frame_time == pytest.approx(1 / 120, abs=1e-8)
+    assert abs(mocap.nframes * mocap.frame_time - device_duration) < 1 / 120
+    c3d = ezc3d.c3d(str(tmp_path / "a.c3d"))
+    assert c3d["parameters"]["POINT"]["RATE"]["value"][0] == pytest.approx(120.0, abs=1e-4)
+    assert c3d["data"]["points"].shape[2] == 240
+    assert c3d["parameters"]["MAGHAND"]["POSE_SOURCE"]["value"] == ["estimate"]
+    table = pd.read_csv(tmp_path / "a.csv")
+    np.testing.assert_allclose(np.diff(table["time_s"]), 1 / 120, atol=1e-6)
+    assert table["time_s"][0] == pytest.approx(rec_time[0])
+    assert table["valid"].tolist()[4:7] == [1, 0, 1]  # the adapter's own validity of its estimate
+    np.testing.assert_allclose(table.iloc[[0, 1], 2:].to_numpy(), poses[[0, 1]], rtol=1e-8, atol=1e-12)
+
+
+def test_frames_lost_on_the_way_are_gaps_on_the_devices_grid(tmp_path):
+    import ezc3d
+    from bvh import Bvh
+
+    source, poses, _ = live_recording(tmp_path / "live.h5", n=100, lost=(50, 51, 52))
+    assert (
+        export_here(source, "--bvh", tmp_path / "a.bvh", "--c3d", tmp_path / "a.c3d", "--csv", tmp_path / "a.csv") == 0
+    )
+    mocap = Bvh((tmp_path / "a.bvh").read_text())
+    assert mocap.nframes == 103 and mocap.frame_time == pytest.approx(1 / 120, abs=1e-8)
+    points = ezc3d.c3d(str(tmp_path / "a.c3d"))["data"]["points"]
+    assert points.shape[2] == 103 and np.all(np.isnan(points[:3, :, 50:53])) and np.isfinite(points[:3, :, 53]).all()
+    table = pd.read_csv(tmp_path / "a.csv")
+    assert len(table) == 100 and table["time_s"][50] - table["time_s"][49] == pytest.approx(4 / 120, abs=1e-6)
+
+
+def test_a_device_that_restarted_falls_back_to_host_times(tmp_path):
+    from maghand.io.recording import load
+    from maghand.io.timeline import timeline
+
+    source, _, _ = live_recording(tmp_path / "live.h5", n=60)
+    rec = load(source)
+    rec.extras["device_time_s"][30:] -= 100.0  # the device's clock ran back
+    frames = timeline(rec)
+    assert frames.source == "host" and frames.n_slots == 60
+    assert frames.period_s == pytest.approx((rec.time[-1] - rec.time[0]) / 59)
+
+
+def test_an_empty_pose_names_the_flag_and_an_unknown_side_asks_for_hand(tmp_path, capsys):
+    source, _, _ = live_recording(tmp_path / "live.h5", n=20)
+    assert export_here(source, "--source", "pose", "--csv", tmp_path / "x.csv") == 2
+    err = capsys.readouterr().err
+    assert "no frame has a valid pose to export" in err and "--source estimate" in err
+    assert not (tmp_path / "x.csv").exists()
+    both, _, _ = live_recording(tmp_path / "both.h5", n=20, hand="both")
+    assert export_here(both, "--csv", tmp_path / "x.csv") == 2 and "--hand" in capsys.readouterr().err
+    assert export_here(both, "--csv", tmp_path / "x.csv", "--hand", "left") == 0
+    truth, poses, _ = live_recording(tmp_path / "truth.h5", n=20, pose_valid=True)  # a valid pose wins
+    assert export_here(truth, "--csv", tmp_path / "t.csv") == 0 and " of pose " in capsys.readouterr().out
+
+
+def test_euler_angles_rebuild_every_rotation_even_at_gimbal_lock():
+    from maghand.exports.bvh import euler_zxy_deg
+
+    rng = np.random.default_rng(11)
+    angles = rng.uniform(-180, 180, (200, 3))
+    angles[:, 1] /= 2.01  # X within (-90, 90): one decomposition per rotation
+    angles[:50, 1] = 90.0  # locked: the X angle at +-90 degrees, exactly and nearly
+    angles[50:100, 1] = -90.0
+    angles[100:120, 1] = 90.0 - 1e-7
+    matrices = elementary("z", angles[:, 0]) @ elementary("x", angles[:, 1]) @ elementary("y", angles[:, 2])
+    euler = euler_zxy_deg(matrices)
+    rebuilt = elementary("z", euler[:, 0]) @ elementary("x", euler[:, 1]) @ elementary("y", euler[:, 2])
+    np.testing.assert_allclose(rebuilt, matrices, atol=1e-9)
+    np.testing.assert_allclose(euler[120:], angles[120:], atol=1e-7)  # away from the lock: the angles themselves
+
+
+def test_bvh_of_right_angle_fingers_is_right_and_warns_nothing(tmp_path, recwarn):
+    import warnings
+
+    hand = HandModel("right")
+    poses = random_poses(12, hand, seed=12)
+    poses[:, 7:] = 0.0
+    poses[:, 7::5] = 90.0  # every proximal flexion at a right angle, then the palm turned a right angle too
+    poses[6:, 3:7] = Rotation.from_euler("x", 90, degrees=True).as_quat()
+    source = write_recording(tmp_path / "in.h5", poses, np.ones(12, bool))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert export_here(source, "--bvh", tmp_path / "r.bvh") == 0
+    joints = bvh_joint_positions_cm(tmp_path / "r.bvh")
+    expected = hand.forward(poses)["joints"] * 1e3
+    for f, finger in enumerate(FINGERS):
+        for k, name in enumerate((f"{finger}_proximal", f"{finger}_intermediate", f"{finger}_distal")):
+            np.testing.assert_allclose(joints[name] * 10, expected[:, f, k], atol=TOLERANCE_MM, err_msg=name)

@@ -5,7 +5,9 @@
     maghand export live.h5 --source estimate --bvh live.bvh         # what maghand live --record estimated
 
 The poses are the recording's ``pose`` (its ground truth, or the estimate that ``maghand estimate`` wrote) or,
-with ``--source estimate``, the adapter's per-frame estimate. Formats and conventions: docs/export.md. Every file
+with ``--source estimate`` (or by default where no frame has a valid pose), the adapter's per-frame estimate.
+Frame times and the rate are the device's clock where the recording has it (``extras/device_time_s``;
+maghand.io.timeline), the recording's ``time`` otherwise. Formats and conventions: docs/export.md. Every file
 is written under a temporary name and renamed into place; an existing file is replaced only with --overwrite,
 and never the recording itself.
 """
@@ -15,6 +17,8 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+
+import numpy as np
 
 from maghand import logs
 from maghand.config import command_parser
@@ -29,8 +33,9 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     parser.add_argument(
         "--source",
         choices=("pose", "estimate"),
-        default="pose",
-        help="which poses: the recording's pose (default) or the adapter's extras/estimate",
+        default=None,
+        help="which poses: the recording's pose or the adapter's extras/estimate (default: the pose, or the "
+        "estimate where no frame has a valid pose, as in a recording of maghand live --record)",
     )
     parser.add_argument(
         "--hand",
@@ -60,10 +65,11 @@ def main(argv=None, prog: str | None = None) -> int:
         parser.error("--bvh, --csv and --c3d must name different files")
     if not 0.5 <= args.hand_scale <= 2.0:
         parser.error(f"--hand-scale must be within 0.5-2, got {args.hand_scale}")
-    from maghand.exports import ExportError, frame_rate_hz, poses_of
+    from maghand.exports import ExportError, poses_of
     from maghand.forward.hand import HandModel
     from maghand.io.outputs import OutputError, check_output
     from maghand.io.recording import RecordingError, load
+    from maghand.io.timeline import TimelineError, timeline
 
     try:
         for name, path in outputs.items():
@@ -72,26 +78,29 @@ def main(argv=None, prog: str | None = None) -> int:
         side = args.hand or rec.attrs.get("hand", "right")
         if side not in ("right", "left"):
             raise ExportError(f"{args.recording}: hand {side!r} is not one hand; give --hand right or --hand left")
-        poses, valid = poses_of(rec, args.source, str(args.recording))
-        rate = frame_rate_hz(rec.time)
-    except (OutputError, RecordingError, ExportError) as err:
+        poses, valid, source = poses_of(rec, args.source, str(args.recording))
+        frames = timeline(rec, str(args.recording))
+    except (OutputError, RecordingError, ExportError, TimelineError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     hand = HandModel(side).scaled(args.hand_scale) if args.hand_scale != 1.0 else HandModel(side)
+    # the fixed-rate formats hold one frame per period of the device's clock: a lost frame is a gap there
+    grid_poses, grid_valid = frames.on_grid(poses, np.nan), frames.on_grid(valid, False)
     if "bvh" in outputs:
         from maghand.exports.bvh import write_bvh
 
-        write_bvh(outputs["bvh"], poses, valid, hand, 1.0 / rate)
+        write_bvh(outputs["bvh"], grid_poses, grid_valid, hand, frames.period_s)
     if "csv" in outputs:
         from maghand.exports.table import write_csv
 
-        write_csv(outputs["csv"], rec.time, poses, valid)
+        write_csv(outputs["csv"], frames.times_s, poses, valid)
     if "c3d" in outputs:
         from maghand.exports.c3d import write_c3d
 
-        write_c3d(outputs["c3d"], poses, valid, hand, rate, args.source)
+        write_c3d(outputs["c3d"], grid_poses, grid_valid, hand, frames.rate_hz, source)
     print(
-        f"{args.recording}: {rec.n_frames} frames ({int(valid.sum())} valid, {rate:.1f} frames/s, {side} hand) -> "
+        f"{args.recording}: {rec.n_frames} frames of {source} ({int(valid.sum())} valid, {frames.rate_hz:.2f} "
+        f"frames/s and {frames.duration_s:.3f} s by the {frames.source} clock, {side} hand) -> "
         + ", ".join(str(p) for p in outputs.values())
     )
     return 0

@@ -5,7 +5,7 @@
     maghand view session.h5 --speed 0.25           # a quarter of real time
 
 The page is the live view's (maghand.live.webview; ``maghand live --web PORT`` shows a tracker live in it). It
-plays the recording at its own frame rate times ``--speed``, looping; the slider seeks, the button pauses.
+plays the recording at its own frame rate (the device's clock where it has it) times ``--speed``, looping; the slider seeks, the button pauses.
 Served on localhost only unless ``--host`` says otherwise. Stop with Ctrl-C.
 """
 
@@ -17,6 +17,8 @@ import sys
 import threading
 import time
 from pathlib import Path
+
+import numpy as np
 
 from maghand import logs
 from maghand.config import command_parser
@@ -30,8 +32,9 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     parser.add_argument(
         "--source",
         choices=("pose", "estimate"),
-        default="pose",
-        help="which poses: the recording's pose (default) or the adapter's extras/estimate",
+        default=None,
+        help="which poses: the recording's pose or the adapter's extras/estimate (default: the pose, or the "
+        "estimate where no frame has a valid pose, as in a recording of maghand live --record)",
     )
     parser.add_argument("--speed", type=float, default=1.0, help="playback speed relative to real time")
     parser.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
@@ -42,11 +45,14 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
 class Replay:
     """A recording's frames as the page's messages, with the page's play/pause and seek."""
 
-    def __init__(self, rec, poses, valid, speed: float):
-        from maghand.exports import frame_rate_hz
+    def __init__(self, rec, poses, valid, speed: float, name: str = "recording"):
+        from maghand.io.timeline import timeline
 
         self.rec, self.poses, self.valid = rec, poses, valid
-        self.rate_hz = frame_rate_hz(rec.time) * speed
+        frames = timeline(rec, name)  # the device's clock where the recording has it
+        self.rate_hz = frames.rate_hz * speed
+        #: Seconds from each frame to the next at this speed (the last to the first: one period).
+        self.waits_s = np.r_[np.diff(frames.times_s), frames.period_s] / speed
         self.index = 0
         self.playing = True
         self.lock = threading.Lock()
@@ -94,14 +100,15 @@ def main(argv=None, prog: str | None = None) -> int:
     from maghand.exports import ExportError, poses_of
     from maghand.io.outputs import OutputUnavailable
     from maghand.io.recording import RecordingError, load
+    from maghand.io.timeline import TimelineError
     from maghand.live.webview import Kinematics, ViewServer, frame_message
 
     try:
         rec = load(args.recording)
-        poses, valid = poses_of(rec, args.source, str(args.recording))
-        replay = Replay(rec, poses, valid, args.speed)
+        poses, valid, _ = poses_of(rec, args.source, str(args.recording), verb="show")
+        replay = Replay(rec, poses, valid, args.speed, str(args.recording))
         server = ViewServer(args.port, args.host, "replay", on_message=replay.control)
-    except (RecordingError, ExportError, OutputUnavailable) as err:
+    except (RecordingError, ExportError, OutputUnavailable, TimelineError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     server.info.update({"name": args.recording.name, "frames": rec.n_frames, "rate_hz": replay.rate_hz})
@@ -125,7 +132,7 @@ def main(argv=None, prog: str | None = None) -> int:
                 message = frame_message(replay.record(k), rec.voltages[k], channels, kinematics)
                 server.publish({**message, "index": k})
                 shown = k
-            stop.wait(1.0 / replay.rate_hz)
+            stop.wait(replay.waits_s[k])
     finally:
         server.close()
     return 0

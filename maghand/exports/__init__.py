@@ -8,10 +8,15 @@ temporary name renamed into place. ``maghand export`` is the command (maghand.cl
 
 from __future__ import annotations
 
-from maghand.errors import MaghandError
+import logging
+
 import numpy as np
 
+from maghand.errors import MaghandError
+
 from maghand.io.recording import Recording
+
+log = logging.getLogger(__name__)
 
 SOURCES = ("pose", "estimate")
 
@@ -20,35 +25,43 @@ class ExportError(MaghandError, ValueError):
     """A recording that cannot be exported as asked; the message names the recording and why."""
 
 
-def poses_of(rec: Recording, source: str = "pose", name: str = "recording") -> tuple[np.ndarray, np.ndarray]:
-    """The pose vectors (N, 32) and their validity (N,) that an export writes: the recording's ``pose`` (ground
-    truth, or what ``maghand estimate`` wrote) or, with ``source="estimate"``, the adapter's ``extras/estimate``
-    (one hand: its first 32 values); a frame is valid where its pose is valid and finite."""
+def poses_of(
+    rec: Recording, source: str | None = None, name: str = "recording", verb: str = "export"
+) -> tuple[np.ndarray, np.ndarray, str]:
+    """The pose vectors (N, 32), their validity (N,) and the source that a command ``verb``s: the recording's
+    ``pose`` (ground truth, or what ``maghand estimate`` wrote) or, with ``source="estimate"``, the adapter's
+    ``extras/estimate`` (the first hand's 32 values; valid where ``extras/estimate_valid`` says so, if recorded,
+    and finite). ``source=None``: the pose, or the estimate where no frame has a valid pose (a recording of
+    ``maghand live --record``). A frame is valid where its pose is valid and finite."""
+    has_estimate = "estimate" in rec.extras
+    if source is None:
+        source = "pose" if _finite_valid(rec.pose, rec.valid).any() or not has_estimate else "estimate"
+        if source == "estimate":
+            log.info(f"{name}: no frame has a valid pose (a recording of maghand live): the adapter's estimate")
     if source == "pose":
         poses, valid = rec.pose, rec.valid
     elif source == "estimate":
-        if "estimate" not in rec.extras:
+        if not has_estimate:
             raise ExportError(
                 f"{name}: no extras/estimate (a recording of maghand live --record or maghand "
                 "estimate has one); use --source pose"
             )
         poses = np.asarray(rec.extras["estimate"], dtype=float)[:, :32]
         valid = np.ones(rec.n_frames, bool)
+        if "estimate_valid" in rec.extras:
+            flags = np.asarray(rec.extras["estimate_valid"])
+            valid = flags.reshape(rec.n_frames, -1)[:, 0] > 0
     else:
         raise ExportError(f"unknown pose source {source!r}; expected one of {SOURCES}")
-    valid = np.asarray(valid, bool) & np.all(np.isfinite(poses), axis=1)
+    valid = _finite_valid(poses, valid)
     if not valid.any():
-        raise ExportError(f"{name}: no frame has a valid {source} to export")
-    return poses, valid
+        hint = "; the recording has the adapter's estimate: give --source estimate" if has_estimate else ""
+        raise ExportError(f"{name}: no frame has a valid {source} to {verb}{hint}")
+    return poses, valid, source
 
 
-def frame_rate_hz(time_s: np.ndarray) -> float:
-    """The nominal frame rate of frame times (N,) s: one over their median step, 1/s (the formats hold one rate)."""
-    steps = np.diff(np.asarray(time_s, dtype=float))
-    steps = steps[np.isfinite(steps) & (steps > 0)]
-    if steps.size == 0:
-        raise ExportError("the recording has fewer than two frames with increasing times: no frame rate")
-    return float(1.0 / np.median(steps))
+def _finite_valid(poses: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    return np.asarray(valid, bool) & np.all(np.isfinite(poses), axis=1)
 
 
 def held(poses: np.ndarray, valid: np.ndarray) -> np.ndarray:

@@ -99,10 +99,25 @@ def hierarchy(hand: HandModel) -> str:
     return "\n".join(lines)
 
 
+def euler_zxy_deg(matrices: np.ndarray) -> np.ndarray:
+    """Euler angles (..., 3) degrees (Z, X, Y) of rotation matrices (..., 3, 3) with R = Rz · Rx · Ry.
+
+    Closed form: sin x = R[2,1], and z, y from the rest of the row and column (atan2, so full range). At gimbal
+    lock (x = ±90°, a finger flexed at a right angle) z and y turn about one axis; y is set to 0 and z takes the
+    whole turn, a decomposition that gives the same matrix (scipy's as_euler does the same but warns each time)."""
+    r = np.asarray(matrices, dtype=float)
+    cos_x = np.hypot(r[..., 2, 0], r[..., 2, 2])
+    x = np.arctan2(r[..., 2, 1], cos_x)
+    locked = cos_x < 1e-9
+    z = np.where(locked, np.arctan2(r[..., 1, 0], r[..., 0, 0]), np.arctan2(-r[..., 0, 1], r[..., 1, 1]))
+    y = np.where(locked, 0.0, np.arctan2(-r[..., 2, 0], r[..., 2, 2]))
+    return np.degrees(np.stack([z, x, y], axis=-1))
+
+
 def motion(hand: HandModel, poses: np.ndarray, frame_time_s: float) -> str:
     """The MOTION section: one line per frame, the palm's position (cm) and every joint's Euler angles (degrees)."""
     local = local_rotations(hand, poses)
-    euler = Rotation.from_matrix(local.reshape(-1, 3, 3)).as_euler(EULER_ORDER, degrees=True).reshape(len(poses), -1)
+    euler = euler_zxy_deg(local).reshape(len(poses), -1)
     values = np.hstack([poses[:, PALM_POSITION_SLICE] * UNITS_PER_M, euler])
     rows = "\n".join(" ".join(f"{v:.6f}" for v in row) for row in values)
     return f"MOTION\nFrames: {len(poses)}\nFrame Time: {frame_time_s:.8f}\n{rows}"

@@ -499,7 +499,7 @@ def open_recorder(settings: AdapterSettings, live: LiveEstimator):
     attrs = {
         "marker_frequencies_hz": list(live.frequencies),
         "source": "maghand.live.adapter",
-        "hand": "+".join(h.hand for h in live.hands),
+        **recorded_sides(live, settled=False),  # the side the fit chose is written at the end
         "coil_pitch_m": live.metadata["coil_layout"]["pitch_m"],
         "coil_radius_m": live.metadata["coil_layout"]["radius_m"],
         "port": settings.port,
@@ -510,8 +510,25 @@ def open_recorder(settings: AdapterSettings, live: LiveEstimator):
         settings.record,
         live.n_markers,
         attrs,
-        extra={"estimate": 32 * len(live.hands), "device_time_s": 0, "sequence": 0},
+        extra={
+            "estimate": 32 * len(live.hands),
+            "estimate_valid": len(live.hands),
+            "device_time_s": 0,
+            "sequence": 0,
+        },
     )
+
+
+def recorded_sides(live: LiveEstimator, settled: bool = True) -> dict:
+    """The hand attributes of a recording: ``hand``, the side of the first hand (channels 0-6, the first 32 values
+    of extras/estimate), and with two hands ``hands``, every hand's side in channel order (docs/recording-format.md).
+    ``settled``: the sides as the adapter resolved them (the refined fit's choice for a both-hands run), written
+    at the end; else the runs' (``both`` for a both-hands run), written at the start."""
+    sides = [h.side if settled else h.hand for h in live.hands]
+    attrs: dict = {"hand": sides[0]}
+    if len(sides) > 1:
+        attrs["hands"] = sides
+    return attrs
 
 
 def open_calibration(settings: AdapterSettings, live: LiveEstimator):
@@ -641,6 +658,7 @@ def serve(
                     pose=np.full(32, np.nan),
                     valid=False,
                     estimate=estimate,
+                    estimate_valid=[float(r["valid"]) for r in records],
                     device_time_s=frame.device_time_us * 1e-6,
                     sequence=frame.sequence,
                 )
@@ -665,7 +683,7 @@ def finish(
                 outputs.emit(emitted, None, time.monotonic())
     finally:
         if recorder is not None:
-            recorder.close(keep=keep)
+            recorder.close(keep=keep, attrs=recorded_sides(live))
         sinks.close()
         if outputs is not None:
             outputs.close()

@@ -11,8 +11,8 @@ Time stamps: each sample carries the time of its frame on this host's ``local_cl
 device's own frame time by the lower envelope of (device time, arrival - device time) over 20 s
 (maghand.io.clock.DeviceClock): transport and scheduling delays are removed, the device's drift followed.
 On Linux ``local_clock()`` is CLOCK_MONOTONIC, the clock the adapter stamps arrivals with; the difference
-between the two is measured once at start and added anyway. The nominal rate is the device's, measured from
-the first frames' device times (to whole Hz) (the outlet opens after ``RATE_FRAMES`` frames and sends those frames then, with
+between the two is measured once at start and added anyway. The nominal rate is the device's, one over the median
+step of the first frames' device times (to whole Hz) (the outlet opens after ``RATE_FRAMES`` frames and sends those frames then, with
 their own time stamps).
 
 Discovery is kept to this machine by default (liblsl's ``ResolveScope = machine``, set in a configuration file
@@ -162,11 +162,12 @@ class PoseOutlet:
 
 
 def _nominal_rate_hz(device_times_s: list[float]) -> float:
-    """The nominal frame rate of a device from its first frames' times, 1/s: their mean rate, to whole Hz (a
-    tracker runs at a whole rate; the jitter of a few frames' stamps would otherwise show as 239.6 Hz); below
+    """The nominal frame rate of a device from its first frames' times, 1/s: one over their median step (a late
+    first frame or a burst moves a mean rate, not the median), to whole Hz (a tracker runs at a whole rate); below
     10 Hz to 0.1 Hz; 0 (LSL's irregular rate) if it cannot be told."""
-    times = np.asarray(device_times_s, dtype=float)
-    if times.size < 2 or times[-1] <= times[0]:
+    steps = np.diff(np.asarray(device_times_s, dtype=float))
+    steps = steps[np.isfinite(steps) & (steps > 0)]
+    if steps.size == 0:
         return 0.0
-    rate = (times.size - 1) / (times[-1] - times[0])
+    rate = 1.0 / float(np.median(steps))
     return float(round(rate)) if rate >= 10 else float(round(rate, 1))
