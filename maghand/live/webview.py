@@ -3,8 +3,9 @@ slider), one page for both.
 
 One port serves the page (``/``, its script ``/view.js`` and style ``/view.css``, both shipped in maghand/live/static: no CDN, nothing
 fetched from elsewhere) and a WebSocket (``/ws``, the ``websockets`` library) that carries one JSON message per
-drawn frame: the record's seq, device time, hand, valid, warnings and residual, the palm position, the joint
-centres and markers from forward kinematics (m, array frame), and the 7 x 32 coil intensities (|V|). Localhost
+drawn frame: the record's seq, device time, hand (and its label), valid, warnings and residual, the palm position, the joint
+centres and markers from forward kinematics (m, array frame), and the 7 x 32 coil intensities (|V|) with the
+range of their colour bar. Localhost
 only unless told otherwise.
 
 The server runs in a thread of its own with an asyncio loop. The adapter hands it each frame by replacing one
@@ -31,6 +32,8 @@ log = logging.getLogger(__name__)
 
 #: Most messages per second to each page (a display's rate; the page draws the newest).
 SEND_HZ = 60.0
+#: Decades of |V| the heat map's colours span, down from the frame's largest.
+HEAT_DECADES = 3
 STATIC_FILES = {
     "/": ("index.html", "text/html; charset=utf-8"),
     "/index.html": ("index.html", "text/html; charset=utf-8"),
@@ -44,6 +47,7 @@ def frame_message(record: dict, volts: np.ndarray | None, channels: slice, kinem
     message = {
         key: record.get(key) for key in ("seq", "device_time_us", "hand", "valid", "warnings", "residual", "latency_ms")
     }
+    message["hand_label"] = side_label(record.get("hand"))
     message["palm"] = record.get("palm_position")
     pose = _pose(record)
     if pose is not None:
@@ -51,8 +55,16 @@ def frame_message(record: dict, volts: np.ndarray | None, channels: slice, kinem
         message["joints"] = np.round(out["joints"][0], 5).tolist()
         message["markers"] = np.round(out["marker_positions"][0], 5).tolist()
     if volts is not None:
-        message["coils"] = np.round(np.abs(np.asarray(volts)[channels]), 7).tolist()
+        coils = np.abs(np.asarray(volts)[channels])
+        message["coils"] = np.round(coils, 7).tolist()
+        top = float(max(coils.max(initial=0.0), 1e-9))
+        message["coil_range_v"] = [top / 10**HEAT_DECADES, top]  # the heat map's colour bar, V (log scale)
     return message
+
+
+def side_label(side: str | None) -> str:
+    """The page's name of a record's hand: ``right hand``, ``left hand``, or that its side is not known."""
+    return f"{side} hand" if side in ("right", "left") else "hand (side not known)"
 
 
 def _pose(record: dict) -> np.ndarray | None:

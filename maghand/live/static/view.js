@@ -73,19 +73,34 @@ function drawHand(frame) {
   (frame.markers || []).forEach(m => dot(m, frame.valid ? "#0ff" : "#f44", 4));
 }
 
-function drawHeat(coils) {
+// The colour of a log-scale position t in [0, 1] (dark blue: 3 decades below the frame's largest |V|; yellow: it).
+function heatColour(t) { return [255 * Math.min(1, 2 * t), 255 * Math.max(0, 2 * t - 1), 80 * (1 - t)]; }
+
+function drawScale() {
+  const scale = document.getElementById("heat-scale"), scaleCtx = scale.getContext("2d");
+  const image = scaleCtx.createImageData(scale.width, 1);
+  for (let x = 0; x < scale.width; x++) {
+    const [r, g, b] = heatColour(x / (scale.width - 1));
+    image.data.set([r, g, b, 255], 4 * x);
+  }
+  scaleCtx.putImageData(image, 0, 0);
+}
+drawScale();
+
+function drawHeat(coils, range) {
   if (!coils) return;
   const image = heatCtx.createImageData(32, 7);
   const all = coils.flat().filter(v => v > 0);
-  const top = Math.log10(Math.max(...all, 1e-9)), bottom = top - 3;
+  const [low, high] = range || [Math.max(...all, 1e-9) / 1000, Math.max(...all, 1e-9)];
+  const top = Math.log10(high), bottom = Math.log10(low);
   coils.forEach((row, m) => row.forEach((v, c) => {
     const t = Math.max(0, Math.min(1, (Math.log10(Math.max(v, 1e-12)) - bottom) / (top - bottom)));
-    const i = 4 * (m * 32 + c);
-    image.data[i] = 255 * Math.min(1, 2 * t); image.data[i + 1] = 255 * Math.max(0, 2 * t - 1);
-    image.data[i + 2] = 80 * (1 - t); image.data[i + 3] = 255;
+    const [r, g, b] = heatColour(t);
+    image.data.set([r, g, b, 255], 4 * (m * 32 + c));
   }));
   heatCtx.putImageData(image, 0, 0);
-  heat.style.height = `${heat.clientWidth * 7 / 32}px`;
+  text("heat-low", `${low.toExponential(1)} V`);
+  text("heat-high", `${high.toExponential(1)} V`);
 }
 
 function text(id, value) { document.getElementById(id).textContent = value; }
@@ -93,7 +108,7 @@ function text(id, value) { document.getElementById(id).textContent = value; }
 function drawPanel(frame) {
   text("seq", frame.seq);
   text("time", frame.device_time_us == null ? "–" : (frame.device_time_us * 1e-6).toFixed(3));
-  text("hand", frame.hand || "–");
+  text("hand", frame.hand_label || "–");
   const valid = document.getElementById("valid");
   valid.textContent = frame.valid ? "valid" : "not valid"; valid.className = frame.valid ? "valid" : "invalid";
   text("residual", frame.residual == null ? "–" : frame.residual.toFixed(2));
@@ -111,7 +126,7 @@ function draw() {
   const frame = state.latest;
   if (!frame || frame.seq === state.drawnSeq && frame.index === state.drawnIndex) return;
   ctx.fillStyle = "#111"; ctx.fillRect(0, 0, scene.width, scene.height);
-  drawArray(); drawHand(frame); drawHeat(frame.coils); drawPanel(frame);
+  drawArray(); drawHand(frame); drawHeat(frame.coils, frame.coil_range_v); drawPanel(frame);
   state.drawnSeq = frame.seq; state.drawnIndex = frame.index;
   const v = window.maghandView;
   v.drawn += 1;
