@@ -7,6 +7,7 @@ CSV through pandas. Joint positions must equal the hand model's to 0.01 mm.
 
 import subprocess
 import sys
+from types import SimpleNamespace
 
 import numpy as np
 import pandas as pd
@@ -304,6 +305,24 @@ def test_a_device_that_restarted_falls_back_to_host_times(tmp_path):
     frames = timeline(rec)
     assert frames.source == "host" and frames.n_slots == 60
     assert frames.period_s == pytest.approx((rec.time[-1] - rec.time[0]) / 59)
+
+
+def test_device_slots_come_from_its_counter_or_its_steady_stamps():
+    from maghand.io.timeline import timeline
+
+    def rec_with(device, sequence=None):
+        extras = {"device_time_s": device} | ({} if sequence is None else {"sequence": sequence})
+        return SimpleNamespace(time=np.arange(len(device)) * 0.01, extras=extras, n_frames=len(device))
+
+    steady = np.r_[0:20, 23:40] / 100.0  # 3 frames lost, no counter: the stamps' grid shows them
+    frames = timeline(rec_with(steady))
+    assert frames.n_slots == 40 and frames.period_s == pytest.approx(0.01)
+    jitter = np.arange(40) / 100.0 + np.random.default_rng(2).uniform(0, 0.007, 40)  # late writes, no grid
+    frames = timeline(rec_with(jitter))
+    assert frames.source == "device" and frames.n_slots == 40
+    assert frames.duration_s == pytest.approx(jitter[-1] - jitter[0] + frames.period_s)
+    counted = timeline(rec_with(jitter, np.r_[2**32 - 2 : 2**32, 0:38] % 2**32))  # the counter wraps
+    assert counted.n_slots == 40 and list(counted.slots[:4]) == [0, 1, 2, 3]
 
 
 def test_an_empty_pose_names_the_flag_and_an_unknown_side_asks_for_hand(tmp_path, capsys):

@@ -66,7 +66,7 @@ def main(argv=None, prog: str | None = None) -> int:
 
     try:
         rec = load(args.recording)
-        side = args.hand or rec.attrs.get("hand")
+        side = args.hand or rec.attrs.get("live_hand") or rec.attrs.get("hand")  # as the adapter did, if it made it
         side = side if side in ("right", "left") else "auto"
         live = LiveEstimator(
             {side: args.model},

@@ -3,11 +3,11 @@
 A host sees frames arrive in bursts (a serial or socket link hands them over in chunks), so rates and durations
 taken from arrival times are off by percents (a 120 Hz device read as 122.6 frames/s). The live adapter records
 each frame's device time (``extras/device_time_s``, docs/recording-format.md); where those are finite and
-strictly increasing, frame times are the first frame's time plus device-time steps, the period is the median device-time
-step made exact over the session (the span divided by its whole number of periods), and each frame has its slot
-on that regular grid: lost frames leave empty slots, so slots x period is the device's duration. Otherwise
-(recordings of other tools, a device that restarted mid-session) the recording's ``time`` is used with its mean
-step, one slot per frame.
+strictly increasing, frame times are the first frame's time plus device-time steps, and each frame has its slot
+on a regular grid: its count on the device's frame counter (``extras/sequence``) or, without one, its device time
+on the grid of the median step; lost frames leave empty slots, and the period is the device-time span over the
+slots, so slots x period is the device's duration. Otherwise (recordings of other tools, a device that restarted
+mid-session) the recording's ``time`` is used with its mean step, one slot per frame.
 """
 
 from __future__ import annotations
@@ -22,6 +22,8 @@ from maghand.errors import MaghandError
 log = logging.getLogger(__name__)
 
 DEVICE_TIME = "device_time_s"
+#: The device's frame counter wraps here (docs/protocol.md).
+SEQUENCE_MODULUS = 2**32
 
 
 class TimelineError(MaghandError, ValueError):
@@ -83,16 +85,31 @@ def regular(times_s: np.ndarray) -> tuple[float, np.ndarray] | None:
     return float(period), slots
 
 
+def counted_slots(sequence: np.ndarray) -> np.ndarray | None:
+    """Slots (N,) from a device's frame counter (wrapping at 2^32): each frame's count since the first; None if
+    the counter repeats or runs back (a device that restarted)."""
+    steps = np.diff(np.asarray(sequence, dtype=np.int64)) % SEQUENCE_MODULUS
+    if np.any(steps == 0) or np.any(steps >= SEQUENCE_MODULUS // 2):
+        return None
+    return np.r_[0, np.cumsum(steps)]
+
+
 def timeline(rec, name: str = "recording") -> Timeline:
     """The frame times, period and grid of a recording (maghand.io.recording.Recording): device time where it
-    has usable device times, else its ``time``."""
+    has usable device times, else its ``time``. On the device's clock the slots are its frame counter's
+    (``extras/sequence``) where it has one, else the device times on their median step's grid, else one per
+    frame (stamps too irregular for a grid); the period is the device-time span over the slots it covers."""
     device = rec.extras.get(DEVICE_TIME)
-    if device is not None:
+    if device is not None and rec.n_frames >= 2:
         device = np.asarray(device, dtype=float)
-        grid = regular(device)
-        if grid is not None:
-            return Timeline(float(rec.time[0]) + device - device[0], grid[0], grid[1], "device")
-        log.info(f"{name}: its device times do not increase steadily (the device restarted?): host times used")
+        if np.all(np.isfinite(device)) and np.all(np.diff(device) > 0):
+            slots = counted_slots(rec.extras["sequence"]) if "sequence" in rec.extras else None
+            if slots is None:
+                grid = regular(device)
+                slots = grid[1] if grid is not None else np.arange(device.size)
+            period = float((device[-1] - device[0]) / slots[-1])
+            return Timeline(float(rec.time[0]) + device - device[0], period, slots, "device")
+        log.info(f"{name}: its device times do not increase (the device restarted?): host times used")
     times = np.asarray(rec.time, dtype=float)
     if times.size < 2 or not times[-1] > times[0]:
         raise TimelineError(f"{name}: fewer than two frames with increasing times: no frame rate")

@@ -525,7 +525,11 @@ def recorded_sides(live: LiveEstimator, settled: bool = True) -> dict:
     ``settled``: the sides as the adapter resolved them (the refined fit's choice for a both-hands run), written
     at the end; else the runs' (``both`` for a both-hands run), written at the start."""
     sides = [h.side if settled else h.hand for h in live.hands]
-    attrs: dict = {"hand": sides[0]}
+    # the side the adapter was told (auto: chosen from the voltages), so that maghand estimate does as it did
+    attrs: dict = {
+        "hand": sides[0],
+        "live_hand": live.hands[0].hand if live.hands[0].hand in ("right", "left") else "auto",
+    }
     if len(sides) > 1:
         attrs["hands"] = sides
     return attrs
