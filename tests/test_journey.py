@@ -168,3 +168,20 @@ def test_the_page_names_the_side_and_gives_the_heat_maps_range():
     volts[2, 5] = -0.25
     message = frame_message(record, volts, slice(0, 7), Kinematics())
     assert message["hand_label"] == "left hand" and message["coil_range_v"] == pytest.approx([2.5e-4, 0.25])
+
+
+def test_view_of_a_live_recording_plays_the_estimate_at_the_devices_rate(tmp_path, capsys):
+    from maghand.cli.view import main
+    from tests.test_exports import live_recording
+
+    source, _, _ = live_recording(tmp_path / "live.h5", n=60)
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        assert main([str(source), "--port", "0", "--duration", "0.2"]) == 0
+    finally:  # the command takes Ctrl-C for itself; give it back to pytest
+        for number, handler in handlers.items():
+            signal.signal(number, handler)
+    assert "(60 frames at 120.0 frames/s)" in capsys.readouterr().out
+    assert main([str(source), "--source", "pose", "--port", "0"]) == 2
+    err = capsys.readouterr().err
+    assert "no frame has a valid pose to show" in err and "--source estimate" in err

@@ -115,3 +115,17 @@ def test_lsl_stream_equals_the_json_lines_and_carries_device_times(tmp_path):
     # every pose after the inlet connected arrived: >= 99.9 %
     span = nearest.max() - nearest.min() + 1
     assert len(nearest) / span >= 0.999 and span > frames * 0.8, (len(nearest), span)
+
+
+def test_the_nominal_rate_is_the_devices_despite_a_late_first_frame_and_bursts():
+    from maghand.live.lsl import _nominal_rate_hz
+
+    times = np.arange(32) / 60.0
+    late = times.copy()
+    late[0] += 0.008  # the first frame written late, the next ones on time (a mean rate reads 61 Hz)
+    assert round(31 / (late[-1] - late[0])) == 61
+    assert _nominal_rate_hz(list(late)) == 60.0
+    bursty = times + np.where(np.arange(32) % 4 == 0, 0.004, 0.0)
+    assert _nominal_rate_hz(list(np.sort(bursty))) == 60.0
+    assert _nominal_rate_hz([1.0]) == 0.0 and _nominal_rate_hz([1.0, 1.0]) == 0.0
+    assert _nominal_rate_hz(list(np.arange(32) / 7.5)) == 7.5
