@@ -88,7 +88,7 @@ def regular(times_s: np.ndarray) -> tuple[float, np.ndarray] | None:
 def counted_slots(sequence: np.ndarray) -> np.ndarray | None:
     """Slots (N,) from a device's frame counter (wrapping at 2^32): each frame's count since the first; None if
     the counter repeats or runs back (a device that restarted)."""
-    steps = np.diff(np.asarray(sequence, dtype=np.int64)) % SEQUENCE_MODULUS
+    steps = np.mod(np.diff(np.asarray(sequence, dtype=np.int64)), SEQUENCE_MODULUS)
     if np.any(steps == 0) or np.any(steps >= SEQUENCE_MODULUS // 2):
         return None
     return np.r_[0, np.cumsum(steps)]

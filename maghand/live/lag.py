@@ -73,7 +73,7 @@ def _usable(record: dict, pose: np.ndarray) -> bool:
 class _Run:
     """One hand's current run: its records (the decided ones kept as context for the next), and its poses."""
 
-    def __init__(self):
+    def __init__(self) -> None:
         self.items: deque = deque()  # (record, pose, frame, slot)
         self.undecided = 0
 
