@@ -266,10 +266,10 @@ def test_a_live_recording_exports_at_the_devices_rate_and_duration(tmp_path, cap
     assert "estimate" in capsys.readouterr().out
     device_duration = 240 / 120.0
     mocap = Bvh((tmp_path / "a.bvh").read_text())
-    assert mocap.nframes == 240 and mocap.frame_time == pytest.approx(1 / 120, abs=1e-8)
+    assert mocap.nframes == 240 and mocap.frame_time == pytest.approx(1 / 120, abs=1e-6)  # stamps in whole us
     assert abs(mocap.nframes * mocap.frame_time - device_duration) < 1 / 120
     c3d = ezc3d.c3d(str(tmp_path / "a.c3d"))
-    assert c3d["parameters"]["POINT"]["RATE"]["value"][0] == pytest.approx(120.0, abs=1e-4)
+    assert c3d["parameters"]["POINT"]["RATE"]["value"][0] == pytest.approx(120.0, rel=1e-4)
     assert c3d["data"]["points"].shape[2] == 240
     assert c3d["parameters"]["MAGHAND"]["POSE_SOURCE"]["value"] == ["estimate"]
     table = pd.read_csv(tmp_path / "a.csv")
@@ -288,7 +288,7 @@ def test_frames_lost_on_the_way_are_gaps_on_the_devices_grid(tmp_path):
         export_here(source, "--bvh", tmp_path / "a.bvh", "--c3d", tmp_path / "a.c3d", "--csv", tmp_path / "a.csv") == 0
     )
     mocap = Bvh((tmp_path / "a.bvh").read_text())
-    assert mocap.nframes == 103 and mocap.frame_time == pytest.approx(1 / 120, abs=1e-8)
+    assert mocap.nframes == 103 and mocap.frame_time == pytest.approx(1 / 120, abs=1e-6)
     points = ezc3d.c3d(str(tmp_path / "a.c3d"))["data"]["points"]
     assert points.shape[2] == 103 and np.all(np.isnan(points[:3, :, 50:53])) and np.isfinite(points[:3, :, 53]).all()
     table = pd.read_csv(tmp_path / "a.csv")
@@ -320,7 +320,14 @@ def test_device_slots_come_from_its_counter_or_its_steady_stamps():
     jitter = np.arange(40) / 100.0 + np.random.default_rng(2).uniform(0, 0.007, 40)  # late writes, no grid
     frames = timeline(rec_with(jitter))
     assert frames.source == "device" and frames.n_slots == 40
-    assert frames.duration_s == pytest.approx(jitter[-1] - jitter[0] + frames.period_s)
+    assert abs(frames.duration_s - (jitter[-1] - jitter[0] + frames.period_s)) <= frames.period_s / 2
+    late = np.arange(360) / 120.0
+    late[0] += 0.003  # the first stamp written late: the median step is still the device's
+    assert timeline(rec_with(late)).rate_hz == pytest.approx(120.0)
+    alternating = np.cumsum(np.r_[0, np.tile([8333e-6, 8333e-6, 8334e-6], 20000)])  # 120 Hz in whole us, 1 h
+    frames = timeline(rec_with(alternating, np.arange(alternating.size)))
+    assert abs(frames.duration_s - (alternating[-1] - alternating[0] + frames.period_s)) < frames.period_s / 2
+    assert frames.rate_hz == pytest.approx(120.0, rel=1e-6)
     counted = timeline(rec_with(jitter, np.r_[2**32 - 2 : 2**32, 0:38] % 2**32))  # the counter wraps
     assert counted.n_slots == 40 and list(counted.slots[:4]) == [0, 1, 2, 3]
 

@@ -127,5 +127,8 @@ def test_the_nominal_rate_is_the_devices_despite_a_late_first_frame_and_bursts()
     assert _nominal_rate_hz(list(late)) == 60.0
     bursty = times + np.where(np.arange(32) % 4 == 0, 0.004, 0.0)
     assert _nominal_rate_hz(list(np.sort(bursty))) == 60.0
+    behind = np.maximum(np.arange(32) / 240.0, np.r_[np.full(8, 0.02), np.zeros(24)])  # late, then caught up
+    behind[:8] += np.arange(8) * 1e-5  # the late frames written in a burst, 10 us apart
+    assert _nominal_rate_hz(list(behind)) == 240.0
     assert _nominal_rate_hz([1.0]) == 0.0 and _nominal_rate_hz([1.0, 1.0]) == 0.0
     assert _nominal_rate_hz(list(np.arange(32) / 7.5)) == 7.5

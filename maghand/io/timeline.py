@@ -5,8 +5,9 @@ taken from arrival times are off by percents (a 120 Hz device read as 122.6 fram
 each frame's device time (``extras/device_time_s``, docs/recording-format.md); where those are finite and
 strictly increasing, frame times are the first frame's time plus device-time steps, and each frame has its slot
 on a regular grid: its count on the device's frame counter (``extras/sequence``) or, without one, its device time
-on the grid of the median step; lost frames leave empty slots, and the period is the device-time span over the
-slots, so slots x period is the device's duration. Otherwise (recordings of other tools, a device that restarted
+on the grid of the median step; lost frames leave empty slots. The period is the median step between consecutive
+frames, or the device-time span over the slots where that would drift by more than half a frame: slots x period
+is the device's duration within a frame. Otherwise (recordings of other tools, a device that restarted
 mid-session) the recording's ``time`` is used with its mean step, one slot per frame.
 """
 
@@ -94,11 +95,25 @@ def counted_slots(sequence: np.ndarray) -> np.ndarray | None:
     return np.r_[0, np.cumsum(steps)]
 
 
+def device_period(device_s: np.ndarray, slots: np.ndarray) -> float:
+    """The frame period (s) of device times on their slots: the median step between consecutive slots (the
+    device's nominal period: a late stamp moves a mean, not the median), unless the slots at that period would
+    drift more than half a frame from the device's span over the session (a clock whose steps alternate, 8333 and
+    8334 us); then the span over the slots."""
+    steps = np.diff(device_s)[np.diff(slots) == 1]
+    span = float(device_s[-1] - device_s[0])
+    if steps.size:
+        median = float(np.median(steps))
+        if abs(slots[-1] * median - span) <= 0.5 * median:
+            return median
+    return span / float(slots[-1])
+
+
 def timeline(rec, name: str = "recording") -> Timeline:
     """The frame times, period and grid of a recording (maghand.io.recording.Recording): device time where it
     has usable device times, else its ``time``. On the device's clock the slots are its frame counter's
     (``extras/sequence``) where it has one, else the device times on their median step's grid, else one per
-    frame (stamps too irregular for a grid); the period is the device-time span over the slots it covers."""
+    frame (stamps too irregular for a grid); the period is :func:`device_period`'s."""
     device = rec.extras.get(DEVICE_TIME)
     if device is not None and rec.n_frames >= 2:
         device = np.asarray(device, dtype=float)
@@ -107,7 +122,7 @@ def timeline(rec, name: str = "recording") -> Timeline:
             if slots is None:
                 grid = regular(device)
                 slots = grid[1] if grid is not None else np.arange(device.size)
-            period = float((device[-1] - device[0]) / slots[-1])
+            period = device_period(device, slots)
             return Timeline(float(rec.time[0]) + device - device[0], period, slots, "device")
         log.info(f"{name}: its device times do not increase (the device restarted?): host times used")
     times = np.asarray(rec.time, dtype=float)

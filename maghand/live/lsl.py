@@ -11,8 +11,9 @@ Time stamps: each sample carries the time of its frame on this host's ``local_cl
 device's own frame time by the lower envelope of (device time, arrival - device time) over 20 s
 (maghand.io.clock.DeviceClock): transport and scheduling delays are removed, the device's drift followed.
 On Linux ``local_clock()`` is CLOCK_MONOTONIC, the clock the adapter stamps arrivals with; the difference
-between the two is measured once at start and added anyway. The nominal rate is the device's, one over the median
-step of the first frames' device times (to whole Hz) (the outlet opens after ``RATE_FRAMES`` frames and sends those frames then, with
+between the two is measured once at start and added anyway. The nominal rate is the device's, one over the Theil-Sen
+slope of the first frames' device times against their count (to whole Hz) (the outlet opens after ``RATE_FRAMES``
+frames and sends those frames then, with
 their own time stamps).
 
 Discovery is kept to this machine by default (liblsl's ``ResolveScope = machine``, set in a configuration file
@@ -162,12 +163,18 @@ class PoseOutlet:
 
 
 def _nominal_rate_hz(device_times_s: list[float]) -> float:
-    """The nominal frame rate of a device from its first frames' times, 1/s: one over their median step (a late
-    first frame or a burst moves a mean rate, not the median), to whole Hz (a tracker runs at a whole rate); below
-    10 Hz to 0.1 Hz; 0 (LSL's irregular rate) if it cannot be told."""
-    steps = np.diff(np.asarray(device_times_s, dtype=float))
-    steps = steps[np.isfinite(steps) & (steps > 0)]
-    if steps.size == 0:
+    """The nominal frame rate of a device from its first frames' times, 1/s: one over the Theil-Sen slope of time
+    against frame (the median of every pair's period: a late first frame moves a mean rate, a burst of frames
+    written at once the median step, neither this), to whole Hz (a tracker runs at a whole rate); below 10 Hz to
+    0.1 Hz; 0 (LSL's irregular rate) if it cannot be told."""
+    times = np.unique(np.asarray(device_times_s, dtype=float))  # a frame's time given twice counts once
+    times = times[np.isfinite(times)]
+    if times.size < 2:
         return 0.0
-    rate = 1.0 / float(np.median(steps))
+    # the Theil-Sen slope by hand: scipy.stats would take the tracking loop a second to import
+    first, second = np.triu_indices(times.size, 1)
+    period = float(np.median((times[second] - times[first]) / (second - first)))
+    if not period > 0:
+        return 0.0
+    rate = 1.0 / period
     return float(round(rate)) if rate >= 10 else float(round(rate, 1))
