@@ -15,7 +15,8 @@ and Taylor et al. SIGGRAPH 2016).
   sigma), and the 32 coil gains learned over the session: an uncalibrated unit's gain spread is then absorbed
   instead of bending the pose.
 - ``lag`` (offline): each parameter's trajectory is smoothed by a local quadratic (Savitzky-Golay) over the
-  2 lag + 1 frames centred on the frame: a fixed-lag smoother of the per-frame fits under a smooth-motion model.
+  2 lag + 1 frames centred on the frame (fewer at the session's edges; maghand.classical.smoothing): a fixed-lag
+  smoother of the per-frame fits under a smooth-motion model.
 - Every frame carries its reduced chi-square (``residual``: about 1 when the physics explains the frame, far
   above when metal bends the field or the fit is lost) and the palm position's standard deviation (m, the
   square root of the trace of its 3 x 3 covariance from the fit's Gauss-Newton Hessian).
@@ -467,8 +468,8 @@ def refine_session(estimator, volts: np.ndarray, network_poses: np.ndarray, lag:
 
 def smooth_poses(poses: np.ndarray, lag: int) -> np.ndarray:
     """Fixed-lag smoothing of a pose trajectory (N, 32) of consecutive frames: the local polynomial over the frames
-    within ``lag`` of each (maghand.live.lag, the one implementation the adapter and ``maghand estimate`` use)."""
-    from maghand.live.lag import smooth_trajectory
+    within ``lag`` of each (maghand.classical.smoothing, what the adapter's and ``maghand estimate``'s lag use)."""
+    from maghand.classical.smoothing import smooth_trajectory
 
     return smooth_trajectory(poses, lag)
 

@@ -1,8 +1,8 @@
 """Fixed-lag smoothing of pose trajectories: one implementation for the adapter (``maghand live --lag``) and the
 offline estimate (``maghand estimate --lag``), so that both give the same poses on the same frames.
 
-A frame's pose is replaced by the value at that frame of a local polynomial (scipy's Savitzky-Golay weights,
-least squares) through the poses of its *run* within ``lag`` frames of it: a run is a stretch of valid,
+A frame's pose is replaced by the value at that frame of a local polynomial (maghand.classical.smoothing: scipy's
+Savitzky-Golay weights, least squares) through the poses of its *run* within ``lag`` frames of it: a run is a stretch of valid,
 consecutive frames of one hand (an invalid frame or a sequence gap, bridged or not, ends it). Inside a run the
 window is the 2 lag + 1 frames centred on the frame; near a run's start or end (the session's edges included)
 it is cut to the frames of the run, so a frame's pose never depends on more than ``lag`` frames after it and the
@@ -15,48 +15,12 @@ are smoothed alike. ``lag_frames`` in each record: ``lag`` where its pose is smo
 from __future__ import annotations
 
 from collections import deque
-from functools import lru_cache
 
 import numpy as np
 
-#: Width of a pose vector (maghand.pose), and where its quaternion is.
-POSE_WIDTH = 32
-QUATERNION = slice(3, 7)
+from maghand.classical.smoothing import smooth_trajectory, smoothed_pose
 
-
-@lru_cache(maxsize=256)
-def _weights(size: int, position: int) -> np.ndarray:
-    """Weights (size,) that give a least-squares polynomial's value at ``position`` of ``size`` equally spaced
-    samples (quadratic from 4 samples, linear for 3)."""
-    from scipy.signal import savgol_coeffs
-
-    return savgol_coeffs(size, 2 if size >= 4 else 1, pos=position, use="dot")
-
-
-def smoothed_pose(window: np.ndarray, position: int) -> np.ndarray:
-    """The smoothed pose (32,) at row ``position`` of consecutive poses ``window`` (W, 32); the pose itself where
-    W < 3."""
-    window = np.asarray(window, dtype=float)
-    if len(window) < 3:
-        return window[position].copy()
-    values = window.copy()
-    signs = np.where(values[:, QUATERNION] @ values[position, QUATERNION] < 0, -1.0, 1.0)
-    values[:, QUATERNION] *= signs[:, None]  # one hemisphere: q and -q are the same rotation
-    out = _weights(len(window), position) @ values
-    q = out[QUATERNION] / np.linalg.norm(out[QUATERNION])
-    out[QUATERNION] = -q if q[3] < 0 else q
-    return out
-
-
-def smooth_trajectory(poses: np.ndarray, lag: int) -> np.ndarray:
-    """Every pose (N, 32) of one run smoothed over the frames within ``lag`` of it (the window cut at the ends)."""
-    poses = np.asarray(poses, dtype=float)
-    if lag <= 0:
-        return poses.copy()
-    n = len(poses)
-    return np.array(
-        [smoothed_pose(poses[max(0, k - lag) : k + lag + 1], k - max(0, k - lag)) for k in range(n)]
-    ).reshape(poses.shape)
+__all__ = ["FixedLag", "record_pose", "smooth_trajectory", "smoothed_pose"]
 
 
 def record_pose(record: dict) -> np.ndarray:
