@@ -5,7 +5,8 @@
     maghand view session.h5 --speed 0.25           # a quarter of real time
 
 The page is the live view's (maghand.live.webview; ``maghand live --web PORT`` shows a tracker live in it). It
-plays the recording at its own frame rate (the device's clock where it has it) times ``--speed``, looping; the slider seeks, the button pauses.
+plays the recording at its own frame rate (the device's clock where it has it) times ``--speed``, looping; the
+slider seeks, the button pauses.
 Served on localhost only unless ``--host`` says otherwise. Stop with Ctrl-C.
 """
 

@@ -2,10 +2,10 @@
 offline estimate (``maghand estimate --lag``), so that both give the same poses on the same frames.
 
 A frame's pose is replaced by the value at that frame of a local polynomial (maghand.classical.smoothing: scipy's
-Savitzky-Golay weights, least squares) through the poses of its *run* within ``lag`` frames of it: a run is a stretch of valid,
-consecutive frames of one hand (an invalid frame or a sequence gap, bridged or not, ends it). Inside a run the
-window is the 2 lag + 1 frames centred on the frame; near a run's start or end (the session's edges included)
-it is cut to the frames of the run, so a frame's pose never depends on more than ``lag`` frames after it and the
+Savitzky-Golay weights, least squares) through the poses of its *run* within ``lag`` frames of it: a run is a
+stretch of valid, consecutive frames of one hand (an invalid frame or a sequence gap, bridged or not, ends it).
+Inside a run the window is the 2 lag + 1 frames centred on the frame; near a run's start or end (the session's
+edges included) it is cut to the frames of the run, so a frame's pose never depends on more than ``lag`` frames after it and the
 adapter can emit it ``lag`` frames late (earlier when the run ends). The polynomial is quadratic over 4 frames or
 more, linear over 3 (lag 1: the mean of the three); a window of one or two frames leaves the pose as it is.
 Positions, finger angles and quaternion components (put in the frame's hemisphere first, renormalised after)

@@ -3,9 +3,9 @@ slider), one page for both.
 
 One port serves the page (``/``, its script ``/view.js`` and style ``/view.css``, both shipped in maghand/live/static: no CDN, nothing
 fetched from elsewhere) and a WebSocket (``/ws``, the ``websockets`` library) that carries one JSON message per
-drawn frame: the record's seq, device time, hand (and its label), valid, warnings and residual, the palm position, the joint
-centres and markers from forward kinematics (m, array frame), and the 7 x 32 coil intensities (|V|) with the
-range of their colour bar. Localhost
+drawn frame: the record's seq, device time, hand (and its label), valid, warnings and residual, the palm
+position, the joint centres and markers from forward kinematics (m, array frame), and the 7 x 32 coil
+intensities (|V|) with the range of their colour bar. Localhost
 only unless told otherwise.
 
 The server runs in a thread of its own with an asyncio loop. The adapter hands it each frame by replacing one
