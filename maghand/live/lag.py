@@ -5,8 +5,8 @@ A frame's pose is replaced by the value at that frame of a local polynomial (mag
 Savitzky-Golay weights, least squares) through the poses of its *run* within ``lag`` frames of it: a run is a
 stretch of valid, consecutive frames of one hand (an invalid frame or a sequence gap, bridged or not, ends it).
 Inside a run the window is the 2 lag + 1 frames centred on the frame; near a run's start or end (the session's
-edges included) it is cut to the frames of the run, so a frame's pose never depends on more than ``lag`` frames after it and the
-adapter can emit it ``lag`` frames late (earlier when the run ends). The polynomial is quadratic over 4 frames or
+edges included) it is cut to the frames of the run, so a frame's pose never depends on more than ``lag`` frames
+after it and the adapter can emit it ``lag`` frames late (earlier when the run ends). The polynomial is quadratic over 4 frames or
 more, linear over 3 (lag 1: the mean of the three); a window of one or two frames leaves the pose as it is.
 Positions, finger angles and quaternion components (put in the frame's hemisphere first, renormalised after)
 are smoothed alike. ``lag_frames`` in each record: ``lag`` where its pose is smoothed, 0 where it is its own.
