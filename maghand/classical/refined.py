@@ -15,7 +15,8 @@ and Taylor et al. SIGGRAPH 2016).
   sigma), and the 32 coil gains learned over the session: an uncalibrated unit's gain spread is then absorbed
   instead of bending the pose.
 - ``lag`` (offline): each parameter's trajectory is smoothed by a local quadratic (Savitzky-Golay) over the
-  2 lag + 1 frames centred on the frame: a fixed-lag smoother of the per-frame fits under a smooth-motion model.
+  2 lag + 1 frames centred on the frame (fewer at the session's edges; maghand.classical.smoothing): a fixed-lag
+  smoother of the per-frame fits under a smooth-motion model.
 - Every frame carries its reduced chi-square (``residual``: about 1 when the physics explains the frame, far
   above when metal bends the field or the fit is lost) and the palm position's standard deviation (m, the
   square root of the trace of its 3 x 3 covariance from the fit's Gauss-Newton Hessian).
@@ -466,27 +467,11 @@ def refine_session(estimator, volts: np.ndarray, network_poses: np.ndarray, lag:
 
 
 def smooth_poses(poses: np.ndarray, lag: int) -> np.ndarray:
-    """Fixed-lag smoothing of a pose trajectory (N, 32): a local quadratic over 2 lag + 1 frames centred on each
-    frame (scipy's Savitzky-Golay filter) on positions, angles and quaternion components (renormalised, after
-    putting consecutive quaternions in one hemisphere)."""
-    from scipy.signal import savgol_filter
+    """Fixed-lag smoothing of a pose trajectory (N, 32) of consecutive frames: the local polynomial over the frames
+    within ``lag`` of each (maghand.classical.smoothing, what the adapter's and ``maghand estimate``'s lag use)."""
+    from maghand.classical.smoothing import smooth_trajectory
 
-    window = 2 * int(lag) + 1
-    if len(poses) < window or window < 5:
-        window = min(len(poses) // 2 * 2 - 1, max(window, 3))
-        if window < 3:
-            return poses.copy()
-    out = poses.copy()
-    quats = poses[:, 3:7].copy()
-    flips = np.cumprod(np.where(np.sum(quats[1:] * quats[:-1], axis=1) < 0, -1.0, 1.0))
-    quats[1:] *= flips[:, None]
-    order = 2 if window >= 5 else 1
-    smoothed = savgol_filter(np.column_stack([poses[:, :3], quats, poses[:, 7:]]), window, order, axis=0, mode="interp")
-    out[:, :3] = smoothed[:, :3]
-    q = smoothed[:, 3:7] / np.linalg.norm(smoothed[:, 3:7], axis=1, keepdims=True)
-    out[:, 3:7] = np.where(q[:, 3:4] < 0, -q, q)
-    out[:, 7:] = smoothed[:, 7:]
-    return out
+    return smooth_trajectory(poses, lag)
 
 
 #: Frames over which an unknown hand side is decided, then each stage of an unknown hand size; the first

@@ -97,6 +97,7 @@ class AdapterSettings:
         port: serial device path or pyserial URL (``socket://``, ``loop://``).
         model: an exported run for one hand (None: models/general, unless ``model_right`` / ``model_left`` are given).
         model_right, model_left: two hands: each hand's run (channels 0-6 and 7-13).
+        hand: ``model``'s side (``right``, ``left``; None or ``auto``: the run's, or chosen from the voltages).
         baud: serial baud rate, bit/s.
         wait: wait for the device to appear instead of failing when it cannot be opened.
         out: JSON lines file (None: stdout).
@@ -134,6 +135,7 @@ class AdapterSettings:
     model: Path | None = None
     model_right: Path | None = None
     model_left: Path | None = None
+    hand: str | None = None
     baud: int = 3_000_000
     wait: bool = False
     out: Path | None = None
@@ -169,9 +171,9 @@ class AdapterSettings:
     adapt_time_constant: float = 30.0
 
     def runs(self) -> dict[str, Path]:
-        """Hand -> run: ``{"auto": model}`` for one run, or the right and/or left hand's; with none given, the
-        shipped ``models/general`` (as ``maghand live`` resolves it)."""
-        runs = {"auto": self.model} if self.model else {}
+        """Hand -> run: ``{"auto": model}`` for one run (or ``model``'s side when ``hand`` names it), or the right
+        and/or left hand's; with none given, the shipped ``models/general`` (as ``maghand live`` resolves it)."""
+        runs = {self.hand if self.hand in ("right", "left") else "auto": self.model} if self.model else {}
         runs.update({hand: path for hand, path in (("right", self.model_right), ("left", self.model_left)) if path})
         if not runs:
             from maghand.net.estimator import default_run
@@ -452,7 +454,7 @@ def run(settings: AdapterSettings, on_pose=None, stop_event=None) -> int:
         hand_scale=settings.hand_scale,
     )
     decoder = protocol.CobsFrameDecoder(counters=live.counters.decoder)
-    lagger = FixedLag(settings.lag, settings.max_fill)
+    lagger = FixedLag(settings.lag)
     outputs = FrameOutputs.open(settings, live)  # first: an outlet or port that cannot be opened leaves no file
     out_file = GrowingFile(settings.out) if settings.out else None  # NAME.partial-PID.jsonl until the session ends
     stream = open(out_file.partial, "w") if out_file else sys.stdout
@@ -506,7 +508,7 @@ def open_recorder(settings: AdapterSettings, live: LiveEstimator):
     attrs = {
         "marker_frequencies_hz": list(live.frequencies),
         "source": "maghand.live.adapter",
-        "hand": "+".join(h.hand for h in live.hands),
+        **recorded_sides(live, settled=False),  # the side the fit chose is written at the end
         "coil_pitch_m": live.metadata["coil_layout"]["pitch_m"],
         "coil_radius_m": live.metadata["coil_layout"]["radius_m"],
         "port": settings.port,
@@ -517,8 +519,29 @@ def open_recorder(settings: AdapterSettings, live: LiveEstimator):
         settings.record,
         live.n_markers,
         attrs,
-        extra={"estimate": 32 * len(live.hands), "device_time_s": 0, "sequence": 0},
+        extra={
+            "estimate": 32 * len(live.hands),
+            "estimate_valid": len(live.hands),
+            "device_time_s": 0,
+            "sequence": 0,
+        },
     )
+
+
+def recorded_sides(live: LiveEstimator, settled: bool = True) -> dict:
+    """The hand attributes of a recording: ``hand``, the side of the first hand (channels 0-6, the first 32 values
+    of extras/estimate), and with two hands ``hands``, every hand's side in channel order (docs/recording-format.md).
+    ``settled``: the sides as the adapter resolved them (the refined fit's choice for a both-hands run), written
+    at the end; else the runs' (``both`` for a both-hands run), written at the start."""
+    sides = [h.side if settled else h.hand for h in live.hands]
+    # the side the adapter was told (auto: chosen from the voltages), so that maghand estimate does as it did
+    attrs: dict = {
+        "hand": sides[0],
+        "live_hand": live.hands[0].hand if live.hands[0].hand in ("right", "left") else "auto",
+    }
+    if len(sides) > 1:
+        attrs["hands"] = sides
+    return attrs
 
 
 def open_calibration(settings: AdapterSettings, live: LiveEstimator):
@@ -629,13 +652,12 @@ def serve(
             if result is None:
                 continue
             records, volts, estimate = result
-            emitted = lagger.push(records)
-            for record in emitted:
-                sinks.emit(record)
-                if on_pose is not None:
-                    on_pose(record)
-            if emitted:
-                outputs.emit(emitted, volts, arrival, frame.device_time_us)
+            for k, emitted in enumerate(lagger.push(records)):  # whole frames, oldest first
+                for record in emitted:
+                    sinks.emit(record)
+                    if on_pose is not None:
+                        on_pose(record)
+                outputs.emit(emitted, volts, arrival, frame.device_time_us if k == 0 else None)
             if calibration is not None:  # the frame as measured and its emitted pose teach the unit's profile
                 device_s = frame.device_time_us * 1e-6
                 calibration.offer(volts, estimate[:32], records[0]["residual"], records[0]["valid"], device_s)
@@ -649,6 +671,7 @@ def serve(
                     pose=np.full(32, np.nan),
                     valid=False,
                     estimate=estimate,
+                    estimate_valid=[float(r["valid"]) for r in records],
                     device_time_s=frame.device_time_us * 1e-6,
                     sequence=frame.sequence,
                 )
@@ -666,11 +689,11 @@ def finish(
     them (a session that produced nothing), log the counters."""
     try:
         tail = lagger.flush() if lagger is not None else []
-        for record in tail:  # the last frames of a lagged stream
-            sinks.emit(record)
-        if outputs is not None and tail:
-            for k in range(0, len(tail), len(live.hands)):  # one frame's records at a time
-                outputs.emit(tail[k : k + len(live.hands)], None, time.monotonic())
+        for emitted in tail:  # the last frames of a lagged stream
+            for record in emitted:
+                sinks.emit(record)
+            if outputs is not None:
+                outputs.emit(emitted, None, time.monotonic())
     finally:
         with contextlib.ExitStack() as closing:  # each output closed even where another fails (a full disk)
             if out_file is not None:
@@ -679,8 +702,8 @@ def finish(
             if outputs is not None:
                 closing.callback(outputs.close)
             closing.callback(sinks.close)
-            if recorder is not None:
-                closing.callback(recorder.close, keep=keep)  # first: the callbacks run last-in, first-out
+            if recorder is not None:  # first: the callbacks run last-in, first-out
+                closing.callback(recorder.close, keep=keep, attrs=recorded_sides(live))
         live.accounting.summarize()
         log.info(f"counters {json.dumps(live.counters.as_dict())}")
 
@@ -737,7 +760,9 @@ def device_options(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def model_options(parser: argparse.ArgumentParser) -> None:
+def model_options(parser: argparse.ArgumentParser, two_hands: bool = True) -> None:
+    """The model's options, declared here once for ``maghand live`` and ``maghand estimate`` (one hand: no
+    ``--model-right`` / ``--model-left``)."""
     group = parser.add_argument_group("the model")
     group.add_argument(
         "--model",
@@ -745,8 +770,20 @@ def model_options(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="an exported run (default models/general; models/paper is the paper's reproduction)",
     )
-    group.add_argument("--model-right", type=Path, default=None, help="two hands: the right hand's run (channels 0-6)")
-    group.add_argument("--model-left", type=Path, default=None, help="two hands: the left hand's run (channels 7-13)")
+    group.add_argument(
+        "--hand",
+        choices=("right", "left", "auto"),
+        default=None,
+        help="the hand's side (default: a recording's 'hand' attribute, else the run's; auto, or a both-hands "
+        "run: chosen from the voltages over the first frames)",
+    )
+    if two_hands:
+        group.add_argument(
+            "--model-right", type=Path, default=None, help="two hands: the right hand's run (channels 0-6)"
+        )
+        group.add_argument(
+            "--model-left", type=Path, default=None, help="two hands: the left hand's run (channels 7-13)"
+        )
     group.add_argument(
         "--trust-model",
         action="store_true",
@@ -769,6 +806,7 @@ def model_options(parser: argparse.ArgumentParser) -> None:
 
 
 def estimator_options(parser: argparse.ArgumentParser) -> None:
+    """The estimator's options, declared here once for ``maghand live`` and ``maghand estimate``."""
     group = parser.add_argument_group("the estimator and its checks")
     group.add_argument(
         "--estimator",
@@ -786,7 +824,8 @@ def estimator_options(parser: argparse.ArgumentParser) -> None:
         "--lag",
         type=non_negative_int,
         default=0,
-        help="emit each pose this many frames late, smoothed over the 2 lag + 1 frames around it (default 0: at once)",
+        help="smooth each pose over the valid, consecutive frames within this many of it (live: each pose "
+        "leaves this many frames late; maghand.live.lag); default 0: none",
     )
     group.add_argument(
         "--hand-scale",
@@ -912,6 +951,8 @@ def main(argv=None, prog: str | None = None) -> int:
     models = [m for m in (args.model, args.model_right, args.model_left) if m is not None]
     if args.model is not None and len(models) > 1:
         parser.error("give --model, or --model-right and/or --model-left")
+    if args.hand is not None and args.model is None:
+        parser.error("--hand is the side of --model; --model-right and --model-left name their sides")
     settings = settings_from(AdapterSettings, args)
     if settings.view:
         from maghand.live.view import run_with_view
