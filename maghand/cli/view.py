@@ -38,7 +38,7 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         choices=("pose", "estimate"),
         default=None,
         help="which poses: the recording's pose or the adapter's extras/estimate (default: the pose, or the "
-        "estimate where no frame has a valid pose, as in a recording of maghand live --record)",
+        "estimate where no frame has a valid pose, as in a live recording made with --record)",
     )
     parser.add_argument("--speed", type=positive_float, default=1.0, help="playback speed relative to real time")
     parser.add_argument("--duration", type=positive_float, default=None, help="stop after this many seconds")
