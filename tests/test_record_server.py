@@ -180,3 +180,15 @@ def test_a_client_that_stops_reading_is_dropped_and_the_seat_freed():
     finally:
         proc.terminate()
         proc.wait(timeout=10)
+
+
+def test_a_token_that_is_no_utf8_string_is_refused_and_counted(server):
+    proc, port = server
+    assert not wire.token_matches("\ud800", TOKEN) and not wire.token_matches(12, TOKEN)
+    assert wire.token_matches(TOKEN, TOKEN)
+    conn, answer = hello(port, token="\ud800")  # JSON carries a lone surrogate; UTF-8 cannot encode it
+    assert answer == {"type": "refused", "reason": "bad token"}
+    conn.close()
+    conn, answer = hello(port)
+    assert answer["type"] == "welcome" and proc.poll() is None
+    conn.close()

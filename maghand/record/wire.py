@@ -87,8 +87,15 @@ def unpack_voltages(text: str, n_markers: int, n_coils: int = 32) -> np.ndarray:
 
 
 def token_matches(given, expected: str) -> bool:
-    """Constant-time comparison of the presented token (any type) with the shared one."""
-    return isinstance(given, str) and hmac.compare_digest(given.encode(), expected.encode())
+    """Constant-time comparison of the presented token (any type) with the shared one; a token that is not a
+    string, or not encodable as UTF-8 (a lone surrogate such as ``"\\ud800"`` that JSON can carry), never matches."""
+    if not isinstance(given, str):
+        return False
+    try:
+        presented = given.encode()
+    except UnicodeEncodeError:
+        return False
+    return hmac.compare_digest(presented, expected.encode())
 
 
 class Connection:
