@@ -1,5 +1,7 @@
 """The browser view in a real headless Chromium (Debian's chromium, driven by playwright): the page connects to an
-adapter on the emulator, draws the frames, and the palm it drew is the stream's; the replay's slider seeks.
+adapter on the emulator, draws the frames, and the palm it drew is the stream's; the replay's slider seeks. And
+who may connect: the page's own Origin and the bound Host only (a WebSocket client sending another), a token
+beyond loopback.
 
 Chromium comes from the system (``.ci/run`` installs Debian's package when it is missing); without it the tests
 skip, unless MAGHAND_REQUIRE_BROWSER=1 (set by CI) makes that a failure.
@@ -21,9 +23,10 @@ from tests.conftest import ROOT
 from tests.test_live_e2e import start_adapter, start_emulator, wait_until_quiet
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
-if CHROMIUM is None and os.environ.get("MAGHAND_REQUIRE_BROWSER") != "1":
-    pytest.skip("no chromium on this machine (apt-get install chromium)", allow_module_level=True)
-sync_api = pytest.importorskip("playwright.sync_api")
+try:
+    from playwright import sync_api
+except ImportError:
+    sync_api = None  # type: ignore[assignment]
 
 GENERAL = ROOT / "models" / "general"
 #: What the environment probe found Chromium needs here: no sandbox as root, no GPU, no background connections.
@@ -46,6 +49,12 @@ def free_port() -> int:
 
 @pytest.fixture(scope="module")
 def browser():
+    if os.environ.get("MAGHAND_REQUIRE_BROWSER") != "1":
+        if CHROMIUM is None:
+            pytest.skip("no chromium on this machine (apt-get install chromium)")
+        if sync_api is None:
+            pytest.skip("no playwright")
+    assert sync_api is not None, "MAGHAND_REQUIRE_BROWSER=1 but playwright is not installed"
     assert CHROMIUM is not None, "MAGHAND_REQUIRE_BROWSER=1 but no chromium is installed"
     with sync_api.sync_playwright() as playwright:
         browser = playwright.chromium.launch(executable_path=CHROMIUM, args=FLAGS, headless=True)
@@ -155,3 +164,92 @@ def test_the_replay_page_seeks_with_its_slider(browser, tmp_path):
     else:
         np.testing.assert_allclose(drawn["palm"], expected, atol=1e-12)
     assert page.locator("#position").inner_text() == f"78 / {rec.n_frames}"
+
+
+# -- who may connect (no browser needed) -------------------------------------------------------------------------
+
+
+@pytest.fixture()
+def view():
+    from maghand.live.webview import ViewServer
+
+    server = ViewServer(0, "127.0.0.1", "replay")
+    yield server
+    server.close()
+
+
+def ws_connect(server, origin, name="127.0.0.1"):
+    from websockets.sync.client import connect
+
+    return connect(f"ws://{name}:{server.port}/ws", origin=origin, open_timeout=5)
+
+
+def raw_status(server, path: str, headers: str) -> str:
+    """The status line the view answers to a hand-made request (a Host header of our choosing)."""
+    with socket.create_connection(("127.0.0.1", server.port), timeout=5) as sock:
+        sock.sendall(f"GET {path} HTTP/1.1\r\n{headers}\r\n".encode())
+        return sock.recv(200).decode().split("\r\n")[0]
+
+
+@pytest.mark.parametrize("name", ["127.0.0.1", "localhost"])
+def test_the_pages_own_origin_gets_the_stream(view, name):
+    with ws_connect(view, f"http://{name}:{view.port}", name) as ws:
+        assert json.loads(ws.recv(timeout=5))["type"] == "info"
+    assert view.refused == 0
+
+
+@pytest.mark.parametrize(
+    "origin",
+    [
+        "http://evil.example.com",  # another site's page in the user's browser
+        None,  # no Origin: not the page
+        "http://127.0.0.1:1",  # another port of this machine is another origin
+        "http://localhost:{port}",  # the page's name, but not the Host this connection used
+    ],
+)
+def test_a_foreign_origin_is_refused_with_403_and_counted(view, origin):
+    from websockets.exceptions import InvalidStatus
+
+    with pytest.raises(InvalidStatus) as refused:
+        ws_connect(view, origin and origin.format(port=view.port))
+    assert refused.value.response.status_code == 403
+    assert view.refused == 1
+
+
+WS_HEADERS = "Upgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n"
+WS_HEADERS += "Sec-WebSocket-Version: 13\r\n"
+
+
+@pytest.mark.parametrize("path", ["/", "/ws"])
+def test_a_foreign_or_doubled_host_is_refused(view, path):
+    own = f"127.0.0.1:{view.port}"
+    upgrade = WS_HEADERS if path == "/ws" else ""
+    assert raw_status(view, path, f"Host: {own}\r\nOrigin: http://{own}\r\n{upgrade}").split()[1] in ("101", "200")
+    rebound = f"evil.example.com:{view.port}"  # DNS rebinding: the foreign name resolves to 127.0.0.1
+    assert raw_status(view, path, f"Host: {rebound}\r\nOrigin: http://{rebound}\r\n{upgrade}").split()[1] == "403"
+    doubled = f"Host: {own}\r\nHost: {rebound}\r\nOrigin: http://{own}\r\n{upgrade}"
+    assert raw_status(view, path, doubled).split()[1] == "403"
+    assert view.refused == 2
+
+
+def test_a_view_shared_beyond_localhost_needs_its_token():
+    from websockets.exceptions import InvalidStatus
+    from websockets.sync.client import connect
+
+    from maghand.live.webview import ViewServer
+
+    server = ViewServer(0, "0.0.0.0", "replay")
+    try:
+        assert server.token and f"?token={server.token}" in server.url
+        own = f"http://127.0.0.1:{server.port}"
+        with connect(f"ws://127.0.0.1:{server.port}/ws?token={server.token}", origin=own, open_timeout=5) as ws:
+            assert json.loads(ws.recv(timeout=5))["type"] == "info"
+        for query in ("", "?token=wrong"):
+            with pytest.raises(InvalidStatus) as refused:
+                connect(f"ws://127.0.0.1:{server.port}/ws{query}", origin=own, open_timeout=5)
+            assert refused.value.response.status_code == 403
+        with pytest.raises(InvalidStatus):  # the token does not make a foreign page's connection the page's own
+            connect(f"ws://127.0.0.1:{server.port}/ws?token={server.token}", origin="http://evil.example.com")
+        assert server.refused == 3
+    finally:
+        server.close()

@@ -105,9 +105,7 @@ def main(argv=None, prog: str | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     server.info.update({"name": args.recording.name, "frames": rec.n_frames, "rate_hz": replay.rate_hz})
-    print(
-        f"view: http://{args.host}:{server.port}/  ({rec.n_frames} frames at {replay.rate_hz:.1f} frames/s)", flush=True
-    )
+    print(f"view: {server.url}  ({rec.n_frames} frames at {replay.rate_hz:.1f} frames/s)", flush=True)
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())

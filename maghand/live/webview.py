@@ -7,6 +7,13 @@ drawn frame: the record's seq, device time, hand, valid, warnings and residual, 
 centres and markers from forward kinematics (m, array frame), and the 7 x 32 coil intensities (|V|). Localhost
 only unless told otherwise.
 
+Who may connect (cross-site WebSocket hijacking, DNS rebinding): a request whose ``Host`` header is not the bound
+address is refused (HTTP 403), and so is a WebSocket whose ``Origin`` is not the page's own. Bound to a loopback
+address, the page is ``http://localhost:PORT``, ``http://127.0.0.1:PORT`` or ``http://[::1]:PORT``; bound to any
+other address (``0.0.0.0`` shares the view on the network, where any name may reach it), the server makes a
+random token, the page's URL carries it (``/?token=...``, printed at start) and a WebSocket without it is refused.
+Each refusal is counted (``ViewServer.refused``).
+
 The server runs in a thread of its own with an asyncio loop. The adapter hands it each frame by replacing one
 slot (no copy, no wait); the server sends the newest frame at most ``SEND_HZ`` times a second, so a page that
 draws at its display rate never falls behind a 120 or 240 frames/s tracker, and the kinematics cost (about a
@@ -16,12 +23,16 @@ tenth of a millisecond) is paid for the frames drawn, not for every frame.
 from __future__ import annotations
 
 import asyncio
+import hmac
+import ipaddress
 import json
 import logging
+import secrets
 import threading
 import time
 from http import HTTPStatus
 from importlib import resources
+from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
 
@@ -37,6 +48,26 @@ STATIC_FILES = {
     "/view.js": ("view.js", "text/javascript; charset=utf-8"),
     "/view.css": ("view.css", "text/css; charset=utf-8"),
 }
+#: The names a loopback-bound view answers to (the page's own origin is one of them).
+LOOPBACK_NAMES = ("localhost", "127.0.0.1", "[::1]")
+
+
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` (a name or address to bind) reaches this machine only."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
+def allowed_hosts(host: str, port: int) -> set[str]:
+    """The ``Host`` header values a view bound to ``host:port`` accepts: the loopback names when bound to loopback,
+    else the bound address itself (any host name when bound to every interface: the token decides then)."""
+    bound = f"[{host}]" if ":" in host and not host.startswith("[") else host
+    names = {bound, *LOOPBACK_NAMES} if is_loopback(host) else {bound}
+    return {f"{name}:{port}" for name in names} | (names if port == 80 else set())  # a browser omits port 80
 
 
 def frame_message(record: dict, volts: np.ndarray | None, channels: slice, kinematics) -> dict:
@@ -77,7 +108,9 @@ class Kinematics:
 class ViewServer:
     """The page and its WebSocket on ``host:port``, in a thread; ``publish`` hands it the newest frame."""
 
-    def __init__(self, port: int, host: str = "127.0.0.1", mode: str = "live", on_message=None):
+    def __init__(
+        self, port: int, host: str = "127.0.0.1", mode: str = "live", on_message=None, token: str | None = None
+    ):
         try:
             import websockets  # noqa: F401
         except ImportError as err:
@@ -93,12 +126,22 @@ class ViewServer:
         self._stop: asyncio.Event | None = None
         self.clients = 0
         self.sent = 0
+        #: Requests refused: a foreign Host header, a WebSocket of a foreign Origin or without the token.
+        self.refused = 0
+        #: The WebSocket's token: made for a bind wider than loopback (None: the Origin and Host checks alone).
+        self.token = token if token is not None else (None if is_loopback(host) else secrets.token_urlsafe(16))
         self._thread = threading.Thread(target=self._run, name="maghand-web", daemon=True)
         self._thread.start()
         self._ready.wait(10.0)
         if self._error is not None:
             raise OutputUnavailable(f"--web {host}:{port}: {self._error}")
-        log.info(f"web view on http://{host}:{self.port}/")
+        log.info(f"web view on {self.url}")
+
+    @property
+    def url(self) -> str:
+        """The page's address (with its token when the view needs one)."""
+        name = f"[{self.host}]" if ":" in self.host and not self.host.startswith("[") else self.host
+        return f"http://{name}:{self.port}/" + (f"?token={self.token}" if self.token else "")
 
     def publish(self, message: dict) -> None:
         """The newest frame's message (replaces any not yet sent)."""
@@ -130,6 +173,11 @@ class ViewServer:
         from websockets.datastructures import Headers
         from websockets.http11 import Response
 
+        refusal = self.refusal(request)
+        if refusal is not None:
+            self.refused += 1
+            log.info(f"web view: refused a request for {request.path.split('?')[0]!r}: {refusal}")
+            return connection.respond(HTTPStatus.FORBIDDEN, f"forbidden: {refusal}\n")
         path = request.path.split("?")[0]
         if path == "/ws":
             return None
@@ -146,6 +194,29 @@ class ViewServer:
             ]
         )
         return Response(HTTPStatus.OK, "OK", headers, body)
+
+    def refusal(self, request) -> str | None:
+        """Why a request may not be served (None: it may): its Host header is not the bound address, or, for the
+        WebSocket, its Origin is not the page's own or (for a bind wider than loopback) it lacks the token."""
+        hosts, origins = request.headers.get_all("Host"), request.headers.get_all("Origin")
+        if len(hosts) != 1 or len(origins) > 1:
+            return f"{len(hosts)} Host and {len(origins)} Origin headers"
+        host, origin = hosts[0], (origins or [None])[0]
+        if self.host in ("0.0.0.0", "::", ""):  # every interface: any name may reach it, the token decides
+            if host is None or not host.endswith(f":{self.port}"):
+                return f"Host {host!r} is not this view's port {self.port}"
+        elif host not in allowed_hosts(self.host, self.port):
+            return f"Host {host!r} is not the view's address"
+        url = urlsplit(request.path)
+        if url.path != "/ws":
+            return None
+        if origin != f"http://{host}":
+            return f"Origin {origin!r} is not the page's own (http://{host})"
+        if self.token is not None:
+            given = parse_qs(url.query).get("token", [""])[0]
+            if not hmac.compare_digest(given.encode("utf-8", "replace"), self.token.encode()):
+                return "no valid token (open the URL the view printed at start)"
+        return None
 
     async def _client(self, connection) -> None:
         """One page: the view's description, then the newest frame whenever there is a new one."""

@@ -123,7 +123,8 @@ requestAnimationFrame(draw);
 // -- the stream ---------------------------------------------------------------------------------------------------
 let socket = null;
 function connect() {
-  socket = new WebSocket(`${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/ws`);
+  // the page's own query carries the view's token when it is shared beyond localhost (maghand.live.webview)
+  socket = new WebSocket(`${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/ws${location.search}`);
   socket.onopen = () => text("connection", "connected");
   socket.onclose = () => { text("connection", "disconnected: retrying"); setTimeout(connect, 1000); };
   socket.onmessage = event => {
