@@ -1,5 +1,6 @@
 """Damaged, forged, truncated and mismatched recordings: each a RecordingError naming the file and the field."""
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -221,3 +222,256 @@ os._exit(0)                                    # no close: as if killed
     rec = recording.load(Path(done.stdout.strip()))
     assert rec.n_frames == 300 and rec.time[-1] == pytest.approx(299 / 30)
     assert "30 frames that only some fields hold are left out (300 complete frames kept)" in caplog.text
+
+
+# -- one way to read: nothing outside the file, every field checked (issue 35) -------------------------------------
+
+
+@pytest.fixture()
+def in_process():
+    """A command's main() run here configures maghand's loggers (no propagation): put them back after."""
+    import logging
+
+    loggers = [logging.getLogger(name) for name in ("maghand", "__main__")]
+    saved = [(lg.handlers[:], lg.level, lg.propagate) for lg in loggers]
+    yield
+    for lg, (handlers, level, propagate) in zip(loggers, saved):
+        lg.handlers[:], lg.level, lg.propagate = handlers, level, propagate
+
+
+@pytest.fixture(scope="module")
+def free_session(tmp_path_factory):
+    """R: the 60-frame free-protocol session of seed 3 (what ``maghand simulate --protocol free --seed 3
+    --frames 60`` writes)."""
+    from maghand.io.recording import save
+    from maghand.sim.simulator import Simulator
+
+    path = tmp_path_factory.mktemp("free") / "free_3.h5"
+    save(Simulator().session("free", 60, seed=3), path)
+    return path
+
+
+def _secret(tmp_path):
+    import h5py
+
+    secret = tmp_path / "secret.h5"
+    with h5py.File(secret, "w") as f:
+        f["data"] = np.full(60, 42.0)
+    return secret
+
+
+def _linked(kind, tmp_path):
+    """A change adding ``extras/leak`` (or replacing ``pose``) that reads something outside the file."""
+    import h5py
+
+    def change(f):
+        if kind == "external":
+            f["extras/leak"] = h5py.ExternalLink(str(_secret(tmp_path)), "data")
+        elif kind == "fifo":
+            fifo = tmp_path / "fifo"
+            os.mkfifo(fifo)
+            f["extras/leak"] = h5py.ExternalLink(str(fifo), "data")
+        elif kind == "soft loop":
+            f["extras/leak"] = h5py.SoftLink("/extras/leak")
+        elif kind == "soft":
+            f["extras/leak"] = h5py.SoftLink("/time")
+        elif kind == "virtual":
+            layout = h5py.VirtualLayout(shape=(60,), dtype="f8")
+            layout[:] = h5py.VirtualSource(str(_secret(tmp_path)), "data", shape=(60,))
+            f.create_virtual_dataset("extras/leak", layout)
+        elif kind == "external storage":
+            (tmp_path / "raw.bin").write_bytes(np.full(60, 42.0).tobytes())
+            f.create_dataset("extras/leak", shape=(60,), dtype="f8", external=[(str(tmp_path / "raw.bin"), 0, 480)])
+
+    return change
+
+
+LINKS = {
+    "external": "external link",
+    "fifo": "external link",
+    "soft loop": "soft link",
+    "soft": "soft link",
+    "virtual": "virtual dataset",
+    "external storage": "external file",
+}
+
+
+@pytest.mark.parametrize("kind", LINKS)
+def test_nothing_outside_the_file_is_read(free_session, tmp_path, kind):
+    from maghand.io.recording import RecordingError, load
+
+    path = damaged_copy(free_session, tmp_path, _linked(kind, tmp_path))
+    with pytest.raises(RecordingError) as err:
+        load(path)
+    assert str(path) in str(err.value) and "extras/leak" in str(err.value) and LINKS[kind] in str(err.value)
+
+
+@pytest.mark.parametrize("command", ["estimate", "export", "calibrate"])
+def test_commands_refuse_a_linked_recording_and_do_not_hang(free_session, tmp_path, command, capsys, in_process):
+    """With a link to a FIFO, reading would block for ever; the commands refuse before any read (exit 2)."""
+    import importlib
+
+    path = damaged_copy(free_session, tmp_path, _linked("fifo", tmp_path))
+    out = tmp_path / "out"
+    argv = {
+        "estimate": ["--recording", str(path), "--out", f"{out}.h5"],
+        "export": [str(path), "--csv", f"{out}.csv"],
+        "calibrate": ["--apply", str(tmp_path / "device.json"), "--recording", str(path), "--out", f"{out}.h5"],
+    }[command]
+    assert importlib.import_module(f"maghand.cli.{command}").main(argv) == 2
+    assert "extras/leak" in capsys.readouterr().err
+    assert not list(tmp_path.glob("out*"))
+
+
+def test_the_recording_itself_must_be_a_regular_file(tmp_path):
+    from maghand.io.recording import RecordingError, load
+
+    os.mkfifo(tmp_path / "fifo.h5")
+    for path, words in ((tmp_path / "fifo.h5", "a FIFO"), (tmp_path, "a directory"), (tmp_path / "no.h5", "no such")):
+        with pytest.raises(RecordingError, match=words):
+            load(path)
+
+
+def _replaced(name, values):
+    def change(f):
+        if name in f:
+            del f[name]
+        f[name] = values
+
+    return change
+
+
+def _attr(key, value):
+    def change(f):
+        f.attrs[key] = value
+
+    return change
+
+
+def _time(values):
+    return _replaced("time", np.asarray(values, dtype=np.float64))
+
+
+@pytest.mark.parametrize(
+    "change, field, words",
+    [
+        (_time(np.r_[np.arange(59) / 120, np.nan]), "time", "non-finite time at frame 59"),
+        (_time(np.r_[np.nan, np.arange(59) / 120]), "time", "non-finite"),
+        (_time(np.arange(60) * 1e-300), "time", "below the"),
+        (_time(np.r_[np.arange(30) / 120, 29 / 120 + 1e-9 * np.arange(1, 31)]), "time", "below the"),
+        (_time(np.arange(60) * 1e-5), "time", "frames/s"),
+        (_time(1e12 + np.arange(60) / 120), "time", "beyond"),
+        (_time(np.r_[np.arange(30), np.arange(30)] / 120.0), "time", "increase strictly"),
+        (_attr("format_version", "1"), "format_version", "expected the integer 1, got '1'"),
+        (_attr("format_version", 2), "format_version", "expected the integer 1, got 2"),
+        (_attr("hand", 3), "hand", "expected a text attribute"),
+        (_replaced("extras/estimate", np.zeros((60, 5))), "extras/estimate", "pose vectors"),
+        (_replaced("extras/estimate", np.zeros(60)), "extras/estimate", "pose vectors"),
+        (_replaced("extras/estimate", np.array([b"x"] * 60)), "extras/estimate", "numeric"),
+        (_replaced("extras/other", np.array([b"x"] * 60)), "extras/other", "numeric"),
+    ],
+)
+def test_every_field_is_checked(free_session, tmp_path, change, field, words):
+    from maghand.io.recording import RecordingError, load
+
+    path = damaged_copy(free_session, tmp_path, change)
+    with pytest.raises(RecordingError) as err:
+        load(path)
+    assert f"{path}: field '{field}'" in str(err.value) and words in str(err.value), str(err.value)
+
+
+def test_a_palm_far_outside_the_working_volume_flagged_valid_is_refused(free_session, tmp_path):
+    """Refused, not marked invalid: a valid flag on an impossible value means a damaged or forged file."""
+    from maghand.io.recording import WORKING_VOLUME_M, RecordingError, load
+
+    def palm(x, valid):
+        def change(f):
+            pose, flags = f["pose"][()], f["valid"][()]
+            pose[10, 0], flags[10] = x, valid
+            pose[10, 3:7] = [0, 0, 0, 1]
+            f["pose"][...], f["valid"][...] = pose, flags
+
+        return change
+
+    for x in (1e300, WORKING_VOLUME_M * 1.01):
+        with pytest.raises(RecordingError, match="outside the"):
+            load(damaged_copy(free_session, tmp_path, palm(x, True)))
+    assert load(damaged_copy(free_session, tmp_path, palm(1e300, False))).valid[10] == np.False_
+    assert load(damaged_copy(free_session, tmp_path, palm(0.3, True))).pose[10, 0] == 0.3
+
+
+def test_an_estimate_far_outside_the_working_volume_is_refused(free_session, tmp_path):
+    from maghand.io.recording import RecordingError, load
+
+    estimate = np.zeros((60, 32))
+    estimate[:, 6] = 1.0
+    good = load(damaged_copy(free_session, tmp_path, _replaced("extras/estimate", estimate)))
+    assert good.extras["estimate"].shape == (60, 32)
+    estimate[5, 1] = 1e300
+    with pytest.raises(RecordingError, match="extras/estimate.*outside the"):
+        load(damaged_copy(free_session, tmp_path, _replaced("extras/estimate", estimate)))
+
+
+def test_export_of_a_wrong_estimate_is_a_message_not_a_traceback(free_session, tmp_path, capsys, in_process):
+    from maghand.cli.export import main
+
+    path = damaged_copy(free_session, tmp_path, _replaced("extras/estimate", np.zeros((60, 5), dtype=np.int8)))
+    assert main([str(path), "--source", "estimate", "--csv", str(tmp_path / "o.csv")]) == 2
+    assert "field 'extras/estimate'" in capsys.readouterr().err
+
+
+def _flipped_copies(source, tmp_path, count=30, seed=0):
+    data = bytearray(source.read_bytes())
+    rng = np.random.default_rng(seed)
+    for k in range(count):
+        mutated = bytearray(data)
+        for offset in rng.integers(0, len(data), int(rng.integers(1, 9))):
+            mutated[offset] ^= 1 << int(rng.integers(0, 8))
+        path = tmp_path / f"flipped_{k}.h5"
+        path.write_bytes(bytes(mutated))
+        yield path
+
+
+def test_thirty_byte_flipped_files_load_or_name_the_file(free_session, tmp_path):
+    from maghand.io.recording import Recording, RecordingError, load
+
+    outcomes = []
+    for path in _flipped_copies(free_session, tmp_path):
+        try:
+            outcomes.append(isinstance(load(path), Recording))
+        except RecordingError as err:
+            assert str(path) in str(err)
+            outcomes.append(False)
+    assert len(outcomes) == 30
+
+
+def test_a_writer_out_of_disk_space_leaves_its_complete_frames(tmp_path, caplog):
+    """The full-disk case of ``record client``: the file closed, one field 15 frames short of the others."""
+    from maghand.io.recording import load
+    from maghand.io.streaming import StreamingRecordingWriter
+
+    attrs = {"marker_frequencies_hz": [1e5] * 7, "coil_pitch_m": 0.04, "coil_radius_m": 0.015, "source": "t"}
+    writer = StreamingRecordingWriter(tmp_path / "s.h5", 7, {**attrs, "hand": "right"})
+    for k in range(772):
+        writer.append(time=k / 120, voltages=np.full((7, 32), 1e-3), pose=np.r_[np.zeros(6), 1, np.zeros(25)], valid=1)
+    writer.flush()
+    writer._datasets["pose"].resize(757, axis=0)  # the disk filled while pose was written
+    writer.close()
+    rec = load(tmp_path / "s.h5")
+    assert rec.n_frames == 757 and rec.time[-1] == pytest.approx(756 / 120)
+    assert "15 frames that only some fields hold are left out (757 complete frames kept)" in caplog.text
+
+
+def test_a_saved_file_with_fields_of_different_lengths_is_still_refused(free_session, tmp_path):
+    """Only a file written frame by frame (resizable fields) is cut to its complete frames."""
+    from maghand.io.recording import RecordingError, load
+
+    path = damaged_copy(free_session, tmp_path, lambda f: f["time"].id)  # unchanged copy first
+    import h5py
+
+    with h5py.File(path, "a") as f:
+        pose = f["pose"][:-3]
+        del f["pose"]
+        f["pose"] = pose
+    with pytest.raises(RecordingError, match="field 'pose': expected shape"):
+        load(path)

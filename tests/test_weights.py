@@ -47,7 +47,7 @@ def test_a_weights_file_that_lacks_a_place_or_is_not_one_is_named(tmp_path):
     with pytest.raises(WeightsError, match=f"no weight for {dropped}"):
         assign(build_models(meta), weights_lookup(path), path)
     (tmp_path / "text.h5").write_text("not hdf5")
-    with pytest.raises(WeightsError, match="text.h5: not a maghand weights file"):
+    with pytest.raises(WeightsError, match="text.h5: not a readable HDF5 file"):
         weights_lookup(tmp_path / "text.h5")
 
 

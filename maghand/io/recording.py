@@ -15,7 +15,6 @@ step has real input.
 
 from __future__ import annotations
 
-from maghand.errors import MaghandError
 import hashlib
 import json
 import logging
@@ -26,6 +25,8 @@ from typing import NoReturn
 import h5py
 import numpy as np
 
+from maghand.errors import MaghandError
+from maghand.io.hdf5 import H5PY_ERRORS, open_contained
 from maghand.io.outputs import replaced_atomically
 from maghand.io.safe import UnsafeInputError, parse_json, quote
 from maghand.layout import N_COILS
@@ -41,6 +42,20 @@ MAX_LOAD_BYTES = 8 << 30
 #: smaller (noise does not compress), so a 7 kB file declaring gigabytes of never-written chunks is refused before
 #: a read would allocate them.
 MAX_DECLARED_PER_STORED = 64
+#: Shortest step between two frames, s: the recorder nudges a repeated clock time by 1 us (half of that allows
+#: for the rounding of a nudged time); a step of 1e-300 s is a damaged or forged file.
+MIN_TIME_STEP_S = 5e-7
+#: Highest frame rate a recording may have (its median step), frames/s: trackers deliver 30 to 240.
+MAX_FRAME_RATE_HZ = 10_000.0
+#: Largest frame time, s (seconds from the session's start; a clock's epoch time would be ~1.7e9).
+MAX_TIME_S = 1e9
+#: Largest palm coordinate a pose may hold where it is flagged valid (and pose_true and a finite estimate), m:
+#: four times the refined fit's bounds (0.5 m), room for a mocap's ground truth beyond the tracker's reach. A
+#: value beyond (1e300, an inf in C3D) is no hand at this device: the file is damaged or forged, so it is
+#: refused whole, as a NaN flagged valid is, rather than the frame quietly marked invalid.
+WORKING_VOLUME_M = 2.0
+#: Largest |voltage| a recording may hold, V: the coils give millivolts, no front end delivers more.
+MAX_VOLTAGE_V = 1e3
 HISTORY = 5  # previous frames the model sees besides the current one
 REQUIRED_ATTRS = ("format_version", "marker_frequencies_hz", "coil_pitch_m", "coil_radius_m", "source", "hand")
 
@@ -116,21 +131,39 @@ def validate(rec: Recording, source: str) -> None:
         _fail(source, "pose", f"expected shape ({n}, {POSE_SIZE}), got {rec.pose.shape}")
     if rec.valid.shape != (n,):
         _fail(source, "valid", f"expected shape ({n},), got {rec.valid.shape}")
-    if n and np.any(np.diff(rec.time) <= 0):
-        _fail(source, "time", "timestamps must increase strictly")
+    _check_time(rec.time, source)
+    if rec.voltages.size and np.max(np.abs(rec.voltages)) > MAX_VOLTAGE_V:
+        _fail(
+            source, "voltages", f"a value of {np.max(np.abs(rec.voltages)):.3g} V: beyond any coil's {MAX_VOLTAGE_V} V"
+        )
     good = rec.pose[rec.valid]
     if not np.all(np.isfinite(good)):
         _fail(source, "pose", "non-finite value in a frame flagged valid")
+    _check_palm(good, source, "pose", " in a frame flagged valid")
     norms = np.linalg.norm(good[:, PALM_QUATERNION_SLICE], axis=1)
     if good.size and np.max(np.abs(norms - 1)) > 1e-3:
         _fail(source, "pose", "palm quaternions (columns 3-6) must have unit norm")
     if good.size and (np.any(good[:, 7:] <= -180.0) or np.any(good[:, 7:] > 180.0 + 1e-9)):
         _fail(source, "pose", "finger angles (columns 7-31) must lie in (-180, 180] degrees")
-    if rec.pose_true is not None and rec.pose_true.shape != (n, POSE_SIZE):
-        _fail(source, "pose_true", f"expected shape ({n}, {POSE_SIZE}), got {rec.pose_true.shape}")
+    if rec.pose_true is not None:
+        if rec.pose_true.shape != (n, POSE_SIZE):
+            _fail(source, "pose_true", f"expected shape ({n}, {POSE_SIZE}), got {rec.pose_true.shape}")
+        if not np.all(np.isfinite(rec.pose_true)):
+            _fail(source, "pose_true", "non-finite value (the simulator's exact pose is known in every frame)")
+        _check_palm(rec.pose_true, source, "pose_true", "")
     for name, values in rec.extras.items():
         if np.shape(values)[:1] != (n,):
             _fail(source, f"extras/{name}", f"expected {n} frames, got shape {np.shape(values)}")
+        if np.asarray(values).dtype.kind not in "biuf":
+            _fail(source, f"extras/{name}", f"expected numbers, got dtype {np.asarray(values).dtype}")
+    estimate = rec.extras.get("estimate")
+    if estimate is not None:
+        shape = np.shape(estimate)
+        if len(shape) != 2 or shape[1] == 0 or shape[1] % POSE_SIZE:
+            _fail(source, "extras/estimate", f"expected ({n}, {POSE_SIZE} per hand) pose vectors, got shape {shape}")
+        for hand in range(shape[1] // POSE_SIZE):
+            poses = np.asarray(estimate, dtype=np.float64)[:, hand * POSE_SIZE : (hand + 1) * POSE_SIZE]
+            _check_palm(poses[np.all(np.isfinite(poses), axis=1)], source, "extras/estimate", " in a finite estimate")
     for key in ("coil_pitch_m", "coil_radius_m"):
         value = rec.attrs.get(key)
         if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value < 10):
@@ -150,6 +183,35 @@ def validate(rec: Recording, source: str) -> None:
             "marker_frequencies_hz",
             f"{len(np.atleast_1d(freqs))} frequencies for {rec.voltages.shape[1]} marker channels",
         )
+
+
+def _check_time(time: np.ndarray, source) -> None:
+    """Frame times (N,) s: finite, within MAX_TIME_S, strictly increasing by at least MIN_TIME_STEP_S, and a
+    median step no shorter than a frame of MAX_FRAME_RATE_HZ (a rate the formats and exports can hold)."""
+    if not np.all(np.isfinite(time)):
+        _fail(source, "time", f"non-finite time at frame {int(np.flatnonzero(~np.isfinite(time))[0])}")
+    if time.size and np.max(np.abs(time)) > MAX_TIME_S:
+        _fail(source, "time", f"a time of {np.max(np.abs(time)):.3g} s: beyond {MAX_TIME_S:.0e} s")
+    steps = np.diff(time)
+    if np.any(steps <= 0):
+        _fail(source, "time", f"timestamps must increase strictly (frame {int(np.flatnonzero(steps <= 0)[0]) + 1})")
+    if np.any(steps < MIN_TIME_STEP_S):
+        k = int(np.argmin(steps))
+        _fail(source, "time", f"a step of {steps[k]:.3g} s at frame {k + 1}, below the {MIN_TIME_STEP_S:.0e} s minimum")
+    if steps.size and np.median(steps) < 1.0 / MAX_FRAME_RATE_HZ:
+        _fail(
+            source,
+            "time",
+            f"a median step of {np.median(steps):.3g} s ({1 / np.median(steps):.3g} frames/s): above the "
+            f"{MAX_FRAME_RATE_HZ:.0f} frames/s any tracker delivers",
+        )
+
+
+def _check_palm(poses: np.ndarray, source, name: str, where: str) -> None:
+    """Palm positions (columns 0-2, m) within WORKING_VOLUME_M of the array's centre."""
+    if poses.size and np.max(np.abs(poses[:, :3])) > WORKING_VOLUME_M:
+        worst = np.max(np.abs(poses[:, :3]))
+        _fail(source, name, f"a palm coordinate of {worst:.3g} m{where}: outside the +-{WORKING_VOLUME_M} m volume")
 
 
 def save(rec: Recording, path: str | Path) -> Path:
@@ -174,95 +236,123 @@ def save(rec: Recording, path: str | Path) -> Path:
     return path
 
 
-def _datasets(group):
-    for member in group.values():
-        if isinstance(member, h5py.Dataset):
-            yield member
-        elif isinstance(member, h5py.Group):
-            yield from _datasets(member)
-
-
 def _read(group, name: str, path: Path, field_name: str | None = None) -> np.ndarray:
     """One dataset's values; a damaged chunk (a failing filter, a truncated file) names the file and field."""
     try:
-        return group[name][()]
-    except (OSError, ValueError, KeyError) as err:
+        values = group[name][()]
+    except H5PY_ERRORS as err:
         _fail(path, field_name or name, f"cannot be read: the file is damaged ({err})")
+    if not isinstance(values, np.ndarray):  # a scalar or an empty (no dataspace) dataset
+        values = np.asarray(values) if np.isscalar(values) else np.empty(0)
+    return values
+
+
+def _attributes(f, path: Path) -> dict:
+    """The file's attributes as Python values (a JSON text starting with ``{`` parsed); one that cannot be
+    read or decoded (a damaged file) names its key."""
+    attrs = {}
+    for key in f.attrs.keys():
+        try:
+            value = f.attrs[key]
+        except H5PY_ERRORS as err:
+            _fail(path, key, f"attribute cannot be read: the file is damaged ({type(err).__name__}: {err})")
+        if isinstance(value, bytes):
+            try:
+                value = value.decode()
+            except UnicodeDecodeError:
+                _fail(path, key, "attribute is not UTF-8 text")
+        if isinstance(value, str) and value.startswith("{"):
+            try:
+                value = parse_json(value, f"{path}: field '{key}': attribute")
+            except UnsafeInputError as err:
+                raise RecordingError(str(err)) from None
+        elif isinstance(value, np.ndarray):
+            value = value.tolist()
+        elif isinstance(value, np.generic):
+            value = value.item()
+        attrs[key] = value
+    return attrs
+
+
+def _check_members(f, datasets: dict, path: Path) -> None:
+    """The standard fields are datasets of the right kind; ``extras/`` holds numeric datasets only."""
+    for name in ("time", "voltages", "pose", "valid"):
+        if name not in f:
+            _fail(path, name, "missing dataset")
+        if name not in datasets:
+            _fail(path, name, f"expected a dataset, found a {type(f[name]).__name__}")
+    if "pose_true" in f and "pose_true" not in datasets:
+        _fail(path, "pose_true", f"expected a dataset, found a {type(f['pose_true']).__name__}")
+    if "extras" in f:
+        if not isinstance(f["extras"], h5py.Group):
+            _fail(path, "extras", f"expected a group of datasets, found a {type(f['extras']).__name__}")
+        for name in f["extras"]:
+            if f"extras/{name}" not in datasets:
+                _fail(path, f"extras/{name}", f"expected a dataset, found a {type(f['extras'][name]).__name__}")
+    expected = {"time": np.floating, "voltages": np.floating, "pose": np.floating, "valid": np.bool_}
+    if "pose_true" in f:
+        expected["pose_true"] = np.floating
+    for name, kind in expected.items():
+        if not np.issubdtype(datasets[name].dtype, kind):
+            _fail(path, name, f"expected a {kind.__name__} dataset, got dtype {datasets[name].dtype}")
+    for name, ds in datasets.items():
+        if name.startswith("extras/") and ds.dtype.kind not in "biuf":
+            _fail(path, name, f"expected a numeric or boolean dataset, got dtype {ds.dtype}")
+        if ds.shape is None and (name in expected or name.startswith("extras/")):
+            _fail(path, name, "an empty dataset (no dataspace): expected one value per frame")
+
+
+def _check_declared_size(f, datasets: dict, path: Path) -> None:
+    """Refuse a file whose datasets declare more than a load may allocate, or far more than it stores."""
+    declared = sum((ds.size or 0) * ds.dtype.itemsize for ds in datasets.values())
+    if declared > MAX_LOAD_BYTES:
+        _fail(
+            path,
+            "voltages",
+            f"the datasets declare {declared / 2**30:.3g} GiB (shape {f['voltages'].shape}); "
+            f"refusing to load more than {MAX_LOAD_BYTES / 2**30:.0f} GiB",
+        )
+    stored = sum(ds.id.get_storage_size() for ds in datasets.values())
+    if declared > MAX_DECLARED_PER_STORED * stored + (64 << 20):
+        _fail(
+            path,
+            "voltages",
+            f"the datasets declare {declared / 2**20:.3g} MiB (shape {f['voltages'].shape}) "
+            f"but the file stores {stored / 2**10:.3g} kiB of them: a damaged or forged "
+            "header; refusing to allocate it",
+        )
 
 
 def load(path: str | Path) -> Recording:
-    """Read and validate an HDF5 recording; errors name the file and the field."""
+    """Read and validate an HDF5 recording; errors name the file and the field.
+
+    Only what the file itself holds is read (maghand.io.hdf5: no external or soft link, no virtual dataset, a
+    regular file); any h5py failure on a damaged file is a RecordingError. A file written frame by frame (the
+    streaming writer's resizable datasets, or one whose writer died with it open) whose fields hold different
+    numbers of frames (a writer killed during a flush, or out of disk space) is read as the frames every field
+    holds, with a warning; any other file with fields of different lengths is refused.
+    """
     path = Path(path)
-    if not path.exists():
-        raise RecordingError(f"{path}: no such recording file")
-    died_open = False
-    try:
-        f = h5py.File(path, "r")
-    except (OSError, RuntimeError) as err:
-        try:  # a streaming (SWMR) file whose writer died open: readable in SWMR mode
-            f = h5py.File(path, "r", libver="latest", swmr=True)
-            died_open = True
-        except (OSError, RuntimeError, ValueError):  # h5py raises RuntimeError for some damaged files
-            raise RecordingError(f"{path}: not a readable HDF5 file ({err})") from None
-    with f:
-        for name in ("time", "voltages", "pose", "valid"):
-            if name not in f:
-                _fail(path, name, "missing dataset")
-            if not isinstance(f[name], h5py.Dataset):
-                _fail(path, name, f"expected a dataset, found a {type(f[name]).__name__}")
-        if "pose_true" in f and not isinstance(f["pose_true"], h5py.Dataset):
-            _fail(path, "pose_true", f"expected a dataset, found a {type(f['pose_true']).__name__}")
-        if "extras" in f:
-            if not isinstance(f["extras"], h5py.Group):
-                _fail(path, "extras", f"expected a group of datasets, found a {type(f['extras']).__name__}")
-            for name, member in f["extras"].items():
-                if not isinstance(member, h5py.Dataset):
-                    _fail(path, f"extras/{name}", f"expected a dataset, found a {type(member).__name__}")
-        expected = {"time": np.floating, "voltages": np.floating, "pose": np.floating, "valid": np.bool_}
-        for name, kind in expected.items():
-            if not np.issubdtype(f[name].dtype, kind):
-                _fail(path, name, f"expected a {kind.__name__} dataset, got dtype {f[name].dtype}")
-        datasets = list(_datasets(f))
-        declared = sum(ds.size * ds.dtype.itemsize for ds in datasets)
-        if declared > MAX_LOAD_BYTES:
-            _fail(
-                path,
-                "voltages",
-                f"the datasets declare {declared / 2**30:.3g} GiB (shape {f['voltages'].shape}); "
-                f"refusing to load more than {MAX_LOAD_BYTES / 2**30:.0f} GiB",
-            )
-        stored = sum(ds.id.get_storage_size() for ds in datasets)
-        if declared > MAX_DECLARED_PER_STORED * stored + (64 << 20):
-            _fail(
-                path,
-                "voltages",
-                f"the datasets declare {declared / 2**20:.3g} MiB (shape {f['voltages'].shape}) "
-                f"but the file stores {stored / 2**10:.3g} kiB of them: a damaged or forged "
-                "header; refusing to allocate it",
-            )
-        attrs = {}
-        for key, value in f.attrs.items():
-            if isinstance(value, str) and value.startswith("{"):
-                try:
-                    value = parse_json(value, f"{path}: field '{key}': attribute")
-                except UnsafeInputError as err:
-                    raise RecordingError(str(err)) from None
-            elif isinstance(value, np.ndarray):
-                value = value.tolist()
-            elif isinstance(value, np.generic):
-                value = value.item()
-            attrs[key] = value
+    with open_contained(path, RecordingError, "recording file", swmr=True) as (f, datasets):
+        _check_members(f, datasets, path)
+        _check_declared_size(f, datasets, path)
+        attrs = _attributes(f, path)
         for key in REQUIRED_ATTRS:
             if key not in attrs:
                 _fail(path, key, "missing attribute")
-        if attrs["format_version"] != FORMAT_VERSION:
-            _fail(path, "format_version", f"expected {FORMAT_VERSION}, got {attrs['format_version']}")
+        version = attrs["format_version"]
+        if not _is_int(version) or version != FORMAT_VERSION:
+            _fail(path, "format_version", f"expected the integer {FORMAT_VERSION}, got {quote(version)}")
+        for key in ("source", "hand"):
+            if not isinstance(attrs[key], str):
+                _fail(path, key, f"expected a text attribute, got {quote(attrs[key])}")
         arrays = {name: _read(f, name, path) for name in ("time", "voltages", "pose", "valid")}
         pose_true = _read(f, "pose_true", path) if "pose_true" in f else None
         extras = (
             {name: _read(f["extras"], name, path, f"extras/{name}") for name in f["extras"]} if "extras" in f else {}
         )
-    if died_open:  # killed during a flush, which writes one field after the other: keep the frames all fields hold
+        incremental = f.swmr_mode or all(datasets[n].maxshape[:1] == (None,) for n in arrays if datasets[n].maxshape)
+    if incremental:  # a flush writes one field after the other: keep the frames all fields hold
         arrays, pose_true, extras = _complete_frames(arrays, pose_true, extras, path)
     try:
         return Recording(**arrays, pose_true=pose_true, attrs=attrs, extras=extras)
@@ -270,15 +360,20 @@ def load(path: str | Path) -> Recording:
         raise RecordingError(str(err).replace("<in memory>", str(path))) from None
 
 
+def _is_int(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
 def _complete_frames(arrays: dict, pose_true, extras: dict, path: Path) -> tuple[dict, np.ndarray | None, dict]:
     """The frames every field of a recording whose writer died holds (the last flush may have reached only some
     fields); the frames dropped are named in a warning."""
     fields = [*arrays.values(), *extras.values(), *([pose_true] if pose_true is not None else [])]
     lengths = [len(a) for a in fields if np.ndim(a) >= 1]
-    n = min(lengths)
-    if max(lengths) > n:
+    n = min(lengths, default=0)
+    if lengths and max(lengths) > n and all(np.ndim(a) >= 1 for a in fields):
         log.warning(
-            f"{path}: its writer died during a flush: {max(lengths) - n} frames that only some fields hold "
+            f"{path}: its writer stopped during a flush (killed, or out of disk space): {max(lengths) - n} "
+            "frames that only some fields hold "
             f"are left out ({n} complete frames kept)"
         )
         arrays = {k: v[:n] for k, v in arrays.items()}

@@ -68,18 +68,18 @@ def write_weights(palm, fingers, path: Path) -> Path:
 
 def weights_lookup(path: Path) -> Callable[[str], np.ndarray | None]:
     """The array of each place in a weights file (None for a place it does not hold)."""
-    import h5py
+    from maghand.io.hdf5 import open_contained
 
-    try:
-        with h5py.File(path, "r") as f:
-            if f.attrs.get("format") != WEIGHTS_FORMAT:
-                raise WeightsError(f"{path}: weights format {f.attrs.get('format')!r}, expected {WEIGHTS_FORMAT}")
-            index = json.loads(f.attrs["index"])
-            arrays = {digest: f[f"arrays/{digest}"][()] for digest in set(index.values())}
-    except (OSError, KeyError, ValueError) as err:
-        if isinstance(err, WeightsError):
-            raise
-        raise WeightsError(f"{path}: not a maghand weights file ({err})") from None
+    with open_contained(path, WeightsError, "maghand weights file") as (f, datasets):
+        if f.attrs.get("format") != WEIGHTS_FORMAT:
+            raise WeightsError(f"{path}: weights format {f.attrs.get('format')!r}, expected {WEIGHTS_FORMAT}")
+        index = json.loads(f.attrs["index"])
+        if not isinstance(index, dict) or not all(isinstance(v, str) for v in index.values()):
+            raise WeightsError(f"{path}: its index is not a map of places to arrays")
+        missing = sorted({f"arrays/{d}" for d in index.values()} - set(datasets))
+        if missing:
+            raise WeightsError(f"{path}: the index names {missing[0]}, which is not an array of the file")
+        arrays = {digest: f[f"arrays/{digest}"][()] for digest in set(index.values())}
     return lambda place: arrays.get(index.get(place))
 
 
