@@ -232,3 +232,140 @@ def test_a_listed_link_that_leads_out_of_the_run_is_refused(tmp_path):
     (run / "palm.keras").symlink_to(outside)
     with pytest.raises(ModelError, match="leads out of the run"):
         verify_files(run, {"files_sha256": {"palm.keras": hashlib.sha256(b"secret").hexdigest()}}, ["palm.keras"])
+
+
+# -- trust on every load, whatever the runtime; a recording of another device refused (issue 35) -------------------
+
+GENERAL = ROOT / "models" / "general"
+
+
+@pytest.fixture()
+def in_process():
+    """A command's main() run here configures maghand's loggers (no propagation): put them back after."""
+    import logging
+
+    loggers = [logging.getLogger(name) for name in ("maghand", "__main__")]
+    saved = [(lg.handlers[:], lg.level, lg.propagate) for lg in loggers]
+    yield
+    for lg, (handlers, level, propagate) in zip(loggers, saved):
+        lg.handlers[:], lg.level, lg.propagate = handlers, level, propagate
+
+
+def general_copy(tmp_path: Path) -> Path:
+    """models/general with its derived files (derived.json, LiteRT, ONNX, SavedModel)."""
+    run = tmp_path / "general"
+    shutil.copytree(GENERAL, run)
+    return run
+
+
+@pytest.mark.parametrize(
+    "change, words",
+    [
+        (lambda m: {**m, "format": "maghand-run/2"}, "field 'format' is 'maghand-run/2'"),
+        (lambda m: {**m, "hand": "foot"}, "field 'hand' must be one of right, left, both, got 'foot'"),
+        (lambda m: {**m, "hand": ["right"]}, "field 'hand' must be a JSON str"),
+        (lambda m: {**m, "marker_frequencies_hz": [1.0 + k for k in range(7)]}, "from 1000 Hz to below 256000 Hz"),
+        (lambda m: {**m, "marker_frequencies_hz": [200e3 + 15e3 * k for k in range(7)]}, "to below 256000 Hz"),
+        (lambda m: {**m, "marker_frequencies_hz": [100e3] * 7}, "distinct frequencies"),
+        (lambda m: {**m, "history_padding": "mirror"}, "'history_padding' must be edge or zeros"),
+        (lambda m: {**m, "git_revision": 5}, "field 'git_revision' must be a JSON str or NoneType"),
+        (lambda m: {**m, "config": "paper"}, "field 'config' must be a JSON dict"),
+        (lambda m: {k: v for k, v in m.items() if k != "hand"}, "field 'hand' is missing"),
+        (lambda m: {**m, "files_sha256": {"weights.h5": 12}}, "'files_sha256' must map each file to its SHA-256"),
+    ],
+)
+def test_metadata_is_checked_against_its_schema(tmp_path, change, words):
+    from maghand.net.estimator import read_metadata
+
+    (tmp_path / "good").mkdir()
+    read_metadata(_metadata_only(tmp_path / "good", lambda m: m))  # the shipped run's own passes
+    with pytest.raises(ModelError) as err:
+        read_metadata(_metadata_only(tmp_path, change))
+    assert words in str(err.value) and "metadata.json" in str(err.value), str(err.value)
+
+
+def _flip_weights(run: Path) -> None:
+    data = bytearray((run / "weights.h5").read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    (run / "weights.h5").write_bytes(bytes(data))
+
+
+def _link_weights(run: Path) -> None:
+    (run / "weights.h5").unlink()
+    (run / "weights.h5").symlink_to(PAPER / "weights.h5")  # another run's
+
+
+@pytest.mark.parametrize("kind", ["litert", "onnx"])
+def test_the_weights_are_verified_whatever_the_runtime(tmp_path, kind):
+    """The portable files are trusted by the weights' hash in derived.json: the weights themselves are checked."""
+    from maghand.net.runtimes import open_runtime
+
+    run = general_copy(tmp_path)
+    assert open_runtime(run, kind).pose(np.full((6, 7, 32), 1e-3, np.float32)).shape == (32,)
+    for change, words in ((_flip_weights, "differs from metadata.json"), (_link_weights, "leads out of the run")):
+        change(run)
+        with pytest.raises(ModelError, match=words):
+            open_runtime(run, kind)
+        (run / "weights.h5").unlink()
+        shutil.copy(GENERAL / "weights.h5", run / "weights.h5")
+
+
+def test_the_weights_are_verified_for_a_trusted_savedmodel(tmp_path):
+    from maghand.net.runtimes import open_runtime
+
+    run = general_copy(tmp_path)
+    _flip_weights(run)
+    with pytest.raises(ModelError, match="weights.h5: SHA-256 .* differs from metadata.json"):
+        open_runtime(run, "tf", trust_model=True)
+
+
+def _recording(tmp_path: Path, **attrs) -> Path:
+    from maghand.io.recording import save
+    from maghand.sim.simulator import Simulator
+
+    rec = Simulator().session("free", 60, seed=3)
+    rec.attrs.update(attrs)
+    return save(rec, tmp_path / "rec.h5")
+
+
+OTHER_DEVICE = [
+    ({"marker_frequencies_hz": [200e3 + 15e3 * k for k in range(7)]}, "field 'marker_frequencies_hz'"),
+    ({"coil_pitch_m": 0.05}, "field 'coil_pitch_m': 0.05 m, the model was trained for 0.04 m"),
+]
+
+
+@pytest.mark.parametrize("attrs, words", OTHER_DEVICE)
+def test_estimate_refuses_a_recording_of_another_device(tmp_path, attrs, words, capsys, in_process):
+    from maghand.cli.estimate import main
+
+    args = ["--model", str(GENERAL), "--estimator", "net", "--out", str(tmp_path / "out.h5")]
+    assert main(["--recording", str(_recording(tmp_path)), *args]) == 0  # the model's own device: estimated
+    (tmp_path / "out.h5").unlink()
+    capsys.readouterr()
+    assert main(["--recording", str(_recording(tmp_path, **attrs)), *args]) == 2
+    assert words in capsys.readouterr().err and not (tmp_path / "out.h5").exists()
+
+
+@pytest.mark.parametrize("attrs, words", OTHER_DEVICE)
+def test_calibration_without_truth_refuses_a_recording_of_another_device(tmp_path, attrs, words, capsys, in_process):
+    from maghand.cli.calibrate import main
+
+    path = _recording(tmp_path, **attrs)
+    assert (
+        main(["--recording", str(path), "--no-truth", "--model", str(GENERAL), "--out", str(tmp_path / "d.json")]) == 2
+    )
+    assert words in capsys.readouterr().err and not (tmp_path / "d.json").exists()
+
+
+def test_live_refuses_two_runs_of_different_coil_arrays(tmp_path):
+    from maghand.live.adapter import LiveEstimator
+
+    run = tmp_path / "other"
+    run.mkdir()
+    for name in ("weights.h5", "model.tflite", "derived.json"):
+        shutil.copy(GENERAL / name, run / name)
+    meta = json.loads((GENERAL / "metadata.json").read_text())
+    meta["coil_layout"]["pitch_m"] = 0.05
+    (run / "metadata.json").write_text(json.dumps(meta))
+    with pytest.raises(ModelError, match="different coil arrays"):
+        LiveEstimator({"right": GENERAL, "left": run}, runtime="litert", estimator="net")

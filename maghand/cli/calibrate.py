@@ -83,14 +83,13 @@ def calibrate_without_truth(rec, sim, source: str, run=None, frames: int | None 
     from maghand.forward.model import forward_of
     from maghand.io.recording import Recording
     from maghand.live.adapter import LiveEstimator
-    from maghand.net.estimator import default_run
+    from maghand.net.estimator import check_compatible, default_run
 
     side = rec.attrs.get("hand")
     side = side if side in ("right", "left") else "auto"
     start = time.perf_counter()
     live = LiveEstimator({side: run or default_run("general")}, runtime="litert", free_gains=True)
-    if live.n_markers != rec.n_markers:
-        raise ValueError(f"{source}: {rec.n_markers} marker channels, the run reads {live.n_markers}")
+    check_compatible(rec, live.metadata, source)  # a recording of another device: RecordingError
     # The start poses of a fast recording are estimated at about START_RATE_HZ: the joint fit uses a few hundred
     # frames, and every fourth frame of a 120 frames/s stream is as good a start as each one, at a quarter the cost.
     steps = np.diff(rec.time)

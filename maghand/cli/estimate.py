@@ -90,7 +90,7 @@ def main(argv=None, prog: str | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     from maghand.forward.device import DeviceProfileError
-    from maghand.net.estimator import ModelError
+    from maghand.net.estimator import ModelError, check_compatible
 
     try:
         rec = load(args.recording)
@@ -108,11 +108,10 @@ def main(argv=None, prog: str | None = None) -> int:
     except (RecordingError, ModelError, DeviceProfileError, OSError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    if live.n_markers != rec.n_markers:
-        print(
-            f"error: {args.recording}: {rec.n_markers} marker channels, the run {args.model} reads {live.n_markers}",
-            file=sys.stderr,
-        )
+    try:  # a recording of another device (frequencies, coil pitch, markers) is not estimated (docs/model-contract.md)
+        check_compatible(rec, live.metadata, args.recording)
+    except RecordingError as err:
+        print(f"error: {err} ({args.model})", file=sys.stderr)
         return 2
     start = time.perf_counter()
     out = estimate_recording(rec, live, args.lag if args.estimator == "refined" else 0)

@@ -264,6 +264,21 @@ class HandEstimator:
         self.reset_tracking()
 
 
+def check_one_device(runtimes) -> None:
+    """The runs of two hands read one device: the same coil pitch and radius (a run trained for another array
+    would read this one's voltages wrongly); a ModelError names both runs otherwise."""
+    from maghand.net.estimator import ModelError
+
+    layouts = {(r.metadata["coil_layout"].get("pitch_m"), r.metadata["coil_layout"].get("radius_m")) for r in runtimes}
+    if len(layouts) > 1:
+        described = ", ".join(
+            f"{r.run_dir}: pitch {r.metadata['coil_layout'].get('pitch_m')} m, "
+            f"radius {r.metadata['coil_layout'].get('radius_m')} m"
+            for r in runtimes
+        )
+        raise ModelError(f"the runs were trained for different coil arrays, one device has one ({described})")
+
+
 def forward_for(meta: dict, side: str = "right", noise_v: float | None = None):
     """The nominal forward model of a run: its marker frequencies and coil layout, one hand side."""
     from maghand.forward.model import ForwardModel
@@ -346,6 +361,7 @@ class LiveEstimator:
             )
         self.n_markers = self.hands[-1].channels.stop
         self.frequencies = [f for h in self.hands for f in h.frequencies]
+        check_one_device([h.runtime for h in self.hands])
         self.saturation_v = saturation_v
         self.min_signal_v = min_signal_v
         self.counters = LiveCounters()

@@ -22,9 +22,37 @@ from typing import Any
 
 import numpy as np
 
+from maghand.io.protocol import RAW_SAMPLE_RATE_HZ
 from maghand.io.safe import UnsafeInputError, quote, read_json
 
 OUTPUT_SIZES = {"palm_position": 3, "palm_quaternion": 4, "finger_angles": 25}
+#: The format of metadata.json this code reads (maghand.net.export writes it).
+RUN_FORMAT = "maghand-run/1"
+#: The hands a run is trained for (``both``: the generalist, either side).
+RUN_HANDS = ("right", "left", "both")
+#: Marker frequencies a device can demodulate, Hz: above 1 kHz (a bin of the 1 ms block), below the ADC's Nyquist
+#: frequency (maghand.io.protocol's 512 kS/s).
+MARKER_BAND_HZ = (1e3, RAW_SAMPLE_RATE_HZ / 2)
+#: The type of every top-level key of metadata.json; the first group must be present (maghand.net.export
+#: writes them all), the others are checked when present.
+REQUIRED_KEYS = {
+    "format": str,
+    "input_shape": list,
+    "history_padding": str,
+    "marker_frequencies_hz": list,
+    "coil_layout": dict,
+    "hand": str,
+    "pose_names": list,
+    "config": dict,
+}
+OPTIONAL_KEYS = {
+    "input": str,
+    "outputs": dict,
+    "training_data": dict,
+    "versions": dict,
+    "git_revision": (str, type(None)),
+    "files_sha256": dict,
+}
 
 
 class ModelError(MaghandError, ValueError):
@@ -65,6 +93,7 @@ def read_metadata(run_dir: Path) -> dict:
         raise ModelError(str(err)) from None
     if not isinstance(meta, dict):
         raise ModelError(f"{path}: expected a JSON object of fields, got {quote(meta)}")
+    _check_schema(meta, path)
     shape = meta.get("input_shape")
     if not (
         isinstance(shape, list)
@@ -83,6 +112,12 @@ def read_metadata(run_dir: Path) -> dict:
         raise ModelError(
             f"{path}: field 'marker_frequencies_hz' must hold positive frequencies in Hz, got {quote(freqs)}"
         )
+    low, high = MARKER_BAND_HZ
+    if not all(low <= f < high for f in freqs) or len(set(freqs)) != len(freqs):
+        raise ModelError(
+            f"{path}: field 'marker_frequencies_hz' must hold distinct frequencies from {low:.0f} Hz to below "
+            f"{high:.0f} Hz (what the device demodulates), got {quote(freqs)}"
+        )
     names = meta.get("pose_names")
     if not (isinstance(names, list) and len(names) == 32 and all(isinstance(n, str) for n in names)):
         raise ModelError(f"{path}: field 'pose_names' must name the 32 values of the pose vector, got {quote(names)}")
@@ -95,6 +130,64 @@ def read_metadata(run_dir: Path) -> dict:
             f"{path}: field 'coil_layout' must give pitch_m and radius_m as positive lengths in m, got {quote(layout)}"
         )
     return meta
+
+
+def check_compatible(rec, meta: dict, source) -> None:
+    """A recording is estimated or scored by a run only if it comes from the device the run expects (marker
+    channels, marker frequencies, coil pitch and radius; docs/model-contract.md); otherwise a RecordingError
+    names the file, the field and both values, before anything is computed or written."""
+    from maghand.io.recording import RecordingError
+
+    markers = meta["input_shape"][1]
+    if rec.n_markers != markers:
+        raise RecordingError(
+            f"{source}: field 'voltages': {rec.n_markers} marker channels, the model expects {markers}"
+        )
+    layout = meta.get("coil_layout") or {}
+    for key, model_key in (("coil_pitch_m", "pitch_m"), ("coil_radius_m", "radius_m")):
+        value, expected = rec.attrs.get(key), layout.get(model_key)
+        if value is not None and expected is not None and abs(float(value) - float(expected)) > 1e-6:
+            raise RecordingError(
+                f"{source}: field '{key}': {value} m, the model was trained for {expected} m (another device)"
+            )
+    freqs, model_freqs = rec.attrs.get("marker_frequencies_hz"), meta.get("marker_frequencies_hz")
+    if (
+        freqs is not None
+        and model_freqs is not None
+        and (np.shape(freqs) != np.shape(model_freqs) or not np.allclose(freqs, model_freqs, rtol=1e-6))
+    ):
+        raise RecordingError(
+            f"{source}: field 'marker_frequencies_hz': {freqs} Hz, the model expects {model_freqs} Hz (another device)"
+        )
+
+
+def _check_schema(meta: dict, path: Path) -> None:
+    """Every key of metadata.json of its type (REQUIRED_KEYS, OPTIONAL_KEYS), the format and the hand known."""
+    for key, kind in REQUIRED_KEYS.items():
+        if key not in meta:
+            raise ModelError(f"{path}: field '{key}' is missing; not a {RUN_FORMAT} run (re-export it)")
+    for key, kind in {**REQUIRED_KEYS, **OPTIONAL_KEYS}.items():
+        if key in meta and not isinstance(meta[key], kind):
+            names = " or ".join(k.__name__ for k in (kind if isinstance(kind, tuple) else (kind,)))
+            raise ModelError(f"{path}: field '{key}' must be a JSON {names}, got {quote(meta[key])}")
+    if meta["format"] != RUN_FORMAT:
+        raise ModelError(f"{path}: field 'format' is {quote(meta['format'])}; this maghand reads {RUN_FORMAT!r}")
+    if meta["hand"] not in RUN_HANDS:
+        raise ModelError(f"{path}: field 'hand' must be one of {', '.join(RUN_HANDS)}, got {quote(meta['hand'])}")
+    if meta["history_padding"] not in ("edge", "zeros"):
+        raise ModelError(f"{path}: field 'history_padding' must be edge or zeros, got {quote(meta['history_padding'])}")
+    listed = meta.get("files_sha256", {})
+    if not all(isinstance(v, str) and len(v) == 64 for v in listed.values()):
+        raise ModelError(f"{path}: field 'files_sha256' must map each file to its SHA-256 (64 hex digits)")
+
+
+def verify_weights(run_dir: Path, meta: dict) -> None:
+    """The run's weights.h5 has the SHA-256 metadata.json lists and lies inside the run (not a link to another
+    run's): checked on every load, whatever the runtime, since the derived files are trusted by that hash."""
+    from maghand.net.weights import WEIGHTS_FILE
+
+    if WEIGHTS_FILE in (meta.get("files_sha256") or {}):
+        verify_files(run_dir, meta, [WEIGHTS_FILE])
 
 
 def _is_int(value) -> bool:
@@ -214,6 +307,7 @@ class PoseEstimator:
                     "(reproduce/train.py)"
                 )
             if isinstance(self.metadata.get("files_sha256"), dict):  # trusted, but still checked for corruption
+                verify_weights(self.run_dir, self.metadata)
                 verify_files(self.run_dir, self.metadata, ["savedmodel"])
             self._saved = tf.saved_model.load(str(saved))  # kept: ``serve`` holds only weak references to it
             self._serve = self._saved.serve

@@ -14,7 +14,7 @@ from maghand.layout import CoilArray
 from maghand.config import run_kind
 from maghand.metrics import per_frame_errors, summary_report
 from maghand.report import MEASURES, PAPER_MEDIANS, cells, table, write_report
-from maghand.net.estimator import load
+from maghand.net.estimator import check_compatible, load
 from maghand.pose import FINGER_NAMES
 from maghand.forward.hand import HandModel
 from maghand.sim.sessions import ensure_paper_data
@@ -39,24 +39,6 @@ def session_config(meta: dict) -> dict:
     from maghand.config import load_config
 
     return meta["config"] if run_kind(meta["config"]) == "paper" else load_config()
-
-
-def check_compatible(rec, meta: dict, source) -> None:
-    """A recording is scored by a run only if it comes from the device the run expects (markers, frequencies,
-    coil pitch); otherwise a RecordingError names the file and the field, before anything is written."""
-    from maghand.io.recording import RecordingError
-
-    markers = meta["input_shape"][1]
-    if rec.n_markers != markers:
-        raise RecordingError(
-            f"{source}: field 'voltages': {rec.n_markers} marker channels, the model expects {markers}"
-        )
-    pitch, model_pitch = rec.attrs.get("coil_pitch_m"), meta.get("coil_layout", {}).get("pitch_m")
-    if pitch is not None and model_pitch is not None and abs(float(pitch) - float(model_pitch)) > 1e-6:
-        raise RecordingError(f"{source}: field 'coil_pitch_m': {pitch} m, the model was trained for {model_pitch} m")
-    freqs, model_freqs = rec.attrs.get("marker_frequencies_hz"), meta.get("marker_frequencies_hz")
-    if freqs is not None and model_freqs is not None and not np.allclose(freqs, model_freqs, rtol=1e-6):
-        raise RecordingError(f"{source}: field 'marker_frequencies_hz': {freqs}, the model expects {model_freqs}")
 
 
 def predict_recording(estimator, rec, source="<recording>") -> np.ndarray:

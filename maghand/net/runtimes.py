@@ -23,7 +23,14 @@ import numpy as np
 
 from maghand.net.derived import ensure
 from maghand.net.engines import DEFAULT_THREADS, FILES, PORTABLE, Runtime
-from maghand.net.estimator import ModelError, check_outputs, listed_under, read_metadata, verify_files
+from maghand.net.estimator import (
+    ModelError,
+    check_outputs,
+    listed_under,
+    read_metadata,
+    verify_files,
+    verify_weights,
+)
 
 log = logging.getLogger(__name__)
 
@@ -74,7 +81,9 @@ def open_runtime(
     meta = read_metadata(run_dir)
     if kind not in (*RUNTIMES, "auto"):
         raise ModelError(f"unknown runtime {kind!r}; expected auto, {', '.join(RUNTIMES)}")
-    if kind != "tf":  # a committed run's portable files are derived on first use (maghand.net.derived)
+    if kind != "tf":  # tf verifies the weights as it loads them; the portable files are trusted by their hash
+        verify_weights(run_dir, meta)
+        # a committed run's portable files are derived on first use (maghand.net.derived)
         ensure(run_dir, [FILES[k] for k in FILES if kind in (k, "auto")])
     names = available(run_dir)
     if kind == "auto":
