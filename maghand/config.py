@@ -176,8 +176,10 @@ def check_ranges(config: dict, source: Path | str) -> None:
             continue
         values = value if isinstance(value, list) else [value]
         for item in values:
-            if item is None or isinstance(item, (str, bool)):
+            if item is None:
                 continue
+            if isinstance(item, bool) or not isinstance(item, (int, float)):  # a key the shipped file leaves null
+                raise ConfigError(f"{source}: '{key}' must be a number (or null), got {quote(item)}")
             if not _in_range(item, low, high, low_inclusive):
                 bracket = "[" if low_inclusive else "("
                 raise ConfigError(f"{source}: '{key}' must lie in {bracket}{low}, {high}], got {quote(item)}")

@@ -164,7 +164,10 @@ def _children(node) -> list:
 
 def parse_yaml(text: str, source: str, max_values: int = MAX_YAML_VALUES, max_depth: int = MAX_DEPTH):
     """The value of a one-document YAML text (safe tags only), bounded in expanded size, depth and integers."""
-    loader = _BoundedLoader(text)
+    try:  # the reader checks the characters as it is made: a control character is a YAMLError here already
+        loader = _BoundedLoader(text)
+    except yaml.YAMLError as err:
+        raise UnsafeInputError(f"{source}: not valid YAML ({str(err).splitlines()[0][:80]})") from None
     try:
         node = loader.get_single_node()
         if node is None:

@@ -93,7 +93,6 @@ def read_metadata(run_dir: Path) -> dict:
         raise ModelError(str(err)) from None
     if not isinstance(meta, dict):
         raise ModelError(f"{path}: expected a JSON object of fields, got {quote(meta)}")
-    _check_schema(meta, path)
     shape = meta.get("input_shape")
     if not (
         isinstance(shape, list)
@@ -129,6 +128,7 @@ def read_metadata(run_dir: Path) -> dict:
         raise ModelError(
             f"{path}: field 'coil_layout' must give pitch_m and radius_m as positive lengths in m, got {quote(layout)}"
         )
+    _check_schema(meta, path)  # the remaining keys, after the fields above that name their own problem
     return meta
 
 
