@@ -369,3 +369,14 @@ def test_live_refuses_two_runs_of_different_coil_arrays(tmp_path):
     (run / "metadata.json").write_text(json.dumps(meta))
     with pytest.raises(ModelError, match="different coil arrays"):
         LiveEstimator({"right": GENERAL, "left": run}, runtime="litert", estimator="net")
+
+
+@pytest.mark.parametrize("attrs, words", OTHER_DEVICE)
+def test_calibration_with_truth_refuses_a_recording_of_another_device(tmp_path, attrs, words):
+    from maghand.classical.calibrate import CalibrationError, calibrate
+    from maghand.io.recording import load as load_recording
+
+    rec = load_recording(_recording(tmp_path, **attrs))
+    with pytest.raises(CalibrationError) as err:
+        calibrate(rec, source="rec.h5")
+    assert words.replace("the model", "the nominal tracker") in str(err.value)

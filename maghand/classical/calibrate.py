@@ -22,7 +22,8 @@ from maghand.errors import MaghandError
 import logging
 import numpy as np
 
-from maghand.io.recording import Recording
+from maghand.io.recording import Recording, RecordingError
+from maghand.net.estimator import check_compatible
 from maghand.forward.device import DeviceProfile, DeviceProfileError
 from maghand.forward.model import forward_of, reference_peak_v
 
@@ -94,6 +95,15 @@ def calibrate(rec: Recording, model=None, source: str = "<recording>") -> tuple[
     model = forward_of(model)
     if rec.n_markers != model.n_markers:
         raise CalibrationError(f"{source}: {rec.n_markers} markers, the nominal tracker has {model.n_markers}")
+    nominal = {  # a recording of another device (frequencies, coil pitch) is not calibrated against this tracker
+        "input_shape": [1, model.n_markers, 32],
+        "marker_frequencies_hz": list(model.tracker.markers.frequencies_hz),
+        "coil_layout": {"pitch_m": model.tracker.coils.pitch, "radius_m": model.tracker.coils.radius},
+    }
+    try:
+        check_compatible(rec, nominal, source)
+    except RecordingError as err:
+        raise CalibrationError(str(err).replace("the model", "the nominal tracker")) from None
     valid = rec.valid & np.all(np.isfinite(rec.pose), axis=1)
     n_valid = int(valid.sum())
     if n_valid == 0:
