@@ -54,8 +54,6 @@ MAX_TIME_S = 1e9
 #: value beyond (1e300, an inf in C3D) is no hand at this device: the file is damaged or forged, so it is
 #: refused whole, as a NaN flagged valid is, rather than the frame quietly marked invalid.
 WORKING_VOLUME_M = 2.0
-#: Largest |voltage| a recording may hold, V: the coils give millivolts, no front end delivers more.
-MAX_VOLTAGE_V = 1e3
 HISTORY = 5  # previous frames the model sees besides the current one
 REQUIRED_ATTRS = ("format_version", "marker_frequencies_hz", "coil_pitch_m", "coil_radius_m", "source", "hand")
 
@@ -132,10 +130,6 @@ def validate(rec: Recording, source: str) -> None:
     if rec.valid.shape != (n,):
         _fail(source, "valid", f"expected shape ({n},), got {rec.valid.shape}")
     _check_time(rec.time, source)
-    if rec.voltages.size and np.max(np.abs(rec.voltages)) > MAX_VOLTAGE_V:
-        _fail(
-            source, "voltages", f"a value of {np.max(np.abs(rec.voltages)):.3g} V: beyond any coil's {MAX_VOLTAGE_V} V"
-        )
     good = rec.pose[rec.valid]
     if not np.all(np.isfinite(good)):
         _fail(source, "pose", "non-finite value in a frame flagged valid")
