@@ -35,7 +35,7 @@ RUN_HANDS = ("right", "left", "both")
 MARKER_BAND_HZ = (1e3, RAW_SAMPLE_RATE_HZ / 2)
 #: The type of every top-level key of metadata.json; the first group must be present (maghand.net.export
 #: writes them all), the others are checked when present.
-REQUIRED_KEYS = {
+REQUIRED_KEYS: dict[str, type | tuple[type, ...]] = {
     "format": str,
     "input_shape": list,
     "history_padding": str,
@@ -45,7 +45,7 @@ REQUIRED_KEYS = {
     "pose_names": list,
     "config": dict,
 }
-OPTIONAL_KEYS = {
+OPTIONAL_KEYS: dict[str, type | tuple[type, ...]] = {
     "input": str,
     "outputs": dict,
     "training_data": dict,
@@ -163,10 +163,11 @@ def check_compatible(rec, meta: dict, source) -> None:
 
 def _check_schema(meta: dict, path: Path) -> None:
     """Every key of metadata.json of its type (REQUIRED_KEYS, OPTIONAL_KEYS), the format and the hand known."""
-    for key, kind in REQUIRED_KEYS.items():
+    for key in REQUIRED_KEYS:
         if key not in meta:
             raise ModelError(f"{path}: field '{key}' is missing; not a {RUN_FORMAT} run (re-export it)")
-    for key, kind in {**REQUIRED_KEYS, **OPTIONAL_KEYS}.items():
+    kinds = {**REQUIRED_KEYS, **OPTIONAL_KEYS}
+    for key, kind in kinds.items():
         if key in meta and not isinstance(meta[key], kind):
             names = " or ".join(k.__name__ for k in (kind if isinstance(kind, tuple) else (kind,)))
             raise ModelError(f"{path}: field '{key}' must be a JSON {names}, got {quote(meta[key])}")
