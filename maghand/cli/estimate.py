@@ -59,6 +59,8 @@ def main(argv=None, prog: str | None = None) -> int:
         from maghand.net.estimator import default_run
 
         args.model = default_run("general")
+    from maghand.net.estimator import check_compatible
+
     check_output(args.out, (args.recording, args.device, args.model / "metadata.json"), args.overwrite)
     rec = load(args.recording)
     side = args.hand or rec.attrs.get("live_hand") or rec.attrs.get("hand")  # as the adapter did, if it made it
@@ -73,12 +75,8 @@ def main(argv=None, prog: str | None = None) -> int:
         hand_scale=args.hand_scale,
         field_check=FieldCheck(args.field_check, args.noise_v, args.residual_threshold),
     )
-    if live.n_markers != rec.n_markers:
-        print(
-            f"error: {args.recording}: {rec.n_markers} marker channels, the run {args.model} reads {live.n_markers}",
-            file=sys.stderr,
-        )
-        return 2
+    # a recording of another device (frequencies, coil pitch, markers) is not estimated (docs/model-contract.md)
+    check_compatible(rec, live.metadata, args.recording)
     start = time.perf_counter()
     out = estimate_recording(rec, live, args.lag)
     seconds = time.perf_counter() - start
