@@ -252,9 +252,35 @@ def settings_from(cls, options):
     return cls(**{name: value for name, value in vars(options).items() if name in names})
 
 
+def help_formatter():
+    """The help formatter of every command: descriptions and examples shown as written, and each option's
+    default after its help ("(default: 30.0)") unless the help already states it or there is none to state
+    (None, a flag's False)."""
+    import argparse
+
+    class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+        def _get_help_string(self, action):
+            text = action.help or ""
+            default = action.default
+            if (
+                "default" in text.lower()
+                or default is None
+                or default is False
+                or default == argparse.SUPPRESS
+                or isinstance(action, (argparse._HelpAction, argparse._VersionAction))
+                or not action.option_strings
+            ):
+                return text
+            shown = " ".join(map(str, default)) if isinstance(default, (list, tuple)) else default
+            return f"{text} (default: {str(shown).replace('%', '%%')})"
+
+    return HelpFormatter
+
+
 def command_parser(doc: str, prog: str | None = None):
     """The argparse parser of a command whose module docstring is its help: the first paragraph is the
-    description, the second its examples, the rest notes after them (shown as written)."""
+    description, the second its examples, the rest notes after them (shown as written); each option's default
+    is shown after its help (:func:`help_formatter`)."""
     import argparse
 
     parts = doc.split("\n\n")
@@ -262,5 +288,5 @@ def command_parser(doc: str, prog: str | None = None):
         prog=prog,
         description=parts[0],
         epilog="examples:\n" + "\n\n".join(parts[1:]),
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=help_formatter(),
     )

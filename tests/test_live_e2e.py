@@ -283,4 +283,4 @@ def test_a_missing_port_is_an_error_not_a_silent_exit(quick_run):
         text=True,
         timeout=120,
     )
-    assert done.returncode == 1 and "no such port" in done.stderr
+    assert done.returncode == 2 and "no such port" in done.stderr

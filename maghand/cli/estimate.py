@@ -40,7 +40,12 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     parser.add_argument("--recording", type=Path, required=True, help="input recording (.h5)")
     parser.add_argument("--out", type=Path, required=True, help="output recording (.h5); never the input")
     parser.add_argument("--model", type=Path, default=None, help="exported run (default models/general)")
-    parser.add_argument("--estimator", choices=ESTIMATORS, default="refined")
+    parser.add_argument(
+        "--estimator",
+        choices=ESTIMATORS,
+        default="refined",
+        help="refined: the network's pose fitted to the voltages by the physics; net: the network alone",
+    )
     parser.add_argument(
         "--hand",
         choices=("right", "left", "auto"),

@@ -19,7 +19,9 @@ from maghand.sim.motion import PROTOCOLS
 
 def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     parser = command_parser(__doc__, prog)
-    parser.add_argument("--protocol", choices=PROTOCOLS, default="paper")
+    parser.add_argument(
+        "--protocol", choices=PROTOCOLS, default="paper", help="the motion protocol (docs/simulator.md)"
+    )
     parser.add_argument("--out", type=Path, default=None, help="output folder (default data/<protocol>)")
     parser.add_argument(
         "--frames",
@@ -28,8 +30,13 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         help="frames of one session; without it, 'paper' writes train.h5 and eval.h5 at the paper's sizes",
     )
     parser.add_argument("--seed", type=int, default=None, help="session seed (with --frames)")
-    parser.add_argument("--config", type=Path, default=Path("configs/paper.yaml"))
-    parser.add_argument("--hand", choices=("right", "left"), default="right")
+    parser.add_argument(
+        "--config",
+        type=Path,
+        default=Path("configs/paper.yaml"),
+        help="the configuration whose data section gives the sizes, seeds and simulator settings",
+    )
+    parser.add_argument("--hand", choices=("right", "left"), default="right", help="the simulated hand")
     parser.add_argument(
         "--edge",
         choices=("-y", "+x", "+y", "-x"),

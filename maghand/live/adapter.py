@@ -579,7 +579,7 @@ def serve(
     outputs: FrameOutputs | None = None,
     calibration=None,
 ) -> int:
-    """Read, estimate and emit until ``done()``; the exit code (1: the port could not be opened)."""
+    """Read, estimate and emit until ``done()``; the exit code (2: the port could not be opened, a user error)."""
     import serial
 
     from maghand.io.streaming import StrictlyIncreasing
@@ -591,7 +591,7 @@ def serve(
     if not link.open(done):
         if link.last_error is not None:
             log.error(f"{settings.port}: {link.last_error}")
-            return 1
+            return 2
         return 0
     link.wait = True  # once it has been open, a vanished device is waited for and reopened
     log.info(f"reading {settings.port}")
@@ -684,11 +684,13 @@ EXAMPLES = """examples:
 
 
 def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
+    from maghand.config import help_formatter
+
     parser = argparse.ArgumentParser(
         prog=prog,
         description=__doc__.split("\n\n")[0],
         epilog=EXAMPLES,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=help_formatter(),
     )
     for options in (
         device_options,

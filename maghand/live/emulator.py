@@ -265,7 +265,8 @@ def play(
             return sequence
 
 
-def main(argv=None, prog: str | None = None) -> int:
+def build_parser(prog: str | None = None):
+    """``maghand emulate``'s options."""
     parser = command_parser(__doc__, prog)
     where = parser.add_mutually_exclusive_group(required=True)
     where.add_argument("--pty", action="store_true", help="serve on a new pseudo-terminal")
@@ -274,18 +275,23 @@ def main(argv=None, prog: str | None = None) -> int:
     parser.add_argument(
         "--session", default="paper", help="'paper', 'free', 'two-hands' (14 markers) or a recording .h5"
     )
-    parser.add_argument("--frames", type=int, default=498)
-    parser.add_argument("--seed", type=int, default=2)
+    parser.add_argument("--frames", type=int, default=498, help="frames of a simulated session (then it ends or loops)")
+    parser.add_argument("--seed", type=int, default=2, help="seed of a simulated session's motion")
     parser.add_argument("--rate", type=float, default=30.0, help="frames/s (30 to 240 tested)")
-    parser.add_argument("--frame-type", choices=("demodulated", "raw"), default="demodulated")
+    parser.add_argument(
+        "--frame-type",
+        choices=("demodulated", "raw"),
+        default="demodulated",
+        help="send demodulated amplitudes, or raw ADC blocks the reader demodulates (docs/protocol.md)",
+    )
     parser.add_argument("--loop", action="store_true", help="replay the session forever")
-    parser.add_argument("--max-frames", type=int, default=None)
+    parser.add_argument("--max-frames", type=int, default=None, help="stop after this many frames (with --loop too)")
     parser.add_argument("--start-delay", type=float, default=0.5, help="seconds before the first frame")
     parser.add_argument("--wait-stdin", action="store_true", help="start streaming when a line arrives on stdin")
-    parser.add_argument("--fault-seed", type=int, default=0)
-    for name in ("bit-flip", "drop-byte", "garbage", "truncate", "lose", "stall"):
-        parser.add_argument(f"--{name}", type=float, default=0.0, help=f"{name} rate")
-    parser.add_argument("--stall-s", type=float, default=0.3)
+    parser.add_argument("--fault-seed", type=int, default=0, help="seed of the injected faults")
+    for name, what in FAULT_HELP.items():
+        parser.add_argument(f"--{name}", type=float, default=0.0, help=what)
+    parser.add_argument("--stall-s", type=float, default=0.3, help="length of each --stall pause, s")
     parser.add_argument("--close-after", type=int, default=0, help="close the port every N frames (socket only)")
     parser.add_argument("--reopen-after", type=float, default=1.0, help="seconds the port stays closed")
     parser.add_argument(
@@ -295,6 +301,22 @@ def main(argv=None, prog: str | None = None) -> int:
         help="write the emulator's log (fault counts, decodable sequence numbers) as JSON here",
     )
     logs.add_arguments(parser)
+    return parser
+
+
+#: The fault options of ``maghand emulate`` and what each injects.
+FAULT_HELP = {
+    "bit-flip": "probability that each byte has one bit flipped",
+    "drop-byte": "probability that each byte is left out",
+    "garbage": "probability of random bytes before a frame",
+    "truncate": "probability that a frame is cut short",
+    "lose": "probability that a frame is not sent (its sequence number still advances)",
+    "stall": "probability of a --stall-s pause before a frame",
+}
+
+
+def main(argv=None, prog: str | None = None) -> int:
+    parser = build_parser(prog)
     args = parser.parse_args(argv)
     logs.configure(args.verbose, args.quiet, "emulator")
     if not 1 <= args.rate <= 1000:

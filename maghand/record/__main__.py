@@ -20,21 +20,25 @@ from maghand.record.wire import SEND_TIMEOUT_S
 
 
 def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog=prog or "maghand record", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    from maghand.config import help_formatter
+
+    formatter = help_formatter()
+    parser = argparse.ArgumentParser(prog=prog or "maghand record", description=__doc__, formatter_class=formatter)
     logs.add_arguments(parser)
     sub = parser.add_subparsers(dest="command", required=True)
-    server_options(sub.add_parser("server", help="read IM3D and OptiTrack, stream them to the client"))
-    client_options(sub.add_parser("client", help="receive the stream, read Leap Motion, align and record"))
-    import_options(sub.add_parser("import", help="merge logs recorded elsewhere into one recording"))
+    for name, summary, options in (
+        ("server", "read IM3D and OptiTrack, stream them to the client", server_options),
+        ("client", "receive the stream, read Leap Motion, align and record", client_options),
+        ("import", "merge logs recorded elsewhere into one recording", import_options),
+    ):
+        options(sub.add_parser(name, help=summary, description=summary, formatter_class=formatter))
     return parser
 
 
 def token_options(p: argparse.ArgumentParser) -> None:
     """The options the server and the client share: the token, the status line, the duration, the clock."""
     p.add_argument("--token", default=None, help="shared token (or --token-file, or $MAGHAND_RECORD_TOKEN)")
-    p.add_argument("--token-file", default=None)
+    p.add_argument("--token-file", default=None, help="a file holding the shared token (kept out of the process list)")
     p.add_argument("--status", type=float, default=1.0, help="status line every N s (0: off)")
     p.add_argument("--duration", type=float, default=None, help="stop after N s")
     p.add_argument(
@@ -91,7 +95,7 @@ def client_options(client: argparse.ArgumentParser) -> None:
     client.add_argument("--leap", default="ultraleap", help="'ultraleap' (the Python bindings) or 'emulated:UDP_PORT'")
     client.add_argument("--out", required=True, help="the recording to write (.h5)")
     client.add_argument("--overwrite", action="store_true", help="replace an existing --out")
-    client.add_argument("--hand", choices=("right", "left"), default="right")
+    client.add_argument("--hand", choices=("right", "left"), default="right", help="the hand that is recorded")
     client.add_argument(
         "--optitrack-gap",
         type=float,
@@ -120,11 +124,11 @@ def import_options(imp: argparse.ArgumentParser) -> None:
     imp.add_argument("--im3d", required=True, help="IM3D frame log: the raw serial byte stream (.bin)")
     imp.add_argument("--motive", required=True, help="Motive rigid-body CSV export")
     imp.add_argument("--leap", required=True, help="Leap bone-rotation log (.csv or .json/.jsonl)")
-    imp.add_argument("--out", required=True)
+    imp.add_argument("--out", required=True, help="the recording to write (.h5)")
     imp.add_argument("--overwrite", action="store_true", help="replace an existing --out (never an input)")
     imp.add_argument("--rigid-body", default=None, help="rigid-body name in the Motive CSV (default: the only one)")
-    imp.add_argument("--motive-up", choices=("y", "z"), default="y")
-    imp.add_argument("--hand", choices=("right", "left"), default="right")
+    imp.add_argument("--motive-up", choices=("y", "z"), default="y", help="Motive's up axis")
+    imp.add_argument("--hand", choices=("right", "left"), default="right", help="the hand that was recorded")
     imp.add_argument(
         "--motive-offset", type=float, default=0.0, help="s to add to Motive times to put them on the IM3D clock"
     )
@@ -136,8 +140,10 @@ def import_options(imp: argparse.ArgumentParser) -> None:
         default=None,
         help="marker resonant frequencies, Hz (default the paper's markers)",
     )
-    imp.add_argument("--optitrack-gap", type=float, default=0.030)
-    imp.add_argument("--leap-gap", type=float, default=0.030)
+    imp.add_argument(
+        "--optitrack-gap", type=float, default=0.030, help="widest OptiTrack bracket interpolated across, s"
+    )
+    imp.add_argument("--leap-gap", type=float, default=0.030, help="widest Leap bracket interpolated across, s")
 
 
 def main(argv=None, prog: str | None = None) -> int:
