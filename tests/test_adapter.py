@@ -82,7 +82,7 @@ def test_udp_output_is_the_same_record_as_the_line():
             2,
             "error:",
         ),
-        (["--port", "/dev/no-such-tty", "--model", str(ROOT / "models" / "paper")], 1, "no such port"),
+        (["--port", "/dev/no-such-tty", "--model", str(ROOT / "models" / "paper")], 2, "no such port"),
     ],
 )
 def test_adapter_exit_codes(argv, code, words):
@@ -90,3 +90,99 @@ def test_adapter_exit_codes(argv, code, words):
         [sys.executable, "-m", "maghand.live.adapter", *argv], capture_output=True, text=True, timeout=120, cwd=ROOT
     )
     assert done.returncode == code and words in done.stderr.lower(), done.stderr[-1500:]
+
+
+def test_frames_waiting_at_the_port_when_it_opens_are_dropped_and_counted():
+    """Frames sent while the adapter was loading queued behind it: the first pose came seconds late."""
+    import serial
+
+    from maghand.io.serial_link import SerialLink
+    from maghand.live.startup import drop_backlog
+
+    volts = np.full((7, 32), 1e-3)
+    packets = [protocol.encode_demodulated(k, k * 10_000, volts) for k in range(5)]
+    link = SerialLink("loop://")
+    link.port = serial.serial_for_url("loop://", timeout=0.05)
+    link.port.write(packets[0][5:] + b"".join(packets[1:3]) + packets[3][:20])  # cut at the open, 2, a start
+    decoder = protocol.CobsFrameDecoder()
+    assert drop_backlog(link, decoder) == 2
+    assert decoder.counters.cobs_errors + decoder.counters.crc_errors == 0  # the packet the open cut: no fault
+    assert decoder.counters.bytes_in > 0
+    assert link.port.timeout == 0.05  # the port's timeout is restored for the reads that follow
+    link.port.write(packets[3][20:] + packets[4])
+    frames = decoder.feed(link.read())
+    assert [f.sequence for f in frames] == [3, 4]  # the frame cut at the open is completed, nothing is garbled
+    assert decoder.counters.crc_errors == 0 and decoder.counters.cobs_errors == 0
+    assert drop_backlog(link, decoder) == 0  # nothing waiting: nothing dropped
+    link.close()
+
+
+def test_the_warm_up_leaves_no_trace_in_the_session(caplog):
+    """The warm-up runs the whole path before the port opens and then resets it: the poses of a session are
+    those of an estimator that never saw the synthetic frames, and no counter moved."""
+    import logging
+
+    from maghand.live.adapter import LiveEstimator
+    from maghand.live.startup import warm_up, warm_up_volts
+
+    def poses(live):
+        out = []
+        for k, v in enumerate(volts):
+            records, _, _ = live.process(
+                protocol.Frame(k, k * 33_333, protocol.FRAME_DEMODULATED, 7, voltages=v), k / 30
+            )
+            out.append([records[0]["palm_position"], records[0]["full_history"], records[0]["residual"]])
+        return out
+
+    warmed = LiveEstimator({"auto": ROOT / "models" / "paper"}, runtime="litert")
+    volts = [warm_up_volts(warmed)[0] * (1 + 0.01 * k) for k in range(4)]
+    with caplog.at_level(logging.INFO, logger="maghand"):
+        warm_up(warmed)
+    assert "estimator ready in" in caplog.text
+    assert all(v == 0 for k, v in warmed.counters.as_dict().items())
+    fresh = LiveEstimator({"auto": ROOT / "models" / "paper"}, runtime="litert")
+    assert poses(warmed) == poses(fresh)
+
+
+def test_two_hands_frames_on_a_one_hand_model_are_said_once_with_what_to_give(caplog):
+    """``emulate --session two-hands`` into ``live`` with the default model: one warning per frame (1200 in
+    20 s), none saying that --model-right and --model-left serve them."""
+    from maghand.live.adapter import LiveEstimator
+
+    run = ROOT / "models" / "paper"
+    live = LiveEstimator({"auto": run}, runtime="litert")
+    frames = [
+        protocol.Frame(k, k * 33_333, protocol.FRAME_DEMODULATED, 14, voltages=np.full((14, 32), 1e-3))
+        for k in range(20)
+    ]
+    assert all(live.process(f, k / 30) is None for k, f in enumerate(frames))
+    assert live.counters.rejected_shape == 20 and live.counters.poses_out == 0
+    assert caplog.text.count("markers, expected 7") == 1
+    assert f"--model-right {run} --model-left {run}" in caplog.text
+    three = protocol.Frame(20, 20 * 33_333, protocol.FRAME_DEMODULATED, 3, voltages=np.full((3, 32), 1e-3))
+    assert live.process(three, 1.0) is None and caplog.text.count("3 markers, expected 7") == 1  # another count
+
+
+def test_the_session_summary_and_the_status_line_read_as_sentences():
+    from maghand.io.frames import LiveCounters
+    from maghand.live.summary import PoseTally, live_counts, status_line
+
+    tally = PoseTally()
+    for k in range(121):  # 1 s of device time at 120 frames/s, every tenth pose invalid
+        tally.add(
+            {
+                "device_time_us": 5_000_000 + round(k * 1e6 / 120),
+                "valid": k % 10 != 0,
+                "latency_ms": 2.0 + (k == 7) * 98,
+                "residual": 1.5,
+            }
+        )
+    counters = LiveCounters(frames_in=124, poses_out=121, lost_frames=2, rejected_shape=3, backlog_dropped=5)
+    lines = tally.lines(124, live_counts(counters.as_dict()), ["poses.jsonl", "live.h5"])
+    assert lines[0] == "124 frames; 121 poses in 1.0 s (120.0 poses/s), 89.3 % valid"
+    assert lines[1] == "latency p50 2.0 ms, p99 2.0 ms; residual median 1.50"
+    assert lines[2].startswith("lost 2, rejected 3 (shape 3), corrupt packets 0") and "dropped at start 5" in lines[2]
+    assert lines[3] == "wrote poses.jsonl, live.h5"
+    status = status_line(counters.as_dict())
+    assert status.startswith("124 frames in, 121 poses out; lost 2, rejected 3 (shape 3)") and "{" not in status
+    assert PoseTally().lines(0, {"lost": 0}) == ["0 frames; 0 poses, - valid", "lost 0"]  # nothing came

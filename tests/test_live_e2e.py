@@ -284,3 +284,31 @@ def test_a_missing_port_is_an_error_not_a_silent_exit(quick_run):
         timeout=120,
     )
     assert done.returncode == 2 and "no such port" in done.stderr
+
+
+@pytest.mark.slow
+def test_start_up_drops_what_queued_while_loading_and_warns_of_no_clock_jump(tmp_path):
+    """The README demo: a tracker that streams before the adapter reads. The frames it sent meanwhile were
+    queued behind the loading adapter: the first pose 14 s late, a clock jump warned, latency high for 25 s."""
+    emulator, port = start_emulator("--frames", "60", "--loop", "--rate", "60", "--pty")
+    emulator.stdin.write("go\n")  # streaming at once, before the adapter is even started
+    emulator.stdin.flush()
+    time.sleep(0.5)
+    out = tmp_path / "poses.jsonl"
+    model = ["--model", str(ROOT / "models" / "paper")]
+    adapter = start_adapter(port, None, out, "--max-poses", "60", "--duration", "60", models=model)
+    try:
+        _, err = adapter.communicate(timeout=90)
+    finally:
+        emulator.kill()
+        emulator.wait()
+    counters = counters_of(err)
+    poses = [json.loads(line) for line in out.read_text().splitlines()]
+    # what waited was dropped (by pyserial's flush at the open, or counted in backlog_dropped: a race)
+    assert poses[0]["seq"] > 0 and "backlog_dropped" in counters
+    assert counters["decoder_cobs_errors"] == counters["decoder_crc_errors"] == 0  # nor the frame the open cut
+    assert counters["clock_jumps"] == 0 and "device clock moved" not in err
+    assert len(poses) == counters["poses_out"] >= 60 and counters["lost_frames"] == 0
+    assert max(p["latency_ms"] for p in poses[:10]) < 1000  # milliseconds, not the seconds of a queue
+    # the session's summary, in words
+    assert "poses in " in err and "% valid" in err and "latency p50" in err and f"wrote {out}" in err

@@ -36,6 +36,7 @@ class LiveCounters:
     duplicate_frames: int = 0
     sequence_restarts: int = 0
     reconnects: int = 0
+    backlog_dropped: int = 0  # frames already waiting when the port opened (sent before anyone read): dropped
     decoder: protocol.DecoderCounters = field(default_factory=protocol.DecoderCounters)
 
     def as_dict(self) -> dict:

@@ -50,8 +50,12 @@ class PoseSinks:
         self.stream = stream
         self.udp = udp
         self._socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM) if udp else None
+        from maghand.live.summary import PoseTally
+
+        self.tally = PoseTally()  # what went out, for the summary at exit
 
     def emit(self, record: dict) -> None:
+        self.tally.add(record)
         line = json.dumps(record, separators=(",", ":"), allow_nan=False)  # strict JSON: never NaN or Infinity
         if self.stream is not None:
             self.stream.write(line + "\n")
@@ -119,6 +123,7 @@ class AdapterSettings:
         duration: stop after this many seconds (None: run until stopped).
         max_poses: stop after this many poses.
         status: log the counters every this many seconds (0: at exit only).
+        status_format: ``text`` (a readable line) or ``json`` (the counters as JSON).
         calibrate_out: refine the unit's profile from the session and write it here (maghand.live.autocal).
         unit: the name of the unit the profile belongs to (None: the port).
         calibrate_every: fit the profile again every this many seconds of device time, s.
@@ -158,6 +163,7 @@ class AdapterSettings:
     duration: float | None = None
     max_poses: int | None = None
     status: float = 0.0
+    status_format: str = "text"
     calibrate_out: Path | None = None
     unit: str | None = None
     calibrate_every: float = 30.0
@@ -357,13 +363,21 @@ class LiveEstimator:
             self.device = DeviceProfile.load(device, n_markers=self.n_markers)
             self.device.check_plausible(reference_peak_v(forward_for(self.metadata).tracker), str(device))
         self.accounting = FrameAccounting(self.counters)  # counts each frame once; the clock checks
+        from maghand.live.markers import MarkerCountNotice
+
+        self.marker_notice = MarkerCountNotice(dict(runs), self.n_markers)  # said once, with what to give
 
     @property
     def metadata(self) -> dict:
         return self.hands[0].runtime.metadata
 
     def voltages_of(self, frame: protocol.Frame) -> np.ndarray | None:
-        """Demodulated (M, 32) V of a frame, or None if it must be rejected (with a warning)."""
+        """Demodulated (M, 32) V of a frame, or None if it must be rejected (with a warning; of a frame of
+        another marker count, once)."""
+        if frame.n_markers != self.n_markers:
+            self.counters.rejected_shape += 1
+            self.marker_notice.rejected(frame.sequence, frame.n_markers)
+            return None
         return frame_voltages(frame, self.n_markers, self.frequencies, self.counters, self.saturation_v)
 
     def estimate_frame(
@@ -442,6 +456,9 @@ def run(settings: AdapterSettings, on_pose=None, stop_event=None) -> int:
         free_gains=settings.free_gains,
         hand_scale=settings.hand_scale,
     )
+    from maghand.live.startup import warm_up
+
+    warm_up(live)  # before the port opens: a first frame that compiles the physics would queue the ones after it
     decoder = protocol.CobsFrameDecoder(counters=live.counters.decoder)
     lagger = FixedLag(settings.lag, settings.max_fill)
     outputs = FrameOutputs.open(settings, live)  # first: an outlet or port that cannot be opened leaves no file
@@ -594,7 +611,12 @@ def serve(
             return 2
         return 0
     link.wait = True  # once it has been open, a vanished device is waited for and reopened
-    log.info(f"reading {settings.port}")
+    from maghand.live.startup import drop_backlog
+
+    live.counters.backlog_dropped += drop_backlog(link, decoder)
+    if live.counters.backlog_dropped:
+        log.info(f"dropped {live.counters.backlog_dropped} frames the device sent before the port was read")
+    log.info(f"reading {settings.port}: ready")
     while not done():
         try:
             chunk = link.read()
@@ -645,7 +667,10 @@ def serve(
                 )
                 recorder.flush_if_due()  # a long chunk of frames is flushed as it goes, not only after it
         if settings.status and time.monotonic() - last_status > settings.status:
-            log.info(f"{json.dumps(live.counters.as_dict())}")
+            from maghand.live.summary import status_line
+
+            counters = live.counters.as_dict()
+            log.info(json.dumps(counters) if settings.status_format == "json" else status_line(counters))
             last_status = time.monotonic()
     return 0
 
@@ -654,7 +679,7 @@ def finish(
     live, sinks, recorder, stream, lagger=None, out_file=None, keep: bool = True, outputs: FrameOutputs | None = None
 ) -> None:
     """Emit the lagged tail, close the recording and the outputs, rename them into place (``keep``) or remove
-    them (a session that produced nothing), log the counters."""
+    them (a session that produced nothing), log the summary (maghand.live.summary) and the counters (JSON)."""
     try:
         tail = lagger.flush() if lagger is not None else []
         for record in tail:  # the last frames of a lagged stream
@@ -671,7 +696,13 @@ def finish(
         if out_file is not None:
             stream.close()
             out_file.finish() if keep else out_file.discard()
-        log.info(f"counters {json.dumps(live.counters.as_dict())}")
+        from maghand.live.summary import live_counts
+
+        counters = live.counters.as_dict()
+        files = [f.path for f in (out_file, recorder) if f is not None and keep]
+        for line in sinks.tally.lines(counters["frames_in"], live_counts(counters), files):
+            log.info(line)
+        log.info(f"counters {json.dumps(counters)}")
 
 
 EXAMPLES = """examples:
@@ -868,7 +899,15 @@ def session_options(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("when the session ends")
     group.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     group.add_argument("--max-poses", type=int, default=None, help="stop after this many poses")
-    group.add_argument("--status", type=float, default=0.0, help="print counters every N seconds")
+    group.add_argument(
+        "--status", type=float, default=0.0, help="log a status line (frames, poses, lost, rejected) every N s (0: off)"
+    )
+    group.add_argument(
+        "--status-format",
+        choices=("text", "json"),
+        default="text",
+        help="the --status line as readable text, or as the counters' JSON (docs/live-output.md)",
+    )
 
 
 def main(argv=None, prog: str | None = None) -> int:

@@ -196,6 +196,10 @@ def packets(voltages: np.ndarray, frequencies, frame_type: int, sequence: int, t
     return protocol.encode_raw(sequence, time_us, samples, len(frequencies))
 
 
+#: How far behind its schedule the emulator may fall before it starts the schedule afresh, s.
+MAX_BEHIND_S = 0.25
+
+
 def play(
     port,
     voltages: np.ndarray,
@@ -239,6 +243,10 @@ def play(
             delay = start + sequence * period - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
+            elif delay < -MAX_BEHIND_S and stamp_us is None:
+                # a write that blocked (no reader on a pseudo-terminal) or a stalled machine: a device keeps its
+                # rate after a pause instead of sending the missed frames in a burst (stamps are write times)
+                start -= delay
             stamp = time.monotonic_ns() // 1000 if stamp_us is None else stamp_us(start + sequence * period)
             packet = packets(frame, frequencies, frame_type, sequence, stamp)
             sent = faults.corrupt(packet, rng)
