@@ -541,3 +541,41 @@ def test_kernel_time_stamps_give_a_datagrams_age_however_late_it_is_read():
         read = time.monotonic()
     assert data == b"frame"
     assert 0.3 - 0.01 <= age <= read - sent + 0.01
+
+
+def test_import_of_a_capture_from_the_tracker_alone_has_no_ground_truth(logs, tmp_path, capsys):
+    """``record import`` required --motive and --leap: a capture from a tracker alone could not be imported."""
+    from maghand.record.__main__ import main
+
+    d, out = logs["dir"], tmp_path / "tracker_only.h5"
+    assert main(["import", "--im3d", str(d / "frames.bin"), "--out", str(out)]) == 0
+    rec = recording.load(out)
+    assert rec.n_frames == len(logs["frame_t"]) and rec.voltages.shape[1:] == (7, 32)
+    assert not rec.valid.any() and np.isnan(rec.pose).all()
+    np.testing.assert_allclose(rec.extras["device_time_s"] - rec.extras["device_time_s"][0], rec.time)
+    err = capsys.readouterr().err
+    assert "without ground truth" in err and "maghand estimate" in err
+    half = ["import", "--im3d", str(d / "frames.bin"), "--motive", str(d / "take.csv"), "--out", str(tmp_path / "h.h5")]
+    assert main(half) == 2 and "together" in capsys.readouterr().err and not (tmp_path / "h.h5").exists()
+
+
+def test_the_record_clients_summary_names_what_it_recorded():
+    from maghand.record.client import summary_lines
+
+    done = {
+        "frames": 600,
+        "valid": 540,
+        "end": "server ended",
+        "im3d_lost": 2,
+        "malformed_messages": 0,
+        "optitrack_samples": 1200,
+        "optitrack_lost": 1,
+        "optitrack_invalid": 3,
+        "leap_samples": 1100,
+        "leap_lost": 4,
+        "leap_no_hand": 5,
+    }
+    lines = summary_lines(done, 10.0, "s1.h5")
+    assert lines[0] == "600 frames in 10.0 s (60.0 frames/s), 90.0 % with ground truth; ended: server ended"
+    assert "im3d lost 2" in lines[1] and "optitrack 1200 samples, lost 1, invalid 3" in lines[1]
+    assert lines[-1] == "wrote s1.h5"

@@ -281,7 +281,9 @@ def self_calibrate(
     residual, signal, jac_pose = problem.linearise(poses, unit)
     first_chi2 = float(np.mean(residual**2))
     damping, accepted = 1e-2, 0
-    for iteration in range(iterations):
+    from maghand.progress import progress
+
+    for iteration in progress(range(iterations), "joint fit", unit="iteration"):
         weights = problem.frame_weights(residual)  # held for the iteration: trial and current compared alike
         if iteration % 5 == 4 and not weights.all():  # the outliers fitted again with the unit as it is now
             poses = problem.refit(poses, unit, np.flatnonzero(weights == 0), free_gains=False)

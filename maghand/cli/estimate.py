@@ -142,10 +142,16 @@ def main(argv=None, prog: str | None = None) -> int:
         "input_valid": rec.valid,
     }
     save(Recording(rec.time, rec.voltages, pose, out["valid"], rec.pose_true, attrs, extras), args.out)
+    from maghand.live.summary import percent
+
+    valid = int(out["valid"].sum())
+    residuals = out["residual"][np.isfinite(out["residual"])]
     log.info(
         f"{rec.n_frames} frames in {seconds:.1f} s ({rec.n_frames / max(seconds, 1e-9):.0f} frames/s), "
-        f"{int(out['valid'].sum())} valid; wrote {args.out}"
+        f"{valid} valid ({percent(valid, rec.n_frames)})"
+        + (f"; residual median {np.median(residuals):.2f}" if residuals.size else "")
     )
+    log.info(f"wrote {args.out}")
     return 0
 
 

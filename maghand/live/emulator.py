@@ -323,6 +323,15 @@ FAULT_HELP = {
 }
 
 
+def summary(frames: int, seconds: float, record: dict | None = None) -> str:
+    """The emulator's line at exit: frames sent, for how long, at what rate, and (with ``--log``) the faults."""
+    line = f"sent {frames} frames in {seconds:.1f} s ({frames / max(seconds, 1e-9):.1f} frames/s)"
+    if record:
+        faults = ("lost", "altered", "stalls", "port_closes")
+        line += "; " + ", ".join(f"{name.replace('_', ' ')} {record.get(name, 0)}" for name in faults)
+    return line
+
+
 def main(argv=None, prog: str | None = None) -> int:
     parser = build_parser(prog)
     args = parser.parse_args(argv)
@@ -349,6 +358,7 @@ def main(argv=None, prog: str | None = None) -> int:
     if args.wait_stdin:
         sys.stdin.readline()
     time.sleep(args.start_delay)
+    started = time.monotonic()
     try:
         record = {} if args.log else None
         try:
@@ -364,10 +374,11 @@ def main(argv=None, prog: str | None = None) -> int:
                 args.max_frames,
                 record=record,
             )
-            log.info(f"sent {n} frames")
+            log.info(summary(n, time.monotonic() - started, record))
         finally:
             if record is not None:
                 write_text_atomically(args.log, json.dumps(record))
+                log.info(f"wrote {args.log}")
         port.drain()  # the reader has every byte before the port disappears
     except KeyboardInterrupt:
         pass

@@ -29,7 +29,9 @@ def estimate_recording(rec: Recording, live: LiveEstimator, lag: int = 0) -> dic
         "position_std_m": np.full(n, np.nan),
     }
     sides = []
-    for k in range(n):
+    from maghand.progress import progress
+
+    for k in progress(range(n), "estimating"):
         records, estimate, _ = live.estimate_frame(
             int(sequence[k]), int(device_us[k]), rec.voltages[k].astype(float), time.monotonic()
         )

@@ -38,6 +38,8 @@ log = logging.getLogger(__name__)
 
 #: What can be derived, each from the verified weights.
 DERIVABLE = ("savedmodel", "model.tflite", "model.onnx")
+#: What a user calls each derivable file.
+FORMAT_NAMES = {"savedmodel": "SavedModel", "model.tflite": "LiteRT", "model.onnx": "ONNX"}
 #: Largest difference of a derived file's outputs from maghand's models on the check windows: palm position (m),
 #: quaternion (unitless), finger angles (degrees). A converter that changes the numbers beyond float32 rounding
 #: fails; the committed exports agree to 1e-6 m and 1e-4 degrees (tests/test_runtimes.py).
@@ -76,7 +78,8 @@ def ensure(run_dir: str | Path, names=DERIVABLE) -> list[str]:
                 f"{run_dir / name}: not the file derived from the run's weights here (changed since, or "
                 "from before weights.h5); deriving it again"
             )
-    log.info(f"{run_dir}: deriving {', '.join(todo)} from {WEIGHTS_FILE} (first use)")
+    kinds = "/".join(FORMAT_NAMES[n] for n in todo)
+    log.info(f"deriving the {kinds} files of {run_dir} from its {WEIGHTS_FILE} (first use, ~30 s)...")
     started = time.monotonic()
     try:
         written = _derive(run_dir, meta, todo)

@@ -122,8 +122,14 @@ def client_options(client: argparse.ArgumentParser) -> None:
 
 def import_options(imp: argparse.ArgumentParser) -> None:
     imp.add_argument("--im3d", required=True, help="IM3D frame log: the raw serial byte stream (.bin)")
-    imp.add_argument("--motive", required=True, help="Motive rigid-body CSV export")
-    imp.add_argument("--leap", required=True, help="Leap bone-rotation log (.csv or .json/.jsonl)")
+    imp.add_argument(
+        "--motive", default=None, help="Motive rigid-body CSV export (without it and --leap: no ground truth)"
+    )
+    imp.add_argument(
+        "--leap",
+        default=None,
+        help="Leap bone-rotation log, .csv or .json/.jsonl (without it and --motive: no ground truth)",
+    )
     imp.add_argument("--out", required=True, help="the recording to write (.h5)")
     imp.add_argument("--overwrite", action="store_true", help="replace an existing --out (never an input)")
     imp.add_argument("--rigid-body", default=None, help="rigid-body name in the Motive CSV (default: the only one)")
@@ -187,7 +193,7 @@ def main(argv=None, prog: str | None = None) -> int:
             optitrack_gap_s=args.optitrack_gap,
             leap_gap_s=args.leap_gap,
         )
-        check_output(args.out, (args.im3d, args.motive, args.leap), args.overwrite)
+        check_output(args.out, tuple(p for p in (args.im3d, args.motive, args.leap) if p), args.overwrite)
     except (RecordingError, ValueError, FileNotFoundError) as err:  # OutputError is a ValueError
         print(f"error: {err}", file=sys.stderr)
         return 2

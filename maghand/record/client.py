@@ -403,6 +403,7 @@ class RecordClient:
         for t in threads:
             t.start()
         log.info(f"recording to {self.settings.out}")
+        started = time.monotonic()
         deadline = time.monotonic() + self.settings.duration if self.settings.duration else None
         counts = {"im3d": 0, "optitrack": 0, "leap": 0}
         last_status = time.monotonic()
@@ -441,9 +442,27 @@ class RecordClient:
             "leap_lost": self.leap.frame_gaps.lost,
             "leap_no_hand": self.leap.invalid,
         }
+        for line in summary_lines(summary, time.monotonic() - started, self.settings.out):
+            log.info(line)
         log.info(f"done {json.dumps(summary)}")
         leap_source.close()
         return 0
+
+
+def summary_lines(summary: dict, seconds: float, out) -> list[str]:
+    """The client's session in words (``summary``: the ``done`` record; ``seconds``: how long it recorded)."""
+    from maghand.live.summary import percent
+
+    frames = summary["frames"]
+    return [
+        f"{frames} frames in {seconds:.1f} s ({frames / max(seconds, 1e-9):.1f} frames/s), "
+        f"{percent(summary['valid'], frames)} with ground truth; ended: {summary['end']}",
+        f"im3d lost {summary['im3d_lost']}, malformed messages {summary['malformed_messages']}; optitrack "
+        f"{summary['optitrack_samples']} samples, lost {summary['optitrack_lost']}, invalid "
+        f"{summary['optitrack_invalid']}; leap {summary['leap_samples']} samples, lost {summary['leap_lost']}, "
+        f"no hand {summary['leap_no_hand']}",
+        f"wrote {out}",
+    ]
 
 
 def main(settings: ClientSettings) -> int:

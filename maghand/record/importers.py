@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import csv
 import json
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +32,8 @@ from maghand.io.recording import Recording, RecordingError
 from maghand.layout import CoilArray
 from maghand.pose import FINGER_NAMES, FINGERS
 from maghand.forward.hand import HandModel
+
+log = logging.getLogger(__name__)
 
 
 def read_im3d_log(path: str | Path, frequencies_hz) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -177,21 +180,33 @@ def import_session(
     optitrack_gap_s: float = 0.030,
     leap_gap_s: float = 0.030,
 ) -> Recording:
-    """Merge an IM3D frame log, a Motive CSV and a Leap log into a Recording aligned to the IM3D frames."""
+    """Merge an IM3D frame log, a Motive CSV and a Leap log into a Recording aligned to the IM3D frames.
+
+    Without ``motive_csv`` and ``leap_log`` (a capture from the tracker alone) the recording holds the frames
+    with no ground truth: pose NaN, valid all False, and a warning (``maghand estimate`` gives its poses). One
+    of the two alone is a ValueError: the ground truth needs both the palm and the fingers.
+    """
     from maghand.record.align import merge_pose
     from maghand.forward.physics import MarkerSet
 
+    if (motive_csv is None) != (leap_log is None):
+        raise ValueError(
+            "give the Motive CSV and the Leap log together (the ground truth needs the palm and the fingers), "
+            "or neither (a capture from the tracker alone)"
+        )
     frequencies_hz = list(frequencies_hz if frequencies_hz is not None else MarkerSet().frequencies_hz)
     model = HandModel(hand)
     frame_t, seq, volts = read_im3d_log(im3d_log, frequencies_hz)
-    opti_t, opti_v, opti_ok = read_motive_csv(motive_csv, rigid_body, motive_up)
-    leap_t, leap_v, leap_ok = read_leap_log(leap_log, model)
-    palm = _sorted(opti_t + motive_offset_s, opti_v, opti_ok)
-    fingers = _sorted(leap_t + leap_offset_s, leap_v, leap_ok)
     order = np.argsort(frame_t, kind="stable")
     frame_t, seq, volts = frame_t[order], seq[order], volts[order]
     keep = np.concatenate([[True], np.diff(frame_t) > 0])  # a repeated device time is a repeated frame
     frame_t, seq, volts = frame_t[keep], seq[keep], volts[keep]
+    if motive_csv is None:
+        return _tracker_only(im3d_log, frame_t, seq, volts, frequencies_hz, hand)
+    opti_t, opti_v, opti_ok = read_motive_csv(motive_csv, rigid_body, motive_up)
+    leap_t, leap_v, leap_ok = read_leap_log(leap_log, model)
+    palm = _sorted(opti_t + motive_offset_s, opti_v, opti_ok)
+    fingers = _sorted(leap_t + leap_offset_s, leap_v, leap_ok)
     pose, valid, opti, leap = merge_pose(frame_t, palm, fingers, optitrack_gap_s, leap_gap_s)
     coils = CoilArray()
     attrs = {
@@ -217,3 +232,25 @@ def import_session(
         "leap_gap_s": leap.gap_s,
     }
     return Recording(frame_t - frame_t[0], volts, pose, valid, attrs=attrs, extras=extras)
+
+
+def _tracker_only(im3d_log, frame_t, seq, volts, frequencies_hz, hand: str) -> Recording:
+    """The recording of an IM3D log alone: its frames, no ground truth (pose NaN, valid False), with a warning."""
+    log.warning(
+        f"{im3d_log}: no Motive CSV or Leap log: the recording holds the tracker's frames without ground truth "
+        "(pose NaN, valid false); 'maghand estimate --recording' gives their poses"
+    )
+    coils = CoilArray()
+    attrs = {
+        "marker_frequencies_hz": frequencies_hz,
+        "coil_pitch_m": coils.pitch,
+        "coil_radius_m": coils.radius,
+        "source": "maghand.record.importers",
+        "hand": hand,
+        "imported_from": {"im3d": str(im3d_log)},
+    }
+    n = frame_t.size
+    extras = {"sequence": seq.astype(float), "device_time_s": frame_t}
+    return Recording(
+        frame_t - frame_t[0], volts, np.full((n, 32), np.nan), np.zeros(n, bool), attrs=attrs, extras=extras
+    )

@@ -416,6 +416,7 @@ class RecordServer:
                 pass
             client.close()
         listener.close()
+        log.info(f"at the end: {self.status()}")
         log.info(f"done {json.dumps(self.counters)}")
         return 0
 
