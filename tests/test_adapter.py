@@ -186,3 +186,36 @@ def test_the_session_summary_and_the_status_line_read_as_sentences():
     status = status_line(counters.as_dict())
     assert status.startswith("124 frames in, 121 poses out; lost 2, rejected 3 (shape 3)") and "{" not in status
     assert PoseTally().lines(0, {"lost": 0}) == ["0 frames; 0 poses, - valid", "lost 0"]  # nothing came
+
+
+@pytest.mark.parametrize("allowed", [True, False])
+def test_a_both_hands_run_serves_a_two_hands_device_as_two_hands(allowed, caplog):
+    """The default run (the generalist, either hand) on 14-marker frames: each hand on its 7 channels, as
+    --model-right and --model-left would; where an output is already shaped for one hand, the hint, once."""
+    import logging
+
+    from maghand.live.adapter import LiveEstimator
+    from maghand.sim.twohands import simulate_two_hands
+
+    run = ROOT / "models" / "general"
+    live = LiveEstimator({"auto": run}, runtime="litert")
+    live.may_add_hand = allowed
+    volts, _ = simulate_two_hands(3, 4)
+    with caplog.at_level(logging.INFO, logger="maghand"):
+        out = [
+            live.process(protocol.Frame(k, k * 33_333, protocol.FRAME_DEMODULATED, 14, voltages=v), k / 30)
+            for k, v in enumerate(volts)
+        ]
+    if allowed:
+        assert all(o is not None for o in out) and live.counters.rejected_shape == 0
+        assert [r["hand"] for r in out[0][0]] == ["right", "left"] and live.n_markers == 14
+        assert caplog.text.count("two hands; serving both") == 1
+        given = LiveEstimator({"right": run, "left": run}, runtime="litert")
+        for k, v in enumerate(volts):  # the same poses as the two runs given by hand
+            records = given.process(protocol.Frame(k, k * 33_333, protocol.FRAME_DEMODULATED, 14, voltages=v), k / 30)[
+                0
+            ]
+            assert [r["palm_position"] for r in records] == [r["palm_position"] for r in out[k][0]]
+    else:
+        assert out == [None] * 3 and live.counters.rejected_shape == 3
+        assert caplog.text.count(f"--model-right {run} --model-left {run}") == 1

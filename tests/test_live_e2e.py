@@ -312,3 +312,14 @@ def test_start_up_drops_what_queued_while_loading_and_warns_of_no_clock_jump(tmp
     assert max(p["latency_ms"] for p in poses[:10]) < 1000  # milliseconds, not the seconds of a queue
     # the session's summary, in words
     assert "poses in " in err and "% valid" in err and "latency p50" in err and f"wrote {out}" in err
+
+
+@pytest.mark.slow
+def test_two_hands_on_the_default_run_are_served_as_two_hands(tmp_path):
+    """``emulate --session two-hands`` into ``live`` with the generalist: every frame was rejected, one warning each."""
+    poses, counters, err = run_link(
+        ROOT / "models" / "general", tmp_path, ["--pty", "--session", "two-hands"], frames=20
+    )
+    assert counters["poses_out"] == 20 and counters["rejected_shape"] == 0
+    assert [p["hand"] for p in poses[:4]] == ["right", "left", "right", "left"]
+    assert "markers, expected" not in err

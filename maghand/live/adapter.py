@@ -334,6 +334,20 @@ class LiveEstimator:
     ):
         self.hands = []
         field_check = field_check.resolved(calibrated=device is not None)
+        #: How each hand's estimator was built: the second hand of a both-hands run is built alike
+        #: (maghand.live.markers.serve_both_hands).
+        self.hand_options = dict(
+            max_fill=max_fill,
+            trust_model=trust_model,
+            runtime=runtime,
+            field_check=field_check,
+            estimator=estimator,
+            free_gains=free_gains,
+            hand_scale=hand_scale,
+        )
+        #: Whether a both-hands run may take a device with twice its markers as two hands (set by the adapter
+        #: when no output is shaped by the hand count yet).
+        self.may_add_hand = False
         for hand in sorted(runs, key=lambda h: h != "right"):  # right first: channels 0-6
             first = self.hands[-1].channels.stop if self.hands else 0
             self.hands.append(
@@ -374,6 +388,10 @@ class LiveEstimator:
     def voltages_of(self, frame: protocol.Frame) -> np.ndarray | None:
         """Demodulated (M, 32) V of a frame, or None if it must be rejected (with a warning; of a frame of
         another marker count, once)."""
+        if frame.n_markers != self.n_markers and self.may_add_hand and self.counters.poses_out == 0:
+            from maghand.live.markers import serve_both_hands
+
+            serve_both_hands(self, frame.n_markers)
         if frame.n_markers != self.n_markers:
             self.counters.rejected_shape += 1
             self.marker_notice.rejected(frame.sequence, frame.n_markers)
@@ -459,6 +477,9 @@ def run(settings: AdapterSettings, on_pose=None, stop_event=None) -> int:
     from maghand.live.startup import warm_up
 
     warm_up(live)  # before the port opens: a first frame that compiles the physics would queue the ones after it
+    # a both-hands run on a two-hands device serves each hand, unless an output is already shaped for one hand
+    live.may_add_hand = not (settings.lsl or settings.web is not None or settings.record or settings.calibrate_out)
+    live.may_add_hand = live.may_add_hand and not settings.view
     decoder = protocol.CobsFrameDecoder(counters=live.counters.decoder)
     lagger = FixedLag(settings.lag, settings.max_fill)
     outputs = FrameOutputs.open(settings, live)  # first: an outlet or port that cannot be opened leaves no file

@@ -39,3 +39,31 @@ class MarkerCountNotice:
             f"frame {sequence}: {n_markers} markers, expected {self.n_markers}{self.hint(n_markers)}; "
             f"every such frame is rejected and counted (rejected_shape), not warned of again"
         )
+
+
+def serve_both_hands(live, n_markers: int) -> bool:
+    """A one-hand session of a run that serves either hand (``hand: both``, the generalist) on frames of twice
+    its markers: the same run on each hand, right on the first half of the channels and left on the second (the
+    layout of ``--model-right RUN --model-left RUN``, maghand.sim.twohands). True if ``live`` now serves them.
+
+    Only before the first pose and without a device profile (its gains are of one hand's markers); the
+    adapter allows it only when no output is shaped by the count of hands (LSL, the web view, a recording).
+    """
+    from maghand.live.adapter import HandEstimator
+
+    if len(live.hands) != 1 or live.device is not None or n_markers != 2 * live.n_markers:
+        return False
+    only, run = live.hands[0], live.marker_notice.runs.get("auto")
+    if run is None or only.hand != "both":  # a run of one side (models/paper), or a side given
+        return False
+    right = HandEstimator(run, 0, "right", **live.hand_options)
+    left = HandEstimator(run, right.channels.stop, "left", **live.hand_options)
+    live.hands = [right, left]
+    live.n_markers = left.channels.stop
+    live.frequencies = [f for h in live.hands for f in h.frequencies]
+    live.marker_notice = MarkerCountNotice({"right": run, "left": run}, live.n_markers)
+    log.info(
+        f"{n_markers} markers: two hands; serving both with {run} (right: channels 0-{right.channels.stop - 1}, "
+        f"left: {left.channels.start}-{left.channels.stop - 1}), as --model-right and --model-left would"
+    )
+    return True
