@@ -306,12 +306,14 @@ def score(rig: Rig, gap_s: float = 0.030) -> dict:
 def main(argv=None) -> int:
     import argparse
 
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--out", type=Path, default=Path("data/recorded/sim.h5"))
+    from maghand.config import help_formatter
+
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=help_formatter())
+    parser.add_argument("--out", type=Path, default=Path("data/recorded/sim.h5"), help="the recording to write")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     parser.add_argument("--duration", type=float, default=20.0, help="session length, s")
-    parser.add_argument("--session", choices=("paper", "free"), default="paper")
-    parser.add_argument("--seed", type=int, default=3)
+    parser.add_argument("--session", choices=("paper", "free"), default="paper", help="the simulated motion")
+    parser.add_argument("--seed", type=int, default=3, help="seed of the motion and the emulators' faults")
     parser.add_argument("--rate", type=float, default=60.0, help="IM3D frames/s")
     parser.add_argument(
         "--noise",
@@ -333,6 +335,12 @@ def main(argv=None) -> int:
         rig.optical_noise = ()  # the emulators' defaults: a lab's noise
     try:
         rig.launch()
+        from maghand.progress import progress
+
+        for _ in progress(range(int(np.ceil(args.duration))), "recording", unit="s"):  # a bar on a terminal
+            if rig.procs["im3d"].poll() is not None:
+                break
+            time.sleep(1.0)
         rig.stop_server_when_done(timeout=args.duration + 60)
     finally:
         rig.kill_all()
