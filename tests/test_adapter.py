@@ -111,7 +111,7 @@ def test_frames_waiting_at_the_port_when_it_opens_are_dropped_and_counted():
     assert link.port.timeout == 0.05  # the port's timeout is restored for the reads that follow
     link.port.write(packets[3][20:] + packets[4])
     frames = decoder.feed(link.read())
-    assert [f.sequence for f in frames] == [3, 4]  # the frame cut at the open is completed, nothing is garbled
+    assert [f.sequence for f in frames] == [3, 4]  # the frame arriving as the backlog was read is whole
     assert decoder.counters.crc_errors == 0 and decoder.counters.cobs_errors == 0
     assert drop_backlog(link, decoder) == 0  # nothing waiting: nothing dropped
     link.close()
@@ -219,3 +219,10 @@ def test_a_both_hands_run_serves_a_two_hands_device_as_two_hands(allowed, caplog
     else:
         assert out == [None] * 3 and live.counters.rejected_shape == 3
         assert caplog.text.count(f"--model-right {run} --model-left {run}") == 1
+
+
+def test_the_emulator_names_a_session_it_cannot_read_and_exits_2(tmp_path, capsys, kept_logging):
+    from maghand.live.emulator import main
+
+    assert main(["--pty", "--session", str(tmp_path / "nope.h5")]) == 2
+    assert "nope.h5: no such recording file" in capsys.readouterr().err

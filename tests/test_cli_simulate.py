@@ -43,3 +43,17 @@ def test_simulate_free_with_frames(tmp_path):
     rec = recording.load(tmp_path / "free_9.h5")
     assert rec.n_frames == 300 and rec.attrs["protocol"] == "free"
     assert "wrote" in result.stdout
+
+
+def test_simulate_help_explains_every_option_with_its_default(capsys):
+    """--protocol, --config and --hand had no help, and no default was shown."""
+    import pytest
+
+    from maghand.cli import main
+
+    with pytest.raises(SystemExit) as done:
+        main(["simulate", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert done.value.code == 0
+    assert "the motion protocol (docs/simulator.md) (default: paper)" in text
+    assert "(default: configs/paper.yaml)" in text and "the simulated hand (default: right)" in text

@@ -306,7 +306,8 @@ def test_start_up_drops_what_queued_while_loading_and_warns_of_no_clock_jump(tmp
     poses = [json.loads(line) for line in out.read_text().splitlines()]
     # what waited was dropped (by pyserial's flush at the open, or counted in backlog_dropped: a race)
     assert poses[0]["seq"] > 0 and "backlog_dropped" in counters
-    assert counters["decoder_cobs_errors"] == counters["decoder_crc_errors"] == 0  # nor the frame the open cut
+    # at most the packet the open cut (pyserial flushes the port's input as it opens it, mid-packet)
+    assert counters["decoder_cobs_errors"] + counters["decoder_crc_errors"] <= 1
     assert counters["clock_jumps"] == 0 and "device clock moved" not in err
     assert len(poses) == counters["poses_out"] >= 60 and counters["lost_frames"] == 0
     assert max(p["latency_ms"] for p in poses[:10]) < 1000  # milliseconds, not the seconds of a queue

@@ -478,8 +478,8 @@ def run(settings: AdapterSettings, on_pose=None, stop_event=None) -> int:
 
     warm_up(live)  # before the port opens: a first frame that compiles the physics would queue the ones after it
     # a both-hands run on a two-hands device serves each hand, unless an output is already shaped for one hand
-    live.may_add_hand = not (settings.lsl or settings.web is not None or settings.record or settings.calibrate_out)
-    live.may_add_hand = live.may_add_hand and not settings.view
+    shaped = settings.lsl or settings.web is not None or settings.record or settings.calibrate_out or settings.view
+    live.may_add_hand = not shaped
     decoder = protocol.CobsFrameDecoder(counters=live.counters.decoder)
     lagger = FixedLag(settings.lag, settings.max_fill)
     outputs = FrameOutputs.open(settings, live)  # first: an outlet or port that cannot be opened leaves no file

@@ -338,7 +338,13 @@ def main(argv=None, prog: str | None = None) -> int:
     logs.configure(args.verbose, args.quiet, "emulator")
     if not 1 <= args.rate <= 1000:
         parser.error("--rate must be between 1 and 1000 frames/s")
-    voltages, frequencies = load_session(args.session, args.frames, args.seed)
+    from maghand.errors import MaghandError
+
+    try:
+        voltages, frequencies = load_session(args.session, args.frames, args.seed)
+    except MaghandError as err:  # a recording that cannot be read: named, exit 2
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     faults = Faults(
         args.bit_flip,
         args.drop_byte,

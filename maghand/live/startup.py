@@ -62,17 +62,17 @@ def warm_up(live) -> float:
 
 
 def drop_backlog(link, decoder) -> int:
-    """Frames the port holds when it has just opened (sent while nothing read them: stale), and the one on its
-    way, decoded by ``decoder`` and dropped; how many. The first byte is waited for up to the port's timeout
-    (50 ms) so that a packet cut by the open (pyserial flushes a serial port's input as it opens it) is read
-    here, not taken for a fault of the session: the decoder's counters keep only the bytes."""
+    """Frames the port holds when it has just opened (sent while nothing read them: stale), read without
+    waiting, decoded by ``decoder`` (so that the packet arriving at that moment is completed by the next read)
+    and dropped; how many. The decoder's counters keep only their bytes: a fault in stale bytes is not the
+    session's. (A packet cut by the open itself, pyserial flushing a serial port's input as it opens it, can
+    still read as one COBS or CRC error: as on any port opened while the device streams.)"""
     port = link.port
-    timeout = port.timeout
+    timeout, port.timeout = port.timeout, 0
     counted = dict(vars(decoder.counters))
     dropped = 0
     try:
-        chunk = port.read(1)
-        port.timeout = 0  # then only what is already there
+        chunk = port.read(1 << 16)
         while chunk:
             dropped += len(decoder.feed(chunk))
             chunk = port.read(1 << 16)

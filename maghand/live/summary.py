@@ -63,7 +63,7 @@ class PoseTally:
     """The poses of a session as they are emitted (:meth:`add`): their count, valid share, latency and residual
     (the newest :data:`KEPT`) and the device time of the first and last (s)."""
 
-    def __init__(self):
+    def __init__(self) -> None:
         self.poses = 0
         self.valid = 0
         self.latencies_ms: deque[float] = deque(maxlen=KEPT)
