@@ -196,8 +196,8 @@ def packets(voltages: np.ndarray, frequencies, frame_type: int, sequence: int, t
     return protocol.encode_raw(sequence, time_us, samples, len(frequencies))
 
 
-#: How far behind its schedule the emulator may fall before it starts the schedule afresh, s.
-MAX_BEHIND_S = 0.25
+#: A write that blocks this long had no reader: the schedule starts afresh after it, s.
+MAX_BLOCKED_S = 1.0
 
 
 def play(
@@ -243,15 +243,17 @@ def play(
             delay = start + sequence * period - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
-            elif delay < -MAX_BEHIND_S and stamp_us is None:
-                # a write that blocked (no reader on a pseudo-terminal) or a stalled machine: a device keeps its
-                # rate after a pause instead of sending the missed frames in a burst (stamps are write times)
-                start -= delay
             stamp = time.monotonic_ns() // 1000 if stamp_us is None else stamp_us(start + sequence * period)
             packet = packets(frame, frequencies, frame_type, sequence, stamp)
             sent = faults.corrupt(packet, rng)
             if sent is not None:
+                written = time.monotonic()
                 port.write(sent)
+                if stamp_us is None and time.monotonic() - written > MAX_BLOCKED_S:
+                    # nobody read the port (a pseudo-terminal before the adapter opened it): a device streaming
+                    # into a cable nobody reads does not send what it missed in a burst afterwards; a slow
+                    # reader's short blocks are caught up, so that the device's rate stays its own
+                    start = time.monotonic() - sequence * period
             if record is not None:
                 record["scheduled"] += 1
                 record["written"] += sent is not None
