@@ -2,6 +2,7 @@
 
 import io
 import json
+import time
 import subprocess
 import sys
 from pathlib import Path
@@ -226,3 +227,23 @@ def test_the_emulator_names_a_session_it_cannot_read_and_exits_2(tmp_path, capsy
 
     assert main(["--pty", "--session", str(tmp_path / "nope.h5")]) == 2
     assert "nope.h5: no such recording file" in capsys.readouterr().err
+
+
+def test_an_emulator_nobody_reads_does_not_burst_what_it_missed():
+    """A pseudo-terminal the adapter has not opened yet blocks the emulator's write; it then sent every frame it
+    had missed at once, and the adapter worked through a queue of them."""
+    from maghand.live.emulator import MAX_BLOCKED_S, Faults, play
+
+    decoder, stamps = protocol.CobsFrameDecoder(), []
+
+    class Port:  # the third write blocks as on a full pseudo-terminal that nobody reads
+        def write(self, data):
+            if len(stamps) == 2:
+                time.sleep(MAX_BLOCKED_S + 0.1)
+            stamps.extend(f.device_time_us for f in decoder.feed(data))
+
+    rate = 50.0
+    play(Port(), np.full((8, 7, 32), 1e-3), [1e3] * 7, rate, protocol.FRAME_DEMODULATED, Faults(), max_frames=8)
+    # after the block, the four frames take their four periods again (a burst: all at once); a frame is stamped
+    # at its time or later (a sleep only overruns), so only the first one's overrun shortens the span
+    assert len(stamps) == 8 and (stamps[7] - stamps[3]) * 1e-6 >= 2 / rate
