@@ -782,7 +782,8 @@ def model_options(parser: argparse.ArgumentParser) -> None:
         "--model",
         type=Path,
         default=None,
-        help="an exported run (default models/general; models/paper is the paper's reproduction)",
+        help="an exported run (default models/general: either hand, and both on a 14-marker device unless an "
+        "output is shaped for one; models/paper is the paper's reproduction)",
     )
     group.add_argument("--model-right", type=Path, default=None, help="two hands: the right hand's run (channels 0-6)")
     group.add_argument("--model-left", type=Path, default=None, help="two hands: the left hand's run (channels 7-13)")
