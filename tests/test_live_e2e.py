@@ -296,7 +296,7 @@ def test_start_up_drops_what_queued_while_loading_and_warns_of_no_clock_jump(tmp
     time.sleep(0.5)
     out = tmp_path / "poses.jsonl"
     model = ["--model", str(ROOT / "models" / "paper")]
-    adapter = start_adapter(port, None, out, "--max-poses", "60", "--duration", "60", models=model)
+    adapter = start_adapter(port, None, out, "--max-poses", "60", "--duration", "60", "--status", "0.001", models=model)
     try:
         _, err = adapter.communicate(timeout=90)
     finally:
@@ -313,6 +313,8 @@ def test_start_up_drops_what_queued_while_loading_and_warns_of_no_clock_jump(tmp
     assert max(p["latency_ms"] for p in poses[:10]) < 1000  # milliseconds, not the seconds of a queue
     # the session's summary, in words
     assert "poses in " in err and "% valid" in err and "latency p50" in err and f"wrote {out}" in err
+    status = [line for line in err.splitlines() if " poses out; lost " in line]  # --status: readable lines
+    assert status and not any("{" in line for line in status)
 
 
 @pytest.mark.slow
