@@ -283,4 +283,46 @@ def test_a_missing_port_is_an_error_not_a_silent_exit(quick_run):
         text=True,
         timeout=120,
     )
-    assert done.returncode == 1 and "no such port" in done.stderr
+    assert done.returncode == 2 and "no such port" in done.stderr
+
+
+@pytest.mark.slow
+def test_start_up_drops_what_queued_while_loading_and_warns_of_no_clock_jump(tmp_path):
+    """The README demo: a tracker that streams before the adapter reads. The frames it sent meanwhile were
+    queued behind the loading adapter: the first pose 14 s late, a clock jump warned, latency high for 25 s."""
+    emulator, port = start_emulator("--frames", "60", "--loop", "--rate", "60", "--pty")
+    emulator.stdin.write("go\n")  # streaming at once, before the adapter is even started
+    emulator.stdin.flush()
+    time.sleep(0.5)
+    out = tmp_path / "poses.jsonl"
+    model = ["--model", str(ROOT / "models" / "paper")]
+    adapter = start_adapter(port, None, out, "--max-poses", "60", "--duration", "60", "--status", "0.001", models=model)
+    try:
+        _, err = adapter.communicate(timeout=90)
+    finally:
+        emulator.kill()
+        emulator.wait()
+    counters = counters_of(err)
+    poses = [json.loads(line) for line in out.read_text().splitlines()]
+    # what waited was dropped (by pyserial's flush at the open, or counted in backlog_dropped: a race)
+    assert poses[0]["seq"] > 0 and "backlog_dropped" in counters
+    # at most the packet the open cut (pyserial flushes the port's input as it opens it, mid-packet)
+    assert counters["decoder_cobs_errors"] + counters["decoder_crc_errors"] <= 1
+    assert counters["clock_jumps"] == 0 and "device clock moved" not in err
+    assert len(poses) == counters["poses_out"] >= 60 and counters["lost_frames"] == 0
+    assert max(p["latency_ms"] for p in poses[:10]) < 1000  # milliseconds, not the seconds of a queue
+    # the session's summary, in words
+    assert "poses in " in err and "% valid" in err and "latency p50" in err and f"wrote {out}" in err
+    status = [line for line in err.splitlines() if " poses out; lost " in line]  # --status: readable lines
+    assert status and not any("{" in line for line in status)
+
+
+@pytest.mark.slow
+def test_two_hands_on_the_default_run_are_served_as_two_hands(tmp_path):
+    """``emulate --session two-hands`` into ``live`` with the generalist: every frame was rejected, one warning each."""
+    poses, counters, err = run_link(
+        ROOT / "models" / "general", tmp_path, ["--pty", "--session", "two-hands"], frames=20
+    )
+    assert counters["poses_out"] == 20 and counters["rejected_shape"] == 0
+    assert [p["hand"] for p in poses[:4]] == ["right", "left", "right", "left"]
+    assert "markers, expected" not in err

@@ -54,8 +54,12 @@ class PoseSinks:
         self.stream = stream
         self.udp = udp
         self._socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM) if udp else None
+        from maghand.live.summary import PoseTally
+
+        self.tally = PoseTally()  # what went out, for the summary at exit
 
     def emit(self, record: dict) -> None:
+        self.tally.add(record)
         line = json.dumps(record, separators=(",", ":"), allow_nan=False)  # strict JSON: never NaN or Infinity
         if self.stream is not None:
             self.stream.write(line + "\n")
@@ -124,6 +128,7 @@ class AdapterSettings:
         duration: stop after this many seconds (None: run until stopped).
         max_poses: stop after this many poses.
         status: log the counters every this many seconds (0: at exit only).
+        status_format: ``text`` (a readable line) or ``json`` (the counters as JSON).
         calibrate_out: refine the unit's profile from the session and write it here (maghand.live.autocal).
         unit: the name of the unit the profile belongs to (None: the port).
         calibrate_every: fit the profile again every this many seconds of device time, s.
@@ -164,6 +169,7 @@ class AdapterSettings:
     duration: float | None = None
     max_poses: int | None = None
     status: float = 0.0
+    status_format: str = "text"
     calibrate_out: Path | None = None
     unit: str | None = None
     calibrate_every: float = 30.0
@@ -354,6 +360,20 @@ class LiveEstimator:
     ):
         self.hands = []
         field_check = field_check.resolved(calibrated=device is not None)
+        #: How each hand's estimator was built: the second hand of a both-hands run is built alike
+        #: (maghand.live.markers.serve_both_hands).
+        self.hand_options = dict(
+            max_fill=max_fill,
+            trust_model=trust_model,
+            runtime=runtime,
+            field_check=field_check,
+            estimator=estimator,
+            free_gains=free_gains,
+            hand_scale=hand_scale,
+        )
+        #: Whether a both-hands run may take a device with twice its markers as two hands (set by the adapter
+        #: when no output is shaped by the hand count yet).
+        self.may_add_hand = False
         for hand in sorted(runs, key=lambda h: h != "right"):  # right first: channels 0-6
             first = self.hands[-1].channels.stop if self.hands else 0
             self.hands.append(
@@ -384,13 +404,25 @@ class LiveEstimator:
             self.device = DeviceProfile.load(device, n_markers=self.n_markers)
             self.device.check_plausible(reference_peak_v(forward_for(self.metadata).tracker), str(device))
         self.accounting = FrameAccounting(self.counters)  # counts each frame once; the clock checks
+        from maghand.live.markers import MarkerCountNotice
+
+        self.marker_notice = MarkerCountNotice(dict(runs), self.n_markers)  # said once, with what to give
 
     @property
     def metadata(self) -> dict:
         return self.hands[0].runtime.metadata
 
     def voltages_of(self, frame: protocol.Frame) -> np.ndarray | None:
-        """Demodulated (M, 32) V of a frame, or None if it must be rejected (with a warning)."""
+        """Demodulated (M, 32) V of a frame, or None if it must be rejected (with a warning; of a frame of
+        another marker count, once)."""
+        if frame.n_markers != self.n_markers and self.may_add_hand and self.counters.poses_out == 0:
+            from maghand.live.markers import serve_both_hands
+
+            serve_both_hands(self, frame.n_markers)
+        if frame.n_markers != self.n_markers:
+            self.counters.rejected_shape += 1
+            self.marker_notice.rejected(frame.sequence, frame.n_markers)
+            return None
         return frame_voltages(frame, self.n_markers, self.frequencies, self.counters, self.saturation_v)
 
     def estimate_frame(
@@ -469,6 +501,12 @@ def run(settings: AdapterSettings, on_pose=None, stop_event=None) -> int:
         free_gains=settings.free_gains,
         hand_scale=settings.hand_scale,
     )
+    from maghand.live.startup import warm_up
+
+    warm_up(live)  # before the port opens: a first frame that compiles the physics would queue the ones after it
+    # a both-hands run on a two-hands device serves each hand, unless an output is already shaped for one hand
+    shaped = settings.lsl or settings.web is not None or settings.record or settings.calibrate_out or settings.view
+    live.may_add_hand = not shaped
     decoder = protocol.CobsFrameDecoder(counters=live.counters.decoder)
     lagger = FixedLag(settings.lag)
     outputs = FrameOutputs.open(settings, live)  # first: an outlet or port that cannot be opened leaves no file
@@ -627,7 +665,7 @@ def serve(
     outputs: FrameOutputs | None = None,
     calibration=None,
 ) -> int:
-    """Read, estimate and emit until ``done()``; the exit code (1: the port could not be opened)."""
+    """Read, estimate and emit until ``done()``; the exit code (2: the port could not be opened, a user error)."""
     import serial
 
     from maghand.io.streaming import StrictlyIncreasing
@@ -639,10 +677,15 @@ def serve(
     if not link.open(done):
         if link.last_error is not None:
             log.error(f"{settings.port}: {link.last_error}")
-            return 1
+            return 2
         return 0
     link.wait = True  # once it has been open, a vanished device is waited for and reopened
-    log.info(f"reading {settings.port}")
+    from maghand.live.startup import drop_backlog
+
+    live.counters.backlog_dropped += drop_backlog(link, decoder)
+    if live.counters.backlog_dropped:
+        log.info(f"dropped {live.counters.backlog_dropped} frames the device sent before the port was read")
+    log.info(f"reading {settings.port}: ready")
     while not done():
         try:
             chunk = link.read()
@@ -693,7 +736,10 @@ def serve(
                 )
                 recorder.flush_if_due()  # a long chunk of frames is flushed as it goes, not only after it
         if settings.status and time.monotonic() - last_status > settings.status:
-            log.info(f"{json.dumps(live.counters.as_dict())}")
+            from maghand.live.summary import status_line
+
+            counters = live.counters.as_dict()
+            log.info(json.dumps(counters) if settings.status_format == "json" else status_line(counters))
             last_status = time.monotonic()
     return 0
 
@@ -702,7 +748,7 @@ def finish(
     live, sinks, recorder, stream, lagger=None, out_file=None, keep: bool = True, outputs: FrameOutputs | None = None
 ) -> None:
     """Emit the lagged tail, close the recording and the outputs, rename them into place (``keep``) or remove
-    them (a session that produced nothing), log the counters."""
+    them (a session that produced nothing), log the summary (maghand.live.summary) and the counters (JSON)."""
     try:
         tail = lagger.flush() if lagger is not None else []
         for emitted in tail:  # the last frames of a lagged stream
@@ -721,7 +767,13 @@ def finish(
             if recorder is not None:  # first: the callbacks run last-in, first-out
                 closing.callback(recorder.close, keep=keep, attrs=recorded_sides(live))
         live.accounting.summarize()
-        log.info(f"counters {json.dumps(live.counters.as_dict())}")
+        from maghand.live.summary import live_counts
+
+        counters = live.counters.as_dict()
+        files = [f.path for f in (out_file, recorder) if f is not None and keep]
+        for line in sinks.tally.lines(counters["frames_in"], live_counts(counters), files):
+            log.info(line)
+        log.info(f"counters {json.dumps(counters)}")
 
 
 EXAMPLES = """examples:
@@ -734,11 +786,13 @@ EXAMPLES = """examples:
 
 
 def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
+    from maghand.config import help_formatter
+
     parser = argparse.ArgumentParser(
         prog=prog,
         description=__doc__.split("\n\n")[0],
         epilog=EXAMPLES,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=help_formatter(),
     )
     for options in (
         device_options,
@@ -784,7 +838,8 @@ def model_options(parser: argparse.ArgumentParser, two_hands: bool = True) -> No
         "--model",
         type=Path,
         default=None,
-        help="an exported run (default models/general; models/paper is the paper's reproduction)",
+        help="an exported run (default models/general: either hand, and both on a 14-marker device unless an "
+        "output is shaped for one; models/paper is the paper's reproduction)",
     )
     group.add_argument(
         "--hand",
@@ -937,7 +992,18 @@ def session_options(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("when the session ends")
     group.add_argument("--duration", type=positive_float, default=None, help="stop after this many seconds")
     group.add_argument("--max-poses", type=positive_int, default=None, help="stop after this many poses")
-    group.add_argument("--status", type=non_negative_float, default=0.0, help="print counters every N seconds")
+    group.add_argument(
+        "--status",
+        type=non_negative_float,
+        default=0.0,
+        help="log a status line (frames, poses, lost, rejected) every N s (0: off)",
+    )
+    group.add_argument(
+        "--status-format",
+        choices=("text", "json"),
+        default="text",
+        help="the --status line as readable text, or as the counters' JSON (docs/live-output.md)",
+    )
 
 
 @error_boundary("maghand live")

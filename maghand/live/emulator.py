@@ -200,6 +200,10 @@ def packets(voltages: np.ndarray, frequencies, frame_type: int, sequence: int, t
     return protocol.encode_raw(sequence, time_us, samples, len(frequencies))
 
 
+#: A write that blocks this long had no reader: the schedule starts afresh after it, s.
+MAX_BLOCKED_S = 1.0
+
+
 def play(
     port,
     voltages: np.ndarray,
@@ -247,7 +251,13 @@ def play(
             packet = packets(frame, frequencies, frame_type, sequence, stamp)
             sent = faults.corrupt(packet, rng)
             if sent is not None:
+                written = time.monotonic()
                 port.write(sent)
+                if stamp_us is None and time.monotonic() - written > MAX_BLOCKED_S:
+                    # nobody read the port (a pseudo-terminal before the adapter opened it): a device streaming
+                    # into a cable nobody reads does not send what it missed in a burst afterwards; a slow
+                    # reader's short blocks are caught up, so that the device's rate stays its own
+                    start = time.monotonic() - sequence * period
             if record is not None:
                 record["scheduled"] += 1
                 record["written"] += sent is not None
@@ -269,8 +279,8 @@ def play(
             return sequence
 
 
-@error_boundary("maghand emulate")
-def main(argv=None, prog: str | None = None) -> int:
+def build_parser(prog: str | None = None):
+    """``maghand emulate``'s options."""
     parser = command_parser(__doc__, prog)
     where = parser.add_mutually_exclusive_group(required=True)
     where.add_argument("--pty", action="store_true", help="serve on a new pseudo-terminal")
@@ -281,18 +291,27 @@ def main(argv=None, prog: str | None = None) -> int:
     parser.add_argument(
         "--session", default="paper", help="'paper', 'free', 'two-hands' (14 markers) or a recording .h5"
     )
-    parser.add_argument("--frames", type=positive_int, default=498)
-    parser.add_argument("--seed", type=seed, default=2)
+    parser.add_argument(
+        "--frames", type=positive_int, default=498, help="frames of a simulated session (then it ends or loops)"
+    )
+    parser.add_argument("--seed", type=seed, default=2, help="seed of a simulated session's motion")
     parser.add_argument("--rate", type=in_range(float, 1, 1000), default=30.0, help="frames/s (30 to 240 tested)")
-    parser.add_argument("--frame-type", choices=("demodulated", "raw"), default="demodulated")
+    parser.add_argument(
+        "--frame-type",
+        choices=("demodulated", "raw"),
+        default="demodulated",
+        help="send demodulated amplitudes, or raw ADC blocks the reader demodulates (docs/protocol.md)",
+    )
     parser.add_argument("--loop", action="store_true", help="replay the session forever")
-    parser.add_argument("--max-frames", type=positive_int, default=None)
+    parser.add_argument(
+        "--max-frames", type=positive_int, default=None, help="stop after this many frames (with --loop too)"
+    )
     parser.add_argument("--start-delay", type=non_negative_float, default=0.5, help="seconds before the first frame")
     parser.add_argument("--wait-stdin", action="store_true", help="start streaming when a line arrives on stdin")
-    parser.add_argument("--fault-seed", type=seed, default=0)
-    for name in ("bit-flip", "drop-byte", "garbage", "truncate", "lose", "stall"):
-        parser.add_argument(f"--{name}", type=probability, default=0.0, help=f"{name} rate (0-1)")
-    parser.add_argument("--stall-s", type=non_negative_float, default=0.3)
+    parser.add_argument("--fault-seed", type=seed, default=0, help="seed of the injected faults")
+    for name, what in FAULT_HELP.items():
+        parser.add_argument(f"--{name}", type=probability, default=0.0, help=what)
+    parser.add_argument("--stall-s", type=non_negative_float, default=0.3, help="length of each --stall pause, s")
     parser.add_argument(
         "--close-after", type=non_negative_int, default=0, help="close the port every N frames (socket only)"
     )
@@ -305,6 +324,32 @@ def main(argv=None, prog: str | None = None) -> int:
     )
     parser.add_argument("--overwrite", action="store_true", help="replace an existing --log")
     logs.add_arguments(parser)
+    return parser
+
+
+#: The fault options of ``maghand emulate`` and what each injects.
+FAULT_HELP = {
+    "bit-flip": "probability that each byte has one bit flipped",
+    "drop-byte": "probability that each byte is left out",
+    "garbage": "probability of random bytes before a frame",
+    "truncate": "probability that a frame is cut short",
+    "lose": "probability that a frame is not sent (its sequence number still advances)",
+    "stall": "probability of a --stall-s pause before a frame",
+}
+
+
+def summary(frames: int, seconds: float, record: dict | None = None) -> str:
+    """The emulator's line at exit: frames sent, for how long, at what rate, and (with ``--log``) the faults."""
+    line = f"sent {frames} frames in {seconds:.1f} s ({frames / max(seconds, 1e-9):.1f} frames/s)"
+    if record:
+        faults = ("lost", "altered", "stalls", "port_closes")
+        line += "; " + ", ".join(f"{name.replace('_', ' ')} {record.get(name, 0)}" for name in faults)
+    return line
+
+
+@error_boundary("maghand emulate")
+def main(argv=None, prog: str | None = None) -> int:
+    parser = build_parser(prog)
     args = parser.parse_args(argv)
     logs.configure(args.verbose, args.quiet, "emulator")
     if args.log is not None:
@@ -333,6 +378,7 @@ def main(argv=None, prog: str | None = None) -> int:
     if args.wait_stdin:
         sys.stdin.readline()
     time.sleep(args.start_delay)
+    started = time.monotonic()
     try:
         record = {} if args.log else None
         try:
@@ -348,10 +394,11 @@ def main(argv=None, prog: str | None = None) -> int:
                 args.max_frames,
                 record=record,
             )
-            log.info(f"sent {n} frames")
+            log.info(summary(n, time.monotonic() - started, record))
         finally:
             if record is not None:
                 write_text_atomically(args.log, json.dumps(record))
+                log.info(f"wrote {args.log}")
         port.drain()  # the reader has every byte before the port disappears
     except KeyboardInterrupt:
         pass

@@ -419,6 +419,7 @@ class RecordServer:
                 pass
             client.close()
         listener.close()
+        log.info(f"at the end: {self.status()}")
         log.info(f"done {json.dumps(self.counters)}")
         return EXIT_USER_ERROR if self.counters["thread_failures"] else 0
 
