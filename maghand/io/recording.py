@@ -45,7 +45,9 @@ MAX_DECLARED_PER_STORED = 64
 #: Shortest step between two frames, s: the recorder nudges a repeated clock time by 1 us (half of that allows
 #: for the rounding of a nudged time); a step of 1e-300 s is a damaged or forged file.
 MIN_TIME_STEP_S = 5e-7
-#: Highest frame rate a recording may have (its median step), frames/s: trackers deliver 30 to 240.
+#: Highest frame rate a recording may have over its whole span, frames/s: trackers deliver 30 to 240. The mean
+#: step is checked, not the median: host arrival times of a live recording come in bursts (frames read together,
+#: 1 us apart), so most of its steps may be short while its rate is the device's.
 MAX_FRAME_RATE_HZ = 10_000.0
 #: Largest frame time, s (seconds from the session's start; a clock's epoch time would be ~1.7e9).
 MAX_TIME_S = 1e9
@@ -181,7 +183,7 @@ def validate(rec: Recording, source: str) -> None:
 
 def _check_time(time: np.ndarray, source) -> None:
     """Frame times (N,) s: finite, within MAX_TIME_S, strictly increasing by at least MIN_TIME_STEP_S, and a
-    median step no shorter than a frame of MAX_FRAME_RATE_HZ (a rate the formats and exports can hold)."""
+    mean step no shorter than a frame of MAX_FRAME_RATE_HZ (a rate the formats and exports can hold)."""
     if not np.all(np.isfinite(time)):
         _fail(source, "time", f"non-finite time at frame {int(np.flatnonzero(~np.isfinite(time))[0])}")
     if time.size and np.max(np.abs(time)) > MAX_TIME_S:
@@ -192,11 +194,11 @@ def _check_time(time: np.ndarray, source) -> None:
     if np.any(steps < MIN_TIME_STEP_S):
         k = int(np.argmin(steps))
         _fail(source, "time", f"a step of {steps[k]:.3g} s at frame {k + 1}, below the {MIN_TIME_STEP_S:.0e} s minimum")
-    if steps.size and np.median(steps) < 1.0 / MAX_FRAME_RATE_HZ:
+    if steps.size and np.mean(steps) < 1.0 / MAX_FRAME_RATE_HZ:
         _fail(
             source,
             "time",
-            f"a median step of {np.median(steps):.3g} s ({1 / np.median(steps):.3g} frames/s): above the "
+            f"a mean step of {np.mean(steps):.3g} s ({1 / np.mean(steps):.3g} frames/s): above the "
             f"{MAX_FRAME_RATE_HZ:.0f} frames/s any tracker delivers",
         )
 
