@@ -127,6 +127,24 @@ def test_free_gains_absorb_a_units_marker_gain_spread():
     assert np.median(palm_mm(free["pose"], rec.pose_true)) < np.median(palm_mm(fixed["pose"], rec.pose_true))
 
 
+def test_free_gains_learn_a_units_coil_gain_spread_against_the_truth():
+    """A unit whose 32 coils have a 10 % gain spread: over 150 frames the learned coil gains (geometric mean 1,
+    the gauge) approach the unit's own, and without free gains they stay at one (the option does what it says)."""
+    sim, rec = session(device=DeviceSpread(coil_gain_std=0.10), device_seed=4, frames=150)
+    truth = sim.device.coil_gains / np.exp(np.mean(np.log(sim.device.coil_gains)))
+    nominal = ForwardModel(hand=sim.hand, noise_v=float(sim.noise_std[0, 0]))
+    free = RefinedEstimator(nominal, free_gains=True)
+    out = free.fit_session(rec.voltages, rec.pose_true)
+    before = np.std(np.log(truth))
+    assert before > 0.07
+    assert np.std(np.log(free.coil_gains / truth)) < 0.5 * before
+    assert np.corrcoef(np.log(free.coil_gains), np.log(truth))[0, 1] > 0.9
+    assert np.median(out["residual"][-30:]) < np.median(out["residual"][:30])  # the learned gains explain more
+    fixed = RefinedEstimator(nominal)
+    fixed.fit_session(rec.voltages[:5], rec.pose_true[:5])
+    np.testing.assert_array_equal(fixed.coil_gains, 1.0)
+
+
 def test_an_unknown_side_and_size_are_chosen_from_the_voltages():
     hand = HandModel("left").scaled(1.10)
     sim, rec = session(hand=hand, frames=SIDE_FRAMES + len(SCALE_STEPS) * SCALE_FRAMES + 5, seed=12)
