@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from maghand.classical.calibrate import CalibrationError
-from maghand.classical.selfcal import self_calibrate
+from maghand.classical.selfcal import MIN_HEIGHT_SPREAD_M, MIN_PALM_SPREAD_M, check_motion, self_calibrate
 from maghand.forward.device import DeviceProfile
 from maghand.forward.model import ForwardModel
 from maghand.io.recording import Recording, save
@@ -94,6 +94,34 @@ def test_a_still_hand_or_one_height_is_refused_with_the_reason(session):
         self_calibrate(unit_frames(model, unit, poses, 7), few, model, frames=60)
     with pytest.raises(CalibrationError, match="every voltage is zero"):
         self_calibrate(np.zeros((400, 7, 32)), poses, model, frames=60)
+
+
+def spanning(x_m: float, y_m: float, z_m: float) -> np.ndarray:
+    """Poses (100, 32) whose palm alternates between +-half of each span (the 5th-95th percentile span exactly)."""
+    poses = np.zeros((100, 32))
+    sign = np.where(np.arange(100) % 2 == 0, -0.5, 0.5)
+    poses[:, :3] = sign[:, None] * np.array([x_m, y_m, z_m]) + np.array([0.0, 0.0, 0.12])
+    poses[:, 6] = 1.0
+    return poses
+
+
+@pytest.mark.parametrize("wide", [0, 1])
+def test_the_motion_check_takes_the_larger_of_the_x_and_y_spans_at_its_boundary(wide):
+    """A hand that swept the array along x only (or y only) is enough: the larger span decides, just above the
+    bound accepted, just below refused; the height bound likewise."""
+    spans = [0.005, 0.005, 0.03]
+    spans[wide] = MIN_PALM_SPREAD_M * 1.02
+    report = check_motion(spanning(*spans), "rec.h5")
+    assert report["palm_span_m"][wide] == pytest.approx(spans[wide])
+    spans[wide] = MIN_PALM_SPREAD_M * 0.98
+    with pytest.raises(CalibrationError, match="rec.h5: the hand hardly moved"):
+        check_motion(spanning(*spans), "rec.h5")
+    spans[wide] = 0.1
+    spans[2] = MIN_HEIGHT_SPREAD_M * 1.02
+    check_motion(spanning(*spans), "rec.h5")
+    spans[2] = MIN_HEIGHT_SPREAD_M * 0.98
+    with pytest.raises(CalibrationError, match="one height"):
+        check_motion(spanning(*spans), "rec.h5")
 
 
 @pytest.mark.slow
