@@ -378,3 +378,41 @@ def test_bvh_of_right_angle_fingers_is_right_and_warns_nothing(tmp_path, recwarn
     for f, finger in enumerate(FINGERS):
         for k, name in enumerate((f"{finger}_proximal", f"{finger}_intermediate", f"{finger}_distal")):
             np.testing.assert_allclose(joints[name] * 10, expected[:, f, k], atol=TOLERANCE_MM, err_msg=name)
+
+
+EDGES = {  # which of 12 frames have a valid pose: the session edges a consumer of recordings meets
+    "first frames invalid": np.arange(12) >= 4,
+    "last frames invalid": np.arange(12) < 8,
+    "a gap": (np.arange(12) < 5) | (np.arange(12) >= 8),
+    "a single valid frame": np.arange(12) == 6,
+}
+
+
+@pytest.mark.parametrize("edge", EDGES)
+def test_session_edges_export_no_nan_and_hold_the_right_pose(tmp_path, edge):
+    """BVH holds, for an invalid frame, the last valid pose before it, or the first valid one before the first
+    (never frame 0's missing pose: no NaN in the file); CSV and C3D keep every invalid frame a gap and every
+    valid one exact. The held index here is written out frame by frame."""
+    import ezc3d
+
+    hand = HandModel("right")
+    poses = random_poses(12, hand, seed=21)
+    valid = EDGES[edge]
+    source = write_recording(tmp_path / "in.h5", poses, valid)
+    out = {suffix: tmp_path / f"hand.{suffix}" for suffix in ("bvh", "csv", "c3d")}
+    assert export_here(source, "--bvh", out["bvh"], "--csv", out["csv"], "--c3d", out["c3d"]) == 0
+    first = int(np.flatnonzero(valid)[0])
+    held = [max((j for j in range(i + 1) if valid[j]), default=first) for i in range(12)]
+    text = out["bvh"].read_text()
+    assert "nan" not in text.lower()
+    joints = bvh_joint_positions_cm(out["bvh"])
+    np.testing.assert_allclose(joints["palm"] * 10, poses[held, :3] * 1e3, atol=TOLERANCE_MM)
+    tip = hand.forward(poses[held])["joints"][:, 1, 3] * 1e3  # the index fingertip, mm
+    np.testing.assert_allclose(joints["index_distal_end"] * 10, tip, atol=TOLERANCE_MM)
+    table = pd.read_csv(out["csv"])
+    assert table["valid"].tolist() == valid.astype(int).tolist()
+    np.testing.assert_allclose(table.iloc[valid, 2:].to_numpy(), poses[valid], rtol=1e-8, atol=1e-12)
+    assert table.iloc[~valid, 2:].isna().all().all()
+    points = np.transpose(ezc3d.c3d(str(out["c3d"]))["data"]["points"][:3], (2, 1, 0))  # (N, P, 3) mm
+    np.testing.assert_allclose(points[valid, 7], poses[valid, :3] * 1e3, atol=TOLERANCE_MM)
+    assert np.all(np.isnan(points[~valid])) and np.all(np.isfinite(points[valid]))
