@@ -543,3 +543,112 @@ def test_kernel_time_stamps_give_a_datagrams_age_however_late_it_is_read():
         read = time.monotonic()
     assert data == b"frame"
     assert 0.3 - 0.01 <= age <= read - sent + 0.01
+
+
+def _stamping_warmed(rx, tx) -> None:
+    """Wait until the kernel stamps datagrams on arrival (Linux turns stamping on through deferred work: one that
+    arrives before that is stamped when read): a datagram left 50 ms in the queue shows its age."""
+    import socket
+    import time
+
+    from maghand.io.clock import recv_with_age
+
+    rx.setblocking(True)
+    for _ in range(100):
+        tx.sendto(b"warm-up", rx.getsockname())
+        time.sleep(0.05)
+        if recv_with_age(rx)[2] >= 0.04:
+            break
+    rx.settimeout(None)
+    assert isinstance(rx, socket.socket)
+
+
+def test_kernel_stamped_arrivals_are_the_read_time_less_the_age_for_natnet_and_leap():
+    """A datagram read 0.2 s after it came arrived 0.2 s before the read, on the source's clock: the socket
+    wrapper natnet reads through and the Leap source both subtract the age (never add it)."""
+    import socket
+    import time
+
+    from maghand.io.clock import KernelStampedSocket, enable_kernel_timestamps
+
+    hand = HandModel("right")
+    source = leap.EmulatedLeapSource(0, hand)
+    try:
+        with (
+            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as rx,
+            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx,
+        ):
+            rx.bind(("127.0.0.1", 0))
+            assert enable_kernel_timestamps(rx)
+            _stamping_warmed(rx, tx)
+            wrapped = KernelStampedSocket(rx)
+            sent = time.monotonic()
+            tx.sendto(b"natnet", rx.getsockname())
+            time.sleep(0.2)
+            data, _ = wrapped.recvfrom(65536)
+            read = time.monotonic()
+            assert data == b"natnet" and sent - 0.01 <= wrapped.last_arrival <= read - 0.19
+
+            _stamping_warmed(source.sock, tx)
+            sent = time.monotonic()
+            tx.sendto(leap.encode_frame(1, 5_000_000, "right", False, "unity"), ("127.0.0.1", source.port))
+            time.sleep(0.2)
+            frames = source.read(0.5)
+            read = time.monotonic()
+    finally:
+        source.close()
+    assert len(frames) == 1 and sent - 0.01 <= frames[0].arrival_s <= read - 0.19
+
+
+def test_the_load_bound_counts_bytes_not_elements(tmp_path, monkeypatch):
+    """A recording's declared size is its datasets' bytes: a bound between its element count and its byte count
+    refuses it (an element count would let 8x more through), a bound at its bytes accepts it."""
+    import h5py
+
+    rec = recording.Recording(
+        np.arange(50) / 60.0,
+        np.zeros((50, 7, 32), np.float32),
+        np.full((50, 32), np.nan),
+        np.zeros(50, bool),
+        attrs={
+            "marker_frequencies_hz": [1.0] * 7,
+            "coil_pitch_m": 0.04,
+            "coil_radius_m": 0.015,
+            "source": "t",
+            "hand": "right",
+        },
+    )
+    path = tmp_path / "r.h5"
+    recording.save(rec, path)
+    with h5py.File(path, "r") as f:
+        datasets = list(recording._datasets(f))
+        elements = sum(ds.size for ds in datasets)
+        nbytes = sum(ds.size * ds.dtype.itemsize for ds in datasets)
+    assert nbytes > 2 * elements
+    monkeypatch.setattr(recording, "MAX_LOAD_BYTES", nbytes)
+    assert recording.load(path).n_frames == 50
+    monkeypatch.setattr(recording, "MAX_LOAD_BYTES", (elements + nbytes) // 2)
+    with pytest.raises(RecordingError, match="refusing to load more than"):
+        recording.load(path)
+
+
+def test_the_growing_file_is_the_newest_temporary_whatever_its_name(tmp_path):
+    """A killed session left one temporary, the running one writes another: the newest by modification time is
+    the one growing (whichever sorts first by name); with none left, the renamed file itself."""
+    import os
+
+    from maghand.io.outputs import growing_path
+
+    path = tmp_path / "s.h5"
+    assert growing_path(path) == path
+    low, high = tmp_path / "s.partial-100.h5", tmp_path / "s.partial-999.h5"
+    for newest, oldest in ((low, high), (high, low)):
+        for p in (low, high):
+            p.write_bytes(b"x")
+        os.utime(oldest, ns=(10**18, 10**18))
+        os.utime(newest, ns=(2 * 10**18, 2 * 10**18))
+        assert growing_path(path) == newest
+    low.unlink()
+    high.unlink()
+    (tmp_path / "other.partial-5.h5").write_bytes(b"x")  # another output's temporary is not this one's
+    assert growing_path(path) == path
