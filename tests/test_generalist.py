@@ -160,3 +160,32 @@ def test_distributed_training_learns_like_one_device(tmp_path):
     )
     np.testing.assert_allclose(mirrored["loss"], single["loss"], rtol=0.02)
     np.testing.assert_allclose(mirrored["val_loss"], single["val_loss"], rtol=0.02)
+
+
+def test_marker_normalize_features_and_their_statistics_equal_numpy_by_hand():
+    """The generalist's input: per marker and frame, the RMS over the 32 coils is sqrt(mean(v^2) + floor^2);
+    the pattern is v / RMS and the scale (ln RMS - mean) / std, with mean and std fitted over the windows' last
+    frames (set_input_statistics). Markers here differ in amplitude by decades, so a missing square root (a
+    log mean-square: twice the log) or a wrong axis shows."""
+    import keras
+
+    from maghand.net.generalist import set_input_statistics
+    from maghand.net.layers import MarkerNormalize
+
+    rng = np.random.default_rng(3)
+    amplitude = 10.0 ** rng.uniform(-6, -3, (40, 1, 7, 1))  # V, per window and marker
+    windows = amplitude * rng.standard_normal((40, 3, 7, 32))
+    floor = 1e-7
+    window = keras.Input((3, 7, 32))
+    network = keras.Model(window, MarkerNormalize(7, floor_v=floor, name="marker_normalize")(window))
+    set_input_statistics(network, windows)
+    last = windows[:, -1]
+    log_rms = np.log(np.sqrt((last**2).sum(axis=-1) / 32 + floor**2))  # (40, 7)
+    layer = network.get_layer("marker_normalize")
+    np.testing.assert_allclose(layer.log_mean.numpy(), log_rms.mean(axis=0), rtol=1e-5)
+    np.testing.assert_allclose(layer.log_std.numpy(), log_rms.std(axis=0), rtol=1e-4)
+    pattern, scale = network(windows.astype("float32"))
+    rms = np.sqrt((windows**2).sum(axis=-1) / 32 + floor**2)  # (40, 3, 7)
+    np.testing.assert_allclose(np.asarray(pattern), windows / rms[..., None], rtol=1e-4, atol=1e-6)
+    expected = (np.log(rms) - log_rms.mean(axis=0)) / log_rms.std(axis=0)
+    np.testing.assert_allclose(np.asarray(scale), expected, rtol=1e-4, atol=1e-4)
