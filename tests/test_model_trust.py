@@ -232,3 +232,77 @@ def test_a_listed_link_that_leads_out_of_the_run_is_refused(tmp_path):
     (run / "palm.keras").symlink_to(outside)
     with pytest.raises(ModelError, match="leads out of the run"):
         verify_files(run, {"files_sha256": {"palm.keras": hashlib.sha256(b"secret").hexdigest()}}, ["palm.keras"])
+
+
+def small_run(tmp_path: Path) -> tuple[Path, dict]:
+    """A run of three files and a folder, and its correct hash list (the files' own SHA-256, by hashlib)."""
+    import hashlib
+
+    run = tmp_path / "run"
+    (run / "savedmodel" / "variables").mkdir(parents=True)
+    contents = {
+        "weights.h5": b"weights",
+        "savedmodel/saved_model.pb": b"graph",
+        "savedmodel/variables/variables.index": b"index",
+        "palm.keras": b"palm",
+    }
+    for rel, data in contents.items():
+        (run / rel).write_bytes(data)
+    return run, {rel: hashlib.sha256(data).hexdigest() for rel, data in contents.items()}
+
+
+def test_verification_accepts_exactly_the_listed_hashes_and_refuses_each_other_case(tmp_path):
+    """Accepted: every file of a name (a file or a folder) present with its listed hash. Refused, each naming the
+    file: a file absent from the hash list, present with a wrong hash, a hash list naming a file that is absent,
+    and a run with no hash list at all."""
+    from maghand.net.estimator import verify_files
+
+    run, listed = small_run(tmp_path)
+    verify_files(run, {"files_sha256": listed}, ["weights.h5", "savedmodel", "palm.keras"])
+    unlisted = {k: v for k, v in listed.items() if k != "palm.keras"}
+    verify_files(run, {"files_sha256": unlisted}, ["weights.h5", "savedmodel"])
+    with pytest.raises(ModelError, match="no hash listed for palm.keras"):
+        verify_files(run, {"files_sha256": unlisted}, ["weights.h5", "palm.keras"])
+    wrong = {**listed, "savedmodel/variables/variables.index": "0" * 64}
+    with pytest.raises(ModelError, match=r"variables\.index: SHA-256 .* differs from metadata.json's 0000"):
+        verify_files(run, {"files_sha256": wrong}, ["savedmodel"])
+    (run / "savedmodel" / "saved_model.pb").unlink()
+    with pytest.raises(ModelError, match=r"saved_model\.pb: listed in metadata.json but missing"):
+        verify_files(run, {"files_sha256": listed}, ["savedmodel"])
+    with pytest.raises(ModelError, match="lists no file hashes"):
+        verify_files(run, {}, ["weights.h5"])
+
+
+def test_an_unlisted_file_passes_only_as_the_recorded_derivative_of_the_listed_weights(tmp_path):
+    """model.onnx, not in the hash list, is accepted where derived.json records its digest and the weights hash
+    metadata.json lists; refused where either differs or derived.json is absent."""
+    from maghand.net.estimator import file_digest, verify_files
+
+    run, listed = small_run(tmp_path)
+    (run / "model.onnx").write_bytes(b"onnx")
+    meta = {"files_sha256": listed}
+
+    def record(weights: str, onnx: str) -> None:
+        (run / "derived.json").write_text(json.dumps({"weights_sha256": weights, "files": {"model.onnx": onnx}}))
+
+    with pytest.raises(ModelError, match="no hash listed for model.onnx"):
+        verify_files(run, meta, ["model.onnx"])
+    record(listed["weights.h5"], file_digest(run / "model.onnx"))
+    verify_files(run, meta, ["model.onnx"])
+    record("1" * 64, file_digest(run / "model.onnx"))  # derived from other weights
+    with pytest.raises(ModelError, match="no hash listed for model.onnx"):
+        verify_files(run, meta, ["model.onnx"])
+    record(listed["weights.h5"], "2" * 64)  # the file changed after it was derived
+    with pytest.raises(ModelError, match="no hash listed for model.onnx"):
+        verify_files(run, meta, ["model.onnx"])
+
+
+def test_the_shipped_weights_absent_from_the_hash_list_are_refused_by_load(tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    shutil.copy(PAPER / "weights.h5", run)
+    meta = json.loads((PAPER / "metadata.json").read_text())
+    meta["files_sha256"] = {}
+    (run / "metadata.json").write_text(json.dumps(meta))
+    with pytest.raises(ModelError, match="no hash listed for weights.h5"):
+        load(run)
