@@ -204,3 +204,50 @@ def test_live_hand_names_the_side_of_model_and_refuses_two_models(tmp_path):
     with pytest.raises(SystemExit) as exit_:
         main(["--port", "loop://", "--model-right", str(tmp_path), "--hand", "left"])
     assert exit_.value.code == 2
+
+
+@pytest.fixture(scope="module")
+def short_file(tmp_path_factory):
+    path = tmp_path_factory.mktemp("options") / "short.h5"
+    recording.save(Simulator().session("free", 8, seed=32), path)
+    return path
+
+
+@pytest.mark.parametrize(
+    "options, runtime, refined",
+    [
+        (["--runtime", "onnx", "--free-gains", "--hand-scale", "0.9", "--hand", "left"], "onnx", (True, 0.9, "left")),
+        (["--runtime", "litert", "--lag", "2"], "litert", (False, None, None)),
+        (["--runtime", "onnx", "--estimator", "net"], "onnx", None),  # tf: test_runtimes (its import costs 8 s)
+    ],
+)
+def test_each_estimator_option_reaches_the_estimator_it_names(
+    short_file, tmp_path, monkeypatch, options, runtime, refined
+):
+    """``maghand estimate``'s options as the estimator gets them (the same LiveEstimator as ``maghand live``):
+    the runtime serving the network, free gains on the refined fit, the hand's size (every bone 0.9 of the default
+    hand's) and side, the lag written; without --hand-scale and --hand the size and side are chosen."""
+    from maghand.classical.refined import HandSelectingEstimator, RefinedEstimator
+    from maghand.cli import estimate as command
+    from maghand.forward.hand import HandModel
+
+    made, real = [], command.LiveEstimator
+    monkeypatch.setattr(command, "LiveEstimator", lambda *a, **k: made.append(real(*a, **k)) or made[-1])
+    out = tmp_path / "out.h5"
+    assert command.main(["--recording", str(short_file), "--out", str(out), "--model", str(GENERAL), *options]) == 0
+    (hand,) = made[0].hands
+    assert hand.runtime.name == runtime
+    if refined is None:
+        assert hand.refined is None
+    else:
+        free, scale, side = refined
+        if scale is None:
+            assert isinstance(hand.refined, HandSelectingEstimator) and hand.refined.fixed_scale is None
+            assert hand.refined.settings.get("free_gains", False) is free
+        else:
+            assert isinstance(hand.refined, RefinedEstimator) and hand.refined.free_gains is free
+            model_hand = hand.refined.model.hand
+            assert model_hand.side == side
+            np.testing.assert_allclose(model_hand.bone_lengths, scale * HandModel(side).bone_lengths)
+    lag = int(options[options.index("--lag") + 1]) if "--lag" in options else 0
+    assert recording.load(out).attrs["lag_frames"] == lag
