@@ -203,3 +203,68 @@ def test_the_session_plot_is_a_png_written_into_place(files, tmp_path):
     out = tmp_path / "session.png"
     assert plot_main([str(files[1]), "--out", str(out)]) == 0
     assert out.read_bytes().startswith(PNG) and [p.name for p in tmp_path.iterdir()] == ["session.png"]
+
+
+EDGES = {  # which of the 40 frames have a valid estimate
+    "first frames invalid": np.arange(40) >= 10,
+    "last frames invalid": np.arange(40) < 30,
+    "a gap": (np.arange(40) < 15) | (np.arange(40) >= 25),
+    "a single valid frame": np.arange(40) == 20,
+    "a single valid frame before a full window": np.arange(40) == 2,
+}
+
+
+@pytest.mark.parametrize("edge", EDGES)
+def test_session_edges_are_scored_over_exactly_the_valid_frames_and_plotted(
+    files, tmp_path, capsys, drawn, monkeypatch, edge
+):
+    """Score: the frames scored are the valid ones, the medians theirs (numpy over those frames), the
+    full-history part only the frames with 5 before them (empty where none has); plot: every frame drawn with
+    its validity (the invalid ones shaded) and the valid count in the title."""
+    from maghand import plots
+
+    real, seen = plots.plot_session, []
+    monkeypatch.setattr(plots, "plot_session", lambda *a, **k: seen.append(a) or real(*a, **k))
+    rec = recording.load(files[1])
+    valid = EDGES[edge]
+    rec.valid[:] = valid
+    path = tmp_path / "edge.h5"
+    recording.save(rec, path)
+    code, report, _ = scored(capsys, path, "--json")
+    assert code == 0 and report["frames"]["scored"] == int(valid.sum())
+    frames = np.flatnonzero(valid)
+    errors = per_frame_errors(rec.extras["estimate"][frames], rec.pose_true[frames])
+    assert report["palm_position_m"]["median"] == pytest.approx(np.median(errors["palm_position_m"]))
+    full = frames >= 5
+    if full.any():
+        expected = np.median(errors["finger_angle_deg"][full])
+        assert report["full_history"]["finger_angle_deg"]["median"] == pytest.approx(expected)
+    else:
+        assert report["full_history"] == {}
+    assert plot_main([str(path), "--out", str(tmp_path / "edge.png")]) == 0
+    time_s, pose, shown, _, title = seen[-1]
+    assert len(time_s) == 40 and shown.tolist() == valid.tolist() and title.endswith(f"{int(valid.sum())} valid")
+
+
+def test_both_hands_live_estimate_is_scored_on_its_first_hand(files, tmp_path, capsys):
+    """A both-hands ``maghand live --record`` estimate (N, 64: right then left): the score is the first hand's
+    32 values against the truth; the second hand's values (here NaN in its first frames) do not count."""
+    rec = recording.load(files[1])
+    first = np.array(rec.extras["estimate"], dtype=float)
+    second = first + 0.05
+    second[:10] = np.nan
+    live = recording.Recording(
+        rec.time,
+        rec.voltages,
+        np.full_like(rec.pose, np.nan),
+        np.zeros(40, bool),
+        rec.pose_true,
+        rec.attrs,
+        {"estimate": np.hstack([first, second])},
+    )
+    path = tmp_path / "both.h5"
+    recording.save(live, path)
+    code, report, _ = scored(capsys, path, "--json")
+    assert code == 0 and report["frames"]["scored"] == 40
+    expected = np.median(per_frame_errors(first, rec.pose_true)["palm_position_m"])
+    assert report["palm_position_m"]["median"] == pytest.approx(expected)
