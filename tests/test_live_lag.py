@@ -75,6 +75,28 @@ def test_streamed_poses_equal_an_independent_batch_fit_with_gaps_and_edges(lag):
     assert {12, 25, 26} & smoothed == set()
 
 
+@pytest.mark.parametrize("lag", [1, 2, 3])
+@pytest.mark.parametrize(
+    "valid",
+    [np.arange(20) >= 5, np.arange(20) < 15, np.arange(20) == 9, np.arange(20) < 1],
+    ids=["first frames invalid", "last frames invalid", "a single valid frame", "only the first frame valid"],
+)
+def test_session_edges_leave_every_frame_once_and_smooth_only_valid_runs(lag, valid):
+    """Invalid frames at the start or the end, or one valid frame alone: every frame leaves once and in order, an
+    invalid one as it came (lag_frames 0), a valid one as the independent fit over its run says (a lone frame:
+    itself)."""
+    values = 0.002 * np.arange(20) + np.random.default_rng(lag).normal(0, 1e-4, 20)
+    out = stream(lag, [record(k, float(values[k]), bool(valid[k])) for k in range(20)])
+    assert [r["seq"] for r in out] == list(range(20))
+    expected = independent(values, valid, np.zeros(20, int), lag)
+    for r, want in zip(out, expected):
+        assert r["valid"] is bool(valid[r["seq"]])
+        if want is None:
+            assert r["lag_frames"] == 0 and r["palm_position"][0] == pytest.approx(values[r["seq"]])
+        else:
+            assert r["palm_position"][0] == pytest.approx(want, abs=2e-6), r["seq"]
+
+
 def test_lag_1_smooths():
     rng = np.random.default_rng(1)
     truth = 0.001 * np.arange(60)
