@@ -416,3 +416,19 @@ def test_session_edges_export_no_nan_and_hold_the_right_pose(tmp_path, edge):
     points = np.transpose(ezc3d.c3d(str(out["c3d"]))["data"]["points"][:3], (2, 1, 0))  # (N, P, 3) mm
     np.testing.assert_allclose(points[valid, 7], poses[valid, :3] * 1e3, atol=TOLERANCE_MM)
     assert np.all(np.isnan(points[~valid])) and np.all(np.isfinite(points[valid]))
+
+
+@pytest.mark.parametrize(
+    "options, side, scale", [([], "right", 1.0), (["--hand-scale", "1.2", "--hand", "left"], "left", 1.2)]
+)
+def test_hand_and_hand_scale_give_the_skeleton_they_name(tmp_path, options, side, scale):
+    """The BVH skeleton is the hand the options name: its side, and every bone ``--hand-scale`` times the default
+    hand's (the joints through the independent parser equal HandModel(side).scaled(scale)'s)."""
+    hand = HandModel(side).scaled(scale)
+    poses = random_poses(6, HandModel("right"), seed=31)
+    source = write_recording(tmp_path / "in.h5", poses, np.ones(6, bool), "right")
+    assert export_here(source, "--bvh", tmp_path / "h.bvh", *options) == 0
+    joints = bvh_joint_positions_cm(tmp_path / "h.bvh")
+    expected = hand.forward(poses)["joints"] * 1e3
+    for f, finger in enumerate(FINGERS):
+        np.testing.assert_allclose(joints[f"{finger}_distal_end"] * 10, expected[:, f, 3], atol=TOLERANCE_MM)
