@@ -251,3 +251,39 @@ def test_each_estimator_option_reaches_the_estimator_it_names(
             np.testing.assert_allclose(model_hand.bone_lengths, scale * HandModel(side).bone_lengths)
     lag = int(options[options.index("--lag") + 1]) if "--lag" in options else 0
     assert recording.load(out).attrs["lag_frames"] == lag
+
+
+def test_a_device_profile_undoes_its_units_gains_before_the_estimator(short_file, tmp_path):
+    """``--device``: voltages of a unit 20 % hotter on one marker and with a coil spread, estimated with that
+    unit's profile, give the poses of the nominal unit's voltages; without the profile they do not."""
+    from maghand.cli.estimate import main
+    from maghand.forward.device import DeviceProfile
+
+    rng = np.random.default_rng(4)
+    marker_gains = np.ones(7)
+    marker_gains[2] = 1.2
+    profile = DeviceProfile(
+        coil_gains=1 + rng.uniform(-0.05, 0.05, 32),
+        marker_gains=marker_gains,
+        background_v=np.zeros((7, 32)),
+        background_quadrature_v=np.zeros((7, 32)),
+    )
+    profile.save(tmp_path / "unit.json")
+    rec = recording.load(short_file)
+    volts = rec.voltages * marker_gains[:, None] * profile.coil_gains[None, :]  # what the unit measures
+    hot = recording.Recording(rec.time, volts, rec.pose, rec.valid, rec.pose_true, rec.attrs, rec.extras)
+    recording.save(hot, tmp_path / "hot.h5")
+    runs = {
+        "nominal": [short_file],
+        "corrected": [tmp_path / "hot.h5", "--device", tmp_path / "unit.json"],
+        "uncorrected": [tmp_path / "hot.h5"],
+    }
+    poses = {}
+    for name, (source, *options) in runs.items():
+        out = tmp_path / f"{name}.h5"
+        argv = ["--recording", source, "--out", out, "--model", GENERAL, "--runtime", "onnx", "--hand", "right"]
+        assert main([str(a) for a in argv + options]) == 0
+        poses[name] = recording.load(out).extras["estimate"]
+    assert recording.load(tmp_path / "corrected.h5").attrs["device_profile"] == str(tmp_path / "unit.json")
+    np.testing.assert_allclose(poses["corrected"][:, :3], poses["nominal"][:, :3], atol=1e-5)
+    assert np.max(np.abs(poses["uncorrected"][:, :3] - poses["nominal"][:, :3])) > 1e-4
