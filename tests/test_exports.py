@@ -432,3 +432,40 @@ def test_hand_and_hand_scale_give_the_skeleton_they_name(tmp_path, options, side
     expected = hand.forward(poses)["joints"] * 1e3
     for f, finger in enumerate(FINGERS):
         np.testing.assert_allclose(joints[f"{finger}_distal_end"] * 10, expected[:, f, 3], atol=TOLERANCE_MM)
+
+
+@pytest.mark.parametrize("source", ["pose", "estimate"])
+def test_view_source_shows_the_poses_it_names_and_first_invalid_frames_as_gaps(tmp_path, monkeypatch, source):
+    """``maghand view --source``: the replayed frames carry the recording's pose or the adapter's estimate (as
+    the export does, maghand.exports.poses_of), an invalid frame no palm; the page's server is a stand-in here."""
+    from maghand.cli import view
+    from maghand.live import webview
+
+    published = []
+
+    class Server:
+        def __init__(self, port, host="127.0.0.1", mode="live", on_message=None):
+            self.port, self.info = 1, {}
+
+        def publish(self, message):
+            published.append(message)
+
+        def close(self):
+            pass
+
+    monkeypatch.setattr(webview, "ViewServer", Server)
+    monkeypatch.setattr(view.signal, "signal", lambda *a: None)
+    hand = HandModel("right")
+    poses = random_poses(6, hand, seed=41)
+    valid = np.arange(6) >= 2  # the first two frames invalid
+    estimate = poses + 0.002
+    path = write_recording(tmp_path / "in.h5", poses, valid, extras={"estimate": estimate})
+    assert view.main([str(path), "--source", source, "--speed", "20", "--duration", "0.4", "--quiet"]) == 0
+    seen = {m["index"]: m for m in published}
+    assert {0, 1, 2, 3} <= set(seen)
+    expected = estimate if source == "estimate" else poses
+    for k, message in seen.items():
+        if source == "pose" and k < 2:
+            assert message["valid"] is False and message["palm"] is None and "joints" not in message
+        else:
+            np.testing.assert_allclose(message["palm"], expected[k, :3], atol=1e-12)
