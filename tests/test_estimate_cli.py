@@ -287,3 +287,30 @@ def test_a_device_profile_undoes_its_units_gains_before_the_estimator(short_file
     assert recording.load(tmp_path / "corrected.h5").attrs["device_profile"] == str(tmp_path / "unit.json")
     np.testing.assert_allclose(poses["corrected"][:, :3], poses["nominal"][:, :3], atol=1e-5)
     assert np.max(np.abs(poses["uncorrected"][:, :3] - poses["nominal"][:, :3])) > 1e-4
+
+
+def test_maghand_live_hands_each_estimator_option_to_its_estimator(monkeypatch, tmp_path):
+    """``maghand live``'s options reach the LiveEstimator it builds (stopped there: no device is opened) and
+    its fixed-lag smoother: the same options as ``maghand estimate``, through the adapter's settings."""
+    from maghand.live import adapter
+
+    class Built(Exception):
+        pass
+
+    seen = {}
+
+    def capture(runs, **settings):
+        seen.update(settings, runs=runs)
+        raise Built
+
+    monkeypatch.setattr(adapter, "LiveEstimator", capture)
+    argv = ["--port", "loop://", "--model", str(GENERAL), "--hand", "left", "--runtime", "onnx", "--free-gains"]
+    with pytest.raises(Built):
+        adapter.main(argv + ["--hand-scale", "0.9", "--estimator", "refined", "--device", str(tmp_path / "u.json")])
+    assert seen["runs"] == {"left": GENERAL} and seen["runtime"] == "onnx" and seen["estimator"] == "refined"
+    assert seen["free_gains"] is True and seen["hand_scale"] == pytest.approx(0.9)
+    assert str(seen["device"]) == str(tmp_path / "u.json")
+    seen.clear()
+    with pytest.raises(Built):
+        adapter.main(["--port", "loop://", "--model", str(GENERAL), "--estimator", "net"])
+    assert seen["free_gains"] is False and seen["hand_scale"] is None and seen["estimator"] == "net"
