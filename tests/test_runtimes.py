@@ -37,6 +37,20 @@ def test_portable_files_compute_what_the_savedmodel_computes(run, kind, windows)
     np.testing.assert_allclose(single[7:], reference["finger_angles"][5], atol=1e-3)
 
 
+def test_each_runtime_named_serves_in_that_runtime_and_agrees_with_the_others(windows):
+    """``--runtime litert|onnx|tf`` gives that runtime (by name and by class), each the same poses as the
+    TensorFlow one within the portable files' tolerance."""
+    from maghand.net import runtimes
+
+    served = {kind: open_runtime(RUNS[1], kind) for kind in ("litert", "onnx", "tf")}
+    assert {kind: r.name for kind, r in served.items()} == {"litert": "litert", "onnx": "onnx", "tf": "tf"}
+    assert isinstance(served["tf"], runtimes.TensorFlowRuntime)
+    assert type(served["litert"]) is not type(served["onnx"])
+    reference = served["tf"].serve(windows[:8])["palm_position"]
+    for kind in ("litert", "onnx"):
+        np.testing.assert_allclose(served[kind].serve(windows[:8])["palm_position"], reference, atol=1e-5)
+
+
 @pytest.mark.slow
 def test_auto_picks_a_portable_runtime_and_an_exported_file_changed_is_refused(quick_run, tmp_path):
     assert open_runtime(RUNS[1], "auto").name in ("litert", "onnx")
