@@ -204,3 +204,113 @@ def test_live_hand_names_the_side_of_model_and_refuses_two_models(tmp_path):
     with pytest.raises(SystemExit) as exit_:
         main(["--port", "loop://", "--model-right", str(tmp_path), "--hand", "left"])
     assert exit_.value.code == 2
+
+
+@pytest.fixture(scope="module")
+def short_file(tmp_path_factory):
+    path = tmp_path_factory.mktemp("options") / "short.h5"
+    recording.save(Simulator().session("free", 8, seed=32), path)
+    return path
+
+
+@pytest.mark.parametrize(
+    "options, runtime, refined",
+    [
+        (["--runtime", "onnx", "--free-gains", "--hand-scale", "0.9", "--hand", "left"], "onnx", (True, 0.9, "left")),
+        (["--runtime", "litert", "--lag", "2"], "litert", (False, None, None)),
+        (["--runtime", "onnx", "--estimator", "net"], "onnx", None),  # tf: test_runtimes (its import costs 8 s)
+    ],
+)
+def test_each_estimator_option_reaches_the_estimator_it_names(
+    short_file, tmp_path, monkeypatch, options, runtime, refined
+):
+    """``maghand estimate``'s options as the estimator gets them (the same LiveEstimator as ``maghand live``):
+    the runtime serving the network, free gains on the refined fit, the hand's size (every bone 0.9 of the default
+    hand's) and side, the lag written; without --hand-scale and --hand the size and side are chosen."""
+    from maghand.classical.refined import HandSelectingEstimator, RefinedEstimator
+    from maghand.cli import estimate as command
+    from maghand.forward.hand import HandModel
+
+    made, real = [], command.LiveEstimator
+    monkeypatch.setattr(command, "LiveEstimator", lambda *a, **k: made.append(real(*a, **k)) or made[-1])
+    out = tmp_path / "out.h5"
+    assert command.main(["--recording", str(short_file), "--out", str(out), "--model", str(GENERAL), *options]) == 0
+    (hand,) = made[0].hands
+    assert hand.runtime.name == runtime
+    if refined is None:
+        assert hand.refined is None
+    else:
+        free, scale, side = refined
+        if scale is None:
+            assert isinstance(hand.refined, HandSelectingEstimator) and hand.refined.fixed_scale is None
+            assert hand.refined.settings.get("free_gains", False) is free
+        else:
+            assert isinstance(hand.refined, RefinedEstimator) and hand.refined.free_gains is free
+            model_hand = hand.refined.model.hand
+            assert model_hand.side == side
+            np.testing.assert_allclose(model_hand.bone_lengths, scale * HandModel(side).bone_lengths)
+    lag = int(options[options.index("--lag") + 1]) if "--lag" in options else 0
+    assert recording.load(out).attrs["lag_frames"] == lag
+
+
+def test_a_device_profile_undoes_its_units_gains_before_the_estimator(short_file, tmp_path):
+    """``--device``: voltages of a unit 20 % hotter on one marker and with a coil spread, estimated with that
+    unit's profile, give the poses of the nominal unit's voltages; without the profile they do not."""
+    from maghand.cli.estimate import main
+    from maghand.forward.device import DeviceProfile
+
+    rng = np.random.default_rng(4)
+    marker_gains = np.ones(7)
+    marker_gains[2] = 1.2
+    profile = DeviceProfile(
+        coil_gains=1 + rng.uniform(-0.05, 0.05, 32),
+        marker_gains=marker_gains,
+        background_v=np.zeros((7, 32)),
+        background_quadrature_v=np.zeros((7, 32)),
+    )
+    profile.save(tmp_path / "unit.json")
+    rec = recording.load(short_file)
+    volts = rec.voltages * marker_gains[:, None] * profile.coil_gains[None, :]  # what the unit measures
+    hot = recording.Recording(rec.time, volts, rec.pose, rec.valid, rec.pose_true, rec.attrs, rec.extras)
+    recording.save(hot, tmp_path / "hot.h5")
+    runs = {
+        "nominal": [short_file],
+        "corrected": [tmp_path / "hot.h5", "--device", tmp_path / "unit.json"],
+        "uncorrected": [tmp_path / "hot.h5"],
+    }
+    poses = {}
+    for name, (source, *options) in runs.items():
+        out = tmp_path / f"{name}.h5"
+        argv = ["--recording", source, "--out", out, "--model", GENERAL, "--runtime", "onnx", "--hand", "right"]
+        assert main([str(a) for a in argv + options]) == 0
+        poses[name] = recording.load(out).extras["estimate"]
+    assert recording.load(tmp_path / "corrected.h5").attrs["device_profile"] == str(tmp_path / "unit.json")
+    np.testing.assert_allclose(poses["corrected"][:, :3], poses["nominal"][:, :3], atol=1e-5)
+    assert np.max(np.abs(poses["uncorrected"][:, :3] - poses["nominal"][:, :3])) > 1e-4
+
+
+def test_maghand_live_hands_each_estimator_option_to_its_estimator(monkeypatch, tmp_path):
+    """``maghand live``'s options reach the LiveEstimator it builds (stopped there: no device is opened) and
+    its fixed-lag smoother: the same options as ``maghand estimate``, through the adapter's settings."""
+    from maghand.live import adapter
+
+    class Built(Exception):
+        pass
+
+    seen = {}
+
+    def capture(runs, **settings):
+        seen.update(settings, runs=runs)
+        raise Built
+
+    monkeypatch.setattr(adapter, "LiveEstimator", capture)
+    argv = ["--port", "loop://", "--model", str(GENERAL), "--hand", "left", "--runtime", "onnx", "--free-gains"]
+    with pytest.raises(Built):
+        adapter.main(argv + ["--hand-scale", "0.9", "--estimator", "refined", "--device", str(tmp_path / "u.json")])
+    assert seen["runs"] == {"left": GENERAL} and seen["runtime"] == "onnx" and seen["estimator"] == "refined"
+    assert seen["free_gains"] is True and seen["hand_scale"] == pytest.approx(0.9)
+    assert str(seen["device"]) == str(tmp_path / "u.json")
+    seen.clear()
+    with pytest.raises(Built):
+        adapter.main(["--port", "loop://", "--model", str(GENERAL), "--estimator", "net"])
+    assert seen["free_gains"] is False and seen["hand_scale"] is None and seen["estimator"] == "net"

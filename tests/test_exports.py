@@ -378,3 +378,94 @@ def test_bvh_of_right_angle_fingers_is_right_and_warns_nothing(tmp_path, recwarn
     for f, finger in enumerate(FINGERS):
         for k, name in enumerate((f"{finger}_proximal", f"{finger}_intermediate", f"{finger}_distal")):
             np.testing.assert_allclose(joints[name] * 10, expected[:, f, k], atol=TOLERANCE_MM, err_msg=name)
+
+
+EDGES = {  # which of 12 frames have a valid pose: the session edges a consumer of recordings meets
+    "first frames invalid": np.arange(12) >= 4,
+    "last frames invalid": np.arange(12) < 8,
+    "a gap": (np.arange(12) < 5) | (np.arange(12) >= 8),
+    "a single valid frame": np.arange(12) == 6,
+}
+
+
+@pytest.mark.parametrize("edge", EDGES)
+def test_session_edges_export_no_nan_and_hold_the_right_pose(tmp_path, edge):
+    """BVH holds, for an invalid frame, the last valid pose before it, or the first valid one before the first
+    (never frame 0's missing pose: no NaN in the file); CSV and C3D keep every invalid frame a gap and every
+    valid one exact. The held index here is written out frame by frame."""
+    import ezc3d
+
+    hand = HandModel("right")
+    poses = random_poses(12, hand, seed=21)
+    valid = EDGES[edge]
+    source = write_recording(tmp_path / "in.h5", poses, valid)
+    out = {suffix: tmp_path / f"hand.{suffix}" for suffix in ("bvh", "csv", "c3d")}
+    assert export_here(source, "--bvh", out["bvh"], "--csv", out["csv"], "--c3d", out["c3d"]) == 0
+    first = int(np.flatnonzero(valid)[0])
+    held = [max((j for j in range(i + 1) if valid[j]), default=first) for i in range(12)]
+    text = out["bvh"].read_text()
+    assert "nan" not in text.lower()
+    joints = bvh_joint_positions_cm(out["bvh"])
+    np.testing.assert_allclose(joints["palm"] * 10, poses[held, :3] * 1e3, atol=TOLERANCE_MM)
+    tip = hand.forward(poses[held])["joints"][:, 1, 3] * 1e3  # the index fingertip, mm
+    np.testing.assert_allclose(joints["index_distal_end"] * 10, tip, atol=TOLERANCE_MM)
+    table = pd.read_csv(out["csv"])
+    assert table["valid"].tolist() == valid.astype(int).tolist()
+    np.testing.assert_allclose(table.iloc[valid, 2:].to_numpy(), poses[valid], rtol=1e-8, atol=1e-12)
+    assert table.iloc[~valid, 2:].isna().all().all()
+    points = np.transpose(ezc3d.c3d(str(out["c3d"]))["data"]["points"][:3], (2, 1, 0))  # (N, P, 3) mm
+    np.testing.assert_allclose(points[valid, 7], poses[valid, :3] * 1e3, atol=TOLERANCE_MM)
+    assert np.all(np.isnan(points[~valid])) and np.all(np.isfinite(points[valid]))
+
+
+@pytest.mark.parametrize(
+    "options, side, scale", [([], "right", 1.0), (["--hand-scale", "1.2", "--hand", "left"], "left", 1.2)]
+)
+def test_hand_and_hand_scale_give_the_skeleton_they_name(tmp_path, options, side, scale):
+    """The BVH skeleton is the hand the options name: its side, and every bone ``--hand-scale`` times the default
+    hand's (the joints through the independent parser equal HandModel(side).scaled(scale)'s)."""
+    hand = HandModel(side).scaled(scale)
+    poses = random_poses(6, HandModel("right"), seed=31)
+    source = write_recording(tmp_path / "in.h5", poses, np.ones(6, bool), "right")
+    assert export_here(source, "--bvh", tmp_path / "h.bvh", *options) == 0
+    joints = bvh_joint_positions_cm(tmp_path / "h.bvh")
+    expected = hand.forward(poses)["joints"] * 1e3
+    for f, finger in enumerate(FINGERS):
+        np.testing.assert_allclose(joints[f"{finger}_distal_end"] * 10, expected[:, f, 3], atol=TOLERANCE_MM)
+
+
+@pytest.mark.parametrize("source", ["pose", "estimate"])
+def test_view_source_shows_the_poses_it_names_and_first_invalid_frames_as_gaps(tmp_path, monkeypatch, source):
+    """``maghand view --source``: the replayed frames carry the recording's pose or the adapter's estimate (as
+    the export does, maghand.exports.poses_of), an invalid frame no palm; the page's server is a stand-in here."""
+    from maghand.cli import view
+    from maghand.live import webview
+
+    published = []
+
+    class Server:
+        def __init__(self, port, host="127.0.0.1", mode="live", on_message=None):
+            self.port, self.info = 1, {}
+
+        def publish(self, message):
+            published.append(message)
+
+        def close(self):
+            pass
+
+    monkeypatch.setattr(webview, "ViewServer", Server)
+    monkeypatch.setattr(view.signal, "signal", lambda *a: None)
+    hand = HandModel("right")
+    poses = random_poses(6, hand, seed=41)
+    valid = np.arange(6) >= 2  # the first two frames invalid
+    estimate = poses + 0.002
+    path = write_recording(tmp_path / "in.h5", poses, valid, extras={"estimate": estimate})
+    assert view.main([str(path), "--source", source, "--speed", "20", "--duration", "0.4", "--quiet"]) == 0
+    seen = {m["index"]: m for m in published}
+    assert {0, 1, 2, 3} <= set(seen)
+    expected = estimate if source == "estimate" else poses
+    for k, message in seen.items():
+        if source == "pose" and k < 2:
+            assert message["valid"] is False and message["palm"] is None and "joints" not in message
+        else:
+            np.testing.assert_allclose(message["palm"], expected[k, :3], atol=1e-12)
