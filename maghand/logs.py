@@ -95,3 +95,13 @@ def cpu_model() -> str:
         ),
         "unknown CPU",
     )
+
+
+def progress(items, desc: str, total: int | None = None, unit: str = "frame"):
+    """``items`` with a tqdm bar named ``desc`` on a terminal's stderr, none in a pipe or a log file (tqdm's
+    ``disable=None``): a step of more than a few seconds (estimate, calibrate, the rig) shows that it moves."""
+    import sys
+
+    from tqdm import tqdm
+
+    yield from tqdm(items, desc=desc, total=total, unit=unit, disable=None, leave=False, file=sys.stderr)

@@ -104,7 +104,7 @@ def test_adapter_settings_without_a_model_serve_the_default_run(tmp_path):
 
     settings = AdapterSettings(port="socket://127.0.0.1:9", out=tmp_path / "p.jsonl", runtime="litert")
     with ThreadPoolExecutor(1) as pool:
-        assert pool.submit(run, settings).result(timeout=120) == 1
+        assert pool.submit(run, settings).result(timeout=120) == 2  # a port that cannot be opened: exit 2
 
 
 # The documented snippets, executed as written in a folder holding session.h5 and the committed runs -----------------

@@ -126,7 +126,8 @@ def first_message(url: str, limit_s: float = 20.0) -> dict:
     from websockets.sync.client import connect
 
     deadline = time.monotonic() + limit_s
-    with connect(url, open_timeout=10) as socket:
+    origin = "http://" + url.split("://")[1].split("/")[0]  # the page's own (the view refuses any other)
+    with connect(url, open_timeout=10, origin=origin) as socket:
         while time.monotonic() < deadline:
             message = json.loads(socket.recv(timeout=10))
             if "coils" in message:

@@ -93,7 +93,7 @@ def test_with_overwrite_a_mistyped_port_still_leaves_the_previous_files_alone(se
         "--model",
         ROOT / "models" / "general",
     )
-    assert result.returncode == 1 and "no such port" in result.stderr and "Traceback" not in result.stderr
+    assert result.returncode == 2 and "no such port" in result.stderr and "Traceback" not in result.stderr
     assert recording.load(keep).n_frames == 300 and lines.read_text() == '{"seq": 0}\n'
     assert sorted(p.name for p in tmp_path.iterdir()) == ["keep.h5", "keep.jsonl"]
 

@@ -659,7 +659,8 @@ def test_the_load_bound_counts_bytes_not_elements(tmp_path, monkeypatch):
     path = tmp_path / "r.h5"
     recording.save(rec, path)
     with h5py.File(path, "r") as f:
-        datasets = list(recording._datasets(f))
+        datasets: list = []
+        f.visititems(lambda name, item: datasets.append(item) if isinstance(item, h5py.Dataset) else None)
         elements = sum(ds.size for ds in datasets)
         nbytes = sum(ds.size * ds.dtype.itemsize for ds in datasets)
     assert nbytes > 2 * elements

@@ -23,7 +23,7 @@ import logging
 import numpy as np
 
 from maghand.io.recording import Recording, RecordingError
-from maghand.net.estimator import check_compatible
+from maghand.io.recording import check_compatible
 from maghand.forward.device import DeviceProfile, DeviceProfileError
 from maghand.forward.model import forward_of, reference_peak_v
 

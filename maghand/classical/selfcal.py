@@ -281,7 +281,7 @@ def self_calibrate(
     residual, signal, jac_pose = problem.linearise(poses, unit)
     first_chi2 = float(np.mean(residual**2))
     damping, accepted = 1e-2, 0
-    from maghand.progress import progress
+    from maghand.logs import progress
 
     for iteration in progress(range(iterations), "joint fit", unit="iteration"):
         weights = problem.frame_weights(residual)  # held for the iteration: trial and current compared alike

@@ -399,3 +399,30 @@ def history_windows(voltages: np.ndarray, history: int = HISTORY, padding: str =
     elif padding != "edge":
         raise ValueError(f"unknown history padding {padding!r}; expected 'edge' or 'zeros'")
     return windows
+
+
+def check_compatible(rec, meta: dict, source) -> None:
+    """A recording is estimated or scored by a run only if it comes from the device the run expects (marker
+    channels, marker frequencies, coil pitch and radius; docs/model-contract.md); otherwise a RecordingError
+    names the file, the field and both values, before anything is computed or written."""
+    markers = meta["input_shape"][1]
+    if rec.n_markers != markers:
+        raise RecordingError(
+            f"{source}: field 'voltages': {rec.n_markers} marker channels, the model expects {markers}"
+        )
+    layout = meta.get("coil_layout") or {}
+    for key, model_key in (("coil_pitch_m", "pitch_m"), ("coil_radius_m", "radius_m")):
+        value, expected = rec.attrs.get(key), layout.get(model_key)
+        if value is not None and expected is not None and abs(float(value) - float(expected)) > 1e-6:
+            raise RecordingError(
+                f"{source}: field '{key}': {value} m, the model was trained for {expected} m (another device)"
+            )
+    freqs, model_freqs = rec.attrs.get("marker_frequencies_hz"), meta.get("marker_frequencies_hz")
+    if (
+        freqs is not None
+        and model_freqs is not None
+        and (np.shape(freqs) != np.shape(model_freqs) or not np.allclose(freqs, model_freqs, rtol=1e-6))
+    ):
+        raise RecordingError(
+            f"{source}: field 'marker_frequencies_hz': {freqs} Hz, the model expects {model_freqs} Hz (another device)"
+        )

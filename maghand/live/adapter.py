@@ -41,6 +41,7 @@ from maghand.io.outputs import GrowingFile
 from maghand.io.serial_link import SerialLink
 from maghand.live.plausibility import DISTORTION_THRESHOLD, UNCALIBRATED_THRESHOLD
 from maghand.live.lag import FixedLag
+from maghand.live.nominal import forward_for
 from maghand.live.plausibility import INVALIDATING, MIN_SIGNAL_V, finite_list, input_warnings, output_warnings
 from maghand.live.window import FrameWindow
 
@@ -294,21 +295,6 @@ def check_one_device(runtimes) -> None:
             for r in runtimes
         )
         raise ModelError(f"the runs were trained for different coil arrays, one device has one ({described})")
-
-
-def forward_for(meta: dict, side: str = "right", noise_v: float | None = None):
-    """The nominal forward model of a run: its marker frequencies and coil layout, one hand side."""
-    from maghand.forward.model import ForwardModel
-    from maghand.layout import CoilArray
-
-    layout = meta.get("coil_layout", {})
-    return ForwardModel.for_layout(
-        meta["marker_frequencies_hz"],
-        layout.get("pitch_m", CoilArray.pitch),
-        layout.get("radius_m", CoilArray.radius),
-        side,
-        noise_v,
-    )
 
 
 def refined_for(meta: dict, hand: str, noise_v: float | None, free_gains: bool, hand_scale: float | None = None):

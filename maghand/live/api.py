@@ -1,13 +1,15 @@
 """The public Python API: :class:`Tracker` (frames in, poses out) and :func:`estimate` (a whole recording), with the
 commands' defaults: the shipped ``models/general`` resolved as ``maghand estimate`` resolves it, the refined
-estimator (the network's pose fitted to the voltages by the physics), the field check on.
+estimator (the network's pose fitted to the voltages by the physics), the field check on::
 
->>> import maghand
->>> result = maghand.estimate("session.h5")              # or a maghand.io.recording.Recording
->>> result.pose.shape, result.valid.shape                # (N, 32) recording-format poses, (N,) bool
->>> result.extras["residual"], result.extras["position_std_m"]   # (N,) reduced chi-square, (N,) m
->>> tracker = maghand.Tracker()                          # one frame at a time, as the live adapter
->>> record = tracker.update(volts)                       # (7, 32) V -> a pose record (docs/live-output.md)
+    import maghand
+    result = maghand.estimate("session.h5")              # or a maghand.io.recording.Recording
+    result.pose.shape, result.valid.shape                # (N, 32) recording-format poses, (N,) bool
+    result.extras["residual"], result.extras["position_std_m"]   # (N,) reduced chi-square, (N,) m
+    tracker = maghand.Tracker()                          # one frame at a time, as the live adapter
+    record = tracker.update(volts)                       # (7, 32) V -> a pose record (docs/live-output.md)
+
+(the same calls run in README.md's snippet, which tests/test_api.py executes).
 
 Both run every frame through ``maghand.live.adapter.LiveEstimator.estimate_frame``: the poses are the adapter's
 and ``maghand estimate``'s for the same frames.
@@ -27,8 +29,9 @@ from maghand.live.adapter import FieldCheck, LiveEstimator
 
 log = logging.getLogger(__name__)
 
-#: The runtime of the network offline (``maghand estimate``'s default).
-RUNTIME = "litert"
+#: The runtime of the network, as ``maghand estimate`` and ``maghand live`` default to (the first portable runtime
+#: installed: LiteRT, else ONNX Runtime).
+RUNTIME = "auto"
 
 
 @dataclass

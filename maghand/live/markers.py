@@ -49,15 +49,14 @@ def serve_both_hands(live, n_markers: int) -> bool:
     Only before the first pose and without a device profile (its gains are of one hand's markers); the
     adapter allows it only when no output is shaped by the count of hands (LSL, the web view, a recording).
     """
-    from maghand.live.adapter import HandEstimator
-
     if len(live.hands) != 1 or live.device is not None or n_markers != 2 * live.n_markers:
         return False
     only, run = live.hands[0], live.marker_notice.runs.get("auto")
     if run is None or only.hand != "both":  # a run of one side (models/paper), or a side given
         return False
-    right = HandEstimator(run, 0, "right", **live.hand_options)
-    left = HandEstimator(run, right.channels.stop, "left", **live.hand_options)
+    make = type(only)  # the adapter's HandEstimator (not imported: the adapter imports this module)
+    right = make(run, 0, "right", **live.hand_options)
+    left = make(run, right.channels.stop, "left", **live.hand_options)
     live.hands = [right, left]
     live.n_markers = left.channels.stop
     live.frequencies = [f for h in live.hands for f in h.frequencies]

@@ -31,7 +31,7 @@ def estimate_recording(rec: Recording, live: LiveEstimator, lag: int = 0) -> dic
         "position_std_m": np.full(n, np.nan),
     }
     sides, records = [], []
-    from maghand.progress import progress
+    from maghand.logs import progress
 
     for k in progress(range(n), "estimating"):
         frame_records, estimate, _ = live.estimate_frame(

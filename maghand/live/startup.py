@@ -30,7 +30,7 @@ WARM_UP_PALM_M = (0.0, 0.0, 0.05)
 def warm_up_volts(live) -> tuple[np.ndarray, list[np.ndarray]]:
     """Voltages (M, 32) V of a flat hand above the centre of the array on every hand's channels (the nominal
     forward model of each hand's run), and each hand's pose (32,)."""
-    from maghand.live.adapter import forward_for
+    from maghand.live.nominal import forward_for
 
     volts, poses = [], []
     for hand in live.hands:

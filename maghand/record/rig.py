@@ -339,7 +339,7 @@ def main(argv=None) -> int:
         rig.optical_noise = ()  # the emulators' defaults: a lab's noise
     try:
         rig.launch()
-        from maghand.progress import progress
+        from maghand.logs import progress
 
         for _ in progress(range(int(np.ceil(args.duration))), "recording", unit="s"):  # a bar on a terminal
             if rig.procs["im3d"].poll() is not None:
