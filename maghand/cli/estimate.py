@@ -23,31 +23,111 @@ from maghand.cli.boundary import error_boundary
 
 import argparse
 import logging
+import os
 import sys
 import time
+from concurrent.futures import Future, ProcessPoolExecutor
+from contextlib import contextmanager
+from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
 
 from maghand import logs
 from maghand.config import command_parser
-from maghand.io.outputs import check_output
+from maghand.errors import MaghandError
+from maghand.io.outputs import check_outputs
 from maghand.io.recording import Recording, load, save
-from maghand.live.adapter import FieldCheck, LiveEstimator, estimator_options, model_options
-from maghand.live.offline import estimate_recording
+from maghand.live.adapter import FieldCheck, estimator_options, model_options
+from maghand.live import chunked
+from maghand.live.offline import apply_lag
 
 log = logging.getLogger("maghand.estimate")
 
 
 def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     parser = command_parser(__doc__, prog)
-    parser.add_argument("--recording", type=Path, required=True, help="input recording (.h5)")
-    parser.add_argument("--out", type=Path, required=True, help="output recording (.h5); never the input")
+    parser.add_argument(
+        "--recording",
+        type=Path,
+        nargs="+",
+        required=True,
+        help="input recording(s) (.h5), or folders of them (every *.h5 inside)",
+    )
+    where = parser.add_mutually_exclusive_group(required=True)
+    where.add_argument("--out", type=Path, help="output recording (.h5) of one input; never the input")
+    where.add_argument("--out-dir", type=Path, help="folder of the outputs, each named as its input")
     model_options(parser, two_hands=False)  # the adapter's own declarations: one default each
     estimator_options(parser)
-    parser.add_argument("--overwrite", action="store_true", help="replace an existing --out (never the input)")
+    parser.add_argument("--overwrite", action="store_true", help="replace existing outputs (never an input)")
+    scale = parser.add_argument_group("many and long recordings (maghand.live.chunked)")
+    scale.add_argument(
+        "--workers",
+        type=int,
+        default=os.cpu_count() or 1,
+        help="worker processes, each with its model (default: the CPU count; 1: in this process)",
+    )
+    scale.add_argument(
+        "--chunk-frames",
+        type=int,
+        default=chunked.CHUNK_FRAMES,
+        help="frames of a chunk of a long recording (default %(default)s; a recording no longer is one pass)",
+    )
+    scale.add_argument(
+        "--warmup-frames",
+        type=int,
+        default=chunked.WARMUP_FRAMES,
+        help="frames estimated and dropped before each chunk but the first (default %(default)s)",
+    )
+    scale.add_argument("--dask", action="store_true", help="run on a local Dask cluster of --workers processes")
+    scale.add_argument("--scheduler", help="run on the Dask cluster of this scheduler (e.g. tcp://host:8786)")
     logs.add_arguments(parser)
     return parser
+
+
+def inputs_of(paths: list[Path]) -> list[Path]:
+    """The recordings named: files as given, folders' *.h5 files sorted by name."""
+    found: list[Path] = []
+    for path in paths:
+        found.extend(sorted(path.glob("*.h5")) if path.is_dir() else [path])
+    return found
+
+
+def _one_thread() -> None:
+    """A worker's numerical libraries on one thread each: the workers share the cores."""
+    for name in ("OMP_NUM_THREADS", "TF_NUM_INTRAOP_THREADS", "TF_NUM_INTEROP_THREADS", "NUMBA_NUM_THREADS"):
+        os.environ[name] = "1"
+
+
+class Inline:
+    """The futures API's ``submit`` run at once in this process (``--workers 1``)."""
+
+    def submit(self, fn, *args) -> Future:
+        future: Future = Future()
+        future.set_result(fn(*args))
+        return future
+
+
+@contextmanager
+def executor(args: argparse.Namespace, tasks: int):
+    """What runs the ``tasks`` chunks: a Dask cluster where asked, else a pool of spawned processes (no more than
+    there are chunks), or this process where one would do."""
+    if args.dask or args.scheduler:
+        try:
+            from distributed import Client, LocalCluster
+        except ImportError:
+            raise MaghandError("--dask/--scheduler need Dask: python -m pip install 'dask[distributed]'") from None
+        if args.scheduler:
+            with Client(args.scheduler) as client:
+                yield client
+        else:
+            with LocalCluster(n_workers=args.workers, threads_per_worker=1) as cluster, Client(cluster) as client:
+                yield client
+    elif min(args.workers, tasks) == 1:
+        yield Inline()
+    else:
+        with ProcessPoolExecutor(min(args.workers, tasks), get_context("spawn"), initializer=_one_thread) as pool:
+            yield pool
 
 
 @error_boundary("maghand estimate")
@@ -55,42 +135,93 @@ def main(argv=None, prog: str | None = None) -> int:
     parser = build_parser(prog)
     args = parser.parse_args(argv)
     logs.configure(args.verbose, args.quiet, None)
+    for option in ("workers", "chunk_frames", "warmup_frames"):
+        if getattr(args, option) < 1 - (option == "warmup_frames"):
+            parser.error(f"--{option.replace('_', '-')} must be at least {1 - (option == 'warmup_frames')}")
     if args.model is None:
         from maghand.net.estimator import default_run
 
         args.model = default_run("general")
-    check_output(args.out, (args.recording, args.device, args.model / "metadata.json"), args.overwrite)
-    rec = load(args.recording)
-    side = args.hand or rec.attrs.get("live_hand") or rec.attrs.get("hand")  # as the adapter did, if it made it
-    side = side if side in ("right", "left") else "auto"
-    live = LiveEstimator(
-        {side: args.model},
-        trust_model=args.trust_model,
-        device=args.device,
-        runtime=args.runtime,
-        estimator=args.estimator,
-        free_gains=args.free_gains,
-        hand_scale=args.hand_scale,
-        field_check=FieldCheck(args.field_check, args.noise_v, args.residual_threshold),
+    inputs = inputs_of(args.recording)
+    if not inputs:
+        parser.error(f"--recording {' '.join(map(str, args.recording))}: no .h5 recording there")
+    if args.out is not None and len(inputs) > 1:
+        parser.error(f"--out names one output for {len(inputs)} recordings: give --out-dir")
+    outputs = (
+        {f"--out-dir {i.name}": args.out_dir / i.name for i in inputs} if args.out is None else {"--out": args.out}
     )
-    if live.n_markers != rec.n_markers:
-        print(
-            f"error: {args.recording}: {rec.n_markers} marker channels, the run {args.model} reads {live.n_markers}",
-            file=sys.stderr,
+    outputs = check_outputs(outputs, (*inputs, args.device, args.model / "metadata.json"), args.overwrite)
+    jobs = list(zip(inputs, outputs.values()))
+
+    def spec(hand: str) -> chunked.EstimatorSpec:
+        return chunked.EstimatorSpec(
+            args.model.resolve(),
+            hand,
+            args.trust_model,
+            None if args.device is None else args.device.resolve(),
+            args.runtime,
+            args.estimator,
+            args.free_gains,
+            args.hand_scale,
+            FieldCheck(args.field_check, args.noise_v, args.residual_threshold),
         )
-        return 2
+
+    live = spec(args.hand or "auto").build()  # the run and the device profile checked here, before any work
+    frames = {}
+    for path, _ in jobs:
+        rec = load(path)
+        if live.n_markers != rec.n_markers:
+            print(
+                f"error: {path}: {rec.n_markers} marker channels, the run {args.model} reads {live.n_markers}",
+                file=sys.stderr,
+            )
+            return 2
+        frames[path] = (rec.n_frames, _side_of(args.hand, rec))
+        del rec
+    del live
     start = time.perf_counter()
-    out = estimate_recording(rec, live, args.lag)
+    tasks = sum(len(chunked.plan_chunks(n, args.chunk_frames, args.warmup_frames)) for n, _ in frames.values())
+    with executor(args, tasks) as runner:
+        pending = []
+        for path, out in jobs:
+            n, hand = frames[path]
+            assemble = chunked.estimate_chunked(
+                runner.submit, spec(hand), path.resolve(), n, args.chunk_frames, args.warmup_frames, args.lag > 0
+            )
+            pending.append((path, out, assemble))
+        total = 0
+        for path, out_path, assemble in pending:
+            out = apply_lag(assemble(), args.lag)
+            rec = load(path)
+            write_estimate(rec, out, args, path, out_path)
+            total += rec.n_frames
+            log_score(rec, out, out_path)
+            del rec, out
     seconds = time.perf_counter() - start
+    log.info(f"{len(jobs)} recordings, {total} frames in {seconds:.1f} s ({total / max(seconds, 1e-9):.0f} frames/s)")
+    return 0
+
+
+def _side_of(hand: str | None, rec: Recording) -> str:
+    """The side to estimate: the option's, else the one the adapter recorded (if it made the recording)."""
+    side = hand or rec.attrs.get("live_hand") or rec.attrs.get("hand")
+    return side if side in ("right", "left") else "auto"
+
+
+def write_estimate(rec: Recording, out: dict, args: argparse.Namespace, source: Path, path: Path) -> None:
+    """The output recording (docs/recording-format.md), written atomically."""
     pose = np.where(out["valid"][:, None], out["pose"], np.nan)
     attrs = {
         **rec.attrs,
         "hand": out["hand"] or rec.attrs.get("hand", "right"),
         "estimator": args.estimator,
-        "estimated_from": str(args.recording),
+        "estimated_from": str(source),
         "model": str(args.model),
         "lag_frames": int(args.lag),
+        "chunks": int(out["chunks"]),
     }
+    if out["chunks"] > 1:  # the measured difference from one pass on the seams (maghand.live.chunked)
+        attrs["chunk_seam_position_m"], attrs["chunk_seam_angle_deg"] = out["seam_position_m"], out["seam_angle_deg"]
     if args.device:
         attrs["device_profile"] = str(args.device)
     extras = {
@@ -101,13 +232,11 @@ def main(argv=None, prog: str | None = None) -> int:
         "input_pose": rec.pose,
         "input_valid": rec.valid,
     }
-    save(Recording(rec.time, rec.voltages, pose, out["valid"], rec.pose_true, attrs, extras), args.out)
+    save(Recording(rec.time, rec.voltages, pose, out["valid"], rec.pose_true, attrs, extras), path)
+    seams = f", {out['chunks']} chunks (seams within {out['seam_position_m']:.2g} m, {out['seam_angle_deg']:.2g} deg)"
     log.info(
-        f"{rec.n_frames} frames in {seconds:.1f} s ({rec.n_frames / max(seconds, 1e-9):.0f} frames/s), "
-        f"{int(out['valid'].sum())} valid; wrote {args.out}"
+        f"{rec.n_frames} frames, {int(out['valid'].sum())} valid{seams if out['chunks'] > 1 else ''}; wrote {path}"
     )
-    log_score(rec, out, args.out)
-    return 0
 
 
 def log_score(rec: Recording, out: dict, path: Path) -> None:

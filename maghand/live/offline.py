@@ -6,14 +6,13 @@ the joint fit's starts; adaptation (maghand.live.labels) as labels.
 
 from __future__ import annotations
 
-import time
-
 from typing import Any
 
 import numpy as np
 
 from maghand.io.recording import Recording
 from maghand.live.adapter import LiveEstimator
+from maghand.live.chunked import run_frames
 from maghand.live.lag import FixedLag, record_pose
 
 
@@ -24,25 +23,14 @@ def estimate_recording(rec: Recording, live: LiveEstimator, lag: int = 0) -> dic
     n = rec.n_frames
     sequence = np.asarray(rec.extras.get("sequence", np.arange(n)), dtype=np.int64)
     device_us = np.round(np.asarray(rec.extras.get("device_time_s", rec.time)) * 1e6).astype(np.int64)
-    out: dict[str, Any] = {
-        "pose": np.full((n, 32), np.nan),
-        "valid": np.zeros(n, bool),
-        "residual": np.full(n, np.nan),
-        "position_std_m": np.full(n, np.nan),
-    }
-    sides, records = [], []
-    for k in range(n):
-        frame_records, estimate, _ = live.estimate_frame(
-            int(sequence[k]), int(device_us[k]), rec.voltages[k].astype(float), time.monotonic()
-        )
-        record = frame_records[0]
-        out["pose"][k] = estimate[:32]
-        out["valid"][k] = record["valid"]
-        out["residual"][k] = np.nan if record["residual"] is None else record["residual"]
-        out["position_std_m"][k] = np.nan if record["position_std_m"] is None else record["position_std_m"]
-        sides.append(record["hand"])
-        records.append(record)
-    if lag > 0:  # the adapter's own fixed lag (maghand.live.lag), over the records it would have emitted
+    return apply_lag(run_frames(live, sequence, device_us, rec.voltages), lag)
+
+
+def apply_lag(out: dict[str, Any], lag: int) -> dict[str, Any]:
+    """``out`` (of maghand.live.chunked.run_frames) with the poses the adapter's ``--lag`` emits: its own fixed
+    lag (maghand.live.lag) over the records it would have emitted; the records dropped."""
+    records = out.pop("records")
+    if lag > 0:
         lagger = FixedLag(lag)
         emitted = [frame[0] for record in records for frame in lagger.push([record])] + [
             frame[0] for frame in lagger.flush()
@@ -50,5 +38,4 @@ def estimate_recording(rec: Recording, live: LiveEstimator, lag: int = 0) -> dic
         for k, record in enumerate(emitted):
             if record["lag_frames"]:
                 out["pose"][k] = record_pose(record)
-    out["hand"] = sides[-1] if sides else None
     return out

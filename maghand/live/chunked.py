@@ -1,0 +1,216 @@
+"""Offline estimates of many and long recordings on every core (or a Dask cluster): recordings split into chunks.
+
+The refined estimator carries state from frame to frame: the network's 6-frame window (recording.HISTORY + 1),
+the previous two fitted poses (the warm start and the prediction), a frame counter (the network's start is tried
+every ``network_every``-th frame), the lost-track streak and the time of the last settling, the coil gains (with
+``--free-gains``), and, where the hand's side or size is not given, the choice made over the first frames. A chunk
+therefore starts ``warmup`` frames early: those frames are estimated and dropped. The side and size chosen at the
+start of the recording (by :func:`decide_hand`, on its first frames) and the frame counter's phase are carried to
+every later chunk, as a sequential pass would carry them. The finger angles' memory is long (their directions are
+nearly unobservable): a chunk started 150 frames early differs from the sequential pass by up to tens of degrees
+at its start, one started 400 frames early by ~1e-10 degrees and ~1e-12 mm (float rounding of different, equally
+converged fits; never bit for bit). Each chunk is therefore estimated ``seam`` frames past its end and the
+difference from the next chunk on those frames is reported (``chunk_seam_*`` attributes): the measured bound.
+A recording no longer than one chunk is estimated in one pass: its poses are those of the sequential pass.
+
+Work is submitted through anything with the futures API's ``submit`` (a concurrent.futures executor or a
+dask.distributed Client); each worker process builds its estimator (loads the model) once.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from maghand.live.adapter import FieldCheck, LiveEstimator
+
+#: Frames estimated before a chunk's first and dropped (5 s at 120 Hz; see the module's docstring).
+WARMUP_FRAMES = 600
+#: Frames of a chunk (5 minutes at 120 Hz): a recording no longer is one sequential pass.
+CHUNK_FRAMES = 36_000
+#: Frames past a chunk's end estimated to measure the seam with the next chunk.
+SEAM_FRAMES = 24
+#: Most frames the side and size choice may take (it ends after ~2 s of device time at any rate).
+DECIDE_FRAMES = 4_000
+
+
+@dataclass(frozen=True)
+class EstimatorSpec:
+    """What a worker needs to build the LiveEstimator of ``maghand estimate`` (picklable: sent to workers)."""
+
+    model: Path
+    side: str = "auto"
+    trust_model: bool = False
+    device: Path | None = None
+    runtime: str = "auto"
+    estimator: str = "refined"
+    free_gains: bool = False
+    hand_scale: float | None = None
+    field_check: FieldCheck = field(default_factory=FieldCheck)
+
+    def build(self, side: str | None = None, hand_scale: float | None = None) -> LiveEstimator:
+        return LiveEstimator(
+            {side or self.side: self.model},
+            trust_model=self.trust_model,
+            device=self.device,
+            runtime=self.runtime,
+            estimator=self.estimator,
+            free_gains=self.free_gains,
+            hand_scale=self.hand_scale if hand_scale is None else hand_scale,
+            field_check=self.field_check,
+        )
+
+
+@dataclass(frozen=True)
+class Carried:
+    """The choices of a recording's start carried to its later chunks: the side, the size (relative to the
+    default hand) and the refined estimator's frame counter minus the frame index (its phase)."""
+
+    side: str
+    hand_scale: float
+    counter_offset: int
+
+
+_BUILT: dict = {}  # per worker process: (spec, side, scale) -> (estimator, pristine copies of its trackers)
+
+
+def _worker_estimator(spec: EstimatorSpec, carried: Carried | None) -> LiveEstimator:
+    """The worker's estimator for ``spec`` (the model loaded once per process), every tracker as new."""
+    key = (spec, None if carried is None else (carried.side, carried.hand_scale))
+    if key not in _BUILT:
+        live = spec.build(*((carried.side, carried.hand_scale) if carried else (None, None)))
+        _BUILT[key] = (live, [(copy.deepcopy(h.refined), copy.deepcopy(h.consistency)) for h in live.hands])
+    live, pristine = _BUILT[key]
+    for hand, (refined, consistency) in zip(live.hands, pristine):
+        hand.refined, hand.consistency = copy.deepcopy(refined), copy.deepcopy(consistency)
+        hand.window.reset()
+    return live
+
+
+def read_frames(path: Path, start: int, stop: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Sequence numbers, device times (us) and voltages (N, M, 32) V of frames [start, stop) of a recording that
+    maghand.io.recording.load accepted, read by slicing (a chunk's frames only in memory)."""
+    with h5py.File(path, "r") as f:
+        volts = f["voltages"][start:stop]
+        extras = f["extras"] if "extras" in f else {}
+        sequence = extras["sequence"][start:stop] if "sequence" in extras else np.arange(start, stop)
+        times = extras["device_time_s"][start:stop] if "device_time_s" in extras else f["time"][start:stop]
+    return np.asarray(sequence, np.int64), np.round(np.asarray(times) * 1e6).astype(np.int64), volts
+
+
+def run_frames(live: LiveEstimator, sequence, device_us, volts, keep_from: int = 0, records: bool = True) -> dict:
+    """Frames through the live estimator in order (one hand); the estimates of frames ``keep_from``... : poses
+    (N, 32), validity, residuals, position deviations (m), each frame's record (with ``records``: the fixed lag
+    needs them) and the last record's side."""
+    n = len(volts) - keep_from
+    out: dict[str, Any] = {
+        "pose": np.full((n, 32), np.nan),
+        "valid": np.zeros(n, bool),
+        "residual": np.full(n, np.nan),
+        "position_std_m": np.full(n, np.nan),
+        "records": [],
+        "hand": None,
+    }
+    for k in range(len(volts)):
+        frame_records, estimate, _ = live.estimate_frame(
+            int(sequence[k]), int(device_us[k]), np.asarray(volts[k], dtype=float), time.monotonic()
+        )
+        if k < keep_from:
+            continue
+        record, i = frame_records[0], k - keep_from
+        out["pose"][i] = estimate[:32]
+        out["valid"][i] = record["valid"]
+        out["residual"][i] = np.nan if record["residual"] is None else record["residual"]
+        out["position_std_m"][i] = np.nan if record["position_std_m"] is None else record["position_std_m"]
+        if records:
+            out["records"].append(record)
+        out["hand"] = record["hand"]
+    return out
+
+
+def decide_hand(spec: EstimatorSpec, path: Path, n_frames: int) -> Carried | None:
+    """The side and size the refined estimator chooses over a recording's first frames, and its frame counter's
+    phase once chosen; None where nothing is chosen (both given, the network alone) or nothing could be."""
+    live = _worker_estimator(spec, None)
+    refined = live.hands[0].refined
+    if refined is None or not hasattr(refined, "hypotheses"):
+        return None
+    sequence, device_us, volts = read_frames(path, 0, min(n_frames, DECIDE_FRAMES))
+    for k in range(len(volts)):
+        live.estimate_frame(int(sequence[k]), int(device_us[k]), np.asarray(volts[k], float), time.monotonic())
+        if refined.side is not None and refined.scale is not None and refined.hypotheses:
+            (estimator,) = refined.hypotheses.values()
+            return Carried(refined.side, float(refined.scale), estimator._frames - (k + 1))
+    return None
+
+
+def estimate_span(
+    spec: EstimatorSpec, path: Path, first: int, start: int, stop: int, carried: Carried | None, records: bool = True
+) -> dict[str, Any]:
+    """Estimates of frames [start, stop) of a recording, the frames from ``first`` estimated before and dropped;
+    from the recording's start as the sequential pass, else with the start's choices ``carried``."""
+    live = _worker_estimator(spec, carried if first > 0 else None)
+    if first > 0 and carried is not None:
+        live.hands[0].refined._frames = first + carried.counter_offset
+    return run_frames(live, *read_frames(path, first, stop), keep_from=start - first, records=records)
+
+
+@dataclass(frozen=True)
+class Chunk:
+    """Frames [start, stop) of a recording, estimated from ``first`` (the warm-up), kept up to ``stop`` and
+    estimated up to ``end`` (the seam with the next chunk)."""
+
+    first: int
+    start: int
+    stop: int
+    end: int
+
+
+def plan_chunks(n: int, chunk_frames: int = CHUNK_FRAMES, warmup: int = WARMUP_FRAMES, seam: int = SEAM_FRAMES):
+    """The chunks of a recording of ``n`` frames: one where it is no longer than ``chunk_frames``."""
+    if n <= chunk_frames:
+        return [Chunk(0, 0, n, n)]
+    starts = list(range(0, n, chunk_frames))
+    return [Chunk(max(s - warmup, 0), s, min(s + chunk_frames, n), min(s + chunk_frames + seam, n)) for s in starts]
+
+
+def estimate_chunked(
+    submit,
+    spec: EstimatorSpec,
+    path: Path,
+    n: int,
+    chunk_frames: int = CHUNK_FRAMES,
+    warmup: int = WARMUP_FRAMES,
+    records: bool = True,
+):
+    """Future-like results of a recording's chunks (``submit(fn, *args)`` -> future) and a function that
+    assembles them in order: the estimates of :func:`run_frames` for every frame, and the seam differences."""
+    chunks = plan_chunks(n, chunk_frames, warmup)
+    carried = submit(decide_hand, spec, path, n).result() if len(chunks) > 1 else None
+    futures = [submit(estimate_span, spec, path, c.first, c.start, c.end, carried, records) for c in chunks]
+
+    def assemble() -> dict[str, Any]:
+        parts = [f.result() for f in futures]
+        seams_m, seams_deg = [0.0], [0.0]
+        for chunk, part, after in zip(chunks, parts, parts[1:]):
+            extra = chunk.end - chunk.stop
+            d = np.abs(part["pose"][-extra:] - after["pose"][:extra]) if extra else np.zeros((0, 32))
+            seams_m.append(float(np.nanmax(d[:, :3], initial=0.0)))
+            seams_deg.append(float(np.nanmax(d[:, 7:], initial=0.0)))
+        kept = [c.stop - c.start for c in chunks]
+        out = {
+            key: np.concatenate([p[key][:k] for p, k in zip(parts, kept)])
+            for key in ("pose", "valid", "residual", "position_std_m")
+        }
+        out["records"] = [r for p, k in zip(parts, kept) for r in p["records"][:k]]
+        out["hand"] = parts[-1]["hand"]
+        out["chunks"], out["seam_position_m"], out["seam_angle_deg"] = len(chunks), max(seams_m), max(seams_deg)
+        return out
+
+    return assemble
