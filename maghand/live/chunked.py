@@ -20,6 +20,7 @@ dask.distributed Client); each worker process builds its estimator (loads the mo
 from __future__ import annotations
 
 import copy
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,8 +31,8 @@ import numpy as np
 
 from maghand.live.adapter import FieldCheck, LiveEstimator
 
-#: Frames estimated before a chunk's first and dropped (5 s at 120 Hz; see the module's docstring).
-WARMUP_FRAMES = 600
+#: Frames estimated before a chunk's first and dropped (10 s at 120 Hz; see the module's docstring).
+WARMUP_FRAMES = 1_200
 #: Frames of a chunk (5 minutes at 120 Hz): a recording no longer is one sequential pass.
 CHUNK_FRAMES = 36_000
 #: Frames past a chunk's end estimated to measure the seam with the next chunk.
@@ -77,16 +78,21 @@ class Carried:
     counter_offset: int
 
 
-_BUILT: dict = {}  # per worker process: (spec, side, scale) -> (estimator, pristine copies of its trackers)
+#: Per worker (a process, or a thread of a threaded Dask worker: an estimator serves one frame at a time):
+#: (spec, side, scale) -> (estimator, pristine copies of its trackers).
+_BUILT = threading.local()
 
 
 def _worker_estimator(spec: EstimatorSpec, carried: Carried | None) -> LiveEstimator:
     """The worker's estimator for ``spec`` (the model loaded once per process), every tracker as new."""
     key = (spec, None if carried is None else (carried.side, carried.hand_scale))
-    if key not in _BUILT:
+    if not hasattr(_BUILT, "cache"):
+        _BUILT.cache = {}
+    built = _BUILT.cache
+    if key not in built:
         live = spec.build(*((carried.side, carried.hand_scale) if carried else (None, None)))
-        _BUILT[key] = (live, [(copy.deepcopy(h.refined), copy.deepcopy(h.consistency)) for h in live.hands])
-    live, pristine = _BUILT[key]
+        built[key] = (live, [(copy.deepcopy(h.refined), copy.deepcopy(h.consistency)) for h in live.hands])
+    live, pristine = built[key]
     for hand, (refined, consistency) in zip(live.hands, pristine):
         hand.refined, hand.consistency = copy.deepcopy(refined), copy.deepcopy(consistency)
         hand.window.reset()

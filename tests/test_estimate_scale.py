@@ -1,0 +1,111 @@
+"""maghand estimate at scale: many recordings on worker processes or a Dask cluster, long ones in chunks; the
+poses those of one sequential pass (maghand.live.chunked)."""
+
+import numpy as np
+import pytest
+
+from maghand.cli.estimate import main
+from maghand.io import recording
+from maghand.live import chunked
+from maghand.sim.simulator import Simulator
+from tests.conftest import ROOT
+
+GENERAL = str(ROOT / "models" / "general")
+KNOWN = ["--model", GENERAL, "--hand", "right", "--hand-scale", "1.0"]  # no start-up choice: short recordings
+
+
+@pytest.fixture(scope="module")
+def sessions(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("scale")
+    for k, seed in enumerate((31, 32)):
+        recording.save(Simulator().session("free", 80, seed=seed), folder / f"s{k}.h5")
+    singles = {}
+    for name in ("s0.h5", "s1.h5"):  # the reference: one in-process sequential pass each
+        out = folder / f"single-{name}"
+        assert main(["--recording", str(folder / name), "--out", str(out), "--workers", "1", *KNOWN]) == 0
+        singles[name] = recording.load(out)
+    return folder, singles
+
+
+def assert_same(out, single):
+    np.testing.assert_array_equal(out.extras["estimate"], single.extras["estimate"])
+    np.testing.assert_array_equal(out.extras["residual"], single.extras["residual"])
+    np.testing.assert_array_equal(out.valid, single.valid)
+
+
+def test_plan_chunks_cover_every_frame_once_with_warmup_and_seam():
+    assert chunked.plan_chunks(100, 100, 30) == [chunked.Chunk(0, 0, 100, 100)]
+    chunks = chunked.plan_chunks(250, 100, 30, seam=5)
+    assert chunks == [
+        chunked.Chunk(0, 0, 100, 105),
+        chunked.Chunk(70, 100, 200, 205),
+        chunked.Chunk(170, 200, 250, 250),
+    ]
+
+
+def test_a_folder_on_two_worker_processes_gives_the_single_passes(sessions, tmp_path):
+    folder, singles = sessions
+    (tmp_path / "in").mkdir()
+    for name in singles:
+        (tmp_path / "in" / name).write_bytes((folder / name).read_bytes())
+    assert (
+        main(["--recording", str(tmp_path / "in"), "--out-dir", str(tmp_path / "out"), "--workers", "2", *KNOWN]) == 0
+    )
+    for name, single in singles.items():
+        assert_same(recording.load(tmp_path / "out" / name), single)
+
+
+def test_chunks_whose_warmup_reaches_the_start_are_the_single_pass(sessions, tmp_path):
+    folder, singles = sessions
+    out = tmp_path / "o.h5"
+    args = ["--recording", str(folder / "s0.h5"), "--out", str(out), "--workers", "1", *KNOWN]
+    assert main([*args, "--chunk-frames", "30", "--warmup-frames", "60"]) == 0
+    result = recording.load(out)
+    assert_same(result, singles["s0.h5"])  # order and assembly: every chunk after its warm-up from frame 0
+    assert result.attrs["chunks"] == 3 and result.attrs["chunk_seam_position_m"] == 0.0
+
+
+def test_a_short_warmup_is_measured_on_the_seams(sessions, tmp_path):
+    folder, singles = sessions
+    out = tmp_path / "o.h5"
+    args = ["--recording", str(folder / "s0.h5"), "--out", str(out), "--workers", "1", *KNOWN]
+    assert main([*args, "--chunk-frames", "40", "--warmup-frames", "0"]) == 0
+    result, single = recording.load(out), singles["s0.h5"]
+    np.testing.assert_array_equal(result.extras["estimate"][:40], single.extras["estimate"][:40])
+    differs = np.abs(result.extras["estimate"][40:, :3] - single.extras["estimate"][40:, :3]).max()
+    assert differs > 0  # a second chunk from a cold start is not the sequential pass...
+    assert result.attrs["chunk_seam_position_m"] > 0  # ...and the seam says so
+
+
+def test_the_dask_scheduler_gives_the_single_passes(sessions, tmp_path):
+    distributed = pytest.importorskip("distributed")
+    folder, singles = sessions
+    files = [str(folder / name) for name in singles]
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=False, dashboard_address=None) as c:
+        assert (
+            main(["--recording", *files, "--out-dir", str(tmp_path), "--scheduler", c.scheduler_address, *KNOWN]) == 0
+        )
+    for name, single in singles.items():
+        assert_same(recording.load(tmp_path / name), single)
+
+
+def test_refusals_name_the_problem(sessions, tmp_path, capsys, monkeypatch):
+    folder, _ = sessions
+    files = [str(folder / "s0.h5"), str(folder / "s1.h5")]
+    with pytest.raises(SystemExit) as exit_:
+        main(["--recording", *files, "--out", str(tmp_path / "o.h5"), *KNOWN])
+    assert exit_.value.code == 2 and "--out-dir" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_:
+        main(["--recording", str(tmp_path), "--out-dir", str(tmp_path / "o"), *KNOWN])
+    assert exit_.value.code == 2 and "no .h5 recording" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_:
+        main(["--recording", files[0], "--out-dir", str(tmp_path), "--workers", "0", *KNOWN])
+    assert exit_.value.code == 2 and "--workers" in capsys.readouterr().err
+    assert main(["--recording", *files, "--out-dir", str(folder), *KNOWN]) == 2  # the outputs would be the inputs
+    assert "input" in capsys.readouterr().err
+    (tmp_path / "s1.h5").write_text("keep me")
+    assert main(["--recording", *files, "--out-dir", str(tmp_path), *KNOWN]) == 2
+    assert "--overwrite" in capsys.readouterr().err and not (tmp_path / "s0.h5").exists()  # checked before work
+    monkeypatch.setitem(__import__("sys").modules, "distributed", None)
+    assert main(["--recording", files[0], "--out-dir", str(tmp_path / "d"), "--dask", *KNOWN]) == 2
+    assert "dask[distributed]" in capsys.readouterr().err
