@@ -11,7 +11,8 @@ from maghand.sim.simulator import Simulator
 from tests.conftest import ROOT
 
 GENERAL = str(ROOT / "models" / "general")
-KNOWN = ["--model", GENERAL, "--hand", "right", "--hand-scale", "1.0"]  # no start-up choice: short recordings
+#: no start-up choice of side and size (short recordings); one runtime (``auto`` picks the fastest by timing)
+KNOWN = ["--model", GENERAL, "--hand", "right", "--hand-scale", "1.0", "--runtime", "litert"]
 
 
 @pytest.fixture(scope="module")

@@ -30,16 +30,16 @@ from concurrent.futures import Future, ProcessPoolExecutor
 from contextlib import contextmanager
 from multiprocessing import get_context
 from pathlib import Path
-
-import numpy as np
+from typing import Any
 
 from maghand import logs
 from maghand.config import command_parser
 from maghand.errors import MaghandError
 from maghand.io.outputs import check_outputs
-from maghand.io.recording import Recording, load, save
+from maghand.io.recording import Recording, load
 from maghand.live.adapter import FieldCheck, estimator_options, model_options
 from maghand.live import chunked
+from maghand.live.estimate_output import truth_view, write_estimate
 from maghand.live.offline import apply_lag
 
 log = logging.getLogger("maghand.estimate")
@@ -166,37 +166,35 @@ def main(argv=None, prog: str | None = None) -> int:
             FieldCheck(args.field_check, args.noise_v, args.residual_threshold),
         )
 
-    live = spec(args.hand or "auto").build()  # the run and the device profile checked here, before any work
     frames = {}
-    for path, _ in jobs:
+    for path, _ in jobs:  # each input read whole once by the safe loader, before any work; the chunks by slicing
         rec = load(path)
-        if live.n_markers != rec.n_markers:
-            print(
-                f"error: {path}: {rec.n_markers} marker channels, the run {args.model} reads {live.n_markers}",
-                file=sys.stderr,
-            )
-            return 2
-        frames[path] = (rec.n_frames, _side_of(args.hand, rec))
+        frames[path] = (rec.n_frames, rec.n_markers, _side_of(args.hand, rec), rec.attrs.get("hand", "right"))
         del rec
-    del live
+    tasks = sum(len(chunked.plan_chunks(n, args.chunk_frames, args.warmup_frames)) for n, *_ in frames.values())
     start = time.perf_counter()
-    tasks = sum(len(chunked.plan_chunks(n, args.chunk_frames, args.warmup_frames)) for n, _ in frames.values())
     with executor(args, tasks) as runner:
+        n_markers, args.runtime = runner.submit(chunked.check_run, spec(args.hand or "auto")).result()
+        for path, (n, markers, *_) in frames.items():
+            if markers != n_markers:
+                print(
+                    f"error: {path}: {markers} marker channels, the run {args.model} reads {n_markers}", file=sys.stderr
+                )
+                return 2
         pending = []
-        for path, out in jobs:
-            n, hand = frames[path]
+        for path, out_path in jobs:
+            n, _, hand, _ = frames[path]
             assemble = chunked.estimate_chunked(
                 runner.submit, spec(hand), path.resolve(), n, args.chunk_frames, args.warmup_frames, args.lag > 0
             )
-            pending.append((path, out, assemble))
+            pending.append((path, out_path, assemble))
         total = 0
         for path, out_path, assemble in pending:
             out = apply_lag(assemble(), args.lag)
-            rec = load(path)
-            write_estimate(rec, out, args, path, out_path)
-            total += rec.n_frames
-            log_score(rec, out, out_path)
-            del rec, out
+            write(out, args, path, out_path, frames[path][3])
+            total += len(out["valid"])
+            log_score(truth_view(path), out, out_path)
+            del out
     seconds = time.perf_counter() - start
     log.info(f"{len(jobs)} recordings, {total} frames in {seconds:.1f} s ({total / max(seconds, 1e-9):.0f} frames/s)")
     return 0
@@ -208,12 +206,10 @@ def _side_of(hand: str | None, rec: Recording) -> str:
     return side if side in ("right", "left") else "auto"
 
 
-def write_estimate(rec: Recording, out: dict, args: argparse.Namespace, source: Path, path: Path) -> None:
-    """The output recording (docs/recording-format.md), written atomically."""
-    pose = np.where(out["valid"][:, None], out["pose"], np.nan)
+def write(out: dict, args: argparse.Namespace, source: Path, path: Path, hand: str) -> None:
+    """The output recording (maghand.live.estimate_output), its attributes telling how it was made."""
     attrs = {
-        **rec.attrs,
-        "hand": out["hand"] or rec.attrs.get("hand", "right"),
+        "hand": out["hand"] or hand,
         "estimator": args.estimator,
         "estimated_from": str(source),
         "model": str(args.model),
@@ -224,22 +220,13 @@ def write_estimate(rec: Recording, out: dict, args: argparse.Namespace, source: 
         attrs["chunk_seam_position_m"], attrs["chunk_seam_angle_deg"] = out["seam_position_m"], out["seam_angle_deg"]
     if args.device:
         attrs["device_profile"] = str(args.device)
-    extras = {
-        **rec.extras,
-        "estimate": out["pose"],
-        "residual": out["residual"],
-        "position_std_m": out["position_std_m"],
-        "input_pose": rec.pose,
-        "input_valid": rec.valid,
-    }
-    save(Recording(rec.time, rec.voltages, pose, out["valid"], rec.pose_true, attrs, extras), path)
+    write_estimate(source, path, out, attrs)
+    n = len(out["valid"])
     seams = f", {out['chunks']} chunks (seams within {out['seam_position_m']:.2g} m, {out['seam_angle_deg']:.2g} deg)"
-    log.info(
-        f"{rec.n_frames} frames, {int(out['valid'].sum())} valid{seams if out['chunks'] > 1 else ''}; wrote {path}"
-    )
+    log.info(f"{n} frames, {int(out['valid'].sum())} valid{seams if out['chunks'] > 1 else ''}; wrote {path}")
 
 
-def log_score(rec: Recording, out: dict, path: Path) -> None:
+def log_score(rec: Any, out: dict, path: Path) -> None:
     """The estimate's median errors where the input has ground truth (maghand score tells more)."""
     from maghand.live.scoring import ScoreError, medians_line, score, truth_of
 

@@ -99,6 +99,14 @@ def _worker_estimator(spec: EstimatorSpec, carried: Carried | None) -> LiveEstim
     return live
 
 
+def check_run(spec: EstimatorSpec) -> tuple[int, str]:
+    """The marker channels the run of ``spec`` reads and the runtime it runs in (``auto`` resolved: the fastest
+    here, by timing; every chunk then runs in that one, so that all give the same poses), its model, device
+    profile and options checked by building its estimator; raises what LiveEstimator raises on a bad one."""
+    live = _worker_estimator(spec, None)
+    return live.n_markers, live.hands[0].runtime.name
+
+
 def read_frames(path: Path, start: int, stop: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Sequence numbers, device times (us) and voltages (N, M, 32) V of frames [start, stop) of a recording that
     maghand.io.recording.load accepted, read by slicing (a chunk's frames only in memory)."""
