@@ -15,6 +15,11 @@ chi-square, ``extras/position_std_m`` the palm position's standard deviation (m)
 The output is written under a temporary name and renamed into place; the input is never written over.
 Where the input has ground truth (``pose_true``, or a valid ``pose``), the estimate's median errors are logged
 (``maghand score OUT.h5`` gives the table, per-finger errors and a CDF figure).
+
+Many recordings (files or folders of them) go with ``--out-dir``, each output named as its input, on ``--workers``
+processes (default: every core) or a Dask cluster (``--dask``, ``--scheduler``); a recording longer than
+``--chunk-frames`` is split into chunks, each estimated from ``--warmup-frames`` earlier (maghand.live.chunked:
+what differs from one sequential pass, and the seams' measured difference kept in the output's attributes).
 """
 
 from __future__ import annotations
