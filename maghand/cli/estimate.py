@@ -37,11 +37,14 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from maghand import logs
 from maghand.config import command_parser
+from maghand.metrics import summary_report
 from maghand.errors import MaghandError
 from maghand.io.outputs import check_outputs
-from maghand.io.recording import Recording, load
+from maghand.io.recording import HISTORY, Recording, load
 from maghand.live.adapter import FieldCheck, estimator_options, model_options
 from maghand.live import chunked
 from maghand.live.estimate_output import truth_view, write_estimate
@@ -232,12 +235,28 @@ def write(out: dict, args: argparse.Namespace, source: Path, path: Path, hand: s
 
 
 def log_score(rec: Any, out: dict, path: Path) -> None:
-    """The estimate's median errors where the input has ground truth (maghand score tells more)."""
+    """The estimate's median errors where the input has ground truth (maghand score tells more); a long
+    recording's per-frame errors computed SLICE_FRAMES frames at a time (their temporaries bounded), the frames
+    those of maghand.live.scoring.score: a valid truth and a valid estimate."""
+    from maghand.live.estimate_output import SLICE_FRAMES
     from maghand.live.scoring import ScoreError, medians_line, score, truth_of
+    from maghand.metrics import per_frame_errors
 
     try:
         truth, truth_valid, kind = truth_of(rec)
-        report = score(out["pose"], out["valid"], truth, truth_valid)[0]
+        if len(truth) <= SLICE_FRAMES:
+            report = score(out["pose"], out["valid"], truth, truth_valid)[0]
+        else:
+            frames = np.flatnonzero(truth_valid & out["valid"] & np.isfinite(out["pose"]).all(axis=1))
+            if frames.size == 0:
+                return
+            parts = [
+                per_frame_errors(out["pose"][f], truth[f])
+                for f in np.array_split(frames, -(-frames.size // SLICE_FRAMES))
+            ]
+            errors = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+            report = summary_report(errors, frames >= HISTORY)
+            report["frames"] = {"scored": int(frames.size)}
     except ScoreError:  # no truth, or no frame with a valid estimate: nothing to score
         return
     log.info(f"against the {kind} truth, {medians_line(report)} (maghand score {path} for more)")

@@ -81,14 +81,12 @@ def write_estimate(source: Path, path: Path, out: dict[str, Any], attrs: dict[st
 
 
 def truth_view(source: Path) -> Any:
-    """What maghand.live.scoring.truth_of reads of a recording (its pose_true, or pose and valid), without the
-    voltages."""
+    """What maghand.live.scoring.truth_of reads of a recording (its pose_true where it has one, else its pose and
+    valid), without the voltages or what it does not read."""
     with h5py.File(source, "r") as f:
+        if "pose_true" in f:
+            pose_true = f["pose_true"][()]
+            return SimpleNamespace(pose_true=pose_true, n_frames=len(pose_true), extras={})
         pose = f["pose"][()]
-        return SimpleNamespace(
-            pose=pose,
-            valid=f["valid"][()],
-            pose_true=f["pose_true"][()] if "pose_true" in f else None,
-            extras={k: f["extras"][k][()] for k in ("input_pose", "input_valid") if "extras" in f and k in f["extras"]},
-            n_frames=len(pose),
-        )
+        extras = {k: f["extras"][k][()] for k in ("input_pose", "input_valid") if "extras" in f and k in f["extras"]}
+        return SimpleNamespace(pose=pose, valid=f["valid"][()], pose_true=None, extras=extras, n_frames=len(pose))
