@@ -66,16 +66,28 @@ def test_chunks_whose_warmup_reaches_the_start_are_the_single_pass(sessions, tmp
     assert result.attrs["chunks"] == 3 and result.attrs["chunk_seam_position_m"] == 0.0
 
 
-def test_a_short_warmup_is_measured_on_the_seams(sessions, tmp_path):
-    folder, singles = sessions
-    out = tmp_path / "o.h5"
-    args = ["--recording", str(folder / "s0.h5"), "--out", str(out), "--workers", "1", *KNOWN]
-    assert main([*args, "--chunk-frames", "40", "--warmup-frames", "0"]) == 0
-    result, single = recording.load(out), singles["s0.h5"]
-    np.testing.assert_array_equal(result.extras["estimate"][:40], single.extras["estimate"][:40])
-    differs = np.abs(result.extras["estimate"][40:, :3] - single.extras["estimate"][40:, :3]).max()
-    assert differs > 0  # a second chunk from a cold start is not the sequential pass...
-    assert result.attrs["chunk_seam_position_m"] > 0  # ...and the seam says so
+def test_the_seams_tell_the_difference_from_the_single_pass(tmp_path):
+    """A chunk after the first starts from its warm-up, not the sequential pass's state: its poses may differ
+    (the finger angles' memory is long: two tracks in different basins fit equally well), and the seam attributes
+    are the largest difference on the seam's frames, where the first chunk, run on, is the sequential pass."""
+    source = tmp_path / "long.h5"
+    recording.save(Simulator().session("free", 160, seed=31), source)
+    runs = {}
+    for name, options in (("single", []), ("warm", ["--warmup-frames", "40"]), ("cold", ["--warmup-frames", "0"])):
+        chunks = ["--chunk-frames", "80"] if options else []
+        out = tmp_path / f"{name}.h5"
+        assert main(["--recording", str(source), "--out", str(out), "--workers", "1", *chunks, *options, *KNOWN]) == 0
+        runs[name] = recording.load(out)
+    single = runs["single"].extras["estimate"]
+    seam = slice(80, 80 + chunked.SEAM_FRAMES)
+    for name in ("warm", "cold"):
+        estimate, attrs = runs[name].extras["estimate"], runs[name].attrs
+        np.testing.assert_array_equal(estimate[:80], single[:80])  # the first chunk is the sequential pass
+        differs = np.abs(estimate[seam] - single[seam])
+        assert attrs["chunks"] == 2
+        assert attrs["chunk_seam_position_m"] == differs[:, :3].max()
+        assert attrs["chunk_seam_angle_deg"] == differs[:, 7:].max()
+    assert runs["cold"].attrs["chunk_seam_position_m"] > 1e-4  # a cold start is millimetres away at first
 
 
 def test_the_dask_scheduler_gives_the_single_passes(sessions, tmp_path):

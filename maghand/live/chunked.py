@@ -6,12 +6,16 @@ every ``network_every``-th frame), the lost-track streak and the time of the las
 ``--free-gains``), and, where the hand's side or size is not given, the choice made over the first frames. A chunk
 therefore starts ``warmup`` frames early: those frames are estimated and dropped. The side and size chosen at the
 start of the recording (by :func:`decide_hand`, on its first frames) and the frame counter's phase are carried to
-every later chunk, as a sequential pass would carry them. The finger angles' memory is long (their directions are
-nearly unobservable): a chunk started 150 frames early differs from the sequential pass by up to tens of degrees
-at its start, one started 400 frames early by ~1e-10 degrees and ~1e-12 mm (float rounding of different, equally
-converged fits; never bit for bit). Each chunk is therefore estimated ``seam`` frames past its end and the
-difference from the next chunk on those frames is reported (``chunk_seam_*`` attributes): the measured bound.
-A recording no longer than one chunk is estimated in one pass: its poses are those of the sequential pass.
+every later chunk, as a sequential pass would carry them. Measured (free sessions, models/general, LiteRT): 2000
+frames in two chunks with 600 frames of warm-up gave the sequential pass's poses bit for bit; 400 frames in two, 150
+of warm-up, within 2e-11 m and 1e-6 degrees (float rounding of equally converged fits); 240 frames in two, 100 of
+warm-up, finger angles up to 60 degrees apart over the whole second chunk, both tracks at the noise floor (the
+finger angles are nearly unobservable: two basins fit equally well, and the track keeps the one it is in). Equality
+is therefore not guaranteed: each chunk is estimated ``seam`` frames past its end and the largest difference from
+the next chunk on those frames, where the previous chunk continues the sequential pass, is reported
+(``chunk_seam_*`` attributes of the output). A recording no longer than one chunk is estimated in one pass: its
+poses are those of the sequential pass. A sequence gap longer than the window bridges restarts the sequential
+pass's choices; a chunk carries the start's instead.
 
 Work is submitted through anything with the futures API's ``submit`` (a concurrent.futures executor or a
 dask.distributed Client); each worker process builds its estimator (loads the model) once.
@@ -170,8 +174,9 @@ def estimate_span(
     """Estimates of frames [start, stop) of a recording, the frames from ``first`` estimated before and dropped;
     from the recording's start as the sequential pass, else with the start's choices ``carried``."""
     live = _worker_estimator(spec, carried if first > 0 else None)
-    if first > 0 and carried is not None:
-        live.hands[0].refined._frames = first + carried.counter_offset
+    refined = live.hands[0].refined
+    if first > 0 and refined is not None and not hasattr(refined, "hypotheses"):  # one side and size: its counter
+        refined._frames = first + (carried.counter_offset if carried is not None else 0)  # as the sequential pass's
     return run_frames(live, *read_frames(path, first, stop), keep_from=start - first, records=records)
 
 
