@@ -223,7 +223,7 @@ def estimate_chunked(
             seams_m.append(float(np.nanmax(d[:, :3], initial=0.0)))
             seams_deg.append(float(np.nanmax(d[:, 7:], initial=0.0)))
         kept = [c.stop - c.start for c in chunks]
-        out = {
+        out: dict[str, Any] = {
             key: np.concatenate([p[key][:k] for p, k in zip(parts, kept)])
             for key in ("pose", "valid", "residual", "position_std_m")
         }
