@@ -101,10 +101,24 @@ def inputs_of(paths: list[Path]) -> list[Path]:
     return found
 
 
-def _one_thread() -> None:
-    """A worker's numerical libraries on one thread each: the workers share the cores."""
-    for name in ("OMP_NUM_THREADS", "TF_NUM_INTRAOP_THREADS", "TF_NUM_INTEROP_THREADS", "NUMBA_NUM_THREADS"):
-        os.environ[name] = "1"
+#: A worker's numerical libraries on one thread each (the runtime's own is maghand.live.adapter's one thread):
+#: the workers share the cores. Set in this process's environment while the workers start, which they inherit.
+ONE_THREAD = {name: "1" for name in ("OMP_NUM_THREADS", "TF_NUM_INTRAOP_THREADS", "TF_NUM_INTEROP_THREADS")}
+
+
+@contextmanager
+def environment(values: dict[str, str]):
+    """``os.environ`` with ``values`` for the block, as it was after."""
+    before = {name: os.environ.get(name) for name in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for name, value in before.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
 
 
 class Inline:
@@ -129,12 +143,13 @@ def executor(args: argparse.Namespace, tasks: int):
             with Client(args.scheduler) as client:
                 yield client
         else:
-            with LocalCluster(n_workers=args.workers, threads_per_worker=1) as cluster, Client(cluster) as client:
-                yield client
+            with environment(ONE_THREAD), LocalCluster(n_workers=args.workers, threads_per_worker=1) as cluster:
+                with Client(cluster) as client:
+                    yield client
     elif min(args.workers, tasks) == 1:
         yield Inline()
     else:
-        with ProcessPoolExecutor(min(args.workers, tasks), get_context("spawn"), initializer=_one_thread) as pool:
+        with environment(ONE_THREAD), ProcessPoolExecutor(min(args.workers, tasks), get_context("spawn")) as pool:
             yield pool
 
 
