@@ -122,3 +122,22 @@ def test_refusals_name_the_problem(sessions, tmp_path, capsys, monkeypatch):
     monkeypatch.setitem(__import__("sys").modules, "distributed", None)
     assert main(["--recording", files[0], "--out-dir", str(tmp_path / "d"), "--dask", *KNOWN]) == 2
     assert "dask[distributed]" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_the_start_ups_side_and_size_carried_to_a_later_chunk_give_the_single_pass(tmp_path):
+    """Side and size unknown: chosen over the first frames, carried with the frame counter's phase to the second
+    chunk, which after 600 frames of warm-up gives the sequential pass's poses bit for bit (measured, this
+    session)."""
+    source = tmp_path / "long.h5"
+    recording.save(Simulator().session("free", 2000, seed=11), source)
+    spec = chunked.EstimatorSpec((ROOT / "models" / "general").resolve(), runtime="litert")
+    carried = chunked.decide_hand(spec, source, 2000)
+    assert carried is not None and carried.side == "right" and carried.hand_scale != 1.0
+    common = ["--model", GENERAL, "--runtime", "litert", "--workers", "1"]
+    assert main(["--recording", str(source), "--out", str(tmp_path / "single.h5"), *common]) == 0
+    chunks = ["--chunk-frames", "1000", "--warmup-frames", "600"]
+    assert main(["--recording", str(source), "--out", str(tmp_path / "chunks.h5"), *chunks, *common]) == 0
+    single, chunked_ = recording.load(tmp_path / "single.h5"), recording.load(tmp_path / "chunks.h5")
+    assert chunked_.attrs["chunks"] == 2 and chunked_.attrs["chunk_seam_position_m"] == 0.0
+    assert_same(chunked_, single)

@@ -207,13 +207,15 @@ def main(argv=None, prog: str | None = None) -> int:
         pending = []
         for path, out_path in jobs:
             n, _, hand, _ = frames[path]
-            assemble = chunked.estimate_chunked(
+            job = chunked.ChunkedJob(
                 runner.submit, spec(hand), path.resolve(), n, args.chunk_frames, args.warmup_frames, args.lag > 0
             )
-            pending.append((path, out_path, assemble))
+            pending.append((path, out_path, job))
+        for *_, job in pending:  # every recording's first chunk and start-up choice submitted: the others
+            job.launch()
         total = 0
-        for path, out_path, assemble in pending:
-            out = apply_lag(assemble(), args.lag)
+        for path, out_path, job in pending:
+            out = apply_lag(job.assemble(), args.lag)
             write(out, args, path, out_path, frames[path][3])
             total += len(out["valid"])
             log_score(truth_view(path), out, out_path)

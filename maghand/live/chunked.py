@@ -199,23 +199,39 @@ def plan_chunks(n: int, chunk_frames: int = CHUNK_FRAMES, warmup: int = WARMUP_F
     return [Chunk(max(s - warmup, 0), s, min(s + chunk_frames, n), min(s + chunk_frames + seam, n)) for s in starts]
 
 
-def estimate_chunked(
-    submit,
-    spec: EstimatorSpec,
-    path: Path,
-    n: int,
-    chunk_frames: int = CHUNK_FRAMES,
-    warmup: int = WARMUP_FRAMES,
-    records: bool = True,
-):
-    """Future-like results of a recording's chunks (``submit(fn, *args)`` -> future) and a function that
-    assembles them in order: the estimates of :func:`run_frames` for every frame, and the seam differences."""
-    chunks = plan_chunks(n, chunk_frames, warmup)
-    carried = submit(decide_hand, spec, path, n).result() if len(chunks) > 1 else None
-    futures = [submit(estimate_span, spec, path, c.first, c.start, c.end, carried, records) for c in chunks]
+class ChunkedJob:
+    """A recording's chunks on ``submit`` (``submit(fn, *args)`` -> a future: a concurrent.futures executor's or
+    a dask.distributed Client's). Made, it submits the first chunk (the sequential pass's start, which needs no
+    choice) and, where there are more, the start's side and size choice (:func:`decide_hand`) beside it;
+    :meth:`launch` submits the other chunks once the choice is made; :meth:`assemble` gives the estimates of
+    :func:`run_frames` for every frame, in order, and the seams' differences. Many jobs made before any is
+    launched choose in parallel."""
 
-    def assemble() -> dict[str, Any]:
-        parts = [f.result() for f in futures]
+    def __init__(
+        self,
+        submit,
+        spec: EstimatorSpec,
+        path: Path,
+        n: int,
+        chunk_frames: int = CHUNK_FRAMES,
+        warmup: int = WARMUP_FRAMES,
+        records: bool = True,
+    ):
+        self.submit, self.spec, self.path, self.records = submit, spec, path, records
+        self.chunks = plan_chunks(n, chunk_frames, warmup)
+        first = self.chunks[0]
+        self.futures = [submit(estimate_span, spec, path, first.first, first.start, first.end, None, records)]
+        self.choice = submit(decide_hand, spec, path, n) if len(self.chunks) > 1 else None
+
+    def launch(self) -> None:
+        carried = None if self.choice is None else self.choice.result()
+        for c in self.chunks[len(self.futures) :]:
+            args = (self.spec, self.path, c.first, c.start, c.end, carried, self.records)
+            self.futures.append(self.submit(estimate_span, *args))
+
+    def assemble(self) -> dict[str, Any]:
+        self.launch()
+        chunks, parts = self.chunks, [f.result() for f in self.futures]
         seams_m, seams_deg = [0.0], [0.0]
         for chunk, part, after in zip(chunks, parts, parts[1:]):
             extra = chunk.end - chunk.stop
@@ -231,5 +247,3 @@ def estimate_chunked(
         out["hand"] = parts[-1]["hand"]
         out["chunks"], out["seam_position_m"], out["seam_angle_deg"] = len(chunks), max(seams_m), max(seams_deg)
         return out
-
-    return assemble
