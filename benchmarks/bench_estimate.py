@@ -1,7 +1,7 @@
 """maghand estimate's frames/s on one process against N worker processes on the same recording (its chunks,
 maghand.live.chunked), median of 3 runs each, and the peak RSS of the command with its workers.
 
-    python benchmarks/bench_estimate.py --frames 4000 --workers 2 --chunk-frames 1000
+    python benchmarks/bench_estimate.py --frames 8000 --workers 2 --warmup-frames 600
 
 Each run is the command as a user runs it (python -m maghand estimate, a fresh process: the model's loading and
 the workers' start counted); the CPU model is lscpu's. Whatever else runs on the machine competes for its cores.
@@ -27,13 +27,13 @@ def cpu_model() -> str:
     return "unknown CPU"
 
 
-def run(recording: Path, out: Path, workers: int, chunk_frames: int, model: str | None) -> tuple[float, float]:
+def run(recording: Path, out: Path, workers: int, chunks: list[str], model: str | None) -> tuple[float, float]:
     """Seconds of one ``maghand estimate`` of ``recording`` and the peak RSS (MB) of the command and its workers
     together (sampled every 50 ms with psutil, a dependency of dask[distributed])."""
     import psutil
 
     command = [sys.executable, "-m", "maghand.cli", "estimate", "--recording", str(recording), "--out", str(out)]
-    command += ["--workers", str(workers), "--chunk-frames", str(chunk_frames), "--overwrite", "--quiet"]
+    command += ["--workers", str(workers), *chunks, "--overwrite", "--quiet"]
     command += ["--model", model] if model else []
     start = time.perf_counter()
     process = subprocess.Popen(command, cwd=ROOT)
@@ -51,9 +51,11 @@ def run(recording: Path, out: Path, workers: int, chunk_frames: int, model: str 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--frames", type=int, default=4000, help="frames of the simulated recording")
+    parser.add_argument("--frames", type=int, default=8000, help="frames of the simulated recording")
     parser.add_argument("--workers", type=int, default=2, help="worker processes of the parallel runs")
-    parser.add_argument("--chunk-frames", type=int, default=1000, help="frames of a chunk")
+    parser.add_argument("--chunk-frames", type=int, help="frames of a chunk (default: the frames / --workers)")
+    parser.add_argument("--warmup-frames", type=int, default=600, help="warm-up frames of a chunk")
+    parser.add_argument("--hand-scale", help="the hand's size, given (default: chosen at the start, as by users)")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--model", help="the run (default: models/general)")
     args = parser.parse_args()
@@ -64,10 +66,14 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as folder:
         source, out = Path(folder) / "in.h5", Path(folder) / "out.h5"
         recording.save(Simulator().session("free", args.frames, seed=7), source)
-        print(f"{cpu_model()}; {args.frames} frames, chunks of {args.chunk_frames}; median of {args.repeats} runs")
+        size = args.chunk_frames or -(-args.frames // args.workers)
+        chunks = ["--chunk-frames", str(size), "--warmup-frames", str(args.warmup_frames)]
+        chunks += ["--hand", "right", "--hand-scale", args.hand_scale] if args.hand_scale else []
+        print(f"{cpu_model()}; {args.frames} frames, {' '.join(chunks)}; median of {args.repeats} runs")
         rates = {}
-        for workers in (1, args.workers):
-            runs = [run(source, out, workers, args.chunk_frames, args.model) for _ in range(args.repeats)]
+        for workers in (1, args.workers):  # one worker: one sequential pass (one chunk), as before chunking
+            given = chunks[4:] if workers == 1 else chunks
+            runs = [run(source, out, workers, given, args.model) for _ in range(args.repeats)]
             times = [t for t, _ in runs]
             rates[workers] = args.frames / statistics.median(times)
             shown = ", ".join(f"{t:.1f}" for t in times)

@@ -26,7 +26,7 @@ from __future__ import annotations
 import copy
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -108,7 +108,9 @@ def check_run(spec: EstimatorSpec) -> tuple[int, str]:
     here, by timing; every chunk then runs in that one, so that all give the same poses), its model, device
     profile and options checked by building its estimator; raises what LiveEstimator raises on a bad one."""
     live = _worker_estimator(spec, None)
-    return live.n_markers, live.hands[0].runtime.name
+    name = live.hands[0].runtime.name
+    _BUILT.cache[(replace(spec, runtime=name), None)] = _BUILT.cache[(spec, None)]  # this worker's chunks use it
+    return live.n_markers, name
 
 
 def read_frames(path: Path, start: int, stop: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
