@@ -64,6 +64,13 @@ def test_chunks_whose_warmup_reaches_the_start_are_the_single_pass(sessions, tmp
     result = recording.load(out)
     assert_same(result, singles["s0.h5"])  # order and assembly: every chunk after its warm-up from frame 0
     assert result.attrs["chunks"] == 3 and result.attrs["chunk_seam_position_m"] == 0.0
+    lagged = {}
+    for name, chunks in (("one", []), ("chunks", ["--chunk-frames", "30", "--warmup-frames", "60"])):
+        path = tmp_path / f"lag-{name}.h5"
+        assert main([*args[:2], "--out", str(path), *args[4:], "--lag", "2", *chunks]) == 0
+        lagged[name] = recording.load(path).extras["estimate"]
+    np.testing.assert_array_equal(lagged["chunks"], lagged["one"])  # the fixed lag over the assembled records
+    assert not np.array_equal(lagged["one"], singles["s0.h5"].extras["estimate"])
 
 
 def test_the_seams_tell_the_difference_from_the_single_pass(tmp_path):

@@ -1,6 +1,7 @@
-"""The recording ``maghand estimate`` writes, streamed slice by slice from its input: a long recording's
-voltages never all in memory (an hour at 120 Hz is 0.4 GB of them), the file written under a temporary name, synced,
-checked and renamed into place (maghand.io.outputs.replaced_atomically).
+"""The recording ``maghand estimate`` writes, copied slice by slice from its input: a long recording's voltages
+never all in memory uncompressed (an hour at 120 Hz is 0.4 GB of them), the file built compressed in memory and
+written under a temporary name, synced and renamed into place (maghand.io.outputs.hdf5_atomically: HDF5's own
+writes never meet a full disk).
 
 The layout is that of maghand.io.recording.save (docs/recording-format.md): the input's ``time``, ``voltages``,
 ``pose_true``, attributes and extras kept; ``pose`` the estimate (NaN where not valid), ``valid`` its validity;
@@ -18,7 +19,7 @@ from typing import Any
 import h5py
 import numpy as np
 
-from maghand.io.outputs import OutputWriteError, replaced_atomically
+from maghand.io.outputs import hdf5_atomically
 from maghand.io.recording import FORMAT_VERSION
 
 #: Frames copied at a time (an hour at 120 Hz is 22 slices of ~18 MB of voltages).
@@ -38,25 +39,12 @@ def _copy(source: h5py.Dataset, target: h5py.Group, name: str, compressed: bool 
         dataset[start : start + SLICE_FRAMES] = source[start : start + SLICE_FRAMES]
 
 
-def _verify(n: int):
-    def verify(partial: Path) -> None:
-        try:
-            with h5py.File(partial, "r") as f:
-                lengths = {len(f[name]) for name in ("time", "voltages", "pose", "valid", "extras/estimate")}
-        except (OSError, KeyError) as err:
-            raise OutputWriteError(f"the written file cannot be read back ({err})") from err
-        if lengths != {n}:
-            raise OutputWriteError(f"the written file holds {sorted(lengths)} frames, not {n}: is the disk full?")
-
-    return verify
-
-
 def write_estimate(source: Path, path: Path, out: dict[str, Any], attrs: dict[str, Any]) -> None:
     """The estimate ``out`` (pose (N, 32), valid, residual, position_std_m (m), as maghand.live.chunked gives)
     of recording ``source`` written to ``path``, its attributes updated with ``attrs``."""
     n = len(out["valid"])
-    with replaced_atomically(path, _verify(n)) as partial, h5py.File(source, "r") as src:
-        with h5py.File(partial, "w") as f:
+    with h5py.File(source, "r") as src:
+        with hdf5_atomically(path) as f:
             _copy(src["time"], f, "time", compressed=False)
             _copy(src["voltages"], f, "voltages")
             pose = f.create_dataset("pose", shape=(n, 32), dtype=float, **GZIP)
