@@ -231,8 +231,11 @@ def test_each_estimator_option_reaches_the_estimator_it_names(
     from maghand.cli import estimate as command
     from maghand.forward.hand import HandModel
 
-    made, real = [], command.LiveEstimator
-    monkeypatch.setattr(command, "LiveEstimator", lambda *a, **k: made.append(real(*a, **k)) or made[-1])
+    from maghand.live import chunked
+
+    made, real = [], chunked.LiveEstimator  # built by the chunked runner (maghand.live.chunked), none cached
+    monkeypatch.setattr(chunked, "LiveEstimator", lambda *a, **k: made.append(real(*a, **k)) or made[-1])
+    monkeypatch.setattr(chunked._BUILT, "cache", {}, raising=False)
     out = tmp_path / "out.h5"
     assert command.main(["--recording", str(short_file), "--out", str(out), "--model", str(GENERAL), *options]) == 0
     (hand,) = made[0].hands
