@@ -445,7 +445,7 @@ def test_view_source_shows_the_poses_it_names_and_first_invalid_frames_as_gaps(t
 
     class Server:
         def __init__(self, port, host="127.0.0.1", mode="live", on_message=None):
-            self.port, self.info = 1, {}
+            self.port, self.info, self.url = 1, {}, "http://127.0.0.1:1/"
 
         def publish(self, message):
             published.append(message)

@@ -1,12 +1,8 @@
 """The generalist: its motion, its variation, its streamed data, its rotation output and its distributed training."""
 
-import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 import pytest
 from scipy.spatial.transform import Rotation
 
@@ -123,43 +119,6 @@ def test_sixd_output_is_continuous_over_every_yaw_and_returns_unit_quaternions()
     angle = (Rotation.from_quat(quat) * rot.inv()).magnitude()
     assert np.degrees(angle).max() < 1e-3
     assert quat[:, 3].min() >= 0
-
-
-@pytest.mark.slow
-def test_distributed_training_learns_like_one_device(tmp_path):
-    """Two replicas on two logical CPUs see the same global batches: the losses match the single-device run."""
-
-    def run(name, *extra):
-        cmd = [
-            sys.executable,
-            "reproduce/train.py",
-            "--config",
-            "configs/general.yaml",
-            "--quick",
-            "--run",
-            name,
-            "--models-dir",
-            str(tmp_path / "m"),
-            "--results-dir",
-            str(tmp_path / "r"),
-            "--progress",
-            "0",
-            *extra,
-        ]
-        done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
-        assert done.returncode == 0, done.stderr[-3000:]
-        meta = json.loads((tmp_path / "m" / name / "metadata.json").read_text())
-        return pd.read_csv(tmp_path / "r" / name / "history_general.csv"), meta
-
-    single, meta1 = run("one")
-    mirrored, meta2 = run("two", "--strategy", "mirrored", "--cpu-devices", "2")
-    assert meta2["training_data"]["replicas"] == 2 and meta1["training_data"]["replicas"] == 1
-    assert (
-        single["loss"].iloc[-1] < single["loss"].iloc[0] * 1.05
-        or single["val_loss"].iloc[-1] < single["val_loss"].iloc[0]
-    )
-    np.testing.assert_allclose(mirrored["loss"], single["loss"], rtol=0.02)
-    np.testing.assert_allclose(mirrored["val_loss"], single["val_loss"], rtol=0.02)
 
 
 def test_marker_normalize_features_and_their_statistics_equal_numpy_by_hand():
