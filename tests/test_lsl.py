@@ -132,3 +132,24 @@ def test_the_nominal_rate_is_the_devices_despite_a_late_first_frame_and_bursts()
     assert _nominal_rate_hz(list(behind)) == 240.0
     assert _nominal_rate_hz([1.0]) == 0.0 and _nominal_rate_hz([1.0, 1.0]) == 0.0
     assert _nominal_rate_hz(list(np.arange(32) / 7.5)) == 7.5
+
+
+def test_a_second_outlet_of_a_name_already_on_the_network_is_warned_of_and_another_name_is_not(caplog):
+    """Two adapters with one --lsl NAME: a consumer choosing by name may read either, so the second says so
+    before its port opens; a name of its own gives no warning."""
+    import logging
+    import uuid
+
+    from maghand.live.lsl import PoseOutlet
+
+    name = f"maghand-test-{uuid.uuid4().hex[:8]}"
+    first = PoseOutlet(name, ["right"])
+    first.open(120.0)
+    try:
+        with caplog.at_level(logging.WARNING, logger="maghand"):
+            PoseOutlet(f"{name}-other", ["right"])
+            assert "already open" not in caplog.text
+            PoseOutlet(name, ["right"], source_id="second")
+        assert f"an LSL stream named {name!r} is already open" in caplog.text
+    finally:
+        first.outlet = None  # pylsl closes the outlet when it is collected

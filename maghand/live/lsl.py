@@ -111,9 +111,20 @@ class PoseOutlet:
         pairs = [(pylsl.local_clock(), time.monotonic()) for _ in range(5)]
         self.lsl_minus_monotonic_s = float(np.median([lsl - mono for lsl, mono in pairs]))
         self.outlet = None
+        self.warn_if_taken()
         self.pending: list[tuple[list[float], float]] = []  # (sample, device time s) before the outlet opens
         self.first_device_times: list[float] = []
         self.sent = 0
+
+    def warn_if_taken(self, wait_s: float = 0.3) -> None:
+        """Warn once, before the port opens, when an LSL stream of this name is already on the network: a
+        consumer that picks streams by name (LabRecorder, an inlet of resolve_byprop) may then read either."""
+        found = self.pylsl.resolve_byprop("name", self.name, minimum=1, timeout=wait_s)
+        if found:
+            log.warning(
+                f"an LSL stream named {self.name!r} is already open (source {found[0].source_id() or 'unnamed'}): "
+                f"consumers that choose by name may read either; give --lsl another NAME"
+            )
 
     def emit(self, records: list[dict], volts, arrival_s: float, device_time_us: int | None = None) -> None:
         """Send one frame's records; ``device_time_us`` and ``arrival_s`` (time.monotonic, s) are the newest frame's,
