@@ -93,6 +93,29 @@ def test_a_recording_of_another_marker_count_is_refused(session):
         maghand.estimate(fewer)
 
 
+@pytest.mark.parametrize(
+    "attrs, words",
+    [
+        ({"marker_frequencies_hz": [200e3 + 15e3 * k for k in range(7)]}, "marker_frequencies_hz"),
+        ({"coil_pitch_m": 0.05}, "coil_pitch_m"),
+    ],
+)
+def test_a_recording_of_another_device_is_refused_by_the_api_and_by_score(session, tmp_path, capsys, attrs, words):
+    """Like maghand estimate: markers at other frequencies or another coil pitch are another device, not scored;
+    the session's own attributes pass (test_estimate_gives_the_estimate_commands_poses)."""
+    from maghand.cli import main
+
+    rec = recording.load(session)
+    other = tmp_path / "other.h5"
+    recording.save(
+        recording.Recording(rec.time, rec.voltages, rec.pose, rec.valid, rec.pose_true, {**rec.attrs, **attrs}), other
+    )
+    with pytest.raises(recording.RecordingError, match=words):
+        maghand.estimate(other)
+    assert main(["score", str(other), "--estimate-from", "estimator"]) == 2
+    assert words in capsys.readouterr().err
+
+
 def test_adapter_settings_without_a_model_serve_the_default_run(tmp_path):
     from maghand.live.adapter import AdapterSettings, run
 

@@ -227,6 +227,11 @@ def test_with_the_disk_back_every_writing_command_writes(rec_path, profile_path,
         ["record", "client", "--out", "o.h5", "--leap", "emulated:99999"],
         ["record", "client", "--out", "o.h5", "--server", "nonsense"],
         ["view", "r.h5", "--port", "-1"],
+        ["estimate", "--recording", "r.h5", "--out", "o.h5", "--hand-scale", "1e308"],
+        ["live", "--port", "loop://", "--hand-scale", "3"],
+        ["emulate", "--pty", "--start-delay", "1e308"],
+        ["emulate", "--pty", "--stall-s", "1e308"],
+        ["emulate", "--socket", "0", "--reopen-after", "1e308"],
     ],
 )
 def test_options_out_of_range_are_refused_by_argparse(args, capsys, tmp_path):
@@ -431,3 +436,52 @@ def test_the_web_view_answers_only_get_and_head():
             conn.close()
     finally:
         server.close()
+
+
+def test_hand_scale_is_accepted_at_its_bounds_and_refused_past_them():
+    from maghand.live.adapter import build_parser
+
+    parser = build_parser("maghand live")
+    for accepted in ("0.5", "2"):
+        assert parser.parse_args(["--port", "loop://", "--hand-scale", accepted]).hand_scale == float(accepted)
+    for refused in ("0.49", "2.01"):
+        with pytest.raises(SystemExit):
+            parser.parse_args(["--port", "loop://", "--hand-scale", refused])
+
+
+def test_a_fifo_given_as_a_text_input_is_refused_not_read_for_ever(tmp_path, capsys):
+    """A FIFO as --config or --device would block the read for ever: refused as not a regular file."""
+    import threading
+
+    from maghand.io.safe import UnsafeInputError, read_text
+
+    fifo = tmp_path / "ff"
+    os.mkfifo(fifo)
+    outcome: list = []
+
+    def attempt():
+        try:
+            read_text(fifo, "configuration")
+        except UnsafeInputError as err:
+            outcome.append(str(err))
+
+    reader = threading.Thread(target=attempt, daemon=True)
+    reader.start()
+    reader.join(10)
+    assert not reader.is_alive() and "not a regular file" in outcome[0]
+    assert (
+        main(["simulate", "--protocol", "free", "--frames", "5", "--out", str(tmp_path / "s"), "--config", str(fifo)])
+        == 2
+    )
+    assert "not a regular file" in one_error_line(capsys, "maghand simulate")
+
+
+def test_estimate_out_dir_refuses_two_recordings_of_one_name(rec_path, tmp_path, capsys):
+    """Two inputs named alike would be one output: refused before any work, naming both; distinct names pass."""
+    other = tmp_path / "elsewhere"
+    other.mkdir()
+    (other / rec_path.name).write_bytes(rec_path.read_bytes())
+    with pytest.raises(SystemExit) as stop:
+        main(["estimate", "--recording", str(rec_path), str(other / rec_path.name), "--out-dir", str(tmp_path / "o")])
+    assert stop.value.code == 2 and str(other / rec_path.name) in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()

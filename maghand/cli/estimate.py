@@ -171,6 +171,9 @@ def main(argv=None, prog: str | None = None) -> int:
         parser.error(f"--recording {' '.join(map(str, args.recording))}: no .h5 recording there")
     if args.out is not None and len(inputs) > 1:
         parser.error(f"--out names one output for {len(inputs)} recordings: give --out-dir")
+    if args.out is None and len({i.name for i in inputs}) < len(inputs):
+        clash = sorted(str(i) for i in inputs if sum(j.name == i.name for j in inputs) > 1)
+        parser.error(f"--out-dir: recordings of one name would be one output: {', '.join(clash)}; rename one")
     outputs = (
         {f"--out-dir {i.name}": args.out_dir / i.name for i in inputs} if args.out is None else {"--out": args.out}
     )

@@ -63,6 +63,10 @@ def read_text(path: str | Path, what: str = "file", max_bytes: int = MAX_TEXT_BY
         raise UnsafeInputError(f"{path}: no such {what}") from None
     except OSError as err:
         raise UnsafeInputError(f"{path}: cannot read the {what} ({err.strerror})") from None
+    import stat
+
+    if not stat.S_ISREG(path.stat().st_mode):  # a FIFO or a device would block the read, or never end
+        raise UnsafeInputError(f"{path}: not a regular file; a {what} is a file")
     if size > max_bytes:
         raise UnsafeInputError(f"{path}: {size} bytes; a {what} is at most {max_bytes} bytes")
     try:

@@ -19,7 +19,7 @@ comes back. Counters go to stderr on exit (and every ``--status`` seconds). docs
 from __future__ import annotations
 
 from maghand.cli.boundary import error_boundary
-from maghand.cli.options import host, non_negative_float, non_negative_int, port, positive_float, positive_int
+from maghand.cli.options import host, in_range, non_negative_float, non_negative_int, port, positive_float, positive_int
 
 import argparse
 import contextlib
@@ -886,7 +886,7 @@ def estimator_options(parser: argparse.ArgumentParser) -> None:
     )
     group.add_argument(
         "--hand-scale",
-        type=positive_float,
+        type=in_range(float, 0.5, 2.0),
         default=None,
         help="refined: the user's hand size relative to the default hand (default: chosen from "
         "0.88-1.12 over the first 12 frames)",

@@ -119,11 +119,11 @@ class Tracker:
 
         if lag < 0:
             raise ValueError(f"lag must be 0 or more frames, got {lag}")
+        from maghand.io.recording import check_compatible
+
         rec = recording if isinstance(recording, Recording) else load(recording)
-        if rec.n_markers != self.n_markers:
-            raise ValueError(
-                f"the recording has {rec.n_markers} marker channels, the run {self.model} reads {self.n_markers}"
-            )
+        # a recording of another device (markers, frequencies, coil pitch) is not estimated, as in maghand estimate
+        check_compatible(rec, self.live.metadata, recording if not isinstance(recording, Recording) else "recording")
         for hand in self.live.hands:
             hand.reset()
         out = estimate_recording(rec, self.live, lag if self.estimator == "refined" else 0)

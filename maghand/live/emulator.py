@@ -14,7 +14,7 @@ machine can measure end-to-end latency. ``--socket`` serves pyserial's
 from __future__ import annotations
 
 from maghand.cli.boundary import error_boundary
-from maghand.cli.options import host, in_range, non_negative_float, non_negative_int, positive_int, probability, seed
+from maghand.cli.options import host, in_range, non_negative_int, positive_int, probability, seed
 from maghand.cli.options import port as port_number
 
 import fcntl
@@ -306,16 +306,22 @@ def build_parser(prog: str | None = None):
     parser.add_argument(
         "--max-frames", type=positive_int, default=None, help="stop after this many frames (with --loop too)"
     )
-    parser.add_argument("--start-delay", type=non_negative_float, default=0.5, help="seconds before the first frame")
+    parser.add_argument(
+        "--start-delay", type=in_range(float, 0.0, 3600.0), default=0.5, help="seconds before the first frame"
+    )
     parser.add_argument("--wait-stdin", action="store_true", help="start streaming when a line arrives on stdin")
     parser.add_argument("--fault-seed", type=seed, default=0, help="seed of the injected faults")
     for name, what in FAULT_HELP.items():
         parser.add_argument(f"--{name}", type=probability, default=0.0, help=what)
-    parser.add_argument("--stall-s", type=non_negative_float, default=0.3, help="length of each --stall pause, s")
+    parser.add_argument(
+        "--stall-s", type=in_range(float, 0.0, 3600.0), default=0.3, help="length of each --stall pause, s"
+    )
     parser.add_argument(
         "--close-after", type=non_negative_int, default=0, help="close the port every N frames (socket only)"
     )
-    parser.add_argument("--reopen-after", type=non_negative_float, default=1.0, help="seconds the port stays closed")
+    parser.add_argument(
+        "--reopen-after", type=in_range(float, 0.0, 3600.0), default=1.0, help="seconds the port stays closed"
+    )
     parser.add_argument(
         "--log",
         type=Path,
