@@ -55,7 +55,11 @@ def poses_of(
         raise ExportError(f"unknown pose source {source!r}; expected one of {SOURCES}")
     valid = _finite_valid(poses, valid)
     if not valid.any():
-        hint = "; the recording has the adapter's estimate: give --source estimate" if has_estimate and source != "estimate" else ""
+        hint = (
+            "; the recording has the adapter's estimate: give --source estimate"
+            if has_estimate and source != "estimate"
+            else ""
+        )
         raise ExportError(f"{name}: no frame has a valid {source} to {verb}{hint}")
     return poses, valid, source
 
