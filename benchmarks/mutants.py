@@ -261,9 +261,9 @@ MUTANTS = (
     Mutant(
         "recordings with non-increasing time accepted",
         "maghand/io/recording.py",
-        "np.any(np.diff(rec.time) <= 0)",
-        "np.any(np.diff(rec.time) < 0)",
-        ("tests/test_dataset.py",),
+        "    if np.any(steps <= 0):",
+        "    if np.any(steps < 0):",
+        ("tests/test_dataset.py", "tests/test_recording_faults.py"),
     ),
     Mutant(
         "recordings with non-unit quaternions accepted (tolerance 1e-1)",
@@ -346,8 +346,8 @@ MUTANTS = (
     Mutant(
         "outputs: an existing file replaced without --overwrite",
         "maghand/io/outputs.py",
-        "if path.exists() and not overwrite:",
-        "if path.exists() and overwrite:",
+        "if os.path.lexists(path) and not overwrite:",
+        "if os.path.lexists(path) and overwrite:",
         ("tests/test_outputs.py",),
     ),
     Mutant(
@@ -396,8 +396,8 @@ MUTANTS = (
     Mutant(
         "fixed lag smooths across a gap",
         "maghand/live/lag.py",
-        'usable = all(r["valid"] for r in buffer) and all(r["gap_before"] == 0 for r in list(buffer)[1:])',
-        'usable = all(r["valid"] for r in buffer)',
+        'if not _usable(record, pose) or record["gap_before"] != 0:  # the run ends before this frame',
+        "if not _usable(record, pose):  # the run ends before this frame",
         ("tests/test_live_lag.py",),
     ),
     Mutant(
