@@ -89,3 +89,19 @@ def plain_name(text: str) -> str:
             f"{text!r} is not a plain name (letters, digits, '_', '-', '.', '+'; no '/', '..' or leading '.')"
         )
     return text
+
+
+#: The figure formats the commands write (matplotlib's, by the file's suffix).
+FIGURE_SUFFIXES = (".png", ".pdf", ".svg")
+
+
+def figure_path(text: str):
+    """An argparse type: the path of a figure to write, its suffix one of :data:`FIGURE_SUFFIXES`."""
+    from pathlib import Path
+
+    path = Path(text)
+    if path.suffix.lower() not in FIGURE_SUFFIXES:
+        raise argparse.ArgumentTypeError(
+            f"{text}: give a {', '.join(FIGURE_SUFFIXES[:-1])} or {FIGURE_SUFFIXES[-1]} file"
+        )
+    return path

@@ -20,6 +20,7 @@ import sys
 from pathlib import Path
 
 from maghand import logs
+from maghand.cli.options import figure_path
 from maghand.config import command_parser
 
 #: The finger angles shown unless told otherwise (names of maghand.pose.FINGER_NAMES).
@@ -29,7 +30,7 @@ DEFAULT_ANGLES = ("thumb_proximal_flexion", "index_proximal_flexion", "middle_pr
 def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     parser = command_parser(__doc__, prog)
     parser.add_argument("recording", type=Path, help="the recording (.h5, docs/recording-format.md)")
-    parser.add_argument("--out", type=Path, required=True, help="the figure to write (.png, .pdf or .svg)")
+    parser.add_argument("--out", type=figure_path, required=True, help="the figure to write (.png, .pdf or .svg)")
     parser.add_argument(
         "--source",
         choices=("auto", "pose", "estimate"),
@@ -57,8 +58,6 @@ def main(argv=None, prog: str | None = None) -> int:
     unknown = [a for a in angles if a not in FINGER_NAMES]
     if unknown or not angles:
         parser.error(f"--angles: unknown {', '.join(unknown) or 'nothing given'}; names are {', '.join(FINGER_NAMES)}")
-    if args.out.suffix.lower() not in (".png", ".pdf", ".svg"):
-        parser.error(f"--out {args.out}: give a .png, .pdf or .svg file")
     import numpy as np
 
     from maghand.errors import MaghandError

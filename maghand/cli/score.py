@@ -24,6 +24,7 @@ import sys
 from pathlib import Path
 
 from maghand import logs
+from maghand.cli.options import figure_path
 from maghand.config import command_parser
 
 log = logging.getLogger("maghand.score")
@@ -64,7 +65,9 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         action="store_true",
         help="also score frames whose estimate is not valid (default: only valid ones)",
     )
-    parser.add_argument("--plot", type=Path, default=None, help="write the error CDFs as a figure (.png, .pdf or .svg)")
+    parser.add_argument(
+        "--plot", type=figure_path, default=None, help="write the error CDFs as a figure (.png, .pdf or .svg)"
+    )
     parser.add_argument("--json", action="store_true", help="print the score as JSON (SI units) instead of tables")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing --plot file")
     logs.add_arguments(parser)
@@ -75,8 +78,6 @@ def main(argv=None, prog: str | None = None) -> int:
     parser = build_parser(prog)
     args = parser.parse_args(argv)
     logs.configure(args.verbose, args.quiet, None)
-    if args.plot is not None and args.plot.suffix.lower() not in (".png", ".pdf", ".svg"):
-        parser.error(f"--plot {args.plot}: give a .png, .pdf or .svg file")
     from maghand.errors import MaghandError
     from maghand.io.outputs import check_output
     from maghand.io.recording import load

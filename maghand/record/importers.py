@@ -208,21 +208,17 @@ def import_session(
     palm = _sorted(opti_t + motive_offset_s, opti_v, opti_ok)
     fingers = _sorted(leap_t + leap_offset_s, leap_v, leap_ok)
     pose, valid, opti, leap = merge_pose(frame_t, palm, fingers, optitrack_gap_s, leap_gap_s)
-    coils = CoilArray()
-    attrs = {
-        "marker_frequencies_hz": frequencies_hz,
-        "coil_pitch_m": coils.pitch,
-        "coil_radius_m": coils.radius,
-        "source": "maghand.record.importers",
-        "hand": hand,
-        "imported_from": {
+    attrs = imported_attrs(
+        frequencies_hz,
+        hand,
+        {
             "im3d": str(im3d_log),
             "motive": str(motive_csv),
             "leap": str(leap_log),
             "motive_offset_s": motive_offset_s,
             "leap_offset_s": leap_offset_s,
         },
-    }
+    )
     extras = {
         "sequence": seq.astype(float),
         "device_time_s": frame_t,
@@ -240,17 +236,23 @@ def _tracker_only(im3d_log, frame_t, seq, volts, frequencies_hz, hand: str) -> R
         f"{im3d_log}: no Motive CSV or Leap log: the recording holds the tracker's frames without ground truth "
         "(pose NaN, valid false); 'maghand estimate --recording' gives their poses"
     )
-    coils = CoilArray()
-    attrs = {
-        "marker_frequencies_hz": frequencies_hz,
-        "coil_pitch_m": coils.pitch,
-        "coil_radius_m": coils.radius,
-        "source": "maghand.record.importers",
-        "hand": hand,
-        "imported_from": {"im3d": str(im3d_log)},
-    }
+    attrs = imported_attrs(frequencies_hz, hand, {"im3d": str(im3d_log)})
     n = frame_t.size
     extras = {"sequence": seq.astype(float), "device_time_s": frame_t}
     return Recording(
         frame_t - frame_t[0], volts, np.full((n, 32), np.nan), np.zeros(n, bool), attrs=attrs, extras=extras
     )
+
+
+def imported_attrs(frequencies_hz, hand: str, imported_from: dict) -> dict:
+    """An imported recording's attributes: the markers' frequencies (Hz), the nominal coil array (m), the hand and
+    the files it was imported from."""
+    coils = CoilArray()
+    return {
+        "marker_frequencies_hz": frequencies_hz,
+        "coil_pitch_m": coils.pitch,
+        "coil_radius_m": coils.radius,
+        "source": "maghand.record.importers",
+        "hand": hand,
+        "imported_from": imported_from,
+    }
