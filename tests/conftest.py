@@ -70,16 +70,3 @@ def maghand_logging():
         logger.handlers[:] = []
         logger.propagate = True
         logger.setLevel(logging.NOTSET)
-
-
-@pytest.fixture
-def kept_logging():
-    """For a test that runs a command's main() in-process: the command's logs.configure() replaces maghand's
-    handlers (on the captured stderr) and stops propagation; both are put back afterwards for caplog."""
-    import logging
-
-    loggers = [logging.getLogger(name) for name in ("maghand", "__main__")]
-    saved = [(lg.handlers[:], lg.level, lg.propagate) for lg in loggers]
-    yield
-    for lg, (handlers, level, propagate) in zip(loggers, saved):
-        lg.handlers[:], lg.level, lg.propagate = handlers, level, propagate

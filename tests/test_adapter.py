@@ -222,7 +222,7 @@ def test_a_both_hands_run_serves_a_two_hands_device_as_two_hands(allowed, caplog
         assert caplog.text.count(f"--model-right {run} --model-left {run}") == 1
 
 
-def test_the_emulator_names_a_session_it_cannot_read_and_exits_2(tmp_path, capsys, kept_logging):
+def test_the_emulator_names_a_session_it_cannot_read_and_exits_2(tmp_path, capsys):
     from maghand.live.emulator import main
 
     assert main(["--pty", "--session", str(tmp_path / "nope.h5")]) == 2

@@ -239,18 +239,6 @@ def test_a_listed_link_that_leads_out_of_the_run_is_refused(tmp_path):
 GENERAL = ROOT / "models" / "general"
 
 
-@pytest.fixture()
-def in_process():
-    """A command's main() run here configures maghand's loggers (no propagation): put them back after."""
-    import logging
-
-    loggers = [logging.getLogger(name) for name in ("maghand", "__main__")]
-    saved = [(lg.handlers[:], lg.level, lg.propagate) for lg in loggers]
-    yield
-    for lg, (handlers, level, propagate) in zip(loggers, saved):
-        lg.handlers[:], lg.level, lg.propagate = handlers, level, propagate
-
-
 def general_copy(tmp_path: Path) -> Path:
     """models/general with its derived files (derived.json, LiteRT, ONNX, SavedModel)."""
     run = tmp_path / "general"
@@ -335,7 +323,7 @@ OTHER_DEVICE = [
 
 
 @pytest.mark.parametrize("attrs, words", OTHER_DEVICE)
-def test_estimate_refuses_a_recording_of_another_device(tmp_path, attrs, words, capsys, in_process):
+def test_estimate_refuses_a_recording_of_another_device(tmp_path, attrs, words, capsys):
     from maghand.cli.estimate import main
 
     args = ["--model", str(GENERAL), "--estimator", "net", "--out", str(tmp_path / "out.h5")]
@@ -347,7 +335,7 @@ def test_estimate_refuses_a_recording_of_another_device(tmp_path, attrs, words, 
 
 
 @pytest.mark.parametrize("attrs, words", OTHER_DEVICE)
-def test_calibration_without_truth_refuses_a_recording_of_another_device(tmp_path, attrs, words, capsys, in_process):
+def test_calibration_without_truth_refuses_a_recording_of_another_device(tmp_path, attrs, words, capsys):
     from maghand.cli.calibrate import main
 
     path = _recording(tmp_path, **attrs)

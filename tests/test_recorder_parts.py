@@ -545,7 +545,7 @@ def test_kernel_time_stamps_give_a_datagrams_age_however_late_it_is_read():
     assert 0.3 - 0.01 <= age <= read - sent + 0.01
 
 
-def test_import_of_a_capture_from_the_tracker_alone_has_no_ground_truth(logs, tmp_path, capsys, kept_logging):
+def test_import_of_a_capture_from_the_tracker_alone_has_no_ground_truth(logs, tmp_path, capsys):
     """``record import`` required --motive and --leap: a capture from a tracker alone could not be imported."""
     from maghand.record.__main__ import main
 

@@ -227,18 +227,6 @@ os._exit(0)                                    # no close: as if killed
 # -- one way to read: nothing outside the file, every field checked (issue 35) -------------------------------------
 
 
-@pytest.fixture()
-def in_process():
-    """A command's main() run here configures maghand's loggers (no propagation): put them back after."""
-    import logging
-
-    loggers = [logging.getLogger(name) for name in ("maghand", "__main__")]
-    saved = [(lg.handlers[:], lg.level, lg.propagate) for lg in loggers]
-    yield
-    for lg, (handlers, level, propagate) in zip(loggers, saved):
-        lg.handlers[:], lg.level, lg.propagate = handlers, level, propagate
-
-
 @pytest.fixture(scope="module")
 def free_session(tmp_path_factory):
     """R: the 60-frame free-protocol session of seed 3 (what ``maghand simulate --protocol free --seed 3
@@ -307,7 +295,7 @@ def test_nothing_outside_the_file_is_read(free_session, tmp_path, kind):
 
 
 @pytest.mark.parametrize("command", ["estimate", "export", "calibrate"])
-def test_commands_refuse_a_linked_recording_and_do_not_hang(free_session, tmp_path, command, capsys, in_process):
+def test_commands_refuse_a_linked_recording_and_do_not_hang(free_session, tmp_path, command, capsys):
     """With a link to a FIFO, reading would block for ever; the commands refuse before any read (exit 2)."""
     import importlib
 
@@ -412,7 +400,7 @@ def test_an_estimate_far_outside_the_working_volume_is_refused(free_session, tmp
         load(damaged_copy(free_session, tmp_path, _replaced("extras/estimate", estimate)))
 
 
-def test_export_of_a_wrong_estimate_is_a_message_not_a_traceback(free_session, tmp_path, capsys, in_process):
+def test_export_of_a_wrong_estimate_is_a_message_not_a_traceback(free_session, tmp_path, capsys):
     from maghand.cli.export import main
 
     path = damaged_copy(free_session, tmp_path, _replaced("extras/estimate", np.zeros((60, 5), dtype=np.int8)))
