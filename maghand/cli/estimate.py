@@ -40,7 +40,7 @@ from typing import Any
 import numpy as np
 
 from maghand import logs
-from maghand.cli.options import positive_int
+from maghand.cli.options import non_negative_int, positive_int
 from maghand.config import command_parser
 from maghand.metrics import summary_report
 from maghand.errors import MaghandError
@@ -78,13 +78,13 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     )
     scale.add_argument(
         "--chunk-frames",
-        type=int,
+        type=positive_int,
         default=chunked.CHUNK_FRAMES,
         help="frames of a chunk of a long recording (default %(default)s; a recording no longer is one pass)",
     )
     scale.add_argument(
         "--warmup-frames",
-        type=int,
+        type=non_negative_int,
         default=chunked.WARMUP_FRAMES,
         help="frames estimated and dropped before each chunk but the first (default %(default)s)",
     )
@@ -159,9 +159,6 @@ def main(argv=None, prog: str | None = None) -> int:
     parser = build_parser(prog)
     args = parser.parse_args(argv)
     logs.configure(args.verbose, args.quiet, None)
-    for option in ("workers", "chunk_frames", "warmup_frames"):
-        if getattr(args, option) < 1 - (option == "warmup_frames"):
-            parser.error(f"--{option.replace('_', '-')} must be at least {1 - (option == 'warmup_frames')}")
     if args.model is None:
         from maghand.net.estimator import default_run
 
