@@ -268,3 +268,19 @@ def test_both_hands_live_estimate_is_scored_on_its_first_hand(files, tmp_path, c
     assert code == 0 and report["frames"]["scored"] == 40
     expected = np.median(per_frame_errors(first, rec.pose_true)["palm_position_m"])
     assert report["palm_position_m"]["median"] == pytest.approx(expected)
+
+
+def test_a_live_recording_is_plotted_from_the_adapters_estimate_and_its_per_hand_validity(tmp_path, drawn):
+    """``maghand live --record`` stores the estimate's validity per hand, (N, 1): the plot reads its first hand's
+    column (it broadcast (N, 1) against (N,) into an N x N mask and failed); the invalid frame stays invalid."""
+    from maghand.live.scoring import recorded_estimate
+    from tests.test_exports import live_recording
+
+    path, poses, valid = live_recording(tmp_path / "live.h5", n=60)
+    rec = recording.load(path)
+    assert rec.extras["estimate_valid"].shape == (60, 1)
+    pose, held_valid = recorded_estimate(rec)
+    np.testing.assert_array_equal(held_valid, valid)
+    np.testing.assert_allclose(pose, poses)
+    assert plot_main([str(path), "--out", str(tmp_path / "live.png")]) == 0
+    assert drawn[-1][:3] == ["palm position (mm)", "finger angle (°)", "valid"]

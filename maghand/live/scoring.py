@@ -58,7 +58,10 @@ def recorded_estimate(rec: Recording) -> tuple[np.ndarray, np.ndarray] | None:
     finite = np.isfinite(pose).all(axis=1)
     if "input_pose" in rec.extras:  # written by maghand estimate: its valid is the estimate's
         return pose, rec.valid & finite
-    return pose, np.asarray(rec.extras.get("estimate_valid", finite), dtype=bool) & finite
+    if "estimate_valid" not in rec.extras:
+        return pose, finite
+    flags = np.asarray(rec.extras["estimate_valid"]).reshape(rec.n_frames, -1)[:, 0] > 0  # (N, hands): the first
+    return pose, flags & finite
 
 
 def score(
