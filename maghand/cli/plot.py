@@ -20,6 +20,7 @@ import sys
 from pathlib import Path
 
 from maghand import logs
+from maghand.cli.boundary import error_boundary
 from maghand.cli.options import figure_path
 from maghand.config import command_parser
 
@@ -48,6 +49,7 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+@error_boundary("maghand plot")
 def main(argv=None, prog: str | None = None) -> int:
     parser = build_parser(prog)
     args = parser.parse_args(argv)
@@ -65,22 +67,18 @@ def main(argv=None, prog: str | None = None) -> int:
     from maghand.io.recording import load
     from maghand.live.scoring import recorded_estimate, truth_of
 
+    check_output(args.out, (args.recording,), args.overwrite)
+    rec = load(args.recording)
+    held = None if args.source == "pose" else recorded_estimate(rec)
+    if held is None and args.source == "estimate":
+        raise MaghandError(f"{args.recording}: no extras/estimate (maghand estimate writes one); use --source pose")
+    pose, valid = held if held is not None else (rec.pose, rec.valid)
+    if rec.n_frames < 2:
+        raise MaghandError(f"{args.recording}: {rec.n_frames} frame(s); a session over time needs two or more")
     try:
-        check_output(args.out, (args.recording,), args.overwrite)
-        rec = load(args.recording)
-        held = None if args.source == "pose" else recorded_estimate(rec)
-        if held is None and args.source == "estimate":
-            raise MaghandError(f"{args.recording}: no extras/estimate (maghand estimate writes one); use --source pose")
-        pose, valid = held if held is not None else (rec.pose, rec.valid)
-        if rec.n_frames < 2:
-            raise MaghandError(f"{args.recording}: {rec.n_frames} frame(s); a session over time needs two or more")
-        try:
-            truth = truth_of(rec, "auto")[0] if held is not None or rec.pose_true is not None else None
-        except MaghandError:
-            truth = None  # nothing to draw beside the poses
-    except MaghandError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+        truth = truth_of(rec, "auto")[0] if held is not None or rec.pose_true is not None else None
+    except MaghandError:
+        truth = None  # nothing to draw beside the poses
     time_s = np.asarray(rec.extras.get("device_time_s", rec.time), dtype=float)
     series = {key: rec.extras.get(key) for key in ("residual", "position_std_m", "latency_ms")}
     if series["latency_ms"] is None and "latency_s" in rec.extras:

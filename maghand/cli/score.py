@@ -24,6 +24,7 @@ import sys
 from pathlib import Path
 
 from maghand import logs
+from maghand.cli.boundary import error_boundary
 from maghand.cli.options import figure_path
 from maghand.config import command_parser
 
@@ -74,6 +75,7 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+@error_boundary("maghand score")
 def main(argv=None, prog: str | None = None) -> int:
     parser = build_parser(prog)
     args = parser.parse_args(argv)
@@ -83,33 +85,29 @@ def main(argv=None, prog: str | None = None) -> int:
     from maghand.io.recording import load
     from maghand.live.scoring import medians_line, recorded_estimate, score, tables, truth_of
 
-    try:
-        if args.plot is not None:
-            check_output(args.plot, (args.recording,), args.overwrite, "--plot")
-        rec = load(args.recording)
-        truth, truth_valid, kind = truth_of(rec, args.truth, str(args.recording))
-        held = None if args.estimate_from == "estimator" else recorded_estimate(rec)
-        if held is None and args.estimate_from == "recording":
-            raise MaghandError(
-                f"{args.recording}: no extras/estimate (maghand estimate writes one); give --estimate-from estimator"
-            )
-        if held is None:
-            from maghand.live.api import estimate
+    if args.plot is not None:
+        check_output(args.plot, (args.recording,), args.overwrite, "--plot")
+    rec = load(args.recording)
+    truth, truth_valid, kind = truth_of(rec, args.truth, str(args.recording))
+    held = None if args.estimate_from == "estimator" else recorded_estimate(rec)
+    if held is None and args.estimate_from == "recording":
+        raise MaghandError(
+            f"{args.recording}: no extras/estimate (maghand estimate writes one); give --estimate-from estimator"
+        )
+    if held is None:
+        from maghand.live.api import estimate
 
-            log.info(f"{args.recording}: estimating its {rec.n_frames} frames ({args.estimator}) to score them")
-            made = estimate(rec, args.model, args.estimator)
-            held, source = (made.pose, made.valid), f"estimated now ({args.estimator})"
-        else:
-            source = "extras/estimate"
-            if args.model is not None or args.estimator != "refined":
-                log.warning(
-                    f"{args.recording}: its own estimate is scored; --model and --estimator apply with "
-                    "--estimate-from estimator"
-                )
-        report, frames, errors = score(*held, truth, truth_valid, args.include_invalid)
-    except (MaghandError, ValueError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+        log.info(f"{args.recording}: estimating its {rec.n_frames} frames ({args.estimator}) to score them")
+        made = estimate(rec, args.model, args.estimator)
+        held, source = (made.pose, made.valid), f"estimated now ({args.estimator})"
+    else:
+        source = "extras/estimate"
+        if args.model is not None or args.estimator != "refined":
+            log.warning(
+                f"{args.recording}: its own estimate is scored; --model and --estimator apply with "
+                "--estimate-from estimator"
+            )
+    report, frames, errors = score(*held, truth, truth_valid, args.include_invalid)
     report["recording"] = str(args.recording)
     report["estimate"] = source
     report["truth"] = kind
