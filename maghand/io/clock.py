@@ -24,8 +24,12 @@ import struct
 import sys
 import time
 from collections import deque
+from typing import Generic, TypeVar
 
 from maghand.io.streaming import StrictlyIncreasing
+
+#: What a stream's samples carry through :class:`StreamClock` (a message, a frame).
+Payload = TypeVar("Payload")
 
 log = logging.getLogger(__name__)
 
@@ -149,7 +153,7 @@ def _cross(o, a, b) -> float:
     return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
 
 
-class StreamClock:
+class StreamClock(Generic[Payload]):
     """One stream's device times onto the host clock: :class:`DeviceClock`, strictly increasing, and a
     hindsight start.
 
@@ -162,14 +166,14 @@ class StreamClock:
     ``push`` returns the (host time, payload) pairs now ready.
     """
 
-    def __init__(self, hold_s: float = 0.15, window_s: float = 20.0):
+    def __init__(self, hold_s: float = 0.15, window_s: float = 20.0) -> None:
         self.hold_s = hold_s
         self.mapper = DeviceClock(window_s)
         self.increasing = StrictlyIncreasing()
-        self._held: list[tuple[float, object]] | None = []
+        self._held: list[tuple[float, Payload]] | None = []
         self._first_arrival: float | None = None
 
-    def push(self, device_time_s: float, arrival_s: float, payload) -> list[tuple[float, object]]:
+    def push(self, device_time_s: float, arrival_s: float, payload: Payload) -> list[tuple[float, Payload]]:
         t = self.mapper.map(device_time_s, arrival_s)
         if self._held is None:
             return [(self.increasing(t), payload)]
@@ -180,7 +184,7 @@ class StreamClock:
             return []
         return self.release()
 
-    def release(self) -> list[tuple[float, object]]:
+    def release(self) -> list[tuple[float, Payload]]:
         """End the hold now (also when a stream stops inside it): the held samples, mapped."""
         held, self._held = self._held or [], None
         return [(self.increasing(d + self.mapper.offset_at(d)), p) for d, p in held]

@@ -5,6 +5,8 @@ from __future__ import annotations
 import errno
 import logging
 import time
+from collections.abc import Callable
+from typing import Protocol
 
 log = logging.getLogger(__name__)
 
@@ -22,15 +24,28 @@ def describe_open_error(err: Exception) -> str:
     return text
 
 
+class SerialPort(Protocol):
+    """What the link uses of a pyserial port (pyserial ships no annotations); ``timeout`` in s."""
+
+    timeout: float | None
+
+    @property
+    def in_waiting(self) -> int: ...
+
+    def read(self, size: int = 1) -> bytes: ...
+
+    def close(self) -> None: ...
+
+
 class SerialLink:
     """A pyserial port that reopens itself when the device vanishes and returns."""
 
-    def __init__(self, url: str, baudrate: int = 3_000_000, retry_s: float = 0.5, wait: bool = True):
+    def __init__(self, url: str, baudrate: int = 3_000_000, retry_s: float = 0.5, wait: bool = True) -> None:
         self.url, self.baudrate, self.retry_s, self.wait = url, baudrate, retry_s, wait
-        self.port = None
+        self.port: SerialPort | None = None
         self.last_error: str | None = None
 
-    def open(self, stop) -> bool:
+    def open(self, stop: Callable[[], bool]) -> bool:
         """Open the port; with ``wait``, retry until it appears or ``stop()``; without, give up at once.
 
         ``last_error`` says why the last attempt failed (no such port, permission, busy, ...).
@@ -54,20 +69,23 @@ class SerialLink:
 
     def read(self) -> bytes:
         """Block for the first byte (up to the timeout), then drain what is waiting."""
-        first = self.port.read(1)
+        port = self.port
+        if port is None:
+            raise RuntimeError(f"{self.url}: read before the port was opened (call open() first)")
+        first = port.read(1)
         if not first:
             return b""
         if "://" in self.url:
             # pyserial's URL handlers (socket://, rfc2217://) report in_waiting as 0 or 1, not a byte count,
             # so draining by in_waiting would read one byte per call (~2.5 ms per 1 kB frame, measured);
             # a zero-timeout read returns everything already received instead.
-            self.port.timeout = 0
+            port.timeout = 0
             try:
-                return first + self.port.read(1 << 16)
+                return first + port.read(1 << 16)
             finally:
-                self.port.timeout = 0.05
-        waiting = self.port.in_waiting
-        return first + (self.port.read(waiting) if waiting else b"")
+                port.timeout = 0.05
+        waiting = port.in_waiting
+        return first + (port.read(waiting) if waiting else b"")
 
     def close(self) -> None:
         if self.port is not None:

@@ -21,13 +21,17 @@ Aurora, Polhemus), computed from the same voltages the network reads.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from maghand.classical.inverse import MarkerModel, grid_patterns, tangent_basis
 from maghand.forward.hand import HandModel
-from maghand.forward.model import forward_of
+from maghand.forward.model import ForwardModel, forward_of
 from maghand.live.plausibility import DISTORTION_THRESHOLD, UNCALIBRATED_THRESHOLD  # noqa: F401 (defined with the checks)
+
+if TYPE_CHECKING:
+    from maghand.sim.simulator import Simulator
 
 #: Largest position step of one Gauss-Newton update, m (a bad start must not throw a marker across the array).
 MAX_STEP_M = 0.02
@@ -63,15 +67,18 @@ class FieldConsistency:
 
     def __init__(
         self,
-        model=None,
+        model: ForwardModel | Simulator | None = None,
         noise_v: float | None = None,
         hand: HandModel | None = None,
         threshold: float = DISTORTION_THRESHOLD,
-    ):
+    ) -> None:
         self.forward = forward_of(model)
         self.model = MarkerModel(self.forward)
         self.hand = hand or self.forward.hand
-        self.sigma = float(noise_v) if noise_v is not None else float(self.forward.noise_v)
+        sigma = noise_v if noise_v is not None else self.forward.noise_v
+        if sigma is None:
+            raise ValueError("noise sigma: none given and the forward model has none")
+        self.sigma = float(sigma)
         if not (np.isfinite(self.sigma) and self.sigma > 0):
             raise ValueError(f"noise sigma must be a positive voltage, got {noise_v!r} V")
         self.threshold = threshold
@@ -79,7 +86,8 @@ class FieldConsistency:
         self._state: tuple[np.ndarray, np.ndarray] | None = None
         self._previous: np.ndarray | None = None
         self._streak = 0  # frames in a row scored above the threshold
-        self._grid = None
+        # The search grid's positions, axes, (axes, positions) shape, flat coil patterns and their squared norms.
+        self._grid: tuple[np.ndarray, np.ndarray, tuple[int, ...], np.ndarray, np.ndarray] | None = None
 
     def reset(self) -> None:
         """Forget the tracked marker poses (after a gap or a reconnection)."""
@@ -116,11 +124,13 @@ class FieldConsistency:
     def _global_start(self, volts: np.ndarray, markers: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The best candidate of maghand.classical.inverse's search grid for each given marker; the grid's coil
         patterns are computed once (about 3 MB)."""
-        if self._grid is None:
+        grid = self._grid
+        if grid is None:
             positions, axes, shapes = grid_patterns(self.model)
             flat = shapes.reshape(-1, shapes.shape[-1])  # (A * P, 32)
-            self._grid = (positions, axes, shapes.shape[:2], flat, np.einsum("cj,cj->c", flat, flat)[:, None])
-        positions, axes, shape, flat, norms = self._grid
+            grid = (positions, axes, shapes.shape[:2], flat, np.einsum("cj,cj->c", flat, flat)[:, None])
+            self._grid = grid
+        positions, axes, shape, flat, norms = grid
         # The best amplitude per candidate is free (a least-squares scale), so the least residual is the largest
         # projection: robust to a marker's gain being off, and one matrix product for all candidates.
         dots = flat @ volts[markers].T  # (A * P, K)
@@ -169,7 +179,7 @@ class FieldConsistency:
         usable = pose is not None and np.all(np.isfinite(pose))
         start = self._predicted()
         if start is None:
-            if not usable:
+            if pose is None or not usable:
                 raise ValueError("the first frame after a reset needs a pose to start the fit from")
             start, usable = self._from_pose(pose), False  # already the pose's start: no second try
         chi2, positions, axes = self._fit(volts, *start, self.markers)
@@ -183,7 +193,7 @@ class FieldConsistency:
             better = c2 < chi2[bad]
             chi2[bad[better]], positions[bad[better]], axes[bad[better]] = c2[better], p2[better], n2[better]
             bad = bad[chi2[bad] > self.threshold]
-        if usable and bad.size:
+        if usable and pose is not None and bad.size:
             p0, n0 = self._from_pose(pose)
             c2, p2, n2 = self._fit(volts, p0[bad], n0[bad], bad)
             better = c2 < chi2[bad]

@@ -135,22 +135,24 @@ class SocketPort:
     def url(self) -> str:
         return f"socket://{self.host}:{self.port}"
 
-    def _ensure_client(self) -> bool:
+    def _ensure_client(self) -> socket.socket | None:
+        """The connected client, accepting one that waits; None while nobody has connected."""
         if self._client is None:
             ready, _, _ = select.select([self._server], [], [], 0)
             if not ready:
-                return False
+                return None
             self._client, _ = self._server.accept()
             self._client.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        return True
+        return self._client
 
     def write(self, data: bytes) -> None:
-        if not self._ensure_client():
+        client = self._ensure_client()
+        if client is None:
             return  # no reader yet: the frame goes nowhere, as on an unplugged cable
         try:
-            self._client.sendall(data)
+            client.sendall(data)
         except OSError:
-            self._client.close()
+            client.close()
             self._client = None
 
     def close(self) -> None:
@@ -227,9 +229,8 @@ def play(
     and the sequence numbers a receiver of exactly the written bytes can
     decode (``decodable``), against which a reader's counters are checked.
     """
-    reference = None
+    reference = protocol.CobsFrameDecoder()  # a receiver of exactly the written bytes (read only for ``record``)
     if record is not None:
-        reference = protocol.CobsFrameDecoder()
         record.update(scheduled=0, written=0, lost=0, altered=0, stalls=0, port_closes=0, decodable=[])
     rng = np.random.default_rng(seed)
     period = 1.0 / rate_hz
@@ -386,7 +387,7 @@ def main(argv=None, prog: str | None = None) -> int:
     time.sleep(args.start_delay)
     started = time.monotonic()
     try:
-        record = {} if args.log else None
+        record: dict | None = {} if args.log else None
         try:
             n = play(
                 port,

@@ -27,12 +27,16 @@ import logging
 import os
 import tempfile
 import time
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from maghand.io.clock import DeviceClock
 from maghand.io.outputs import OutputUnavailable
 from maghand.pose import FINGER_NAMES, PALM_NAMES
+
+if TYPE_CHECKING:
+    import pylsl
 
 log = logging.getLogger(__name__)
 
@@ -96,7 +100,7 @@ def configure_liblsl(scope: str) -> None:
 class PoseOutlet:
     """The adapter's LSL output: frames' records in, one time-stamped sample per frame out."""
 
-    def __init__(self, name: str, sides: list[str], source_id: str = "", scope: str = "machine"):
+    def __init__(self, name: str, sides: list[str], source_id: str = "", scope: str = "machine") -> None:
         configure_liblsl(scope)
         try:
             import pylsl
@@ -110,7 +114,7 @@ class PoseOutlet:
         self.clock = DeviceClock(name="LSL device")
         pairs = [(pylsl.local_clock(), time.monotonic()) for _ in range(5)]
         self.lsl_minus_monotonic_s = float(np.median([lsl - mono for lsl, mono in pairs]))
-        self.outlet = None
+        self.outlet: pylsl.StreamOutlet | None = None
         self.warn_if_taken()
         self.pending: list[tuple[list[float], float]] = []  # (sample, device time s) before the outlet opens
         self.first_device_times: list[float] = []
@@ -137,7 +141,7 @@ class PoseOutlet:
         if self.outlet is None and len(self.first_device_times) >= RATE_FRAMES:
             self.open(_nominal_rate_hz(self.first_device_times))
         if self.outlet is not None:
-            self._send()
+            self._send(self.outlet)
 
     def open(self, rate_hz: float) -> None:
         pylsl = self.pylsl
@@ -157,10 +161,10 @@ class PoseOutlet:
         self.outlet = pylsl.StreamOutlet(info, chunk_size=1, max_buffered=360)
         log.info(f"LSL outlet {self.name!r}: {len(self.channels)} channels at {rate_hz:g} Hz")
 
-    def _send(self) -> None:
+    def _send(self, outlet: pylsl.StreamOutlet) -> None:
         for sample, device_s in self.pending:
             stamp = device_s + self.clock.offset_at(device_s) + self.lsl_minus_monotonic_s
-            self.outlet.push_sample(sample, stamp)
+            outlet.push_sample(sample, stamp)
             self.sent += 1
         self.pending.clear()
 
@@ -168,7 +172,7 @@ class PoseOutlet:
         if self.outlet is None and self.pending:  # a session shorter than RATE_FRAMES frames: send them anyway
             self.open(_nominal_rate_hz(self.first_device_times))
         if self.outlet is not None:
-            self._send()
+            self._send(self.outlet)
             time.sleep(0.2)  # let connected inlets take the last samples before the outlet goes
             self.outlet = None
 

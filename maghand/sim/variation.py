@@ -28,6 +28,7 @@ from its seed.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, replace
+from typing import Any
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -77,7 +78,8 @@ class Variation:
 
     @classmethod
     def from_dict(cls, d: dict) -> "Variation":
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+        values: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}  # a file's values
+        return cls(**values)
 
     @classmethod
     def none(cls) -> "Variation":
@@ -132,6 +134,7 @@ def random_objects(rng: np.random.Generator, hand: HandModel, pose: np.ndarray) 
     under the array (its direct term in the background or not), a sphere lying 40-150 mm from where the hand starts.
     """
     kind = rng.integers(4)
+    obj: Sphere | Ring | Plate
     if kind == 0:
         radius = rng.uniform(0.015, 0.040)
         obj = Sphere(
