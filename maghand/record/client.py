@@ -31,7 +31,9 @@ import socket
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -43,6 +45,11 @@ from maghand.record import wire
 from maghand.record.align import merge_pose
 from maghand.io.clock import HostClock, RoundTripOffset, StreamClock
 from maghand.forward.hand import HandModel
+
+if TYPE_CHECKING:
+    from maghand.io.streaming import StreamingRecordingWriter
+    from maghand.record.leap import LeapFrame
+    from maghand.record.lsl_source import LslSource
 
 log = logging.getLogger(__name__)
 
@@ -61,8 +68,9 @@ EXTRAS = {
 class GapCounter:
     """Samples lost on a link, from gaps in the sender's frame numbers (reordering is not expected)."""
 
-    def __init__(self, modulo: int = 2**32):
-        self.modulo, self.last, self.lost = modulo, None, 0
+    def __init__(self, modulo: int = 2**32) -> None:
+        self.modulo, self.lost = modulo, 0
+        self.last: int | None = None
 
     def __call__(self, number: int) -> None:
         if self.last is not None:
@@ -180,7 +188,7 @@ class ClientSettings:
 
 
 class RecordClient:
-    def __init__(self, settings: ClientSettings):
+    def __init__(self, settings: ClientSettings) -> None:
         self.settings = settings
         self.clock = HostClock(settings.clock_offset)
         self.hand = HandModel(settings.hand)
@@ -188,18 +196,27 @@ class RecordClient:
         self.state = ClientState()
         self.optitrack = SampleBuffer(7)
         self.leap = SampleBuffer(25)  # times on this host's clock; shifted to the server's when aligned
-        self.leap_clock = StreamClock()
+        self.leap_clock: StreamClock[LeapFrame] = StreamClock()
         self.session_times = StrictlyIncreasing()
         self.stop = threading.Event()
         self.thread_failures = 0  # loops that failed (each one error line): the session ends, exit 2
-        self.writer = None
+        self.writer: StreamingRecordingWriter | None = None  # opened by run()
         self.first_time: float | None = None
         self.written = 0
         self.valid_written = 0
-        self.alignment_gaps = {"optitrack": [], "leap": []}  # recent frame-to-nearest-sample distances, s
+        # Recent frame-to-nearest-sample distances, s.
+        self.alignment_gaps: dict[str, list[float]] = {"optitrack": [], "leap": []}
         self.clock_uncertainty = ClockUncertainty()
-        self.lsl = None  # the LslSource, when --lsl names a stream
+        self.lsl: LslSource | None = None  # when --lsl names a stream; main sets lsl_buffer with it
         self.lsl_buffer: SampleBuffer | None = None
+
+    def _lsl_stream(self) -> tuple[LslSource, SampleBuffer] | None:
+        """The LSL source and the buffer of its samples when --lsl names a stream, else None."""
+        if self.lsl is None:
+            return None
+        if self.lsl_buffer is None:
+            raise RuntimeError("the record client's LSL source has no sample buffer (set lsl_buffer with lsl)")
+        return self.lsl, self.lsl_buffer
 
     # -- network ------------------------------------------------------------------------------------------------
     def connect(self) -> dict:
@@ -275,10 +292,10 @@ class RecordClient:
                     values = ready.finger_angles_deg if ready.tracked else np.full(25, np.nan)
                     self.leap.append(local, values, ready.tracked, ready.frame_id)
 
-    def lsl_loop(self) -> None:
+    def lsl_loop(self, source: LslSource, buffer: SampleBuffer) -> None:
         while not self.stop.is_set():
-            for t, values, valid in self.lsl.read(self.clock.now):
-                self.lsl_buffer.append(t, values, valid)
+            for t, values, valid in source.read(self.clock.now):
+                buffer.append(t, values, valid)
 
     # -- alignment and writing ------------------------------------------------------------------------------------
     def ready_frames(self, final: bool) -> list:
@@ -300,6 +317,9 @@ class RecordClient:
     def write(self, frames: list) -> None:
         if not frames:
             return
+        writer = self.writer
+        if writer is None:
+            raise RuntimeError("the record client writes frames only once run() has opened the recording")
         times = np.array([f[0] for f in frames])
         pose, valid, opti, leap = merge_pose(
             times,
@@ -310,22 +330,24 @@ class RecordClient:
         )
         if self.first_time is None:
             self.first_time = times[0]
-        side = {}
-        if self.lsl is not None:  # the LSL stream's samples on the server's clock, interpolated at each frame
+        side: dict[str, np.ndarray] = {}
+        lsl = self._lsl_stream()
+        if lsl is not None:  # the LSL stream's samples on the server's clock, interpolated at each frame
             from maghand.record.align import Columns, align
 
-            lsl_times, lsl_values, lsl_valid = self.lsl_buffer.snapshot(self.offset.offset_s)
+            _, lsl_buffer = lsl
+            lsl_times, lsl_values, lsl_valid = lsl_buffer.snapshot(self.offset.offset_s)
             aligned = align(
                 times,
                 lsl_times,
                 lsl_values,
                 lsl_valid,
-                Columns(linear=tuple(range(self.lsl_buffer.width))),
+                Columns(linear=tuple(range(lsl_buffer.width))),
                 self.settings.lsl_gap,
             )
             side = {"lsl": aligned.values, "lsl_valid": aligned.valid.astype(float), "lsl_gap_s": aligned.gap_s}
         for k, (t, seq, device_t, volts) in enumerate(frames):
-            self.writer.append(
+            writer.append(
                 time=self.session_times(t - self.first_time),
                 voltages=volts,
                 pose=pose[k],
@@ -347,8 +369,8 @@ class RecordClient:
         keep_from = times[-1] - 1.0
         self.optitrack.trim_before(keep_from)
         self.leap.trim_before(keep_from - self.offset.offset_s)
-        if self.lsl is not None:
-            self.lsl_buffer.trim_before(keep_from - self.offset.offset_s)
+        if lsl is not None:
+            lsl[1].trim_before(keep_from - self.offset.offset_s)
 
     def status(self, rates) -> str:
         def median_ms(values):
@@ -378,7 +400,7 @@ class RecordClient:
             leap_source.close()
             return 2
         freqs = session["marker_frequencies_hz"]
-        attrs = {
+        attrs: dict[str, Any] = {
             "marker_frequencies_hz": freqs,
             "coil_pitch_m": session["coil_pitch_m"],
             "coil_radius_m": session["coil_radius_m"],
@@ -392,14 +414,19 @@ class RecordClient:
             },
         }
         extras = dict(EXTRAS)
-        if self.lsl is not None:
-            attrs["recorder"]["lsl"] = self.lsl.description
+        lsl = self._lsl_stream()
+        if lsl is not None:
+            attrs["recorder"]["lsl"] = lsl[0].description
             attrs["recorder"]["lsl_gap_s"] = self.settings.lsl_gap
-            extras.update({"lsl": self.lsl_buffer.width, "lsl_valid": 0, "lsl_gap_s": 0})
-        self.writer = StreamingRecordingWriter(self.settings.out, len(freqs), attrs, extra=extras)
-        loops = [(self.receive_loop, (len(freqs),)), (self.ping_loop, ()), (self.leap_loop, (leap_source,))]
-        if self.lsl is not None:
-            loops.append((self.lsl_loop, ()))
+            extras.update({"lsl": lsl[1].width, "lsl_valid": 0, "lsl_gap_s": 0})
+        self.writer = writer = StreamingRecordingWriter(self.settings.out, len(freqs), attrs, extra=extras)
+        loops: list[tuple[Callable[..., None], tuple]] = [
+            (self.receive_loop, (len(freqs),)),
+            (self.ping_loop, ()),
+            (self.leap_loop, (leap_source,)),
+        ]
+        if lsl is not None:
+            loops.append((self.lsl_loop, lsl))
         threads = [  # a loop that fails is one counted line and ends the session (exit 2), the frames kept
             threading.Thread(target=boundary.guarded(loop, log, self._thread_failed), args=args, daemon=True)
             for loop, args in loops
@@ -414,7 +441,7 @@ class RecordClient:
         try:
             while not self.stop.is_set() and not self.state.ended:
                 self.write(self.ready_frames(final=False))
-                self.writer.flush_if_due()
+                writer.flush_if_due()
                 if self.settings.status and time.monotonic() - last_status >= self.settings.status:
                     now = time.monotonic()
                     totals = {
@@ -432,12 +459,12 @@ class RecordClient:
             self.stop.set()
             self.write(self.ready_frames(final=True))
             self.clock_uncertainty.add("host_offset", self.offset.uncertainty_s if self.offset.ready else None)
-            self.writer.close(attrs={"clock_uncertainty_s": self.clock_uncertainty.as_dict()})
+            writer.close(attrs={"clock_uncertainty_s": self.clock_uncertainty.as_dict()})
         except OSError as err:  # a full disk or a lost folder: the frames flushed so far are kept, renamed into place
             self.stop.set()
             leap_source.close()
             try:
-                self.writer.close()
+                writer.close()
             except OSError:
                 pass
             raise OutputWriteError(
@@ -500,8 +527,8 @@ def main(settings: ClientSettings) -> int:
     if settings.lsl:
         from maghand.record.lsl_source import LslSource
 
-        client.lsl = LslSource(settings.lsl)  # a stream not found: LslSourceError, the command's one error line
-        client.lsl_buffer = SampleBuffer(client.lsl.width)
+        client.lsl = lsl = LslSource(settings.lsl)  # a stream not found: LslSourceError, the command's one error line
+        client.lsl_buffer = SampleBuffer(lsl.width)
     leap_source = open_leap(settings.leap, client.hand, clock=client.clock.now)
     signal.signal(signal.SIGTERM, lambda *_: client.stop.set())
     signal.signal(signal.SIGINT, lambda *_: client.stop.set())

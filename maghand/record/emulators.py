@@ -61,7 +61,7 @@ class DeviceClockModel:
     offset_s: float = 0.0
     drift_ppm: float = 0.0
 
-    def device_time(self, session_t: np.ndarray) -> np.ndarray:
+    def device_time(self, session_t: float | np.ndarray) -> np.ndarray:
         return self.offset_s + (1.0 + self.drift_ppm * 1e-6) * np.asarray(session_t, dtype=float)
 
     def session_time(self, device_t: np.ndarray) -> np.ndarray:
@@ -175,27 +175,37 @@ class EmulatorSettings:
     format: str = "unity"
 
 
+def session_start(args: EmulatorSettings) -> float:
+    """The session's time zero on this host's monotonic clock, s: ``start_at``, which main sets when not given."""
+    if args.start_at is None:
+        raise ValueError("the emulator's start_at is not set (main sets it to one second from now)")
+    return args.start_at
+
+
 def run_im3d(args: EmulatorSettings, world: World, rng: np.random.Generator) -> int:
     from maghand.io import protocol
     from maghand.live import emulator
     from maghand.sim.simulator import Simulator
 
+    start_at = session_start(args)
+    if not args.pty and args.socket is None:
+        raise ValueError("the im3d emulator serves a pseudo-terminal (pty) or a socket port: neither is set")
     sim = Simulator()
     clock = DeviceClockModel(args.clock_offset, args.drift_ppm)
     n = int(args.duration * args.rate)
     session_t = np.arange(n) / args.rate
     voltages = sim.voltages(world.pose(session_t), rng=rng)
-    port = emulator.PtyPort() if args.pty else emulator.SocketPort(args.socket, args.host)
+    port = emulator.PtyPort() if args.pty or args.socket is None else emulator.SocketPort(args.socket, args.host)
     print(f"port: {port.url}", flush=True)
     kind = protocol.FRAME_RAW if args.frame_type == "raw" else protocol.FRAME_DEMODULATED
     faults = emulator.Faults()  # the serial faults are maghand.live.emulator's business; here the link is clean
 
     def stamp_us(scheduled_monotonic_s: float) -> int:
-        return int(round(float(clock.device_time(scheduled_monotonic_s - args.start_at)) * 1e6))
+        return int(round(float(clock.device_time(scheduled_monotonic_s - start_at)) * 1e6))
 
     write_log(
         args.log,
-        Schedule(session_t, clock.device_time(session_t), args.start_at + session_t),
+        Schedule(session_t, clock.device_time(session_t), start_at + session_t),
         np.ones(n, bool),
         np.ones(n, bool),
     )
@@ -208,7 +218,7 @@ def run_im3d(args: EmulatorSettings, world: World, rng: np.random.Generator) -> 
             kind,
             faults,
             args.fault_seed,
-            start=args.start_at,
+            start=start_at,
             stamp_us=stamp_us,
         )
         print(f"im3d: sent {sent} frames", file=sys.stderr, flush=True)
@@ -218,11 +228,13 @@ def run_im3d(args: EmulatorSettings, world: World, rng: np.random.Generator) -> 
     return 0
 
 
-def optical_stream(args, world: World, rng: np.random.Generator):
+def optical_stream(
+    args: EmulatorSettings, world: World, rng: np.random.Generator
+) -> tuple[Schedule, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """What an optical emulator will send: its schedule on its own clock, the true and observed poses (N, 32)
     (noise, occlusion dropouts), the valid flags (N,) and the packets lost on the link (N,)."""
     clock = DeviceClockModel(args.clock_offset, args.drift_ppm)
-    schedule = Schedule.make(args.rate, args.duration, clock, args.start_at, args.jitter_ms, rng)
+    schedule = Schedule.make(args.rate, args.duration, clock, session_start(args), args.jitter_ms, rng)
     model = GroundTruthModel(
         position_std_m=args.position_noise,
         rotation_std_deg=args.rotation_noise,

@@ -137,12 +137,17 @@ def encode_frame(
     palm: np.ndarray | None = None,
     bones: np.ndarray | None = None,
 ) -> bytes:
-    """A JSON datagram as the emulated Leap service sends it (``hands`` is empty while the hand is lost)."""
+    """A JSON datagram as the emulated Leap service sends it (``hands`` is empty while the hand is lost); a
+    tracked frame needs ``angles_deg`` (``unity``) or ``palm`` and ``bones`` (``leapc``)."""
     hands = []
     if tracked:
         if fmt == "unity":
+            if angles_deg is None:
+                raise ValueError("a tracked unity-format Leap frame needs its finger angles (angles_deg)")
             hands.append({"type": hand_side, "local_euler_deg": np.round(to_leap_degrees(angles_deg), 4).tolist()})
         else:
+            if palm is None or bones is None:
+                raise ValueError(f"a tracked {fmt}-format Leap frame needs its palm and bone rotations (palm, bones)")
             hands.append(
                 {
                     "type": hand_side,
@@ -283,7 +288,7 @@ class UltraleapSource(LeapSource):
     def read(self, timeout_s: float) -> list[LeapFrame]:
         import queue
 
-        frames = []
+        frames: list[LeapFrame] = []
         deadline = time.monotonic() + timeout_s
         while True:
             try:

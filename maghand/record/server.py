@@ -21,6 +21,7 @@ import socket
 import threading
 import time
 from dataclasses import dataclass, field, replace
+from collections.abc import Mapping
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -139,8 +140,11 @@ class ServerSettings:
 class RecordServer:
     """Source threads feed the outbox; one authenticated client at a time drains it."""
 
-    def __init__(self, settings: "ServerSettings"):
+    def __init__(self, settings: "ServerSettings") -> None:
+        if settings.token is None:
+            raise ValueError("the record server needs its shared token (settings.token; main resolves one)")
         self.settings = settings
+        self.token: str = settings.token
         self.clock = HostClock(settings.clock_offset)
         self.stop = threading.Event()
         self.outbox = Outbox(int(settings.backlog * 400))  # ~60 IM3D + 120 OptiTrack messages/s, with margin
@@ -176,7 +180,7 @@ class RecordServer:
         from maghand.record.im3d import IM3DSource
 
         self.im3d = im3d = IM3DSource(self.settings.im3d, self.settings.frequencies, clock=self.clock.now)
-        stream = StreamClock()
+        stream: StreamClock[dict] = StreamClock()
         if not im3d.open(self.stop.is_set):
             return
         while not self.stop.is_set():
@@ -224,7 +228,7 @@ class RecordServer:
         else:
             return
         self.session["natnet"] = optitrack.server_info
-        stream = StreamClock()
+        stream: StreamClock[dict] = StreamClock()
         while not self.stop.is_set():
             for s in optitrack.read(0.1):
                 self.meters["optitrack"].count += 1
@@ -259,7 +263,7 @@ class RecordServer:
                 self._pending.pop(sock, None)
         if hello is None:
             return
-        if hello.get("type") != "hello" or not wire.token_matches(hello.get("token"), self.settings.token):
+        if hello.get("type") != "hello" or not wire.token_matches(hello.get("token"), self.token):
             self.counters["refused"] += 1
             log.info(f"refused {peer[0]}:{peer[1]}: bad token")
             self._refuse(conn, "bad token")
@@ -443,7 +447,7 @@ class TokenError(MaghandError, ValueError):
     """The shared token cannot be read (``--token-file`` missing, unreadable or empty)."""
 
 
-def resolve_token(token: str | None, token_file: str | None, env: dict) -> tuple[str, bool]:
+def resolve_token(token: str | None, token_file: str | None, env: Mapping[str, str]) -> tuple[str, bool]:
     """The shared token from --token, --token-file or $MAGHAND_RECORD_TOKEN; a fresh one if none (True)."""
     if token:
         return token, False
