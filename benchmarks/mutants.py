@@ -352,14 +352,14 @@ MUTANTS = (
     ),
     Mutant(
         "model hash list: a key that leads out of the run through a link accepted",
-        "maghand/net/estimator.py",
+        "maghand/net/run.py",
         "    if not path.is_relative_to(root):",
         "    if False:",
         ("tests/test_model_trust.py",),
     ),
     Mutant(
         "metadata: negative marker frequencies accepted",
-        "maghand/net/estimator.py",
+        "maghand/net/run.py",
         "if not all(_is_number(f) and 0 < f < 1e9 for f in freqs):",
         "if not all(_is_number(f) and f < 1e9 for f in freqs):",
         ("tests/test_model_trust.py",),

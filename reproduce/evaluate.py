@@ -27,7 +27,7 @@ from maghand.cli import boundary
 from maghand.cli.boundary import error_boundary
 from maghand.cli.options import plain_name
 from maghand.errors import MaghandError
-from maghand.net import runs
+from maghand.net.run import newest
 
 log = logging.getLogger("maghand.evaluate")
 #: The committed reference run drawn beside any other in Fig. 4 and 5.
@@ -76,7 +76,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     logs.configure(args.verbose, args.quiet, None, tensorflow=True)
     if args.run is None:
-        args.run = runs.newest(args.models_dir)
+        args.run = newest(args.models_dir)
         log.info(f"scoring run '{args.run}' ({args.models_dir / args.run}; --run NAME scores another)")
     try:
         from maghand.net.evaluation import evaluate_conditions, evaluate_run

@@ -37,8 +37,7 @@ from maghand.cli.options import plain_name, positive_int
 from maghand.config import ConfigError, load_config, run_kind
 from maghand.errors import MaghandError
 from maghand.io import recording
-from maghand.net import runs
-from maghand.net.estimator import ModelError
+from maghand.net.run import LOCAL_RUNS, REFERENCE_RUNS, ModelError, finished
 from maghand.io.outputs import write_text_atomically
 from maghand.sim.sessions import ensure_paper_data
 
@@ -146,7 +145,7 @@ def prepare_run_dirs(args, run_name: str) -> tuple[Path, Path] | None:
     if args.replace_reference and not args.overwrite:
         raise ConfigError("--replace-reference applies with --overwrite only")
     try:
-        done = runs.finished(model_dir)
+        done = finished(model_dir)
     except ModelError as err:
         if not args.overwrite:
             raise ModelError(f"{err} (an incomplete or altered run: --overwrite retrains it)") from None
@@ -158,7 +157,7 @@ def prepare_run_dirs(args, run_name: str) -> tuple[Path, Path] | None:
                 f"(--run NAME trains a new run, --overwrite retrains this one)"
             )
             return None
-        if run_name in runs.REFERENCE_RUNS and not args.replace_reference:
+        if run_name in REFERENCE_RUNS and not args.replace_reference:
             raise ConfigError(
                 f"{model_dir} is the committed reference run '{run_name}'; --overwrite does not retrain it "
                 f"(--run NAME trains a run of your own; --overwrite --replace-reference retrains the reference)"
@@ -175,12 +174,12 @@ def prepare_run_dirs(args, run_name: str) -> tuple[Path, Path] | None:
 
 
 def run_name_of(args, kind: str) -> str:
-    """--run, else 'quick' (quick_general) with --quick, else the protocol's local run (runs.LOCAL_RUNS)."""
+    """--run, else 'quick' (quick_general) with --quick, else the protocol's local run (LOCAL_RUNS)."""
     if args.run:
         return args.run
     if args.quick:
         return "quick" if kind == "paper" else "quick_general"
-    return runs.LOCAL_RUNS[kind]
+    return LOCAL_RUNS[kind]
 
 
 def run(args) -> int:

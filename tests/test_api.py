@@ -11,7 +11,7 @@ import pytest
 
 import maghand
 from maghand.io import recording
-from maghand.net.estimator import default_run
+from maghand.net.run import default_run
 from maghand.sim.simulator import Simulator
 from tests.conftest import ROOT
 from tests.docs_examples import snippets

@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from maghand.net.estimator import ModelError, load
+from maghand.net.estimator import load
+from maghand.net.run import ModelError
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "models" / "paper"
@@ -62,7 +63,7 @@ def test_a_hostile_savedmodel_does_not_run_unless_trusted(tmp_path):
     with pytest.raises(ModelError, match="no weight for"):
         load(run)
     assert not marker.exists(), "the safe load never ran the graph"
-    load(run, trust_savedmodel=True)
+    load(run, trust_model=True)
     assert marker.exists(), "trusted, the graph runs (the warm-up call): this is why trust is opt-in"
 
 
@@ -97,7 +98,7 @@ def test_the_adapter_refuses_an_untrusted_hostile_model_before_any_frame(tmp_pat
 def test_safe_load_equals_the_savedmodel_on_the_shipped_run():
     rng = np.random.default_rng(0)
     windows = rng.normal(0, 2e-3, (32, 6, 7, 32)).astype(np.float32)
-    np.testing.assert_array_equal(load(PAPER).predict(windows), load(PAPER, trust_savedmodel=True).predict(windows))
+    np.testing.assert_array_equal(load(PAPER).predict(windows), load(PAPER, trust_model=True).predict(windows))
 
 
 def test_changed_weights_are_refused(tmp_path):
@@ -115,7 +116,7 @@ def test_changed_weights_are_refused(tmp_path):
     with pytest.raises(ModelError, match="differs from metadata.json"):
         load(run)
     with pytest.raises(ModelError, match="differs from metadata.json"):
-        load(run, trust_savedmodel=True)
+        load(run, trust_model=True)
 
 
 @pytest.mark.parametrize(
@@ -173,7 +174,7 @@ def _metadata_only(tmp_path: Path, change) -> Path:
 )
 def test_malformed_metadata_is_a_model_error_naming_the_field(tmp_path, change, words):
     """Each of these ended in an AttributeError, TypeError or a noise sigma of nan V."""
-    from maghand.net.estimator import read_metadata
+    from maghand.net.run import read_metadata
 
     run = _metadata_only(tmp_path, change)
     with pytest.raises(ModelError) as err:
@@ -182,7 +183,7 @@ def test_malformed_metadata_is_a_model_error_naming_the_field(tmp_path, change, 
 
 
 def test_metadata_nested_too_deep_or_with_huge_integers_is_refused(tmp_path):
-    from maghand.net.estimator import read_metadata
+    from maghand.net.run import read_metadata
 
     run = tmp_path / "r"
     run.mkdir()
@@ -202,7 +203,7 @@ def test_a_hash_list_that_points_out_of_the_run_is_refused_before_any_file_is_re
     from the path alone, and nothing may be read (every read_bytes is watched)."""
     import hashlib
 
-    from maghand.net.estimator import verify_files
+    from maghand.net.run import verify_files
 
     run = tmp_path / "run"
     (run / "savedmodel").mkdir(parents=True)
@@ -223,7 +224,7 @@ def test_a_hash_list_that_points_out_of_the_run_is_refused_before_any_file_is_re
 def test_a_listed_link_that_leads_out_of_the_run_is_refused(tmp_path):
     import hashlib
 
-    from maghand.net.estimator import verify_files
+    from maghand.net.run import verify_files
 
     run = tmp_path / "run"
     run.mkdir()
@@ -263,7 +264,7 @@ def general_copy(tmp_path: Path) -> Path:
     ],
 )
 def test_metadata_is_checked_against_its_schema(tmp_path, change, words):
-    from maghand.net.estimator import read_metadata
+    from maghand.net.run import read_metadata
 
     (tmp_path / "good").mkdir()
     read_metadata(_metadata_only(tmp_path / "good", lambda m: m))  # the shipped run's own passes
@@ -391,7 +392,7 @@ def test_verification_accepts_exactly_the_listed_hashes_and_refuses_each_other_c
     """Accepted: every file of a name (a file or a folder) present with its listed hash. Refused, each naming the
     file: a file absent from the hash list, present with a wrong hash, a hash list naming a file that is absent,
     and a run with no hash list at all."""
-    from maghand.net.estimator import verify_files
+    from maghand.net.run import verify_files
 
     run, listed = small_run(tmp_path)
     verify_files(run, {"files_sha256": listed}, ["weights.h5", "savedmodel", "palm.keras"])
@@ -412,7 +413,7 @@ def test_verification_accepts_exactly_the_listed_hashes_and_refuses_each_other_c
 def test_an_unlisted_file_passes_only_as_the_recorded_derivative_of_the_listed_weights(tmp_path):
     """model.onnx, not in the hash list, is accepted where derived.json records its digest and the weights hash
     metadata.json lists; refused where either differs or derived.json is absent."""
-    from maghand.net.estimator import file_digest, verify_files
+    from maghand.net.run import file_digest, verify_files
 
     run, listed = small_run(tmp_path)
     (run / "model.onnx").write_bytes(b"onnx")

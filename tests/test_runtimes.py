@@ -6,8 +6,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from maghand.net.estimator import ModelError, PoseEstimator
-from maghand.net.engines import OUTPUTS
+from maghand.net.estimator import PoseEstimator
+from maghand.net.portable_runtimes import OUTPUTS
+from maghand.net.run import ModelError
 from maghand.net.runtimes import open_runtime
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -26,7 +27,7 @@ def windows():
 @pytest.mark.parametrize("run", RUNS, ids=lambda p: p.name)
 @pytest.mark.parametrize("kind", ["litert", "onnx"])
 def test_portable_files_compute_what_the_savedmodel_computes(run, kind, windows):
-    reference = {k: v.numpy() for k, v in PoseEstimator(run, trust_savedmodel=True).serve(windows).items()}
+    reference = {k: v.numpy() for k, v in PoseEstimator(run, trust_model=True).serve(windows).items()}
     runtime = open_runtime(run, kind)
     out = runtime.serve(windows)
     for name in OUTPUTS:

@@ -89,7 +89,8 @@ def calibrate_without_truth(rec, sim, source: str, run=None, frames: int | None 
     from maghand.forward.model import forward_of
     from maghand.io.recording import Recording
     from maghand.live.adapter import LiveEstimator
-    from maghand.net.estimator import check_compatible, default_run
+    from maghand.io.recording import check_compatible
+    from maghand.net.run import default_run
 
     side = rec.attrs.get("hand")
     side = side if side in ("right", "left") else "auto"

@@ -160,7 +160,7 @@ def main(argv=None, prog: str | None = None) -> int:
     args = parser.parse_args(argv)
     logs.configure(args.verbose, args.quiet, None)
     if args.model is None:
-        from maghand.net.estimator import default_run
+        from maghand.net.run import default_run
 
         args.model = default_run("general")
     inputs = inputs_of(args.recording)
@@ -190,7 +190,8 @@ def main(argv=None, prog: str | None = None) -> int:
             FieldCheck(args.field_check, args.noise_v, args.residual_threshold),
         )
 
-    from maghand.net.estimator import check_compatible, read_metadata
+    from maghand.io.recording import check_compatible
+    from maghand.net.run import read_metadata
 
     meta = read_metadata(args.model)
     frames = {}

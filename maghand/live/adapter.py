@@ -183,7 +183,7 @@ class AdapterSettings:
         runs = {self.hand if self.hand in ("right", "left") else "auto": self.model} if self.model else {}
         runs.update({hand: path for hand, path in (("right", self.model_right), ("left", self.model_left)) if path})
         if not runs:
-            from maghand.net.estimator import default_run
+            from maghand.net.run import default_run
 
             runs = {"auto": default_run("general")}
         return runs
@@ -285,7 +285,7 @@ class HandEstimator:
 def check_one_device(runtimes) -> None:
     """The runs of two hands read one device: the same coil pitch and radius (a run trained for another array
     would read this one's voltages wrongly); a ModelError names both runs otherwise."""
-    from maghand.net.estimator import ModelError
+    from maghand.net.run import ModelError
 
     layouts = {(r.metadata["coil_layout"].get("pitch_m"), r.metadata["coil_layout"].get("radius_m")) for r in runtimes}
     if len(layouts) > 1:
@@ -1002,7 +1002,7 @@ def main(argv=None, prog: str | None = None) -> int:
     from maghand.io.outputs import check_outputs
 
     if args.model is None and args.model_right is None and args.model_left is None:
-        from maghand.net.estimator import default_run
+        from maghand.net.run import default_run
 
         args.model = default_run("general")
     if args.calibrate_out is not None and (args.estimator != "refined" or args.model_right or args.model_left):

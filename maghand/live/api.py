@@ -74,7 +74,7 @@ class Tracker:
         noise_v: float | None = None,
         residual_threshold: float | None = None,
     ):
-        from maghand.net.estimator import default_run
+        from maghand.net.run import default_run
 
         self.model = Path(model) if model is not None else default_run("general")
         _announce_derivation(self.model, runtime)
@@ -133,13 +133,11 @@ class Tracker:
 
 def _announce_derivation(run: Path, runtime: str) -> None:
     """A warning (shown without any logging set up) before a committed run's first use derives its files."""
-    from maghand.net.derived import missing
-    from maghand.net.engines import FILES
-    from maghand.net.estimator import read_metadata
+    from maghand.net.run import missing, portable_files_for, read_metadata
 
     if runtime == "tf":
         return
-    todo = missing(run, read_metadata(run), [FILES[k] for k in FILES if runtime in (k, "auto")])
+    todo = missing(run, read_metadata(run), portable_files_for(runtime))
     if todo:
         log.warning(f"{run}: first use: deriving {', '.join(todo)} from its weights (about 20 s, once)")
 

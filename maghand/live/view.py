@@ -19,7 +19,7 @@ def _view_loop(records, done) -> None:
 
     from maghand.forward.hand import HandModel
     from maghand.layout import CoilArray
-    from maghand.net.estimator import pose_vector
+    from maghand.net.run import pose_vector
     from maghand.plots import draw_coil_array_3d, draw_skeleton_3d
 
     fig = plt.figure(figsize=(6, 6))

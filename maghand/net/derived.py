@@ -6,6 +6,7 @@ that first needs them, from the weights verified against metadata.json, and kept
 file is checked before it is kept — its outputs against maghand's own models on fixed windows — and its
 SHA-256 is written to ``derived.json`` with the hash of the weights it came from; a later use verifies it by
 that hash (no TensorFlow needed), and a file whose hash differs, or whose weights changed, is derived again.
+What is missing and the record itself (``derived.json``) are the run's (maghand.net.run); this module writes the files.
 
     python -m maghand.net.derived models/general models/paper     # derive now (e.g. for another tool)
 """
@@ -14,7 +15,6 @@ from __future__ import annotations
 
 from maghand.cli.boundary import error_boundary
 
-import json
 import logging
 import os
 import shutil
@@ -25,53 +25,31 @@ from pathlib import Path
 import numpy as np
 
 from maghand.io.outputs import write_text_atomically
-from maghand.net.estimator import (
-    DERIVED_FILE,
-    ModelError,
-    derived_record,
-    file_digest,
-    is_derived,
-    listed_under,
-    load,
-    read_metadata,
-)
+from maghand.net import run
+from maghand.net.estimator import load
 
 log = logging.getLogger(__name__)
 
-#: What can be derived, each from the verified weights.
-DERIVABLE = ("savedmodel", "model.tflite", "model.onnx")
-#: What a user calls each derivable file.
-FORMAT_NAMES = {"savedmodel": "SavedModel", "model.tflite": "LiteRT", "model.onnx": "ONNX"}
 #: Largest difference of a derived file's outputs from maghand's models on the check windows: palm position (m),
 #: quaternion (unitless), finger angles (degrees). A converter that changes the numbers beyond float32 rounding
 #: fails; the committed exports agree to 1e-6 m and 1e-4 degrees (tests/test_runtimes.py).
 TOLERANCE = {"palm_position": 1e-5, "palm_quaternion": 1e-4, "finger_angles": 1e-2}
 
 
-def missing(run_dir: Path, meta: dict, names=DERIVABLE) -> list[str]:
-    """The derivable files of ``names`` this run must derive: those neither exported with it (listed in
-    metadata.json and present) nor derived from its current weights."""
-    listed = meta.get("files_sha256") or {}
-    exported = {n for n in names if (run_dir / n).exists() and listed_under(listed, n)}
-    return [n for n in names if n not in exported and not is_derived(run_dir, meta, n)]
-
-
-def ensure(run_dir: str | Path, names=DERIVABLE) -> list[str]:
-    """Derive what ``names`` lacks (:func:`missing`) from the verified weights; returns what was written.
+def ensure(run_dir: str | Path, names: tuple[str, ...] | list[str] = run.DERIVABLE) -> list[str]:
+    """Derive what ``names`` lacks (maghand.net.run.missing) from the verified weights; returns what was written.
 
     Needs TensorFlow (and tf2onnx for ONNX) only when something is missing. Each file is written under a
     temporary name, checked against maghand's models, and renamed into place; ``derived.json`` last.
     """
-    from maghand.net.weights import WEIGHTS_FILE
-
     run_dir = Path(run_dir)
-    meta = read_metadata(run_dir)
-    todo = missing(run_dir, meta, names)
+    meta = run.read_metadata(run_dir)
+    todo = run.missing(run_dir, meta, names)
     if not todo:
         return []
-    if WEIGHTS_FILE not in (meta.get("files_sha256") or {}):
-        raise ModelError(
-            f"{run_dir}: {', '.join(todo)} missing, and the run lists no {WEIGHTS_FILE} to derive them "
+    if run.WEIGHTS_FILE not in (meta.get("files_sha256") or {}):
+        raise run.ModelError(
+            f"{run_dir}: {', '.join(todo)} missing, and the run lists no {run.WEIGHTS_FILE} to derive them "
             "from (re-export the run)"
         )
     for name in todo:
@@ -80,13 +58,13 @@ def ensure(run_dir: str | Path, names=DERIVABLE) -> list[str]:
                 f"{run_dir / name}: not the file derived from the run's weights here (changed since, or "
                 "from before weights.h5); deriving it again"
             )
-    kinds = "/".join(FORMAT_NAMES[n] for n in todo)
-    log.info(f"deriving the {kinds} files of {run_dir} from its {WEIGHTS_FILE} (first use, ~30 s)...")
+    kinds = "/".join(run.FORMAT_NAMES[n] for n in todo)
+    log.info(f"deriving the {kinds} files of {run_dir} from its {run.WEIGHTS_FILE} (first use, ~30 s)...")
     started = time.monotonic()
     try:
         written = _derive(run_dir, meta, todo)
     except OSError as err:
-        raise ModelError(f"{run_dir}: cannot write the derived {', '.join(todo)} ({err})") from None
+        raise run.ModelError(f"{run_dir}: cannot write the derived {', '.join(todo)} ({err})") from None
     log.info(f"{run_dir}: derived {', '.join(written)} in {time.monotonic() - started:.1f} s")
     return written
 
@@ -96,7 +74,6 @@ def _derive(run_dir: Path, meta: dict, todo: list[str]) -> list[str]:
 
     logs.import_tensorflow_quietly()
     from maghand.net.export import export_portable, export_savedmodel
-    from maghand.net.weights import WEIGHTS_FILE
 
     estimator = load(run_dir)  # the weights verified against metadata.json, in maghand's own models
     windows = check_windows(estimator.window_shape)
@@ -109,31 +86,23 @@ def _derive(run_dir: Path, meta: dict, todo: list[str]) -> list[str]:
             export_savedmodel(*estimator.keras_models, scratch / "savedmodel")
         if {"model.tflite", "model.onnx"} & set(todo):
             export_portable(*estimator.keras_models, scratch)
-        record = derived_record(run_dir)
-        same_weights = record.get("weights_sha256") == meta["files_sha256"][WEIGHTS_FILE]
-        files = dict(record["files"]) if same_weights else {}
+        files = run.derived_files(run_dir, meta)
         for name in todo:
             worst = _parity(scratch, name, meta, windows, reference)
             if worst:
-                raise ModelError(f"{run_dir / name}: the derived file's {worst} differs from the weights' models")
-            files[name] = file_digest(scratch / name)
+                raise run.ModelError(f"{run_dir / name}: the derived file's {worst} differs from the weights' models")
+            files[name] = run.file_digest(scratch / name)
             target = run_dir / name
             if target.is_dir():
                 shutil.rmtree(target)
             os.replace(scratch / name, target)
-        write_text_atomically(
-            run_dir / DERIVED_FILE,
-            json.dumps(
-                {"weights_sha256": meta["files_sha256"][WEIGHTS_FILE], "files": files, "versions": _versions()},
-                indent=2,
-            ),
-        )
+        write_text_atomically(run_dir / run.DERIVED_FILE, run.derived_json(meta, files, _versions()))
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
     return todo
 
 
-def check_windows(window_shape) -> np.ndarray:
+def check_windows(window_shape: tuple[int, ...]) -> np.ndarray:
     """Fixed, plausible input windows (V): a few millivolts with structure, the same on every machine."""
     rng = np.random.default_rng(0)
     return (2e-3 * np.exp(rng.normal(0.0, 1.0, (8, *window_shape)))).astype(np.float32)
@@ -147,17 +116,17 @@ def _parity(folder: Path, name: str, meta: dict, windows: np.ndarray, reference:
         loaded = tf.saved_model.load(str(folder / name))  # our own file, written a moment ago from verified weights
         out = {k: v.numpy() for k, v in loaded.serve(windows).items()}
     else:
-        from maghand.net.engines import FILES, PORTABLE
+        from maghand.net.portable_runtimes import PORTABLE
 
-        runtime = PORTABLE[next(kind for kind, file in FILES.items() if file == name)](folder, meta)
-        out = runtime.serve(windows)
+        kind = next(kind for kind, file in run.PORTABLE_FILES.items() if file == name)
+        out = PORTABLE[kind](folder, meta).serve(windows)
     for key, tol in TOLERANCE.items():
         if not np.max(np.abs(np.asarray(out[key], dtype=np.float64) - reference[key])) <= tol:
             return key
     return None
 
 
-def _versions() -> dict:
+def _versions() -> dict[str, str]:
     import importlib.metadata
 
     out = {}
@@ -170,7 +139,7 @@ def _versions() -> dict:
 
 
 @error_boundary("python -m maghand.net.derived")
-def main(argv=None) -> int:
+def main(argv: list[str] | None = None) -> int:
     """``python -m maghand.net.derived RUN_DIR ...``: derive every missing SavedModel, LiteRT and ONNX file now."""
     import argparse
 
@@ -181,9 +150,9 @@ def main(argv=None) -> int:
     logs.add_arguments(parser)
     args = parser.parse_args(argv)
     logs.configure(args.verbose, args.quiet, None, tensorflow=True)
-    for run in args.runs:
-        written = ensure(run)
-        print(f"{run}: " + (f"derived {', '.join(written)}" if written else "nothing to derive"))
+    for run_dir in args.runs:
+        written = ensure(run_dir)
+        print(f"{run_dir}: " + (f"derived {', '.join(written)}" if written else "nothing to derive"))
     return 0
 
 

@@ -9,12 +9,12 @@ import numpy as np
 import pandas as pd
 
 from maghand.io import recording
-from maghand.io.recording import history_windows
+from maghand.io.recording import check_compatible, history_windows
 from maghand.layout import CoilArray
 from maghand.config import run_kind
 from maghand.metrics import per_frame_errors, summary_report
 from maghand.report import MEASURES, PAPER_MEDIANS, cells, rounded, table, write_report
-from maghand.net.estimator import check_compatible, load
+from maghand.net.estimator import load
 from maghand.pose import FINGER_NAMES
 from maghand.forward.hand import HandModel
 from maghand.sim.sessions import ensure_paper_data

@@ -16,6 +16,7 @@ from maghand.io.recording import Recording
 from maghand.layout import COIL_CELLS
 from maghand.pose import POSE_NAMES
 from maghand.io.outputs import replaced_atomically, write_text_atomically
+from maghand.net.run import RUN_FORMAT, WEIGHTS_FILE, file_hashes
 
 
 def serving_function(palm: keras.Model, fingers: keras.Model, jit_compile: bool = True):
@@ -111,7 +112,7 @@ def export_portable(palm: keras.Model, fingers: keras.Model, model_dir: Path) ->
 def export_run(palm: keras.Model, fingers: keras.Model, model_dir: Path) -> list[Path]:
     """Every file a run serves from: ``weights.h5`` (each weight once: what a committed run keeps in git),
     the SavedModel, ``model.tflite`` and ``model.onnx`` (derivable again from weights.h5: maghand.net.derived)."""
-    from maghand.net.weights import WEIGHTS_FILE, write_weights
+    from maghand.net.weights import write_weights
 
     return [
         write_weights(palm, fingers, model_dir / WEIGHTS_FILE),
@@ -157,18 +158,6 @@ def git_revision() -> str | None:
         return rev.stdout.strip() + ("-dirty" if dirty else "")
     except (OSError, subprocess.SubprocessError):
         return None
-
-
-def file_hashes(model_dir: Path) -> dict[str, str]:
-    """SHA-256 of every file of a run (relative paths; metadata.json itself and backups excluded)."""
-    import hashlib
-
-    out = {}
-    for path in sorted(model_dir.rglob("*")):
-        rel = path.relative_to(model_dir).as_posix()
-        if path.is_file() and rel != "metadata.json" and not rel.startswith("backup/"):
-            out[rel] = hashlib.sha256(path.read_bytes()).hexdigest()
-    return out
 
 
 def rehash_run(model_dir: Path) -> Path:
@@ -231,7 +220,7 @@ def write_metadata(
     """
     history = config["preprocess"]["history"]
     metadata = {
-        "format": "maghand-run/1",
+        "format": RUN_FORMAT,
         "input_shape": [history + 1, n_markers, 32],
         "input": "raw demodulated coil voltages in V, frames oldest first (t-5 ... t)",
         "history_padding": config["preprocess"]["history_padding"],

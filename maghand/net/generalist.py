@@ -147,7 +147,7 @@ def window_dataset(
     def make(index):
         rng = np.random.default_rng([seed, shard, int(index)])
         x, pose = source.clips(rng, clips, per_clip)
-        if n_recorded:  # the unit's own windows in place of the batch's last simulated ones
+        if n_recorded and recorded is not None:  # the unit's own windows in place of the batch's last simulated ones
             pick = rng.integers(0, len(recorded[0]), n_recorded)
             x[n - n_recorded :], pose[n - n_recorded :] = recorded[0][pick], recorded[1][pick]
         y = scaling.encode(pose)

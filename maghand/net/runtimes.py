@@ -1,9 +1,11 @@
-"""One exported run behind one interface, in the runtime that serves it fastest: LiteRT, ONNX Runtime or TensorFlow.
+"""Opening an exported run in a runtime: LiteRT, ONNX Runtime (maghand.net.portable_runtimes) or TensorFlow
+(maghand.net.estimator, behind the same Runtime interface here), or with ``auto`` the one that serves it fastest.
 
 Every runtime computes the run's ``serve`` graph (maghand.net.export) on one
 window at a time for the live path, with its input and output buffers
 allocated once. The portable files (``model.tflite``, ``model.onnx``) are
-checked against metadata.json's SHA-256 before they are opened, and neither
+derived first where the run lacks them (maghand.net.derived) and checked
+against their hashes before they are opened (maghand.net.run), and neither
 format can do anything but arithmetic, so they need no ``--trust-model``.
 
 >>> import numpy as np
@@ -21,16 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
+from maghand.net import run
 from maghand.net.derived import ensure
-from maghand.net.engines import DEFAULT_THREADS, FILES, PORTABLE, Runtime
-from maghand.net.estimator import (
-    ModelError,
-    check_outputs,
-    listed_under,
-    read_metadata,
-    verify_files,
-    verify_weights,
-)
+from maghand.net.portable_runtimes import DEFAULT_THREADS, PORTABLE, Runtime
 
 log = logging.getLogger(__name__)
 
@@ -40,7 +35,7 @@ RUNTIMES = ("litert", "onnx", "tf")
 class TensorFlowRuntime(Runtime):
     name = "tf"
 
-    def __init__(self, run_dir: Path, meta: dict, trust_model: bool = False):
+    def __init__(self, run_dir: Path, meta: dict, trust_model: bool = False) -> None:
         super().__init__(run_dir, meta)
         from maghand import logs
 
@@ -59,7 +54,7 @@ def available(run_dir: Path) -> list[str]:
     """The runtimes this run and this Python can use: a file for each portable one, its package importable."""
     out = []
     for name, module in (("litert", "ai_edge_litert"), ("onnx", "onnxruntime")):
-        if (run_dir / FILES[name]).exists():
+        if (run_dir / run.PORTABLE_FILES[name]).exists():
             try:
                 __import__(module)
                 out.append(name)
@@ -78,13 +73,13 @@ def open_runtime(
     falls back to TensorFlow only when the run has no portable file.
     """
     run_dir = Path(run_dir)
-    meta = read_metadata(run_dir)
+    meta = run.read_metadata(run_dir)
     if kind not in (*RUNTIMES, "auto"):
-        raise ModelError(f"unknown runtime {kind!r}; expected auto, {', '.join(RUNTIMES)}")
+        raise run.ModelError(f"unknown runtime {kind!r}; expected auto, {', '.join(RUNTIMES)}")
     if kind != "tf":  # tf verifies the weights as it loads them; the portable files are trusted by their hash
-        verify_weights(run_dir, meta)
+        run.verify_weights(run_dir, meta)
         # a committed run's portable files are derived on first use (maghand.net.derived)
-        ensure(run_dir, [FILES[k] for k in FILES if kind in (k, "auto")])
+        ensure(run_dir, run.portable_files_for(kind))
     names = available(run_dir)
     if kind == "auto":
         portable = [n for n in names if n != "tf"]
@@ -96,8 +91,8 @@ def open_runtime(
         log.info("runtime: " + ", ".join(f"{n} {t * 1e3:.2f} ms" for n, (t, _) in timed.items()) + f" -> {best}")
         return timed[best][1]
     if kind not in names:
-        raise ModelError(
-            f"{run_dir}: runtime {kind!r} unavailable (no {FILES.get(kind)} in the run, or its package "
+        raise run.ModelError(
+            f"{run_dir}: runtime {kind!r} unavailable (no {run.PORTABLE_FILES.get(kind)} in the run, or its package "
             "is not installed); available: " + ", ".join(names)
         )
     return _open(run_dir, meta, kind, trust_model, threads)
@@ -106,14 +101,9 @@ def open_runtime(
 def _open(run_dir: Path, meta: dict, kind: str, trust_model: bool, threads: int) -> Runtime:
     if kind == "tf":
         return TensorFlowRuntime(run_dir, meta, trust_model)
-    listed = meta.get("files_sha256")
-    if not isinstance(listed, dict):
-        raise ModelError(f"{run_dir}/metadata.json lists no file hashes; its {FILES[kind]} cannot be verified")
-    if listed_under(listed, FILES[kind]):  # exported with the run: checked against metadata.json's hash
-        verify_files(run_dir, meta, [FILES[kind]])
-    # else derived from the run's weights: open_runtime's ensure() has just checked it against derived.json
+    path = run.portable_file(run_dir, meta, run.PORTABLE_FILES[kind])
     runtime = PORTABLE[kind](run_dir, meta, threads)
-    check_outputs(runtime.serve(np.zeros((1, *runtime.window_shape), dtype=np.float32)), run_dir / FILES[kind])
+    run.check_outputs(runtime.serve(np.zeros((1, *runtime.window_shape), dtype=np.float32)), path)
     return runtime
 
 

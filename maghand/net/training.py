@@ -16,6 +16,7 @@ import logging
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import keras
 import numpy as np
@@ -42,7 +43,8 @@ class EpochProgress(keras.callbacks.Callback):
 
     def __init__(self, name: str):
         super().__init__()
-        self.name, self.bar, self.started, self.first = name, None, 0.0, 0
+        self.name, self.started, self.first = name, 0.0, 0
+        self.bar: Any = None  # the tqdm bar, made at the first epoch
 
     def on_epoch_begin(self, epoch, logs=None):
         import sys

@@ -6,7 +6,8 @@ SavedModel's checkpoint each store twice), and an index from each weight's place
 ``<part>/_operations/<layer index>/.../<weight name>``, the same path the SavedModel's checkpoint uses, so
 the models maghand's builders make (:func:`build_models`) take their weights from either source by the
 same walk. The file is read as data (h5py): no code, no pickle, every array's shape checked. The run's other
-files (SavedModel, LiteRT, ONNX) are derived from it (maghand.net.derived).
+files (SavedModel, LiteRT, ONNX) are derived from it (maghand.net.derived); its name in a run, WEIGHTS_FILE,
+and its hash are the run's (maghand.net.run).
 """
 
 from __future__ import annotations
@@ -22,7 +23,6 @@ import numpy as np
 
 from maghand.io.outputs import replaced_atomically
 
-WEIGHTS_FILE = "weights.h5"
 #: Format of weights.h5 (its ``format`` attribute).
 WEIGHTS_FORMAT = 1
 PARTS = ("palm", "fingers")

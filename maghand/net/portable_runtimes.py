@@ -1,7 +1,9 @@
-"""The portable runtimes of an exported run: LiteRT and ONNX Runtime, one window at a time, buffers allocated once.
+"""The Runtime interface of an exported run, and the two portable runtimes behind it: LiteRT (``model.tflite``)
+and ONNX Runtime (``model.onnx``), one window at a time, buffers allocated once.
 
-Neither needs TensorFlow, and neither format can do anything but arithmetic. maghand.net.runtimes chooses
-between them (and TensorFlow) and verifies the files first; maghand.net.derived checks a derived file with them.
+Neither needs TensorFlow, and neither format can do anything but arithmetic. maghand.net.runtimes opens a
+run in one of them (or in TensorFlow) after maghand.net.run has verified the file; maghand.net.derived checks
+a file it derives with them.
 """
 
 from __future__ import annotations
@@ -11,10 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-from maghand.net.estimator import OUTPUT_SIZES, ModelError
+from maghand.net.run import OUTPUT_SIZES, PORTABLE_FILES, ModelError
 from maghand.pose import POSE_SIZE
 
-FILES = {"litert": "model.tflite", "onnx": "model.onnx"}
 OUTPUTS = tuple(OUTPUT_SIZES)  # the pose vector's order: position, quaternion, finger angles
 #: Threads of the portable runtimes (this project's machines have 2 cores; the reader thread needs little).
 DEFAULT_THREADS = min(2, os.cpu_count() or 1)
@@ -52,13 +53,13 @@ class LiteRTRuntime(Runtime):
         super().__init__(run_dir, meta)
         from ai_edge_litert.interpreter import Interpreter
 
-        self._it = Interpreter(model_path=str(run_dir / FILES["litert"]), num_threads=threads)
+        self._it = Interpreter(model_path=str(run_dir / PORTABLE_FILES["litert"]), num_threads=threads)
         self._it.allocate_tensors()
         self._input = self._it.get_input_details()[0]["index"]
         by_size = {int(d["shape"][-1]): d["index"] for d in self._it.get_output_details()}
         if sorted(by_size) != sorted(OUTPUT_SIZES.values()):
             raise ModelError(
-                f"{run_dir / FILES['litert']}: output sizes {sorted(by_size)} are not the model "
+                f"{run_dir / PORTABLE_FILES['litert']}: output sizes {sorted(by_size)} are not the model "
                 f"contract's {sorted(OUTPUT_SIZES.values())}"
             )
         self._outputs = {name: by_size[n] for name, n in OUTPUT_SIZES.items()}
@@ -87,7 +88,9 @@ class OnnxRuntime(Runtime):
         options.inter_op_num_threads = 1
         # Idle pool threads would spin between frames (30 ms of CPU per frame at 30 frames/s, measured): sleep.
         options.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        self._session = ort.InferenceSession(str(run_dir / FILES["onnx"]), options, providers=["CPUExecutionProvider"])
+        self._session = ort.InferenceSession(
+            str(run_dir / PORTABLE_FILES["onnx"]), options, providers=["CPUExecutionProvider"]
+        )
         self._names = [o.name for o in self._session.get_outputs()]
         self._feed = {"voltages": self._window}
 
@@ -99,5 +102,5 @@ class OnnxRuntime(Runtime):
         return dict(zip(self._names, self._session.run(self._names, self._feed)))
 
 
-#: The runtime of each portable file, by the runtime's name (the keys of FILES).
+#: The runtime of each portable file, by the runtime's name (the keys of maghand.net.run.PORTABLE_FILES).
 PORTABLE = {"litert": LiteRTRuntime, "onnx": OnnxRuntime}
