@@ -1,36 +1,46 @@
-"""Figures: the hand over the coil array, marker heat maps, and the paper's figures 4 and 5."""
+"""Figures: the hand over the coil array, marker heat maps, and the paper's figures 4 and 5.
+
+The figures are matplotlib ``Figure`` objects of their own, not pyplot's: writing one needs no backend, so
+importing this module chooses none (the live view, which draws with these functions, gets an interactive one).
+"""
 
 from __future__ import annotations
 
 import io
 from pathlib import Path
+from collections.abc import Iterable, Mapping, Sequence
+from typing import TYPE_CHECKING, Any
 
 import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from maghand.layout import CoilArray, to_grid  # noqa: E402
-from maghand.pose import FINGERS  # noqa: E402
-from maghand.report import HEADLINE, MEASURES  # noqa: E402
+from maghand.layout import CoilArray, to_grid
+from maghand.pose import FINGERS
+from maghand.report import HEADLINE, MEASURES
 from maghand.io.outputs import write_bytes_atomically
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 MARKER_LABELS = ("thumb", "index", "middle", "ring", "little", "back 1", "back 2")
 
 
-def _save(fig, path: Path) -> Path:
+def _save(fig: Figure, path: Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fmt = path.suffix.lstrip(".") or "png"
     # no version or date in a PNG: the same figure is the same bytes on every machine and release
     metadata = {"Software": None} if fmt == "png" else None
-    image = io.BytesIO()
-    try:  # the format from the final name's suffix
-        fig.savefig(image, dpi=120, bbox_inches="tight", format=fmt, metadata=metadata)
-    finally:
-        plt.close(fig)
+    image = io.BytesIO()  # the format from the final name's suffix
+    fig.savefig(image, dpi=120, bbox_inches="tight", format=fmt, metadata=metadata)
     return write_bytes_atomically(path, image.getbuffer())
+
+
+def new_figure(*grid: int, figsize: tuple[float, float], **layout: Any) -> tuple[Figure, Any]:
+    """A figure of inches ``figsize`` and its axes, as ``pyplot.subplots`` makes them, without pyplot."""
+    fig = Figure(figsize=figsize)
+    return fig, fig.subplots(*grid, **layout)
 
 
 def draw_skeleton_3d(ax, kin: dict, frame: int, color="tab:blue", label=None, markers=True, alpha=1.0):
@@ -79,10 +89,10 @@ def draw_coil_array_3d(ax, layout: CoilArray):
         ax.plot(cx + r * np.cos(t), cy + r * np.sin(t), np.zeros_like(t), color="0.5", lw=0.8)
 
 
-def plot_hand_over_array(layout: CoilArray, kin: dict, frames, path: Path, title: str) -> Path:
+def plot_hand_over_array(layout: CoilArray, kin: dict, frames: Iterable[int], path: Path, title: str) -> Path:
     """The hand skeleton and its markers (axes as arrows) over the coil array, for a few frames."""
     frames = list(frames)
-    fig = plt.figure(figsize=(5 * len(frames), 5))
+    fig = Figure(figsize=(5 * len(frames), 5))
     for k, frame in enumerate(frames):
         ax = fig.add_subplot(1, len(frames), k + 1, projection="3d")
         draw_coil_array_3d(ax, layout)
@@ -96,7 +106,7 @@ def plot_marker_heatmaps(voltages: np.ndarray, path: Path, title: str) -> Path:
     """The 7 marker channels of one frame (M, 32) V as 6x6 heat maps (corners blank), in mV."""
     grid = to_grid(np.asarray(voltages, dtype=float) * 1e3)
     m = grid.shape[0]
-    fig, axes = plt.subplots(1, m, figsize=(2.3 * m, 2.6))
+    fig, axes = new_figure(1, m, figsize=(2.3 * m, 2.6))
     for i, ax in enumerate(np.atleast_1d(axes)):
         mask = np.zeros_like(grid[i], dtype=bool)
         mask[[0, 0, -1, -1], [0, -1, 0, -1]] = True  # the grid's four corners hold no coil
@@ -111,14 +121,16 @@ def plot_marker_heatmaps(voltages: np.ndarray, path: Path, title: str) -> Path:
     return _save(fig, path)
 
 
-def plot_loss_history(history, path: Path, reference=None, reference_name: str = "paper") -> Path:
+def plot_loss_history(
+    history: pd.DataFrame, path: Path, reference: pd.DataFrame | None = None, reference_name: str = "paper"
+) -> Path:
     """Fig. 4: train and test loss (MAE, normalized units) per epoch of the palm and fingers models.
 
     ``history`` is a DataFrame indexed by epoch with columns
     ``<part>_train_loss`` and ``<part>_test_loss``; ``reference`` (the same, of the committed reference
     run ``reference_name``) is drawn beside it in grey.
     """
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), sharey=True)
+    fig, axes = new_figure(1, 2, figsize=(10, 3.8), sharey=True)
     for ax, part in zip(axes, ("palm", "fingers")):
         for kind, style in (("train", "-"), ("test", "--")):
             column = f"{part}_{kind}_loss"
@@ -172,7 +184,7 @@ def plot_error_figure(
     legend names can be seen where they overlap (all frames and full history differ in a few frames only).
     """
     paper = paper or {}
-    fig, axes = plt.subplots(3, 2, figsize=(11, 10))
+    fig, axes = new_figure(3, 2, figsize=(11, 10))
     for row, (title, key, scale, unit) in enumerate(FIG5_PANELS):
         values = errors[key] * scale
         ax = axes[row, 0]
@@ -214,33 +226,38 @@ def plot_error_figure(
     return _save(fig, path)
 
 
-def plot_estimated_skeletons(layout: CoilArray, kin_true: dict, kin_est: dict, frames, path: Path, labels=None) -> Path:
+def plot_estimated_skeletons(
+    layout: CoilArray,
+    kin_true: dict,
+    kin_est: dict,
+    frames: Iterable[int],
+    path: Path,
+    labels: Sequence[object] | None = None,
+) -> Path:
     """Estimated (orange) and true (blue) hand skeletons over the coil array for a few frames.
 
     ``frames`` index the kinematics arrays; ``labels`` (default: the same) title each panel.
     """
     frames = list(frames)
-    labels = frames if labels is None else list(labels)
-    fig = plt.figure(figsize=(5 * len(frames), 5))
+    shown = list(frames if labels is None else labels)
+    fig = Figure(figsize=(5 * len(frames), 5))
     for k, frame in enumerate(frames):
         ax = fig.add_subplot(1, len(frames), k + 1, projection="3d")
         draw_coil_array_3d(ax, layout)
         draw_skeleton_3d(ax, kin_true, frame, color="tab:blue", label="truth", markers=False)
         draw_skeleton_3d(ax, kin_est, frame, color="tab:orange", label="estimate", markers=False, alpha=0.9)
-        _array_view(ax, f"frame {labels[k]}")
+        _array_view(ax, f"frame {shown[k]}")
         ax.legend(fontsize=8)
     fig.suptitle("Estimated and true hand skeletons (evaluation session)")
     return _save(fig, path)
 
 
-def plot_comparison_cdfs(curves: dict, path: Path, measures=HEADLINE) -> Path:
+def plot_comparison_cdfs(curves: dict, path: Path, measures: Sequence[str] = HEADLINE) -> Path:
     """Error CDFs of several estimators per session and measure (names of maghand.report.MEASURES), with the
     median CRLB marked."""
     sessions = list(curves)
     scale = {key: MEASURES[key].scale for key in measures}
-    fig, axes = plt.subplots(
-        len(sessions), len(measures), figsize=(5 * len(measures), 4 * len(sessions)), squeeze=False
-    )
+    fig, axes = new_figure(len(sessions), len(measures), figsize=(5 * len(measures), 4 * len(sessions)), squeeze=False)
     for r, session in enumerate(sessions):
         for c, key in enumerate(measures):
             label = MEASURES[key].label
@@ -260,9 +277,9 @@ def plot_comparison_cdfs(curves: dict, path: Path, measures=HEADLINE) -> Path:
     return _save(fig, path)
 
 
-def plot_learning_curve(history, path: Path) -> Path:
+def plot_learning_curve(history: Mapping[str, Any], path: Path) -> Path:
     """Validation medians (palm mm, rotation and finger degrees) against simulated windows seen in training."""
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    fig, ax = new_figure(figsize=(7, 4.5))
     seen = np.asarray(history["windows_seen"], dtype=float)
     for key in HEADLINE:
         ax.plot(seen, np.asarray(history[key]) * MEASURES[key].scale, label=MEASURES[key].label)
@@ -281,7 +298,7 @@ def plot_learning_curve(history, path: Path) -> Path:
 
 def plot_bound_map(x: np.ndarray, z: np.ndarray, bound_m: np.ndarray, path: Path) -> Path:
     """Per-marker position CRLB (mm, log colour) over lateral position x and height z (mm)."""
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    fig, ax = new_figure(figsize=(7, 4.5))
     from matplotlib.colors import LogNorm
 
     data = np.ma.masked_invalid(bound_m * 1e3)
@@ -316,9 +333,9 @@ SNR_STYLES = {
 }
 
 
-def plot_error_against_snr(report: dict, paper_medians: dict, measures, path: Path) -> Path:
+def plot_error_against_snr(report: dict, paper_medians: dict, measures: Sequence[str], path: Path) -> Path:
     """Median errors of every estimator against the reference SNR (dB), one panel per measure, paper as lines."""
-    fig, axes = plt.subplots(1, len(measures), figsize=(4.2 * len(measures), 4))
+    fig, axes = new_figure(1, len(measures), figsize=(4.2 * len(measures), 4))
     snr = [lv["snr_db"] for lv in report["levels"]]
     for ax, measure in zip(axes, measures):
         label, k = MEASURES[measure].label, MEASURES[measure].scale
@@ -341,7 +358,7 @@ def plot_error_against_snr(report: dict, paper_medians: dict, measures, path: Pa
 
 def plot_sweep_histories(histories: dict, path: Path) -> Path:
     """Held-out loss per epoch of each level's palm and fingers models (the shortened schedule's convergence)."""
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.8), sharey=False)
+    fig, axes = new_figure(1, 2, figsize=(9, 3.8), sharey=False)
     for ax, part in zip(axes, ("palm", "fingers")):
         for level, parts in histories.items():
             if part in parts:
@@ -360,8 +377,8 @@ def plot_distortion_errors(report: dict, path: Path) -> Path:
     names = list(clean["estimators"])
     cols = 4
     rows = -(-len(groups) // cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(4.0 * cols, 3.3 * rows), squeeze=False)
-    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    fig, axes = new_figure(rows, cols, figsize=(4.0 * cols, 3.3 * rows), squeeze=False)
+    colors = matplotlib.rcParams["axes.prop_cycle"].by_key()["color"]
     for ax, group in zip(axes.ravel(), groups):
         rows_ = [c for c in report["conditions"] if c["group"] == group]
         x = [c["value"] for c in rows_]
@@ -391,7 +408,7 @@ def plot_optical_losses(report: dict, path: Path) -> Path:
     conds = report["conditions"]
     names = list(conds[0]["estimators"])
     y = np.arange(len(conds))
-    fig, ax = plt.subplots(figsize=(9, 0.32 * len(conds) + 1.5))
+    fig, ax = new_figure(figsize=(9, 0.32 * len(conds) + 1.5))
     series = {
         "Leap Motion (a fingertip hidden)": [c["optical"]["leap_lost_fraction"] for c in conds],
         "OptiTrack (rigid body hidden)": [c["optical"]["optitrack_lost_fraction"] for c in conds],
@@ -410,7 +427,7 @@ def plot_optical_losses(report: dict, path: Path) -> Path:
 
 def plot_roc(curves: dict, threshold: float, path: Path) -> Path:
     """ROC curves (false alarms on clean sessions, detection of bad frames) of the field-consistency score."""
-    fig, ax = plt.subplots(figsize=(5.5, 4.5))
+    fig, ax = new_figure(figsize=(5.5, 4.5))
     for label, (fpr, tpr) in curves.items():
         ax.plot(fpr, tpr, label=label, lw=1.2, ls="-" if label.endswith("shifted") else "--")
     ax.axvline(0.02, color="gray", lw=0.8, ls=":", label="2 % false alarms")
@@ -434,7 +451,7 @@ def plot_error_cdfs(errors: dict, path: Path, title: str) -> Path:
     paper's, and the finger angles of each finger."""
     from maghand.report import PAPER_MEASURES, PAPER_MEDIANS
 
-    fig, axes = plt.subplots(1, 4, figsize=(18, 4))
+    fig, axes = new_figure(1, 4, figsize=(18, 4))
     for ax, key in zip(axes, PAPER_MEASURES):
         measure = MEASURES[key]
         values = np.asarray(errors[key]) * measure.scale
@@ -458,7 +475,9 @@ def plot_error_cdfs(errors: dict, path: Path, title: str) -> Path:
     return _save(fig, path)
 
 
-def plot_session(time_s: np.ndarray, pose: np.ndarray, valid: np.ndarray, path: Path, title: str, **series) -> Path:
+def plot_session(
+    time_s: np.ndarray, pose: np.ndarray, valid: np.ndarray, path: Path, title: str, **series: Any
+) -> Path:
     """A session over time (s): palm position (mm) and the finger angles named in ``angles`` (degrees), with
     invalid frames shaded; then valid, and each per-frame series given and present: ``truth`` (N, 32, drawn
     dashed), ``residual`` (reduced chi-square), ``position_std_m`` (m, shown in mm), ``latency_ms`` (ms)."""
@@ -475,11 +494,11 @@ def plot_session(time_s: np.ndarray, pose: np.ndarray, valid: np.ndarray, path: 
     }
     extra = [k for k in shown if series.get(k) is not None and np.isfinite(np.asarray(series[k], float)).any()]
     heights = [2.0, 2.0, 0.6] + [1.2] * len(extra)
-    fig, axes = plt.subplots(
+    fig, axes = new_figure(
         len(heights), 1, figsize=(11, 1.6 * sum(heights) + 1), sharex=True, squeeze=False, height_ratios=heights
     )
     axes = axes[:, 0]
-    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    colors = matplotlib.rcParams["axes.prop_cycle"].by_key()["color"]
     for k, axis in enumerate("xyz"):
         axes[0].plot(t, pose[:, k] * 1e3, color=colors[k], lw=0.9, label=f"palm {axis}")
         if truth is not None:

@@ -352,13 +352,10 @@ def readme(report: dict) -> str:
 
 
 def figure(report: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from maghand.plots import new_figure
 
     s = report["summary"]
-    fig, ax = plt.subplots(figsize=(6, 3.6))
+    fig, ax = new_figure(figsize=(6, 3.6))
     durations = report["durations_s"]
     for estimator, color in zip(ESTIMATORS, ("tab:blue", "tab:orange")):
         values = [s[f"without truth, {d:g} s"][estimator]["palm_position_m"] * 1e3 for d in durations]
@@ -378,7 +375,6 @@ def figure(report: dict, path: Path) -> None:
     fig.tight_layout()
     with replaced_atomically(path) as partial:
         fig.savefig(partial, dpi=120)
-    plt.close(fig)
 
 
 @error_boundary("selfcal.py")

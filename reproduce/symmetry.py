@@ -94,13 +94,10 @@ def readme(tables: dict, models_dir: Path) -> str:
 
 def figure(tables: dict, path: Path) -> None:
     """One log-scale bar panel per measure: each run's median on each condition."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from maghand.plots import new_figure
 
     conditions = list(next(iter(tables.values())))
-    fig, axes = plt.subplots(1, len(HEADLINE), figsize=(6 * len(HEADLINE), 4.5))
+    fig, axes = new_figure(1, len(HEADLINE), figsize=(6 * len(HEADLINE), 4.5))
     width = 0.8 / len(tables)
     for ax, key in zip(axes, HEADLINE):
         label = MEASURES[key].label
