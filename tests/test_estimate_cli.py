@@ -1,4 +1,5 @@
-"""reproduce/estimate.py: offline poses by the adapter's own code, a safe output, and the same poses as live."""
+"""maghand estimate (run here as reproduce/estimate.py, its caller kept for old command lines): offline poses by
+the adapter's own code, a safe output, and the same poses as live."""
 
 import json
 import os
