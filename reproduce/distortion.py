@@ -63,87 +63,53 @@ def held(radius: float, metal: str) -> Sphere:
     return Sphere(radius, metal, (0.0, HELD_Y_M, -(radius + HELD_GAP_M)), "palm")
 
 
+def condition(name: str, group: str, value: float, unit: str, *objects: object) -> dict:
+    """One object condition: its name, group (a line of the plots), the varied value in ``unit``, the objects."""
+    return {"name": name, "group": group, "value": value, "unit": unit, "objects": objects}
+
+
 def conditions() -> list[dict]:
-    """Every object condition: name, group (a line of the plots), the varied value and its unit, the objects."""
-    out = [{"name": "no object", "group": "none", "value": 0, "unit": "", "objects": ()}]
+    """Every object condition, in the order of the report (a data table: one line a condition kind)."""
+    mm = 1e3
+    out = [condition("no object", "none", 0, "")]
+    for metal, thing in (("plastic", "plastic cup"), ("aluminium", "aluminium cup"), ("steel", "steel mug")):
+        radii = (0.015, 0.025) if metal == "steel" else (0.015, 0.025, 0.032)
+        out += [
+            condition(f"{thing} r={r * mm:.0f} mm", f"held {thing}", r * mm, "radius mm", held(r, metal)) for r in radii
+        ]
     out += [
-        {
-            "name": f"plastic cup r={r * 1e3:.0f} mm",
-            "group": "held plastic cup",
-            "value": r * 1e3,
-            "unit": "radius mm",
-            "objects": (held(r, "plastic"),),
-        }
-        for r in (0.015, 0.025, 0.032)
-    ]
-    out += [
-        {
-            "name": f"aluminium cup r={r * 1e3:.0f} mm",
-            "group": "held aluminium cup",
-            "value": r * 1e3,
-            "unit": "radius mm",
-            "objects": (held(r, "aluminium"),),
-        }
-        for r in (0.015, 0.025, 0.032)
-    ]
-    out += [
-        {
-            "name": f"steel mug r={r * 1e3:.0f} mm",
-            "group": "held steel mug",
-            "value": r * 1e3,
-            "unit": "radius mm",
-            "objects": (held(r, "steel"),),
-        }
-        for r in (0.015, 0.025)
-    ]
-    out += [
-        {
-            "name": f"gold ring on the {finger}",
-            "group": "ring",
-            "value": k,
-            "unit": "finger",
-            "objects": (Ring(finger=k),),
-        }
+        condition(f"gold ring on the {finger}", "ring", k, "finger", Ring(finger=k))
         for k, finger in ((1, "index finger"), (3, "ring finger"))
     ]
+    for metal, distances in (("aluminium", (0.02, 0.05, 0.1, 0.2)), ("steel", (0.05, 0.1, 0.2))):
+        out += [
+            condition(
+                f"{metal} plate {d * mm:.0f} mm under the array",
+                f"{metal} plate (in background)",
+                d * mm,
+                "distance mm",
+                Plate(d, metal),
+            )
+            for d in distances
+        ]
     out += [
-        {
-            "name": f"aluminium plate {d * 1e3:.0f} mm under the array",
-            "group": "aluminium plate (in background)",
-            "value": d * 1e3,
-            "unit": "distance mm",
-            "objects": (Plate(d, "aluminium"),),
-        }
-        for d in (0.02, 0.05, 0.1, 0.2)
-    ]
-    out += [
-        {
-            "name": f"steel plate {d * 1e3:.0f} mm under the array",
-            "group": "steel plate (in background)",
-            "value": d * 1e3,
-            "unit": "distance mm",
-            "objects": (Plate(d, "steel"),),
-        }
-        for d in (0.05, 0.1, 0.2)
-    ]
-    out += [
-        {
-            "name": f"steel plate {d * 1e3:.0f} mm, brought in after the background",
-            "group": "steel plate (not in background)",
-            "value": d * 1e3,
-            "unit": "distance mm",
-            "objects": (Plate(d, "steel", in_background=False),),
-        }
+        condition(
+            f"steel plate {d * mm:.0f} mm, brought in after the background",
+            "steel plate (not in background)",
+            d * mm,
+            "distance mm",
+            Plate(d, "steel", in_background=False),
+        )
         for d in (0.1, 0.2)
     ]
     out += [
-        {
-            "name": f"steel tool {d * 1e3:.0f} mm from the palm",
-            "group": "steel tool (r=15 mm)",
-            "value": d * 1e3,
-            "unit": "distance mm",
-            "objects": (Sphere(0.015, "steel", tuple(PALM_M + (d, 0.0, 0.0))),),
-        }
+        condition(
+            f"steel tool {d * mm:.0f} mm from the palm",
+            "steel tool (r=15 mm)",
+            d * mm,
+            "distance mm",
+            Sphere(0.015, "steel", tuple(PALM_M + (d, 0.0, 0.0))),
+        )
         for d in (0.08, 0.11, 0.15)
     ]
     return out
