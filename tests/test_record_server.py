@@ -9,7 +9,7 @@ import time
 import pytest
 
 from maghand.record import wire
-from maghand.record.rig import TOKEN, read_port, start
+from maghand.record.rig import NO_DEVICES, TOKEN, read_port, server_command, start
 
 
 def lower_file_limit():
@@ -19,21 +19,7 @@ def lower_file_limit():
 @pytest.fixture()
 def server():
     proc = start(
-        [
-            "-m",
-            "maghand.record",
-            "server",
-            "--im3d",
-            "socket://127.0.0.1:9",
-            "--optitrack",
-            "127.0.0.1:9",
-            "--port",
-            "0",
-            "--token",
-            TOKEN,
-            "--status",
-            "0",
-        ],
+        server_command(*NO_DEVICES, 0),
         stderr=open("/dev/null", "w"),
         preexec_fn=lower_file_limit,
     )
@@ -129,23 +115,7 @@ def test_two_clients_at_the_same_moment_one_is_welcomed(server):
 def test_a_client_that_stops_reading_is_dropped_and_the_seat_freed():
     """An authenticated client that never reads kept every other client out ("another client is connected")."""
     proc = start(
-        [
-            "-m",
-            "maghand.record",
-            "server",
-            "--im3d",
-            "socket://127.0.0.1:9",
-            "--optitrack",
-            "127.0.0.1:9",
-            "--port",
-            "0",
-            "--token",
-            TOKEN,
-            "--status",
-            "0",
-            "--send-timeout",
-            "1",
-        ],
+        server_command(*NO_DEVICES, 0, "--send-timeout", "1"),
         stderr=open("/dev/null", "w"),
     )
     try:

@@ -14,7 +14,7 @@ import pytest
 from maghand.io import recording
 from maghand.io.outputs import growing_path
 from maghand.record import wire
-from maghand.record.rig import TOKEN, Rig, read_port, score, start
+from maghand.record.rig import NO_DEVICES, TOKEN, Rig, client_command, read_port, score, server_command, start
 from tests.conftest import ROOT
 from tests.load import busy_processes
 
@@ -183,21 +183,7 @@ def test_a_recorded_session_is_a_drop_in_training_set(recorded, tmp_path):
 
 def test_the_server_refuses_a_wrong_token(tmp_path):
     server = start(
-        [
-            "-m",
-            "maghand.record",
-            "server",
-            "--im3d",
-            "socket://127.0.0.1:9",
-            "--optitrack",
-            "127.0.0.1:9",
-            "--port",
-            "0",
-            "--token",
-            TOKEN,
-            "--status",
-            "0",
-        ],
+        server_command(*NO_DEVICES, 0),
         stderr=subprocess.PIPE,
     )
     try:
@@ -209,20 +195,7 @@ def test_the_server_refuses_a_wrong_token(tmp_path):
             assert conn.receive() is None  # and closed, with no data sent
             conn.close()
         client = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "maghand.record",
-                "client",
-                "--server",
-                f"127.0.0.1:{port}",
-                "--token",
-                "wrong",
-                "--leap",
-                "emulated:0",
-                "--out",
-                str(tmp_path / "x.h5"),
-            ],
+            [sys.executable, *client_command(f"127.0.0.1:{port}", "wrong", "emulated:0", tmp_path / "x.h5")],
             cwd=ROOT,
             capture_output=True,
             text=True,

@@ -13,6 +13,7 @@ from maghand.forward.physics import MarkerSet
 from maghand.pose import FINGER_NAMES, FINGER_SLICE, FINGERS
 from maghand.record import importers, leap, optitrack
 from maghand.record.align import PALM_COLUMNS, Columns, align
+from maghand.record.rig import client_command
 from maghand.io.clock import DeviceClock, RoundTripOffset, StreamClock
 from maghand.record.samples import write_motive_csv, write_samples
 from maghand.record.world import World
@@ -42,25 +43,17 @@ def test_align_is_exact_for_linear_motion_and_uniform_rotation():
     assert np.max(dq.magnitude()) < 1e-9
 
 
-def test_align_interpolates_angles_across_the_wrap():
+@pytest.mark.parametrize("at, before, after, expected", [(0.5, 179.0, -179.0, 180.0), (0.25, 170.0, -170.0, 175.0)])
+def test_align_interpolates_angles_across_the_wrap(at, before, after, expected):
     out = align(
-        np.array([0.5]),
+        np.array([at]),
         np.array([0.0, 1.0]),
-        np.array([[179.0], [-179.0]]),
+        np.array([[before], [after]]),
         np.ones(2, bool),
         Columns(angles_deg=(0,)),
         max_gap_s=2.0,
     )
-    assert out.values[0, 0] == pytest.approx(180.0)
-    out = align(
-        np.array([0.25]),
-        np.array([0.0, 1.0]),
-        np.array([[170.0], [-170.0]]),
-        np.ones(2, bool),
-        Columns(angles_deg=(0,)),
-        max_gap_s=2.0,
-    )
-    assert out.values[0, 0] == pytest.approx(175.0)
+    assert out.values[0, 0] == pytest.approx(expected)
 
 
 def test_align_marks_missing_stale_and_invalid_frames():
@@ -315,36 +308,28 @@ def test_import_merges_the_logs_onto_the_im3d_frames(logs, leap_log):
     assert recording.load(path).extras["sequence"][-1] == len(logs["frame_t"]) - 1
 
 
-def test_import_command_writes_a_loadable_recording(logs, tmp_path):
-    import subprocess
+def import_command(
+    im3d: Path, motive: Path, leap: Path, motive_offset_s: float, leap_offset_s: float, out: Path
+) -> list[str]:
+    """The ``maghand record import`` command line of the three devices' logs, with each optical log's offset (s)."""
     import sys
 
+    logs = ["--im3d", str(im3d), "--motive", str(motive), "--leap", str(leap)]
+    offsets = ["--motive-offset", str(motive_offset_s), "--leap-offset", str(leap_offset_s)]
+    return [sys.executable, "-m", "maghand.record", "import", *logs, *offsets, "--out", str(out)]
+
+
+def test_import_command_writes_a_loadable_recording(logs, tmp_path):
+    import subprocess
+
     d, out = logs["dir"], tmp_path / "imported.h5"
-    cmd = [
-        sys.executable,
-        "-m",
-        "maghand.record",
-        "import",
-        "--im3d",
-        str(d / "frames.bin"),
-        "--motive",
-        str(d / "take.csv"),
-        "--leap",
-        str(d / "leap.json"),
-        "--motive-offset",
-        "-95",
-        "--leap-offset",
-        "-4",
-        "--out",
-        str(out),
-    ]
+    cmd = import_command(d / "frames.bin", d / "take.csv", d / "leap.json", -95, -4, out)
     result = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
     rec = recording.load(out)
     np.testing.assert_array_equal(rec.valid, logs["expect_valid"])
-    bad = subprocess.run(
-        [*cmd[:7], str(d / "missing.csv"), *cmd[8:], "--overwrite"], capture_output=True, text=True, timeout=120
-    )
+    missing = import_command(d / "frames.bin", d / "missing.csv", d / "leap.json", -95, -4, out)
+    bad = subprocess.run([*missing, "--overwrite"], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "missing.csv: no such Motive CSV" in bad.stderr
 
 
@@ -354,29 +339,18 @@ SAMPLES = Path(__file__).resolve().parent / "data"
 def test_committed_sample_logs_import_onto_the_truth_they_were_made_from(tmp_path):
     """tests/data/ (written by `python -m maghand.record.samples`) imports with docs/recorder.md's command."""
     import subprocess
-    import sys
 
     info = json.loads((SAMPLES / "samples.json").read_text())
     for leap_log in ("leap_unity.csv", "leap_unity.json"):
         out = tmp_path / f"samples_{Path(leap_log).suffix[1:]}.h5"
-        cmd = [
-            sys.executable,
-            "-m",
-            "maghand.record",
-            "import",
-            "--im3d",
-            str(SAMPLES / "im3d_frames.bin"),
-            "--motive",
-            str(SAMPLES / "motive_take.csv"),
-            "--leap",
-            str(SAMPLES / leap_log),
-            "--motive-offset",
-            str(info["motive_offset_s"]),
-            "--leap-offset",
-            str(info["leap_offset_s"]),
-            "--out",
-            str(out),
-        ]
+        cmd = import_command(
+            SAMPLES / "im3d_frames.bin",
+            SAMPLES / "motive_take.csv",
+            SAMPLES / leap_log,
+            info["motive_offset_s"],
+            info["leap_offset_s"],
+            out,
+        )
         done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
         assert done.returncode == 0, done.stderr
         rec = recording.load(out)
@@ -460,20 +434,7 @@ def test_record_client_against_a_closed_port_says_so_and_exits_2(tmp_path):
         probe.bind(("127.0.0.1", 0))
         port = probe.getsockname()[1]
     done = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "maghand.record",
-            "client",
-            "--server",
-            f"127.0.0.1:{port}",
-            "--token",
-            "t",
-            "--leap",
-            "emulated:0",
-            "--out",
-            str(tmp_path / "x.h5"),
-        ],
+        [sys.executable, *client_command(f"127.0.0.1:{port}", "t", "emulated:0", tmp_path / "x.h5")],
         capture_output=True,
         text=True,
         timeout=60,

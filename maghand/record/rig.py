@@ -48,6 +48,56 @@ def read_port(proc: subprocess.Popen) -> str:
     return line.split(": ", 1)[1].strip()
 
 
+#: Device addresses no server reaches (the discard port, 9): a server given them waits for its devices and
+#: meanwhile serves clients.
+NO_DEVICES = ("socket://127.0.0.1:9", "127.0.0.1:9")
+
+
+def server_command(im3d: str, optitrack: str, status_s: float, *more: str) -> list[str]:
+    """``python`` arguments of a record server with the rig's token on a free port (it prints ``port: N``):
+    devices at ``im3d`` (a URL) and ``optitrack`` (HOST:PORT), a status line every ``status_s`` s (0: none)."""
+    device_args = ["--im3d", im3d, "--optitrack", optitrack]
+    return [
+        "-m",
+        "maghand.record",
+        "server",
+        *device_args,
+        "--port",
+        "0",
+        "--token",
+        TOKEN,
+        "--status",
+        f"{status_s:g}",
+        *more,
+    ]
+
+
+def client_command(server: str, token: str, leap: str, out: Path, *more: str) -> list[str]:
+    """``python`` arguments of a record client of ``server`` (HOST:PORT) with ``token``, its Leap at ``leap``,
+    recording to ``out``."""
+    return [
+        "-m",
+        "maghand.record",
+        "client",
+        "--server",
+        server,
+        "--token",
+        token,
+        "--leap",
+        leap,
+        "--out",
+        str(out),
+        *more,
+    ]
+
+
+def optical_faults(clock_offset_s: float, drift_ppm: float, jitter_ms: float) -> tuple[str, ...]:
+    """An optical emulator's clock (offset s, drift ppm), latency jitter (ms), 3 % packet loss and occlusion
+    dropouts (5 % of the time, 8 frames each): its options."""
+    clock = ("--clock-offset", f"{clock_offset_s:g}", "--drift-ppm", f"{drift_ppm:g}", "--jitter-ms", f"{jitter_ms:g}")
+    return (*clock, "--loss", "0.03", "--dropout", "0.05", "--dropout-frames", "8")
+
+
 @dataclass
 class Rig:
     """Processes and files of one loopback recording."""
@@ -57,34 +107,8 @@ class Rig:
     seed: int = 3
     session: str = "paper"
     im3d_rate: float = 60.0
-    optitrack: tuple = (
-        "--clock-offset",
-        "123.4",
-        "--drift-ppm",
-        "80",
-        "--jitter-ms",
-        "2",
-        "--loss",
-        "0.03",
-        "--dropout",
-        "0.05",
-        "--dropout-frames",
-        "8",
-    )
-    leap: tuple = (
-        "--clock-offset",
-        "55.5",
-        "--drift-ppm",
-        "-60",
-        "--jitter-ms",
-        "3",
-        "--loss",
-        "0.03",
-        "--dropout",
-        "0.05",
-        "--dropout-frames",
-        "8",
-    )
+    optitrack: tuple = optical_faults(123.4, 80, 2)
+    leap: tuple = optical_faults(55.5, -60, 3)
     #: the optical systems' own noise, off so that the merged truth can be compared with the simulated hand
     optical_noise: tuple = ("--position-noise", "0", "--rotation-noise", "0", "--finger-noise", "0")
     leap_format: str = "leapc"
@@ -122,103 +146,46 @@ class Rig:
             "--start-at",
             f"{start_at:.6f}",
         ]
-        em = ["-m", "maghand.record.emulators"]
         leap_port = free_udp_port()
-        self.procs["im3d"] = start(
-            [
-                *em,
-                "im3d",
-                "--socket",
-                "0",
-                "--rate",
-                str(self.im3d_rate),
-                "--clock-offset",
-                "7.0",
-                "--drift-ppm",
-                "40",
-                "--frame-type",
-                self.im3d_frame_type,
-                "--log",
-                str(self.log("im3d")),
-                *common,
-            ],
-            stderr=subprocess.DEVNULL,
+        self.start_emulator(
+            "im3d",
+            common,
+            "--socket",
+            "0",
+            "--rate",
+            str(self.im3d_rate),
+            "--clock-offset",
+            "7.0",
+            "--drift-ppm",
+            "40",
+            "--frame-type",
+            self.im3d_frame_type,
         )
-        self.procs["optitrack"] = start(
-            [
-                *em,
-                "optitrack",
-                "--port",
-                "0",
-                "--log",
-                str(self.log("optitrack")),
-                *self.optitrack,
-                *self.optical_noise,
-                *common,
-            ],
-            stderr=subprocess.DEVNULL,
-        )
-        self.procs["leap"] = start(
-            [
-                *em,
-                "leap",
-                "--to",
-                str(leap_port),
-                "--log",
-                str(self.log("leap")),
-                "--format",
-                self.leap_format,
-                *self.optical_noise,
-                *self.leap,
-                *common,
-            ],
-            stderr=subprocess.DEVNULL,
+        self.start_emulator("optitrack", common, "--port", "0", *self.optitrack, *self.optical_noise)
+        self.start_emulator(
+            "leap", common, "--to", str(leap_port), "--format", self.leap_format, *self.optical_noise, *self.leap
         )
         im3d_url = read_port(self.procs["im3d"])
         natnet_port = read_port(self.procs["optitrack"])
         assert self.procs["leap"].stdout.readline().strip() == "ready", "the Leap emulator did not start"
         self.server_err = open(self.stderr_of("server"), "w")
-        self.procs["server"] = start(
-            [
-                "-m",
-                "maghand.record",
-                "server",
-                "--im3d",
-                im3d_url,
-                "--optitrack",
-                f"127.0.0.1:{natnet_port}",
-                "--port",
-                "0",
-                "--token",
-                TOKEN,
-                "--status",
-                "0.5",
-            ],
-            stderr=self.server_err,
-        )
+        self.procs["server"] = start(server_command(im3d_url, f"127.0.0.1:{natnet_port}", 0.5), stderr=self.server_err)
         server_port = read_port(self.procs["server"])
         self.server_port = int(server_port)
         self.client_err = open(self.stderr_of("client"), "w")
         self.procs["client"] = start(
-            [
-                "-m",
-                "maghand.record",
-                "client",
-                "--server",
+            client_command(
                 f"127.0.0.1:{server_port}",
-                "--token",
                 TOKEN,
-                "--leap",
                 f"emulated:{leap_port}",
-                "--out",
-                str(self.out),
+                self.out,
                 "--status",
                 "0.2",
                 "--clock-offset",
                 str(self.client_clock_offset),
                 *(["--overwrite"] if self.overwrite else []),
                 *self.client_args,
-            ],
+            ),
             stderr=self.client_err,
         )
         while "recording to" not in self.stderr_of("client").read_text():
@@ -229,6 +196,14 @@ class Rig:
                 )
             time.sleep(0.05)
         self.start_at = start_at
+
+    def start_emulator(self, kind: str, common: list[str], *args: str) -> None:
+        """Start the emulator of device ``kind`` (im3d, optitrack, leap) with its own ``args``, its per-sample log
+        and the session's ``common`` options; quiet on stderr."""
+        self.procs[kind] = start(
+            ["-m", "maghand.record.emulators", kind, *args, "--log", str(self.log(kind)), *common],
+            stderr=subprocess.DEVNULL,
+        )
 
     def stop_server_when_done(self, timeout: float = 60.0) -> None:
         """Wait for the emulators to finish, then stop the server cleanly (SIGTERM); the client follows."""
