@@ -28,30 +28,14 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def simulated_unit_recording(path: Path, seed: int, seconds: float, rate_hz: float):
     from maghand.config import load_config
-    from maghand.forward.device import DeviceProfile
-    from maghand.io.recording import Recording, save
-    from maghand.sim.sessions import simulator_from_config
+    from maghand.io.recording import save
+    from maghand.sim.units import unit_session, without_truth
 
     config = load_config()
     config["simulator"]["rate_hz"] = rate_hz
-    sim = simulator_from_config(config)
-    sigma = float(sim.noise_std[0, 0])
-    rng = np.random.default_rng(seed)
-    unit = DeviceProfile(
-        coil_gains=1 + rng.uniform(-0.03, 0.03, 32),
-        marker_gains=1 + rng.uniform(-0.1, 0.1, 7),
-        background_v=2 * sigma * rng.standard_normal((7, 32)),
-        background_quadrature_v=np.zeros((7, 32)),
-    )
-    sim.device = unit
-    rec = sim.session("free", int(seconds * rate_hz), seed=1000 + seed)
-    save(
-        Recording(
-            rec.time, rec.voltages, np.full_like(rec.pose, np.nan), np.zeros(rec.n_frames, bool), attrs=rec.attrs
-        ),
-        path,
-    )
-    return unit, sigma
+    sim, rec = unit_session(seed, int(seconds * rate_hz), 1000 + seed, config=config)
+    save(without_truth(rec), path)
+    return sim.device, float(sim.noise_std[0, 0])
 
 
 def main(argv=None) -> int:

@@ -25,6 +25,7 @@ import logging
 import os
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 
@@ -33,20 +34,21 @@ import numpy as np
 from maghand import logs
 from maghand.report import HEADLINE, MEASURES, medians, table, write_report
 
+if TYPE_CHECKING:
+    from maghand.forward.device import DeviceProfile
+
 log = logging.getLogger("maghand.calibration_study")
 
 CONDITIONS = ("nominal device", "unit, raw", "unit, calibrated")
 
 
-def random_unit(rng: np.random.Generator, sigma_v: float, background_sigmas: float, n_markers: int = 7):
-    from maghand.forward.device import DeviceProfile
+def random_unit(
+    rng: np.random.Generator, sigma_v: float, background_sigmas: float, n_markers: int = 7
+) -> DeviceProfile:
+    """A unit of the documented spread (maghand.sim.units), its quadrature background ten times the in-phase one."""
+    from maghand.sim.units import planted_unit
 
-    return DeviceProfile(
-        coil_gains=1 + rng.uniform(-0.03, 0.03, 32),
-        marker_gains=1 + rng.uniform(-0.1, 0.1, n_markers),
-        background_v=background_sigmas * sigma_v * rng.standard_normal((n_markers, 32)),
-        background_quadrature_v=10 * background_sigmas * sigma_v * rng.standard_normal((n_markers, 32)),
-    )
+    return planted_unit(rng, sigma_v, background_sigmas, 10 * background_sigmas, n_markers)
 
 
 @error_boundary("calibration_study.py")

@@ -35,6 +35,7 @@ import logging
 import sys
 import tempfile
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -42,24 +43,20 @@ from maghand import logs
 from maghand.io.outputs import replaced_atomically
 from maghand.report import HEADLINE, MEASURES, medians, table, write_report
 
+if TYPE_CHECKING:
+    from maghand.forward.device import DeviceProfile
+
 log = logging.getLogger("maghand.selfcal")
 
 ESTIMATORS = ("refined", "net")
 
 
-def draw_unit(rng: np.random.Generator, sigma_v: float, rate_hz: float):
-    """A unit of the documented spread, with coupling and drift (maghand.forward.device.DeviceProfile)."""
-    from maghand.forward.device import DeviceProfile
+def draw_unit(rng: np.random.Generator, sigma_v: float, rate_hz: float) -> DeviceProfile:
+    """A unit of the documented spread (maghand.sim.units), with a quadrature background, coupling and drift."""
+    from maghand.sim.units import planted_unit
 
-    return DeviceProfile(
-        coil_gains=1 + rng.uniform(-0.03, 0.03, 32),
-        marker_gains=1 + rng.uniform(-0.1, 0.1, 7),
-        background_v=2 * sigma_v * rng.standard_normal((7, 32)),
-        background_quadrature_v=20 * sigma_v * rng.standard_normal((7, 32)),
-        drift_std_v_per_s=sigma_v / 60.0,
-        quality_factor=100.0,
-        mutual_coupling=True,
-    )
+    coupling = {"quality_factor": 100.0, "mutual_coupling": True}
+    return planted_unit(rng, sigma_v, 2.0, 20.0, drift_std_v_per_s=sigma_v / 60.0, **coupling)
 
 
 def estimate(rec, run: Path, estimator: str, profile_path: Path | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -161,6 +158,7 @@ def adaptation(args, config) -> dict:
     from maghand.net.suite import suite_sessions
     from maghand.sim.sessions import simulator_from_config
     from maghand.sim.simulator import Simulator
+    from maghand.sim.units import without_truth
 
     nominal = simulator_from_config(config)
     layout = nominal.config.coils
@@ -187,16 +185,7 @@ def adaptation(args, config) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         rec = unit.session("free", int(args.adaptation_seconds * rate), seed=30_000)
-        save(
-            Recording(
-                rec.time,
-                rec.voltages,
-                np.full_like(rec.pose, np.nan),
-                np.zeros(rec.n_frames, bool),
-                attrs={**rec.attrs, "coil_pitch_m": layout.pitch},
-            ),
-            tmp / "unit.h5",
-        )
+        save(without_truth(rec, coil_pitch_m=layout.pitch), tmp / "unit.h5")
         command = [
             sys.executable,
             "reproduce/train.py",

@@ -18,18 +18,9 @@ GENERAL = ROOT / "models" / "general"
 @pytest.fixture(scope="module")
 def unit_recording(tmp_path_factory):
     """A unit (coils +-3 %, markers +-10 %) recorded for 300 frames of free motion, its pose dropped, with a gap."""
-    from maghand.forward.device import DeviceProfile
-    from maghand.sim.sessions import simulator_from_config
+    from maghand.sim.units import unit_session
 
-    sim = simulator_from_config(load_config())
-    rng = np.random.default_rng(11)
-    sim.device = DeviceProfile(
-        coil_gains=1 + rng.uniform(-0.03, 0.03, 32),
-        marker_gains=1 + rng.uniform(-0.1, 0.1, 7),
-        background_v=np.zeros((7, 32)),
-        background_quadrature_v=np.zeros((7, 32)),
-    )
-    rec = sim.session("free", 300, seed=12)
+    _, rec = unit_session(11, 300, seed=12, background_sigmas=0.0)
     sequence = np.arange(rec.n_frames)
     sequence[150:] += 3  # three frames lost on the link before frame 150
     path = tmp_path_factory.mktemp("adapt") / "unit.h5"

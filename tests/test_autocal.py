@@ -11,24 +11,19 @@ from maghand.forward.device import DeviceProfile
 from maghand.io.outputs import OutputError
 from maghand.io.recording import Recording, save
 from maghand.live.autocal import OnlineCalibration, blend, check_calibration_output
+from maghand.sim.units import planted_unit, unit_session
 from tests.conftest import ROOT
 from tests.test_live_e2e import start_adapter, start_emulator, wait_until_quiet
 
 GENERAL = ROOT / "models" / "general"
 
 
-def planted(seed: int, sigma: float = 8.2e-5) -> DeviceProfile:
-    rng = np.random.default_rng(seed)
-    return DeviceProfile(
-        coil_gains=1 + rng.uniform(-0.03, 0.03, 32),
-        marker_gains=1 + rng.uniform(-0.1, 0.1, 7),
-        background_v=2 * sigma * rng.standard_normal((7, 32)),
-        background_quadrature_v=np.zeros((7, 32)),
-    )
+#: A noise sigma of the paper's tracker, V: the planted units' background is two of it.
+SIGMA_V = 8.2e-5
 
 
 def test_blend_moves_log_gains_and_background_by_the_fraction():
-    a, b = planted(1), planted(2)
+    a, b = planted_unit(1, SIGMA_V), planted_unit(2, SIGMA_V)
     np.testing.assert_allclose(blend(a, b, 0.0).coil_gains, a.coil_gains)
     np.testing.assert_allclose(blend(a, b, 1.0).marker_gains, b.marker_gains)
     half = blend(a, b, 0.5)
@@ -40,7 +35,7 @@ def test_the_correction_follows_a_new_fit_with_its_time_constant():
     calibration = OnlineCalibration(
         "unused.json", lambda: None, "u", start=DeviceProfile.nominal(7), adapt=True, time_constant_s=10.0
     )
-    target = planted(3)
+    target = planted_unit(3, SIGMA_V)
     calibration.target = target
     calibration.poll(0.0)
     applied = calibration.poll(10.0)  # one time constant later: 1 - 1/e of the way, in log gain
@@ -50,7 +45,7 @@ def test_the_correction_follows_a_new_fit_with_its_time_constant():
 
 def test_another_units_profile_is_never_written_over(tmp_path):
     path = tmp_path / "device.json"
-    planted(4).save(path, {"unit": "unit-A"})
+    planted_unit(4, SIGMA_V).save(path, {"unit": "unit-A"})
     check_calibration_output(path, "unit-A")  # the same unit: refined further
     with pytest.raises(OutputError, match="unit 'unit-A', not 'unit-B'"):
         check_calibration_output(path, "unit-B")
@@ -62,13 +57,8 @@ def test_another_units_profile_is_never_written_over(tmp_path):
 
 @pytest.mark.slow
 def test_the_adapter_calibrates_the_unit_it_tracks(tmp_path):
-    from maghand.config import load_config
-    from maghand.sim.sessions import simulator_from_config
-
-    sim = simulator_from_config(load_config())
-    unit = planted(5, float(sim.noise_std[0, 0]))
-    sim.device = unit
-    rec = sim.session("free", 2400, seed=6)
+    sim, rec = unit_session(5, 2400, seed=6)
+    unit = sim.device
     session = tmp_path / "unit.h5"
     save(Recording(rec.time, rec.voltages, rec.pose, rec.valid, attrs=rec.attrs), session)
     profile_path = tmp_path / "device.json"

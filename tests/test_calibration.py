@@ -15,20 +15,14 @@ from maghand.io import recording
 from maghand.io.recording import Recording
 from maghand.forward.device import DeviceProfile, DeviceProfileError
 from maghand.sim.simulator import Simulator, SimulatorConfig
+from maghand.sim.units import planted_unit, without_truth
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _unit(tmp_path, seed=5):
     """A unit with uniform +-3 % coil and +-10 % marker gains and a background of 2 noise sigmas."""
-    rng = np.random.default_rng(seed)
-    sigma = Simulator().noise_std[0, 0]
-    profile = DeviceProfile(
-        1 + rng.uniform(-0.03, 0.03, 32),
-        1 + rng.uniform(-0.1, 0.1, 7),
-        2 * sigma * rng.standard_normal((7, 32)),
-        np.zeros((7, 32)),
-    )
+    profile = planted_unit(seed, Simulator().noise_std[0, 0])
     return profile, profile.save(tmp_path / "true_device.json")
 
 
@@ -65,9 +59,7 @@ def test_bad_recordings_are_refused_with_the_reason(session):
     _, rec, _ = session
     with pytest.raises(CalibrationError, match="at least 300"):
         calibrate(rec.subset(slice(0, 200)), Simulator())
-    none_valid = recording.Recording(
-        rec.time, rec.voltages, np.full_like(rec.pose, np.nan), np.zeros(rec.n_frames, bool), attrs=rec.attrs
-    )
+    none_valid = without_truth(rec)
     with pytest.raises(CalibrationError, match="no frame has valid ground truth"):
         calibrate(none_valid, Simulator())
     still = np.repeat(rec.pose_true[:1], 600, axis=0)

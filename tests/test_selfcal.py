@@ -14,18 +14,8 @@ from maghand.forward.device import DeviceProfile
 from maghand.forward.model import ForwardModel
 from maghand.io.recording import Recording, save
 from maghand.sim.motion import free_motion
+from maghand.sim.units import planted_unit, unit_session, without_truth
 from tests.conftest import ROOT
-
-
-def planted_unit(seed: int, sigma: float) -> DeviceProfile:
-    """A unit of the documented spread: coils +-3 %, markers +-10 %, background of 2 noise sigmas."""
-    rng = np.random.default_rng(seed)
-    return DeviceProfile(
-        coil_gains=1 + rng.uniform(-0.03, 0.03, 32),
-        marker_gains=1 + rng.uniform(-0.1, 0.1, 7),
-        background_v=2 * sigma * rng.standard_normal((7, 32)),
-        background_quadrature_v=np.zeros((7, 32)),
-    )
 
 
 def unit_frames(model: ForwardModel, unit: DeviceProfile, poses: np.ndarray, seed: int) -> np.ndarray:
@@ -126,20 +116,10 @@ def test_the_motion_check_takes_the_larger_of_the_x_and_y_spans_at_its_boundary(
 
 @pytest.mark.slow
 def test_calibrate_command_without_truth_writes_a_profile(tmp_path):
-    from maghand.config import load_config
-    from maghand.sim.sessions import simulator_from_config
-
-    sim = simulator_from_config(load_config())
-    unit = planted_unit(8, float(sim.noise_std[0, 0]))
-    sim.device = unit
-    rec = sim.session("free", 450, seed=9)
+    sim, rec = unit_session(8, 450, seed=9)
+    unit = sim.device
     bare = tmp_path / "unit.h5"
-    save(
-        Recording(
-            rec.time, rec.voltages, np.full_like(rec.pose, np.nan), np.zeros(rec.n_frames, bool), attrs=rec.attrs
-        ),
-        bare,
-    )
+    save(without_truth(rec), bare)
     before = bare.read_bytes()
     out = tmp_path / "device.json"
     result = subprocess.run(
@@ -175,3 +155,26 @@ def test_calibrate_command_without_truth_writes_a_profile(tmp_path):
         timeout=120,
     )
     assert again.returncode == 2 and "--overwrite" in again.stderr
+
+
+def test_a_planted_unit_has_the_documented_spread_and_draws_only_what_it_is_given():
+    unit = planted_unit(1, 1e-4)
+    assert np.all(np.abs(unit.coil_gains - 1) <= 0.03) and np.all(np.abs(unit.marker_gains - 1) <= 0.1)
+    assert 1.6e-4 < unit.background_v.std() < 2.4e-4 and not unit.background_quadrature_v.any()
+    rng = np.random.default_rng(1)
+    with_quadrature = planted_unit(rng, 1e-4, 2.0, 10.0)
+    np.testing.assert_array_equal(with_quadrature.background_v, unit.background_v)  # the same draws before it
+    assert 0.8e-3 < with_quadrature.background_quadrature_v.std() < 1.2e-3
+    again = np.random.default_rng(1)
+    again.uniform(size=32), again.uniform(size=7), again.standard_normal((2, 7, 32))  # nothing else was drawn
+    assert rng.random() == again.random()
+
+
+def test_a_recording_without_truth_keeps_the_voltages_and_drops_every_pose():
+    pose = np.zeros((3, 32))
+    pose[:, 3] = 1.0  # a unit quaternion
+    rec = Recording(np.arange(3.0), np.ones((3, 7, 32)), pose, np.ones(3, bool), pose)
+    bare = without_truth(rec, unit="A")
+    assert np.isnan(bare.pose).all() and not bare.valid.any() and bare.pose_true is None
+    np.testing.assert_array_equal(bare.voltages, rec.voltages)
+    assert bare.attrs == {"unit": "A"}
