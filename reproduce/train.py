@@ -183,18 +183,23 @@ def run_name_of(args, kind: str) -> str:
     return runs.LOCAL_RUNS[kind]
 
 
+def run_dirs(args: argparse.Namespace, config: dict, kind: str) -> tuple[Path, Path] | None:
+    """The run's folders (:func:`prepare_run_dirs`) for the run ``args`` name (default: ``kind``'s), with --epochs
+    applied to ``config``; None where the run is finished."""
+    if args.epochs is not None:
+        config["training"]["epochs"] = args.epochs
+    return prepare_run_dirs(args, run_name_of(args, kind))
+
+
 def run(args) -> int:
     config = load_config(args.config)
     if run_kind(config, args.config or "paper") == "general":
         return run_general(args, config)
     if args.quick:
         config = quick_config(config)
-    if args.epochs is not None:
-        config["training"]["epochs"] = args.epochs
     if args.augment is not None:
         config["training"]["augment"] = args.augment
-    run_name = run_name_of(args, "paper")
-    dirs = prepare_run_dirs(args, run_name)
+    dirs = run_dirs(args, config, "paper")
     if dirs is None:
         return 0
     model_dir, results_dir = dirs
@@ -295,10 +300,7 @@ def run_general(args, config: dict) -> int:
     if args.quick:
         config["training"].update(epochs=2, jit_compile=False, warmup_batches=5)
         config["stream"].update(batches_per_epoch=8, validation_clips=4, windows_per_clip=16)
-    if args.epochs is not None:
-        config["training"]["epochs"] = args.epochs
-    run_name = run_name_of(args, "general")
-    dirs = prepare_run_dirs(args, run_name)
+    dirs = run_dirs(args, config, "general")
     if dirs is None:
         return 0
     model_dir, results_dir = dirs

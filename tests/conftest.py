@@ -10,6 +10,16 @@ sys.path.insert(0, str(ROOT))
 import pytest  # noqa: E402
 
 
+def reproduce_command(script: str, where: Path, *args: str) -> list[str]:
+    """``python reproduce/SCRIPT ARGS`` with its runs in ``where``/models and its results in ``where``/results."""
+    return [
+        sys.executable,
+        str(ROOT / "reproduce" / script),
+        *args,
+        *("--models-dir", str(where / "models"), "--results-dir", str(where / "results")),
+    ]
+
+
 @pytest.fixture(scope="session")
 def quick_run(tmp_path_factory):
     """One `reproduce/train.py --quick` run, shared by the model and evaluation tests."""
@@ -20,21 +30,7 @@ def quick_run(tmp_path_factory):
     base = tmp_path_factory.mktemp("quick")
     config = base / "quick.yaml"
     config.write_text(f"base: paper\ndata:\n  dir: {base / 'data' / 'paper'}\n")
-    cmd = [
-        sys.executable,
-        "reproduce/train.py",
-        "--quick",
-        "--config",
-        str(config),
-        "--run",
-        "quick",
-        "--models-dir",
-        str(base / "models"),
-        "--results-dir",
-        str(base / "results"),
-        "--progress",
-        "0",
-    ]
+    cmd = reproduce_command("train.py", base, "--quick", "--config", str(config), "--run", "quick", "--progress", "0")
     subprocess.run(cmd, cwd=ROOT, check=True, capture_output=True, text=True)
     import pandas as pd
 

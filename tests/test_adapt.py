@@ -3,14 +3,13 @@ into the simulated stream, and ``train.py --config configs/adapt.yaml --recordin
 
 import json
 import subprocess
-import sys
 
 import numpy as np
 import pytest
 
 from maghand.config import load_config
 from maghand.io.recording import Recording, save
-from tests.conftest import ROOT
+from tests.conftest import ROOT, reproduce_command
 
 GENERAL = ROOT / "models" / "general"
 
@@ -81,35 +80,18 @@ def test_the_stream_carries_the_recorded_share_of_every_batch_reproducibly():
 
 @pytest.mark.slow
 def test_train_adapts_the_generalist_to_a_recording(unit_recording, tmp_path):
-    command = [
-        sys.executable,
-        "reproduce/train.py",
-        "--quick",
-        "--epochs",
-        "1",
-        "--config",
-        "configs/adapt.yaml",
-        "--recording",
-        str(unit_recording),
-        "--run",
-        "adapted",
-        "--models-dir",
-        str(tmp_path / "m"),
-        "--results-dir",
-        str(tmp_path / "r"),
-        "--progress",
-        "0",
-    ]
+    adapt = ("--config", "configs/adapt.yaml", "--recording", str(unit_recording), "--run", "adapted")
+    command = reproduce_command("train.py", tmp_path, "--quick", "--epochs", "1", *adapt, "--progress", "0")
     done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=400)
     assert done.returncode == 0, done.stderr[-3000:]
-    meta = json.loads((tmp_path / "m" / "adapted" / "metadata.json").read_text())
+    meta = json.loads((tmp_path / "models" / "adapted" / "metadata.json").read_text())
     adapted = meta["training_data"]["adapted_on"]
     assert adapted[0]["path"] == str(unit_recording) and adapted[0]["windows"] > 100
     assert len(adapted[0]["fingerprint"]) == 64
     refused = subprocess.run(
-        [
-            sys.executable,
-            "reproduce/train.py",
+        reproduce_command(
+            "train.py",
+            tmp_path,
             "--quick",
             "--config",
             "configs/general.yaml",
@@ -117,9 +99,7 @@ def test_train_adapts_the_generalist_to_a_recording(unit_recording, tmp_path):
             str(unit_recording),
             "--run",
             "x",
-            "--models-dir",
-            str(tmp_path / "m"),
-        ],
+        ),
         cwd=ROOT,
         capture_output=True,
         text=True,

@@ -1,13 +1,13 @@
 """Configuration files: validated key by key, found when installed, extended with `base:`."""
 
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import yaml
 
 from maghand.config import ConfigError, load_config, resolve
+from tests.conftest import reproduce_command
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -39,17 +39,7 @@ def test_train_exits_2_on_a_misspelt_key(tmp_path):
     path = tmp_path / "typo.yaml"
     path.write_text("base: paper\ntraining:\n  learning_rte: 0.01\n")
     done = subprocess.run(
-        [
-            sys.executable,
-            "reproduce/train.py",
-            "--config",
-            str(path),
-            "--quick",
-            "--models-dir",
-            str(tmp_path / "m"),
-            "--results-dir",
-            str(tmp_path / "r"),
-        ],
+        reproduce_command("train.py", tmp_path, "--config", str(path), "--quick"),
         cwd=ROOT,
         capture_output=True,
         text=True,
@@ -57,7 +47,7 @@ def test_train_exits_2_on_a_misspelt_key(tmp_path):
     )
     assert done.returncode == 2
     assert "typo.yaml" in done.stderr and "training.learning_rte" in done.stderr
-    assert not (tmp_path / "m").exists()
+    assert not (tmp_path / "models").exists()
 
 
 def test_the_optimizer_setting_chooses_the_optimizer():
@@ -176,18 +166,7 @@ def test_train_exits_2_and_leaves_nothing_behind_for_negative_epochs(tmp_path):
     config = tmp_path / "bad.yaml"
     config.write_text("base: paper\ntraining:\n  epochs: -5\n")
     result = subprocess.run(
-        [
-            sys.executable,
-            "reproduce/train.py",
-            "--config",
-            str(config),
-            "--run",
-            "neg",
-            "--models-dir",
-            str(tmp_path / "models"),
-            "--results-dir",
-            str(tmp_path / "results"),
-        ],
+        reproduce_command("train.py", tmp_path, "--config", str(config), "--run", "neg"),
         cwd=Path(__file__).resolve().parents[1],
         capture_output=True,
         text=True,

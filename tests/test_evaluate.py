@@ -9,21 +9,14 @@ import pandas as pd
 import pytest
 from PIL import Image
 
-from tests.conftest import ROOT
+from tests.conftest import ROOT, reproduce_command
 
 
 @pytest.mark.slow
 def test_evaluate_quick_run_writes_metrics_tables_and_figures(quick_run):
     base = quick_run["base"]
     result = subprocess.run(
-        [
-            sys.executable,
-            "reproduce/evaluate.py",  # no --run: the run just trained (the newest finished one)
-            "--models-dir",
-            str(base / "models"),
-            "--results-dir",
-            str(base / "results"),
-        ],
+        reproduce_command("evaluate.py", base),  # no --run: the run just trained (the newest finished one)
         cwd=ROOT,
         capture_output=True,
         text=True,

@@ -15,7 +15,7 @@ from maghand.io import recording
 from maghand.io.outputs import growing_path
 from maghand.record import wire
 from maghand.record.rig import NO_DEVICES, TOKEN, Rig, client_command, read_port, score, server_command, start
-from tests.conftest import ROOT
+from tests.conftest import ROOT, reproduce_command
 from tests.load import busy_processes
 
 pytestmark = pytest.mark.slow  # every test runs the recorder chain for seconds
@@ -157,23 +157,8 @@ def test_invalid_flags_exactly_where_a_source_was_missing(recorded, source):
 
 
 def test_a_recorded_session_is_a_drop_in_training_set(recorded, tmp_path):
-    cmd = [
-        sys.executable,
-        "reproduce/train.py",
-        "--quick",
-        "--epochs",
-        "1",
-        "--data",
-        str(recorded["rig"].out),
-        "--run",
-        "recorded",
-        "--models-dir",
-        str(tmp_path / "models"),
-        "--results-dir",
-        str(tmp_path / "results"),
-        "--progress",
-        "0",
-    ]
+    data = ("--data", str(recorded["rig"].out), "--run", "recorded")
+    cmd = reproduce_command("train.py", tmp_path, "--quick", "--epochs", "1", *data, "--progress", "0")
     result = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-2000:]
     assert (tmp_path / "models" / "recorded" / "savedmodel").is_dir()

@@ -2,35 +2,21 @@
 
 import re
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pandas as pd
 import pytest
 
+from tests.conftest import reproduce_command
+
 ROOT = Path(__file__).resolve().parents[1]
 EPOCHS = 8  # quick epochs take a second or two: the kill after the second lands mid-run
 
 
 def train_command(tmp: Path, run: str) -> list[str]:
-    return [
-        sys.executable,
-        str(ROOT / "reproduce" / "train.py"),
-        "--config",
-        str(ROOT / "configs" / "general.yaml"),
-        "--quick",
-        "--epochs",
-        str(EPOCHS),
-        "--run",
-        run,
-        "--models-dir",
-        str(tmp / "models"),
-        "--results-dir",
-        str(tmp / "results"),
-        "--progress",
-        "0",
-    ]
+    config = str(ROOT / "configs" / "general.yaml")
+    return reproduce_command("train.py", tmp, "--config", config, "--quick", "--epochs", str(EPOCHS), "--run", run)
 
 
 def history(tmp: Path, run: str) -> pd.DataFrame:
