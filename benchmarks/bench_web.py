@@ -13,9 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import signal
-import socket
 import sys
 import tempfile
 import time
@@ -25,21 +23,8 @@ import numpy as np
 from _common import cpu_model, start_emulator_and_adapter  # benchmarks/ is the script's folder
 
 ROOT = Path(__file__).resolve().parents[1]
-FLAGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+sys.path.insert(0, str(ROOT))  # the tests' browser (tests/browser.py), which the installed package does not hold
+from tests.browser import CHROMIUM, free_port, launch  # noqa: E402
 
 
 def last_seq(path: Path) -> int | None:
@@ -89,8 +74,7 @@ def main(argv=None) -> int:
     parser.add_argument("--runs", type=int, default=3)
     parser.add_argument("--estimator", default="net")
     args = parser.parse_args(argv)
-    chromium = shutil.which("chromium")
-    if chromium is None:
+    if CHROMIUM is None:
         print("no chromium on the PATH (apt-get install chromium)")
         return 2
     from playwright.sync_api import sync_playwright
@@ -98,7 +82,7 @@ def main(argv=None) -> int:
     print(f"CPU: {cpu_model()}; {args.rate} frames/s, --estimator {args.estimator}, {args.seconds:.0f} s per run")
     print(f"{'run':>3} {'drawn/s':>8} {'behind median (frames)':>23} {'behind max':>10}")
     with sync_playwright() as playwright:
-        browser = playwright.chromium.launch(executable_path=chromium, args=FLAGS, headless=True)
+        browser = launch(playwright)
         for k in range(args.runs):
             r = one_run(browser, args.model, args.rate, args.seconds, args.estimator)
             print(f"{k:3d} {r['drawn_per_s']:8.1f} {r['behind_median']:23.1f} {r['behind_max']:10d}", flush=True)

@@ -141,24 +141,25 @@ def test_every_numeric_value_of_the_shipped_configs_has_a_range():
                     assert f"{section}.{key}" in RANGES, f"{name}.yaml: {section}.{key} has no range"
 
 
-def test_base_cycles_directories_and_binary_files_are_refused(tmp_path):
-    a, b = tmp_path / "a.yaml", tmp_path / "b.yaml"
-    a.write_text(f"base: {b}\n")
+@pytest.mark.parametrize(
+    "content, refusal",
+    [
+        (b"base: {b}\n", "already in its chain"),  # a -> b -> a
+        (b"base: {a}\n", "already in its chain"),
+        (b"base: {folder}\n", "is a directory"),
+        (b"base: paper\n\xff\xfe\x00training: 1\n", "not UTF-8"),
+        (b"- just\n- a list\n", "expected a mapping of sections"),
+    ],
+)
+def test_base_cycles_directories_and_binary_files_are_refused(tmp_path, content, refusal):
+    a, b, folder = tmp_path / "a.yaml", tmp_path / "b.yaml", tmp_path / "dir.yaml"
     b.write_text(f"base: {a}\n")
-    with pytest.raises(ConfigError, match="already in its chain"):
-        load_config(a)
-    a.write_text(f"base: {a}\n")
-    with pytest.raises(ConfigError, match="already in its chain"):
-        load_config(a)
-    (tmp_path / "dir.yaml").mkdir()
-    a.write_text(f"base: {tmp_path / 'dir.yaml'}\n")
-    with pytest.raises(ConfigError, match="is a directory"):
-        load_config(a)
-    a.write_bytes(b"base: paper\n\xff\xfe\x00training: 1\n")
-    with pytest.raises(ConfigError, match="not UTF-8"):
-        load_config(a)
-    a.write_text("- just\n- a list\n")
-    with pytest.raises(ConfigError, match="expected a mapping of sections"):
+    folder.mkdir()
+    names = {b"{a}": a, b"{b}": b, b"{folder}": folder}
+    for name, path in names.items():
+        content = content.replace(name, str(path).encode())
+    a.write_bytes(content)
+    with pytest.raises(ConfigError, match=refusal):
         load_config(a)
 
 

@@ -20,6 +20,8 @@ from maghand.pose import FINGERS, JOINT_POINT_NAMES, MARKER_NAMES
 from tests.conftest import ROOT
 
 TOLERANCE_MM = 0.01
+#: The tracker the test recordings name (an export reads no voltage: any marker frequencies do).
+TRACKER_ATTRS = {"marker_frequencies_hz": [1.0] * 7, "coil_pitch_m": 0.04, "coil_radius_m": 0.015}
 
 
 def random_poses(n: int, hand: HandModel, seed: int) -> np.ndarray:
@@ -40,13 +42,7 @@ def write_recording(path, poses, valid, side="right", rate_hz=120.0, extras=None
         np.zeros((n, 7, 32), np.float32),
         np.where(valid[:, None], poses, np.nan),
         valid,
-        attrs={
-            "hand": side,
-            "marker_frequencies_hz": [1.0] * 7,
-            "coil_pitch_m": 0.04,
-            "coil_radius_m": 0.015,
-            "source": "tests",
-        },
+        attrs={"hand": side, **TRACKER_ATTRS, "source": "tests"},
         extras=extras or {},
     )
     save(rec, path)
@@ -232,13 +228,7 @@ def live_recording(path, n=240, rate_hz=120.0, lost=(), hand="right", pose_valid
         np.zeros((len(keep), 7, 32), np.float32),
         poses if pose_valid else np.full((len(keep), 32), np.nan),
         np.full(len(keep), pose_valid),
-        attrs={
-            "hand": hand,
-            "marker_frequencies_hz": [1.0] * 7,
-            "coil_pitch_m": 0.04,
-            "coil_radius_m": 0.015,
-            "source": "maghand.live.adapter",
-        },
+        attrs={"hand": hand, **TRACKER_ATTRS, "source": "maghand.live.adapter"},
         extras=extras,
     )
     save(rec, path)

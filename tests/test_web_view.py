@@ -9,7 +9,6 @@ skip, unless MAGHAND_REQUIRE_BROWSER=1 (set by CI) makes that a failure.
 
 import json
 import os
-import shutil
 import signal
 import socket
 import subprocess
@@ -19,32 +18,16 @@ import time
 import numpy as np
 import pytest
 
+from tests.browser import CHROMIUM, free_port, launch
 from tests.conftest import ROOT
 from tests.test_live_e2e import start_adapter, start_emulator, wait_until_quiet
 
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 try:
     from playwright import sync_api
 except ImportError:
     sync_api = None  # type: ignore[assignment]
 
 GENERAL = ROOT / "models" / "general"
-#: What the environment probe found Chromium needs here: no sandbox as root, no GPU, no background connections.
-FLAGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")
@@ -57,7 +40,7 @@ def browser():
     assert sync_api is not None, "MAGHAND_REQUIRE_BROWSER=1 but playwright is not installed"
     assert CHROMIUM is not None, "MAGHAND_REQUIRE_BROWSER=1 but no chromium is installed"
     with sync_api.sync_playwright() as playwright:
-        browser = playwright.chromium.launch(executable_path=CHROMIUM, args=FLAGS, headless=True)
+        browser = launch(playwright)
         yield browser
         browser.close()
 
