@@ -101,6 +101,7 @@ KINDS = (
 
 #: Survivors triaged by hand: (where: a prefix of the mutant's name, what: a text in the mutated line, why it is
 #: equivalent or not worth a test). Checked against each run's survivors; an unmatched survivor is listed apart.
+#: A data table: its entries are alike in shape.
 HAND = (
     ("maghand.angles.x_wrap_degrees", "- 180.0, 360.0", "equivalent: (a - 180) mod 360 = (a + 180) mod 360"),
     ("maghand.pose.x_canonical_quaternions", "3:5]", "equivalent: q[..., 3:5] of a 4-vector is q[..., 3:4]"),

@@ -46,7 +46,7 @@ def resolve(path: str | Path | None) -> Path:
 MAX_BASES = 8
 
 #: The range of every numeric configuration value, by "section.key" (a list's elements each): (low, high,
-#: low_inclusive). A value outside, NaN included, is a ConfigError naming the key.
+#: low_inclusive). A value outside, NaN included, is a ConfigError naming the key. A data table: its lines are alike.
 RANGES = {
     "data.train_frames": (1, 10**8, True),
     "data.eval_frames": (1, 10**8, True),

@@ -322,6 +322,7 @@ def plot_bound_map(x: np.ndarray, z: np.ndarray, bound_m: np.ndarray, path: Path
     return _save(fig, path)
 
 
+#: The SNR figure's colour and line style of each estimator and bound (a data table).
 SNR_STYLES = {
     "cnn": ("tab:blue", "o-"),
     "cnn_400_epochs": ("tab:blue", "s"),

@@ -24,7 +24,7 @@ import argparse
 import importlib
 import sys
 
-#: Subcommand -> (module with ``main(argv, prog)``, one line of what it does).
+#: Subcommand -> (module with ``main(argv, prog)``, one line of what it does): a data table.
 COMMANDS = {
     "live": ("maghand.live.adapter", "track a hand from a tracker on a serial port: JSON lines, UDP, LSL, web view"),
     "record": ("maghand.record.__main__", "the two-PC recorder: server, client (+ LSL streams), import"),

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from maghand import logs
-from maghand.cli.options import in_range
+from maghand.cli.options import add_pose_source, in_range
 from maghand.config import command_parser
 
 
@@ -33,13 +33,7 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     parser.add_argument("--bvh", type=Path, default=None, help="write the skeleton and its motion as BVH")
     parser.add_argument("--csv", type=Path, default=None, help="write one column per pose value (with units)")
     parser.add_argument("--c3d", type=Path, default=None, help="write the markers and joint centres as C3D points")
-    parser.add_argument(
-        "--source",
-        choices=("pose", "estimate"),
-        default=None,
-        help="which poses: the recording's pose or the adapter's extras/estimate (default: the pose, or the "
-        "estimate where no frame has a valid pose, as in a live recording made with --record)",
-    )
+    add_pose_source(parser)
     parser.add_argument(
         "--hand",
         choices=("right", "left"),

@@ -91,6 +91,18 @@ def plain_name(text: str) -> str:
     return text
 
 
+def add_pose_source(parser: argparse.ArgumentParser) -> None:
+    """The ``--source`` option of the commands that read a recording's poses (export, view): its pose or the
+    adapter's estimate (maghand.exports.poses_of); None: the pose, or the estimate where no pose is valid."""
+    parser.add_argument(
+        "--source",
+        choices=("pose", "estimate"),
+        default=None,
+        help="which poses: the recording's pose or the adapter's extras/estimate (default: the pose, or the "
+        "estimate where no frame has a valid pose, as in a live recording made with --record)",
+    )
+
+
 #: The figure formats the commands write (matplotlib's, by the file's suffix).
 FIGURE_SUFFIXES = (".png", ".pdf", ".svg")
 

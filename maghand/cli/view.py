@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from maghand import logs
-from maghand.cli.options import host, port, positive_float
+from maghand.cli.options import add_pose_source, host, port, positive_float
 from maghand.config import command_parser
 
 
@@ -33,13 +33,7 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     parser.add_argument("recording", type=Path, help="the recording (.h5, docs/recording-format.md)")
     parser.add_argument("--port", type=port, default=8765, help="TCP port of the page (default 8765; 0: any free)")
     parser.add_argument("--host", type=host, default="127.0.0.1", help="interface to serve on (default localhost only)")
-    parser.add_argument(
-        "--source",
-        choices=("pose", "estimate"),
-        default=None,
-        help="which poses: the recording's pose or the adapter's extras/estimate (default: the pose, or the "
-        "estimate where no frame has a valid pose, as in a live recording made with --record)",
-    )
+    add_pose_source(parser)
     parser.add_argument("--speed", type=positive_float, default=1.0, help="playback speed relative to real time")
     parser.add_argument("--duration", type=positive_float, default=None, help="stop after this many seconds")
     logs.add_arguments(parser)

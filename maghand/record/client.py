@@ -163,6 +163,7 @@ class ClientSettings:
         clock_offset: added to this host's clock, s (testing two PCs on one).
     """
 
+    # a field list, one field an option (token to clock_offset as the server's: each command's own options)
     out: str
     server: str = "127.0.0.1:9876"
     leap: str = "ultraleap"

@@ -147,6 +147,7 @@ class EmulatorSettings:
         format: leap: ``unity`` or ``leapc`` packets.
     """
 
+    # a field list, one field an option: alike in shape to the client's and server's settings, no shared logic
     device: str
     session: str = "paper"
     duration: float = 20.0

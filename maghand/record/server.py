@@ -116,6 +116,7 @@ class ServerSettings:
         clock_offset: added to this host's clock, s (testing two PCs on one).
     """
 
+    # a field list, one field an option (token to clock_offset as the client's: each command's own options)
     im3d: str
     optitrack: str = "127.0.0.1:1510"
     rigid_body: int = 1
