@@ -1,4 +1,5 @@
 import os
+import subprocess
 import sys
 from pathlib import Path
 
@@ -8,6 +9,11 @@ sys.path.insert(0, str(ROOT))
 
 
 import pytest  # noqa: E402
+
+
+def fresh_python(code: str) -> subprocess.CompletedProcess:
+    """Python ``code`` in a fresh interpreter (nothing imported yet) at the repository root, its output as text."""
+    return subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
 
 
 def reproduce_command(script: str, where: Path, *args: str) -> list[str]:

@@ -3,8 +3,6 @@
 
 import logging
 import shutil
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -13,7 +11,7 @@ import maghand
 from maghand.io import recording
 from maghand.net.estimator import default_run
 from maghand.sim.simulator import Simulator
-from tests.conftest import ROOT
+from tests.conftest import ROOT, fresh_python
 from tests.docs_examples import snippets
 
 GENERAL = ROOT / "models" / "general"
@@ -39,7 +37,7 @@ def test_import_maghand_stays_light_and_the_api_comes_on_first_use():
         "assert maghand.Tracker.__module__ == 'maghand.live.api' and 'maghand.live.api' in sys.modules\n"
         "try:\n    maghand.no_such_name\nexcept AttributeError as err:\n    print(err)\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    out = fresh_python(code)
     assert out.returncode == 0, out.stderr
     assert "no attribute 'no_such_name'" in out.stdout
 

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.conftest import fresh_python
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -215,7 +216,7 @@ ds.resize(330, axis=0); ds[300:] = np.arange(300, 330) / 30; ds.flush()
 print(w.partial_path, flush=True)
 os._exit(0)                                    # no close: as if killed
 """
-    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    done = fresh_python(script)
     assert done.returncode == 0, done.stderr[-2000:]
     from maghand.io import recording
 

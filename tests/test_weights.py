@@ -1,8 +1,6 @@
 """weights.h5: each distinct array once, read back into maghand's models exactly; a wrong file is named."""
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import h5py
@@ -10,6 +8,7 @@ import numpy as np
 import pytest
 
 from maghand.net.weights import WeightsError, assign, build_models, weights_lookup, write_weights
+from tests.conftest import fresh_python
 
 ROOT = Path(__file__).resolve().parents[1]
 GENERAL = ROOT / "models" / "general"
@@ -59,6 +58,6 @@ def test_a_committed_run_serves_from_its_derived_files_without_tensorflow():
         "for run in ('models/general', 'models/paper'):\n"
         "    r = open_runtime(run, 'auto'); print(r.name, r.pose(np.full((6, 7, 32), 1e-3, np.float32)).shape)\n"
     )
-    done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    done = fresh_python(code)
     assert done.returncode == 0, done.stderr[-2000:]
     assert done.stdout.count("(32,)") == 2
