@@ -55,8 +55,8 @@ def draw_unit(rng: np.random.Generator, sigma_v: float, rate_hz: float) -> Devic
     """A unit of the documented spread (maghand.sim.units), with a quadrature background, coupling and drift."""
     from maghand.sim.units import planted_unit
 
-    coupling = {"quality_factor": 100.0, "mutual_coupling": True}
-    return planted_unit(rng, sigma_v, 2.0, 20.0, drift_std_v_per_s=sigma_v / 60.0, **coupling)
+    drift = sigma_v / 60.0
+    return planted_unit(rng, sigma_v, 2.0, 20.0, drift_std_v_per_s=drift, quality_factor=100.0, mutual_coupling=True)
 
 
 def estimate(rec, run: Path, estimator: str, profile_path: Path | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
