@@ -1,13 +1,13 @@
 """Configuration files: validated key by key, found when installed, extended with `base:`."""
 
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import yaml
 
 from maghand.config import ConfigError, load_config, resolve
+from tests.conftest import reproduce_command
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -39,17 +39,7 @@ def test_train_exits_2_on_a_misspelt_key(tmp_path):
     path = tmp_path / "typo.yaml"
     path.write_text("base: paper\ntraining:\n  learning_rte: 0.01\n")
     done = subprocess.run(
-        [
-            sys.executable,
-            "reproduce/train.py",
-            "--config",
-            str(path),
-            "--quick",
-            "--models-dir",
-            str(tmp_path / "m"),
-            "--results-dir",
-            str(tmp_path / "r"),
-        ],
+        reproduce_command("train.py", tmp_path, "--config", str(path), "--quick"),
         cwd=ROOT,
         capture_output=True,
         text=True,
@@ -57,7 +47,7 @@ def test_train_exits_2_on_a_misspelt_key(tmp_path):
     )
     assert done.returncode == 2
     assert "typo.yaml" in done.stderr and "training.learning_rte" in done.stderr
-    assert not (tmp_path / "m").exists()
+    assert not (tmp_path / "models").exists()
 
 
 def test_the_optimizer_setting_chooses_the_optimizer():
@@ -151,24 +141,25 @@ def test_every_numeric_value_of_the_shipped_configs_has_a_range():
                     assert f"{section}.{key}" in RANGES, f"{name}.yaml: {section}.{key} has no range"
 
 
-def test_base_cycles_directories_and_binary_files_are_refused(tmp_path):
-    a, b = tmp_path / "a.yaml", tmp_path / "b.yaml"
-    a.write_text(f"base: {b}\n")
+@pytest.mark.parametrize(
+    "content, refusal",
+    [
+        (b"base: {b}\n", "already in its chain"),  # a -> b -> a
+        (b"base: {a}\n", "already in its chain"),
+        (b"base: {folder}\n", "is a directory"),
+        (b"base: paper\n\xff\xfe\x00training: 1\n", "not UTF-8"),
+        (b"- just\n- a list\n", "expected a mapping of sections"),
+    ],
+)
+def test_base_cycles_directories_and_binary_files_are_refused(tmp_path, content, refusal):
+    a, b, folder = tmp_path / "a.yaml", tmp_path / "b.yaml", tmp_path / "dir.yaml"
     b.write_text(f"base: {a}\n")
-    with pytest.raises(ConfigError, match="already in its chain"):
-        load_config(a)
-    a.write_text(f"base: {a}\n")
-    with pytest.raises(ConfigError, match="already in its chain"):
-        load_config(a)
-    (tmp_path / "dir.yaml").mkdir()
-    a.write_text(f"base: {tmp_path / 'dir.yaml'}\n")
-    with pytest.raises(ConfigError, match="is a directory"):
-        load_config(a)
-    a.write_bytes(b"base: paper\n\xff\xfe\x00training: 1\n")
-    with pytest.raises(ConfigError, match="not UTF-8"):
-        load_config(a)
-    a.write_text("- just\n- a list\n")
-    with pytest.raises(ConfigError, match="expected a mapping of sections"):
+    folder.mkdir()
+    names = {b"{a}": a, b"{b}": b, b"{folder}": folder}
+    for name, path in names.items():
+        content = content.replace(name, str(path).encode())
+    a.write_bytes(content)
+    with pytest.raises(ConfigError, match=refusal):
         load_config(a)
 
 
@@ -176,18 +167,7 @@ def test_train_exits_2_and_leaves_nothing_behind_for_negative_epochs(tmp_path):
     config = tmp_path / "bad.yaml"
     config.write_text("base: paper\ntraining:\n  epochs: -5\n")
     result = subprocess.run(
-        [
-            sys.executable,
-            "reproduce/train.py",
-            "--config",
-            str(config),
-            "--run",
-            "neg",
-            "--models-dir",
-            str(tmp_path / "models"),
-            "--results-dir",
-            str(tmp_path / "results"),
-        ],
+        reproduce_command("train.py", tmp_path, "--config", str(config), "--run", "neg"),
         cwd=Path(__file__).resolve().parents[1],
         capture_output=True,
         text=True,

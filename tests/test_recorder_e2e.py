@@ -14,8 +14,8 @@ import pytest
 from maghand.io import recording
 from maghand.io.outputs import growing_path
 from maghand.record import wire
-from maghand.record.rig import TOKEN, Rig, read_port, score, start
-from tests.conftest import ROOT
+from maghand.record.rig import NO_DEVICES, TOKEN, Rig, client_command, read_port, score, server_command, start
+from tests.conftest import ROOT, reproduce_command
 from tests.load import busy_processes
 
 pytestmark = pytest.mark.slow  # every test runs the recorder chain for seconds
@@ -157,23 +157,8 @@ def test_invalid_flags_exactly_where_a_source_was_missing(recorded, source):
 
 
 def test_a_recorded_session_is_a_drop_in_training_set(recorded, tmp_path):
-    cmd = [
-        sys.executable,
-        "reproduce/train.py",
-        "--quick",
-        "--epochs",
-        "1",
-        "--data",
-        str(recorded["rig"].out),
-        "--run",
-        "recorded",
-        "--models-dir",
-        str(tmp_path / "models"),
-        "--results-dir",
-        str(tmp_path / "results"),
-        "--progress",
-        "0",
-    ]
+    data = ("--data", str(recorded["rig"].out), "--run", "recorded")
+    cmd = reproduce_command("train.py", tmp_path, "--quick", "--epochs", "1", *data, "--progress", "0")
     result = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-2000:]
     assert (tmp_path / "models" / "recorded" / "savedmodel").is_dir()
@@ -183,21 +168,7 @@ def test_a_recorded_session_is_a_drop_in_training_set(recorded, tmp_path):
 
 def test_the_server_refuses_a_wrong_token(tmp_path):
     server = start(
-        [
-            "-m",
-            "maghand.record",
-            "server",
-            "--im3d",
-            "socket://127.0.0.1:9",
-            "--optitrack",
-            "127.0.0.1:9",
-            "--port",
-            "0",
-            "--token",
-            TOKEN,
-            "--status",
-            "0",
-        ],
+        server_command(*NO_DEVICES, 0),
         stderr=subprocess.PIPE,
     )
     try:
@@ -209,20 +180,7 @@ def test_the_server_refuses_a_wrong_token(tmp_path):
             assert conn.receive() is None  # and closed, with no data sent
             conn.close()
         client = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "maghand.record",
-                "client",
-                "--server",
-                f"127.0.0.1:{port}",
-                "--token",
-                "wrong",
-                "--leap",
-                "emulated:0",
-                "--out",
-                str(tmp_path / "x.h5"),
-            ],
+            [sys.executable, *client_command(f"127.0.0.1:{port}", "wrong", "emulated:0", tmp_path / "x.h5")],
             cwd=ROOT,
             capture_output=True,
             text=True,
