@@ -268,8 +268,7 @@ def help_formatter():
                 "default" in text.lower()
                 or default is None
                 or default is False
-                or default == argparse.SUPPRESS
-                or isinstance(action, (argparse._HelpAction, argparse._VersionAction))
+                or default == argparse.SUPPRESS  # --help and --version among them
                 or not action.option_strings
             ):
                 return text

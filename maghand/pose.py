@@ -22,11 +22,23 @@ FINGER_NAMES = tuple(f"{finger}_{joint}" for finger in FINGERS for joint in FING
 #: The 32 names of the pose vector, in order (palm 0-6, fingers 7-31; docs/recording-format.md).
 POSE_NAMES = PALM_NAMES + FINGER_NAMES
 POSE_SIZE = len(POSE_NAMES)
-PALM_SLICE = slice(0, 7)
-PALM_POSITION_SLICE = slice(0, 3)
-PALM_QUATERNION_SLICE = slice(3, 7)
-FINGER_SLICE = slice(7, 32)
+JOINTS_PER_FINGER = len(FINGER_JOINTS)
 N_FINGER_ANGLES = len(FINGER_NAMES)
+#: Index of the first finger angle; finger f's angles are FINGER_START + JOINTS_PER_FINGER * f + (0..4).
+FINGER_START = len(PALM_NAMES)
+PALM_SLICE = slice(0, FINGER_START)
+PALM_POSITION_SLICE = slice(0, 3)
+PALM_QUATERNION_SLICE = slice(3, FINGER_START)
+FINGER_SLICE = slice(FINGER_START, POSE_SIZE)
+
+#: The fit parameters of a pose (maghand.classical, maghand.forward.kernels): palm position (3, m), a rotation
+#: vector applied on the left of the pose's own palm orientation (3, rad; the Jacobian is taken at zero), the 25
+#: finger angles (degrees, the pose's own). The palm position is PALM_POSITION_SLICE of both vectors.
+N_PARAMS = POSE_SIZE - 1
+PARAM_FINGER_START = FINGER_START - 1
+PARAM_PALM_SLICE = slice(0, PARAM_FINGER_START)
+PARAM_ROTATION_SLICE = slice(3, PARAM_FINGER_START)
+PARAM_FINGER_SLICE = slice(PARAM_FINGER_START, N_PARAMS)
 
 #: The joint centres of each finger that forward kinematics gives (maghand.forward.hand.HandModel.forward's
 #: ``joints``, (N, 5, 4, 3)): the proximal joint (MCP; the thumb's CMC), the two distal joints, the fingertip.

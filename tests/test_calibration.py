@@ -397,7 +397,8 @@ def test_refusals_name_the_source_and_count_what_is_wrong(session):
 
 
 def test_a_non_positive_slope_is_left_out_of_the_gain_fit_and_uncertainties_are_strict_json():
-    from maghand.classical.calibrate import _finite_or_none, factor_gains
+    from maghand.classical.calibrate import factor_gains, fitted_profile
+    from maghand.forward.physics import Tracker
 
     rng = np.random.default_rng(12)
     marker, coil = rng.uniform(0.8, 1.3, 7), rng.uniform(0.9, 1.2, 32)
@@ -412,7 +413,25 @@ def test_a_non_positive_slope_is_left_out_of_the_gain_fit_and_uncertainties_are_
     result = factor_gains(bad, se)
     for a, b in zip(result[:2], reference[:2]):
         np.testing.assert_allclose(a, b, rtol=1e-9)
-    assert _finite_or_none(np.array([1.5, np.inf, np.nan, -2.0])) == [1.5, None, None, -2.0]
+    coil_se = np.r_[1.5, np.inf, np.nan, -2.0, np.zeros(28)]
+    errors = (coil_se, np.full(7, np.inf), np.full((7, 32), 1e-7))
+    profile = fitted_profile(np.ones(32), np.ones(7), np.zeros((7, 32)), errors, Tracker(), "cal")
+    assert profile.uncertainty["coil_gains"][:4] == [1.5, None, None, -2.0]
+    assert profile.uncertainty["marker_gains"] == [None] * 7
+    assert np.array(profile.uncertainty["background_v"]).shape == (7, 32)
+
+
+@pytest.mark.parametrize(
+    "hint, ending", [("", r"failed calibration$"), ("another tracker?", r" \(another tracker\?\)$")]
+)
+def test_an_implausible_fitted_profile_is_refused_with_the_hint(hint, ending):
+    from maghand.classical.calibrate import fitted_profile
+    from maghand.forward.physics import Tracker
+
+    errors = (np.zeros(32), np.zeros(7), np.zeros((7, 32)))
+    fitted_profile(np.ones(32), np.ones(7), np.zeros((7, 32)), errors, Tracker(), "cal", hint)  # plausible
+    with pytest.raises(CalibrationError, match=r"^the fit is not a plausible unit.*" + ending):
+        fitted_profile(np.ones(32), np.ones(7), np.full((7, 32), 1.0), errors, Tracker(), "cal", hint)  # 1 V
 
 
 def test_calibration_uses_the_nominal_model_it_is_given(session):

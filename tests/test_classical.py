@@ -65,7 +65,7 @@ def test_crlb_matches_an_efficient_estimator(sim):
     for _ in range(300):
         noisy = np.zeros((7, 32))
         noisy[marker] = clean + sim.noise_std[marker] * rng.standard_normal(32)
-        p, _, _ = inverse._solve(noisy, truth_p[None], truth_n[None], np.array([marker]))
+        p, _, _ = inverse.fit_from(noisy, truth_p[None], truth_n[None], np.array([marker]))
         estimates.append(p[0])
     empirical = np.sqrt(np.trace(np.cov(np.array(estimates).T)))
     bound, _ = marker_bound(truth_p, truth_n, marker)

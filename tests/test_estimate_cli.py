@@ -235,7 +235,7 @@ def test_each_estimator_option_reaches_the_estimator_it_names(
 
     made, real = [], chunked.LiveEstimator  # built by the chunked runner (maghand.live.chunked), none cached
     monkeypatch.setattr(chunked, "LiveEstimator", lambda *a, **k: made.append(real(*a, **k)) or made[-1])
-    monkeypatch.setattr(chunked._BUILT, "cache", {}, raising=False)
+    chunked.forget_built()
     out = tmp_path / "out.h5"
     assert command.main(["--recording", str(short_file), "--out", str(out), "--model", str(GENERAL), *options]) == 0
     (hand,) = made[0].hands

@@ -34,9 +34,8 @@ def test_loop_field_and_gradient_against_magpylib():
     rng = np.random.default_rng(0)
     points = _loop_points(rng)
     radius, current = 0.015, 2.5
-    b, g = kernels.channel_fields(
-        points, np.zeros((1, 3)), np.array([radius]), np.array([current]), np.zeros(1, dtype=np.int64), 1
-    )
+    loop = kernels.LoopArrays(np.zeros((1, 3)), np.array([radius]), np.array([current]), np.zeros(1, dtype=np.int64))
+    b, g = kernels.channel_fields(points, loop, 1)
     reference = circle_field("B", points, 2 * radius, current)
     np.testing.assert_allclose(
         b[:, 0], reference, rtol=1e-8, atol=1e-12 * np.abs(reference).max()
@@ -56,9 +55,8 @@ def test_field_gradient_is_symmetric_and_traceless():
     """curl B = 0 and div B = 0 outside the wire: the gradient matrix is symmetric with zero trace."""
     rng = np.random.default_rng(1)
     points = _loop_points(rng)
-    _, g = kernels.channel_fields(
-        points, np.zeros((1, 3)), np.array([0.02]), np.array([1.0]), np.zeros(1, dtype=np.int64), 1
-    )
+    loop = kernels.LoopArrays(np.zeros((1, 3)), np.array([0.02]), np.array([1.0]), np.zeros(1, dtype=np.int64))
+    _, g = kernels.channel_fields(points, loop, 1)
     g = g[:, 0]
     scale = np.abs(g).max(axis=(1, 2))
     np.testing.assert_allclose(g - g.transpose(0, 2, 1), 0, atol=1e-9 * scale.max())

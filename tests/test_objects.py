@@ -7,14 +7,14 @@ from scipy.integrate import solve_ivp
 
 from maghand.sim.groundtruth import GroundTruthModel
 from maghand.sim.motion import CLOSED_HAND_DEG
+from maghand.forward.kernels import MU0
 from maghand.sim.objects import (
     MATERIALS,
-    MU0,
     Material,
     Plate,
     Sphere,
-    _dipole_terms,
-    _plate_terms,
+    dipole_terms,
+    plate_terms,
     object_from_dict,
     object_signals,
     plate_reflection,
@@ -104,7 +104,7 @@ def test_plate_reflection_limits_and_the_boundary_condition():
     surface = np.column_stack([rng.uniform(-0.2, 0.2, (50, 2)), np.full(50, -0.04)])[:, None, :]
     for axis, sign in (((0, 0, 1.0), -1), ((1.0, 0, 0), +1)):
         axes = np.broadcast_to(axis, surface.shape)
-        drive, _, _, _ = _plate_terms(plate, tracker, surface, axes)
+        drive, _, _, _ = plate_terms(plate, tracker, surface, axes)
         direct = np.sum(tracker.excitation.field(surface) * axes, -1)
         np.testing.assert_allclose(direct + sign * drive, 0, atol=1e-9 * np.abs(direct).max())
 
@@ -115,7 +115,7 @@ def test_the_coils_image_leaves_no_normal_field_on_a_conducting_plate():
     rng = np.random.default_rng(1)
     surface = np.column_stack([rng.uniform(-0.2, 0.2, (40, 2)), np.full(40, -0.03)])[:, None, :]
     axes = np.broadcast_to((0.0, 0.0, 1.0), surface.shape)
-    _, pickup, _, _ = _plate_terms(Plate(0.03), tracker, surface, axes)
+    _, pickup, _, _ = plate_terms(Plate(0.03), tracker, surface, axes)
     direct = tracker.coil_field_per_ampere(surface[:, 0])[..., 2]  # (K, 32)
     np.testing.assert_allclose(direct - pickup[:, 0], 0, atol=1e-9 * np.abs(direct).max())
 
@@ -147,7 +147,7 @@ def test_the_pickup_path_obeys_reciprocity():
     axis = np.array([0.3, 0.2, 0.93]) / np.linalg.norm([0.3, 0.2, 0.93])
     pose = np.zeros((1, 32))
     pose[0, 6] = 1
-    _, pickup, _, _ = _dipole_terms(sphere, tracker, Simulator().hand, pose, marker_pos, axis[None, None])
+    _, pickup, _, _ = dipole_terms(sphere, tracker, Simulator().hand, pose, marker_pos, axis[None, None])
     alpha = 2 * np.pi * sphere.radius_m**3 * sphere_chi(sphere.radius_m, MATERIALS["aluminium"], 145e3) / MU0
     induced = alpha * dipole_field("B", np.array([sphere.position_m]), axis, positions=marker_pos[0, 0]).reshape(3)
     n_r, n_phi, radius = 200, 128, tracker.coils.radius

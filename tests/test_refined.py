@@ -268,9 +268,9 @@ def test_the_compiled_normal_equations_are_the_costs_derivatives(free_gains):
         prior_deg,
         free_gains,
         gain_prior,
-        model._hand_arrays,
-        model._loop_arrays,
-        *model._gains,
+        model.hand_arrays,
+        model.loop_arrays,
+        *model.gain_arrays,
     )
     expected_cost, expected_chi2 = numpy_cost(pose)
     assert cost == pytest.approx(expected_cost, rel=1e-9) and chi2 == pytest.approx(expected_chi2, rel=1e-9)
@@ -300,7 +300,16 @@ def test_the_finger_prior_alone_pulls_each_angle_by_its_offset_over_sigma_square
     centre = pose[7:] + np.linspace(-6, 6, 25)
     prior_deg = 12.0
     cost, chi2, hessian, gradient = _normal_equations(
-        pose, data, centre, model.noise_v, prior_deg, False, 0.1, model._hand_arrays, model._loop_arrays, *model._gains
+        pose,
+        data,
+        centre,
+        model.noise_v,
+        prior_deg,
+        False,
+        0.1,
+        model.hand_arrays,
+        model.loop_arrays,
+        *model.gain_arrays,
     )
     assert chi2 == pytest.approx(0.0, abs=1e-9)
     np.testing.assert_allclose(gradient[6:], (pose[7:] - centre) / prior_deg**2, rtol=1e-9, atol=1e-12)

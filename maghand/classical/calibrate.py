@@ -26,6 +26,7 @@ from maghand.io.recording import Recording, RecordingError
 from maghand.io.recording import check_compatible
 from maghand.forward.device import DeviceProfile, DeviceProfileError
 from maghand.forward.model import forward_of, reference_peak_v
+from maghand.forward.physics import Tracker
 
 log = logging.getLogger(__name__)
 
@@ -131,25 +132,16 @@ def calibrate(rec: Recording, model=None, source: str = "<recording>") -> tuple[
     deviation = measured - marker[:, None] * coil[None, :] * predicted
     background = deviation.mean(axis=0)
     residual_sigma = deviation.std(axis=0)
-    profile = DeviceProfile(
-        coil_gains=coil,
-        marker_gains=marker,
-        background_v=background,
-        background_quadrature_v=np.zeros_like(background),
-        uncertainty={
-            "coil_gains": _finite_or_none(coil_se),
-            "marker_gains": _finite_or_none(marker_se),
-            "background_v": (residual_sigma / np.sqrt(n_valid)).tolist(),
-        },
+    profile = fitted_profile(
+        coil,
+        marker,
+        background,
+        (coil_se, marker_se, residual_sigma / np.sqrt(n_valid)),
+        model.tracker,
+        source,
+        hint=f"scale of the voltages against the nominal tracker: {float(np.median(slope)):.3g}; wrong units "
+        "or another tracker?",
     )
-    try:
-        profile.check_plausible(reference_peak_v(model.tracker), source)
-    except DeviceProfileError as err:
-        raise CalibrationError(
-            f"the fit is not a plausible unit, so no profile is written: {err} (scale of the "
-            f"voltages against the nominal tracker: {float(np.median(slope)):.3g}; wrong units "
-            "or another tracker?)"
-        ) from None
     report = {
         "source": source,
         "frames": int(rec.n_frames),
@@ -190,9 +182,37 @@ def check_signal(measured: np.ndarray, noise_v: float, source: str) -> None:
         )
 
 
-def _finite_or_none(values: np.ndarray) -> list:
-    """A list for JSON: None where a value is not finite (strict JSON has no Infinity)."""
-    return [float(v) if np.isfinite(v) else None for v in values]
+def fitted_profile(
+    coil_gains: np.ndarray,
+    marker_gains: np.ndarray,
+    background_v: np.ndarray,
+    standard_errors: tuple[np.ndarray, np.ndarray, np.ndarray],
+    tracker: Tracker,
+    source: str,
+    hint: str = "",
+) -> DeviceProfile:
+    """The profile a calibration fitted: coil gains (32,), marker gains (M,) and in-phase background (M, 32) V, no
+    quadrature background, with the standard errors of each (the gains' as None where infinite: strict JSON has
+    no Infinity) as its uncertainty; CalibrationError (``hint`` added in parentheses) unless it is plausible for
+    ``tracker`` (DeviceProfile.check_plausible)."""
+    coil_se, marker_se, background_se = standard_errors
+    profile = DeviceProfile(
+        coil_gains=coil_gains,
+        marker_gains=marker_gains,
+        background_v=background_v,
+        background_quadrature_v=np.zeros_like(background_v),
+        uncertainty={
+            "coil_gains": [float(v) if np.isfinite(v) else None for v in coil_se],
+            "marker_gains": [float(v) if np.isfinite(v) else None for v in marker_se],
+            "background_v": np.asarray(background_se).tolist(),
+        },
+    )
+    try:
+        profile.check_plausible(reference_peak_v(tracker), source)
+    except DeviceProfileError as err:
+        detail = f" ({hint})" if hint else ""
+        raise CalibrationError(f"the fit is not a plausible unit, so no profile is written: {err}{detail}") from None
+    return profile
 
 
 def apply_profile(rec: Recording, profile: DeviceProfile) -> Recording:

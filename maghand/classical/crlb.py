@@ -22,6 +22,7 @@ import numpy as np
 
 from maghand.classical.inverse import MarkerModel
 from maghand.forward.model import forward_of
+from maghand.pose import PALM_POSITION_SLICE, PARAM_FINGER_SLICE, PARAM_ROTATION_SLICE
 
 
 def marker_fisher(positions: np.ndarray, axes: np.ndarray, marker: int = 0, model=None) -> np.ndarray:
@@ -108,9 +109,9 @@ def trace_bounds(covariances: np.ndarray) -> dict:
     degrees, finger angles (K, 25) degrees."""
     variances = np.diagonal(covariances, axis1=1, axis2=2)
     return {
-        "palm_position_m": np.sqrt(variances[:, :3].sum(axis=1)),
-        "palm_rotation_deg": np.degrees(np.sqrt(variances[:, 3:6].sum(axis=1))),
-        "finger_angle_deg": np.sqrt(variances[:, 6:]),
+        "palm_position_m": np.sqrt(variances[:, PALM_POSITION_SLICE].sum(axis=1)),
+        "palm_rotation_deg": np.degrees(np.sqrt(variances[:, PARAM_ROTATION_SLICE].sum(axis=1))),
+        "finger_angle_deg": np.sqrt(variances[:, PARAM_FINGER_SLICE]),
     }
 
 
@@ -184,9 +185,10 @@ def paper_metric_bounds(covariances: np.ndarray, seed: int = 0) -> dict:
     about 1 %). Also the median over frames of the sqrt-trace bound.
     """
     cov = np.asarray(covariances, dtype=float)
-    position = _norm_draws(cov, slice(0, 3), seed)
-    rotation = _norm_draws(cov, slice(3, 6), seed + 1)
-    finger_sd = np.sqrt(np.diagonal(cov, axis1=1, axis2=2)[:, 6:])  # (K, 25) degrees (the parameters' unit)
+    position = _norm_draws(cov, PALM_POSITION_SLICE, seed)
+    rotation = _norm_draws(cov, PARAM_ROTATION_SLICE, seed + 1)
+    # (K, 25) degrees (the parameters' unit)
+    finger_sd = np.sqrt(np.diagonal(cov, axis1=1, axis2=2)[:, PARAM_FINGER_SLICE])
     half_normal = np.abs(np.random.default_rng(seed + 2).standard_normal(MEDIAN_DRAWS))
     fingers = finger_sd[:, :, None] * half_normal[None, None, :]
     return {

@@ -25,6 +25,7 @@ from maghand.classical.inverse import MarkerFit
 from maghand.classical.posefit import central_jacobian, params_to_pose, pose_to_params
 from maghand.forward.hand import HandModel
 from maghand.forward.model import forward_of
+from maghand.pose import FINGER_SLICE, PALM_POSITION_SLICE, PARAM_FINGER_SLICE
 
 
 #: Starting pose when nothing better is known: the paper's open hand, 120 mm above the array.
@@ -32,9 +33,9 @@ def default_start(hand: HandModel) -> np.ndarray:
     from maghand.sim.motion import OPEN_HAND_DEG
 
     pose = np.zeros(32)
-    pose[:3] = (0.0, -0.03, 0.12)
+    pose[PALM_POSITION_SLICE] = (0.0, -0.03, 0.12)
     pose[6] = 1.0
-    pose[7:] = hand.clip_to_limits(OPEN_HAND_DEG)
+    pose[FINGER_SLICE] = hand.clip_to_limits(OPEN_HAND_DEG)
     return pose
 
 
@@ -53,11 +54,14 @@ class _WarmStartedFit:
 
     def _solve(self, data_residuals, max_nfev: int = 50) -> np.ndarray:
         params0, reference = pose_to_params(self.previous)
-        prior_center = params0[6:].copy()
+        prior_center = params0[PARAM_FINGER_SLICE].copy()
 
         def rows(params):
             return np.concatenate(
-                [data_residuals(params_to_pose(params, reference)), (params[:, 6:] - prior_center) / self.prior_deg],
+                [
+                    data_residuals(params_to_pose(params, reference)),
+                    (params[:, PARAM_FINGER_SLICE] - prior_center) / self.prior_deg,
+                ],
                 axis=1,
             )
 

@@ -183,7 +183,7 @@ class MarkerInverse:
         cand_p, cand_n = self.global_candidates(voltages)
         best = None
         for c in range(cand_p.shape[1]):
-            p, n, chi2 = self._solve(voltages, cand_p[markers, c], cand_n[markers, c], markers)
+            p, n, chi2 = self.fit_from(voltages, cand_p[markers, c], cand_n[markers, c], markers)
             if best is None:
                 best = [p, n, chi2]
             else:
@@ -191,8 +191,12 @@ class MarkerInverse:
                 best[0][better], best[1][better], best[2][better] = p[better], n[better], chi2[better]
         return best
 
-    def _solve(self, voltages, positions, axes, markers):
-        """Least squares over the given markers from the given start; returns fitted parameters and stats."""
+    def fit_from(
+        self, voltages: np.ndarray, positions: np.ndarray, axes: np.ndarray, markers: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Least squares of the given markers (K,) to their voltages in a frame (M, 32) V from one start, positions
+        (K, 3) m and unit axes (K, 3): the fitted positions (K, 3) m, unit axes (K, 3) and reduced chi-squares
+        (K,)."""
         k = len(markers)
         ref_axes = axes.copy()
         u, w = tangent_basis(ref_axes)
@@ -258,7 +262,7 @@ class MarkerInverse:
         if self._previous is None:
             p, n, chi2 = self.global_fit(voltages, markers)
         else:
-            p, n, chi2 = self._solve(voltages, *self._previous, markers)
+            p, n, chi2 = self.fit_from(voltages, *self._previous, markers)
         failed = chi2 > self.chi2_limit
         if self._previous is not None and failed.any():  # a failure: search globally for those markers
             idx = np.flatnonzero(failed)

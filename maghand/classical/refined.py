@@ -31,8 +31,20 @@ import numpy as np
 from maghand.classical.lm import GAIN_LIMITS, fit_pose
 from maghand.classical.lm import _apply_step as lm_apply_step
 from maghand.forward.hand import HandModel
-from maghand.forward.model import N_PARAMS, ForwardModel
-from maghand.pose import POSE_SIZE
+from maghand.forward.model import ForwardModel
+from maghand.pose import (
+    FINGER_SLICE,
+    FINGER_START,
+    JOINTS_PER_FINGER,
+    N_PARAMS,
+    PALM_POSITION_SLICE,
+    PALM_QUATERNION_SLICE,
+    PARAM_FINGER_SLICE,
+    PARAM_FINGER_START,
+    PARAM_PALM_SLICE,
+    PARAM_ROTATION_SLICE,
+    POSE_SIZE,
+)
 
 #: No bound on any of the 31 fit parameters (a prediction is not clipped).
 UNBOUNDED = np.full(N_PARAMS, np.inf)
@@ -106,9 +118,9 @@ def extrapolate(previous: np.ndarray, before: np.ndarray | None) -> np.ndarray:
     if before is None:
         return previous.copy()
     step = np.empty(N_PARAMS)
-    step[:3] = previous[:3] - before[:3]
-    step[3:6] = relative_rotvec(before[3:7], previous[3:7])
-    step[6:] = previous[7:] - before[7:]
+    step[PALM_POSITION_SLICE] = previous[PALM_POSITION_SLICE] - before[PALM_POSITION_SLICE]
+    step[PARAM_ROTATION_SLICE] = relative_rotvec(before[PALM_QUATERNION_SLICE], previous[PALM_QUATERNION_SLICE])
+    step[PARAM_FINGER_SLICE] = previous[FINGER_SLICE] - before[FINGER_SLICE]
     return apply_step(previous, step, -UNBOUNDED, UNBOUNDED)
 
 
@@ -187,6 +199,23 @@ class RefinedEstimator:
         """The hand side this estimator fits (fixed: its model's)."""
         return self.model.side
 
+    @property
+    def frame_count(self) -> int:
+        """Frames stepped since the last reset: the phase of the network's start, tried on every
+        ``network_every``-th frame (a chunk of a recording estimated on its own sets the sequential pass's)."""
+        return self._frames
+
+    @frame_count.setter
+    def frame_count(self, value: int) -> None:
+        self._frames = int(value)
+
+    def continue_track(self, other: RefinedEstimator) -> None:
+        """Go on from another estimator's track: its last poses, frame counter and learned coil gains (each
+        hypothesis of a HandSelectingEstimator's next phase starts from the best one's)."""
+        self._history = list(other._history)
+        self._frames = other._frames
+        self.coil_gains = other.coil_gains.copy()
+
     def reset(self) -> None:
         """Forget the previous frames (a new session, or a gap in the stream)."""
         self._history: list[np.ndarray] = []
@@ -224,9 +253,9 @@ class RefinedEstimator:
             self.tolerance,
             MAX_STEP_M,
             MAX_STEP_DEG,
-            model._hand_arrays,
-            model._loop_arrays,
-            *model._gains,
+            model.hand_arrays,
+            model.loop_arrays,
+            *model.gain_arrays,
         )
 
     def fit_frame(
@@ -257,24 +286,29 @@ class RefinedEstimator:
         fingers are independent: one forward call serves all five, and each finger accepts or rejects its own
         step with its own damping). A joint fit from a start whose fingers are off by 10-20 degrees otherwise
         lets the worst finger drag the palm into another basin."""
-        fingers = self.model._hand_arrays[4]
+        fingers = self.model.hand_arrays.site_finger
         palm_markers = np.flatnonzero(fingers < 0)
         finger_markers = np.flatnonzero(fingers >= 0)
         pose = start.copy()
-        pose[7:] = np.clip(pose[7:], self.lower[6:], self.upper[6:])
-        pose[:3] = np.clip(pose[:3], self.lower[:3], self.upper[:3])
+        pose[FINGER_SLICE] = np.clip(pose[FINGER_SLICE], self.lower[PARAM_FINGER_SLICE], self.upper[PARAM_FINGER_SLICE])
+        pose[PALM_POSITION_SLICE] = np.clip(
+            pose[PALM_POSITION_SLICE], self.lower[PALM_POSITION_SLICE], self.upper[PALM_POSITION_SLICE]
+        )
         # The palm, on the palm markers.
         resid, jac = self._marker_residuals(pose, data)
-        r, j = resid[palm_markers].ravel(), jac[palm_markers][..., :6].reshape(-1, 6)
+        r, j = resid[palm_markers].ravel(), jac[palm_markers][..., PARAM_PALM_SLICE].reshape(-1, PARAM_FINGER_START)
         cost, damping = float(r @ r), INITIAL_DAMPING
         for _ in range(calls):
             h = j.T @ j
             step = np.zeros(N_PARAMS)
-            step[:6] = -np.linalg.solve(h + damping * np.diag(np.diag(h) + 1e-30), j.T @ r)
-            step[:3] *= min(1.0, MAX_STEP_M / max(float(np.sqrt(step[:3] @ step[:3])), 1e-12))
+            step[PARAM_PALM_SLICE] = -np.linalg.solve(h + damping * np.diag(np.diag(h) + 1e-30), j.T @ r)
+            step[PALM_POSITION_SLICE] *= min(
+                1.0, MAX_STEP_M / max(float(np.sqrt(step[PALM_POSITION_SLICE] @ step[PALM_POSITION_SLICE])), 1e-12)
+            )
             candidate = apply_step(pose, step, self.lower, self.upper)
             new_resid, new_jac = self._marker_residuals(candidate, data)
-            nr, nj = new_resid[palm_markers].ravel(), new_jac[palm_markers][..., :6].reshape(-1, 6)
+            nr = new_resid[palm_markers].ravel()
+            nj = new_jac[palm_markers][..., PARAM_PALM_SLICE].reshape(-1, PARAM_FINGER_START)
             if float(nr @ nr) < cost:
                 pose, resid, jac, r, j, cost = candidate, new_resid, new_jac, nr, nj, float(nr @ nr)
                 damping = max(damping / 3, 1e-7)
@@ -282,15 +316,15 @@ class RefinedEstimator:
                 damping *= 4
         # The fingers, each on its own marker, with the palm held: first a coarse search over each finger's range
         # (all fingers at once: one pose per grid point), where the start's angles do not explain the marker.
-        columns = 6 + 5 * fingers[finger_markers][:, None] + np.arange(5)  # (F, 5) parameter indices
-        angle_index = columns - 6
+        angle_index = JOINTS_PER_FINGER * fingers[finger_markers][:, None] + np.arange(JOINTS_PER_FINGER)  # (F, 5)
+        columns = PARAM_FINGER_START + angle_index  # (F, 5) parameter indices
         pose = self._search_fingers(pose, resid, data, finger_markers, angle_index)
         resid, jac = self._marker_residuals(pose, data)
         eye = np.eye(5) / self.prior_deg**2
         damping = np.full(len(finger_markers), INITIAL_DAMPING)
 
         def finger_costs(res, p):
-            prior = (p[7:][angle_index] - prior_centre[angle_index]) / self.prior_deg
+            prior = (p[FINGER_SLICE][angle_index] - prior_centre[angle_index]) / self.prior_deg
             return np.sum(res[finger_markers] ** 2, axis=1) + np.sum(prior**2, axis=1)
 
         costs = finger_costs(resid, pose)
@@ -299,11 +333,11 @@ class RefinedEstimator:
             h = np.einsum("fjq,fjr->fqr", jf, jf) + eye
             grad = (
                 np.einsum("fjq,fj->fq", jf, resid[finger_markers])
-                + (pose[7:][angle_index] - prior_centre[angle_index]) / self.prior_deg**2
+                + (pose[FINGER_SLICE][angle_index] - prior_centre[angle_index]) / self.prior_deg**2
             )
-            angles = pose[7:][angle_index]
-            frozen = ((angles <= self.lower[6:][angle_index] + 1e-9) & (grad > 0)) | (
-                (angles >= self.upper[6:][angle_index] - 1e-9) & (grad < 0)
+            angles = pose[FINGER_SLICE][angle_index]
+            frozen = ((angles <= self.lower[PARAM_FINGER_SLICE][angle_index] + 1e-9) & (grad > 0)) | (
+                (angles >= self.upper[PARAM_FINGER_SLICE][angle_index] - 1e-9) & (grad < 0)
             )
             if frozen.any():  # projected Newton, as in _fit
                 keep = ~frozen
@@ -320,7 +354,7 @@ class RefinedEstimator:
             new_resid, new_jac = self._marker_residuals(candidate, data)
             new_costs = finger_costs(new_resid, candidate)
             better = new_costs < costs
-            keep = columns[better].ravel() + 1  # pose index = parameter index + 1 past the rotation vector
+            keep = FINGER_START + angle_index[better].ravel()
             pose[keep] = candidate[keep]
             resid[finger_markers[better]] = new_resid[finger_markers[better]]
             jac[finger_markers[better]] = new_jac[finger_markers[better]]
@@ -331,10 +365,10 @@ class RefinedEstimator:
     def _search_fingers(self, pose, resid, data, finger_markers, angle_index) -> np.ndarray:
         """Each finger's angles replaced by the best of FINGER_GRID (fractions of its joint ranges) where that
         explains the finger's marker better than the current angles (the palm held)."""
-        lo, hi = self.lower[6:][angle_index], self.upper[6:][angle_index]  # (F, 5)
+        lo, hi = self.lower[PARAM_FINGER_SLICE][angle_index], self.upper[PARAM_FINGER_SLICE][angle_index]  # (F, 5)
         grid = lo[None] + FINGER_GRID[:, None, :] * (hi - lo)[None]  # (G, F, 5)
         poses = np.repeat(pose[None], len(FINGER_GRID), axis=0)
-        poses[:, 7:][:, angle_index.ravel()] = grid.reshape(len(FINGER_GRID), -1)
+        poses[:, FINGER_SLICE][:, angle_index.ravel()] = grid.reshape(len(FINGER_GRID), -1)
         unit = self.model.voltages(poses)[:, finger_markers]  # (G, F, 32)
         unit = unit * self._gains(unit, data[finger_markers])[..., None]
         chi2 = np.sum((unit - data[finger_markers]) ** 2, axis=-1) / self.sigma**2  # (G, F)
@@ -342,7 +376,7 @@ class RefinedEstimator:
         current = np.sum(resid[finger_markers] ** 2, axis=1)
         out = pose.copy()
         for f in np.flatnonzero(chi2[best, np.arange(len(best))] < current):
-            out[7:][angle_index[f]] = grid[best[f], f]
+            out[FINGER_SLICE][angle_index[f]] = grid[best[f], f]
         return out
 
     # -- frames -----------------------------------------------------------------------------------------------
@@ -606,9 +640,7 @@ class HandSelectingEstimator:
                 self.scale = self._estimate
         self._start_phase()
         for estimator in self.hypotheses.values():  # the new phase starts from the best hypothesis's track
-            estimator._history = list(carried._history)
-            estimator._frames = carried._frames
-            estimator.coil_gains = carried.coil_gains.copy()
+            estimator.continue_track(carried)
 
     def fit_session(self, volts: np.ndarray, network_poses: np.ndarray, lag: int = 0) -> dict[str, np.ndarray]:
         return refine_session(self, volts, network_poses, lag)

@@ -31,10 +31,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from maghand.classical.calibrate import CalibrationError, check_signal
+from maghand.classical.calibrate import CalibrationError, check_signal, fitted_profile
 from maghand.classical.refined import MAX_STEP_DEG, MAX_STEP_M, PALM_LOWER_M, PALM_UPPER_M, RefinedEstimator, apply_step
-from maghand.forward.device import DeviceProfile, DeviceProfileError
-from maghand.forward.model import N_PARAMS, ForwardModel, reference_peak_v
+from maghand.forward.device import DeviceProfile
+from maghand.forward.model import ForwardModel
+from maghand.pose import (
+    FINGER_SLICE,
+    N_PARAMS,
+    PALM_POSITION_SLICE,
+    PARAM_FINGER_SLICE,
+    PARAM_FINGER_START,
+    PARAM_ROTATION_SLICE,
+)
 
 log = logging.getLogger(__name__)
 
@@ -83,7 +91,7 @@ def select_frames(usable: np.ndarray, count: int) -> np.ndarray:
 def check_motion(poses: np.ndarray, source: str) -> dict:
     """CalibrationError unless the start poses (N, 32) cover enough of the array at more than one height; the
     spans (m) for the report."""
-    low, high = np.percentile(poses[:, :3], [5, 95], axis=0)
+    low, high = np.percentile(poses[:, PALM_POSITION_SLICE], [5, 95], axis=0)
     span = high - low
     if max(span[0], span[1]) < MIN_PALM_SPREAD_M:
         raise CalibrationError(
@@ -143,7 +151,7 @@ class _Problem:
         return (chi2 <= max(OUTLIER_FACTOR * np.median(chi2), OUTLIER_FLOOR)).astype(float)
 
     def _prior_pose(self, poses: np.ndarray) -> np.ndarray:
-        return (poses[:, 7:] - self.starts[:, 7:]) / PRIOR_FINGER_DEG
+        return (poses[:, FINGER_SLICE] - self.starts[:, FINGER_SLICE]) / PRIOR_FINGER_DEG
 
     def _prior_unit(self, unit: np.ndarray) -> np.ndarray:
         """The unit's prior residuals: log gains over their width, background over its width, the gauge row."""
@@ -168,9 +176,9 @@ class _Problem:
         h_pp = np.einsum("kri,krj->kij", jp, jp)
         b_p = np.einsum("kri,kr->ki", jp, r)
         prior = self._prior_pose(poses)
-        finger = np.arange(6, N_PARAMS)
+        finger = np.arange(PARAM_FINGER_START, N_PARAMS)
         h_pp[:, finger, finger] += 1.0 / PRIOR_FINGER_DEG**2
-        b_p[:, 6:] -= prior / PRIOR_FINGER_DEG
+        b_p[:, PARAM_FINGER_SLICE] -= prior / PRIOR_FINGER_DEG
         # the unit's columns per frame: d r / d log a_j = d r / d log b_i = signal; d r / d o_ij = 1 / sigma
         h_pu = np.zeros((k, N_PARAMS, n_unit))
         h_pu[:, :, :c] = np.einsum("kmci,kmc->kic", jac_pose, signal)
@@ -240,9 +248,9 @@ class _Problem:
     def moved(self, poses: np.ndarray, step_p: np.ndarray) -> np.ndarray:
         """The poses moved by their steps, each step first shortened to the refined estimator's caps (a bad
         linearisation far from the optimum must not throw a frame into another basin)."""
-        position = np.linalg.norm(step_p[:, :3], axis=1) / MAX_STEP_M
-        rotation = np.linalg.norm(step_p[:, 3:6], axis=1) / MAX_STEP_RAD
-        angles = np.max(np.abs(step_p[:, 6:]), axis=1) / MAX_STEP_DEG
+        position = np.linalg.norm(step_p[:, PALM_POSITION_SLICE], axis=1) / MAX_STEP_M
+        rotation = np.linalg.norm(step_p[:, PARAM_ROTATION_SLICE], axis=1) / MAX_STEP_RAD
+        angles = np.max(np.abs(step_p[:, PARAM_FINGER_SLICE]), axis=1) / MAX_STEP_DEG
         shrink = 1.0 / np.maximum(1.0, np.maximum(position, np.maximum(rotation, angles)))
         return np.array([apply_step(p, s * f, self.lower, self.upper) for p, s, f in zip(poses, step_p, shrink)])
 
@@ -329,21 +337,7 @@ def _result(problem, chosen, poses, unit, residual, signal, reduced, spans, firs
     coil_se = np.where(coil_seen, coil * se[:c], np.inf)
     marker_se = np.where(marker_seen, marker * se[c : c + m], np.inf)
     background = np.where(excited, unit[c + m :].reshape(m, c), 0.0)
-    profile = DeviceProfile(
-        coil_gains=coil,
-        marker_gains=marker,
-        background_v=background,
-        background_quadrature_v=np.zeros_like(background),
-        uncertainty={
-            "coil_gains": _finite_or_none(coil_se),
-            "marker_gains": _finite_or_none(marker_se),
-            "background_v": se[c + m :].tolist(),
-        },
-    )
-    try:
-        profile.check_plausible(reference_peak_v(problem.model.tracker), source)
-    except DeviceProfileError as err:
-        raise CalibrationError(f"the fit is not a plausible unit, so no profile is written: {err}") from None
+    profile = fitted_profile(coil, marker, background, (coil_se, marker_se, se[c + m :]), problem.model.tracker, source)
     report = {
         "source": source,
         "method": "joint fit of poses and unit parameters, no ground truth",
@@ -366,7 +360,3 @@ def _result(problem, chosen, poses, unit, residual, signal, reduced, spans, firs
         "and channels keep gain 1 and no background, and are named here",
     }
     return SelfCalibration(profile, chosen, poses, report)
-
-
-def _finite_or_none(values: np.ndarray) -> list:
-    return [float(v) if np.isfinite(v) else None for v in values]

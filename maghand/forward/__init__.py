@@ -16,7 +16,6 @@ _HOMES = {
     "DeviceProfileError": "device",
     "DeviceSpread": "device",
     "HandModel": "hand",
-    "N_PARAMS": "model",
     "ForwardModel": "model",
     "forward_of": "model",
     "noise_sigma_v": "model",

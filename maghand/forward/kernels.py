@@ -19,15 +19,70 @@ Units: m, T, A, V, rad; finger angles in degrees (the pose vector's unit), so th
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
 
-MU0 = 4e-7 * np.pi  # T m / A
-#: Fit parameters of a hand pose: palm position (3, m), a rotation vector applied on the left of the pose's own
-#: palm orientation (3, rad; the Jacobian is taken at zero), 25 finger angles (degrees).
-N_PARAMS = 31
+from maghand.pose import (
+    FINGER_START,
+    JOINTS_PER_FINGER,
+    N_PARAMS,
+    PALM_POSITION_SLICE,
+    PALM_QUATERNION_SLICE,
+    PARAM_FINGER_START,
+)
+
+MU0 = 4e-7 * np.pi  # T m / A (magpylib's value to 1e-10)
 DEG = math.pi / 180.0
+
+
+class HandArrays(NamedTuple):
+    """The kinematic hand (maghand.forward.hand.HandModel) as the kernels take it.
+
+    Attributes:
+        rest: (5, 3, 3) rest orientation of each proximal segment (palm frame, right-hand geometry).
+        bases: (5, 3) proximal joint centres, m; bones: (5, 3) segment lengths, m.
+        mirror_x: 1.0 for a right hand, -1.0 for a left (x -> -x in the palm frame).
+        site_finger: (M,) finger of each marker, -1 for the palm; site_segment: (M,) 0-2.
+        site_offset: (M, 3) m and site_axis: (M, 3) unit, in the segment (or palm) frame.
+    """
+
+    rest: np.ndarray
+    bases: np.ndarray
+    bones: np.ndarray
+    mirror_x: float
+    site_finger: np.ndarray
+    site_segment: np.ndarray
+    site_offset: np.ndarray
+    site_axis: np.ndarray
+
+
+class LoopArrays(NamedTuple):
+    """Every circular loop of a tracker as the kernels take it (loops lie in planes z = const, axis +z).
+
+    Attributes:
+        centres: (L, 3) loop centres, m.
+        radii, currents: (L,) m and A (ampere-turns; 1 A per turn for a pickup coil: fields per ampere).
+        channel: (L,) int, the channel each loop adds to (0: excitation, 1..32: the pickup coils).
+    """
+
+    centres: np.ndarray
+    radii: np.ndarray
+    currents: np.ndarray
+    channel: np.ndarray
+
+
+class GainArrays(NamedTuple):
+    """The gains that scale a marker's coupling into voltages.
+
+    Attributes:
+        omega_gain: (M,) 2 pi f_i g(f_i) times the unit's marker gains, V per (T . T/A).
+        coil_gains: (32,) the unit's coil gains.
+    """
+
+    omega_gain: np.ndarray
+    coil_gains: np.ndarray
 
 
 @njit(cache=True)
@@ -49,9 +104,10 @@ def ellip_ke(m: float) -> tuple[float, float]:
 
 
 @njit(cache=True)
-def _add_loop(x, y, z, a, current, b, g):
-    """Add to b (3,) T and g (3, 3) T/m the field and gradient g[i, j] = dB_i/dx_j of one loop (radius a m,
-    current A, in the plane z = 0 about the origin) at the point (x, y, z) m relative to its centre."""
+def _add_loop(x, y, z, a, current, b, g, with_gradient=True):
+    """Add to b (3,) T and, if ``with_gradient``, to g (3, 3) T/m the field and gradient g[i, j] = dB_i/dx_j of
+    one loop (radius a m, current A, in the plane z = 0 about the origin) at the point (x, y, z) m relative to
+    its centre."""
     rho2 = x * x + y * y
     rho = math.sqrt(rho2)
     if rho < 1e-4 * a:  # on the axis: B_rho / rho and dB_z/dz from the axial closed form
@@ -63,6 +119,8 @@ def _add_loop(x, y, z, a, current, b, g):
         b[0] += u * x
         b[1] += u * y
         b[2] += bz
+        if not with_gradient:
+            return
         g[0, 0] += u
         g[1, 1] += u
         g[2, 2] += dbz_dz
@@ -77,13 +135,18 @@ def _add_loop(x, y, z, a, current, b, g):
     beta = math.sqrt(beta2)
     m = 1.0 - alpha2 / beta2
     k, e = ellip_ke(m)
-    dk = (e - (1.0 - m) * k) / (2.0 * m * (1.0 - m))
-    de = (e - k) / (2.0 * m)
     c = MU0 * current / math.pi
     num = (a * a - r2) * e + alpha2 * k
     den = 2.0 * alpha2 * beta
     bz = c * num / den
     u = c * z * ((a * a + r2) * e - alpha2 * k) / (den * rho2)  # B_rho / rho
+    b[0] += u * x
+    b[1] += u * y
+    b[2] += bz
+    if not with_gradient:
+        return
+    dk = (e - (1.0 - m) * k) / (2.0 * m * (1.0 - m))
+    de = (e - k) / (2.0 * m)
     dbz = np.empty(2)
     for v in range(2):  # v = 0: d/drho, 1: d/dz
         dr2 = 2.0 * rho if v == 0 else 2.0 * z
@@ -95,9 +158,6 @@ def _add_loop(x, y, z, a, current, b, g):
         dbz[v] = c * (dnum * den - num * dden) / (den * den)
     dbrho_drho = -dbz[1] - u  # div B = 0
     w = (dbrho_drho - u) / rho2
-    b[0] += u * x
-    b[1] += u * y
-    b[2] += bz
     g[0, 0] += u + x * x * w
     g[1, 1] += u + y * y * w
     g[0, 1] += x * y * w
@@ -112,14 +172,22 @@ def _add_loop(x, y, z, a, current, b, g):
 
 
 @njit(cache=True)
-def channel_fields(points, centres, radii, currents, channel, n_channels):
-    """Fields B (K, C, 3) T and gradients G (K, C, 3, 3) T/m at points (K, 3) m of loops (L) summed per channel.
+def loop_fields(observers, radii, currents):
+    """Fields B (K, 3) T of circular loops (radius m, current A, each (K,)) in the plane z = 0 about the origin, at
+    observers (K, 3) m relative to each loop's centre: :func:`_add_loop` without the gradient (the closed form of
+    :func:`maghand.forward.physics.loop_field`)."""
+    b = np.zeros((observers.shape[0], 3))
+    unused = np.empty((3, 3))
+    for p in range(observers.shape[0]):
+        _add_loop(observers[p, 0], observers[p, 1], observers[p, 2], radii[p], currents[p], b[p], unused, False)
+    return b
 
-    Args:
-        centres: (L, 3) loop centres, m (loops lie in planes z = const with axis +z).
-        radii, currents: (L,) m and A (ampere-turns; 1 A per turn for a pickup coil: fields per ampere).
-        channel: (L,) int, the channel each loop adds to (0: excitation, 1..32: the pickup coils).
-    """
+
+@njit(cache=True)
+def channel_fields(points, loops, n_channels):
+    """Fields B (K, C, 3) T and gradients G (K, C, 3, 3) T/m at points (K, 3) m of the loops (:class:`LoopArrays`,
+    L of them) summed per channel."""
+    centres, radii, currents, channel = loops
     k_points = points.shape[0]
     b = np.zeros((k_points, n_channels, 3))
     g = np.zeros((k_points, n_channels, 3, 3))
@@ -180,31 +248,26 @@ def quaternion_matrix(q):
 
 
 @njit(cache=True)
-def hand_markers(pose, rest, bases, bones, mirror_x, site_finger, site_segment, site_offset, site_axis):
-    """Marker positions (M, 3) m and unit axes (M, 3) of one pose (32,), with their derivatives (M, 3, 31) in the
-    fit parameters (palm position m, left rotation vector rad at zero, finger angles degrees).
-
-    Args:
-        rest: (5, 3, 3) rest orientation of each proximal segment (palm frame, right-hand geometry).
-        bases: (5, 3) proximal joint centres, m; bones: (5, 3) segment lengths, m.
-        mirror_x: 1.0 for a right hand, -1.0 for a left (x -> -x in the palm frame).
-        site_finger: (M,) finger of each marker, -1 for the palm; site_segment: (M,) 0-2.
-        site_offset: (M, 3) m and site_axis: (M, 3) unit, in the segment (or palm) frame.
-    """
+def hand_markers(pose, hand):
+    """Marker positions (M, 3) m and unit axes (M, 3) of one pose (32,) of the hand (:class:`HandArrays`), with
+    their derivatives (M, 3, 31) in the fit parameters (palm position m, left rotation vector rad at zero, finger
+    angles degrees)."""
+    rest, bases, bones, mirror_x, site_finger, site_segment, site_offset, site_axis = hand
     n_markers = site_finger.shape[0]
-    palm = quaternion_matrix(pose[3:7])
-    t = pose[0:3]
+    palm = quaternion_matrix(pose[PALM_QUATERNION_SLICE])
+    t = pose[PALM_POSITION_SLICE]
     # Per finger: segment rotations (3 of 3x3), joint centres (3), joint axes (5) in the palm frame.
     seg_rot = np.empty((5, 3, 3, 3))
     seg_origin = np.empty((5, 3, 3))
     axes_w = np.empty((5, 5, 3))
     centre_of = np.empty((5, 5, 3))
     for f in range(5):
-        flex = pose[7 + 5 * f] * DEG
-        abd = pose[8 + 5 * f] * DEG
-        twist = pose[9 + 5 * f] * DEG
-        flex2 = pose[10 + 5 * f] * DEG
-        flex3 = pose[11 + 5 * f] * DEG
+        first = FINGER_START + JOINTS_PER_FINGER * f
+        flex = pose[first] * DEG
+        abd = pose[first + 1] * DEG
+        twist = pose[first + 2] * DEG
+        flex2 = pose[first + 3] * DEG
+        flex3 = pose[first + 4] * DEG
         r_abd = _mm(rest[f], _rot_z(abd))
         r_flex = _mm(r_abd, _rot_x(-flex))
         prox = _mm(r_flex, _rot_y(twist))
@@ -283,7 +346,7 @@ def hand_markers(pose, rest, bases, bones, mirror_x, site_finger, site_segment, 
             kx = (w[1] * n_local[2] - w[2] * n_local[1]) * DEG * mirror_x
             ky = (w[2] * n_local[0] - w[0] * n_local[2]) * DEG
             kz = (w[0] * n_local[1] - w[1] * n_local[0]) * DEG
-            q = 6 + 5 * f + j
+            q = PARAM_FINGER_START + JOINTS_PER_FINGER * f + j
             for c in range(3):
                 d_pos[i, c, q] = palm[c, 0] * lx + palm[c, 1] * ly + palm[c, 2] * lz
                 d_axis[i, c, q] = palm[c, 0] * kx + palm[c, 1] * ky + palm[c, 2] * kz
@@ -308,35 +371,18 @@ def _along_derivative(grad, field, n, d_pos, d_axis, work, out):
 
 
 @njit(cache=True)
-def frame_voltages(
-    pose,
-    rest,
-    bases,
-    bones,
-    mirror_x,
-    site_finger,
-    site_segment,
-    site_offset,
-    site_axis,
-    centres,
-    radii,
-    currents,
-    channel,
-    omega_gain,
-    coil_gains,
-    with_jacobian,
-):
-    """Noise-free voltages V (M, 32) V of one pose (32,) and, if ``with_jacobian``, dV/dparams (M, 32, 31).
+def pose_voltages(pose, hand, loops, gains, with_jacobian):
+    """Noise-free voltages V (M, 32) V of one pose (32,) of the hand (:class:`HandArrays`) over the tracker's loops
+    (:class:`LoopArrays`) with its gains (:class:`GainArrays`) and, if ``with_jacobian``, dV/dparams (M, 32, 31).
 
     V_ij = omega_gain_i (B_ex . n_i)(b_j . n_i) coil_gain_j: the marker's moment along its axis times the
     flux of its dipole through coil j by reciprocity (maghand.forward.physics).
     """
-    pos, axis, d_pos, d_axis = hand_markers(
-        pose, rest, bases, bones, mirror_x, site_finger, site_segment, site_offset, site_axis
-    )
+    omega_gain, coil_gains = gains
+    pos, axis, d_pos, d_axis = hand_markers(pose, hand)
     n_markers = pos.shape[0]
     n_coils = coil_gains.shape[0]
-    b, g = channel_fields(pos, centres, radii, currents, channel, n_coils + 1)
+    b, g = channel_fields(pos, loops, n_coils + 1)
     volts = np.empty((n_markers, n_coils))
     jac = np.zeros((n_markers, n_coils, N_PARAMS)) if with_jacobian else np.zeros((0, 0, 0))
     d_along_ex = np.empty(N_PARAMS)
@@ -358,8 +404,8 @@ def frame_voltages(
 
 
 @njit(cache=True)
-def batch_voltages(
-    poses,
+def frame_voltages(
+    pose,
     rest,
     bases,
     bones,
@@ -374,26 +420,23 @@ def batch_voltages(
     channel,
     omega_gain,
     coil_gains,
+    with_jacobian,
 ):
-    """Noise-free voltages (N, M, 32) V of poses (N, 32), frame by frame in compiled code."""
-    out = np.empty((poses.shape[0], site_finger.shape[0], coil_gains.shape[0]))
+    """:func:`pose_voltages` with the structures' arrays given one by one (maghand.classical.lm's call)."""
+    return pose_voltages(
+        pose,
+        HandArrays(rest, bases, bones, mirror_x, site_finger, site_segment, site_offset, site_axis),
+        LoopArrays(centres, radii, currents, channel),
+        GainArrays(omega_gain, coil_gains),
+        with_jacobian,
+    )
+
+
+@njit(cache=True)
+def batch_voltages(poses, hand, loops, gains):
+    """Noise-free voltages (N, M, 32) V of poses (N, 32) (the structures as in :func:`pose_voltages`), frame by
+    frame in compiled code."""
+    out = np.empty((poses.shape[0], hand.site_finger.shape[0], gains.coil_gains.shape[0]))
     for k in range(poses.shape[0]):
-        out[k] = frame_voltages(
-            poses[k],
-            rest,
-            bases,
-            bones,
-            mirror_x,
-            site_finger,
-            site_segment,
-            site_offset,
-            site_axis,
-            centres,
-            radii,
-            currents,
-            channel,
-            omega_gain,
-            coil_gains,
-            False,
-        )[0]
+        out[k] = pose_voltages(poses[k], hand, loops, gains, False)[0]
     return out

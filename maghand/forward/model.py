@@ -30,12 +30,13 @@ from scipy.spatial.transform import Rotation
 from maghand.forward import kernels
 from maghand.forward.device import DeviceProfile
 from maghand.forward.hand import HandModel
+from maghand.forward.kernels import GainArrays, HandArrays, LoopArrays
 from maghand.forward.physics import MarkerSet, Tracker
 from maghand.layout import CoilArray
+from maghand.pose import POSE_SIZE
 
 #: Reference pose of the noise calibration: 100 mm above the array centre, axis +z.
 REFERENCE_POSITION_M = (0.0, 0.0, 0.100)
-N_PARAMS = kernels.N_PARAMS
 
 
 def reference_peak_v(tracker: Tracker) -> float:
@@ -122,7 +123,8 @@ class ForwardModel:
         return replace(self, hand=hand)
 
     @cached_property
-    def _hand_arrays(self) -> tuple:
+    def hand_arrays(self) -> HandArrays:
+        """The hand as the compiled kernels take it (maghand.forward.kernels.HandArrays)."""
         hand = self.hand
         sites = hand.marker_sites
         finger = np.array([-1 if s.finger is None else s.finger for s in sites], dtype=np.int64)
@@ -131,46 +133,52 @@ class ForwardModel:
         axis = np.array([s.axis for s in sites], dtype=float)
         axis /= np.linalg.norm(axis, axis=1, keepdims=True)
         rest = Rotation.from_euler("ZXY", np.radians(hand.rest_zxy_deg)).as_matrix()
-        return (
-            np.ascontiguousarray(rest),
-            np.asarray(hand.finger_bases, float),
-            np.asarray(hand.bone_lengths, float),
-            1.0 if hand.side == "right" else -1.0,
-            finger,
-            segment,
-            offset,
-            axis,
+        return HandArrays(
+            rest=np.ascontiguousarray(rest),
+            bases=np.asarray(hand.finger_bases, float),
+            bones=np.asarray(hand.bone_lengths, float),
+            mirror_x=1.0 if hand.side == "right" else -1.0,
+            site_finger=finger,
+            site_segment=segment,
+            site_offset=offset,
+            site_axis=axis,
         )
 
     @cached_property
-    def _loop_arrays(self) -> tuple:
-        centres, radii, currents = self.tracker._loop_rows
+    def loop_arrays(self) -> LoopArrays:
+        """The tracker's loops as the compiled kernels take them, each loop's channel 0 (excitation) or 1 + its
+        pickup coil (maghand.forward.kernels.LoopArrays)."""
+        centres, radii, currents = self.tracker.loop_rows
         n_ex = len(self.tracker.excitation.radii)
         per_coil = (len(radii) - n_ex) // self.n_coils
         channel = np.r_[np.zeros(n_ex, dtype=np.int64), 1 + np.repeat(np.arange(self.n_coils), per_coil)]
-        return (
-            np.ascontiguousarray(centres, float),
-            np.asarray(radii, float),
-            np.asarray(currents, float),
-            channel.astype(np.int64),
+        return LoopArrays(
+            centres=np.ascontiguousarray(centres, float),
+            radii=np.asarray(radii, float),
+            currents=np.asarray(currents, float),
+            channel=channel.astype(np.int64),
         )
 
     @cached_property
-    def _gains(self) -> tuple[np.ndarray, np.ndarray]:
-        return np.ascontiguousarray(self.omega_gain), np.ascontiguousarray(self.device.coil_gains, dtype=float)
+    def gain_arrays(self) -> GainArrays:
+        """The marker and coil gains as the compiled kernels take them (maghand.forward.kernels.GainArrays)."""
+        return GainArrays(
+            omega_gain=np.ascontiguousarray(self.omega_gain),
+            coil_gains=np.ascontiguousarray(self.device.coil_gains, dtype=float),
+        )
 
     def voltages(self, pose: np.ndarray) -> np.ndarray:
         """Noise-free voltages (N, M, 32) V of pose vectors (N, 32) (compiled)."""
         pose = np.ascontiguousarray(np.atleast_2d(np.asarray(pose, dtype=float)))
-        if pose.shape[-1] != 32:
-            raise ValueError(f"pose vectors must have 32 values, got shape {pose.shape}")
-        return kernels.batch_voltages(pose, *self._hand_arrays, *self._loop_arrays, *self._gains)
+        if pose.shape[-1] != POSE_SIZE:
+            raise ValueError(f"pose vectors must have {POSE_SIZE} values, got shape {pose.shape}")
+        return kernels.batch_voltages(pose, self.hand_arrays, self.loop_arrays, self.gain_arrays)
 
     def jacobian(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Voltages (M, 32) V of one pose (32,) and their derivatives (M, 32, 31) in the fit parameters
         (V/m, V/rad, V/degree), from the markers' 5-DOF Jacobian times the hand's kinematic Jacobian."""
         pose = np.ascontiguousarray(np.asarray(pose, dtype=float))
-        return kernels.frame_voltages(pose, *self._hand_arrays, *self._loop_arrays, *self._gains, True)
+        return kernels.pose_voltages(pose, self.hand_arrays, self.loop_arrays, self.gain_arrays, True)
 
     def reference_voltages(self, pose: np.ndarray) -> np.ndarray:
         """The same voltages (N, M, 32) V by the numpy route (HandModel.forward and Tracker.fields): the tested

@@ -13,10 +13,10 @@ Chain for marker i at position p (m) with unit axis n:
    unit current (T/A). Its EMF amplitude is V_ij = 2 pi f_i m_i . b_j(p) (V),
    reported as a signed in-phase amplitude after demodulation.
 
-Loop fields: :func:`loop_field`, the closed form of a circular loop with
-scipy's complete elliptic integrals (``kernel="closed_form"``, the default),
-or magpylib's functional interface (``kernel="magpylib"``, the reference the
-closed form is tested against to 1e-10). Mutual coupling between markers
+Loop fields: :func:`loop_field`, the closed form of a circular loop, compiled
+(maghand.forward.kernels, ``kernel="closed_form"``, the default), or magpylib's
+functional interface (``kernel="magpylib"``, the reference the closed form is
+tested against to 1e-10). Mutual coupling between markers
 (maghand.forward.device) and objects near the tracker (maghand.sim.objects) are
 modelled elsewhere.
 """
@@ -28,14 +28,11 @@ from functools import cached_property
 
 import numpy as np
 from magpylib.func import circle_field
-from scipy.special import ellipe, ellipk
 
+from maghand.forward import kernels
 from maghand.layout import CoilArray
 
-MU0 = 4e-7 * np.pi  # T m / A (magpylib's value to 1e-10)
 KERNELS = ("closed_form", "magpylib")
-#: Rows per piece of the closed-form kernel (its temporaries stay in cache: 3x faster than one big array here).
-LOOP_CHUNK = 16_384
 
 
 def loop_field(observers: np.ndarray, radii, currents) -> np.ndarray:
@@ -43,51 +40,23 @@ def loop_field(observers: np.ndarray, radii, currents) -> np.ndarray:
 
     Written out rather than taken from magpylib (which stays the reference, ``kernel="magpylib"``): for one
     frame's markers magpylib's per-call overhead (0.15 ms) is most of the live field check's 1 ms budget, and
-    for the simulator's bulk evaluation scipy's elliptic integrals are several times faster than magpylib's
-    iterative ``cel``. The closed form (Simpson et al., NASA TM 2001; Smythe, Static and Dynamic
-    Electricity): with rho the distance from the axis, r^2 = rho^2 + z^2, alpha^2 = a^2 + r^2 - 2 a rho,
-    beta^2 = a^2 + r^2 + 2 a rho, m = 1 - alpha^2 / beta^2, C = mu0 I / pi,
+    for the simulator's bulk evaluation its iterative ``cel`` is slower. The closed form (Simpson et al., NASA
+    TM 2001; Smythe, Static and Dynamic Electricity), compiled in :func:`maghand.forward.kernels.loop_fields`
+    (the same code gives the refined fit its gradients): with rho the distance from the axis,
+    r^2 = rho^2 + z^2, alpha^2 = a^2 + r^2 - 2 a rho, beta^2 = a^2 + r^2 + 2 a rho, m = 1 - alpha^2 / beta^2,
+    C = mu0 I / pi,
     B_z = C [(a^2 - r^2) E(m) + alpha^2 K(m)] / (2 alpha^2 beta),
     B_rho = C z [(a^2 + r^2) E(m) - alpha^2 K(m)] / (2 alpha^2 beta rho).
-    Near the axis B_rho / rho is taken from its on-axis limit 3 mu0 I a^2 z / (4 (a^2 + z^2)^(5/2)).
+    Near the axis the field is taken from its on-axis expansion.
 
     Args:
         observers: (K, 3) m, each relative to its loop's centre.
         radii, currents: loop radius (m) and current (A), scalars or (K,).
     """
-    observers = np.asarray(observers, dtype=float)
-    a = np.broadcast_to(np.asarray(radii, dtype=float), observers.shape[:1])
-    current = np.broadcast_to(np.asarray(currents, dtype=float), observers.shape[:1])
-    if observers.shape[0] > LOOP_CHUNK:  # cache-sized pieces: on big arrays the temporaries cost more than the maths
-        return np.concatenate(
-            [
-                _loop_field(observers[s : s + LOOP_CHUNK], a[s : s + LOOP_CHUNK], current[s : s + LOOP_CHUNK])
-                for s in range(0, observers.shape[0], LOOP_CHUNK)
-            ]
-        )
-    return _loop_field(observers, a, current)
-
-
-def _loop_field(observers: np.ndarray, a: np.ndarray, current: np.ndarray) -> np.ndarray:
-    x, y, z = observers[:, 0], observers[:, 1], observers[:, 2]
-    rho2 = x * x + y * y
-    r2 = rho2 + z * z
-    rho = np.sqrt(rho2)
-    alpha2 = a * a + r2 - 2 * a * rho
-    beta2 = a * a + r2 + 2 * a * rho
-    beta = np.sqrt(beta2)
-    m = 1.0 - alpha2 / beta2
-    k, e = ellipk(m), ellipe(m)
-    c = MU0 * current / np.pi
-    bz = c * ((a * a - r2) * e + alpha2 * k) / (2 * alpha2 * beta)
-    near_axis = rho < 1e-4 * a
-    safe_rho2 = np.where(near_axis, 1.0, rho2)
-    over_rho = np.where(
-        near_axis,
-        3 * MU0 * current * a * a * z / (4 * (a * a + z * z) ** 2.5),
-        c * z * ((a * a + r2) * e - alpha2 * k) / (2 * alpha2 * beta * safe_rho2),
-    )  # B_rho / rho
-    return np.stack([over_rho * x, over_rho * y, bz], axis=-1)
+    observers = np.ascontiguousarray(observers, dtype=float).reshape(-1, 3)
+    a = np.ascontiguousarray(np.broadcast_to(np.asarray(radii, dtype=float), observers.shape[:1]))
+    current = np.ascontiguousarray(np.broadcast_to(np.asarray(currents, dtype=float), observers.shape[:1]))
+    return kernels.loop_fields(observers, a, current)
 
 
 def circle_b(observers: np.ndarray, radii, currents, kernel: str = "closed_form") -> np.ndarray:
@@ -209,7 +178,7 @@ class Tracker:
         """
         points = np.asarray(points, dtype=float).reshape(-1, 3)
         k = points.shape[0]
-        centres, loop_radii, currents = self._loop_rows
+        centres, loop_radii, currents = self.loop_rows
         b = circle_b(
             (points[:, None, :] - centres[None]).reshape(-1, 3),
             np.tile(loop_radii, k),
@@ -221,7 +190,7 @@ class Tracker:
         return b[:, :n_ex].sum(axis=1), b[:, n_ex:].reshape(k, self.coils.n_coils, n_radii, 3).sum(axis=2)
 
     @cached_property
-    def _loop_rows(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def loop_rows(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Centres (L, 3) m of every loop (excitation first, then each coil's), their radii (L,) m and currents
         (L,) A: fixed for a tracker, so computed once (the live check asks for fields every frame)."""
         radii, turns = self.coils.loop_radii()

@@ -18,6 +18,7 @@
 
 from __future__ import annotations
 
+import itertools
 import logging
 import socket
 import struct
@@ -240,6 +241,10 @@ def recv_with_age(sock: socket.socket, bufsize: int = 65536) -> tuple[bytes, obj
     return data, addr, 0.0
 
 
+#: The order of reads over every KernelStampedSocket (1, 2, ...).
+_READ_ORDER = itertools.count(1)
+
+
 class KernelStampedSocket:
     """A UDP socket whose ``recvfrom`` records each datagram's arrival on ``clock`` from the kernel's time stamp
     (``last_arrival``, s), for a library that reads the socket itself (natnet); everything else is the socket's."""
@@ -250,13 +255,10 @@ class KernelStampedSocket:
         self.last_arrival = float("nan")
         self.read_count = 0  # a global order of reads over all wrapped sockets: which one read last
 
-    _reads = 0
-
     def recvfrom(self, bufsize: int, *flags):
         data, addr, age = recv_with_age(self._sock, bufsize)
         self.last_arrival = self._clock() - age
-        KernelStampedSocket._reads += 1
-        self.read_count = KernelStampedSocket._reads
+        self.read_count = next(_READ_ORDER)
         return data, addr
 
     def __getattr__(self, name):

@@ -102,6 +102,12 @@ def _worker_estimator(spec: EstimatorSpec, carried: Carried | None) -> LiveEstim
     return live
 
 
+def forget_built() -> None:
+    """Forget the estimators this worker built: the next chunk builds its own again (they hold the model and
+    profile files as they were when read)."""
+    _BUILT.cache = {}
+
+
 def check_run(spec: EstimatorSpec) -> tuple[int, str]:
     """The marker channels the run of ``spec`` reads and the runtime it runs in (``auto`` resolved: the fastest
     here, by timing; every chunk then runs in that one, so that all give the same poses), its model, device
@@ -170,7 +176,7 @@ def decide_hand(spec: EstimatorSpec, path: Path, n_frames: int) -> Carried | Non
         live.estimate_frame(int(sequence[k]), int(device_us[k]), np.asarray(volts[k], float), time.monotonic())
         if refined.side is not None and refined.scale is not None and refined.hypotheses:
             (estimator,) = refined.hypotheses.values()
-            return Carried(refined.side, float(refined.scale), estimator._frames - (k + 1))
+            return Carried(refined.side, float(refined.scale), estimator.frame_count - (k + 1))
     return None
 
 
@@ -182,7 +188,7 @@ def estimate_span(
     live = _worker_estimator(spec, carried if first > 0 else None)
     refined = live.hands[0].refined
     if first > 0 and refined is not None and not hasattr(refined, "hypotheses"):  # one side and size: its counter
-        refined._frames = first + (carried.counter_offset if carried is not None else 0)  # as the sequential pass's
+        refined.frame_count = first + (carried.counter_offset if carried is not None else 0)  # as the sequential pass's
     return run_frames(live, *read_frames(path, first, stop), keep_from=start - first, records=records)
 
 

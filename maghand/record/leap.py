@@ -253,18 +253,23 @@ class UltraleapSource(LeapSource):
         self.hand, self.clock = hand, clock
         self.counters = {"frames": 0, "malformed": 0}
         self._queue: queue.Queue = queue.Queue()
-        source = self
+        deliver = self._deliver
 
         class Listener(leap.Listener):
             def on_tracking_event(self, event):
-                frame = source._convert(event)
-                frame.arrival_s = source.clock()
-                source._queue.put(frame)
+                deliver(event)
 
         self._connection = leap.Connection()
         self._connection.add_listener(Listener())
         self._context = self._connection.open()
         self._context.__enter__()
+
+    def _deliver(self, event) -> None:
+        """Queue a tracking event's frame, stamped with its arrival on this source's clock (the listener's
+        thread)."""
+        frame = self._convert(event)
+        frame.arrival_s = self.clock()
+        self._queue.put(frame)
 
     def _convert(self, event) -> LeapFrame:
         t = event.timestamp * 1e-6

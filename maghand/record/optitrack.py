@@ -193,8 +193,10 @@ class NatNetSource:
             raise ConnectionError(f"NatNet {version} lacks the tracking-valid flag and double timestamps; need >= 2.7")
         self.server_info = {"application": self._client.server_info.application_name, "natnet_version": str(version)}
         # Our own receiver thread (not the client's run_async) so that a packet the client cannot parse is
-        # counted and skipped instead of ending the client's thread; select() on its sockets (private names
-        # of natnet 0.3) keeps it from polling, which in unicast mode would send a keep-alive per poll.
+        # counted and skipped instead of ending the client's thread; select() on its sockets keeps it from
+        # polling, which in unicast mode would send a keep-alive per poll. natnet 0.3 has no public way to reach
+        # or replace its sockets, so its private (name-mangled) attributes are used (natnet pinned to 0.3.0 in
+        # requirements-common.txt).
         # Both sockets are wrapped so that each frame's arrival is the kernel's time stamp of its datagram (in
         # unicast mode frames come on the command socket): on a busy machine this thread may wake milliseconds
         # after the packet came (maghand.io.clock).

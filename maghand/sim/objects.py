@@ -47,7 +47,8 @@ from magpylib.func import dipole_field
 from scipy.spatial.transform import Rotation
 
 from maghand.pose import PALM_POSITION_SLICE, PALM_QUATERNION_SLICE
-from maghand.forward.physics import MU0, ExcitationCoil, Tracker
+from maghand.forward.kernels import MU0
+from maghand.forward.physics import ExcitationCoil, Tracker
 
 
 @dataclass(frozen=True)
@@ -214,7 +215,7 @@ def _placement(obj, hand, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray | No
     return np.broadcast_to(np.asarray(obj.position_m, dtype=float), (n, 3)), None
 
 
-def _dipole_terms(obj, tracker: Tracker, hand, pose, positions, axes):
+def dipole_terms(obj, tracker: Tracker, hand, pose, positions, axes):
     """Geometric drive (N, M), pickup (N, M, 32) and direct flux (N, 32) of a point-dipole object for a unit
     response, and its response per marker frequency (M,) complex, A m^2 / T."""
     n, m = positions.shape[:2]
@@ -241,7 +242,7 @@ def _dipole_terms(obj, tracker: Tracker, hand, pose, positions, axes):
     return drive, pickup, direct, response
 
 
-def _plate_terms(obj: Plate, tracker: Tracker, positions, axes):
+def plate_terms(obj: Plate, tracker: Tracker, positions, axes):
     """Image-loop drive (N, M), pickup (N, M, 32) and direct flux (32,) for R = 1, and R per marker frequency."""
     n, m = positions.shape[:2]
     z_plate = -obj.distance_m
@@ -293,9 +294,9 @@ def object_signals(
     direct = np.zeros((n, m, 32), dtype=complex)
     for obj in map(object_from_dict, objects):
         if isinstance(obj, Plate):
-            d, p, flux, factor = _plate_terms(obj, tracker, positions, axes)
+            d, p, flux, factor = plate_terms(obj, tracker, positions, axes)
         else:
-            d, p, flux, factor = _dipole_terms(obj, tracker, hand, pose, positions, axes)
+            d, p, flux, factor = dipole_terms(obj, tracker, hand, pose, positions, axes)
         drive = drive + factor * d
         pickup = pickup + factor[:, None] * p
         if not obj.in_background:
