@@ -21,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import least_squares
 
-from maghand.classical.inverse import MarkerFit
+from maghand.classical.inverse import MarkerFit, MarkerInverse
 from maghand.classical.posefit import central_jacobian, params_to_pose, pose_to_params
 from maghand.forward.hand import HandModel
 from maghand.forward.model import forward_of
@@ -131,7 +131,7 @@ class DirectFit(_WarmStartedFit):
         self.sigma = np.full(self.forward.n_markers * self.forward.n_coils, self.forward.noise_v)
         self.chi2_limit = chi2_limit
         self.restarts = 0
-        self._two_step = None
+        self._two_step: tuple[MarkerInverse, HandIK] | None = None
 
     def _residuals(self, voltages):
         target = np.asarray(voltages, dtype=float).ravel()
@@ -159,8 +159,6 @@ class DirectFit(_WarmStartedFit):
         return pose
 
     def _restart_from_two_step(self, voltages) -> None:
-        from maghand.classical.inverse import MarkerInverse
-
         if self._two_step is None:
             self._two_step = (MarkerInverse(self.forward), HandIK(self.hand, self.prior_deg))
         inverse, ik = self._two_step

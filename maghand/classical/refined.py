@@ -27,6 +27,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
 
 from maghand.classical.lm import GAIN_LIMITS, fit_pose
 from maghand.classical.lm import _apply_step as lm_apply_step
@@ -199,6 +200,13 @@ class RefinedEstimator:
         """The hand side this estimator fits (fixed: its model's)."""
         return self.model.side
 
+    def reset(self) -> None:
+        """Forget the previous frames (a new session, or a gap in the stream)."""
+        self._history: list[np.ndarray] = []
+        self._frames = 0
+        self._lost_streak = 0
+        self._last_settle: float | None = None
+
     @property
     def frame_count(self) -> int:
         """Frames stepped since the last reset: the phase of the network's start, tried on every
@@ -215,13 +223,6 @@ class RefinedEstimator:
         self._history = list(other._history)
         self._frames = other._frames
         self.coil_gains = other.coil_gains.copy()
-
-    def reset(self) -> None:
-        """Forget the previous frames (a new session, or a gap in the stream)."""
-        self._history: list[np.ndarray] = []
-        self._frames = 0
-        self._lost_streak = 0
-        self._last_settle: float | None = None
 
     # -- one start --------------------------------------------------------------------------------------------
 
@@ -321,7 +322,7 @@ class RefinedEstimator:
         pose = self._search_fingers(pose, resid, data, finger_markers, angle_index)
         resid, jac = self._marker_residuals(pose, data)
         eye = np.eye(5) / self.prior_deg**2
-        damping = np.full(len(finger_markers), INITIAL_DAMPING)
+        finger_damping = np.full(len(finger_markers), INITIAL_DAMPING)
 
         def finger_costs(res, p):
             prior = (p[FINGER_SLICE][angle_index] - prior_centre[angle_index]) / self.prior_deg
@@ -344,9 +345,9 @@ class RefinedEstimator:
                 h = h * keep[:, :, None] * keep[:, None, :] + frozen[:, :, None] * np.eye(5)
                 grad = np.where(frozen, 0.0, grad)
             diag = np.einsum("fqq->fq", h)
-            steps = -np.linalg.solve(h + damping[:, None, None] * (diag[:, :, None] * np.eye(5)), grad[..., None])[
-                ..., 0
-            ]
+            steps = -np.linalg.solve(
+                h + finger_damping[:, None, None] * (diag[:, :, None] * np.eye(5)), grad[..., None]
+            )[..., 0]
             steps *= np.minimum(1.0, MAX_STEP_DEG / np.maximum(np.abs(steps).max(axis=1), 1e-12))[:, None]
             step = np.zeros(N_PARAMS)
             step[columns.ravel()] = steps.ravel()
@@ -359,7 +360,7 @@ class RefinedEstimator:
             resid[finger_markers[better]] = new_resid[finger_markers[better]]
             jac[finger_markers[better]] = new_jac[finger_markers[better]]
             costs = np.where(better, new_costs, costs)
-            damping = np.where(better, np.maximum(damping / 3, 1e-7), damping * 4)
+            finger_damping = np.where(better, np.maximum(finger_damping / 3, 1e-7), finger_damping * 4)
         return pose
 
     def _search_fingers(self, pose, resid, data, finger_markers, angle_index) -> np.ndarray:
@@ -416,6 +417,7 @@ class RefinedEstimator:
             total_iterations += iterations
             if best is None or cost < best[2]:
                 best = (name, pose, cost, chi2, hessian)
+        assert best is not None  # the first start is never skipped
         lost = best[3] / self.dof > self.settle_above
         self._lost_streak = self._lost_streak + 1 if lost else 0
         # No start reached the noise floor: the structure first; during a long streak of such frames (metal near
@@ -521,7 +523,7 @@ SCALE_STEPS = (0.12, 0.03)
 SELECT_INTERVAL_S = 1 / 30 - 1e-3
 
 
-def trimmed_mean(values: np.ndarray, keep: float = 0.8) -> float:
+def trimmed_mean(values: npt.ArrayLike, keep: float = 0.8) -> float:
     """Mean of the lowest ``keep`` fraction of values: a hypothesis's score, robust to a few lost fits."""
     values = np.sort(np.asarray(values, dtype=float))
     return float(np.mean(values[: max(1, int(round(keep * len(values))))]))
@@ -578,12 +580,12 @@ class HandSelectingEstimator:
         else:
             keys = [(self.side, self.scale)]
         self.hypotheses = {key: self._estimator(*key) for key in keys}
-        self._residuals = {key: [] for key in keys}
+        self._residuals: dict[tuple[str, float], list[float]] = {key: [] for key in keys}
         self._frames = 0
         self._last: dict = {}  # device time of each hypothesis's last fit
         self._last_other: float | None = None  # and of the last fit of a hypothesis other than the best
 
-    def _scores(self) -> dict:
+    def _scores(self) -> dict[tuple[str, float], float]:
         return {
             key: trimmed_mean(r[SELECT_SKIP:] if len(r) > SELECT_SKIP else r) if r else np.inf
             for key, r in self._residuals.items()
@@ -593,7 +595,7 @@ class HandSelectingEstimator:
         if len(self.hypotheses) == 1:
             return next(iter(self.hypotheses.values()))
         scores = self._scores()
-        return self.hypotheses[min(scores, key=scores.get)]
+        return self.hypotheses[min(scores, key=scores.__getitem__)]
 
     def current_side(self) -> str:
         return self.side or self._current().model.side
@@ -606,7 +608,7 @@ class HandSelectingEstimator:
         if len(self.hypotheses) == 1:
             return self._current().step(volts, network_pose, time_s)
         scores = self._scores()
-        best = min(scores, key=scores.get)
+        best = min(scores, key=scores.__getitem__)
         if time_s is None:
             chosen = list(self.hypotheses)
         else:
@@ -625,7 +627,7 @@ class HandSelectingEstimator:
         needed = SIDE_FRAMES if self.side is None else SCALE_FRAMES
         if min(len(r) for r in self._residuals.values()) >= needed:
             scores = self._scores()
-            self._decide(min(scores, key=scores.get), scores)
+            self._decide(min(scores, key=scores.__getitem__), scores)
         return frames[best]
 
     def _decide(self, best: tuple[str, float], scores: dict) -> None:

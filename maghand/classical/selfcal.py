@@ -162,7 +162,15 @@ class _Problem:
             np.sqrt(GAUGE_WEIGHT) * np.sum(unit[:c]),
         ]
 
-    def normal_equations(self, residual, signal, jac_pose, poses, unit, weights):
+    def normal_equations(
+        self,
+        residual: np.ndarray,
+        signal: np.ndarray,
+        jac_pose: np.ndarray,
+        poses: np.ndarray,
+        unit: np.ndarray,
+        weights: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The blocks of J^T J and J^T r: per-frame pose blocks (K, 31, 31), (K, 31), the pose-unit coupling
         (K, 31, U) and the unit block (U, U), (U,) (gradients of the cost / 2, descent direction positive); each
         frame's rows scaled by the square root of its weight (K,)."""
@@ -214,7 +222,15 @@ class _Problem:
         b_u[:c] -= GAUGE_WEIGHT * np.sum(unit[:c])
         return h_pp, b_p, h_pu, h_uu, b_u
 
-    def solve(self, h_pp, b_p, h_pu, h_uu, b_u, damping: float):
+    def solve(
+        self,
+        h_pp: np.ndarray,
+        b_p: np.ndarray,
+        h_pu: np.ndarray,
+        h_uu: np.ndarray,
+        b_u: np.ndarray,
+        damping: float,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The damped Gauss-Newton step (poses (K, 31), unit (U,)) by the Schur complement of the pose blocks, and
         the reduced (undamped) unit Hessian for the uncertainties. Each pose block is solved in Jacobi-scaled
         parameters (metres, radians and degrees differ by orders of magnitude) with Marquardt damping; a

@@ -21,7 +21,7 @@ orientation (3, rad, at zero) and the 25 finger angles (degrees): maghand.classi
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from functools import cached_property
 
 import numpy as np
@@ -54,35 +54,44 @@ def noise_sigma_v(tracker: Tracker, snr_db: float) -> float:
     return reference_peak_v(tracker) / 10 ** (snr_db / 20)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, init=False)
 class ForwardModel:
     """Physics of one tracker, unit and hand.
 
     Attributes:
-        tracker: coil array, excitation and markers (maghand.forward.physics.Tracker).
-        hand: the kinematic hand, its side and size explicit (maghand.forward.hand.HandModel).
-        device: the unit's coil and marker gains (nominal: all 1); its background is removed from frames by
+        tracker: coil array, excitation and markers (maghand.forward.physics.Tracker; None: the nominal one).
+        hand: the kinematic hand, its side and size explicit (maghand.forward.hand.HandModel; None: the default
+            right hand).
+        device: the unit's coil and marker gains (None: nominal, all 1); its background is removed from frames by
             :meth:`DeviceProfile.correct`, not modelled here.
         noise_v: noise sigma per channel, V (None: 40 dB at the reference pose).
     """
 
-    tracker: Tracker = field(default_factory=Tracker)
-    hand: HandModel = field(default_factory=HandModel)
-    device: DeviceProfile | None = None
-    noise_v: float | None = None
+    tracker: Tracker
+    hand: HandModel
+    device: DeviceProfile
+    noise_v: float
 
-    def __post_init__(self):
-        if self.hand.n_markers != self.tracker.markers.n_markers:
+    def __init__(
+        self,
+        tracker: Tracker | None = None,
+        hand: HandModel | None = None,
+        device: DeviceProfile | None = None,
+        noise_v: float | None = None,
+    ) -> None:
+        tracker = Tracker() if tracker is None else tracker
+        hand = HandModel() if hand is None else hand
+        if hand.n_markers != tracker.markers.n_markers:
             raise ValueError(
-                f"the hand has {self.hand.n_markers} marker sites but the tracker "
-                f"{self.tracker.markers.n_markers} marker frequencies"
+                f"the hand has {hand.n_markers} marker sites but the tracker "
+                f"{tracker.markers.n_markers} marker frequencies"
             )
-        if self.device is None:
-            object.__setattr__(self, "device", DeviceProfile.nominal(self.n_markers, self.n_coils))
-        if self.noise_v is None:
-            object.__setattr__(self, "noise_v", noise_sigma_v(self.tracker, 40.0))
-        if not (np.isfinite(self.noise_v) and self.noise_v > 0):
-            raise ValueError(f"noise sigma must be a positive, finite voltage, got {self.noise_v!r} V")
+        device = DeviceProfile.nominal(tracker.markers.n_markers, tracker.coils.n_coils) if device is None else device
+        noise_v = noise_sigma_v(tracker, 40.0) if noise_v is None else noise_v
+        if not (np.isfinite(noise_v) and noise_v > 0):
+            raise ValueError(f"noise sigma must be a positive, finite voltage, got {noise_v!r} V")
+        for name, value in (("tracker", tracker), ("hand", hand), ("device", device), ("noise_v", noise_v)):
+            object.__setattr__(self, name, value)
 
     @property
     def n_markers(self) -> int:
