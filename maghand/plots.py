@@ -19,7 +19,8 @@ from maghand.io.outputs import write_bytes_atomically
 MARKER_LABELS = ("thumb", "index", "middle", "ring", "little", "back 1", "back 2")
 
 
-def _save(fig, path: Path) -> Path:
+def save_figure(fig, path: Path) -> Path:
+    """Write a figure to ``path`` (format from its suffix, no version or date in a PNG) and close it."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fmt = path.suffix.lstrip(".") or "png"
@@ -89,7 +90,7 @@ def plot_hand_over_array(layout: CoilArray, kin: dict, frames, path: Path, title
         draw_skeleton_3d(ax, kin, frame)
         _array_view(ax, f"frame {frame}")
     fig.suptitle(title)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_marker_heatmaps(voltages: np.ndarray, path: Path, title: str) -> Path:
@@ -108,7 +109,7 @@ def plot_marker_heatmaps(voltages: np.ndarray, path: Path, title: str) -> Path:
         ax.set_yticks([])
         fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04).ax.tick_params(labelsize=6)
     fig.suptitle(title + "  (mV; x right, y up)", fontsize=10)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_loss_history(history, path: Path, reference=None, reference_name: str = "paper") -> Path:
@@ -138,7 +139,7 @@ def plot_loss_history(history, path: Path, reference=None, reference_name: str =
         ax.legend()
     axes[0].set_ylabel("MAE (normalized outputs)")
     fig.suptitle("Fig. 4 (reproduced): training and test loss")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def _cdf(ax, values, label, **style):
@@ -211,7 +212,7 @@ def plot_error_figure(
             ax.grid(alpha=0.3)
     fig.suptitle("Fig. 5 (reproduced): estimation errors on the evaluation session")
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_estimated_skeletons(layout: CoilArray, kin_true: dict, kin_est: dict, frames, path: Path, labels=None) -> Path:
@@ -230,7 +231,7 @@ def plot_estimated_skeletons(layout: CoilArray, kin_true: dict, kin_est: dict, f
         _array_view(ax, f"frame {labels[k]}")
         ax.legend(fontsize=8)
     fig.suptitle("Estimated and true hand skeletons (evaluation session)")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_comparison_cdfs(curves: dict, path: Path, measures=HEADLINE) -> Path:
@@ -257,7 +258,7 @@ def plot_comparison_cdfs(curves: dict, path: Path, measures=HEADLINE) -> Path:
             ax.grid(alpha=0.3)
             ax.legend(fontsize=7)
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_learning_curve(history, path: Path) -> Path:
@@ -276,7 +277,7 @@ def plot_learning_curve(history, path: Path) -> Path:
     ax.grid(alpha=0.3, which="both")
     ax.legend()
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_bound_map(x: np.ndarray, z: np.ndarray, bound_m: np.ndarray, path: Path) -> Path:
@@ -302,7 +303,7 @@ def plot_bound_map(x: np.ndarray, z: np.ndarray, bound_m: np.ndarray, path: Path
         ylabel="height z (mm)",
         title="CRLB of one marker's position (axis +z, median-frequency marker, 40 dB reference SNR)",
     )
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 SNR_STYLES = {
@@ -336,7 +337,7 @@ def plot_error_against_snr(report: dict, paper_medians: dict, measures, path: Pa
     axes[0].legend(fontsize=7)
     fig.suptitle("paper evaluation session: error against SNR")
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_sweep_histories(histories: dict, path: Path) -> Path:
@@ -350,7 +351,7 @@ def plot_sweep_histories(histories: dict, path: Path) -> Path:
         ax.grid(alpha=0.3, which="both")
     axes[0].legend(fontsize=7)
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_distortion_errors(report: dict, path: Path) -> Path:
@@ -382,7 +383,7 @@ def plot_distortion_errors(report: dict, path: Path) -> Path:
     axes[0, 0].legend(fontsize=6)
     fig.suptitle("paper motion with objects: median palm error (dotted: the same motion without the object)")
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_optical_losses(report: dict, path: Path) -> Path:
@@ -405,7 +406,7 @@ def plot_optical_losses(report: dict, path: Path) -> Path:
     ax.legend(fontsize=7, loc="lower right")
     ax.grid(alpha=0.3, axis="x")
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_roc(curves: dict, threshold: float, path: Path) -> Path:
@@ -425,7 +426,7 @@ def plot_roc(curves: dict, threshold: float, path: Path) -> Path:
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=6)
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_error_cdfs(errors: dict, path: Path, title: str) -> Path:
@@ -455,7 +456,7 @@ def plot_error_cdfs(errors: dict, path: Path, title: str) -> Path:
         ax.legend(fontsize=7, loc="lower right")
     fig.suptitle(title)
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_session(time_s: np.ndarray, pose: np.ndarray, valid: np.ndarray, path: Path, title: str, **series) -> Path:
@@ -507,4 +508,4 @@ def plot_session(time_s: np.ndarray, pose: np.ndarray, valid: np.ndarray, path: 
         title + ("  (dashed: ground truth; shaded: not valid)" if truth is not None else "  (shaded: not valid)")
     )
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)

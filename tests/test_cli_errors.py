@@ -383,7 +383,7 @@ def test_a_failing_server_thread_is_one_counted_line_and_exit_2(caplog):
         raise OSError(errno.ENETUNREACH, os.strerror(errno.ENETUNREACH))
 
     with caplog.at_level("ERROR", logger="maghand.record.server"):
-        server._guarded(read_optitrack)
+        server.run_guarded(read_optitrack)
     assert server.counters["thread_failures"] == 1 and server.stop.is_set()
     assert "read_optitrack: " + os.strerror(errno.ENETUNREACH) in caplog.text and "Traceback" not in caplog.text
 
@@ -398,7 +398,7 @@ def test_a_failing_client_loop_is_counted_and_ends_the_session(caplog):
         raise ValueError(f"{source}: a malformed frame")
 
     with caplog.at_level("ERROR", logger="maghand.record.client"):
-        guarded(leap_loop, logging.getLogger("maghand.record.client"), client._thread_failed)("leap")
+        guarded(leap_loop, logging.getLogger("maghand.record.client"), client.thread_failed)("leap")
     assert client.thread_failures == 1 and client.stop.is_set()
     assert "leap_loop: leap: a malformed frame" in caplog.text and "Traceback" not in caplog.text
 

@@ -65,7 +65,7 @@ def test_fig5_marks_the_papers_medians_and_the_reference_and_tells_overlapping_c
     from maghand.report import PAPER_MEDIANS
 
     figures = []
-    monkeypatch.setattr(plots, "_save", lambda fig, path: figures.append(fig) or path)
+    monkeypatch.setattr(plots, "save_figure", lambda fig, path: figures.append(fig) or path)
     reference = reference_errors(ROOT / "results" / "paper")
     frames = np.arange(len(reference["palm_position_m"]))
     plots.plot_error_figure(frames, reference, tmp_path / "f.png", 5, PAPER_MEDIANS, reference, "paper")
@@ -92,7 +92,7 @@ def test_a_png_carries_no_version_and_reports_are_rounded(tmp_path):
     from maghand.report import rounded
 
     fig, _ = plt.subplots()
-    path = plots._save(fig, tmp_path / "x.png")
+    path = plots.save_figure(fig, tmp_path / "x.png")
     assert b"Software" not in path.read_bytes() and b"atplotlib" not in path.read_bytes()
     assert rounded({"a": [0.0014383046200456785, 3, 0.0], "b": {"c": 2.0210987495}}, 6) == {
         "a": [0.00143830, 3, 0.0],

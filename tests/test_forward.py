@@ -51,6 +51,19 @@ def test_loop_field_and_gradient_against_magpylib():
         np.testing.assert_allclose(g[:, 0, :, j], numeric, rtol=1e-5, atol=1e-6 * np.abs(numeric).max())
 
 
+def test_the_field_alone_is_the_field_of_the_field_and_gradient_kernel():
+    """kernels.loop_fields (physics.loop_field's kernel) gives to the bit the field channel_fields gives with
+    the gradient, on and off the axis; physics.loop_field broadcasts scalar radii and currents."""
+    from maghand.forward.physics import loop_field
+
+    points = _loop_points(np.random.default_rng(2))
+    loop = kernels.LoopArrays(np.zeros((1, 3)), np.array([0.015]), np.array([2.5]), np.zeros(1, dtype=np.int64))
+    b, _ = kernels.channel_fields(points, loop, 1)
+    n = len(points)
+    np.testing.assert_array_equal(kernels.loop_fields(points, np.full(n, 0.015), np.full(n, 2.5)), b[:, 0])
+    np.testing.assert_array_equal(loop_field(points, 0.015, 2.5), b[:, 0])
+
+
 def test_field_gradient_is_symmetric_and_traceless():
     """curl B = 0 and div B = 0 outside the wire: the gradient matrix is symmetric with zero trace."""
     rng = np.random.default_rng(1)

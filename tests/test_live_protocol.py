@@ -187,7 +187,7 @@ def _frame(seq, t_us=None):
 def _valid_crc_bad_header(seq):
     """A packet the device sent (its CRC holds) whose header the decoder cannot use (another version)."""
     header = protocol.HEADER.pack(protocol.VERSION + 1, protocol.FRAME_DEMODULATED, seq, seq * 16_667, 7, 32, 0, 0, 0)
-    return protocol._packet(header, np.zeros((7, 32), "<f4").tobytes())
+    return protocol.encode_packet(header, np.zeros((7, 32), "<f4").tobytes())
 
 
 def test_a_valid_crc_frame_with_a_bad_header_arrived_and_is_not_also_lost():
@@ -365,7 +365,7 @@ def test_clock_jumps_compare_the_device_step_with_the_hosts_own_step(caplog):
 
 
 def _packet_with(header_fields, payload: bytes) -> bytes:
-    return protocol._packet(protocol.HEADER.pack(*header_fields), payload)
+    return protocol.encode_packet(protocol.HEADER.pack(*header_fields), payload)
 
 
 @pytest.mark.parametrize(
@@ -408,7 +408,7 @@ def test_decoded_fields_types_and_the_demodulated_headers_zero_raw_fields():
 def test_decoder_counters_accumulate_over_packets_and_feeds():
     decoder = protocol.CobsFrameDecoder()
     good = protocol.encode_demodulated(1, 0, np.zeros((7, 32)))
-    short = protocol._packet(b"\x01\x02", b"")[:-1] + b"\x00"  # a body too short for a header: a CRC error
+    short = protocol.encode_packet(b"\x01\x02", b"")[:-1] + b"\x00"  # a body too short for a header: a CRC error
     chunks = [good[:10], good[10:] + short + short, b"\x05\x00" * 3]
     for chunk in chunks:
         decoder.feed(chunk)

@@ -116,20 +116,20 @@ def test_lsl_stream_equals_the_json_lines_and_carries_device_times(tmp_path):
 
 
 def test_the_nominal_rate_is_the_devices_despite_a_late_first_frame_and_bursts():
-    from maghand.live.lsl import _nominal_rate_hz
+    from maghand.live.lsl import nominal_rate_hz
 
     times = np.arange(32) / 60.0
     late = times.copy()
     late[0] += 0.008  # the first frame written late, the next ones on time (a mean rate reads 61 Hz)
     assert round(31 / (late[-1] - late[0])) == 61
-    assert _nominal_rate_hz(list(late)) == 60.0
+    assert nominal_rate_hz(list(late)) == 60.0
     bursty = times + np.where(np.arange(32) % 4 == 0, 0.004, 0.0)
-    assert _nominal_rate_hz(list(np.sort(bursty))) == 60.0
+    assert nominal_rate_hz(list(np.sort(bursty))) == 60.0
     behind = np.maximum(np.arange(32) / 240.0, np.r_[np.full(8, 0.02), np.zeros(24)])  # late, then caught up
     behind[:8] += np.arange(8) * 1e-5  # the late frames written in a burst, 10 us apart
-    assert _nominal_rate_hz(list(behind)) == 240.0
-    assert _nominal_rate_hz([1.0]) == 0.0 and _nominal_rate_hz([1.0, 1.0]) == 0.0
-    assert _nominal_rate_hz(list(np.arange(32) / 7.5)) == 7.5
+    assert nominal_rate_hz(list(behind)) == 240.0
+    assert nominal_rate_hz([1.0]) == 0.0 and nominal_rate_hz([1.0, 1.0]) == 0.0
+    assert nominal_rate_hz(list(np.arange(32) / 7.5)) == 7.5
 
 
 def test_a_second_outlet_of_a_name_already_on_the_network_is_warned_of_and_another_name_is_not(caplog):

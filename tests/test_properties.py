@@ -132,7 +132,9 @@ def test_a_packet_with_a_good_crc_and_any_header_is_a_frame_or_counted(header, s
     if sized:  # a payload of exactly the size the header announces
         size = markers * coils * 4 if kind == protocol.FRAME_DEMODULATED else coils * n * 2
         payload = (payload * (size // max(len(payload), 1) + 1))[:size] if payload else bytes(size)
-    packet = protocol._packet(protocol.HEADER.pack(version, kind, seq, t_us, markers, coils, rate, n, lsb), payload)
+    packet = protocol.encode_packet(
+        protocol.HEADER.pack(version, kind, seq, t_us, markers, coils, rate, n, lsb), payload
+    )
     decoder = protocol.CobsFrameDecoder()
     frames = decoder.feed(packet)
     assert len(frames) + decoder.counters.bad_headers + decoder.counters.oversized == 1

@@ -315,3 +315,27 @@ def test_the_finger_prior_alone_pulls_each_angle_by_its_offset_over_sigma_square
     np.testing.assert_allclose(gradient[6:], (pose[7:] - centre) / prior_deg**2, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(gradient[:6], 0.0, atol=1e-9)
     assert cost == pytest.approx(np.sum(((pose[7:] - centre) / prior_deg) ** 2))
+
+
+def test_a_continued_track_steps_as_the_one_it_continues():
+    """continue_track: another estimator's last poses, frame counter and coil gains, so that the next frame is
+    fitted as the original would fit it (without the network's pose: from the previous poses alone);
+    frame_count counts the frames stepped since a reset and can be set (a chunk of a recording starts mid-way)."""
+    sim, rec = session(frames=4, seed=5)
+    model = ForwardModel(hand=sim.hand, noise_v=float(sim.noise_std[0, 0]))
+    first, second = RefinedEstimator(model, free_gains=True), RefinedEstimator(model, free_gains=True)
+    for k in range(3):
+        first.step(rec.voltages[k], rec.pose_true[k])
+    assert first.frame_count == 3 and second.frame_count == 0
+    second.continue_track(first)
+    assert second.frame_count == 3
+    np.testing.assert_array_equal(second.coil_gains, first.coil_gains)
+    assert second.coil_gains is not first.coil_gains
+    expected = first.step(rec.voltages[3], None)
+    np.testing.assert_array_equal(second.step(rec.voltages[3], None).pose, expected.pose)
+    second.frame_count = 100
+    assert second.frame_count == 100
+    second.reset()
+    assert second.frame_count == 0
+    with pytest.raises(ValueError, match="needs the network's pose"):
+        second.step(rec.voltages[0], None)  # the continued track is gone with the reset

@@ -118,7 +118,7 @@ def test_the_cdf_figure_is_written_and_never_over_a_file_without_overwrite(files
     code, _, err = scored(capsys, files[1], "--plot", figure)
     assert code == 2 and "--overwrite" in err and figure.read_bytes() == b"keep"
     drawn = []
-    monkeypatch.setattr("maghand.plots._save", lambda fig, path: drawn.append(fig) or path.write_bytes(b"drawn"))
+    monkeypatch.setattr("maghand.plots.save_figure", lambda fig, path: drawn.append(fig) or path.write_bytes(b"drawn"))
     assert scored(capsys, files[1], "--plot", figure, "--overwrite")[0] == 0
     assert figure.read_bytes() == b"drawn" and len(drawn[0].axes) == 4  # three measures and the fingers
     for wrong in (tmp_path / "cdf.txt", files[1]):  # not a figure; the recording itself
@@ -143,7 +143,7 @@ def drawn(monkeypatch):
         path.write_bytes(b"drawn")
         return path
 
-    monkeypatch.setattr(plots, "_save", keep)
+    monkeypatch.setattr(plots, "save_figure", keep)
     return figures
 
 

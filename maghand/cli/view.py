@@ -26,6 +26,7 @@ import numpy as np
 from maghand import logs
 from maghand.cli.options import host, port, positive_float
 from maghand.config import command_parser
+from maghand.pose import FINGER_SLICE, PALM_POSITION_SLICE, PALM_QUATERNION_SLICE
 
 
 def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
@@ -80,9 +81,9 @@ class Replay:
             "warnings": [] if good else ["not valid"],
             "residual": _finite_or_none(self.rec.extras.get("residual"), k),
             "latency_ms": None,
-            "palm_position": pose[:3].tolist() if good else None,
-            "palm_quaternion": pose[3:7].tolist() if good else None,
-            "finger_angles": pose[7:].tolist() if good else None,
+            "palm_position": pose[PALM_POSITION_SLICE].tolist() if good else None,
+            "palm_quaternion": pose[PALM_QUATERNION_SLICE].tolist() if good else None,
+            "finger_angles": pose[FINGER_SLICE].tolist() if good else None,
         }
 
 

@@ -8,11 +8,13 @@ import numpy as np
 import pandas as pd
 
 from maghand.io.outputs import write_text_atomically
-from maghand.pose import FINGER_NAMES, PALM_NAMES
+from maghand.pose import FINGER_NAMES, PALM_NAMES, PALM_POSITION_SLICE, PALM_QUATERNION_SLICE
 
 #: Column names of the pose vector in the table, each with its unit.
 POSE_COLUMNS = (
-    tuple(f"{name}_m" for name in PALM_NAMES[:3]) + PALM_NAMES[3:] + tuple(f"{name}_deg" for name in FINGER_NAMES)
+    tuple(f"{name}_m" for name in PALM_NAMES[PALM_POSITION_SLICE])
+    + PALM_NAMES[PALM_QUATERNION_SLICE]
+    + tuple(f"{name}_deg" for name in FINGER_NAMES)
 )
 
 

@@ -64,7 +64,8 @@ class Frame:
     volts_per_lsb: float = 0.0
 
 
-def _packet(header: bytes, payload: bytes) -> bytes:
+def encode_packet(header: bytes, payload: bytes) -> bytes:
+    """One packet on the wire: header and payload with their CRC-32, COBS-encoded and delimited."""
     body = header + payload
     return cobs.encode(body + CRC.pack(zlib.crc32(body))) + DELIMITER
 
@@ -74,7 +75,7 @@ def encode_demodulated(sequence: int, device_time_us: int, voltages: np.ndarray)
     v = np.ascontiguousarray(voltages, dtype="<f4")
     m, coils = v.shape
     header = HEADER.pack(VERSION, FRAME_DEMODULATED, sequence % 2**32, device_time_us, m, coils, 0, 0, 0.0)
-    return _packet(header, v.tobytes())
+    return encode_packet(header, v.tobytes())
 
 
 def encode_raw(
@@ -91,7 +92,7 @@ def encode_raw(
     header = HEADER.pack(
         VERSION, FRAME_RAW, sequence % 2**32, device_time_us, n_markers, coils, sample_rate_hz, n, volts_per_lsb
     )
-    return _packet(header, s.tobytes())
+    return encode_packet(header, s.tobytes())
 
 
 @dataclass

@@ -30,7 +30,7 @@ from maghand.io.hdf5 import H5PY_ERRORS, open_contained
 from maghand.io.outputs import hdf5_atomically
 from maghand.io.safe import UnsafeInputError, parse_json, quote
 from maghand.layout import N_COILS
-from maghand.pose import PALM_QUATERNION_SLICE, POSE_SIZE
+from maghand.pose import FINGER_SLICE, PALM_POSITION_SLICE, PALM_QUATERNION_SLICE, POSE_SIZE
 
 log = logging.getLogger(__name__)
 
@@ -139,7 +139,7 @@ def validate(rec: Recording, source: str) -> None:
     norms = np.linalg.norm(good[:, PALM_QUATERNION_SLICE], axis=1)
     if good.size and np.max(np.abs(norms - 1)) > 1e-3:
         _fail(source, "pose", "palm quaternions (columns 3-6) must have unit norm")
-    if good.size and (np.any(good[:, 7:] <= -180.0) or np.any(good[:, 7:] > 180.0 + 1e-9)):
+    if good.size and (np.any(good[:, FINGER_SLICE] <= -180.0) or np.any(good[:, FINGER_SLICE] > 180.0 + 1e-9)):
         _fail(source, "pose", "finger angles (columns 7-31) must lie in (-180, 180] degrees")
     if rec.pose_true is not None:
         if rec.pose_true.shape != (n, POSE_SIZE):
@@ -205,8 +205,8 @@ def _check_time(time: np.ndarray, source) -> None:
 
 def _check_palm(poses: np.ndarray, source, name: str, where: str) -> None:
     """Palm positions (columns 0-2, m) within WORKING_VOLUME_M of the array's centre."""
-    if poses.size and np.max(np.abs(poses[:, :3])) > WORKING_VOLUME_M:
-        worst = np.max(np.abs(poses[:, :3]))
+    if poses.size and np.max(np.abs(poses[:, PALM_POSITION_SLICE])) > WORKING_VOLUME_M:
+        worst = np.max(np.abs(poses[:, PALM_POSITION_SLICE]))
         _fail(source, name, f"a palm coordinate of {worst:.3g} m{where}: outside the +-{WORKING_VOLUME_M} m volume")
 
 

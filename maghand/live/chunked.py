@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from maghand.live.adapter import FieldCheck, LiveEstimator
+from maghand.pose import FINGER_SLICE, PALM_POSITION_SLICE
 
 #: Frames estimated before a chunk's first and dropped (10 s at 120 Hz; see the module's docstring).
 WARMUP_FRAMES = 1_200
@@ -248,8 +249,8 @@ class ChunkedJob:
         for chunk, part, after in zip(chunks, parts, parts[1:]):
             extra = chunk.end - chunk.stop
             d = np.abs(part["pose"][-extra:] - after["pose"][:extra]) if extra else np.zeros((0, 32))
-            seams_m.append(float(np.nanmax(d[:, :3], initial=0.0)))
-            seams_deg.append(float(np.nanmax(d[:, 7:], initial=0.0)))
+            seams_m.append(float(np.nanmax(d[:, PALM_POSITION_SLICE], initial=0.0)))
+            seams_deg.append(float(np.nanmax(d[:, FINGER_SLICE], initial=0.0)))
         kept = [c.stop - c.start for c in chunks]
         out: dict[str, Any] = {
             key: np.concatenate([p[key][:k] for p, k in zip(parts, kept)])

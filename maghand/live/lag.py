@@ -19,6 +19,7 @@ from collections import deque
 import numpy as np
 
 from maghand.classical.smoothing import smooth_trajectory, smoothed_pose
+from maghand.pose import FINGER_SLICE, PALM_POSITION_SLICE, PALM_QUATERNION_SLICE
 
 __all__ = ["FixedLag", "record_pose", "smooth_trajectory", "smoothed_pose"]
 
@@ -107,7 +108,7 @@ class FixedLag:
         frame[slot] = {
             **record,
             "lag_frames": self.lag,
-            "palm_position": [round(float(v), 6) for v in smoothed[:3]],
-            "palm_quaternion": [round(float(v), 6) for v in smoothed[3:7]],
-            "finger_angles": [round(float(v), 3) for v in smoothed[7:]],
+            "palm_position": [round(float(v), 6) for v in smoothed[PALM_POSITION_SLICE]],
+            "palm_quaternion": [round(float(v), 6) for v in smoothed[PALM_QUATERNION_SLICE]],
+            "finger_angles": [round(float(v), 3) for v in smoothed[FINGER_SLICE]],
         }

@@ -135,7 +135,7 @@ class PoseOutlet:
                 self.first_device_times.append(device_time_us * 1e-6)
         self.pending.append((sample_of(records), records[0]["device_time_us"] * 1e-6))
         if self.outlet is None and len(self.first_device_times) >= RATE_FRAMES:
-            self.open(_nominal_rate_hz(self.first_device_times))
+            self.open(nominal_rate_hz(self.first_device_times))
         if self.outlet is not None:
             self._send()
 
@@ -166,14 +166,14 @@ class PoseOutlet:
 
     def close(self) -> None:
         if self.outlet is None and self.pending:  # a session shorter than RATE_FRAMES frames: send them anyway
-            self.open(_nominal_rate_hz(self.first_device_times))
+            self.open(nominal_rate_hz(self.first_device_times))
         if self.outlet is not None:
             self._send()
             time.sleep(0.2)  # let connected inlets take the last samples before the outlet goes
             self.outlet = None
 
 
-def _nominal_rate_hz(device_times_s: list[float]) -> float:
+def nominal_rate_hz(device_times_s: list[float]) -> float:
     """The nominal frame rate of a device from its first frames' times, 1/s: one over the Theil-Sen slope of time
     against frame (the median of every pair's period: a late first frame moves a mean rate, a burst of frames
     written at once the median step, neither this), to whole Hz (a tracker runs at a whole rate); below 10 Hz to

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from maghand.pose import PALM_POSITION_SLICE, PALM_QUATERNION_SLICE
+
 #: Default smallest peak voltage (V) over all markers and coils that counts as a hand being present:
 #: a hand anywhere in the working volume gives at least 0.5 mV at the strongest coil (simulated
 #: generalist distribution, 1st percentile 0.6 mV); noise alone at 40 dB peaks near 0.3 mV.
@@ -35,10 +37,10 @@ def output_warnings(pose: np.ndarray) -> list[str]:
     if not np.all(np.isfinite(pose)):
         return ["non-finite output"]
     out = []
-    position = pose[:3]
+    position = pose[PALM_POSITION_SLICE]
     if any(not lo <= p <= hi for p, (lo, hi) in zip(position, WORKING_VOLUME_M)):
         out.append("outside working volume")
-    if abs(float(np.linalg.norm(pose[3:7])) - 1.0) > QUATERNION_NORM_TOLERANCE:
+    if abs(float(np.linalg.norm(pose[PALM_QUATERNION_SLICE])) - 1.0) > QUATERNION_NORM_TOLERANCE:
         out.append("non-unit quaternion")
     return out
 

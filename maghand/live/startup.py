@@ -19,6 +19,8 @@ import time
 
 import numpy as np
 
+from maghand.pose import PALM_POSITION_SLICE, PALM_QUATERNION_SLICE, POSE_SIZE
+
 log = logging.getLogger(__name__)
 
 #: Synthetic frames of the warm-up: the network, the refined fit's first frame and its tracking path.
@@ -34,8 +36,8 @@ def warm_up_volts(live) -> tuple[np.ndarray, list[np.ndarray]]:
 
     volts, poses = [], []
     for hand in live.hands:
-        pose = np.zeros(32)
-        pose[:3], pose[6] = WARM_UP_PALM_M, 1.0
+        pose = np.zeros(POSE_SIZE)
+        pose[PALM_POSITION_SLICE], pose[PALM_QUATERNION_SLICE] = WARM_UP_PALM_M, (0.0, 0.0, 0.0, 1.0)
         side = hand.hand if hand.hand in ("right", "left") else "right"
         volts.append(forward_for(hand.runtime.metadata, side).voltages(pose)[0])
         poses.append(pose)

@@ -401,7 +401,7 @@ class RecordClient:
         if self.lsl is not None:
             loops.append((self.lsl_loop, ()))
         threads = [  # a loop that fails is one counted line and ends the session (exit 2), the frames kept
-            threading.Thread(target=boundary.guarded(loop, log, self._thread_failed), args=args, daemon=True)
+            threading.Thread(target=boundary.guarded(loop, log, self.thread_failed), args=args, daemon=True)
             for loop, args in loops
         ]
         for t in threads:
@@ -464,7 +464,8 @@ class RecordClient:
         leap_source.close()
         return EXIT_USER_ERROR if self.thread_failures else 0
 
-    def _thread_failed(self) -> None:
+    def thread_failed(self) -> None:
+        """Count a failed source or sender thread and end the session."""
         self.thread_failures += 1
         self.stop.set()
 

@@ -49,7 +49,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from maghand import logs
-from maghand.pose import FINGER_SLICE, PALM_POSITION_SLICE, PALM_QUATERNION_SLICE
+from maghand.pose import FINGER_SLICE, PALM_POSITION_SLICE, PALM_QUATERNION_SLICE, PALM_SLICE
 from maghand.record.world import World
 from maghand.sim.groundtruth import GroundTruthModel
 
@@ -278,7 +278,7 @@ def run_optitrack(args: EmulatorSettings, world: World, rng: np.random.Generator
         pass
     finally:
         sock.close()
-        write_log(args.log, schedule, valid, sent, pose_true=truth[:, :7])
+        write_log(args.log, schedule, valid, sent, pose_true=truth[:, PALM_SLICE])
     print(f"optitrack: sent {sent.sum()} of {sent.size} frames", file=sys.stderr, flush=True)
     return 0
 

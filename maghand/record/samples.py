@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 from maghand.io.outputs import write_bytes_atomically, write_text_atomically
+from maghand.pose import PALM_POSITION_SLICE, PALM_QUATERNION_SLICE, PALM_SLICE
 
 WORLD_SEED = 7
 IM3D_START_S, MOTIVE_AHEAD_S, LEAP_AHEAD_S = 5.0, 100.0, 9.0
@@ -74,9 +75,9 @@ def write_samples(out: Path, seconds: float = 1.5) -> dict:
         ),
     )
     opti_t = 0.003 + np.arange(int(seconds * 120)) / 120
-    palm = world.pose(opti_t)[:, :7]
+    palm = world.pose(opti_t)[:, PALM_SLICE]
     occluded = (opti_t > 0.5) & (opti_t < 0.6)
-    pos_m, quat_m = optitrack.MotiveFrame("y").from_array(palm[:, :3], palm[:, 3:7])
+    pos_m, quat_m = optitrack.MotiveFrame("y").from_array(palm[:, PALM_POSITION_SLICE], palm[:, PALM_QUATERNION_SLICE])
     write_motive_csv(out / "motive_take.csv", opti_t + MOTIVE_AHEAD_S, pos_m, quat_m, ~occluded, units="Millimeters")
     leap_t = 0.002 + np.arange(int(seconds * 110)) / 110
     pose = world.pose(leap_t)

@@ -378,7 +378,7 @@ class RecordServer:
         log.info(f"listening on {self.settings.bind}:{listener.getsockname()[1]}")
         print(f"port: {listener.getsockname()[1]}", flush=True)
         threads = [
-            threading.Thread(target=self._guarded, args=(f,), daemon=True, name=f.__name__)
+            threading.Thread(target=self.run_guarded, args=(f,), daemon=True, name=f.__name__)
             for f in (self.read_im3d, self.read_optitrack, self.send_loop)
         ]
         for t in threads:
@@ -423,11 +423,12 @@ class RecordServer:
         log.info(f"done {json.dumps(self.counters)}")
         return EXIT_USER_ERROR if self.counters["thread_failures"] else 0
 
-    def _guarded(self, source) -> None:
+    def run_guarded(self, source) -> None:
         """Run a source or sender thread; its failure is one counted line and stops the server (exit 2)."""
-        boundary.guarded(source, log, self._thread_failed)()
+        boundary.guarded(source, log, self.thread_failed)()
 
-    def _thread_failed(self) -> None:
+    def thread_failed(self) -> None:
+        """Count a failed source or sender thread and stop the server."""
         self.counters["thread_failures"] += 1
         self.stop.set()
 
