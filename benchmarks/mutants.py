@@ -63,9 +63,9 @@ MUTANTS = (
     ),
     Mutant(
         "loop field: a^2 - r^2 written a^2 + r^2",
-        "maghand/forward/physics.py",
-        "bz = c * ((a * a - r2) * e + alpha2 * k)",
-        "bz = c * ((a * a + r2) * e + alpha2 * k)",
+        "maghand/forward/kernels.py",
+        "num = (a * a - r2) * e + alpha2 * k",
+        "num = (a * a + r2) * e + alpha2 * k",
         ("tests/test_objects.py", "tests/test_physics.py"),
     ),
     Mutant(
