@@ -52,11 +52,11 @@ def test_decoder_appends_in_place_in_a_long_run_without_delimiter():
     junk = bytes(np.random.default_rng(0).integers(1, 256, 600_000, dtype=np.uint8))
     decoder = protocol.CobsFrameDecoder()
     decoder.feed(b"\x00")
-    buffer = decoder._buffer
+    buffer = decoder.buffer
     for k in range(0, len(junk), 64):
         decoder.feed(junk[k : k + 64])
-        if len(decoder._buffer):
-            assert decoder._buffer is buffer, f"buffer replaced at byte {k}"
+        if len(decoder.buffer):
+            assert decoder.buffer is buffer, f"buffer replaced at byte {k}"
     assert decoder.counters.oversized >= 1
     frames = protocol.encode_demodulated(9, 0, np.ones((7, 32))) + protocol.encode_demodulated(10, 0, np.ones((7, 32)))
     assert 10 in [f.sequence for f in decoder.feed(frames)], "the decoder resynchronises after the junk"

@@ -548,7 +548,7 @@ def test_every_overflow_without_a_delimiter_is_counted_and_a_run_at_the_limit_is
     assert decoder.counters.oversized == 2
     decoder = protocol.CobsFrameDecoder()
     decoder.feed(protocol.encode_demodulated(0, 0, np.full((7, 32), 1e-3)) + b"\x01" * limit)
-    assert decoder.counters.oversized == 0 and len(decoder._buffer) == limit
+    assert decoder.counters.oversized == 0 and len(decoder.buffer) == limit
 
 
 def test_a_rejected_first_frame_neither_breaks_the_count_nor_is_lost():

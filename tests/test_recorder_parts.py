@@ -126,8 +126,11 @@ def test_device_clock_envelope_is_exact_on_a_line_and_below_every_sample():
     clock = DeviceClock(bucket_s=0.5)
     for d, y in zip(device, lag):
         clock.map(d, d + y)
-    for _, d, y in clock._buckets:
-        assert clock.offset_at(d) <= y + 1e-12
+    bucket = (device // 0.5).astype(int)
+    kept = device >= device[-1] - clock.window_s + 0.5  # within the window: every such bucket's minimum is kept
+    for b in np.unique(bucket[kept]):
+        fastest = np.flatnonzero(bucket == b)[np.argmin(lag[bucket == b])]
+        assert clock.offset_at(device[fastest]) <= lag[fastest] + 1e-12
     np.testing.assert_allclose(
         [clock.offset_at(d) for d in (0.0, 10.0, 20.0)], 5.0 - 40e-6 * np.array([0, 10, 20.0]), atol=1e-9
     )

@@ -435,6 +435,8 @@ def test_thirty_byte_flipped_files_load_or_name_the_file(free_session, tmp_path)
 
 def test_a_writer_out_of_disk_space_leaves_its_complete_frames(tmp_path, caplog):
     """The full-disk case of ``record client``: the file closed, one field 15 frames short of the others."""
+    import h5py
+
     from maghand.io.recording import load
     from maghand.io.streaming import StreamingRecordingWriter
 
@@ -442,9 +444,9 @@ def test_a_writer_out_of_disk_space_leaves_its_complete_frames(tmp_path, caplog)
     writer = StreamingRecordingWriter(tmp_path / "s.h5", 7, {**attrs, "hand": "right"})
     for k in range(772):
         writer.append(time=k / 120, voltages=np.full((7, 32), 1e-3), pose=np.r_[np.zeros(6), 1, np.zeros(25)], valid=1)
-    writer.flush()
-    writer._datasets["pose"].resize(757, axis=0)  # the disk filled while pose was written
     writer.close()
+    with h5py.File(tmp_path / "s.h5", "a") as f:
+        f["pose"].resize(757, axis=0)  # the disk filled while pose was written
     rec = load(tmp_path / "s.h5")
     assert rec.n_frames == 757 and rec.time[-1] == pytest.approx(756 / 120)
     assert "15 frames that only some fields hold are left out (757 complete frames kept)" in caplog.text

@@ -122,26 +122,31 @@ class FrameDecoder(Protocol):
 
 @dataclass
 class CobsFrameDecoder:
-    """Decoder of the maghand protocol: split at zeros, COBS-decode, check CRC and header."""
+    """Decoder of the maghand protocol: split at zeros, COBS-decode, check CRC and header.
+
+    Attributes:
+        counters: what the decoder has seen.
+        buffer: the bytes received since the last delimiter (the packet in progress), grown in place.
+    """
 
     counters: DecoderCounters = field(default_factory=DecoderCounters)
-    _buffer: bytearray = field(default_factory=bytearray)
+    buffer: bytearray = field(default_factory=bytearray)
 
     def feed(self, data: bytes) -> list[Frame]:
         self.counters.bytes_in += len(data)
         if DELIMITER not in data:
             # No frame ends in this chunk: append in place (amortised O(len(data)); the buffer is not copied).
-            self._buffer += data
-            if len(self._buffer) > 2 * MAX_PACKET:  # a long run without delimiter is garbage: drop it, resync
+            self.buffer += data
+            if len(self.buffer) > 2 * MAX_PACKET:  # a long run without delimiter is garbage: drop it, resync
                 self.counters.oversized += 1
-                self._buffer.clear()
+                self.buffer.clear()
             return []
-        self._buffer += data
-        *packets, rest = bytes(self._buffer).split(DELIMITER)
+        self.buffer += data
+        *packets, rest = bytes(self.buffer).split(DELIMITER)
         if len(rest) > 2 * MAX_PACKET:
             self.counters.oversized += 1
             rest = b""
-        self._buffer = bytearray(rest)
+        self.buffer = bytearray(rest)
         frames = []
         for packet in packets:
             if packet:
