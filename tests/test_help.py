@@ -26,7 +26,7 @@ def options(parser: argparse.ArgumentParser):
     return [
         a
         for a in parser._actions
-        if a.option_strings and not isinstance(a, (argparse._HelpAction, argparse._VersionAction))
+        if a.option_strings and not {"-h", "--version"} & set(a.option_strings)
     ]
 
 
