@@ -17,7 +17,7 @@ FINGER_JOINTS = (
     "intermediate_flexion",
     "distal_flexion",
 )
-PALM_NAMES = ("palm_x", "palm_y", "palm_z", "palm_qx", "palm_qy", "palm_qz", "palm_qw")
+PALM_NAMES: tuple[str, ...] = ("palm_x", "palm_y", "palm_z", "palm_qx", "palm_qy", "palm_qz", "palm_qw")
 FINGER_NAMES = tuple(f"{finger}_{joint}" for finger in FINGERS for joint in FINGER_JOINTS)
 #: The 32 names of the pose vector, in order (palm 0-6, fingers 7-31; docs/recording-format.md).
 POSE_NAMES = PALM_NAMES + FINGER_NAMES
