@@ -105,3 +105,24 @@ def test_canonical_quaternions_normalise_and_put_w_non_negative_per_row():
 
 def test_the_default_grid_permutation_is_the_identity():
     np.testing.assert_array_equal(grid_permutation(), np.arange(32))
+
+
+def test_the_pose_and_fit_parameter_slices_partition_their_vectors_by_name():
+    """The pose's slices cover its 32 values once, in order, each finger's 5 angles at FINGER_START + 5 f; the
+    31 fit parameters are the pose with the quaternion's 4 values replaced by a rotation vector's 3."""
+    from maghand import pose as p
+
+    names = np.array(p.POSE_NAMES)
+    assert list(names[p.PALM_SLICE]) == list(p.PALM_NAMES) and list(names[p.FINGER_SLICE]) == list(p.FINGER_NAMES)
+    parts = [p.PALM_POSITION_SLICE, p.PALM_QUATERNION_SLICE, p.FINGER_SLICE]
+    np.testing.assert_array_equal(np.concatenate([np.arange(p.POSE_SIZE)[s] for s in parts]), np.arange(32))
+    assert list(names[p.PALM_QUATERNION_SLICE]) == ["palm_qx", "palm_qy", "palm_qz", "palm_qw"]
+    for f, finger in enumerate(p.FINGERS):
+        first = p.FINGER_START + p.JOINTS_PER_FINGER * f
+        assert names[first] == f"{finger}_proximal_flexion" and names[first + 4] == f"{finger}_distal_flexion"
+    params = [p.PARAM_PALM_SLICE, p.PARAM_FINGER_SLICE]
+    np.testing.assert_array_equal(np.concatenate([np.arange(p.N_PARAMS)[s] for s in params]), np.arange(31))
+    assert np.arange(p.N_PARAMS)[p.PARAM_ROTATION_SLICE].tolist() == [3, 4, 5]
+    assert np.arange(p.N_PARAMS)[p.PALM_POSITION_SLICE].tolist() == [0, 1, 2]
+    assert len(np.arange(p.N_PARAMS)[p.PARAM_FINGER_SLICE]) == p.N_FINGER_ANGLES == 25
+    assert p.PARAM_FINGER_START == p.PARAM_FINGER_SLICE.start
