@@ -5,10 +5,13 @@ Written by hand and compiled with numba because the refined estimator needs volt
 and maghand.forward.hand, kept as the tested reference) costs 0.1-0.3 ms of Python overhead per call before any
 arithmetic, and central differences of the whole chain need 63 of them. Everything here is analytic:
 
-- Loop field B and its gradient dB_i/dx_j of a circular loop, from the closed form in
-  :func:`maghand.forward.physics.loop_field` and its derivatives in rho and z (dK/dm = (E - (1-m) K) / (2m(1-m)),
-  dE/dm = (E - K) / (2m)); dB_rho/dz and dB_rho/drho follow from curl B = 0 and div B = 0. The complete elliptic
-  integrals by the arithmetic-geometric mean (full double precision in 4-6 steps; numba cannot call scipy.special).
+- Loop field B and its gradient dB_i/dx_j of a circular loop: the closed form (written out in
+  :func:`maghand.forward.physics.loop_field`, which calls :func:`loop_fields` here: the project's one loop field)
+  and its derivatives in rho and z (dK/dm = (E - (1-m) K) / (2m(1-m)), dE/dm = (E - K) / (2m)); dB_rho/dz and
+  dB_rho/drho follow from curl B = 0 and div B = 0. The complete elliptic integrals by the arithmetic-geometric
+  mean (full double precision in 4-6 steps; numba cannot call scipy.special).
+- The arrays of a hand, a tracker's loops and a unit's gains travel as the NamedTuples :class:`HandArrays`,
+  :class:`LoopArrays` and :class:`GainArrays` (maghand.forward.model.ForwardModel builds them once).
 - Marker positions and axes of the kinematic hand (maghand.forward.hand.HandModel) with rotation matrices, and
   their derivatives: a joint of unit axis w at centre c moves a point p by w x (p - c) and turns an axis n by
   w x n per radian.
