@@ -23,11 +23,7 @@ def every_parser():
 
 
 def options(parser: argparse.ArgumentParser):
-    return [
-        a
-        for a in parser._actions
-        if a.option_strings and not {"-h", "--version"} & set(a.option_strings)
-    ]
+    return [a for a in parser._actions if a.option_strings and not {"-h", "--version"} & set(a.option_strings)]
 
 
 @pytest.mark.parametrize("prog,parser", list(every_parser()), ids=lambda p: p if isinstance(p, str) else "")
