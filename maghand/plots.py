@@ -26,7 +26,8 @@ if TYPE_CHECKING:
 MARKER_LABELS = ("thumb", "index", "middle", "ring", "little", "back 1", "back 2")
 
 
-def _save(fig: Figure, path: Path) -> Path:
+def save_figure(fig: Figure, path: Path) -> Path:
+    """Write a figure to ``path`` (format from its suffix, no version or date in a PNG) and close it."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fmt = path.suffix.lstrip(".") or "png"
@@ -99,7 +100,7 @@ def plot_hand_over_array(layout: CoilArray, kin: dict, frames: Iterable[int], pa
         draw_skeleton_3d(ax, kin, frame)
         _array_view(ax, f"frame {frame}")
     fig.suptitle(title)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_marker_heatmaps(voltages: np.ndarray, path: Path, title: str) -> Path:
@@ -118,7 +119,7 @@ def plot_marker_heatmaps(voltages: np.ndarray, path: Path, title: str) -> Path:
         ax.set_yticks([])
         fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04).ax.tick_params(labelsize=6)
     fig.suptitle(title + "  (mV; x right, y up)", fontsize=10)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_loss_history(
@@ -150,7 +151,7 @@ def plot_loss_history(
         ax.legend()
     axes[0].set_ylabel("MAE (normalized outputs)")
     fig.suptitle("Fig. 4 (reproduced): training and test loss")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def _cdf(ax, values, label, **style):
@@ -223,7 +224,7 @@ def plot_error_figure(
             ax.grid(alpha=0.3)
     fig.suptitle("Fig. 5 (reproduced): estimation errors on the evaluation session")
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_estimated_skeletons(
@@ -249,7 +250,7 @@ def plot_estimated_skeletons(
         _array_view(ax, f"frame {shown[k]}")
         ax.legend(fontsize=8)
     fig.suptitle("Estimated and true hand skeletons (evaluation session)")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_comparison_cdfs(curves: dict, path: Path, measures: Sequence[str] = HEADLINE) -> Path:
@@ -274,7 +275,7 @@ def plot_comparison_cdfs(curves: dict, path: Path, measures: Sequence[str] = HEA
             ax.grid(alpha=0.3)
             ax.legend(fontsize=7)
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_learning_curve(history: Mapping[str, Any], path: Path) -> Path:
@@ -293,7 +294,7 @@ def plot_learning_curve(history: Mapping[str, Any], path: Path) -> Path:
     ax.grid(alpha=0.3, which="both")
     ax.legend()
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_bound_map(x: np.ndarray, z: np.ndarray, bound_m: np.ndarray, path: Path) -> Path:
@@ -319,7 +320,7 @@ def plot_bound_map(x: np.ndarray, z: np.ndarray, bound_m: np.ndarray, path: Path
         ylabel="height z (mm)",
         title="CRLB of one marker's position (axis +z, median-frequency marker, 40 dB reference SNR)",
     )
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 #: The SNR figure's colour and line style of each estimator and bound (a data table).
@@ -354,7 +355,7 @@ def plot_error_against_snr(report: dict, paper_medians: dict, measures: Sequence
     axes[0].legend(fontsize=7)
     fig.suptitle("paper evaluation session: error against SNR")
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_sweep_histories(histories: dict, path: Path) -> Path:
@@ -368,7 +369,7 @@ def plot_sweep_histories(histories: dict, path: Path) -> Path:
         ax.grid(alpha=0.3, which="both")
     axes[0].legend(fontsize=7)
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_distortion_errors(report: dict, path: Path) -> Path:
@@ -400,7 +401,7 @@ def plot_distortion_errors(report: dict, path: Path) -> Path:
     axes[0, 0].legend(fontsize=6)
     fig.suptitle("paper motion with objects: median palm error (dotted: the same motion without the object)")
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_optical_losses(report: dict, path: Path) -> Path:
@@ -423,7 +424,7 @@ def plot_optical_losses(report: dict, path: Path) -> Path:
     ax.legend(fontsize=7, loc="lower right")
     ax.grid(alpha=0.3, axis="x")
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_roc(curves: dict, threshold: float, path: Path) -> Path:
@@ -443,7 +444,7 @@ def plot_roc(curves: dict, threshold: float, path: Path) -> Path:
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=6)
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_error_cdfs(errors: dict, path: Path, title: str) -> Path:
@@ -473,7 +474,7 @@ def plot_error_cdfs(errors: dict, path: Path, title: str) -> Path:
         ax.legend(fontsize=7, loc="lower right")
     fig.suptitle(title)
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_session(
@@ -527,4 +528,4 @@ def plot_session(
         title + ("  (dashed: ground truth; shaded: not valid)" if truth is not None else "  (shaded: not valid)")
     )
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)

@@ -27,12 +27,25 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
 
 from maghand.classical.lm import GAIN_LIMITS, fit_pose
 from maghand.classical.lm import _apply_step as lm_apply_step
 from maghand.forward.hand import HandModel
-from maghand.forward.model import N_PARAMS, ForwardModel
-from maghand.pose import POSE_SIZE
+from maghand.forward.model import ForwardModel
+from maghand.pose import (
+    FINGER_SLICE,
+    FINGER_START,
+    JOINTS_PER_FINGER,
+    N_PARAMS,
+    PALM_POSITION_SLICE,
+    PALM_QUATERNION_SLICE,
+    PARAM_FINGER_SLICE,
+    PARAM_FINGER_START,
+    PARAM_PALM_SLICE,
+    PARAM_ROTATION_SLICE,
+    POSE_SIZE,
+)
 
 #: No bound on any of the 31 fit parameters (a prediction is not clipped).
 UNBOUNDED = np.full(N_PARAMS, np.inf)
@@ -106,9 +119,9 @@ def extrapolate(previous: np.ndarray, before: np.ndarray | None) -> np.ndarray:
     if before is None:
         return previous.copy()
     step = np.empty(N_PARAMS)
-    step[:3] = previous[:3] - before[:3]
-    step[3:6] = relative_rotvec(before[3:7], previous[3:7])
-    step[6:] = previous[7:] - before[7:]
+    step[PALM_POSITION_SLICE] = previous[PALM_POSITION_SLICE] - before[PALM_POSITION_SLICE]
+    step[PARAM_ROTATION_SLICE] = relative_rotvec(before[PALM_QUATERNION_SLICE], previous[PALM_QUATERNION_SLICE])
+    step[PARAM_FINGER_SLICE] = previous[FINGER_SLICE] - before[FINGER_SLICE]
     return apply_step(previous, step, -UNBOUNDED, UNBOUNDED)
 
 
@@ -194,6 +207,23 @@ class RefinedEstimator:
         self._lost_streak = 0
         self._last_settle: float | None = None
 
+    @property
+    def frame_count(self) -> int:
+        """Frames stepped since the last reset: the phase of the network's start, tried on every
+        ``network_every``-th frame (a chunk of a recording estimated on its own sets the sequential pass's)."""
+        return self._frames
+
+    @frame_count.setter
+    def frame_count(self, value: int) -> None:
+        self._frames = int(value)
+
+    def continue_track(self, other: RefinedEstimator) -> None:
+        """Go on from another estimator's track: its last poses, frame counter and learned coil gains (each
+        hypothesis of a HandSelectingEstimator's next phase starts from the best one's)."""
+        self._history = list(other._history)
+        self._frames = other._frames
+        self.coil_gains = other.coil_gains.copy()
+
     # -- one start --------------------------------------------------------------------------------------------
 
     def _gains(self, unit: np.ndarray, data: np.ndarray) -> np.ndarray:
@@ -224,9 +254,9 @@ class RefinedEstimator:
             self.tolerance,
             MAX_STEP_M,
             MAX_STEP_DEG,
-            model._hand_arrays,
-            model._loop_arrays,
-            *model._gains,
+            model.hand_arrays,
+            model.loop_arrays,
+            *model.gain_arrays,
         )
 
     def fit_frame(
@@ -257,24 +287,29 @@ class RefinedEstimator:
         fingers are independent: one forward call serves all five, and each finger accepts or rejects its own
         step with its own damping). A joint fit from a start whose fingers are off by 10-20 degrees otherwise
         lets the worst finger drag the palm into another basin."""
-        fingers = self.model._hand_arrays[4]
+        fingers = self.model.hand_arrays.site_finger
         palm_markers = np.flatnonzero(fingers < 0)
         finger_markers = np.flatnonzero(fingers >= 0)
         pose = start.copy()
-        pose[7:] = np.clip(pose[7:], self.lower[6:], self.upper[6:])
-        pose[:3] = np.clip(pose[:3], self.lower[:3], self.upper[:3])
+        pose[FINGER_SLICE] = np.clip(pose[FINGER_SLICE], self.lower[PARAM_FINGER_SLICE], self.upper[PARAM_FINGER_SLICE])
+        pose[PALM_POSITION_SLICE] = np.clip(
+            pose[PALM_POSITION_SLICE], self.lower[PALM_POSITION_SLICE], self.upper[PALM_POSITION_SLICE]
+        )
         # The palm, on the palm markers.
         resid, jac = self._marker_residuals(pose, data)
-        r, j = resid[palm_markers].ravel(), jac[palm_markers][..., :6].reshape(-1, 6)
+        r, j = resid[palm_markers].ravel(), jac[palm_markers][..., PARAM_PALM_SLICE].reshape(-1, PARAM_FINGER_START)
         cost, damping = float(r @ r), INITIAL_DAMPING
         for _ in range(calls):
             h = j.T @ j
             step = np.zeros(N_PARAMS)
-            step[:6] = -np.linalg.solve(h + damping * np.diag(np.diag(h) + 1e-30), j.T @ r)
-            step[:3] *= min(1.0, MAX_STEP_M / max(float(np.sqrt(step[:3] @ step[:3])), 1e-12))
+            step[PARAM_PALM_SLICE] = -np.linalg.solve(h + damping * np.diag(np.diag(h) + 1e-30), j.T @ r)
+            step[PALM_POSITION_SLICE] *= min(
+                1.0, MAX_STEP_M / max(float(np.sqrt(step[PALM_POSITION_SLICE] @ step[PALM_POSITION_SLICE])), 1e-12)
+            )
             candidate = apply_step(pose, step, self.lower, self.upper)
             new_resid, new_jac = self._marker_residuals(candidate, data)
-            nr, nj = new_resid[palm_markers].ravel(), new_jac[palm_markers][..., :6].reshape(-1, 6)
+            nr = new_resid[palm_markers].ravel()
+            nj = new_jac[palm_markers][..., PARAM_PALM_SLICE].reshape(-1, PARAM_FINGER_START)
             if float(nr @ nr) < cost:
                 pose, resid, jac, r, j, cost = candidate, new_resid, new_jac, nr, nj, float(nr @ nr)
                 damping = max(damping / 3, 1e-7)
@@ -282,15 +317,15 @@ class RefinedEstimator:
                 damping *= 4
         # The fingers, each on its own marker, with the palm held: first a coarse search over each finger's range
         # (all fingers at once: one pose per grid point), where the start's angles do not explain the marker.
-        columns = 6 + 5 * fingers[finger_markers][:, None] + np.arange(5)  # (F, 5) parameter indices
-        angle_index = columns - 6
+        angle_index = JOINTS_PER_FINGER * fingers[finger_markers][:, None] + np.arange(JOINTS_PER_FINGER)  # (F, 5)
+        columns = PARAM_FINGER_START + angle_index  # (F, 5) parameter indices
         pose = self._search_fingers(pose, resid, data, finger_markers, angle_index)
         resid, jac = self._marker_residuals(pose, data)
         eye = np.eye(5) / self.prior_deg**2
-        damping = np.full(len(finger_markers), INITIAL_DAMPING)
+        finger_damping = np.full(len(finger_markers), INITIAL_DAMPING)
 
         def finger_costs(res, p):
-            prior = (p[7:][angle_index] - prior_centre[angle_index]) / self.prior_deg
+            prior = (p[FINGER_SLICE][angle_index] - prior_centre[angle_index]) / self.prior_deg
             return np.sum(res[finger_markers] ** 2, axis=1) + np.sum(prior**2, axis=1)
 
         costs = finger_costs(resid, pose)
@@ -299,20 +334,20 @@ class RefinedEstimator:
             h = np.einsum("fjq,fjr->fqr", jf, jf) + eye
             grad = (
                 np.einsum("fjq,fj->fq", jf, resid[finger_markers])
-                + (pose[7:][angle_index] - prior_centre[angle_index]) / self.prior_deg**2
+                + (pose[FINGER_SLICE][angle_index] - prior_centre[angle_index]) / self.prior_deg**2
             )
-            angles = pose[7:][angle_index]
-            frozen = ((angles <= self.lower[6:][angle_index] + 1e-9) & (grad > 0)) | (
-                (angles >= self.upper[6:][angle_index] - 1e-9) & (grad < 0)
+            angles = pose[FINGER_SLICE][angle_index]
+            frozen = ((angles <= self.lower[PARAM_FINGER_SLICE][angle_index] + 1e-9) & (grad > 0)) | (
+                (angles >= self.upper[PARAM_FINGER_SLICE][angle_index] - 1e-9) & (grad < 0)
             )
             if frozen.any():  # projected Newton, as in _fit
                 keep = ~frozen
                 h = h * keep[:, :, None] * keep[:, None, :] + frozen[:, :, None] * np.eye(5)
                 grad = np.where(frozen, 0.0, grad)
             diag = np.einsum("fqq->fq", h)
-            steps = -np.linalg.solve(h + damping[:, None, None] * (diag[:, :, None] * np.eye(5)), grad[..., None])[
-                ..., 0
-            ]
+            steps = -np.linalg.solve(
+                h + finger_damping[:, None, None] * (diag[:, :, None] * np.eye(5)), grad[..., None]
+            )[..., 0]
             steps *= np.minimum(1.0, MAX_STEP_DEG / np.maximum(np.abs(steps).max(axis=1), 1e-12))[:, None]
             step = np.zeros(N_PARAMS)
             step[columns.ravel()] = steps.ravel()
@@ -320,21 +355,21 @@ class RefinedEstimator:
             new_resid, new_jac = self._marker_residuals(candidate, data)
             new_costs = finger_costs(new_resid, candidate)
             better = new_costs < costs
-            keep = columns[better].ravel() + 1  # pose index = parameter index + 1 past the rotation vector
+            keep = FINGER_START + angle_index[better].ravel()
             pose[keep] = candidate[keep]
             resid[finger_markers[better]] = new_resid[finger_markers[better]]
             jac[finger_markers[better]] = new_jac[finger_markers[better]]
             costs = np.where(better, new_costs, costs)
-            damping = np.where(better, np.maximum(damping / 3, 1e-7), damping * 4)
+            finger_damping = np.where(better, np.maximum(finger_damping / 3, 1e-7), finger_damping * 4)
         return pose
 
     def _search_fingers(self, pose, resid, data, finger_markers, angle_index) -> np.ndarray:
         """Each finger's angles replaced by the best of FINGER_GRID (fractions of its joint ranges) where that
         explains the finger's marker better than the current angles (the palm held)."""
-        lo, hi = self.lower[6:][angle_index], self.upper[6:][angle_index]  # (F, 5)
+        lo, hi = self.lower[PARAM_FINGER_SLICE][angle_index], self.upper[PARAM_FINGER_SLICE][angle_index]  # (F, 5)
         grid = lo[None] + FINGER_GRID[:, None, :] * (hi - lo)[None]  # (G, F, 5)
         poses = np.repeat(pose[None], len(FINGER_GRID), axis=0)
-        poses[:, 7:][:, angle_index.ravel()] = grid.reshape(len(FINGER_GRID), -1)
+        poses[:, FINGER_SLICE][:, angle_index.ravel()] = grid.reshape(len(FINGER_GRID), -1)
         unit = self.model.voltages(poses)[:, finger_markers]  # (G, F, 32)
         unit = unit * self._gains(unit, data[finger_markers])[..., None]
         chi2 = np.sum((unit - data[finger_markers]) ** 2, axis=-1) / self.sigma**2  # (G, F)
@@ -342,7 +377,7 @@ class RefinedEstimator:
         current = np.sum(resid[finger_markers] ** 2, axis=1)
         out = pose.copy()
         for f in np.flatnonzero(chi2[best, np.arange(len(best))] < current):
-            out[7:][angle_index[f]] = grid[best[f], f]
+            out[FINGER_SLICE][angle_index[f]] = grid[best[f], f]
         return out
 
     # -- frames -----------------------------------------------------------------------------------------------
@@ -382,6 +417,7 @@ class RefinedEstimator:
             total_iterations += iterations
             if best is None or cost < best[2]:
                 best = (name, pose, cost, chi2, hessian)
+        assert best is not None  # the first start is never skipped
         lost = best[3] / self.dof > self.settle_above
         self._lost_streak = self._lost_streak + 1 if lost else 0
         # No start reached the noise floor: the structure first; during a long streak of such frames (metal near
@@ -487,7 +523,7 @@ SCALE_STEPS = (0.12, 0.03)
 SELECT_INTERVAL_S = 1 / 30 - 1e-3
 
 
-def trimmed_mean(values: np.ndarray, keep: float = 0.8) -> float:
+def trimmed_mean(values: npt.ArrayLike, keep: float = 0.8) -> float:
     """Mean of the lowest ``keep`` fraction of values: a hypothesis's score, robust to a few lost fits."""
     values = np.sort(np.asarray(values, dtype=float))
     return float(np.mean(values[: max(1, int(round(keep * len(values))))]))
@@ -544,12 +580,12 @@ class HandSelectingEstimator:
         else:
             keys = [(self.side, self.scale)]
         self.hypotheses = {key: self._estimator(*key) for key in keys}
-        self._residuals = {key: [] for key in keys}
+        self._residuals: dict[tuple[str, float], list[float]] = {key: [] for key in keys}
         self._frames = 0
         self._last: dict = {}  # device time of each hypothesis's last fit
         self._last_other: float | None = None  # and of the last fit of a hypothesis other than the best
 
-    def _scores(self) -> dict:
+    def _scores(self) -> dict[tuple[str, float], float]:
         return {
             key: trimmed_mean(r[SELECT_SKIP:] if len(r) > SELECT_SKIP else r) if r else np.inf
             for key, r in self._residuals.items()
@@ -559,7 +595,7 @@ class HandSelectingEstimator:
         if len(self.hypotheses) == 1:
             return next(iter(self.hypotheses.values()))
         scores = self._scores()
-        return self.hypotheses[min(scores, key=scores.get)]
+        return self.hypotheses[min(scores, key=scores.__getitem__)]
 
     def current_side(self) -> str:
         return self.side or self._current().model.side
@@ -572,7 +608,7 @@ class HandSelectingEstimator:
         if len(self.hypotheses) == 1:
             return self._current().step(volts, network_pose, time_s)
         scores = self._scores()
-        best = min(scores, key=scores.get)
+        best = min(scores, key=scores.__getitem__)
         if time_s is None:
             chosen = list(self.hypotheses)
         else:
@@ -591,7 +627,7 @@ class HandSelectingEstimator:
         needed = SIDE_FRAMES if self.side is None else SCALE_FRAMES
         if min(len(r) for r in self._residuals.values()) >= needed:
             scores = self._scores()
-            self._decide(min(scores, key=scores.get), scores)
+            self._decide(min(scores, key=scores.__getitem__), scores)
         return frames[best]
 
     def _decide(self, best: tuple[str, float], scores: dict) -> None:
@@ -606,9 +642,7 @@ class HandSelectingEstimator:
                 self.scale = self._estimate
         self._start_phase()
         for estimator in self.hypotheses.values():  # the new phase starts from the best hypothesis's track
-            estimator._history = list(carried._history)
-            estimator._frames = carried._frames
-            estimator.coil_gains = carried.coil_gains.copy()
+            estimator.continue_track(carried)
 
     def fit_session(self, volts: np.ndarray, network_poses: np.ndarray, lag: int = 0) -> dict[str, np.ndarray]:
         return refine_session(self, volts, network_poses, lag)

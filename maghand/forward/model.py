@@ -21,7 +21,7 @@ orientation (3, rad, at zero) and the 25 finger angles (degrees): maghand.classi
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from functools import cached_property
 
 import numpy as np
@@ -30,12 +30,13 @@ from scipy.spatial.transform import Rotation
 from maghand.forward import kernels
 from maghand.forward.device import DeviceProfile
 from maghand.forward.hand import HandModel
+from maghand.forward.kernels import GainArrays, HandArrays, LoopArrays
 from maghand.forward.physics import MarkerSet, Tracker
 from maghand.layout import CoilArray
+from maghand.pose import POSE_SIZE
 
 #: Reference pose of the noise calibration: 100 mm above the array centre, axis +z.
 REFERENCE_POSITION_M = (0.0, 0.0, 0.100)
-N_PARAMS = kernels.N_PARAMS
 
 
 def reference_peak_v(tracker: Tracker) -> float:
@@ -53,35 +54,44 @@ def noise_sigma_v(tracker: Tracker, snr_db: float) -> float:
     return reference_peak_v(tracker) / 10 ** (snr_db / 20)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, init=False)
 class ForwardModel:
     """Physics of one tracker, unit and hand.
 
     Attributes:
-        tracker: coil array, excitation and markers (maghand.forward.physics.Tracker).
-        hand: the kinematic hand, its side and size explicit (maghand.forward.hand.HandModel).
-        device: the unit's coil and marker gains (nominal: all 1); its background is removed from frames by
+        tracker: coil array, excitation and markers (maghand.forward.physics.Tracker; None: the nominal one).
+        hand: the kinematic hand, its side and size explicit (maghand.forward.hand.HandModel; None: the default
+            right hand).
+        device: the unit's coil and marker gains (None: nominal, all 1); its background is removed from frames by
             :meth:`DeviceProfile.correct`, not modelled here.
         noise_v: noise sigma per channel, V (None: 40 dB at the reference pose).
     """
 
-    tracker: Tracker = field(default_factory=Tracker)
-    hand: HandModel = field(default_factory=HandModel)
-    device: DeviceProfile | None = None
-    noise_v: float | None = None
+    tracker: Tracker
+    hand: HandModel
+    device: DeviceProfile
+    noise_v: float
 
-    def __post_init__(self):
-        if self.hand.n_markers != self.tracker.markers.n_markers:
+    def __init__(
+        self,
+        tracker: Tracker | None = None,
+        hand: HandModel | None = None,
+        device: DeviceProfile | None = None,
+        noise_v: float | None = None,
+    ) -> None:
+        tracker = Tracker() if tracker is None else tracker
+        hand = HandModel() if hand is None else hand
+        if hand.n_markers != tracker.markers.n_markers:
             raise ValueError(
-                f"the hand has {self.hand.n_markers} marker sites but the tracker "
-                f"{self.tracker.markers.n_markers} marker frequencies"
+                f"the hand has {hand.n_markers} marker sites but the tracker "
+                f"{tracker.markers.n_markers} marker frequencies"
             )
-        if self.device is None:
-            object.__setattr__(self, "device", DeviceProfile.nominal(self.n_markers, self.n_coils))
-        if self.noise_v is None:
-            object.__setattr__(self, "noise_v", noise_sigma_v(self.tracker, 40.0))
-        if not (np.isfinite(self.noise_v) and self.noise_v > 0):
-            raise ValueError(f"noise sigma must be a positive, finite voltage, got {self.noise_v!r} V")
+        device = DeviceProfile.nominal(tracker.markers.n_markers, tracker.coils.n_coils) if device is None else device
+        noise_v = noise_sigma_v(tracker, 40.0) if noise_v is None else noise_v
+        if not (np.isfinite(noise_v) and noise_v > 0):
+            raise ValueError(f"noise sigma must be a positive, finite voltage, got {noise_v!r} V")
+        for name, value in (("tracker", tracker), ("hand", hand), ("device", device), ("noise_v", noise_v)):
+            object.__setattr__(self, name, value)
 
     @property
     def n_markers(self) -> int:
@@ -122,7 +132,8 @@ class ForwardModel:
         return replace(self, hand=hand)
 
     @cached_property
-    def _hand_arrays(self) -> tuple:
+    def hand_arrays(self) -> HandArrays:
+        """The hand as the compiled kernels take it (maghand.forward.kernels.HandArrays)."""
         hand = self.hand
         sites = hand.marker_sites
         finger = np.array([-1 if s.finger is None else s.finger for s in sites], dtype=np.int64)
@@ -131,50 +142,57 @@ class ForwardModel:
         axis = np.array([s.axis for s in sites], dtype=float)
         axis /= np.linalg.norm(axis, axis=1, keepdims=True)
         rest = Rotation.from_euler("ZXY", np.radians(hand.rest_zxy_deg)).as_matrix()
-        return (
-            np.ascontiguousarray(rest),
-            np.asarray(hand.finger_bases, float),
-            np.asarray(hand.bone_lengths, float),
-            1.0 if hand.side == "right" else -1.0,
-            finger,
-            segment,
-            offset,
-            axis,
+        return HandArrays(
+            rest=np.ascontiguousarray(rest),
+            bases=np.asarray(hand.finger_bases, float),
+            bones=np.asarray(hand.bone_lengths, float),
+            mirror_x=1.0 if hand.side == "right" else -1.0,
+            site_finger=finger,
+            site_segment=segment,
+            site_offset=offset,
+            site_axis=axis,
         )
 
     @cached_property
-    def _loop_arrays(self) -> tuple:
-        centres, radii, currents = self.tracker._loop_rows
+    def loop_arrays(self) -> LoopArrays:
+        """The tracker's loops as the compiled kernels take them, each loop's channel 0 (excitation) or 1 + its
+        pickup coil (maghand.forward.kernels.LoopArrays)."""
+        centres, radii, currents = self.tracker.loop_rows
         n_ex = len(self.tracker.excitation.radii)
         per_coil = (len(radii) - n_ex) // self.n_coils
         channel = np.r_[np.zeros(n_ex, dtype=np.int64), 1 + np.repeat(np.arange(self.n_coils), per_coil)]
-        return (
-            np.ascontiguousarray(centres, float),
-            np.asarray(radii, float),
-            np.asarray(currents, float),
-            channel.astype(np.int64),
+        return LoopArrays(
+            centres=np.ascontiguousarray(centres, float),
+            radii=np.asarray(radii, float),
+            currents=np.asarray(currents, float),
+            channel=channel.astype(np.int64),
         )
 
     @cached_property
-    def _gains(self) -> tuple[np.ndarray, np.ndarray]:
-        return np.ascontiguousarray(self.omega_gain), np.ascontiguousarray(self.device.coil_gains, dtype=float)
+    def gain_arrays(self) -> GainArrays:
+        """The marker and coil gains as the compiled kernels take them (maghand.forward.kernels.GainArrays)."""
+        return GainArrays(
+            omega_gain=np.ascontiguousarray(self.omega_gain),
+            coil_gains=np.ascontiguousarray(self.device.coil_gains, dtype=float),
+        )
 
     def voltages(self, pose: np.ndarray) -> np.ndarray:
         """Noise-free voltages (N, M, 32) V of pose vectors (N, 32) (compiled)."""
         pose = np.ascontiguousarray(np.atleast_2d(np.asarray(pose, dtype=float)))
-        if pose.shape[-1] != 32:
-            raise ValueError(f"pose vectors must have 32 values, got shape {pose.shape}")
-        return kernels.batch_voltages(pose, *self._hand_arrays, *self._loop_arrays, *self._gains)
+        if pose.shape[-1] != POSE_SIZE:
+            raise ValueError(f"pose vectors must have {POSE_SIZE} values, got shape {pose.shape}")
+        return kernels.batch_voltages(pose, self.hand_arrays, self.loop_arrays, self.gain_arrays)
 
     def jacobian(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Voltages (M, 32) V of one pose (32,) and their derivatives (M, 32, 31) in the fit parameters
         (V/m, V/rad, V/degree), from the markers' 5-DOF Jacobian times the hand's kinematic Jacobian."""
         pose = np.ascontiguousarray(np.asarray(pose, dtype=float))
-        return kernels.frame_voltages(pose, *self._hand_arrays, *self._loop_arrays, *self._gains, True)
+        return kernels.pose_voltages(pose, self.hand_arrays, self.loop_arrays, self.gain_arrays, True)
 
     def reference_voltages(self, pose: np.ndarray) -> np.ndarray:
         """The same voltages (N, M, 32) V by the numpy route (HandModel.forward and Tracker.fields): the tested
-        reference of the compiled path."""
+        reference of the compiled kinematics and assembly (the loop field is the one compiled kernel, tested
+        against magpylib)."""
         positions, axes = self.hand.marker_poses(pose)
         n, m = positions.shape[:2]
         b_ex, b = self.tracker.fields(positions.reshape(-1, 3))

@@ -64,7 +64,8 @@ class Frame:
     volts_per_lsb: float = 0.0
 
 
-def _packet(header: bytes, payload: bytes) -> bytes:
+def encode_packet(header: bytes, payload: bytes) -> bytes:
+    """One packet on the wire: header and payload with their CRC-32, COBS-encoded and delimited."""
     body = header + payload
     return cobs.encode(body + CRC.pack(zlib.crc32(body))) + DELIMITER
 
@@ -74,7 +75,7 @@ def encode_demodulated(sequence: int, device_time_us: int, voltages: np.ndarray)
     v = np.ascontiguousarray(voltages, dtype="<f4")
     m, coils = v.shape
     header = HEADER.pack(VERSION, FRAME_DEMODULATED, sequence % 2**32, device_time_us, m, coils, 0, 0, 0.0)
-    return _packet(header, v.tobytes())
+    return encode_packet(header, v.tobytes())
 
 
 def encode_raw(
@@ -91,7 +92,7 @@ def encode_raw(
     header = HEADER.pack(
         VERSION, FRAME_RAW, sequence % 2**32, device_time_us, n_markers, coils, sample_rate_hz, n, volts_per_lsb
     )
-    return _packet(header, s.tobytes())
+    return encode_packet(header, s.tobytes())
 
 
 @dataclass
@@ -121,26 +122,31 @@ class FrameDecoder(Protocol):
 
 @dataclass
 class CobsFrameDecoder:
-    """Decoder of the maghand protocol: split at zeros, COBS-decode, check CRC and header."""
+    """Decoder of the maghand protocol: split at zeros, COBS-decode, check CRC and header.
+
+    Attributes:
+        counters: what the decoder has seen.
+        buffer: the bytes received since the last delimiter (the packet in progress), grown in place.
+    """
 
     counters: DecoderCounters = field(default_factory=DecoderCounters)
-    _buffer: bytearray = field(default_factory=bytearray)
+    buffer: bytearray = field(default_factory=bytearray)
 
     def feed(self, data: bytes) -> list[Frame]:
         self.counters.bytes_in += len(data)
         if DELIMITER not in data:
             # No frame ends in this chunk: append in place (amortised O(len(data)); the buffer is not copied).
-            self._buffer += data
-            if len(self._buffer) > 2 * MAX_PACKET:  # a long run without delimiter is garbage: drop it, resync
+            self.buffer += data
+            if len(self.buffer) > 2 * MAX_PACKET:  # a long run without delimiter is garbage: drop it, resync
                 self.counters.oversized += 1
-                self._buffer.clear()
+                self.buffer.clear()
             return []
-        self._buffer += data
-        *packets, rest = bytes(self._buffer).split(DELIMITER)
+        self.buffer += data
+        *packets, rest = bytes(self.buffer).split(DELIMITER)
         if len(rest) > 2 * MAX_PACKET:
             self.counters.oversized += 1
             rest = b""
-        self._buffer = bytearray(rest)
+        self.buffer = bytearray(rest)
         frames = []
         for packet in packets:
             if packet:

@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from maghand.live.adapter import FieldCheck, LiveEstimator
+from maghand.pose import FINGER_SLICE, PALM_POSITION_SLICE
 
 #: Frames estimated before a chunk's first and dropped (10 s at 120 Hz; see the module's docstring).
 WARMUP_FRAMES = 1_200
@@ -100,6 +101,12 @@ def _worker_estimator(spec: EstimatorSpec, carried: Carried | None) -> LiveEstim
         hand.refined, hand.consistency = copy.deepcopy(refined), copy.deepcopy(consistency)
         hand.window.reset()
     return live
+
+
+def forget_built() -> None:
+    """Forget the estimators this worker built: the next chunk builds its own again (they hold the model and
+    profile files as they were when read)."""
+    _BUILT.cache = {}
 
 
 def check_run(spec: EstimatorSpec) -> tuple[int, str]:
@@ -170,7 +177,7 @@ def decide_hand(spec: EstimatorSpec, path: Path, n_frames: int) -> Carried | Non
         live.estimate_frame(int(sequence[k]), int(device_us[k]), np.asarray(volts[k], float), time.monotonic())
         if refined.side is not None and refined.scale is not None and refined.hypotheses:
             (estimator,) = refined.hypotheses.values()
-            return Carried(refined.side, float(refined.scale), estimator._frames - (k + 1))
+            return Carried(refined.side, float(refined.scale), estimator.frame_count - (k + 1))
     return None
 
 
@@ -182,7 +189,7 @@ def estimate_span(
     live = _worker_estimator(spec, carried if first > 0 else None)
     refined = live.hands[0].refined
     if first > 0 and refined is not None and not hasattr(refined, "hypotheses"):  # one side and size: its counter
-        refined._frames = first + (carried.counter_offset if carried is not None else 0)  # as the sequential pass's
+        refined.frame_count = first + (carried.counter_offset if carried is not None else 0)  # as the sequential pass's
     return run_frames(live, *read_frames(path, first, stop), keep_from=start - first, records=records)
 
 
@@ -242,8 +249,8 @@ class ChunkedJob:
         for chunk, part, after in zip(chunks, parts, parts[1:]):
             extra = chunk.end - chunk.stop
             d = np.abs(part["pose"][-extra:] - after["pose"][:extra]) if extra else np.zeros((0, 32))
-            seams_m.append(float(np.nanmax(d[:, :3], initial=0.0)))
-            seams_deg.append(float(np.nanmax(d[:, 7:], initial=0.0)))
+            seams_m.append(float(np.nanmax(d[:, PALM_POSITION_SLICE], initial=0.0)))
+            seams_deg.append(float(np.nanmax(d[:, FINGER_SLICE], initial=0.0)))
         kept = [c.stop - c.start for c in chunks]
         out: dict[str, Any] = {
             key: np.concatenate([p[key][:k] for p, k in zip(parts, kept)])
