@@ -237,7 +237,7 @@ def test_a_calibrated_profile_corrects_frames_for_the_nominal_model():
 def test_the_compiled_normal_equations_are_the_costs_derivatives(free_gains):
     """cost, chi-square, gradient and Gauss-Newton Hessian of maghand.classical.lm against a numpy computation of
     the cost (variable-projection gains included) and its central differences in the fit parameters."""
-    from maghand.classical.lm import _normal_equations
+    from maghand.classical.lm import fit_problem, normal_equations
     from maghand.classical.posefit import params_to_pose, pose_to_params
 
     sim, rec = session(device=DeviceSpread(marker_gain_std=0.1), device_seed=2, frames=2)
@@ -260,18 +260,8 @@ def test_the_compiled_normal_equations_are_the_costs_derivatives(free_gains):
         prior = np.sum(((p[7:] - centre) / prior_deg) ** 2) + (np.sum(((g - 1) / gain_prior) ** 2) if free_gains else 0)
         return chi2 + prior, chi2
 
-    cost, chi2, hessian, gradient = _normal_equations(
-        pose,
-        data,
-        centre,
-        sigma,
-        prior_deg,
-        free_gains,
-        gain_prior,
-        model._hand_arrays,
-        model._loop_arrays,
-        *model._gains,
-    )
+    problem = fit_problem(model, data, centre, -np.ones(31), np.ones(31), prior_deg, free_gains, gain_prior, 1, 0, 1, 1)
+    cost, chi2, hessian, gradient = normal_equations(pose, problem)
     expected_cost, expected_chi2 = numpy_cost(pose)
     assert cost == pytest.approx(expected_cost, rel=1e-9) and chi2 == pytest.approx(expected_chi2, rel=1e-9)
     params, reference = pose_to_params(pose)
@@ -291,7 +281,7 @@ def test_the_compiled_normal_equations_are_the_costs_derivatives(free_gains):
 def test_the_finger_prior_alone_pulls_each_angle_by_its_offset_over_sigma_squared():
     """On noise-free voltages of the pose itself the data add nothing to the gradient: what is left is the
     prior's, (angle - centre) / sigma^2 per finger angle, and its curvature 1 / sigma^2 on the diagonal."""
-    from maghand.classical.lm import _normal_equations
+    from maghand.classical.lm import fit_problem, normal_equations
 
     sim, rec = session(frames=1, seed=4)
     model = ForwardModel(hand=sim.hand, noise_v=float(sim.noise_std[0, 0]))
@@ -299,9 +289,8 @@ def test_the_finger_prior_alone_pulls_each_angle_by_its_offset_over_sigma_square
     data = np.ascontiguousarray(model.voltages(pose)[0])
     centre = pose[7:] + np.linspace(-6, 6, 25)
     prior_deg = 12.0
-    cost, chi2, hessian, gradient = _normal_equations(
-        pose, data, centre, model.noise_v, prior_deg, False, 0.1, model._hand_arrays, model._loop_arrays, *model._gains
-    )
+    problem = fit_problem(model, data, centre, -np.ones(31), np.ones(31), prior_deg, False, 0.1, 1, 0, 1, 1)
+    cost, chi2, hessian, gradient = normal_equations(pose, problem)
     assert chi2 == pytest.approx(0.0, abs=1e-9)
     np.testing.assert_allclose(gradient[6:], (pose[7:] - centre) / prior_deg**2, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(gradient[:6], 0.0, atol=1e-9)

@@ -5,7 +5,9 @@ within a few milliseconds: scipy.optimize.least_squares and a numpy loop spend m
 forward model (maghand.forward.kernels) spends in arithmetic. The algorithm (maghand.classical.refined):
 
 - residuals in noise units: the 224 data rows, 25 rows pulling the finger angles toward ``prior_centre``
-  (sigma ``prior_deg``) and, with free marker gains, 7 rows pulling the gains toward 1 (``gain_prior``); the
+  (sigma ``prior_deg``), a full Gaussian prior on the 31 parameters around ``prior_mean`` with information
+  ``prior_information`` (a tracking filter's prediction, maghand.classical.filter; zeros: none) and, with free
+  marker gains, 7 rows pulling the gains toward 1 (``gain_prior``); the
   gains are eliminated by variable projection (g = (U . y + w) / (U . U + w), w = (sigma / gain_prior)^2,
   dg/dq = (y . dU - 2 g U . dU) / (U . U + w));
 - Marquardt's diagonal scaling, each trial step one call of the forward model (which also gives the accepted
@@ -14,11 +16,15 @@ forward model (maghand.forward.kernels) spends in arithmetic. The algorithm (mag
   direction points out of it is held for the step;
 - a step capped at ``max_step_m`` of palm displacement and ``max_step_deg`` on any finger angle;
 - stop when the linear model or the accepted step promises less than ``tolerance`` of chi-square.
+
+Everything a fit needs but its start and damping travels in one :class:`FitProblem` (a NamedTuple numba compiles
+as a tuple), built by :func:`fit_problem`.
 """
 
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -28,8 +34,83 @@ from maghand.forward.kernels import N_PARAMS, frame_voltages
 GAIN_LIMITS = (0.2, 5.0)
 
 
+class FitProblem(NamedTuple):
+    """One frame's fit, all but the start and the damping (units: V, m, degrees; parameters as in
+    maghand.classical.posefit: palm position, rotation vector on the left, 25 finger angles).
+
+    data: the frame's voltages (M, 32) V; prior_centre (25,) degrees and prior_deg: the finger angles' diagonal
+    prior; prior_mean (32,) pose and prior_information (31, 31): the full Gaussian prior (zeros: none); lower,
+    upper (31,): the bounds; sigma: noise V; free_gains, gain_prior: the marker gains' variable projection;
+    max_calls, tolerance, max_step_m, max_step_deg: the loop's limits; hand, loops, omega_gain, coil_gains: the
+    forward model's arrays (maghand.forward.kernels.frame_voltages).
+    """
+
+    data: np.ndarray
+    prior_centre: np.ndarray
+    prior_deg: float
+    prior_mean: np.ndarray
+    prior_information: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+    sigma: float
+    free_gains: bool
+    gain_prior: float
+    max_calls: int
+    tolerance: float
+    max_step_m: float
+    max_step_deg: float
+    hand: tuple
+    loops: tuple
+    omega_gain: np.ndarray
+    coil_gains: np.ndarray
+
+
+def fit_problem(
+    model,
+    data: np.ndarray,
+    prior_centre: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    prior_deg: float,
+    free_gains: bool,
+    gain_prior: float,
+    max_calls: int,
+    tolerance: float,
+    max_step_m: float,
+    max_step_deg: float,
+    prior_mean: np.ndarray | None = None,
+    prior_information: np.ndarray | None = None,
+) -> FitProblem:
+    """The FitProblem of one frame on a forward model (maghand.forward.ForwardModel: its arrays and noise sigma),
+    every array contiguous float64 as the compiled loop wants; no full prior unless ``prior_mean`` (32,) and
+    ``prior_information`` (31, 31) are given."""
+    information = np.zeros((N_PARAMS, N_PARAMS)) if prior_information is None else prior_information
+    mean = np.r_[np.zeros(6), 1.0, np.zeros(25)] if prior_mean is None else prior_mean
+    omega_gain, coil_gains = model._gains
+    return FitProblem(
+        np.ascontiguousarray(data, dtype=float),
+        np.ascontiguousarray(prior_centre, dtype=float),
+        float(prior_deg),
+        np.ascontiguousarray(mean, dtype=float),
+        np.ascontiguousarray(information, dtype=float),
+        np.ascontiguousarray(lower, dtype=float),
+        np.ascontiguousarray(upper, dtype=float),
+        float(model.noise_v),
+        bool(free_gains),
+        float(gain_prior),
+        int(max_calls),
+        float(tolerance),
+        float(max_step_m),
+        float(max_step_deg),
+        model._hand_arrays,
+        model._loop_arrays,
+        omega_gain,
+        coil_gains,
+    )
+
+
 @njit(cache=True)
-def _apply_step(pose, step, lower, upper):
+def move_pose(pose, step, lower, upper):
     """The pose (32,) moved by a parameter step (31,) and clipped to the bounds (31,); the rotation vector
     step[3:6] turns the orientation on the left (quaternion x, y, z, w, kept with w >= 0)."""
     out = np.empty(32)
@@ -57,32 +138,37 @@ def _apply_step(pose, step, lower, upper):
 
 
 @njit(cache=True)
-def _normal_equations(
-    pose, data, prior_centre, sigma, prior_deg, free_gains, gain_prior, hand, loops, omega_gain, coil_gains
-):
-    """At one pose: the cost (sum of squared noise-unit residuals), the data chi-square, and the Gauss-Newton
-    Hessian (31, 31) and gradient (31,) of half the cost. Built from the Jacobian's structure: a marker's rows
-    depend only on the palm's 6 parameters and its own finger's 5 (11 columns instead of 31)."""
-    rest, bases, bones, mirror, finger, segment, offset, axis = hand
-    centres, radii, currents, channel = loops
-    unit, jac = frame_voltages(
-        pose,
-        rest,
-        bases,
-        bones,
-        mirror,
-        finger,
-        segment,
-        offset,
-        axis,
-        centres,
-        radii,
-        currents,
-        channel,
-        omega_gain,
-        coil_gains,
-        True,
-    )
+def pose_difference(pose, mean):
+    """The parameter step (31,) from pose ``mean`` (32,) to ``pose`` (32,): position difference, rotation vector of
+    the left rotation taking the one orientation to the other, angle differences (the inverse of move_pose)."""
+    out = np.empty(N_PARAMS)
+    for i in range(3):
+        out[i] = pose[i] - mean[i]
+    ax, ay, az, aw = pose[3], pose[4], pose[5], pose[6]
+    bx, by, bz, bw = -mean[3], -mean[4], -mean[5], mean[6]  # the conjugate of the mean's orientation
+    qx = aw * bx + ax * bw + ay * bz - az * by
+    qy = aw * by - ax * bz + ay * bw + az * bx
+    qz = aw * bz + ax * by - ay * bx + az * bw
+    qw = aw * bw - ax * bx - ay * by - az * bz
+    if qw < 0:
+        qx, qy, qz, qw = -qx, -qy, -qz, -qw
+    s = math.sqrt(qx * qx + qy * qy + qz * qz)
+    scale = 2.0 if s < 1e-12 else 2.0 * math.atan2(s, qw) / s
+    out[3], out[4], out[5] = scale * qx, scale * qy, scale * qz
+    for i in range(25):
+        out[6 + i] = pose[7 + i] - mean[7 + i]
+    return out
+
+
+@njit(cache=True)
+def normal_equations(pose, problem):
+    """At one pose, for a FitProblem: the cost (sum of squared noise-unit residuals and the priors' terms), the
+    data chi-square, and the Gauss-Newton Hessian (31, 31) and gradient (31,) of half the cost. Built from the
+    Jacobian's structure: a marker's rows depend only on the palm's 6 parameters and its own finger's 5 (11
+    columns instead of 31)."""
+    data, sigma, free_gains, gain_prior = problem.data, problem.sigma, problem.free_gains, problem.gain_prior
+    finger = problem.hand[4]
+    unit, jac = frame_voltages(pose, *problem.hand, *problem.loops, problem.omega_gain, problem.coil_gains, True)
     n_markers, n_coils = unit.shape
     hessian = np.zeros((N_PARAMS, N_PARAMS))
     gradient = np.zeros(N_PARAMS)
@@ -134,11 +220,18 @@ def _normal_equations(
     for a in range(N_PARAMS):  # the data part was accumulated in the upper triangle
         for b in range(a + 1, N_PARAMS):
             hessian[b, a] = hessian[a, b]
+    prior_deg = problem.prior_deg
     for k in range(25):
-        r = (pose[7 + k] - prior_centre[k]) / prior_deg
+        r = (pose[7 + k] - problem.prior_centre[k]) / prior_deg
         cost += r * r
         gradient[6 + k] += r / prior_deg
         hessian[6 + k, 6 + k] += 1.0 / (prior_deg * prior_deg)
+    # the full prior: (d . L d) with d the step from its mean (d's derivative taken as the identity near the mean)
+    d = pose_difference(pose, problem.prior_mean)
+    pulled = problem.prior_information @ d
+    cost += np.dot(d, pulled)
+    gradient += pulled
+    hessian += problem.prior_information
     return cost + chi2, chi2, hessian, gradient
 
 
@@ -153,42 +246,23 @@ def _frozen(pose, gradient, lower, upper):
 
 
 @njit(cache=True)
-def fit_pose(
-    start,
-    data,
-    prior_centre,
-    lower,
-    upper,
-    sigma,
-    prior_deg,
-    free_gains,
-    gain_prior,
-    damping,
-    max_calls,
-    tolerance,
-    max_step_m,
-    max_step_deg,
-    hand,
-    loops,
-    omega_gain,
-    coil_gains,
-):
-    """Levenberg-Marquardt from one start (32,) to one frame's voltages (M, 32) V.
+def fit_pose(start, damping, problem):
+    """Levenberg-Marquardt from one start (32,) with a starting damping, for a FitProblem.
 
-    Returns the pose (32,), the total cost, the data chi-square, the Gauss-Newton Hessian (31, 31) at the pose
-    (parameters held at a bound given a huge curvature, so that they count as fixed in the covariance) and the
-    number of forward-model calls.
+    Returns the pose (32,), the total cost, the data chi-square, the Gauss-Newton Hessian (31, 31) of half the
+    cost at the pose, the parameters (31,) held at a bound there (:func:`held_at_bounds`), and the number of
+    forward-model calls.
     """
+    lower, upper = problem.lower, problem.upper
+    max_step_m, max_step_deg, tolerance = problem.max_step_m, problem.max_step_deg, problem.tolerance
     pose = start.copy()
     for i in range(3):
         pose[i] = min(max(pose[i], lower[i]), upper[i])
     for i in range(25):
         pose[7 + i] = min(max(pose[7 + i], lower[6 + i]), upper[6 + i])
-    cost, chi2, hessian, gradient = _normal_equations(
-        pose, data, prior_centre, sigma, prior_deg, free_gains, gain_prior, hand, loops, omega_gain, coil_gains
-    )
+    cost, chi2, hessian, gradient = normal_equations(pose, problem)
     calls = 1
-    while calls < max_calls:
+    while calls < problem.max_calls:
         frozen = _frozen(pose, gradient, lower, upper)
         held = hessian.copy()
         step_gradient = gradient.copy()
@@ -210,10 +284,8 @@ def fit_pose(
         for q in range(6, N_PARAMS):
             largest = max(largest, abs(step[q]))
         scale = min(1.0, max_step_m / max(palm, 1e-12), max_step_deg / max(largest, 1e-12))
-        candidate = _apply_step(pose, step * scale, lower, upper)
-        new_cost, new_chi2, new_hessian, new_gradient = _normal_equations(
-            candidate, data, prior_centre, sigma, prior_deg, free_gains, gain_prior, hand, loops, omega_gain, coil_gains
-        )
+        candidate = move_pose(pose, step * scale, lower, upper)
+        new_cost, new_chi2, new_hessian, new_gradient = normal_equations(candidate, problem)
         calls += 1
         if new_cost < cost:
             decrease = cost - new_cost
@@ -225,11 +297,14 @@ def fit_pose(
             damping *= 4.0
             if damping > 1e8:
                 break
-    frozen = _frozen(pose, gradient, lower, upper)
-    hessian = hessian.copy()
-    for q in range(N_PARAMS):
-        if frozen[q]:  # held at its limit: it does not vary, the covariance is the free parameters'
-            hessian[q, :] = 0.0
-            hessian[:, q] = 0.0
-            hessian[q, q] = 1e30
-    return pose, cost, chi2, hessian, calls
+    return pose, cost, chi2, hessian, _frozen(pose, gradient, lower, upper), calls
+
+
+def held_at_bounds(hessian: np.ndarray, frozen: np.ndarray) -> np.ndarray:
+    """The Hessian (31, 31) with the parameters held at a bound (frozen (31,) bool) given a huge curvature and no
+    coupling: they count as fixed in the covariance, which is then the free parameters'."""
+    out = hessian.copy()
+    out[frozen, :] = 0.0
+    out[:, frozen] = 0.0
+    out[frozen, frozen] = 1e30
+    return out

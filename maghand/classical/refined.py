@@ -28,14 +28,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from maghand.classical.lm import GAIN_LIMITS, fit_pose
-from maghand.classical.lm import _apply_step as lm_apply_step
+from maghand.classical import filter as track
+from maghand.classical.filter import UNBOUNDED
+from maghand.classical.lm import GAIN_LIMITS, fit_pose, fit_problem, held_at_bounds, move_pose, pose_difference
 from maghand.forward.hand import HandModel
 from maghand.forward.model import N_PARAMS, ForwardModel
 from maghand.pose import POSE_SIZE
 
-#: No bound on any of the 31 fit parameters (a prediction is not clipped).
-UNBOUNDED = np.full(N_PARAMS, np.inf)
 #: Bounds of the palm position, m (above the array, within the tracker's reach).
 PALM_LOWER_M = np.array([-0.5, -0.5, 0.0])
 PALM_UPPER_M = np.array([0.5, 0.5, 0.5])
@@ -65,6 +64,19 @@ FINGER_GRID = np.array(
 SETTLE_CALLS = 8
 #: With the device clock known (live), a lost track is settled at most this often, s.
 SETTLE_INTERVAL_S = 0.1
+#: The tracking filter (``motion="filter"``, maghand.classical.filter): white-acceleration process noise of the
+#: palm position (m / frame^2), the palm rotation (rad / frame^2) and the finger angles (degrees / frame^2), as
+#: standard deviations of one frame's change of velocity (times ``acceleration_scale``)...
+ACCELERATION_STD = np.r_[np.full(3, 1e-3), np.full(3, 1e-2), np.full(25, 1.0)]
+#: ... the velocity's standard deviation when a track starts (m, rad, degrees per frame) ...
+START_VELOCITY_STD = np.r_[np.full(3, 0.02), np.full(3, 0.2), np.full(25, 20.0)]
+#: ... the prior cost ratio (maghand.classical.filter.prior_cost_ratio) above which the predicted covariance is
+#: inflated by the ratio over it and the frame fitted again (a manoeuvre) ...
+MANOEUVRE_ABOVE = 4.0
+#: ... and the reduced chi-square by which the network's one-frame fit must beat the filter's for the track to
+#: restart from it (the filter's fit, constrained by the prediction, leaves a few chi-square units more).
+RESTART_MARGIN = 0.3
+MOTIONS = ("filter", "frame")
 
 
 def quaternion_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -86,7 +98,7 @@ def apply_step(pose: np.ndarray, step: np.ndarray, lower: np.ndarray, upper: np.
     """The pose (32,) moved by a parameter step (31,): position + step, rotation vector on the left of the
     orientation, angles + step; clipped to the bounds (31,) (palm position, joint limits). The fit's own
     compiled step (maghand.classical.lm)."""
-    return lm_apply_step(np.asarray(pose, dtype=float), np.asarray(step, dtype=float), lower, upper)
+    return move_pose(np.asarray(pose, dtype=float), np.asarray(step, dtype=float), lower, upper)
 
 
 def relative_rotvec(q_from: np.ndarray, q_to: np.ndarray) -> np.ndarray:
@@ -150,6 +162,10 @@ class RefinedEstimator:
         converged_below, network_every: while the fit from the previous frames ends below ``converged_below``
             (reduced chi-square: at the noise floor), the network's start is fitted only on every
             ``network_every``-th frame; whenever tracking is worse, on every frame.
+        motion: "filter" (the pose and its velocity tracked by an iterated EKF, maghand.classical.filter: each
+            frame's fit starts from and is pulled by the prediction's full Gaussian) or "frame" (each frame fitted
+            alone, warm-started from the previous two at constant velocity).
+        acceleration_scale: the filter's process noise, times ACCELERATION_STD.
     """
 
     def __init__(
@@ -164,7 +180,13 @@ class RefinedEstimator:
         converged_below: float = 1.3,
         network_every: int = 8,
         settle_every: int = 4,
+        motion: str = "filter",
+        acceleration_scale: float = 1.0,
     ):
+        if motion not in MOTIONS:
+            raise ValueError(f"unknown motion {motion!r}; expected one of {MOTIONS}")
+        if not acceleration_scale > 0:
+            raise ValueError(f"acceleration_scale must be > 0, got {acceleration_scale}")
         self.model = model
         self.free_gains = free_gains
         self.prior_deg = float(prior_deg)
@@ -175,6 +197,8 @@ class RefinedEstimator:
         self.converged_below = float(converged_below)
         self.network_every = max(int(network_every), 1)
         self.settle_every = max(int(settle_every), 1)
+        self.motion = motion
+        self.process_noise = track.process_noise((float(acceleration_scale) * ACCELERATION_STD) ** 2)
         lo, hi = model.hand.joint_limits_deg.T
         self.lower = np.r_[PALM_LOWER_M, np.full(3, -np.inf), lo]
         self.upper = np.r_[PALM_UPPER_M, np.full(3, np.inf), hi]
@@ -193,6 +217,7 @@ class RefinedEstimator:
         self._frames = 0
         self._lost_streak = 0
         self._last_settle: float | None = None
+        self._track: track.TrackState | None = None
 
     # -- one start --------------------------------------------------------------------------------------------
 
@@ -205,29 +230,36 @@ class RefinedEstimator:
         w = (self.sigma / self.gain_prior) ** 2
         return np.clip((np.sum(unit * data, axis=-1) + w) / (np.sum(unit * unit, axis=-1) + w), *GAIN_LIMITS)
 
-    def _fit(self, start: np.ndarray, data: np.ndarray, prior_centre: np.ndarray, damping: float = WARM_DAMPING):
-        """Levenberg-Marquardt from one start (maghand.classical.lm.fit_pose, compiled): the pose, its cost, data
-        chi-square, Gauss-Newton Hessian and the forward-model calls spent."""
-        model = self.model
-        return fit_pose(
-            np.ascontiguousarray(start, dtype=float),
+    def _fit(
+        self,
+        start: np.ndarray,
+        data: np.ndarray,
+        prior_centre: np.ndarray,
+        damping: float = WARM_DAMPING,
+        prior: tuple[np.ndarray, np.ndarray] | None = None,
+    ) -> tuple[np.ndarray, float, float, np.ndarray, np.ndarray, int]:
+        """Levenberg-Marquardt from one start (maghand.classical.lm.fit_pose, compiled), with the finger prior
+        around ``prior_centre`` and, if given, the full Gaussian ``prior`` (mean pose (32,), information (31, 31)):
+        the pose, its cost, data chi-square, Gauss-Newton Hessian, the parameters held at a bound and the
+        forward-model calls spent."""
+        mean, information = (None, None) if prior is None else prior
+        problem = fit_problem(
+            self.model,
             data,
-            np.ascontiguousarray(prior_centre, dtype=float),
+            prior_centre,
             self.lower,
             self.upper,
-            self.sigma,
             self.prior_deg,
             self.free_gains,
             self.gain_prior,
-            float(damping),
             self.max_iterations,
             self.tolerance,
             MAX_STEP_M,
             MAX_STEP_DEG,
-            model._hand_arrays,
-            model._loop_arrays,
-            *model._gains,
+            mean,
+            information,
         )
+        return fit_pose(np.ascontiguousarray(start, dtype=float), float(damping), problem)
 
     def fit_frame(
         self,
@@ -240,7 +272,7 @@ class RefinedEstimator:
         ``prior_centre`` (default the start), and its data chi-square: the fit of :meth:`step` without the
         tracking (maghand.classical.selfcal fits a recording's frames one by one with it)."""
         centre = start if prior_centre is None else prior_centre
-        pose, _, chi2, _, _ = self._fit(start, np.ascontiguousarray(data, dtype=float), centre, damping)
+        pose, _, chi2, _, _, _ = self._fit(start, np.ascontiguousarray(data, dtype=float), centre, damping)
         return pose, float(chi2)
 
     # -- a start far from the optimum: the structure first ----------------------------------------------------
@@ -354,6 +386,92 @@ class RefinedEstimator:
         measured = np.ascontiguousarray(volts, dtype=float).reshape(self.model.n_markers, self.model.n_coils)
         # With free gains, the frame is divided by the coil gains learned so far (a unit's coil spread).
         data = np.ascontiguousarray(measured / self.coil_gains) if self.free_gains else measured
+        if self.motion == "filter":
+            name, pose, chi2, hessian, iterations = self._filter_step(data, network_pose, time_s)
+        else:
+            name, pose, chi2, hessian, iterations = self._frame_step(data, network_pose, time_s)
+        self._history = (self._history + [pose])[-2:]
+        gains = np.ones(self.model.n_markers)
+        if self.free_gains:
+            unit = self.model.voltages(pose)[0]
+            gains = self._gains(unit, data)
+            if chi2 / self.dof < COIL_LEARNING_BELOW:
+                self._learn_coil_gains(gains[:, None] * unit, measured)
+        return RefinedFrame(
+            pose=pose,
+            residual=chi2 / self.dof,
+            position_std_m=self._position_std(hessian),
+            marker_gains=gains,
+            start=name,
+            iterations=iterations,
+        )
+
+    def _settle_due(self, lost: bool, time_s: float | None) -> bool:
+        """Whether a lost frame is settled (:meth:`_settle`): on the first lost frame and every settle_every-th of
+        a streak, or on the device clock at most every SETTLE_INTERVAL_S, whatever the frame rate."""
+        self._lost_streak = self._lost_streak + 1 if lost else 0
+        if time_s is None:
+            return lost and (self._lost_streak - 1) % self.settle_every == 0
+        if lost and (self._last_settle is None or not 0 <= time_s - self._last_settle < SETTLE_INTERVAL_S):
+            self._last_settle = time_s
+            return True
+        return False
+
+    def _filter_step(self, data: np.ndarray, network_pose: np.ndarray | None, time_s: float | None) -> tuple:
+        """One frame of the tracking filter (maghand.classical.filter): the fit from the prediction with its full
+        Gaussian as prior (again with the covariance inflated at a manoeuvre), the network's one-frame fit where
+        tracking is not at the noise floor or every network_every frames (the track restarts from it where it
+        explains the frame by RESTART_MARGIN better), and a lost frame settled as in :meth:`_frame_step`.
+        Returns the winning start's name, the pose, its data chi-square, its Hessian held at the bounds and the
+        forward-model calls spent."""
+        network = network_pose is not None and bool(np.all(np.isfinite(network_pose)))
+        if self._track is None and not network:
+            raise ValueError("no start: the first frame of a session needs the network's pose")
+        self._frames += 1
+        calls = 0
+        fitted = None
+        if self._track is not None:
+            fading = 1.0
+            for _ in range(2):  # a manoeuvre: the prediction trusted less, the frame fitted again
+                prediction = track.predict(self._track, self.process_noise, fading)
+                information = track.symmetric_inverse(prediction.covariance[:N_PARAMS, :N_PARAMS])
+                start = prediction.pose if fitted is None else fitted[0]
+                centre = np.asarray(network_pose, dtype=float)[7:] if network else prediction.pose[7:]
+                fitted = self._fit(start, data, centre, WARM_DAMPING, (prediction.pose, information))
+                calls += fitted[5]
+                d = pose_difference(fitted[0], prediction.pose)
+                ratio = track.prior_cost_ratio(information, track.symmetric_inverse(fitted[3]), d @ information @ d)
+                if ratio <= MANOEUVRE_ABOVE:
+                    break
+                fading *= ratio / MANOEUVRE_ABOVE
+        name, best = "previous", fitted
+        restart = fitted is None
+        if network and (
+            fitted is None or fitted[2] / self.dof >= self.converged_below or self._frames % self.network_every == 0
+        ):
+            start = np.asarray(network_pose, dtype=float)
+            alone = self._fit(start, data, start[7:], INITIAL_DAMPING)
+            calls += alone[5]
+            if fitted is None or alone[2] < fitted[2] - RESTART_MARGIN * self.dof:
+                name, best, restart = "network", alone, True
+        if self._settle_due(best[2] / self.dof > self.settle_above, time_s):
+            start = np.asarray(network_pose, dtype=float) if network else best[0]
+            settled = self._settle(start, data, start[7:], SETTLE_CALLS)
+            again = self._fit(settled, data, start[7:])
+            calls += again[5] + 2 * SETTLE_CALLS
+            if again[2] < best[2] - RESTART_MARGIN * self.dof:
+                name, best, restart = "network" if network else "previous", again, True
+        pose, _, chi2, hessian, frozen, _ = best
+        if restart:
+            self._track = track.initial_state(pose, hessian, START_VELOCITY_STD)
+        else:
+            self._track = track.update(prediction, information, pose, hessian)
+        return name, pose, chi2, held_at_bounds(hessian, frozen), calls
+
+    def _frame_step(self, data: np.ndarray, network_pose: np.ndarray | None, time_s: float | None) -> tuple:
+        """One frame fitted alone (``motion="frame"``): from the previous two poses at constant velocity and from
+        the network's pose, the lower cost kept; a lost frame settled (:meth:`_settle`) and fitted again. Returns
+        as :meth:`_filter_step`."""
         starts = []
         if self._history:
             starts.append(
@@ -378,43 +496,22 @@ class RefinedEstimator:
             ):
                 continue  # tracking holds at the noise floor: the network's start is tried every network_every frames
             damping = WARM_DAMPING if name == "previous" else INITIAL_DAMPING
-            pose, cost, chi2, hessian, iterations = self._fit(start, data, prior_centre, damping)
+            pose, cost, chi2, hessian, frozen, iterations = self._fit(start, data, prior_centre, damping)
             total_iterations += iterations
             if best is None or cost < best[2]:
-                best = (name, pose, cost, chi2, hessian)
-        lost = best[3] / self.dof > self.settle_above
-        self._lost_streak = self._lost_streak + 1 if lost else 0
+                best = (name, pose, cost, chi2, held_at_bounds(hessian, frozen))
         # No start reached the noise floor: the structure first; during a long streak of such frames (metal near
         # the hand, a hand the model cannot explain) only on every settle_every-th, so that a frame's cost stays
         # bounded.
-        if time_s is None:  # frame by frame: on the first lost frame and every settle_every-th of a streak
-            settle = lost and (self._lost_streak - 1) % self.settle_every == 0
-        else:  # on the device clock: at most every SETTLE_INTERVAL_S, whatever the frame rate
-            settle = lost and (self._last_settle is None or not 0 <= time_s - self._last_settle < SETTLE_INTERVAL_S)
-        if settle:
-            self._last_settle = time_s
+        if self._settle_due(best[3] / self.dof > self.settle_above, time_s):
             for name, start in starts[-1:]:  # from the network's pose where there is one: the track is lost
                 settled = self._settle(start, data, prior_centre, SETTLE_CALLS)
-                pose, cost, chi2, hessian, iterations = self._fit(settled, data, prior_centre)
+                pose, cost, chi2, hessian, frozen, iterations = self._fit(settled, data, prior_centre)
                 total_iterations += iterations + 2 * SETTLE_CALLS
                 if cost < best[2]:
-                    best = (name, pose, cost, chi2, hessian)
-        name, pose, cost, chi2, hessian = best
-        self._history = (self._history + [pose])[-2:]
-        gains = np.ones(self.model.n_markers)
-        if self.free_gains:
-            unit = self.model.voltages(pose)[0]
-            gains = self._gains(unit, data)
-            if chi2 / self.dof < COIL_LEARNING_BELOW:
-                self._learn_coil_gains(gains[:, None] * unit, measured)
-        return RefinedFrame(
-            pose=pose,
-            residual=chi2 / self.dof,
-            position_std_m=self._position_std(hessian),
-            marker_gains=gains,
-            start=name,
-            iterations=total_iterations,
-        )
+                    best = (name, pose, cost, chi2, held_at_bounds(hessian, frozen))
+        name, pose, _, chi2, hessian = best
+        return name, pose, chi2, hessian, total_iterations
 
     def _learn_coil_gains(self, model_volts: np.ndarray, measured: np.ndarray) -> None:
         """Move the coil gains toward this frame's least-squares ratio of measured to modelled voltages per coil,
@@ -608,6 +705,7 @@ class HandSelectingEstimator:
         for estimator in self.hypotheses.values():  # the new phase starts from the best hypothesis's track
             estimator._history = list(carried._history)
             estimator._frames = carried._frames
+            estimator._track = carried._track
             estimator.coil_gains = carried.coil_gains.copy()
 
     def fit_session(self, volts: np.ndarray, network_poses: np.ndarray, lag: int = 0) -> dict[str, np.ndarray]:

@@ -1,0 +1,166 @@
+"""The refined estimator's tracking filter (maghand.classical.filter, ``motion="filter"``) against independent
+computations: the closed-form Kalman filter on a linear-Gaussian problem, the Cramer-Rao window bound on a static
+hand, and a constant-velocity motion tracked without lag."""
+
+import numpy as np
+import pytest
+
+from maghand.classical import filter as track
+from maghand.classical.crlb import hand_fishers, window_covariances
+from maghand.classical.lm import fit_problem, move_pose, normal_equations, pose_difference
+from maghand.classical.filter import UNBOUNDED
+from maghand.classical.refined import RefinedEstimator
+from maghand.forward import ForwardModel
+from maghand.forward.model import N_PARAMS
+from maghand.sim.simulator import Simulator, SimulatorConfig
+
+N = N_PARAMS
+
+
+def random_spd(rng, n, scale=1.0):
+    a = rng.normal(size=(n, n))
+    return scale * (a @ a.T / n + np.eye(n))
+
+
+def test_predict_and_update_are_the_closed_form_kalman_filter_on_a_linear_gaussian_problem():
+    """Pose measured directly (z = pose + noise of information R^-1): the filter's predict, the fit's posterior
+    (Hessian = prior information + R^-1, mean its information-weighted average) and update equal the textbook
+    Kalman filter x = x_p + K (z - H x_p), P = (I - K H) P_p, H = [I 0], frame after frame. The rotation block is
+    kept apart (at zero) so that the manifold's composition is exactly linear."""
+    rng = np.random.default_rng(0)
+    keep = np.r_[0:3, 6:N]  # the parameters that move; the rotation's 3 stay at zero, uncorrelated
+    state_keep = np.r_[keep, N + keep]
+    cov = np.zeros((2 * N, 2 * N))
+    cov[np.ix_(state_keep, state_keep)] = random_spd(rng, len(state_keep), 0.1)
+    cov[np.r_[3:6, N + 3 : N + 6], np.r_[3:6, N + 3 : N + 6]] = 0.1
+    velocity = np.zeros(N)
+    velocity[keep] = rng.normal(0, 0.1, len(keep))
+    pose = np.r_[rng.normal(0, 1, 3), 0, 0, 0, 1, rng.normal(0, 1, 25)]
+    state = track.TrackState(pose, velocity, cov)
+    noise = track.process_noise(np.full(N, 0.01))
+    origin = np.r_[np.zeros(6), 1, np.zeros(25)]  # the pose whose parameters are all zero
+    x, p = np.r_[pose_difference(pose, origin), velocity], cov.copy()
+    f = track.transition()
+    h = np.hstack([np.eye(N), np.zeros((N, N))])
+    for _ in range(4):
+        measurement_info = np.zeros((N, N))
+        measurement_info[np.ix_(keep, keep)] = random_spd(rng, len(keep), 5.0)
+        measurement_info[3:6, 3:6] = 5 * np.eye(3)
+        z = np.zeros(N)
+        z[keep] = rng.normal(0, 1, len(keep))
+        # the filter: the fit's optimum and Hessian for the prediction's prior and this measurement
+        prediction = track.predict(state, noise)
+        information = track.symmetric_inverse(prediction.covariance[:N, :N])
+        hessian = information + measurement_info
+        fitted = np.linalg.solve(hessian, information @ pose_difference(prediction.pose, origin) + measurement_info @ z)
+        state = track.update(prediction, information, move_pose(origin, fitted, -UNBOUNDED, UNBOUNDED), hessian)
+        # the textbook
+        x, p = f @ x, f @ p @ f.T + noise
+        gain = p @ h.T @ np.linalg.inv(h @ p @ h.T + np.linalg.inv(measurement_info))
+        x, p = x + gain @ (z - h @ x), (np.eye(2 * N) - gain @ h) @ p
+        np.testing.assert_allclose(pose_difference(state.pose, origin), x[:N], atol=1e-9)
+        np.testing.assert_allclose(state.velocity, x[N:], atol=1e-9)
+        np.testing.assert_allclose(state.covariance, p, atol=1e-9, rtol=1e-7)
+
+
+def test_pose_difference_inverts_the_step_and_the_full_prior_pulls_by_its_information():
+    rng = np.random.default_rng(1)
+    sim = Simulator(SimulatorConfig())
+    pose = sim.session("free", 1, seed=3).pose_true[0]
+    for _ in range(5):
+        step = rng.normal(0, [0.01] * 3 + [0.5] * 3 + [5.0] * 25)
+        moved = move_pose(pose, step, -UNBOUNDED, UNBOUNDED)
+        np.testing.assert_allclose(pose_difference(moved, pose), step, atol=1e-9)
+    # on noise-free voltages of the pose the data add nothing: the gradient is the priors', L d for the full one
+    model = ForwardModel(hand=sim.hand, noise_v=float(sim.noise_std[0, 0]))
+    data = model.voltages(pose)[0]
+    information = random_spd(rng, N)
+    mean = move_pose(pose, -step, -UNBOUNDED, UNBOUNDED)
+    lo, hi = -np.full(N, np.inf), np.full(N, np.inf)
+    with_prior = fit_problem(model, data, pose[7:], lo, hi, 30.0, False, 0.1, 1, 0, 1, 1, mean, information)
+    cost, chi2, hessian, gradient = normal_equations(pose, with_prior)
+    d = pose_difference(pose, mean)
+    assert chi2 == pytest.approx(0, abs=1e-9) and cost == pytest.approx(d @ information @ d, rel=1e-9)
+    np.testing.assert_allclose(gradient, information @ d, rtol=1e-7, atol=1e-9)
+    _, _, plain, _ = normal_equations(pose, fit_problem(model, data, pose[7:], lo, hi, 30.0, False, 0.1, 1, 0, 1, 1))
+    np.testing.assert_allclose(hessian - plain, information, rtol=1e-9, atol=1e-9 * np.abs(plain).max())
+
+
+def test_on_a_static_hand_the_posterior_std_shrinks_to_the_window_bound():
+    """Noise-free frames of one pose, process noise negligible: after n frames the palm position std is the
+    constant-velocity window bound over n frames (the finger prior counted in each frame's information), about
+    2 / sqrt(n) of one frame's."""
+    sim = Simulator(SimulatorConfig())
+    pose = sim.session("paper", 1, seed=2).pose_true[0]
+    model = ForwardModel(hand=sim.hand, noise_v=float(sim.noise_std[0, 0]))
+    est = RefinedEstimator(model, acceleration_scale=1e-6)
+    volts = model.voltages(pose)[0]
+    stds = [est.step(volts, pose).position_std_m for _ in range(12)]
+    fisher = hand_fishers(pose[None], model)[0] + np.diag(np.r_[np.zeros(6), np.full(25, 1 / 30.0**2)])
+    for n in (1, 6, 12):
+        bound = window_covariances(np.repeat(fisher[None], n, axis=0), window=n)[-1]
+        assert stds[n - 1] == pytest.approx(np.sqrt(np.trace(bound[:3, :3])), rel=0.03)
+    assert stds[11] < 0.7 * stds[0]
+
+
+@pytest.mark.parametrize("motion", ["filter", "frame"])
+def test_a_constant_velocity_motion_is_tracked_without_lag_and_its_std_is_the_error_scale(motion):
+    """The palm sweeping at 2 mm a frame: the filter's errors have no bias along the motion (a lagging track
+    would trail it by a fraction of the speed), the residual is the noise floor and the error over the reported
+    std is of order one, on both motion models."""
+    sim = Simulator(SimulatorConfig())
+    base = sim.session("paper", 1, seed=4).pose_true[0]
+    frames = 40
+    truth = np.repeat(base[None], frames, axis=0)
+    truth[:, 0] += 0.002 * np.arange(frames) - 0.04
+    volts = sim.voltages(truth, rng=np.random.default_rng(5))
+    model = ForwardModel(hand=sim.hand, noise_v=float(sim.noise_std[0, 0]))
+    est = RefinedEstimator(model, motion=motion)
+    out = [est.step(v, truth[0] if k == 0 else None) for k, v in enumerate(volts)]
+    error = np.array([f.pose[:3] for f in out])[10:] - truth[10:, :3]
+    std = np.array([f.position_std_m for f in out])[10:]
+    assert abs(np.mean(error[:, 0])) < 3 * np.std(error[:, 0]) / np.sqrt(len(error)) + 1e-5
+    assert 0.8 < np.median([f.residual for f in out]) < 1.3
+    assert 0.4 < np.median(np.linalg.norm(error, axis=1) / std) < 1.6
+
+
+def jumping_session(jump_m: float):
+    """30 frames: the palm moving 3 mm a frame, stopping dead at frame 15, jumping ``jump_m`` at frame 25."""
+    sim = Simulator(SimulatorConfig())
+    truth = np.repeat(sim.session("paper", 1, seed=6).pose_true[0][None], 30, axis=0)
+    truth[:, 1] += 0.003 * np.minimum(np.arange(30), 14)
+    truth[25:, 0] += jump_m
+    model = ForwardModel(hand=sim.hand, noise_v=float(sim.noise_std[0, 0]))
+    return model, truth, sim.voltages(truth, rng=np.random.default_rng(7))
+
+
+def test_a_manoeuvre_is_followed_by_the_inflated_prediction():
+    """A hand that stops dead, then jumps 3 cm: the prediction's prior cost flags the manoeuvre, the frame is
+    fitted again with the covariance inflated, and the track follows from its own prediction at the noise floor."""
+    model, truth, volts = jumping_session(0.03)
+    est = RefinedEstimator(model)
+    out = [est.step(v, p) for v, p in zip(volts, truth)]
+    error = np.linalg.norm(np.array([f.pose[:3] for f in out]) - truth[:, :3], axis=1)
+    std = np.array([f.position_std_m for f in out])
+    assert all(f.start == "previous" for f in out[1:]) and out[25].iterations > 2 * est.max_iterations - 5
+    assert np.all(error[16:] < 3 * std[16:]) and max(f.residual for f in out) < 1.5
+
+
+def test_a_track_thrown_off_restarts_from_the_networks_one_frame_fit():
+    """A jump the prediction cannot reach in its calls (5 cm, 4 calls of 5 mm a fit): the network's one-frame fit
+    explains the frame and the track restarts from it."""
+    model, truth, volts = jumping_session(0.05)
+    est = RefinedEstimator(model, max_iterations=4)
+    out = [est.step(v, p) for v, p in zip(volts, truth)]
+    error = np.linalg.norm(np.array([f.pose[:3] for f in out]) - truth[:, :3], axis=1)
+    assert out[25].start == "network" and all(f.start == "previous" for f in out[26:])
+    assert np.all(error[25:] < 3 * np.array([f.position_std_m for f in out[25:]]))
+
+
+def test_the_motion_settings_are_checked():
+    model = ForwardModel()
+    with pytest.raises(ValueError, match="unknown motion 'smooth'"):
+        RefinedEstimator(model, motion="smooth")
+    with pytest.raises(ValueError, match="acceleration_scale must be > 0"):
+        RefinedEstimator(model, acceleration_scale=0.0)
+    assert RefinedEstimator(model).motion == "filter"
