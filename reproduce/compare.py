@@ -71,18 +71,18 @@ def refined_all(rec, start: np.ndarray, sim) -> dict:
     """The refined estimator from the generalist's poses on every frame: live (lag 0; the side from the recording,
     the hand size chosen over the first frames, the nominal unit), offline with OFFLINE_LAG, and with free marker
     gains."""
-    from maghand.classical.refined import refined_estimator, smooth_poses
+    from maghand.classical.refined import refined_estimator
 
     model = sim.forward_model(nominal_device=True)
     side = rec.attrs.get("hand")
     out = {}
     for name, settings in (("refined", {}), ("refined, free gains", {"free_gains": True})):
         estimator = refined_estimator(model, side if side in ("right", "left") else None, **settings)
-        fit, seconds = timed(lambda: estimator.fit_session(rec.voltages, start))
-        out[name] = (fit["pose"], slice(None), len(rec.voltages) / seconds)
+        # one pass gives both: the live poses and the fixed-lag smoothed ones (maghand.classical.refined)
+        fit, seconds = timed(lambda: estimator.fit_session(rec.voltages, start, lag=OFFLINE_LAG))
+        out[name] = (fit["live_pose"], slice(None), len(rec.voltages) / seconds)
         if name == "refined":
-            smoothed, extra = timed(lambda: smooth_poses(fit["pose"], OFFLINE_LAG))
-            out[f"refined, lag {OFFLINE_LAG}"] = (smoothed, slice(None), len(rec.voltages) / (seconds + extra))
+            out[f"refined, lag {OFFLINE_LAG}"] = (fit["pose"], slice(None), len(rec.voltages) / seconds)
     return out
 
 

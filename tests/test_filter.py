@@ -22,11 +22,15 @@ def random_spd(rng, n, scale=1.0):
     return scale * (a @ a.T / n + np.eye(n))
 
 
-def test_predict_and_update_are_the_closed_form_kalman_filter_on_a_linear_gaussian_problem():
-    """Pose measured directly (z = pose + noise of information R^-1): the filter's predict, the fit's posterior
-    (Hessian = prior information + R^-1, mean its information-weighted average) and update equal the textbook
-    Kalman filter x = x_p + K (z - H x_p), P = (I - K H) P_p, H = [I 0], frame after frame. The rotation block is
-    kept apart (at zero) so that the manifold's composition is exactly linear."""
+ORIGIN = np.r_[np.zeros(6), 1, np.zeros(25)]  # the pose whose parameters are all zero
+
+
+def linear_gaussian_track(frames: int = 4):
+    """A linear-Gaussian problem: the pose measured directly (z = pose + noise of information R^-1), filtered by
+    maghand.classical.filter (the fit's optimum and Hessian written in closed form) and by the textbook Kalman
+    filter x = x_p + K (z - H x_p), P = (I - K H) P_p, H = [I 0]. The rotation block is kept apart (at zero) so
+    that the manifold's composition is exactly linear. Returns the filter's posteriors and predictions, and the
+    textbook's filtered and predicted (mean, covariance) per frame."""
     rng = np.random.default_rng(0)
     keep = np.r_[0:3, 6:N]  # the parameters that move; the rotation's 3 stay at zero, uncorrelated
     state_keep = np.r_[keep, N + keep]
@@ -38,29 +42,69 @@ def test_predict_and_update_are_the_closed_form_kalman_filter_on_a_linear_gaussi
     pose = np.r_[rng.normal(0, 1, 3), 0, 0, 0, 1, rng.normal(0, 1, 25)]
     state = track.TrackState(pose, velocity, cov)
     noise = track.process_noise(np.full(N, 0.01))
-    origin = np.r_[np.zeros(6), 1, np.zeros(25)]  # the pose whose parameters are all zero
-    x, p = np.r_[pose_difference(pose, origin), velocity], cov.copy()
+    x, p = np.r_[pose_difference(pose, ORIGIN), velocity], cov.copy()
     f = track.transition()
     h = np.hstack([np.eye(N), np.zeros((N, N))])
-    for _ in range(4):
+    posteriors, predictions, filtered, predicted = [state], [None], [(x, p)], [None]
+    for _ in range(frames - 1):
         measurement_info = np.zeros((N, N))
         measurement_info[np.ix_(keep, keep)] = random_spd(rng, len(keep), 5.0)
         measurement_info[3:6, 3:6] = 5 * np.eye(3)
         z = np.zeros(N)
         z[keep] = rng.normal(0, 1, len(keep))
-        # the filter: the fit's optimum and Hessian for the prediction's prior and this measurement
         prediction = track.predict(state, noise)
         information = track.symmetric_inverse(prediction.covariance[:N, :N])
         hessian = information + measurement_info
-        fitted = np.linalg.solve(hessian, information @ pose_difference(prediction.pose, origin) + measurement_info @ z)
-        state = track.update(prediction, information, move_pose(origin, fitted, -UNBOUNDED, UNBOUNDED), hessian)
-        # the textbook
+        fitted = np.linalg.solve(hessian, information @ pose_difference(prediction.pose, ORIGIN) + measurement_info @ z)
+        state = track.update(prediction, information, move_pose(ORIGIN, fitted, -UNBOUNDED, UNBOUNDED), hessian)
+        posteriors.append(state)
+        predictions.append(prediction)
         x, p = f @ x, f @ p @ f.T + noise
+        predicted.append((x, p))
         gain = p @ h.T @ np.linalg.inv(h @ p @ h.T + np.linalg.inv(measurement_info))
         x, p = x + gain @ (z - h @ x), (np.eye(2 * N) - gain @ h) @ p
-        np.testing.assert_allclose(pose_difference(state.pose, origin), x[:N], atol=1e-9)
+        filtered.append((x, p))
+    return posteriors, predictions, filtered, predicted
+
+
+def test_predict_and_update_are_the_closed_form_kalman_filter_on_a_linear_gaussian_problem():
+    posteriors, _, filtered, _ = linear_gaussian_track()
+    for state, (x, p) in zip(posteriors, filtered):
+        np.testing.assert_allclose(pose_difference(state.pose, ORIGIN), x[:N], atol=1e-9)
         np.testing.assert_allclose(state.velocity, x[N:], atol=1e-9)
         np.testing.assert_allclose(state.covariance, p, atol=1e-9, rtol=1e-7)
+
+
+def textbook_rts(filtered, predicted, end: int, k: int) -> np.ndarray:
+    """The Rauch-Tung-Striebel smoothed mean at frame k from the frames up to ``end``."""
+    f = track.transition()
+    x = filtered[end][0]
+    for j in range(end - 1, k - 1, -1):
+        xf, pf = filtered[j]
+        xp, pp = predicted[j + 1]
+        x = xf + pf @ f.T @ np.linalg.inv(pp) @ (x - xp)
+    return x
+
+
+def test_the_fixed_lag_smoother_is_the_textbook_rts_over_the_frames_within_the_lag():
+    posteriors, predictions, filtered, predicted = linear_gaussian_track(6)
+    for lag in (1, 3, 5):
+        smoothed = track.smooth(posteriors, predictions, lag)
+        for k in range(6):
+            expected = textbook_rts(filtered, predicted, min(k + lag, 5), k)
+            np.testing.assert_allclose(pose_difference(smoothed[k], ORIGIN), expected[:N], atol=1e-9)
+    np.testing.assert_array_equal(track.smooth(posteriors, predictions, 0), [s.pose for s in posteriors])
+    # a link broken (a restart at frame 3, or a prediction from another track): frames before it stop there
+    broken = list(predictions)
+    broken[3] = None
+    other = list(predictions)
+    other[3] = track.predict(posteriors[1], track.process_noise(np.full(N, 0.01)))
+    for links in (broken, other):
+        smoothed = track.smooth(posteriors, links, 3)
+        np.testing.assert_allclose(
+            pose_difference(smoothed[1], ORIGIN), textbook_rts(filtered, predicted, 2, 1)[:N], atol=1e-9
+        )
+        np.testing.assert_allclose(smoothed[2], posteriors[2].pose, atol=1e-12)
 
 
 def test_pose_difference_inverts_the_step_and_the_full_prior_pulls_by_its_information():
@@ -164,3 +208,24 @@ def test_the_motion_settings_are_checked():
     with pytest.raises(ValueError, match="acceleration_scale must be > 0"):
         RefinedEstimator(model, acceleration_scale=0.0)
     assert RefinedEstimator(model).motion == "filter"
+
+
+@pytest.mark.parametrize("motion", ["filter", "frame"])
+def test_an_offline_session_with_lag_is_smoothed_by_the_motions_own_smoother(motion):
+    """refine_session with a lag: the filter's poses through its RTS smoother, the per-frame fits' through the
+    Savitzky-Golay window (maghand.classical.smoothing); both closer to the truth than the live poses, which
+    come back as ``live_pose``."""
+    from maghand.classical.refined import smooth_poses
+
+    sim = Simulator(SimulatorConfig())
+    rec = sim.session("paper", 30, seed=8)
+    est = RefinedEstimator(ForwardModel(hand=sim.hand, noise_v=float(sim.noise_std[0, 0])), motion=motion)
+    out = est.fit_session(rec.voltages, rec.pose_true, lag=3)
+    live = est.fit_session(rec.voltages, rec.pose_true)["pose"]
+    np.testing.assert_allclose(out["live_pose"], live, atol=1e-12)
+    if motion == "frame":
+        np.testing.assert_allclose(out["pose"], smooth_poses(live, 3), atol=1e-12)
+    else:
+        assert not np.allclose(out["pose"], smooth_poses(live, 3), atol=1e-6)
+    palm = [np.median(np.linalg.norm(p[:, :3] - rec.pose_true[:, :3], axis=1)) for p in (live, out["pose"])]
+    assert palm[1] < palm[0]

@@ -117,3 +117,45 @@ def prior_cost_ratio(prior_information: np.ndarray, posterior: np.ndarray, cost:
     about 1 while the motion model holds, far above at a manoeuvre."""
     expected = N_PARAMS - float(np.sum(prior_information * posterior))
     return float(cost) / max(expected, 1.0)
+
+
+def smooth(posteriors: list[TrackState], predictions: list[TrackState | None], lag: int) -> np.ndarray:
+    """Fixed-lag Rauch-Tung-Striebel smoothing of a filtered track: poses (N, 32), each from the frames up to
+    ``lag`` after it (fewer where the track restarts or at the end: where ``predictions[k]`` is None or was not
+    predicted from ``posteriors[k - 1]``, as when a hand-selecting estimator reports another hypothesis).
+
+    Backward from frame j = min(k + lag, the link's end) to k: G = P_k F^T Pp_{k+1}^-1, x_k^s = x_k + G (x_{k+1}^s -
+    xp_{k+1}) (pose differences on the manifold as the fit's steps); the predictions' covariances are the ones
+    the filter used (inflated at a manoeuvre)."""
+    n_frames, n = len(posteriors), N_PARAMS
+    out = np.array([s.pose for s in posteriors]).reshape(n_frames, -1)
+    if lag <= 0:
+        return out
+    f = transition()
+    gains: list[np.ndarray | None] = [None] * n_frames  # G_k, where frame k + 1 was predicted from frame k
+    for k in range(n_frames - 1):
+        prediction = predictions[k + 1]
+        if prediction is not None and predicted_from(posteriors[k], prediction):
+            gains[k] = np.linalg.solve(prediction.covariance, f @ posteriors[k].covariance).T
+    for k in range(n_frames):
+        end = k
+        while end < min(k + lag, n_frames - 1) and gains[end] is not None:
+            end += 1
+        pose, velocity = posteriors[end].pose, posteriors[end].velocity
+        for j in range(end - 1, k - 1, -1):
+            prediction = predictions[j + 1]
+            assert prediction is not None and gains[j] is not None
+            innovation = np.r_[pose_difference(pose, prediction.pose), velocity - prediction.velocity]
+            correction = gains[j] @ innovation
+            pose = move_pose(posteriors[j].pose, correction[:n], -UNBOUNDED, UNBOUNDED)
+            velocity = posteriors[j].velocity + correction[n:]
+        out[k] = pose
+    return out
+
+
+def predicted_from(posterior: TrackState, prediction: TrackState) -> bool:
+    """Whether ``prediction`` is :func:`predict` of ``posterior`` (its mean exactly; the covariance is the one
+    the filter used, inflated or not)."""
+    if not np.array_equal(prediction.velocity, posterior.velocity):
+        return False
+    return bool(np.array_equal(move_pose(posterior.pose, posterior.velocity, -UNBOUNDED, UNBOUNDED), prediction.pose))

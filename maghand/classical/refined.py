@@ -2,11 +2,17 @@
 
 Per frame, a damped Gauss-Newton (Levenberg-Marquardt) fit of the 31 pose parameters to the frame's 7 x 32
 voltages in noise units, on the forward model (maghand.forward.ForwardModel: analytic Jacobian, compiled),
-within the joint limits, from two starts: the network's pose for the frame and the previous refined poses
-carried on at constant velocity. The fit with the lower cost is kept. The network puts the pose in the right
-basin; the fit takes it to the noise floor (learned initialisation + model fitting, as Sharp et al. CHI 2015
-and Taylor et al. SIGGRAPH 2016).
+within the joint limits. The network puts the pose in the right basin; the fit takes it to the noise floor
+(learned initialisation + model fitting, as Sharp et al. CHI 2015 and Taylor et al. SIGGRAPH 2016).
 
+- ``motion="filter"`` (the default): the pose and its velocity are tracked by an iterated extended Kalman filter
+  under the window bound's constant-velocity model (maghand.classical.filter): the fit starts from the
+  prediction and is pulled by its full Gaussian (31 x 31 information), so that the information of the frames
+  before counts, along the nearly unobservable finger directions too; a manoeuvre inflates the prediction, and
+  the network's one-frame fit (every ``network_every`` frames, every frame off the noise floor) restarts the
+  track where it explains the frame much better.
+- ``motion="frame"``: each frame fitted alone from two starts, the network's pose for the frame and the
+  previous refined poses carried on at constant velocity; the fit with the lower cost is kept.
 - Finger prior: the finger angles are pulled weakly (``prior_deg``) toward the network's angles for the frame
   (or the constant-velocity prediction when there are none): it holds finger directions that no marker sees (a
   twist near full flexion) and is weak enough that observable angles follow the voltages.
@@ -14,12 +20,14 @@ and Taylor et al. SIGGRAPH 2016).
   exact derivative of the projected gains is used), each regularised toward 1 by ``gain_prior`` (relative
   sigma), and the 32 coil gains learned over the session: an uncalibrated unit's gain spread is then absorbed
   instead of bending the pose.
-- ``lag`` (offline): each parameter's trajectory is smoothed by a local quadratic (Savitzky-Golay) over the
-  2 lag + 1 frames centred on the frame (fewer at the session's edges; maghand.classical.smoothing): a fixed-lag
-  smoother of the per-frame fits under a smooth-motion model.
+- ``lag`` (offline, :func:`refine_session`): with the filter, its fixed-lag Rauch-Tung-Striebel smoother
+  (maghand.classical.filter.smooth); with ``motion="frame"``, each parameter's trajectory smoothed by a local
+  quadratic (Savitzky-Golay) over the 2 lag + 1 frames centred on the frame (fewer at the session's edges;
+  maghand.classical.smoothing, what the adapter's and ``maghand estimate``'s lag apply to the poses of either).
 - Every frame carries its reduced chi-square (``residual``: about 1 when the physics explains the frame, far
   above when metal bends the field or the fit is lost) and the palm position's standard deviation (m, the
-  square root of the trace of its 3 x 3 covariance from the fit's Gauss-Newton Hessian).
+  square root of the trace of its 3 x 3 covariance from the fit's Gauss-Newton Hessian: with the filter, the
+  posterior's, the prediction's information included).
 """
 
 from __future__ import annotations
@@ -135,6 +143,8 @@ class RefinedFrame:
         marker_gains: (M,) fitted relative marker gains (ones unless ``free_gains``).
         start: which start won: "network" or "previous".
         iterations: Levenberg-Marquardt iterations spent (both starts).
+        track: the tracking filter's posterior (``motion="filter"``; None otherwise).
+        prediction: the filter's prediction this frame was fitted with (None where the track (re)started).
     """
 
     pose: np.ndarray
@@ -143,6 +153,8 @@ class RefinedFrame:
     marker_gains: np.ndarray
     start: str
     iterations: int
+    track: track.TrackState | None = None
+    prediction: track.TrackState | None = None
 
 
 class RefinedEstimator:
@@ -218,6 +230,7 @@ class RefinedEstimator:
         self._lost_streak = 0
         self._last_settle: float | None = None
         self._track: track.TrackState | None = None
+        self._prediction: track.TrackState | None = None
 
     # -- one start --------------------------------------------------------------------------------------------
 
@@ -404,6 +417,8 @@ class RefinedEstimator:
             marker_gains=gains,
             start=name,
             iterations=iterations,
+            track=self._track if self.motion == "filter" else None,
+            prediction=self._prediction if self.motion == "filter" else None,
         )
 
     def _settle_due(self, lost: bool, time_s: float | None) -> bool:
@@ -462,6 +477,7 @@ class RefinedEstimator:
             if again[2] < best[2] - RESTART_MARGIN * self.dof:
                 name, best, restart = "network" if network else "previous", again, True
         pose, _, chi2, hessian, frozen, _ = best
+        self._prediction = None if restart else prediction
         if restart:
             self._track = track.initial_state(pose, hessian, START_VELOCITY_STD)
         else:
@@ -545,20 +561,25 @@ class RefinedEstimator:
 def refine_session(estimator, volts: np.ndarray, network_poses: np.ndarray, lag: int = 0) -> dict[str, np.ndarray]:
     """Refine every frame in order: voltages (N, M, 32) V, network poses (N, 32).
 
-    Returns ``pose`` (N, 32), ``residual`` (N,), ``position_std_m`` (N,) m, ``marker_gains`` (N, M) and
-    ``network_start`` (N,) bool (the network's start won); with ``lag`` > 0 the poses are the fixed-lag smoothed
-    ones (module docstring).
+    Returns ``pose`` (N, 32), ``live_pose`` (N, 32) (each frame's own, lag 0), ``residual`` (N,),
+    ``position_std_m`` (N,) m, ``marker_gains`` (N, M) and ``network_start`` (N,) bool (the network's start won);
+    with ``lag`` > 0 ``pose`` holds the fixed-lag smoothed poses (module docstring).
     """
     estimator.reset()
     frames = [estimator.step(v, p) for v, p in zip(volts, network_poses)]
+    live = np.array([f.pose for f in frames]).reshape(-1, POSE_SIZE)
     out = {
-        "pose": np.array([f.pose for f in frames]).reshape(-1, POSE_SIZE),
+        "pose": live,
+        "live_pose": live.copy(),
         "residual": np.array([f.residual for f in frames]),
         "position_std_m": np.array([f.position_std_m for f in frames]),
         "marker_gains": np.array([f.marker_gains for f in frames]).reshape(len(frames), -1),
         "network_start": np.array([f.start == "network" for f in frames], dtype=bool),
     }
-    if lag > 0:
+    if lag > 0 and frames and all(f.track is not None for f in frames):  # the filter's: its own smoother
+        posteriors = [f.track for f in frames if f.track is not None]
+        out["pose"] = track.smooth(posteriors, [f.prediction for f in frames], lag)
+    elif lag > 0:
         out["pose"] = smooth_poses(out["pose"], lag)
     return out
 
