@@ -24,12 +24,15 @@ as a tuple), built by :func:`fit_problem`.
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 from numba import njit
 
 from maghand.forward.kernels import N_PARAMS, frame_voltages
+
+if TYPE_CHECKING:
+    from maghand.forward.model import ForwardModel
 
 GAIN_LIMITS = (0.2, 5.0)
 
@@ -66,7 +69,7 @@ class FitProblem(NamedTuple):
 
 
 def fit_problem(
-    model,
+    model: ForwardModel,
     data: np.ndarray,
     prior_centre: np.ndarray,
     lower: np.ndarray,
@@ -87,6 +90,7 @@ def fit_problem(
     information = np.zeros((N_PARAMS, N_PARAMS)) if prior_information is None else prior_information
     mean = np.r_[np.zeros(6), 1.0, np.zeros(25)] if prior_mean is None else prior_mean
     omega_gain, coil_gains = model._gains
+    assert model.noise_v is not None  # ForwardModel sets it (40 dB at the reference pose by default)
     return FitProblem(
         np.ascontiguousarray(data, dtype=float),
         np.ascontiguousarray(prior_centre, dtype=float),
@@ -110,7 +114,7 @@ def fit_problem(
 
 
 @njit(cache=True)
-def move_pose(pose, step, lower, upper):
+def move_pose(pose: np.ndarray, step: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
     """The pose (32,) moved by a parameter step (31,) and clipped to the bounds (31,); the rotation vector
     step[3:6] turns the orientation on the left (quaternion x, y, z, w, kept with w >= 0)."""
     out = np.empty(32)
@@ -138,7 +142,7 @@ def move_pose(pose, step, lower, upper):
 
 
 @njit(cache=True)
-def pose_difference(pose, mean):
+def pose_difference(pose: np.ndarray, mean: np.ndarray) -> np.ndarray:
     """The parameter step (31,) from pose ``mean`` (32,) to ``pose`` (32,): position difference, rotation vector of
     the left rotation taking the one orientation to the other, angle differences (the inverse of move_pose)."""
     out = np.empty(N_PARAMS)
@@ -161,7 +165,7 @@ def pose_difference(pose, mean):
 
 
 @njit(cache=True)
-def normal_equations(pose, problem):
+def normal_equations(pose: np.ndarray, problem: FitProblem) -> tuple[float, float, np.ndarray, np.ndarray]:
     """At one pose, for a FitProblem: the cost (sum of squared noise-unit residuals and the priors' terms), the
     data chi-square, and the Gauss-Newton Hessian (31, 31) and gradient (31,) of half the cost. Built from the
     Jacobian's structure: a marker's rows depend only on the palm's 6 parameters and its own finger's 5 (11
@@ -246,7 +250,9 @@ def _frozen(pose, gradient, lower, upper):
 
 
 @njit(cache=True)
-def fit_pose(start, damping, problem):
+def fit_pose(
+    start: np.ndarray, damping: float, problem: FitProblem
+) -> tuple[np.ndarray, float, float, np.ndarray, np.ndarray, int]:
     """Levenberg-Marquardt from one start (32,) with a starting damping, for a FitProblem.
 
     Returns the pose (32,), the total cost, the data chi-square, the Gauss-Newton Hessian (31, 31) of half the

@@ -432,7 +432,9 @@ class RefinedEstimator:
             return True
         return False
 
-    def _filter_step(self, data: np.ndarray, network_pose: np.ndarray | None, time_s: float | None) -> tuple:
+    def _filter_step(
+        self, data: np.ndarray, network_pose: np.ndarray | None, time_s: float | None
+    ) -> tuple[str, np.ndarray, float, np.ndarray, int]:
         """One frame of the tracking filter (maghand.classical.filter): the fit from the prediction with its full
         Gaussian as prior (again with the covariance inflated at a manoeuvre), the network's one-frame fit where
         tracking is not at the noise floor or every network_every frames (the track restarts from it where it
@@ -484,7 +486,9 @@ class RefinedEstimator:
             self._track = track.update(prediction, information, pose, hessian)
         return name, pose, chi2, held_at_bounds(hessian, frozen), calls
 
-    def _frame_step(self, data: np.ndarray, network_pose: np.ndarray | None, time_s: float | None) -> tuple:
+    def _frame_step(
+        self, data: np.ndarray, network_pose: np.ndarray | None, time_s: float | None
+    ) -> tuple[str, np.ndarray, float, np.ndarray, int]:
         """One frame fitted alone (``motion="frame"``): from the previous two poses at constant velocity and from
         the network's pose, the lower cost kept; a lost frame settled (:meth:`_settle`) and fitted again. Returns
         as :meth:`_filter_step`."""
