@@ -145,6 +145,9 @@ def test_on_a_static_hand_the_posterior_std_shrinks_to_the_window_bound():
         bound = window_covariances(np.repeat(fisher[None], n, axis=0), window=n)[-1]
         assert stds[n - 1] == pytest.approx(np.sqrt(np.trace(bound[:3, :3])), rel=0.03)
     assert stds[11] < 0.7 * stds[0]
+    # a large process noise forgets the frames before: the std stays near one frame's
+    forgetful = RefinedEstimator(model, acceleration_scale=1e3)
+    assert [forgetful.step(volts, pose).position_std_m for _ in range(12)][-1] > 0.9 * stds[0]
 
 
 @pytest.mark.parametrize("motion", ["filter", "frame"])
