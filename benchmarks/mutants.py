@@ -237,6 +237,20 @@ MUTANTS = (
         ("tests/test_refined.py",),
     ),
     Mutant(
+        "tracking filter: the prediction's pose covariance without the velocity's",
+        "maghand/classical/filter.py",
+        "covariance[:n, :n] = pp + pv + pv.T + vv",
+        "covariance[:n, :n] = pp + vv",
+        ("tests/test_filter.py",),
+    ),
+    Mutant(
+        "tracking filter: the velocity not corrected by the pose's innovation",
+        "maghand/classical/filter.py",
+        "prediction.velocity + gain @ innovation",
+        "prediction.velocity",
+        ("tests/test_filter.py",),
+    ),
+    Mutant(
         "refined position std: the variance, not its square root",
         "maghand/classical/refined.py",
         "return float(np.sqrt(max(np.trace(cov[:3, :3]), 0.0)))",
