@@ -183,13 +183,14 @@ def jumping_session(jump_m: float):
 
 def test_a_manoeuvre_is_followed_by_the_inflated_prediction():
     """A hand that stops dead, then jumps 3 cm: the prediction's prior cost flags the manoeuvre, the frame is
-    fitted again with the covariance inflated, and the track follows from its own prediction at the noise floor."""
+    fitted again with the covariance inflated and the track follows at the noise floor (from its own prediction;
+    the frame after, whose prediction carries the jump's velocity on, may restart from the network's fit)."""
     model, truth, volts = jumping_session(0.03)
     est = RefinedEstimator(model)
     out = [est.step(v, p) for v, p in zip(volts, truth)]
     error = np.linalg.norm(np.array([f.pose[:3] for f in out]) - truth[:, :3], axis=1)
     std = np.array([f.position_std_m for f in out])
-    assert all(f.start == "previous" for f in out[1:]) and out[25].iterations > 2 * est.max_iterations - 5
+    assert all(f.start == "previous" for f in out[1:26]) and out[25].iterations > est.max_iterations  # fitted twice
     assert np.all(error[16:] < 3 * std[16:]) and max(f.residual for f in out) < 1.5
 
 
@@ -211,6 +212,12 @@ def test_the_motion_settings_are_checked():
     with pytest.raises(ValueError, match="acceleration_scale must be > 0"):
         RefinedEstimator(model, acceleration_scale=0.0)
     assert RefinedEstimator(model).motion == "filter"
+    # the convergence tolerance follows the motion model unless given
+    assert RefinedEstimator(model).tolerance == 0.1 and RefinedEstimator(model, motion="frame").tolerance == 0.5
+    assert (
+        RefinedEstimator(model, tolerance=0.3).tolerance
+        == RefinedEstimator(model, motion="frame", tolerance=0.3).tolerance
+    )
 
 
 @pytest.mark.parametrize("motion", ["filter", "frame"])

@@ -75,7 +75,7 @@ SETTLE_INTERVAL_S = 0.1
 #: The tracking filter (``motion="filter"``, maghand.classical.filter): white-acceleration process noise of the
 #: palm position (m / frame^2), the palm rotation (rad / frame^2) and the finger angles (degrees / frame^2), as
 #: standard deviations of one frame's change of velocity (times ``acceleration_scale``)...
-ACCELERATION_STD = np.r_[np.full(3, 1e-3), np.full(3, 1e-2), np.full(25, 1.0)]
+ACCELERATION_STD = np.r_[np.full(3, 1e-3), np.full(3, 1e-2), np.full(25, 0.7)]
 #: ... the velocity's standard deviation when a track starts (m, rad, degrees per frame) ...
 START_VELOCITY_STD = np.r_[np.full(3, 0.02), np.full(3, 0.2), np.full(25, 20.0)]
 #: ... the prior cost ratio (maghand.classical.filter.prior_cost_ratio) above which the predicted covariance is
@@ -85,6 +85,8 @@ MANOEUVRE_ABOVE = 4.0
 #: restart from it (the filter's fit, constrained by the prediction, leaves a few chi-square units more).
 RESTART_MARGIN = 0.3
 MOTIONS = ("filter", "frame")
+#: The default ``tolerance`` of each motion model (chi-square).
+TOLERANCE = {"filter": 0.1, "frame": 0.5}
 
 
 def quaternion_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -166,7 +168,8 @@ class RefinedEstimator:
         prior_deg: sigma of the finger angles' pull toward the network's angles, degrees.
         gain_prior: relative sigma of the free marker gains around 1 (a unit's documented spread, 10 %).
         max_iterations: most calls of the forward model per start (one per trial step, accepted or not).
-        tolerance: decrease of the cost (chi-square, noise units) below which a start has converged.
+        tolerance: decrease of the cost (chi-square, noise units) below which a start has converged (default
+            TOLERANCE of the motion model: the filter's prior makes the finger valleys worth following further).
         settle_above: reduced chi-square of the best joint fit above which the network's start (the
             prediction without one) is settled through the problem's structure (:meth:`_settle`) and fitted
             again; during a streak of such frames, on the first and then every ``settle_every``-th (every
@@ -187,7 +190,7 @@ class RefinedEstimator:
         prior_deg: float = 30.0,
         gain_prior: float = 0.1,
         max_iterations: int = 20,
-        tolerance: float = 0.5,
+        tolerance: float | None = None,
         settle_above: float = 1.5,
         converged_below: float = 1.3,
         network_every: int = 8,
@@ -204,7 +207,7 @@ class RefinedEstimator:
         self.prior_deg = float(prior_deg)
         self.gain_prior = float(gain_prior)
         self.max_iterations = int(max_iterations)
-        self.tolerance = float(tolerance)
+        self.tolerance = float(TOLERANCE[motion] if tolerance is None else tolerance)
         self.settle_above = float(settle_above)
         self.converged_below = float(converged_below)
         self.network_every = max(int(network_every), 1)
