@@ -231,7 +231,7 @@ class _Problem:
         m, c = self.m, self.c
         gain = np.exp(unit[c : c + m])[:, None] * np.exp(unit[:c])[None, :]
         corrected = (self.measured - unit[c + m :].reshape(m, c)) / (gain if not free_gains else np.exp(unit[:c]))
-        fitter = RefinedEstimator(self.model, free_gains=free_gains)
+        fitter = RefinedEstimator(self.model, free_gains=free_gains, motion="frame")  # one frame at a time
         poses = poses.copy()
         for n in frames:
             poses[n], _ = fitter.fit_frame(poses[n], corrected[n], self.starts[n])
