@@ -407,35 +407,6 @@ def pose_voltages(pose, hand, loops, gains, with_jacobian):
 
 
 @njit(cache=True)
-def frame_voltages(
-    pose,
-    rest,
-    bases,
-    bones,
-    mirror_x,
-    site_finger,
-    site_segment,
-    site_offset,
-    site_axis,
-    centres,
-    radii,
-    currents,
-    channel,
-    omega_gain,
-    coil_gains,
-    with_jacobian,
-):
-    """:func:`pose_voltages` with the structures' arrays given one by one (maghand.classical.lm's call)."""
-    return pose_voltages(
-        pose,
-        HandArrays(rest, bases, bones, mirror_x, site_finger, site_segment, site_offset, site_axis),
-        LoopArrays(centres, radii, currents, channel),
-        GainArrays(omega_gain, coil_gains),
-        with_jacobian,
-    )
-
-
-@njit(cache=True)
 def batch_voltages(poses, hand, loops, gains):
     """Noise-free voltages (N, M, 32) V of poses (N, 32) (the structures as in :func:`pose_voltages`), frame by
     frame in compiled code."""
