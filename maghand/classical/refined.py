@@ -510,6 +510,8 @@ class RefinedEstimator:
             calls += alone[5]
             if fitted is None or alone[2] < fitted[2] - RESTART_MARGIN * self.dof:
                 name, best, restart = "network", alone, True
+        if best is None:
+            raise ValueError("no start: the first frame of a session needs the network's pose")
         if self._settle_due(best[2] / self.dof > self.settle_above, time_s):
             start = np.asarray(network_pose, dtype=float) if network else best[0]
             settled = self._settle(start, data, start[7:], SETTLE_CALLS)
