@@ -38,7 +38,7 @@ import numpy as np
 import numpy.typing as npt
 
 from maghand.classical import filter as track
-from maghand.classical.filter import UNBOUNDED
+from maghand.classical.filter import UNBOUNDED, TrackState
 from maghand.classical.lm import GAIN_LIMITS, fit_pose, fit_problem, held_at_bounds, move_pose, pose_difference
 from maghand.forward.hand import HandModel
 from maghand.forward.model import ForwardModel
@@ -168,8 +168,8 @@ class RefinedFrame:
     marker_gains: np.ndarray
     start: str
     iterations: int
-    track: track.TrackState | None = None
-    prediction: track.TrackState | None = None
+    track: TrackState | None = None
+    prediction: TrackState | None = None
 
 
 class RefinedEstimator:
