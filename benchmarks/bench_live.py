@@ -24,7 +24,9 @@ from pathlib import Path
 
 import numpy as np
 
-from _common import cpu_model, process_cpu_s, start_emulator_and_adapter  # benchmarks/ is the script's folder
+from _common import cpu_model, process_cpu_s  # benchmarks/ is the script's folder
+
+from maghand.live.testing import start_emulator_and_adapter
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -34,7 +36,6 @@ def one_run(model: Path, rate: int, frame_type: str, seconds: float, runtime: st
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "poses.jsonl"
         emulator, adapter = start_emulator_and_adapter(
-            ROOT,
             ["--session", "free", "--frames", str(frames), "--rate", str(rate), "--frame-type", frame_type],
             model,
             out,

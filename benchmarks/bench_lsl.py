@@ -22,7 +22,9 @@ import time
 from pathlib import Path
 
 import numpy as np
-from _common import cpu_model, start_emulator_and_adapter  # benchmarks/ is the script's folder
+from _common import cpu_model  # benchmarks/ is the script's folder
+
+from maghand.live.testing import start_emulator_and_adapter
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -34,7 +36,6 @@ def one_run(model: Path, rate: int, seconds: float, estimator: str, seed: int) -
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "poses.jsonl"
         emulator, adapter = start_emulator_and_adapter(
-            ROOT,
             ["--session", "free", "--frames", str(int(rate * seconds)), "--rate", str(rate), "--seed", str(seed)],
             model,
             out,

@@ -33,7 +33,9 @@ from pathlib import Path
 
 import numpy as np
 
-from _common import cpu_model, process_cpu_s, start_emulator_and_adapter  # benchmarks/ is the script's folder
+from _common import cpu_model, process_cpu_s  # benchmarks/ is the script's folder
+
+from maghand.live.testing import start_emulator_and_adapter
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -67,7 +69,6 @@ def adapter_soak(minutes: float, rate: float, model: Path) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         out, log_path = Path(tmp) / "poses.jsonl", Path(tmp) / "emulator.json"
         emulator, adapter = start_emulator_and_adapter(
-            ROOT,
             [
                 "--session",
                 "free",

@@ -160,7 +160,7 @@ MUTANTS = (
     ),
     Mutant(
         "the left hand reads the right hand's channels",
-        "maghand/live/adapter.py",
+        "maghand/live/estimate.py",
         "first = self.hands[-1].channels.stop if self.hands else 0",
         "first = 0",
         ("tests/test_twohands.py", "tests/test_independent_references.py"),

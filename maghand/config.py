@@ -15,13 +15,18 @@ a value of the wrong type or out of its range (:data:`RANGES`) is a
 
 from __future__ import annotations
 
-from maghand.errors import MaghandError
+import argparse
 from pathlib import Path
+from typing import TypeVar
+
+from maghand.errors import MaghandError
 
 from maghand.io.safe import UnsafeInputError, quote, read_yaml
 
 SHIPPED_DIR = Path(__file__).resolve().parent / "configs"
 DEFAULT_CONFIG = SHIPPED_DIR / "paper.yaml"
+
+T = TypeVar("T")
 
 
 class ConfigError(MaghandError, ValueError):
@@ -240,18 +245,29 @@ def check_against(config: dict, reference: dict, source: Path | str, prefix: str
             raise ConfigError(f"{source}: '{where}' must be {_type_name(ref)} like {quote(ref)}, got {quote(value)}")
 
 
-def settings_from(cls, options):
+#: Options of every command that configure its logging (maghand.logs.add_arguments), never a setting.
+LOGGING_OPTIONS = ("verbose", "quiet")
+
+
+def settings_from(cls: type[T], options: argparse.Namespace, leave: tuple[str, ...] = ()) -> T:
     """A settings dataclass (``cls``) filled from parsed command-line options of the same names.
 
     The commands parse with argparse; the library takes typed, frozen dataclasses, so that a caller in Python
     sees every setting, its type and its default, and a mistyped name fails at once instead of deep in a loop.
-    Options the dataclass does not name (``verbose``, ``quiet``) are left out; a field missing from ``options``
-    keeps its default.
+    Every option must name a field, except the logging options (:data:`LOGGING_OPTIONS`) and those in ``leave``
+    (a subcommand's name, an option the command uses itself): an option the dataclass does not know is refused
+    with a ``TypeError`` naming it, never silently dropped (a setting that would not reach the code it is for).
+    A field missing from ``options`` keeps its default.
     """
     import dataclasses
 
-    names = {f.name for f in dataclasses.fields(cls)}
-    return cls(**{name: value for name, value in vars(options).items() if name in names})
+    names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    given = {name: value for name, value in vars(options).items() if name not in (*LOGGING_OPTIONS, *leave)}
+    unknown = sorted(set(given) - names)
+    if unknown:
+        listed = ", ".join("--" + name.replace("_", "-") for name in unknown)
+        raise TypeError(f"{cls.__name__} has no setting for the option(s) {listed}: add a field or leave it out")
+    return cls(**given)
 
 
 def help_formatter():

@@ -65,7 +65,7 @@ def draw_unit(rng: np.random.Generator, sigma_v: float, rate_hz: float):
 def estimate(rec, run: Path, estimator: str, profile_path: Path | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Poses (N, 32), validity and residuals of a recording, frame by frame through the live estimator."""
     from maghand.live.offline import estimate_recording
-    from maghand.live.adapter import LiveEstimator
+    from maghand.live.estimate import LiveEstimator
 
     live = LiveEstimator({"right": run}, device=profile_path, runtime="litert", estimator=estimator)
     out = estimate_recording(rec, live)

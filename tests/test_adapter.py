@@ -17,7 +17,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def test_the_adapter_counts_and_warns_on_device_clock_jumps_and_resets(caplog):
     """A device clock that jumps +1000 s or runs backwards was passed on without a word."""
-    from maghand.live.adapter import LiveEstimator
+    from maghand.live.estimate import LiveEstimator
     from maghand.sim.simulator import Simulator
 
     live = LiveEstimator({"auto": ROOT / "models" / "paper"})
@@ -37,7 +37,7 @@ def test_the_adapter_counts_and_warns_on_device_clock_jumps_and_resets(caplog):
 
 
 def test_the_adapter_rejects_nan_and_saturated_frames_and_goes_on():
-    from maghand.live.adapter import LiveEstimator
+    from maghand.live.estimate import LiveEstimator
     from maghand.sim.simulator import Simulator
 
     live = LiveEstimator({"auto": ROOT / "models" / "paper"}, saturation_v=0.5, runtime="litert")
@@ -59,7 +59,7 @@ def test_the_adapter_rejects_nan_and_saturated_frames_and_goes_on():
 def test_udp_output_is_the_same_record_as_the_line():
     import socket
 
-    from maghand.live.adapter import PoseSinks
+    from maghand.live.outputs import PoseSinks
 
     receiver = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     receiver.bind(("127.0.0.1", 0))
@@ -88,7 +88,7 @@ def test_udp_output_is_the_same_record_as_the_line():
 )
 def test_adapter_exit_codes(argv, code, words):
     done = subprocess.run(
-        [sys.executable, "-m", "maghand.live.adapter", *argv], capture_output=True, text=True, timeout=120, cwd=ROOT
+        [sys.executable, "-m", "maghand.cli.live", *argv], capture_output=True, text=True, timeout=120, cwd=ROOT
     )
     assert done.returncode == code and words in done.stderr.lower(), done.stderr[-1500:]
 
@@ -123,7 +123,7 @@ def test_the_warm_up_leaves_no_trace_in_the_session(caplog):
     those of an estimator that never saw the synthetic frames, and no counter moved."""
     import logging
 
-    from maghand.live.adapter import LiveEstimator
+    from maghand.live.estimate import LiveEstimator
     from maghand.live.startup import warm_up, warm_up_volts
 
     def poses(live):
@@ -148,7 +148,7 @@ def test_the_warm_up_leaves_no_trace_in_the_session(caplog):
 def test_two_hands_frames_on_a_one_hand_model_are_said_once_with_what_to_give(caplog):
     """``emulate --session two-hands`` into ``live`` with the default model: one warning per frame (1200 in
     20 s), none saying that --model-right and --model-left serve them."""
-    from maghand.live.adapter import LiveEstimator
+    from maghand.live.estimate import LiveEstimator
 
     run = ROOT / "models" / "paper"
     live = LiveEstimator({"auto": run}, runtime="litert")
@@ -195,7 +195,7 @@ def test_a_both_hands_run_serves_a_two_hands_device_as_two_hands(allowed, caplog
     --model-right and --model-left would; where an output is already shaped for one hand, the hint, once."""
     import logging
 
-    from maghand.live.adapter import LiveEstimator
+    from maghand.live.estimate import LiveEstimator
     from maghand.sim.twohands import simulate_two_hands
 
     run = ROOT / "models" / "general"
@@ -223,7 +223,7 @@ def test_a_both_hands_run_serves_a_two_hands_device_as_two_hands(allowed, caplog
 
 
 def test_the_emulator_names_a_session_it_cannot_read_and_exits_2(tmp_path, capsys):
-    from maghand.live.emulator import main
+    from maghand.cli.emulate import main
 
     assert main(["--pty", "--session", str(tmp_path / "nope.h5")]) == 2
     assert "nope.h5: no such recording file" in capsys.readouterr().err

@@ -117,7 +117,8 @@ def test_a_recording_of_another_device_is_refused_by_the_api_and_by_score(sessio
 
 
 def test_adapter_settings_without_a_model_serve_the_default_run(tmp_path):
-    from maghand.live.adapter import AdapterSettings, run
+    from maghand.live.settings import AdapterSettings
+    from maghand.live.session import run
 
     assert AdapterSettings(port="loop://").runs() == {"auto": default_run("general")}
     assert AdapterSettings(port="loop://", model_right=GENERAL).runs() == {"right": GENERAL}
@@ -169,7 +170,7 @@ def test_the_documented_snippet_runs(folder, page, words):
 
 
 def test_the_documented_adapter_snippet_runs(folder, monkeypatch):
-    import maghand.live.adapter as adapter
+    import maghand.live.session as adapter
 
     seen = []
     monkeypatch.setattr(adapter, "run", lambda settings: seen.append(settings.runs()) or 0)

@@ -12,7 +12,8 @@ from maghand.io.outputs import OutputError
 from maghand.io.recording import Recording, save
 from maghand.live.autocal import OnlineCalibration, blend, check_calibration_output
 from tests.conftest import ROOT
-from tests.test_live_e2e import start_adapter, start_emulator, wait_until_quiet
+from maghand.live.testing import start_adapter, start_emulator
+from tests.test_live_e2e import wait_until_quiet
 
 GENERAL = ROOT / "models" / "general"
 

@@ -126,7 +126,7 @@ def test_a_profile_can_be_the_training_target(session, tmp_path):
 
 
 def test_the_adapter_refuses_a_profile_that_does_not_fit_its_model(tmp_path):
-    from maghand.live.adapter import LiveEstimator
+    from maghand.live.estimate import LiveEstimator
 
     bad = DeviceProfile.nominal(5)
     bad.save(tmp_path / "five.json")
@@ -136,7 +136,7 @@ def test_the_adapter_refuses_a_profile_that_does_not_fit_its_model(tmp_path):
 
 def test_the_adapter_corrects_each_frame_before_the_model(session):
     from maghand.io import protocol
-    from maghand.live.adapter import LiveEstimator
+    from maghand.live.estimate import LiveEstimator
 
     true, rec, tmp = session
     plain = LiveEstimator({"auto": ROOT / "models" / "paper"})
@@ -153,7 +153,7 @@ def test_the_adapter_corrects_each_frame_before_the_model(session):
 def test_a_profile_that_shrinks_every_frame_reads_no_signal(tmp_path):
     """The no-signal check looks at what the model sees (after the correction): gains of 3 x 3 (the largest a
     profile may hold) divide a weak frame below the threshold, and no record is valid."""
-    from maghand.live.adapter import LiveEstimator
+    from maghand.live.estimate import LiveEstimator
     from maghand.live.plausibility import MIN_SIGNAL_V
 
     nominal = DeviceProfile.nominal(7)
@@ -181,7 +181,7 @@ def test_a_profile_that_shrinks_every_frame_reads_no_signal(tmp_path):
 )
 def test_a_profile_outside_the_physical_range_is_refused_by_the_adapter(tmp_path, change, words):
     """Gains beyond GAIN_RANGE of nominal would make poses up from any input: refused, naming key and value."""
-    from maghand.live.adapter import LiveEstimator
+    from maghand.live.estimate import LiveEstimator
 
     data = DeviceProfile.nominal(7).to_dict()
     change(data)

@@ -439,7 +439,7 @@ def test_the_web_view_answers_only_get_and_head():
 
 
 def test_hand_scale_is_accepted_at_its_bounds_and_refused_past_them():
-    from maghand.live.adapter import build_parser
+    from maghand.cli.live import build_parser
 
     parser = build_parser("maghand live")
     for accepted in ("0.5", "2"):

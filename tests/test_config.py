@@ -215,3 +215,43 @@ def test_a_configuration_names_its_kind(tmp_path):
     assert run_kind(full) == "paper" and run_kind({**full, "stream": {}}) == "general"
     with pytest.raises(ConfigError, match="missing key 'kind'"):
         run_kind({"data": {}})
+
+
+def test_settings_from_fills_every_field_and_refuses_an_option_it_has_no_field_for():
+    """Parsed options become the settings of their names (the logging options and those left aside apart); an
+    option the settings do not name is refused, naming it, instead of silently dropped."""
+    import argparse
+    from dataclasses import dataclass
+
+    from maghand.config import settings_from
+
+    @dataclass(frozen=True)
+    class Settings:
+        port: str
+        rate_hz: float = 30.0
+
+    options = argparse.Namespace(port="loop://", rate_hz=60.0, verbose=True, quiet=False, command="server")
+    assert settings_from(Settings, options, leave=("command",)) == Settings("loop://", 60.0)
+    assert settings_from(Settings, argparse.Namespace(port="x")) == Settings("x")  # a default kept
+    with pytest.raises(TypeError, match=r"Settings has no setting for the option\(s\) --command"):
+        settings_from(Settings, options)  # a subcommand's name is not a setting unless left aside
+    with pytest.raises(TypeError, match="--max-poses, --stale-s"):
+        settings_from(Settings, argparse.Namespace(port="x", stale_s=1.0, max_poses=3))
+
+
+def test_every_option_of_the_live_and_record_commands_is_a_setting():
+    """``maghand live`` and ``maghand record server|client`` turn their options into settings whole: none is
+    dropped on the way (settings_from would refuse it)."""
+    from maghand.cli import live, record
+    from maghand.config import settings_from
+    from maghand.live.settings import AdapterSettings
+    from maghand.record.client import ClientSettings
+    from maghand.record.server import ServerSettings
+
+    settings = settings_from(AdapterSettings, live.build_parser().parse_args(["--port", "loop://", "--lag", "2"]))
+    assert (settings.port, settings.lag, settings.status) == ("loop://", 2, 0.0)
+    parser = record.build_parser()
+    server = settings_from(ServerSettings, parser.parse_args(["server", "--im3d", "loop://"]), leave=("command",))
+    assert (server.im3d, server.status, server.duration) == ("loop://", 1.0, None)
+    client = parser.parse_args(["client", "--out", "c.h5", "--duration", "5"])
+    assert settings_from(ClientSettings, client, leave=("command", "overwrite")).duration == 5.0

@@ -44,7 +44,8 @@ def test_a_steel_mug_in_the_hand_is_inconsistent_with_any_marker_pose():
 @pytest.mark.parametrize("estimator", ["refined", "net"])
 def test_the_adapter_flags_distorted_frames_and_can_be_told_not_to_check(estimator):
     """Both estimators report one residual: the refined fit's chi-square, or the network's field check's."""
-    from maghand.live.adapter import FieldCheck, LiveEstimator
+    from maghand.live.settings import FieldCheck
+    from maghand.live.estimate import LiveEstimator
 
     held = Simulator(SimulatorConfig(objects=(MUG,))).session("paper", 30, seed=23)
     clean = Simulator().session("paper", 30, seed=23)

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from maghand.io import recording
+from maghand.live.testing import start_adapter, start_emulator
 from maghand.metrics import per_frame_errors
 from maghand.sim.simulator import Simulator
 from tests.conftest import ROOT
@@ -101,57 +102,10 @@ def test_bad_input_is_named_with_exit_2(tmp_path):
 
 def test_the_adapter_and_estimate_give_the_same_poses_frame_by_frame(tmp_path):
     """Emulator -> pty -> adapter (refined, --record) and estimate.py on that record: one pose per frame."""
-    emulator = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "maghand.live.emulator",
-            "--pty",
-            "--wait-stdin",
-            "--start-delay",
-            "0.2",
-            "--session",
-            "paper",
-            "--frames",
-            "60",
-            "--rate",
-            "30",
-        ],
-        cwd=ROOT,
-        stdin=subprocess.PIPE,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    port = emulator.stdout.readline().split("port: ")[1].strip()
+    emulator, port = start_emulator("--pty", "--session", "paper", "--frames", "60", "--rate", "30")
     lines, record = tmp_path / "poses.jsonl", tmp_path / "live.h5"
-    adapter = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "maghand.live.adapter",
-            "--port",
-            port,
-            "--model",
-            str(GENERAL),
-            "--runtime",
-            "litert",
-            "--out",
-            str(lines),
-            "--record",
-            str(record),
-            "--duration",
-            "30",
-            "--max-poses",
-            "60",
-        ],
-        cwd=ROOT,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    for line in adapter.stderr:
-        if "adapter: reading" in line:
-            break
+    live_options = ("--runtime", "litert", "--record", str(record), "--duration", "30", "--max-poses", "60")
+    adapter = start_adapter(port, GENERAL, lines, *live_options)
     emulator.stdin.write("go\n")
     emulator.stdin.flush()
     emulator.wait(timeout=60)
@@ -178,7 +132,7 @@ def test_the_estimator_options_are_the_adapters_own_with_one_default():
     """``maghand estimate`` and ``maghand live`` declare the model's and the estimator's options once (the
     adapter's model_options / estimator_options): same names, defaults, choices and help."""
     from maghand.cli.estimate import build_parser as estimate_parser
-    from maghand.live.adapter import build_parser as live_parser
+    from maghand.cli.live import build_parser as live_parser
 
     def options(parser):
         return {
@@ -197,7 +151,8 @@ def test_the_estimator_options_are_the_adapters_own_with_one_default():
 
 
 def test_live_hand_names_the_side_of_model_and_refuses_two_models(tmp_path):
-    from maghand.live.adapter import AdapterSettings, main
+    from maghand.live.settings import AdapterSettings
+    from maghand.cli.live import main
 
     assert AdapterSettings("loop://", model=tmp_path, hand="left").runs() == {"left": tmp_path}
     assert AdapterSettings("loop://", model=tmp_path, hand="auto").runs() == {"auto": tmp_path}
@@ -295,18 +250,19 @@ def test_a_device_profile_undoes_its_units_gains_before_the_estimator(short_file
 def test_maghand_live_hands_each_estimator_option_to_its_estimator(monkeypatch, tmp_path):
     """``maghand live``'s options reach the LiveEstimator it builds (stopped there: no device is opened) and
     its fixed-lag smoother: the same options as ``maghand estimate``, through the adapter's settings."""
-    from maghand.live import adapter
+    from maghand.cli import live as adapter
+    from maghand.live import session
 
     class Built(Exception):
         pass
 
     seen = {}
 
-    def capture(runs, **settings):
-        seen.update(settings, runs=runs)
+    def capture(runs, settings):
+        seen.update(vars(settings), runs=runs)
         raise Built
 
-    monkeypatch.setattr(adapter, "LiveEstimator", capture)
+    monkeypatch.setattr(session, "LiveEstimator", capture)
     argv = ["--port", "loop://", "--model", str(GENERAL), "--hand", "left", "--runtime", "onnx", "--free-gains"]
     with pytest.raises(Built):
         adapter.main(argv + ["--hand-scale", "0.9", "--estimator", "refined", "--device", str(tmp_path / "u.json")])

@@ -15,7 +15,8 @@ import pytest
 
 from maghand.io import recording
 from tests.conftest import ROOT
-from tests.test_live_e2e import start_adapter, start_emulator, wait_until_quiet
+from maghand.live.testing import start_adapter, start_emulator
+from tests.test_live_e2e import wait_until_quiet
 
 GENERAL = ROOT / "models" / "general"
 RATE_HZ = 60.0
@@ -139,7 +140,7 @@ def test_recordings_name_the_sides_the_adapter_resolved(tmp_path):
     """One hand: ``hand`` is the side the fit chose (the run's ``both`` at the start); two hands: ``hand`` is the
     first's and ``hands`` every side, read back by the loader."""
     from maghand.io.streaming import StreamingRecordingWriter
-    from maghand.live.adapter import recorded_sides
+    from maghand.live.outputs import recorded_sides
 
     one = SimpleNamespace(hands=[SimpleNamespace(hand="both", side="left")])
     assert recorded_sides(one, settled=False) == {"hand": "both", "live_hand": "auto"}

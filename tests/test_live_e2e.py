@@ -12,35 +12,9 @@ import pytest
 
 from maghand.io import recording
 from maghand.io.outputs import growing_path
+from maghand.live.testing import start_adapter, start_emulator
 from tests.conftest import ROOT
 from tests.load import busy_processes
-
-
-def start_emulator(*args):
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "maghand.live.emulator", "--wait-stdin", "--start-delay", "0.2", *args],
-        cwd=ROOT,
-        stdin=subprocess.PIPE,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    port = proc.stdout.readline().split("port: ")[1].strip()
-    return proc, port
-
-
-def start_adapter(port, model_dir, out, *args, models=None):
-    models = list(models) if models else ["--model", str(model_dir)]
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "maghand.live.adapter", "--port", port, *models, "--out", str(out), *args],
-        cwd=ROOT,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    for line in proc.stderr:  # wait until it has the model loaded and the port open
-        if "adapter: reading" in line:
-            return proc
-    raise AssertionError("adapter never opened the port")
 
 
 def counters_of(stderr_text):
@@ -202,31 +176,9 @@ def test_view_mode_runs_headless(quick_run, tmp_path):
     with busy_processes(2):
         emulator, port = start_emulator("--frames", "40", "--rate", "60", "--pty")
         out = tmp_path / "poses.jsonl"
-        adapter = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "maghand.live.adapter",
-                "--port",
-                port,
-                "--model",
-                str(quick_run["model_dir"]),
-                "--out",
-                str(out),
-                "--view",
-                "--max-poses",
-                "40",
-                "--duration",
-                "150",
-            ],
-            cwd=ROOT,
-            stderr=subprocess.PIPE,
-            text=True,
-            env=env,
+        adapter = start_adapter(
+            port, quick_run["model_dir"], out, "--view", "--max-poses", "40", "--duration", "150", env=env
         )
-        for line in adapter.stderr:
-            if "adapter: reading" in line:
-                break
         emulator.stdin.write("go\n")
         emulator.stdin.flush()
         _, err = adapter.communicate(timeout=180)
@@ -270,7 +222,7 @@ def test_a_missing_port_is_an_error_not_a_silent_exit(quick_run):
         [
             sys.executable,
             "-m",
-            "maghand.live.adapter",
+            "maghand.cli.live",
             "--port",
             "/dev/ttyNOPE9",
             "--model",

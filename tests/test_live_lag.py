@@ -152,7 +152,7 @@ def test_record_pose_reads_missing_values_as_nan():
 def test_the_offline_estimate_gives_the_adapters_lagged_poses_with_gaps_and_invalid_frames():
     """``maghand estimate --lag N`` (estimate_recording) and the adapter's loop (estimate_frame, then FixedLag) on
     the same frames, a lost stretch and frames without a hand among them: the same poses, lags 1 to 3."""
-    from maghand.live.adapter import LiveEstimator
+    from maghand.live.estimate import LiveEstimator
     from maghand.live.offline import estimate_recording
     from maghand.sim.simulator import Simulator
     from tests.conftest import ROOT

@@ -10,7 +10,8 @@ import pytest
 
 from maghand.pose import POSE_NAMES
 from tests.conftest import ROOT
-from tests.test_live_e2e import counters_of, start_adapter, start_emulator, wait_until_quiet
+from maghand.live.testing import start_adapter, start_emulator
+from tests.test_live_e2e import counters_of, wait_until_quiet
 
 pylsl = pytest.importorskip("pylsl")
 

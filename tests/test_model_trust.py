@@ -77,7 +77,7 @@ def test_the_adapter_refuses_an_untrusted_hostile_model_before_any_frame(tmp_pat
     command = [
         sys.executable,
         "-m",
-        "maghand.live.adapter",
+        "maghand.cli.live",
         "--port",
         "loop://",
         "--model",
@@ -346,7 +346,7 @@ def test_calibration_without_truth_refuses_a_recording_of_another_device(tmp_pat
 
 
 def test_live_refuses_two_runs_of_different_coil_arrays(tmp_path):
-    from maghand.live.adapter import LiveEstimator
+    from maghand.live.estimate import LiveEstimator
 
     run = tmp_path / "other"
     run.mkdir()

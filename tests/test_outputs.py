@@ -67,9 +67,7 @@ def test_calibrate_never_writes_over_its_recording_or_profile(session_file, tmp_
 def test_a_mistyped_port_leaves_the_previous_recording_alone(session_file, tmp_path):
     keep = tmp_path / "keep.h5"
     keep.write_bytes(session_file.read_bytes())
-    result = run(
-        "-m", "maghand.live.adapter", "--port", "/dev/ttyNOPE9", "--record", keep, "--out", tmp_path / "o.jsonl"
-    )
+    result = run("-m", "maghand.cli.live", "--port", "/dev/ttyNOPE9", "--record", keep, "--out", tmp_path / "o.jsonl")
     assert result.returncode == 2 and "--overwrite" in result.stderr and "Traceback" not in result.stderr
     assert recording.load(keep).n_frames == 300
 
@@ -82,7 +80,7 @@ def test_with_overwrite_a_mistyped_port_still_leaves_the_previous_files_alone(se
     lines.write_text('{"seq": 0}\n')
     result = run(
         "-m",
-        "maghand.live.adapter",
+        "maghand.cli.live",
         "--port",
         "/dev/ttyNOPE9",
         "--record",

@@ -115,4 +115,4 @@ def test_the_checker_sees_a_circle_and_an_upward_import():
         {("maghand.io.a", "maghand.io.b"), ("maghand.io.b", "maghand.io.c"), ("maghand.io.c", "maghand.io.a")}
     )
     assert not circles({("maghand.io.a", "maghand.io.b"), ("maghand.io.b", "maghand.io.c")})
-    assert STAGES[stage("maghand.live.adapter")] > STAGES[stage("maghand.io.recording")]
+    assert STAGES[stage("maghand.live.session")] > STAGES[stage("maghand.io.recording")]

@@ -21,7 +21,7 @@ def server():
     proc = start(
         [
             "-m",
-            "maghand.record",
+            "maghand.cli.record",
             "server",
             "--im3d",
             "socket://127.0.0.1:9",
@@ -131,7 +131,7 @@ def test_a_client_that_stops_reading_is_dropped_and_the_seat_freed():
     proc = start(
         [
             "-m",
-            "maghand.record",
+            "maghand.cli.record",
             "server",
             "--im3d",
             "socket://127.0.0.1:9",

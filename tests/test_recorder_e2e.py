@@ -185,7 +185,7 @@ def test_the_server_refuses_a_wrong_token(tmp_path):
     server = start(
         [
             "-m",
-            "maghand.record",
+            "maghand.cli.record",
             "server",
             "--im3d",
             "socket://127.0.0.1:9",
@@ -212,7 +212,7 @@ def test_the_server_refuses_a_wrong_token(tmp_path):
             [
                 sys.executable,
                 "-m",
-                "maghand.record",
+                "maghand.cli.record",
                 "client",
                 "--server",
                 f"127.0.0.1:{port}",

@@ -323,7 +323,7 @@ def test_import_command_writes_a_loadable_recording(logs, tmp_path):
     cmd = [
         sys.executable,
         "-m",
-        "maghand.record",
+        "maghand.cli.record",
         "import",
         "--im3d",
         str(d / "frames.bin"),
@@ -362,7 +362,7 @@ def test_committed_sample_logs_import_onto_the_truth_they_were_made_from(tmp_pat
         cmd = [
             sys.executable,
             "-m",
-            "maghand.record",
+            "maghand.cli.record",
             "import",
             "--im3d",
             str(SAMPLES / "im3d_frames.bin"),
@@ -463,7 +463,7 @@ def test_record_client_against_a_closed_port_says_so_and_exits_2(tmp_path):
         [
             sys.executable,
             "-m",
-            "maghand.record",
+            "maghand.cli.record",
             "client",
             "--server",
             f"127.0.0.1:{port}",
@@ -547,7 +547,7 @@ def test_kernel_time_stamps_give_a_datagrams_age_however_late_it_is_read():
 
 def test_import_of_a_capture_from_the_tracker_alone_has_no_ground_truth(logs, tmp_path, capsys):
     """``record import`` required --motive and --leap: a capture from a tracker alone could not be imported."""
-    from maghand.record.__main__ import main
+    from maghand.cli.record import main
 
     d, out = logs["dir"], tmp_path / "tracker_only.h5"
     assert main(["import", "--im3d", str(d / "frames.bin"), "--out", str(out)]) == 0

@@ -91,7 +91,7 @@ def test_the_live_path_gives_the_offline_model_s_poses_frame_by_frame():
     reproduce the offline model on the windows a recording defines."""
     from maghand.io import protocol
     from maghand.io.recording import history_windows
-    from maghand.live.adapter import LiveEstimator
+    from maghand.live.estimate import LiveEstimator
     from maghand.net.estimator import load
     from maghand.sim.simulator import Simulator
 

@@ -47,7 +47,7 @@ def test_the_adapter_gives_each_hand_the_pose_from_its_own_channels():
 
     from maghand.io import protocol
     from maghand.io.recording import history_windows
-    from maghand.live.adapter import LiveEstimator
+    from maghand.live.estimate import LiveEstimator
     from maghand.net.runtimes import open_runtime
     from maghand.sim.simulator import Simulator
 

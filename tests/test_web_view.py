@@ -20,7 +20,8 @@ import numpy as np
 import pytest
 
 from tests.conftest import ROOT
-from tests.test_live_e2e import start_adapter, start_emulator, wait_until_quiet
+from maghand.live.testing import start_adapter, start_emulator
+from tests.test_live_e2e import wait_until_quiet
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 try:

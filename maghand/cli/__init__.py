@@ -26,8 +26,8 @@ import sys
 
 #: Subcommand -> (module with ``main(argv, prog)``, one line of what it does).
 COMMANDS = {
-    "live": ("maghand.live.adapter", "track a hand from a tracker on a serial port: JSON lines, UDP, LSL, web view"),
-    "record": ("maghand.record.__main__", "the two-PC recorder: server, client (+ LSL streams), import"),
+    "live": ("maghand.cli.live", "track a hand from a tracker on a serial port: JSON lines, UDP, LSL, web view"),
+    "record": ("maghand.cli.record", "the two-PC recorder: server, client (+ LSL streams), import"),
     "estimate": ("maghand.cli.estimate", "hand poses for a recording, offline, by the live adapter's code"),
     "score": ("maghand.cli.score", "the paper's metrics of a recording's estimate against its ground truth"),
     "plot": ("maghand.cli.plot", "a session over time as a figure: palm, finger angles, valid, residual"),
@@ -35,7 +35,7 @@ COMMANDS = {
     "simulate": ("maghand.cli.simulate", "simulate recording sessions (the paper's, free motion, general)"),
     "view": ("maghand.cli.view", "replay a recording in the browser view, with a time slider"),
     "export": ("maghand.cli.export", "a recording's poses as BVH (animation), CSV or C3D (biomechanics)"),
-    "emulate": ("maghand.live.emulator", "a simulated IM3D tracker on a pseudo-terminal or a local socket"),
+    "emulate": ("maghand.cli.emulate", "a simulated IM3D tracker on a pseudo-terminal or a local socket"),
 }
 
 

@@ -88,7 +88,7 @@ def calibrate_without_truth(rec, sim, source: str, run=None, frames: int | None 
     from maghand.live.offline import estimate_recording
     from maghand.forward.model import forward_of
     from maghand.io.recording import Recording
-    from maghand.live.adapter import LiveEstimator
+    from maghand.live.estimate import LiveEstimator
     from maghand.net.estimator import check_compatible, default_run
 
     side = rec.attrs.get("hand")

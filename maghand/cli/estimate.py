@@ -4,7 +4,7 @@
     maghand estimate --recording IN.h5 --out OUT.h5 --estimator net --model models/paper
     maghand estimate --recording IN.h5 --out OUT.h5 --device device.json --free-gains --lag 3
 
-Every frame goes through maghand.live.adapter.LiveEstimator.estimate_frame, as a frame from the serial port
+Every frame goes through maghand.live.estimate.LiveEstimator.estimate_frame, as a frame from the serial port
 would (device correction, 6-frame window with the recorded sequence numbers, network, refined fit), so the
 poses equal what the adapter emitted for the same frames. Writes a recording in the documented format
 (docs/recording-format.md) whose ``pose`` is the estimate (NaN where it is not valid) and ``valid`` the
@@ -46,7 +46,8 @@ from maghand.metrics import summary_report
 from maghand.errors import MaghandError
 from maghand.io.outputs import check_outputs
 from maghand.io.recording import HISTORY, Recording, load
-from maghand.live.adapter import FieldCheck, estimator_options, model_options
+from maghand.live.settings import FieldCheck
+from maghand.cli.live import estimator_options, model_options
 from maghand.live import chunked
 from maghand.live.estimate_output import truth_view, write_estimate
 from maghand.live.offline import apply_lag
@@ -102,7 +103,7 @@ def inputs_of(paths: list[Path]) -> list[Path]:
     return found
 
 
-#: A worker's numerical libraries on one thread each (the runtime's own is maghand.live.adapter's one thread):
+#: A worker's numerical libraries on one thread each (the runtime's own is maghand.live.estimate's one thread):
 #: the workers share the cores. Set in this process's environment while the workers start, which they inherit.
 ONE_THREAD = {name: "1" for name in ("OMP_NUM_THREADS", "TF_NUM_INTRAOP_THREADS", "TF_NUM_INTEROP_THREADS")}
 

@@ -13,7 +13,9 @@ import argparse
 import ipaddress
 import math
 import re
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
+from typing import Any
 
 
 def _number(kind: type, text: str):
@@ -105,3 +107,40 @@ def figure_path(text: str):
             f"{text}: give a {', '.join(FIGURE_SUFFIXES[:-1])} or {FIGURE_SUFFIXES[-1]} file"
         )
     return path
+
+
+# The option table: an option that more than one command takes is declared here once, as data -------------------
+
+
+@dataclass(frozen=True)
+class Option:
+    """One command-line option, declared once: its flags and argparse's ``add_argument`` keywords."""
+
+    flags: tuple[str, ...]
+    keywords: Mapping[str, Any]
+
+    def but(self, **changes: Any) -> Option:
+        """This option with some keywords changed (the default or help of one command that differs)."""
+        return Option(self.flags, {**self.keywords, **changes})
+
+
+def option(*flags: str, **keywords: Any) -> Option:
+    """An :class:`Option` of these flags and ``add_argument`` keywords."""
+    return Option(flags, keywords)
+
+
+def add_options(parser: Any, options: Iterable[Option], title: str | None = None) -> None:
+    """Add ``options`` to ``parser`` (an argparse parser or group), in a group of this ``title`` where given."""
+    target = parser.add_argument_group(title) if title else parser
+    for each in options:
+        target.add_argument(*each.flags, **each.keywords)
+
+
+def overwrite(what: str) -> Option:
+    """``--overwrite``: replace the existing outputs ``what`` names (never an input)."""
+    return option("--overwrite", action="store_true", help=f"replace an existing {what}")
+
+
+#: How long a streaming command runs, and its status line (``maghand live``, ``maghand record server|client``).
+DURATION = option("--duration", type=positive_float, default=None, help="stop after this many seconds")
+STATUS = option("--status", type=non_negative_float, default=1.0, help="status line every N s (0: off)")

@@ -11,7 +11,7 @@ estimator (the network's pose fitted to the voltages by the physics), the field 
 
 (the same calls run in README.md's snippet, which tests/test_api.py executes).
 
-Both run every frame through ``maghand.live.adapter.LiveEstimator.estimate_frame``: the poses are the adapter's
+Both run every frame through ``maghand.live.estimate.LiveEstimator.estimate_frame``: the poses are the adapter's
 and ``maghand estimate``'s for the same frames.
 """
 
@@ -25,7 +25,8 @@ from pathlib import Path
 import numpy as np
 
 from maghand.io.recording import Recording, load
-from maghand.live.adapter import FieldCheck, LiveEstimator
+from maghand.live.settings import FieldCheck
+from maghand.live.estimate import LiveEstimator
 
 log = logging.getLogger(__name__)
 

@@ -32,7 +32,9 @@ from typing import Any
 
 import numpy as np
 
-from maghand.live.adapter import FieldCheck, LiveEstimator
+from maghand.live.settings import FieldCheck
+
+from maghand.live.estimate import LiveEstimator
 
 #: Frames estimated before a chunk's first and dropped (10 s at 120 Hz; see the module's docstring).
 WARMUP_FRAMES = 1_200

@@ -30,7 +30,7 @@ def labelled_windows(
     """Windows (K, history + 1, M, 32) float32 V (corrected by ``device`` if given), their labels (K, 32) and a
     summary: frames, frames with a fit, frames kept, the residual quantiles."""
     from maghand.live.offline import estimate_recording
-    from maghand.live.adapter import LiveEstimator
+    from maghand.live.estimate import LiveEstimator
 
     side = rec.attrs.get("hand")
     live = LiveEstimator(

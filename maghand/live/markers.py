@@ -54,9 +54,9 @@ def serve_both_hands(live, n_markers: int) -> bool:
     only, run = live.hands[0], live.marker_notice.runs.get("auto")
     if run is None or only.hand != "both":  # a run of one side (models/paper), or a side given
         return False
-    make = type(only)  # the adapter's HandEstimator (not imported: the adapter imports this module)
-    right = make(run, 0, "right", **live.hand_options)
-    left = make(run, right.channels.stop, "left", **live.hand_options)
+    make = type(only)  # maghand.live.estimate's HandEstimator (not imported: that module imports this one)
+    right = make(run, 0, "right", live.settings)
+    left = make(run, right.channels.stop, "left", live.settings)
     live.hands = [right, left]
     live.n_markers = left.channels.stop
     live.frequencies = [f for h in live.hands for f in h.frequencies]

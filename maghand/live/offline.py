@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from maghand.io.recording import Recording
-from maghand.live.adapter import LiveEstimator
+from maghand.live.estimate import LiveEstimator
 from maghand.live.chunked import run_frames
 from maghand.live.lag import FixedLag, record_pose
 

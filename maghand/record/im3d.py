@@ -1,8 +1,8 @@
 """The IM3D tracker as a recorder source: the live adapter's serial link, decoder and frame checks.
 
-Nothing here parses bytes: :class:`maghand.live.adapter.SerialLink` reads
+Nothing here parses bytes: :class:`maghand.io.serial_link.SerialLink` reads
 the port (reopening a vanished device), :class:`maghand.io.protocol.CobsFrameDecoder`
-decodes frames and :func:`maghand.live.adapter.frame_voltages` demodulates raw
+decodes frames and :func:`maghand.io.frames.frame_voltages` demodulates raw
 blocks and rejects bad frames, all with the adapter's counters.
 """
 

@@ -181,7 +181,7 @@ class Rig:
         self.procs["server"] = start(
             [
                 "-m",
-                "maghand.record",
+                "maghand.cli.record",
                 "server",
                 "--im3d",
                 im3d_url,
@@ -202,7 +202,7 @@ class Rig:
         self.procs["client"] = start(
             [
                 "-m",
-                "maghand.record",
+                "maghand.cli.record",
                 "client",
                 "--server",
                 f"127.0.0.1:{server_port}",

@@ -19,13 +19,16 @@ import sys
 
 from maghand import logs
 from maghand.cli.options import (
+    DURATION,
+    STATUS,
+    add_options,
     finite_float,
     host,
     host_port,
     in_range,
-    non_negative_float,
     port,
     positive_float,
+    option,
     positive_int,
 )
 from maghand.record.wire import SEND_TIMEOUT_S
@@ -73,14 +76,8 @@ def token_options(p: argparse.ArgumentParser) -> None:
     """The options the server and the client share: the token, the status line, the duration, the clock."""
     p.add_argument("--token", default=None, help="shared token (or --token-file, or $MAGHAND_RECORD_TOKEN)")
     p.add_argument("--token-file", default=None, help="a file holding the shared token (kept out of the process list)")
-    p.add_argument("--status", type=non_negative_float, default=1.0, help="status line every N s (0: off)")
-    p.add_argument("--duration", type=positive_float, default=None, help="stop after N s")
-    p.add_argument(
-        "--clock-offset",
-        type=finite_float,
-        default=0.0,
-        help="add N s to this host's clock (testing: two processes on one PC act as two PCs)",
-    )
+    clock = "add N s to this host's clock (testing: two processes on one PC act as two PCs)"
+    add_options(p, (STATUS, DURATION, option("--clock-offset", type=finite_float, default=0.0, help=clock)))
 
 
 def server_options(server: argparse.ArgumentParser) -> None:
@@ -199,14 +196,14 @@ def import_options(imp: argparse.ArgumentParser) -> None:
     )
 
 
-def check_frequencies(parser: argparse.ArgumentParser, frequencies) -> None:
+def check_frequencies(parser: argparse.ArgumentParser, frequencies: list[float]) -> None:
     """The markers' frequencies: one hand's 7 or two hands' 14, all different (else argparse's error, exit 2)."""
     if len(frequencies) not in (7, 14) or len(set(frequencies)) != len(frequencies):
         parser.error(f"--frequencies: give 7 (one hand) or 14 (two hands) different frequencies, got {frequencies}")
 
 
 @error_boundary("maghand record")
-def main(argv=None, prog: str | None = None) -> int:
+def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     from maghand.config import settings_from
 
     parser = build_parser(prog)
@@ -223,14 +220,14 @@ def main(argv=None, prog: str | None = None) -> int:
     if args.command == "server":
         from maghand.record.server import ServerSettings, main as server_main
 
-        return server_main(settings_from(ServerSettings, args))
+        return server_main(settings_from(ServerSettings, args, leave=("command",)))
     from maghand.io.outputs import check_output
 
     if args.command == "client":
         check_output(args.out, (args.token_file,), args.overwrite)  # before the server is reached: nothing written over
         from maghand.record.client import ClientSettings, main as client_main
 
-        return client_main(settings_from(ClientSettings, args))
+        return client_main(settings_from(ClientSettings, args, leave=("command", "overwrite")))
     from maghand.io.recording import RecordingError
     from maghand.record.importers import import_session
 
