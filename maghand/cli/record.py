@@ -39,6 +39,26 @@ FREQUENCY = in_range(float, 0, 256_000, low_open=True, high_open=True)
 #: A coil's pitch or radius, m.
 LENGTH = in_range(float, 0.001, 1.0)
 
+#: Options that more than one of the recorder's subcommands take, declared once.
+MOTIVE_UP = option("--motive-up", choices=("y", "z"), default="y", help="Motive's up axis")
+FREQUENCIES = option(
+    "--frequencies",
+    type=FREQUENCY,
+    nargs="+",
+    default=None,
+    help="marker resonant frequencies, Hz (for raw ADC frames and the recording; default the "
+    "paper's markers, maghand.forward.physics.MarkerSet)",
+)
+GAPS = (
+    option(
+        "--optitrack-gap",
+        type=positive_float,
+        default=0.030,
+        help="widest OptiTrack bracket interpolated across, s (default 30 ms: 2 lost frames at 120 Hz)",
+    ),
+    option("--leap-gap", type=positive_float, default=0.030, help="widest Leap bracket interpolated across, s"),
+)
+
 
 def address(text: str) -> str:
     """An argparse type: ``HOST:PORT`` (maghand.cli.options.host_port), kept as the text."""
@@ -94,15 +114,7 @@ def server_options(server: argparse.ArgumentParser) -> None:
         metavar="GROUP",
         help="join Motive's multicast stream (e.g. 239.255.42.99) instead of unicast",
     )
-    server.add_argument("--motive-up", choices=("y", "z"), default="y", help="Motive's up axis")
-    server.add_argument(
-        "--frequencies",
-        type=FREQUENCY,
-        nargs="+",
-        default=None,
-        help="marker resonant frequencies, Hz (for raw ADC frames and the recording; default the "
-        "paper's markers, maghand.forward.physics.MarkerSet)",
-    )
+    add_options(server, (MOTIVE_UP, FREQUENCIES))
     server.add_argument("--coil-pitch", type=LENGTH, default=CoilArray().pitch, help="pickup-coil pitch, m")
     server.add_argument("--coil-radius", type=LENGTH, default=CoilArray().radius, help="pickup-coil radius, m")
     server.add_argument(
@@ -136,15 +148,7 @@ def client_options(client: argparse.ArgumentParser) -> None:
     client.add_argument("--out", required=True, help="the recording to write (.h5)")
     client.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     client.add_argument("--hand", choices=("right", "left"), default="right", help="the hand that is recorded")
-    client.add_argument(
-        "--optitrack-gap",
-        type=positive_float,
-        default=0.030,
-        help="widest OptiTrack bracket interpolated across, s (default 30 ms: 2 lost frames at 120 Hz)",
-    )
-    client.add_argument(
-        "--leap-gap", type=positive_float, default=0.030, help="widest Leap bracket interpolated across, s"
-    )
+    add_options(client, GAPS)
     client.add_argument(
         "--lsl",
         default=None,
@@ -175,25 +179,13 @@ def import_options(imp: argparse.ArgumentParser) -> None:
     imp.add_argument("--out", required=True, help="the recording to write (.h5)")
     imp.add_argument("--overwrite", action="store_true", help="replace an existing --out (never an input)")
     imp.add_argument("--rigid-body", default=None, help="rigid-body name in the Motive CSV (default: the only one)")
-    imp.add_argument("--motive-up", choices=("y", "z"), default="y", help="Motive's up axis")
+    add_options(imp, (MOTIVE_UP,))
     imp.add_argument("--hand", choices=("right", "left"), default="right", help="the hand that was recorded")
     imp.add_argument(
         "--motive-offset", type=finite_float, default=0.0, help="s to add to Motive times to put them on the IM3D clock"
     )
     imp.add_argument("--leap-offset", type=finite_float, default=0.0, help="s to add to Leap times (IM3D clock)")
-    imp.add_argument(
-        "--frequencies",
-        type=FREQUENCY,
-        nargs="+",
-        default=None,
-        help="marker resonant frequencies, Hz (default the paper's markers)",
-    )
-    imp.add_argument(
-        "--optitrack-gap", type=positive_float, default=0.030, help="widest OptiTrack bracket interpolated across, s"
-    )
-    imp.add_argument(
-        "--leap-gap", type=positive_float, default=0.030, help="widest Leap bracket interpolated across, s"
-    )
+    add_options(imp, (FREQUENCIES, *GAPS))
 
 
 def check_frequencies(parser: argparse.ArgumentParser, frequencies: list[float]) -> None:
