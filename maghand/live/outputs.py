@@ -62,7 +62,7 @@ def open_recorder(path: Path, settings: AdapterSettings, live: LiveEstimator) ->
 
     attrs = {
         "marker_frequencies_hz": list(live.frequencies),
-        "source": "maghand.live.adapter",
+        "source": "maghand.live.adapter",  # as recordings have always named it (the module before the split)
         **recorded_sides(live, settled=False),  # the side the fit chose is written at the end
         "coil_pitch_m": live.metadata["coil_layout"]["pitch_m"],
         "coil_radius_m": live.metadata["coil_layout"]["radius_m"],
