@@ -319,7 +319,7 @@ def import_command(
 
     logs = ["--im3d", str(im3d), "--motive", str(motive), "--leap", str(leap)]
     offsets = ["--motive-offset", str(motive_offset_s), "--leap-offset", str(leap_offset_s)]
-    return [sys.executable, "-m", "maghand.record", "import", *logs, *offsets, "--out", str(out)]
+    return [sys.executable, "-m", "maghand.cli.record", "import", *logs, *offsets, "--out", str(out)]
 
 
 def test_import_command_writes_a_loadable_recording(logs, tmp_path):
@@ -511,7 +511,7 @@ def test_kernel_time_stamps_give_a_datagrams_age_however_late_it_is_read():
 
 def test_import_of_a_capture_from_the_tracker_alone_has_no_ground_truth(logs, tmp_path, capsys):
     """``record import`` required --motive and --leap: a capture from a tracker alone could not be imported."""
-    from maghand.record.__main__ import main
+    from maghand.cli.record import main
 
     d, out = logs["dir"], tmp_path / "tracker_only.h5"
     assert main(["import", "--im3d", str(d / "frames.bin"), "--out", str(out)]) == 0

@@ -20,7 +20,8 @@ import pytest
 
 from tests.browser import CHROMIUM, free_port, launch
 from tests.conftest import ROOT
-from tests.test_live_e2e import start_adapter, start_emulator, wait_until_quiet
+from maghand.live.testing import start_adapter, start_emulator
+from tests.test_live_e2e import wait_until_quiet
 
 try:
     from playwright import sync_api

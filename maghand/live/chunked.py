@@ -32,7 +32,8 @@ from typing import Any
 
 import numpy as np
 
-from maghand.live.adapter import FieldCheck, LiveEstimator
+from maghand.live.estimate import LiveEstimator
+from maghand.live.settings import FieldCheck
 from maghand.pose import FINGER_SLICE, PALM_POSITION_SLICE
 
 #: Frames estimated before a chunk's first and dropped (10 s at 120 Hz; see the module's docstring).

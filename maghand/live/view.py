@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Any
 from maghand.errors import MaghandError
 
 if TYPE_CHECKING:
-    from maghand.live.adapter import AdapterSettings
+    from maghand.live.settings import AdapterSettings
 
 
 def view_backend() -> str:

@@ -59,7 +59,7 @@ def server_command(im3d: str, optitrack: str, status_s: float, *more: str) -> li
     device_args = ["--im3d", im3d, "--optitrack", optitrack]
     return [
         "-m",
-        "maghand.record",
+        "maghand.cli.record",
         "server",
         *device_args,
         "--port",
@@ -77,7 +77,7 @@ def client_command(server: str, token: str, leap: str, out: Path, *more: str) ->
     recording to ``out``."""
     return [
         "-m",
-        "maghand.record",
+        "maghand.cli.record",
         "client",
         "--server",
         server,

@@ -19,13 +19,16 @@ import sys
 
 from maghand import logs
 from maghand.cli.options import (
+    DURATION,
+    STATUS,
+    add_options,
     finite_float,
     host,
     host_port,
     in_range,
-    non_negative_float,
     port,
     positive_float,
+    option,
     positive_int,
 )
 from maghand.record.wire import SEND_TIMEOUT_S
@@ -35,6 +38,26 @@ from maghand.record.wire import SEND_TIMEOUT_S
 FREQUENCY = in_range(float, 0, 256_000, low_open=True, high_open=True)
 #: A coil's pitch or radius, m.
 LENGTH = in_range(float, 0.001, 1.0)
+
+#: Options that more than one of the recorder's subcommands take, declared once.
+MOTIVE_UP = option("--motive-up", choices=("y", "z"), default="y", help="Motive's up axis")
+FREQUENCIES = option(
+    "--frequencies",
+    type=FREQUENCY,
+    nargs="+",
+    default=None,
+    help="marker resonant frequencies, Hz (for raw ADC frames and the recording; default the "
+    "paper's markers, maghand.forward.physics.MarkerSet)",
+)
+GAPS = (
+    option(
+        "--optitrack-gap",
+        type=positive_float,
+        default=0.030,
+        help="widest OptiTrack bracket interpolated across, s (default 30 ms: 2 lost frames at 120 Hz)",
+    ),
+    option("--leap-gap", type=positive_float, default=0.030, help="widest Leap bracket interpolated across, s"),
+)
 
 
 def address(text: str) -> str:
@@ -73,14 +96,8 @@ def token_options(p: argparse.ArgumentParser) -> None:
     """The options the server and the client share: the token, the status line, the duration, the clock."""
     p.add_argument("--token", default=None, help="shared token (or --token-file, or $MAGHAND_RECORD_TOKEN)")
     p.add_argument("--token-file", default=None, help="a file holding the shared token (kept out of the process list)")
-    p.add_argument("--status", type=non_negative_float, default=1.0, help="status line every N s (0: off)")
-    p.add_argument("--duration", type=positive_float, default=None, help="stop after N s")
-    p.add_argument(
-        "--clock-offset",
-        type=finite_float,
-        default=0.0,
-        help="add N s to this host's clock (testing: two processes on one PC act as two PCs)",
-    )
+    clock = "add N s to this host's clock (testing: two processes on one PC act as two PCs)"
+    add_options(p, (STATUS, DURATION, option("--clock-offset", type=finite_float, default=0.0, help=clock)))
 
 
 def server_options(server: argparse.ArgumentParser) -> None:
@@ -97,15 +114,7 @@ def server_options(server: argparse.ArgumentParser) -> None:
         metavar="GROUP",
         help="join Motive's multicast stream (e.g. 239.255.42.99) instead of unicast",
     )
-    server.add_argument("--motive-up", choices=("y", "z"), default="y", help="Motive's up axis")
-    server.add_argument(
-        "--frequencies",
-        type=FREQUENCY,
-        nargs="+",
-        default=None,
-        help="marker resonant frequencies, Hz (for raw ADC frames and the recording; default the "
-        "paper's markers, maghand.forward.physics.MarkerSet)",
-    )
+    add_options(server, (MOTIVE_UP, FREQUENCIES))
     server.add_argument("--coil-pitch", type=LENGTH, default=CoilArray().pitch, help="pickup-coil pitch, m")
     server.add_argument("--coil-radius", type=LENGTH, default=CoilArray().radius, help="pickup-coil radius, m")
     server.add_argument(
@@ -139,15 +148,7 @@ def client_options(client: argparse.ArgumentParser) -> None:
     client.add_argument("--out", required=True, help="the recording to write (.h5)")
     client.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     client.add_argument("--hand", choices=("right", "left"), default="right", help="the hand that is recorded")
-    client.add_argument(
-        "--optitrack-gap",
-        type=positive_float,
-        default=0.030,
-        help="widest OptiTrack bracket interpolated across, s (default 30 ms: 2 lost frames at 120 Hz)",
-    )
-    client.add_argument(
-        "--leap-gap", type=positive_float, default=0.030, help="widest Leap bracket interpolated across, s"
-    )
+    add_options(client, GAPS)
     client.add_argument(
         "--lsl",
         default=None,
@@ -178,35 +179,23 @@ def import_options(imp: argparse.ArgumentParser) -> None:
     imp.add_argument("--out", required=True, help="the recording to write (.h5)")
     imp.add_argument("--overwrite", action="store_true", help="replace an existing --out (never an input)")
     imp.add_argument("--rigid-body", default=None, help="rigid-body name in the Motive CSV (default: the only one)")
-    imp.add_argument("--motive-up", choices=("y", "z"), default="y", help="Motive's up axis")
+    add_options(imp, (MOTIVE_UP,))
     imp.add_argument("--hand", choices=("right", "left"), default="right", help="the hand that was recorded")
     imp.add_argument(
         "--motive-offset", type=finite_float, default=0.0, help="s to add to Motive times to put them on the IM3D clock"
     )
     imp.add_argument("--leap-offset", type=finite_float, default=0.0, help="s to add to Leap times (IM3D clock)")
-    imp.add_argument(
-        "--frequencies",
-        type=FREQUENCY,
-        nargs="+",
-        default=None,
-        help="marker resonant frequencies, Hz (default the paper's markers)",
-    )
-    imp.add_argument(
-        "--optitrack-gap", type=positive_float, default=0.030, help="widest OptiTrack bracket interpolated across, s"
-    )
-    imp.add_argument(
-        "--leap-gap", type=positive_float, default=0.030, help="widest Leap bracket interpolated across, s"
-    )
+    add_options(imp, (FREQUENCIES, *GAPS))
 
 
-def check_frequencies(parser: argparse.ArgumentParser, frequencies) -> None:
+def check_frequencies(parser: argparse.ArgumentParser, frequencies: list[float]) -> None:
     """The markers' frequencies: one hand's 7 or two hands' 14, all different (else argparse's error, exit 2)."""
     if len(frequencies) not in (7, 14) or len(set(frequencies)) != len(frequencies):
         parser.error(f"--frequencies: give 7 (one hand) or 14 (two hands) different frequencies, got {frequencies}")
 
 
 @error_boundary("maghand record")
-def main(argv=None, prog: str | None = None) -> int:
+def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     from maghand.config import settings_from
 
     parser = build_parser(prog)
@@ -223,14 +212,14 @@ def main(argv=None, prog: str | None = None) -> int:
     if args.command == "server":
         from maghand.record.server import ServerSettings, main as server_main
 
-        return server_main(settings_from(ServerSettings, args))
+        return server_main(settings_from(ServerSettings, args, leave=("command",)))
     from maghand.io.outputs import check_output
 
     if args.command == "client":
         check_output(args.out, (args.token_file,), args.overwrite)  # before the server is reached: nothing written over
         from maghand.record.client import ClientSettings, main as client_main
 
-        return client_main(settings_from(ClientSettings, args))
+        return client_main(settings_from(ClientSettings, args, leave=("command", "overwrite")))
     from maghand.io.recording import RecordingError
     from maghand.record.importers import import_session
 
