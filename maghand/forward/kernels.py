@@ -82,10 +82,17 @@ class GainArrays(NamedTuple):
     Attributes:
         omega_gain: (M,) 2 pi f_i g(f_i) times the unit's marker gains, V per (T . T/A).
         coil_gains: (32,) the unit's coil gains.
+        crosstalk: (M, M) X_ki, V per (T . T/A): the in-phase weight of marker i's (B_ex . n_i)(b_j . n_i) in
+            channel k through i's resonance curve at f_k (maghand.forward.device.moment_response); (0, 0): none
+            (each channel its own marker's, ``omega_gain``).
+        coupling: (M, M) Y_ki, V per (T . T/A . T / (A m^2)): the in-phase weight of the first-order mutual
+            coupling, marker k's dipole driving marker i at f_k; (0, 0): none.
     """
 
     omega_gain: np.ndarray
     coil_gains: np.ndarray
+    crosstalk: np.ndarray
+    coupling: np.ndarray
 
 
 @njit(cache=True)
@@ -379,13 +386,16 @@ def pose_voltages(pose, hand, loops, gains, with_jacobian):
     (:class:`LoopArrays`) with its gains (:class:`GainArrays`) and, if ``with_jacobian``, dV/dparams (M, 32, 31).
 
     V_ij = omega_gain_i (B_ex . n_i)(b_j . n_i) coil_gain_j: the marker's moment along its axis times the
-    flux of its dipole through coil j by reciprocity (maghand.forward.physics).
+    flux of its dipole through coil j by reciprocity (maghand.forward.physics); with a crosstalk matrix, the
+    resonance crosstalk and mutual coupling of :func:`mixed_voltages` instead.
     """
-    omega_gain, coil_gains = gains
+    omega_gain, coil_gains, crosstalk, coupling = gains
     pos, axis, d_pos, d_axis = hand_markers(pose, hand)
     n_markers = pos.shape[0]
     n_coils = coil_gains.shape[0]
     b, g = channel_fields(pos, loops, n_coils + 1)
+    if crosstalk.shape[0] > 0:
+        return mixed_voltages(pos, axis, d_pos, d_axis, b, g, gains, with_jacobian)
     volts = np.empty((n_markers, n_coils))
     jac = np.zeros((n_markers, n_coils, N_PARAMS)) if with_jacobian else np.zeros((0, 0, 0))
     d_along_ex = np.empty(N_PARAMS)
@@ -403,6 +413,103 @@ def pose_voltages(pose, hand, loops, gains, with_jacobian):
                 _along_derivative(g[i, 1 + j], b[i, 1 + j], n, d_pos[i], d_axis[i], grad_n, jac[i, j])
                 for q in range(N_PARAMS):
                     jac[i, j, q] = scale * (d_along_ex[q] * along_pick + along_ex * jac[i, j, q])
+    return volts, jac
+
+
+@njit(cache=True)
+def dipole_coupling(r, n_src, n_obs, d_r, d_src, d_obs, with_jacobian, out):
+    """D = n_obs . B(r) (T per A m^2) of a unit dipole along n_src at offset r (3,) m
+    of the observer from the source, and, if ``with_jacobian``, its derivatives into out (31,) from d_r
+    (3, 31) m, d_src and d_obs (3, 31) per parameter (the product rule on u = r . n_src, v = r . n_obs,
+    s = n_src . n_obs: D = mu0 / (4 pi) (3 u v / |r|^5 - s / |r|^3))."""
+    k = MU0 / (4.0 * math.pi)
+    r2 = r[0] * r[0] + r[1] * r[1] + r[2] * r[2]
+    inv3 = 1.0 / (r2 * math.sqrt(r2))
+    inv5 = inv3 / r2
+    u = r[0] * n_src[0] + r[1] * n_src[1] + r[2] * n_src[2]
+    v = r[0] * n_obs[0] + r[1] * n_obs[1] + r[2] * n_obs[2]
+    s = n_src[0] * n_obs[0] + n_src[1] * n_obs[1] + n_src[2] * n_obs[2]
+    value = k * (3.0 * u * v * inv5 - s * inv3)
+    if not with_jacobian:
+        return value
+    d_dr = np.empty(3)
+    d_dsrc = np.empty(3)
+    d_dobs = np.empty(3)
+    for c in range(3):  # partial derivatives in r, n_src and n_obs
+        d_dr[c] = k * (3.0 * (n_src[c] * v + n_obs[c] * u) * inv5 - 15.0 * u * v * inv5 / r2 * r[c] + 3.0 * s * inv5 * r[c])
+        d_dsrc[c] = k * (3.0 * v * inv5 * r[c] - inv3 * n_obs[c])
+        d_dobs[c] = k * (3.0 * u * inv5 * r[c] - inv3 * n_src[c])
+    for q in range(out.shape[0]):
+        total = 0.0
+        for c in range(3):
+            total += d_dr[c] * d_r[c, q] + d_dsrc[c] * d_src[c, q] + d_dobs[c] * d_obs[c, q]
+        out[q] = total
+    return value
+
+
+@njit(cache=True)
+def mixed_voltages(pos, axis, d_pos, d_axis, b, g, gains, with_jacobian):
+    """Voltages (M, 32) V and, if ``with_jacobian``, dV/dparams (M, 32, 31) of markers at pos, axis (M, 3) (their
+    derivatives d_pos, d_axis (M, 3, 31)) in the channel fields b (M, 33, 3) T/A and gradients g (M, 33, 3, 3)
+    with resonance crosstalk and first-order mutual coupling (maghand.forward.device.DeviceProfile.signals):
+
+    V_kj = coil_gain_j sum_i w_ki c_ij, w_ki = X_ki a_i + Y_ki a_k D_ki, with a_i = B_ex . n_i, c_ij = b_j . n_i
+    and D_ki the coupling of a unit dipole along n_k at p_k into n_i at p_i (:func:`dipole_coupling`); the
+    Jacobian by the product rule from the field gradients.
+    """
+    omega_gain, coil_gains, crosstalk, coupling = gains
+    n_markers = pos.shape[0]
+    n_coils = coil_gains.shape[0]
+    n_par = d_pos.shape[2] if with_jacobian else 0
+    a = np.empty(n_markers)
+    c = np.empty((n_markers, n_coils))
+    da = np.zeros((n_markers, n_par))
+    dc = np.zeros((n_markers, n_coils, n_par))
+    work = np.empty(3)
+    for i in range(n_markers):
+        n = axis[i]
+        a[i] = b[i, 0, 0] * n[0] + b[i, 0, 1] * n[1] + b[i, 0, 2] * n[2]
+        if with_jacobian:
+            _along_derivative(g[i, 0], b[i, 0], n, d_pos[i], d_axis[i], work, da[i])
+        for j in range(n_coils):
+            c[i, j] = b[i, 1 + j, 0] * n[0] + b[i, 1 + j, 1] * n[1] + b[i, 1 + j, 2] * n[2]
+            if with_jacobian:
+                _along_derivative(g[i, 1 + j], b[i, 1 + j], n, d_pos[i], d_axis[i], work, dc[i, j])
+    w = np.zeros((n_markers, n_markers))
+    dw = np.zeros((n_markers, n_markers, n_par))
+    for k in range(n_markers):
+        for i in range(n_markers):
+            w[k, i] = crosstalk[k, i] * a[i]
+            for q in range(n_par):
+                dw[k, i, q] = crosstalk[k, i] * da[i, q]
+    if coupling.shape[0] > 0:
+        r = np.empty(3)
+        d_r = np.empty((3, n_par))
+        d_coupling = np.empty(n_par)
+        for k in range(n_markers):
+            for i in range(n_markers):
+                if i == k or coupling[k, i] == 0.0:
+                    continue
+                for x in range(3):
+                    r[x] = pos[i, x] - pos[k, x]
+                    for q in range(n_par):
+                        d_r[x, q] = d_pos[i, x, q] - d_pos[k, x, q]
+                dd = dipole_coupling(r, axis[k], axis[i], d_r, d_axis[k], d_axis[i], with_jacobian, d_coupling)
+                w[k, i] += coupling[k, i] * a[k] * dd
+                for q in range(n_par):
+                    dw[k, i, q] += coupling[k, i] * (da[k, q] * dd + a[k] * d_coupling[q])
+    volts = np.zeros((n_markers, n_coils))
+    jac = np.zeros((n_markers, n_coils, n_par)) if with_jacobian else np.zeros((0, 0, 0))
+    for k in range(n_markers):
+        for j in range(n_coils):
+            total = 0.0
+            for i in range(n_markers):
+                total += w[k, i] * c[i, j]
+                for q in range(n_par):
+                    jac[k, j, q] += dw[k, i, q] * c[i, j] + w[k, i] * dc[i, j, q]
+            volts[k, j] = coil_gains[j] * total
+            for q in range(n_par):
+                jac[k, j, q] *= coil_gains[j]
     return volts, jac
 
 

@@ -28,7 +28,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from maghand.forward import kernels
-from maghand.forward.device import DeviceProfile
+from maghand.forward.device import DeviceProfile, moment_response
 from maghand.forward.hand import HandModel
 from maghand.forward.kernels import GainArrays, HandArrays, LoopArrays
 from maghand.forward.physics import MarkerSet, Tracker
@@ -62,7 +62,9 @@ class ForwardModel:
         tracker: coil array, excitation and markers (maghand.forward.physics.Tracker; None: the nominal one).
         hand: the kinematic hand, its side and size explicit (maghand.forward.hand.HandModel; None: the default
             right hand).
-        device: the unit's coil and marker gains (None: nominal, all 1); its background is removed from frames by
+        device: the unit's coil and marker gains (None: nominal, all 1) and, with its ``quality_factor`` > 0, the
+            resonance crosstalk and (``mutual_coupling``) first-order coupling, the in-phase reading through its
+            ``phase_error_rad`` (:attr:`gain_arrays`); its background is removed from frames by
             :meth:`DeviceProfile.correct`, not modelled here.
         noise_v: noise sigma per channel, V (None: 40 dB at the reference pose).
     """
@@ -170,10 +172,32 @@ class ForwardModel:
 
     @cached_property
     def gain_arrays(self) -> GainArrays:
-        """The marker and coil gains as the compiled kernels take them (maghand.forward.kernels.GainArrays)."""
+        """The marker and coil gains as the compiled kernels take them (maghand.forward.kernels.GainArrays).
+
+        With the unit's ``quality_factor`` > 0 also the weights of DeviceProfile.signals' crosstalk and coupling
+        in the in-phase reading ``Re(S exp(-j phase_error))``: X_ki = w_k G_i Re(R_ki e^-jphi) and
+        Y_ki = w_k G_k G_i Im(R_ki e^-jphi) (i != k), with R the moment response (device.moment_response),
+        w the angular frequencies and G the markers' moment gains (A m^2 / T); with Q = 0 none (the in-phase
+        signal of the plain physics, the phase error not modelled: as before).
+        """
+        device = self.device
+        empty = np.zeros((0, 0))
+        crosstalk, coupling = empty, empty
+        if device.quality_factor:
+            markers = self.tracker.markers
+            moment_gain = markers.gain * np.asarray(device.marker_gains, float)
+            rotated = moment_response(markers.frequencies_hz, device.quality_factor) * np.exp(
+                -1j * device.phase_error_rad
+            )
+            crosstalk = markers.omega[:, None] * moment_gain[None, :] * rotated.real
+            if device.mutual_coupling:
+                coupling = markers.omega[:, None] * np.outer(moment_gain, moment_gain) * rotated.imag
+                np.fill_diagonal(coupling, 0.0)
         return GainArrays(
             omega_gain=np.ascontiguousarray(self.omega_gain),
             coil_gains=np.ascontiguousarray(self.device.coil_gains, dtype=float),
+            crosstalk=np.ascontiguousarray(crosstalk),
+            coupling=np.ascontiguousarray(coupling),
         )
 
     def voltages(self, pose: np.ndarray) -> np.ndarray:
