@@ -16,7 +16,9 @@ N_PARAMS = 31
 
 @pytest.fixture(scope="module")
 def poses() -> np.ndarray:
-    return Simulator().session("paper", 3, seed=0).pose_true
+    pose = Simulator().session("paper", 3, seed=0).pose_true
+    assert pose is not None
+    return pose
 
 
 def coupled_unit(quality_factor: float = 100.0, coupling: bool = True) -> DeviceProfile:

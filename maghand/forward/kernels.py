@@ -12,6 +12,9 @@ arithmetic, and central differences of the whole chain need 63 of them. Everythi
   mean (full double precision in 4-6 steps; numba cannot call scipy.special).
 - The arrays of a hand, a tracker's loops and a unit's gains travel as the NamedTuples :class:`HandArrays`,
   :class:`LoopArrays` and :class:`GainArrays` (maghand.forward.model.ForwardModel builds them once).
+- A unit with a quality factor (maghand.forward.device): the resonance crosstalk and first-order mutual coupling
+  of DeviceProfile.signals in the in-phase reading (:func:`mixed_voltages`), weights from ForwardModel.gain_arrays;
+  the coupling's marker-to-marker dipole term (:func:`dipole_coupling`) differentiated by the product rule.
 - Marker positions and axes of the kinematic hand (maghand.forward.hand.HandModel) with rotation matrices, and
   their derivatives: a joint of unit axis w at centre c moves a point p by w x (p - c) and turns an axis n by
   w x n per radian.
@@ -381,7 +384,9 @@ def _along_derivative(grad, field, n, d_pos, d_axis, work, out):
 
 
 @njit(cache=True)
-def pose_voltages(pose, hand, loops, gains, with_jacobian):
+def pose_voltages(
+    pose: np.ndarray, hand: HandArrays, loops: LoopArrays, gains: GainArrays, with_jacobian: bool
+) -> tuple[np.ndarray, np.ndarray]:
     """Noise-free voltages V (M, 32) V of one pose (32,) of the hand (:class:`HandArrays`) over the tracker's loops
     (:class:`LoopArrays`) with its gains (:class:`GainArrays`) and, if ``with_jacobian``, dV/dparams (M, 32, 31).
 
@@ -417,7 +422,16 @@ def pose_voltages(pose, hand, loops, gains, with_jacobian):
 
 
 @njit(cache=True)
-def dipole_coupling(r, n_src, n_obs, d_r, d_src, d_obs, with_jacobian, out):
+def dipole_coupling(
+    r: np.ndarray,
+    n_src: np.ndarray,
+    n_obs: np.ndarray,
+    d_r: np.ndarray,
+    d_src: np.ndarray,
+    d_obs: np.ndarray,
+    with_jacobian: bool,
+    out: np.ndarray,
+) -> float:
     """D = n_obs . B(r) (T per A m^2) of a unit dipole along n_src at offset r (3,) m
     of the observer from the source, and, if ``with_jacobian``, its derivatives into out (31,) from d_r
     (3, 31) m, d_src and d_obs (3, 31) per parameter (the product rule on u = r . n_src, v = r . n_obs,
@@ -436,7 +450,9 @@ def dipole_coupling(r, n_src, n_obs, d_r, d_src, d_obs, with_jacobian, out):
     d_dsrc = np.empty(3)
     d_dobs = np.empty(3)
     for c in range(3):  # partial derivatives in r, n_src and n_obs
-        d_dr[c] = k * (3.0 * (n_src[c] * v + n_obs[c] * u) * inv5 - 15.0 * u * v * inv5 / r2 * r[c] + 3.0 * s * inv5 * r[c])
+        d_dr[c] = k * (
+            3.0 * (n_src[c] * v + n_obs[c] * u) * inv5 - 15.0 * u * v * inv5 / r2 * r[c] + 3.0 * s * inv5 * r[c]
+        )
         d_dsrc[c] = k * (3.0 * v * inv5 * r[c] - inv3 * n_obs[c])
         d_dobs[c] = k * (3.0 * u * inv5 * r[c] - inv3 * n_src[c])
     for q in range(out.shape[0]):
@@ -448,7 +464,16 @@ def dipole_coupling(r, n_src, n_obs, d_r, d_src, d_obs, with_jacobian, out):
 
 
 @njit(cache=True)
-def mixed_voltages(pos, axis, d_pos, d_axis, b, g, gains, with_jacobian):
+def mixed_voltages(
+    pos: np.ndarray,
+    axis: np.ndarray,
+    d_pos: np.ndarray,
+    d_axis: np.ndarray,
+    b: np.ndarray,
+    g: np.ndarray,
+    gains: GainArrays,
+    with_jacobian: bool,
+) -> tuple[np.ndarray, np.ndarray]:
     """Voltages (M, 32) V and, if ``with_jacobian``, dV/dparams (M, 32, 31) of markers at pos, axis (M, 3) (their
     derivatives d_pos, d_axis (M, 3, 31)) in the channel fields b (M, 33, 3) T/A and gradients g (M, 33, 3, 3)
     with resonance crosstalk and first-order mutual coupling (maghand.forward.device.DeviceProfile.signals):

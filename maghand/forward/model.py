@@ -216,7 +216,7 @@ class ForwardModel:
     def reference_voltages(self, pose: np.ndarray) -> np.ndarray:
         """The same voltages (N, M, 32) V by the numpy route (HandModel.forward and Tracker.fields): the tested
         reference of the compiled kinematics and assembly (the loop field is the one compiled kernel, tested
-        against magpylib)."""
+        against magpylib); the plain physics only (a unit's crosstalk and coupling are DeviceProfile.signals')."""
         positions, axes = self.hand.marker_poses(pose)
         n, m = positions.shape[:2]
         b_ex, b = self.tracker.fields(positions.reshape(-1, 3))
