@@ -255,8 +255,38 @@ def summary(report: dict) -> str:
         "On the same frames (the classical fits' first frames of each session):",
         "",
         *table([f"session (first {report['classical_frames']} frames)", "refined", *same_columns], rows),
+        "",
+        "Against the 6-frame window bound (median error / the bound's expected median, on the bound's frames):",
+        "",
+        *table(
+            [f"session (first {report['classical_frames']} frames)", *RATIO_COLUMNS],
+            [[name, *window_ratios(entry)] for name, entry in report["sessions"].items()],
+        ),
     ]
     return "\n".join(lines) + "\n"
+
+
+#: The ratio table's columns: (estimator, measure) of metrics.json, palm position and finger angles (the bound's
+#: rotation is a quaternion distance, not comparable with an angle's median without a model of its spread).
+RATIO_MEASURES = ("palm_position_m", "finger_angle_deg")
+RATIO_COLUMNS = tuple(
+    f"{estimator}: {MEASURES[measure].label}"
+    for estimator in ("refined", f"refined, lag {OFFLINE_LAG}")
+    for measure in RATIO_MEASURES
+)
+
+
+def window_ratios(entry: dict) -> list[str | None]:
+    """The refined estimators' medians (live, lagged) over the bound's frames divided by the 6-frame window
+    bound's expected median, palm position and finger angles; None where the session has no bound."""
+    window = (entry.get("bound_paper_metric") or {}).get("window")
+    same = entry.get("on_classical_frames", {})
+    out: list[str | None] = []
+    for estimator in ("refined", f"refined, lag {OFFLINE_LAG}"):
+        for measure in RATIO_MEASURES:
+            scored = same.get(estimator, {}).get(measure)
+            out.append(None if window is None or scored is None else f"{scored['median'] / window[measure]:.2f}x")
+    return out
 
 
 def readme(report: dict) -> str:
