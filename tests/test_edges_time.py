@@ -1,0 +1,234 @@
+"""Signs and units of the time corrections on the less-taken paths, each against a hand computation: the device
+times the offline estimate and the chunked reader give the live estimator (microseconds, from seconds), the
+fixed lag of ``maghand estimate --lag`` at lags 0, 1 and 3, and the LSL outlet's time stamps (the device time
+mapped to the host clock: offset added, the LSL clock's difference from the monotonic clock added, each record
+stamped with its own frame's time)."""
+
+from __future__ import annotations
+
+import sys
+import time
+import types
+from typing import Any
+
+import numpy as np
+import pytest
+
+from maghand.io.recording import Recording, save
+from maghand.live import chunked, lsl
+from maghand.live.offline import estimate_recording
+
+N = 12
+
+
+def small_recording(device: bool = True, sequence: bool = True) -> Recording:
+    """N frames of one marker; the host's times 0.5 s after the device's (which step 1/120 s); sequence 7... ."""
+    device_s = 3.0 + np.arange(N) / 120.0
+    pose = np.zeros((N, 32))
+    pose[:, 6] = 1.0
+    extras: dict[str, Any] = {}
+    if device:
+        extras["device_time_s"] = device_s
+    if sequence:
+        extras["sequence"] = 7 + np.arange(N)
+    attrs = {
+        "marker_frequencies_hz": [1000.0],
+        "coil_pitch_m": 0.02,
+        "coil_radius_m": 0.005,
+        "source": "test",
+        "hand": "right",
+    }
+    return Recording(device_s + 0.5, np.zeros((N, 1, 32)), pose, np.zeros(N, bool), None, attrs, extras)
+
+
+class Recorder:
+    """A stand-in live estimator: records what each frame gave it; frame k's palm x is ``xs[k]``, valid where
+    ``valid[k]``; its records round the pose as the adapter's do, its estimate does not."""
+
+    def __init__(self, xs: np.ndarray | None = None, valid: np.ndarray | None = None) -> None:
+        self.calls: list[tuple[int, int]] = []
+        self.xs = np.zeros(N) if xs is None else xs
+        self.valid = np.ones(N, bool) if valid is None else valid
+
+    def estimate_frame(self, sequence: int, device_time_us: int, volts: np.ndarray, arrival_s: float) -> tuple:
+        k = len(self.calls)
+        self.calls.append((sequence, device_time_us))
+        pose = np.r_[self.xs[k], 0.0, 0.1, 0.0, 0.0, 0.0, 1.0, np.full(25, 10.0 * self.xs[k])]
+        record = {
+            "seq": sequence,
+            "hand": "right",
+            "valid": bool(self.valid[k]),
+            "gap_before": 0,
+            "device_time_us": device_time_us,
+            "palm_position": [round(float(v), 6) for v in pose[:3]],  # rounded as the adapter's records are
+            "palm_quaternion": [round(float(v), 6) for v in pose[3:7]],
+            "finger_angles": [round(float(v), 3) for v in pose[7:]],
+            "residual": 1.0,
+            "position_std_m": 0.001,
+        }
+        return [record], pose, None
+
+
+def test_the_offline_estimate_gives_device_times_in_microseconds_else_the_recordings_time():
+    """extras/device_time_s (s) reaches the estimator as whole microseconds, the frame counter as given; without
+    them, the recording's time and the frame index."""
+    rec = small_recording()
+    live = Recorder()
+    estimate_recording(rec, live)  # type: ignore[arg-type]
+    expected_us = [round((3.0 + k / 120.0) * 1e6) for k in range(N)]
+    assert live.calls == list(zip(range(7, 7 + N), expected_us))
+    bare = Recorder()
+    estimate_recording(small_recording(device=False, sequence=False), bare)  # type: ignore[arg-type]
+    assert bare.calls == [(k, round((3.5 + k / 120.0) * 1e6)) for k in range(N)]
+
+
+def test_the_chunked_reader_gives_the_same_microseconds_for_any_slice(tmp_path):
+    path = save(small_recording(), tmp_path / "r.h5")
+    sequence, device_us, volts = chunked.read_frames(path, 4, 9)
+    assert list(sequence) == list(range(11, 16)) and volts.shape == (5, 1, 32)
+    assert list(device_us) == [round((3.0 + k / 120.0) * 1e6) for k in range(4, 9)]
+    bare = save(small_recording(device=False, sequence=False), tmp_path / "bare.h5")
+    sequence, device_us, _ = chunked.read_frames(bare, N - 1, N)  # the last frame alone
+    assert list(sequence) == [N - 1] and list(device_us) == [round((3.5 + (N - 1) / 120.0) * 1e6)]
+
+
+def test_run_frames_estimates_the_warmup_and_keeps_only_the_frames_after_it():
+    live = Recorder(xs=np.arange(N) * 0.01)
+    out = chunked.run_frames(live, np.arange(N), np.arange(N) * 8333, np.zeros((N, 1, 32)), keep_from=3)  # type: ignore[arg-type]
+    assert len(live.calls) == N and len(out["records"]) == N - 3
+    np.testing.assert_array_equal(out["pose"][:, 0], np.arange(3, N) * 0.01)
+    assert [r["seq"] for r in out["records"]] == list(range(3, N))
+
+
+def polyfit_lag(xs: np.ndarray, valid: np.ndarray, lag: int) -> np.ndarray:
+    """Each valid frame's palm x smoothed by numpy's polyfit over its run's frames within ``lag`` (quadratic from
+    4 frames, a line through 3, itself below); an invalid frame's as it was."""
+    out = xs.copy()
+    for k in np.flatnonzero(valid):
+        lo, hi = k, k
+        while lo > k - lag and lo > 0 and valid[lo - 1]:
+            lo -= 1
+        while hi < k + lag and hi + 1 < len(xs) and valid[hi + 1]:
+            hi += 1
+        frames = np.arange(lo, hi + 1)
+        if len(frames) >= 3:
+            out[k] = np.polyval(np.polyfit(frames, xs[lo : hi + 1], 2 if len(frames) >= 4 else 1), k)
+    return out
+
+
+@pytest.mark.parametrize("lag", [0, 1, 3])
+def test_maghand_estimate_lag_smooths_each_valid_run_over_its_own_frames(lag):
+    """First frames and a middle frame invalid: each valid frame's pose is the polyfit over its run within the
+    lag; an invalid frame's is the estimator's own; lag 0 changes nothing."""
+    rng = np.random.default_rng(lag)
+    xs = 0.003 * np.arange(N) ** 1.5 + rng.normal(0, 1e-4, N)
+    valid = np.ones(N, bool)
+    valid[[0, 1, 7]] = False
+    out = estimate_recording(small_recording(), Recorder(xs, valid), lag)  # type: ignore[arg-type]
+    assert "records" not in out
+    np.testing.assert_allclose(out["pose"][:, 0], polyfit_lag(xs, valid, lag), atol=2e-6)  # the records' 1 um
+    np.testing.assert_array_equal(out["valid"], valid)
+    kept = ~valid if lag else np.ones(N, bool)  # the estimator's own pose, not its record's rounded one
+    np.testing.assert_array_equal(out["pose"][kept, 0], xs[kept])
+    if lag:
+        assert not np.allclose(out["pose"][:, 0], xs, atol=1e-5)  # it did smooth
+
+
+# -- LSL time stamps ---------------------------------------------------------------------------------------------
+
+LSL_MINUS_MONOTONIC_S = 1000.0
+
+
+class FakeOutlet:
+    opened: list[FakeOutlet] = []
+
+    def __init__(self, info: Any, chunk_size: int = 1, max_buffered: int = 360) -> None:
+        self.info, self.pushed = info, []
+        FakeOutlet.opened.append(self)
+
+    def push_sample(self, sample: list[float], stamp: float) -> None:
+        self.pushed.append((sample, stamp))
+
+
+def fake_pylsl() -> types.ModuleType:
+    """pylsl without liblsl: its clock LSL_MINUS_MONOTONIC_S ahead of time.monotonic, outlets that keep what
+    they are given, StreamInfo's arguments kept."""
+    from unittest import mock
+
+    module = types.ModuleType("pylsl")
+    module.local_clock = lambda: time.monotonic() + LSL_MINUS_MONOTONIC_S  # type: ignore[attr-defined]
+    module.resolve_byprop = lambda *args, **kwargs: []  # type: ignore[attr-defined]
+    module.cf_float32 = 1  # type: ignore[attr-defined]
+    module.StreamInfo = mock.MagicMock(name="StreamInfo")  # type: ignore[attr-defined]
+    module.StreamOutlet = FakeOutlet  # type: ignore[attr-defined]
+    return module
+
+
+@pytest.fixture
+def outlet(monkeypatch):
+    monkeypatch.setitem(sys.modules, "pylsl", fake_pylsl())
+    monkeypatch.setattr(lsl, "configure_liblsl", lambda scope: None)
+    monkeypatch.setattr(lsl.time, "sleep", lambda s: None)
+    monkeypatch.setattr(FakeOutlet, "opened", [])
+    return lsl.PoseOutlet("test", ["right"])
+
+
+def pushed() -> list[tuple[list[float], float]]:
+    """What the one outlet opened was given: (sample, stamp) each."""
+    (only,) = FakeOutlet.opened
+    return only.pushed
+
+
+def lsl_record(device_us: int) -> dict:
+    return {
+        "valid": True,
+        "residual": 1.5,
+        "device_time_us": device_us,
+        "palm_position": [0.01, 0.02, 0.1],
+        "palm_quaternion": [0.0, 0.0, 0.0, 1.0],
+        "finger_angles": [5.0] * 25,
+    }
+
+
+def test_lsl_stamps_are_device_times_plus_the_fastest_offset_on_the_lsl_clock(outlet):
+    """Frames stamped by the device every 1/120 s (in us) arrive 50 s later on the monotonic clock plus a delay
+    of 1 to 5 ms (exactly 1 ms for every fourth): each sample's stamp is its device time + 50.001 s + the LSL
+    clock's 1000 s lead; the outlet opens after RATE_FRAMES frames at the device's nominal 120 Hz."""
+    device_us = np.round(2.0e6 + np.arange(80) * 1e6 / 120).astype(np.int64)
+    delays = np.where(np.arange(80) % 4 == 0, 0.001, np.random.default_rng(0).uniform(0.002, 0.005, 80))
+    for us, delay in zip(device_us, delays):
+        outlet.emit([lsl_record(int(us))], None, us * 1e-6 + 50.0 + delay, int(us))
+    outlet.close()
+    assert outlet.pylsl.StreamInfo.call_args.args[3] == 120.0  # the nominal rate, 1/s
+    stamps = np.array([stamp for _, stamp in pushed()])
+    assert len(stamps) == 80
+    expected = device_us * 1e-6 + 50.001 + LSL_MINUS_MONOTONIC_S
+    np.testing.assert_allclose(stamps, expected, atol=1e-4)  # the first ones too (sent when the outlet opens)
+    sample = pushed()[0][0]
+    assert len(sample) == 34 and sample[:3] == [0.01, 0.02, 0.1] and sample[32:] == [1.0, 1.5]
+
+
+def test_a_lagged_record_is_stamped_with_its_own_frames_time_not_the_newest(outlet):
+    """With --lag the records that leave are older than the frame that just arrived: each sample's stamp is its
+    own record's device time mapped, 3 frames (25 ms) before the newest's."""
+    device_us = np.round(np.arange(70) * 1e6 / 120).astype(np.int64)
+    for k, us in enumerate(device_us):
+        records = [lsl_record(int(device_us[k - 3]))] if k >= 3 else []
+        if records:
+            outlet.emit(records, None, us * 1e-6 + 7.0, int(us))
+        else:
+            outlet.clock.map(us * 1e-6, us * 1e-6 + 7.0)
+    outlet.close()
+    stamps = np.array([stamp for _, stamp in pushed()])
+    np.testing.assert_allclose(stamps, device_us[:-3] * 1e-6 + 7.0 + LSL_MINUS_MONOTONIC_S, atol=1e-4)
+
+
+def test_a_session_shorter_than_the_rate_frames_is_sent_at_close(outlet):
+    for k in range(5):
+        outlet.emit([lsl_record(k * 10_000)], None, k * 0.01 + 1.0, k * 10_000)
+    assert outlet.outlet is None  # still learning the rate
+    outlet.close()
+    assert outlet.pylsl.StreamInfo.call_args.args[3] == 100.0
+    np.testing.assert_allclose(
+        [stamp for _, stamp in pushed()], np.arange(5) * 0.01 + 1.0 + LSL_MINUS_MONOTONIC_S, atol=1e-4
+    )
