@@ -232,3 +232,64 @@ def test_a_session_shorter_than_the_rate_frames_is_sent_at_close(outlet):
     np.testing.assert_allclose(
         [stamp for _, stamp in pushed()], np.arange(5) * 0.01 + 1.0 + LSL_MINUS_MONOTONIC_S, atol=1e-4
     )
+
+
+# -- device-clock rates (maghand.io.timeline) --------------------------------------------------------------------
+
+
+def timeline_of(host_s: np.ndarray, device_s: np.ndarray | None = None, sequence: np.ndarray | None = None) -> Any:
+    from types import SimpleNamespace
+
+    from maghand.io.timeline import timeline
+
+    extras = {} if device_s is None else {"device_time_s": device_s}
+    if sequence is not None:
+        extras["sequence"] = sequence
+    return timeline(SimpleNamespace(time=host_s, extras=extras, n_frames=len(host_s)))
+
+
+def test_device_times_start_at_the_hosts_first_time_and_step_as_the_device_does():
+    """Times: the host's first time plus the device's steps since its first frame (not the device's own origin,
+    not the host's steps); the period the device's median step; a counter's gap two empty slots."""
+    host = 100.0 + np.cumsum(np.r_[0, np.random.default_rng(1).uniform(0.001, 0.02, 9)])  # bursty arrivals
+    device = 5.0 + np.r_[0:4, 6:12] / 120.0
+    frames = timeline_of(host, device, (np.r_[0:4, 6:12] + 2**32 - 3) % 2**32)  # the counter wraps at frame 3
+    np.testing.assert_allclose(frames.times_s, 100.0 + np.r_[0:4, 6:12] / 120.0, atol=1e-12)
+    assert frames.source == "device" and frames.period_s == pytest.approx(1 / 120.0, abs=1e-12)
+    assert list(frames.slots) == [0, 1, 2, 3, 6, 7, 8, 9, 10, 11] and frames.n_slots == 12
+    assert frames.duration_s == pytest.approx(12 / 120.0)
+    placed = frames.on_grid(np.arange(10.0), np.nan)
+    assert np.isnan(placed[4:6]).all() and placed[6] == 4.0 and placed[-1] == 9.0
+
+
+def test_host_times_give_the_mean_step_and_a_repeated_counter_falls_back_to_the_stamps():
+    host = np.r_[0.0, 0.001, 0.002, 0.1, 0.101, 0.3]
+    frames = timeline_of(host)
+    assert frames.source == "host" and frames.period_s == pytest.approx(0.3 / 5) and frames.n_slots == 6
+    device = np.r_[0:3, 4:7] / 50.0
+    repeated = timeline_of(host, device, np.array([0, 1, 2, 2, 3, 4]))  # a restarted counter: the stamps' grid
+    assert list(repeated.slots) == [0, 1, 2, 4, 5, 6] and repeated.period_s == pytest.approx(0.02)
+    with pytest.raises(ValueError, match="fewer than two frames"):
+        timeline_of(np.array([1.0]))
+
+
+def test_a_clock_whose_median_step_drifts_from_its_span_takes_the_span():
+    """12 steps of 10 ms but three of 12.33 ms (late stamps, one slot each): the median (10 ms) would put the last
+    slot 0.7 frames from the span's end, beyond half a frame: the period is the span over the slots; three of
+    11.33 ms (0.4 frames) keep the median."""
+    from maghand.io.timeline import device_period
+
+    slots = np.arange(13)
+    for late, drifts in ((0.01 + 0.007 / 3, True), (0.01 + 0.004 / 3, False)):
+        device = np.r_[0.0, np.cumsum(np.r_[np.full(9, 0.010), np.full(3, late)])]
+        assert device_period(device, slots) == pytest.approx(device[-1] / 12 if drifts else 0.010, abs=1e-12)
+
+
+def test_the_median_step_is_taken_over_consecutive_slots_only():
+    """Most frames lost one in two (steps of 20 ms over two slots), the last three consecutive (10 ms, the last
+    stamped 3 ms late): the period is 10 ms, the median of the one-slot steps, not 20 ms or the span's 10.23."""
+    from maghand.io.timeline import device_period
+
+    slots = np.r_[0:10:2, 10:14]
+    device = slots * 0.010 + np.r_[np.zeros(8), 0.003]
+    assert device_period(device, slots) == pytest.approx(0.010, abs=1e-12)
