@@ -1,0 +1,73 @@
+"""Calibration while tracking (maghand.live.autocal.OnlineCalibration) on the sides the default session does not
+take: which frames it keeps (validity, the residual at its bound, the thinning to one frame per KEEP_EVERY_S,
+a clock that ran back), and the correction with and without ``adapt``, from a calibrated or a nominal start,
+when time stands still or runs back. No fit is started (fewer frames than FIRST_FIT_FRAMES)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from maghand.forward.device import DeviceProfile
+from maghand.live.autocal import KEEP_EVERY_S, MAX_RESIDUAL, OnlineCalibration
+from maghand.sim.units import planted_unit
+
+SIGMA_V = 8.2e-5
+VOLTS, POSE = np.zeros((7, 32)), np.r_[np.zeros(6), 1.0, np.zeros(25)]
+
+
+def calibration(**options) -> OnlineCalibration:
+    return OnlineCalibration("unused.json", lambda: None, "u", **options)
+
+
+def test_a_frame_is_kept_only_valid_with_a_finite_residual_up_to_the_bound():
+    online = calibration()
+    for k, (residual, valid) in enumerate(
+        [(MAX_RESIDUAL, True), (MAX_RESIDUAL * 1.001, True), (1.0, False), (None, True), (float("nan"), True)]
+    ):
+        online.offer(VOLTS + k, POSE, residual, valid, device_time_s=float(k))
+    assert len(online.volts) == 1 and online.volts[0][0, 0] == 0.0  # only the first: at the bound, valid
+
+
+def test_frames_are_thinned_to_one_per_keep_interval_and_a_clock_that_ran_back_restarts_it():
+    online = calibration()
+    times = [0.0, KEEP_EVERY_S * 0.99, KEEP_EVERY_S, KEEP_EVERY_S * 1.5, 2 * KEEP_EVERY_S, 0.5 * KEEP_EVERY_S]
+    for k, t in enumerate(times):
+        online.offer(VOLTS + k, POSE, 1.0, True, t)
+    assert [v[0, 0] for v in online.volts] == [0.0, 2.0, 4.0, 5.0]  # the last: device time went back
+
+
+def test_without_adapt_or_a_target_no_correction_is_applied():
+    target = planted_unit(3, SIGMA_V)
+    still = calibration(start=target)
+    assert still.poll(0.0) is None and still.poll(100.0) is None  # adapt off: the start stays as it is
+    waiting = calibration(adapt=True, time_constant_s=10.0)
+    assert waiting.poll(0.0) is None and waiting.poll(50.0) is None  # nothing fitted yet
+    waiting.target = target  # the first fit arrives: the correction moves from the last poll's time on
+    half_way = waiting.poll(50.0 + 10.0 * np.log(2.0))
+    np.testing.assert_allclose(np.log(half_way.coil_gains), 0.5 * np.log(target.coil_gains), rtol=1e-9)
+
+
+def test_an_uncalibrated_start_moves_from_the_nominal_unit_and_time_running_back_does_not_move_it():
+    target = planted_unit(3, SIGMA_V)
+    online = calibration(adapt=True, time_constant_s=10.0)
+    online.target = target
+    first = online.poll(5.0)
+    np.testing.assert_allclose(first.coil_gains, 1.0)  # no time elapsed before the first poll: nominal
+    half_way = online.poll(5.0 + 10.0 * np.log(2.0))  # half of the log gain in ln 2 time constants
+    np.testing.assert_allclose(np.log(half_way.coil_gains), 0.5 * np.log(target.coil_gains), rtol=1e-9)
+    back = online.poll(1.0)  # the device clock ran back: no step
+    np.testing.assert_allclose(back.coil_gains, half_way.coil_gains, rtol=1e-12)
+    after = online.poll(1.0 + 1e6)  # long after: the target
+    np.testing.assert_allclose(after.marker_gains, target.marker_gains, rtol=1e-9)
+
+
+def test_a_calibrated_start_moves_from_its_own_gains():
+    start, target = planted_unit(1, SIGMA_V), planted_unit(2, SIGMA_V)
+    online = calibration(start=start, adapt=True, time_constant_s=4.0)
+    online.target = target
+    online.poll(0.0)
+    moved = online.poll(4.0)
+    fraction = 1 - np.exp(-1.0)
+    expected = (1 - fraction) * np.log(start.coil_gains) + fraction * np.log(target.coil_gains)
+    np.testing.assert_allclose(np.log(moved.coil_gains), expected, rtol=1e-9)
+    assert not np.allclose(start.coil_gains, DeviceProfile.nominal(7).coil_gains)
