@@ -134,6 +134,24 @@ def test_maghand_estimate_lag_smooths_each_valid_run_over_its_own_frames(lag):
         assert not np.allclose(out["pose"][:, 0], xs, atol=1e-5)  # it did smooth
 
 
+@pytest.mark.parametrize("lag", [0, 1, 3])
+def test_a_whole_trajectory_is_smoothed_over_the_frames_within_the_lag_cut_at_its_ends(lag):
+    """maghand.classical.smoothing.smooth_trajectory (the refined estimator's smooth_poses): every frame's value
+    the polyfit over the frames within ``lag`` of it, the window cut at the first and last frames."""
+    from maghand.classical.smoothing import smooth_trajectory
+
+    rng = np.random.default_rng(10 + lag)
+    poses = np.zeros((N, 32))
+    poses[:, 6] = 1.0
+    xs = 0.002 * np.arange(N) ** 1.5 + rng.normal(0, 1e-4, N)
+    poses[:, 0], poses[:, 20] = xs, 100 * xs
+    out = smooth_trajectory(poses, lag)
+    expected = polyfit_lag(xs, np.ones(N, bool), lag)
+    np.testing.assert_allclose(out[:, 0], expected, atol=1e-12)
+    np.testing.assert_allclose(out[:, 20], 100 * expected, atol=1e-10)
+    np.testing.assert_allclose(out[:, 3:7], poses[:, 3:7], atol=1e-12)
+
+
 # -- LSL time stamps ---------------------------------------------------------------------------------------------
 
 LSL_MINUS_MONOTONIC_S = 1000.0
