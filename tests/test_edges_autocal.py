@@ -5,6 +5,8 @@ when time stands still or runs back. No fit is started (fewer frames than FIRST_
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from maghand.forward.device import DeviceProfile
@@ -16,7 +18,7 @@ VOLTS, POSE = np.zeros((7, 32)), np.r_[np.zeros(6), 1.0, np.zeros(25)]
 
 
 def calibration(**options) -> OnlineCalibration:
-    return OnlineCalibration("unused.json", lambda: None, "u", **options)
+    return OnlineCalibration(Path("unused.json"), lambda: None, "u", **options)
 
 
 def test_a_frame_is_kept_only_valid_with_a_finite_residual_up_to_the_bound():

@@ -70,6 +70,13 @@ def test_a_single_scored_frame_and_none_at_all():
         score(estimate, np.arange(N) >= 4, identity(), np.arange(N) < 4)
 
 
+def estimate_of(rec: Recording) -> tuple[np.ndarray, np.ndarray]:
+    """The estimate a recording holds and its validity (it must hold one)."""
+    out = recorded_estimate(rec)
+    assert out is not None
+    return out
+
+
 def rec_of(**change: Any) -> Recording:
     arrays: dict[str, Any] = {
         "time": np.arange(N) / 100.0,
@@ -114,8 +121,8 @@ def test_maghand_estimates_output_is_scored_against_its_inputs_pose():
     assert kind == "recorded" and pose[0, 2] == 0.1 and list(np.flatnonzero(~valid)) == [1, 6]
     rec.extras.pop("input_valid")
     assert list(np.flatnonzero(~truth_of(rec)[1])) == [6]
-    pose, flags = recorded_estimate(rec) or (None, None)
-    assert pose is not None and list(np.flatnonzero(~flags)) == [4, 8]
+    pose, flags = estimate_of(rec)
+    assert pose.shape == (N, 32) and list(np.flatnonzero(~flags)) == [4, 8]
 
 
 def test_a_live_recordings_estimate_is_its_first_hands_with_that_hands_validity():
@@ -127,9 +134,9 @@ def test_a_live_recordings_estimate_is_its_first_hands_with_that_hands_validity(
     flags[5, 0] = 0  # the first hand invalid at frame 5, the second at frame 6
     flags[6, 1] = 0
     rec = rec_of(extras={"estimate": estimate, "estimate_valid": flags})
-    pose, valid = recorded_estimate(rec) or (None, None)
-    assert pose is not None and pose.shape == (N, 32) and np.all(pose[:, 0] == 0.01)
+    pose, valid = estimate_of(rec)
+    assert pose.shape == (N, 32) and np.all(pose[:, 0] == 0.01)
     assert list(np.flatnonzero(~valid)) == [2, 5]
     rec.extras.pop("estimate_valid")
-    assert list(np.flatnonzero(~(recorded_estimate(rec) or (None, np.ones(N, bool)))[1])) == [2]
+    assert list(np.flatnonzero(~estimate_of(rec)[1])) == [2]
     assert recorded_estimate(rec_of()) is None

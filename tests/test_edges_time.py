@@ -161,7 +161,8 @@ class FakeOutlet:
     opened: list[FakeOutlet] = []
 
     def __init__(self, info: Any, chunk_size: int = 1, max_buffered: int = 360) -> None:
-        self.info, self.pushed = info, []
+        self.info = info
+        self.pushed: list[tuple[list[float], float]] = []
         FakeOutlet.opened.append(self)
 
     def push_sample(self, sample: list[float], stamp: float) -> None:
