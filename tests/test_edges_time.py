@@ -100,6 +100,20 @@ def test_run_frames_estimates_the_warmup_and_keeps_only_the_frames_after_it():
     assert [r["seq"] for r in out["records"]] == list(range(3, N))
 
 
+def test_chunks_at_the_sessions_edges_one_frame_over_and_a_warmup_longer_than_a_chunk():
+    """One frame more than a chunk: a last chunk of that frame alone (its warm-up the chunk before it, the first
+    chunk's seam cut at the end); a warm-up longer than a chunk starts at frame 0, never before."""
+    assert chunked.plan_chunks(101, 100, 30, seam=5) == [
+        chunked.Chunk(0, 0, 100, 101),
+        chunked.Chunk(70, 100, 101, 101),
+    ]
+    assert chunked.plan_chunks(250, 100, 150, seam=0) == [
+        chunked.Chunk(0, 0, 100, 100),
+        chunked.Chunk(0, 100, 200, 200),
+        chunked.Chunk(50, 200, 250, 250),
+    ]
+
+
 def polyfit_lag(xs: np.ndarray, valid: np.ndarray, lag: int) -> np.ndarray:
     """Each valid frame's palm x smoothed by numpy's polyfit over its run's frames within ``lag`` (quadratic from
     4 frames, a line through 3, itself below); an invalid frame's as it was."""
