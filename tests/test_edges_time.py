@@ -326,3 +326,29 @@ def test_the_median_step_is_taken_over_consecutive_slots_only():
     slots = np.r_[0:10:2, 10:14]
     device = slots * 0.010 + np.r_[np.zeros(8), 0.003]
     assert device_period(device, slots) == pytest.approx(0.010, abs=1e-12)
+
+
+# -- the recorder's stream clock (maghand.io.clock.StreamClock) ----------------------------------------------------
+
+
+def test_the_hold_ends_at_hold_s_after_the_first_arrival_and_a_stream_that_stops_inside_it_is_released():
+    """Arrivals 1/32 s apart, 1 s after the device times (binary-exact): held until an arrival hold_s (2/32 s)
+    after the first, that one included, then each as it arrives; a stream that stops inside the hold gets its
+    samples from release()."""
+    from maghand.io.clock import StreamClock
+
+    clock: StreamClock[int] = StreamClock(hold_s=2 / 32)
+    out = [clock.push(k / 32, 1.0 + k / 32, k) for k in range(5)]
+    assert [len(o) for o in out] == [0, 0, 3, 1, 1]
+    np.testing.assert_allclose([t for o in out for t, _ in o], 1.0 + np.arange(5) / 32, atol=1e-12)
+    short: StreamClock[int] = StreamClock(hold_s=1.0)
+    assert short.push(0.0, 5.0, 0) == [] and short.push(0.01, 5.01, 1) == []
+    np.testing.assert_allclose([t for t, _ in short.release()], [5.0, 5.01], atol=1e-12)
+    assert short.push(0.02, 5.02, 2) == [(pytest.approx(5.02, abs=1e-12), 2)]  # after the hold: as it arrives
+
+
+def test_a_mapped_time_that_would_repeat_is_nudged_by_one_microsecond():
+    from maghand.io.streaming import StrictlyIncreasing
+
+    increasing = StrictlyIncreasing()
+    assert [increasing(t) for t in (1.0, 1.0, 0.5, 2.0)] == [1.0, pytest.approx(1.000001), pytest.approx(1.000002), 2.0]
