@@ -1,0 +1,30 @@
+"""maghand.report's statistics at a session's edges and its rounding, against values written out here: one
+error alone, two (the percentiles interpolated between them), NaN counted by finite_fraction only, and
+``rounded`` to significant digits (not decimals) through nested reports, leaving integers, zero and NaN."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from maghand.report import rounded, summarize
+
+
+def test_one_error_is_every_statistic_and_two_are_interpolated():
+    assert summarize(np.array([[0.003]])) == {"median": 0.003, "mean": 0.003, "p90": 0.003, "p99": 0.003, "n": 1}
+    two = summarize(np.array([1.0, 3.0]))  # numpy's linear percentiles: 1 + q (3 - 1)
+    assert two == {"median": 2.0, "mean": 2.0, "p90": pytest.approx(2.8), "p99": pytest.approx(2.98), "n": 2}
+    assert summarize(np.array([np.nan, np.nan, 1.0]), ("finite_fraction", "n")) == {
+        "finite_fraction": 1 / 3,
+        "n": 3,
+    }
+
+
+def test_rounding_keeps_significant_digits_through_a_nested_report():
+    report = {"a": 0.000123456789, "b": [123456.789, (2.0 / 3.0, 7)], "c": {"d": 0.0, "e": float("nan"), "f": 5}}
+    out = rounded(report, 4)
+    assert out["a"] == 0.0001235 and out["b"][0] == 123500.0 and out["b"][1] == [0.6667, 7]
+    assert out["c"]["d"] == 0.0 and math.isnan(out["c"]["e"]) and out["c"]["f"] == 5 and isinstance(out["c"]["f"], int)
+    assert rounded(1.23456789) == 1.23457  # six by default
