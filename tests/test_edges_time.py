@@ -352,3 +352,15 @@ def test_a_mapped_time_that_would_repeat_is_nudged_by_one_microsecond():
 
     increasing = StrictlyIncreasing()
     assert [increasing(t) for t in (1.0, 1.0, 0.5, 2.0)] == [1.0, pytest.approx(1.000001), pytest.approx(1.000002), 2.0]
+
+
+def test_a_device_clock_jump_is_a_change_beyond_jump_s_not_at_it():
+    """Arrivals 5 s after the device (binary-exact times): a sample 1 s later than that (jump_s) is a late
+    arrival, the minimum stays; one a microsecond beyond re-anchors the mapping at once, counted."""
+    from maghand.io.clock import DeviceClock
+
+    clock = DeviceClock(jump_s=1.0)
+    assert clock.map(0.5, 5.5) == 5.5
+    assert clock.map(1.0, 7.0) == 6.0 and clock.jumps == 0  # 1 s late: mapped on the 5 s offset
+    assert clock.map(1.5, 7.500001) == pytest.approx(7.500001, abs=1e-9) and clock.jumps == 1  # its own lag
+    assert clock.offset_s == pytest.approx(6.000001, abs=1e-9)
