@@ -1,0 +1,366 @@
+"""Signs and units of the time corrections on the less-taken paths, each against a hand computation: the device
+times the offline estimate and the chunked reader give the live estimator (microseconds, from seconds), the
+fixed lag of ``maghand estimate --lag`` at lags 0, 1 and 3, and the LSL outlet's time stamps (the device time
+mapped to the host clock: offset added, the LSL clock's difference from the monotonic clock added, each record
+stamped with its own frame's time)."""
+
+from __future__ import annotations
+
+import sys
+import time
+import types
+from typing import Any
+
+import numpy as np
+import pytest
+
+from maghand.io.recording import Recording, save
+from maghand.live import chunked, lsl
+from maghand.live.offline import estimate_recording
+
+N = 12
+
+
+def small_recording(device: bool = True, sequence: bool = True) -> Recording:
+    """N frames of one marker; the host's times 0.5 s after the device's (which step 1/120 s); sequence 7... ."""
+    device_s = 3.0 + np.arange(N) / 120.0
+    pose = np.zeros((N, 32))
+    pose[:, 6] = 1.0
+    extras: dict[str, Any] = {}
+    if device:
+        extras["device_time_s"] = device_s
+    if sequence:
+        extras["sequence"] = 7 + np.arange(N)
+    attrs = {
+        "marker_frequencies_hz": [1000.0],
+        "coil_pitch_m": 0.02,
+        "coil_radius_m": 0.005,
+        "source": "test",
+        "hand": "right",
+    }
+    return Recording(device_s + 0.5, np.zeros((N, 1, 32)), pose, np.zeros(N, bool), None, attrs, extras)
+
+
+class Recorder:
+    """A stand-in live estimator: records what each frame gave it; frame k's palm x is ``xs[k]``, valid where
+    ``valid[k]``; its records round the pose as the adapter's do, its estimate does not."""
+
+    def __init__(self, xs: np.ndarray | None = None, valid: np.ndarray | None = None) -> None:
+        self.calls: list[tuple[int, int]] = []
+        self.xs = np.zeros(N) if xs is None else xs
+        self.valid = np.ones(N, bool) if valid is None else valid
+
+    def estimate_frame(self, sequence: int, device_time_us: int, volts: np.ndarray, arrival_s: float) -> tuple:
+        k = len(self.calls)
+        self.calls.append((sequence, device_time_us))
+        pose = np.r_[self.xs[k], 0.0, 0.1, 0.0, 0.0, 0.0, 1.0, np.full(25, 10.0 * self.xs[k])]
+        record = {
+            "seq": sequence,
+            "hand": "right",
+            "valid": bool(self.valid[k]),
+            "gap_before": 0,
+            "device_time_us": device_time_us,
+            "palm_position": [round(float(v), 6) for v in pose[:3]],  # rounded as the adapter's records are
+            "palm_quaternion": [round(float(v), 6) for v in pose[3:7]],
+            "finger_angles": [round(float(v), 3) for v in pose[7:]],
+            "residual": 1.0,
+            "position_std_m": 0.001,
+        }
+        return [record], pose, None
+
+
+def test_the_offline_estimate_gives_device_times_in_microseconds_else_the_recordings_time():
+    """extras/device_time_s (s) reaches the estimator as whole microseconds, the frame counter as given; without
+    them, the recording's time and the frame index."""
+    rec = small_recording()
+    live = Recorder()
+    estimate_recording(rec, live)  # type: ignore[arg-type]
+    expected_us = [round((3.0 + k / 120.0) * 1e6) for k in range(N)]
+    assert live.calls == list(zip(range(7, 7 + N), expected_us))
+    bare = Recorder()
+    estimate_recording(small_recording(device=False, sequence=False), bare)  # type: ignore[arg-type]
+    assert bare.calls == [(k, round((3.5 + k / 120.0) * 1e6)) for k in range(N)]
+
+
+def test_the_chunked_reader_gives_the_same_microseconds_for_any_slice(tmp_path):
+    path = save(small_recording(), tmp_path / "r.h5")
+    sequence, device_us, volts = chunked.read_frames(path, 4, 9)
+    assert list(sequence) == list(range(11, 16)) and volts.shape == (5, 1, 32)
+    assert list(device_us) == [round((3.0 + k / 120.0) * 1e6) for k in range(4, 9)]
+    bare = save(small_recording(device=False, sequence=False), tmp_path / "bare.h5")
+    sequence, device_us, _ = chunked.read_frames(bare, N - 1, N)  # the last frame alone
+    assert list(sequence) == [N - 1] and list(device_us) == [round((3.5 + (N - 1) / 120.0) * 1e6)]
+
+
+def test_run_frames_estimates_the_warmup_and_keeps_only_the_frames_after_it():
+    live = Recorder(xs=np.arange(N) * 0.01)
+    out = chunked.run_frames(live, np.arange(N), np.arange(N) * 8333, np.zeros((N, 1, 32)), keep_from=3)  # type: ignore[arg-type]
+    assert len(live.calls) == N and len(out["records"]) == N - 3
+    np.testing.assert_array_equal(out["pose"][:, 0], np.arange(3, N) * 0.01)
+    assert [r["seq"] for r in out["records"]] == list(range(3, N))
+
+
+def test_chunks_at_the_sessions_edges_one_frame_over_and_a_warmup_longer_than_a_chunk():
+    """One frame more than a chunk: a last chunk of that frame alone (its warm-up the chunk before it, the first
+    chunk's seam cut at the end); a warm-up longer than a chunk starts at frame 0, never before."""
+    assert chunked.plan_chunks(101, 100, 30, seam=5) == [
+        chunked.Chunk(0, 0, 100, 101),
+        chunked.Chunk(70, 100, 101, 101),
+    ]
+    assert chunked.plan_chunks(250, 100, 150, seam=0) == [
+        chunked.Chunk(0, 0, 100, 100),
+        chunked.Chunk(0, 100, 200, 200),
+        chunked.Chunk(50, 200, 250, 250),
+    ]
+
+
+def polyfit_lag(xs: np.ndarray, valid: np.ndarray, lag: int) -> np.ndarray:
+    """Each valid frame's palm x smoothed by numpy's polyfit over its run's frames within ``lag`` (quadratic from
+    4 frames, a line through 3, itself below); an invalid frame's as it was."""
+    out = xs.copy()
+    for k in np.flatnonzero(valid):
+        lo, hi = k, k
+        while lo > k - lag and lo > 0 and valid[lo - 1]:
+            lo -= 1
+        while hi < k + lag and hi + 1 < len(xs) and valid[hi + 1]:
+            hi += 1
+        frames = np.arange(lo, hi + 1)
+        if len(frames) >= 3:
+            out[k] = np.polyval(np.polyfit(frames, xs[lo : hi + 1], 2 if len(frames) >= 4 else 1), k)
+    return out
+
+
+@pytest.mark.parametrize("lag", [0, 1, 3])
+def test_maghand_estimate_lag_smooths_each_valid_run_over_its_own_frames(lag):
+    """First frames and a middle frame invalid: each valid frame's pose is the polyfit over its run within the
+    lag; an invalid frame's is the estimator's own; lag 0 changes nothing."""
+    rng = np.random.default_rng(lag)
+    xs = 0.003 * np.arange(N) ** 1.5 + rng.normal(0, 1e-4, N)
+    valid = np.ones(N, bool)
+    valid[[0, 1, 7]] = False
+    out = estimate_recording(small_recording(), Recorder(xs, valid), lag)  # type: ignore[arg-type]
+    assert "records" not in out
+    np.testing.assert_allclose(out["pose"][:, 0], polyfit_lag(xs, valid, lag), atol=2e-6)  # the records' 1 um
+    np.testing.assert_array_equal(out["valid"], valid)
+    kept = ~valid if lag else np.ones(N, bool)  # the estimator's own pose, not its record's rounded one
+    np.testing.assert_array_equal(out["pose"][kept, 0], xs[kept])
+    if lag:
+        assert not np.allclose(out["pose"][:, 0], xs, atol=1e-5)  # it did smooth
+
+
+@pytest.mark.parametrize("lag", [0, 1, 3])
+def test_a_whole_trajectory_is_smoothed_over_the_frames_within_the_lag_cut_at_its_ends(lag):
+    """maghand.classical.smoothing.smooth_trajectory (the refined estimator's smooth_poses): every frame's value
+    the polyfit over the frames within ``lag`` of it, the window cut at the first and last frames."""
+    from maghand.classical.smoothing import smooth_trajectory
+
+    rng = np.random.default_rng(10 + lag)
+    poses = np.zeros((N, 32))
+    poses[:, 6] = 1.0
+    xs = 0.002 * np.arange(N) ** 1.5 + rng.normal(0, 1e-4, N)
+    poses[:, 0], poses[:, 20] = xs, 100 * xs
+    out = smooth_trajectory(poses, lag)
+    expected = polyfit_lag(xs, np.ones(N, bool), lag)
+    np.testing.assert_allclose(out[:, 0], expected, atol=1e-12)
+    np.testing.assert_allclose(out[:, 20], 100 * expected, atol=1e-10)
+    np.testing.assert_allclose(out[:, 3:7], poses[:, 3:7], atol=1e-12)
+
+
+# -- LSL time stamps ---------------------------------------------------------------------------------------------
+
+LSL_MINUS_MONOTONIC_S = 1000.0
+
+
+class FakeOutlet:
+    opened: list[FakeOutlet] = []
+
+    def __init__(self, info: Any, chunk_size: int = 1, max_buffered: int = 360) -> None:
+        self.info = info
+        self.pushed: list[tuple[list[float], float]] = []
+        FakeOutlet.opened.append(self)
+
+    def push_sample(self, sample: list[float], stamp: float) -> None:
+        self.pushed.append((sample, stamp))
+
+
+def fake_pylsl() -> types.ModuleType:
+    """pylsl without liblsl: its clock LSL_MINUS_MONOTONIC_S ahead of time.monotonic, outlets that keep what
+    they are given, StreamInfo's arguments kept."""
+    from unittest import mock
+
+    module = types.ModuleType("pylsl")
+    module.local_clock = lambda: time.monotonic() + LSL_MINUS_MONOTONIC_S  # type: ignore[attr-defined]
+    module.resolve_byprop = lambda *args, **kwargs: []  # type: ignore[attr-defined]
+    module.cf_float32 = 1  # type: ignore[attr-defined]
+    module.StreamInfo = mock.MagicMock(name="StreamInfo")  # type: ignore[attr-defined]
+    module.StreamOutlet = FakeOutlet  # type: ignore[attr-defined]
+    return module
+
+
+@pytest.fixture
+def outlet(monkeypatch):
+    monkeypatch.setitem(sys.modules, "pylsl", fake_pylsl())
+    monkeypatch.setattr(lsl, "configure_liblsl", lambda scope: None)
+    monkeypatch.setattr(lsl.time, "sleep", lambda s: None)
+    monkeypatch.setattr(FakeOutlet, "opened", [])
+    return lsl.PoseOutlet("test", ["right"])
+
+
+def pushed() -> list[tuple[list[float], float]]:
+    """What the one outlet opened was given: (sample, stamp) each."""
+    (only,) = FakeOutlet.opened
+    return only.pushed
+
+
+def lsl_record(device_us: int) -> dict:
+    return {
+        "valid": True,
+        "residual": 1.5,
+        "device_time_us": device_us,
+        "palm_position": [0.01, 0.02, 0.1],
+        "palm_quaternion": [0.0, 0.0, 0.0, 1.0],
+        "finger_angles": [5.0] * 25,
+    }
+
+
+def test_lsl_stamps_are_device_times_plus_the_fastest_offset_on_the_lsl_clock(outlet):
+    """Frames stamped by the device every 1/120 s (in us) arrive 50 s later on the monotonic clock plus a delay
+    of 1 to 5 ms (exactly 1 ms for every fourth): each sample's stamp is its device time + 50.001 s + the LSL
+    clock's 1000 s lead; the outlet opens after RATE_FRAMES frames at the device's nominal 120 Hz."""
+    device_us = np.round(2.0e6 + np.arange(80) * 1e6 / 120).astype(np.int64)
+    delays = np.where(np.arange(80) % 4 == 0, 0.001, np.random.default_rng(0).uniform(0.002, 0.005, 80))
+    for us, delay in zip(device_us, delays):
+        outlet.emit([lsl_record(int(us))], None, us * 1e-6 + 50.0 + delay, int(us))
+    outlet.close()
+    assert outlet.pylsl.StreamInfo.call_args.args[3] == 120.0  # the nominal rate, 1/s
+    stamps = np.array([stamp for _, stamp in pushed()])
+    assert len(stamps) == 80
+    expected = device_us * 1e-6 + 50.001 + LSL_MINUS_MONOTONIC_S
+    np.testing.assert_allclose(stamps, expected, atol=1e-4)  # the first ones too (sent when the outlet opens)
+    sample = pushed()[0][0]
+    assert len(sample) == 34 and sample[:3] == [0.01, 0.02, 0.1] and sample[32:] == [1.0, 1.5]
+
+
+def test_a_lagged_record_is_stamped_with_its_own_frames_time_not_the_newest(outlet):
+    """With --lag the records that leave are older than the frame that just arrived: each sample's stamp is its
+    own record's device time mapped, 3 frames (25 ms) before the newest's."""
+    device_us = np.round(np.arange(70) * 1e6 / 120).astype(np.int64)
+    for k, us in enumerate(device_us):
+        records = [lsl_record(int(device_us[k - 3]))] if k >= 3 else []
+        if records:
+            outlet.emit(records, None, us * 1e-6 + 7.0, int(us))
+        else:
+            outlet.clock.map(us * 1e-6, us * 1e-6 + 7.0)
+    outlet.close()
+    stamps = np.array([stamp for _, stamp in pushed()])
+    np.testing.assert_allclose(stamps, device_us[:-3] * 1e-6 + 7.0 + LSL_MINUS_MONOTONIC_S, atol=1e-4)
+
+
+def test_a_session_shorter_than_the_rate_frames_is_sent_at_close(outlet):
+    for k in range(5):
+        outlet.emit([lsl_record(k * 10_000)], None, k * 0.01 + 1.0, k * 10_000)
+    assert outlet.outlet is None  # still learning the rate
+    outlet.close()
+    assert outlet.pylsl.StreamInfo.call_args.args[3] == 100.0
+    np.testing.assert_allclose(
+        [stamp for _, stamp in pushed()], np.arange(5) * 0.01 + 1.0 + LSL_MINUS_MONOTONIC_S, atol=1e-4
+    )
+
+
+# -- device-clock rates (maghand.io.timeline) --------------------------------------------------------------------
+
+
+def timeline_of(host_s: np.ndarray, device_s: np.ndarray | None = None, sequence: np.ndarray | None = None) -> Any:
+    from types import SimpleNamespace
+
+    from maghand.io.timeline import timeline
+
+    extras = {} if device_s is None else {"device_time_s": device_s}
+    if sequence is not None:
+        extras["sequence"] = sequence
+    return timeline(SimpleNamespace(time=host_s, extras=extras, n_frames=len(host_s)))
+
+
+def test_device_times_start_at_the_hosts_first_time_and_step_as_the_device_does():
+    """Times: the host's first time plus the device's steps since its first frame (not the device's own origin,
+    not the host's steps); the period the device's median step; a counter's gap two empty slots."""
+    host = 100.0 + np.cumsum(np.r_[0, np.random.default_rng(1).uniform(0.001, 0.02, 9)])  # bursty arrivals
+    device = 5.0 + np.r_[0:4, 6:12] / 120.0
+    frames = timeline_of(host, device, (np.r_[0:4, 6:12] + 2**32 - 3) % 2**32)  # the counter wraps at frame 3
+    np.testing.assert_allclose(frames.times_s, 100.0 + np.r_[0:4, 6:12] / 120.0, atol=1e-12)
+    assert frames.source == "device" and frames.period_s == pytest.approx(1 / 120.0, abs=1e-12)
+    assert list(frames.slots) == [0, 1, 2, 3, 6, 7, 8, 9, 10, 11] and frames.n_slots == 12
+    assert frames.duration_s == pytest.approx(12 / 120.0)
+    placed = frames.on_grid(np.arange(10.0), np.nan)
+    assert np.isnan(placed[4:6]).all() and placed[6] == 4.0 and placed[-1] == 9.0
+
+
+def test_host_times_give_the_mean_step_and_a_repeated_counter_falls_back_to_the_stamps():
+    host = np.r_[0.0, 0.001, 0.002, 0.1, 0.101, 0.3]
+    frames = timeline_of(host)
+    assert frames.source == "host" and frames.period_s == pytest.approx(0.3 / 5) and frames.n_slots == 6
+    device = np.r_[0:3, 4:7] / 50.0
+    repeated = timeline_of(host, device, np.array([0, 1, 2, 2, 3, 4]))  # a restarted counter: the stamps' grid
+    assert list(repeated.slots) == [0, 1, 2, 4, 5, 6] and repeated.period_s == pytest.approx(0.02)
+    with pytest.raises(ValueError, match="fewer than two frames"):
+        timeline_of(np.array([1.0]))
+
+
+def test_a_clock_whose_median_step_drifts_from_its_span_takes_the_span():
+    """12 steps of 10 ms but three of 12.33 ms (late stamps, one slot each): the median (10 ms) would put the last
+    slot 0.7 frames from the span's end, beyond half a frame: the period is the span over the slots; three of
+    11.33 ms (0.4 frames) keep the median."""
+    from maghand.io.timeline import device_period
+
+    slots = np.arange(13)
+    for late, drifts in ((0.01 + 0.007 / 3, True), (0.01 + 0.004 / 3, False)):
+        device = np.r_[0.0, np.cumsum(np.r_[np.full(9, 0.010), np.full(3, late)])]
+        assert device_period(device, slots) == pytest.approx(device[-1] / 12 if drifts else 0.010, abs=1e-12)
+
+
+def test_the_median_step_is_taken_over_consecutive_slots_only():
+    """Most frames lost one in two (steps of 20 ms over two slots), the last three consecutive (10 ms, the last
+    stamped 3 ms late): the period is 10 ms, the median of the one-slot steps, not 20 ms or the span's 10.23."""
+    from maghand.io.timeline import device_period
+
+    slots = np.r_[0:10:2, 10:14]
+    device = slots * 0.010 + np.r_[np.zeros(8), 0.003]
+    assert device_period(device, slots) == pytest.approx(0.010, abs=1e-12)
+
+
+# -- the recorder's stream clock (maghand.io.clock.StreamClock) ----------------------------------------------------
+
+
+def test_the_hold_ends_at_hold_s_after_the_first_arrival_and_a_stream_that_stops_inside_it_is_released():
+    """Arrivals 1/32 s apart, 1 s after the device times (binary-exact): held until an arrival hold_s (2/32 s)
+    after the first, that one included, then each as it arrives; a stream that stops inside the hold gets its
+    samples from release()."""
+    from maghand.io.clock import StreamClock
+
+    clock: StreamClock[int] = StreamClock(hold_s=2 / 32)
+    out = [clock.push(k / 32, 1.0 + k / 32, k) for k in range(5)]
+    assert [len(o) for o in out] == [0, 0, 3, 1, 1]
+    np.testing.assert_allclose([t for o in out for t, _ in o], 1.0 + np.arange(5) / 32, atol=1e-12)
+    short: StreamClock[int] = StreamClock(hold_s=1.0)
+    assert short.push(0.0, 5.0, 0) == [] and short.push(0.01, 5.01, 1) == []
+    np.testing.assert_allclose([t for t, _ in short.release()], [5.0, 5.01], atol=1e-12)
+    assert short.push(0.02, 5.02, 2) == [(pytest.approx(5.02, abs=1e-12), 2)]  # after the hold: as it arrives
+
+
+def test_a_mapped_time_that_would_repeat_is_nudged_by_one_microsecond():
+    from maghand.io.streaming import StrictlyIncreasing
+
+    increasing = StrictlyIncreasing()
+    assert [increasing(t) for t in (1.0, 1.0, 0.5, 2.0)] == [1.0, pytest.approx(1.000001), pytest.approx(1.000002), 2.0]
+
+
+def test_a_device_clock_jump_is_a_change_beyond_jump_s_not_at_it():
+    """Arrivals 5 s after the device (binary-exact times): a sample 1 s later than that (jump_s) is a late
+    arrival, the minimum stays; one a microsecond beyond re-anchors the mapping at once, counted."""
+    from maghand.io.clock import DeviceClock
+
+    clock = DeviceClock(jump_s=1.0)
+    assert clock.map(0.5, 5.5) == 5.5
+    assert clock.map(1.0, 7.0) == 6.0 and clock.jumps == 0  # 1 s late: mapped on the 5 s offset
+    assert clock.map(1.5, 7.500001) == pytest.approx(7.500001, abs=1e-9) and clock.jumps == 1  # its own lag
+    assert clock.offset_s == pytest.approx(6.000001, abs=1e-9)
