@@ -28,13 +28,15 @@ from maghand.cli.options import (
     add_options,
     host,
     in_range,
-    non_negative_float,
     non_negative_int,
     option,
     overwrite,
     port,
     positive_float,
     positive_int,
+    residual,
+    volts,
+    volts_or_zero,
 )
 from maghand.live.plausibility import DISTORTION_THRESHOLD, MIN_SIGNAL_V, UNCALIBRATED_THRESHOLD
 from maghand.live.settings import ESTIMATORS
@@ -55,10 +57,10 @@ DEVICE_OPTIONS = (
         action="store_true",
         help="wait for the device to appear instead of exiting with an error when it cannot be opened",
     ),
-    option("--saturation-v", type=positive_float, default=None, help="reject demodulated values at or above (V)"),
+    option("--saturation-v", type=volts, default=None, help="reject demodulated values at or above (V)"),
     option(
         "--min-signal-v",
-        type=non_negative_float,
+        type=volts_or_zero,
         default=MIN_SIGNAL_V,
         help="a frame whose largest |V| is below this (V) has no hand over the array: valid false",
     ),
@@ -147,7 +149,7 @@ ESTIMATOR_OPTIONS = (
     ),
     option(
         "--noise-v",
-        type=positive_float,
+        type=volts,
         default=None,
         help="the unit's noise sigma per channel (V) that the residual is stated in "
         "(default: the nominal 40 dB tracker's, 82 uV)",
@@ -155,7 +157,7 @@ ESTIMATOR_OPTIONS = (
     option(
         "--residual-threshold",
         "--distortion-threshold",
-        type=positive_float,
+        type=residual,
         default=None,
         help="residual above which a record reads 'field distortion' and is invalid (default "
         f"{DISTORTION_THRESHOLD} with --device, {UNCALIBRATED_THRESHOLD} without: an "

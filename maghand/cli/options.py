@@ -58,6 +58,13 @@ non_negative_float = in_range(float, 0)
 probability = in_range(float, 0, 1)
 fraction_below_one = in_range(float, 0, 1, high_open=True)
 port = in_range(int, 0, 65535)
+#: Physical limits of the options that name a voltage, a residual or a clock (no unit reads 1 kV, a reduced
+#: chi-square of a million is no threshold, a host clock a day off is a mistake): beyond them a typo, not a setting.
+volts = in_range(float, 0, 1000, low_open=True)
+volts_or_zero = in_range(float, 0, 1000)
+residual = in_range(float, 0, 1e6, low_open=True)
+clock_offset_s = in_range(float, -86400, 86400)
+timeout_s = in_range(float, 0, 3600, low_open=True)
 seed = in_range(int, 0, 2**32 - 1)
 
 _HOSTNAME = re.compile(r"(?=.{1,253}$)(?!-)[A-Za-z0-9-]{1,63}(?<!-)(\.(?!-)[A-Za-z0-9-]{1,63}(?<!-))*\.?$")

@@ -30,6 +30,8 @@ from maghand.cli.options import (
     positive_float,
     option,
     positive_int,
+    clock_offset_s,
+    timeout_s,
 )
 from maghand.record.wire import SEND_TIMEOUT_S
 
@@ -97,7 +99,7 @@ def token_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--token", default=None, help="shared token (or --token-file, or $MAGHAND_RECORD_TOKEN)")
     p.add_argument("--token-file", default=None, help="a file holding the shared token (kept out of the process list)")
     clock = "add N s to this host's clock (testing: two processes on one PC act as two PCs)"
-    add_options(p, (STATUS, DURATION, option("--clock-offset", type=finite_float, default=0.0, help=clock)))
+    add_options(p, (STATUS, DURATION, option("--clock-offset", type=clock_offset_s, default=0.0, help=clock)))
 
 
 def server_options(server: argparse.ArgumentParser) -> None:
@@ -133,7 +135,7 @@ def server_options(server: argparse.ArgumentParser) -> None:
     )
     server.add_argument(
         "--send-timeout",
-        type=positive_float,
+        type=timeout_s,
         default=SEND_TIMEOUT_S,
         help="a client that takes no data for this many seconds is dropped (its seat freed)",
     )
