@@ -132,6 +132,38 @@ class Inline:
         return future
 
 
+#: How long a --scheduler address has to answer as a Dask scheduler, s.
+SCHEDULER_TIMEOUT_S = 10.0
+
+
+def check_scheduler(address: str, timeout_s: float = SCHEDULER_TIMEOUT_S) -> None:
+    """Refuse an address that is not a Dask scheduler answering within ``timeout_s`` (s): distributed's Client
+    waits forever on a server that accepts the connection and never speaks Dask (a web server, a closed tunnel).
+    Asked through distributed's own RPC (its ``identity`` call), with asyncio's deadline around it."""
+    import asyncio
+
+    from distributed.core import rpc
+
+    async def identity() -> dict:
+        remote = rpc(address, timeout=timeout_s)
+        try:
+            return await asyncio.wait_for(remote.identity(), timeout_s)
+        finally:
+            await remote.close_rpc()
+
+    try:
+        answer = asyncio.run(identity())
+    except (ValueError, TypeError) as err:  # distributed's parsing of the address
+        raise MaghandError(f"--scheduler {address}: not a scheduler address ({err})") from None
+    except (OSError, asyncio.TimeoutError) as err:
+        detail = f" ({err})" if str(err) else ""
+        raise MaghandError(
+            f"--scheduler {address}: no Dask scheduler answered within {timeout_s:g} s{detail}"
+        ) from None
+    if not isinstance(answer, dict) or answer.get("type") != "Scheduler":
+        raise MaghandError(f"--scheduler {address}: the server there is not a Dask scheduler")
+
+
 @contextmanager
 def executor(args: argparse.Namespace, tasks: int):
     """What runs the ``tasks`` chunks: a Dask cluster where asked, else a pool of spawned processes (no more than
@@ -142,6 +174,7 @@ def executor(args: argparse.Namespace, tasks: int):
         except ImportError:
             raise MaghandError("--dask/--scheduler need Dask: python -m pip install 'dask[distributed]'") from None
         if args.scheduler:
+            check_scheduler(args.scheduler)
             with Client(args.scheduler) as client:
                 yield client
         else:
