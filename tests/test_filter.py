@@ -239,3 +239,33 @@ def test_an_offline_session_with_lag_is_smoothed_by_the_motions_own_smoother(mot
         assert not np.allclose(out["pose"], smooth_poses(live, 3), atol=1e-6)
     palm = [np.median(np.linalg.norm(p[:, :3] - rec.pose_true[:, :3], axis=1)) for p in (live, out["pose"])]
     assert palm[1] < palm[0]
+
+
+def test_the_adapted_process_noise_shrinks_on_a_slow_hand_and_grows_back_at_a_manoeuvre():
+    """``min_noise_scale`` < 1: on a still hand the prior cost ratios stay below 1 and each group's fraction of
+    the process noise falls toward its floor (a longer memory: a smaller std than the fixed noise's); the jump
+    brings the palm's back up at once. The default (1) keeps the fixed noise."""
+    model, truth, volts = jumping_session(0.03)
+    fixed, adaptive = RefinedEstimator(model), RefinedEstimator(model, min_noise_scale=0.1)
+    fixed_out = [fixed.step(v, p) for v, p in zip(volts[:15], truth[:15])]
+    scales = []
+    for v, p in zip(volts, truth):
+        frame = adaptive.step(v, p)
+        scales.append(adaptive.noise_scale.copy())
+        if len(scales) == 15:
+            still = frame
+    assert np.all(fixed.noise_scale == 1)
+    assert np.all(scales[24] >= 0.1) and scales[24][0] < 0.5  # the palm still from frame 15: its noise fell
+    assert scales[25][0] > 2 * scales[24][0]  # the jump: the palm's grew back
+    assert still.position_std_m < fixed_out[-1].position_std_m
+    with pytest.raises(ValueError, match=r"min_noise_scale must be in \(0, 1\]"):
+        RefinedEstimator(model, min_noise_scale=0.0)
+    with pytest.raises(ValueError, match=r"min_noise_scale must be in \(0, 1\]"):
+        RefinedEstimator(model, min_noise_scale=1.5)
+
+
+def test_a_marginals_prior_cost_ratio_counts_its_own_parameters():
+    """prior_cost_ratio with ``n``: the expectation of a marginal is its own n - tr(P^-1 S)."""
+    information, posterior = np.eye(3), 0.5 * np.eye(3)
+    assert track.prior_cost_ratio(information, posterior, 3.0, 3) == pytest.approx(3.0 / 1.5)
+    assert track.prior_cost_ratio(np.eye(N), 0.5 * np.eye(N), N / 2) == pytest.approx(1.0)

@@ -111,11 +111,11 @@ def update(prediction: TrackState, prior_information: np.ndarray, pose: np.ndarr
     return TrackState(np.asarray(pose, dtype=float).copy(), prediction.velocity + gain @ innovation, covariance)
 
 
-def prior_cost_ratio(prior_information: np.ndarray, posterior: np.ndarray, cost: float) -> float:
+def prior_cost_ratio(prior_information: np.ndarray, posterior: np.ndarray, cost: float, n: int = N_PARAMS) -> float:
     """The fitted pose's prior cost (d . P_pp^-1 d) over its expectation for a consistent filter,
     tr(P_pp^-1 (P_pp - S)) = n - tr(P_pp^-1 S) (the directions the frame determines better than the prediction):
-    about 1 while the motion model holds, far above at a manoeuvre."""
-    expected = N_PARAMS - float(np.sum(prior_information * posterior))
+    about 1 while the motion model holds, far above at a manoeuvre (``n``: the parameters, of a marginal)."""
+    expected = n - float(np.sum(prior_information * posterior))
     return float(cost) / max(expected, 1.0)
 
 

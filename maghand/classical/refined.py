@@ -97,9 +97,39 @@ MANOEUVRE_ABOVE = 4.0
 #: ... and the reduced chi-square by which the network's one-frame fit must beat the filter's for the track to
 #: restart from it (the filter's fit, constrained by the prediction, leaves a few chi-square units more).
 RESTART_MARGIN = 0.3
+#: Opt-in (``min_noise_scale`` < 1): the process noise of each NOISE_GROUPS group adapts to the motion. Each
+#: tracked frame multiplies its fraction by the group's prior cost ratio (clipped to 1/4..4) to the power
+#: NOISE_ADAPT_UP where above 1 (a manoeuvre: at once), NOISE_ADAPT_RATE where below (a geometric mean over about
+#: 1/rate frames), within ``min_noise_scale``..1: a slow hand is tracked over a longer memory, where a noise
+#: sized for the fastest motion keeps the error above the window bound at high SNR. Off by default: it helps the
+#: paper motion (size known) at 34-52 dB but costs the free motion's palm up to 10 % at 34-46 dB.
+NOISE_ADAPT_RATE = 0.1
+NOISE_ADAPT_UP = 1.0
+#: The parameter groups whose process noise adapts separately: palm position, palm rotation, each finger's angles.
+NOISE_GROUPS = (
+    PALM_POSITION_SLICE,
+    PARAM_ROTATION_SLICE,
+    *(
+        slice(PARAM_FINGER_START + JOINTS_PER_FINGER * f, PARAM_FINGER_START + JOINTS_PER_FINGER * (f + 1))
+        for f in range(5)
+    ),
+)
 MOTIONS = ("filter", "frame")
 #: The default ``tolerance`` of each motion model (chi-square).
 TOLERANCE = {"filter": 0.1, "frame": 0.5}
+
+
+def group_cost_ratios(predicted: np.ndarray, hessian: np.ndarray, difference: np.ndarray) -> np.ndarray:
+    """Each NOISE_GROUPS group's prior cost ratio (maghand.classical.filter.prior_cost_ratio on its marginal):
+    the fitted pose's difference (31,) from the prediction in the predicted marginal covariance's metric, over
+    its expectation n_g - tr(P_gg^-1 S_gg) (``predicted``: P (31, 31); ``hessian``: the fit's, S = hessian^-1)."""
+    posterior = track.symmetric_inverse(hessian)
+    out = np.empty(len(NOISE_GROUPS))
+    for k, group in enumerate(NOISE_GROUPS):
+        information = track.symmetric_inverse(predicted[group, group])
+        d = difference[group]
+        out[k] = track.prior_cost_ratio(information, posterior[group, group], float(d @ information @ d), len(d))
+    return out
 
 
 def quaternion_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -194,6 +224,8 @@ class RefinedEstimator:
             frame's fit starts from and is pulled by the prediction's full Gaussian) or "frame" (each frame fitted
             alone, warm-started from the previous two at constant velocity).
         acceleration_scale: the filter's process noise, times ACCELERATION_STD.
+        min_noise_scale: the smallest fraction of that process noise the adaptation (NOISE_ADAPT_RATE) may reach
+            (1, the default: a fixed process noise).
     """
 
     def __init__(
@@ -210,11 +242,14 @@ class RefinedEstimator:
         settle_every: int = 4,
         motion: str = "filter",
         acceleration_scale: float = 1.0,
-    ):
+        min_noise_scale: float = 1.0,
+    ) -> None:
         if motion not in MOTIONS:
             raise ValueError(f"unknown motion {motion!r}; expected one of {MOTIONS}")
         if not acceleration_scale > 0:
             raise ValueError(f"acceleration_scale must be > 0, got {acceleration_scale}")
+        if not 0 < min_noise_scale <= 1:
+            raise ValueError(f"min_noise_scale must be in (0, 1], got {min_noise_scale}")
         self.model = model
         self.free_gains = free_gains
         self.prior_deg = float(prior_deg)
@@ -226,7 +261,9 @@ class RefinedEstimator:
         self.network_every = max(int(network_every), 1)
         self.settle_every = max(int(settle_every), 1)
         self.motion = motion
-        self.process_noise = track.process_noise((float(acceleration_scale) * ACCELERATION_STD) ** 2)
+        self.acceleration_var = (float(acceleration_scale) * ACCELERATION_STD) ** 2
+        self.process_noise = track.process_noise(self.acceleration_var)
+        self.min_noise_scale = float(min_noise_scale)
         lo, hi = model.hand.joint_limits_deg.T
         self.lower = np.r_[PALM_LOWER_M, np.full(3, -np.inf), lo]
         self.upper = np.r_[PALM_UPPER_M, np.full(3, np.inf), hi]
@@ -247,6 +284,7 @@ class RefinedEstimator:
         self._last_settle: float | None = None
         self._track: track.TrackState | None = None
         self._prediction: track.TrackState | None = None
+        self.noise_scale = np.ones(len(NOISE_GROUPS))  # the process noise's adapted fractions (min_noise_scale..1)
 
     @property
     def frame_count(self) -> int:
@@ -264,6 +302,7 @@ class RefinedEstimator:
         self._history = list(other._history)
         self._frames = other._frames
         self._track = other._track
+        self.noise_scale = other.noise_scale.copy()
         self.coil_gains = other.coil_gains.copy()
 
     # -- one start --------------------------------------------------------------------------------------------
@@ -460,6 +499,15 @@ class RefinedEstimator:
             prediction=self._prediction if self.motion == "filter" else None,
         )
 
+    def _process_noise(self) -> np.ndarray:
+        """Q (62, 62) of one frame: the process noise times its adapted fraction of each NOISE_GROUPS group."""
+        if self.min_noise_scale == 1:
+            return self.process_noise
+        scale = np.ones(N_PARAMS)
+        for group, fraction in zip(NOISE_GROUPS, self.noise_scale):
+            scale[group] = fraction
+        return track.process_noise(scale * self.acceleration_var)
+
     def _settle_due(self, lost: bool, time_s: float | None) -> bool:
         """Whether a lost frame is settled (:meth:`_settle`): on the first lost frame and every settle_every-th of
         a streak, or on the device clock at most every SETTLE_INTERVAL_S, whatever the frame rate."""
@@ -485,11 +533,11 @@ class RefinedEstimator:
             raise ValueError("no start: the first frame of a session needs the network's pose")
         self._frames += 1
         calls = 0
-        fitted = None
+        fitted, first_ratio = None, None
         if self._track is not None:
             fading = 1.0
             for _ in range(2):  # a manoeuvre: the prediction trusted less, the frame fitted again
-                prediction = track.predict(self._track, self.process_noise, fading)
+                prediction = track.predict(self._track, self._process_noise(), fading)
                 information = track.symmetric_inverse(prediction.covariance[:N_PARAMS, :N_PARAMS])
                 start = prediction.pose if fitted is None else fitted[0]
                 centre = np.asarray(network_pose, dtype=float)[7:] if network else prediction.pose[7:]
@@ -497,6 +545,8 @@ class RefinedEstimator:
                 calls += fitted[5]
                 d = pose_difference(fitted[0], prediction.pose)
                 ratio = track.prior_cost_ratio(information, track.symmetric_inverse(fitted[3]), d @ information @ d)
+                if first_ratio is None and self.min_noise_scale < 1:
+                    first_ratio = group_cost_ratios(prediction.covariance[:N_PARAMS, :N_PARAMS], fitted[3], d)
                 if ratio <= MANOEUVRE_ABOVE:
                     break
                 fading *= ratio / MANOEUVRE_ABOVE
@@ -525,6 +575,10 @@ class RefinedEstimator:
             self._track = track.initial_state(pose, hessian, START_VELOCITY_STD)
         else:
             self._track = track.update(prediction, information, pose, hessian)
+            if first_ratio is not None:
+                clipped = np.clip(first_ratio, 0.25, 4.0)
+                adapted = self.noise_scale * clipped ** np.where(clipped > 1, NOISE_ADAPT_UP, NOISE_ADAPT_RATE)
+                self.noise_scale = np.clip(adapted, self.min_noise_scale, 1.0)
         return name, pose, chi2, held_at_bounds(hessian, frozen), calls
 
     def _frame_step(
