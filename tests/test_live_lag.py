@@ -18,10 +18,12 @@ def record(k, value, valid=True, gap=0, hand="right"):
     }
 
 
-def stream(lag, records):
-    """What the adapter emits for one hand's records: every frame as it leaves, then the tail."""
+def stream(lag, records, states=None):
+    """What the adapter emits for one hand's records (with their filter states, if any): every frame as it
+    leaves, then the tail."""
     smoother = FixedLag(lag)
-    frames = [f for r in records for f in smoother.push([r])] + smoother.flush()
+    states = states or [None] * len(records)
+    frames = [f for r, s in zip(records, states) for f in smoother.push([r], [s])] + smoother.flush()
     assert all(len(f) == 1 for f in frames)
     return [f[0] for f in frames]
 
@@ -164,13 +166,16 @@ def test_the_offline_estimate_gives_the_adapters_lagged_poses_with_gaps_and_inva
     rec.extras["sequence"] = sequence
     run = {"right": ROOT / "models" / "general"}
     live = LiveEstimator(run, runtime="litert", hand_scale=1.0)
-    records = [
-        live.estimate_frame(int(sequence[k]), int(rec.time[k] * 1e6), rec.voltages[k].astype(float), 0.0)[0][0]
-        for k in range(n)
-    ]
+    records, states = [], []
+    for k in range(n):
+        records.append(
+            live.estimate_frame(int(sequence[k]), int(rec.time[k] * 1e6), rec.voltages[k].astype(float), 0.0)[0][0]
+        )
+        states.append(live.filter_states()[0])  # the session's lag stage gets them beside the records
     assert not records[7]["valid"] and records[15]["gap_before"] == 3
+    assert states[0] is not None and states[7] is None  # the filter tracks; no fit without a hand
     for lag in (1, 2, 3):
-        streamed = stream(lag, records)
+        streamed = stream(lag, records, states)
         offline = estimate_recording(rec, LiveEstimator(run, runtime="litert", hand_scale=1.0), lag)
         poses = np.array([record_pose(r) for r in streamed])
         good = offline["valid"]
@@ -178,3 +183,96 @@ def test_the_offline_estimate_gives_the_adapters_lagged_poses_with_gaps_and_inva
         np.testing.assert_allclose(offline["pose"][good, 7:], poses[good, 7:], atol=2e-3)
         assert [r["valid"] for r in streamed] == list(good)
         assert sum(r["lag_frames"] > 0 for r in streamed) >= n - 8
+
+
+def filtered_track(n, seed, restart_at=()):
+    """A synthetic tracking-filter run (maghand.classical.filter): poses moving at a constant rate, measured with
+    noise; the track restarts at ``restart_at``. Its filter states and a record per frame."""
+    from maghand.classical import filter as track
+    from maghand.pose import N_PARAMS
+
+    rng = np.random.default_rng(seed)
+    base = np.r_[0.02, -0.03, 0.1, 0.0, 0.0, 0.0, 1.0, np.full(25, 20.0)]
+    data = np.eye(N_PARAMS) * 1e6
+    noise = track.process_noise(np.full(N_PARAMS, 1e-8))
+    states, records = [], []
+    for k in range(n):
+        pose = base.copy()
+        pose[:3] += 1e-3 * k + rng.normal(0, 1e-3, 3)
+        pose[7:] += 0.5 * k + rng.normal(0, 1.0, 25)
+        if not states or k in restart_at:
+            states.append((track.initial_state(pose, data, np.full(N_PARAMS, 1e-2)), None))
+        else:
+            prediction = track.predict(states[-1][0], noise)
+            information = track.symmetric_inverse(prediction.covariance[:N_PARAMS, :N_PARAMS])
+            states.append((track.update(prediction, information, pose, data + information), prediction))
+        rec = record(k, 0.0)
+        rec.update(palm_position=list(pose[:3]), palm_quaternion=list(pose[3:7]), finger_angles=list(pose[7:]))
+        records.append(rec)
+    return states, records
+
+
+def test_with_the_filters_states_each_hand_gets_the_filters_rts_smoother_in_its_own_runs():
+    """Two hands with tracking-filter states: each hand's poses are maghand.classical.filter.smooth of its own
+    run (the right hand's invalid frame ends its run, the left's restart ends its smoothing); without the
+    states the same records are smoothed by Savitzky-Golay."""
+    from maghand.classical import filter as track
+
+    lag, n = 3, 14
+    right, right_records = filtered_track(n, 1)
+    left, left_records = filtered_track(n, 2, restart_at=(9,))
+    right_records[6]["valid"] = False
+    smoother = FixedLag(lag)
+    frames = [f for k in range(n) for f in smoother.push([right_records[k], left_records[k]], [right[k], left[k]])]
+    frames += smoother.flush()
+    assert len(frames) == n and all(len(f) == 2 for f in frames)
+    got = np.array([[record_pose(r) for r in f] for f in frames])
+    runs = {0: [range(0, 6), range(7, n)], 1: [range(0, n)]}
+    for slot, states in ((0, right), (1, left)):
+        expected = np.full((n, 32), np.nan)
+        for run in runs[slot]:
+            expected[run] = track.smooth([states[k][0] for k in run], [states[k][1] for k in run], lag)
+        ok = np.arange(n) != (6 if slot == 0 else -1)
+        np.testing.assert_allclose(got[ok, slot, :7], expected[ok, :7], atol=2e-6)  # the records' rounding
+        np.testing.assert_allclose(got[ok, slot, 7:], expected[ok, 7:], atol=2e-3)
+    own = [k for k in range(n) if frames[k][1]["lag_frames"] == 0]
+    assert own == [8, n - 1]  # the left track restarted after frame 8; the last frame has no later one
+    assert [k for k in range(n) if frames[k][0]["lag_frames"] == 0] == [5, 6, n - 1]
+    plain = stream(lag, right_records[:6])
+    sg = smooth_trajectory(np.array([record_pose(r) for r in right_records[:6]]), lag)
+    np.testing.assert_allclose([record_pose(r)[:3] for r in plain], sg[:, :3], atol=2e-6)
+    assert not np.allclose(sg[:6, :3], got[:6, 0, :3], atol=1e-5)
+
+
+def test_estimate_lag_is_refine_sessions_filter_smoother_and_the_network_alone_stays_savitzky_golay(tmp_path):
+    """``maghand estimate --lag 3`` with the refined filter: refine_session(lag=3)'s ``pose`` (an independent
+    path: the whole session's RTS over the network's poses); lag 0: its ``live_pose``; ``--estimator net --lag
+    3``: Savitzky-Golay over the network's poses."""
+    from maghand.classical.refined import refine_session
+    from maghand.cli.estimate import main
+    from maghand.io import recording
+    from maghand.live.estimate import LiveEstimator
+    from maghand.sim.simulator import Simulator
+    from tests.conftest import ROOT
+
+    rec = Simulator().session("free", 20, seed=5)
+    path = tmp_path / "s.h5"
+    recording.save(rec, path)
+    known = ["--model", str(ROOT / "models" / "general"), "--hand", "right", "--hand-scale", "1.0"]
+    known += ["--runtime", "litert", "--workers", "1"]
+    out = {}
+    net = ["--estimator", "net"]
+    for name, options in {"0": [], "3": ["--lag", "3"], "net0": net, "net3": [*net, "--lag", "3"]}.items():
+        assert main(["--recording", str(path), "--out", str(tmp_path / f"{name}.h5"), *known, *options]) == 0
+        out[name] = recording.load(tmp_path / f"{name}.h5")
+    assert all(o.valid.all() for o in out.values())
+    network = out["net0"].extras["estimate"]
+    live = LiveEstimator({"right": ROOT / "models" / "general"}, runtime="litert", hand_scale=1.0)
+    independent = refine_session(live.hands[0].refined, rec.voltages, network, lag=3)
+    np.testing.assert_allclose(out["0"].extras["estimate"], independent["live_pose"], atol=1e-9)
+    np.testing.assert_allclose(out["3"].extras["estimate"][:, :7], independent["pose"][:, :7], atol=2e-6)
+    np.testing.assert_allclose(out["3"].extras["estimate"][:, 7:], independent["pose"][:, 7:], atol=2e-3)
+    savitzky_golay = smooth_trajectory(out["0"].extras["estimate"], 3)
+    assert not np.allclose(out["3"].extras["estimate"][:, :3], savitzky_golay[:, :3], atol=1e-5)
+    np.testing.assert_allclose(out["net3"].extras["estimate"][:, :3], smooth_trajectory(network, 3)[:, :3], atol=2e-6)
+    assert not np.allclose(out["net3"].extras["estimate"], network, atol=1e-5)

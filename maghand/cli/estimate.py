@@ -11,7 +11,9 @@ poses equal what the adapter emitted for the same frames. Writes a recording in 
 estimate's validity; ``extras/estimate`` holds every frame's estimate, ``extras/residual`` the fit's reduced
 chi-square, ``extras/position_std_m`` the palm position's standard deviation (m), and ``extras/input_pose`` /
 ``extras/input_valid`` the input's own pose and flags; the voltages, ``pose_true`` and the attributes are kept.
-``--lag N`` smooths the trajectory as the adapter's ``--lag N`` does (maghand.live.lag): the same poses.
+``--lag N`` smooths the trajectory as the adapter's ``--lag N`` does (maghand.live.lag): the same poses (the
+refined estimator's tracking filter: its fixed-lag Rauch-Tung-Striebel smoother; the network alone:
+Savitzky-Golay).
 The output is written under a temporary name and renamed into place; the input is never written over.
 Where the input has ground truth (``pose_true``, or a valid ``pose``), the estimate's median errors are logged
 (``maghand score OUT.h5`` gives the table, per-finger errors and a CDF figure).
@@ -216,7 +218,14 @@ def main(argv=None, prog: str | None = None) -> int:
         for path, out_path in jobs:
             n, _, hand, _ = frames[path]
             job = chunked.ChunkedJob(
-                runner.submit, spec(hand), path.resolve(), n, args.chunk_frames, args.warmup_frames, args.lag > 0
+                runner.submit,
+                spec(hand),
+                path.resolve(),
+                n,
+                args.chunk_frames,
+                args.warmup_frames,
+                args.lag > 0,
+                args.lag,
             )
             pending.append((path, out_path, job))
         for *_, job in pending:  # every recording's first chunk and start-up choice submitted: the others

@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from maghand.live.estimate import LiveEstimator
+from maghand.live.lag import FixedLag
 from maghand.live.settings import FieldCheck
 from maghand.pose import FINGER_SLICE, PALM_POSITION_SLICE
 
@@ -134,10 +135,20 @@ def read_frames(path: Path, start: int, stop: int) -> tuple[np.ndarray, np.ndarr
     return np.asarray(sequence, np.int64), np.round(np.asarray(times) * 1e6).astype(np.int64), volts
 
 
-def run_frames(live: LiveEstimator, sequence, device_us, volts, keep_from: int = 0, records: bool = True) -> dict:
+def run_frames(
+    live: LiveEstimator,
+    sequence: Any,
+    device_us: Any,
+    volts: Any,
+    keep_from: int = 0,
+    records: bool = True,
+    lag: int = 0,
+) -> dict:
     """Frames through the live estimator in order (one hand); the estimates of frames ``keep_from``... : poses
     (N, 32), validity, residuals, position deviations (m), each frame's record (with ``records``: the fixed lag
-    needs them) and the last record's side."""
+    needs them) and the last record's side. With ``lag`` and the refined estimator, the records are the fixed
+    lag's (maghand.live.lag.FixedLag, with each frame's tracking-filter states: they stay in this process),
+    ``lag_frames`` in each; maghand.live.offline.apply_lag takes their poses."""
     n = len(volts) - keep_from
     out: dict[str, Any] = {
         "pose": np.full((n, 32), np.nan),
@@ -149,10 +160,14 @@ def run_frames(live: LiveEstimator, sequence, device_us, volts, keep_from: int =
     }
     from maghand.logs import progress
 
+    lagger = FixedLag(lag) if records and lag > 0 and live.settings.estimator == "refined" else None
+    lagged: list[dict] = []
     for k in progress(range(len(volts)), "estimating"):
         frame_records, estimate, _ = live.estimate_frame(
             int(sequence[k]), int(device_us[k]), np.asarray(volts[k], dtype=float), time.monotonic()
         )
+        if lagger is not None:
+            lagged.extend(frame[0] for frame in lagger.push(frame_records[:1], live.filter_states()[:1]))
         if k < keep_from:
             continue
         record, i = frame_records[0], k - keep_from
@@ -163,6 +178,9 @@ def run_frames(live: LiveEstimator, sequence, device_us, volts, keep_from: int =
         if records:
             out["records"].append(record)
         out["hand"] = record["hand"]
+    if lagger is not None:
+        lagged.extend(frame[0] for frame in lagger.flush())
+        out["records"] = lagged[keep_from:]
     return out
 
 
@@ -183,15 +201,23 @@ def decide_hand(spec: EstimatorSpec, path: Path, n_frames: int) -> Carried | Non
 
 
 def estimate_span(
-    spec: EstimatorSpec, path: Path, first: int, start: int, stop: int, carried: Carried | None, records: bool = True
+    spec: EstimatorSpec,
+    path: Path,
+    first: int,
+    start: int,
+    stop: int,
+    carried: Carried | None,
+    records: bool = True,
+    lag: int = 0,
 ) -> dict[str, Any]:
     """Estimates of frames [start, stop) of a recording, the frames from ``first`` estimated before and dropped;
-    from the recording's start as the sequential pass, else with the start's choices ``carried``."""
+    from the recording's start as the sequential pass, else with the start's choices ``carried``; ``records`` and
+    ``lag`` as :func:`run_frames`."""
     live = _worker_estimator(spec, carried if first > 0 else None)
     refined = live.hands[0].refined
     if first > 0 and refined is not None and not hasattr(refined, "hypotheses"):  # one side and size: its counter
         refined.frame_count = first + (carried.counter_offset if carried is not None else 0)  # as the sequential pass's
-    return run_frames(live, *read_frames(path, first, stop), keep_from=start - first, records=records)
+    return run_frames(live, *read_frames(path, first, stop), keep_from=start - first, records=records, lag=lag)
 
 
 @dataclass(frozen=True)
@@ -215,7 +241,8 @@ def plan_chunks(n: int, chunk_frames: int = CHUNK_FRAMES, warmup: int = WARMUP_F
 
 class ChunkedJob:
     """A recording's chunks on ``submit`` (``submit(fn, *args)`` -> a future: a concurrent.futures executor's or
-    a dask.distributed Client's). Made, it submits the first chunk (the sequential pass's start, which needs no
+    a dask.distributed Client's), ``records`` and ``lag`` as :func:`run_frames` (each chunk estimated at least
+    ``lag`` frames past its end). Made, it submits the first chunk (the sequential pass's start, which needs no
     choice) and, where there are more, the start's side and size choice (:func:`decide_hand`) beside it;
     :meth:`launch` submits the other chunks once the choice is made; :meth:`assemble` gives the estimates of
     :func:`run_frames` for every frame, in order, and the seams' differences. Many jobs made before any is
@@ -230,17 +257,19 @@ class ChunkedJob:
         chunk_frames: int = CHUNK_FRAMES,
         warmup: int = WARMUP_FRAMES,
         records: bool = True,
+        lag: int = 0,
     ):
-        self.submit, self.spec, self.path, self.records = submit, spec, path, records
-        self.chunks = plan_chunks(n, chunk_frames, warmup)
+        self.submit, self.spec, self.path, self.records, self.lag = submit, spec, path, records, lag
+        self.chunks = plan_chunks(n, chunk_frames, warmup, max(SEAM_FRAMES, lag))  # the lag's frames after a chunk
         first = self.chunks[0]
-        self.futures = [submit(estimate_span, spec, path, first.first, first.start, first.end, None, records)]
+        args = (spec, path, first.first, first.start, first.end, None, records, lag)
+        self.futures = [submit(estimate_span, *args)]
         self.choice = submit(decide_hand, spec, path, n) if len(self.chunks) > 1 else None
 
     def launch(self) -> None:
         carried = None if self.choice is None else self.choice.result()
         for c in self.chunks[len(self.futures) :]:
-            args = (self.spec, self.path, c.first, c.start, c.end, carried, self.records)
+            args = (self.spec, self.path, c.first, c.start, c.end, carried, self.records, self.lag)
             self.futures.append(self.submit(estimate_span, *args))
 
     def assemble(self) -> dict[str, Any]:

@@ -20,6 +20,7 @@ import numpy as np
 from maghand.io import protocol
 from maghand.io.frames import FrameAccounting, LiveCounters, frame_voltages
 from maghand.live.nominal import forward_for
+from maghand.live.lag import FilterStates
 from maghand.live.plausibility import INVALIDATING, finite_list, input_warnings, output_warnings
 from maghand.live.settings import ESTIMATORS, EstimateSettings
 from maghand.live.window import FrameWindow
@@ -52,6 +53,8 @@ class HandEstimator:
         self.threshold = settings.threshold()
         self.refined = refined_for(meta, self.hand, settings) if settings.estimator == "refined" else None
         self.consistency = None
+        #: The tracking filter's states of the last frame (maghand.live.lag.FilterStates; None: not tracked).
+        self.states: FilterStates | None = None
         if settings.estimator == "net" and settings.field_check:
             self.consistency = consistency_for(meta, self.hand, settings)
 
@@ -63,6 +66,7 @@ class HandEstimator:
     def estimate(self, sequence: int, volts: np.ndarray) -> tuple[np.ndarray, int]:
         """The network's pose vector (32,) for the newest frame (a buffer the next call reuses), and the sequence
         gap before it."""
+        self.states = None
         window, gap = self.window.push(sequence, volts[self.channels])
         if gap > self.window.max_fill:  # the window restarted: the tracked poses are stale too
             self.reset_tracking()
@@ -80,6 +84,8 @@ class HandEstimator:
         if not (np.isfinite(frame.residual) and np.all(np.isfinite(frame.pose))):
             self.refined.reset()  # a degenerate fit: the network's pose now, a fresh start next frame
             return pose.copy(), None, None
+        if frame.track is not None:
+            self.states = (frame.track, frame.prediction)
         return frame.pose, frame.residual, frame.position_std_m
 
     def field_residual(self, volts: np.ndarray, pose: np.ndarray) -> float | None:
@@ -185,6 +191,11 @@ class LiveEstimator:
     @property
     def metadata(self) -> dict:
         return self.hands[0].runtime.metadata
+
+    def filter_states(self) -> list[FilterStates | None]:
+        """Each hand's tracking-filter states of the last frame estimated (None: not tracked), for the lag stage
+        (maghand.live.lag.FixedLag): they travel beside the records, never in them."""
+        return [hand.states for hand in self.hands]
 
     def voltages_of(self, frame: protocol.Frame) -> np.ndarray | None:
         """Demodulated (M, 32) V of a frame, or None if it must be rejected (with a warning; of a frame of

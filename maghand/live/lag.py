@@ -10,18 +10,32 @@ after it and the adapter can emit it ``lag`` frames late (earlier when the run e
 more, linear over 3 (lag 1: the mean of the three); a window of one or two frames leaves the pose as it is.
 Positions, finger angles and quaternion components (put in the frame's hemisphere first, renormalised after)
 are smoothed alike. ``lag_frames`` in each record: ``lag`` where its pose is smoothed, 0 where it is its own.
+
+Where the estimate stage gives a record the refined tracking filter's states (its posterior and the prediction it
+was fitted with, :data:`FilterStates`; they travel beside the records, never in them), the record's pose is
+instead the filter's fixed-lag Rauch-Tung-Striebel smoothed pose (maghand.classical.filter.smooth) from the
+frames of its run up to ``lag`` after it, which stops earlier where the track restarted or the hand-selecting
+estimator switched hypotheses (``lag_frames`` 0 where no later frame was used): what ``refine_session``'s lag gives
+the filter. The network alone and the frame-by-frame refined fit have no states: Savitzky-Golay as above. A
+change between records with and without states ends the run.
 """
 
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Sequence
 
 import numpy as np
 
+from maghand.classical import filter as track
+from maghand.classical.filter import TrackState
 from maghand.classical.smoothing import smooth_trajectory, smoothed_pose
 from maghand.pose import FINGER_SLICE, PALM_POSITION_SLICE, PALM_QUATERNION_SLICE
 
-__all__ = ["FixedLag", "record_pose", "smooth_trajectory", "smoothed_pose"]
+__all__ = ["FilterStates", "FixedLag", "record_pose", "smooth_trajectory", "smoothed_pose"]
+
+#: A frame's tracking-filter states: its posterior and the prediction it was fitted with (None: the track started).
+FilterStates = tuple[TrackState, TrackState | None]
 
 
 def record_pose(record: dict) -> np.ndarray:
@@ -39,8 +53,9 @@ class _Run:
     """One hand's current run: its records (the decided ones kept as context for the next), and its poses."""
 
     def __init__(self) -> None:
-        self.items: deque = deque()  # (record, pose, frame, slot)
+        self.items: deque = deque()  # (record, pose, frame, slot, states)
         self.undecided = 0
+        self.filtered = False  # whether its records carry the filter's states
 
 
 class FixedLag:
@@ -49,15 +64,16 @@ class FixedLag:
     ``push`` takes one frame's records (one per hand, always in the same order) and returns the frames that are
     complete: each is the list of one frame's records, in arrival order, every hand's record decided."""
 
-    def __init__(self, lag: int):
+    def __init__(self, lag: int) -> None:
         if lag < 0:
             raise ValueError(f"lag must be 0 or more frames, got {lag}")
         self.lag = int(lag)
         self._runs: dict[int, _Run] = {}  # by the record's place in its frame: a hand's side may change early on
         self._frames: deque[list] = deque()
 
-    def push(self, records: list[dict]) -> list[list[dict]]:
-        """The frames ready to leave after this one arrived (oldest first; none, this one, or several)."""
+    def push(self, records: list[dict], states: Sequence[FilterStates | None] | None = None) -> list[list[dict]]:
+        """The frames ready to leave after this one arrived (oldest first; none, this one, or several); ``states``:
+        each record's filter states, or None (the module's docstring)."""
         if self.lag == 0:
             return [[{**r, "lag_frames": 0} for r in records]]
         frame: list = [None] * len(records)
@@ -65,10 +81,12 @@ class FixedLag:
         for slot, record in enumerate(records):
             run = self._runs.setdefault(slot, _Run())
             pose = record_pose(record)
-            if not _usable(record, pose) or record["gap_before"] != 0:  # the run ends before this frame
-                self._end(run)
+            own = None if states is None else states[slot]
+            if not _usable(record, pose) or record["gap_before"] != 0 or run.filtered != (own is not None):
+                self._end(run)  # the run ends before this frame
             if _usable(record, pose):
-                run.items.append((record, pose, frame, slot))
+                run.filtered = own is not None
+                run.items.append((record, pose, frame, slot, own))
                 run.undecided += 1
                 while run.undecided and len(run.items) - run.undecided + self.lag < len(run.items):
                     self._decide(run, len(run.items) - run.undecided)
@@ -97,14 +115,17 @@ class FixedLag:
 
     def _decide(self, run: _Run, index: int) -> None:
         """Fix the record at ``index`` of its run: smoothed over the run's frames within ``lag`` of it."""
-        start = max(0, index - self.lag)
-        window = np.array([item[1] for item in list(run.items)[start : index + self.lag + 1]])
-        record, _, frame, slot = run.items[index]
+        record, _, frame, slot, _ = run.items[index]
         run.undecided -= 1
-        if len(window) < 3:
+        if run.filtered:
+            smoothed = self._rts(list(run.items)[index : index + self.lag + 1])
+        else:
+            start = max(0, index - self.lag)
+            window = np.array([item[1] for item in list(run.items)[start : index + self.lag + 1]])
+            smoothed = smoothed_pose(window, index - start) if len(window) >= 3 else None
+        if smoothed is None:
             frame[slot] = {**record, "lag_frames": 0}
             return
-        smoothed = smoothed_pose(window, index - start)
         frame[slot] = {
             **record,
             "lag_frames": self.lag,
@@ -112,3 +133,11 @@ class FixedLag:
             "palm_quaternion": [round(float(v), 6) for v in smoothed[PALM_QUATERNION_SLICE]],
             "finger_angles": [round(float(v), 3) for v in smoothed[FINGER_SLICE]],
         }
+
+    def _rts(self, items: list) -> np.ndarray | None:
+        """The filter's fixed-lag smoothed pose (32,) of the first of ``items`` (its run's frames up to ``lag``
+        after it), or None where the next frame was not predicted from it (the pose is its own)."""
+        states = [item[4] for item in items]
+        if len(states) < 2 or states[1][1] is None or not track.predicted_from(states[0][0], states[1][1]):
+            return None
+        return track.smooth([s[0] for s in states], [s[1] for s in states], self.lag)[0]

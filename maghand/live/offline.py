@@ -23,18 +23,20 @@ def estimate_recording(rec: Recording, live: LiveEstimator, lag: int = 0) -> dic
     n = rec.n_frames
     sequence = np.asarray(rec.extras.get("sequence", np.arange(n)), dtype=np.int64)
     device_us = np.round(np.asarray(rec.extras.get("device_time_s", rec.time)) * 1e6).astype(np.int64)
-    return apply_lag(run_frames(live, sequence, device_us, rec.voltages), lag)
+    return apply_lag(run_frames(live, sequence, device_us, rec.voltages, lag=lag), lag)
 
 
 def apply_lag(out: dict[str, Any], lag: int) -> dict[str, Any]:
     """``out`` (of maghand.live.chunked.run_frames) with the poses the adapter's ``--lag`` emits: its own fixed
-    lag (maghand.live.lag) over the records it would have emitted; the records dropped."""
+    lag (maghand.live.lag) over the records it would have emitted, or, where run_frames lagged them already (the
+    refined estimator: with the tracking filter's states), theirs; the records dropped."""
     records = out.pop("records")
     if lag > 0:
-        lagger = FixedLag(lag)
-        emitted = [frame[0] for record in records for frame in lagger.push([record])] + [
-            frame[0] for frame in lagger.flush()
-        ]
+        emitted = records
+        if not (records and "lag_frames" in records[0]):
+            lagger = FixedLag(lag)
+            emitted = [frame[0] for record in records for frame in lagger.push([record])]
+            emitted += [frame[0] for frame in lagger.flush()]
         for k, record in enumerate(emitted):
             if record["lag_frames"]:
                 out["pose"][k] = record_pose(record)

@@ -124,7 +124,9 @@ class Session:
                 if result is None:
                     continue
                 records, volts, estimate = result
-                for k, emitted in enumerate(self.lagger.push(records)):  # whole frames, oldest first
+                for k, emitted in enumerate(
+                    self.lagger.push(records, live.filter_states())
+                ):  # whole frames, oldest first
                     outputs.emit(emitted, volts, arrival, frame.device_time_us if k == 0 else None)
                 if self.calibration is not None:  # the frame as measured and its emitted pose teach the profile
                     device_s = frame.device_time_us * 1e-6
