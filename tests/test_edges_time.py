@@ -68,6 +68,9 @@ class Recorder:
         }
         return [record], pose, None
 
+    def filter_states(self) -> list:
+        return [None]  # no tracking filter: the lag is Savitzky-Golay
+
 
 def test_the_offline_estimate_gives_device_times_in_microseconds_else_the_recordings_time():
     """extras/device_time_s (s) reaches the estimator as whole microseconds, the frame counter as given; without

@@ -146,9 +146,9 @@ def run_frames(
 ) -> dict:
     """Frames through the live estimator in order (one hand); the estimates of frames ``keep_from``... : poses
     (N, 32), validity, residuals, position deviations (m), each frame's record (with ``records``: the fixed lag
-    needs them) and the last record's side. With ``lag`` and the refined estimator, the records are the fixed
-    lag's (maghand.live.lag.FixedLag, with each frame's tracking-filter states: they stay in this process),
-    ``lag_frames`` in each; maghand.live.offline.apply_lag takes their poses."""
+    needs them) and the last record's side. With ``lag`` the records are the fixed lag's (maghand.live.lag.FixedLag,
+    given each frame's tracking-filter states: they stay in this process), ``lag_frames`` in each; the frames
+    before ``keep_from`` are its context."""
     n = len(volts) - keep_from
     out: dict[str, Any] = {
         "pose": np.full((n, 32), np.nan),
@@ -160,7 +160,7 @@ def run_frames(
     }
     from maghand.logs import progress
 
-    lagger = FixedLag(lag) if records and lag > 0 and live.settings.estimator == "refined" else None
+    lagger = FixedLag(lag) if records and lag > 0 else None
     lagged: list[dict] = []
     for k in progress(range(len(volts)), "estimating"):
         frame_records, estimate, _ = live.estimate_frame(
@@ -242,7 +242,7 @@ def plan_chunks(n: int, chunk_frames: int = CHUNK_FRAMES, warmup: int = WARMUP_F
 class ChunkedJob:
     """A recording's chunks on ``submit`` (``submit(fn, *args)`` -> a future: a concurrent.futures executor's or
     a dask.distributed Client's), ``records`` and ``lag`` as :func:`run_frames` (each chunk estimated at least
-    ``lag`` frames past its end). Made, it submits the first chunk (the sequential pass's start, which needs no
+    ``lag`` frames before and past it). Made, it submits the first chunk (the sequential pass's start, which needs no
     choice) and, where there are more, the start's side and size choice (:func:`decide_hand`) beside it;
     :meth:`launch` submits the other chunks once the choice is made; :meth:`assemble` gives the estimates of
     :func:`run_frames` for every frame, in order, and the seams' differences. Many jobs made before any is
@@ -260,7 +260,8 @@ class ChunkedJob:
         lag: int = 0,
     ):
         self.submit, self.spec, self.path, self.records, self.lag = submit, spec, path, records, lag
-        self.chunks = plan_chunks(n, chunk_frames, warmup, max(SEAM_FRAMES, lag))  # the lag's frames after a chunk
+        # the lag's frames before and after a chunk estimated with it
+        self.chunks = plan_chunks(n, chunk_frames, max(warmup, lag), max(SEAM_FRAMES, lag))
         first = self.chunks[0]
         args = (spec, path, first.first, first.start, first.end, None, records, lag)
         self.futures = [submit(estimate_span, *args)]

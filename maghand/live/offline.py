@@ -13,7 +13,7 @@ import numpy as np
 from maghand.io.recording import Recording
 from maghand.live.estimate import LiveEstimator
 from maghand.live.chunked import run_frames
-from maghand.live.lag import FixedLag, record_pose
+from maghand.live.lag import record_pose
 
 
 def estimate_recording(rec: Recording, live: LiveEstimator, lag: int = 0) -> dict[str, Any]:
@@ -27,17 +27,11 @@ def estimate_recording(rec: Recording, live: LiveEstimator, lag: int = 0) -> dic
 
 
 def apply_lag(out: dict[str, Any], lag: int) -> dict[str, Any]:
-    """``out`` (of maghand.live.chunked.run_frames) with the poses the adapter's ``--lag`` emits: its own fixed
-    lag (maghand.live.lag) over the records it would have emitted, or, where run_frames lagged them already (the
-    refined estimator: with the tracking filter's states), theirs; the records dropped."""
+    """``out`` (of maghand.live.chunked.run_frames with ``lag``) with the poses the adapter's ``--lag`` emits:
+    those of its lagged records (maghand.live.lag); the records dropped."""
     records = out.pop("records")
     if lag > 0:
-        emitted = records
-        if not (records and "lag_frames" in records[0]):
-            lagger = FixedLag(lag)
-            emitted = [frame[0] for record in records for frame in lagger.push([record])]
-            emitted += [frame[0] for frame in lagger.flush()]
-        for k, record in enumerate(emitted):
+        for k, record in enumerate(records):
             if record["lag_frames"]:
                 out["pose"][k] = record_pose(record)
     return out
