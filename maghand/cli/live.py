@@ -129,8 +129,9 @@ ESTIMATOR_OPTIONS = (
         "--lag",
         type=non_negative_int,
         default=0,
-        help="smooth each pose over the valid, consecutive frames within this many of it (live: each pose "
-        "leaves this many frames late; maghand.live.lag); default 0: none",
+        help="smooth each pose over the valid, consecutive frames within this many of it (refined: the tracking "
+        "filter's fixed-lag RTS smoother; net: Savitzky-Golay; live: each pose leaves this many frames late; "
+        "maghand.live.lag); default 0: none",
     ),
     option(
         "--hand-scale",

@@ -114,8 +114,8 @@ class Tracker:
         return records[0]
 
     def estimate(self, recording: Recording | str | Path, lag: int = 0) -> Estimate:
-        """Every frame of a recording (or its path), from a fresh window; ``lag``: refined, fixed-lag smoothing
-        over 2 lag + 1 frames."""
+        """Every frame of a recording (or its path), from a fresh window; ``lag``: refined, the tracking filter's
+        fixed-lag smoothing over the lag frames after each (maghand.live.lag)."""
         from maghand.live.offline import estimate_recording
 
         if lag < 0:
