@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from maghand.io import recording
+from maghand.live.lag import smooth_trajectory
 from maghand.live.testing import start_adapter, start_emulator
 from maghand.metrics import per_frame_errors
 from maghand.sim.simulator import Simulator
@@ -102,10 +103,22 @@ def test_bad_input_is_named_with_exit_2(tmp_path):
 
 
 def test_the_adapter_and_estimate_give_the_same_poses_frame_by_frame(tmp_path):
-    """Emulator -> pty -> adapter (refined, --record) and estimate.py on that record: one pose per frame."""
+    """Emulator -> pty -> adapter (refined, --record, --lag 3) and estimate.py --lag 3 on that record: one pose
+    per frame, the filter's fixed-lag smoother's in both (its states reach the adapter's lag stage)."""
     emulator, port = start_emulator("--pty", "--session", "paper", "--frames", "60", "--rate", "30")
     lines, record = tmp_path / "poses.jsonl", tmp_path / "live.h5"
-    live_options = ("--runtime", "litert", "--record", str(record), "--duration", "30", "--max-poses", "60")
+    live_options = (
+        "--runtime",
+        "litert",
+        "--record",
+        str(record),
+        "--duration",
+        "30",
+        "--max-poses",
+        "60",
+        "--lag",
+        "3",
+    )
     adapter = start_adapter(port, GENERAL, lines, *live_options)
     emulator.stdin.write("go\n")
     emulator.stdin.flush()
@@ -119,7 +132,7 @@ def test_the_adapter_and_estimate_give_the_same_poses_frame_by_frame(tmp_path):
     live = [json.loads(line) for line in lines.read_text().splitlines()]
     assert len(live) == 60
     offline = tmp_path / "offline.h5"
-    result = estimate("--recording", record, "--out", offline, "--model", GENERAL, "--runtime", "litert")
+    result = estimate("--recording", record, "--out", offline, "--model", GENERAL, "--runtime", "litert", "--lag", 3)
     assert result.returncode == 0, result.stderr
     out = recording.load(offline)
     poses = np.array([r["palm_position"] + r["palm_quaternion"] + r["finger_angles"] for r in live])
@@ -127,6 +140,9 @@ def test_the_adapter_and_estimate_give_the_same_poses_frame_by_frame(tmp_path):
     np.testing.assert_allclose(out.extras["estimate"][:, 7:], poses[:, 7:], atol=2e-3)
     np.testing.assert_allclose(out.extras["residual"], [r["residual"] for r in live], atol=2e-3)
     assert [bool(v) for v in out.valid] == [r["valid"] for r in live]
+    assert sum(r["lag_frames"] == 3 for r in live) >= 50
+    unlagged = recording.load(record).extras["estimate"]  # the adapter's record: its poses before the lag
+    assert not np.allclose(poses[:, :3], smooth_trajectory(unlagged, 3)[:, :3], atol=1e-5)  # not Savitzky-Golay
 
 
 def test_the_estimator_options_are_the_adapters_own_with_one_default():

@@ -15,7 +15,9 @@ is therefore not guaranteed: each chunk is estimated ``seam`` frames past its en
 the next chunk on those frames, where the previous chunk continues the sequential pass, is reported
 (``chunk_seam_*`` attributes of the output). A recording no longer than one chunk is estimated in one pass: its
 poses are those of the sequential pass. A sequence gap longer than the window bridges restarts the sequential
-pass's choices; a chunk carries the start's instead.
+pass's choices; a chunk carries the start's instead. With ``--lag N`` each chunk applies the fixed lag itself
+(maghand.live.lag, with the tracking filter's states, which never leave the worker), over at least N frames
+before and after its own.
 
 Work is submitted through anything with the futures API's ``submit`` (a concurrent.futures executor or a
 dask.distributed Client); each worker process builds its estimator (loads the model) once.
