@@ -410,8 +410,8 @@ MUTANTS = (
     Mutant(
         "fixed lag smooths across a gap",
         "maghand/live/lag.py",
-        'if not _usable(record, pose) or record["gap_before"] != 0:  # the run ends before this frame',
-        "if not _usable(record, pose):  # the run ends before this frame",
+        'if not _usable(record, pose) or record["gap_before"] != 0 or run.filtered != (own is not None):',
+        "if not _usable(record, pose) or run.filtered != (own is not None):",
         ("tests/test_live_lag.py",),
     ),
     Mutant(
@@ -442,6 +442,13 @@ MUTANTS = (
         "np.any(good[:, FINGER_SLICE] <= -180.0)",
         "np.any(good[:, FINGER_SLICE] < -180.0)",
         ("tests/test_edges_recording.py",),
+    ),
+    Mutant(
+        "fixed lag: the tracking filter's records smoothed by Savitzky-Golay, not its RTS smoother",
+        "maghand/live/lag.py",
+        "        if run.filtered:\n",
+        "        if False:\n",
+        ("tests/test_live_lag.py",),
     ),
     Mutant(
         "offline estimate: device times in ms, not us",
