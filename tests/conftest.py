@@ -1,5 +1,10 @@
+import fcntl
+import hashlib
 import os
+import shutil
+import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
@@ -8,6 +13,89 @@ sys.path.insert(0, str(ROOT))
 
 
 import pytest  # noqa: E402
+
+#: The committed runs the tests use: their metadata.json and weights.h5 as the checkout has them.
+COMMITTED_RUNS = ("general", "paper")
+#: What a committed run is made of in git; everything else in its folder is derived (maghand.net.derived).
+COMMITTED_FILES = ("metadata.json", "weights.h5")
+
+
+def cache_home() -> Path:
+    """Where the tests keep what they derive, outside the checkout: MAGHAND_TEST_CACHE, else the user's cache."""
+    given = os.environ.get("MAGHAND_TEST_CACHE")
+    if given:
+        return Path(given)
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "maghand-tests"
+
+
+def committed_key() -> str:
+    """The committed runs' metadata.json files hashed together: they list their weights' SHA-256, so a change of
+    either weights.h5 (or of its metadata) gives the tests another cache folder."""
+    digest = hashlib.sha256()
+    for run in COMMITTED_RUNS:
+        digest.update((ROOT / "models" / run / "metadata.json").read_bytes())
+    return digest.hexdigest()[:16]
+
+
+#: A models/ folder outside the checkout with copies of the committed runs (metadata.json and weights.h5), in
+#: which a run's first use derives its SavedModel, LiteRT and ONNX files as on a user's machine; the tests use
+#: it instead of the checkout's models/, which they never write into. Shared by the sessions of one user.
+COMMITTED = cache_home() / committed_key() / "models"
+
+
+def copy_committed_runs() -> None:
+    """Copy each committed run's files into COMMITTED (each under a temporary name, then renamed into place)."""
+    for run in COMMITTED_RUNS:
+        (COMMITTED / run).mkdir(parents=True, exist_ok=True)
+        for name in COMMITTED_FILES:
+            target = COMMITTED / run / name
+            if not target.exists():
+                partial = target.with_name(f".{name}.{os.getpid()}")
+                shutil.copyfile(ROOT / "models" / run / name, partial)
+                os.replace(partial, target)
+
+
+def checkout_status() -> str | None:
+    """``git status`` of the checkout with its ignored files (none of Python's or pytest's caches), or None
+    outside a git checkout: what the suite must leave as it found it."""
+    try:
+        done = subprocess.run(
+            ["git", "status", "--porcelain", "--ignored", "--untracked-files=all"],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            check=True,
+        )
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    lines = done.stdout.splitlines()
+    return "\n".join(line for line in lines if "__pycache__/" not in line and ".pytest_cache/" not in line)
+
+
+def models_listing() -> list[tuple[str, int]]:
+    """The checkout's models/ folder as (path, size) pairs: checked after every test (cheap, unlike git)."""
+    return sorted((str(p.relative_to(ROOT)), p.stat().st_size) for p in (ROOT / "models").rglob("*"))
+
+
+#: The checkout's status when the session started (None outside a git checkout).
+STATUS_AT_START = pytest.StashKey[str | None]()
+
+
+def pytest_sessionstart(session: pytest.Session) -> None:
+    session.config.stash[STATUS_AT_START] = checkout_status()
+    copy_committed_runs()
+
+
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    """The suite fails when it changed the checkout (ignored files included): tests write under tmp_path."""
+    before = session.config.stash.get(STATUS_AT_START, None)
+    after = checkout_status()
+    if before is not None and after != before:
+        changed = sorted(set(after.splitlines()) ^ set(before.splitlines()))
+        session.config.get_terminal_writer().line(
+            "the tests changed the checkout (git status --ignored): " + "; ".join(changed), red=True
+        )
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED
 
 
 @pytest.fixture(scope="session")
@@ -48,14 +136,40 @@ def quick_run(tmp_path_factory):
     }
 
 
-@pytest.fixture(scope="session", autouse=True)
-def derived_committed_runs():
-    """The committed runs' SavedModel, LiteRT and ONNX files, derived from their weights.h5 once before any test
-    (on a fresh clone: about 35 s), so that no test's adapter spends its start-up deadline deriving them."""
+@pytest.fixture(scope="session")
+def derived_runs() -> Path:
+    """COMMITTED with each run's SavedModel, LiteRT and ONNX files derived (on a fresh machine about 35 s,
+    once: later sessions find them verified by derived.json), for the tests whose adapter must start within a
+    deadline; a test module that serves a committed run asks for it (``pytestmark``). One session at a time
+    derives (a lock beside the folder)."""
     from maghand.net.derived import ensure
 
-    for run in ("general", "paper"):
-        ensure(ROOT / "models" / run)
+    with open(COMMITTED.parent / "lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        for run in COMMITTED_RUNS:
+            ensure(COMMITTED / run)
+    return COMMITTED
+
+
+@pytest.fixture(scope="module")
+def committed_cwd(derived_runs: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
+    """A working directory whose models/ is the derived copy, for a module whose in-process commands take the
+    default run (maghand.net.estimator.default_run: models/general under the working directory first)."""
+    folder = tmp_path_factory.mktemp("cwd")
+    (folder / "models").symlink_to(derived_runs)
+    with pytest.MonkeyPatch.context() as patch:
+        patch.chdir(folder)
+        yield folder
+
+
+@pytest.fixture(autouse=True)
+def checkout_untouched() -> Iterator[None]:
+    """Every test leaves the checkout's models/ as it was: a committed run is used from COMMITTED, and a
+    command's default run (models/general) is given as --model or found from a working directory in tmp_path."""
+    before = models_listing()
+    yield
+    after = models_listing()
+    assert after == before, f"the test changed the checkout's models/: {sorted(set(after) ^ set(before))}"
 
 
 @pytest.fixture(autouse=True)

@@ -10,9 +10,11 @@ import pytest
 
 from maghand.config import load_config
 from maghand.io.recording import Recording, save
-from tests.conftest import ROOT
+from tests.conftest import COMMITTED, ROOT
 
-GENERAL = ROOT / "models" / "general"
+pytestmark = pytest.mark.usefixtures("derived_runs")  # serves a committed run (tests/conftest.py)
+
+GENERAL = COMMITTED / "general"
 
 
 @pytest.fixture(scope="module")

@@ -5,14 +5,15 @@ import json
 import time
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from maghand.io import protocol
 
-ROOT = Path(__file__).resolve().parents[1]
+from tests.conftest import COMMITTED, ROOT
+
+pytestmark = pytest.mark.usefixtures("derived_runs")  # serves a committed run (tests/conftest.py)
 
 
 def test_the_adapter_counts_and_warns_on_device_clock_jumps_and_resets(caplog):
@@ -20,7 +21,7 @@ def test_the_adapter_counts_and_warns_on_device_clock_jumps_and_resets(caplog):
     from maghand.live.adapter import LiveEstimator
     from maghand.sim.simulator import Simulator
 
-    live = LiveEstimator({"auto": ROOT / "models" / "paper"})
+    live = LiveEstimator({"auto": COMMITTED / "paper"})
     sim = Simulator()
     pose = sim.session("paper", 8, seed=3).pose_true
     volts = sim.voltages(pose, noise=False).astype(np.float32)
@@ -40,7 +41,7 @@ def test_the_adapter_rejects_nan_and_saturated_frames_and_goes_on():
     from maghand.live.adapter import LiveEstimator
     from maghand.sim.simulator import Simulator
 
-    live = LiveEstimator({"auto": ROOT / "models" / "paper"}, saturation_v=0.5, runtime="litert")
+    live = LiveEstimator({"auto": COMMITTED / "paper"}, saturation_v=0.5, runtime="litert")
     volts = Simulator().session("paper", 4, seed=5).voltages
     nan_frame, hot_frame = volts[1].copy(), volts[2].copy()
     nan_frame[3, 7] = np.nan
@@ -79,11 +80,11 @@ def test_udp_output_is_the_same_record_as_the_line():
     [
         (["--port", "loop://", "--model", "no/such/run"], 2, "error:"),
         (
-            ["--port", "loop://", "--model", str(ROOT / "models" / "paper"), "--device", "no/such/device.json"],
+            ["--port", "loop://", "--model", str(COMMITTED / "paper"), "--device", "no/such/device.json"],
             2,
             "error:",
         ),
-        (["--port", "/dev/no-such-tty", "--model", str(ROOT / "models" / "paper")], 2, "no such port"),
+        (["--port", "/dev/no-such-tty", "--model", str(COMMITTED / "paper")], 2, "no such port"),
     ],
 )
 def test_adapter_exit_codes(argv, code, words):
@@ -135,13 +136,13 @@ def test_the_warm_up_leaves_no_trace_in_the_session(caplog):
             out.append([records[0]["palm_position"], records[0]["full_history"], records[0]["residual"]])
         return out
 
-    warmed = LiveEstimator({"auto": ROOT / "models" / "paper"}, runtime="litert")
+    warmed = LiveEstimator({"auto": COMMITTED / "paper"}, runtime="litert")
     volts = [warm_up_volts(warmed)[0] * (1 + 0.01 * k) for k in range(4)]
     with caplog.at_level(logging.INFO, logger="maghand"):
         warm_up(warmed)
     assert "estimator ready in" in caplog.text
     assert all(v == 0 for k, v in warmed.counters.as_dict().items())
-    fresh = LiveEstimator({"auto": ROOT / "models" / "paper"}, runtime="litert")
+    fresh = LiveEstimator({"auto": COMMITTED / "paper"}, runtime="litert")
     assert poses(warmed) == poses(fresh)
 
 
@@ -150,7 +151,7 @@ def test_two_hands_frames_on_a_one_hand_model_are_said_once_with_what_to_give(ca
     20 s), none saying that --model-right and --model-left serve them."""
     from maghand.live.adapter import LiveEstimator
 
-    run = ROOT / "models" / "paper"
+    run = COMMITTED / "paper"
     live = LiveEstimator({"auto": run}, runtime="litert")
     frames = [
         protocol.Frame(k, k * 33_333, protocol.FRAME_DEMODULATED, 14, voltages=np.full((14, 32), 1e-3))
@@ -198,7 +199,7 @@ def test_a_both_hands_run_serves_a_two_hands_device_as_two_hands(allowed, caplog
     from maghand.live.adapter import LiveEstimator
     from maghand.sim.twohands import simulate_two_hands
 
-    run = ROOT / "models" / "general"
+    run = COMMITTED / "general"
     live = LiveEstimator({"auto": run}, runtime="litert")
     live.may_add_hand = allowed
     volts, _ = simulate_two_hands(3, 4)

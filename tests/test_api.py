@@ -13,10 +13,12 @@ import maghand
 from maghand.io import recording
 from maghand.net.estimator import default_run
 from maghand.sim.simulator import Simulator
-from tests.conftest import ROOT
+from tests.conftest import COMMITTED, ROOT
 from tests.docs_examples import snippets
 
-GENERAL = ROOT / "models" / "general"
+pytestmark = pytest.mark.usefixtures("committed_cwd")  # the default run: the derived copy (tests/conftest.py)
+
+GENERAL = COMMITTED / "general"
 
 
 @pytest.fixture(scope="module")
@@ -136,7 +138,7 @@ def test_adapter_settings_without_a_model_serve_the_default_run(tmp_path):
 @pytest.fixture
 def folder(session, tmp_path, monkeypatch):
     shutil.copy(session, tmp_path / "session.h5")
-    (tmp_path / "models").symlink_to(ROOT / "models")
+    (tmp_path / "models").symlink_to(COMMITTED)
     monkeypatch.chdir(tmp_path)
     root = logging.getLogger()
     handlers, level = root.handlers[:], root.level

@@ -11,10 +11,12 @@ from maghand.forward.device import DeviceProfile
 from maghand.io.outputs import OutputError
 from maghand.io.recording import Recording, save
 from maghand.live.autocal import OnlineCalibration, blend, check_calibration_output
-from tests.conftest import ROOT
+from tests.conftest import COMMITTED, ROOT
 from tests.test_live_e2e import start_adapter, start_emulator, wait_until_quiet
 
-GENERAL = ROOT / "models" / "general"
+pytestmark = pytest.mark.usefixtures("derived_runs")  # serves a committed run (tests/conftest.py)
+
+GENERAL = COMMITTED / "general"
 
 
 def planted(seed: int, sigma: float = 8.2e-5) -> DeviceProfile:

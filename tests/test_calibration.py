@@ -5,7 +5,6 @@ import re
 import subprocess
 import sys
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,7 +15,9 @@ from maghand.io.recording import Recording
 from maghand.forward.device import DeviceProfile, DeviceProfileError
 from maghand.sim.simulator import Simulator, SimulatorConfig
 
-ROOT = Path(__file__).resolve().parents[1]
+from tests.conftest import COMMITTED, ROOT
+
+pytestmark = pytest.mark.usefixtures("derived_runs")  # serves a committed run (tests/conftest.py)
 
 
 def _unit(tmp_path, seed=5):
@@ -131,7 +132,7 @@ def test_the_adapter_refuses_a_profile_that_does_not_fit_its_model(tmp_path):
     bad = DeviceProfile.nominal(5)
     bad.save(tmp_path / "five.json")
     with pytest.raises(DeviceProfileError, match="shape"):
-        LiveEstimator({"auto": ROOT / "models" / "paper"}, device=tmp_path / "five.json")
+        LiveEstimator({"auto": COMMITTED / "paper"}, device=tmp_path / "five.json")
 
 
 def test_the_adapter_corrects_each_frame_before_the_model(session):
@@ -139,8 +140,8 @@ def test_the_adapter_corrects_each_frame_before_the_model(session):
     from maghand.live.adapter import LiveEstimator
 
     true, rec, tmp = session
-    plain = LiveEstimator({"auto": ROOT / "models" / "paper"})
-    corrected = LiveEstimator({"auto": ROOT / "models" / "paper"}, device=tmp / "true_device.json")
+    plain = LiveEstimator({"auto": COMMITTED / "paper"})
+    corrected = LiveEstimator({"auto": COMMITTED / "paper"}, device=tmp / "true_device.json")
     for k in range(8):
         raw = rec.voltages[k]
         a = corrected.process(protocol.Frame(k, k * 33_333, protocol.FRAME_DEMODULATED, 7, voltages=raw), k / 30)
@@ -160,7 +161,7 @@ def test_a_profile_that_shrinks_every_frame_reads_no_signal(tmp_path):
     DeviceProfile(np.full(32, 3.0), np.full(7, 3.0), nominal.background_v, nominal.background_quadrature_v).save(
         tmp_path / "strong.json"
     )
-    live = LiveEstimator({"auto": ROOT / "models" / "general"}, runtime="litert", device=tmp_path / "strong.json")
+    live = LiveEstimator({"auto": COMMITTED / "general"}, runtime="litert", device=tmp_path / "strong.json")
     rec = Simulator().session("paper", 3, seed=1)
     for k, volts in enumerate(rec.voltages):
         weak = volts * (4 * MIN_SIGNAL_V / np.abs(volts).max())  # 4x the threshold as measured, 4/9 after it
@@ -187,7 +188,7 @@ def test_a_profile_outside_the_physical_range_is_refused_by_the_adapter(tmp_path
     change(data)
     (tmp_path / "p.json").write_text(json.dumps(data))
     with pytest.raises(DeviceProfileError, match=re.escape(words)):
-        LiveEstimator({"auto": ROOT / "models" / "general"}, runtime="litert", device=tmp_path / "p.json")
+        LiveEstimator({"auto": COMMITTED / "general"}, runtime="litert", device=tmp_path / "p.json")
 
 
 def test_gains_at_the_edge_of_the_range_are_accepted_and_a_background_as_large_as_the_signal_is_not(tmp_path):

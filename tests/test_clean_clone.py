@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from tests.conftest import ROOT
+from tests.conftest import COMMITTED_FILES, COMMITTED_RUNS, ROOT, STATUS_AT_START, checkout_status
 
 REFERENCE = ("models/paper", "results/paper")
 
@@ -61,3 +61,20 @@ def test_the_main_job_on_a_clean_clone_leaves_the_reference_and_git_status_alone
     assert "results in results/paper/" in scored.stdout
     assert git("status", "--porcelain", cwd=clone) == ""  # rewritten byte for byte
     assert not (clone / "models" / "paper" / "savedmodel").exists()  # scored from weights.h5: nothing derived
+
+
+def test_the_tests_derive_the_committed_runs_outside_the_checkout_and_leave_its_status_alone(derived_runs, request):
+    """The derived copy the tests serve is outside the checkout and complete; the checkout's models/ shows in
+    ``git status --ignored`` what it showed when the session started (on a fresh clone: nothing derived)."""
+    assert not derived_runs.resolve().is_relative_to(ROOT.resolve())
+    for run in COMMITTED_RUNS:
+        held = {p.name for p in (derived_runs / run).iterdir()}
+        assert held == {*COMMITTED_FILES, "derived.json", "savedmodel", "model.tflite", "model.onnx"}
+    before = request.config.stash[STATUS_AT_START]
+    if before is None:
+        pytest.skip("not a git checkout")
+    after = checkout_status()
+    assert after is not None
+    assert [line for line in after.splitlines() if " models/" in line] == [
+        line for line in before.splitlines() if " models/" in line
+    ]

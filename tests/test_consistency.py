@@ -1,7 +1,5 @@
 """The field-consistency score (maghand.live.consistency) and the adapter's "field distortion" warning."""
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
@@ -10,7 +8,9 @@ from maghand.live.consistency import DISTORTION_THRESHOLD, UNCALIBRATED_THRESHOL
 from maghand.sim.objects import Sphere
 from maghand.sim.simulator import Simulator, SimulatorConfig
 
-ROOT = Path(__file__).resolve().parents[1]
+from tests.conftest import COMMITTED
+
+pytestmark = pytest.mark.usefixtures("derived_runs")  # serves a committed run (tests/conftest.py)
 MUG = Sphere(0.025, "steel", (0.0, 0.05, -0.04), "palm")
 
 
@@ -50,7 +50,7 @@ def test_the_adapter_flags_distorted_frames_and_can_be_told_not_to_check(estimat
     clean = Simulator().session("paper", 30, seed=23)
 
     def records(rec, **kwargs):
-        live = LiveEstimator({"auto": ROOT / "models" / "paper"}, runtime="litert", estimator=estimator, **kwargs)
+        live = LiveEstimator({"auto": COMMITTED / "paper"}, runtime="litert", estimator=estimator, **kwargs)
         out = []
         for k, v in enumerate(rec.voltages):
             frame = protocol.Frame(k, k * 33_333, protocol.FRAME_DEMODULATED, 7, voltages=v)

@@ -42,6 +42,7 @@ import pytest
 
 from maghand.io import recording
 from tests import docs_examples as docs
+from tests.conftest import COMMITTED
 from tests.docs_examples import ROOT, DocError, Example
 
 #: The subcommands whose examples are executed: cheap and self-contained on a small recording.
@@ -310,16 +311,30 @@ RUN_HELPS = [h for h in HELPS if RUNNABLE.search(docs.source_file(h).read_text()
 
 
 @pytest.fixture(scope="module")
-def small_session(tmp_path_factory):
+def small_session(tmp_path_factory, derived_runs):
     """A small simulated free session, estimated by maghand estimate: a recording every executed example can read
-    (voltages, the estimate as pose and extras/estimate, the exact truth)."""
+    (voltages, the estimate as pose and extras/estimate, the exact truth). The examples that use it run in
+    folders whose models/ is the tests' derived copy of the committed runs (checkout_like)."""
     from maghand.cli.estimate import main
     from maghand.sim.simulator import Simulator
 
     folder = tmp_path_factory.mktemp("docs_session")
     recording.save(Simulator().session("free", int(SMALL["--frames"]), seed=5), folder / "raw.h5")
     with kept_logging():
-        assert main(["--recording", str(folder / "raw.h5"), "--out", str(folder / "poses.h5"), "--quiet"]) == 0
+        assert (
+            main(
+                [
+                    "--recording",
+                    str(folder / "raw.h5"),
+                    "--out",
+                    str(folder / "poses.h5"),
+                    "--quiet",
+                    "--model",
+                    str(derived_runs / "general"),
+                ]
+            )
+            == 0
+        )
     return folder / "poses.h5"
 
 
@@ -336,10 +351,11 @@ def kept_logging():
 
 
 def checkout_like(folder: Path) -> Path:
-    """A folder laid out as the checkout for the commands' default and documented paths (LINKED)."""
+    """A folder laid out as the checkout for the commands' default and documented paths (LINKED); its models/
+    is the tests' copy of the committed runs (COMMITTED), in which a first use derives, not the checkout's."""
     folder.mkdir(parents=True, exist_ok=True)
     for name in LINKED:
-        (folder / name).symlink_to(ROOT / name)
+        (folder / name).symlink_to(COMMITTED if name == "models" else ROOT / name)
     return folder
 
 

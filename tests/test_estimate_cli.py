@@ -13,9 +13,11 @@ import pytest
 from maghand.io import recording
 from maghand.metrics import per_frame_errors
 from maghand.sim.simulator import Simulator
-from tests.conftest import ROOT
+from tests.conftest import COMMITTED, ROOT
 
-GENERAL = ROOT / "models" / "general"
+pytestmark = pytest.mark.usefixtures("derived_runs")  # serves a committed run (tests/conftest.py)
+
+GENERAL = COMMITTED / "general"
 
 
 def estimate(*args):

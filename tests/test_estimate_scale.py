@@ -8,9 +8,11 @@ from maghand.cli.estimate import main
 from maghand.io import recording
 from maghand.live import chunked
 from maghand.sim.simulator import Simulator
-from tests.conftest import ROOT
+from tests.conftest import COMMITTED
 
-GENERAL = str(ROOT / "models" / "general")
+pytestmark = pytest.mark.usefixtures("derived_runs")  # serves a committed run (tests/conftest.py)
+
+GENERAL = str(COMMITTED / "general")
 #: no start-up choice of side and size (short recordings); one runtime (``auto`` picks the fastest by timing)
 KNOWN = ["--model", GENERAL, "--hand", "right", "--hand-scale", "1.0", "--runtime", "litert"]
 
@@ -138,7 +140,7 @@ def test_the_start_ups_side_and_size_carried_to_a_later_chunk_give_the_single_pa
     session)."""
     source = tmp_path / "long.h5"
     recording.save(Simulator().session("free", 2000, seed=11), source)
-    spec = chunked.EstimatorSpec((ROOT / "models" / "general").resolve(), runtime="litert")
+    spec = chunked.EstimatorSpec((COMMITTED / "general").resolve(), runtime="litert")
     carried = chunked.decide_hand(spec, source, 2000)
     assert carried is not None and carried.side == "right" and carried.hand_scale != 1.0
     common = ["--model", GENERAL, "--runtime", "litert", "--workers", "1"]

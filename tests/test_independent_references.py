@@ -91,11 +91,10 @@ def test_noise_sigma_at_40_db_by_hand():
     np.testing.assert_allclose(sim.noise_std, peak / 100.0, rtol=1e-9)
 
 
-def test_exported_outputs_are_eq2_inverted_outside_the_graph():
+def test_exported_outputs_are_eq2_inverted_outside_the_graph(derived_runs):
     """The network's normalised outputs y' in [-1, 1] through Eq. 2's inverse y = (y' + 1) / 2 (high - low) + low,
     written here, with the training statistics (the generalist's: the general motion's palm box and the joint
     limits), equal what the exported models return."""
-    from pathlib import Path
 
     import keras
 
@@ -103,7 +102,7 @@ def test_exported_outputs_are_eq2_inverted_outside_the_graph():
     from maghand.net.generalist import TargetScaling
     from maghand.net.runtimes import open_runtime
 
-    run = Path(__file__).resolve().parents[1] / "models" / "general"
+    run = derived_runs / "general"
     palm, fingers = load(run).keras_models
     sim = Simulator()
     rec = sim.session("free", 40, seed=9)

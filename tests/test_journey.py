@@ -14,10 +14,12 @@ import numpy as np
 import pytest
 
 from maghand.io import recording
-from tests.conftest import ROOT
+from tests.conftest import COMMITTED, ROOT
 from tests.test_live_e2e import start_adapter, start_emulator, wait_until_quiet
 
-GENERAL = ROOT / "models" / "general"
+pytestmark = pytest.mark.usefixtures("derived_runs")  # serves a committed run (tests/conftest.py)
+
+GENERAL = COMMITTED / "general"
 RATE_HZ = 60.0
 FRAMES = 120  # 2 s of streaming
 LAG = 2

@@ -12,8 +12,10 @@ import pytest
 
 from maghand.io import recording
 from maghand.io.outputs import growing_path
-from tests.conftest import ROOT
+from tests.conftest import COMMITTED, ROOT
 from tests.load import busy_processes
+
+pytestmark = pytest.mark.usefixtures("derived_runs")  # serves a committed run (tests/conftest.py)
 
 
 def start_emulator(*args):
@@ -295,7 +297,7 @@ def test_start_up_drops_what_queued_while_loading_and_warns_of_no_clock_jump(tmp
     emulator.stdin.flush()
     time.sleep(0.5)
     out = tmp_path / "poses.jsonl"
-    model = ["--model", str(ROOT / "models" / "paper")]
+    model = ["--model", str(COMMITTED / "paper")]
     adapter = start_adapter(port, None, out, "--max-poses", "60", "--duration", "60", "--status", "0.001", models=model)
     try:
         _, err = adapter.communicate(timeout=90)
@@ -320,9 +322,7 @@ def test_start_up_drops_what_queued_while_loading_and_warns_of_no_clock_jump(tmp
 @pytest.mark.slow
 def test_two_hands_on_the_default_run_are_served_as_two_hands(tmp_path):
     """``emulate --session two-hands`` into ``live`` with the generalist: every frame was rejected, one warning each."""
-    poses, counters, err = run_link(
-        ROOT / "models" / "general", tmp_path, ["--pty", "--session", "two-hands"], frames=20
-    )
+    poses, counters, err = run_link(COMMITTED / "general", tmp_path, ["--pty", "--session", "two-hands"], frames=20)
     assert counters["poses_out"] == 20 and counters["rejected_shape"] == 0
     assert [p["hand"] for p in poses[:4]] == ["right", "left", "right", "left"]
     assert "markers, expected" not in err

@@ -149,20 +149,19 @@ def test_record_pose_reads_missing_values_as_nan():
     assert np.isnan(record_pose(r)[:3]).all() and record_pose(r)[6] == 1.0
 
 
-def test_the_offline_estimate_gives_the_adapters_lagged_poses_with_gaps_and_invalid_frames():
+def test_the_offline_estimate_gives_the_adapters_lagged_poses_with_gaps_and_invalid_frames(derived_runs):
     """``maghand estimate --lag N`` (estimate_recording) and the adapter's loop (estimate_frame, then FixedLag) on
     the same frames, a lost stretch and frames without a hand among them: the same poses, lags 1 to 3."""
     from maghand.live.adapter import LiveEstimator
     from maghand.live.offline import estimate_recording
     from maghand.sim.simulator import Simulator
-    from tests.conftest import ROOT
 
     n = 24
     rec = Simulator().session("free", n, seed=4)
     rec.voltages[[7, 8]] = 0.0  # no hand over the array: invalid records
     sequence = np.arange(n) + np.where(np.arange(n) >= 15, 3, 0)  # 3 frames lost before frame 15
     rec.extras["sequence"] = sequence
-    run = {"right": ROOT / "models" / "general"}
+    run = {"right": derived_runs / "general"}
     live = LiveEstimator(run, runtime="litert", hand_scale=1.0)
     records = [
         live.estimate_frame(int(sequence[k]), int(rec.time[k] * 1e6), rec.voltages[k].astype(float), 0.0)[0][0]

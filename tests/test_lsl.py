@@ -9,12 +9,14 @@ import numpy as np
 import pytest
 
 from maghand.pose import POSE_NAMES
-from tests.conftest import ROOT
+from tests.conftest import COMMITTED
 from tests.test_live_e2e import counters_of, start_adapter, start_emulator, wait_until_quiet
+
+pytestmark = pytest.mark.usefixtures("derived_runs")  # serves a committed run (tests/conftest.py)
 
 pylsl = pytest.importorskip("pylsl")
 
-GENERAL = ROOT / "models" / "general"
+GENERAL = COMMITTED / "general"
 
 
 def channel_metadata(info) -> list[dict]:

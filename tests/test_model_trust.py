@@ -10,9 +10,11 @@ import numpy as np
 import pytest
 
 from maghand.net.estimator import ModelError, load
+from tests.conftest import COMMITTED, ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
-PAPER = ROOT / "models" / "paper"
+pytestmark = pytest.mark.usefixtures("derived_runs")  # serves a committed run (tests/conftest.py)
+
+PAPER = COMMITTED / "paper"
 
 
 def hostile_savedmodel(path: Path, marker: Path) -> None:
@@ -236,7 +238,7 @@ def test_a_listed_link_that_leads_out_of_the_run_is_refused(tmp_path):
 
 # -- trust on every load, whatever the runtime; a recording of another device refused (issue 35) -------------------
 
-GENERAL = ROOT / "models" / "general"
+GENERAL = COMMITTED / "general"
 
 
 def general_copy(tmp_path: Path) -> Path:

@@ -9,7 +9,7 @@ import pytest
 from maghand.io import recording
 from maghand.io.outputs import OutputError, check_output, write_text_atomically
 from maghand.sim.simulator import Simulator
-from tests.conftest import ROOT
+from tests.conftest import COMMITTED, ROOT
 
 
 def run(*args):
@@ -91,7 +91,7 @@ def test_with_overwrite_a_mistyped_port_still_leaves_the_previous_files_alone(se
         lines,
         "--overwrite",
         "--model",
-        ROOT / "models" / "general",
+        COMMITTED / "general",
     )
     assert result.returncode == 2 and "no such port" in result.stderr and "Traceback" not in result.stderr
     assert recording.load(keep).n_frames == 300 and lines.read_text() == '{"seq": 0}\n'

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 
-ROOT = Path(__file__).resolve().parents[1]
+from tests.conftest import COMMITTED, ROOT
 
 
 @pytest.fixture(scope="module")
@@ -192,7 +192,7 @@ def test_evaluate_refuses_what_it_cannot_score_before_writing(small_session, tmp
             voltages=rec.voltages[:, :5],
             attrs={"marker_frequencies_hz": rec.attrs["marker_frequencies_hz"][:5]},
         )
-    done = evaluate(ROOT / "models" / "paper", data, tmp_path)
+    done = evaluate(COMMITTED / "paper", data, tmp_path)
     assert done.returncode == 2 and words in done.stderr and "modified.h5" in done.stderr, done.stderr[-1500:]
     assert "Traceback" not in done.stderr
     assert not (tmp_path / "results" / "paper" / "metrics.json").exists()

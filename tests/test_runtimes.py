@@ -1,7 +1,6 @@
 """The portable exports (LiteRT, ONNX) of the committed runs against their SavedModels, and the runtime choice."""
 
 import shutil
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,8 +9,10 @@ from maghand.net.estimator import ModelError, PoseEstimator
 from maghand.net.engines import OUTPUTS
 from maghand.net.runtimes import open_runtime
 
-ROOT = Path(__file__).resolve().parents[1]
-RUNS = [ROOT / "models" / "paper", ROOT / "models" / "general"]
+from tests.conftest import COMMITTED
+
+pytestmark = pytest.mark.usefixtures("derived_runs")  # serves a committed run (tests/conftest.py)
+RUNS = [COMMITTED / "paper", COMMITTED / "general"]
 
 
 @pytest.fixture(scope="module")

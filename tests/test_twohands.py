@@ -40,10 +40,9 @@ def test_two_hand_session_scored_per_hand():
     )
 
 
-def test_the_adapter_gives_each_hand_the_pose_from_its_own_channels():
+def test_the_adapter_gives_each_hand_the_pose_from_its_own_channels(derived_runs):
     """Two different motions on channels 0-6 and 7-13, two different runs: each hand's records equal its own run
     on its own channels offline (a swap or a shared channel block would give the other motion's poses)."""
-    from pathlib import Path
 
     from maghand.io import protocol
     from maghand.io.recording import history_windows
@@ -51,7 +50,7 @@ def test_the_adapter_gives_each_hand_the_pose_from_its_own_channels():
     from maghand.net.runtimes import open_runtime
     from maghand.sim.simulator import Simulator
 
-    root = Path(__file__).resolve().parents[1] / "models"
+    root = derived_runs
     sim = Simulator()
     right, left = sim.session("paper", 12, seed=31), sim.session("free", 12, seed=32)
     both = np.concatenate([right.voltages, left.voltages], axis=1)  # (N, 14, 32)

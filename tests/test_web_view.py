@@ -19,8 +19,10 @@ import time
 import numpy as np
 import pytest
 
-from tests.conftest import ROOT
+from tests.conftest import COMMITTED, ROOT
 from tests.test_live_e2e import start_adapter, start_emulator, wait_until_quiet
+
+pytestmark = pytest.mark.usefixtures("derived_runs")  # serves a committed run (tests/conftest.py)
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 try:
@@ -28,7 +30,7 @@ try:
 except ImportError:
     sync_api = None  # type: ignore[assignment]
 
-GENERAL = ROOT / "models" / "general"
+GENERAL = COMMITTED / "general"
 #: What the environment probe found Chromium needs here: no sandbox as root, no GPU, no background connections.
 FLAGS = [
     "--no-sandbox",
