@@ -37,6 +37,9 @@ def committed_key() -> str:
     return digest.hexdigest()[:16]
 
 
+# Hypothesis keeps its examples (.hypothesis/ in the working directory by default) beside the derived runs
+os.environ.setdefault("HYPOTHESIS_STORAGE_DIRECTORY", str(cache_home() / "hypothesis"))
+
 #: A models/ folder outside the checkout with copies of the committed runs (metadata.json and weights.h5), in
 #: which a run's first use derives its SavedModel, LiteRT and ONNX files as on a user's machine; the tests use
 #: it instead of the checkout's models/, which they never write into. Shared by the sessions of one user.

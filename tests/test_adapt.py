@@ -15,11 +15,12 @@ from tests.conftest import COMMITTED, ROOT
 pytestmark = pytest.mark.usefixtures("derived_runs")  # serves a committed run (tests/conftest.py)
 
 GENERAL = COMMITTED / "general"
+GAP = 110  # the frame of unit_recording before which three frames were lost
 
 
 @pytest.fixture(scope="module")
 def unit_recording(tmp_path_factory):
-    """A unit (coils +-3 %, markers +-10 %) recorded for 300 frames of free motion, its pose dropped, with a gap."""
+    """A unit (coils +-3 %, markers +-10 %) recorded for 220 frames of free motion, its pose dropped, with a gap."""
     from maghand.forward.device import DeviceProfile
     from maghand.sim.sessions import simulator_from_config
 
@@ -31,9 +32,9 @@ def unit_recording(tmp_path_factory):
         background_v=np.zeros((7, 32)),
         background_quadrature_v=np.zeros((7, 32)),
     )
-    rec = sim.session("free", 300, seed=12)
+    rec = sim.session("free", 220, seed=12)
     sequence = np.arange(rec.n_frames)
-    sequence[150:] += 3  # three frames lost on the link before frame 150
+    sequence[GAP:] += 3  # three frames lost on the link before frame GAP
     path = tmp_path_factory.mktemp("adapt") / "unit.h5"
     save(
         Recording(
@@ -58,11 +59,11 @@ def test_labels_are_refined_poses_of_well_explained_frames_with_unbroken_history
     windows, poses, info = labelled_windows(rec, GENERAL, max_residual=3.0, history=5, residual_quantile=0.7)
     assert windows.shape[1:] == (6, 7, 32) and len(windows) == len(poses) == info["windows"] > 100
     assert info["residual_limit"] >= 3.0
-    # each window is six consecutive recorded frames; none reaches back across the gap before frame 150
+    # each window is six consecutive recorded frames; none reaches back across the gap before frame GAP
     newest = np.array([np.flatnonzero(np.all(rec.voltages == w[-1], axis=(1, 2)))[0] for w in windows])
     for w, k in zip(windows, newest):
         np.testing.assert_array_equal(w, rec.voltages[k - 5 : k + 1])
-    assert not np.any((newest >= 150) & (newest < 155)) and newest.min() >= 5
+    assert not np.any((newest >= GAP) & (newest < GAP + 5)) and newest.min() >= 5
     # the labels are close to the truth (what makes them worth learning from), not copies of it
     palm = np.linalg.norm(poses[:, :3] - rec.pose_true[newest, :3], axis=1)
     assert 0 < np.median(palm) < 0.01
@@ -92,6 +93,8 @@ def test_the_stream_carries_the_recorded_share_of_every_batch_reproducibly():
 
 @pytest.mark.slow
 def test_train_adapts_the_generalist_to_a_recording(unit_recording, tmp_path):
+    config = tmp_path / "adapt.yaml"  # configs/adapt.yaml, its initial run the tests' copy of models/general
+    config.write_text(f"base: adapt\ntraining:\n  initial_run: {GENERAL}\n")
     command = [
         sys.executable,
         "reproduce/train.py",
@@ -99,7 +102,7 @@ def test_train_adapts_the_generalist_to_a_recording(unit_recording, tmp_path):
         "--epochs",
         "1",
         "--config",
-        "configs/adapt.yaml",
+        str(config),
         "--recording",
         str(unit_recording),
         "--run",

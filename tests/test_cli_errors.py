@@ -112,11 +112,16 @@ def test_an_unwritable_folder_is_refused_before_any_work(rec_path, profile_path,
     assert "is not a directory" in one_error_line(capsys, "maghand export")
 
 
-def writing_commands(rec_path, profile_path, out_dir):
-    """Each writing command as (program name, arguments with --overwrite, the output it replaces)."""
-    r, p = str(rec_path), str(profile_path)
+def writing_commands(rec_path, profile_path, out_dir, runs):
+    """Each writing command as (program name, arguments with --overwrite, the output it replaces); ``runs``: the
+    derived copy of the committed runs (the default run served from there, not from the checkout)."""
+    r, p, model = str(rec_path), str(profile_path), str(runs / "general")
     commands = [
-        ("maghand estimate", ["estimate", "--recording", r, "--out", "e.h5", "--estimator", "net"], "e.h5"),
+        (
+            "maghand estimate",
+            ["estimate", "--recording", r, "--out", "e.h5", "--estimator", "net", "--model", model],
+            "e.h5",
+        ),
         ("maghand export", ["export", r, "--bvh", "h.bvh"], "h.bvh"),
         ("maghand export", ["export", r, "--csv", "h.csv"], "h.csv"),
         ("maghand export", ["export", r, "--c3d", "h.c3d"], "h.c3d"),
@@ -157,13 +162,13 @@ def truncating_c3d_write(real_write):
 
 @pytest.mark.parametrize("fault", ["write", "fsync", "replace"])
 def test_a_full_disk_or_read_only_folder_at_any_write_point_keeps_the_old_file(
-    rec_path, profile_path, tmp_path, capsys, fault
+    rec_path, profile_path, tmp_path, capsys, fault, derived_runs
 ):
     """ENOSPC on the data (os.write; for C3D, ezc3d's silent short write), ENOSPC when synced (os.fsync), EROFS
     on the rename (os.replace): exit 2 with one line naming the output, the old file byte for byte, no temporary."""
     import ezc3d
 
-    for prog, args, target in writing_commands(rec_path, profile_path, tmp_path):
+    for prog, args, target in writing_commands(rec_path, profile_path, tmp_path, derived_runs):
         target.write_bytes(b"the previous file, whole")
         patches = {
             "write": [mock.patch("os.write", fail_on_partials(errno.ENOSPC))],
@@ -187,8 +192,8 @@ def test_a_full_disk_or_read_only_folder_at_any_write_point_keeps_the_old_file(
         assert [p.name for p in tmp_path.iterdir() if ".partial" in p.name] == [], prog
 
 
-def test_with_the_disk_back_every_writing_command_writes(rec_path, profile_path, tmp_path):
-    for prog, args, _ in writing_commands(rec_path, profile_path, tmp_path):
+def test_with_the_disk_back_every_writing_command_writes(rec_path, profile_path, tmp_path, derived_runs):
+    for prog, args, _ in writing_commands(rec_path, profile_path, tmp_path, derived_runs):
         assert main(args) == 0, prog
     assert recording.load(tmp_path / "e.h5").n_frames == 60 and recording.load(tmp_path / "c.h5").n_frames == 60
     assert (tmp_path / "h.csv").read_text().startswith("time_s,valid,")

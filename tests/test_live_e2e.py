@@ -88,9 +88,17 @@ def run_link(model_dir, tmp_path, emulator_args, adapter_args=(), frames=90, ada
     return poses, counters_of(err), err
 
 
+@pytest.fixture(scope="module")
+def clean_pty_session(quick_run, tmp_path_factory):
+    """90 frames over a clean pty link: the poses, the counters and the lines as written (read by two tests)."""
+    folder = tmp_path_factory.mktemp("clean_pty")
+    poses, counters, _ = run_link(quick_run["model_dir"], folder, ["--pty"], frames=90)
+    return poses, counters, (folder / "poses.jsonl").read_text()
+
+
 @pytest.mark.slow
-def test_clean_pty_link_frames_in_equal_poses_out(quick_run, tmp_path):
-    poses, counters, _ = run_link(quick_run["model_dir"], tmp_path, ["--pty"], frames=90)
+def test_clean_pty_link_frames_in_equal_poses_out(clean_pty_session):
+    poses, counters, _ = clean_pty_session
     assert [p["seq"] for p in poses] == list(range(90))
     assert counters["poses_out"] == 90 and counters["lost_frames"] == 0
     assert counters["decoder_crc_errors"] == 0 and counters["decoder_cobs_errors"] == 0
@@ -259,10 +267,9 @@ def test_sigkill_after_an_idle_spell_loses_no_recorded_frame(quick_run, tmp_path
 
 
 @pytest.mark.slow
-def test_records_are_strict_json_with_validity(quick_run, tmp_path):
-    poses, _, _ = run_link(quick_run["model_dir"], tmp_path, ["--pty"], frames=30)
+def test_records_are_strict_json_with_validity(clean_pty_session):
+    poses, _, raw = clean_pty_session
     assert all(isinstance(p["valid"], bool) and isinstance(p["warnings"], list) for p in poses)
-    raw = (tmp_path / "poses.jsonl").read_text()
     assert "NaN" not in raw and "Infinity" not in raw
 
 

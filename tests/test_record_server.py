@@ -40,7 +40,7 @@ def server():
     port = int(read_port(proc))
     yield proc, port
     proc.terminate()
-    proc.wait(timeout=10)
+    proc.wait(timeout=60)  # a guard: under the suite's load, closing 300 idle connections outlasted 10 s
 
 
 def hello(port, token=TOKEN, timeout=10):

@@ -23,11 +23,12 @@ pytestmark = pytest.mark.slow  # every test runs the recorder chain for seconds
 GAP_S = 0.030  # the client's default --optitrack-gap and --leap-gap
 
 
-def record_session(tmp_path_factory):
+def record_session(tmp_path_factory, lead_s: float = Rig.lead_s):
     """One session recorded while two busy processes compete for the cores (a recording PC is rarely idle):
     the assertions below on alignment must hold whatever else the machine does. A Lab Streaming Layer stream is
     recorded beside it (``--lsl``): its values are its own send times (``local_clock() - t0``, double precision),
-    so the value recorded at each frame is the time that frame was aligned to."""
+    so the value recorded at each frame is the time that frame was aligned to. ``lead_s``: the rig's set-up
+    time before the emulators start (Rig.lead_s)."""
     import threading
 
     pylsl = pytest.importorskip("pylsl")
@@ -46,7 +47,7 @@ def record_session(tmp_path_factory):
 
     sender = threading.Thread(target=send, daemon=True)
     sender.start()
-    rig = Rig(tmp_path_factory.mktemp("recorded"), duration=10.0, client_args=("--lsl", name))
+    rig = Rig(tmp_path_factory.mktemp("recorded"), duration=10.0, client_args=("--lsl", name), lead_s=lead_s)
     with busy_processes(2):
         try:
             rig.launch()
@@ -71,15 +72,22 @@ def alignment_held(session: dict) -> bool:
 def recorded(tmp_path_factory):
     """The session the tests below score. Under the whole suite's load a 10 s session with two busy processes
     beside it has lost its timing in 2 of 4 runs on a 2-core machine (462 frames with truth; 12 Leap flags off
-    by one bracket): such a session is recorded once more, with a warning, and the tests judge the second; a
-    second session that fails as well fails them."""
+    by one bracket), and the set-up of its five processes has outlasted the rig's 15 s lead (in one suite run
+    here: the 7 tests errored): such a session is recorded once more, with a warning and twice the lead, and
+    the tests judge the second; a second session that fails as well fails them."""
     import warnings
 
-    session = record_session(tmp_path_factory)
+    try:
+        session = record_session(tmp_path_factory)
+    except RuntimeError as err:  # its five processes took longer to start than the rig's lead (a busy machine)
+        if "set-up outlasted" not in str(err):
+            raise
+        warnings.warn(f"{err}; recording the session once more with twice the lead")
+        return record_session(tmp_path_factory, lead_s=2 * Rig.lead_s)
     if alignment_held(session):
         return session
     warnings.warn("the recorder rig's first session lost its timing under load; recording it once more")
-    return record_session(tmp_path_factory)
+    return record_session(tmp_path_factory, lead_s=2 * Rig.lead_s)
 
 
 def test_an_lsl_stream_is_recorded_aligned_to_the_frames(recorded):

@@ -128,25 +128,15 @@ def test_a_truncated_recording_is_a_recording_error_not_a_traceback(small_sessio
         load(path)
 
 
-def evaluate(run, data, tmp_path):
-    return subprocess.run(
-        [
-            sys.executable,
-            "reproduce/evaluate.py",
-            "--run",
-            run.name,
-            "--models-dir",
-            str(run.parent),
-            "--results-dir",
-            str(tmp_path / "results"),
-            "--data",
-            str(data),
-        ],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+def evaluate(run: Path, data: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> tuple[int, str]:
+    """``reproduce/evaluate.py`` on ``data``, in this process (its refusals are its error boundary's, as in a
+    process of its own; TensorFlow is imported once for the suite): the exit code and what it wrote on stderr."""
+    from tests.docs_examples import script
+
+    capsys.readouterr()
+    argv = ["--run", run.name, "--models-dir", str(run.parent), "--results-dir", str(tmp_path / "results")]
+    code = script(ROOT / "reproduce" / "evaluate.py").main([*argv, "--data", str(data)])
+    return code, capsys.readouterr().err
 
 
 def modified_session(small_session, tmp_path, **changes):
@@ -176,7 +166,7 @@ def modified_session(small_session, tmp_path, **changes):
         ("five_markers", "5 marker channels, the model expects 7"),
     ],
 )
-def test_evaluate_refuses_what_it_cannot_score_before_writing(small_session, tmp_path, kind, words):
+def test_evaluate_refuses_what_it_cannot_score_before_writing(small_session, tmp_path, capsys, kind, words):
     from maghand.io.recording import load
 
     rec = load(small_session)
@@ -192,9 +182,8 @@ def test_evaluate_refuses_what_it_cannot_score_before_writing(small_session, tmp
             voltages=rec.voltages[:, :5],
             attrs={"marker_frequencies_hz": rec.attrs["marker_frequencies_hz"][:5]},
         )
-    done = evaluate(COMMITTED / "paper", data, tmp_path)
-    assert done.returncode == 2 and words in done.stderr and "modified.h5" in done.stderr, done.stderr[-1500:]
-    assert "Traceback" not in done.stderr
+    code, stderr = evaluate(COMMITTED / "paper", data, tmp_path, capsys)
+    assert code == 2 and words in stderr and "modified.h5" in stderr, stderr[-1500:]
     assert not (tmp_path / "results" / "paper" / "metrics.json").exists()
 
 

@@ -10,7 +10,7 @@ import pandas as pd
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-EPOCHS = 8  # quick epochs take a second or two: the kill after the second lands mid-run
+EPOCHS = 4  # quick epochs take a second or two: the kill after the second lands mid-run (two more and the export left)
 
 
 def train_command(tmp: Path, run: str) -> list[str]:

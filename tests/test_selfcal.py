@@ -125,7 +125,7 @@ def test_the_motion_check_takes_the_larger_of_the_x_and_y_spans_at_its_boundary(
 
 
 @pytest.mark.slow
-def test_calibrate_command_without_truth_writes_a_profile(tmp_path):
+def test_calibrate_command_without_truth_writes_a_profile(tmp_path, derived_runs):
     from maghand.config import load_config
     from maghand.sim.sessions import simulator_from_config
 
@@ -154,6 +154,8 @@ def test_calibrate_command_without_truth_writes_a_profile(tmp_path):
             str(out),
             "--frames",
             "80",
+            "--model",
+            str(derived_runs / "general"),  # the default run, as the tests serve it
         ],
         cwd=ROOT,
         capture_output=True,

@@ -7,42 +7,48 @@ from pathlib import Path
 
 import h5py
 import numpy as np
+import pytest
 
 from maghand.io import recording
 from maghand.sim.simulator import Simulator
 from tests.conftest import ROOT
 
 
-def run_train(*args):
-    return subprocess.run(
-        [sys.executable, "reproduce/train.py", "--epochs", "1", *args], cwd=ROOT, capture_output=True, text=True
-    )
+def run_train(capsys: pytest.CaptureFixture, *args: str) -> subprocess.CompletedProcess:
+    """``reproduce/train.py --epochs 1 ARGS`` in this process (a refusal is its error boundary's, as in a process
+    of its own, without a TensorFlow import of its own): its exit code and what it printed."""
+    from tests.docs_examples import script
+
+    capsys.readouterr()
+    code = script(ROOT / "reproduce" / "train.py").main(["--epochs", "1", *args])
+    out = capsys.readouterr()
+    return subprocess.CompletedProcess(["train.py", *args], code, out.out, out.err)
 
 
-def test_missing_data_file(tmp_path):
-    result = run_train("--data", str(tmp_path / "none.h5"), "--models-dir", str(tmp_path))
+def test_missing_data_file(tmp_path, capsys):
+    result = run_train(capsys, "--data", str(tmp_path / "none.h5"), "--models-dir", str(tmp_path))
     assert result.returncode == 2
     assert "none.h5: no such recording file" in result.stderr and "Traceback" not in result.stderr
 
 
-def test_nan_voltages_named(tmp_path):
+def test_nan_voltages_named(tmp_path, capsys):
     path = recording.save(Simulator().session("paper", 50, seed=0), tmp_path / "nan.h5")
     with h5py.File(path, "a") as f:
         v = f["voltages"][()]
         v[3, 0, 0] = np.nan
         f["voltages"][...] = v
-    result = run_train("--data", str(path), "--models-dir", str(tmp_path))
+    result = run_train(capsys, "--data", str(path), "--models-dir", str(tmp_path))
     assert result.returncode == 2
     assert "nan.h5" in result.stderr and "'voltages'" in result.stderr and "frame 3" in result.stderr
     assert "Traceback" not in result.stderr
 
 
-def test_wrong_marker_count(tmp_path):
+def test_wrong_marker_count(tmp_path, capsys):
     rec = Simulator().session("paper", 50, seed=0)
     rec.voltages = rec.voltages[:, :5]
     rec.attrs["marker_frequencies_hz"] = rec.attrs["marker_frequencies_hz"][:5]
     path = recording.save(rec, tmp_path / "five.h5")
-    result = run_train("--data", str(path), "--models-dir", str(tmp_path), "--results-dir", str(tmp_path))
+    result = run_train(capsys, "--data", str(path), "--models-dir", str(tmp_path), "--results-dir", str(tmp_path))
     assert result.returncode == 2
     assert "five.h5: 5 marker channels" in result.stderr and "expects 7" in result.stderr
 

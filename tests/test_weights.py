@@ -51,12 +51,13 @@ def test_a_weights_file_that_lacks_a_place_or_is_not_one_is_named(tmp_path):
         weights_lookup(tmp_path / "text.h5")
 
 
-def test_a_committed_run_serves_from_its_derived_files_without_tensorflow():
-    """Once derived (tests/conftest.py does it first), the adapter's runtimes start with TensorFlow unimportable."""
+def test_a_committed_run_serves_from_its_derived_files_without_tensorflow(derived_runs):
+    """Once derived (the derived_runs fixture), the adapter's runtimes start with TensorFlow unimportable."""
+    runs = (str(derived_runs / "general"), str(derived_runs / "paper"))
     code = (
         "import sys; sys.modules['tensorflow'] = None; sys.modules['keras'] = None\n"
         "import numpy as np\nfrom maghand.net.runtimes import open_runtime\n"
-        "for run in ('models/general', 'models/paper'):\n"
+        f"for run in {runs!r}:\n"
         "    r = open_runtime(run, 'auto'); print(r.name, r.pose(np.full((6, 7, 32), 1e-3, np.float32)).shape)\n"
     )
     done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
