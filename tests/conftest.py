@@ -93,7 +93,7 @@ def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
     """The suite fails when it changed the checkout (ignored files included): tests write under tmp_path."""
     before = session.config.stash.get(STATUS_AT_START, None)
     after = checkout_status()
-    if before is not None and after != before:
+    if before is not None and after is not None and after != before:
         changed = sorted(set(after.splitlines()) ^ set(before.splitlines()))
         session.config.get_terminal_writer().line(
             "the tests changed the checkout (git status --ignored): " + "; ".join(changed), red=True

@@ -46,15 +46,13 @@ def test_evaluate_quick_run_writes_metrics_tables_and_figures(quick_run):
         assert image.size[0] > 300 and len(np.unique(np.asarray(image.convert("L")))) > 10, name
 
 
-def test_evaluate_missing_run_is_a_clear_error(tmp_path):
-    result = subprocess.run(
-        [sys.executable, "reproduce/evaluate.py", "--run", "nothing", "--models-dir", str(tmp_path)],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-    )
-    assert result.returncode == 2
-    assert "no trained run" in result.stderr and "Traceback" not in result.stderr
+def test_evaluate_missing_run_is_a_clear_error(tmp_path, capsys):
+    """In this process (the refusal is the script's error boundary's, as in a process of its own)."""
+    from tests.docs_examples import script
+
+    argv = ["--run", "nothing", "--models-dir", str(tmp_path), "--results-dir", str(tmp_path / "results")]
+    assert script(ROOT / "reproduce" / "evaluate.py").main(argv) == 2
+    assert "no trained run" in capsys.readouterr().err
 
 
 def test_fig5_marks_the_papers_medians_and_the_reference_and_tells_overlapping_curves_apart(tmp_path, monkeypatch):

@@ -1,5 +1,6 @@
 """The one safe reader (maghand.io.safe): bounds at their boundaries, and messages that quote a few characters."""
 
+import inspect
 import json
 
 import pytest
@@ -40,11 +41,13 @@ def test_alias_expansion_is_counted_with_repetition_and_bounded():
     levels += [f"l{k}: &l{k} [" + ", ".join([f"*l{k - 1}"] * 9) + "]" for k in range(1, 9)]
     with pytest.raises(UnsafeInputError, match="expands to more than"):
         parse_yaml("\n".join(levels), "s")
-    # exactly at the bound: the mapping, its key, the list and MAX_YAML_VALUES - 3 scalars in it
-    n = safe.MAX_YAML_VALUES - 3
-    assert len(parse_yaml("a: [" + ",".join(["1"] * n) + "]", "s")["a"]) == n
+    # exactly at the bound: the mapping, its key, the list and max_values - 3 scalars in it; the bound checked
+    # at 1000 values (a list of MAX_YAML_VALUES, the default, took PyYAML seconds to parse, twice)
+    assert inspect.signature(parse_yaml).parameters["max_values"].default == safe.MAX_YAML_VALUES
+    n = 1000 - 3
+    assert len(parse_yaml("a: [" + ",".join(["1"] * n) + "]", "s", max_values=1000)["a"]) == n
     with pytest.raises(UnsafeInputError, match="expands to more than"):
-        parse_yaml("a: [" + ",".join(["1"] * (n + 1)) + "]", "s")
+        parse_yaml("a: [" + ",".join(["1"] * (n + 1)) + "]", "s", max_values=1000)
 
 
 def test_read_text_refuses_directories_missing_large_and_binary_files(tmp_path, monkeypatch):

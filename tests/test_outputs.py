@@ -133,7 +133,7 @@ def test_sigkill_at_random_moments_of_any_write_leaves_the_previous_file_whole(s
     target, profile, text = tmp_path / "target.h5", tmp_path / "device.json", tmp_path / "out.txt"
     recording.save(versions[0], target)
     rng = np.random.default_rng(27)
-    for delay in rng.uniform(0.0, 1.5, 12):
+    for delay in rng.uniform(0.0, 0.75, 12):  # each moment within several write cycles of the three files
         proc = subprocess.Popen(
             [sys.executable, "-c", WRITER, str(session_file), str(other), str(target), str(profile), str(text)],
             cwd=ROOT,
