@@ -75,7 +75,9 @@ def test_emulate_record_estimate_export_view(tmp_path):
     assert mocap.nframes == FRAMES
     check_device_timing(mocap.nframes, mocap.frame_time, device)
     estimated = tmp_path / "estimated.h5"
-    result = maghand("estimate", "--recording", live, "--out", estimated, "--runtime", "litert", "--lag", LAG)
+    result = maghand(
+        "estimate", "--recording", live, "--out", estimated, "--model", GENERAL, "--runtime", "litert", "--lag", LAG
+    )
     assert result.returncode == 0, result.stderr
     est = recording.load(estimated)
     assert est.n_frames == FRAMES and est.attrs["hand"] == rec.attrs["hand"]

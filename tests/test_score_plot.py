@@ -17,12 +17,14 @@ PNG = b"\x89PNG\r\n\x1a\n"
 
 
 @pytest.fixture(scope="module")
-def files(tmp_path_factory):
-    """A simulated session (truth: pose_true and a noisier recorded pose) and maghand estimate's output of it."""
+def files(tmp_path_factory, derived_runs):
+    """A simulated session (truth: pose_true and a noisier recorded pose) and maghand estimate's output of it (the
+    default run, as the tests serve it)."""
     folder = tmp_path_factory.mktemp("score")
     session, poses = folder / "session.h5", folder / "poses.h5"
     recording.save(Simulator().session("free", 40, seed=11), session)
-    assert estimate_main(["--recording", str(session), "--out", str(poses), "--quiet"]) == 0
+    model = str(derived_runs / "general")
+    assert estimate_main(["--recording", str(session), "--out", str(poses), "--quiet", "--model", model]) == 0
     return session, poses
 
 
