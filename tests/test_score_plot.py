@@ -13,6 +13,9 @@ from maghand.io import recording
 from maghand.metrics import per_frame_errors, summary_report
 from maghand.sim.simulator import Simulator
 
+# score estimates a recording without an estimate with the default run: the derived copy (tests/conftest.py)
+pytestmark = pytest.mark.usefixtures("committed_cwd")
+
 PNG = b"\x89PNG\r\n\x1a\n"
 
 
