@@ -7,6 +7,7 @@ from __future__ import annotations
 import errno
 import logging
 import os
+from pathlib import Path
 from unittest import mock
 
 import numpy as np
@@ -112,7 +113,9 @@ def test_an_unwritable_folder_is_refused_before_any_work(rec_path, profile_path,
     assert "is not a directory" in one_error_line(capsys, "maghand export")
 
 
-def writing_commands(rec_path, profile_path, out_dir, runs):
+def writing_commands(
+    rec_path: Path, profile_path: Path, out_dir: Path, runs: Path
+) -> list[tuple[str, list[str], Path]]:
     """Each writing command as (program name, arguments with --overwrite, the output it replaces); ``runs``: the
     derived copy of the committed runs (the default run served from there, not from the checkout)."""
     r, p, model = str(rec_path), str(profile_path), str(runs / "general")

@@ -311,7 +311,7 @@ RUN_HELPS = [h for h in HELPS if RUNNABLE.search(docs.source_file(h).read_text()
 
 
 @pytest.fixture(scope="module")
-def small_session(tmp_path_factory, derived_runs):
+def small_session(tmp_path_factory: pytest.TempPathFactory, derived_runs: Path) -> Path:
     """A small simulated free session, estimated by maghand estimate: a recording every executed example can read
     (voltages, the estimate as pose and extras/estimate, the exact truth). The examples that use it run in
     folders whose models/ is the tests' derived copy of the committed runs (checkout_like)."""

@@ -89,7 +89,7 @@ def run_link(model_dir, tmp_path, emulator_args, adapter_args=(), frames=90, ada
 
 
 @pytest.fixture(scope="module")
-def clean_pty_session(quick_run, tmp_path_factory):
+def clean_pty_session(quick_run: dict, tmp_path_factory: pytest.TempPathFactory) -> tuple[list[dict], dict, str]:
     """90 frames over a clean pty link: the poses, the counters and the lines as written (read by two tests)."""
     folder = tmp_path_factory.mktemp("clean_pty")
     poses, counters, _ = run_link(quick_run["model_dir"], folder, ["--pty"], frames=90)

@@ -23,7 +23,7 @@ pytestmark = pytest.mark.slow  # every test runs the recorder chain for seconds
 GAP_S = 0.030  # the client's default --optitrack-gap and --leap-gap
 
 
-def record_session(tmp_path_factory, lead_s: float = Rig.lead_s):
+def record_session(tmp_path_factory: pytest.TempPathFactory, lead_s: float = Rig.lead_s) -> dict:
     """One session recorded while two busy processes compete for the cores (a recording PC is rarely idle):
     the assertions below on alignment must hold whatever else the machine does. A Lab Streaming Layer stream is
     recorded beside it (``--lsl``): its values are its own send times (``local_clock() - t0``, double precision),
@@ -69,7 +69,7 @@ def alignment_held(session: dict) -> bool:
 
 
 @pytest.fixture(scope="module")
-def recorded(tmp_path_factory):
+def recorded(tmp_path_factory: pytest.TempPathFactory) -> dict:
     """The session the tests below score. Under the whole suite's load a 10 s session with two busy processes
     beside it has lost its timing in 2 of 4 runs on a 2-core machine (462 frames with truth; 12 Leap flags off
     by one bracket), and the set-up of its five processes has outlasted the rig's 15 s lead (in one suite run

@@ -1,6 +1,7 @@
 """maghand score (the paper's metrics of a recording's estimate) and maghand plot (a session over time)."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,7 +21,7 @@ PNG = b"\x89PNG\r\n\x1a\n"
 
 
 @pytest.fixture(scope="module")
-def files(tmp_path_factory, derived_runs):
+def files(tmp_path_factory: pytest.TempPathFactory, derived_runs: Path) -> tuple[Path, Path]:
     """A simulated session (truth: pose_true and a noisier recorded pose) and maghand estimate's output of it (the
     default run, as the tests serve it)."""
     folder = tmp_path_factory.mktemp("score")
