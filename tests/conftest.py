@@ -84,6 +84,27 @@ def models_listing() -> list[tuple[str, int]]:
 STATUS_AT_START = pytest.StashKey[str | None]()
 
 
+class DoctestFolder:
+    """The package's doctests (``--doctest-modules``; outside tests/, where this file's fixtures do not reach) run
+    in a folder whose models/ is COMMITTED: an example's ``models/general`` (maghand.net.runtimes opens its ONNX
+    file) then derives there, not in the checkout."""
+
+    @pytest.fixture(autouse=True)
+    def doctest_folder(
+        self, request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch
+    ) -> None:
+        from _pytest.doctest import DoctestItem
+
+        if isinstance(request.node, DoctestItem):
+            folder = tmp_path_factory.mktemp("doctest")
+            (folder / "models").symlink_to(COMMITTED)
+            monkeypatch.chdir(folder)
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    config.pluginmanager.register(DoctestFolder(), "maghand-doctest-folder")
+
+
 def pytest_sessionstart(session: pytest.Session) -> None:
     session.config.stash[STATUS_AT_START] = checkout_status()
     copy_committed_runs()
