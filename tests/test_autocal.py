@@ -12,11 +12,13 @@ from maghand.io.outputs import OutputError
 from maghand.io.recording import Recording, save
 from maghand.live.autocal import OnlineCalibration, blend, check_calibration_output
 from maghand.sim.units import planted_unit, unit_session
-from tests.conftest import ROOT
+from tests.conftest import COMMITTED, ROOT
 from maghand.live.testing import start_adapter, start_emulator
 from tests.test_live_e2e import wait_until_quiet
 
-GENERAL = ROOT / "models" / "general"
+pytestmark = pytest.mark.usefixtures("derived_runs")  # serves a committed run (tests/conftest.py)
+
+GENERAL = COMMITTED / "general"
 
 
 #: A noise sigma of the paper's tracker, V: the planted units' background is two of it.

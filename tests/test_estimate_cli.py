@@ -16,9 +16,11 @@ from maghand.live.lag import smooth_trajectory
 from maghand.live.testing import start_adapter, start_emulator
 from maghand.metrics import per_frame_errors
 from maghand.sim.simulator import Simulator
-from tests.conftest import ROOT
+from tests.conftest import COMMITTED, ROOT
 
-GENERAL = ROOT / "models" / "general"
+pytestmark = pytest.mark.usefixtures("derived_runs")  # serves a committed run (tests/conftest.py)
+
+GENERAL = COMMITTED / "general"
 
 
 def estimate(*args):

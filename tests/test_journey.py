@@ -14,11 +14,13 @@ import numpy as np
 import pytest
 
 from maghand.io import recording
-from tests.conftest import ROOT
+from tests.conftest import COMMITTED, ROOT
 from maghand.live.testing import start_adapter, start_emulator
 from tests.test_live_e2e import wait_until_quiet
 
-GENERAL = ROOT / "models" / "general"
+pytestmark = pytest.mark.usefixtures("derived_runs")  # serves a committed run (tests/conftest.py)
+
+GENERAL = COMMITTED / "general"
 RATE_HZ = 60.0
 FRAMES = 120  # 2 s of streaming
 LAG = 2
@@ -74,7 +76,9 @@ def test_emulate_record_estimate_export_view(tmp_path):
     assert mocap.nframes == FRAMES
     check_device_timing(mocap.nframes, mocap.frame_time, device)
     estimated = tmp_path / "estimated.h5"
-    result = maghand("estimate", "--recording", live, "--out", estimated, "--runtime", "litert", "--lag", LAG)
+    result = maghand(
+        "estimate", "--recording", live, "--out", estimated, "--model", GENERAL, "--runtime", "litert", "--lag", LAG
+    )
     assert result.returncode == 0, result.stderr
     est = recording.load(estimated)
     assert est.n_frames == FRAMES and est.attrs["hand"] == rec.attrs["hand"]

@@ -13,8 +13,10 @@ import pytest
 from maghand.io import recording
 from maghand.io.outputs import growing_path
 from maghand.live.testing import start_adapter, start_emulator
-from tests.conftest import ROOT
+from tests.conftest import COMMITTED, ROOT
 from tests.load import busy_processes
+
+pytestmark = pytest.mark.usefixtures("derived_runs")  # serves a committed run (tests/conftest.py)
 
 
 def counters_of(stderr_text):
@@ -60,9 +62,17 @@ def run_link(model_dir, tmp_path, emulator_args, adapter_args=(), frames=90, ada
     return poses, counters_of(err), err
 
 
+@pytest.fixture(scope="module")
+def clean_pty_session(quick_run: dict, tmp_path_factory: pytest.TempPathFactory) -> tuple[list[dict], dict, str]:
+    """90 frames over a clean pty link: the poses, the counters and the lines as written (read by two tests)."""
+    folder = tmp_path_factory.mktemp("clean_pty")
+    poses, counters, _ = run_link(quick_run["model_dir"], folder, ["--pty"], frames=90)
+    return poses, counters, (folder / "poses.jsonl").read_text()
+
+
 @pytest.mark.slow
-def test_clean_pty_link_frames_in_equal_poses_out(quick_run, tmp_path):
-    poses, counters, _ = run_link(quick_run["model_dir"], tmp_path, ["--pty"], frames=90)
+def test_clean_pty_link_frames_in_equal_poses_out(clean_pty_session):
+    poses, counters, _ = clean_pty_session
     assert [p["seq"] for p in poses] == list(range(90))
     assert counters["poses_out"] == 90 and counters["lost_frames"] == 0
     assert counters["decoder_crc_errors"] == 0 and counters["decoder_cobs_errors"] == 0
@@ -209,10 +219,9 @@ def test_sigkill_after_an_idle_spell_loses_no_recorded_frame(quick_run, tmp_path
 
 
 @pytest.mark.slow
-def test_records_are_strict_json_with_validity(quick_run, tmp_path):
-    poses, _, _ = run_link(quick_run["model_dir"], tmp_path, ["--pty"], frames=30)
+def test_records_are_strict_json_with_validity(clean_pty_session):
+    poses, _, raw = clean_pty_session
     assert all(isinstance(p["valid"], bool) and isinstance(p["warnings"], list) for p in poses)
-    raw = (tmp_path / "poses.jsonl").read_text()
     assert "NaN" not in raw and "Infinity" not in raw
 
 
@@ -247,7 +256,7 @@ def test_start_up_drops_what_queued_while_loading_and_warns_of_no_clock_jump(tmp
     emulator.stdin.flush()
     time.sleep(0.5)
     out = tmp_path / "poses.jsonl"
-    model = ["--model", str(ROOT / "models" / "paper")]
+    model = ["--model", str(COMMITTED / "paper")]
     adapter = start_adapter(port, None, out, "--max-poses", "60", "--duration", "60", "--status", "0.001", models=model)
     try:
         _, err = adapter.communicate(timeout=90)
@@ -272,9 +281,7 @@ def test_start_up_drops_what_queued_while_loading_and_warns_of_no_clock_jump(tmp
 @pytest.mark.slow
 def test_two_hands_on_the_default_run_are_served_as_two_hands(tmp_path):
     """``emulate --session two-hands`` into ``live`` with the generalist: every frame was rejected, one warning each."""
-    poses, counters, err = run_link(
-        ROOT / "models" / "general", tmp_path, ["--pty", "--session", "two-hands"], frames=20
-    )
+    poses, counters, err = run_link(COMMITTED / "general", tmp_path, ["--pty", "--session", "two-hands"], frames=20)
     assert counters["poses_out"] == 20 and counters["rejected_shape"] == 0
     assert [p["hand"] for p in poses[:4]] == ["right", "left", "right", "left"]
     assert "markers, expected" not in err

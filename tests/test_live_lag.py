@@ -151,20 +151,19 @@ def test_record_pose_reads_missing_values_as_nan():
     assert np.isnan(record_pose(r)[:3]).all() and record_pose(r)[6] == 1.0
 
 
-def test_the_offline_estimate_gives_the_adapters_lagged_poses_with_gaps_and_invalid_frames():
+def test_the_offline_estimate_gives_the_adapters_lagged_poses_with_gaps_and_invalid_frames(derived_runs):
     """``maghand estimate --lag N`` (estimate_recording) and the adapter's loop (estimate_frame, then FixedLag) on
     the same frames, a lost stretch and frames without a hand among them: the same poses, lags 1 to 3."""
     from maghand.live.estimate import LiveEstimator
     from maghand.live.offline import estimate_recording
     from maghand.sim.simulator import Simulator
-    from tests.conftest import ROOT
 
     n = 24
     rec = Simulator().session("free", n, seed=4)
     rec.voltages[[7, 8]] = 0.0  # no hand over the array: invalid records
     sequence = np.arange(n) + np.where(np.arange(n) >= 15, 3, 0)  # 3 frames lost before frame 15
     rec.extras["sequence"] = sequence
-    run = {"right": ROOT / "models" / "general"}
+    run = {"right": derived_runs / "general"}
     live = LiveEstimator(run, runtime="litert", hand_scale=1.0)
     records, states = [], []
     for k in range(n):
@@ -244,7 +243,9 @@ def test_with_the_filters_states_each_hand_gets_the_filters_rts_smoother_in_its_
     assert not np.allclose(sg[:6, :3], got[:6, 0, :3], atol=1e-5)
 
 
-def test_estimate_lag_is_refine_sessions_filter_smoother_and_the_network_alone_stays_savitzky_golay(tmp_path):
+def test_estimate_lag_is_refine_sessions_filter_smoother_and_the_network_alone_stays_savitzky_golay(
+    tmp_path, derived_runs
+):
     """``maghand estimate --lag 3`` with the refined filter: refine_session(lag=3)'s ``pose`` (an independent
     path: the whole session's RTS over the network's poses); lag 0: its ``live_pose``; ``--estimator net --lag
     3``: Savitzky-Golay over the network's poses."""
@@ -253,12 +254,11 @@ def test_estimate_lag_is_refine_sessions_filter_smoother_and_the_network_alone_s
     from maghand.io import recording
     from maghand.live.estimate import LiveEstimator
     from maghand.sim.simulator import Simulator
-    from tests.conftest import ROOT
 
     rec = Simulator().session("free", 20, seed=5)
     path = tmp_path / "s.h5"
     recording.save(rec, path)
-    known = ["--model", str(ROOT / "models" / "general"), "--hand", "right", "--hand-scale", "1.0"]
+    known = ["--model", str(derived_runs / "general"), "--hand", "right", "--hand-scale", "1.0"]
     known += ["--runtime", "litert", "--workers", "1"]
     out = {}
     net = ["--estimator", "net"]
@@ -267,7 +267,7 @@ def test_estimate_lag_is_refine_sessions_filter_smoother_and_the_network_alone_s
         out[name] = recording.load(tmp_path / f"{name}.h5")
     assert all(o.valid.all() for o in out.values())
     network = out["net0"].extras["estimate"]
-    live = LiveEstimator({"right": ROOT / "models" / "general"}, runtime="litert", hand_scale=1.0)
+    live = LiveEstimator({"right": derived_runs / "general"}, runtime="litert", hand_scale=1.0)
     independent = refine_session(live.hands[0].refined, rec.voltages, network, lag=3)
     np.testing.assert_allclose(out["0"].extras["estimate"], independent["live_pose"], atol=1e-9)
     np.testing.assert_allclose(out["3"].extras["estimate"][:, :7], independent["pose"][:, :7], atol=2e-6)

@@ -9,13 +9,15 @@ import numpy as np
 import pytest
 
 from maghand.pose import POSE_NAMES
-from tests.conftest import ROOT
+from tests.conftest import COMMITTED
 from maghand.live.testing import start_adapter, start_emulator
 from tests.test_live_e2e import counters_of, wait_until_quiet
 
+pytestmark = pytest.mark.usefixtures("derived_runs")  # serves a committed run (tests/conftest.py)
+
 pylsl = pytest.importorskip("pylsl")
 
-GENERAL = ROOT / "models" / "general"
+GENERAL = COMMITTED / "general"
 
 
 def channel_metadata(info) -> list[dict]:

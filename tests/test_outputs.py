@@ -9,7 +9,7 @@ import pytest
 from maghand.io import recording
 from maghand.io.outputs import OutputError, check_output, write_text_atomically
 from maghand.sim.simulator import Simulator
-from tests.conftest import ROOT
+from tests.conftest import COMMITTED, ROOT
 
 
 def run(*args):
@@ -89,7 +89,7 @@ def test_with_overwrite_a_mistyped_port_still_leaves_the_previous_files_alone(se
         lines,
         "--overwrite",
         "--model",
-        ROOT / "models" / "general",
+        COMMITTED / "general",
     )
     assert result.returncode == 2 and "no such port" in result.stderr and "Traceback" not in result.stderr
     assert recording.load(keep).n_frames == 300 and lines.read_text() == '{"seq": 0}\n'
@@ -131,7 +131,7 @@ def test_sigkill_at_random_moments_of_any_write_leaves_the_previous_file_whole(s
     target, profile, text = tmp_path / "target.h5", tmp_path / "device.json", tmp_path / "out.txt"
     recording.save(versions[0], target)
     rng = np.random.default_rng(27)
-    for delay in rng.uniform(0.0, 1.5, 12):
+    for delay in rng.uniform(0.0, 0.75, 12):  # each moment within several write cycles of the three files
         proc = subprocess.Popen(
             [sys.executable, "-c", WRITER, str(session_file), str(other), str(target), str(profile), str(text)],
             cwd=ROOT,

@@ -11,7 +11,7 @@ import pytest
 from tests.conftest import reproduce_command
 
 ROOT = Path(__file__).resolve().parents[1]
-EPOCHS = 8  # quick epochs take a second or two: the kill after the second lands mid-run
+EPOCHS = 4  # quick epochs take a second or two: the kill after the second lands mid-run (two more and the export left)
 
 
 def train_command(tmp: Path, run: str) -> list[str]:

@@ -1,7 +1,6 @@
 """The portable exports (LiteRT, ONNX) of the committed runs against their SavedModels, and the runtime choice."""
 
 import shutil
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,8 +10,10 @@ from maghand.net.portable_runtimes import OUTPUTS
 from maghand.net.run import ModelError
 from maghand.net.runtimes import open_runtime
 
-ROOT = Path(__file__).resolve().parents[1]
-RUNS = [ROOT / "models" / "paper", ROOT / "models" / "general"]
+from tests.conftest import COMMITTED
+
+pytestmark = pytest.mark.usefixtures("derived_runs")  # serves a committed run (tests/conftest.py)
+RUNS = [COMMITTED / "paper", COMMITTED / "general"]
 
 
 @pytest.fixture(scope="module")

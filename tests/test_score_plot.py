@@ -1,6 +1,7 @@
 """maghand score (the paper's metrics of a recording's estimate) and maghand plot (a session over time)."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,16 +14,21 @@ from maghand.io import recording
 from maghand.metrics import per_frame_errors, summary_report
 from maghand.sim.simulator import Simulator
 
+# score estimates a recording without an estimate with the default run: the derived copy (tests/conftest.py)
+pytestmark = pytest.mark.usefixtures("committed_cwd")
+
 PNG = b"\x89PNG\r\n\x1a\n"
 
 
 @pytest.fixture(scope="module")
-def files(tmp_path_factory):
-    """A simulated session (truth: pose_true and a noisier recorded pose) and maghand estimate's output of it."""
+def files(tmp_path_factory: pytest.TempPathFactory, derived_runs: Path) -> tuple[Path, Path]:
+    """A simulated session (truth: pose_true and a noisier recorded pose) and maghand estimate's output of it (the
+    default run, as the tests serve it)."""
     folder = tmp_path_factory.mktemp("score")
     session, poses = folder / "session.h5", folder / "poses.h5"
     recording.save(Simulator().session("free", 40, seed=11), session)
-    assert estimate_main(["--recording", str(session), "--out", str(poses), "--quiet"]) == 0
+    model = str(derived_runs / "general")
+    assert estimate_main(["--recording", str(session), "--out", str(poses), "--quiet", "--model", model]) == 0
     return session, poses
 
 

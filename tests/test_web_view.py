@@ -19,16 +19,18 @@ import numpy as np
 import pytest
 
 from tests.browser import CHROMIUM, free_port, launch
-from tests.conftest import ROOT
+from tests.conftest import COMMITTED, ROOT
 from maghand.live.testing import start_adapter, start_emulator
 from tests.test_live_e2e import wait_until_quiet
+
+pytestmark = pytest.mark.usefixtures("derived_runs")  # serves a committed run (tests/conftest.py)
 
 try:
     from playwright import sync_api
 except ImportError:
     sync_api = None  # type: ignore[assignment]
 
-GENERAL = ROOT / "models" / "general"
+GENERAL = COMMITTED / "general"
 
 
 @pytest.fixture(scope="module")
