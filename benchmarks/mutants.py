@@ -634,7 +634,7 @@ def run_mutant(tree: Path, mutant: Mutant, timeout_s: float) -> tuple[str, float
     killer = ""
     try:
         done = subprocess.run(
-            [sys.executable, "-m", "pytest", "-x", "-q", "-rf", "-p", "no:cacheprovider", *mutant.tests],
+            [sys.executable, "-m", "pytest", "-n", "0", "-x", "-q", "-rf", "-p", "no:cacheprovider", *mutant.tests],
             cwd=tree,
             env=env,
             capture_output=True,
@@ -658,7 +658,7 @@ def run_mutant(tree: Path, mutant: Mutant, timeout_s: float) -> tuple[str, float
         target.write_text(original)
     if verdict == "killed" and killer:
         again = subprocess.run(
-            [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", killer],
+            [sys.executable, "-m", "pytest", "-n", "0", "-q", "-p", "no:cacheprovider", killer],
             cwd=tree,
             env=env,
             capture_output=True,
@@ -667,7 +667,7 @@ def run_mutant(tree: Path, mutant: Mutant, timeout_s: float) -> tuple[str, float
         )
         if again.returncode in (4, 5):  # an id pytest prints escaped (a newline in a parameter): rerun its module
             again = subprocess.run(
-                [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", killer.split("::")[0]],
+                [sys.executable, "-m", "pytest", "-n", "0", "-q", "-p", "no:cacheprovider", killer.split("::")[0]],
                 cwd=tree,
                 env=env,
                 capture_output=True,
@@ -693,7 +693,7 @@ def main(argv=None) -> int:
         copy_tree(tree)
         tests = sorted({t for _, m in chosen for t in m.tests})
         baseline = subprocess.run(
-            [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *tests],
+            [sys.executable, "-m", "pytest", "-n", "0", "-q", "-p", "no:cacheprovider", *tests],
             cwd=tree,
             env={**os.environ, "PYTHONPATH": str(tree)},
             capture_output=True,
