@@ -48,13 +48,18 @@ def wait_for_lines(path, count, limit_s=60.0):
         time.sleep(0.1)
 
 
-def run_link(model_dir, tmp_path, emulator_args, adapter_args=(), frames=90, adapter_models=None):
+def run_link(model_dir, tmp_path, emulator_args, adapter_args=(), frames=90, adapter_models=None, expect_lines=None):
+    """The emulator's ``frames`` into the adapter: its poses, counters and stderr. ``expect_lines``: the lines a
+    clean link gives, waited for before the output's quiet spell is (a CPU-starved adapter can pause longer
+    than the spell while frames still wait on the port)."""
     emulator, port = start_emulator("--frames", str(frames), "--rate", "60", *emulator_args)
     out = tmp_path / "poses.jsonl"
     adapter = start_adapter(port, model_dir, out, "--duration", "20", *adapter_args, models=adapter_models)
     emulator.stdin.write("go\n")
     emulator.stdin.flush()
     emulator.wait(timeout=30)
+    if expect_lines is not None:
+        wait_for_lines(out, expect_lines)
     wait_until_quiet(out)
     adapter.send_signal(signal.SIGINT)
     _, err = adapter.communicate(timeout=20)
@@ -66,7 +71,7 @@ def run_link(model_dir, tmp_path, emulator_args, adapter_args=(), frames=90, ada
 def clean_pty_session(quick_run: dict, tmp_path_factory: pytest.TempPathFactory) -> tuple[list[dict], dict, str]:
     """90 frames over a clean pty link: the poses, the counters and the lines as written (read by two tests)."""
     folder = tmp_path_factory.mktemp("clean_pty")
-    poses, counters, _ = run_link(quick_run["model_dir"], folder, ["--pty"], frames=90)
+    poses, counters, _ = run_link(quick_run["model_dir"], folder, ["--pty"], frames=90, expect_lines=90)
     return poses, counters, (folder / "poses.jsonl").read_text()
 
 
@@ -82,7 +87,9 @@ def test_clean_pty_link_frames_in_equal_poses_out(clean_pty_session):
 
 @pytest.mark.slow
 def test_raw_frames_over_pty(quick_run, tmp_path):
-    poses, counters, _ = run_link(quick_run["model_dir"], tmp_path, ["--pty", "--frame-type", "raw"], frames=40)
+    poses, counters, _ = run_link(
+        quick_run["model_dir"], tmp_path, ["--pty", "--frame-type", "raw"], frames=40, expect_lines=40
+    )
     assert counters["poses_out"] == 40 and counters["lost_frames"] == 0, str(counters)
 
 
@@ -172,8 +179,9 @@ def test_two_hands_one_model_per_hand(quick_run, tmp_path):
         adapter_args=(),
         frames=30,
         adapter_models=("--model-right", model, "--model-left", model),
+        expect_lines=60,
     )
-    assert counters["poses_out"] == 30
+    assert counters["poses_out"] == 30, counters
     assert [p["hand"] for p in poses[:4]] == ["right", "left", "right", "left"]
 
 
@@ -281,7 +289,9 @@ def test_start_up_drops_what_queued_while_loading_and_warns_of_no_clock_jump(tmp
 @pytest.mark.slow
 def test_two_hands_on_the_default_run_are_served_as_two_hands(tmp_path):
     """``emulate --session two-hands`` into ``live`` with the generalist: every frame was rejected, one warning each."""
-    poses, counters, err = run_link(COMMITTED / "general", tmp_path, ["--pty", "--session", "two-hands"], frames=20)
+    poses, counters, err = run_link(
+        COMMITTED / "general", tmp_path, ["--pty", "--session", "two-hands"], frames=20, expect_lines=40
+    )
     assert counters["poses_out"] == 20 and counters["rejected_shape"] == 0
     assert [p["hand"] for p in poses[:4]] == ["right", "left", "right", "left"]
     assert "markers, expected" not in err
