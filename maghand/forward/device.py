@@ -131,6 +131,8 @@ class DeviceProfile:
     marker_gains: np.ndarray
     background_v: np.ndarray
     background_quadrature_v: np.ndarray
+    # a dataclass field list: the scalar fields repeat DeviceSpread's (a unit's values, a spread's sigmas);
+    # a shared base would reorder to_dict's JSON keys and the recordings' stored simulator attributes
     drift_std_v_per_s: float = 0.0
     excitation_jitter: float = 0.0
     quality_factor: float = 0.0
