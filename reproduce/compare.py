@@ -269,11 +269,10 @@ def summary(report: dict) -> str:
 #: The ratio table's columns: (estimator, measure) of metrics.json, palm position and finger angles (the bound's
 #: rotation is a quaternion distance, not comparable with an angle's median without a model of its spread).
 RATIO_MEASURES = ("palm_position_m", "finger_angle_deg")
-RATIO_COLUMNS = tuple(
-    f"{estimator}: {MEASURES[measure].label}"
-    for estimator in ("refined", f"refined, lag {OFFLINE_LAG}")
-    for measure in RATIO_MEASURES
-)
+RATIO_ESTIMATORS = ("refined", f"refined, lag {OFFLINE_LAG}")
+#: (estimator, measure) of each column, in order.
+RATIO_CELLS = tuple((estimator, measure) for estimator in RATIO_ESTIMATORS for measure in RATIO_MEASURES)
+RATIO_COLUMNS = tuple(f"{estimator}: {MEASURES[measure].label}" for estimator, measure in RATIO_CELLS)
 
 
 def window_ratios(entry: dict) -> list[str | None]:
@@ -282,10 +281,9 @@ def window_ratios(entry: dict) -> list[str | None]:
     window = (entry.get("bound_paper_metric") or {}).get("window")
     same = entry.get("on_classical_frames", {})
     out: list[str | None] = []
-    for estimator in ("refined", f"refined, lag {OFFLINE_LAG}"):
-        for measure in RATIO_MEASURES:
-            scored = same.get(estimator, {}).get(measure)
-            out.append(None if window is None or scored is None else f"{scored['median'] / window[measure]:.2f}x")
+    for estimator, measure in RATIO_CELLS:
+        scored = same.get(estimator, {}).get(measure)
+        out.append(None if window is None or scored is None else f"{scored['median'] / window[measure]:.2f}x")
     return out
 
 
