@@ -74,7 +74,9 @@ def main(argv=None) -> int:
         print(f"{args.model}/metadata.json not found: train a run first")
         return 2
     cpu = cpu_model()
-    print(f"model {args.model}; {args.seconds:.0f} s per setting; latency = pose emitted - frame written; {cpu}")
+    print(
+        f"model {args.model}; {args.seconds:.0f} s per setting; latency = pose emitted - frame acquired (its device stamp, on schedule); {cpu}"
+    )
     print(
         f"{'estimator':>9s} {'runtime':>8s} {'rate':>5s} {'type':>12s} {'sent':>6s} {'lost':>5s} {'p50 ms':>7s} "
         f"{'p99 ms':>7s} {'CPU ms/frame':>12s}"

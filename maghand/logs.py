@@ -7,9 +7,11 @@ choice and the prefix its lines carry (``adapter: ...``).
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import sys
+import tempfile
 
 
 def quiet_tensorflow() -> None:
@@ -50,6 +52,34 @@ def import_tensorflow_quietly() -> None:
                 os.dup2(saved, 2)
     finally:
         os.close(saved)
+
+
+@contextlib.contextmanager
+def native_notices_to(logger: logging.Logger):
+    """Route what a native library writes straight to fd 2 inside the block through ``logger``.
+
+    LiteRT prints "INFO: Created TensorFlow Lite XNNPACK delegate for CPU." from C++ when its interpreter first
+    allocates tensors; it has no Python switch (TFLite's minimum log severity is not exposed to Python), so the
+    descriptor is pointed at a temporary file for the block. Afterwards each captured line is logged: an
+    ``INFO:`` notice at DEBUG (seen with ``--verbose``), anything else at WARNING, so no error is hidden.
+    With ``--verbose`` nothing is captured.
+    """
+    if _show_tensorflow:
+        yield
+        return
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as captured:
+        os.dup2(captured.fileno(), 2)
+        try:
+            yield
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            captured.seek(0)
+            for line in captured.read().decode("utf-8", "replace").splitlines():
+                if line.strip():
+                    logger.log(logging.DEBUG if line.startswith("INFO:") else logging.WARNING, line.strip())
 
 
 def configure(verbose: bool = False, quiet: bool = False, prefix: str | None = None, tensorflow: bool = False) -> None:

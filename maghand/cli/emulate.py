@@ -6,8 +6,9 @@
 
 The session is a simulated one (``--session paper`` or ``free``) or a
 recorded HDF5 file. Device timestamps are this host's monotonic clock in
-microseconds at the moment each frame is written, so a reader on the same
-machine can measure end-to-end latency. ``--socket`` serves pyserial's
+microseconds at each frame's scheduled acquisition (evenly spaced at
+``--rate``, even when the player falls behind and catches up), so a reader
+on the same machine can measure end-to-end latency. ``--socket`` serves pyserial's
 ``socket://127.0.0.1:PORT`` (localhost only unless ``--host`` says otherwise).
 """
 

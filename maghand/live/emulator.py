@@ -2,7 +2,10 @@
 ``socket://`` ports, the seeded fault injection, and the player that writes a session's frames in real time.
 
 The session is a simulated one or a recorded HDF5 file. Device timestamps are this host's monotonic clock in
-microseconds at the moment each frame is written, so a reader on the same machine can measure end-to-end latency.
+microseconds at each frame's scheduled acquisition (``start + sequence / rate``), as a device stamps the moment it
+samples, not the moment its bytes leave: a player that falls behind under load and catches up writes a burst of
+frames whose stamps are still evenly spaced (the LSL rate and the device-clock timeline read them), and a reader on
+the same machine measures end-to-end latency from acquisition.
 """
 
 from __future__ import annotations
@@ -208,7 +211,7 @@ def play(
 
     ``start`` is the monotonic time (s) of frame 0 (default: now). Each frame
     carries ``stamp_us(scheduled_monotonic_s)`` as its device time (default:
-    the monotonic clock in microseconds when it is written). ``record``, if
+    that scheduled monotonic time in microseconds). ``record``, if
     given, is filled with the emulator's log: the count of every fault kind
     and the sequence numbers a receiver of exactly the written bytes can
     decode (``decodable``), against which a reader's counters are checked.
@@ -232,7 +235,8 @@ def play(
             delay = start + sequence * period - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
-            stamp = time.monotonic_ns() // 1000 if stamp_us is None else stamp_us(start + sequence * period)
+            scheduled = start + sequence * period  # s, monotonic: the frame's acquisition on the device's clock
+            stamp = round(scheduled * 1e6) if stamp_us is None else stamp_us(scheduled)
             packet = packets(frame, frequencies, frame_type, sequence, stamp)
             sent = faults.corrupt(packet, rng)
             if sent is not None:

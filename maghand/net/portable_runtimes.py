@@ -8,17 +8,21 @@ a file it derives with them.
 
 from __future__ import annotations
 
+import logging
 import os
 from pathlib import Path
 
 import numpy as np
 
+from maghand import logs
 from maghand.net.run import OUTPUT_SIZES, PORTABLE_FILES, ModelError
 from maghand.pose import POSE_SIZE
 
 OUTPUTS = tuple(OUTPUT_SIZES)  # the pose vector's order: position, quaternion, finger angles
 #: Threads of the portable runtimes (this project's machines have 2 cores; the reader thread needs little).
 DEFAULT_THREADS = min(2, os.cpu_count() or 1)
+
+log = logging.getLogger(__name__)
 
 
 class Runtime:
@@ -54,7 +58,8 @@ class LiteRTRuntime(Runtime):
         from ai_edge_litert.interpreter import Interpreter
 
         self._it = Interpreter(model_path=str(run_dir / PORTABLE_FILES["litert"]), num_threads=threads)
-        self._it.allocate_tensors()
+        with logs.native_notices_to(log):  # LiteRT's XNNPACK notice, printed from C++ (maghand.logs)
+            self._it.allocate_tensors()
         self._input = self._it.get_input_details()[0]["index"]
         by_size = {int(d["shape"][-1]): d["index"] for d in self._it.get_output_details()}
         if sorted(by_size) != sorted(OUTPUT_SIZES.values()):
