@@ -365,5 +365,18 @@ def test_a_device_clock_jump_is_a_change_beyond_jump_s_not_at_it():
     clock = DeviceClock(jump_s=1.0)
     assert clock.map(0.5, 5.5) == 5.5
     assert clock.map(1.0, 7.0) == 6.0 and clock.jumps == 0  # 1 s late: mapped on the 5 s offset
-    assert clock.map(1.5, 7.500001) == pytest.approx(7.500001, abs=1e-9) and clock.jumps == 1  # its own lag
+    clock = DeviceClock(jump_s=1.0)
+    assert clock.map(0.5, 5.5) == 5.5
+    assert clock.map(1.0, 7.000001) == pytest.approx(7.000001, abs=1e-9) and clock.jumps == 1  # its own lag
     assert clock.offset_s == pytest.approx(6.000001, abs=1e-9)
+
+
+def test_a_backlog_grown_beyond_jump_s_one_sample_at_a_time_is_no_jump():
+    """The same lag beyond jump_s reached by a microsecond more than the previous sample's (a receiver falling
+    behind) is no jump: the mapping stays on the 5 s offset."""
+    from maghand.io.clock import DeviceClock
+
+    clock = DeviceClock(jump_s=1.0)
+    clock.map(0.5, 5.5)
+    assert clock.map(1.0, 7.0) == 6.0
+    assert clock.map(1.5, 7.500001) == pytest.approx(6.5, abs=1e-9) and clock.jumps == 0

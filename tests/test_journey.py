@@ -16,7 +16,7 @@ import pytest
 from maghand.io import recording
 from tests.conftest import COMMITTED, ROOT
 from maghand.live.testing import start_adapter, start_emulator
-from tests.test_live_e2e import wait_until_quiet
+from tests.test_live_e2e import wait_for_lines, wait_until_quiet
 
 pytestmark = pytest.mark.usefixtures("derived_runs")  # serves a committed run (tests/conftest.py)
 
@@ -59,6 +59,7 @@ def test_emulate_record_estimate_export_view(tmp_path):
     emulator.stdin.write("go\n")
     emulator.stdin.flush()
     emulator.wait(timeout=60)
+    wait_for_lines(lines, FRAMES)  # every frame's line, then the quiet spell (a starved adapter can pause)
     wait_until_quiet(lines)
     adapter.send_signal(signal.SIGINT)
     adapter.communicate(timeout=30)

@@ -64,11 +64,9 @@ def test_lsl_stream_equals_the_json_lines_and_carries_device_times(tmp_path):
     records = [json.loads(line) for line in out.read_text().splitlines()]
     assert counters_of(err)["poses_out"] == len(records) > frames * 0.9
 
-    # the nominal rate is measured from the first frames' device times; the emulator stamps them when it writes, so
-    # on a busy machine they are a little irregular (a real device's crystal is not)
-    assert (
-        info.type() == "MoCap" and info.channel_count() == 34 and info.nominal_srate() == pytest.approx(rate, rel=0.03)
-    )
+    # the nominal rate is measured from the first frames' device times, which the emulator stamps on its schedule
+    # (as a device's crystal does), however late a busy machine let it write them: the whole rate exactly
+    assert info.type() == "MoCap" and info.channel_count() == 34 and info.nominal_srate() == rate
     meta = channel_metadata(info)
     assert [m["label"] for m in meta] == list(POSE_NAMES) + ["valid", "residual"]
     assert [m["type"] for m in meta[:7]] == [

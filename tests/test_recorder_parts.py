@@ -129,6 +129,29 @@ def test_device_clock_envelope_is_exact_on_a_line_and_below_every_sample():
     )
 
 
+@pytest.mark.parametrize("drift", [900e-6, -900e-6])
+def test_device_clock_follows_a_drift_within_its_bound(drift):
+    """The accepting side of the drift bound: a clock 900 ppm off (beyond any crystal) is still followed."""
+    device = np.arange(0, 30, 1 / 120)
+    arrival = 50.0 + device * (1 + drift) + 0.0004
+    clock = DeviceClock()
+    mapped = np.array([clock.map(d, a) for d, a in zip(device, arrival)])
+    np.testing.assert_allclose(mapped[device > 3.0], arrival[device > 3.0], atol=1e-9)
+
+
+def test_device_clock_does_not_read_a_growing_backlog_as_drift():
+    """A receiver that falls ever further behind (0.5 s of backlog per second, the whole window long: a starved
+    adapter at 240 Hz) raises the lower envelope too; read as drift, every mapped time would carry the backlog.
+    Held at 1000 ppm, the mapping stays on the first, fastest arrival: within the bound's 1 ms per second."""
+    device = np.arange(0, 8, 1 / 240)
+    true_host = 900.0 + device
+    arrival = true_host + 0.0004 + 0.5 * device
+    clock = DeviceClock()
+    mapped = np.array([clock.map(d, a) for d, a in zip(device, arrival)])
+    error = mapped - true_host - 0.0004
+    assert np.all(np.abs(error) <= 1e-3 * device + 1e-9), error.max()
+
+
 def test_stream_clock_maps_the_first_samples_in_hindsight():
     device = np.arange(0, 3, 1 / 60)
     delay = np.full(device.size, 0.0003)

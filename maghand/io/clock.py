@@ -60,10 +60,16 @@ class DeviceClock:
     it is the minimum so far (no drift).
 
     A device clock that jumps (reset to zero, a glitch of +1000 s) changes ``arrival - device_time`` by far
-    more than any latency: a change beyond ``jump_s`` re-anchors the mapping at once (the history is
-    dropped), is counted in ``jumps`` and logged. ``uncertainty_s`` is how far the mapping of the newest
+    more than any latency, from one sample to the next: a change beyond ``jump_s`` from both the previous
+    sample's and the envelope's re-anchors the mapping at once (the history is dropped), is counted in
+    ``jumps`` and logged. A backlog that grows a little with every sample is no jump, however large it grows. ``uncertainty_s`` is how far the mapping of the newest
     sample would move without the two fastest samples the envelope rests on (s): large when the window held
     only those two fast arrivals. A constant smallest transport delay is not observable and is not in it.
+
+    The envelope's slope is held within ``max_drift`` (1e-3: 1000 ppm, ten times a poor crystal's): a receiver
+    that falls ever further behind (a backlog growing for the whole window on a starved machine) also makes a
+    rising lower envelope, and read as drift it would carry the backlog into every mapped time. Held, the line
+    rests on the fastest arrival at that slope.
     """
 
     def __init__(
@@ -73,15 +79,18 @@ class DeviceClock:
         name: str = "device",
         bucket_s: float = 0.5,
         min_buckets: int = 4,
+        max_drift: float = 1e-3,
     ):
         self.window_s = window_s
         self.jump_s = jump_s
         self.name = name
         self.bucket_s = bucket_s
         self.min_buckets = min_buckets
+        self.max_drift = max_drift
         self._buckets: deque[list[float]] = deque()  # [bucket index, device time, lag] of each bucket's fastest
         self._line = (0.0, 0.0, 0.0)  # (x0, lag at x0, slope): the envelope, kept as a point and a slope
         self.offset_s: float | None = None
+        self._last_lag: float | None = None  # the previous sample's arrival - device time (s)
         self.uncertainty_s: float | None = None
         self.jumps = 0
 
@@ -93,7 +102,13 @@ class DeviceClock:
     def map(self, device_time_s: float, arrival_s: float) -> float:
         """Host time of a sample stamped ``device_time_s`` that arrived at host time ``arrival_s``."""
         lag = arrival_s - device_time_s
-        if self.offset_s is not None and abs(lag - self.offset_at(device_time_s)) > self.jump_s:
+        last, self._last_lag = self._last_lag, lag
+        if (
+            self.offset_s is not None
+            and last is not None
+            and abs(lag - last) > self.jump_s
+            and abs(lag - self.offset_at(device_time_s)) > self.jump_s
+        ):
             self.jumps += 1
             log.warning(
                 f"{self.name} clock jumped by {self.offset_at(device_time_s) - lag:+.3f} s; mapping re-anchored"
@@ -122,10 +137,10 @@ class DeviceClock:
             x, y = min(points, key=lambda p: p[1])
             self._line, self.uncertainty_s = (x, y, 0.0), None
             return
-        self._line, support = _envelope(points)
+        self._line, support = _envelope(points, self.max_drift)
         others = [p for p in points if p not in support]
         newest = points[-1][0]
-        line, _ = _envelope(others)
+        line, _ = _envelope(others, self.max_drift)
         self.uncertainty_s = abs(_at(line, newest) - _at(self._line, newest))
 
 
@@ -134,9 +149,20 @@ def _at(line: tuple, x: float) -> float:
     return y0 + slope * (x - x0)
 
 
-def _envelope(points: list) -> tuple[tuple, tuple]:
+def _envelope(points: list, max_slope: float = float("inf")) -> tuple[tuple, tuple]:
     """The line (x0, y0, slope) below all ``points`` (sorted by x) closest to them on average (the lower hull's
-    edge under their mean x), and the two points it rests on."""
+    edge under their mean x), and the points it rests on; a slope beyond ``max_slope`` is held at it, the line
+    then resting on the one point lowest at that slope."""
+    line, support = _hull_edge(points)
+    if abs(line[2]) <= max_slope:
+        return line, support
+    slope = max_slope if line[2] > 0 else -max_slope
+    lowest = min(points, key=lambda p: p[1] - slope * p[0])
+    return (lowest[0], lowest[1], slope), (lowest,)
+
+
+def _hull_edge(points: list) -> tuple[tuple, tuple]:
+    """The lower convex hull's edge under the points' mean x (the line below all, closest on average)."""
     hull: list[tuple[float, float]] = []  # lower hull, Andrew's monotone chain
     for p in points:
         while len(hull) >= 2 and _cross(hull[-2], hull[-1], p) <= 0:
