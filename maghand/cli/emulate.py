@@ -36,6 +36,9 @@ from maghand.live.emulator import Faults, PtyPort, SocketPort, load_session, pla
 
 log = logging.getLogger(__name__)
 
+#: Frames/s of a simulated session unless ``--rate`` says otherwise (a recording plays at its own rate).
+DEFAULT_RATE_HZ = 30.0
+
 
 def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     """``maghand emulate``'s options."""
@@ -53,7 +56,12 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         "--frames", type=positive_int, default=498, help="frames of a simulated session (then it ends or loops)"
     )
     parser.add_argument("--seed", type=seed, default=2, help="seed of a simulated session's motion")
-    parser.add_argument("--rate", type=in_range(float, 1, 1000), default=30.0, help="frames/s (30 to 240 tested)")
+    parser.add_argument(
+        "--rate",
+        type=in_range(float, 1, 1000),
+        default=None,
+        help=f"frames/s (30 to 240 tested); default a recording's own rate, else {DEFAULT_RATE_HZ:g}",
+    )
     parser.add_argument(
         "--frame-type",
         choices=("demodulated", "raw"),
@@ -118,7 +126,16 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     logs.configure(args.verbose, args.quiet, "emulator")
     if args.log is not None:
         check_output(args.log, (args.session,), args.overwrite, "--log")
-    voltages, frequencies = load_session(args.session, args.frames, args.seed)
+    voltages, frequencies, own_rate = load_session(args.session, args.frames, args.seed)
+    if args.rate is None and own_rate is not None and 1 <= own_rate <= 1000:
+        args.rate = own_rate
+        log.info(f"{args.session}: played at its own {own_rate:.6g} frames/s (--rate to change it)")
+    elif args.rate is None:
+        if own_rate is not None:
+            log.warning(
+                f"{args.session}: its rate {own_rate:.6g} frames/s is outside 1-1000; played at {DEFAULT_RATE_HZ:g}"
+            )
+        args.rate = DEFAULT_RATE_HZ
     faults = Faults(
         args.bit_flip,
         args.drop_byte,

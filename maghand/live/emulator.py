@@ -160,23 +160,29 @@ class SocketPort:
         self._server.close()
 
 
-def load_session(spec: str, frames: int, seed: int) -> tuple[np.ndarray, list[float]]:
-    """Voltages (N, M, 32) V and marker frequencies (Hz) of a simulated protocol or an HDF5 recording."""
+def load_session(spec: str, frames: int, seed: int) -> tuple[np.ndarray, list[float], float | None]:
+    """Voltages (N, M, 32) V and marker frequencies (Hz) of a simulated protocol or an HDF5 recording, and the
+    recording's own frame rate (1/s, by its device clock: maghand.io.timeline; None for a simulated one)."""
     if spec == "two-hands":
         from maghand.sim.twohands import simulate_two_hands
 
         voltages, recs = simulate_two_hands(frames, seed)
-        return voltages, recs["right"].attrs["marker_frequencies_hz"] + recs["left"].attrs["marker_frequencies_hz"]
+        frequencies = recs["right"].attrs["marker_frequencies_hz"] + recs["left"].attrs["marker_frequencies_hz"]
+        return voltages, frequencies, None
     if spec in ("paper", "free"):
         from maghand.sim.simulator import Simulator
 
-        sim = Simulator()
-        rec = sim.session(spec, frames, seed)
-    else:
-        from maghand.io import recording
+        rec = Simulator().session(spec, frames, seed)
+        return rec.voltages, list(rec.attrs["marker_frequencies_hz"]), None
+    from maghand.io import recording
+    from maghand.io.timeline import TimelineError, timeline
 
-        rec = recording.load(spec)
-    return rec.voltages, list(rec.attrs["marker_frequencies_hz"])
+    rec = recording.load(spec)
+    try:
+        rate: float | None = timeline(rec, spec).rate_hz
+    except TimelineError:  # a single frame: no rate of its own
+        rate = None
+    return rec.voltages, list(rec.attrs["marker_frequencies_hz"]), rate
 
 
 def packets(voltages: np.ndarray, frequencies, frame_type: int, sequence: int, time_us: int) -> bytes:
