@@ -72,6 +72,9 @@ def test_one_command_never_writes_two_outputs_to_one_file(rec_path, tmp_path, ca
     x = tmp_path / "x.h5"
     assert main(["live", "--port", "/dev/ttyNOPE9", "--out", str(x), "--record", str(x)]) == 2
     assert "--record is also --out" in one_error_line(capsys, "maghand live")
+    for option in ("--out", "--record"):  # the profile written while tracking is an output too, not "the input"
+        assert main(["live", "--port", "/dev/ttyNOPE9", option, str(x), "--calibrate-out", str(x)]) == 2
+        assert f"--calibrate-out is also {option}" in one_error_line(capsys, "maghand live")
     link = tmp_path / "y.csv"
     os.symlink(tmp_path / "z.csv", link)
     assert main(["export", str(rec_path), "--csv", str(tmp_path / "z.csv"), "--bvh", str(link), "--overwrite"]) == 2

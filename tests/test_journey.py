@@ -4,6 +4,7 @@ HTTP, a frame read from its WebSocket); frame counts, durations and rates checke
 
 import json
 import signal
+import warnings
 import subprocess
 import sys
 import time
@@ -175,6 +176,17 @@ def test_the_page_names_the_side_and_gives_the_heat_maps_range():
     volts[2, 5] = -0.25
     message = frame_message(record, volts, slice(0, 7), Kinematics())
     assert message["hand_label"] == "left hand" and message["coil_range_v"] == pytest.approx([2.5e-4, 0.25])
+
+
+def test_the_page_gets_float32_voltages_near_their_limit_without_an_overflow():
+    # a recording's float32 voltages near 3e38 overflowed numpy's rounding (its warning on the command's stderr)
+    from maghand.live.webview import Kinematics, frame_message
+
+    volts = np.full((7, 32), 3e38, dtype=np.float32)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        message = frame_message({"seq": 0, "hand": "right"}, volts, slice(0, 7), Kinematics())
+    assert np.allclose(message["coils"], np.float64(np.float32(3e38)), rtol=1e-7)
 
 
 def test_view_of_a_live_recording_plays_the_estimate_at_the_devices_rate(tmp_path, capsys):

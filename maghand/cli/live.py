@@ -276,12 +276,13 @@ def check_options(parser: argparse.ArgumentParser, args: argparse.Namespace) -> 
         parser.error("--calibrate-out needs one hand and --estimator refined (its residual picks the frames)")
     if args.adapt and args.calibrate_out is None:
         parser.error("--adapt needs --calibrate-out")
-    inputs = (args.device, args.model, args.model_right, args.model_left, args.calibrate_out)
+    inputs = (args.device, args.model, args.model_right, args.model_left)
     check_outputs({"--out": args.out, "--record": args.record}, inputs, args.overwrite)
     if args.calibrate_out is not None:
         from maghand.live.autocal import check_calibration_output
 
-        check_calibration_output(args.calibrate_out, args.unit or args.port)
+        others = [("--out", args.out), ("--record", args.record)]
+        check_calibration_output(args.calibrate_out, args.unit or args.port, others)
     models = [m for m in (args.model, args.model_right, args.model_left) if m is not None]
     if args.model is not None and len(models) > 1:
         parser.error("give --model, or --model-right and/or --model-left")

@@ -20,6 +20,7 @@ import json
 import logging
 import math
 from collections import deque
+from collections.abc import Iterable
 from concurrent.futures import Future, ProcessPoolExecutor
 from pathlib import Path
 
@@ -64,10 +65,11 @@ def unit_of(path: Path) -> str | None:
     return report.get("unit") if isinstance(report, dict) else None
 
 
-def check_calibration_output(path: Path, unit: str) -> None:
-    """OutputError unless ``path`` may receive this unit's profile: no directory, and no existing file but one this
-    adapter wrote for the same unit (its ``--device`` profile may be its ``--calibrate-out``: a restart)."""
-    path = check_output(path, (), True, "--calibrate-out")  # a regular file in a writable folder (never a FIFO)
+def check_calibration_output(path: Path, unit: str, others: Iterable[tuple[str, Path | str | None]] = ()) -> None:
+    """OutputError unless ``path`` may receive this unit's profile: none of the command's ``others`` outputs
+    (``(option, path)``), no directory, and no existing file but one this adapter wrote for the same unit (its
+    ``--device`` profile may be its ``--calibrate-out``: a restart)."""
+    path = check_output(path, (), True, "--calibrate-out", others)  # a regular file in a writable folder
     if path.exists():
         owner = unit_of(path)
         if owner is None:

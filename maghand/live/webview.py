@@ -86,7 +86,7 @@ def frame_message(record: dict, volts: np.ndarray | None, channels: slice, kinem
         message["joints"] = np.round(out["joints"][0], 5).tolist()
         message["markers"] = np.round(out["marker_positions"][0], 5).tolist()
     if volts is not None:
-        coils = np.abs(np.asarray(volts)[channels])
+        coils = np.abs(np.asarray(volts, dtype=np.float64)[channels])  # float64: rounding float32 near 3e38 overflows
         message["coils"] = np.round(coils, 7).tolist()
         top = float(max(coils.max(initial=0.0), 1e-9))
         message["coil_range_v"] = [top / 10**HEAT_DECADES, top]  # the heat map's colour bar, V (log scale)
