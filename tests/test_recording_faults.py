@@ -87,6 +87,9 @@ def _bad_json(f):
             "marker_frequencies_hz",
             "positive frequencies",
         ),
+        (lambda f: f.attrs.__setitem__("rate_hz", np.nan), "rate_hz", "frame rate"),
+        (lambda f: f.attrs.__setitem__("rate_hz", 0.0), "rate_hz", "frame rate"),
+        (lambda f: f.attrs.__setitem__("rate_hz", 2e6), "rate_hz", "frame rate"),
     ],
 )
 def test_damaged_recordings_name_file_and_field(small_session, tmp_path, change, field, words):
@@ -95,6 +98,14 @@ def test_damaged_recordings_name_file_and_field(small_session, tmp_path, change,
     path = damaged_copy(small_session, tmp_path, change)
     with pytest.raises(RecordingError, match=f"damaged.h5: field '{field}'.*{words}"):
         load(path)
+
+
+@pytest.mark.parametrize("rate", [1e-3, 120, 1e6])
+def test_a_plausible_rate_attribute_is_read(small_session, tmp_path, rate):
+    from maghand.io.recording import load
+
+    path = damaged_copy(small_session, tmp_path, lambda f: f.attrs.__setitem__("rate_hz", rate))
+    assert load(path).attrs["rate_hz"] == rate
 
 
 def test_a_corrupt_chunk_names_the_field(small_session, tmp_path):

@@ -164,6 +164,9 @@ def validate(rec: Recording, source: str) -> None:
         value = rec.attrs.get(key)
         if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value < 10):
             _fail(source, key, f"expected a positive length in m, got {quote(value)}")
+    rate = rec.attrs.get("rate_hz")  # the writer's nominal rate (the timeline reads the frames' own times)
+    if rate is not None and (isinstance(rate, bool) or not isinstance(rate, (int, float)) or not 0 < rate <= 1e6):
+        _fail(source, "rate_hz", f"expected a frame rate in 1/s (0 to 1e6], got {quote(rate)}")
     freqs = rec.attrs.get("marker_frequencies_hz")
     if freqs is not None and (
         np.ndim(freqs) > 1
