@@ -42,7 +42,7 @@ def test_help_shows_a_default_in_argparse_words(capsys):
         main(["emulate", "--help"])
     assert done.value.code == 0
     text = capsys.readouterr().out
-    assert "(default: 498)" in text and "(default: 30.0)" in text
+    assert "(default: 498)" in text and "(default: 0.3)" in text  # --frames, --stall-s
     assert "(default: None)" not in text and "(default: False)" not in text
 
 

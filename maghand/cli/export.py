@@ -38,7 +38,8 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         "--hand",
         choices=("right", "left"),
         default=None,
-        help="the hand's side (default: the recording's 'hand' attribute)",
+        help="the hand's side; of a two-hand recording, also which hand's estimate (default: the recording's "
+        "'hand' attribute, its first hand's)",
     )
     parser.add_argument(
         "--hand-scale",
@@ -70,7 +71,7 @@ def main(argv=None, prog: str | None = None) -> int:
     side = args.hand or rec.attrs.get("hand", "right")
     if side not in ("right", "left"):
         raise ExportError(f"{args.recording}: hand {side!r} is not one hand; give --hand right or --hand left")
-    poses, valid, source = poses_of(rec, args.source, str(args.recording))
+    poses, valid, source = poses_of(rec, args.source, str(args.recording), hand=args.hand)
     frames = timeline(rec, str(args.recording))
     hand = HandModel(side).scaled(args.hand_scale) if args.hand_scale != 1.0 else HandModel(side)
     # the fixed-rate formats hold one frame per period of the device's clock: a lost frame is a gap there

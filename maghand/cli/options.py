@@ -112,6 +112,17 @@ def add_pose_source(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def add_hand_choice(parser: argparse.ArgumentParser, what: str) -> None:
+    """The ``--hand`` option of the commands that read a recording's estimate (plot, score, view): which hand of
+    a two-hand live recording (maghand.io.recording.hand_index); a one-hand recording has only its own."""
+    parser.add_argument(
+        "--hand",
+        choices=("right", "left"),
+        default=None,
+        help=f"of a two-hand recording, the hand to {what} (default: the first, channels 0-6)",
+    )
+
+
 #: The figure formats the commands write (matplotlib's, by the file's suffix).
 FIGURE_SUFFIXES = (".png", ".pdf", ".svg")
 

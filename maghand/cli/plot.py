@@ -21,7 +21,7 @@ from pathlib import Path
 
 from maghand import logs
 from maghand.cli.boundary import error_boundary
-from maghand.cli.options import figure_path
+from maghand.cli.options import add_hand_choice, figure_path
 from maghand.config import command_parser
 
 #: The finger angles shown unless told otherwise (names of maghand.pose.FINGER_NAMES).
@@ -44,6 +44,7 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         default=",".join(DEFAULT_ANGLES),
         help="finger angles to draw, comma-separated names of the pose vector (default: %(default)s)",
     )
+    add_hand_choice(parser, "draw")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     logs.add_arguments(parser)
     return parser
@@ -69,7 +70,7 @@ def main(argv=None, prog: str | None = None) -> int:
 
     check_output(args.out, (args.recording,), args.overwrite)
     rec = load(args.recording)
-    held = None if args.source == "pose" else recorded_estimate(rec)
+    held = None if args.source == "pose" else recorded_estimate(rec, args.hand, str(args.recording))
     if held is None and args.source == "estimate":
         raise MaghandError(f"{args.recording}: no extras/estimate (maghand estimate writes one); use --source pose")
     pose, valid = held if held is not None else (rec.pose, rec.valid)

@@ -25,7 +25,7 @@ from pathlib import Path
 
 from maghand import logs
 from maghand.cli.boundary import error_boundary
-from maghand.cli.options import figure_path
+from maghand.cli.options import add_hand_choice, figure_path
 from maghand.config import command_parser
 
 log = logging.getLogger("maghand.score")
@@ -69,6 +69,7 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     parser.add_argument(
         "--plot", type=figure_path, default=None, help="write the error CDFs as a figure (.png, .pdf or .svg)"
     )
+    add_hand_choice(parser, "score")
     parser.add_argument("--json", action="store_true", help="print the score as JSON (SI units) instead of tables")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing --plot file")
     logs.add_arguments(parser)
@@ -89,7 +90,7 @@ def main(argv=None, prog: str | None = None) -> int:
         check_output(args.plot, (args.recording,), args.overwrite, "--plot")
     rec = load(args.recording)
     truth, truth_valid, kind = truth_of(rec, args.truth, str(args.recording))
-    held = None if args.estimate_from == "estimator" else recorded_estimate(rec)
+    held = None if args.estimate_from == "estimator" else recorded_estimate(rec, args.hand, str(args.recording))
     if held is None and args.estimate_from == "recording":
         raise MaghandError(
             f"{args.recording}: no extras/estimate (maghand estimate writes one); give --estimate-from estimator"

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from maghand import logs
-from maghand.cli.options import add_pose_source, host, port, positive_float
+from maghand.cli.options import add_hand_choice, add_pose_source, host, port, positive_float
 from maghand.config import command_parser
 from maghand.pose import FINGER_SLICE, PALM_POSITION_SLICE, PALM_QUATERNION_SLICE
 
@@ -35,6 +35,7 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     parser.add_argument("--port", type=port, default=8765, help="TCP port of the page (default 8765; 0: any free)")
     parser.add_argument("--host", type=host, default="127.0.0.1", help="interface to serve on (default localhost only)")
     add_pose_source(parser)
+    add_hand_choice(parser, "show")
     parser.add_argument("--speed", type=positive_float, default=1.0, help="playback speed relative to real time")
     parser.add_argument("--duration", type=positive_float, default=None, help="stop after this many seconds")
     logs.add_arguments(parser)
@@ -44,10 +45,11 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
 class Replay:
     """A recording's frames as the page's messages, with the page's play/pause and seek."""
 
-    def __init__(self, rec, poses, valid, speed: float, name: str = "recording"):
+    def __init__(self, rec, poses, valid, speed: float, name: str = "recording", hand: str | None = None):
         from maghand.io.timeline import timeline
 
         self.rec, self.poses, self.valid = rec, poses, valid
+        self.hand = hand or rec.attrs.get("hand", "right")  # the side shown (of a two-hand recording, the one chosen)
         frames = timeline(rec, name)  # the device's clock where the recording has it
         self.rate_hz = frames.rate_hz * speed
         #: Seconds from each frame to the next at this speed (the last to the first: one period).
@@ -70,7 +72,7 @@ class Replay:
         return {
             "seq": int(self.rec.extras.get("sequence", range(self.rec.n_frames))[k]),
             "device_time_us": int(round(float(self.rec.extras.get("device_time_s", self.rec.time)[k]) * 1e6)),
-            "hand": self.rec.attrs.get("hand", "right"),
+            "hand": self.hand,
             "valid": good,
             "warnings": [] if good else ["not valid"],
             "residual": _finite_or_none(self.rec.extras.get("residual"), k),
@@ -96,12 +98,12 @@ def main(argv=None, prog: str | None = None) -> int:
     args = parser.parse_args(argv)
     logs.configure(args.verbose, args.quiet, "view")
     from maghand.exports import poses_of
-    from maghand.io.recording import load
+    from maghand.io.recording import hand_index, load
     from maghand.live.webview import Kinematics, ViewServer, frame_message
 
     rec = load(args.recording)
-    poses, valid, _ = poses_of(rec, args.source, str(args.recording), verb="show")
-    replay = Replay(rec, poses, valid, args.speed, str(args.recording))
+    poses, valid, _ = poses_of(rec, args.source, str(args.recording), verb="show", hand=args.hand)
+    replay = Replay(rec, poses, valid, args.speed, str(args.recording), args.hand)
     server = ViewServer(args.port, args.host, "replay", on_message=replay.control)
     server.info.update({"name": args.recording.name, "frames": rec.n_frames, "rate_hz": replay.rate_hz})
     print(f"view: {server.url}  ({rec.n_frames} frames at {replay.rate_hz:.1f} frames/s)", flush=True)
@@ -109,7 +111,9 @@ def main(argv=None, prog: str | None = None) -> int:
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     kinematics = Kinematics()
-    channels = slice(0, 7)
+    per_hand = rec.n_markers // max(len(rec.attrs.get("hands") or ()), 1)
+    first = per_hand * hand_index(rec, args.hand, str(args.recording))
+    channels = slice(first, first + per_hand)  # the shown hand's marker channels
     deadline = time.monotonic() + args.duration if args.duration else None
     shown = None
     try:

@@ -14,7 +14,8 @@ import numpy as np
 
 from maghand.errors import MaghandError
 
-from maghand.io.recording import Recording
+from maghand.io.recording import Recording, hand_index
+from maghand.pose import POSE_SIZE
 
 log = logging.getLogger(__name__)
 
@@ -26,12 +27,12 @@ class ExportError(MaghandError, ValueError):
 
 
 def poses_of(
-    rec: Recording, source: str | None = None, name: str = "recording", verb: str = "export"
+    rec: Recording, source: str | None = None, name: str = "recording", verb: str = "export", hand: str | None = None
 ) -> tuple[np.ndarray, np.ndarray, str]:
     """The pose vectors (N, 32), their validity (N,) and the source that a command ``verb``s: the recording's
     ``pose`` (ground truth, or what ``maghand estimate`` wrote) or, with ``source="estimate"``, the adapter's
-    ``extras/estimate`` (the first hand's 32 values; valid where ``extras/estimate_valid`` says so, if recorded,
-    and finite). ``source=None``: the pose, or the estimate where no frame has a valid pose (a recording of
+    ``extras/estimate`` (the 32 values of ``hand`` in a two-hand recording, maghand.io.recording.hand_index, by
+    default the first; valid where ``extras/estimate_valid`` says so, if recorded, and finite). ``source=None``: the pose, or the estimate where no frame has a valid pose (a recording of
     ``maghand live --record``). A frame is valid where its pose is valid and finite."""
     has_estimate = "estimate" in rec.extras
     if source is None:
@@ -46,11 +47,12 @@ def poses_of(
                 f"{name}: no extras/estimate (a recording of maghand live --record or maghand "
                 "estimate has one); use --source pose"
             )
-        poses = np.asarray(rec.extras["estimate"], dtype=float)[:, :32]
+        k = hand_index(rec, hand, name)
+        poses = np.asarray(rec.extras["estimate"], dtype=float)[:, k * POSE_SIZE : (k + 1) * POSE_SIZE]
         valid = np.ones(rec.n_frames, bool)
         if "estimate_valid" in rec.extras:
             flags = np.asarray(rec.extras["estimate_valid"])
-            valid = flags.reshape(rec.n_frames, -1)[:, 0] > 0
+            valid = flags.reshape(rec.n_frames, -1)[:, k] > 0
     else:
         raise ExportError(f"unknown pose source {source!r}; expected one of {SOURCES}")
     valid = _finite_valid(poses, valid)

@@ -404,6 +404,22 @@ def history_windows(voltages: np.ndarray, history: int = HISTORY, padding: str =
     return windows
 
 
+def hand_index(rec: Recording, hand: str | None, source="recording") -> int:
+    """Which hand of a live recording's ``extras/estimate`` (its 32-value block, and its ``estimate_valid``
+    column) is ``hand`` (``right``/``left``): its place in the ``hands`` attribute of a two-hand recording; 0 for
+    a one-hand recording or ``hand=None`` (the first hand). A side the two-hand recording lacks is a
+    RecordingError naming its sides."""
+    hands = rec.attrs.get("hands")
+    if hand is None or hands is None:
+        return 0
+    hands = list(hands)
+    if hand not in hands:
+        raise RecordingError(f"{source}: field 'hands': its hands are {', '.join(map(str, hands))}; no {hand} hand")
+    if hands.count(hand) > 1:
+        raise RecordingError(f"{source}: field 'hands': two {hand} hands ({', '.join(hands)}); which is meant?")
+    return hands.index(hand)
+
+
 def check_compatible(rec, meta: dict, source) -> None:
     """A recording is estimated or scored by a run only if it comes from the device the run expects (marker
     channels, marker frequencies, coil pitch and radius; docs/model-contract.md); otherwise a RecordingError

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from maghand.errors import MaghandError
-from maghand.io.recording import HISTORY, Recording
+from maghand.io.recording import HISTORY, Recording, hand_index
 from maghand.metrics import per_frame_errors, summary_report
 from maghand.pose import FINGERS, POSE_SIZE
 from maghand.report import MEASURES, PAPER_MEDIANS, table
@@ -49,18 +49,22 @@ def truth_of(rec: Recording, truth: str = "auto", name: str = "recording") -> tu
     return pose, valid, "recorded"
 
 
-def recorded_estimate(rec: Recording) -> tuple[np.ndarray, np.ndarray] | None:
+def recorded_estimate(
+    rec: Recording, hand: str | None = None, source: str = "recording"
+) -> tuple[np.ndarray, np.ndarray] | None:
     """The estimate a recording holds (N, 32) and its validity (N,), or None: ``maghand estimate``'s output (its
-    ``valid``), or the adapter's per-frame estimate (one hand: its first 32 values; valid where finite)."""
+    ``valid``), or the adapter's per-frame estimate (of ``hand`` in a two-hand recording, by default the first:
+    maghand.io.recording.hand_index; valid where its flag is and finite)."""
     if "estimate" not in rec.extras:
         return None
-    pose = np.asarray(rec.extras["estimate"], dtype=float)[:, :POSE_SIZE]
+    k = hand_index(rec, hand, source)
+    pose = np.asarray(rec.extras["estimate"], dtype=float)[:, k * POSE_SIZE : (k + 1) * POSE_SIZE]
     finite = np.isfinite(pose).all(axis=1)
     if "input_pose" in rec.extras:  # written by maghand estimate: its valid is the estimate's
         return pose, rec.valid & finite
     if "estimate_valid" not in rec.extras:
         return pose, finite
-    flags = np.asarray(rec.extras["estimate_valid"]).reshape(rec.n_frames, -1)[:, 0] > 0  # (N, hands): the first
+    flags = np.asarray(rec.extras["estimate_valid"]).reshape(rec.n_frames, -1)[:, k] > 0  # (N, hands)
     return pose, flags & finite
 
 
