@@ -36,7 +36,8 @@ def test_each_place_reads_its_array_and_a_shared_one_is_read_once(tmp_path):
 @pytest.mark.parametrize(
     "index, fmt, words",
     [
-        ({"p": "aa"}, 2, r"weights format .*2\)?, expected 1"),  # h5py reads it back as np.int64(2)
+        ({"p": "aa"}, 2, "weights format 2, expected 1"),  # h5py reads it back as np.int64(2): named as 2
+        ({"p": "aa"}, 2.5, "weights format 2.5, expected 1"),
         ({"p": "aa"}, "1", "weights format '1', expected 1"),
         (["aa"], WEIGHTS_FORMAT, "its index is not a map of places to arrays"),
         ({"p": 3}, WEIGHTS_FORMAT, "its index is not a map of places to arrays"),

@@ -71,8 +71,10 @@ def weights_lookup(path: Path) -> Callable[[str], np.ndarray | None]:
     from maghand.io.hdf5 import open_contained
 
     with open_contained(path, WeightsError, "maghand weights file") as (f, datasets):
-        if f.attrs.get("format") != WEIGHTS_FORMAT:
-            raise WeightsError(f"{path}: weights format {f.attrs.get('format')!r}, expected {WEIGHTS_FORMAT}")
+        fmt = f.attrs.get("format")
+        if fmt != WEIGHTS_FORMAT:
+            fmt = fmt.item() if isinstance(fmt, np.generic) else fmt  # h5py gives numpy scalars: named as plain ones
+            raise WeightsError(f"{path}: weights format {fmt!r}, expected {WEIGHTS_FORMAT}")
         index = json.loads(f.attrs["index"])
         if not isinstance(index, dict) or not all(isinstance(v, str) for v in index.values()):
             raise WeightsError(f"{path}: its index is not a map of places to arrays")
