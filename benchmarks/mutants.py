@@ -523,8 +523,15 @@ MUTANTS = (
     Mutant(
         "trusted SavedModel: the weights not checked",
         "maghand/net/run.py",
-        '        verify_weights(run_dir, meta)\n        verify_files(run_dir, meta, ["savedmodel"])',
-        '        verify_files(run_dir, meta, ["savedmodel"])',
+        '            self.verify_weights()\n            self.verify_files(["savedmodel"])',
+        '            self.verify_files(["savedmodel"])',
+        ("tests/test_edges_trust.py",),
+    ),
+    Mutant(
+        "trusted SavedModel: a file its export did not write accepted",
+        "maghand/net/run.py",
+        '            self.verify_only_listed("savedmodel")',
+        "            pass",
         ("tests/test_edges_trust.py",),
     ),
     Mutant(

@@ -67,49 +67,49 @@ def test_a_link_inside_the_run_is_hashed_through_to_its_target(tmp_path):
     link itself passes, a changed target does not)."""
     run = make_run(tmp_path, {"weights.h5": b"w"})
     (run / "palm.keras").symlink_to(run / "weights.h5")
-    meta = {"files_sha256": {"weights.h5": sha(b"w"), "palm.keras": sha(b"w")}}
-    runs.verify_files(run, meta, ["palm.keras"])
+    opened = runs.Run(run, {"files_sha256": {"weights.h5": sha(b"w"), "palm.keras": sha(b"w")}})
+    opened.verify_files(["palm.keras"])
     (run / "weights.h5").write_bytes(b"changed")
     with pytest.raises(ModelError, match=r"palm\.keras: SHA-256 .* differs"):
-        runs.verify_files(run, meta, ["palm.keras"])
+        opened.verify_files(["palm.keras"])
 
 
-def derived_run(tmp_path: Path) -> tuple[Path, dict]:
+def derived_run(tmp_path: Path) -> runs.Run:
     run = make_run(tmp_path, {"weights.h5": b"w", "model.onnx": b"onnx"})
     meta = {"files_sha256": {"weights.h5": sha(b"w")}}
     (run / "derived.json").write_text(json.dumps({"weights_sha256": sha(b"w"), "files": {"model.onnx": sha(b"onnx")}}))
-    return run, meta
+    return runs.Run(run, meta, runs.derived_record(run))
 
 
 def test_a_derived_file_counts_only_while_it_is_there(tmp_path):
     """model.onnx recorded in derived.json: accepted and not missing while present; once deleted, refused (no
     hash listed) and missing again; model.tflite, never derived, missing."""
-    run, meta = derived_run(tmp_path)
-    runs.verify_files(run, meta, ["model.onnx"])
-    assert runs.missing(run, meta, ["model.onnx", "model.tflite"]) == ["model.tflite"]
-    (run / "model.onnx").unlink()
-    assert runs.missing(run, meta, ["model.onnx"]) == ["model.onnx"]
+    opened = derived_run(tmp_path)
+    opened.verify_files(["model.onnx"])
+    assert opened.missing(["model.onnx", "model.tflite"]) == ["model.tflite"]
+    (opened.folder / "model.onnx").unlink()
+    assert opened.missing(["model.onnx"]) == ["model.onnx"]
     with pytest.raises(ModelError, match="no hash listed for model.onnx"):
-        runs.verify_files(run, meta, ["model.onnx"])
+        opened.verify_files(["model.onnx"])
 
 
 def test_an_exported_file_is_missing_only_where_absent_or_unlisted(tmp_path):
     run = make_run(tmp_path, {"weights.h5": b"w", "model.tflite": b"lite"})
     listed = {"weights.h5": sha(b"w"), "model.tflite": sha(b"lite"), "model.onnx": sha(b"onnx")}
-    assert runs.missing(run, {"files_sha256": listed}, ["model.tflite", "model.onnx"]) == ["model.onnx"]
-    assert runs.missing(run, {"files_sha256": {"weights.h5": sha(b"w")}}, ["model.tflite"]) == ["model.tflite"]
+    assert runs.Run(run, {"files_sha256": listed}).missing(["model.tflite", "model.onnx"]) == ["model.onnx"]
+    assert runs.Run(run, {"files_sha256": {"weights.h5": sha(b"w")}}).missing(["model.tflite"]) == ["model.tflite"]
 
 
 def test_a_listed_portable_file_is_checked_and_an_unlisted_one_left_to_derived_json(tmp_path):
     run = make_run(tmp_path, {"weights.h5": b"w", "model.tflite": b"lite"})
-    assert runs.portable_file(run, {"files_sha256": {"model.tflite": sha(b"lite")}}, "model.tflite") == (
+    assert runs.Run(run, {"files_sha256": {"model.tflite": sha(b"lite")}}).portable_file("model.tflite") == (
         run / "model.tflite"
     )
     with pytest.raises(ModelError, match=r"model\.tflite: SHA-256"):
-        runs.portable_file(run, {"files_sha256": {"model.tflite": sha(b"other")}}, "model.tflite")
-    assert runs.portable_file(run, {"files_sha256": {}}, "model.tflite") == run / "model.tflite"
+        runs.Run(run, {"files_sha256": {"model.tflite": sha(b"other")}}).portable_file("model.tflite")
+    assert runs.Run(run, {"files_sha256": {}}).portable_file("model.tflite") == run / "model.tflite"
     with pytest.raises(ModelError, match="lists no file hashes"):
-        runs.portable_file(run, {}, "model.tflite")
+        runs.Run(run, {}).portable_file("model.tflite")
 
 
 def test_the_weights_are_read_from_the_source_the_run_has_each_after_its_check(tmp_path):
@@ -117,29 +117,62 @@ def test_the_weights_are_read_from_the_source_the_run_has_each_after_its_check(t
     SavedModel's variables where there is no palm.keras, else the two .keras files; each verified first."""
     run = make_run(tmp_path, {"weights.h5": b"w", **SAVED, "palm.keras": b"p", "fingers.keras": b"f"})
     everything = {"files_sha256": runs.file_hashes(run)}
-    assert runs.weights_source(run, everything) == "weights.h5"
+    assert runs.Run(run, everything).weights_source() == "weights.h5"
     unlisted = {"files_sha256": {k: v for k, v in everything["files_sha256"].items() if k != "weights.h5"}}
     with pytest.raises(ModelError, match="no hash listed for weights.h5"):
-        runs.weights_source(run, unlisted)
+        runs.Run(run, unlisted).weights_source()
     (run / "weights.h5").unlink()
-    assert runs.weights_source(run, unlisted) == "keras"
+    assert runs.Run(run, unlisted).weights_source() == "keras"
     (run / "fingers.keras").write_bytes(b"changed")
     with pytest.raises(ModelError, match=r"fingers\.keras: SHA-256"):
-        runs.weights_source(run, unlisted)
+        runs.Run(run, unlisted).weights_source()
     (run / "palm.keras").unlink()
-    assert runs.weights_source(run, unlisted) == "savedmodel"
+    assert runs.Run(run, unlisted).weights_source() == "savedmodel"
     (run / "savedmodel" / "variables" / "variables.index").write_bytes(b"changed")
     with pytest.raises(ModelError, match=r"variables\.index: SHA-256"):
-        runs.weights_source(run, unlisted)
+        runs.Run(run, unlisted).weights_source()
 
 
 def test_a_trusted_savedmodel_is_still_checked_for_corruption_where_hashes_are_listed(tmp_path):
     run = make_run(tmp_path, {"weights.h5": b"w", **SAVED})
     meta = {"files_sha256": runs.file_hashes(run)}
-    assert runs.trusted_savedmodel(run, meta) == run / "savedmodel"
+    assert runs.Run(run, meta).trusted_savedmodel() == run / "savedmodel"
     (run / "weights.h5").write_bytes(b"changed")
     with pytest.raises(ModelError, match=r"weights\.h5: SHA-256"):
-        runs.trusted_savedmodel(run, meta)
-    assert runs.trusted_savedmodel(run, {}) == run / "savedmodel"  # no hash list: trusted as it is
+        runs.Run(run, meta).trusted_savedmodel()
+    assert runs.Run(run, {}).trusted_savedmodel() == run / "savedmodel"  # no hash list: trusted as it is
     with pytest.raises(ModelError, match="no SavedModel"):
-        runs.trusted_savedmodel(make_run(tmp_path / "bare", {"weights.h5": b"w"}), meta)
+        runs.Run(make_run(tmp_path / "bare", {"weights.h5": b"w"}), meta).trusted_savedmodel()
+
+
+def test_a_trusted_savedmodel_with_a_file_its_export_did_not_write_is_refused(tmp_path):
+    """Every listed file checked is not enough for a graph folder: an added file (here an asset the graph
+    could read) makes it another SavedModel. Its weights read as data (the variables file only) and the
+    portable files (single files) are not concerned by it."""
+    run = make_run(tmp_path, {"weights.h5": b"w", **SAVED, "model.tflite": b"lite"})
+    opened = runs.Run(run, {"files_sha256": runs.file_hashes(run)})
+    assert opened.trusted_savedmodel() == run / "savedmodel"
+    (run / "savedmodel" / "assets").mkdir()
+    (run / "savedmodel" / "assets" / "extra.txt").write_bytes(b"added")
+    with pytest.raises(ModelError, match=r"savedmodel/assets/extra\.txt: not listed in metadata\.json"):
+        opened.trusted_savedmodel()
+    opened.verify_files(["savedmodel"])  # the listed files themselves are unchanged
+    assert opened.portable_file("model.tflite") == run / "model.tflite"
+    (run / "weights.h5").unlink()  # the weights read from the SavedModel's variables: the extra file not read
+    unlisted = {k: v for k, v in opened.metadata["files_sha256"].items() if k != "weights.h5"}
+    assert runs.Run(run, {"files_sha256": unlisted}).weights_source() == "savedmodel"
+    (run / "savedmodel" / "assets" / "extra.txt").unlink()
+    assert runs.Run(run, {"files_sha256": unlisted}).trusted_savedmodel() == run / "savedmodel"
+
+
+def test_a_derived_savedmodel_with_an_added_file_is_no_longer_the_derived_one(tmp_path):
+    """Derived here, the SavedModel is trusted by derived.json's digest of the whole folder: an added file
+    changes it, so the folder is to derive again (and refused as it is)."""
+    run = make_run(tmp_path, {"weights.h5": b"w", **SAVED})
+    record = {"weights_sha256": sha(b"w"), "files": {"savedmodel": runs.file_digest(run / "savedmodel")}}
+    opened = runs.Run(run, {"files_sha256": {"weights.h5": sha(b"w")}}, record)
+    assert opened.missing(["savedmodel"]) == [] and opened.trusted_savedmodel() == run / "savedmodel"
+    (run / "savedmodel" / "extra.txt").write_bytes(b"added")
+    assert opened.missing(["savedmodel"]) == ["savedmodel"]
+    with pytest.raises(ModelError, match="no hash listed for savedmodel"):
+        opened.trusted_savedmodel()

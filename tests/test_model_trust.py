@@ -205,7 +205,7 @@ def test_a_hash_list_that_points_out_of_the_run_is_refused_before_any_file_is_re
     from the path alone, and nothing may be read (every read_bytes is watched)."""
     import hashlib
 
-    from maghand.net.run import verify_files
+    from maghand.net.run import Run
 
     run = tmp_path / "run"
     (run / "savedmodel").mkdir(parents=True)
@@ -219,14 +219,14 @@ def test_a_hash_list_that_points_out_of_the_run_is_refused_before_any_file_is_re
     reads = []
     monkeypatch.setattr(Path, "read_bytes", lambda self: reads.append(self) or b"")
     with pytest.raises(ModelError, match="not a path inside the run|leads out of the run"):
-        verify_files(run, {"files_sha256": listed}, ["savedmodel"])
+        Run(run, {"files_sha256": listed}).verify_files(["savedmodel"])
     assert reads == []
 
 
 def test_a_listed_link_that_leads_out_of_the_run_is_refused(tmp_path):
     import hashlib
 
-    from maghand.net.run import verify_files
+    from maghand.net.run import Run
 
     run = tmp_path / "run"
     run.mkdir()
@@ -234,7 +234,7 @@ def test_a_listed_link_that_leads_out_of_the_run_is_refused(tmp_path):
     outside.write_text("secret")
     (run / "palm.keras").symlink_to(outside)
     with pytest.raises(ModelError, match="leads out of the run"):
-        verify_files(run, {"files_sha256": {"palm.keras": hashlib.sha256(b"secret").hexdigest()}}, ["palm.keras"])
+        Run(run, {"files_sha256": {"palm.keras": hashlib.sha256(b"secret").hexdigest()}}).verify_files(["palm.keras"])
 
 
 # -- trust on every load, whatever the runtime; a recording of another device refused (issue 35) -------------------
@@ -394,28 +394,28 @@ def test_verification_accepts_exactly_the_listed_hashes_and_refuses_each_other_c
     """Accepted: every file of a name (a file or a folder) present with its listed hash. Refused, each naming the
     file: a file absent from the hash list, present with a wrong hash, a hash list naming a file that is absent,
     and a run with no hash list at all."""
-    from maghand.net.run import verify_files
+    from maghand.net.run import Run
 
     run, listed = small_run(tmp_path)
-    verify_files(run, {"files_sha256": listed}, ["weights.h5", "savedmodel", "palm.keras"])
+    Run(run, {"files_sha256": listed}).verify_files(["weights.h5", "savedmodel", "palm.keras"])
     unlisted = {k: v for k, v in listed.items() if k != "palm.keras"}
-    verify_files(run, {"files_sha256": unlisted}, ["weights.h5", "savedmodel"])
+    Run(run, {"files_sha256": unlisted}).verify_files(["weights.h5", "savedmodel"])
     with pytest.raises(ModelError, match="no hash listed for palm.keras"):
-        verify_files(run, {"files_sha256": unlisted}, ["weights.h5", "palm.keras"])
+        Run(run, {"files_sha256": unlisted}).verify_files(["weights.h5", "palm.keras"])
     wrong = {**listed, "savedmodel/variables/variables.index": "0" * 64}
     with pytest.raises(ModelError, match=r"variables\.index: SHA-256 .* differs from metadata.json's 0000"):
-        verify_files(run, {"files_sha256": wrong}, ["savedmodel"])
+        Run(run, {"files_sha256": wrong}).verify_files(["savedmodel"])
     (run / "savedmodel" / "saved_model.pb").unlink()
     with pytest.raises(ModelError, match=r"saved_model\.pb: listed in metadata.json but missing"):
-        verify_files(run, {"files_sha256": listed}, ["savedmodel"])
+        Run(run, {"files_sha256": listed}).verify_files(["savedmodel"])
     with pytest.raises(ModelError, match="lists no file hashes"):
-        verify_files(run, {}, ["weights.h5"])
+        Run(run, {}).verify_files(["weights.h5"])
 
 
 def test_an_unlisted_file_passes_only_as_the_recorded_derivative_of_the_listed_weights(tmp_path):
     """model.onnx, not in the hash list, is accepted where derived.json records its digest and the weights hash
     metadata.json lists; refused where either differs or derived.json is absent."""
-    from maghand.net.run import file_digest, verify_files
+    from maghand.net.run import Run, derived_record, file_digest
 
     run, listed = small_run(tmp_path)
     (run / "model.onnx").write_bytes(b"onnx")
@@ -425,15 +425,15 @@ def test_an_unlisted_file_passes_only_as_the_recorded_derivative_of_the_listed_w
         (run / "derived.json").write_text(json.dumps({"weights_sha256": weights, "files": {"model.onnx": onnx}}))
 
     with pytest.raises(ModelError, match="no hash listed for model.onnx"):
-        verify_files(run, meta, ["model.onnx"])
+        Run(run, meta, derived_record(run)).verify_files(["model.onnx"])
     record(listed["weights.h5"], file_digest(run / "model.onnx"))
-    verify_files(run, meta, ["model.onnx"])
+    Run(run, meta, derived_record(run)).verify_files(["model.onnx"])
     record("1" * 64, file_digest(run / "model.onnx"))  # derived from other weights
     with pytest.raises(ModelError, match="no hash listed for model.onnx"):
-        verify_files(run, meta, ["model.onnx"])
+        Run(run, meta, derived_record(run)).verify_files(["model.onnx"])
     record(listed["weights.h5"], "2" * 64)  # the file changed after it was derived
     with pytest.raises(ModelError, match="no hash listed for model.onnx"):
-        verify_files(run, meta, ["model.onnx"])
+        Run(run, meta, derived_record(run)).verify_files(["model.onnx"])
 
 
 def test_the_shipped_weights_absent_from_the_hash_list_are_refused_by_load(tmp_path):

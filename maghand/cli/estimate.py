@@ -227,9 +227,9 @@ def main(argv=None, prog: str | None = None) -> int:
         )
 
     from maghand.io.recording import check_compatible
-    from maghand.net.run import read_metadata
+    from maghand.net.run import open_run
 
-    meta = read_metadata(args.model)
+    meta = open_run(args.model).metadata
     frames = {}
     for path, _ in jobs:  # each input read whole once by the safe loader, before any work; the chunks by slicing
         rec = load(path)

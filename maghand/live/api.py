@@ -21,12 +21,16 @@ import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from maghand.io.recording import Recording, load
 from maghand.live.settings import FieldCheck
 from maghand.live.estimate import LiveEstimator
+
+if TYPE_CHECKING:
+    from maghand.net.run import Run
 
 log = logging.getLogger(__name__)
 
@@ -75,13 +79,14 @@ class Tracker:
         noise_v: float | None = None,
         residual_threshold: float | None = None,
     ):
-        from maghand.net.run import default_run
+        from maghand.net.run import default_run, open_run
 
         self.model = Path(model) if model is not None else default_run("general")
-        _announce_derivation(self.model, runtime)
+        run = open_run(self.model)  # once: the estimator takes it opened
+        _announce_derivation(run, runtime)
         side = hand if hand in ("right", "left") else "auto"
         self.live = LiveEstimator(
-            {side: self.model},
+            {side: run},
             device=device,
             runtime=runtime,
             estimator=estimator,
@@ -132,13 +137,13 @@ class Tracker:
         return Estimate(out["pose"], out["valid"], extras, out["hand"])
 
 
-def _announce_derivation(run: Path, runtime: str) -> None:
+def _announce_derivation(run: Run, runtime: str) -> None:
     """A warning (shown without any logging set up) before a committed run's first use derives its files."""
-    from maghand.net.run import missing, portable_files_for, read_metadata
+    from maghand.net.run import portable_files_for
 
     if runtime == "tf":
         return
-    todo = missing(run, read_metadata(run), portable_files_for(runtime))
+    todo = run.missing(portable_files_for(runtime))
     if todo:
         log.warning(f"{run}: first use: deriving {', '.join(todo)} from its weights (about 20 s, once)")
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -25,6 +25,9 @@ from maghand.live.plausibility import INVALIDATING, finite_list, input_warnings,
 from maghand.live.settings import ESTIMATORS, EstimateSettings
 from maghand.live.window import FrameWindow
 
+if TYPE_CHECKING:
+    from maghand.net.run import Run
+
 #: Threads of the network's runtime in the live path.
 LIVE_RUNTIME_THREADS = 1
 
@@ -34,9 +37,12 @@ class HandEstimator:
     (``estimator="refined"``: the network's pose finished by the physics, maghand.classical.refined) or the
     network alone with the per-marker field check (``"net"``)."""
 
-    def __init__(self, run_dir: str | Path, first_channel: int, hand: str | None, settings: EstimateSettings) -> None:
-        """``run_dir``'s model on channels ``first_channel``.. (as many as its markers), for ``hand`` (None: the
-        run's), as ``settings`` say (the field check's threshold that of a unit with or without ``device``)."""
+    def __init__(
+        self, run_dir: str | Path | Run, first_channel: int, hand: str | None, settings: EstimateSettings
+    ) -> None:
+        """``run_dir``'s model (a folder, or a run opened: maghand.net.run.open_run) on channels ``first_channel``..
+        (as many as its markers), for ``hand`` (None: the run's), as ``settings`` say (the field check's threshold
+        that of a unit with or without ``device``)."""
         from maghand.net.runtimes import open_runtime
 
         if settings.estimator not in ESTIMATORS:
@@ -157,10 +163,11 @@ class LiveEstimator:
     """
 
     def __init__(
-        self, runs: Mapping[str, str | Path], settings: EstimateSettings | None = None, **options: Any
+        self, runs: Mapping[str, str | Path | Run], settings: EstimateSettings | None = None, **options: Any
     ) -> None:
-        """``runs``: hand (``right``, ``left``, ``auto``) -> run; ``settings`` whole (a session's), or as keywords
-        of their names (:meth:`EstimateSettings.of`: ``field_check`` may be a FieldCheck)."""
+        """``runs``: hand (``right``, ``left``, ``auto``) -> run (a folder, or opened: maghand.net.run.open_run);
+        ``settings`` whole (a session's), or as keywords of their names (:meth:`EstimateSettings.of`:
+        ``field_check`` may be a FieldCheck)."""
         self.settings = settings if settings is not None else EstimateSettings.of(**options)
         self.hands: list[HandEstimator] = []
         #: Whether a both-hands run may take a device with twice its markers as two hands (set by the adapter

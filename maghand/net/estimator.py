@@ -5,7 +5,9 @@ By default a run is loaded from its weights alone, read as data — ``weights.h5
 only custom classes, Lambda layers are refused), or its SavedModel's variables file — into maghand's own
 models and served by its own code (the same graph the export writes). The SavedModel graph itself runs only
 with ``trust_model=True`` (``--trust-model`` on the command line), for runs you trained yourself or whose
-source you trust. Which files each way trusts, and their hashes, are the run's (maghand.net.run).
+source you trust. Which files each way trusts, and their hashes, are the run's (maghand.net.run): a
+PoseEstimator takes a folder or a run opened (maghand.net.run.open_run), and maghand.net.runtimes hands it
+the trust decision it made with the run's other checks (:meth:`PoseEstimator.from_verified`).
 """
 
 from __future__ import annotations
@@ -16,7 +18,8 @@ from typing import Any
 
 import numpy as np
 
-from maghand.net.run import ModelError, check_outputs, pose_vector, read_metadata, trusted_savedmodel, weights_source
+from maghand.net.portable_runtimes import check_outputs
+from maghand.net.run import ModelError, Run, open_run, pose_vector
 
 
 class PoseEstimator:
@@ -26,28 +29,39 @@ class PoseEstimator:
     contract's three named outputs; ``predict`` returns pose vectors.
     """
 
-    def __init__(self, run_dir: str | Path, trust_model: bool = False):
+    def __init__(self, source: str | Path | Run, trust_model: bool = False):
+        """The run in folder ``source`` (or opened: maghand.net.run.open_run), verified as ``trust_model`` says."""
+        run = source if isinstance(source, Run) else open_run(source)
+        self._load(run, trust_model, run.trusted_savedmodel() if trust_model else run.weights_source())
+
+    @classmethod
+    def from_verified(cls, run: Run, trust_model: bool, source: str | Path) -> PoseEstimator:
+        """The run from what its trust decision verified a moment ago: with ``trust_model`` the SavedModel folder
+        (maghand.net.run.Run.trusted_savedmodel), else where the weights are read as data (Run.weights_source);
+        for maghand.net.runtimes, which makes the decision with the run's other checks."""
+        estimator = cls.__new__(cls)
+        estimator._load(run, trust_model, source)
+        return estimator
+
+    def _load(self, run: Run, trust_model: bool, source: str | Path) -> None:
         import tensorflow as tf
 
-        self.run_dir = Path(run_dir)
-        self.metadata = read_metadata(self.run_dir)
+        self.run, self.run_dir, self.metadata = run, run.folder, run.metadata
         self.window_shape = tuple(self.metadata["input_shape"])
         self.trust_model = trust_model
         if trust_model:
-            saved = trusted_savedmodel(self.run_dir, self.metadata)
-            self._saved = tf.saved_model.load(str(saved))  # kept: ``serve`` holds only weak references to it
+            self._saved = tf.saved_model.load(str(source))  # kept: ``serve`` holds only weak references to it
             self._serve = self._saved.serve
         else:
-            self._serve = self._safe_serve()
+            self._serve = self._safe_serve(str(source))
         self._check_outputs()
 
-    def _safe_serve(self) -> Callable:
-        """The run's weights, verified and read as data (maghand.net.run.weights_source), in maghand's own models
-        behind its own serving function."""
+    def _safe_serve(self, source: str) -> Callable:
+        """The run's weights, verified and read as data (``source``: maghand.net.run.Run.weights_source), in
+        maghand's own models behind its own serving function."""
         from maghand.net.export import serving_function
         from maghand.net.weights import WeightsError, assign, build_models, checkpoint_lookup, weights_lookup
 
-        source = weights_source(self.run_dir, self.metadata)
         try:
             if source == "keras":
                 self._models = self._keras_files()
@@ -63,7 +77,7 @@ class PoseEstimator:
         return serving_function(*self._models)  # the function holds only weak references to the models' variables
 
     def _keras_files(self) -> tuple[Any, Any]:
-        """(palm, fingers) from the run's .keras files (verified: maghand.net.run.weights_source), loaded in
+        """(palm, fingers) from the run's .keras files (verified: maghand.net.run.Run.weights_source), loaded in
         Keras' safe mode."""
         import keras
 
@@ -114,6 +128,7 @@ class PoseEstimator:
         return pose_vector(self.predict_parts(voltage_windows))
 
 
-def load(run_dir: str | Path, trust_model: bool = False) -> PoseEstimator:
-    """Load an exported run (``models/<run>/``) for prediction (safe by default: see the module docstring)."""
+def load(run_dir: str | Path | Run, trust_model: bool = False) -> PoseEstimator:
+    """Load an exported run (``models/<run>/``, or one opened: maghand.net.run.open_run) for prediction (safe by
+    default: see the module docstring)."""
     return PoseEstimator(run_dir, trust_model)

@@ -3,17 +3,17 @@ and ONNX Runtime (``model.onnx``), one window at a time, buffers allocated once.
 
 Neither needs TensorFlow, and neither format can do anything but arithmetic. maghand.net.runtimes opens a
 run in one of them (or in TensorFlow) after maghand.net.run has verified the file; maghand.net.derived checks
-a file it derives with them.
+a file it derives with them. Each takes the opened run (maghand.net.run.Run) and reads nothing of it but the
+file it serves. Every runtime's outputs are checked against the model contract here (:func:`check_outputs`).
 """
 
 from __future__ import annotations
 
 import os
-from pathlib import Path
 
 import numpy as np
 
-from maghand.net.run import OUTPUT_SIZES, PORTABLE_FILES, ModelError
+from maghand.net.run import OUTPUT_SIZES, PORTABLE_FILES, ModelError, Run
 from maghand.pose import POSE_SIZE
 
 OUTPUTS = tuple(OUTPUT_SIZES)  # the pose vector's order: position, quaternion, finger angles
@@ -21,14 +21,22 @@ OUTPUTS = tuple(OUTPUT_SIZES)  # the pose vector's order: position, quaternion, 
 DEFAULT_THREADS = min(2, os.cpu_count() or 1)
 
 
+def check_outputs(out: dict, source: object) -> None:
+    """The outputs of one window must be the contract's names and sizes (OUTPUT_SIZES); ModelError names ``source``."""
+    sizes = {k: tuple(np.shape(v)) for k, v in out.items()}
+    expected = {k: (1, n) for k, n in OUTPUT_SIZES.items()}
+    if sizes != expected:
+        raise ModelError(f"{source}: the model's outputs are {sizes}, the contract is {expected}")
+
+
 class Runtime:
-    """Shared part: the run's metadata and the preallocated window and pose buffers."""
+    """Shared part: the opened run (its folder and metadata) and the preallocated window and pose buffers."""
 
     name = ""
 
-    def __init__(self, run_dir: Path, meta: dict):
-        self.run_dir, self.metadata = run_dir, meta
-        self.window_shape = tuple(meta["input_shape"])
+    def __init__(self, run: Run):
+        self.run, self.run_dir, self.metadata = run, run.folder, run.metadata
+        self.window_shape = tuple(self.metadata["input_shape"])
         self._window = np.zeros((1, *self.window_shape), dtype=np.float32)
         self._pose = np.zeros(POSE_SIZE)
 
@@ -49,8 +57,9 @@ class Runtime:
 class LiteRTRuntime(Runtime):
     name = "litert"
 
-    def __init__(self, run_dir: Path, meta: dict, threads: int = DEFAULT_THREADS):
-        super().__init__(run_dir, meta)
+    def __init__(self, run: Run, threads: int = DEFAULT_THREADS):
+        super().__init__(run)
+        run_dir = run.folder
         from ai_edge_litert.interpreter import Interpreter
 
         self._it = Interpreter(model_path=str(run_dir / PORTABLE_FILES["litert"]), num_threads=threads)
@@ -79,8 +88,9 @@ class LiteRTRuntime(Runtime):
 class OnnxRuntime(Runtime):
     name = "onnx"
 
-    def __init__(self, run_dir: Path, meta: dict, threads: int = DEFAULT_THREADS):
-        super().__init__(run_dir, meta)
+    def __init__(self, run: Run, threads: int = DEFAULT_THREADS):
+        super().__init__(run)
+        run_dir = run.folder
         import onnxruntime as ort
 
         options = ort.SessionOptions()

@@ -2,16 +2,34 @@
 derived here, and what each way of loading it trusts. Every other module of maghand.net asks this one; it
 imports none of them, and no TensorFlow.
 
-Files: ``metadata.json`` (:func:`read_metadata`) lists the SHA-256 of every other file the run was exported
-with (``files_sha256``); ``weights.h5`` (WEIGHTS_FILE, the format is maghand.net.weights) holds the weights
-once; the SavedModel, ``model.tflite`` and ``model.onnx`` hold them again, and a committed run derives them
-on first use (maghand.net.derived) and records their hashes in ``derived.json`` (DERIVED_FILE).
+Opened once: :func:`open_run` reads metadata.json (checked by :func:`read_metadata`) and derived.json into a
+:class:`Run`, and every decision after is a method of that Run, on what it holds; nothing reads them again.
+
+Files: ``metadata.json`` lists the SHA-256 of every other file the run was exported with (``files_sha256``);
+``weights.h5`` (WEIGHTS_FILE, the format is maghand.net.weights) holds the weights once; the SavedModel,
+``model.tflite`` and ``model.onnx`` hold them again, and a committed run derives them on first use
+(maghand.net.derived) and records their hashes in ``derived.json`` (DERIVED_FILE; :meth:`Run.missing` says
+what is to derive).
 
 Trust (``trust_model``, ``--trust-model`` on the command line): every file is checked against the hash
 metadata.json lists (or, derived here, derived.json's) before it is read. A SavedModel is a program (its
 graph may read and write files), so it runs only with ``trust_model``, for runs you trained yourself or
-whose source you trust (:func:`trusted_savedmodel`); otherwise the weights are read as data
-(:func:`weights_source`). The LiteRT and ONNX files can do nothing but arithmetic (:func:`portable_file`).
+whose source you trust (:meth:`Run.trusted_savedmodel`: an exported SavedModel folder holding a file its
+hash list does not name is refused); otherwise the weights are read as data (:meth:`Run.weights_source`).
+The LiteRT and ONNX files can do nothing but arithmetic (:meth:`Run.portable_file`).
+
+The walk from the adapter's start (maghand.live.estimate.HandEstimator; maghand.Tracker opens the run
+first and hands it on) enters each module once (tests/test_run_walk.py):
+
+1. maghand.net.runtimes.open_runtime takes a folder or a Run;
+2. here, in one visit: the run opened (unless given opened), its weights' hash checked, what the runtime
+   needs and lacks (:meth:`Run.missing`), each file it will read checked (:meth:`Run.portable_file`, or for
+   TensorFlow :meth:`Run.trusted_savedmodel` / :meth:`Run.weights_source`);
+3. only on a first use, maghand.net.derived.ensure derives what is missing and returns the Run with its new
+   record (deriving enters this module again: the model built from the verified weights, the digests and
+   the record written);
+4. the runtime (maghand.net.portable_runtimes, or maghand.net.estimator for TensorFlow) opens the checked
+   file and checks its outputs against the contract (maghand.net.portable_runtimes.check_outputs).
 
 Which runs a models folder holds: a run is finished when metadata.json lists the SHA-256 of its weights.h5
 and the file has it (:func:`finished`): the two files a committed run keeps in git (.gitignore), so that the
@@ -23,6 +41,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -90,14 +109,6 @@ def default_run(name: str = "general") -> Path:
         return here
     checkout = Path(__file__).resolve().parents[2] / "models" / name
     return checkout if (checkout / "metadata.json").exists() else here
-
-
-def check_outputs(out: dict, source: object) -> None:
-    """The outputs of one window must be the contract's names and sizes (OUTPUT_SIZES); ModelError names ``source``."""
-    sizes = {k: tuple(np.shape(v)) for k, v in out.items()}
-    expected = {k: (1, n) for k, n in OUTPUT_SIZES.items()}
-    if sizes != expected:
-        raise ModelError(f"{source}: the model's outputs are {sizes}, the contract is {expected}")
 
 
 def pose_vector(parts: dict) -> np.ndarray:
@@ -231,44 +242,6 @@ def listed_under(listed: dict, name: str) -> list[str]:
     return [k for k in listed if k == name or k.startswith(name.rstrip("/") + "/")]
 
 
-def verify_files(run_dir: Path, meta: dict, names: list[str]) -> None:
-    """Each file (or every file under a folder) in ``names`` has the SHA-256 that metadata.json lists (or,
-    derived here, derived.json's); every listed path is checked to lie inside the run before any file is read."""
-    listed = meta.get("files_sha256")
-    if not isinstance(listed, dict):
-        raise ModelError(
-            f"{run_dir / 'metadata.json'}: lists no file hashes ('files_sha256'); re-export the run "
-            f"(maghand.net.export.rehash_run) or load it with --trust-model"
-        )
-    paths = {rel: listed_path(run_dir, rel) for rel in listed}
-    for name in names:
-        wanted = listed_under(listed, name)
-        if not wanted:
-            if is_derived(run_dir, meta, name):  # derived here from the listed weights, checked by derived.json
-                continue
-            raise ModelError(f"{run_dir / 'metadata.json'}: no hash listed for {name}")
-        for rel in wanted:
-            path = paths[rel]
-            if not path.is_file():
-                raise ModelError(f"{run_dir / rel}: listed in metadata.json but missing")
-            digest = file_digest(path)
-            if digest != listed[rel]:
-                raise ModelError(
-                    f"{run_dir / rel}: SHA-256 {digest[:16]}... differs from metadata.json's "
-                    f"{str(listed[rel])[:16]}...: the file was changed after export"
-                )
-
-
-def verify_weights(run_dir: Path, meta: dict) -> None:
-    """The run's weights.h5 has the SHA-256 metadata.json lists and lies inside the run (not a link to another
-    run's): checked on every load, whatever the runtime, since the derived files are trusted by that hash."""
-    if WEIGHTS_FILE in (meta.get("files_sha256") or {}):
-        verify_files(run_dir, meta, [WEIGHTS_FILE])
-
-
-# The files derived here (derived.json)
-
-
 def derived_record(run_dir: Path) -> dict:
     """derived.json of a run ({} when there is none or it is not one)."""
     path = Path(run_dir) / DERIVED_FILE
@@ -279,90 +252,160 @@ def derived_record(run_dir: Path) -> dict:
     return record if isinstance(record, dict) and isinstance(record.get("files"), dict) else {}
 
 
-def is_derived(run_dir: Path, meta: dict, name: str) -> bool:
-    """``name`` of the run exists and is the file derived from the weights metadata.json lists (by hash)."""
-    record, path = derived_record(run_dir), Path(run_dir) / name
-    weights = (meta.get("files_sha256") or {}).get(WEIGHTS_FILE)
-    return bool(
-        weights
-        and record.get("weights_sha256") == weights
-        and path.exists()
-        and record["files"].get(name) == file_digest(path)
-    )
-
-
 def portable_files_for(runtime: str) -> list[str]:
     """The portable files runtime ``runtime`` may serve: its own, or with ``auto`` both (none for ``tf``)."""
     return [file for kind, file in PORTABLE_FILES.items() if runtime in (kind, "auto")]
 
 
-def missing(run_dir: Path, meta: dict, names: tuple[str, ...] | list[str] = DERIVABLE) -> list[str]:
-    """The derivable files of ``names`` this run must derive: those neither exported with it (listed in
-    metadata.json and present) nor derived from its current weights."""
-    listed = meta.get("files_sha256") or {}
-    exported = {n for n in names if (run_dir / n).exists() and listed_under(listed, n)}
-    return [n for n in names if n not in exported and not is_derived(run_dir, meta, n)]
+# The run, opened once
 
 
-def derived_files(run_dir: Path, meta: dict) -> dict[str, str]:
-    """The hashes derived.json holds of files derived from the run's current weights ({} after a retrain)."""
-    record = derived_record(run_dir)
-    return dict(record["files"]) if record.get("weights_sha256") == meta["files_sha256"][WEIGHTS_FILE] else {}
+def open_run(run_dir: str | Path) -> Run:
+    """The run in folder ``run_dir``: its metadata.json read and checked (:func:`read_metadata`) and its
+    derived.json record read, once; every trust decision after is the Run's, on what it holds."""
+    return Run(Path(run_dir), read_metadata(Path(run_dir)), derived_record(Path(run_dir)))
 
 
-def derived_json(meta: dict, files: dict[str, str], versions: dict[str, str]) -> str:
-    """The text of derived.json: the files derived from the weights metadata.json lists, with the hash of those
-    weights and the versions of the converters."""
-    return json.dumps(
-        {"weights_sha256": meta["files_sha256"][WEIGHTS_FILE], "files": files, "versions": versions}, indent=2
-    )
+@dataclass(frozen=True)
+class Run:
+    """An exported run, opened once (:func:`open_run`): its folder, its metadata.json (read and checked), and
+    its derived.json record ({}: nothing derived here); the trust decisions are its methods. Prints as its
+    folder, so a message names a run the same whether it was given as a path or opened."""
 
+    folder: Path
+    metadata: dict
+    derived: dict = field(default_factory=dict)
 
-# Trust: what each way of loading a run checks before it reads a file
+    def __str__(self) -> str:
+        return str(self.folder)
 
+    # Hashes: every file checked against metadata.json's (or, derived here, derived.json's) before it is read
 
-def portable_file(run_dir: Path, meta: dict, name: str) -> Path:
-    """The run's portable file ``name`` (model.tflite, model.onnx), safe to open: exported with the run, it has
-    metadata.json's hash; else it was derived here, and maghand.net.derived.ensure has just checked it against
-    derived.json (each file is hashed once at start-up)."""
-    listed = meta.get("files_sha256")
-    if not isinstance(listed, dict):
-        raise ModelError(f"{run_dir}/metadata.json lists no file hashes; its {name} cannot be verified")
-    if listed_under(listed, name):
-        verify_files(run_dir, meta, [name])
-    return run_dir / name
+    def verify_files(self, names: list[str]) -> None:
+        """Each file (or every file under a folder) in ``names`` has the SHA-256 that metadata.json lists (or,
+        derived here, derived.json's); every listed path is checked to lie inside the run before any file is
+        read."""
+        run_dir, listed = self.folder, self.metadata.get("files_sha256")
+        if not isinstance(listed, dict):
+            raise ModelError(
+                f"{run_dir / 'metadata.json'}: lists no file hashes ('files_sha256'); re-export the run "
+                f"(maghand.net.export.rehash_run) or load it with --trust-model"
+            )
+        paths = {rel: listed_path(run_dir, rel) for rel in listed}
+        for name in names:
+            wanted = listed_under(listed, name)
+            if not wanted:
+                if self.is_derived(name):  # derived here from the listed weights, checked by derived.json
+                    continue
+                raise ModelError(f"{run_dir / 'metadata.json'}: no hash listed for {name}")
+            for rel in wanted:
+                path = paths[rel]
+                if not path.is_file():
+                    raise ModelError(f"{run_dir / rel}: listed in metadata.json but missing")
+                digest = file_digest(path)
+                if digest != listed[rel]:
+                    raise ModelError(
+                        f"{run_dir / rel}: SHA-256 {digest[:16]}... differs from metadata.json's "
+                        f"{str(listed[rel])[:16]}...: the file was changed after export"
+                    )
 
+    def verify_only_listed(self, folder: str) -> None:
+        """The exported folder ``folder`` holds no file beyond those metadata.json lists under it (a file added
+        to a SavedModel after export is not checked by any hash, yet the graph may read it)."""
+        listed = set(listed_under(self.metadata.get("files_sha256") or {}, folder))
+        if not listed:  # derived here: derived.json's digest covers every file of the folder
+            return
+        root = self.folder / folder
+        for path in sorted(p for p in root.rglob("*") if p.is_file()):
+            rel = path.relative_to(self.folder).as_posix()
+            if rel not in listed:
+                raise ModelError(
+                    f"{self.folder / rel}: not listed in metadata.json; a {folder} folder with files its export "
+                    "did not write is not the exported one (remove the file or re-export the run)"
+                )
 
-def trusted_savedmodel(run_dir: Path, meta: dict) -> Path:
-    """The SavedModel to run with ``trust_model``: trusted as a program, but still checked for corruption (its
-    files and the weights against metadata.json's hashes, where it lists them)."""
-    saved = run_dir / "savedmodel"
-    if not saved.exists():
-        raise ModelError(
-            f"{saved}: no SavedModel; a committed run derives it on first use "
-            f"(python -m maghand.net.derived {run_dir}), another is trained first "
-            "(reproduce/train.py)"
+    def verify_weights(self) -> None:
+        """The run's weights.h5 has the SHA-256 metadata.json lists and lies inside the run (not a link to
+        another run's): checked on every load, whatever the runtime, since the derived files are trusted by
+        that hash."""
+        if WEIGHTS_FILE in (self.metadata.get("files_sha256") or {}):
+            self.verify_files([WEIGHTS_FILE])
+
+    # The files derived here (derived.json)
+
+    def is_derived(self, name: str) -> bool:
+        """``name`` of the run exists and is the file derived from the weights metadata.json lists (by hash)."""
+        path = self.folder / name
+        weights = (self.metadata.get("files_sha256") or {}).get(WEIGHTS_FILE)
+        return bool(
+            weights
+            and self.derived.get("weights_sha256") == weights
+            and path.exists()
+            and self.derived["files"].get(name) == file_digest(path)
         )
-    if isinstance(meta.get("files_sha256"), dict):
-        verify_weights(run_dir, meta)
-        verify_files(run_dir, meta, ["savedmodel"])
-    return saved
 
+    def missing(self, names: tuple[str, ...] | list[str] = DERIVABLE) -> list[str]:
+        """The derivable files of ``names`` this run must derive: those neither exported with it (listed in
+        metadata.json and present) nor derived from its current weights."""
+        listed = self.metadata.get("files_sha256") or {}
+        exported = {n for n in names if (self.folder / n).exists() and listed_under(listed, n)}
+        return [n for n in names if n not in exported and not self.is_derived(n)]
 
-def weights_source(run_dir: Path, meta: dict) -> str:
-    """Where the run's weights are read as data without ``trust_model``, verified against metadata.json:
-    ``weights.h5`` (each array once; what a committed run keeps), else ``savedmodel`` (its variables file
-    only: the graph is never loaded) when the run has no .keras files, else ``keras`` (``palm.keras`` and
-    ``fingers.keras``, to load in Keras' safe mode)."""
-    listed = meta.get("files_sha256") or {}
-    if WEIGHTS_FILE in listed or (run_dir / WEIGHTS_FILE).exists():
-        verify_files(run_dir, meta, [WEIGHTS_FILE])
-        return WEIGHTS_FILE
-    if not (run_dir / "palm.keras").exists() and (run_dir / "savedmodel").exists():
-        verify_files(run_dir, meta, ["savedmodel/variables"])
-        return "savedmodel"
-    verify_files(run_dir, meta, ["palm.keras", "fingers.keras"])
-    return "keras"
+    def derived_files(self) -> dict[str, str]:
+        """The hashes derived.json holds of files derived from the run's current weights ({} after a retrain)."""
+        current = self.derived.get("weights_sha256") == self.metadata["files_sha256"][WEIGHTS_FILE]
+        return dict(self.derived["files"]) if current else {}
+
+    def derived_json(self, files: dict[str, str], versions: dict[str, str]) -> str:
+        """The text of derived.json: the files derived from the weights metadata.json lists, with the hash of
+        those weights and the versions of the converters."""
+        weights = self.metadata["files_sha256"][WEIGHTS_FILE]
+        return json.dumps({"weights_sha256": weights, "files": files, "versions": versions}, indent=2)
+
+    # Trust: what each way of loading a run checks before it reads a file
+
+    def portable_file(self, name: str) -> Path:
+        """The run's portable file ``name`` (model.tflite, model.onnx), safe to open: exported with the run, it
+        has metadata.json's hash; else it was derived here, and :meth:`missing` has just checked it against
+        derived.json (each file is hashed once at start-up)."""
+        listed = self.metadata.get("files_sha256")
+        if not isinstance(listed, dict):
+            raise ModelError(f"{self.folder}/metadata.json lists no file hashes; its {name} cannot be verified")
+        if listed_under(listed, name):
+            self.verify_files([name])
+        return self.folder / name
+
+    def trusted_savedmodel(self) -> Path:
+        """The SavedModel to run with ``trust_model``: trusted as a program, but still checked for corruption
+        (its files and the weights against metadata.json's hashes, where it lists them, and no file beside
+        those listed)."""
+        saved = self.folder / "savedmodel"
+        if not saved.exists():
+            raise ModelError(
+                f"{saved}: no SavedModel; a committed run derives it on first use "
+                f"(python -m maghand.net.derived {self.folder}), another is trained first "
+                "(reproduce/train.py)"
+            )
+        if isinstance(self.metadata.get("files_sha256"), dict):
+            self.verify_weights()
+            self.verify_files(["savedmodel"])
+            self.verify_only_listed("savedmodel")
+        return saved
+
+    def weights_source(self) -> str:
+        """Where the run's weights are read as data without ``trust_model``, verified against metadata.json:
+        ``weights.h5`` (each array once; what a committed run keeps), else ``savedmodel`` (its variables file
+        only: the graph is never loaded) when the run has no .keras files, else ``keras`` (``palm.keras`` and
+        ``fingers.keras``, to load in Keras' safe mode)."""
+        listed = self.metadata.get("files_sha256") or {}
+        if WEIGHTS_FILE in listed or (self.folder / WEIGHTS_FILE).exists():
+            self.verify_files([WEIGHTS_FILE])
+            return WEIGHTS_FILE
+        if not (self.folder / "palm.keras").exists() and (self.folder / "savedmodel").exists():
+            self.verify_files(["savedmodel/variables"])
+            return "savedmodel"
+        self.verify_files(["palm.keras", "fingers.keras"])
+        return "keras"
 
 
 # The runs of a models folder
@@ -375,10 +418,10 @@ def finished(run_dir: Path) -> bool:
     run_dir = Path(run_dir)
     if not (run_dir / "metadata.json").exists():
         return False
-    meta = read_metadata(run_dir)
-    listed = meta.get("files_sha256") or {}
+    opened = open_run(run_dir)
+    listed = opened.metadata.get("files_sha256") or {}
     # weights.h5 is what every other file derives from; a run from before it: every file exported with it
-    verify_files(run_dir, meta, [WEIGHTS_FILE] if WEIGHTS_FILE in listed else sorted(listed) or [WEIGHTS_FILE])
+    opened.verify_files([WEIGHTS_FILE] if WEIGHTS_FILE in listed else sorted(listed) or [WEIGHTS_FILE])
     return True
 
 
