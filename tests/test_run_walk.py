@@ -40,9 +40,10 @@ def _audit(event: str, args: tuple) -> None:
 sys.addaudithook(_audit)
 
 
-def walk(start: Callable[[], Any]) -> tuple[list[str], list[str], Any]:
+def walk(start: Callable[[], Any], trace: bool = True) -> tuple[list[str], list[str], Any]:
     """The maghand.net modules entered while ``start()`` runs (each call from another module, consecutive
-    repeats collapsed, module bodies left out), the files opened, and what ``start`` returned."""
+    repeats collapsed, module bodies left out; with ``trace`` only: the profile slows the converters of a
+    derivation tenfold), the files opened, and what ``start`` returned."""
     global OPENED
     entered: list[str] = []
 
@@ -55,7 +56,7 @@ def walk(start: Callable[[], Any]) -> tuple[list[str], list[str], Any]:
             entered.append(module)
 
     OPENED = []
-    sys.setprofile(profile)
+    sys.setprofile(profile if trace else None)
     try:
         result = start()
     finally:
@@ -131,7 +132,8 @@ def test_deriving_on_first_use_reads_the_metadata_once_and_opens_the_run_once(tm
     """A committed run as a fresh clone has it (metadata.json and weights.h5): the LiteRT file is derived, checked
     and recorded, then served. Deriving re-enters maghand.net.run from maghand.net.derived (the model built
     from the verified weights, the digests, the record), so the walk is not one visit per module there; what
-    holds is one read of metadata.json, the run opened once, and the record kept in memory the one written."""
+    holds is one read of metadata.json, the run opened once (open_run counted, not traced: see walk), and the
+    record kept in memory the one written."""
     import json
 
     from maghand.net import run as runs
@@ -147,9 +149,22 @@ def test_deriving_on_first_use_reads_the_metadata_once_and_opens_the_run_once(tm
         patch.setattr(maghand.net.runtimes, "open_run", runs_open)
         patch.setattr(maghand.net.derived.run, "open_run", runs_open)
         patch.setattr(maghand.net.estimator, "open_run", runs_open)
-        entered, opened, estimator = walk(hand(run, "litert"))
+        _, opened, estimator = walk(hand(run, "litert"), trace=False)
     assert (run / "model.tflite").exists() and not (run / "model.onnx").exists()
     assert metadata_reads(opened, run) == 1 and calls == [str(run)]
     assert metadata_reads(opened, run, "derived.json") == 0  # none yet: its absence is seen, not read
-    assert "maghand.net.derived" in entered and entered[:2] == ["maghand.net.runtimes", "maghand.net.run"]
     assert estimator.runtime.run.derived == json.loads((run / "derived.json").read_text())
+
+
+@pytest.mark.slow
+def test_a_trusted_savedmodel_is_derived_on_first_use_with_one_read_of_the_metadata(tmp_path):
+    """``--runtime tf --trust-model`` on a fresh clone's run: the SavedModel (only it) is derived, then its graph
+    served; metadata.json read once."""
+    run = tmp_path / "general"
+    run.mkdir()
+    for name in ("metadata.json", "weights.h5"):
+        shutil.copy(COMMITTED / "general" / name, run / name)
+    _, opened, estimator = walk(hand(run, "tf", trust_model=True), trace=False)
+    assert sorted(p.name for p in run.iterdir()) == ["derived.json", "metadata.json", "savedmodel", "weights.h5"]
+    assert metadata_reads(opened, run) == 1 and estimator.runtime.estimator.trust_model
+    assert list(estimator.runtime.run.derived["files"]) == ["savedmodel"]

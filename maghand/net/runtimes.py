@@ -86,14 +86,16 @@ def open_runtime(
         raise ModelError(f"unknown runtime {kind!r}; expected auto, {', '.join(RUNTIMES)}")
     if kind != "tf":  # tf verifies the weights as it loads them; the portable files are trusted by their hash
         run.verify_weights()
-    # a committed run's portable files (and, trusted, its SavedModel) are derived on first use
-    todo = run.missing(portable_files_for(kind) if kind != "tf" else ["savedmodel"] if trust_model else [])
-    if todo:
-        run = ensure(run, todo)
+        todo = run.missing(portable_files_for(kind))  # a committed run's portable files: derived on first use
+        if todo:
+            run = ensure(run, todo)
     names = available(run)
     if kind == "tf" or (kind == "auto" and names == ["tf"]):
         if kind == "auto":
             log.info(f"{run}: no LiteRT or ONNX file (or runtime); serving with TensorFlow")
+        todo = run.missing(["savedmodel"]) if trust_model else []  # the SavedModel graph itself, derived likewise
+        if todo:
+            run = ensure(run, todo)
         return TensorFlowRuntime(run, trust_model)
     if kind not in names and kind != "auto":
         raise ModelError(
