@@ -127,13 +127,15 @@ def test_the_adapter_refuses_a_profile_that_does_not_fit_its_model(tmp_path):
         LiveEstimator({"auto": COMMITTED / "paper"}, device=tmp_path / "five.json")
 
 
-def test_the_adapter_corrects_each_frame_before_the_model(session):
+def test_the_adapter_corrects_each_frame_before_the_network(session):
+    """The network reads the frames corrected by the profile (tests/test_device_fit.py: the refined fit is told the
+    unit instead)."""
     from maghand.io import protocol
     from maghand.live.estimate import LiveEstimator
 
     true, rec, tmp = session
-    plain = LiveEstimator({"auto": COMMITTED / "paper"})
-    corrected = LiveEstimator({"auto": COMMITTED / "paper"}, device=tmp / "true_device.json")
+    plain = LiveEstimator({"auto": COMMITTED / "paper"}, estimator="net")
+    corrected = LiveEstimator({"auto": COMMITTED / "paper"}, device=tmp / "true_device.json", estimator="net")
     for k in range(8):
         raw = rec.voltages[k]
         a = corrected.process(protocol.Frame(k, k * 33_333, protocol.FRAME_DEMODULATED, 7, voltages=raw), k / 30)

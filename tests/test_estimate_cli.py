@@ -230,11 +230,17 @@ def test_each_estimator_option_reaches_the_estimator_it_names(
     assert recording.load(out).attrs["lag_frames"] == lag
 
 
-def test_a_device_profile_undoes_its_units_gains_before_the_estimator(short_file, tmp_path):
-    """``--device``: voltages of a unit 20 % hotter on one marker and with a coil spread, estimated with that
-    unit's profile, give the poses of the nominal unit's voltages; without the profile they do not."""
+def test_a_device_profile_corrects_the_networks_input_and_is_told_to_the_fit(short_file, tmp_path, monkeypatch):
+    """``--device``: voltages of a unit 20 % hotter on one marker, with a coil spread and a background, estimated
+    with that unit's profile: the network reads them corrected (its poses those of the nominal unit's voltages,
+    ``--estimator net``), the refined fit's forward model is told the unit (its gains) and reads the frames with
+    only the background removed (its data chi-square at the nominal frames' poses is theirs); without the profile
+    the network's poses differ."""
+    from maghand.classical.refined import RefinedEstimator
     from maghand.cli.estimate import main
     from maghand.forward.device import DeviceProfile
+    from maghand.forward.model import ForwardModel
+    from maghand.live import chunked
 
     rng = np.random.default_rng(4)
     marker_gains = np.ones(7)
@@ -242,28 +248,43 @@ def test_a_device_profile_undoes_its_units_gains_before_the_estimator(short_file
     profile = DeviceProfile(
         coil_gains=1 + rng.uniform(-0.05, 0.05, 32),
         marker_gains=marker_gains,
-        background_v=np.zeros((7, 32)),
+        background_v=1e-4 * rng.standard_normal((7, 32)),
         background_quadrature_v=np.zeros((7, 32)),
     )
     profile.save(tmp_path / "unit.json")
     rec = recording.load(short_file)
-    volts = rec.voltages * marker_gains[:, None] * profile.coil_gains[None, :]  # what the unit measures
+    gains = marker_gains[:, None] * profile.coil_gains[None, :]
+    volts = rec.voltages * gains + profile.background_v  # what the unit measures
     hot = recording.Recording(rec.time, volts, rec.pose, rec.valid, rec.pose_true, rec.attrs, rec.extras)
     recording.save(hot, tmp_path / "hot.h5")
     runs = {
-        "nominal": [short_file],
-        "corrected": [tmp_path / "hot.h5", "--device", tmp_path / "unit.json"],
-        "uncorrected": [tmp_path / "hot.h5"],
+        "nominal": [short_file, "--estimator", "net"],
+        "corrected": [tmp_path / "hot.h5", "--estimator", "net", "--device", tmp_path / "unit.json"],
+        "uncorrected": [tmp_path / "hot.h5", "--estimator", "net"],
+        "told": [tmp_path / "hot.h5", "--device", tmp_path / "unit.json"],
     }
+    made, real = [], chunked.LiveEstimator
+    monkeypatch.setattr(chunked, "LiveEstimator", lambda *a, **k: made.append(real(*a, **k)) or made[-1])
+    chunked.forget_built()
     poses = {}
     for name, (source, *options) in runs.items():
         out = tmp_path / f"{name}.h5"
         argv = ["--recording", source, "--out", out, "--model", GENERAL, "--runtime", "onnx", "--hand", "right"]
-        assert main([str(a) for a in argv + options]) == 0
+        assert main([str(a) for a in argv + options + ["--hand-scale", "1"]]) == 0
         poses[name] = recording.load(out).extras["estimate"]
     assert recording.load(tmp_path / "corrected.h5").attrs["device_profile"] == str(tmp_path / "unit.json")
     np.testing.assert_allclose(poses["corrected"][:, :3], poses["nominal"][:, :3], atol=1e-5)
     assert np.max(np.abs(poses["uncorrected"][:, :3] - poses["nominal"][:, :3])) > 1e-4
+    (hand,) = made[-1].hands
+    assert isinstance(hand.refined, RefinedEstimator)
+    told = hand.refined.model.device
+    np.testing.assert_array_equal(told.marker_gains, marker_gains)
+    np.testing.assert_array_equal(told.coil_gains, profile.coil_gains)
+    # the fit's data: the unit's frames less the background, against the told model at the true poses
+    nominal = ForwardModel(noise_v=hand.refined.sigma).voltages(rec.pose_true)
+    fit_data = made[-1].device.without_background(volts)
+    np.testing.assert_allclose(hand.refined.model.voltages(rec.pose_true), nominal * gains, rtol=1e-12)
+    np.testing.assert_allclose(fit_data, rec.voltages * gains, rtol=1e-9, atol=1e-15)
 
 
 def test_maghand_live_hands_each_estimator_option_to_its_estimator(monkeypatch, tmp_path):

@@ -109,7 +109,8 @@ RUNTIME_OPTIONS = (
         "--device",
         type=Path,
         default=None,
-        help="device profile (maghand calibrate): correct every frame before the model",
+        help="device profile (maghand calibrate): the network reads frames corrected by it; the refined fit "
+        "models the unit (gains, Q and coupling) on frames with its background removed",
     ),
 )
 

@@ -40,7 +40,7 @@ from __future__ import annotations
 
 from maghand.errors import MaghandError
 import json
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from functools import cached_property
 from pathlib import Path
 
@@ -262,6 +262,25 @@ class DeviceProfile:
         """The inverse of the fixed linear part: ``(V - background) / (marker gain x coil gain)`` (N, M, 32) V."""
         offset, gains = self._correction
         return (np.asarray(volts, dtype=float) - offset) / gains
+
+    def without_background(self, volts: np.ndarray) -> np.ndarray:
+        """``V - background`` (N, M, 32) V, the gains kept: the readings that a forward model told this unit
+        (``ForwardModel(device=profile)``: its gains, crosstalk and coupling) predicts, with the noise as measured
+        (dividing by the gains would scale each channel's noise by their inverse)."""
+        offset, _ = self._correction
+        return np.asarray(volts, dtype=float) - offset
+
+    def of_markers(self, markers: slice) -> "DeviceProfile":
+        """The profile of the markers ``markers`` (one hand's channels of a two-hands unit): their gains and
+        backgrounds, every coil's gains and the unit's scalars; no uncertainties. The crosstalk and coupling of
+        a forward model told it are among these markers only."""
+        return replace(
+            self,
+            marker_gains=np.asarray(self.marker_gains)[markers],
+            background_v=np.asarray(self.background_v)[markers],
+            background_quadrature_v=np.asarray(self.background_quadrature_v)[markers],
+            uncertainty={},
+        )
 
     # -- the file -----------------------------------------------------------------------------------------------
 

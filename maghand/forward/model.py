@@ -65,7 +65,7 @@ class ForwardModel:
         device: the unit's coil and marker gains (None: nominal, all 1) and, with its ``quality_factor`` > 0, the
             resonance crosstalk and (``mutual_coupling``) first-order coupling, the in-phase reading through its
             ``phase_error_rad`` (:attr:`gain_arrays`); its background is removed from frames by
-            :meth:`DeviceProfile.correct`, not modelled here.
+            :meth:`DeviceProfile.without_background`, not modelled here.
         noise_v: noise sigma per channel, V (None: 40 dB at the reference pose).
     """
 
@@ -132,6 +132,15 @@ class ForwardModel:
 
     def with_hand(self, hand: HandModel) -> "ForwardModel":
         return replace(self, hand=hand)
+
+    def with_device(self, device: DeviceProfile | None) -> "ForwardModel":
+        """This model told another unit (None: the nominal one); the hand's and the tracker's compiled arrays
+        carried over, so that a profile refitted while tracking (applied every frame) costs only its gains."""
+        out = replace(self, device=device)
+        for name in ("hand_arrays", "loop_arrays"):  # cached_property values: the same hand and tracker
+            if name in self.__dict__:
+                out.__dict__[name] = self.__dict__[name]
+        return out
 
     @cached_property
     def hand_arrays(self) -> HandArrays:

@@ -1,7 +1,8 @@
 """The estimate stage of the frame path: an accepted frame's voltages in, one pose record per hand out.
 
 :class:`LiveEstimator` takes each frame the source decoded (maghand.live.source), rejects what cannot be
-estimated (another marker count, non-finite or saturated values), corrects it by the unit's profile, and runs
+estimated (another marker count, non-finite or saturated values), corrects it by the unit's profile for the
+network (the refined fit's forward model is told the unit instead: its gains, crosstalk and coupling), and runs
 each hand's :class:`HandEstimator`: its 6-frame window (maghand.live.window), the run's network and either the
 refined fit (the network's pose finished by the physics, maghand.classical.refined) or the field check. The
 settings are one :class:`~maghand.live.settings.EstimateSettings`, passed whole to every hand. ``maghand
@@ -88,6 +89,14 @@ class HandEstimator:
             self.states = (frame.track, frame.prediction)
         return frame.pose, frame.residual, frame.position_std_m
 
+    def use_device(self, device: Any) -> None:
+        """The refined fit's forward model told this unit (a DeviceProfile; None: the nominal unit): its gains,
+        crosstalk and coupling on this hand's markers (DeviceProfile.of_markers), so that the fit takes frames with
+        only the background removed (DeviceProfile.without_background). The track goes on (a profile refitted
+        while tracking, maghand.live.autocal)."""
+        if self.refined is not None:
+            fit_with_device(self.refined, None if device is None else device.of_markers(self.channels))
+
     def field_residual(self, volts: np.ndarray, pose: np.ndarray) -> float | None:
         """The frame's field-consistency score (reduced chi-square, noise units), or None without the check."""
         if self.consistency is None:
@@ -136,6 +145,19 @@ def refined_for(meta: dict, hand: str, settings: EstimateSettings) -> Any:
     )
 
 
+def fit_with_device(refined: Any, device: Any) -> None:
+    """Tell a refined estimator (a RefinedEstimator, or a HandSelectingEstimator: its base and every hypothesis)
+    the unit ``device`` (a DeviceProfile of its markers; None: nominal) in its forward model, its state kept."""
+    from maghand.classical.refined import HandSelectingEstimator
+
+    estimators = [refined]
+    if isinstance(refined, HandSelectingEstimator):
+        refined.base = refined.base.with_device(device)
+        estimators = list(refined.hypotheses.values())
+    for estimator in estimators:
+        estimator.model = estimator.model.with_device(device)
+
+
 def consistency_for(meta: dict, hand: str, settings: EstimateSettings) -> Any:
     """The field check of a run: the nominal forward model with the run's marker frequencies, coil layout and
     side (a both-hands run's check starts its marker fits from right-hand kinematics)."""
@@ -175,14 +197,15 @@ class LiveEstimator:
         self.saturation_v = self.settings.saturation_v
         self.min_signal_v = self.settings.min_signal_v
         self.counters = LiveCounters()
-        self.device = None
+        self._device: Any = None
         device = self.settings.device
-        if device is not None:  # a calibrated unit: every accepted frame is corrected before the models
+        if device is not None:  # a calibrated unit: the network's input corrected, the refined fit told the unit
             from maghand.forward.device import DeviceProfile
             from maghand.forward.model import reference_peak_v
 
-            self.device = DeviceProfile.load(device, n_markers=self.n_markers)
-            self.device.check_plausible(reference_peak_v(forward_for(self.metadata).tracker), str(device))
+            profile = DeviceProfile.load(device, n_markers=self.n_markers)
+            profile.check_plausible(reference_peak_v(forward_for(self.metadata).tracker), str(device))
+            self.device = profile
         self.accounting = FrameAccounting(self.counters)  # counts each frame once; the clock checks
         from maghand.live.markers import MarkerCountNotice
 
@@ -191,6 +214,20 @@ class LiveEstimator:
     @property
     def metadata(self) -> dict:
         return self.hands[0].runtime.metadata
+
+    @property
+    def device(self) -> Any:
+        """The unit's profile (maghand.forward.device.DeviceProfile; None: nominal). The network reads frames
+        corrected by it (DeviceProfile.correct); the refined fit reads them with the background removed and the
+        gains kept, its forward model told the unit's gains, crosstalk and coupling (HandEstimator.use_device).
+        Set while tracking by an online calibration."""
+        return self._device
+
+    @device.setter
+    def device(self, profile: Any) -> None:
+        self._device = profile
+        for hand in self.hands:
+            hand.use_device(profile)
 
     def filter_states(self) -> list[FilterStates | None]:
         """Each hand's tracking-filter states of the last frame estimated (None: not tracked), for the lag stage
@@ -214,10 +251,12 @@ class LiveEstimator:
         self, sequence: int, device_time_us: int, volts: np.ndarray, arrival_s: float
     ) -> tuple[list[dict], np.ndarray, int]:
         """Pose records (one per hand), the estimates (hands x 32) and the sequence gap of one accepted frame of
-        voltages (M, 32) V as measured: the device correction, each hand's window, network and refined fit.
+        voltages (M, 32) V as measured: the device correction (the network's input), each hand's window, network and
+        refined fit (the unit in its model).
         ``reproduce/estimate.py`` runs recorded frames through this, so offline and live poses are the same."""
         records, estimates = [], []
         model_input = volts if self.device is None else self.device.correct(volts)
+        fit_input = volts if self.device is None else self.device.without_background(volts)
         for hand in self.hands:
             net_pose, gap = hand.estimate(sequence, model_input)
             # the signal as the model sees it: a profile whose gains shrink every frame leaves no signal
@@ -225,7 +264,8 @@ class LiveEstimator:
             residual = position_std = None
             pose = net_pose.copy()
             if not warnings:  # no field to fit or check without a signal and a believable start
-                pose, residual, position_std = hand.refine(model_input, net_pose, device_time_us * 1e-6)
+                physics = fit_input if hand.refined is not None else model_input  # the field check is nominal
+                pose, residual, position_std = hand.refine(physics, net_pose, device_time_us * 1e-6)
                 warnings = output_warnings(pose)
             estimates.append(pose)
             if residual is not None and residual > hand.threshold:

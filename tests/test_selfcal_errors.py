@@ -1,0 +1,113 @@
+"""The self-calibration's stated uncertainties (issue 37 item 2): the joint fit's normal equations are the
+Gauss-Newton J^T J of its residuals (J by central differences, independent of the assembled blocks), and the
+reduced unit Hessian whose inverse the profile states is the Schur complement of the pose blocks: its inverse is
+the unit block of the full inverse (the poses' uncertainty counted), computed here by dense inversion."""
+
+import numpy as np
+import pytest
+
+from maghand.classical import selfcal
+from maghand.classical.refined import apply_step
+from maghand.forward.model import ForwardModel
+from maghand.pose import N_PARAMS
+from maghand.sim.simulator import Simulator
+
+FRAMES = (5, 30)
+
+
+@pytest.fixture(scope="module")
+def problem():
+    rng = np.random.default_rng(0)
+    rec = Simulator().session("free", 40, seed=3)
+    poses = rec.pose_true[list(FRAMES)]
+    problem = selfcal._Problem(ForwardModel(), rec.voltages[list(FRAMES)], poses + 0.0)
+    unit = np.r_[0.02 * rng.standard_normal(39), 1e-4 * rng.standard_normal(7 * 32)]
+    return problem, poses, unit
+
+
+def finite_difference_jacobian(problem, poses, unit):
+    """d residual / d (poses' parameters, unit) by central differences, the pose moved as the fit moves it."""
+    k, n_unit = len(poses), problem.n_unit()
+    unbounded = np.full(N_PARAMS, np.inf)
+
+    def residual(p, u):
+        return problem.linearise(p, u)[0].ravel()
+
+    columns = []
+    for f in range(k):
+        for i in range(N_PARAMS):
+            step = np.zeros(N_PARAMS)
+            step[i] = 1e-8 if i < 6 else 1e-6  # m / rad, degrees
+            up, down = poses.copy(), poses.copy()
+            up[f] = apply_step(poses[f], step, -unbounded, unbounded)
+            down[f] = apply_step(poses[f], -step, -unbounded, unbounded)
+            columns.append((residual(up, unit) - residual(down, unit)) / (2 * step[i]))
+    for j in range(n_unit):
+        du = np.zeros(n_unit)
+        du[j] = 1e-6
+        columns.append((residual(poses, unit + du) - residual(poses, unit - du)) / 2e-6)
+    return np.array(columns).T
+
+
+def priors_removed(problem, h_pp, h_uu):
+    """The blocks less the priors' and the gauge's information (diagonal constants stated in selfcal)."""
+    h_pp, h_uu = h_pp.copy(), h_uu.copy()
+    fingers = np.arange(6, N_PARAMS)
+    h_pp[:, fingers, fingers] -= 1 / selfcal.PRIOR_FINGER_DEG**2
+    gains = np.arange(problem.c + problem.m)
+    h_uu[gains, gains] -= 1 / selfcal.PRIOR_LOG_GAIN**2
+    background = problem.c + problem.m + np.arange(problem.m * problem.c)
+    h_uu[background, background] -= 1 / (selfcal.PRIOR_BACKGROUND_SIGMAS * problem.sigma) ** 2
+    h_uu[: problem.c, : problem.c] -= selfcal.GAUGE_WEIGHT
+    return h_pp, h_uu
+
+
+def test_the_normal_equations_are_the_residuals_gauss_newton_hessian(problem):
+    problem, poses, unit = problem
+    residual, signal, jac_pose = problem.linearise(poses, unit)
+    h_pp, b_p, h_pu, h_uu, b_u = problem.normal_equations(residual, signal, jac_pose, poses, unit, np.ones(2))
+    jac = -finite_difference_jacobian(problem, poses, unit)  # the residual is measured - model
+    full = jac.T @ jac
+    h_pp, h_uu = priors_removed(problem, h_pp, h_uu)
+    n = N_PARAMS
+    for f in range(len(poses)):
+        block = full[f * n : (f + 1) * n, f * n : (f + 1) * n]
+        np.testing.assert_allclose(h_pp[f], block, rtol=0, atol=1e-6 * np.abs(block).max())
+        cross = full[f * n : (f + 1) * n, len(poses) * n :]
+        np.testing.assert_allclose(h_pu[f], cross, rtol=0, atol=1e-6 * np.abs(cross).max())
+    unit_block = full[len(poses) * n :, len(poses) * n :]
+    np.testing.assert_allclose(h_uu, unit_block, rtol=0, atol=1e-8 * np.abs(unit_block).max())
+    # the right-hand side: J^T r with J = d model / d parameter (the descent direction; the prior's part apart)
+    gradient = jac.T @ residual.ravel()
+    prior = problem._prior_pose(poses) / selfcal.PRIOR_FINGER_DEG
+    expected = gradient[: 2 * n]
+    np.testing.assert_allclose(
+        (b_p + np.c_[np.zeros((2, 6)), prior]).ravel(), expected, rtol=1e-3, atol=1e-7 * np.abs(expected).max()
+    )
+
+
+def test_the_stated_covariance_is_the_unit_block_of_the_full_inverse(problem):
+    """inv(Schur complement) = [inv(H)]_uu: the unit's errors with every pose free (not the poses held)."""
+    problem, poses, unit = problem
+    residual, signal, jac_pose = problem.linearise(poses, unit)
+    blocks = problem.normal_equations(residual, signal, jac_pose, poses, unit, np.ones(2))
+    h_pp, _, h_pu, h_uu, _ = blocks
+    *_, reduced = problem.solve(*blocks, 0.0)
+    k, n, n_unit = len(poses), N_PARAMS, problem.n_unit()
+    full = np.zeros((k * n + n_unit, k * n + n_unit))
+    for f in range(k):
+        full[f * n : (f + 1) * n, f * n : (f + 1) * n] = h_pp[f]
+        full[f * n : (f + 1) * n, k * n :] = h_pu[f]
+        full[k * n :, f * n : (f + 1) * n] = h_pu[f].T
+    full[k * n :, k * n :] = h_uu
+    stated = np.linalg.inv(reduced)
+    dense = np.linalg.inv(full)[k * n :, k * n :]
+    gains = slice(0, problem.c + problem.m)
+    np.testing.assert_allclose(np.diag(stated)[gains], np.diag(dense)[gains], rtol=1e-3)  # solve: 1e-9 of the
+    # scaled pose blocks added
+    held = np.linalg.inv(h_uu)  # the poses held fixed: smaller errors, what the Schur complement must not state
+    assert np.all(np.diag(stated)[gains] >= np.diag(held)[gains] * (1 - 1e-9))
+    assert (
+        np.max(np.diag(stated)[problem.c : problem.c + problem.m] / np.diag(held)[problem.c : problem.c + problem.m])
+        > 1.5
+    )
