@@ -136,6 +136,8 @@ class ForwardModel:
     def with_device(self, device: DeviceProfile | None) -> "ForwardModel":
         """This model told another unit (None: the nominal one); the hand's and the tracker's compiled arrays
         carried over, so that a profile refitted while tracking (applied every frame) costs only its gains."""
+        if device is None:
+            device = DeviceProfile.nominal(self.n_markers, self.n_coils)
         out = replace(self, device=device)
         for name in ("hand_arrays", "loop_arrays"):  # cached_property values: the same hand and tracker
             if name in self.__dict__:
