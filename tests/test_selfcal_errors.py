@@ -111,3 +111,26 @@ def test_the_stated_covariance_is_the_unit_block_of_the_full_inverse(problem):
         np.max(np.diag(stated)[problem.c : problem.c + problem.m] / np.diag(held)[problem.c : problem.c + problem.m])
         > 1.5
     )
+
+
+def test_the_refits_pull_each_finger_angle_toward_its_own_start(problem, monkeypatch):
+    """The per-frame refits hand the compiled fit the start's 25 finger angles as the prior's centre (the whole
+    32-value pose once went in, and angle k was pulled toward pose value k)."""
+    from maghand.classical.refined import RefinedEstimator
+
+    problem, poses, unit = problem
+    seen = []
+    real = RefinedEstimator._fit
+
+    def spy(self, start, data, prior_centre, *args, **kwargs):
+        seen.append(np.array(prior_centre))
+        return real(self, start, data, prior_centre, *args, **kwargs)
+
+    monkeypatch.setattr(RefinedEstimator, "_fit", spy)
+    problem.refit(poses, unit, np.arange(2), free_gains=False)
+    assert [c.shape for c in seen] == [(25,), (25,)]
+    np.testing.assert_array_equal(seen[0], problem.starts[0, 7:])
+    np.testing.assert_array_equal(seen[1], problem.starts[1, 7:])
+    seen.clear()
+    RefinedEstimator(problem.model, motion="frame").fit_frame(poses[0], problem.measured[0])  # default: the start
+    np.testing.assert_array_equal(seen[0], poses[0, 7:])

@@ -357,7 +357,7 @@ class RefinedEstimator:
         """One frame's pose (32,) fitted from ``start`` to its voltages (M, 32) V, with the finger prior around
         ``prior_centre`` (default the start), and its data chi-square: the fit of :meth:`step` without the
         tracking (maghand.classical.selfcal fits a recording's frames one by one with it)."""
-        centre = start if prior_centre is None else prior_centre
+        centre = start[FINGER_SLICE] if prior_centre is None else prior_centre  # the 25 angles
         pose, _, chi2, _, _, _ = self._fit(start, np.ascontiguousarray(data, dtype=float), centre, damping)
         return pose, float(chi2)
 

@@ -66,6 +66,11 @@ GAUGE_WEIGHT = 1e6
 #: unit's estimate until it fits again: a start in another basin (a finger flipped) must not pull the gains.
 OUTLIER_FACTOR = 4.0
 OUTLIER_FLOOR = 3.0
+#: Iterations of the joint fit at which every frame is fitted again from its start pose with the unit as fitted so
+#: far (fixed gains), the refit kept where it lowers the objective: the first pass fitted the starts with free
+#: marker gains, which let each frame's palm trade its height against its gains, and the joint fit from there stays
+#: in that basin (measured on two units of the issue's draw: reduced chi-square 1.30 -> 1.13 and 1.09 -> 1.07).
+RESTART_AT = (8, 16)
 #: Largest rotation of the palm in one step, rad.
 MAX_STEP_RAD = 0.1
 
@@ -257,8 +262,8 @@ class _Problem:
         corrected = (self.measured - unit[c + m :].reshape(m, c)) / (gain if not free_gains else np.exp(unit[:c]))
         fitter = RefinedEstimator(self.model, free_gains=free_gains, motion="frame")  # one frame at a time
         poses = poses.copy()
-        for n in frames:
-            poses[n], _ = fitter.fit_frame(poses[n], corrected[n], self.starts[n])
+        for n in frames:  # the finger prior around the start's 25 angles
+            poses[n], _ = fitter.fit_frame(poses[n], corrected[n], self.starts[n, FINGER_SLICE])
         return poses
 
     def moved(self, poses: np.ndarray, step_p: np.ndarray) -> np.ndarray:
@@ -308,6 +313,12 @@ def self_calibrate(
     from maghand.logs import progress
 
     for iteration in progress(range(iterations), "joint fit", unit="iteration"):
+        if iteration in RESTART_AT:  # every frame fitted again from its start with the unit so far; kept if better
+            weights = problem.frame_weights(residual)
+            again = problem.refit(problem.starts, unit, np.arange(problem.k), free_gains=False)
+            linear = problem.linearise(again, unit)
+            if problem.cost(linear[0], again, unit, weights) < problem.cost(residual, poses, unit, weights):
+                poses, (residual, signal, jac_pose) = again, linear
         weights = problem.frame_weights(residual)  # held for the iteration: trial and current compared alike
         if iteration % 5 == 4 and not weights.all():  # the outliers fitted again with the unit as it is now
             poses = problem.refit(poses, unit, np.flatnonzero(weights == 0), free_gains=False)
