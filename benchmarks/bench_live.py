@@ -1,6 +1,6 @@
 """End-to-end latency of the live path: emulator write -> adapter pose, on a real pseudo-terminal.
 
-    python benchmarks/bench_live.py [--model models/general] [--seconds 8] [--estimators refined net]
+    python benchmarks/bench_live.py [--model models/general] [--seconds 8] [--estimators refined net] [--repeats 5]
 
 For each estimator (refined: the network's pose fitted by the physics; net: the network with the field
 check), adapter runtime (LiteRT, ONNX Runtime, TensorFlow), 30, 120 and
@@ -8,7 +8,10 @@ check), adapter runtime (LiteRT, ONNX Runtime, TensorFlow), 30, 120 and
 separate processes and prints p50 and p99 of (pose emission time - frame
 write time) from the emulator's host-monotonic device timestamps, the frames
 lost on the clean link (sent - poses out) and the adapter's CPU time per
-frame. Each pose goes through both models (one call).
+frame; p99 once after the first second and once from the first frame (the
+start-up's tail included). With ``--repeats N`` each setting runs N times and
+the medians are printed after the runs. Each pose goes through both models
+(one call).
 """
 
 from __future__ import annotations
@@ -54,11 +57,23 @@ def one_run(model: Path, rate: int, frame_type: str, seconds: float, runtime: st
     steady = latency[rate:] if len(latency) > 2 * rate else latency  # skip the first second
     return {
         "sent": frames,
-        "poses": len(poses),
+        "lost": frames - len(poses),
         "p50_ms": float(np.percentile(steady, 50)),
         "p99_ms": float(np.percentile(steady, 99)),
+        "p99_all_ms": float(np.percentile(latency, 99)),
+        "max_ms": float(latency.max()),
         "cpu_ms_per_frame": 1e3 * cpu_s / max(len(poses), 1),
     }
+
+
+COLUMNS = ("sent", "lost", "p50_ms", "p99_ms", "p99_all_ms", "max_ms", "cpu_ms_per_frame")
+
+
+def row(estimator: str, runtime: str, rate: int, frame_type: str, r: dict, label: str = "") -> str:
+    return (
+        f"{estimator:>9s} {runtime:>8s} {rate:5d} {frame_type:>12s} {label:>6s} {r['sent']:6.0f} {r['lost']:5.0f} "
+        f"{r['p50_ms']:7.2f} {r['p99_ms']:7.2f} {r['p99_all_ms']:9.2f} {r['max_ms']:7.2f} {r['cpu_ms_per_frame']:12.2f}"
+    )
 
 
 def main(argv=None) -> int:
@@ -69,6 +84,7 @@ def main(argv=None) -> int:
     parser.add_argument("--runtimes", nargs="+", default=["litert", "onnx", "tf"], help="adapter --runtime values")
     parser.add_argument("--estimators", nargs="+", default=["refined", "net"], help="adapter --estimator values")
     parser.add_argument("--frame-types", nargs="+", default=["demodulated", "raw"], choices=["demodulated", "raw"])
+    parser.add_argument("--repeats", type=int, default=1, help="runs of each setting; their medians printed last")
     args = parser.parse_args(argv)
     if not (args.model / "metadata.json").exists():
         print(f"{args.model}/metadata.json not found: train a run first")
@@ -76,18 +92,21 @@ def main(argv=None) -> int:
     cpu = cpu_model()
     print(f"model {args.model}; {args.seconds:.0f} s per setting; latency = pose emitted - frame written; {cpu}")
     print(
-        f"{'estimator':>9s} {'runtime':>8s} {'rate':>5s} {'type':>12s} {'sent':>6s} {'lost':>5s} {'p50 ms':>7s} "
-        f"{'p99 ms':>7s} {'CPU ms/frame':>12s}"
+        f"{'estimator':>9s} {'runtime':>8s} {'rate':>5s} {'type':>12s} {'run':>6s} {'sent':>6s} {'lost':>5s} "
+        f"{'p50 ms':>7s} {'p99 ms':>7s} {'p99 all':>9s} {'max ms':>7s} {'CPU ms/frame':>12s}"
     )
+    medians = []
     for estimator, runtime, rate, frame_type in itertools.product(
         args.estimators, args.runtimes, args.rates, args.frame_types
     ):
-        r = one_run(args.model, rate, frame_type, args.seconds, runtime, estimator)
-        print(
-            f"{estimator:>9s} {runtime:>8s} {rate:5d} {frame_type:>12s} {r['sent']:6d} {r['sent'] - r['poses']:5d} "
-            f"{r['p50_ms']:7.2f} {r['p99_ms']:7.2f} {r['cpu_ms_per_frame']:12.2f}",
-            flush=True,
-        )
+        runs = []
+        for k in range(args.repeats):
+            runs.append(one_run(args.model, rate, frame_type, args.seconds, runtime, estimator))
+            print(row(estimator, runtime, rate, frame_type, runs[-1], str(k + 1)), flush=True)
+        median = {c: float(np.median([r[c] for r in runs])) for c in COLUMNS}
+        medians.append(row(estimator, runtime, rate, frame_type, median, "median"))
+    if args.repeats > 1:
+        print("\n".join(medians))
     return 0
 
 

@@ -250,12 +250,13 @@ def _frozen(pose, gradient, lower, upper):
 @njit(cache=True)
 def fit_pose(
     start: np.ndarray, damping: float, problem: FitProblem
-) -> tuple[np.ndarray, float, float, np.ndarray, np.ndarray, int]:
+) -> tuple[np.ndarray, float, float, np.ndarray, np.ndarray, int, float]:
     """Levenberg-Marquardt from one start (32,) with a starting damping, for a FitProblem.
 
     Returns the pose (32,), the total cost, the data chi-square, the Gauss-Newton Hessian (31, 31) of half the
-    cost at the pose, the parameters (31,) held at a bound there (:func:`held_at_bounds`), and the number of
-    forward-model calls.
+    cost at the pose, the parameters (31,) held at a bound there (:func:`held_at_bounds`), the number of
+    forward-model calls and the damping it ended with (a fit cut at ``max_calls`` goes on from there: the
+    refined estimator's work spread over frames).
     """
     lower, upper = problem.lower, problem.upper
     max_step_m, max_step_deg, tolerance = problem.max_step_m, problem.max_step_deg, problem.tolerance
@@ -301,7 +302,7 @@ def fit_pose(
             damping *= 4.0
             if damping > 1e8:
                 break
-    return pose, cost, chi2, hessian, _frozen(pose, gradient, lower, upper), calls
+    return pose, cost, chi2, hessian, _frozen(pose, gradient, lower, upper), calls, damping
 
 
 def held_at_bounds(hessian: np.ndarray, frozen: np.ndarray) -> np.ndarray:

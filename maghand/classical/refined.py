@@ -32,7 +32,9 @@ within the joint limits. The network puts the pose in the right basin; the fit t
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import sys
+from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -85,6 +87,13 @@ FINGER_GRID = np.array(
 SETTLE_CALLS = 8
 #: With the device clock known (live), a lost track is settled at most this often, s.
 SETTLE_INTERVAL_S = 0.1
+#: With a work budget (``frame_calls``): the forward-model calls of a frame that a manoeuvre's second fit leaves to
+#: the work carried over frames (a restart's fit, a settling) where there is some, so that it always moves on.
+RESERVE_CALLS = 6
+#: ... and the most calls the frame's own fit takes while the track is lost (the frame before was, or a restart's
+#: work is under way) where the budget cannot hold two full fits: a fit the data disagree with runs to
+#: max_iterations, and the restart needs the calls more.
+LOST_FIT_CALLS = 8
 #: The tracking filter (``motion="filter"``, maghand.classical.filter): white-acceleration process noise of the
 #: palm position (m / frame^2), the palm rotation (rad / frame^2) and the finger angles (degrees / frame^2), as
 #: standard deviations of one frame's change of velocity (times ``acceleration_scale``)...
@@ -190,6 +199,8 @@ class RefinedFrame:
         iterations: Levenberg-Marquardt iterations spent (both starts).
         track: the tracking filter's posterior (``motion="filter"``; None otherwise).
         prediction: the filter's prediction this frame was fitted with (None where the track (re)started).
+        settling: with a work budget, the track is lost and its settling still under way over the next frames
+            (the pose is the track's own, not yet what the settling may restart it from).
     """
 
     pose: np.ndarray
@@ -200,6 +211,27 @@ class RefinedFrame:
     iterations: int
     track: TrackState | None = None
     prediction: TrackState | None = None
+    settling: bool = False
+
+
+def finish(work) -> Any:
+    """Work (:class:`_Work`'s protocol) run to its end at once; its result."""
+    next(work)
+    try:
+        while True:
+            work.send((sys.maxsize, None))
+    except StopIteration as stop:
+        return stop.value[0]
+
+
+class _Work:
+    """Work carried over frames (``frame_calls``): a generator that, sent the calls it may spend and the newest
+    frame's data, yields the calls it spent and the fewest its next piece needs, and returns its result; and the
+    start's name a restart from it takes."""
+
+    def __init__(self, work, name: str, kind: str) -> None:
+        self.work, self.name, self.kind = work, name, kind
+        _, self.need = next(work)
 
 
 class RefinedEstimator:
@@ -226,6 +258,13 @@ class RefinedEstimator:
         acceleration_scale: the filter's process noise, times ACCELERATION_STD.
         min_noise_scale: the smallest fraction of that process noise the adaptation (NOISE_ADAPT_RATE) may reach
             (1, the default: a fixed process noise).
+        frame_calls: with the filter, the most forward-model calls (one pose evaluated, with or without its
+            Jacobian) of one frame's step (None: as many as the fits take). The frame's own fit comes first (at
+            most ``max_iterations``, a manoeuvre's second fit leaving RESERVE_CALLS); the network's one-frame fit
+            and a lost track's settling then go on over as many frames as the rest of each frame's calls take, on
+            each new frame's data, the track's pose emitted meanwhile (``settling`` while a lost track settles).
+            Counted, not timed: the poses are the same on any machine and at any load (``maghand estimate``
+            gives the live adapter's).
     """
 
     def __init__(
@@ -243,7 +282,10 @@ class RefinedEstimator:
         motion: str = "filter",
         acceleration_scale: float = 1.0,
         min_noise_scale: float = 1.0,
+        frame_calls: int | None = None,
     ) -> None:
+        if frame_calls is not None and not (int(frame_calls) == frame_calls and frame_calls >= RESERVE_CALLS):
+            raise ValueError(f"frame_calls must be None or a whole number >= {RESERVE_CALLS}, got {frame_calls!r}")
         if motion not in MOTIONS:
             raise ValueError(f"unknown motion {motion!r}; expected one of {MOTIONS}")
         if not acceleration_scale > 0:
@@ -264,6 +306,7 @@ class RefinedEstimator:
         self.acceleration_var = (float(acceleration_scale) * ACCELERATION_STD) ** 2
         self.process_noise = track.process_noise(self.acceleration_var)
         self.min_noise_scale = float(min_noise_scale)
+        self.frame_calls = None if frame_calls is None else int(frame_calls)
         lo, hi = model.hand.joint_limits_deg.T
         self.lower = np.r_[PALM_LOWER_M, np.full(3, -np.inf), lo]
         self.upper = np.r_[PALM_UPPER_M, np.full(3, np.inf), hi]
@@ -285,6 +328,7 @@ class RefinedEstimator:
         self._track: track.TrackState | None = None
         self._prediction: track.TrackState | None = None
         self.noise_scale = np.ones(len(NOISE_GROUPS))  # the process noise's adapted fractions (min_noise_scale..1)
+        self._pending: dict[str, _Work] = {}  # work carried over frames (frame_calls), by kind: network, settle
 
     @property
     def frame_count(self) -> int:
@@ -305,6 +349,15 @@ class RefinedEstimator:
         self.noise_scale = other.noise_scale.copy()
         self.coil_gains = other.coil_gains.copy()
 
+    def coast(self, frames: int) -> None:
+        """Carry the track over ``frames`` frames it was not fitted to (the filter's prediction alone, its
+        covariance grown by each frame's process noise): a hypothesis of a HandSelectingEstimator fitted only
+        every few frames then predicts the frame it is fitted to, not the one it last saw."""
+        if self._track is None or self.motion != "filter":
+            return
+        for _ in range(int(frames)):
+            self._track = track.predict(self._track, self._process_noise())
+
     # -- one start --------------------------------------------------------------------------------------------
 
     def _gains(self, unit: np.ndarray, data: np.ndarray) -> np.ndarray:
@@ -323,11 +376,24 @@ class RefinedEstimator:
         prior_centre: np.ndarray,
         damping: float = WARM_DAMPING,
         prior: tuple[np.ndarray, np.ndarray] | None = None,
+        max_calls: int | None = None,
     ) -> tuple[np.ndarray, float, float, np.ndarray, np.ndarray, int]:
         """Levenberg-Marquardt from one start (maghand.classical.lm.fit_pose, compiled), with the finger prior
         around ``prior_centre`` and, if given, the full Gaussian ``prior`` (mean pose (32,), information (31, 31)):
         the pose, its cost, data chi-square, Gauss-Newton Hessian, the parameters held at a bound and the
-        forward-model calls spent."""
+        forward-model calls spent (at most ``max_calls``, default ``max_iterations``)."""
+        return self._fit_on(start, data, prior_centre, damping, prior, max_calls)[:6]
+
+    def _fit_on(
+        self,
+        start: np.ndarray,
+        data: np.ndarray,
+        prior_centre: np.ndarray,
+        damping: float = WARM_DAMPING,
+        prior: tuple[np.ndarray, np.ndarray] | None = None,
+        max_calls: int | None = None,
+    ) -> tuple[np.ndarray, float, float, np.ndarray, np.ndarray, int, float]:
+        """:meth:`_fit`, and the damping it ended with (a fit cut at ``max_calls`` goes on from there)."""
         mean, information = (None, None) if prior is None else prior
         problem = fit_problem(
             self.model,
@@ -338,7 +404,7 @@ class RefinedEstimator:
             self.prior_deg,
             self.free_gains,
             self.gain_prior,
-            self.max_iterations,
+            self.max_iterations if max_calls is None else max_calls,
             self.tolerance,
             MAX_STEP_M,
             MAX_STEP_DEG,
@@ -374,7 +440,13 @@ class RefinedEstimator:
         palm markers alone, then each finger's 5 angles to its own marker with the palm held (given the palm, the
         fingers are independent: one forward call serves all five, and each finger accepts or rejects its own
         step with its own damping). A joint fit from a start whose fingers are off by 10-20 degrees otherwise
-        lets the worst finger drag the palm into another basin."""
+        lets the worst finger drag the palm into another basin. (:meth:`_settle_work` at once.)"""
+        return finish(self._settle_work(start, data, prior_centre, calls))
+
+    def _settle_work(self, start: np.ndarray, data: np.ndarray, prior_centre: np.ndarray, calls: int = 6):
+        """:meth:`_settle` as work that can pause between forward-model calls (the protocol of :class:`_Work`;
+        every piece on ``data``, the frame it started on, so that however it is spread the pose is the same);
+        returns the settled pose and the calls of its last piece."""
         fingers = self.model.hand_arrays.site_finger
         palm_markers = np.flatnonzero(fingers < 0)
         finger_markers = np.flatnonzero(fingers >= 0)
@@ -384,6 +456,7 @@ class RefinedEstimator:
             pose[PALM_POSITION_SLICE], self.lower[PALM_POSITION_SLICE], self.upper[PALM_POSITION_SLICE]
         )
         # The palm, on the palm markers.
+        yield 0, 1
         resid, jac = self._marker_residuals(pose, data)
         r, j = resid[palm_markers].ravel(), jac[palm_markers][..., PARAM_PALM_SLICE].reshape(-1, PARAM_FINGER_START)
         cost, damping = float(r @ r), INITIAL_DAMPING
@@ -395,6 +468,7 @@ class RefinedEstimator:
                 1.0, MAX_STEP_M / max(float(np.sqrt(step[PALM_POSITION_SLICE] @ step[PALM_POSITION_SLICE])), 1e-12)
             )
             candidate = apply_step(pose, step, self.lower, self.upper)
+            yield 1, 1
             new_resid, new_jac = self._marker_residuals(candidate, data)
             nr = new_resid[palm_markers].ravel()
             nj = new_jac[palm_markers][..., PARAM_PALM_SLICE].reshape(-1, PARAM_FINGER_START)
@@ -407,7 +481,8 @@ class RefinedEstimator:
         # (all fingers at once: one pose per grid point), where the start's angles do not explain the marker.
         angle_index = JOINTS_PER_FINGER * fingers[finger_markers][:, None] + np.arange(JOINTS_PER_FINGER)  # (F, 5)
         columns = PARAM_FINGER_START + angle_index  # (F, 5) parameter indices
-        pose = self._search_fingers(pose, resid, data, finger_markers, angle_index)
+        pose, used = yield from self._search_fingers_work(pose, resid, data, finger_markers, angle_index, 1)
+        yield used, 1
         resid, jac = self._marker_residuals(pose, data)
         eye = np.eye(5) / self.prior_deg**2
         finger_damping = np.full(len(finger_markers), INITIAL_DAMPING)
@@ -440,6 +515,7 @@ class RefinedEstimator:
             step = np.zeros(N_PARAMS)
             step[columns.ravel()] = steps.ravel()
             candidate = apply_step(pose, step, self.lower, self.upper)
+            yield 1, 1
             new_resid, new_jac = self._marker_residuals(candidate, data)
             new_costs = finger_costs(new_resid, candidate)
             better = new_costs < costs
@@ -449,36 +525,52 @@ class RefinedEstimator:
             jac[finger_markers[better]] = new_jac[finger_markers[better]]
             costs = np.where(better, new_costs, costs)
             finger_damping = np.where(better, np.maximum(finger_damping / 3, 1e-7), finger_damping * 4)
-        return pose
+        return pose, 1
 
     def _search_fingers(self, pose, resid, data, finger_markers, angle_index) -> np.ndarray:
         """Each finger's angles replaced by the best of FINGER_GRID (fractions of its joint ranges) where that
         explains the finger's marker better than the current angles (the palm held)."""
+        return finish(self._search_fingers_work(pose, resid, data, finger_markers, angle_index))
+
+    def _search_fingers_work(self, pose, resid, data, finger_markers, angle_index, used: int = 0):
+        """:meth:`_search_fingers` as work (:class:`_Work`'s protocol): the grid's poses evaluated as many at a
+        time as the calls allowed (each pose one call; the same choice however they are split). ``used``: the
+        calls of the piece before it, reported at its first pause."""
         lo, hi = self.lower[PARAM_FINGER_SLICE][angle_index], self.upper[PARAM_FINGER_SLICE][angle_index]  # (F, 5)
         grid = lo[None] + FINGER_GRID[:, None, :] * (hi - lo)[None]  # (G, F, 5)
         poses = np.repeat(pose[None], len(FINGER_GRID), axis=0)
         poses[:, FINGER_SLICE][:, angle_index.ravel()] = grid.reshape(len(FINGER_GRID), -1)
-        unit = self.model.voltages(poses)[:, finger_markers]  # (G, F, 32)
-        unit = unit * self._gains(unit, data[finger_markers])[..., None]
-        chi2 = np.sum((unit - data[finger_markers]) ** 2, axis=-1) / self.sigma**2  # (G, F)
+        chi2 = np.empty((len(FINGER_GRID), len(finger_markers)))  # (G, F)
+        done = 0
+        while done < len(FINGER_GRID):
+            allowed, _ = yield used, 1
+            used = min(int(allowed), len(FINGER_GRID) - done)
+            unit = self.model.voltages(poses[done : done + used])[:, finger_markers]  # (n, F, 32)
+            unit = unit * self._gains(unit, data[finger_markers])[..., None]
+            chi2[done : done + used] = np.sum((unit - data[finger_markers]) ** 2, axis=-1) / self.sigma**2
+            done += used
         best = np.argmin(chi2, axis=0)
         current = np.sum(resid[finger_markers] ** 2, axis=1)
         out = pose.copy()
         for f in np.flatnonzero(chi2[best, np.arange(len(best))] < current):
             out[FINGER_SLICE][angle_index[f]] = grid[best[f], f]
-        return out
+        return out, used
 
     # -- frames -----------------------------------------------------------------------------------------------
 
-    def step(self, volts: np.ndarray, network_pose: np.ndarray | None, time_s: float | None = None) -> RefinedFrame:
+    def step(
+        self, volts: np.ndarray, network_pose: np.ndarray | None, time_s: float | None = None, budget: int | None = None
+    ) -> RefinedFrame:
         """Refine one frame: voltages (M, 32) V (corrected for the unit where a profile is known) and the
         network's pose (32,) for the frame (None: only the previous frames' prediction); ``time_s`` (the
-        device clock, s) rations the lost-track settling by time instead of by frames."""
+        device clock, s) rations the lost-track settling by time instead of by frames; ``budget``: the most
+        forward-model calls of this frame's step (default ``frame_calls``; the filter only)."""
         measured = np.ascontiguousarray(volts, dtype=float).reshape(self.model.n_markers, self.model.n_coils)
         # With free gains, the frame is divided by the coil gains learned so far (a unit's coil spread).
         data = np.ascontiguousarray(measured / self.coil_gains) if self.free_gains else measured
         if self.motion == "filter":
-            name, pose, chi2, hessian, iterations = self._filter_step(data, network_pose, time_s)
+            budget = self.frame_calls if budget is None else budget
+            name, pose, chi2, hessian, iterations = self._filter_step(data, network_pose, time_s, budget)
         else:
             name, pose, chi2, hessian, iterations = self._frame_step(data, network_pose, time_s)
         self._history = (self._history + [pose])[-2:]
@@ -497,6 +589,7 @@ class RefinedEstimator:
             iterations=iterations,
             track=self._track if self.motion == "filter" else None,
             prediction=self._prediction if self.motion == "filter" else None,
+            settling=self.settling,
         )
 
     def _process_noise(self) -> np.ndarray:
@@ -520,28 +613,36 @@ class RefinedEstimator:
         return False
 
     def _filter_step(
-        self, data: np.ndarray, network_pose: np.ndarray | None, time_s: float | None
+        self, data: np.ndarray, network_pose: np.ndarray | None, time_s: float | None, budget: int | None = None
     ) -> tuple[str, np.ndarray, float, np.ndarray, int]:
         """One frame of the tracking filter (maghand.classical.filter): the fit from the prediction with its full
         Gaussian as prior (again with the covariance inflated at a manoeuvre), the network's one-frame fit where
         tracking is not at the noise floor or every network_every frames (the track restarts from it where it
         explains the frame by RESTART_MARGIN better), and a lost frame settled as in :meth:`_frame_step`.
-        Returns the winning start's name, the pose, its data chi-square, its Hessian held at the bounds and the
-        forward-model calls spent."""
+        With ``budget`` (forward-model calls; ``frame_calls``), the network's fit and the settling are work
+        carried over frames (:meth:`_carry_on`), each frame's share what its own fit leaves. Returns the winning
+        start's name, the pose, its data chi-square, its Hessian held at the bounds and the calls spent."""
         network = network_pose is not None and bool(np.all(np.isfinite(network_pose)))
         if self._track is None and not network:
             raise ValueError("no start: the first frame of a session needs the network's pose")
+        limit = sys.maxsize if budget is None else int(budget)
         self._frames += 1
         calls = 0
         fitted, first_ratio = None, None
         if self._track is not None:
             fading = 1.0
-            for _ in range(2):  # a manoeuvre: the prediction trusted less, the frame fitted again
+            for attempt in range(2):  # a manoeuvre: the prediction trusted less, the frame fitted again
+                cap = min(self.max_iterations, limit - calls - (RESERVE_CALLS if attempt and self._pending else 0))
+                if (self._pending or self._lost_streak) and limit - calls < 2 * self.max_iterations:
+                    cap = min(cap, LOST_FIT_CALLS)  # lost, and the budget cannot hold this fit and a restart's
+                if attempt and cap < 2:
+                    break  # the budget leaves no second fit: the first one stands
+                cap = max(cap, 2)
                 prediction = track.predict(self._track, self._process_noise(), fading)
                 information = track.symmetric_inverse(prediction.covariance[:N_PARAMS, :N_PARAMS])
                 start = prediction.pose if fitted is None else fitted[0]
                 centre = np.asarray(network_pose, dtype=float)[7:] if network else prediction.pose[7:]
-                fitted = self._fit(start, data, centre, WARM_DAMPING, (prediction.pose, information))
+                fitted = self._fit(start, data, centre, WARM_DAMPING, (prediction.pose, information), cap)
                 calls += fitted[5]
                 d = pose_difference(fitted[0], prediction.pose)
                 ratio = track.prior_cost_ratio(information, track.symmetric_inverse(fitted[3]), d @ information @ d)
@@ -552,23 +653,30 @@ class RefinedEstimator:
                 fading *= ratio / MANOEUVRE_ABOVE
         name, best = "previous", fitted
         restart = fitted is None
-        if network and (
-            fitted is None or fitted[2] / self.dof >= self.converged_below or self._frames % self.network_every == 0
+        if fitted is None:  # no track: the network's one-frame fit is the pose, now
+            start = np.asarray(network_pose, dtype=float)
+            best = self._fit(start, data, start[7:], INITIAL_DAMPING, None, max(min(self.max_iterations, limit), 2))
+            calls += best[5]
+            name = "network"
+        elif (
+            network
+            and "network" not in self._pending
+            and (fitted[2] / self.dof >= self.converged_below or self._frames % self.network_every == 0)
         ):
             start = np.asarray(network_pose, dtype=float)
-            alone = self._fit(start, data, start[7:], INITIAL_DAMPING)
-            calls += alone[5]
-            if fitted is None or alone[2] < fitted[2] - RESTART_MARGIN * self.dof:
-                name, best, restart = "network", alone, True
-        if best is None:
-            raise ValueError("no start: the first frame of a session needs the network's pose")
-        if self._settle_due(best[2] / self.dof > self.settle_above, time_s):
+            self._pending["network"] = _Work(self._restart_work(start, start[7:], None), "network", "network")
+        assert best is not None  # a track's fit or the network's
+        spent, name, best, restart = self._carry_on("network", data, limit - calls, name, best, restart)
+        calls += spent
+        lost = best[2] / self.dof > self.settle_above
+        if not lost:
+            self._pending.pop("settle", None)  # the track holds again (its own fit or a restart): no settling
+        if self._settle_due(lost, time_s) and "settle" not in self._pending:
             start = np.asarray(network_pose, dtype=float) if network else best[0]
-            settled = self._settle(start, data, start[7:], SETTLE_CALLS)
-            again = self._fit(settled, data, start[7:])
-            calls += again[5] + 2 * SETTLE_CALLS
-            if again[2] < best[2] - RESTART_MARGIN * self.dof:
-                name, best, restart = "network" if network else "previous", again, True
+            work = self._restart_work(start, start[7:], data)
+            self._pending["settle"] = _Work(work, "network" if network else "previous", "settle")
+        spent, name, best, restart = self._carry_on("settle", data, limit - calls, name, best, restart)
+        calls += spent
         pose, _, chi2, hessian, frozen, _ = best
         self._prediction = None if restart else prediction
         if restart:
@@ -580,6 +688,50 @@ class RefinedEstimator:
                 adapted = self.noise_scale * clipped ** np.where(clipped > 1, NOISE_ADAPT_UP, NOISE_ADAPT_RATE)
                 self.noise_scale = np.clip(adapted, self.min_noise_scale, 1.0)
         return name, pose, chi2, held_at_bounds(hessian, frozen), calls
+
+    @property
+    def settling(self) -> bool:
+        """Whether a lost track's settling is under way (carried over frames: ``frame_calls``)."""
+        return "settle" in self._pending
+
+    def _carry_on(self, kind: str, data: np.ndarray, allowed: int, name: str, best: tuple, restart: bool) -> tuple:
+        """The pending work of ``kind`` (:class:`_Work`) moved on by at most ``allowed`` forward-model calls on this frame's
+        ``data``; where it ends, its fit restarts the track if it explains the frame by RESTART_MARGIN better than
+        ``best`` (the frame's fit so far). Returns the calls spent and the (name, best, restart) that hold now."""
+        work, spent = self._pending.get(kind), 0
+        if work is None:
+            return 0, name, best, restart
+        try:
+            while work.need <= allowed - spent:
+                used, work.need = work.work.send((allowed - spent, data))
+                spent += used
+        except StopIteration as stop:
+            fit, used = stop.value
+            spent += used
+            del self._pending[kind]
+            if fit[2] < best[2] - RESTART_MARGIN * self.dof:
+                name, best, restart = work.name, fit, True
+                self._pending.clear()  # the track restarts: what was under way for the lost one is moot
+        return spent, name, best, restart
+
+    def _restart_work(self, start: np.ndarray, prior_centre: np.ndarray, settle_on: np.ndarray | None):
+        """A restart's fit as work carried over frames (:class:`_Work`'s protocol): where ``settle_on`` (that
+        frame's data) is given, the start settled first (:meth:`_settle_work`, on it), then the joint fit, each
+        piece on the newest frame's data, from where the last one stopped (pose and damping), within
+        ``max_iterations`` calls; returns the fit (as :meth:`_fit`) and the calls of its last piece."""
+        used, damping, pose = 0, INITIAL_DAMPING, start
+        if settle_on is not None:
+            pose, used = yield from self._settle_work(start, settle_on, prior_centre, SETTLE_CALLS)
+            damping = WARM_DAMPING
+        left = self.max_iterations
+        while True:
+            allowed, data = yield used, 2
+            cap = min(left, int(allowed))
+            fit = self._fit_on(pose, data, prior_centre, damping, None, cap)
+            used, pose, damping = fit[5], fit[0], fit[6]
+            left -= used
+            if used < cap or left < 2:
+                return fit[:6], used
 
     def _frame_step(
         self, data: np.ndarray, network_pose: np.ndarray | None, time_s: float | None
@@ -729,6 +881,12 @@ class HandSelectingEstimator:
     side (SCALE_FRAMES frames each), the estimate moved to the vertex of the parabola through their scores.
     Until a choice is made each frame reports the best hypothesis so far. ``side`` and ``scale`` say what was
     chosen (None while undecided); a reset (a new session, a restarted window) decides again.
+
+    With ``frame_calls`` (a RefinedEstimator setting, passed on to every hypothesis) each hypothesis's step of a
+    frame stays within that many forward-model calls (its settling carried over its next steps): a frame's work,
+    with the device clock, within twice that (the best and at most one other), and within ``frame_calls`` once
+    decided. (Sharing one frame's calls starved the other hypotheses: a wrong best hypothesis, lost on every
+    frame, spends all of them, and the right one was never fitted.)
     """
 
     def __init__(self, model: ForwardModel, sides=("right", "left"), hand_scale: float | None = None, **settings):
@@ -736,6 +894,7 @@ class HandSelectingEstimator:
         self.sides = tuple(sides)
         self.fixed_scale = hand_scale
         self.settings = settings
+        self.frame_calls: int | None = settings.get("frame_calls")
         self.reset()
 
     def _estimator(self, side: str, scale: float) -> RefinedEstimator:
@@ -751,6 +910,7 @@ class HandSelectingEstimator:
         self.scale = self.fixed_scale
         self._estimate = 1.0 if self.fixed_scale is None else self.fixed_scale
         self._stage = 0
+        self._frame_index = 0  # frames stepped since the reset
         self._start_phase()
 
     def _start_phase(self) -> None:
@@ -766,6 +926,8 @@ class HandSelectingEstimator:
         self._frames = 0
         self._last: dict = {}  # device time of each hypothesis's last fit
         self._last_other: float | None = None  # and of the last fit of a hypothesis other than the best
+        # the frame each hypothesis's track last saw (a new phase's continue the best one's, fitted to the last)
+        self._seen = {key: self._frame_index - 1 for key in keys}
 
     def _scores(self) -> dict[tuple[str, float], float]:
         return {
@@ -782,38 +944,49 @@ class HandSelectingEstimator:
     def current_side(self) -> str:
         return self.side or self._current().model.side
 
-    def step(self, volts: np.ndarray, network_pose: np.ndarray | None, time_s: float | None = None) -> RefinedFrame:
+    def step(
+        self, volts: np.ndarray, network_pose: np.ndarray | None, time_s: float | None = None, budget: int | None = None
+    ) -> RefinedFrame:
         """One frame. Without ``time_s`` every hypothesis is fitted to every frame. With it (the device's clock,
         s), the best hypothesis so far is fitted to every frame and, every SELECT_INTERVAL_S of device time, the
         other one that has waited longest: at most two fits a frame, and the comparison's cost per second the
-        same at any frame rate."""
+        same at any frame rate. ``budget`` (default ``frame_calls``): the most forward-model calls of each
+        hypothesis's step (the class docstring); the frame returned counts every hypothesis's in ``iterations``."""
+        budget = self.frame_calls if budget is None else budget
         if len(self.hypotheses) == 1:
-            return self._current().step(volts, network_pose, time_s)
+            return self._current().step(volts, network_pose, time_s, budget)
         scores = self._scores()
-        best = min(scores, key=scores.__getitem__)
-        if time_s is None:
-            chosen = list(self.hypotheses)
-        else:
-            others = [k for k in self.hypotheses if k != best]
+        # the best of those whose track holds (a hypothesis settling a lost track reports a stale pose meanwhile)
+        holding = [k for k in scores if not self.hypotheses[k].settling] or list(scores)
+        best = min(holding, key=scores.__getitem__)
+        others = [k for k in self.hypotheses if k != best]
+        if time_s is not None:
             due = self._last_other is None or not 0 <= time_s - self._last_other < SELECT_INTERVAL_S
-            chosen = [best]
-            if due and others:  # the other hypothesis waiting longest
-                chosen.append(min(others, key=lambda k: -np.inf if self._last.get(k) is None else self._last[k]))
-                self._last_other = time_s
-        frames = {}
-        for key in chosen:
-            frames[key] = self.hypotheses[key].step(volts, network_pose, time_s)
-            self._residuals[key].append(frames[key].residual)
-            self._last[key] = time_s
+            # the other hypothesis waiting longest
+            others = [min(others, key=lambda k: -np.inf if self._last.get(k) is None else self._last[k])] if due else []
+        for key in [best, *others]:  # a hypothesis fitted every few frames predicts the frames it did not see
+            self.hypotheses[key].coast(self._frame_index - self._seen[key] - 1)
+            self._seen[key] = self._frame_index
+        frame = self.hypotheses[best].step(volts, network_pose, time_s, budget)
+        calls = frame.iterations
+        self._residuals[best].append(frame.residual)
+        self._last[best] = time_s
+        for key in others:
+            other = self.hypotheses[key].step(volts, network_pose, time_s, budget)
+            calls += other.iterations
+            self._residuals[key].append(other.residual)
+            self._last[key] = self._last_other = time_s
         self._frames += 1
+        self._frame_index += 1
         needed = SIDE_FRAMES if self.side is None else SCALE_FRAMES
         if min(len(r) for r in self._residuals.values()) >= needed:
             scores = self._scores()
             self._decide(min(scores, key=scores.__getitem__), scores)
-        return frames[best]
+        return replace(frame, iterations=calls)
 
     def _decide(self, best: tuple[str, float], scores: dict) -> None:
         carried = self.hypotheses[best]
+        carried.coast(self._frame_index - 1 - self._seen[best])  # to the last frame, where the new phase starts
         if self.side is None:
             self.side = best[0]
         else:

@@ -55,6 +55,8 @@ class HandEstimator:
         self.consistency = None
         #: The tracking filter's states of the last frame (maghand.live.lag.FilterStates; None: not tracked).
         self.states: FilterStates | None = None
+        #: Whether the last frame's track was lost and its settling still under way (``frame_calls``).
+        self.settling = False
         if settings.estimator == "net" and settings.field_check:
             self.consistency = consistency_for(meta, self.hand, settings)
 
@@ -78,9 +80,11 @@ class HandEstimator:
         """The pose (32,) to emit, its residual (reduced chi-square, noise units) and palm position standard
         deviation (m; None with the network alone): the refined fit from the network's pose, or the network's
         pose and the field check's score."""
+        self.settling = False
         if self.refined is None:
             return pose.copy(), self.field_residual(volts, pose), None
         frame = self.refined.step(volts[self.channels], pose, device_time_s)
+        self.settling = frame.settling
         if not (np.isfinite(frame.residual) and np.all(np.isfinite(frame.pose))):
             self.refined.reset()  # a degenerate fit: the network's pose now, a fresh start next frame
             return pose.copy(), None, None
@@ -133,6 +137,7 @@ def refined_for(meta: dict, hand: str, settings: EstimateSettings) -> Any:
         hand if hand in ("right", "left") else None,
         settings.hand_scale,
         free_gains=settings.free_gains,
+        frame_calls=settings.frame_calls,
     )
 
 
@@ -230,6 +235,8 @@ class LiveEstimator:
             estimates.append(pose)
             if residual is not None and residual > hand.threshold:
                 warnings.append("field distortion")
+            if hand.settling:
+                warnings.append("settling")
             if 0 < gap <= hand.window.max_fill:
                 warnings.append("gap bridged")
             records.append(

@@ -9,6 +9,8 @@ reads them can hold the last good pose.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from maghand.pose import PALM_POSITION_SLICE, PALM_QUATERNION_SLICE
@@ -22,7 +24,14 @@ WORKING_VOLUME_M = ((-0.25, 0.25), (-0.25, 0.25), (0.0, 0.35))
 #: Largest deviation of the emitted quaternion's norm from 1.
 QUATERNION_NORM_TOLERANCE = 1e-3
 #: Warnings that make a record invalid (the others are information).
-INVALIDATING = {"no signal", "outside working volume", "non-unit quaternion", "non-finite output", "field distortion"}
+INVALIDATING = {
+    "no signal",
+    "outside working volume",
+    "non-unit quaternion",
+    "non-finite output",
+    "field distortion",
+    "settling",
+}
 
 
 def input_warnings(volts: np.ndarray, min_signal_v: float = MIN_SIGNAL_V) -> list[str]:
@@ -34,13 +43,13 @@ def input_warnings(volts: np.ndarray, min_signal_v: float = MIN_SIGNAL_V) -> lis
 
 def output_warnings(pose: np.ndarray) -> list[str]:
     """Warnings about one pose vector (32,): non-finite values, a palm outside the working volume, a bad quaternion."""
-    if not np.all(np.isfinite(pose)):
+    if not np.isfinite(pose).all():
         return ["non-finite output"]
     out = []
-    position = pose[PALM_POSITION_SLICE]
+    position = pose[PALM_POSITION_SLICE].tolist()  # Python floats: a per-frame check, numpy scalars cost more
     if any(not lo <= p <= hi for p, (lo, hi) in zip(position, WORKING_VOLUME_M)):
         out.append("outside working volume")
-    if abs(float(np.linalg.norm(pose[PALM_QUATERNION_SLICE])) - 1.0) > QUATERNION_NORM_TOLERANCE:
+    if abs(math.sqrt(sum(q * q for q in pose[PALM_QUATERNION_SLICE].tolist())) - 1.0) > QUATERNION_NORM_TOLERANCE:
         out.append("non-unit quaternion")
     return out
 
@@ -48,6 +57,8 @@ def output_warnings(pose: np.ndarray) -> list[str]:
 def finite_list(values: np.ndarray, decimals: int) -> list:
     """Values rounded for JSON, with None where a value is not finite (strict JSON has no NaN)."""
     rounded = np.round(np.asarray(values, dtype=float), decimals)
+    if np.isfinite(rounded).all():  # every frame's case: one call, not one per value
+        return rounded.tolist()
     return [float(v) if np.isfinite(v) else None for v in rounded]
 
 

@@ -17,6 +17,10 @@ from maghand.live.plausibility import DISTORTION_THRESHOLD, MIN_SIGNAL_V, UNCALI
 
 #: The estimators a session can run: the network finished by the physics, or the network alone.
 ESTIMATORS = ("refined", "net")
+#: The refined fit's forward-model calls per frame, at most (EstimateSettings.frame_calls): about 2 ms on one
+#: core of the 2-core machine of the benchmarks (65-105 us a call), so that a frame's work stays within the 4 ms
+#: of a 240 Hz frame with the network and the outputs.
+FRAME_CALLS = 24
 
 
 @dataclass(frozen=True)
@@ -65,6 +69,9 @@ class EstimateSettings:
         field_check: net: run the per-frame field check.
         noise_v: the unit's noise sigma per channel, V (None: the nominal tracker's).
         residual_threshold: residual above which a record reads "field distortion" (None: the default).
+        frame_calls: refined: the most forward-model calls of one frame's fit, every hypothesis of the hand's side
+            and size and a lost track's settling included (maghand.classical.refined.RefinedEstimator; the rest
+            carried over the frames after; None: no bound).
     """
 
     max_fill: int = 5
@@ -80,6 +87,7 @@ class EstimateSettings:
     field_check: bool = True
     noise_v: float | None = None
     residual_threshold: float | None = None
+    frame_calls: int | None = FRAME_CALLS
 
     @classmethod
     def of(cls, **options: Any) -> EstimateSettings:
