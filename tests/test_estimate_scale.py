@@ -136,8 +136,9 @@ def test_refusals_name_the_problem(sessions, tmp_path, capsys, monkeypatch):
 @pytest.mark.slow
 def test_the_start_ups_side_and_size_carried_to_a_later_chunk_give_the_single_pass(tmp_path):
     """Side and size unknown: chosen over the first frames, carried with the frame counter's phase to the second
-    chunk, which after 600 frames of warm-up gives the sequential pass's poses bit for bit (measured, this
-    session)."""
+    chunk, which after 600 frames of warm-up gives the sequential pass's poses within 1e-9 m and 1e-6 degrees
+    (measured 4e-12 m and 1e-7 degrees: the refined fit's work carried over frames, ``frame_calls``, is spread by
+    what each frame's own fit leaves, so a restart's fit is not the two passes' bit for bit until their tracks are)."""
     source = tmp_path / "long.h5"
     recording.save(Simulator().session("free", 2000, seed=11), source)
     spec = chunked.EstimatorSpec((COMMITTED / "general").resolve(), runtime="litert")
@@ -148,5 +149,8 @@ def test_the_start_ups_side_and_size_carried_to_a_later_chunk_give_the_single_pa
     chunks = ["--chunk-frames", "1000", "--warmup-frames", "600"]
     assert main(["--recording", str(source), "--out", str(tmp_path / "chunks.h5"), *chunks, *common]) == 0
     single, chunked_ = recording.load(tmp_path / "single.h5"), recording.load(tmp_path / "chunks.h5")
-    assert chunked_.attrs["chunks"] == 2 and chunked_.attrs["chunk_seam_position_m"] == 0.0
-    assert_same(chunked_, single)
+    assert chunked_.attrs["chunks"] == 2 and chunked_.attrs["chunk_seam_position_m"] <= 1e-9
+    assert chunked_.attrs["chunk_seam_angle_deg"] <= 1e-6
+    np.testing.assert_allclose(chunked_.extras["estimate"], single.extras["estimate"], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(chunked_.extras["residual"], single.extras["residual"], rtol=0, atol=1e-6)
+    np.testing.assert_array_equal(chunked_.valid, single.valid)

@@ -78,7 +78,7 @@ def test_a_lost_tracks_settling_is_spread_over_frames_within_the_budget_and_flag
     _, unbounded = counter.run(RefinedEstimator(model), volts, starts)
     assert unbounded.max() > BUDGET
     frames, calls = counter.run(RefinedEstimator(model, frame_calls=BUDGET), volts, starts)
-    assert calls.max() <= BUDGET
+    assert calls[1:].max() <= BUDGET  # the track's first frame settles at once: there is no pose before it
     np.testing.assert_array_equal(calls, [f.iterations for f in frames])  # the estimator's own count agrees
     settling = np.flatnonzero([f.settling for f in frames])
     assert settling.min() == 25 and settling.max() < 40  # from the jump, a few frames
@@ -91,7 +91,7 @@ def test_a_lost_tracks_settling_is_spread_over_frames_within_the_budget_and_flag
 def test_the_side_and_size_hypotheses_each_fit_a_frame_within_the_budget(monkeypatch):
     """An unknown side and size (a left hand 8 % large): with the device clock the best hypothesis and at most one
     other are fitted to a frame, each within the budget (two budgets a frame at most, where the unbounded choice
-    spends many more), and the side is still found."""
+    spends many more; the first frame, where both tracks start, settled at once), and the side is still found."""
     sim = Simulator(SimulatorConfig(), hand=HandModel("left").scaled(1.08))
     rec = sim.session("free", 120, seed=2)
     starts = rough(rec.pose_true, 3)
@@ -101,7 +101,7 @@ def test_the_side_and_size_hypotheses_each_fit_a_frame_within_the_budget(monkeyp
     assert unbounded.max() > 2 * BUDGET
     est = refined_estimator(model, None, frame_calls=BUDGET)
     frames, calls = counter.run(est, rec.voltages, starts)
-    assert calls.max() <= 2 * BUDGET
+    assert calls[0] > 2 * BUDGET and calls[1:].max() <= 2 * BUDGET  # each hypothesis's first frame at once
     np.testing.assert_array_equal(calls, [f.iterations for f in frames])
     assert est.side == "left"
 

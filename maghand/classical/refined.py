@@ -263,6 +263,8 @@ class RefinedEstimator:
             most ``max_iterations``, a manoeuvre's second fit leaving RESERVE_CALLS); the network's one-frame fit
             and a lost track's settling then go on over as many frames as the rest of each frame's calls take, on
             each new frame's data, the track's pose emitted meanwhile (``settling`` while a lost track settles).
+            A track's first frame (a session's, or after a reset) is not bounded: there is no pose to emit but
+            the network's rough one, so its settling is done at once.
             Counted, not timed: the poses are the same on any machine and at any load (``maghand estimate``
             gives the live adapter's).
     """
@@ -329,6 +331,7 @@ class RefinedEstimator:
         self._prediction: track.TrackState | None = None
         self.noise_scale = np.ones(len(NOISE_GROUPS))  # the process noise's adapted fractions (min_noise_scale..1)
         self._pending: dict[str, _Work] = {}  # work carried over frames (frame_calls), by kind: network, settle
+        self._was_lost = False  # the last frame's pose was off the noise floor (above settle_above)
 
     @property
     def frame_count(self) -> int:
@@ -625,7 +628,9 @@ class RefinedEstimator:
         network = network_pose is not None and bool(np.all(np.isfinite(network_pose)))
         if self._track is None and not network:
             raise ValueError("no start: the first frame of a session needs the network's pose")
-        limit = sys.maxsize if budget is None else int(budget)
+        # a track's first frame has no pose of its own to emit while it settles: its work is done at once (once
+        # a session, and after a reset)
+        limit = sys.maxsize if budget is None or self._track is None else int(budget)
         self._frames += 1
         calls = 0
         fitted, first_ratio = None, None
@@ -633,7 +638,7 @@ class RefinedEstimator:
             fading = 1.0
             for attempt in range(2):  # a manoeuvre: the prediction trusted less, the frame fitted again
                 cap = min(self.max_iterations, limit - calls - (RESERVE_CALLS if attempt and self._pending else 0))
-                if (self._pending or self._lost_streak) and limit - calls < 2 * self.max_iterations:
+                if (self._pending or self._was_lost) and limit - calls < 2 * self.max_iterations:
                     cap = min(cap, LOST_FIT_CALLS)  # lost, and the budget cannot hold this fit and a restart's
                 if attempt and cap < 2:
                     break  # the budget leaves no second fit: the first one stands
@@ -678,6 +683,7 @@ class RefinedEstimator:
         spent, name, best, restart = self._carry_on("settle", data, limit - calls, name, best, restart)
         calls += spent
         pose, _, chi2, hessian, frozen, _ = best
+        self._was_lost = chi2 / self.dof > self.settle_above
         self._prediction = None if restart else prediction
         if restart:
             self._track = track.initial_state(pose, hessian, START_VELOCITY_STD)
