@@ -156,9 +156,9 @@ def test_a_budget_at_or_above_the_reserve_is_taken(frame_calls):
 
 
 @pytest.mark.parametrize("settling", [True, False])
-def test_a_settling_frame_reads_settling_in_its_record_and_is_invalid(derived_runs, settling):
-    """The live record of a frame whose track is settling carries the warning and is not valid; the same frame
-    not settling carries neither."""
+def test_a_settling_frame_reads_settling_in_its_record(derived_runs, settling):
+    """The live record of a frame whose track is settling carries the warning, the same frame not settling does
+    not; it is information (an uncalibrated unit is off the noise floor on most frames): both are valid."""
     from maghand.live.estimate import LiveEstimator
     from maghand.live.settings import FRAME_CALLS
 
@@ -174,4 +174,4 @@ def test_a_settling_frame_reads_settling_in_its_record_and_is_invalid(derived_ru
     hand.refined.step = step
     record = live.estimate_frame(0, 0, rec.voltages[0].astype(float), 0.0)[0][0]
     assert ("settling" in record["warnings"]) is settling
-    assert record["valid"] is not settling
+    assert record["valid"] and record["residual"] == 1.0

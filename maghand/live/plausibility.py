@@ -24,14 +24,7 @@ WORKING_VOLUME_M = ((-0.25, 0.25), (-0.25, 0.25), (0.0, 0.35))
 #: Largest deviation of the emitted quaternion's norm from 1.
 QUATERNION_NORM_TOLERANCE = 1e-3
 #: Warnings that make a record invalid (the others are information).
-INVALIDATING = {
-    "no signal",
-    "outside working volume",
-    "non-unit quaternion",
-    "non-finite output",
-    "field distortion",
-    "settling",
-}
+INVALIDATING = {"no signal", "outside working volume", "non-unit quaternion", "non-finite output", "field distortion"}
 
 
 def input_warnings(volts: np.ndarray, min_signal_v: float = MIN_SIGNAL_V) -> list[str]:
