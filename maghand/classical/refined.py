@@ -39,6 +39,7 @@ import numpy.typing as npt
 
 from maghand.classical import filter as track
 from maghand.classical.filter import UNBOUNDED, TrackState
+from maghand.classical.handsize import SizeRefiner, selection_std
 from maghand.classical.lm import GAIN_LIMITS, fit_pose, fit_problem, held_at_bounds, move_pose, pose_difference
 from maghand.forward.hand import HandModel
 from maghand.forward.model import ForwardModel
@@ -731,10 +732,18 @@ class HandSelectingEstimator:
     chosen (None while undecided); a reset (a new session, a restarted window) decides again.
     """
 
-    def __init__(self, model: ForwardModel, sides=("right", "left"), hand_scale: float | None = None, **settings):
+    def __init__(
+        self,
+        model: ForwardModel,
+        sides=("right", "left"),
+        hand_scale: float | None = None,
+        refine_size: bool = True,
+        **settings,
+    ):
         self.base = model
         self.sides = tuple(sides)
         self.fixed_scale = hand_scale
+        self.refine_size = bool(refine_size)
         self.settings = settings
         self.reset()
 
@@ -751,6 +760,7 @@ class HandSelectingEstimator:
         self.scale = self.fixed_scale
         self._estimate = 1.0 if self.fixed_scale is None else self.fixed_scale
         self._stage = 0
+        self._refiner: SizeRefiner | None = None
         self._start_phase()
 
     def _start_phase(self) -> None:
@@ -788,7 +798,11 @@ class HandSelectingEstimator:
         other one that has waited longest: at most two fits a frame, and the comparison's cost per second the
         same at any frame rate."""
         if len(self.hypotheses) == 1:
-            return self._current().step(volts, network_pose, time_s)
+            estimator = self._current()
+            frame = estimator.step(volts, network_pose, time_s)
+            if self._refiner is not None and self._refiner.observe_frame(estimator, volts, frame):
+                self._rescale(estimator)
+            return frame
         scores = self._scores()
         best = min(scores, key=scores.__getitem__)
         if time_s is None:
@@ -822,15 +836,33 @@ class HandSelectingEstimator:
             self._stage += 1
             if self._stage == len(SCALE_STEPS):
                 self.scale = self._estimate
+                if self.refine_size:
+                    frames = min(len(r) for r in self._residuals.values()) - SELECT_SKIP
+                    std = selection_std(sizes, np.array([scores[(self.side, v)] for v in sizes]), frames, carried.dof)
+                    self._refiner = SizeRefiner(self.base, self.side, self.scale, std)
         self._start_phase()
         for estimator in self.hypotheses.values():  # the new phase starts from the best hypothesis's track
             estimator.continue_track(carried)
+
+    def _rescale(self, estimator: RefinedEstimator) -> None:
+        """The chosen size moved to the refiner's estimate: the estimator rebuilt there, its track carried on."""
+        assert self._refiner is not None and self.side is not None
+        rebuilt = RefinedEstimator(self._refiner.moved(), **self.settings)
+        rebuilt.continue_track(estimator)
+        self.scale = self._refiner.fitted
+        self.hypotheses = {(self.side, self.scale): rebuilt}
 
     def fit_session(self, volts: np.ndarray, network_poses: np.ndarray, lag: int = 0) -> dict[str, np.ndarray]:
         return refine_session(self, volts, network_poses, lag)
 
 
-def refined_estimator(model: ForwardModel, side: str | None, hand_scale: float | None = None, **settings):
+def refined_estimator(
+    model: ForwardModel,
+    side: str | None,
+    hand_scale: float | None = None,
+    refine_size: bool = True,
+    **settings,
+):
     """The refined estimator for a hand: a plain RefinedEstimator when its side ("right"/"left") and size
     (``hand_scale``, relative to the default hand) are known, else a HandSelectingEstimator over the unknowns."""
     if side in ("right", "left") and hand_scale is not None:
@@ -839,4 +871,4 @@ def refined_estimator(model: ForwardModel, side: str | None, hand_scale: float |
             **settings,
         )
     sides = (side,) if side in ("right", "left") else ("right", "left")
-    return HandSelectingEstimator(model, sides, hand_scale, **settings)
+    return HandSelectingEstimator(model, sides, hand_scale, refine_size, **settings)

@@ -1,0 +1,114 @@
+"""The hand size refined after its selection (maghand.classical.handsize), against the simulator's own hand size."""
+
+import numpy as np
+import pytest
+
+from maghand.classical.handsize import (
+    SELECTION_STD_FLOOR,
+    SIZE_STEP,
+    START_STD,
+    SizeRefiner,
+    frame_size_information,
+    scaled_model,
+    selection_std,
+)
+from maghand.classical.refined import SCALE_FRAMES, SCALE_STEPS, HandSelectingEstimator, refined_estimator
+from maghand.forward import ForwardModel, HandModel
+from maghand.sim.simulator import Simulator, SimulatorConfig
+
+TRUE_SCALE = 1.06
+
+
+@pytest.fixture(scope="module")
+def recorded():
+    """A right hand 6 % above the default size, paper motion, 46 dB: the simulator's voltages and exact poses."""
+    sim = Simulator(SimulatorConfig(snr_db=46.0), hand=HandModel("right").scaled(TRUE_SCALE))
+    rec = sim.session("paper", 2 * SCALE_FRAMES * len(SCALE_STEPS) + 60, seed=21)
+    return ForwardModel(noise_v=float(sim.noise_std[0, 0])), rec
+
+
+def frame_estimates(model, rec, scale, frames=60):
+    """Each frame's size step and information at the exact pose, the model at ``scale``."""
+    at, shifted = scaled_model(model, "right", scale), scaled_model(model, "right", scale + SIZE_STEP)
+    out = [
+        frame_size_information(at, shifted, SIZE_STEP, pose, volts, model.noise_v, np.ones(7), 30.0, None)
+        for pose, volts in zip(rec.pose_true[:frames], rec.voltages[:frames])
+    ]
+    return np.array(out).T
+
+
+@pytest.mark.parametrize("model_scale", [TRUE_SCALE, TRUE_SCALE + 0.02])
+def test_a_frames_size_estimate_is_the_true_size_within_its_stated_spread(recorded, model_scale):
+    """At the exact pose, from the true size or 2 % off it: the information-weighted mean of the frames' estimates
+    is the simulator's size within 3 of its standard deviations, and their scatter is what the information says."""
+    model, rec = recorded
+    delta, information = frame_estimates(model, rec, model_scale)
+    estimates = model_scale + delta
+    mean, std = np.sum(information * estimates) / information.sum(), 1 / np.sqrt(information.sum())
+    assert abs(mean - TRUE_SCALE) < 3 * std
+    assert std < 1e-3  # 60 frames at 46 dB: better than a tenth of a percent
+    assert 0.5 < np.mean((estimates - TRUE_SCALE) ** 2 * information) < 2.0  # the stated spread is the spread
+
+
+def test_free_gains_take_information_from_the_size(recorded):
+    """With the 7 marker gains free as well, a frame says less about the size (a gain scales a marker's voltages
+    as a size change partly does), and still the true size."""
+    model, rec = recorded
+    at, shifted = scaled_model(model, "right", TRUE_SCALE), scaled_model(model, "right", TRUE_SCALE + SIZE_STEP)
+    pose, volts = rec.pose_true[0], rec.voltages[0]
+    _, fixed = frame_size_information(at, shifted, SIZE_STEP, pose, volts, model.noise_v, np.ones(7), 30.0, None)
+    _, free = frame_size_information(at, shifted, SIZE_STEP, pose, volts, model.noise_v, np.ones(7), 30.0, 0.1)
+    assert 0 < free < fixed
+
+
+def test_the_refined_size_of_a_session_is_the_true_size(recorded):
+    """Through the hand-selecting estimator: after the selection, the refiner's estimate is the simulator's size
+    within 0.3 % and 3 of its standard deviations, and the estimator tracks with it; without refinement the size
+    stays the selection's vertex."""
+    model, rec = recorded
+    rng = np.random.default_rng(4)
+    starts = rec.pose_true + np.r_[np.full(3, 2e-3), np.zeros(4), np.full(25, 3.0)] * rng.normal(
+        size=rec.pose_true.shape
+    )
+    starts[:, 3:7] = rec.pose_true[:, 3:7]
+    refined = refined_estimator(model, "right")
+    plain = refined_estimator(model, "right", refine_size=False)
+    assert isinstance(refined, HandSelectingEstimator) and isinstance(plain, HandSelectingEstimator)
+    refined.fit_session(rec.voltages, starts)
+    plain.fit_session(rec.voltages, starts)
+    refiner = refined._refiner
+    assert refiner is not None and refiner.frames > 40 and plain._refiner is None
+    assert abs(refiner.estimate - TRUE_SCALE) < min(3e-3, 3 * refiner.std + 5e-4)
+    assert refined.scale == refiner.fitted and abs(refiner.fitted - refiner.estimate) <= max(refiner.std, 2e-4)
+    expected = HandModel("right").scaled(refined.scale).bone_lengths
+    np.testing.assert_allclose(refined.model.hand.bone_lengths, expected, rtol=1e-12)
+    np.testing.assert_allclose(plain.model.hand.bone_lengths, HandModel("right").scaled(plain.scale).bone_lengths)
+
+
+def test_frames_above_the_residual_limit_are_left_out(recorded):
+    model, rec = recorded
+    refiner = SizeRefiner(model, "right", 1.0, residual_below=1.5)
+    args = (scaled_model(model, "right", 1.0), rec.voltages[0], rec.pose_true[0])
+    assert not refiner.observe(*args, 1.6, np.ones(7), None, 30.0, None)
+    assert refiner.frames == 0 and refiner.std == pytest.approx(START_STD)
+    refiner.observe(*args, 1.4, np.ones(7), None, 30.0, None)
+    assert refiner.frames == 1 and refiner.std < START_STD
+
+
+def test_the_selections_spread_is_its_parabolas_curvature():
+    sizes = np.array([0.97, 1.0, 1.03])
+    a, dof, frames = 40.0, 193, 25  # reduced chi-square per size^2
+    std = selection_std(sizes, a * (sizes - 1.0) ** 2 + 1.0, frames, dof)
+    assert std == pytest.approx(max(1 / np.sqrt(a * dof * frames), SELECTION_STD_FLOOR))
+    assert selection_std(sizes, 1e4 * (sizes - 1.0) ** 2 + 1.0, frames, dof) == SELECTION_STD_FLOOR
+    assert selection_std(sizes, 1.0 - (sizes - 1.0) ** 2, frames, dof) == START_STD  # no upward curve
+
+
+@pytest.mark.parametrize(
+    ("settings", "message"),
+    [({"scale": 0.0}, "scale"), ({"start_std": 0.0}, "start_std"), ({"residual_below": -1.0}, "residual_below")],
+)
+def test_bad_settings_are_refused(settings, message):
+    args = {"scale": 1.0, **settings}
+    with pytest.raises(ValueError, match=message):
+        SizeRefiner(ForwardModel(), "right", **args)
