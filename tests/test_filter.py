@@ -166,7 +166,11 @@ def test_a_constant_velocity_motion_is_tracked_without_lag_and_its_std_is_the_er
     out = [est.step(v, truth[0] if k == 0 else None) for k, v in enumerate(volts)]
     error = np.array([f.pose[:3] for f in out])[10:] - truth[10:, :3]
     std = np.array([f.position_std_m for f in out])[10:]
-    assert abs(np.mean(error[:, 0])) < 3 * np.std(error[:, 0]) / np.sqrt(len(error)) + 1e-5
+    # the errors of a filter are correlated frame to frame: the mean's standard error from the effective sample
+    # size of a lag-1 autoregression, n (1 - rho) / (1 + rho)
+    rho = max(float(np.corrcoef(error[:-1, 0], error[1:, 0])[0, 1]), 0.0)
+    effective = len(error) * (1 - rho) / (1 + rho)
+    assert abs(np.mean(error[:, 0])) < 3 * np.std(error[:, 0]) / np.sqrt(effective) + 1e-5
     assert 0.8 < np.median([f.residual for f in out]) < 1.3
     assert 0.4 < np.median(np.linalg.norm(error, axis=1) / std) < 1.6
 
@@ -244,9 +248,9 @@ def test_an_offline_session_with_lag_is_smoothed_by_the_motions_own_smoother(mot
 def test_the_adapted_process_noise_shrinks_on_a_slow_hand_and_grows_back_at_a_manoeuvre():
     """``min_noise_scale`` < 1: on a still hand the prior cost ratios stay below 1 and each group's fraction of
     the process noise falls toward its floor (a longer memory: a smaller std than the fixed noise's); the jump
-    brings the palm's back up at once. The default (1) keeps the fixed noise."""
+    brings the palm's back up at once. 1 keeps the fixed noise; the default adapts."""
     model, truth, volts = jumping_session(0.03)
-    fixed, adaptive = RefinedEstimator(model), RefinedEstimator(model, min_noise_scale=0.1)
+    fixed, adaptive = RefinedEstimator(model, min_noise_scale=1.0), RefinedEstimator(model, min_noise_scale=0.1)
     fixed_out = [fixed.step(v, p) for v, p in zip(volts[:15], truth[:15])]
     scales = []
     for v, p in zip(volts, truth):
@@ -255,6 +259,7 @@ def test_the_adapted_process_noise_shrinks_on_a_slow_hand_and_grows_back_at_a_ma
         if len(scales) == 15:
             still = frame
     assert np.all(fixed.noise_scale == 1)
+    assert RefinedEstimator(model).min_noise_scale == 0.1
     assert np.all(scales[24] >= 0.1) and scales[24][0] < 0.5  # the palm still from frame 15: its noise fell
     assert scales[25][0] > 2 * scales[24][0]  # the jump: the palm's grew back
     assert still.position_std_m < fixed_out[-1].position_std_m

@@ -98,14 +98,17 @@ MANOEUVRE_ABOVE = 4.0
 #: ... and the reduced chi-square by which the network's one-frame fit must beat the filter's for the track to
 #: restart from it (the filter's fit, constrained by the prediction, leaves a few chi-square units more).
 RESTART_MARGIN = 0.3
-#: Opt-in (``min_noise_scale`` < 1): the process noise of each NOISE_GROUPS group adapts to the motion. Each
-#: tracked frame multiplies its fraction by the group's prior cost ratio (clipped to 1/4..4) to the power
-#: NOISE_ADAPT_UP where above 1 (a manoeuvre: at once), NOISE_ADAPT_RATE where below (a geometric mean over about
-#: 1/rate frames), within ``min_noise_scale``..1: a slow hand is tracked over a longer memory, where a noise
-#: sized for the fastest motion keeps the error above the window bound at high SNR. Off by default: it helps the
-#: paper motion (size known) at 34-52 dB but costs the free motion's palm up to 10 % at 34-46 dB.
+#: The process noise of each NOISE_GROUPS group adapts to the motion (``min_noise_scale`` < 1, the default
+#: MIN_NOISE_SCALE). Each tracked frame multiplies its fraction by the group's prior cost ratio (clipped to
+#: 1/4..4) to the power NOISE_ADAPT_UP where above 1 (a manoeuvre: at once), NOISE_ADAPT_RATE where below (a
+#: geometric mean over about 1/rate frames), within ``min_noise_scale``..1: a slow hand is tracked over a longer
+#: memory, where a noise sized for the fastest motion keeps the error above the window bound at high SNR. With the
+#: hand size refined (maghand.classical.handsize), on whole 498-frame suite sessions it lowers the live palm
+#: median by 8-18 % on the paper motion at 40-52 dB and 15-18 % on the free motion and a hand x1.12 (it cost the
+#: free motion's first 100 frames 7 %, while the fractions fall).
 NOISE_ADAPT_RATE = 0.1
 NOISE_ADAPT_UP = 1.0
+MIN_NOISE_SCALE = 0.1
 #: The parameter groups whose process noise adapts separately: palm position, palm rotation, each finger's angles.
 NOISE_GROUPS = (
     PALM_POSITION_SLICE,
@@ -226,7 +229,7 @@ class RefinedEstimator:
             alone, warm-started from the previous two at constant velocity).
         acceleration_scale: the filter's process noise, times ACCELERATION_STD.
         min_noise_scale: the smallest fraction of that process noise the adaptation (NOISE_ADAPT_RATE) may reach
-            (1, the default: a fixed process noise).
+            (default MIN_NOISE_SCALE; 1: a fixed process noise).
     """
 
     def __init__(
@@ -243,7 +246,7 @@ class RefinedEstimator:
         settle_every: int = 4,
         motion: str = "filter",
         acceleration_scale: float = 1.0,
-        min_noise_scale: float = 1.0,
+        min_noise_scale: float = MIN_NOISE_SCALE,
     ) -> None:
         if motion not in MOTIONS:
             raise ValueError(f"unknown motion {motion!r}; expected one of {MOTIONS}")
