@@ -732,7 +732,9 @@ class HandSelectingEstimator:
     the voltages, so this is quick), then, for each step of SCALE_STEPS, the size estimate and one step either
     side (SCALE_FRAMES frames each), the estimate moved to the vertex of the parabola through their scores.
     Until a choice is made each frame reports the best hypothesis so far. ``side`` and ``scale`` say what was
-    chosen (None while undecided); a reset (a new session, a restarted window) decides again.
+    chosen (None while undecided); a reset (a new session, a restarted window) decides again. With
+    ``refine_size`` (the default) the chosen size goes on being refined from every tracked frame
+    (maghand.classical.handsize.SizeRefiner) and ``scale`` follows it.
     """
 
     def __init__(
