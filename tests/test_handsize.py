@@ -112,3 +112,18 @@ def test_bad_settings_are_refused(settings, message):
     args = {"scale": 1.0, **settings}
     with pytest.raises(ValueError, match=message):
         SizeRefiner(ForwardModel(), "right", **args)
+
+
+def test_a_frame_without_a_prediction_is_left_out(recorded):
+    """A (re)started track has no pose independent of the frame's noise: its frame is not used; the next one is."""
+    from maghand.classical.refined import RefinedEstimator
+
+    model, rec = recorded
+    estimator = RefinedEstimator(scaled_model(model, "right", TRUE_SCALE))
+    refiner = SizeRefiner(model, "right", TRUE_SCALE)
+    first = estimator.step(rec.voltages[0], rec.pose_true[0])
+    assert first.prediction is None and not refiner.observe_frame(estimator, rec.voltages[0], first)
+    assert refiner.frames == 0
+    second = estimator.step(rec.voltages[1], rec.pose_true[1])
+    refiner.observe_frame(estimator, rec.voltages[1], second)
+    assert second.prediction is not None and refiner.frames == 1
