@@ -41,6 +41,7 @@ import numpy.typing as npt
 
 from maghand.classical import filter as track
 from maghand.classical.filter import UNBOUNDED, TrackState
+from maghand.classical.handsize import SizeRefiner, selection_std
 from maghand.classical.lm import GAIN_LIMITS, fit_pose, fit_problem, held_at_bounds, move_pose, pose_difference
 from maghand.forward.hand import HandModel
 from maghand.forward.model import ForwardModel
@@ -106,14 +107,17 @@ MANOEUVRE_ABOVE = 4.0
 #: ... and the reduced chi-square by which the network's one-frame fit must beat the filter's for the track to
 #: restart from it (the filter's fit, constrained by the prediction, leaves a few chi-square units more).
 RESTART_MARGIN = 0.3
-#: Opt-in (``min_noise_scale`` < 1): the process noise of each NOISE_GROUPS group adapts to the motion. Each
-#: tracked frame multiplies its fraction by the group's prior cost ratio (clipped to 1/4..4) to the power
-#: NOISE_ADAPT_UP where above 1 (a manoeuvre: at once), NOISE_ADAPT_RATE where below (a geometric mean over about
-#: 1/rate frames), within ``min_noise_scale``..1: a slow hand is tracked over a longer memory, where a noise
-#: sized for the fastest motion keeps the error above the window bound at high SNR. Off by default: it helps the
-#: paper motion (size known) at 34-52 dB but costs the free motion's palm up to 10 % at 34-46 dB.
+#: The process noise of each NOISE_GROUPS group adapts to the motion (``min_noise_scale`` < 1, the default
+#: MIN_NOISE_SCALE). Each tracked frame multiplies its fraction by the group's prior cost ratio (clipped to
+#: 1/4..4) to the power NOISE_ADAPT_UP where above 1 (a manoeuvre: at once), NOISE_ADAPT_RATE where below (a
+#: geometric mean over about 1/rate frames), within ``min_noise_scale``..1: a slow hand is tracked over a longer
+#: memory, where a noise sized for the fastest motion keeps the error above the window bound at high SNR. With the
+#: hand size refined (maghand.classical.handsize), on whole 498-frame suite sessions it lowers the live palm
+#: median by 8-18 % on the paper motion at 40-52 dB and 15-18 % on the free motion and a hand x1.12 (it cost the
+#: free motion's first 100 frames 7 %, while the fractions fall).
 NOISE_ADAPT_RATE = 0.1
 NOISE_ADAPT_UP = 1.0
+MIN_NOISE_SCALE = 0.1
 #: The parameter groups whose process noise adapts separately: palm position, palm rotation, each finger's angles.
 NOISE_GROUPS = (
     PALM_POSITION_SLICE,
@@ -257,7 +261,7 @@ class RefinedEstimator:
             alone, warm-started from the previous two at constant velocity).
         acceleration_scale: the filter's process noise, times ACCELERATION_STD.
         min_noise_scale: the smallest fraction of that process noise the adaptation (NOISE_ADAPT_RATE) may reach
-            (1, the default: a fixed process noise).
+            (default MIN_NOISE_SCALE; 1: a fixed process noise).
         frame_calls: with the filter, the most forward-model calls (one pose evaluated, with or without its
             Jacobian) of one frame's step (None: as many as the fits take). The frame's own fit comes first (at
             most ``max_iterations``, a manoeuvre's second fit leaving RESERVE_CALLS); the network's one-frame fit
@@ -283,7 +287,7 @@ class RefinedEstimator:
         settle_every: int = 4,
         motion: str = "filter",
         acceleration_scale: float = 1.0,
-        min_noise_scale: float = 1.0,
+        min_noise_scale: float = MIN_NOISE_SCALE,
         frame_calls: int | None = None,
     ) -> None:
         if frame_calls is not None and not (int(frame_calls) == frame_calls and frame_calls >= RESERVE_CALLS):
@@ -886,7 +890,9 @@ class HandSelectingEstimator:
     the voltages, so this is quick), then, for each step of SCALE_STEPS, the size estimate and one step either
     side (SCALE_FRAMES frames each), the estimate moved to the vertex of the parabola through their scores.
     Until a choice is made each frame reports the best hypothesis so far. ``side`` and ``scale`` say what was
-    chosen (None while undecided); a reset (a new session, a restarted window) decides again.
+    chosen (None while undecided); a reset (a new session, a restarted window) decides again. With
+    ``refine_size`` (the default) the chosen size goes on being refined from every tracked frame
+    (maghand.classical.handsize.SizeRefiner) and ``scale`` follows it.
 
     With ``frame_calls`` (a RefinedEstimator setting, passed on to every hypothesis) each hypothesis's step of a
     frame stays within that many forward-model calls (its settling carried over its next steps): a frame's work,
@@ -895,10 +901,18 @@ class HandSelectingEstimator:
     frame, spends all of them, and the right one was never fitted.)
     """
 
-    def __init__(self, model: ForwardModel, sides=("right", "left"), hand_scale: float | None = None, **settings):
+    def __init__(
+        self,
+        model: ForwardModel,
+        sides=("right", "left"),
+        hand_scale: float | None = None,
+        refine_size: bool = True,
+        **settings,
+    ):
         self.base = model
         self.sides = tuple(sides)
         self.fixed_scale = hand_scale
+        self.refine_size = bool(refine_size)
         self.settings = settings
         self.frame_calls: int | None = settings.get("frame_calls")
         self.reset()
@@ -917,6 +931,7 @@ class HandSelectingEstimator:
         self._estimate = 1.0 if self.fixed_scale is None else self.fixed_scale
         self._stage = 0
         self._frame_index = 0  # frames stepped since the reset
+        self._refiner: SizeRefiner | None = None
         self._start_phase()
 
     def _start_phase(self) -> None:
@@ -960,7 +975,11 @@ class HandSelectingEstimator:
         hypothesis's step (the class docstring); the frame returned counts every hypothesis's in ``iterations``."""
         budget = self.frame_calls if budget is None else budget
         if len(self.hypotheses) == 1:
-            return self._current().step(volts, network_pose, time_s, budget)
+            estimator = self._current()
+            frame = estimator.step(volts, network_pose, time_s, budget)
+            if self._refiner is not None and self._refiner.observe_frame(estimator, volts, frame):
+                self._rescale(estimator)
+            return frame
         scores = self._scores()
         # the best of those whose track holds (a hypothesis settling a lost track reports a stale pose meanwhile)
         holding = [k for k in scores if not self.hypotheses[k].settling] or list(scores)
@@ -1001,15 +1020,33 @@ class HandSelectingEstimator:
             self._stage += 1
             if self._stage == len(SCALE_STEPS):
                 self.scale = self._estimate
+                if self.refine_size:
+                    frames = min(len(r) for r in self._residuals.values()) - SELECT_SKIP
+                    std = selection_std(sizes, np.array([scores[(self.side, v)] for v in sizes]), frames, carried.dof)
+                    self._refiner = SizeRefiner(self.base, self.side, self.scale, std)
         self._start_phase()
         for estimator in self.hypotheses.values():  # the new phase starts from the best hypothesis's track
             estimator.continue_track(carried)
+
+    def _rescale(self, estimator: RefinedEstimator) -> None:
+        """The chosen size moved to the refiner's estimate: the estimator rebuilt there, its track carried on."""
+        assert self._refiner is not None and self.side is not None
+        rebuilt = RefinedEstimator(self._refiner.moved(), **self.settings)
+        rebuilt.continue_track(estimator)
+        self.scale = self._refiner.fitted
+        self.hypotheses = {(self.side, self.scale): rebuilt}
 
     def fit_session(self, volts: np.ndarray, network_poses: np.ndarray, lag: int = 0) -> dict[str, np.ndarray]:
         return refine_session(self, volts, network_poses, lag)
 
 
-def refined_estimator(model: ForwardModel, side: str | None, hand_scale: float | None = None, **settings):
+def refined_estimator(
+    model: ForwardModel,
+    side: str | None,
+    hand_scale: float | None = None,
+    refine_size: bool = True,
+    **settings,
+):
     """The refined estimator for a hand: a plain RefinedEstimator when its side ("right"/"left") and size
     (``hand_scale``, relative to the default hand) are known, else a HandSelectingEstimator over the unknowns."""
     if side in ("right", "left") and hand_scale is not None:
@@ -1018,4 +1055,4 @@ def refined_estimator(model: ForwardModel, side: str | None, hand_scale: float |
             **settings,
         )
     sides = (side,) if side in ("right", "left") else ("right", "left")
-    return HandSelectingEstimator(model, sides, hand_scale, **settings)
+    return HandSelectingEstimator(model, sides, hand_scale, refine_size, **settings)
