@@ -127,3 +127,45 @@ def test_a_frame_without_a_prediction_is_left_out(recorded):
     second = estimator.step(rec.voltages[1], rec.pose_true[1])
     refiner.observe_frame(estimator, rec.voltages[1], second)
     assert second.prediction is not None and refiner.frames == 1
+
+
+def test_the_size_settles_after_refine_frames_with_a_last_move(recorded):
+    """Counted frames, not time: REFINE_FRAMES offered frames after the choice the refiner settles; on that frame
+    a last move to the estimate is due when it differs from the size fitted, and none after it."""
+    from types import SimpleNamespace
+
+    from maghand.classical.handsize import REFINE_FRAMES
+
+    model, rec = recorded
+    refiner = SizeRefiner(model, "right", 1.0, 0.01)
+    untracked = SimpleNamespace(prediction=None)  # a frame with no prediction: offered, not used
+    for _ in range(REFINE_FRAMES - 1):
+        assert refiner.observe_frame(None, rec.voltages[0], untracked) is False
+    assert not refiner.settled and refiner.estimate == refiner.fitted == 1.0
+    at = scaled_model(model, "right", 1.0)
+    refiner.observe(at, rec.voltages[0], rec.pose_true[0], 1.0, np.ones(7), None, 30.0, None)  # a 1.06 hand's frame
+    assert refiner.estimate > 1.0
+    assert refiner.observe_frame(None, rec.voltages[0], untracked) is True and refiner.settled
+    refiner.moved()
+    assert refiner.fitted == refiner.estimate and refiner.observe_frame(None, rec.voltages[0], untracked) is False
+
+
+def test_a_chunk_warming_up_before_the_size_settled_starts_at_the_session_start():
+    """maghand estimate's later chunks: a warm-up that would begin before the settled frame begins at 0 (the
+    single pass's sizes there are not the carried one); one that begins after keeps its warm-up."""
+    from concurrent.futures import Future
+
+    from maghand.live import chunked
+
+    submitted = []
+
+    def submit(fn, *args):
+        submitted.append((fn, args))
+        future: Future = Future()
+        future.set_result(chunked.Carried("right", 1.01, 0, settled_at=450) if fn is chunked.decide_hand else None)
+        return future
+
+    job = chunked.ChunkedJob(submit, None, "x.h5", 3000, chunk_frames=1000, warmup=600)
+    job.launch()
+    firsts = [args[2] for fn, args in submitted if fn is chunked.estimate_span]
+    assert firsts == [0, 0, 1400]  # chunk 2 would warm up from 400 < 450; chunk 3 from 1400

@@ -17,6 +17,11 @@ information-weighted mean over the frames so far, so its variance falls as 1 / (
 the selection's choice with the weight of its own information (:func:`selection_std`). Frames above ``residual_below`` (a lost track, a
 distorted field) are left out. The estimator is rebuilt at the new size (its track carried on) whenever the
 estimate has moved by more than MOVE_FRACTION of its standard deviation (and at least MIN_MOVE).
+
+The refinement ends REFINE_FRAMES frames after the choice (counted, not timed), with a last move to the
+estimate: from then on the size is a constant of the session. That bounds its cost (a Jacobian and a forward
+call a frame while it runs) and makes the size a function of the session's first frames only, so that
+``maghand estimate``'s later chunks (maghand.live.chunked), given the settled size, give the single pass's poses.
 """
 
 from __future__ import annotations
@@ -42,6 +47,9 @@ MAX_FRAME_STEP = 0.05
 #: size fitted, and by at least MIN_MOVE (relative).
 MOVE_FRACTION = 0.5
 MIN_MOVE = 2e-4
+#: Frames offered after the choice over which the size is refined, then settled (2.5 s at 120 Hz, 10 s at 30 Hz;
+#: on the suite's sessions the estimate moves by under 0.1 % after that many).
+REFINE_FRAMES = 300
 
 
 def scaled_model(base: ForwardModel, side: str, scale: float) -> ForwardModel:
@@ -144,12 +152,18 @@ class SizeRefiner:
         self.information = 1.0 / float(start_std) ** 2
         self._weighted = self.information * self.fitted
         self.frames = 0
+        self.offered = 0  # frames offered to observe_frame (each counts toward REFINE_FRAMES, used or not)
         self._shifted = scaled_model(base, side, self.fitted + SIZE_STEP)
 
     @property
     def estimate(self) -> float:
         """The size estimate so far (relative to the default hand)."""
         return self._weighted / self.information
+
+    @property
+    def settled(self) -> bool:
+        """Whether REFINE_FRAMES frames have been offered: the size is final (after the last :meth:`moved`)."""
+        return self.offered >= REFINE_FRAMES
 
     @property
     def std(self) -> float:
@@ -190,7 +204,11 @@ class SizeRefiner:
         """:meth:`observe` of one frame of a maghand.classical.refined.RefinedEstimator (its model, settings and
         learned coil gains) and the RefinedFrame its step returned, linearised at the filter's prediction of the
         frame: the fitted pose carries this frame's noise, and the size estimated from it is biased by about
-        +0.1 % (the prediction's: within 0.05 % of the exact pose's on the suite's free and right +x sessions)."""
+        +0.1 % (the prediction's: within 0.05 % of the exact pose's on the suite's free and right +x sessions).
+        On the frame that settles the size (:attr:`settled`) it returns whether a last move is due."""
+        self.offered += 1
+        if self.settled:
+            return self.estimate != self.fitted
         if frame.prediction is None:  # a (re)started track: no pose independent of this frame's noise
             return False
         free = bool(estimator.free_gains)

@@ -892,7 +892,8 @@ class HandSelectingEstimator:
     Until a choice is made each frame reports the best hypothesis so far. ``side`` and ``scale`` say what was
     chosen (None while undecided); a reset (a new session, a restarted window) decides again. With
     ``refine_size`` (the default) the chosen size goes on being refined from every tracked frame
-    (maghand.classical.handsize.SizeRefiner) and ``scale`` follows it.
+    (maghand.classical.handsize.SizeRefiner) and ``scale`` follows it, until it settles REFINE_FRAMES frames
+    later (``size_settled``).
 
     With ``frame_calls`` (a RefinedEstimator setting, passed on to every hypothesis) each hypothesis's step of a
     frame stays within that many forward-model calls (its settling carried over its next steps): a frame's work,
@@ -977,8 +978,11 @@ class HandSelectingEstimator:
         if len(self.hypotheses) == 1:
             estimator = self._current()
             frame = estimator.step(volts, network_pose, time_s, budget)
-            if self._refiner is not None and self._refiner.observe_frame(estimator, volts, frame):
-                self._rescale(estimator)
+            if self._refiner is not None:
+                if self._refiner.observe_frame(estimator, volts, frame):
+                    self._rescale(estimator)
+                if self._refiner.settled:
+                    self._refiner = None  # the size is final (maghand.classical.handsize.REFINE_FRAMES)
             return frame
         scores = self._scores()
         # the best of those whose track holds (a hypothesis settling a lost track reports a stale pose meanwhile)
@@ -1027,6 +1031,11 @@ class HandSelectingEstimator:
         self._start_phase()
         for estimator in self.hypotheses.values():  # the new phase starts from the best hypothesis's track
             estimator.continue_track(carried)
+
+    @property
+    def size_settled(self) -> bool:
+        """Whether side and size are chosen and the size no longer refined: ``scale`` is final."""
+        return self.side is not None and self.scale is not None and self._refiner is None
 
     def _rescale(self, estimator: RefinedEstimator) -> None:
         """The chosen size moved to the refiner's estimate: the estimator rebuilt there, its track carried on."""

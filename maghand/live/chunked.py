@@ -45,7 +45,8 @@ WARMUP_FRAMES = 1_200
 CHUNK_FRAMES = 36_000
 #: Frames past a chunk's end estimated to measure the seam with the next chunk.
 SEAM_FRAMES = 24
-#: Most frames the side and size choice may take (it ends after ~2 s of device time at any rate).
+#: Most frames the side and size choice and the size's refinement may take (~2 s of device time at any rate, then
+#: maghand.classical.handsize.REFINE_FRAMES).
 DECIDE_FRAMES = 4_000
 
 
@@ -79,11 +80,13 @@ class EstimatorSpec:
 @dataclass(frozen=True)
 class Carried:
     """The choices of a recording's start carried to its later chunks: the side, the size (relative to the
-    default hand) and the refined estimator's frame counter minus the frame index (its phase)."""
+    default hand, as settled after its refinement: maghand.classical.handsize.REFINE_FRAMES), the refined
+    estimator's frame counter minus the frame index (its phase), and the frame from which the size is final."""
 
     side: str
     hand_scale: float
     counter_offset: int
+    settled_at: int = 0
 
 
 #: Per worker (a process, or a thread of a threaded Dask worker: an estimator serves one frame at a time):
@@ -196,9 +199,9 @@ def decide_hand(spec: EstimatorSpec, path: Path, n_frames: int) -> Carried | Non
     sequence, device_us, volts = read_frames(path, 0, min(n_frames, DECIDE_FRAMES))
     for k in range(len(volts)):
         live.estimate_frame(int(sequence[k]), int(device_us[k]), np.asarray(volts[k], float), time.monotonic())
-        if refined.side is not None and refined.scale is not None and refined.hypotheses:
+        if refined.size_settled and refined.hypotheses:  # the size refined after the choice, then final
             (estimator,) = refined.hypotheses.values()
-            return Carried(refined.side, float(refined.scale), estimator.frame_count - (k + 1))
+            return Carried(refined.side, float(refined.scale), estimator.frame_count - (k + 1), k + 1)
     return None
 
 
@@ -272,7 +275,10 @@ class ChunkedJob:
     def launch(self) -> None:
         carried = None if self.choice is None else self.choice.result()
         for c in self.chunks[len(self.futures) :]:
-            args = (self.spec, self.path, c.first, c.start, c.end, carried, self.records, self.lag)
+            # a warm-up that would start while the size was still being refined starts at the session's start
+            # instead (chunks far shorter than CHUNK_FRAMES): its frames would not see the single pass's sizes
+            first = 0 if carried is not None and c.first < carried.settled_at else c.first
+            args = (self.spec, self.path, first, c.start, c.end, carried, self.records, self.lag)
             self.futures.append(self.submit(estimate_span, *args))
 
     def assemble(self) -> dict[str, Any]:
