@@ -40,9 +40,41 @@ MODULES = {
     "maghand/classical/calibrate.py": ("tests/test_calibration.py",),
     "maghand/sim/symmetry.py": ("tests/test_augment.py",),
     "maghand/net/preprocess.py": ("tests/test_preprocess.py",),
+    # issue 39's list: every module a user's data flows through
+    "maghand/live/lag.py": ("tests/test_live_lag.py", "tests/test_edges_lag.py"),
+    "maghand/live/plausibility.py": ("tests/test_plausibility.py", "tests/test_edges_plausibility.py"),
+    "maghand/live/consistency.py": ("tests/test_consistency.py", "tests/test_edges_consistency.py"),
+    "maghand/live/lsl.py": ("tests/test_lsl.py", "tests/test_edges_time.py"),
+    "maghand/live/offline.py": ("tests/test_edges_time.py", "tests/test_live_lag.py"),
+    "maghand/live/autocal.py": ("tests/test_autocal.py", "tests/test_edges_autocal.py"),
+    "maghand/exports/__init__.py": ("tests/test_exports.py", "tests/test_edges_exports.py"),
+    "maghand/exports/bvh.py": ("tests/test_exports.py", "tests/test_edges_exports.py"),
+    "maghand/exports/c3d.py": ("tests/test_exports.py", "tests/test_edges_exports.py"),
+    "maghand/exports/table.py": ("tests/test_exports.py", "tests/test_edges_exports.py"),
+    "maghand/report.py": ("tests/test_report.py", "tests/test_edges_report.py"),
+    "maghand/io/clock.py": ("tests/test_edges_time.py", "tests/test_recorder_parts.py"),
+    "maghand/io/timeline.py": ("tests/test_edges_time.py", "tests/test_exports.py"),
+    "maghand/io/outputs.py": ("tests/test_outputs.py",),
+    "maghand/io/safe.py": ("tests/test_io_safe.py",),
+    "maghand/io/hdf5.py": ("tests/test_weights.py", "tests/test_edges_weights.py", "tests/test_edges_recording.py"),
+    "maghand/io/recording.py": ("tests/test_edges_recording.py", "tests/test_recording_faults.py"),
+    "maghand/io/streaming.py": ("tests/test_recording_faults.py", "tests/test_edges_time.py"),
+    "maghand/io/serial_link.py": ("tests/test_adapter.py",),
+    "maghand/net/weights.py": ("tests/test_weights.py", "tests/test_edges_weights.py"),
+    "maghand/net/generalist.py": ("tests/test_generalist.py", "tests/test_edges_generalist.py"),
+    "maghand/net/run.py": ("tests/test_edges_trust.py", "tests/test_model_trust.py"),
+    "maghand/net/derived.py": ("tests/test_edges_trust.py", "tests/test_model_trust.py", "tests/test_runtimes.py"),
+    "maghand/classical/lm.py": ("tests/test_filter.py", "tests/test_coupling_model.py"),
+    "maghand/forward/device.py": ("tests/test_device.py", "tests/test_edges_device.py"),
+    "maghand/forward/hand.py": ("tests/test_hand.py", "tests/test_forward.py"),
+    "maghand/forward/model.py": ("tests/test_forward.py", "tests/test_edges_forward.py", "tests/test_coupling_model.py"),
+    "maghand/forward/physics.py": ("tests/test_physics.py", "tests/test_forward.py"),
+    "maghand/forward/kernels.py": ("tests/test_forward.py", "tests/test_coupling_model.py"),
+    "maghand/classical/selfcal.py": ("tests/test_selfcal.py", "tests/test_edges_selfcal.py"),
+    "maghand/classical/refined.py": ("tests/test_refined.py", "tests/test_filter.py"),
 }
 #: What the copied tests read besides the package and the tests.
-ALSO_COPY = ("configs", "models/general", "models/paper", "results/paper", "results/general", "reproduce", "README.md")
+ALSO_COPY = ("configs", "models/general", "models/paper", "results", "docs", "reproduce", "README.md")
 
 
 def prepare(tree: Path, modules: list[str]) -> None:
@@ -54,7 +86,7 @@ def prepare(tree: Path, modules: list[str]) -> None:
         elif src.exists():
             (tree / name).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(src, tree / name)
-    tests = sorted({t for m in modules for t in MODULES[m]})
+    tests = sorted({t for m in modules for t in MODULES[m] if (ROOT / t).exists()})
     config = "\n".join(
         [
             "",
@@ -63,7 +95,7 @@ def prepare(tree: Path, modules: list[str]) -> None:
             f"only_mutate = {json.dumps(modules)}",
             f"pytest_add_cli_args_test_selection = {json.dumps(tests)}",
             f"also_copy = {json.dumps(list(ALSO_COPY))}",
-            'pytest_add_cli_args = ["-p", "no:cacheprovider", "-q"]',
+            'pytest_add_cli_args = ["-p", "no:cacheprovider", "-q", "-n", "0", "-m", "not slow"]',
             "",
         ]
     )
@@ -313,6 +345,16 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--triage", type=Path, default=None, help="write the survivors, sorted into kinds, to this Markdown file"
     )
+    parser.add_argument(
+        "--max-children", type=int, default=1, help="mutants run at once (default 1: the machine is shared)"
+    )
+    parser.add_argument(
+        "--only",
+        nargs="+",
+        default=(),
+        metavar="GLOB",
+        help="only the mutants whose names match these globs (``maghand.net.generalist.x_frame_features*``)",
+    )
     args = parser.parse_args(argv)
     if (
         shutil.which("mutmut") is None
@@ -326,7 +368,8 @@ def main(argv=None) -> int:
         tree.mkdir(exist_ok=True)
         prepare(tree, args.modules)
         started = time.monotonic()
-        run = subprocess.run([sys.executable, "-m", "mutmut", "run"], cwd=tree, capture_output=True, text=True)
+        command = [sys.executable, "-m", "mutmut", "run", "--max-children", str(args.max_children), *args.only]
+        run = subprocess.run(command, cwd=tree, capture_output=True, text=True)
         seconds = time.monotonic() - started
         verdicts = results(tree)
         if not verdicts or all(v == "not checked" for v in verdicts.values()):

@@ -28,3 +28,19 @@ def test_rounding_keeps_significant_digits_through_a_nested_report():
     assert out["a"] == 0.0001235 and out["b"][0] == 123500.0 and out["b"][1] == [0.6667, 7]
     assert out["c"]["d"] == 0.0 and math.isnan(out["c"]["e"]) and out["c"]["f"] == 5 and isinstance(out["c"]["f"], int)
     assert rounded(1.23456789) == 1.23457  # six by default
+
+
+def test_the_suite_overview_leaves_an_estimator_the_file_lacks_empty_and_a_session_it_lacks_out():
+    from maghand.report import SUITE_ESTIMATORS, cells, suite_overview
+
+    stats = {name: {"median": value} for name, value in zip(HEADLINE_NAMES, (0.001, 2.0, 3.0))}
+    compare = {"sessions": {"free": {"estimators": {"refined": stats}}, "not a suite session": {"estimators": {}}}}
+    lines = suite_overview(compare)
+    assert len(lines) == 3  # header, rule, the one suite session the file has
+    row = [c.strip() for c in lines[2].strip("|").split("|")]
+    assert row[0] == "free" and len(row) == 1 + len(SUITE_ESTIMATORS)
+    assert row[1 + SUITE_ESTIMATORS.index("refined")] == cells(stats)
+    assert [c for i, c in enumerate(row[1:]) if SUITE_ESTIMATORS[i] != "refined"] == [""] * 4
+
+
+HEADLINE_NAMES = ("palm_position_m", "palm_rotation_deg", "finger_angle_deg")
