@@ -67,7 +67,11 @@ MODULES = {
     "maghand/classical/lm.py": ("tests/test_filter.py", "tests/test_coupling_model.py"),
     "maghand/forward/device.py": ("tests/test_device.py", "tests/test_edges_device.py"),
     "maghand/forward/hand.py": ("tests/test_hand.py", "tests/test_forward.py"),
-    "maghand/forward/model.py": ("tests/test_forward.py", "tests/test_edges_forward.py", "tests/test_coupling_model.py"),
+    "maghand/forward/model.py": (
+        "tests/test_forward.py",
+        "tests/test_edges_forward.py",
+        "tests/test_coupling_model.py",
+    ),
     "maghand/forward/physics.py": ("tests/test_physics.py", "tests/test_forward.py"),
     "maghand/forward/kernels.py": ("tests/test_forward.py", "tests/test_coupling_model.py"),
     "maghand/classical/selfcal.py": ("tests/test_selfcal.py", "tests/test_edges_selfcal.py"),
@@ -101,6 +105,20 @@ def prepare(tree: Path, modules: list[str]) -> None:
     )
     with open(tree / "pyproject.toml", "a") as f:
         f.write(config)
+
+
+def leave_out_slow_tests(tree: Path, max_seconds: float) -> list[str]:
+    """mutmut's test statistics (mutants/mutmut-stats.json) without the tests that took over ``max_seconds``
+    (end-to-end adapter sessions, trainings: minutes each, times every mutant they cover); the tests left out,
+    by name. Each module's own fast tests still run against its mutants."""
+    path = tree / "mutants" / "mutmut-stats.json"
+    stats = json.loads(path.read_text())
+    slow = sorted(t for t, seconds in stats["duration_by_test"].items() if seconds > max_seconds)
+    stats["tests_by_mangled_function_name"] = {
+        name: [t for t in tests if t not in slow] for name, tests in stats["tests_by_mangled_function_name"].items()
+    }
+    path.write_text(json.dumps(stats))
+    return slow
 
 
 def results(tree: Path) -> dict[str, str]:
@@ -355,6 +373,12 @@ def main(argv=None) -> int:
         metavar="GLOB",
         help="only the mutants whose names match these globs (``maghand.net.generalist.x_frame_features*``)",
     )
+    parser.add_argument(
+        "--max-test-seconds",
+        type=float,
+        default=3.0,
+        help="leave out the tests that took longer in mutmut's statistics run (default 3 s; 0: keep all)",
+    )
     args = parser.parse_args(argv)
     if (
         shutil.which("mutmut") is None
@@ -369,6 +393,13 @@ def main(argv=None) -> int:
         prepare(tree, args.modules)
         started = time.monotonic()
         command = [sys.executable, "-m", "mutmut", "run", "--max-children", str(args.max_children), *args.only]
+        if args.max_test_seconds > 0:  # the statistics first (a glob that matches no mutant stops mutmut after them)
+            first = subprocess.run([*command[:3], "run", "no-such-mutant"], cwd=tree, capture_output=True, text=True)
+            if not (tree / "mutants" / "mutmut-stats.json").exists():
+                print(first.stdout[-3000:], first.stderr[-3000:], sep="\n")
+                return 1
+            slow = leave_out_slow_tests(tree, args.max_test_seconds)
+            print(f"{len(slow)} tests over {args.max_test_seconds:g} s left out:", *slow, sep="\n  ")
         run = subprocess.run(command, cwd=tree, capture_output=True, text=True)
         seconds = time.monotonic() - started
         verdicts = results(tree)
@@ -385,7 +416,9 @@ def main(argv=None) -> int:
             killed = c["killed"] + c["timeout"]
             scored = killed + c["survived"]
             score = f"{100 * killed / scored:6.1f}%" if scored else "    -"
-            print(f"{module:34s} {sum(c.values()):8d} {killed:7d} {c['survived']:9d} {c['no tests']:9d} {score:>7s}")
+            print(
+                f"{module:34s} {sum(c.values()) - c['not checked']:8d} {killed:7d} {c['survived']:9d} {c['no tests']:9d} {score:>7s}"
+            )
         survivors = sorted(n for n, v in verdicts.items() if v == "survived")
         if args.triage is not None:
             write_triage(args.triage, tree, survivors)

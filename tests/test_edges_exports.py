@@ -103,3 +103,12 @@ def test_the_csv_table_has_each_frames_time_and_no_value_for_an_invalid_frame():
     np.testing.assert_array_equal(table["valid"], valid.astype(int))
     assert table.iloc[~valid, 2:].isna().all().all() and not table.iloc[valid, 2:].isna().any().any()
     np.testing.assert_array_equal(table["palm_x_m"][valid], 0.001 * np.flatnonzero(valid))
+
+
+def test_the_bvh_joint_names_are_the_palm_then_each_fingers_three_segments_in_order():
+    from maghand.exports.bvh import joint_names
+
+    fingers = ("thumb", "index", "middle", "ring", "little")
+    segments = ("proximal", "intermediate", "distal")
+    assert joint_names() == ["palm"] + [f"{f}_{s}" for f in fingers for s in segments]
+    assert len(joint_names()) == 16

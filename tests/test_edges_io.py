@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from maghand.io.safe import UnsafeInputError, quote, read_json, read_text
+from maghand.io import safe
+from maghand.io.safe import UnsafeInputError, parse_json, parse_yaml, quote, read_json, read_text
 from maghand.io.timeline import regular
 
 
@@ -100,3 +101,55 @@ def test_regular_takes_the_period_from_the_first_and_last_frames_span_not_their_
     period, slots = regular(times)
     assert period == pytest.approx(0.03 / 3, rel=1e-9)
     assert slots.tolist() == [0, 1, 2, 3] and slots.dtype.kind == "i"  # slots index the grid (Timeline.on_grid)
+
+
+def nested_mappings(depth: int) -> str:
+    return '{"a": ' * depth + "1" + "}" * depth
+
+
+def test_mappings_count_towards_the_depth_as_lists_do_and_the_message_names_the_source():
+    assert parse_json(nested_mappings(safe.MAX_DEPTH), "cfg.json") is not None
+    with pytest.raises(UnsafeInputError, match=rf"^cfg\.json: nested deeper than {safe.MAX_DEPTH} levels$"):
+        parse_json(nested_mappings(safe.MAX_DEPTH + 1), "cfg.json")
+    assert parse_json(nested_mappings(2), "s", max_depth=2) == {"a": {"a": 1}}
+    with pytest.raises(UnsafeInputError, match=r"^s: nested deeper than 2 levels$"):
+        parse_json(nested_mappings(3), "s", max_depth=2)
+
+
+def test_a_yaml_integer_is_bounded_in_its_digits_without_its_sign_or_underscores():
+    limit = safe.MAX_INT_DIGITS
+    assert parse_yaml(f"a: +{'9' * limit}", "s") == {"a": int("9" * limit)}
+    assert parse_yaml(f"a: {'9' * (limit - 1)}_9", "s") == {"a": int("9" * limit)}
+    with pytest.raises(UnsafeInputError, match=f"an integer of {limit + 1} digits"):
+        parse_yaml(f"a: +{'9' * (limit - 1)}_99", "s")
+
+
+def test_a_yaml_alias_inside_its_own_anchor_is_refused_as_such_naming_the_source():
+    with pytest.raises(UnsafeInputError, match=r"^cfg\.yaml: an alias refers to a value that contains it$"):
+        parse_yaml("a: &a [1, *a]", "cfg.yaml")
+    levels = ["l0: &l0 [" + ", ".join(["x"] * 9) + "]"]
+    levels += [f"l{k}: &l{k} [" + ", ".join([f"*l{k - 1}"] * 9) + "]" for k in range(1, 9)]
+    with pytest.raises(UnsafeInputError, match=r"^cfg\.yaml: expands to more than"):
+        parse_yaml("\n".join(levels), "cfg.yaml")
+
+
+def test_a_control_character_is_refused_with_the_readers_first_line_and_the_source():
+    with pytest.raises(UnsafeInputError) as err:
+        parse_yaml("a: \x07", "cfg.yaml")
+    assert str(err.value) == (
+        "cfg.yaml: not valid YAML (unacceptable character #x0007: special characters are not allowed)"
+    )
+
+
+def test_read_yaml_reads_a_file_and_names_it_and_its_kind_when_it_cannot(tmp_path):
+    from maghand.io.safe import read_yaml
+
+    good = tmp_path / "run.yaml"
+    good.write_text("epochs: 3\nrate: 1.0e-3\n")
+    assert read_yaml(good) == {"epochs": 3, "rate": 1.0e-3}
+    with pytest.raises(UnsafeInputError, match=r"nope\.yaml: no such configuration file$"):
+        read_yaml(tmp_path / "nope.yaml")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("a: [1, 2\n")
+    with pytest.raises(UnsafeInputError, match=r"^" + str(bad).replace(".", r"\.") + ": not valid YAML"):
+        read_yaml(bad)

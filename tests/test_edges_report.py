@@ -5,6 +5,7 @@ error alone, two (the percentiles interpolated between them), NaN counted by fin
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -44,3 +45,40 @@ def test_the_suite_overview_leaves_an_estimator_the_file_lacks_empty_and_a_sessi
 
 
 HEADLINE_NAMES = ("palm_position_m", "palm_rotation_deg", "finger_angle_deg")
+
+
+def test_an_unknown_generated_block_names_the_blocks_there_are():
+    from maghand.report import update_generated
+
+    with pytest.raises(ValueError) as err:
+        update_generated("<!-- generated: nope from x.json -->\nold\n<!-- end -->", Path("."))
+    assert str(err.value) == (
+        "generated block 'nope' from 'x.json': known blocks are "
+        "paper from results/paper/metrics.json, suite from results/compare/metrics.json"
+    )
+
+
+def test_medians_are_each_named_errors_median_fingers_over_every_frame_and_joint():
+    from maghand.report import medians
+
+    errors = {
+        "palm_position_m": np.array([0.003, 0.001, 0.002]),
+        "palm_rotation_deg": np.array([4.0, 1.0, 2.0, 3.0]),
+        "finger_angle_deg": np.array([[1.0, 9.0], [5.0, 7.0]]),
+        "unused": np.array([100.0]),
+    }
+    assert medians(errors) == {"palm_position_m": 0.002, "palm_rotation_deg": 2.5, "finger_angle_deg": 6.0}
+    assert medians(errors, ("unused",)) == {"unused": 100.0}
+
+
+def test_write_report_writes_the_indented_metrics_and_the_readme_into_a_new_folder(tmp_path):
+    import json
+
+    from maghand.report import write_report
+
+    out = tmp_path / "new" / "results"
+    write_report(out, {"a": {"b": 1.5}}, "# Results\n")
+    assert (out / "metrics.json").read_text() == '{\n  "a": {\n    "b": 1.5\n  }\n}'
+    assert json.loads((out / "metrics.json").read_text()) == {"a": {"b": 1.5}}
+    assert (out / "README.md").read_text() == "# Results\n"
+    assert sorted(p.name for p in out.iterdir()) == ["README.md", "metrics.json"]

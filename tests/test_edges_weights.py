@@ -59,3 +59,41 @@ def test_an_index_that_is_not_json_or_absent_is_a_damaged_file(tmp_path):
         del f.attrs["index"]
     with pytest.raises(WeightsError, match="weights file is damaged"):
         weights_lookup(path)
+
+
+def test_write_weights_stores_each_distinct_array_once_under_its_digest(tmp_path):
+    """Two tiny networks sharing a layer: every weight's place maps to the SHA-256 of its dtype, shape and bytes
+    (computed here with hashlib), the shared layer's arrays stored once, the file's format the current one."""
+    import hashlib
+
+    import keras
+
+    from maghand.net.weights import write_weights
+
+    shared = keras.layers.Dense(2, name="shared")
+    palm = keras.Sequential([keras.Input((3,)), shared])
+    fingers = keras.Sequential([keras.Input((3,)), shared, keras.layers.Dense(1, name="head")])
+    path = write_weights(palm, fingers, tmp_path / "weights.h5")
+    assert path == tmp_path / "weights.h5" and sorted(p.name for p in tmp_path.iterdir()) == ["weights.h5"]
+
+    def digest(value: np.ndarray) -> str:
+        return hashlib.sha256(value.dtype.str.encode() + str(value.shape).encode() + value.tobytes()).hexdigest()
+
+    kernel, bias = (np.asarray(w) for w in shared.weights)
+    head_kernel, head_bias = (np.asarray(w) for w in fingers.layers[1].weights)
+    expected = {
+        "palm/_operations/0/kernel": digest(kernel),
+        "palm/_operations/0/bias": digest(bias),
+        "fingers/_operations/0/kernel": digest(kernel),
+        "fingers/_operations/0/bias": digest(bias),
+        "fingers/_operations/1/kernel": digest(head_kernel),
+        "fingers/_operations/1/bias": digest(head_bias),
+    }
+    with h5py.File(path, "r") as f:
+        assert f.attrs["format"] == WEIGHTS_FORMAT
+        assert json.loads(f.attrs["index"]) == expected
+        assert sorted(f["arrays"]) == sorted(set(expected.values()))
+        for value in (kernel, bias, head_kernel, head_bias):
+            np.testing.assert_array_equal(f["arrays"][digest(value)][()], value)
+    lookup = weights_lookup(path)
+    np.testing.assert_array_equal(lookup("fingers/_operations/1/kernel"), head_kernel)
