@@ -282,6 +282,87 @@ HAND = (
         "<= 0.5",
         "boundary at exactly 112 of 224 channels changing: not tested",
     ),
+    # issue 39's modules
+    ("maghand.report.x_rounded", "value != 1", "equivalent: 1.0 (and 0.0) to six significant digits is itself"),
+    (
+        "maghand.live.plausibility.x_output_warnings",
+        ">= QUATERNION_NORM_TOLERANCE",
+        "equivalent: |norm - 1| near 1 is a multiple of 2^-53, never exactly the double 1e-3",
+    ),
+    ("maghand.io.safe.x_read_text", '"UTF-8"', "equivalent: Python's codec names are case-insensitive"),
+    (
+        "maghand.io.safe.x__construct_int",
+        'lstrip("XX+XX")',
+        "equivalent: lstrip takes a set of characters, and an integer YAML resolved holds no X",
+    ),
+    (
+        "maghand.io.safe.x__expanded_size",
+        "on_path.discard(None)",
+        "equivalent: a finished node is in sizes, which is checked before on_path",
+    ),
+    (
+        "maghand.io.safe.x__expanded_size",
+        "id(None) not in sizes",
+        "equivalent: a child already sized is skipped when popped (each edge still pushed once: linear)",
+    ),
+    (
+        "maghand.io.safe.x_parse_yaml",
+        "[0][:81]",
+        "equivalent in practice: the only YAMLError of the loader's construction is the reader's unacceptable "
+        "character, whose first line is 67 characters",
+    ),
+    (
+        "maghand.io.safe.x_parse_yaml",
+        "(where is not None) or True",
+        "not reached: every YAML error found (syntax, undefined alias, second document, unknown tag) has a mark",
+    ),
+    ("maghand.io.safe.x_parse_yaml", 'else "XXXX"', "not reached: as above, every YAML error found has a mark"),
+    (
+        "maghand.io.safe.x_parse_yaml",
+        "str(None).splitlines()[0]",
+        "not reached: every YAML error found names its problem",
+    ),
+    ("maghand.io.safe.x_parse_yaml", "splitlines()[1]", "not reached: every YAML error found names its problem"),
+    (
+        "maghand.io.timeline.x_regular",
+        "np.any(None)",
+        "equivalent: non-increasing times give non-increasing slots, refused by the slots' check that follows",
+    ),
+    ("maghand.io.timeline.x_regular", "steps < 0", "equivalent: as np.any(None), a zero step is refused by the slots"),
+    (
+        "maghand.live.consistency.xǁFieldConsistencyǁreset",
+        '_previous = ""',
+        "equivalent: read only while a state is tracked; the first check after a reset sets it to None",
+    ),
+    ("maghand.live.consistency.xǁFieldConsistencyǁ_global_start", "grid = None", "equivalent: the cache only"),
+    ("maghand.live.consistency.xǁFieldConsistencyǁ_global_start", "_grid = None", "equivalent: the cache only"),
+    (
+        "maghand.live.consistency.xǁFieldConsistencyǁ_global_start",
+        "reshape(-2",
+        "equivalent: numpy (2.4) infers a dimension given as any negative number",
+    ),
+    (
+        "maghand.live.consistency.xǁFieldConsistencyǁ_global_start",
+        '"CJ,CJ->C"',
+        "equivalent: einsum's subscripts may be capitals",
+    ),
+    (
+        "maghand.live.consistency.xǁFieldConsistencyǁ_global_start",
+        "dots >= 0",
+        "equivalent: a zero projection scores 0 either way",
+    ),
+    ("maghand.live.consistency.xǁFieldConsistencyǁ_step", "central=None", "equivalent: None is False"),
+    (
+        "maghand.live.consistency.xǁFieldConsistencyǁ_step",
+        "central=True",
+        "equivalent within resolution: central differences (twice the field evaluations) instead of forward ones "
+        "move the step's Jacobian by O(h); the fit converges to the same chi-square within the noise",
+    ),
+    (
+        "maghand.live.consistency.xǁFieldConsistencyǁ_step",
+        "axes, with_voltages=True)",
+        "equivalent within resolution: central differences are gradients' default (as central=True)",
+    ),
     (
         "maghand.classical.calibrate.x_calibrate",
         "[int(None) for j",

@@ -55,3 +55,15 @@ def test_after_a_reset_a_poor_start_is_rescued_as_on_a_fresh_check():
     used.reset()
     again = used.check(rec.voltages[1], poor)
     np.testing.assert_array_equal(again.per_marker, fresh.per_marker)
+
+
+def test_a_start_far_from_every_marker_is_found_by_the_global_search():
+    """Started 12 cm off (beyond the tracked fit's and its extra steps' reach at 2 cm a step), each marker is
+    found by the coarse search over the grid (the candidate of largest positive projection) and fits to the noise."""
+    rec = Simulator().session("paper", 1, seed=5)
+    truth = rec.pose_true
+    assert truth is not None
+    lost = truth[0].copy()
+    lost[0] += 0.12
+    result = FieldConsistency().check(rec.voltages[0], lost)
+    assert np.all(result.per_marker < 3.0), result.per_marker

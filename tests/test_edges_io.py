@@ -153,3 +153,23 @@ def test_read_yaml_reads_a_file_and_names_it_and_its_kind_when_it_cannot(tmp_pat
     bad.write_text("a: [1, 2\n")
     with pytest.raises(UnsafeInputError, match=r"^" + str(bad).replace(".", r"\.") + ": not valid YAML"):
         read_yaml(bad)
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("a: [1, 2\n", "expected ',' or ']', but got '<stream end>' at line 2 column 1"),
+        ("a: *nope\n", "found undefined alias 'nope' at line 1 column 4"),
+        ("a: 1\n---\nb: 2\n", "but found another document at line 2 column 1"),
+    ],
+)
+def test_a_yaml_syntax_error_names_the_source_the_problem_and_its_line_and_column_from_one(text, message):
+    with pytest.raises(UnsafeInputError) as err:
+        parse_yaml(text, "cfg.yaml")
+    assert str(err.value) == f"cfg.yaml: not valid YAML ({message})"
+
+
+def test_yaml_nested_beyond_the_parsers_recursion_is_refused_by_depth_naming_the_source():
+    with pytest.raises(UnsafeInputError) as err:
+        parse_yaml("[" * 5000 + "]" * 5000, "cfg.yaml")
+    assert str(err.value) == f"cfg.yaml: nested deeper than {safe.MAX_DEPTH} levels"
