@@ -38,14 +38,14 @@ def test_the_first_frame_after_a_reset_needs_a_finite_pose_and_later_ones_do_not
 
 
 def test_after_a_reset_a_poor_start_is_rescued_as_on_a_fresh_check():
-    """The reset forgets the streak of distorted frames too: a frame whose start pose is 5 cm off scores above the
+    """The reset forgets the streak of distorted frames too: a frame whose start pose is 12 cm off scores above the
     threshold after the tracked fit, so the fallbacks (more steps, the global search) run at once and rescue it,
     on a check that was reset after a distorted streak exactly as on a fresh one."""
     rec = Simulator().session("paper", 2, seed=5)
     truth = rec.pose_true
     assert truth is not None
     poor = truth[1].copy()
-    poor[0] += 0.05
+    poor[0] += 0.12
     fresh = FieldConsistency().check(rec.voltages[1], poor)
     assert fresh.score < 3.0
     used = FieldConsistency()
