@@ -316,6 +316,16 @@ HAND = (
         "(where is not None) or True",
         "not reached: every YAML error found (syntax, undefined alias, second document, unknown tag) has a mark",
     ),
+    (
+        "maghand.io.safe.x_parse_yaml",
+        'getattr(err, "problem_mark", )',
+        "not reached: every YAML error found has a mark, so the default is never taken",
+    ),
+    (
+        "maghand.io.safe.x_parse_yaml",
+        'getattr(err, "problem", )',
+        "not reached: every YAML error found names its problem, so the default is never taken",
+    ),
     ("maghand.io.safe.x_parse_yaml", 'else "XXXX"', "not reached: as above, every YAML error found has a mark"),
     (
         "maghand.io.safe.x_parse_yaml",

@@ -171,5 +171,5 @@ def test_a_yaml_syntax_error_names_the_source_the_problem_and_its_line_and_colum
 
 def test_yaml_nested_beyond_the_parsers_recursion_is_refused_by_depth_naming_the_source():
     with pytest.raises(UnsafeInputError) as err:
-        parse_yaml("[" * 5000 + "]" * 5000, "cfg.yaml")
+        parse_yaml("[" * 1200 + "]" * 1200, "cfg.yaml")  # the composer recurses 2+ frames a level
     assert str(err.value) == f"cfg.yaml: nested deeper than {safe.MAX_DEPTH} levels"
