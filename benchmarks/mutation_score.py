@@ -1,4 +1,5 @@
-"""Mutation score of the fast, pure modules with a real mutation tool (mutmut), beside benchmarks/mutants.py.
+"""Mutation score of the modules a user's data flows through (issue 39's list) with a real mutation tool (mutmut),
+beside benchmarks/mutants.py.
 
     python benchmarks/mutation_score.py                       # every listed module (see benchmarks/mutation.md)
     python benchmarks/mutation_score.py --modules maghand/metrics.py maghand/angles.py
@@ -462,7 +463,7 @@ def main(argv=None) -> int:
         nargs="+",
         default=(),
         metavar="GLOB",
-        help="only the mutants whose names match these globs (``maghand.net.generalist.x_frame_features*``)",
+        help="only the mutants whose names match these globs (``maghand.net.generalist.x_set_input_statistics*``)",
     )
     parser.add_argument(
         "--max-test-seconds",

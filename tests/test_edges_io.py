@@ -161,6 +161,11 @@ def test_read_yaml_reads_a_file_and_names_it_and_its_kind_when_it_cannot(tmp_pat
         ("a: [1, 2\n", "expected ',' or ']', but got '<stream end>' at line 2 column 1"),
         ("a: *nope\n", "found undefined alias 'nope' at line 1 column 4"),
         ("a: 1\n---\nb: 2\n", "but found another document at line 2 column 1"),
+        (  # a problem is cut at 80 characters
+            "a: !!python/object:os.system x\n",
+            "could not determine a constructor for the tag 'tag:yaml.org,2002:python/object:os.system'"[:80]
+            + " at line 1 column 4",
+        ),
     ],
 )
 def test_a_yaml_syntax_error_names_the_source_the_problem_and_its_line_and_column_from_one(text, message):
