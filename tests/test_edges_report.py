@@ -82,3 +82,5 @@ def test_write_report_writes_the_indented_metrics_and_the_readme_into_a_new_fold
     assert json.loads((out / "metrics.json").read_text()) == {"a": {"b": 1.5}}
     assert (out / "README.md").read_text() == "# Results\n"
     assert sorted(p.name for p in out.iterdir()) == ["README.md", "metrics.json"]
+    write_report(out, {"a": 2}, "# Again\n")  # a report regenerated into its folder, which exists
+    assert json.loads((out / "metrics.json").read_text()) == {"a": 2} and (out / "README.md").read_text() == "# Again\n"
