@@ -1,4 +1,5 @@
-"""Mutation score of the fast, pure modules with a real mutation tool (mutmut), beside benchmarks/mutants.py.
+"""Mutation score of the modules a user's data flows through (issue 39's list) with a real mutation tool (mutmut),
+beside benchmarks/mutants.py.
 
     python benchmarks/mutation_score.py                       # every listed module (see benchmarks/mutation.md)
     python benchmarks/mutation_score.py --modules maghand/metrics.py maghand/angles.py
@@ -40,9 +41,45 @@ MODULES = {
     "maghand/classical/calibrate.py": ("tests/test_calibration.py",),
     "maghand/sim/symmetry.py": ("tests/test_augment.py",),
     "maghand/net/preprocess.py": ("tests/test_preprocess.py",),
+    # issue 39's list: every module a user's data flows through
+    "maghand/live/lag.py": ("tests/test_live_lag.py", "tests/test_edges_lag.py"),
+    "maghand/live/plausibility.py": ("tests/test_plausibility.py", "tests/test_edges_plausibility.py"),
+    "maghand/live/consistency.py": ("tests/test_consistency.py", "tests/test_edges_consistency.py"),
+    "maghand/live/lsl.py": ("tests/test_lsl.py", "tests/test_edges_time.py"),
+    "maghand/live/offline.py": ("tests/test_edges_time.py", "tests/test_live_lag.py"),
+    "maghand/live/autocal.py": ("tests/test_autocal.py", "tests/test_edges_autocal.py"),
+    "maghand/exports/__init__.py": ("tests/test_exports.py", "tests/test_edges_exports.py"),
+    "maghand/exports/bvh.py": ("tests/test_exports.py", "tests/test_edges_exports.py"),
+    "maghand/exports/c3d.py": ("tests/test_exports.py", "tests/test_edges_exports.py"),
+    "maghand/exports/table.py": ("tests/test_exports.py", "tests/test_edges_exports.py"),
+    "maghand/report.py": ("tests/test_report.py", "tests/test_edges_report.py"),
+    "maghand/io/clock.py": ("tests/test_edges_time.py", "tests/test_recorder_parts.py"),
+    "maghand/io/timeline.py": ("tests/test_edges_time.py", "tests/test_exports.py"),
+    "maghand/io/outputs.py": ("tests/test_outputs.py",),
+    "maghand/io/safe.py": ("tests/test_io_safe.py",),
+    "maghand/io/hdf5.py": ("tests/test_weights.py", "tests/test_edges_weights.py", "tests/test_edges_recording.py"),
+    "maghand/io/recording.py": ("tests/test_edges_recording.py", "tests/test_recording_faults.py"),
+    "maghand/io/streaming.py": ("tests/test_recording_faults.py", "tests/test_edges_time.py"),
+    "maghand/io/serial_link.py": ("tests/test_adapter.py",),
+    "maghand/net/weights.py": ("tests/test_weights.py", "tests/test_edges_weights.py"),
+    "maghand/net/generalist.py": ("tests/test_generalist.py", "tests/test_edges_generalist.py"),
+    "maghand/net/run.py": ("tests/test_edges_trust.py", "tests/test_model_trust.py"),
+    "maghand/net/derived.py": ("tests/test_edges_trust.py", "tests/test_model_trust.py", "tests/test_runtimes.py"),
+    "maghand/classical/lm.py": ("tests/test_filter.py", "tests/test_coupling_model.py"),
+    "maghand/forward/device.py": ("tests/test_device.py", "tests/test_edges_device.py"),
+    "maghand/forward/hand.py": ("tests/test_hand.py", "tests/test_forward.py"),
+    "maghand/forward/model.py": (
+        "tests/test_forward.py",
+        "tests/test_edges_forward.py",
+        "tests/test_coupling_model.py",
+    ),
+    "maghand/forward/physics.py": ("tests/test_physics.py", "tests/test_forward.py"),
+    "maghand/forward/kernels.py": ("tests/test_forward.py", "tests/test_coupling_model.py"),
+    "maghand/classical/selfcal.py": ("tests/test_selfcal.py", "tests/test_edges_selfcal.py"),
+    "maghand/classical/refined.py": ("tests/test_refined.py", "tests/test_filter.py"),
 }
 #: What the copied tests read besides the package and the tests.
-ALSO_COPY = ("configs", "models/general", "models/paper", "results/paper", "results/general", "reproduce", "README.md")
+ALSO_COPY = ("configs", "models/general", "models/paper", "results", "docs", "reproduce", "README.md")
 
 
 def prepare(tree: Path, modules: list[str]) -> None:
@@ -54,7 +91,7 @@ def prepare(tree: Path, modules: list[str]) -> None:
         elif src.exists():
             (tree / name).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(src, tree / name)
-    tests = sorted({t for m in modules for t in MODULES[m]})
+    tests = sorted({t for m in modules for t in MODULES[m] if (ROOT / t).exists()})
     config = "\n".join(
         [
             "",
@@ -63,12 +100,26 @@ def prepare(tree: Path, modules: list[str]) -> None:
             f"only_mutate = {json.dumps(modules)}",
             f"pytest_add_cli_args_test_selection = {json.dumps(tests)}",
             f"also_copy = {json.dumps(list(ALSO_COPY))}",
-            'pytest_add_cli_args = ["-p", "no:cacheprovider", "-q"]',
+            'pytest_add_cli_args = ["-p", "no:cacheprovider", "-q", "-n", "0", "-m", "not slow"]',
             "",
         ]
     )
     with open(tree / "pyproject.toml", "a") as f:
         f.write(config)
+
+
+def leave_out_slow_tests(tree: Path, max_seconds: float) -> list[str]:
+    """mutmut's test statistics (mutants/mutmut-stats.json) without the tests that took over ``max_seconds``
+    (end-to-end adapter sessions, trainings: minutes each, times every mutant they cover); the tests left out,
+    by name. Each module's own fast tests still run against its mutants."""
+    path = tree / "mutants" / "mutmut-stats.json"
+    stats = json.loads(path.read_text())
+    slow = sorted(t for t, seconds in stats["duration_by_test"].items() if seconds > max_seconds)
+    stats["tests_by_mangled_function_name"] = {
+        name: [t for t in tests if t not in slow] for name, tests in stats["tests_by_mangled_function_name"].items()
+    }
+    path.write_text(json.dumps(stats))
+    return slow
 
 
 def results(tree: Path) -> dict[str, str]:
@@ -232,6 +283,97 @@ HAND = (
         "<= 0.5",
         "boundary at exactly 112 of 224 channels changing: not tested",
     ),
+    # issue 39's modules
+    ("maghand.report.x_rounded", "value != 1", "equivalent: 1.0 (and 0.0) to six significant digits is itself"),
+    (
+        "maghand.live.plausibility.x_output_warnings",
+        ">= QUATERNION_NORM_TOLERANCE",
+        "equivalent: |norm - 1| near 1 is a multiple of 2^-53, never exactly the double 1e-3",
+    ),
+    ("maghand.io.safe.x_read_text", '"UTF-8"', "equivalent: Python's codec names are case-insensitive"),
+    (
+        "maghand.io.safe.x__construct_int",
+        'lstrip("XX+XX")',
+        "equivalent: lstrip takes a set of characters, and an integer YAML resolved holds no X",
+    ),
+    (
+        "maghand.io.safe.x__expanded_size",
+        "on_path.discard(None)",
+        "equivalent: a finished node is in sizes, which is checked before on_path",
+    ),
+    (
+        "maghand.io.safe.x__expanded_size",
+        "id(None) not in sizes",
+        "equivalent: a child already sized is skipped when popped (each edge still pushed once: linear)",
+    ),
+    (
+        "maghand.io.safe.x_parse_yaml",
+        "[0][:81]",
+        "equivalent in practice: the only YAMLError of the loader's construction is the reader's unacceptable "
+        "character, whose first line is 67 characters",
+    ),
+    (
+        "maghand.io.safe.x_parse_yaml",
+        "(where is not None) or True",
+        "not reached: every YAML error found (syntax, undefined alias, second document, unknown tag) has a mark",
+    ),
+    (
+        "maghand.io.safe.x_parse_yaml",
+        'getattr(err, "problem_mark", )',
+        "not reached: every YAML error found has a mark, so the default is never taken",
+    ),
+    (
+        "maghand.io.safe.x_parse_yaml",
+        'getattr(err, "problem", )',
+        "not reached: every YAML error found names its problem, so the default is never taken",
+    ),
+    ("maghand.io.safe.x_parse_yaml", 'else "XXXX"', "not reached: as above, every YAML error found has a mark"),
+    (
+        "maghand.io.safe.x_parse_yaml",
+        "str(None).splitlines()[0]",
+        "not reached: every YAML error found names its problem",
+    ),
+    ("maghand.io.safe.x_parse_yaml", "splitlines()[1]", "not reached: every YAML error found names its problem"),
+    (
+        "maghand.io.timeline.x_regular",
+        "np.any(None)",
+        "equivalent: non-increasing times give non-increasing slots, refused by the slots' check that follows",
+    ),
+    ("maghand.io.timeline.x_regular", "steps < 0", "equivalent: as np.any(None), a zero step is refused by the slots"),
+    (
+        "maghand.live.consistency.xǁFieldConsistencyǁreset",
+        '_previous = ""',
+        "equivalent: read only while a state is tracked; the first check after a reset sets it to None",
+    ),
+    ("maghand.live.consistency.xǁFieldConsistencyǁ_global_start", "grid = None", "equivalent: the cache only"),
+    ("maghand.live.consistency.xǁFieldConsistencyǁ_global_start", "_grid = None", "equivalent: the cache only"),
+    (
+        "maghand.live.consistency.xǁFieldConsistencyǁ_global_start",
+        "reshape(-2",
+        "equivalent: numpy (2.4) infers a dimension given as any negative number",
+    ),
+    (
+        "maghand.live.consistency.xǁFieldConsistencyǁ_global_start",
+        '"CJ,CJ->C"',
+        "equivalent: einsum's subscripts may be capitals",
+    ),
+    (
+        "maghand.live.consistency.xǁFieldConsistencyǁ_global_start",
+        "dots >= 0",
+        "equivalent: a zero projection scores 0 either way",
+    ),
+    ("maghand.live.consistency.xǁFieldConsistencyǁ_step", "central=None", "equivalent: None is False"),
+    (
+        "maghand.live.consistency.xǁFieldConsistencyǁ_step",
+        "central=True",
+        "equivalent within resolution: central differences (twice the field evaluations) instead of forward ones "
+        "move the step's Jacobian by O(h); the fit converges to the same chi-square within the noise",
+    ),
+    (
+        "maghand.live.consistency.xǁFieldConsistencyǁ_step",
+        "axes, with_voltages=True)",
+        "equivalent within resolution: central differences are gradients' default (as central=True)",
+    ),
     (
         "maghand.classical.calibrate.x_calibrate",
         "[int(None) for j",
@@ -313,6 +455,22 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--triage", type=Path, default=None, help="write the survivors, sorted into kinds, to this Markdown file"
     )
+    parser.add_argument(
+        "--max-children", type=int, default=1, help="mutants run at once (default 1: the machine is shared)"
+    )
+    parser.add_argument(
+        "--only",
+        nargs="+",
+        default=(),
+        metavar="GLOB",
+        help="only the mutants whose names match these globs (``maghand.net.generalist.x_set_input_statistics*``)",
+    )
+    parser.add_argument(
+        "--max-test-seconds",
+        type=float,
+        default=3.0,
+        help="leave out the tests that took longer in mutmut's statistics run (default 3 s; 0: keep all)",
+    )
     args = parser.parse_args(argv)
     if (
         shutil.which("mutmut") is None
@@ -326,7 +484,15 @@ def main(argv=None) -> int:
         tree.mkdir(exist_ok=True)
         prepare(tree, args.modules)
         started = time.monotonic()
-        run = subprocess.run([sys.executable, "-m", "mutmut", "run"], cwd=tree, capture_output=True, text=True)
+        command = [sys.executable, "-m", "mutmut", "run", "--max-children", str(args.max_children), *args.only]
+        if args.max_test_seconds > 0:  # the statistics first (a glob that matches no mutant stops mutmut after them)
+            first = subprocess.run([*command[:3], "run", "no-such-mutant"], cwd=tree, capture_output=True, text=True)
+            if not (tree / "mutants" / "mutmut-stats.json").exists():
+                print(first.stdout[-3000:], first.stderr[-3000:], sep="\n")
+                return 1
+            slow = leave_out_slow_tests(tree, args.max_test_seconds)
+            print(f"{len(slow)} tests over {args.max_test_seconds:g} s left out:", *slow, sep="\n  ")
+        run = subprocess.run(command, cwd=tree, capture_output=True, text=True)
         seconds = time.monotonic() - started
         verdicts = results(tree)
         if not verdicts or all(v == "not checked" for v in verdicts.values()):
@@ -342,7 +508,9 @@ def main(argv=None) -> int:
             killed = c["killed"] + c["timeout"]
             scored = killed + c["survived"]
             score = f"{100 * killed / scored:6.1f}%" if scored else "    -"
-            print(f"{module:34s} {sum(c.values()):8d} {killed:7d} {c['survived']:9d} {c['no tests']:9d} {score:>7s}")
+            print(
+                f"{module:34s} {sum(c.values()) - c['not checked']:8d} {killed:7d} {c['survived']:9d} {c['no tests']:9d} {score:>7s}"
+            )
         survivors = sorted(n for n, v in verdicts.items() if v == "survived")
         if args.triage is not None:
             write_triage(args.triage, tree, survivors)
