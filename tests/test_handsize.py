@@ -76,8 +76,8 @@ def test_the_refined_size_of_a_session_is_the_true_size(recorded):
     assert isinstance(refined, HandSelectingEstimator) and isinstance(plain, HandSelectingEstimator)
     refined.fit_session(rec.voltages, starts)
     plain.fit_session(rec.voltages, starts)
-    refiner = refined._refiner
-    assert refiner is not None and refiner.frames > 40 and plain._refiner is None
+    refiner = refined.size_refiner
+    assert refiner is not None and refiner.frames > 40 and plain.size_refiner is None
     assert abs(refiner.estimate - TRUE_SCALE) < min(3e-3, 3 * refiner.std + 5e-4)
     assert refined.scale == refiner.fitted and abs(refiner.fitted - refiner.estimate) <= max(refiner.std, 2e-4)
     expected = HandModel("right").scaled(refined.scale).bone_lengths

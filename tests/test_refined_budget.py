@@ -126,8 +126,8 @@ def test_a_settling_paused_after_every_call_ends_where_the_settling_at_once_does
     model, truth, volts = jumping_session(frames=30)
     est = RefinedEstimator(model)
     start = rough(truth, 5)[26]
-    at_once = est._settle(start, volts[26], start[7:], refined.SETTLE_CALLS)
-    work = est._settle_work(start, volts[26], start[7:], refined.SETTLE_CALLS)
+    at_once = est.settle(start, volts[26], start[7:], refined.SETTLE_CALLS)
+    work = est.settle_work(start, volts[26], start[7:], refined.SETTLE_CALLS)
     spent, (_, need) = 0, next(work)
     try:
         while True:
@@ -140,7 +140,7 @@ def test_a_settling_paused_after_every_call_ends_where_the_settling_at_once_does
     np.testing.assert_array_equal(pose, at_once)
     assert spent + used == 2 * (1 + refined.SETTLE_CALLS) + len(refined.FINGER_GRID)
     np.testing.assert_array_equal(
-        finish(est._settle_work(start, volts[26], start[7:], 2)), est._settle(start, volts[26], start[7:], 2)
+        finish(est.settle_work(start, volts[26], start[7:], 2)), est.settle(start, volts[26], start[7:], 2)
     )
 
 

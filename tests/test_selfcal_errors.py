@@ -79,7 +79,7 @@ def test_the_normal_equations_are_the_residuals_gauss_newton_hessian(problem):
     np.testing.assert_allclose(h_uu, unit_block, rtol=0, atol=1e-8 * np.abs(unit_block).max())
     # the right-hand side: J^T r with J = d model / d parameter (the descent direction; the prior's part apart)
     gradient = jac.T @ residual.ravel()
-    prior = problem._prior_pose(poses) / selfcal.PRIOR_FINGER_DEG
+    prior = problem.prior_pose(poses) / selfcal.PRIOR_FINGER_DEG
     expected = gradient[: 2 * n]
     np.testing.assert_allclose(
         (b_p + np.c_[np.zeros((2, 6)), prior]).ravel(), expected, rtol=1e-3, atol=1e-7 * np.abs(expected).max()
@@ -120,13 +120,13 @@ def test_the_refits_pull_each_finger_angle_toward_its_own_start(problem, monkeyp
 
     problem, poses, unit = problem
     seen = []
-    real = RefinedEstimator._fit
+    real = RefinedEstimator.lm_fit
 
     def spy(self, start, data, prior_centre, *args, **kwargs):
         seen.append(np.array(prior_centre))
         return real(self, start, data, prior_centre, *args, **kwargs)
 
-    monkeypatch.setattr(RefinedEstimator, "_fit", spy)
+    monkeypatch.setattr(RefinedEstimator, "lm_fit", spy)
     problem.refit(poses, unit, np.arange(2), free_gains=False)
     assert [c.shape for c in seen] == [(25,), (25,)]
     np.testing.assert_array_equal(seen[0], problem.starts[0, 7:])

@@ -250,7 +250,7 @@ class RefinedEstimator:
         tolerance: decrease of the cost (chi-square, noise units) below which a start has converged (default
             TOLERANCE of the motion model: the filter's prior makes the finger valleys worth following further).
         settle_above: reduced chi-square of the best joint fit above which the network's start (the
-            prediction without one) is settled through the problem's structure (:meth:`_settle`) and fitted
+            prediction without one) is settled through the problem's structure (:meth:`settle`) and fitted
             again; during a streak of such frames, on the first and then every ``settle_every``-th (every
             SETTLE_INTERVAL_S of device time when the step is given the clock).
         converged_below, network_every: while the fit from the previous frames ends below ``converged_below``
@@ -376,7 +376,7 @@ class RefinedEstimator:
         w = (self.sigma / self.gain_prior) ** 2
         return np.clip((np.sum(unit * data, axis=-1) + w) / (np.sum(unit * unit, axis=-1) + w), *GAIN_LIMITS)
 
-    def _fit(
+    def lm_fit(
         self,
         start: np.ndarray,
         data: np.ndarray,
@@ -400,7 +400,7 @@ class RefinedEstimator:
         prior: tuple[np.ndarray, np.ndarray] | None = None,
         max_calls: int | None = None,
     ) -> tuple[np.ndarray, float, float, np.ndarray, np.ndarray, int, float]:
-        """:meth:`_fit`, and the damping it ended with (a fit cut at ``max_calls`` goes on from there)."""
+        """:meth:`lm_fit`, and the damping it ended with (a fit cut at ``max_calls`` goes on from there)."""
         mean, information = (None, None) if prior is None else prior
         problem = fit_problem(
             self.model,
@@ -431,7 +431,7 @@ class RefinedEstimator:
         ``prior_centre`` (default the start), and its data chi-square: the fit of :meth:`step` without the
         tracking (maghand.classical.selfcal fits a recording's frames one by one with it)."""
         centre = start[FINGER_SLICE] if prior_centre is None else prior_centre  # the 25 angles
-        pose, _, chi2, _, _, _ = self._fit(start, np.ascontiguousarray(data, dtype=float), centre, damping)
+        pose, _, chi2, _, _, _ = self.lm_fit(start, np.ascontiguousarray(data, dtype=float), centre, damping)
         return pose, float(chi2)
 
     # -- a start far from the optimum: the structure first ----------------------------------------------------
@@ -442,16 +442,16 @@ class RefinedEstimator:
         g = self._gains(unit, data)
         return (g[:, None] * unit - data) / self.sigma, jac * (g[:, None, None] / self.sigma)
 
-    def _settle(self, start: np.ndarray, data: np.ndarray, prior_centre: np.ndarray, calls: int = 6) -> np.ndarray:
+    def settle(self, start: np.ndarray, data: np.ndarray, prior_centre: np.ndarray, calls: int = 6) -> np.ndarray:
         """Bring a rough start near the optimum through the problem's structure: the palm's 6 parameters to the
         palm markers alone, then each finger's 5 angles to its own marker with the palm held (given the palm, the
         fingers are independent: one forward call serves all five, and each finger accepts or rejects its own
         step with its own damping). A joint fit from a start whose fingers are off by 10-20 degrees otherwise
-        lets the worst finger drag the palm into another basin. (:meth:`_settle_work` at once.)"""
-        return finish(self._settle_work(start, data, prior_centre, calls))
+        lets the worst finger drag the palm into another basin. (:meth:`settle_work` at once.)"""
+        return finish(self.settle_work(start, data, prior_centre, calls))
 
-    def _settle_work(self, start: np.ndarray, data: np.ndarray, prior_centre: np.ndarray, calls: int = 6):
-        """:meth:`_settle` as work that can pause between forward-model calls (the protocol of :class:`_Work`;
+    def settle_work(self, start: np.ndarray, data: np.ndarray, prior_centre: np.ndarray, calls: int = 6):
+        """:meth:`settle` as work that can pause between forward-model calls (the protocol of :class:`_Work`;
         every piece on ``data``, the frame it started on, so that however it is spread the pose is the same);
         returns the settled pose and the calls of its last piece."""
         fingers = self.model.hand_arrays.site_finger
@@ -510,7 +510,7 @@ class RefinedEstimator:
             frozen = ((angles <= self.lower[PARAM_FINGER_SLICE][angle_index] + 1e-9) & (grad > 0)) | (
                 (angles >= self.upper[PARAM_FINGER_SLICE][angle_index] - 1e-9) & (grad < 0)
             )
-            if frozen.any():  # projected Newton, as in _fit
+            if frozen.any():  # projected Newton, as in lm_fit
                 keep = ~frozen
                 h = h * keep[:, :, None] * keep[:, None, :] + frozen[:, :, None] * np.eye(5)
                 grad = np.where(frozen, 0.0, grad)
@@ -609,7 +609,7 @@ class RefinedEstimator:
         return track.process_noise(scale * self.acceleration_var)
 
     def _settle_due(self, lost: bool, time_s: float | None) -> bool:
-        """Whether a lost frame is settled (:meth:`_settle`): on the first lost frame and every settle_every-th of
+        """Whether a lost frame is settled (:meth:`settle`): on the first lost frame and every settle_every-th of
         a streak, or on the device clock at most every SETTLE_INTERVAL_S, whatever the frame rate."""
         self._lost_streak = self._lost_streak + 1 if lost else 0
         if time_s is None:
@@ -651,7 +651,7 @@ class RefinedEstimator:
                 information = track.symmetric_inverse(prediction.covariance[:N_PARAMS, :N_PARAMS])
                 start = prediction.pose if fitted is None else fitted[0]
                 centre = np.asarray(network_pose, dtype=float)[7:] if network else prediction.pose[7:]
-                fitted = self._fit(start, data, centre, WARM_DAMPING, (prediction.pose, information), cap)
+                fitted = self.lm_fit(start, data, centre, WARM_DAMPING, (prediction.pose, information), cap)
                 calls += fitted[5]
                 d = pose_difference(fitted[0], prediction.pose)
                 ratio = track.prior_cost_ratio(information, track.symmetric_inverse(fitted[3]), d @ information @ d)
@@ -664,7 +664,7 @@ class RefinedEstimator:
         restart = fitted is None
         if fitted is None:  # no track: the network's one-frame fit is the pose, now
             start = np.asarray(network_pose, dtype=float)
-            best = self._fit(start, data, start[7:], INITIAL_DAMPING, None, max(min(self.max_iterations, limit), 2))
+            best = self.lm_fit(start, data, start[7:], INITIAL_DAMPING, None, max(min(self.max_iterations, limit), 2))
             calls += best[5]
             name = "network"
         elif (
@@ -726,12 +726,12 @@ class RefinedEstimator:
 
     def _restart_work(self, start: np.ndarray, prior_centre: np.ndarray, settle_on: np.ndarray | None):
         """A restart's fit as work carried over frames (:class:`_Work`'s protocol): where ``settle_on`` (that
-        frame's data) is given, the start settled first (:meth:`_settle_work`, on it), then the joint fit, each
+        frame's data) is given, the start settled first (:meth:`settle_work`, on it), then the joint fit, each
         piece on the newest frame's data, from where the last one stopped (pose and damping), within
-        ``max_iterations`` calls; returns the fit (as :meth:`_fit`) and the calls of its last piece."""
+        ``max_iterations`` calls; returns the fit (as :meth:`lm_fit`) and the calls of its last piece."""
         used, damping, pose = 0, INITIAL_DAMPING, start
         if settle_on is not None:
-            pose, used = yield from self._settle_work(start, settle_on, prior_centre, SETTLE_CALLS)
+            pose, used = yield from self.settle_work(start, settle_on, prior_centre, SETTLE_CALLS)
             damping = WARM_DAMPING
         left = self.max_iterations
         while True:
@@ -747,7 +747,7 @@ class RefinedEstimator:
         self, data: np.ndarray, network_pose: np.ndarray | None, time_s: float | None
     ) -> tuple[str, np.ndarray, float, np.ndarray, int]:
         """One frame fitted alone (``motion="frame"``): from the previous two poses at constant velocity and from
-        the network's pose, the lower cost kept; a lost frame settled (:meth:`_settle`) and fitted again. Returns
+        the network's pose, the lower cost kept; a lost frame settled (:meth:`settle`) and fitted again. Returns
         as :meth:`_filter_step`."""
         starts = []
         if self._history:
@@ -773,7 +773,7 @@ class RefinedEstimator:
             ):
                 continue  # tracking holds at the noise floor: the network's start is tried every network_every frames
             damping = WARM_DAMPING if name == "previous" else INITIAL_DAMPING
-            pose, cost, chi2, hessian, frozen, iterations = self._fit(start, data, prior_centre, damping)
+            pose, cost, chi2, hessian, frozen, iterations = self.lm_fit(start, data, prior_centre, damping)
             total_iterations += iterations
             if best is None or cost < best[2]:
                 best = (name, pose, cost, chi2, held_at_bounds(hessian, frozen))
@@ -783,8 +783,8 @@ class RefinedEstimator:
         # bounded.
         if self._settle_due(best[3] / self.dof > self.settle_above, time_s):
             for name, start in starts[-1:]:  # from the network's pose where there is one: the track is lost
-                settled = self._settle(start, data, prior_centre, SETTLE_CALLS)
-                pose, cost, chi2, hessian, frozen, iterations = self._fit(settled, data, prior_centre)
+                settled = self.settle(start, data, prior_centre, SETTLE_CALLS)
+                pose, cost, chi2, hessian, frozen, iterations = self.lm_fit(settled, data, prior_centre)
                 total_iterations += iterations + 2 * SETTLE_CALLS
                 if cost < best[2]:
                     best = (name, pose, cost, chi2, held_at_bounds(hessian, frozen))
@@ -1031,6 +1031,12 @@ class HandSelectingEstimator:
         self._start_phase()
         for estimator in self.hypotheses.values():  # the new phase starts from the best hypothesis's track
             estimator.continue_track(carried)
+
+    @property
+    def size_refiner(self) -> SizeRefiner | None:
+        """The size's refinement while it runs (maghand.classical.handsize.SizeRefiner); None before the choice,
+        without ``refine_size`` and once the size has settled."""
+        return self._refiner
 
     @property
     def size_settled(self) -> bool:

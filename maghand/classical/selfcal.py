@@ -146,7 +146,7 @@ class _Problem:
     def cost(self, residual: np.ndarray, poses: np.ndarray, unit: np.ndarray, weights: np.ndarray) -> float:
         """The objective: weighted data chi-square of the frames and the priors."""
         data = np.sum(weights * np.sum(residual**2, axis=(1, 2)))
-        return float(data + np.sum(self._prior_pose(poses) ** 2) + np.sum(self._prior_unit(unit) ** 2))
+        return float(data + np.sum(self.prior_pose(poses) ** 2) + np.sum(self._prior_unit(unit) ** 2))
 
     @staticmethod
     def frame_weights(residual: np.ndarray) -> np.ndarray:
@@ -155,7 +155,8 @@ class _Problem:
         chi2 = np.mean(residual**2, axis=(1, 2))
         return (chi2 <= max(OUTLIER_FACTOR * np.median(chi2), OUTLIER_FLOOR)).astype(float)
 
-    def _prior_pose(self, poses: np.ndarray) -> np.ndarray:
+    def prior_pose(self, poses: np.ndarray) -> np.ndarray:
+        """The finger prior's residuals (frames, 25): each angle's offset from its start, in PRIOR_FINGER_DEG."""
         return (poses[:, FINGER_SLICE] - self.starts[:, FINGER_SLICE]) / PRIOR_FINGER_DEG
 
     def _prior_unit(self, unit: np.ndarray) -> np.ndarray:
@@ -188,7 +189,7 @@ class _Problem:
         r = residual.reshape(k, m * c)
         h_pp = np.einsum("kri,krj->kij", jp, jp)
         b_p = np.einsum("kri,kr->ki", jp, r)
-        prior = self._prior_pose(poses)
+        prior = self.prior_pose(poses)
         finger = np.arange(PARAM_FINGER_START, N_PARAMS)
         h_pp[:, finger, finger] += 1.0 / PRIOR_FINGER_DEG**2
         b_p[:, PARAM_FINGER_SLICE] -= prior / PRIOR_FINGER_DEG
