@@ -65,7 +65,28 @@ def test_a_planted_unit_is_recovered_without_truth(session):
     assert np.all(np.isfinite(se)) and np.max(np.abs(z)) < 5  # stated uncertainties cover the actual errors
     palm = np.linalg.norm(result.poses[:, :3] - poses[result.frames, :3], axis=1)
     start = np.linalg.norm(rough_starts(poses, 3)[result.frames, :3] - poses[result.frames, :3], axis=1)
-    assert np.median(palm) < 0.5 * np.median(start)  # the poses were fitted too
+    assert np.median(palm) < 0.6 * np.median(start)  # the poses were fitted too (the prior follows them: no anchor)
+
+
+def test_starts_that_trade_palm_height_for_gain_do_not_bias_the_palm_gains(session):
+    """Start poses as the free-gain fits give them (palm 2 mm low, every finger angle 8 degrees off, the same way in
+    every frame): the planted palm markers' gains come out within 3 stated standard errors and 1.5 % (the finger
+    prior centred on such starts once pulled them 2-6 % low)."""
+    model, poses = session
+    unit = planted_unit(11, model.noise_v)
+    volts = unit_frames(model, unit, poses, seed=12)
+    starts = rough_starts(poses, 13)
+    starts[:, 2] -= 0.002
+    lo, hi = model.hand.joint_limits_deg.T
+    starts[:, 7:] = np.clip(starts[:, 7:] + 8.0, lo, hi)
+    result = self_calibrate(volts, starts, model, frames=90)
+    geo = np.exp(np.mean(np.log(unit.coil_gains)))
+    planted = unit.marker_gains * geo  # in the fit's gauge
+    se = np.array(result.profile.uncertainty["marker_gains"], dtype=float)
+    palm = slice(-len(model.hand.palm_sites), None)
+    error = result.profile.marker_gains[palm] / planted[palm] - 1
+    assert np.all(np.abs(error) < 0.015), error
+    assert np.all(np.abs(result.profile.marker_gains - planted) < 3 * se), (result.profile.marker_gains - planted) / se
 
 
 def test_a_still_hand_or_one_height_is_refused_with_the_reason(session):

@@ -14,8 +14,10 @@ absorb the gain errors (measured: shared/NOTES.md).
 
 The gauge: scaling every coil gain by s and every marker gain by 1/s changes nothing, so the geometric mean of
 the coil gains is held at 1 (a penalty row), as in the calibration with truth. A weak prior keeps the finger angles
-near their starts (30 degrees, as the refined estimator's) and the gains near 1 (30 %); the data decide where they
-can. The uncertainties are the diagonal of the inverse reduced Hessian at the solution (noise units, scaled by the
+near where they were at the previous iteration (30 degrees, as the refined estimator's: a proximal term, zero at the
+solution, so that the start poses do not bias the unit) and the gains near 1 (30 %); the data decide where they
+can. Each iteration takes the unit's Gauss-Newton step and then fits every frame to convergence with the unit fixed
+(variable projection). The uncertainties are the diagonal of the inverse reduced Hessian at the solution (noise units, scaled by the
 reduced chi-square where it exceeds 1).
 
 Whether a recording determines the unit: enough frames (``MIN_FRAMES``), a hand that moved (palm over at least
@@ -66,11 +68,14 @@ GAUGE_WEIGHT = 1e6
 #: unit's estimate until it fits again: a start in another basin (a finger flipped) must not pull the gains.
 OUTLIER_FACTOR = 4.0
 OUTLIER_FLOOR = 3.0
-#: Iterations of the joint fit at which every frame is fitted again from its start pose with the unit as fitted so
-#: far (fixed gains), the refit kept where it lowers the objective: the first pass fitted the starts with free
-#: marker gains, which let each frame's palm trade its height against its gains, and the joint fit from there stays
-#: in that basin (measured on two units of the issue's draw: reduced chi-square 1.30 -> 1.13 and 1.09 -> 1.07).
-RESTART_AT = (8, 16)
+#: The joint fit has converged when an accepted step lowered the objective by less than this (chi-square) and the
+#: unit's step was under this in its own information (a fraction of one standard error).
+CONVERGED_CHI2 = 0.5
+#: The per-frame refits' stopping rule (chi-square the next step promises) and iteration cap: the refined estimator's
+#: 0.5 per frame, summed over a few hundred frames, is more than the palm gains' whole determination (the joint
+#: objective moves by ~60 between palm gains 3 % apart), so the fit stopped anywhere along that direction.
+REFIT_TOLERANCE = 1e-3
+REFIT_ITERATIONS = 60
 #: Largest rotation of the palm in one step, rad.
 MAX_STEP_RAD = 0.1
 
@@ -256,11 +261,18 @@ class _Problem:
 
     def refit(self, poses: np.ndarray, unit: np.ndarray, frames: np.ndarray, free_gains: bool) -> np.ndarray:
         """The poses with the ``frames`` refitted one by one (the refined estimator's compiled fit) to their voltages
-        corrected by the unit so far: the first pass from the starts (marker gains free), then each outlier again."""
+        corrected by the unit so far (marker gains fixed unless ``free_gains``), each to REFIT_TOLERANCE."""
         m, c = self.m, self.c
         gain = np.exp(unit[c : c + m])[:, None] * np.exp(unit[:c])[None, :]
         corrected = (self.measured - unit[c + m :].reshape(m, c)) / (gain if not free_gains else np.exp(unit[:c]))
-        fitter = RefinedEstimator(self.model, free_gains=free_gains, motion="frame")  # one frame at a time
+        fitter = RefinedEstimator(
+            self.model,
+            free_gains=free_gains,
+            motion="frame",
+            prior_deg=PRIOR_FINGER_DEG,
+            tolerance=REFIT_TOLERANCE,
+            max_iterations=REFIT_ITERATIONS,
+        )  # one frame at a time
         poses = poses.copy()
         for n in frames:  # the finger prior around the start's 25 angles
             poses[n], _ = fitter.fit_frame(poses[n], corrected[n], self.starts[n, FINGER_SLICE])
@@ -281,7 +293,7 @@ def self_calibrate(
     start_poses: np.ndarray,
     model: ForwardModel,
     frames: int = DEFAULT_FRAMES,
-    iterations: int = 40,
+    iterations: int = 30,
     source: str = "<recording>",
 ) -> SelfCalibration:
     """Fit a device profile to frames (N, M, 32) V with no ground truth, from start poses (N, 32) (NaN where a frame
@@ -306,32 +318,29 @@ def self_calibrate(
     chosen = select_frames(usable, frames)
     problem = _Problem(model, volts[chosen], start_poses[chosen])
     unit = np.zeros(problem.n_unit())
-    poses = problem.refit(start_poses[chosen], unit, np.arange(problem.k), free_gains=True)
+    poses = problem.refit(start_poses[chosen], unit, np.arange(problem.k), free_gains=False)
     residual, signal, jac_pose = problem.linearise(poses, unit)
     first_chi2 = float(np.mean(residual**2))
-    damping, accepted = 1e-2, 0
+    damping, accepted = 1e-3, 0
     from maghand.logs import progress
 
-    for iteration in progress(range(iterations), "joint fit", unit="iteration"):
-        if iteration in RESTART_AT:  # every frame fitted again from its start with the unit so far; kept if better
-            weights = problem.frame_weights(residual)
-            again = problem.refit(problem.starts, unit, np.arange(problem.k), free_gains=False)
-            linear = problem.linearise(again, unit)
-            if problem.cost(linear[0], again, unit, weights) < problem.cost(residual, poses, unit, weights):
-                poses, (residual, signal, jac_pose) = again, linear
+    for _ in progress(range(iterations), "joint fit", unit="iteration"):
+        # The finger prior re-centred on the poses as they are (a proximal term): it steadies the weakly seen
+        # fingers, but pulls nowhere at the solution; centred on the start poses it pulled the palm gains toward
+        # the starts' trade of palm height against gain (measured: 2-3 % low, 3-5 standard errors).
+        problem.starts = poses.copy()
         weights = problem.frame_weights(residual)  # held for the iteration: trial and current compared alike
-        if iteration % 5 == 4 and not weights.all():  # the outliers fitted again with the unit as it is now
-            poses = problem.refit(poses, unit, np.flatnonzero(weights == 0), free_gains=False)
-            residual, signal, jac_pose = problem.linearise(poses, unit)
-            weights = problem.frame_weights(residual)
         cost = problem.cost(residual, poses, unit, weights)
         blocks = problem.normal_equations(residual, signal, jac_pose, poses, unit, weights)
-        step_p, step_u, _ = problem.solve(*blocks, damping)
-        trial_poses, trial_unit = problem.moved(poses, step_p), unit + step_u
+        step_p, step_u, reduced = problem.solve(*blocks, damping)
+        # the unit's Gauss-Newton step, then every frame fitted to convergence with the unit fixed (variable
+        # projection): the poses follow the unit exactly, where a step of both at once stalled in the curved valley
+        trial_unit = unit + step_u
+        trial_poses = problem.refit(problem.moved(poses, step_p), trial_unit, np.arange(problem.k), free_gains=False)
         trial = problem.linearise(trial_poses, trial_unit)
         trial_cost = problem.cost(trial[0], trial_poses, trial_unit, weights)
         if trial_cost < cost:
-            converged = cost - trial_cost < 1e-4 * cost
+            converged = cost - trial_cost < CONVERGED_CHI2 and float(step_u @ reduced @ step_u) < CONVERGED_CHI2
             poses, unit, (residual, signal, jac_pose) = trial_poses, trial_unit, trial
             damping = max(damping / 3, 1e-6)
             accepted += 1
@@ -339,8 +348,9 @@ def self_calibrate(
                 break
         else:
             damping *= 4
-            if damping > 1e6:
+            if damping > 1e4:
                 break
+    problem.starts = poses.copy()
     weights = problem.frame_weights(residual)
     *_, reduced = problem.solve(*problem.normal_equations(residual, signal, jac_pose, poses, unit, weights), 0.0)
     return _result(
