@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from maghand.classical.calibrate import CalibrationError
+from maghand.classical.refined import RefinedEstimator
 from maghand.classical.selfcal import MIN_HEIGHT_SPREAD_M, MIN_PALM_SPREAD_M, check_motion, self_calibrate
 from maghand.forward.device import DeviceProfile
 from maghand.forward.model import ForwardModel
@@ -68,17 +69,23 @@ def test_a_planted_unit_is_recovered_without_truth(session):
     assert np.median(palm) < 0.6 * np.median(start)  # the poses were fitted too (the prior follows them: no anchor)
 
 
+#: How far every finger angle of the biased starts is bent (degrees): the old fit, its finger prior centred on such
+#: starts, gave palm gains 3.0 % and 1.9 % low on this unit.
+BIAS_DEG = 15.0
+
+
 def test_starts_that_trade_palm_height_for_gain_do_not_bias_the_palm_gains(session):
-    """Start poses as the free-gain fits give them (palm 2 mm low, every finger angle 8 degrees off, the same way in
-    every frame): the planted palm markers' gains come out within 3 stated standard errors and 1.5 % (the finger
-    prior centred on such starts once pulled them 2-6 % low)."""
+    """Start poses biased as the live estimator's are (every finger bent the same way, then each frame fitted with its
+    marker gains free, which trades the palm's height against its gains): the planted palm markers' gains come out
+    within 1.5 %, and every marker gain within 3 stated standard errors of the planted unit."""
     model, poses = session
     unit = planted_unit(11, model.noise_v)
     volts = unit_frames(model, unit, poses, seed=12)
-    starts = rough_starts(poses, 13)
-    starts[:, 2] -= 0.002
     lo, hi = model.hand.joint_limits_deg.T
-    starts[:, 7:] = np.clip(starts[:, 7:] + 8.0, lo, hi)
+    bent = rough_starts(poses, 13)
+    bent[:, 7:] = np.clip(bent[:, 7:] + BIAS_DEG, lo, hi)
+    fitter = RefinedEstimator(model, free_gains=True, motion="frame")
+    starts = np.array([fitter.fit_frame(p, v, c[7:])[0] for p, v, c in zip(bent, volts, bent)])
     result = self_calibrate(volts, starts, model, frames=90)
     geo = np.exp(np.mean(np.log(unit.coil_gains)))
     planted = unit.marker_gains * geo  # in the fit's gauge
