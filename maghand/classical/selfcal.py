@@ -14,11 +14,11 @@ absorb the gain errors (measured: shared/NOTES.md).
 
 The gauge: scaling every coil gain by s and every marker gain by 1/s changes nothing, so the geometric mean of
 the coil gains is held at 1 (a penalty row), as in the calibration with truth. A weak prior keeps the finger angles
-near where they were at the previous iteration (30 degrees, as the refined estimator's: a proximal term, zero at the
-solution, so that the start poses do not bias the unit) and the gains near 1 (30 %); the data decide where they
-can. Each iteration takes the unit's Gauss-Newton step and then fits every frame to convergence with the unit fixed
-(variable projection). The uncertainties are the diagonal of the inverse reduced Hessian at the solution (noise units, scaled by the
-reduced chi-square where it exceeds 1).
+near where they were at the previous iteration (30 degrees, as the refined estimator's: a proximal term, zero at
+the solution, so that the start poses do not bias the unit) and the gains near 1 (30 %); the data decide where
+they can. Each iteration takes the unit's Gauss-Newton step and then fits every frame to convergence with the unit
+fixed (variable projection). The uncertainties are the diagonal of the inverse reduced Hessian at the solution
+(noise units, scaled by the reduced chi-square where it exceeds 1).
 
 Whether a recording determines the unit: enough frames (``MIN_FRAMES``), a hand that moved (palm over at least
 ``MIN_PALM_SPREAD_M`` across the array) at more than one height (``MIN_HEIGHT_SPREAD_M``); every channel's signal
@@ -274,7 +274,7 @@ class _Problem:
             max_iterations=REFIT_ITERATIONS,
         )  # one frame at a time
         poses = poses.copy()
-        for n in frames:  # the finger prior around the start's 25 angles
+        for n in frames:  # the finger prior around the 25 angles of self.starts (the previous iteration's poses)
             poses[n], _ = fitter.fit_frame(poses[n], corrected[n], self.starts[n, FINGER_SLICE])
         return poses
 
