@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from maghand.classical.calibrate import CalibrationError
+from maghand.classical.refined import RefinedEstimator
 from maghand.classical.selfcal import MIN_HEIGHT_SPREAD_M, MIN_PALM_SPREAD_M, check_motion, self_calibrate
 from maghand.forward.device import DeviceProfile
 from maghand.forward.model import ForwardModel
@@ -65,7 +66,34 @@ def test_a_planted_unit_is_recovered_without_truth(session):
     assert np.all(np.isfinite(se)) and np.max(np.abs(z)) < 5  # stated uncertainties cover the actual errors
     palm = np.linalg.norm(result.poses[:, :3] - poses[result.frames, :3], axis=1)
     start = np.linalg.norm(rough_starts(poses, 3)[result.frames, :3] - poses[result.frames, :3], axis=1)
-    assert np.median(palm) < 0.5 * np.median(start)  # the poses were fitted too
+    assert np.median(palm) < 0.6 * np.median(start)  # the poses were fitted too (the prior follows them: no anchor)
+
+
+#: How far every finger angle of the biased starts is bent (degrees): the old fit, its finger prior centred on such
+#: starts, gave palm gains 3.0 % and 1.9 % low on this unit.
+BIAS_DEG = 15.0
+
+
+def test_starts_that_trade_palm_height_for_gain_do_not_bias_the_palm_gains(session):
+    """Start poses biased as the live estimator's are (every finger bent the same way, then each frame fitted with its
+    marker gains free, which trades the palm's height against its gains): the planted palm markers' gains come out
+    within 1.5 %, and every marker gain within 3 stated standard errors of the planted unit."""
+    model, poses = session
+    unit = planted_unit(11, model.noise_v)
+    volts = unit_frames(model, unit, poses, seed=12)
+    lo, hi = model.hand.joint_limits_deg.T
+    bent = rough_starts(poses, 13)
+    bent[:, 7:] = np.clip(bent[:, 7:] + BIAS_DEG, lo, hi)
+    fitter = RefinedEstimator(model, free_gains=True, motion="frame")
+    starts = np.array([fitter.fit_frame(p, v, c[7:])[0] for p, v, c in zip(bent, volts, bent)])
+    result = self_calibrate(volts, starts, model, frames=90)
+    geo = np.exp(np.mean(np.log(unit.coil_gains)))
+    planted = unit.marker_gains * geo  # in the fit's gauge
+    se = np.array(result.profile.uncertainty["marker_gains"], dtype=float)
+    palm = slice(-len(model.hand.palm_sites), None)
+    error = result.profile.marker_gains[palm] / planted[palm] - 1
+    assert np.all(np.abs(error) < 0.015), error
+    assert np.all(np.abs(result.profile.marker_gains - planted) < 3 * se), (result.profile.marker_gains - planted) / se
 
 
 def test_a_still_hand_or_one_height_is_refused_with_the_reason(session):
