@@ -537,9 +537,9 @@ MUTANTS = (
     Mutant(
         "scoring: a live estimate's validity from its last hand",
         "maghand/live/scoring.py",
-        'flags = np.asarray(rec.extras["estimate_valid"]).reshape(rec.n_frames, -1)[:, 0] > 0',
+        'flags = np.asarray(rec.extras["estimate_valid"]).reshape(rec.n_frames, -1)[:, k] > 0',
         'flags = np.asarray(rec.extras["estimate_valid"]).reshape(rec.n_frames, -1)[:, -1] > 0',
-        ("tests/test_edges_scoring.py",),
+        ("tests/test_edges_scoring.py", "tests/test_edges_two_hands.py"),
     ),
     Mutant(
         "scoring: --include-invalid scores non-finite estimates",
@@ -572,9 +572,9 @@ MUTANTS = (
     Mutant(
         "exports: the estimate's validity from its last hand",
         "maghand/exports/__init__.py",
-        "valid = flags.reshape(rec.n_frames, -1)[:, 0] > 0",
+        "valid = flags.reshape(rec.n_frames, -1)[:, k] > 0",
         "valid = flags.reshape(rec.n_frames, -1)[:, -1] > 0",
-        ("tests/test_edges_exports.py",),
+        ("tests/test_edges_exports.py", "tests/test_edges_two_hands.py"),
     ),
     Mutant(
         "alignment: the gap limit exclusive",
