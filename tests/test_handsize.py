@@ -169,3 +169,23 @@ def test_a_chunk_warming_up_before_the_size_settled_starts_at_the_session_start(
     job.launch()
     firsts = [args[2] for fn, args in submitted if fn is chunked.estimate_span]
     assert firsts == [0, 0, 1400]  # chunk 2 would warm up from 400 < 450; chunk 3 from 1400
+
+
+def test_a_unit_told_while_the_size_is_refined_reaches_every_later_rebuild(recorded):
+    """A profile set while tracking (maghand.live.autocal) reaches the hypotheses, later phases' base and the
+    size's refinement: its next rebuild is on the new unit, not the one before."""
+    from maghand.forward.device import DeviceProfile
+
+    model, rec = recorded
+    estimator = refined_estimator(model, "right")
+    estimator.fit_session(rec.voltages, rec.pose_true)
+    assert estimator.size_refiner is not None
+    unit = DeviceProfile(
+        coil_gains=np.ones(32),
+        marker_gains=np.linspace(0.9, 1.1, 7),
+        background_v=np.zeros((7, 32)),
+        background_quadrature_v=np.zeros((7, 32)),
+    )
+    estimator.use_device(unit)
+    assert estimator.base.device is unit and estimator.model.device is unit
+    assert estimator.size_refiner.moved().device is unit

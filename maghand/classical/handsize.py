@@ -223,6 +223,11 @@ class SizeRefiner:
             estimator.gain_prior if free else None,
         )
 
+    def use_device(self, device) -> None:
+        """Refine on with the forward model told the unit ``device`` (a DeviceProfile; None: nominal)."""
+        self.base = self.base.with_device(device)
+        self._shifted = scaled_model(self.base, self.side, self.fitted + SIZE_STEP)
+
     def moved(self) -> ForwardModel:
         """The forward model at the estimate, which the estimator now tracks with."""
         self.fitted = self.estimate

@@ -325,6 +325,11 @@ class RefinedEstimator:
         """The hand side this estimator fits (fixed: its model's)."""
         return self.model.side
 
+    def use_device(self, device) -> None:
+        """Track on with the forward model told the unit ``device`` (a DeviceProfile of these markers; None: the
+        nominal unit): a profile refitted while tracking (maghand.live.autocal). The track is kept."""
+        self.model = self.model.with_device(device)
+
     def reset(self) -> None:
         """Forget the previous frames (a new session, or a gap in the stream)."""
         self._history: list[np.ndarray] = []
@@ -925,6 +930,15 @@ class HandSelectingEstimator:
     @property
     def model(self) -> ForwardModel:
         return self._current().model
+
+    def use_device(self, device) -> None:
+        """:meth:`RefinedEstimator.use_device` for every hypothesis, the models of later phases (``base``) and the
+        size's refinement, so that no later rebuild goes back to the previous unit."""
+        self.base = self.base.with_device(device)
+        for estimator in self.hypotheses.values():
+            estimator.use_device(device)
+        if self._refiner is not None:
+            self._refiner.use_device(device)
 
     def reset(self) -> None:
         self.side = self.sides[0] if len(self.sides) == 1 else None

@@ -105,7 +105,7 @@ class HandEstimator:
         only the background removed (DeviceProfile.without_background). The track goes on (a profile refitted
         while tracking, maghand.live.autocal)."""
         if self.refined is not None:
-            fit_with_device(self.refined, None if device is None else device.of_markers(self.channels))
+            self.refined.use_device(None if device is None else device.of_markers(self.channels))
 
     def field_residual(self, volts: np.ndarray, pose: np.ndarray) -> float | None:
         """The frame's field-consistency score (reduced chi-square, noise units), or None without the check."""
@@ -154,19 +154,6 @@ def refined_for(meta: dict, hand: str, settings: EstimateSettings) -> Any:
         free_gains=settings.free_gains,
         frame_calls=settings.frame_calls,
     )
-
-
-def fit_with_device(refined: Any, device: Any) -> None:
-    """Tell a refined estimator (a RefinedEstimator, or a HandSelectingEstimator: its base and every hypothesis)
-    the unit ``device`` (a DeviceProfile of its markers; None: nominal) in its forward model, its state kept."""
-    from maghand.classical.refined import HandSelectingEstimator
-
-    estimators = [refined]
-    if isinstance(refined, HandSelectingEstimator):
-        refined.base = refined.base.with_device(device)
-        estimators = list(refined.hypotheses.values())
-    for estimator in estimators:
-        estimator.model = estimator.model.with_device(device)
 
 
 def consistency_for(meta: dict, hand: str, settings: EstimateSettings) -> Any:
