@@ -105,6 +105,19 @@ def pytest_configure(config: pytest.Config) -> None:
     config.pluginmanager.register(DoctestFolder(), "maghand-doctest-folder")
 
 
+#: Fixtures that take about a minute each, made once per pytest-xdist worker: the --quick training and the
+#: recorder rig's session (tests/test_recorder_e2e.py). The tests that use one run on one worker.
+ONE_WORKER_FIXTURES = ("quick_run", "rig_session")
+
+
+@pytest.hookimpl(tryfirst=True)  # before pytest-xdist's own hook reads the groups (--dist loadgroup)
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    for item in items:
+        for name in ONE_WORKER_FIXTURES:
+            if name in getattr(item, "fixturenames", ()):
+                item.add_marker(pytest.mark.xdist_group(name))
+
+
 def pytest_sessionstart(session: pytest.Session) -> None:
     session.config.stash[STATUS_AT_START] = checkout_status()
     copy_committed_runs()
@@ -139,7 +152,8 @@ def reproduce_command(script: str, where: Path, *args: str) -> list[str]:
 
 @pytest.fixture(scope="session")
 def quick_run(tmp_path_factory):
-    """One `reproduce/train.py --quick` run, shared by the model and evaluation tests."""
+    """One `reproduce/train.py --quick --epochs 2` run, shared by the model and evaluation tests (on one worker:
+    ONE_WORKER_FIXTURES)."""
     import subprocess
 
     from maghand.io import recording
@@ -147,7 +161,9 @@ def quick_run(tmp_path_factory):
     base = tmp_path_factory.mktemp("quick")
     config = base / "quick.yaml"
     config.write_text(f"base: paper\ndata:\n  dir: {base / 'data' / 'paper'}\n")
-    cmd = reproduce_command("train.py", base, "--quick", "--config", str(config), "--run", "quick", "--progress", "0")
+    cmd = reproduce_command(
+        "train.py", base, "--quick", "--epochs", "2", "--config", str(config), "--run", "quick", "--progress", "0"
+    )
     subprocess.run(cmd, cwd=ROOT, check=True, capture_output=True, text=True)
     import pandas as pd
 

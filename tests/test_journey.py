@@ -60,7 +60,9 @@ def test_emulate_record_estimate_export_view(tmp_path):
     emulator.stdin.write("go\n")
     emulator.stdin.flush()
     emulator.wait(timeout=60)
-    wait_for_lines(lines, FRAMES)  # every frame's line, then the quiet spell (a starved adapter can pause)
+    # every frame's line but the lag's last, then the quiet spell (a starved adapter can pause); the lag's last
+    # LAG frames are written when the stream ends (the SIGINT below)
+    wait_for_lines(lines, FRAMES - LAG)
     wait_until_quiet(lines)
     adapter.send_signal(signal.SIGINT)
     adapter.communicate(timeout=30)

@@ -39,13 +39,18 @@ def wait_until_quiet(out, quiet_s=1.0, limit_s=60.0):
 
 
 def wait_for_lines(path, count, limit_s=60.0):
-    """Wait until ``path`` holds ``count`` lines (or ``limit_s`` passes)."""
-    start = time.monotonic()
+    """Wait until ``path`` holds ``count`` lines; AssertionError, with the count it holds, after ``limit_s`` (a
+    silent return let a starved link show as a short file, and a wait for lines that never come as a slow test)."""
+    start, held = time.monotonic(), 0
     while time.monotonic() - start < limit_s:
-        growing = growing_path(path)
-        if growing.exists() and growing.read_text().count("\n") >= count:
+        try:
+            held = growing_path(path).read_text().count("\n")  # the final name once the adapter has ended
+        except FileNotFoundError:  # not made yet, or renamed into place between the look and the read
+            pass
+        if held >= count:
             return
         time.sleep(0.1)
+    raise AssertionError(f"{path.name} held {held} of the {count} lines waited for after {limit_s:.0f} s")
 
 
 def run_link(model_dir, tmp_path, emulator_args, adapter_args=(), frames=90, adapter_models=None, expect_lines=None):

@@ -152,3 +152,30 @@ def test_a_second_outlet_of_a_name_already_on_the_network_is_warned_of_and_anoth
         assert f"an LSL stream named {name!r} is already open" in caplog.text
     finally:
         first.outlet = None  # pylsl closes the outlet when it is collected
+
+
+@pytest.mark.parametrize("user_config", [False, True])
+def test_the_liblsl_configuration_is_removed_when_the_process_ends_and_a_users_own_is_kept(tmp_path, user_config):
+    import os
+    import subprocess
+    import sys
+
+    own = tmp_path / "own.cfg"
+    own.write_text("[log]\nlevel = -2\n")
+    env = {k: v for k, v in os.environ.items() if k != "LSLAPICFG"}
+    env["TMPDIR"] = str(tmp_path / "tmp")
+    (tmp_path / "tmp").mkdir()
+    if user_config:
+        env["LSLAPICFG"] = str(own)
+    code = (
+        "import os; from maghand.live.lsl import configure_liblsl; configure_liblsl('machine'); "
+        "path = os.environ['LSLAPICFG']; print(path); print(open(path).read().count('ResolveScope = machine'))"
+    )
+    done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    path, scoped = done.stdout.split()
+    if user_config:
+        assert path == str(own) and scoped == "0" and own.exists()  # the user's file, read and left alone
+    else:
+        assert path.startswith(str(tmp_path / "tmp")) and scoped == "1"  # written while the process ran
+        assert not os.path.exists(path) and not list((tmp_path / "tmp").iterdir())

@@ -68,14 +68,26 @@ def alignment_held(session: dict) -> bool:
     )
 
 
+def timing_lost(session: dict) -> str:
+    """Where a session's timing was lost: its frames with truth, and each source's frames flagged other than its
+    own log says (first and last of each run of them)."""
+    parts = [f"{int(session['rec'].valid.sum())} frames with truth"]
+    for source in ("optitrack", "leap"):
+        wrong = np.flatnonzero(session[source]["mismatch"])
+        runs = np.split(wrong, np.flatnonzero(np.diff(wrong) > 1) + 1) if len(wrong) else []
+        parts.append(f"{source} flags off at frames " + (", ".join(f"{r[0]}-{r[-1]}" for r in runs[:6]) or "none"))
+    return "; ".join(parts)
+
+
 @pytest.fixture(scope="module")
-def recorded(tmp_path_factory: pytest.TempPathFactory) -> dict:
+def rig_session(tmp_path_factory: pytest.TempPathFactory) -> dict:
     """The session the tests below score. Under the whole suite's load a 10 s session with two busy processes
     beside it has lost its timing in 2 of 4 runs on a 2-core machine (462 frames with truth; 12 Leap flags off
     by one bracket), and the set-up of its five processes has outlasted the rig's 15 s lead (in one suite run
-    here: the 7 tests errored): such a session is recorded once more, with a warning and twice the lead, and
-    the tests judge the next; a third session that fails as well fails them (a stop-gap: the start-up mapping
-    of a starved receiver is the cause, not yet fixed)."""
+    here: the 7 tests errored): such a session is recorded once more, with a warning (and twice the lead after a
+    set-up that outlasted it), and the tests judge the next; a third session that fails as well fails them (a
+    stop-gap: in this suite's runs the Leap flags went off in runs of 4-22 frames in the session's first two
+    seconds, where a starved receiver maps its first samples; the cause is not yet fixed)."""
     import warnings
 
     try:
@@ -88,27 +100,30 @@ def recorded(tmp_path_factory: pytest.TempPathFactory) -> dict:
     for attempt in (2, 3):  # a CI run under the suite's load lost the timing of two sessions in a row once
         if alignment_held(session):
             return session
-        warnings.warn(f"the recorder rig's session lost its timing under load; recording it once more ({attempt})")
-        session = record_session(tmp_path_factory, lead_s=2 * Rig.lead_s)
+        warnings.warn(
+            f"the recorder rig's session lost its timing under load ({timing_lost(session)}); recording it once "
+            f"more ({attempt})"
+        )
+        session = record_session(tmp_path_factory)
     return session
 
 
-def test_an_lsl_stream_is_recorded_aligned_to_the_frames(recorded):
+def test_an_lsl_stream_is_recorded_aligned_to_the_frames(rig_session):
     """maghand record client --lsl: the stream interpolated at every frame; the server's clock is this host's
     monotonic clock, as local_clock() is, so the value at each frame is the frame's server time."""
-    rec = recording.load(recorded["rig"].out)
+    rec = recording.load(rig_session["rig"].out)
     assert rec.attrs["recorder"]["lsl"]["channels"] == ["clock", "ramp"]
     assert rec.attrs["recorder"]["lsl"]["type"] == "EMG"
     values, valid = rec.extras["lsl"], rec.extras["lsl_valid"].astype(bool)
     assert values.shape == (rec.n_frames, 2) and valid.mean() > 0.95
-    error = values[valid, 0] + recorded["lsl_t0"] - rec.extras["server_time_s"][valid]
+    error = values[valid, 0] + rig_session["lsl_t0"] - rec.extras["server_time_s"][valid]
     assert np.all(np.abs(error - np.median(error)) < 2e-3) and abs(np.median(error)) < 2e-3, (error.min(), error.max())
     np.testing.assert_allclose(values[valid, 1], 2 * values[valid, 0], rtol=1e-9, atol=1e-9)
     assert np.all(np.isnan(values[~valid]))
 
 
-def test_every_im3d_frame_is_recorded_once_in_order(recorded):
-    rec = recorded["rec"]
+def test_every_im3d_frame_is_recorded_once_in_order(rig_session):
+    rec = rig_session["rec"]
     np.testing.assert_array_equal(rec.extras["sequence"], np.arange(600))
     assert rec.attrs["source"] == "maghand.record" and rec.attrs["hand"] == "right"
     # Session time follows the IM3D device clock (40 ppm fast, offset 7 s) to within the clock mapping's jitter,
@@ -116,44 +131,44 @@ def test_every_im3d_frame_is_recorded_once_in_order(recorded):
     assert np.max(np.abs(np.diff(rec.time) - 1 / 60)) < 0.001
 
 
-def test_the_status_counts_every_sample_lost_on_the_links(recorded):
-    summary = json.loads(recorded["rig"].stderr_of("client").read_text().split("done ", 1)[1])
+def test_the_status_counts_every_sample_lost_on_the_links(rig_session):
+    summary = json.loads(rig_session["rig"].stderr_of("client").read_text().split("done ", 1)[1])
     assert summary["im3d_lost"] == 0
     for source in ("optitrack", "leap"):
-        sent = recorded[source]["log"]["sent"]
+        sent = rig_session[source]["log"]["sent"]
         first, last = np.flatnonzero(sent)[[0, -1]]
         assert summary[f"{source}_lost"] == (~sent[first : last + 1]).sum() > 5
         assert summary[f"{source}_samples"] == sent.sum()
-    opti = recorded["optitrack"]["log"]
+    opti = rig_session["optitrack"]["log"]
     assert summary["optitrack_invalid"] == (~opti["valid"][opti["sent"]]).sum()
 
 
-def test_merged_truth_matches_the_simulation_despite_offsets_jitter_and_drops(recorded):
+def test_merged_truth_matches_the_simulation_despite_offsets_jitter_and_drops(rig_session):
     """Clock offsets of 7, 123.4 and 55.5 s between devices and 37.25 s between the two hosts, drifts of
     40-80 ppm, exponential latency jitter, 3 % packet loss and occlusion dropouts: the merged pose (noise off
     in the emulators) matches the world's pose within what linear interpolation between samples leaves.
     The Leap emulator sends LeapC bone quaternions here, so the bone-to-angle conversion runs end to end."""
-    assert recorded["rec"].valid.sum() > 500
-    position_mm = 1e3 * recorded["position_error_m"]
-    rotation_deg, finger_deg = recorded["rotation_error_deg"], recorded["finger_error_deg"]
+    assert rig_session["rec"].valid.sum() > 500
+    position_mm = 1e3 * rig_session["position_error_m"]
+    rotation_deg, finger_deg = rig_session["rotation_error_deg"], rig_session["finger_error_deg"]
     assert np.max(position_mm) < 0.1 and np.max(rotation_deg) < 0.05 and np.max(finger_deg) < 1.0
     assert np.median(finger_deg) < 0.2
     # The clock chain itself: the time shift that best explains each source's recorded values. The devices'
     # 0.5 ms minimum transport delay is invisible to the running-minimum mapping, so about that much remains.
     for source in ("optitrack", "leap"):
-        assert abs(recorded[source]["time_error_s"]) < 1e-3
+        assert abs(rig_session[source]["time_error_s"]) < 1e-3
     # The recording states how far each mapping may be off at the end of the session (the envelope's own
     # estimate; start-up is larger), and it is below what the recording's alignment needs.
-    uncertainty = recorded["rec"].attrs["clock_uncertainty_s"]
+    uncertainty = rig_session["rec"].attrs["clock_uncertainty_s"]
     assert set(uncertainty) == {"im3d", "optitrack", "leap", "host_offset"}
     assert all(0 <= u["last"] <= u["max"] for u in uncertainty.values())
     assert all(u["last"] < 1e-3 for u in uncertainty.values())
 
 
 @pytest.mark.parametrize("source", ["optitrack", "leap"])
-def test_invalid_flags_exactly_where_a_source_was_missing(recorded, source):
+def test_invalid_flags_exactly_where_a_source_was_missing(rig_session, source):
     """Against the emulator's own log of what it sent and flagged, in true session time."""
-    scored = recorded[source]
+    scored = rig_session[source]
     log = scored["log"]
     assert (~log["valid"]).sum() > 5 and (~log["sent"]).sum() > 5  # the emulator did drop and lose samples
     assert (~scored["expected"]).sum() > 3
@@ -161,20 +176,20 @@ def test_invalid_flags_exactly_where_a_source_was_missing(recorded, source):
     # Only where a sample lies within the clock mapping's error (< 1 ms) of the frame can the bracket differ.
     assert np.all(nearest[mismatch] < 1e-3), (np.flatnonzero(mismatch), nearest[mismatch])
     assert mismatch.sum() <= 3
-    rec = recorded["rec"]
+    rec = rig_session["rec"]
     np.testing.assert_array_equal(
         rec.valid, rec.extras["optitrack_valid"].astype(bool) & rec.extras["leap_valid"].astype(bool)
     )
 
 
-def test_a_recorded_session_is_a_drop_in_training_set(recorded, tmp_path):
-    data = ("--data", str(recorded["rig"].out), "--run", "recorded")
+def test_a_recorded_session_is_a_drop_in_training_set(rig_session, tmp_path):
+    data = ("--data", str(rig_session["rig"].out), "--run", "recorded")
     cmd = reproduce_command("train.py", tmp_path, "--quick", "--epochs", "1", *data, "--progress", "0")
     result = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-2000:]
     assert (tmp_path / "models" / "recorded" / "savedmodel").is_dir()
     meta = json.loads((tmp_path / "models" / "recorded" / "metadata.json").read_text())
-    assert meta["marker_frequencies_hz"] == recorded["rec"].attrs["marker_frequencies_hz"]
+    assert meta["marker_frequencies_hz"] == rig_session["rec"].attrs["marker_frequencies_hz"]
 
 
 def test_the_server_refuses_a_wrong_token(tmp_path):

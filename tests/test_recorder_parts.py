@@ -436,6 +436,57 @@ def test_client_skips_malformed_messages_and_keeps_the_stream():
     client.conn.close()
 
 
+def drained_client(leap_times, trickle=()):
+    """A client whose stream has ended with frames at 0..1 s and OptiTrack past them; Leap's samples at
+    ``leap_times`` (s, server time) so far, and ``trickle``: more of them, sent one every 50 ms by a late sender
+    while the client drains."""
+    import threading
+    import time
+
+    from maghand.record.client import ClientSettings, RecordClient
+
+    client = RecordClient(ClientSettings(out="unused.h5"))
+    client.offset.add(0.0, 0.0, 0.0)  # server and host clocks equal
+    client.state.frames = [(t, k, t, None) for k, t in enumerate(np.arange(0.0, 1.0001, 0.1))]
+    for t in (0.0, 0.5, 1.2):
+        client.optitrack.append(t, np.zeros(7), True)
+    for t in leap_times:
+        client.leap.append(t, np.zeros(25), True)
+
+    def send_late():
+        for t in trickle:
+            time.sleep(0.05)
+            client.leap.append(t, np.zeros(25), True)
+
+    sender = threading.Thread(target=send_late)
+    return client, sender
+
+
+def test_the_client_waits_for_a_late_senders_last_samples_after_the_stream_ends():
+    client, sender = drained_client([0.0, 0.3], trickle=[0.5, 0.7, 0.9, 1.1])
+    sender.start()
+    assert client.drain_sources(limit_s=60.0) == "passed"
+    sender.join()
+    assert client.leap.latest() == 1.1 and client.leap.received == 6  # every sample the late sender sent
+
+
+def test_the_client_stops_waiting_for_a_quiet_sender_or_at_its_limit():
+    client, _ = drained_client([0.0, 0.3])  # Leap went quiet before the last frame
+    assert client.drain_sources(limit_s=60.0) == "quiet"
+    client, sender = drained_client([0.0], trickle=[0.01 * k for k in range(1, 40)])  # never passes the last frame
+    sender.start()
+    assert client.drain_sources(limit_s=0.5) == "limit"
+    sender.join()
+
+
+def test_the_client_does_not_wait_once_every_source_has_passed_the_last_frame():
+    client, _ = drained_client([0.0, 1.1])
+    assert client.drain_sources(limit_s=60.0) == "passed"
+    client, _ = drained_client([0.0, 1.1])
+    client.offset = type(client.offset)()  # the server's clock never known: nothing to wait for
+    assert client.drain_sources(limit_s=60.0) == "no clock"
+
+
 def test_device_clock_reset_and_jump_are_re_anchored_at_once():
     """A device clock reset to 0 (or a +1000 s glitch) used to leave ~2 s of samples mapped with the old offset."""
     clock = DeviceClock(window_s=2.0)

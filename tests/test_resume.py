@@ -48,6 +48,7 @@ def test_a_killed_run_resumes_and_ends_like_an_uninterrupted_one(tmp_path):
     last_a, last_b = a.groupby("epoch").last().iloc[-1], b.groupby("epoch").last().iloc[-1]
     for column in [c for c in a.columns if c.startswith("val_")]:
         assert abs(last_a[column] - last_b[column]) <= 1e-3 * abs(last_a[column]) + 1e-6, column
-    # Finished: asking again loads, it does not train.
-    again = subprocess.run(train_command(tmp_path, "killed"), capture_output=True, text=True, timeout=600)
-    assert again.returncode == 0 and "already holds a finished run" in again.stderr
+    # Finished: what train.py asks before it trains (a finished run is not trained again: test_train_cli)
+    from maghand.net.run import finished
+
+    assert finished(tmp_path / "models" / "killed") and finished(tmp_path / "models" / "whole")

@@ -23,6 +23,8 @@ written for the process before liblsl starts), as servers here listen on localho
 
 from __future__ import annotations
 
+import atexit
+import contextlib
 import logging
 import os
 import tempfile
@@ -95,6 +97,12 @@ def configure_liblsl(scope: str) -> None:
     with os.fdopen(handle, "w") as config:
         config.write(f"[multicast]\nResolveScope = {scope}\n[log]\nlevel = -2\n")
     os.environ["LSLAPICFG"] = path
+    atexit.register(remove_if_there, path)  # one file a session in the temporary folder, gone with the process
+
+
+def remove_if_there(path: str) -> None:
+    with contextlib.suppress(FileNotFoundError):
+        os.remove(path)
 
 
 class PoseOutlet:

@@ -304,9 +304,7 @@ class RecordClient:
         if not self.offset.ready:
             return []
         now = self.clock.now() + self.offset.offset_s
-        horizon = min(self.optitrack.latest(), self.leap.latest() + self.offset.offset_s)
-        if self.lsl_buffer is not None:
-            horizon = min(horizon, self.lsl_buffer.latest() + self.offset.offset_s)
+        horizon = self.horizon()
         with self.state.frames_lock:
             frames = self.state.frames
             k = 0
@@ -314,6 +312,40 @@ class RecordClient:
                 k += 1
             ready, self.state.frames = frames[:k], frames[k:]
         return ready
+
+    def horizon(self) -> float:
+        """The server time (s) every source has sent a sample past: frames before it are bracketed on all sides."""
+        horizon = min(self.optitrack.latest(), self.leap.latest() + self.offset.offset_s)
+        if self.lsl_buffer is not None:
+            horizon = min(horizon, self.lsl_buffer.latest() + self.offset.offset_s)
+        return horizon
+
+    def sources_received(self) -> tuple[int, ...]:
+        """Samples received so far from each source beside the stream."""
+        buffers = (self.optitrack, self.leap, *([self.lsl_buffer] if self.lsl_buffer is not None else []))
+        return tuple(buffer.received for buffer in buffers)
+
+    def drain_sources(self, limit_s: float = 2.0) -> str:
+        """After the stream has ended: wait for the sources' last samples until every source has passed the last
+        frame, or none has sent a sample for ``stale`` seconds, or ``limit_s`` has passed. A sender that a busy
+        machine starved lags the stream by hundreds of ms; a fixed wait cut its samples of the last frames off (a
+        recording then held them invalid though every sample was sent). Returns why it stopped: ``passed``,
+        ``quiet`` or ``limit`` (``no clock`` before the server's clock is known)."""
+        if not self.offset.ready:
+            return "no clock"
+        start = quiet_since = time.monotonic()
+        received = self.sources_received()
+        while time.monotonic() - start < limit_s:
+            with self.state.frames_lock:
+                last = self.state.frames[-1][0] if self.state.frames else None
+            if last is None or self.horizon() > last:
+                return "passed"
+            if self.sources_received() != received:
+                received, quiet_since = self.sources_received(), time.monotonic()
+            elif time.monotonic() - quiet_since > self.settings.stale:
+                return "quiet"
+            time.sleep(0.02)
+        return "limit"
 
     def write(self, frames: list) -> None:
         if not frames:
@@ -456,7 +488,8 @@ class RecordClient:
                 if deadline is not None and time.monotonic() > deadline:
                     break
                 time.sleep(0.02)
-            time.sleep(2 * self.settings.stale if self.state.ended else 0.0)  # the last samples of Leap
+            if self.state.ended:
+                self.drain_sources()
             self.stop.set()
             self.write(self.ready_frames(final=True))
             self.clock_uncertainty.add("host_offset", self.offset.uncertainty_s if self.offset.ready else None)
