@@ -47,7 +47,11 @@ def record_session(tmp_path_factory: pytest.TempPathFactory, lead_s: float = Rig
 
     sender = threading.Thread(target=send, daemon=True)
     sender.start()
-    rig = Rig(tmp_path_factory.mktemp("recorded"), duration=10.0, client_args=("--lsl", name), lead_s=lead_s)
+    # --stale 0.75: under the suite's load a starved sender's Leap samples came 0.3 s late, and the default 0.25 s
+    # wrote their frames without them (runs of 20 frames flagged off mid-session); a recording PC as busy as this
+    # one is what the option is for
+    client_args = ("--lsl", name, "--stale", "0.75")
+    rig = Rig(tmp_path_factory.mktemp("recorded"), duration=10.0, client_args=client_args, lead_s=lead_s)
     with busy_processes(2):
         try:
             rig.launch()
