@@ -69,6 +69,54 @@ def test_a_planted_unit_is_recovered_without_truth(session):
     assert np.median(palm) < 0.6 * np.median(start)  # the poses were fitted too (the prior follows them: no anchor)
 
 
+def test_the_drift_is_each_channels_least_squares_line_shrunk_by_the_channels_spread():
+    """fitted_drift against numpy's polyfit, channel by channel, over the frames of weight 1 only: each slope times
+    the empirical-Bayes share tau^2 / (tau^2 + its variance), tau^2 the slopes' spread less their variances."""
+    from maghand.classical.calibrate import fitted_drift
+
+    rng = np.random.default_rng(4)
+    frames = np.sort(rng.choice(1000, 60, replace=False))
+    weights = (rng.random(60) > 0.1).astype(float)
+    residual = rng.normal(0, 1e-6, (60, 4, 8)) + frames[:, None, None] * rng.normal(0, 1e-9, (4, 8))
+    drift = fitted_drift(residual, frames, weights, at_frame=999)
+    kept = weights > 0
+    slope, variance, line_mean = np.empty((4, 8)), np.empty((4, 8)), np.empty((4, 8))
+    for i, j in np.ndindex(4, 8):
+        (slope[i, j], intercept), unscaled = np.polyfit(frames[kept], residual[kept, i, j], 1, cov="unscaled")
+        scatter = residual[kept, i, j] - (slope[i, j] * frames[kept] + intercept)
+        variance[i, j] = unscaled[0, 0] * np.sum(scatter**2) / (kept.sum() - 2)
+        line_mean[i, j] = np.mean(frames[kept])
+    tau2 = max(np.mean(slope**2 - variance), 0.0)
+    share = tau2 / (tau2 + variance)
+    assert 0.2 < np.median(share) < 0.95  # drift and noise both count here
+    np.testing.assert_allclose(drift.rate_v_per_frame, share * slope, rtol=1e-9)
+    np.testing.assert_allclose(drift.shift_v, share * slope * (999 - line_mean), rtol=1e-9)
+    assert np.all(drift.shift_se_v > 0)
+    noise_only = fitted_drift(rng.normal(0, 1e-6, (60, 4, 8)), frames, weights, at_frame=0)
+    assert np.abs(noise_only.shift_v).max() < 0.1e-6  # no drift in the data: (nearly) none taken out
+    still = fitted_drift(residual, np.full(60, 5), weights, at_frame=0)  # one instant: no ramp
+    assert not still.rate_v_per_frame.any() and not still.shift_v.any()
+
+
+@pytest.mark.parametrize("at", ["first", "last"])
+def test_a_drifting_background_is_given_at_the_frame_asked_for(session, at):
+    """A unit whose background ramps by 2 noise sigmas RMS over the recording: the profile holds it at the first
+    frame (a profile for later sessions) or the last (for the frames that follow), where the constant alone
+    was off by the ramp's half."""
+    model, poses = session
+    unit = planted_unit(1, model.noise_v)
+    rate = np.random.default_rng(9).normal(0, 2 * model.noise_v / len(poses), (7, 32))  # V a frame
+    ramp = np.arange(len(poses))[:, None, None] * rate
+    volts = unit_frames(model, unit, poses, seed=2) + ramp
+    frame = 0 if at == "first" else len(poses) - 1
+    result = self_calibrate(volts, rough_starts(poses, 3), model, frames=90, background_at_frame=frame)
+    truth = unit.background_v + frame * rate
+    error = np.abs(result.profile.background_v - truth) / model.noise_v
+    constant = np.abs(unit.background_v + rate * (len(poses) - 1) / 2 - truth) / model.noise_v  # the ramp's mean
+    assert np.median(error) < 0.5 * np.median(constant), (np.median(error), np.median(constant))
+    assert result.report["background_drift_sigmas_rms"] == pytest.approx(2.0, rel=0.3)
+
+
 #: How far every finger angle of the biased starts is bent (degrees): the old fit, its finger prior centred on such
 #: starts, gave palm gains 3.0 % and 1.9 % low on this unit.
 BIAS_DEG = 15.0

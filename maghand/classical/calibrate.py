@@ -20,6 +20,8 @@ from __future__ import annotations
 
 from maghand.errors import MaghandError
 import logging
+from dataclasses import dataclass
+
 import numpy as np
 
 from maghand.io.recording import Recording, RecordingError
@@ -130,6 +132,10 @@ def calibrate(rec: Recording, model=None, source: str = "<recording>") -> tuple[
     marker, coil, marker_se, coil_se = factor_gains(np.where(weak, 1.0, slope), np.where(weak, np.inf, slope_se))
     # The background with the factored gains (each line's own offset belongs to its own slope).
     deviation = measured - marker[:, None] * coil[None, :] * predicted
+    # No drift is fitted here (selfcal's fitted_drift): this deviation holds the ground truth's own error through
+    # the forward model, which follows the pose and so the motion's slow wander; a ramp fitted to it read 6 noise
+    # sigmas of drift on a unit without any, and moved the background further from the unit's (0.27 against 0.22
+    # sigma, measured on tests/test_calibration's unit).
     background = deviation.mean(axis=0)
     residual_sigma = deviation.std(axis=0)
     profile = fitted_profile(
@@ -163,6 +169,49 @@ def calibrate(rec: Recording, model=None, source: str = "<recording>") -> tuple[
         "nominal tracker)",
     }
     return profile, report
+
+
+@dataclass(frozen=True)
+class Drift:
+    """Each channel's background ramp over a recording, fitted to a joint fit's residuals.
+
+    Attributes:
+        rate_v_per_frame: (M, 32) V a frame.
+        shift_v: (M, 32) V: the ramp's value at the frame asked for less its mean over the fitted frames (what
+            the fitted constant took of it); added to the constant background.
+        shift_se_v: (M, 32) V: the shift's standard error.
+    """
+
+    rate_v_per_frame: np.ndarray
+    shift_v: np.ndarray
+    shift_se_v: np.ndarray
+
+
+def fitted_drift(residual_v: np.ndarray, frames: np.ndarray, weights: np.ndarray, at_frame: int) -> Drift:
+    """Each channel's background ramp in the residuals (K, M, 32) V of a fit, against the frames' indices (K,), over
+    the frames of weight 1.
+
+    Least squares per channel (closed form: the ramp is linear and orthogonal to the constant the fit holds), then
+    shrunk toward no drift by empirical Bayes across the channels: the drift model draws each channel's rate from a
+    normal of zero mean (maghand.forward.device), whose variance is the rates' spread less their noise. A unit
+    without drift keeps the plain constant (a ramp fitted to noise alone moved it by 0.04 sigma on 90 frames); a
+    drifting one gets nearly all of its ramp.
+    """
+    kept = weights > 0
+    index = frames[kept].astype(float)
+    centred = index - index.mean()
+    spread = float(np.sum(centred**2))
+    m, c = residual_v.shape[1:]
+    if kept.sum() < 3 or spread <= 0.0:  # one instant: no ramp to tell from the constant
+        zero = np.zeros((m, c))
+        return Drift(zero, zero, zero)
+    rate = np.einsum("k,kmc->mc", centred, residual_v[kept]) / spread
+    scatter = residual_v[kept] - residual_v[kept].mean(axis=0) - centred[:, None, None] * rate
+    rate_var = np.sum(scatter**2, axis=0) / (kept.sum() - 2) / spread  # (M, 32) (V a frame)^2
+    prior_var = max(float(np.mean(rate**2 - rate_var)), 0.0)
+    keep = prior_var / (prior_var + rate_var)  # (M, 32): the posterior mean's share of the fitted rate
+    lever = at_frame - index.mean()
+    return Drift(keep * rate, lever * keep * rate, np.abs(lever) * np.sqrt(keep * rate_var))
 
 
 def check_signal(measured: np.ndarray, noise_v: float, source: str) -> None:

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from maghand.classical.calibrate import CalibrationError, check_signal, fitted_profile
+from maghand.classical.calibrate import CalibrationError, check_signal, fitted_drift, fitted_profile
 from maghand.classical.refined import MAX_STEP_DEG, MAX_STEP_M, PALM_LOWER_M, PALM_UPPER_M, RefinedEstimator, apply_step
 from maghand.forward.device import DeviceProfile
 from maghand.forward.model import ForwardModel
@@ -296,9 +296,16 @@ def self_calibrate(
     frames: int = DEFAULT_FRAMES,
     iterations: int = 30,
     source: str = "<recording>",
+    background_at_frame: int = 0,
 ) -> SelfCalibration:
     """Fit a device profile to frames (N, M, 32) V with no ground truth, from start poses (N, 32) (NaN where a frame
     has none: the refined estimator's with free gains, ``maghand calibrate --no-truth`` makes them).
+
+    The background drifts during a session (a ramp per channel, maghand.forward.device); a constant fitted to the
+    frames takes the drift's mean over them (1 noise sigma RMS from 2 minutes at 1 sigma a minute). Each channel's
+    ramp is fitted to the joint fit's residuals against the frame index, and the profile's background is its value
+    at ``background_at_frame``: the recording's first frame (0) for a profile applied to later sessions, whose
+    drift starts anew; the newest for a profile applied to the frames that follow in the same session.
 
     Raises CalibrationError where the recording cannot determine the unit (too few frames with a start, a hand that
     did not move or stayed at one height, no signal) or the fit is not a plausible unit.
@@ -354,13 +361,16 @@ def self_calibrate(
     problem.starts = poses.copy()
     weights = problem.frame_weights(residual)
     *_, reduced = problem.solve(*problem.normal_equations(residual, signal, jac_pose, poses, unit, weights), 0.0)
+    drift = fitted_drift(residual * problem.sigma, chosen, weights, background_at_frame)
     return _result(
-        problem, chosen, poses, unit, residual, signal, reduced, spans, first_chi2, accepted, source, weights
+        problem, chosen, poses, unit, residual, signal, reduced, spans, first_chi2, accepted, source, weights, drift
     )
 
 
-def _result(problem, chosen, poses, unit, residual, signal, reduced, spans, first_chi2, accepted, source, weights):
-    """The profile and the report of a finished fit."""
+def _result(
+    problem, chosen, poses, unit, residual, signal, reduced, spans, first_chi2, accepted, source, weights, drift
+):
+    """The profile and the report of a finished fit (its background moved along the fitted drift)."""
     m, c = problem.m, problem.c
     kept = weights > 0
     dof = residual[kept].size - int(kept.sum()) * N_PARAMS - (problem.n_unit() - 1)
@@ -374,8 +384,11 @@ def _result(problem, chosen, poses, unit, residual, signal, reduced, spans, firs
     marker = np.where(marker_seen, marker, 1.0)
     coil_se = np.where(coil_seen, coil * se[:c], np.inf)
     marker_se = np.where(marker_seen, marker * se[c : c + m], np.inf)
-    background = np.where(excited, unit[c + m :].reshape(m, c), 0.0)
-    profile = fitted_profile(coil, marker, background, (coil_se, marker_se, se[c + m :]), problem.model.tracker, source)
+    background = np.where(excited, unit[c + m :].reshape(m, c) + drift.shift_v, 0.0)
+    background_se = np.sqrt(se[c + m :].reshape(m, c) ** 2 + drift.shift_se_v**2).ravel()
+    standard_errors = (coil_se, marker_se, background_se)
+    profile = fitted_profile(coil, marker, background, standard_errors, problem.model.tracker, source)
+    over_recording = drift.rate_v_per_frame * (chosen[-1] - chosen[0]) / problem.sigma
     report = {
         "source": source,
         "method": "joint fit of poses and unit parameters, no ground truth",
@@ -394,6 +407,7 @@ def _result(problem, chosen, poses, unit, residual, signal, reduced, spans, firs
         "unexcited_coils": [int(j) for j in np.flatnonzero(~coil_seen)],
         "unexcited_markers": [int(i) for i in np.flatnonzero(~marker_seen)],
         "unexcited_channels": int(np.sum(~excited)),
+        "background_drift_sigmas_rms": float(np.sqrt(np.mean(over_recording[excited] ** 2))) if excited.any() else 0.0,
         "note": "gains are determined up to the gauge (geometric mean of the coil gains 1); unexcited coils, markers "
         "and channels keep gain 1 and no background, and are named here",
     }

@@ -49,7 +49,11 @@ def _fit(volts: np.ndarray, poses: np.ndarray, model, frames: int):
     from maghand.classical.selfcal import self_calibrate
 
     try:
-        result = self_calibrate(volts, poses, model, frames=frames, source="the live session")
+        # the background where the session is now: the profile corrects the frames that follow (selfcal's drift)
+        newest = len(volts) - 1
+        result = self_calibrate(
+            volts, poses, model, frames=frames, source="the live session", background_at_frame=newest
+        )
     except CalibrationError as err:
         return None, str(err)
     return result.profile, result.report
