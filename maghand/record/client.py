@@ -340,8 +340,9 @@ class RecordClient:
                 last = self.state.frames[-1][0] if self.state.frames else None
             if last is None or self.horizon() > last:
                 return "passed"
-            if self.sources_received() != received:
-                received, quiet_since = self.sources_received(), time.monotonic()
+            now_received = self.sources_received()
+            if now_received != received:
+                received, quiet_since = now_received, time.monotonic()
             elif time.monotonic() - quiet_since > self.settings.stale:
                 return "quiet"
             time.sleep(0.02)
