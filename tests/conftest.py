@@ -179,15 +179,19 @@ def quick_run(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def derived_runs() -> Path:
-    """COMMITTED with each run's SavedModel, LiteRT and ONNX files derived (on a fresh machine about 35 s,
+    """COMMITTED with each run's SavedModel, LiteRT and ONNX files derived (on a fresh machine about 50 s of CPU,
     once: later sessions find them verified by derived.json), for the tests whose adapter must start within a
-    deadline; a test module that serves a committed run asks for it (``pytestmark``). One session at a time
-    derives (a lock beside the folder)."""
+    deadline; a test module that serves a committed run asks for it (``pytestmark``). One process at a time
+    derives a run (a lock per run beside the folder)."""
     from maghand.net.derived import ensure
 
-    with open(COMMITTED.parent / "lock", "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        for run in COMMITTED_RUNS:
+    # One lock per run, and each pytest-xdist worker starts with another run: on a fresh machine the two workers
+    # derive the two runs side by side (about 25 s each) instead of one after the other while the second waits.
+    worker = int(os.environ.get("PYTEST_XDIST_WORKER", "gw0").removeprefix("gw") or 0)
+    order = COMMITTED_RUNS[worker % len(COMMITTED_RUNS) :] + COMMITTED_RUNS[: worker % len(COMMITTED_RUNS)]
+    for run in order:
+        with open(COMMITTED.parent / f"lock-{run}", "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
             ensure(COMMITTED / run)
     return COMMITTED
 

@@ -170,7 +170,8 @@ def normal_equations(pose: np.ndarray, problem: FitProblem) -> tuple[float, floa
     columns instead of 31)."""
     data, sigma, free_gains, gain_prior = problem.data, problem.sigma, problem.free_gains, problem.gain_prior
     finger = problem.hand[4]
-    unit, jac = pose_voltages(pose, problem.hand, problem.loops, problem.gains, True)
+    # bool(): one compiled specialisation (maghand.forward.kernels' docstring)
+    unit, jac = pose_voltages(pose, problem.hand, problem.loops, problem.gains, bool(True))
     n_markers, n_coils = unit.shape
     hessian = np.zeros((N_PARAMS, N_PARAMS))
     gradient = np.zeros(N_PARAMS)

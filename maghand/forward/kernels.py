@@ -19,6 +19,11 @@ arithmetic, and central differences of the whole chain need 63 of them. Everythi
   their derivatives: a joint of unit axis w at centre c moves a point p by w x (p - c) and turns an axis n by
   w x n per radian.
 
+- A flag passed from one compiled function to another is written ``bool(True)``, not ``True``: numba compiles a
+  specialisation per literal constant (``Literal[bool](True)``), and the voltage kernels were compiled three times
+  each (from Python, from the fit, from the batch); on a fresh clone tests/test_refined.py's first run took 59 s
+  of CPU, 44 s with ``bool(...)``, which makes the argument a plain runtime bool.
+
 Units: m, T, A, V, rad; finger angles in degrees (the pose vector's unit), so their derivatives are per degree.
 """
 
@@ -192,7 +197,7 @@ def loop_fields(observers, radii, currents):
     b = np.zeros((observers.shape[0], 3))
     unused = np.empty((3, 3))
     for p in range(observers.shape[0]):
-        _add_loop(observers[p, 0], observers[p, 1], observers[p, 2], radii[p], currents[p], b[p], unused, False)
+        _add_loop(observers[p, 0], observers[p, 1], observers[p, 2], radii[p], currents[p], b[p], unused, bool(False))
     return b
 
 
@@ -214,6 +219,7 @@ def channel_fields(points, loops, n_channels):
                 currents[loop],
                 b[p, channel[loop]],
                 g[p, channel[loop]],
+                bool(True),
             )
     return b, g
 
@@ -544,5 +550,6 @@ def batch_voltages(poses, hand, loops, gains):
     frame in compiled code."""
     out = np.empty((poses.shape[0], hand.site_finger.shape[0], gains.coil_gains.shape[0]))
     for k in range(poses.shape[0]):
-        out[k] = pose_voltages(poses[k], hand, loops, gains, False)[0]
+        # bool(): one compiled specialisation (the module docstring)
+        out[k] = pose_voltages(poses[k], hand, loops, gains, bool(False))[0]
     return out
