@@ -112,3 +112,60 @@ def test_the_bvh_joint_names_are_the_palm_then_each_fingers_three_segments_in_or
     segments = ("proximal", "intermediate", "distal")
     assert joint_names() == ["palm"] + [f"{f}_{s}" for f in fingers for s in segments]
     assert len(joint_names()) == 16
+
+
+def test_the_csv_columns_are_each_pose_values_name_and_unit():
+    """The table's 34 columns written out: time and validity, the palm position in metres, the quaternion
+    (unitless, xyzw), then each finger's five angles in degrees, thumb to little, as maghand.pose orders them."""
+    palm = ["palm_x_m", "palm_y_m", "palm_z_m", "palm_qx", "palm_qy", "palm_qz", "palm_qw"]
+    joints = ("proximal_flexion", "proximal_abduction", "proximal_twist", "intermediate_flexion", "distal_flexion")
+    fingers = [f"{f}_{j}_deg" for f in ("thumb", "index", "middle", "ring", "little") for j in joints]
+    table = pose_table(np.arange(N) / 50.0, identity(), np.ones(N, bool))
+    assert list(table.columns) == ["time_s", "valid", *palm, *fingers]
+    np.testing.assert_array_equal(table["palm_qw"], 1.0)  # the pose's index 6 under its own name
+
+
+def test_the_c3d_size_check_accepts_the_full_file_and_refuses_one_byte_short(tmp_path):
+    """The header's word 9 (bytes 16-17) names the 1-based block the points start in; the file must hold those
+    blocks of 512 bytes and then 16 bytes (x, y, z, residual as float32) per point and frame: cut to exactly that
+    it is accepted, one byte shorter refused, and a header whose data start is no later block (0 or 1) refused."""
+    from maghand.exports.c3d import check_c3d_size, point_labels, write_c3d
+    from maghand.forward.hand import HandModel
+    from maghand.io.outputs import OutputWriteError
+
+    n, points = 3, len(point_labels())
+    path = write_c3d(
+        tmp_path / "h.c3d", identity(n) + np.r_[0, 0, 0.1, np.zeros(29)], np.ones(n, bool), HandModel("right"), 100.0
+    )
+    data = path.read_bytes()
+    start_block = int.from_bytes(data[16:18], "little")
+    needed = (start_block - 1) * 512 + n * points * 16
+    assert start_block >= 2 and len(data) >= needed
+    for size, ok in ((len(data), True), (needed, True), (needed - 1, False)):
+        cut = tmp_path / f"cut{size}.c3d"
+        cut.write_bytes(data[:size])
+        if ok:
+            check_c3d_size(cut, n, points)
+        else:
+            with pytest.raises(OutputWriteError, match="stopped short"):
+                check_c3d_size(cut, n, points)
+    for start in (0, 1):  # a header naming no data block: refused however long the file is
+        bad = tmp_path / f"start{start}.c3d"
+        bad.write_bytes(data[:16] + start.to_bytes(2, "little") + data[18:])
+        with pytest.raises(OutputWriteError, match="stopped short"):
+            check_c3d_size(bad, 1, 1)
+
+
+def test_euler_angles_just_off_gimbal_lock_are_the_angles_themselves():
+    """X 1e-5 degrees from +-90 (cos x ~ 2e-7, far above the lock's 1e-9): Z and Y are still separate, so the
+    angles come back themselves (1e-6 degrees) and rebuild the matrix Rz Rx Ry (elementary matrices here) to
+    1e-9; taking such a rotation as locked would put Y's turn into Z (tens of degrees off)."""
+    from maghand.exports.bvh import euler_zxy_deg
+    from tests.test_exports import elementary
+
+    angles = np.array([[30.0, 90 - 1e-5, 40.0], [-120.0, -(90 - 1e-5), 70.0], [10.0, 90 - 3e-5, -50.0]])
+    matrices = elementary("z", angles[:, 0]) @ elementary("x", angles[:, 1]) @ elementary("y", angles[:, 2])
+    euler = euler_zxy_deg(matrices)
+    np.testing.assert_allclose(euler, angles, atol=1e-6)
+    rebuilt = elementary("z", euler[:, 0]) @ elementary("x", euler[:, 1]) @ elementary("y", euler[:, 2])
+    np.testing.assert_allclose(rebuilt, matrices, atol=1e-9)

@@ -84,3 +84,31 @@ def test_write_report_writes_the_indented_metrics_and_the_readme_into_a_new_fold
     assert sorted(p.name for p in out.iterdir()) == ["README.md", "metrics.json"]
     write_report(out, {"a": 2}, "# Again\n")  # a report regenerated into its folder, which exists
     assert json.loads((out / "metrics.json").read_text()) == {"a": 2} and (out / "README.md").read_text() == "# Again\n"
+
+
+def test_a_generated_block_of_many_lines_is_rewritten_from_its_metrics_with_ours_over_the_papers(tmp_path):
+    """A paper block whose old table spans several lines, under a root whose results/paper/metrics.json has three
+    times the paper's medians: the block becomes the table of ours, the paper's and ours / paper = 3.0x (not
+    1/3), the text around it untouched; --check finds the stale page (exit 1), a rewrite makes it current."""
+    import json
+
+    from maghand.report import PAPER_MEDIANS, main, update_generated
+
+    (tmp_path / "results" / "paper").mkdir(parents=True)
+    metrics = {name: {"median": 3 * value} for name, value in PAPER_MEDIANS.items()}
+    (tmp_path / "results" / "paper" / "metrics.json").write_text(json.dumps(metrics))
+    head = "<!-- generated: paper from results/paper/metrics.json -->\n"
+    page = f"intro\n{head}| old | table |\n|---|---|\n| 1 | 2 |\n<!-- end -->\noutro\n"
+    expected = (
+        f"intro\n{head}| measure | ours: median | paper: median | ours / paper |\n|---|---|---|---|\n"
+        "| palm position (mm) | 1.2 | 0.4 | 3.0× |\n"  # 3 x 0.4 mm
+        "| palm rotation (quat. dist.) | 0.0147 | 0.0049 | 3.0× |\n"
+        "| finger angles (°) | 6.2 | 2.07 | 3.0× |\n"  # 3 x 2.0654 degrees to three figures
+        "<!-- end -->\noutro\n"
+    )
+    assert update_generated(page, tmp_path) == expected
+    path = tmp_path / "page.md"
+    path.write_text(page)
+    assert main(["--check", "--root", str(tmp_path), str(path)]) == 1 and path.read_text() == page
+    assert main(["--root", str(tmp_path), str(path)]) == 0 and path.read_text() == expected
+    assert main(["--check", "--root", str(tmp_path), str(path)]) == 0

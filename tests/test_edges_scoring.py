@@ -140,3 +140,121 @@ def test_a_live_recordings_estimate_is_its_first_hands_with_that_hands_validity(
     rec.extras.pop("estimate_valid")
     assert list(np.flatnonzero(~estimate_of(rec)[1])) == [2]
     assert recorded_estimate(rec_of()) is None
+
+
+def rotated_about_z(degrees: float, n: int = N) -> np.ndarray:
+    """Identity poses turned ``degrees`` about z (quaternion xyzw written out: sin and cos of the half angle)."""
+    pose = identity(n)
+    half = np.radians(degrees) / 2
+    pose[:, 5], pose[:, 6] = np.sin(half), np.cos(half)
+    return pose
+
+
+def test_the_score_table_and_line_show_each_statistic_under_its_own_column():
+    """Palm errors 1..10 mm, a 10 degree turn, finger errors 0.5 (k + 1) degrees at frame k: the medians 5.5 mm,
+    10 degrees and 2.75 degrees; numpy's linear p90 1 + 0.9 x 9 = 9.1 mm and 0.5 x 9.1 = 4.55 degrees; the full
+    history (frames 5..9: 6..10 mm, 3..5 degrees) medians 8 mm and 4 degrees; the paper's median beside ours; the line's rotation in degrees."""
+    import re
+
+    from maghand.live.scoring import medians_line, tables
+
+    estimate = rotated_about_z(10.0)
+    estimate[:, 0] = 0.001 * np.arange(1, N + 1)
+    estimate[:, 7:] = 0.5 * np.arange(1, N + 1)[:, None]
+    report, _, _ = score(estimate, np.ones(N, bool), identity(), np.ones(N, bool))
+    lines = tables(report)
+    assert "| palm position (mm) | 5.5 | 9.1 | 8 | 0.4 |" in lines
+    assert "| palm rotation (°) | 10 | 10 | 10 |  |" in lines
+    assert "| finger angles (°) | 2.75 | 4.55 | 4 | 2.07 |" in lines  # full history: 0.5 x (6..10), median 4
+    assert "| thumb | 2.75 | 4.55 |" in lines and "| little | 2.75 | 4.55 |" in lines
+    line = medians_line(report)
+    assert line.startswith("median errors over 10 frames: palm position 5.5 mm, rotation ")
+    assert re.search(r"rotation \S+ \(quaternion distance\) = 10°, finger angles 2.75°$", line)
+
+
+def test_a_short_scores_table_leaves_the_full_history_column_empty():
+    """Only frames before HISTORY have a truth: no frame saw its full history, so that column is empty."""
+    from maghand.live.scoring import tables
+
+    report, _, _ = score(rotated_about_z(4.0), np.ones(N, bool), identity(), np.arange(N) < HISTORY)
+    assert "| palm rotation (°) | 4 | 4 |  |  |" in tables(report)
+
+
+def estimate_source(tmp_path, pose_true: bool = False):
+    """A recording of N frames whose pose is finite everywhere but flagged invalid at frame 2, with an old
+    adapter estimate and device times in its extras; and what maghand.live.chunked gives for it: the estimate's
+    palm x k mm at frame k, invalid at frames 4 and 7."""
+    from maghand.io.recording import save
+
+    source = identity()
+    source[:, 2] = 0.1
+    truth = identity() if pose_true else None
+    rec = Recording(
+        np.arange(N) / 100.0,
+        np.full((N, 1, 32), 1e-3),
+        source,
+        np.arange(N) != 2,
+        truth,
+        {
+            "marker_frequencies_hz": [1000.0],
+            "coil_pitch_m": 0.02,
+            "coil_radius_m": 0.005,
+            "source": "t",
+            "hand": "right",
+        },
+        {"device_time_s": 5.0 + np.arange(N) / 100.0, "estimate": np.zeros((N, 32))},
+    )
+    path = save(rec, tmp_path / "in.h5")
+    estimate = identity()
+    estimate[:, 0] = 0.001 * np.arange(N)
+    out = {
+        "pose": estimate,
+        "valid": ~np.isin(np.arange(N), [4, 7]),
+        "residual": np.arange(N) * 1.0,
+        "position_std_m": np.arange(N) * 1e-4,
+    }
+    return path, rec, out
+
+
+def test_maghand_estimates_output_keeps_the_input_and_writes_the_estimate_where_valid(tmp_path, monkeypatch):
+    """Copied in slices of 3 frames (the last one short): the input's time, voltages and other extras kept, its
+    pose and flags under extras/input_*, the adapter's old estimate replaced; ``pose`` the estimate where valid and
+    NaN where not, extras/estimate the estimate at every frame; the attributes the input's with the new ones."""
+    from maghand.io.recording import load
+    from maghand.live import estimate_output
+
+    monkeypatch.setattr(estimate_output, "SLICE_FRAMES", 3)
+    path, rec, out = estimate_source(tmp_path)
+    estimate_output.write_estimate(path, tmp_path / "out.h5", out, {"estimator": "refined"})
+    written = load(tmp_path / "out.h5")
+    np.testing.assert_array_equal(written.time, rec.time)
+    np.testing.assert_array_equal(written.voltages, rec.voltages)
+    np.testing.assert_array_equal(written.valid, out["valid"])
+    assert np.isnan(written.pose[[4, 7]]).all()
+    keep = out["valid"]
+    np.testing.assert_array_equal(written.pose[keep], out["pose"][keep])
+    np.testing.assert_array_equal(written.extras["estimate"], out["pose"])  # every frame's, valid or not
+    np.testing.assert_array_equal(written.extras["residual"], out["residual"])
+    np.testing.assert_array_equal(written.extras["position_std_m"], out["position_std_m"])
+    np.testing.assert_array_equal(written.extras["input_pose"], rec.pose)
+    np.testing.assert_array_equal(written.extras["input_valid"], rec.valid)
+    np.testing.assert_array_equal(written.extras["device_time_s"], rec.extras["device_time_s"])
+    assert written.attrs["estimator"] == "refined" and written.attrs["hand"] == "right"
+    assert written.pose_true is None
+
+
+@pytest.mark.parametrize("pose_true", [False, True])
+def test_the_truth_view_of_an_estimates_output_is_its_inputs(tmp_path, pose_true):
+    """maghand estimate's score of its own output: the input's pose where the input flagged it valid (frame 2 is
+    finite but not valid: out), or the simulated exact pose at every frame where there is one."""
+    from maghand.live.estimate_output import truth_view, write_estimate
+
+    path, rec, out = estimate_source(tmp_path, pose_true)
+    write_estimate(path, tmp_path / "out.h5", out, {})
+    pose, valid, kind = truth_of(truth_view(tmp_path / "out.h5"))
+    if pose_true:
+        assert kind == "exact" and valid.all()
+        np.testing.assert_array_equal(pose, identity())
+    else:
+        assert kind == "recorded" and list(np.flatnonzero(~valid)) == [2]
+        np.testing.assert_array_equal(pose, rec.pose)

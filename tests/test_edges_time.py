@@ -103,6 +103,19 @@ def test_run_frames_estimates_the_warmup_and_keeps_only_the_frames_after_it():
     assert [r["seq"] for r in out["records"]] == list(range(3, N))
 
 
+def test_run_frames_with_a_lag_gives_the_records_of_the_kept_frames_only():
+    """With --lag 2 and 3 warm-up frames: the fixed lag sees every frame (the warm-up is its context) but the
+    records given back are those of frames 3... , one each, in order, each smoothed over the frames within 2 of it
+    (numpy's polyfit here)."""
+    live = Recorder(xs=0.001 * np.arange(N) ** 2)
+    out = chunked.run_frames(live, np.arange(N), np.arange(N) * 8333, np.zeros((N, 1, 32)), keep_from=3, lag=2)  # type: ignore[arg-type]
+    assert [r["seq"] for r in out["records"]] == list(range(3, N))
+    assert [r["lag_frames"] for r in out["records"]] == [2] * (N - 3)
+    smoothed = polyfit_lag(live.xs, np.ones(N, bool), 2)[3:]  # the window cut at the last frame, not the third
+    np.testing.assert_allclose([r["palm_position"][0] for r in out["records"]], smoothed, atol=2e-6)
+    np.testing.assert_array_equal(out["pose"][:, 0], 0.001 * np.arange(3, N) ** 2)  # the estimator's own poses
+
+
 def test_chunks_at_the_sessions_edges_one_frame_over_and_a_warmup_longer_than_a_chunk():
     """One frame more than a chunk: a last chunk of that frame alone (its warm-up the chunk before it, the first
     chunk's seam cut at the end); a warm-up longer than a chunk starts at frame 0, never before."""
@@ -380,3 +393,126 @@ def test_a_backlog_grown_beyond_jump_s_one_sample_at_a_time_is_no_jump():
     clock.map(0.5, 5.5)
     assert clock.map(1.0, 7.0) == 6.0
     assert clock.map(1.5, 7.500001) == pytest.approx(6.5, abs=1e-9) and clock.jumps == 0
+
+
+def test_two_frames_are_enough_for_the_devices_clock_and_one_is_no_rate():
+    """Two frames with device times 10 ms apart (the host's 0.5 s apart): the device's period and times, on the
+    host's first time; one frame has no rate on either clock."""
+    frames = timeline_of(np.array([2.0, 2.5]), np.array([7.0, 7.01]))
+    assert frames.source == "device" and frames.period_s == pytest.approx(0.01, abs=1e-12)
+    np.testing.assert_allclose(frames.times_s, [2.0, 2.01], atol=1e-12)
+    assert list(frames.slots) == [0, 1] and frames.duration_s == pytest.approx(0.02)
+    with pytest.raises(ValueError, match="fewer than two frames"):
+        timeline_of(np.array([2.0]), np.array([7.0]))
+
+
+def test_a_repeated_device_stamp_falls_back_to_the_hosts_times():
+    """Device stamps that repeat once (not strictly increasing: a device that restarted at the same count, or a
+    stuck clock) are not the device's clock: host times, their mean step, one slot per frame."""
+    host = np.arange(6) * 0.02
+    frames = timeline_of(host, np.r_[0.0, 0.01, 0.02, 0.02, 0.03, 0.04])
+    assert frames.source == "host" and frames.period_s == pytest.approx(0.02) and list(frames.slots) == list(range(6))
+    steady = timeline_of(host, np.r_[0.0, 0.01, 0.02, 0.0201, 0.03, 0.04])  # just increasing: the device's
+    assert steady.source == "device"
+
+
+def test_stamps_two_of_which_round_to_one_slot_give_one_slot_per_frame():
+    """Stamps 0, 10, 20, 24, 40, 50 ms and no counter: the median step (10 ms) puts 20 and 24 ms in one slot, so
+    the stamps are no grid and each frame has its own slot (none overwritten on the grid); the period is still the
+    median of those consecutive steps, 10 ms."""
+    device = np.r_[0.0, 0.010, 0.020, 0.024, 0.040, 0.050]
+    frames = timeline_of(np.arange(6) * 0.02, device)
+    assert frames.source == "device" and list(frames.slots) == [0, 1, 2, 3, 4, 5]
+    assert frames.period_s == pytest.approx(0.010, abs=1e-12)
+    np.testing.assert_array_equal(frames.on_grid(np.arange(6.0), np.nan), np.arange(6.0))
+
+
+# -- a recording's chunks assembled (maghand.live.chunked.ChunkedJob, a stand-in for the estimator) -------------
+
+
+class Done:
+    def __init__(self, value: Any) -> None:
+        self.value = value
+
+    def result(self) -> Any:
+        return self.value
+
+
+def chunk_pose(k: np.ndarray, first: int) -> np.ndarray:
+    """Frame k's pose as a chunk estimated from frame ``first`` gives it: palm x k mm and every finger angle k/10
+    degrees, plus the chunk's own offset (first x 1 um of palm, first x 0.01 degrees of finger): two chunks'
+    estimates of a frame differ by their firsts' difference times those."""
+    pose = np.zeros((len(k), 32))
+    pose[:, 6] = 1.0
+    pose[:, 0] = 0.001 * k + 1e-6 * first
+    pose[:, 7:] = (0.1 * k + 0.01 * first)[:, None]
+    return pose
+
+
+def fake_submit(calls: list, carried: Any = None):
+    """``submit`` of an executor that runs nothing: decide_hand gives ``carried``; estimate_span gives frames
+    [start, stop) as :func:`chunk_pose` with the span's first frame; every call's arguments kept."""
+
+    def submit(fn, *args):
+        calls.append((fn.__name__, args))
+        if fn is chunked.decide_hand:
+            return Done(carried)
+        _, _, first, start, stop, _, records, _ = args
+        k = np.arange(start, stop)
+        return Done(
+            {
+                "pose": chunk_pose(k, first),
+                "valid": k % 7 != 3,
+                "residual": k * 1.0,
+                "position_std_m": k * 1e-5,
+                "records": [{"seq": int(j)} for j in k] if records else [],
+                "hand": "right",
+            }
+        )
+
+    return submit
+
+
+@pytest.mark.parametrize("lag", [0, 30])
+def test_a_chunked_job_estimates_each_chunk_past_its_end_and_keeps_its_own_frames(lag):
+    """250 frames in chunks of 100, warm-up 10, seam SEAM_FRAMES (24) or the lag where longer (30): each chunk is
+    estimated from max(warm-up, lag) before it to max(seam, lag) past it (the last to the end); the output is each
+    frame once, from its own chunk; the seams are the chunks' largest differences on the frames past each end (the
+    last two chunks' firsts 100 apart: 100 um of palm and 1 degree of finger), palm and fingers each their own."""
+    calls: list = []
+    job = chunked.ChunkedJob(fake_submit(calls), None, "r.h5", 250, chunk_frames=100, warmup=10, lag=lag)  # type: ignore[arg-type]
+    out = job.assemble()
+    spans = [args[2:5] for name, args in calls if name == "estimate_span"]
+    before, after = max(10, lag), max(chunked.SEAM_FRAMES, lag)
+    assert spans == [(0, 0, 100 + after), (100 - before, 100, 200 + after), (200 - before, 200, 250)]
+    assert [args[-1] for name, args in calls if name == "estimate_span"] == [lag] * 3
+    k = np.arange(250)
+    firsts = np.repeat([0, 100 - before, 200 - before], [100, 100, 50])
+    assert len(out["pose"]) == 250 and len(out["records"]) == 250 and [r["seq"] for r in out["records"]] == list(k)
+    np.testing.assert_allclose(out["pose"], chunk_pose(k, firsts), atol=1e-15)
+    np.testing.assert_array_equal(out["valid"], k % 7 != 3)
+    np.testing.assert_array_equal(out["residual"], k * 1.0)
+    assert out["chunks"] == 3 and out["hand"] == "right"
+    # the largest seam: chunk 2 against chunk 1, their firsts 100 apart (chunk 1 against chunk 0: 100 - warm-up)
+    assert out["seam_position_m"] == pytest.approx(1e-6 * 100, abs=1e-12)
+    assert out["seam_angle_deg"] == pytest.approx(0.01 * 100, abs=1e-9)
+
+
+def test_a_one_chunk_recording_has_no_seam_and_later_chunks_get_the_starts_choice():
+    """A recording no longer than a chunk: one span, no choice asked, no seam. Longer: the choice goes to every
+    later chunk, and a warm-up that would start before the size settled (frame 170 here: the third chunk's warm-up
+    from 150, its own frames from 200) starts at frame 0; one from 250 where it is."""
+    calls: list = []
+    out = chunked.ChunkedJob(fake_submit(calls), None, "r.h5", 100, chunk_frames=100, warmup=10).assemble()  # type: ignore[arg-type]
+    assert [name for name, _ in calls] == ["estimate_span"] and out["chunks"] == 1
+    assert out["seam_position_m"] == 0.0 and out["seam_angle_deg"] == 0.0 and len(out["pose"]) == 100
+    carried = chunked.Carried("left", 1.1, 5, settled_at=170)
+    calls = []
+    chunked.ChunkedJob(fake_submit(calls, carried), None, "r.h5", 400, chunk_frames=100, warmup=50).assemble()  # type: ignore[arg-type]
+    spans = [args for name, args in calls if name == "estimate_span"]
+    assert [(a[2], a[3], a[5]) for a in spans] == [
+        (0, 0, None),
+        (0, 100, carried),
+        (0, 200, carried),
+        (250, 300, carried),
+    ]
