@@ -822,6 +822,55 @@ MUTANTS = (
         "values = values[~np.isnan(values)]",
         ("tests/test_edges_summary.py",),
     ),
+    Mutant(
+        "chunked: a later chunk's estimator built for the spec's side, not the carried one",
+        "maghand/live/chunked.py",
+        "{side or self.side: self.model},",
+        "{self.side: self.model},",
+        ("tests/test_edges_time.py",),
+    ),
+    Mutant(
+        "chunked: the carried hand size not given to a later chunk's estimator",
+        "maghand/live/chunked.py",
+        "hand_scale=self.hand_scale if hand_scale is None else hand_scale,",
+        "hand_scale=self.hand_scale,",
+        ("tests/test_edges_time.py",),
+    ),
+    Mutant(
+        "chunked: a chunk's trackers the pristine ones themselves (an earlier chunk's state carried)",
+        "maghand/live/chunked.py",
+        "hand.refined, hand.consistency = copy.deepcopy(refined), copy.deepcopy(consistency)",
+        "hand.refined, hand.consistency = refined, consistency",
+        ("tests/test_edges_time.py",),
+    ),
+    Mutant(
+        "chunked: a later chunk's frame counter from its kept start, not its warm-up's first frame",
+        "maghand/live/chunked.py",
+        "refined.frame_count = first + (carried.counter_offset if carried is not None else 0)",
+        "refined.frame_count = start + (carried.counter_offset if carried is not None else 0)",
+        ("tests/test_edges_time.py",),
+    ),
+    Mutant(
+        "chunked: the counter's phase one frame off",
+        "maghand/live/chunked.py",
+        "return Carried(refined.side, float(refined.scale), estimator.frame_count - (k + 1), k + 1)",
+        "return Carried(refined.side, float(refined.scale), estimator.frame_count - k, k + 1)",
+        ("tests/test_edges_time.py",),
+    ),
+    Mutant(
+        "chunked: one cached estimator whatever side and size a chunk carries",
+        "maghand/live/chunked.py",
+        "key = (spec, None if carried is None else (carried.side, carried.hand_scale))",
+        "key = (spec, None)",
+        ("tests/test_edges_time.py",),
+    ),
+    Mutant(
+        "BVH: motion values to 3 decimals (10 um, a millidegree)",
+        "maghand/exports/bvh.py",
+        'rows = "\\n".join(" ".join(f"{v:.6f}" for v in row) for row in values)',
+        'rows = "\\n".join(" ".join(f"{v:.3f}" for v in row) for row in values)',
+        ("tests/test_exports.py", "tests/test_edges_exports.py"),
+    ),
 )
 
 

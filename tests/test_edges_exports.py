@@ -169,3 +169,35 @@ def test_euler_angles_just_off_gimbal_lock_are_the_angles_themselves():
     np.testing.assert_allclose(euler, angles, atol=1e-6)
     rebuilt = elementary("z", euler[:, 0]) @ elementary("x", euler[:, 1]) @ elementary("y", euler[:, 2])
     np.testing.assert_allclose(rebuilt, matrices, atol=1e-9)
+
+
+def test_bvh_motion_lines_carry_each_channel_to_a_micrometre_and_a_microdegree(tmp_path):
+    """The palm's six channels and each finger joint's three in BVH's order (positions X Y Z, rotations Z X Y), then
+    the MOTION section of write_bvh: ``Frames: N``, ``Frame Time`` the period to 8 decimals (1/120 s is
+    0.00833333), then per frame 6 + 15 x 3 = 51 values: the palm in cm (metres x 100) to 1e-6 and its rotation's
+    Z, X, Y angles (scipy's intrinsic ZXY here) to 1e-5 degrees; an invalid last frame holds the one before."""
+    from scipy.spatial.transform import Rotation
+
+    from maghand.exports.bvh import write_bvh
+    from maghand.forward.hand import HandModel
+
+    n = 4
+    poses = identity(n)
+    poses[:, :3] = [[0.0123456, -0.0456789, 0.1234567]] * n + 0.001 * np.arange(n)[:, None]
+    turns = np.array([[10.0, 20.0, 30.0], [-40.0, 15.0, 100.0], [170.0, -60.0, -5.0], [0.0, 0.0, 0.0]])
+    poses[:, 3:7] = Rotation.from_euler("ZXY", turns, degrees=True).as_quat()
+    valid = np.array([True, True, True, False])
+    text = write_bvh(tmp_path / "h.bvh", poses, valid, HandModel("right"), 1 / 120).read_text()
+    channels = [line.strip() for line in text[: text.index("MOTION")].splitlines() if "CHANNELS" in line]
+    assert (
+        channels
+        == ["CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation"]
+        + ["CHANNELS 3 Zrotation Xrotation Yrotation"] * 15
+    )
+    motion = text[text.index("MOTION\n") :].splitlines()
+    assert motion[1:3] == ["Frames: 4", "Frame Time: 0.00833333"]
+    values = np.array([[float(v) for v in line.split()] for line in motion[3:]])
+    assert values.shape == (4, 51)
+    held = [0, 1, 2, 2]
+    np.testing.assert_allclose(values[:, :3], poses[held, :3] * 100, atol=1e-6)
+    np.testing.assert_allclose(values[:, 3:6], turns[held], atol=1e-5)

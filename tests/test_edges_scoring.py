@@ -219,13 +219,14 @@ def estimate_source(tmp_path, pose_true: bool = False):
 def test_maghand_estimates_output_keeps_the_input_and_writes_the_estimate_where_valid(tmp_path, monkeypatch):
     """Copied in slices of 3 frames (the last one short): the input's time, voltages and other extras kept, its
     pose and flags under extras/input_*, the adapter's old estimate replaced; ``pose`` the estimate where valid and
-    NaN where not, extras/estimate the estimate at every frame; the attributes the input's with the new ones."""
+    NaN where not, extras/estimate the estimate at every frame; the attributes the input's updated with the new
+    ones (the estimate's side over the input's)."""
     from maghand.io.recording import load
     from maghand.live import estimate_output
 
     monkeypatch.setattr(estimate_output, "SLICE_FRAMES", 3)
     path, rec, out = estimate_source(tmp_path)
-    estimate_output.write_estimate(path, tmp_path / "out.h5", out, {"estimator": "refined"})
+    estimate_output.write_estimate(path, tmp_path / "out.h5", out, {"estimator": "refined", "hand": "left"})
     written = load(tmp_path / "out.h5")
     np.testing.assert_array_equal(written.time, rec.time)
     np.testing.assert_array_equal(written.voltages, rec.voltages)
@@ -239,7 +240,8 @@ def test_maghand_estimates_output_keeps_the_input_and_writes_the_estimate_where_
     np.testing.assert_array_equal(written.extras["input_pose"], rec.pose)
     np.testing.assert_array_equal(written.extras["input_valid"], rec.valid)
     np.testing.assert_array_equal(written.extras["device_time_s"], rec.extras["device_time_s"])
-    assert written.attrs["estimator"] == "refined" and written.attrs["hand"] == "right"
+    assert written.attrs["estimator"] == "refined" and written.attrs["source"] == "t"
+    assert written.attrs["hand"] == "left"  # the estimate's side over the input's
     assert written.pose_true is None
 
 

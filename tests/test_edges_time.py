@@ -516,3 +516,102 @@ def test_a_one_chunk_recording_has_no_seam_and_later_chunks_get_the_starts_choic
         (0, 200, carried),
         (250, 300, carried),
     ]
+
+
+# -- what a worker builds and carries (maghand.live.chunked, a stand-in for the LiveEstimator) --------------------
+
+
+class FakeLive(Recorder):
+    """A LiveEstimator stand-in: the keyword arguments it was built with, one hand whose trackers hold a count
+    (``refined.state``, ``consistency.state``) and whose window counts its resets; frames as :class:`Recorder`."""
+
+    def __init__(self, models: dict, **kwargs: Any) -> None:
+        super().__init__()
+        self.models, self.kwargs = models, kwargs
+        window = types.SimpleNamespace(resets=0)
+        window.reset = lambda: setattr(window, "resets", window.resets + 1)
+        refined = types.SimpleNamespace(state=0, frame_count=0)
+        self.hands = [types.SimpleNamespace(refined=refined, consistency=types.SimpleNamespace(state=0), window=window)]
+
+
+@pytest.fixture
+def fake_live(monkeypatch):
+    monkeypatch.setattr(chunked, "LiveEstimator", FakeLive)
+    monkeypatch.setattr(chunked._BUILT, "cache", {}, raising=False)
+
+
+def test_the_spec_builds_the_estimator_it_names_and_a_chunk_its_carried_side_and_size(fake_live, tmp_path):
+    """Every option of the spec reaches the estimator; the start's side and size, where carried, replace the
+    spec's; without them the spec's own."""
+    from maghand.live.settings import FieldCheck
+
+    check = FieldCheck()
+    spec = chunked.EstimatorSpec(tmp_path / "m", "auto", True, tmp_path / "d.json", "numpy", "net", True, 1.05, check)
+    live = spec.build()
+    assert live.models == {"auto": tmp_path / "m"}
+    assert live.kwargs == {
+        "trust_model": True,
+        "device": tmp_path / "d.json",
+        "runtime": "numpy",
+        "estimator": "net",
+        "free_gains": True,
+        "hand_scale": 1.05,
+        "field_check": check,
+    }
+    carried = spec.build("left", 1.2)
+    assert carried.models == {"left": tmp_path / "m"} and carried.kwargs["hand_scale"] == 1.2
+
+
+def test_each_chunk_gets_its_sides_estimator_with_every_tracker_as_new(fake_live, tmp_path):
+    """One estimator per (spec, carried side and size), built once; each chunk's trackers are copies of the
+    pristine ones (what an earlier chunk did to them is gone) and its window reset."""
+    spec = chunked.EstimatorSpec(tmp_path / "m")
+    first = chunked._worker_estimator(spec, None)
+    first.hands[0].refined.state = 5  # a chunk ran on it
+    first.hands[0].consistency.state = 3
+    again = chunked._worker_estimator(spec, None)
+    assert again is first and again.hands[0].refined.state == 0 and again.hands[0].consistency.state == 0
+    assert again.hands[0].window.resets == 2
+    left = chunked._worker_estimator(spec, chunked.Carried("left", 1.1, 0))
+    assert left is not first and left.models == {"left": tmp_path / "m"} and left.kwargs["hand_scale"] == 1.1
+
+
+def test_a_later_chunk_starts_the_frame_counter_at_its_first_frame_plus_the_starts_phase(fake_live, tmp_path):
+    """A one-side refined estimator (no hypotheses) given frames from 3 of a recording: its counter is set to 3 +
+    the carried phase (7), as the sequential pass's would be at frame 3; the frames before ``start`` (5) are
+    estimated and dropped. A span from the recording's start leaves the counter alone."""
+    path = save(small_recording(), tmp_path / "r.h5")
+    spec = chunked.EstimatorSpec(tmp_path / "m")
+    live = chunked._worker_estimator(spec, chunked.Carried("right", 1.0, 7))
+    out = chunked.estimate_span(spec, path, 3, 5, 9, chunked.Carried("right", 1.0, 7), records=True)
+    assert live.hands[0].refined.frame_count == 10
+    assert [seq for seq, _ in live.calls] == list(range(7 + 3, 7 + 9)) and len(out["pose"]) == 4
+    plain = chunked._worker_estimator(spec, None)  # the estimator (cached) a span without a choice runs on
+    assert chunked.estimate_span(spec, path, 4, 5, 9, None)["pose"].shape == (4, 32)
+    assert plain.hands[0].refined.frame_count == 4  # no phase carried: the frame index
+    chunked.estimate_span(spec, path, 0, 0, 4, None)
+    assert plain.hands[0].refined.frame_count == 0  # from the start: as built
+
+
+def test_the_starts_choice_carries_the_counters_phase_and_the_frame_it_settled_at(monkeypatch, tmp_path):
+    """A size-choosing estimator whose counter stood at 100 before the recording's first frame and that settles
+    after its 5th frame: the phase carried is 100 (counter minus frames seen), settled from frame 5, with its side
+    and size; one that never settles in the frames read chooses nothing."""
+    path = save(small_recording(), tmp_path / "r.h5")
+    hypothesis = types.SimpleNamespace(frame_count=100)
+    refined = types.SimpleNamespace(
+        side="left", scale=1.07, hypotheses={("left", 1.07): hypothesis}, size_settled=False
+    )
+    frames = {"seen": 0}
+
+    def estimate_frame(sequence, device_us, volts, arrival_s):
+        frames["seen"] += 1
+        hypothesis.frame_count += 1
+        refined.size_settled = frames["seen"] >= 5
+        return [], None, None
+
+    live = types.SimpleNamespace(hands=[types.SimpleNamespace(refined=refined)], estimate_frame=estimate_frame)
+    monkeypatch.setattr(chunked, "_worker_estimator", lambda spec, carried: live)
+    assert chunked.decide_hand(None, path, N) == chunked.Carried("left", 1.07, 100, 5)  # type: ignore[arg-type]
+    refined.size_settled, frames["seen"] = False, -100  # settles only after frame 105: beyond the recording
+    assert chunked.decide_hand(None, path, N) is None  # type: ignore[arg-type]
