@@ -77,6 +77,10 @@ MODULES = {
     "maghand/forward/kernels.py": ("tests/test_forward.py", "tests/test_coupling_model.py"),
     "maghand/classical/selfcal.py": ("tests/test_selfcal.py", "tests/test_edges_selfcal.py"),
     "maghand/classical/refined.py": ("tests/test_refined.py", "tests/test_filter.py"),
+    "maghand/live/scoring.py": ("tests/test_edges_scoring.py", "tests/test_edges_two_hands.py"),
+    "maghand/live/estimate_output.py": ("tests/test_edges_scoring.py",),
+    "maghand/live/chunked.py": ("tests/test_edges_time.py",),
+    "maghand/live/summary.py": ("tests/test_edges_summary.py",),
 }
 #: What the copied tests read besides the package and the tests.
 ALSO_COPY = ("configs", "models/general", "models/paper", "results", "docs", "reproduce", "README.md")
