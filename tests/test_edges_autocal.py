@@ -73,3 +73,53 @@ def test_a_calibrated_start_moves_from_its_own_gains():
     expected = (1 - fraction) * np.log(start.coil_gains) + fraction * np.log(target.coil_gains)
     np.testing.assert_allclose(np.log(moved.coil_gains), expected, rtol=1e-9)
     assert not np.allclose(start.coil_gains, DeviceProfile.nominal(7).coil_gains)
+
+
+def test_the_first_fit_starts_at_first_fit_frames_and_the_next_exactly_one_interval_later(monkeypatch):
+    """Fits stood in (no worker): with FIRST_FIT_FRAMES - 1 frames kept none starts; the FIRST_FIT_FRAMES-th frame
+    lets the next poll start one; the next starts at exactly ``interval_s`` of device time after it, not before."""
+    from maghand.live.autocal import FIRST_FIT_FRAMES
+
+    online = calibration(interval_s=30.0)
+    started: list[int] = []
+    monkeypatch.setattr(online, "_submit", lambda: started.append(len(online.volts)))
+    for k in range(FIRST_FIT_FRAMES - 1):
+        online.offer(VOLTS, POSE, 1.0, True, device_time_s=k * 0.05)
+    online.poll(20.0)
+    assert started == []
+    online.offer(VOLTS, POSE, 1.0, True, device_time_s=FIRST_FIT_FRAMES * 0.05)
+    online.poll(20.0)
+    assert started == [FIRST_FIT_FRAMES]
+    online.poll(20.0 + 30.0 * (1 - 1e-9))
+    assert len(started) == 1
+    online.poll(50.0)  # 30 s after the first: due
+    assert len(started) == 2
+
+
+def test_a_kept_frame_is_a_copy_of_the_callers_buffer():
+    """The adapter reuses one buffer per frame: what was kept must not change when the buffer is overwritten."""
+    online = calibration()
+    buffer = np.full((7, 32), 1e-3)
+    online.offer(buffer, POSE, 1.0, True, device_time_s=0.0)
+    buffer[:] = 5e-3
+    online.offer(buffer, POSE, 1.0, True, device_time_s=1.0)
+    assert [v[0, 0] for v in online.volts] == [1e-3, 5e-3]
+
+
+def test_blend_stays_between_its_ends_and_moves_the_quadrature_background_too():
+    """A fraction beyond [0, 1] is held at the end it passed (no extrapolation past the fit); half way, each
+    background (in phase and quadrature) is the mean of the two, each gain the geometric mean."""
+    from maghand.live.autocal import blend
+
+    from dataclasses import replace
+
+    a, b = planted_unit(1, SIGMA_V), planted_unit(2, SIGMA_V)
+    quadrature = np.random.default_rng(3).normal(0.0, SIGMA_V, (2, *a.background_v.shape))  # V
+    a, b = replace(a, background_quadrature_v=quadrature[0]), replace(b, background_quadrature_v=quadrature[1])
+    np.testing.assert_allclose(blend(a, b, 1.7).coil_gains, b.coil_gains, rtol=1e-12)
+    np.testing.assert_allclose(blend(a, b, -0.4).marker_gains, a.marker_gains, rtol=1e-12)
+    half = blend(a, b, 0.5)
+    np.testing.assert_allclose(
+        half.background_quadrature_v, (a.background_quadrature_v + b.background_quadrature_v) / 2
+    )
+    np.testing.assert_allclose(half.marker_gains, np.sqrt(a.marker_gains * b.marker_gains))

@@ -67,3 +67,20 @@ def test_a_start_far_from_every_marker_is_found_by_the_global_search():
     lost[0] += 0.12
     result = FieldConsistency().check(rec.voltages[0], lost)
     assert np.all(result.per_marker < 3.0), result.per_marker
+
+
+def test_a_frame_scores_the_mean_of_its_markers_so_one_bent_marker_shows():
+    """One marker's 32 voltages shuffled over the coils (a pattern no marker pose produces) and six clean markers:
+    that marker alone scores far above the threshold, the median marker as the noise, and the frame's score is the
+    mean over the seven (computed here), above the threshold: one distorted marker is enough to call the frame."""
+    rec = Simulator().session("paper", 1, seed=5)
+    truth = rec.pose_true
+    assert truth is not None
+    volts = rec.voltages[0].copy()
+    volts[2] = volts[2][np.random.default_rng(1).permutation(32)]
+    check = FieldConsistency()
+    result = check.check(volts, truth[0])
+    assert result.per_marker[2] > 7 * check.threshold
+    assert np.median(result.per_marker) < check.threshold
+    assert result.score == pytest.approx(result.per_marker.sum() / rec.n_markers, rel=1e-12)
+    assert result.score > check.threshold

@@ -270,6 +270,55 @@ def test_a_session_shorter_than_the_rate_frames_is_sent_at_close(outlet):
     )
 
 
+def test_the_outlet_opens_at_the_rate_frames_th_frame_and_then_sends_each_frame_as_it_comes(outlet):
+    """Frames every 1/50 s: the first RATE_FRAMES - 1 are held (the rate is not known yet), the RATE_FRAMES-th
+    opens the outlet at 50 Hz and all of them leave; every later frame leaves at once, before close."""
+    for k in range(lsl.RATE_FRAMES - 1):
+        outlet.emit([lsl_record(k * 20_000)], None, k * 0.02 + 1.0, k * 20_000)
+    assert outlet.outlet is None and FakeOutlet.opened == []
+    k = lsl.RATE_FRAMES - 1
+    outlet.emit([lsl_record(k * 20_000)], None, k * 0.02 + 1.0, k * 20_000)
+    assert outlet.outlet is not None and len(pushed()) == lsl.RATE_FRAMES
+    assert outlet.pylsl.StreamInfo.call_args.args[3] == 50.0
+    for k in range(lsl.RATE_FRAMES, lsl.RATE_FRAMES + 3):
+        outlet.emit([lsl_record(k * 20_000)], None, k * 0.02 + 1.0, k * 20_000)
+        assert len(pushed()) == k + 1  # sent with its frame, not kept for close
+
+
+def test_the_nominal_rate_counts_a_repeated_time_once_and_skips_a_time_that_is_not_finite():
+    """60 Hz frames, ten of them given twice (a frame resent) and one NaN: the median period over distinct
+    finite times is 1/60 s still. Counted twice, the repeats' pairs would pull the median of the pair periods
+    down (a zero step over one frame) and read a higher rate."""
+    times = list(np.arange(32) / 60.0)
+    repeated = sorted(times + times[:10])
+    assert lsl.nominal_rate_hz(repeated) == 60.0
+    assert lsl.nominal_rate_hz(times[:16] + [float("nan")] + times[16:]) == 60.0
+    assert lsl.nominal_rate_hz([float("nan"), 2.0]) == 0.0  # one finite time: no rate
+
+
+def test_channel_labels_carry_the_side_only_with_two_hands():
+    one, two = lsl.channel_descriptions(["right"]), lsl.channel_descriptions(["left", "right"])
+    assert len(one) == 34 and len(two) == 68
+    assert one[0] == {"label": "palm_x", "marker": "right_hand", "type": "PositionX", "unit": "meters"}
+    assert one[6]["type"] == "OrientationD" and one[7]["type"] == "JointAngle" and one[7]["unit"] == "degrees"
+    assert [c["label"] for c in one[32:]] == ["valid", "residual"] and one[32]["type"] == "Valid"
+    assert [c["label"] for c in two[:1] + two[34:35]] == ["left_palm_x", "right_palm_x"]
+    assert two[33]["label"] == "left_residual" and two[67]["marker"] == "right_hand"
+
+
+def test_a_sample_gives_nan_for_what_a_record_lacks_and_each_hand_in_order():
+    """Two hands: the first valid with a residual, the second invalid with no pose and no residual: 34 values
+    each, the missing ones NaN (not 0, a value a consumer would take for a pose), valid 1 then 0."""
+    first = lsl_record(0)
+    second = {"valid": False, "residual": None, "device_time_us": 0}
+    second.update(palm_position=None, palm_quaternion=None, finger_angles=[None] * 25)
+    sample = np.array(lsl.sample_of([first, second]))
+    assert sample.shape == (68,)
+    np.testing.assert_array_equal(sample[:32], [0.01, 0.02, 0.1, 0.0, 0.0, 0.0, 1.0] + [5.0] * 25)
+    assert sample[32] == 1.0 and sample[33] == 1.5
+    assert np.all(np.isnan(sample[34:66])) and sample[66] == 0.0 and np.isnan(sample[67])
+
+
 # -- device-clock rates (maghand.io.timeline) --------------------------------------------------------------------
 
 

@@ -176,3 +176,205 @@ def test_a_derived_savedmodel_with_an_added_file_is_no_longer_the_derived_one(tm
     assert opened.missing(["savedmodel"]) == ["savedmodel"]
     with pytest.raises(ModelError, match="no hash listed for savedmodel"):
         opened.trusted_savedmodel()
+
+
+# -- each trust decision against hashes computed here, on both sides ---------------------------------------------
+
+
+def test_verification_accepts_only_every_listed_file_with_its_full_hash(tmp_path):
+    """Accepted: each file of a name (a file, or every file under a folder) present with the SHA-256 computed here.
+    Refused, each a ModelError naming the file: a hash that differs only in its last digit, the second file of a
+    folder changed, a name with no hash listed, and a listed file that is absent."""
+    files = {"weights.h5": b"w", **SAVED}
+    run = make_run(tmp_path, files)
+    listed = {rel: sha(data) for rel, data in files.items()}
+    runs.Run(run, {"files_sha256": listed}).verify_files(["weights.h5", "savedmodel"])
+    last = listed["weights.h5"]
+    near = {**listed, "weights.h5": last[:-1] + ("0" if last[-1] != "0" else "1")}
+    with pytest.raises(ModelError, match=r"weights\.h5: SHA-256 .* differs"):
+        runs.Run(run, {"files_sha256": near}).verify_files(["weights.h5"])
+    second = sorted(SAVED)[1]  # savedmodel/variables/variables.index, after saved_model.pb
+    (run / second).write_bytes(b"changed")
+    with pytest.raises(ModelError, match=r"variables\.index: SHA-256 .* differs"):
+        runs.Run(run, {"files_sha256": listed}).verify_files(["savedmodel"])
+    (run / second).write_bytes(SAVED[second])
+    (run / "palm.keras").write_bytes(b"p")  # present, but its export listed no hash for it
+    with pytest.raises(ModelError, match=r"no hash listed for palm\.keras"):
+        runs.Run(run, {"files_sha256": listed}).verify_files(["weights.h5", "palm.keras"])
+    (run / "weights.h5").unlink()
+    with pytest.raises(ModelError, match=r"weights\.h5: listed in metadata\.json but missing"):
+        runs.Run(run, {"files_sha256": listed}).verify_files(["weights.h5"])
+
+
+def shipped_metadata() -> dict:
+    return json.loads((Path(__file__).resolve().parents[1] / "models" / "general" / "metadata.json").read_text())
+
+
+def metadata_run(tmp_path: Path, meta: dict) -> Path:
+    run = tmp_path / "meta"
+    run.mkdir(exist_ok=True)
+    (run / "metadata.json").write_text(json.dumps(meta))
+    return run
+
+
+@pytest.mark.parametrize(
+    "change, accepted",
+    [
+        (lambda m: m["input_shape"].__setitem__(0, 4096), True),  # the largest dimension read
+        (lambda m: m["input_shape"].__setitem__(0, 4097), False),
+        (lambda m: m["input_shape"].__setitem__(0, True), False),  # a boolean is no frame count
+        (lambda m: m["marker_frequencies_hz"].__setitem__(0, 1000.0), True),  # the band's lower edge, 1 kHz
+        (lambda m: m["marker_frequencies_hz"].__setitem__(0, 999.9), False),
+        (lambda m: m["marker_frequencies_hz"].__setitem__(0, 255_999.0), True),  # below Nyquist, 256 kHz
+        (lambda m: m["marker_frequencies_hz"].__setitem__(0, 256_000.0), False),
+        (lambda m: m["marker_frequencies_hz"].__setitem__(1, m["marker_frequencies_hz"][0]), False),  # two alike
+    ],
+)
+def test_metadata_boundaries_accept_just_inside_and_refuse_just_outside(tmp_path, change, accepted):
+    """input_shape's frames 1 to 4096 (an integer, not a boolean); marker frequencies distinct, from 1 kHz (a bin
+    of the 1 ms block) to below half the 512 kS/s ADC rate."""
+    meta = shipped_metadata()
+    change(meta)
+    run = metadata_run(tmp_path, meta)
+    if accepted:
+        assert runs.read_metadata(run)["input_shape"] == meta["input_shape"]
+    else:
+        with pytest.raises(ModelError, match="input_shape|marker_frequencies_hz"):
+            runs.read_metadata(run)
+
+
+def test_a_run_from_before_weights_h5_is_finished_by_every_file_it_lists(tmp_path):
+    """No weights.h5 listed: every file the export listed is checked (the two .keras files here), so the run is
+    finished while they match and a ModelError naming the changed one after."""
+    meta = shipped_metadata()
+    run = metadata_run(tmp_path, meta)
+    (run / "palm.keras").write_bytes(b"p")
+    (run / "fingers.keras").write_bytes(b"f")
+    meta["files_sha256"] = {"palm.keras": sha(b"p"), "fingers.keras": sha(b"f")}
+    (run / "metadata.json").write_text(json.dumps(meta))
+    assert runs.finished(run)
+    (run / "fingers.keras").write_bytes(b"changed")
+    with pytest.raises(ModelError, match=r"fingers\.keras: SHA-256"):
+        runs.finished(run)
+    assert not runs.finished(tmp_path / "nothing-here")
+
+
+def test_newest_is_the_last_finished_run_the_references_and_broken_runs_passed_over(tmp_path):
+    import os
+
+    models = tmp_path / "models"
+    times = {"older": 1_000, "newer": 2_000, "general": 3_000, "broken": 4_000}  # metadata.json mtimes, s
+    for name, mtime in times.items():
+        run = models / name
+        run.mkdir(parents=True)
+        (run / "weights.h5").write_bytes(name.encode())
+        meta = shipped_metadata()
+        meta["files_sha256"] = {"weights.h5": sha(b"other" if name == "broken" else name.encode())}
+        (run / "metadata.json").write_text(json.dumps(meta))
+        os.utime(run / "metadata.json", (mtime, mtime))
+    assert runs.newest(models) == "newer"
+    assert runs.newest(tmp_path / "empty", fallback="paper") == "paper"
+
+
+def test_each_runtime_may_serve_its_own_portable_file_and_auto_either():
+    assert runs.portable_files_for("auto") == ["model.tflite", "model.onnx"]
+    assert runs.portable_files_for("litert") == ["model.tflite"]
+    assert runs.portable_files_for("onnx") == ["model.onnx"]
+    assert runs.portable_files_for("tf") == []
+
+
+# -- the derived files' check and what is derived ----------------------------------------------------------------
+
+
+class FixedOutputs:
+    """A portable runtime whose serve gives fixed outputs (the derived file's, for _parity)."""
+
+    outputs: dict = {}
+
+    def __init__(self, run) -> None:
+        pass
+
+    def serve(self, windows):
+        return self.outputs
+
+
+def reference_outputs(n: int = 8) -> dict:
+    import numpy as np
+
+    rng = np.random.default_rng(4)
+    return {key: rng.normal(0.0, 1.0, (n, size)) for key, size in runs.OUTPUT_SIZES.items()}
+
+
+@pytest.mark.parametrize("key", list(runs.OUTPUT_SIZES))
+def test_a_derived_file_passes_its_check_within_the_tolerance_and_fails_by_one_value_beyond_it(
+    tmp_path, monkeypatch, key
+):
+    """Every output within TOLERANCE of the weights' models passes; one value of one window twice the tolerance
+    off (the mean difference far below it) or NaN fails, naming that output."""
+    import numpy as np
+
+    from maghand.net import derived, portable_runtimes
+
+    monkeypatch.setitem(portable_runtimes.PORTABLE, "onnx", FixedOutputs)
+    reference = reference_outputs()
+    scratch = runs.Run(tmp_path, {})
+    windows = np.zeros((8, 6, 7, 32), np.float32)
+    tol = derived.TOLERANCE[key]
+    close = {k: v + 0.5 * derived.TOLERANCE[k] for k, v in reference.items()}
+    monkeypatch.setattr(FixedOutputs, "outputs", close)
+    assert derived._parity(scratch, "model.onnx", windows, reference) is None
+    for bad in (2 * tol, np.nan):
+        off = {k: v.copy() for k, v in reference.items()}
+        off[key][3, 1] += bad
+        monkeypatch.setattr(FixedOutputs, "outputs", off)
+        assert derived._parity(scratch, "model.onnx", windows, reference) == key
+
+
+def test_ensure_derives_only_the_files_asked_for(tmp_path):
+    """A run exported with model.onnx (listed and present) and no weights: asked for model.onnx there is nothing
+    to derive (the run comes back as it was, no TensorFlow); asked for model.tflite it must be derived, and the
+    run lists no weights.h5 to derive it from."""
+    from maghand.net.derived import ensure
+
+    run = make_run(tmp_path, {"model.onnx": b"onnx"})
+    opened = runs.Run(run, {"files_sha256": {"model.onnx": sha(b"onnx")}})
+    assert ensure(opened, ["model.onnx"]) is opened
+    with pytest.raises(ModelError, match=r"model\.tflite missing, and the run lists no weights\.h5"):
+        ensure(opened, ["model.tflite"])
+
+
+# -- the TensorFlow estimator's input checks and batching (its serving function stood in) ------------------------
+
+
+def estimator_serving_by_hand():
+    """A PoseEstimator whose serving function is arithmetic on each window: position its first three values, the
+    quaternion the next four, the angles the 25 after (so each output row names its window)."""
+    import numpy as np
+
+    from maghand.net.estimator import PoseEstimator
+
+    estimator = PoseEstimator.__new__(PoseEstimator)
+    estimator.window_shape = (6, 7, 32)
+
+    def serve(x):
+        flat = np.asarray(x).reshape(len(x), -1)
+        return {"palm_position": flat[:, :3], "palm_quaternion": flat[:, 3:7], "finger_angles": flat[:, 7:32]}
+
+    estimator._serve = serve
+    return estimator
+
+
+def test_the_estimator_serves_every_window_once_in_batches_and_refuses_nan_or_another_shape():
+    import numpy as np
+
+    estimator = estimator_serving_by_hand()
+    x = np.random.default_rng(2).normal(0, 1e-3, (5, 6, 7, 32)).astype(np.float32)
+    pose = runs.pose_vector(estimator.predict_parts(x, batch_size=2))
+    np.testing.assert_array_equal(pose, x.reshape(5, -1)[:, :32].astype(np.float64))  # 2 + 2 + 1 windows
+    np.testing.assert_array_equal(estimator.predict(x), x.reshape(5, -1)[:, :32])
+    bad = x.copy()
+    bad[4, 5, 6, 31] = np.nan  # one value of the last window
+    with pytest.raises(ValueError, match="NaN or infinite"):
+        estimator.predict_parts(bad)
+    with pytest.raises(ValueError, match=r"voltage windows must be \(N, 6, 7, 32\)"):
+        estimator.predict_parts(x[:, :5])

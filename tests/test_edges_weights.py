@@ -98,3 +98,22 @@ def test_write_weights_stores_each_distinct_array_once_under_its_digest(tmp_path
             np.testing.assert_array_equal(f["arrays"][digest(value)][()], value)
     lookup = weights_lookup(path)
     np.testing.assert_array_equal(lookup("fingers/_operations/1/kernel"), head_kernel)
+
+
+def test_an_array_of_another_shape_is_refused_even_with_as_many_values(tmp_path):
+    """assign: a kernel stored (2, 3) for a layer that needs (3, 2) holds six values like the right one, yet is
+    another weight (transposed): a WeightsError naming the place and both shapes; the right shape is assigned."""
+    import keras
+
+    from maghand.net.weights import assign
+
+    model = keras.Sequential([keras.Input((3,)), keras.layers.Dense(2, name="d")])
+    kernel, bias = np.arange(6.0).reshape(3, 2), np.array([0.5, -0.5])
+    good = {"palm/_operations/0/kernel": kernel, "palm/_operations/0/bias": bias}
+    assign((model,), good.get, "w.h5")
+    np.testing.assert_array_equal(model.layers[0].kernel.numpy(), kernel)
+    transposed = {**good, "palm/_operations/0/kernel": kernel.T.copy()}
+    with pytest.raises(
+        WeightsError, match=r"w\.h5: palm/_operations/0/kernel has shape \(2, 3\), the model needs \(3, 2\)"
+    ):
+        assign((model,), transposed.get, "w.h5")

@@ -148,3 +148,55 @@ def test_marker_normalize_features_and_their_statistics_equal_numpy_by_hand():
     np.testing.assert_allclose(np.asarray(pattern), windows / rms[..., None], rtol=1e-4, atol=1e-6)
     expected = (np.log(rms) - log_rms.mean(axis=0)) / log_rms.std(axis=0)
     np.testing.assert_allclose(np.asarray(scale), expected, rtol=1e-4, atol=1e-4)
+
+
+def test_the_paper_input_statistics_are_the_current_frames_mean_and_standard_deviation():
+    """set_input_statistics for the ``paper`` architecture (Eq. 1): per marker and coil, the mean and standard
+    deviation over the windows of their last frame (the current one), computed here by hand; the earlier frames,
+    drawn at another scale, must not enter."""
+    import keras
+
+    from maghand.net.generalist import set_input_statistics
+    from maghand.net.layers import Standardize
+
+    rng = np.random.default_rng(8)
+    windows = np.empty((50, 3, 7, 32))
+    windows[:, :-1] = rng.normal(5e-3, 4e-3, (50, 2, 7, 32))  # the history: another mean and spread
+    windows[:, -1] = rng.normal(1e-3, 1e-4, (50, 7, 32)) * np.linspace(0.5, 2.0, 7)[:, None]
+    window = keras.Input((3, 7, 32))
+    network = keras.Model(window, Standardize(7, name="standardize")(window))
+    set_input_statistics(network, windows)
+    last = windows[:, -1]
+    mean = last.sum(axis=0) / 50
+    std = np.sqrt(((last - mean) ** 2).sum(axis=0) / 50)  # the population standard deviation, V (about 1e-4)
+    layer = network.get_layer("standardize")
+    np.testing.assert_allclose(layer.mean.numpy(), mean, rtol=1e-5)
+    np.testing.assert_allclose(layer.std.numpy(), std, rtol=1e-4)
+    out = np.asarray(network(windows.astype("float32")))
+    np.testing.assert_allclose(out[:, -1], (last - mean) / std, rtol=1e-3, atol=1e-3)
+
+
+def test_target_scaling_maps_each_range_to_plus_minus_one_and_decodes_to_the_w_positive_quaternion():
+    """Eq. 2 by hand: the range's low end encodes to -1, its high end to +1, for the palm position and each finger
+    angle; the 6-D rotation is the matrix's first two columns (a quarter turn about z: x -> y, y -> -x); decoding
+    gives the pose back with the quaternion in the w >= 0 hemisphere."""
+    from maghand.net.generalist import TargetScaling
+
+    scaling = TargetScaling(
+        np.array([-0.2, -0.1, 0.0]), np.array([0.2, 0.3, 0.4]), np.full(25, -20.0), np.full(25, 90.0)
+    )
+    pose = np.zeros((3, 32))
+    pose[0, :3], pose[0, 7:] = [-0.2, -0.1, 0.0], -20.0
+    pose[1, :3], pose[1, 7:] = [0.2, 0.3, 0.4], 90.0
+    pose[2, :3], pose[2, 7:] = [0.0, 0.1, 0.2], 35.0  # the middle of each range
+    half = np.sqrt(0.5)
+    pose[:, 3:7] = [0.0, 0.0, half, half]  # 90 degrees about z
+    pose[1, 3:7] *= -1  # the same rotation from the other hemisphere (w < 0)
+    target = scaling.encode(pose)
+    np.testing.assert_allclose(target["palm"][:, :3], [[-1, -1, -1], [1, 1, 1], [0, 0, 0]], atol=1e-6)
+    np.testing.assert_allclose(target["fingers"], np.array([-1.0, 1.0, 0.0])[:, None].repeat(25, 1), atol=1e-6)
+    np.testing.assert_allclose(target["palm"][:, 3:], np.tile([0, 1, 0, -1, 0, 0], (3, 1)), atol=1e-6)
+    decoded = scaling.decode(target["palm"].astype(float), target["fingers"].astype(float))
+    expected = pose.copy()
+    expected[1, 3:7] *= -1
+    np.testing.assert_allclose(decoded, expected, atol=1e-5)

@@ -276,3 +276,13 @@ def test_estimate_lag_is_refine_sessions_filter_smoother_and_the_network_alone_s
     assert not np.allclose(out["3"].extras["estimate"][:, :3], savitzky_golay[:, :3], atol=1e-5)
     np.testing.assert_allclose(out["net3"].extras["estimate"][:, :3], smooth_trajectory(network, 3)[:, :3], atol=2e-6)
     assert not np.allclose(out["net3"].extras["estimate"], network, atol=1e-5)
+
+
+def test_lag_0_passes_every_record_through_at_once_and_a_negative_lag_is_refused():
+    smoother = FixedLag(0)
+    records = [record(0, 0.5), record(1, 0.7, valid=False), record(2, 0.9, gap=3)]
+    out = [smoother.push([r]) for r in records]
+    assert out == [[[{**r, "lag_frames": 0}]] for r in records]  # each frame leaves with its own pose
+    assert smoother.flush() == []
+    with pytest.raises(ValueError, match="lag must be 0 or more frames, got -1"):
+        FixedLag(-1)

@@ -125,6 +125,18 @@ def test_a_gap_as_long_as_the_window_is_held_not_reset():
     assert window.dtype == np.float32 and window is w.push(12, np.zeros((7, 32)))[0]  # one buffer, reused
 
 
+def test_frames_held_over_a_gap_count_toward_a_full_history():
+    """The history is full once the window's oldest slot is no longer start padding: after frames 0 and 1, a gap
+    of two (held), and frames 4 and 5, the window is [0, 1, 1, 1, 4, 5]: frame 0 itself, no padding left."""
+    w = FrameWindow(history=5, max_fill=5)
+    w.push(0, np.zeros((7, 32)))
+    w.push(1, np.ones((7, 32)))
+    window, lost = w.push(4, np.full((7, 32), 4.0))
+    assert lost == 2 and list(window[:, 0, 0]) == [0, 0, 1, 1, 1, 4] and not w.full_history  # one copy of 0 pads
+    window, _ = w.push(5, np.full((7, 32), 5.0))
+    assert list(window[:, 0, 0]) == [0, 1, 1, 1, 4, 5] and w.full_history
+
+
 def test_sequence_wraps():
     w = FrameWindow()
     w.push(2**32 - 1, np.zeros((7, 32)))

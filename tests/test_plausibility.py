@@ -70,3 +70,12 @@ def test_strict_json_records():
 
     record = {"palm_position": finite_list(np.array([np.nan, 1.0, np.inf]), 6)}
     assert json.loads(json.dumps(record, allow_nan=False)) == {"palm_position": [None, 1.0, None]}
+
+
+def test_a_records_values_are_rounded_whether_or_not_one_is_missing():
+    """finite_list rounds to ``decimals`` on both of its paths: every value finite (one call), and a frame with a
+    NaN (value by value, None in its place)."""
+    from maghand.live.plausibility import finite_list
+
+    assert finite_list(np.array([0.1234567, -2.0004999]), 3) == [0.123, -2.0]
+    assert finite_list(np.array([0.1234567, np.nan, -2.0004999, -np.inf]), 3) == [0.123, None, -2.0, None]
