@@ -123,3 +123,17 @@ def test_blend_stays_between_its_ends_and_moves_the_quadrature_background_too():
         half.background_quadrature_v, (a.background_quadrature_v + b.background_quadrature_v) / 2
     )
     np.testing.assert_allclose(half.marker_gains, np.sqrt(a.marker_gains * b.marker_gains))
+
+
+def test_a_session_that_ends_before_its_first_fit_fits_once_at_exit_from_first_fit_frames_on(monkeypatch):
+    """close() with no fit taken: FIRST_FIT_FRAMES frames kept are enough for the fit at exit, one fewer is not."""
+    from maghand.live.autocal import FIRST_FIT_FRAMES
+
+    for kept, fitted in ((FIRST_FIT_FRAMES - 1, False), (FIRST_FIT_FRAMES, True)):
+        online = calibration()
+        calls: list[int] = []
+        monkeypatch.setattr(online, "_take_now", lambda: calls.append(len(online.volts)))
+        for k in range(kept):
+            online.offer(VOLTS, POSE, 1.0, True, device_time_s=k * 0.05)
+        online.close()
+        assert calls == ([FIRST_FIT_FRAMES] if fitted else [])

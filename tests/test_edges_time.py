@@ -319,6 +319,14 @@ def test_a_sample_gives_nan_for_what_a_record_lacks_and_each_hand_in_order():
     assert np.all(np.isnan(sample[34:66])) and sample[66] == 0.0 and np.isnan(sample[67])
 
 
+def test_a_session_without_frames_opens_no_outlet_and_two_frames_give_a_rate(outlet):
+    """close() after no frame at all: nothing to send, so no stream is announced (a consumer would see an empty
+    stream of rate 0). Two frames 1/90 s apart are enough to tell the rate: 90 Hz."""
+    outlet.close()
+    assert FakeOutlet.opened == [] and not outlet.pylsl.StreamInfo.called
+    assert lsl.nominal_rate_hz([5.0, 5.0 + 1 / 90]) == 90.0
+
+
 # -- device-clock rates (maghand.io.timeline) --------------------------------------------------------------------
 
 

@@ -378,3 +378,41 @@ def test_the_estimator_serves_every_window_once_in_batches_and_refuses_nan_or_an
         estimator.predict_parts(bad)
     with pytest.raises(ValueError, match=r"voltage windows must be \(N, 6, 7, 32\)"):
         estimator.predict_parts(x[:, :5])
+
+
+def test_a_derived_record_that_is_not_one_is_no_record(tmp_path):
+    """derived.json absent, not JSON, not an object, or with files that are not a map: {} (nothing derived
+    here, so each file is derived again), never an error at start-up; a record of the right form is kept."""
+    run = make_run(tmp_path, {"weights.h5": b"w"})
+    assert runs.derived_record(run) == {}
+    for text in ("{not json", "[1, 2]", json.dumps({"weights_sha256": sha(b"w"), "files": ["model.onnx"]})):
+        (run / "derived.json").write_text(text)
+        assert runs.derived_record(run) == {}, text
+    good = {"weights_sha256": sha(b"w"), "files": {"model.onnx": sha(b"onnx")}}
+    (run / "derived.json").write_text(json.dumps(good))
+    assert runs.derived_record(run) == good
+
+
+def test_the_record_of_derived_files_holds_only_those_of_the_current_weights():
+    """derived_files: the hashes derived.json records while its weights hash is the one metadata.json lists; after
+    a retrain (another hash listed) none, so every file is derived again; the record written names the listed
+    weights."""
+    files = {"model.onnx": sha(b"onnx")}
+    record = {"weights_sha256": sha(b"w"), "files": files}
+    assert runs.Run(Path("r"), {"files_sha256": {"weights.h5": sha(b"w")}}, record).derived_files() == files
+    assert runs.Run(Path("r"), {"files_sha256": {"weights.h5": sha(b"new")}}, record).derived_files() == {}
+    text = runs.Run(Path("r"), {"files_sha256": {"weights.h5": sha(b"new")}}).derived_json(files, {"onnx": "1"})
+    assert json.loads(text) == {"weights_sha256": sha(b"new"), "files": files, "versions": {"onnx": "1"}}
+
+
+def test_the_check_windows_are_the_same_on_every_call_and_a_few_millivolts():
+    """The parity windows are fixed (seeded): a derived file checked on one machine is checked on the same numbers
+    on another. Log-normal about 2 mV: positive, median within a factor 1.2 of 2e-3 V."""
+    import numpy as np
+
+    from maghand.net.derived import check_windows
+
+    a, b = check_windows((6, 7, 32)), check_windows((6, 7, 32))
+    assert a.shape == (8, 6, 7, 32) and a.dtype == np.float32
+    np.testing.assert_array_equal(a, b)
+    assert a.min() > 0 and 2e-3 / 1.2 < np.median(a) < 2e-3 * 1.2

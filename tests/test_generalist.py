@@ -200,3 +200,38 @@ def test_target_scaling_maps_each_range_to_plus_minus_one_and_decodes_to_the_w_p
     expected = pose.copy()
     expected[1, 3:7] *= -1
     np.testing.assert_allclose(decoded, expected, atol=1e-5)
+
+
+def test_a_marker_of_constant_amplitude_gets_the_floor_spread_not_a_division_by_zero():
+    """A marker whose RMS is the same in every window (here marker 0, a fixed pattern) has no log-RMS spread: its
+    statistic is held at the floor, 1e-3, so its scale stays finite; the other markers keep their own spread."""
+    import keras
+
+    from maghand.net.generalist import set_input_statistics
+    from maghand.net.layers import MarkerNormalize
+
+    rng = np.random.default_rng(5)
+    windows = 10.0 ** rng.uniform(-5, -3, (30, 2, 4, 1)) * rng.standard_normal((30, 2, 4, 32))
+    windows[:, :, 0] = 1e-3 * np.sin(np.arange(32))  # the same 32 values in every window
+    window = keras.Input((2, 4, 32))
+    network = keras.Model(window, MarkerNormalize(4, name="marker_normalize")(window))
+    set_input_statistics(network, windows)
+    std = network.get_layer("marker_normalize").log_std.numpy()
+    assert std[0] == pytest.approx(1e-3) and np.all(std[1:] > 0.1)
+    _, scale = network(windows.astype("float32"))
+    assert np.all(np.isfinite(np.asarray(scale)))
+
+
+def test_target_ranges_follow_the_motion_on_each_axis_and_hold_every_generated_pose():
+    """for_motion: x and y from the motion's own ranges (distinct here), z from 0; the finger ranges are the joint
+    limits, so every finger angle of a generated session encodes within [-1, 1]."""
+    from maghand.net.generalist import TargetScaling
+
+    motion = GeneralMotion(x_range=(-0.08, 0.12), y_range=(-0.03, 0.05))
+    scaling = TargetScaling.for_motion(motion)
+    np.testing.assert_array_equal(scaling.position_low[:2], [-0.08, -0.03])
+    np.testing.assert_array_equal(scaling.position_high[:2], [0.12, 0.05])
+    assert scaling.position_low[2] == 0.0 and scaling.position_high[2] > motion.z_range[1]
+    pose = generate("general", 600, np.random.default_rng(2), HandModel(), 30.0)
+    target = TargetScaling.for_motion().encode(pose)
+    assert np.abs(target["fingers"]).max() <= 1 + 1e-6

@@ -137,6 +137,16 @@ def test_frames_held_over_a_gap_count_toward_a_full_history():
     assert list(window[:, 0, 0]) == [0, 1, 1, 1, 4, 5] and w.full_history
 
 
+def test_a_frame_of_another_marker_count_restarts_the_window_in_its_own_shape():
+    """A device that comes back with another marker count (a reconfigured unit): the window restarts, filled with
+    the new frame in the new shape, as at the start."""
+    w = FrameWindow()
+    for k in range(3):
+        w.push(k, np.full((7, 32), float(k)))
+    window, lost = w.push(3, np.full((5, 32), 9.0))
+    assert lost == 0 and window.shape == (6, 5, 32) and np.all(window == 9.0) and not w.full_history
+
+
 def test_sequence_wraps():
     w = FrameWindow()
     w.push(2**32 - 1, np.zeros((7, 32)))

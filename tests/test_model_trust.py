@@ -445,3 +445,28 @@ def test_the_shipped_weights_absent_from_the_hash_list_are_refused_by_load(tmp_p
     (run / "metadata.json").write_text(json.dumps(meta))
     with pytest.raises(ModelError, match="no hash listed for weights.h5"):
         load(run)
+
+
+def test_a_model_whose_outputs_break_the_contract_is_refused_at_load(monkeypatch):
+    """Whatever the weights source, the served function's outputs are checked once on a zero window: names and
+    sizes as the contract's (position 3, quaternion 4, angles 25). Served here by stand-ins, one giving 24 angles."""
+    from maghand.net.estimator import PoseEstimator
+    from maghand.net.run import open_run
+
+    def serving(angles: int):
+        def serve(x):
+            n = len(x)
+            return {
+                "palm_position": np.zeros((n, 3)),
+                "palm_quaternion": np.zeros((n, 4)),
+                "finger_angles": np.zeros((n, angles)),
+            }
+
+        return lambda self, source: serve
+
+    monkeypatch.setattr(PoseEstimator, "_safe_serve", serving(24))
+    with pytest.raises(ModelError, match=r"the model's outputs are .*'finger_angles': \(1, 24\)"):
+        PoseEstimator.from_verified(open_run(PAPER), False, "weights.h5")
+    monkeypatch.setattr(PoseEstimator, "_safe_serve", serving(25))
+    estimator = PoseEstimator.from_verified(open_run(PAPER), False, "weights.h5")
+    assert estimator.predict(np.zeros((2, 6, 7, 32))).shape == (2, 32)
