@@ -927,6 +927,13 @@ MUTANTS = (
         "if self._buffer is None:",
         ("tests/test_live_protocol.py",),
     ),
+    Mutant(
+        "generalist input layer: the per-frame log RMS without its square root",
+        "maghand/net/layers.py",
+        "rms = ops.sqrt(ops.mean(ops.square(x), axis=-1) + self.floor_v**2)",
+        "rms = ops.mean(ops.square(x), axis=-1) + self.floor_v**2",
+        ("tests/test_generalist.py",),
+    ),
 )
 
 

@@ -365,6 +365,9 @@ def estimator_serving_by_hand():
 
 
 def test_the_estimator_serves_every_window_once_in_batches_and_refuses_nan_or_another_shape():
+    """predict_parts in batches of 2 over 5 windows (2 + 2 + 1): each window's outputs once, in order (each row
+    is its own window's first 32 values, read here with numpy); one NaN anywhere, or windows of another shape,
+    a ValueError before anything is served."""
     import numpy as np
 
     estimator = estimator_serving_by_hand()

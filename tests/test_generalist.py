@@ -200,6 +200,13 @@ def test_target_scaling_maps_each_range_to_plus_minus_one_and_decodes_to_the_w_p
     expected = pose.copy()
     expected[1, 3:7] *= -1
     np.testing.assert_allclose(decoded, expected, atol=1e-5)
+    # 200 degrees about z: the half-angle quaternion (0, 0, sin 100, cos 100) has w < 0; decoded, the same turn
+    # as (0, 0, -sin 100, -cos 100), whose w is +0.174
+    turn = np.radians(100.0)
+    pose[:, 3:7] = [0.0, 0.0, np.sin(turn), np.cos(turn)]
+    target = scaling.encode(pose)
+    decoded = scaling.decode(target["palm"].astype(float), target["fingers"].astype(float))
+    np.testing.assert_allclose(decoded[:, 3:7], np.tile([0.0, 0.0, -np.sin(turn), -np.cos(turn)], (3, 1)), atol=1e-5)
 
 
 def test_a_marker_of_constant_amplitude_gets_the_floor_spread_not_a_division_by_zero():
