@@ -229,7 +229,7 @@ def test_a_marker_of_constant_amplitude_gets_the_floor_spread_not_a_division_by_
     assert np.all(np.isfinite(np.asarray(scale)))
 
 
-def test_target_ranges_follow_the_motion_on_each_axis_and_hold_every_generated_pose():
+def test_target_ranges_follow_the_motion_on_each_axis_and_hold_every_generated_finger_angle():
     """for_motion: x and y from the motion's own ranges (distinct here), z from 0; the finger ranges are the joint
     limits, so every finger angle of a generated session encodes within [-1, 1]."""
     from maghand.net.generalist import TargetScaling
