@@ -188,10 +188,10 @@ MUTANTS = (
     ),
     Mutant(
         "field check: chi-square per 32 channels, not per 27 degrees of freedom",
-        "maghand/live/consistency.py",
-        "chi2 = np.sum(after**2, axis=1) / (volts.shape[1] - 5)",
-        "chi2 = np.sum(after**2, axis=1) / volts.shape[1]",
-        ("tests/test_consistency.py",),
+        "maghand/forward/kernels.py",
+        "chi2[k] = np.sum((resid - predicted) ** 2) / (n_coils - 5)",
+        "chi2[k] = np.sum((resid - predicted) ** 2) / n_coils",
+        ("tests/test_edges_consistency.py", "tests/test_consistency.py"),
     ),
     # the forward model and the refined estimator
     Mutant(

@@ -84,3 +84,62 @@ def test_a_frame_scores_the_mean_of_its_markers_so_one_bent_marker_shows():
     assert np.median(result.per_marker) < check.threshold
     assert result.score == pytest.approx(result.per_marker.sum() / rec.n_markers, rel=1e-12)
     assert result.score > check.threshold
+
+
+def numpy_marker_step(model, volts, positions, axes, markers, sigma, max_step_m):
+    """The damped Gauss-Newton step of single-marker fits in numpy, from maghand.classical.inverse.MarkerModel's
+    fields with the position derivatives by central differences (the check's route before it was compiled):
+    the reference maghand.forward.kernels.marker_step is held to."""
+    from maghand.classical.inverse import tangent_basis
+
+    d_pos, d_axis, v = model.gradients(markers, positions, axes, central=True, with_voltages=True)
+    u, w = tangent_basis(axes)
+    jac = (
+        np.concatenate(
+            [d_pos, np.einsum("kjc,kc->kj", d_axis, u)[..., None], np.einsum("kjc,kc->kj", d_axis, w)[..., None]],
+            axis=-1,
+        )
+        / sigma
+    )
+    resid = (volts[markers] - v) / sigma
+    normal = np.einsum("kja,kjb->kab", jac, jac)
+    normal += (1e-6 * np.trace(normal, axis1=1, axis2=2)[:, None, None] + 1e-12) * np.eye(5)
+    delta = np.linalg.solve(normal, np.einsum("kja,kj->ka", jac, resid)[..., None])[..., 0]
+    predicted = np.einsum("kja,ka->kj", jac, delta)
+    chi2 = np.sum((resid - predicted) ** 2, axis=1) / (volts.shape[1] - 5)
+    shrink = np.minimum(1.0, max_step_m / np.maximum(np.linalg.norm(delta[:, :3], axis=1), 1e-12))[:, None]
+    new_axes = axes + shrink * (delta[:, 3:4] * u + delta[:, 4:5] * w)
+    new_axes /= np.linalg.norm(new_axes, axis=1, keepdims=True)
+    return chi2, positions + shrink * delta[:, :3], new_axes, np.sum(predicted**2, axis=1)
+
+
+@pytest.mark.parametrize("max_step_m", [0.02, 1e-4])
+def test_the_compiled_step_is_the_numpy_gauss_newton_step(max_step_m):
+    """Markers 2 mm and a few degrees off their true poses, on a unit with gains: the compiled step's chi-square
+    after the step (per 27 degrees of freedom), new poses and expected gain equal the numpy step's with central
+    differences (to their truncation, 1e-6 relative); with a 0.1 mm bound the position step is clipped to it."""
+    from maghand.forward import kernels
+    from maghand.live.consistency import MAX_STEP_M
+    from maghand.sim.units import unit_session
+
+    sim, rec = unit_session(2, 20, seed=3)
+    check = FieldConsistency(sim)
+    rng = np.random.default_rng(4)
+    positions, axes = check._from_pose(rec.pose_true[5])
+    positions = positions + rng.normal(0.0, 2e-3, positions.shape)
+    axes = axes + rng.normal(0.0, 0.05, axes.shape)
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    markers = np.array([0, 2, 3, 6])  # a subset, in the check's own order of calls
+    volts = rec.voltages[5]
+    expected = numpy_marker_step(
+        check.model, volts, positions[markers], axes[markers], markers, check.sigma, max_step_m
+    )
+    args = (volts[markers], positions[markers], axes[markers], check.model.omega_gain[markers], check.model.coil_gains)
+    got = kernels.marker_step(*args, check.forward.loop_arrays, check.sigma, max_step_m)
+    if max_step_m == MAX_STEP_M:  # the check's own step is this one
+        for have, want in zip(check._step(volts, positions[markers], axes[markers], markers), got):
+            np.testing.assert_array_equal(have, want)
+    for have, want in zip(got, expected):
+        np.testing.assert_allclose(have, want, rtol=1e-5, atol=1e-9)
+    moved = np.linalg.norm(got[1] - positions[markers], axis=1)
+    assert np.all(moved <= max_step_m * (1 + 1e-9)) and (max_step_m > 0.01 or np.allclose(moved, max_step_m))

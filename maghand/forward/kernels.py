@@ -553,3 +553,66 @@ def batch_voltages(poses, hand, loops, gains):
         # bool(): one compiled specialisation (the module docstring)
         out[k] = pose_voltages(poses[k], hand, loops, gains, bool(False))[0]
     return out
+
+
+@njit(cache=True)
+def marker_step(volts, positions, axes, omega_gain, coil_gains, loops, sigma, max_step_m):
+    """One damped Gauss-Newton step of single-marker fits (maghand.live.consistency): markers k with voltages
+    ``volts`` (K, 32) V, at ``positions`` (K, 3) m with unit ``axes`` (K, 3), moment gains ``omega_gain`` (K,) and
+    the unit's ``coil_gains`` (32,), over the tracker's ``loops`` (:class:`LoopArrays`, channel 0 the excitation).
+
+    V_kj = c_k (B_ex . n)(b_j . n) g_j with the analytic position gradient (dB/dx of :func:`channel_fields`) and
+    dV/dn = c g_j [(b_j . n) B_ex + (B_ex . n) b_j] along the axis's tangent basis (u, w) of
+    maghand.classical.inverse.tangent_basis: five parameters per marker, in noise units (``sigma`` V).
+    Returns the linearised chi-square after the step per degree of freedom (K,), the new positions (K, 3) (the
+    step's position part clipped to ``max_step_m``), the new axes (K, 3) and the chi-square the step is expected
+    to remove (K,). Compiled because the numpy route spent 88 % of its 0.5 ms per step in call overhead on
+    seven markers."""
+    k_markers, n_coils = volts.shape
+    b, g = channel_fields(positions, loops, n_coils + 1)
+    chi2 = np.empty(k_markers)
+    gain = np.empty(k_markers)
+    new_positions = np.empty((k_markers, 3))
+    new_axes = np.empty((k_markers, 3))
+    jac = np.empty((n_coils, 5))
+    resid = np.empty(n_coils)
+    for k in range(k_markers):
+        n = axes[k]
+        # tangent basis: u = n x h / |n x h| with h = z unless n is near z, then x; w = n x u
+        h = np.array([0.0, 0.0, 1.0]) if abs(n[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+        u = np.array([n[1] * h[2] - n[2] * h[1], n[2] * h[0] - n[0] * h[2], n[0] * h[1] - n[1] * h[0]])
+        u /= math.sqrt(u[0] * u[0] + u[1] * u[1] + u[2] * u[2])
+        w = np.array([n[1] * u[2] - n[2] * u[1], n[2] * u[0] - n[0] * u[2], n[0] * u[1] - n[1] * u[0]])
+        be = b[k, 0]
+        along_ex = be[0] * n[0] + be[1] * n[1] + be[2] * n[2]
+        d_ex = np.empty(3)  # d(B_ex . n)/dx_l = n . G_ex[:, l]
+        for col in range(3):
+            d_ex[col] = n[0] * g[k, 0, 0, col] + n[1] * g[k, 0, 1, col] + n[2] * g[k, 0, 2, col]
+        c = omega_gain[k]
+        for j in range(n_coils):
+            bj = b[k, 1 + j]
+            along = bj[0] * n[0] + bj[1] * n[1] + bj[2] * n[2]
+            scale = c * coil_gains[j] / sigma
+            resid[j] = volts[k, j] / sigma - scale * along_ex * along
+            for col in range(3):
+                d_pick = n[0] * g[k, 1 + j, 0, col] + n[1] * g[k, 1 + j, 1, col] + n[2] * g[k, 1 + j, 2, col]
+                jac[j, col] = scale * (d_ex[col] * along + along_ex * d_pick)
+            dn0 = scale * (along * be[0] + along_ex * bj[0])
+            dn1 = scale * (along * be[1] + along_ex * bj[1])
+            dn2 = scale * (along * be[2] + along_ex * bj[2])
+            jac[j, 3] = dn0 * u[0] + dn1 * u[1] + dn2 * u[2]
+            jac[j, 4] = dn0 * w[0] + dn1 * w[1] + dn2 * w[2]
+        normal = jac.T @ jac
+        trace = normal[0, 0] + normal[1, 1] + normal[2, 2] + normal[3, 3] + normal[4, 4]
+        for a in range(5):
+            normal[a, a] += 1e-6 * trace + 1e-12
+        delta = np.linalg.solve(normal, jac.T @ resid)
+        predicted = jac @ delta
+        gain[k] = np.sum(predicted**2)
+        chi2[k] = np.sum((resid - predicted) ** 2) / (n_coils - 5)
+        step = math.sqrt(delta[0] ** 2 + delta[1] ** 2 + delta[2] ** 2)
+        shrink = min(1.0, max_step_m / max(step, 1e-12))
+        moved = n + shrink * (delta[3] * u + delta[4] * w)
+        new_axes[k] = moved / math.sqrt(moved[0] ** 2 + moved[1] ** 2 + moved[2] ** 2)
+        new_positions[k] = positions[k] + shrink * delta[:3]
+    return chi2, new_positions, new_axes, gain

@@ -9,8 +9,9 @@ from the markers of the network's pose), and scores the frame by the fit's
 reduced chi-square in units of the noise: about 1 when the physics explains
 the frame, far above where an object adds a field that no marker pose can
 produce. A few Gauss-Newton steps per frame (the markers move little between
-frames; the chi-square of the last, linearised step) keep it within the
-adapter's budget; a marker that still scores high gets more steps, then a
+frames; the chi-square of the last, linearised step; compiled, with the
+analytic field gradient: maghand.forward.kernels.marker_step) keep it within
+the adapter's budget; a marker that still scores high gets more steps, then a
 refit from the network's pose and from a coarse grid, before the frame is
 called distorted.
 
@@ -25,7 +26,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from maghand.classical.inverse import MarkerModel, grid_patterns, tangent_basis
+from maghand.classical.inverse import MarkerModel, grid_patterns
+from maghand.forward import kernels
 from maghand.forward.hand import HandModel
 from maghand.forward.model import ForwardModel, forward_of
 from maghand.live.plausibility import DISTORTION_THRESHOLD, UNCALIBRATED_THRESHOLD  # noqa: F401 (defined with the checks)
@@ -83,6 +85,8 @@ class FieldConsistency:
             raise ValueError(f"noise sigma must be a positive voltage, got {noise_v!r} V")
         self.threshold = threshold
         self.markers = np.arange(self.forward.n_markers)
+        self._omega_gain = np.ascontiguousarray(self.model.omega_gain, dtype=float)
+        self._coil_gains = np.ascontiguousarray(self.model.coil_gains, dtype=float)
         self._state: tuple[np.ndarray, np.ndarray] | None = None
         self._previous: np.ndarray | None = None
         self._streak = 0  # frames in a row scored above the threshold
@@ -96,30 +100,19 @@ class FieldConsistency:
         self._streak = 0
 
     def _step(self, volts: np.ndarray, positions: np.ndarray, axes: np.ndarray, markers: np.ndarray):
-        """One damped Gauss-Newton step for the given markers: the linearised chi-square after it (K,), the new
-        positions (K, 3) and axes (K, 3), and the chi-square the step is expected to remove (K,)."""
-        d_pos, d_axis, model = self.model.gradients(markers, positions, axes, central=False, with_voltages=True)
-        u, w = tangent_basis(axes)
-        jac = (
-            np.concatenate(
-                [d_pos, np.einsum("kjc,kc->kj", d_axis, u)[..., None], np.einsum("kjc,kc->kj", d_axis, w)[..., None]],
-                axis=-1,
-            )
-            / self.sigma
-        )  # (K, 32, 5)
-        resid = (volts[markers] - model) / self.sigma  # (K, 32)
-        normal = np.einsum("kja,kjb->kab", jac, jac)
-        damping = 1e-6 * np.trace(normal, axis1=1, axis2=2)[:, None, None] * np.eye(5) + 1e-12 * np.eye(5)
-        delta = np.linalg.solve(normal + damping, np.einsum("kja,kj->ka", jac, resid)[..., None])[..., 0]
-        predicted = np.einsum("kja,ka->kj", jac, delta)
-        after = resid - predicted
-        gain = np.sum(predicted**2, axis=1)  # the chi-square the step is expected to remove
-        step = np.linalg.norm(delta[:, :3], axis=1)
-        delta = delta * np.minimum(1.0, MAX_STEP_M / np.maximum(step, 1e-12))[:, None]
-        new_axes = axes + delta[:, 3:4] * u + delta[:, 4:5] * w
-        new_axes /= np.linalg.norm(new_axes, axis=1, keepdims=True)
-        chi2 = np.sum(after**2, axis=1) / (volts.shape[1] - 5)
-        return chi2, positions + delta[:, :3], new_axes, gain
+        """One damped Gauss-Newton step for the given markers (maghand.forward.kernels.marker_step, compiled): the
+        linearised chi-square after it (K,), the new positions (K, 3) and axes (K, 3), and the chi-square the step
+        is expected to remove (K,)."""
+        return kernels.marker_step(
+            np.ascontiguousarray(volts[markers], dtype=float),
+            np.ascontiguousarray(positions, dtype=float),
+            np.ascontiguousarray(axes, dtype=float),
+            self._omega_gain[markers],
+            self._coil_gains,
+            self.forward.loop_arrays,
+            self.sigma,
+            MAX_STEP_M,
+        )
 
     def _global_start(self, volts: np.ndarray, markers: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The best candidate of maghand.classical.inverse's search grid for each given marker; the grid's coil
