@@ -56,7 +56,7 @@ MODULES = {
     "maghand/io/clock.py": ("tests/test_edges_time.py", "tests/test_recorder_parts.py"),
     "maghand/io/timeline.py": ("tests/test_edges_time.py", "tests/test_exports.py"),
     "maghand/io/outputs.py": ("tests/test_outputs.py",),
-    "maghand/io/safe.py": ("tests/test_io_safe.py",),
+    "maghand/io/safe.py": ("tests/test_io_safe.py", "tests/test_edges_io.py"),
     "maghand/io/hdf5.py": ("tests/test_weights.py", "tests/test_edges_weights.py", "tests/test_edges_recording.py"),
     "maghand/io/recording.py": ("tests/test_edges_recording.py", "tests/test_recording_faults.py"),
     "maghand/io/streaming.py": ("tests/test_recording_faults.py", "tests/test_edges_time.py"),
@@ -77,6 +77,14 @@ MODULES = {
     "maghand/forward/kernels.py": ("tests/test_forward.py", "tests/test_coupling_model.py"),
     "maghand/classical/selfcal.py": ("tests/test_selfcal.py", "tests/test_edges_selfcal.py"),
     "maghand/classical/refined.py": ("tests/test_refined.py", "tests/test_filter.py"),
+    # the recorder (issue 39: the live recording path)
+    "maghand/record/align.py": ("tests/test_edges_record.py", "tests/test_recorder_parts.py"),
+    "maghand/record/client.py": ("tests/test_edges_record.py", "tests/test_recorder_parts.py"),
+    "maghand/record/server.py": ("tests/test_edges_record.py", "tests/test_record_server.py"),
+    "maghand/record/wire.py": ("tests/test_edges_record.py", "tests/test_record_server.py"),
+    "maghand/record/importers.py": ("tests/test_edges_record.py", "tests/test_recorder_parts.py"),
+    "maghand/record/optitrack.py": ("tests/test_edges_record.py", "tests/test_recorder_parts.py"),
+    "maghand/record/leap.py": ("tests/test_edges_record.py", "tests/test_recorder_parts.py"),
 }
 #: What the copied tests read besides the package and the tests.
 ALSO_COPY = ("configs", "models/general", "models/paper", "results", "docs", "reproduce", "README.md")

@@ -4,6 +4,8 @@ missing value, one valid sample alone, and the two sources' validity kept apart 
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -70,3 +72,403 @@ def test_a_merged_frame_is_valid_only_where_both_sources_are_and_keeps_each_ones
     else:
         np.testing.assert_allclose(pose[0, 7:], 20.0)
         assert np.isnan(pose[0, :7]).all()
+
+
+def test_the_finger_and_palm_gap_limits_are_each_sources_own():
+    """Samples 0.4 s apart around a frame: a 0.5 s limit bridges them, a 0.1 s one does not; each source takes
+    its own limit (the palm's 0.5 s and the fingers' 0.1 s, then the other way round)."""
+    times, frames = np.array([0.0, 0.4]), np.array([0.2])
+    palm = (times, np.array([[0.0, 0.0, 0.1, 0.0, 0.0, 0.0, 1.0]] * 2), np.ones(2, bool))
+    fingers = (times, np.array([np.full(25, 10.0), np.full(25, 30.0)]), np.ones(2, bool))
+    _, valid, opti, leap = merge_pose(frames, palm, fingers, palm_gap_s=0.5, finger_gap_s=0.1)
+    assert opti.valid[0] and not leap.valid[0] and not valid[0]
+    pose, valid, opti, leap = merge_pose(frames, palm, fingers, palm_gap_s=0.1, finger_gap_s=0.5)
+    assert not opti.valid[0] and leap.valid[0] and not valid[0]
+    np.testing.assert_allclose(pose[0, 7:], 20.0)  # half way from 10 to 30 degrees
+
+
+def test_a_repeated_identical_sample_is_accepted_and_unsorted_samples_refused():
+    """A sample delivered twice (same time, same value) is allowed; times that go back are a ValueError."""
+    values = np.array([[0.0], [1.0], [1.0], [3.0]])
+    out = align(np.array([0.25, 0.75]), np.array([0.0, 0.5, 0.5, 1.0]), values, np.ones(4, bool), LINEAR, 1.0)
+    assert out.valid.all()
+    np.testing.assert_allclose(out.values[:, 0], [0.5, 2.0])  # 0 -> 1 and 1 -> 3, half way
+    with pytest.raises(ValueError, match="sorted"):
+        align(np.array([0.25]), np.array([0.0, 1.0, 0.5]), values[:3], np.ones(3, bool), LINEAR, 1.0)
+
+
+# -- kernel time stamps: the age is subtracted from the read time --------------------------------------------------
+
+
+class StampedDatagrams:
+    """A UDP socket stand-in: each ``recvmsg`` gives the next datagram with a kernel time stamp ``age_s`` before
+    now (CLOCK_REALTIME, as Linux's SO_TIMESTAMPNS), then BlockingIOError."""
+
+    def __init__(self, datagrams, age_s: float):
+        self.datagrams, self.age_s = list(datagrams), age_s
+
+    def recvmsg(self, bufsize, ancbufsize):
+        import socket
+        import struct
+        import time
+
+        from maghand.io.clock import SO_TIMESTAMPNS
+
+        if not self.datagrams:
+            raise BlockingIOError
+        stamp = time.time() - self.age_s
+        seconds = int(stamp)
+        payload = struct.pack("qq", seconds, int((stamp - seconds) * 1e9))
+        return self.datagrams.pop(0), [(socket.SOL_SOCKET, SO_TIMESTAMPNS, payload)], 0, ("127.0.0.1", 1)
+
+    def settimeout(self, timeout):
+        pass
+
+    def setsockopt(self, *args):
+        pass
+
+
+def test_a_leap_datagrams_arrival_is_its_read_time_less_its_kernel_age():
+    """A datagram that waited 0.25 s in the kernel, read at 100 s on the source's clock, arrived at 99.75 s: the
+    Leap source subtracts the age (adding it would stamp every sample twice its age late)."""
+    from maghand.forward.hand import HandModel
+    from maghand.record import leap
+
+    source = object.__new__(leap.EmulatedLeapSource)
+    source.hand, source.clock = HandModel("right"), lambda: 100.0
+    source.counters = {"frames": 0, "malformed": 0}
+    frame = leap.encode_frame(3, 7_000_000, "right", True, "unity", angles_deg=np.full(25, 12.0))
+    source.sock = StampedDatagrams([frame, b"not json"], age_s=0.25)
+    frames = source.read(0.0)
+    assert len(frames) == 1 and source.counters == {"frames": 1, "malformed": 1}
+    assert 99.75 - 0.02 < frames[0].arrival_s <= 99.75
+    assert frames[0].device_time_s == 7.0 and frames[0].frame_id == 3
+    np.testing.assert_allclose(frames[0].finger_angles_deg, 12.0, atol=1e-4)
+
+
+# -- Leap frames and the Motive frame -------------------------------------------------------------------------------
+
+
+def test_a_leap_frame_takes_this_hands_angles_and_reads_microseconds():
+    """A frame with both hands gives the right hand's angles to a right-hand model and the left's to a left-hand
+    one, whichever comes first; the time stamp is in microseconds; a frame with only the other hand is no hand."""
+    from maghand.forward.hand import HandModel
+    from maghand.record.leap import decode_frame
+
+    message = {
+        "id": 9,
+        "timestamp": 2_500_000,
+        "hands": [
+            {"type": "left", "local_euler_deg": [350.0] * 25},  # -10 degrees, Unity's wrapped form
+            {"type": "right", "local_euler_deg": [20.0] * 25},
+        ],
+    }
+    right, left = decode_frame(message, HandModel("right")), decode_frame(message, HandModel("left"))
+    assert right.tracked and left.tracked and right.device_time_s == 2.5 and right.frame_id == 9
+    np.testing.assert_allclose(right.finger_angles_deg, 20.0)
+    np.testing.assert_allclose(left.finger_angles_deg, -10.0)
+    only_left = {**message, "hands": message["hands"][:1]}
+    frame = decode_frame(only_left, HandModel("right"))
+    assert not frame.tracked and frame.finger_angles_deg is None
+
+
+@pytest.mark.parametrize("up", ["y", "z"])
+def test_the_motive_origin_is_subtracted_before_the_axes_are_turned(up):
+    """The array's origin at (1, 2, 3) m in Motive: that point is the array's (0, 0, 0); 0.1 m along Motive's x
+    is 0.1 m along the array's x either way up, 0.1 m along Motive's y is the array's z (Y up) or y (Z up)."""
+    from maghand.record.optitrack import MotiveFrame
+
+    frame = MotiveFrame(up, origin_m=(1.0, 2.0, 3.0))
+    identity = np.tile([0.0, 0.0, 0.0, 1.0], (3, 1))
+    points = np.array([[1.0, 2.0, 3.0], [1.1, 2.0, 3.0], [1.0, 2.1, 3.0]])
+    pos, quat = frame.to_array(points, identity)
+    expect_y = [0.0, 0.0, 0.1] if up == "y" else [0.0, 0.1, 0.0]
+    np.testing.assert_allclose(pos, [[0.0, 0.0, 0.0], [0.1, 0.0, 0.0], expect_y], atol=1e-12)
+    np.testing.assert_allclose(quat, identity, atol=1e-12)
+
+
+def natnet_source(stamped):
+    """A NatNetSource without its client: the palm is rigid body 1, Motive Z up, read-time stamp 7 s."""
+    import queue
+
+    from maghand.record.optitrack import MotiveFrame, NatNetSource
+
+    source = object.__new__(NatNetSource)
+    source.rigid_body_id, source.frame, source._arrival = 1, MotiveFrame("z"), 7.0
+    source.counters = {"frames": 0, "malformed": 0, "missing_body": 0}
+    source._queue, source._stamped = queue.Queue(), stamped
+    return source
+
+
+def natnet_frame(*bodies):
+    from types import SimpleNamespace
+
+    return SimpleNamespace(
+        rigid_bodies=list(bodies), suffix=SimpleNamespace(timestamp=3.5), prefix=SimpleNamespace(frame_number=42)
+    )
+
+
+def test_a_natnet_frames_arrival_is_the_stamp_of_the_socket_that_read_last():
+    """natnet parses each datagram as it reads it, so the frame came on the socket read last (the higher read
+    count), stamped by the kernel; without kernel stamps it is the receiver's read time."""
+    from types import SimpleNamespace
+
+    body = SimpleNamespace(id_num=1, pos=(0.0, 0.0, 0.1), rot=(0.0, 0.0, 0.0, 1.0), tracking_valid=True)
+    for counts, arrival in (((5, 9), 2.0), ((9, 5), 1.0)):
+        sockets = [SimpleNamespace(stamped=True, read_count=c, last_arrival=a) for c, a in zip(counts, (1.0, 2.0))]
+        source = natnet_source(sockets)
+        source._on_frame(natnet_frame(body))
+        sample = source.read(0.0)[0]
+        assert sample.arrival_s == arrival and sample.valid and sample.device_time_s == 3.5
+        np.testing.assert_allclose(sample.position_m, [0.0, 0.0, 0.1])
+    source = natnet_source([SimpleNamespace(stamped=False, read_count=1, last_arrival=float("nan"))] * 2)
+    source._on_frame(natnet_frame(body))
+    assert source.read(0.0)[0].arrival_s == 7.0
+
+
+def test_a_natnet_frame_without_the_palm_or_not_tracked_is_invalid():
+    from types import SimpleNamespace
+
+    source = natnet_source([SimpleNamespace(stamped=True, read_count=1, last_arrival=1.0)])
+    other = SimpleNamespace(id_num=2, pos=(0.0, 0.0, 0.1), rot=(0.0, 0.0, 0.0, 1.0), tracking_valid=True)
+    lost = SimpleNamespace(id_num=1, pos=(0.0, 0.0, 0.1), rot=(0.0, 0.0, 0.0, 1.0), tracking_valid=False)
+    source._on_frame(natnet_frame(other))
+    source._on_frame(natnet_frame(lost))
+    missing, untracked = source.read(0.0)
+    assert not missing.valid and np.isnan(missing.position_m).all() and source.counters["missing_body"] == 1
+    assert not untracked.valid and untracked.frame_number == 42
+
+
+# -- the importers' less-taken formats ----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("units, scale", [("Meters", 1.0), ("Centimeters", 100.0), ("Millimeters", 1000.0)])
+def test_a_motive_csv_in_any_length_unit_reads_as_metres(tmp_path, units, scale):
+    """The same positions written in m, cm and mm (Z up, so the axes are Motive's) read back in metres."""
+    from maghand.record.importers import read_motive_csv
+    from maghand.record.samples import write_motive_csv
+
+    pos_m = np.array([[0.01, -0.02, 0.15], [0.03, 0.04, 0.12]])
+    quat = np.array([[0.0, 0.0, 0.0, 1.0], [0.0, 0.0, np.sin(0.1), np.cos(0.1)]])
+    written = pos_m * (scale if units == "Centimeters" else 1.0)  # the writer itself scales m to mm only
+    write_motive_csv(tmp_path / "t.csv", [0.0, 0.01], written, quat, [True, True], units=units)
+    times, values, valid = read_motive_csv(tmp_path / "t.csv", up="z")
+    assert valid.all()
+    np.testing.assert_allclose(times, [0.0, 0.01])
+    np.testing.assert_allclose(values[:, :3], pos_m, atol=1e-9)
+    np.testing.assert_allclose(values[:, 3:], quat, atol=1e-9)
+
+
+def test_a_leap_csvs_tracked_column_marks_frames_lost_even_with_angles(tmp_path):
+    """A row with ``tracked`` 0 is no hand though its angle cells are filled; Unity's 0..360 angles come back in
+    (-180, 180]; ``time_s`` is read as seconds."""
+    import pandas as pd
+
+    from maghand.forward.hand import HandModel
+    from maghand.pose import FINGER_NAMES
+    from maghand.record.importers import read_leap_log
+
+    table = {"time_s": [1.0, 1.01, 1.02], "tracked": [1, 0, 1]}
+    table.update({name: [350.0, 10.0, 190.0] for name in FINGER_NAMES})
+    pd.DataFrame(table).to_csv(tmp_path / "leap.csv", index=False)
+    times, angles, tracked = read_leap_log(tmp_path / "leap.csv", HandModel("right"))
+    np.testing.assert_array_equal(tracked, [True, False, True])
+    np.testing.assert_allclose(times, [1.0, 1.01, 1.02])
+    np.testing.assert_allclose(angles[[0, 2]], [[-10.0] * 25, [-170.0] * 25])
+
+
+def test_a_frame_log_holding_every_frame_twice_imports_each_once(tmp_path):
+    """A capture that repeats frames (the same device time twice: a re-sent block) keeps one of each."""
+    from maghand.record.importers import import_session
+
+    data = Path(__file__).parent / "data" / "im3d_frames.bin"
+    (tmp_path / "twice.bin").write_bytes(data.read_bytes() * 2)
+    once = import_session(data, None, None)
+    twice = import_session(tmp_path / "twice.bin", None, None)
+    assert twice.n_frames == once.n_frames
+    np.testing.assert_array_equal(twice.time, once.time)
+    np.testing.assert_array_equal(twice.voltages, once.voltages)
+
+
+# -- the record client's pure parts ----------------------------------------------------------------------------
+
+
+def test_frame_number_gaps_count_lost_samples_across_the_counters_wrap():
+    """2^32 - 2, 2^32 - 1, 0, 2: one sample (1) lost, the wrap itself none."""
+    from maghand.record.client import GapCounter
+
+    gaps = GapCounter()
+    for number in (2**32 - 2, 2**32 - 1, 0, 2):
+        gaps(number)
+    assert gaps.lost == 1
+
+
+def test_trimming_a_sample_buffer_keeps_the_last_sample_before_the_time_as_a_bracket():
+    from maghand.record.client import SampleBuffer
+
+    for t, kept in ((2.5, [2.0, 3.0]), (2.0, [1.0, 2.0, 3.0]), (-1.0, [0.0, 1.0, 2.0, 3.0])):
+        buffer = SampleBuffer(1)
+        for s in (0.0, 1.0, 2.0, 3.0):
+            buffer.append(s, [s], s != 1.0)
+        buffer.trim_before(t)
+        times, values, valid = buffer.snapshot()
+        np.testing.assert_array_equal(times, kept)
+        np.testing.assert_array_equal(values[:, 0], kept)
+        np.testing.assert_array_equal(valid, [s != 1.0 for s in kept])
+    assert buffer.received == 4 and buffer.invalid == 1
+
+
+class FrameSink:
+    """A streaming writer stand-in: the frames appended, by field."""
+
+    def __init__(self):
+        self.rows: list[dict] = []
+
+    def append(self, **columns):
+        self.rows.append(columns)
+
+
+def offset_client(offset_s: float, **settings):
+    """A record client whose server clock is ``offset_s`` ahead of its own (one exchange of no delay); host clock
+    fixed at 100 s."""
+    from types import SimpleNamespace
+
+    from maghand.record.client import ClientSettings, RecordClient
+
+    client = RecordClient(ClientSettings(out="unused.h5", **settings))
+    client.offset.add(100.0, 100.0 + offset_s, 100.0)
+    client.clock = SimpleNamespace(now=lambda: 100.0)
+    return client
+
+
+def test_leap_samples_go_onto_the_servers_clock_by_adding_its_offset():
+    """The server's clock 10 s ahead: Leap samples at host 100 and 101 s are at server 110 and 111 s, so a frame
+    at server 110.5 s is bracketed (20 degrees, half way) and the horizon is the Leap's 111 s, not 91 s."""
+    client = offset_client(10.0, optitrack_gap=2.0, leap_gap=2.0)
+    for host_t, angle in ((100.0, 10.0), (101.0, 30.0)):
+        client.leap.append(host_t, np.full(25, angle), True)
+    for server_t in (110.0, 112.0):
+        client.optitrack.append(server_t, [0.0, 0.0, 0.1, 0.0, 0.0, 0.0, 1.0], True)
+    assert client.horizon() == 111.0
+    client.writer = sink = FrameSink()
+    client.write([(110.5, 1, 5.0, np.zeros((7, 32))), (111.5, 2, 5.1, np.zeros((7, 32)))])
+    first, second = sink.rows
+    assert first["valid"] and first["leap_valid"] == 1.0 and first["server_time_s"] == 110.5
+    np.testing.assert_allclose(first["pose"][7:], 20.0)
+    assert first["leap_gap_s"] == pytest.approx(0.5)
+    assert not second["valid"] and second["optitrack_valid"] == 1.0 and second["leap_valid"] == 0.0  # Leap ended
+    assert (first["time"], second["time"]) == (0.0, 1.0)  # seconds from the first frame
+    assert client.written == 2 and client.valid_written == 1
+
+
+def test_a_frame_is_ready_once_every_source_has_passed_it_or_stale_seconds_before_now():
+    """Now 100 s, --stale 0.25 s: a frame at 99.7 s is stale and goes; one at 99.8 s waits until every source has
+    a sample past it; at the end (final) every frame goes."""
+    client = offset_client(0.0, stale=0.25)
+    client.state.frames = [(t, k, t, None) for k, t in enumerate((99.0, 99.7, 99.8, 99.9))]
+    assert [f[0] for f in client.ready_frames(final=False)] == [99.0, 99.7]
+    client.optitrack.append(99.85, np.zeros(7), True)
+    client.leap.append(99.85, np.zeros(25), True)
+    assert [f[0] for f in client.ready_frames(final=False)] == [99.8]
+    assert [f[0] for f in client.ready_frames(final=True)] == [99.9]
+
+
+# -- the server's and the wire's pure parts ------------------------------------------------------------------------
+
+
+def test_the_outbox_holds_its_bound_and_drops_the_oldest():
+    from maghand.record.server import Outbox
+
+    box = Outbox(3)
+    for k in range(5):
+        box.put({"k": k})
+    assert len(box) == 3 and box.dropped == 2
+    first = box.take(0.0)
+    box.put_back(first)
+    assert [box.take(0.0)["k"] for _ in range(3)] == [2, 3, 4] and box.take(0.0) is None
+
+
+def test_the_token_comes_from_the_option_then_the_file_stripped_then_the_environment(tmp_path):
+    from maghand.record.server import TokenError, resolve_token
+
+    (tmp_path / "token.txt").write_text("  s3cret\n")
+    env = {"MAGHAND_RECORD_TOKEN": "from-env"}
+    assert resolve_token("given", str(tmp_path / "token.txt"), env) == ("given", False)
+    assert resolve_token(None, str(tmp_path / "token.txt"), env) == ("s3cret", False)
+    assert resolve_token(None, None, env) == ("from-env", False)
+    token, generated = resolve_token(None, None, {})
+    assert generated and len(token) >= 16
+    (tmp_path / "empty.txt").write_text("\n")
+    with pytest.raises(TokenError, match="empty.txt: the token file is empty"):
+        resolve_token(None, str(tmp_path / "empty.txt"), env)
+    with pytest.raises(TokenError, match="missing.txt: cannot read"):
+        resolve_token(None, str(tmp_path / "missing.txt"), env)
+
+
+def test_a_message_of_exactly_the_limit_is_read_and_one_byte_more_refused():
+    import io
+
+    from maghand.record.wire import WireError, encode, read_message
+
+    data = encode({"type": "ping", "t0": 1.5})
+    body = len(data) - 4
+    assert read_message(io.BytesIO(data), limit=body) == {"type": "ping", "t0": 1.5}
+    with pytest.raises(WireError, match=f"message of {body} bytes announced \\(limit {body - 1}\\)"):
+        read_message(io.BytesIO(data), limit=body - 1)
+    assert read_message(io.BytesIO(b"")) is None
+    with pytest.raises(WireError, match="closed inside a message"):
+        read_message(io.BytesIO(data[:-1]))
+
+
+def test_the_clock_uncertainty_keeps_each_streams_largest_and_last_value():
+    from maghand.record.client import ClockUncertainty
+
+    uncertainty = ClockUncertainty()
+    for value in (2e-4, 5e-4, None, float("nan"), 1e-4):
+        uncertainty.add("im3d", value)
+    uncertainty.add("leap", 3e-3)
+    assert uncertainty.as_dict() == {"im3d": {"max": 5e-4, "last": 1e-4}, "leap": {"max": 3e-3, "last": 3e-3}}
+
+
+def test_a_leap_spec_names_the_emulators_port_up_to_65535(monkeypatch):
+    from maghand.forward.hand import HandModel
+    from maghand.record import leap
+
+    opened = []
+    monkeypatch.setattr(leap, "EmulatedLeapSource", lambda port, hand, clock: opened.append(port) or port)
+    hand = HandModel("right")
+    assert leap.open_leap("emulated:65535", hand) == 65535 and leap.open_leap("emulated:0", hand) == 0
+    for spec in ("emulated:65536", "emulated:", "emulated:-1", "leapc", "emulated:80:81"):
+        with pytest.raises(leap.LeapUnavailable, match="--leap must be"):
+            leap.open_leap(spec, hand)
+    assert opened == [65535, 0]
+
+
+def test_a_natnet_request_is_its_id_only_when_its_size_is_the_rest_of_the_datagram():
+    import struct
+
+    from maghand.record.optitrack import NAT_CONNECT, parse_request
+
+    request = struct.pack("<HH", NAT_CONNECT, 4) + b"ping"
+    assert parse_request(request) == NAT_CONNECT
+    assert parse_request(request[:-1]) is None and parse_request(request + b"x") is None
+    assert parse_request(b"\x00\x00\x00") is None
+
+
+def test_a_motive_csv_without_a_rigid_body_or_with_several_asks_for_the_palms(tmp_path):
+    from maghand.io.recording import RecordingError
+    from maghand.record.importers import read_motive_csv
+    from maghand.record.samples import write_motive_csv
+
+    path = tmp_path / "t.csv"
+    write_motive_csv(path, [0.0], np.zeros((1, 3)), np.array([[0.0, 0.0, 0.0, 1.0]]), [True])
+    text = path.read_text().splitlines()
+    for kinds, words in (("Marker", "0 rigid bodies"), (None, "2 rigid bodies")):
+        lines = list(text)
+        if kinds is None:  # the second half of the body columns named after another body
+            lines[3] = lines[3].replace(",palm,palm,palm,palm,palm:Marker1", ",wrist,wrist,wrist,wrist,palm:Marker1")
+        else:
+            lines[2] = lines[2].replace("Rigid Body,", "Marker,").replace("Rigid Body Marker", "Marker")
+        path.write_text("\n".join(lines) + "\n")
+        with pytest.raises(RecordingError, match=f"t.csv: field 'Name': {words}"):
+            read_motive_csv(path)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import h5py
 import numpy as np
 import pytest
 
@@ -120,3 +121,136 @@ def test_an_estimate_is_checked_per_hand_and_only_where_finite():
     estimate[4, 32 + 2] = -WORKING_VOLUME_M - 1e-6
     with pytest.raises(RecordingError, match=r"field 'extras/estimate'.*outside the"):
         recording(extras={"estimate": estimate})
+
+
+ATTRS = {
+    "marker_frequencies_hz": [1000.0],
+    "coil_pitch_m": 0.02,
+    "coil_radius_m": 0.005,
+    "source": "t",
+    "hand": "right",
+}
+
+
+def test_the_load_bound_counts_the_datasets_bytes(tmp_path, monkeypatch):
+    """N frames of one marker: time 8 N, voltages 4 * 32 N, pose 8 * 32 N and valid N bytes (2358 for N = 6, though
+    only 396 values): a bound of exactly that loads, one byte less refuses before any read."""
+    from maghand.io import recording as module
+
+    path = module.save(recording(attrs=dict(ATTRS)), tmp_path / "r.h5")
+    nbytes = 8 * N + 4 * 32 * N + 8 * 32 * N + N
+    monkeypatch.setattr(module, "MAX_LOAD_BYTES", nbytes)
+    assert module.load(path).n_frames == N
+    monkeypatch.setattr(module, "MAX_LOAD_BYTES", nbytes - 1)
+    with pytest.raises(RecordingError, match=r"r.h5: field 'voltages'.*refusing to load more than"):
+        module.load(path)
+
+
+def test_a_recording_that_compresses_a_hundredfold_loads(tmp_path):
+    """A still hand with no noise (zero voltages, one pose): 2 MB of values stored in a few kB. The bound on
+    declared over stored bytes allows 64x plus 64 MiB, so only a header declaring far more than a real file
+    could compress to is refused."""
+    from maghand.io.recording import load, save
+
+    n = 2000
+    pose = np.zeros((n, 32))
+    pose[:, 6] = 1.0
+    rec = Recording(
+        np.arange(n) / 100.0,
+        np.zeros((n, 7, 32)),
+        pose,
+        np.ones(n, bool),
+        attrs={**ATTRS, "marker_frequencies_hz": [1000.0 + k for k in range(7)]},
+    )
+    path = save(rec, tmp_path / "still.h5")
+    with h5py.File(path, "r") as f:
+        stored = sum(f[name].id.get_storage_size() for name in ("time", "voltages", "pose", "valid"))
+    declared = (8 + 4 * 7 * 32 + 8 * 32 + 1) * n
+    assert declared > 64 * stored + (64 << 10)  # beyond the ratio alone (and a slack of a mere 64 kiB)
+    assert load(path).n_frames == n
+
+
+def test_a_recording_and_a_model_match_within_1e6_of_frequency_and_1_um_of_pitch():
+    from maghand.io.recording import check_compatible
+
+    rec = recording()
+    rec.attrs.update(ATTRS)
+    meta = {"input_shape": [6, 1, 32], "marker_frequencies_hz": [1000.0 * (1 + 0.9e-6)], "coil_layout": {}}
+    check_compatible(rec, meta, "r.h5")
+    with pytest.raises(RecordingError, match=r"r.h5: field 'marker_frequencies_hz'.*another device"):
+        check_compatible(rec, {**meta, "marker_frequencies_hz": [1000.0 * (1 + 1e-4)]}, "r.h5")
+    with pytest.raises(RecordingError, match=r"field 'marker_frequencies_hz'"):
+        check_compatible(rec, {**meta, "marker_frequencies_hz": [1000.0, 2000.0]}, "r.h5")
+    check_compatible(rec, {**meta, "coil_layout": {"pitch_m": 0.02 + 0.9e-6, "radius_m": 0.005 - 0.9e-6}}, "r.h5")
+    for key, value in (("pitch_m", 0.02 + 1.1e-6), ("radius_m", 0.005 - 1.1e-6)):
+        with pytest.raises(RecordingError, match=f"field 'coil_{key}'"):
+            check_compatible(rec, {**meta, "coil_layout": {key: value}}, "r.h5")
+    with pytest.raises(RecordingError, match="1 marker channels, the model expects 7"):
+        check_compatible(rec, {**meta, "input_shape": [6, 7, 32]}, "r.h5")
+
+
+def test_which_hand_of_a_two_hand_recording_is_meant():
+    from maghand.io.recording import hand_index
+
+    rec = recording()
+    assert hand_index(rec, "left") == 0 and hand_index(rec, None) == 0  # one hand: its only block
+    rec.attrs["hands"] = ["right", "left"]
+    assert hand_index(rec, "right") == 0 and hand_index(rec, "left") == 1 and hand_index(rec, None) == 0
+    rec.attrs["hands"] = ["right", "right"]
+    with pytest.raises(RecordingError, match="r.h5: field 'hands': two right hands"):
+        hand_index(rec, "right", "r.h5")
+    rec.attrs["hands"] = ["right"]
+    with pytest.raises(RecordingError, match="its hands are right; no left hand"):
+        hand_index(rec, "left")
+
+
+def test_history_windows_pad_only_the_frames_before_the_session():
+    """Frames 1, 2, 3, 4 with two frames of history: the first window is (pad, pad, 1), the second (pad, 1, 2);
+    the pad is the first frame ("edge") or 0 ("zeros"), never a frame of the session itself zeroed."""
+    from maghand.io.recording import history_windows
+
+    frames = np.arange(1.0, 5.0)[:, None]
+    np.testing.assert_array_equal(
+        history_windows(frames, 2, "zeros")[:, :, 0], [[0, 0, 1], [0, 1, 2], [1, 2, 3], [2, 3, 4]]
+    )
+    np.testing.assert_array_equal(
+        history_windows(frames, 2, "edge")[:, :, 0], [[1, 1, 1], [1, 1, 2], [1, 2, 3], [2, 3, 4]]
+    )
+    np.testing.assert_array_equal(history_windows(frames, 0, "zeros")[:, :, 0], frames)
+    with pytest.raises(ValueError, match="unknown history padding 'mean'"):
+        history_windows(frames, 2, "mean")
+
+
+@pytest.mark.parametrize("key", ["coil_pitch_m", "coil_radius_m"])
+def test_a_coil_length_is_positive_and_below_ten_metres(key):
+    """Any length in (0, 10) m is a coil's; 0, a negative one, 10 m, a bool or a text is refused, naming it."""
+    from maghand.io.recording import validate
+
+    for value, ok in ((1e-9, True), (9.99, True), (1, True), (0, False), (0.0, False), (-0.01, False), (10.0, False)):
+        rec = recording()
+        rec.attrs[key] = value
+        if ok:
+            validate(rec, "r.h5")
+        else:
+            with pytest.raises(RecordingError, match=f"r.h5: field '{key}': expected a positive length"):
+                validate(rec, "r.h5")
+    for value in (True, "0.04"):
+        rec = recording()
+        rec.attrs[key] = value
+        with pytest.raises(RecordingError, match=f"field '{key}'"):
+            validate(rec, "r.h5")
+
+
+def test_a_subset_takes_the_same_frames_of_every_per_frame_field():
+    """Frames 1, 3 and 4 of a recording with a simulator's exact pose and an extra column: each field's rows 1, 3
+    and 4, the attributes copied (a change to the subset's leaves the original's)."""
+    pose_true = np.zeros((N, 32))
+    pose_true[:, 6] = 1.0
+    pose_true[:, 0] = np.arange(N) / 100.0
+    rec = recording(pose_true=pose_true, extras={"sequence": 10.0 + np.arange(N)}, attrs={"hand": "right"})
+    part = rec.subset(np.array([1, 3, 4]))
+    np.testing.assert_array_equal(part.time, np.array([1, 3, 4]) / 100.0)
+    np.testing.assert_array_equal(part.pose_true[:, 0], np.array([1, 3, 4]) / 100.0)
+    np.testing.assert_array_equal(part.extras["sequence"], [11.0, 13.0, 14.0])
+    part.attrs["hand"] = "left"
+    assert rec.attrs["hand"] == "right" and rec.subset(slice(2, None)).n_frames == N - 2

@@ -380,3 +380,84 @@ def test_a_backlog_grown_beyond_jump_s_one_sample_at_a_time_is_no_jump():
     clock.map(0.5, 5.5)
     assert clock.map(1.0, 7.0) == 6.0
     assert clock.map(1.5, 7.500001) == pytest.approx(6.5, abs=1e-9) and clock.jumps == 0
+
+
+# -- the device clock's drift bound and the kernel's time stamps (maghand.io.clock) --------------------------------
+
+
+def held_envelope(points):
+    """A DeviceClock (bucket 0.5 s, 1000 ppm bound) fed ``points`` (device time s, arrival - device time s)."""
+    from maghand.io.clock import DeviceClock
+
+    clock = DeviceClock(bucket_s=0.5, min_buckets=4, max_drift=1e-3)
+    for d, lag in points:
+        clock.map(d, d + lag)
+    return clock
+
+
+@pytest.mark.parametrize(
+    "points, slope",
+    [
+        # rising 5 ms/s overall (a growing backlog), the first two within 400 ppm of each other
+        ([(0.0, 0.0), (0.5, 0.0002), (5.0, 0.025), (10.0, 0.05)], 1e-3),
+        # falling 5 ms/s (a clock 5000 ppm fast): held at -1000 ppm
+        ([(0.0, 0.0), (0.5, -0.0025), (5.0, -0.025), (10.0, -0.05)], -1e-3),
+    ],
+)
+def test_a_drift_beyond_the_bound_is_held_at_it_with_its_sign_below_every_sample(points, slope):
+    """The lower envelope of samples drifting 5000 ppm either way: its slope is the bound with the drift's own
+    sign, and the line lies below every sample and touches one (the one lowest at that slope)."""
+    clock = held_envelope(points)
+    assert clock.offset_at(1.0) - clock.offset_at(0.0) == pytest.approx(slope, rel=1e-9)
+    above = [lag - clock.offset_at(d) for d, lag in points]
+    assert min(above) == pytest.approx(0.0, abs=1e-12) and min(above) >= -1e-12
+
+
+class Datagrams:
+    """A UDP socket stand-in whose ``recvmsg`` gives one datagram with a kernel time stamp ``age_s`` before now
+    (CLOCK_REALTIME seconds and nanoseconds, as Linux's SO_TIMESTAMPNS), or with ``ancillary`` as given."""
+
+    def __init__(self, age_s: float | None, ancillary=None):
+        self.age_s, self.ancillary = age_s, ancillary
+
+    def recvmsg(self, bufsize, ancbufsize):
+        import socket
+        import struct
+
+        from maghand.io.clock import SO_TIMESTAMPNS
+
+        ancillary = self.ancillary
+        if ancillary is None:
+            stamp = time.time() - self.age_s
+            seconds = int(stamp)
+            payload = struct.pack("qq", seconds, int((stamp - seconds) * 1e9))
+            ancillary = [(socket.SOL_SOCKET, SO_TIMESTAMPNS, payload)]
+        return b"frame", ancillary, 0, ("127.0.0.1", 1511)
+
+    def setsockopt(self, *args):
+        pass
+
+
+def test_a_datagrams_age_is_now_less_its_kernel_stamp_and_zero_without_one():
+    from maghand.io.clock import recv_with_age
+
+    start = time.time()
+    data, addr, age = recv_with_age(Datagrams(0.4))
+    assert data == b"frame" and addr == ("127.0.0.1", 1511)
+    assert 0.4 - 1e-6 <= age <= 0.4 + (time.time() - start) + 1e-6
+    assert recv_with_age(Datagrams(None, ancillary=[]))[2] == 0.0
+    assert recv_with_age(Datagrams(-5.0))[2] == 0.0  # a stamp ahead of now (a clock step): no negative age
+
+
+def test_the_natnet_socket_wrapper_stamps_the_read_time_less_the_age_on_its_clock():
+    """Read at 100 s on the recorder's clock, 0.25 s after the kernel stamped it: arrived at 99.75 s (the age
+    subtracted; added, every OptiTrack sample would be stamped twice its age late); each read is counted in one
+    order over all wrapped sockets."""
+    from maghand.io.clock import KernelStampedSocket
+
+    first = KernelStampedSocket(Datagrams(0.25), clock=lambda: 100.0)
+    second = KernelStampedSocket(Datagrams(0.0), clock=lambda: 50.0)
+    assert first.recvfrom(65536) == (b"frame", ("127.0.0.1", 1511))
+    assert 99.75 - 0.02 < first.last_arrival <= 99.75 + 1e-6
+    second.recvfrom(65536)
+    assert 50.0 - 0.02 < second.last_arrival <= 50.0 and second.read_count > first.read_count

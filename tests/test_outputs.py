@@ -212,3 +212,28 @@ def test_a_link_or_fifo_at_the_temporary_name_is_never_written_through(tmp_path)
         os.symlink(victim, partial) if planted == "link" else os.mkfifo(partial)
         write_text_atomically(target, planted)
         assert target.read_text() == planted and victim.read_text() == "keep" and not os.path.lexists(partial)
+
+
+def test_the_growing_file_is_the_newest_temporary_and_then_the_file_itself(tmp_path):
+    """A killed session left one temporary (``s.partial-PID.h5``), the running one writes another: the one
+    modified last is the one growing, whichever sorts first by name or PID; another output's temporary never
+    counts; once the session has renamed its file, the file itself."""
+    from maghand.io.outputs import GrowingFile, growing_path
+
+    path = tmp_path / "s.h5"
+    assert growing_path(path) == path
+    low, high = tmp_path / "s.partial-100.h5", tmp_path / "s.partial-999.h5"
+    (tmp_path / "t.partial-1.h5").write_bytes(b"x")  # another output's: never this one's
+    for newest, oldest in ((low, high), (high, low)):
+        for p in (low, high):
+            p.write_bytes(b"x")
+        os.utime(oldest, ns=(10**18, 10**18))  # 2001
+        os.utime(newest, ns=(2 * 10**18, 2 * 10**18))  # 2033
+        assert growing_path(path) == newest
+    low.unlink()
+    high.unlink()
+    growing = GrowingFile(path)
+    assert growing.partial == tmp_path / f"s.partial-{os.getpid()}.h5" and growing_path(path) == path
+    growing.partial.write_bytes(b"frames")
+    assert growing_path(path) == growing.partial
+    assert growing.finish() == path and path.read_bytes() == b"frames" and growing_path(path) == path

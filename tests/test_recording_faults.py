@@ -464,3 +464,40 @@ def test_a_saved_file_with_fields_of_different_lengths_is_still_refused(free_ses
         f["pose"] = pose
     with pytest.raises(RecordingError, match="field 'pose': expected shape"):
         load(path)
+
+
+# -- the streaming writer's close (maghand.io.streaming) -------------------------------------------------------
+
+STREAM_ATTRS = {
+    "marker_frequencies_hz": [1e5],
+    "coil_pitch_m": 0.04,
+    "coil_radius_m": 0.015,
+    "source": "test",
+    "hand": "right",
+}
+
+
+def test_a_streaming_session_is_kept_when_asked_or_when_it_wrote_frames(tmp_path):
+    """close() keeps the file by default even with no frame (an empty session is still the session asked for);
+    keep=False removes it only if nothing was written: frames written are never thrown away; extras of width 0
+    are one value per frame, of width 3 three."""
+    from maghand.io import recording
+    from maghand.io.streaming import StreamingRecordingWriter
+
+    empty = tmp_path / "empty.h5"
+    StreamingRecordingWriter(empty, 1, STREAM_ATTRS).close()
+    assert recording.load(empty).n_frames == 0 and list(tmp_path.iterdir()) == [empty]
+
+    kept = tmp_path / "kept.h5"
+    writer = StreamingRecordingWriter(kept, 1, STREAM_ATTRS, extra={"device_time_s": 0, "lsl": 3})
+    for k in range(3):
+        pose = np.r_[np.zeros(6), 1.0, np.zeros(25)]
+        writer.append(time=k / 10, voltages=np.zeros((1, 32)), pose=pose, valid=True, device_time_s=5 + k, lsl=[k] * 3)
+    assert writer.frames_pending == 3
+    writer.flush()
+    assert writer.frames_written == 3 and writer.frames_pending == 0
+    writer.close(keep=False)
+    rec = recording.load(kept)
+    assert rec.n_frames == 3 and not writer.partial_path.exists()
+    np.testing.assert_array_equal(rec.extras["device_time_s"], [5.0, 6.0, 7.0])
+    np.testing.assert_array_equal(rec.extras["lsl"], [[0.0] * 3, [1.0] * 3, [2.0] * 3])
