@@ -899,6 +899,20 @@ MUTANTS = (
         'return text if len(text) < limit else text[: limit - 3] + "..."',
         ("tests/test_io_safe.py", "tests/test_edges_io.py"),
     ),
+    Mutant(
+        "the record client's default --stale 2.5 s in the library (the command's 0.25 s)",
+        "maghand/record/client.py",
+        "    stale: float = 0.25\n",
+        "    stale: float = 2.5\n",
+        ("tests/test_edges_record.py", "tests/test_recorder_parts.py"),
+    ),
+    Mutant(
+        "the record server's default backlog 6 s in the library (the command's 60 s)",
+        "maghand/record/server.py",
+        "    backlog: float = 60.0\n",
+        "    backlog: float = 6.0\n",
+        ("tests/test_edges_record.py", "tests/test_recorder_parts.py", "tests/test_record_server.py"),
+    ),
 )
 
 

@@ -472,3 +472,27 @@ def test_a_motive_csv_without_a_rigid_body_or_with_several_asks_for_the_palms(tm
         path.write_text("\n".join(lines) + "\n")
         with pytest.raises(RecordingError, match=f"t.csv: field 'Name': {words}"):
             read_motive_csv(path)
+
+
+@pytest.mark.parametrize("command", ["server", "client"])
+def test_the_settings_defaults_are_the_commands_defaults(command):
+    """``maghand record server|client`` with only what it requires gives the settings a Python caller gets by
+    default (one default in two places: a change to one would make the library and the command differ)."""
+    import dataclasses
+
+    from maghand.cli.record import build_parser
+    from maghand.config import settings_from
+    from maghand.record.client import ClientSettings
+    from maghand.record.server import ServerSettings
+
+    required = {"server": ["--im3d", "/dev/ttyUSB0"], "client": ["--out", "s.h5"]}[command]
+    args = build_parser().parse_args([command, *required])
+    cls = {"server": ServerSettings, "client": ClientSettings}[command]
+    leave = ("command",) if command == "server" else ("command", "overwrite")
+    if command == "server":
+        args.frequencies = None  # filled from the physics when the command runs, as the settings' default is
+    parsed = settings_from(cls, args, leave=leave)
+    default = cls(**{f.name: getattr(parsed, f.name) for f in dataclasses.fields(cls) if f.name in ("im3d", "out")})
+    for f in dataclasses.fields(cls):
+        if f.name != "frequencies":
+            assert getattr(parsed, f.name) == getattr(default, f.name), f.name
