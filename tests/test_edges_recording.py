@@ -254,3 +254,124 @@ def test_a_subset_takes_the_same_frames_of_every_per_frame_field():
     np.testing.assert_array_equal(part.extras["sequence"], [11.0, 13.0, 14.0])
     part.attrs["hand"] = "left"
     assert rec.attrs["hand"] == "right" and rec.subset(slice(2, None)).n_frames == N - 2
+
+
+def _inf_voltage() -> dict:
+    volts = np.zeros((N, 1, 32))
+    volts[3, 0, 5] = np.inf
+    return {"voltages": volts}
+
+
+def _nan_pose(valid: bool) -> dict:
+    change = with_pose(10, np.nan, frame=4, valid=valid)
+    return change
+
+
+@pytest.mark.parametrize(
+    "change, words",
+    [
+        (_inf_voltage(), r"field 'voltages': non-finite value at frame 3, marker 0, coil 5"),
+        (_nan_pose(True), r"field 'pose': non-finite value in a frame flagged valid"),
+        ({"pose_true": np.full((N, 32), np.nan)}, r"field 'pose_true': non-finite"),
+        ({"extras": {"sequence": np.arange(N - 1)}}, rf"field 'extras/sequence': expected {N} frames"),
+        ({"attrs": {"marker_frequencies_hz": [1000.0, 2000.0]}}, "2 frequencies for 1 marker channels"),
+        ({"attrs": {"rate_hz": True}}, "field 'rate_hz'"),
+        ({"attrs": {"marker_frequencies_hz": [True]}}, "field 'marker_frequencies_hz'"),
+    ],
+)
+def test_each_per_frame_field_and_attribute_is_refused_naming_where(change, words):
+    with pytest.raises(RecordingError, match=words):
+        recording(**change)
+
+
+def test_what_an_invalid_frame_holds_is_not_checked():
+    """A NaN or a non-unit quaternion in a frame flagged invalid is allowed (the tracker lost the hand there)."""
+    recording(**_nan_pose(False))
+    recording(**with_pose(6, 0.5, frame=1, valid=False))
+    recording(attrs={"marker_frequencies_hz": [1000.0], "rate_hz": 1e6})
+
+
+@pytest.mark.parametrize(
+    "missing", ["format_version", "marker_frequencies_hz", "coil_pitch_m", "coil_radius_m", "source", "hand"]
+)
+def test_a_file_lacking_one_of_its_required_attributes_is_refused_naming_it(tmp_path, missing):
+    """The six attributes every recording carries (docs/recording-format.md): a file without one names it."""
+    import h5py
+
+    from maghand.io.recording import load, save
+
+    path = save(recording(attrs=dict(ATTRS)), tmp_path / "r.h5")
+    assert load(path).attrs["hand"] == "right"
+    with h5py.File(path, "a") as f:
+        del f.attrs[missing]
+    with pytest.raises(RecordingError, match=f"r.h5: field '{missing}': missing attribute"):
+        load(path)
+
+
+# -- one way to open an HDF5 file (maghand.io.hdf5) ------------------------------------------------------------
+
+
+def _member(kind: str, folder):
+    """A change that adds ``g/leak``: something that reads outside the file (or, for ``hard``, a second name for
+    a dataset of the file itself)."""
+
+    def change(f):
+        secret = folder / "secret.h5"
+        with h5py.File(secret, "w") as s:
+            s["data"] = np.full(4, 42.0)
+        if kind == "external link":
+            f["g/leak"] = h5py.ExternalLink(str(secret), "data")
+        elif kind == "soft link":
+            f["g/leak"] = h5py.SoftLink("/data")
+        elif kind == "virtual dataset":
+            layout = h5py.VirtualLayout(shape=(4,), dtype="f8")
+            layout[:] = h5py.VirtualSource(str(secret), "data", shape=(4,))
+            f.create_virtual_dataset("g/leak", layout)
+        elif kind == "external file":
+            (folder / "raw.bin").write_bytes(np.full(4, 42.0).tobytes())
+            f.create_dataset("g/leak", shape=(4,), dtype="f8", external=[(str(folder / "raw.bin"), 0, 32)])
+        elif kind == "hard":
+            f["g/leak"] = f["data"]
+
+    return change
+
+
+@pytest.mark.parametrize("kind", ["external link", "soft link", "virtual dataset", "external file", "hard"])
+def test_an_hdf5_file_is_read_only_for_what_it_holds_itself(tmp_path, kind):
+    """A link, a virtual dataset or raw data in another file is refused naming the member; a second hard link to
+    one of the file's own datasets is its own data, read."""
+    from maghand.io.hdf5 import HDF5Error, open_contained
+
+    path = tmp_path / "f.h5"
+    with h5py.File(path, "w") as f:
+        f["data"] = np.arange(4.0)
+        _member(kind, tmp_path)(f)
+    if kind == "hard":
+        with open_contained(path) as (f, datasets):
+            assert sorted(datasets) == ["data", "g/leak"] and not f.swmr_mode
+            np.testing.assert_array_equal(datasets["g/leak"][()], np.arange(4.0))
+        return
+    with pytest.raises(HDF5Error, match=f"f.h5: field 'g/leak': .*{kind}"):
+        with open_contained(path):
+            pass
+
+
+def test_only_a_regular_readable_hdf5_file_is_opened(tmp_path):
+    import os
+
+    from maghand.io.hdf5 import HDF5Error, open_contained
+
+    os.mkfifo(tmp_path / "fifo.h5")
+    (tmp_path / "text.h5").write_text("not hdf5")
+    for name, words in (("fifo.h5", "a FIFO"), ("none.h5", "no such HDF5 file"), ("text.h5", "not a readable HDF5")):
+        with pytest.raises(HDF5Error, match=f"{name}: {words}"):
+            with open_contained(tmp_path / name):
+                pass
+    with pytest.raises(RecordingError, match="a directory, not a recording file"):
+        with open_contained(tmp_path, RecordingError, "recording file"):
+            pass
+    with h5py.File(tmp_path / "ok.h5", "w") as f:
+        f["x"] = np.zeros(2)
+    with pytest.raises(RecordingError, match=r"ok.h5: the recording file is damaged \(KeyError"):
+        with open_contained(tmp_path / "ok.h5", RecordingError, "recording file") as (f, _):
+            f["missing"]

@@ -461,3 +461,39 @@ def test_the_natnet_socket_wrapper_stamps_the_read_time_less_the_age_on_its_cloc
     assert 99.75 - 0.02 < first.last_arrival <= 99.75 + 1e-6
     second.recvfrom(65536)
     assert 50.0 - 0.02 < second.last_arrival <= 50.0 and second.read_count > first.read_count
+
+
+def test_the_clock_uncertainty_is_how_far_the_two_fastest_samples_hold_the_envelope():
+    """Six buckets 10 ms late but two 1 ms late: the envelope rests on those two (1 ms); without them it would be
+    at 10 ms, so the newest sample's mapping is uncertain by 9 ms. On an exact line it is 0; before min_buckets
+    buckets there is none."""
+    from maghand.io.clock import DeviceClock
+
+    lags = [0.010, 0.010, 0.001, 0.001, 0.010, 0.010]
+    clock = DeviceClock(bucket_s=0.5, min_buckets=4)
+    for k, lag in enumerate(lags):
+        clock.map(0.25 + k, 0.25 + k + lag)
+        if k < 3:
+            assert clock.uncertainty_s is None
+    assert clock.offset_s == pytest.approx(0.001, abs=1e-12)
+    assert clock.uncertainty_s == pytest.approx(0.009, abs=1e-12)
+    line = DeviceClock(bucket_s=0.5, min_buckets=4)
+    for k in range(6):
+        line.map(0.25 + k, 0.25 + k + 0.002 + 1e-4 * k)  # a drift of 100 ppm, every sample on it
+    assert line.uncertainty_s == pytest.approx(0.0, abs=1e-12)
+    assert line.offset_at(10.25) == pytest.approx(0.002 + 1e-3, abs=1e-12)
+
+
+def test_the_round_trip_offset_forgets_exchanges_beyond_the_last_keep():
+    """The fastest exchange (offset 5 s, 0.2 ms round trip) is used only while it is among the last ``keep``."""
+    from maghand.io.clock import HostClock, RoundTripOffset
+
+    est = RoundTripOffset(keep=2)
+    est.add(0.0, 5.0001, 0.0002)
+    est.add(1.0, 6.002, 1.002)  # offset 5.001 s, 2 ms round trip
+    assert est.offset_s == pytest.approx(5.0, abs=1e-12) and est.uncertainty_s == pytest.approx(1e-4)
+    est.add(2.0, 7.003, 2.004)  # offset 5.001 s, 4 ms: the fastest has gone
+    assert est.offset_s == pytest.approx(5.001, abs=1e-12) and est.uncertainty_s == pytest.approx(1e-3)
+    before = time.monotonic()
+    shifted = HostClock(offset_s=-86400.0).now()
+    assert before - 86400.0 <= shifted <= time.monotonic() - 86400.0

@@ -237,3 +237,34 @@ def test_the_growing_file_is_the_newest_temporary_and_then_the_file_itself(tmp_p
     growing.partial.write_bytes(b"frames")
     assert growing_path(path) == growing.partial
     assert growing.finish() == path and path.read_bytes() == b"frames" and growing_path(path) == path
+
+
+def test_a_write_that_fails_names_the_path_and_keeps_the_old_file(tmp_path):
+    """A full disk inside the block is an OutputWriteError naming the final path, with the errno; a directory at
+    the temporary name is refused, never removed; an output under a regular file is refused before any work."""
+    import errno
+
+    from maghand.io.outputs import GrowingFile, OutputWriteError, _partial_of, replaced_atomically
+
+    target = tmp_path / "t.bin"
+    target.write_bytes(b"old")
+    with pytest.raises(OutputWriteError, match=r"t.bin: not written: No space left on device") as err:
+        with replaced_atomically(target) as partial:
+            partial.write_bytes(b"half")
+            raise OSError(errno.ENOSPC, "No space left on device")
+    assert err.value.errno == errno.ENOSPC and target.read_bytes() == b"old" and not partial.exists()
+    _partial_of(target).mkdir()
+    with pytest.raises(OutputWriteError, match="its temporary name .* is a directory"):
+        with replaced_atomically(target):
+            pass
+    assert _partial_of(target).is_dir() and target.read_bytes() == b"old"
+    (tmp_path / "file.txt").write_text("x")
+    with pytest.raises(OutputError, match="is not a directory"):
+        check_output(tmp_path / "file.txt" / "out.h5")
+    growing = GrowingFile(tmp_path / "g.h5")
+    growing.partial.write_bytes(b"session")
+    growing.discard()
+    assert not growing.partial.exists() and not (tmp_path / "g.h5").exists()
+    growing.partial.write_bytes(b"session")
+    assert growing.finish() == growing.finish() == tmp_path / "g.h5"  # the second does nothing
+    assert (tmp_path / "g.h5").read_bytes() == b"session"
