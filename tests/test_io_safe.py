@@ -82,3 +82,19 @@ def test_json_errors_name_source_line_and_column():
     with pytest.raises(UnsafeInputError, match=r"^src: not valid JSON \(.* at line 2 column 1\)$"):
         parse_json('{"a": 1,\n}', "src")
     assert parse_json(json.dumps({"a": [1, {"b": None}]}), "src") == {"a": [1, {"b": None}]}
+
+
+def test_an_empty_yaml_document_is_none_and_two_documents_are_refused():
+    assert parse_yaml("", "s") is None and parse_yaml("# only a comment\n", "s") is None
+    with pytest.raises(UnsafeInputError, match=r"^cfg.yaml: not valid YAML \(but found another document at line 2"):
+        parse_yaml("a: 1\n---\nb: 2\n", "cfg.yaml")
+    assert parse_yaml("a: {b: [1, {c: 2}]}", "s") == {"a": {"b": [1, {"c": 2}]}}
+
+
+def test_json_mappings_nest_towards_the_depth_bound_like_lists():
+    """Mappings within mappings, 32 deep, are read; 33 deep are refused; a list in a mapping counts as a level."""
+    assert parse_json('{"a": ' * safe.MAX_DEPTH + "1" + "}" * safe.MAX_DEPTH, "s") is not None
+    with pytest.raises(UnsafeInputError, match="nested deeper than 32 levels"):
+        parse_json('{"a": ' * 33 + "1" + "}" * 33, "s")
+    with pytest.raises(UnsafeInputError, match="nested deeper than 32 levels"):
+        parse_json('{"a": ' * 32 + "[]" + "}" * 32, "s")
