@@ -496,3 +496,72 @@ def test_the_settings_defaults_are_the_commands_defaults(command):
     for f in dataclasses.fields(cls):
         if f.name != "frequencies":
             assert getattr(parsed, f.name) == getattr(default, f.name), f.name
+
+
+def test_the_server_welcomes_one_client_with_the_token_and_answers_its_pings_on_its_own_clock():
+    """In process, over socket pairs: a client with the token is welcomed with the session and each ping is
+    answered with its own t0 and the server's time (clock offset 1000 s); a wrong token and a second client are
+    refused, each with its reason; when the client leaves its seat is free."""
+    import socket
+    import threading
+    import time
+
+    from maghand.record import wire
+    from maghand.record.server import RecordServer, ServerSettings
+
+    server = RecordServer(ServerSettings(im3d="loop://", token="s3cret", clock_offset=1000.0))
+
+    def connect(token):
+        ours, theirs = socket.socketpair()
+        thread = threading.Thread(target=server.serve_client, args=(theirs, ("127.0.0.1", 5)))
+        thread.start()
+        conn = wire.Connection(ours)
+        conn.send({"type": "hello", "version": wire.VERSION, "token": token})
+        return conn, conn.receive(), thread
+
+    client, welcome, thread = connect("s3cret")
+    assert welcome["type"] == "welcome" and welcome["session"]["coil_pitch_m"] == server.settings.coil_pitch
+    before = time.monotonic()
+    client.send({"type": "ping", "t0": 1.5})
+    pong = client.receive()
+    assert pong["type"] == "pong" and pong["t0"] == 1.5
+    assert before + 1000.0 <= pong["ts"] <= time.monotonic() + 1000.0
+    for token, reason in (("wrong", "bad token"), ("s3cret", "another client is connected")):
+        other, answer, other_thread = connect(token)
+        assert answer == {"type": "refused", "reason": reason}
+        other_thread.join(timeout=10)
+        other.close()
+    assert server.counters["refused"] == 1 and server.counters["clients"] == 1
+    client.close()
+    thread.join(timeout=10)
+    assert server.client is None
+
+
+def test_the_client_files_each_message_of_the_stream_where_it_belongs():
+    """A pong sent at 99.99 s, stamped 110.0 s by the server and back at 100.01 s: the server is 10 s ahead,
+    within 10 ms; an OptiTrack message is a palm sample at its server time (position then quaternion) counting
+    a lost frame; each stream's clock uncertainty is kept."""
+    client = offset_client(0.0)
+    client.offset = type(client.offset)()
+    client.clock.now = lambda: 100.01
+    client.take({"type": "pong", "t0": 99.99, "ts": 110.0}, 7)
+    assert client.offset.offset_s == pytest.approx(10.0, abs=1e-12)
+    assert client.offset.uncertainty_s == pytest.approx(0.01, abs=1e-12)
+    for frame, t in ((4, 110.0), (6, 110.01)):
+        client.take(
+            {
+                "type": "optitrack",
+                "t": t,
+                "frame": frame,
+                "valid": True,
+                "p": [0.1, 0.2, 0.3],
+                "q": [0, 0, 0, 1],
+                "tu": 2e-4,
+            },
+            7,
+        )
+    times, values, valid = client.optitrack.snapshot()
+    np.testing.assert_array_equal(times, [110.0, 110.01])
+    np.testing.assert_array_equal(values[0], [0.1, 0.2, 0.3, 0.0, 0.0, 0.0, 1.0])
+    assert valid.all() and client.optitrack.frame_gaps.lost == 1
+    assert client.clock_uncertainty.as_dict() == {"optitrack": {"max": 2e-4, "last": 2e-4}}
