@@ -565,3 +565,50 @@ def test_the_client_files_each_message_of_the_stream_where_it_belongs():
     np.testing.assert_array_equal(values[0], [0.1, 0.2, 0.3, 0.0, 0.0, 0.0, 1.0])
     assert valid.all() and client.optitrack.frame_gaps.lost == 1
     assert client.clock_uncertainty.as_dict() == {"optitrack": {"max": 2e-4, "last": 2e-4}}
+
+
+def test_the_importers_refuse_what_they_cannot_read_naming_the_file_and_field(tmp_path):
+    from maghand.forward.hand import HandModel
+    from maghand.io.recording import RecordingError
+    from maghand.record.importers import read_im3d_log, read_leap_log, read_motive_csv
+    from maghand.record.samples import write_motive_csv
+
+    hand = HandModel("right")
+    write_motive_csv(tmp_path / "in.csv", [0.0], np.zeros((1, 3)), np.array([[0.0, 0.0, 0.0, 1.0]]), [True], "Inches")
+    with pytest.raises(RecordingError, match="in.csv: field 'Length Units': unknown unit 'Inches'"):
+        read_motive_csv(tmp_path / "in.csv")
+    (tmp_path / "plain.csv").write_text("Format Version,1.23\n,Type,Rigid Body\n,Name,palm\n")
+    with pytest.raises(RecordingError, match="plain.csv: field 'header'"):
+        read_motive_csv(tmp_path / "plain.csv")
+    (tmp_path / "leap.csv").write_text("timestamp_us,palm_qx\n1,0.0\n")
+    with pytest.raises(RecordingError, match="leap.csv: field 'palm_qy': need the 25 angle columns or the bone"):
+        read_leap_log(tmp_path / "leap.csv", hand)
+    (tmp_path / "leap.jsonl").write_text('{"id": 1, "timestamp": 5}\n')
+    with pytest.raises(RecordingError, match="leap.jsonl: field 'frames': Leap frame without"):
+        read_leap_log(tmp_path / "leap.jsonl", hand)
+    for read, args, what in (
+        (read_motive_csv, (), "Motive CSV"),
+        (read_leap_log, (hand,), "Leap log"),
+        (read_im3d_log, ([1e5],), "IM3D frame log"),
+    ):
+        with pytest.raises(RecordingError, match=f"none: no such {what}"):
+            read(tmp_path / "none", *args)
+
+
+def test_a_leap_json_log_is_read_as_a_list_or_one_frame_per_line(tmp_path):
+    from maghand.forward.hand import HandModel
+    from maghand.record.importers import read_leap_log
+    from maghand.record.leap import encode_frame
+
+    frames = [
+        encode_frame(0, 1_000_000, "right", True, "unity", angles_deg=np.full(25, 5.0)).decode(),
+        encode_frame(1, 1_010_000, "right", False, "unity").decode(),
+    ]
+    (tmp_path / "list.json").write_text("[" + ",".join(frames) + "]")
+    (tmp_path / "lines.jsonl").write_text("\n".join(frames) + "\n\n")
+    for name in ("list.json", "lines.jsonl"):
+        times, angles, tracked = read_leap_log(tmp_path / name, HandModel("right"))
+        np.testing.assert_allclose(times, [1.0, 1.01])
+        np.testing.assert_array_equal(tracked, [True, False])
+        np.testing.assert_allclose(angles[0], 5.0, atol=1e-4)
+        assert np.isnan(angles[1]).all()
