@@ -375,3 +375,19 @@ def test_only_a_regular_readable_hdf5_file_is_opened(tmp_path):
     with pytest.raises(RecordingError, match=r"ok.h5: the recording file is damaged \(KeyError"):
         with open_contained(tmp_path / "ok.h5", RecordingError, "recording file") as (f, _):
             f["missing"]
+
+
+def test_a_saved_recording_reads_back_its_attributes_as_python_values_and_its_extras(tmp_path):
+    """A mapping attribute is stored as JSON and read back as a mapping; a text starting otherwise stays text; a
+    list of numbers is a list, a number a Python number; extras come back per frame."""
+    from maghand.io.recording import load, save
+
+    attrs = {**ATTRS, "recorder": {"server": {"port": 9876}}, "note": "[not json]", "rate_hz": 100}
+    extras = {"sequence": 7.0 + np.arange(N), "lsl": np.arange(2.0 * N).reshape(N, 2)}
+    rec = load(save(recording(attrs=attrs, extras=extras), tmp_path / "r.h5"))
+    assert rec.attrs["recorder"] == {"server": {"port": 9876}} and rec.attrs["note"] == "[not json]"
+    assert rec.attrs["marker_frequencies_hz"] == [1000.0] and type(rec.attrs["marker_frequencies_hz"]) is list
+    assert rec.attrs["rate_hz"] == 100 and type(rec.attrs["rate_hz"]) is int and rec.attrs["format_version"] == 1
+    assert rec.attrs["hand"] == "right" and type(rec.attrs["hand"]) is str
+    np.testing.assert_array_equal(rec.extras["sequence"], extras["sequence"])
+    np.testing.assert_array_equal(rec.extras["lsl"], extras["lsl"])

@@ -501,3 +501,26 @@ def test_a_streaming_session_is_kept_when_asked_or_when_it_wrote_frames(tmp_path
     assert rec.n_frames == 3 and not writer.partial_path.exists()
     np.testing.assert_array_equal(rec.extras["device_time_s"], [5.0, 6.0, 7.0])
     np.testing.assert_array_equal(rec.extras["lsl"], [[0.0] * 3, [1.0] * 3, [2.0] * 3])
+
+
+def test_a_streaming_writer_flushes_when_its_interval_has_passed_and_not_before(tmp_path):
+    """With a 60 s interval three frames wait in memory (the file on disk holds none); flush() writes them; with
+    a 0 s interval each frame is written as it comes. The attributes known at the end (a mapping) are in the
+    closed file."""
+    from maghand.io import recording
+    from maghand.io.streaming import StreamingRecordingWriter
+
+    pose = np.r_[np.zeros(6), 1.0, np.zeros(25)]
+    with StreamingRecordingWriter(tmp_path / "slow.h5", 1, STREAM_ATTRS, flush_interval_s=60.0) as slow:
+        for k in range(3):
+            slow.append(time=k / 10, voltages=np.zeros((1, 32)), pose=pose, valid=True)
+        assert slow.frames_pending == 3 and recording.load(slow.partial_path).n_frames == 0
+        slow.flush()
+        assert slow.frames_pending == 0 and recording.load(slow.partial_path).n_frames == 3
+    assert recording.load(tmp_path / "slow.h5").n_frames == 3
+    fast = StreamingRecordingWriter(tmp_path / "fast.h5", 1, STREAM_ATTRS, flush_interval_s=0.0)
+    fast.append(time=0.0, voltages=np.zeros((1, 32)), pose=pose, valid=True)
+    assert fast.frames_pending == 0 and fast.frames_written == 1
+    fast.close(attrs={"clock_uncertainty_s": {"im3d": {"max": 1e-4, "last": 1e-5}}, "frames_lost": 2})
+    rec = recording.load(tmp_path / "fast.h5")
+    assert rec.attrs["clock_uncertainty_s"] == {"im3d": {"max": 1e-4, "last": 1e-5}} and rec.attrs["frames_lost"] == 2
