@@ -612,3 +612,29 @@ def test_a_leap_json_log_is_read_as_a_list_or_one_frame_per_line(tmp_path):
         np.testing.assert_array_equal(tracked, [True, False])
         np.testing.assert_allclose(angles[0], 5.0, atol=1e-4)
         assert np.isnan(angles[1]).all()
+
+
+def test_an_lsl_stream_goes_onto_the_servers_clock_and_is_interpolated_within_its_own_gap():
+    """LSL samples at host 100 and 101 s (the server 10 s ahead): a frame at server 110.5 s takes their mean with
+    --lsl-gap 2 s, none with 0.5 s; the horizon waits for the LSL stream (server 111 s), the others being at 112 s."""
+    from types import SimpleNamespace
+
+    from maghand.record.client import SampleBuffer
+
+    for gap, valid in ((2.0, True), (0.5, False)):
+        client = offset_client(10.0, optitrack_gap=2.0, leap_gap=2.0, lsl_gap=gap)
+        client.lsl, client.lsl_buffer = SimpleNamespace(description={}), SampleBuffer(2)
+        for host_t in (100.0, 101.0, 102.0):
+            client.leap.append(host_t, np.zeros(25), True)
+            client.optitrack.append(host_t + 10.0, [0.0, 0.0, 0.1, 0.0, 0.0, 0.0, 1.0], True)
+        for host_t, values in ((100.0, [0.0, 0.0]), (101.0, [2.0, 4.0])):
+            client.lsl_buffer.append(host_t, values, True)
+        assert client.horizon() == 111.0
+        client.writer = sink = FrameSink()
+        client.write([(110.5, 1, 5.0, np.zeros((7, 32)))])
+        (row,) = sink.rows
+        assert row["lsl_valid"] == float(valid) and row["lsl_gap_s"] == pytest.approx(0.5)
+        if valid:
+            np.testing.assert_allclose(row["lsl"], [1.0, 2.0])
+        else:
+            assert np.isnan(row["lsl"]).all()
