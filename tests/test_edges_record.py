@@ -638,3 +638,40 @@ def test_an_lsl_stream_goes_onto_the_servers_clock_and_is_interpolated_within_it
             np.testing.assert_allclose(row["lsl"], [1.0, 2.0])
         else:
             assert np.isnan(row["lsl"]).all()
+
+
+def test_im3d_frames_read_in_one_chunk_carry_their_device_seconds_and_the_chunks_arrival():
+    """The committed capture (90 frames, device clock from 5 s at 60 Hz) read as one chunk: each frame's device
+    time in seconds from its microseconds, its sequence number, and the one arrival the chunk was read at; a
+    vanished port is reopened and counted, giving no frames."""
+    import serial
+
+    from maghand.forward.physics import MarkerSet
+    from maghand.record.im3d import IM3DSource
+
+    class Link:
+        def __init__(self, chunks):
+            self.chunks, self.opened = list(chunks), 0
+
+        def read(self):
+            chunk = self.chunks.pop(0)
+            if isinstance(chunk, Exception):
+                raise chunk
+            return chunk
+
+        def close(self):
+            pass
+
+        def open(self, stop):
+            self.opened += 1
+            return True
+
+    data = (Path(__file__).parent / "data" / "im3d_frames.bin").read_bytes()
+    source = IM3DSource("loop://", MarkerSet().frequencies_hz, clock=lambda: 42.0)
+    source._link = Link([serial.SerialException("gone"), data + b"\x00"])
+    assert source.read(lambda: False) == [] and source.counters.reconnects == 1
+    samples = source.read(lambda: False)
+    assert [s.sequence for s in samples] == list(range(90))
+    np.testing.assert_allclose([s.device_time_s for s in samples], 5.0 + np.arange(90) / 60, atol=1e-6)
+    assert {s.arrival_s for s in samples} == {42.0} and samples[0].voltages.shape == (7, 32)
+    assert samples[0].voltages.dtype == np.float32
