@@ -675,3 +675,28 @@ def test_im3d_frames_read_in_one_chunk_carry_their_device_seconds_and_the_chunks
     np.testing.assert_allclose([s.device_time_s for s in samples], 5.0 + np.arange(90) / 60, atol=1e-6)
     assert {s.arrival_s for s in samples} == {42.0} and samples[0].voltages.shape == (7, 32)
     assert samples[0].voltages.dtype == np.float32
+
+
+def test_a_leap_frame_that_is_not_one_is_refused_and_a_non_finite_hand_is_no_hand():
+    from maghand.forward.hand import HandModel
+    from maghand.record.leap import decode_frame, encode_frame, finger_angles_from_unity
+
+    hand = HandModel("right")
+    for message, words in (
+        ({"id": 1, "hands": []}, "without 'timestamp' or 'hands'"),
+        ({"timestamp": 1, "hands": [{"type": "right"}]}, "without 'local_euler_deg' or 'digits'"),
+        (
+            {"timestamp": 1, "hands": [{"type": "right", "palm": {"orientation": [0, 0, 0, 1]}, "digits": []}]},
+            "5 digits",
+        ),
+    ):
+        with pytest.raises(ValueError, match=words):
+            decode_frame(message, hand)
+    frame = decode_frame({"timestamp": 1, "hands": [{"type": "right", "local_euler_deg": [float("nan")] * 25}]}, hand)
+    assert not frame.tracked and frame.finger_angles_deg is None and frame.frame_id is None
+    with pytest.raises(ValueError, match="needs its finger angles"):
+        encode_frame(1, 0, "right", True, "unity")
+    with pytest.raises(ValueError, match="needs its palm and bone rotations"):
+        encode_frame(1, 0, "right", True, "leapc", palm=np.array([0.0, 0.0, 0.0, 1.0]))
+    with pytest.raises(ValueError, match="expected 25 Unity angles"):
+        finger_angles_from_unity(np.zeros((2, 24)))
