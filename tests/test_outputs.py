@@ -212,3 +212,59 @@ def test_a_link_or_fifo_at_the_temporary_name_is_never_written_through(tmp_path)
         os.symlink(victim, partial) if planted == "link" else os.mkfifo(partial)
         write_text_atomically(target, planted)
         assert target.read_text() == planted and victim.read_text() == "keep" and not os.path.lexists(partial)
+
+
+def test_the_growing_file_is_the_newest_temporary_and_then_the_file_itself(tmp_path):
+    """A killed session left one temporary (``s.partial-PID.h5``), the running one writes another: the one
+    modified last is the one growing, whichever sorts first by name or PID; another output's temporary never
+    counts; once the session has renamed its file, the file itself."""
+    from maghand.io.outputs import GrowingFile, growing_path
+
+    path = tmp_path / "s.h5"
+    assert growing_path(path) == path
+    low, high = tmp_path / "s.partial-100.h5", tmp_path / "s.partial-999.h5"
+    (tmp_path / "t.partial-1.h5").write_bytes(b"x")  # another output's: never this one's
+    for newest, oldest in ((low, high), (high, low)):
+        for p in (low, high):
+            p.write_bytes(b"x")
+        os.utime(oldest, ns=(10**18, 10**18))  # 2001
+        os.utime(newest, ns=(2 * 10**18, 2 * 10**18))  # 2033
+        assert growing_path(path) == newest
+    low.unlink()
+    high.unlink()
+    growing = GrowingFile(path)
+    assert growing.partial == tmp_path / f"s.partial-{os.getpid()}.h5" and growing_path(path) == path
+    growing.partial.write_bytes(b"frames")
+    assert growing_path(path) == growing.partial
+    assert growing.finish() == path and path.read_bytes() == b"frames" and growing_path(path) == path
+
+
+def test_a_write_that_fails_names_the_path_and_keeps_the_old_file(tmp_path):
+    """A full disk inside the block is an OutputWriteError naming the final path, with the errno; a directory at
+    the temporary name is refused, never removed; an output under a regular file is refused before any work."""
+    import errno
+
+    from maghand.io.outputs import GrowingFile, OutputWriteError, _partial_of, replaced_atomically
+
+    target = tmp_path / "t.bin"
+    target.write_bytes(b"old")
+    with pytest.raises(OutputWriteError, match=r"t.bin: not written: No space left on device") as err:
+        with replaced_atomically(target) as partial:
+            partial.write_bytes(b"half")
+            raise OSError(errno.ENOSPC, "No space left on device")
+    assert err.value.errno == errno.ENOSPC and target.read_bytes() == b"old" and not partial.exists()
+    _partial_of(target).mkdir()
+    with pytest.raises(OutputWriteError, match="its temporary name .* is a directory"):
+        with replaced_atomically(target):
+            pass
+    assert _partial_of(target).is_dir() and target.read_bytes() == b"old"
+    (tmp_path / "file.txt").write_text("x")
+    with pytest.raises(OutputError, match="is not a directory"):
+        check_output(tmp_path / "file.txt" / "out.h5")
+    growing = GrowingFile(tmp_path / "g.h5")
+    growing.partial.write_bytes(b"session")
+    growing.discard()
+    assert not growing.partial.exists() and not (tmp_path / "g.h5").exists()
+    growing.partial.write_bytes(b"session")
+    assert growing.finish() == growing.finish() == tmp_path / "g.h5"  # the second does nothing
+    assert (tmp_path / "g.h5").read_bytes() == b"session"
