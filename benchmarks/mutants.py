@@ -597,6 +597,348 @@ MUTANTS = (
         "good = sample_valid",
         ("tests/test_edges_record.py", "tests/test_recorder_parts.py"),
     ),
+    # issue 39, the classical estimator, calibration and forward model: options, refusals' both sides, units
+    Mutant(
+        "free gains: the coil gains' precision against sigma, not sigma^2 (the gains left unlearnt)",
+        "maghand/classical/refined.py",
+        "determined = power / (power + 100 * self.sigma**2)",
+        "determined = power / (power + 100 * self.sigma)",
+        (
+            "tests/test_refined.py",
+            "tests/test_filter.py",
+        ),
+    ),
+    Mutant(
+        "free gains: the coil gains' gauge (geometric mean 1) not held",
+        "maghand/classical/refined.py",
+        "self.coil_gains = np.exp(log_gains - log_gains.mean())",
+        "self.coil_gains = np.exp(log_gains)",
+        (
+            "tests/test_refined.py",
+            "tests/test_filter.py",
+        ),
+    ),
+    Mutant(
+        "free gains: the coil gains learned from the unit-gain model, the marker gains left out",
+        "maghand/classical/refined.py",
+        "self._learn_coil_gains(gains[:, None] * unit, measured)",
+        "self._learn_coil_gains(unit, measured)",
+        (
+            "tests/test_refined.py",
+            "tests/test_filter.py",
+        ),
+    ),
+    Mutant(
+        "free gains: the reported marker gains' prior weight sigma / gain_prior, not squared",
+        "maghand/classical/refined.py",
+        "w = (self.sigma / self.gain_prior) ** 2\n        return np.clip(",
+        "w = self.sigma / self.gain_prior\n        return np.clip(",
+        (
+            "tests/test_refined.py",
+            "tests/test_filter.py",
+        ),
+    ),
+    Mutant(
+        "free gains: the residual's degrees of freedom without the 7 marker gains",
+        "maghand/classical/refined.py",
+        "self.dof = model.n_markers * model.n_coils - N_PARAMS - (model.n_markers if free_gains else 0)",
+        "self.dof = model.n_markers * model.n_coils - N_PARAMS",
+        (
+            "tests/test_refined.py",
+            "tests/test_filter.py",
+        ),
+    ),
+    Mutant(
+        "free gains: the coil gains forgotten at a reset (a new session)",
+        "maghand/classical/refined.py",
+        "        self._history: list[np.ndarray] = []\n",
+        "        self._history: list[np.ndarray] = []\n        self.coil_gains = np.ones(self.model.n_coils)\n",
+        (
+            "tests/test_refined.py",
+            "tests/test_filter.py",
+        ),
+    ),
+    Mutant(
+        "hand side known, size unknown: both sides tried",
+        "maghand/classical/refined.py",
+        'sides = (side,) if side in ("right", "left") else ("right", "left")',
+        'sides = ("right", "left")',
+        (
+            "tests/test_refined.py",
+            "tests/test_filter.py",
+        ),
+    ),
+    Mutant(
+        "trimmed mean: the kept count floored instead of rounded",
+        "maghand/classical/refined.py",
+        "max(1, int(round(keep * len(values))))",
+        "max(1, int(keep * len(values)))",
+        (
+            "tests/test_refined.py",
+            "tests/test_filter.py",
+        ),
+    ),
+    Mutant(
+        "min_noise_scale 1 (a fixed process noise) refused",
+        "maghand/classical/refined.py",
+        "if not 0 < min_noise_scale <= 1:",
+        "if not 0 < min_noise_scale < 1:",
+        (
+            "tests/test_refined.py",
+            "tests/test_filter.py",
+        ),
+    ),
+    Mutant(
+        "lm: the gain prior's curvature over gain_prior, not its square",
+        "maghand/classical/lm.py",
+        "hessian[columns[a], columns[b]] += d_gain[a] * d_gain[b] / (gain_prior * gain_prior)",
+        "hessian[columns[a], columns[b]] += d_gain[a] * d_gain[b] / gain_prior",
+        (
+            "tests/test_refined.py",
+            "tests/test_filter.py",
+        ),
+    ),
+    Mutant(
+        "lm: the finger prior's curvature 1 / sigma, not 1 / sigma^2",
+        "maghand/classical/lm.py",
+        "hessian[6 + k, 6 + k] += 1.0 / (prior_deg * prior_deg)",
+        "hessian[6 + k, 6 + k] += 1.0 / prior_deg",
+        (
+            "tests/test_refined.py",
+            "tests/test_filter.py",
+        ),
+    ),
+    Mutant(
+        "lm: the gain prior's weight w = sigma / gain_prior, not squared",
+        "maghand/classical/lm.py",
+        "w = (sigma / gain_prior) ** 2\n    chi2 = 0.0",
+        "w = sigma / gain_prior\n    chi2 = 0.0",
+        (
+            "tests/test_refined.py",
+            "tests/test_filter.py",
+        ),
+    ),
+    Mutant(
+        "lm: a parameter at its lower bound held when its descent points inward",
+        "maghand/classical/lm.py",
+        "out[q] = (value <= lower[q] + 1e-9 and gradient[q] > 0)",
+        "out[q] = (value <= lower[q] + 1e-9 and gradient[q] < 0)",
+        (
+            "tests/test_refined.py",
+            "tests/test_filter.py",
+        ),
+    ),
+    Mutant(
+        "lm: the step not capped on the finger angles",
+        "maghand/classical/lm.py",
+        "scale = min(1.0, max_step_m / max(palm, 1e-12), max_step_deg / max(largest, 1e-12))",
+        "scale = min(1.0, max_step_m / max(palm, 1e-12))",
+        (
+            "tests/test_refined.py",
+            "tests/test_filter.py",
+        ),
+    ),
+    Mutant(
+        "selfcal: the palm's spans between the extremes, not the 5th-95th percentiles",
+        "maghand/classical/selfcal.py",
+        "np.percentile(poses[:, PALM_POSITION_SLICE], [5, 95], axis=0)",
+        "np.percentile(poses[:, PALM_POSITION_SLICE], [0, 100], axis=0)",
+        (
+            "tests/test_selfcal.py",
+            "tests/test_edges_selfcal.py",
+        ),
+    ),
+    Mutant(
+        "selfcal: the height bound inclusive of a refusal at the bound",
+        "maghand/classical/selfcal.py",
+        "if span[2] < MIN_HEIGHT_SPREAD_M:",
+        "if span[2] <= MIN_HEIGHT_SPREAD_M:",
+        (
+            "tests/test_selfcal.py",
+            "tests/test_edges_selfcal.py",
+        ),
+    ),
+    Mutant(
+        "selfcal: an outlier is above OUTLIER_FACTOR x median OR the floor (min, not max)",
+        "maghand/classical/selfcal.py",
+        "chi2 <= max(OUTLIER_FACTOR * np.median(chi2), OUTLIER_FLOOR)",
+        "chi2 <= min(OUTLIER_FACTOR * np.median(chi2), OUTLIER_FLOOR)",
+        (
+            "tests/test_selfcal.py",
+            "tests/test_edges_selfcal.py",
+        ),
+    ),
+    Mutant(
+        "selfcal: the frames picked from the start, not spread to the recording's end",
+        "maghand/classical/selfcal.py",
+        "np.round(np.linspace(0, index.size - 1, count))",
+        "np.round(np.linspace(0, count - 1, count))",
+        (
+            "tests/test_selfcal.py",
+            "tests/test_edges_selfcal.py",
+        ),
+    ),
+    Mutant(
+        "selfcal: the uncertainties scaled by the reduced chi-square also where it is below 1",
+        "maghand/classical/selfcal.py",
+        "covariance = np.linalg.inv(reduced) * max(chi2, 1.0)",
+        "covariance = np.linalg.inv(reduced) * chi2",
+        (
+            "tests/test_selfcal.py",
+            "tests/test_edges_selfcal.py",
+        ),
+    ),
+    Mutant(
+        "drift: fitted from two frames (a ramp through two points, no scatter)",
+        "maghand/classical/calibrate.py",
+        "if kept.sum() < 3 or spread <= 0.0:",
+        "if kept.sum() < 2 or spread <= 0.0:",
+        ("tests/test_calibration.py",),
+    ),
+    Mutant(
+        "drift: the shift's standard error without the shrinkage",
+        "maghand/classical/calibrate.py",
+        "np.abs(lever) * np.sqrt(keep * rate_var)",
+        "np.abs(lever) * np.sqrt(rate_var)",
+        ("tests/test_calibration.py",),
+    ),
+    Mutant(
+        "calibration: a slope's standard error over n - 1 degrees of freedom",
+        "maghand/classical/calibrate.py",
+        "reverse_se = np.sqrt(np.sum(residual**2, axis=0) / (n - 2) / syy)",
+        "reverse_se = np.sqrt(np.sum(residual**2, axis=0) / (n - 1) / syy)",
+        ("tests/test_calibration.py",),
+    ),
+    Mutant(
+        "calibration: half the channels changing refused (the signal check inclusive)",
+        "maghand/classical/calibrate.py",
+        "if changing.mean() < 0.5:",
+        "if changing.mean() <= 0.5:",
+        ("tests/test_calibration.py",),
+    ),
+    Mutant(
+        "device: a quadrature background as large as the signal passes the plausibility check",
+        "maghand/forward/device.py",
+        "largest = float(max(np.abs(self.background_v).max(), np.abs(self.background_quadrature_v).max()))",
+        "largest = float(np.abs(self.background_v).max())",
+        (
+            "tests/test_device.py",
+            "tests/test_edges_device.py",
+        ),
+    ),
+    Mutant(
+        "device: a gain exactly at the range's edge refused",
+        "maghand/forward/device.py",
+        "outside = np.nonzero((values[key] < low) | (values[key] > high))[0]",
+        "outside = np.nonzero((values[key] <= low) | (values[key] >= high))[0]",
+        (
+            "tests/test_device.py",
+            "tests/test_edges_device.py",
+        ),
+    ),
+    Mutant(
+        "device: the reading rotated by +phase instead of -phase",
+        "maghand/forward/device.py",
+        "return np.real(signal * np.exp(-1j * self.phase_error_rad))",
+        "return np.real(signal * np.exp(1j * self.phase_error_rad))",
+        (
+            "tests/test_device.py",
+            "tests/test_edges_device.py",
+        ),
+    ),
+    Mutant(
+        "device: one hand's profile keeps every marker's quadrature background",
+        "maghand/forward/device.py",
+        "background_quadrature_v=np.asarray(self.background_quadrature_v)[markers],",
+        "background_quadrature_v=np.asarray(self.background_quadrature_v),",
+        (
+            "tests/test_device.py",
+            "tests/test_edges_device.py",
+        ),
+    ),
+    Mutant(
+        "device: a unit with only a phase error reads as ideal",
+        "maghand/forward/device.py",
+        "                or self.feedthrough\n                or self.phase_error_rad\n",
+        "                or self.feedthrough\n",
+        (
+            "tests/test_device.py",
+            "tests/test_edges_device.py",
+        ),
+    ),
+    Mutant(
+        "device: a spread at its configured limit refused",
+        "maghand/forward/device.py",
+        "not 0 <= value <= SPREAD_LIMITS[key]",
+        "not 0 <= value < SPREAD_LIMITS[key]",
+        (
+            "tests/test_device.py",
+            "tests/test_edges_device.py",
+        ),
+    ),
+    Mutant(
+        "hand: the 'along' fingertip marker's axis along the nail normal",
+        "maghand/forward/hand.py",
+        "sites.append(MarkerSite(finger, 2, (0.0, 0.5 * length, 0.008), (0.0, 1.0, 0.0)))",
+        "sites.append(MarkerSite(finger, 2, (0.0, 0.5 * length, 0.008), (0.0, 0.0, 1.0)))",
+        (
+            "tests/test_hand.py",
+            "tests/test_edges_forward.py",
+        ),
+    ),
+    Mutant(
+        "hand: the joint limits' clip with its bounds swapped for the upper",
+        "maghand/forward/hand.py",
+        "np.clip(finger_angles_deg, self.joint_limits_deg[:, 0], self.joint_limits_deg[:, 1])",
+        "np.clip(finger_angles_deg, self.joint_limits_deg[:, 0], self.joint_limits_deg[:, 0])",
+        (
+            "tests/test_hand.py",
+            "tests/test_edges_forward.py",
+        ),
+    ),
+    Mutant(
+        "hand: a scaled hand's joint centres not scaled",
+        "maghand/forward/hand.py",
+        "finger_bases=base.finger_bases * scale,",
+        "finger_bases=base.finger_bases,",
+        (
+            "tests/test_hand.py",
+            "tests/test_edges_forward.py",
+        ),
+    ),
+    Mutant(
+        "model: the noise sigma from the SNR as a power ratio (dB / 10)",
+        "maghand/forward/model.py",
+        "return reference_peak_v(tracker) / 10 ** (snr_db / 20)",
+        "return reference_peak_v(tracker) / 10 ** (snr_db / 10)",
+        (
+            "tests/test_forward.py",
+            "tests/test_edges_forward.py",
+            "tests/test_coupling_model.py",
+        ),
+    ),
+    Mutant(
+        "model: a model told another unit keeps the old unit's compiled gains",
+        "maghand/forward/model.py",
+        'for name in ("hand_arrays", "loop_arrays"):',
+        'for name in ("hand_arrays", "loop_arrays", "gain_arrays"):',
+        (
+            "tests/test_forward.py",
+            "tests/test_edges_forward.py",
+            "tests/test_coupling_model.py",
+        ),
+    ),
+    Mutant(
+        "model: a noise sigma of zero accepted",
+        "maghand/forward/model.py",
+        "if not (np.isfinite(noise_v) and noise_v > 0):",
+        "if not (np.isfinite(noise_v) and noise_v >= 0):",
+        (
+            "tests/test_forward.py",
+            "tests/test_edges_forward.py",
+            "tests/test_coupling_model.py",
+        ),
+    ),
 )
 
 

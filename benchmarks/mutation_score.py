@@ -65,9 +65,9 @@ MODULES = {
     "maghand/net/generalist.py": ("tests/test_generalist.py", "tests/test_edges_generalist.py"),
     "maghand/net/run.py": ("tests/test_edges_trust.py", "tests/test_model_trust.py"),
     "maghand/net/derived.py": ("tests/test_edges_trust.py", "tests/test_model_trust.py", "tests/test_runtimes.py"),
-    "maghand/classical/lm.py": ("tests/test_filter.py", "tests/test_coupling_model.py"),
+    "maghand/classical/lm.py": ("tests/test_refined.py", "tests/test_filter.py", "tests/test_coupling_model.py"),
     "maghand/forward/device.py": ("tests/test_device.py", "tests/test_edges_device.py"),
-    "maghand/forward/hand.py": ("tests/test_hand.py", "tests/test_forward.py"),
+    "maghand/forward/hand.py": ("tests/test_hand.py", "tests/test_forward.py", "tests/test_edges_forward.py"),
     "maghand/forward/model.py": (
         "tests/test_forward.py",
         "tests/test_edges_forward.py",

@@ -470,3 +470,74 @@ def test_a_marker_whose_every_slope_is_non_positive_is_not_calibrated():
     marker, coil, marker_se, coil_se = factor_gains(slopes, 0.01 * np.abs(slopes))
     assert marker[4] == 1.0 and np.isinf(marker_se[4])
     assert np.all(np.isfinite(np.delete(marker_se, 4))) and np.all(np.isfinite(coil_se))
+
+
+def test_a_slopes_standard_error_is_the_reverse_regressions_over_n_minus_2():
+    """fit_slopes' standard error against numpy's own: the reverse regression (predicted on measured) by
+    np.polyfit with its covariance (scaled by the residuals over n - 2 degrees of freedom), its slope b and error
+    s_b carried to the slope 1 / b as s_b / b^2. Few frames (12), so that n - 1 or n would differ by 5-10 %."""
+    from maghand.classical.calibrate import fit_slopes
+
+    rng = np.random.default_rng(4)
+    predicted = rng.normal(size=(12, 2, 3))
+    measured = 1.3 * predicted + 0.2 + 0.1 * rng.normal(size=predicted.shape)
+    slope, se = fit_slopes(measured, predicted)
+    for i in range(2):
+        for j in range(3):
+            (b, _), cov = np.polyfit(measured[:, i, j], predicted[:, i, j], 1, cov=True)
+            assert slope[i, j] == pytest.approx(1 / b, rel=1e-10)
+            assert se[i, j] == pytest.approx(np.sqrt(cov[0, 0]) / b**2, rel=1e-10)
+
+
+def test_half_the_channels_changing_is_enough_signal_and_one_fewer_is_not():
+    """check_signal refuses when fewer than half the channels change by more than the noise: 32 of 64 changing
+    pass, 31 are refused naming the 33 that do not."""
+    from maghand.classical.calibrate import check_signal
+
+    rng = np.random.default_rng(0)
+    measured = np.full((50, 2, 32), 1e-3)
+    measured[:, 0, :] += 1e-2 * rng.normal(size=(50, 32))  # marker 0's 32 channels change, marker 1's do not
+    check_signal(measured, 1e-4, "rec.h5")
+    measured[:, 0, 5] = 1e-3
+    with pytest.raises(CalibrationError, match="rec.h5: 33 of 64 channels do not change"):
+        check_signal(measured, 1e-4, "rec.h5")
+
+
+def test_a_drift_needs_three_frames_and_a_ramp_without_scatter_is_taken_whole():
+    """fitted_drift: with fewer than 3 frames of weight 1 there is no ramp to tell from the constant (every term
+    zero, not the 0/0 of a line through two points); from 3 frames on a ramp common to the channels is found. A
+    ramp exact in every channel (no scatter, so no doubt) is kept whole, and its shift at the frame asked for is
+    the ramp's value there less its mean over the frames: rate x (at - mean index)."""
+    from maghand.classical.calibrate import fitted_drift
+
+    frames = np.array([0, 10, 20, 40])
+    rate = np.linspace(1e-6, 4e-6, 14).reshape(2, 7)
+    ramp = (frames - frames.mean())[:, None, None] * rate
+    for weights in ([1, 1, 0, 0], [0, 1, 0, 1]):
+        drift = fitted_drift(ramp, frames, np.array(weights, float), 40)
+        for part in (drift.rate_v_per_frame, drift.shift_v, drift.shift_se_v):
+            np.testing.assert_array_equal(part, 0.0)
+    kept = np.array([1, 1, 0, 1], float)
+    used = frames[kept > 0]
+    exact = (used - used.mean())[:, None, None] * rate
+    residual = np.zeros((4, 2, 7))
+    residual[kept > 0] = exact
+    drift = fitted_drift(residual, frames, kept, 0)
+    np.testing.assert_allclose(drift.rate_v_per_frame, rate, rtol=1e-9)
+    np.testing.assert_allclose(drift.shift_v, (0 - used.mean()) * rate, rtol=1e-9)
+    np.testing.assert_allclose(drift.shift_se_v, 0.0, atol=1e-15)
+
+
+def test_a_channel_whose_slope_is_exactly_zero_adds_no_drift_and_no_uncertainty():
+    """Residuals symmetric in time (a, b, b, a over equally spaced frames: the least-squares slope exactly 0) in
+    every channel: the channels' rates are all noise, the shrinkage keeps none of them, so neither a shift nor its
+    standard error is added to the background (an error of the unshrunk rate would be |lever| x its spread)."""
+    from maghand.classical.calibrate import fitted_drift
+
+    rng = np.random.default_rng(2)
+    a, b = rng.normal(0, 1e-4, (2, 3, 32))
+    residual = np.stack([a, b, b, a])
+    drift = fitted_drift(residual, np.arange(4) * 30, np.ones(4), 0)
+    np.testing.assert_allclose(drift.rate_v_per_frame, 0.0, atol=1e-18)  # V a frame: zero but for rounding
+    np.testing.assert_array_equal(drift.shift_v, 0.0)
+    np.testing.assert_array_equal(drift.shift_se_v, 0.0)

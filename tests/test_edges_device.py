@@ -45,3 +45,127 @@ def test_the_correction_removes_the_phased_background_then_both_gains():
     volts = rng.normal(0, 1e-2, (4, 2, 32))
     by_hand = (volts - (b * np.cos(phase) + q * np.sin(phase))) / (marker[:, None] * coil[None, :])
     np.testing.assert_allclose(unit.correct(volts), by_hand, rtol=1e-12, atol=1e-18)
+
+
+def test_a_background_up_to_the_signal_is_plausible_in_phase_and_in_quadrature_and_above_it_is_not():
+    """check_plausible: a background at most MAX_BACKGROUND_FRACTION of the reference peak passes, in either
+    component; just above it is refused, in the quadrature component too (a failed fit can put it there)."""
+    from dataclasses import replace
+
+    from maghand.forward.device import MAX_BACKGROUND_FRACTION
+
+    peak = 8e-3
+    nominal = DeviceProfile.nominal(2, 32)
+    for key in ("background_v", "background_quadrature_v"):
+        at = np.zeros((2, 32))
+        at[1, 7] = -MAX_BACKGROUND_FRACTION * peak
+        replace(nominal, **{key: at}).check_plausible(peak, "unit.json")
+        at[1, 7] *= 1 + 1e-9
+        with pytest.raises(DeviceProfileError, match="unit.json: a background of 8 mV is not far below"):
+            replace(nominal, **{key: at}).check_plausible(peak, "unit.json")
+
+
+@pytest.mark.parametrize("key", ["coil_gains", "marker_gains"])
+def test_gains_at_the_edges_of_the_range_are_accepted_and_just_outside_are_refused(key):
+    """GAIN_RANGE is inclusive: a gain of exactly 1/3 or 3 of nominal is read; one a hair outside either edge is
+    refused naming the key and the index."""
+    from maghand.forward.device import GAIN_RANGE
+
+    n = 32 if key == "coil_gains" else 2
+    low, high = GAIN_RANGE
+    edges = np.ones(n)
+    edges[0], edges[-1] = low, high
+    np.testing.assert_array_equal(getattr(DeviceProfile.from_dict(profile_dict(**{key: edges.tolist()})), key), edges)
+    for k, value in ((0, low * (1 - 1e-9)), (n - 1, high * (1 + 1e-9))):
+        bad = np.ones(n)
+        bad[k] = value
+        with pytest.raises(DeviceProfileError, match=rf"'{key}'\[{k}\] is .* within \[0.333, 3\]"):
+            DeviceProfile.from_dict(profile_dict(**{key: bad.tolist()}))
+
+
+def test_the_reading_is_the_in_phase_part_after_the_reference_phase_error():
+    """measure: a unit's background enters the reading as Re((B + jQ) exp(-j phi)) = B cos phi + Q sin phi (the
+    demodulator's reference lags by phi), what correct() removes: two units alike but for their backgrounds read
+    the same markers differently by exactly that."""
+    from dataclasses import replace
+
+    from maghand.forward.hand import HandModel
+    from maghand.forward.physics import Tracker
+
+    rng = np.random.default_rng(1)
+    tracker = Tracker()
+    pose = np.r_[0.01, -0.02, 0.12, 0.0, 0.0, 0.0, 1.0, np.full(25, 10.0)]
+    positions, axes = HandModel().marker_poses(pose[None])
+    b, q, phase = rng.normal(0, 1e-4, (7, 32)), rng.normal(0, 1e-4, (7, 32)), 0.4
+    bare = replace(DeviceProfile.nominal(7), phase_error_rad=phase)
+    unit = replace(bare, background_v=b, background_quadrature_v=q)
+    read = [p.measure(tracker, positions, axes, None, np.random.default_rng(0)) for p in (bare, unit)]
+    np.testing.assert_allclose(read[1] - read[0], (b * np.cos(phase) + q * np.sin(phase))[None], atol=1e-15)
+    ideal = DeviceProfile.nominal(7).measure(tracker, positions, axes, None, np.random.default_rng(0))
+    np.testing.assert_allclose(read[0], ideal * np.cos(phase), rtol=1e-12)  # the real signal, foreshortened
+    np.testing.assert_allclose(unit.correct(read[1]), read[0], atol=1e-15)
+
+
+def test_one_hands_profile_holds_its_own_markers_channels_and_every_coil():
+    """of_markers: the chosen markers' gains and both backgrounds, every coil's gain, the scalars; no
+    uncertainties (they were the whole unit's)."""
+    from dataclasses import replace
+
+    rng = np.random.default_rng(5)
+    unit = replace(
+        DeviceProfile.nominal(14),
+        coil_gains=rng.uniform(0.9, 1.1, 32),
+        marker_gains=rng.uniform(0.9, 1.1, 14),
+        background_v=rng.normal(0, 1e-4, (14, 32)),
+        background_quadrature_v=rng.normal(0, 1e-4, (14, 32)),
+        quality_factor=30.0,
+        uncertainty={"coil_gains": [0.01] * 32},
+    )
+    left = unit.of_markers(slice(7, 14))
+    np.testing.assert_array_equal(left.marker_gains, unit.marker_gains[7:])
+    np.testing.assert_array_equal(left.background_v, unit.background_v[7:])
+    np.testing.assert_array_equal(left.background_quadrature_v, unit.background_quadrature_v[7:])
+    np.testing.assert_array_equal(left.coil_gains, unit.coil_gains)
+    assert left.quality_factor == 30.0 and left.uncertainty == {}
+
+
+@pytest.mark.parametrize(
+    "change",
+    [
+        {"drift_std_v_per_s": 1e-7},
+        {"excitation_jitter": 1e-3},
+        {"quality_factor": 30.0},
+        {"feedthrough": 1e-3},
+        {"phase_error_rad": 0.01},
+        {"phase_error_rad": -0.01},
+        {"coil_gains": np.r_[1.01, np.ones(31)]},
+        {"marker_gains": np.r_[np.ones(6), 0.99]},
+        {"background_v": np.r_[np.zeros(223), 1e-6].reshape(7, 32)},
+        {"background_quadrature_v": np.r_[1e-6, np.zeros(223)].reshape(7, 32)},
+    ],
+)
+def test_any_one_imperfection_makes_a_unit_non_ideal(change):
+    """DeviceProfile.ideal (the simulator's bit-for-bit shortcut) is true only for the nominal unit: each field
+    alone, however small, makes it false."""
+    from dataclasses import replace
+
+    assert DeviceProfile.nominal(7).ideal
+    assert not replace(DeviceProfile.nominal(7), **change).ideal
+
+
+def test_each_spread_accepts_its_limit_and_zero_and_refuses_beyond_them():
+    """spread_from_dict: every spread in [0, SPREAD_LIMITS[key]] is taken at both ends; a hair above the limit,
+    a negative value or a bool is refused naming the key; mutual_coupling takes only true or false."""
+    from maghand.forward.device import SPREAD_LIMITS, DeviceSpread, spread_from_dict
+
+    for key, limit in SPREAD_LIMITS.items():
+        assert getattr(spread_from_dict({key: limit}), key) == limit
+        assert getattr(spread_from_dict({key: 0}), key) == 0
+        for bad in (limit * (1 + 1e-9), -1e-12, True):
+            with pytest.raises(ValueError, match=f"device spread '{key}' must lie in"):
+                spread_from_dict({key: bad})
+    assert spread_from_dict({"mutual_coupling": True}) == DeviceSpread(mutual_coupling=True)
+    with pytest.raises(ValueError, match="'mutual_coupling' must be true or false"):
+        spread_from_dict({"mutual_coupling": 1})
+    with pytest.raises(ValueError, match=r"unknown device spread key\(s\) \['gain'\]"):
+        spread_from_dict({"gain": 0.1})

@@ -33,3 +33,119 @@ def test_min_frames_usable_frames_pass_and_one_fewer_is_refused():
         self_calibrate(volts, poses, model)
     with pytest.raises(CalibrationError, match="6 markers, the nominal tracker has 7"):
         self_calibrate(*frames(MIN_FRAMES, markers=6), model)
+
+
+def palms(x_m: np.ndarray, z_m: np.ndarray) -> np.ndarray:
+    """Poses (N, 32) with the palm at x (N,), y = 0, height z (N,), m."""
+    poses = np.zeros((len(x_m), 32))
+    poses[:, 0], poses[:, 2], poses[:, 6] = x_m, z_m, 1.0
+    return poses
+
+
+def test_the_motion_check_spans_the_5th_to_95th_percentile_so_a_few_stray_frames_do_not_count():
+    """196 frames sweep x over 30 mm (under MIN_PALM_SPREAD_M) and 4 frames (2 %) lie 200 mm away: the 5th-95th
+    percentile span is still 30 mm, refused; the same sweep over 50 mm is accepted. Heights likewise: 4 stray
+    frames do not make a recording at one height span enough."""
+    from maghand.classical.selfcal import check_motion
+
+    sweep = np.where(np.arange(196) % 2 == 0, -0.015, 0.015)
+    x = np.r_[sweep, np.full(4, 0.2)]
+    z = np.r_[np.where(np.arange(196) % 4 < 2, 0.10, 0.13), np.full(4, 0.1)]
+    with pytest.raises(CalibrationError, match="hardly moved"):
+        check_motion(palms(x, z), "rec.h5")
+    assert check_motion(palms(np.r_[sweep * 5 / 3, np.full(4, 0.2)], z), "rec.h5")["palm_span_m"][0] == pytest.approx(
+        0.05
+    )
+    flat = np.r_[np.full(196, 0.12), np.full(4, 0.3)]
+    with pytest.raises(CalibrationError, match="one height"):
+        check_motion(palms(x * 3, flat), "rec.h5")
+
+
+def test_a_span_exactly_at_each_bound_is_accepted():
+    """'At least' MIN_PALM_SPREAD_M across and MIN_HEIGHT_SPREAD_M in height: spans of exactly the bounds (the
+    palm alternating between 0 and each bound, exact in binary) pass."""
+    from maghand.classical.selfcal import MIN_HEIGHT_SPREAD_M, MIN_PALM_SPREAD_M, check_motion
+
+    on = np.arange(100) % 2 == 0
+    report = check_motion(palms(np.where(on, 0.0, MIN_PALM_SPREAD_M), np.where(on, 0.0, MIN_HEIGHT_SPREAD_M)), "r")
+    assert report["palm_span_m"] == [MIN_PALM_SPREAD_M, 0.0, MIN_HEIGHT_SPREAD_M]
+
+
+def test_a_frame_is_an_outlier_above_the_larger_of_factor_times_the_median_and_the_floor():
+    """frame_weights: reduced chi-square (the mean squared residual, exact here) at most
+    max(OUTLIER_FACTOR x median, OUTLIER_FLOOR) keeps weight 1, above it 0. A median of 1 puts the line at 4
+    (a frame at 4 kept, 4.5 left out); a median of 0.25 at the floor, 3 (2.25 kept, 4 left out)."""
+    from maghand.classical.selfcal import OUTLIER_FACTOR, OUTLIER_FLOOR, _Problem
+
+    assert (OUTLIER_FACTOR, OUTLIER_FLOOR) == (4.0, 3.0)  # the values the cases below are worked out for
+
+    def weights(chi2):
+        residual = np.sqrt(np.asarray(chi2))[:, None, None] * np.ones((1, 7, 32))
+        return _Problem.frame_weights(residual)
+
+    np.testing.assert_array_equal(weights([1.0, 1.0, 1.0, 1.0, 1.0, 4.0, 4.5]), [1, 1, 1, 1, 1, 1, 0])
+    np.testing.assert_array_equal(weights([0.25, 0.25, 0.25, 0.25, 0.25, 2.25, 4.0]), [1, 1, 1, 1, 1, 1, 0])
+
+
+def test_the_fitted_frames_are_spread_over_the_whole_recording():
+    """select_frames: ``count`` usable frames from the first usable to the last, evenly spaced; every usable frame
+    when there are no more than ``count``; never an unusable one."""
+    from maghand.classical.selfcal import select_frames
+
+    usable = np.ones(1000, bool)
+    usable[:10] = usable[-7:] = usable[500:520] = False
+    chosen = select_frames(usable, 50)
+    index = np.flatnonzero(usable)
+    assert len(chosen) == 50 and chosen[0] == index[0] and chosen[-1] == index[-1]
+    assert usable[chosen].all() and np.all(np.diff(chosen) > 0)
+    np.testing.assert_allclose(np.diff(np.searchsorted(index, chosen)), (len(index) - 1) / 49, atol=1)
+    np.testing.assert_array_equal(select_frames(usable[:30], 50), np.arange(10, 30))
+
+
+def test_the_result_states_errors_in_noise_units_scaled_up_only_by_a_chi_square_above_one():
+    """_result on a made-up finished fit (40 frames, the unit at nominal, each parameter's inverse reduced
+    Hessian known): the reduced chi-square is the kept frames' squared residuals over 224 K - 31 K - 262 degrees
+    of freedom; the gains' standard errors are the Hessian's, multiplied by sqrt(chi-square) where that exceeds
+    1 and never shrunk below them where the frames fit better than the noise; a frame of weight 0 is counted as
+    left out, and a coil no frame excites above EXCITED_SIGMAS is named and keeps gain 1 with no error."""
+    from maghand.classical.calibrate import Drift
+    from maghand.classical.selfcal import EXCITED_SIGMAS, _Problem, _result
+
+    model = ForwardModel(noise_v=8e-5)
+    k = 40
+    problem = _Problem(model, np.zeros((k, 7, 32)), np.zeros((k, 32)))
+    n_unit = problem.n_unit()
+    se = np.r_[np.full(39, 0.01), np.full(n_unit - 39, 1e-6)]
+    reduced = np.diag(1 / se**2)
+    signal = np.full((k, 7, 32), 2 * EXCITED_SIGMAS)
+    signal[:, :, 31] = 0.5 * EXCITED_SIGMAS  # coil 31 never excited
+    weights = np.ones(k)
+    weights[3] = 0.0
+    zero = np.zeros((7, 32))
+    for level in (0.5, 1.5):  # the residual of every channel, noise units: chi-square below and above 1
+        residual = np.full((k, 7, 32), level)
+        out = _result(
+            problem,
+            np.arange(k) * 3,
+            np.zeros((k, 32)),
+            np.zeros(n_unit),
+            residual,
+            signal,
+            reduced,
+            {"palm_span_m": [0.1, 0.1, 0.05]},
+            1.0,
+            5,
+            "rec.h5",
+            weights,
+            Drift(zero, zero, zero),
+        )
+        dof = 39 * 224 - 39 * 31 - 262
+        chi2 = 39 * 224 * level**2 / dof
+        assert out.report["reduced_chi2"] == pytest.approx(chi2, rel=1e-12)
+        assert out.report["frames_left_out"] == 1 and out.report["unexcited_coils"] == [31]
+        expected = 0.01 * np.sqrt(max(chi2, 1.0))
+        assert out.report["coil_gain_se_median"] == pytest.approx(expected, rel=1e-9)
+        assert out.report["marker_gain_se_median"] == pytest.approx(expected, rel=1e-9)
+        coil_se = out.profile.uncertainty["coil_gains"]
+        assert coil_se[31] is None and coil_se[0] == pytest.approx(expected, rel=1e-9)
+        assert out.profile.coil_gains[31] == 1.0

@@ -80,3 +80,34 @@ def test_seven_markers_default_and_bad_mounting():
         HandModel(fingertip_mounting="glued").marker_sites
     with pytest.raises(ValueError, match="side"):
         HandModel(side="middle")
+
+
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_each_mounting_puts_the_fingertip_marker_where_it_says(side):
+    """``"along"``: the fingertip marker lies along its distal bone (axis from the last joint to the tip), half
+    the bone out and 8 mm dorsal; ``"nail"``: it stands on the nail, its axis across the bone, 60 % out and 13.5 mm
+    dorsal. Checked against the skeleton's own joints with the fingers bent (any pose: the sites ride the bone)."""
+    rng = np.random.default_rng(4)
+    for mounting, out, dorsal in (("along", 0.5, 0.008), ("nail", 0.6, 0.0135)):
+        hand = HandModel(side, fingertip_mounting=mounting)
+        kin = hand.forward(random_poses(rng, hand, 5))
+        joint, tip = kin["joints"][:, :, 2], kin["joints"][:, :, 3]
+        bone = (tip - joint) / np.linalg.norm(tip - joint, axis=-1, keepdims=True)
+        axes, positions = kin["marker_axes"][:, :5], kin["marker_positions"][:, :5]
+        along = np.sum(axes * bone, axis=-1)
+        np.testing.assert_allclose(along, 1.0 if mounting == "along" else 0.0, atol=1e-12)
+        offset = positions - joint
+        lengths = hand.bone_lengths[:, 2]
+        np.testing.assert_allclose(np.sum(offset * bone, axis=-1), np.broadcast_to(out * lengths, (5, 5)), atol=1e-12)
+        np.testing.assert_allclose(
+            np.linalg.norm(offset - np.sum(offset * bone, axis=-1, keepdims=True) * bone, axis=-1), dorsal, atol=1e-12
+        )
+
+
+def test_clipping_to_the_joint_limits_moves_only_the_angles_outside_them():
+    """clip_to_limits: an angle below its lower limit becomes the limit, above its upper limit the upper one,
+    inside them it is kept."""
+    hand = HandModel()
+    lo, hi = hand.joint_limits_deg.T
+    angles = np.stack([lo - 5, hi + 5, (lo + hi) / 2])
+    np.testing.assert_array_equal(hand.clip_to_limits(angles), np.stack([lo, hi, (lo + hi) / 2]))

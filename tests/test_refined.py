@@ -319,3 +319,202 @@ def test_a_continued_track_steps_as_the_one_it_continues():
     assert second.frame_count == 0
     with pytest.raises(ValueError, match="needs the network's pose"):
         second.step(rec.voltages[0], None)  # the continued track is gone with the reset
+
+
+def test_the_coil_gains_move_by_the_learning_rate_times_how_well_a_coil_is_determined():
+    """_learn_coil_gains on one frame whose measured voltages are the model's times known coil gains k (geometric
+    mean 1): a coil whose modelled signal power is 10^6 noise variances moves its log gain by COIL_LEARNING_RATE
+    log k (determined ~ 1); one whose power is exactly 100 noise variances (sigma^2, V^2) by half that; a common
+    scale of every coil is not learned (the gauge: the geometric mean stays 1, the marker gains take it)."""
+    from maghand.classical.refined import COIL_LEARNING_RATE
+
+    model = ForwardModel()
+    est = RefinedEstimator(model, free_gains=True)
+    sigma = model.noise_v
+    k = np.exp(0.1 * np.sin(np.arange(32)))
+    k /= np.exp(np.mean(np.log(k)))
+    modelled = np.full((7, 32), 1e3 * sigma / np.sqrt(7))  # power 10^6 sigma^2 per coil
+    modelled[:, 0] = 10 * sigma / np.sqrt(7)  # coil 0: power 100 sigma^2 exactly
+    est._learn_coil_gains(modelled, modelled * k)
+    step = COIL_LEARNING_RATE * np.log(k) * np.r_[0.5, np.full(31, 1 / (1 + 1e-4))]
+    np.testing.assert_allclose(np.log(est.coil_gains), step - step.mean(), rtol=1e-9, atol=1e-15)
+    common = RefinedEstimator(model, free_gains=True)
+    modelled[:, 0] = modelled[:, 1]  # every coil as well determined
+    common._learn_coil_gains(modelled, 1.1 * modelled)  # and every coil 10 % high: the overall scale
+    np.testing.assert_allclose(common.coil_gains, 1.0, rtol=1e-12)
+
+
+def test_a_marker_gain_spread_alone_teaches_no_coil_gain_and_the_residual_counts_the_free_gains():
+    """A noise-free frame of a unit whose markers differ by 10 % and whose coils are nominal: with free gains the
+    fit (a loose gain prior) finds each marker's gain, and the coil gains learned from it stay at 1 (the marker
+    gains are in the modelled voltages the coils are compared with). On the frame with noise, the residual is the
+    data chi-square (numpy, from the pose and gains the frame reports) over 224 - 31 - 7 degrees of freedom with
+    free gains (the 7 gains are fitted too), over 224 - 31 with the gains fixed at 1."""
+    sim, rec = session(frames=1, seed=6)
+    model = ForwardModel(hand=sim.hand, noise_v=float(sim.noise_std[0, 0]))
+    pose = rec.pose_true[0]
+    gains = np.array([0.9, 1.1, 1.05, 0.95, 1.12, 0.92, 1.03])
+    measured = gains[:, None] * model.reference_voltages(pose)[0]
+    est = RefinedEstimator(model, free_gains=True, gain_prior=1.0)  # a loose prior: the data decide the gains
+    frame = est.step(measured, pose)
+    np.testing.assert_allclose(frame.marker_gains, gains, rtol=0.02)
+    np.testing.assert_allclose(np.log(est.coil_gains), 0.0, atol=2e-5)
+    noisy = measured + model.noise_v * np.random.default_rng(0).standard_normal(measured.shape)
+    for free, dof in ((True, 7 * 32 - 31 - 7), (False, 7 * 32 - 31)):
+        frame = RefinedEstimator(model, free_gains=free, gain_prior=1.0).step(noisy, pose)
+        unit = model.reference_voltages(frame.pose)[0]
+        chi2 = np.sum((frame.marker_gains[:, None] * unit - noisy) ** 2) / model.noise_v**2
+        assert chi2 > 100 if not free else 100 < chi2 < 400  # fixed gains cannot explain the spread
+        assert frame.residual == pytest.approx(chi2 / dof, rel=1e-6)
+        assert np.all(frame.marker_gains == 1.0) != free
+
+
+def test_the_learned_coil_gains_are_kept_by_a_reset():
+    """The coil gains are the unit's, not the session's: a reset (a new session, a gap) keeps them."""
+    est = RefinedEstimator(ForwardModel(), free_gains=True)
+    learned = np.exp(0.05 * np.cos(np.arange(32)))
+    est.coil_gains = learned.copy()
+    est.reset()
+    np.testing.assert_array_equal(est.coil_gains, learned)
+
+
+def test_a_known_side_or_a_known_size_alone_fixes_only_that():
+    """refined_estimator with the side known and the size not: only that side's hypotheses, the side decided at
+    once; with the size known and the side not: both sides at that size, the size decided at once."""
+    model = ForwardModel()
+    left = refined_estimator(model, side="left", hand_scale=None)
+    assert isinstance(left, HandSelectingEstimator)
+    assert left.side == "left" and left.scale is None
+    assert {side for side, _ in left.hypotheses} == {"left"}
+    assert sorted(size for _, size in left.hypotheses) == pytest.approx([1 - SCALE_STEPS[0], 1.0, 1 + SCALE_STEPS[0]])
+    sized = refined_estimator(model, side=None, hand_scale=1.1)
+    assert isinstance(sized, HandSelectingEstimator)
+    assert sized.side is None and sized.scale == 1.1
+    assert set(sized.hypotheses) == {("right", 1.1), ("left", 1.1)}
+
+
+def test_trimmed_mean_keeps_the_rounded_share():
+    """keep x n rounded: 0.8 x 7 = 5.6 keeps the 6 lowest, 0.8 x 3 = 2.4 the 2 lowest, never fewer than one."""
+    assert trimmed_mean([7.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0]) == pytest.approx(3.5)
+    assert trimmed_mean([3.0, 1.0, 2.0]) == pytest.approx(1.5)
+    assert trimmed_mean([4.0, 2.0], keep=0.1) == 2.0
+
+
+def test_min_noise_scale_accepts_one_and_refuses_outside_zero_to_one():
+    """min_noise_scale in (0, 1]: 1 (a fixed process noise, no adaptation) is taken and its process noise is the
+    unadapted one; 0 and just above 1 are refused."""
+    model = ForwardModel()
+    fixed = RefinedEstimator(model, min_noise_scale=1.0)
+    assert fixed.min_noise_scale == 1.0
+    fixed.noise_scale[:] = 0.5  # no adaptation reads the fractions with a fixed noise
+    np.testing.assert_array_equal(fixed._process_noise(), fixed.process_noise)
+    for bad in (0.0, 1.0 + 1e-9, -0.1):
+        with pytest.raises(ValueError, match="min_noise_scale must be in"):
+            RefinedEstimator(model, min_noise_scale=bad)
+
+
+@pytest.mark.parametrize("free_gains", [False, True])
+def test_the_compiled_hessian_is_the_gauss_newton_product_of_the_residuals_jacobian(free_gains):
+    """The Hessian of maghand.classical.lm.normal_equations against J^T J, J the central differences of a numpy
+    residual vector: the 224 data rows (variable-projection gains included), the 25 finger prior rows and, with
+    free gains, the 7 gain prior rows (g - 1) / gain_prior. Compared in the Hessian's own diagonal scaling, so
+    that the weak rows (a prior, a far marker's gain) count as much as the strong ones."""
+    from maghand.classical.lm import fit_problem, normal_equations
+    from maghand.classical.posefit import params_to_pose, pose_to_params
+
+    sim, rec = session(device=DeviceSpread(marker_gain_std=0.1), device_seed=2, frames=2)
+    model = ForwardModel(hand=sim.hand, noise_v=float(sim.noise_std[0, 0]))
+    pose = rec.pose_true[1].copy()
+    pose[7:] += np.linspace(-1, 1, 25)
+    data = np.ascontiguousarray(rec.voltages[1], dtype=float)
+    centre = pose[7:] + np.linspace(3, -3, 25)
+    sigma, prior_deg, gain_prior = model.noise_v, 7.0, 0.1
+
+    def residuals(p):
+        unit = model.reference_voltages(p)[0]
+        g = np.ones(7)
+        if free_gains:
+            w = (sigma / gain_prior) ** 2
+            g = (np.sum(unit * data, 1) + w) / (np.sum(unit * unit, 1) + w)
+        rows = [((g[:, None] * unit - data) / sigma).ravel(), (p[7:] - centre) / prior_deg]
+        return np.concatenate(rows + ([(g - 1) / gain_prior] if free_gains else []))
+
+    problem = fit_problem(model, data, centre, -np.ones(31), np.ones(31), prior_deg, free_gains, gain_prior, 1, 0, 1, 1)
+    _, _, hessian, _ = normal_equations(pose, problem)
+    params, reference = pose_to_params(pose)
+    steps = np.r_[np.full(6, 1e-7), np.full(25, 1e-4)]
+    jac = np.empty((len(residuals(pose)), 31))
+    for q in range(31):
+        shift = np.zeros(31)
+        shift[q] = steps[q]
+        jac[:, q] = (
+            residuals(params_to_pose(params + shift, reference)[0])
+            - residuals(params_to_pose(params - shift, reference)[0])
+        ) / (2 * steps[q])
+    expected = jac.T @ jac
+    scale = 1 / np.sqrt(np.diag(expected))
+    np.testing.assert_allclose(hessian * np.outer(scale, scale), expected * np.outer(scale, scale), atol=1e-5)
+
+
+def test_the_finger_priors_curvature_is_one_over_sigma_squared():
+    """Two problems that differ only in the finger prior's sigma: their Hessians differ by exactly
+    1/s1^2 - 1/s2^2 on the 25 finger angles' diagonal and nowhere else (the data's part is the same)."""
+    from maghand.classical.lm import fit_problem, normal_equations
+
+    sim, rec = session(frames=1, seed=4)
+    model = ForwardModel(hand=sim.hand, noise_v=float(sim.noise_std[0, 0]))
+    pose = rec.pose_true[0]
+    data = np.ascontiguousarray(rec.voltages[0], dtype=float)
+    hessians = [
+        normal_equations(
+            pose, fit_problem(model, data, pose[7:], -np.ones(31), np.ones(31), s, False, 0.1, 1, 0, 1, 1)
+        )[2]
+        for s in (4.0, 20.0)
+    ]
+    expected = np.zeros((31, 31))
+    expected[np.arange(6, 31), np.arange(6, 31)] = 1 / 4.0**2 - 1 / 20.0**2
+    np.testing.assert_allclose(hessians[0] - hessians[1], expected, atol=1e-9 * np.abs(hessians[0]).max())
+
+
+def test_a_parameter_at_its_bound_is_held_only_while_its_descent_points_out():
+    """lm's projected Newton (_frozen): a finger angle or palm coordinate at its lower bound is held where the
+    gradient is positive (descent, -gradient, points below the bound) and free where it points back in; at the
+    upper bound the other way round; a parameter inside its bounds and the rotation are never held."""
+    from maghand.classical.lm import _frozen
+
+    lower, upper = (
+        np.r_[-0.5, -0.5, 0.0, -np.ones(3), np.zeros(25)],
+        np.r_[0.5, 0.5, 0.5, np.ones(3), np.full(25, 90.0)],
+    )
+    pose = np.r_[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, np.full(25, 45.0)]
+    pose[7], pose[8] = 0.0, 90.0  # angle 0 at its lower bound, angle 1 at its upper; the palm at z = 0 (lower)
+    gradient = np.zeros(31)
+    gradient[[2, 6, 7, 8, 3]] = [1.0, 1.0, -1.0, 1.0, 1.0]
+    held = _frozen(pose, gradient, lower, upper)
+    assert set(np.flatnonzero(held)) == {2, 6, 7}  # z and angle 0 pushed down at their lower bounds, angle 1 up
+    held = _frozen(pose, -gradient, lower, upper)
+    assert set(np.flatnonzero(held)) == set()  # every descent now points back inside
+
+
+def test_one_step_of_the_fit_is_capped_at_its_largest_palm_move_and_angle_change():
+    """fit_pose with two calls (one trial step) from a start off the optimum: the step, shortened so that no
+    finger angle changes by more than max_step_deg and the palm moves no more than max_step_m, reaches exactly the
+    cap that binds (the data pull much further). Each cap tested with the other one out of the way."""
+    from maghand.classical.lm import fit_pose, fit_problem
+
+    sim, rec = session(frames=1, seed=4)
+    model = ForwardModel(hand=sim.hand, noise_v=float(sim.noise_std[0, 0]))
+    truth = rec.pose_true[0]
+    data = np.ascontiguousarray(model.voltages(truth)[0])
+    lo, hi = sim.hand.joint_limits_deg.T
+    lower, upper = np.r_[-0.5, -0.5, 0.0, np.full(3, -np.inf), lo], np.r_[0.5, 0.5, 0.5, np.full(3, np.inf), hi]
+    start = truth.copy()
+    start[7:] = np.clip(truth[7:] + 8.0, lo + 1, hi - 1)  # the fingers 8 degrees off, inside their limits
+    problem = fit_problem(model, data, start[7:], lower, upper, 30.0, False, 0.1, 2, 0.0, 1.0, 0.5)
+    pose, *_, calls, _ = fit_pose(start, 1e-3, problem)
+    assert calls == 2 and np.max(np.abs(pose[7:] - start[7:])) == pytest.approx(0.5, rel=1e-9)
+    start = truth.copy()
+    start[:3] += [0.004, -0.003, 0.005]  # the palm 7 mm off
+    problem = fit_problem(model, data, start[7:], lower, upper, 30.0, False, 0.1, 2, 0.0, 2e-4, 1e3)
+    pose, *_, calls, _ = fit_pose(start, 1e-3, problem)
+    assert calls == 2 and np.linalg.norm(pose[:3] - start[:3]) == pytest.approx(2e-4, rel=1e-9)
