@@ -939,6 +939,106 @@ MUTANTS = (
             "tests/test_coupling_model.py",
         ),
     ),
+    Mutant(
+        "lost track: settled on the settle_every-th lost frame, not the first",
+        "maghand/classical/refined.py",
+        "return lost and (self._lost_streak - 1) % self.settle_every == 0",
+        "return lost and self._lost_streak % self.settle_every == 0",
+        (
+            "tests/test_refined.py",
+            "tests/test_filter.py",
+        ),
+    ),
+    Mutant(
+        "lost track: with the device clock gone back, never settled again",
+        "maghand/classical/refined.py",
+        "not 0 <= time_s - self._last_settle < SETTLE_INTERVAL_S",
+        "time_s - self._last_settle >= SETTLE_INTERVAL_S",
+        (
+            "tests/test_refined.py",
+            "tests/test_filter.py",
+        ),
+    ),
+    Mutant(
+        "hand size: three points curving down give the worst size",
+        "maghand/classical/refined.py",
+        "return float(x[int(np.argmin(y))])",
+        "return float(x[int(np.argmax(y))])",
+        (
+            "tests/test_refined.py",
+            "tests/test_filter.py",
+        ),
+    ),
+    Mutant(
+        "hand selection: the hypotheses built with the default fingertip mounting",
+        "maghand/classical/refined.py",
+        "hand = HandModel(side, fingertip_mounting=self.base.hand.fingertip_mounting).scaled(scale)",
+        "hand = HandModel(side).scaled(scale)",
+        (
+            "tests/test_refined.py",
+            "tests/test_filter.py",
+        ),
+    ),
+    Mutant(
+        "free gains: the default marker gain prior 30 %, not the documented 10 %",
+        "maghand/classical/refined.py",
+        "gain_prior: float = 0.1,",
+        "gain_prior: float = 0.3,",
+        (
+            "tests/test_refined.py",
+            "tests/test_filter.py",
+        ),
+    ),
+    Mutant(
+        "hand selection: a known size ignored while the side is chosen",
+        "maghand/classical/refined.py",
+        "self._estimate = 1.0 if self.fixed_scale is None else self.fixed_scale",
+        "self._estimate = 1.0",
+        (
+            "tests/test_refined.py",
+            "tests/test_filter.py",
+        ),
+    ),
+    Mutant(
+        "selfcal: a channel counted excited by a frame left out",
+        "maghand/classical/selfcal.py",
+        "excited = np.max(np.abs(signal[kept]), axis=0) > EXCITED_SIGMAS",
+        "excited = np.max(np.abs(signal), axis=0) > EXCITED_SIGMAS",
+        (
+            "tests/test_selfcal.py",
+            "tests/test_edges_selfcal.py",
+        ),
+    ),
+    Mutant(
+        "selfcal: the drift over the recording counted over the frames fitted, not the frames spanned",
+        "maghand/classical/selfcal.py",
+        "over_recording = drift.rate_v_per_frame * (chosen[-1] - chosen[0]) / problem.sigma",
+        "over_recording = drift.rate_v_per_frame * len(chosen) / problem.sigma",
+        (
+            "tests/test_selfcal.py",
+            "tests/test_edges_selfcal.py",
+        ),
+    ),
+    Mutant(
+        "device: a drawn unit's quadrature background from the in-phase spread",
+        "maghand/forward/device.py",
+        "background_quadrature_v=spread.background_quadrature_v * rng.standard_normal((n_markers, n_coils)),",
+        "background_quadrature_v=spread.background_v * rng.standard_normal((n_markers, n_coils)),",
+        (
+            "tests/test_device.py",
+            "tests/test_edges_device.py",
+        ),
+    ),
+    Mutant(
+        "device: an object's signal without the unit's marker gains",
+        "maghand/forward/device.py",
+        "signal = signal + extra * self.marker_gains[:, None] * self.coil_gains",
+        "signal = signal + extra * self.coil_gains",
+        (
+            "tests/test_device.py",
+            "tests/test_edges_device.py",
+        ),
+    ),
 )
 
 

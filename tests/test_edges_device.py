@@ -169,3 +169,55 @@ def test_each_spread_accepts_its_limit_and_zero_and_refuses_beyond_them():
         spread_from_dict({"mutual_coupling": 1})
     with pytest.raises(ValueError, match=r"unknown device spread key\(s\) \['gain'\]"):
         spread_from_dict({"gain": 0.1})
+
+
+@pytest.mark.parametrize(
+    "key, field", [("coil_gain_std", "coil_gains"), ("marker_gain_std", "marker_gains"),
+                   ("background_v", "background_v"), ("background_quadrature_v", "background_quadrature_v")],
+)  # fmt: skip
+def test_a_drawn_unit_varies_only_what_its_spread_names_by_that_sigma(key, field):
+    """DeviceProfile.draw from a spread with one sigma set: that array scatters around its nominal value (1 for
+    gains, 0 V for backgrounds) by about that sigma, every other one is exactly nominal."""
+    from maghand.forward.device import DeviceSpread
+
+    sigma = 0.05 if "gain" in key else 1e-4
+    unit = DeviceProfile.draw(DeviceSpread(**{key: sigma}), np.random.default_rng(0), 40, 32)
+    nominal = DeviceProfile.nominal(40, 32)
+    for name in ("coil_gains", "marker_gains", "background_v", "background_quadrature_v"):
+        values, reference = getattr(unit, name), getattr(nominal, name)
+        if name == field:
+            assert 0.7 * sigma < np.std(values - reference) < 1.3 * sigma
+        else:
+            np.testing.assert_array_equal(values, reference)
+
+
+def test_an_objects_signal_goes_through_the_units_gains():
+    """measure's ``extra`` (an object's field near the tracker, complex V) scales with the unit's marker and coil
+    gains like the markers' own signal and is read in phase: it adds Re(extra) g_marker g_coil."""
+    from dataclasses import replace
+
+    from maghand.forward.hand import HandModel
+    from maghand.forward.physics import Tracker
+
+    tracker = Tracker()
+    positions, axes = HandModel().marker_poses(np.r_[0.0, 0.0, 0.12, 0.0, 0.0, 0.0, 1.0, np.zeros(25)][None])
+    unit = replace(
+        DeviceProfile.nominal(7), coil_gains=np.linspace(0.9, 1.1, 32), marker_gains=np.linspace(1.1, 0.9, 7)
+    )
+    extra = (1e-3 + 2e-3j) * np.ones((1, 7, 32))
+    plain, with_object = (
+        unit.measure(tracker, positions, axes, None, np.random.default_rng(0), extra=e) for e in (None, extra)
+    )
+    gains = unit.marker_gains[:, None] * unit.coil_gains
+    np.testing.assert_allclose(with_object - plain, 1e-3 * gains[None], rtol=1e-9)
+
+
+def test_a_profiles_coupling_flag_and_uncertainty_must_have_their_types():
+    """from_dict: mutual_coupling true or false only (1 or "yes" refused), uncertainty a mapping only."""
+    assert DeviceProfile.from_dict(profile_dict(mutual_coupling=True)).mutual_coupling is True
+    for bad in (1, "yes"):
+        with pytest.raises(DeviceProfileError, match="'mutual_coupling' must be true or false"):
+            DeviceProfile.from_dict(profile_dict(mutual_coupling=bad))
+    assert DeviceProfile.from_dict(profile_dict(uncertainty={"coil_gains": [0.1] * 32})).uncertainty
+    with pytest.raises(DeviceProfileError, match="'uncertainty' must be a mapping"):
+        DeviceProfile.from_dict(profile_dict(uncertainty=[0.1]))

@@ -518,3 +518,59 @@ def test_one_step_of_the_fit_is_capped_at_its_largest_palm_move_and_angle_change
     problem = fit_problem(model, data, start[7:], lower, upper, 30.0, False, 0.1, 2, 0.0, 2e-4, 1e3)
     pose, *_, calls, _ = fit_pose(start, 1e-3, problem)
     assert calls == 2 and np.linalg.norm(pose[:3] - start[:3]) == pytest.approx(2e-4, rel=1e-9)
+
+
+def test_the_documented_defaults():
+    """The estimator's settings when none are given, as its docstring and docs/ state them: a 30 degree finger
+    prior, a 10 % marker gain prior (a unit's documented spread), 20 calls a start, the filter, no work budget."""
+    from maghand.classical.refined import MIN_NOISE_SCALE
+
+    est = RefinedEstimator(ForwardModel())
+    assert (est.prior_deg, est.gain_prior, est.max_iterations, est.free_gains) == (30.0, 0.1, 20, False)
+    assert (est.settle_above, est.converged_below, est.network_every, est.settle_every) == (1.5, 1.3, 8, 4)
+    assert est.motion == "filter" and est.frame_calls is None and est.min_noise_scale == MIN_NOISE_SCALE == 0.1
+
+
+def test_a_lost_streak_is_settled_on_its_first_frame_and_every_settle_every_th_or_by_the_device_clock():
+    """_settle_due without a clock: on the 1st, 5th, 9th ... lost frame of a streak (settle_every 4), a frame
+    that holds ending the streak; with the device clock: a lost frame at least SETTLE_INTERVAL_S after the last
+    settling (or with the clock gone back) is settled, one sooner is not, whatever the frame count."""
+    from maghand.classical.refined import SETTLE_INTERVAL_S
+
+    est = RefinedEstimator(ForwardModel(), settle_every=4)
+    lost = [True] * 9 + [False] + [True] * 2
+    assert [k for k, flag in enumerate(lost) if est._settle_due(flag, None)] == [0, 4, 8, 10]
+    clock = RefinedEstimator(ForwardModel(), settle_every=4)
+    times = [0.0, 0.05, SETTLE_INTERVAL_S - 1e-6, SETTLE_INTERVAL_S, SETTLE_INTERVAL_S + 0.01, 0.05]
+    assert [clock._settle_due(True, t) for t in times] == [True, False, False, True, False, True]
+    assert not clock._settle_due(False, 10.0)
+
+
+def test_the_palm_std_is_the_root_of_its_covariance_trace_and_undefined_without_a_fit():
+    """_position_std: sqrt(trace of the inverse Hessian's palm-position block) (a diagonal Hessian: sqrt of the
+    sum of 1 / h_ii over the first three), NaN without a Hessian, infinite for a singular one."""
+    hessian = np.diag(np.r_[1 / 4e-6, 1 / 9e-6, 1 / 1e-6, np.full(28, 1e-3)])
+    assert RefinedEstimator._position_std(hessian) == pytest.approx(np.sqrt(14e-6), rel=1e-12)
+    assert np.isnan(RefinedEstimator._position_std(None))
+    assert RefinedEstimator._position_std(np.zeros((31, 31))) == np.inf
+
+
+def test_the_size_steps_vertex_is_the_parabolas_minimum_within_the_sizes_tried():
+    """parabola_vertex: through (0.9, 1.01), (1.0, 1.0), (1.1, 1.03) (y = 1 + 2 (x - 0.975)^2 + ... fitted
+    exactly) the minimum of the parabola; a vertex outside the three clipped to them; three points that do not
+    curve upward give the best of them."""
+    from maghand.classical.refined import parabola_vertex
+
+    x = np.array([0.9, 1.0, 1.1])
+    a, b, _ = np.polyfit(x, [1.01, 1.0, 1.03], 2)
+    assert parabola_vertex(x, np.array([1.01, 1.0, 1.03])) == pytest.approx(-b / (2 * a), rel=1e-12)
+    assert parabola_vertex(x, np.array([3.0, 2.0, 1.5])) == pytest.approx(1.1)  # the minimum beyond 1.1: clipped
+    assert parabola_vertex(x, np.array([-2.5, -1.0, -2.0])) == pytest.approx(0.9)  # concave: the lowest point
+
+
+def test_every_hypothesis_keeps_the_fingertip_mounting_of_the_model_it_was_given():
+    """The side and size hypotheses and a known hand are built with the given model's fingertip mounting."""
+    model = ForwardModel(hand=HandModel(fingertip_mounting="along"))
+    for est in (refined_estimator(model, None), refined_estimator(model, "left", 1.05)):
+        estimators = est.hypotheses.values() if isinstance(est, HandSelectingEstimator) else [est]
+        assert {e.model.hand.fingertip_mounting for e in estimators} == {"along"}
