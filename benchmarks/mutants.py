@@ -1039,6 +1039,16 @@ MUTANTS = (
             "tests/test_edges_device.py",
         ),
     ),
+    Mutant(
+        "offline session: network_start marks the frames the track's own fit won",
+        "maghand/classical/refined.py",
+        '"network_start": np.array([f.start == "network" for f in frames], dtype=bool),',
+        '"network_start": np.array([f.start == "previous" for f in frames], dtype=bool),',
+        (
+            "tests/test_refined.py",
+            "tests/test_filter.py",
+        ),
+    ),
 )
 
 

@@ -574,3 +574,19 @@ def test_every_hypothesis_keeps_the_fingertip_mounting_of_the_model_it_was_given
     for est in (refined_estimator(model, None), refined_estimator(model, "left", 1.05)):
         estimators = est.hypotheses.values() if isinstance(est, HandSelectingEstimator) else [est]
         assert {e.model.hand.fingertip_mounting for e in estimators} == {"along"}
+
+
+def test_an_offline_session_reports_each_frames_start_gains_and_spread():
+    """refine_session's record of a short session fitted from the exact poses: the first frame's pose is the
+    network's one-frame fit (no track yet: ``network_start``), the next ones the track's own (the network's start
+    is tried only on every network_every-th frame while tracking holds); marker gains ones per frame without free
+    gains; a finite positive palm std; with no lag ``pose`` is ``live_pose``."""
+    from maghand.classical.refined import refine_session
+
+    sim, rec = session(frames=4, seed=8, protocol="paper")
+    est = RefinedEstimator(ForwardModel(hand=sim.hand, noise_v=float(sim.noise_std[0, 0])))
+    out = refine_session(est, rec.voltages, rec.pose_true)
+    assert out["network_start"].dtype == bool and out["network_start"].tolist() == [True, False, False, False]
+    np.testing.assert_array_equal(out["marker_gains"], np.ones((4, 7)))
+    assert out["residual"].shape == (4,) and np.all((out["position_std_m"] > 0) & (out["position_std_m"] < 0.01))
+    np.testing.assert_array_equal(out["pose"], out["live_pose"])
