@@ -158,3 +158,63 @@ def test_coil_gains_are_a_seeded_device_property():
     np.testing.assert_allclose(
         a.voltages(pose, noise=False), Simulator().voltages(pose, noise=False) * a.coil_gains, rtol=1e-9
     )
+
+
+def loop_vector_potential(radius, current, rho, z):
+    """A_phi (T m) of a circular loop (radius m, current A) at distance rho from its axis and height z above it,
+    the closed form of Jackson (Classical Electrodynamics, 3rd ed., eq. 5.37) with k^2 = 4 a rho / ((a + rho)^2 +
+    z^2): A_phi = mu0 I / (pi k) sqrt(a / rho) [(1 - k^2 / 2) K(k^2) - E(k^2)] (scipy's parameter m = k^2)."""
+    from scipy.special import ellipe, ellipk
+
+    m = 4 * radius * rho / ((radius + rho) ** 2 + z**2)
+    return MU0 * current / (np.pi * np.sqrt(m)) * np.sqrt(radius / rho) * ((1 - m / 2) * ellipk(m) - ellipe(m))
+
+
+def excitation_flux_by_stokes(excitation, center, radius, n=2048):
+    """Flux (Wb) of the excitation field through a horizontal disk, as the line integral of the vector potential
+    around its rim (Stokes; the trapezoid rule on a periodic integrand converges exponentially)."""
+    theta = 2 * np.pi * np.arange(n) / n
+    x, y = center[0] + radius * np.cos(theta), center[1] + radius * np.sin(theta)
+    rho = np.hypot(x, y)
+    total = 0.0
+    for a, height, current in zip(excitation.radii, excitation.heights, excitation.ampere_turns):
+        a_phi = loop_vector_potential(a, current, rho, center[2] - height)
+        # A = A_phi (-y, x, 0) / rho and dl = radius (-sin, cos, 0) dtheta
+        total += np.sum(a_phi * (y * np.sin(theta) + x * np.cos(theta)) / rho * radius) * 2 * np.pi / n
+    return total
+
+
+#: Two excitation loops, the second smaller, raised and weaker: every sum over loops and every height matters.
+TWO_LOOPS = ExcitationCoil(radii=(0.160, 0.100), heights=(0.0, 0.030), ampere_turns=(10.0, 4.0))
+
+
+def test_two_excitation_loops_on_the_axis_add_their_closed_form_fields():
+    """On the axis a loop of radius a at height h gives B_z = mu0 I a^2 / (2 (a^2 + (z - h)^2)^(3/2)), B_x = B_y
+    = 0; both the per-call field and the one-kernel-call ``fields`` of the live checks are the two loops' sum."""
+    z = np.array([-0.02, 0.01, 0.03, 0.05, 0.12])
+    points = np.column_stack([np.zeros_like(z), np.zeros_like(z), z])
+    expected = sum(
+        MU0 * i * a**2 / (2 * (a**2 + (z - h) ** 2) ** 1.5)
+        for a, h, i in zip(TWO_LOOPS.radii, TWO_LOOPS.heights, TWO_LOOPS.ampere_turns)
+    )
+    tracker = Tracker(excitation=TWO_LOOPS)
+    for b in (TWO_LOOPS.field(points), tracker.fields(points)[0]):
+        np.testing.assert_allclose(b[:, 2], expected, rtol=1e-9)
+        np.testing.assert_allclose(b[:, :2], 0.0, atol=1e-12 * expected.max())
+
+
+@pytest.mark.parametrize("excitation", [ExcitationCoil(), TWO_LOOPS], ids=["one loop", "two loops"])
+def test_feedthrough_equals_the_excitation_flux_by_stokes(excitation):
+    """The direct excitation-to-pickup EMF, 2 pi f x turns x flux of B_ex through each pickup turn, against the
+    flux computed independently from the loops' vector potential around each turn's rim (to 2e-4: the midpoint
+    rule on 16 rings x 64 sectors near the excitation wire)."""
+    tracker = Tracker(excitation=excitation)
+    radii, turns = tracker.coils.loop_radii()
+    flux = np.array(
+        [
+            sum(t * excitation_flux_by_stokes(excitation, c, r) for r, t in zip(radii, turns))
+            for c in tracker.coils.centers
+        ]
+    )
+    expected = 2 * np.pi * np.asarray(tracker.markers.frequencies_hz)[:, None] * flux[None, :]
+    np.testing.assert_allclose(tracker.feedthrough_voltages(), expected, rtol=2e-4)
