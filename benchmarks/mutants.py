@@ -778,14 +778,14 @@ MUTANTS = (
         "maghand/live/labels.py",
         "kept = np.flatnonzero(good & (run_length >= history))",
         "kept = np.flatnonzero(good & (run_length > history))",
-        ("tests/test_adapt.py", "tests/test_edges_live.py"),
+        ("tests/test_edges_live.py",),
     ),
     Mutant(
         "labels: the residual quantile lowers the limit",
         "maghand/live/labels.py",
         "limit = max(limit, float(np.quantile(finite, residual_quantile)))",
         "limit = min(limit, float(np.quantile(finite, residual_quantile)))",
-        ("tests/test_adapt.py", "tests/test_edges_live.py"),
+        ("tests/test_edges_live.py",),
     ),
     Mutant(
         "physics: fields() takes the first excitation loop only",
