@@ -815,6 +815,27 @@ MUTANTS = (
         "area = np.broadcast_to(((radius / n_rings) * (2 * np.pi / n_sectors)) * np.ones_like(r)[:, None], disc.shape[:2])",
         ("tests/test_physics.py", "tests/test_forward.py"),
     ),
+    Mutant(
+        "estimator: --min-signal-v ignored (every frame has a signal)",
+        "maghand/live/estimate.py",
+        "self.min_signal_v = self.settings.min_signal_v",
+        "self.min_signal_v = 0.0",
+        ("tests/test_edges_live.py", "tests/test_adapter.py"),
+    ),
+    Mutant(
+        "outputs: a NaN written into a pose line",
+        "maghand/live/outputs.py",
+        'line = json.dumps(record, separators=(",", ":"), allow_nan=False)',
+        'line = json.dumps(record, separators=(",", ":"))',
+        ("tests/test_edges_live.py", "tests/test_adapter.py"),
+    ),
+    Mutant(
+        "api: estimate() ignores the recording's hand",
+        "maghand/live/api.py",
+        'return Tracker(model, estimator, hand or rec.attrs.get("hand"), **options).estimate(rec, lag)',
+        "return Tracker(model, estimator, hand, **options).estimate(rec, lag)",
+        ("tests/test_api.py", "tests/test_edges_live.py"),
+    ),
 )
 
 

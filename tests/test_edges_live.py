@@ -390,3 +390,43 @@ def test_labels_need_a_whole_history_and_a_residual_within_the_limit_or_the_quan
     fit["residual"] = np.ones(n)  # every frame within the limit: both runs give windows
     windows, _, _ = labelled_windows(rec, PAPER, 1.0, history=2)
     assert windows[:, -1, 0, 0].tolist() == [2, 3, 6, 7]
+
+
+@pytest.mark.usefixtures("fake_net")
+def test_min_signal_v_is_the_smallest_peak_that_is_a_hand_over_the_array():
+    """A frame whose largest |V| is exactly --min-signal-v has a signal; one 1e-12 V below reads "no signal" and
+    is invalid (the option, not the default, decides)."""
+    live = _live(min_signal_v=1e-3, estimator="net", field_check=False)
+    volts = _volts(live)
+    scale = 1e-3 / np.max(np.abs(volts))
+    for k, (peak_scale, quiet) in enumerate([(scale, False), (scale * (1 - 1e-9), True)]):
+        (record,), _, _ = live.estimate_frame(k, k * 10_000, volts * peak_scale, 0.0)
+        assert ("no signal" in record["warnings"]) is quiet and record["valid"] is not quiet
+
+
+def test_a_pose_line_is_strict_json_a_nan_is_refused_not_written():
+    import io
+
+    from maghand.live.outputs import PoseSinks
+
+    stream = io.StringIO()
+    sinks = PoseSinks(stream)
+    sinks.emit({"seq": 1, "residual": None})
+    with pytest.raises(ValueError):
+        sinks.emit({"seq": 2, "residual": float("nan")})
+    assert stream.getvalue() == '{"seq":1,"residual":null}\n'
+
+
+@pytest.mark.usefixtures("fake_net")
+def test_estimate_takes_the_recordings_hand_unless_one_is_given():
+    """maghand.estimate on a recording whose ``hand`` attribute is left: the left hand, though the run is
+    right-handed; ``hand="right"`` given wins over the attribute."""
+    import maghand
+    from maghand.io.recording import Recording
+
+    volts = np.tile(_volts(_live(estimator="net")), (3, 1, 1))
+    pose = np.tile(NET_POSE, (3, 1))
+    attrs = {"hand": "left", "marker_frequencies_hz": FakeRuntime(PAPER).metadata["marker_frequencies_hz"]}
+    rec = Recording(np.arange(3) / 120, volts, pose, np.ones(3, bool), None, attrs)
+    assert maghand.estimate(rec, PAPER, estimator="net", runtime="litert").hand == "left"
+    assert maghand.estimate(rec, PAPER, estimator="net", hand="right", runtime="litert").hand == "right"
