@@ -836,6 +836,13 @@ MUTANTS = (
         "return Tracker(model, estimator, hand, **options).estimate(rec, lag)",
         ("tests/test_api.py", "tests/test_edges_live.py"),
     ),
+    Mutant(
+        "loop field: the on-axis expansion used out to 1 % of the radius",
+        "maghand/forward/kernels.py",
+        "if rho < 1e-4 * a:  # on the axis",
+        "if rho < 1e-2 * a:  # on the axis",
+        ("tests/test_forward.py", "tests/test_coupling_model.py"),
+    ),
 )
 
 

@@ -154,3 +154,21 @@ def test_for_layout_builds_the_tracker_a_run_states():
     assert model.side == "left" and model.noise_v == 1e-4
     with pytest.raises(ValueError, match="noise sigma"):
         ForwardModel(noise_v=0.0)
+
+
+def test_the_axis_branch_ends_where_the_closed_form_is_still_exact():
+    """Just off the axis (rho from 2e-4 to 2e-2 of the radius, outside the on-axis branch's rho < 1e-4 a) the
+    field is the full closed form: equal to magpylib's to 1e-9, where the on-axis expansion would be off by
+    (rho / a)^2 (4e-8 to 4e-4)."""
+    radius, current = 0.015, 2.5
+    rho = radius * np.array([2e-4, 1e-3, 5e-3, 2e-2])
+    z = np.array([-0.01, 0.004, 0.03])
+    rr, zz = np.meshgrid(rho, z, indexing="ij")
+    points = np.column_stack([rr.ravel() * np.cos(0.7), rr.ravel() * np.sin(0.7), zz.ravel()])
+    reference = circle_field("B", points, 2 * radius, current)
+    np.testing.assert_allclose(
+        kernels.loop_fields(points, np.full(len(points), radius), np.full(len(points), current)),
+        reference,
+        rtol=1e-9,
+        atol=1e-15,
+    )
