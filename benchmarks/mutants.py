@@ -843,6 +843,20 @@ MUTANTS = (
         "if rho < 1e-2 * a:  # on the axis",
         ("tests/test_forward.py", "tests/test_coupling_model.py"),
     ),
+    Mutant(
+        "source: a device that vanished after opening not waited for without --wait",
+        "maghand/live/source.py",
+        "        self.link.wait = True  # once it has been open",
+        "        pass  # once it has been open",
+        ("tests/test_edges_live.py", "tests/test_adapter.py"),
+    ),
+    Mutant(
+        "source: a reconnect not counted",
+        "maghand/live/source.py",
+        "                self.counters.reconnects += 1\n",
+        "\n",
+        ("tests/test_edges_live.py", "tests/test_adapter.py"),
+    ),
 )
 
 

@@ -430,3 +430,53 @@ def test_estimate_takes_the_recordings_hand_unless_one_is_given():
     rec = Recording(np.arange(3) / 120, volts, pose, np.ones(3, bool), None, attrs)
     assert maghand.estimate(rec, PAPER, estimator="net", runtime="litert").hand == "left"
     assert maghand.estimate(rec, PAPER, estimator="net", hand="right", runtime="litert").hand == "right"
+
+
+# --- the source ----------------------------------------------------------------------------------------------------
+
+
+class FakeLink:
+    """A port that opens at once, holds no backlog, and reads the chunks given (an exception raised as read)."""
+
+    def __init__(self, chunks):
+        self.chunks, self.opened, self.last_error, self.wait = list(chunks), 0, None, False
+        self.port = SimpleNamespace(timeout=0.05, read=lambda n: b"")
+
+    def open(self, done):
+        self.opened += 1
+        return True
+
+    def read(self):
+        chunk = self.chunks.pop(0) if self.chunks else b""
+        if isinstance(chunk, Exception):
+            raise chunk
+        return chunk
+
+    def close(self):
+        pass
+
+
+def test_a_vanished_device_is_waited_for_reopened_counted_and_its_frames_read_after():
+    """Once the port has been open a vanished device is waited for (whatever --wait said), the windows are told
+    (``vanished``) and the reconnect counted; every read, with or without bytes, lets the outputs flush."""
+    import serial
+
+    from maghand.io import protocol
+    from maghand.io.frames import LiveCounters
+    from maghand.live.settings import AdapterSettings
+    from maghand.live.source import FrameSource
+
+    counters = LiveCounters()
+    source = FrameSource(AdapterSettings("loop://"), counters)
+    packet = protocol.encode_demodulated(5, 50_000, np.full((7, 32), 1e-3))
+    source.link = FakeLink([b"", serial.SerialException("gone"), packet])
+    assert source.open(lambda: False) is None and source.link.wait is True
+    calls = {"vanished": 0, "read": 0}
+    frames = source.frames(
+        lambda: calls["read"] >= 2,
+        lambda: calls.__setitem__("vanished", calls["vanished"] + 1),
+        lambda: calls.__setitem__("read", calls["read"] + 1),
+    )
+    (got, _), *rest = list(frames)
+    assert [f.sequence for f in got] == [5] and rest == []
+    assert calls == {"vanished": 1, "read": 2} and counters.reconnects == 1 and source.link.opened == 2
