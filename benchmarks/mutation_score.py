@@ -54,7 +54,7 @@ MODULES = {
     "maghand/live/markers.py": ("tests/test_edges_live.py", "tests/test_adapter.py"),
     "maghand/live/outputs.py": ("tests/test_edges_live.py", "tests/test_adapter.py"),
     "maghand/live/session.py": ("tests/test_edges_live.py", "tests/test_api.py"),
-    "maghand/live/source.py": ("tests/test_adapter.py",),
+    "maghand/live/source.py": ("tests/test_edges_live.py", "tests/test_adapter.py"),
     "maghand/live/startup.py": ("tests/test_adapter.py", "tests/test_edges_live.py"),
     "maghand/live/labels.py": ("tests/test_edges_live.py",),
     "maghand/live/api.py": ("tests/test_api.py", "tests/test_edges_live.py"),
