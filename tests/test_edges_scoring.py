@@ -98,7 +98,7 @@ def test_each_truth_is_the_one_named():
     assert kind == "recorded" and pose[0, 1] == 0.0 and list(np.flatnonzero(~valid)) == [3]
     with pytest.raises(ScoreError, match="no pose_true .* give --truth recorded"):
         truth_of(rec_of(), "exact")
-    with pytest.raises(ScoreError, match="unknown truth 'best'"):
+    with pytest.raises(ScoreError, match="unknown truth 'best'; expected one of auto, exact, recorded$"):
         truth_of(rec_of(), "best")
     with pytest.raises(ScoreError, match="no frame has a valid ground-truth pose"):
         truth_of(rec_of(valid=np.zeros(N, bool)))
@@ -170,6 +170,19 @@ def test_the_score_table_and_line_show_each_statistic_under_its_own_column():
     line = medians_line(report)
     assert line.startswith("median errors over 10 frames: palm position 5.5 mm, rotation ")
     assert re.search(r"rotation \S+ \(quaternion distance\) = 10°, finger angles 2.75°$", line)
+
+
+def test_the_score_tables_name_their_columns_and_stand_apart():
+    """The column names a reader (or a script reading the Markdown) goes by, each table's separator row, and one
+    blank line between the measures and the fingers."""
+    from maghand.live.scoring import tables
+
+    report, _, _ = score(rotated_about_z(10.0), np.ones(N, bool), identity(), np.ones(N, bool))
+    lines = tables(report)
+    assert lines[:2] == ["| measure | median | p90 | median, full history | paper: median |", "|---|---|---|---|---|"]
+    blank = lines.index("")
+    assert blank == 2 + 4 and lines[blank + 1 : blank + 3] == ["| finger | median (°) | p90 (°) |", "|---|---|---|"]
+    assert len(lines) == blank + 3 + 5  # the five fingers
 
 
 def test_a_short_scores_table_leaves_the_full_history_column_empty():
