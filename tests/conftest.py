@@ -103,6 +103,31 @@ class DoctestFolder:
 
 def pytest_configure(config: pytest.Config) -> None:
     config.pluginmanager.register(DoctestFolder(), "maghand-doctest-folder")
+    if not hasattr(config, "workerinput"):  # the controller (or a run without workers), before workers start
+        warm_numba_cache()
+
+
+def warm_numba_cache() -> None:
+    """On a cold numba cache (a fresh clone), compile the kernels once in two processes side by side
+    (tests/numba_cache.py: why); a failure here is left to the tests that use the kernels to report."""
+    from tests.numba_cache import cold
+
+    if not cold():
+        return
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-m", "tests.numba_cache", part],
+            cwd=ROOT,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        for part in ("refined", "check")
+    ]
+    for proc in procs:
+        try:
+            proc.wait(timeout=600)
+        except subprocess.TimeoutExpired:
+            proc.kill()
 
 
 #: Fixtures that take about a minute each, made once per pytest-xdist worker: the --quick training and the
