@@ -92,7 +92,7 @@ def numpy_marker_step(model, volts, positions, axes, markers, sigma, max_step_m)
     the reference maghand.forward.kernels.marker_step is held to."""
     from maghand.classical.inverse import tangent_basis
 
-    d_pos, d_axis, v = model.gradients(markers, positions, axes, central=True, with_voltages=True)
+    d_pos, d_axis, v = model.gradients(markers, positions, axes, with_voltages=True)
     u, w = tangent_basis(axes)
     jac = (
         np.concatenate(

@@ -101,27 +101,22 @@ class MarkerModel:
         along = np.sum(b_ex * axes, axis=1)
         return (self.omega_gain[markers] * along)[:, None] * np.einsum("kjc,kc->kj", b, axes) * self.coil_gains
 
-    def gradients(self, markers, positions, axes, central: bool = True, with_voltages: bool = False):
-        """dV/dp (K, 32, 3) V/m by central (or forward) differences, and dV/dn (K, 32, 3) analytically;
-        with ``with_voltages`` also V (K, 32) V at the given poses (computed on the way).
+    def gradients(self, markers, positions, axes, with_voltages: bool = False):
+        """dV/dp (K, 32, 3) V/m by central differences, and dV/dn (K, 32, 3) analytically; with ``with_voltages``
+        also V (K, 32) V at the given poses (computed on the way).
 
         V = c (B_ex . n)(b_j . n) is quadratic in n, so
-        dV/dn = c [(b_j . n) B_ex + (B_ex . n) b_j], with n treated as a free vector. Forward differences
-        need 4 field evaluations per marker instead of 7 (the live field check's budget).
+        dV/dn = c [(b_j . n) B_ex + (B_ex . n) b_j], with n treated as a free vector. (The live field check's step
+        has the analytic position gradient: maghand.forward.kernels.marker_step.)
         """
         k = len(markers)
         steps = POSITION_STEP_M * np.eye(3)
-        shifted = [positions[None] + steps[:, None]] + ([positions[None] - steps[:, None]] if central else [])
-        pts = np.concatenate([positions[None], *shifted]).reshape(-1, 3)
-        b_ex, b = self.fields(pts)
-        s = 7 if central else 4
-        b_ex, b = b_ex.reshape(s, k, 3), b.reshape(s, k, 32, 3)
+        pts = np.concatenate([positions[None], positions[None] + steps[:, None], positions[None] - steps[:, None]])
+        b_ex, b = self.fields(pts.reshape(-1, 3))
+        b_ex, b = b_ex.reshape(7, k, 3), b.reshape(7, k, 32, 3)
         c = self.omega_gain[markers]
-        v = (c * np.sum(b_ex * axes, -1))[..., None] * np.einsum("skjc,kc->skj", b, axes)  # (s, K, 32)
-        if central:
-            d_pos = ((v[1:4] - v[4:7]) / (2 * POSITION_STEP_M)).transpose(1, 2, 0)  # (K, 32, 3)
-        else:
-            d_pos = ((v[1:4] - v[0]) / POSITION_STEP_M).transpose(1, 2, 0)
+        v = (c * np.sum(b_ex * axes, -1))[..., None] * np.einsum("skjc,kc->skj", b, axes)  # (7, K, 32)
+        d_pos = ((v[1:4] - v[4:7]) / (2 * POSITION_STEP_M)).transpose(1, 2, 0)  # (K, 32, 3)
         along_ex = np.sum(b_ex[0] * axes, -1)  # (K,)
         along_pick = np.einsum("kjc,kc->kj", b[0], axes)  # (K, 32)
         d_axis = c[:, None, None] * (along_pick[..., None] * b_ex[0][:, None, :] + along_ex[:, None, None] * b[0])
