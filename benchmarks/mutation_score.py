@@ -372,35 +372,18 @@ HAND = (
         '_previous = ""',
         "equivalent: read only while a state is tracked; the first check after a reset sets it to None",
     ),
-    ("maghand.live.consistency.xǁFieldConsistencyǁ_global_start", "grid = None", "equivalent: the cache only"),
-    ("maghand.live.consistency.xǁFieldConsistencyǁ_global_start", "_grid = None", "equivalent: the cache only"),
+    ("maghand.live.consistency.xǁFieldConsistencyǁprepare", "_grid = None", "equivalent: the cache only"),
     (
-        "maghand.live.consistency.xǁFieldConsistencyǁ_global_start",
+        "maghand.live.consistency.xǁFieldConsistencyǁprepare",
         "reshape(-2",
         "equivalent: numpy (2.4) infers a dimension given as any negative number",
     ),
     (
-        "maghand.live.consistency.xǁFieldConsistencyǁ_global_start",
+        "maghand.live.consistency.xǁFieldConsistencyǁprepare",
         '"CJ,CJ->C"',
         "equivalent: einsum's subscripts may be capitals",
     ),
-    (
-        "maghand.live.consistency.xǁFieldConsistencyǁ_global_start",
-        "dots >= 0",
-        "equivalent: a zero projection scores 0 either way",
-    ),
-    ("maghand.live.consistency.xǁFieldConsistencyǁ_step", "central=None", "equivalent: None is False"),
-    (
-        "maghand.live.consistency.xǁFieldConsistencyǁ_step",
-        "central=True",
-        "equivalent within resolution: central differences (twice the field evaluations) instead of forward ones "
-        "move the step's Jacobian by O(h); the fit converges to the same chi-square within the noise",
-    ),
-    (
-        "maghand.live.consistency.xǁFieldConsistencyǁ_step",
-        "axes, with_voltages=True)",
-        "equivalent within resolution: central differences are gradients' default (as central=True)",
-    ),
+    ("maghand.live.consistency.xǁFieldConsistencyǁprepare", "dtype=None", "equivalent: the patterns are float64"),
     (
         "maghand.classical.calibrate.x_calibrate",
         "[int(None) for j",

@@ -50,7 +50,9 @@ def check() -> None:
     from maghand.sim.simulator import Simulator
 
     rec = Simulator().session("paper", 2, seed=1)
-    FieldConsistency().check(rec.voltages[0], rec.pose_true[0])
+    check = FieldConsistency()
+    check.check(rec.voltages[0], rec.pose_true[0])
+    check.prepare()  # the coarse search's kernel
     unit = replace(DeviceProfile.nominal(7), quality_factor=100.0, mutual_coupling=True)
     ForwardModel(device=unit).voltages(rec.pose_true)
 

@@ -143,3 +143,43 @@ def test_the_compiled_step_is_the_numpy_gauss_newton_step(max_step_m):
         np.testing.assert_allclose(have, want, rtol=1e-5, atol=1e-9)
     moved = np.linalg.norm(got[1] - positions[markers], axis=1)
     assert np.all(moved <= max_step_m * (1 + 1e-9)) and (max_step_m > 0.01 or np.allclose(moved, max_step_m))
+
+
+def test_the_compiled_search_picks_the_largest_positive_projection_per_marker():
+    """maghand.forward.kernels.best_projections against numpy written out: for each marker the candidate of
+    largest max(p . v, 0)^2 / |p|^2 (an amplitude-free least-squares fit), index 0 where nothing projects
+    positively; candidates of other norms, so that the norm's division matters."""
+    from maghand.forward import kernels
+
+    rng = np.random.default_rng(3)
+    patterns = rng.normal(size=(500, 32)) * rng.uniform(0.1, 10.0, size=(500, 1))
+    norms = np.sum(patterns**2, axis=1)
+    volts = rng.normal(size=(6, 32))
+    volts[5] = -patterns[0] * 0  # a marker of no signal: no positive projection
+    dots = patterns @ volts.T
+    expected = np.argmax(np.where(dots > 0, dots**2 / norms[:, None], 0.0), axis=0)
+    got = kernels.best_projections(patterns, norms, volts)
+    np.testing.assert_array_equal(got, expected)
+    assert got[5] == 0
+    # a pattern equal to a marker's voltages times any positive amplitude is that marker's best candidate
+    planted = patterns.copy()
+    planted[123] = 7.5 * volts[2]
+    assert kernels.best_projections(planted, np.sum(planted**2, axis=1), volts)[2] == 123
+    # and times a negative one is not (a marker's moment has one sign along its axis)
+    planted[123] = -7.5 * volts[2]
+    assert kernels.best_projections(planted, np.sum(planted**2, axis=1), volts)[2] != 123
+
+
+def test_the_start_up_readies_the_field_checks_search_which_clean_frames_never_reach(derived_runs):
+    """maghand.live.startup.warm_up: the network estimator's field check has its coarse grid after the warm-up
+    (its synthetic frames are clean: the search itself never runs on them), and none before."""
+    from maghand.live.estimate import LiveEstimator
+    from maghand.live.startup import warm_up
+
+    live = LiveEstimator({"auto": derived_runs / "paper"}, runtime="litert", estimator="net")
+    check = live.hands[0].consistency
+    assert check is not None and check._grid is None
+    warm_up(live)
+    assert check._grid is not None
+    positions, axes, shape, flat, norms = check._grid
+    assert flat.shape == (shape[0] * shape[1], 32) and norms.shape == (flat.shape[0],)

@@ -91,14 +91,21 @@ def predict(state: TrackState, noise: np.ndarray, fading: float = 1.0) -> TrackS
     return TrackState(pose, state.velocity.copy(), fading * covariance + noise)
 
 
-def update(prediction: TrackState, prior_information: np.ndarray, pose: np.ndarray, hessian: np.ndarray) -> TrackState:
+def update(
+    prediction: TrackState,
+    prior_information: np.ndarray,
+    pose: np.ndarray,
+    hessian: np.ndarray,
+    posterior: np.ndarray | None = None,
+) -> TrackState:
     """The posterior after the frame's fit: ``pose`` (32,) and its Gauss-Newton Hessian (31, 31) fitted with the
-    prediction's pose marginal as prior (information ``prior_information`` = P_pp^-1, included in ``hessian``).
+    prediction's pose marginal as prior (information ``prior_information`` = P_pp^-1, included in ``hessian``);
+    ``posterior``: S = hessian^-1 where the caller has it already (the estimator's manoeuvre test inverts it).
 
     Pose covariance S = hessian^-1; gain K = P_vp P_pp^-1; velocity v_pred + K (pose - pose_pred); P_vp = K S;
     P_vv = P_vv,pred - K P_pv,pred + K S K^T (exact for a linear measurement of the pose)."""
     n = N_PARAMS
-    posterior = symmetric_inverse(hessian)
+    posterior = symmetric_inverse(hessian) if posterior is None else posterior
     predicted = prediction.covariance
     gain = predicted[n:, :n] @ prior_information
     innovation = pose_difference(np.asarray(pose, dtype=float), prediction.pose)

@@ -132,11 +132,11 @@ MOTIONS = ("filter", "frame")
 TOLERANCE = {"filter": 0.1, "frame": 0.5}
 
 
-def group_cost_ratios(predicted: np.ndarray, hessian: np.ndarray, difference: np.ndarray) -> np.ndarray:
+def group_cost_ratios(predicted: np.ndarray, posterior: np.ndarray, difference: np.ndarray) -> np.ndarray:
     """Each NOISE_GROUPS group's prior cost ratio (maghand.classical.filter.prior_cost_ratio on its marginal):
     the fitted pose's difference (31,) from the prediction in the predicted marginal covariance's metric, over
-    its expectation n_g - tr(P_gg^-1 S_gg) (``predicted``: P (31, 31); ``hessian``: the fit's, S = hessian^-1)."""
-    posterior = track.symmetric_inverse(hessian)
+    its expectation n_g - tr(P_gg^-1 S_gg) (``predicted``: P (31, 31); ``posterior``: S (31, 31), the inverse of
+    the fit's Hessian)."""
     out = np.empty(len(NOISE_GROUPS))
     for k, group in enumerate(NOISE_GROUPS):
         information = track.symmetric_inverse(predicted[group, group])
@@ -659,9 +659,10 @@ class RefinedEstimator:
                 fitted = self.lm_fit(start, data, centre, WARM_DAMPING, (prediction.pose, information), cap)
                 calls += fitted[5]
                 d = pose_difference(fitted[0], prediction.pose)
-                ratio = track.prior_cost_ratio(information, track.symmetric_inverse(fitted[3]), d @ information @ d)
+                posterior = track.symmetric_inverse(fitted[3])  # once a fit: the ratios' and the update's
+                ratio = track.prior_cost_ratio(information, posterior, d @ information @ d)
                 if first_ratio is None and self.min_noise_scale < 1:
-                    first_ratio = group_cost_ratios(prediction.covariance[:N_PARAMS, :N_PARAMS], fitted[3], d)
+                    first_ratio = group_cost_ratios(prediction.covariance[:N_PARAMS, :N_PARAMS], posterior, d)
                 if ratio <= MANOEUVRE_ABOVE:
                     break
                 fading *= ratio / MANOEUVRE_ABOVE
@@ -697,7 +698,7 @@ class RefinedEstimator:
         if restart:
             self._track = track.initial_state(pose, hessian, START_VELOCITY_STD)
         else:
-            self._track = track.update(prediction, information, pose, hessian)
+            self._track = track.update(prediction, information, pose, hessian, posterior)
             if first_ratio is not None:
                 clipped = np.clip(first_ratio, 0.25, 4.0)
                 adapted = self.noise_scale * clipped ** np.where(clipped > 1, NOISE_ADAPT_UP, NOISE_ADAPT_RATE)

@@ -616,3 +616,30 @@ def marker_step(volts, positions, axes, omega_gain, coil_gains, loops, sigma, ma
         new_axes[k] = moved / math.sqrt(moved[0] ** 2 + moved[1] ** 2 + moved[2] ** 2)
         new_positions[k] = positions[k] + shrink * delta[:3]
     return chi2, new_positions, new_axes, gain
+
+
+@njit(cache=True, fastmath=True)
+def best_projections(patterns, norms, volts):
+    """The index of the candidate whose coil pattern best explains each marker's voltages, amplitude free:
+    argmax over candidates c of max(p_c . v_k, 0)^2 / |p_c|^2 (a least-squares scale fitted per candidate, so the
+    least residual is the largest projection), for ``patterns`` (C, 32), their squared norms ``norms`` (C,) and
+    voltages ``volts`` (K, 32) V; (K,) int, 0 where no candidate projects positively. Compiled, on one thread,
+    because the field check's coarse search (maghand.live.consistency) ran the (C, 32) x (32, K) product through
+    the multi-threaded BLAS on the frame path: 0.2-1.2 ms idle, 5-17 ms when the cores are shared. ``fastmath``
+    lets numba vectorise the 32-term sums (2.5x faster): reassociated, a score moves in its last bits, so of two
+    candidates equal to rounding either may win (the Gauss-Newton refit that follows settles both alike)."""
+    n_candidates, n_coils = patterns.shape
+    k_markers = volts.shape[0]
+    best = np.zeros(k_markers, dtype=np.int64)
+    best_score = np.zeros(k_markers)
+    for c in range(n_candidates):
+        for k in range(k_markers):
+            dot = 0.0
+            for j in range(n_coils):
+                dot += patterns[c, j] * volts[k, j]
+            if dot > 0.0:
+                score = dot * dot / norms[c]
+                if score > best_score[k]:
+                    best_score[k] = score
+                    best[k] = c
+    return best

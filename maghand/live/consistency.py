@@ -114,20 +114,24 @@ class FieldConsistency:
             MAX_STEP_M,
         )
 
-    def _global_start(self, volts: np.ndarray, markers: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The best candidate of maghand.classical.inverse's search grid for each given marker; the grid's coil
-        patterns are computed once (about 3 MB)."""
-        grid = self._grid
-        if grid is None:
+    def prepare(self) -> tuple[np.ndarray, np.ndarray, tuple[int, ...], np.ndarray, np.ndarray]:
+        """The coarse search grid (maghand.classical.inverse.grid_patterns: about 3 MB, 40-50 ms) and its compiled
+        search, made ready once: the adapter's start-up (maghand.live.startup.warm_up) calls this before the port
+        opens, so that the first lost frame does not pay for it."""
+        if self._grid is None:
             positions, axes, shapes = grid_patterns(self.model)
-            flat = shapes.reshape(-1, shapes.shape[-1])  # (A * P, 32)
-            grid = (positions, axes, shapes.shape[:2], flat, np.einsum("cj,cj->c", flat, flat)[:, None])
-            self._grid = grid
+            flat = np.ascontiguousarray(shapes.reshape(-1, shapes.shape[-1]), dtype=float)  # (A * P, 32)
+            self._grid = (positions, axes, shapes.shape[:2], flat, np.einsum("cj,cj->c", flat, flat))
+            kernels.best_projections(flat[:1], self._grid[4][:1], np.zeros((1, flat.shape[1])))  # compiled or loaded
+        return self._grid
+
+    def _global_start(self, volts: np.ndarray, markers: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The best candidate of the search grid (:meth:`prepare`) for each given marker."""
+        grid = self.prepare()
         positions, axes, shape, flat, norms = grid
         # The best amplitude per candidate is free (a least-squares scale), so the least residual is the largest
-        # projection: robust to a marker's gain being off, and one matrix product for all candidates.
-        dots = flat @ volts[markers].T  # (A * P, K)
-        best = np.argmax(np.where(dots > 0, dots**2 / norms, 0.0), axis=0)
+        # projection: robust to a marker's gain being off; compiled on one thread (no BLAS threads on the frame path).
+        best = kernels.best_projections(flat, norms, np.ascontiguousarray(volts[markers], dtype=float))
         a, p = np.unravel_index(best, shape)
         return positions[p], axes[a]
 

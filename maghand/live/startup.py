@@ -7,7 +7,8 @@ meanwhile would queue in the port's buffer: the first pose seconds late, a "devi
 times of the queued burst against the device's), and the latency high until the backlog was worked off. So:
 
 - :func:`warm_up` runs a few synthetic frames through every hand's network and fit before the port opens (then
-  resets them: the session starts from nothing);
+  resets them: the session starts from nothing), and readies the field check's coarse search, which clean frames
+  never reach;
 - :func:`drop_backlog` reads what the port already holds when it opens, decodes it (so that a packet cut at the
   end is completed by the next read) and drops those frames, counted (``backlog_dropped``).
 """
@@ -57,6 +58,8 @@ def warm_up(live) -> float:
             hand.refine(volts, pose, device_us * 1e-6)  # from the true pose: the fit runs whatever the network says
         live.estimate_frame(WARM_UP_FRAMES + k, device_us, volts, time.monotonic())
     for hand in live.hands:
+        if hand.consistency is not None:  # the field check's coarse search: clean frames never reach it
+            hand.consistency.prepare()
         hand.reset()
     seconds = time.monotonic() - started
     log.info(f"estimator ready in {seconds:.1f} s")
