@@ -274,3 +274,22 @@ def test_a_marginals_prior_cost_ratio_counts_its_own_parameters():
     information, posterior = np.eye(3), 0.5 * np.eye(3)
     assert track.prior_cost_ratio(information, posterior, 3.0, 3) == pytest.approx(3.0 / 1.5)
     assert track.prior_cost_ratio(np.eye(N), 0.5 * np.eye(N), N / 2) == pytest.approx(1.0)
+
+
+def test_the_process_noise_is_the_integral_of_a_white_acceleration_over_one_frame():
+    """Q of each parameter against numerical integration of the continuous model: the state (pose, rate) driven
+    by white acceleration of density q moves over one frame by the integral over tau of Phi(tau) G G^T Phi(tau)^T q
+    (Phi = [[1, tau], [0, 1]], G = [0, 1]^T); and no parameter's noise reaches another's."""
+    from scipy.integrate import quad_vec
+
+    density = np.linspace(0.5, 3.0, N)
+    got = track.process_noise(density)
+    assert got.shape == (2 * N, 2 * N)
+    block, _ = quad_vec(lambda tau: np.array([[tau**2, tau], [tau, 1.0]]), 0.0, 1.0)
+    for k in (0, 7, N - 1):
+        rows = [k, N + k]
+        np.testing.assert_allclose(got[np.ix_(rows, rows)], density[k] * block, rtol=1e-12)
+    mask = np.ones_like(got, dtype=bool)
+    for k in range(N):
+        mask[np.ix_([k, N + k], [k, N + k])] = False
+    assert not np.any(got[mask])

@@ -54,8 +54,13 @@ def transition(n: int = N_PARAMS) -> np.ndarray:
 def process_noise(acceleration: np.ndarray) -> np.ndarray:
     """Q (2n, 2n) of one frame for white acceleration of spectral densities ``acceleration`` (n,) (parameter units
     squared per frame cubed): q [[1/3, 1/2], [1/2, 1]] per parameter."""
-    q = np.diag(np.asarray(acceleration, dtype=float))
-    return np.block([[q / 3, q / 2], [q / 2, q]])
+    q = np.asarray(acceleration, dtype=float)
+    n = len(q)
+    out = np.zeros((2 * n, 2 * n))
+    # the four diagonals written in place: np.block of four diagonal matrices cost 0.15 ms a frame
+    pose, rate = np.arange(n), np.arange(n, 2 * n)
+    out[pose, pose], out[pose, rate], out[rate, pose], out[rate, rate] = q / 3, q / 2, q / 2, q
+    return out
 
 
 def initial_state(pose: np.ndarray, information: np.ndarray, velocity_std: np.ndarray) -> TrackState:
