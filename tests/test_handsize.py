@@ -189,3 +189,15 @@ def test_a_unit_told_while_the_size_is_refined_reaches_every_later_rebuild(recor
     estimator.use_device(unit)
     assert estimator.base.device is unit and estimator.model.device is unit
     assert estimator.size_refiner.moved().device is unit
+
+
+@pytest.mark.parametrize("vertex", [0.95, 0.9699, 1.0301, 1.06])
+def test_a_selection_whose_minimum_lies_beyond_its_hypotheses_is_given_the_start_spread(vertex):
+    """Scores falling toward the edge hypothesis (the parabola's vertex beyond the smallest or largest size) do
+    not bracket the size: the choice is the edge, and its spread START_STD, however steep the curve; a vertex just
+    inside the hypotheses keeps the curvature's spread (there, the floor: the curve is steep)."""
+    sizes = np.array([0.97, 1.0, 1.03])
+    scores = 1e4 * (sizes - vertex) ** 2 + 1.0
+    inside = 0.97 < vertex < 1.03
+    assert selection_std(sizes, scores, 25, 193) == (SELECTION_STD_FLOOR if inside else START_STD)
+    assert selection_std(sizes[::-1], scores[::-1], 25, 193) == (SELECTION_STD_FLOOR if inside else START_STD)

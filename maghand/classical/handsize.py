@@ -111,11 +111,17 @@ def frame_size_information(
 def selection_std(sizes: np.ndarray, scores: np.ndarray, frames: int, dof: int) -> float:
     """The standard deviation (relative) of a size chosen at the vertex of the parabola through three hypotheses'
     scores (mean reduced chi-square over ``frames`` frames of ``dof`` degrees of freedom each): the curvature of
-    the summed chi-square, a dof frames per size^2, is twice the information (at least SELECTION_STD_FLOOR;
-    START_STD where the scores do not curve upward). The information is understated where the hypotheses' fits absorb part of a wrong size."""
-    a = float(np.polyfit(np.asarray(sizes, dtype=float), np.asarray(scores, dtype=float), 2)[0])
+    the summed chi-square, a dof frames per size^2, is twice the information (at least SELECTION_STD_FLOOR).
+    START_STD where the scores do not curve upward, or where the vertex is not between the smallest and the
+    largest size (the choice is then the edge hypothesis, not a minimum: the size may be anywhere beyond it, and
+    the curvature of scores that fall toward the edge says nothing of how far; on a 10 s free-motion session at
+    30 Hz whose default-size hypotheses lost track for their first frames, the edge 0.91 was given the floor's
+    0.3 % while 9 % off, and the refinement crept to 0.973 by the end). The information is understated where the
+    hypotheses' fits absorb part of a wrong size."""
+    sizes, scores = np.asarray(sizes, dtype=float), np.asarray(scores, dtype=float)
+    a, b, _ = (float(c) for c in np.polyfit(sizes, scores, 2))
     information = a * dof * frames
-    if not information > 1.0 / START_STD**2:
+    if not information > 1.0 / START_STD**2 or not sizes.min() < -b / (2 * a) < sizes.max():
         return START_STD
     return max(float(1.0 / np.sqrt(information)), SELECTION_STD_FLOOR)
 
