@@ -79,8 +79,7 @@ def scores(pose: np.ndarray, truth: np.ndarray) -> dict:
 
 
 def one_unit(index: int, args, config, run: Path) -> dict:
-    from maghand.classical.calibrate import calibrate
-    from maghand.cli.calibrate import calibrate_without_truth
+    from maghand.cli.calibrate import calibrate_with_truth, calibrate_without_truth
     from maghand.live.plausibility import DISTORTION_THRESHOLD
     from maghand.sim.sessions import simulator_from_config
 
@@ -104,7 +103,7 @@ def one_unit(index: int, args, config, run: Path) -> dict:
                 "seconds_to_fit": report["start_poses_s"] + report["joint_fit_s"],
             }
             if seconds == 60:
-                with_truth, _ = calibrate(rec, nominal, source=f"unit {index}, 60 s with truth")
+                with_truth, _ = calibrate_with_truth(rec, nominal, f"unit {index}, 60 s with truth")
                 path = Path(tmp) / "truth.json"
                 with_truth.save(path)
                 profiles["with truth, 60 s"] = path

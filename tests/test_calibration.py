@@ -541,3 +541,80 @@ def test_a_channel_whose_slope_is_exactly_zero_adds_no_drift_and_no_uncertainty(
     np.testing.assert_allclose(drift.rate_v_per_frame, 0.0, atol=1e-18)  # V a frame: zero but for rounding
     np.testing.assert_array_equal(drift.shift_v, 0.0)
     np.testing.assert_array_equal(drift.shift_se_v, 0.0)
+
+
+def _gain_product_error(profile: DeviceProfile, unit: DeviceProfile) -> float:
+    """Median relative error of the coil x marker gain products (the gauge-free part) against the unit's."""
+    fitted = np.outer(profile.marker_gains, profile.coil_gains)
+    return float(np.median(np.abs(fitted / np.outer(unit.marker_gains, unit.coil_gains) - 1)))
+
+
+def test_the_command_with_truth_refines_the_closed_form_by_the_joint_fit_from_the_optical_poses(session):
+    """``maghand calibrate`` on a recording with (noisy optical) truth: the joint fit of the unit and the poses,
+    started from the optical poses, recovers the planted unit's gain products and background better than the
+    closed form on the same poses, whose error the optical noise sets; the report says which fit it is."""
+    from maghand.cli.calibrate import calibrate_with_truth
+
+    true, rec, _ = session
+    closed, _ = calibrate(rec, Simulator())
+    profile, report = calibrate_with_truth(rec, Simulator(), "cal", frames=120)  # 120 of the default 240: faster
+    assert report["method"].startswith("joint fit") and "optical" in report["method"]
+    assert report["frames_used"] == int(np.sum(rec.valid & np.all(np.isfinite(rec.pose), axis=1)))
+    assert report["closed_form"]["marker_gain_range"] == [
+        float(closed.marker_gains.min()),
+        float(closed.marker_gains.max()),
+    ]
+    joint_error, closed_error = _gain_product_error(profile, true), _gain_product_error(closed, true)
+    assert joint_error < 0.01 and joint_error < closed_error, (joint_error, closed_error)
+    sigma = Simulator().noise_std[0, 0]
+    background = lambda p: float(np.sqrt(np.mean((p.background_v - true.background_v) ** 2)) / sigma)  # noqa: E731
+    assert background(profile) < background(closed), (background(profile), background(closed))
+
+
+def test_with_truth_a_recording_the_joint_fit_refuses_keeps_the_closed_form_and_says_why(session, monkeypatch, caplog):
+    """Where the joint fit refuses the recording (a motion it cannot separate the unit with), the closed form
+    against the optical poses is the profile, with the refusal in the report and the log."""
+    import logging
+
+    from maghand.classical import selfcal
+    from maghand.classical.calibrate import CalibrationError
+    from maghand.cli.calibrate import calibrate_with_truth
+
+    true, rec, _ = session
+
+    def refuse(*args, **kwargs):
+        raise CalibrationError("cal: the palm moved 12 mm across the array")
+
+    monkeypatch.setattr(selfcal, "self_calibrate", refuse)
+    with caplog.at_level(logging.WARNING, logger="maghand"):
+        profile, report = calibrate_with_truth(rec, Simulator(), "cal")
+    closed, _ = calibrate(rec, Simulator())
+    np.testing.assert_array_equal(profile.marker_gains, closed.marker_gains)
+    assert report["method"].startswith("closed form") and "12 mm" in report["joint_fit_refused"]
+    assert "closed-form profile" in caplog.text and "12 mm" in caplog.text
+
+
+def test_with_truth_a_left_hand_recording_is_fitted_with_left_hand_kinematics(tmp_path, monkeypatch):
+    """The recording's ``hand`` attribute chooses the kinematics of both fits: a left hand's recording (the
+    closed form alone, the joint fit refused) recovers the planted unit's gain products within 2 %, where the
+    right hand's kinematics at the same poses put the markers elsewhere."""
+    from maghand.classical import selfcal
+    from maghand.classical.calibrate import CalibrationError
+    from maghand.cli.calibrate import calibrate_with_truth
+
+    true, path = _unit(tmp_path, seed=9)
+    left = Simulator(SimulatorConfig(device_profile=str(path), hand_side="left"))
+    rec = left.session("free", 600, seed=12)
+    assert rec.attrs["hand"] == "left"
+
+    def refuse(*args, **kwargs):
+        raise CalibrationError("refused")
+
+    monkeypatch.setattr(selfcal, "self_calibrate", refuse)
+    profile, _ = calibrate_with_truth(rec, Simulator(), "left")
+    assert _gain_product_error(profile, true) < 0.02
+    try:
+        right, _ = calibrate(rec, Simulator())
+    except CalibrationError:
+        return  # refused outright: as wrong as a fit can be
+    assert _gain_product_error(right, true) > 2 * _gain_product_error(profile, true)

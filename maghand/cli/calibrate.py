@@ -5,7 +5,8 @@
     maghand calibrate --apply device.json --recording IN.h5 --out OUT.h5  # a corrected copy of a recording
 
 With ground truth (what the recorder writes) the gains and background are fitted on the optical poses
-(maghand.classical.calibrate). Without it (a recording with no valid pose, e.g. ``maghand live --record``, or
+(maghand.classical.calibrate), then jointly with the poses of --frames frames started from them (the optical
+poses' own error biases the first fit). Without it (a recording with no valid pose, e.g. ``maghand live --record``, or
 ``--no-truth``) the network's poses refined by the physics with free marker gains start a joint fit of the
 poses of --frames frames and the unit's parameters (maghand.classical.selfcal; docs/calibration.md says how
 long and varied the motion must be). Either way the hand moves freely over the whole array, up and down:
@@ -70,10 +71,48 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         "--frames",
         type=in_range(int, 50),
         default=None,
-        help="without truth: frames fitted jointly with the unit (default 240)",
+        help="frames fitted jointly with the unit (default 240)",
     )
     logs.add_arguments(parser)
     return parser
+
+
+def calibrate_with_truth(rec, sim, source: str, frames: int | None = None):
+    """The profile and report of a recording with ground truth: the closed form of every channel against the
+    optical poses (maghand.classical.calibrate), then the joint fit of the unit and the poses of ``frames``
+    frames (maghand.classical.selfcal) started from the optical poses, where the recording allows one (else the
+    closed form stands, and the report says why). The optical pose's own error reaches the closed form through
+    the forward model (multiplicative, largest near the array) and biases its gains and background: measured on
+    a unit of issue 37's draw (60 s at 30 frames/s), gain products 2.7 % off and the background 1.9 noise sigmas
+    RMS, every frame of a later session flagged as distorted; the joint fit from the same poses 0.5 % and
+    0.3 sigma, 97.7 % of the frames valid. Both fit the recording's own hand side (``hand`` attribute)."""
+    import numpy as np
+
+    from maghand.classical.calibrate import CalibrationError, calibrate
+    from maghand.classical.selfcal import DEFAULT_FRAMES, self_calibrate
+    from maghand.forward.model import forward_of
+
+    side = rec.attrs.get("hand")
+    model = forward_of(sim)
+    model = model.with_hand(type(model.hand)(side if side in ("right", "left") else "right"))
+    closed, closed_report = calibrate(rec, model, source=source)
+    optical = np.where((rec.valid & np.all(np.isfinite(rec.pose), axis=1))[:, None], rec.pose, np.nan)
+    try:
+        joint = self_calibrate(rec.voltages, optical, model, frames=frames or DEFAULT_FRAMES, source=source)
+    except CalibrationError as err:
+        log.warning(f"the closed-form profile against the optical poses is kept: no joint fit ({err})")
+        closed_report["method"] = "closed form against the optical poses (no joint fit: see joint_fit_refused)"
+        closed_report["joint_fit_refused"] = str(err)
+        return closed, closed_report
+    report = dict(joint.report)
+    report["method"] = "joint fit of poses and unit parameters, started from the optical poses"
+    report["frames"] = int(rec.n_frames)
+    report["frames_used"] = closed_report["frames_used"]
+    report["closed_form"] = {
+        key: closed_report[key]
+        for key in ("residual_over_noise_median", "marker_gain_range", "coil_gain_range", "marker_gain_se_median")
+    }
+    return joint.profile, report
 
 
 def calibrate_without_truth(rec, sim, source: str, run=None, frames: int | None = None):
@@ -140,7 +179,7 @@ def main(argv=None, prog: str | None = None) -> int:
     logs.configure(args.verbose, args.quiet)
     import numpy as np
 
-    from maghand.classical.calibrate import CalibrationError, apply_profile, calibrate
+    from maghand.classical.calibrate import CalibrationError, apply_profile
     from maghand.config import load_config
     from maghand.forward.device import DeviceProfile
     from maghand.forward.model import ForwardModel, reference_peak_v
@@ -173,7 +212,7 @@ def main(argv=None, prog: str | None = None) -> int:
             )
         profile, report = calibrate_without_truth(rec, sim, str(args.recording), args.model, args.frames)
     else:
-        profile, report = calibrate(rec, sim, source=str(args.recording))
+        profile, report = calibrate_with_truth(rec, sim, str(args.recording), args.frames)
     profile.save(args.out, report)
     log.info(json.dumps(report, indent=1))
     log.info(f"wrote {args.out}")
