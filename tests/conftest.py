@@ -112,7 +112,9 @@ def warm_numba_cache() -> None:
     (tests/numba_cache.py: why); a failure here is left to the tests that use the kernels to report."""
     from tests.numba_cache import cold
 
-    if not cold():
+    # Not under mutmut (benchmarks/mutation_score.py): its trampolined copy of the package cannot be imported by
+    # a plain subprocess, so the cache stayed cold and every mutant's pytest start paid ~11 s for nothing.
+    if "MUTANT_UNDER_TEST" in os.environ or not cold():
         return
     procs = [
         subprocess.Popen(
