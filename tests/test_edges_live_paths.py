@@ -1,0 +1,740 @@
+"""The live session's paths a user takes, each option on both sides (issue 39, found by mutmut): the recording's
+attributes as written at the start, the calibration's settings, the status line, a stop, a vanished device seen
+twice. Fakes stand in for the estimator and the port (tests/test_edges_live.py): nothing is derived or trained,
+no real-time wait."""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from tests.test_edges_live import NET_POSE, PAPER, FakeLink, _fake_live, _live, fake_net  # noqa: F401 (a fixture)
+
+#: The paper run's metadata (marker frequencies, coil layout), read as the adapter reads it.
+META = json.loads((PAPER / "metadata.json").read_text())
+
+
+@pytest.fixture
+def maghand_logs(monkeypatch, caplog):
+    """caplog sees maghand's records (a command run earlier in this process may stop them at its own handler)."""
+    monkeypatch.setattr(logging.getLogger("maghand"), "propagate", True)
+    caplog.set_level(logging.INFO, logger="maghand")
+    return caplog
+
+
+# --- the recording's attributes as written at the start ------------------------------------------------------------
+
+
+def test_a_recording_opened_by_a_both_hands_run_names_the_runs_sides_and_the_profile_until_the_end(tmp_path):
+    """A recording killed before the end keeps the attributes written at the start: the runs' sides (``both``,
+    not yet the side the fit chose), the adapter as its source, the --device profile's path (the voltages are
+    as measured) and, two hands, 2 x 32 estimate columns and 2 validity columns."""
+    import h5py
+
+    from maghand.live.outputs import open_recorder
+    from maghand.live.settings import AdapterSettings
+
+    live = _fake_live(["right", "left"])
+    for h in live.hands:
+        h.hand = "both"  # a both-hands run: the fit has not chosen yet
+    settings = AdapterSettings("loop://", device=tmp_path / "unit.json")
+    writer = open_recorder(tmp_path / "live.h5", settings, live)
+    writer.append(
+        time=0.0,
+        voltages=np.zeros((14, 32)),
+        pose=np.full(32, np.nan),
+        valid=False,
+        estimate=np.arange(64.0),
+        estimate_valid=[1.0, 0.0],
+        device_time_s=0.5,
+        sequence=3,
+    )
+    writer.close(keep=True)  # no end attributes: as a killed session's file
+    with h5py.File(tmp_path / "live.h5", "r") as f:
+        attrs = dict(f.attrs)
+        assert f["extras/estimate"].shape == (1, 64) and f["extras/estimate_valid"].shape == (1, 2)
+        np.testing.assert_array_equal(f["extras/estimate"][0], np.arange(64.0))
+    assert attrs["hand"] == "both" and attrs["live_hand"] == "auto" and list(attrs["hands"]) == ["both", "both"]
+    assert attrs["source"] == "maghand.live.adapter" and attrs["port"] == "loop://"
+    assert attrs["device_profile"] == str(tmp_path / "unit.json")
+    assert attrs["coil_pitch_m"] == 0.04 and attrs["coil_radius_m"] == 0.015
+
+
+def test_a_recording_without_a_profile_names_none(tmp_path):
+    import h5py
+
+    from maghand.live.outputs import open_recorder
+    from maghand.live.settings import AdapterSettings
+
+    writer = open_recorder(tmp_path / "live.h5", AdapterSettings("loop://"), _fake_live(["left"]))
+    writer.close(keep=True)
+    with h5py.File(tmp_path / "live.h5", "r") as f:
+        assert "device_profile" not in f.attrs and f.attrs["hand"] == "left" and "hands" not in f.attrs
+        assert f["extras/estimate"].shape == (0, 32)
+
+
+def test_the_session_outputs_flush_puts_every_frame_on_disk_and_does_nothing_without_a_recording(tmp_path):
+    """``flush`` (a vanished device) writes every queued frame; ``flush_if_due`` writes them once its interval
+    has passed (here 0 s); neither fails for a session that records nothing."""
+    from maghand.live.outputs import SessionOutputs
+    from maghand.live.settings import AdapterSettings
+
+    live = _fake_live(["right"])
+    plain = SessionOutputs(AdapterSettings("loop://", out=tmp_path / "p.jsonl"), live)
+    plain.flush()
+    plain.flush_if_due()
+    assert not plain.produced()
+    plain.finish(live, [])
+
+    outputs = SessionOutputs(AdapterSettings("loop://", out=tmp_path / "q.jsonl", record=tmp_path / "r.h5"), live)
+    outputs.recorder.flush_interval_s = 1e9  # never due while recording: only the explicit flush writes
+    record = {"valid": True}
+    for k in range(2):
+        outputs.record(0.1 * k, np.zeros((7, 32)), np.zeros(32), [record], 1000 * k, k)
+    assert outputs.recorder.frames_pending == 2 and outputs.produced()
+    outputs.flush()
+    assert outputs.recorder.frames_pending == 0 and outputs.recorder.frames_written == 2
+    outputs.record(0.3, np.zeros((7, 32)), np.zeros(32), [record], 3000, 2)
+    outputs.flush_if_due()
+    assert outputs.recorder.frames_pending == 1  # not due
+    outputs.recorder.flush_interval_s = 0.0
+    outputs.flush_if_due()
+    assert outputs.recorder.frames_pending == 0 and outputs.recorder.frames_written == 3
+    outputs.finish(live, [])
+
+
+# --- the source: a device that vanishes ------------------------------------------------------------------------------
+
+
+class CountingLink(FakeLink):
+    """FakeLink that keeps what each open was told to stop on (the session's ``done``)."""
+
+    def __init__(self, chunks):
+        super().__init__(chunks)
+        self.told = []
+
+    def open(self, done):
+        self.told.append(done)
+        return super().open(done)
+
+
+def test_a_device_vanishing_twice_is_counted_twice_reopened_on_the_sessions_done_and_said(maghand_logs):
+    """Each vanishing is a reconnect (2, not 1); the reopening waits on the session's own ``done`` (so a stop
+    ends the wait); the log says that the device vanished and that the port is back; each frame's arrival is
+    the monotonic clock's, in s."""
+    import time
+
+    import serial
+
+    from maghand.io import protocol
+    from maghand.io.frames import LiveCounters
+    from maghand.live.settings import AdapterSettings
+    from maghand.live.source import FrameSource
+
+    counters = LiveCounters()
+    source = FrameSource(AdapterSettings("loop://"), counters)
+    packets = [protocol.encode_demodulated(k, 10_000 * k, np.full((7, 32), 1e-3)) for k in (1, 2)]
+    gone = serial.SerialException("gone")
+    source.link = CountingLink([gone, packets[0], OSError("unplugged"), packets[1]])
+
+    reads = []
+
+    def done():  # two frames decoded (or, for a broken reader, 50 reads: never a hang)
+        return counters.decoder.frames >= 2 or len(reads) > 50
+
+    before = time.monotonic()
+    got = list(source.frames(done, lambda: None, lambda: reads.append(1)))
+    after = time.monotonic()
+    assert [f.sequence for frames, _ in got for f in frames] == [1, 2]
+    assert counters.reconnects == 2 and source.link.told == [done, done]
+    assert all(isinstance(t, float) and before <= t <= after for _, t in got)
+    assert "device vanished (gone)" in maghand_logs.text and "device vanished (unplugged)" in maghand_logs.text
+    assert "loop:// is back" in maghand_logs.text
+
+
+def test_a_vanished_device_that_does_not_come_back_before_the_session_ends_ends_the_frames():
+    """The reopening is told the session's ``done``: a stop while waiting ends the frames, no reconnect."""
+    import serial
+
+    from maghand.io.frames import LiveCounters
+    from maghand.live.settings import AdapterSettings
+    from maghand.live.source import FrameSource
+
+    class NeverBack(CountingLink):
+        def open(self, done):
+            self.told.append(done)
+            return not done()
+
+    counters = LiveCounters()
+    source = FrameSource(AdapterSettings("loop://"), counters)
+    source.link = NeverBack([serial.SerialException("gone")])
+    state = {"stopped": False}
+
+    def vanished():
+        state["stopped"] = True  # the user stops the session while the device is away
+
+    assert list(source.frames(lambda: state["stopped"], vanished, lambda: None)) == []
+    assert counters.reconnects == 0 and len(source.link.told) == 1
+
+
+# --- the session: calibration, status, stop ------------------------------------------------------------------------
+
+
+def _calibration_live(sides):
+    return SimpleNamespace(
+        hands=[SimpleNamespace(side=s) for s in sides], metadata=META, device=SimpleNamespace(name="start")
+    )
+
+
+def test_the_calibration_takes_every_option_and_the_tracked_hands_side_when_it_fits(tmp_path):
+    """--calibrate-out PATH with --unit, --calibrate-every, --adapt, --adapt-time-constant, --noise-v and
+    --device: each reaches the online calibration; its model is the run's nominal physics for the first hand's
+    side as it is when a fit starts (a both-hands run's side is chosen after the first frames)."""
+    from maghand.live.session import open_calibration
+    from maghand.live.settings import AdapterSettings
+
+    settings = AdapterSettings(
+        "loop://", unit="unit-7", calibrate_every=12.0, adapt=True, adapt_time_constant=45.0, noise_v=3e-6
+    )
+    live = _calibration_live(["right", "left"])
+    cal = open_calibration(tmp_path / "unit.json", settings, live)
+    assert cal.path == tmp_path / "unit.json" and cal.unit == "unit-7" and cal.applied is live.device
+    assert (cal.interval_s, cal.adapt, cal.time_constant_s) == (12.0, True, 45.0)
+    model = cal.model_of()
+    assert model.hand.side == "right" and model.noise_v == 3e-6
+    assert model.tracker.coils.pitch == META["coil_layout"]["pitch_m"]
+    np.testing.assert_allclose(model.tracker.markers.frequencies_hz, META["marker_frequencies_hz"])
+    live.hands[0].side = "left"  # the fit chose the left hand
+    assert cal.model_of().hand.side == "left"
+
+
+def test_the_calibration_defaults_name_the_port_and_fit_nominal():
+    from maghand.live.session import open_calibration
+    from maghand.live.settings import AdapterSettings
+
+    live = _calibration_live(["left"])
+    live.device = None
+    cal = open_calibration(Path("unit.json"), AdapterSettings("/dev/ttyACM3"), live)
+    assert cal.unit == "/dev/ttyACM3" and cal.applied is None
+    assert (cal.interval_s, cal.adapt, cal.time_constant_s) == (30.0, False, 30.0)
+    assert cal.model_of().hand.side == "left" and cal.model_of().noise_v != 3e-6
+
+
+def _bare_session(monkeypatch, now, **settings):
+    """A Session with only what done(), stop() and log_status() read; the session module's clock reads ``now``."""
+    import maghand.live.session as session_module
+    from maghand.io.frames import LiveCounters
+    from maghand.live.session import Session
+    from maghand.live.settings import AdapterSettings
+
+    clock = {"now": now}
+    monkeypatch.setattr(session_module, "time", SimpleNamespace(monotonic=lambda: clock["now"]))
+    session = object.__new__(Session)
+    session.settings = AdapterSettings("p", **settings)
+    session.stopping, session.stop_event, session.deadline = False, None, None
+    session.live = SimpleNamespace(counters=LiveCounters(frames_in=12, poses_out=9))
+    return session, clock
+
+
+def test_a_signal_stops_the_session(monkeypatch):
+    import signal
+
+    session, _ = _bare_session(monkeypatch, 0.0)
+    assert not session.done()
+    session.stop(signal.SIGTERM, None)
+    assert session.stopping is True and session.done()
+
+
+@pytest.mark.parametrize("fmt", ["json", "text"])
+def test_the_status_line_comes_every_status_seconds_not_at_the_boundary_and_in_the_format_asked(
+    monkeypatch, maghand_logs, fmt
+):
+    """--status 5: nothing 5 s after the last line (the interval must have passed), a line 5.5 s after it, then
+    nothing again until 5 s more; the line is the counters as JSON (--status-format json) or the readable line."""
+    session, clock = _bare_session(monkeypatch, 100.0, status=5.0, status_format=fmt)
+    session.last_status = 95.0
+    session.log_status()  # exactly 5 s: not yet
+    assert maghand_logs.records == []
+    clock["now"] = 100.5
+    session.log_status()
+    (line,) = [r.getMessage() for r in maghand_logs.records]
+    if fmt == "json":
+        counters = json.loads(line)
+        assert counters["frames_in"] == 12 and counters["poses_out"] == 9
+    else:
+        assert line.startswith("12 frames in, 9 poses out")
+    assert session.last_status == 100.5
+    clock["now"] = 104.0
+    session.log_status()
+    assert len(maghand_logs.records) == 1
+
+
+def test_no_status_line_with_status_0(monkeypatch, maghand_logs):
+    session, clock = _bare_session(monkeypatch, 1e6)
+    session.last_status = 0.0  # long ago: only --status 0 keeps it quiet
+    session.log_status()
+    assert maghand_logs.records == []
+
+
+# --- the outputs: the sides recorded at the end, what the frame outputs are handed -------------------------------
+
+
+def test_a_recording_closes_with_the_sides_the_fit_chose_and_the_side_the_adapter_was_told():
+    """At the end (``settled``, the default) ``hand`` and ``hands`` are the sides the refined fit chose; ``live_hand``
+    is the side the adapter was told: ``auto`` for a both-hands run, else the side itself."""
+    from maghand.live.outputs import recorded_sides
+
+    live = SimpleNamespace(
+        hands=[SimpleNamespace(side="left", hand="both"), SimpleNamespace(side="right", hand="both")]
+    )
+    assert recorded_sides(live) == {"hand": "left", "live_hand": "auto", "hands": ["left", "right"]}
+    assert recorded_sides(live, settled=False) == {"hand": "both", "live_hand": "auto", "hands": ["both", "both"]}
+    told = SimpleNamespace(hands=[SimpleNamespace(side="left", hand="left")])
+    assert recorded_sides(told) == {"hand": "left", "live_hand": "left"}
+    assert recorded_sides(SimpleNamespace(hands=[SimpleNamespace(side="right", hand="right")]))["live_hand"] == "right"
+
+
+class SpyOutput:
+    """A frame output (an LSL outlet, the web view) that keeps what each emit was handed."""
+
+    def __init__(self):
+        self.emitted, self.closed = [], 0
+
+    def emit(self, records, volts, arrival_s, device_time_us):
+        self.emitted.append((records, volts, arrival_s, device_time_us))
+
+    def close(self):
+        self.closed += 1
+
+
+def test_the_frame_outputs_are_handed_each_frames_records_voltages_arrival_and_device_time(tmp_path):
+    """Every frame output gets the records, the newest frame's voltages, its arrival (s) and device time (µs); the
+    lagged tail at the end, no voltages and no device time; each output is closed once."""
+    from maghand.live.outputs import FrameOutputs, SessionOutputs
+    from maghand.live.settings import AdapterSettings
+
+    live = _fake_live(["right"])
+    outputs = SessionOutputs(AdapterSettings("loop://", out=tmp_path / "p.jsonl"), live)
+    spies = [SpyOutput(), SpyOutput()]
+    outputs.frames = FrameOutputs(spies)
+    volts = np.full((7, 32), 2e-3)
+    records = [{"seq": 4, "valid": True}]
+    outputs.emit(records, volts, 12.5, 40_000)
+    tail = [{"seq": 5, "valid": True}]
+    outputs.finish(live, [tail])
+    for spy in spies:
+        (first_records, first_volts, arrival, device_us), (tail_records, tail_volts, _, tail_us) = spy.emitted
+        assert first_records == records and first_volts is volts and arrival == 12.5 and device_us == 40_000
+        assert tail_records == tail and tail_volts is None and tail_us is None
+        assert spy.closed == 1
+
+
+# --- the estimate stage: a unit's profile reaches each hand's fit on its own markers -------------------------------
+
+
+def test_a_profile_set_while_tracking_reaches_each_hands_fit_on_its_own_markers_and_none_restores_nominal():
+    """A 14-marker unit's profile: the left hand (channels 7-13) is told markers 7-13 of it (their gains and
+    backgrounds, every coil's gains); no profile gives the fit the nominal unit (None); the network alone (no
+    fit) takes a profile without a word."""
+    from maghand.forward.device import DeviceProfile
+    from maghand.live.estimate import HandEstimator
+
+    rng = np.random.default_rng(9)
+    marker = 1 + 0.05 * rng.standard_normal(14)
+    background = 1e-6 * rng.standard_normal((14, 32))
+    profile = DeviceProfile(1 + 0.05 * rng.standard_normal(32), marker, background, np.zeros((14, 32)))
+    told = []
+    left = object.__new__(HandEstimator)  # use_device alone: no run opened
+    left.channels, left.refined = slice(7, 14), SimpleNamespace(use_device=told.append)
+    left.use_device(profile)
+    left.use_device(None)
+    (mine, nominal) = told
+    np.testing.assert_array_equal(mine.marker_gains, marker[7:])
+    np.testing.assert_array_equal(mine.background_v, background[7:])
+    np.testing.assert_array_equal(mine.coil_gains, profile.coil_gains)
+    assert nominal is None
+    net = object.__new__(HandEstimator)
+    net.channels, net.refined = slice(0, 7), None
+    net.use_device(profile)  # nothing to tell
+
+
+# --- a whole session: the faked network on the faked port ----------------------------------------------------------
+
+
+def _packets(n, first=0):
+    from maghand.io import protocol
+
+    return [protocol.encode_demodulated(k, 10_000 * k, np.full((7, 32), 1e-3 * (1 + k))) for k in range(first, n)]
+
+
+class FailingLink(FakeLink):
+    """A port that cannot be opened (a wrong path): open fails with an error to report."""
+
+    def __init__(self):
+        super().__init__([])
+        self.last_error = "no such port"
+
+    def open(self, done):
+        return False
+
+
+class SpyCalibration:
+    """The online calibration's calls as the session makes them; its second poll returns ``correction``."""
+
+    def __init__(self, correction):
+        self.offered, self.polled, self.closed, self.correction = [], [], 0, correction
+
+    def offer(self, volts, pose, residual, valid, device_s):
+        self.offered.append((volts.copy(), pose.copy(), residual, valid, device_s))
+
+    def poll(self, device_s):
+        self.polled.append(device_s)
+        return self.correction if len(self.polled) == 2 else None
+
+    def close(self):
+        self.closed += 1
+
+
+@pytest.fixture
+def session_of(request, monkeypatch):
+    """A Session of the faked paper run (the network alone, no field check: no physics fit) reading ``link``;
+    the signal handlers it installs are kept in ``handlers``, not installed."""
+    import signal
+
+    import maghand.live.session as session_module
+    from maghand.live.settings import AdapterSettings
+
+    request.getfixturevalue("fake_net")
+    handlers = {}
+    monkeypatch.setattr(signal, "signal", lambda number, handler: handlers.__setitem__(number, handler))
+
+    def make(link, on_pose=None, stop_event=None, **options):
+        settings = AdapterSettings(
+            "loop://", model=PAPER, estimator="net", field_check=False, runtime="litert", **options
+        )
+        session = session_module.Session(settings, on_pose, stop_event)
+        session.source.link = link
+        session.handlers = handlers
+        return session
+
+    return make
+
+
+def test_a_session_serves_each_frame_to_every_output_until_max_poses_and_keeps_its_files(session_of, tmp_path):
+    """Four frames on the port, --max-poses 3: three poses (seq 0-2) to the JSON lines file and the view, each
+    frame's records with its device time (µs) to the frame outputs, each frame as measured to the recording
+    (device time in s, its sequence, arrival times from 0 s on); SIGINT and SIGTERM stop it; the files are
+    renamed into place; the session's options reach its stages."""
+    import signal
+    import time
+
+    from maghand.io import recording
+    from maghand.live.outputs import FrameOutputs
+
+    seen = []
+    before = time.monotonic()
+    session = session_of(
+        FakeLink(_packets(4)),
+        seen.append,
+        out=tmp_path / "p.jsonl",
+        record=tmp_path / "live.h5",
+        max_poses=3,
+        duration=100.0,
+        lag=0,
+    )
+    after = time.monotonic()
+    assert before + 100.0 <= session.deadline <= after + 100.0
+    assert session.calibration is None and session.stopping is False and session.lagger.lag == 0
+    assert session.live.may_add_hand is False  # a recording is shaped by the count of hands
+    spy = SpyOutput()
+    session.outputs.frames = FrameOutputs([spy])
+    started = time.monotonic()
+    assert session.run() == 0
+    assert session.handlers == {signal.SIGINT: session.stop, signal.SIGTERM: session.stop}
+    lines = [json.loads(line) for line in (tmp_path / "p.jsonl").read_text().splitlines()]
+    assert [r["seq"] for r in lines] == [0, 1, 2] and [r["seq"] for r in seen] == [0, 1, 2]
+    assert [(records[0]["seq"], device_us) for records, _, _, device_us in spy.emitted] == [
+        (0, 0),
+        (1, 10_000),
+        (2, 20_000),
+    ]
+    np.testing.assert_allclose(spy.emitted[2][1], np.full((7, 32), 3e-3), rtol=1e-6)  # float32 on the wire
+    rec = recording.load(tmp_path / "live.h5")
+    np.testing.assert_array_equal(rec.extras["sequence"], [0, 1, 2])
+    np.testing.assert_allclose(rec.extras["device_time_s"], [0.0, 0.01, 0.02])
+    np.testing.assert_allclose(rec.voltages[:, 0, 0], [1e-3, 2e-3, 3e-3], rtol=1e-6)  # float32 on disk
+    assert 0 <= rec.time[0] < rec.time[2] <= time.monotonic() - started
+    assert not list(tmp_path.glob("*.partial-*"))
+
+
+def test_a_session_without_an_output_shaped_by_hands_may_split_a_both_hands_run(session_of, tmp_path):
+    session = session_of(FakeLink([]), out=tmp_path / "p.jsonl", lag=2, status=5.0)
+    assert session.live.may_add_hand is True and session.lagger.lag == 2 and session.deadline is None
+    session.outputs.finish(session.live, [])
+
+
+def test_a_sessions_calibration_is_offered_each_frame_and_its_correction_applied(session_of, tmp_path):
+    """--calibrate-out: each frame as measured, its emitted pose, residual, validity and device time (s) are
+    offered; the correction a poll returns becomes the unit's profile; the calibration is closed at the end."""
+    from maghand.forward.device import DeviceProfile
+
+    session = session_of(FakeLink(_packets(3)), out=tmp_path / "p.jsonl", max_poses=3)
+    correction = DeviceProfile.nominal(7, 32)
+    session.calibration = spy = SpyCalibration(correction)
+    assert session.run() == 0
+    assert [device_s for *_, device_s in spy.offered] == [0.0, 0.01, 0.02] and spy.polled == [0.0, 0.01, 0.02]
+    volts, pose, residual, valid, _ = spy.offered[1]
+    np.testing.assert_allclose(volts, np.full((7, 32), 2e-3), rtol=1e-6)  # float32 on the wire
+    np.testing.assert_array_equal(pose, NET_POSE)  # the network's pose (the fake's), no fit
+    assert residual is None and valid is True
+    assert session.live.device is correction and spy.closed == 1
+
+
+def test_a_vanished_device_flushes_the_recording_and_restarts_every_hands_window(session_of, tmp_path):
+    """Frames 0, 1, the device gone (frame 2 lost meanwhile), then 3, 4: what arrived is flushed to disk before
+    the wait; the window starts afresh at frame 3 (no gap bridged over the old frames)."""
+    import serial
+
+    session = session_of(
+        FakeLink([*_packets(2), serial.SerialException("gone"), *_packets(5, first=3)]),
+        out=tmp_path / "p.jsonl",
+        record=tmp_path / "live.h5",
+        max_poses=4,
+    )
+    recorder = session.outputs.recorder
+    recorder.flush_interval_s = 1e9  # only an explicit flush writes
+    written_at_flush = []
+    flush = recorder.flush
+    recorder.flush = lambda: (flush(), written_at_flush.append(recorder.frames_written))
+    assert session.run() == 0
+    assert written_at_flush[0] == 2 and recorder.frames_written == 4  # the vanishing flushed frames 0 and 1
+    lines = [json.loads(line) for line in (tmp_path / "p.jsonl").read_text().splitlines()]
+    assert [r["seq"] for r in lines] == [0, 1, 3, 4]
+    assert lines[2]["gap_before"] == 0 and "gap bridged" not in lines[2]["warnings"]
+
+
+def test_a_port_that_cannot_be_opened_exits_2_and_leaves_the_old_files_as_they_were(session_of, tmp_path):
+    """A wrong port: exit 2, the old poses file untouched, no partial file left; a session stopped before any
+    frame (exit 0) keeps its (empty) file."""
+    import threading
+
+    old = tmp_path / "p.jsonl"
+    old.write_text("old\n")
+    session = session_of(FailingLink(), out=old, overwrite=True)
+    assert session.run() == 2
+    assert old.read_text() == "old\n" and not list(tmp_path.glob("*.partial-*"))
+    stop = threading.Event()
+    stop.set()
+    stopped = session_of(FakeLink([]), stop_event=stop, out=old, overwrite=True)
+    assert stopped.done() and stopped.run() == 0
+    assert old.read_text() == ""
+
+
+def test_a_session_whose_start_fails_discards_its_files_and_closes_the_calibration(session_of, tmp_path):
+    """An error before any frame (not an exit code): the error passes on, nothing is kept, everything closed."""
+
+    class Broken(FakeLink):
+        def open(self, done):
+            raise RuntimeError("driver fault")
+
+    old = tmp_path / "p.jsonl"
+    old.write_text("old\n")
+    session = session_of(Broken([]), out=old, overwrite=True)
+    session.calibration = spy = SpyCalibration(None)
+    with pytest.raises(RuntimeError, match="driver fault"):
+        session.run()
+    assert old.read_text() == "old\n" and not list(tmp_path.glob("*.partial-*")) and spy.closed == 1
+
+
+def test_a_session_is_done_after_its_duration_not_at_it_and_when_its_stop_event_is_set(monkeypatch):
+    import threading
+
+    session, clock = _bare_session(monkeypatch, 10.0)
+    session.deadline = 10.0
+    assert not session.done()  # exactly at the deadline: one more frame
+    clock["now"] = 10.001
+    assert session.done()
+    session.deadline, session.stop_event = None, threading.Event()
+    assert not session.done()
+    session.stop_event.set()
+    assert session.done()
+
+
+# --- marker counts: a both-hands run on a two-hands device ----------------------------------------------------------
+
+
+class FakeHand:
+    """A HandEstimator as serve_both_hands sees one: made from (run, first channel, side, settings)."""
+
+    def __init__(self, run, first_channel, hand, settings, n_markers=7):
+        self.run, self.hand, self.settings = run, hand, settings
+        self.channels = slice(first_channel, first_channel + n_markers)
+        self.frequencies = [1e3 * (first_channel + k) for k in range(n_markers)]
+
+
+def _both_hands_live(hand="both", runs=None, device=None):
+    from maghand.live.markers import MarkerCountNotice
+
+    runs = {"auto": "runs/g"} if runs is None else runs
+    only = FakeHand("runs/g", 0, hand, "settings")
+    return SimpleNamespace(
+        hands=[only], device=device, n_markers=7, marker_notice=MarkerCountNotice(runs, 7), settings="settings"
+    )
+
+
+def test_a_both_hands_run_on_twice_its_markers_serves_right_on_the_first_channels_and_left_on_the_rest(
+    maghand_logs,
+):
+    """14 markers on a one-hand session of a ``hand: both`` run: right on channels 0-6, left on 7-13, both of
+    that run with the session's settings; 14 markers, every hand's frequencies in channel order, the notice now
+    of two runs (so that a 7-marker frame gets the one-hand hint); said once, with the channels."""
+    from maghand.live.markers import serve_both_hands
+
+    live = _both_hands_live()
+    assert serve_both_hands(live, 14) is True
+    right, left = live.hands
+    assert (right.run, right.hand, right.channels, right.settings) == ("runs/g", "right", slice(0, 7), "settings")
+    assert (left.run, left.hand, left.channels) == ("runs/g", "left", slice(7, 14))
+    assert live.n_markers == 14 and live.frequencies == [1e3 * k for k in range(14)]
+    assert live.marker_notice.runs == {"right": "runs/g", "left": "runs/g"} and live.marker_notice.n_markers == 14
+    assert "one hand: give --model" in live.marker_notice.hint(7)
+    assert "14 markers: two hands; serving both with runs/g (right: channels 0-6, left: 7-13)" in maghand_logs.text
+
+
+@pytest.mark.parametrize(
+    "case",
+    ["21 markers", "13 markers", "a profile", "a side given", "two runs", "two hands already"],
+)
+def test_a_run_is_split_into_two_hands_only_on_exactly_twice_its_markers_without_a_profile_or_a_side(case):
+    from maghand.live.markers import serve_both_hands
+
+    n = {"21 markers": 21, "13 markers": 13}.get(case, 14)
+    live = _both_hands_live(
+        hand="right" if case == "a side given" else "both",
+        runs={"right": "runs/g"} if case == "two runs" else None,
+        device=SimpleNamespace() if case == "a profile" else None,
+    )
+    if case == "two hands already":
+        live.hands.append(FakeHand("runs/g", 7, "left", "settings"))
+    hands = list(live.hands)
+    assert serve_both_hands(live, n) is False
+    assert live.hands == hands and live.n_markers == 7
+
+
+def test_a_frame_of_a_marker_count_not_served_is_said_once_per_count_with_its_sequence(maghand_logs):
+    from maghand.live.markers import MarkerCountNotice
+
+    notice = MarkerCountNotice({"auto": "runs/g"}, 7)
+    for sequence in (5, 6, 7):
+        notice.rejected(sequence, 14)
+    notice.rejected(8, 3)
+    warnings = [r.getMessage() for r in maghand_logs.records if r.levelno == logging.WARNING]
+    assert len(warnings) == 2
+    assert warnings[0].startswith("frame 5: 14 markers, expected 7; two hands: give --model-right runs/g")
+    assert warnings[1].startswith("frame 8: 3 markers, expected 7; is --model the run")
+    assert all("rejected_shape" in w for w in warnings)
+
+
+def test_the_marker_hint_for_twice_the_markers_needs_one_run_and_for_half_needs_two():
+    from maghand.live.markers import MarkerCountNotice
+
+    two = MarkerCountNotice({"right": "a", "left": "b"}, 14)
+    assert "is --model the run" in two.hint(28) and "is --model the run" in two.hint(8)
+    one = MarkerCountNotice({"auto": "a"}, 7)
+    assert "is --model the run" in one.hint(7) and "is --model the run" in one.hint(15)
+
+
+# --- the start-up: the warm-up and the backlog -------------------------------------------------------------------
+
+
+class WarmUpHand:
+    """A hand whose calls the warm-up makes are kept; its run's metadata the paper run's."""
+
+    def __init__(self, hand):
+        self.hand, self.calls = hand, []
+        self.runtime = SimpleNamespace(metadata=META)
+
+    def estimate(self, sequence, volts):
+        self.calls.append(("estimate", sequence, volts.shape))
+
+    def refine(self, volts, pose, device_time_s):
+        self.calls.append(("refine", pose.copy(), device_time_s))
+
+    def reset(self):
+        self.calls.append(("reset",))
+
+
+def test_the_warm_up_runs_three_frames_through_every_hand_and_the_record_path_then_resets_them(maghand_logs):
+    """Each hand: the network on frames 0-2, the fit from the warm-up pose (palm 5 cm above the centre, flat) at
+    0, 10 and 20 ms, then a reset; the record path on sequences 3-5 at 0, 10 000 and 20 000 µs; the time it took."""
+    from maghand.live.startup import warm_up
+
+    frames = []
+    hands = [WarmUpHand("right"), WarmUpHand("left")]
+    live = SimpleNamespace(hands=hands, estimate_frame=lambda *args: frames.append(args))
+    seconds = warm_up(live)
+    assert [(seq, us, volts.shape) for seq, us, volts, _ in frames] == [
+        (3, 0, (14, 32)),
+        (4, 10_000, (14, 32)),
+        (5, 20_000, (14, 32)),
+    ]
+    for hand in hands:
+        kinds = [c[0] for c in hand.calls]
+        assert kinds == ["estimate", "refine"] * 3 + ["reset"]
+        assert [c[1] for c in hand.calls if c[0] == "estimate"] == [0, 1, 2]
+        assert [c[2] for c in hand.calls if c[0] == "refine"] == pytest.approx([0.0, 0.01, 0.02])
+        pose = hand.calls[1][1]
+        np.testing.assert_array_equal(pose[:7], [0.0, 0.0, 0.05, 0.0, 0.0, 0.0, 1.0])
+        np.testing.assert_array_equal(pose[7:], np.zeros(25))
+    assert 0 <= seconds < 60
+    assert "preparing the estimator" in maghand_logs.text and "estimator ready in" in maghand_logs.text
+
+
+def test_the_warm_up_frame_is_each_hands_nominal_field_on_its_own_channels():
+    """Right on channels 0-6, left on 7-13: each the nominal model of its side at the warm-up pose; a both-hands
+    run's (``hand: both``) is the right hand's."""
+    from maghand.live.nominal import forward_for
+    from maghand.live.startup import warm_up_volts
+
+    pose = np.r_[0.0, 0.0, 0.05, 0.0, 0.0, 0.0, 1.0, np.zeros(25)]
+    volts, poses = warm_up_volts(SimpleNamespace(hands=[WarmUpHand("both"), WarmUpHand("left")]))
+    assert volts.shape == (14, 32) and len(poses) == 2
+    np.testing.assert_allclose(volts[:7], forward_for(META, "right").voltages(pose)[0], rtol=1e-12)
+    np.testing.assert_allclose(volts[7:], forward_for(META, "left").voltages(pose)[0], rtol=1e-12)
+    assert not np.allclose(volts[:7], volts[7:])  # the sides differ: the side reached the model
+
+
+class BacklogPort:
+    """A port holding ``chunks`` (read without waiting); keeps the timeout of each read."""
+
+    def __init__(self, chunks, timeout=0.05):
+        self.chunks, self.timeout, self.read_timeouts = list(chunks), timeout, []
+
+    def read(self, n):
+        self.read_timeouts.append(self.timeout)
+        return self.chunks.pop(0)[:n] if self.chunks else b""
+
+
+def test_the_backlog_is_read_without_waiting_dropped_and_counted_and_leaves_the_decoders_counts(tmp_path):
+    """Three stale frames and a corrupt packet in the port: 3 dropped, every read without waiting (timeout 0), the
+    port's timeout restored; the decoder's counts as before except its bytes (a fault in stale bytes is not
+    the session's)."""
+    from maghand.io import protocol
+    from maghand.live.startup import drop_backlog
+
+    packets = _packets(3)
+    corrupt = bytearray(packets[1])
+    corrupt[10] ^= 0xFF
+    chunks = [packets[0] + packets[1], bytes(corrupt) + packets[2]]
+    port = BacklogPort(chunks)
+    decoder = protocol.CobsFrameDecoder()
+    decoder.counters.frames = 4  # counted earlier in the session
+    assert drop_backlog(SimpleNamespace(port=port), decoder) == 3
+    assert port.read_timeouts == [0, 0, 0] and port.timeout == 0.05
+    assert decoder.counters.frames == 4 and decoder.counters.crc_errors + decoder.counters.cobs_errors == 0
+    assert decoder.counters.bytes_in == sum(len(c) for c in chunks)
