@@ -13,7 +13,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from tests.test_edges_live import NET_POSE, PAPER, FakeLink, _fake_live, _live, fake_net  # noqa: F401 (a fixture)
+from tests.test_edges_live import NET_POSE, PAPER, FakeLink, FakeRuntime, _fake_live, _live, _volts, fake_net  # noqa: F401 (a fixture)
 
 #: The paper run's metadata (marker frequencies, coil layout), read as the adapter reads it.
 META = json.loads((PAPER / "metadata.json").read_text())
@@ -191,13 +191,16 @@ def _calibration_live(sides):
     )
 
 
-def test_the_calibration_takes_every_option_and_the_tracked_hands_side_when_it_fits(tmp_path):
+def test_the_calibration_takes_every_option_and_the_tracked_hands_side_when_it_fits(tmp_path, monkeypatch):
     """--calibrate-out PATH with --unit, --calibrate-every, --adapt, --adapt-time-constant, --noise-v and
-    --device: each reaches the online calibration; its model is the run's nominal physics for the first hand's
-    side as it is when a fit starts (a both-hands run's side is chosen after the first frames)."""
+    --device: each reaches the online calibration; its model is the run's nominal physics (forward_for, kept
+    here) for the first hand's side as it is when a fit starts (a both-hands run's side is chosen after the
+    first frames) and the noise given."""
+    import maghand.live.session as session_module
     from maghand.live.session import open_calibration
     from maghand.live.settings import AdapterSettings
 
+    monkeypatch.setattr(session_module, "forward_for", lambda meta, side, noise_v: (meta, side, noise_v))
     settings = AdapterSettings(
         "loop://", unit="unit-7", calibrate_every=12.0, adapt=True, adapt_time_constant=45.0, noise_v=3e-6
     )
@@ -205,24 +208,36 @@ def test_the_calibration_takes_every_option_and_the_tracked_hands_side_when_it_f
     cal = open_calibration(tmp_path / "unit.json", settings, live)
     assert cal.path == tmp_path / "unit.json" and cal.unit == "unit-7" and cal.applied is live.device
     assert (cal.interval_s, cal.adapt, cal.time_constant_s) == (12.0, True, 45.0)
-    model = cal.model_of()
-    assert model.hand.side == "right" and model.noise_v == 3e-6
-    assert model.tracker.coils.pitch == META["coil_layout"]["pitch_m"]
-    np.testing.assert_allclose(model.tracker.markers.frequencies_hz, META["marker_frequencies_hz"])
+    meta, side, noise_v = cal.model_of()
+    assert meta is META and side == "right" and noise_v == 3e-6
     live.hands[0].side = "left"  # the fit chose the left hand
-    assert cal.model_of().hand.side == "left"
+    assert cal.model_of()[1] == "left"
 
 
-def test_the_calibration_defaults_name_the_port_and_fit_nominal():
+def test_the_calibration_defaults_name_the_port_and_fit_nominal(monkeypatch):
+    import maghand.live.session as session_module
     from maghand.live.session import open_calibration
     from maghand.live.settings import AdapterSettings
 
+    monkeypatch.setattr(session_module, "forward_for", lambda meta, side, noise_v: (meta, side, noise_v))
     live = _calibration_live(["left"])
     live.device = None
     cal = open_calibration(Path("unit.json"), AdapterSettings("/dev/ttyACM3"), live)
     assert cal.unit == "/dev/ttyACM3" and cal.applied is None
     assert (cal.interval_s, cal.adapt, cal.time_constant_s) == (30.0, False, 30.0)
-    assert cal.model_of().hand.side == "left" and cal.model_of().noise_v != 3e-6
+    assert cal.model_of() == (META, "left", None)
+
+
+def test_the_calibrations_model_is_the_runs_nominal_physics(tmp_path):
+    """Unpatched once: the model the fit starts from has the run's marker frequencies and coil pitch."""
+    from maghand.live.session import open_calibration
+    from maghand.live.settings import AdapterSettings
+
+    cal = open_calibration(tmp_path / "u.json", AdapterSettings("p", noise_v=3e-6), _calibration_live(["left"]))
+    model = cal.model_of()
+    assert model.hand.side == "left" and model.noise_v == 3e-6
+    assert model.tracker.coils.pitch == META["coil_layout"]["pitch_m"]
+    np.testing.assert_allclose(model.tracker.markers.frequencies_hz, META["marker_frequencies_hz"])
 
 
 def _bare_session(monkeypatch, now, **settings):
@@ -476,6 +491,11 @@ def test_a_session_without_an_output_shaped_by_hands_may_split_a_both_hands_run(
     session = session_of(FakeLink([]), out=tmp_path / "p.jsonl", lag=2, status=5.0)
     assert session.live.may_add_hand is True and session.lagger.lag == 2 and session.deadline is None
     session.outputs.finish(session.live, [])
+    calibrating = session_of(FakeLink([]), out=tmp_path / "q.jsonl", calibrate_out=tmp_path / "unit.json", unit="u1")
+    assert calibrating.calibration.path == tmp_path / "unit.json" and calibrating.calibration.unit == "u1"
+    assert calibrating.live.may_add_hand is False  # the profile is of one hand's markers
+    calibrating.outputs.finish(calibrating.live, [])
+    calibrating.calibration.close()
 
 
 def test_a_sessions_calibration_is_offered_each_frame_and_its_correction_applied(session_of, tmp_path):
@@ -738,3 +758,329 @@ def test_the_backlog_is_read_without_waiting_dropped_and_counted_and_leaves_the_
     assert port.read_timeouts == [0, 0, 0] and port.timeout == 0.05
     assert decoder.counters.frames == 4 and decoder.counters.crc_errors + decoder.counters.cobs_errors == 0
     assert decoder.counters.bytes_in == sum(len(c) for c in chunks)
+
+
+# --- the Python API: Tracker and estimate's options ---------------------------------------------------------------
+
+
+class BothHandsRuntime(FakeRuntime):
+    """The faked network of a run that serves either hand (``hand: both``, as models/general)."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.metadata = {**self.metadata, "hand": "both"}
+
+
+@pytest.mark.usefixtures("fake_net")
+def test_the_trackers_options_reach_its_estimator(tmp_path):
+    """Tracker(model, hand, device, runtime, free_gains, hand_scale, noise_v, residual_threshold): each reaches
+    the refined fit or the field check it builds; without them, the commands' defaults."""
+    from maghand.forward.device import DeviceProfile
+    from maghand.forward.hand import HandModel
+    from maghand.live.api import Tracker
+
+    device = DeviceProfile(np.ones(32), np.ones(7), np.zeros((7, 32)), np.zeros((7, 32))).save(tmp_path / "u.json")
+    tracker = Tracker(
+        PAPER, hand="left", device=device, runtime="onnx", free_gains=True, hand_scale=1.1, noise_v=3e-6,
+        residual_threshold=7.0,
+    )  # fmt: skip
+    hand = tracker.live.hands[0]
+    assert tracker.model == PAPER and tracker.estimator == "refined" and tracker.live.device is not None
+    assert hand.runtime.name == "onnx" and hand.side == "left" and hand.threshold == 7.0
+    assert hand.refined.free_gains and hand.refined.sigma == pytest.approx(3e-6)
+    np.testing.assert_allclose(hand.refined.model.hand.bone_lengths, 1.1 * HandModel("left").bone_lengths)
+    net = Tracker(str(PAPER), estimator="net", noise_v=3e-6, residual_threshold=7.0)
+    check = net.live.hands[0].consistency
+    assert net.model == PAPER and net.estimator == "net" and net.live.hands[0].refined is None
+    assert check.threshold == 7.0 and check.sigma == pytest.approx(3e-6) and net.live.device is None
+    plain = Tracker(PAPER)
+    assert plain.live.hands[0].runtime.name == "auto" and plain.live.hands[0].refined.fixed_scale is None
+
+
+@pytest.mark.usefixtures("fake_net")
+def test_a_trackers_hand_names_a_side_of_a_both_hands_run_and_auto_leaves_both(monkeypatch):
+    import maghand.net.runtimes
+    from maghand.live.api import Tracker
+
+    monkeypatch.setattr(maghand.net.runtimes, "open_runtime", BothHandsRuntime)
+    assert Tracker(PAPER, hand="right").live.hands[0].hand == "right"
+    assert Tracker(PAPER, hand="left").live.hands[0].hand == "left"
+    assert Tracker(PAPER, hand="auto").live.hands[0].hand == "both"
+    assert Tracker(PAPER).live.hands[0].hand == "both"
+
+
+@pytest.mark.usefixtures("fake_net")
+def test_a_trackers_frames_count_on_from_the_last_sequence_and_time_from_its_start():
+    """No sequence: the previous one plus one (from 0, and on from one given); no time: seconds since the
+    tracker was made (µs in the record); a frame of another shape is refused, naming both shapes."""
+    import time
+
+    from maghand.live.api import Tracker
+
+    tracker = Tracker(PAPER, estimator="net")
+    volts = _volts(tracker.live)
+    assert [tracker.update(volts, time_s=0.01 * k)["seq"] for k in range(2)] == [0, 1]
+    assert tracker.update(volts, time_s=0.03, sequence=7)["seq"] == 7
+    assert tracker.update(volts.tolist(), time_s=0.04)["seq"] == 8  # a list of lists is a frame too
+    made = time.monotonic()
+    tracker._start = made - 2.0  # made 2 s ago
+    record = tracker.update(volts)
+    assert 2_000_000 <= record["device_time_us"] <= (time.monotonic() - made + 2.0) * 1e6 + 1
+    assert tracker.update(volts, time_s=1.0000004)["device_time_us"] == 1_000_000  # rounded to the µs
+    assert tracker.update(volts, time_s=1.0000006)["device_time_us"] == 1_000_001
+    with pytest.raises(ValueError, match=r"\(7, 32\), got \(7, 31\)"):
+        tracker.update(volts[:, :31])
+
+
+def _recording(n=4, **attrs):
+    from maghand.io.recording import Recording
+
+    volts = np.full((n, 7, 32), 1e-3)
+    layout = META["coil_layout"]
+    attrs = {
+        "hand": "right",
+        "marker_frequencies_hz": META["marker_frequencies_hz"],
+        "coil_pitch_m": layout["pitch_m"],
+        "coil_radius_m": layout["radius_m"],
+        "source": "test",
+        **attrs,
+    }
+    return Recording(np.arange(n) / 120, volts, np.tile(NET_POSE, (n, 1)), np.ones(n, bool), None, attrs)
+
+
+@pytest.mark.usefixtures("fake_net")
+@pytest.mark.parametrize("estimator, lag, passed", [("refined", 3, 3), ("refined", 0, 0), ("net", 3, 0)])
+def test_estimate_smooths_over_the_lag_only_with_the_refined_fit_from_fresh_windows(
+    monkeypatch, estimator, lag, passed
+):
+    """``lag`` reaches the offline estimate with the refined fit only (the network alone has no filter to
+    smooth); every hand starts from a fresh window; the result is the fit's poses, validity, residual,
+    position deviation and hand."""
+    import maghand.live.offline
+    from maghand.live.api import Tracker
+
+    seen = {}
+    fit = {
+        "pose": np.zeros((4, 32)),
+        "valid": np.array([True, False, True, True]),
+        "residual": np.arange(4.0),
+        "position_std_m": np.full(4, 1e-3),
+        "hand": "left",
+    }
+
+    def estimate_recording(rec, live, lag):
+        seen.update(lag=lag, full=live.hands[0].window.filled_since_reset)
+        return fit
+
+    monkeypatch.setattr(maghand.live.offline, "estimate_recording", estimate_recording)
+    tracker = Tracker(PAPER, estimator=estimator)
+    tracker.update(_volts(tracker.live), time_s=0.0)  # a frame in the window before
+    out = tracker.estimate(_recording(), lag=lag)
+    assert seen == {"lag": passed, "full": 0}
+    assert out.pose is fit["pose"] and out.valid is fit["valid"] and out.hand == "left"
+    assert out.extras == {"residual": fit["residual"], "position_std_m": fit["position_std_m"]}
+
+
+@pytest.mark.usefixtures("fake_net")
+def test_estimate_refuses_a_negative_lag_and_a_recording_of_another_device_naming_the_file(tmp_path):
+    from maghand.io import recording
+    from maghand.live.api import Tracker
+
+    tracker = Tracker(PAPER, estimator="net")
+    with pytest.raises(ValueError, match="lag must be 0 or more frames, got -1"):
+        tracker.estimate(_recording(), lag=-1)
+    other = tmp_path / "other.h5"
+    recording.save(_recording(coil_pitch_m=0.05), other)
+    with pytest.raises(recording.RecordingError, match="other.h5: field 'coil_pitch_m'"):
+        tracker.estimate(other)
+    with pytest.raises(recording.RecordingError, match="^recording: field 'coil_pitch_m'"):
+        tracker.estimate(_recording(coil_pitch_m=0.05))
+
+
+@pytest.mark.usefixtures("fake_net")
+def test_maghand_estimate_passes_its_options_to_the_tracker(monkeypatch):
+    import maghand.live.offline
+    from maghand.live.api import estimate
+
+    seen = {}
+
+    def estimate_recording(rec, live, lag):
+        hand = live.hands[0]
+        seen.update(lag=lag, runtime=hand.runtime.name, side=hand.side, threshold=hand.threshold)
+        n = rec.n_frames
+        return {"pose": np.zeros((n, 32)), "valid": np.ones(n, bool), "residual": None, "position_std_m": None,
+                "hand": hand.side}  # fmt: skip
+
+    monkeypatch.setattr(maghand.live.offline, "estimate_recording", estimate_recording)
+    estimate(_recording(hand="left"), PAPER, lag=2, runtime="onnx", residual_threshold=6.0)
+    assert seen == {"lag": 2, "runtime": "onnx", "side": "left", "threshold": 6.0}
+    estimate(_recording(hand="left"), PAPER, estimator="net", hand="right", lag=2)
+    assert seen["lag"] == 0 and seen["side"] == "right" and seen["runtime"] == "auto"
+
+
+def test_a_runs_first_use_is_announced_before_its_files_are_derived_except_for_tensorflow(maghand_logs):
+    from maghand.live.api import _announce_derivation
+
+    class Run:
+        def __init__(self, missing):
+            self.missing_files, self.asked = missing, []
+
+        def missing(self, files):
+            self.asked.append(files)
+            return [f for f in files if f in self.missing_files]
+
+        def __str__(self):
+            return "runs/g"
+
+    run = Run(["model.onnx"])
+    _announce_derivation(run, "onnx")
+    assert run.asked == [["model.onnx"]]
+    assert "runs/g: first use: deriving model.onnx from its weights" in maghand_logs.text
+    maghand_logs.clear()
+    _announce_derivation(Run([]), "auto")
+    _announce_derivation(Run(["model.onnx"]), "tf")
+    assert maghand_logs.records == []
+
+
+# --- the estimate stage: one hand's fit, check and window, and the record ---------------------------------------
+
+
+class SpyTracker:
+    """A refined fit or field check: keeps its resets; ``step`` returns the frames given, ``check`` the scores."""
+
+    def __init__(self, frames=(), scores=()):
+        self.frames, self.scores, self.resets, self.stepped = list(frames), list(scores), 0, []
+
+    def step(self, volts, pose, device_time_s):
+        self.stepped.append((volts.copy(), device_time_s))
+        return self.frames.pop(0)
+
+    def check(self, volts, pose):
+        return SimpleNamespace(score=self.scores.pop(0))
+
+    def reset(self):
+        self.resets += 1
+
+
+def _hand(refined=None, consistency=None, channels=slice(7, 14), max_fill=2):
+    from maghand.live.estimate import HandEstimator
+    from maghand.live.window import FrameWindow
+
+    hand = object.__new__(HandEstimator)  # its logic alone: no run opened
+    hand.refined, hand.consistency, hand.channels = refined, consistency, channels
+    hand.window, hand.states, hand.settling = FrameWindow(5, max_fill), None, False
+    hand.runtime = SimpleNamespace(pose=lambda window: window[-1, 0, :3].copy())
+    return hand
+
+
+def _fit(residual=1.5, pose=None, track="track", settling=False):
+    pose = np.full(32, 0.1) if pose is None else pose
+    return SimpleNamespace(
+        pose=pose, residual=residual, position_std_m=2e-4, track=track, prediction="prediction", settling=settling
+    )
+
+
+def test_a_hands_fit_reads_its_own_channels_keeps_its_track_and_a_degenerate_fit_falls_back_to_the_network():
+    """The fit: this hand's channels (7-13) at the device time given; its pose, residual, deviation, settling
+    and filter states; a track of None leaves no states. A fit with a non-finite residual or pose: the
+    network's pose (a copy), no residual, no deviation, and the fit restarted."""
+    fits = [_fit(settling=True), _fit(track=None), _fit(residual=np.nan), _fit(pose=np.full(32, np.inf))]
+    refined = SpyTracker(frames=fits)
+    hand = _hand(refined)
+    volts = np.arange(14 * 32, dtype=float).reshape(14, 32)
+    net = np.full(32, 0.2)
+    pose, residual, std = hand.refine(volts, net, 1.25)
+    np.testing.assert_array_equal(refined.stepped[0][0], volts[7:])
+    assert refined.stepped[0][1] == 1.25 and pose is fits[0].pose and (residual, std) == (1.5, 2e-4)
+    assert hand.settling is True and hand.states == ("track", "prediction")
+    hand.states = None
+    hand.refine(volts, net, 1.26)
+    assert hand.settling is False and hand.states is None and refined.resets == 0
+    for _ in range(2):
+        pose, residual, std = hand.refine(volts, net, 1.27)
+        assert pose is not net and np.array_equal(pose, net) and residual is None and std is None
+    assert refined.resets == 2
+
+
+def test_the_network_alones_residual_is_the_field_checks_score_and_none_when_it_cannot_say():
+    """No fit: the network's pose (a copy) with the field check's score of this hand's channels; a non-finite
+    score restarts the check and gives no residual; without a check, no residual."""
+    check = SpyTracker(scores=[3.25, np.inf])
+    hand = _hand(consistency=check)
+    volts, net = np.ones((14, 32)), np.full(32, 0.2)
+    pose, residual, std = hand.refine(volts, net)
+    assert pose is not net and np.array_equal(pose, net) and residual == 3.25 and std is None
+    assert hand.refine(volts, net)[1] is None and check.resets == 1
+    assert _hand().refine(volts, net)[1] is None
+
+
+def test_a_gap_beyond_max_fill_restarts_the_hands_fit_and_check_one_within_it_does_not():
+    """max_fill 2: a gap of 2 lost frames is held over (the track goes on), a gap of 3 restarts the window and
+    the tracked poses; every estimate forgets the last filter states; reset restarts all three."""
+    refined, check = SpyTracker(), SpyTracker()
+    hand = _hand(refined, check, channels=slice(0, 7))
+    volts = np.ones((7, 32))
+    hand.states = "old"
+    for seq in (0, 1, 4):  # 2 lost before 4
+        _, gap = hand.estimate(seq, volts)
+    assert gap == 2 and (refined.resets, check.resets) == (0, 0) and hand.states is None
+    _, gap = hand.estimate(8, volts)  # 3 lost
+    assert gap == 3 and (refined.resets, check.resets) == (1, 1)
+    hand.reset()
+    assert (refined.resets, check.resets) == (2, 2) and hand.window.filled_since_reset == 0
+
+
+@pytest.mark.usefixtures("fake_net")
+def test_a_record_rounds_each_value_as_documented_and_says_when_the_fit_settles(monkeypatch):
+    """residual to 3 decimals, position deviation to 7 (m), palm position and quaternion to 6, finger angles
+    to 3; a non-finite deviation is null; "settling" warns but leaves the pose valid; the latency is arrival to
+    emission in ms; the device time reaches the fit in s."""
+    import time
+
+    live = _live(estimator="net", field_check=False)
+    hand = live.hands[0]
+    pose = NET_POSE.copy()
+    pose[:3] = [0.0123456789, -0.0234567891, 0.0512345678]
+    pose[7] = 12.3456789
+    seen = []
+
+    def refine(volts, net_pose, device_time_s, std=1.23456789e-4):
+        seen.append(device_time_s)
+        hand.settling = len(seen) == 1
+        return pose.copy(), 1.23456789, std if len(seen) == 1 else np.inf
+
+    monkeypatch.setattr(hand, "refine", refine)
+    volts = _volts(live)
+    arrival = time.monotonic() - 0.25  # arrived 250 ms ago
+    before_us = time.monotonic_ns() // 1000
+    (record,), estimates, gap = live.estimate_frame(3, 1_500_000, volts, arrival)
+    after = time.monotonic()
+    assert seen == [1.5] and gap == 0 and record["seq"] == 3 and record["device_time_us"] == 1_500_000
+    assert record["residual"] == 1.235 and record["position_std_m"] == 0.0001235
+    assert record["palm_position"] == [0.012346, -0.023457, 0.051235] and record["finger_angles"][0] == 12.346
+    assert record["palm_quaternion"] == [0.0, 0.0, 0.0, 1.0]
+    assert record["warnings"] == ["settling"] and record["valid"] is True and record["hand"] == "right"
+    assert 250.0 <= record["latency_ms"] <= (after - arrival) * 1e3 + 1e-3
+    assert before_us <= record["emitted_monotonic_us"] <= time.monotonic_ns() // 1000
+    np.testing.assert_array_equal(estimates, pose)
+    (record,), _, _ = live.estimate_frame(4, 1_510_000, volts, time.monotonic())
+    assert record["position_std_m"] is None and record["warnings"] == [] and seen[1] == pytest.approx(1.51)
+
+
+@pytest.mark.usefixtures("fake_net")
+@pytest.mark.parametrize("may_add_hand, poses_out, asked", [(True, 0, True), (True, 1, False), (False, 0, False)])
+def test_frames_of_another_marker_count_ask_for_two_hands_only_before_the_first_pose_and_when_allowed(
+    monkeypatch, may_add_hand, poses_out, asked
+):
+    import maghand.live.markers
+    from maghand.io import protocol
+
+    live = _live(estimator="net")
+    live.may_add_hand, live.counters.poses_out = may_add_hand, poses_out
+    calls = []
+    monkeypatch.setattr(maghand.live.markers, "serve_both_hands", lambda live, n: calls.append(n) or False)
+    frame = protocol.Frame(2, 0, protocol.FRAME_DEMODULATED, 14, voltages=np.full((14, 32), 1e-3))
+    assert live.voltages_of(frame) is None and live.counters.rejected_shape == 1
+    assert calls == ([14] if asked else [])
+    same = protocol.Frame(3, 0, protocol.FRAME_DEMODULATED, 7, voltages=np.full((7, 32), 1e-3))
+    assert live.voltages_of(same).shape == (7, 32) and calls == ([14] if asked else [])
