@@ -454,7 +454,7 @@ def test_a_session_serves_each_frame_to_every_output_until_max_poses_and_keeps_i
     seen = []
     before = time.monotonic()
     session = session_of(
-        FakeLink(_packets(4)),
+        CountingLink(_packets(4)),
         seen.append,
         out=tmp_path / "p.jsonl",
         record=tmp_path / "live.h5",
@@ -471,6 +471,7 @@ def test_a_session_serves_each_frame_to_every_output_until_max_poses_and_keeps_i
     started = time.monotonic()
     assert session.run() == 0
     assert session.handlers == {signal.SIGINT: session.stop, signal.SIGTERM: session.stop}
+    assert session.source.link.told == [session.done]  # the port's open stops waiting when the session ends
     lines = [json.loads(line) for line in (tmp_path / "p.jsonl").read_text().splitlines()]
     assert [r["seq"] for r in lines] == [0, 1, 2] and [r["seq"] for r in seen] == [0, 1, 2]
     assert [(records[0]["seq"], device_us) for records, _, _, device_us in spy.emitted] == [
@@ -513,6 +514,62 @@ def test_a_sessions_calibration_is_offered_each_frame_and_its_correction_applied
     np.testing.assert_array_equal(pose, NET_POSE)  # the network's pose (the fake's), no fit
     assert residual is None and valid is True
     assert session.live.device is correction and spy.closed == 1
+
+
+class HoldingLag:
+    """A lag stage that holds the first frame and releases it with the second (two frames from one push); keeps
+    the filter states each push was given."""
+
+    def __init__(self):
+        self.held, self.states = [], []
+
+    def push(self, records, states):
+        self.states.append(states)
+        self.held.append(records)
+        if len(self.held) < 2:
+            return []
+        out, self.held = self.held, []
+        return out
+
+    def flush(self):
+        return []
+
+
+def test_the_lag_stage_gets_each_frames_filter_states_and_only_the_newest_frame_its_device_time(session_of, tmp_path):
+    """The lag stage is given the estimator's filter states with each frame's records; when it releases two
+    frames at once, the frame outputs get the device time (µs) with the first only (the view's clock), each
+    with the arrival (s); a rejected frame (non-finite) skips to the next frame of the same read; the
+    calibration is offered the first hand's pose (32 values of a two-hands estimate) and residual."""
+    import time
+
+    from maghand.io import protocol
+    from maghand.live.outputs import FrameOutputs
+
+    bad = protocol.encode_demodulated(1, 10_000, np.full((7, 32), np.nan))
+    good = _packets(3)
+    session = session_of(FakeLink([good[0] + bad + good[2]]), out=tmp_path / "p.jsonl", max_poses=2)
+    session.lagger = lag = HoldingLag()
+    session.live.filter_states = lambda: ["states"]
+    process = session.live.process
+
+    def two_hands_process(frame, arrival):  # as a two-hands estimator's: 64 values, a residual
+        result = process(frame, arrival)
+        if result is None:
+            return None
+        records, volts, estimate = result
+        records[0]["residual"] = 0.5 + frame.sequence
+        return records, volts, np.r_[estimate, estimate + 1.0]
+
+    session.live.process = two_hands_process
+    session.calibration = calibration = SpyCalibration(None)
+    session.outputs.frames = FrameOutputs([spy := SpyOutput()])
+    before = time.monotonic()
+    assert session.run() == 0
+    assert lag.states == [["states"], ["states"]]
+    assert [(records[0]["seq"], device_us) for records, _, _, device_us in spy.emitted] == [(0, 20_000), (2, None)]
+    assert all(isinstance(t, float) and before <= t <= time.monotonic() for _, _, t, _ in spy.emitted)
+    assert [residual for _, _, residual, _, _ in calibration.offered] == [0.5, 2.5]
+    assert all(np.array_equal(pose, NET_POSE) for _, pose, *_ in calibration.offered)
 
 
 def test_a_vanished_device_flushes_the_recording_and_restarts_every_hands_window(session_of, tmp_path):
@@ -569,6 +626,52 @@ def test_a_session_whose_start_fails_discards_its_files_and_closes_the_calibrati
     with pytest.raises(RuntimeError, match="driver fault"):
         session.run()
     assert old.read_text() == "old\n" and not list(tmp_path.glob("*.partial-*")) and spy.closed == 1
+
+
+def test_a_session_that_fails_after_its_first_pose_keeps_what_it_wrote(session_of, tmp_path):
+    """An error after one pose (here the view's): the error passes on, and the one pose is kept in place."""
+
+    def on_pose(record):
+        raise RuntimeError("view closed")
+
+    out = tmp_path / "p.jsonl"
+    session = session_of(FakeLink(_packets(3)), on_pose, out=out)
+    with pytest.raises(RuntimeError, match="view closed"):
+        session.run()
+    assert [json.loads(line)["seq"] for line in out.read_text().splitlines()] == [0]
+
+
+@pytest.mark.usefixtures("fake_net")
+def test_run_serves_the_settings_to_the_view_until_the_stop_event(monkeypatch, tmp_path):
+    """maghand.live.session.run(settings, on_pose, stop_event): the poses reach ``on_pose``, and setting the
+    event from it (as the viewer's thread does) ends the session after 2 poses, not at --max-poses 5."""
+    import signal
+    import threading
+
+    import maghand.live.session as session_module
+    from maghand.live.settings import AdapterSettings
+    from maghand.live.source import FrameSource
+
+    class FakePort(FrameSource):
+        def __init__(self, settings, counters):
+            super().__init__(settings, counters)
+            self.link = FakeLink(_packets(6))
+
+    monkeypatch.setattr(session_module, "FrameSource", FakePort)
+    monkeypatch.setattr(signal, "signal", lambda number, handler: None)
+    stop, seen = threading.Event(), []
+
+    def on_pose(record):
+        seen.append(record["seq"])
+        if len(seen) == 2:
+            stop.set()
+
+    out = tmp_path / "p.jsonl"
+    settings = AdapterSettings(
+        "loop://", model=PAPER, estimator="net", field_check=False, runtime="litert", out=out, max_poses=5
+    )
+    assert session_module.run(settings, on_pose, stop) == 0
+    assert seen == [0, 1] and len(out.read_text().splitlines()) == 2
 
 
 def test_a_session_is_done_after_its_duration_not_at_it_and_when_its_stop_event_is_set(monkeypatch):
