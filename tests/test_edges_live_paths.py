@@ -722,7 +722,7 @@ def test_a_both_hands_run_on_twice_its_markers_serves_right_on_the_first_channel
     assert serve_both_hands(live, 14) is True
     right, left = live.hands
     assert (right.run, right.hand, right.channels, right.settings) == ("runs/g", "right", slice(0, 7), "settings")
-    assert (left.run, left.hand, left.channels) == ("runs/g", "left", slice(7, 14))
+    assert (left.run, left.hand, left.channels, left.settings) == ("runs/g", "left", slice(7, 14), "settings")
     assert live.n_markers == 14 and live.frequencies == [1e3 * k for k in range(14)]
     assert live.marker_notice.runs == {"right": "runs/g", "left": "runs/g"} and live.marker_notice.n_markers == 14
     assert "one hand: give --model" in live.marker_notice.hint(7)
@@ -761,6 +761,11 @@ def test_a_frame_of_a_marker_count_not_served_is_said_once_per_count_with_its_se
     assert warnings[0].startswith("frame 5: 14 markers, expected 7; two hands: give --model-right runs/g")
     assert warnings[1].startswith("frame 8: 3 markers, expected 7; is --model the run")
     assert all("rejected_shape" in w for w in warnings)
+    two = MarkerCountNotice({"right": "a", "left": "b"}, 14)
+    two.rejected(9, 7)
+    said = maghand_logs.records[-1].getMessage()  # the hint joins the sentence: "expected 14; one hand: ..."
+    assert said.startswith("frame 9: 7 markers, expected 14; one hand: give --model instead of --model-right")
+    assert "--model-left; every such frame is rejected" in said
 
 
 def test_the_marker_hint_for_twice_the_markers_needs_one_run_and_for_half_needs_two():
@@ -786,7 +791,7 @@ class WarmUpHand:
         self.calls.append(("estimate", sequence, volts.shape))
 
     def refine(self, volts, pose, device_time_s):
-        self.calls.append(("refine", pose.copy(), device_time_s))
+        self.calls.append(("refine", pose.copy(), device_time_s, volts.shape))
 
     def reset(self):
         self.calls.append(("reset",))
@@ -806,11 +811,13 @@ def test_the_warm_up_runs_three_frames_through_every_hand_and_the_record_path_th
         (4, 10_000, (14, 32)),
         (5, 20_000, (14, 32)),
     ]
+    assert all(isinstance(arrival, float) for *_, arrival in frames)  # the monotonic clock's, s
     for hand in hands:
         kinds = [c[0] for c in hand.calls]
         assert kinds == ["estimate", "refine"] * 3 + ["reset"]
         assert [c[1] for c in hand.calls if c[0] == "estimate"] == [0, 1, 2]
         assert [c[2] for c in hand.calls if c[0] == "refine"] == pytest.approx([0.0, 0.01, 0.02])
+        assert all(c[3] == (14, 32) for c in hand.calls if c[0] == "refine")  # every hand's channels
         pose = hand.calls[1][1]
         np.testing.assert_array_equal(pose[:7], [0.0, 0.0, 0.05, 0.0, 0.0, 0.0, 1.0])
         np.testing.assert_array_equal(pose[7:], np.zeros(25))
@@ -898,6 +905,21 @@ def test_the_trackers_options_reach_its_estimator(tmp_path):
     assert check.threshold == 7.0 and check.sigma == pytest.approx(3e-6) and net.live.device is None
     plain = Tracker(PAPER)
     assert plain.live.hands[0].runtime.name == "auto" and plain.live.hands[0].refined.fixed_scale is None
+    assert not Tracker(PAPER, hand_scale=1.0).live.hands[0].refined.free_gains
+
+
+@pytest.mark.usefixtures("fake_net")
+def test_a_tracker_without_a_model_serves_the_shipped_general_run_and_announces_what_it_derives(monkeypatch):
+    """No model: the run ``default_run("general")`` finds (here the paper run); the runtime asked for is the
+    one whose files are checked before the first use (_announce_derivation, kept here)."""
+    import maghand.live.api as api
+    import maghand.net.run
+
+    asked, announced = [], []
+    monkeypatch.setattr(maghand.net.run, "default_run", lambda name: asked.append(name) or PAPER)
+    monkeypatch.setattr(api, "_announce_derivation", lambda run, runtime: announced.append((str(run), runtime)))
+    tracker = api.Tracker(estimator="net", runtime="onnx")
+    assert asked == ["general"] and tracker.model == PAPER and announced == [(str(PAPER), "onnx")]
 
 
 @pytest.mark.usefixtures("fake_net")
@@ -920,8 +942,12 @@ def test_a_trackers_frames_count_on_from_the_last_sequence_and_time_from_its_sta
 
     from maghand.live.api import Tracker
 
+    made = time.monotonic()
     tracker = Tracker(PAPER, estimator="net")
     volts = _volts(tracker.live)
+    first = tracker.update(volts)  # no time: since the tracker was made
+    assert first["seq"] == 0 and 0 <= first["device_time_us"] <= (time.monotonic() - made) * 1e6 + 1
+    tracker._sequence = -1
     assert [tracker.update(volts, time_s=0.01 * k)["seq"] for k in range(2)] == [0, 1]
     assert tracker.update(volts, time_s=0.03, sequence=7)["seq"] == 7
     assert tracker.update(volts.tolist(), time_s=0.04)["seq"] == 8  # a list of lists is a frame too
@@ -978,7 +1004,7 @@ def test_estimate_smooths_over_the_lag_only_with_the_refined_fit_from_fresh_wind
     monkeypatch.setattr(maghand.live.offline, "estimate_recording", estimate_recording)
     tracker = Tracker(PAPER, estimator=estimator)
     tracker.update(_volts(tracker.live), time_s=0.0)  # a frame in the window before
-    out = tracker.estimate(_recording(), lag=lag)
+    out = tracker.estimate(_recording(), lag=lag) if lag else tracker.estimate(_recording())  # 0: the default
     assert seen == {"lag": passed, "full": 0}
     assert out.pose is fit["pose"] and out.valid is fit["valid"] and out.hand == "left"
     assert out.extras == {"residual": fit["residual"], "position_std_m": fit["position_std_m"]}
@@ -1001,7 +1027,7 @@ def test_estimate_refuses_a_negative_lag_and_a_recording_of_another_device_namin
 
 
 @pytest.mark.usefixtures("fake_net")
-def test_maghand_estimate_passes_its_options_to_the_tracker(monkeypatch):
+def test_maghand_estimate_passes_its_options_to_the_tracker(monkeypatch, tmp_path):
     import maghand.live.offline
     from maghand.live.api import estimate
 
@@ -1010,15 +1036,22 @@ def test_maghand_estimate_passes_its_options_to_the_tracker(monkeypatch):
     def estimate_recording(rec, live, lag):
         hand = live.hands[0]
         seen.update(lag=lag, runtime=hand.runtime.name, side=hand.side, threshold=hand.threshold)
+        seen.update(run=str(hand.runtime.run_dir))
         n = rec.n_frames
         return {"pose": np.zeros((n, 32)), "valid": np.ones(n, bool), "residual": None, "position_std_m": None,
                 "hand": hand.side}  # fmt: skip
 
     monkeypatch.setattr(maghand.live.offline, "estimate_recording", estimate_recording)
     estimate(_recording(hand="left"), PAPER, lag=2, runtime="onnx", residual_threshold=6.0)
-    assert seen == {"lag": 2, "runtime": "onnx", "side": "left", "threshold": 6.0}
+    assert seen == {"lag": 2, "runtime": "onnx", "side": "left", "threshold": 6.0, "run": str(PAPER)}
     estimate(_recording(hand="left"), PAPER, estimator="net", hand="right", lag=2)
     assert seen["lag"] == 0 and seen["side"] == "right" and seen["runtime"] == "auto"
+    from maghand.io import recording
+
+    path = tmp_path / "session.h5"
+    recording.save(_recording(hand="left"), path)
+    estimate(path, PAPER)  # a file, read; no lag by default
+    assert seen["lag"] == 0 and seen["side"] == "left"
 
 
 def test_a_runs_first_use_is_announced_before_its_files_are_derived_except_for_tensorflow(maghand_logs):
@@ -1039,6 +1072,9 @@ def test_a_runs_first_use_is_announced_before_its_files_are_derived_except_for_t
     _announce_derivation(run, "onnx")
     assert run.asked == [["model.onnx"]]
     assert "runs/g: first use: deriving model.onnx from its weights" in maghand_logs.text
+    maghand_logs.clear()
+    _announce_derivation(Run(["model.tflite", "model.onnx"]), "auto")
+    assert "deriving model.tflite, model.onnx from" in maghand_logs.text
     maghand_logs.clear()
     _announce_derivation(Run([]), "auto")
     _announce_derivation(Run(["model.onnx"]), "tf")
