@@ -1088,13 +1088,14 @@ class SpyTracker:
     """A refined fit or field check: keeps its resets; ``step`` returns the frames given, ``check`` the scores."""
 
     def __init__(self, frames=(), scores=()):
-        self.frames, self.scores, self.resets, self.stepped = list(frames), list(scores), 0, []
+        self.frames, self.scores, self.resets, self.stepped, self.checked = list(frames), list(scores), 0, [], []
 
     def step(self, volts, pose, device_time_s):
-        self.stepped.append((volts.copy(), device_time_s))
+        self.stepped.append((volts.copy(), device_time_s, pose.copy()))
         return self.frames.pop(0)
 
     def check(self, volts, pose):
+        self.checked.append((volts.copy(), pose.copy()))
         return SimpleNamespace(score=self.scores.pop(0))
 
     def reset(self):
@@ -1131,6 +1132,7 @@ def test_a_hands_fit_reads_its_own_channels_keeps_its_track_and_a_degenerate_fit
     pose, residual, std = hand.refine(volts, net, 1.25)
     np.testing.assert_array_equal(refined.stepped[0][0], volts[7:])
     assert refined.stepped[0][1] == 1.25 and pose is fits[0].pose and (residual, std) == (1.5, 2e-4)
+    np.testing.assert_array_equal(refined.stepped[0][2], net)  # the fit starts from the network's pose
     assert hand.settling is True and hand.states == ("track", "prediction")
     hand.states = None
     hand.refine(volts, net, 1.26)
@@ -1146,8 +1148,12 @@ def test_the_network_alones_residual_is_the_field_checks_score_and_none_when_it_
     score restarts the check and gives no residual; without a check, no residual."""
     check = SpyTracker(scores=[3.25, np.inf])
     hand = _hand(consistency=check)
-    volts, net = np.ones((14, 32)), np.full(32, 0.2)
+    volts, net = np.arange(14 * 32, dtype=float).reshape(14, 32), np.full(32, 0.2)
+    hand.settling = True  # the last frame's, of a fit: never carried over
     pose, residual, std = hand.refine(volts, net)
+    assert hand.settling is False
+    np.testing.assert_array_equal(check.checked[0][0], volts[7:])
+    np.testing.assert_array_equal(check.checked[0][1], net)
     assert pose is not net and np.array_equal(pose, net) and residual == 3.25 and std is None
     assert hand.refine(volts, net)[1] is None and check.resets == 1
     assert _hand().refine(volts, net)[1] is None
@@ -1223,3 +1229,50 @@ def test_frames_of_another_marker_count_ask_for_two_hands_only_before_the_first_
     assert calls == ([14] if asked else [])
     same = protocol.Frame(3, 0, protocol.FRAME_DEMODULATED, 7, voltages=np.full((7, 32), 1e-3))
     assert live.voltages_of(same).shape == (7, 32) and calls == ([14] if asked else [])
+
+
+# --- the outputs opened as the settings ask ---------------------------------------------------------------------
+
+
+def test_the_frame_outputs_open_an_outlet_and_a_web_view_only_when_asked_with_their_settings(monkeypatch):
+    """--lsl NAME (with --lsl-scope): an outlet of that name with every hand's side, the port as its source id;
+    --web PORT (0 included: any free port) on --web-host: a view of the session's marker count; neither: none."""
+    import maghand.live.lsl
+    import maghand.live.webview
+    from maghand.live.outputs import FrameOutputs
+    from maghand.live.settings import AdapterSettings
+
+    made = []
+    monkeypatch.setattr(
+        maghand.live.lsl,
+        "PoseOutlet",
+        lambda name, sides, source_id, scope: made.append((name, sides, source_id, scope)),
+    )
+    monkeypatch.setattr(maghand.live.webview, "LiveWebView", lambda port, host, n: made.append((port, host, n)))
+    live = _fake_live(["right", "left"])
+    settings = AdapterSettings("loop://", lsl="maghand", lsl_scope="link", web=0, web_host="127.0.0.2")
+    assert len(FrameOutputs.open(settings, live).outputs) == 2
+    assert made == [("maghand", ["right", "left"], "loop://", "link"), (0, "127.0.0.2", 14)]
+    made.clear()
+    assert FrameOutputs.open(AdapterSettings("loop://"), live).outputs == [] and made == []
+
+
+def test_poses_go_to_stdout_without_out_and_as_datagrams_to_the_udp_port(tmp_path, monkeypatch, capsys):
+    """No --out: each pose a line on stdout; --udp PORT (--udp-host): the same line as a datagram."""
+    import socket
+
+    from maghand.live.outputs import SessionOutputs
+    from maghand.live.settings import AdapterSettings
+
+    receiver = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    receiver.bind(("127.0.0.1", 0))
+    receiver.settimeout(5)
+    live = _fake_live(["right"])
+    outputs = SessionOutputs(AdapterSettings("loop://", udp=receiver.getsockname()[1], udp_host="127.0.0.1"), live)
+    assert outputs.out_file is None
+    outputs.emit([{"seq": 3, "valid": True}], np.zeros((7, 32)), 0.0, 0)
+    datagram, _ = receiver.recvfrom(65536)
+    receiver.close()
+    outputs.finish(live, [])
+    assert json.loads(datagram) == {"seq": 3, "valid": True}
+    assert capsys.readouterr().out.splitlines()[0] == '{"seq":3,"valid":true}'
