@@ -1276,3 +1276,40 @@ def test_poses_go_to_stdout_without_out_and_as_datagrams_to_the_udp_port(tmp_pat
     outputs.finish(live, [])
     assert json.loads(datagram) == {"seq": 3, "valid": True}
     assert capsys.readouterr().out.splitlines()[0] == '{"seq":3,"valid":true}'
+
+
+def test_the_end_of_a_session_writes_the_chosen_sides_keeps_or_removes_its_files_and_logs_its_summary(
+    tmp_path, maghand_logs
+):
+    """finish: the recording gets the sides the fit chose (``both`` at the start, ``left`` now); kept by default
+    (the files named in the summary, which starts with the frames in), removed with keep=False when nothing was
+    written; the counters logged as JSON; the lagged tail reaches the frame outputs with an arrival time (s)."""
+    import time
+
+    import h5py
+
+    from maghand.live.outputs import FrameOutputs, SessionOutputs
+    from maghand.live.settings import AdapterSettings
+
+    live = _fake_live(["left"])
+    live.hands[0].hand = "both"
+    live.counters.frames_in = 5
+    settings = AdapterSettings("loop://", out=tmp_path / "p.jsonl", record=tmp_path / "live.h5")
+    outputs = SessionOutputs(settings, live)
+    outputs.frames = FrameOutputs([spy := SpyOutput()])
+    before = time.monotonic()
+    outputs.finish(live, [[{"seq": 9, "valid": True}]])
+    ((_, _, arrival, _),) = spy.emitted
+    assert isinstance(arrival, float) and before <= arrival <= time.monotonic()
+    assert (tmp_path / "p.jsonl").exists() and (tmp_path / "live.h5").exists()
+    with h5py.File(tmp_path / "live.h5", "r") as f:
+        assert f.attrs["hand"] == "left" and f.attrs["live_hand"] == "auto"
+    said = [r.getMessage() for r in maghand_logs.records]
+    assert said[0].startswith("5 frames; 1 poses")
+    assert f"wrote {tmp_path / 'p.jsonl'}, {tmp_path / 'live.h5'}" in said
+    assert json.loads(said[-1].removeprefix("counters "))["frames_in"] == 5
+
+    nothing = SessionOutputs(AdapterSettings("loop://", out=tmp_path / "q.jsonl", record=tmp_path / "q.h5"), live)
+    nothing.finish(live, [], keep=False)
+    assert not (tmp_path / "q.jsonl").exists() and not (tmp_path / "q.h5").exists()
+    assert not list(tmp_path.glob("*.partial-*"))
