@@ -1313,3 +1313,31 @@ def test_the_end_of_a_session_writes_the_chosen_sides_keeps_or_removes_its_files
     nothing.finish(live, [], keep=False)
     assert not (tmp_path / "q.jsonl").exists() and not (tmp_path / "q.h5").exists()
     assert not list(tmp_path.glob("*.partial-*"))
+
+
+def test_the_port_is_opened_as_the_settings_say_and_a_failure_is_said_with_its_reason(maghand_logs):
+    """--port, --baud, --wait reach the serial link (no --wait: fail at once); opening says the port and baud;
+    a port that cannot be opened is exit 2 with the port and the reason; stopped while waiting, exit 0; an open
+    port's backlog is dropped, counted and said."""
+    from maghand.io.frames import LiveCounters
+    from maghand.live.settings import AdapterSettings
+    from maghand.live.source import FrameSource
+
+    waiting = FrameSource(AdapterSettings("/dev/ttyX", baud=115_200, wait=True), LiveCounters()).link
+    assert (waiting.url, waiting.baudrate, waiting.wait) == ("/dev/ttyX", 115_200, True)
+    assert FrameSource(AdapterSettings("/dev/ttyX"), LiveCounters()).link.wait is False
+
+    source = FrameSource(AdapterSettings("/dev/ttyX", baud=115_200), LiveCounters())
+    source.link = FailingLink()
+    assert source.open(lambda: False) == 2
+    assert "opening /dev/ttyX at 115200 baud" in maghand_logs.text
+    assert "/dev/ttyX: no such port" in maghand_logs.text
+    source.link.last_error = None  # nothing failed: the session was stopped while waiting
+    assert source.open(lambda: True) == 0
+
+    counters = LiveCounters()
+    ready = FrameSource(AdapterSettings("loop://"), counters)
+    ready.link = FakeLink([])
+    ready.link.port = BacklogPort([b"".join(_packets(2))])
+    assert ready.open(lambda: False) is None and counters.backlog_dropped == 2
+    assert "dropped 2 frames the device sent before the port was read" in maghand_logs.text
