@@ -13,7 +13,17 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from tests.test_edges_live import NET_POSE, PAPER, FakeLink, FakeRuntime, _fake_live, _live, _volts, fake_net  # noqa: F401 (a fixture)
+from tests.test_edges_live import (  # noqa: F401 (fake_net: a fixture)
+    NET_POSE,
+    PAPER,
+    FakeLink,
+    FakeRuntime,
+    _fake_live,
+    _live,
+    _runtime,
+    _volts,
+    fake_net,
+)
 
 #: The paper run's metadata (marker frequencies, coil layout), read as the adapter reads it.
 META = json.loads((PAPER / "metadata.json").read_text())
@@ -1341,3 +1351,64 @@ def test_the_port_is_opened_as_the_settings_say_and_a_failure_is_said_with_its_r
     ready.link.port = BacklogPort([b"".join(_packets(2))])
     assert ready.open(lambda: False) is None and counters.backlog_dropped == 2
     assert "dropped 2 frames the device sent before the port was read" in maghand_logs.text
+
+
+class KeptRuntime(FakeRuntime):
+    """The faked network, keeping how it was opened (trust, threads) and, with ``meta``, other metadata."""
+
+    opened: list = []
+    meta: dict = {}
+
+    def __init__(self, source, kind="auto", trust_model=False, threads=1):
+        super().__init__(source, kind, trust_model, threads)
+        self.metadata = {k: v for k, v in {**self.metadata, **self.meta}.items() if v is not None}
+        KeptRuntime.opened.append((trust_model, threads))
+
+
+@pytest.mark.usefixtures("fake_net")
+def test_each_hand_opens_its_run_on_its_own_channels_with_a_6_frame_window_and_the_runs_side(monkeypatch):
+    """A hand's runtime is opened with --trust-model and one thread; the second hand reads channels 7-13; a
+    6-frame network keeps 5 frames of history; no states, no settling before the first frame; a run that names
+    no side is a right hand; an unknown estimator is refused, naming it."""
+    import maghand.net.runtimes
+
+    monkeypatch.setattr(maghand.net.runtimes, "open_runtime", KeptRuntime)
+    monkeypatch.setattr(KeptRuntime, "opened", [])
+    live = _live(runs={"right": PAPER, "left": PAPER}, estimator="net", field_check=False, trust_model=True)
+    right, left = live.hands
+    assert KeptRuntime.opened == [(True, 1), (True, 1)]
+    assert right.channels == slice(0, 7) and left.channels == slice(7, 14) and live.n_markers == 14
+    assert left.window.history == 5 and left.states is None and left.settling is False
+    monkeypatch.setattr(KeptRuntime, "meta", {"hand": None})  # no side in the metadata
+    assert _live(estimator="net", field_check=False).hands[0].hand == "right"
+    with pytest.raises(ValueError, match="unknown estimator 'magic'; expected one of"):
+        _live(estimator="magic")
+
+
+def test_the_fit_and_the_check_are_built_for_the_hands_side_with_the_settings(monkeypatch):
+    """refined_for: the run's nominal physics (right-hand kinematics, the noise given), the side where one is
+    named (else None: both tried), --hand-scale, --free-gains and --frame-calls; consistency_for: the side's
+    physics (a both-hands run's: the right hand's), the noise and the threshold. The builders are kept here."""
+    import maghand.classical.refined
+    import maghand.live.consistency
+    import maghand.live.estimate as estimate
+    from maghand.live.settings import EstimateSettings
+
+    monkeypatch.setattr(estimate, "forward_for", lambda meta, side="right", noise_v=None: (side, noise_v))
+    monkeypatch.setattr(maghand.classical.refined, "refined_estimator", lambda *args, **kw: (args, kw))
+    monkeypatch.setattr(maghand.live.consistency, "FieldConsistency", lambda model, **kw: (model, kw))
+    settings = EstimateSettings(noise_v=3e-6, hand_scale=1.1, free_gains=True, frame_calls=40, residual_threshold=6.0)
+    for hand, side in (("left", "left"), ("right", "right"), ("both", None)):
+        args, kw = estimate.refined_for(META, hand, settings)
+        assert args == (("right", 3e-6), side, 1.1) and kw == {"free_gains": True, "frame_calls": 40}
+    for hand, side in (("left", "left"), ("right", "right"), ("both", "right")):
+        model, kw = estimate.consistency_for(META, hand, settings)
+        assert model == (side, None) and kw == {"noise_v": 3e-6, "threshold": 6.0}
+
+
+def test_two_runs_of_different_arrays_are_both_named():
+    from maghand.live.estimate import check_one_device
+    from maghand.net.run import ModelError
+
+    with pytest.raises(ModelError, match="a: pitch 0.04 m, radius 0.015 m, b: pitch 0.04 m, radius 0.012 m"):
+        check_one_device([_runtime(0.04, 0.015, "a"), _runtime(0.04, 0.012, "b")])
