@@ -1412,3 +1412,23 @@ def test_two_runs_of_different_arrays_are_both_named():
 
     with pytest.raises(ModelError, match="a: pitch 0.04 m, radius 0.015 m, b: pitch 0.04 m, radius 0.012 m"):
         check_one_device([_runtime(0.04, 0.015, "a"), _runtime(0.04, 0.012, "b")])
+
+
+@pytest.mark.usefixtures("fake_net")
+def test_the_estimator_puts_the_right_hand_first_and_loads_a_profile_of_its_marker_count(tmp_path):
+    """Runs given left first still serve right on channels 0-6; a two-hands session may not split hands until
+    the adapter says so; --saturation-v rejects a frame above it; a --device profile of another marker count is
+    refused naming the file."""
+    from maghand.forward.device import DeviceProfile, DeviceProfileError
+    from maghand.io import protocol
+
+    live = _live(runs={"left": PAPER, "right": PAPER}, estimator="net", field_check=False, saturation_v=0.5)
+    assert [(h.hand, h.channels.start) for h in live.hands] == [("right", 0), ("left", 7)]
+    assert live.may_add_hand is False and live.saturation_v == 0.5
+    hot = np.full((14, 32), 1e-3)
+    hot[3, 3] = 0.6
+    assert live.voltages_of(protocol.Frame(0, 0, protocol.FRAME_DEMODULATED, 14, voltages=hot)) is None
+    assert live.counters.rejected_saturated == 1
+    fourteen = DeviceProfile(np.ones(32), np.ones(14), np.zeros((14, 32)), np.zeros((14, 32)))
+    with pytest.raises(DeviceProfileError, match=r"fourteen.json: .marker_gains. has shape \(14,\), expected \(7,\)"):
+        _live(estimator="net", device=fourteen.save(tmp_path / "fourteen.json"))
