@@ -1244,19 +1244,19 @@ def test_frames_of_another_marker_count_ask_for_two_hands_only_before_the_first_
 # --- the outputs opened as the settings ask ---------------------------------------------------------------------
 
 
-def test_the_frame_outputs_open_an_outlet_and_a_web_view_only_when_asked_with_their_settings(monkeypatch):
+def test_the_frame_outputs_open_an_outlet_and_a_web_view_only_when_asked_with_their_settings(monkeypatch, tmp_path):
     """--lsl NAME (with --lsl-scope): an outlet of that name with every hand's side, the port as its source id;
     --web PORT (0 included: any free port) on --web-host: a view of the session's marker count; neither: none."""
     import maghand.live.lsl
     import maghand.live.webview
-    from maghand.live.outputs import FrameOutputs
+    from maghand.live.outputs import FrameOutputs, SessionOutputs
     from maghand.live.settings import AdapterSettings
 
     made = []
     monkeypatch.setattr(
         maghand.live.lsl,
         "PoseOutlet",
-        lambda name, sides, source_id, scope: made.append((name, sides, source_id, scope)),
+        lambda name, sides, source_id, scope: made.append((name, sides, source_id, scope)) or SpyOutput(),
     )
     monkeypatch.setattr(maghand.live.webview, "LiveWebView", lambda port, host, n: made.append((port, host, n)))
     live = _fake_live(["right", "left"])
@@ -1265,6 +1265,8 @@ def test_the_frame_outputs_open_an_outlet_and_a_web_view_only_when_asked_with_th
     assert made == [("maghand", ["right", "left"], "loop://", "link"), (0, "127.0.0.2", 14)]
     made.clear()
     assert FrameOutputs.open(AdapterSettings("loop://"), live).outputs == [] and made == []
+    SessionOutputs(AdapterSettings("loop://", lsl="maghand", out=tmp_path / "p.jsonl"), live).finish(live, [])
+    assert made == [("maghand", ["right", "left"], "loop://", "machine")]
 
 
 def test_poses_go_to_stdout_without_out_and_as_datagrams_to_the_udp_port(tmp_path, monkeypatch, capsys):
