@@ -1352,6 +1352,8 @@ def test_the_port_is_opened_as_the_settings_say_and_a_failure_is_said_with_its_r
     ready.link = FakeLink([])
     ready.link.port = BacklogPort([b"".join(_packets(2))])
     assert ready.open(lambda: False) is None and counters.backlog_dropped == 2
+    assert ready.link.wait is True  # once open, a vanished device is waited for whatever --wait said
+    assert "reading loop://: ready" in maghand_logs.text
     assert "dropped 2 frames the device sent before the port was read" in maghand_logs.text
 
 
