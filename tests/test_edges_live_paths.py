@@ -1196,6 +1196,7 @@ def test_a_record_rounds_each_value_as_documented_and_says_when_the_fit_settles(
     hand = live.hands[0]
     pose = NET_POSE.copy()
     pose[:3] = [0.0123456789, -0.0234567891, 0.0512345678]
+    pose[3:7] = [0.0, 0.0, 0.3826834324, 0.9238795325]  # 45° about z, unit
     pose[7] = 12.3456789
     seen = []
 
@@ -1213,9 +1214,11 @@ def test_a_record_rounds_each_value_as_documented_and_says_when_the_fit_settles(
     assert seen == [1.5] and gap == 0 and record["seq"] == 3 and record["device_time_us"] == 1_500_000
     assert record["residual"] == 1.235 and record["position_std_m"] == 0.0001235
     assert record["palm_position"] == [0.012346, -0.023457, 0.051235] and record["finger_angles"][0] == 12.346
-    assert record["palm_quaternion"] == [0.0, 0.0, 0.0, 1.0]
+    assert record["palm_quaternion"] == [0.0, 0.0, 0.382683, 0.92388]
     assert record["warnings"] == ["settling"] and record["valid"] is True and record["hand"] == "right"
     assert 250.0 <= record["latency_ms"] <= (after - arrival) * 1e3 + 1e-3
+    assert isinstance(record["latency_ms"], float) and record["latency_ms"] == round(record["latency_ms"], 3)
+    assert isinstance(record["emitted_monotonic_us"], int)
     assert before_us <= record["emitted_monotonic_us"] <= time.monotonic_ns() // 1000
     np.testing.assert_array_equal(estimates, pose)
     (record,), _, _ = live.estimate_frame(4, 1_510_000, volts, time.monotonic())
@@ -1233,12 +1236,12 @@ def test_frames_of_another_marker_count_ask_for_two_hands_only_before_the_first_
     live = _live(estimator="net")
     live.may_add_hand, live.counters.poses_out = may_add_hand, poses_out
     calls = []
-    monkeypatch.setattr(maghand.live.markers, "serve_both_hands", lambda live, n: calls.append(n) or False)
+    monkeypatch.setattr(maghand.live.markers, "serve_both_hands", lambda to, n: calls.append((to is live, n)))
     frame = protocol.Frame(2, 0, protocol.FRAME_DEMODULATED, 14, voltages=np.full((14, 32), 1e-3))
     assert live.voltages_of(frame) is None and live.counters.rejected_shape == 1
-    assert calls == ([14] if asked else [])
+    assert calls == ([(True, 14)] if asked else [])
     same = protocol.Frame(3, 0, protocol.FRAME_DEMODULATED, 7, voltages=np.full((7, 32), 1e-3))
-    assert live.voltages_of(same).shape == (7, 32) and calls == ([14] if asked else [])
+    assert live.voltages_of(same).shape == (7, 32) and len(calls) == asked
 
 
 # --- the outputs opened as the settings ask ---------------------------------------------------------------------
@@ -1436,3 +1439,23 @@ def test_the_estimator_puts_the_right_hand_first_and_loads_a_profile_of_its_mark
     fourteen = DeviceProfile(np.ones(32), np.ones(14), np.zeros((14, 32)), np.zeros((14, 32)))
     with pytest.raises(DeviceProfileError, match=r"fourteen.json: .marker_gains. has shape \(14,\), expected \(7,\)"):
         _live(estimator="net", device=fourteen.save(tmp_path / "fourteen.json"))
+
+
+@pytest.mark.usefixtures("fake_net")
+def test_each_pose_and_each_rejected_frame_is_counted_once_and_a_one_frame_gap_is_bridged(maghand_logs):
+    """Three frames estimated: 3 poses out; two frames of 14 markers: 2 rejected, said once naming the first's
+    sequence and marker count; a single lost frame (gap 1) is bridged."""
+    from maghand.io import protocol
+
+    live = _live(estimator="net", field_check=False)
+    volts = _volts(live)
+    out = [live.process(protocol.Frame(s, 10_000 * s, protocol.FRAME_DEMODULATED, 7, voltages=volts), 0.0)
+           for s in (0, 1, 3)]  # fmt: skip
+    assert live.counters.poses_out == 3
+    assert out[2][0][0]["gap_before"] == 1 and "gap bridged" in out[2][0][0]["warnings"]
+    assert "gap bridged" not in out[1][0][0]["warnings"]
+    wide = np.full((14, 32), 1e-3)
+    for s in (4, 5):
+        assert live.process(protocol.Frame(s, 10_000 * s, protocol.FRAME_DEMODULATED, 14, voltages=wide), 0.0) is None
+    assert live.counters.rejected_shape == 2 and live.counters.poses_out == 3
+    assert "frame 4: 14 markers, expected 7" in maghand_logs.text
