@@ -1366,7 +1366,7 @@ class KeptRuntime(FakeRuntime):
     opened: list = []
     meta: dict = {}
 
-    def __init__(self, source, kind="auto", trust_model=False, threads=1):
+    def __init__(self, source, kind="auto", trust_model="not given", threads="not given"):
         super().__init__(source, kind, trust_model, threads)
         self.metadata = {k: v for k, v in {**self.metadata, **self.meta}.items() if v is not None}
         KeptRuntime.opened.append((trust_model, threads))
@@ -1386,6 +1386,10 @@ def test_each_hand_opens_its_run_on_its_own_channels_with_a_6_frame_window_and_t
     assert KeptRuntime.opened == [(True, 1), (True, 1)]
     assert right.channels == slice(0, 7) and left.channels == slice(7, 14) and live.n_markers == 14
     assert left.window.history == 5 and left.states is None and left.settling is False
+    import maghand.live.estimate as estimate
+
+    monkeypatch.setattr(estimate, "consistency_for", lambda meta, hand, settings: hand)  # the side it is built for
+    assert [h.consistency for h in _live(runs={"left": PAPER}, estimator="net").hands] == ["left"]
     monkeypatch.setattr(KeptRuntime, "meta", {"hand": None})  # no side in the metadata
     assert _live(estimator="net", field_check=False).hands[0].hand == "right"
     with pytest.raises(ValueError, match="unknown estimator 'magic'; expected one of"):
