@@ -793,9 +793,11 @@ def test_the_marker_hint_for_twice_the_markers_needs_one_run_and_for_half_needs_
 class WarmUpHand:
     """A hand whose calls the warm-up makes are kept; its run's metadata the paper run's."""
 
-    def __init__(self, hand):
+    def __init__(self, hand, with_check=False):
         self.hand, self.calls = hand, []
         self.runtime = SimpleNamespace(metadata=META)
+        # the network estimator's field check: its coarse search readied by the warm-up (FieldConsistency.prepare)
+        self.consistency = SimpleNamespace(prepare=lambda: self.calls.append(("prepare",))) if with_check else None
 
     def estimate(self, sequence, volts):
         self.calls.append(("estimate", sequence, volts.shape))
@@ -809,11 +811,11 @@ class WarmUpHand:
 
 def test_the_warm_up_runs_three_frames_through_every_hand_and_the_record_path_then_resets_them(maghand_logs):
     """Each hand: the network on frames 0-2, the fit from the warm-up pose (palm 5 cm above the centre, flat) at
-    0, 10 and 20 ms, then a reset; the record path on sequences 3-5 at 0, 10 000 and 20 000 µs; the time it took."""
+    0, 10 and 20 ms, its field check's search readied (where it has one), then a reset; the record path on sequences 3-5 at 0, 10 000 and 20 000 µs; the time it took."""
     from maghand.live.startup import warm_up
 
     frames = []
-    hands = [WarmUpHand("right"), WarmUpHand("left")]
+    hands = [WarmUpHand("right", with_check=True), WarmUpHand("left")]
     live = SimpleNamespace(hands=hands, estimate_frame=lambda *args: frames.append(args))
     seconds = warm_up(live)
     assert [(seq, us, volts.shape) for seq, us, volts, _ in frames] == [
@@ -824,7 +826,8 @@ def test_the_warm_up_runs_three_frames_through_every_hand_and_the_record_path_th
     assert all(isinstance(arrival, float) for *_, arrival in frames)  # the monotonic clock's, s
     for hand in hands:
         kinds = [c[0] for c in hand.calls]
-        assert kinds == ["estimate", "refine"] * 3 + ["reset"]
+        readied = ["prepare"] if hand.consistency is not None else []  # only a hand with a field check
+        assert kinds == ["estimate", "refine"] * 3 + readied + ["reset"]
         assert [c[1] for c in hand.calls if c[0] == "estimate"] == [0, 1, 2]
         assert [c[2] for c in hand.calls if c[0] == "refine"] == pytest.approx([0.0, 0.01, 0.02])
         assert all(c[3] == (14, 32) for c in hand.calls if c[0] == "refine")  # every hand's channels
