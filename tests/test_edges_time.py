@@ -789,3 +789,44 @@ def test_the_round_trip_offset_forgets_exchanges_beyond_the_last_keep():
     before = time.monotonic()
     shifted = HostClock(offset_s=-86400.0).now()
     assert before - 86400.0 <= shifted <= time.monotonic() - 86400.0
+
+
+# -- the LSL outlet's close, its counts, a record without fingers (issue 39: mutmut of maghand.live.lsl) ------------
+
+
+def test_close_sends_what_is_held_waits_200_ms_once_for_the_inlets_and_a_second_close_does_nothing(outlet, monkeypatch):
+    """close(): the held frames leave, then one pause of 0.2 s lets connected inlets take the last samples before
+    the outlet goes; ``sent`` counts the samples pushed; a second close() sends and waits for nothing."""
+    slept: list = []
+    monkeypatch.setattr(lsl.time, "sleep", slept.append)
+    for k in range(3):
+        outlet.emit([lsl_record(k * 10_000)], None, k * 0.01 + 1.0, k * 10_000)
+    outlet.close()
+    assert len(pushed()) == 3 and outlet.sent == 3 and slept == [0.2] and outlet.outlet is None
+    outlet.close()
+    assert len(pushed()) == 3 and outlet.sent == 3 and slept == [0.2]
+
+
+def test_a_record_without_finger_angles_or_pose_gives_nan_for_each_of_its_values():
+    """A record whose pose keys are absent (not even None lists): 3 + 4 + 25 NaN, then valid 0 and NaN residual:
+    34 values, the next hand's first value at index 34."""
+    sample = lsl.sample_of([{"valid": False}, lsl_record(0)])
+    assert len(sample) == 68
+    assert np.all(np.isnan(sample[:32])) and sample[32] == 0.0 and np.isnan(sample[33])
+    assert sample[34:37] == [0.01, 0.02, 0.1] and sample[66:] == [1.0, 1.5]
+
+
+def test_remove_if_there_removes_the_configuration_and_a_file_already_gone_is_no_error(tmp_path):
+    """The liblsl configuration written for the process is removed at exit; one already removed is fine."""
+    path = tmp_path / "maghand-lsl-x.cfg"
+    path.write_text("[log]\n")
+    lsl.remove_if_there(str(path))
+    assert not path.exists()
+    lsl.remove_if_there(str(path))  # gone already: no error
+
+
+def test_the_nominal_rate_is_rounded_to_whole_hz_from_10_hz_up_and_to_0_1_hz_below():
+    """Frames 1/60.4 s apart read 60 Hz and 1/10.4 s apart 10 Hz (whole Hz from 10 Hz on); 1/7.53 s apart 7.5 Hz
+    (to 0.1 Hz below 10 Hz), 1/9.96 s apart 10.0 Hz either way."""
+    for rate, expected in ((60.4, 60.0), (10.4, 10.0), (7.53, 7.5), (9.96, 10.0)):
+        assert lsl.nominal_rate_hz(list(np.arange(32) / rate)) == expected, rate
