@@ -133,3 +133,31 @@ def test_the_residual_summary_and_quantile_read_valid_fitted_frames_only(fake_es
     assert summary["residual_median"] == pytest.approx(2.5) and summary["residual_p90"] == pytest.approx(3.7)
     assert summary["residual_limit"] == pytest.approx(2.5) and summary["frames_fitted"] == 5
     np.testing.assert_array_equal(labels[:, 7], [1])  # frame 0 has no history; 2 invalid, 3 above the limit
+
+
+def test_a_recording_with_no_valid_fit_gives_no_windows_and_a_summary_without_residuals(fake_estimate):
+    """Every frame invalid: no window; the summary's keys all there, its residuals None, the limit max_residual
+    (no quantile of nothing), the hand the fit's."""
+    fake_estimate["fit"] = {"valid": np.zeros(4, bool), "hand": "left"}
+    windows, labels, summary = labelled_windows(recording(4, {}), RUN, 3.0, history=1, residual_quantile=0.5)
+    assert windows.shape == (0, 2, 7, 32) and labels.shape == (0, 32)
+    assert summary == {
+        "frames": 4,
+        "frames_fitted": 0,
+        "windows": 0,
+        "residual_limit": 3.0,
+        "hand": "left",
+        "residual_median": None,
+        "residual_p90": None,
+    }
+
+
+def test_estimate_settings_of_keywords_keep_the_field_check_on_unless_told_and_pass_the_rest():
+    """EstimateSettings.of without ``field_check``: the check runs (the default); the other keywords reach the
+    settings; a FieldCheck gives its noise and threshold."""
+    from maghand.live.settings import EstimateSettings
+
+    settings = EstimateSettings.of(max_fill=3, lag=2)
+    assert settings.field_check is True and settings.max_fill == 3 and settings.lag == 2
+    checked = EstimateSettings.of(field_check=FieldCheck(True, 2e-6, 6.0), max_fill=4)
+    assert (checked.field_check, checked.noise_v, checked.residual_threshold, checked.max_fill) == (True, 2e-6, 6.0, 4)

@@ -830,3 +830,11 @@ def test_the_nominal_rate_is_rounded_to_whole_hz_from_10_hz_up_and_to_0_1_hz_bel
     (to 0.1 Hz below 10 Hz), 1/9.96 s apart 10.0 Hz either way."""
     for rate, expected in ((60.4, 60.0), (10.4, 10.0), (7.53, 7.5), (9.96, 10.0)):
         assert lsl.nominal_rate_hz(list(np.arange(32) / rate)) == expected, rate
+
+
+def test_the_offline_estimate_applies_no_lag_unless_asked():
+    """estimate_recording(rec, live) with no ``lag``: each pose the estimator's own (not smoothed, not its record's
+    rounded one), as the adapter without --lag emits them."""
+    xs = 0.003 * np.arange(N) ** 1.5 + np.random.default_rng(4).normal(0, 1e-4, N)
+    out = estimate_recording(small_recording(), Recorder(xs))  # type: ignore[arg-type]
+    np.testing.assert_array_equal(out["pose"][:, 0], xs)

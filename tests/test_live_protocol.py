@@ -576,3 +576,61 @@ def test_every_overflow_without_a_delimiter_is_counted_and_a_run_at_the_limit_is
 def test_a_rejected_first_frame_neither_breaks_the_count_nor_is_lost():
     counters, accepted = _accounted([_frame(k) for k in range(4)], rejected_seqs={0})
     assert accepted == [1, 2, 3] and counters.lost_frames == 0 and counters.frames_in == 4
+
+
+# --- the window's defaults and its limits on both sides (issue 39: mutmut of maghand.live.window) ----------------
+
+
+def test_the_default_window_holds_a_gap_of_five_frames_and_restarts_after_six():
+    """FrameWindow(): 5 frames of history (a window of 6) and max_fill 5: 5 lost frames are held, 6 restart it."""
+    held = FrameWindow()
+    for k in range(6):
+        held.push(k, np.full((2, 3), float(k)))
+    window, lost = held.push(11, np.full((2, 3), 11.0))  # 6..10 lost: 5
+    assert lost == 5 and list(window[:, 0, 0]) == [5, 5, 5, 5, 5, 11] and held.full_history
+    restarted = FrameWindow()
+    for k in range(6):
+        restarted.push(k, np.full((2, 3), float(k)))
+    window, lost = restarted.push(12, np.full((2, 3), 12.0))  # 6..11 lost: 6
+    assert lost == 6 and list(window[:, 0, 0]) == [12] * 6 and not restarted.full_history
+
+
+def test_a_sequence_half_the_counter_ahead_is_a_restart_and_one_less_a_long_gap():
+    """The uint32 counter: a step of 2**31 or more (an old or repeated frame, read modulo 2**32) restarts the
+    window and counts nothing lost; a step of 2**31 (2**31 - 1 lost) is a long gap, reported as lost."""
+    half = 2**31
+    gap = FrameWindow()
+    gap.push(0, np.zeros((2, 3)))
+    window, lost = gap.push(half, np.ones((2, 3)))
+    assert lost == half - 1 and np.all(window == 1.0)
+    restart = FrameWindow()
+    restart.push(0, np.zeros((2, 3)))
+    window, lost = restart.push(half + 1, np.ones((2, 3)))  # 2**31 "lost": half the counter, a restart
+    assert lost == 0 and np.all(window == 1.0) and not restart.full_history
+
+
+def test_a_repeated_or_older_frame_restarts_the_window_with_nothing_lost():
+    """The same sequence again, or an older one (a device that restarted its counter): the window restarts on that
+    frame, 0 lost, and the history counts from it."""
+    for again in (4, 2):
+        w = FrameWindow(history=2)
+        for k in range(5):
+            w.push(k, np.full((2, 3), float(k)))
+        assert w.full_history
+        window, lost = w.push(again, np.full((2, 3), 9.0))
+        assert lost == 0 and list(window[:, 0, 0]) == [9, 9, 9] and not w.full_history
+        w.push(again + 1, np.full((2, 3), 10.0))
+        window, lost = w.push(again + 2, np.full((2, 3), 11.0))
+        assert lost == 0 and list(window[:, 0, 0]) == [9, 10, 11] and w.full_history
+
+
+def test_a_new_or_reset_window_has_no_full_history_even_of_one_frame():
+    """Before its first frame, and after reset(), a window holds no real frames: not full, for any history (0
+    too: a window of one frame is full only once it has it)."""
+    for history in (0, 5):
+        w = FrameWindow(history=history)
+        assert w.full_history is False
+        _, lost = w.push(0, np.zeros((2, 3)))
+        assert lost == 0 and w.full_history is (history == 0)  # the first frame: nothing lost before it
+        w.reset()
+        assert w.full_history is False
