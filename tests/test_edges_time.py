@@ -9,6 +9,7 @@ from __future__ import annotations
 import sys
 import time
 import types
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -838,3 +839,179 @@ def test_the_offline_estimate_applies_no_lag_unless_asked():
     xs = 0.003 * np.arange(N) ** 1.5 + np.random.default_rng(4).normal(0, 1e-4, N)
     out = estimate_recording(small_recording(), Recorder(xs))  # type: ignore[arg-type]
     np.testing.assert_array_equal(out["pose"][:, 0], xs)
+
+
+# -- the LSL outlet's stream description, liblsl's configuration, a name already taken (issue 39) ------------------
+
+
+class Element:
+    """An XML element of a stream description as pylsl builds one: children in order, a value for a leaf."""
+
+    def __init__(self, name: Any) -> None:
+        self.name, self.value, self.children = name, None, []
+
+    def append_child(self, name: str) -> Element:
+        child = Element(name)
+        self.children.append(child)
+        return child
+
+    def append_child_value(self, name: str, value: str) -> Element:
+        self.append_child(name).value = value
+        return self
+
+    def tree(self) -> Any:
+        """The element as nested (name, value or children) lists."""
+        return [(c.name, c.value if not c.children else c.tree()) for c in self.children]
+
+
+class Info:
+    def __init__(self, *args: Any) -> None:
+        self.args, self.root = args, Element("desc")
+
+    def desc(self) -> Element:
+        return self.root
+
+
+class Outlet:
+    made: list = []
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        Outlet.made.append((args, kwargs))
+
+
+@pytest.fixture
+def described(monkeypatch):
+    """pylsl stood in (StreamInfo keeps its arguments and description, StreamOutlet its arguments); the scope each
+    configure_liblsl was given; what resolve_byprop was asked and gives (``found``)."""
+    state: dict = {"scopes": [], "asked": [], "found": []}
+    module = types.ModuleType("pylsl")
+    module.local_clock = lambda: time.monotonic() + LSL_MINUS_MONOTONIC_S  # type: ignore[attr-defined]
+    module.cf_float32 = "cf_float32"  # type: ignore[attr-defined]
+    module.StreamInfo = Info  # type: ignore[attr-defined]
+    module.StreamOutlet = Outlet  # type: ignore[attr-defined]
+
+    def resolve_byprop(*args, **kwargs):
+        state["asked"].append((args, kwargs))
+        return state["found"]
+
+    module.resolve_byprop = resolve_byprop  # type: ignore[attr-defined]
+    monkeypatch.setitem(sys.modules, "pylsl", module)
+    monkeypatch.setattr(lsl, "configure_liblsl", state["scopes"].append)
+    monkeypatch.setattr(Outlet, "made", [])
+    return state
+
+
+def by_hand(prefix: str, side: str) -> list:
+    """One hand's 34 channel descriptions, written out: palm position (m), quaternion, 25 angles (degrees), valid,
+    residual."""
+    kinds = [("PositionX", "meters"), ("PositionY", "meters"), ("PositionZ", "meters")]
+    kinds += [(f"Orientation{c}", "normalized") for c in "ABCD"]
+    kinds += [("JointAngle", "degrees")] * 25 + [("Valid", "boolean"), ("Residual", "noise variances")]
+    labels = ["palm_x", "palm_y", "palm_z", "palm_qx", "palm_qy", "palm_qz", "palm_qw"]
+    labels += list(lsl.FINGER_NAMES) + ["valid", "residual"]
+    return [
+        ("channel", [("label", prefix + label), ("marker", f"{side}_hand"), ("type", kind), ("unit", unit)])
+        for label, (kind, unit) in zip(labels, kinds)
+    ]
+
+
+@pytest.mark.parametrize("sides", [["right"], ["left", "right"]])
+def test_the_outlet_describes_every_channel_the_acquisition_and_the_hands_after_the_xdf_mocap_conventions(
+    described, caplog, sides
+):
+    """open(rate): a float32 MoCap stream of the outlet's name, 34 channels a hand at ``rate``, source id
+    maghand:<source_id>:<name>; desc/channels/channel (label, marker, type, unit) for each, desc/acquisition,
+    desc/setup/hands/hand/side in hand order; an outlet sending each sample at once (chunk 1) that buffers 360 s."""
+    import logging
+
+    outlet = lsl.PoseOutlet("hands", sides, source_id="dev0")
+    with caplog.at_level(logging.INFO, logger="maghand.live.lsl"):
+        outlet.open(120.0)
+    ((info,), kwargs) = Outlet.made[0]
+    assert info.args == ("hands", "MoCap", 34 * len(sides), 120.0, "cf_float32", "maghand:dev0:hands")
+    assert kwargs == {"chunk_size": 1, "max_buffered": 360}
+    channels = [c for side in sides for c in by_hand(f"{side}_" if len(sides) > 1 else "", side)]
+    assert info.root.tree() == [
+        ("channels", channels),
+        ("acquisition", [("manufacturer", "maghand"), ("model", "IM3D-style magnetic hand tracker")]),
+        ("setup", [("hands", [("hand", [("side", side)]) for side in sides])]),
+    ]
+    assert f"LSL outlet 'hands': {34 * len(sides)} channels at 120 Hz" in caplog.text
+
+
+def test_channel_descriptions_are_the_xdf_mocap_types_and_units_of_each_value():
+    """channel_descriptions(["right"]): the 34 of one hand as written out by hand (no side prefix)."""
+    got = [("channel", list(c.items())) for c in lsl.channel_descriptions(["right"])]
+    assert got == by_hand("", "right")
+
+
+def test_an_outlet_discovers_on_this_machine_by_default_with_a_source_id_of_its_name(described):
+    """PoseOutlet(name, sides): liblsl configured for the ``machine`` scope (another when given), the source id
+    maghand::<name> without a source, the sides kept as a list; no outlet is open and nothing sent yet."""
+    outlet = lsl.PoseOutlet("solo", ("right",))
+    lsl.PoseOutlet("wide", ["right"], scope="site")
+    assert described["scopes"] == ["machine", "site"]
+    assert outlet.source_id == "maghand::solo" and outlet.name == "solo" and outlet.sides == ["right"]
+    assert outlet.outlet is None and outlet.sent == 0 and outlet.pending == [] and outlet.first_device_times == []
+
+
+def test_a_name_already_on_the_network_is_warned_of_with_its_source_or_unnamed(described, caplog):
+    """warn_if_taken asks liblsl for a stream of the name (at least one, waiting 0.3 s); one found: a warning
+    naming it and its source, 'unnamed' for a source id that is empty; none found: no warning."""
+    import logging
+
+    with caplog.at_level(logging.WARNING, logger="maghand.live.lsl"):
+        lsl.PoseOutlet("free", ["right"])
+        assert caplog.text == ""
+        described["found"] = [SimpleNamespace(source_id=lambda: "")]
+        lsl.PoseOutlet("taken", ["right"])
+        assert "an LSL stream named 'taken' is already open (source unnamed)" in caplog.text
+        described["found"] = [SimpleNamespace(source_id=lambda: "maghand:x:taken")]
+        lsl.PoseOutlet("taken", ["right"])
+        assert "(source maghand:x:taken)" in caplog.text and "give --lsl another NAME" in caplog.text
+    assert described["asked"][0] == (("name", "free"), {"minimum": 1, "timeout": 0.3})
+
+
+def test_without_pylsl_the_outlet_is_unavailable_saying_what_it_needs(monkeypatch):
+    """No pylsl (or no loadable liblsl): OutputUnavailable naming --lsl and pylsl, not an ImportError."""
+    from maghand.io.outputs import OutputUnavailable
+
+    monkeypatch.setitem(sys.modules, "pylsl", None)  # import pylsl raises ImportError
+    monkeypatch.setattr(lsl, "configure_liblsl", lambda scope: None)
+    with pytest.raises(OutputUnavailable, match="--lsl needs pylsl with liblsl"):
+        lsl.PoseOutlet("x", ["right"])
+
+
+def test_the_outlets_clock_names_itself_in_a_jump_warning(outlet, caplog):
+    """The device clock of the outlet says 'LSL device clock jumped' when the device's time jumps (so that the
+    log tells it from the adapter's own clock)."""
+    import logging
+
+    for k in range(8):
+        outlet.clock.map(k * 0.25, k * 0.25 + 5.0)
+    with caplog.at_level(logging.WARNING, logger="maghand"):
+        outlet.clock.map(2.0, 2.0 + 50.0)
+    assert "LSL device clock jumped" in caplog.text
+
+
+def test_liblsl_is_configured_for_the_scope_in_a_file_of_its_own_removed_at_exit(tmp_path, monkeypatch):
+    """configure_liblsl(scope): a maghand-lsl-*.cfg in the temporary folder with ResolveScope = scope and liblsl's
+    logging off, named by LSLAPICFG, removed at exit (registered with atexit); a user's own LSLAPICFG is kept and
+    nothing written; a scope that is not liblsl's is refused naming it and the ones there are."""
+    from maghand.io.outputs import OutputUnavailable
+
+    monkeypatch.delenv("LSLAPICFG", raising=False)
+    monkeypatch.setattr(lsl.tempfile, "tempdir", str(tmp_path))
+    registered: list = []
+    monkeypatch.setattr(lsl.atexit, "register", lambda *args: registered.append(args))
+    lsl.configure_liblsl("site")
+    (path,) = tmp_path.iterdir()
+    assert path.name.startswith("maghand-lsl-") and path.suffix == ".cfg"
+    assert path.read_text() == "[multicast]\nResolveScope = site\n[log]\nlevel = -2\n"
+    assert lsl.os.environ["LSLAPICFG"] == str(path) and registered == [(lsl.remove_if_there, str(path))]
+    own = str(tmp_path / "own.cfg")
+    monkeypatch.setenv("LSLAPICFG", own)
+    lsl.configure_liblsl("machine")
+    assert lsl.os.environ["LSLAPICFG"] == own and len(list(tmp_path.iterdir())) == 1 and len(registered) == 1
+    with pytest.raises(OutputUnavailable, match="LSL scope 'planet' is not one of .*'machine'"):
+        lsl.configure_liblsl("planet")
