@@ -155,6 +155,28 @@ def test_a_device_profile_corrects_the_networks_input_and_removes_only_the_backg
     np.testing.assert_allclose(seen["fit"], volts - background, rtol=1e-12)
 
 
+@pytest.mark.usefixtures("fake_net")
+def test_with_a_device_profile_the_network_estimators_field_check_reads_the_corrected_frame(tmp_path, monkeypatch):
+    """``--estimator net --device``: the field check's model is nominal (no unit in it), so it reads what the
+    network reads, (V - background) / (marker gain x coil gain), not the background-removed frame the refined
+    fit reads; computed here by hand."""
+    from maghand.forward.device import DeviceProfile
+
+    rng = np.random.default_rng(5)
+    coil, marker = 1 + 0.05 * rng.standard_normal(32), 1 + 0.05 * rng.standard_normal(7)
+    background = 1e-6 * rng.standard_normal((7, 32))
+    path = DeviceProfile(coil, marker, background, np.zeros((7, 32))).save(tmp_path / "unit.json")
+    live = _live(device=path, estimator="net")
+    hand = live.hands[0]
+    assert hand.refined is None and hand.consistency is not None
+    seen = {}
+    refine = hand.refine
+    monkeypatch.setattr(hand, "refine", lambda v, p, t: (seen.__setitem__("check", v.copy()), refine(v, p, t))[1])
+    volts = _volts(live)
+    live.estimate_frame(0, 0, volts, 0.0)
+    np.testing.assert_allclose(seen["check"], (volts - background) / (marker[:, None] * coil[None, :]), rtol=1e-12)
+
+
 def _runtime(pitch, radius, name="run"):
     return SimpleNamespace(run_dir=name, metadata={"coil_layout": {"pitch_m": pitch, "radius_m": radius}})
 
