@@ -311,6 +311,34 @@ HAND = (
         "boundary at exactly 112 of 224 channels changing: not tested",
     ),
     # issue 39's modules
+    # the live adapter's parts (fourth round, benchmarks/mutation.md)
+    (
+        "maghand.live.lsl.x_nominal_rate_hz",
+        "period >= 0",
+        "equivalent: unreachable, distinct sorted times have a positive median step",
+    ),
+    ("maghand.live.lsl.x_nominal_rate_hz", "return 1.0", "equivalent: unreachable (as period >= 0)"),
+    ("maghand.live.lsl.x_nominal_rate_hz", "dtype=None", "equivalent: the steps are divided as floats either way"),
+    ("maghand.live.lsl.x_nominal_rate_hz", "device_times_s, )", "equivalent: as dtype=None"),
+    ("maghand.live.lsl.x_nominal_rate_hz", ">= 10", "equivalent: at exactly 10 Hz both branches give 10.0"),
+    (
+        "maghand.live.lsl.xǁPoseOutletǁemit",
+        "<= RATE_FRAMES",
+        "equivalent: the extra time is stored after the outlet opened",
+    ),
+    ("maghand.live.lsl.xǁPoseOutletǁ__init__", "6", "equivalent: 6 clock pairs give the same median offset as 5"),
+    (
+        "maghand.live.window.xǁFrameWindowǁ__init__",
+        '_last_seq: int | None = ""',
+        "equivalent: the first push resets it",
+    ),
+    ("maghand.live.window.xǁFrameWindowǁpush", "/ 2", "equivalent: 2**32 / 2 is 2**31 exactly"),
+    (
+        "maghand.live.offline.x_estimate_recording",
+        "dtype=None",
+        "equivalent: run_frames takes int() of each sequence and device time",
+    ),
+    ("maghand.live.labels.x_labelled_windows", "dtype=None", "equivalent: differs only at a uint32 counter's wrap"),
     ("maghand.report.x_rounded", "value != 1", "equivalent: 1.0 (and 0.0) to six significant digits is itself"),
     (
         "maghand.live.plausibility.x_output_warnings",
