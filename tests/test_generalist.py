@@ -242,3 +242,26 @@ def test_target_ranges_follow_the_motion_on_each_axis_and_hold_every_generated_f
     pose = generate("general", 600, np.random.default_rng(2), HandModel(), 30.0)
     target = TargetScaling.for_motion().encode(pose)
     assert np.abs(target["fingers"]).max() <= 1 + 1e-6
+
+
+def test_the_history_grows_a_row_per_epoch_through_a_temporary_name(tmp_path, monkeypatch):
+    import pandas as pd
+
+    from maghand.io import outputs
+    from maghand.net.generalist import append_history_row
+
+    path = tmp_path / "history_general.csv"
+    seen = []
+    commit = outputs._commit
+
+    def watched(partial, target, verify):  # what is on disk at `path` just before each rename: the old file, whole
+        seen.append(pd.read_csv(target) if target.exists() else None)
+        commit(partial, target, verify)
+
+    monkeypatch.setattr(outputs, "_commit", watched)
+    append_history_row(path, {"epoch": 0, "val_loss": 0.5})
+    append_history_row(path, {"epoch": 1, "val_loss": 0.25})
+    history = pd.read_csv(path)
+    assert history["epoch"].tolist() == [0, 1] and history["val_loss"].tolist() == [0.5, 0.25]
+    assert seen[0] is None and seen[1]["epoch"].tolist() == [0]  # never empty, never half a row
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["history_general.csv"]  # no temporary left behind

@@ -36,6 +36,7 @@ import pandas as pd
 from scipy.spatial.transform import Rotation
 
 from maghand import metrics, report
+from maghand.io.outputs import write_text_atomically
 from maghand.layout import N_COILS
 from maghand.net.layers import (
     CoilGrid,
@@ -285,8 +286,7 @@ class ValidationScores(keras.callbacks.Callback):
             "val_loss": (logs or {}).get("val_loss"),
             "seconds": time.monotonic() - self.started,
         }
-        frame = pd.DataFrame([row])
-        frame.to_csv(self.path, mode="a", header=not self.path.exists(), index=False)
+        append_history_row(self.path, row)
         log.info(
             "epoch %d: %s (validation medians)",
             epoch + 1,
@@ -295,6 +295,15 @@ class ValidationScores(keras.callbacks.Callback):
                 for k, v in scores.items()
             ),
         )
+
+
+def append_history_row(path: Path, row: dict) -> None:
+    """``row`` added to the history CSV at ``path``, the whole file rewritten under a temporary name and renamed
+    into place: a reader (a dashboard, a test waiting for an epoch) never meets an empty or half-written file, and a
+    run killed mid-write keeps the history it had."""
+    old = pd.read_csv(path) if path.exists() else None
+    frame = pd.DataFrame([row]) if old is None else pd.concat([old, pd.DataFrame([row])], ignore_index=True)
+    write_text_atomically(path, frame.to_csv(index=False))
 
 
 def restored_epoch(backup_dir: Path) -> int:
