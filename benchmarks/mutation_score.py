@@ -135,13 +135,21 @@ def prepare(tree: Path, modules: list[str]) -> None:
         f.write(config)
 
 
+#: Tests that run TensorFlow ops in the test process itself: mutmut forks that process once per mutant, and
+#: TensorFlow's thread pools, made before the fork, leave the child waiting on them for ever (each such mutant
+#: then runs into mutmut's timeout: minutes each). Left out like the slow ones; their modules' other tests stay.
+FORK_UNSAFE = ("tests/test_recording_faults.py::test_evaluate_refuses_what_it_cannot_score_before_writing",)
+
+
 def leave_out_slow_tests(tree: Path, max_seconds: float) -> list[str]:
     """mutmut's test statistics (mutants/mutmut-stats.json) without the tests that took over ``max_seconds``
-    (end-to-end adapter sessions, trainings: minutes each, times every mutant they cover); the tests left out,
-    by name. Each module's own fast tests still run against its mutants."""
+    (end-to-end adapter sessions, trainings: minutes each, times every mutant they cover) and the FORK_UNSAFE
+    ones; the tests left out, by name. Each module's own fast tests still run against its mutants."""
     path = tree / "mutants" / "mutmut-stats.json"
     stats = json.loads(path.read_text())
-    slow = sorted(t for t, seconds in stats["duration_by_test"].items() if seconds > max_seconds)
+    slow = sorted(
+        t for t, seconds in stats["duration_by_test"].items() if seconds > max_seconds or t.split("[")[0] in FORK_UNSAFE
+    )
     stats["tests_by_mangled_function_name"] = {
         name: [t for t in tests if t not in slow] for name, tests in stats["tests_by_mangled_function_name"].items()
     }
