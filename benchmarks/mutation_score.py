@@ -418,6 +418,73 @@ HAND = (
         "not exercised: no test recording leaves a whole "
         "coil unexcited (markers left unexcited by the paper motion are tested)",
     ),
+    # exports (mexport)
+    ("maghand.exports.x_poses_of", "np.ones(rec.n_frames, None)", "equivalent: _finite_valid casts it to bool"),
+    ("maghand.exports.x_poses_of", "np.ones(rec.n_frames, )", "equivalent: _finite_valid casts it to bool"),
+    ("maghand.exports.x_poses_of", "reshape(rec.n_frames, -2)", "equivalent: numpy infers any negative dimension"),
+    (
+        "maghand.exports.x__finite_valid",
+        "np.asarray(valid, None) &",
+        "equivalent: its callers pass bool (Recording casts valid; estimate flags are compared > 0)",
+    ),
+    (
+        "maghand.exports.x__finite_valid",
+        "np.asarray(valid, ) &",
+        "equivalent: its callers pass bool (Recording casts valid; estimate flags are compared > 0)",
+    ),
+    ("maghand.exports.x_held", "np.arange(len(valid)), -2)", "equivalent: any negative marks 'no valid frame yet'"),
+    (
+        "maghand.exports.x_held",
+        "index[index <= 0] =",
+        "equivalent: index 0 arises only where frame 0 is valid, and then the first valid frame is 0 anyway",
+    ),
+    (
+        "maghand.exports.x_held",
+        "index[index < 1] =",
+        "equivalent: index 0 arises only where frame 0 is valid, and then the first valid frame is 0 anyway",
+    ),
+    ("maghand.exports.bvh.x_local_rotations", "1 + s : 17 : 3", "equivalent: the slice stops at the axis' 16"),
+    ("maghand.exports.bvh.x_local_rotations", "swapaxes(parent, -1, +2)", "equivalent: parent is 4-D, axis 2 is -2"),
+    (
+        "maghand.exports.bvh.x_euler_zxy_deg",
+        "cos_x <= 1e-9",
+        "equivalent: at cos x = 1e-9 exactly both branches give the same matrix to 1e-9",
+    ),
+    ("maghand.exports.bvh.x_motion", "reshape(len(poses), -2)", "equivalent: numpy infers any negative dimension"),
+    ("maghand.exports.c3d.x_hand_points_m", "reshape(n, -2, 3)", "equivalent: numpy infers any negative dimension"),
+    (
+        "maghand.exports.c3d.x_write_c3d",
+        "np.asarray(valid, None)",
+        "equivalent: valid is only a condition of np.where, where 0/1 and False/True act alike",
+    ),
+    (
+        "maghand.exports.c3d.x_write_c3d",
+        "valid = np.asarray(valid, )",
+        "equivalent: valid is only a condition of np.where, where 0/1 and False/True act alike",
+    ),
+    (
+        "maghand.exports.c3d.x_write_c3d",
+        "np.transpose(points, None)",
+        "equivalent: transpose's default reverses the axes",
+    ),
+    ("maghand.exports.c3d.x_write_c3d", "np.transpose(points, )", "equivalent: transpose's default reverses the axes"),
+    ("maghand.exports.c3d.x_write_c3d", "/ np.ones((1, p, 1))", "equivalent: dividing by ones is multiplying by them"),
+    (
+        "maghand.exports.c3d.x_write_c3d",
+        "0.0, -2.0)",
+        "equivalent: ezc3d writes every negative residual as -1 (read back -1, tested)",
+    ),
+    (
+        "maghand.exports.c3d.x_check_c3d_size",
+        "== 18) or True",
+        "equivalent: a header under 18 bytes gives a data start of 0 or one byte; either fails the size check",
+    ),
+    ("maghand.exports.c3d.x_check_c3d_size", "header[16:19]", "equivalent: the header read is 18 bytes"),
+    (
+        "maghand.exports.c3d.x_check_c3d_size",
+        "else 1",
+        "equivalent: a data start of 0 or 1 are both refused (< 2)",
+    ),
 )
 
 

@@ -201,3 +201,199 @@ def test_bvh_motion_lines_carry_each_channel_to_a_micrometre_and_a_microdegree(t
     held = [0, 1, 2, 2]
     np.testing.assert_allclose(values[:, :3], poses[held, :3] * 100, atol=1e-6)
     np.testing.assert_allclose(values[:, 3:6], turns[held], atol=1e-5)
+
+
+# issue 39, mutmut exports (mexport)
+
+
+def test_poses_of_takes_the_named_hand_of_a_two_hand_estimate_and_names_the_recording_when_it_refuses():
+    """A two-hand live recording (attrs ``hands``): ``hand="right"`` is its second 32-value block (palm x -0.05 m
+    in both_hands) with the second column of estimate_valid (frames 2, 3 invalid), ``hand="left"`` the first
+    (frames 1 and 5: the flag and the NaN); a side it lacks is refused naming the recording given and the side;
+    the refusals without a name say ``recording``, and the missing-estimate one ends with its advice."""
+    from maghand.io.recording import RecordingError
+
+    estimate, flags = both_hands()
+    extras = {"estimate": estimate, "estimate_valid": flags}
+    rec = rec_of(extras=extras, attrs={"hands": ["left", "right"]})
+    poses, valid, source = poses_of(rec, "estimate", name="take.h5", hand="right")
+    assert source == "estimate" and poses.shape == (N, 32)
+    np.testing.assert_array_equal(poses[:, 0], -0.05)
+    assert list(np.flatnonzero(~valid)) == [2, 3]
+    poses, valid, _ = poses_of(rec, "estimate", name="take.h5", hand="left")
+    np.testing.assert_array_equal(poses[:, 0], 0.001 * np.arange(N))
+    assert list(np.flatnonzero(~valid)) == [1, 5]
+    two_lefts = rec_of(extras=extras, attrs={"hands": ["left", "left"]})
+    with pytest.raises(RecordingError, match=r"^take\.h5: .*no right hand"):
+        poses_of(two_lefts, "estimate", name="take.h5", hand="right")
+    with pytest.raises(ExportError, match="^recording: no frame has a valid pose to export$"):
+        poses_of(rec_of(valid=np.zeros(N, bool)))
+    with pytest.raises(ExportError, match=r"^recording: no extras/estimate .*; use --source pose$"):
+        poses_of(rec_of(), "estimate")
+
+
+def test_poses_of_logs_only_when_it_chooses_the_estimate_itself(caplog):
+    """``source=None`` with no valid pose takes the adapter's estimate and says so (naming the recording); with a
+    valid pose it takes the pose and logs nothing."""
+    estimate, flags = both_hands()
+    live = rec_of(valid=np.zeros(N, bool), extras={"estimate": estimate, "estimate_valid": flags})
+    with caplog.at_level("INFO", logger="maghand.exports"):
+        assert poses_of(live, name="live.h5")[2] == "estimate"
+    assert [r.getMessage() for r in caplog.records if "live.h5: no frame has a valid pose" in r.getMessage()]
+    caplog.clear()
+    truth = rec_of(extras={"estimate": estimate, "estimate_valid": flags})
+    with caplog.at_level("INFO", logger="maghand.exports"):
+        assert poses_of(truth, name="truth.h5")[2] == "pose"
+    assert not [r for r in caplog.records if r.name == "maghand.exports"]
+
+
+def test_euler_angles_of_exactly_locked_matrices_keep_the_whole_turn_in_z():
+    """Rz(a) · Rx(±90°) written out with exact zeros (a right-angle turn as a tool writes it):
+    [[ca, 0, sa], [sa, 0, -ca], [0, 1, 0]] for +90° and [[ca, 0, -sa], [sa, 0, ca], [0, -1, 0]] for -90°. Here
+    R[2,0] = R[2,2] = 0 and R[0,1] = R[1,1] = 0, so only the locked branch finds z = a (y = 0); the general
+    formula would give atan2(0, 0) = 0 for z, losing the turn."""
+    from maghand.exports.bvh import euler_zxy_deg
+
+    a = np.radians([30.0, -120.0, 170.0])
+    ca, sa, zero, one = np.cos(a), np.sin(a), np.zeros(3), np.ones(3)
+    up = np.moveaxis(np.array([[ca, zero, sa], [sa, zero, -ca], [zero, one, zero]]), (0, 1), (-2, -1))
+    down = np.moveaxis(np.array([[ca, zero, -sa], [sa, zero, ca], [zero, -one, zero]]), (0, 1), (-2, -1))
+    np.testing.assert_allclose(euler_zxy_deg(up), np.c_[np.degrees(a), [90.0] * 3, zero], atol=1e-9)
+    np.testing.assert_allclose(euler_zxy_deg(down), np.c_[np.degrees(a), [-90.0] * 3, zero], atol=1e-9)
+
+
+def test_bvh_hierarchy_text_nests_by_tabs_and_its_offsets_are_the_hands_bones_in_cm(tmp_path):
+    """The file starts ``HIERARCHY`` / ``ROOT palm``; every line is indented by one tab per open brace (the
+    layout of BVH files and of readers that split on it); each finger's first OFFSET is its base in the palm
+    frame in cm (x negated for a left hand), the next three (two joints and the End Site) its bones along +y."""
+    from maghand.exports.bvh import write_bvh
+    from maghand.forward.hand import HandModel
+    from maghand.pose import FINGERS
+
+    for side, mirror in (("right", 1.0), ("left", -1.0)):
+        hand = HandModel(side)
+        text = write_bvh(tmp_path / f"{side}.bvh", identity(2), np.ones(2, bool), hand, 0.01).read_text()
+        lines = text[: text.index("MOTION")].splitlines()
+        assert lines[:3] == ["HIERARCHY", "ROOT palm", "{"]
+        depth = 0
+        for line in lines[1:]:
+            depth -= line.strip() == "}"
+            assert len(line) - len(line.lstrip("\t")) == depth, repr(line)
+            depth += line.strip() == "{"
+        assert depth == 0
+        offsets = [[float(v) for v in line.split()[1:]] for line in lines if line.strip().startswith("OFFSET")]
+        offsets = np.array(offsets[1:]).reshape(5, 4, 3)  # after the root's: per finger base, 2 joints, End Site
+        bases = np.asarray(hand.finger_bases) * [mirror, 1.0, 1.0] * 100.0
+        np.testing.assert_allclose(offsets[:, 0], bases, atol=1e-6)
+        np.testing.assert_allclose(offsets[:, 1:, 1], np.asarray(hand.bone_lengths) * 100.0, atol=1e-6)
+        np.testing.assert_array_equal(offsets[:, 1:, [0, 2]], 0.0)
+        joints = [line.split()[1] for line in lines if line.strip().startswith("JOINT")]
+        assert joints == [f"{f}_{s}" for f in FINGERS for s in ("proximal", "intermediate", "distal")]
+
+
+def c3d_of(tmp_path, valid, **options):
+    """A left hand's C3D of N poses (palm at x = k mm, z = 0.1 m in frame k) read back by ezc3d."""
+    import ezc3d
+
+    from maghand.exports.c3d import write_c3d
+    from maghand.forward.hand import HandModel
+
+    poses = identity() + np.r_[0, 0, 0.1, np.zeros(29)]
+    path = write_c3d(tmp_path / "h.c3d", poses, np.asarray(valid, bool), HandModel("left"), 119.5, **options)
+    return ezc3d.c3d(str(path)), poses
+
+
+def test_c3d_parameters_and_residuals_read_by_ezc3d(tmp_path):
+    """Read by ezc3d: POINT:RATE the rate given (119.5 frames/s, not rounded), UNITS ``mm``, LABELS the 7 markers,
+    ``palm`` then the 20 joints; MAGHAND:HAND the side and POSE_SOURCE ``pose`` unless told; the palm point the
+    pose's palm position x 1000 (mm); each point's residual 0 in a valid frame and -1 (C3D's "not seen") in an
+    invalid one, whose points read back as NaN."""
+    from maghand.pose import JOINT_POINT_NAMES, MARKER_NAMES
+
+    valid = np.arange(N) != 3
+    c3d, poses = c3d_of(tmp_path, valid)
+    point = c3d["parameters"]["POINT"]
+    assert point["RATE"]["value"][0] == pytest.approx(119.5) and c3d["header"]["points"]["frame_rate"] == 119.5
+    assert point["UNITS"]["value"] == ["mm"]
+    assert point["LABELS"]["value"] == [*MARKER_NAMES, "palm", *JOINT_POINT_NAMES]
+    assert c3d["parameters"]["MAGHAND"]["HAND"]["value"] == ["left"]
+    assert c3d["parameters"]["MAGHAND"]["POSE_SOURCE"]["value"] == ["pose"]
+    xyz = c3d["data"]["points"][:3]  # (3, P, N)
+    assert xyz.shape == (3, 28, N)
+    np.testing.assert_allclose(xyz[:, 7, valid].T, poses[valid, :3] * 1000.0, atol=1e-3)
+    residuals = c3d["data"]["meta_points"]["residuals"][0]  # (P, N)
+    np.testing.assert_array_equal(residuals[:, valid], 0.0)
+    np.testing.assert_array_equal(residuals[:, ~valid], -1.0)
+    assert np.isnan(xyz[:, :, 3]).all()
+    again, _ = c3d_of(tmp_path, valid, source="estimate")
+    assert again["parameters"]["MAGHAND"]["POSE_SOURCE"]["value"] == ["estimate"]
+
+
+def test_a_c3d_cut_short_by_the_writer_is_refused_and_the_old_file_kept(tmp_path, monkeypatch):
+    """ezc3d reports no write error: a file it leaves short (here one byte short of its header blocks and
+    N x 28 points x 16 bytes) is caught by the size check before the rename, so the file already at the path
+    stays as it was and no temporary file is left."""
+    import ezc3d
+
+    from maghand.io.outputs import OutputWriteError
+
+    (tmp_path / "h.c3d").write_bytes(b"the old export")
+    write = ezc3d.c3d.write
+
+    def short(self, path, **options):
+        write(self, path, **options)
+        with open(path, "r+b") as f:
+            start = int.from_bytes(f.read(18)[16:18], "little")
+            f.truncate((start - 1) * 512 + N * 28 * 16 - 1)
+
+    monkeypatch.setattr(ezc3d.c3d, "write", short)
+    with pytest.raises(OutputWriteError, match="stopped short"):
+        c3d_of(tmp_path, np.ones(N, bool))
+    assert (tmp_path / "h.c3d").read_bytes() == b"the old export"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["h.c3d"]
+
+
+def test_the_c3d_size_check_takes_block_2_as_the_first_data_block(tmp_path):
+    """Data starting in block 2 (right after the 512-byte header) is a layout the check accepts: the file must
+    then hold 512 bytes and 16 per point and frame (2 x 3 x 16 = 96): 608 bytes pass, 607 are refused."""
+    from maghand.exports.c3d import check_c3d_size
+    from maghand.io.outputs import OutputWriteError
+
+    header = bytes(16) + (2).to_bytes(2, "little")
+    path = tmp_path / "h.c3d"
+    path.write_bytes(header + bytes(608 - len(header)))
+    check_c3d_size(path, 2, 3)
+    path.write_bytes(header + bytes(607 - len(header)))
+    with pytest.raises(OutputWriteError, match="607 bytes of 608"):
+        check_c3d_size(path, 2, 3)
+
+
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_bvh_and_c3d_written_here_read_back_as_the_hand_models_joints(tmp_path, side):
+    """In this process (no subprocess), both sides: the BVH through the ``bvh`` parser and this suite's forward
+    kinematics (world = parent · T(OFFSET) · Rz Rx Ry, tests.test_exports), the C3D through ezc3d, give every
+    joint centre of ``HandModel.forward`` to 0.01 mm for poses over the whole joint range and any palm turn;
+    BVH's palm is the pose's position in cm, C3D's points are mm, an invalid frame (2) holds frame 1 in BVH."""
+    import ezc3d
+
+    from maghand.exports.bvh import write_bvh
+    from maghand.exports.c3d import write_c3d
+    from maghand.forward.hand import HandModel
+    from maghand.pose import FINGERS
+    from tests.test_exports import bvh_joint_positions_cm, random_poses
+
+    hand = HandModel(side)
+    poses = random_poses(5, hand, seed=21 if side == "right" else 22)
+    valid = np.arange(5) != 2
+    held_poses = poses[[0, 1, 1, 3, 4]]
+    expected = hand.forward(held_poses)["joints"] * 1e3  # (N, 5, 4, 3) mm
+    joints = bvh_joint_positions_cm(write_bvh(tmp_path / "h.bvh", poses, valid, hand, 1 / 100))
+    np.testing.assert_allclose(joints["palm"] * 10, held_poses[:, :3] * 1e3, atol=0.01)
+    for f, finger in enumerate(FINGERS):
+        for k, segment in enumerate(("proximal", "intermediate", "distal", "distal_end")):
+            np.testing.assert_allclose(joints[f"{finger}_{segment}"] * 10, expected[:, f, k], atol=0.01)
+    c3d = ezc3d.c3d(str(write_c3d(tmp_path / "h.c3d", poses, valid, hand, 100.0)))
+    points = np.transpose(c3d["data"]["points"][:3], (2, 1, 0))  # (N, 28, 3) mm
+    out = hand.forward(poses)
+    np.testing.assert_allclose(points[valid, :7], out["marker_positions"][valid] * 1e3, atol=0.01)
+    np.testing.assert_allclose(points[valid, 8:], out["joints"][valid].reshape(4, 20, 3) * 1e3, atol=0.01)
