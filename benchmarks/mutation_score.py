@@ -418,6 +418,45 @@ HAND = (
         "not exercised: no test recording leaves a whole "
         "coil unexcited (markers left unexcited by the paper motion are tested)",
     ),
+    # live.chunked (mchunk)
+    (
+        "maghand.live.chunked.x__worker_estimator",
+        "copy.copy(h.refined)",
+        "equivalent: the pristine copy is only deep-copied from; the original it shares state with is replaced at once",
+    ),
+    (
+        "maghand.live.chunked.x__worker_estimator",
+        "copy.copy(h.consistency)",
+        "equivalent: the pristine copy is only deep-copied from; the original it shares state with is replaced at once",
+    ),
+    ("maghand.live.chunked.x_run_frames", "len(volts)), None)", "equivalent: the progress bar's label only"),
+    (
+        "maghand.live.chunked.x_run_frames",
+        "frame_records[:2]",
+        "equivalent: a spec builds a one-hand estimator: one record and one state a frame",
+    ),
+    (
+        "maghand.live.chunked.x_run_frames",
+        "filter_states()[:2]",
+        "equivalent: a spec builds a one-hand estimator: one record and one state a frame",
+    ),
+    ("maghand.live.chunked.x_run_frames", "estimate[:33]", "equivalent: a one-hand estimate is 32 values"),
+    ("maghand.live.chunked.x_run_frames", "is None) and False", "equivalent: None stored in a float array is NaN"),
+    (
+        "maghand.live.chunked.x_plan_chunks",
+        "if n < chunk_frames",
+        "equivalent: at n == chunk_frames the general plan is the same one chunk (0, 0, n, n)",
+    ),
+    (
+        "maghand.live.chunked.xǁChunkedJobǁassemble",
+        "np.zeros((1, 32))",
+        "equivalent: a seam of no frames (SEAM_FRAMES 0 only) is 0 either way",
+    ),
+    (
+        "maghand.live.chunked.xǁChunkedJobǁassemble",
+        "np.zeros((0, 33))",
+        "equivalent: a seam of no frames (SEAM_FRAMES 0 only) is 0 either way",
+    ),
 )
 
 

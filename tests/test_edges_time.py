@@ -1015,3 +1015,337 @@ def test_liblsl_is_configured_for_the_scope_in_a_file_of_its_own_removed_at_exit
     assert lsl.os.environ["LSLAPICFG"] == own and len(list(tmp_path.iterdir())) == 1 and len(registered) == 1
     with pytest.raises(OutputUnavailable, match="LSL scope 'planet' is not one of .*'machine'"):
         lsl.configure_liblsl("planet")
+
+
+# issue 39, mutmut live.chunked (mchunk)
+
+
+def distinct_volts() -> np.ndarray:
+    """N frames of one marker's 32 channels, each value its own (k x 1 mV, k the value's place), float32 as a
+    recording stores them."""
+    return (1e-3 * np.arange(N * 32).reshape(N, 1, 32)).astype(np.float32)
+
+
+class Spy(Recorder):
+    """A Recorder that keeps each frame's voltages and arrival time and the record it gave; its residual is None on
+    frames 0, 3, 6, 9 (else 0.5 k), its position deviation None on frames 0, 4, 8 (else k x 0.1 mm), its hand
+    ``left``; its tracking-filter states ``("states of", k)``."""
+
+    def __init__(self) -> None:
+        super().__init__(xs=0.01 * np.arange(N), valid=np.arange(N) % 5 != 2)
+        self.got: list = []
+        self.records: list = []
+
+    def estimate_frame(self, sequence: int, device_time_us: int, volts: np.ndarray, arrival_s: float) -> tuple:
+        k = len(self.calls)
+        records, pose, gap = super().estimate_frame(sequence, device_time_us, volts, arrival_s)
+        records[0].update(
+            residual=None if k % 3 == 0 else 0.5 * k,
+            position_std_m=None if k % 4 == 0 else 1e-4 * k,
+            hand="left",
+        )
+        self.got.append((volts, arrival_s))
+        self.records.append(records[0])
+        return records, pose, gap
+
+    def filter_states(self) -> list:
+        return [("states of", len(self.calls) - 1)]
+
+
+def test_run_frames_gives_each_frames_volts_as_float64_and_keeps_each_records_own_values(monkeypatch):
+    """Frame k's float32 voltages reach the estimator as float64 (the same values), with an arrival time read
+    then; the kept frames (2...) give their records' validity (booleans), residuals and deviations (NaN where the
+    record has None), the records themselves (no lag by default) and the last record's hand."""
+    live = Spy()
+    volts = distinct_volts()
+    before = time.monotonic()
+    out = chunked.run_frames(live, 7 + np.arange(N), 8333 * np.arange(N), volts, keep_from=2)  # type: ignore[arg-type]
+    after = time.monotonic()
+    assert live.calls == [(7 + k, 8333 * k) for k in range(N)] and len(live.got) == N
+    for k, (given, arrival_s) in enumerate(live.got):
+        assert given.dtype == np.float64 and np.array_equal(given, volts[k].astype(np.float64)), k
+        assert isinstance(arrival_s, float) and before <= arrival_s <= after
+    k = np.arange(2, N)
+    assert out["valid"].dtype == bool and out["valid"].tolist() == (k % 5 != 2).tolist()
+    assert out["residual"].dtype == np.float64 and out["position_std_m"].dtype == np.float64
+    np.testing.assert_array_equal(out["residual"], np.where(k % 3 == 0, np.nan, 0.5 * k))
+    np.testing.assert_array_equal(out["position_std_m"], np.where(k % 4 == 0, np.nan, 1e-4 * k))
+    assert out["hand"] == "left"
+    assert out["records"] == live.records[2:]  # the estimator's own records: no lag_frames, no smoothing
+
+
+def test_run_frames_gives_the_lag_each_frames_filter_states_and_no_lag_without_records(monkeypatch):
+    """With --lag 2 the fixed lag gets every frame's record with that frame's tracking-filter states (the warm-up
+    included) and gives the kept frames' records, smoothed where valid; without records (``records=False``) there
+    is no lag at all and no record."""
+    pushed_states: list = []
+
+    class SpyLag(chunked.FixedLag):
+        def push(self, records, states=None):
+            pushed_states.append(states)
+            return super().push(records, None)  # the Savitzky-Golay lag: the spy's states are labels only
+
+    monkeypatch.setattr(chunked, "FixedLag", SpyLag)
+    args = (7 + np.arange(N), 8333 * np.arange(N), distinct_volts())
+    assert chunked.run_frames(Spy(), *args, keep_from=2, records=False, lag=2)["records"] == []  # type: ignore[arg-type]
+    assert pushed_states == []
+    out = chunked.run_frames(Spy(), *args, keep_from=2, lag=2)  # type: ignore[arg-type]
+    assert pushed_states == [[("states of", k)] for k in range(N)]
+    assert [r["seq"] for r in out["records"]] == list(range(9, 7 + N))
+    # runs 3-6 and 8-11 (frames 2 and 7 invalid): each valid frame's window holds 3 or 4 frames, so smoothed
+    assert [r["lag_frames"] for r in out["records"]] == [0 if k % 5 == 2 else 2 for k in range(2, N)]
+
+
+def test_run_frames_of_no_kept_frames_gives_empty_estimates_and_no_hand():
+    """Three frames all warm-up, or none at all: empty estimates, no records, hand None (what assemble reads)."""
+    for n, keep_from in ((3, 3), (0, 0)):
+        out = chunked.run_frames(Recorder(), np.arange(n), np.arange(n), np.zeros((n, 1, 32)), keep_from=keep_from)  # type: ignore[arg-type]
+        assert out["pose"].shape == (0, 32) and out["valid"].shape == (0,) and out["records"] == []
+        assert out["hand"] is None
+
+
+def test_the_chunked_reader_gives_int64_counters_and_microseconds_and_names_a_missing_recording(tmp_path):
+    """A recording's uint32 frame counter and its device times come back as int64 (sequence, whole us); a path
+    with no file is a RecordingError saying there is no such recording file."""
+    from maghand.io.recording import RecordingError
+
+    rec = small_recording()
+    rec.extras["sequence"] = rec.extras["sequence"].astype(np.uint32)
+    sequence, device_us, _ = chunked.read_frames(save(rec, tmp_path / "r.h5"), 2, 5)
+    assert sequence.dtype == np.int64 and device_us.dtype == np.int64
+    assert sequence.tolist() == [9, 10, 11] and device_us.tolist() == [round((3.0 + k / 120) * 1e6) for k in (2, 3, 4)]
+    with pytest.raises(RecordingError, match="gone.h5: no such recording file"):
+        chunked.read_frames(tmp_path / "gone.h5", 0, 1)
+
+
+def test_a_recording_left_open_by_a_writer_that_died_in_swmr_mode_is_read(tmp_path):
+    """A streaming recorder killed with its file open (SWMR write, never closed): the plain open refuses the file,
+    the chunked reader reads it in SWMR mode (frame index as the counter, the recording's time 2 s + k x 10 ms)."""
+    import subprocess
+
+    import h5py
+
+    path = tmp_path / "open.h5"
+    writer = (
+        "import os, sys, h5py, numpy as np\n"
+        "f = h5py.File(sys.argv[1], 'w', libver='latest')\n"
+        "f.create_dataset('voltages', data=np.ones((3, 1, 32), np.float32))\n"
+        "f.create_dataset('time', data=2.0 + np.arange(3) / 100)\n"
+        "f.swmr_mode = True\n"
+        "f.flush()\n"
+        "os._exit(0)\n"
+    )
+    subprocess.run([sys.executable, "-c", writer, str(path)], check=True, timeout=60)
+    with pytest.raises(OSError, match="already open for write"):
+        h5py.File(path, "r")
+    sequence, device_us, volts = chunked.read_frames(path, 0, 3)
+    assert sequence.tolist() == [0, 1, 2] and device_us.tolist() == [2_000_000, 2_010_000, 2_020_000]
+    assert volts.shape == (3, 1, 32)
+
+
+def test_the_starts_choice_reads_the_first_frames_as_recorded_and_no_more_than_decide_frames(monkeypatch, tmp_path):
+    """The choice runs the spec's own estimator (no choice carried) on frames 0... of the recording (frame index
+    and the recording's times in us where it has no counter or device times, the voltages as float64): at most
+    min(n_frames, DECIDE_FRAMES) frames (6 of 12, then 7 of 12 with DECIDE_FRAMES 20), so a size that settles after
+    frame 8 is no choice; read 9 frames it is (phase 40: the counter 48 after 8 frames). A one-side estimator and
+    the network alone choose nothing and read nothing."""
+    rec = small_recording(device=False, sequence=False)
+    rec.voltages = distinct_volts()
+    path = save(rec, tmp_path / "bare.h5")
+    hypothesis = SimpleNamespace(frame_count=40)
+    refined = SimpleNamespace(side="right", scale=0.95, hypotheses={("right", 0.95): hypothesis}, size_settled=False)
+    seen: list = []
+
+    def estimate_frame(sequence, device_us, volts, arrival_s):
+        seen.append((sequence, device_us, volts, arrival_s))
+        hypothesis.frame_count += 1
+        refined.size_settled = len(seen) >= 8
+        return [], None, None
+
+    live = SimpleNamespace(hands=[SimpleNamespace(refined=refined)], estimate_frame=estimate_frame)
+    asked: list = []
+    monkeypatch.setattr(chunked, "_worker_estimator", lambda spec, carried: asked.append((spec, carried)) or live)
+    monkeypatch.setattr(chunked, "DECIDE_FRAMES", 6)
+    before = time.monotonic()
+    assert chunked.decide_hand("the spec", path, N) is None  # type: ignore[arg-type]
+    assert asked == [("the spec", None)] and len(seen) == 6
+    for k, (sequence, device_us, volts, arrival_s) in enumerate(seen):
+        assert (sequence, device_us) == (k, round((3.5 + k / 120) * 1e6)), k
+        assert volts.dtype == np.float64 and np.array_equal(volts, rec.voltages[k].astype(np.float64)), k
+        assert isinstance(arrival_s, float) and before <= arrival_s <= time.monotonic()
+    monkeypatch.setattr(chunked, "DECIDE_FRAMES", 20)
+    seen.clear()
+    assert chunked.decide_hand("the spec", path, 7) is None and len(seen) == 7  # type: ignore[arg-type]
+    seen.clear()
+    hypothesis.frame_count = 40
+    assert chunked.decide_hand("the spec", path, 9) == chunked.Carried("right", 0.95, 40, 8)  # type: ignore[arg-type]
+    seen.clear()
+    for one in (SimpleNamespace(frame_count=0), None):  # one side and size given; the network alone
+        live.hands[0].refined = one
+        assert chunked.decide_hand("the spec", path, N) is None and seen == []  # type: ignore[arg-type]
+
+
+class WorkerLive(FakeLive):
+    """A FakeLive for many frames, of 3 markers, that runs in ``numpy``, whose trackers hold lists (changed in
+    place by a chunk)."""
+
+    def __init__(self, models: dict, **kwargs: Any) -> None:
+        super().__init__(models, **kwargs)
+        self.xs, self.valid = np.zeros(100), np.ones(100, bool)
+        self.n_markers = 3
+        self.hands[0].runtime = SimpleNamespace(name="numpy")
+        self.hands[0].refined.seen = []
+        self.hands[0].consistency.seen = []
+
+
+class NetworkLive(WorkerLive):
+    """The network alone: no refined estimator."""
+
+    def __init__(self, models: dict, **kwargs: Any) -> None:
+        super().__init__(models, **kwargs)
+        self.hands[0].refined = None
+
+
+class ChoosingLive(WorkerLive):
+    """A refined estimator that chooses the side and size itself (it has hypotheses)."""
+
+    def __init__(self, models: dict, **kwargs: Any) -> None:
+        super().__init__(models, **kwargs)
+        self.hands[0].refined = SimpleNamespace(hypotheses={}, frame_count=0)
+
+
+def test_check_run_resolves_the_runtime_and_its_chunks_reuse_the_estimator_each_as_new_each_thread_its_own(
+    fake_live, monkeypatch
+):
+    """check_run(spec): the markers and the runtime ``auto`` resolved to; the chunks' spec (that runtime named)
+    finds the same estimator, built once; one for each carried side and size (not phase). What a chunk changed in
+    place in its trackers is gone for the next; forget_built() builds anew; another thread (a threaded Dask worker)
+    builds its own."""
+    import threading
+    from dataclasses import replace
+    from pathlib import Path
+
+    monkeypatch.setattr(chunked, "LiveEstimator", WorkerLive)
+    spec = chunked.EstimatorSpec(Path("m"))
+    assert chunked.check_run(spec) == (3, "numpy")
+    live = chunked._worker_estimator(spec, None)
+    assert chunked._worker_estimator(replace(spec, runtime="numpy"), None) is live
+    live.hands[0].refined.seen.append("a chunk")
+    live.hands[0].consistency.seen.append("a chunk")
+    again = chunked._worker_estimator(spec, None)
+    assert again is live and again.hands[0].refined.seen == [] and again.hands[0].consistency.seen == []
+    small = chunked._worker_estimator(spec, chunked.Carried("left", 1.1, 0))
+    large = chunked._worker_estimator(spec, chunked.Carried("left", 1.2, 0))  # another recording's size
+    assert large is not small and (small.kwargs["hand_scale"], large.kwargs["hand_scale"]) == (1.1, 1.2)
+    assert chunked._worker_estimator(spec, chunked.Carried("left", 1.1, 9, 40)) is small  # its phase: no new one
+    chunked.forget_built()
+    assert chunked._worker_estimator(spec, None) is not live
+    other: list = []
+    thread = threading.Thread(target=lambda: other.append(chunked._worker_estimator(spec, None)))
+    thread.start()
+    thread.join()
+    assert len(other) == 1 and isinstance(other[0], WorkerLive) and other[0] is not live
+
+
+def test_a_span_from_frame_0_is_the_sequential_pass_even_given_the_choice_and_one_from_frame_1_carries_it(
+    fake_live, monkeypatch, tmp_path
+):
+    """A span from frame 0 (a warm-up moved to the start) runs the spec's own estimator, its counter as built,
+    though given the choice; from frame 1 the carried side's, its counter 1 + the phase (5). Its records by
+    default are the estimator's own (no lag); ``records`` and ``lag`` reach the frames. The network alone, and an
+    estimator choosing itself, get no counter set."""
+    path = save(small_recording(), tmp_path / "r.h5")
+    spec = chunked.EstimatorSpec(tmp_path / "m")
+    carried = chunked.Carried("left", 1.1, 5)
+    monkeypatch.setattr(chunked, "LiveEstimator", WorkerLive)
+    plain, left = chunked._worker_estimator(spec, None), chunked._worker_estimator(spec, carried)
+    out = chunked.estimate_span(spec, path, 0, 2, 6, carried)
+    assert [seq for seq, _ in plain.calls] == list(range(7, 13)) and left.calls == []
+    assert plain.hands[0].refined.frame_count == 0
+    assert [r["seq"] for r in out["records"]] == list(range(9, 13)) and all(
+        "lag_frames" not in r for r in out["records"]
+    )
+    chunked.estimate_span(spec, path, 1, 2, 6, carried)
+    assert [seq for seq, _ in left.calls] == list(range(8, 13)) and left.hands[0].refined.frame_count == 6
+    assert chunked.estimate_span(spec, path, 1, 2, 6, carried, records=False)["records"] == []
+    lagged = chunked.estimate_span(spec, path, 1, 2, 6, carried, records=True, lag=2)["records"]
+    assert [r["seq"] for r in lagged] == list(range(9, 13)) and [r["lag_frames"] for r in lagged] == [2] * 4
+    for kind in (NetworkLive, ChoosingLive):
+        monkeypatch.setattr(chunked, "LiveEstimator", kind)
+        monkeypatch.setattr(chunked._BUILT, "cache", {})
+        for first in (0, 3):
+            assert chunked.estimate_span(spec, path, first, 4, 6, None)["pose"].shape == (2, 32)
+        refined = chunked._worker_estimator(spec, None).hands[0].refined
+        assert refined is None or refined.frame_count == 0, kind
+
+
+def test_a_recording_of_a_chunks_length_or_none_is_one_chunk_from_frame_0():
+    assert chunked.plan_chunks(100, 100, 30, seam=5) == [chunked.Chunk(0, 0, 100, 100)]
+    assert chunked.plan_chunks(0) == [chunked.Chunk(0, 0, 0, 0)]
+
+
+def test_a_two_chunk_job_asks_the_choice_of_its_recording_and_reports_a_seam_under_a_degree():
+    """150 frames in chunks of 100, warm-up 10: the choice asked of (spec, path, 150) and given to chunk 2; no
+    lag by default; the chunks' firsts 0 and 90 apart make the 24 seam frames differ by 90 um of palm and
+    0.9 degrees of finger (chunk_pose)."""
+    calls: list = []
+    carried = chunked.Carried("left", 1.1, 5)
+    out = chunked.ChunkedJob(fake_submit(calls, carried), "spec", "r.h5", 150, chunk_frames=100, warmup=10).assemble()  # type: ignore[arg-type]
+    assert calls[1] == ("decide_hand", ("spec", "r.h5", 150))
+    spans = [args for name, args in calls if name == "estimate_span"]
+    assert [a[2:6] for a in spans] == [(0, 0, 124, None), (90, 100, 150, carried)]
+    assert [(a[0], a[1], a[6], a[7]) for a in spans] == [("spec", "r.h5", True, 0)] * 2
+    assert out["seam_position_m"] == pytest.approx(90e-6, abs=1e-12)
+    assert out["seam_angle_deg"] == pytest.approx(0.9, abs=1e-9)
+
+
+def test_a_warmup_from_the_frame_the_size_settled_at_stays_there_and_a_seam_of_no_frames_is_0(monkeypatch):
+    """Settled at frame 150: the warm-up from 150 starts there (only one from before it moves to 0). With no
+    seam frames (SEAM_FRAMES 0) each chunk ends at its own end and the seams are 0."""
+    calls: list = []
+    carried = chunked.Carried("left", 1.1, 5, settled_at=150)
+    chunked.ChunkedJob(fake_submit(calls, carried), None, "r.h5", 400, chunk_frames=100, warmup=50).assemble()  # type: ignore[arg-type]
+    assert [args[2] for name, args in calls if name == "estimate_span"] == [0, 0, 150, 250]
+    monkeypatch.setattr(chunked, "SEAM_FRAMES", 0)
+    calls = []
+    out = chunked.ChunkedJob(fake_submit(calls), None, "r.h5", 250, chunk_frames=100, warmup=10).assemble()  # type: ignore[arg-type]
+    assert [args[4] for name, args in calls if name == "estimate_span"] == [100, 200, 250]
+    assert out["seam_position_m"] == 0.0 and out["seam_angle_deg"] == 0.0 and len(out["pose"]) == 250
+
+
+def test_the_seam_is_the_largest_difference_over_seams_and_frames_nan_aside_and_the_hand_the_last_chunks():
+    """250 frames in chunks of 100 (warm-up 10): chunk c gives frame k palm x 1 mm k + a_c (k mod 3) and fingers
+    0.1 k + b_c (k mod 3) degrees (a = 0, 10, 50 um; b = 0, 0.35, 0.45 degrees), so two chunks differ on a seam
+    frame by (k mod 3) times their a's and b's difference: at most 2 x 40 um (the second seam) and 2 x 0.35
+    degrees (the first), each measured on its own (the quaternions, 0.9 apart, in neither); a NaN frame in a seam
+    is left aside. The hand is the last chunk's; launch() before assemble() submits each chunk once."""
+    a, b, hands = (
+        {0: 0.0, 100: 1e-5, 200: 5e-5},
+        {0: 0.0, 100: 0.35, 200: 0.45},
+        {0: "right", 100: "right", 200: "left"},
+    )
+    calls: list = []
+
+    def submit(fn, *args):
+        calls.append(fn.__name__)
+        if fn is chunked.decide_hand:
+            return Done(None)
+        _, _, first, start, stop, *_ = args
+        k = np.arange(start, stop)
+        pose = np.zeros((len(k), 32))
+        pose[:, 0] = 0.001 * k + a[start] * (k % 3)
+        pose[:, 7:] = (0.1 * k + b[start] * (k % 3))[:, None]
+        pose[:, 3] = 0.9 * start / 100  # the quaternion: in neither seam
+        pose[(k == 104) & (start == 0)] = np.nan  # a lost frame on the first seam, in the first chunk's estimate
+        part = {"pose": pose, "valid": np.ones(len(k), bool), "residual": np.zeros(len(k))}
+        return Done({**part, "position_std_m": np.zeros(len(k)), "records": [], "hand": hands[start]})
+
+    job = chunked.ChunkedJob(submit, None, "r.h5", 250, chunk_frames=100, warmup=10)  # type: ignore[arg-type]
+    job.launch()
+    out = job.assemble()
+    assert calls.count("estimate_span") == 3 and calls.count("decide_hand") == 1
+    assert out["seam_position_m"] == pytest.approx(2 * 4e-5, abs=1e-15)
+    assert out["seam_angle_deg"] == pytest.approx(2 * 0.35, abs=1e-12)
+    assert out["hand"] == "left"
+    k = np.arange(250)
+    np.testing.assert_allclose(out["pose"][:, 0], 0.001 * k + np.repeat([0.0, 1e-5, 5e-5], [100, 100, 50]) * (k % 3))
