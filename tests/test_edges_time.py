@@ -1273,10 +1273,11 @@ def test_a_span_from_frame_0_is_the_sequential_pass_even_given_the_choice_and_on
     for kind in (NetworkLive, ChoosingLive):
         monkeypatch.setattr(chunked, "LiveEstimator", kind)
         monkeypatch.setattr(chunked._BUILT, "cache", {})
+        live = chunked._worker_estimator(spec, None)  # the estimator (cached) the spans run on
         for first in (0, 3):
             assert chunked.estimate_span(spec, path, first, 4, 6, None)["pose"].shape == (2, 32)
-        refined = chunked._worker_estimator(spec, None).hands[0].refined
-        assert refined is None or refined.frame_count == 0, kind
+            refined = live.hands[0].refined  # the span's own trackers
+            assert refined is None or refined.frame_count == 0, (kind, first)
 
 
 def test_a_recording_of_a_chunks_length_or_none_is_one_chunk_from_frame_0():
