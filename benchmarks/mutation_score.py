@@ -492,6 +492,7 @@ HAND = (
         "maghand.exports.c3d.x_check_c3d_size",
         "else 1",
         "equivalent: a data start of 0 or 1 are both refused (< 2)",
+    ),
     # live.chunked (mchunk)
     (
         "maghand.live.chunked.x__worker_estimator",
