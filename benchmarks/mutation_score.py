@@ -418,6 +418,86 @@ HAND = (
         "not exercised: no test recording leaves a whole "
         "coil unexcited (markers left unexcited by the paper motion are tested)",
     ),
+    # io/clock, io/timeline, io/streaming (mclock)
+    (
+        "maghand.io.clock.xǁDeviceClockǁ__init__",
+        "_line = (1.0, 0.0, 0.0)",
+        "equivalent: a flat line at lag 0 is 0 wherever it is anchored",
+    ),
+    (
+        "maghand.io.clock.xǁDeviceClockǁ__init__",
+        '_last_lag: float | None = ""',
+        "equivalent: read only once offset_s is set, when the first sample has set it",
+    ),
+    (
+        "maghand.io.clock.xǁDeviceClockǁmap",
+        "device_time_s / self.bucket_s",
+        "equivalent: device clocks count up from their start (times >= 0), where truncation and floor agree",
+    ),
+    (
+        "maghand.io.clock.xǁDeviceClockǁmap",
+        "lag <= buckets[-1][2]",
+        "equivalent: a tie: of two samples of one bucket with exactly the same lag either is its fastest",
+    ),
+    ("maghand.io.clock.x__envelope", "line[2] >= 0", "equivalent: a zero slope is never held (|0| <= max_slope)"),
+    (
+        "maghand.io.clock.x__hull_edge",
+        "hull[-1], p) < 0",
+        "equivalent: exactly collinear hull points (measure zero with real arrivals) give the same line; only "
+        "which two of them count as its supports changes",
+    ),
+    (
+        "maghand.io.clock.x__hull_edge",
+        "<= b[0]), None)",
+        "not reached: the lower hull runs from the first point to the last, so one edge spans the mean time",
+    ),
+    ("maghand.io.clock.x__hull_edge", "<= b[0]), )", "not reached: as above, one hull edge spans the mean time"),
+    ("maghand.io.clock.x__hull_edge", "(hull[1], hull[1])", "not reached: as above, one hull edge spans the mean time"),
+    (
+        "maghand.io.clock.x__hull_edge",
+        "a[0] < mean_x",
+        "equivalent: the mean time is the first point's only if every time is (one sample per bucket: never)",
+    ),
+    (
+        "maghand.io.clock.x__hull_edge",
+        "mean_x < b[0]",
+        "equivalent: a mean time exactly on a hull vertex: both edges touch it, as close on average (a tie)",
+    ),
+    (
+        "maghand.io.clock.x_enable_kernel_timestamps",
+        "SO_TIMESTAMPNS, 2)",
+        "equivalent: the kernel reads any nonzero value of the option as on",
+    ),
+    (
+        "maghand.io.clock.x_recv_with_age",
+        "bufsize: int = 65537",
+        "equivalent: a UDP datagram is at most 65507 bytes: either buffer takes it whole",
+    ),
+    (
+        "maghand.io.clock.x_recv_with_age",
+        "recvmsg(bufsize, 65)",
+        "equivalent: the one time stamp message needs CMSG_SPACE(16) = 32 bytes: 64 or 65 hold it",
+    ),
+    (
+        "maghand.io.streaming.xǁStreamingRecordingWriterǁ__init__",
+        "chunks=None",
+        "equivalent: storage layout only: h5py chunks a resizable dataset itself, the same frames read back",
+    ),
+    (
+        "maghand.io.streaming.xǁStreamingRecordingWriterǁ__init__",
+        "chunks=(257",
+        "equivalent: storage layout only (the chunk's length), the same frames read back",
+    ),
+    (
+        "maghand.io.streaming.xǁStreamingRecordingWriterǁ__init____mutmut_59",
+        ")",
+        "equivalent: the chunks argument dropped: storage layout only, h5py chunks a resizable dataset itself",
+    ),
+    (
+        "maghand.io.timeline.x_counted_slots",
+        "SEQUENCE_MODULUS / 2",
+        "equivalent: 2**32 / 2 is 2**31 exactly: integer steps compare alike",
+    ),
 )
 
 

@@ -1015,3 +1015,364 @@ def test_liblsl_is_configured_for_the_scope_in_a_file_of_its_own_removed_at_exit
     assert lsl.os.environ["LSLAPICFG"] == own and len(list(tmp_path.iterdir())) == 1 and len(registered) == 1
     with pytest.raises(OutputUnavailable, match="LSL scope 'planet' is not one of .*'machine'"):
         lsl.configure_liblsl("planet")
+
+
+# issue 39, mutmut io/clock, io/timeline, io/streaming (mclock)
+
+#: A binary-exact lag unit (s, ~1 ms): lags and device times of the clock tests below add without rounding.
+U = 2.0**-10
+
+
+def clock_fed(lags, **options):
+    """A DeviceClock fed one sample per 1 s bucket at device times 0.25, 1.25, ... s with these lags (s)."""
+    from maghand.io.clock import DeviceClock
+
+    clock = DeviceClock(bucket_s=0.5, **options)
+    for k, lag in enumerate(lags):
+        clock.map(0.25 + k, 0.25 + k + lag)
+    return clock
+
+
+def test_a_device_clock_before_any_sample_knows_nothing_and_then_the_fastest_so_far():
+    """Before any sample: no offset, no uncertainty, device times map onto themselves (offset 0, no drift). Then,
+    with fewer than min_buckets (default 4) buckets, the offset is the smallest lag so far (3, 1, 2 ms: 3, 1, 1 ms,
+    never the first or the newest) without uncertainty; at the fourth bucket the envelope has one."""
+    from maghand.io.clock import DeviceClock
+
+    clock = DeviceClock()
+    assert clock.offset_s is None and clock.uncertainty_s is None
+    assert clock.offset_at(3.0) == 0.0 and clock.offset_at(-7.0) == 0.0
+    offsets = []
+    for k, lag in enumerate((3 * U, 1 * U, 2 * U, 5 * U)):
+        clock.map(0.25 + k, 0.25 + k + lag)
+        offsets.append(clock.offset_s)
+        assert (clock.uncertainty_s is None) == (k < 3)
+    assert offsets[:3] == [3 * U, 1 * U, 1 * U]
+
+
+def test_the_default_clock_re_anchors_a_jump_beyond_1_s_and_says_by_how_much_the_device_time_jumped(caplog):
+    """Default jump_s 1 s: a device clock reset from 0.5 s to 0 while the host's advanced 1 s changes the lag
+    from 5 s to 6.5 s (1.5 s): re-anchored at once (mapped on its own lag, not the old 5 s) and warned of as
+    'device clock jumped by -1.500 s' (old envelope 5 s less the new lag 6.5 s: the device's time went back)."""
+    import logging
+
+    from maghand.io.clock import DeviceClock
+
+    clock = DeviceClock()
+    assert clock.map(0.5, 5.5) == 5.5
+    with caplog.at_level(logging.WARNING, logger="maghand"):
+        assert clock.map(0.0, 6.5) == 6.5
+    assert clock.jumps == 1 and clock.offset_s == 6.5
+    assert "device clock jumped by -1.500 s" in caplog.text
+
+
+def test_a_jump_needs_both_changes_beyond_jump_s_each_at_its_own_boundary():
+    """Samples within one bucket (the envelope stays the first's 5 s lag). A lag exactly jump_s (1 s) from the
+    previous sample's but 1.5 s above the envelope is no jump (a backlog), nor is one 1.25 s from the previous
+    but exactly jump_s above the envelope; and a fast sample 1.5 s below a long backlog (the receiver caught up)
+    but within jump_s of the envelope is none either: the mapping stays on the 5 s offset."""
+    from maghand.io.clock import DeviceClock
+
+    for lags in ((5.0, 5.5, 6.5), (5.0, 5.75, 6.5, 7.25, 6.0), (5.0, 5.75, 6.5, 5.0 + U)):
+        clock = DeviceClock(jump_s=1.0)
+        mapped = [clock.map(k / 16, k / 16 + lag) for k, lag in enumerate(lags)]
+        assert clock.jumps == 0 and clock.offset_s == 5.0, lags
+        assert mapped[-1] == (len(lags) - 1) / 16 + 5.0
+
+
+def test_a_bucket_exactly_window_s_old_is_kept_and_one_older_dropped():
+    """Default window 20 s (and StreamClock's): the fast sample (lag 5 s) at device time 0 still holds the
+    envelope for a sample at 20 s (lag 5.5 s: mapped at 20 + 5 s); a sample at 20.5 s opens a bucket that drops
+    it (the window is 20 s), and the envelope is 5.5 s."""
+    from maghand.io.clock import DeviceClock, StreamClock
+
+    device = DeviceClock()
+    assert [device.map(d, d + lag) for d, lag in ((0.0, 5.0), (20.0, 5.5), (20.5, 5.5))] == [5.0, 25.0, 26.0]
+    stream: StreamClock[int] = StreamClock(hold_s=0.0)
+    pushed = [stream.push(d, d + lag, k) for k, (d, lag) in enumerate(((0.0, 5.0), (20.0, 5.5), (20.5, 5.5)))]
+    assert pushed == [[(5.0, 0)], [(25.0, 1)], [(26.0, 2)]]
+
+
+def test_the_envelope_rests_on_the_lower_hull_below_a_slower_second_bucket():
+    """Lags 1, 10, 1, 1 ms (binary units): the slow second bucket is not on the lower hull; the envelope is the
+    1 ms line (offset 1 ms at the newest, below every sample). Without the two it rests on (the first and the
+    last), the 10 and 1 ms buckets give a line falling 9 ms/s, held at -1000 ppm through the 1 ms one at 2.25 s:
+    1 ms - 1e-3 s at 3.25 s, so the uncertainty is 1e-3 s."""
+    lags = [1 * U, 10 * U, 1 * U, 1 * U]
+    clock = clock_fed(lags)
+    assert clock.offset_s == pytest.approx(U, abs=1e-15)
+    assert all(clock.offset_at(0.25 + k) <= lag + 1e-15 for k, lag in enumerate(lags))
+    assert clock.uncertainty_s == pytest.approx(1e-3, abs=1e-12)
+
+
+def test_the_uncertainty_is_at_the_newest_sample_of_the_others_drift_bounded_envelope():
+    """Lags 10, 10, 1, 1, 20, 20 ms (binary units) at 0.25 ... 5.25 s: the envelope is the 1 ms pair's flat
+    line. Without them the others' hull edge under their mean time (1.25 s to 5.25 s) rises 2.5 ms/s, held at
+    1000 ppm through the 1.25 s bucket (10 ms): at the newest, 5.25 s, it is 10 ms + 4 ms; the uncertainty is
+    that less 1 ms (not taken at an older bucket's time, nor with the others' drift unbounded)."""
+    clock = clock_fed([10 * U, 10 * U, 1 * U, 1 * U, 20 * U, 20 * U])
+    assert clock.offset_s == pytest.approx(U, abs=1e-15)
+    assert clock.uncertainty_s == pytest.approx(10 * U + 4e-3 - U, abs=1e-12)
+
+
+def test_a_drift_exactly_at_the_bound_is_followed_on_its_two_samples():
+    """max_drift 1 unit/s and lags 5, 1, 2, 8 units: the hull edge under the mean time (1.25 s to 2.25 s) rises
+    exactly at the bound, so it is the envelope as it is, resting on both (held, it would rest on one): without
+    them the first and last give a line rising 1 unit/s, 8 units at the newest against the envelope's 3:
+    uncertainty 5 units."""
+    clock = clock_fed([5 * U, 1 * U, 2 * U, 8 * U], max_drift=U)
+    assert clock.offset_s == pytest.approx(3 * U, abs=1e-15)
+    assert clock.uncertainty_s == pytest.approx(5 * U, abs=1e-15)
+
+
+def test_with_three_buckets_the_one_left_gives_a_flat_line():
+    """min_buckets 3, lags 1, 5, 1 units: the envelope rests on the two 1-unit buckets; the one left (5 units,
+    at 1.25 s) is a flat line, not one held at the drift bound: uncertainty 4 units at the newest."""
+    three = clock_fed([1 * U, 5 * U, 1 * U], min_buckets=3)
+    assert three.offset_s == pytest.approx(U, abs=1e-15) and three.uncertainty_s == pytest.approx(4 * U, abs=1e-15)
+
+
+def test_with_two_buckets_both_on_the_envelope_there_is_no_uncertainty():
+    """min_buckets 2 with two buckets on a flat line: the envelope rests on both and nothing is left to move it:
+    the offset, no uncertainty (it divided by zero: an empty set of others has no mean time)."""
+    two = clock_fed([2 * U, 2 * U], min_buckets=2)
+    assert two.offset_s == pytest.approx(2 * U, abs=1e-15) and two.uncertainty_s is None
+
+
+def test_the_stream_clocks_default_hold_is_150_ms_from_the_first_arrival():
+    """StreamClock(): samples 50 ms apart from arrival 0 are held until the one 0.15 s after the first (below the
+    client's 0.25 s staleness limit), which releases all four."""
+    from maghand.io.clock import StreamClock
+
+    clock: StreamClock[int] = StreamClock()
+    out = [clock.push(k * 0.05, k * 0.05, k) for k in range(4)]
+    assert [len(o) for o in out] == [0, 0, 0, 4] and [p for _, p in out[-1]] == [0, 1, 2, 3]
+
+
+def test_the_host_clock_is_the_monotonic_clock_and_the_round_trip_keeps_the_last_32_exchanges():
+    """HostClock() adds nothing to time.monotonic(); RoundTripOffset() uses its fastest exchange (offset 5 s,
+    0.2 ms) while it is among the last 32 and forgets it at the 33rd after it."""
+    from maghand.io.clock import HostClock, RoundTripOffset
+
+    before = time.monotonic()
+    assert before <= HostClock().now() <= time.monotonic()
+    est = RoundTripOffset()
+    est.add(0.0, 5.0001, 0.0002)
+    for k in range(1, 32):
+        est.add(float(k), k + 5.002, k + 0.002)  # offset 5.001 s, 2 ms round trip
+    assert est.offset_s == pytest.approx(5.0, abs=1e-12)
+    est.add(32.0, 37.002, 32.002)
+    assert est.offset_s == pytest.approx(5.001, abs=1e-9) and est.uncertainty_s == pytest.approx(1e-3, abs=1e-9)
+
+
+class Socket:
+    """A socket stand-in: setsockopt recorded (or refused with OSError), recvmsg giving one datagram with
+    ``ancillary`` and the buffer sizes it was asked for recorded, anything else a plain attribute."""
+
+    def __init__(self, ancillary=(), refuse=False):
+        self.ancillary, self.refuse, self.options, self.asked = list(ancillary), refuse, [], []
+        self.timeout = 0.1
+
+    def setsockopt(self, *args):
+        if self.refuse:
+            raise OSError("not supported")
+        self.options.append(args)
+
+    def recvmsg(self, bufsize, ancbufsize):
+        self.asked.append(bufsize)
+        return b"frame", self.ancillary, 0, ("127.0.0.1", 1511)
+
+    def fileno(self):
+        return 42
+
+
+def kernel_stamp(age_s: float, pad: int = 0) -> bytes:
+    """SO_TIMESTAMPNS's payload for a datagram stamped ``age_s`` before now (seconds, nanoseconds), padded."""
+    import struct
+
+    stamp = time.time() - age_s
+    return struct.pack("qq", int(stamp), int((stamp - int(stamp)) * 1e9)) + bytes(pad)
+
+
+def test_the_kernel_stamp_is_the_sockets_own_message_and_other_messages_are_not_read_as_one():
+    """Ancillary messages of another level (IP) or of another kind at the socket level, each 16 bytes of a
+    time 1000 s ago, come before the kernel's stamp of 0.25 s ago (padded to 24 bytes): the age is 0.25 s."""
+    import socket
+
+    from maghand.io.clock import SO_TIMESTAMPNS, recv_with_age
+
+    old = kernel_stamp(1000.0)
+    ancillary = [
+        (socket.IPPROTO_IP, SO_TIMESTAMPNS, old),
+        (socket.SOL_SOCKET, SO_TIMESTAMPNS + 1, old),
+        (socket.SOL_SOCKET, SO_TIMESTAMPNS, kernel_stamp(0.25, pad=8)),
+    ]
+    start = time.time()
+    _, _, age = recv_with_age(Socket(ancillary))
+    assert 0.25 - 1e-6 <= age <= 0.25 + (time.time() - start) + 1e-6
+
+
+def test_kernel_stamps_are_asked_for_on_linux_only_and_a_refusal_is_no_stamp(monkeypatch):
+    """On Linux the socket is asked for SO_TIMESTAMPNS (stamped True); a socket that refuses it (OSError) is not
+    stamped; elsewhere the socket is not asked (False)."""
+    from maghand.io import clock as module
+    from maghand.io.clock import SO_TIMESTAMPNS, KernelStampedSocket, enable_kernel_timestamps
+
+    monkeypatch.setattr(module, "sys", SimpleNamespace(platform="linux"))
+    accepting = Socket()
+    assert KernelStampedSocket(accepting).stamped is True and accepting.options[0][1] == SO_TIMESTAMPNS
+    assert KernelStampedSocket(Socket(refuse=True)).stamped is False
+    assert enable_kernel_timestamps(Socket(refuse=True)) is False
+    monkeypatch.setattr(module, "sys", SimpleNamespace(platform="darwin"))
+    elsewhere = Socket()
+    assert enable_kernel_timestamps(elsewhere) is False and elsewhere.options == []
+
+
+def test_the_stamped_socket_reads_with_the_callers_buffer_and_orders_reads_from_the_first(monkeypatch):
+    """Unread, a wrapped socket has no arrival (nan) and comes before any read one; natnet's buffer size reaches
+    recvmsg; the socket's other attributes are the socket's; with the process's first read on the second of two
+    sockets, that one is the latest read."""
+    import itertools
+    import math
+
+    from maghand.io import clock as module
+    from maghand.io.clock import KernelStampedSocket
+
+    monkeypatch.setattr(module, "_READ_ORDER", itertools.count(1))
+    command, data = Socket(), Socket([])
+    wrapped = [KernelStampedSocket(command, clock=lambda: 10.0), KernelStampedSocket(data, clock=lambda: 10.0)]
+    assert math.isnan(wrapped[0].last_arrival) and wrapped[0].read_count == 0
+    assert wrapped[1].recvfrom(32768) == (b"frame", ("127.0.0.1", 1511)) and data.asked == [32768]
+    assert max(wrapped, key=lambda sock: sock.read_count) is wrapped[1] and wrapped[1].last_arrival == 10.0
+    assert wrapped[0].fileno() == 42 and wrapped[0].timeout == 0.1
+
+
+# -- maghand.io.timeline: the grid's own functions on both sides of each refusal (mclock) --
+
+
+def test_regular_times_give_the_span_over_whole_steps_from_the_first_time_and_integer_slots():
+    """Times from 5 s every 10 ms with frame 3 lost: period 10 ms (span 50 ms over 5 steps), slots 0 1 2 4 5 as
+    integers (they index the grid); steps of 10, 10, 11, 11, 11 ms: the span from the first time over 5 steps
+    (10.6 ms, not the 11 ms median); two frames are enough; one frame, a time that is not finite, or a repeated
+    time is no grid."""
+    from maghand.io.timeline import regular
+
+    period, slots = regular(5.0 + np.r_[0, 1, 2, 4, 5] * 0.01)
+    assert period == pytest.approx(0.01, abs=1e-12) and list(slots) == [0, 1, 2, 4, 5]
+    assert np.issubdtype(slots.dtype, np.integer)
+    steps = np.r_[0.0, 0.010, 0.010, 0.011, 0.011, 0.011]  # a clock of 10 and 11 ms steps: its mean, not median
+    assert regular(5.0 + np.cumsum(steps))[0] == pytest.approx(0.053 / 5, abs=1e-12)
+    two = regular(np.array([5.0, 5.01]))
+    assert two is not None and two[0] == pytest.approx(0.01, abs=1e-12) and list(two[1]) == [0, 1]
+    for times in ([5.0], [5.0, np.nan, 5.02], [5.0, 5.01, np.inf], [5.0, 5.01, 5.01, 5.02]):
+        assert regular(np.array(times)) is None, times
+
+
+def test_a_counter_counts_its_steps_across_the_wrap_and_a_repeat_or_a_run_back_is_no_count():
+    """Counter 7 8 10: slots 0 1 3; wrapping (2^32-2, 2^32-1, 0, 2): 0 1 2 4; a forward step of 2^31-1 is a
+    count, one of 2^31 (half the modulus: as likely a run back) is not, nor a repeat or a step back."""
+    from maghand.io.timeline import counted_slots
+
+    assert list(counted_slots(np.array([7, 8, 10]))) == [0, 1, 3]
+    assert list(counted_slots(np.array([2**32 - 2, 2**32 - 1, 0, 2]))) == [0, 1, 2, 4]
+    assert list(counted_slots(np.array([0, 2**31 - 1]))) == [0, 2**31 - 1]
+    for sequence in ([0, 2**31], [5, 6, 6], [5, 4], [9, 10, 3]):
+        assert counted_slots(np.array(sequence)) is None, sequence
+
+
+def test_the_median_period_is_kept_at_exactly_half_a_frame_of_drift():
+    """Steps 1, 1, 1, 1.5 (units of 1/128 s) on slots 0..4: the median (1/128 s) puts the last slot exactly half
+    a frame before the span's end (4.5 against 4): kept; a hair more and it would be the span over the slots."""
+    from maghand.io.timeline import device_period
+
+    device = np.r_[0.0, np.cumsum([1.0, 1.0, 1.0, 1.5])] / 128
+    assert device_period(device, np.arange(5)) == 1 / 128
+    device[-1] += 1e-9
+    assert device_period(device, np.arange(5)) == pytest.approx(device[-1] / 4, abs=1e-15)
+
+
+def test_the_counter_not_the_stamps_gives_the_slots():
+    """A counter 100..103, 105, 106 (frame 104 lost) and stamps 0, 10, 20, 24, 50, 60 ms (one 6 ms early): the
+    stamps are no grid (20 and 24 ms share a slot), the counter is: slots 0 1 2 3 5 6, period the 10 ms median
+    (6 x 10 ms is the span), 7 slots; an empty slot holds the fill."""
+    device = np.r_[0.0, 0.010, 0.020, 0.024, 0.050, 0.060]
+    frames = timeline_of(np.arange(6) * 0.02, device, np.r_[100:104, 105, 106])
+    assert list(frames.slots) == [0, 1, 2, 3, 5, 6] and frames.n_slots == 7
+    assert frames.period_s == pytest.approx(0.010, abs=1e-12)
+    assert list(frames.on_grid(np.arange(6), -1)) == [0, 1, 2, 3, -1, 4, 5]
+
+
+def test_host_times_two_frames_give_their_step_and_times_that_end_where_they_began_no_rate():
+    """Without device times, two frames 0.5 s apart give a 0.5 s period, one slot each; times that do not end
+    after they began (repeated, or back at the start) are refused naming the cause."""
+    from maghand.io.timeline import TimelineError
+
+    frames = timeline_of(np.array([2.0, 2.5]))
+    assert frames.source == "host" and frames.period_s == 0.5 and list(frames.slots) == [0, 1]
+    for host in ([1.0, 1.0], [2.0, 1.5], [0.0, 0.5, 0.0]):
+        with pytest.raises(TimelineError, match="fewer than two frames with increasing times"):
+            timeline_of(np.array(host))
+
+
+def test_values_on_the_grid_keep_their_own_type_and_the_gaps_hold_the_fill():
+    """Slots 0 1 3: valid flags with False stay booleans (False in the gap); poses with 0.0 keep their values,
+    0.0 in the gap; fractional values with an integer fill -1 are not truncated to integers; counts with a nan fill
+    become floats, nan in the gap."""
+    from maghand.io.timeline import Timeline
+
+    frames = Timeline(np.r_[0.0, 0.1, 0.3], 0.1, np.array([0, 1, 3]), "device")
+    valid = frames.on_grid(np.array([True, True, True]), False)
+    assert valid.dtype == bool and list(valid) == [True, True, False, True]
+    np.testing.assert_array_equal(frames.on_grid(np.array([[0.5], [1.5], [2.5]]), 0.0), [[0.5], [1.5], [0.0], [2.5]])
+    placed = frames.on_grid(np.array([0.25, 0.5, 0.75]), -1)
+    assert placed.dtype == float and list(placed) == [0.25, 0.5, -1.0, 0.75]
+    counts = frames.on_grid(np.array([7, 8, 9]), np.nan)
+    assert counts.dtype == float and np.isnan(counts[2]) and list(counts[[0, 1, 3]]) == [7.0, 8.0, 9.0]
+
+
+# -- maghand.io.streaming: its count, attributes and flush interval (mclock) --
+
+
+def test_the_streaming_writer_counts_every_flush_and_stores_a_mapping_attribute_as_json(tmp_path):
+    """Three frames flushed, then two: 5 written (not the last flush's 2); an attribute given at the start that is
+    a mapping (the calibration) reads back as that mapping."""
+    from maghand.io import recording
+    from maghand.io.streaming import StreamingRecordingWriter
+
+    attrs = {**STREAM_ATTRS_TIME, "calibration": {"gain": 2.0, "coils": [1, 2]}}
+    writer = StreamingRecordingWriter(tmp_path / "s.h5", 1, attrs, flush_interval_s=60.0)
+    pose = np.r_[np.zeros(6), 1.0, np.zeros(25)]
+    for batch in (range(3), range(3, 5)):
+        for k in batch:
+            writer.append(time=k / 10, voltages=np.zeros((1, 32)), pose=pose, valid=True)
+        writer.flush()
+    assert writer.frames_written == 5
+    writer.close()
+    rec = recording.load(tmp_path / "s.h5")
+    assert rec.n_frames == 5 and rec.attrs["calibration"] == {"gain": 2.0, "coils": [1, 2]}
+
+
+def test_the_streaming_writer_flushes_by_default_once_half_a_second_has_passed(tmp_path, monkeypatch):
+    """On a stand-in clock: a frame 0.25 s after the writer opened waits; at exactly 0.5 s (the default interval)
+    flush_if_due writes it."""
+    from maghand.io import streaming
+
+    now = [100.0]
+    monkeypatch.setattr(streaming, "time", SimpleNamespace(monotonic=lambda: now[0]))
+    writer = streaming.StreamingRecordingWriter(tmp_path / "s.h5", 1, STREAM_ATTRS_TIME)
+    now[0] = 100.25
+    writer.append(time=0.0, voltages=np.zeros((1, 32)), pose=np.r_[np.zeros(6), 1.0, np.zeros(25)], valid=True)
+    assert writer.frames_pending == 1
+    now[0] = 100.5
+    writer.flush_if_due()
+    assert writer.frames_pending == 0 and writer.frames_written == 1
+    writer.close()
+
+
+STREAM_ATTRS_TIME = {
+    "marker_frequencies_hz": [1e5],
+    "coil_pitch_m": 0.04,
+    "coil_radius_m": 0.015,
+    "source": "test",
+    "hand": "right",
+}

@@ -139,6 +139,9 @@ class DeviceClock:
             return
         self._line, support = _envelope(points, self.max_drift)
         others = [p for p in points if p not in support]
+        if not others:  # every bucket is one the envelope rests on (min_buckets 2): nothing to move it
+            self.uncertainty_s = None
+            return
         newest = points[-1][0]
         line, _ = _envelope(others, self.max_drift)
         self.uncertainty_s = abs(_at(line, newest) - _at(self._line, newest))
