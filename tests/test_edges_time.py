@@ -1094,15 +1094,15 @@ def test_a_bucket_exactly_window_s_old_is_kept_and_one_older_dropped():
 
 
 def test_the_envelope_rests_on_the_lower_hull_below_a_slower_second_bucket():
-    """Lags 1, 10, 1, 1 ms (binary units): the slow second bucket is not on the lower hull; the envelope is the
-    1 ms line (offset 1 ms at the newest, below every sample). Without the two it rests on (the first and the
-    last), the 10 and 1 ms buckets give a line falling 9 ms/s, held at -1000 ppm through the 1 ms one at 2.25 s:
-    1 ms - 1e-3 s at 3.25 s, so the uncertainty is 1e-3 s."""
-    lags = [1 * U, 10 * U, 1 * U, 1 * U]
+    """Lags 1, 10, 2, 1 ms (binary units): the slow second bucket is not on the lower hull; the envelope is the
+    1 ms line of the first and last (offset 1 ms at the newest, below every sample). Without those two, the 10 and
+    2 ms buckets give a line falling 8 ms/s, held at -1000 ppm through the 2 ms one at 2.25 s: 2 ms - 1e-3 s at
+    3.25 s, so the uncertainty is 1e-3 s less 1 ms (one unit)."""
+    lags = [1 * U, 10 * U, 2 * U, 1 * U]
     clock = clock_fed(lags)
     assert clock.offset_s == pytest.approx(U, abs=1e-15)
     assert all(clock.offset_at(0.25 + k) <= lag + 1e-15 for k, lag in enumerate(lags))
-    assert clock.uncertainty_s == pytest.approx(1e-3, abs=1e-12)
+    assert clock.uncertainty_s == pytest.approx(1e-3 - U, abs=1e-12)
 
 
 def test_the_uncertainty_is_at_the_newest_sample_of_the_others_drift_bounded_envelope():
