@@ -61,12 +61,40 @@ def test_a_planted_unit_is_recovered_without_truth(session):
     background_error = np.abs(result.profile.background_v - unit.background_v) / model.noise_v
     assert np.median(background_error) < 0.7  # the planted background is 2 sigma: recovered to a fraction
     assert result.report["reduced_chi2"] < 1.5 and result.report["unexcited_coils"] == []
+    # a unit without resonance effects (the frames built without them): no quality factor is taken for it
+    assert result.profile.quality_factor == 0 and not result.profile.mutual_coupling
+    assert result.report["quality_factor"] == 0 and set(result.report["quality_factor_chi2"]) >= {"0", "100"}
     se = np.array(result.profile.uncertainty["marker_gains"], dtype=float)
     z = (result.profile.marker_gains - unit.marker_gains * geo) / se
     assert np.all(np.isfinite(se)) and np.max(np.abs(z)) < 5  # stated uncertainties cover the actual errors
     palm = np.linalg.norm(result.poses[:, :3] - poses[result.frames, :3], axis=1)
     start = np.linalg.norm(rough_starts(poses, 3)[result.frames, :3] - poses[result.frames, :3], axis=1)
     assert np.median(palm) < 0.6 * np.median(start)  # the poses were fitted too (the prior follows them: no anchor)
+
+
+def test_the_quality_factor_candidates_score_least_at_the_units_own():
+    """A simulated unit whose markers resonate with Q 100 and couple, 80 frames across 40 s of its free motion, its
+    own gains and background held: of the candidates, Q 100 explains them to the noise (a reduced chi-square under
+    1: the poses are refitted), the plain physics (0) and the neighbours worse by the crosstalk and coupling that
+    no gain absorbs."""
+    from dataclasses import replace
+
+    from maghand.classical.selfcal import _Problem, quality_scores
+    from maghand.config import load_config
+    from maghand.forward.model import forward_of
+    from maghand.sim.sessions import simulator_from_config
+
+    sim = simulator_from_config(load_config())
+    model = forward_of(sim)
+    unit = replace(planted_unit(4, model.noise_v), quality_factor=100.0, mutual_coupling=True)
+    sim.device = unit
+    rec = sim.session("free", 1200, seed=8)
+    frames = np.arange(0, 1200, 15)
+    held = np.r_[np.log(unit.coil_gains), np.log(unit.marker_gains), unit.background_v.ravel()]
+    problem = _Problem(model, rec.voltages[frames], rec.pose_true[frames])
+    scores = quality_scores(problem, rec.pose_true[frames], held, (0.0, 50.0, 100.0, 200.0))
+    assert min(scores, key=scores.get) == 100.0 and scores[100.0] < 1.0
+    assert scores[0.0] > 1.1 * scores[100.0] and scores[50.0] > scores[200.0] > scores[100.0]
 
 
 def test_the_drift_is_each_channels_least_squares_line_shrunk_by_the_channels_spread():
@@ -109,7 +137,10 @@ def test_a_drifting_background_is_given_at_the_frame_asked_for(session, at):
     ramp = np.arange(len(poses))[:, None, None] * rate
     volts = unit_frames(model, unit, poses, seed=2) + ramp
     frame = 0 if at == "first" else len(poses) - 1
-    result = self_calibrate(volts, rough_starts(poses, 3), model, frames=90, background_at_frame=frame)
+    search = {} if at == "first" else {"quality_factors": None}  # the quality factor's search on, and off
+    result = self_calibrate(volts, rough_starts(poses, 3), model, frames=90, background_at_frame=frame, **search)
+    assert ("quality_factor_chi2" in result.report) == (at == "first")
+    assert result.report["quality_factor"] == result.profile.quality_factor == 0  # the model's, or chosen: none
     truth = unit.background_v + frame * rate
     error = np.abs(result.profile.background_v - truth) / model.noise_v
     constant = np.abs(unit.background_v + rate * (len(poses) - 1) / 2 - truth) / model.noise_v  # the ramp's mean
