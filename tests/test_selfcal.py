@@ -97,6 +97,38 @@ def test_the_quality_factor_candidates_score_least_at_the_units_own():
     assert scores[0.0] > 1.1 * scores[100.0] and scores[50.0] > scores[200.0] > scores[100.0]
 
 
+@pytest.mark.parametrize("least_at", [80.0, 250.0, 0.0, 50.0])
+def test_the_quality_factor_between_the_candidates_is_the_vertex_in_one_over_q(least_at):
+    """Scores exactly quadratic in 1/Q (Q "none" is 1/Q = 0) with their least at 1/80 or 1/250: the vertex is
+    found between the candidates, worked out as 1/x0; least at an end of the candidates (none, 50): no vertex."""
+    from maghand.classical.selfcal import between_candidates
+
+    x0 = 0.0 if least_at == 0 else 1.0 / least_at
+    scores = {q: 1.0 + 3e3 * ((0.0 if q == 0 else 1.0 / q) - x0) ** 2 for q in (0.0, 50.0, 100.0, 200.0, 400.0)}
+    between = between_candidates(scores)
+    if least_at in (80.0, 250.0):
+        assert between == pytest.approx(least_at, rel=1e-9)
+    else:
+        assert between is None
+    assert between_candidates({0.0: 1.0, 100.0: 0.8, 200.0: 0.9}) is None  # least at the end: 1/Q 0, 1/200, 1/100
+
+
+def test_the_candidates_misfit_is_what_each_channels_weighted_line_leaves():
+    """line_misfit against numpy's weighted polyfit channel by channel (weights of 0 leave a frame out)."""
+    from maghand.classical.selfcal import line_misfit
+
+    rng = np.random.default_rng(12)
+    x = rng.normal(size=(9, 2, 3))
+    y = 1.7 * x + 0.3 + rng.normal(size=x.shape)
+    weights = np.r_[np.ones(7), 0.0, 2.0]
+    expected = 0.0
+    for i in range(2):
+        for j in range(3):
+            line = np.polyfit(x[:, i, j], y[:, i, j], 1, w=np.sqrt(weights))
+            expected += np.sum(weights * (y[:, i, j] - np.polyval(line, x[:, i, j])) ** 2)
+    assert line_misfit(x, y, weights) == pytest.approx(expected, rel=1e-10)
+
+
 def test_the_drift_is_each_channels_least_squares_line_shrunk_by_the_channels_spread():
     """fitted_drift against numpy's polyfit, channel by channel, over the frames of weight 1 only: each slope times
     the empirical-Bayes share tau^2 / (tau^2 + its variance), tau^2 the slopes' spread less their variances."""

@@ -77,12 +77,15 @@ CONVERGED_CHI2 = 0.5
 REFIT_TOLERANCE = 1e-3
 REFIT_ITERATIONS = 60
 #: The markers' quality factors a calibration chooses among (0: no resonance crosstalk or coupling modelled, the
-#: plain physics; the rest with first-order mutual coupling), over the frames of QUALITY_FRAMES refitted for each;
+#: plain physics; the rest with first-order mutual coupling), and the one between them that the scores' parabola in
+#: 1/Q puts least (:func:`between_candidates`), over the frames of QUALITY_FRAMES refitted for each;
 #: another than the model's is taken where its score is below QUALITY_MARGIN times the model's (a refit costs a
 #: second joint fit).
 QUALITY_FACTORS = (0.0, 50.0, 100.0, 200.0, 400.0)
 QUALITY_FRAMES = 80
 QUALITY_MARGIN = 0.97
+#: (Scoring the candidates again on the unit refitted at the chosen Q, twice more around it, took a unit of Q 70 from
+#: 86 to 76, its held-out palm from 2.94 to 2.92 mm, for two more joint fits (95 -> 141 s): not done.)
 #: Largest rotation of the palm in one step, rad.
 MAX_STEP_RAD = 0.1
 
@@ -316,8 +319,8 @@ def self_calibrate(
     drift starts anew; the newest for a profile applied to the frames that follow in the same session.
 
     The markers' quality factor (their resonance crosstalk and mutual coupling, which the gains cannot absorb) is
-    chosen among ``quality_factors`` (None: the model's kept) by :func:`quality_scores` after the fit at the
-    model's; where another explains the frames by QUALITY_MARGIN better, the fit goes on at it from where it was.
+    chosen among ``quality_factors`` (None: the model's kept) and the one between them their scores point to
+    (:func:`between_candidates`), by :func:`quality_scores` after the fit at the model's; where another explains the frames by QUALITY_MARGIN better, the fit goes on at it from where it was.
     The profile carries the chosen one (``quality_factor``, ``mutual_coupling``) and the report every score.
 
     Raises CalibrationError where the recording cannot determine the unit (too few frames with a start, a hand that
@@ -344,19 +347,21 @@ def self_calibrate(
     first_chi2 = float(np.mean(residual**2))
     poses, unit, (residual, signal, jac_pose), accepted = _iterate(problem, poses, unit, iterations)
     told_now = float(model.device.quality_factor)
-    quality = {"quality_factor": told_now}
+    quality: dict = {"quality_factor": told_now}
     if quality_factors:
         scores = quality_scores(problem, poses, unit, sorted({*map(float, quality_factors), told_now}))
+        between = between_candidates(scores)
+        if between is not None:  # the parabola's vertex between the best candidate's neighbours, scored alike
+            scores.update(quality_scores(problem, poses, unit, (between,)))
         best = min(scores, key=scores.get)
-        quality = {"quality_factor": best, "quality_factor_chi2": {f"{q:g}": v for q, v in scores.items()}}
+        quality["quality_factor_chi2"] = {f"{q:g}": v for q, v in scores.items()}
         if best != told_now and scores[best] < QUALITY_MARGIN * scores[told_now]:
             log.info("joint fit: the markers' quality factor %g explains the frames better; fitted again at it", best)
             problem = _Problem(told_quality(model, best), problem.measured, poses)
             poses = problem.refit(poses, unit, np.arange(problem.k), free_gains=False)
             poses, unit, (residual, signal, jac_pose), more = _iterate(problem, poses, unit, iterations)
             accepted += more
-        else:
-            quality["quality_factor"] = told_now
+            quality["quality_factor"] = best
     problem.starts = poses.copy()
     weights = problem.frame_weights(residual)
     *_, reduced = problem.solve(*problem.normal_equations(residual, signal, jac_pose, poses, unit, weights), 0.0)
@@ -375,6 +380,24 @@ def told_quality(model: ForwardModel, quality_factor: float) -> ForwardModel:
     )
 
 
+def between_candidates(scores: dict[float, float]) -> float | None:
+    """The quality factor between the candidates where the scores (reduced chi-square by Q; 0: none modelled)
+    are least: the vertex of the parabola in 1/Q through the best candidate and its two neighbours (the crosstalk
+    and coupling go as 1/Q, so the misfit is about quadratic in it, and Q "none" is 1/Q = 0), clipped to the
+    neighbours; None where the best is at either end of the candidates or the three do not curve upward."""
+    x = {q: 0.0 if q == 0 else 1.0 / q for q in scores}
+    ordered = sorted(scores, key=x.get)
+    b = ordered.index(min(scores, key=scores.get))
+    if not 0 < b < len(ordered) - 1:
+        return None
+    three = ordered[b - 1 : b + 2]
+    curve = np.polyfit([x[q] for q in three], [scores[q] for q in three], 2)
+    if not curve[0] > 0:
+        return None
+    vertex = float(np.clip(-curve[1] / (2 * curve[0]), x[three[0]], x[three[2]]))
+    return 0.0 if vertex <= 0 else 1.0 / vertex
+
+
 def quality_scores(problem: _Problem, poses: np.ndarray, unit: np.ndarray, quality_factors) -> dict[float, float]:
     """The weighted reduced chi-square of every ``quality_factors`` candidate: QUALITY_FRAMES of the frames refitted
     (the unit held as fitted) on the model told it. A unit's resonance crosstalk and coupling bend each channel in
@@ -386,10 +409,26 @@ def quality_scores(problem: _Problem, poses: np.ndarray, unit: np.ndarray, quali
     for q in quality_factors:
         trial = _Problem(told_quality(problem.model, q), problem.measured[frames], poses[frames])
         refitted = trial.refit(poses[frames], unit, np.arange(trial.k), free_gains=False)
-        residual = trial.linearise(refitted, unit)[0]
+        residual, signal, _ = trial.linearise(refitted, unit)
         weights = trial.frame_weights(residual)
-        scores[float(q)] = float(np.sum(weights[:, None, None] * residual**2) / (np.sum(weights) * residual[0].size))
+        # Each channel's gain and background fitted again to these frames (a weighted line through the model's
+        # signal): the unit was fitted at another Q, and its gains took up part of that Q's crosstalk, which
+        # otherwise counts against the candidates nearest the truth (measured: a unit of Q 70 fitted at 0 scored
+        # Q 50 worse than none).
+        misfit = line_misfit(signal, residual + signal, weights)
+        scores[float(q)] = float(misfit / (np.sum(weights) * residual[0].size - 2 * residual[0].size))
     return scores
+
+
+def line_misfit(x: np.ndarray, y: np.ndarray, weights: np.ndarray) -> float:
+    """The weighted sum of squares left by each channel's least-squares line y = s x + o over the frames:
+    ``x``, ``y`` (K, M, 32) in noise units, frame ``weights`` (K,)."""
+    w = weights[:, None, None] / max(float(np.sum(weights)), 1e-300)
+    mx, my = np.sum(w * x, axis=0), np.sum(w * y, axis=0)
+    dx, dy = x - mx, y - my
+    sxx, sxy = np.sum(w * dx * dx, axis=0), np.sum(w * dx * dy, axis=0)
+    slope = np.divide(sxy, sxx, out=np.zeros_like(sxy), where=sxx > 0)
+    return float(np.sum(weights[:, None, None] * (dy - slope * dx) ** 2))
 
 
 def _iterate(problem: _Problem, poses: np.ndarray, unit: np.ndarray, iterations: int):
