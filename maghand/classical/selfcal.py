@@ -353,7 +353,7 @@ def self_calibrate(
         between = between_candidates(scores)
         if between is not None:  # the parabola's vertex between the best candidate's neighbours, scored alike
             scores.update(quality_scores(problem, poses, unit, (between,)))
-        best = min(scores, key=scores.get)
+        best = min(scores, key=lambda q: scores[q])
         quality["quality_factor_chi2"] = {f"{q:g}": v for q, v in scores.items()}
         if best != told_now and scores[best] < QUALITY_MARGIN * scores[told_now]:
             log.info("joint fit: the markers' quality factor %g explains the frames better; fitted again at it", best)
@@ -386,8 +386,8 @@ def between_candidates(scores: dict[float, float]) -> float | None:
     and coupling go as 1/Q, so the misfit is about quadratic in it, and Q "none" is 1/Q = 0), clipped to the
     neighbours; None where the best is at either end of the candidates or the three do not curve upward."""
     x = {q: 0.0 if q == 0 else 1.0 / q for q in scores}
-    ordered = sorted(scores, key=x.get)
-    b = ordered.index(min(scores, key=scores.get))
+    ordered = sorted(scores, key=lambda q: x[q])
+    b = ordered.index(min(scores, key=lambda q: scores[q]))
     if not 0 < b < len(ordered) - 1:
         return None
     three = ordered[b - 1 : b + 2]
