@@ -268,3 +268,103 @@ def test_a_write_that_fails_names_the_path_and_keeps_the_old_file(tmp_path):
     growing.partial.write_bytes(b"session")
     assert growing.finish() == growing.finish() == tmp_path / "g.h5"  # the second does nothing
     assert (tmp_path / "g.h5").read_bytes() == b"session"
+
+
+# issue 39, mutmut io (mrec)
+
+
+def test_each_refusal_names_the_option_the_path_and_why(tmp_path):
+    """The option named in a refusal is the one given (``--out`` when none is): an output under a regular file,
+    a symbolic link that loops (the output cannot be checked) and a block device each name it and say why."""
+    import stat
+
+    from maghand.io.outputs import _kind, check_directory
+
+    (tmp_path / "file.txt").write_text("x")
+    under = tmp_path / "file.txt" / "out.bvh"
+    for option, call in (
+        ("--bvh", lambda: check_output(under, option="--bvh")),
+        ("--out", lambda: check_output(under)),
+    ):
+        with pytest.raises(OutputError, match=rf"out.bvh: {option}'s folder .*file.txt is not a directory"):
+            call()
+    with pytest.raises(OutputError, match=r"out.bvh: --out's folder .*file.txt is not a directory"):
+        check_directory(under)
+    os.symlink(tmp_path / "loop", tmp_path / "loop")  # a link to itself: stat fails with ELOOP
+    with pytest.raises(OutputError, match=r"loop: --c3d cannot be checked: Too many levels of symbolic links"):
+        check_output(tmp_path / "loop", option="--c3d", overwrite=True)
+    assert _kind(stat.S_IFBLK | 0o660) == "a block device"  # no block device is ours to create in a test
+    assert _kind(stat.S_IFLNK | 0o777) == "not a regular file"
+
+
+def test_a_folder_must_be_both_writable_and_searchable(tmp_path, monkeypatch):
+    """Writing a file in a folder needs write and search (x) permission: a folder lacking either is refused naming
+    the folder (``os.access`` is stood in for, as root may write anywhere)."""
+    from maghand.io.outputs import check_directory
+
+    real = os.access
+    for denied in (os.W_OK, os.X_OK):
+        monkeypatch.setattr(os, "access", lambda p, mode, denied=denied: not mode & denied and real(p, mode))
+        with pytest.raises(OutputError, match=rf"x.csv: --csv's folder {tmp_path} is not writable"):
+            check_output(tmp_path / "x.csv", option="--csv")
+        with pytest.raises(OutputError, match=rf"x.csv: --out's folder {tmp_path} is not writable"):
+            check_directory(tmp_path / "x.csv")
+    monkeypatch.setattr(os, "access", real)
+    check_directory(tmp_path / "x.csv")
+
+
+def test_check_outputs_replaces_an_existing_file_only_with_overwrite(tmp_path):
+    """``check_outputs`` refuses an existing output by default and accepts it with ``overwrite=True``."""
+    from maghand.io.outputs import check_outputs
+
+    (tmp_path / "old.csv").write_text("x")
+    with pytest.raises(OutputError, match="old.csv: --csv exists; give --overwrite"):
+        check_outputs({"--csv": tmp_path / "old.csv"})
+    assert check_outputs({"--csv": tmp_path / "old.csv"}, overwrite=True) == {"--csv": tmp_path / "old.csv"}
+
+
+def test_an_atomic_write_makes_a_plain_file_and_never_writes_through_a_planted_link(tmp_path, monkeypatch):
+    """The file written is rw for whom the umask allows and never executable (mode 0o666 & ~umask: 0o644 under
+    umask 0o022); a link planted at the temporary name between its removal and the open is refused (O_EXCL,
+    O_NOFOLLOW), its target untouched, rather than written through."""
+    from maghand.io.outputs import OutputWriteError, write_bytes_atomically
+
+    old = os.umask(0o022)
+    try:
+        path = write_bytes_atomically(tmp_path / "a.bin", b"abc")
+    finally:
+        os.umask(old)
+    assert path.read_bytes() == b"abc" and os.stat(path).st_mode & 0o777 == 0o644
+    victim = tmp_path / "victim.txt"
+    victim.write_text("keep")
+    real_open = os.open
+
+    def racing_open(p, flags, *mode):
+        if ".partial-" in str(p) and not os.path.lexists(p):
+            os.symlink(victim, p)  # another process wins the race for the temporary name
+        return real_open(p, flags, *mode)
+
+    monkeypatch.setattr(os, "open", racing_open)
+    with pytest.raises(OutputWriteError, match="b.bin: not written"):
+        write_bytes_atomically(tmp_path / "b.bin", b"overwritten")
+    monkeypatch.setattr(os, "open", real_open)
+    assert victim.read_text() == "keep" and not (tmp_path / "b.bin").exists()
+
+
+def test_a_growing_file_makes_its_folders_clears_a_stale_temporary_and_discards_nothing_quietly(tmp_path):
+    """A session's file may go in folders not yet made; a stale temporary (a file or a link a killed session
+    left) is removed before recording, a link's target untouched; discarding a session that wrote nothing is
+    no error."""
+    from maghand.io.outputs import GrowingFile
+
+    growing = GrowingFile(tmp_path / "a" / "b" / "s.h5")
+    assert growing.partial.parent.is_dir() and not growing.partial.exists()
+    growing.discard()
+    growing.discard()
+    stale = tmp_path / f"t.partial-{os.getpid()}.h5"
+    stale.write_bytes(b"old session")
+    assert not GrowingFile(tmp_path / "t.h5").partial.exists()
+    victim = tmp_path / "victim.h5"
+    victim.write_bytes(b"keep")
+    os.symlink(victim, stale)
+    assert not os.path.lexists(GrowingFile(tmp_path / "t.h5").partial) and victim.read_bytes() == b"keep"
