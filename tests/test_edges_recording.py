@@ -391,3 +391,268 @@ def test_a_saved_recording_reads_back_its_attributes_as_python_values_and_its_ex
     assert rec.attrs["hand"] == "right" and type(rec.attrs["hand"]) is str
     np.testing.assert_array_equal(rec.extras["sequence"], extras["sequence"])
     np.testing.assert_array_equal(rec.extras["lsl"], extras["lsl"])
+
+
+# issue 39, mutmut io/recording (mrec)
+
+
+def _broken(**change: Any) -> Recording:
+    """A valid recording whose arrays are then replaced, unchecked (to call ``validate`` on it)."""
+    rec = recording()
+    for name, value in change.items():
+        setattr(rec, name, value)
+    return rec
+
+
+def _pose_at(column: int, value: float) -> np.ndarray:
+    pose = np.zeros((N, 32))
+    pose[:, 6] = 1.0
+    pose[2, column] = value
+    return pose
+
+
+def _short_step_at_3() -> np.ndarray:
+    time = np.arange(N) / 100.0
+    time[3] = time[2] + 1e-7
+    return time
+
+
+@pytest.mark.parametrize(
+    "change, field, words",
+    [
+        ({"time": np.zeros((N, 1))}, "time", r"expected shape \(N,\), got \(6, 1\)"),
+        ({"voltages": np.zeros((N, 32), np.float32)}, "voltages", r"expected shape \(6, M, 32\), got \(6, 32\)"),
+        ({"voltages": np.zeros((N + 1, 1, 32), np.float32)}, "voltages", r"expected shape \(6, M, 32\), got \(7, 1"),
+        ({"voltages": np.full((N, 1, 32), np.inf, np.float32)}, "voltages", "non-finite value at frame 0"),
+        ({"pose": np.zeros((N, 31))}, "pose", r"expected shape \(6, 32\), got \(6, 31\)"),
+        ({"valid": np.ones(N - 1, bool)}, "valid", r"expected shape \(6,\), got \(5,\)"),
+        ({"pose": _pose_at(9, np.nan)}, "pose", "non-finite value in a frame flagged valid"),
+        ({"pose": _pose_at(1, 3.0)}, "pose", r"a palm coordinate of 3 m in a frame flagged valid: outside the \+-2"),
+        ({"pose": _pose_at(6, 0.5)}, "pose", r"palm quaternions \(columns 3-6\) must have unit norm"),
+        ({"pose": _pose_at(8, -180.0)}, "pose", r"finger angles \(columns 7-31\) must lie in \(-180, 180\]"),
+        ({"pose_true": np.zeros((N, 31))}, "pose_true", r"expected shape \(6, 32\), got \(6, 31\)"),
+        ({"pose_true": _pose_at(9, np.nan)}, "pose_true", "non-finite value"),
+        ({"pose_true": _pose_at(0, -3.0)}, "pose_true", r"a palm coordinate of 3 m: outside the \+-2"),
+        ({"time": _short_step_at_3()}, "time", r"a step of 1e-07 s at frame 3, below the 5e-07 s minimum"),
+    ],
+)
+def test_validate_names_the_source_the_field_and_what_is_wrong(change, field, words):
+    """Every refusal of ``validate`` starts with the source given and the field, then says what was found: a
+    voltages array of the wrong rank or frame count, each shape, a NaN, a palm 3 m out (in ``pose``, where the
+    frame is flagged valid, and in ``pose_true``), a quaternion of norm 0.5, a finger at -180 degrees, and the
+    shortest step where it is (frame 3, not the first)."""
+    from maghand.io.recording import validate
+
+    with pytest.raises(RecordingError, match=rf"^take\.h5: field '{field}': {words}"):
+        validate(_broken(**change), source="take.h5")
+
+
+def test_the_finger_tolerance_and_the_frame_rate_bound_are_inclusive():
+    """A finger at 180 + 1e-9 degrees (the rounding allowance) is accepted; a mean step of exactly
+    1 / MAX_FRAME_RATE_HZ (1e-4 s, two frames) is accepted, half of it refused quoting 5e-05 s and 2e+04 frames/s."""
+    assert recording(**with_pose(7, 180.0 + 1e-9)).pose[2, 7] == 180.0 + 1e-9
+    pose = np.zeros((2, 32))
+    pose[:, 6] = 1.0
+    two = {"voltages": np.zeros((2, 1, 32)), "pose": pose, "valid": np.ones(2, bool)}
+    assert Recording(time=[0.0, 1.0 / MAX_FRAME_RATE_HZ], **two).n_frames == 2
+    with pytest.raises(RecordingError, match=r"a mean step of 5e-05 s \(2e\+04 frames/s\): above the 10000"):
+        Recording(time=[0.0, 0.5 / MAX_FRAME_RATE_HZ], **two)
+
+
+def test_a_recording_built_from_lists_holds_float_times_and_poses_and_boolean_flags():
+    """Python lists of integers become float64 time, pose and pose_true and a boolean ``valid`` (0/1 flags select
+    frames, never index them)."""
+    pose = [[0] * 6 + [1] + [0] * 25 for _ in range(3)]
+    rec = Recording(time=[0, 1, 2], voltages=np.zeros((3, 1, 32)), pose=pose, valid=[1, 0, 1], pose_true=pose)
+    assert rec.time.dtype == np.float64 and rec.pose.dtype == np.float64 and rec.pose_true.dtype == np.float64
+    assert rec.valid.dtype == bool and rec.valid.tolist() == [True, False, True]
+
+
+def test_the_fingerprint_is_the_sha256_of_voltages_pose_and_flags():
+    """SHA-256 over the float32 voltages, the pose with NaN as -9999 and the flags, worked out here by hand; a
+    subset of a recording without ``pose_true`` has none either."""
+    import hashlib
+
+    volts = np.arange(N * 32, dtype=np.float32).reshape(N, 1, 32)
+    pose = _pose_at(9, np.nan)
+    flags = np.ones(N, bool)
+    flags[2] = False
+    rec = recording(voltages=volts, pose=pose, valid=flags)
+    filled = pose.copy()
+    filled[2, 9] = -9999.0
+    expected = hashlib.sha256(volts.tobytes() + filled.tobytes() + flags.tobytes()).hexdigest()
+    assert rec.fingerprint() == expected
+    assert rec.subset(slice(1, 4)).pose_true is None and rec.subset(slice(1, 4)).n_frames == 3
+
+
+def _write(path, *, incremental=False, **change):
+    """A recording file written with h5py: N frames (``pose_true`` too) and ATTRS; ``change`` maps a member to
+    an array, a callable ``f -> None`` or None (left out); ``incremental``: resizable datasets, as the
+    streaming writer makes."""
+    rec = recording()
+    members = {"time": rec.time, "voltages": rec.voltages, "pose": rec.pose, "valid": rec.valid, "pose_true": rec.pose}
+    members.update({k: v for k, v in change.items() if not callable(v)})
+    with h5py.File(path, "w") as f:
+        for name, values in members.items():
+            if values is not None:
+                values = np.asarray(values)
+                maxshape = (None, *values.shape[1:]) if incremental and values.ndim else None
+                f.create_dataset(name, data=values, maxshape=maxshape, chunks=True if maxshape else None)
+        for key, value in {"format_version": 1, **ATTRS}.items():
+            f.attrs[key] = value
+        for value in change.values():
+            if callable(value):
+                value(f)
+    return path
+
+
+def _group(name):
+    def change(f):
+        if name in f:
+            del f[name]
+        f.create_group(name)
+
+    return change
+
+
+def _attr(key, value):
+    return lambda f: f.attrs.__setitem__(key, value)
+
+
+@pytest.mark.parametrize(
+    "change, field, words",
+    [
+        ({"valid": None}, "valid", "missing dataset$"),
+        ({"pose": _group("pose")}, "pose", "expected a dataset, found a Group"),
+        ({"pose_true": _group("pose_true")}, "pose_true", "expected a dataset, found a Group"),
+        ({"x": _group("extras/seq")}, "extras/seq", "expected a dataset, found a Group"),
+        ({"extras": np.zeros(N)}, "extras", "expected a group of datasets, found a Dataset"),
+        ({"time": np.arange(N)}, "time", "expected a floating dataset, got dtype int64"),
+        ({"pose_true": np.zeros((N, 32), int)}, "pose_true", "expected a floating dataset, got dtype int64"),
+        ({"valid": None, "x": lambda f: f.create_dataset("valid", data=h5py.Empty("?"))}, "valid", "an empty dataset"),
+        ({"x": lambda f: f.create_dataset("extras/seq", data=h5py.Empty("f8"))}, "extras/seq", "an empty dataset"),
+        ({"x": _attr("hand", 3)}, "hand", "expected a text attribute, got 3"),
+        ({"x": _attr("format_version", 1.0)}, "format_version", "expected the integer 1, got 1.0"),
+        ({"x": _attr("format_version", True)}, "format_version", "expected the integer 1, got True"),
+        ({"x": _attr("note", np.bytes_(b"\xff\xfe"))}, "note", "attribute is not UTF-8 text"),
+    ],
+)
+def test_a_malformed_file_is_refused_naming_the_file_the_field_and_what_it_holds(tmp_path, change, field, words):
+    """Each member of the wrong kind (a group for a dataset, a dataset for ``extras``), a missing field, an integer
+    dtype, a null-dataspace dataset, a number for a text attribute, a version 1.0 or True for the integer 1, an
+    attribute of bytes that are not UTF-8: a RecordingError naming the file and the field, then what it found."""
+    from maghand.io.recording import load
+
+    path = _write(tmp_path / "bad.h5", **change)
+    with pytest.raises(RecordingError, match=rf"bad\.h5: field '{field}': {words}"):
+        load(path)
+
+
+def test_a_file_reads_back_pose_true_utf8_bytes_and_a_null_member_outside_the_fields(tmp_path):
+    """``pose_true`` is saved and loaded back; a text attribute stored as bytes is read as text; a null-dataspace
+    dataset that is not one of the fields (a writer's note) is allowed; the saved arrays are gzip level 4."""
+    from maghand.io.recording import load, save
+
+    pose_true = _pose_at(0, 0.25)
+    rec = load(save(recording(pose_true=pose_true, attrs=dict(ATTRS), extras={"s": np.arange(N)}), tmp_path / "r.h5"))
+    np.testing.assert_array_equal(rec.pose_true, pose_true)
+    with h5py.File(tmp_path / "r.h5") as f:
+        assert [f[n].compression_opts for n in ("voltages", "pose", "pose_true", "extras/s")] == [4, 4, 4, 4]
+    path = _write(
+        tmp_path / "b.h5",
+        x=_attr("hand", np.bytes_(b"left")),
+        y=lambda f: f.create_dataset("note", data=h5py.Empty("f")),
+    )
+    assert load(path).attrs["hand"] == "left"
+
+
+def test_a_directory_is_not_a_recording_file(tmp_path):
+    from maghand.io.recording import load
+
+    with pytest.raises(RecordingError, match="a directory, not a recording file"):
+        load(tmp_path)
+
+
+def test_an_unreadable_attribute_names_its_key(tmp_path, monkeypatch):
+    """An attribute h5py cannot read (a damaged file; stood in for by making the read raise as h5py does) is a
+    RecordingError naming the file, the key and the error."""
+    from maghand.io.recording import load
+
+    path = _write(tmp_path / "a.h5")
+    real = h5py.AttributeManager.__getitem__
+
+    def damaged(self, key):
+        if key == "source":
+            raise OSError("Unable to read attribute (wrong B-tree signature)")
+        return real(self, key)
+
+    monkeypatch.setattr(h5py.AttributeManager, "__getitem__", damaged)
+    with pytest.raises(RecordingError, match=r"a\.h5: field 'source': attribute cannot be read: .*\(OSError: Unable"):
+        load(path)
+
+
+def test_a_streamed_file_keeps_the_frames_every_field_holds_and_warns_only_then(tmp_path, caplog):
+    """A resizable (streamed) file whose ``pose_true`` and ``extras`` hold one frame more than the rest is read as
+    the N - 1 complete frames, ``pose_true`` kept, with a warning naming the file and 1 frame left out; a whole
+    one loads with no warning; one whose fields are scalars is refused naming ``time``."""
+    import logging
+
+    from maghand.io.recording import load
+
+    rec = recording()
+    cut = {k: getattr(rec, k)[: N - 1] for k in ("time", "voltages", "pose", "valid")}
+    path = _write(tmp_path / "s.h5", incremental=True, **{"extras/seq": np.arange(N)}, **cut)
+    with caplog.at_level(logging.WARNING, logger="maghand.io.recording"):
+        part = load(path)
+    assert (
+        part.n_frames == N - 1
+        and part.pose_true.shape == (N - 1, 32)
+        and part.extras["seq"].tolist() == [0, 1, 2, 3, 4]
+    )
+    assert "s.h5: its writer stopped during a flush" in caplog.text and "1 frames that only some" in caplog.text
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="maghand.io.recording"):
+        whole = load(_write(tmp_path / "w.h5", incremental=True))
+    assert whole.n_frames == N and whole.pose_true.shape == (N, 32) and not caplog.text
+    scalars = {"time": 0.0, "voltages": 0.0, "pose": 0.0, "valid": True, "pose_true": None}
+    with pytest.raises(RecordingError, match=r"sc\.h5: field 'time': expected shape \(N,\)"):
+        load(_write(tmp_path / "sc.h5", **scalars))
+
+
+def test_the_declared_size_bounds_count_bytes_exactly(tmp_path):
+    """Nothing stored but 128 bytes of time: the datasets may declare 64 * 128 B + 64 MiB and no more (empty
+    datasets declare 0 bytes); 80 MiB is refused quoting 80 MiB and 0.125 kiB stored; 12 GiB is refused
+    quoting 12 GiB and the 8 GiB bound. No attributes: a file that passes the bound stops at them, unread."""
+    from maghand.io.recording import load
+
+    def declaring(name, voltage_frames):
+        with h5py.File(tmp_path / name, "w") as f:
+            f["time"] = np.arange(16.0)  # contiguous and written: 128 bytes stored
+            f.create_dataset("voltages", shape=(voltage_frames, 1, 32), dtype="f4", chunks=(4096, 1, 32))
+            f.create_dataset("pose", shape=(0, 32), dtype="f8")
+            f.create_dataset("valid", shape=(0,), dtype="?")
+        return tmp_path / name
+
+    bound = 64 * 128 + (64 << 20)
+    with pytest.raises(RecordingError, match="field 'format_version': missing attribute"):
+        load(declaring("edge.h5", (bound - 128) // 128))
+    with pytest.raises(RecordingError, match=r"declare 64 MiB .*stores 0.125 kiB of them: a damaged or forged header"):
+        load(declaring("over.h5", (bound - 128) // 128 + 1))
+    with pytest.raises(
+        RecordingError, match=r"declare 80 MiB \(shape \(655360, 1, 32\)\) but the file stores 0.125 kiB"
+    ):
+        load(declaring("big.h5", 655360))
+    with pytest.raises(RecordingError, match=r"declare 12 GiB .*refusing to load more than 8 GiB"):
+        load(declaring("huge.h5", 3 << 25))
+
+
+def test_which_hand_names_the_sides_and_the_default_source():
+    """A side the recording lacks, or holds twice, is refused listing its hands comma-separated, from
+    "recording" when no source is named."""
+    from maghand.io.recording import hand_index
+
+    rec = recording(attrs={"hands": ["right", "right"]})
+    with pytest.raises(RecordingError, match=r"^recording: field 'hands': its hands are right, right; no left hand"):
+        hand_index(rec, "left")
+    with pytest.raises(RecordingError, match=r"^recording: field 'hands': two right hands \(right, right\)"):
+        hand_index(rec, "right")
