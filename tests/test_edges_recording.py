@@ -656,3 +656,43 @@ def test_which_hand_names_the_sides_and_the_default_source():
         hand_index(rec, "left")
     with pytest.raises(RecordingError, match=r"^recording: field 'hands': two right hands \(right, right\)"):
         hand_index(rec, "right")
+
+
+def _two_hand_estimate() -> np.ndarray:
+    estimate = np.zeros((N, 64))
+    estimate[:, 6] = 1.0
+    estimate[2, 1] = 3.0  # the first hand's palm 3 m out, where the second hand is lost (NaN)
+    estimate[:, 32:] = np.nan
+    return estimate
+
+
+@pytest.mark.parametrize(
+    "change, field, words",
+    [
+        ({"extras": {"seq": np.arange(N - 1)}}, "extras/seq", r"expected 6 frames, got shape \(5,\)"),
+        ({"extras": {"name": np.array(["a"] * N)}}, "extras/name", "expected numbers, got dtype <U1"),
+        ({"extras": {"estimate": np.zeros((N, 0))}}, "extras/estimate", r"expected \(6, 32 per hand\) pose vectors"),
+        ({"extras": {"estimate": _two_hand_estimate()}}, "extras/estimate", "a palm coordinate of 3 m in a finite est"),
+        ({"attrs": {"coil_pitch_m": -0.02}}, "coil_pitch_m", "expected a positive length in m, got -0.02"),
+        ({"attrs": {"rate_hz": 1e6 + 0.5}}, "rate_hz", r"expected a frame rate in 1/s \(0 to 1e6\], got 1000000.5"),
+        (
+            {"attrs": {"marker_frequencies_hz": [0.0]}},
+            "marker_frequencies_hz",
+            r"expected positive frequencies in Hz, got \[0.0",
+        ),
+        (
+            {"attrs": {"marker_frequencies_hz": [1e9]}},
+            "marker_frequencies_hz",
+            r"expected positive frequencies in Hz, got \[1",
+        ),
+        ({"attrs": {"marker_frequencies_hz": [1e3, 2e3]}}, "marker_frequencies_hz", "2 frequencies for 1 marker"),
+    ],
+)
+def test_validate_names_the_extra_or_attribute_and_its_value(change, field, words):
+    """An extra of the wrong length or of text, an estimate of no columns, a first hand's palm 3 m out where the
+    second is NaN (each hand's frames are judged alone), a negative coil pitch, a rate just over 1e6 /s, a marker
+    frequency of 0 or 1e9 Hz (the open bounds), two frequencies for one marker: named with the source."""
+    from maghand.io.recording import validate
+
+    with pytest.raises(RecordingError, match=rf"^take\.h5: field '{field}': {words}"):
+        validate(_broken(**change), source="take.h5")
