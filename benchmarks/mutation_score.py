@@ -612,6 +612,58 @@ HAND = (
         "SEQUENCE_MODULUS / 2",
         "equivalent: 2**32 / 2 is 2**31 exactly: integer steps compare alike",
     ),
+    # io/recording, io/outputs (mrec)
+    (
+        "maghand.io.recording.x_validate__mutmut_107",
+        ">= 1e-3",
+        "equivalent: near 1, |norm - 1| is a multiple of 2**-52 and never the double 1e-3: > and >= agree",
+    ),
+    ("maghand.io.recording.x_", '"XXbiufXX"', "equivalent: no numpy dtype kind is X"),
+    (
+        "maghand.io.recording.x_validate",
+        "np.asarray(estimate, dtype=None)",
+        "equivalent: an estimate is numeric (kinds biuf, checked above): isfinite and the palm bound read any alike",
+    ),
+    (
+        "maghand.io.recording.x_validate",
+        "np.asarray(estimate, )",
+        "equivalent: an estimate is numeric (kinds biuf, checked above): isfinite and the palm bound read any alike",
+    ),
+    (
+        "maghand.io.recording.x_validate",
+        "np.ndim(None) > 1",
+        "equivalent: a 2-D frequency array's tolist() holds lists, refused by the element check, same message",
+    ),
+    (
+        "maghand.io.recording.x_validate",
+        "np.ndim(freqs) > 2",
+        "equivalent: a 2-D frequency array's tolist() holds lists, refused by the element check, same message",
+    ),
+    ("maghand.io.recording.x_save", "compression_opts=None", "equivalent: h5py's gzip default level is 4"),
+    ("maghand.io.recording.x_save", 'compression="gzip", )', "equivalent: h5py's gzip default level is 4"),
+    (
+        "maghand.io.recording.x__read__mutmut_16",
+        "np.empty(1)",
+        "not reached: _check_members refuses a null-dataspace field before any read; a scalar is an np.generic",
+    ),
+    ("maghand.io.recording.x__complete_frames", "default=None", "equivalent: n is used only when a field has frames"),
+    ("maghand.io.recording.x__complete_frames", "default=1", "equivalent: n is used only when a field has frames"),
+    (
+        "maghand.io.outputs.x_write_bytes_atomically",
+        'cast("b")',
+        "equivalent: signed or unsigned bytes, the same length and the same bytes reach os.write",
+    ),
+    ("maghand.io.outputs.x_write_text_atomically", '"UTF-8"', "equivalent: Python's codec names are case-insensitive"),
+    (
+        "maghand.io.outputs.x_growing_path",
+        "return +1",
+        "equivalent: a file gone between listing and stat sorts below any real mtime (ns since 1970) either way",
+    ),
+    (
+        "maghand.io.outputs.x_growing_path",
+        "return -2",
+        "equivalent: a file gone between listing and stat sorts below any real mtime (ns since 1970) either way",
+    ),
 )
 
 
