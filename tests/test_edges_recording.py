@@ -696,3 +696,20 @@ def test_validate_names_the_extra_or_attribute_and_its_value(change, field, word
 
     with pytest.raises(RecordingError, match=rf"^take\.h5: field '{field}': {words}"):
         validate(_broken(**change), source="take.h5")
+
+
+@pytest.mark.parametrize("field", ["pose_true", "extras/seq"])
+def test_a_damaged_chunk_of_pose_true_or_an_extra_names_the_file_and_the_field(tmp_path, field):
+    """The first gzip chunk of ``pose_true`` or of an extra zeroed (a damaged disk): a RecordingError naming the
+    file and the field by its full name (``extras/seq``, not ``seq``)."""
+    from maghand.io.recording import load, save
+
+    seq = np.random.default_rng(1).normal(size=N)
+    path = save(recording(pose_true=_pose_at(0, 0.1), attrs=dict(ATTRS), extras={"seq": seq}), tmp_path / "d.h5")
+    with h5py.File(path, "r") as f:
+        info = f[field].id.get_chunk_info(0)
+    data = bytearray(path.read_bytes())
+    data[info.byte_offset : info.byte_offset + info.size] = bytes(info.size)
+    path.write_bytes(bytes(data))
+    with pytest.raises(RecordingError, match=rf"d\.h5: field '{field}': cannot be read: the file is damaged"):
+        load(path)
