@@ -713,3 +713,12 @@ def test_a_damaged_chunk_of_pose_true_or_an_extra_names_the_file_and_the_field(t
     path.write_bytes(bytes(data))
     with pytest.raises(RecordingError, match=rf"d\.h5: field '{field}': cannot be read: the file is damaged"):
         load(path)
+
+
+def test_a_streamed_file_whose_pose_true_is_shortest_keeps_only_its_frames(tmp_path):
+    """``pose_true`` counts among the fields a flush may have left short: N - 1 of its frames, N of the rest,
+    load as N - 1 frames."""
+    from maghand.io.recording import load
+
+    rec = load(_write(tmp_path / "p.h5", incremental=True, pose_true=recording().pose[: N - 1]))
+    assert rec.n_frames == N - 1 and rec.pose_true.shape == (N - 1, 32)
