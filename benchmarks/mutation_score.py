@@ -664,6 +664,19 @@ HAND = (
         "return -2",
         "equivalent: a file gone between listing and stat sorts below any real mtime (ns since 1970) either way",
     ),
+    # io/hdf5 (lead)
+    (
+        "maghand.io.hdf5.x__link_kind",
+        "type(None).__name__",
+        "equivalent: unreachable, h5py's links are hard, soft or external",
+    ),
+    (
+        "maghand.io.hdf5.x_contained_datasets",
+        "return False  # stops the walk",
+        "equivalent: the first refused link is reported either way, the walk only goes on",
+    ),
+    ("maghand.io.hdf5.x_contained_datasets", "getlink=None", "equivalent: h5py takes a false getlink as False"),
+    ("maghand.io.hdf5.x_contained_datasets", "f.get(name, )", "equivalent: getlink's default is False"),
 )
 
 

@@ -722,3 +722,29 @@ def test_a_streamed_file_whose_pose_true_is_shortest_keeps_only_its_frames(tmp_p
 
     rec = load(_write(tmp_path / "p.h5", incremental=True, pose_true=recording().pose[: N - 1]))
     assert rec.n_frames == N - 1 and rec.pose_true.shape == (N - 1, 32)
+
+
+# issue 39, mutmut io/hdf5 (lead): the regular-file check called alone, with its defaults
+
+
+def test_the_regular_file_check_names_what_the_path_is_with_its_defaults(tmp_path):
+    """check_regular_file with its default error and noun (HDF5Error, "HDF5 file"): a missing file, a path through
+    a file (the OS's own reason), a directory, a FIFO and a character device (/dev/null) each refused by name;
+    a regular file passes."""
+    import os
+
+    from maghand.io.hdf5 import HDF5Error, check_regular_file
+
+    (tmp_path / "plain.h5").write_bytes(b"x")
+    os.mkfifo(tmp_path / "fifo.h5")
+    check_regular_file(tmp_path / "plain.h5")  # a regular file: no error
+    cases = (
+        (tmp_path / "none.h5", "none.h5: no such HDF5 file$"),
+        (tmp_path / "plain.h5" / "inner.h5", r"inner.h5: cannot be read \(Not a directory\)$"),
+        (tmp_path, "a directory, not a HDF5 file$"),
+        (tmp_path / "fifo.h5", "fifo.h5: a FIFO, not a HDF5 file$"),
+        (os.devnull, "null: not a regular file, not a HDF5 file$"),
+    )
+    for path, words in cases:
+        with pytest.raises(HDF5Error, match=words):
+            check_regular_file(path)
