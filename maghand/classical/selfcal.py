@@ -320,7 +320,8 @@ def self_calibrate(
 
     The markers' quality factor (their resonance crosstalk and mutual coupling, which the gains cannot absorb) is
     chosen among ``quality_factors`` (None: the model's kept) and the one between them their scores point to
-    (:func:`between_candidates`), by :func:`quality_scores` after the fit at the model's; where another explains the frames by QUALITY_MARGIN better, the fit goes on at it from where it was.
+    (:func:`between_candidates`), by :func:`quality_scores` after the fit at the model's; where another explains
+    the frames by QUALITY_MARGIN better, the fit goes on at it from where it was.
     The profile carries the chosen one (``quality_factor``, ``mutual_coupling``) and the report every score.
 
     Raises CalibrationError where the recording cannot determine the unit (too few frames with a start, a hand that
@@ -343,9 +344,9 @@ def self_calibrate(
     problem = _Problem(model, volts[chosen], start_poses[chosen])
     unit = np.zeros(problem.n_unit())
     poses = problem.refit(start_poses[chosen], unit, np.arange(problem.k), free_gains=False)
-    residual, signal, jac_pose = problem.linearise(poses, unit)
-    first_chi2 = float(np.mean(residual**2))
-    poses, unit, (residual, signal, jac_pose), accepted = _iterate(problem, poses, unit, iterations)
+    linear = problem.linearise(poses, unit)
+    first_chi2 = float(np.mean(linear[0] ** 2))
+    poses, unit, (residual, signal, jac_pose), accepted = _iterate(problem, poses, unit, linear, iterations)
     told_now = float(model.device.quality_factor)
     quality: dict = {"quality_factor": told_now}
     if quality_factors:
@@ -359,7 +360,8 @@ def self_calibrate(
             log.info("joint fit: the markers' quality factor %g explains the frames better; fitted again at it", best)
             problem = _Problem(told_quality(model, best), problem.measured, poses)
             poses = problem.refit(poses, unit, np.arange(problem.k), free_gains=False)
-            poses, unit, (residual, signal, jac_pose), more = _iterate(problem, poses, unit, iterations)
+            linear = problem.linearise(poses, unit)
+            poses, unit, (residual, signal, jac_pose), more = _iterate(problem, poses, unit, linear, iterations)
             accepted += more
             quality["quality_factor"] = best
     problem.starts = poses.copy()
@@ -400,10 +402,9 @@ def between_candidates(scores: dict[float, float]) -> float | None:
 
 def quality_scores(problem: _Problem, poses: np.ndarray, unit: np.ndarray, quality_factors) -> dict[float, float]:
     """The weighted reduced chi-square of every ``quality_factors`` candidate: QUALITY_FRAMES of the frames refitted
-    (the unit held as fitted) on the model told it. A unit's resonance crosstalk and coupling bend each channel in
-    its own way (maghand.forward.model.gain_arrays), which no gain or background absorbs: measured on a unit of
-    Q 100, fitted at 0, the candidates' scores fall to their least at 100 (1.45, 1.76, 1.24, 1.30, 1.33 for 0, 50,
-    100, 150, 200)."""
+    (the unit held as fitted) on the model told it, each channel's line fitted again (:func:`line_misfit`). A unit's
+    resonance crosstalk and coupling bend each channel in its own way (maghand.forward.model.gain_arrays), which no
+    gain or background absorbs (tests/test_selfcal.py: a unit of Q 100 scores least at 100)."""
     frames = select_frames(np.ones(problem.k, bool), min(QUALITY_FRAMES, problem.k))
     scores = {}
     for q in quality_factors:
@@ -431,12 +432,13 @@ def line_misfit(x: np.ndarray, y: np.ndarray, weights: np.ndarray) -> float:
     return float(np.sum(weights[:, None, None] * (dy - slope * dx) ** 2))
 
 
-def _iterate(problem: _Problem, poses: np.ndarray, unit: np.ndarray, iterations: int):
-    """The joint fit's Levenberg-Marquardt iterations from ``poses`` (K, 32) and ``unit``: the poses, the unit, the
-    linearisation (residual, signal, pose Jacobian) at them and the steps accepted."""
+def _iterate(problem: _Problem, poses: np.ndarray, unit: np.ndarray, linear: tuple, iterations: int):
+    """The joint fit's Levenberg-Marquardt iterations from ``poses`` (K, 32) and ``unit``, ``linear`` their
+    linearisation (``problem.linearise``: residual, signal, pose Jacobian): the poses, the unit, the linearisation
+    at them and the steps accepted."""
     from maghand.logs import progress
 
-    residual, signal, jac_pose = problem.linearise(poses, unit)
+    residual, signal, jac_pose = linear
     damping, accepted = 1e-3, 0
     for _ in progress(range(iterations), "joint fit", unit="iteration"):
         # The finger prior re-centred on the poses as they are (a proximal term): it steadies the weakly seen
