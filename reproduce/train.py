@@ -8,6 +8,8 @@
 
 Writes models/<run>/ (weights.h5, palm.keras, fingers.keras, savedmodel/, model.tflite, model.onnx,
 metadata.json) and results/<run>/ (history CSVs, the configuration used); simulated sessions go to data/.
+With --export weights the run keeps weights.h5 as a committed run does, and the SavedModel, model.tflite and
+model.onnx are derived from it where the run is first served (maghand.net.derived; about 12 s saved per run).
 Without --run the paper protocol trains into 'paper-local' and the generalist into 'general-local': the
 committed reference runs models/paper and models/general (and results/paper, results/general) are never
 written. An interrupted run resumes where it stopped when started again with the same --run. A finished
@@ -110,6 +112,13 @@ def main(argv=None) -> int:
         type=positive_int,
         default=1,
         help="with --strategy mirrored and no GPU: replicate on this many logical CPU devices (tests)",
+    )
+    parser.add_argument(
+        "--export",
+        choices=("all", "weights"),
+        default="all",
+        help="all: the SavedModel, model.tflite and model.onnx beside weights.h5 (default); weights: weights.h5 "
+        "alone, the others derived on first use",
     )
     parser.add_argument("--overwrite", action="store_true", help="retrain a finished run in place")
     parser.add_argument(
@@ -217,7 +226,7 @@ def run(args) -> int:
         for part in training.PARTS
     }
     history = training.write_history(results_dir)
-    exported = export.export_run(models["palm"], models["fingers"], model_dir)
+    exported = export.export_run(models["palm"], models["fingers"], model_dir, args.export == "all")
     hands = sorted({rec.attrs.get("hand", "right") for rec in recs})
     augment = config["training"].get("augment", "none")
     first = recs[0]
@@ -323,7 +332,7 @@ def run_general(args, config: dict) -> int:
     )
     if adapted_on is not None:
         summary["adapted_on"] = adapted_on
-    exported = export.export_run(palm, fingers, model_dir)
+    exported = export.export_run(palm, fingers, model_dir, args.export == "all")
     source = generalist.clip_simulator(config)
     sim = source.simulator
     meta = export.write_metadata(

@@ -85,7 +85,7 @@ def test_the_stream_carries_the_recorded_share_of_every_batch_reproducibly():
 def test_train_adapts_the_generalist_to_a_recording(unit_recording, tmp_path):
     config = tmp_path / "adapt.yaml"  # configs/adapt.yaml, its initial run the tests' copy of models/general
     config.write_text(f"base: adapt\ntraining:\n  initial_run: {GENERAL}\n")
-    adapt = ("--config", str(config), "--recording", str(unit_recording), "--run", "adapted")
+    adapt = ("--config", str(config), "--recording", str(unit_recording), "--run", "adapted", "--export", "weights")
     command = reproduce_command("train.py", tmp_path, "--quick", "--epochs", "1", *adapt, "--progress", "0")
     done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=400)
     assert done.returncode == 0, done.stderr[-3000:]

@@ -74,8 +74,9 @@ def test_cli_fits_and_applies_and_refuses_a_profile_for_another_tracker(session)
     _, rec, tmp = session
     source = recording.save(rec, tmp / "rec.h5")
     run = [sys.executable, str(ROOT / "reproduce" / "calibrate.py"), "--quiet"]
+    # the unit's markers do not resonate (a planted unit): told so, the quality factor is not searched
     fit = subprocess.run(
-        run + ["--recording", str(source), "--out", str(tmp / "device.json")],
+        run + ["--recording", str(source), "--out", str(tmp / "device.json"), "--quality-factor", "none"],
         capture_output=True,
         text=True,
         timeout=120,
@@ -83,6 +84,7 @@ def test_cli_fits_and_applies_and_refuses_a_profile_for_another_tracker(session)
     assert fit.returncode == 0, fit.stderr
     profile = json.loads((tmp / "device.json").read_text())
     assert profile["fit_report"]["frames_used"] > 300 and len(profile["coil_gains"]) == 32
+    assert profile["quality_factor"] == 0 and "quality_factor_chi2" not in profile["fit_report"]
     applied = subprocess.run(
         run + ["--apply", str(tmp / "device.json"), "--recording", str(source), "--out", str(tmp / "corrected.h5")],
         capture_output=True,
@@ -559,6 +561,7 @@ def test_the_command_with_truth_refines_the_closed_form_by_the_joint_fit_from_th
     closed, _ = calibrate(rec, Simulator())
     profile, report = calibrate_with_truth(rec, Simulator(), "cal", frames=120)  # 120 of the default 240: faster
     assert report["method"].startswith("joint fit") and "optical" in report["method"]
+    assert report["quality_factor"] == 0 and "400" in report["quality_factor_chi2"]  # auto: searched, none chosen
     assert report["frames_used"] == int(np.sum(rec.valid & np.all(np.isfinite(rec.pose), axis=1)))
     assert report["closed_form"]["marker_gain_range"] == [
         float(closed.marker_gains.min()),
@@ -618,3 +621,51 @@ def test_with_truth_a_left_hand_recording_is_fitted_with_left_hand_kinematics(tm
     except CalibrationError:
         return  # refused outright: as wrong as a fit can be
     assert _gain_product_error(right, true) > 2 * _gain_product_error(profile, true)
+
+
+@pytest.mark.parametrize(
+    "text, told",
+    [
+        ("auto", "auto"),
+        ("none", 0.0),
+        ("5", 5.0),
+        ("80", 80.0),
+        ("10000", 1e4),
+        ("4.99", None),
+        ("10001", None),
+        ("nan", None),
+        ("-80", None),
+        ("Q80", None),
+    ],
+)
+def test_the_quality_factor_option_is_auto_none_or_a_markers_q_within_its_range(text, told):
+    """--quality-factor: auto searches the candidates with the model as it is; none or a number is told to the
+    model (with mutual coupling where it is a number) and nothing is searched; out of range or not a number: exit 2
+    naming the range."""
+    from maghand.classical.selfcal import QUALITY_FACTORS
+    from maghand.cli.calibrate import build_parser, told_or_searched
+    from maghand.forward.model import ForwardModel
+
+    argv = ["--recording", "r.h5", "--out", "d.json", "--quality-factor", text]
+    if told is None:
+        with pytest.raises(SystemExit) as exit_:
+            build_parser().parse_args(argv)
+        assert exit_.value.code == 2
+        return
+    quality = build_parser().parse_args(argv).quality_factor
+    assert quality == told
+    model, searched = told_or_searched(ForwardModel(), quality)
+    if told == "auto":
+        assert searched == QUALITY_FACTORS and model.device.quality_factor == ForwardModel().device.quality_factor
+    else:
+        assert searched is None and model.device.quality_factor == told
+        assert model.device.mutual_coupling == (told > 0)
+
+
+def test_an_out_of_range_quality_factor_is_named_with_its_range(capsys):
+    from maghand.cli.calibrate import build_parser
+
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["--recording", "r.h5", "--out", "d.json", "--quality-factor", "2"])
+    err = capsys.readouterr().err
+    assert "--quality-factor" in err and "at least 5" in err and "auto, none" in err

@@ -52,6 +52,9 @@ def test_the_main_job_on_a_clean_clone_leaves_the_reference_and_git_status_alone
     assert trained.returncode == 0, trained.stderr[-3000:]
     assert "run 'paper-local'" in trained.stderr and "ETA" in trained.stderr  # progress as log lines in a pipe
     assert (clone / "models" / "paper-local" / "metadata.json").exists()
+    from maghand.net.run import open_run
+
+    assert open_run(clone / "models" / "paper-local").missing() == []  # --export all, the default: nothing to derive
     assert (clone / "results" / "paper-local" / "history.csv").exists()
     assert digests(clone) == before
     assert git("status", "--porcelain", cwd=clone) == ""

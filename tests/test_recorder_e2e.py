@@ -13,6 +13,7 @@ import pytest
 
 from maghand.io import recording
 from maghand.io.outputs import growing_path
+from maghand.net.run import finished
 from maghand.record import wire
 from maghand.record.rig import NO_DEVICES, TOKEN, Rig, client_command, read_port, score, server_command, start
 from tests.conftest import ROOT, reproduce_command
@@ -187,11 +188,11 @@ def test_invalid_flags_exactly_where_a_source_was_missing(rig_session, source):
 
 
 def test_a_recorded_session_is_a_drop_in_training_set(rig_session, tmp_path):
-    data = ("--data", str(rig_session["rig"].out), "--run", "recorded")
+    data = ("--data", str(rig_session["rig"].out), "--run", "recorded", "--export", "weights")
     cmd = reproduce_command("train.py", tmp_path, "--quick", "--epochs", "1", *data, "--progress", "0")
     result = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-2000:]
-    assert (tmp_path / "models" / "recorded" / "savedmodel").is_dir()
+    assert finished(tmp_path / "models" / "recorded")  # its weights listed (the portable files: on first use)
     meta = json.loads((tmp_path / "models" / "recorded" / "metadata.json").read_text())
     assert meta["marker_frequencies_hz"] == rig_session["rec"].attrs["marker_frequencies_hz"]
 

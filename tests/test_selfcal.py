@@ -285,6 +285,8 @@ def test_calibrate_command_without_truth_writes_a_profile(tmp_path, derived_runs
     profile = DeviceProfile.load(out, n_markers=7)
     report = json.loads(out.read_text())["fit_report"]
     assert "no ground truth" in report["method"] and report["frames_fitted"] == 80
+    assert set(report["quality_factor_chi2"]) >= {"0", "50", "400"}  # --quality-factor auto: the candidates scored
+    assert report["quality_factor"] == profile.quality_factor
     error = np.median(np.abs(gain_products(profile) / gain_products(unit) - 1))
     assert error < 0.5 * np.median(np.abs(gain_products(unit) - 1)), error
     assert bare.read_bytes() == before  # the input is never written over

@@ -148,3 +148,42 @@ def test_epoch_progress_logs_an_eta_every_tenth_in_a_pipe_and_counts_from_a_resu
     assert [line.split(":")[0] for line in lines] == [f"[palm] epoch {n}/20" for n in (8, 10, 12, 14, 16, 18, 20)]
     assert "loss 0.5, val_loss 0.25; ETA" in lines[0] and lines[-1].endswith("ETA 00:00")
     assert bar.bar.disable and bar.first == 6  # no bar outside a terminal; the ETA from the resumed epoch on
+
+
+@pytest.mark.parametrize("portable", [False, True])
+def test_a_weights_only_export_removes_what_an_earlier_export_left_and_all_writes_every_format(
+    tmp_path, monkeypatch, portable
+):
+    """``--export weights`` (``portable=False``) writes weights.h5 and removes the SavedModel, the portable files and
+    derived.json an earlier training of the run left (metadata.json lists every file the folder holds); ``all``
+    writes each format. The writers are stand-ins (each format's own export: tests/test_runtimes.py)."""
+    from maghand.net import export, weights
+
+    def writer(name):
+        def write(palm, fingers, path):
+            path = Path(path)
+            path.mkdir(exist_ok=True) if name == "savedmodel" else path.write_text(name)
+            return path
+
+        return write
+
+    monkeypatch.setattr(weights, "write_weights", writer("weights.h5"))
+    monkeypatch.setattr(export, "export_savedmodel", writer("savedmodel"))
+    monkeypatch.setattr(
+        export, "export_portable", lambda palm, fingers, d: [writer(n)(palm, fingers, d / n) for n in PORTABLE]
+    )
+    run = tmp_path / "run"
+    (run / "savedmodel" / "variables").mkdir(parents=True)
+    for name in (*PORTABLE, "derived.json", "palm.keras"):
+        (run / name).write_text("earlier")
+    written = export.export_run(None, None, run, portable=portable)
+    assert [p.name for p in written] == ["weights.h5", *(("savedmodel", *PORTABLE) if portable else ())]
+    left = sorted(p.name for p in run.iterdir())
+    if portable:
+        assert left == sorted(["weights.h5", "savedmodel", *PORTABLE, "derived.json", "palm.keras"])
+        assert all((run / n).read_text() == n for n in PORTABLE)  # written anew
+    else:
+        assert left == ["palm.keras", "weights.h5"]  # the Keras files are the training's own (written before)
+
+
+PORTABLE = ("model.tflite", "model.onnx")

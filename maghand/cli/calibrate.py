@@ -3,6 +3,7 @@
     maghand calibrate --recording REC.h5 --out device.json                # fit a device profile
     maghand calibrate --recording live.h5 --out device.json --no-truth    # no optical rig: no ground truth
     maghand calibrate --apply device.json --recording IN.h5 --out OUT.h5  # a corrected copy of a recording
+    maghand calibrate --recording REC.h5 --out device.json --quality-factor 80   # the markers' Q known
 
 With ground truth (what the recorder writes) the gains and background are fitted on the optical poses
 (maghand.classical.calibrate), then jointly with the poses of --frames frames started from them (the optical
@@ -73,11 +74,43 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         default=None,
         help="frames fitted jointly with the unit (default 240)",
     )
+    parser.add_argument(
+        "--quality-factor",
+        type=quality_factor,
+        default="auto",
+        metavar="Q",
+        help="the markers' quality factor: auto (the fit chooses it, default), none (no resonance modelled), or "
+        f"the markers' own from their data sheet ({QUALITY_LOW:g}-{QUALITY_HIGH:g}: the search skipped)",
+    )
     logs.add_arguments(parser)
     return parser
 
 
-def calibrate_with_truth(rec, sim, source: str, frames: int | None = None):
+#: The quality factors --quality-factor accepts (an LC marker's Q; "none" is 0, the plain physics).
+QUALITY_LOW, QUALITY_HIGH = 5.0, 10000.0
+
+
+def quality_factor(text: str) -> str | float:
+    """--quality-factor: "auto", "none" (0.0) or a number within QUALITY_LOW-QUALITY_HIGH."""
+    if text in ("auto", "none"):
+        return 0.0 if text == "none" else text
+    try:
+        return in_range(float, QUALITY_LOW, QUALITY_HIGH)(text)
+    except argparse.ArgumentTypeError as err:
+        raise argparse.ArgumentTypeError(f"{err} (or auto, none)") from None
+
+
+def told_or_searched(model, quality: str | float) -> tuple:
+    """The model and the candidates self_calibrate chooses among: ``quality`` "auto" searches them (the model as
+    it is), a number is told to the model (0: none modelled) and nothing is searched."""
+    from maghand.classical.selfcal import QUALITY_FACTORS, told_quality
+
+    if quality == "auto":
+        return model, QUALITY_FACTORS
+    return told_quality(model, float(quality)), None
+
+
+def calibrate_with_truth(rec, sim, source: str, frames: int | None = None, quality: str | float = "auto"):
     """The profile and report of a recording with ground truth: the closed form of every channel against the
     optical poses (maghand.classical.calibrate), then the joint fit of the unit and the poses of ``frames``
     frames (maghand.classical.selfcal) started from the optical poses, where the recording allows one (else the
@@ -85,7 +118,8 @@ def calibrate_with_truth(rec, sim, source: str, frames: int | None = None):
     the forward model (multiplicative, largest near the array) and biases its gains and background: measured on
     a unit of issue 37's draw (60 s at 30 frames/s), gain products 2.7 % off and the background 1.9 noise sigmas
     RMS, every frame of a later session flagged as distorted; the joint fit from the same poses 0.5 % and
-    0.3 sigma, 97.7 % of the frames valid. Both fit the recording's own hand side (``hand`` attribute)."""
+    0.3 sigma, 97.7 % of the frames valid. Both fit the recording's own hand side (``hand`` attribute); the
+    markers' quality factor as ``quality`` says (:func:`told_or_searched`)."""
     import numpy as np
 
     from maghand.classical.calibrate import CalibrationError, calibrate
@@ -95,10 +129,13 @@ def calibrate_with_truth(rec, sim, source: str, frames: int | None = None):
     side = rec.attrs.get("hand")
     model = forward_of(sim)
     model = model.with_hand(type(model.hand)(side if side in ("right", "left") else "right"))
+    model, searched = told_or_searched(model, quality)
     closed, closed_report = calibrate(rec, model, source=source)
     optical = np.where((rec.valid & np.all(np.isfinite(rec.pose), axis=1))[:, None], rec.pose, np.nan)
     try:
-        joint = self_calibrate(rec.voltages, optical, model, frames=frames or DEFAULT_FRAMES, source=source)
+        joint = self_calibrate(
+            rec.voltages, optical, model, frames=frames or DEFAULT_FRAMES, source=source, quality_factors=searched
+        )
     except CalibrationError as err:
         log.warning(f"the closed-form profile against the optical poses is kept: no joint fit ({err})")
         closed_report["method"] = "closed form against the optical poses (no joint fit: see joint_fit_refused)"
@@ -115,10 +152,11 @@ def calibrate_with_truth(rec, sim, source: str, frames: int | None = None):
     return joint.profile, report
 
 
-def calibrate_without_truth(rec, sim, source: str, run=None, frames: int | None = None):
+def calibrate_without_truth(rec, sim, source: str, run=None, frames: int | None = None, quality: str | float = "auto"):
     """The profile and report of a recording with no ground truth: start poses by the live estimator (``run``'s
     network, default models/general, refined with free marker gains), then the joint fit of ``frames`` frames
-    (maghand.classical.selfcal). ``sim``: the nominal tracker (a Simulator or ForwardModel)."""
+    (maghand.classical.selfcal), the markers' quality factor as ``quality`` says (:func:`told_or_searched`).
+    ``sim``: the nominal tracker (a Simulator or ForwardModel)."""
     import time
 
     import numpy as np
@@ -156,10 +194,12 @@ def calibrate_without_truth(rec, sim, source: str, run=None, frames: int | None 
     estimated = time.perf_counter() - start
     side = starts["hand"] if starts["hand"] in ("right", "left") else "right"
     model = forward_of(sim)
-    model = model.with_hand(type(model.hand)(side))
+    model, searched = told_or_searched(model.with_hand(type(model.hand)(side)), quality)
     poses = np.full((rec.n_frames, 32), np.nan)
     poses[picked] = np.where(starts["valid"][:, None], starts["pose"], np.nan)
-    result = self_calibrate(rec.voltages, poses, model, frames=frames or DEFAULT_FRAMES, source=source)
+    result = self_calibrate(
+        rec.voltages, poses, model, frames=frames or DEFAULT_FRAMES, source=source, quality_factors=searched
+    )
     result.report.update(
         {
             "hand": side,
@@ -210,9 +250,11 @@ def main(argv=None, prog: str | None = None) -> int:
             raise CalibrationError(
                 f"{args.recording}: {bad} frames hold non-finite voltages; calibration needs clean frames"
             )
-        profile, report = calibrate_without_truth(rec, sim, str(args.recording), args.model, args.frames)
+        profile, report = calibrate_without_truth(
+            rec, sim, str(args.recording), args.model, args.frames, args.quality_factor
+        )
     else:
-        profile, report = calibrate_with_truth(rec, sim, str(args.recording), args.frames)
+        profile, report = calibrate_with_truth(rec, sim, str(args.recording), args.frames, args.quality_factor)
     profile.save(args.out, report)
     log.info(json.dumps(report, indent=1))
     log.info(f"wrote {args.out}")

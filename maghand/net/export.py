@@ -109,13 +109,29 @@ def export_portable(palm: keras.Model, fingers: keras.Model, model_dir: Path) ->
     return [tflite, onnx]
 
 
-def export_run(palm: keras.Model, fingers: keras.Model, model_dir: Path) -> list[Path]:
+def export_run(palm: keras.Model, fingers: keras.Model, model_dir: Path, portable: bool = True) -> list[Path]:
     """Every file a run serves from: ``weights.h5`` (each weight once: what a committed run keeps in git),
-    the SavedModel, ``model.tflite`` and ``model.onnx`` (derivable again from weights.h5: maghand.net.derived)."""
+    the SavedModel, ``model.tflite`` and ``model.onnx`` (derivable again from weights.h5: maghand.net.derived).
+
+    ``portable=False``: weights.h5 alone, as a committed run keeps it; the other three are derived on first use.
+    Any of them left by an earlier training of the run is removed first (metadata.json lists every file the
+    folder holds, and must not list another training's export as this one's)."""
+    import shutil
+
+    from maghand.net.run import DERIVABLE, DERIVED_FILE
     from maghand.net.weights import write_weights
 
+    weights = write_weights(palm, fingers, model_dir / WEIGHTS_FILE)
+    if not portable:
+        for name in (*DERIVABLE, DERIVED_FILE):
+            stale = model_dir / name
+            if stale.is_dir() and not stale.is_symlink():
+                shutil.rmtree(stale)
+            else:
+                stale.unlink(missing_ok=True)
+        return [weights]
     return [
-        write_weights(palm, fingers, model_dir / WEIGHTS_FILE),
+        weights,
         export_savedmodel(palm, fingers, model_dir / "savedmodel"),
         *export_portable(palm, fingers, model_dir),
     ]
