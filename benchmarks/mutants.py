@@ -2306,6 +2306,77 @@ MUTANTS = (
         "\n",
         ("tests/test_edges_live.py", "tests/test_adapter.py"),
     ),
+    # issue 37/39, the markers' quality factor: its search, the refit at the chosen one, the options that skip them
+    Mutant(
+        "selfcal: the joint fit goes on at the model's quality factor, not the one chosen",
+        "maghand/classical/selfcal.py",
+        "problem = _Problem(told_quality(model, best), problem.measured, poses)",
+        "problem = _Problem(told_quality(model, told_now), problem.measured, poses)",
+        ("tests/test_selfcal.py", "tests/test_edges_selfcal.py"),
+    ),
+    Mutant(
+        "selfcal: a quality factor told without its mutual coupling",
+        "maghand/classical/selfcal.py",
+        "replace(model.device, quality_factor=float(quality_factor), mutual_coupling=quality_factor > 0)",
+        "replace(model.device, quality_factor=float(quality_factor), mutual_coupling=False)",
+        ("tests/test_selfcal.py", "tests/test_edges_selfcal.py"),
+    ),
+    Mutant(
+        "selfcal: the margin compared the wrong way (a worse candidate taken)",
+        "maghand/classical/selfcal.py",
+        "scores[best] < QUALITY_MARGIN * scores[told_now]",
+        "scores[told_now] < QUALITY_MARGIN * scores[best]",
+        ("tests/test_selfcal.py", "tests/test_edges_selfcal.py"),
+    ),
+    Mutant(
+        "selfcal: the candidates scored by the plain chi-square, each channel's line not fitted again",
+        "maghand/classical/selfcal.py",
+        "misfit = line_misfit(signal, residual, weights)",
+        "misfit = float(np.sum(weights[:, None, None] * residual**2))",
+        ("tests/test_selfcal.py", "tests/test_edges_selfcal.py"),
+    ),
+    Mutant(
+        "selfcal: the parabola's vertex in Q, not in 1/Q",
+        "maghand/classical/selfcal.py",
+        "x = {q: 0.0 if q == 0 else 1.0 / q for q in scores}",
+        "x = {q: float(q) for q in scores}",
+        ("tests/test_selfcal.py", "tests/test_edges_selfcal.py"),
+    ),
+    Mutant(
+        "calibrate --quality-factor Q: the number not told to the model",
+        "maghand/cli/calibrate.py",
+        "return told_quality(model, float(quality)), None",
+        "return model, None",
+        ("tests/test_calibration.py",),
+    ),
+    Mutant(
+        "calibrate --quality-factor: the range's upper bound dropped",
+        "maghand/cli/calibrate.py",
+        "return in_range(float, QUALITY_LOW, QUALITY_HIGH)(text)",
+        "return in_range(float, QUALITY_LOW)(text)",
+        ("tests/test_calibration.py",),
+    ),
+    Mutant(
+        "calibrate with truth: --quality-factor not handed to the joint fit",
+        "maghand/cli/calibrate.py",
+        "rec.voltages, optical, model, frames=frames or DEFAULT_FRAMES, source=source, quality_factors=searched",
+        "rec.voltages, optical, model, frames=frames or DEFAULT_FRAMES, source=source",
+        ("tests/test_calibration.py",),
+    ),
+    Mutant(
+        "train --export weights: an earlier export's files left in the run (listed as this training's)",
+        "maghand/net/export.py",
+        "            stale = model_dir / name\n            if stale.is_dir() and not stale.is_symlink():\n                shutil.rmtree(stale)\n            else:\n                stale.unlink(missing_ok=True)",
+        "            stale = model_dir / name\n            if stale.is_dir() and not stale.is_symlink():\n                pass\n            else:\n                stale.unlink(missing_ok=True)",
+        ("tests/test_train_cli.py", "tests/test_resume.py"),
+    ),
+    Mutant(
+        "train --export weights: every format exported all the same",
+        "reproduce/train.py",
+        'exported = export.export_run(palm, fingers, model_dir, args.export == "all")',
+        "exported = export.export_run(palm, fingers, model_dir)",
+        ("tests/test_train_cli.py", "tests/test_resume.py"),
+    ),
 )
 
 

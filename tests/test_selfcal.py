@@ -48,22 +48,29 @@ def gain_products(profile: DeviceProfile) -> np.ndarray:
 
 
 def test_a_planted_unit_is_recovered_without_truth(session):
+    """A unit whose markers resonate (Q 100, with mutual coupling), fitted from the nominal model (Q none): its
+    quality factor is chosen and the joint fit goes on at it (fitted at none, the gain products came out 0.86 %
+    off and the reduced chi-square 1.10; at the chosen Q 0.25 % and 1.03)."""
+    from maghand.classical.selfcal import told_quality
+
     model, poses = session
     unit = planted_unit(1, model.noise_v)
-    volts = unit_frames(model, unit, poses, seed=2)
+    volts = unit_frames(told_quality(model, 100.0), unit, poses, seed=2)
     result = self_calibrate(volts, rough_starts(poses, 3), model, frames=90)
     truth = gain_products(unit)
     error = np.abs(gain_products(result.profile) / truth - 1)
     assert np.median(error) < 0.25 * np.median(np.abs(truth - 1)), np.median(error)  # 4x better than uncalibrated
+    assert np.median(error) < 0.005 and result.report["reduced_chi2"] < 1.06  # the fit went on at the Q chosen
+    assert 80 <= result.profile.quality_factor <= 125 and result.profile.mutual_coupling
+    assert result.report["quality_factor"] == result.profile.quality_factor
+    scores = result.report["quality_factor_chi2"]
+    assert scores[f"{result.profile.quality_factor:g}"] < 0.97 * scores["0"]
     geo = np.exp(np.mean(np.log(unit.coil_gains)))  # the gauge: the coil gains' geometric mean is 1
     np.testing.assert_allclose(np.exp(np.mean(np.log(result.profile.coil_gains))), 1.0, atol=1e-6)
     assert np.median(np.abs(result.profile.coil_gains / (unit.coil_gains / geo) - 1)) < 0.01
     background_error = np.abs(result.profile.background_v - unit.background_v) / model.noise_v
     assert np.median(background_error) < 0.7  # the planted background is 2 sigma: recovered to a fraction
-    assert result.report["reduced_chi2"] < 1.5 and result.report["unexcited_coils"] == []
-    # a unit without resonance effects (the frames built without them): no quality factor is taken for it
-    assert result.profile.quality_factor == 0 and not result.profile.mutual_coupling
-    assert result.report["quality_factor"] == 0 and set(result.report["quality_factor_chi2"]) >= {"0", "100"}
+    assert result.report["unexcited_coils"] == []
     se = np.array(result.profile.uncertainty["marker_gains"], dtype=float)
     z = (result.profile.marker_gains - unit.marker_gains * geo) / se
     assert np.all(np.isfinite(se)) and np.max(np.abs(z)) < 5  # stated uncertainties cover the actual errors
@@ -173,6 +180,7 @@ def test_a_drifting_background_is_given_at_the_frame_asked_for(session, at):
     result = self_calibrate(volts, rough_starts(poses, 3), model, frames=90, background_at_frame=frame, **search)
     assert ("quality_factor_chi2" in result.report) == (at == "first")
     assert result.report["quality_factor"] == result.profile.quality_factor == 0  # the model's, or chosen: none
+    assert not result.profile.mutual_coupling  # no resonance in these frames: none is kept
     truth = unit.background_v + frame * rate
     error = np.abs(result.profile.background_v - truth) / model.noise_v
     constant = np.abs(unit.background_v + rate * (len(poses) - 1) / 2 - truth) / model.noise_v  # the ramp's mean

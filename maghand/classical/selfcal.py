@@ -415,8 +415,9 @@ def quality_scores(problem: _Problem, poses: np.ndarray, unit: np.ndarray, quali
         # Each channel's gain and background fitted again to these frames (a weighted line through the model's
         # signal): the unit was fitted at another Q, and its gains took up part of that Q's crosstalk, which
         # otherwise counts against the candidates nearest the truth (measured: a unit of Q 70 fitted at 0 scored
-        # Q 50 worse than none).
-        misfit = line_misfit(signal, residual + signal, weights)
+        # Q 50 worse than none). The line through the residual leaves what the line through the voltages leaves
+        # (the two differ by the signal itself, a line in it).
+        misfit = line_misfit(signal, residual, weights)
         scores[float(q)] = float(misfit / (np.sum(weights) * residual[0].size - 2 * residual[0].size))
     return scores
 
