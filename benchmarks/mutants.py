@@ -2377,6 +2377,13 @@ MUTANTS = (
         "exported = export.export_run(palm, fingers, model_dir)",
         ("tests/test_train_cli.py", "tests/test_resume.py"),
     ),
+    Mutant(
+        "calibrate without truth: --quality-factor not handed to the joint fit",
+        "maghand/cli/calibrate.py",
+        "rec.voltages, poses, model, frames=frames or DEFAULT_FRAMES, source=source, quality_factors=searched",
+        "rec.voltages, poses, model, frames=frames or DEFAULT_FRAMES, source=source, quality_factors=None",
+        ("tests/test_selfcal.py",),
+    ),
 )
 
 

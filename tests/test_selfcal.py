@@ -329,3 +329,33 @@ def test_a_recording_without_truth_keeps_the_voltages_and_drops_every_pose():
     assert np.isnan(bare.pose).all() and not bare.valid.any() and bare.pose_true is None
     np.testing.assert_array_equal(bare.voltages, rec.voltages)
     assert bare.attrs == {"unit": "A"}
+
+
+@pytest.mark.parametrize("quality, told, searched", [("auto", 0.0, True), (0.0, 0.0, False), (80.0, 80.0, False)])
+def test_without_truth_the_quality_factor_option_reaches_the_joint_fit(
+    derived_runs, monkeypatch, quality, told, searched
+):
+    """``calibrate_without_truth``'s ``quality`` (``--quality-factor``): auto hands the candidates to the joint fit
+    with the nominal model; none or a number is told to the model and nothing is searched. The start poses and the
+    joint fit are stand-ins that record what they were given (each is tested above)."""
+    from maghand.classical import selfcal
+    from maghand.cli.calibrate import calibrate_without_truth
+    from maghand.live import offline
+
+    sim, rec = unit_session(8, 60, seed=9)
+    monkeypatch.setattr(
+        offline,
+        "estimate_recording",
+        lambda thinned, live: {"pose": thinned.pose, "valid": np.ones(thinned.n_frames, bool), "hand": "right"},
+    )
+    given = {}
+
+    def joint_fit(volts, poses, model, frames, source, quality_factors):
+        given.update(model=model, quality_factors=quality_factors)
+        raise RuntimeError("stand-in")
+
+    monkeypatch.setattr(selfcal, "self_calibrate", joint_fit)
+    with pytest.raises(RuntimeError, match="stand-in"):
+        calibrate_without_truth(rec, sim, "unit", derived_runs / "general", quality=quality)
+    assert given["model"].device.quality_factor == told and given["model"].device.mutual_coupling == (told > 0)
+    assert given["quality_factors"] == (selfcal.QUALITY_FACTORS if searched else None)
