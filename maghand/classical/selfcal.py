@@ -348,14 +348,14 @@ def self_calibrate(
     first_chi2 = float(np.mean(linear[0] ** 2))
     poses, unit, (residual, signal, jac_pose), accepted = _iterate(problem, poses, unit, linear, iterations)
     told_now = float(model.device.quality_factor)
-    quality: dict = {"quality_factor": told_now}
+    scored: dict = {}
     if quality_factors:
         scores = quality_scores(problem, poses, unit, sorted({*map(float, quality_factors), told_now}))
         between = between_candidates(scores)
         if between is not None:  # the parabola's vertex between the best candidate's neighbours, scored alike
             scores.update(quality_scores(problem, poses, unit, (between,)))
         best = min(scores, key=lambda q: scores[q])
-        quality["quality_factor_chi2"] = {f"{q:g}": v for q, v in scores.items()}
+        scored["quality_factor_chi2"] = {f"{q:g}": v for q, v in scores.items()}
         if best != told_now and scores[best] < QUALITY_MARGIN * scores[told_now]:
             log.info("joint fit: the markers' quality factor %g explains the frames better; fitted again at it", best)
             problem = _Problem(told_quality(model, best), problem.measured, poses)
@@ -363,7 +363,6 @@ def self_calibrate(
             linear = problem.linearise(poses, unit)
             poses, unit, (residual, signal, jac_pose), more = _iterate(problem, poses, unit, linear, iterations)
             accepted += more
-            quality["quality_factor"] = best
     problem.starts = poses.copy()
     weights = problem.frame_weights(residual)
     *_, reduced = problem.solve(*problem.normal_equations(residual, signal, jac_pose, poses, unit, weights), 0.0)
@@ -371,7 +370,8 @@ def self_calibrate(
     fit = _result(
         problem, chosen, poses, unit, residual, signal, reduced, spans, first_chi2, accepted, source, weights, drift
     )
-    fit.report.update(quality)
+    fit.report["quality_factor"] = fit.profile.quality_factor  # the one the fit was made at (_result)
+    fit.report.update(scored)
     return fit
 
 
