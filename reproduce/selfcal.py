@@ -4,13 +4,14 @@
     python reproduce/selfcal.py --parts adaptation       # only the adaptation (keeps the calibration results)
     python reproduce/selfcal.py --units 1 --durations 60 --held-out-frames 300
 
-Each simulated unit is drawn from the documented spread (coil gains uniform +-3 %, marker gains +-10 %, an
-in-phase background of 2 noise sigmas per channel) with the effects no profile models switched on: the markers'
-resonance (Q = 100) with mutual coupling between them, and a per-session drift (1 noise sigma a minute RMS).
-The unit records free motion (30 frames/s) with no ground truth for each of --durations; ``maghand calibrate``'s
+Each simulated unit is drawn as issue 37 says (:func:`draw_unit`: coil gains uniform +-3 %, marker gains +-10 %,
+an in-phase background of 1-3 noise sigmas per channel, the markers' resonance with Q 50-200 and mutual coupling
+between them, a per-session drift of 1 noise sigma a minute RMS) and worn by a hand 0.92-1.08 times the default
+size. The unit records free motion (30 frames/s) with no ground truth for each of --durations; ``maghand calibrate``'s
 route without truth fits a profile from it (maghand.classical.selfcal). For comparison the 60 s recording is also
 calibrated with its (noisy optical) ground truth (maghand.classical.calibrate). Then a held-out free-motion
-session of the same unit is estimated, frame by frame as the adapter does, by the refined estimator and by the
+session of the same unit and hand is estimated, frame by frame as the adapter does (the hand's size chosen by the
+live estimator), by the refined estimator and by the
 generalist alone (models/general, --estimator net), under each condition: the nominal (ideal) unit, the unit
 uncalibrated, calibrated with truth, calibrated without truth from each duration; scored against the exact pose.
 The distortion flag's false alarms are the clean held-out frames whose refined residual exceeds the calibrated
@@ -51,12 +52,25 @@ log = logging.getLogger("maghand.selfcal")
 ESTIMATORS = ("refined", "net")
 
 
-def draw_unit(rng: np.random.Generator, sigma_v: float, rate_hz: float) -> DeviceProfile:
-    """A unit of the documented spread (maghand.sim.units), with a quadrature background, coupling and drift."""
+#: Issue 37's draw of units and hands: background (noise sigmas), the markers' Q (log-uniform), the hand's size.
+BACKGROUND_SIGMAS = (1.0, 3.0)
+QUALITY_FACTORS = (50.0, 200.0)
+HAND_SCALES = (0.92, 1.08)
+
+
+def draw_unit(rng: np.random.Generator, sigma_v: float) -> tuple[DeviceProfile, float]:
+    """A unit of the documented spread (maghand.sim.units: gains, a quadrature background of 20 sigmas) with its
+    in-phase background, Q and coupling and a drift of 1 sigma a minute, and the size of the hand that wears it
+    (relative to the default), as issue 37 draws them."""
     from maghand.sim.units import planted_unit
 
-    drift = sigma_v / 60.0
-    return planted_unit(rng, sigma_v, 2.0, 20.0, drift_std_v_per_s=drift, quality_factor=100.0, mutual_coupling=True)
+    background = float(rng.uniform(*BACKGROUND_SIGMAS))
+    quality = float(np.exp(rng.uniform(*np.log(QUALITY_FACTORS))))
+    scale = float(rng.uniform(*HAND_SCALES))
+    unit = planted_unit(
+        rng, sigma_v, background, 20.0, drift_std_v_per_s=sigma_v / 60.0, quality_factor=quality, mutual_coupling=True
+    )
+    return unit, scale
 
 
 def estimate(rec, run: Path, estimator: str, profile_path: Path | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -82,14 +96,25 @@ def one_unit(index: int, args, config, run: Path) -> dict:
     from maghand.cli.calibrate import calibrate_with_truth, calibrate_without_truth
     from maghand.live.plausibility import DISTORTION_THRESHOLD
     from maghand.sim.sessions import simulator_from_config
+    from maghand.sim.variation import scaled_hand
 
-    nominal = simulator_from_config(config)
+    nominal = simulator_from_config(config)  # the nominal tracker, the default hand: what calibrate is told
     sigma = float(nominal.noise_std[0, 0])
-    unit = draw_unit(np.random.default_rng(args.seed + index), sigma, nominal.config.rate_hz)
+    unit, scale = draw_unit(np.random.default_rng(args.seed + index), sigma)
     unit_sim = simulator_from_config(config)
     unit_sim.device = unit
+    unit_sim.hand = scaled_hand("right", scale)
+    nominal_unit = simulator_from_config(config)  # the same hand on the nominal unit
+    nominal_unit.hand = scaled_hand("right", scale)
     rate = nominal.config.rate_hz
-    entry = {"unit": index, "calibrations": {}, "conditions": {}}
+    entry = {
+        "unit": index,
+        "quality_factor": unit.quality_factor,
+        "hand_scale": scale,
+        "background_sigmas": float(np.std(unit.background_v) / sigma),
+        "calibrations": {},
+        "conditions": {},
+    }
     profiles = {}
     with tempfile.TemporaryDirectory() as tmp:
         for seconds in args.durations:
@@ -98,19 +123,19 @@ def one_unit(index: int, args, config, run: Path) -> dict:
             path = Path(tmp) / f"selfcal_{seconds:g}.json"
             profile.save(path, report)
             profiles[f"without truth, {seconds:g} s"] = path
-            entry["calibrations"][f"without truth, {seconds:g} s"] = gain_errors(profile, unit) | {
+            entry["calibrations"][f"without truth, {seconds:g} s"] = gain_errors(profile, unit, report, scale) | {
                 "reduced_chi2": report["reduced_chi2"],
                 "seconds_to_fit": report["start_poses_s"] + report["joint_fit_s"],
             }
             if seconds == 60:
-                with_truth, _ = calibrate_with_truth(rec, nominal, f"unit {index}, 60 s with truth")
+                with_truth, truth_report = calibrate_with_truth(rec, nominal, f"unit {index}, 60 s with truth")
                 path = Path(tmp) / "truth.json"
                 with_truth.save(path)
                 profiles["with truth, 60 s"] = path
-                entry["calibrations"]["with truth, 60 s"] = gain_errors(with_truth, unit)
+                entry["calibrations"]["with truth, 60 s"] = gain_errors(with_truth, unit, truth_report, scale)
         held_seed = 20_000 + index
         held_unit = unit_sim.session("free", args.held_out_frames, seed=held_seed)
-        held_nominal = nominal.session("free", args.held_out_frames, seed=held_seed)
+        held_nominal = nominal_unit.session("free", args.held_out_frames, seed=held_seed)
         conditions = {
             "nominal unit": (held_nominal, None),
             "uncalibrated": (held_unit, None),
@@ -135,13 +160,29 @@ def one_unit(index: int, args, config, run: Path) -> dict:
     return entry
 
 
-def gain_errors(profile, unit) -> dict:
-    """Median relative error of the fitted gain products against the unit's, and of no calibration."""
+def gain_errors(profile, unit, report: dict, hand_scale: float) -> dict:
+    """Median relative error of the fitted gain products against the unit's, and of no calibration; each gain's
+    and the hand size's error in its stated standard errors (the gains in the fit's gauge: coil gains of
+    geometric mean 1), the fraction within 3 of them, and the quality factor and hand size fitted."""
     fitted = profile.marker_gains[:, None] * profile.coil_gains[None, :]
     truth = unit.marker_gains[:, None] * unit.coil_gains[None, :]
+    geo = float(np.exp(np.mean(np.log(unit.coil_gains))))
+    errors = np.r_[profile.coil_gains - unit.coil_gains / geo, profile.marker_gains - unit.marker_gains * geo]
+    se = np.r_[
+        np.asarray(profile.uncertainty.get("coil_gains", np.full(32, np.nan)), dtype=float),
+        np.asarray(profile.uncertainty.get("marker_gains", np.full(unit.marker_gains.size, np.nan)), dtype=float),
+    ]
+    if report.get("hand_scale_se"):
+        errors, se = np.r_[errors, report["hand_scale"] - hand_scale], np.r_[se, report["hand_scale_se"]]
+    z = np.abs(errors) / se
     return {
         "gain_product_error": float(np.median(np.abs(fitted / truth - 1))),
         "uncalibrated_gain_product_error": float(np.median(np.abs(1 / truth - 1))),
+        "within_3_se": float(np.mean(z[np.isfinite(z)] <= 3)) if np.isfinite(z).any() else None,
+        "parameters_with_se": int(np.isfinite(z).sum()),
+        "quality_factor": float(profile.quality_factor),
+        "hand_scale": report.get("hand_scale"),
+        "hand_scale_se": report.get("hand_scale_se"),
     }
 
 
@@ -247,6 +288,15 @@ def summary(units: list[dict]) -> dict:
                 for key in HEADLINE
             }
             values["over_nominal"] = {key: values[key] / nominal[key] for key in HEADLINE}
+            values["worst_over_nominal"] = {  # the worst unit's own ratio to its hand on the nominal unit
+                key: float(
+                    max(
+                        u["conditions"][name][estimator][key] / u["conditions"]["nominal unit"][estimator][key]
+                        for u in units
+                    )
+                )
+                for key in HEADLINE
+            }
             out[name][estimator] = values
     out["gains"] = {
         name: float(np.median([u["calibrations"][name]["gain_product_error"] for u in units]))
@@ -255,6 +305,14 @@ def summary(units: list[dict]) -> dict:
     out["gains"]["uncalibrated"] = float(
         np.median([next(iter(u["calibrations"].values()))["uncalibrated_gain_product_error"] for u in units])
     )
+    out["within_3_se"] = {  # over every unit's parameters with a stated standard error
+        name: float(
+            sum(u["calibrations"][name]["within_3_se"] * u["calibrations"][name]["parameters_with_se"] for u in units)
+            / sum(u["calibrations"][name]["parameters_with_se"] for u in units)
+        )
+        for name in units[0]["calibrations"]
+        if all(u["calibrations"][name]["within_3_se"] is not None for u in units)
+    }
     return out
 
 
@@ -264,16 +322,18 @@ def readme(report: dict) -> str:
         "# Calibration without a rig",
         "",
         "Written by `reproduce/selfcal.py` from `metrics.json`. "
-        f"{len(report['units'])} simulated units (coils ±3 %, markers ±10 %, background 2 σ, Q = 100 with mutual "
-        "coupling, drift 1 σ a minute), each calibrated from unlabelled free motion (`maghand calibrate` without "
-        "truth) and, for comparison, from 60 s with ground truth; then a held-out free-motion session of "
-        f"{report['held_out_frames']} frames of the same unit estimated as the adapter does. Medians over units "
-        "of the per-session medians, against the exact pose; ×nominal = the condition over the nominal unit.",
+        f"{len(report['units'])} simulated units (coils ±3 %, markers ±10 %, background 1–3 σ, Q 50–200 with mutual "
+        "coupling, drift 1 σ a minute), each worn by a hand 0.92–1.08 times the default size, each calibrated from "
+        "unlabelled free motion (`maghand calibrate` without truth) and, for comparison, from 60 s with ground "
+        f"truth; then a held-out free-motion session of {report['held_out_frames']} frames of the same unit and "
+        "hand estimated as the adapter does. Medians over units of the per-session medians, against the exact "
+        "pose; ×nominal = the condition over the same hand on the nominal unit (the worst unit's own ratio after "
+        "the slash).",
         "",
     ]
     rows = []
     for name, per in s.items():
-        if name == "gains":
+        if name in ("gains", "within_3_se"):
             continue
         for estimator in ESTIMATORS:
             v = per[estimator]
@@ -282,7 +342,7 @@ def readme(report: dict) -> str:
                     name,
                     estimator,
                     *(f"{v[k] * MEASURES[k].scale:.2f}" for k in HEADLINE),
-                    *(f"{v['over_nominal'][k]:.2f}" for k in HEADLINE),
+                    *(f"{v['over_nominal'][k]:.2f} / {v['worst_over_nominal'][k]:.2f}" for k in HEADLINE),
                     f"{100 * v['false_alarms']:.1f} %" if "false_alarms" in v else "—",
                 ]
             )
@@ -291,7 +351,7 @@ def readme(report: dict) -> str:
             "condition",
             "estimator",
             *(MEASURES[k].label for k in HEADLINE),
-            *(f"{MEASURES[k].name} ×nominal" for k in HEADLINE),
+            *(f"{MEASURES[k].name} ×nominal, median / worst" for k in HEADLINE),
             "residual > 3",
         ],
         rows,
@@ -299,8 +359,31 @@ def readme(report: dict) -> str:
     lines += [
         "",
         *table(
-            ["calibration", "gain product error (median over channels and units)"],
-            [[name, f"{100 * value:.2f} %"] for name, value in s["gains"].items()],
+            ["calibration", "gain product error (median over channels and units)", "gains and hand size within 3 SE"],
+            [
+                [
+                    name,
+                    f"{100 * value:.2f} %",
+                    f"{100 * s['within_3_se'][name]:.1f} %" if name in s.get("within_3_se", {}) else "—",
+                ]
+                for name, value in s["gains"].items()
+            ],
+        ),
+        "",
+        *table(
+            ["unit", "Q", "hand", "calibration", "Q fitted", "hand fitted (± SE)"],
+            [
+                [
+                    str(u["unit"]),
+                    f"{u['quality_factor']:.0f}",
+                    f"{u['hand_scale']:.3f}",
+                    name,
+                    f"{c['quality_factor']:.0f}",
+                    f"{c['hand_scale']:.3f} ± {c['hand_scale_se']:.3f}" if c.get("hand_scale_se") else "—",
+                ]
+                for u in report["units"]
+                for name, c in u["calibrations"].items()
+            ],
         ),
     ]
     lines += ["", "![palm error against the calibration recording's length](selfcal.png)", ""]

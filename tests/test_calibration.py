@@ -74,7 +74,7 @@ def test_cli_fits_and_applies_and_refuses_a_profile_for_another_tracker(session)
     _, rec, tmp = session
     source = recording.save(rec, tmp / "rec.h5")
     run = [sys.executable, str(ROOT / "reproduce" / "calibrate.py"), "--quiet"]
-    # the unit's markers do not resonate (a planted unit): told so, the quality factor is not searched
+    # the unit's markers do not resonate (a planted unit): told so, the quality factor is not fitted
     fit = subprocess.run(
         run + ["--recording", str(source), "--out", str(tmp / "device.json"), "--quality-factor", "none"],
         capture_output=True,
@@ -84,7 +84,7 @@ def test_cli_fits_and_applies_and_refuses_a_profile_for_another_tracker(session)
     assert fit.returncode == 0, fit.stderr
     profile = json.loads((tmp / "device.json").read_text())
     assert profile["fit_report"]["frames_used"] > 300 and len(profile["coil_gains"]) == 32
-    assert profile["quality_factor"] == 0 and "quality_factor_chi2" not in profile["fit_report"]
+    assert profile["quality_factor"] == 0 and not profile["fit_report"]["quality_factor_fitted"]
     applied = subprocess.run(
         run + ["--apply", str(tmp / "device.json"), "--recording", str(source), "--out", str(tmp / "corrected.h5")],
         capture_output=True,
@@ -561,7 +561,7 @@ def test_the_command_with_truth_refines_the_closed_form_by_the_joint_fit_from_th
     closed, _ = calibrate(rec, Simulator())
     profile, report = calibrate_with_truth(rec, Simulator(), "cal", frames=120)  # 120 of the default 240: faster
     assert report["method"].startswith("joint fit") and "optical" in report["method"]
-    assert report["quality_factor"] == 0 and "400" in report["quality_factor_chi2"]  # auto: searched, none chosen
+    assert report["quality_factor"] == 0 and report["quality_factor_fitted"]  # auto: fitted, none
     assert report["frames_used"] == int(np.sum(rec.valid & np.all(np.isfinite(rec.pose), axis=1)))
     assert report["closed_form"]["marker_gain_range"] == [
         float(closed.marker_gains.min()),
@@ -639,11 +639,10 @@ def test_with_truth_a_left_hand_recording_is_fitted_with_left_hand_kinematics(tm
     ],
 )
 def test_the_quality_factor_option_is_auto_none_or_a_markers_q_within_its_range(text, told):
-    """--quality-factor: auto searches the candidates with the model as it is; none or a number is told to the
-    model (with mutual coupling where it is a number) and nothing is searched; out of range or not a number: exit 2
+    """--quality-factor: auto fits it from the model as it is; none or a number is told to the
+    model (with mutual coupling where it is a number) and held (not fitted); out of range or not a number: exit 2
     naming the range."""
-    from maghand.classical.selfcal import QUALITY_FACTORS
-    from maghand.cli.calibrate import build_parser, told_or_searched
+    from maghand.cli.calibrate import build_parser, told_or_fitted
     from maghand.forward.model import ForwardModel
 
     argv = ["--recording", "r.h5", "--out", "d.json", "--quality-factor", text]
@@ -654,11 +653,11 @@ def test_the_quality_factor_option_is_auto_none_or_a_markers_q_within_its_range(
         return
     quality = build_parser().parse_args(argv).quality_factor
     assert quality == told
-    model, searched = told_or_searched(ForwardModel(), quality)
+    model, fitted = told_or_fitted(ForwardModel(), quality)
     if told == "auto":
-        assert searched == QUALITY_FACTORS and model.device.quality_factor == ForwardModel().device.quality_factor
+        assert fitted is True and model.device.quality_factor == ForwardModel().device.quality_factor
     else:
-        assert searched is None and model.device.quality_factor == told
+        assert fitted is False and model.device.quality_factor == told
         assert model.device.mutual_coupling == (told > 0)
 
 
@@ -669,3 +668,60 @@ def test_an_out_of_range_quality_factor_is_named_with_its_range(capsys):
         build_parser().parse_args(["--recording", "r.h5", "--out", "d.json", "--quality-factor", "2"])
     err = capsys.readouterr().err
     assert "--quality-factor" in err and "at least 5" in err and "auto, none" in err
+
+
+@pytest.mark.parametrize(
+    "text, told",
+    [
+        ("fit", None),
+        ("0.5", 0.5),
+        ("1.05", 1.05),
+        ("2", 2.0),
+        ("0.49", "refused"),
+        ("2.01", "refused"),
+        ("big", "refused"),
+    ],
+)
+def test_the_hand_scale_option_is_fit_or_a_size_within_its_range(text, told, capsys):
+    """--hand-scale: fit (None: the joint fit fits the size, the default) or a measured size held (0.5-2, the
+    live estimator's range); outside it or not a number: exit 2 naming the range."""
+    from maghand.cli.calibrate import build_parser
+
+    argv = ["--recording", "r.h5", "--out", "d.json", "--hand-scale", text]
+    if told == "refused":
+        with pytest.raises(SystemExit) as exit_:
+            build_parser().parse_args(argv)
+        assert exit_.value.code == 2 and "--hand-scale" in capsys.readouterr().err
+        return
+    assert build_parser().parse_args(argv).hand_scale == told
+    assert build_parser().parse_args(argv[:4]).hand_scale is None  # the default: fitted
+
+
+@pytest.mark.parametrize("quality, scale", [("auto", None), (80.0, 1.05)], ids=["fitted", "told"])
+def test_with_truth_the_quality_factor_and_hand_scale_options_reach_both_fits(session, monkeypatch, quality, scale):
+    """``calibrate_with_truth``'s ``quality`` and ``scale`` (``--quality-factor``, ``--hand-scale``): the closed form
+    is made at the size told (the default where fitted) and the joint fit is handed both (stand-ins record what
+    they were given; each fit is tested above)."""
+    from maghand.classical import calibrate as closed_form
+    from maghand.classical import selfcal
+    from maghand.cli.calibrate import calibrate_with_truth
+
+    _, rec, _ = session
+    given = {}
+
+    def closed(rec, model, source):
+        given.update(closed_palm=model.hand.palm_sites[0].offset, closed_q=model.device.quality_factor)
+        return "closed", {}
+
+    def joint_fit(volts, poses, model, frames, source, fit_quality, hand_scale):
+        given.update(fit_quality=fit_quality, hand_scale=hand_scale, joint_q=model.device.quality_factor)
+        raise RuntimeError("stand-in")
+
+    monkeypatch.setattr(closed_form, "calibrate", closed)
+    monkeypatch.setattr(selfcal, "self_calibrate", joint_fit)
+    with pytest.raises(RuntimeError, match="stand-in"):
+        calibrate_with_truth(rec, Simulator(), "cal", quality=quality, scale=scale)
+    default = np.asarray(Simulator().hand.palm_sites[0].offset)
+    np.testing.assert_allclose(given["closed_palm"], default * (scale or 1.0))
+    assert given["hand_scale"] == scale and given["fit_quality"] == (quality == "auto")
+    assert given["closed_q"] == given["joint_q"] == (0.0 if quality == "auto" else quality)

@@ -49,8 +49,8 @@ def gain_products(profile: DeviceProfile) -> np.ndarray:
 
 def test_a_planted_unit_is_recovered_without_truth(session):
     """A unit whose markers resonate (Q 100, with mutual coupling), fitted from the nominal model (Q none): its
-    quality factor is chosen and the joint fit goes on at it (fitted at none, the gain products came out 0.86 %
-    off and the reduced chi-square 1.10; at the chosen Q 0.25 % and 1.03)."""
+    1 / Q is fitted with the gains, within 3 of its stated standard error (held at none, the gain products came out
+    0.86 % off and the reduced chi-square 1.10)."""
     from maghand.classical.selfcal import told_quality
 
     model, poses = session
@@ -60,11 +60,14 @@ def test_a_planted_unit_is_recovered_without_truth(session):
     truth = gain_products(unit)
     error = np.abs(gain_products(result.profile) / truth - 1)
     assert np.median(error) < 0.25 * np.median(np.abs(truth - 1)), np.median(error)  # 4x better than uncalibrated
-    assert np.median(error) < 0.005 and result.report["reduced_chi2"] < 1.06  # the fit went on at the Q chosen
-    assert 80 <= result.profile.quality_factor <= 125 and result.profile.mutual_coupling
-    assert result.report["quality_factor"] == result.profile.quality_factor
-    scores = result.report["quality_factor_chi2"]
-    assert scores[f"{result.profile.quality_factor:g}"] < 0.97 * scores["0"]
+    assert np.median(error) < 0.005 and result.report["reduced_chi2"] < 1.06  # the fit with its Q
+    report = result.report
+    assert report["quality_factor_fitted"] and result.profile.mutual_coupling
+    assert report["quality_factor"] == result.profile.quality_factor == pytest.approx(100, rel=0.05)
+    assert 0 < report["inverse_quality_factor_se"] < 0.001  # Q 100 +- 10 at most
+    assert abs(report["inverse_quality_factor"] - 0.01) < 3 * report["inverse_quality_factor_se"]
+    assert report["hand_scale_fitted"] and 0 < report["hand_scale_se"] < 0.01  # the default hand's size, fitted
+    assert abs(report["hand_scale"] - 1.0) < 3 * report["hand_scale_se"]
     geo = np.exp(np.mean(np.log(unit.coil_gains)))  # the gauge: the coil gains' geometric mean is 1
     np.testing.assert_allclose(np.exp(np.mean(np.log(result.profile.coil_gains))), 1.0, atol=1e-6)
     assert np.median(np.abs(result.profile.coil_gains / (unit.coil_gains / geo) - 1)) < 0.01
@@ -79,61 +82,71 @@ def test_a_planted_unit_is_recovered_without_truth(session):
     assert np.median(palm) < 0.6 * np.median(start)  # the poses were fitted too (the prior follows them: no anchor)
 
 
-def test_the_quality_factor_candidates_score_least_at_the_units_own():
-    """A simulated unit whose markers resonate with Q 100 and couple, 80 frames across 40 s of its free motion, its
-    own gains and background held: of the candidates, Q 100 explains them to the noise (a reduced chi-square under
-    1: the poses are refitted), the plain physics (0) and the neighbours worse by the crosstalk and coupling that
-    no gain absorbs."""
-    from dataclasses import replace
+@pytest.mark.parametrize("told", [None, 1.0, 1.06], ids=["size fitted", "default size told", "its size told"])
+def test_a_larger_hand_is_fitted_with_the_unit_not_taken_into_its_palm_gains(told):
+    """A hand 6 % larger than the default wears a unit (no resonance, Q held at none): fitted with the unit, its size
+    comes back within 3 standard errors and every marker gain within 3 of its own, as when its size is told;
+    told the default size, the palm markers' gains take up the size (measured: 13-16 % low, 10 standard errors)
+    -- the trade of a marker's gain against where it sits on the hand that issue 37 found."""
+    from maghand.classical.handsize import scaled_model
 
-    from maghand.classical.selfcal import _Problem, quality_scores
-    from maghand.config import load_config
-    from maghand.forward.model import forward_of
-    from maghand.sim.sessions import simulator_from_config
-
-    sim = simulator_from_config(load_config())
-    model = forward_of(sim)
-    unit = replace(planted_unit(4, model.noise_v), quality_factor=100.0, mutual_coupling=True)
-    sim.device = unit
-    rec = sim.session("free", 1200, seed=8)
-    frames = np.arange(0, 1200, 15)
-    held = np.r_[np.log(unit.coil_gains), np.log(unit.marker_gains), unit.background_v.ravel()]
-    problem = _Problem(model, rec.voltages[frames], rec.pose_true[frames])
-    scores = quality_scores(problem, rec.pose_true[frames], held, (0.0, 50.0, 100.0, 200.0))
-    assert min(scores, key=scores.get) == 100.0 and scores[100.0] < 1.0
-    assert scores[0.0] > 1.1 * scores[100.0] and scores[50.0] > scores[200.0] > scores[100.0]
-
-
-@pytest.mark.parametrize("least_at", [80.0, 250.0, 0.0, 50.0])
-def test_the_quality_factor_between_the_candidates_is_the_vertex_in_one_over_q(least_at):
-    """Scores exactly quadratic in 1/Q (Q "none" is 1/Q = 0) with their least at 1/80 or 1/250: the vertex is
-    found between the candidates, worked out as 1/x0; least at an end of the candidates (none, 50): no vertex."""
-    from maghand.classical.selfcal import between_candidates
-
-    x0 = 0.0 if least_at == 0 else 1.0 / least_at
-    scores = {q: 1.0 + 3e3 * ((0.0 if q == 0 else 1.0 / q) - x0) ** 2 for q in (0.0, 50.0, 100.0, 200.0, 400.0)}
-    between = between_candidates(scores)
-    if least_at in (80.0, 250.0):
-        assert between == pytest.approx(least_at, rel=1e-9)
+    model = ForwardModel()
+    larger = scaled_model(model, "right", 1.06)
+    poses = free_motion(400, np.random.default_rng(5), larger.hand, rate_hz=30.0)
+    unit = planted_unit(1, model.noise_v)
+    volts = unit_frames(larger, unit, poses, seed=2)
+    result = self_calibrate(volts, rough_starts(poses, 3), model, frames=90, fit_quality=False, hand_scale=told)
+    geo = np.exp(np.mean(np.log(unit.coil_gains)))
+    error = result.profile.marker_gains / (unit.marker_gains * geo) - 1
+    se = np.array(result.profile.uncertainty["marker_gains"], dtype=float) / result.profile.marker_gains
+    report = result.report
+    if told is None:
+        assert report["hand_scale_fitted"] and 0 < report["hand_scale_se"] < 0.01
+        assert abs(report["hand_scale"] - 1.06) < 3 * report["hand_scale_se"]
+        assert np.max(np.abs(error) / se) < 3 and np.max(np.abs(error)) < 0.03
+    elif told == 1.06:
+        assert report["hand_scale"] == 1.06 and report["hand_scale_se"] is None and not report["hand_scale_fitted"]
+        assert np.max(np.abs(error) / se) < 3 and np.max(np.abs(error)) < 0.02
     else:
-        assert between is None
-    assert between_candidates({0.0: 1.0, 100.0: 0.8, 200.0: 0.9}) is None  # least at the end: 1/Q 0, 1/200, 1/100
+        assert report["hand_scale"] == 1.0 and report["hand_scale_se"] is None and not report["hand_scale_fitted"]
+        assert np.all(error[5:] < -0.05) and np.max(np.abs(error[:5])) < 0.01  # the palm markers (5, 6) took it
 
 
-def test_the_candidates_misfit_is_what_each_channels_weighted_line_leaves():
-    """line_misfit against numpy's weighted polyfit channel by channel (weights of 0 leave a frame out)."""
-    from maghand.classical.selfcal import line_misfit
+def test_the_voltages_are_smooth_in_one_over_q_and_continuous_at_none():
+    """What fitting 1 / Q as a parameter from 0 rests on: near none the markers' crosstalk and coupling (the
+    simulator's physics, maghand.forward.model) change the voltages in proportion to 1 / Q (Q 1e4 and 1e6: their
+    first order), so Q 1e6 differs from none by 1e-6 of Q 50's change and the parameter's 0 is none; at low Q the
+    change bends away from that line (the fit iterates), and it is far above the noise."""
+    from maghand.classical.selfcal import told_quality
 
-    rng = np.random.default_rng(12)
-    x = rng.normal(size=(9, 2, 3))
-    y = 1.7 * x + 0.3 + rng.normal(size=x.shape)
-    weights = np.r_[np.ones(7), 0.0, 2.0]
-    expected = 0.0
-    for i in range(2):
-        for j in range(3):
-            line = np.polyfit(x[:, i, j], y[:, i, j], 1, w=np.sqrt(weights))
-            expected += np.sum(weights * (y[:, i, j] - np.polyval(line, x[:, i, j])) ** 2)
-    assert line_misfit(x, y, weights) == pytest.approx(expected, rel=1e-10)
+    model = ForwardModel()
+    poses = free_motion(60, np.random.default_rng(3), model.hand, rate_hz=30.0)
+    none = model.voltages(poses)
+    change = {q: told_quality(model, q).voltages(poses) - none for q in (50.0, 1e4, 1e6)}
+    np.testing.assert_allclose(change[1e6], change[1e4] / 100, rtol=0, atol=0.01 * np.abs(change[1e6]).max())
+    assert np.abs(change[1e6]).max() < 1e-4 * np.abs(change[50.0]).max()
+    assert np.sqrt(np.mean(change[50.0] ** 2)) > model.noise_v  # Q 50 moves the channels by over 1 sigma RMS
+
+
+@pytest.mark.parametrize("quality", [None, 0.0, 70.0], ids=["none", "q0 told", "q70"])
+def test_one_over_q_is_held_at_its_bound_and_within_it(quality):
+    """_Problem.bounded keeps 1 / Q in [0, 1 / QUALITY_LOW]: a step below 0 stops at none, above at Q 5; one
+    within is kept as it is; a problem that does not fit Q leaves the vector alone."""
+    from maghand.classical.selfcal import QUALITY_LOW, _Problem, told_quality
+
+    model = told_quality(ForwardModel(), quality or 0.0)
+    problem = _Problem(model, np.zeros((2, 7, 32)), np.zeros((2, 32)), fit_quality=quality is not None)
+    unit = problem.start()
+    if quality is None:
+        assert unit.size == 263 and np.array_equal(problem.bounded(unit - 1.0), unit - 1.0)
+        return
+    i = problem.index("inverse_quality")
+    assert unit[i] == (1 / quality if quality else 0.0) and problem.quality_factor(unit) == pytest.approx(quality)
+    for value, kept in ((-0.01, 0.0), (0.0, 0.0), (0.02, 0.02), (1 / QUALITY_LOW, 1 / QUALITY_LOW), (0.3, 0.2)):
+        unit[i] = value
+        assert problem.bounded(unit)[i] == pytest.approx(kept)
+    unit[i] = 0.0
+    assert problem.quality_factor(unit) == 0.0
 
 
 def test_the_drift_is_each_channels_least_squares_line_shrunk_by_the_channels_spread():
@@ -176,10 +189,13 @@ def test_a_drifting_background_is_given_at_the_frame_asked_for(session, at):
     ramp = np.arange(len(poses))[:, None, None] * rate
     volts = unit_frames(model, unit, poses, seed=2) + ramp
     frame = 0 if at == "first" else len(poses) - 1
-    search = {} if at == "first" else {"quality_factors": None}  # the quality factor's search on, and off
-    result = self_calibrate(volts, rough_starts(poses, 3), model, frames=90, background_at_frame=frame, **search)
-    assert ("quality_factor_chi2" in result.report) == (at == "first")
-    assert result.report["quality_factor"] == result.profile.quality_factor == 0  # the model's, or chosen: none
+    fitted = at == "first"  # the quality factor fitted, and held at the model's
+    result = self_calibrate(
+        volts, rough_starts(poses, 3), model, frames=90, background_at_frame=frame, fit_quality=fitted
+    )
+    assert result.report["quality_factor_fitted"] == fitted
+    assert (result.report["inverse_quality_factor_se"] is not None) == fitted
+    assert result.report["quality_factor"] == result.profile.quality_factor == 0  # the model's, or fitted: none
     assert not result.profile.mutual_coupling  # no resonance in these frames: none is kept
     truth = unit.background_v + frame * rate
     error = np.abs(result.profile.background_v - truth) / model.noise_v
@@ -205,7 +221,9 @@ def test_starts_that_trade_palm_height_for_gain_do_not_bias_the_palm_gains(sessi
     bent[:, 7:] = np.clip(bent[:, 7:] + BIAS_DEG, lo, hi)
     fitter = RefinedEstimator(model, free_gains=True, motion="frame")
     starts = np.array([fitter.fit_frame(p, v, c[7:])[0] for p, v, c in zip(bent, volts, bent)])
-    result = self_calibrate(volts, starts, model, frames=90)
+    # the hand's size held at the default it is: fitted, it trades with the palm gains (1.6 % off, within their
+    # wider stated errors), which is not what this test is about
+    result = self_calibrate(volts, starts, model, frames=90, hand_scale=1.0)
     geo = np.exp(np.mean(np.log(unit.coil_gains)))
     planted = unit.marker_gains * geo  # in the fit's gauge
     se = np.array(result.profile.uncertainty["marker_gains"], dtype=float)
@@ -293,7 +311,7 @@ def test_calibrate_command_without_truth_writes_a_profile(tmp_path, derived_runs
     profile = DeviceProfile.load(out, n_markers=7)
     report = json.loads(out.read_text())["fit_report"]
     assert "no ground truth" in report["method"] and report["frames_fitted"] == 80
-    assert set(report["quality_factor_chi2"]) >= {"0", "50", "400"}  # --quality-factor auto: the candidates scored
+    assert report["quality_factor_fitted"] and report["hand_scale_fitted"]  # --quality-factor auto, --hand-scale fit
     assert report["quality_factor"] == profile.quality_factor
     error = np.median(np.abs(gain_products(profile) / gain_products(unit) - 1))
     assert error < 0.5 * np.median(np.abs(gain_products(unit) - 1)), error
@@ -331,31 +349,34 @@ def test_a_recording_without_truth_keeps_the_voltages_and_drops_every_pose():
     assert bare.attrs == {"unit": "A"}
 
 
-@pytest.mark.parametrize("quality, told, searched", [("auto", 0.0, True), (0.0, 0.0, False), (80.0, 80.0, False)])
+@pytest.mark.parametrize("quality, told, fitted", [("auto", 0.0, True), (0.0, 0.0, False), (80.0, 80.0, False)])
 def test_without_truth_the_quality_factor_option_reaches_the_joint_fit(
-    derived_runs, monkeypatch, quality, told, searched
+    derived_runs, monkeypatch, quality, told, fitted
 ):
-    """``calibrate_without_truth``'s ``quality`` (``--quality-factor``): auto hands the candidates to the joint fit
-    with the nominal model; none or a number is told to the model and nothing is searched. The start poses and the
+    """``calibrate_without_truth``'s ``quality`` (``--quality-factor``): auto has the joint fit fit the quality factor
+    from the nominal model's; none or a number is told to the model and held. The start poses and the
     joint fit are stand-ins that record what they were given (each is tested above)."""
     from maghand.classical import selfcal
     from maghand.cli.calibrate import calibrate_without_truth
     from maghand.live import offline
 
     sim, rec = unit_session(8, 60, seed=9)
-    monkeypatch.setattr(
-        offline,
-        "estimate_recording",
-        lambda thinned, live: {"pose": thinned.pose, "valid": np.ones(thinned.n_frames, bool), "hand": "right"},
-    )
     given = {}
 
-    def joint_fit(volts, poses, model, frames, source, quality_factors):
-        given.update(model=model, quality_factors=quality_factors)
+    def start_poses(thinned, live):
+        given.update(start_scale=live.settings.hand_scale)
+        return {"pose": thinned.pose, "valid": np.ones(thinned.n_frames, bool), "hand": "right"}
+
+    monkeypatch.setattr(offline, "estimate_recording", start_poses)
+
+    def joint_fit(volts, poses, model, frames, source, fit_quality, hand_scale):
+        given.update(model=model, fit_quality=fit_quality, hand_scale=hand_scale)
         raise RuntimeError("stand-in")
 
     monkeypatch.setattr(selfcal, "self_calibrate", joint_fit)
+    scale = None if quality == "auto" else 1.04  # --hand-scale: fit (None) and a size told, alongside
     with pytest.raises(RuntimeError, match="stand-in"):
-        calibrate_without_truth(rec, sim, "unit", derived_runs / "general", quality=quality)
+        calibrate_without_truth(rec, sim, "unit", derived_runs / "general", quality=quality, scale=scale)
     assert given["model"].device.quality_factor == told and given["model"].device.mutual_coupling == (told > 0)
-    assert given["quality_factors"] == (selfcal.QUALITY_FACTORS if searched else None)
+    assert given["fit_quality"] == fitted
+    assert given["hand_scale"] == given["start_scale"] == scale  # a told size also starts the poses at it

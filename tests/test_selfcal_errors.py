@@ -15,13 +15,15 @@ from maghand.sim.simulator import Simulator
 FRAMES = (5, 30)
 
 
-@pytest.fixture(scope="module")
-def problem():
+@pytest.fixture(scope="module", params=[False, True], ids=["physics held", "hand size and Q fitted"])
+def problem(request):
     rng = np.random.default_rng(0)
     rec = Simulator().session("free", 40, seed=3)
     poses = rec.pose_true[list(FRAMES)]
-    problem = selfcal._Problem(ForwardModel(), rec.voltages[list(FRAMES)], poses + 0.0)
-    unit = np.r_[0.02 * rng.standard_normal(39), 1e-4 * rng.standard_normal(7 * 32)]
+    fit = request.param
+    problem = selfcal._Problem(ForwardModel(), rec.voltages[list(FRAMES)], poses + 0.0, fit_scale=fit, fit_quality=fit)
+    # with the physics: a hand 4 % larger (log size 0.04) and markers of Q 80 (1 / Q 0.0125)
+    unit = np.r_[0.02 * rng.standard_normal(39), 1e-4 * rng.standard_normal(7 * 32), [0.04, 0.0125] * fit]
     return problem, poses, unit
 
 
@@ -59,13 +61,17 @@ def priors_removed(problem, h_pp, h_uu):
     background = problem.c + problem.m + np.arange(problem.m * problem.c)
     h_uu[background, background] -= 1 / (selfcal.PRIOR_BACKGROUND_SIGMAS * problem.sigma) ** 2
     h_uu[: problem.c, : problem.c] -= selfcal.GAUGE_WEIGHT
+    for name in problem.physics:
+        h_uu[problem.index(name), problem.index(name)] -= 1 / selfcal.PRIOR_PHYSICS[name] ** 2
     return h_pp, h_uu
 
 
 def test_the_normal_equations_are_the_residuals_gauss_newton_hessian(problem):
     problem, poses, unit = problem
-    residual, signal, jac_pose = problem.linearise(poses, unit)
-    h_pp, b_p, h_pu, h_uu, b_u = problem.normal_equations(residual, signal, jac_pose, poses, unit, np.ones(2))
+    residual, signal, jac_pose, jac_physics = problem.linearise(poses, unit)
+    h_pp, b_p, h_pu, h_uu, b_u = problem.normal_equations(
+        residual, signal, jac_pose, poses, unit, np.ones(2), jac_physics
+    )
     jac = -finite_difference_jacobian(problem, poses, unit)  # the residual is measured - model
     full = jac.T @ jac
     h_pp, h_uu = priors_removed(problem, h_pp, h_uu)
@@ -76,6 +82,13 @@ def test_the_normal_equations_are_the_residuals_gauss_newton_hessian(problem):
         cross = full[f * n : (f + 1) * n, len(poses) * n :]
         np.testing.assert_allclose(h_pu[f], cross, rtol=0, atol=1e-6 * np.abs(cross).max())
     unit_block = full[len(poses) * n :, len(poses) * n :]
+    for e in range(len(problem.physics), 0, -1):  # central differences in the model too: 1e-7 of themselves
+        np.testing.assert_allclose(h_uu[-e], unit_block[-e], rtol=0, atol=1e-6 * np.abs(unit_block[-e]).max())
+    p = len(problem.physics)
+    h_uu, unit_block = (
+        h_uu[: h_uu.shape[0] - p, : h_uu.shape[0] - p],
+        unit_block[: h_uu.shape[0] - p, : h_uu.shape[0] - p],
+    )
     np.testing.assert_allclose(h_uu, unit_block, rtol=0, atol=1e-8 * np.abs(unit_block).max())
     # the right-hand side: J^T r with J = d model / d parameter (the descent direction; the prior's part apart)
     gradient = jac.T @ residual.ravel()
@@ -84,13 +97,24 @@ def test_the_normal_equations_are_the_residuals_gauss_newton_hessian(problem):
     np.testing.assert_allclose(
         (b_p + np.c_[np.zeros((2, 6)), prior]).ravel(), expected, rtol=1e-3, atol=1e-7 * np.abs(expected).max()
     )
+    # the unit's: its priors' and the gauge's pulls added back (each the unit's own value over its width squared)
+    c, m = problem.c, problem.m
+    pulls = np.r_[
+        unit[: c + m] / selfcal.PRIOR_LOG_GAIN**2,
+        unit[problem.background] / (selfcal.PRIOR_BACKGROUND_SIGMAS * problem.sigma) ** 2,
+        [unit[problem.index(name)] / selfcal.PRIOR_PHYSICS[name] ** 2 for name in problem.physics],
+    ]
+    pulls[:c] += selfcal.GAUGE_WEIGHT * np.sum(unit[:c])
+    expected = gradient[2 * n :]
+    np.testing.assert_allclose(b_u + pulls, expected, rtol=1e-3, atol=1e-6 * np.abs(expected).max())
 
 
 def test_the_stated_covariance_is_the_unit_block_of_the_full_inverse(problem):
     """inv(Schur complement) = [inv(H)]_uu: the unit's errors with every pose free (not the poses held)."""
     problem, poses, unit = problem
-    residual, signal, jac_pose = problem.linearise(poses, unit)
-    blocks = problem.normal_equations(residual, signal, jac_pose, poses, unit, np.ones(2))
+    blocks = problem.normal_equations(
+        *problem.linearise(poses, unit)[:3], poses, unit, np.ones(2), problem.linearise(poses, unit)[3]
+    )
     h_pp, _, h_pu, h_uu, _ = blocks
     *_, reduced = problem.solve(*blocks, 0.0)
     k, n, n_unit = len(poses), N_PARAMS, problem.n_unit()

@@ -34,6 +34,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from maghand.classical.calibrate import CalibrationError, check_signal, fitted_drift, fitted_profile
+from maghand.classical.handsize import scaled_model
 from maghand.classical.refined import MAX_STEP_DEG, MAX_STEP_M, PALM_LOWER_M, PALM_UPPER_M, RefinedEstimator, apply_step
 from maghand.forward.device import DeviceProfile
 from maghand.forward.model import ForwardModel
@@ -62,6 +63,14 @@ DEFAULT_FRAMES = 240
 PRIOR_FINGER_DEG = 30.0
 PRIOR_LOG_GAIN = 0.3
 PRIOR_BACKGROUND_SIGMAS = 100.0
+#: ... and the physics parameters, where the fit has them: the log of the hand's size relative to the default
+#: hand (a hand within ±8 % of the default is 1 sigma at most) and the markers' 1 / Q around 0 (none; 0.05 is Q 20).
+PRIOR_PHYSICS = {"log_hand_scale": 0.1, "inverse_quality": 0.05}
+#: Their central-difference steps: the columns' error ~1e-8 of themselves for the size (a forward difference's,
+#: 3e-4, showed in tests/test_selfcal_errors.py); 1e-4 in 1 / Q is Q 100 +- 1 %.
+PHYSICS_STEPS = {"log_hand_scale": 1e-4, "inverse_quality": 1e-4}
+#: The least Q a marker may be fitted at (an LC marker's; maghand calibrate --quality-factor's range too).
+QUALITY_LOW = 5.0
 #: Weight of the gauge row (sum of log coil gains = 0), relative to the data.
 GAUGE_WEIGHT = 1e6
 #: A frame whose reduced chi-square exceeds this many times the median (and OUTLIER_FLOOR) is left out of the
@@ -76,16 +85,6 @@ CONVERGED_CHI2 = 0.5
 #: objective moves by ~60 between palm gains 3 % apart), so the fit stopped anywhere along that direction.
 REFIT_TOLERANCE = 1e-3
 REFIT_ITERATIONS = 60
-#: The markers' quality factors a calibration chooses among (0: no resonance crosstalk or coupling modelled, the
-#: plain physics; the rest with first-order mutual coupling), and the one between them that the scores' parabola in
-#: 1/Q puts least (:func:`between_candidates`), over the frames of QUALITY_FRAMES refitted for each;
-#: another than the model's is taken where its score is below QUALITY_MARGIN times the model's (a refit costs a
-#: second joint fit).
-QUALITY_FACTORS = (0.0, 50.0, 100.0, 200.0, 400.0)
-QUALITY_FRAMES = 80
-QUALITY_MARGIN = 0.97
-#: (Scoring the candidates again on the unit refitted at the chosen Q, twice more around it, took a unit of Q 70 from
-#: 86 to 76, its held-out palm from 2.94 to 2.92 mm, for two more joint fits (95 -> 141 s): not done.)
 #: Largest rotation of the palm in one step, rad.
 MAX_STEP_RAD = 0.1
 
@@ -131,32 +130,115 @@ def check_motion(poses: np.ndarray, source: str) -> dict:
 class _Problem:
     """The joint least-squares problem of K frames: residuals, the reduced normal equations, a step."""
 
-    def __init__(self, model: ForwardModel, measured: np.ndarray, starts: np.ndarray):
-        self.model = model
+    def __init__(
+        self,
+        model: ForwardModel,
+        measured: np.ndarray,
+        starts: np.ndarray,
+        fit_scale: bool = False,
+        fit_quality: bool = False,
+    ):
+        self.model = model  # with fit_scale, its hand's side and mounting at the default size (the scale's origin)
         self.sigma = float(model.noise_v)
         self.measured = measured  # (K, M, 32) V
         self.starts = starts  # (K, 32): the finger prior's centre
         self.k, self.m, self.c = measured.shape
+        self.fit_scale, self.fit_quality = bool(fit_scale), bool(fit_quality)
+        #: the physics parameters fitted beside the gains and backgrounds, in the unit vector's order after them
+        self.physics = tuple(
+            name for name, on in (("log_hand_scale", fit_scale), ("inverse_quality", fit_quality)) if on
+        )
+        self.background = slice(self.c + self.m, self.c + self.m + self.m * self.c)
+        self._models: tuple | None = None
         lo, hi = model.hand.joint_limits_deg.T
         self.lower = np.r_[PALM_LOWER_M, np.full(3, -np.inf), lo]
         self.upper = np.r_[PALM_UPPER_M, np.full(3, np.inf), hi]
 
     def n_unit(self) -> int:
-        return self.c + self.m + self.m * self.c
+        """Unit parameters: log coil gains (32), log marker gains (M), backgrounds (M x 32) V and the physics: with
+        fit_scale the log of the hand's size relative to the default hand, with fit_quality the markers' 1 / Q."""
+        return self.c + self.m + self.m * self.c + len(self.physics)
+
+    def index(self, name: str) -> int:
+        """Where the physics parameter ``name`` sits in the unit vector."""
+        return self.c + self.m + self.m * self.c + self.physics.index(name)
+
+    def start(self) -> np.ndarray:
+        """The unit vector the fit starts from: gains 1, no background, the default hand, the model's Q."""
+        unit = np.zeros(self.n_unit())
+        q = float(self.model.device.quality_factor)
+        if self.fit_quality:
+            unit[self.index("inverse_quality")] = 1.0 / q if q > 0 else 0.0
+        return unit
+
+    def bounded(self, unit: np.ndarray) -> np.ndarray:
+        """``unit`` with its 1 / Q kept within [0, 1 / QUALITY_LOW] (0: no resonance modelled)."""
+        if self.fit_quality:
+            unit = unit.copy()
+            i = self.index("inverse_quality")
+            unit[i] = float(np.clip(unit[i], 0.0, 1.0 / QUALITY_LOW))
+        return unit
+
+    def hand_scale(self, unit: np.ndarray) -> float:
+        """The hand's size (relative to the default hand) that ``unit`` holds (1 without fit_scale: the model's)."""
+        return float(np.exp(unit[self.index("log_hand_scale")])) if self.fit_scale else 1.0
+
+    def quality_factor(self, unit: np.ndarray) -> float:
+        """The markers' Q that ``unit`` holds (0: none modelled; the model's without fit_quality)."""
+        if not self.fit_quality:
+            return float(self.model.device.quality_factor)
+        inverse = float(unit[self.index("inverse_quality")])
+        return 1.0 / inverse if inverse > 0 else 0.0
+
+    def _model_for(self, values: dict) -> ForwardModel:
+        model = self.model
+        if "inverse_quality" in values:
+            inverse = values["inverse_quality"]
+            model = told_quality(model, 1.0 / inverse if inverse > 0 else 0.0)
+        if "log_hand_scale" in values:
+            model = scaled_model(model, model.hand.side, float(np.exp(values["log_hand_scale"])))
+        return model
+
+    def models_at(self, unit: np.ndarray) -> tuple[ForwardModel, dict]:
+        """The forward model at ``unit``'s physics parameters and, for each, the pair at PHYSICS_STEPS below and
+        above it with their distance (1 / Q not below 0), the last kept: the joint fit asks for one unit many times."""
+        values = {name: float(unit[self.index(name)]) for name in self.physics}
+        key = tuple(values.values())
+        if self._models is None or self._models[0] != key:
+            around = {}
+            for name in self.physics:
+                low = values[name] - PHYSICS_STEPS[name]
+                low = max(low, 0.0) if name == "inverse_quality" else low
+                high = values[name] + PHYSICS_STEPS[name]
+                around[name] = (
+                    self._model_for({**values, name: low}),
+                    self._model_for({**values, name: high}),
+                    high - low,
+                )
+            self._models = (key, self._model_for(values), around)
+        return self._models[1], self._models[2]
 
     def linearise(self, poses: np.ndarray, unit: np.ndarray):
-        """Residuals (noise units) and their derivatives at ``poses`` (K, 32) and unit parameters (263,)."""
+        """Residuals (noise units) and their derivatives at ``poses`` (K, 32) and unit parameters (n_unit,): the
+        residual (K, M, 32), the signal (d residual / d log gain), the pose Jacobian (K, M, 32, 31) and the
+        physics parameters' (K, M, 32, P), d model / d parameter by central differences (the hand's geometry and the
+        markers' resonance have no analytic derivative here)."""
         m, c = self.m, self.c
-        log_a, log_b, background = unit[:c], unit[c : c + m], unit[c + m :].reshape(m, c)
+        log_a, log_b, background = unit[:c], unit[c : c + m], unit[self.background].reshape(m, c)
         gain = np.exp(log_b)[:, None] * np.exp(log_a)[None, :]
+        model, around = self.models_at(unit)
         volts = np.empty((self.k, m, c))
         jac = np.empty((self.k, m, c, N_PARAMS))
         for n, pose in enumerate(poses):  # one compiled call per frame (the model's Jacobian is per pose)
-            volts[n], jac[n] = self.model.jacobian(pose)
+            volts[n], jac[n] = model.jacobian(pose)
         signal = gain * volts / self.sigma  # d residual / d log gain, (K, M, 32)
         residual = (self.measured - gain * volts - background) / self.sigma
         jac_pose = jac * (gain / self.sigma)[None, :, :, None]  # (K, M, 32, 31)
-        return residual, signal, jac_pose
+        jac_physics = np.empty((self.k, m, c, len(self.physics)))
+        for e, name in enumerate(self.physics):  # the model's derivative, as jac_pose (residual = measured - model)
+            below, above, distance = around[name]
+            jac_physics[..., e] = gain * (above.voltages(poses) - below.voltages(poses)) / (distance * self.sigma)
+        return residual, signal, jac_pose, jac_physics
 
     def cost(self, residual: np.ndarray, poses: np.ndarray, unit: np.ndarray, weights: np.ndarray) -> float:
         """The objective: weighted data chi-square of the frames and the priors."""
@@ -179,8 +261,9 @@ class _Problem:
         c, m = self.c, self.m
         return np.r_[
             unit[: c + m] / PRIOR_LOG_GAIN,
-            unit[c + m :] / (PRIOR_BACKGROUND_SIGMAS * self.sigma),
+            unit[self.background] / (PRIOR_BACKGROUND_SIGMAS * self.sigma),
             np.sqrt(GAUGE_WEIGHT) * np.sum(unit[:c]),
+            [unit[self.index(name)] / PRIOR_PHYSICS[name] for name in self.physics],
         ]
 
     def normal_equations(
@@ -191,10 +274,12 @@ class _Problem:
         poses: np.ndarray,
         unit: np.ndarray,
         weights: np.ndarray,
+        jac_physics: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The blocks of J^T J and J^T r: per-frame pose blocks (K, 31, 31), (K, 31), the pose-unit coupling
         (K, 31, U) and the unit block (U, U), (U,) (gradients of the cost / 2, descent direction positive); each
-        frame's rows scaled by the square root of its weight (K,)."""
+        frame's rows scaled by the square root of its weight (K,). ``jac_physics`` (K, M, 32, P): the physics
+        parameters' columns (linearise's)."""
         k, m, c = self.k, self.m, self.c
         root = np.sqrt(weights)
         residual, signal = residual * root[:, None, None], signal * root[:, None, None]
@@ -212,7 +297,7 @@ class _Problem:
         h_pu = np.zeros((k, N_PARAMS, n_unit))
         h_pu[:, :, :c] = np.einsum("kmci,kmc->kic", jac_pose, signal)
         h_pu[:, :, c : c + m] = np.einsum("kmci,kmc->kim", jac_pose, signal)
-        h_pu[:, :, c + m :] = jp.transpose(0, 2, 1) / self.sigma
+        h_pu[:, :, self.background] = jp.transpose(0, 2, 1) / self.sigma
         h_uu = np.zeros((n_unit, n_unit))
         s2 = np.sum(signal**2, axis=0)  # (M, 32)
         h_uu[:c, :c] = np.diag(s2.sum(axis=0))
@@ -230,6 +315,7 @@ class _Problem:
             np.einsum("kmc,kmc->c", signal, residual),
             np.einsum("kmc,kmc->m", signal, residual),
             residual.sum(axis=0).ravel() / self.sigma,
+            np.zeros(len(self.physics)),  # the physics parameters': below
         ]
         # priors on the unit: gains toward 1, background toward 0, and the gauge
         idx = np.arange(c + m)
@@ -241,6 +327,26 @@ class _Problem:
         b_u[bg] -= unit[bg] * w_bg
         h_uu[:c, :c] += GAUGE_WEIGHT
         b_u[:c] -= GAUGE_WEIGHT * np.sum(unit[:c])
+        if self.physics:  # their rows and columns, J = d model / d parameter like the others
+            if jac_physics is None or jac_physics.shape[-1] != len(self.physics):
+                raise ValueError(f"the normal equations need the columns of {self.physics} (linearise's)")
+            base = c + m + m * c
+            js = jac_physics * root[:, None, None, None]  # (K, M, 32, P)
+            h_pu[:, :, base:] = np.einsum("kmci,kmcp->kip", jac_pose, js)
+            cross = np.concatenate(
+                [
+                    np.einsum("kmc,kmcp->cp", signal, js),
+                    np.einsum("kmc,kmcp->mp", signal, js),
+                    js.sum(axis=0).reshape(m * c, -1) / self.sigma,
+                ]
+            )
+            h_uu[:base, base:] = cross
+            h_uu[base:, :base] = cross.T
+            h_uu[base:, base:] = np.einsum("kmcp,kmcq->pq", js, js)
+            b_u[base:] = np.einsum("kmcp,kmc->p", js, residual)
+            for e, name in enumerate(self.physics):
+                h_uu[base + e, base + e] += 1.0 / PRIOR_PHYSICS[name] ** 2
+                b_u[base + e] -= unit[base + e] / PRIOR_PHYSICS[name] ** 2
         return h_pp, b_p, h_pu, h_uu, b_u
 
     def solve(
@@ -275,9 +381,11 @@ class _Problem:
         corrected by the unit so far (marker gains fixed unless ``free_gains``), each to REFIT_TOLERANCE."""
         m, c = self.m, self.c
         gain = np.exp(unit[c : c + m])[:, None] * np.exp(unit[:c])[None, :]
-        corrected = (self.measured - unit[c + m :].reshape(m, c)) / (gain if not free_gains else np.exp(unit[:c]))
+        corrected = (self.measured - unit[self.background].reshape(m, c)) / (
+            gain if not free_gains else np.exp(unit[:c])
+        )
         fitter = RefinedEstimator(
-            self.model,
+            self.models_at(unit)[0],
             free_gains=free_gains,
             motion="frame",
             prior_deg=PRIOR_FINGER_DEG,
@@ -307,7 +415,8 @@ def self_calibrate(
     iterations: int = 30,
     source: str = "<recording>",
     background_at_frame: int = 0,
-    quality_factors: tuple[float, ...] | None = QUALITY_FACTORS,
+    fit_quality: bool = True,
+    hand_scale: float | None = None,
 ) -> SelfCalibration:
     """Fit a device profile to frames (N, M, 32) V with no ground truth, from start poses (N, 32) (NaN where a frame
     has none: the refined estimator's with free gains, ``maghand calibrate --no-truth`` makes them).
@@ -319,10 +428,18 @@ def self_calibrate(
     drift starts anew; the newest for a profile applied to the frames that follow in the same session.
 
     The markers' quality factor (their resonance crosstalk and mutual coupling, which the gains cannot absorb) is
-    chosen among ``quality_factors`` (None: the model's kept) and the one between them their scores point to
-    (:func:`between_candidates`), by :func:`quality_scores` after the fit at the model's; where another explains
-    the frames by QUALITY_MARGIN better, the fit goes on at it from where it was.
-    The profile carries the chosen one (``quality_factor``, ``mutual_coupling``) and the report every score.
+    fitted with the unit as 1 / Q where ``fit_quality`` (from the model's; 0 is none: the voltages change in
+    proportion to 1 / Q near none and are continuous there), else held at the model's. A grid of candidates scored
+    after a fit at none chose 86-93 for a unit of Q 70 (its gains had taken up part of the crosstalk), held-out
+    palm 2.94 mm against 1.98 told the truth. The profile carries the fitted one (``quality_factor``,
+    ``mutual_coupling``), the report it and its standard error.
+
+    The hand's size (relative to the default hand of the model's side) is fitted with the unit where
+    ``hand_scale`` is None: a marker's gain trades against where it sits on the finger, and a unit calibrated with
+    a hand 7 % larger than the model's at the default size took that into its marker gains (held-out palm 3.4x the
+    nominal unit's). A number holds the hand at that size (a measured hand). The report states the size, its
+    standard error and whether it was fitted; the profile is the unit's alone (another user's hand is chosen by
+    the live estimator as before).
 
     Raises CalibrationError where the recording cannot determine the unit (too few frames with a start, a hand that
     did not move or stayed at one height, no signal) or the fit is not a plausible unit.
@@ -341,37 +458,26 @@ def self_calibrate(
     check_signal(volts[usable], float(model.noise_v), source)
     spans = check_motion(start_poses[usable], source)
     chosen = select_frames(usable, frames)
-    problem = _Problem(model, volts[chosen], start_poses[chosen])
-    unit = np.zeros(problem.n_unit())
+    model = scaled_model(model, model.hand.side, 1.0 if hand_scale is None else float(hand_scale))  # None: the
+    # size's origin, the default hand
+    problem = _Problem(model, volts[chosen], start_poses[chosen], fit_scale=hand_scale is None, fit_quality=fit_quality)
+    unit = problem.start()
     poses = problem.refit(start_poses[chosen], unit, np.arange(problem.k), free_gains=False)
     linear = problem.linearise(poses, unit)
     first_chi2 = float(np.mean(linear[0] ** 2))
-    poses, unit, (residual, signal, jac_pose), accepted = _iterate(problem, poses, unit, linear, iterations)
-    told_now = float(model.device.quality_factor)
-    scored: dict = {}
-    if quality_factors:
-        scores = quality_scores(problem, poses, unit, sorted({*map(float, quality_factors), told_now}))
-        between = between_candidates(scores)
-        if between is not None:  # the parabola's vertex between the best candidate's neighbours, scored alike
-            scores.update(quality_scores(problem, poses, unit, (between,)))
-        best = min(scores, key=lambda q: scores[q])
-        scored["quality_factor_chi2"] = {f"{q:g}": v for q, v in scores.items()}
-        if best != told_now and scores[best] < QUALITY_MARGIN * scores[told_now]:
-            log.info("joint fit: the markers' quality factor %g explains the frames better; fitted again at it", best)
-            problem = _Problem(told_quality(model, best), problem.measured, poses)
-            poses = problem.refit(poses, unit, np.arange(problem.k), free_gains=False)
-            linear = problem.linearise(poses, unit)
-            poses, unit, (residual, signal, jac_pose), more = _iterate(problem, poses, unit, linear, iterations)
-            accepted += more
+    poses, unit, (residual, signal, jac_pose, jac_physics), accepted = _iterate(
+        problem, poses, unit, linear, iterations
+    )
     problem.starts = poses.copy()
     weights = problem.frame_weights(residual)
-    *_, reduced = problem.solve(*problem.normal_equations(residual, signal, jac_pose, poses, unit, weights), 0.0)
+    blocks = problem.normal_equations(residual, signal, jac_pose, poses, unit, weights, jac_physics)
+    *_, reduced = problem.solve(*blocks, 0.0)
     drift = fitted_drift(residual * problem.sigma, chosen, weights, background_at_frame)
     fit = _result(
         problem, chosen, poses, unit, residual, signal, reduced, spans, first_chi2, accepted, source, weights, drift
     )
-    fit.report["quality_factor"] = fit.profile.quality_factor  # the one the fit was made at (_result)
-    fit.report.update(scored)
+    if hand_scale is not None:
+        fit.report["hand_scale"] = float(hand_scale)
     return fit
 
 
@@ -382,64 +488,13 @@ def told_quality(model: ForwardModel, quality_factor: float) -> ForwardModel:
     )
 
 
-def between_candidates(scores: dict[float, float]) -> float | None:
-    """The quality factor between the candidates where the scores (reduced chi-square by Q; 0: none modelled)
-    are least: the vertex of the parabola in 1/Q through the best candidate and its two neighbours (the crosstalk
-    and coupling go as 1/Q, so the misfit is about quadratic in it, and Q "none" is 1/Q = 0), clipped to the
-    neighbours; None where the best is at either end of the candidates or the three do not curve upward."""
-    x = {q: 0.0 if q == 0 else 1.0 / q for q in scores}
-    ordered = sorted(scores, key=lambda q: x[q])
-    b = ordered.index(min(scores, key=lambda q: scores[q]))
-    if not 0 < b < len(ordered) - 1:
-        return None
-    three = ordered[b - 1 : b + 2]
-    curve = np.polyfit([x[q] for q in three], [scores[q] for q in three], 2)
-    if not curve[0] > 0:
-        return None
-    vertex = float(np.clip(-curve[1] / (2 * curve[0]), x[three[0]], x[three[2]]))
-    return 0.0 if vertex <= 0 else 1.0 / vertex
-
-
-def quality_scores(problem: _Problem, poses: np.ndarray, unit: np.ndarray, quality_factors) -> dict[float, float]:
-    """The weighted reduced chi-square of every ``quality_factors`` candidate: QUALITY_FRAMES of the frames refitted
-    (the unit held as fitted) on the model told it, each channel's line fitted again (:func:`line_misfit`). A unit's
-    resonance crosstalk and coupling bend each channel in its own way (maghand.forward.model.gain_arrays), which no
-    gain or background absorbs (tests/test_selfcal.py: a unit of Q 100 scores least at 100)."""
-    frames = select_frames(np.ones(problem.k, bool), min(QUALITY_FRAMES, problem.k))
-    scores = {}
-    for q in quality_factors:
-        trial = _Problem(told_quality(problem.model, q), problem.measured[frames], poses[frames])
-        refitted = trial.refit(poses[frames], unit, np.arange(trial.k), free_gains=False)
-        residual, signal, _ = trial.linearise(refitted, unit)
-        weights = trial.frame_weights(residual)
-        # Each channel's gain and background fitted again to these frames (a weighted line through the model's
-        # signal): the unit was fitted at another Q, and its gains took up part of that Q's crosstalk, which
-        # otherwise counts against the candidates nearest the truth (measured: a unit of Q 70 fitted at 0 scored
-        # Q 50 worse than none). The line through the residual leaves what the line through the voltages leaves
-        # (the two differ by the signal itself, a line in it).
-        misfit = line_misfit(signal, residual, weights)
-        scores[float(q)] = float(misfit / (np.sum(weights) * residual[0].size - 2 * residual[0].size))
-    return scores
-
-
-def line_misfit(x: np.ndarray, y: np.ndarray, weights: np.ndarray) -> float:
-    """The weighted sum of squares left by each channel's least-squares line y = s x + o over the frames:
-    ``x``, ``y`` (K, M, 32) in noise units, frame ``weights`` (K,)."""
-    w = weights[:, None, None] / max(float(np.sum(weights)), 1e-300)
-    mx, my = np.sum(w * x, axis=0), np.sum(w * y, axis=0)
-    dx, dy = x - mx, y - my
-    sxx, sxy = np.sum(w * dx * dx, axis=0), np.sum(w * dx * dy, axis=0)
-    slope = np.divide(sxy, sxx, out=np.zeros_like(sxy), where=sxx > 0)
-    return float(np.sum(weights[:, None, None] * (dy - slope * dx) ** 2))
-
-
 def _iterate(problem: _Problem, poses: np.ndarray, unit: np.ndarray, linear: tuple, iterations: int):
     """The joint fit's Levenberg-Marquardt iterations from ``poses`` (K, 32) and ``unit``, ``linear`` their
     linearisation (``problem.linearise``: residual, signal, pose Jacobian): the poses, the unit, the linearisation
     at them and the steps accepted."""
     from maghand.logs import progress
 
-    residual, signal, jac_pose = linear
+    residual, signal, jac_pose, jac_physics = linear
     damping, accepted = 1e-3, 0
     for _ in progress(range(iterations), "joint fit", unit="iteration"):
         # The finger prior re-centred on the poses as they are (a proximal term): it steadies the weakly seen
@@ -448,17 +503,18 @@ def _iterate(problem: _Problem, poses: np.ndarray, unit: np.ndarray, linear: tup
         problem.starts = poses.copy()
         weights = problem.frame_weights(residual)  # held for the iteration: trial and current compared alike
         cost = problem.cost(residual, poses, unit, weights)
-        blocks = problem.normal_equations(residual, signal, jac_pose, poses, unit, weights)
+        blocks = problem.normal_equations(residual, signal, jac_pose, poses, unit, weights, jac_physics)
         step_p, step_u, reduced = problem.solve(*blocks, damping)
         # the unit's Gauss-Newton step, then every frame fitted to convergence with the unit fixed (variable
         # projection): the poses follow the unit exactly, where a step of both at once stalled in the curved valley
-        trial_unit = unit + step_u
+        trial_unit = problem.bounded(unit + step_u)
+        step_u = trial_unit - unit  # the step taken: a 1 / Q held at its bound of 0 is not a step still to go
         trial_poses = problem.refit(problem.moved(poses, step_p), trial_unit, np.arange(problem.k), free_gains=False)
         trial = problem.linearise(trial_poses, trial_unit)
         trial_cost = problem.cost(trial[0], trial_poses, trial_unit, weights)
         if trial_cost < cost:
             converged = cost - trial_cost < CONVERGED_CHI2 and float(step_u @ reduced @ step_u) < CONVERGED_CHI2
-            poses, unit, (residual, signal, jac_pose) = trial_poses, trial_unit, trial
+            poses, unit, (residual, signal, jac_pose, jac_physics) = trial_poses, trial_unit, trial
             damping = max(damping / 3, 1e-6)
             accepted += 1
             if converged:
@@ -467,7 +523,7 @@ def _iterate(problem: _Problem, poses: np.ndarray, unit: np.ndarray, linear: tup
             damping *= 4
             if damping > 1e4:
                 break
-    return poses, unit, (residual, signal, jac_pose), accepted
+    return poses, unit, (residual, signal, jac_pose, jac_physics), accepted
 
 
 def _result(
@@ -487,11 +543,11 @@ def _result(
     marker = np.where(marker_seen, marker, 1.0)
     coil_se = np.where(coil_seen, coil * se[:c], np.inf)
     marker_se = np.where(marker_seen, marker * se[c : c + m], np.inf)
-    background = np.where(excited, unit[c + m :].reshape(m, c) + drift.shift_v, 0.0)
-    background_se = np.sqrt(se[c + m :].reshape(m, c) ** 2 + drift.shift_se_v**2).ravel()
+    background = np.where(excited, unit[problem.background].reshape(m, c) + drift.shift_v, 0.0)
+    background_se = np.sqrt(se[problem.background].reshape(m, c) ** 2 + drift.shift_se_v**2).ravel()
     standard_errors = (coil_se, marker_se, background_se)
     profile = fitted_profile(coil, marker, background, standard_errors, problem.model.tracker, source)
-    told = problem.model.device  # the quality factor the fit was made at (quality_scores chose it, or the model's)
+    told = problem.models_at(unit)[0].device  # the quality factor fitted (or the model's)
     profile = replace(profile, quality_factor=float(told.quality_factor), mutual_coupling=bool(told.mutual_coupling))
     over_recording = drift.rate_v_per_frame * (chosen[-1] - chosen[0]) / problem.sigma
     report = {
@@ -506,6 +562,15 @@ def _result(
         "iterations_accepted": int(accepted),
         "nominal_noise_sigma_v": problem.sigma,
         "marker_gain_range": [float(marker.min()), float(marker.max())],
+        "hand_scale": problem.hand_scale(unit),  # self_calibrate's told size where not fitted
+        "hand_scale_se": float(problem.hand_scale(unit) * se[problem.index("log_hand_scale")])
+        if problem.fit_scale
+        else None,
+        "hand_scale_fitted": problem.fit_scale,
+        "quality_factor": float(told.quality_factor),
+        "inverse_quality_factor": float(unit[problem.index("inverse_quality")]) if problem.fit_quality else None,
+        "inverse_quality_factor_se": float(se[problem.index("inverse_quality")]) if problem.fit_quality else None,
+        "quality_factor_fitted": problem.fit_quality,
         "coil_gain_range": [float(coil.min()), float(coil.max())],
         "coil_gain_se_median": float(np.median(coil_se[coil_seen])) if coil_seen.any() else None,
         "marker_gain_se_median": float(np.median(marker_se[marker_seen])) if marker_seen.any() else None,

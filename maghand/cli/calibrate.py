@@ -4,6 +4,7 @@
     maghand calibrate --recording live.h5 --out device.json --no-truth    # no optical rig: no ground truth
     maghand calibrate --apply device.json --recording IN.h5 --out OUT.h5  # a corrected copy of a recording
     maghand calibrate --recording REC.h5 --out device.json --quality-factor 80   # the markers' Q known
+    maghand calibrate --recording REC.h5 --out device.json --hand-scale 1.05     # the hand's size measured
 
 With ground truth (what the recorder writes) the gains and background are fitted on the optical poses
 (maghand.classical.calibrate), then jointly with the poses of --frames frames started from them (the optical
@@ -11,7 +12,9 @@ poses' own error biases the first fit). Without it (a recording with no valid po
 ``--no-truth``) the network's poses refined by the physics with free marker gains start a joint fit of the
 poses of --frames frames and the unit's parameters (maghand.classical.selfcal; docs/calibration.md says how
 long and varied the motion must be). Either way the hand moves freely over the whole array, up and down:
-60 s is enough, 10 s (300 frames) is the least accepted. The profile holds per-coil gains,
+60 s is enough, 10 s (300 frames) is the least accepted. The calibrating hand's size is fitted with the unit
+(a marker's gain trades against where it sits on the finger) unless --hand-scale tells it; the report states it
+with its standard error, and the profile is the unit's alone. The profile holds per-coil gains,
 per-marker gains and the in-phase background per channel, with one-sigma
 uncertainties and a fit report. Use it with
 ``--apply`` (a corrected copy of a recording), the live adapter's
@@ -79,8 +82,16 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         type=quality_factor,
         default="auto",
         metavar="Q",
-        help="the markers' quality factor: auto (the fit chooses it, default), none (no resonance modelled), or "
-        f"the markers' own from their data sheet ({QUALITY_LOW:g}-{QUALITY_HIGH:g}: the search skipped)",
+        help="the markers' quality factor: auto (fitted with the unit, default), none (no resonance modelled), or "
+        f"the markers' own from their data sheet ({QUALITY_LOW:g}-{QUALITY_HIGH:g}: held)",
+    )
+    parser.add_argument(
+        "--hand-scale",
+        type=hand_scale,
+        default=None,
+        metavar="S",
+        help="the calibrating hand's size relative to the default hand: fit (fitted with the unit, default; the "
+        f"report states it) or a measured size ({SCALE_LOW:g}-{SCALE_HIGH:g}: held)",
     )
     logs.add_arguments(parser)
     return parser
@@ -100,17 +111,33 @@ def quality_factor(text: str) -> str | float:
         raise argparse.ArgumentTypeError(f"{err} (or auto, none)") from None
 
 
-def told_or_searched(model, quality: str | float) -> tuple:
-    """The model and the candidates self_calibrate chooses among: ``quality`` "auto" searches them (the model as
-    it is), a number is told to the model (0: none modelled) and nothing is searched."""
-    from maghand.classical.selfcal import QUALITY_FACTORS, told_quality
+#: The hand sizes --hand-scale accepts (relative to the default hand; maghand live's --hand-scale range).
+SCALE_LOW, SCALE_HIGH = 0.5, 2.0
+
+
+def hand_scale(text: str) -> float | None:
+    """--hand-scale: "fit" (None: fitted with the unit) or a size within SCALE_LOW-SCALE_HIGH."""
+    if text == "fit":
+        return None
+    try:
+        return in_range(float, SCALE_LOW, SCALE_HIGH)(text)
+    except argparse.ArgumentTypeError as err:
+        raise argparse.ArgumentTypeError(f"{err} (or fit)") from None
+
+
+def told_or_fitted(model, quality: str | float) -> tuple:
+    """The model and whether self_calibrate fits the markers' quality factor: ``quality`` "auto" fits it (from the
+    model's), a number is told to the model (0: none modelled) and held."""
+    from maghand.classical.selfcal import told_quality
 
     if quality == "auto":
-        return model, QUALITY_FACTORS
-    return told_quality(model, float(quality)), None
+        return model, True
+    return told_quality(model, float(quality)), False
 
 
-def calibrate_with_truth(rec, sim, source: str, frames: int | None = None, quality: str | float = "auto"):
+def calibrate_with_truth(
+    rec, sim, source: str, frames: int | None = None, quality: str | float = "auto", scale: float | None = None
+):
     """The profile and report of a recording with ground truth: the closed form of every channel against the
     optical poses (maghand.classical.calibrate), then the joint fit of the unit and the poses of ``frames``
     frames (maghand.classical.selfcal) started from the optical poses, where the recording allows one (else the
@@ -119,22 +146,30 @@ def calibrate_with_truth(rec, sim, source: str, frames: int | None = None, quali
     a unit of issue 37's draw (60 s at 30 frames/s), gain products 2.7 % off and the background 1.9 noise sigmas
     RMS, every frame of a later session flagged as distorted; the joint fit from the same poses 0.5 % and
     0.3 sigma, 97.7 % of the frames valid. Both fit the recording's own hand side (``hand`` attribute); the
-    markers' quality factor as ``quality`` says (:func:`told_or_searched`)."""
+    markers' quality factor as ``quality`` says (:func:`told_or_fitted`), the hand's size as ``scale`` does
+    (None: fitted by the joint fit; the closed form is at the size told, or the default)."""
     import numpy as np
 
     from maghand.classical.calibrate import CalibrationError, calibrate
+    from maghand.classical.handsize import scaled_model
     from maghand.classical.selfcal import DEFAULT_FRAMES, self_calibrate
     from maghand.forward.model import forward_of
 
     side = rec.attrs.get("hand")
     model = forward_of(sim)
-    model = model.with_hand(type(model.hand)(side if side in ("right", "left") else "right"))
-    model, searched = told_or_searched(model, quality)
+    model = scaled_model(model, side if side in ("right", "left") else "right", 1.0 if scale is None else scale)
+    model, fit_quality = told_or_fitted(model, quality)
     closed, closed_report = calibrate(rec, model, source=source)
     optical = np.where((rec.valid & np.all(np.isfinite(rec.pose), axis=1))[:, None], rec.pose, np.nan)
     try:
         joint = self_calibrate(
-            rec.voltages, optical, model, frames=frames or DEFAULT_FRAMES, source=source, quality_factors=searched
+            rec.voltages,
+            optical,
+            model,
+            frames=frames or DEFAULT_FRAMES,
+            source=source,
+            fit_quality=fit_quality,
+            hand_scale=scale,
         )
     except CalibrationError as err:
         log.warning(f"the closed-form profile against the optical poses is kept: no joint fit ({err})")
@@ -152,10 +187,19 @@ def calibrate_with_truth(rec, sim, source: str, frames: int | None = None, quali
     return joint.profile, report
 
 
-def calibrate_without_truth(rec, sim, source: str, run=None, frames: int | None = None, quality: str | float = "auto"):
+def calibrate_without_truth(
+    rec,
+    sim,
+    source: str,
+    run=None,
+    frames: int | None = None,
+    quality: str | float = "auto",
+    scale: float | None = None,
+):
     """The profile and report of a recording with no ground truth: start poses by the live estimator (``run``'s
     network, default models/general, refined with free marker gains), then the joint fit of ``frames`` frames
-    (maghand.classical.selfcal), the markers' quality factor as ``quality`` says (:func:`told_or_searched`).
+    (maghand.classical.selfcal), the markers' quality factor as ``quality`` says (:func:`told_or_fitted`), the
+    hand's size as ``scale`` does (None: fitted with the unit; a number also tells the start poses' estimator).
     ``sim``: the nominal tracker (a Simulator or ForwardModel)."""
     import time
 
@@ -172,7 +216,7 @@ def calibrate_without_truth(rec, sim, source: str, run=None, frames: int | None 
     side = rec.attrs.get("hand")
     side = side if side in ("right", "left") else "auto"
     start = time.perf_counter()
-    live = LiveEstimator({side: run or default_run("general")}, runtime="litert", free_gains=True)
+    live = LiveEstimator({side: run or default_run("general")}, runtime="litert", free_gains=True, hand_scale=scale)
     check_compatible(rec, live.metadata, source)  # a recording of another device: RecordingError
     # The start poses of a fast recording are estimated at about START_RATE_HZ: the joint fit uses a few hundred
     # frames, and every fourth frame of a 120 frames/s stream is as good a start as each one, at a quarter the cost.
@@ -194,11 +238,17 @@ def calibrate_without_truth(rec, sim, source: str, run=None, frames: int | None 
     estimated = time.perf_counter() - start
     side = starts["hand"] if starts["hand"] in ("right", "left") else "right"
     model = forward_of(sim)
-    model, searched = told_or_searched(model.with_hand(type(model.hand)(side)), quality)
+    model, fit_quality = told_or_fitted(model.with_hand(type(model.hand)(side)), quality)
     poses = np.full((rec.n_frames, 32), np.nan)
     poses[picked] = np.where(starts["valid"][:, None], starts["pose"], np.nan)
     result = self_calibrate(
-        rec.voltages, poses, model, frames=frames or DEFAULT_FRAMES, source=source, quality_factors=searched
+        rec.voltages,
+        poses,
+        model,
+        frames=frames or DEFAULT_FRAMES,
+        source=source,
+        fit_quality=fit_quality,
+        hand_scale=scale,
     )
     result.report.update(
         {
@@ -251,10 +301,12 @@ def main(argv=None, prog: str | None = None) -> int:
                 f"{args.recording}: {bad} frames hold non-finite voltages; calibration needs clean frames"
             )
         profile, report = calibrate_without_truth(
-            rec, sim, str(args.recording), args.model, args.frames, args.quality_factor
+            rec, sim, str(args.recording), args.model, args.frames, args.quality_factor, args.hand_scale
         )
     else:
-        profile, report = calibrate_with_truth(rec, sim, str(args.recording), args.frames, args.quality_factor)
+        profile, report = calibrate_with_truth(
+            rec, sim, str(args.recording), args.frames, args.quality_factor, args.hand_scale
+        )
     profile.save(args.out, report)
     log.info(json.dumps(report, indent=1))
     log.info(f"wrote {args.out}")
