@@ -107,8 +107,9 @@ def test_the_result_states_errors_in_noise_units_scaled_up_only_by_a_chi_square_
     Hessian known): the reduced chi-square is the kept frames' squared residuals over 224 K - 31 K - 262 degrees
     of freedom; the gains' standard errors are the Hessian's, multiplied by sqrt(chi-square) where that exceeds
     1 and never shrunk below them where the frames fit better than the noise; a frame of weight 0 is counted as
-    left out, and a coil no kept frame excites above EXCITED_SIGMAS is named and keeps gain 1 with no error and no
-    background; the background drift's shift, its error and its size over the recording as stated."""
+    left out, and a coil no kept frame excites above EXCITED_SIGMAS is named and keeps gain 1 with no error (its
+    channels' backgrounds are fitted all the same); the background drift's shift, its error and its size over the
+    recording as stated."""
     from maghand.classical.calibrate import Drift
     from maghand.classical.selfcal import EXCITED_SIGMAS, _Problem, _result
 
@@ -151,10 +152,9 @@ def test_the_result_states_errors_in_noise_units_scaled_up_only_by_a_chi_square_
         coil_se = out.profile.uncertainty["coil_gains"]
         assert coil_se[31] is None and coil_se[0] == pytest.approx(expected, rel=1e-9)
         assert out.profile.coil_gains[31] == 1.0
-        # the drift: its shift added to the excited channels' background, its error to every channel's, and its
-        # ramp over the fitted frames (0 to 117) in noise sigmas reported
-        np.testing.assert_array_equal(out.profile.background_v[:, :31], 2e-6)
-        np.testing.assert_array_equal(out.profile.background_v[:, 31], 0.0)
+        # the drift: its shift added to every channel's background (coil 31's too), its error to every channel's,
+        # and its ramp over the fitted frames (0 to 117) in noise sigmas reported
+        np.testing.assert_array_equal(out.profile.background_v, 2e-6)
         background_se = np.array(out.profile.uncertainty["background_v"]).reshape(7, 32)
         np.testing.assert_allclose(background_se, np.hypot(1e-6 * np.sqrt(max(chi2, 1.0)), 3e-7), rtol=1e-9)
         assert out.report["background_drift_sigmas_rms"] == pytest.approx(1e-7 * 117 / 8e-5, rel=1e-12)

@@ -4,6 +4,7 @@ alone, and recordings that cannot determine a unit are refused with the reason."
 import json
 import subprocess
 import sys
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -20,11 +21,13 @@ from tests.conftest import ROOT
 
 
 def unit_frames(model: ForwardModel, unit: DeviceProfile, poses: np.ndarray, seed: int) -> np.ndarray:
-    """The unit's measured voltages: b_i a_j P + o_ij + white noise (the model the fit assumes, built here)."""
+    """The unit's measured voltages: its gains (a marker's inside its crosstalk into the others' channels and its
+    coupling, where ``model`` is told a quality factor: the simulator's DeviceProfile.signals, which
+    tests/test_coupling_model.py holds the forward model to), its background and white noise."""
     rng = np.random.default_rng(seed)
-    clean = model.voltages(poses)
-    gains = unit.marker_gains[:, None] * unit.coil_gains[None, :]
-    return clean * gains + unit.background_v + model.noise_v * rng.standard_normal(clean.shape)
+    told = replace(unit, quality_factor=model.device.quality_factor, mutual_coupling=model.device.mutual_coupling)
+    clean = model.with_device(told).voltages(poses)  # gains and resonance: the forward model holds no background
+    return clean + unit.background_v + model.noise_v * rng.standard_normal(clean.shape)
 
 
 def rough_starts(poses: np.ndarray, seed: int) -> np.ndarray:
@@ -110,6 +113,27 @@ def test_a_larger_hand_is_fitted_with_the_unit_not_taken_into_its_palm_gains(tol
     else:
         assert report["hand_scale"] == 1.0 and report["hand_scale_se"] is None and not report["hand_scale_fitted"]
         assert np.all(error[5:] < -0.05) and np.max(np.abs(error[:5])) < 0.01  # the palm markers (5, 6) took it
+
+
+def test_the_background_pass_takes_each_channels_offset_from_the_residuals_of_many_frames(session):
+    """After the joint fit, background_pass refits every usable frame (400 here, under BACKGROUND_FRAMES) with the
+    unit held and moves each channel's background by its residuals' mean: a background 1 sigma off on every channel
+    (the gains exact) comes back within 0.3 sigma RMS (measured 0.22: the refitted poses take up a share of the
+    error, the noise 0.05 over 400 frames), and a unit without drift is given none."""
+    from maghand.classical.selfcal import _Problem, background_pass
+
+    model, poses = session
+    unit = planted_unit(1, model.noise_v)
+    volts = unit_frames(model, unit, poses, seed=2)
+    off = model.noise_v * np.random.default_rng(4).choice([-1.0, 1.0], (7, 32))
+    held = np.r_[np.log(unit.coil_gains), np.log(unit.marker_gains), (unit.background_v + off).ravel()]
+    problem = _Problem(model, volts[:5], poses[:5])  # the joint fit's problem: its model and unit layout
+    usable = np.ones(len(poses), bool)
+    moved, drift, used = background_pass(problem, held, volts, rough_starts(poses, 3), usable, 0)
+    error = (moved[problem.background].reshape(7, 32) - unit.background_v) / model.noise_v
+    assert used == len(poses) and np.sqrt(np.mean(error**2)) < 0.3, np.sqrt(np.mean(error**2))
+    np.testing.assert_array_equal(moved[: problem.background.start], held[: problem.background.start])  # gains kept
+    assert np.max(np.abs(drift.shift_v)) < 0.1 * model.noise_v
 
 
 def test_the_voltages_are_smooth_in_one_over_q_and_continuous_at_none():

@@ -68,9 +68,9 @@ def priors_removed(problem, h_pp, h_uu):
 
 def test_the_normal_equations_are_the_residuals_gauss_newton_hessian(problem):
     problem, poses, unit = problem
-    residual, signal, jac_pose, jac_physics = problem.linearise(poses, unit)
+    residual, signal, jac_pose, jac_general = problem.linearise(poses, unit)
     h_pp, b_p, h_pu, h_uu, b_u = problem.normal_equations(
-        residual, signal, jac_pose, poses, unit, np.ones(2), jac_physics
+        residual, signal, jac_pose, poses, unit, np.ones(2), jac_general
     )
     jac = -finite_difference_jacobian(problem, poses, unit)  # the residual is measured - model
     full = jac.T @ jac
@@ -82,14 +82,13 @@ def test_the_normal_equations_are_the_residuals_gauss_newton_hessian(problem):
         cross = full[f * n : (f + 1) * n, len(poses) * n :]
         np.testing.assert_allclose(h_pu[f], cross, rtol=0, atol=1e-6 * np.abs(cross).max())
     unit_block = full[len(poses) * n :, len(poses) * n :]
-    for e in range(len(problem.physics), 0, -1):  # central differences in the model too: 1e-7 of themselves
-        np.testing.assert_allclose(h_uu[-e], unit_block[-e], rtol=0, atol=1e-6 * np.abs(unit_block[-e]).max())
-    p = len(problem.physics)
-    h_uu, unit_block = (
-        h_uu[: h_uu.shape[0] - p, : h_uu.shape[0] - p],
-        unit_block[: h_uu.shape[0] - p, : h_uu.shape[0] - p],
+    general = problem.general_columns()  # marker gains and physics: central differences in the model too
+    for g in general:
+        np.testing.assert_allclose(h_uu[g], unit_block[g], rtol=0, atol=1e-6 * np.abs(unit_block[g]).max())
+    rest = np.setdiff1d(np.arange(problem.n_unit()), general)  # coil gains and backgrounds: analytic
+    np.testing.assert_allclose(
+        h_uu[np.ix_(rest, rest)], unit_block[np.ix_(rest, rest)], rtol=0, atol=1e-8 * np.abs(unit_block).max()
     )
-    np.testing.assert_allclose(h_uu, unit_block, rtol=0, atol=1e-8 * np.abs(unit_block).max())
     # the right-hand side: J^T r with J = d model / d parameter (the descent direction; the prior's part apart)
     gradient = jac.T @ residual.ravel()
     prior = problem.prior_pose(poses) / selfcal.PRIOR_FINGER_DEG
@@ -112,9 +111,8 @@ def test_the_normal_equations_are_the_residuals_gauss_newton_hessian(problem):
 def test_the_stated_covariance_is_the_unit_block_of_the_full_inverse(problem):
     """inv(Schur complement) = [inv(H)]_uu: the unit's errors with every pose free (not the poses held)."""
     problem, poses, unit = problem
-    blocks = problem.normal_equations(
-        *problem.linearise(poses, unit)[:3], poses, unit, np.ones(2), problem.linearise(poses, unit)[3]
-    )
+    residual, signal, jac_pose, jac_general = problem.linearise(poses, unit)
+    blocks = problem.normal_equations(residual, signal, jac_pose, poses, unit, np.ones(2), jac_general)
     h_pp, _, h_pu, h_uu, _ = blocks
     *_, reduced = problem.solve(*blocks, 0.0)
     k, n, n_unit = len(poses), N_PARAMS, problem.n_unit()

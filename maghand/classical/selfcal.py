@@ -69,6 +69,9 @@ PRIOR_PHYSICS = {"log_hand_scale": 0.1, "inverse_quality": 0.05}
 #: Their central-difference steps: the columns' error ~1e-8 of themselves for the size (a forward difference's,
 #: 3e-4, showed in tests/test_selfcal_errors.py); 1e-4 in 1 / Q is Q 100 +- 1 %.
 PHYSICS_STEPS = {"log_hand_scale": 1e-4, "inverse_quality": 1e-4}
+#: Central-difference step of the log marker gains (their columns reach the neighbours' channels through crosstalk
+#: and coupling, which the model holds; the coupling is bilinear in two gains: the difference is exact to ~1e-9).
+GAIN_STEP = 1e-4
 #: The least Q a marker may be fitted at (an LC marker's; maghand calibrate --quality-factor's range too).
 QUALITY_LOW = 5.0
 #: Weight of the gauge row (sum of log coil gains = 0), relative to the data.
@@ -85,6 +88,8 @@ CONVERGED_CHI2 = 0.5
 #: objective moves by ~60 between palm gains 3 % apart), so the fit stopped anywhere along that direction.
 REFIT_TOLERANCE = 1e-3
 REFIT_ITERATIONS = 60
+#: Frames (spread over the recording) whose residuals give each channel's background and drift after the joint fit.
+BACKGROUND_FRAMES = 900
 #: Largest rotation of the palm in one step, rad.
 MAX_STEP_RAD = 0.1
 
@@ -190,8 +195,11 @@ class _Problem:
         inverse = float(unit[self.index("inverse_quality")])
         return 1.0 / inverse if inverse > 0 else 0.0
 
-    def _model_for(self, values: dict) -> ForwardModel:
-        model = self.model
+    def _model_for(self, log_marker_gains: np.ndarray, values: dict) -> ForwardModel:
+        """The forward model told the marker gains and the physics ``values``: the gains inside it (a marker's
+        crosstalk into its neighbours' channels and its coupling scale with its own gain, as in the simulator's
+        DeviceProfile.signals; a factor on the marker's own channel would put them on the neighbour's)."""
+        model = self.model.with_device(replace(self.model.device, marker_gains=np.exp(log_marker_gains)))
         if "inverse_quality" in values:
             inverse = values["inverse_quality"]
             model = told_quality(model, 1.0 / inverse if inverse > 0 else 0.0)
@@ -199,46 +207,62 @@ class _Problem:
             model = scaled_model(model, model.hand.side, float(np.exp(values["log_hand_scale"])))
         return model
 
-    def models_at(self, unit: np.ndarray) -> tuple[ForwardModel, dict]:
-        """The forward model at ``unit``'s physics parameters and, for each, the pair at PHYSICS_STEPS below and
-        above it with their distance (1 / Q not below 0), the last kept: the joint fit asks for one unit many times."""
+    def models_at(self, unit: np.ndarray) -> tuple[ForwardModel, list]:
+        """The forward model at ``unit``'s marker gains and physics parameters and, for each of those (the general
+        columns: the M log marker gains, then the physics), the pair at a step below and above it with their
+        distance (GAIN_STEP; PHYSICS_STEPS; 1 / Q not below 0), the last kept: the joint fit asks for one unit
+        many times."""
+        c, m = self.c, self.m
+        log_b = np.array(unit[c : c + m], dtype=float)
         values = {name: float(unit[self.index(name)]) for name in self.physics}
-        key = tuple(values.values())
+        key = (*log_b, *values.values())
         if self._models is None or self._models[0] != key:
-            around = {}
+            around = []
+            for i in range(m):
+                low, high = log_b.copy(), log_b.copy()
+                low[i] -= GAIN_STEP
+                high[i] += GAIN_STEP
+                around.append((self._model_for(low, values), self._model_for(high, values), 2 * GAIN_STEP))
             for name in self.physics:
-                low = values[name] - PHYSICS_STEPS[name]
-                low = max(low, 0.0) if name == "inverse_quality" else low
-                high = values[name] + PHYSICS_STEPS[name]
-                around[name] = (
-                    self._model_for({**values, name: low}),
-                    self._model_for({**values, name: high}),
-                    high - low,
+                low_value = values[name] - PHYSICS_STEPS[name]
+                low_value = max(low_value, 0.0) if name == "inverse_quality" else low_value
+                high_value = values[name] + PHYSICS_STEPS[name]
+                around.append(
+                    (
+                        self._model_for(log_b, {**values, name: low_value}),
+                        self._model_for(log_b, {**values, name: high_value}),
+                        high_value - low_value,
+                    )
                 )
-            self._models = (key, self._model_for(values), around)
+            self._models = (key, self._model_for(log_b, values), around)
         return self._models[1], self._models[2]
+
+    def general_columns(self) -> np.ndarray:
+        """Where the general columns (linearise's ``jac_general``) sit in the unit vector: marker gains, physics."""
+        base = self.c + self.m + self.m * self.c
+        return np.r_[np.arange(self.c, self.c + self.m), np.arange(base, base + len(self.physics))]
 
     def linearise(self, poses: np.ndarray, unit: np.ndarray):
         """Residuals (noise units) and their derivatives at ``poses`` (K, 32) and unit parameters (n_unit,): the
-        residual (K, M, 32), the signal (d residual / d log gain), the pose Jacobian (K, M, 32, 31) and the
-        physics parameters' (K, M, 32, P), d model / d parameter by central differences (the hand's geometry and the
-        markers' resonance have no analytic derivative here)."""
+        residual (K, M, 32), the signal (d model / d log coil gain, channel by channel), the pose Jacobian
+        (K, M, 32, 31) and the general columns' (K, M, 32, M + P): d model / d log marker gain and d model / d
+        physics parameter, by central differences (a marker's gain reaches its neighbours' channels through its
+        crosstalk and coupling; the hand's geometry and the markers' resonance have no analytic derivative here)."""
         m, c = self.m, self.c
-        log_a, log_b, background = unit[:c], unit[c : c + m], unit[self.background].reshape(m, c)
-        gain = np.exp(log_b)[:, None] * np.exp(log_a)[None, :]
+        coil = np.exp(unit[:c])[None, :]
+        background = unit[self.background].reshape(m, c)
         model, around = self.models_at(unit)
         volts = np.empty((self.k, m, c))
         jac = np.empty((self.k, m, c, N_PARAMS))
         for n, pose in enumerate(poses):  # one compiled call per frame (the model's Jacobian is per pose)
             volts[n], jac[n] = model.jacobian(pose)
-        signal = gain * volts / self.sigma  # d residual / d log gain, (K, M, 32)
-        residual = (self.measured - gain * volts - background) / self.sigma
-        jac_pose = jac * (gain / self.sigma)[None, :, :, None]  # (K, M, 32, 31)
-        jac_physics = np.empty((self.k, m, c, len(self.physics)))
-        for e, name in enumerate(self.physics):  # the model's derivative, as jac_pose (residual = measured - model)
-            below, above, distance = around[name]
-            jac_physics[..., e] = gain * (above.voltages(poses) - below.voltages(poses)) / (distance * self.sigma)
-        return residual, signal, jac_pose, jac_physics
+        signal = coil * volts / self.sigma  # d model / d log coil gain, (K, M, 32)
+        residual = (self.measured - coil * volts - background) / self.sigma
+        jac_pose = jac * (coil / self.sigma)[None, :, :, None]  # (K, M, 32, 31)
+        jac_general = np.empty((self.k, m, c, len(around)))
+        for g, (below, above, distance) in enumerate(around):  # the model's derivative, as jac_pose
+            jac_general[..., g] = coil * (above.voltages(poses) - below.voltages(poses)) / (distance * self.sigma)
+        return residual, signal, jac_pose, jac_general
 
     def cost(self, residual: np.ndarray, poses: np.ndarray, unit: np.ndarray, weights: np.ndarray) -> float:
         """The objective: weighted data chi-square of the frames and the priors."""
@@ -274,16 +298,20 @@ class _Problem:
         poses: np.ndarray,
         unit: np.ndarray,
         weights: np.ndarray,
-        jac_physics: np.ndarray | None = None,
+        jac_general: np.ndarray,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The blocks of J^T J and J^T r: per-frame pose blocks (K, 31, 31), (K, 31), the pose-unit coupling
         (K, 31, U) and the unit block (U, U), (U,) (gradients of the cost / 2, descent direction positive); each
-        frame's rows scaled by the square root of its weight (K,). ``jac_physics`` (K, M, 32, P): the physics
-        parameters' columns (linearise's)."""
+        frame's rows scaled by the square root of its weight (K,). The coil gains' and the backgrounds' columns
+        have their channel structure (a coil gain scales its coil's channels, a background is its channel's own);
+        the general columns (``jac_general``, linearise's: marker gains, physics) are dense."""
         k, m, c = self.k, self.m, self.c
         root = np.sqrt(weights)
         residual, signal = residual * root[:, None, None], signal * root[:, None, None]
         jac_pose = jac_pose * root[:, None, None, None]
+        jg = jac_general * root[:, None, None, None]  # (K, M, 32, G)
+        general = self.general_columns()
+        coils, background = np.arange(c), np.arange(self.background.start, self.background.stop)
         n_unit = self.n_unit()
         jp = jac_pose.reshape(k, m * c, N_PARAMS)
         r = residual.reshape(k, m * c)
@@ -293,60 +321,42 @@ class _Problem:
         finger = np.arange(PARAM_FINGER_START, N_PARAMS)
         h_pp[:, finger, finger] += 1.0 / PRIOR_FINGER_DEG**2
         b_p[:, PARAM_FINGER_SLICE] -= prior / PRIOR_FINGER_DEG
-        # the unit's columns per frame: d r / d log a_j = d r / d log b_i = signal; d r / d o_ij = 1 / sigma
+        # the unit's columns per frame: d model / d log a_j = signal on coil j's channels; d model / d o_ij =
+        # 1 / sigma on channel ij's; the general columns as they are
         h_pu = np.zeros((k, N_PARAMS, n_unit))
-        h_pu[:, :, :c] = np.einsum("kmci,kmc->kic", jac_pose, signal)
-        h_pu[:, :, c : c + m] = np.einsum("kmci,kmc->kim", jac_pose, signal)
-        h_pu[:, :, self.background] = jp.transpose(0, 2, 1) / self.sigma
+        h_pu[:, :, coils] = np.einsum("kmci,kmc->kic", jac_pose, signal)
+        h_pu[:, :, background] = jp.transpose(0, 2, 1) / self.sigma
+        h_pu[:, :, general] = np.einsum("kmci,kmcg->kig", jac_pose, jg)
         h_uu = np.zeros((n_unit, n_unit))
-        s2 = np.sum(signal**2, axis=0)  # (M, 32)
-        h_uu[:c, :c] = np.diag(s2.sum(axis=0))
-        h_uu[c : c + m, c : c + m] = np.diag(s2.sum(axis=1))
-        h_uu[:c, c : c + m] = s2.T
-        h_uu[c : c + m, :c] = s2
-        s1 = np.sum(signal, axis=0) / self.sigma  # (M, 32): log gains x background
-        channels = np.arange(m * c)
-        h_uu[c + m + channels, np.tile(np.arange(c), m)] = s1.ravel()
-        h_uu[np.tile(np.arange(c), m), c + m + channels] = s1.ravel()
-        h_uu[c + m + channels, c + np.repeat(np.arange(m), c)] = s1.ravel()
-        h_uu[c + np.repeat(np.arange(m), c), c + m + channels] = s1.ravel()
-        h_uu[c + m + channels, c + m + channels] = weights.sum() / self.sigma**2
-        b_u = np.r_[
-            np.einsum("kmc,kmc->c", signal, residual),
-            np.einsum("kmc,kmc->m", signal, residual),
-            residual.sum(axis=0).ravel() / self.sigma,
-            np.zeros(len(self.physics)),  # the physics parameters': below
-        ]
-        # priors on the unit: gains toward 1, background toward 0, and the gauge
+        h_uu[coils, coils] = np.sum(signal**2, axis=(0, 1))
+        coil_of_channel = np.tile(coils, m)
+        s1 = (np.sum(signal, axis=0) / self.sigma).ravel()  # (M x 32): log coil gains x background
+        h_uu[background, coil_of_channel] = h_uu[coil_of_channel, background] = s1
+        h_uu[background, background] = weights.sum() / self.sigma**2
+        cross = np.concatenate(
+            [np.einsum("kmc,kmcg->cg", signal, jg), jg.sum(axis=0).reshape(m * c, -1) / self.sigma]
+        )  # (32 + M x 32, G): the general columns against the coil gains and the backgrounds
+        structured = np.r_[coils, background]
+        h_uu[np.ix_(structured, general)] = cross
+        h_uu[np.ix_(general, structured)] = cross.T
+        h_uu[np.ix_(general, general)] = np.einsum("kmcg,kmch->gh", jg, jg)
+        b_u = np.zeros(n_unit)
+        b_u[coils] = np.einsum("kmc,kmc->c", signal, residual)
+        b_u[background] = residual.sum(axis=0).ravel() / self.sigma
+        b_u[general] = np.einsum("kmcg,kmc->g", jg, residual)
+        # priors on the unit: gains toward 1, background toward 0, the physics' widths, and the gauge
         idx = np.arange(c + m)
         h_uu[idx, idx] += 1.0 / PRIOR_LOG_GAIN**2
         b_u[idx] -= unit[idx] / PRIOR_LOG_GAIN**2
-        bg = c + m + channels
         w_bg = 1.0 / (PRIOR_BACKGROUND_SIGMAS * self.sigma) ** 2
-        h_uu[bg, bg] += w_bg
-        b_u[bg] -= unit[bg] * w_bg
+        h_uu[background, background] += w_bg
+        b_u[background] -= unit[background] * w_bg
+        for name in self.physics:
+            e = self.index(name)
+            h_uu[e, e] += 1.0 / PRIOR_PHYSICS[name] ** 2
+            b_u[e] -= unit[e] / PRIOR_PHYSICS[name] ** 2
         h_uu[:c, :c] += GAUGE_WEIGHT
         b_u[:c] -= GAUGE_WEIGHT * np.sum(unit[:c])
-        if self.physics:  # their rows and columns, J = d model / d parameter like the others
-            if jac_physics is None or jac_physics.shape[-1] != len(self.physics):
-                raise ValueError(f"the normal equations need the columns of {self.physics} (linearise's)")
-            base = c + m + m * c
-            js = jac_physics * root[:, None, None, None]  # (K, M, 32, P)
-            h_pu[:, :, base:] = np.einsum("kmci,kmcp->kip", jac_pose, js)
-            cross = np.concatenate(
-                [
-                    np.einsum("kmc,kmcp->cp", signal, js),
-                    np.einsum("kmc,kmcp->mp", signal, js),
-                    js.sum(axis=0).reshape(m * c, -1) / self.sigma,
-                ]
-            )
-            h_uu[:base, base:] = cross
-            h_uu[base:, :base] = cross.T
-            h_uu[base:, base:] = np.einsum("kmcp,kmcq->pq", js, js)
-            b_u[base:] = np.einsum("kmcp,kmc->p", js, residual)
-            for e, name in enumerate(self.physics):
-                h_uu[base + e, base + e] += 1.0 / PRIOR_PHYSICS[name] ** 2
-                b_u[base + e] -= unit[base + e] / PRIOR_PHYSICS[name] ** 2
         return h_pp, b_p, h_pu, h_uu, b_u
 
     def solve(
@@ -380,10 +390,8 @@ class _Problem:
         """The poses with the ``frames`` refitted one by one (the refined estimator's compiled fit) to their voltages
         corrected by the unit so far (marker gains fixed unless ``free_gains``), each to REFIT_TOLERANCE."""
         m, c = self.m, self.c
-        gain = np.exp(unit[c : c + m])[:, None] * np.exp(unit[:c])[None, :]
-        corrected = (self.measured - unit[self.background].reshape(m, c)) / (
-            gain if not free_gains else np.exp(unit[:c])
-        )
+        # the coil gains and backgrounds taken off; the marker gains are the model's (models_at)
+        corrected = (self.measured - unit[self.background].reshape(m, c)) / np.exp(unit[:c])[None, :]
         fitter = RefinedEstimator(
             self.models_at(unit)[0],
             free_gains=free_gains,
@@ -465,20 +473,52 @@ def self_calibrate(
     poses = problem.refit(start_poses[chosen], unit, np.arange(problem.k), free_gains=False)
     linear = problem.linearise(poses, unit)
     first_chi2 = float(np.mean(linear[0] ** 2))
-    poses, unit, (residual, signal, jac_pose, jac_physics), accepted = _iterate(
+    poses, unit, (residual, signal, jac_pose, jac_general), accepted = _iterate(
         problem, poses, unit, linear, iterations
     )
     problem.starts = poses.copy()
     weights = problem.frame_weights(residual)
-    blocks = problem.normal_equations(residual, signal, jac_pose, poses, unit, weights, jac_physics)
+    blocks = problem.normal_equations(residual, signal, jac_pose, poses, unit, weights, jac_general)
     *_, reduced = problem.solve(*blocks, 0.0)
-    drift = fitted_drift(residual * problem.sigma, chosen, weights, background_at_frame)
+    unit, drift, background_frames = background_pass(problem, unit, volts, start_poses, usable, background_at_frame)
     fit = _result(
         problem, chosen, poses, unit, residual, signal, reduced, spans, first_chi2, accepted, source, weights, drift
     )
     if hand_scale is not None:
         fit.report["hand_scale"] = float(hand_scale)
+    fit.report["background_frames"] = background_frames
     return fit
+
+
+def background_pass(
+    problem: _Problem,
+    unit: np.ndarray,
+    volts: np.ndarray,
+    start_poses: np.ndarray,
+    usable: np.ndarray,
+    at_frame: int,
+) -> tuple[np.ndarray, object, int]:
+    """Every channel's background and drift from up to BACKGROUND_FRAMES of the recording's usable frames
+    (``usable`` (N,) of ``volts`` (N, M, 32) V and ``start_poses`` (N, 32)), their poses refitted with the
+    fitted unit held: the unit with its backgrounds moved by the residuals' mean, the drift (maghand.classical.
+    calibrate.fitted_drift, at ``at_frame``) and the frames used. The joint fit's few hundred frames determine the
+    gains; an offset and a ramp per channel are linear and need only residuals, and the ramp's shift to the
+    recording's first frame from 240 frames was off by 0.15 sigma RMS, which cost a held-out palm 1.26 -> 1.69 mm
+    (1.45 mm with this pass; two more passes changed nothing: what is left is not the poses' share)."""
+    frames = select_frames(usable, BACKGROUND_FRAMES)
+    more = _Problem(problem.model, volts[frames], start_poses[frames], problem.fit_scale, problem.fit_quality)
+    poses = more.refit(start_poses[frames], unit, np.arange(more.k), free_gains=False)
+    model = more.models_at(unit)[0]
+    c, m = problem.c, problem.m
+    fitted = np.exp(unit[:c])[None, None, :] * model.voltages(poses) + unit[problem.background].reshape(m, c)
+    residual = (volts[frames] - fitted) / problem.sigma
+    weights = more.frame_weights(residual)
+    kept = weights > 0
+    offset = residual[kept].mean(axis=0)  # (M, 32) noise units, at the kept frames' mean index
+    unit = unit.copy()
+    unit[problem.background] += offset.ravel() * problem.sigma
+    drift = fitted_drift((residual - offset) * problem.sigma, frames, weights, at_frame)
+    return unit, drift, int(kept.sum())
 
 
 def told_quality(model: ForwardModel, quality_factor: float) -> ForwardModel:
@@ -494,7 +534,7 @@ def _iterate(problem: _Problem, poses: np.ndarray, unit: np.ndarray, linear: tup
     at them and the steps accepted."""
     from maghand.logs import progress
 
-    residual, signal, jac_pose, jac_physics = linear
+    residual, signal, jac_pose, jac_general = linear
     damping, accepted = 1e-3, 0
     for _ in progress(range(iterations), "joint fit", unit="iteration"):
         # The finger prior re-centred on the poses as they are (a proximal term): it steadies the weakly seen
@@ -503,7 +543,7 @@ def _iterate(problem: _Problem, poses: np.ndarray, unit: np.ndarray, linear: tup
         problem.starts = poses.copy()
         weights = problem.frame_weights(residual)  # held for the iteration: trial and current compared alike
         cost = problem.cost(residual, poses, unit, weights)
-        blocks = problem.normal_equations(residual, signal, jac_pose, poses, unit, weights, jac_physics)
+        blocks = problem.normal_equations(residual, signal, jac_pose, poses, unit, weights, jac_general)
         step_p, step_u, reduced = problem.solve(*blocks, damping)
         # the unit's Gauss-Newton step, then every frame fitted to convergence with the unit fixed (variable
         # projection): the poses follow the unit exactly, where a step of both at once stalled in the curved valley
@@ -514,7 +554,7 @@ def _iterate(problem: _Problem, poses: np.ndarray, unit: np.ndarray, linear: tup
         trial_cost = problem.cost(trial[0], trial_poses, trial_unit, weights)
         if trial_cost < cost:
             converged = cost - trial_cost < CONVERGED_CHI2 and float(step_u @ reduced @ step_u) < CONVERGED_CHI2
-            poses, unit, (residual, signal, jac_pose, jac_physics) = trial_poses, trial_unit, trial
+            poses, unit, (residual, signal, jac_pose, jac_general) = trial_poses, trial_unit, trial
             damping = max(damping / 3, 1e-6)
             accepted += 1
             if converged:
@@ -523,7 +563,7 @@ def _iterate(problem: _Problem, poses: np.ndarray, unit: np.ndarray, linear: tup
             damping *= 4
             if damping > 1e4:
                 break
-    return poses, unit, (residual, signal, jac_pose, jac_physics), accepted
+    return poses, unit, (residual, signal, jac_pose, jac_general), accepted
 
 
 def _result(
@@ -543,7 +583,9 @@ def _result(
     marker = np.where(marker_seen, marker, 1.0)
     coil_se = np.where(coil_seen, coil * se[:c], np.inf)
     marker_se = np.where(marker_seen, marker * se[c : c + m], np.inf)
-    background = np.where(excited, unit[problem.background].reshape(m, c) + drift.shift_v, 0.0)
+    # every channel's background as fitted, excited or not: an offset needs no signal to be seen (zeroed on the
+    # weak channels, a palm marker's far coils, it left 2-3.6 sigma on four channels of each of two drawn units)
+    background = unit[problem.background].reshape(m, c) + drift.shift_v
     background_se = np.sqrt(se[problem.background].reshape(m, c) ** 2 + drift.shift_se_v**2).ravel()
     standard_errors = (coil_se, marker_se, background_se)
     profile = fitted_profile(coil, marker, background, standard_errors, problem.model.tracker, source)
@@ -578,7 +620,7 @@ def _result(
         "unexcited_markers": [int(i) for i in np.flatnonzero(~marker_seen)],
         "unexcited_channels": int(np.sum(~excited)),
         "background_drift_sigmas_rms": float(np.sqrt(np.mean(over_recording[excited] ** 2))) if excited.any() else 0.0,
-        "note": "gains are determined up to the gauge (geometric mean of the coil gains 1); unexcited coils, markers "
-        "and channels keep gain 1 and no background, and are named here",
+        "note": "gains are determined up to the gauge (geometric mean of the coil gains 1); unexcited coils and "
+        "markers keep gain 1 and are named here, with the count of unexcited channels (their backgrounds are fitted)",
     }
     return SelfCalibration(profile, chosen, poses, report)
