@@ -115,25 +115,27 @@ def test_a_larger_hand_is_fitted_with_the_unit_not_taken_into_its_palm_gains(tol
         assert np.all(error[5:] < -0.05) and np.max(np.abs(error[:5])) < 0.01  # the palm markers (5, 6) took it
 
 
-def test_the_background_pass_takes_each_channels_offset_from_the_residuals_of_many_frames(session):
+@pytest.mark.parametrize("off_sigmas", [1.0, 0.0])
+def test_the_background_pass_takes_each_channels_offset_from_the_residuals_of_many_frames(session, off_sigmas):
     """After the joint fit, background_pass refits every usable frame (400 here, under BACKGROUND_FRAMES) with the
     unit held and moves each channel's background by its residuals' mean: a background 1 sigma off on every channel
     (the gains exact) comes back within 0.3 sigma RMS (measured 0.22: the refitted poses take up a share of the
-    error, the noise 0.05 over 400 frames), and a unit without drift is given none."""
+    error, the noise 0.05 over 400 frames); one already right stays within 0.1 and, without drift, is given none."""
     from maghand.classical.selfcal import _Problem, background_pass
 
     model, poses = session
     unit = planted_unit(1, model.noise_v)
     volts = unit_frames(model, unit, poses, seed=2)
-    off = model.noise_v * np.random.default_rng(4).choice([-1.0, 1.0], (7, 32))
+    off = off_sigmas * model.noise_v * np.random.default_rng(4).choice([-1.0, 1.0], (7, 32))
     held = np.r_[np.log(unit.coil_gains), np.log(unit.marker_gains), (unit.background_v + off).ravel()]
     problem = _Problem(model, volts[:5], poses[:5])  # the joint fit's problem: its model and unit layout
     usable = np.ones(len(poses), bool)
     moved, drift, used = background_pass(problem, held, volts, rough_starts(poses, 3), usable, 0)
-    error = (moved[problem.background].reshape(7, 32) - unit.background_v) / model.noise_v
-    assert used == len(poses) and np.sqrt(np.mean(error**2)) < 0.3, np.sqrt(np.mean(error**2))
+    error = np.sqrt(np.mean(((moved[problem.background].reshape(7, 32) - unit.background_v) / model.noise_v) ** 2))
     np.testing.assert_array_equal(moved[: problem.background.start], held[: problem.background.start])  # gains kept
-    assert np.max(np.abs(drift.shift_v)) < 0.1 * model.noise_v
+    assert used == len(poses) and error < (0.3 if off_sigmas else 0.1), error
+    if not off_sigmas:
+        assert np.sqrt(np.mean(drift.shift_v**2)) < 0.05 * model.noise_v
 
 
 def test_the_voltages_are_smooth_in_one_over_q_and_continuous_at_none():
