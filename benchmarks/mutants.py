@@ -2324,15 +2324,15 @@ MUTANTS = (
     Mutant(
         "selfcal: the physics parameters' prior weight by its width, not its width squared",
         "maghand/classical/selfcal.py",
-        "h_uu[base + e, base + e] += 1.0 / PRIOR_PHYSICS[name] ** 2",
-        "h_uu[base + e, base + e] += 1.0 / PRIOR_PHYSICS[name]",
+        "h_uu[e, e] += 1.0 / PRIOR_PHYSICS[name] ** 2",
+        "h_uu[e, e] += 1.0 / PRIOR_PHYSICS[name]",
         ("tests/test_selfcal_errors.py",),
     ),
     Mutant(
-        "selfcal: the physics columns' cross terms with the marker gains left out",
+        "selfcal: the general columns' cross terms with the coil gains left out",
         "maghand/classical/selfcal.py",
-        'np.einsum("kmc,kmcp->mp", signal, js),',
-        "np.zeros((m, js.shape[-1])),",
+        'np.einsum("kmc,kmcg->cg", signal, jg),',
+        "np.zeros((c, jg.shape[-1])),",
         ("tests/test_selfcal_errors.py",),
     ),
     Mutant(
@@ -2355,6 +2355,35 @@ MUTANTS = (
         'unit[self.index("inverse_quality")] = 1.0 / q if q > 0 else 0.0',
         'unit[self.index("inverse_quality")] = 0.0',
         ("tests/test_selfcal.py",),
+    ),
+    Mutant(
+        "selfcal: the refits divide by the marker gains too (they are already in the model)",
+        "maghand/classical/selfcal.py",
+        "corrected = (self.measured - unit[self.background].reshape(m, c)) / np.exp(unit[:c])[None, :]",
+        "corrected = (self.measured - unit[self.background].reshape(m, c)) / (\n"
+        "            np.exp(unit[c : c + m])[:, None] * np.exp(unit[:c])[None, :]\n        )",
+        ("tests/test_selfcal.py",),
+    ),
+    Mutant(
+        "selfcal: the marker gains' central difference over one step, not two",
+        "maghand/classical/selfcal.py",
+        "self._model_for(high, values), 2 * GAIN_STEP))",
+        "self._model_for(high, values), GAIN_STEP))",
+        ("tests/test_selfcal_errors.py",),
+    ),
+    Mutant(
+        "selfcal: the background pass's offset not applied",
+        "maghand/classical/selfcal.py",
+        "unit[problem.background] += offset.ravel() * problem.sigma",
+        "unit[problem.background] += 0.0 * offset.ravel()",
+        ("tests/test_selfcal.py",),
+    ),
+    Mutant(
+        "selfcal: the unexcited channels' backgrounds zeroed again",
+        "maghand/classical/selfcal.py",
+        "background = unit[problem.background].reshape(m, c) + drift.shift_v",
+        "background = np.where(excited, unit[problem.background].reshape(m, c) + drift.shift_v, 0.0)",
+        ("tests/test_edges_selfcal.py",),
     ),
     Mutant(
         "calibrate --quality-factor Q: the number not told to the model",
