@@ -480,7 +480,9 @@ def self_calibrate(
     weights = problem.frame_weights(residual)
     blocks = problem.normal_equations(residual, signal, jac_pose, poses, unit, weights, jac_general)
     *_, reduced = problem.solve(*blocks, 0.0)
-    unit, drift, background_frames = background_pass(problem, unit, volts, start_poses, usable, background_at_frame)
+    unit, drift, background_frames = background_pass(
+        problem, unit, volts, start_poses, usable, background_at_frame, (chosen, poses)
+    )
     fit = _result(
         problem, chosen, poses, unit, residual, signal, reduced, spans, first_chi2, accepted, source, weights, drift
     )
@@ -497,6 +499,7 @@ def background_pass(
     start_poses: np.ndarray,
     usable: np.ndarray,
     at_frame: int,
+    fitted: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, object, int]:
     """Every channel's background and drift from up to BACKGROUND_FRAMES of the recording's usable frames
     (``usable`` (N,) of ``volts`` (N, M, 32) V and ``start_poses`` (N, 32)), their poses refitted with the
@@ -504,10 +507,16 @@ def background_pass(
     calibrate.fitted_drift, at ``at_frame``) and the frames used. The joint fit's few hundred frames determine the
     gains; an offset and a ramp per channel are linear and need only residuals, and the ramp's shift to the
     recording's first frame from 240 frames was off by 0.15 sigma RMS, which cost a held-out palm 1.26 -> 1.69 mm
-    (1.45 mm with this pass; two more passes changed nothing: what is left is not the poses' share)."""
+    (1.45 mm with this pass; two more passes changed nothing: what is left is not the poses' share). ``fitted``:
+    the joint fit's frames and poses (K,), (K, 32), which start their own refits (already converged there)."""
     frames = select_frames(usable, BACKGROUND_FRAMES)
-    more = _Problem(problem.model, volts[frames], start_poses[frames], problem.fit_scale, problem.fit_quality)
-    poses = more.refit(start_poses[frames], unit, np.arange(more.k), free_gains=False)
+    starts = start_poses[frames].copy()
+    if fitted is not None:
+        chosen, chosen_poses = fitted
+        known = np.isin(frames, chosen)
+        starts[known] = chosen_poses[np.searchsorted(chosen, frames[known])]
+    more = _Problem(problem.model, volts[frames], starts, problem.fit_scale, problem.fit_quality)
+    poses = more.refit(starts, unit, np.arange(more.k), free_gains=False)
     model = more.models_at(unit)[0]
     c, m = problem.c, problem.m
     fitted = np.exp(unit[:c])[None, None, :] * model.voltages(poses) + unit[problem.background].reshape(m, c)
