@@ -33,7 +33,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from maghand.classical.calibrate import CalibrationError, check_signal, fitted_drift, fitted_profile
+from maghand.classical.calibrate import CalibrationError, Drift, check_signal, fitted_drift, fitted_profile
 from maghand.classical.handsize import scaled_model
 from maghand.classical.refined import MAX_STEP_DEG, MAX_STEP_M, PALM_LOWER_M, PALM_UPPER_M, RefinedEstimator, apply_step
 from maghand.forward.device import DeviceProfile
@@ -192,8 +192,7 @@ class _Problem:
         """The markers' Q that ``unit`` holds (0: none modelled; the model's without fit_quality)."""
         if not self.fit_quality:
             return float(self.model.device.quality_factor)
-        inverse = float(unit[self.index("inverse_quality")])
-        return 1.0 / inverse if inverse > 0 else 0.0
+        return quality_of(float(unit[self.index("inverse_quality")]))
 
     def _model_for(self, log_marker_gains: np.ndarray, values: dict) -> ForwardModel:
         """The forward model told the marker gains and the physics ``values``: the gains inside it (a marker's
@@ -201,8 +200,7 @@ class _Problem:
         DeviceProfile.signals; a factor on the marker's own channel would put them on the neighbour's)."""
         model = self.model.with_device(replace(self.model.device, marker_gains=np.exp(log_marker_gains)))
         if "inverse_quality" in values:
-            inverse = values["inverse_quality"]
-            model = told_quality(model, 1.0 / inverse if inverse > 0 else 0.0)
+            model = told_quality(model, quality_of(values["inverse_quality"]))
         if "log_hand_scale" in values:
             model = scaled_model(model, model.hand.side, float(np.exp(values["log_hand_scale"])))
         return model
@@ -281,7 +279,8 @@ class _Problem:
         return (poses[:, FINGER_SLICE] - self.starts[:, FINGER_SLICE]) / PRIOR_FINGER_DEG
 
     def _prior_unit(self, unit: np.ndarray) -> np.ndarray:
-        """The unit's prior residuals: log gains over their width, background over its width, the gauge row."""
+        """The unit's prior residuals: log gains over their width, background over its width, the gauge row, the
+        physics parameters over theirs."""
         c, m = self.c, self.m
         return np.r_[
             unit[: c + m] / PRIOR_LOG_GAIN,
@@ -466,8 +465,8 @@ def self_calibrate(
     check_signal(volts[usable], float(model.noise_v), source)
     spans = check_motion(start_poses[usable], source)
     chosen = select_frames(usable, frames)
-    model = scaled_model(model, model.hand.side, 1.0 if hand_scale is None else float(hand_scale))  # None: the
-    # size's origin, the default hand
+    # the hand at the size told, or at the fitted size's origin (the default hand)
+    model = scaled_model(model, model.hand.side, 1.0 if hand_scale is None else float(hand_scale))
     problem = _Problem(model, volts[chosen], start_poses[chosen], fit_scale=hand_scale is None, fit_quality=fit_quality)
     unit = problem.start()
     poses = problem.refit(start_poses[chosen], unit, np.arange(problem.k), free_gains=False)
@@ -500,7 +499,7 @@ def background_pass(
     usable: np.ndarray,
     at_frame: int,
     fitted: tuple[np.ndarray, np.ndarray] | None = None,
-) -> tuple[np.ndarray, object, int]:
+) -> tuple[np.ndarray, Drift, int]:
     """Every channel's background and drift from up to BACKGROUND_FRAMES of the recording's usable frames
     (``usable`` (N,) of ``volts`` (N, M, 32) V and ``start_poses`` (N, 32)), their poses refitted with the
     fitted unit held: the unit with its backgrounds moved by the residuals' mean, the drift (maghand.classical.
@@ -519,8 +518,8 @@ def background_pass(
     poses = more.refit(starts, unit, np.arange(more.k), free_gains=False)
     model = more.models_at(unit)[0]
     c, m = problem.c, problem.m
-    fitted = np.exp(unit[:c])[None, None, :] * model.voltages(poses) + unit[problem.background].reshape(m, c)
-    residual = (volts[frames] - fitted) / problem.sigma
+    modelled = np.exp(unit[:c])[None, None, :] * model.voltages(poses) + unit[problem.background].reshape(m, c)
+    residual = (volts[frames] - modelled) / problem.sigma
     weights = more.frame_weights(residual)
     kept = weights > 0
     offset = residual[kept].mean(axis=0)  # (M, 32) noise units, at the kept frames' mean index
@@ -528,6 +527,11 @@ def background_pass(
     unit[problem.background] += offset.ravel() * problem.sigma
     drift = fitted_drift((residual - offset) * problem.sigma, frames, weights, at_frame)
     return unit, drift, int(kept.sum())
+
+
+def quality_of(inverse: float) -> float:
+    """The quality factor of a fitted 1 / Q (0 at or below 0: no resonance modelled)."""
+    return 1.0 / inverse if inverse > 0 else 0.0
 
 
 def told_quality(model: ForwardModel, quality_factor: float) -> ForwardModel:
@@ -539,8 +543,8 @@ def told_quality(model: ForwardModel, quality_factor: float) -> ForwardModel:
 
 def _iterate(problem: _Problem, poses: np.ndarray, unit: np.ndarray, linear: tuple, iterations: int):
     """The joint fit's Levenberg-Marquardt iterations from ``poses`` (K, 32) and ``unit``, ``linear`` their
-    linearisation (``problem.linearise``: residual, signal, pose Jacobian): the poses, the unit, the linearisation
-    at them and the steps accepted."""
+    linearisation (``problem.linearise``: residual, signal, pose Jacobian, general columns): the poses, the unit,
+    the linearisation at them and the steps accepted."""
     from maghand.logs import progress
 
     residual, signal, jac_pose, jac_general = linear
