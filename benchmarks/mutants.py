@@ -2395,8 +2395,8 @@ MUTANTS = (
     Mutant(
         "calibrate --quality-factor: the range's upper bound dropped",
         "maghand/cli/calibrate.py",
-        "return in_range(float, QUALITY_LOW, QUALITY_HIGH)(text)",
-        "return in_range(float, QUALITY_LOW)(text)",
+        'in_range_or({"auto": "auto", "none": 0.0}, float, QUALITY_LOW, QUALITY_HIGH)',
+        'in_range_or({"auto": "auto", "none": 0.0}, float, QUALITY_LOW)',
         ("tests/test_calibration.py",),
     ),
     Mutant(
@@ -2451,8 +2451,8 @@ MUTANTS = (
     Mutant(
         "calibrate --hand-scale: fit taken for the default size",
         "maghand/cli/calibrate.py",
-        '    if text == "fit":\n        return None',
-        '    if text == "fit":\n        return 1.0',
+        'in_range_or({"fit": None}, float, SCALE_LOW, SCALE_HIGH)',
+        'in_range_or({"fit": 1.0}, float, SCALE_LOW, SCALE_HIGH)',
         ("tests/test_calibration.py",),
     ),
 )

@@ -33,7 +33,7 @@ import sys
 from pathlib import Path
 
 from maghand import logs
-from maghand.cli.options import in_range
+from maghand.cli.options import in_range, in_range_or
 from maghand.config import command_parser
 
 log = logging.getLogger("maghand.calibrate")
@@ -97,32 +97,15 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
-#: The quality factors --quality-factor accepts (an LC marker's Q; "none" is 0, the plain physics).
+#: The quality factors --quality-factor accepts (an LC marker's Q; "none" is 0, the plain physics) besides auto.
 QUALITY_LOW, QUALITY_HIGH = 5.0, 10000.0
+#: --quality-factor: "auto" (fitted), "none" (0.0) or a number within QUALITY_LOW-QUALITY_HIGH.
+quality_factor = in_range_or({"auto": "auto", "none": 0.0}, float, QUALITY_LOW, QUALITY_HIGH)
 
-
-def quality_factor(text: str) -> str | float:
-    """--quality-factor: "auto", "none" (0.0) or a number within QUALITY_LOW-QUALITY_HIGH."""
-    if text in ("auto", "none"):
-        return 0.0 if text == "none" else text
-    try:
-        return in_range(float, QUALITY_LOW, QUALITY_HIGH)(text)
-    except argparse.ArgumentTypeError as err:
-        raise argparse.ArgumentTypeError(f"{err} (or auto, none)") from None
-
-
-#: The hand sizes --hand-scale accepts (relative to the default hand; maghand live's --hand-scale range).
+#: The hand sizes --hand-scale accepts (relative to the default hand; maghand live's --hand-scale range) besides fit.
 SCALE_LOW, SCALE_HIGH = 0.5, 2.0
-
-
-def hand_scale(text: str) -> float | None:
-    """--hand-scale: "fit" (None: fitted with the unit) or a size within SCALE_LOW-SCALE_HIGH."""
-    if text == "fit":
-        return None
-    try:
-        return in_range(float, SCALE_LOW, SCALE_HIGH)(text)
-    except argparse.ArgumentTypeError as err:
-        raise argparse.ArgumentTypeError(f"{err} (or fit)") from None
+#: --hand-scale: "fit" (None: fitted with the unit) or a size within SCALE_LOW-SCALE_HIGH.
+hand_scale = in_range_or({"fit": None}, float, SCALE_LOW, SCALE_HIGH)
 
 
 def told_or_fitted(model, quality: str | float) -> tuple:

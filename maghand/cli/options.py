@@ -49,6 +49,23 @@ def in_range(
     return parse
 
 
+def in_range_or(words: dict[str, Any], kind: type, low: float | None = None, high: float | None = None):
+    """An argparse type: one of ``words`` (each to its value) or, as :func:`in_range`, a number within the range;
+    a refusal names the range and the words."""
+    number = in_range(kind, low, high)
+
+    def parse(text: str):
+        if text in words:
+            return words[text]
+        try:
+            return number(text)
+        except argparse.ArgumentTypeError as err:
+            raise argparse.ArgumentTypeError(f"{err} (or {', '.join(words)})") from None
+
+    parse.__name__ = number.__name__
+    return parse
+
+
 #: The ranges, by meaning. Units are the options' own (s, V, m, frames...): each says which in its help.
 finite_float = in_range(float)
 positive_int = in_range(int, 1)
