@@ -572,6 +572,8 @@ def test_the_command_with_truth_refines_the_closed_form_by_the_joint_fit_from_th
     sigma = Simulator().noise_std[0, 0]
     background = lambda p: float(np.sqrt(np.mean((p.background_v - true.background_v) ** 2)) / sigma)  # noqa: E731
     assert background(profile) < background(closed), (background(profile), background(closed))
+    coverage = report["coverage"]  # of the optical poses (maghand.classical.coverage; tests/test_coverage.py)
+    assert coverage["frames"] == 120 and coverage["hand_scale_se"] > 0 and "inverse_quality_se" in coverage
 
 
 def test_with_truth_a_recording_the_joint_fit_refuses_keeps_the_closed_form_and_says_why(session, monkeypatch, caplog):

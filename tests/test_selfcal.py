@@ -339,6 +339,10 @@ def test_calibrate_command_without_truth_writes_a_profile(tmp_path, derived_runs
     assert "no ground truth" in report["method"] and report["frames_fitted"] == 80
     assert report["quality_factor_fitted"] and report["hand_scale_fitted"]  # --quality-factor auto, --hand-scale fit
     assert report["quality_factor"] == profile.quality_factor
+    # the coverage of the start poses in the report; what it leaves undetermined said as a warning, and only then
+    missing = report["coverage"]["undetermined"]
+    assert bool(missing) == ("undetermined (predicted standard errors above the targets)" in result.stderr)
+    assert all(name in result.stderr for name in missing)
     error = np.median(np.abs(gain_products(profile) / gain_products(unit) - 1))
     assert error < 0.5 * np.median(np.abs(gain_products(unit) - 1)), error
     assert bare.read_bytes() == before  # the input is never written over

@@ -5,6 +5,7 @@
     maghand calibrate --apply device.json --recording IN.h5 --out OUT.h5  # a corrected copy of a recording
     maghand calibrate --recording REC.h5 --out device.json --quality-factor 80   # the markers' Q known
     maghand calibrate --recording REC.h5 --out device.json --hand-scale 1.05     # the hand's size measured
+    maghand calibrate --live /dev/ttyACM0 --out device.json   # guided: asks for motion until all is determined
 
 With ground truth (what the recorder writes) the gains and background are fitted on the optical poses
 (maghand.classical.calibrate), then jointly with the poses of --frames frames started from them (the optical
@@ -12,7 +13,10 @@ poses' own error biases the first fit). Without it (a recording with no valid po
 ``--no-truth``) the network's poses refined by the physics with free marker gains start a joint fit of the
 poses of --frames frames and the unit's parameters (maghand.classical.selfcal; docs/calibration.md says how
 long and varied the motion must be). Either way the hand moves freely over the whole array, up and down:
-60 s is enough, 10 s (300 frames) is the least accepted. The calibrating hand's size is fitted with the unit
+60 s is enough, 10 s (300 frames) is the least accepted. Every report states the motion's coverage (what it
+determines, maghand.classical.coverage) and a warning names what it leaves undetermined; ``--live`` tracks the
+tracker at PORT, records the session (``--record``) and says what motion the undetermined parameters need
+until none is left (maghand.live.guide), then fits the recording. The calibrating hand's size is fitted with the unit
 (a marker's gain trades against where it sits on the finger) unless --hand-scale tells it; the report states it
 with its standard error, and the profile is the unit's alone. The profile holds per-coil gains,
 per-marker gains and the in-phase background per channel, with one-sigma
@@ -40,11 +44,22 @@ log = logging.getLogger("maghand.calibrate")
 
 #: Without truth, the rate (frames/s) at which a recording's start poses are estimated.
 START_RATE_HZ = 30.0
+#: --live: the longest session, s (a guided calibration usually ends within one to two minutes).
+MAX_DURATION_S = 300.0
 
 
 def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     parser = command_parser(__doc__, prog)
-    parser.add_argument("--recording", type=Path, required=True, help="recording (.h5), with or without ground truth")
+    given = parser.add_mutually_exclusive_group(required=True)
+    given.add_argument("--recording", type=Path, help="recording (.h5), with or without ground truth")
+    given.add_argument(
+        "--live",
+        metavar="PORT",
+        default=None,
+        help="a guided calibration: track the tracker at PORT (a serial device or pyserial URL), say which "
+        "parameters the motion has not yet determined and what motion determines them, stop once all are (or at "
+        "--max-duration), then fit the session's recording (--record) without truth",
+    )
     parser.add_argument("--out", type=Path, required=True, help="device profile (.json), or with --apply a .h5")
     parser.add_argument(
         "--apply",
@@ -93,6 +108,21 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         help="the calibrating hand's size relative to the default hand: fit (fitted with the unit, default; the "
         f"report states it) or a measured size ({SCALE_LOW:g}-{SCALE_HIGH:g}: held)",
     )
+    live = parser.add_argument_group("with --live")
+    live.add_argument(
+        "--record",
+        type=Path,
+        default=None,
+        help="where the live session is recorded (default: --out with the suffix .h5); kept whatever the fit says",
+    )
+    live.add_argument(
+        "--max-duration",
+        type=in_range(float, 10.0),
+        default=MAX_DURATION_S,
+        metavar="S",
+        help=f"end the session after S seconds even if a parameter is undetermined (default {MAX_DURATION_S:g})",
+    )
+    live.add_argument("--baud", type=in_range(int, 1), default=3_000_000, help="serial baud rate (default 3000000)")
     logs.add_arguments(parser)
     return parser
 
@@ -116,6 +146,22 @@ def told_or_fitted(model, quality: str | float) -> tuple:
     if quality == "auto":
         return model, True
     return told_quality(model, float(quality)), False
+
+
+def coverage_report(model, poses, fit_scale: bool, fit_quality: bool, source: str, frames: int) -> dict:
+    """The coverage of a recording's motion (maghand.classical.coverage) for a joint fit of ``frames`` frames, for
+    its report; each parameter it leaves undetermined logged as a warning with the motion that determines it (the
+    fit still runs, its stated uncertainty of that parameter large)."""
+    from maghand.classical.coverage import predicted_coverage
+
+    coverage = predicted_coverage(model, poses, fit_scale, fit_quality, frames)
+    missing = coverage.undetermined()
+    if missing:
+        log.warning(
+            f"{source}: the motion leaves {', '.join(missing)} undetermined (predicted standard errors above the "
+            f"targets); for a better calibration record again and {'; '.join(coverage.prompts())}"
+        )
+    return coverage.as_report()
 
 
 def calibrate_with_truth(
@@ -160,6 +206,7 @@ def calibrate_with_truth(
         closed_report["joint_fit_refused"] = str(err)
         return closed, closed_report
     report = dict(joint.report)
+    report["coverage"] = coverage_report(model, optical, scale is None, fit_quality, source, frames or DEFAULT_FRAMES)
     report["method"] = "joint fit of poses and unit parameters, started from the optical poses"
     report["frames"] = int(rec.n_frames)
     report["frames_used"] = closed_report["frames_used"]
@@ -224,6 +271,7 @@ def calibrate_without_truth(
     model, fit_quality = told_or_fitted(model.with_hand(type(model.hand)(side)), quality)
     poses = np.full((rec.n_frames, 32), np.nan)
     poses[picked] = np.where(starts["valid"][:, None], starts["pose"], np.nan)
+    coverage = coverage_report(model, poses, scale is None, fit_quality, source, frames or DEFAULT_FRAMES)
     result = self_calibrate(
         rec.voltages,
         poses,
@@ -235,6 +283,7 @@ def calibrate_without_truth(
     )
     result.report.update(
         {
+            "coverage": coverage,
             "hand": side,
             "start_poses_s": round(estimated, 2),
             "joint_fit_s": round(time.perf_counter() - start - estimated, 2),
@@ -244,6 +293,65 @@ def calibrate_without_truth(
         }
     )
     return result.profile, result.report
+
+
+def guided_session(args, sim) -> tuple[Path, dict]:
+    """``--live``: a live session at ``args.live`` recorded to ``--record`` (default --out with .h5), its poses
+    guiding the user (maghand.live.guide) until every parameter is determined or ``--max-duration``; the
+    recording's path and what the guide saw (for the report). CalibrationError where the session ended
+    with an error (its exit code)."""
+    import contextlib
+    import os
+    import time
+
+    from maghand.classical.calibrate import CalibrationError
+    from maghand.forward.model import forward_of
+    from maghand.live.guide import CalibrationGuide
+    from maghand.live.session import run
+    from maghand.live.settings import AdapterSettings
+
+    record = args.record if args.record is not None else args.out.with_suffix(".h5")
+    model = forward_of(sim)
+    guide = CalibrationGuide(
+        lambda side: told_or_fitted(model.with_hand(type(model.hand)(side)), args.quality_factor)[0],
+        fit_scale=args.hand_scale is None,
+        fit_quality=args.quality_factor == "auto",
+    )
+    settings = AdapterSettings(
+        args.live,
+        baud=args.baud,
+        record=record,
+        overwrite=args.overwrite,
+        free_gains=True,
+        hand_scale=args.hand_scale,
+        model=args.model,
+        duration=args.max_duration,
+    )
+    log.info(f"calibration: move the hand freely over the whole array, up and down; recording to {record}")
+    start = time.monotonic()
+    guide.start()
+    try:
+        # the session's poses go to its recording and the guide, not to the terminal (its stdout by default)
+        with open(os.devnull, "w") as quiet, contextlib.redirect_stdout(quiet):
+            code = run(settings, on_pose=guide.on_pose, stop_event=guide.done)
+    finally:
+        guide.close()
+    if code != 0:
+        raise CalibrationError(f"{args.live}: the live session ended with exit code {code}; nothing was fitted")
+    if not guide.done.is_set():
+        coverage = guide.check()  # the last poses too
+        missing = coverage.undetermined() if coverage is not None else ["every parameter"]
+        log.warning(
+            f"calibration: --max-duration ({args.max_duration:g} s) reached with {', '.join(missing) or 'nothing'} "
+            f"undetermined{'; ' + guide.reason if guide.reason else ''}: fitting what {record} holds"
+        )
+    seen = {
+        "port": args.live,
+        "session_s": round(time.monotonic() - start, 1),
+        "complete": guide.done.is_set(),
+        "frames_kept": guide.frames(),
+    }
+    return record, seen
 
 
 @error_boundary("maghand calibrate")
@@ -257,10 +365,20 @@ def main(argv=None, prog: str | None = None) -> int:
     from maghand.forward.device import DeviceProfile
     from maghand.forward.model import ForwardModel, reference_peak_v
     from maghand.io import recording
-    from maghand.io.outputs import check_output
+    from maghand.io.outputs import check_output, check_outputs
     from maghand.sim.sessions import simulator_from_config
 
+    if args.apply is not None and args.live is not None:
+        raise CalibrationError("--apply corrects a --recording; it does not apply to --live")
     check_output(args.out, (args.recording, args.apply), args.overwrite)
+    guided = None
+    if args.live is not None:
+        record = args.record if args.record is not None else args.out.with_suffix(".h5")
+        check_outputs({"--out": args.out, "--record": record}, (), args.overwrite)
+        args.record, guided = guided_session(args, simulator_from_config(load_config(args.config)))
+        args.recording, args.no_truth = args.record, True
+    elif args.record is not None or args.max_duration != MAX_DURATION_S:
+        raise CalibrationError("--record and --max-duration apply to --live only")
     rec = recording.load(args.recording)
     if args.apply is not None:
         profile = DeviceProfile.load(args.apply, n_markers=rec.n_markers)
@@ -290,6 +408,8 @@ def main(argv=None, prog: str | None = None) -> int:
         profile, report = calibrate_with_truth(
             rec, sim, str(args.recording), args.frames, args.quality_factor, args.hand_scale
         )
+    if guided is not None:
+        report["guided"] = guided
     profile.save(args.out, report)
     log.info(json.dumps(report, indent=1))
     log.info(f"wrote {args.out}")

@@ -1,0 +1,225 @@
+"""What a motion determines of a unit (maghand.classical.coverage) and the live guide built on it
+(maghand.live.guide): the predicted standard errors against a dense finite-difference computation, and what a
+still hand and a free motion leave undetermined."""
+
+import logging
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from maghand.classical.coverage import FEW_COILS, MOTIONS, Coverage, PALM_MOTION, TARGET_SE, predicted_coverage
+from maghand.classical.handsize import scaled_model
+from maghand.classical.refined import PALM_LOWER_M, PALM_UPPER_M, apply_step
+from maghand.classical.selfcal import (
+    GAUGE_WEIGHT,
+    PRIOR_BACKGROUND_SIGMAS,
+    PRIOR_FINGER_DEG,
+    PRIOR_LOG_GAIN,
+    PRIOR_PHYSICS,
+    told_quality,
+)
+from maghand.forward.model import ForwardModel
+from maghand.live.guide import CalibrationGuide
+from maghand.pose import MARKER_NAMES
+from maghand.sim.motion import FreeMotion, free_motion
+
+
+#: A free motion with the palm tilted twice as far, lower and over a wider area: what PALM_MOTION asks for.
+TILTED_LOW_WIDE = FreeMotion(center=(0.0, -0.02, 0.13), half_extent=(0.08, 0.07, 0.04), rotation_deg=(30, 30, 25))
+
+
+@pytest.fixture(scope="module")
+def motion():
+    """The nominal model and a minute (30 frames/s) of the free protocol."""
+    model = ForwardModel()
+    return model, free_motion(1800, np.random.default_rng(3), model.hand, rate_hz=30.0)
+
+
+@pytest.fixture(scope="module")
+def rich():
+    """A minute of the motion PALM_MOTION asks for."""
+    model = ForwardModel()
+    return free_motion(1800, np.random.default_rng(3), model.hand, rate_hz=30.0, params=TILTED_LOW_WIDE)
+
+
+def dense_standard_errors(model: ForwardModel, poses: np.ndarray) -> np.ndarray:
+    """The unit's standard errors from the whole Jacobian of every residual and prior row by central differences
+    of the forward model told each parameter (the coil and marker gains, the hand's size, 1 / Q inside the model;
+    the backgrounds analytic), poses and unit in one dense matrix, inverted whole: no Schur complement."""
+    k, m, c, sigma, h = len(poses), model.n_markers, 32, model.noise_v, 1e-5
+    lower = np.r_[PALM_LOWER_M, np.full(3, -np.inf), model.hand.joint_limits_deg[:, 0]]
+    upper = np.r_[PALM_UPPER_M, np.full(3, np.inf), model.hand.joint_limits_deg[:, 1]]
+    q = model.device.quality_factor
+
+    def unit_model(kind: str, index: int, delta: float) -> ForwardModel:
+        device = model.device
+        if kind == "coil":
+            gains = device.coil_gains.copy()
+            gains[index] *= np.exp(delta)
+            return model.with_device(replace(device, coil_gains=gains))
+        if kind == "marker":
+            gains = device.marker_gains.copy()
+            gains[index] *= np.exp(delta)
+            return model.with_device(replace(device, marker_gains=gains))
+        if kind == "scale":
+            return scaled_model(model, model.hand.side, np.exp(delta))
+        return told_quality(model, 1.0 / (1.0 / q + delta))
+
+    n_pose, n_unit = 31 * k, c + m + m * c + 2
+    data = np.zeros((k * m * c, n_pose + n_unit))
+    for n, pose in enumerate(poses):
+        for i in range(31):
+            step = np.zeros(31)
+            step[i] = h
+            diff = model.voltages(apply_step(pose, step, lower, upper)) - model.voltages(
+                apply_step(pose, -step, lower, upper)
+            )
+            data[n * m * c : (n + 1) * m * c, n * 31 + i] = diff.ravel() / (2 * h * sigma)
+    columns = [("coil", j) for j in range(c)] + [("marker", i) for i in range(m)]
+    for col, (kind, index) in enumerate(columns):
+        diff = unit_model(kind, index, h).voltages(poses) - unit_model(kind, index, -h).voltages(poses)
+        data[:, n_pose + col] = diff.ravel() / (2 * h * sigma)
+    data[:, n_pose + c + m : n_pose + c + m + m * c] = np.tile(np.eye(m * c), (k, 1)) / sigma
+    for col, kind in enumerate(("scale", "quality")):
+        diff = unit_model(kind, 0, h).voltages(poses) - unit_model(kind, 0, -h).voltages(poses)
+        data[:, n_pose + c + m + m * c + col] = diff.ravel() / (2 * h * sigma)
+    widths = np.r_[
+        np.tile(np.r_[np.full(6, np.inf), np.full(25, PRIOR_FINGER_DEG)], k),
+        np.full(c + m, PRIOR_LOG_GAIN),
+        np.full(m * c, PRIOR_BACKGROUND_SIGMAS * sigma),
+        PRIOR_PHYSICS["log_hand_scale"],
+        PRIOR_PHYSICS["inverse_quality"],
+    ]
+    gauge = np.zeros(n_pose + n_unit)
+    gauge[n_pose : n_pose + c] = np.sqrt(GAUGE_WEIGHT)
+    jacobian = np.vstack([data, np.diag(1.0 / widths), gauge])
+    covariance = np.linalg.inv(jacobian.T @ jacobian)
+    return np.sqrt(np.diag(covariance))[n_pose:]
+
+
+def test_the_predicted_errors_are_the_dense_finite_difference_ones(motion):
+    model, poses = motion
+    model = told_quality(model, 100.0)  # 1 / Q inside its bound: central differences on both sides
+    few = poses[::450][:4]
+    coverage = predicted_coverage(model, few, frames=4)
+    dense = dense_standard_errors(model, few)
+    c, m = 32, model.n_markers
+    np.testing.assert_allclose(coverage.coil_gain_se, dense[:c], rtol=2e-3)
+    np.testing.assert_allclose(coverage.marker_gain_se, dense[c : c + m], rtol=2e-3)
+    np.testing.assert_allclose(coverage.physics_se["hand_scale"], dense[-2], rtol=2e-3)
+    np.testing.assert_allclose(coverage.physics_se["inverse_quality"], dense[-1], rtol=2e-3)
+    assert coverage.frames == 4
+
+
+def test_a_still_hand_leaves_the_far_coils_and_the_hands_size_undetermined_and_says_what_to_do(motion):
+    model, poses = motion
+    still = np.repeat(poses[:1], 300, axis=0)
+    coverage = predicted_coverage(model, still)
+    missing = coverage.undetermined()
+    coils = sum(name.startswith("coil ") for name in missing)
+    assert "hand_scale" in missing and coils > FEW_COILS
+    prompts = coverage.prompts()
+    assert prompts[0] == f"move the hand over the whole array, low and high ({coils} coils not yet determined)"
+    assert MOTIONS["hand_scale"] in prompts
+    assert len(prompts) == len(set(prompts))  # the two palm markers' motion asked for once
+    report = coverage.as_report()
+    assert report["undetermined"] == missing and report["coil_gain_se_max"] > TARGET_SE["coil_gain"]
+
+
+def test_a_minute_of_free_motion_leaves_the_palm_markers_to_a_tilted_palm_low_over_the_array(motion, rich):
+    model, poses = motion
+    free = predicted_coverage(model, poses)
+    assert free.undetermined() == ["palm_marker_a", "palm_marker_b"] and free.prompts() == [PALM_MOTION]
+    assert np.max(free.coil_gain_se) < 0.5 * TARGET_SE["coil_gain"]  # the rest within half of its target
+    assert np.max(free.marker_gain_se[:5]) < 0.5 * TARGET_SE["marker_gain"]
+    tilted = predicted_coverage(model, rich)
+    assert tilted.complete() and tilted.prompts() == []
+    assert np.all(tilted.marker_gain_se[5:] < 0.7 * free.marker_gain_se[5:])
+    assert set(tilted.as_report()["marker_gain_se"]) == set(MARKER_NAMES)
+
+
+@pytest.mark.parametrize("count", [2, FEW_COILS + 1, FEW_COILS + 2])  # 1, FEW_COILS and one more undetermined
+def test_a_few_undetermined_coils_are_named_with_where_they_are_more_ask_for_the_whole_array(count):
+    centers = np.c_[np.arange(32) * 0.01, -np.arange(32) * 0.02, np.zeros(32)]
+    se = np.full(32, 0.5 * TARGET_SE["coil_gain"])
+    se[3 : 3 + count] = 2 * TARGET_SE["coil_gain"]
+    se[3] = TARGET_SE["coil_gain"]  # at the target: determined
+    coverage = Coverage(se, np.zeros(7), {"hand_scale": 0.0}, 240, centers)
+    undetermined = list(range(4, 3 + count))
+    assert coverage.undetermined() == [f"coil {j}" for j in undetermined]
+    x, y = np.mean(undetermined) * 10, -np.mean(undetermined) * 20  # mm
+    if count - 1 <= FEW_COILS:
+        named = ", ".join(map(str, undetermined))
+        assert coverage.prompts() == [
+            f"move the hand over coils {named} (around x {x:.0f} mm, y {y:.0f} mm), low and high"
+        ]
+    else:
+        assert coverage.prompts()[0].startswith("move the hand over the whole array")
+
+
+@pytest.mark.parametrize("fit_scale, fit_quality", [(True, False), (False, True)])
+def test_a_physics_parameter_told_is_not_asked_for(motion, fit_scale, fit_quality):
+    model, poses = motion
+    coverage = predicted_coverage(model, np.repeat(poses[:1], 50, axis=0), fit_scale, fit_quality)
+    assert ("hand_scale" in coverage.physics_se) == fit_scale
+    assert ("inverse_quality" in coverage.physics_se) == fit_quality
+    assert ("hand_scale" in coverage.undetermined()) == fit_scale
+
+
+def test_fewer_than_two_usable_frames_determine_nothing(motion):
+    model, poses = motion
+    one = np.vstack([poses[:1], np.full((5, 32), np.nan)])
+    coverage = predicted_coverage(model, one)
+    assert coverage.frames == 0 and len(coverage.undetermined()) == 32 + 7 + 2
+    assert predicted_coverage(model, poses[:2]).frames == 2
+
+
+def record_of(pose: np.ndarray, seconds: float, valid: bool = True) -> dict:
+    return {
+        "seq": 0,
+        "device_time_us": int(round(seconds * 1e6)),
+        "hand": "right",
+        "valid": valid,
+        "palm_position": list(pose[:3]),
+        "palm_quaternion": list(pose[3:7]),
+        "finger_angles": list(pose[7:]),
+    }
+
+
+def test_the_guide_keeps_valid_finite_poses_one_per_interval(motion):
+    model, poses = motion
+    guide = CalibrationGuide(lambda side: model, keep_every_s=0.1)
+    guide.on_pose(record_of(poses[0], 0.0))
+    guide.on_pose(record_of(poses[1], 0.089))  # too soon after the last kept (0.9 of the interval)
+    guide.on_pose(record_of(poses[2], 0.095))
+    guide.on_pose(record_of(poses[3], 0.25, valid=False))
+    guide.on_pose(record_of(np.full(32, np.nan), 0.3))
+    guide.on_pose(record_of(poses[4], 0.4))
+    assert guide.frames() == 3
+
+
+def test_the_guide_asks_for_motion_until_every_parameter_is_determined(motion, rich, caplog):
+    model, _ = motion
+    poses = rich
+    guide = CalibrationGuide(lambda side: model, min_frames=300)
+    for n, pose in enumerate(poses[:1] for _ in range(300)):
+        guide.on_pose(record_of(pose[0], n / 30.0))
+    with caplog.at_level(logging.INFO, logger="maghand.live.guide"):
+        still = guide.check()
+    assert not guide.done.is_set() and not still.complete()
+    assert "undetermined: coil" in caplog.text and "next, move the hand over the whole array" in caplog.text
+    for n, pose in enumerate(poses):
+        guide.on_pose(record_of(pose, 10.0 + n / 30.0))
+    guide.check()
+    assert guide.done.is_set() and guide.reason is None
+
+
+def test_the_guide_waits_for_the_frames_and_the_motion_the_fit_needs(motion, rich):
+    model, _ = motion
+    poses = rich
+    guide = CalibrationGuide(lambda side: model, min_frames=2000)
+    for n, pose in enumerate(poses):
+        guide.on_pose(record_of(pose, n / 30.0))
+    assert guide.check().complete() and not guide.done.is_set()
+    assert guide.reason == "1800 of the 2000 frames needed"
