@@ -1,6 +1,7 @@
 """The two-PC recorder on loopback: alignment accuracy, clock-chain bias and the processes' CPU load.
 
     python benchmarks/bench_record.py [--runs 3] [--seconds 10] [--session free]
+    python benchmarks/bench_record.py --runs 1 --train     # and a quick training run on the recorded session
 
 Each run starts the three emulators, the server and the client
 (maghand.record.rig: device clock offsets and drifts, jitter, 3 % packet loss,
@@ -10,7 +11,9 @@ medians over runs: palm position / rotation / finger errors on valid frames,
 each source's time error (the shift that best explains the recorded values as the truth a little
 later or earlier), the clock-offset error, validity flags
 that differ from the emulators' logs, and CPU seconds per recorded second of
-the server and the client.
+the server and the client. ``--train`` trains ``reproduce/train.py --quick --epochs 1 --data`` on the last
+run's recording (a recorded session as a drop-in training set; the suite checks its windows only,
+tests/test_recorder_e2e.py) and prints its time and whether the run's metadata carries the recording's layout.
 """
 
 from __future__ import annotations
@@ -36,7 +39,27 @@ def cpu_seconds(proc) -> float:
     return usage.ru_utime + usage.ru_stime
 
 
-def one_run(seconds: float, session: str, seed: int) -> dict:
+def train_on(recording_path: Path, where: Path) -> dict:
+    """A quick training run on the recording (one epoch, weights only): its wall time and the metadata's check."""
+    import json
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1]
+    command = [sys.executable, str(root / "reproduce" / "train.py"), "--quick", "--epochs", "1", "--progress", "0"]
+    command += ["--data", str(recording_path), "--run", "recorded", "--export", "weights"]
+    command += ["--models-dir", str(where / "models"), "--results-dir", str(where / "results")]
+    start = time.perf_counter()
+    done = subprocess.run(command, cwd=root, capture_output=True, text=True, timeout=900)
+    if done.returncode != 0:
+        raise RuntimeError(f"training on {recording_path} failed:\n{done.stderr[-2000:]}")
+    from maghand.io import recording
+
+    meta = json.loads((where / "models" / "recorded" / "metadata.json").read_text())
+    same = meta["marker_frequencies_hz"] == recording.load(recording_path).attrs["marker_frequencies_hz"]
+    return {"train_s": time.perf_counter() - start, "metadata_layout_matches": float(same)}
+
+
+def one_run(seconds: float, session: str, seed: int, train: bool = False) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         rig = Rig(Path(tmp), duration=seconds, session=session, seed=seed)
         try:
@@ -54,7 +77,9 @@ def one_run(seconds: float, session: str, seed: int) -> dict:
         s = score(rig)
         summary = log.split("done", 1)[1]
         offset = float(summary.split('"clock_offset_s": ', 1)[1].split(",", 1)[0])
+        trained = train_on(rig.out, Path(tmp)) if train else {}
         return {
+            **trained,
             "frames": s["rec"].n_frames,
             "valid": int(s["rec"].valid.sum()),
             "palm_um_median": 1e6 * np.median(s["position_error_m"]),
@@ -76,11 +101,12 @@ def main() -> int:
     parser.add_argument("--runs", type=int, default=3)
     parser.add_argument("--seconds", type=float, default=10.0)
     parser.add_argument("--session", choices=("paper", "free"), default="free")
+    parser.add_argument("--train", action="store_true", help="also train on the last run's recording")
     args = parser.parse_args()
     runs = []
     for k in range(args.runs):
         start = time.perf_counter()
-        result = one_run(args.seconds, args.session, seed=10 + k)
+        result = one_run(args.seconds, args.session, seed=10 + k, train=args.train and k == args.runs - 1)
         runs.append(result)
         print(
             f"run {k + 1}: "
@@ -89,8 +115,8 @@ def main() -> int:
             flush=True,
         )
     print(f"median of {args.runs} runs ({args.session} motion, {args.seconds:g} s each):")
-    for key in runs[0]:
-        print(f"  {key:20s} {statistics.median(r[key] for r in runs):.4g}")
+    for key in runs[-1]:
+        print(f"  {key:20s} {statistics.median(r[key] for r in runs if key in r):.4g}")
     return 0
 
 

@@ -13,10 +13,9 @@ import pytest
 
 from maghand.io import recording
 from maghand.io.outputs import growing_path
-from maghand.net.run import finished
 from maghand.record import wire
 from maghand.record.rig import NO_DEVICES, TOKEN, Rig, client_command, read_port, score, server_command, start
-from tests.conftest import ROOT, reproduce_command
+from tests.conftest import ROOT
 from tests.load import busy_processes
 
 pytestmark = pytest.mark.slow  # every test runs the recorder chain for seconds
@@ -187,14 +186,25 @@ def test_invalid_flags_exactly_where_a_source_was_missing(rig_session, source):
     )
 
 
-def test_a_recorded_session_is_a_drop_in_training_set(rig_session, tmp_path):
-    data = ("--data", str(rig_session["rig"].out), "--run", "recorded", "--export", "weights")
-    cmd = reproduce_command("train.py", tmp_path, "--quick", "--epochs", "1", *data, "--progress", "0")
-    result = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
-    assert result.returncode == 0, result.stderr[-2000:]
-    assert finished(tmp_path / "models" / "recorded")  # its weights listed (the portable files: on first use)
-    meta = json.loads((tmp_path / "models" / "recorded" / "metadata.json").read_text())
-    assert meta["marker_frequencies_hz"] == rig_session["rec"].attrs["marker_frequencies_hz"]
+def test_a_recorded_session_is_a_drop_in_training_set(rig_session):
+    """What ``reproduce/train.py --data REC.h5`` does with a recording before it trains, on the rig's: the
+    configuration's check accepts it and the split gives windows of the simulated sessions' shape with finite
+    inputs and labels (a NaN of a frame without truth in a label would poison the loss). The training on such
+    windows is the quick run's (tests/test_evaluate.py); a whole run on a recording is in
+    benchmarks/bench_recorded_training.py."""
+    from maghand.config import load_config
+    from maghand.net import training
+    from maghand.sim.simulator import Simulator
+
+    config = load_config()
+    rec = recording.load(rig_session["rig"].out)
+    training.check_recording(rec, config, str(rig_session["rig"].out))
+    split = training.split_sessions([rec], config)
+    simulated = training.split_sessions([Simulator().session("paper", 300, seed=1)], config)
+    for name in ("x_train", "y_train", "x_test", "y_test"):
+        ours, theirs = getattr(split, name), getattr(simulated, name)
+        assert len(ours) > 0 and ours.shape[1:] == theirs.shape[1:] and np.all(np.isfinite(ours)), name
+    assert rec.attrs["marker_frequencies_hz"] == rig_session["rec"].attrs["marker_frequencies_hz"]
 
 
 def test_the_server_refuses_a_wrong_token(tmp_path):
