@@ -15,7 +15,9 @@ live estimator), by the refined estimator and by the
 generalist alone (models/general, --estimator net), under each condition: the nominal (ideal) unit, the unit
 uncalibrated, calibrated with truth, calibrated without truth from each duration; scored against the exact pose.
 The distortion flag's false alarms are the clean held-out frames whose refined residual exceeds the calibrated
-threshold (maghand.live.plausibility.DISTORTION_THRESHOLD).
+threshold (maghand.live.plausibility.DISTORTION_THRESHOLD); its detection, the frames of a second held-out session
+(the hand holding a steel mug, DISTORTING) whose refined palm is off by more than FAILED_PALM_M that it flags,
+with the unit calibrated without truth from the longest duration.
 
 The adaptation run: a unit whose physics the training simulator does not model — its coil array
 ``--pitch-error`` (1.5 %) larger than nominal while its recordings state the nominal layout — records
@@ -56,6 +58,10 @@ ESTIMATORS = ("refined", "net")
 BACKGROUND_SIGMAS = (1.0, 3.0)
 QUALITY_FACTORS = (50.0, 200.0)
 HAND_SCALES = (0.92, 1.08)
+#: The object of the detection session: a steel mug of 25 mm radius held under the palm (reproduce/distortion.py's).
+DISTORTING = ("steel", 0.025)
+#: A frame whose refined palm is this far off is a failed one the flag should catch, m (reproduce/distortion.py's).
+FAILED_PALM_M = 0.005
 
 
 def draw_unit(rng: np.random.Generator, sigma_v: float) -> tuple[DeviceProfile, float]:
@@ -157,7 +163,41 @@ def one_unit(index: int, args, config, run: Path) -> dict:
                 f" mm, net {entry['conditions'][name]['net']['palm_position_m'] * 1e3:.2f} mm, false alarms "
                 f"{100 * entry['conditions'][name]['refined']['false_alarms']:.1f} %"
             )
+        longest = f"without truth, {max(args.durations):g} s"
+        entry["detection"] = detection(unit_sim, args.held_out_frames, held_seed, run, profiles[longest]) | {
+            "profile": longest
+        }
+        log.info(f"[unit {index}] detection: {entry['detection']}")
     return entry
+
+
+def detection(unit_sim, frames: int, seed: int, run: Path, profile_path: Path) -> dict:
+    """The distortion flag on a held-out session of the unit (``unit_sim``: its device and hand) holding the
+    DISTORTING object, estimated with the calibrated profile: the failed frames (refined palm off by more than
+    FAILED_PALM_M) and the share of them flagged, and the share of all frames flagged."""
+    from dataclasses import replace
+
+    from maghand.live.plausibility import DISTORTION_THRESHOLD
+    from maghand.metrics import per_frame_errors
+    from maghand.sim.objects import Sphere
+    from maghand.sim.simulator import Simulator
+
+    metal, radius = DISTORTING
+    mug = Sphere(radius, metal, (0.0, 0.05, -(radius + 0.015)), "palm")  # reproduce/distortion.py's held mug
+    holding = Simulator(replace(unit_sim.config, objects=(mug,)))
+    holding.device, holding.hand = unit_sim.device, unit_sim.hand
+    rec = holding.session("free", frames, seed=seed)
+    pose, valid, residual = estimate(rec, run, "refined", profile_path)
+    flagged = ~(residual <= DISTORTION_THRESHOLD)  # a frame with no residual (no fit) counts as flagged
+    rows = np.all(np.isfinite(pose), axis=1)
+    palm = np.full(len(pose), np.inf)  # a frame with no pose has failed
+    palm[rows] = per_frame_errors(pose[rows], rec.pose_true[rows])["palm_position_m"]
+    failed = palm > FAILED_PALM_M
+    return {
+        "failed_frames": int(failed.sum()),
+        "detected": float(np.mean(flagged[failed])) if failed.any() else None,
+        "flagged": float(np.mean(flagged)),
+    }
 
 
 def gain_errors(profile, unit, report: dict, hand_scale: float) -> dict:
@@ -305,6 +345,14 @@ def summary(units: list[dict]) -> dict:
     out["gains"]["uncalibrated"] = float(
         np.median([next(iter(u["calibrations"].values()))["uncalibrated_gain_product_error"] for u in units])
     )
+    detected = [u["detection"]["detected"] for u in units if u.get("detection", {}).get("detected") is not None]
+    if detected:
+        out["detection"] = {
+            "median": float(np.median(detected)),
+            "worst": float(np.min(detected)),
+            "units": len(detected),
+            "failed_frames": int(sum(u["detection"]["failed_frames"] for u in units if "detection" in u)),
+        }
     out["within_3_se"] = {  # over every unit's parameters with a stated standard error
         name: float(
             sum(u["calibrations"][name]["within_3_se"] * u["calibrations"][name]["parameters_with_se"] for u in units)
@@ -333,7 +381,7 @@ def readme(report: dict) -> str:
     ]
     rows = []
     for name, per in s.items():
-        if name in ("gains", "within_3_se"):
+        if name in ("gains", "within_3_se", "detection"):
             continue
         for estimator in ESTIMATORS:
             v = per[estimator]
@@ -386,6 +434,15 @@ def readme(report: dict) -> str:
             ],
         ),
     ]
+    d = s.get("detection")
+    if d:
+        lines += [
+            "",
+            f"The distortion flag (residual > 3) on a held-out session of each unit holding a {DISTORTING[0]} mug of "
+            f"{DISTORTING[1] * 1e3:.0f} mm radius, with the unit calibrated without truth: of the frames whose refined "
+            f"palm is off by more than {FAILED_PALM_M * 1e3:.0f} mm ({d['failed_frames']} over {d['units']} units), "
+            f"{100 * d['median']:.1f} % flagged (median over units; worst unit {100 * d['worst']:.1f} %).",
+        ]
     lines += ["", "![palm error against the calibration recording's length](selfcal.png)", ""]
     a = report.get("adaptation")
     if a:

@@ -76,7 +76,8 @@ def test_cli_fits_and_applies_and_refuses_a_profile_for_another_tracker(session)
     run = [sys.executable, str(ROOT / "reproduce" / "calibrate.py"), "--quiet"]
     # the unit's markers do not resonate (a planted unit): told so, the quality factor is not fitted
     fit = subprocess.run(
-        run + ["--recording", str(source), "--out", str(tmp / "device.json"), "--quality-factor", "none", "--frames", "80"],
+        run
+        + ["--recording", str(source), "--out", str(tmp / "device.json"), "--quality-factor", "none", "--frames", "80"],
         capture_output=True,
         text=True,
         timeout=120,

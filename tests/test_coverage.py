@@ -223,3 +223,17 @@ def test_the_guide_waits_for_the_frames_and_the_motion_the_fit_needs(motion, ric
         guide.on_pose(record_of(pose, n / 30.0))
     assert guide.check().complete() and not guide.done.is_set()
     assert guide.reason == "1800 of the 2000 frames needed"
+
+
+def test_the_guide_reminds_of_what_stays_undetermined_every_few_checks(motion, caplog):
+    from maghand.live.guide import REMIND_EVERY
+
+    model, poses = motion
+    guide = CalibrationGuide(lambda side: model)
+    for n in range(100):
+        guide.on_pose(record_of(poses[0], n / 30.0))
+    with caplog.at_level(logging.INFO, logger="maghand.live.guide"):
+        for _ in range(REMIND_EVERY + 1):
+            guide.check()
+    said = [line for line in caplog.messages if "undetermined:" in line]
+    assert len(said) == 2  # the first check's, then one reminder REMIND_EVERY checks later

@@ -5,6 +5,7 @@ import json
 import subprocess
 import sys
 from dataclasses import replace
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -401,12 +402,14 @@ def test_without_truth_the_quality_factor_option_reaches_the_joint_fit(
 
     def joint_fit(volts, poses, model, frames, source, fit_quality, hand_scale):
         given.update(model=model, fit_quality=fit_quality, hand_scale=hand_scale)
-        raise RuntimeError("stand-in")
+        return SimpleNamespace(profile=None, report={})
 
     monkeypatch.setattr(selfcal, "self_calibrate", joint_fit)
     scale = None if quality == "auto" else 1.04  # --hand-scale: fit (None) and a size told, alongside
-    with pytest.raises(RuntimeError, match="stand-in"):
-        calibrate_without_truth(rec, sim, "unit", derived_runs / "general", quality=quality, scale=scale)
+    _, report = calibrate_without_truth(rec, sim, "unit", derived_runs / "general", quality=quality, scale=scale)
     assert given["model"].device.quality_factor == told and given["model"].device.mutual_coupling == (told > 0)
     assert given["fit_quality"] == fitted
     assert given["hand_scale"] == given["start_scale"] == scale  # a told size also starts the poses at it
+    # the motion's coverage asks only for what the fit fits
+    assert ("hand_scale_se" in report["coverage"]) == (scale is None)
+    assert ("inverse_quality_se" in report["coverage"]) == fitted

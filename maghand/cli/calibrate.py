@@ -296,10 +296,10 @@ def calibrate_without_truth(
 
 
 def guided_session(args, sim) -> tuple[Path, dict]:
-    """``--live``: a live session at ``args.live`` recorded to ``--record`` (default --out with .h5), its poses
-    guiding the user (maghand.live.guide) until every parameter is determined or ``--max-duration``; the
-    recording's path and what the guide saw (for the report). CalibrationError where the session ended
-    with an error (its exit code)."""
+    """``--live``: a live session at ``args.live`` recorded to ``args.record`` (main makes it --out with .h5 where
+    not given), its poses guiding the user (maghand.live.guide) until every parameter is determined or
+    ``--max-duration``; the recording's path and what the guide saw (for the report). CalibrationError where the
+    session ended with an error (its exit code)."""
     import contextlib
     import os
     import time
@@ -310,7 +310,7 @@ def guided_session(args, sim) -> tuple[Path, dict]:
     from maghand.live.session import run
     from maghand.live.settings import AdapterSettings
 
-    record = args.record if args.record is not None else args.out.with_suffix(".h5")
+    record = args.record
     model = forward_of(sim)
     guide = CalibrationGuide(
         lambda side: told_or_fitted(model.with_hand(type(model.hand)(side)), args.quality_factor)[0],
@@ -373,8 +373,8 @@ def main(argv=None, prog: str | None = None) -> int:
     check_output(args.out, (args.recording, args.apply), args.overwrite)
     guided = None
     if args.live is not None:
-        record = args.record if args.record is not None else args.out.with_suffix(".h5")
-        check_outputs({"--out": args.out, "--record": record}, (), args.overwrite)
+        args.record = args.record if args.record is not None else args.out.with_suffix(".h5")
+        check_outputs({"--out": args.out, "--record": args.record}, (), args.overwrite)
         args.record, guided = guided_session(args, simulator_from_config(load_config(args.config)))
         args.recording, args.no_truth = args.record, True
     elif args.record is not None or args.max_duration != MAX_DURATION_S:
