@@ -2561,6 +2561,20 @@ MUTANTS = (
         "coverage = coverage_report(model, poses, True, fit_quality, source, frames or DEFAULT_FRAMES)",
         ("tests/test_selfcal.py",),
     ),
+    Mutant(
+        "calibrate --live: the session's Ctrl-C handler left in place for the fit",
+        "maghand/cli/calibrate.py",
+        "        for sig, handler in handlers.items():",
+        "        for sig, handler in ():",
+        ("tests/test_calibrate_live.py",),
+    ),
+    Mutant(
+        "calibrate --live: --baud not handed to the session",
+        "maghand/cli/calibrate.py",
+        "        baud=args.baud,\n",
+        "",
+        ("tests/test_calibrate_live.py",),
+    ),
 )
 
 

@@ -4,6 +4,7 @@ tests/test_live_e2e.py, tests/test_selfcal.py, tests/test_coverage.py); the guid
 
 import contextlib
 import json
+import signal
 
 import pytest
 
@@ -27,6 +28,7 @@ def stand_in_session(rec, given: dict, finish: bool = False, code: int = 0, pose
 
     def run(settings, on_pose=None, stop_event=None):
         given.update(settings=settings, stop_event=stop_event)
+        signal.signal(signal.SIGINT, lambda *_: None)  # as the session's own stops it (maghand.live.session)
         for n, pose in enumerate(rec.pose_true[:poses]):
             on_pose(
                 {
@@ -62,11 +64,13 @@ def test_the_live_session_is_recorded_guided_and_fitted(recorded, tmp_path, monk
     monkeypatch.setattr(command, "calibrate_without_truth", stand_in_fit(given))
     out = tmp_path / "unit.json"
     argv = ["--live", "socket://127.0.0.1:1", "--out", str(out), "--max-duration", "20", "--hand-scale", "1.02"]
-    assert command.main(argv) == 0
+    interrupt = signal.getsignal(signal.SIGINT)
+    assert command.main([*argv, "--baud", "115200"]) == 0
+    assert signal.getsignal(signal.SIGINT) is interrupt  # a Ctrl-C during the fit interrupts it again
     said = capsys.readouterr().err
     settings = given["settings"]
     assert settings.port == "socket://127.0.0.1:1" and settings.duration == 20.0 and settings.free_gains
-    assert settings.record == tmp_path / "unit.h5" and settings.hand_scale == 1.02
+    assert settings.record == tmp_path / "unit.h5" and settings.hand_scale == 1.02 and settings.baud == 115200
     assert given["fitted"] == str(tmp_path / "unit.h5") and given["frames"] == recorded.n_frames
     assert given["scale"] == 1.02 and given["quality"] == "auto"
     report = json.loads(out.read_text())["fit_report"]
@@ -89,8 +93,9 @@ def test_a_session_that_failed_is_not_fitted(recorded, tmp_path, monkeypatch):
 @pytest.mark.parametrize(
     "argv, says",
     [
-        (["--recording", "r.h5", "--record", "s.h5"], "--record and --max-duration apply to --live only"),
-        (["--recording", "r.h5", "--max-duration", "30"], "--record and --max-duration apply to --live only"),
+        (["--recording", "r.h5", "--record", "s.h5"], "--record, --max-duration and --baud apply to --live only"),
+        (["--recording", "r.h5", "--max-duration", "30"], "--record, --max-duration and --baud apply to --live only"),
+        (["--recording", "r.h5", "--baud", "115200"], "--record, --max-duration and --baud apply to --live only"),
         (["--live", "p", "--apply", "d.json"], "--apply corrects a --recording"),
         (["--live", "p", "--record", "OUT"], "--record"),
         (["--live", "p", "--max-duration", "5"], "at least 10"),

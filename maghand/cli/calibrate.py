@@ -46,6 +46,8 @@ log = logging.getLogger("maghand.calibrate")
 START_RATE_HZ = 30.0
 #: --live: the longest session, s (a guided calibration usually ends within one to two minutes).
 MAX_DURATION_S = 300.0
+#: --live: the serial port's baud rate, bit/s (maghand live's default).
+BAUD = 3_000_000
 
 
 def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
@@ -122,7 +124,7 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         metavar="S",
         help=f"end the session after S seconds even if a parameter is undetermined (default {MAX_DURATION_S:g})",
     )
-    live.add_argument("--baud", type=in_range(int, 1), default=3_000_000, help="serial baud rate (default 3000000)")
+    live.add_argument("--baud", type=in_range(int, 1), default=BAUD, help=f"serial baud rate (default {BAUD})")
     logs.add_arguments(parser)
     return parser
 
@@ -159,7 +161,7 @@ def coverage_report(model, poses, fit_scale: bool, fit_quality: bool, source: st
     if missing:
         log.warning(
             f"{source}: the motion leaves {', '.join(missing)} undetermined (predicted standard errors above the "
-            f"targets); for a better calibration record again and {'; '.join(coverage.prompts())}"
+            f"targets); for a better calibration, record again with this motion: {'; '.join(coverage.prompts())}"
         )
     return coverage.as_report()
 
@@ -302,6 +304,7 @@ def guided_session(args, sim) -> tuple[Path, dict]:
     session ended with an error (its exit code)."""
     import contextlib
     import os
+    import signal
     import time
 
     from maghand.classical.calibrate import CalibrationError
@@ -329,13 +332,16 @@ def guided_session(args, sim) -> tuple[Path, dict]:
     )
     log.info(f"calibration: move the hand freely over the whole array, up and down; recording to {record}")
     start = time.monotonic()
+    handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
     guide.start()
     try:
         # the session's poses go to its recording and the guide, not to the terminal (its stdout by default)
         with open(os.devnull, "w") as quiet, contextlib.redirect_stdout(quiet):
-            code = run(settings, on_pose=guide.on_pose, stop_event=guide.done)
+            code = run(settings, on_pose=guide.on_pose, stop_event=guide.done)  # Ctrl-C ends it: then the fit
     finally:
         guide.close()
+        for sig, handler in handlers.items():  # the session's own (a Ctrl-C during the fit interrupts the fit)
+            signal.signal(sig, handler)
     if code != 0:
         raise CalibrationError(f"{args.live}: the live session ended with exit code {code}; nothing was fitted")
     if not guide.done.is_set():
@@ -377,8 +383,8 @@ def main(argv=None, prog: str | None = None) -> int:
         check_outputs({"--out": args.out, "--record": args.record}, (), args.overwrite)
         args.record, guided = guided_session(args, simulator_from_config(load_config(args.config)))
         args.recording, args.no_truth = args.record, True
-    elif args.record is not None or args.max_duration != MAX_DURATION_S:
-        raise CalibrationError("--record and --max-duration apply to --live only")
+    elif args.record is not None or args.max_duration != MAX_DURATION_S or args.baud != BAUD:
+        raise CalibrationError("--record, --max-duration and --baud apply to --live only")
     rec = recording.load(args.recording)
     if args.apply is not None:
         profile = DeviceProfile.load(args.apply, n_markers=rec.n_markers)
