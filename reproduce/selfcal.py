@@ -3,11 +3,14 @@
     python reproduce/selfcal.py                          # 3 units, 30 / 60 / 120 s, and the adaptation run
     python reproduce/selfcal.py --parts adaptation       # only the adaptation (keeps the calibration results)
     python reproduce/selfcal.py --units 1 --durations 60 --held-out-frames 300
+    python reproduce/selfcal.py --calibration-protocol calibration   # the motion a guided calibration asks for
 
 Each simulated unit is drawn as issue 37 says (:func:`draw_unit`: coil gains uniform +-3 %, marker gains +-10 %,
 an in-phase background of 1-3 noise sigmas per channel, the markers' resonance with Q 50-200 and mutual coupling
 between them, a per-session drift of 1 noise sigma a minute RMS) and worn by a hand 0.92-1.08 times the default
-size. The unit records free motion (30 frames/s) with no ground truth for each of --durations; ``maghand calibrate``'s
+size. The unit records free motion (30 frames/s; ``--calibration-protocol calibration``: the tilted, low, wide
+motion a guided calibration asks for, maghand.sim.motion.CALIBRATION_MOTION) with no ground truth for each of
+--durations; ``maghand calibrate``'s
 route without truth fits a profile from it (maghand.classical.selfcal). For comparison the 60 s recording is also
 calibrated with its (noisy optical) ground truth (maghand.classical.calibrate). Then a held-out free-motion
 session of the same unit and hand is estimated, frame by frame as the adapter does (the hand's size chosen by the
@@ -58,6 +61,8 @@ ESTIMATORS = ("refined", "net")
 BACKGROUND_SIGMAS = (1.0, 3.0)
 QUALITY_FACTORS = (50.0, 200.0)
 HAND_SCALES = (0.92, 1.08)
+#: How the README names each calibration protocol.
+PROTOCOL_WORDS = {"free": "free motion", "calibration": "tilted, low, wide motion (the calibration protocol)"}
 #: The object of the detection session: a steel mug of 25 mm radius held under the palm (reproduce/distortion.py's).
 DISTORTING = ("steel", 0.025)
 #: A frame whose refined palm is this far off is a failed one the flag should catch, m (reproduce/distortion.py's).
@@ -124,7 +129,9 @@ def one_unit(index: int, args, config, run: Path) -> dict:
     profiles = {}
     with tempfile.TemporaryDirectory() as tmp:
         for seconds in args.durations:
-            rec = unit_sim.session("free", int(seconds * rate), seed=10_000 + 100 * index + int(seconds))
+            rec = unit_sim.session(
+                args.calibration_protocol, int(seconds * rate), seed=10_000 + 100 * index + int(seconds)
+            )
             profile, report = calibrate_without_truth(rec, nominal, f"unit {index}, {seconds:g} s", run)
             path = Path(tmp) / f"selfcal_{seconds:g}.json"
             profile.save(path, report)
@@ -372,7 +379,8 @@ def readme(report: dict) -> str:
         "Written by `reproduce/selfcal.py` from `metrics.json`. "
         f"{len(report['units'])} simulated units (coils ±3 %, markers ±10 %, background 1–3 σ, Q 50–200 with mutual "
         "coupling, drift 1 σ a minute), each worn by a hand 0.92–1.08 times the default size, each calibrated from "
-        "unlabelled free motion (`maghand calibrate` without truth) and, for comparison, from 60 s with ground "
+        f"unlabelled {PROTOCOL_WORDS[report.get('calibration_protocol', 'free')]} (`maghand calibrate` without "
+        "truth) and, for comparison, from 60 s with ground "
         f"truth; then a held-out free-motion session of {report['held_out_frames']} frames of the same unit and "
         "hand estimated as the adapter does. Medians over units of the per-session medians, against the exact "
         "pose; ×nominal = the condition over the same hand on the nominal unit (the worst unit's own ratio after "
@@ -512,6 +520,13 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=seed, default=0)
     parser.add_argument("--durations", type=positive_float, nargs="+", default=[30.0, 60.0, 120.0], help="s")
     parser.add_argument("--held-out-frames", type=positive_int, default=600)
+    parser.add_argument(
+        "--calibration-protocol",
+        choices=("free", "calibration"),
+        default="free",
+        help="the calibration recordings' motion: the free protocol (issue 37's), or the calibration protocol "
+        "(what a guided calibration asks for); the held-out sessions are free motion either way",
+    )
     parser.add_argument("--run", type=Path, default=Path("models/general"))
     parser.add_argument("--out", type=Path, default=Path("results/selfcal"))
     parser.add_argument(
@@ -546,6 +561,7 @@ def main(argv=None) -> int:
                 "scored_against": "exact simulated pose",
                 "durations_s": list(args.durations),
                 "held_out_frames": args.held_out_frames,
+                "calibration_protocol": args.calibration_protocol,
                 "seed": args.seed,
                 "run": str(args.run),
                 "units": units,

@@ -30,6 +30,15 @@ def test_a_recording_carries_its_own_rate_and_a_simulated_session_none(session_6
     assert load_session("paper", 6, 0)[2] is None
 
 
+def test_the_calibration_protocol_is_a_session_the_emulator_plays():
+    from maghand.sim.simulator import Simulator
+
+    voltages, frequencies, rate = load_session("calibration", 6, 0)
+    np.testing.assert_array_equal(voltages, Simulator().session("calibration", 6, 0).voltages)
+    assert voltages.shape == (6, 7, 32) and rate is None
+    assert not np.array_equal(voltages, load_session("free", 6, 0)[0])
+
+
 def emulate(*args: str) -> subprocess.CompletedProcess:
     command = [sys.executable, "-m", "maghand.cli", "emulate", "--socket", "0", "--max-frames", "3", *args]
     return subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=120)

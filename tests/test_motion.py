@@ -5,7 +5,7 @@ from maghand.forward.hand import HandModel
 from maghand.sim.motion import FLOOR_M, generate
 
 
-@pytest.mark.parametrize("protocol", ["paper", "free"])
+@pytest.mark.parametrize("protocol", ["paper", "free", "calibration"])
 def test_motion_smooth_within_limits_above_floor_and_seeded(protocol):
     hand = HandModel()
     pose = generate(protocol, 1500, np.random.default_rng(7), hand)
@@ -38,6 +38,22 @@ def test_free_motion_covers_volume():
     assert np.ptp(pose[:, 0]) > 0.06 and np.ptp(pose[:, 2]) > 0.03
     with pytest.raises(ValueError, match="protocol"):
         generate("dance", 10, np.random.default_rng(0), HandModel())
+
+
+def test_the_calibration_protocol_tilts_the_palm_further_lower_and_wider_than_the_free_one():
+    """What a guided calibration asks for (maghand.classical.coverage.PALM_MOTION): the palm's roll and pitch about
+    twice the free protocol's, its mean height lower, its sweep over the array wider."""
+    from scipy.spatial.transform import Rotation
+
+    hand = HandModel()
+    free, calibration = (generate(p, 4000, np.random.default_rng(0), hand) for p in ("free", "calibration"))
+
+    def tilt_deg(pose):  # roll and pitch RMS
+        return np.sqrt(np.mean(Rotation.from_quat(pose[:, 3:7]).as_euler("xyz", degrees=True)[:, :2] ** 2, axis=0))
+
+    assert np.all(tilt_deg(calibration) > 1.6 * tilt_deg(free))
+    assert np.median(calibration[:, 2]) < np.median(free[:, 2]) - 0.005
+    assert np.all(np.ptp(calibration[:, :2], axis=0) > 1.3 * np.ptp(free[:, :2], axis=0))
 
 
 def test_smooth_noise_has_unit_variance_and_short_sessions_are_not_blown_up():

@@ -28,9 +28,9 @@ TARGET_SE = {"coil_gain": 0.005, "marker_gain": 0.005, "hand_scale": 0.005, "inv
 
 #: Up to this many undetermined coils are named with where they are; more, and the whole array is asked for.
 FEW_COILS = 8
-#: What determines the palm markers' gains: a tilted palm low over the array (measured on simulated minutes: free
-#: motion with 15 degrees of tilt at 11-17 cm leaves them 0.6 % (predicted standard error); 30 degrees, 9-17 cm
-#: and a wider sweep 0.3 %).
+#: What determines the palm markers' gains: a tilted palm low over the array (predicted standard errors over simulated
+#: minutes, the hand kept above the array: the free protocol's 15 degrees of tilt at 11-17 cm leave them at 0.5-0.8 %
+#: in 5 of 5; 30 degrees, 9-17 cm and a wider sweep 0.30-0.45 % in 4 of 5, 0.6 % in the fifth).
 PALM_MOTION = "tilt the palm (roll it left and right, pitch it up and down) and bring it low over the array"
 #: The motion asked for where a marker's gain is undetermined (it trades against where the marker sits on its
 #: finger: bending the finger moves the marker along a path the gain cannot mimic).

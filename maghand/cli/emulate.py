@@ -50,7 +50,9 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         "--host", type=host, default="127.0.0.1", help="interface for --socket (default localhost only)"
     )
     parser.add_argument(
-        "--session", default="paper", help="'paper', 'free', 'two-hands' (14 markers) or a recording .h5"
+        "--session",
+        default="paper",
+        help="'paper', 'free', 'calibration' (what a guided calibration asks for), 'two-hands' (14 markers) or a recording .h5",
     )
     parser.add_argument(
         "--frames", type=positive_int, default=498, help="frames of a simulated session (then it ends or loops)"

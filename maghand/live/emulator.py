@@ -169,7 +169,7 @@ def load_session(spec: str, frames: int, seed: int) -> tuple[np.ndarray, list[fl
         voltages, recs = simulate_two_hands(frames, seed)
         frequencies = recs["right"].attrs["marker_frequencies_hz"] + recs["left"].attrs["marker_frequencies_hz"]
         return voltages, frequencies, None
-    if spec in ("paper", "free"):
+    if spec in ("paper", "free", "calibration"):
         from maghand.sim.simulator import Simulator
 
         rec = Simulator().session(spec, frames, seed)

@@ -33,7 +33,7 @@ from scipy.special import ndtr
 from maghand.pose import FINGER_SLICE, PALM_POSITION_SLICE, PALM_QUATERNION_SLICE, POSE_SIZE, canonical_quaternions
 from maghand.forward.hand import HandModel
 
-PROTOCOLS = ("paper", "free", "general")
+PROTOCOLS = ("paper", "free", "general", "calibration")
 #: Lowest height (m) a joint or marker may reach: the cover plate over the coils.
 FLOOR_M = 0.015
 
@@ -144,6 +144,14 @@ class FreeMotion:
     rotation_deg: tuple[float, float, float] = (15.0, 15.0, 25.0)
     palm_timescale_s: float = 1.0
     finger_timescale_s: float = 0.5
+
+
+#: The ``calibration`` protocol: free motion with the palm tilted twice as far, lower and over a wider area -- what a
+#: guided calibration asks for where the free protocol leaves the palm markers' gains undetermined
+#: (maghand.classical.coverage.PALM_MOTION).
+CALIBRATION_MOTION = FreeMotion(
+    center=(0.0, -0.020, 0.130), half_extent=(0.080, 0.070, 0.040), rotation_deg=(30, 30, 25)
+)
 
 
 def free_motion(
@@ -288,6 +296,8 @@ def generate(
         return keep_above_floor(paper_motion(n_frames, rng, hand, rate_hz), hand, rate_hz)
     if protocol == "free":
         return keep_above_floor(free_motion(n_frames, rng, hand, rate_hz), hand, rate_hz)
+    if protocol == "calibration":
+        return keep_above_floor(free_motion(n_frames, rng, hand, rate_hz, CALIBRATION_MOTION), hand, rate_hz)
     if protocol == "general":
         return keep_above_floor(general_motion(n_frames, rng, hand, rate_hz), hand, rate_hz, GeneralMotion().floor_m)
     raise ValueError(f"unknown motion protocol {protocol!r}; expected one of {PROTOCOLS}")
