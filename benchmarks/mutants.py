@@ -2575,6 +2575,20 @@ MUTANTS = (
         "",
         ("tests/test_calibrate_live.py",),
     ),
+    Mutant(
+        "browser view: a guided calibration's prompt not sent to the page",
+        "maghand/live/webview.py",
+        '        message["calibration"] = record["calibration"]',
+        "        pass",
+        ("tests/test_journey.py",),
+    ),
+    Mutant(
+        "guide: the prompt not put into the pose records",
+        "maghand/live/guide.py",
+        '        record["calibration"] = self.message',
+        "        pass",
+        ("tests/test_coverage.py",),
+    ),
 )
 
 

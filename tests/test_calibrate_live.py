@@ -65,12 +65,13 @@ def test_the_live_session_is_recorded_guided_and_fitted(recorded, tmp_path, monk
     out = tmp_path / "unit.json"
     argv = ["--live", "socket://127.0.0.1:1", "--out", str(out), "--max-duration", "20", "--hand-scale", "1.02"]
     interrupt = signal.getsignal(signal.SIGINT)
-    assert command.main([*argv, "--baud", "115200"]) == 0
+    assert command.main([*argv, "--baud", "115200", "--web", "8765"]) == 0
     assert signal.getsignal(signal.SIGINT) is interrupt  # a Ctrl-C during the fit interrupts it again
     said = capsys.readouterr().err
     settings = given["settings"]
     assert settings.port == "socket://127.0.0.1:1" and settings.duration == 20.0 and settings.free_gains
     assert settings.record == tmp_path / "unit.h5" and settings.hand_scale == 1.02 and settings.baud == 115200
+    assert settings.web == 8765 and settings.web_host == "127.0.0.1"
     assert given["fitted"] == str(tmp_path / "unit.h5") and given["frames"] == recorded.n_frames
     assert given["scale"] == 1.02 and given["quality"] == "auto"
     report = json.loads(out.read_text())["fit_report"]
@@ -93,9 +94,19 @@ def test_a_session_that_failed_is_not_fitted(recorded, tmp_path, monkeypatch):
 @pytest.mark.parametrize(
     "argv, says",
     [
-        (["--recording", "r.h5", "--record", "s.h5"], "--record, --max-duration and --baud apply to --live only"),
-        (["--recording", "r.h5", "--max-duration", "30"], "--record, --max-duration and --baud apply to --live only"),
-        (["--recording", "r.h5", "--baud", "115200"], "--record, --max-duration and --baud apply to --live only"),
+        (
+            ["--recording", "r.h5", "--record", "s.h5"],
+            "--record, --max-duration, --baud and --web apply to --live only",
+        ),
+        (
+            ["--recording", "r.h5", "--max-duration", "30"],
+            "--record, --max-duration, --baud and --web apply to --live only",
+        ),
+        (
+            ["--recording", "r.h5", "--baud", "115200"],
+            "--record, --max-duration, --baud and --web apply to --live only",
+        ),
+        (["--recording", "r.h5", "--web", "8765"], "--record, --max-duration, --baud and --web apply to --live only"),
         (["--live", "p", "--apply", "d.json"], "--apply corrects a --recording"),
         (["--live", "p", "--record", "OUT"], "--record"),
         (["--live", "p", "--max-duration", "5"], "at least 10"),

@@ -211,10 +211,17 @@ def test_the_guide_asks_for_motion_until_every_parameter_is_determined(motion, r
         still = guide.check()
     assert not guide.done.is_set() and not still.complete()
     assert "undetermined: coil" in caplog.text and "next, move the hand over the whole array" in caplog.text
+    record = record_of(poses[0], 9.0)
+    guide.on_pose(record)  # the latest prompt goes with each pose (the browser view shows it)
+    assert record["calibration"].startswith(f"{len(still.undetermined())} undetermined (coil ")
+    assert "next: move the hand over the whole array" in record["calibration"]
     for n, pose in enumerate(poses):
         guide.on_pose(record_of(pose, 10.0 + n / 30.0))
     guide.check()
     assert guide.done.is_set() and guide.reason is None
+    record = record_of(poses[0], 99.0)
+    guide.on_pose(record)
+    assert record["calibration"] == "every parameter determined"
 
 
 def test_the_guide_waits_for_the_frames_and_the_motion_the_fit_needs(motion, rich):

@@ -178,6 +178,9 @@ def test_the_page_names_the_side_and_gives_the_heat_maps_range():
     volts[2, 5] = -0.25
     message = frame_message(record, volts, slice(0, 7), Kinematics())
     assert message["hand_label"] == "left hand" and message["coil_range_v"] == pytest.approx([2.5e-4, 0.25])
+    assert "calibration" not in message  # a guided calibration's prompt only where the record has one
+    prompted = frame_message({**record, "calibration": "2 undetermined"}, volts, slice(0, 7), Kinematics())
+    assert prompted["calibration"] == "2 undetermined"
 
 
 def test_the_page_gets_float32_voltages_near_their_limit_without_an_overflow():

@@ -124,6 +124,13 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         metavar="S",
         help=f"end the session after S seconds even if a parameter is undetermined (default {MAX_DURATION_S:g})",
     )
+    live.add_argument(
+        "--web",
+        type=in_range(int, 0, 65535),
+        default=None,
+        metavar="PORT",
+        help="also serve the browser view on this port of localhost, the guide's prompt under the hand",
+    )
     live.add_argument("--baud", type=in_range(int, 1), default=BAUD, help=f"serial baud rate (default {BAUD})")
     logs.add_arguments(parser)
     return parser
@@ -329,6 +336,7 @@ def guided_session(args, sim) -> tuple[Path, dict]:
         hand_scale=args.hand_scale,
         model=args.model,
         duration=args.max_duration,
+        web=args.web,
     )
     log.info(f"calibration: move the hand freely over the whole array, up and down; recording to {record}")
     start = time.monotonic()
@@ -383,8 +391,8 @@ def main(argv=None, prog: str | None = None) -> int:
         check_outputs({"--out": args.out, "--record": args.record}, (), args.overwrite)
         args.record, guided = guided_session(args, simulator_from_config(load_config(args.config)))
         args.recording, args.no_truth = args.record, True
-    elif args.record is not None or args.max_duration != MAX_DURATION_S or args.baud != BAUD:
-        raise CalibrationError("--record, --max-duration and --baud apply to --live only")
+    elif args.record is not None or args.max_duration != MAX_DURATION_S or args.baud != BAUD or args.web is not None:
+        raise CalibrationError("--record, --max-duration, --baud and --web apply to --live only")
     rec = recording.load(args.recording)
     if args.apply is not None:
         profile = DeviceProfile.load(args.apply, n_markers=rec.n_markers)

@@ -61,6 +61,8 @@ class CalibrationGuide:
         self._last_kept_s: float | None = None
         self._said: tuple | None = None
         self._checks_since_said = 0
+        #: what the motion still needs, one line (the browser view shows it with each pose: on_pose sets it)
+        self.message = "collecting poses"
         self._pool: ProcessPoolExecutor | None = None  # start(): the coverage computed out of the session's process
         self._lock = threading.Lock()
         self._stopping = threading.Event()
@@ -83,7 +85,9 @@ class CalibrationGuide:
 
     def on_pose(self, record: dict) -> None:
         """A pose record of the session (maghand.live.estimate's): kept when valid and finite, one per
-        ``keep_every_s`` of its device time."""
+        ``keep_every_s`` of its device time; the guide's latest ``message`` put in it as ``calibration`` (the
+        browser view, which takes the record after this, shows it)."""
+        record["calibration"] = self.message
         if not record.get("valid"):
             return
         seconds = record["device_time_us"] * 1e-6
@@ -125,6 +129,10 @@ class CalibrationGuide:
                 reason = str(err)
         self.latest, self.reason = coverage, reason
         missing = coverage.undetermined()
+        if missing:
+            self.message = f"{len(missing)} undetermined ({', '.join(missing)}); next: {'; '.join(coverage.prompts())}"
+        else:
+            self.message = f"every parameter determined; {reason}" if reason else "every parameter determined"
         said = (tuple(missing), reason is None)
         self._checks_since_said += 1
         if said != self._said or (missing and self._checks_since_said >= REMIND_EVERY):

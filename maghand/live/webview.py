@@ -79,6 +79,8 @@ def frame_message(record: dict, volts: np.ndarray | None, channels: slice, kinem
         key: record.get(key) for key in ("seq", "device_time_us", "hand", "valid", "warnings", "residual", "latency_ms")
     }
     message["hand_label"] = side_label(record.get("hand"))
+    if record.get("calibration"):  # a guided calibration's prompt (maghand.live.guide), shown under the state
+        message["calibration"] = record["calibration"]
     message["palm"] = record.get("palm_position")
     pose = _pose(record)
     if pose is not None:

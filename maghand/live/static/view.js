@@ -115,6 +115,8 @@ function drawPanel(frame) {
   text("latency", frame.latency_ms == null ? "–" : frame.latency_ms.toFixed(1));
   text("warnings", frame.warnings && frame.warnings.length ? frame.warnings.join(", ") : "none");
   text("palm", frame.palm ? frame.palm.map(v => (v * 1e3).toFixed(1)).join(", ") : "–");
+  document.getElementById("calibration-row").hidden = !frame.calibration;  // maghand calibrate --live's prompt
+  text("calibration", frame.calibration || "");
   if (state.info && state.info.mode === "replay") {
     document.getElementById("slider").value = frame.index;
     text("position", `${frame.index + 1} / ${state.info.frames}`);
