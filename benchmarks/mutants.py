@@ -2473,8 +2473,8 @@ MUTANTS = (
     Mutant(
         "coverage: a gain at its target counted undetermined",
         "maghand/classical/coverage.py",
-        'coils = [f"coil {j}" for j in np.flatnonzero(~(self.coil_gain_se <= TARGET_SE["coil_gain"]))]',
-        'coils = [f"coil {j}" for j in np.flatnonzero(~(self.coil_gain_se < TARGET_SE["coil_gain"]))]',
+        'return np.flatnonzero(~(self.coil_gain_se <= TARGET_SE["coil_gain"]))',
+        'return np.flatnonzero(~(self.coil_gain_se < TARGET_SE["coil_gain"]))',
         ("tests/test_coverage.py",),
     ),
     Mutant(

@@ -40,7 +40,7 @@ from maghand.live.plausibility import DISTORTION_THRESHOLD, UNCALIBRATED_THRESHO
 from maghand.metrics import per_frame_errors, roc_curve
 from maghand.report import table, write_report
 from maghand.sim.groundtruth import GroundTruthModel
-from maghand.sim.objects import Plate, Ring, Sphere, clearance, object_to_dict
+from maghand.sim.objects import Plate, Ring, Sphere, clearance, held_sphere, object_to_dict
 from maghand.sim.simulator import Simulator, SimulatorConfig
 
 log = logging.getLogger("maghand.distortion")
@@ -53,14 +53,8 @@ CLEAN_CALIBRATION = (("paper", 311), ("free", 312), ("general", 313))
 UNITS, UNIT_SEED = 3, 321
 #: A palm error this large is a failed frame, m.
 FAILED_PALM_M = 0.005
-#: Where a held object sits in the palm frame: under the palm, towards the fingers, clear of the palm's skin.
-HELD_Y_M, HELD_GAP_M = 0.05, 0.015
 #: The paper motion's mean palm position (maghand.sim.motion.PaperMotion), m: a tool lies beside it, on the +x side.
 PALM_M = np.array([0.0, -0.030, 0.120])
-
-
-def held(radius: float, metal: str) -> Sphere:
-    return Sphere(radius, metal, (0.0, HELD_Y_M, -(radius + HELD_GAP_M)), "palm")
 
 
 def condition(name: str, group: str, value: float, unit: str, *objects: object) -> dict:
@@ -75,7 +69,8 @@ def conditions() -> list[dict]:
     for metal, thing in (("plastic", "plastic cup"), ("aluminium", "aluminium cup"), ("steel", "steel mug")):
         radii = (0.015, 0.025) if metal == "steel" else (0.015, 0.025, 0.032)
         out += [
-            condition(f"{thing} r={r * mm:.0f} mm", f"held {thing}", r * mm, "radius mm", held(r, metal)) for r in radii
+            condition(f"{thing} r={r * mm:.0f} mm", f"held {thing}", r * mm, "radius mm", held_sphere(r, metal))
+            for r in radii
         ]
     out += [
         condition(f"gold ring on the {finger}", "ring", k, "finger", Ring(finger=k))

@@ -186,12 +186,11 @@ def detection(unit_sim, frames: int, seed: int, run: Path, profile_path: Path) -
 
     from maghand.live.plausibility import DISTORTION_THRESHOLD
     from maghand.metrics import per_frame_errors
-    from maghand.sim.objects import Sphere
+    from maghand.sim.objects import held_sphere
     from maghand.sim.simulator import Simulator
 
     metal, radius = DISTORTING
-    mug = Sphere(radius, metal, (0.0, 0.05, -(radius + 0.015)), "palm")  # reproduce/distortion.py's held mug
-    holding = Simulator(replace(unit_sim.config, objects=(mug,)))
+    holding = Simulator(replace(unit_sim.config, objects=(held_sphere(radius, metal),)))
     holding.device, holding.hand = unit_sim.device, unit_sim.hand
     rec = holding.session("free", frames, seed=seed)
     pose, valid, residual = estimate(rec, run, "refined", profile_path)

@@ -55,9 +55,13 @@ class Coverage:
     frames: int
     coil_centers_m: np.ndarray
 
+    def undetermined_coils(self) -> np.ndarray:
+        """Indices of the coils whose gain's predicted standard error exceeds its target (NaN counts as above)."""
+        return np.flatnonzero(~(self.coil_gain_se <= TARGET_SE["coil_gain"]))
+
     def undetermined(self) -> list[str]:
         """Parameters whose predicted standard error exceeds TARGET_SE: ``coil J``, marker names, physics names."""
-        coils = [f"coil {j}" for j in np.flatnonzero(~(self.coil_gain_se <= TARGET_SE["coil_gain"]))]
+        coils = [f"coil {j}" for j in self.undetermined_coils()]
         markers = [MARKER_NAMES[i] for i in np.flatnonzero(~(self.marker_gain_se <= TARGET_SE["marker_gain"]))]
         physics = [name for name, se in self.physics_se.items() if not se <= TARGET_SE[name]]
         return coils + markers + physics
@@ -69,7 +73,7 @@ class Coverage:
     def prompts(self) -> list[str]:
         """What to do next, one line per motion, the coils first (where the hand has not been)."""
         lines = []
-        coils = np.flatnonzero(~(self.coil_gain_se <= TARGET_SE["coil_gain"]))
+        coils = self.undetermined_coils()
         if coils.size > FEW_COILS:
             lines.append(f"move the hand over the whole array, low and high ({coils.size} coils not yet determined)")
         elif coils.size:

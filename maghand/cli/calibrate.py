@@ -304,10 +304,10 @@ def calibrate_without_truth(
     return result.profile, result.report
 
 
-def guided_session(args, sim) -> tuple[Path, dict]:
+def guided_session(args, sim) -> dict:
     """``--live``: a live session at ``args.live`` recorded to ``args.record`` (main makes it --out with .h5 where
     not given), its poses guiding the user (maghand.live.guide) until every parameter is determined or
-    ``--max-duration``; the recording's path and what the guide saw (for the report). CalibrationError where the
+    ``--max-duration``; what the guide saw (for the report). CalibrationError where the
     session ended with an error (its exit code)."""
     import contextlib
     import os
@@ -320,7 +320,6 @@ def guided_session(args, sim) -> tuple[Path, dict]:
     from maghand.live.session import run
     from maghand.live.settings import AdapterSettings
 
-    record = args.record
     model = forward_of(sim)
     guide = CalibrationGuide(
         lambda side: told_or_fitted(model.with_hand(type(model.hand)(side)), args.quality_factor)[0],
@@ -330,7 +329,7 @@ def guided_session(args, sim) -> tuple[Path, dict]:
     settings = AdapterSettings(
         args.live,
         baud=args.baud,
-        record=record,
+        record=args.record,
         overwrite=args.overwrite,
         free_gains=True,
         hand_scale=args.hand_scale,
@@ -338,7 +337,7 @@ def guided_session(args, sim) -> tuple[Path, dict]:
         duration=args.max_duration,
         web=args.web,
     )
-    log.info(f"calibration: move the hand freely over the whole array, up and down; recording to {record}")
+    log.info(f"calibration: move the hand freely over the whole array, up and down; recording to {args.record}")
     start = time.monotonic()
     handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
     guide.start()
@@ -357,15 +356,14 @@ def guided_session(args, sim) -> tuple[Path, dict]:
         missing = coverage.undetermined() if coverage is not None else ["every parameter"]
         log.warning(
             f"calibration: --max-duration ({args.max_duration:g} s) reached with {', '.join(missing) or 'nothing'} "
-            f"undetermined{'; ' + guide.reason if guide.reason else ''}: fitting what {record} holds"
+            f"undetermined{'; ' + guide.reason if guide.reason else ''}: fitting what {args.record} holds"
         )
-    seen = {
+    return {
         "port": args.live,
         "session_s": round(time.monotonic() - start, 1),
         "complete": guide.done.is_set(),
         "frames_kept": guide.frames(),
     }
-    return record, seen
 
 
 @error_boundary("maghand calibrate")
@@ -389,7 +387,7 @@ def main(argv=None, prog: str | None = None) -> int:
     if args.live is not None:
         args.record = args.record if args.record is not None else args.out.with_suffix(".h5")
         check_outputs({"--out": args.out, "--record": args.record}, (), args.overwrite)
-        args.record, guided = guided_session(args, simulator_from_config(load_config(args.config)))
+        guided = guided_session(args, simulator_from_config(load_config(args.config)))
         args.recording, args.no_truth = args.record, True
     elif args.record is not None or args.max_duration != MAX_DURATION_S or args.baud != BAUD or args.web is not None:
         raise CalibrationError("--record, --max-duration, --baud and --web apply to --live only")

@@ -149,6 +149,15 @@ class Sphere:
     kind: str = "sphere"
 
 
+#: Where a held object sits in the palm frame: under the palm, towards the fingers (m), clear of the palm's skin (m).
+HELD_Y_M, HELD_GAP_M = 0.05, 0.015
+
+
+def held_sphere(radius_m: float, material: str) -> Sphere:
+    """A cup or mug of ``radius_m`` (m) held under the palm: it moves with the hand."""
+    return Sphere(radius_m, material, (0.0, HELD_Y_M, -(radius_m + HELD_GAP_M)), "palm")
+
+
 @dataclass(frozen=True)
 class Ring:
     """A ring on a finger's proximal segment, ``fraction`` of the way from the knuckle; axis along the bone.
