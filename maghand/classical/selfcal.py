@@ -314,8 +314,11 @@ class _Problem:
         n_unit = self.n_unit()
         jp = jac_pose.reshape(k, m * c, N_PARAMS)
         r = residual.reshape(k, m * c)
-        h_pp = np.einsum("kri,krj->kij", jp, jp)
-        b_p = np.einsum("kri,kr->ki", jp, r)
+        # batched matrix products (BLAS) where a contraction is large: numpy's einsum, unoptimised, loops in C
+        # without BLAS and took 1.8 of a calibration's 8 s
+        jp_t = jp.transpose(0, 2, 1)
+        h_pp = jp_t @ jp
+        b_p = (jp_t @ r[:, :, None])[:, :, 0]
         prior = self.prior_pose(poses)
         finger = np.arange(PARAM_FINGER_START, N_PARAMS)
         h_pp[:, finger, finger] += 1.0 / PRIOR_FINGER_DEG**2
@@ -324,8 +327,9 @@ class _Problem:
         # 1 / sigma on channel ij's; the general columns as they are
         h_pu = np.zeros((k, N_PARAMS, n_unit))
         h_pu[:, :, coils] = np.einsum("kmci,kmc->kic", jac_pose, signal)
-        h_pu[:, :, background] = jp.transpose(0, 2, 1) / self.sigma
-        h_pu[:, :, general] = np.einsum("kmci,kmcg->kig", jac_pose, jg)
+        h_pu[:, :, background] = jp_t / self.sigma
+        jg_rows = jg.reshape(k, m * c, -1)  # (K, M x 32, G)
+        h_pu[:, :, general] = jp_t @ jg_rows
         h_uu = np.zeros((n_unit, n_unit))
         h_uu[coils, coils] = np.sum(signal**2, axis=(0, 1))
         coil_of_channel = np.tile(coils, m)
@@ -338,11 +342,12 @@ class _Problem:
         structured = np.r_[coils, background]
         h_uu[np.ix_(structured, general)] = cross
         h_uu[np.ix_(general, structured)] = cross.T
-        h_uu[np.ix_(general, general)] = np.einsum("kmcg,kmch->gh", jg, jg)
+        jg_all = jg_rows.reshape(k * m * c, -1)
+        h_uu[np.ix_(general, general)] = jg_all.T @ jg_all
         b_u = np.zeros(n_unit)
         b_u[coils] = np.einsum("kmc,kmc->c", signal, residual)
         b_u[background] = residual.sum(axis=0).ravel() / self.sigma
-        b_u[general] = np.einsum("kmcg,kmc->g", jg, residual)
+        b_u[general] = jg_all.T @ residual.ravel()
         # priors on the unit: gains toward 1, background toward 0, the physics' widths, and the gauge
         idx = np.arange(c + m)
         h_uu[idx, idx] += 1.0 / PRIOR_LOG_GAIN**2
@@ -377,12 +382,14 @@ class _Problem:
         eye = np.eye(N_PARAMS)
         inv_scaled = np.linalg.inv(scaled + (damping + 1e-9) * eye)
         inv_pp = inv_scaled * scale[:, :, None] * scale[:, None, :]  # (K, 31, 31): small blocks
-        coupling = np.einsum("kij,kju->kiu", inv_pp, h_pu)  # H_pp^-1 H_pu
-        reduced = h_uu - np.einsum("kiu,kiv->uv", h_pu, coupling)
-        reduced_rhs = b_u - np.einsum("kiu,ki->u", coupling, b_p)
+        # as matrix products (BLAS): the einsum forms of these contractions over (K, 31, U) took seconds a fit
+        coupling = inv_pp @ h_pu  # H_pp^-1 H_pu, (K, 31, U)
+        rows_pu, rows_coupling = h_pu.reshape(-1, h_pu.shape[2]), coupling.reshape(-1, h_pu.shape[2])
+        reduced = h_uu - rows_pu.T @ rows_coupling
+        reduced_rhs = b_u - rows_coupling.T @ b_p.ravel()
         reduced_d = reduced + damping * np.diag(np.diag(reduced))
         step_u = np.linalg.solve(reduced_d, reduced_rhs)
-        step_p = np.einsum("kij,kj->ki", inv_pp, b_p - np.einsum("kiu,u->ki", h_pu, step_u))
+        step_p = (inv_pp @ (b_p - h_pu @ step_u)[:, :, None])[:, :, 0]
         return step_p, step_u, reduced
 
     def refit(self, poses: np.ndarray, unit: np.ndarray, frames: np.ndarray, free_gains: bool) -> np.ndarray:
