@@ -60,13 +60,14 @@ def test_another_units_profile_is_never_written_over(tmp_path):
 
 @pytest.mark.slow
 def test_the_adapter_calibrates_the_unit_it_tracks(tmp_path):
-    sim, rec = unit_session(5, 2400, seed=6)
+    sim, rec = unit_session(5, 1560, seed=6)
     unit = sim.device
     session = tmp_path / "unit.h5"
     save(Recording(rec.time, rec.voltages, rec.pose, rec.valid, attrs=rec.attrs), session)
     profile_path = tmp_path / "device.json"
-    # 20 s of device time: 600 frames kept at 30 a second, of which a fit needs 300 with a low residual
-    emulator, port = start_emulator("--session", str(session), "--frames", "2400", "--rate", "120", "--pty")
+    # 13 s of device time: 390 frames kept at 30 a second, of which a fit needs 300 (FIRST_FIT_FRAMES) with a low
+    # residual
+    emulator, port = start_emulator("--session", str(session), "--frames", "1560", "--rate", "120", "--pty")
     out = tmp_path / "poses.jsonl"
     adapter = start_adapter(
         port,
