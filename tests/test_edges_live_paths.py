@@ -996,8 +996,8 @@ def test_estimate_smooths_over_the_lag_only_with_the_refined_fit_from_fresh_wind
     monkeypatch, estimator, lag, passed
 ):
     """``lag`` reaches the offline estimate with the refined fit only (the network alone has no filter to
-    smooth); every hand starts from a fresh window; the result is the fit's poses, validity, residual,
-    position deviation and hand."""
+    smooth), and so does the hand chosen in hindsight (the default; False: as the adapter); every hand starts
+    from a fresh window; the result is the fit's poses, validity, residual, position deviation and hand."""
     import maghand.live.offline
     from maghand.live.api import Tracker
 
@@ -1010,15 +1010,17 @@ def test_estimate_smooths_over_the_lag_only_with_the_refined_fit_from_fresh_wind
         "hand": "left",
     }
 
-    def estimate_recording(rec, live, lag):
-        seen.update(lag=lag, full=live.hands[0].window.filled_since_reset)
+    def estimate_recording(rec, live, lag, hindsight):
+        seen.update(lag=lag, full=live.hands[0].window.filled_since_reset, hindsight=hindsight)
         return fit
 
     monkeypatch.setattr(maghand.live.offline, "estimate_recording", estimate_recording)
     tracker = Tracker(PAPER, estimator=estimator)
     tracker.update(_volts(tracker.live), time_s=0.0)  # a frame in the window before
     out = tracker.estimate(_recording(), lag=lag) if lag else tracker.estimate(_recording())  # 0: the default
-    assert seen == {"lag": passed, "full": 0}
+    assert seen == {"lag": passed, "full": 0, "hindsight": estimator == "refined"}
+    tracker.estimate(_recording(), lag=lag, hindsight=False)
+    assert seen["hindsight"] is False
     assert out.pose is fit["pose"] and out.valid is fit["valid"] and out.hand == "left"
     assert out.extras == {"residual": fit["residual"], "position_std_m": fit["position_std_m"]}
 
@@ -1046,9 +1048,10 @@ def test_maghand_estimate_passes_its_options_to_the_tracker(monkeypatch, tmp_pat
 
     seen = {}
 
-    def estimate_recording(rec, live, lag):
+    def estimate_recording(rec, live, lag, hindsight):
         hand = live.hands[0]
         seen.update(lag=lag, runtime=hand.runtime.name, side=hand.side, threshold=hand.threshold)
+        seen["hindsight"] = hindsight
         seen.update(run=str(hand.runtime.run_dir))
         n = rec.n_frames
         return {"pose": np.zeros((n, 32)), "valid": np.ones(n, bool), "residual": None, "position_std_m": None,
@@ -1056,7 +1059,9 @@ def test_maghand_estimate_passes_its_options_to_the_tracker(monkeypatch, tmp_pat
 
     monkeypatch.setattr(maghand.live.offline, "estimate_recording", estimate_recording)
     estimate(_recording(hand="left"), PAPER, lag=2, runtime="onnx", residual_threshold=6.0)
-    assert seen == {"lag": 2, "runtime": "onnx", "side": "left", "threshold": 6.0, "run": str(PAPER)}
+    assert seen == {"lag": 2, "runtime": "onnx", "side": "left", "threshold": 6.0, "run": str(PAPER), "hindsight": True}
+    estimate(_recording(hand="left"), PAPER, hindsight=False)
+    assert seen["hindsight"] is False
     estimate(_recording(hand="left"), PAPER, estimator="net", hand="right", lag=2)
     assert seen["lag"] == 0 and seen["side"] == "right" and seen["runtime"] == "auto"
     from maghand.io import recording

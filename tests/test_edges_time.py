@@ -515,7 +515,7 @@ def fake_submit(calls: list, carried: Any = None):
         calls.append((fn.__name__, args))
         if fn is chunked.decide_hand:
             return Done(carried)
-        _, _, first, start, stop, _, records, _ = args
+        _, _, first, start, stop, _, records, _, _ = args
         k = np.arange(start, stop)
         return Done(
             {
@@ -543,7 +543,8 @@ def test_a_chunked_job_estimates_each_chunk_past_its_end_and_keeps_its_own_frame
     spans = [args[2:5] for name, args in calls if name == "estimate_span"]
     before, after = max(10, lag), max(chunked.SEAM_FRAMES, lag)
     assert spans == [(0, 0, 100 + after), (100 - before, 100, 200 + after), (200 - before, 200, 250)]
-    assert [args[-1] for name, args in calls if name == "estimate_span"] == [lag] * 3
+    assert [args[7] for name, args in calls if name == "estimate_span"] == [lag] * 3
+    assert [args[8] for name, args in calls if name == "estimate_span"] == [False] * 3  # as the adapter
     k = np.arange(250)
     firsts = np.repeat([0, 100 - before, 200 - before], [100, 100, 50])
     assert len(out["pose"]) == 250 and len(out["records"]) == 250 and [r["seq"] for r in out["records"]] == list(k)
@@ -574,6 +575,34 @@ def test_a_one_chunk_recording_has_no_seam_and_later_chunks_get_the_starts_choic
         (0, 200, carried),
         (250, 300, carried),
     ]
+
+
+#: A stand-in's spec: the submit of fake_submit never builds an estimator.
+NO_SPEC: Any = None
+
+
+def test_in_hindsight_the_choice_comes_first_and_every_chunk_is_that_hand_from_its_own_warm_up():
+    """``hindsight``: the choice asked first (taken as it stands at a short recording's end: final=True), then every
+    chunk, the first too, given it and estimated from its own warm-up (none reaches back to frame 0 for a size still
+    refined: there is no refining). One chunk asks the choice too; no choice (the hand given): the chunks as they are."""
+    carried = chunked.Carried("left", 1.1, 0, settled_at=170)
+    for n, expected in (
+        (400, [(0, 0, carried), (50, 100, carried), (150, 200, carried), (250, 300, carried)]),
+        (100, [(0, 0, carried)]),
+    ):
+        calls: list = []
+        job = chunked.ChunkedJob(
+            fake_submit(calls, carried), NO_SPEC, "r.h5", n, chunk_frames=100, warmup=50, hindsight=True
+        )
+        assert [name for name, _ in calls] == ["decide_hand"] and calls[0][1][2:] == (n, True)  # nothing before it
+        job.assemble()
+        spans = [args for name, args in calls if name == "estimate_span"]
+        assert [(a[2], a[3], a[5]) for a in spans] == expected and all(a[8] is True for a in spans)
+    calls = []
+    chunked.ChunkedJob(
+        fake_submit(calls, None), NO_SPEC, "r.h5", 250, chunk_frames=100, warmup=50, hindsight=True
+    ).assemble()
+    assert [(a[2], a[5]) for name, a in calls if name == "estimate_span"] == [(0, None), (50, None), (150, None)]
 
 
 # -- what a worker builds and carries (maghand.live.chunked, a stand-in for the LiveEstimator) --------------------
@@ -668,11 +697,19 @@ def test_the_starts_choice_carries_the_counters_phase_and_the_frame_it_settled_a
         refined.size_settled = frames["seen"] >= 5
         return [], None, None
 
-    live = types.SimpleNamespace(hands=[types.SimpleNamespace(refined=refined)], estimate_frame=estimate_frame)
+    resets = []
+    hand = types.SimpleNamespace(refined=refined, reset=lambda: resets.append(frames["seen"]))
+    live = types.SimpleNamespace(hands=[hand], estimate_frame=estimate_frame)
     monkeypatch.setattr(chunked, "_worker_estimator", lambda spec, carried: live)
     assert chunked.decide_hand(None, path, N) == chunked.Carried("left", 1.07, 100, 5)  # type: ignore[arg-type]
+    assert resets == [0, 5]  # reset before the first frame and after the choice
     refined.size_settled, frames["seen"] = False, -100  # settles only after frame 105: beyond the recording
     assert chunked.decide_hand(None, path, N) is None  # type: ignore[arg-type]
+    # final: a choice the recording ends before it settles, taken as it stands (no phase: a pass from frame 0)
+    refined.size_settled, frames["seen"] = False, -100
+    assert chunked.decide_hand(None, path, N, final=True) == chunked.Carried("left", 1.07, 0, N)  # type: ignore[arg-type]
+    refined.size_settled, frames["seen"], refined.scale = False, -100, None  # the size not chosen yet: nothing
+    assert chunked.decide_hand(None, path, N, final=True) is None  # type: ignore[arg-type]
 
 
 # -- the device clock's drift bound and the kernel's time stamps (maghand.io.clock) --------------------------------
@@ -1162,7 +1199,7 @@ def test_the_starts_choice_reads_the_first_frames_as_recorded_and_no_more_than_d
         refined.size_settled = len(seen) >= 8
         return [], None, None
 
-    live = SimpleNamespace(hands=[SimpleNamespace(refined=refined)], estimate_frame=estimate_frame)
+    live = SimpleNamespace(hands=[SimpleNamespace(refined=refined, reset=lambda: None)], estimate_frame=estimate_frame)
     asked: list = []
     monkeypatch.setattr(chunked, "_worker_estimator", lambda spec, carried: asked.append((spec, carried)) or live)
     monkeypatch.setattr(chunked, "DECIDE_FRAMES", 6)
@@ -1711,3 +1748,75 @@ STREAM_ATTRS_TIME = {
     "source": "test",
     "hand": "right",
 }
+
+
+def test_in_hindsight_the_offline_estimate_chooses_first_then_estimates_every_frame_as_that_hand(monkeypatch):
+    """estimate_recording(hindsight=True): the choice (final: a short recording's as it stands) over the first
+    DECIDE_FRAMES frames as the estimator reads them, then every frame inside the hand's ``hand_known`` block for
+    that side and size; no choice (the hand given, the network alone): every frame as without hindsight."""
+    import contextlib
+
+    import maghand.live.offline as offline
+
+    asked, blocks = [], []
+    choice = {"value": chunked.Carried("left", 0.93, 0, 5)}
+
+    def choose(live, sequence, device_us, volts, final):
+        asked.append((list(sequence), list(device_us), volts.shape, final))
+        return choice["value"]
+
+    class Hand:
+        inside = False
+
+        @contextlib.contextmanager
+        def hand_known(self, side, scale):
+            blocks.append((side, scale))
+            Hand.inside = True
+            yield
+            Hand.inside = False
+
+    frames_inside: list = []
+
+    def estimator() -> Recorder:
+        live = Recorder()
+        live.hands = [Hand()]  # type: ignore[attr-defined]
+        original = live.estimate_frame
+        live.estimate_frame = lambda *a: (frames_inside.append(Hand.inside), original(*a))[1]  # type: ignore[method-assign]
+        return live
+
+    monkeypatch.setattr(offline, "choose_hand", choose)
+    monkeypatch.setattr(offline, "DECIDE_FRAMES", 4)
+    rec = small_recording()
+    out = offline.estimate_recording(rec, estimator(), hindsight=True)  # type: ignore[arg-type]
+    assert asked == [(list(range(7, 11)), [round((3.0 + k / 120.0) * 1e6) for k in range(4)], (4, 1, 32), True)]
+    assert blocks == [("left", 0.93)] and frames_inside == [True] * N and len(out["pose"]) == N
+    choice["value"], asked[:], blocks[:], frames_inside[:] = None, [], [], []
+    offline.estimate_recording(rec, estimator(), hindsight=True)  # type: ignore[arg-type]
+    assert len(asked) == 1 and blocks == [] and frames_inside == [False] * N
+    asked[:], frames_inside[:] = [], []
+    offline.estimate_recording(rec, estimator())  # type: ignore[arg-type]
+    assert asked == [] and frames_inside == [False] * N  # the adapter's start: no choice asked
+
+
+def test_a_hand_known_is_used_inside_its_block_and_the_choosing_estimator_comes_back_after():
+    """HandEstimator.hand_known: the choosing estimator's ``decided`` estimator inside (the hand reset on entry
+    and exit, an error inside too), the choosing one after; a hand whose side and size are given is refused."""
+    from maghand.live.estimate import HandEstimator
+
+    resets = []
+    decided = SimpleNamespace(reset=lambda: resets.append("decided"))
+    choosing = SimpleNamespace(decided=lambda side, scale: (resets.append((side, scale)), decided)[1],
+                               reset=lambda: resets.append("choosing"))  # fmt: skip
+    hand = object.__new__(HandEstimator)
+    hand.refined, hand.consistency = choosing, None
+    hand.window = SimpleNamespace(reset=lambda: resets.append("window"))
+    with pytest.raises(RuntimeError, match="inside"):
+        with hand.hand_known("left", 1.04):
+            assert hand.refined is decided
+            raise RuntimeError("inside")
+    assert hand.refined is choosing
+    assert resets == [("left", 1.04), "window", "decided", "window", "choosing"]
+    hand.refined = decided  # no choice to make
+    with pytest.raises(ValueError, match="nothing to choose"):
+        with hand.hand_known("left", 1.0):
+            pass

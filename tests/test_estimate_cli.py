@@ -134,7 +134,9 @@ def test_the_adapter_and_estimate_give_the_same_poses_frame_by_frame(tmp_path):
     live = [json.loads(line) for line in lines.read_text().splitlines()]
     assert len(live) == 60
     offline = tmp_path / "offline.h5"
-    result = estimate("--recording", record, "--out", offline, "--model", GENERAL, "--runtime", "litert", "--lag", 3)
+    # --hand-choice live: the adapter's own start (the default chooses the hand's size first: a better start)
+    options = ("--runtime", "litert", "--lag", 3, "--hand-choice", "live")
+    result = estimate("--recording", record, "--out", offline, "--model", GENERAL, *options)
     assert result.returncode == 0, result.stderr
     out = recording.load(offline)
     poses = np.array([r["palm_position"] + r["palm_quaternion"] + r["finger_angles"] for r in live])

@@ -154,3 +154,34 @@ def test_the_start_ups_side_and_size_carried_to_a_later_chunk_give_the_single_pa
     np.testing.assert_allclose(chunked_.extras["estimate"], single.extras["estimate"], rtol=0, atol=1e-6)
     np.testing.assert_allclose(chunked_.extras["residual"], single.extras["residual"], rtol=0, atol=1e-6)
     np.testing.assert_array_equal(chunked_.valid, single.valid)
+
+
+@pytest.mark.slow
+def test_a_hand_chosen_in_hindsight_is_that_hand_from_the_first_frame_and_the_api_gives_the_same(tmp_path):
+    """A left hand 4 % small, its side and size not given, 200 frames: by default (``--hand-choice hindsight``) they
+    are chosen over the first frames first and every frame is estimated as that hand, the first 72 too, which the
+    adapter estimates while it still chooses (SIDE_FRAMES + 2 x SCALE_FRAMES); ``live`` gives the adapter's poses.
+    Measured here: palm median 0.75 -> 0.53 mm over the session, 1.26 -> 0.59 over the first 72 frames (over 18
+    sessions of 300 frames, docs/live-output.md: 1.56 -> 1.14). ``maghand.estimate`` gives the command's poses for
+    either choice; the output's attributes say which."""
+    from maghand.forward.hand import HandModel
+    from maghand.live.api import estimate
+    from maghand.sim.variation import scaled_hand
+
+    hand = scaled_hand("left", 0.96, HandModel("left").fingertip_mounting)
+    source = tmp_path / "small.h5"
+    recording.save(Simulator(hand=hand).session("paper", 200, seed=605), source)
+    truth = recording.load(source).pose_true
+    common = ["--recording", str(source), "--model", GENERAL, "--runtime", "litert", "--workers", "1"]
+    palm = {}
+    for choice in ("hindsight", "live"):
+        out = tmp_path / f"{choice}.h5"
+        assert main([*common, "--out", str(out), "--hand-choice", choice]) == 0
+        rec = recording.load(out)
+        assert rec.attrs["hand_choice"] == choice and rec.attrs["hand"] == "left"
+        poses = rec.extras["estimate"]
+        palm[choice] = np.linalg.norm(poses[:, :3] - truth[:, :3], axis=1)
+        api = estimate(source, GENERAL, runtime="litert", hindsight=choice == "hindsight")
+        np.testing.assert_allclose(api.pose, poses, rtol=0, atol=1e-9)
+    assert np.median(palm["hindsight"]) < 0.85 * np.median(palm["live"])
+    assert np.median(palm["hindsight"][:72]) < 0.7 * np.median(palm["live"][:72])

@@ -928,6 +928,12 @@ class HandSelectingEstimator:
         hand = HandModel(side, fingertip_mounting=self.base.hand.fingertip_mounting).scaled(scale)
         return RefinedEstimator(self.base.with_hand(hand), **self.settings)
 
+    def decided(self, side: str, scale: float) -> RefinedEstimator:
+        """A fresh estimator of this one's settings and unit for a hand of ``side`` and size ``scale`` (relative to
+        the default hand) known from the start: what an offline pass uses once a first pass has chosen them
+        (maghand.live.chunked.choose_hand)."""
+        return self._estimator(side, float(scale))
+
     @property
     def model(self) -> ForwardModel:
         return self._current().model

@@ -118,9 +118,12 @@ class Tracker:
         records, _, _ = self.live.estimate_frame(self._sequence, int(round(device_s * 1e6)), volts, now)
         return records[0]
 
-    def estimate(self, recording: Recording | str | Path, lag: int = 0) -> Estimate:
+    def estimate(self, recording: Recording | str | Path, lag: int = 0, hindsight: bool = True) -> Estimate:
         """Every frame of a recording (or its path), from a fresh window; ``lag``: refined, the tracking filter's
-        fixed-lag smoothing over the lag frames after each (maghand.live.lag)."""
+        fixed-lag smoothing over the lag frames after each (maghand.live.lag); ``hindsight``: refined, a hand whose
+        side or size is not given chosen over the first frames first and estimated as that hand from the first
+        frame (``maghand estimate --hand-choice hindsight``, the default; False: as the adapter, choosing while it
+        estimates)."""
         from maghand.live.offline import estimate_recording
 
         if lag < 0:
@@ -132,7 +135,8 @@ class Tracker:
         check_compatible(rec, self.live.metadata, recording if not isinstance(recording, Recording) else "recording")
         for hand in self.live.hands:
             hand.reset()
-        out = estimate_recording(rec, self.live, lag if self.estimator == "refined" else 0)
+        refined = self.estimator == "refined"
+        out = estimate_recording(rec, self.live, lag if refined else 0, hindsight and refined)
         extras = {"residual": out["residual"], "position_std_m": out["position_std_m"]}
         return Estimate(out["pose"], out["valid"], extras, out["hand"])
 
@@ -154,11 +158,12 @@ def estimate(
     estimator: str = "refined",
     hand: str | None = None,
     lag: int = 0,
+    hindsight: bool = True,
     **options,
 ) -> Estimate:
     """A recording's (or a recording file's) poses as ``maghand estimate`` computes them: ``model`` default
-    models/general, the refined estimator, the hand side from the recording's ``hand`` attribute unless given;
-    further ``options`` as :class:`Tracker` takes them (device, runtime, free_gains, hand_scale, noise_v,
-    residual_threshold)."""
+    models/general, the refined estimator, the hand side from the recording's ``hand`` attribute unless given,
+    ``lag`` and ``hindsight`` as :meth:`Tracker.estimate`; further ``options`` as :class:`Tracker` takes them
+    (device, runtime, free_gains, hand_scale, noise_v, residual_threshold)."""
     rec = recording if isinstance(recording, Recording) else load(recording)
-    return Tracker(model, estimator, hand or rec.attrs.get("hand"), **options).estimate(rec, lag)
+    return Tracker(model, estimator, hand or rec.attrs.get("hand"), **options).estimate(rec, lag, hindsight)

@@ -189,20 +189,34 @@ def run_frames(
     return out
 
 
-def decide_hand(spec: EstimatorSpec, path: Path, n_frames: int) -> Carried | None:
-    """The side and size the refined estimator chooses over a recording's first frames, and its frame counter's
-    phase once chosen; None where nothing is chosen (both given, the network alone) or nothing could be."""
-    live = _worker_estimator(spec, None)
-    refined = live.hands[0].refined
+def choose_hand(live: LiveEstimator, sequence: Any, device_us: Any, volts: Any, final: bool = False) -> Carried | None:
+    """The side and size the refined estimator of ``live`` (its first hand, reset first and after) chooses over
+    these frames of a recording's start, and its frame counter's phase once chosen; None where nothing is chosen
+    (both given, the network alone) or nothing could be. The size is final once refined (REFINE_FRAMES after the
+    choice); with ``final`` a choice the frames end before then is taken as it stands (a short recording), its
+    ``settled_at`` the frames' count."""
+    hand = live.hands[0]
+    refined = hand.refined
     if refined is None or not hasattr(refined, "hypotheses"):
         return None
-    sequence, device_us, volts = read_frames(path, 0, min(n_frames, DECIDE_FRAMES))
-    for k in range(len(volts)):
-        live.estimate_frame(int(sequence[k]), int(device_us[k]), np.asarray(volts[k], float), time.monotonic())
-        if refined.size_settled and refined.hypotheses:  # the size refined after the choice, then final
-            (estimator,) = refined.hypotheses.values()
-            return Carried(refined.side, float(refined.scale), estimator.frame_count - (k + 1), k + 1)
-    return None
+    hand.reset()
+    try:
+        for k in range(len(volts)):
+            live.estimate_frame(int(sequence[k]), int(device_us[k]), np.asarray(volts[k], float), time.monotonic())
+            if refined.size_settled and refined.hypotheses:  # the size refined after the choice, then final
+                (estimator,) = refined.hypotheses.values()
+                return Carried(refined.side, float(refined.scale), estimator.frame_count - (k + 1), k + 1)
+        if final and refined.side is not None and refined.scale is not None:
+            return Carried(refined.side, float(refined.scale), 0, len(volts))
+        return None
+    finally:
+        hand.reset()
+
+
+def decide_hand(spec: EstimatorSpec, path: Path, n_frames: int, final: bool = False) -> Carried | None:
+    """:func:`choose_hand` over a recording's first frames (at most DECIDE_FRAMES)."""
+    live = _worker_estimator(spec, None)
+    return choose_hand(live, *read_frames(path, 0, min(n_frames, DECIDE_FRAMES)), final=final)
 
 
 def estimate_span(
@@ -214,13 +228,16 @@ def estimate_span(
     carried: Carried | None,
     records: bool = True,
     lag: int = 0,
+    hindsight: bool = False,
 ) -> dict[str, Any]:
     """Estimates of frames [start, stop) of a recording, the frames from ``first`` estimated before and dropped;
-    from the recording's start as the sequential pass, else with the start's choices ``carried``; ``records`` and
-    ``lag`` as :func:`run_frames`."""
-    live = _worker_estimator(spec, carried if first > 0 else None)
+    from the recording's start as the sequential pass, else with the start's choices ``carried`` (with
+    ``hindsight``, from the start too: the side and size known from the first frame); ``records`` and ``lag`` as
+    :func:`run_frames`."""
+    known = first > 0 or (hindsight and carried is not None)
+    live = _worker_estimator(spec, carried if known else None)
     refined = live.hands[0].refined
-    if first > 0 and refined is not None and not hasattr(refined, "hypotheses"):  # one side and size: its counter
+    if known and refined is not None and not hasattr(refined, "hypotheses"):  # one side and size: its counter
         refined.frame_count = first + (carried.counter_offset if carried is not None else 0)  # as the sequential pass's
     return run_frames(live, *read_frames(path, first, stop), keep_from=start - first, records=records, lag=lag)
 
@@ -251,7 +268,13 @@ class ChunkedJob:
     choice) and, where there are more, the start's side and size choice (:func:`decide_hand`) beside it;
     :meth:`launch` submits the other chunks once the choice is made; :meth:`assemble` gives the estimates of
     :func:`run_frames` for every frame, in order, and the seams' differences. Many jobs made before any is
-    launched choose in parallel."""
+    launched choose in parallel.
+
+    With ``hindsight`` the choice is made first (on the recording's first frames, a short recording's as it
+    stands at its end) and every chunk, the first too, is estimated for that side and size from its first frame:
+    the poses of one pass that knew the hand from the start, not the adapter's, whose first seconds are
+    estimated while it still chooses (measured on 300-frame sessions: a hand 8 % small, palm 1.24 -> 0.96 mm
+    and 3.3 -> 0 % of frames lost; docs/live-output.md)."""
 
     def __init__(
         self,
@@ -263,12 +286,18 @@ class ChunkedJob:
         warmup: int = WARMUP_FRAMES,
         records: bool = True,
         lag: int = 0,
+        hindsight: bool = False,
     ):
         self.submit, self.spec, self.path, self.records, self.lag = submit, spec, path, records, lag
+        self.hindsight = hindsight
         # the lag's frames before and after a chunk estimated with it
         self.chunks = plan_chunks(n, chunk_frames, max(warmup, lag), max(SEAM_FRAMES, lag))
+        if hindsight:  # the choice first, every chunk after it
+            self.futures: list = []
+            self.choice = submit(decide_hand, spec, path, n, True)
+            return
         first = self.chunks[0]
-        args = (spec, path, first.first, first.start, first.end, None, records, lag)
+        args = (spec, path, first.first, first.start, first.end, None, records, lag, False)
         self.futures = [submit(estimate_span, *args)]
         self.choice = submit(decide_hand, spec, path, n) if len(self.chunks) > 1 else None
 
@@ -277,8 +306,9 @@ class ChunkedJob:
         for c in self.chunks[len(self.futures) :]:
             # a warm-up that would start while the size was still being refined starts at the session's start
             # instead (chunks far shorter than CHUNK_FRAMES): its frames would not see the single pass's sizes
-            first = 0 if carried is not None and c.first < carried.settled_at else c.first
-            args = (self.spec, self.path, first, c.start, c.end, carried, self.records, self.lag)
+            late = not self.hindsight and carried is not None and c.first < carried.settled_at
+            first = 0 if late else c.first
+            args = (self.spec, self.path, first, c.start, c.end, carried, self.records, self.lag, self.hindsight)
             self.futures.append(self.submit(estimate_span, *args))
 
     def assemble(self) -> dict[str, Any]:

@@ -12,7 +12,8 @@ estimate``, ``maghand.Tracker`` and the offline tools run recorded frames throug
 from __future__ import annotations
 
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -125,6 +126,21 @@ class HandEstimator:
     def reset(self) -> None:
         self.window.reset()
         self.reset_tracking()
+
+    @contextmanager
+    def hand_known(self, side: str, scale: float) -> Iterator[None]:
+        """Within the block, the refined fit for a hand of ``side`` and size ``scale`` known from the first frame
+        (HandSelectingEstimator.decided; the estimator reset on entry and exit); afterwards the choosing one again."""
+        choosing = self.refined
+        if choosing is None or not hasattr(choosing, "decided"):
+            raise ValueError("the hand's side and size are known already: nothing to choose")
+        self.refined = choosing.decided(side, scale)
+        self.reset()
+        try:
+            yield
+        finally:
+            self.refined = choosing
+            self.reset()
 
 
 def check_one_device(runtimes: Sequence[Any]) -> None:
