@@ -135,10 +135,12 @@ def test_refusals_name_the_problem(sessions, tmp_path, capsys, monkeypatch):
 
 @pytest.mark.slow
 def test_the_start_ups_side_and_size_carried_to_a_later_chunk_give_the_single_pass(tmp_path):
-    """Side and size unknown: chosen over the first frames, carried with the frame counter's phase to the second
-    chunk, which after 600 frames of warm-up gives the sequential pass's poses within 1e-9 m and 1e-6 degrees
-    (measured 4e-12 m and 1e-7 degrees: the refined fit's work carried over frames, ``frame_calls``, is spread by
-    what each frame's own fit leaves, so a restart's fit is not the two passes' bit for bit until their tracks are)."""
+    """Side and size unknown: chosen over the first frames (``--hand-choice hindsight``, the default: the single
+    pass and both chunks estimate that hand from their first frames; the adapter's start, ``live``, carries the
+    choice and the frame counter's phase to later chunks only: tests/test_edges_time.py), the second chunk after
+    600 frames of warm-up gives the single pass's poses within 1e-9 m and 1e-6 degrees (the refined fit's work
+    carried over frames, ``frame_calls``, is spread by what each frame's own fit leaves, so a restart's fit is not
+    the two passes' bit for bit until their tracks are)."""
     source = tmp_path / "long.h5"
     recording.save(Simulator().session("free", 2000, seed=11), source)
     spec = chunked.EstimatorSpec((COMMITTED / "general").resolve(), runtime="litert")
