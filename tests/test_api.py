@@ -68,13 +68,17 @@ def test_the_options_reach_the_estimator(session, result):
 
 
 def test_the_tracker_frame_by_frame_gives_the_same_poses(session, result):
+    """Frame by frame, the adapter's poses: maghand.estimate's with hindsight=False (the default's hindsight,
+    which sees the frames after each, gives others: their backward pass on this session's frame 13)."""
     rec = recording.load(session)
     tracker = maghand.Tracker(hand="right")  # the recording's side, which maghand.estimate reads from the file
     assert tracker.model == default_run("general") and tracker.n_markers == 7
     records = [tracker.update(v, time_s=t) for v, t in zip(rec.voltages, rec.time)]
     assert [r["seq"] for r in records] == list(range(rec.n_frames))
-    np.testing.assert_allclose([r["palm_position"] for r in records], result.pose[:, :3], atol=2e-6)
-    np.testing.assert_array_equal([r["valid"] for r in records], result.valid)
+    as_live = maghand.estimate(session, hindsight=False)
+    np.testing.assert_allclose([r["palm_position"] for r in records], as_live.pose[:, :3], atol=2e-6)
+    np.testing.assert_array_equal([r["valid"] for r in records], as_live.valid)
+    assert not np.allclose([r["palm_position"] for r in records], result.pose[:, :3], atol=2e-6)
     with pytest.raises(ValueError, match=r"\(7, 32\)"):
         tracker.update(rec.voltages[0, :6])
 

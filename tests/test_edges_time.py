@@ -515,7 +515,7 @@ def fake_submit(calls: list, carried: Any = None):
         calls.append((fn.__name__, args))
         if fn is chunked.decide_hand:
             return Done(carried)
-        _, _, first, start, stop, _, records, _, _ = args
+        _, _, first, start, stop, _, records, *_ = args
         k = np.arange(start, stop)
         return Done(
             {
@@ -1752,14 +1752,15 @@ STREAM_ATTRS_TIME = {
 
 def test_in_hindsight_the_offline_estimate_chooses_first_then_estimates_every_frame_as_that_hand(monkeypatch):
     """estimate_recording(hindsight=True): the choice (final: a short recording's as it stands) over the first
-    DECIDE_FRAMES frames as the estimator reads them, then every frame inside the hand's ``hand_known`` block for
-    that side and size; no choice (the hand given, the network alone): every frame as without hindsight."""
+    DECIDE_FRAMES frames as the estimator reads them, then every frame forward and every frame backward, each pass
+    in its own ``hand_known`` block for that side and size; no choice (the hand given): both passes as the hand
+    is, reset before each; the network alone: one pass forward; without hindsight: one pass, no choice asked."""
     import contextlib
 
     import maghand.live.offline as offline
 
-    asked, blocks = [], []
-    choice = {"value": chunked.Carried("left", 0.93, 0, 5)}
+    asked, blocks, resets = [], [], []
+    choice: dict[str, Any] = {"value": chunked.Carried("left", 0.93, 0, 5)}
 
     def choose(live, sequence, device_us, volts, final):
         asked.append((list(sequence), list(device_us), volts.shape, final))
@@ -1767,6 +1768,7 @@ def test_in_hindsight_the_offline_estimate_chooses_first_then_estimates_every_fr
 
     class Hand:
         inside = False
+        refined: Any = "a refined fit"
 
         @contextlib.contextmanager
         def hand_known(self, side, scale):
@@ -1775,13 +1777,16 @@ def test_in_hindsight_the_offline_estimate_chooses_first_then_estimates_every_fr
             yield
             Hand.inside = False
 
-    frames_inside: list = []
+        def reset(self):
+            resets.append(len(frames))
+
+    frames: list = []
 
     def estimator() -> Recorder:
-        live = Recorder()
+        live = Recorder(xs=np.zeros(2 * N), valid=np.ones(2 * N, bool))  # two passes' frames
         live.hands = [Hand()]  # type: ignore[attr-defined]
         original = live.estimate_frame
-        live.estimate_frame = lambda *a: (frames_inside.append(Hand.inside), original(*a))[1]  # type: ignore[method-assign]
+        live.estimate_frame = lambda *a: (frames.append((Hand.inside, a[0])), original(*a))[1]  # type: ignore[method-assign]
         return live
 
     monkeypatch.setattr(offline, "choose_hand", choose)
@@ -1789,13 +1794,18 @@ def test_in_hindsight_the_offline_estimate_chooses_first_then_estimates_every_fr
     rec = small_recording()
     out = offline.estimate_recording(rec, estimator(), hindsight=True)  # type: ignore[arg-type]
     assert asked == [(list(range(7, 11)), [round((3.0 + k / 120.0) * 1e6) for k in range(4)], (4, 1, 32), True)]
-    assert blocks == [("left", 0.93)] and frames_inside == [True] * N and len(out["pose"]) == N
-    choice["value"], asked[:], blocks[:], frames_inside[:] = None, [], [], []
+    assert blocks == [("left", 0.93)] * 2 and [inside for inside, _ in frames] == [True] * 2 * N
+    assert [seq for _, seq in frames] == 2 * list(range(7, 7 + N))  # backward: mirrored counters, still rising
+    assert len(out["pose"]) == N and out["backward_frames"] == 0  # equal residuals: the forward poses
+    choice["value"], asked[:], blocks[:], frames[:] = None, [], [], []
     offline.estimate_recording(rec, estimator(), hindsight=True)  # type: ignore[arg-type]
-    assert len(asked) == 1 and blocks == [] and frames_inside == [False] * N
-    asked[:], frames_inside[:] = [], []
+    assert len(asked) == 1 and blocks == [] and resets == [0, N] and len(frames) == 2 * N
+    Hand.refined, frames[:] = None, []
+    offline.estimate_recording(rec, estimator(), hindsight=True)  # type: ignore[arg-type]
+    assert len(frames) == N  # the network alone: forward only
+    asked[:], frames[:] = [], []
     offline.estimate_recording(rec, estimator())  # type: ignore[arg-type]
-    assert asked == [] and frames_inside == [False] * N  # the adapter's start: no choice asked
+    assert asked == [] and len(frames) == N  # the adapter's pass: no choice asked
 
 
 def test_a_hand_known_is_used_inside_its_block_and_the_choosing_estimator_comes_back_after():

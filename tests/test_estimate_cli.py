@@ -134,8 +134,8 @@ def test_the_adapter_and_estimate_give_the_same_poses_frame_by_frame(tmp_path):
     live = [json.loads(line) for line in lines.read_text().splitlines()]
     assert len(live) == 60
     offline = tmp_path / "offline.h5"
-    # --hand-choice live: the adapter's own start (the default chooses the hand's size first: a better start)
-    options = ("--runtime", "litert", "--lag", 3, "--hand-choice", "live")
+    # --as-live: the adapter's own pass (the default, in hindsight, chooses the hand first and runs backward too)
+    options = ("--runtime", "litert", "--lag", 3, "--as-live")
     result = estimate("--recording", record, "--out", offline, "--model", GENERAL, *options)
     assert result.returncode == 0, result.stderr
     out = recording.load(offline)

@@ -135,18 +135,17 @@ def test_refusals_name_the_problem(sessions, tmp_path, capsys, monkeypatch):
 
 @pytest.mark.slow
 def test_the_start_ups_side_and_size_carried_to_a_later_chunk_give_the_single_pass(tmp_path):
-    """Side and size unknown: chosen over the first frames (``--hand-choice hindsight``, the default: the single
-    pass and both chunks estimate that hand from their first frames; the adapter's start, ``live``, carries the
-    choice and the frame counter's phase to later chunks only: tests/test_edges_time.py), the second chunk after
-    600 frames of warm-up gives the single pass's poses within 1e-9 m and 1e-6 degrees (the refined fit's work
-    carried over frames, ``frame_calls``, is spread by what each frame's own fit leaves, so a restart's fit is not
-    the two passes' bit for bit until their tracks are)."""
+    """``--as-live``, side and size unknown: chosen over the first frames, carried with the frame counter's phase to
+    the second chunk, which after 600 frames of warm-up gives the sequential pass's poses within 1e-9 m and 1e-6
+    degrees (the refined fit's work carried over frames, ``frame_calls``, is spread by what each frame's own fit
+    leaves, so a restart's fit is not the two passes' bit for bit until their tracks are). In hindsight (the
+    default): the next test."""
     source = tmp_path / "long.h5"
     recording.save(Simulator().session("free", 2000, seed=11), source)
     spec = chunked.EstimatorSpec((COMMITTED / "general").resolve(), runtime="litert")
     carried = chunked.decide_hand(spec, source, 2000)
     assert carried is not None and carried.side == "right" and carried.hand_scale != 1.0
-    common = ["--model", GENERAL, "--runtime", "litert", "--workers", "1"]
+    common = ["--model", GENERAL, "--runtime", "litert", "--workers", "1", "--as-live"]
     assert main(["--recording", str(source), "--out", str(tmp_path / "single.h5"), *common]) == 0
     chunks = ["--chunk-frames", "1000", "--warmup-frames", "600"]
     assert main(["--recording", str(source), "--out", str(tmp_path / "chunks.h5"), *chunks, *common]) == 0
@@ -159,13 +158,14 @@ def test_the_start_ups_side_and_size_carried_to_a_later_chunk_give_the_single_pa
 
 
 @pytest.mark.slow
-def test_a_hand_chosen_in_hindsight_is_that_hand_from_the_first_frame_and_the_api_gives_the_same(tmp_path):
-    """A left hand 4 % small, its side and size not given, 200 frames: by default (``--hand-choice hindsight``) they
-    are chosen over the first frames first and every frame is estimated as that hand, the first 72 too, which the
-    adapter estimates while it still chooses (SIDE_FRAMES + 2 x SCALE_FRAMES); ``live`` gives the adapter's poses.
-    Measured here: palm median 0.75 -> 0.53 mm over the session, 1.26 -> 0.59 over the first 72 frames (over 18
-    sessions of 300 frames, docs/live-output.md: 1.56 -> 1.14). ``maghand.estimate`` gives the command's poses for
-    either choice; the output's attributes say which."""
+def test_in_hindsight_the_hand_is_known_from_the_first_frame_the_api_agrees_and_chunks_are_one_pass(tmp_path):
+    """A left hand 4 % small, its side and size not given, 200 frames. By default (in hindsight) they are chosen
+    over the first frames first and every frame is estimated as that hand, forward and backward, the first 72 too,
+    which the adapter estimates while it still chooses (SIDE_FRAMES + 2 x SCALE_FRAMES); ``--as-live`` gives the
+    adapter's poses. Measured here: palm median 0.75 -> 0.53 mm over the session, 1.26 -> 0.59 over the first 72
+    frames (over 18 sessions of 300 frames: docs/live-output.md). ``maghand.estimate`` gives the command's poses for
+    either; the output's attributes say which. In two chunks (60 frames of warm-up each way) the poses are the one
+    pass's within 1e-5 m and 0.1 degrees (measured 1.8e-6 m, 0.018 degrees on the second chunk's frames)."""
     from maghand.forward.hand import HandModel
     from maghand.live.api import estimate
     from maghand.sim.variation import scaled_hand
@@ -175,15 +175,21 @@ def test_a_hand_chosen_in_hindsight_is_that_hand_from_the_first_frame_and_the_ap
     recording.save(Simulator(hand=hand).session("paper", 200, seed=605), source)
     truth = recording.load(source).pose_true
     common = ["--recording", str(source), "--model", GENERAL, "--runtime", "litert", "--workers", "1"]
-    palm = {}
-    for choice in ("hindsight", "live"):
-        out = tmp_path / f"{choice}.h5"
-        assert main([*common, "--out", str(out), "--hand-choice", choice]) == 0
+    palm, poses = {}, {}
+    for hindsight, options in ((True, []), (False, ["--as-live"])):
+        out = tmp_path / f"{hindsight}.h5"
+        assert main([*common, "--out", str(out), *options]) == 0
         rec = recording.load(out)
-        assert rec.attrs["hand_choice"] == choice and rec.attrs["hand"] == "left"
-        poses = rec.extras["estimate"]
-        palm[choice] = np.linalg.norm(poses[:, :3] - truth[:, :3], axis=1)
-        api = estimate(source, GENERAL, runtime="litert", hindsight=choice == "hindsight")
-        np.testing.assert_allclose(api.pose, poses, rtol=0, atol=1e-9)
-    assert np.median(palm["hindsight"]) < 0.85 * np.median(palm["live"])
-    assert np.median(palm["hindsight"][:72]) < 0.7 * np.median(palm["live"][:72])
+        assert rec.attrs["hindsight"] == hindsight and rec.attrs["hand"] == "left"
+        poses[hindsight] = rec.extras["estimate"]
+        palm[hindsight] = np.linalg.norm(poses[hindsight][:, :3] - truth[:, :3], axis=1)
+        api = estimate(source, GENERAL, runtime="litert", hindsight=hindsight)
+        np.testing.assert_allclose(api.pose, poses[hindsight], rtol=0, atol=1e-9)
+    assert np.median(palm[True]) < 0.85 * np.median(palm[False])
+    assert np.median(palm[True][:72]) < 0.7 * np.median(palm[False][:72])
+    chunks = tmp_path / "chunks.h5"
+    assert main([*common, "--out", str(chunks), "--chunk-frames", "100", "--warmup-frames", "60"]) == 0
+    rec = recording.load(chunks)
+    assert rec.attrs["chunks"] == 2 and rec.attrs["chunk_seam_position_m"] <= 1e-5
+    difference = np.abs(rec.extras["estimate"] - poses[True])
+    assert difference[:, :3].max() <= 1e-5 and difference[:, 7:].max() <= 0.1

@@ -81,8 +81,9 @@ def test_emulate_record_estimate_export_view(tmp_path):
     check_device_timing(mocap.nframes, mocap.frame_time, device)
     estimated = tmp_path / "estimated.h5"
     result = maghand(
-        "estimate", "--recording", live, "--out", estimated, "--model", GENERAL, "--runtime", "litert", "--lag", LAG
-    )
+        "estimate", "--recording", live, "--out", estimated, "--model", GENERAL, "--runtime", "litert", "--lag", LAG,
+        "--as-live",  # the adapter's poses (the default, in hindsight, gives better ones where it can)
+    )  # fmt: skip
     assert result.returncode == 0, result.stderr
     est = recording.load(estimated)
     assert est.n_frames == FRAMES and est.attrs["hand"] == rec.attrs["hand"]

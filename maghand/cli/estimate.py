@@ -6,9 +6,10 @@
 
 Every frame goes through maghand.live.estimate.LiveEstimator.estimate_frame, as a frame from the serial port
 would (device correction, 6-frame window with the recorded sequence numbers, network, refined fit), so the
-poses equal what the adapter emitted for the same frames (with ``--hand-choice live``; by default, where the
-hand's side or size is not given, they are chosen over the recording's first frames first and every frame is
-estimated as that hand: the adapter estimates its first seconds while it still chooses). Writes a recording in the documented format
+poses equal what the adapter emitted for the same frames (with ``--as-live``; by default, in hindsight, a hand
+whose side or size is not given is chosen over the recording's first frames first, every frame estimated as that
+hand, forward and then backward in time, and each frame's better-explained pose kept: maghand.live.hindsight; the
+adapter chooses while it estimates and sees no frame after a pose). Writes a recording in the documented format
 (docs/recording-format.md) whose ``pose`` is the estimate (NaN where it is not valid) and ``valid`` the
 estimate's validity; ``extras/estimate`` holds every frame's estimate, ``extras/residual`` the fit's reduced
 chi-square, ``extras/position_std_m`` the palm position's standard deviation (m), and ``extras/input_pose`` /
@@ -74,12 +75,11 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     model_options(parser, two_hands=False)  # the adapter's own declarations: one default each
     estimator_options(parser)
     parser.add_argument(
-        "--hand-choice",
-        choices=("hindsight", "live"),
-        default="hindsight",
-        help="refined, the hand's side or size not given: hindsight (default) chooses them over the recording's "
-        "first frames first and estimates every frame as that hand; live estimates as the adapter does, choosing "
-        "while it estimates (its first seconds from the hypotheses)",
+        "--as-live",
+        action="store_true",
+        help="refined: the adapter's poses exactly (one pass forward, a hand whose side or size is not given chosen "
+        "while it estimates); by default the hand is chosen over the first frames first and the recording estimated "
+        "forward and backward as that hand, each frame's better-explained pose kept",
     )
     parser.add_argument("--overwrite", action="store_true", help="replace existing outputs (never an input)")
     scale = parser.add_argument_group("many and long recordings (maghand.live.chunked)")
@@ -269,7 +269,7 @@ def main(argv=None, prog: str | None = None) -> int:
                 args.warmup_frames,
                 args.lag > 0,
                 args.lag,
-                args.hand_choice == "hindsight",
+                not args.as_live,
             )
             pending.append((path, out_path, job))
         for *_, job in pending:  # every recording's first chunk and start-up choice submitted: the others
@@ -300,7 +300,7 @@ def write(out: dict, args: argparse.Namespace, source: Path, path: Path, hand: s
         "estimated_from": str(source),
         "model": str(args.model),
         "lag_frames": int(args.lag),
-        "hand_choice": args.hand_choice,
+        "hindsight": not args.as_live,
         "chunks": int(out["chunks"]),
     }
     if out["chunks"] > 1:  # the measured difference from one pass on the seams (maghand.live.chunked)

@@ -121,9 +121,9 @@ class Tracker:
     def estimate(self, recording: Recording | str | Path, lag: int = 0, hindsight: bool = True) -> Estimate:
         """Every frame of a recording (or its path), from a fresh window; ``lag``: refined, the tracking filter's
         fixed-lag smoothing over the lag frames after each (maghand.live.lag); ``hindsight``: refined, a hand whose
-        side or size is not given chosen over the first frames first and estimated as that hand from the first
-        frame (``maghand estimate --hand-choice hindsight``, the default; False: as the adapter, choosing while it
-        estimates)."""
+        side or size is not given chosen over the first frames first, the recording estimated as that hand forward
+        and backward in time and each frame's better-explained pose kept (maghand.live.hindsight; ``maghand
+        estimate``'s default); False: the adapter's poses (``--as-live``)."""
         from maghand.live.offline import estimate_recording
 
         if lag < 0:

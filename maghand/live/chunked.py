@@ -17,7 +17,10 @@ the next chunk on those frames, where the previous chunk continues the sequentia
 poses are those of the sequential pass. A sequence gap longer than the window bridges restarts the sequential
 pass's choices; a chunk carries the start's instead. With ``--lag N`` each chunk applies the fixed lag itself
 (maghand.live.lag, with the tracking filter's states, which never leave the worker), over at least N frames
-before and after its own.
+before and after its own. In hindsight (``maghand estimate``'s default, :class:`ChunkedJob`) the choice is made
+first and every chunk estimated for that hand from its warm-up, then backward from ``warmup`` frames past its end
+(maghand.live.hindsight): measured, two chunks of 100 frames with 60 of warm-up each way within 1.8e-6 m and
+0.018 degrees of the single pass.
 
 Work is submitted through anything with the futures API's ``submit`` (a concurrent.futures executor or a
 dask.distributed Client); each worker process builds its estimator (loads the model) once.
@@ -34,6 +37,7 @@ from typing import Any
 
 import numpy as np
 
+from maghand.live import hindsight as hindsight_pass
 from maghand.live.estimate import LiveEstimator
 from maghand.live.lag import FixedLag
 from maghand.live.settings import FieldCheck
@@ -229,17 +233,41 @@ def estimate_span(
     records: bool = True,
     lag: int = 0,
     hindsight: bool = False,
+    backward_stop: int | None = None,
+    n_frames: int | None = None,
 ) -> dict[str, Any]:
     """Estimates of frames [start, stop) of a recording, the frames from ``first`` estimated before and dropped;
     from the recording's start as the sequential pass, else with the start's choices ``carried`` (with
     ``hindsight``, from the start too: the side and size known from the first frame); ``records`` and ``lag`` as
-    :func:`run_frames`."""
+    :func:`run_frames`. With ``hindsight`` and the refined estimator, the frames are estimated backward too, from
+    ``backward_stop`` (the frames after ``stop`` its warm-up; default the recording's end) of the ``n_frames``, and
+    each frame's better-explained pose kept (maghand.live.hindsight)."""
     known = first > 0 or (hindsight and carried is not None)
     live = _worker_estimator(spec, carried if known else None)
     refined = live.hands[0].refined
     if known and refined is not None and not hasattr(refined, "hypotheses"):  # one side and size: its counter
         refined.frame_count = first + (carried.counter_offset if carried is not None else 0)  # as the sequential pass's
-    return run_frames(live, *read_frames(path, first, stop), keep_from=start - first, records=records, lag=lag)
+    forward = run_frames(live, *read_frames(path, first, stop), keep_from=start - first, records=records, lag=lag)
+    if not hindsight or refined is None:
+        return forward
+    n = recording_frames(path) if n_frames is None else n_frames
+    end = n if backward_stop is None else backward_stop
+    live = _worker_estimator(spec, carried)  # every tracker as new
+    refined = live.hands[0].refined
+    if refined is not None and not hasattr(refined, "hypotheses"):  # the counter as from the recording's end
+        refined.frame_count = n - end
+    frames = hindsight_pass.reversed_frames(*read_frames(path, start, end))
+    backward = run_frames(live, *frames, keep_from=end - stop, records=records, lag=lag)
+    return hindsight_pass.merge(forward, hindsight_pass.in_time_order(backward))
+
+
+def recording_frames(path: Path) -> int:
+    """The frames of a recording that maghand.io.recording.load accepted (its voltages' length)."""
+    from maghand.io.hdf5 import open_contained
+    from maghand.io.recording import RecordingError
+
+    with open_contained(path, RecordingError, "recording file", swmr=True) as (f, _):
+        return int(f["voltages"].shape[0])
 
 
 @dataclass(frozen=True)
@@ -271,10 +299,10 @@ class ChunkedJob:
     launched choose in parallel.
 
     With ``hindsight`` the choice is made first (on the recording's first frames, a short recording's as it
-    stands at its end) and every chunk, the first too, is estimated for that side and size from its first frame:
-    the poses of one pass that knew the hand from the start, not the adapter's, whose first seconds are
-    estimated while it still chooses (measured on 300-frame sessions: a hand 8 % small, palm 1.24 -> 0.96 mm
-    and 3.3 -> 0 % of frames lost; docs/live-output.md)."""
+    stands at its end) and every chunk, the first too, is estimated for that side and size from its first frame,
+    then backward from ``warmup`` frames past its end (the recording's end for the last), each frame's
+    better-explained pose kept (maghand.live.hindsight): not the adapter's poses, whose first seconds are
+    estimated while it still chooses and which see no frame after a pose (docs/live-output.md)."""
 
     def __init__(
         self,
@@ -289,7 +317,7 @@ class ChunkedJob:
         hindsight: bool = False,
     ):
         self.submit, self.spec, self.path, self.records, self.lag = submit, spec, path, records, lag
-        self.hindsight = hindsight
+        self.hindsight, self.n, self.warmup = hindsight, n, max(warmup, lag)
         # the lag's frames before and after a chunk estimated with it
         self.chunks = plan_chunks(n, chunk_frames, max(warmup, lag), max(SEAM_FRAMES, lag))
         if hindsight:  # the choice first, every chunk after it
@@ -308,8 +336,9 @@ class ChunkedJob:
             # instead (chunks far shorter than CHUNK_FRAMES): its frames would not see the single pass's sizes
             late = not self.hindsight and carried is not None and c.first < carried.settled_at
             first = 0 if late else c.first
+            backward_stop = min(c.end + self.warmup, self.n)  # the backward pass's warm-up: the frames after
             args = (self.spec, self.path, first, c.start, c.end, carried, self.records, self.lag, self.hindsight)
-            self.futures.append(self.submit(estimate_span, *args))
+            self.futures.append(self.submit(estimate_span, *args, backward_stop, self.n))
 
     def assemble(self) -> dict[str, Any]:
         self.launch()

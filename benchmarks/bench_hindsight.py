@@ -1,14 +1,15 @@
-"""The offline estimate's start: the hand's side and size chosen in hindsight against the adapter's own start.
+"""The offline estimate in hindsight against the adapter's pass: the hand chosen first, forward and backward.
 
-    python benchmarks/bench_hand_choice.py [--model models/general] [--frames 300] [--seeds 600 618]
+    python benchmarks/bench_hindsight.py [--model models/general] [--frames 300] [--seeds 600 618]
 
 Simulates one session per seed that no test uses (the protocol free, general or paper by the seed, both sides,
 a hand 0.92-1.08 of the default and an entry edge drawn from the seed), estimates it with ``maghand.estimate``
-twice, ``hindsight=False`` (the adapter's start: the first seconds estimated while side and size are chosen) and
-``hindsight=True`` (``maghand estimate``'s default: chosen over the first frames first, then every frame as that
-hand), and prints per session and as medians over sessions the palm position's median error (mm) over the first
-100 frames and over the session, the finger angles' (degrees) and the share of frames whose palm is more than
-10 mm off (lost, %).
+twice, ``hindsight=False`` (the adapter's pass, ``maghand estimate --as-live``: the first seconds estimated while
+side and size are chosen, no frame after a pose seen) and ``hindsight=True`` (``maghand estimate``'s default: the
+hand chosen over the first frames first, the recording estimated as that hand forward and backward, each frame's
+better-explained pose kept: maghand.live.hindsight), and prints per session and as medians over sessions the palm
+position's median error (mm) over the first 100 frames and over the session, the finger angles' (degrees) and the
+share of frames whose palm is more than 10 mm off (lost, %), and the mean share lost.
 """
 
 from __future__ import annotations
@@ -74,6 +75,10 @@ def main(argv=None) -> int:
         "median over sessions   live: {:6.2f} {:6.2f} {:6.2f} {:5.1f}   hindsight: {:6.2f} {:6.2f} {:6.2f} {:5.1f}".format(
             *medians
         )
+    )
+    means = np.mean(rows, axis=0)
+    print(
+        f"mean lost %: live {means[3]:.2f}, hindsight {means[7]:.2f}; worst: {max(r[3] for r in rows):.1f}, {max(r[7] for r in rows):.1f}"
     )
     better = sum(r[5] < r[1] for r in rows)
     print(f"hindsight's session palm median lower on {better} of {len(rows)} sessions")
