@@ -84,13 +84,19 @@ def draw_unit(rng: np.random.Generator, sigma_v: float) -> tuple[DeviceProfile, 
     return unit, scale
 
 
+#: Whether the held-out sessions are estimated in hindsight, as ``maghand estimate`` does by default (main's
+#: ``--as-live`` clears it: the adapter's pass, as the figures before hindsight were measured).
+HINDSIGHT = {"on": True}
+
+
 def estimate(rec, run: Path, estimator: str, profile_path: Path | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Poses (N, 32), validity and residuals of a recording, frame by frame through the live estimator."""
+    """Poses (N, 32), validity and residuals of a recording, as ``maghand estimate --device`` gives them (in
+    hindsight unless ``--as-live``: maghand.live.hindsight)."""
     from maghand.live.offline import estimate_recording
     from maghand.live.estimate import LiveEstimator
 
     live = LiveEstimator({"right": run}, device=profile_path, runtime="litert", estimator=estimator)
-    out = estimate_recording(rec, live)
+    out = estimate_recording(rec, live, hindsight=HINDSIGHT["on"] and estimator == "refined")
     return out["pose"], out["valid"], out["residual"]
 
 
@@ -381,7 +387,13 @@ def readme(report: dict) -> str:
         f"unlabelled {PROTOCOL_WORDS[report.get('calibration_protocol', 'free')]} (`maghand calibrate` without "
         "truth) and, for comparison, from 60 s with ground "
         f"truth; then a held-out free-motion session of {report['held_out_frames']} frames of the same unit and "
-        "hand estimated as the adapter does. Medians over units of the per-session medians, against the exact "
+        "hand estimated as "
+        + (
+            "`maghand estimate` does by default (in hindsight: the hand chosen first, forward and backward)"
+            if report.get("held_out_estimate") == "hindsight"
+            else "the adapter does"
+        )
+        + ". Medians over units of the per-session medians, against the exact "
         "pose; ×nominal = the condition over the same hand on the nominal unit (the worst unit's own ratio after "
         "the slash).",
         "",
@@ -540,6 +552,11 @@ def main(argv=None) -> int:
     )
     parser.add_argument("--adaptation-seconds", type=positive_float, default=120.0)
     parser.add_argument(
+        "--as-live",
+        action="store_true",
+        help="estimate the held-out sessions as the adapter does (maghand estimate --as-live), not in hindsight",
+    )
+    parser.add_argument(
         "--adapt-config",
         type=Path,
         default=Path("configs/adapt.yaml"),
@@ -548,6 +565,7 @@ def main(argv=None) -> int:
     logs.add_arguments(parser)
     args = parser.parse_args(argv)
     logs.configure(args.verbose, args.quiet, None)
+    HINDSIGHT["on"] = not args.as_live
     from maghand.config import load_config
 
     config = load_config()
@@ -561,6 +579,7 @@ def main(argv=None) -> int:
                 "durations_s": list(args.durations),
                 "held_out_frames": args.held_out_frames,
                 "calibration_protocol": args.calibration_protocol,
+                "held_out_estimate": "as live" if args.as_live else "hindsight",
                 "seed": args.seed,
                 "run": str(args.run),
                 "units": units,

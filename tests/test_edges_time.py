@@ -598,6 +598,9 @@ def test_in_hindsight_the_choice_comes_first_and_every_chunk_is_that_hand_from_i
         job.assemble()
         spans = [args for name, args in calls if name == "estimate_span"]
         assert [(a[2], a[3], a[5]) for a in spans] == expected and all(a[8] is True for a in spans)
+        # backward from warm-up frames past each chunk's end (SEAM_FRAMES past its own), the last from the end
+        ends = [min(a[3] + 100 + chunked.SEAM_FRAMES, n) for a in spans]
+        assert [a[9:] for a in spans] == [(min(end + 50, n), n) for end in ends]
     calls = []
     chunked.ChunkedJob(
         fake_submit(calls, None), NO_SPEC, "r.h5", 250, chunk_frames=100, warmup=50, hindsight=True
@@ -1786,16 +1789,18 @@ def test_in_hindsight_the_offline_estimate_chooses_first_then_estimates_every_fr
         live = Recorder(xs=np.zeros(2 * N), valid=np.ones(2 * N, bool))  # two passes' frames
         live.hands = [Hand()]  # type: ignore[attr-defined]
         original = live.estimate_frame
-        live.estimate_frame = lambda *a: (frames.append((Hand.inside, a[0])), original(*a))[1]  # type: ignore[method-assign]
+        live.estimate_frame = lambda *a: (frames.append((Hand.inside, a[0], float(a[2][0, 0]))), original(*a))[1]  # type: ignore[method-assign]
         return live
 
     monkeypatch.setattr(offline, "choose_hand", choose)
     monkeypatch.setattr(offline, "DECIDE_FRAMES", 4)
     rec = small_recording()
+    rec.voltages = np.arange(N, dtype=float)[:, None, None] * np.ones((N, 1, 32))  # frame k's voltages k
     out = offline.estimate_recording(rec, estimator(), hindsight=True)  # type: ignore[arg-type]
     assert asked == [(list(range(7, 11)), [round((3.0 + k / 120.0) * 1e6) for k in range(4)], (4, 1, 32), True)]
-    assert blocks == [("left", 0.93)] * 2 and [inside for inside, _ in frames] == [True] * 2 * N
-    assert [seq for _, seq in frames] == 2 * list(range(7, 7 + N))  # backward: mirrored counters, still rising
+    assert blocks == [("left", 0.93)] * 2 and [inside for inside, _, _ in frames] == [True] * 2 * N
+    assert [seq for _, seq, _ in frames] == 2 * list(range(7, 7 + N))  # backward: mirrored counters, still rising
+    assert [v for _, _, v in frames] == list(range(N)) + list(range(N))[::-1]  # the frames forward, then backward
     assert len(out["pose"]) == N and out["backward_frames"] == 0  # equal residuals: the forward poses
     choice["value"], asked[:], blocks[:], frames[:] = None, [], [], []
     offline.estimate_recording(rec, estimator(), hindsight=True)  # type: ignore[arg-type]
