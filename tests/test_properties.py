@@ -49,6 +49,7 @@ flips = st.lists(st.tuples(st.floats(0, 1, exclude_max=True), st.integers(1, 255
 
 @FEW
 @given(flips)
+@example(changes=[(0.8315683686431666, 128)])  # a member's name no longer UTF-8: h5py's walk raised SystemError
 def test_a_byte_flipped_recording_loads_valid_or_is_a_recording_error(changes):
     data = bytearray(recording_bytes())
     for where, mask in changes:

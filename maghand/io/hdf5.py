@@ -22,7 +22,9 @@ import h5py
 from maghand.errors import MaghandError
 
 #: What h5py raises on a damaged or crafted file (UnicodeDecodeError is a ValueError).
-H5PY_ERRORS = (OSError, RuntimeError, KeyError, ValueError, TypeError, AttributeError)
+#: What h5py raises on a damaged file. SystemError: a member name that is not UTF-8 (a flipped byte) fails to decode
+#: inside h5py's link walk, and its Cython lock reports that UnicodeDecodeError as a SystemError.
+H5PY_ERRORS = (OSError, RuntimeError, KeyError, ValueError, TypeError, AttributeError, SystemError)
 
 
 class HDF5Error(MaghandError, ValueError):
