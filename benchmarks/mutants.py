@@ -811,8 +811,8 @@ MUTANTS = (
     Mutant(
         "chunked: a warm-up inside the size's refinement judged by its chunk's start, not its first frame",
         "maghand/live/chunked.py",
-        "first = 0 if carried is not None and c.first < carried.settled_at else c.first",
-        "first = 0 if carried is not None and c.start < carried.settled_at else c.first",
+        "late = not self.hindsight and carried is not None and c.first < carried.settled_at",
+        "late = not self.hindsight and carried is not None and c.start < carried.settled_at",
         ("tests/test_edges_time.py",),
     ),
     Mutant(
@@ -2281,8 +2281,8 @@ MUTANTS = (
     Mutant(
         "api: estimate() ignores the recording's hand",
         "maghand/live/api.py",
-        'return Tracker(model, estimator, hand or rec.attrs.get("hand"), **options).estimate(rec, lag)',
-        "return Tracker(model, estimator, hand, **options).estimate(rec, lag)",
+        'return Tracker(model, estimator, hand or rec.attrs.get("hand"), **options).estimate(rec, lag, hindsight)',
+        "return Tracker(model, estimator, hand, **options).estimate(rec, lag, hindsight)",
         ("tests/test_api.py", "tests/test_edges_live.py"),
     ),
     Mutant(
@@ -2635,15 +2635,15 @@ MUTANTS = (
     Mutant(
         "chunk backward: its warm-up frames after the chunk kept instead of dropped",
         "maghand/live/chunked.py",
-        "backward = run_frames(live, *frames, keep_from=end - stop, records=records, lag=lag)",
-        "backward = run_frames(live, *frames, keep_from=0, records=records, lag=lag)",
+        "passed = run_frames(live, *frames, keep_from=backward_stop - stop, records=records, lag=lag)",
+        "passed = run_frames(live, *frames, keep_from=0, records=records, lag=lag)",
         ("tests/test_hindsight.py",),
     ),
     Mutant(
         "chunk backward: the counter's phase from the chunk's end instead of the recording's",
         "maghand/live/chunked.py",
-        "        refined.frame_count = n - end",
-        "        refined.frame_count = end",
+        "        refined.frame_count = n_frames - backward_stop",
+        "        refined.frame_count = backward_stop",
         ("tests/test_hindsight.py",),
     ),
     Mutant(
