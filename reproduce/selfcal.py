@@ -84,19 +84,16 @@ def draw_unit(rng: np.random.Generator, sigma_v: float) -> tuple[DeviceProfile, 
     return unit, scale
 
 
-#: Whether the held-out sessions are estimated in hindsight, as ``maghand estimate`` does by default (main's
-#: ``--as-live`` clears it: the adapter's pass, as the figures before hindsight were measured).
-HINDSIGHT = {"on": True}
-
-
-def estimate(rec, run: Path, estimator: str, profile_path: Path | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def estimate(
+    rec, run: Path, estimator: str, profile_path: Path | None, hindsight: bool
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Poses (N, 32), validity and residuals of a recording, as ``maghand estimate --device`` gives them (in
-    hindsight unless ``--as-live``: maghand.live.hindsight)."""
+    ``hindsight``, its default: maghand.live.hindsight; else as the adapter, ``--as-live``)."""
     from maghand.live.offline import estimate_recording
     from maghand.live.estimate import LiveEstimator
 
     live = LiveEstimator({"right": run}, device=profile_path, runtime="litert", estimator=estimator)
-    out = estimate_recording(rec, live, hindsight=HINDSIGHT["on"] and estimator == "refined")
+    out = estimate_recording(rec, live, hindsight=hindsight and estimator == "refined")
     return out["pose"], out["valid"], out["residual"]
 
 
@@ -163,7 +160,7 @@ def one_unit(index: int, args, config, run: Path) -> dict:
         for name, (rec, path) in conditions.items():
             entry["conditions"][name] = {}
             for estimator in ESTIMATORS:
-                pose, valid, residual = estimate(rec, run, estimator, path)
+                pose, valid, residual = estimate(rec, run, estimator, path, not args.as_live)
                 result = scores(np.where(valid[:, None], pose, np.nan), rec.pose_true) | {
                     "valid_fraction": float(valid.mean())
                 }
@@ -177,16 +174,16 @@ def one_unit(index: int, args, config, run: Path) -> dict:
                 f"{100 * entry['conditions'][name]['refined']['false_alarms']:.1f} %"
             )
         longest = f"without truth, {max(args.durations):g} s"
-        entry["detection"] = detection(unit_sim, args.held_out_frames, held_seed, run, profiles[longest]) | {
-            "profile": longest
-        }
+        entry["detection"] = detection(
+            unit_sim, args.held_out_frames, held_seed, run, profiles[longest], not args.as_live
+        ) | {"profile": longest}
         log.info(f"[unit {index}] detection: {entry['detection']}")
     return entry
 
 
-def detection(unit_sim, frames: int, seed: int, run: Path, profile_path: Path) -> dict:
+def detection(unit_sim, frames: int, seed: int, run: Path, profile_path: Path, hindsight: bool) -> dict:
     """The distortion flag on a held-out session of the unit (``unit_sim``: its device and hand) holding the
-    DISTORTING object, estimated with the calibrated profile: the failed frames (refined palm off by more than
+    DISTORTING object, estimated with the calibrated profile (in ``hindsight`` or not, as :func:`estimate`): the failed frames (refined palm off by more than
     FAILED_PALM_M) and the share of them flagged, and the share of all frames flagged."""
     from dataclasses import replace
 
@@ -199,7 +196,7 @@ def detection(unit_sim, frames: int, seed: int, run: Path, profile_path: Path) -
     holding = Simulator(replace(unit_sim.config, objects=(held_sphere(radius, metal),)))
     holding.device, holding.hand = unit_sim.device, unit_sim.hand
     rec = holding.session("free", frames, seed=seed)
-    pose, valid, residual = estimate(rec, run, "refined", profile_path)
+    pose, valid, residual = estimate(rec, run, "refined", profile_path, hindsight)
     flagged = ~(residual <= DISTORTION_THRESHOLD)  # a frame with no residual (no fit) counts as flagged
     rows = np.all(np.isfinite(pose), axis=1)
     palm = np.full(len(pose), np.inf)  # a frame with no pose has failed
@@ -565,7 +562,6 @@ def main(argv=None) -> int:
     logs.add_arguments(parser)
     args = parser.parse_args(argv)
     logs.configure(args.verbose, args.quiet, None)
-    HINDSIGHT["on"] = not args.as_live
     from maghand.config import load_config
 
     config = load_config()

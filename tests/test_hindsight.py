@@ -128,3 +128,9 @@ def test_a_chunk_in_hindsight_runs_backward_from_its_warm_up_after_and_keeps_the
     assert [c[2] for c in live.calls] == [1, 2, 3, 4, 5] and "backward_frames" not in out  # no hindsight: forward
     with pytest.raises(StopIteration):
         next(passes)
+    passes = iter(["forward"])
+    span = (None, path, 1, 3, 6, chunked.Carried("right", 1.0, 0), True, 0, True)
+    for stops in ((None, N), (8, None), (5, N)):  # no backward stop, no length, a stop before the span's end
+        with pytest.raises(ValueError, match="backward_stop >= stop"):
+            chunked.estimate_span(*span, *stops)  # type: ignore[arg-type]
+        passes = iter(["forward"])

@@ -240,34 +240,30 @@ def estimate_span(
     from the recording's start as the sequential pass, else with the start's choices ``carried`` (with
     ``hindsight``, from the start too: the side and size known from the first frame); ``records`` and ``lag`` as
     :func:`run_frames`. With ``hindsight`` and the refined estimator, the frames are estimated backward too, from
-    ``backward_stop`` (the frames after ``stop`` its warm-up; default the recording's end) of the ``n_frames``, and
-    each frame's better-explained pose kept (maghand.live.hindsight)."""
+    ``backward_stop`` (the frames after ``stop`` its warm-up) of the recording's ``n_frames`` (both needed then:
+    :class:`ChunkedJob` gives them), and each frame's better-explained pose kept (maghand.live.hindsight)."""
     known = first > 0 or (hindsight and carried is not None)
     live = _worker_estimator(spec, carried if known else None)
     refined = live.hands[0].refined
     if known and refined is not None and not hasattr(refined, "hypotheses"):  # one side and size: its counter
         refined.frame_count = first + (carried.counter_offset if carried is not None else 0)  # as the sequential pass's
-    forward = run_frames(live, *read_frames(path, first, stop), keep_from=start - first, records=records, lag=lag)
-    if not hindsight or refined is None:
-        return forward
-    n = recording_frames(path) if n_frames is None else n_frames
-    end = n if backward_stop is None else backward_stop
+    if not (hindsight and refined is not None):
+        return run_frames(live, *read_frames(path, first, stop), keep_from=start - first, records=records, lag=lag)
+    if backward_stop is None or n_frames is None or backward_stop < stop:
+        raise ValueError("a span estimated in hindsight needs the recording's n_frames and a backward_stop >= stop")
+    sequence, device_us, volts = read_frames(path, first, backward_stop)  # once for both passes
+    ahead = slice(0, stop - first)
+    forward = run_frames(
+        live, sequence[ahead], device_us[ahead], volts[ahead], keep_from=start - first, records=records, lag=lag
+    )
     live = _worker_estimator(spec, carried)  # every tracker as new
     refined = live.hands[0].refined
     if refined is not None and not hasattr(refined, "hypotheses"):  # the counter as from the recording's end
-        refined.frame_count = n - end
-    frames = hindsight_pass.reversed_frames(*read_frames(path, start, end))
-    backward = run_frames(live, *frames, keep_from=end - stop, records=records, lag=lag)
-    return hindsight_pass.merge(forward, hindsight_pass.in_time_order(backward))
-
-
-def recording_frames(path: Path) -> int:
-    """The frames of a recording that maghand.io.recording.load accepted (its voltages' length)."""
-    from maghand.io.hdf5 import open_contained
-    from maghand.io.recording import RecordingError
-
-    with open_contained(path, RecordingError, "recording file", swmr=True) as (f, _):
-        return int(f["voltages"].shape[0])
+        refined.frame_count = n_frames - backward_stop
+    behind = slice(start - first, backward_stop - first)
+    frames = hindsight_pass.reversed_frames(sequence[behind], device_us[behind], volts[behind])
+    passed = run_frames(live, *frames, keep_from=backward_stop - stop, records=records, lag=lag)
+    return hindsight_pass.merge(forward, hindsight_pass.in_time_order(passed))
 
 
 @dataclass(frozen=True)
