@@ -700,3 +700,127 @@ def test_a_leap_frame_that_is_not_one_is_refused_and_a_non_finite_hand_is_no_han
         encode_frame(1, 0, "right", True, "leapc", palm=np.array([0.0, 0.0, 0.0, 1.0]))
     with pytest.raises(ValueError, match="expected 25 Unity angles"):
         finger_angles_from_unity(np.zeros((2, 24)))
+
+
+def _leapc_datagrams(n: int, side: str = "right"):
+    """``n`` LeapC-format datagrams of the paper session's first seconds and their true finger angles (N, 25)."""
+    from maghand.forward.hand import HandModel
+    from maghand.record import leap
+    from maghand.record.world import World
+
+    pose = World("paper", 10.0, 3).pose(np.linspace(0.0, 9.0, n))
+    palm, bones = leap.bones_from_pose(pose, HandModel(side))
+    return [
+        leap.encode_frame(k, 1000 * k, side, True, "leapc", palm=palm[k], bones=bones[k]) for k in range(n)
+    ], pose[:, 7:]
+
+
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_leap_frames_decoded_together_are_each_frame_decoded_alone_and_a_bad_one_spoils_no_other(side):
+    """decode_frames converts the bones of many frames in one call: the same frames as decode_frame one by one,
+    the simulated hand's own angles, and a malformed datagram (bad JSON, a zero or NaN quaternion, the wrong shape)
+    is None and counted while the frames beside it keep their angles."""
+    import json
+
+    from maghand.forward.hand import HandModel
+    from maghand.record.leap import decode_frame, decode_frames
+
+    hand = HandModel(side)
+    good, truth = _leapc_datagrams(6, side)
+    message = json.loads(good[1])
+    zero = json.loads(good[1])
+    zero["hands"][0]["digits"][2]["bones"][1]["rotation"] = [0.0, 0.0, 0.0, 0.0]
+    nan_palm = json.loads(good[1])
+    nan_palm["hands"][0]["palm"]["orientation"] = [float("nan"), 0.0, 0.0, 1.0]
+    short_palm = {**message, "hands": [{**message["hands"][0], "palm": {"orientation": [0.0, 0.0, 1.0]}}]}
+    unity = {"timestamp": 7, "hands": [{"type": side, "local_euler_deg": [10.0] * 25}]}
+    other_hand = {"timestamp": 8, "hands": []}
+    items = [good[0], b"{not json", zero, good[2], nan_palm, unity, short_palm, other_hand, good[3]]
+    frames, malformed = decode_frames(items, hand)
+    assert malformed == 4 and [f is None for f in frames] == [False, True, True, False, True, False, True, False, False]
+    for k, item in enumerate(items):
+        if frames[k] is None:
+            with pytest.raises(ValueError):
+                decode_frame(item, hand)
+            continue
+        alone = decode_frame(item, hand)
+        assert (frames[k].tracked, frames[k].device_time_s) == (alone.tracked, alone.device_time_s)
+        if alone.tracked:
+            np.testing.assert_array_equal(frames[k].finger_angles_deg, alone.finger_angles_deg)
+    for k, j in ((0, 0), (3, 2), (8, 3)):
+        np.testing.assert_allclose(frames[k].finger_angles_deg, truth[j], atol=1e-3)  # quaternions sent to 7 digits
+    assert not frames[7].tracked and frames[7].finger_angles_deg is None
+    assert decode_frames([], hand) == ([], 0)
+
+
+def test_the_emulated_leap_source_hands_a_backlog_on_in_parts_with_each_datagrams_arrival():
+    """A backlog of 300 datagrams (a reader that fell behind) comes out MAX_READ at a time, in order, each
+    frame stamped with its kernel arrival (not the read's time), a malformed one counted and skipped."""
+    import socket
+    import time
+
+    from maghand.forward.hand import HandModel
+    from maghand.record.leap import MAX_READ, EmulatedLeapSource
+
+    source = EmulatedLeapSource(0, HandModel("right"))
+    try:
+        good, _ = _leapc_datagrams(300)
+        sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sent_at = time.monotonic()
+        for k, data in enumerate(good):
+            sender.sendto(b"[1, 2" if k == 10 else data, ("127.0.0.1", source.port))
+        sender.close()
+        time.sleep(0.3)
+        first = source.read(0.5)
+        read_at = time.monotonic()
+        rest = source.read(0.5)
+        assert len(first) == MAX_READ - 1 and len(rest) == 300 - MAX_READ  # the malformed one among the first
+        ids = [f.frame_id for f in first + rest]
+        assert ids == [k for k in range(300) if k != 10]
+        arrivals = np.array([f.arrival_s for f in first])
+        assert np.all(arrivals >= sent_at - 0.01) and np.all(arrivals < read_at - 0.2)  # sent, not read, times
+        assert source.counters == {"frames": 299, "malformed": 1}
+        assert source.read(0.01) == []
+    finally:
+        source.close()
+
+
+def test_a_real_leaps_tracking_event_is_queued_as_a_message_and_decoded_in_reads():
+    """The Ultraleap bindings' events (stand-ins here: the bindings are optional) are copied into the emulated
+    service's message on the listener's thread and converted in read, together: the angles the bones imply, the
+    other hand's event untracked, the event's frame id and the arrival at delivery."""
+    import queue
+    from types import SimpleNamespace as NS
+
+    from maghand.forward.hand import HandModel
+    from maghand.record import leap
+    from maghand.record.world import World
+
+    hand = HandModel("right")
+    pose = World("paper", 10.0, 3).pose(np.array([1.0, 2.0]))
+    palm, bones = leap.bones_from_pose(pose, hand)
+
+    def quat(q):
+        return NS(x=q[0], y=q[1], z=q[2], w=q[3])
+
+    def event(k, side):
+        digits = [NS(bones=[NS(rotation=quat(bones[k, f, b])) for b in range(4)]) for f in range(5)]
+        h = NS(type=f"HandType.{side.capitalize()}", palm=NS(orientation=quat(palm[k])), digits=digits)
+        return NS(timestamp=1_000_000 * (k + 1), tracking_frame_id=40 + k, hands=[h])
+
+    source = object.__new__(leap.UltraleapSource)  # without the bindings' connection
+    source.hand, source.counters, source._queue = hand, {"frames": 0, "malformed": 0}, queue.Queue()
+    clock = iter([5.0, 6.0, 7.0])
+    source.clock = lambda: next(clock)
+    source._deliver(event(0, "right"))
+    source._deliver(event(1, "left"))
+    source._deliver(event(1, "right"))
+    frames = source.read(0.1)
+    assert [(f.tracked, f.frame_id, f.arrival_s, f.device_time_s) for f in frames] == [
+        (True, 40, 5.0, 1.0),
+        (False, 41, 6.0, 2.0),
+        (True, 41, 7.0, 2.0),
+    ]
+    np.testing.assert_allclose(frames[0].finger_angles_deg, pose[0, 7:], atol=1e-8)
+    np.testing.assert_allclose(frames[2].finger_angles_deg, pose[1, 7:], atol=1e-8)
+    assert source.counters == {"frames": 3, "malformed": 0} and source.read(0.0) == []

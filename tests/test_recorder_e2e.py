@@ -47,10 +47,10 @@ def record_session(tmp_path_factory: pytest.TempPathFactory, lead_s: float = Rig
 
     sender = threading.Thread(target=send, daemon=True)
     sender.start()
-    # --stale 0.75: under the suite's load a starved sender's Leap samples came 0.3 s late, and the default 0.25 s
-    # wrote their frames without them (runs of 20 frames flagged off mid-session); a recording PC as busy as this
-    # one is what the option is for
-    client_args = ("--lsl", name, "--stale", "0.75")
+    # The client's defaults (--stale 0.25 s) under this load: its Leap reader once decoded each LeapC frame alone
+    # (3.6 ms: 40 % of a core at 110 Hz), fell seconds behind on a busy machine and wrote runs of frames without
+    # their Leap samples; frames are decoded in batches now (maghand.record.leap.decode_frames)
+    client_args = ("--lsl", name)
     rig = Rig(tmp_path_factory.mktemp("recorded"), duration=10.0, client_args=client_args, lead_s=lead_s)
     with busy_processes(2):
         try:
@@ -89,9 +89,9 @@ def rig_session(tmp_path_factory: pytest.TempPathFactory) -> dict:
     beside it has lost its timing in 2 of 4 runs on a 2-core machine (462 frames with truth; 12 Leap flags off
     by one bracket), and the set-up of its five processes has outlasted the rig's 15 s lead (in one suite run
     here: the 7 tests errored): such a session is recorded once more, with a warning (and twice the lead after a
-    set-up that outlasted it), and the tests judge the next; a third session that fails as well fails them (a
-    stop-gap: in this suite's runs the Leap flags went off in runs of 4-22 frames in the session's first two
-    seconds, where a starved receiver maps its first samples; the cause is not yet fixed)."""
+    set-up that outlasted it), and the tests judge the next; a third session that fails as well fails them. The
+    cause of the lost timing was found (the client's Leap reader fell behind: record_session's comment); the
+    retries stay for a machine busier than the test's own load."""
     import warnings
 
     try:

@@ -82,6 +82,10 @@ def bones_from_pose(pose: np.ndarray, hand: HandModel) -> tuple[np.ndarray, np.n
     return palm_leap, bones
 
 
+#: LeapC bone indices of each finger's 3 segments (5, 3): :func:`_segment_bones` as an index array.
+SEGMENT_BONES = np.array([_segment_bones(f) for f in range(5)])
+
+
 def finger_angles_from_bones(palm: np.ndarray, bones: np.ndarray, hand: HandModel) -> np.ndarray:
     """The 25 finger angles (N, 25) degrees in (-180, 180] from LeapC palm (N, 4) and bone (N, 5, 4, 4) quaternions.
 
@@ -89,21 +93,27 @@ def finger_angles_from_bones(palm: np.ndarray, bones: np.ndarray, hand: HandMode
     proximal segment relative to its rest orientation in the palm; each hinge
     angle is the rotation of the child bone's long axis about the parent's
     x axis (the flexion a noisy, not exactly hinged, measurement implies).
+    Vectorised over frames and fingers at once: scipy's Rotation costs ~50 us a
+    call whatever its length, so one frame's five fingers one by one took 3.6 ms
+    (a 110 Hz stream was then 40 % of a core) against 0.08 ms a frame in a batch.
     """
     palm = np.atleast_2d(palm)
-    bones = np.asarray(bones).reshape(palm.shape[0], 5, 4, 4)
     n = palm.shape[0]
+    bones = np.asarray(bones).reshape(n, 5, 4, 4)
     to_seg = LEAP_TO_SEGMENT
     palm_seg = _unmirror(Rotation.from_quat(palm) * to_seg, hand.side)
     rest = Rotation.from_euler("ZXY", np.radians(hand.rest_zxy_deg))
-    out = np.empty((n, 5, 5))
-    for f in range(5):  # five fingers, vectorised over frames
-        seg = [_unmirror(Rotation.from_quat(bones[:, f, b]) * to_seg, hand.side) for b in _segment_bones(f)]
-        abd, neg_flex, twist = np.degrees((rest[f].inv() * palm_seg.inv() * seg[0]).as_euler("ZXY")).T
-        out[:, f, 0], out[:, f, 1], out[:, f, 2] = -neg_flex, abd, twist
-        for k, (parent, child) in enumerate(((seg[0], seg[1]), (seg[1], seg[2]))):
-            rel = (parent.inv() * child).as_matrix()
-            out[:, f, 3 + k] = -np.degrees(np.arctan2(rel[:, 2, 1], rel[:, 1, 1]))
+    segments = bones[:, np.arange(5)[:, None], SEGMENT_BONES]  # (n, 5 fingers, 3 segments, 4)
+    seg = _unmirror(Rotation.from_quat(segments.reshape(-1, 4)) * to_seg, hand.side)  # flat (frame, finger, segment)
+    frame_of, finger_of = np.divmod(np.arange(5 * n), 5)  # (frame, finger) pairs, flat
+    flat = 3 * np.arange(5 * n)
+    proximal = rest[finger_of].inv() * palm_seg[frame_of].inv() * seg[flat]
+    abd, neg_flex, twist = np.degrees(proximal.as_euler("ZXY")).T
+    out = np.empty((5 * n, 5))
+    out[:, 0], out[:, 1], out[:, 2] = -neg_flex, abd, twist
+    for k in range(2):  # the two hinges: segment k to segment k + 1
+        rel = (seg[flat + k].inv() * seg[flat + k + 1]).as_matrix()
+        out[:, 3 + k] = -np.degrees(np.arctan2(rel[:, 2, 1], rel[:, 1, 1]))
     return wrap_degrees(out.reshape(n, N_FINGER_ANGLES))
 
 
@@ -160,8 +170,9 @@ def encode_frame(
     ).encode()
 
 
-def decode_frame(data: bytes | dict, hand: HandModel) -> LeapFrame:
-    """Parse one JSON frame (datagram bytes or a parsed log entry); raises ValueError naming what is wrong."""
+def _parse_frame(data: bytes | dict, hand: HandModel) -> tuple[LeapFrame, tuple[np.ndarray, np.ndarray] | None]:
+    """One JSON frame parsed, and for a tracked LeapC hand its palm (4,) and bone (5, 4, 4) quaternions, whose
+    angles :func:`_with_angles` computes for many frames at once; raises ValueError naming what is wrong."""
     msg = json.loads(data) if isinstance(data, (bytes, str)) else data
     if "timestamp" not in msg or "hands" not in msg:
         raise ValueError("Leap frame without 'timestamp' or 'hands'")
@@ -169,21 +180,63 @@ def decode_frame(data: bytes | dict, hand: HandModel) -> LeapFrame:
     frame_id = int(msg["id"]) if "id" in msg else None
     mine = [h for h in msg["hands"] if h.get("type") == hand.side]
     if not mine:
-        return LeapFrame(t, False, None, frame_id=frame_id)
+        return LeapFrame(t, False, None, frame_id=frame_id), None
     h = mine[0]
     if "local_euler_deg" in h:
         angles = finger_angles_from_unity(np.asarray(h["local_euler_deg"], dtype=float)[None])[0]
-    elif "digits" in h:
+        return LeapFrame(t, True, angles, frame_id=frame_id), None
+    if "digits" in h:
         bones = np.array([[b["rotation"] for b in d["bones"]] for d in h["digits"]], dtype=float)
         if bones.shape != (5, 4, 4):
             raise ValueError(f"Leap frame: expected 5 digits x 4 bones x 4 quaternion values, got {bones.shape}")
         palm = np.asarray(h["palm"]["orientation"], dtype=float)
-        angles = finger_angles_from_bones(palm[None], bones[None], hand)[0]
-    else:
-        raise ValueError("Leap hand without 'local_euler_deg' or 'digits'")
-    if not np.all(np.isfinite(angles)):
-        return LeapFrame(t, False, None, frame_id=frame_id)
-    return LeapFrame(t, True, angles, frame_id=frame_id)
+        if palm.shape != (4,):
+            raise ValueError(f"Leap frame: expected a palm quaternion of 4 values, got shape {palm.shape}")
+        used = np.vstack([palm, bones[np.arange(5)[:, None], SEGMENT_BONES].reshape(-1, 4)])
+        norms = np.linalg.norm(used, axis=1)
+        if not np.all(np.isfinite(norms) & (norms > 0)):  # checked here: in a batch it would refuse every frame
+            raise ValueError("Leap frame: a palm or bone quaternion is zero or not finite")
+        return LeapFrame(t, True, None, frame_id=frame_id), (palm, bones)
+    raise ValueError("Leap hand without 'local_euler_deg' or 'digits'")
+
+
+def _with_angles(
+    parsed: list[tuple[LeapFrame, tuple[np.ndarray, np.ndarray] | None]], hand: HandModel
+) -> list[LeapFrame]:
+    """The parsed frames with their LeapC hands' finger angles, computed in one vectorised call; a frame whose
+    rotations give no finite angles is untracked (its angles None)."""
+    pending = [k for k, (_, quats) in enumerate(parsed) if quats is not None]
+    if pending:
+        palm = np.array([parsed[k][1][0] for k in pending])  # type: ignore[index]
+        bones = np.array([parsed[k][1][1] for k in pending])  # type: ignore[index]
+        for k, angles in zip(pending, finger_angles_from_bones(palm, bones, hand)):
+            parsed[k][0].finger_angles_deg = angles
+    frames = [frame for frame, _ in parsed]
+    for frame in frames:
+        if frame.tracked and not np.all(np.isfinite(frame.finger_angles_deg)):
+            frame.tracked, frame.finger_angles_deg = False, None
+    return frames
+
+
+def decode_frame(data: bytes | dict, hand: HandModel) -> LeapFrame:
+    """Parse one JSON frame (datagram bytes or a parsed log entry); raises ValueError naming what is wrong."""
+    return _with_angles([_parse_frame(data, hand)], hand)[0]
+
+
+def decode_frames(items: list[bytes | dict], hand: HandModel) -> tuple[list[LeapFrame | None], int]:
+    """:func:`decode_frame` over many frames, the bone rotations converted in one call (a busy recording PC fell
+    seconds behind a 110 Hz stream one frame at a time). Returns a frame per item (None where it was malformed:
+    a datagram of the stream is counted and skipped, not fatal) and the number malformed."""
+    parsed: list = []
+    where: list[int | None] = []
+    for item in items:
+        try:
+            parsed.append(_parse_frame(item, hand))
+            where.append(len(parsed) - 1)
+        except (ValueError, KeyError, TypeError):
+            where.append(None)
+    frames = _with_angles(parsed, hand)
+    return [None if k is None else frames[k] for k in where], where.count(None)
 
 
 class LeapSource:
@@ -196,6 +249,10 @@ class LeapSource:
 
     def close(self) -> None:
         pass
+
+
+#: The most datagrams one read of the emulated source decodes: about 2 s of a 110 Hz stream.
+MAX_READ = 256
 
 
 class EmulatedLeapSource(LeapSource):
@@ -211,21 +268,26 @@ class EmulatedLeapSource(LeapSource):
         self.counters = {"frames": 0, "malformed": 0}
 
     def read(self, timeout_s: float) -> list[LeapFrame]:
+        """The frames that arrived within ``timeout_s`` (at most MAX_READ: a backlog is handed on in parts, not
+        held until it is read to the end), decoded together."""
         self.sock.settimeout(timeout_s)
-        frames = []
+        datagrams, arrivals = [], []
         try:
-            while True:
+            while len(datagrams) < MAX_READ:
                 data, _, age = recv_with_age(self.sock)
-                arrival = self.clock() - age
-                try:
-                    frames.append(decode_frame(data, self.hand))
-                    frames[-1].arrival_s = arrival
-                    self.counters["frames"] += 1
-                except (ValueError, KeyError, TypeError):
-                    self.counters["malformed"] += 1
+                datagrams.append(data)
+                arrivals.append(self.clock() - age)
                 self.sock.settimeout(0.0)
         except (BlockingIOError, socket.timeout):
             pass
+        decoded, malformed = decode_frames(datagrams, self.hand)
+        self.counters["malformed"] += malformed
+        frames = []
+        for frame, arrival in zip(decoded, arrivals):
+            if frame is not None:
+                frame.arrival_s = arrival
+                frames.append(frame)
+        self.counters["frames"] += len(frames)
         return frames
 
     def close(self) -> None:
@@ -270,37 +332,54 @@ class UltraleapSource(LeapSource):
         self._context.__enter__()
 
     def _deliver(self, event) -> None:
-        """Queue a tracking event's frame, stamped with its arrival on this source's clock (the listener's
-        thread)."""
-        frame = self._convert(event)
-        frame.arrival_s = self.clock()
-        self._queue.put(frame)
+        """Queue a tracking event as a frame message with its arrival on this source's clock (the listener's
+        thread: only copied here; the rotations are converted by read, many frames at once)."""
+        self._queue.put((self._message(event), self.clock()))
 
-    def _convert(self, event) -> LeapFrame:
-        t = event.timestamp * 1e-6
+    @staticmethod
+    def _message(event) -> dict:
+        """A tracking event as the emulated service's JSON frame (:func:`encode_frame`'s ``leapc`` format)."""
+        hands = [
+            {
+                "type": "left" if str(h.type).lower().endswith("left") else "right",
+                "palm": {
+                    "orientation": [
+                        h.palm.orientation.x,
+                        h.palm.orientation.y,
+                        h.palm.orientation.z,
+                        h.palm.orientation.w,
+                    ]
+                },
+                "digits": [
+                    {"bones": [{"rotation": [b.rotation.x, b.rotation.y, b.rotation.z, b.rotation.w]} for b in d.bones]}
+                    for d in h.digits
+                ],
+            }
+            for h in event.hands
+        ]
+        message = {"timestamp": event.timestamp, "hands": hands}
         frame_id = getattr(event, "tracking_frame_id", None)
-        for h in event.hands:
-            side = "left" if str(h.type).lower().endswith("left") else "right"
-            if side != self.hand.side:
-                continue
-            palm = np.array([[h.palm.orientation.x, h.palm.orientation.y, h.palm.orientation.z, h.palm.orientation.w]])
-            bones = np.array(
-                [[[b.rotation.x, b.rotation.y, b.rotation.z, b.rotation.w] for b in d.bones] for d in h.digits]
-            )[None]
-            return LeapFrame(t, True, finger_angles_from_bones(palm, bones, self.hand)[0], frame_id=frame_id)
-        return LeapFrame(t, False, None, frame_id=frame_id)
+        return message if frame_id is None else {**message, "id": frame_id}
 
     def read(self, timeout_s: float) -> list[LeapFrame]:
         import queue
 
-        frames: list[LeapFrame] = []
+        queued: list[tuple[dict, float]] = []
         deadline = time.monotonic() + timeout_s
-        while True:
+        while len(queued) < MAX_READ:
             try:
-                frames.append(self._queue.get(timeout=max(deadline - time.monotonic(), 0) if not frames else 0))
-                self.counters["frames"] += 1
+                queued.append(self._queue.get(timeout=max(deadline - time.monotonic(), 0) if not queued else 0))
             except queue.Empty:
-                return frames
+                break
+        decoded, malformed = decode_frames([message for message, _ in queued], self.hand)
+        self.counters["malformed"] += malformed
+        frames = []
+        for frame, (_, arrival) in zip(decoded, queued):
+            if frame is not None:
+                frame.arrival_s = arrival
+                frames.append(frame)
+        self.counters["frames"] += len(frames)
+        return frames
 
     def close(self) -> None:
         self._context.__exit__(None, None, None)
@@ -328,4 +407,5 @@ __all__ = [
     "finger_angles_from_unity",
     "encode_frame",
     "decode_frame",
+    "decode_frames",
 ]
