@@ -43,18 +43,20 @@ def test_the_main_job_on_a_clean_clone_leaves_the_reference_and_git_status_alone
     before = digests(clone)
     assert "models/paper/weights.h5" in before and not (clone / "models" / "paper" / "savedmodel").exists()
 
-    # The default path (no --run) at the smallest size: the paper protocol on short sessions, one epoch.
+    # The default path (no --run) at the smallest size: the paper protocol on short sessions, one epoch; its weights
+    # alone (the default --export all converts to SavedModel, LiteRT and ONNX, ~10 s: the quick_run fixture's run
+    # takes that default and the model tests serve what it wrote).
     config = tmp_path / "tiny.yaml"
     config.write_text(
         "base: paper\ndata:\n  dir: data/tiny\n  train_frames: 600\n  eval_frames: 150\ntraining:\n  jit_compile: false\n"
     )
-    trained = python(clone, "reproduce/train.py", "--epochs", "1", "--config", str(config))
+    trained = python(clone, "reproduce/train.py", "--epochs", "1", "--config", str(config), "--export", "weights")
     assert trained.returncode == 0, trained.stderr[-3000:]
     assert "run 'paper-local'" in trained.stderr and "ETA" in trained.stderr  # progress as log lines in a pipe
     assert (clone / "models" / "paper-local" / "metadata.json").exists()
-    from maghand.net.run import open_run
+    from maghand.net.run import DERIVABLE, open_run
 
-    assert open_run(clone / "models" / "paper-local").missing() == []  # --export all, the default: nothing to derive
+    assert open_run(clone / "models" / "paper-local").missing() == list(DERIVABLE)  # to be derived where served
     assert (clone / "results" / "paper-local" / "history.csv").exists()
     assert digests(clone) == before
     assert git("status", "--porcelain", cwd=clone) == ""
