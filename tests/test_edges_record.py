@@ -710,9 +710,9 @@ def _leapc_datagrams(n: int, side: str = "right"):
 
     pose = World("paper", 10.0, 3).pose(np.linspace(0.0, 9.0, n))
     palm, bones = leap.bones_from_pose(pose, HandModel(side))
-    return [
-        leap.encode_frame(k, 1000 * k, side, True, "leapc", palm=palm[k], bones=bones[k]) for k in range(n)
-    ], pose[:, 7:]
+    return [leap.encode_frame(k, 1000 * k, side, True, "leapc", palm=palm[k], bones=bones[k]) for k in range(n)], pose[
+        :, 7:
+    ]
 
 
 @pytest.mark.parametrize("side", ["right", "left"])
@@ -824,3 +824,121 @@ def test_a_real_leaps_tracking_event_is_queued_as_a_message_and_decoded_in_reads
     np.testing.assert_allclose(frames[0].finger_angles_deg, pose[0, 7:], atol=1e-8)
     np.testing.assert_allclose(frames[2].finger_angles_deg, pose[1, 7:], atol=1e-8)
     assert source.counters == {"frames": 3, "malformed": 0} and source.read(0.0) == []
+
+
+def test_each_leap_spec_opens_its_source_with_the_hand_and_clock_given(monkeypatch):
+    """``ultraleap`` opens the bindings' source (a stand-in module here) and ``emulated:PORT`` the datagram
+    source, each with the hand model and arrival clock handed in; without the bindings ``ultraleap`` is refused
+    naming them."""
+    import sys
+    import types
+
+    from maghand.forward.hand import HandModel
+    from maghand.record import leap
+
+    hand, clock = HandModel("left"), lambda: 12.5
+    monkeypatch.setitem(sys.modules, "leap", None)  # no bindings: ``import leap`` fails
+    with pytest.raises(leap.LeapUnavailable, match="Ultraleap Python bindings"):
+        leap.open_leap("ultraleap", hand)
+    fake = types.ModuleType("leap")
+    opened = []
+
+    class Connection:
+        def add_listener(self, listener):
+            opened.append(listener)
+
+        def open(self):
+            class Context:
+                def __enter__(self):
+                    opened.append("entered")
+
+                def __exit__(self, *exc):
+                    opened.append("left")
+
+            return Context()
+
+    fake.Listener, fake.Connection = type("Listener", (), {}), Connection
+    monkeypatch.setitem(sys.modules, "leap", fake)
+    source = leap.open_leap("ultraleap", hand, clock)
+    assert isinstance(source, leap.UltraleapSource) and source.hand is hand and source.clock is clock
+    assert opened[1] == "entered" and isinstance(opened[0], fake.Listener)
+    source.close()
+    assert opened[-1] == "left"
+    emulated = leap.open_leap("emulated:0", hand, clock)
+    try:
+        assert isinstance(emulated, leap.EmulatedLeapSource) and emulated.hand is hand and emulated.clock is clock
+    finally:
+        emulated.close()
+
+
+def test_a_real_leaps_left_hand_and_events_without_a_frame_id_and_reads_that_wait_or_stop_at_max_read():
+    """A left-hand model takes the left hand of a bindings event; an event without ``tracking_frame_id`` has no
+    frame id (not a malformed one); an empty read waits its timeout for an event delivered meanwhile; a queue
+    longer than MAX_READ comes out MAX_READ at a time."""
+    import queue
+    import threading
+    import time
+    from types import SimpleNamespace as NS
+
+    from maghand.forward.hand import HandModel
+    from maghand.record import leap
+    from maghand.record.world import World
+
+    hand = HandModel("left")
+    pose = World("paper", 10.0, 3, "left").pose(np.array([1.0]))
+    palm, bones = leap.bones_from_pose(pose, hand)
+
+    def quat(q):
+        return NS(x=q[0], y=q[1], z=q[2], w=q[3])
+
+    digits = [NS(bones=[NS(rotation=quat(bones[0, f, b])) for b in range(4)]) for f in range(5)]
+    left = NS(type="HandType.Left", palm=NS(orientation=quat(palm[0])), digits=digits)
+    source = object.__new__(leap.UltraleapSource)
+    source.hand, source.counters, source._queue, source.clock = (
+        hand,
+        {"frames": 0, "malformed": 0},
+        queue.Queue(),
+        time.monotonic,
+    )
+    source._deliver(NS(timestamp=2_000_000, hands=[left]))  # no tracking_frame_id
+    (frame,) = source.read(0.1)
+    assert frame.tracked and frame.frame_id is None and frame.device_time_s == 2.0
+    np.testing.assert_allclose(frame.finger_angles_deg, pose[0, 7:], atol=1e-8)
+    later = threading.Timer(0.15, source._deliver, [NS(timestamp=3_000_000, tracking_frame_id=7, hands=[])])
+    started = time.monotonic()
+    later.start()
+    frames = source.read(2.0)
+    assert [f.frame_id for f in frames] == [7] and not frames[0].tracked and time.monotonic() - started >= 0.14
+    for k in range(leap.MAX_READ + 3):
+        source._deliver(NS(timestamp=k, tracking_frame_id=k, hands=[]))
+    assert len(source.read(0.0)) == leap.MAX_READ and [f.frame_id for f in source.read(0.0)] == [
+        leap.MAX_READ,
+        leap.MAX_READ + 1,
+        leap.MAX_READ + 2,
+    ]
+
+
+def test_align_takes_one_column_values_integer_flags_and_a_quaternion_before_other_columns():
+    """A source of one value per sample (1-D values), validity given as 0/1 integers, and a quaternion in the
+    first four columns with a position after it: the same alignment as the 2-D, boolean, quaternion-last form;
+    no samples at all leaves every frame invalid (boolean flags) at an infinite distance; unsorted samples are
+    refused with that message alone."""
+    from scipy.spatial.transform import Rotation, Slerp
+
+    t, frames = np.array([0.0, 0.01, 0.02, 0.03]), np.array([0.005, 0.015, 0.025, 0.04])
+    one = align(frames, t, np.array([0.0, 1.0, 2.0, 3.0]), np.array([1, 1, 0, 1]), Columns(linear=(0,)), 0.02)
+    assert one.valid.dtype == bool and one.valid.tolist() == [True, False, False, False]
+    np.testing.assert_allclose(one.values[:, 0], [0.5, np.nan, np.nan, np.nan])
+    quats = Rotation.from_euler("z", [[0], [10], [20], [30]], degrees=True).as_quat()
+    first = np.column_stack([quats, 1e-3 * np.arange(4)])  # quaternion in 0-3, a position in 4
+    got = align(frames, t, first, np.ones(4, bool), Columns(linear=(4,), quaternion=0), 0.02)
+    np.testing.assert_allclose(
+        got.values[:3, :4], Slerp(t, Rotation.from_quat(quats))(frames[:3]).as_quat(), atol=1e-12
+    )
+    np.testing.assert_allclose(got.values[:3, 4], 1e-3 * np.array([0.5, 1.5, 2.5]), atol=1e-15)
+    assert got.valid.tolist() == [True, True, True, False]
+    empty = align(frames, np.zeros(0), np.zeros((0, 2)), np.zeros(0, bool), Columns(linear=(0, 1)), 0.02)
+    assert empty.valid.dtype == bool and not empty.valid.any() and np.all(np.isinf(empty.gap_s))
+    assert empty.values.shape == (4, 2) and np.all(np.isnan(empty.values))
+    with pytest.raises(ValueError, match="^sample times must be sorted ascending$"):
+        align(frames, t[::-1], np.zeros(4), np.ones(4, bool), Columns(linear=(0,)), 0.02)

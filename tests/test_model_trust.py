@@ -1,6 +1,7 @@
 """Loading a run from elsewhere: nothing runs but arithmetic unless trusted; every file and field is checked."""
 
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -470,3 +471,63 @@ def test_a_model_whose_outputs_break_the_contract_is_refused_at_load(monkeypatch
     monkeypatch.setattr(PoseEstimator, "_safe_serve", serving(25))
     estimator = PoseEstimator.from_verified(open_run(PAPER), False, "weights.h5")
     assert estimator.predict(np.zeros((2, 6, 7, 32))).shape == (2, 32)
+
+
+def test_a_verified_source_is_loaded_the_way_its_trust_decision_says_and_a_broken_one_is_named(monkeypatch):
+    """from_verified loads what the trust decision verified: with trust the SavedModel folder given (its graph's
+    serve; the weights are not read), without it the weights from the source given (as data); the first call is
+    on a float32 zero window; a contract broken either way is refused naming the run's folder. Stand-ins for
+    TensorFlow's loader and the safe path: no model is built."""
+    import tensorflow as tf
+
+    from maghand.net.estimator import PoseEstimator
+    from maghand.net.run import open_run
+
+    calls = []
+
+    def serve(x):
+        calls.append(("serve", x.dtype, x.shape))
+        n = len(x)
+        return {
+            "palm_position": np.zeros((n, 3)),
+            "palm_quaternion": np.zeros((n, 4)),
+            "finger_angles": np.zeros((n, 25)),
+        }
+
+    def saved_model_load(path):
+        calls.append(("graph", path))
+
+        class Loaded:
+            pass
+
+        loaded = Loaded()
+        loaded.serve = serve
+        return loaded
+
+    def safe_serve(self, source):
+        calls.append(("weights", source))
+        return serve
+
+    monkeypatch.setattr(tf.saved_model, "load", saved_model_load)
+    monkeypatch.setattr(PoseEstimator, "_safe_serve", safe_serve)
+    run = open_run(PAPER)
+    trusted = PoseEstimator.from_verified(run, True, "/somewhere/savedmodel")
+    assert trusted.trust_model is True and calls == [
+        ("graph", "/somewhere/savedmodel"),
+        ("serve", np.float32, (1, 6, 7, 32)),
+    ]
+    calls.clear()
+    safe = PoseEstimator.from_verified(run, False, "weights.h5")
+    assert safe.trust_model is False and calls == [("weights", "weights.h5"), ("serve", np.float32, (1, 6, 7, 32))]
+    calls.clear()
+    safe.predict_parts(np.zeros((3, 6, 7, 32)))  # float64 in: the model is given float32
+    assert calls == [("serve", np.float32, (3, 6, 7, 32))]
+
+    def broken(x):
+        return {"palm_position": np.zeros((1, 3)), "palm_quaternion": np.zeros((1, 4))}
+
+    monkeypatch.setattr(PoseEstimator, "_safe_serve", lambda self, source: broken)
+    with pytest.raises(ModelError, match=rf"^{re.escape(str(run.folder))}: the model's outputs are"):
+        PoseEstimator.from_verified(run, False, "weights.h5")
+    with pytest.raises(ValueError, match="^voltage windows contain NaN or infinite values$"):
+        safe.predict_parts(np.full((1, 6, 7, 32), np.nan))

@@ -26,6 +26,7 @@ from maghand.errors import MaghandError
 import json
 import socket
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -213,7 +214,7 @@ def _with_angles(
             parsed[k][0].finger_angles_deg = angles
     frames = [frame for frame, _ in parsed]
     for frame in frames:
-        if frame.tracked and not np.all(np.isfinite(frame.finger_angles_deg)):
+        if frame.tracked and (frame.finger_angles_deg is None or not np.all(np.isfinite(frame.finger_angles_deg))):
             frame.tracked, frame.finger_angles_deg = False, None
     return frames
 
@@ -223,7 +224,7 @@ def decode_frame(data: bytes | dict, hand: HandModel) -> LeapFrame:
     return _with_angles([_parse_frame(data, hand)], hand)[0]
 
 
-def decode_frames(items: list[bytes | dict], hand: HandModel) -> tuple[list[LeapFrame | None], int]:
+def decode_frames(items: Sequence[bytes | dict], hand: HandModel) -> tuple[list[LeapFrame | None], int]:
     """:func:`decode_frame` over many frames, the bone rotations converted in one call (a busy recording PC fell
     seconds behind a 110 Hz stream one frame at a time). Returns a frame per item (None where it was malformed:
     a datagram of the stream is counted and skipped, not fatal) and the number malformed."""
@@ -271,7 +272,8 @@ class EmulatedLeapSource(LeapSource):
         """The frames that arrived within ``timeout_s`` (at most MAX_READ: a backlog is handed on in parts, not
         held until it is read to the end), decoded together."""
         self.sock.settimeout(timeout_s)
-        datagrams, arrivals = [], []
+        datagrams: list[bytes] = []
+        arrivals: list[float] = []
         try:
             while len(datagrams) < MAX_READ:
                 data, _, age = recv_with_age(self.sock)
