@@ -942,3 +942,75 @@ def test_align_takes_one_column_values_integer_flags_and_a_quaternion_before_oth
     assert empty.values.shape == (4, 2) and np.all(np.isnan(empty.values))
     with pytest.raises(ValueError, match="^sample times must be sorted ascending$"):
         align(frames, t[::-1], np.zeros(4), np.ones(4, bool), Columns(linear=(0,)), 0.02)
+
+
+def _emulator(kind: str, *args: str):
+    import subprocess
+    import sys
+
+    return subprocess.Popen(
+        [sys.executable, "-m", "maghand.record.emulators", kind, *args],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def test_an_emulator_started_from_stdin_sends_nothing_before_the_start_it_is_told():
+    """``--start-from-stdin``: set up ("ready"), the Leap emulator waits for a start time on standard input and
+    sends its first frame at that time, not before; a line that is not a time, or standard input closed first, is
+    a clear error (exit 2); with ``--start-at`` as well it is refused."""
+    import socket
+    import time
+
+    receiver = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    receiver.bind(("127.0.0.1", 0))
+    port = str(receiver.getsockname()[1])
+    quiet = ("--duration", "0.3", "--jitter-ms", "0", "--dropout", "0", "--finger-noise", "0")
+    proc = _emulator("leap", "--to", port, *quiet, "--start-from-stdin")
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        receiver.settimeout(0.4)
+        with pytest.raises(socket.timeout):  # no start told: nothing sent
+            receiver.recv(65536)
+        start = time.monotonic() + 0.3
+        proc.stdin.write(f"{start:.6f}\n")
+        proc.stdin.flush()
+        receiver.settimeout(10.0)
+        receiver.recv(65536)
+        assert time.monotonic() >= start
+        assert proc.wait(timeout=30) == 0
+    finally:
+        proc.kill()
+        receiver.close()
+    for told, words in (("soon\n", "expected the session's start time (s), got 'soon'"), ("", "standard input closed")):
+        proc = _emulator("leap", "--to", port, *quiet, "--start-from-stdin")
+        assert proc.stdout.readline().strip() == "ready"
+        _, err = proc.communicate(told, timeout=30)
+        assert proc.returncode == 2 and words in err
+    proc = _emulator("leap", "--to", port, "--start-at", "5", "--start-from-stdin")
+    _, err = proc.communicate("", timeout=30)
+    assert proc.returncode == 2 and "not allowed with argument" in err
+
+
+def test_the_natnet_emulator_answers_a_connect_while_it_waits_for_its_start():
+    """The record server connects to Motive before the session starts: the OptiTrack emulator waiting on standard
+    input for its start still answers NAT_CONNECT with its server info."""
+    import socket
+
+    from maghand.record import optitrack
+
+    proc = _emulator("optitrack", "--port", "0", "--duration", "0.2", "--start-from-stdin")
+    client = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        line = proc.stdout.readline()
+        assert line.startswith("port: ")
+        client.settimeout(10.0)
+        client.sendto(optitrack._message(optitrack.NAT_CONNECT, b""), ("127.0.0.1", int(line.split(": ")[1])))
+        reply, _ = client.recvfrom(65536)
+        assert reply == optitrack.pack_server_info(data_port=0)
+    finally:
+        client.close()
+        _, err = proc.communicate("", timeout=30)  # no start: standard input closed
+    assert proc.returncode == 2 and "standard input closed" in err

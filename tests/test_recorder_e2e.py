@@ -87,11 +87,12 @@ def timing_lost(session: dict) -> str:
 def rig_session(tmp_path_factory: pytest.TempPathFactory) -> dict:
     """The session the tests below score. Under the whole suite's load a 10 s session with two busy processes
     beside it has lost its timing in 2 of 4 runs on a 2-core machine (462 frames with truth; 12 Leap flags off
-    by one bracket), and the set-up of its five processes has outlasted the rig's 15 s lead (in one suite run
-    here: the 7 tests errored): such a session is recorded once more, with a warning (and twice the lead after a
-    set-up that outlasted it), and the tests judge the next; a third session that fails as well fails them. The
-    cause of the lost timing was found (the client's Leap reader fell behind: record_session's comment); the
-    retries stay for a machine busier than the test's own load."""
+    by one bracket), and the set-up of its five processes once outlasted the rig's then fixed 15 s lead (the 7
+    tests errored): such a session is recorded once more, with a warning (and twice the lead after a set-up
+    that outlasted it), and the tests judge the next; a third session that fails as well fails them. Both causes
+    were found: the client's Leap reader fell behind (record_session's comment), and the session now starts when
+    its processes are up (Rig.lead_s is only the longest set-up waited for); the retries stay for a machine
+    busier than the test's own load."""
     import warnings
 
     try:

@@ -7,7 +7,10 @@
 ``--start-at`` is the session's time zero on this host's monotonic clock
 (``python -c "import time; print(time.monotonic() + 3)"``), so that separate
 processes watch the same motion (give all three the same ``--session``,
-``--duration`` and ``--seed``); by default it is 1 s after start-up. Each
+``--duration`` and ``--seed``); by default it is 1 s after start-up. With
+``--start-from-stdin`` an emulator sets itself up, then reads that start from a
+line of its standard input (maghand.record.rig tells all three once the client
+is recording). Each
 device has its own clock (``--clock-offset`` s and ``--drift-ppm``) and rate;
 the optical ones add latency jitter (``--jitter-ms``: mean of an exponential
 extra delay, which also makes frames arrive in bursts), packet loss
@@ -28,6 +31,7 @@ checks the merged recording against. Everything binds to localhost.
 from __future__ import annotations
 
 from maghand.cli.boundary import error_boundary
+from maghand.errors import MaghandError
 from maghand.cli.options import (
     finite_float,
     host,
@@ -94,6 +98,10 @@ class Schedule:
         send_at = np.maximum.accumulate(start_at + session_t + delay)  # a link delivers in order
         return cls(session_t, device_t, send_at)
 
+    def started(self, start_at: float) -> "Schedule":
+        """This schedule made with start 0, moved to a session that starts at ``start_at`` (host monotonic s)."""
+        return replace(self, send_at=self.send_at + start_at)
+
 
 def wait_until(t_monotonic: float) -> None:
     delay = t_monotonic - time.monotonic()
@@ -125,6 +133,8 @@ class EmulatorSettings:
         seed: motion seed (the same for all three emulators of one rig).
         hand: ``right`` or ``left``.
         start_at: session start on this host's monotonic clock, s (None: one second from now).
+        start_from_stdin: wait, once everything is computed, for the session start (host monotonic s) on a line
+            of standard input instead (a rig that starts its processes first and tells them when all are ready).
         rate: samples per second, 1/s.
         clock_offset: the device clock's offset, s.
         drift_ppm: the device clock's rate error, parts per million.
@@ -154,6 +164,7 @@ class EmulatorSettings:
     seed: int = 0
     hand: str = "right"
     start_at: float | None = None
+    start_from_stdin: bool = False
     rate: float = 60.0
     clock_offset: float = 0.0
     drift_ppm: float = 0.0
@@ -176,11 +187,33 @@ class EmulatorSettings:
     format: str = "unity"
 
 
-def session_start(args: EmulatorSettings) -> float:
-    """The session's time zero on this host's monotonic clock, s: ``start_at``, which main sets when not given."""
-    if args.start_at is None:
-        raise ValueError("the emulator's start_at is not set (main sets it to one second from now)")
-    return args.start_at
+class StartError(MaghandError, ValueError):
+    """``--start-from-stdin``: standard input closed before the session's start came, or gave no time."""
+
+
+def session_start(args: EmulatorSettings, sock: socket.socket | None = None, answer=None) -> float:
+    """The session's time zero on this host's monotonic clock, s: ``start_at``, which main sets when not given,
+    or with ``start_from_stdin`` the first line of standard input (``sock``'s requests answered by ``answer(sock)``
+    while it waits: a NatNet client connects before the session starts)."""
+    if not args.start_from_stdin:
+        if args.start_at is None:
+            raise ValueError("the emulator's start_at is not set (main sets it to one second from now)")
+        return args.start_at
+    while True:
+        ready, _, _ = select.select([sys.stdin, *([sock] if sock is not None else [])], [], [])
+        if sock is not None and sock in ready:
+            answer(sock)
+        if sys.stdin in ready:
+            line = sys.stdin.readline()
+            if not line:
+                raise StartError("--start-from-stdin: standard input closed before the session's start time came")
+            try:
+                start = float(line)
+            except ValueError:
+                start = float("nan")
+            if not np.isfinite(start):
+                raise StartError(f"--start-from-stdin: expected the session's start time (s), got {line.strip()!r}")
+            return start
 
 
 def run_im3d(args: EmulatorSettings, world: World, rng: np.random.Generator) -> int:
@@ -188,7 +221,6 @@ def run_im3d(args: EmulatorSettings, world: World, rng: np.random.Generator) -> 
     from maghand.live import emulator
     from maghand.sim.simulator import Simulator
 
-    start_at = session_start(args)
     if not args.pty and args.socket is None:
         raise ValueError("the im3d emulator serves a pseudo-terminal (pty) or a socket port: neither is set")
     sim = Simulator()
@@ -200,6 +232,7 @@ def run_im3d(args: EmulatorSettings, world: World, rng: np.random.Generator) -> 
     print(f"port: {port.url}", flush=True)
     kind = protocol.FRAME_RAW if args.frame_type == "raw" else protocol.FRAME_DEMODULATED
     faults = emulator.Faults()  # the serial faults are maghand.live.emulator's business; here the link is clean
+    start_at = session_start(args)  # everything computed and the port open: the session can start
 
     def stamp_us(scheduled_monotonic_s: float) -> int:
         return int(round(float(clock.device_time(scheduled_monotonic_s - start_at)) * 1e6))
@@ -235,7 +268,7 @@ def optical_stream(
     """What an optical emulator will send: its schedule on its own clock, the true and observed poses (N, 32)
     (noise, occlusion dropouts), the valid flags (N,) and the packets lost on the link (N,)."""
     clock = DeviceClockModel(args.clock_offset, args.drift_ppm)
-    schedule = Schedule.make(args.rate, args.duration, clock, session_start(args), args.jitter_ms, rng)
+    schedule = Schedule.make(args.rate, args.duration, clock, 0.0, args.jitter_ms, rng)  # from the start: started()
     model = GroundTruthModel(
         position_std_m=args.position_noise,
         rotation_std_deg=args.rotation_noise,
@@ -262,7 +295,15 @@ def run_optitrack(args: EmulatorSettings, world: World, rng: np.random.Generator
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind((args.host, args.port))
     print(f"port: {sock.getsockname()[1]}", flush=True)
-    client = None
+    clients: list = []  # who connected (the last one is streamed to)
+
+    def answer(sock: socket.socket) -> None:
+        data, addr = sock.recvfrom(65536)
+        if optitrack.parse_request(data) == optitrack.NAT_CONNECT:
+            clients.append(addr)
+            sock.sendto(optitrack.pack_server_info(data_port=args.port), addr)
+
+    schedule = schedule.started(session_start(args, sock, answer))
     try:
         for j in range(valid.size):
             while True:  # answer requests until this frame is due
@@ -270,10 +311,8 @@ def run_optitrack(args: EmulatorSettings, world: World, rng: np.random.Generator
                 ready, _, _ = select.select([sock], [], [], timeout)
                 if not ready:
                     break
-                data, addr = sock.recvfrom(65536)
-                if optitrack.parse_request(data) == optitrack.NAT_CONNECT:
-                    client = addr
-                    sock.sendto(optitrack.pack_server_info(data_port=args.port), addr)
+                answer(sock)
+            client = clients[-1] if clients else None
             if client is None or lost[j]:
                 continue
             packet = optitrack.pack_frame(
@@ -307,6 +346,7 @@ def run_leap(args: EmulatorSettings, world: World, rng: np.random.Generator) -> 
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     target = (args.host, args.to)
     print("ready", flush=True)  # everything is computed: the session can start
+    schedule = schedule.started(session_start(args))
     try:
         for j in range(valid.size):
             wait_until(schedule.send_at[j])
@@ -344,7 +384,13 @@ def main(argv=None) -> int:
         p.add_argument("--duration", type=positive_float, default=20.0, help="session length, s")
         p.add_argument("--seed", type=seed, default=0, help="motion seed (the same for all three emulators)")
         p.add_argument("--hand", choices=("right", "left"), default="right")
-        p.add_argument("--start-at", type=finite_float, default=None, help="session start, host monotonic s")
+        start = p.add_mutually_exclusive_group()
+        start.add_argument("--start-at", type=finite_float, default=None, help="session start, host monotonic s")
+        start.add_argument(
+            "--start-from-stdin",
+            action="store_true",
+            help="once set up, read the session start (host monotonic s) from a line of standard input",
+        )
         p.add_argument("--rate", type=in_range(float, 1, 10_000), default=rates[name], help="samples/s")
         p.add_argument("--clock-offset", type=finite_float, default=0.0, help="device clock offset, s")
         p.add_argument("--drift-ppm", type=in_range(float, -1e4, 1e4), default=0.0, help="device clock rate error, ppm")
@@ -389,7 +435,7 @@ def main(argv=None) -> int:
     from maghand.config import settings_from
 
     settings = settings_from(EmulatorSettings, args)
-    if settings.start_at is None:
+    if settings.start_at is None and not settings.start_from_stdin:
         settings = replace(settings, start_at=time.monotonic() + 1.0)
     world = World(settings.session, settings.duration, settings.seed, settings.hand)
     rng = np.random.default_rng(args.fault_seed)

@@ -114,7 +114,11 @@ class Rig:
     leap_format: str = "leapc"
     im3d_frame_type: str = "demodulated"
     client_clock_offset: float = 37.25
-    lead_s: float = 15.0  # set-up time before the emulators start: imports take long on a busy machine
+    #: the longest set-up waited for (imports take long on a busy machine); the session starts as soon as the
+    #: client is recording (``--start-from-stdin``), so a quick set-up waits for nothing
+    lead_s: float = 60.0
+    #: from the client's "recording to" to the session's first sample, s
+    start_margin_s: float = 0.5
     procs: dict = field(default_factory=dict)
 
     client_args: tuple = ()  # more options of the record client (e.g. --lsl NAME)
@@ -135,17 +139,9 @@ class Rig:
 
     def launch(self) -> None:
         """Start everything; the emulators first and together, so that no set-up work overlaps the session."""
-        start_at = time.monotonic() + self.lead_s + self.duration / 20  # long sessions take longer to set up
-        common = [
-            "--session",
-            self.session,
-            "--duration",
-            str(self.duration),
-            "--seed",
-            str(self.seed),
-            "--start-at",
-            f"{start_at:.6f}",
-        ]
+        deadline = time.monotonic() + self.lead_s
+        common = ["--session", self.session, "--duration", str(self.duration), "--seed", str(self.seed)]
+        common.append("--start-from-stdin")  # told when everything is up, below
         leap_port = free_udp_port()
         self.start_emulator(
             "im3d",
@@ -189,13 +185,18 @@ class Rig:
             stderr=self.client_err,
         )
         while "recording to" not in self.stderr_of("client").read_text():
-            if self.procs["client"].poll() is not None or time.monotonic() > start_at:
+            if self.procs["client"].poll() is not None or time.monotonic() > deadline:
                 raise RuntimeError(
-                    f"the rig's set-up outlasted its {start_at - time.monotonic():.1f} s lead, or the "
+                    f"the rig's set-up outlasted its {self.lead_s:.1f} s lead, or the "
                     f"client failed:\n{self.stderr_of('client').read_text()[-1000:]}"
                 )
             time.sleep(0.05)
-        self.start_at = start_at
+        self.start_at = time.monotonic() + self.start_margin_s
+        for name in ("im3d", "optitrack", "leap"):  # one start for all three: they watch the same motion
+            stdin = self.procs[name].stdin
+            assert stdin is not None, "emulators are started with stdin=PIPE (start_emulator)"
+            stdin.write(f"{self.start_at:.6f}\n")
+            stdin.flush()
 
     def start_emulator(self, kind: str, common: list[str], *args: str) -> None:
         """Start the emulator of device ``kind`` (im3d, optitrack, leap) with its own ``args``, its per-sample log
@@ -203,6 +204,7 @@ class Rig:
         self.procs[kind] = start(
             ["-m", "maghand.record.emulators", kind, *args, "--log", str(self.log(kind)), *common],
             stderr=subprocess.DEVNULL,
+            stdin=subprocess.PIPE,
         )
 
     def stop_server_when_done(self, timeout: float = 60.0) -> None:
@@ -218,8 +220,12 @@ class Rig:
             if proc.poll() is None:
                 proc.kill()
             proc.wait()
-            if proc.stdout:
-                proc.stdout.close()
+            for stream in (proc.stdout, proc.stdin):
+                if stream:
+                    try:
+                        stream.close()
+                    except BrokenPipeError:  # the emulator exited before reading its start
+                        pass
         for f in (getattr(self, "server_err", None), getattr(self, "client_err", None)):
             if f:
                 f.close()
