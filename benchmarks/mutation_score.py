@@ -104,6 +104,7 @@ MODULES = {
     "maghand/record/importers.py": ("tests/test_edges_record.py", "tests/test_recorder_parts.py"),
     "maghand/record/optitrack.py": ("tests/test_edges_record.py", "tests/test_recorder_parts.py"),
     "maghand/record/leap.py": ("tests/test_edges_record.py", "tests/test_recorder_parts.py"),
+    "maghand/record/emulators.py": ("tests/test_edges_record.py", "tests/test_used_before_set.py"),
 }
 #: What the copied tests read besides the package and the tests.
 ALSO_COPY = ("configs", "models/general", "models/paper", "results", "docs", "reproduce", "README.md")

@@ -141,13 +141,13 @@ def test_the_start_ups_side_and_size_carried_to_a_later_chunk_give_the_single_pa
     leaves, so a restart's fit is not the two passes' bit for bit until their tracks are). In hindsight (the
     default): the next test."""
     source = tmp_path / "long.h5"
-    recording.save(Simulator().session("free", 2000, seed=11), source)
+    recording.save(Simulator().session("free", 1300, seed=11), source)
     spec = chunked.EstimatorSpec((COMMITTED / "general").resolve(), runtime="litert")
-    carried = chunked.decide_hand(spec, source, 2000)
+    carried = chunked.decide_hand(spec, source, 1300)
     assert carried is not None and carried.side == "right" and carried.hand_scale != 1.0
     common = ["--model", GENERAL, "--runtime", "litert", "--workers", "1", "--as-live"]
     assert main(["--recording", str(source), "--out", str(tmp_path / "single.h5"), *common]) == 0
-    chunks = ["--chunk-frames", "1000", "--warmup-frames", "600"]
+    chunks = ["--chunk-frames", "650", "--warmup-frames", "600"]
     assert main(["--recording", str(source), "--out", str(tmp_path / "chunks.h5"), *chunks, *common]) == 0
     single, chunked_ = recording.load(tmp_path / "single.h5"), recording.load(tmp_path / "chunks.h5")
     assert chunked_.attrs["chunks"] == 2 and chunked_.attrs["chunk_seam_position_m"] <= 1e-9
