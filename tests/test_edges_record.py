@@ -4,6 +4,7 @@ missing value, one valid sample alone, and the two sources' validity kept apart 
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -738,6 +739,10 @@ def test_leap_frames_decoded_together_are_each_frame_decoded_alone_and_a_bad_one
     items = [good[0], b"{not json", zero, good[2], nan_palm, unity, short_palm, other_hand, good[3]]
     frames, malformed = decode_frames(items, hand)
     assert malformed == 4 and [f is None for f in frames] == [False, True, True, False, True, False, True, False, False]
+    with pytest.raises(ValueError, match=r"^Leap frame: a palm or bone quaternion is zero or not finite$"):
+        decode_frame(zero, hand)
+    with pytest.raises(ValueError, match=r"^Leap frame: expected a palm quaternion of 4 values, got shape \(3,\)$"):
+        decode_frame(short_palm, hand)
     for k, item in enumerate(items):
         if frames[k] is None:
             with pytest.raises(ValueError):
@@ -781,6 +786,11 @@ def test_the_emulated_leap_source_hands_a_backlog_on_in_parts_with_each_datagram
         assert np.all(arrivals >= sent_at - 0.01) and np.all(arrivals < read_at - 0.2)  # sent, not read, times
         assert source.counters == {"frames": 299, "malformed": 1}
         assert source.read(0.01) == []
+        sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sender.sendto(good[0], ("127.0.0.1", source.port))
+        sender.close()
+        started = time.monotonic()
+        assert len(source.read(3.0)) == 1 and time.monotonic() - started < 0.9  # what came is handed on at once
     finally:
         source.close()
 
@@ -838,8 +848,12 @@ def test_each_leap_spec_opens_its_source_with_the_hand_and_clock_given(monkeypat
 
     hand, clock = HandModel("left"), lambda: 12.5
     monkeypatch.setitem(sys.modules, "leap", None)  # no bindings: ``import leap`` fails
-    with pytest.raises(leap.LeapUnavailable, match="Ultraleap Python bindings"):
+    with pytest.raises(leap.LeapUnavailable) as refused:
         leap.open_leap("ultraleap", hand)
+    assert str(refused.value) == (
+        "the Ultraleap Python bindings ('leap') are not installed; use --leap emulated:PORT or install "
+        "leapc-python-bindings"
+    )
     fake = types.ModuleType("leap")
     opened = []
 
@@ -852,8 +866,8 @@ def test_each_leap_spec_opens_its_source_with_the_hand_and_clock_given(monkeypat
                 def __enter__(self):
                     opened.append("entered")
 
-                def __exit__(self, *exc):
-                    opened.append("left")
+                def __exit__(self, kind, value, traceback):  # what a context manager is given
+                    opened.append(("left", kind, value, traceback))
 
             return Context()
 
@@ -862,8 +876,26 @@ def test_each_leap_spec_opens_its_source_with_the_hand_and_clock_given(monkeypat
     source = leap.open_leap("ultraleap", hand, clock)
     assert isinstance(source, leap.UltraleapSource) and source.hand is hand and source.clock is clock
     assert opened[1] == "entered" and isinstance(opened[0], fake.Listener)
+    assert source.counters == {"frames": 0, "malformed": 0} and source.read(0.0) == []
+    # the bindings call the listener on their own thread: the event reaches the next read, stamped by the clock
+    opened[0].on_tracking_event(types.SimpleNamespace(timestamp=4_000_000, tracking_frame_id=3, hands=[]))
+    (frame,) = source.read(0.0)
+    assert (frame.frame_id, frame.device_time_s, frame.arrival_s, frame.tracked) == (3, 4.0, 12.5, False)
+    assert source.counters == {"frames": 1, "malformed": 0}
+    three_digits = types.SimpleNamespace(
+        type="HandType.Left",
+        palm=types.SimpleNamespace(orientation=types.SimpleNamespace(x=0.0, y=0.0, z=0.0, w=1.0)),
+        digits=[types.SimpleNamespace(bones=[]) for _ in range(3)],
+    )
+    for k in range(2):  # a hand the bindings gave with 3 digits: counted malformed each time, the others kept
+        opened[0].on_tracking_event(
+            types.SimpleNamespace(timestamp=5_000_000 + k, tracking_frame_id=4, hands=[three_digits])
+        )
+        opened[0].on_tracking_event(types.SimpleNamespace(timestamp=6_000_000 + k, tracking_frame_id=5, hands=[]))
+        assert [f.frame_id for f in source.read(0.0)] == [5]
+    assert source.counters == {"frames": 3, "malformed": 2}
     source.close()
-    assert opened[-1] == "left"
+    assert opened[-1] == ("left", None, None, None)
     emulated = leap.open_leap("emulated:0", hand, clock)
     try:
         assert isinstance(emulated, leap.EmulatedLeapSource) and emulated.hand is hand and emulated.clock is clock
@@ -908,7 +940,10 @@ def test_a_real_leaps_left_hand_and_events_without_a_frame_id_and_reads_that_wai
     started = time.monotonic()
     later.start()
     frames = source.read(2.0)
-    assert [f.frame_id for f in frames] == [7] and not frames[0].tracked and time.monotonic() - started >= 0.14
+    waited = time.monotonic() - started
+    assert [f.frame_id for f in frames] == [7] and not frames[0].tracked and 0.14 <= waited < 0.9  # not to 2 s
+    started = time.monotonic()
+    assert source.read(0.0) == [] and time.monotonic() - started < 0.5  # nothing queued, no time to wait
     for k in range(leap.MAX_READ + 3):
         source._deliver(NS(timestamp=k, tracking_frame_id=k, hands=[]))
     assert len(source.read(0.0)) == leap.MAX_READ and [f.frame_id for f in source.read(0.0)] == [
@@ -1014,3 +1049,68 @@ def test_the_natnet_emulator_answers_a_connect_while_it_waits_for_its_start():
         client.close()
         _, err = proc.communicate("", timeout=30)  # no start: standard input closed
     assert proc.returncode == 2 and "standard input closed" in err
+
+
+def test_an_emulators_start_from_standard_input_answers_requests_while_it_waits(monkeypatch):
+    """session_start with ``start_from_stdin``: requests on the socket are answered while no line has come, the
+    first line is the start (s), and a line that is no finite time, or standard input closed, is a StartError
+    naming it; without the option the start given is the start."""
+    import os
+    import socket
+
+    from maghand.record.emulators import EmulatorSettings, StartError, session_start
+
+    args = EmulatorSettings("optitrack", start_from_stdin=True)
+    assert session_start(EmulatorSettings("optitrack", start_at=3.25)) == 3.25
+    for told, start_or_error in (
+        ("12.5\n", 12.5),
+        ("-4e2\n", -400.0),
+        ("soon\n", "expected the session's start time (s), got 'soon'"),
+        ("inf\n", "got 'inf'"),
+        ("", "standard input closed before the session's start time came"),
+    ):
+        read_end, write_end = os.pipe()
+        stdin = os.fdopen(read_end)
+        monkeypatch.setattr("sys.stdin", stdin)
+        server, client = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
+        answered = []
+
+        def answer(sock):
+            answered.append(sock.recv(100))
+            os.write(write_end, told.encode())  # the start comes after the request was answered
+            os.close(write_end)
+
+        client.send(b"connect")
+        try:
+            if isinstance(start_or_error, float):
+                assert session_start(args, server, answer) == start_or_error
+            else:
+                with pytest.raises(StartError, match=re.escape(start_or_error)):
+                    session_start(args, server, answer)
+            assert answered == [b"connect"]
+        finally:
+            stdin.close()
+            server.close()
+            client.close()
+    read_end, write_end = os.pipe()
+    os.write(write_end, b"7\n")
+    os.close(write_end)
+    monkeypatch.setattr("sys.stdin", os.fdopen(read_end))
+    assert session_start(args) == 7.0  # no socket to answer (the Leap and IM3D emulators)
+
+
+def test_the_bones_a_hand_model_lacks_are_the_palms_and_unity_angles_of_one_frame_read_as_its_own():
+    """bones_from_pose: the four fingers' metacarpals and the thumb's intermediate bone (none in our hand model)
+    carry the palm's orientation; finger_angles_from_unity takes one frame's 25 angles (25,) as well as (N, 25)."""
+    from maghand.forward.hand import HandModel
+    from maghand.record import leap
+    from maghand.record.world import World
+
+    pose = World("paper", 10.0, 3).pose(np.array([0.5, 1.5]))
+    palm, bones = leap.bones_from_pose(pose, HandModel("right"))
+    for f in range(1, 5):
+        np.testing.assert_array_equal(bones[:, f, 0], palm)
+    np.testing.assert_array_equal(bones[:, 0, 2], palm)
+    one = np.arange(25.0) * 14.0  # 0 ... 336 degrees
+    np.testing.assert_allclose(leap.finger_angles_from_unity(one), leap.finger_angles_from_unity(one[None])[0])
+    assert leap.finger_angles_from_unity(one).shape == (25,)
