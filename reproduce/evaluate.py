@@ -1,14 +1,15 @@
 """Evaluate a trained run on the evaluation session: the paper's Fig. 4, Fig. 5 and its three medians.
 
     python reproduce/evaluate.py                 # the newest finished run trained here (else the reference 'paper')
-    python reproduce/evaluate.py --run paper     # the committed reference: rewrites results/paper/ byte for byte
+    python reproduce/evaluate.py --run paper     # the committed reference: reproduces results/paper/
     python reproduce/evaluate.py --run quick     # a run by name
 
 Predicts with the run's verified weights (weights.h5; nothing is derived) and writes results/<run>/:
 metrics.json, errors.csv, README.md, fig4_loss.png, fig5_errors.png (the paper's medians marked, and the
 committed reference run's curves beside those of any other run), skeletons.png. Numbers are rounded to a
 fixed number of significant digits and PNGs carry no version or date, so that re-scoring a run on the same
-data writes the same bytes.
+data writes the same bytes; where the scores agree with the folder's files within the float noise between CPUs
+(1 µm, 0.001°: maghand.net.evaluation.REPRODUCED_WITHIN) but not to the byte, the files are kept as they are.
 """
 
 from __future__ import annotations

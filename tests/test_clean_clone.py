@@ -1,5 +1,6 @@
 """The main job on a clean clone of the committed HEAD, with no fixture that derives or trains first: the
-committed reference run is neither trained over nor rewritten, and re-scoring it writes the same bytes."""
+committed reference run is neither trained over nor rewritten, and re-scoring it leaves its committed files as
+they are (the same bytes, or on another CPU the same scores within float noise)."""
 
 import hashlib
 import os
@@ -64,7 +65,8 @@ def test_the_main_job_on_a_clean_clone_leaves_the_reference_and_git_status_alone
     scored = python(clone, "reproduce/evaluate.py", "--run", "paper")
     assert scored.returncode == 0, scored.stderr[-3000:]
     assert "results in results/paper/" in scored.stdout
-    assert git("status", "--porcelain", cwd=clone) == ""  # rewritten byte for byte
+    # the same bytes, or on another CPU the same scores within float noise: the committed files kept
+    assert git("status", "--porcelain", cwd=clone) == ""
     assert not (clone / "models" / "paper" / "savedmodel").exists()  # scored from weights.h5: nothing derived
 
 

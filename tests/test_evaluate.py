@@ -102,3 +102,92 @@ def test_the_reference_is_drawn_beside_a_run_scored_against_the_same_truth_only(
     assert comparable(reference, ours, "recorded") and not comparable(reference, ours, "exact")
     assert not comparable(ours, ours, "exact")  # the reference itself
     assert not comparable(tmp_path / "none", ours, "recorded")
+
+
+def _scored_folder(tmp_path, rows=40, seed=0):
+    """A results folder as evaluate writes it (metrics.json, errors.csv) from random per-frame errors."""
+    from maghand.net.evaluation import ERRORS_DIGITS, METRICS_DIGITS
+    from maghand.report import rounded
+
+    rng = np.random.default_rng(seed)
+    table = pd.DataFrame(
+        {
+            "frame": np.arange(rows),
+            "time_s": np.arange(rows) / 30,
+            "palm_position_m": rng.uniform(1e-4, 5e-3, rows),
+            "palm_rotation_quat": rng.uniform(1e-3, 3e-2, rows),
+            "index_distal_flexion_deg": rng.uniform(0.01, 12.0, rows),
+        }
+    )
+    report = rounded(
+        {
+            "palm_position_m": {"median": float(table["palm_position_m"].median()), "n": rows},
+            "scored_against": "recorded",
+            "evaluation_data": {"path": "data/paper/eval.h5", "fingerprint_sha256": "9e28"},
+        },
+        METRICS_DIGITS,
+    )
+    folder = tmp_path / "run"
+    folder.mkdir()
+    (folder / "metrics.json").write_text(json.dumps(report, indent=2))
+    (folder / "errors.csv").write_text(table.to_csv(index=False, float_format=f"%.{ERRORS_DIGITS}g"))
+    return folder, table, report
+
+
+@pytest.mark.parametrize(
+    "column, within",
+    [
+        ("palm_position_m", 1e-6),  # CPU noise: under 1 µm
+        ("index_distal_flexion_deg", 1e-3),  # under a thousandth of a degree
+        ("palm_rotation_quat", 1e-5),
+        ("frame", 0.0),  # frames and times exactly
+        ("time_s", 0.0),
+    ],
+)
+@pytest.mark.parametrize("factor", [0.9, 1.1])
+def test_a_rescore_within_float_noise_of_the_folder_reproduces_it_and_beyond_it_does_not(
+    tmp_path, column, within, factor
+):
+    """Per-frame errors within REPRODUCED_WITHIN of errors.csv (per its column's unit) and one unit of its last
+    digit, on both sides of that bound; one frame changed is enough."""
+    from maghand.net.evaluation import ERRORS_DIGITS, reproduces
+
+    folder, table, report = _scored_folder(tmp_path)
+    assert reproduces(folder, report, table.to_csv(index=False, float_format=f"%.{ERRORS_DIGITS}g"))
+    changed = pd.read_csv(folder / "errors.csv")  # as written: the other frames equal
+    value = changed.loc[7, column]
+    if within:
+        changed.loc[7, column] = value + factor * (within + 10.0 ** (1 - ERRORS_DIGITS) * abs(value))
+    else:  # exact: a frame number one off (an integer column), a time a millisecond
+        changed.loc[7, column] = value + (1 if column == "frame" else factor * 1e-3)
+    text = changed.to_csv(index=False, float_format="%.12g")
+    assert reproduces(folder, report, text) is (factor < 1 and within > 0)
+
+
+def test_a_rescore_with_other_numbers_texts_or_rows_than_its_report_is_written_anew(tmp_path):
+    from maghand.net.evaluation import ERRORS_DIGITS, reproduces
+
+    folder, table, report = _scored_folder(tmp_path)
+    text = table.to_csv(index=False, float_format=f"%.{ERRORS_DIGITS}g")
+    median = report["palm_position_m"]["median"]
+    assert reproduces(folder, {**report, "palm_position_m": {"median": median * (1 + 0.9e-3), "n": 40}}, text)
+    assert not reproduces(folder, {**report, "palm_position_m": {"median": median * (1 + 1.1e-3), "n": 40}}, text)
+    assert not reproduces(folder, {**report, "palm_position_m": {"median": median, "n": 41}}, text)
+    assert not reproduces(folder, {**report, "scored_against": "exact"}, text)
+    assert not reproduces(folder, {**report, "full_history": {}}, text)  # a key more: a report of another kind
+    # the same session simulated on another CPU: other bits, the same frames (their errors compared above)
+    assert reproduces(
+        folder, {**report, "evaluation_data": {"path": "data/paper/eval.h5", "fingerprint_sha256": "9c41"}}, text
+    )
+    assert not reproduces(
+        folder, {**report, "evaluation_data": {"path": "other.h5", "fingerprint_sha256": "9e28"}}, text
+    )
+    assert not reproduces(folder, report, table.iloc[:-1].to_csv(index=False))  # a frame fewer
+    assert not reproduces(folder, report, table.drop(columns="palm_rotation_quat").to_csv(index=False))
+    with_nan = table.copy()
+    with_nan.loc[3, "palm_position_m"] = np.nan
+    assert not reproduces(folder, report, with_nan.to_csv(index=False))
+    (folder / "errors.csv").write_text("not, a table\n\x00")
+    assert not reproduces(folder, report, text)
+    (folder / "metrics.json").unlink()
+    assert not reproduces(folder, report, text)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -18,13 +19,26 @@ from maghand.net.estimator import load
 from maghand.pose import FINGER_NAMES
 from maghand.forward.hand import HandModel
 from maghand.sim.sessions import ensure_paper_data
-from maghand.io.outputs import replaced_atomically, write_text_atomically
+from maghand.io.outputs import write_text_atomically
+
+log = logging.getLogger("maghand.evaluate")
 
 #: The measures of a run's results table, in its order (maghand.report.MEASURES).
 RESULT_MEASURES = ("palm_position_m", "palm_rotation_quat", "palm_rotation_deg", "finger_angle_deg")
-#: Significant digits of metrics.json and errors.csv: below them, float noise (threads, CPU) would change the
-#: bytes of a re-scored run; above them no error is known anyway.
+#: Significant digits of metrics.json and errors.csv: below them, float noise (threads) would change the bytes of
+#: a re-scored run on one machine; above them no error is known anyway.
 METRICS_DIGITS, ERRORS_DIGITS = 6, 5
+#: Float noise between CPUs, which rounding cannot hide (the network's float32 kernels differ between AMD and Intel
+#: CPUs by ~1e-5 of a degree in a finger angle, enough to move the 5th digit of ~1/3 of errors.csv's rows): a
+#: per-frame error of errors.csv in metres, degrees or quaternion distance within these of the file already in
+#: the results folder is the same error. A re-score that agrees throughout keeps the folder's files.
+#: (Beside them, one unit of the file's last digit: a value on a rounding boundary may round either way.)
+REPRODUCED_WITHIN = {"_deg": 1e-3, "_quat": 1e-5, "_m": 1e-6}  # by the part of the column's name naming its unit
+#: The same for metrics.json's numbers (medians, means, percentiles): relative, with an absolute floor.
+REPRODUCED_RELATIVE, REPRODUCED_FLOOR = 1e-3, 1e-6
+#: Keys of metrics.json not compared: the evaluation data's fingerprint is a hash of its bits, which the same float
+#: noise changes where the session is simulated on the user's CPU (its frames are compared through their errors).
+NOT_COMPARED = ("fingerprint_sha256",)
 
 
 def _eval_recording(run_dir: Path, data: Path | None):
@@ -88,9 +102,15 @@ def evaluate_run(
         report["against_exact_pose"] = {k: summary_report(exact, np.arange(rec.n_frames) >= history)[k] for k in exact}
     report = rounded(report, METRICS_DIGITS)
     results_dir = Path(results_dir)
+    errors_csv = _errors_table(scored, rec, errors).to_csv(index=False, float_format=f"%.{ERRORS_DIGITS}g")
+    if reproduces(results_dir, report, errors_csv):
+        log.info(
+            f"the scores reproduce {results_dir}/ within float noise (maghand.net.evaluation.REPRODUCED_WITHIN): "
+            "its files are kept as they are (remove the folder to draw them again)"
+        )
+        return results_dir
     write_report(results_dir, report, run_readme(report, meta["config"], Path(run_dir).name, results_dir))
-    with replaced_atomically(results_dir / "errors.csv") as partial:
-        _errors_table(scored, rec, errors).to_csv(partial, index=False, float_format=f"%.{ERRORS_DIGITS}g")
+    write_text_atomically(results_dir / "errors.csv", errors_csv)
 
     if reference is not None and not comparable(Path(reference), results_dir, truth):
         reference = None
@@ -151,6 +171,58 @@ def suite_table(compare: dict) -> str:
         *table(["session", *estimators, "bound"], rows),
     ]
     return "\n".join(lines) + "\n"
+
+
+def reproduces(results_dir: Path, report: dict, errors_csv: str) -> bool:
+    """Whether a re-scored run's report and errors.csv text are those already in ``results_dir`` up to float noise
+    between CPUs: the same keys, counts, texts (NOT_COMPARED aside) and frames, every per-frame error within
+    REPRODUCED_WITHIN of its column's unit, every other number within REPRODUCED_RELATIVE. False where either file
+    is missing or unreadable."""
+    import io
+
+    try:
+        old_report = json.loads((Path(results_dir) / "metrics.json").read_text())
+        old = pd.read_csv(Path(results_dir) / "errors.csv")
+    except (OSError, ValueError):  # absent, or not what evaluate writes: written anew
+        return False
+    new = pd.read_csv(io.StringIO(errors_csv))
+    if list(old.columns) != list(new.columns) or len(old) != len(new) or not _same_numbers(old_report, report):
+        return False
+    for column in new.columns:
+        within = next((tol for unit, tol in REPRODUCED_WITHIN.items() if _has_unit(column, unit)), 0.0)
+        old_values, new_values = old[column].to_numpy(float), new[column].to_numpy(float)
+        if not np.array_equal(np.isnan(old_values), np.isnan(new_values)):
+            return False
+        if within:
+            within = within + 10.0 ** (1 - ERRORS_DIGITS) * np.maximum(np.abs(old_values), np.abs(new_values))
+        if np.any(np.abs(old_values - new_values) > within):  # NaN beside NaN compares False
+            return False
+    return True
+
+
+def _has_unit(column: str, unit: str) -> bool:
+    """Whether errors.csv's ``column`` (e.g. palm_position_m, palm_rotation_quat_signless, finger_angle_deg_mean)
+    is in ``unit``; frame and time_s are in none (compared exactly)."""
+    return column.endswith(unit) or f"{unit}_" in column
+
+
+def _same_numbers(old, new) -> bool:
+    """Two reports equal in their structure, texts and integers, their floats within REPRODUCED_RELATIVE."""
+    import math
+
+    if isinstance(new, dict):
+        return (
+            isinstance(old, dict)
+            and old.keys() == new.keys()
+            and all(_same_numbers(old[k], new[k]) for k in new if k not in NOT_COMPARED)
+        )
+    if isinstance(new, list):
+        return isinstance(old, list) and len(old) == len(new) and all(map(_same_numbers, old, new))
+    if isinstance(new, float) and isinstance(old, (int, float)) and not isinstance(old, bool):
+        return math.isclose(old, new, rel_tol=REPRODUCED_RELATIVE, abs_tol=REPRODUCED_FLOOR) or (
+            math.isnan(old) and math.isnan(new)
+        )
+    return type(old) is type(new) and old == new
 
 
 def comparable(reference: Path, results_dir: Path, truth: str) -> bool:
