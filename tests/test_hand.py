@@ -111,3 +111,19 @@ def test_clipping_to_the_joint_limits_moves_only_the_angles_outside_them():
     lo, hi = hand.joint_limits_deg.T
     angles = np.stack([lo - 5, hi + 5, (lo + hi) / 2])
     np.testing.assert_array_equal(hand.clip_to_limits(angles), np.stack([lo, hi, (lo + hi) / 2]))
+
+
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_forward_names_the_palm_at_the_poses_position_as_a_copy_and_refuses_another_length(side):
+    """forward()["palm"] (what the C3D export and the skeleton figure draw) is the pose's palm position (N, 3) m,
+    not a view a caller could change the pose through; a pose of another length is named with its shape."""
+    hand = HandModel(side=side)
+    pose = random_poses(np.random.default_rng(4), hand, n=3)
+    out = hand.forward(pose)
+    np.testing.assert_array_equal(out["palm"], pose[:, :3])
+    out["palm"][:] = 0.0
+    assert np.all(pose[:, 2] > 0.0)
+    one = hand.forward(pose[0])  # one pose vector: one frame
+    assert one["palm"].shape == (1, 3) and one["marker_positions"].shape == (1, 7, 3)
+    with pytest.raises(ValueError, match=r"pose vectors must have 32 values, got shape \(3, 31\)"):
+        hand.forward(pose[:, :31])

@@ -203,12 +203,20 @@ def test_two_excitation_loops_on_the_axis_add_their_closed_form_fields():
         np.testing.assert_allclose(b[:, :2], 0.0, atol=1e-12 * expected.max())
 
 
-@pytest.mark.parametrize("excitation", [ExcitationCoil(), TWO_LOOPS], ids=["one loop", "two loops"])
-def test_feedthrough_equals_the_excitation_flux_by_stokes(excitation):
+@pytest.mark.parametrize(
+    "excitation, coils",
+    [
+        (ExcitationCoil(), CoilArray()),
+        (TWO_LOOPS, CoilArray()),
+        (ExcitationCoil(), CoilArray(winding_width=0.006, winding_layers=3)),  # three loops a coil: their sum
+    ],
+    ids=["one loop", "two loops", "a wide winding"],
+)
+def test_feedthrough_equals_the_excitation_flux_by_stokes(excitation, coils):
     """The direct excitation-to-pickup EMF, 2 pi f x turns x flux of B_ex through each pickup turn, against the
     flux computed independently from the loops' vector potential around each turn's rim (to 2e-4: the midpoint
     rule on 16 rings x 64 sectors near the excitation wire)."""
-    tracker = Tracker(excitation=excitation)
+    tracker = Tracker(coils=coils, excitation=excitation)
     radii, turns = tracker.coils.loop_radii()
     flux = np.array(
         [
@@ -218,3 +226,98 @@ def test_feedthrough_equals_the_excitation_flux_by_stokes(excitation):
     )
     expected = 2 * np.pi * np.asarray(tracker.markers.frequencies_hz)[:, None] * flux[None, :]
     np.testing.assert_allclose(tracker.feedthrough_voltages(), expected, rtol=2e-4)
+
+
+@pytest.mark.parametrize("kernel", ["closed_form", "magpylib"])
+def test_each_field_kernel_gives_the_loops_closed_form_on_its_axis_and_agrees_with_the_other_off_it(kernel):
+    """circle_b by either kernel: on the axis B_z = mu0 I a^2 / (2 (a^2 + z^2)^1.5) with no radial part; off it
+    the two kernels agree (1e-9: magpylib's CODATA mu0)."""
+    from maghand.forward.physics import circle_b
+
+    z = np.array([-0.05, 0.001, 0.02, 0.3])
+    radii, currents = np.array([0.015, 0.16, 0.04, 0.015]), np.array([50.0, 10.0, 1.0, 2.0])
+    on_axis = circle_b(np.column_stack([np.zeros(4), np.zeros(4), z]), radii, currents, kernel)
+    expected = MU0 * currents * radii**2 / (2 * (radii**2 + z**2) ** 1.5)
+    np.testing.assert_allclose(on_axis[:, 2], expected, rtol=1e-9)
+    np.testing.assert_allclose(on_axis[:, :2], 0.0, atol=1e-12 * expected.max())
+    observers = np.random.default_rng(3).uniform(-0.2, 0.2, (50, 3))
+    other = {"closed_form": "magpylib", "magpylib": "closed_form"}[kernel]
+    b = circle_b(observers, 0.03, 5.0, kernel)
+    np.testing.assert_allclose(b, circle_b(observers, 0.03, 5.0, other), rtol=1e-9, atol=1e-12 * np.abs(b).max())
+
+
+def test_an_unknown_field_kernel_is_refused_with_the_kernels_named():
+    from maghand.forward.physics import KERNELS, circle_b
+
+    with pytest.raises(ValueError, match=r"unknown field kernel 'Closed_Form'; expected one of \('closed_form'"):
+        circle_b(np.zeros((1, 3)), 0.01, 1.0, "Closed_Form")
+    assert KERNELS == ("closed_form", "magpylib")
+
+
+def test_a_tracker_on_the_magpylib_kernel_takes_every_field_from_magpylib(monkeypatch):
+    """Tracker(kernel="magpylib"): the excitation at the markers, the pickup coils' fields, the fields of the
+    live check and the feedthrough all come from magpylib (the kernel is not dropped on the way), with the closed
+    form's values; the default kernel never calls it."""
+    from maghand.forward import physics
+
+    calls = []
+    real = physics.circle_field
+
+    def counted(*args, **kwargs):
+        calls.append(len(args[1]))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(physics, "circle_field", counted)
+    positions = np.random.default_rng(1).uniform([-0.05, -0.05, 0.05], [0.05, 0.05, 0.12], (2, 7, 3))
+    axes = np.broadcast_to([0.0, 0.6, 0.8], positions.shape)
+    fast, reference = Tracker(), Tracker(kernel="magpylib")
+    computations = {
+        "moments": lambda tracker: tracker.moments(positions, axes),
+        "coil fields": lambda tracker: tracker.coil_field_per_ampere(positions[0]),
+        "fields": lambda tracker: tracker.fields(positions[0]),  # excitation and coils' fields, a pair
+        "feedthrough": lambda tracker: tracker.feedthrough_voltages(),
+        "voltages": lambda tracker: tracker.voltages(positions, axes),
+    }
+    for name, compute in computations.items():
+        calls.clear()
+        expected = compute(fast)
+        assert calls == [], f"{name}: the closed form took a field from magpylib"
+        got = compute(reference)
+        assert calls, f"{name}: not from magpylib"
+        for a, b in zip(*(x if isinstance(x, tuple) else (x,) for x in (got, expected)), strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-8, atol=1e-9 * np.abs(b).max(), err_msg=name)
+
+
+@pytest.mark.parametrize(
+    "positions_shape, axes_shape, message",
+    [
+        ((7, 3), (7, 3), r"must both be \(N, M, 3\); got \(7, 3\) and \(7, 3\)"),  # one frame without its axis
+        ((2, 7, 2), (2, 7, 2), r"must both be \(N, M, 3\); got \(2, 7, 2\)"),
+        ((2, 7, 3), (2, 6, 3), r"got \(2, 7, 3\) and \(2, 6, 3\)"),
+        ((2, 6, 3), (2, 6, 3), r"6 markers given, the tracker has 7 frequencies"),
+    ],
+)
+def test_voltages_refuse_positions_and_axes_of_another_shape_naming_both(positions_shape, axes_shape, message):
+    tracker = Tracker()
+    with pytest.raises(ValueError, match=message):
+        tracker.voltages(np.full(positions_shape, 0.05), np.full(axes_shape, 0.5))
+    assert tracker.voltages(np.full((2, 7, 3), 0.05), np.full((2, 7, 3), 0.5)).shape == (2, 7, 32)  # the other side
+
+
+def test_voltages_are_computed_in_chunks_of_bounded_size_and_equal_frame_by_frame(monkeypatch):
+    """Frames in pieces of CHUNK_FRAMES (the temporaries' bound): each piece's fields are asked for at most that
+    many frames' markers, and the pieces together equal each frame computed alone."""
+    from maghand.forward import physics
+
+    monkeypatch.setattr(physics, "CHUNK_FRAMES", 4)
+    tracker = Tracker()
+    asked = []
+    real = Tracker.coil_field_per_ampere
+    monkeypatch.setattr(Tracker, "coil_field_per_ampere", lambda self, p: asked.append(len(p)) or real(self, p))
+    rng = np.random.default_rng(5)
+    positions = rng.uniform([-0.06, -0.06, 0.04], [0.06, 0.06, 0.14], (10, 7, 3))
+    axes = Rotation.random(70, random_state=6).apply([0.0, 0.0, 1.0]).reshape(10, 7, 3)
+    together = tracker.voltages(positions, axes)
+    assert asked == [28, 28, 14]  # 4 + 4 + 2 frames of 7 markers
+    alone = np.concatenate([tracker.voltages(positions[k : k + 1], axes[k : k + 1]) for k in range(10)])
+    np.testing.assert_array_equal(together, alone)
