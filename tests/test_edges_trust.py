@@ -419,3 +419,35 @@ def test_the_check_windows_are_the_same_on_every_call_and_a_few_millivolts():
     assert a.shape == (8, 6, 7, 32) and a.dtype == np.float32
     np.testing.assert_array_equal(a, b)
     assert a.min() > 0 and 2e-3 / 1.2 < np.median(a) < 2e-3 * 1.2
+
+
+def test_a_run_listing_its_weights_is_finished_by_them_alone_whatever_else_it_lists(tmp_path):
+    """weights.h5 listed: it alone decides (every other file derives from it); a listed file not here yet (a
+    fresh clone's exports, derived on first use) does not make the run unfinished, and a changed weights.h5
+    does."""
+    meta = shipped_metadata()
+    run = metadata_run(tmp_path, meta)
+    (run / "weights.h5").write_bytes(b"w")
+    meta["files_sha256"] = {"weights.h5": sha(b"w"), "model.tflite": sha(b"t"), "palm.keras": sha(b"p")}
+    (run / "metadata.json").write_text(json.dumps(meta))
+    assert runs.finished(run)
+    (run / "weights.h5").write_bytes(b"other")
+    with pytest.raises(ModelError, match=r"weights\.h5: SHA-256"):
+        runs.finished(run)
+
+
+def test_newest_falls_back_to_the_paper_reference_when_nothing_was_trained_here(tmp_path):
+    assert runs.newest(tmp_path / "empty") == "paper"
+
+
+def test_derived_json_is_an_indented_record_of_the_weights_files_and_versions(tmp_path):
+    meta = shipped_metadata()
+    meta["files_sha256"] = {"weights.h5": sha(b"w")}
+    opened = runs.Run(metadata_run(tmp_path, meta), meta)
+    text = opened.derived_json({"model.onnx": sha(b"o")}, {"onnx": "1.0"})
+    assert json.loads(text) == {
+        "weights_sha256": sha(b"w"),
+        "files": {"model.onnx": sha(b"o")},
+        "versions": {"onnx": "1.0"},
+    }
+    assert '\n  "files": {\n    "model.onnx"' in text  # a key per line, two spaces a level: a file a person diffs
