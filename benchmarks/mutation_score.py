@@ -100,7 +100,12 @@ MODULES = {
     ),
     "maghand/net/estimator.py": ("tests/test_edges_trust.py", "tests/test_model_trust.py"),
     "maghand/classical/selfcal.py": ("tests/test_selfcal.py", "tests/test_edges_selfcal.py"),
-    "maghand/classical/refined.py": ("tests/test_refined.py", "tests/test_refined_settle.py", "tests/test_filter.py"),
+    "maghand/classical/refined.py": (
+        "tests/test_refined.py",
+        "tests/test_refined_settle.py",
+        "tests/test_refined_frame_motion.py",
+        "tests/test_filter.py",
+    ),
     "maghand/live/scoring.py": ("tests/test_edges_scoring.py", "tests/test_edges_two_hands.py"),
     "maghand/live/estimate_output.py": ("tests/test_edges_scoring.py",),
     "maghand/live/chunked.py": ("tests/test_edges_time.py",),

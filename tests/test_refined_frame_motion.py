@@ -1,0 +1,147 @@
+"""The refined estimator's other motion model, ``motion="frame"`` (each frame fitted alone, warm-started from the
+previous two poses at constant velocity): which starts it fits and when, the finger prior's centre, a lost frame
+settled, and its track on simulated frames whose exact pose is known."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from maghand.classical.refined import INITIAL_DAMPING, SETTLE_CALLS, WARM_DAMPING, RefinedEstimator, extrapolate
+from maghand.forward import ForwardModel
+from maghand.metrics import per_frame_errors
+from maghand.sim.simulator import Simulator
+
+
+@pytest.fixture(scope="module")
+def session():
+    """30 frames of the free motion (noisy voltages, exact poses) and the model that simulated them."""
+    sim = Simulator()
+    rec = sim.session("free", 30, seed=21)
+    return ForwardModel(hand=sim.hand, noise_v=float(sim.noise_std[0, 0])), rec
+
+
+def _rough(truth, seed=0, position_m=0.004, angles_deg=6.0):
+    rng = np.random.default_rng(seed)
+    out = truth.copy()
+    out[..., :3] += rng.normal(0, position_m, out[..., :3].shape)
+    out[..., 7:] += rng.normal(0, angles_deg, out[..., 7:].shape)
+    return out
+
+
+class _Fits:
+    """A spy on RefinedEstimator.lm_fit and settle: each call's start kind (by its damping), start and prior
+    centre, per frame."""
+
+    def __init__(self, estimator, monkeypatch):
+        self.calls: list[tuple[str, np.ndarray, np.ndarray]] = []
+        self.settled = 0
+        fit, settle = estimator.lm_fit, estimator.settle
+
+        def lm_fit(start, data, prior_centre, damping=WARM_DAMPING, *rest):
+            kind = {WARM_DAMPING: "previous", INITIAL_DAMPING: "network"}.get(damping, f"damping {damping}")
+            self.calls.append((kind, np.array(start), np.array(prior_centre)))
+            return fit(start, data, prior_centre, damping, *rest)
+
+        def counted_settle(*args):
+            self.settled += 1
+            return settle(*args)
+
+        monkeypatch.setattr(estimator, "lm_fit", lm_fit)
+        monkeypatch.setattr(estimator, "settle", counted_settle)
+
+
+def test_the_first_frame_needs_the_networks_pose_and_says_so(session):
+    model, rec = session
+    estimator = RefinedEstimator(model, motion="frame")
+    with pytest.raises(ValueError, match=r"^no start: the first frame of a session needs the network's pose$"):
+        estimator.step(rec.voltages[0], None)
+    with pytest.raises(ValueError, match="no start"):
+        estimator.step(rec.voltages[0], np.full(32, np.nan))  # a network pose that is not one
+    assert estimator.step(rec.voltages[0], rec.pose_true[0]).start == "network"
+
+
+def test_frames_track_the_motion_at_the_noise_floor_from_rough_network_poses(session):
+    model, rec = session
+    starts = _rough(rec.pose_true)
+    out = RefinedEstimator(model, motion="frame").fit_session(rec.voltages, starts)
+    assert 0.7 < np.median(out["residual"]) < 1.4
+    palm = per_frame_errors(out["pose"], rec.pose_true)["palm_position_m"]
+    assert np.median(palm) < 0.5 * np.median(per_frame_errors(starts, rec.pose_true)["palm_position_m"])
+
+
+def test_while_tracking_holds_the_network_is_tried_only_every_network_every_th_frame(session, monkeypatch):
+    """Frame 1 from the network alone; then the previous frames' prediction first, and the network's start only
+    where the frame count is a multiple of network_every (8) or the prediction's fit is off the noise floor."""
+    model, rec = session
+    estimator = RefinedEstimator(model, motion="frame")
+    fits = _Fits(estimator, monkeypatch)
+    tried, held = [], []
+    for k in range(20):
+        before = len(fits.calls)
+        frame = estimator.step(rec.voltages[k], _rough(rec.pose_true[k], seed=k))
+        kinds = [c[0] for c in fits.calls[before:]]
+        tried.append("network" in kinds)
+        held.append(frame.residual < estimator.converged_below)
+        assert kinds[0] == ("network" if k == 0 else "previous")
+    frames = np.arange(1, 21)
+    expected = (frames == 1) | (frames % 8 == 0)
+    # where the prediction's own fit was at the noise floor, the network is tried exactly on those frames
+    for k in range(1, 20):
+        if held[k - 1] and held[k] and not expected[k]:
+            assert not tried[k], k
+    assert all(tried[k] for k in np.flatnonzero(expected))
+    assert sum(held) >= 15  # the frames mostly held: the rule was exercised
+
+
+def test_with_tracking_off_the_floor_the_network_is_tried_every_frame(session, monkeypatch):
+    model, rec = session
+    estimator = RefinedEstimator(model, motion="frame", converged_below=0.0)  # never "at the noise floor"
+    fits = _Fits(estimator, monkeypatch)
+    for k in range(6):
+        before = len(fits.calls)
+        estimator.step(rec.voltages[k], _rough(rec.pose_true[k], seed=k))
+        assert "network" in [c[0] for c in fits.calls[before:]]
+
+
+def test_the_prediction_is_the_constant_velocity_extrapolation_and_the_prior_the_networks_angles(session, monkeypatch):
+    model, rec = session
+    estimator = RefinedEstimator(model, motion="frame", network_every=1000)
+    fits = _Fits(estimator, monkeypatch)
+    poses = [estimator.step(rec.voltages[k], rec.pose_true[k]).pose for k in range(2)]
+    network = _rough(rec.pose_true[2], seed=5)
+    before = len(fits.calls)
+    estimator.step(rec.voltages[2], network)
+    kind, start, centre = fits.calls[before]
+    assert kind == "previous"
+    np.testing.assert_allclose(start, extrapolate(poses[1], poses[0]), atol=1e-12)
+    np.testing.assert_array_equal(centre, network[7:])  # the network's angles, where there are any
+    before = len(fits.calls)
+    estimator.step(rec.voltages[3], None)  # no network pose: the prediction's angles
+    kind, start, centre = fits.calls[before]
+    assert kind == "previous" and len(fits.calls) == before + 1
+    np.testing.assert_array_equal(centre, start[7:])
+
+
+def test_a_frame_no_start_explains_is_settled_from_the_networks_pose_and_fitted_again(session, monkeypatch):
+    """A first frame whose network pose is 29 mm and 40 degrees off: the joint fit stays above settle_above,
+    so the start is settled and fitted again, and the better fit kept: at the noise floor, near the truth."""
+    model, rec = session
+    estimator = RefinedEstimator(model, motion="frame")
+    fits = _Fits(estimator, monkeypatch)
+    start = _rough(rec.pose_true[4], seed=1, position_m=0.03, angles_deg=40.0)
+    assert per_frame_errors(start[None], rec.pose_true[4][None])["palm_position_m"][0] > 0.025
+    frame = estimator.step(rec.voltages[4], start)
+    assert fits.settled == 1 and len(fits.calls) == 2
+    assert frame.residual < estimator.settle_above
+    assert per_frame_errors(frame.pose[None], rec.pose_true[4][None])["palm_position_m"][0] < 5e-3
+    assert frame.iterations >= 2 * SETTLE_CALLS  # the settling's calls counted
+
+
+def test_a_frame_at_the_noise_floor_is_not_settled(session, monkeypatch):
+    model, rec = session
+    estimator = RefinedEstimator(model, motion="frame")
+    fits = _Fits(estimator, monkeypatch)
+    frame = estimator.step(rec.voltages[4], rec.pose_true[4])
+    assert fits.settled == 0 and frame.residual < estimator.settle_above
+    assert frame.iterations < 2 * SETTLE_CALLS
