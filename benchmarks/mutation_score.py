@@ -104,6 +104,7 @@ MODULES = {
         "tests/test_refined.py",
         "tests/test_refined_settle.py",
         "tests/test_refined_frame_motion.py",
+        "tests/test_hand_selection_schedule.py",
         "tests/test_filter.py",
     ),
     "maghand/live/scoring.py": ("tests/test_edges_scoring.py", "tests/test_edges_two_hands.py"),
