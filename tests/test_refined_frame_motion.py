@@ -145,3 +145,89 @@ def test_a_frame_at_the_noise_floor_is_not_settled(session, monkeypatch):
     frame = estimator.step(rec.voltages[4], rec.pose_true[4])
     assert fits.settled == 0 and frame.residual < estimator.settle_above
     assert frame.iterations < 2 * SETTLE_CALLS
+
+
+@pytest.mark.parametrize("frames", [0, 1, 3])
+def test_coasting_a_track_moves_it_at_its_velocity_and_grows_it_as_integrated_white_acceleration(frames):
+    """``coast(k)`` from a track known exactly (covariance 0): the pose moved by k times its velocity, the velocity
+    kept, and each parameter's covariance that of white acceleration of density q integrated over k frames:
+    position q k^3 / 3, position-velocity q k^2 / 2, velocity q k (a closed form, not the filter's recursion)."""
+    from maghand.classical.filter import TrackState
+    from maghand.classical.refined import ACCELERATION_STD
+
+    estimator = RefinedEstimator(ForwardModel(), min_noise_scale=1.0, acceleration_scale=2.0)
+    pose = np.zeros(32)
+    pose[2], pose[6], pose[7:] = 0.1, 1.0, 20.0
+    velocity = np.zeros(31)
+    velocity[:3], velocity[6:] = (1e-3, 0.0, -5e-4), 0.5
+    estimator._track = TrackState(pose, velocity, np.zeros((62, 62)))
+    estimator.coast(frames)
+    coasted = estimator._track
+    np.testing.assert_allclose(coasted.pose[:3], pose[:3] + frames * velocity[:3], atol=1e-15)
+    np.testing.assert_allclose(coasted.pose[7:], pose[7:] + frames * 0.5, atol=1e-12)
+    np.testing.assert_array_equal(coasted.velocity, velocity)
+    q = (2.0 * ACCELERATION_STD) ** 2
+    n = 31
+    cov = coasted.covariance
+    np.testing.assert_allclose(np.diag(cov)[:n], q * frames**3 / 3, rtol=1e-12)
+    np.testing.assert_allclose(np.diag(cov[:n, n:]), q * frames**2 / 2, rtol=1e-12)
+    np.testing.assert_allclose(np.diag(cov)[n:], q * frames, rtol=1e-12)
+
+
+def test_coasting_does_nothing_without_a_track_or_with_the_frame_motion():
+    from maghand.classical.filter import TrackState
+
+    estimator = RefinedEstimator(ForwardModel())
+    estimator.coast(5)
+    assert estimator._track is None
+    frame = RefinedEstimator(ForwardModel(), motion="frame")
+    state = TrackState(np.r_[0, 0, 0.1, 0, 0, 0, 1.0, np.zeros(25)], np.full(31, 1e-3), np.eye(62))
+    frame._track = state
+    frame.coast(5)
+    assert frame._track is state
+
+
+def test_a_frame_of_the_frame_motion_reports_no_track_and_is_not_settling(session):
+    model, rec = session
+    frame = RefinedEstimator(model, motion="frame").step(rec.voltages[0], rec.pose_true[0])
+    assert frame.track is None and frame.prediction is None and frame.settling is False
+    filtered = RefinedEstimator(model)
+    filtered.step(rec.voltages[0], rec.pose_true[0])
+    second = filtered.step(rec.voltages[1], rec.pose_true[1])
+    assert second.track is not None and second.prediction is not None and second.settling is False
+
+
+@pytest.mark.parametrize("how", ["budget", "frame_calls"])
+def test_a_lost_frames_calls_stay_within_its_budget_after_the_tracks_first(session, how):
+    """A tracked frame whose voltages are another pose's (the track lost): without a budget its fits, the
+    network's and the settling run to their ends (tens of calls); with ``budget=8`` (or ``frame_calls=8``) the frame
+    spends at most 8, the rest carried over the next frames."""
+    model, rec = session
+
+    def lost_frame(**settings):
+        estimator = RefinedEstimator(model, **settings)
+        estimator.step(rec.voltages[0], rec.pose_true[0])
+        return estimator.step(rec.voltages[20], rec.pose_true[1], budget=8 if how == "budget" else None)
+
+    free = RefinedEstimator(model)
+    free.step(rec.voltages[0], rec.pose_true[0])
+    assert free.step(rec.voltages[20], rec.pose_true[1]).iterations > 16
+    bounded = lost_frame(**({"frame_calls": 8} if how == "frame_calls" else {}))
+    assert bounded.iterations <= 8 and bounded.settling
+
+
+def test_free_gains_divide_each_frame_by_the_coil_gains_learned_so_far(session):
+    """A unit whose coils differ by 8 %: an estimator with free gains that has those coil gains (as learned)
+    explains its frames at the noise floor; the same with the nominal coil gains does not."""
+    from maghand.forward.device import DeviceSpread
+    from maghand.sim.simulator import SimulatorConfig
+
+    sim = Simulator(SimulatorConfig(device=DeviceSpread(coil_gain_std=0.08), device_seed=2))
+    rec = sim.session("free", 4, seed=8)
+    nominal = ForwardModel(hand=sim.hand, noise_v=float(sim.noise_std[0, 0]))
+    learned = RefinedEstimator(nominal, free_gains=True)
+    learned.coil_gains = sim.device.coil_gains.copy()
+    unlearned = RefinedEstimator(nominal, free_gains=True)
+    with_gains = np.median(learned.fit_session(rec.voltages, rec.pose_true)["residual"])
+    without = np.median(unlearned.fit_session(rec.voltages, rec.pose_true)["residual"])
+    assert with_gains < 1.3 and without > 1.5 * with_gains, (with_gains, without)
