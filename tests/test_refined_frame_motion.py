@@ -231,3 +231,33 @@ def test_free_gains_divide_each_frame_by_the_coil_gains_learned_so_far(session):
     with_gains = np.median(learned.fit_session(rec.voltages, rec.pose_true)["residual"])
     without = np.median(unlearned.fit_session(rec.voltages, rec.pose_true)["residual"])
     assert with_gains < 1.3 and without > 1.5 * with_gains, (with_gains, without)
+
+
+def _jump():
+    """10 frames of one free motion, then 20 of another 56 mm away (the track lost at frame 10), with network
+    poses 6 mm and 15 degrees off."""
+    sim = Simulator()
+    first, second = sim.session("free", 10, seed=21), sim.session("free", 20, seed=5)
+    volts = np.concatenate([first.voltages, second.voltages])
+    truth = np.concatenate([first.pose_true, second.pose_true])
+    model = ForwardModel(hand=sim.hand, noise_v=float(sim.noise_std[0, 0]))
+    return model, volts, truth, _rough(truth, seed=3, position_m=0.006, angles_deg=15.0)
+
+
+def test_with_frame_calls_a_lost_track_settles_over_frames_within_budget_and_restarts_from_the_network():
+    """Unbounded, the jump is fitted on its own frame. With frame_calls=12 every frame spends at most 12 calls;
+    the frames after the jump report the stale track (``settling``) while the network's fit goes on over them,
+    and within 8 frames the track restarts from it, at the noise floor and near the truth."""
+    model, volts, truth, network = _jump()
+    unbounded = RefinedEstimator(model)
+    frames = [unbounded.step(volts[k], network[k]) for k in range(11)]
+    assert frames[10].residual < 1.5 and frames[10].start == "network" and frames[10].iterations > 12
+    bounded = RefinedEstimator(model, frame_calls=12)
+    frames = [bounded.step(volts[k], network[k]) for k in range(30)]
+    assert all(f.iterations <= 12 for f in frames[1:])
+    assert frames[10].settling and frames[10].residual > 10  # the stale track, flagged
+    back = next(k for k in range(10, 30) if not frames[k].settling and frames[k].residual < 1.5)
+    assert back <= 18 and frames[back].start == "network"
+    palm = per_frame_errors(np.array([f.pose for f in frames[back:]]), truth[back:])["palm_position_m"]
+    assert np.median(palm) < 3e-3
+    assert not any(f.settling for f in frames[back:])
