@@ -132,7 +132,7 @@ def _finger_cost_gradient(estimator, pose, data, centre, step_deg=1e-4):
 def test_the_finger_stage_ends_where_its_cost_with_the_prior_is_stationary(frames):
     """With a prior of 5 degrees pulling 8 degrees away from the frame's angles, the finger stage (given calls
     enough to converge) stops where the gradient of each finger's chi-square plus its prior, by central
-    differences, has fallen from its start to a thousandth: the prior's centre, sign and weight as the docstring
+    differences, is zero to 1e-3 (noise units squared per degree) where the angles are off their bounds: the prior's centre, sign and weight as the docstring
     states them, not only the data's."""
     sim = Simulator()
     estimator = RefinedEstimator(ForwardModel(hand=sim.hand, noise_v=float(sim.noise_std[0, 0])), prior_deg=5.0)
@@ -146,7 +146,10 @@ def test_the_finger_stage_ends_where_its_cost_with_the_prior_is_stationary(frame
     after = _finger_cost_gradient(estimator, out, volts[0], centre)
     inside = free & (out[7:] > estimator.lower[6:] + 0.5) & (out[7:] < estimator.upper[6:] - 0.5)
     assert inside.sum() >= 15
-    assert np.abs(after[inside]).max() < 1e-3 * np.abs(before).max(), (after[inside], before)
+    # the prior's own pull is 2 * 8 / 5^2 = 0.64 per degree: a stage that ignored it, or pulled the other way,
+    # stops with a gradient of that order; converged, it is a thousandth of it or less
+    assert np.abs(before).max() > 100.0
+    assert np.abs(after[inside]).max() < 1e-3, after[inside]
     assert np.abs(out[7:] - pose[7:]).max() > 1.0  # the prior moved the angles: the test sees it
 
 
