@@ -30,25 +30,32 @@ def _rough(truth, seed=0, position_m=0.004, angles_deg=6.0):
 
 
 class _Fits:
-    """A spy on RefinedEstimator.lm_fit and settle: each call's start kind (by its damping), start and prior
-    centre, per frame."""
+    """A spy on RefinedEstimator.lm_fit and settle: each fit's start kind (by its damping), start, prior centre and
+    calls, and each settling's arguments."""
 
     def __init__(self, estimator, monkeypatch):
         self.calls: list[tuple[str, np.ndarray, np.ndarray]] = []
-        self.settled = 0
+        self.iterations: list[int] = []
+        self.settles: list[tuple] = []
         fit, settle = estimator.lm_fit, estimator.settle
 
         def lm_fit(start, data, prior_centre, damping=WARM_DAMPING, *rest):
             kind = {WARM_DAMPING: "previous", INITIAL_DAMPING: "network"}.get(damping, f"damping {damping}")
             self.calls.append((kind, np.array(start), np.array(prior_centre)))
-            return fit(start, data, prior_centre, damping, *rest)
+            out = fit(start, data, prior_centre, damping, *rest)
+            self.iterations.append(out[5])
+            return out
 
         def counted_settle(*args):
-            self.settled += 1
+            self.settles.append(args)
             return settle(*args)
 
         monkeypatch.setattr(estimator, "lm_fit", lm_fit)
         monkeypatch.setattr(estimator, "settle", counted_settle)
+
+    @property
+    def settled(self) -> int:
+        return len(self.settles)
 
 
 def test_the_first_frame_needs_the_networks_pose_and_says_so(session):
@@ -92,6 +99,7 @@ def test_while_tracking_holds_the_network_is_tried_only_every_network_every_th_f
             assert not tried[k], k
     assert all(tried[k] for k in np.flatnonzero(expected))
     assert sum(held) >= 15  # the frames mostly held: the rule was exercised
+    assert estimator.frame_count == 20
 
 
 def test_with_tracking_off_the_floor_the_network_is_tried_every_frame(session, monkeypatch):
@@ -133,6 +141,8 @@ def test_a_frame_no_start_explains_is_settled_from_the_networks_pose_and_fitted_
     assert per_frame_errors(start[None], rec.pose_true[4][None])["palm_position_m"][0] > 0.025
     frame = estimator.step(rec.voltages[4], start)
     assert fits.settled == 1 and len(fits.calls) == 2
+    assert fits.settles[0][3] == SETTLE_CALLS
+    assert frame.iterations == sum(fits.iterations) + 2 * SETTLE_CALLS  # every call counted, the settling's too
     assert frame.residual < estimator.settle_above
     assert per_frame_errors(frame.pose[None], rec.pose_true[4][None])["palm_position_m"][0] < 5e-3
     assert frame.iterations >= 2 * SETTLE_CALLS  # the settling's calls counted
@@ -261,3 +271,41 @@ def test_with_frame_calls_a_lost_track_settles_over_frames_within_budget_and_res
     palm = per_frame_errors(np.array([f.pose for f in frames[back:]]), truth[back:])["palm_position_m"]
     assert np.median(palm) < 3e-3
     assert not any(f.settling for f in frames[back:])
+
+
+def test_a_lost_frame_after_a_track_is_settled_once_from_the_networks_pose(session, monkeypatch):
+    """Two tracked frames, then one whose voltages are another pose's with a network pose near that pose: both
+    starts fitted, neither at the floor, and only the network's start settled (the track is lost) and kept."""
+    model, rec = session
+    estimator = RefinedEstimator(model, motion="frame")
+    for k in range(2):
+        estimator.step(rec.voltages[k], rec.pose_true[k])
+    fits = _Fits(estimator, monkeypatch)
+    network = _rough(rec.pose_true[25], seed=2, position_m=0.02, angles_deg=30.0)
+    frame = estimator.step(rec.voltages[25], network)
+    assert [c[0] for c in fits.calls[:2]] == ["previous", "network"]
+    assert fits.settled == 1
+    np.testing.assert_array_equal(fits.settles[0][0], network)
+    np.testing.assert_array_equal(fits.settles[0][2], network[7:])  # the prior's centre: the network's angles
+    assert frame.iterations == sum(fits.iterations) + 2 * SETTLE_CALLS
+    assert frame.residual < estimator.settle_above and frame.start == "network"
+
+
+def test_with_the_clock_a_lost_streak_is_settled_every_settle_interval_of_device_time(session, monkeypatch):
+    """Frames 10 ms apart that no pose explains (every voltage 30 % high): settled on the first and then once
+    SETTLE_INTERVAL_S (0.1 s) of device time has passed, not every settle_every-th frame; without the clock, every
+    settle_every-th (4)."""
+    from maghand.classical.refined import SETTLE_INTERVAL_S
+
+    model, rec = session
+    for clock in (True, False):
+        estimator = RefinedEstimator(model, motion="frame")
+        fits = _Fits(estimator, monkeypatch)
+        settled_on = []
+        for k in range(14):
+            before = fits.settled
+            estimator.step(1.3 * rec.voltages[k], rec.pose_true[k], time_s=0.01 * k if clock else None)
+            if fits.settled > before:
+                settled_on.append(k)
+        every = round(SETTLE_INTERVAL_S / 0.01)
+        assert settled_on == ([0, every] if clock else [0, 4, 8, 12]), (clock, settled_on)
