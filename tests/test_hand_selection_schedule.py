@@ -15,7 +15,7 @@ from maghand.classical.refined import (
     RefinedFrame,
     trimmed_mean,
 )
-from maghand.forward import ForwardModel
+from maghand.forward import ForwardModel, HandModel
 
 
 class Hypothesis:
@@ -25,14 +25,18 @@ class Hypothesis:
     def __init__(self, name: str, residuals, settling: bool = False, iterations: int = 3) -> None:
         self.name, self.residuals, self.settling, self.iterations = name, list(residuals), settling, iterations
         self.stepped: list[tuple[int, float | None, int | None]] = []
+        self.networks: list[np.ndarray | None] = []
+        self.model = ForwardModel().with_hand(HandModel("left" if name.startswith("l") else "right"))
         self.coasted: list[int] = []
         # what RefinedEstimator.continue_track reads of the track it continues
         self._history, self._frames, self._track = [np.full(32, len(name))], 7, None
         self.noise_scale, self.coil_gains = np.ones(7), np.full(32, 1.01)
+        self.dof = 7 * 32 - 31
 
     def step(self, volts, network_pose, time_s=None, budget=None) -> RefinedFrame:
         k = len(self.stepped)
         self.stepped.append((int(volts[0, 0]), time_s, budget))
+        self.networks.append(network_pose)
         pose = np.full(32, float(len(self.name)))
         return RefinedFrame(pose, self.residuals[k], 1e-3, np.ones(7), self.name, self.iterations)
 
@@ -79,12 +83,13 @@ def test_with_the_clock_the_best_is_fitted_every_frame_and_the_other_every_selec
     n = 8
     right, left = Hypothesis("right", [1.0] * n), Hypothesis("le", [4.0] * n)
     selecting = _selecting(right, left)
-    times = [0.0, 0.01, 0.02, SELECT_INTERVAL_S + 1e-6, SELECT_INTERVAL_S + 0.01, 0.005, 0.006, 1.0]
+    times = [0.0, 0.0, 0.02, SELECT_INTERVAL_S, SELECT_INTERVAL_S + 0.01, 0.005, 0.006, 1.0]
     for k, t in enumerate(times):
         selecting.step(_frame(k), None, time_s=t)
     assert [s[0] for s in right.stepped] == list(range(n))  # right is the best from its first score on
-    # the other: on the first frame (none fitted yet), once SELECT_INTERVAL_S of device time has passed since its
-    # last fit, when the clock went back, and after a second
+    assert [s[1] for s in right.stepped] == times  # with the frame's time
+    # the other: on the first frame (none fitted yet; not again at the same time), once SELECT_INTERVAL_S of
+    # device time has passed since its last fit (exactly), when the clock went back, and after a second
     assert [s[0] for s in left.stepped] == [0, 3, 5, 7]
     assert [s[1] for s in left.stepped] == [times[k] for k in (0, 3, 5, 7)]
     # a hypothesis fitted every few frames predicts the frames it did not see: coasted over the gap first
@@ -133,5 +138,79 @@ def test_a_told_side_and_size_is_one_hypothesis_stepped_as_it_is(sides):
     assert selecting.side == sides[0] and selecting.size_settled
     stand_in = Hypothesis(sides[0], [1.0])
     selecting.hypotheses = {(sides[0], 1.0): stand_in}
-    frame = selecting.step(_frame(0), None, time_s=0.5, budget=11)
+    network = np.full(32, 0.5)
+    frame = selecting.step(_frame(0), network, time_s=0.5, budget=11)
     assert stand_in.stepped == [(0, 0.5, 11)] and frame.iterations == 3
+    assert stand_in.networks[0] is network
+
+
+def test_unscored_hypotheses_score_infinity_and_a_score_needs_more_than_select_skip_frames():
+    right, left = Hypothesis("right", [1.0] * 9), Hypothesis("le", [2.0] * 9)
+    selecting = _selecting(right, left)
+    assert selecting._scores() == {("right", 1.0): np.inf, ("left", 1.0): np.inf}
+    selecting._residuals = {("right", 1.0): [4.0, 1.0, 1.0, 1.0, 1.0], ("left", 1.0): [1.0] * SELECT_SKIP + [9.0]}
+    # at SELECT_SKIP residuals, all of them (trimmed); past it, those after the skip
+    assert selecting._scores() == {("right", 1.0): 1.0, ("left", 1.0): 9.0}
+
+
+def test_while_undecided_the_model_and_side_are_the_best_hypothesis():
+    right, left = Hypothesis("right", [3.0] * 4), Hypothesis("le", [1.0] * 4)
+    selecting = _selecting(right, left)
+    selecting.step(_frame(0), None)
+    assert selecting.side is None
+    assert selecting.model is left.model and selecting.current_side() == "left"
+    right.residuals[1:] = [0.1] * 3
+    for k in (1, 2, 3):
+        selecting.step(_frame(k), None)
+    assert selecting.model is right.model and selecting.current_side() == "right"
+
+
+def test_the_size_phases_step_through_scale_steps_each_after_scale_frames_to_the_parabolas_vertex():
+    """The side told, the size not: three sizes, the estimate and a step either side; decided after SCALE_FRAMES
+    (not SIDE_FRAMES) frames at the vertex of the parabola through their scores, then the finer step; after the
+    last step the size is chosen and (refine_size, the default) refined from there."""
+    from maghand.classical.refined import SCALE_FRAMES, SCALE_STEPS, parabola_vertex
+
+    selecting = HandSelectingEstimator(ForwardModel(), sides=("right",))
+    assert selecting.refine_size is True and selecting.side == "right" and selecting.scale is None
+    sizes = sorted(scale for _, scale in selecting.hypotheses)
+    np.testing.assert_allclose(sizes, [1.0 - SCALE_STEPS[0], 1.0, 1.0 + SCALE_STEPS[0]])
+
+    def stand_ins():
+        # scores of a parabola whose minimum is at 1.05: residual 1 + 100 (size - 1.05)^2
+        return {("right", v): Hypothesis(f"r{v}", [1.0 + 100 * (v - 1.05) ** 2] * 40) for _, v in selecting.hypotheses}
+
+    selecting.hypotheses = stand_ins()
+    for k in range(SCALE_FRAMES - 1):
+        selecting.step(_frame(k), None)
+    assert selecting.scale is None and len(selecting.hypotheses) == 3 and selecting._stage == 0
+    scores = selecting._scores()
+    selecting.step(_frame(SCALE_FRAMES - 1), None)
+    expected = parabola_vertex(np.array(sizes), np.array([scores[("right", v)] for v in sizes]))
+    assert expected == pytest.approx(1.05, abs=1e-9)
+    assert selecting._stage == 1 and selecting.scale is None
+    finer = sorted(scale for _, scale in selecting.hypotheses)
+    np.testing.assert_allclose(finer, [expected - SCALE_STEPS[1], expected, expected + SCALE_STEPS[1]])
+    selecting.hypotheses = stand_ins()
+    selecting._residuals = {key: [] for key in selecting.hypotheses}
+    selecting._seen = {key: selecting._frame_index - 1 for key in selecting.hypotheses}
+    for k in range(SCALE_FRAMES):
+        selecting.step(_frame(k), None)
+    assert selecting.scale == pytest.approx(1.05, abs=1e-9) and len(selecting.hypotheses) == 1
+    refiner = selecting.size_refiner
+    assert refiner is not None and not selecting.size_settled
+    assert refiner.fitted == pytest.approx(1.05, abs=1e-9)
+
+
+def test_without_refine_size_the_chosen_size_is_final():
+    from maghand.classical.refined import SCALE_FRAMES
+
+    selecting = HandSelectingEstimator(ForwardModel(), sides=("right",), refine_size=False)
+    for stage in range(2):
+        selecting.hypotheses = {
+            key: Hypothesis(f"r{key[1]}", [1.0 + abs(key[1] - 1.0)] * 40) for key in selecting.hypotheses
+        }
+        selecting._residuals = {key: [] for key in selecting.hypotheses}
+        for k in range(SCALE_FRAMES):
+            selecting.step(_frame(k), None)
+    assert selecting.scale is not None and selecting.size_refiner is None and selecting.size_settled

@@ -966,7 +966,6 @@ class HandSelectingEstimator:
             keys = [(self.side, self.scale)]
         self.hypotheses = {key: self._estimator(*key) for key in keys}
         self._residuals: dict[tuple[str, float], list[float]] = {key: [] for key in keys}
-        self._frames = 0
         self._last: dict = {}  # device time of each hypothesis's last fit
         self._last_other: float | None = None  # and of the last fit of a hypothesis other than the best
         # the frame each hypothesis's track last saw (a new phase's continue the best one's, fitted to the last)
@@ -1026,7 +1025,6 @@ class HandSelectingEstimator:
             calls += other.iterations
             self._residuals[key].append(other.residual)
             self._last[key] = self._last_other = time_s
-        self._frames += 1
         self._frame_index += 1
         needed = SIDE_FRAMES if self.side is None else SCALE_FRAMES
         if min(len(r) for r in self._residuals.values()) >= needed:
