@@ -1219,8 +1219,8 @@ MUTANTS = (
     Mutant(
         "the Leap source adds a datagram's kernel age to its read time instead of subtracting it",
         "maghand/record/leap.py",
-        "arrival = self.clock() - age",
-        "arrival = self.clock() + age",
+        "arrivals.append(self.clock() - age)",
+        "arrivals.append(self.clock() + age)",
         ("tests/test_edges_record.py", "tests/test_recorder_parts.py"),
     ),
     Mutant(
