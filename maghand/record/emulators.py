@@ -295,12 +295,13 @@ def run_optitrack(args: EmulatorSettings, world: World, rng: np.random.Generator
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind((args.host, args.port))
     print(f"port: {sock.getsockname()[1]}", flush=True)
-    clients: list = []  # who connected (the last one is streamed to)
+    client = None  # the last to connect, streamed to
 
     def answer(sock: socket.socket) -> None:
+        nonlocal client
         data, addr = sock.recvfrom(65536)
         if optitrack.parse_request(data) == optitrack.NAT_CONNECT:
-            clients.append(addr)
+            client = addr
             sock.sendto(optitrack.pack_server_info(data_port=args.port), addr)
 
     schedule = schedule.started(session_start(args, sock, answer))
@@ -312,7 +313,6 @@ def run_optitrack(args: EmulatorSettings, world: World, rng: np.random.Generator
                 if not ready:
                     break
                 answer(sock)
-            client = clients[-1] if clients else None
             if client is None or lost[j]:
                 continue
             packet = optitrack.pack_frame(
