@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import io
 import json
 import logging
+import math
 from pathlib import Path
 
 import numpy as np
@@ -178,8 +180,6 @@ def reproduces(results_dir: Path, report: dict, errors_csv: str) -> bool:
     between CPUs: the same keys, counts, texts (NOT_COMPARED aside) and frames, every per-frame error within
     REPRODUCED_WITHIN of its column's unit, every other number within REPRODUCED_RELATIVE. False where either file
     is missing or unreadable."""
-    import io
-
     try:
         old_report = json.loads((Path(results_dir) / "metrics.json").read_text())
         old = pd.read_csv(Path(results_dir) / "errors.csv")
@@ -208,8 +208,6 @@ def _has_unit(column: str, unit: str) -> bool:
 
 def _same_numbers(old, new) -> bool:
     """Two reports equal in their structure, texts and integers, their floats within REPRODUCED_RELATIVE."""
-    import math
-
     if isinstance(new, dict):
         return (
             isinstance(old, dict)
