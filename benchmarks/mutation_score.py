@@ -102,6 +102,7 @@ MODULES = {
     "maghand/classical/selfcal.py": ("tests/test_selfcal.py", "tests/test_edges_selfcal.py"),
     "maghand/classical/refined.py": (
         "tests/test_refined.py",
+        "tests/test_refined_budget.py",
         "tests/test_refined_settle.py",
         "tests/test_refined_frame_motion.py",
         "tests/test_hand_selection_schedule.py",
