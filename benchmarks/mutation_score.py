@@ -44,7 +44,11 @@ MODULES = {
     # issue 39's list: every module a user's data flows through
     "maghand/live/lag.py": ("tests/test_live_lag.py",),
     "maghand/live/plausibility.py": ("tests/test_plausibility.py",),
-    "maghand/live/consistency.py": ("tests/test_consistency.py", "tests/test_edges_consistency.py"),
+    "maghand/live/consistency.py": (
+        "tests/test_consistency.py",
+        "tests/test_edges_consistency.py",
+        "tests/test_consistency_schedule.py",
+    ),
     "maghand/live/lsl.py": ("tests/test_lsl.py", "tests/test_edges_time.py"),
     "maghand/live/offline.py": ("tests/test_edges_time.py", "tests/test_live_lag.py"),
     "maghand/live/autocal.py": ("tests/test_autocal.py", "tests/test_edges_autocal.py"),
@@ -99,13 +103,19 @@ MODULES = {
         "tests/test_edges_consistency.py",
     ),
     "maghand/net/estimator.py": ("tests/test_edges_trust.py", "tests/test_model_trust.py"),
-    "maghand/classical/selfcal.py": ("tests/test_selfcal.py", "tests/test_edges_selfcal.py"),
+    "maghand/classical/selfcal.py": (
+        "tests/test_selfcal.py",
+        "tests/test_edges_selfcal.py",
+        "tests/test_selfcal_errors.py",
+        "tests/test_selfcal_quick.py",
+    ),
     "maghand/classical/refined.py": (
         "tests/test_refined.py",
         "tests/test_refined_budget.py",
         "tests/test_refined_settle.py",
         "tests/test_refined_frame_motion.py",
         "tests/test_hand_selection_schedule.py",
+        "tests/test_refined_filter_schedule.py",
         "tests/test_filter.py",
     ),
     "maghand/live/scoring.py": ("tests/test_edges_scoring.py", "tests/test_edges_two_hands.py"),

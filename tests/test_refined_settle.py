@@ -196,3 +196,54 @@ def test_no_palm_step_moves_the_palm_more_than_its_cap(frames, monkeypatch):
         assert np.linalg.norm(palm[:k] - palm[k], axis=1).min() <= MAX_STEP_M + 1e-12
     assert np.linalg.norm(palm[-1] - start[:3]) > 2 * MAX_STEP_M  # it went further than one step
     assert np.linalg.norm(out[:3] - truth[0, :3]) < 1e-3
+
+
+def test_no_finger_step_moves_a_finger_more_than_its_cap(frames, monkeypatch):
+    """Fingers 20 degrees off (alternating signs): each candidate of the finger stage changes each finger's angles
+    by at most MAX_STEP_DEG from a pose tried before (its step's base), and some step is held at that cap."""
+    from maghand.classical.refined import MAX_STEP_DEG
+
+    estimator, truth, volts = frames
+    start = truth[0].copy()
+    start[7:] = np.clip(
+        start[7:] + 20.0 * np.where(np.arange(25) % 2, 1.0, -1.0), estimator.lower[6:], estimator.upper[6:]
+    )
+    tried = []
+    jacobian = ForwardModel.jacobian
+    monkeypatch.setattr(ForwardModel, "jacobian", lambda self, p: tried.append(p[7:].copy()) or jacobian(self, p))
+    estimator.settle(start, volts[0], start[7:], SETTLE_CALLS)
+    fingers = np.array(tried[SETTLE_CALLS + 1 :]).reshape(-1, 5, 5)  # the stage's base, then its candidates
+    assert len(fingers) == SETTLE_CALLS + 1
+    largest = 0.0
+    for k in range(1, len(fingers)):
+        change = np.abs(fingers[:k] - fingers[k]).max(axis=2).min(axis=0)  # (5,): from the nearest tried pose
+        assert np.all(change <= MAX_STEP_DEG + 1e-9), (k, change)
+        largest = max(largest, float(change.max()))
+    assert largest == pytest.approx(MAX_STEP_DEG, abs=1e-9)
+
+
+@pytest.mark.parametrize("offset_deg", [15.0, 25.0, 40.0])
+def test_the_finger_stage_keeps_for_each_finger_the_best_pose_it_tried(frames, monkeypatch, offset_deg):
+    """Fingers off by 15-40 degrees (two of each three one way, the third the other): each finger's cost (its marker's chi-square, its gain fitted, plus the prior around the centre) at the
+    settled pose is the least of the costs of the poses the finger stage tried: a step is kept only where it
+    improves on the finger's best so far, not merely on its start."""
+    estimator, truth, volts = frames
+    start = truth[0].copy()
+    start[7:] = np.clip(
+        start[7:] + offset_deg * np.where(np.arange(25) % 3, 1.0, -1.0), estimator.lower[6:], estimator.upper[6:]
+    )
+    tried = []
+    jacobian = ForwardModel.jacobian
+    monkeypatch.setattr(ForwardModel, "jacobian", lambda self, p: tried.append(p.copy()) or jacobian(self, p))
+    out = estimator.settle(start, volts[0], start[7:], SETTLE_CALLS)
+    sites = np.flatnonzero(estimator.model.hand_arrays.site_finger >= 0)
+    finger_of = estimator.model.hand_arrays.site_finger[sites]
+
+    def costs(pose):
+        marker = _marker_costs(estimator, pose, volts[0])[sites]
+        prior = ((pose[7:] - start[7:]) / estimator.prior_deg).reshape(5, 5)[finger_of]
+        return marker + np.sum(prior**2, axis=1)
+
+    stage = np.array([costs(p) for p in tried[SETTLE_CALLS + 1 :]])  # (base + candidates, fingers)
+    np.testing.assert_allclose(costs(out), stage.min(axis=0), rtol=1e-9)
+    assert np.any(stage[1:].min(axis=0) < stage[0])  # the steps improved on the stage's base

@@ -156,3 +156,83 @@ def test_the_refits_pull_each_finger_angle_toward_its_own_start(problem, monkeyp
     seen.clear()
     RefinedEstimator(problem.model, motion="frame").fit_frame(poses[0], problem.measured[0])  # default: the start
     np.testing.assert_array_equal(seen[0], poses[0, 7:])
+
+
+@pytest.mark.parametrize("fit", [False, True], ids=["physics held", "hand size and Q fitted"])
+def test_with_no_data_the_normal_equations_are_the_priors_alone(fit):
+    """Residuals, signals and Jacobians all zero: what is left is each prior's information and pull, in closed form
+    from the widths selfcal states: the finger angles' around their starts (1 / 30 deg^2, pulling by the offset
+    over its width squared), the log gains' around 0, the backgrounds', the physics', and the gauge row's."""
+    k, rng = 3, np.random.default_rng(4)
+    starts = np.zeros((k, 32))
+    problem = selfcal._Problem(ForwardModel(), np.zeros((k, 7, 32)), starts, fit_scale=fit, fit_quality=fit)
+    poses = starts.copy()
+    poses[:, 7:] = rng.normal(0, 5.0, (k, 25))  # degrees from the starts
+    unit = rng.normal(0, 0.01, problem.n_unit())
+    c, m, g = problem.c, problem.m, len(problem.general_columns())
+    zeros = np.zeros((k, m, c))
+    h_pp, b_p, h_pu, h_uu, b_u = problem.normal_equations(
+        zeros, zeros, np.zeros((k, m, c, N_PARAMS)), poses, unit, np.zeros(k), np.zeros((k, m, c, g))
+    )
+    width = selfcal.PRIOR_FINGER_DEG
+    expected_pp = np.zeros((N_PARAMS, N_PARAMS))
+    expected_pp[np.arange(6, N_PARAMS), np.arange(6, N_PARAMS)] = 1 / width**2
+    np.testing.assert_allclose(h_pp, np.broadcast_to(expected_pp, h_pp.shape), rtol=1e-12, atol=0)
+    np.testing.assert_allclose(b_p[:, :6], 0.0, atol=0)
+    np.testing.assert_allclose(b_p[:, 6:], -(poses[:, 7:] - starts[:, 7:]) / width**2, rtol=1e-12)
+    np.testing.assert_array_equal(h_pu, 0.0)
+    sigma = problem.sigma
+    diagonal = np.r_[
+        np.full(c + m, 1 / selfcal.PRIOR_LOG_GAIN**2),
+        np.full(m * c, 1 / (selfcal.PRIOR_BACKGROUND_SIGMAS * sigma) ** 2),
+        [1 / selfcal.PRIOR_PHYSICS[name] ** 2 for name in problem.physics],
+    ]
+    expected_uu = np.diag(diagonal)
+    expected_uu[:c, :c] += selfcal.GAUGE_WEIGHT
+    np.testing.assert_allclose(h_uu, expected_uu, rtol=1e-12, atol=0)
+    pull = -diagonal * unit
+    pull[:c] -= selfcal.GAUGE_WEIGHT * np.sum(unit[:c])
+    np.testing.assert_allclose(b_u, pull, rtol=1e-12)
+
+
+def test_each_frame_counts_with_its_weight(problem):
+    """The normal equations are linear in the frames' weights (each frame's rows scaled by its weight's square
+    root): weights (1, 0.25) give frame one's data information plus a quarter of frame two's, the priors once."""
+    problem, poses, unit = problem
+    linear = problem.linearise(poses, unit)
+    residual, signal, jac_pose, jac_general = linear
+
+    def blocks(weights):
+        return problem.normal_equations(residual, signal, jac_pose, poses, unit, np.array(weights), jac_general)
+
+    none, first, second, both = blocks([0.0, 0.0]), blocks([1.0, 0.0]), blocks([0.0, 1.0]), blocks([1.0, 0.25])
+    for a, n, f, s in zip(both, none, first, second):
+        expected = n + (f - n) + 0.25 * (s - n)
+        np.testing.assert_allclose(a, expected, rtol=1e-9, atol=1e-9 * np.abs(expected).max())
+    assert np.abs(second[3] - none[3]).max() > 0  # frame two carries information
+
+
+@pytest.mark.parametrize("damping", [0.0, 0.3])
+def test_the_step_solves_the_damped_dense_system(problem, damping):
+    """The Schur complement's step is the solution of the whole system: every pose block damped by Marquardt's
+    rule (its diagonal times damping, plus 1e-9), the unit block by the reduced matrix's diagonal times damping;
+    the reduced matrix returned is the Schur complement of the damped pose blocks, computed here densely."""
+    problem, poses, unit = problem
+    residual, signal, jac_pose, jac_general = problem.linearise(poses, unit)
+    h_pp, b_p, h_pu, h_uu, b_u = problem.normal_equations(
+        residual, signal, jac_pose, poses, unit, np.ones(2), jac_general
+    )
+    step_p, step_u, reduced = problem.solve(h_pp, b_p, h_pu, h_uu, b_u, damping)
+    k, n, n_unit = len(poses), N_PARAMS, problem.n_unit()
+    damped = h_pp + (damping + 1e-9) * np.einsum("kii,ij->kij", h_pp, np.eye(n))
+    schur = h_uu - sum(h_pu[f].T @ np.linalg.solve(damped[f], h_pu[f]) for f in range(k))
+    np.testing.assert_allclose(reduced, schur, rtol=1e-6, atol=1e-6 * np.abs(schur).max())
+    full = np.zeros((k * n + n_unit, k * n + n_unit))
+    for f in range(k):
+        full[f * n : (f + 1) * n, f * n : (f + 1) * n] = damped[f]
+        full[f * n : (f + 1) * n, k * n :] = h_pu[f]
+        full[k * n :, f * n : (f + 1) * n] = h_pu[f].T
+    full[k * n :, k * n :] = h_uu + damping * np.diag(np.diag(schur))
+    dense = np.linalg.solve(full, np.r_[b_p.ravel(), b_u])
+    np.testing.assert_allclose(step_u, dense[k * n :], rtol=1e-5, atol=1e-5 * np.abs(dense[k * n :]).max())
+    np.testing.assert_allclose(step_p.ravel(), dense[: k * n], rtol=1e-5, atol=1e-5 * np.abs(dense[: k * n]).max())

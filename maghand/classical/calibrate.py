@@ -241,8 +241,8 @@ def fitted_profile(
     hint: str = "",
 ) -> DeviceProfile:
     """The profile a calibration fitted: coil gains (32,), marker gains (M,) and in-phase background (M, 32) V, no
-    quadrature background, with the standard errors of each (the gains' as None where infinite: strict JSON has
-    no Infinity) as its uncertainty; CalibrationError (``hint`` added in parentheses) unless it is plausible for
+    quadrature background, with the standard errors of each (as None where infinite: strict JSON has no
+    Infinity) as its uncertainty; CalibrationError (``hint`` added in parentheses) unless it is plausible for
     ``tracker`` (DeviceProfile.check_plausible)."""
     coil_se, marker_se, background_se = standard_errors
     profile = DeviceProfile(
@@ -253,7 +253,7 @@ def fitted_profile(
         uncertainty={
             "coil_gains": [float(v) if np.isfinite(v) else None for v in coil_se],
             "marker_gains": [float(v) if np.isfinite(v) else None for v in marker_se],
-            "background_v": np.asarray(background_se).tolist(),
+            "background_v": np.where(np.isfinite(background_se), background_se, None).tolist(),
         },
     )
     try:

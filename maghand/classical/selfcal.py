@@ -327,17 +327,23 @@ class _Problem:
         # 1 / sigma on channel ij's; the general columns as they are
         h_pu = np.zeros((k, N_PARAMS, n_unit))
         h_pu[:, :, coils] = np.einsum("kmci,kmc->kic", jac_pose, signal)
-        h_pu[:, :, background] = jp_t / self.sigma
+        # a background's column is 1 / sigma on its channel, its frame's rows scaled like every other column
+        h_pu[:, :, background] = jp_t * (root[:, None, None] / self.sigma)
         jg_rows = jg.reshape(k, m * c, -1)  # (K, M x 32, G)
         h_pu[:, :, general] = jp_t @ jg_rows
         h_uu = np.zeros((n_unit, n_unit))
         h_uu[coils, coils] = np.sum(signal**2, axis=(0, 1))
         coil_of_channel = np.tile(coils, m)
-        s1 = (np.sum(signal, axis=0) / self.sigma).ravel()  # (M x 32): log coil gains x background
+        s1 = (
+            np.sum(signal * root[:, None, None], axis=0) / self.sigma
+        ).ravel()  # (M x 32): log coil gains x background
         h_uu[background, coil_of_channel] = h_uu[coil_of_channel, background] = s1
         h_uu[background, background] = weights.sum() / self.sigma**2
         cross = np.concatenate(
-            [np.einsum("kmc,kmcg->cg", signal, jg), jg.sum(axis=0).reshape(m * c, -1) / self.sigma]
+            [
+                np.einsum("kmc,kmcg->cg", signal, jg),
+                np.einsum("k,kmcg->mcg", root, jg).reshape(m * c, -1) / self.sigma,
+            ]
         )  # (32 + M x 32, G): the general columns against the coil gains and the backgrounds
         structured = np.r_[coils, background]
         h_uu[np.ix_(structured, general)] = cross
@@ -346,7 +352,7 @@ class _Problem:
         h_uu[np.ix_(general, general)] = jg_all.T @ jg_all
         b_u = np.zeros(n_unit)
         b_u[coils] = np.einsum("kmc,kmc->c", signal, residual)
-        b_u[background] = residual.sum(axis=0).ravel() / self.sigma
+        b_u[background] = np.einsum("k,kmc->mc", root, residual).ravel() / self.sigma
         b_u[general] = jg_all.T @ residual.ravel()
         # priors on the unit: gains toward 1, background toward 0, the physics' widths, and the gauge
         idx = np.arange(c + m)
@@ -595,7 +601,10 @@ def _result(
     dof = residual[kept].size - int(kept.sum()) * N_PARAMS - (problem.n_unit() - 1)
     chi2 = float(np.sum(residual[kept] ** 2) / max(dof, 1))
     covariance = np.linalg.inv(reduced) * max(chi2, 1.0)
-    se = np.sqrt(np.clip(np.diag(covariance), 0.0, None))
+    variance = np.diag(covariance)
+    # a variance at or below zero (a reduced Hessian not positive definite there: rounding in a direction the
+    # frames barely see) states that parameter undetermined, not known exactly
+    se = np.sqrt(np.where(variance > 0, variance, np.inf))
     coil, marker = np.exp(unit[:c]), np.exp(unit[c : c + m])
     excited = np.max(np.abs(signal[kept]), axis=0) > EXCITED_SIGMAS  # (M, 32): gain x signal over sigma
     coil_seen, marker_seen = excited.any(axis=0), excited.any(axis=1)
