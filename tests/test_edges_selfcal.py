@@ -159,3 +159,42 @@ def test_the_result_states_errors_in_noise_units_scaled_up_only_by_a_chi_square_
         np.testing.assert_allclose(background_se, np.hypot(1e-6 * np.sqrt(max(chi2, 1.0)), 3e-7), rtol=1e-9)
         assert out.report["background_drift_sigmas_rms"] == pytest.approx(1e-7 * 117 / 8e-5, rel=1e-12)
         assert out.report["frame_indices_first_last"] == [0, 117]
+
+
+def test_the_span_is_between_the_5th_and_the_95th_percentiles_exactly():
+    """The palm swept evenly (101 frames, 1 mm apart): the 5th to 95th percentile span is 90 mm of the 100, and
+    one height likewise; so a sweep whose 5-95 span is just over the bound passes and one just under is refused
+    (the 6th or the 96th percentile would move it by 1 mm)."""
+    from maghand.classical.selfcal import MIN_HEIGHT_SPREAD_M, MIN_PALM_SPREAD_M, check_motion
+
+    ramp = np.linspace(0.0, 1.0, 101)
+    height = 0.1 + ramp * MIN_HEIGHT_SPREAD_M / 0.9 * 1.001  # 5-95 span: just over the height bound
+    over = check_motion(palms(ramp * MIN_PALM_SPREAD_M / 0.9 * 1.001, height), "r")["palm_span_m"]
+    assert over[0] == pytest.approx(MIN_PALM_SPREAD_M * 1.001, rel=1e-9)
+    assert over[2] == pytest.approx(MIN_HEIGHT_SPREAD_M * 1.001, rel=1e-9)
+    with pytest.raises(CalibrationError, match="hardly moved"):
+        check_motion(palms(ramp * MIN_PALM_SPREAD_M / 0.9 * 0.999, height), "r")
+    with pytest.raises(CalibrationError, match="one height"):
+        check_motion(palms(ramp * 0.1, 0.1 + ramp * MIN_HEIGHT_SPREAD_M / 0.9 * 0.999), "r")
+
+
+def test_the_motion_refusals_state_the_spans_and_the_bounds_in_millimetres():
+    """x swept over 30.6 mm, y over 20.4 mm (5-95): '31 x 20 mm ... at least 40 mm'; then height over 10.6 mm: '11
+    mm; at least 20 mm'."""
+    from maghand.classical.selfcal import check_motion
+
+    ramp = np.linspace(0.0, 1.0, 101)
+    poses = palms(ramp * 0.0306 / 0.9, 0.1 + ramp * 0.05)
+    poses[:, 1] = ramp * 0.0204 / 0.9
+    with pytest.raises(CalibrationError) as refused:
+        check_motion(poses, "rec.h5")
+    assert str(refused.value) == (
+        "rec.h5: the hand hardly moved (palm spans 31 x 20 mm across the array; at least 40 mm are needed): move "
+        "the hand over the whole array"
+    )
+    with pytest.raises(CalibrationError) as refused:
+        check_motion(palms(ramp * 0.1, 0.1 + ramp * 0.0106 / 0.9), "rec.h5")
+    assert str(refused.value) == (
+        "rec.h5: the hand stayed at one height (palm height spans 11 mm; at least 20 mm are needed to tell a "
+        "marker's gain from its distance): raise and lower the hand as it moves"
+    )

@@ -220,6 +220,7 @@ def test_a_restarts_work_is_carried_over_frames_a_piece_where_the_calls_allow(fi
 def test_a_lost_frame_starts_a_settling_and_a_frame_that_holds_drops_it(filt):
     filt.frame()
     filt.chi2 = filt.est.settle_above  # at the bound: not lost
+    filt.pieces["network"] = [100]  # (the restart it starts stays under way: the frame's fit is the best)
     filt.frame(budget=30)
     assert "settle" not in filt.works
     filt.chi2 = filt.est.settle_above + 0.01
@@ -242,3 +243,224 @@ def test_a_settling_that_restarts_the_track_clears_the_other_work(filt):
     assert filt.works == ["network", "settle"]
     assert name == "network" and filt.est._prediction is None  # restarted from the settled network pose
     assert not filt.est._pending  # the network's work was for the lost track: dropped
+
+
+def test_a_restart_under_way_keeps_a_tracked_fit_short_even_when_the_track_is_not_lost(filt):
+    filt.frame()
+    filt.chi2 = OFF_THE_FLOOR  # off the floor, not lost: the network's restart is started
+    filt.pieces["network"] = [100]
+    filt.frame(budget=30)
+    assert "network" in filt.est._pending and not filt.est._was_lost
+    filt.frame(budget=2 * MAX_ITERATIONS - 1)
+    assert [cap for cap, _ in filt.fits] == [LOST_FIT_CALLS]
+
+
+def test_a_lost_frame_alone_keeps_the_next_frames_fit_short(filt):
+    """A lost frame whose settling ended at once without restarting (nothing under way after it), no network pose
+    to restart from: the next frame's fit is still a lost track's, LOST_FIT_CALLS; at the bound, not lost."""
+    filt.frame()
+    filt.pieces["settle"] = [2]
+    filt.restart_chi2["settle"] = 10.0
+    filt.chi2 = 10.0
+    filt.frame(budget=30, network=None)
+    assert filt.works == ["settle"] and not filt.est._pending and filt.est._was_lost
+    filt.frame(budget=30, network=None)
+    assert [cap for cap, _ in filt.fits] == [LOST_FIT_CALLS]
+    filt.chi2 = filt.est.settle_above  # at the bound: holds
+    filt.frame(budget=30, network=None)
+    assert not filt.est._was_lost
+    filt.frame(budget=30, network=None)
+    assert [cap for cap, _ in filt.fits] == [MAX_ITERATIONS]
+
+
+class Centres(StandIns):
+    """StandIns that record each fit's finger-prior centre too."""
+
+    def __init__(self, monkeypatch, **options):
+        super().__init__(monkeypatch, **options)
+        self.centres: list[np.ndarray] = []
+
+    def lm_fit(self, start, data, centre, damping=None, prior=None, max_calls=None):
+        self.centres.append(np.array(centre))
+        return super().lm_fit(start, data, centre, damping, prior, max_calls)
+
+
+def test_each_fits_finger_prior_is_centred_on_the_networks_angles_else_the_prediction(monkeypatch):
+    c = Centres(monkeypatch)
+    network = POSE.copy()
+    network[7:] = np.arange(25.0)
+    c.frame(network=network)
+    np.testing.assert_array_equal(c.centres[-1], network[7:])  # the first frame: from the network's pose
+    later = network.copy()
+    later[7:] += 5.0
+    c.frame(network=later)
+    np.testing.assert_array_equal(c.centres[-1], later[7:])  # tracked, the network's angles of this frame
+    c.frame(network=None)
+    track = c.est._prediction.pose  # without a network pose: the prediction's
+    np.testing.assert_allclose(c.centres[-1], track[7:])
+
+
+def test_a_lost_streak_is_not_settled_again_while_its_settling_is_under_way(filt):
+    filt.frame()
+    filt.chi2 = 10.0
+    filt.pieces["settle"] = [100]
+    filt.pieces["network"] = [100]
+    started = []
+    for _ in range(9):
+        filt.frame(budget=30)
+        started.append("settle" in filt.works)
+    assert started == [True] + [False] * 8
+
+
+def test_a_settling_without_a_network_pose_restarts_the_track_as_the_previous_start(filt):
+    filt.frame()
+    filt.chi2 = 10.0
+    filt.pieces["settle"] = [3]
+    filt.restart_chi2["settle"] = 1.0
+    name, _ = filt.frame(budget=30, network=None)
+    assert filt.works == ["settle"] and name == "previous" and filt.est._prediction is None
+
+
+@pytest.mark.parametrize("clock", [False, True])
+def test_a_lost_streak_is_settled_by_the_device_clock_through_step_or_every_settle_every_th_frame(monkeypatch, clock):
+    """Frames at 120 Hz, each lost, each settling ending at once without a restart: with the device clock given to
+    step, a settling every SETTLE_INTERVAL_S (12 frames); without it, every settle_every-th frame (4)."""
+    from maghand.classical.refined import SETTLE_INTERVAL_S
+
+    filt = StandIns(monkeypatch, frame_calls=30)
+    filt.pieces["settle"] = [2]
+    filt.restart_chi2["settle"] = 10.0
+    filt.est.step(DATA, POSE, 0.0 if clock else None)
+    filt.chi2 = 10.0
+    settled = []
+    for k in range(1, 26):
+        filt.works = []
+        filt.est.step(DATA, None, k / 120.0 if clock else None)
+        settled.append("settle" in filt.works)
+    if clock:
+        period = round(SETTLE_INTERVAL_S * 120)
+        assert [k for k, s in enumerate(settled, 1) if s] == list(range(1, 26, period))
+    else:
+        every = filt.est.settle_every
+        assert [k for k, s in enumerate(settled, 1) if s] == list(range(1, 26, every))
+
+
+def test_two_lost_frames_at_one_device_time_are_settled_once(filt):
+    filt.frame(time_s=0.0)
+    filt.chi2 = 10.0
+    filt.pieces["settle"] = [2]
+    filt.restart_chi2["settle"] = 10.0
+    filt.frame(time_s=1.0, network=None)
+    assert filt.works == ["settle"]
+    filt.frame(time_s=1.0, network=None)
+    assert filt.works == []
+
+
+@pytest.mark.parametrize("every", [1, 3])
+def test_settle_every_and_network_every_of_one_mean_every_frame(monkeypatch, every):
+    filt = StandIns(monkeypatch, settle_every=every, network_every=every)
+    filt.frame()
+    filt.pieces["network"] = [2]
+    filt.restart_chi2["network"] = 10.0
+    restarts = []
+    for _ in range(6):  # on the floor: a restart every network_every-th frame
+        filt.frame(budget=30)
+        restarts.append(filt.works == ["network"])
+    assert sum(restarts) == (6 if every == 1 else 2)
+    filt.chi2, filt.pieces["settle"], filt.restart_chi2["settle"] = 10.0, [2], 10.0
+    settled = []
+    for _ in range(6):  # lost, no network pose: a settling every settle_every-th frame of the streak
+        filt.frame(budget=30, network=None)
+        settled.append(filt.works == ["settle"])
+    assert sum(settled) == (6 if every == 1 else 2)
+
+
+def noise_adapting(monkeypatch, ratios):
+    """StandIns whose group cost ratios each frame are the next of ``ratios`` ((G,) arrays)."""
+    filt = StandIns(monkeypatch)
+    queue = list(ratios)
+    calls = []
+
+    def scripted(predicted, posterior, difference):
+        calls.append(1)
+        return np.asarray(queue.pop(0), dtype=float)
+
+    monkeypatch.setattr(refined, "group_cost_ratios", scripted)
+    return filt, calls
+
+
+def test_the_process_noise_adapts_down_slowly_and_up_at_once_within_its_bounds(monkeypatch):
+    """Each group's fraction of the process noise times its clipped cost ratio (0.25 to 4) to the power
+    NOISE_ADAPT_RATE (down) or NOISE_ADAPT_UP (up), kept within [min_noise_scale, 1]."""
+    from maghand.classical.refined import NOISE_ADAPT_RATE, NOISE_ADAPT_UP, NOISE_GROUPS
+
+    g = len(NOISE_GROUPS)
+    down = [np.full(g, 0.01)] * 40  # far below: clipped at 0.25, each frame x 0.25^0.1
+    filt, _ = noise_adapting(monkeypatch, down + [np.full(g, 1.5), np.full(g, 100.0)])
+    filt.frame()
+    scale = np.ones(g)
+    for _ in range(40):
+        filt.frame()
+        scale = np.clip(scale * 0.25**NOISE_ADAPT_RATE, filt.est.min_noise_scale, 1.0)
+        np.testing.assert_allclose(filt.est.noise_scale, scale, rtol=1e-12)
+    assert np.all(filt.est.noise_scale == filt.est.min_noise_scale)  # reached its floor, not below
+    filt.frame()  # 1.5: up at once
+    np.testing.assert_allclose(filt.est.noise_scale, scale * 1.5**NOISE_ADAPT_UP, rtol=1e-12)
+    scale = filt.est.noise_scale.copy()
+    filt.frame()  # 100: clipped at 4, then at 1
+    np.testing.assert_allclose(filt.est.noise_scale, np.minimum(scale * 4.0**NOISE_ADAPT_UP, 1.0), rtol=1e-12)
+
+
+def test_a_manoeuvre_adapts_the_noise_by_the_first_fits_ratios(monkeypatch):
+    from maghand.classical.refined import NOISE_ADAPT_RATE, NOISE_GROUPS
+
+    g = len(NOISE_GROUPS)
+    filt, calls = noise_adapting(monkeypatch, [np.full(g, 0.5), np.full(g, 3.0)])
+    filt.frame()
+    filt.ratio = 3 * MANOEUVRE_ABOVE
+    filt.frame()
+    assert len(calls) == 1  # once a frame, on its first fit
+    np.testing.assert_allclose(filt.est.noise_scale, 0.5**NOISE_ADAPT_RATE, rtol=1e-12)
+
+
+def test_without_adaptation_no_group_ratios_are_computed(monkeypatch):
+    filt = StandIns(monkeypatch, min_noise_scale=1.0)
+    called = []
+    monkeypatch.setattr(refined, "group_cost_ratios", lambda *a: called.append(1) or np.ones(5))
+    filt.frame()
+    filt.frame()
+    assert called == [] and np.all(filt.est.noise_scale == 1.0)
+
+
+def test_a_restarts_work_settles_with_settle_calls_then_fits_in_pieces_of_two_calls_at_least(monkeypatch):
+    """The real restart work, its settling and fits stand-ins: the settling is told SETTLE_CALLS; each fit piece
+    asks for 2 calls, takes what it is allowed, and the work ends when a piece used fewer than it was allowed
+    or fewer than 2 of max_iterations are left."""
+    from maghand.classical.refined import SETTLE_CALLS, _Work
+
+    est = RefinedEstimator(ForwardModel(), max_iterations=7)
+    told = []
+
+    def settle_work(start, data, centre, calls=6):
+        told.append(calls)
+        yield 0, 1
+        return start.copy(), 1
+
+    pieces = []
+
+    def fit_on(pose, data, centre, damping, prior, cap):
+        pieces.append(cap)
+        return pose, 1.0, 1.0, np.eye(N_PARAMS), np.zeros(N_PARAMS, bool), cap, damping
+
+    est.settle_work = settle_work
+    est._fit_on = fit_on
+    work = _Work(est._restart_work(POSE, POSE[7:], DATA), "network")
+    assert told == [SETTLE_CALLS] and work.need == 1
+    used, need = work.work.send((1, DATA))  # the settling's piece
+    assert (used, need) == (1, 2)
+    used, need = work.work.send((2, DATA))  # a fit of 2
+    assert pieces == [2] and (used, need) == (2, 2)
+    used, need = work.work.send((3, DATA))  # 3 more: 5 of 7
+    with pytest.raises(StopIteration) as done:
+        work.work.send((5, DATA))  # 2 left: the last piece takes them
+    assert pieces == [2, 3, 2] and done.value.value[1] == 2

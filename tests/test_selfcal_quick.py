@@ -12,6 +12,7 @@ from maghand.classical import selfcal
 from maghand.classical.calibrate import CalibrationError, Drift
 from maghand.classical.selfcal import EXCITED_SIGMAS, _Problem, _result, quality_of, self_calibrate
 from maghand.forward.model import ForwardModel
+from maghand.pose import N_PARAMS
 from maghand.sim.motion import free_motion
 from maghand.sim.units import planted_unit
 from tests.test_selfcal import gain_products, rough_starts, unit_frames
@@ -67,13 +68,15 @@ def calibrate(recording, **options):
         return self_calibrate(volts, starts, model, **{"frames": FITTED, "iterations": 4, **options})
 
 
-@pytest.fixture(scope="module")
+# function-scoped: mutmut runs, for a mutant of a function, the tests that call it (a module-scoped fixture's
+# fit would be seen as called by its first test only)
+@pytest.fixture
 def held(recording):
     """Q held at the model's (none) and the hand at its told size, the source named."""
     return calibrate(recording, fit_quality=False, hand_scale=1.0, source="cal.h5")
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture
 def fitted(recording):
     """Q and the hand's size fitted with the unit (the defaults), no source named."""
     return calibrate(recording)
@@ -99,8 +102,8 @@ def test_a_short_fit_recovers_the_unit_the_poses_and_reports_every_field(recordi
     background = np.abs(result.profile.background_v - unit.background_v) / model.noise_v
     assert np.median(background) < 1.0
     # what it did: from a poor start (rough poses, the nominal unit) to the noise, in steps it took
-    assert report["reduced_chi2_start"] > 2.0 and report["reduced_chi2"] < 1.2
-    assert 1 <= report["iterations_accepted"] <= 4 and report["frames_left_out"] == 0
+    assert 2.0 < report["reduced_chi2_start"] < 20.0 and report["reduced_chi2"] < 1.2
+    assert report["iterations_accepted"] == 4 and report["frames_left_out"] == 0  # far from converged: each step taken
     assert report["background_frames"] == BACKGROUND
     assert report["nominal_noise_sigma_v"] == model.noise_v
     assert report["method"] == "joint fit of poses and unit parameters, no ground truth"
@@ -122,8 +125,15 @@ def test_a_short_fit_recovers_the_unit_the_poses_and_reports_every_field(recordi
 
 
 def test_held_physics_are_reported_as_told(held, recording):
-    model = recording[0]
+    """Q and the hand's size held; the start's reduced chi-square is that of the start poses refitted with the
+    nominal unit (the first linearisation's residual)."""
+    model, _, _, volts, starts = recording
     report = held.report
+    problem = _Problem(model, volts[held.frames], starts[held.frames])
+    unit = problem.start()
+    refitted = problem.refit(starts[held.frames], unit, np.arange(problem.k), free_gains=False)
+    first = problem.linearise(refitted, unit)[0]
+    assert report["reduced_chi2_start"] == pytest.approx(np.mean(first**2), rel=1e-9)
     assert report["source"] == "cal.h5"
     assert report["hand_scale"] == 1.0 and report["hand_scale_se"] is None and report["hand_scale_fitted"] is False
     assert report["quality_factor"] == model.device.quality_factor == held.profile.quality_factor == 0.0
@@ -151,18 +161,30 @@ def test_the_hand_told_a_size_is_fitted_at_that_size(recording, held):
     assert not np.allclose(larger.profile.marker_gains, held.profile.marker_gains, rtol=1e-4)
 
 
-def test_the_defaults_are_the_first_frames_background_and_a_fitted_quality_factor(recording, fitted):
-    explicit = calibrate(recording, background_at_frame=0, fit_quality=True, source="<recording>")
-    np.testing.assert_array_equal(explicit.profile.background_v, fitted.profile.background_v)
-    np.testing.assert_array_equal(explicit.profile.marker_gains, fitted.profile.marker_gains)
-    assert explicit.report == fitted.report
+def test_the_defaults_are_the_first_frames_background_and_a_fitted_quality_factor(recording):
+    """On a recording whose background ramps: the defaults give what background_at_frame=0 and fit_quality=True
+    (and the source "<recording>") give, to the last bit."""
+    model, _, _, volts, starts = recording
+    ramped = volts + np.arange(N_FRAMES)[:, None, None] * ramp(model)
+    default = calibrate((*recording[:3], ramped, starts))
+    explicit = calibrate(
+        (*recording[:3], ramped, starts), background_at_frame=0, fit_quality=True, source="<recording>"
+    )
+    np.testing.assert_array_equal(explicit.profile.background_v, default.profile.background_v)
+    np.testing.assert_array_equal(explicit.profile.marker_gains, default.profile.marker_gains)
+    assert explicit.report == default.report
+
+
+def ramp(model):
+    """A background ramp of 6 noise sigmas RMS over the recording, V a frame (M, 32)."""
+    return np.random.default_rng(9).normal(0, 6 * model.noise_v / N_FRAMES, (7, 32))
 
 
 def test_the_background_is_given_at_the_frame_asked_for(recording):
     """A unit whose background ramps by 6 noise sigmas RMS over the recording: the profile's background at its last
     frame differs from the one at its first by the planted ramp over the frames between."""
     model, poses, unit, volts, starts = recording
-    rate = np.random.default_rng(9).normal(0, 6 * model.noise_v / N_FRAMES, (7, 32))  # V a frame
+    rate = ramp(model)
     ramped = volts + np.arange(N_FRAMES)[:, None, None] * rate
     held = {"fit_quality": False, "hand_scale": 1.0}
     first = calibrate((*recording[:3], ramped, starts), **held)
@@ -197,12 +219,13 @@ def made_up_fit(k: int, fit_scale: bool, fit_quality: bool, signal_level: float 
     return problem, variance, signal, Drift(zeros, zeros, zeros)
 
 
-def run_result(problem, variance, signal, drift, unit=None, residual=0.5):
-    """``_result`` on the made-up fit (every residual ``residual`` noise units: below 1, the errors as told)."""
+def run_result(problem, variance, signal, drift, unit=None, residual=0.5, first=0):
+    """``_result`` on the made-up fit (every residual ``residual`` noise units: below 1, the errors as told), its
+    frames every second one from ``first``."""
     k = problem.k
     return _result(
         problem,
-        np.arange(k) * 2,
+        first + np.arange(k) * 2,
         np.zeros((k, 32)),
         np.zeros(problem.n_unit()) if unit is None else unit,
         np.full((k, 7, 32), residual),
@@ -267,6 +290,28 @@ def test_a_parameter_of_no_positive_variance_is_stated_undetermined_not_exact():
     out = run_result(problem, variance, signal, drift)
     se = out.profile.uncertainty["coil_gains"]
     assert se[4] is None and se[3] == pytest.approx(0.01)
+    # a variance of exactly zero (coils 6 and 7 seen only as their difference: [[0, 1], [1, 0]]) likewise
+    reduced = np.linalg.inv(np.diag(variance))
+    reduced[6:8, 6:8] = [[0.0, 1.0], [1.0, 0.0]]
+    se = run_result(problem, reduced, signal, drift).profile.uncertainty["coil_gains"]
+    assert se[6] is None and se[7] is None and se[3] == pytest.approx(0.01)
+
+
+def test_the_drift_over_the_recording_is_its_rate_times_the_fitted_frames_span():
+    """Frames 10 to 68: a drift of 1e-7 V a frame on every channel is 58 x 1e-7 / sigma over them."""
+    problem, variance, signal, _ = made_up_fit(30, False, False)
+    rate = np.full((7, 32), 1e-7)
+    out = run_result(problem, variance, signal, Drift(rate, np.zeros((7, 32)), np.zeros((7, 32))), first=10)
+    assert out.report["frame_indices_first_last"] == [10, 68]
+    assert out.report["background_drift_sigmas_rms"] == pytest.approx(58 * 1e-7 / 8e-5, rel=1e-12)
+
+
+def test_an_implausible_fit_is_refused_naming_the_recording():
+    problem, variance, signal, drift = made_up_fit(30, False, False)
+    unit = np.zeros(problem.n_unit())
+    unit[32:39] = 3.0  # marker gains of e^3
+    with pytest.raises(CalibrationError, match=r"not a plausible unit.*rec\.h5"):
+        run_result(problem, variance, signal, drift, unit)
 
 
 def test_fewer_residuals_than_parameters_count_one_degree_of_freedom():
@@ -274,3 +319,173 @@ def test_fewer_residuals_than_parameters_count_one_degree_of_freedom():
     problem, variance, signal, drift = made_up_fit(1, False, False)
     out = run_result(problem, variance, signal, drift, residual=1.0)
     assert out.report["reduced_chi2"] == pytest.approx(224.0)
+
+
+def test_frames_the_unit_cannot_explain_are_left_out_of_its_gains_and_its_background(recording):
+    """Every 10th frame carries 50 noise sigmas more on every channel (metal passing by): those of the fitted
+    frames are left out of the unit's estimate and counted, those of the background pass out of the offsets, and
+    the unit comes out as without them."""
+    model, _, unit, volts, starts = recording
+    bent = volts.copy()
+    bent[::10] += 50 * model.noise_v
+    result = calibrate((*recording[:3], bent, starts), fit_quality=False, hand_scale=1.0)
+    assert result.report["frames_left_out"] == int(np.isin(result.frames, np.arange(0, N_FRAMES, 10)).sum()) > 0
+    assert result.report["background_frames"] < BACKGROUND
+    background = np.abs(result.profile.background_v - unit.background_v) / model.noise_v
+    assert np.median(background) < 1.0  # kept in, the outliers would move every offset by ~5 sigmas
+    truth = gain_products(unit)
+    assert np.median(np.abs(gain_products(result.profile) / truth - 1)) < 0.25 * np.median(np.abs(truth - 1))
+
+
+@pytest.mark.parametrize("free", ["size", "Q"])
+def test_the_background_pass_refits_its_frames_with_the_fitted_size_and_q(recording, free):
+    """A hand 6 % larger than the default wearing markers of Q 100 (with their coupling), the unit at its truth
+    with the size or Q fitted (the other told): the background pass refits its frames with the fitted one and gives
+    every channel's background within a fraction of its 2 sigmas; refitted at the default size or without
+    resonance, the offsets would take up the difference."""
+    from maghand.classical.handsize import scaled_model
+    from maghand.classical.selfcal import background_pass, told_quality
+
+    model, _, unit, _, _ = recording
+    larger = scaled_model(model, "right", 1.06)
+    poses = free_motion(N_FRAMES, np.random.default_rng(7), larger.hand, rate_hz=30.0)
+    volts = unit_frames(told_quality(larger, 100.0), unit, poses, seed=8)
+    fit_scale = free == "size"
+    origin = told_quality(model if fit_scale else larger, 0.0 if free == "Q" else 100.0)
+    problem = _Problem(origin, volts[:FITTED], poses[:FITTED], fit_scale=fit_scale, fit_quality=not fit_scale)
+    truth = problem.start()
+    truth[:32], truth[32:39] = np.log(unit.coil_gains), np.log(unit.marker_gains)
+    truth[problem.index("log_hand_scale" if fit_scale else "inverse_quality")] = np.log(1.06) if fit_scale else 0.01
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(selfcal, "BACKGROUND_FRAMES", BACKGROUND)
+        fitted, _, used = background_pass(problem, truth, volts, poses, np.ones(N_FRAMES, bool), 0)
+    assert used == BACKGROUND
+    background = fitted[problem.background].reshape(7, 32)
+    assert np.median(np.abs(background - unit.background_v)) / model.noise_v < 0.5
+
+
+def test_the_joint_fit_stops_once_converged():
+    """Started at the truth (the nominal unit, exact poses, noise alone): the first steps change the objective by
+    less than CONVERGED_CHI2, so the fit stops long before its 30 iterations."""
+    model = ForwardModel()
+    poses = free_motion(N_FRAMES, np.random.default_rng(5), model.hand, rate_hz=30.0)
+    noise = model.noise_v * np.random.default_rng(3).standard_normal((N_FRAMES, 7, 32))
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(selfcal, "BACKGROUND_FRAMES", BACKGROUND)
+        result = self_calibrate(
+            model.voltages(poses) + noise, poses, model, frames=FITTED, iterations=30, fit_quality=False, hand_scale=1.0
+        )
+    assert 1 <= result.report["iterations_accepted"] <= 5
+    assert result.report["reduced_chi2"] < 1.1
+
+
+def problem_of(k=3, **physics):
+    model = ForwardModel()
+    poses = free_motion(k, np.random.default_rng(1), model.hand, rate_hz=30.0)
+    return _Problem(model, model.voltages(poses), poses.copy(), **physics), poses
+
+
+@pytest.mark.parametrize("physics", [{}, {"fit_scale": True, "fit_quality": True}], ids=["held", "fitted"])
+def test_the_objective_is_the_weighted_data_and_every_prior_in_closed_form(physics):
+    """cost = sum_k w_k sum r^2 + sum ((angle - start) / 30 deg)^2 + the unit's priors (log gains / 0.3, backgrounds
+    / 100 sigma, the gauge row sqrt(1e6) sum log a, each physics parameter over its width)^2."""
+    problem, poses = problem_of(**physics)
+    rng = np.random.default_rng(2)
+    residual = rng.normal(0, 1, (3, 7, 32))
+    moved = poses.copy()
+    moved[:, 7:] += rng.normal(0, 4.0, (3, 25))
+    unit = rng.normal(0, 0.02, problem.n_unit())
+    weights = np.array([1.0, 0.0, 0.5])
+    c, m, sigma = problem.c, problem.m, problem.sigma
+    expected = (
+        np.sum(weights * np.sum(residual**2, axis=(1, 2)))
+        + np.sum(((moved[:, 7:] - poses[:, 7:]) / selfcal.PRIOR_FINGER_DEG) ** 2)
+        + np.sum((unit[: c + m] / selfcal.PRIOR_LOG_GAIN) ** 2)
+        + np.sum((unit[c + m : c + m + m * c] / (selfcal.PRIOR_BACKGROUND_SIGMAS * sigma)) ** 2)
+        + selfcal.GAUGE_WEIGHT * np.sum(unit[:c]) ** 2
+        + sum((unit[problem.index(n)] / selfcal.PRIOR_PHYSICS[n]) ** 2 for n in problem.physics)
+    )
+    assert problem.cost(residual, moved, unit, weights) == pytest.approx(expected, rel=1e-12)
+
+
+def test_each_frames_step_is_shortened_to_the_refined_estimators_caps():
+    """A step over one cap (palm 12 mm, rotation 0.3 rad, a finger 25 degrees) is scaled down whole until that one
+    is at its cap; a step within every cap is taken as it is."""
+    from maghand.classical.refined import MAX_STEP_DEG, MAX_STEP_M, apply_step
+
+    problem, poses = problem_of(k=4)
+    step = np.zeros((4, N_PARAMS))
+    step[:, 6:] = 0.5  # every frame's fingers a little
+    step[0, :3] = [0.012, 0.0, 0.0]
+    step[1, 3:6] = [0.0, 0.3, 0.0]
+    step[2, 10] = -25.0
+    step[3, :3] = [0.001, 0.0, 0.0]  # within every cap
+    factor = np.array([MAX_STEP_M / 0.012, selfcal.MAX_STEP_RAD / 0.3, MAX_STEP_DEG / 25.0, 1.0])
+    out = problem.moved(poses, step)
+    for k in range(4):
+        expected = apply_step(poses[k], step[k] * factor[k], problem.lower, problem.upper)
+        np.testing.assert_allclose(out[k], expected, rtol=0, atol=1e-12)
+
+
+def test_the_poses_bounds_are_the_refined_estimators():
+    from maghand.classical.refined import RefinedEstimator
+
+    problem, _ = problem_of()
+    reference = RefinedEstimator(problem.model)
+    np.testing.assert_array_equal(problem.lower, reference.lower)
+    np.testing.assert_array_equal(problem.upper, reference.upper)
+
+
+def test_the_physics_columns_step_each_way_and_one_over_q_not_below_none():
+    """At 1 / Q = 0 (no resonance) its difference is one-sided, [0, 1e-4]; the hand's log size steps 1e-4 each
+    way; each marker gain's log 1e-4 each way."""
+    problem, _ = problem_of(fit_scale=True, fit_quality=True)
+    unit = problem.start()
+    assert unit[problem.index("inverse_quality")] == 0.0  # the model's Q: none
+    _, around = problem.models_at(unit)
+    gains, (size_low, size_high, size_step), (q_low, q_high, q_step) = around[:7], around[7], around[8]
+    assert [g[2] for g in gains] == [2 * selfcal.GAIN_STEP] * 7
+    assert size_step == pytest.approx(2e-4) and q_step == pytest.approx(1e-4)
+    assert q_low.device.quality_factor == 0.0 and q_high.device.quality_factor == pytest.approx(1e4)
+    assert q_high.device.mutual_coupling and not q_low.device.mutual_coupling
+    default = ForwardModel().hand.bone_lengths
+    np.testing.assert_allclose(size_low.hand.bone_lengths, default * np.exp(-1e-4))
+    np.testing.assert_allclose(size_high.hand.bone_lengths, default * np.exp(1e-4))
+    assert problem.quality_factor(unit) == 0.0 and problem.hand_scale(unit) == 1.0
+    held, _ = problem_of()
+    assert (
+        held.quality_factor(held.start()) == held.model.device.quality_factor and held.hand_scale(held.start()) == 1.0
+    )
+
+
+@pytest.mark.parametrize("free_gains", [False, True])
+def test_the_refits_are_the_refined_estimators_frame_fits_to_the_tight_tolerance(monkeypatch, free_gains):
+    """Each frame refitted by the refined estimator's frame motion, told REFIT_TOLERANCE, REFIT_ITERATIONS, the
+    30-degree finger prior and the free gains as asked, around the frame's own start angles."""
+    told, centres = [], []
+    real = selfcal.RefinedEstimator
+
+    class Recorded(real):
+        def __init__(self, *args, **kwargs):
+            told.append(kwargs)
+            super().__init__(*args, **kwargs)
+
+        def fit_frame(self, pose, volts, centre):
+            centres.append(np.array(centre))
+            return super().fit_frame(pose, volts, centre)
+
+    monkeypatch.setattr(selfcal, "RefinedEstimator", Recorded)
+    problem, poses = problem_of()
+    problem.starts = poses.copy()
+    problem.starts[:, 7:] += 3.0
+    problem.refit(poses, problem.start(), np.array([0, 2]), free_gains=free_gains)
+    assert told == [
+        {
+            "free_gains": free_gains,
+            "motion": "frame",
+            "prior_deg": selfcal.PRIOR_FINGER_DEG,
+            "tolerance": selfcal.REFIT_TOLERANCE,
+            "max_iterations": selfcal.REFIT_ITERATIONS,
+        }
+    ]
+    np.testing.assert_array_equal(np.array(centres), problem.starts[[0, 2], 7:])

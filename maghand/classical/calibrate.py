@@ -231,6 +231,14 @@ def check_signal(measured: np.ndarray, noise_v: float, source: str) -> None:
         )
 
 
+def _finite_or_none(values: np.ndarray) -> list:
+    """``values`` (any shape) as nested lists of floats, None where not finite (strict JSON has no Infinity)."""
+    array = np.asarray(values, dtype=float)
+    out = array.astype(object)
+    out[~np.isfinite(array)] = None
+    return out.tolist()
+
+
 def fitted_profile(
     coil_gains: np.ndarray,
     marker_gains: np.ndarray,
@@ -253,7 +261,7 @@ def fitted_profile(
         uncertainty={
             "coil_gains": [float(v) if np.isfinite(v) else None for v in coil_se],
             "marker_gains": [float(v) if np.isfinite(v) else None for v in marker_se],
-            "background_v": np.where(np.isfinite(background_se), background_se, None).tolist(),
+            "background_v": _finite_or_none(background_se),
         },
     )
     try:

@@ -233,8 +233,8 @@ class _Work:
     frame's data, yields the calls it spent and the fewest its next piece needs, and returns its result; and the
     start's name a restart from it takes."""
 
-    def __init__(self, work, name: str, kind: str) -> None:
-        self.work, self.name, self.kind = work, name, kind
+    def __init__(self, work, name: str) -> None:
+        self.work, self.name = work, name
         _, self.need = next(work)
 
 
@@ -539,15 +539,11 @@ class RefinedEstimator:
             finger_damping = np.where(better, np.maximum(finger_damping / 3, 1e-7), finger_damping * 4)
         return pose, 1
 
-    def _search_fingers(self, pose, resid, data, finger_markers, angle_index) -> np.ndarray:
-        """Each finger's angles replaced by the best of FINGER_GRID (fractions of its joint ranges) where that
-        explains the finger's marker better than the current angles (the palm held)."""
-        return finish(self._search_fingers_work(pose, resid, data, finger_markers, angle_index))
-
     def _search_fingers_work(self, pose, resid, data, finger_markers, angle_index, used: int = 0):
-        """:meth:`_search_fingers` as work (:class:`_Work`'s protocol): the grid's poses evaluated as many at a
-        time as the calls allowed (each pose one call; the same choice however they are split). ``used``: the
-        calls of the piece before it, reported at its first pause."""
+        """Each finger's angles replaced by the best of FINGER_GRID (fractions of its joint ranges) where that
+        explains the finger's marker better than the current angles (the palm held), as work (:class:`_Work`'s
+        protocol): the grid's poses evaluated as many at a time as the calls allowed (each pose one call; the same
+        choice however they are split). ``used``: the calls of the piece before it, reported at its first pause."""
         lo, hi = self.lower[PARAM_FINGER_SLICE][angle_index], self.upper[PARAM_FINGER_SLICE][angle_index]  # (F, 5)
         grid = lo[None] + FINGER_GRID[:, None, :] * (hi - lo)[None]  # (G, F, 5)
         poses = np.repeat(pose[None], len(FINGER_GRID), axis=0)
@@ -679,7 +675,7 @@ class RefinedEstimator:
             and (fitted[2] / self.dof >= self.converged_below or self._frames % self.network_every == 0)
         ):
             start = np.asarray(network_pose, dtype=float)
-            self._pending["network"] = _Work(self._restart_work(start, start[7:], None), "network", "network")
+            self._pending["network"] = _Work(self._restart_work(start, start[7:], None), "network")
         assert best is not None  # a track's fit or the network's
         spent, name, best, restart = self._carry_on("network", data, limit - calls, name, best, restart)
         calls += spent
@@ -689,7 +685,7 @@ class RefinedEstimator:
         if self._settle_due(lost, time_s) and "settle" not in self._pending:
             start = np.asarray(network_pose, dtype=float) if network else best[0]
             work = self._restart_work(start, start[7:], data)
-            self._pending["settle"] = _Work(work, "network" if network else "previous", "settle")
+            self._pending["settle"] = _Work(work, "network" if network else "previous")
         spent, name, best, restart = self._carry_on("settle", data, limit - calls, name, best, restart)
         calls += spent
         pose, _, chi2, hessian, frozen, _ = best
