@@ -239,9 +239,12 @@ def test_target_ranges_follow_the_motion_on_each_axis_and_hold_every_generated_f
     np.testing.assert_array_equal(scaling.position_low[:2], [-0.08, -0.03])
     np.testing.assert_array_equal(scaling.position_high[:2], [0.12, 0.05])
     assert scaling.position_low[2] == 0.0 and scaling.position_high[2] > motion.z_range[1]
+    # headroom above the motion's top, not so much that the height's resolution is spent on empty space
+    assert scaling.position_high[2] - motion.z_range[1] <= 0.1
     pose = generate("general", 600, np.random.default_rng(2), HandModel(), 30.0)
     target = TargetScaling.for_motion().encode(pose)
     assert np.abs(target["fingers"]).max() <= 1 + 1e-6
+    assert target["palm"].dtype == np.float32 and target["fingers"].dtype == np.float32  # the network's targets
 
 
 def test_the_history_grows_a_row_per_epoch_through_a_temporary_name(tmp_path, monkeypatch):
@@ -265,3 +268,44 @@ def test_the_history_grows_a_row_per_epoch_through_a_temporary_name(tmp_path, mo
     assert history["epoch"].tolist() == [0, 1] and history["val_loss"].tolist() == [0.5, 0.25]
     assert seen[0] is None and seen[1]["epoch"].tolist() == [0]  # never empty, never half a row
     assert sorted(p.name for p in tmp_path.iterdir()) == ["history_general.csv"]  # no temporary left behind
+
+
+def test_the_validation_score_is_the_headline_medians_computed_by_hand():
+    """score(estimate, truth): the median palm distance (m), the median rotation angle between the palms (degrees,
+    scipy) and the median finger angle error over every frame and joint (degrees), nothing else."""
+    from maghand.net.generalist import score
+
+    rng = np.random.default_rng(8)
+    truth = np.zeros((50, 32))
+    truth[:, :3] = rng.uniform(-0.1, 0.1, (50, 3))
+    truth[:, 3:7] = Rotation.random(50, random_state=1).as_quat()
+    truth[:, 7:] = rng.uniform(0, 60, (50, 25))
+    estimate = truth.copy()
+    estimate[:, :3] += rng.normal(0, 0.002, (50, 3))
+    turn = Rotation.from_rotvec(rng.normal(0, 0.05, (50, 3)))
+    estimate[:, 3:7] = (turn * Rotation.from_quat(truth[:, 3:7])).as_quat()
+    estimate[:, 7:] += rng.normal(0, 3.0, (50, 25))
+    out = score(estimate, truth)
+    assert set(out) == {"palm_position_m", "palm_rotation_deg", "finger_angle_deg"}
+    assert out["palm_position_m"] == pytest.approx(np.median(np.linalg.norm(estimate[:, :3] - truth[:, :3], axis=1)))
+    assert out["palm_rotation_deg"] == pytest.approx(np.median(np.degrees(turn.magnitude())), rel=1e-6)
+    assert out["finger_angle_deg"] == pytest.approx(np.median(np.abs(estimate[:, 7:] - truth[:, 7:])))
+
+
+def test_decoding_orthonormalises_a_six_d_output_of_any_column_lengths():
+    """The network's 6-D rotation is two columns of any lengths and not at right angles: decode takes the first's
+    direction and the second's part at right angles to it (Gram-Schmidt), frame by frame, and gives the rotation of
+    that frame whatever the lengths (as sixd_to_quaternion does in the graph)."""
+    from maghand.net.generalist import TargetScaling
+
+    scaling = TargetScaling.for_motion()
+    rotations = Rotation.random(6, random_state=3)
+    matrix = rotations.as_matrix()
+    lengths = np.array([0.2, 1.0, 3.0, 7.5, 0.05, 1.7])[:, None]
+    first = matrix[:, :, 0] * lengths
+    second = matrix[:, :, 1] * lengths[::-1] + 0.4 * first  # longer or shorter, and leaning on the first
+    palm = np.concatenate([np.zeros((6, 3)), first, second], axis=1)
+    pose = scaling.decode(palm, np.zeros((6, 25)))
+    expected = rotations.as_quat()
+    expected = np.where(expected[:, 3:4] < 0, -expected, expected)
+    np.testing.assert_allclose(pose[:, 3:7], expected, atol=1e-12)
