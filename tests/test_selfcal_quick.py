@@ -61,6 +61,11 @@ def recording():
     return model, poses, unit, unit_frames(model, unit, poses, seed=2), rough_starts(poses, 3)
 
 
+def with_volts(recording, volts):
+    """``recording`` with other voltages (N, M, 32) V: the same model, poses, unit and starts."""
+    return (*recording[:3], volts, recording[4])
+
+
 def calibrate(recording, **options):
     model, _, _, volts, starts = recording
     with pytest.MonkeyPatch.context() as patch:
@@ -166,10 +171,8 @@ def test_the_defaults_are_the_first_frames_background_and_a_fitted_quality_facto
     (and the source "<recording>") give, to the last bit."""
     model, _, _, volts, starts = recording
     ramped = volts + np.arange(N_FRAMES)[:, None, None] * ramp(model)
-    default = calibrate((*recording[:3], ramped, starts))
-    explicit = calibrate(
-        (*recording[:3], ramped, starts), background_at_frame=0, fit_quality=True, source="<recording>"
-    )
+    default = calibrate(with_volts(recording, ramped))
+    explicit = calibrate(with_volts(recording, ramped), background_at_frame=0, fit_quality=True, source="<recording>")
     np.testing.assert_array_equal(explicit.profile.background_v, default.profile.background_v)
     np.testing.assert_array_equal(explicit.profile.marker_gains, default.profile.marker_gains)
     assert explicit.report == default.report
@@ -187,8 +190,8 @@ def test_the_background_is_given_at_the_frame_asked_for(recording):
     rate = ramp(model)
     ramped = volts + np.arange(N_FRAMES)[:, None, None] * rate
     held = {"fit_quality": False, "hand_scale": 1.0}
-    first = calibrate((*recording[:3], ramped, starts), **held)
-    last = calibrate((*recording[:3], ramped, starts), background_at_frame=N_FRAMES - 1, **held)
+    first = calibrate(with_volts(recording, ramped), **held)
+    last = calibrate(with_volts(recording, ramped), background_at_frame=N_FRAMES - 1, **held)
     moved = (last.profile.background_v - first.profile.background_v) / model.noise_v
     truth = (N_FRAMES - 1) * rate / model.noise_v
     assert np.median(np.abs(moved - truth)) < 0.3 * np.median(np.abs(truth))
@@ -208,7 +211,7 @@ def test_refusals_name_the_recording(recording):
 
 def made_up_fit(k: int, fit_scale: bool, fit_quality: bool, signal_level: float = 2 * EXCITED_SIGMAS):
     """A finished fit made up around ``_result``: K frames, every parameter's variance told (0.01^2 for the gains
-    and physics, 1e-6^2 for the backgrounds, in noise units), every channel's residual 1 and signal as given."""
+    and physics, 1e-6^2 for the backgrounds, in noise units) and every channel's signal as given."""
     model = ForwardModel(noise_v=8e-5)
     problem = _Problem(model, np.zeros((k, 7, 32)), np.zeros((k, 32)), fit_scale=fit_scale, fit_quality=fit_quality)
     n_unit = problem.n_unit()
@@ -328,7 +331,7 @@ def test_frames_the_unit_cannot_explain_are_left_out_of_its_gains_and_its_backgr
     model, _, unit, volts, starts = recording
     bent = volts.copy()
     bent[::10] += 50 * model.noise_v
-    result = calibrate((*recording[:3], bent, starts), fit_quality=False, hand_scale=1.0)
+    result = calibrate(with_volts(recording, bent), fit_quality=False, hand_scale=1.0)
     assert result.report["frames_left_out"] == int(np.isin(result.frames, np.arange(0, N_FRAMES, 10)).sum()) > 0
     assert result.report["background_frames"] < BACKGROUND
     background = np.abs(result.profile.background_v - unit.background_v) / model.noise_v

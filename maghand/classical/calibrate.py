@@ -259,8 +259,8 @@ def fitted_profile(
         background_v=background_v,
         background_quadrature_v=np.zeros_like(background_v),
         uncertainty={
-            "coil_gains": [float(v) if np.isfinite(v) else None for v in coil_se],
-            "marker_gains": [float(v) if np.isfinite(v) else None for v in marker_se],
+            "coil_gains": _finite_or_none(coil_se),
+            "marker_gains": _finite_or_none(marker_se),
             "background_v": _finite_or_none(background_se),
         },
     )

@@ -334,9 +334,7 @@ class _Problem:
         h_uu = np.zeros((n_unit, n_unit))
         h_uu[coils, coils] = np.sum(signal**2, axis=(0, 1))
         coil_of_channel = np.tile(coils, m)
-        s1 = (
-            np.sum(signal * root[:, None, None], axis=0) / self.sigma
-        ).ravel()  # (M x 32): log coil gains x background
+        s1 = np.einsum("k,kmc->mc", root, signal).ravel() / self.sigma  # (M x 32): log coil gains x background
         h_uu[background, coil_of_channel] = h_uu[coil_of_channel, background] = s1
         h_uu[background, background] = weights.sum() / self.sigma**2
         cross = np.concatenate(
