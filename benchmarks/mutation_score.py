@@ -118,6 +118,28 @@ MODULES = {
         "tests/test_refined_filter_schedule.py",
         "tests/test_filter.py",
     ),
+    # the refined estimator's parts in their own modules, and the calibration's coverage and guide
+    "maghand/classical/filter.py": (
+        "tests/test_filter.py",
+        "tests/test_refined_frame_motion.py",
+        "tests/test_refined_filter_schedule.py",
+    ),
+    "maghand/classical/handsize.py": (
+        "tests/test_handsize.py",
+        "tests/test_handsize_parts.py",
+        "tests/test_refined_parts.py",
+        "tests/test_hand_selection_schedule.py",
+    ),
+    "maghand/classical/inverse.py": (
+        "tests/test_classical.py",
+        "tests/test_edges_consistency.py",
+        "tests/test_marker_model.py",
+        "tests/test_marker_inverse.py",
+    ),
+    "maghand/classical/ik.py": ("tests/test_classical.py", "tests/test_classical_ik.py"),
+    "maghand/classical/coverage.py": ("tests/test_coverage.py",),
+    "maghand/live/guide.py": ("tests/test_coverage.py", "tests/test_guide_schedule.py"),
+    "maghand/live/hindsight.py": ("tests/test_hindsight.py", "tests/test_edges_live_paths.py"),
     "maghand/live/scoring.py": ("tests/test_edges_scoring.py", "tests/test_edges_two_hands.py"),
     "maghand/live/estimate_output.py": ("tests/test_edges_scoring.py",),
     "maghand/live/chunked.py": ("tests/test_edges_time.py",),

@@ -246,3 +246,55 @@ def test_the_guide_reminds_of_what_stays_undetermined_every_few_checks(motion, c
             guide.check()
     said = [line for line in caplog.messages if "undetermined:" in line]
     assert len(said) == 2  # the first check's, then one reminder REMIND_EVERY checks later
+
+
+def made_up_coverage(coil_se, marker_se, physics_se, centers=None) -> Coverage:
+    centers = np.zeros((32, 3)) if centers is None else centers
+    return Coverage(np.asarray(coil_se, float), np.asarray(marker_se, float), physics_se, 100, centers)
+
+
+def test_a_standard_error_exactly_at_its_target_counts_as_determined():
+    at = made_up_coverage(
+        np.full(32, TARGET_SE["coil_gain"]),
+        np.full(7, TARGET_SE["marker_gain"]),
+        {"hand_scale": TARGET_SE["hand_scale"], "inverse_quality": TARGET_SE["inverse_quality"]},
+    )
+    assert at.undetermined() == [] and at.complete()
+    above = made_up_coverage(
+        np.full(32, 0.001),
+        np.r_[0.001, np.nextafter(TARGET_SE["marker_gain"], 1.0), np.full(5, 0.001)],
+        {"hand_scale": 0.001, "inverse_quality": np.nextafter(TARGET_SE["inverse_quality"], 1.0)},
+    )
+    assert above.undetermined() == [MARKER_NAMES[1], "inverse_quality"]
+
+
+def test_the_coils_to_visit_are_placed_at_their_mean_position_in_millimetres():
+    centers = np.zeros((32, 3))
+    centers[[4, 9], :2] = [[1.0, -0.25], [1.0, -0.75]]  # far apart, so that a factor's error shows in whole mm
+    coil_se = np.full(32, 0.001)
+    coil_se[[4, 9]] = 0.05
+    coverage = made_up_coverage(coil_se, np.full(7, 0.001), {}, centers)
+    assert coverage.prompts() == ["move the hand over coils 4, 9 (around x 1000 mm, y -500 mm), low and high"]
+
+
+def test_a_report_names_its_frames_targets_undetermined_and_prompts():
+    coverage = made_up_coverage(np.full(32, 0.001), np.full(7, 0.001), {"hand_scale": 0.02})
+    report = coverage.as_report()
+    assert set(report) == {
+        "frames",
+        "coil_gain_se_max",
+        "marker_gain_se",
+        "hand_scale_se",
+        "targets",
+        "undetermined",
+        "prompts",
+    }
+    assert report["frames"] == 100 and report["targets"] == TARGET_SE and report["undetermined"] == ["hand_scale"]
+    assert report["prompts"] == [MOTIONS["hand_scale"]]
+
+
+def test_the_coverage_places_the_coils_where_the_trackers_are_with_frames_or_without(motion):
+    model, poses = motion
+    centers = np.asarray(model.tracker.coils.centers, float)
+    for few in (poses[:1], poses[:2]):
+        np.testing.assert_array_equal(predicted_coverage(model, few).coil_centers_m, centers)

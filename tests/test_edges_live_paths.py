@@ -1471,3 +1471,38 @@ def test_each_pose_and_each_rejected_frame_is_counted_once_and_a_one_frame_gap_i
         assert live.process(protocol.Frame(s, 10_000 * s, protocol.FRAME_DEMODULATED, 14, voltages=wide), 0.0) is None
     assert live.counters.rejected_shape == 2 and live.counters.poses_out == 3
     assert "frame 4: 14 markers, expected 7" in maghand_logs.text
+
+
+@pytest.mark.usefixtures("fake_net")
+def test_a_raw_frame_is_demodulated_at_the_runs_marker_frequencies():
+    """A raw ADC block synthesised from known voltages at the run's marker frequencies (as the emulator sends):
+    the estimator's voltages are those voltages, within the ADC's quantisation."""
+    from maghand.io import protocol
+    from maghand.live.emulator import packets
+
+    live = _live(estimator="net")
+    volts = _volts(live)
+    (frame,) = protocol.CobsFrameDecoder().feed(packets(volts, live.frequencies, protocol.FRAME_RAW, 3, 1000))
+    assert frame.frame_type == protocol.FRAME_RAW
+    out = live.voltages_of(frame)
+    assert out is not None and out.shape == volts.shape
+    np.testing.assert_allclose(out, volts, atol=4 * protocol.RAW_VOLTS_PER_LSB)
+
+
+@pytest.mark.usefixtures("fake_net")
+def test_an_implausible_device_profile_is_refused_naming_its_file(tmp_path):
+    """A profile of another tracker (a background of a volt, far above this tracker's signal): refused before the
+    port opens, the message naming the file given to --device."""
+    from maghand.forward.device import DeviceProfile, DeviceProfileError
+
+    profile = DeviceProfile.nominal(7)
+    loud = DeviceProfile(
+        coil_gains=profile.coil_gains,
+        marker_gains=profile.marker_gains,
+        background_v=np.full((7, 32), 1.0),
+        background_quadrature_v=np.zeros((7, 32)),
+    )
+    path = tmp_path / "other_tracker.json"
+    loud.save(path)
+    with pytest.raises(DeviceProfileError, match=r"other_tracker\.json: a background of 1e\+03 mV"):
+        _live(device=path)

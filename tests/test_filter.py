@@ -293,3 +293,33 @@ def test_the_process_noise_is_the_integral_of_a_white_acceleration_over_one_fram
     for k in range(N):
         mask[np.ix_([k, N + k], [k, N + k])] = False
     assert not np.any(got[mask])
+
+
+def test_a_track_starts_at_its_frames_pose_with_its_fits_covariance_and_the_velocity_spread_given():
+    """initial_state against its definition: the pose copied (the caller's array untouched), velocity zero, the
+    pose block the inverse of the fit's Hessian, the velocity block diagonal with the given standard deviations
+    squared, nothing between them."""
+    rng = np.random.default_rng(12)
+    information = random_spd(rng, N, 4.0)
+    velocity_std = np.linspace(0.1, 3.0, N)
+    pose = ORIGIN.copy()
+    state = track.initial_state(pose, information, velocity_std)
+    pose[0] = 9.0
+    assert state.pose[0] == 0.0 and not np.any(state.velocity)
+    np.testing.assert_allclose(state.covariance[:N, :N] @ information, np.eye(N), atol=1e-10)
+    np.testing.assert_allclose(state.covariance[N:, N:], np.diag(velocity_std**2), rtol=1e-15)
+    assert not np.any(state.covariance[:N, N:]) and not np.any(state.covariance[N:, :N])
+
+
+def test_a_singular_matrix_is_inverted_as_its_pseudo_inverse_symmetrised():
+    """A Hessian with a direction no frame sees (rank 2 of 3): the Moore-Penrose inverse, symmetric; an invertible
+    one: its inverse."""
+    columns = np.array([[1.0, 0.0], [0.0, 2.0], [1.0, 1.0]])
+    singular = columns @ columns.T
+    with pytest.raises(np.linalg.LinAlgError):
+        np.linalg.inv(singular)
+    out = track.symmetric_inverse(singular)
+    np.testing.assert_allclose(out, np.linalg.pinv(singular), atol=1e-12)
+    np.testing.assert_array_equal(out, out.T)
+    spd = random_spd(np.random.default_rng(3), 5)
+    np.testing.assert_allclose(track.symmetric_inverse(spd) @ spd, np.eye(5), atol=1e-12)

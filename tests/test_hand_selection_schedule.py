@@ -214,3 +214,50 @@ def test_without_refine_size_the_chosen_size_is_final():
         for k in range(SCALE_FRAMES):
             selecting.step(_frame(k), None)
     assert selecting.scale is not None and selecting.size_refiner is None and selecting.size_settled
+
+
+def test_the_side_decided_is_the_lower_scoring_one_whichever_it_is():
+    """Right explains the frames better than left: right is chosen (not the first side in any order)."""
+    right, left = Hypothesis("right", [1.0] * 20), Hypothesis("le", [2.0] * 20)
+    selecting = _selecting(right, left)
+    for k in range(SIDE_FRAMES):
+        selecting.step(_frame(k), None)
+    assert selecting.side == "right" and list(selecting.hypotheses) == [("right", 1.0)]
+
+
+def test_the_refined_size_starts_with_the_spread_of_the_last_stages_curvature_over_its_scored_frames():
+    """After the last size stage, the refiner's standard deviation is selection_std of the last stage's sizes and
+    scores over the frames scored (SCALE_FRAMES less the SELECT_SKIP not scored) at the hypotheses' degrees of
+    freedom: a curvature that is neither floored nor the start spread, so that both the frames and the spread
+    show."""
+    from maghand.classical.handsize import SELECTION_STD_FLOOR, START_STD, selection_std
+    from maghand.classical.refined import SCALE_FRAMES, SCALE_STEPS
+
+    selecting = HandSelectingEstimator(ForwardModel(), sides=("right",))
+    for _ in range(len(SCALE_STEPS)):
+        sizes = np.array(sorted(scale for _, scale in selecting.hypotheses))
+        scores = 1.0 + 2.0 * (sizes - 1.05) ** 2
+        selecting.hypotheses = {("right", v): Hypothesis(f"r{v}", [s] * 40) for v, s in zip(sizes, scores)}
+        selecting._residuals = {key: [] for key in selecting.hypotheses}
+        selecting._seen = {key: selecting._frame_index - 1 for key in selecting.hypotheses}
+        for k in range(SCALE_FRAMES):
+            selecting.step(_frame(k), None)
+    refiner = selecting.size_refiner
+    assert refiner is not None
+    expected = selection_std(sizes, scores, SCALE_FRAMES - SELECT_SKIP, 7 * 32 - 31)
+    assert SELECTION_STD_FLOOR < expected < START_STD
+    assert refiner.std == pytest.approx(expected, rel=1e-9)
+
+
+def test_with_the_clock_the_best_hypothesis_counts_as_just_fitted():
+    """Three hypotheses, one other due every frame: a, then b, then c the best; on the third frame the other due
+    is a (fitted on frame 0), not b (fitted as the best on frame 1)."""
+    selecting = HandSelectingEstimator(ForwardModel(), sides=("right", "left"), hand_scale=None)
+    a, b, c = Hypothesis("a", [2.0] * 3), Hypothesis("bb", [1.0] * 3), Hypothesis("ccc", [0.5] * 3)
+    selecting.hypotheses = {("right", 1.0): a, ("left", 1.0): b, ("x", 1.0): c}
+    selecting._residuals = {key: [] for key in selecting.hypotheses}
+    selecting._seen = {key: -1 for key in selecting.hypotheses}
+    for k, t in enumerate([0.0, 0.1, 0.2]):
+        selecting.step(_frame(k), None, time_s=t)
+    assert [s[0] for s in a.stepped] == [0, 2]  # the best on frame 0, the other due on frame 2
+    assert [s[0] for s in b.stepped] == [0, 1] and [s[0] for s in c.stepped] == [1, 2]

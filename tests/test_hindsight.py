@@ -24,6 +24,17 @@ def test_frames_backward_keep_increasing_counters_and_device_times_with_their_ga
     assert [len(a) for a in empty] == [0, 0, 0]
 
 
+def test_counters_and_times_of_32_bits_are_mirrored_without_wrapping():
+    """A tracker's uint32 sequence numbers and microsecond times near 2^32 (71 minutes in) mirror to the same
+    values and gaps: the sums are taken in 64 bits, not in the arrays' own type."""
+    sequence = np.array([2**32 - 4, 2**32 - 3, 2**32 - 1], np.uint32)
+    device_us = np.array([4_294_000_000, 4_294_008_333, 4_294_025_000], np.uint32)
+    seq, dev, _ = hindsight.reversed_frames(sequence, device_us, np.zeros((3, 1, 32)))
+    assert seq.dtype == np.int64 and dev.dtype == np.int64
+    assert list(seq) == [2**32 - 4, 2**32 - 2, 2**32 - 1]
+    assert list(dev) == [4_294_000_000, 4_294_016_667, 4_294_025_000]
+
+
 def estimate_of(residual, x0: float, records: bool = True) -> dict[str, Any]:
     n = len(residual)
     pose = np.zeros((n, 32))
@@ -57,6 +68,17 @@ def test_the_backward_pose_is_kept_where_it_explains_the_frame_better_by_more_th
     assert forward["pose"][1, 0] == 1.0  # the inputs are not changed
     without = hindsight.merge(estimate_of([1.0, 1.0], 0.0, records=False), estimate_of([0.1, 0.1], 9.0, False))
     assert without["records"] == [] and without["backward_frames"] == 2
+    only_forward = hindsight.merge(estimate_of([1.0, 1.0], 0.0), estimate_of([0.1, 0.1], 9.0, records=False))
+    assert [r["x0"] for r in only_forward["records"]] == [0.0, 0.0]  # the forward pass's records kept whole
+
+
+def test_residuals_given_as_a_list_with_none_are_frames_without_a_residual():
+    """An estimate whose residuals are a list with None (a frame the fit gave no residual) is read as NaN: the
+    backward pass wins there with any finite residual and never where its own is None."""
+    forward = estimate_of([1.0, 1.0, 1.0], 0.0)
+    backward = estimate_of([0.5, 0.5, 0.5], 9.0)
+    forward["residual"], backward["residual"] = [1.0, None, 1.0], [0.5, 0.5, None]
+    assert list(hindsight.backward_wins(forward, backward)) == [True, True, False]
 
 
 def test_a_pass_backward_is_put_in_time_order():

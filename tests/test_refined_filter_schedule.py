@@ -464,3 +464,12 @@ def test_a_restarts_work_settles_with_settle_calls_then_fits_in_pieces_of_two_ca
     with pytest.raises(StopIteration) as done:
         work.work.send((5, DATA))  # 2 left: the last piece takes them
     assert pieces == [2, 3, 2] and done.value.value[1] == 2
+
+
+@pytest.mark.parametrize(("max_iterations", "expected"), [(1, 2), (2, 2), (7, 7)])
+def test_a_tracks_first_fit_may_take_its_calls_but_never_fewer_than_two(monkeypatch, max_iterations, expected):
+    """The first frame (no track) fits the network's pose at once with max_iterations calls, at least 2 (one step
+    and its check), whatever the frame's budget."""
+    stand_ins = StandIns(monkeypatch, max_iterations=max_iterations)
+    stand_ins.frame(budget=1)
+    assert stand_ins.fits[0][0] == expected

@@ -309,3 +309,40 @@ def test_with_the_clock_a_lost_streak_is_settled_every_settle_interval_of_device
                 settled_on.append(k)
         every = round(SETTLE_INTERVAL_S / 0.01)
         assert settled_on == ([0, every] if clock else [0, 4, 8, 12]), (clock, settled_on)
+
+
+def _scripted(monkeypatch, fits):
+    """A frame-motion estimator whose fits return ``fits`` in turn ((pose x, cost, chi2 per dof, frozen index)),
+    each with the Hessian diag(1..31) * 1e6, and whose settling returns its start."""
+    estimator = RefinedEstimator(ForwardModel(), motion="frame")
+    queue = list(fits)
+    hessian = np.diag(np.arange(1.0, 32.0)) * 1e6
+
+    def lm_fit(start, data, prior_centre, damping=WARM_DAMPING, *rest):
+        x, cost, chi2_per_dof, frozen_at = queue.pop(0)
+        pose = np.r_[x, 0.0, 0.1, 0.0, 0.0, 0.0, 1.0, np.zeros(25)]
+        frozen = np.zeros(31, bool)
+        if frozen_at is not None:
+            frozen[frozen_at] = True
+        return pose, cost, chi2_per_dof * estimator.dof, hessian.copy(), frozen, 3
+
+    monkeypatch.setattr(estimator, "lm_fit", lm_fit)
+    monkeypatch.setattr(estimator, "settle", lambda start, data, prior, calls: np.array(start))
+    return estimator, hessian
+
+
+def test_a_settled_frames_refit_is_kept_by_its_cost_with_the_prior_not_by_its_chi_square(monkeypatch):
+    """The first fit far off the floor (chi-square 50 per degree of freedom, cost 10); the settled refit explains
+    the voltages better (chi-square 1) at a higher cost (the prior's pull): the first fit stays."""
+    estimator, _ = _scripted(monkeypatch, [(0.01, 10.0, 50.0, None), (0.02, 50.0, 1.0, None)])
+    frame = estimator.step(np.zeros((7, 32)), np.r_[0.0, 0.1, 0.0, 0.0, 0.0, 0.0, 1.0, np.zeros(25)])
+    assert frame.pose[0] == 0.01 and frame.residual == pytest.approx(50.0)
+
+
+def test_a_settled_frames_refit_of_lower_cost_is_kept_with_its_held_parameters_fixed(monkeypatch):
+    """The settled refit of lower cost wins; its palm x held at a bound counts as fixed: the position's standard
+    deviation is that of y and z alone (1 / sqrt(2e6) + 1 / sqrt(3e6) in variance), not of all three."""
+    estimator, hessian = _scripted(monkeypatch, [(0.01, 10.0, 50.0, None), (0.02, 5.0, 1.0, 0)])
+    frame = estimator.step(np.zeros((7, 32)), np.r_[0.0, 0.1, 0.0, 0.0, 0.0, 0.0, 1.0, np.zeros(25)])
+    assert frame.pose[0] == 0.02 and frame.residual == pytest.approx(1.0)
+    assert frame.position_std_m == pytest.approx(np.sqrt(1e-30 + 1 / 2e6 + 1 / 3e6), rel=1e-9)

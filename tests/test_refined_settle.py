@@ -247,3 +247,47 @@ def test_the_finger_stage_keeps_for_each_finger_the_best_pose_it_tried(frames, m
     stage = np.array([costs(p) for p in tried[SETTLE_CALLS + 1 :]])  # (base + candidates, fingers)
     np.testing.assert_allclose(costs(out), stage.min(axis=0), rtol=1e-9)
     assert np.any(stage[1:].min(axis=0) < stage[0])  # the steps improved on the stage's base
+
+
+def _finished(work, allowed: int = 1000):
+    """Run work of the _Work protocol to its end, allowed ``allowed`` calls a piece: its result."""
+    try:
+        next(work)
+        while True:
+            work.send((allowed, None))
+    except StopIteration as stop:
+        return stop.value
+
+
+@pytest.mark.parametrize("free_gains", [False, True])
+def test_the_finger_search_takes_a_grid_point_only_where_it_explains_that_fingers_marker_better(free_gains):
+    """One finger 35 degrees off a pose the search's grid holds, its marker's gain 0.8 where gains are free; the
+    other fingers at the noisy frame's truth: the search puts the far finger on its grid point and leaves every
+    other finger as it was (no grid point explains their markers better than the truth, compared finger by
+    finger, both in noise units)."""
+    from maghand.classical.ik import default_start
+    from maghand.classical.refined import FINGER_GRID
+    from maghand.pose import FINGER_SLICE, PARAM_FINGER_SLICE
+
+    est = RefinedEstimator(ForwardModel(), free_gains=free_gains)
+    fingers = est.model.hand_arrays.site_finger
+    finger_markers = np.flatnonzero(fingers >= 0)
+    angle_index = 5 * fingers[finger_markers][:, None] + np.arange(5)
+    lo, hi = est.lower[PARAM_FINGER_SLICE][angle_index], est.upper[PARAM_FINGER_SLICE][angle_index]
+    grid = lo[None] + FINGER_GRID[:, None, :] * (hi - lo)[None]
+    far = 1
+    truth = default_start(est.model.hand)
+    truth[FINGER_SLICE][angle_index[far]] = grid[7, far]
+    gains = np.ones(7)
+    gains[finger_markers[far]] = 0.8 if free_gains else 1.0
+    rng = np.random.default_rng(0)
+    data = gains[:, None] * est.model.voltages(truth)[0] + est.sigma * rng.normal(size=(7, 32))
+    start = truth.copy()
+    start[FINGER_SLICE][angle_index[far]] = np.clip(grid[7, far] + 35.0, lo[far], hi[far])
+    resid = est._marker_residuals(start, data)[0]
+    out, used = _finished(est._search_fingers_work(start, resid, data, finger_markers, angle_index))
+    assert used == len(FINGER_GRID)  # every grid pose in one piece
+    np.testing.assert_allclose(out[FINGER_SLICE][angle_index[far]], grid[7, far], atol=1e-12)
+    for f in set(range(len(finger_markers))) - {far}:
+        np.testing.assert_array_equal(out[FINGER_SLICE][angle_index[f]], start[FINGER_SLICE][angle_index[f]])
+    np.testing.assert_array_equal(out[:7], start[:7])  # the palm held

@@ -236,3 +236,66 @@ def test_the_step_solves_the_damped_dense_system(problem, damping):
     dense = np.linalg.solve(full, np.r_[b_p.ravel(), b_u])
     np.testing.assert_allclose(step_u, dense[k * n :], rtol=1e-5, atol=1e-5 * np.abs(dense[k * n :]).max())
     np.testing.assert_allclose(step_p.ravel(), dense[: k * n], rtol=1e-5, atol=1e-5 * np.abs(dense[: k * n]).max())
+
+
+class ScriptedProblem:
+    """A stand-in for the joint fit's problem in one unit parameter u: cost ``curvature`` (u - 1)^2 / 2 whatever the
+    poses, a Gauss-Newton step of half the way to 1 (not damped: the damping shows only in the steps' outcomes),
+    and the reduced matrix ``reduced`` (the step's own measure of how far the unit still moves); ``worse``: every
+    trial costs more than where it starts (a fit that cannot improve)."""
+
+    k = 2
+
+    def __init__(self, curvature: float, reduced: float, worse: bool = False):
+        self.curvature, self.reduced, self.worse = curvature, np.array([[reduced]]), worse
+        self.dampings: list[float] = []
+
+    def frame_weights(self, residual):
+        return np.ones(self.k)
+
+    def cost(self, residual, poses, unit, weights):
+        return 0.5 * self.curvature * float((unit[0] - 1.0) ** 2) + (1e9 if self.worse and residual == "trial" else 0)
+
+    def normal_equations(self, residual, signal, jac_pose, poses, unit, weights, jac_general):
+        return (unit,)
+
+    def solve(self, unit, damping):
+        self.dampings.append(damping)
+        return np.zeros((self.k, 31)), 0.5 * (1.0 - unit), self.reduced
+
+    def bounded(self, unit):
+        return unit
+
+    def moved(self, poses, step):
+        return poses
+
+    def refit(self, poses, unit, frames, free_gains):
+        return poses
+
+    def linearise(self, poses, unit):
+        return ("trial", None, None, None)
+
+
+def iterate(problem: ScriptedProblem, iterations: int):
+    linear = ("start", None, None, None)
+    return selfcal._iterate(problem, np.zeros((2, 32)), np.array([0.0]), linear, iterations)
+
+
+def test_the_joint_fit_stops_once_both_the_objective_and_the_units_step_are_below_the_threshold():
+    """A shallow objective (its falls below CONVERGED_CHI2 from the first step) but a unit that still moves by many
+    of its standard errors (step' R step far above it): the fit goes on; with both below it, it stops at once."""
+    poses, unit, _, accepted = iterate(ScriptedProblem(curvature=0.01, reduced=1e6), 6)
+    assert accepted == 6 and unit[0] == pytest.approx(1.0 - 0.5**6)
+    _, unit, _, accepted = iterate(ScriptedProblem(curvature=0.01, reduced=1e-3), 6)
+    assert accepted == 1 and unit[0] == pytest.approx(0.5)
+    _, _, _, accepted = iterate(ScriptedProblem(curvature=1e6, reduced=1e-3), 6)  # the objective still falls
+    assert accepted == 6
+
+
+def test_a_joint_fit_whose_steps_all_fail_stops_once_the_damping_passes_its_limit_and_returns_the_start():
+    """Every trial costs more: the damping grows fourfold a step from 1e-3 and the fit gives up once it passes 1e4
+    (after 12 failed steps), returning the start unchanged, none accepted."""
+    problem = ScriptedProblem(curvature=1.0, reduced=1.0, worse=True)
+    poses, unit, linear, accepted = iterate(problem, 30)
+    assert accepted == 0 and unit[0] == 0.0 and linear[0] == "start"
+    np.testing.assert_allclose(problem.dampings, 1e-3 * 4.0 ** np.arange(12))

@@ -43,7 +43,7 @@ class _WarmStartedFit:
     def __init__(self, hand: HandModel, prior_deg: float, start: np.ndarray | None):
         self.hand = hand
         self.prior_deg = prior_deg
-        self.start = default_start(hand) if start is None else np.asarray(start, dtype=float)
+        self.start = default_start(hand) if start is None else np.array(start, dtype=float)  # a copy: not the caller's
         self.previous = self.start.copy()
         lo, hi = hand.joint_limits_deg.T
         self.lower = np.r_[-0.5, -0.5, 0.0, -np.pi, -np.pi, -np.pi, lo]
