@@ -82,7 +82,12 @@ MODULES = {
     "maghand/net/weights.py": ("tests/test_weights.py", "tests/test_edges_weights.py"),
     "maghand/net/generalist.py": ("tests/test_generalist.py",),
     "maghand/net/run.py": ("tests/test_edges_trust.py", "tests/test_model_trust.py"),
-    "maghand/net/derived.py": ("tests/test_edges_trust.py", "tests/test_model_trust.py", "tests/test_runtimes.py"),
+    "maghand/net/derived.py": (
+        "tests/test_derived_parts.py",
+        "tests/test_edges_trust.py",
+        "tests/test_model_trust.py",
+        "tests/test_runtimes.py",
+    ),
     "maghand/classical/lm.py": ("tests/test_refined.py", "tests/test_filter.py", "tests/test_coupling_model.py"),
     "maghand/forward/device.py": (
         "tests/test_device.py",

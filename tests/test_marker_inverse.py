@@ -26,6 +26,7 @@ def stand_in(inverse: MarkerInverse, warm_chi2, global_chi2, calls: list):
         return np.ones((k, 3)), np.tile([0.0, 0.0, -1.0], (k, 1)), np.asarray(warm_chi2, float)[markers].copy()
 
     def global_fit(voltages, markers):
+        assert voltages.shape == (7, 32)  # the frame itself, searched again
         calls.append(("global", tuple(markers)))
         k = len(markers)
         return np.full((k, 3), 2.0), np.tile([0.0, 0.0, 1.0], (k, 1)), np.asarray(global_chi2, float)[markers].copy()
@@ -167,3 +168,13 @@ def test_the_global_search_keeps_three_candidates_per_marker_and_each_markers_be
     np.testing.assert_array_equal(chi2, [1.0, 1.0, 1.0])
     np.testing.assert_array_equal(p, positions[np.arange(3), best] + best[:, None])
     np.testing.assert_array_equal(n, axes[np.arange(3), best] * (best[:, None] + 1))
+
+
+def test_a_session_is_fitted_frame_by_frame_in_order_from_a_fresh_start():
+    inverse = MarkerInverse(ForwardModel(noise_v=SIGMA))
+    inverse._previous = (np.zeros((7, 3)), np.zeros((7, 3)))  # a warm start left from another session
+    seen = []
+    inverse.fit = lambda volts: seen.append((float(volts[0, 0]), inverse._previous)) or len(seen)
+    frames = np.arange(3.0)[:, None, None] * np.ones((3, 7, 32))
+    assert inverse.fit_session(frames) == [1, 2, 3]
+    assert [v for v, _ in seen] == [0.0, 1.0, 2.0] and seen[0][1] is None
