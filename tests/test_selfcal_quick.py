@@ -30,6 +30,7 @@ REPORT_KEYS = {
     "reduced_chi2_start",
     "reduced_chi2",
     "iterations_accepted",
+    "remaining_step_se_max",
     "nominal_noise_sigma_v",
     "marker_gain_range",
     "hand_scale",
@@ -109,6 +110,7 @@ def test_a_short_fit_recovers_the_unit_the_poses_and_reports_every_field(recordi
     # what it did: from a poor start (rough poses, the nominal unit) to the noise, in steps it took
     assert 2.0 < report["reduced_chi2_start"] < 20.0 and report["reduced_chi2"] < 1.2
     assert report["iterations_accepted"] == 4 and report["frames_left_out"] == 0  # far from converged: each step taken
+    assert report["remaining_step_se_max"] > 0.0  # the step still to go, in the parameters' errors
     assert report["background_frames"] == BACKGROUND
     assert report["nominal_noise_sigma_v"] == model.noise_v
     assert report["method"] == "joint fit of poses and unit parameters, no ground truth"
@@ -492,3 +494,51 @@ def test_the_refits_are_the_refined_estimators_frame_fits_to_the_tight_tolerance
         }
     ]
     np.testing.assert_array_equal(np.array(centres), problem.starts[[0, 2], 7:])
+
+
+@pytest.mark.parametrize("remaining_se", [0.5, 3.0])
+def test_a_fit_stopped_short_states_errors_that_include_the_step_still_to_go(caplog, remaining_se):
+    """The unit's Gauss-Newton step still to go from where the fit stopped, ``remaining_se`` of each gain's and the
+    size's error from the information: their stated errors sqrt(1 + remaining_se^2) times it; the backgrounds' (refitted
+    after) as they were; the largest step in the report, a warning naming the recording above 1 error and none
+    at or below."""
+    import logging
+
+    problem, variance, signal, drift = made_up_fit(30, True, False)
+    remaining = np.zeros(problem.n_unit())
+    general = np.ones(problem.n_unit(), bool)
+    general[problem.background] = False
+    remaining[general] = remaining_se * np.sqrt(variance[general])
+    remaining[problem.background] = 1.0  # a step of the backgrounds: not theirs to count
+    k = problem.k
+    with caplog.at_level(logging.WARNING, logger="maghand.classical.selfcal"):
+        out = _result(
+            problem,
+            np.arange(k) * 2,
+            np.zeros((k, 32)),
+            np.zeros(problem.n_unit()),
+            np.full((k, 7, 32), 0.5),
+            signal,
+            np.linalg.inv(np.diag(variance)),
+            {"palm_span_m": [0.1, 0.1, 0.05]},
+            3.0,
+            2,
+            "rec.h5",
+            np.ones(k),
+            drift,
+            remaining,
+        )
+    factor = np.sqrt(1 + remaining_se**2)
+    assert out.report["remaining_step_se_max"] == pytest.approx(remaining_se, rel=1e-9)
+    np.testing.assert_allclose(out.profile.uncertainty["coil_gains"], 0.01 * factor, rtol=1e-9)
+    np.testing.assert_allclose(out.profile.uncertainty["marker_gains"], 0.01 * factor, rtol=1e-9)
+    assert out.report["hand_scale_se"] == pytest.approx(0.01 * factor, rel=1e-9)
+    np.testing.assert_allclose(out.profile.uncertainty["background_v"], 1e-6, rtol=1e-9)
+    warnings = [r.getMessage() for r in caplog.records]
+    if remaining_se > 1:
+        assert warnings == [
+            "rec.h5: the joint fit stopped 3.0 standard errors short of its optimum (after 2 steps); the errors "
+            "stated include the step still to go (more --iterations, or more frames, bring it closer)"
+        ]
+    else:
+        assert warnings == []

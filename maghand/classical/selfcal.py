@@ -489,12 +489,25 @@ def self_calibrate(
     problem.starts = poses.copy()
     weights = problem.frame_weights(residual)
     blocks = problem.normal_equations(residual, signal, jac_pose, poses, unit, weights, jac_general)
-    *_, reduced = problem.solve(*blocks, 0.0)
+    _, remaining, reduced = problem.solve(*blocks, 0.0)  # the Gauss-Newton step still to go, and the information
     unit, drift, background_frames = background_pass(
         problem, unit, volts, start_poses, usable, background_at_frame, (chosen, poses)
     )
     fit = _result(
-        problem, chosen, poses, unit, residual, signal, reduced, spans, first_chi2, accepted, source, weights, drift
+        problem,
+        chosen,
+        poses,
+        unit,
+        residual,
+        signal,
+        reduced,
+        spans,
+        first_chi2,
+        accepted,
+        source,
+        weights,
+        drift,
+        remaining,
     )
     if hand_scale is not None:
         fit.report["hand_scale"] = float(hand_scale)
@@ -591,9 +604,23 @@ def _iterate(problem: _Problem, poses: np.ndarray, unit: np.ndarray, linear: tup
 
 
 def _result(
-    problem, chosen, poses, unit, residual, signal, reduced, spans, first_chi2, accepted, source, weights, drift
+    problem,
+    chosen,
+    poses,
+    unit,
+    residual,
+    signal,
+    reduced,
+    spans,
+    first_chi2,
+    accepted,
+    source,
+    weights,
+    drift,
+    remaining=None,
 ):
-    """The profile and the report of a finished fit (its background moved along the fitted drift)."""
+    """The profile and the report of a finished fit (its background moved along the fitted drift); ``remaining``:
+    the unit's Gauss-Newton step still to go from where the fit stopped (None: none, a converged fit)."""
     m, c = problem.m, problem.c
     kept = weights > 0
     dof = residual[kept].size - int(kept.sum()) * N_PARAMS - (problem.n_unit() - 1)
@@ -603,6 +630,20 @@ def _result(
     # a variance at or below zero (a reduced Hessian not positive definite there: rounding in a direction the
     # frames barely see) states that parameter undetermined, not known exactly
     se = np.sqrt(np.where(variance > 0, variance, np.inf))
+    # A fit stopped short of its optimum (its iterations spent, as a slow valley like the hand's size can leave
+    # it): the step still to go is an error of the estimate reported, added in quadrature, so that the error stated
+    # holds for that estimate and not for the optimum it has not reached. The backgrounds are refitted after (the
+    # background pass): their step is not.
+    step = np.zeros(len(se)) if remaining is None else np.abs(np.asarray(remaining, dtype=float))
+    step[problem.background] = 0.0
+    still_to_go = float(np.max(step / se, initial=0.0, where=np.isfinite(se)))
+    se = np.sqrt(se**2 + step**2)
+    if still_to_go > 1.0:
+        log.warning(
+            f"{source}: the joint fit stopped {still_to_go:.1f} standard errors short of its optimum (after "
+            f"{accepted} steps); the errors stated include the step still to go (more --iterations, or more "
+            "frames, bring it closer)"
+        )
     coil, marker = np.exp(unit[:c]), np.exp(unit[c : c + m])
     excited = np.max(np.abs(signal[kept]), axis=0) > EXCITED_SIGMAS  # (M, 32): gain x signal over sigma
     coil_seen, marker_seen = excited.any(axis=0), excited.any(axis=1)
@@ -629,6 +670,8 @@ def _result(
         "reduced_chi2_start": first_chi2,
         "reduced_chi2": chi2,
         "iterations_accepted": int(accepted),
+        # the largest step the unit still had to go, in its standard errors (about 0 at convergence)
+        "remaining_step_se_max": still_to_go,
         "nominal_noise_sigma_v": problem.sigma,
         "marker_gain_range": [float(marker.min()), float(marker.max())],
         "hand_scale": problem.hand_scale(unit),  # self_calibrate's told size where not fitted
