@@ -154,7 +154,11 @@ MODULES = {
     "maghand/record/client.py": ("tests/test_edges_record.py", "tests/test_recorder_parts.py"),
     "maghand/record/server.py": ("tests/test_edges_record.py", "tests/test_record_server.py"),
     "maghand/record/wire.py": ("tests/test_wire.py", "tests/test_edges_record.py", "tests/test_record_server.py"),
-    "maghand/record/importers.py": ("tests/test_edges_record.py", "tests/test_recorder_parts.py"),
+    "maghand/record/importers.py": (
+        "tests/test_importers_parts.py",
+        "tests/test_edges_record.py",
+        "tests/test_recorder_parts.py",
+    ),
     "maghand/record/optitrack.py": ("tests/test_edges_record.py", "tests/test_recorder_parts.py"),
     "maghand/record/leap.py": ("tests/test_edges_record.py", "tests/test_recorder_parts.py"),
     "maghand/record/emulators.py": ("tests/test_edges_record.py", "tests/test_used_before_set.py"),
