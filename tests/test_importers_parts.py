@@ -64,9 +64,29 @@ def test_a_capture_from_the_tracker_alone_has_its_frames_no_truth_and_says_where
     np.testing.assert_array_equal(rec.extras["sequence"], [0.0, 1.0, 2.0])
     assert rec.extras["sequence"].dtype == float
     np.testing.assert_allclose(rec.extras["device_time_s"], 5.0 + np.arange(3) / 60, atol=1e-6)
-    assert any(
-        "(pose NaN, valid false); 'maghand estimate --recording' gives their poses" in r.getMessage()
-        for r in caplog.records
+    assert [r.getMessage() for r in caplog.records if r.name == "maghand.record.importers"] == [
+        f"{path}: no Motive CSV or Leap log: the recording holds the tracker's frames without ground truth "
+        "(pose NaN, valid false); 'maghand estimate --recording' gives their poses"
+    ]
+
+
+def test_the_marker_frequencies_given_are_the_recordings(tmp_path):
+    path = im3d_log(tmp_path / "alone.bin", ["demod", "demod"])
+    custom = [f + 1000.0 for f in FREQUENCIES]
+    assert importers.import_session(path, None, None, frequencies_hz=custom).attrs["marker_frequencies_hz"] == custom
+    assert importers.import_session(path, None, None).attrs["marker_frequencies_hz"] == FREQUENCIES
+
+
+@pytest.mark.parametrize("given", ["motive", "leap"])
+def test_one_optical_log_without_the_other_is_refused_saying_both_or_neither(tmp_path, given):
+    path = im3d_log(tmp_path / "frames.bin", ["demod"])
+    motive = tmp_path / "take.csv" if given == "motive" else None
+    leap_log = tmp_path / "leap.csv" if given == "leap" else None
+    with pytest.raises(ValueError) as err:
+        importers.import_session(path, motive, leap_log)
+    assert str(err.value) == (
+        "give the Motive CSV and the Leap log together (the ground truth needs the palm and the fingers), "
+        "or neither (a capture from the tracker alone)"
     )
 
 
@@ -202,3 +222,30 @@ def test_an_imported_session_names_its_files_and_offsets_and_keeps_each_frames_c
     assert rec.extras["optitrack_valid"].all() and rec.extras["leap_valid"].all() and rec.valid.all()
     shifted = importers.import_session(frames, motive, tmp_path / "leap.csv", motive_offset_s=0.5)
     assert shifted.attrs["imported_from"]["motive_offset_s"] == 0.5 and not shifted.valid.any()
+
+
+def test_by_default_the_clocks_are_aligned_and_a_gap_over_30_ms_leaves_its_frames_without_truth(tmp_path):
+    """Offsets default to none (the same recording as offsets of 0 given); a Leap log and a Motive CSV each with a
+    60 ms hole: the IM3D frames inside either have no truth at the default largest gaps (30 ms), and do at 100 ms."""
+    frames = im3d_log(tmp_path / "frames.bin", ["demod"] * 12)
+    motive = tmp_path / "take.csv"
+    motive_t = 4.95 + np.arange(40) / 120
+    motive_t[25:] += 0.06  # and a 60 ms hole in the palm's samples after 5.158 s
+    lines = motive_lines()[:-2] + [f"{k},{t:.6f},0,0,0,1,0.01,0.12,0.02" for k, t in enumerate(motive_t)]
+    motive.write_text("\n".join(lines) + "\n")
+    table = unity_table(40)
+    stamps = 4_950_000 + np.arange(40) * 9091
+    stamps[12:] += 60_000  # a 60 ms hole after 5.05 s
+    table["timestamp_us"] = stamps.astype(np.int64)
+    table.to_csv(tmp_path / "leap.csv", index=False)
+    default = importers.import_session(frames, motive, tmp_path / "leap.csv")
+    told = importers.import_session(frames, motive, tmp_path / "leap.csv", motive_offset_s=0.0, leap_offset_s=0.0)
+    np.testing.assert_array_equal(default.valid, told.valid)
+    assert default.attrs["imported_from"]["leap_offset_s"] == 0.0
+    t = default.extras["device_time_s"]
+    inside = (t > 5.0501) & (t < 5.119)  # between the Leap samples at 5.050 and 5.119 s
+    palm_hole = (t > motive_t[24] + 1e-4) & (t < motive_t[25])
+    assert inside.any() and palm_hole.any()
+    np.testing.assert_array_equal(default.valid, ~inside & ~palm_hole)
+    wide = importers.import_session(frames, motive, tmp_path / "leap.csv", leap_gap_s=0.1, optitrack_gap_s=0.1)
+    assert wide.valid.all()
