@@ -159,7 +159,11 @@ MODULES = {
         "tests/test_edges_record.py",
         "tests/test_recorder_parts.py",
     ),
-    "maghand/record/optitrack.py": ("tests/test_edges_record.py", "tests/test_recorder_parts.py"),
+    "maghand/record/optitrack.py": (
+        "tests/test_optitrack_parts.py",
+        "tests/test_edges_record.py",
+        "tests/test_recorder_parts.py",
+    ),
     "maghand/record/leap.py": ("tests/test_edges_record.py", "tests/test_recorder_parts.py"),
     "maghand/record/emulators.py": ("tests/test_edges_record.py", "tests/test_used_before_set.py"),
 }
