@@ -142,6 +142,7 @@ MODULES = {
         "tests/test_marker_inverse.py",
     ),
     "maghand/classical/ik.py": ("tests/test_classical.py", "tests/test_classical_ik.py"),
+    "maghand/classical/smoothing.py": ("tests/test_smoothing.py", "tests/test_live_lag.py"),
     "maghand/classical/coverage.py": ("tests/test_coverage.py",),
     "maghand/live/guide.py": ("tests/test_coverage.py", "tests/test_guide_schedule.py"),
     "maghand/live/hindsight.py": ("tests/test_hindsight.py", "tests/test_edges_live_paths.py"),
