@@ -5,6 +5,8 @@ no real-time wait."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import json
 import logging
 from pathlib import Path
@@ -1495,13 +1497,7 @@ def test_an_implausible_device_profile_is_refused_naming_its_file(tmp_path):
     port opens, the message naming the file given to --device."""
     from maghand.forward.device import DeviceProfile, DeviceProfileError
 
-    profile = DeviceProfile.nominal(7)
-    loud = DeviceProfile(
-        coil_gains=profile.coil_gains,
-        marker_gains=profile.marker_gains,
-        background_v=np.full((7, 32), 1.0),
-        background_quadrature_v=np.zeros((7, 32)),
-    )
+    loud = replace(DeviceProfile.nominal(7), background_v=np.full((7, 32), 1.0))
     path = tmp_path / "other_tracker.json"
     loud.save(path)
     with pytest.raises(DeviceProfileError, match=r"other_tracker\.json: a background of 1e\+03 mV"):

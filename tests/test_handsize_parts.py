@@ -5,6 +5,8 @@ the clip of a frame's step, when a rebuild is due, what an estimator's frame pas
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 from types import SimpleNamespace
 
 import numpy as np
@@ -252,12 +254,7 @@ def test_an_estimators_frame_passes_its_coil_gains_and_gain_prior_only_with_free
 def test_a_unit_told_to_the_refiner_is_the_one_it_refines_on():
     """After use_device, frames of a 1.03 hand through that unit (marker gains off one) move the size up toward
     1.03 from 1.0, as on the nominal unit; the shifted model is the unit's, a step larger."""
-    unit = DeviceProfile(
-        coil_gains=np.ones(32),
-        marker_gains=np.linspace(0.9, 1.1, 7),
-        background_v=np.zeros((7, 32)),
-        background_quadrature_v=np.zeros((7, 32)),
-    )
+    unit = replace(DeviceProfile.nominal(7), marker_gains=np.linspace(0.9, 1.1, 7))
     base = ForwardModel()
     refiner = SizeRefiner(base, "right", 1.0)
     refiner.use_device(unit)

@@ -5,6 +5,8 @@ bounds, the reduced chi-square recomputed from the fitted poses, and the covaria
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -131,11 +133,8 @@ def test_the_covariance_is_the_fits_inverse_information_and_scales_with_the_nois
 
 
 def test_the_inverse_fits_with_the_units_gains():
-    unit = DeviceProfile(
-        coil_gains=np.linspace(0.9, 1.1, 32),
-        marker_gains=np.linspace(0.95, 1.05, 7),
-        background_v=np.zeros((7, 32)),
-        background_quadrature_v=np.zeros((7, 32)),
+    unit = replace(
+        DeviceProfile.nominal(7), coil_gains=np.linspace(0.9, 1.1, 32), marker_gains=np.linspace(0.95, 1.05, 7)
     )
     model = ForwardModel().with_device(unit)
     inverse = MarkerInverse(model)

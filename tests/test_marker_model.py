@@ -6,6 +6,8 @@ quadratic in it)."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -27,11 +29,8 @@ GOLDEN_ANGLE_DEG = 180.0 * (3.0 - np.sqrt(5.0))  # 137.51: 360 / phi^2
 
 def unit_with_gains() -> ForwardModel:
     """A unit whose coil and marker gains are off one (as a calibrated profile gives)."""
-    unit = DeviceProfile(
-        coil_gains=np.linspace(0.85, 1.15, 32),
-        marker_gains=np.linspace(0.9, 1.1, 7),
-        background_v=np.zeros((7, 32)),
-        background_quadrature_v=np.zeros((7, 32)),
+    unit = replace(
+        DeviceProfile.nominal(7), coil_gains=np.linspace(0.85, 1.15, 32), marker_gains=np.linspace(0.9, 1.1, 7)
     )
     return ForwardModel().with_device(unit)
 
