@@ -34,8 +34,8 @@ def test_messages_are_read_one_after_another_and_none_at_a_clean_end():
 
 
 def test_a_message_of_exactly_the_limit_is_read_and_one_byte_more_refused_before_its_body_is_read():
-    body = json.dumps({"type": "x", "pad": ""}).encode()
-    body = json.dumps({"type": "x", "pad": "p" * (100 - len(body))}).encode()
+    bare = json.dumps({"type": "x", "pad": ""}).encode()
+    body = json.dumps({"type": "x", "pad": "p" * (100 - len(bare))}).encode()  # padded to 100 bytes
     assert len(body) == 100
     framed = struct.pack("<I", 100) + body
     assert wire.read_message(io.BytesIO(framed), limit=100)["type"] == "x"
