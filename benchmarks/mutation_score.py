@@ -152,8 +152,16 @@ MODULES = {
     "maghand/live/summary.py": ("tests/test_edges_summary.py",),
     # the recorder (issue 39: the live recording path)
     "maghand/record/align.py": ("tests/test_edges_record.py", "tests/test_recorder_parts.py"),
-    "maghand/record/client.py": ("tests/test_edges_record.py", "tests/test_recorder_parts.py"),
-    "maghand/record/server.py": ("tests/test_edges_record.py", "tests/test_record_server.py"),
+    "maghand/record/client.py": (
+        "tests/test_record_client_loops.py",
+        "tests/test_edges_record.py",
+        "tests/test_recorder_parts.py",
+    ),
+    "maghand/record/server.py": (
+        "tests/test_record_server_loops.py",
+        "tests/test_edges_record.py",
+        "tests/test_record_server.py",
+    ),
     "maghand/record/wire.py": ("tests/test_wire.py", "tests/test_edges_record.py", "tests/test_record_server.py"),
     "maghand/record/importers.py": (
         "tests/test_importers_parts.py",

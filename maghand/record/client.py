@@ -426,8 +426,9 @@ class RecordClient:
 
         try:
             session = self.connect()
-        except PermissionError as err:
+        except PermissionError as err:  # refused: the Leap source opened for the session is closed too
             log.error(f"{err}")
+            leap_source.close()
             return 3
         except OSError as err:  # refused, unreachable, timed out: a message, not a traceback
             log.error(f"cannot reach the record server at {self.settings.server}: {err.strerror or err}")
