@@ -88,7 +88,12 @@ MODULES = {
         "tests/test_model_trust.py",
         "tests/test_runtimes.py",
     ),
-    "maghand/classical/lm.py": ("tests/test_refined.py", "tests/test_filter.py", "tests/test_coupling_model.py"),
+    "maghand/classical/lm.py": (  # run as plain Python (COMPILED): the refined estimator's sessions take minutes so
+        "tests/test_refined.py::test_the_compiled_normal_equations_are_the_costs_derivatives",
+        "tests/test_lm_parts.py",
+        "tests/test_filter.py",
+        "tests/test_coupling_model.py",
+    ),
     "maghand/forward/device.py": (
         "tests/test_device.py",
         "tests/test_edges_device.py",
@@ -102,10 +107,12 @@ MODULES = {
         "tests/test_coupling_model.py",
     ),
     "maghand/forward/physics.py": ("tests/test_physics.py", "tests/test_forward.py"),
-    "maghand/forward/kernels.py": (
+    "maghand/forward/kernels.py": (  # run as plain Python (COMPILED)
         "tests/test_forward.py",
         "tests/test_coupling_model.py",
         "tests/test_edges_consistency.py",
+        "tests/test_lm_parts.py",
+        "tests/test_kernels_parts.py",
     ),
     "maghand/net/estimator.py": ("tests/test_edges_trust.py", "tests/test_model_trust.py"),
     "maghand/classical/selfcal.py": (
@@ -180,6 +187,18 @@ MODULES = {
 ALSO_COPY = ("configs", "models/general", "models/paper", "results", "docs", "reproduce", "README.md")
 
 
+#: Modules with numba-compiled functions. mutmut leaves every decorated function alone, so the copy mutmut works
+#: on has their ``@njit`` decorators taken off: the functions run as plain Python (as under NUMBA_DISABLE_JIT,
+#: the same arithmetic, slower) and mutmut mutates them like any other.
+COMPILED = ("maghand/forward/kernels.py", "maghand/classical/lm.py")
+_NJIT = re.compile(r"^@njit(\(.*\))?\n", re.M)
+
+
+def without_compilation(source: str) -> str:
+    """``source`` with its ``@njit`` decorator lines removed (each on a line of its own, as the project writes them)."""
+    return _NJIT.sub("", source)
+
+
 def prepare(tree: Path, modules: list[str]) -> None:
     """A copy of the repository with mutmut's configuration for ``modules`` in its pyproject.toml."""
     for name in ("maghand", "tests", "benchmarks", *ALSO_COPY, "pyproject.toml"):
@@ -189,7 +208,10 @@ def prepare(tree: Path, modules: list[str]) -> None:
         elif src.exists():
             (tree / name).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(src, tree / name)
-    tests = sorted({t for m in modules for t in MODULES[m] if (ROOT / t).exists()})
+    for module in set(COMPILED) & set(modules):
+        path = tree / module
+        path.write_text(without_compilation(path.read_text()))
+    tests = sorted({t for m in modules for t in MODULES[m] if (ROOT / t.split("::")[0]).exists()})
     config = "\n".join(
         [
             "",

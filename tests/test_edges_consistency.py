@@ -136,9 +136,12 @@ def test_the_compiled_step_is_the_numpy_gauss_newton_step(max_step_m):
     )
     args = (volts[markers], positions[markers], axes[markers], check.model.omega_gain[markers], check.model.coil_gains)
     got = kernels.marker_step(*args, check.forward.loop_arrays, check.sigma, max_step_m)
-    if max_step_m == MAX_STEP_M:  # the check's own step is this one
+    if max_step_m == MAX_STEP_M:  # the check's own step is this one: bit for bit where compiled; as plain Python
+        # (benchmarks/mutation_score.py's copy) to 1e-6, the test's float32 voltages against the check's float64
+        # (NumPy 2 keeps float32 against a Python float where numba promotes to float64)
+        compiled = hasattr(kernels.marker_step, "py_func")
         for have, want in zip(check._step(volts, positions[markers], axes[markers], markers), got):
-            np.testing.assert_array_equal(have, want)
+            np.testing.assert_allclose(have, want, rtol=0 if compiled else 1e-6, atol=0 if compiled else 1e-7)
     for have, want in zip(got, expected):
         np.testing.assert_allclose(have, want, rtol=1e-5, atol=1e-9)
     moved = np.linalg.norm(got[1] - positions[markers], axis=1)

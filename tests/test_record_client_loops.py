@@ -84,6 +84,7 @@ class CountingStop:
         self._set = True
 
     def wait(self, timeout: float) -> bool:
+        assert len(self.timeouts) < 1000, "the loop goes on after its stop"  # a guard: fail, not hang
         self.timeouts.append(timeout)
         self.waits_left -= 1
         if self.waits_left <= 0:

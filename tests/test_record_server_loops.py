@@ -78,9 +78,19 @@ def new_server(**settings) -> RecordServer:
 # -- the outbox and the meters ---------------------------------------------------------------------------------
 
 
+def taken_within(box: Outbox, timeout_s: float):
+    """``box.take(timeout_s)`` in a thread of its own: a take that waits for ever fails the test (after 30 s)."""
+    got = []
+    taker = threading.Thread(target=lambda: got.append(box.take(timeout_s)), daemon=True)
+    taker.start()
+    taker.join(timeout=30)
+    assert not taker.is_alive(), f"a take of {timeout_s} s did not return"
+    return got[0]
+
+
 def test_the_outbox_hands_messages_out_oldest_first_and_drops_the_oldest_when_full():
     box = Outbox(3)
-    assert box.take(0.0) is None and len(box) == 0
+    assert taken_within(box, 0.01) is None and len(box) == 0
     for k in range(5):
         box.put({"k": k})
     assert len(box) == 3 and box.dropped == 2
@@ -116,6 +126,14 @@ def test_the_rate_meter_counts_per_second_since_it_was_last_read(monkeypatch):
 def test_the_server_needs_its_token():
     with pytest.raises(ValueError, match=r"^the record server needs its shared token \(settings\.token"):
         RecordServer(ServerSettings(im3d="loop://"))
+
+
+def test_the_servers_clock_is_this_hosts_monotonic_clock_shifted_by_the_offset():
+    import time
+
+    before = time.monotonic()
+    now = new_server(clock_offset=250.0).clock.now()
+    assert before + 250.0 <= now <= time.monotonic() + 250.0
 
 
 def test_the_servers_session_describes_its_sources_and_array():
@@ -354,6 +372,7 @@ def test_optitrack_that_never_answers_before_the_stop_reads_nothing(natnet):
 def pair():
     """A connected socket pair: (the server's end, the client's Connection)."""
     ours, theirs = socket.socketpair()
+    theirs.settimeout(30)  # a guard: a server end that never answers fails the test instead of hanging it
     yield ours, wire.Connection(theirs)
     ours.close()
     theirs.close()
