@@ -8,6 +8,7 @@ client did not take, the accept loop's errors, the token's sources.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import socket
@@ -19,6 +20,7 @@ import pytest
 
 from maghand.record import server as server_module
 from maghand.record import wire
+from tests.test_record_client_loops import FixedClock
 from maghand.record.server import (
     HELLO_DEADLINE_S,
     MAX_PENDING,
@@ -31,14 +33,6 @@ from maghand.record.server import (
 )
 
 TOKEN = "s3cret-token"
-
-
-class FixedClock:
-    def __init__(self, t: float = 42.0):
-        self.t = t
-
-    def now(self) -> float:
-        return self.t
 
 
 class SteppedTime:
@@ -502,12 +496,23 @@ def test_a_welcome_that_cannot_be_sent_frees_the_seat(pair, monkeypatch):
     assert server.client is None and server.counters["clients"] == 0
 
 
+@contextlib.contextmanager
+def socket_pairs(n: int):
+    """``n`` connected socket pairs, closed afterwards."""
+    pairs = [socket.socketpair() for _ in range(n)]
+    try:
+        yield pairs
+    finally:
+        for a, b in pairs:
+            a.close()
+            b.close()
+
+
 def test_pending_connections_are_cut_off_at_their_deadline_or_when_too_many_wait(monkeypatch):
     clock = SteppedTime(100.0)
     monkeypatch.setattr(server_module, "time", clock)
     server = new_server()
-    pairs = [socket.socketpair() for _ in range(MAX_PENDING + 1)]
-    try:
+    with socket_pairs(MAX_PENDING + 1) as pairs:
         for ours, _ in pairs[:MAX_PENDING]:
             server._admit(ours)
             clock.t += 0.01
@@ -525,23 +530,14 @@ def test_pending_connections_are_cut_off_at_their_deadline_or_when_too_many_wait
         assert pairs[1][0] not in server._pending and pairs[2][0] not in server._pending
         assert pairs[3][0] in server._pending and len(server._pending) == MAX_PENDING - 2
         assert pairs[2][1].recv(10) == b""
-    finally:
-        for a, b in pairs:
-            a.close()
-            b.close()
 
 
 def test_each_connection_over_the_pending_limit_evicts_one_and_is_counted():
     server = new_server()
-    pairs = [socket.socketpair() for _ in range(MAX_PENDING + 2)]
-    try:
+    with socket_pairs(MAX_PENDING + 2) as pairs:
         for ours, _ in pairs:
             server._admit(ours)
         assert server.counters["refused_busy"] == 2 and list(server._pending) == [p[0] for p in pairs[2:]]
-    finally:
-        for a, b in pairs:
-            a.close()
-            b.close()
 
 
 def test_leaving_frees_only_ones_own_seat_and_a_refusal_survives_a_closed_socket():
