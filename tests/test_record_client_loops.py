@@ -735,14 +735,6 @@ def test_a_session_records_its_lsl_stream_when_asked(tmp_path):
     assert set(daemon) == {True}
 
 
-def test_a_session_stops_at_its_duration(tmp_path):
-    client, leap = streamed_client(tmp_path, [], duration=0.1)
-    client.conn.receive = lambda limit=None: __import__("time").sleep(0.01) or {"type": "status"}  # never ends
-    assert client.run(leap) == 0
-    assert load(tmp_path / "s.h5").n_frames == 0
-    assert client.stop.is_set() and leap.closed == 1
-
-
 def test_a_failed_loop_ends_the_session_with_exit_2_and_keeps_the_frames(tmp_path):
     frames = [im3d(1.0 + 0.02 * k, k + 1) for k in range(4)]
     client, leap = streamed_client(tmp_path, [*frames])
@@ -965,6 +957,8 @@ def test_a_session_with_a_duration_stops_after_it_not_at_it(monkeypatch, tmp_pat
     assert turned.t == 10.12, "the loop's steps of 20 ms: the first past 0.1 s"
     summary = json.loads([r.getMessage() for r in caplog.records if r.getMessage().startswith("done ")][0][5:])
     assert summary["end"] == "stopped"
+    assert load(tmp_path / "s.h5").n_frames == 0
+    assert client.stop.is_set() and leap.closed == 1
 
 
 def drained(monkeypatch, frame_times, horizon, stale=5.0):

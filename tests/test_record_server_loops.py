@@ -304,8 +304,9 @@ def natnet(monkeypatch):
 
 
 def test_optitrack_samples_are_queued_with_their_pose_and_validity_after_a_retry(natnet, caplog):
-    server = new_server(optitrack="fe80::5:1600", rigid_body=3, natnet_local="10.0.0.5", natnet_multicast="239.1.1.1")
-    server.settings = server.settings.__class__(**{**server.settings.__dict__, "motive_up": "z"})
+    server = new_server(
+        optitrack="fe80::5:1600", rigid_body=3, natnet_local="10.0.0.5", natnet_multicast="239.1.1.1", motive_up="z"
+    )
     samples = [optitrack_sample(k, valid=k != 3) for k in range(40)]
     made = natnet(server, [samples[:20], samples[20:]], refusals=1)
     with caplog.at_level(logging.INFO, logger=server_module.log.name):

@@ -422,17 +422,23 @@ class RecordClient:
         )
 
     def run(self, leap_source) -> int:
+        """Record the session (exit 0; 2 when a loop failed or the server is unreachable; 3 when refused); the Leap
+        source is closed however it ends."""
+        try:
+            return self._record(leap_source)
+        finally:
+            leap_source.close()
+
+    def _record(self, leap_source) -> int:
         from maghand.io.streaming import StreamingRecordingWriter
 
         try:
             session = self.connect()
-        except PermissionError as err:  # refused: the Leap source opened for the session is closed too
+        except PermissionError as err:
             log.error(f"{err}")
-            leap_source.close()
             return 3
         except OSError as err:  # refused, unreachable, timed out: a message, not a traceback
             log.error(f"cannot reach the record server at {self.settings.server}: {err.strerror or err}")
-            leap_source.close()
             return 2
         freqs = session["marker_frequencies_hz"]
         attrs: dict[str, Any] = {
@@ -498,7 +504,6 @@ class RecordClient:
             writer.close(attrs={"clock_uncertainty_s": self.clock_uncertainty.as_dict()})
         except OSError as err:  # a full disk or a lost folder: the frames flushed so far are kept, renamed into place
             self.stop.set()
-            leap_source.close()
             try:
                 writer.close()
             except OSError:
@@ -524,7 +529,6 @@ class RecordClient:
         for line in summary_lines(summary, time.monotonic() - started, self.settings.out):
             log.info(line)
         log.info(f"done {json.dumps(summary)}")
-        leap_source.close()
         return EXIT_USER_ERROR if self.thread_failures else 0
 
     def thread_failed(self) -> None:
