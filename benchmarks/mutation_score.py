@@ -81,6 +81,7 @@ MODULES = {
     ),
     "maghand/net/weights.py": ("tests/test_weights.py", "tests/test_edges_weights.py"),
     "maghand/net/generalist.py": ("tests/test_generalist.py",),
+    "maghand/net/layers.py": ("tests/test_layers_parts.py",),  # keras stood in by numpy (the tests' numpy_layers)
     "maghand/net/run.py": ("tests/test_edges_trust.py", "tests/test_model_trust.py"),
     "maghand/net/derived.py": (
         "tests/test_derived_parts.py",
@@ -177,6 +178,7 @@ MODULES = {
     ),
     "maghand/record/optitrack.py": (
         "tests/test_optitrack_parts.py",
+        "tests/test_natnet_source.py",
         "tests/test_edges_record.py",
         "tests/test_recorder_parts.py",
     ),

@@ -11,8 +11,6 @@ import pytest
 
 from maghand.config import load_config
 from maghand.io.recording import history_windows
-from maghand.layout import to_grid
-from maghand.net.layers import CoilGrid, Standardize
 from maghand.net.model import build_network, flops_per_window
 
 
@@ -63,20 +61,60 @@ def test_shared_cnn_alternative_builds(config):
         build_network({**config["model"], "temporal": "lstm"}, 7, 7, 5, "net")
 
 
-def test_coil_grid_layer_equals_numpy_grid():
-    v = np.random.default_rng(0).normal(size=(3, 7, 32)).astype("float32")
-    grid = np.asarray(CoilGrid()(v))
-    np.testing.assert_array_equal(grid, np.moveaxis(to_grid(v), 1, -1))
+def test_each_layer_computes_in_keras_what_it_computes_on_the_numpy_stand_in():
+    """tests/test_layers_parts.py checks the layers' values against numpy without TensorFlow, on a stand-in
+    keras; here each layer in Keras itself, with the same statistics and weights, gives the same values."""
+    from maghand.net import layers as in_keras
+    from tests.test_layers_parts import numpy_layers
 
-
-def test_standardize_layer_equals_numpy():
-    rng = np.random.default_rng(1)
-    mean, std = rng.normal(size=(7, 32)) * 1e-3, rng.uniform(1e-5, 1e-3, (7, 32))
-    layer = Standardize(7)
-    x = rng.normal(size=(4, 6, 7, 32)).astype("float32") * 1e-3
-    layer.build(x.shape)
-    layer.set_statistics(mean, std)
-    np.testing.assert_allclose(np.asarray(layer(x)), (x - mean) / std, rtol=1e-4, atol=1e-4)
+    on_numpy = numpy_layers()
+    rng = np.random.default_rng(5)
+    window = (rng.normal(size=(2, 4, 3, 32)) * 1e-3).astype("float32")
+    mean, std = rng.normal(size=(3, 32)) * 1e-4, rng.uniform(1e-4, 1e-3, (3, 32))
+    low, high = rng.normal(size=5), rng.normal(size=5) + 3.0
+    kernel, bias = rng.normal(size=(3, 3, 3, 4)), rng.normal(size=4)
+    cases = {
+        "Standardize": (lambda m: m.Standardize(3), lambda layer: layer.set_statistics(mean, std), window),
+        "SplitHistory": (lambda m: m.SplitHistory(), None, window),
+        "CoilGrid": (lambda m: m.CoilGrid(), None, window),
+        "MarkerGrids": (lambda m: m.MarkerGrids(), None, window[:, 0]),
+        "Denormalize": (
+            lambda m: m.Denormalize(5),
+            lambda layer: layer.set_range(low, high),
+            rng.uniform(-1, 1, (4, 5)),
+        ),
+        "MarkerNormalize": (
+            lambda m: m.MarkerNormalize(3, floor_v=1e-6),
+            lambda layer: layer.set_statistics(np.log(std[:, 0]), [0.5, 1.0, 2.0]),
+            window,
+        ),
+        "PalmOutput": (
+            lambda m: m.PalmOutput(),
+            lambda layer: layer.set_range(low[:3], high[:3]),
+            rng.normal(size=(6, 9)),
+        ),
+        "PatchConv2D": (
+            lambda m: m.PatchConv2D(4, 3, activation="relu"),
+            lambda layer: (layer.kernel.assign(kernel), layer.bias.assign(bias)),
+            rng.normal(size=(2, 6, 6, 3)),
+        ),
+    }
+    for name, (make, prepare, x) in cases.items():
+        x = np.asarray(x, "float32")
+        outputs = []
+        for module in (in_keras, on_numpy):
+            layer = make(module)
+            layer(x)  # built
+            if prepare is not None:
+                prepare(layer)
+            outputs.append(layer(x))
+        keras_out, numpy_out = (out if isinstance(out, tuple) else (out,) for out in outputs)
+        for a, b in zip(keras_out, numpy_out, strict=True):
+            np.testing.assert_allclose(np.asarray(a), b, rtol=1e-4, atol=1e-6, err_msg=name)
+    sixd = rng.normal(size=(50, 6)).astype("float32")
+    np.testing.assert_allclose(
+        np.asarray(in_keras.sixd_to_quaternion(sixd)), on_numpy.sixd_to_quaternion(sixd), atol=1e-5
+    )
 
 
 # ---- the exported run (one --quick training shared by these tests) ----------------

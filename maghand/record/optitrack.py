@@ -80,14 +80,18 @@ def _message(message_id: int, payload: bytes) -> bytes:
 
 
 def pack_server_info(
-    app_name: str = "maghand Motive emulator", data_port: int = 1511, clock_frequency_hz: int = 10_000_000
+    app_name: str = "maghand Motive emulator",
+    data_port: int = 1511,
+    clock_frequency_hz: int = 10_000_000,
+    natnet_version: tuple[int, int, int, int] = NATNET_VERSION,
 ) -> bytes:
-    """NAT_SERVERINFO: app name, versions, high-resolution clock frequency, data port, multicast info."""
+    """NAT_SERVERINFO: app name, versions, high-resolution clock frequency (Hz), data port, multicast info.
+    ``natnet_version`` is the protocol the server says it speaks (an older one to test a client's refusal)."""
     name = app_name.encode()[:255].ljust(256, b"\0")
     payload = (
         name
         + bytes(MOTIVE_VERSION)
-        + bytes(NATNET_VERSION)
+        + bytes(natnet_version)
         + struct.pack("<QHB4s", clock_frequency_hz, data_port, 0, bytes((239, 255, 42, 99)))
     )
     return _message(NAT_SERVERINFO, payload)
