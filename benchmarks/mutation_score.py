@@ -233,7 +233,14 @@ def prepare(tree: Path, modules: list[str]) -> None:
 #: Tests that run TensorFlow ops in the test process itself: mutmut forks that process once per mutant, and
 #: TensorFlow's thread pools, made before the fork, leave the child waiting on them for ever (each such mutant
 #: then runs into mutmut's timeout: minutes each). Left out like the slow ones; their modules' other tests stay.
-FORK_UNSAFE = ("tests/test_recording_faults.py::test_evaluate_refuses_what_it_cannot_score_before_writing",)
+FORK_UNSAFE = (
+    "tests/test_recording_faults.py::test_evaluate_refuses_what_it_cannot_score_before_writing",
+    # Keras models built in the test (test_edges_weights.py's stand-in tests cover the same code without them)
+    "tests/test_edges_weights.py::test_write_weights_stores_each_distinct_array_once_under_its_digest",
+    "tests/test_edges_weights.py::test_an_array_of_another_shape_is_refused_even_with_as_many_values",
+    "tests/test_weights.py::test_the_generalist_trunk_is_stored_once_and_read_back_exactly",
+    "tests/test_weights.py::test_a_weights_file_that_lacks_a_place_or_is_not_one_is_named",
+)
 
 
 def leave_out_slow_tests(tree: Path, max_seconds: float) -> list[str]:
@@ -772,6 +779,278 @@ HAND = (
     ),
     ("maghand.io.hdf5.x_contained_datasets", "getlink=None", "equivalent: h5py takes a false getlink as False"),
     ("maghand.io.hdf5.x_contained_datasets", "f.get(name, )", "equivalent: getlink's default is False"),
+    # classical/lm (the compiled LM core, run as plain Python)
+    (
+        "maghand.classical.lm.x_fit_problem",
+        "if prior_mean is None else prior_mean",
+        "equivalent: the default mean meets only the default zero information (refined.py passes both or neither)",
+    ),
+    (
+        "maghand.classical.lm.x_move_pose",
+        "for i in range(4):",
+        "equivalent: out[3] is written again by the quaternion (and the rotation's bounds are infinite)",
+    ),
+    ("maghand.classical.lm.x_pose_difference", "for i in range(4):", "equivalent: out[3] is written again"),
+    (
+        "maghand.classical.lm.x_move_pose",
+        "angle <= 1e-12",
+        "equivalent: at an angle of exactly 1e-12 rad both branches give the same half-angle factor to 1e-24",
+    ),
+    (
+        "maghand.classical.lm.x_pose_difference",
+        "s <= 1e-12",
+        "equivalent: at exactly 1e-12 both branches give the same factor to 1e-24",
+    ),
+    (
+        "maghand.classical.lm.x_move_pose",
+        "if qw <= 0:",
+        "equivalent: at w = 0, q and -q are the same rotation and both satisfy the contract w >= 0",
+    ),
+    (
+        "maghand.classical.lm.x_pose_difference",
+        "if qw <= 0:",
+        "equivalent: at w = 0 (a half turn) the rotation vectors pi n and -pi n are the same rotation",
+    ),
+    ("maghand.classical.lm.x_normal_equations", "np.empty(12", "equivalent: a work array made longer, its end unread"),
+    (
+        "maghand.classical.lm.x_normal_equations",
+        "n_cols = 7",
+        "equivalent: a palm marker's 7th column is a finger's first angle (set by a finger marker before it: the "
+        "hands put the palm's marker after a finger's), where its Jacobian is zero",
+    ),
+    (
+        "maghand.classical.lm.x_normal_equations",
+        "for c in range(7):",
+        "equivalent: columns[6] is written again for a finger marker, unread for the palm's",
+    ),
+    (
+        "maghand.classical.lm.x_normal_equations",
+        "GAIN_LIMITS[0] <= g < GAIN_LIMITS[1]",
+        "equivalent in practice: a projected gain of exactly 0.2 (a float equality)",
+    ),
+    (
+        "maghand.classical.lm.x_normal_equations",
+        "GAIN_LIMITS[0] < g <= GAIN_LIMITS[1]",
+        "equivalent in practice: a projected gain of exactly 5 (a float equality)",
+    ),
+    (
+        "maghand.classical.lm.x_normal_equations",
+        "for b in range(n_cols):",
+        "equivalent: the lower triangle is overwritten by the upper one's copy after the loop",
+    ),
+    (
+        "maghand.classical.lm.x_normal_equations",
+        "for b in range(N_PARAMS):",
+        "equivalent: copying the upper triangle to the lower one over all b copies each pair twice, the same value",
+    ),
+    (
+        "maghand.classical.lm.x_normal_equations",
+        "for b in range(a - 1, N_PARAMS):",
+        "equivalent: the extra pairs (the diagonal and the one below it) are copied to what they already hold",
+    ),
+    (
+        "maghand.classical.lm.x__frozen",
+        "value = ",
+        "equivalent: the rotation's parameters 3-5 have infinite bounds (refined.py), so no value of theirs is at one",
+    ),
+    (
+        "maghand.classical.lm.x_fit_pose",
+        "for i in range(4):",
+        "equivalent: pose[3] (the quaternion's x) clipped to the rotation's infinite bounds is itself",
+    ),
+    (
+        "maghand.classical.lm.x_fit_pose",
+        "held[:, q] = 1.0",
+        "equivalent: a held parameter's row of the system is its own (step 0), so its column multiplies a zero",
+    ),
+    (
+        "maghand.classical.lm.x_fit_pose",
+        "held[q, q] = 2.0",
+        "equivalent: a held parameter's gradient is zero, so its step is zero whatever its diagonal",
+    ),
+    (
+        "maghand.classical.lm.x_fit_pose",
+        "damped[q, q] += damping * (held[q, q] if",
+        "the LM path, not the optimum: Marquardt's scaling where a diagonal is at most 1 (the fingers' prior keeps "
+        "every diagonal positive, so the else branch is never taken); the fits still converge (the loop's tests)",
+    ),
+    (
+        "maghand.classical.lm.x_fit_pose",
+        "np.dot(step, held @ step)",
+        "the stopping rule within the tolerance: a linear model's promised decrease counted larger or the boundary "
+        "at equality stops the loop one call later, not elsewhere",
+    ),
+    (
+        "maghand.classical.lm.x_fit_pose",
+        "damping / 4.0",
+        "the LM path, not the optimum: the damping's relaxation on success (3 is a choice; 4 converges too)",
+    ),
+    (
+        "maghand.classical.lm.x_fit_pose",
+        "decrease <= tolerance",
+        "equivalent in practice: a gain of exactly the tolerance (a float equality)",
+    ),
+    (
+        "maghand.classical.lm.x_fit_pose",
+        "damping >= 1e8",
+        "equivalent in practice: the damping is its start times powers of 4 and 1/3; exactly 1e8 is a float equality",
+    ),
+    (
+        "maghand.classical.lm.x_fit_pose",
+        "damping > 100000001.0",
+        "equivalent in practice: a damping in (1e8, 1e8 + 1] (the start times powers of 4 and 1/3) is a float coincidence",
+    ),
+    ("maghand.classical.lm.x_held_at_bounds", "1e+30", "equivalent: 1e30 and 1e+30 are the same literal"),
+    # forward/kernels (the numba kernels, run as plain Python)
+    (
+        "maghand.forward.kernels.x_ellip_ke",
+        "range(41)",
+        "equivalent: the AGM converges in under 10 steps for m < 1 - 1e-12; the cap is never reached",
+    ),
+    (
+        "maghand.forward.kernels.x_ellip_ke",
+        "abs(c) <",
+        "equivalent in practice: the AGM's stop at 1e-9 a, 1e-9 / a (a in [sqrt(1 - m), 1]) or at equality: the next "
+        "difference is c^2 / 4a, below double precision either way",
+    ),
+    ("maghand.forward.kernels.x__add_loop", "with_gradient=False", "equivalent: every caller passes with_gradient"),
+    (
+        "maghand.forward.kernels.x__add_loop",
+        "rho <= 1e-4 * a",
+        "equivalent: at rho of exactly 1e-4 a both forms agree to 1e-8 relative",
+    ),
+    ("maghand.forward.kernels.x__add_loop", "np.empty(3)", "equivalent: a work array made longer, its end unread"),
+    (
+        "maghand.forward.kernels.x_loop_fields",
+        "unused",
+        "equivalent: loop_fields asks for no gradient; the scratch array (or None, or a gradient computed into it "
+        "when the flag is dropped or true) is never read",
+    ),
+    (
+        "maghand.forward.kernels.x_loop_fields",
+        "None, bool(",
+        "equivalent: the gradient's array is not touched when no gradient is asked for",
+    ),
+    (
+        "maghand.forward.kernels.x_channel_fields__mutmut_29",
+        "",
+        "equivalent: with_gradient dropped takes its default, True",
+    ),
+    ("maghand.forward.kernels.x_hand_markers", "np.empty((6,", "equivalent: a work array made longer, its end unread"),
+    (
+        "maghand.forward.kernels.x_hand_markers",
+        "np.empty((5, 4,",
+        "equivalent: a work array made longer, its end unread",
+    ),
+    (
+        "maghand.forward.kernels.x_hand_markers",
+        "np.empty((5, 6,",
+        "equivalent: a work array made longer, its end unread",
+    ),
+    ("maghand.forward.kernels.x_hand_markers", "(n_markers, 4", "equivalent: a work array made longer, its end unread"),
+    ("maghand.forward.kernels.x_hand_markers", "np.empty(4)", "equivalent: a work array made longer, its end unread"),
+    (
+        "maghand.forward.kernels.x_hand_markers",
+        "for j in range(4):",
+        "equivalent: centre_of[f, 3] is written again as the intermediate segment's origin",
+    ),
+    (
+        "maghand.forward.kernels.x_hand_markers",
+        "for j in range(6):",
+        "equivalent: joint 5 of a finger would need a segment beyond the third; the skip rule passes it",
+    ),
+    (
+        "maghand.forward.kernels.x_hand_markers",
+        "break",
+        "equivalent: once a distal joint is skipped for a segment, every later joint is skipped too",
+    ),
+    ("maghand.forward.kernels.x_hand_markers", "/ mirror_x", "equivalent: mirror_x is +1 or -1, its own inverse"),
+    ("maghand.forward.kernels.x_pose_voltages", "n_coils + 2", "equivalent: a channel more, its fields unread"),
+    (
+        "maghand.forward.kernels.x_pose_voltages",
+        "crosstalk.shape[1] > 0",
+        "equivalent: the crosstalk is square, (M, M) or (0, 0)",
+    ),
+    (
+        "maghand.forward.kernels.x_pose_voltages",
+        "crosstalk.shape[0] > 1",
+        "not reached: a hand of one marker (every hand has seven; the one-marker fits are marker_step's)",
+    ),
+    (
+        "maghand.forward.kernels.x_pose_voltages",
+        "np.zeros((",
+        "equivalent: the Jacobian's placeholder when none is asked for (or one computed anyway) is never read",
+    ),
+    ("maghand.forward.kernels.x_pose_voltages", "np.empty(4)", "equivalent: a work array made longer, its end unread"),
+    (
+        "maghand.forward.kernels.x_dipole_coupling",
+        "np.empty(4)",
+        "equivalent: a work array made longer, its end unread",
+    ),
+    ("maghand.forward.kernels.x_mixed_voltages", "np.empty(4)", "equivalent: a work array made longer, its end unread"),
+    (
+        "maghand.forward.kernels.x_mixed_voltages",
+        "np.empty((4,",
+        "equivalent: a work array made longer, its end unread",
+    ),
+    (
+        "maghand.forward.kernels.x_mixed_voltages",
+        "coupling.shape[1] > 0",
+        "equivalent: the coupling is square, (M, M) or (0, 0)",
+    ),
+    (
+        "maghand.forward.kernels.x_mixed_voltages",
+        "coupling.shape[0] > 1",
+        "not reached: a hand of one marker (every hand has seven)",
+    ),
+    (
+        "maghand.forward.kernels.x_mixed_voltages",
+        "if i == k and coupling[k, i] == 0.0:",
+        "equivalent: the coupling's diagonal is zero (model.py), so a pair not skipped adds zero",
+    ),
+    (
+        "maghand.forward.kernels.x_mixed_voltages",
+        "coupling[k, i] == 1.0",
+        "equivalent in practice: a pair of zero coupling computed adds zero; no coupling is exactly 1",
+    ),
+    (
+        "maghand.forward.kernels.x_mixed_voltages",
+        "np.zeros((",
+        "equivalent: the Jacobian's placeholder when none is asked for (or one computed anyway) is never read",
+    ),
+    (
+        "maghand.forward.kernels.x_batch_voltages",
+        "pose_voltages(poses[k], hand, loops, gains, ",
+        "equivalent: only the voltages are kept; a Jacobian computed anyway is dropped",
+    ),
+    ("maghand.forward.kernels.x_marker_step", "n_coils + 2", "equivalent: a channel more, its fields unread"),
+    (
+        "maghand.forward.kernels.x_marker_step",
+        "h = np.array(",
+        "equivalent: another helper not parallel to the axis gives another orthonormal tangent basis, and the "
+        "damped step (isotropic damping) is the same in any; at |n_z| of exactly 0.9 either helper serves",
+    ),
+    (
+        "maghand.forward.kernels.x_marker_step",
+        "u = np.array(",
+        "equivalent: the mutated term multiplies h[1], which is 0 for both helpers",
+    ),
+    ("maghand.forward.kernels.x_marker_step", "np.empty(4)", "equivalent: a work array made longer, its end unread"),
+    (
+        "maghand.forward.kernels.x_marker_step",
+        "1e-6 * trace - 1e-12",
+        "equivalent in practice: the floor of 1e-12 against the damping of 1e-6 of the trace (noise units)",
+    ),
+    (
+        "maghand.forward.kernels.x_best_projections",
+        "dot >= 0.0",
+        "equivalent: a candidate of zero projection scores 0, never above the best so far (0 or more)",
+    ),
+    (
+        "maghand.forward.kernels.x_best_projections",
+        "score >= best_score[k]",
+        "equivalent: of two candidates equal to rounding either may win (the docstring; the refit settles both)",
+    ),
 )
 
 

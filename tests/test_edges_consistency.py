@@ -186,3 +186,24 @@ def test_the_start_up_readies_the_field_checks_search_which_clean_frames_never_r
     assert check._grid is not None
     positions, axes, shape, flat, norms = check._grid
     assert flat.shape == (shape[0] * shape[1], 32) and norms.shape == (flat.shape[0],)
+
+
+def test_a_marker_whose_axis_is_along_z_or_x_gets_a_finite_step_the_numpy_steps():
+    """The tangent basis takes z as its helper unless the axis is near z, then x: a marker pointing straight up (the
+    palm's, flat) or along x still gets a finite step, the numpy step's (whose basis follows the same rule)."""
+    from maghand.forward import kernels
+    from maghand.sim.units import unit_session
+
+    sim, rec = unit_session(2, 20, seed=3)
+    check = FieldConsistency(sim)
+    positions, _ = check._from_pose(rec.pose_true[5])
+    markers = np.array([0, 2, 5, 6])
+    axes = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [-0.95, 0.0, 0.31225]])
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    volts = rec.voltages[5]
+    expected = numpy_marker_step(check.model, volts, positions[markers], axes, markers, check.sigma, 0.02)
+    args = (volts[markers], positions[markers], axes, check.model.omega_gain[markers], check.model.coil_gains)
+    got = kernels.marker_step(*args, check.forward.loop_arrays, check.sigma, 0.02)
+    assert all(np.all(np.isfinite(a)) for a in got)
+    for have, want in zip(got, expected):
+        np.testing.assert_allclose(have, want, rtol=1e-5, atol=1e-9)

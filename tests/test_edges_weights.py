@@ -117,3 +117,119 @@ def test_an_array_of_another_shape_is_refused_even_with_as_many_values(tmp_path)
         WeightsError, match=r"w\.h5: palm/_operations/0/kernel has shape \(2, 3\), the model needs \(3, 2\)"
     ):
         assign((model,), transposed.get, "w.h5")
+
+
+# ---- places, write_weights and assign without TensorFlow: keras.Model stood in ---------------------------------
+
+
+class StandInWeight(np.ndarray):
+    """A layer's weight as places(), write_weights and assign use it: an array with a name and Keras' assign."""
+
+    def assign(self, value) -> None:
+        self[...] = value
+
+
+def stand_in_weight(name: str, value) -> StandInWeight:
+    weight = np.array(value).view(StandInWeight)
+    weight.name = name
+    return weight
+
+
+class StandInModel:
+    """keras.Model as places() reads it: its layers, each with its weights (a nested model is a layer too)."""
+
+    def __init__(self, *layers):
+        self.layers = list(layers)
+
+
+def stand_in_layer(*weights):
+    from types import SimpleNamespace
+
+    return SimpleNamespace(weights=list(weights))
+
+
+@pytest.fixture
+def stand_in_keras(monkeypatch):
+    import sys
+    import types
+
+    keras = types.ModuleType("keras")
+    keras.Model = StandInModel
+    monkeypatch.setitem(sys.modules, "keras", keras)
+
+
+def sha256_of(value: np.ndarray) -> str:
+    import hashlib
+
+    return hashlib.sha256(value.dtype.str.encode() + str(value.shape).encode() + value.tobytes()).hexdigest()
+
+
+def test_places_walk_nested_models_by_layer_index_and_name_each_weight(stand_in_keras):
+    from maghand.net.weights import places
+
+    kernel, bias, inner, gamma = (stand_in_weight(n, np.zeros(2)) for n in ("kernel", "bias", "kernel", "gamma"))
+    model = StandInModel(
+        stand_in_layer(kernel, bias), StandInModel(stand_in_layer(inner), stand_in_layer()), stand_in_layer(gamma)
+    )
+    found = list(places(model, "palm"))
+    assert [place for place, _ in found] == [
+        "palm/_operations/0/kernel",
+        "palm/_operations/0/bias",
+        "palm/_operations/1/_operations/0/kernel",
+        "palm/_operations/2/gamma",
+    ]
+    assert [id(w) for _, w in found] == [id(kernel), id(bias), id(inner), id(gamma)]
+
+
+def test_write_weights_keys_each_array_by_its_dtype_shape_and_bytes(stand_in_keras, tmp_path):
+    """Content-addressed: a weight shared by both networks and another one with the same values are one array;
+    the same values in another dtype or another shape are others (sha-256 computed here with hashlib)."""
+    from maghand.net.weights import write_weights
+
+    shared = stand_in_weight("kernel", np.arange(6.0).reshape(2, 3))
+    same_values = stand_in_weight("kernel", np.arange(6.0).reshape(2, 3))
+    as_float32 = stand_in_weight("kernel", np.arange(6.0, dtype=np.float32).reshape(2, 3))
+    transposed = stand_in_weight("kernel", np.arange(6.0).reshape(3, 2))
+    palm = StandInModel(stand_in_layer(shared), stand_in_layer(as_float32))
+    fingers = StandInModel(stand_in_layer(shared), stand_in_layer(same_values), stand_in_layer(transposed))
+    path = write_weights(palm, fingers, tmp_path / "weights.h5")
+    assert path == tmp_path / "weights.h5" and sorted(p.name for p in tmp_path.iterdir()) == ["weights.h5"]
+    values = {"shared": np.asarray(shared), "float32": np.asarray(as_float32), "transposed": np.asarray(transposed)}
+    digests = {key: sha256_of(value) for key, value in values.items()}
+    assert len(set(digests.values())) == 3
+    with h5py.File(path, "r") as f:
+        assert f.attrs["format"] == WEIGHTS_FORMAT
+        assert json.loads(f.attrs["index"]) == {
+            "palm/_operations/0/kernel": digests["shared"],
+            "palm/_operations/1/kernel": digests["float32"],
+            "fingers/_operations/0/kernel": digests["shared"],
+            "fingers/_operations/1/kernel": digests["shared"],
+            "fingers/_operations/2/kernel": digests["transposed"],
+        }
+        assert sorted(f["arrays"]) == sorted(digests.values())
+        for key, value in values.items():
+            stored = f["arrays"][digests[key]][()]
+            assert stored.dtype == value.dtype and stored.shape == value.shape
+            np.testing.assert_array_equal(stored, value)
+
+
+def test_assign_fills_every_place_of_both_networks_and_names_a_missing_or_misshapen_one(stand_in_keras):
+    from maghand.net.weights import assign
+
+    palm = StandInModel(stand_in_layer(stand_in_weight("kernel", np.zeros((3, 2))), stand_in_weight("bias", [0.0])))
+    fingers = StandInModel(StandInModel(stand_in_layer(stand_in_weight("gamma", np.zeros(2)))))
+    stored = {
+        "palm/_operations/0/kernel": np.arange(6.0).reshape(3, 2),
+        "palm/_operations/0/bias": np.array([4.0]),
+        "fingers/_operations/0/_operations/0/gamma": np.array([1.5, -1.5]),
+    }
+    assign((palm, fingers), stored.get, "w.h5")
+    np.testing.assert_array_equal(palm.layers[0].weights[0], stored["palm/_operations/0/kernel"])
+    np.testing.assert_array_equal(palm.layers[0].weights[1], [4.0])
+    np.testing.assert_array_equal(fingers.layers[0].layers[0].weights[0], [1.5, -1.5])
+    missing = {k: v for k, v in stored.items() if not k.startswith("fingers")}
+    with pytest.raises(WeightsError, match=r"^w\.h5: no weight for fingers/_operations/0/_operations/0/gamma "):
+        assign((palm, fingers), missing.get, "w.h5")
+    transposed = {**stored, "palm/_operations/0/kernel": np.zeros((2, 3))}
+    with pytest.raises(WeightsError, match=r"^w\.h5: palm/_operations/0/kernel has shape \(2, 3\), the model needs"):
+        assign((palm, fingers), transposed.get, "w.h5")

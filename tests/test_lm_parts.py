@@ -48,11 +48,17 @@ def test_a_turn_past_half_a_revolution_keeps_the_quaternions_w_positive():
     assert moved[6] > 0
 
 
-def test_no_turn_leaves_the_orientation_as_it_was_even_unnormalised():
+@pytest.mark.parametrize("length", [1.0 + 1e-9, 3.0])
+def test_an_orientation_off_unit_length_comes_out_of_a_step_of_unit_length(length):
+    """A hair off (rounding) or a start given as any multiple of a quaternion: renormalised, nothing else."""
     pose = random_pose(RNG)
-    pose[3:7] *= 1.0 + 1e-9  # a hair off unit length: renormalised, nothing else
+    unit = pose[3:7].copy()
+    pose[3:7] *= length
     moved = move_pose(pose, np.r_[0.001, 0, 0, 0, 0, 0, np.zeros(25)], -UNBOUNDED, UNBOUNDED)
-    np.testing.assert_allclose(moved[3:7], pose[3:7] / np.linalg.norm(pose[3:7]), atol=1e-15)
+    np.testing.assert_allclose(moved[3:7], unit, rtol=0, atol=1e-15)
+    turned = move_pose(pose, np.r_[0, 0, 0, 0.3, -0.2, 0.1, np.zeros(25)], -UNBOUNDED, UNBOUNDED)
+    want = (Rotation.from_rotvec([0.3, -0.2, 0.1]) * Rotation.from_quat(unit)).as_quat()
+    np.testing.assert_allclose(turned[3:7], want if want[3] >= 0 else -want, rtol=0, atol=1e-14)
 
 
 def test_a_step_is_clipped_to_the_bounds_on_both_sides():
@@ -213,10 +219,40 @@ def test_a_step_of_the_fingers_is_cut_to_the_largest_finger_move_allowed(frame):
     model, pose, data = frame
     start = pose.copy()
     start[7] += 1.0  # finger angle 0 (the first finger parameter) one degree off, the rest on the truth
-    fitted, *_, calls, _ = fit_pose(start, 1e-3, problem(model, data, max_calls=2, max_step_deg=0.01))
+    # next to no damping: the step is Gauss-Newton's, which moves that angle most (by about its degree)
+    fitted, *_, calls, _ = fit_pose(start, 1e-9, problem(model, data, max_calls=2, max_step_deg=0.01))
     assert calls == 2
     moved = np.abs(fitted[7:] - start[7:])
     assert moved.max() == pytest.approx(0.01, rel=1e-6), "the largest finger move cut to 0.01 degrees"
+    assert np.argmax(moved) == 0, "the first finger parameter is among those the limit reads"
+
+
+def test_the_finger_limit_in_degrees_does_not_read_the_palms_turn(frame):
+    """The palm turned 2 degrees off and the fingers pinned to the truth by their prior: one step takes the turn
+    back most of the way although it is larger than the fingers' 0.01-degree limit (radians are not degrees)."""
+    model, pose, data = frame
+    pinned = problem(model, data, max_calls=2, max_step_deg=0.01, max_step_m=1.0, prior_deg=1e-6)
+    pinned = pinned._replace(prior_centre=pose[7:].copy())
+    start = move_pose(pose, np.r_[0, 0, 0, 0.03, -0.02, 0.01, np.zeros(25)], -UNBOUNDED, UNBOUNDED)
+    fitted, *_, calls, _ = fit_pose(start, 1e-9, pinned)
+    before, after = (np.linalg.norm(pose_difference(p, pose)[3:6]) for p in (start, fitted))
+    assert calls == 2 and after < 0.2 * before
+    assert np.abs(fitted[7:] - start[7:]).max() <= 0.01 * (1 + 1e-9)
+
+
+def test_an_accepted_step_that_gains_less_than_the_tolerance_ends_the_fit(frame):
+    """2 cm off, each step cut to 0.1 um: the linear model promises far more than the tolerance (the whole way
+    back), the step taken gains far less, and the fit ends there, after one step, the damping relaxed."""
+    from maghand.classical.lm import normal_equations
+
+    model, pose, data = frame
+    start = move_pose(pose, np.r_[0.02, 0, 0, np.zeros(3), np.zeros(25)], -UNBOUNDED, UNBOUNDED)
+    fitting = problem(model, data, max_calls=10, max_step_m=1e-7, tolerance=1e9)
+    before = normal_equations(start, fitting)[0]
+    fitted, cost, *_, calls, damping = fit_pose(start, 1e-3, fitting)
+    assert calls == 2 and damping == pytest.approx(1e-3 / 3.0, rel=1e-12)
+    assert 0.0 < before - cost < 1e9 < before, "a gain under the tolerance, from a cost far over it"
+    assert np.linalg.norm(fitted[:3] - start[:3]) == pytest.approx(1e-7, rel=1e-6)
 
 
 def test_the_fingers_prior_pulls_each_angle_by_its_offset_and_adds_its_curvature(frame):
@@ -254,19 +290,21 @@ def residuals(model, pose, data, centre, prior_deg, gain_prior):
     return np.r_[((g[:, None] * unit - data) / sigma).ravel(), (g - 1) / gain_prior, (pose[7:] - centre) / prior_deg]
 
 
-def test_the_gauss_newton_hessian_with_free_gains_is_that_of_the_residuals_central_differences():
+@pytest.mark.parametrize("noise_v, gain_prior", [(2e-6, 0.3), (1e-3, 0.05)])
+def test_the_gauss_newton_hessian_with_free_gains_is_that_of_the_residuals_central_differences(noise_v, gain_prior):
     """J^T J of the residuals (the gains eliminated: each moves with the pose) against the compiled Hessian, and
     J^T r against its gradient; marker 0's data six times its model's, so its gain sits clipped at 5 and does not
-    move with the pose."""
+    move with the pose. Second case: a noise and a gain prior for which the prior's weight (sigma / prior)^2 is
+    1-20 % of a marker's squared voltages and its rows weigh as much as the data's."""
     from maghand.classical.lm import normal_equations
 
-    model = ForwardModel(noise_v=2e-6)
+    model = ForwardModel(noise_v=noise_v)
     pose = np.r_[0.01, 0.02, 0.07, Rotation.from_euler("xyz", [5, 10, -30], degrees=True).as_quat(), np.full(25, 25.0)]
     data = model.voltages(pose)[0] * np.r_[6.0, 1.1, 0.95, 1.05, 1.0, 0.9, 1.2][:, None]
     near = move_pose(
         pose, np.r_[0.0003, -0.0002, 0.0001, 0.002, 0, -0.002, np.linspace(-0.5, 0.5, 25)], -UNBOUNDED, UNBOUNDED
     )
-    centre, prior_deg, gain_prior = pose[7:] + 2.0, 15.0, 0.3
+    centre, prior_deg = pose[7:] + 2.0, 15.0
     fitting = problem(model, data, prior_deg=prior_deg, free_gains=True, gain_prior=gain_prior)._replace(
         prior_centre=np.ascontiguousarray(centre)
     )
