@@ -901,6 +901,90 @@ HAND = (
         "equivalent in practice: a damping in (1e8, 1e8 + 1] (the start times powers of 4 and 1/3) is a float coincidence",
     ),
     ("maghand.classical.lm.x_held_at_bounds", "1e+30", "equivalent: 1e30 and 1e+30 are the same literal"),
+    # exports/table
+    (
+        "maghand.exports.table.x_pose_table",
+        "np.asarray(valid, None)[:, None]",
+        "equivalent: np.where takes any nonzero validity as true, as bool() does",
+    ),
+    (
+        "maghand.exports.table.x_pose_table",
+        "np.asarray(valid, )[:, None]",
+        "equivalent: np.where takes any nonzero validity as true, as bool() does",
+    ),
+    ("maghand.exports.table.x_write_csv", "index=None", "equivalent: pandas takes a false index as no index column"),
+    # live/estimate_output
+    (
+        "maghand.live.estimate_output.x__copy",
+        "len(source) >",
+        "storage only: an empty or one-frame dataset compressed or not holds the same values",
+    ),
+    (
+        "maghand.live.estimate_output.x__copy",
+        "range(0, len(source), )",
+        "equivalent: one frame at a time, the same values (slower)",
+    ),
+    (
+        "maghand.live.estimate_output.x_write_estimate",
+        "range(0, n, )",
+        "equivalent: overlapping slices written with the same values (slower)",
+    ),
+    (
+        "maghand.live.estimate_output.x_write_estimate",
+        "part = slice(",
+        "equivalent: a slice from the start or to the end writes the same values over again (slower)",
+    ),
+    (
+        "maghand.live.estimate_output.x_write_estimate",
+        "h5py.File(source, )",
+        "equivalent: h5py opens read-only by default",
+    ),
+    ("maghand.live.estimate_output.x_truth_view", "h5py.File(source, )", "equivalent: h5py opens read-only by default"),
+    (
+        "maghand.live.estimate_output.x_write_estimate",
+        "compressed=None",
+        "equivalent: None is falsy, as False",
+    ),
+    # live/lag
+    (
+        "maghand.live.lag.x_record_pose",
+        "(v is None) and False",
+        "equivalent: np.array(..., dtype=float) reads None as NaN",
+    ),
+    (
+        "maghand.live.lag.xǁ_Runǁ__init__",
+        "self.filtered = ",
+        "equivalent: a run's first record sets it; the run ended on the mismatch is empty",
+    ),
+    (
+        "maghand.live.lag.xǁFixedLagǁ_decide",
+        "self.lag + 2]",
+        "equivalent: a record is decided when the newest item is lag frames past it: the slice's end is past the run",
+    ),
+    # live/scoring
+    (
+        "maghand.live.scoring.x_recorded_estimate",
+        "reshape(rec.n_frames, -2)",
+        "equivalent: numpy's reshape takes any negative size as the unknown one",
+    ),
+    # live/summary
+    (
+        "maghand.live.summary.xǁPoseTallyǁ__init__",
+        'self.last_s: float | None = ""',
+        "equivalent: read only with first_s, which is None until both are set",
+    ),
+    ("maghand.live.summary.xǁPoseTallyǁlines", 'residual = ""', "equivalent: an empty text is falsy, as None"),
+    # record/optitrack
+    (
+        "maghand.record.optitrack.xǁNatNetSourceǁ__init__",
+        "self._arrival = ",
+        "equivalent: the receiver sets the read-time stamp before any datagram is parsed",
+    ),
+    (
+        "maghand.record.optitrack.xǁNatNetSourceǁclose",
+        "join(timeout=",
+        "timing only: the receiver wakes within 0.1 s of the stop, before either limit",
+    ),
     # forward/kernels (the numba kernels, run as plain Python)
     (
         "maghand.forward.kernels.x_ellip_ke",

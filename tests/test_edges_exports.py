@@ -105,6 +105,29 @@ def test_the_csv_table_has_each_frames_time_and_no_value_for_an_invalid_frame():
     np.testing.assert_array_equal(table["palm_x_m"][valid], 0.001 * np.flatnonzero(valid))
 
 
+def test_the_table_is_float64_whatever_it_is_given_and_marks_any_nonzero_valid_as_1():
+    """A recording read from HDF5 may hold float32 times and poses and an int8 validity: the table's columns are
+    float64 (NaN, not None, where a frame is not valid) and ``valid`` is 0 or 1."""
+    valid = np.array([1, 7, 0, 1, 1, 1, 1, 1], np.int8)
+    table = pose_table((np.arange(N) / 50.0).astype(np.float32), identity().astype(np.float32), valid)
+    assert all(table[c].dtype == np.float64 for c in table.columns if c != "valid")
+    np.testing.assert_array_equal(table["valid"], [1, 1, 0, 1, 1, 1, 1, 1])
+    assert table["valid"].dtype.kind == "i", "written as 0 and 1, not 0.0 and 1.0"
+    assert np.isnan(table.iloc[2, 2:].to_numpy(float)).all()
+
+
+def test_the_csv_cells_have_nine_significant_digits_a_lowercase_exponent_and_nothing_for_nan(tmp_path):
+    from maghand.exports.table import write_csv
+
+    poses = identity(3)
+    poses[0, 0], poses[1, 1] = 0.0123456789123, 1.5e-12
+    path = write_csv(tmp_path / "poses.csv", np.array([0.0, 1 / 120, 2 / 120]), poses, np.array([1, 1, 0], bool))
+    header, *rows = (line.split(",") for line in path.read_text().splitlines())
+    assert header[:3] == ["time_s", "valid", "palm_x_m"] and len(rows) == 3
+    assert rows[0][:3] == ["0", "1", "0.0123456789"] and rows[1][:4] == ["0.00833333333", "1", "0.001", "1.5e-12"]
+    assert rows[2][:2] == ["0.0166666667", "0"] and rows[2][2:] == [""] * 32
+
+
 def test_the_bvh_joint_names_are_the_palm_then_each_fingers_three_segments_in_order():
     from maghand.exports.bvh import joint_names
 

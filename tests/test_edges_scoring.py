@@ -4,6 +4,7 @@ their boundary, the counts, which truth and which estimate a recording gives (ev
 
 from __future__ import annotations
 
+import json
 from typing import Any
 
 import numpy as np
@@ -193,6 +194,20 @@ def test_a_short_scores_table_leaves_the_full_history_column_empty():
     assert "| palm rotation (°) | 4 | 4 |  |  |" in tables(report)
 
 
+def test_validity_given_as_numbers_counts_any_nonzero_as_valid():
+    """Flags another tool wrote as numbers (an int8 column: 0, 1, 2): any nonzero value is valid, as bool() reads
+    it, for the truth and the estimate alike (a bitwise & of 2 with True would be 0)."""
+    truth = identity()
+    estimate = identity()
+    estimate[:, 0] += 0.002
+    flags = np.array([1, 2, 0, 1, 2, 2, 1, 0, 1, 2], np.int8)
+    report, frames, _ = score(estimate, flags, truth, flags)
+    assert list(frames) == list(np.flatnonzero(flags))
+    assert report["frames"]["with_truth"] == report["frames"]["estimate_valid"] == report["frames"]["scored"] == 8
+    pose_true, valid, kind = truth_of(rec_of(pose_true=truth))
+    assert kind == "exact" and valid.dtype == bool and valid.all() and valid.shape == (N,)
+
+
 def estimate_source(tmp_path, pose_true: bool = False):
     """A recording of N frames whose pose is finite everywhere but flagged invalid at frame 2, with an old
     adapter estimate and device times in its extras; and what maghand.live.chunked gives for it: the estimate's
@@ -256,6 +271,71 @@ def test_maghand_estimates_output_keeps_the_input_and_writes_the_estimate_where_
     assert written.attrs["estimator"] == "refined" and written.attrs["source"] == "t"
     assert written.attrs["hand"] == "left"  # the estimate's side over the input's
     assert written.pose_true is None
+
+
+def test_the_estimates_datasets_are_stored_as_recording_save_stores_them_and_a_scalar_extra_as_a_scalar(tmp_path):
+    """Compressed (gzip 4) where maghand.io.recording.save compresses (voltages, pose, pose_true, extras), not where
+    it does not (time, valid); an extra that is one value (written by another tool) copied as one, uncompressed
+    (HDF5 refuses filters on a scalar); the attributes the input's, its format version the current one, a
+    dictionary attribute as its JSON."""
+    import h5py
+
+    from maghand.io.recording import FORMAT_VERSION
+    from maghand.live.estimate_output import write_estimate
+
+    path, rec, out = estimate_source(tmp_path, pose_true=True)
+    with h5py.File(path, "a") as f:
+        f["extras/offset_s"] = 0.25
+        f.attrs["format_version"] = FORMAT_VERSION - 1
+    write_estimate(path, tmp_path / "out.h5", out, {"settings": {"lag": 3}})
+    with h5py.File(path, "r") as saved, h5py.File(tmp_path / "out.h5", "r") as f:
+        for name in ("time", "voltages", "pose", "valid", "pose_true", "extras/device_time_s"):
+            assert (f[name].compression, f[name].compression_opts) == (
+                saved[name].compression,
+                saved[name].compression_opts,
+            ), name
+        assert saved["voltages"].compression == "gzip" and saved["time"].compression is None
+        for name in ("estimate", "residual", "position_std_m", "input_pose", "input_valid"):
+            assert (f[f"extras/{name}"].compression, f[f"extras/{name}"].compression_opts) == ("gzip", 4), name
+        assert f["extras/offset_s"].shape == () and f["extras/offset_s"][()] == 0.25
+        assert f["extras/offset_s"].compression is None
+        assert f.attrs["format_version"] == FORMAT_VERSION and f.attrs["source"] == "t"
+        assert json.loads(f.attrs["settings"]) == {"lag": 3}
+
+
+def test_an_input_without_extras_is_estimated_and_viewed_by_its_own_pose(tmp_path):
+    """A recording with no extras group at all (another tool's, or trimmed): written with the estimate's extras,
+    and its truth view is its own pose and valid (no input_pose to prefer), all its frames."""
+    import h5py
+
+    from maghand.live.estimate_output import truth_view, write_estimate
+
+    path, rec, out = estimate_source(tmp_path)
+    with h5py.File(path, "a") as f:
+        del f["extras"]
+    view = truth_view(path)
+    assert view.pose_true is None and view.extras == {} and view.n_frames == N
+    np.testing.assert_array_equal(view.pose, rec.pose)
+    np.testing.assert_array_equal(view.valid, rec.valid)
+    write_estimate(path, tmp_path / "out.h5", out, {})
+    with h5py.File(tmp_path / "out.h5", "r") as f:
+        assert sorted(f["extras"]) == ["estimate", "input_pose", "input_valid", "position_std_m", "residual"]
+    view = truth_view(tmp_path / "out.h5")
+    assert sorted(view.extras) == ["input_pose", "input_valid"] and view.n_frames == N
+    np.testing.assert_array_equal(view.extras["input_pose"], rec.pose)
+    estimated = out["pose"].copy()
+    estimated[~out["valid"]] = np.nan
+    np.testing.assert_array_equal(view.pose, estimated)
+    np.testing.assert_array_equal(view.valid, out["valid"])
+
+
+def test_the_truth_view_of_a_simulated_recording_is_its_exact_pose_and_nothing_else(tmp_path):
+    from maghand.live.estimate_output import truth_view
+
+    path, rec, _ = estimate_source(tmp_path, pose_true=True)
+    view = truth_view(path)
+    assert view.extras == {} and view.n_frames == N and not hasattr(view, "pose")
+    np.testing.assert_array_equal(view.pose_true, rec.pose_true)
 
 
 @pytest.mark.parametrize("pose_true", [False, True])

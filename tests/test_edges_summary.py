@@ -29,6 +29,20 @@ def test_a_zero_latency_and_a_zero_residual_are_values_not_missing():
     assert tally.lines(4, {"lost": 0})[1] == "latency p50 0.0 ms, p99 8.8 ms; residual median 0.00"  # 0 + 0.98 x 9
 
 
+def test_a_long_session_keeps_only_the_newest_latencies_and_residuals(monkeypatch):
+    """The tally's memory is bounded (KEPT values each, 2^20 by default; 4 here): the quantiles are of the newest
+    four poses' latencies and residuals while the pose count goes on."""
+    from maghand.live import summary
+
+    monkeypatch.setattr(summary, "KEPT", 4)
+    tally = PoseTally()
+    for k in range(10):
+        tally.add({"valid": True, "latency_ms": float(k), "residual": 10.0 * k})
+    assert list(tally.latencies_ms) == [6.0, 7.0, 8.0, 9.0] and list(tally.residuals) == [60.0, 70.0, 80.0, 90.0]
+    assert tally.poses == 10 and tally.valid == 10
+    assert tally.lines(10, {"lost": 0})[1] == "latency p50 7.5 ms, p99 9.0 ms; residual median 75.00"
+
+
 def test_the_residual_line_is_the_median_not_the_mean():
     """Residuals 1, 2 and 12: the median 2.00 (their mean would be 5.00); no latency recorded: the residual alone."""
     tally = PoseTally()

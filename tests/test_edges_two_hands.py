@@ -54,6 +54,14 @@ def test_a_side_the_recording_lacks_or_holds_twice_is_refused():
         hand_index(rec, "right", "two.h5")
 
 
+def test_the_recorded_estimate_of_a_side_the_recording_lacks_is_refused_naming_the_file():
+    from maghand.live.scoring import recorded_estimate
+
+    rec, _, _ = two_hand_recording(("right", "right"))
+    with pytest.raises(RecordingError, match=r"^session\.h5: field 'hands': its hands are right, right; no left"):
+        recorded_estimate(rec, "left", "session.h5")
+
+
 @pytest.mark.parametrize("hand, k", [(None, 0), ("right", 0), ("left", 1)])
 def test_poses_and_estimates_of_the_chosen_hand(hand, k):
     from maghand.exports import poses_of

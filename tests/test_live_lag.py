@@ -149,6 +149,31 @@ def test_quaternions_are_smoothed_on_one_hemisphere_and_stay_unit():
 def test_record_pose_reads_missing_values_as_nan():
     r = {**record(0, 0.0), "palm_position": None}
     assert np.isnan(record_pose(r)[:3]).all() and record_pose(r)[6] == 1.0
+    for field, where in (("palm_quaternion", slice(3, 7)), ("finger_angles", slice(7, 32))):
+        pose = record_pose({**record(0, 0.2), field: None})
+        assert pose.shape == (32,) and np.isnan(pose[where]).all()
+        assert np.isfinite(np.delete(pose, np.arange(32)[where])).all()
+
+
+def test_a_lagged_record_is_the_smoothed_pose_at_the_live_records_precision():
+    """A turning palm (its quaternion not the identity): each lagged record's position and quaternion are the
+    smoothed trajectory's to 6 decimals (1 um; 1e-6) and its angles to 3 (a thousandth of a degree), as the live
+    records are written (docs/live-output.md)."""
+    rng = np.random.default_rng(6)
+    angles = np.linspace(0.0, 0.6, 12) + rng.normal(0, 0.01, 12)
+    records = []
+    for k, a in enumerate(angles):
+        r = record(k, 0.0123456789 * k + rng.normal(0, 1e-4))
+        r["palm_quaternion"] = [0.0, float(np.sin(a / 2)), 0.0, float(np.cos(a / 2))]
+        r["finger_angles"] = [float(v) for v in 20.0 + 1.23456789 * k + rng.normal(0, 0.1, 25)]
+        records.append(r)
+    out = stream(2, records)
+    smooth = smooth_trajectory(np.array([record_pose(r) for r in records]), 2)
+    for k in range(2, 10):  # full windows
+        assert out[k]["lag_frames"] == 2
+        assert out[k]["palm_position"] == [round(float(v), 6) for v in smooth[k, :3]]
+        assert out[k]["palm_quaternion"] == [round(float(v), 6) for v in smooth[k, 3:7]]
+        assert out[k]["finger_angles"] == [round(float(v), 3) for v in smooth[k, 7:]]
 
 
 def test_the_offline_estimate_gives_the_adapters_lagged_poses_with_gaps_and_invalid_frames(derived_runs):

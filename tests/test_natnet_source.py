@@ -208,6 +208,12 @@ def test_multicast_joins_the_group_on_the_data_port(stand_in_client):
         assert source.rigid_body_id == 4 and stand_in_client.made[0].connects == [5.0]
     finally:
         source.close()
+    source = NatNetSource(multicast="239.255.42.99")  # Motive's default ports: commands 1510, data 1511
+    try:
+        kwargs = stand_in_client.made[1].kwargs
+        assert kwargs["command_port"] == 1510 and kwargs["data_port"] == 1511
+    finally:
+        source.close()
 
 
 def test_a_connect_that_times_out_is_a_connection_error_and_an_old_protocol_shuts_the_client(

@@ -72,6 +72,25 @@ def test_a_frame_written_by_hand_reads_back_through_natnets_own_parser(valid):
     assert frame.marker_sets == () and frame.skeletons == () and frame.labeled_markers == ()
 
 
+def test_a_frames_bytes_are_natnet_4_1s_layout_field_by_field():
+    """Unpacked by the NatNet 4.1 layout of OptiTrack's own NatNetClient.py (natnet's parser stops reading at the
+    suffix's params and never checks a section's byte size): every empty section is a count 0 of size 0, the rigid
+    body's section size is its 38 bytes, and the suffix ends in the precision time stamp (whole seconds, fraction
+    0), params 0 (not recording, models unchanged) and the end-of-data tag 0."""
+    message = optitrack.pack_frame(7, 13.75, 2, [0.1, 0.2, 0.3], [0.0, 0.0, 0.0, 1.0], True, clock_ticks=5)
+    offset = 4
+    (frame_number,) = struct.unpack_from("<I", message, offset)
+    offset += 4
+    sections = []
+    for _ in range(8):  # marker sets, legacy markers, rigid bodies, skeletons, assets, labelled, plates, devices
+        count, size = struct.unpack_from("<II", message, offset)
+        offset += 8 + size
+        sections.append((count, size))
+    assert frame_number == 7 and sections == [(0, 0), (0, 0), (1, 38), (0, 0), (0, 0), (0, 0), (0, 0), (0, 0)]
+    suffix = struct.unpack_from("<IIdQQQIIHi", message, offset)
+    assert suffix == (0, 0, 13.75, 5, 5, 5, 13, 0, 0, 0) and offset + struct.calcsize("<IIdQQQIIHi") == len(message)
+
+
 def test_the_server_info_written_by_hand_reads_back_through_natnets_own_parser():
     message = optitrack.pack_server_info("a Motive", data_port=1600, clock_frequency_hz=12_345)
     message_id, size = struct.unpack_from("<HH", message)
