@@ -115,7 +115,9 @@ MODULES = {
         "tests/test_lm_parts.py",
         "tests/test_kernels_parts.py",
     ),
-    "maghand/net/estimator.py": ("tests/test_edges_trust.py", "tests/test_model_trust.py"),
+    # the trust code with TensorFlow stood in (test_model_trust.py's real loads, TensorFlow in mutmut's parent
+    # process, hang its forked children: they run in the suite)
+    "maghand/net/estimator.py": ("tests/test_estimator_parts.py", "tests/test_edges_trust.py"),
     "maghand/classical/selfcal.py": (
         "tests/test_selfcal.py",
         "tests/test_edges_selfcal.py",

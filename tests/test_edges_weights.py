@@ -233,3 +233,70 @@ def test_assign_fills_every_place_of_both_networks_and_names_a_missing_or_missha
     transposed = {**stored, "palm/_operations/0/kernel": np.zeros((2, 3))}
     with pytest.raises(WeightsError, match=r"^w\.h5: palm/_operations/0/kernel has shape \(2, 3\), the model needs"):
         assign((palm, fingers), transposed.get, "w.h5")
+
+
+@pytest.mark.parametrize("kind", ["general", "paper"])
+def test_build_models_builds_the_runs_architecture_for_its_window_untrained(monkeypatch, kind):
+    """build_models from a run's metadata (maghand.net.generalist and maghand.net.model stood in: they need
+    Keras): the generalist's network for M markers and T - 1 frames of history, its physical models over unit
+    output ranges (the ranges are weights: assigned with the rest); the paper's two networks, each with its
+    part's size and a 0..1 denormalisation."""
+    import sys
+    import types
+
+    from maghand.net.weights import build_models
+
+    calls = []
+    general = types.ModuleType("maghand.net.generalist")
+    general.TargetScaling = lambda *ranges: ("scaling", ranges)
+    general.build_general_network = lambda model, markers, history: (
+        calls.append(("network", model, markers, history)) or "net"
+    )
+    general.physical_models = lambda network, scaling: calls.append(("physical", network, scaling)) or ("p", "f")
+    paper = types.ModuleType("maghand.net.model")
+    paper.build_network = lambda model, size, markers, history, part: ("built", model, size, markers, history, part)
+    paper.with_denormalization = lambda net, low, high: calls.append(("denorm", net, low, high)) or f"{net[-1]}-model"
+    monkeypatch.setitem(sys.modules, "maghand.net.generalist", general)
+    monkeypatch.setitem(sys.modules, "maghand.net.model", paper)
+    model_cfg = {"architecture": "a"}
+    meta = {"config": {"kind": kind, "model": model_cfg}, "input_shape": [6, 7, 32]}
+    models = build_models(meta)
+    if kind == "general":
+        assert models == ("p", "f") and calls[0] == ("network", model_cfg, 7, 5)
+        (_, network, (_, ranges)) = calls[1]
+        assert network == "net" and [list(r) for r in ranges] == [[0] * 3, [1] * 3, [0] * 25, [1] * 25]
+        return
+    assert models == ("palm-model", "fingers-model")
+    for call, part, size in zip(calls, ("palm", "fingers"), (7, 25)):
+        assert call[1] == ("built", model_cfg, size, 7, 5, part)
+        np.testing.assert_array_equal(call[2], np.zeros(size))
+        np.testing.assert_array_equal(call[3], np.ones(size))
+
+
+def test_a_checkpoints_array_is_read_under_the_name_or_its_underscored_attribute(monkeypatch, tmp_path):
+    """checkpoint_lookup (tensorflow stood in): a place's array from the key path/name/.ATTRIBUTES/VARIABLE_VALUE,
+    else path/_name/... (Keras' private attributes), else None; the checkpoint is read from the path given."""
+    import sys
+    import types
+
+    from maghand.net.weights import checkpoint_lookup
+
+    tensors = {
+        "palm/_operations/0/kernel/.ATTRIBUTES/VARIABLE_VALUE": np.ones(2),
+        "palm/_operations/1/_bias/.ATTRIBUTES/VARIABLE_VALUE": np.zeros(3),
+        "palm/_operations/1/bias/.OTHER/VARIABLE_VALUE": np.full(3, 9.0),
+    }
+    opened = []
+
+    def load_checkpoint(path):
+        opened.append(path)
+        return types.SimpleNamespace(has_tensor=tensors.__contains__, get_tensor=tensors.__getitem__)
+
+    tf = types.ModuleType("tensorflow")
+    tf.train = types.SimpleNamespace(load_checkpoint=load_checkpoint)
+    monkeypatch.setitem(sys.modules, "tensorflow", tf)
+    lookup = checkpoint_lookup(tmp_path / "variables" / "variables")
+    assert opened == [str(tmp_path / "variables" / "variables")]
+    np.testing.assert_array_equal(lookup("palm/_operations/0/kernel"), np.ones(2))
+    np.testing.assert_array_equal(lookup("palm/_operations/1/bias"), np.zeros(3))
+    assert lookup("palm/_operations/2/kernel") is None and lookup("fingers/_operations/0/kernel") is None
