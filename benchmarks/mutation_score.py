@@ -81,7 +81,9 @@ MODULES = {
     ),
     "maghand/net/weights.py": ("tests/test_weights.py", "tests/test_edges_weights.py"),
     "maghand/net/generalist.py": ("tests/test_generalist.py",),
-    "maghand/net/layers.py": ("tests/test_layers_parts.py",),  # keras stood in by numpy (the tests' numpy_layers)
+    # keras stood in by numpy (the tests' numpy_layers); run it alone: its trampolined layers break every test
+    # that builds a real Keras model (Keras' Operation.__new__ reads the first named argument of __init__)
+    "maghand/net/layers.py": ("tests/test_layers_parts.py",),
     "maghand/net/run.py": ("tests/test_edges_trust.py", "tests/test_model_trust.py"),
     "maghand/net/derived.py": (
         "tests/test_derived_parts.py",
@@ -986,6 +988,39 @@ HAND = (
         "maghand.record.optitrack.xǁNatNetSourceǁclose",
         "join(timeout=",
         "timing only: the receiver wakes within 0.1 s of the stop, before either limit",
+    ),
+    # net/layers (keras stood in by numpy: tests/test_layers_parts.py)
+    (
+        "maghand.net.layers.xǁCoilGridǁcall",
+        "x[..., :2]",
+        "equivalent: a second appended zero is never indexed (the corners point at the first)",
+    ),
+    ("maghand.net.layers.xǁPalmOutputǁcall", "x[:, 3:10]", "equivalent: the output has 9 columns; 3:10 is 3:9"),
+    ("maghand.net.layers.xǁPalmOutputǁcall", "axis=+1", "equivalent: the arrays are (B, n): axis 1 is -1"),
+    ("maghand.net.layers.x_sixd_to_quaternion", "sixd[:, 3:7]", "equivalent: the 6-D output has 6 columns; 3:7 is 3:6"),
+    ("maghand.net.layers.x_sixd_to_quaternion", "axis=+1", "equivalent: the arrays are (B, n): axis 1 is -1"),
+    (
+        "maghand.net.layers.x_sixd_to_quaternion",
+        "key >= best",
+        "equivalent: of two diagonal terms exactly equal, either candidate is well conditioned",
+    ),
+    ("maghand.net.layers.x_sixd_to_quaternion", "q[:, 3:5]", "equivalent: q has 4 columns; 3:5 is 3:4"),
+    (
+        "maghand.net.layers.x_sixd_to_quaternion",
+        "q[:, 3:4] <= 0",
+        "equivalent: at w = 0, q and -q are the same rotation and both satisfy the contract w >= 0",
+    ),
+    (
+        "maghand.net.layers.xǁPatchConv2Dǁcall",
+        "k - 1 + before",
+        "equivalent: more zeros after the last row or column are never reached by a window (only the padding "
+        "before aligns them)",
+    ),
+    (
+        "maghand.net.layers.xǁPatchConv2Dǁcall",
+        "k + 1 - before",
+        "equivalent: more zeros after the last row or column are never reached by a window (only the padding "
+        "before aligns them)",
     ),
     # forward/kernels (the numba kernels, run as plain Python)
     (

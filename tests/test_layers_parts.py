@@ -26,24 +26,36 @@ _OPS = ("sqrt", "mean", "square", "log", "concatenate", "zeros_like", "take", "s
 
 
 class Weight(np.ndarray):
-    """A layer weight: an array with Keras' ``assign``."""
+    """A layer weight: an array with Keras' ``assign``, its ``name`` and whether it is ``trainable``."""
 
     def assign(self, value) -> None:
         self[...] = value
 
 
+def _reshape(x, newshape):
+    """keras.ops.reshape: numpy's, but like Keras it refuses a negative size other than one -1 (numpy takes any
+    negative size as the unknown one)."""
+    if any(n < -1 for n in newshape) or list(newshape).count(-1) > 1:
+        raise ValueError(f"each dimension must be non-negative or a single -1, got {newshape}")
+    return np.reshape(x, newshape)
+
+
 def _stand_in_keras() -> types.ModuleType:
     keras = types.ModuleType("keras")
     keras.ops = types.SimpleNamespace(**{name: getattr(np, name) for name in _OPS})
+    keras.ops.reshape = _reshape
     rng = np.random.default_rng(0)
     initial = {"zeros": np.zeros, "ones": np.ones, "glorot_uniform": lambda shape: rng.uniform(-0.5, 0.5, shape)}
 
     class Layer:
         def __init__(self, name=None, **kwargs):
-            self.name, self.built = name, False
+            self.name, self.built, self.weights = name, False, []
 
         def add_weight(self, shape, initializer, trainable=True, name=None):
-            return np.asarray(initial[initializer](shape), np.float32).view(Weight)
+            weight = np.asarray(initial[initializer](shape), np.float32).view(Weight)
+            weight.name, weight.trainable = name, trainable
+            self.weights.append(weight)
+            return weight
 
         def __call__(self, x):
             if not self.built and hasattr(self, "build"):
@@ -192,6 +204,12 @@ def test_the_six_d_output_is_scipys_rotation_for_every_largest_diagonal_term(lay
     quat = layers.sixd_to_quaternion(_columns(rotations, RNG))
     np.testing.assert_allclose(quat, _canonical(rotations.as_quat()), atol=1e-9)
     assert np.all(quat[:, 3] >= 0)
+    # exact turns about an axis, where the other candidates are exactly zero: small ones (the trace's) and half
+    # turns (that axis' diagonal term's); a half turn's w is 0, so q and -q are both right
+    exact = Rotation.from_rotvec(np.concatenate([np.eye(3) * 0.3, np.eye(3) * np.pi]))
+    quat = layers.sixd_to_quaternion(_columns(exact, RNG))
+    assert np.isfinite(quat).all()
+    np.testing.assert_allclose(np.abs(np.sum(quat * exact.as_quat(), axis=1)), 1.0, atol=1e-12)
 
 
 def test_the_palm_output_is_the_denormalised_position_and_the_rotations_quaternion(layers):
@@ -208,7 +226,7 @@ def test_the_palm_output_is_the_denormalised_position_and_the_rotations_quaterni
 
 @pytest.mark.parametrize("kernel", [1, 2, 3, 4])
 def test_the_patch_convolution_is_a_same_padded_correlation_the_even_kernels_extra_after(layers, kernel):
-    x = RNG.normal(size=(2, 6, 6, 3))
+    x = RNG.normal(size=(2, 5, 7, 3))  # not square: height and width apart
     layer = layers.PatchConv2D(4, kernel, activation="relu", name="conv")
     out = layer(x)  # built at its first call: a kernel (k, k, 3, 4) and a bias (4,)
     assert layer.kernel.shape == (kernel, kernel, 3, 4) and layer.bias.shape == (4,)
@@ -217,7 +235,7 @@ def test_the_patch_convolution_is_a_same_padded_correlation_the_even_kernels_ext
     out = layer(x)
     before = (kernel - 1) // 2
     padded = np.pad(x, [(0, 0), (before, kernel - 1 - before), (before, kernel - 1 - before), (0, 0)])
-    expected = np.zeros((2, 6, 6, 4))
+    expected = np.zeros((2, 5, 7, 4))
     for b in range(2):
         for f in range(4):
             expected[b, :, :, f] = sum(
@@ -232,3 +250,34 @@ def test_the_patch_convolution_is_a_same_padded_correlation_the_even_kernels_ext
     linear.bias.assign(layer.bias)
     np.testing.assert_allclose(linear(x), expected, rtol=1e-5, atol=1e-5)
     assert layer.get_config() == {"name": "conv", "filters": 4, "kernel_size": kernel, "activation": "relu"}
+
+
+def test_fixed_statistics_are_untrained_weights_under_the_names_the_weights_files_use(layers):
+    """The statistics and ranges are non-trainable (training must not move them) and named as weights.h5 and the
+    .keras files place them (maghand.net.weights: ``<part>/_operations/<i>/<name>``); the convolution's own
+    weights are trainable."""
+    expected = {
+        layers.Standardize(3): [("mean", (3, N_COILS)), ("std", (3, N_COILS))],
+        layers.Denormalize(5): [("low", (5,)), ("span", (5,))],
+        layers.MarkerNormalize(4): [("log_mean", (4,)), ("log_std", (4,))],
+        layers.PalmOutput(): [("low", (3,)), ("span", (3,))],
+    }
+    for layer, weights in expected.items():
+        assert [(w.name, w.shape) for w in layer.weights] == weights, type(layer).__name__
+        assert all(w.trainable is False for w in layer.weights), type(layer).__name__
+    conv = layers.PatchConv2D(4, 3)
+    conv(np.zeros((1, 6, 6, 2)))
+    assert [(w.name, w.shape, w.trainable) for w in conv.weights] == [
+        ("kernel", (3, 3, 2, 4), True),
+        ("bias", (4,), True),
+    ]
+
+
+def test_a_six_d_output_with_a_zero_column_is_a_finite_unit_quaternion(layers):
+    """A network may give a column of zeros (an untrained one does): the 1e-12 under the square roots keeps the
+    frame finite instead of NaN; the quaternion is still of unit length with w >= 0."""
+    sixd = np.array([[0.0, 0.0, 0.0, 0.0, 1.0, 0.0], [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], [0.0] * 6])
+    quat = layers.sixd_to_quaternion(sixd)
+    assert np.isfinite(quat).all()
+    np.testing.assert_allclose(np.linalg.norm(quat, axis=1), 1.0)
+    assert np.all(quat[:, 3] >= 0)
