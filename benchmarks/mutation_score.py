@@ -949,6 +949,19 @@ HAND = (
         "compressed=None",
         "equivalent: None is falsy, as False",
     ),
+    # live/consistency
+    (
+        "maghand.live.consistency.xǁFieldConsistencyǁprepare",
+        "kernels.best_projections(flat[:",
+        "equivalent: the warm-up call only compiles (or loads) the kernel; its sizes and result are not used",
+    ),
+    (
+        "maghand.live.consistency.xǁFieldConsistencyǁcheck",
+        "self._streak = self._streak + 1 if",
+        "equivalent: a frame whose track's mean is at or below the threshold starts the streak at 0 or 1 with the "
+        "same retry (streak <= 1), and its score after the fallbacks (which only improve a marker) is at or below "
+        "it, which resets the streak to 0",
+    ),
     # live/lag
     (
         "maghand.live.lag.x_record_pose",

@@ -26,7 +26,7 @@ def test_the_first_frame_after_a_reset_needs_a_finite_pose_and_later_ones_do_not
     nan_pose = truth[0].copy()
     nan_pose[10] = np.nan
     for pose in (None, nan_pose):
-        with pytest.raises(ValueError, match="first frame after a reset needs a pose"):
+        with pytest.raises(ValueError, match=r"^the first frame after a reset needs a pose to start the fit from$"):
             check.check(rec.voltages[0], pose)
     first = check.check(rec.voltages[0], truth[0])
     assert first.per_marker.shape == (rec.n_markers,) and first.score < 3.0
