@@ -962,6 +962,67 @@ HAND = (
         "same retry (streak <= 1), and its score after the fallbacks (which only improve a marker) is at or below "
         "it, which resets the streak to 0",
     ),
+    # record/align
+    (
+        "maghand.record.align.x_align",
+        "np.clip(before, None, None)",
+        "equivalent: a frame before the first sample is kept out by before >= 0 (has_before) wherever its index "
+        "is read",
+    ),
+    (
+        "maghand.record.align.x_align",
+        "has_before | has_after, sample_times[a] - sample_times[b]",
+        "equivalent: the gap is read only where both sides exist (valid), and is not returned",
+    ),
+    (
+        "maghand.record.align.x__interpolate",
+        "values.shape[1]), None)",
+        "equivalent: every column of the palm's and the fingers' samples is interpolated, and the result is "
+        "written into a float array",
+    ),
+    (
+        "maghand.record.align.x_merge_pose",
+        "opti.values[opti.valid, 3:8]",
+        "equivalent: the palm sample has 7 columns; 3:8 is 3:7",
+    ),
+    # sim/symmetry
+    (
+        "maghand.sim.symmetry.x_align_hemisphere",
+        "<= 0, -q, q)",
+        "equivalent: at q . HEMISPHERE = 0 both q and -q lie on the hemisphere's edge",
+    ),
+    # record/leap
+    ("maghand.record.leap.x_", "reshape(-2", "equivalent: numpy's reshape takes any negative size as the unknown one"),
+    (
+        "maghand.record.leap.x_encode_frame",
+        "np.round(",
+        "equivalent: the emulator's frames written with a digit more (finer than the sensor's own precision)",
+    ),
+    (
+        "maghand.record.leap.x_encode_frame",
+        "separators=None",
+        "equivalent: the same JSON with spaces (a few bytes more a datagram)",
+    ),
+    (
+        "maghand.record.leap.x_encode_frame",
+        "hands}, ).encode()",
+        "equivalent: the same JSON with spaces (a few bytes more a datagram)",
+    ),
+    (
+        "maghand.record.leap.x__parse_frame",
+        "LeapFrame(t, True, None, frame_id=frame_id), None",
+        "equivalent: _with_angles, its only consumer, marks a frame without angles untracked",
+    ),
+    (
+        "maghand.record.leap.xǁEmulatedLeapSourceǁ__init__",
+        "SO_RCVBUF",
+        "tuning: the receive buffer asked for (1 MiB, seconds of the emulator's frames); twice it holds the same frames",
+    ),
+    (
+        "maghand.record.leap.x_open_leap",
+        'spec.rpartition(":")',
+        "equivalent: a spec with a second colon is refused either way (not digits, or not 'emulated')",
+    ),
     # live/lag
     (
         "maghand.live.lag.x_record_pose",

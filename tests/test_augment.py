@@ -168,3 +168,24 @@ def test_transforming_a_left_hand_recording_mirrors_it_to_a_right_one_with_its_t
     assert out.attrs["hand"] == "right" and out.attrs["augmentation"] == g.name
     np.testing.assert_allclose(out.pose_true, transform_pose(rec.pose_true, g))
     assert set(out.extras) == set(rec.extras) and out.extras
+
+
+def test_the_training_hemisphere_flips_only_the_quaternions_on_its_far_side_and_keeps_yaws_off_its_edge():
+    """align_hemisphere (the palm's training targets): q where q . HEMISPHERE >= 0, else -q (the same rotation),
+    over any leading shape; the nominal yaws (0, 90, 180, 270 degrees) lie well inside, so a sweep through 180
+    degrees of yaw (where w >= 0 jumps sign) stays continuous."""
+    from scipy.spatial.transform import Rotation
+
+    from maghand.sim.symmetry import HEMISPHERE, align_hemisphere
+
+    q = Rotation.random(200, random_state=4).as_quat()
+    out = align_hemisphere(q)
+    near = q @ HEMISPHERE >= 0
+    assert near.any() and (~near).any()
+    np.testing.assert_array_equal(out[near], q[near])
+    np.testing.assert_array_equal(out[~near], -q[~near])
+    np.testing.assert_array_equal(align_hemisphere(q.reshape(2, 100, 4)), out.reshape(2, 100, 4))
+    for yaw in (0, 90, 180, 270):
+        assert abs(Rotation.from_euler("z", yaw, degrees=True).as_quat() @ HEMISPHERE) > 0.2
+    sweep = align_hemisphere(Rotation.from_euler("z", np.linspace(150, 210, 61)[:, None], degrees=True).as_quat())
+    assert np.all(np.sum(sweep[1:] * sweep[:-1], axis=1) > 0.99)

@@ -171,6 +171,8 @@ def test_clipping_is_detected():
     from maghand.io.demodulate import is_saturated
 
     assert clipped and is_saturated(samples)
+    assert samples.dtype == np.int16 and samples.shape == (32, protocol.RAW_BLOCK_SAMPLES), "ADC counts, as sent"
+    assert samples.max() == 32767 and samples.min() == -32767
     assert not is_saturated(
         synthesize_block(
             v * 0.1, FREQS, protocol.RAW_SAMPLE_RATE_HZ, protocol.RAW_BLOCK_SAMPLES, protocol.RAW_VOLTS_PER_LSB
