@@ -949,6 +949,12 @@ HAND = (
         "compressed=None",
         "equivalent: None is falsy, as False",
     ),
+    # io/frames (the seventeenth round)
+    (
+        "maghand.io.frames.xǁFrameAccountingǁaccepted__mutmut_11",
+        "",
+        "equivalent: SEQUENCE_MODULUS is 2^32, so / 2 and // 2 are the same threshold",
+    ),
     # live/consistency
     (
         "maghand.live.consistency.xǁFieldConsistencyǁprepare",

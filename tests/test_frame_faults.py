@@ -66,3 +66,30 @@ def test_all_coils_at_50_volts_is_out_of_range():
     frame = decoded(protocol.encode_demodulated(3, 0, np.full((7, 32), 50.0)))
     counters = LiveCounters()
     assert frame_voltages(frame, 7, FREQS, counters) is None and counters.rejected_range == 1
+
+
+def test_a_demodulated_frame_without_voltages_is_rejected_counted_once_and_named(caplog):
+    """A frame the decoder could not fill (demodulated, no voltages): refused, one rejected_shape, a warning naming
+    the frame and its stream."""
+    frame = protocol.Frame(sequence=12, device_time_us=0, frame_type=protocol.FRAME_DEMODULATED, n_markers=7)
+    counters = LiveCounters()
+    assert frame_voltages(frame, 7, FREQS, counters, source="/dev/ttyACM0") is None
+    assert counters.rejected_shape == 1 and counters.rejected_nonfinite == 0
+    assert frame_voltages(frame, 7, FREQS, counters) is None
+    assert counters.rejected_shape == 2
+    assert caplog.messages == [
+        "/dev/ttyACM0: frame 12: a demodulated frame without voltages, frame rejected",
+        "frame 12: a demodulated frame without voltages, frame rejected",
+    ]
+
+
+@pytest.mark.parametrize("duplicates, warned", [(0, False), (1, False), (2, True), (5, True)])
+def test_the_streams_end_warns_of_duplicates_only_beyond_the_first(duplicates, warned, caplog):
+    """FrameAccounting.summarize: the first duplicate was warned of as it came; at the end one warning counts them
+    all, if there was more than one."""
+    from maghand.io.frames import FrameAccounting
+
+    counters = LiveCounters()
+    counters.duplicate_frames = duplicates
+    FrameAccounting(counters, source="rec.h5").summarize()
+    assert caplog.messages == ([f"rec.h5: {duplicates} duplicate frames skipped in all"] if warned else [])
