@@ -1,7 +1,8 @@
 """Mutation score of the modules a user's data flows through (issue 39's list) with a real mutation tool (mutmut),
 beside benchmarks/mutants.py.
 
-    python benchmarks/mutation_score.py                       # every listed module (see benchmarks/mutation.md)
+    python benchmarks/mutation_score.py                       # every listed module but those of ALONE
+    python benchmarks/mutation_score.py --modules maghand/net/layers.py   # ALONE's, each on its own
     python benchmarks/mutation_score.py --modules maghand/metrics.py maghand/angles.py
     python benchmarks/mutation_score.py --survivors           # also print each surviving mutant's diff
 
@@ -197,6 +198,9 @@ ALSO_COPY = ("configs", "models/general", "models/paper", "results", "docs", "re
 #: on has their ``@njit`` decorators taken off: the functions run as plain Python (as under NUMBA_DISABLE_JIT,
 #: the same arithmetic, slower) and mutmut mutates them like any other.
 COMPILED = ("maghand/forward/kernels.py", "maghand/classical/lm.py")
+#: Modules mutmut must run on their own: net/layers' trampolined layers break every other test that builds a real
+#: Keras model (Keras' Operation.__new__ reads the first named argument of __init__, and a trampoline has none).
+ALONE = ("maghand/net/layers.py",)
 _NJIT = re.compile(r"^@njit(\(.*\))?\n", re.M)
 
 
@@ -1321,7 +1325,13 @@ def write_triage(path: Path, tree: Path, survivors: list[str]) -> None:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--modules", nargs="+", default=list(MODULES), choices=list(MODULES))
+    parser.add_argument(
+        "--modules",
+        nargs="+",
+        default=[m for m in MODULES if m not in ALONE],
+        choices=list(MODULES),
+        help=f"default: every listed module but {', '.join(ALONE)} (each of those is run on its own)",
+    )
     parser.add_argument("--survivors", action="store_true", help="print each surviving mutant's diff")
     parser.add_argument("--keep", type=Path, default=None, help="keep the working copy here (must not exist)")
     parser.add_argument(
@@ -1344,6 +1354,11 @@ def main(argv=None) -> int:
         help="leave out the tests that took longer in mutmut's statistics run (default 3 s; 0: keep all)",
     )
     args = parser.parse_args(argv)
+    alone = sorted(set(ALONE) & set(args.modules))
+    if alone and len(args.modules) > 1:
+        parser.error(
+            f"{alone[0]} runs on its own (its mutants break the other modules' Keras tests): --modules {alone[0]}"
+        )
     if (
         shutil.which("mutmut") is None
         and subprocess.run([sys.executable, "-m", "mutmut", "--help"], capture_output=True).returncode != 0
