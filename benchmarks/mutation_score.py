@@ -922,6 +922,7 @@ HAND = (
     ),
     ("maghand.exports.table.x_write_csv", "index=None", "equivalent: pandas takes a false index as no index column"),
     # live/estimate_output
+    ("maghand.live.estimate_output.x_", "h5py.File(source, )", "equivalent: h5py opens read-only by default"),
     (
         "maghand.live.estimate_output.x__copy",
         "len(source) >",
@@ -942,12 +943,6 @@ HAND = (
         "part = slice(",
         "equivalent: a slice from the start or to the end writes the same values over again (slower)",
     ),
-    (
-        "maghand.live.estimate_output.x_write_estimate",
-        "h5py.File(source, )",
-        "equivalent: h5py opens read-only by default",
-    ),
-    ("maghand.live.estimate_output.x_truth_view", "h5py.File(source, )", "equivalent: h5py opens read-only by default"),
     (
         "maghand.live.estimate_output.x_write_estimate",
         "compressed=None",
@@ -1107,6 +1102,8 @@ HAND = (
         "before aligns them)",
     ),
     # forward/kernels (the numba kernels, run as plain Python)
+    ("maghand.forward.kernels.x_", "np.empty(4)", "equivalent: a work array made longer, its end unread"),
+    ("maghand.forward.kernels.x_", "n_coils + 2", "equivalent: a channel more, its fields unread"),
     (
         "maghand.forward.kernels.x_ellip_ke",
         "range(41)",
@@ -1153,7 +1150,6 @@ HAND = (
         "equivalent: a work array made longer, its end unread",
     ),
     ("maghand.forward.kernels.x_hand_markers", "(n_markers, 4", "equivalent: a work array made longer, its end unread"),
-    ("maghand.forward.kernels.x_hand_markers", "np.empty(4)", "equivalent: a work array made longer, its end unread"),
     (
         "maghand.forward.kernels.x_hand_markers",
         "for j in range(4):",
@@ -1170,7 +1166,6 @@ HAND = (
         "equivalent: once a distal joint is skipped for a segment, every later joint is skipped too",
     ),
     ("maghand.forward.kernels.x_hand_markers", "/ mirror_x", "equivalent: mirror_x is +1 or -1, its own inverse"),
-    ("maghand.forward.kernels.x_pose_voltages", "n_coils + 2", "equivalent: a channel more, its fields unread"),
     (
         "maghand.forward.kernels.x_pose_voltages",
         "crosstalk.shape[1] > 0",
@@ -1186,13 +1181,6 @@ HAND = (
         "np.zeros((",
         "equivalent: the Jacobian's placeholder when none is asked for (or one computed anyway) is never read",
     ),
-    ("maghand.forward.kernels.x_pose_voltages", "np.empty(4)", "equivalent: a work array made longer, its end unread"),
-    (
-        "maghand.forward.kernels.x_dipole_coupling",
-        "np.empty(4)",
-        "equivalent: a work array made longer, its end unread",
-    ),
-    ("maghand.forward.kernels.x_mixed_voltages", "np.empty(4)", "equivalent: a work array made longer, its end unread"),
     (
         "maghand.forward.kernels.x_mixed_voltages",
         "np.empty((4,",
@@ -1228,7 +1216,6 @@ HAND = (
         "pose_voltages(poses[k], hand, loops, gains, ",
         "equivalent: only the voltages are kept; a Jacobian computed anyway is dropped",
     ),
-    ("maghand.forward.kernels.x_marker_step", "n_coils + 2", "equivalent: a channel more, its fields unread"),
     (
         "maghand.forward.kernels.x_marker_step",
         "h = np.array(",
@@ -1240,7 +1227,6 @@ HAND = (
         "u = np.array(",
         "equivalent: the mutated term multiplies h[1], which is 0 for both helpers",
     ),
-    ("maghand.forward.kernels.x_marker_step", "np.empty(4)", "equivalent: a work array made longer, its end unread"),
     (
         "maghand.forward.kernels.x_marker_step",
         "1e-6 * trace - 1e-12",
