@@ -122,15 +122,12 @@ def test_an_array_of_another_shape_is_refused_even_with_as_many_values(tmp_path)
 # ---- places, write_weights and assign without TensorFlow: keras.Model stood in ---------------------------------
 
 
-class StandInWeight(np.ndarray):
-    """A layer's weight as places(), write_weights and assign use it: an array with a name and Keras' assign."""
+def stand_in_weight(name: str, value):
+    """A layer's weight as places(), write_weights and assign use it: an array with a name and Keras' assign (the
+    layers' stand-in weight, tests/test_layers_parts.py)."""
+    from tests.test_layers_parts import Weight
 
-    def assign(self, value) -> None:
-        self[...] = value
-
-
-def stand_in_weight(name: str, value) -> StandInWeight:
-    weight = np.array(value).view(StandInWeight)
+    weight = np.array(value).view(Weight)
     weight.name = name
     return weight
 

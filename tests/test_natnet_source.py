@@ -259,9 +259,10 @@ class Readiness:
 def receiver(steps, clock=lambda: 4.0):
     """A NatNetSource made without connecting, its client's ``update_sync`` running ``steps`` in turn (each an
     exception to raise, or None); the stop is set after the last. Returns the source and its Readiness."""
-    source = object.__new__(NatNetSource)
-    source.counters = {"frames": 0, "malformed": 0, "missing_body": 0}
-    source._stop, source.clock, source._arrival = threading.Event(), clock, 0.0
+    from tests.test_edges_record import natnet_source
+
+    source = natnet_source([])
+    source._stop, source.clock = threading.Event(), clock
     ready = Readiness()
     source._sockets = [ready]
     calls = []
