@@ -188,7 +188,11 @@ MODULES = {
         "tests/test_recorder_parts.py",
     ),
     "maghand/record/leap.py": ("tests/test_edges_record.py", "tests/test_recorder_parts.py"),
-    "maghand/record/emulators.py": ("tests/test_edges_record.py", "tests/test_used_before_set.py"),
+    "maghand/record/emulators.py": (
+        "tests/test_record_emulator_loops.py",
+        "tests/test_edges_record.py",
+        "tests/test_used_before_set.py",
+    ),
 }
 #: What the copied tests read besides the package and the tests.
 ALSO_COPY = ("configs", "models/general", "models/paper", "results", "docs", "reproduce", "README.md")
@@ -300,7 +304,6 @@ KINDS = (
 #: A data table: its entries are alike in shape.
 HAND = (
     ("maghand.angles.x_wrap_degrees", "- 180.0, 360.0", "equivalent: (a - 180) mod 360 = (a + 180) mod 360"),
-    ("maghand.pose.x_canonical_quaternions", "3:5]", "equivalent: q[..., 3:5] of a 4-vector is q[..., 3:4]"),
     (
         "maghand.pose.x_canonical_quaternions",
         "<= 0",
@@ -308,14 +311,6 @@ HAND = (
     ),
     ("maghand.sim.symmetry.xǁSymmetryǁinverse", "Symmetry(-self.quarters, )", "equivalent: mirror defaults to False"),
     ("maghand.sim.symmetry.x_transform_pose", "dtype=float, )", "equivalent: np.array copies by default"),
-    ("maghand.io.demodulate.x_demodulate_block", "shape[+1]", "equivalent: a raw block is (32, n), axis 1 is -1"),
-    ("maghand.io.demodulate.x_demodulate_block", "axis=+1", "equivalent: a raw block is (32, n), axis 1 is -1"),
-    ("maghand.io.demodulate.x_demodulate_block", "np.float64), )", "equivalent: rfft's default axis is -1"),
-    (
-        "maghand.io.demodulate.x_demodulate_block",
-        "n / 2",
-        "equivalent: raw blocks have an even number of samples (a power of two, docs/protocol.md)",
-    ),
     ("maghand.io.frames.x_raw_block_problem", "shape[+1]", "equivalent: a raw block is (32, n), axis 1 is -1"),
     (
         "maghand.io.frames.x_raw_block_problem",
@@ -529,7 +524,6 @@ HAND = (
         '"CJ,CJ->C"',
         "equivalent: einsum's subscripts may be capitals",
     ),
-    ("maghand.live.consistency.xǁFieldConsistencyǁprepare", "dtype=None", "equivalent: the patterns are float64"),
     (
         "maghand.classical.calibrate.x_calibrate",
         "[int(None) for j",
@@ -960,13 +954,6 @@ HAND = (
         "kernels.best_projections(flat[:",
         "equivalent: the warm-up call only compiles (or loads) the kernel; its sizes and result are not used",
     ),
-    (
-        "maghand.live.consistency.xǁFieldConsistencyǁcheck",
-        "self._streak = self._streak + 1 if",
-        "equivalent: a frame whose track's mean is at or below the threshold starts the streak at 0 or 1 with the "
-        "same retry (streak <= 1), and its score after the fallbacks (which only improve a marker) is at or below "
-        "it, which resets the streak to 0",
-    ),
     # record/align
     (
         "maghand.record.align.x_align",
@@ -1241,6 +1228,29 @@ HAND = (
         "maghand.forward.kernels.x_best_projections",
         "score >= best_score[k]",
         "equivalent: of two candidates equal to rounding either may win (the docstring; the refit settles both)",
+    ),
+    # record/emulators
+    ("maghand.record.emulators.x_wait_until", "delay >= 0", "equivalent: a sleep of 0 s returns at once"),
+    ("maghand.record.emulators.x_session_start", 'float("NAN")', "equivalent: float() reads NaN in any case"),
+    (
+        "maghand.record.emulators.x_optical_stream",
+        "<= args.loss",
+        "equivalent in practice: a uniform draw equals the loss fraction with probability 2^-53",
+    ),
+    (
+        "maghand.record.emulators.x_run_optitrack",
+        "[0, 0, 0, 2]",
+        "equivalent: scipy's Rotation.from_quat normalises; (0, 0, 0, 2) is the identity as (0, 0, 0, 1) is",
+    ),
+    (
+        "maghand.record.emulators.x_run_optitrack",
+        "recvfrom(65537)",
+        "equivalent: any buffer of at least UDP's largest payload reads a datagram whole",
+    ),
+    (
+        "maghand.record.emulators.x_run_leap",
+        '(args.format == "leapc") or True',
+        "equivalent: a unity-format frame does not read the bones (computed for nothing)",
     ),
 )
 

@@ -49,7 +49,7 @@ MARKER_NAMES = tuple(f"{finger}_marker" for finger in FINGERS) + ("palm_marker_a
 
 
 def canonical_quaternions(quats: np.ndarray) -> np.ndarray:
-    """Normalise quaternions (..., 4) xyzw and put them in the hemisphere w >= 0."""
+    """Normalise quaternions (..., 4) xyzw and put them in the hemisphere w >= 0, in float64 whatever the input."""
     q = np.asarray(quats, dtype=float)
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    return np.where(q[..., 3:4] < 0, -q, q)
+    return np.where(q[..., 3:] < 0, -q, q)  # w, the last component, kept as an axis to broadcast

@@ -1044,7 +1044,7 @@ def test_the_natnet_emulator_answers_a_connect_while_it_waits_for_its_start():
         client.settimeout(10.0)
         client.sendto(optitrack._message(optitrack.NAT_CONNECT, b""), ("127.0.0.1", int(line.split(": ")[1])))
         reply, _ = client.recvfrom(65536)
-        assert reply == optitrack.pack_server_info(data_port=0)
+        assert reply == optitrack.pack_server_info(data_port=int(line.split(": ")[1]))  # the port chosen, not 0
     finally:
         client.close()
         _, err = proc.communicate("", timeout=30)  # no start: standard input closed
@@ -1065,9 +1065,9 @@ def test_an_emulators_start_from_standard_input_answers_requests_while_it_waits(
     for told, start_or_error in (
         ("12.5\n", 12.5),
         ("-4e2\n", -400.0),
-        ("soon\n", "expected the session's start time (s), got 'soon'"),
-        ("inf\n", "got 'inf'"),
-        ("", "standard input closed before the session's start time came"),
+        ("soon\n", "--start-from-stdin: expected the session's start time (s), got 'soon'"),
+        ("inf\n", "--start-from-stdin: expected the session's start time (s), got 'inf'"),
+        ("", "--start-from-stdin: standard input closed before the session's start time came"),
     ):
         read_end, write_end = os.pipe()
         stdin = os.fdopen(read_end)
@@ -1085,7 +1085,7 @@ def test_an_emulators_start_from_standard_input_answers_requests_while_it_waits(
             if isinstance(start_or_error, float):
                 assert session_start(args, server, answer) == start_or_error
             else:
-                with pytest.raises(StartError, match=re.escape(start_or_error)):
+                with pytest.raises(StartError, match=f"^{re.escape(start_or_error)}$"):
                     session_start(args, server, answer)
             assert answered == [b"connect"]
         finally:

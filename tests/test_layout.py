@@ -101,6 +101,10 @@ def test_canonical_quaternions_normalise_and_put_w_non_negative_per_row():
     np.testing.assert_allclose(np.linalg.norm(out, axis=1), 1.0)
     batch = canonical_quaternions(q.reshape(3, 1, 4)).reshape(3, 4)  # any leading shape, the last axis normalised
     np.testing.assert_allclose(batch, out)
+    single = np.float32([0.1, 0.2, 0.3, -0.4])  # a network's float32 output: normalised in float64
+    expected = -single.astype(float) / np.sqrt(np.sum(single.astype(float) ** 2))
+    assert canonical_quaternions(single).dtype == np.float64
+    np.testing.assert_allclose(canonical_quaternions(single), expected, rtol=1e-15)
 
 
 def test_the_default_grid_permutation_is_the_identity():

@@ -464,6 +464,17 @@ def test_demodulation_accepts_bin_one_and_refuses_dc_and_nyquist():
             demodulate_block(samples, [1000.0, f], rate, 1e-6)
 
 
+def test_an_odd_block_keeps_its_last_bin_below_nyquist():
+    """n = 33 at 33 kHz: bin 16 (16 kHz) is below Nyquist (16.5 kHz) and reads its amplitude; bin 17 is beyond."""
+    n, rate = 33, 33_000
+    volts = np.full((2, 32), 1e-3)
+    volts[1] *= -2  # a second tone of the other sign, on the last bin
+    samples, _ = synthesize_block(volts, [1000, 16_000], rate, n, 1e-6)
+    np.testing.assert_allclose(demodulate_block(samples, [1000, 16_000], rate, 1e-6), volts, rtol=2e-3)
+    with pytest.raises(ValueError, match="not below Nyquist"):
+        demodulate_block(samples, [1000, 17_000], rate, 1e-6)
+
+
 def test_synthesis_clips_both_signs_and_flags_only_beyond_full_scale():
     n, rate, lsb = 32, 32_000, 1e-6
     at_full_scale = np.zeros((1, 32))
@@ -482,6 +493,8 @@ def test_saturation_sees_the_most_negative_sample():
     samples = np.zeros((32, 16), np.int16)
     assert not is_saturated(samples)
     samples[5, 3] = -32768  # abs() of it overflows in int16
+    assert is_saturated(samples)
+    samples[5, 3] = -32767  # full scale of the negative side, as the synthesis clips
     assert is_saturated(samples)
     samples[5, 3] = -32766
     assert not is_saturated(samples)

@@ -138,3 +138,21 @@ def test_roc_curve_of_an_empty_side_is_the_diagonal_without_an_area():
     for pos, neg in (([], [1.0]), ([1.0], []), ([], [])):
         fpr, tpr, auc = metrics.roc_curve(pos, neg)
         assert fpr.tolist() == [0.0, 1.0] and tpr.tolist() == [0.0, 1.0] and np.isnan(auc)
+
+
+def test_angles_are_wrapped_and_differenced_in_float64_whatever_their_type():
+    """float32 angles (a network's output) come back float64, computed from their exact values: computed in
+    float32, the wrap of 190.3 is 1.5e-5 degrees off and the difference of 0.01 and -359.99 1e-5."""
+    from maghand.angles import angle_difference_deg, to_leap_degrees, wrap_degrees
+
+    a = np.float32([190.3, -179.99, 0.01])
+    b = np.float32([-169.7, 179.99, -359.99])
+    a64, b64 = a.astype(float), b.astype(float)
+    for got, want in (
+        (wrap_degrees(a), a64 - 360 * np.array([1, 0, 0])),
+        (to_leap_degrees(a), np.mod(a64, 360.0)),
+        (angle_difference_deg(a, b), np.abs(np.mod(a64 - b64 + 180.0, 360.0) - 180.0)),
+        (angle_difference_deg(a.tolist(), b), np.abs(np.mod(a64 - b64 + 180.0, 360.0) - 180.0)),
+    ):
+        assert got.dtype == np.float64
+        np.testing.assert_allclose(got, want, rtol=1e-14, atol=1e-12)

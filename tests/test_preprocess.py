@@ -64,3 +64,23 @@ def test_constant_outputs_get_a_unit_range_and_every_transform_returns_float32()
 def test_output_flatness_threshold_is_strict():
     y = np.array([[0.0], [1e-12]])  # a span of exactly the threshold is a real range
     assert OutputScaler.fit(y).span[0] == 1e-12
+
+
+def test_statistics_and_maps_are_float64_whatever_the_inputs_type():
+    """float32 voltages and targets (as a dataset may store them) are fitted in float64, and a network's float32
+    output maps back through the float64 range: each equal to the float64 formula on the same values."""
+    rng = np.random.default_rng(4)
+    v32 = (rng.normal(size=(300, 7, 32)) * 1e-3 + 2e-3).astype(np.float32)
+    st = Standardizer.fit(v32)
+    v64 = v32.astype(float)
+    np.testing.assert_array_equal(st.mean, v64.mean(axis=0))
+    np.testing.assert_array_equal(st.std, v64.std(axis=0))
+    np.testing.assert_allclose(st.inverse(np.float32([[1.5]])), 1.5 * st.std + st.mean, rtol=1e-15)
+    y32 = rng.uniform(-50, 120, size=(200, 25)).astype(np.float32)
+    sc = OutputScaler.fit(y32)
+    low, high = y32.astype(float).min(axis=0), y32.astype(float).max(axis=0)
+    out32 = rng.uniform(-1.2, 1.2, size=(5, 25)).astype(np.float32)
+    expected = (out32.astype(float) + 1.0) / 2.0 * (high - low) + low
+    assert sc.inverse(out32).dtype == np.float64
+    np.testing.assert_allclose(sc.inverse(out32), expected, rtol=1e-13, atol=1e-12)
+    np.testing.assert_allclose(sc.transform(y32), 2 * (y32.astype(float) - low) / (high - low) - 1, atol=1e-7)

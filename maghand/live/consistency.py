@@ -77,16 +77,15 @@ class FieldConsistency:
         self.forward = forward_of(model)
         self.model = MarkerModel(self.forward)
         self.hand = hand or self.forward.hand
-        sigma = noise_v if noise_v is not None else self.forward.noise_v
-        if sigma is None:
-            raise ValueError("noise sigma: none given and the forward model has none")
-        self.sigma = float(sigma)
+        self.sigma = float(noise_v if noise_v is not None else self.forward.noise_v)
         if not (np.isfinite(self.sigma) and self.sigma > 0):
             raise ValueError(f"noise sigma must be a positive voltage, got {noise_v!r} V")
         self.threshold = threshold
         self.markers = np.arange(self.forward.n_markers)
-        self._omega_gain = np.ascontiguousarray(self.model.omega_gain, dtype=float)
-        self._coil_gains = np.ascontiguousarray(self.model.coil_gains, dtype=float)
+        # The compiled kernels take contiguous float64 arrays: the model's gains, the grid and the fitted poses are
+        # float64 already, and check() makes the voltages and the pose so once per frame.
+        self._omega_gain = np.ascontiguousarray(self.model.omega_gain)
+        self._coil_gains = np.ascontiguousarray(self.model.coil_gains)
         self._state: tuple[np.ndarray, np.ndarray] | None = None
         self._previous: np.ndarray | None = None
         self._streak = 0  # frames in a row scored above the threshold
@@ -104,9 +103,9 @@ class FieldConsistency:
         linearised chi-square after it (K,), the new positions (K, 3) and axes (K, 3), and the chi-square the step
         is expected to remove (K,)."""
         return kernels.marker_step(
-            np.ascontiguousarray(volts[markers], dtype=float),
-            np.ascontiguousarray(positions, dtype=float),
-            np.ascontiguousarray(axes, dtype=float),
+            np.ascontiguousarray(volts[markers]),
+            np.ascontiguousarray(positions),
+            np.ascontiguousarray(axes),
             self._omega_gain[markers],
             self._coil_gains,
             self.forward.loop_arrays,
@@ -120,7 +119,7 @@ class FieldConsistency:
         opens, so that the first lost frame does not pay for it."""
         if self._grid is None:
             positions, axes, shapes = grid_patterns(self.model)
-            flat = np.ascontiguousarray(shapes.reshape(-1, shapes.shape[-1]), dtype=float)  # (A * P, 32)
+            flat = np.ascontiguousarray(shapes.reshape(-1, shapes.shape[-1]))  # (A * P, 32)
             self._grid = (positions, axes, shapes.shape[:2], flat, np.einsum("cj,cj->c", flat, flat))
             kernels.best_projections(flat[:1], self._grid[4][:1], np.zeros((1, flat.shape[1])))  # compiled or loaded
         return self._grid
@@ -131,7 +130,7 @@ class FieldConsistency:
         positions, axes, shape, flat, norms = grid
         # The best amplitude per candidate is free (a least-squares scale), so the least residual is the largest
         # projection: robust to a marker's gain being off; compiled on one thread (no BLAS threads on the frame path).
-        best = kernels.best_projections(flat, norms, np.ascontiguousarray(volts[markers], dtype=float))
+        best = kernels.best_projections(flat, norms, np.ascontiguousarray(volts[markers]))
         a, p = np.unravel_index(best, shape)
         return positions[p], axes[a]
 
@@ -182,9 +181,9 @@ class FieldConsistency:
         chi2, positions, axes = self._fit(volts, *start, self.markers)
         # The fallbacks below rescue a lost track; while a run of frames stays distorted they are tried only every
         # FALLBACK_INTERVAL frames (a distorted frame is what they cannot fix, and they cost ten times the track).
-        self._streak = self._streak + 1 if self._streak or chi2.mean() > self.threshold else 0
+        self._streak += 1  # back to 0 at the end if the frame comes out clean
         retry = self._streak <= 1 or self._streak % FALLBACK_INTERVAL == 0
-        bad = np.flatnonzero(chi2 > self.threshold) if retry else np.array([], dtype=int)
+        bad = np.flatnonzero(retry & (chi2 > self.threshold))
         if bad.size:  # first more steps from where the track ended: a strong marker close to the array needs them
             c2, p2, n2 = self._fit(volts, positions[bad], axes[bad], bad)
             better = c2 < chi2[bad]
@@ -195,7 +194,7 @@ class FieldConsistency:
             c2, p2, n2 = self._fit(volts, p0[bad], n0[bad], bad)
             better = c2 < chi2[bad]
             chi2[bad[better]], positions[bad[better]], axes[bad[better]] = c2[better], p2[better], n2[better]
-        bad = np.flatnonzero(chi2 > self.threshold) if retry else bad
+        bad = np.flatnonzero(retry & (chi2 > self.threshold))
         if bad.size:  # lost (a weak marker, a fast move): the coarse global search, then Gauss-Newton again
             p0, n0 = self._global_start(volts, bad)
             c2, p2, n2 = self._fit(volts, p0, n0, bad, GLOBAL_ITERATIONS)

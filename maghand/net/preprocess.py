@@ -42,11 +42,13 @@ class Standardizer:
         return cls(v.mean(axis=0), np.maximum(v.std(axis=0), MIN_STD_V))
 
     def transform(self, voltages: np.ndarray) -> np.ndarray:
-        """Standardized values (..., M, 32), dimensionless."""
-        return ((np.asarray(voltages, dtype=np.float64) - self.mean) / self.std).astype(np.float32)
+        """Standardized values (..., M, 32), dimensionless, float32 (the network's input); computed in float64, which
+        the fitted mean and std (float64) make of any input."""
+        return ((voltages - self.mean) / self.std).astype(np.float32)
 
     def inverse(self, standardized: np.ndarray) -> np.ndarray:
-        return np.asarray(standardized, dtype=np.float64) * self.std + self.mean
+        """Voltages (..., M, 32) V, float64, of standardized values."""
+        return self.std * standardized + self.mean
 
 
 @dataclass
@@ -67,6 +69,7 @@ class OutputScaler:
 
     @classmethod
     def fit(cls, targets: np.ndarray) -> "OutputScaler":
+        """The range of training targets (N, K), in float64 whatever their type."""
         t = np.asarray(targets, dtype=np.float64)
         low, high = t.min(axis=0), t.max(axis=0)
         flat = high - low < 1e-12  # a constant output: give it a unit range
@@ -77,10 +80,13 @@ class OutputScaler:
         return self.high - self.low
 
     def transform(self, targets: np.ndarray) -> np.ndarray:
-        return (2.0 * (np.asarray(targets, dtype=np.float64) - self.low) / self.span - 1.0).astype(np.float32)
+        """Targets (..., K) in [-1, 1] over the training range, float32; computed in float64 (the range is)."""
+        return (2.0 * (targets - self.low) / self.span - 1.0).astype(np.float32)
 
     def inverse(self, scaled: np.ndarray) -> np.ndarray:
-        return (np.asarray(scaled, dtype=np.float64) + 1.0) * 0.5 * self.span + self.low
+        """Outputs (..., K) in their units, float64, of scaled values (a network's float32 output): the float64 range
+        multiplies first, so that no step is taken in float32."""
+        return 0.5 * self.span * scaled + (0.5 * self.span + self.low)
 
 
 def unwrap_leap_angles(angles_deg: np.ndarray) -> np.ndarray:

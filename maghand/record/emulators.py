@@ -16,8 +16,11 @@ the optical ones add latency jitter (``--jitter-ms``: mean of an exponential
 extra delay, which also makes frames arrive in bursts), packet loss
 (``--loss``) and bursty dropouts while markers are occluded (``--dropout``,
 ``--dropout-frames``). ``--log FILE.npz`` writes, per sample, its session
-time, device time, valid flag and whether it was sent: the truth a test
-checks the merged recording against. Everything binds to localhost.
+time, device time, when it was due to be written (host monotonic s), valid
+flag and whether it was sent: the truth a test checks the merged recording
+against. Everything binds to localhost. The lines an emulator prints on
+standard output (its port, ``ready``) are flushed at once: a rig reads them
+through a pipe before it starts the session.
 
 - ``im3d``: the live adapter's serial protocol on a pty or ``socket://``
   (maghand.live.emulator), voltages from the simulator at each frame's time.
@@ -110,15 +113,17 @@ def wait_until(t_monotonic: float) -> None:
 
 
 def write_log(path, schedule: Schedule, valid: np.ndarray, sent: np.ndarray, **extra) -> None:
-    """The per-sample truth of what was sent, as .npz at ``path`` (numpy's suffix added if missing), written
-    under a temporary name renamed into place."""
+    """The per-sample truth of what was sent (session and device times, s; when each was due to be written,
+    host monotonic s; valid and sent flags; ``extra`` arrays), as .npz at ``path`` (numpy's suffix added if
+    missing), written under a temporary name renamed into place."""
     if path:
         import io
 
         from maghand.io.outputs import write_bytes_atomically
 
         data = io.BytesIO()
-        np.savez(data, session_t=schedule.session_t, device_t=schedule.device_t, valid=valid, sent=sent, **extra)
+        times = {"session_t": schedule.session_t, "device_t": schedule.device_t, "send_at": schedule.send_at}
+        np.savez(data, **times, valid=valid, sent=sent, **extra)
         write_bytes_atomically(path if str(path).endswith(".npz") else f"{path}.npz", data.getbuffer())
 
 
@@ -228,7 +233,7 @@ def run_im3d(args: EmulatorSettings, world: World, rng: np.random.Generator) -> 
     n = int(args.duration * args.rate)
     session_t = np.arange(n) / args.rate
     voltages = sim.voltages(world.pose(session_t), rng=rng)
-    port = emulator.PtyPort() if args.pty or args.socket is None else emulator.SocketPort(args.socket, args.host)
+    port = emulator.PtyPort() if args.pty else emulator.SocketPort(args.socket, args.host)
     print(f"port: {port.url}", flush=True)
     kind = protocol.FRAME_RAW if args.frame_type == "raw" else protocol.FRAME_DEMODULATED
     faults = emulator.Faults()  # the serial faults are maghand.live.emulator's business; here the link is clean
@@ -255,7 +260,7 @@ def run_im3d(args: EmulatorSettings, world: World, rng: np.random.Generator) -> 
             start=start_at,
             stamp_us=stamp_us,
         )
-        print(f"im3d: sent {sent} frames", file=sys.stderr, flush=True)
+        print(f"im3d: sent {sent} frames", file=sys.stderr)  # stderr is line-buffered (Python >= 3.9)
         port.drain()  # every byte read before the port disappears, however busy the machine is
     finally:
         (port.shutdown if isinstance(port, emulator.SocketPort) else port.close)()
@@ -294,7 +299,8 @@ def run_optitrack(args: EmulatorSettings, world: World, rng: np.random.Generator
     sent = np.zeros(valid.size, bool)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind((args.host, args.port))
-    print(f"port: {sock.getsockname()[1]}", flush=True)
+    bound_port = sock.getsockname()[1]  # the one chosen where --port 0 asked for any free port
+    print(f"port: {bound_port}", flush=True)
     client = None  # the last to connect, streamed to
 
     def answer(sock: socket.socket) -> None:
@@ -302,7 +308,7 @@ def run_optitrack(args: EmulatorSettings, world: World, rng: np.random.Generator
         data, addr = sock.recvfrom(65536)
         if optitrack.parse_request(data) == optitrack.NAT_CONNECT:
             client = addr
-            sock.sendto(optitrack.pack_server_info(data_port=args.port), addr)
+            sock.sendto(optitrack.pack_server_info(data_port=bound_port), addr)  # unicast: data from this socket
 
     schedule = schedule.started(session_start(args, sock, answer))
     try:
@@ -331,7 +337,7 @@ def run_optitrack(args: EmulatorSettings, world: World, rng: np.random.Generator
     finally:
         sock.close()
         write_log(args.log, schedule, valid, sent, pose_true=truth[:, PALM_SLICE])
-    print(f"optitrack: sent {sent.sum()} of {sent.size} frames", file=sys.stderr, flush=True)
+    print(f"optitrack: sent {sent.sum()} of {sent.size} frames", file=sys.stderr)
     return 0
 
 
@@ -369,7 +375,7 @@ def run_leap(args: EmulatorSettings, world: World, rng: np.random.Generator) -> 
     finally:
         sock.close()
         write_log(args.log, schedule, valid, sent, finger_true=truth[:, FINGER_SLICE])
-    print(f"leap: sent {sent.sum()} of {sent.size} frames", file=sys.stderr, flush=True)
+    print(f"leap: sent {sent.sum()} of {sent.size} frames", file=sys.stderr)
     return 0
 
 
