@@ -161,7 +161,7 @@ MODULES = {
     "maghand/live/hindsight.py": ("tests/test_hindsight.py", "tests/test_edges_live_paths.py"),
     "maghand/live/scoring.py": ("tests/test_edges_scoring.py", "tests/test_edges_two_hands.py"),
     "maghand/live/estimate_output.py": ("tests/test_edges_scoring.py",),
-    "maghand/live/chunked.py": ("tests/test_edges_time.py",),
+    "maghand/live/chunked.py": ("tests/test_edges_time.py", "tests/test_hindsight.py"),
     "maghand/live/summary.py": ("tests/test_edges_summary.py",),
     # the recorder (issue 39: the live recording path)
     "maghand/record/align.py": ("tests/test_edges_record.py", "tests/test_recorder_parts.py"),
@@ -1228,6 +1228,85 @@ HAND = (
         "maghand.forward.kernels.x_best_projections",
         "score >= best_score[k]",
         "equivalent: of two candidates equal to rounding either may win (the docstring; the refit settles both)",
+    ),
+    # live/*: the survivors of the round-18 re-run
+    (
+        "maghand.live.autocal.xǁOnlineCalibrationǁ__init__",
+        '_said: str | None = ""',
+        'equivalent: the waiting report is a sentence, never empty: None and "" both differ from the first',
+    ),
+    (
+        "maghand.live.chunked.x_estimate_span",
+        "keep_from=backward_stop - stop, records=None",
+        "equivalent: without records the forward pass has none, and merge takes the backward pass's only where "
+        "both passes have them",
+    ),
+    (
+        "maghand.live.chunked.x_estimate_span",
+        "run_frames(live, *frames, keep_from=backward_stop - stop, lag=lag)",
+        "equivalent: as records=None: the backward pass's records are dropped when the forward pass has none",
+    ),
+    (
+        "maghand.live.labels.x_labelled_windows",
+        "np.r_[False, np.diff(sequence)",
+        "equivalent: the first frame's index is 0, which np.where(broken, frame, 0) gives either way",
+    ),
+    (
+        "maghand.live.lsl.x_nominal_rate_hz",
+        "rate > 10",
+        "equivalent: at exactly 10 Hz both roundings give 10.0",
+    ),
+    ("maghand.live.offline.x_estimate_recording", "slice(None, DECIDE_FRAMES)", "equivalent: a slice from 0"),
+    ("maghand.live.offline.x_estimate_recording", "slice(DECIDE_FRAMES)", "equivalent: a slice from 0"),
+    (
+        "maghand.live.outputs.x_open_recorder",
+        "settled=None",
+        "equivalent: a flag read for its truth only",
+    ),
+    (
+        "maghand.live.outputs.xǁPoseSinksǁemit",
+        "allow_nan=None",
+        "equivalent: a flag read for its truth only (NaN refused either way)",
+    ),
+    (
+        "maghand.live.outputs.xǁSessionOutputsǁrecord",
+        "pose=np.full(32, None)",
+        "equivalent: the recording's float dataset reads None as NaN",
+    ),
+    (
+        "maghand.live.outputs.xǁSessionOutputsǁrecord",
+        "valid=None",
+        "equivalent: the recording's bool dataset reads None as False",
+    ),
+    (
+        "maghand.live.session.xǁSessionǁ__init__",
+        "self.last_status = None",
+        "equivalent: serve() sets it before log_status reads it",
+    ),
+    (
+        "maghand.live.session.xǁSessionǁrun",
+        "code = ",
+        "equivalent: the code only stands when serve() raised, and any value but 0 keeps the files as they were",
+    ),
+    (
+        "maghand.live.source.xǁFrameSourceǁopen",
+        "backlog_dropped = drop_backlog",
+        "equivalent: a session opens its port once (a reconnection does not drop a backlog), from a count of 0",
+    ),
+    (
+        "maghand.live.startup.x_drop_backlog",
+        "port.read(",
+        "equivalent: the read size only (the backlog is read until the port holds nothing)",
+    ),
+    (
+        "maghand.live.window.xǁFrameWindowǁpush",
+        "keep = max(n - 1 - lost, 1)",
+        "equivalent: keeping one frame is holding the last received frame over the window, as the else branch does",
+    ),
+    (
+        "maghand.live.window.xǁFrameWindowǁpush",
+        "n + 1] = buf",
+        "equivalent: the slice's end past the newest slot, which buf[-1] = voltages overwrites",
     ),
     # record/emulators
     ("maghand.record.emulators.x_wait_until", "delay >= 0", "equivalent: a sleep of 0 s returns at once"),

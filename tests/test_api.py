@@ -2,6 +2,7 @@
 ``import maghand``, AdapterSettings without a model, and the documented Python snippets executed as written."""
 
 import logging
+import re
 import shutil
 
 import numpy as np
@@ -81,6 +82,15 @@ def test_the_tracker_frame_by_frame_gives_the_same_poses(session, result):
     assert not np.allclose([r["palm_position"] for r in records], result.pose[:, :3], atol=2e-6)
     with pytest.raises(ValueError, match=r"\(7, 32\)"):
         tracker.update(rec.voltages[0, :6])
+
+
+@pytest.mark.parametrize("hand", ["rigth", "both", "Right", ""])
+def test_a_tracker_refuses_a_hand_it_does_not_know_before_it_reads_the_model(hand, tmp_path):
+    """A misspelt side is an error naming it, not the side chosen from the voltages (a run that does not exist
+    would be a ModelError: the hand is checked first)."""
+    words = rf"^hand must be 'right', 'left' or 'auto' \(None: the run's own side\), got {re.escape(repr(hand))}$"
+    with pytest.raises(ValueError, match=words):
+        maghand.Tracker(tmp_path / "no-such-run", hand=hand)
 
 
 def test_a_recording_of_another_marker_count_is_refused(session):

@@ -1805,9 +1805,15 @@ def test_in_hindsight_the_offline_estimate_chooses_first_then_estimates_every_fr
     choice["value"], asked[:], blocks[:], frames[:] = None, [], [], []
     offline.estimate_recording(rec, estimator(), hindsight=True)  # type: ignore[arg-type]
     assert len(asked) == 1 and blocks == [] and resets == [0, N] and len(frames) == 2 * N
+    choice["value"], frames[:] = chunked.Carried("left", 0.93, 0, 5), []
+    lagged = offline.estimate_recording(rec, estimator(), lag=2, hindsight=True)  # type: ignore[arg-type]
+    assert len(frames) == 2 * N and "records" not in lagged and lagged["valid"].all()  # both passes lagged
     Hand.refined, frames[:] = None, []
     offline.estimate_recording(rec, estimator(), hindsight=True)  # type: ignore[arg-type]
     assert len(frames) == N  # the network alone: forward only
+    frames[:] = []
+    lagged = offline.estimate_recording(rec, estimator(), lag=2, hindsight=True)  # type: ignore[arg-type]
+    assert len(frames) == N and "records" not in lagged and lagged["valid"].all()  # its one pass lagged
     asked[:], frames[:] = [], []
     offline.estimate_recording(rec, estimator())  # type: ignore[arg-type]
     assert asked == [] and len(frames) == N  # the adapter's pass: no choice asked

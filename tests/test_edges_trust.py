@@ -6,8 +6,10 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from maghand.net import run as runs
@@ -141,8 +143,13 @@ def test_a_trusted_savedmodel_is_still_checked_for_corruption_where_hashes_are_l
     with pytest.raises(ModelError, match=r"weights\.h5: SHA-256"):
         runs.Run(run, meta).trusted_savedmodel()
     assert runs.Run(run, {}).trusted_savedmodel() == run / "savedmodel"  # no hash list: trusted as it is
-    with pytest.raises(ModelError, match="no SavedModel"):
-        runs.Run(make_run(tmp_path / "bare", {"weights.h5": b"w"}), meta).trusted_savedmodel()
+    bare = make_run(tmp_path / "bare", {"weights.h5": b"w"})
+    words = (
+        f"{bare / 'savedmodel'}: no SavedModel; a committed run derives it on first use (python -m "
+        f"maghand.net.derived {bare}), another is trained first (reproduce/train.py)"
+    )
+    with pytest.raises(ModelError, match=f"^{re.escape(words)}$"):
+        runs.Run(bare, meta).trusted_savedmodel()
 
 
 def test_a_trusted_savedmodel_with_a_file_its_export_did_not_write_is_refused(tmp_path):
@@ -154,7 +161,11 @@ def test_a_trusted_savedmodel_with_a_file_its_export_did_not_write_is_refused(tm
     assert opened.trusted_savedmodel() == run / "savedmodel"
     (run / "savedmodel" / "assets").mkdir()
     (run / "savedmodel" / "assets" / "extra.txt").write_bytes(b"added")
-    with pytest.raises(ModelError, match=r"savedmodel/assets/extra\.txt: not listed in metadata\.json"):
+    with pytest.raises(
+        ModelError,
+        match=r"savedmodel/assets/extra\.txt: not listed in metadata\.json; a savedmodel folder with files its "
+        r"export did not write is not the exported one \(remove the file or re-export the run\)$",
+    ):
         opened.trusted_savedmodel()
     opened.verify_files(["savedmodel"])  # the listed files themselves are unchanged
     assert opened.portable_file("model.tflite") == run / "model.tflite"
@@ -451,3 +462,33 @@ def test_derived_json_is_an_indented_record_of_the_weights_files_and_versions(tm
         "versions": {"onnx": "1.0"},
     }
     assert '\n  "files": {\n    "model.onnx"' in text  # a key per line, two spaces a level: a file a person diffs
+
+
+def test_the_default_run_is_the_working_directorys_first_then_the_checkouts(tmp_path, monkeypatch):
+    """default_run: models/NAME under the working directory where it has a metadata.json; else the checkout's
+    (where the commands are run from elsewhere); else the relative path, for the loader to name as missing."""
+    checkout = Path(runs.__file__).resolve().parents[2] / "models"
+    monkeypatch.chdir(tmp_path)
+    assert runs.default_run() == checkout / "general" and runs.default_run("paper") == checkout / "paper"
+    assert runs.default_run("none-such") == Path("models") / "none-such"
+    (tmp_path / "models" / "general").mkdir(parents=True)
+    assert runs.default_run() == checkout / "general"  # a folder without metadata.json is no run
+    (tmp_path / "models" / "general" / "metadata.json").write_text("{}")
+    assert runs.default_run() == Path("models") / "general" and runs.default_run("paper") == checkout / "paper"
+
+
+def test_a_run_reads_as_its_folder(tmp_path):
+    assert str(runs.Run(tmp_path / "a run", {})) == str(tmp_path / "a run")
+
+
+def test_a_pose_vector_is_float64_in_output_order_for_a_frame_or_a_batch():
+    """pose_vector: the network's float32 parts, named, put in the pose's order (palm position, quaternion,
+    fingers) as float64, for one frame (32,) as for a batch (N, 32)."""
+    parts = {"finger_angles": np.float32(np.arange(25) + 7), "palm_quaternion": np.float32([3, 4, 5, 6]),
+             "palm_position": np.float32([0.1, 1, 2])}  # fmt: skip
+    one = runs.pose_vector(parts)
+    assert one.dtype == np.float64 and one.shape == (32,)
+    np.testing.assert_array_equal(one, np.r_[np.float32(0.1), 1:32])
+    batch = runs.pose_vector({k: np.stack([v, v]) for k, v in parts.items()})
+    assert batch.shape == (2, 32) and batch.dtype == np.float64
+    np.testing.assert_array_equal(batch[1], one)

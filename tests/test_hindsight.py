@@ -156,3 +156,64 @@ def test_a_chunk_in_hindsight_runs_backward_from_its_warm_up_after_and_keeps_the
         with pytest.raises(ValueError, match="backward_stop >= stop"):
             chunked.estimate_span(*span, *stops)  # type: ignore[arg-type]
         passes = iter(["forward"])
+
+
+class ChoosingTwoWay(TwoWay):
+    """TwoWay whose refined hand chooses its side and size itself (it has ``hypotheses``): no counter is set."""
+
+    def __init__(self, better: set[int]) -> None:
+        super().__init__(better)
+        self.hands[0].refined.hypotheses = {}
+
+
+class TaggingLag:
+    """maghand.live.lag.FixedLag stood in: each record given back ``lag`` frames later, marked with the lag."""
+
+    def __init__(self, lag: int) -> None:
+        self.lag, self.held = lag, []
+
+    def push(self, records, states):
+        self.held.append({**records[0], "lag_frames": self.lag})
+        return [(self.held.pop(0),)] if len(self.held) > self.lag else []
+
+    def flush(self):
+        out, self.held = [(r,) for r in self.held], []
+        return out
+
+
+@pytest.mark.parametrize("kind", [TwoWay, ChoosingTwoWay])
+def test_both_passes_of_a_chunk_in_hindsight_get_the_choice_and_the_options(kind, monkeypatch, tmp_path):
+    """From the recording's first frame, a span in hindsight knows the side and size already: both passes are built
+    for the carried choice, a one-side estimator's counters start at the carried phase forward and at n -
+    backward_stop backward (an estimator that chooses itself keeps its own), and ``records`` and ``lag`` reach both
+    passes (no records at all without them; every record lagged with them)."""
+    volts = np.arange(N, dtype=float)[:, None, None] * np.ones((N, 1, 32))
+    pose = np.zeros((N, 32))
+    pose[:, 3] = 1.0
+    rec = Recording(np.arange(N) / 100, volts, pose, np.zeros(N, bool), None, {"hand": "right", "source": "test",
+                    "marker_frequencies_hz": [1000.0], "coil_pitch_m": 0.02, "coil_radius_m": 0.005})  # fmt: skip
+    path = save(rec, tmp_path / "r.h5")
+    live = kind(better={1, 2})
+    live.filter_states = lambda: [types.SimpleNamespace()]  # type: ignore[method-assign]
+    built: list = []
+
+    def worker(spec, carried):
+        built.append(carried)
+        live.pass_ = "forward" if len(built) % 2 else "backward"
+        live.hands[0].refined.frame_count = 100  # as built
+        return live
+
+    monkeypatch.setattr(chunked, "_worker_estimator", worker)
+    monkeypatch.setattr(chunked, "FixedLag", TaggingLag)
+    carried = chunked.Carried("left", 1.1, 5)
+    out = chunked.estimate_span(None, path, 0, 0, 4, carried, False, 0, True, 6, N)  # type: ignore[arg-type]
+    assert built == [carried, carried]
+    counters = [c[3] for c in live.calls]
+    if kind is TwoWay:
+        assert counters[0] == 5 and counters[4] == N - 6  # forward from the phase, backward as from the end
+    else:
+        assert counters[0] == 100 and counters[4] == 100
+    assert out["records"] == [] and out["backward_frames"] == 2
+    live.calls.clear()
+    lagged = chunked.estimate_span(None, path, 0, 0, 4, carried, True, 2, True, 6, N)["records"]  # type: ignore[arg-type]
+    assert len(lagged) == 4 and all(r.get("lag_frames") == 2 for r in lagged)

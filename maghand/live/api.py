@@ -81,10 +81,12 @@ class Tracker:
     ):
         from maghand.net.run import default_run, open_run
 
+        if hand not in (None, "right", "left", "auto"):  # refused before the model is read
+            raise ValueError(f"hand must be 'right', 'left' or 'auto' (None: the run's own side), got {hand!r}")
         self.model = Path(model) if model is not None else default_run("general")
         run = open_run(self.model)  # once: the estimator takes it opened
         _announce_derivation(run, runtime)
-        side = hand if hand in ("right", "left") else "auto"
+        side = "auto" if hand is None else hand
         self.live = LiveEstimator(
             {side: run},
             device=device,

@@ -193,7 +193,7 @@ def run_frames(
     return out
 
 
-def choose_hand(live: LiveEstimator, sequence: Any, device_us: Any, volts: Any, final: bool = False) -> Carried | None:
+def choose_hand(live: LiveEstimator, sequence: Any, device_us: Any, volts: Any, *, final: bool) -> Carried | None:
     """The side and size the refined estimator of ``live`` (its first hand, reset first and after) chooses over
     these frames of a recording's start, and its frame counter's phase once chosen; None where nothing is chosen
     (both given, the network alone) or nothing could be. The size is final once refined (REFINE_FRAMES after the
@@ -251,8 +251,8 @@ def estimate_span(
         return run_frames(live, *read_frames(path, first, stop), keep_from=start - first, records=records, lag=lag)
     if backward_stop is None or n_frames is None or backward_stop < stop:
         raise ValueError("a span estimated in hindsight needs the recording's n_frames and a backward_stop >= stop")
-    sequence, device_us, volts = read_frames(path, first, backward_stop)  # once for both passes
-    ahead = slice(0, stop - first)
+    sequence, device_us, volts = read_frames(path, first, backward_stop)  # once for both passes, [first, backward_stop)
+    ahead = slice(stop - first)  # [first, stop)
     forward = run_frames(
         live, sequence[ahead], device_us[ahead], volts[ahead], keep_from=start - first, records=records, lag=lag
     )
@@ -260,7 +260,7 @@ def estimate_span(
     refined = live.hands[0].refined
     if refined is not None and not hasattr(refined, "hypotheses"):  # the counter as from the recording's end
         refined.frame_count = n_frames - backward_stop
-    behind = slice(start - first, backward_stop - first)
+    behind = slice(start - first, None)  # [start, backward_stop)
     frames = hindsight_pass.reversed_frames(sequence[behind], device_us[behind], volts[behind])
     passed = run_frames(live, *frames, keep_from=backward_stop - stop, records=records, lag=lag)
     return hindsight_pass.merge(forward, hindsight_pass.in_time_order(passed))

@@ -37,7 +37,8 @@ class PoseSinks:
     def __init__(self, stream: IO[str] | None, udp: tuple[str, int] | None = None) -> None:
         self.stream = stream
         self.udp = udp
-        self._socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM) if udp else None
+        # the socket and its destination together: one exists only with the other
+        self._datagrams = (socket.socket(socket.AF_INET, socket.SOCK_DGRAM), udp) if udp else None
         from maghand.live.summary import PoseTally
 
         self.tally = PoseTally()  # what went out, for the summary at exit
@@ -48,12 +49,13 @@ class PoseSinks:
         if self.stream is not None:
             self.stream.write(line + "\n")
             self.stream.flush()
-        if self._socket is not None and self.udp is not None:
-            self._socket.sendto(line.encode(), self.udp)
+        if self._datagrams is not None:
+            sock, address = self._datagrams
+            sock.sendto(line.encode(), address)
 
     def close(self) -> None:
-        if self._socket is not None:
-            self._socket.close()
+        if self._datagrams is not None:
+            self._datagrams[0].close()
 
 
 def open_recorder(path: Path, settings: AdapterSettings, live: LiveEstimator) -> StreamingRecordingWriter:

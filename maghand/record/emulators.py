@@ -122,8 +122,15 @@ def write_log(path, schedule: Schedule, valid: np.ndarray, sent: np.ndarray, **e
         from maghand.io.outputs import write_bytes_atomically
 
         data = io.BytesIO()
-        times = {"session_t": schedule.session_t, "device_t": schedule.device_t, "send_at": schedule.send_at}
-        np.savez(data, **times, valid=valid, sent=sent, **extra)
+        np.savez(
+            data,
+            session_t=schedule.session_t,
+            device_t=schedule.device_t,
+            send_at=schedule.send_at,
+            valid=valid,
+            sent=sent,
+            **extra,
+        )
         write_bytes_atomically(path if str(path).endswith(".npz") else f"{path}.npz", data.getbuffer())
 
 
@@ -233,7 +240,7 @@ def run_im3d(args: EmulatorSettings, world: World, rng: np.random.Generator) -> 
     n = int(args.duration * args.rate)
     session_t = np.arange(n) / args.rate
     voltages = sim.voltages(world.pose(session_t), rng=rng)
-    port = emulator.PtyPort() if args.pty else emulator.SocketPort(args.socket, args.host)
+    port = emulator.PtyPort() if args.socket is None else emulator.SocketPort(args.socket, args.host)  # else pty
     print(f"port: {port.url}", flush=True)
     kind = protocol.FRAME_RAW if args.frame_type == "raw" else protocol.FRAME_DEMODULATED
     faults = emulator.Faults()  # the serial faults are maghand.live.emulator's business; here the link is clean
