@@ -460,8 +460,16 @@ def test_in_process_refusals_name_the_source(session):
     with pytest.raises(CalibrationError, match=r"^lab-3: every voltage is zero"):
         calibrate(zero, Simulator(), source="lab-3")
     huge = Recording(rec.time, (rec.voltages * 1e30).astype(np.float32), rec.pose, rec.valid, attrs=rec.attrs)
-    with pytest.raises(CalibrationError, match=r"not a plausible unit, so no profile is written: lab-3: "):
+    hint = (
+        r"\(scale of the voltages against the nominal tracker: [0-9.]+e\+(29|30); wrong units or another tracker\?\)$"
+    )
+    with pytest.raises(CalibrationError, match=r"not a plausible unit, so no profile is written: lab-3: .*" + hint):
         calibrate(huge, Simulator(), source="lab-3")
+    other = dict(rec.attrs, marker_frequencies_hz=[1e5 + 1e3 * k for k in range(7)])
+    elsewhere = Recording(rec.time, rec.voltages, rec.pose, rec.valid, attrs=other)
+    words = r"^lab-3: field 'marker_frequencies_hz': .* Hz, the nominal tracker expects .* Hz \(another device\)$"
+    with pytest.raises(CalibrationError, match=words):
+        calibrate(elsewhere, Simulator(), source="lab-3")
 
 
 def test_a_marker_whose_every_slope_is_non_positive_is_not_calibrated():

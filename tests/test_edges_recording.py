@@ -177,8 +177,9 @@ def test_a_recording_and_a_model_match_within_1e6_of_frequency_and_1_um_of_pitch
     rec.attrs.update(ATTRS)
     meta = {"input_shape": [6, 1, 32], "marker_frequencies_hz": [1000.0 * (1 + 0.9e-6)], "coil_layout": {}}
     check_compatible(rec, meta, "r.h5")
-    with pytest.raises(RecordingError, match=r"r.h5: field 'marker_frequencies_hz'.*another device"):
-        check_compatible(rec, {**meta, "marker_frequencies_hz": [1000.0 * (1 + 1e-4)]}, "r.h5")
+    for off in (1e-4, 3e-6):  # 3e-6: beyond 1e-6, within numpy's default rtol of 1e-5
+        with pytest.raises(RecordingError, match=r"r.h5: field 'marker_frequencies_hz'.*another device"):
+            check_compatible(rec, {**meta, "marker_frequencies_hz": [1000.0 * (1 + off)]}, "r.h5")
     with pytest.raises(RecordingError, match=r"field 'marker_frequencies_hz'"):
         check_compatible(rec, {**meta, "marker_frequencies_hz": [1000.0, 2000.0]}, "r.h5")
     check_compatible(rec, {**meta, "coil_layout": {"pitch_m": 0.02 + 0.9e-6, "radius_m": 0.005 - 0.9e-6}}, "r.h5")
@@ -528,6 +529,9 @@ def _attr(key, value):
         ({"x": _group("extras/seq")}, "extras/seq", "expected a dataset, found a Group"),
         ({"extras": np.zeros(N)}, "extras", "expected a group of datasets, found a Dataset"),
         ({"time": np.arange(N)}, "time", "expected a floating dataset, got dtype int64"),
+        ({"time": np.float64(1.0)}, "time", r"expected shape \(N,\), got \(\)$"),  # a scalar dataset
+        ({"valid": np.bool_(True)}, "valid", rf"expected shape \({N},\), got \(\)$"),
+        ({"voltages": np.float64(1.0)}, "voltages", rf"expected shape \({N}, M, 32\), got \(\)$"),
         ({"pose_true": np.zeros((N, 32), int)}, "pose_true", "expected a floating dataset, got dtype int64"),
         ({"valid": None, "x": lambda f: f.create_dataset("valid", data=h5py.Empty("?"))}, "valid", "an empty dataset"),
         ({"x": lambda f: f.create_dataset("extras/seq", data=h5py.Empty("f8"))}, "extras/seq", "an empty dataset"),

@@ -236,14 +236,13 @@ def save(rec: Recording, path: str | Path) -> Path:
 
 
 def _read(group, name: str, path: Path, field_name: str | None = None) -> np.ndarray:
-    """One dataset's values; a damaged chunk (a failing filter, a truncated file) names the file and field."""
+    """One dataset's values, a scalar dataset's as a 0-d array (which the shape checks refuse; a dataset without
+    dataspace was refused before anything is read); a damaged chunk (a failing filter, a truncated file) names
+    the file and field."""
     try:
-        values = group[name][()]
+        return np.asarray(group[name][()])
     except H5PY_ERRORS as err:
         _fail(path, field_name or name, f"cannot be read: the file is damaged ({err})")
-    if not isinstance(values, np.ndarray):  # a scalar or an empty (no dataspace) dataset
-        values = np.asarray(values) if np.isscalar(values) else np.empty(0)
-    return values
 
 
 def _attributes(f, path: Path) -> dict:

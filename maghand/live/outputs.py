@@ -36,7 +36,6 @@ class PoseSinks:
 
     def __init__(self, stream: IO[str] | None, udp: tuple[str, int] | None = None) -> None:
         self.stream = stream
-        self.udp = udp
         # the socket and its destination together: one exists only with the other
         self._datagrams = (socket.socket(socket.AF_INET, socket.SOCK_DGRAM), udp) if udp else None
         from maghand.live.summary import PoseTally
