@@ -470,6 +470,11 @@ def test_in_process_refusals_name_the_source(session):
     words = r"^lab-3: field 'marker_frequencies_hz': .* Hz, the nominal tracker expects .* Hz \(another device\)$"
     with pytest.raises(CalibrationError, match=words):
         calibrate(elsewhere, Simulator(), source="lab-3")
+    for key in ("coil_pitch_m", "coil_radius_m"):
+        wider = Recording(rec.time, rec.voltages, rec.pose, rec.valid, attrs=dict(rec.attrs, **{key: 0.5}))
+        words = rf"^lab-3: field '{key}': 0.5 m, the nominal tracker was trained for .* m \(another device\)$"
+        with pytest.raises(CalibrationError, match=words):
+            calibrate(wider, Simulator(), source="lab-3")
 
 
 def test_a_marker_whose_every_slope_is_non_positive_is_not_calibrated():
