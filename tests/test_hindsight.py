@@ -116,16 +116,21 @@ class TwoWay:
         return [record], pose, None
 
 
-def test_a_chunk_in_hindsight_runs_backward_from_its_warm_up_after_and_keeps_the_better_frames(monkeypatch, tmp_path):
-    """estimate_span(hindsight=True): forward over [first, stop), then backward over [start, backward_stop) in
-    reverse order (the frames after ``stop`` its warm-up), the counter at n - backward_stop as the backward pass
-    from the recording's end has it; frames [start, stop) kept, backward where it explains them better."""
+def indexed_recording(tmp_path):
+    """A saved recording of N frames whose voltages carry each frame's index (TwoWay reads it back)."""
     volts = np.arange(N, dtype=float)[:, None, None] * np.ones((N, 1, 32))
     pose = np.zeros((N, 32))
     pose[:, 3] = 1.0
     rec = Recording(np.arange(N) / 100, volts, pose, np.zeros(N, bool), None, {"hand": "right", "source": "test",
                     "marker_frequencies_hz": [1000.0], "coil_pitch_m": 0.02, "coil_radius_m": 0.005})  # fmt: skip
-    path = save(rec, tmp_path / "r.h5")
+    return save(rec, tmp_path / "r.h5")
+
+
+def test_a_chunk_in_hindsight_runs_backward_from_its_warm_up_after_and_keeps_the_better_frames(monkeypatch, tmp_path):
+    """estimate_span(hindsight=True): forward over [first, stop), then backward over [start, backward_stop) in
+    reverse order (the frames after ``stop`` its warm-up), the counter at n - backward_stop as the backward pass
+    from the recording's end has it; frames [start, stop) kept, backward where it explains them better."""
+    path = indexed_recording(tmp_path)
     live = TwoWay(better={4, 5})
     passes = iter(["forward", "backward"])
 
@@ -187,12 +192,7 @@ def test_both_passes_of_a_chunk_in_hindsight_get_the_choice_and_the_options(kind
     for the carried choice, a one-side estimator's counters start at the carried phase forward and at n -
     backward_stop backward (an estimator that chooses itself keeps its own), and ``records`` and ``lag`` reach both
     passes (no records at all without them; every record lagged with them)."""
-    volts = np.arange(N, dtype=float)[:, None, None] * np.ones((N, 1, 32))
-    pose = np.zeros((N, 32))
-    pose[:, 3] = 1.0
-    rec = Recording(np.arange(N) / 100, volts, pose, np.zeros(N, bool), None, {"hand": "right", "source": "test",
-                    "marker_frequencies_hz": [1000.0], "coil_pitch_m": 0.02, "coil_radius_m": 0.005})  # fmt: skip
-    path = save(rec, tmp_path / "r.h5")
+    path = indexed_recording(tmp_path)
     live = kind(better={1, 2})
     live.filter_states = lambda: [types.SimpleNamespace()]  # type: ignore[method-assign]
     built: list = []
