@@ -2211,7 +2211,7 @@ MUTANTS = (
     Mutant(
         "api: Tracker's hand option ignored",
         "maghand/live/api.py",
-        'side = hand if hand in ("right", "left") else "auto"',
+        'side = "auto" if hand is None else hand',
         'side = "auto"',
         ("tests/test_api.py", "tests/test_edges_live.py"),
     ),
