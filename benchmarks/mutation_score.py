@@ -433,7 +433,7 @@ HAND = (
     ("maghand.live.lsl.x_nominal_rate_hz", "return 1.0", "equivalent: unreachable (as period >= 0)"),
     ("maghand.live.lsl.x_nominal_rate_hz", "dtype=None", "equivalent: the steps are divided as floats either way"),
     ("maghand.live.lsl.x_nominal_rate_hz", "device_times_s, )", "equivalent: as dtype=None"),
-    ("maghand.live.lsl.x_nominal_rate_hz", ">= 10", "equivalent: at exactly 10 Hz both branches give 10.0"),
+    ("maghand.live.lsl.x_nominal_rate_hz", "rate > 10", "equivalent: at exactly 10 Hz both branches give 10.0"),
     (
         "maghand.live.lsl.xǁPoseOutletǁemit",
         "<= RATE_FRAMES",
@@ -1251,11 +1251,6 @@ HAND = (
         "np.r_[False, np.diff(sequence)",
         "equivalent: the first frame's index is 0, which np.where(broken, frame, 0) gives either way",
     ),
-    (
-        "maghand.live.lsl.x_nominal_rate_hz",
-        "rate > 10",
-        "equivalent: at exactly 10 Hz both roundings give 10.0",
-    ),
     ("maghand.live.offline.x_estimate_recording", "slice(None, DECIDE_FRAMES)", "equivalent: a slice from 0"),
     ("maghand.live.offline.x_estimate_recording", "slice(DECIDE_FRAMES)", "equivalent: a slice from 0"),
     (
@@ -1312,11 +1307,6 @@ HAND = (
         "maghand.live.api.xǁTrackerǁ__init__",
         '"auto" if (hand is None) and False else hand',
         "equivalent: LiveEstimator reads a side of None as auto (HandEstimator's hand None)",
-    ),
-    (
-        "maghand.io.safe.x__expanded_size",
-        "on_path.discard(None)",
-        "equivalent: a finished node is found in sizes before on_path is looked at",
     ),
     (
         "maghand.classical.calibrate.x_calibrate",
