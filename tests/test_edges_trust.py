@@ -310,8 +310,6 @@ class FixedOutputs:
 
 
 def reference_outputs(n: int = 8) -> dict:
-    import numpy as np
-
     rng = np.random.default_rng(4)
     return {key: rng.normal(0.0, 1.0, (n, size)) for key, size in runs.OUTPUT_SIZES.items()}
 
@@ -322,8 +320,6 @@ def test_a_derived_file_passes_its_check_within_the_tolerance_and_fails_by_one_v
 ):
     """Every output within TOLERANCE of the weights' models passes; one value of one window twice the tolerance
     off (the mean difference far below it) or NaN fails, naming that output."""
-    import numpy as np
-
     from maghand.net import derived, portable_runtimes
 
     monkeypatch.setitem(portable_runtimes.PORTABLE, "onnx", FixedOutputs)
@@ -360,8 +356,6 @@ def test_ensure_derives_only_the_files_asked_for(tmp_path):
 def estimator_serving_by_hand():
     """A PoseEstimator whose serving function is arithmetic on each window: position its first three values, the
     quaternion the next four, the angles the 25 after (so each output row names its window)."""
-    import numpy as np
-
     from maghand.net.estimator import PoseEstimator
 
     estimator = PoseEstimator.__new__(PoseEstimator)
@@ -379,8 +373,6 @@ def test_the_estimator_serves_every_window_once_in_batches_and_refuses_nan_or_an
     """predict_parts in batches of 2 over 5 windows (2 + 2 + 1): each window's outputs once, in order (each row
     is its own window's first 32 values, read here with numpy); one NaN anywhere, or windows of another shape,
     a ValueError before anything is served."""
-    import numpy as np
-
     estimator = estimator_serving_by_hand()
     x = np.random.default_rng(2).normal(0, 1e-3, (5, 6, 7, 32)).astype(np.float32)
     pose = runs.pose_vector(estimator.predict_parts(x, batch_size=2))
@@ -422,8 +414,6 @@ def test_the_record_of_derived_files_holds_only_those_of_the_current_weights():
 def test_the_check_windows_are_the_same_on_every_call_and_a_few_millivolts():
     """The parity windows are fixed (seeded): a derived file checked on one machine is checked on the same numbers
     on another. Log-normal about 2 mV: positive, median within a factor 1.2 of 2e-3 V."""
-    import numpy as np
-
     from maghand.net.derived import check_windows
 
     a, b = check_windows((6, 7, 32)), check_windows((6, 7, 32))

@@ -43,6 +43,7 @@ class DatagramPeer:
         self.sent: list[tuple[float, bytes, tuple]] = []
         self.bound: tuple | None = None
         self.closed = False
+        self.opened = 0  # sockets the emulator made (each of them this one)
         self.interrupt_at_send = interrupt_at_send
         self.watch = watch
         self.watched: list = []
@@ -98,25 +99,20 @@ def clock(monkeypatch) -> SteppedTime:
 
 def with_peer(monkeypatch, peer: DatagramPeer) -> DatagramPeer:
     """The emulators' socket and select modules replaced so that every socket they open is ``peer``."""
-    made = []
 
     def new_socket(family, kind):
         assert (family, kind) == (socket.AF_INET, socket.SOCK_DGRAM)
-        made.append(peer)
+        peer.opened += 1
         return peer
 
-    monkeypatch.setattr(emulators, "socket", SimpleNamespace(socket=new_socket, **vars_of_socket()))
+    stand_in = SimpleNamespace(socket=new_socket, AF_INET=socket.AF_INET, SOCK_DGRAM=socket.SOCK_DGRAM)
+    monkeypatch.setattr(emulators, "socket", stand_in)
     monkeypatch.setattr(emulators, "select", SimpleNamespace(select=peer.select))
-    peer.made = made  # type: ignore[attr-defined]
     return peer
 
 
-def vars_of_socket() -> dict:
-    return {"AF_INET": socket.AF_INET, "SOCK_DGRAM": socket.SOCK_DGRAM}
-
-
 def settings(device: str, **changes) -> EmulatorSettings:
-    """10 frames at 100 Hz from START, no jitter, a log beside nothing yet (the test names it)."""
+    """10 frames at 100 Hz from START, no jitter, no dropouts, no log unless the test names one."""
     quiet = {"duration": 0.1, "rate": 100.0, "start_at": START, "jitter_ms": 0.0, "dropout": 0.0}
     return EmulatorSettings(device, **{**quiet, **changes})
 
@@ -256,7 +252,7 @@ def test_the_leap_emulator_sends_each_kept_frame_on_time_with_its_device_stamp_a
             np.testing.assert_allclose(
                 frame.finger_angles_deg, log["finger_true"][j], atol=2e-3 if fmt == "unity" else 0.05
             )
-    assert peer.closed and peer.made == [peer]
+    assert peer.closed and peer.opened == 1
     out, err = capsys.readouterr()
     assert out == "ready\n" and f"leap: sent {log['sent'].sum()} of 10 frames" in err
 
